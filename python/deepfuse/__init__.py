@@ -1,0 +1,62 @@
+"""deepfuse: real-time 3D human pose estimation fusing multi-view silhouettes with body-worn IMUs.
+
+Public API (DESIGN section 8)::
+
+    import deepfuse as df
+    cam = df.Camera(K, R, t, dist=(), dist_model="none", image_size=(W, H), name="cam1")
+    grid = df.VoxelGrid(center=(x, y, z), yaw=0.0, resolution=64, voxel_size=35.0)
+    df.multi_channel_volume(mattes, cameras, grid)           # (K, R, R, R) uint8
+    df.multi_channel_volume_batch(mattes, cameras, grids)    # (N, K, R, R, R) uint8
+    df.probabilistic_visual_hull(mattes, cameras, grid)      # (R, R, R) float32
+    df.bone_cylinders(starts, directions, grid, radius)      # (..., B, R, R, R) uint8
+    df.quat.multiply(a, b), df.imu.bone_orientation(q_imu, q_ref, q_bone_calib)
+
+Units are millimetres, the world is +z up, quaternions are w-first.
+"""
+
+from __future__ import annotations
+
+from . import errors, imu, quat, skeleton
+from ._threads import get_num_threads, set_num_threads
+from .errors import (
+    CameraError,
+    DeepfuseError,
+    DTypeError,
+    FormatError,
+    GridError,
+    NonFiniteError,
+    QuaternionError,
+    ShapeError,
+)
+from .geometry import Camera, VoxelGrid
+from .volumes import (
+    bone_cylinders,
+    multi_channel_volume,
+    multi_channel_volume_batch,
+    probabilistic_visual_hull,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Camera",
+    "VoxelGrid",
+    "multi_channel_volume",
+    "multi_channel_volume_batch",
+    "probabilistic_visual_hull",
+    "bone_cylinders",
+    "quat",
+    "imu",
+    "skeleton",
+    "errors",
+    "set_num_threads",
+    "get_num_threads",
+    "DeepfuseError",
+    "ShapeError",
+    "DTypeError",
+    "NonFiniteError",
+    "QuaternionError",
+    "CameraError",
+    "GridError",
+    "FormatError",
+]

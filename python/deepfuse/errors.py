@@ -1,0 +1,63 @@
+"""Exception hierarchy of deepfuse.
+
+Every error the library raises on bad input is a subclass of :class:`DeepfuseError` and also of
+the matching builtin (``ValueError`` or ``TypeError``), so ``except ValueError`` keeps working.
+The Rust core raises these same classes (looked up here by name), so a caller never sees a raw
+Rust error or a panic.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "DeepfuseError",
+    "ShapeError",
+    "DTypeError",
+    "NonFiniteError",
+    "QuaternionError",
+    "CameraError",
+    "GridError",
+    "FormatError",
+]
+
+
+class DeepfuseError(Exception):
+    """Base class of every error raised by deepfuse on bad input."""
+
+
+class ShapeError(DeepfuseError, ValueError):
+    """An array has the wrong number of dimensions or the wrong size along one."""
+
+
+class DTypeError(DeepfuseError, TypeError):
+    """An array has a dtype that cannot be used (complex, object, string, ...)."""
+
+
+class NonFiniteError(DeepfuseError, ValueError):
+    """An array that must be finite holds NaN or infinity."""
+
+
+class QuaternionError(DeepfuseError, ValueError):
+    """A quaternion is zero, non-finite or (where a unit quaternion is required) not unit norm."""
+
+
+class CameraError(DeepfuseError, ValueError):
+    """A camera is unusable: singular intrinsics, a non-rotation R, an unknown distortion model."""
+
+
+class GridError(DeepfuseError, ValueError):
+    """A voxel grid is invalid: non-positive resolution or voxel size, non-finite centre."""
+
+
+class FormatError(DeepfuseError, ValueError):
+    """A dataset file is malformed. The message names the file and, where known, the line."""
+
+    def __init__(self, message: str, path: object | None = None, line: int | None = None):
+        where = ""
+        if path is not None:
+            where = f"{path}"
+            if line is not None:
+                where += f":{line}"
+            where += ": "
+        super().__init__(where + message)
+        self.path = path
+        self.line = line

@@ -1,0 +1,333 @@
+"""Cameras and voxel grids: the geometric conventions every module shares.
+
+Conventions (see ``docs/conventions.md``):
+
+* World frame right-handed, +z up, millimetres.
+* ``x_cam = R @ X + t`` with ``R`` world-to-camera and ``t`` in mm; pinhole division, then an
+  optional distortion model, then ``u = fx*x' + skew*y' + cx``, ``v = fy*y' + cy``.
+* Pixel centres are at integer coordinates; a point falls in pixel ``(floor(u+0.5), floor(v+0.5))``.
+* Voxel ``(i, j, k)`` of a grid has world centre
+  ``center + Rz(yaw) @ ((i-(R-1)/2)*s, (j-(R-1)/2)*s, (k-(R-1)/2)*s)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from ._validate import as_float_array, check_finite, check_last_dim, float_vector
+from .errors import CameraError, GridError, ShapeError
+
+__all__ = ["Camera", "VoxelGrid", "DISTORTION_MODELS"]
+
+#: Distortion models and the number of coefficients each takes.
+DISTORTION_MODELS = {"none": 0, "opencv": 5, "h36m": 5}
+_MODEL_CODE = {"none": 0, "opencv": 1, "h36m": 2}
+#: Length of the flat float64 record a camera is handed to the Rust core as.
+PACKED_CAMERA_LEN = 25
+
+
+class Camera:
+    """A calibrated pinhole camera with optional lens distortion.
+
+    Parameters
+    ----------
+    K : (3, 3) array
+        Intrinsics in pixels: ``[[fx, skew, cx], [0, fy, cy], [0, 0, 1]]``.
+    R : (3, 3) array
+        World-to-camera rotation (must be a proper rotation to 1e-6).
+    t : (3,) array
+        Translation in mm, ``x_cam = R @ X + t``.
+    dist : sequence of float
+        Distortion coefficients: ``()`` for ``none``; ``(k1, k2, p1, p2, k3)`` for ``opencv``
+        (shorter sequences are zero-padded); ``(k1, k2, k3, p1, p2)`` for ``h36m``.
+    dist_model : {"none", "opencv", "h36m"}
+    image_size : (W, H)
+        Image width and height in pixels.
+    name : str
+    """
+
+    __slots__ = ("K", "R", "t", "dist", "dist_model", "image_size", "name")
+
+    def __init__(
+        self,
+        K: Any,
+        R: Any,
+        t: Any,
+        dist: Sequence[float] = (),
+        dist_model: str = "none",
+        image_size: tuple[int, int] = (1920, 1080),
+        name: str = "cam",
+    ) -> None:
+        K = as_float_array(K, f"Camera({name}).K")
+        if K.shape != (3, 3):
+            raise ShapeError(f"Camera({name}).K: expected shape (3, 3), got {K.shape}")
+        check_finite(K, f"Camera({name}).K")
+        if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+            raise CameraError(f"Camera({name}).K: last row must be (0, 0, 1) and K[1,0] zero, got {K.tolist()}")
+        if K[0, 0] == 0 or K[1, 1] == 0:
+            raise CameraError(f"Camera({name}).K: singular intrinsics (fx={K[0, 0]}, fy={K[1, 1]})")
+        R = as_float_array(R, f"Camera({name}).R")
+        if R.shape != (3, 3):
+            raise ShapeError(f"Camera({name}).R: expected shape (3, 3), got {R.shape}")
+        check_finite(R, f"Camera({name}).R")
+        err = float(np.abs(R @ R.T - np.eye(3)).max())
+        det = float(np.linalg.det(R))
+        if err > 1e-6 or det < 0:
+            raise CameraError(
+                f"Camera({name}).R: not a rotation matrix (|R R^T - I| = {err:.2e}, det = {det:.6f})"
+            )
+        t = float_vector(t, 3, f"Camera({name}).t")
+        if dist_model not in DISTORTION_MODELS:
+            raise CameraError(
+                f"Camera({name}).dist_model: unknown model {dist_model!r}; expected one of {sorted(DISTORTION_MODELS)}"
+            )
+        d = as_float_array(dist if dist is not None else (), f"Camera({name}).dist").reshape(-1)
+        check_finite(d, f"Camera({name}).dist")
+        n = DISTORTION_MODELS[dist_model]
+        if dist_model == "none":
+            if d.size and np.any(d != 0):
+                raise CameraError(f"Camera({name}).dist: model 'none' takes no coefficients, got {d.tolist()}")
+            d = np.zeros(0)
+        elif dist_model == "opencv":
+            if d.size > n:
+                raise CameraError(f"Camera({name}).dist: opencv takes at most 5 coefficients (k1,k2,p1,p2,k3), got {d.size}")
+            d = np.concatenate([d, np.zeros(n - d.size)])
+        elif d.size != n:
+            raise CameraError(f"Camera({name}).dist: h36m takes exactly 5 coefficients (k1,k2,k3,p1,p2), got {d.size}")
+        try:
+            w, h = (int(v) for v in image_size)
+        except Exception as exc:
+            raise ShapeError(f"Camera({name}).image_size: expected (W, H), got {image_size!r}") from exc
+        if w <= 0 or h <= 0:
+            raise CameraError(f"Camera({name}).image_size: must be positive, got {(w, h)}")
+        for arr in (K, R, t, d):
+            arr.setflags(write=False)
+        self.K, self.R, self.t, self.dist = K, R, t, d
+        self.dist_model = dist_model
+        self.image_size = (w, h)
+        self.name = str(name)
+
+    # --- derived quantities -------------------------------------------------------------
+    @property
+    def width(self) -> int:
+        return self.image_size[0]
+
+    @property
+    def height(self) -> int:
+        return self.image_size[1]
+
+    @property
+    def center(self) -> np.ndarray:
+        """(3,) camera centre in world mm: ``-R.T @ t``."""
+        return -self.R.T @ self.t
+
+    def packed(self) -> np.ndarray:
+        """Flat float64 record handed to the Rust core (layout private to deepfuse)."""
+        K = self.K
+        d = np.zeros(5)
+        d[: self.dist.size] = self.dist
+        return np.concatenate(
+            [
+                [K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]],
+                self.R.reshape(-1),
+                self.t,
+                [_MODEL_CODE[self.dist_model]],
+                d,
+                [self.image_size[0], self.image_size[1]],
+            ]
+        )
+
+    # --- projection ---------------------------------------------------------------------
+    def project(self, points: Any, *, num_threads: int | None = None) -> np.ndarray:
+        """Project world points to pixel coordinates.
+
+        points : (..., 3) world mm. Returns (..., 2) float64 ``(u, v)``; NaN for points behind the
+        camera (``x_cam[2] <= 0``). Points outside the image keep their coordinates; see
+        :meth:`pixels` for the visible-pixel lookup.
+        """
+        from . import _ext
+
+        pts = as_float_array(points, "points")
+        check_last_dim(pts, 3, "points")
+        flat = pts.reshape(-1, 3)
+        uv = _ext.project_points(self.packed(), flat, num_threads)
+        return uv.reshape(pts.shape[:-1] + (2,))
+
+    def pixels(self, points: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel indices ``(col, row)`` of world points and a mask of those that see the image.
+
+        Returns ``(px, visible)`` with ``px`` (..., 2) int64 = ``floor(uv + 0.5)`` (0 where not
+        visible) and ``visible`` (...,) bool: in front of the camera and inside ``image_size``.
+        """
+        uv = self.project(points)
+        ok = np.all(np.isfinite(uv), axis=-1)
+        px = np.zeros(uv.shape, dtype=np.int64)
+        px[ok] = np.floor(uv[ok] + 0.5).astype(np.int64)
+        ok &= (px[..., 0] >= 0) & (px[..., 0] < self.width) & (px[..., 1] >= 0) & (px[..., 1] < self.height)
+        px[~ok] = 0
+        return px, ok
+
+    def scaled(self, factor: float) -> "Camera":
+        """The same camera for an image resampled by ``factor`` (e.g. 0.25 for 1920x1080 -> 480x270).
+
+        Pixel areas scale about the image corner, so with pixel centres at integers
+        ``u' = factor*(u + 0.5) - 0.5``. ``image_size`` is rounded to the nearest integer.
+        """
+        f = float(factor)
+        if not (f > 0 and math.isfinite(f)):
+            raise CameraError(f"Camera({self.name}).scaled: factor must be positive, got {factor}")
+        K = self.K.copy()
+        K[0, 0] *= f
+        K[1, 1] *= f
+        K[0, 1] *= f
+        K[0, 2] = f * (K[0, 2] + 0.5) - 0.5
+        K[1, 2] = f * (K[1, 2] + 0.5) - 0.5
+        size = (int(round(self.width * f)), int(round(self.height * f)))
+        return Camera(K, self.R, self.t, self.dist, self.dist_model, size, self.name)
+
+    def isclose(self, other: "Camera", *, rtol: float = 1e-9, atol: float = 1e-9) -> bool:
+        """True if both cameras have the same model, size and parameters to the given tolerance."""
+        return (
+            isinstance(other, Camera)
+            and self.dist_model == other.dist_model
+            and self.image_size == other.image_size
+            and np.allclose(self.K, other.K, rtol=rtol, atol=atol)
+            and np.allclose(self.R, other.R, rtol=rtol, atol=atol)
+            and np.allclose(self.t, other.t, rtol=rtol, atol=atol)
+            and self.dist.shape == other.dist.shape
+            and np.allclose(self.dist, other.dist, rtol=rtol, atol=atol)
+        )
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Camera) and self.isclose(other, rtol=0.0, atol=0.0) and self.name == other.name
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable description; ``Camera.from_dict`` inverts it exactly."""
+        return {
+            "name": self.name,
+            "K": self.K.tolist(),
+            "R": self.R.tolist(),
+            "t": self.t.tolist(),
+            "dist": self.dist.tolist(),
+            "dist_model": self.dist_model,
+            "image_size": list(self.image_size),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Camera":
+        return cls(d["K"], d["R"], d["t"], d.get("dist", ()), d.get("dist_model", "none"), tuple(d["image_size"]), d.get("name", "cam"))
+
+    def __repr__(self) -> str:
+        return (
+            f"Camera(name={self.name!r}, f=({self.K[0, 0]:.1f}, {self.K[1, 1]:.1f}), "
+            f"c=({self.K[0, 2]:.1f}, {self.K[1, 2]:.1f}), dist_model={self.dist_model!r}, "
+            f"image_size={self.image_size}, center_mm={np.round(self.center, 1).tolist()})"
+        )
+
+
+def _rz(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class VoxelGrid:
+    """A cube of ``resolution**3`` voxels of ``voxel_size`` mm, centred at ``center``, rotated by
+    ``yaw`` (radians, about +z).
+
+    The yaw is stored reduced to ``[-pi, pi]`` (``math.remainder``), so a yaw of ``2*pi`` gives
+    exactly the grid of yaw 0.
+    """
+
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    yaw: float = 0.0
+    resolution: int = 64
+    voxel_size: float = 35.0
+    _rot: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        c = float_vector(self.center, 3, "VoxelGrid.center")
+        try:
+            yaw = float(self.yaw)
+        except Exception as exc:
+            raise GridError(f"VoxelGrid.yaw: expected a float, got {self.yaw!r}") from exc
+        if not math.isfinite(yaw):
+            raise GridError(f"VoxelGrid.yaw: must be finite, got {yaw}")
+        res = self.resolution
+        if isinstance(res, bool) or int(res) != res or int(res) <= 0:
+            raise GridError(f"VoxelGrid.resolution: must be a positive integer, got {res!r}")
+        if int(res) > 1024:
+            raise GridError(f"VoxelGrid.resolution: {res} is larger than the supported 1024")
+        s = float(self.voxel_size)
+        if not (s > 0 and math.isfinite(s)):
+            raise GridError(f"VoxelGrid.voxel_size: must be positive and finite, got {self.voxel_size!r}")
+        object.__setattr__(self, "center", tuple(float(v) for v in c))
+        object.__setattr__(self, "yaw", math.remainder(yaw, 2 * math.pi))
+        object.__setattr__(self, "resolution", int(res))
+        object.__setattr__(self, "voxel_size", s)
+        object.__setattr__(self, "_rot", _rz(self.yaw))
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """(3, 3) grid-to-world rotation ``Rz(yaw)``."""
+        return self._rot.copy()
+
+    @property
+    def side(self) -> float:
+        """Edge length of the cube in mm (``resolution * voxel_size``)."""
+        return self.resolution * self.voxel_size
+
+    def packed(self) -> np.ndarray:
+        """Flat float64 record ``(cx, cy, cz, yaw, voxel_size, resolution)`` for the Rust core."""
+        return np.array([*self.center, self.yaw, self.voxel_size, float(self.resolution)])
+
+    def centers(self) -> np.ndarray:
+        """(R, R, R, 3) float64 world centres of the voxels, indexed ``[i, j, k]``."""
+        r = self.resolution
+        ax = np.arange(r, dtype=np.float64)
+        idx = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1)
+        return self.to_world(idx)
+
+    def to_world(self, indices: Any) -> np.ndarray:
+        """(..., 3) continuous voxel indices ``(i, j, k)`` -> (..., 3) world mm."""
+        idx = as_float_array(indices, "indices")
+        check_last_dim(idx, 3, "indices")
+        off = (idx - (self.resolution - 1) / 2.0) * self.voxel_size
+        return off @ self._rot.T + np.asarray(self.center)
+
+    def to_index(self, points: Any) -> np.ndarray:
+        """(..., 3) world mm -> (..., 3) continuous voxel indices (inverse of :meth:`to_world`)."""
+        pts = as_float_array(points, "points")
+        check_last_dim(pts, 3, "points")
+        local = (pts - np.asarray(self.center)) @ self._rot
+        return local / self.voxel_size + (self.resolution - 1) / 2.0
+
+    def to_grid_frame(self, vectors: Any) -> np.ndarray:
+        """Rotate (..., 3) world direction vectors into the grid's axes (``Rz(yaw)^T v``)."""
+        v = as_float_array(vectors, "vectors")
+        check_last_dim(v, 3, "vectors")
+        return v @ self._rot
+
+    def downsample(self, factor: int = 2) -> "VoxelGrid":
+        """The grid with ``resolution // factor`` voxels of ``factor * voxel_size``: same centre and yaw."""
+        if isinstance(factor, bool) or int(factor) != factor or factor <= 0 or self.resolution % int(factor):
+            raise GridError(
+                f"VoxelGrid.downsample: factor must be a positive integer dividing the resolution {self.resolution}, got {factor!r}"
+            )
+        f = int(factor)
+        return VoxelGrid(self.center, self.yaw, self.resolution // f, self.voxel_size * f)
+
+    def with_center(self, center: Any) -> "VoxelGrid":
+        return VoxelGrid(tuple(np.asarray(center, dtype=float)), self.yaw, self.resolution, self.voxel_size)
+
+    def with_yaw(self, yaw: float) -> "VoxelGrid":
+        return VoxelGrid(self.center, yaw, self.resolution, self.voxel_size)
+
+    def to_dict(self) -> dict:
+        return {"center": list(self.center), "yaw": self.yaw, "resolution": self.resolution, "voxel_size": self.voxel_size}
