@@ -1,0 +1,1055 @@
+"""Reader for TotalCapture-format datasets (the real dataset and deepfuse's synthetic one).
+
+Layout and formats (DESIGN section 4; folder and file names matched case-insensitively)::
+
+    ROOT/calibration.cal
+    ROOT/imu/s{N}/s{N}_{seq}_Xsens.sensors            (or ..._Xsens_AuxFields.sensors)
+    ROOT/imu/s{N}/s{N}_{seq}_calib_imu_ref.txt
+    ROOT/imu/s{N}/s{N}_{seq}_calib_imu_bone.txt
+    ROOT/vicon/S{N}/{seq}/gt_skel_gbl_pos.txt
+    ROOT/vicon/S{N}/{seq}/gt_skel_gbl_ori.txt
+    ROOT/mattes/S{N}/{seq}/TC_S{N}_{seq}_cam{K}.mp4   (or a folder TC_S{N}_{seq}_cam{K}/ of images)
+
+Everything is converted once, at load time, into deepfuse's canonical frame: millimetres, +z up,
+w-first quaternions. The Vicon world is +y up; a Vicon point ``p`` maps to ``M @ p`` with
+``M: (x, y, z) -> (x, -z, y)`` (a +90 degree rotation about x), Vicon positions are in inches
+(x 25.4) and camera translations in metres (x 1000). So
+
+* joints: ``p_canon = 25.4 * M @ p_vicon``;
+* cameras: ``R_canon = R @ M.T``, ``t_mm = 1000 * t``;
+* orientations (joint-local or bone-local to world): ``q_canon = q_M ⊗ q_vicon``;
+* bone orientations from the IMUs: ``q_M ⊗ q_ref ⊗ q_imu ⊗ conj(q_bone_calib)``.
+
+Streams (IMU, Vicon positions, Vicon orientations, one matte source per camera) are all 60 Hz
+and aligned at their first frame; a sequence is truncated to its shortest stream and every
+mismatch is reported in :attr:`TCSequence.mismatches` (and logged as a warning).
+
+Malformed files raise :class:`deepfuse.errors.FormatError` naming the file and the 1-based line.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from .. import skeleton
+from ..errors import FormatError, QuaternionError
+from ..geometry import Camera
+from .mattes import MatteSource, find_matte_source, natural_key, open_mattes
+
+__all__ = [
+    "TotalCapture",
+    "TCSequence",
+    "FrameRecord",
+    "IMUData",
+    "QuaternionFormatError",
+    "VICON_TO_CANON",
+    "Q_VICON_TO_CANON",
+    "INCH_MM",
+    "NUM_CAMERAS",
+    "JOINTS_21",
+    "JOINTS_16",
+    "TRAIN_SUBJECTS",
+    "TEST_SUBJECTS",
+    "SEEN_SUBJECTS",
+    "UNSEEN_SUBJECTS",
+    "TRAIN_SEQUENCES",
+    "TEST_SEQUENCES",
+    "SPLITS",
+    "split_sequences",
+    "joint_subset",
+    "vicon_to_canonical_points",
+    "vicon_to_canonical_quats",
+    "read_calibration",
+    "read_sensors",
+    "read_imu_calibration",
+    "read_gt_positions",
+    "read_gt_orientations",
+    "find_ci",
+]
+
+log = logging.getLogger(__name__)
+
+# --- frame conversion ----------------------------------------------------------------------
+#: Vicon (+y up) -> canonical (+z up): (x, y, z) -> (x, -z, y). A rotation (+90 deg about x).
+VICON_TO_CANON = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+VICON_TO_CANON.setflags(write=False)
+#: The same rotation as a w-first quaternion.
+Q_VICON_TO_CANON = np.array([math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0])
+Q_VICON_TO_CANON.setflags(write=False)
+INCH_MM = 25.4
+METRE_MM = 1000.0
+NUM_CAMERAS = 8
+
+# --- joint sets and the standard split -----------------------------------------------------
+JOINTS_21: tuple[int, ...] = tuple(range(len(skeleton.TC_JOINTS)))
+JOINTS_16: tuple[int, ...] = tuple(skeleton.TC_EVAL16)
+TRAIN_SUBJECTS: tuple[int, ...] = (1, 2, 3)
+TEST_SUBJECTS: tuple[int, ...] = (1, 2, 3, 4, 5)
+SEEN_SUBJECTS: tuple[int, ...] = (1, 2, 3)
+UNSEEN_SUBJECTS: tuple[int, ...] = (4, 5)
+TRAIN_SEQUENCES: tuple[str, ...] = (
+    "rom1", "rom2", "rom3", "walking1", "walking3", "freestyle1", "freestyle2", "acting1", "acting2",
+)  # fmt: skip
+TEST_SEQUENCES: tuple[str, ...] = ("walking2", "freestyle3", "acting3")
+#: split name -> (subjects, sequences)
+SPLITS: dict[str, tuple[tuple[int, ...], tuple[str, ...]]] = {
+    "train": (TRAIN_SUBJECTS, TRAIN_SEQUENCES),
+    "test": (TEST_SUBJECTS, TEST_SEQUENCES),
+    "test_seen": (SEEN_SUBJECTS, TEST_SEQUENCES),
+    "test_unseen": (UNSEEN_SUBJECTS, TEST_SEQUENCES),
+}
+
+
+def split_sequences(split: str, available: Sequence[tuple[int, str]] | None = None) -> list[tuple[int, str]]:
+    """The (subject, sequence) pairs of a standard split.
+
+    split : ``"train"`` (S1-S3 x rom1-3, walking1/3, freestyle1-2, acting1-2), ``"test"``
+        (S1-S5 x walking2, freestyle3, acting3), ``"test_seen"`` (S1-S3) or ``"test_unseen"`` (S4-S5).
+    available : if given (e.g. ``TotalCapture.sequences()``), only pairs present in it are listed.
+    """
+    if split not in SPLITS:
+        raise ValueError(f"split: unknown split {split!r}; expected one of {sorted(SPLITS)}")
+    subjects, seqs = SPLITS[split]
+    pairs = [(s, q) for s in subjects for q in seqs]
+    if available is not None:
+        have = {(int(s), str(q).lower()) for s, q in available}
+        pairs = [p for p in pairs if p in have]
+    return pairs
+
+
+def joint_subset(name: str | int) -> tuple[int, ...]:
+    """Joint indices of a named TotalCapture subset: ``21`` (all) or ``16`` (the evaluation set)."""
+    key = str(name).strip().lower()
+    if key in ("21", "all", "tc21"):
+        return JOINTS_21
+    if key in ("16", "eval16", "tc16"):
+        return JOINTS_16
+    raise ValueError(f"joint subset: expected 21 or 16, got {name!r}")
+
+
+# --- small quaternion helpers (w-first, Hamilton) -------------------------------------------
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def _qconj(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def _qrotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4): ``q v q*``."""
+    q = np.asarray(q, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    w = q[..., :1]
+    u = q[..., 1:]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def _canonical_sign(q: np.ndarray) -> np.ndarray:
+    """Flip quaternions to w >= 0 (same rotation) so outputs are deterministic."""
+    return np.where(q[..., :1] < 0, -q, q)
+
+
+class QuaternionFormatError(FormatError, QuaternionError):
+    """A quaternion in a dataset file is non-finite or zero (names the file and line)."""
+
+
+def _check_quats(q: np.ndarray, path: Path, lines: np.ndarray, what: str) -> np.ndarray:
+    """Reject non-finite / zero quaternions (naming the line) and normalise the rest.
+
+    q : (..., 4); lines : integer array of q.shape[:-1] with the 1-based source line of each.
+    """
+    finite = np.all(np.isfinite(q), axis=-1)
+    norm = np.linalg.norm(np.where(finite[..., None], q, 0.0), axis=-1)
+    bad = ~finite | (norm < 1e-6)
+    if np.any(bad):
+        idx = tuple(np.argwhere(bad)[0])
+        kind = "non-finite" if not finite[idx] else "zero-norm"
+        raise QuaternionFormatError(f"{what}: {kind} quaternion {q[idx].tolist()}", path, int(lines[idx]))
+    return q / norm[..., None]
+
+
+# --- path helpers ---------------------------------------------------------------------------
+def find_ci(parent: str | os.PathLike | None, *names: str, kind: str = "any") -> Path | None:
+    """Child of ``parent`` whose name equals one of ``names`` ignoring case (first name wins).
+
+    kind : ``"file"``, ``"dir"`` or ``"any"``. Returns None if there is none.
+    """
+    if parent is None:
+        return None
+    parent = Path(parent)
+    if not parent.is_dir():
+        return None
+    entries: dict[str, list[Path]] = {}
+    for e in os.scandir(parent):
+        if kind == "file" and not e.is_file():
+            continue
+        if kind == "dir" and not e.is_dir():
+            continue
+        entries.setdefault(e.name.lower(), []).append(Path(e.path))
+    for n in names:
+        hits = entries.get(n.lower())
+        if hits:
+            return sorted(hits)[0]
+    return None
+
+
+def _read_lines(path: Path) -> list[str]:
+    try:
+        with open(path, "r", encoding="utf-8", errors="replace", newline=None) as f:
+            return f.read().splitlines()
+    except FileNotFoundError as exc:
+        raise FormatError("file not found", path) from exc
+    except OSError as exc:
+        raise FormatError(f"cannot read file ({exc})", path) from exc
+
+
+def _floats(tokens: Sequence[str], path: Path, line: int, what: str) -> list[float]:
+    try:
+        return [float(t) for t in tokens]
+    except ValueError:
+        bad = next(t for t in tokens if not _is_float(t))
+        raise FormatError(f"{what}: non-numeric field {bad!r}", path, line) from None
+
+
+def _is_float(t: str) -> bool:
+    try:
+        float(t)
+        return True
+    except ValueError:
+        return False
+
+
+def _int(token: str, path: Path, line: int, what: str) -> int:
+    try:
+        v = float(token)
+    except ValueError:
+        raise FormatError(f"{what}: expected an integer, got {token!r}", path, line) from None
+    if not v.is_integer():
+        raise FormatError(f"{what}: expected an integer, got {token!r}", path, line)
+    return int(v)
+
+
+# --- conversion -----------------------------------------------------------------------------
+def vicon_to_canonical_points(p: Any, scale: float = INCH_MM) -> np.ndarray:
+    """(..., 3) Vicon-world points (default inches) -> canonical z-up mm: ``scale * M @ p``."""
+    p = np.asarray(p, dtype=np.float64)
+    return scale * (p @ VICON_TO_CANON.T)
+
+
+def vicon_to_canonical_quats(q: Any) -> np.ndarray:
+    """(..., 4) w-first orientations into the Vicon world -> into the canonical world (``q_M ⊗ q``)."""
+    return _canonical_sign(_qmul(Q_VICON_TO_CANON, np.asarray(q, dtype=np.float64)))
+
+
+# --- calibration.cal ------------------------------------------------------------------------
+def read_calibration(path: str | os.PathLike, *, distortion: str = "apply") -> list[Camera]:
+    """Parse ``calibration.cal`` into canonical cameras (z-up world, mm).
+
+    Format: line 1 ``<num_cameras> <distortion_order>``; per camera the lines
+    ``min_row max_row min_col max_col``, ``fx fy cx cy`` (pixels), the ``distortion_order``
+    radial coefficients (a line that may be absent when the order is 0), three lines of ``R``
+    (row-major) and one line of ``t`` in metres, with ``x_cam = R p + t`` (``p`` Vicon world, m).
+
+    distortion : ``"apply"`` (radial coefficients become an ``opencv`` model ``k1, k2`` then
+        ``k3``) or ``"ignore"`` (pinhole cameras; TotalCapture's single coefficient is negligible).
+    Returns a list of :class:`~deepfuse.Camera` named ``cam1 .. camK`` with ``image_size =
+    (max_col - min_col + 1, max_row - min_row + 1)``.
+    """
+    path = Path(path)
+    if distortion not in ("apply", "ignore"):
+        raise ValueError(f"distortion: expected 'apply' or 'ignore', got {distortion!r}")
+    raw = _read_lines(path)
+    # keep (line number, tokens) of non-empty lines
+    rows = [(i + 1, ln.split()) for i, ln in enumerate(raw) if ln.strip()]
+    if not rows:
+        raise FormatError("empty calibration file", path, 1)
+    ln0, tok0 = rows[0]
+    if len(tok0) < 1 or len(tok0) > 2:
+        raise FormatError(f"header: expected '<num_cameras> <distortion_order>', got {' '.join(tok0)!r}", path, ln0)
+    ncam = _int(tok0[0], path, ln0, "header num_cameras")
+    order = _int(tok0[1], path, ln0, "header distortion_order") if len(tok0) > 1 else 0
+    if ncam <= 0 or order < 0:
+        raise FormatError(f"header: bad camera count {ncam} or distortion order {order}", path, ln0)
+    pos = 1
+    cams: list[Camera] = []
+
+    def take(n_expected: int, what: str, cam: int) -> list[float]:
+        nonlocal pos
+        if pos >= len(rows):
+            last = rows[-1][0] + 1 if rows else 1
+            raise FormatError(f"camera {cam}: file ends before its {what} (truncated?)", path, last)
+        ln, tok = rows[pos]
+        if len(tok) != n_expected:
+            raise FormatError(f"camera {cam} {what}: expected {n_expected} values, got {len(tok)}", path, ln)
+        pos += 1
+        return _floats(tok, path, ln, f"camera {cam} {what}")
+
+    for c in range(1, ncam + 1):
+        b_line = rows[pos][0] if pos < len(rows) else None
+        bounds = take(4, "image bounds 'min_row max_row min_col max_col'", c)
+        fx, fy, cx, cy = take(4, "intrinsics 'fx fy cx cy'", c)
+        if order > 0:
+            dist = take(order, f"distortion ({order} coefficients)", c)
+        else:
+            dist = []
+            if pos < len(rows) and len(rows[pos][1]) != 3:  # an explicit (empty-order) distortion line
+                dist = _floats(rows[pos][1], path, rows[pos][0], f"camera {c} distortion")
+                pos += 1
+        r_line = rows[pos][0] if pos < len(rows) else None
+        R = np.array([take(3, f"rotation row {k + 1}", c) for k in range(3)])
+        t = np.array(take(3, "translation (metres)", c))
+        min_row, max_row, min_col, max_col = bounds
+        w = int(round(max_col - min_col + 1))
+        h = int(round(max_row - min_row + 1))
+        if w <= 0 or h <= 0:
+            raise FormatError(f"camera {c}: empty image bounds {bounds}", path, b_line)
+        if not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
+            raise FormatError(f"camera {c}: non-finite R or t", path, r_line)
+        # re-orthonormalise R to double precision (files carry ~6 digits)
+        u, _, vt = np.linalg.svd(R)
+        Rn = u @ vt
+        if np.abs(Rn - R).max() > 1e-3 or np.linalg.det(Rn) < 0:
+            raise FormatError(f"camera {c}: R is not a rotation matrix ({R.tolist()})", path, r_line)
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        d = [float(v) for v in dist]
+        if distortion == "apply" and any(v != 0 for v in d):
+            # opencv order (k1, k2, p1, p2, k3): radial terms only
+            k = d + [0.0] * (3 - len(d)) if len(d) < 3 else d[:3]
+            coeffs, model = (k[0], k[1], 0.0, 0.0, k[2]), "opencv"
+        else:
+            coeffs, model = (), "none"
+        try:
+            cams.append(
+                Camera(K, Rn @ VICON_TO_CANON.T, METRE_MM * t, coeffs, model, (w, h), name=f"cam{c}")
+            )
+        except ValueError as exc:
+            raise FormatError(f"camera {c}: {exc}", path, b_line) from exc
+    if pos < len(rows):
+        log.warning("%s:%d: %d trailing lines after %d cameras ignored", path, rows[pos][0], len(rows) - pos, ncam)
+    return cams
+
+
+# --- IMU files ------------------------------------------------------------------------------
+@dataclass
+class IMUData:
+    """Raw IMU streams of one sequence, sensors in :data:`deepfuse.skeleton.IMU_NAMES` order.
+
+    q_imu : (N, 13, 4) float64 w-first, sensor -> Xsens world (z-up)
+    acc : (N, 13, 3) float64 m/s^2 in the sensor frame, including gravity
+    gyro : (N, 13, 3) rad/s sensor frame, or None (only in ``*_AuxFields.sensors``)
+    mag : (N, 13, 3) magnetometer (sensor frame, file units), or None
+    q_ref : (13, 4) w-first, Xsens world -> Vicon world (from ``calib_imu_ref.txt``), or None
+    q_bone_calib : (13, 4) w-first sensor-to-bone offset (``calib_imu_bone.txt``), or None
+    """
+
+    q_imu: np.ndarray
+    acc: np.ndarray
+    gyro: np.ndarray | None = None
+    mag: np.ndarray | None = None
+    q_ref: np.ndarray | None = None
+    q_bone_calib: np.ndarray | None = None
+    names: tuple[str, ...] = skeleton.IMU_NAMES
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.q_imu.shape[0])
+
+    def truncated(self, n: int) -> "IMUData":
+        return IMUData(
+            self.q_imu[:n],
+            self.acc[:n],
+            None if self.gyro is None else self.gyro[:n],
+            None if self.mag is None else self.mag[:n],
+            self.q_ref,
+            self.q_bone_calib,
+            self.names,
+        )
+
+
+_IMU_LOOKUP = {n.lower(): i for i, n in enumerate(skeleton.IMU_NAMES)}
+
+
+def _sensor_index(name: str, path: Path, line: int) -> int:
+    i = _IMU_LOOKUP.get(name.lower())
+    if i is None:
+        raise FormatError(
+            f"unknown sensor name {name!r}; expected one of {', '.join(skeleton.IMU_NAMES)}", path, line
+        )
+    return i
+
+
+def read_sensors(path: str | os.PathLike) -> IMUData:
+    """Parse an Xsens ``.sensors`` file (plain or ``_AuxFields``).
+
+    Header ``<num_sensors> <num_frames>``; per frame a line with the 1-based frame number, then
+    one tab-separated line per sensor ``Name qw qx qy qz ax ay az`` (AuxFields: then
+    ``gx gy gz mx my mz``). Sensors may come in any order; all 13 of
+    :data:`deepfuse.skeleton.IMU_NAMES` must be present in every frame. Returns :class:`IMUData`
+    (``q_ref`` / ``q_bone_calib`` None). A file that ends inside a frame, or before the frame
+    count of its header, is truncated and raises FormatError.
+    """
+    path = Path(path)
+    raw = _read_lines(path)
+    n_lines = len(raw)
+    i = 0
+    while i < n_lines and not raw[i].strip():
+        i += 1
+    if i >= n_lines:
+        raise FormatError("empty sensors file", path, 1)
+    head = raw[i].split()
+    if len(head) != 2:
+        raise FormatError(f"header: expected '<num_sensors> <num_frames>', got {raw[i].strip()!r}", path, i + 1)
+    n_sens = _int(head[0], path, i + 1, "header num_sensors")
+    n_frames = _int(head[1], path, i + 1, "header num_frames")
+    if n_sens <= 0 or n_frames < 0:
+        raise FormatError(f"header: bad counts {n_sens} sensors, {n_frames} frames", path, i + 1)
+    i += 1
+    n_imu = len(skeleton.IMU_NAMES)
+    ncol: int | None = None
+    cap = min(n_frames, n_lines // (n_sens + 1) + 1)  # a corrupt header cannot blow up memory
+    vals = np.full((cap, n_imu, 13), np.nan)
+    line_of = np.zeros((cap, n_imu), dtype=np.int64)
+    f = 0
+    while True:
+        while i < n_lines and not raw[i].strip():
+            i += 1
+        if i >= n_lines:
+            break
+        if f >= cap and f < n_frames:  # more frames than lines allow: cannot happen
+            raise FormatError("internal: frame capacity exceeded", path, i + 1)  # pragma: no cover
+        if f >= n_frames:
+            log.warning("%s:%d: data after the %d frames of the header ignored", path, i + 1, n_frames)
+            break
+        tok = raw[i].split()
+        if len(tok) != 1:
+            raise FormatError(
+                f"expected the frame number line '{f + 1}', got {raw[i].strip()[:60]!r} "
+                f"(wrong number of sensor lines in the previous frame?)",
+                path,
+                i + 1,
+            )
+        num = _int(tok[0], path, i + 1, "frame number")
+        if num != f + 1:
+            raise FormatError(f"expected frame number {f + 1}, got {num}", path, i + 1)
+        i += 1
+        seen = np.zeros(n_imu, dtype=bool)
+        for s in range(n_sens):
+            if i >= n_lines or not raw[i].strip():
+                raise FormatError(
+                    f"frame {f + 1}: file ends after {s} of {n_sens} sensor lines (truncated)", path, i + 1
+                )
+            parts = raw[i].strip().split("\t") if "\t" in raw[i] else raw[i].split()
+            parts = [p.strip() for p in parts if p.strip()]
+            if ncol is None:
+                if len(parts) not in (8, 14):
+                    raise FormatError(
+                        f"sensor line: expected 8 fields 'Name qw qx qy qz ax ay az' (or 14 with "
+                        f"gyro and magnetometer), got {len(parts)}",
+                        path,
+                        i + 1,
+                    )
+                ncol = len(parts)
+            elif len(parts) != ncol:
+                raise FormatError(f"sensor line: expected {ncol} fields like the first, got {len(parts)}", path, i + 1)
+            k = _sensor_index(parts[0], path, i + 1)
+            if seen[k]:
+                raise FormatError(f"frame {f + 1}: sensor {parts[0]!r} appears twice", path, i + 1)
+            seen[k] = True
+            vals[f, k, : ncol - 1] = _floats(parts[1:], path, i + 1, f"sensor {parts[0]}")
+            line_of[f, k] = i + 1
+            i += 1
+        if not seen.all():
+            missing = [skeleton.IMU_NAMES[k] for k in np.flatnonzero(~seen)]
+            raise FormatError(f"frame {f + 1}: missing sensor(s) {', '.join(missing)}", path, i)
+        f += 1
+    if f < n_frames:
+        raise FormatError(f"header declares {n_frames} frames but the file ends after {f} (truncated)", path, n_lines + 1)
+    if ncol is None:
+        ncol = 8
+    q = _check_quats(vals[..., 0:4], path, line_of, "IMU orientation")
+    acc = vals[..., 4:7]
+    if not np.all(np.isfinite(acc)):
+        idx = tuple(np.argwhere(~np.isfinite(acc))[0][:2])
+        raise FormatError("non-finite acceleration", path, int(line_of[idx]))
+    gyro = vals[..., 7:10].copy() if ncol == 14 else None
+    mag = vals[..., 10:13].copy() if ncol == 14 else None
+    return IMUData(q_imu=q, acc=acc.copy(), gyro=gyro, mag=mag)
+
+
+def read_imu_calibration(path: str | os.PathLike) -> np.ndarray:
+    """Parse ``calib_imu_ref.txt`` / ``calib_imu_bone.txt``: first line the sensor count, then
+    ``Name x y z w`` per sensor (x-y-z-w order in the file). Returns (13, 4) **w-first**, in
+    :data:`deepfuse.skeleton.IMU_NAMES` order (normalised; zero / non-finite rejected)."""
+    path = Path(path)
+    raw = _read_lines(path)
+    rows = [(i + 1, ln) for i, ln in enumerate(raw) if ln.strip()]
+    if not rows:
+        raise FormatError("empty IMU calibration file", path, 1)
+    ln0, first = rows[0]
+    tok = first.split()
+    if len(tok) != 1:
+        raise FormatError(f"first line: expected the sensor count, got {first.strip()!r}", path, ln0)
+    n = _int(tok[0], path, ln0, "sensor count")
+    n_imu = len(skeleton.IMU_NAMES)
+    out = np.full((n_imu, 4), np.nan)
+    lines = np.zeros(n_imu, dtype=np.int64)
+    if len(rows) - 1 < n:
+        raise FormatError(f"expected {n} sensor lines, file ends after {len(rows) - 1} (truncated)", path, len(raw) + 1)
+    for ln, text in rows[1 : n + 1]:
+        parts = text.split()
+        if len(parts) != 5:
+            raise FormatError(f"expected 5 fields 'Name x y z w', got {len(parts)}", path, ln)
+        k = _sensor_index(parts[0], path, ln)
+        if lines[k]:
+            raise FormatError(f"sensor {parts[0]!r} appears twice", path, ln)
+        x, y, z, w = _floats(parts[1:], path, ln, f"sensor {parts[0]}")
+        out[k] = (w, x, y, z)
+        lines[k] = ln
+    if not lines.all():
+        missing = [skeleton.IMU_NAMES[k] for k in np.flatnonzero(lines == 0)]
+        raise FormatError(f"missing sensor(s) {', '.join(missing)}", path, rows[min(n, len(rows) - 1)][0])
+    return _check_quats(out, path, lines, "calibration quaternion")
+
+
+# --- Vicon ground truth ----------------------------------------------------------------------
+def _read_gt(path: Path, width: int, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """Shared parser of gt_skel_gbl_{pos,ori}.txt: returns values (N, 21, width) in canonical
+    joint order (still in the file's units and order of components) and the line numbers (N,)."""
+    raw = _read_lines(path)
+    i = 0
+    while i < len(raw) and not raw[i].strip():
+        i += 1
+    if i >= len(raw):
+        raise FormatError("empty ground-truth file", path, 1)
+    names = [n.strip() for n in raw[i].split("\t") if n.strip()]
+    if len(names) == 1:  # space-separated header
+        names = raw[i].split()
+    lookup = {n.lower(): k for k, n in enumerate(skeleton.TC_JOINTS)}
+    order = []
+    for n in names:
+        k = lookup.get(n.lower())
+        if k is None:
+            raise FormatError(f"header: unknown joint name {n!r}", path, i + 1)
+        order.append(k)
+    if sorted(order) != list(range(len(skeleton.TC_JOINTS))):
+        missing = [skeleton.TC_JOINTS[k] for k in range(len(skeleton.TC_JOINTS)) if k not in order]
+        dup = sorted({skeleton.TC_JOINTS[k] for k in order if order.count(k) > 1})
+        raise FormatError(
+            f"header: expected the {len(skeleton.TC_JOINTS)} TotalCapture joints; "
+            f"missing {missing or 'none'}, duplicated {dup or 'none'}",
+            path,
+            i + 1,
+        )
+    nj = len(order)
+    data: list[list[float]] = []
+    line_no: list[int] = []
+    for ln in range(i + 1, len(raw)):
+        text = raw[ln]
+        if not text.strip():
+            continue
+        fields = [fld for fld in text.split("\t") if fld.strip()]
+        if len(fields) == nj and all(len(fld.split()) == width for fld in fields):
+            tokens = " ".join(fields).split()
+        else:
+            tokens = text.split()
+            if len(tokens) != nj * width:
+                raise FormatError(
+                    f"expected {nj} tab-separated '{what}' fields ({nj * width} numbers), "
+                    f"got {len(fields)} fields ({len(tokens)} numbers)",
+                    path,
+                    ln + 1,
+                )
+        data.append(_floats(tokens, path, ln + 1, what))
+        line_no.append(ln + 1)
+    arr = np.array(data, dtype=np.float64).reshape(len(data), nj, width)
+    out = np.empty_like(arr)
+    out[:, order] = arr
+    return out, np.array(line_no, dtype=np.int64)
+
+
+def read_gt_positions(path: str | os.PathLike) -> np.ndarray:
+    """Parse ``gt_skel_gbl_pos.txt``. Returns (N, 21, 3) **Vicon-world inches** in
+    :data:`deepfuse.skeleton.TC_JOINTS` order (convert with :func:`vicon_to_canonical_points`)."""
+    path = Path(path)
+    arr, lines = _read_gt(path, 3, "x y z")
+    if not np.all(np.isfinite(arr)):
+        f = int(np.argwhere(~np.isfinite(arr))[0][0])
+        raise FormatError("non-finite joint position", path, int(lines[f]))
+    return arr
+
+
+def read_gt_orientations(path: str | os.PathLike) -> np.ndarray:
+    """Parse ``gt_skel_gbl_ori.txt`` (``x y z w`` per joint). Returns (N, 21, 4) **w-first**
+    joint-local -> Vicon-world quaternions in :data:`deepfuse.skeleton.TC_JOINTS` order."""
+    path = Path(path)
+    arr, lines = _read_gt(path, 4, "x y z w")
+    q = arr[..., [3, 0, 1, 2]]
+    return _check_quats(q, path, np.broadcast_to(lines[:, None], q.shape[:-1]), "joint orientation")
+
+
+# --- frames ---------------------------------------------------------------------------------
+@dataclass
+class FrameRecord:
+    """One aligned frame of a sequence (canonical frame: z-up, mm, w-first).
+
+    mattes : (K, H, W) uint8 (a list of (H_k, W_k) arrays if the cameras differ in size)
+    cameras : list of K :class:`~deepfuse.Camera`
+    bone_quats : (13, 4) global bone orientations from the IMUs
+    joints : (21, 3) ground-truth joint positions, mm
+    joint_quats : (21, 4) ground-truth joint-local -> world orientations (None if absent)
+    subject, sequence, index : where the frame comes from (index 0-based after alignment)
+    """
+
+    mattes: Any
+    cameras: list
+    bone_quats: np.ndarray
+    joints: np.ndarray
+    subject: int
+    sequence: str
+    index: int
+    joint_quats: np.ndarray | None = None
+
+
+# --- one sequence ---------------------------------------------------------------------------
+class TCSequence:
+    """One (subject, sequence) of a TotalCapture-format tree, opened lazily.
+
+    Nothing is read until an attribute needs it; parsed text streams are cached, video decoders
+    are opened on demand and dropped on pickling (so the object can be sent to DataLoader
+    workers). ``len(seq)`` and ``seq[i]`` (= :meth:`frame`) make it a map-style dataset.
+
+    Attributes (all truncated to :attr:`num_frames`)
+    ------------------------------------------------
+    num_frames : int, frames common to every stream present
+    joints : (N, 21, 3) float64 canonical mm
+    joint_quats : (N, 21, 4) float64 w-first joint-local -> canonical world
+    bone_quats : (N, 13, 4) float64 w-first global bone orientations from the IMUs
+    imu_raw : :class:`IMUData` (q_imu sensor -> Xsens world, acc, gyro, mag, q_ref, q_bone_calib)
+    frame_counts : dict stream name -> frames on disk (``imu``, ``gt_pos``, ``gt_ori``, ``cam1``..)
+    mismatches : list of str, every disagreement found (frame counts, missing files)
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        subject: int,
+        sequence: str,
+        cameras: list[Camera],
+        *,
+        require_mattes: bool = False,
+        exact_video_count: bool = False,
+    ) -> None:
+        self.root = Path(root)
+        self.subject = int(subject)
+        self.sequence = str(sequence).lower()
+        self.cameras = list(cameras)
+        self.require_mattes = bool(require_mattes)
+        self.exact_video_count = bool(exact_video_count)
+        self._paths: dict[str, Path | None] | None = None
+        self._imu: IMUData | None = None
+        self._gt_pos: np.ndarray | None = None
+        self._gt_ori: np.ndarray | None = None
+        self._counts: dict[str, int] | None = None
+        self._mismatches: list[str] | None = None
+        self._num_frames: int | None = None
+        self._bone: np.ndarray | None = None
+        self._sources: dict[int, MatteSource] = {}
+
+    # --- pickling ------------------------------------------------------------------------
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_sources"] = {}  # decoders reopen in the worker
+        return state
+
+    def close(self) -> None:
+        """Close open video decoders (the sequence stays usable)."""
+        for s in self._sources.values():
+            s.close()
+
+    def __repr__(self) -> str:
+        n = self._num_frames if self._num_frames is not None else "?"
+        return f"TCSequence(S{self.subject} {self.sequence}, frames={n}, root={str(self.root)!r})"
+
+    # --- files ---------------------------------------------------------------------------
+    @property
+    def paths(self) -> dict[str, Path | None]:
+        """Resolved file paths (None where absent): ``sensors``, ``imu_ref``, ``imu_bone``,
+        ``gt_pos``, ``gt_ori``, ``mattes_dir``, ``cam1`` .. ``camK``."""
+        if self._paths is None:
+            self._paths = _sequence_paths(self.root, self.subject, self.sequence, len(self.cameras))
+        return self._paths
+
+    def _require(self, key: str, desc: str) -> Path:
+        p = self.paths.get(key)
+        if p is None:
+            raise FormatError(f"S{self.subject} {self.sequence}: {desc} not found", _expected_path(self.root, self.subject, self.sequence, key))
+        return p
+
+    # --- raw streams (full length) ----------------------------------------------------------
+    def _load_imu(self) -> IMUData:
+        if self._imu is None:
+            imu = read_sensors(self._require("sensors", "IMU .sensors file"))
+            imu.q_ref = read_imu_calibration(self._require("imu_ref", "calib_imu_ref.txt"))
+            imu.q_bone_calib = read_imu_calibration(self._require("imu_bone", "calib_imu_bone.txt"))
+            self._imu = imu
+        return self._imu
+
+    def _load_pos(self) -> np.ndarray:
+        if self._gt_pos is None:
+            self._gt_pos = vicon_to_canonical_points(read_gt_positions(self._require("gt_pos", "gt_skel_gbl_pos.txt")))
+        return self._gt_pos
+
+    def _load_ori(self) -> np.ndarray | None:
+        if self._gt_ori is None and self.paths.get("gt_ori") is not None:
+            self._gt_ori = vicon_to_canonical_quats(read_gt_orientations(self.paths["gt_ori"]))
+        return self._gt_ori
+
+    def matte_source(self, camera: int) -> MatteSource:
+        """The matte source of camera ``camera`` (1-based). FormatError if it is missing."""
+        c = int(camera)
+        if c not in self._sources:
+            p = self.paths.get(f"cam{c}")
+            if p is None:
+                raise FormatError(
+                    f"S{self.subject} {self.sequence}: mattes of camera {c} not found",
+                    _expected_path(self.root, self.subject, self.sequence, f"cam{c}"),
+                )
+            self._sources[c] = open_mattes(p, exact_count=self.exact_video_count)
+        return self._sources[c]
+
+    # --- alignment ------------------------------------------------------------------------
+    def _align(self) -> None:
+        if self._num_frames is not None:
+            return
+        counts: dict[str, int] = {}
+        notes: list[str] = []
+        tag = f"S{self.subject} {self.sequence}"
+        counts["imu"] = self._load_imu().num_frames
+        counts["gt_pos"] = int(self._load_pos().shape[0])
+        ori = self._load_ori()
+        if ori is None:
+            notes.append(f"{tag}: gt_skel_gbl_ori.txt missing (no joint orientations)")
+        else:
+            counts["gt_ori"] = int(ori.shape[0])
+        if self.paths.get("mattes_dir") is None:
+            notes.append(f"{tag}: no mattes folder")
+            if self.require_mattes:
+                raise FormatError(f"{tag}: mattes folder not found", _expected_path(self.root, self.subject, self.sequence, "mattes_dir"))
+        else:
+            for c in range(1, len(self.cameras) + 1):
+                if self.paths.get(f"cam{c}") is None:
+                    notes.append(f"{tag}: mattes of camera {c} missing")
+                    if self.require_mattes:
+                        self.matte_source(c)  # raises FormatError naming the expected file
+                    continue
+                counts[f"cam{c}"] = self.matte_source(c).num_frames
+        n = min(counts.values())
+        top = max(counts.values())
+        if n != top:
+            detail = ", ".join(f"{k}={v}" for k, v in counts.items())
+            notes.append(f"{tag}: frame counts differ ({detail}); truncated to {n}")
+            for k, v in counts.items():
+                if v != top:
+                    frac = v / top if top else 0.0
+                    short = f" ({frac:.0%} of the longest: truncated file?)" if frac < 0.9 and top - v > 10 else ""
+                    notes.append(f"{tag}: {k} has {v} frames, {top - v} fewer than the longest stream{short}")
+        for msg in notes:
+            log.warning(msg)
+        self._counts = counts
+        self._mismatches = notes
+        self._num_frames = int(n)
+
+    @property
+    def num_frames(self) -> int:
+        self._align()
+        assert self._num_frames is not None
+        return self._num_frames
+
+    @property
+    def frame_counts(self) -> dict[str, int]:
+        self._align()
+        assert self._counts is not None
+        return dict(self._counts)
+
+    @property
+    def mismatches(self) -> list[str]:
+        self._align()
+        assert self._mismatches is not None
+        return list(self._mismatches)
+
+    def __len__(self) -> int:
+        return self.num_frames
+
+    # --- aligned arrays -------------------------------------------------------------------
+    @property
+    def joints(self) -> np.ndarray:
+        """(N, 21, 3) float64 ground-truth joints, canonical mm."""
+        return self._load_pos()[: self.num_frames]
+
+    @property
+    def joint_quats(self) -> np.ndarray | None:
+        """(N, 21, 4) float64 w-first joint-local -> canonical world (None without the file)."""
+        ori = self._load_ori()
+        return None if ori is None else ori[: self.num_frames]
+
+    @property
+    def imu_raw(self) -> IMUData:
+        """Raw IMU data truncated to :attr:`num_frames` (sensor order of ``skeleton.IMU_NAMES``)."""
+        return self._load_imu().truncated(self.num_frames)
+
+    @property
+    def bone_quats(self) -> np.ndarray:
+        """(N, 13, 4) float64 w-first global bone orientations in the canonical world:
+        ``q_M ⊗ q_ref ⊗ q_imu ⊗ conj(q_bone_calib)``."""
+        if self._bone is None:
+            imu = self._load_imu()
+            self._bone = bone_orientations_canonical(imu.q_imu, imu.q_ref, imu.q_bone_calib)
+        return self._bone[: self.num_frames]
+
+    # --- mattes ---------------------------------------------------------------------------
+    def _stack(self, frames: list[np.ndarray]) -> Any:
+        if len({f.shape for f in frames}) == 1:
+            return np.stack(frames)
+        return frames
+
+    def iter_mattes(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
+        """Yield the mattes of frames ``start .. stop-1`` as (K, H, W) uint8 arrays (streamed;
+        a list of K arrays if camera sizes differ). Raises FormatError if a camera's mattes are
+        missing."""
+        n = self.num_frames
+        start = int(start)
+        stop = n if stop is None else min(int(stop), n)
+        if start < 0:
+            raise IndexError(f"{self!r}: start must be >= 0, got {start}")
+        sources = [self.matte_source(c) for c in range(1, len(self.cameras) + 1)]
+        iters = [s.iter(start, stop) for s in sources]
+        for _ in range(start, stop):
+            yield self._stack([next(it) for it in iters])
+
+    def mattes(self, index: int) -> Any:
+        """(K, H, W) uint8 mattes of frame ``index`` (sequential calls reuse open decoders)."""
+        i = self._index(index)
+        return self._stack([self.matte_source(c).read(i) for c in range(1, len(self.cameras) + 1)])
+
+    def _index(self, index: int) -> int:
+        n = self.num_frames
+        i = int(index)
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError(f"{self!r}: frame {index} out of range [0, {n})")
+        return i
+
+    def frame(self, index: int) -> FrameRecord:
+        """The aligned :class:`FrameRecord` of frame ``index`` (0-based; negative from the end)."""
+        i = self._index(index)
+        jq = self.joint_quats
+        return FrameRecord(
+            mattes=self.mattes(i),
+            cameras=self.cameras,
+            bone_quats=self.bone_quats[i].copy(),
+            joints=self.joints[i].copy(),
+            subject=self.subject,
+            sequence=self.sequence,
+            index=i,
+            joint_quats=None if jq is None else jq[i].copy(),
+        )
+
+    __getitem__ = frame
+
+
+def bone_orientations_canonical(q_imu: np.ndarray, q_ref: np.ndarray, q_bone_calib: np.ndarray) -> np.ndarray:
+    """(N, 13, 4) ``q_M ⊗ q_ref ⊗ q_imu ⊗ conj(q_bone_calib)``: global bone orientations from the
+    IMU files, rotated into the canonical z-up world (w-first, w >= 0)."""
+    try:  # the library's implementation (same formula) when available
+        from ..imu import bone_orientation
+
+        q = np.asarray(bone_orientation(q_imu, q_ref, q_bone_calib), dtype=np.float64)
+    except ImportError:  # pragma: no cover
+        q = _qmul(_qmul(q_ref, q_imu), _qconj(q_bone_calib))
+    q = _qmul(Q_VICON_TO_CANON, q)
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return _canonical_sign(q)
+
+
+# --- the dataset ----------------------------------------------------------------------------
+_SUBJ_RE = re.compile(r"^s(\d+)$", re.IGNORECASE)
+
+
+def _subject_dirs(parent: Path | None) -> dict[int, Path]:
+    out: dict[int, Path] = {}
+    if parent is None or not parent.is_dir():
+        return out
+    for e in sorted(os.scandir(parent), key=lambda e: e.name):
+        m = _SUBJ_RE.match(e.name)
+        if m and e.is_dir():
+            out.setdefault(int(m.group(1)), Path(e.path))
+    return out
+
+
+def _imu_files(imu_subject_dir: Path, subject: int, seq: str) -> dict[str, Path | None]:
+    s = f"s{subject}_{seq}"
+    sub = find_ci(imu_subject_dir, seq, kind="dir")
+    out: dict[str, Path | None] = {}
+    for key, names in (
+        ("sensors", (f"{s}_Xsens.sensors", f"{s}_Xsens_AuxFields.sensors", f"{seq}_Xsens_AuxFields.sensors", f"{seq}_Xsens.sensors")),
+        ("imu_ref", (f"{s}_calib_imu_ref.txt", f"{seq}_calib_imu_ref.txt", "calib_imu_ref.txt")),
+        ("imu_bone", (f"{s}_calib_imu_bone.txt", f"{seq}_calib_imu_bone.txt", "calib_imu_bone.txt")),
+    ):
+        p = None
+        for d in (imu_subject_dir, sub):
+            p = find_ci(d, *names, kind="file") if d is not None else None
+            if p is not None:
+                break
+        out[key] = p
+    return out
+
+
+def _sequence_paths(root: Path, subject: int, seq: str, num_cameras: int) -> dict[str, Path | None]:
+    paths: dict[str, Path | None] = {}
+    imu_dir = _subject_dirs(find_ci(root, "imu", kind="dir")).get(subject)
+    paths.update(_imu_files(imu_dir, subject, seq) if imu_dir else {"sensors": None, "imu_ref": None, "imu_bone": None})
+    vdir = find_ci(_subject_dirs(find_ci(root, "vicon", kind="dir")).get(subject), seq, kind="dir")
+    paths["gt_pos"] = find_ci(vdir, "gt_skel_gbl_pos.txt", kind="file")
+    paths["gt_ori"] = find_ci(vdir, "gt_skel_gbl_ori.txt", kind="file")
+    mdir = find_ci(_subject_dirs(find_ci(root, "mattes", kind="dir")).get(subject), seq, kind="dir")
+    paths["mattes_dir"] = mdir
+    for c in range(1, num_cameras + 1):
+        paths[f"cam{c}"] = find_matte_source(mdir, subject, seq, c)
+    return paths
+
+
+def _expected_path(root: Path, subject: int, seq: str, key: str) -> Path:
+    """Where a missing file would be, for error messages."""
+    s = f"s{subject}_{seq}"
+    table = {
+        "sensors": Path("imu") / f"s{subject}" / f"{s}_Xsens.sensors",
+        "imu_ref": Path("imu") / f"s{subject}" / f"{s}_calib_imu_ref.txt",
+        "imu_bone": Path("imu") / f"s{subject}" / f"{s}_calib_imu_bone.txt",
+        "gt_pos": Path("vicon") / f"S{subject}" / seq / "gt_skel_gbl_pos.txt",
+        "gt_ori": Path("vicon") / f"S{subject}" / seq / "gt_skel_gbl_ori.txt",
+        "mattes_dir": Path("mattes") / f"S{subject}" / seq,
+    }
+    if key.startswith("cam"):
+        return root / "mattes" / f"S{subject}" / seq / f"TC_S{subject}_{seq}_{key}.mp4"
+    return root / table[key]
+
+
+_SENSORS_RE = re.compile(r"^(?:s(\d+)_)?(.+?)_xsens(?:_auxfields)?\.sensors$", re.IGNORECASE)
+
+
+class TotalCapture:
+    """A TotalCapture-format dataset tree (real or synthetic).
+
+    Parameters
+    ----------
+    root : folder holding ``calibration.cal``, ``imu/``, ``vicon/``, ``mattes/``
+    distortion : ``"apply"`` or ``"ignore"`` the calibration's radial coefficient(s)
+    require_mattes : if True, :meth:`open` fails (FormatError) when a camera's mattes are missing;
+        by default a missing camera is only reported in ``mismatches`` and raises when its mattes
+        are read.
+    exact_video_count : count video frames by demuxing rather than from the container's index
+
+    Picklable; everything is read lazily.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        *,
+        distortion: str = "apply",
+        require_mattes: bool = False,
+        exact_video_count: bool = False,
+    ) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise FormatError("dataset root is not a folder", self.root)
+        self.distortion = distortion
+        self.require_mattes = bool(require_mattes)
+        self.exact_video_count = bool(exact_video_count)
+        self._cameras: list[Camera] | None = None
+
+    def __repr__(self) -> str:
+        return f"TotalCapture({str(self.root)!r})"
+
+    @property
+    def calibration_path(self) -> Path:
+        p = find_ci(self.root, "calibration.cal", kind="file")
+        if p is None:
+            raise FormatError("calibration.cal not found", self.root / "calibration.cal")
+        return p
+
+    @property
+    def cameras(self) -> list[Camera]:
+        """The calibrated cameras (canonical z-up world, mm), ``cam1`` .. ``cam8``."""
+        if self._cameras is None:
+            self._cameras = read_calibration(self.calibration_path, distortion=self.distortion)
+        return list(self._cameras)
+
+    def sequences(self) -> list[tuple[int, str]]:
+        """(subject, sequence) pairs present on disk (ground truth, IMU or mattes), sorted.
+        Sequence names are lower case (``"acting1"``)."""
+        found: set[tuple[int, str]] = set()
+        for subj, d in _subject_dirs(find_ci(self.root, "vicon", kind="dir")).items():
+            for e in os.scandir(d):
+                if e.is_dir() and find_ci(e.path, "gt_skel_gbl_pos.txt", kind="file") is not None:
+                    found.add((subj, e.name.lower()))
+        for subj, d in _subject_dirs(find_ci(self.root, "imu", kind="dir")).items():
+            for e in os.scandir(d):
+                m = _SENSORS_RE.match(e.name)
+                if m and e.is_file() and (m.group(1) is None or int(m.group(1)) == subj):
+                    found.add((subj, m.group(2).lower()))
+        for subj, d in _subject_dirs(find_ci(self.root, "mattes", kind="dir")).items():
+            for e in os.scandir(d):
+                if e.is_dir():
+                    found.add((subj, e.name.lower()))
+        return sorted(found, key=lambda p: (p[0], natural_key(p[1])))
+
+    def split(self, name: str) -> list[tuple[int, str]]:
+        """The present (subject, sequence) pairs of a standard split (see :func:`split_sequences`)."""
+        return split_sequences(name, self.sequences())
+
+    def open(self, subject: int, sequence: str) -> TCSequence:
+        """A lazily-read :class:`TCSequence` (files are parsed on first use)."""
+        seq = TCSequence(
+            self.root,
+            subject,
+            sequence,
+            self.cameras,
+            require_mattes=self.require_mattes,
+            exact_video_count=self.exact_video_count,
+        )
+        p = seq.paths
+        if p["gt_pos"] is None and p["sensors"] is None and p["mattes_dir"] is None:
+            raise FormatError(
+                f"no sequence S{subject} {sequence} (no ground truth, IMU or mattes found)",
+                _expected_path(self.root, int(subject), str(sequence).lower(), "gt_pos"),
+            )
+        if self.require_mattes:
+            seq._align()
+        return seq
+
+    def open_all(self, pairs: Sequence[tuple[int, str]] | None = None) -> list[TCSequence]:
+        """Open several sequences (default: all present)."""
+        return [self.open(s, q) for s, q in (self.sequences() if pairs is None else pairs)]
