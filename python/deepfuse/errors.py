@@ -16,6 +16,7 @@ __all__ = [
     "QuaternionError",
     "CameraError",
     "GridError",
+    "ArgumentError",
     "FormatError",
 ]
 
@@ -46,6 +47,10 @@ class CameraError(DeepfuseError, ValueError):
 
 class GridError(DeepfuseError, ValueError):
     """A voxel grid is invalid: non-positive resolution or voxel size, non-finite centre."""
+
+
+class ArgumentError(DeepfuseError, ValueError):
+    """Any other invalid argument value (negative radius, bad threshold, bad thread count...)."""
 
 
 class FormatError(DeepfuseError, ValueError):

@@ -1,0 +1,96 @@
+//! Bone-cylinder volumes: voxel value 1 iff the distance from its centre to the half-line
+//! `{a + t d : t >= 0}` is `<= radius` (a round cap at the start joint); with `max_length`
+//! the half-line becomes the segment `0 <= t <= max_length` (a capsule).
+
+use nalgebra::Vector3;
+use rayon::prelude::*;
+
+use crate::error::{check_finite, Error, Result};
+use crate::grid::Grid;
+
+/// Volumes for `m` bones: `starts` and `directions` are `(m, 3)` row-major (directions need
+/// not be unit length but must be non-zero). Result `(m, R, R, R)`.
+pub fn bone_cylinders(starts: &[f64], directions: &[f64], grid: &Grid, radius: f64, max_length: Option<f64>) -> Result<Vec<u8>> {
+    let m = crate::error::rows_of("starts", starts, 3)?;
+    if directions.len() != starts.len() {
+        return Err(Error::shape("directions", format!("has {} values, starts has {}", directions.len(), starts.len())));
+    }
+    check_finite("starts", starts)?;
+    check_finite("directions", directions)?;
+    if !(radius.is_finite() && radius >= 0.0) {
+        return Err(Error::value("radius", format!("must be finite and >= 0, got {radius}")));
+    }
+    if let Some(l) = max_length {
+        if !(l.is_finite() && l >= 0.0) {
+            return Err(Error::value("max_length", format!("must be finite and >= 0, got {l}")));
+        }
+    }
+    let mut dirs = Vec::with_capacity(m);
+    for b in 0..m {
+        let d = Vector3::new(directions[3 * b], directions[3 * b + 1], directions[3 * b + 2]);
+        let n = d.norm();
+        if !(n > 0.0 && n.is_finite()) {
+            return Err(Error::value(format!("directions[{b}]"), "is a zero vector; a bone direction must be non-zero"));
+        }
+        dirs.push(d / n);
+    }
+    let r = grid.resolution;
+    let slice = r * r;
+    let aff = grid.world_affine();
+    let r2 = radius * radius;
+    let mut out = vec![0u8; m * r * slice];
+    out.par_chunks_mut(slice).enumerate().for_each(|(idx, chunk)| {
+        let (b, i) = (idx / r, idx % r);
+        let a = Vector3::new(starts[3 * b], starts[3 * b + 1], starts[3 * b + 2]);
+        let d = dirs[b];
+        for j in 0..r {
+            let row = aff.origin + aff.ex * i as f64 + aff.ey * j as f64 - a;
+            for (k, o) in chunk[j * r..(j + 1) * r].iter_mut().enumerate() {
+                let w = row + aff.ez * k as f64;
+                let mut t = w.dot(&d);
+                if t < 0.0 {
+                    t = 0.0;
+                }
+                if let Some(l) = max_length {
+                    if t > l {
+                        t = l;
+                    }
+                }
+                let q = w - d * t;
+                *o = (q.norm_squared() <= r2) as u8;
+            }
+        }
+    });
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ray_along_i_axis() {
+        let g = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 1.0, 9.0]).unwrap();
+        // start at the centre voxel (4,4,4), direction +x, radius 1.0
+        let v = bone_cylinders(&[0.0, 0.0, 0.0], &[2.0, 0.0, 0.0], &g, 1.0, None).unwrap();
+        let at = |i: usize, j: usize, k: usize| v[(i * 9 + j) * 9 + k];
+        assert_eq!(at(8, 4, 4), 1);
+        assert_eq!(at(8, 5, 4), 1); // distance 1 <= 1
+        assert_eq!(at(8, 5, 5), 0); // distance sqrt 2
+        assert_eq!(at(3, 4, 4), 1); // round cap: distance 1 behind the start
+        assert_eq!(at(2, 4, 4), 0);
+        let c = bone_cylinders(&[0.0, 0.0, 0.0], &[1.0, 0.0, 0.0], &g, 1.0, Some(2.0)).unwrap();
+        assert_eq!(c[(7 * 9 + 4) * 9 + 4], 1); // t = 3 -> distance 1 from the end
+        assert_eq!(c[(8 * 9 + 4) * 9 + 4], 0);
+    }
+
+    #[test]
+    fn bad_inputs() {
+        let g = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 1.0, 4.0]).unwrap();
+        assert!(bone_cylinders(&[0.0; 3], &[0.0; 3], &g, 1.0, None).is_err());
+        assert!(bone_cylinders(&[0.0; 3], &[1.0, 0.0, 0.0], &g, -1.0, None).is_err());
+        assert!(bone_cylinders(&[0.0; 3], &[1.0, 0.0], &g, 1.0, None).is_err());
+        assert!(bone_cylinders(&[f64::NAN, 0.0, 0.0], &[1.0, 0.0, 0.0], &g, 1.0, None).is_err());
+        assert!(bone_cylinders(&[], &[], &g, 1.0, None).unwrap().is_empty());
+    }
+}

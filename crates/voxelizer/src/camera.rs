@@ -1,0 +1,202 @@
+//! Pinhole cameras with the distortion models of DESIGN section 3.
+//!
+//! `x_cam = R X + t`; `x = x_cam[0]/x_cam[2]`, `y = x_cam[1]/x_cam[2]`; distortion; then
+//! `u = fx x' + skew y' + cx`, `v = fy y' + cy`. Pixel centres are at integer coordinates.
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::error::{check_finite, Error, Result};
+
+/// Length of the packed camera record (see [`Camera::from_packed`]).
+pub const PACKED_LEN: usize = 25;
+
+/// Lens distortion applied to normalised image coordinates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Distortion {
+    None,
+    /// OpenCV's model, coefficients `(k1, k2, p1, p2, k3)`.
+    OpenCv { k1: f64, k2: f64, p1: f64, p2: f64, k3: f64 },
+    /// Human3.6M's model, coefficients `(k1, k2, k3, p1, p2)`.
+    H36m { k1: f64, k2: f64, k3: f64, p1: f64, p2: f64 },
+}
+
+impl Distortion {
+    /// Distorted normalised coordinates `(x', y')` of `(x, y)`.
+    #[inline(always)]
+    pub fn apply(&self, x: f64, y: f64) -> (f64, f64) {
+        match *self {
+            Distortion::None => (x, y),
+            Distortion::OpenCv { k1, k2, p1, p2, k3 } => {
+                let r2 = x * x + y * y;
+                let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+                let xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x);
+                let yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y;
+                (xd, yd)
+            }
+            Distortion::H36m { k1, k2, k3, p1, p2 } => {
+                let r2 = x * x + y * y;
+                let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+                let tan = p1 * y + p2 * x;
+                let f = radial + tan;
+                (x * f + p2 * r2, y * f + p1 * r2)
+            }
+        }
+    }
+}
+
+/// A calibrated camera (world-to-camera rotation `r`, translation `t` in mm).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Camera {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub skew: f64,
+    pub r: Matrix3<f64>,
+    pub t: Vector3<f64>,
+    pub dist: Distortion,
+    pub width: usize,
+    pub height: usize,
+}
+
+impl Camera {
+    /// Build from the packed record
+    /// `[fx, fy, cx, cy, skew, R (9, row-major), t (3), model, d0..d4, width, height]`
+    /// with `model` 0 = none, 1 = opencv `(k1,k2,p1,p2,k3)`, 2 = h36m `(k1,k2,k3,p1,p2)`.
+    pub fn from_packed(arg: &str, p: &[f64]) -> Result<Self> {
+        if p.len() != PACKED_LEN {
+            return Err(Error::shape(arg, format!("packed camera must have {PACKED_LEN} values, got {}", p.len())));
+        }
+        check_finite(arg, p)?;
+        let (fx, fy, cx, cy, skew) = (p[0], p[1], p[2], p[3], p[4]);
+        if fx == 0.0 || fy == 0.0 {
+            return Err(Error::camera(arg, format!("singular intrinsics (fx={fx}, fy={fy})")));
+        }
+        let r = Matrix3::new(p[5], p[6], p[7], p[8], p[9], p[10], p[11], p[12], p[13]);
+        let ortho = (r * r.transpose() - Matrix3::identity()).abs().max();
+        if ortho > 1e-6 || r.determinant() <= 0.0 {
+            return Err(Error::camera(
+                arg,
+                format!("R is not a rotation (|R R^T - I| = {ortho:.2e}, det = {:.6})", r.determinant()),
+            ));
+        }
+        let t = Vector3::new(p[14], p[15], p[16]);
+        let d = &p[18..23];
+        let dist = match p[17] as i64 {
+            0 => Distortion::None,
+            1 => Distortion::OpenCv { k1: d[0], k2: d[1], p1: d[2], p2: d[3], k3: d[4] },
+            2 => Distortion::H36m { k1: d[0], k2: d[1], k3: d[2], p1: d[3], p2: d[4] },
+            m => return Err(Error::camera(arg, format!("unknown distortion model code {m}"))),
+        };
+        let (w, h) = (p[23], p[24]);
+        let valid = |v: f64| v >= 1.0 && v <= 1_048_576.0 && v.fract() == 0.0;
+        if !valid(w) || !valid(h) {
+            return Err(Error::camera(arg, format!("image size must be positive integers, got {w} x {h}")));
+        }
+        Ok(Camera { fx, fy, cx, cy, skew, r, t, dist, width: w as usize, height: h as usize })
+    }
+
+    /// Pixel coordinates `(u, v)` of a point already in camera coordinates, `None` if it is
+    /// not in front of the camera (`z <= 0`).
+    #[inline(always)]
+    pub fn cam_to_pixel(&self, xc: f64, yc: f64, zc: f64) -> Option<(f64, f64)> {
+        if zc <= 0.0 || zc.is_nan() {
+            return None;
+        }
+        let inv = 1.0 / zc;
+        let (xd, yd) = self.dist.apply(xc * inv, yc * inv);
+        Some((self.fx * xd + self.skew * yd + self.cx, self.fy * yd + self.cy))
+    }
+
+    /// Pixel coordinates of a world point (mm).
+    #[inline]
+    pub fn project(&self, x: &Vector3<f64>) -> Option<(f64, f64)> {
+        let c = self.r * x + self.t;
+        self.cam_to_pixel(c.x, c.y, c.z)
+    }
+
+    /// Row-major flat index of the pixel `(floor(u + 0.5), floor(v + 0.5))`, if inside the image.
+    #[inline(always)]
+    pub fn pixel_index(&self, u: f64, v: f64) -> Option<usize> {
+        let col = (u + 0.5).floor();
+        let row = (v + 0.5).floor();
+        // Comparisons on floats also reject NaN and huge values before the cast.
+        if col >= 0.0 && row >= 0.0 && col < self.width as f64 && row < self.height as f64 {
+            Some(row as usize * self.width + col as usize)
+        } else {
+            None
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn packed(model: f64, d: [f64; 5]) -> Vec<f64> {
+        let mut p = vec![1000.0, 1010.0, 960.0, 540.0, 0.0];
+        p.extend_from_slice(&[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
+        p.extend_from_slice(&[10.0, -20.0, 3000.0, model]);
+        p.extend_from_slice(&d);
+        p.extend_from_slice(&[1920.0, 1080.0]);
+        p
+    }
+
+    #[test]
+    fn pinhole_projection_by_hand() {
+        let cam = Camera::from_packed("cam", &packed(0.0, [0.0; 5])).unwrap();
+        // X = (290, 520, 0) -> x_cam = (300, 500, 3000) -> (0.1, 1/6)
+        let (u, v) = cam.project(&Vector3::new(290.0, 520.0, 0.0)).unwrap();
+        assert!((u - (1000.0 * 0.1 + 960.0)).abs() < 1e-9);
+        assert!((v - (1010.0 / 6.0 + 540.0)).abs() < 1e-9);
+        assert!(cam.project(&Vector3::new(0.0, 0.0, -3000.0)).is_none());
+    }
+
+    #[test]
+    fn h36m_and_opencv_differ_as_documented() {
+        let d = [0.1, 0.01, 0.001, 0.002, 0.003];
+        let (x, y) = (0.2, -0.1);
+        let r2: f64 = x * x + y * y;
+        let radial = 1.0 + d[0] * r2 + d[1] * r2 * r2 + d[2] * r2 * r2 * r2;
+        // h36m: k = (k1,k2,k3), p = (p1,p2) = (d[3], d[4])
+        let h = Distortion::H36m { k1: d[0], k2: d[1], k3: d[2], p1: d[3], p2: d[4] }.apply(x, y);
+        let tan = d[3] * y + d[4] * x;
+        assert!((h.0 - (x * (radial + tan) + d[4] * r2)).abs() < 1e-15);
+        assert!((h.1 - (y * (radial + tan) + d[3] * r2)).abs() < 1e-15);
+        // opencv with the same physical coefficients reordered (k1,k2,p1,p2,k3)
+        let o = Distortion::OpenCv { k1: d[0], k2: d[1], p1: d[3], p2: d[4], k3: d[2] }.apply(x, y);
+        assert!((o.0 - (x * radial + 2.0 * d[3] * x * y + d[4] * (r2 + 2.0 * x * x))).abs() < 1e-15);
+        assert!((o.1 - (y * radial + d[3] * (r2 + 2.0 * y * y) + 2.0 * d[4] * x * y)).abs() < 1e-15);
+    }
+
+    #[test]
+    fn bad_cameras_are_rejected() {
+        let mut p = packed(0.0, [0.0; 5]);
+        p[5] = 2.0;
+        assert!(matches!(Camera::from_packed("c", &p), Err(Error::Camera { .. })));
+        let mut p = packed(0.0, [0.0; 5]);
+        p[0] = 0.0;
+        assert!(matches!(Camera::from_packed("c", &p), Err(Error::Camera { .. })));
+        let mut p = packed(0.0, [0.0; 5]);
+        p[3] = f64::NAN;
+        assert!(matches!(Camera::from_packed("c", &p), Err(Error::NonFinite { .. })));
+        assert!(matches!(Camera::from_packed("c", &p[..10]), Err(Error::Shape { .. })));
+        let mut p = packed(7.0, [0.0; 5]);
+        assert!(Camera::from_packed("c", &p).is_err());
+        p[17] = 0.0;
+        p[23] = 0.5;
+        assert!(Camera::from_packed("c", &p).is_err());
+    }
+
+    #[test]
+    fn pixel_rounding_convention() {
+        let cam = Camera::from_packed("cam", &packed(0.0, [0.0; 5])).unwrap();
+        assert_eq!(cam.pixel_index(-0.49, 0.0), Some(0));
+        assert_eq!(cam.pixel_index(-0.5, 0.0), Some(0));
+        assert_eq!(cam.pixel_index(-0.51, 0.0), None);
+        assert_eq!(cam.pixel_index(1919.49, 1079.49), Some(1080 * 1920 - 1));
+        assert_eq!(cam.pixel_index(1919.5, 0.0), None);
+        assert_eq!(cam.pixel_index(f64::NAN, 0.0), None);
+        assert_eq!(cam.pixel_index(1e300, 0.0), None);
+    }
+}

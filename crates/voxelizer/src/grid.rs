@@ -1,0 +1,112 @@
+//! Voxel grids: voxel `(i, j, k)` has world centre
+//! `center + Rz(yaw) ((i - (R-1)/2) s, (j - (R-1)/2) s, (k - (R-1)/2) s)`.
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::error::{check_finite, Error, Result};
+
+/// Largest supported resolution (voxels along one axis).
+pub const MAX_RESOLUTION: usize = 1024;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Grid {
+    pub center: Vector3<f64>,
+    pub yaw: f64,
+    pub voxel_size: f64,
+    pub resolution: usize,
+}
+
+/// The affine map from voxel indices to a 3-vector: `origin + i*ex + j*ey + k*ez`.
+#[derive(Debug, Clone, Copy)]
+pub struct Affine {
+    pub origin: Vector3<f64>,
+    pub ex: Vector3<f64>,
+    pub ey: Vector3<f64>,
+    pub ez: Vector3<f64>,
+}
+
+impl Affine {
+    #[inline(always)]
+    pub fn at(&self, i: f64, j: f64, k: f64) -> Vector3<f64> {
+        self.origin + self.ex * i + self.ey * j + self.ez * k
+    }
+}
+
+impl Grid {
+    /// Build from `[cx, cy, cz, yaw, voxel_size, resolution]`.
+    pub fn from_packed(arg: &str, p: &[f64]) -> Result<Self> {
+        if p.len() != 6 {
+            return Err(Error::shape(arg, format!("packed grid must have 6 values, got {}", p.len())));
+        }
+        check_finite(arg, p)?;
+        let (s, r) = (p[4], p[5]);
+        if s <= 0.0 {
+            return Err(Error::grid(arg, format!("voxel_size must be positive, got {s}")));
+        }
+        if r < 1.0 || r.fract() != 0.0 || r > MAX_RESOLUTION as f64 {
+            return Err(Error::grid(arg, format!("resolution must be an integer in 1..={MAX_RESOLUTION}, got {r}")));
+        }
+        Ok(Grid { center: Vector3::new(p[0], p[1], p[2]), yaw: p[3], voxel_size: s, resolution: r as usize })
+    }
+
+    /// Grid-to-world rotation about +z.
+    pub fn rotation(&self) -> Matrix3<f64> {
+        let (s, c) = self.yaw.sin_cos();
+        Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+    }
+
+    /// Voxel indices -> world mm.
+    pub fn world_affine(&self) -> Affine {
+        let rot = self.rotation();
+        let s = self.voxel_size;
+        let half = (self.resolution as f64 - 1.0) / 2.0;
+        let ex = rot.column(0) * s;
+        let ey = rot.column(1) * s;
+        let ez = rot.column(2) * s;
+        Affine { origin: self.center - (ex + ey + ez) * half, ex, ey, ez }
+    }
+
+    /// Voxel indices -> camera coordinates of `x_cam = r X + t`.
+    pub fn camera_affine(&self, r: &Matrix3<f64>, t: &Vector3<f64>) -> Affine {
+        let w = self.world_affine();
+        Affine { origin: r * w.origin + t, ex: r * w.ex, ey: r * w.ey, ez: r * w.ez }
+    }
+
+    /// Number of voxels.
+    pub fn len(&self) -> usize {
+        self.resolution.pow(3)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.resolution == 0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn centre_voxel_maps_to_centre_for_odd_resolution() {
+        let g = Grid::from_packed("g", &[10.0, 20.0, 30.0, 0.7, 35.0, 5.0]).unwrap();
+        let c = g.world_affine().at(2.0, 2.0, 2.0);
+        assert!((c - g.center).norm() < 1e-12);
+    }
+
+    #[test]
+    fn yaw_rotates_the_i_axis() {
+        let g = Grid::from_packed("g", &[0.0, 0.0, 0.0, std::f64::consts::FRAC_PI_2, 10.0, 2.0]).unwrap();
+        let a = g.world_affine();
+        // +i in grid axes is +y in the world for a yaw of pi/2
+        let d = a.at(1.0, 0.0, 0.0) - a.at(0.0, 0.0, 0.0);
+        assert!((d - Vector3::new(0.0, 10.0, 0.0)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn invalid_grids_are_rejected() {
+        assert!(Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 0.0, 4.0]).is_err());
+        assert!(Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 1.0, 2.5]).is_err());
+        assert!(Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 1.0, 4096.0]).is_err());
+        assert!(Grid::from_packed("g", &[f64::INFINITY, 0.0, 0.0, 0.0, 1.0, 4.0]).is_err());
+    }
+}

@@ -1,0 +1,23 @@
+//! Geometry core of deepfuse.
+//!
+//! * [`volumes`]: per-camera visual-hull channels (the multi-channel volume), the probabilistic
+//!   visual hull, point projection;
+//! * [`quat`]: batched quaternion algebra (w-first, Hamilton);
+//! * [`bones`]: bone-cylinder volumes;
+//! * [`camera`], [`grid`]: the conventions of DESIGN section 3;
+//! * [`pool`]: the fork-safe rayon pools every parallel call runs in.
+//!
+//! The crate has no Python dependency; the bindings live in `python` behind the `python` feature.
+
+pub mod bones;
+pub mod camera;
+pub mod error;
+pub mod grid;
+pub mod pool;
+pub mod quat;
+pub mod volumes;
+
+#[cfg(feature = "python")]
+mod python;
+
+pub use error::{Error, Result};

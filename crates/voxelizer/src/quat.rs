@@ -1,0 +1,204 @@
+//! Batched quaternion algebra: `(w, x, y, z)` order, Hamilton product, rotating column vectors
+//! (`v' = q v q*`).
+//!
+//! Zero-norm and non-finite quaternions are errors everywhere. Operations that interpret a
+//! quaternion as a rotation (`rotate`, `to_matrix`) also require unit norm within
+//! [`UNIT_TOLERANCE`] and use the normalised value.
+
+use rayon::prelude::*;
+
+use crate::error::{check_finite, rows_of, Error, Result};
+
+/// Largest accepted `| |q| - 1 |` for a quaternion used as a rotation.
+pub const UNIT_TOLERANCE: f64 = 1e-3;
+
+type Q = [f64; 4];
+
+#[inline(always)]
+fn q_at(d: &[f64], i: usize) -> Q {
+    [d[4 * i], d[4 * i + 1], d[4 * i + 2], d[4 * i + 3]]
+}
+
+#[inline(always)]
+pub fn mul(a: Q, b: Q) -> Q {
+    let [aw, ax, ay, az] = a;
+    let [bw, bx, by, bz] = b;
+    [
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ]
+}
+
+#[inline(always)]
+fn norm(q: Q) -> f64 {
+    (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt()
+}
+
+fn validate(arg: &str, d: &[f64], unit: bool) -> Result<usize> {
+    let n = rows_of(arg, d, 4)?;
+    check_finite(arg, d)?;
+    for i in 0..n {
+        let nq = norm(q_at(d, i));
+        if nq == 0.0 {
+            return Err(Error::quaternion(format!("{arg}[{i}]"), "is a zero quaternion"));
+        }
+        if unit && (nq - 1.0).abs() > UNIT_TOLERANCE {
+            return Err(Error::quaternion(
+                format!("{arg}[{i}]"),
+                format!("has norm {nq:.6}, expected a unit quaternion (normalize it first)"),
+            ));
+        }
+    }
+    Ok(n)
+}
+
+/// Rotation matrix (row-major) of a unit quaternion.
+#[inline(always)]
+pub fn matrix(q: Q) -> [f64; 9] {
+    let n = norm(q);
+    let [w, x, y, z] = [q[0] / n, q[1] / n, q[2] / n, q[3] / n];
+    [
+        1.0 - 2.0 * (y * y + z * z),
+        2.0 * (x * y - w * z),
+        2.0 * (x * z + w * y),
+        2.0 * (x * y + w * z),
+        1.0 - 2.0 * (x * x + z * z),
+        2.0 * (y * z - w * x),
+        2.0 * (x * z - w * y),
+        2.0 * (y * z + w * x),
+        1.0 - 2.0 * (x * x + y * y),
+    ]
+}
+
+/// Element-wise Hamilton product of two `(n, 4)` arrays.
+pub fn multiply(a: &[f64], b: &[f64]) -> Result<Vec<f64>> {
+    let n = validate("a", a, false)?;
+    let m = validate("b", b, false)?;
+    if n != m {
+        return Err(Error::shape("b", format!("has {m} quaternions, a has {n}")));
+    }
+    let mut out = vec![0.0; 4 * n];
+    out.par_chunks_mut(4).enumerate().for_each(|(i, o)| o.copy_from_slice(&mul(q_at(a, i), q_at(b, i))));
+    Ok(out)
+}
+
+/// Conjugates `(w, -x, -y, -z)`.
+pub fn conjugate(q: &[f64]) -> Result<Vec<f64>> {
+    validate("q", q, false)?;
+    Ok(q.chunks(4).flat_map(|c| [c[0], -c[1], -c[2], -c[3]]).collect())
+}
+
+/// Unit-norm copies.
+pub fn normalize(q: &[f64]) -> Result<Vec<f64>> {
+    validate("q", q, false)?;
+    Ok(q.chunks(4).flat_map(|c| {
+        let n = norm([c[0], c[1], c[2], c[3]]);
+        [c[0] / n, c[1] / n, c[2] / n, c[3] / n]
+    })
+    .collect())
+}
+
+/// Rotate `(n, 3)` vectors by `(n, 4)` unit quaternions.
+pub fn rotate(q: &[f64], v: &[f64]) -> Result<Vec<f64>> {
+    let n = validate("q", q, true)?;
+    let m = rows_of("v", v, 3)?;
+    check_finite("v", v)?;
+    if n != m {
+        return Err(Error::shape("v", format!("has {m} vectors, q has {n} quaternions")));
+    }
+    let mut out = vec![0.0; 3 * n];
+    out.par_chunks_mut(3).enumerate().for_each(|(i, o)| {
+        let r = matrix(q_at(q, i));
+        let (x, y, z) = (v[3 * i], v[3 * i + 1], v[3 * i + 2]);
+        o[0] = r[0] * x + r[1] * y + r[2] * z;
+        o[1] = r[3] * x + r[4] * y + r[5] * z;
+        o[2] = r[6] * x + r[7] * y + r[8] * z;
+    });
+    Ok(out)
+}
+
+/// `(n, 3, 3)` rotation matrices of `(n, 4)` unit quaternions.
+pub fn to_matrix(q: &[f64]) -> Result<Vec<f64>> {
+    validate("q", q, true)?;
+    Ok(q.chunks(4).flat_map(|c| matrix([c[0], c[1], c[2], c[3]])).collect())
+}
+
+/// Unit quaternions (with `w >= 0`) of `(n, 3, 3)` rotation matrices (Shepperd's method).
+/// Each matrix must be orthonormal with determinant +1 to within 1e-5.
+pub fn from_matrix(m: &[f64]) -> Result<Vec<f64>> {
+    let n = rows_of("m", m, 9)?;
+    check_finite("m", m)?;
+    let mut out = Vec::with_capacity(4 * n);
+    for i in 0..n {
+        let r = &m[9 * i..9 * i + 9];
+        let mat = nalgebra::Matrix3::from_row_slice(r);
+        let err = (mat * mat.transpose() - nalgebra::Matrix3::identity()).abs().max();
+        if err > 1e-5 || mat.determinant() <= 0.0 {
+            return Err(Error::value(
+                format!("m[{i}]"),
+                format!("is not a rotation matrix (|M M^T - I| = {err:.2e}, det = {:.6})", mat.determinant()),
+            ));
+        }
+        let (m00, m01, m02, m10, m11, m12, m20, m21, m22) = (r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]);
+        let tr = m00 + m11 + m22;
+        let q = if tr > 0.0 {
+            let s = (tr + 1.0).sqrt() * 2.0;
+            [0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s]
+        } else if m00 > m11 && m00 > m22 {
+            let s = (1.0 + m00 - m11 - m22).sqrt() * 2.0;
+            [(m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s]
+        } else if m11 > m22 {
+            let s = (1.0 + m11 - m00 - m22).sqrt() * 2.0;
+            [(m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s]
+        } else {
+            let s = (1.0 + m22 - m00 - m11).sqrt() * 2.0;
+            [(m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s]
+        };
+        let nq = norm(q);
+        let sign = if q[0] < 0.0 { -1.0 } else { 1.0 };
+        out.extend(q.iter().map(|c| sign * c / nq));
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn product_of_axis_rotations() {
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        let rz = [h, 0.0, 0.0, h]; // +90 deg about z
+        let v = rotate(&rz, &[1.0, 0.0, 0.0]).unwrap();
+        assert!((v[0]).abs() < 1e-12 && (v[1] - 1.0).abs() < 1e-12);
+        let rx = [h, h, 0.0, 0.0];
+        // rz * rx applied to y: rx takes y to z, rz keeps z
+        let q = multiply(&rz, &rx).unwrap();
+        let v = rotate(&q, &[0.0, 1.0, 0.0]).unwrap();
+        assert!((v[2] - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn matrix_round_trip() {
+        let q = normalize(&[0.3, -0.5, 0.7, 0.1, -0.2, 0.1, 0.05, 0.9]).unwrap();
+        let m = to_matrix(&q).unwrap();
+        let back = from_matrix(&m).unwrap();
+        for i in 0..2 {
+            let s = if q[4 * i] < 0.0 { -1.0 } else { 1.0 };
+            for c in 0..4 {
+                assert!((back[4 * i + c] - s * q[4 * i + c]).abs() < 1e-12);
+            }
+        }
+    }
+
+    #[test]
+    fn invalid_quaternions() {
+        assert!(matches!(normalize(&[0.0; 4]), Err(Error::Quaternion { .. })));
+        assert!(matches!(rotate(&[2.0, 0.0, 0.0, 0.0], &[1.0, 0.0, 0.0]), Err(Error::Quaternion { .. })));
+        assert!(matches!(multiply(&[f64::NAN, 0.0, 0.0, 1.0], &[1.0, 0.0, 0.0, 0.0]), Err(Error::NonFinite { .. })));
+        assert!(matches!(from_matrix(&[2.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]), Err(Error::Value { .. })));
+        assert!(matches!(conjugate(&[1.0, 0.0, 0.0]), Err(Error::Shape { .. })));
+    }
+}

@@ -1,0 +1,214 @@
+//! Multi-channel volumes (one visual-hull channel per camera), the probabilistic visual hull,
+//! and point projection.
+//!
+//! For every voxel centre and camera, the camera coordinates are an affine function of the
+//! voxel indices (`origin + i ex + j ey + k ez`, see [`Grid::camera_affine`]), so no matrix
+//! product is needed per voxel; the pinhole division, distortion and pixel lookup follow the
+//! conventions of [`Camera`] exactly.
+
+use rayon::prelude::*;
+
+use crate::camera::Camera;
+use crate::error::{Error, Result};
+use crate::grid::Grid;
+
+/// A row-major `height x width` matte. A pixel is foreground iff its value is `>= threshold`.
+#[derive(Debug, Clone, Copy)]
+pub struct Matte<'a> {
+    pub data: &'a [u8],
+    pub height: usize,
+    pub width: usize,
+    pub threshold: u8,
+}
+
+/// A row-major `height x width` matte of foreground probabilities in [0, 1].
+#[derive(Debug, Clone, Copy)]
+pub struct ProbMatte<'a> {
+    pub data: &'a [f32],
+    pub height: usize,
+    pub width: usize,
+}
+
+fn check_matte(arg: &str, len: usize, h: usize, w: usize, cam: &Camera, ci: usize) -> Result<()> {
+    if len != h * w {
+        return Err(Error::shape(arg, format!("holds {len} values, expected {h} x {w}")));
+    }
+    if h != cam.height || w != cam.width {
+        return Err(Error::shape(
+            arg,
+            format!("is {h} x {w} (H x W) but camera {ci} has image size {} x {} (W x H)", cam.width, cam.height),
+        ));
+    }
+    Ok(())
+}
+
+/// Fill one `R x R` slice (fixed `i`) of camera `cam`'s channel.
+#[inline]
+fn fill_slice(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid, i: usize) {
+    let r = grid.resolution;
+    let a = grid.camera_affine(&cam.r, &cam.t);
+    let thr = matte.threshold;
+    let data = matte.data;
+    for j in 0..r {
+        let row = a.origin + a.ex * i as f64 + a.ey * j as f64;
+        let dst = &mut out[j * r..(j + 1) * r];
+        for (k, o) in dst.iter_mut().enumerate() {
+            let kf = k as f64;
+            let xc = row.x + a.ez.x * kf;
+            let yc = row.y + a.ez.y * kf;
+            let zc = row.z + a.ez.z * kf;
+            *o = match cam.cam_to_pixel(xc, yc, zc).and_then(|(u, v)| cam.pixel_index(u, v)) {
+                Some(idx) => (data[idx] >= thr) as u8,
+                None => 0,
+            };
+        }
+    }
+}
+
+/// Multi-channel volumes of `n = grids.len()` frames.
+///
+/// `mattes` holds `n * cameras.len()` mattes, frame-major (frame f, camera c at `f*K + c`);
+/// the result is `(n, K, R, R, R)` row-major. All grids must share one resolution.
+pub fn multi_channel_volume_batch(mattes: &[Matte], cameras: &[Camera], grids: &[Grid]) -> Result<Vec<u8>> {
+    let k = cameras.len();
+    let n = grids.len();
+    if mattes.len() != n * k {
+        return Err(Error::shape("mattes", format!("expected {n} frames x {k} cameras = {} mattes, got {}", n * k, mattes.len())));
+    }
+    let Some(first) = grids.first() else { return Ok(Vec::new()) };
+    let r = first.resolution;
+    if let Some((gi, g)) = grids.iter().enumerate().find(|(_, g)| g.resolution != r) {
+        return Err(Error::grid(format!("grids[{gi}]"), format!("resolution {} differs from grids[0]'s {r}", g.resolution)));
+    }
+    for (mi, m) in mattes.iter().enumerate() {
+        check_matte(&format!("mattes[{}][{}]", mi / k.max(1), mi % k.max(1)), m.data.len(), m.height, m.width, &cameras[mi % k], mi % k)?;
+    }
+    let slice = r * r;
+    let mut out = vec![0u8; n * k * r * slice];
+    if k == 0 {
+        return Ok(out);
+    }
+    out.par_chunks_mut(slice).enumerate().for_each(|(idx, chunk)| {
+        let i = idx % r;
+        let fc = idx / r; // frame * K + camera
+        fill_slice(chunk, &mattes[fc], &cameras[fc % k], &grids[fc / k], i);
+    });
+    Ok(out)
+}
+
+/// Probabilistic visual hull: per voxel the product over cameras of the foreground probability
+/// at the voxel's pixel (0 where a camera does not see the voxel). Result `(R, R, R)`.
+pub fn probabilistic_visual_hull(mattes: &[ProbMatte], cameras: &[Camera], grid: &Grid) -> Result<Vec<f32>> {
+    if mattes.len() != cameras.len() {
+        return Err(Error::shape("mattes", format!("expected {} mattes (one per camera), got {}", cameras.len(), mattes.len())));
+    }
+    if cameras.is_empty() {
+        return Err(Error::shape("cameras", "at least one camera is required"));
+    }
+    for (ci, (m, c)) in mattes.iter().zip(cameras).enumerate() {
+        check_matte(&format!("mattes[{ci}]"), m.data.len(), m.height, m.width, c, ci)?;
+    }
+    let r = grid.resolution;
+    let affines: Vec<_> = cameras.iter().map(|c| grid.camera_affine(&c.r, &c.t)).collect();
+    let mut out = vec![1.0f32; r * r * r];
+    out.par_chunks_mut(r * r).enumerate().for_each(|(i, chunk)| {
+        for ((m, cam), a) in mattes.iter().zip(cameras).zip(&affines) {
+            for j in 0..r {
+                let row = a.origin + a.ex * i as f64 + a.ey * j as f64;
+                for (k, o) in chunk[j * r..(j + 1) * r].iter_mut().enumerate() {
+                    if *o == 0.0 {
+                        continue;
+                    }
+                    let kf = k as f64;
+                    let p = row + a.ez * kf;
+                    let val = match cam.cam_to_pixel(p.x, p.y, p.z).and_then(|(u, v)| cam.pixel_index(u, v)) {
+                        Some(idx) => m.data[idx],
+                        None => 0.0,
+                    };
+                    *o *= val;
+                }
+            }
+        }
+    });
+    Ok(out)
+}
+
+/// Pixel coordinates `(u, v)` of world points `(n, 3)`; NaN for points behind the camera.
+pub fn project_points(camera: &Camera, points: &[f64]) -> Result<Vec<f64>> {
+    let n = crate::error::rows_of("points", points, 3)?;
+    let mut out = vec![0.0f64; 2 * n];
+    out.par_chunks_mut(2).zip(points.par_chunks(3)).for_each(|(o, p)| {
+        let x = nalgebra::Vector3::new(p[0], p[1], p[2]);
+        let (u, v) = camera.project(&x).unwrap_or((f64::NAN, f64::NAN));
+        o[0] = u;
+        o[1] = v;
+    });
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector3;
+
+    fn camera(w: usize, h: usize) -> Camera {
+        // Looks down -z from 3 m above the origin: camera axes x = world x, y = -world y, z = -world z.
+        let mut p = vec![500.0, 500.0, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0, 0.0];
+        p.extend_from_slice(&[1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0]);
+        p.extend_from_slice(&[0.0, 0.0, 3000.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        p.extend_from_slice(&[w as f64, h as f64]);
+        Camera::from_packed("cam", &p).unwrap()
+    }
+
+    #[test]
+    fn full_foreground_sees_every_voxel_in_view() {
+        let cam = camera(64, 48);
+        let data = vec![255u8; 64 * 48];
+        let m = Matte { data: &data, height: 48, width: 64, threshold: 128 };
+        let g = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.3, 20.0, 8.0]).unwrap();
+        let v = multi_channel_volume_batch(&[m], &[cam.clone()], &[g.clone()]).unwrap();
+        let a = g.world_affine();
+        for i in 0..8 {
+            for j in 0..8 {
+                for k in 0..8 {
+                    let x: Vector3<f64> = a.at(i as f64, j as f64, k as f64);
+                    let (u, vv) = cam.project(&x).unwrap();
+                    let expect = cam.pixel_index(u, vv).is_some() as u8;
+                    assert_eq!(v[(i * 8 + j) * 8 + k], expect);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn threshold_applies() {
+        let cam = camera(16, 16);
+        let data = vec![127u8; 256];
+        let g = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 1.0, 2.0]).unwrap();
+        let v = multi_channel_volume_batch(&[Matte { data: &data, height: 16, width: 16, threshold: 128 }], &[cam.clone()], &[g.clone()]).unwrap();
+        assert!(v.iter().all(|&x| x == 0));
+        let v = multi_channel_volume_batch(&[Matte { data: &data, height: 16, width: 16, threshold: 127 }], &[cam], &[g]).unwrap();
+        assert!(v.iter().all(|&x| x == 1));
+    }
+
+    #[test]
+    fn mismatched_mattes_are_errors() {
+        let cam = camera(16, 16);
+        let data = vec![0u8; 100];
+        let g = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 1.0, 2.0]).unwrap();
+        let m = Matte { data: &data, height: 10, width: 10, threshold: 1 };
+        assert!(matches!(multi_channel_volume_batch(&[m], &[cam.clone()], &[g.clone()]), Err(Error::Shape { .. })));
+        assert!(matches!(multi_channel_volume_batch(&[], &[cam], &[g]), Err(Error::Shape { .. })));
+    }
+
+    #[test]
+    fn pvh_is_product_of_probabilities() {
+        let cam = camera(16, 16);
+        let a = vec![0.5f32; 256];
+        let b = vec![0.25f32; 256];
+        let g = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 1.0, 2.0]).unwrap();
+        let ms = [ProbMatte { data: &a, height: 16, width: 16 }, ProbMatte { data: &b, height: 16, width: 16 }];
+        let v = probabilistic_visual_hull(&ms, &[cam.clone(), cam], &g).unwrap();
+        assert!(v.iter().all(|&x| (x - 0.125).abs() < 1e-7));
+    }
+}

@@ -1,0 +1,39 @@
+"""Thread-count defaults for the parallel Rust kernels.
+
+Every parallel function takes ``num_threads=None``. ``None`` means the process default: the
+value given to :func:`set_num_threads`, else the ``DEEPFUSE_NUM_THREADS`` environment variable,
+else the number of cores. The Rust core keeps one worker pool per (process, size) and rebuilds
+it in a forked child, so DataLoader workers are safe.
+"""
+
+from __future__ import annotations
+
+from .errors import ArgumentError
+
+_default: int | None = None
+
+
+def set_num_threads(n: int | None) -> None:
+    """Set the default worker count for this process (``None`` restores the environment default)."""
+    global _default
+    _default = None if n is None else _check(n)
+
+
+def get_num_threads() -> int:
+    """The worker count a call with ``num_threads=None`` uses."""
+    from . import _ext
+
+    return _default if _default is not None else int(_ext.default_num_threads())
+
+
+def _check(n: object) -> int:
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1 or n > 1024:
+        raise ArgumentError(f"num_threads: expected an integer in 1..1024 or None, got {n!r}")
+    return n
+
+
+def resolve(num_threads: int | None) -> int | None:
+    """The value handed to the Rust core (``None`` lets it read the environment)."""
+    if num_threads is None:
+        return _default
+    return _check(num_threads)

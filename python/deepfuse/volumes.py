@@ -1,0 +1,243 @@
+"""Volumes computed by the Rust core: multi-channel visual hulls, the probabilistic visual hull
+and bone cylinders. All run in parallel with the GIL released.
+
+Matte conventions (DESIGN section 3): a matte is an ``(H, W)`` array for one camera, with
+``H, W`` equal to that camera's ``image_size`` (W, H). A pixel is foreground iff its value on the
+[0, 1] scale is ``>= threshold``: ``uint8`` values are divided by 255 (threshold 0.5 -> 128),
+``bool`` and floating mattes are already on [0, 1], other integer dtypes are compared with the
+threshold as they are (so 0/1 integer masks work). A voxel is 1 in camera k's channel iff its
+centre projects (distortion included) to a foreground pixel of matte k; a centre behind the
+camera or outside the image gives 0.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import numpy as np
+
+from . import _ext
+from ._threads import resolve
+from ._validate import as_float_array, check_last_dim
+from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError
+from .geometry import Camera, VoxelGrid
+
+__all__ = ["multi_channel_volume", "multi_channel_volume_batch", "probabilistic_visual_hull", "bone_cylinders", "pack_cameras"]
+
+
+def pack_cameras(cameras: Sequence[Camera]) -> np.ndarray:
+    """(K, 25) float64 records of the cameras for the Rust core."""
+    if isinstance(cameras, Camera):
+        cameras = [cameras]
+    cams = list(cameras)
+    for i, c in enumerate(cams):
+        if not isinstance(c, Camera):
+            raise DTypeError(f"cameras[{i}]: expected a deepfuse.Camera, got {type(c).__name__}")
+    if not cams:
+        raise ShapeError("cameras: at least one camera is required")
+    return np.ascontiguousarray(np.stack([c.packed() for c in cams]))
+
+
+def _check_threshold(threshold: float) -> float:
+    try:
+        t = float(threshold)
+    except Exception as exc:
+        raise ArgumentError(f"threshold: expected a float in [0, 1], got {threshold!r}") from exc
+    if not (0.0 <= t <= 1.0):
+        raise ArgumentError(f"threshold: expected a float in [0, 1], got {threshold!r}")
+    return t
+
+
+def _binary_matte(m: Any, name: str, cam: Camera, threshold: float) -> tuple[np.ndarray, int]:
+    """A C-contiguous uint8 view/copy of one matte and the uint8 threshold to compare with."""
+    try:
+        a = np.asarray(m)
+    except Exception as exc:
+        raise DTypeError(f"{name}: cannot be converted to an array ({exc})") from exc
+    if a.ndim != 2:
+        raise ShapeError(f"{name}: expected a 2-D (H, W) matte, got shape {a.shape}")
+    if a.shape != (cam.height, cam.width):
+        raise ShapeError(
+            f"{name}: shape {a.shape} (H, W) does not match camera {cam.name!r} image_size {cam.image_size} (W, H)"
+        )
+    if a.dtype == np.uint8:
+        return np.ascontiguousarray(a), math.ceil(threshold * 255.0 - 1e-9)
+    if a.dtype == np.bool_:
+        return np.ascontiguousarray(a).view(np.uint8), (1 if threshold > 0 else 0)
+    if np.issubdtype(a.dtype, np.floating):
+        if not np.all(np.isfinite(a)):
+            raise NonFiniteError(f"{name}: holds NaN or infinity")
+    elif not np.issubdtype(a.dtype, np.integer):
+        raise DTypeError(f"{name}: expected a numeric or bool matte, got dtype {a.dtype}")
+    return np.ascontiguousarray(a >= threshold).view(np.uint8), 1
+
+
+def _frame_list(mattes: Any, name: str, k: int) -> list:
+    if isinstance(mattes, np.ndarray):
+        if mattes.ndim != 3:
+            raise ShapeError(f"{name}: expected (K, H, W) or a list of K (H, W) mattes, got shape {mattes.shape}")
+        items = list(mattes)
+    elif isinstance(mattes, (list, tuple)):
+        items = list(mattes)
+    else:
+        raise DTypeError(f"{name}: expected an array or a list of arrays, got {type(mattes).__name__}")
+    if len(items) != k:
+        raise ShapeError(f"{name}: {len(items)} mattes for {k} cameras")
+    return items
+
+
+def _grid_list(grids: Any, n: int) -> list[VoxelGrid]:
+    if isinstance(grids, VoxelGrid):
+        return [grids] * n
+    gl = list(grids)
+    if len(gl) != n:
+        raise ShapeError(f"grids: {len(gl)} grids for {n} frames")
+    for i, g in enumerate(gl):
+        if not isinstance(g, VoxelGrid):
+            raise DTypeError(f"grids[{i}]: expected a deepfuse.VoxelGrid, got {type(g).__name__}")
+    if len({g.resolution for g in gl}) > 1:
+        raise GridError("grids: all grids of one batch must have the same resolution")
+    return gl
+
+
+def multi_channel_volume_batch(
+    mattes: Any,
+    cameras: Sequence[Camera],
+    grids: VoxelGrid | Sequence[VoxelGrid],
+    threshold: float = 0.5,
+    *,
+    num_threads: int | None = None,
+) -> np.ndarray:
+    """Multi-channel volumes of N frames.
+
+    mattes : (N, K, H, W) array, or a sequence of N frames each a (K, H, W) array or a list of K
+        (H_k, W_k) arrays (cameras may differ in size).
+    cameras : K :class:`Camera` objects (shared by all frames).
+    grids : one :class:`VoxelGrid` for every frame, or N grids of one resolution R.
+    Returns (N, K, R, R, R) uint8 in {0, 1}, indexed ``[frame, camera, i, j, k]``.
+    """
+    packed = pack_cameras(cameras)
+    cams = list(cameras) if not isinstance(cameras, Camera) else [cameras]
+    thr = _check_threshold(threshold)
+    k = len(cams)
+    if isinstance(mattes, np.ndarray):
+        if mattes.ndim != 4:
+            raise ShapeError(f"mattes: expected (N, K, H, W), got shape {mattes.shape}")
+        frames = list(mattes)
+    elif isinstance(mattes, (list, tuple)):
+        frames = list(mattes)
+    else:
+        raise DTypeError(f"mattes: expected an array or a list of frames, got {type(mattes).__name__}")
+    n = len(frames)
+    gl = _grid_list(grids, n)
+    flat: list[np.ndarray] = []
+    thresholds: list[int] = []
+    for f, frame in enumerate(frames):
+        for c, m in enumerate(_frame_list(frame, f"mattes[{f}]", k)):
+            arr, t = _binary_matte(m, f"mattes[{f}][{c}]", cams[c], thr)
+            flat.append(arr)
+            thresholds.append(t)
+    if n == 0:
+        r = grids.resolution if isinstance(grids, VoxelGrid) else 0
+        return np.zeros((0, k, r, r, r), dtype=np.uint8)
+    g = np.ascontiguousarray(np.stack([x.packed() for x in gl]))
+    return _ext.mcv_batch(flat, thresholds, packed, g, resolve(num_threads))
+
+
+def multi_channel_volume(
+    mattes: Any,
+    cameras: Sequence[Camera],
+    grid: VoxelGrid,
+    threshold: float = 0.5,
+    *,
+    num_threads: int | None = None,
+) -> np.ndarray:
+    """Multi-channel volume of one frame: one visual-hull channel per camera, not fused.
+
+    mattes : (K, H, W) array or a list of K (H_k, W_k) arrays; cameras : K cameras;
+    grid : the :class:`VoxelGrid` (R voxels a side). Returns (K, R, R, R) uint8 in {0, 1}.
+    """
+    if not isinstance(grid, VoxelGrid):
+        raise DTypeError(f"grid: expected a deepfuse.VoxelGrid, got {type(grid).__name__}")
+    k = 1 if isinstance(cameras, Camera) else len(cameras)
+    frame = _frame_list(mattes, "mattes", k)
+    return multi_channel_volume_batch([frame], cameras, grid, threshold, num_threads=num_threads)[0]
+
+
+def _prob_matte(m: Any, name: str, cam: Camera) -> np.ndarray:
+    a = np.asarray(m)
+    if a.ndim != 2:
+        raise ShapeError(f"{name}: expected a 2-D (H, W) matte, got shape {a.shape}")
+    if a.shape != (cam.height, cam.width):
+        raise ShapeError(f"{name}: shape {a.shape} (H, W) does not match camera {cam.name!r} image_size {cam.image_size} (W, H)")
+    if a.dtype == np.uint8:
+        return np.ascontiguousarray(a, dtype=np.float32) / np.float32(255.0)
+    if a.dtype == np.bool_ or np.issubdtype(a.dtype, np.integer):
+        p = np.ascontiguousarray(a, dtype=np.float32)
+    elif np.issubdtype(a.dtype, np.floating):
+        p = np.ascontiguousarray(a, dtype=np.float32)
+    else:
+        raise DTypeError(f"{name}: expected a numeric or bool matte, got dtype {a.dtype}")
+    if not np.all(np.isfinite(p)):
+        raise NonFiniteError(f"{name}: holds NaN or infinity")
+    if p.size and (p.min() < 0 or p.max() > 1):
+        raise ArgumentError(f"{name}: foreground probabilities must lie in [0, 1], got range [{p.min()}, {p.max()}]")
+    return p
+
+
+def probabilistic_visual_hull(
+    mattes: Any, cameras: Sequence[Camera], grid: VoxelGrid, *, num_threads: int | None = None
+) -> np.ndarray:
+    """Single-volume probabilistic visual hull (the representation of TotalCapture's authors).
+
+    Voxel value = product over cameras of the matte's foreground value on [0, 1] at the voxel's
+    pixel (uint8 / 255; 0 where a camera does not see the voxel). mattes as for
+    :func:`multi_channel_volume`. Returns (R, R, R) float32.
+    """
+    packed = pack_cameras(cameras)
+    cams = list(cameras) if not isinstance(cameras, Camera) else [cameras]
+    if not isinstance(grid, VoxelGrid):
+        raise DTypeError(f"grid: expected a deepfuse.VoxelGrid, got {type(grid).__name__}")
+    frame = _frame_list(mattes, "mattes", len(cams))
+    probs = [_prob_matte(m, f"mattes[{c}]", cams[c]) for c, m in enumerate(frame)]
+    return _ext.pvh(probs, packed, grid.packed(), resolve(num_threads))
+
+
+def bone_cylinders(
+    starts: Any,
+    directions: Any,
+    grid: VoxelGrid,
+    radius: float,
+    max_length: float | None = None,
+    *,
+    num_threads: int | None = None,
+) -> np.ndarray:
+    """Bone-cylinder volumes (the IMU-bone layer's input).
+
+    starts : (..., B, 3) world mm ray origins (the bones' start joints); directions : (..., B, 3)
+    world bone directions (normalised here; zero vectors raise). Leading shapes broadcast.
+    A voxel is 1 iff the distance from its centre to the half-line ``{a + t d : t >= 0}`` is
+    ``<= radius`` mm (a round cap at the start); with ``max_length`` (mm) the ray becomes a
+    capsule segment of that length. Returns (..., B, R, R, R) uint8.
+    """
+    if not isinstance(grid, VoxelGrid):
+        raise DTypeError(f"grid: expected a deepfuse.VoxelGrid, got {type(grid).__name__}")
+    s = as_float_array(starts, "starts")
+    d = as_float_array(directions, "directions")
+    check_last_dim(s, 3, "starts")
+    check_last_dim(d, 3, "directions")
+    try:
+        shape = np.broadcast_shapes(s.shape, d.shape)
+    except ValueError as exc:
+        raise ShapeError(f"starts, directions: shapes {s.shape} and {d.shape} do not broadcast") from exc
+    sb = np.ascontiguousarray(np.broadcast_to(s, shape)).reshape(-1, 3)
+    db = np.ascontiguousarray(np.broadcast_to(d, shape)).reshape(-1, 3)
+    try:
+        rad = float(radius)
+        ml = None if max_length is None else float(max_length)
+    except Exception as exc:
+        raise ArgumentError(f"radius/max_length: expected floats, got {radius!r}, {max_length!r}") from exc
+    out = _ext.bone_cylinders(sb, db, grid.packed(), rad, ml, resolve(num_threads))
+    r = grid.resolution
+    return out.reshape(shape[:-1] + (r, r, r))
