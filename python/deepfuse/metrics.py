@@ -1,0 +1,981 @@
+"""Pose-error metrics, breakdowns and report files (DESIGN section 5).
+
+Positions are millimetres in a common frame; pose arrays are ``(N, J, 3)`` (frames, joints, xyz).
+
+* :func:`mpjpe` -- per-frame, per-joint Euclidean error, ``(N, J)`` mm.
+* :func:`procrustes_align` -- per-frame similarity alignment (scale, rotation, translation) of a
+  prediction *to* the ground truth (Umeyama's least-squares solution, proper rotation only).
+* :func:`pa_mpjpe` -- error of the aligned prediction against the **ground truth** ``(N, J)``.
+  (The DeepFuse authors' public script compared the aligned prediction with itself, which is
+  always zero; this one does not.)
+* :class:`Evaluator` / :func:`evaluate_predictions` -- MPJPE and PA-MPJPE for several named
+  methods, overall, per joint and broken down by sequence, action, subject, seen/unseen subject,
+  full/partial frame, camera subset and grid-centre mode, for each joint set (TotalCapture 21 and
+  16, Human3.6M 17 and 14). The result is a JSON-ready nested dict.
+* :func:`write_json`, :func:`write_csv` (long format), :func:`format_table` (markdown) and their
+  readers :func:`read_json`, :func:`read_csv`. Files are written atomically (temp file + rename).
+
+Result layout (``evaluate_predictions(...)`` / ``Evaluator.result()``)::
+
+    {
+      "meta": {"units": "mm", "num_frames": N, "num_frames_input": N0, "stride": s,
+               "grid_centre": "hull", "grid_centre_modes": ["hull"], "camera_subsets": [...],
+               "methods": [...], "metrics": ["mpjpe", "pa_mpjpe"], "dataset": "totalcapture",
+               "root_joint": None, "pa_scale": True, "joint_sets": {name: {"indices", "names"}},
+               "group_kinds": [...], "pa_alignment": "..."},
+      "results": {
+        method: {joint_set: {metric: {
+            "overall": {"value", "count", "median", "std", "max"},   # over frames
+            "mean_of_actions": {"value", "count"},   # unweighted mean of per-action means
+            "per_joint": {joint_name: {"value", "count"}},
+            "groups": {group_kind: {group: {"value", "count"}}},
+        }}}
+      }
+    }
+
+``value`` is a mean error in mm over the frames of the group and the joints of the joint set;
+``count`` is the number of frames (for ``mean_of_actions``: the number of actions).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import re
+import uuid
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import skeleton
+from ._validate import as_float_array, check_finite
+from .errors import ShapeError
+
+__all__ = [
+    "METRICS",
+    "GROUP_KINDS",
+    "META_FIELDS",
+    "CSV_COLUMNS",
+    "GRID_CENTRE_MODES",
+    "JointSet",
+    "default_joint_sets",
+    "action_of",
+    "mpjpe",
+    "procrustes_align",
+    "pa_mpjpe",
+    "Evaluator",
+    "evaluate_predictions",
+    "result_rows",
+    "write_json",
+    "read_json",
+    "write_csv",
+    "read_csv",
+    "format_table",
+]
+
+#: Metric names, in report order.
+METRICS: tuple[str, ...] = ("mpjpe", "pa_mpjpe")
+#: Breakdown kinds, in report order (a kind appears only where the metadata carries it).
+GROUP_KINDS: tuple[str, ...] = (
+    "sequence", "action", "subject", "seen", "seen_action", "partial", "camera_subset",
+    "grid_centre",
+)  # fmt: skip
+#: Per-frame metadata fields accepted by :meth:`Evaluator.add`.
+META_FIELDS: tuple[str, ...] = (
+    "subject", "sequence", "action", "frame", "partial", "seen", "camera_subset", "grid_centre",
+)  # fmt: skip
+#: Columns of the long-format CSV written by :func:`write_csv`.
+CSV_COLUMNS: tuple[str, ...] = (
+    "method", "metric", "group_kind", "group", "joint_set", "value", "count", "grid_centre",
+    "stride",
+)  # fmt: skip
+#: Grid-centre modes of DESIGN section 3 (other strings are accepted and recorded as given).
+GRID_CENTRE_MODES: tuple[str, ...] = ("gt", "hull", "previous")
+
+_METRIC_LABEL = {"mpjpe": "MPJPE", "pa_mpjpe": "PA-MPJPE"}
+_META_ALIASES = {"grid_center": "grid_centre", "action_name": "action", "seq": "sequence",
+                 "frame_index": "frame", "cameras": "camera_subset"}  # fmt: skip
+_TC_SEEN_SUBJECTS = ("S1", "S2", "S3")
+_PA_DOC = (
+    "per-frame similarity transform (scale, rotation, translation) of the prediction to the "
+    "ground truth, least squares over the joints of each joint set; error against ground truth"
+)
+
+
+# ------------------------------------------------------------------------------------------------
+# Core metrics
+# ------------------------------------------------------------------------------------------------
+
+
+def _pose_pair(pred: Any, gt: Any) -> tuple[np.ndarray, np.ndarray]:
+    p = as_float_array(pred, "pred")
+    g = as_float_array(gt, "gt")
+    if p.ndim < 2 or p.shape[-1] != 3:
+        raise ShapeError(f"pred: expected shape (N, J, 3), got {p.shape}")
+    if g.ndim < 2 or g.shape[-1] != 3:
+        raise ShapeError(f"gt: expected shape (N, J, 3), got {g.shape}")
+    if p.shape != g.shape:
+        raise ShapeError(f"pred and gt must have the same shape, got {p.shape} and {g.shape}")
+    check_finite(p, "pred")
+    check_finite(g, "gt")
+    return p, g
+
+
+def mpjpe(pred: Any, gt: Any) -> np.ndarray:
+    """Per-joint Euclidean error.
+
+    pred, gt : (N, J, 3) positions in mm (any leading shape ``(..., J, 3)`` works).
+    Returns (N, J) float64 errors in mm. Average it for the usual MPJPE number.
+    """
+    p, g = _pose_pair(pred, gt)
+    return np.linalg.norm(p - g, axis=-1)
+
+
+def procrustes_align(
+    pred: Any, gt: Any, *, scale: bool = True, return_transform: bool = False
+) -> np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Align each frame of ``pred`` to ``gt`` with the least-squares similarity transform.
+
+    Solves ``min_{s, R, t} sum_j |s R p_j + t - g_j|^2`` per frame with ``R`` a proper rotation
+    (``det R = +1``: a reflection is never used, Umeyama 1991), ``s > 0`` (or ``s = 1`` when
+    ``scale=False``) and ``t`` a translation.
+
+    pred, gt : (N, J, 3) mm (any leading shape ``(..., J, 3)``).
+    Returns the aligned prediction (N, J, 3) mm; with ``return_transform=True`` returns
+    ``(aligned, s (N,), R (N, 3, 3), t (N, 3))`` with ``aligned = s * pred @ R.T + t``.
+    A frame whose prediction has all joints at one point gets ``s = 0`` (every joint at the
+    ground-truth centroid).
+    """
+    p, g = _pose_pair(pred, gt)
+    lead, nj = p.shape[:-2], p.shape[-2]
+    if nj < 1:
+        raise ShapeError(f"pred: needs at least one joint, got shape {p.shape}")
+    p = p.reshape(-1, nj, 3)
+    g = g.reshape(-1, nj, 3)
+    mu_p = p.mean(axis=1, keepdims=True)
+    mu_g = g.mean(axis=1, keepdims=True)
+    pc = p - mu_p
+    gc = g - mu_g
+    cov = np.einsum("nji,njk->nik", gc, pc) / nj  # (n, 3, 3): sum_j g_j p_j^T / J
+    u, d, vt = np.linalg.svd(cov)
+    sign = np.sign(np.linalg.det(u) * np.linalg.det(vt))
+    sign[sign == 0] = 1.0
+    fix = np.ones((p.shape[0], 3))
+    fix[:, 2] = sign
+    rot = (u * fix[:, None, :]) @ vt
+    if scale:
+        var_p = np.einsum("nji,nji->n", pc, pc) / nj
+        num = (d * fix).sum(axis=1)
+        tiny = var_p <= 1e-300
+        s = np.where(tiny, 0.0, num / np.where(tiny, 1.0, var_p))
+    else:
+        s = np.ones(p.shape[0])
+    aligned = s[:, None, None] * np.einsum("nji,nki->njk", pc, rot) + mu_g
+    aligned = aligned.reshape(*lead, nj, 3)
+    if not return_transform:
+        return aligned
+    t = mu_g[:, 0] - s[:, None] * np.einsum("nki,ni->nk", rot, mu_p[:, 0])
+    return aligned, s.reshape(lead), rot.reshape(*lead, 3, 3), t.reshape(*lead, 3)
+
+
+def pa_mpjpe(pred: Any, gt: Any, *, scale: bool = True) -> np.ndarray:
+    """Procrustes-aligned per-joint error: ``|procrustes_align(pred, gt)_j - gt_j|``.
+
+    pred, gt : (N, J, 3) mm. Returns (N, J) mm. The alignment is fitted on all J joints given,
+    so pass the joint subset you want to evaluate (e.g. ``pred[:, TC_EVAL16]``).
+    """
+    aligned = procrustes_align(pred, gt, scale=scale)
+    g = np.asarray(gt, dtype=np.float64)
+    return np.linalg.norm(aligned - g, axis=-1)
+
+
+# ------------------------------------------------------------------------------------------------
+# Joint sets
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class JointSet:
+    """A named subset of the joints of the evaluated arrays.
+
+    name : label used in reports (``"tc21"``, ``"tc16"``, ``"h36m17"``, ``"h36m14"``, ...).
+    indices : positions along the J axis of the (N, J, 3) arrays given to the evaluator.
+    names : one joint name per index (used as the per-joint keys).
+    """
+
+    name: str
+    indices: tuple[int, ...]
+    names: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "indices", tuple(int(i) for i in self.indices))
+        object.__setattr__(self, "names", tuple(str(n) for n in self.names))
+        if not self.name:
+            raise ValueError("JointSet: name must be a non-empty string")
+        if not self.indices:
+            raise ValueError(f"JointSet {self.name!r}: needs at least one joint index")
+        if len(self.names) != len(self.indices):
+            raise ValueError(
+                f"JointSet {self.name!r}: {len(self.indices)} indices but {len(self.names)} names"
+            )
+        if len(set(self.indices)) != len(self.indices) or min(self.indices) < 0:
+            raise ValueError(f"JointSet {self.name!r}: indices must be distinct and >= 0")
+        if len(set(self.names)) != len(self.names):
+            raise ValueError(f"JointSet {self.name!r}: joint names must be distinct")
+
+    def to_dict(self) -> dict[str, list]:
+        return {"indices": list(self.indices), "names": list(self.names)}
+
+
+def _norm_dataset(dataset: str | None) -> str | None:
+    if dataset is None:
+        return None
+    key = re.sub(r"[^a-z0-9]", "", str(dataset).lower())
+    if key in ("totalcapture", "tc"):
+        return "totalcapture"
+    if key in ("h36m", "human36m", "h36"):
+        return "h36m"
+    return str(dataset)
+
+
+def default_joint_sets(num_joints: int, dataset: str | None = None) -> tuple[JointSet, ...]:
+    """The standard joint sets for arrays with ``num_joints`` joints.
+
+    * 21 joints (TotalCapture order, or ``dataset="totalcapture"``): ``tc21`` and ``tc16``
+      (:data:`deepfuse.skeleton.TC_EVAL16`).
+    * 17 joints (Human3.6M 17 order, :data:`~deepfuse.skeleton.H36M_17`): ``h36m17`` and
+      ``h36m14`` (:data:`~deepfuse.skeleton.H36M_14` are indices into the 32 raw joints; they
+      are mapped to their positions within the 17).
+    * 32 joints (raw Human3.6M): ``h36m17`` and ``h36m14`` as indices into the 32.
+    * anything else: one set ``all`` with names ``j0, j1, ...``.
+    """
+    dataset = _norm_dataset(dataset)
+    nj = int(num_joints)
+    tc = skeleton.TC_JOINTS
+    if dataset == "totalcapture" or (dataset is None and nj == len(tc)):
+        if nj != len(tc):
+            raise ShapeError(f"dataset 'totalcapture' has {len(tc)} joints, arrays have {nj}")
+        return (
+            JointSet("tc21", tuple(range(nj)), tc),
+            JointSet("tc16", skeleton.TC_EVAL16, tuple(tc[i] for i in skeleton.TC_EVAL16)),
+        )
+    h17, h14, names17 = skeleton.H36M_17, skeleton.H36M_14, skeleton.H36M_17_NAMES
+    if dataset == "h36m" or (dataset is None and nj in (len(h17), skeleton.H36M_NUM_JOINTS_RAW)):
+        pos14 = tuple(h17.index(i) for i in h14)
+        if nj == len(h17):
+            return (
+                JointSet("h36m17", tuple(range(nj)), names17),
+                JointSet("h36m14", pos14, tuple(names17[p] for p in pos14)),
+            )
+        if nj == skeleton.H36M_NUM_JOINTS_RAW:
+            return (
+                JointSet("h36m17", h17, names17),
+                JointSet("h36m14", h14, tuple(names17[p] for p in pos14)),
+            )
+        raise ShapeError(
+            f"dataset 'h36m' needs {len(h17)} or {skeleton.H36M_NUM_JOINTS_RAW} joints, arrays have {nj}"
+        )
+    return (JointSet("all", tuple(range(nj)), tuple(f"j{i}" for i in range(nj))),)
+
+
+def _full_names(nj: int, dataset: str | None, joint_names: Any) -> tuple[str, ...]:
+    """One name per joint of the arrays: given names, else the standard tables, else ``j{i}``."""
+    if joint_names is not None:
+        return _joint_names(joint_names, nj)
+    full = [f"j{i}" for i in range(nj)]
+    for s in default_joint_sets(nj, dataset):
+        for i, name in zip(s.indices, s.names):
+            full[i] = name
+    return tuple(full)
+
+
+def _resolve_joint_sets(spec: Any, nj: int, dataset: str | None, joint_names: Any) -> tuple[JointSet, ...]:
+    if spec is None:
+        sets = default_joint_sets(nj, dataset)
+        if joint_names is not None:
+            names = _joint_names(joint_names, nj)
+            sets = tuple(JointSet(s.name, s.indices, tuple(names[i] for i in s.indices)) for s in sets)
+        return sets
+    if isinstance(spec, JointSet):
+        spec = [spec]
+    out: list[JointSet] = []
+    if isinstance(spec, Mapping):
+        names = _full_names(nj, dataset, joint_names)
+        for name, idx in spec.items():
+            idx = tuple(int(i) for i in idx)
+            bad = [i for i in idx if not 0 <= i < nj]
+            if bad:
+                raise ShapeError(f"joint set {name!r}: index {bad[0]} out of range for arrays with {nj} joints")
+            out.append(JointSet(str(name), idx, tuple(names[i] for i in idx)))
+    else:
+        for s in spec:
+            if not isinstance(s, JointSet):
+                raise TypeError(
+                    f"joint_sets: expected JointSet items or a mapping name -> indices, got {type(s).__name__}"
+                )
+            out.append(s)
+    if not out:
+        raise ValueError("joint_sets: needs at least one joint set")
+    seen: set[str] = set()
+    for s in out:
+        if s.name in seen:
+            raise ValueError(f"joint_sets: duplicate joint set name {s.name!r}")
+        seen.add(s.name)
+        if max(s.indices) >= nj:
+            raise ShapeError(
+                f"joint set {s.name!r}: index {max(s.indices)} out of range for arrays with {nj} joints"
+            )
+    return tuple(out)
+
+
+def _joint_names(joint_names: Any, nj: int) -> tuple[str, ...]:
+    names = tuple(str(n) for n in joint_names)
+    if len(names) != nj:
+        raise ShapeError(f"joint_names: expected {nj} names, got {len(names)}")
+    return names
+
+
+# ------------------------------------------------------------------------------------------------
+# Evaluator
+# ------------------------------------------------------------------------------------------------
+
+
+def _natural_key(s: str) -> list:
+    return [(0, int(t), "") if t.isdigit() else (1, 0, t.lower()) for t in re.split(r"(\d+)", s) if t]
+
+
+def _order(kind: str, groups: Iterable[str]) -> list[str]:
+    fixed = {"seen": ["seen", "unseen"], "partial": ["full", "partial"]}.get(kind)
+    groups = list(groups)
+    if fixed is not None:
+        return [g for g in fixed if g in groups] + sorted(set(groups) - set(fixed), key=_natural_key)
+    if kind == "seen_action":
+        return sorted(groups, key=lambda g: (0 if g.startswith("seen/") else 1, _natural_key(g)))
+    return sorted(groups, key=_natural_key)
+
+
+def action_of(sequence: str) -> str:
+    """Action name of a sequence: trailing take numbers and separators removed.
+
+    ``"walking2" -> "walking"``, ``"Walking 1" -> "Walking"``, ``"SittingDown-2" -> "SittingDown"``.
+    """
+    s = re.sub(r"[\s_\-.]*\d+$", "", str(sequence))
+    return s or str(sequence)
+
+
+def _subject_label(x: Any) -> str:
+    if isinstance(x, (int, np.integer)):
+        return f"S{int(x)}"
+    return str(x)
+
+
+def _subject_key(x: str) -> str:
+    s = str(x).strip().upper()
+    return f"S{s}" if s.isdigit() else s
+
+
+def _to_bool(x: Any, field: str) -> bool | None:
+    if x is None:
+        return None
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)) and int(x) in (0, 1):
+        return bool(x)
+    if isinstance(x, str):
+        v = x.strip().lower()
+        if field == "seen" and v in ("seen", "unseen"):
+            return v == "seen"
+        if field == "partial" and v in ("full", "partial"):
+            return v == "partial"
+        if v in ("true", "false", "1", "0", "yes", "no"):
+            return v in ("true", "1", "yes")
+    if isinstance(x, float) and math.isnan(x):
+        return None
+    raise ValueError(f"meta[{field!r}]: expected a boolean, got {x!r}")
+
+
+class Evaluator:
+    """Accumulates predictions of named methods frame by frame and computes the breakdowns.
+
+    Parameters
+    ----------
+    joint_sets : None (standard sets for the joint count, see :func:`default_joint_sets`), a
+        sequence of :class:`JointSet`, or a mapping ``name -> indices``.
+    dataset : ``"totalcapture"`` / ``"h36m"`` / None (guess from the joint count). Selects the
+        default joint sets and, for TotalCapture, the default seen subjects S1-S3.
+    joint_names : optional J names for the per-joint keys of custom or ``all`` joint sets.
+    stride : keep only frames whose frame index is a multiple of ``stride`` (e.g. 64 for the
+        Human3.6M test protocol). Recorded in the result.
+    seen_subjects : subjects counted as "seen" (in the training set) where a frame's metadata has
+        no ``seen`` field. ``"S1"``, ``"s1"`` and ``1`` are the same subject.
+    root_joint : None for absolute errors (default) or a joint index: MPJPE is then computed on
+        root-relative positions (both poses translated so that this joint is at the origin).
+    grid_centre, camera_subset : defaults for frames whose metadata lacks them. A frame with no
+        grid-centre mode is recorded as ``"unspecified"``.
+    pa_scale : fit the scale in PA-MPJPE (True, the standard) or only rotation + translation.
+
+    Frame metadata (:data:`META_FIELDS`): ``subject``, ``sequence``, ``action`` (default: the
+    sequence without its take number, :func:`action_of`), ``frame`` (index within the sequence;
+    default: a running count per subject and sequence), ``partial`` (bool: some joint outside some
+    camera's image), ``seen`` (bool), ``camera_subset`` (name), ``grid_centre`` (``gt``/``hull``/
+    ``previous``). Missing fields are allowed; a breakdown kind is reported only for frames that
+    carry its fields.
+    """
+
+    def __init__(
+        self,
+        joint_sets: Any = None,
+        *,
+        dataset: str | None = None,
+        joint_names: Sequence[str] | None = None,
+        stride: int = 1,
+        seen_subjects: Iterable[Any] | None = None,
+        root_joint: int | None = None,
+        grid_centre: str | None = None,
+        camera_subset: str | None = None,
+        pa_scale: bool = True,
+    ) -> None:
+        if isinstance(stride, bool) or int(stride) != stride or int(stride) < 1:
+            raise ValueError(f"stride: expected an integer >= 1, got {stride!r}")
+        self.stride = int(stride)
+        self.dataset = _norm_dataset(dataset)
+        self._joint_sets_spec = joint_sets
+        self._joint_names = joint_names
+        self.joint_sets: tuple[JointSet, ...] | None = None
+        if seen_subjects is None and self.dataset == "totalcapture":
+            seen_subjects = _TC_SEEN_SUBJECTS
+        self.seen_subjects = None if seen_subjects is None else {_subject_key(_subject_label(s)) for s in seen_subjects}
+        self.root_joint = None if root_joint is None else int(root_joint)
+        self.default_grid_centre = grid_centre
+        self.default_camera_subset = camera_subset
+        self.pa_scale = bool(pa_scale)
+        self.methods: tuple[str, ...] | None = None
+        self._num_joints: int | None = None
+        self._num_input = 0
+        self._counters: dict[tuple, int] = {}
+        self._meta: dict[str, list] = {f: [] for f in META_FIELDS}
+        self._errors: dict[tuple[str, str, str], list[np.ndarray]] = {}
+
+    # -- input ----------------------------------------------------------------------------------
+
+    @property
+    def num_frames(self) -> int:
+        """Frames kept so far (after the stride)."""
+        return len(self._meta["frame"])
+
+    def _columns(self, meta: Any, n: int) -> dict[str, list]:
+        cols: dict[str, list] = {f: [None] * n for f in META_FIELDS}
+        if meta is None:
+            return cols
+        if isinstance(meta, Mapping):
+            items = {}
+            for k, v in meta.items():
+                key = _META_ALIASES.get(k, k)
+                if key not in META_FIELDS:
+                    raise ValueError(f"meta: unknown field {k!r} (known: {', '.join(META_FIELDS)})")
+                items[key] = v
+            for key, v in items.items():
+                if isinstance(v, (str, bytes)) or np.ndim(v) == 0:
+                    cols[key] = [v.item() if isinstance(v, np.generic) else v] * n
+                else:
+                    vals = list(v.tolist() if isinstance(v, np.ndarray) else v)
+                    if len(vals) != n:
+                        raise ShapeError(f"meta[{key!r}]: expected {n} values (one per frame), got {len(vals)}")
+                    cols[key] = vals
+            return cols
+        records = list(meta)
+        if len(records) != n:
+            raise ShapeError(f"meta: expected {n} per-frame records, got {len(records)}")
+        for i, rec in enumerate(records):
+            if not isinstance(rec, Mapping):
+                raise TypeError(f"meta[{i}]: expected a mapping of metadata fields, got {type(rec).__name__}")
+            for k, v in rec.items():
+                key = _META_ALIASES.get(k, k)
+                if key not in META_FIELDS:
+                    raise ValueError(f"meta[{i}]: unknown field {k!r} (known: {', '.join(META_FIELDS)})")
+                cols[key][i] = v
+        return cols
+
+    def add(self, predictions: Any, gt: Any, meta: Any = None) -> int:
+        """Add N frames.
+
+        predictions : mapping ``method name -> (N, J, 3)`` mm (e.g. ``"stage1"``,
+            ``"stage2_vision"``, ``"stage2_fusion"``), or one (N, J, 3) array (method
+            ``"prediction"``). Every call must give the same methods.
+        gt : (N, J, 3) mm ground truth.
+        meta : per-frame metadata: a mapping ``field -> scalar (broadcast) or N values``, or a
+            sequence of N mappings (one per frame). See the class docstring for the fields.
+        Returns the number of frames kept after the stride.
+        """
+        g = as_float_array(gt, "gt")
+        if g.ndim == 2 and g.shape[-1] == 3:
+            g = g[None]
+        if g.ndim != 3 or g.shape[-1] != 3:
+            raise ShapeError(f"gt: expected shape (N, J, 3), got {g.shape}")
+        check_finite(g, "gt")
+        n, nj = g.shape[0], g.shape[1]
+        if not isinstance(predictions, Mapping):
+            predictions = {"prediction": predictions}
+        if not predictions:
+            raise ValueError("predictions: needs at least one method")
+        preds: dict[str, np.ndarray] = {}
+        for name, arr in predictions.items():
+            p = as_float_array(arr, f"predictions[{name!r}]")
+            if p.ndim == 2 and g.shape[0] == 1:
+                p = p[None]
+            if p.shape != g.shape:
+                raise ShapeError(f"predictions[{name!r}]: expected shape {g.shape} like gt, got {p.shape}")
+            check_finite(p, f"predictions[{name!r}]")
+            preds[str(name)] = p
+        if self.methods is None:
+            self.methods = tuple(preds)
+            self._num_joints = nj
+            self.joint_sets = _resolve_joint_sets(self._joint_sets_spec, nj, self.dataset, self._joint_names)
+            if self.root_joint is not None and not 0 <= self.root_joint < nj:
+                raise ShapeError(f"root_joint: {self.root_joint} out of range for {nj} joints")
+        else:
+            if set(preds) != set(self.methods):
+                raise ValueError(
+                    f"predictions: methods {sorted(preds)} differ from earlier batches {sorted(self.methods)}"
+                )
+            if nj != self._num_joints:
+                raise ShapeError(f"gt: {nj} joints, earlier batches had {self._num_joints}")
+        cols = self._columns(meta, n)
+        self._num_input += n
+
+        # Normalise the metadata.
+        subject = [None if v is None else _subject_label(v) for v in cols["subject"]]
+        sequence = [None if v is None else str(v) for v in cols["sequence"]]
+        action = [
+            (str(a) if a is not None else (action_of(s) if s is not None else None))
+            for a, s in zip(cols["action"], sequence)
+        ]
+        frame: list[int] = []
+        for i, f in enumerate(cols["frame"]):
+            key = (subject[i], sequence[i])
+            if f is None:
+                f = self._counters.get(key, 0)
+            else:
+                if isinstance(f, (bool, np.bool_)) or int(f) != f:
+                    raise ValueError(f"meta['frame']: expected an integer frame index, got {f!r}")
+                f = int(f)
+            self._counters[key] = f + 1
+            frame.append(f)
+        partial = [_to_bool(v, "partial") for v in cols["partial"]]
+        seen = [_to_bool(v, "seen") for v in cols["seen"]]
+        if self.seen_subjects is not None:
+            seen = [
+                (sv if sv is not None else (None if s is None else _subject_key(s) in self.seen_subjects))
+                for sv, s in zip(seen, subject)
+            ]
+        cams = [
+            str(v) if v is not None else self.default_camera_subset for v in cols["camera_subset"]
+        ]
+        grid = [
+            str(v) if v is not None else (self.default_grid_centre or "unspecified")
+            for v in cols["grid_centre"]
+        ]
+
+        keep = np.array([f % self.stride == 0 for f in frame], dtype=bool)
+        idx = np.flatnonzero(keep)
+        for field, vals in (
+            ("subject", subject), ("sequence", sequence), ("action", action), ("frame", frame),
+            ("partial", partial), ("seen", seen), ("camera_subset", cams), ("grid_centre", grid),
+        ):  # fmt: skip
+            self._meta[field].extend(vals[i] for i in idx)
+        if idx.size == 0:
+            return 0
+
+        g = g[idx]
+        if self.root_joint is not None:
+            g_rel = g - g[:, self.root_joint : self.root_joint + 1]
+        else:
+            g_rel = g
+        assert self.joint_sets is not None
+        for name, p in preds.items():
+            p = p[idx]
+            p_rel = p - p[:, self.root_joint : self.root_joint + 1] if self.root_joint is not None else p
+            for js in self.joint_sets:
+                sel = list(js.indices)
+                e = np.linalg.norm(p_rel[:, sel] - g_rel[:, sel], axis=-1)
+                self._errors.setdefault((name, js.name, "mpjpe"), []).append(e.astype(np.float64))
+                e_pa = pa_mpjpe(p[:, sel], g[:, sel], scale=self.pa_scale)
+                self._errors.setdefault((name, js.name, "pa_mpjpe"), []).append(e_pa)
+        return int(idx.size)
+
+    def add_records(self, records: Iterable[Mapping[str, Any]]) -> int:
+        """Add frames given one record per frame.
+
+        Each record holds ``"gt"`` (J, 3) mm, ``"predictions"`` (mapping method -> (J, 3) mm)
+        and any of the metadata fields. Returns the number of frames kept after the stride.
+        """
+        recs = list(records)
+        if not recs:
+            return 0
+        gts, meta = [], []
+        preds: dict[str, list] = {}
+        for i, r in enumerate(recs):
+            if "gt" not in r or "predictions" not in r:
+                raise ValueError(f"records[{i}]: needs 'gt' and 'predictions'")
+            gts.append(np.asarray(r["gt"], dtype=np.float64))
+            if i == 0:
+                preds = {str(k): [] for k in r["predictions"]}
+            if set(map(str, r["predictions"])) != set(preds):
+                raise ValueError(f"records[{i}]: methods {sorted(r['predictions'])} differ from records[0]")
+            for k, v in r["predictions"].items():
+                preds[str(k)].append(np.asarray(v, dtype=np.float64))
+            meta.append({k: v for k, v in r.items() if k not in ("gt", "predictions")})
+        shapes = {a.shape for a in gts}
+        if len(shapes) != 1:
+            raise ShapeError(f"records: ground-truth shapes differ: {sorted(shapes)}")
+        try:
+            stacked = {k: np.stack(v) for k, v in preds.items()}
+        except ValueError as exc:
+            raise ShapeError(f"records: prediction shapes differ ({exc})") from exc
+        return self.add(stacked, np.stack(gts), meta)
+
+    # -- access ---------------------------------------------------------------------------------
+
+    def _check_ready(self) -> None:
+        if self.methods is None or self.num_frames == 0:
+            raise ValueError("Evaluator: no frames to evaluate (nothing added, or the stride dropped all)")
+
+    def _joint_set(self, joint_set: str | None) -> JointSet:
+        assert self.joint_sets is not None
+        if joint_set is None:
+            return self.joint_sets[0]
+        for js in self.joint_sets:
+            if js.name == joint_set:
+                return js
+        raise KeyError(f"joint set {joint_set!r} not evaluated (have {[j.name for j in self.joint_sets]})")
+
+    def joint_errors(self, method: str, metric: str = "mpjpe", joint_set: str | None = None) -> np.ndarray:
+        """Per-frame per-joint errors (N_kept, J_set) mm of one method, metric and joint set."""
+        self._check_ready()
+        if metric not in METRICS:
+            raise KeyError(f"metric {metric!r} unknown (have {METRICS})")
+        if method not in (self.methods or ()):
+            raise KeyError(f"method {method!r} not evaluated (have {self.methods})")
+        js = self._joint_set(joint_set)
+        chunks = self._errors[(method, js.name, metric)]
+        if len(chunks) > 1:  # consolidate once
+            self._errors[(method, js.name, metric)] = chunks = [np.concatenate(chunks)]
+        return chunks[0]
+
+    def frame_errors(self, method: str, metric: str = "mpjpe", joint_set: str | None = None) -> np.ndarray:
+        """Per-frame error (N_kept,) mm: mean over the joints of the joint set (first set by default)."""
+        return self.joint_errors(method, metric, joint_set).mean(axis=1)
+
+    def frame_meta(self) -> dict[str, np.ndarray]:
+        """Metadata of the kept frames, one (N_kept,) array per field of :data:`META_FIELDS`
+        (object arrays; missing values are None)."""
+        out = {}
+        for k, v in self._meta.items():
+            a = np.empty(len(v), dtype=object)
+            a[:] = v
+            out[k] = a
+        return out
+
+    def _group_labels(self) -> dict[str, list[str | None]]:
+        m = self._meta
+        labels: dict[str, list[str | None]] = {
+            "sequence": m["sequence"],
+            "action": m["action"],
+            "subject": m["subject"],
+            "seen": [None if s is None else ("seen" if s else "unseen") for s in m["seen"]],
+            "partial": [None if p is None else ("partial" if p else "full") for p in m["partial"]],
+            "camera_subset": m["camera_subset"],
+            "grid_centre": m["grid_centre"],
+        }
+        labels["seen_action"] = [
+            None if (s is None or a is None) else f"{s}/{a}" for s, a in zip(labels["seen"], m["action"])
+        ]
+        return labels
+
+    def result(self) -> dict[str, Any]:
+        """The nested result dict (layout in the module docstring). JSON-ready."""
+        self._check_ready()
+        assert self.methods is not None and self.joint_sets is not None
+        labels = self._group_labels()
+        group_index: dict[str, dict[str, np.ndarray]] = {}
+        for kind in GROUP_KINDS:
+            lab = labels[kind]
+            known = [x for x in lab if x is not None]
+            if not known:
+                continue
+            arr = np.array([x if x is not None else "\0" for x in lab], dtype=object)
+            group_index[kind] = {gname: np.flatnonzero(arr == gname) for gname in _order(kind, set(known))}
+        modes = sorted(set(self._meta["grid_centre"]))
+        meta = {
+            "units": "mm",
+            "num_frames": self.num_frames,
+            "num_frames_input": self._num_input,
+            "stride": self.stride,
+            "grid_centre": modes[0] if len(modes) == 1 else "mixed(" + ",".join(modes) + ")",
+            "grid_centre_modes": modes,
+            "camera_subsets": sorted({c for c in self._meta["camera_subset"] if c is not None}, key=_natural_key),
+            "methods": list(self.methods),
+            "metrics": list(METRICS),
+            "dataset": self.dataset,
+            "root_joint": self.root_joint,
+            "pa_scale": self.pa_scale,
+            "pa_alignment": _PA_DOC,
+            "joint_sets": {js.name: js.to_dict() for js in self.joint_sets},
+            "group_kinds": list(group_index),
+        }
+        results: dict[str, Any] = {}
+        for method in self.methods:
+            per_set: dict[str, Any] = {}
+            for js in self.joint_sets:
+                per_metric: dict[str, Any] = {}
+                for metric in METRICS:
+                    e = self.joint_errors(method, metric, js.name)
+                    fm = e.mean(axis=1)
+                    block: dict[str, Any] = {
+                        "overall": {
+                            "value": float(fm.mean()),
+                            "count": int(fm.size),
+                            "median": float(np.median(fm)),
+                            "std": float(fm.std()),
+                            "max": float(fm.max()),
+                        }
+                    }
+                    if "action" in group_index:
+                        means = [float(fm[ix].mean()) for ix in group_index["action"].values()]
+                        block["mean_of_actions"] = {"value": float(np.mean(means)), "count": len(means)}
+                    pj = e.mean(axis=0)
+                    block["per_joint"] = {
+                        name: {"value": float(v), "count": int(e.shape[0])} for name, v in zip(js.names, pj)
+                    }
+                    block["groups"] = {
+                        kind: {gname: {"value": float(fm[ix].mean()), "count": int(ix.size)} for gname, ix in groups.items()}
+                        for kind, groups in group_index.items()
+                    }
+                    per_metric[metric] = block
+                per_set[js.name] = per_metric
+            results[method] = per_set
+        return {"meta": meta, "results": results}
+
+
+def evaluate_predictions(
+    predictions: Any,
+    gt: Any,
+    meta: Any = None,
+    joint_sets: Any = None,
+    **options: Any,
+) -> dict[str, Any]:
+    """One-call evaluation: ``Evaluator(joint_sets, **options).add(predictions, gt, meta)`` and
+    return its :meth:`~Evaluator.result`.
+
+    predictions : mapping ``method -> (N, J, 3)`` mm; gt : (N, J, 3) mm; meta : per-frame
+    metadata (see :class:`Evaluator`); options : ``dataset``, ``joint_names``, ``stride``,
+    ``seen_subjects``, ``root_joint``, ``grid_centre``, ``camera_subset``, ``pa_scale``.
+    """
+    ev = Evaluator(joint_sets, **options)
+    ev.add(predictions, gt, meta)
+    return ev.result()
+
+
+# ------------------------------------------------------------------------------------------------
+# Output files
+# ------------------------------------------------------------------------------------------------
+
+
+def _atomic_write(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` via a temp file in the same folder and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.bool_, bool)):
+        return bool(x)
+    if isinstance(x, (np.integer, int)):
+        return int(x)
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if math.isfinite(v) else None
+    return x
+
+
+def write_json(result: Mapping[str, Any], path: str | os.PathLike, *, indent: int = 2) -> Path:
+    """Write a result dict as JSON (non-finite numbers become null), atomically. Returns the path."""
+    text = json.dumps(_jsonable(result), indent=indent, allow_nan=False) + "\n"
+    return _atomic_write(path, text.encode("utf-8"))
+
+
+def read_json(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a result written by :func:`write_json`."""
+    with open(path, encoding="utf-8") as fh:
+        return json.load(fh)
+
+
+def result_rows(result: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The result in long format: one dict per (method, metric, group_kind, group, joint_set).
+
+    Keys are :data:`CSV_COLUMNS`. ``group_kind`` is ``overall`` (group ``all``),
+    ``mean_of_actions`` (group ``all``, count = number of actions), ``joint`` (group = joint
+    name) or one of :data:`GROUP_KINDS`. ``value`` is the mean error in mm; ``grid_centre`` and
+    ``stride`` repeat the run's settings on every row.
+    """
+    meta = result.get("meta", {})
+    gc, stride = meta.get("grid_centre"), meta.get("stride")
+    rows: list[dict[str, Any]] = []
+
+    def row(method, metric, kind, group, js, stat):
+        rows.append({
+            "method": method, "metric": metric, "group_kind": kind, "group": group,
+            "joint_set": js, "value": stat["value"], "count": stat["count"],
+            "grid_centre": gc, "stride": stride,
+        })  # fmt: skip
+
+    for method, per_set in result["results"].items():
+        for metric in METRICS:
+            for js, per_metric in per_set.items():
+                block = per_metric.get(metric)
+                if block is None:
+                    continue
+                row(method, metric, "overall", "all", js, block["overall"])
+                if "mean_of_actions" in block:
+                    row(method, metric, "mean_of_actions", "all", js, block["mean_of_actions"])
+                for kind, groups in block.get("groups", {}).items():
+                    for group, stat in groups.items():
+                        row(method, metric, kind, group, js, stat)
+                for name, stat in block.get("per_joint", {}).items():
+                    row(method, metric, "joint", name, js, stat)
+    return rows
+
+
+def write_csv(result: Mapping[str, Any], path: str | os.PathLike) -> Path:
+    """Write :func:`result_rows` as CSV with header :data:`CSV_COLUMNS`, atomically."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(CSV_COLUMNS), lineterminator="\n")
+    w.writeheader()
+    for r in result_rows(result):
+        v = r["value"]
+        w.writerow({**r, "value": repr(float(v)) if v is not None else ""})
+    return _atomic_write(path, buf.getvalue().encode("utf-8"))
+
+
+def read_csv(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """Read a CSV written by :func:`write_csv` back into rows (``value`` float, ``count`` and
+    ``stride`` int)."""
+    with open(path, encoding="utf-8", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    for r in rows:
+        r["value"] = float(r["value"]) if r["value"] != "" else None
+        r["count"] = int(r["count"])
+        r["stride"] = int(r["stride"]) if r.get("stride") not in (None, "") else None
+    return rows
+
+
+def _md_table(header: list[str], rows: list[list[str]], text_cols: int = 1) -> str:
+    rule = "|" + "|".join("---" if i < text_cols else "---:" for i in range(len(header))) + "|"
+    lines = ["| " + " | ".join(header) + " |", rule]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def format_table(
+    result: Mapping[str, Any],
+    *,
+    joint_sets: Sequence[str] | None = None,
+    metrics: Sequence[str] | None = None,
+    groups: bool = True,
+    per_joint: bool = False,
+    precision: int = 1,
+) -> str:
+    """Markdown report of a result, errors in mm.
+
+    A header line (grid-centre mode, stride, frame count); an overall table (one row per method,
+    one column per joint set x metric); the mean over actions where actions are known; then one
+    table per breakdown kind that has more than one group (rows: method x metric x joint set,
+    columns: the groups with their frame counts); with ``per_joint=True`` one table per joint set
+    (rows: joints, columns: method x metric).
+
+    joint_sets, metrics : restrict the breakdown and per-joint tables (default: all); the overall
+    table always lists every joint set and metric.
+    """
+    meta = result.get("meta", {})
+    res = result["results"]
+    methods = list(res)
+    all_sets = list(meta.get("joint_sets") or next(iter(res.values())))
+    sets = [s for s in (joint_sets if joint_sets is not None else all_sets)]
+    mets = list(metrics) if metrics is not None else list(METRICS)
+    ffmt = f"{{:.{precision}f}}"
+
+    def fmt(stat: Mapping[str, Any] | None) -> str:
+        if not stat or stat.get("value") is None:
+            return "-"
+        return ffmt.format(stat["value"])
+
+    def block(m: str, js: str, mt: str) -> Mapping[str, Any]:
+        return res.get(m, {}).get(js, {}).get(mt, {})
+
+    line = (
+        f"Grid centre: **{meta.get('grid_centre', 'unspecified')}** · stride: {meta.get('stride', 1)}"
+        f" · frames: {meta.get('num_frames', '?')} · errors in mm"
+    )
+    if meta.get("root_joint") is not None:
+        line += f" · MPJPE root-relative (joint {meta['root_joint']})"
+    if meta.get("camera_subsets"):
+        line += " · cameras: " + ", ".join(meta["camera_subsets"])
+    out = [line]
+    header = ["method"] + [f"{_METRIC_LABEL.get(mt, mt)} {js}" for js in all_sets for mt in METRICS]
+    rows = [[m] + [fmt(block(m, js, mt).get("overall")) for js in all_sets for mt in METRICS] for m in methods]
+    out += ["", "### Overall", "", _md_table(header, rows)]
+    if any("mean_of_actions" in block(m, js, mt) for m in methods for js in all_sets for mt in METRICS):
+        rows = [[m] + [fmt(block(m, js, mt).get("mean_of_actions")) for js in all_sets for mt in METRICS] for m in methods]
+        out += ["", "### Mean over actions (unweighted)", "", _md_table(header, rows)]
+    if groups:
+        first = block(methods[0], sets[0], mets[0]) if sets and mets else {}
+        for kind, gr in first.get("groups", {}).items():
+            if len(gr) < 2:
+                continue
+            names = list(gr)
+            header_g = ["method", "metric", "joints"] + [f"{g} (n={gr[g]['count']})" for g in names]
+            rows = [
+                [m, _METRIC_LABEL.get(mt, mt), js]
+                + [fmt(block(m, js, mt).get("groups", {}).get(kind, {}).get(g)) for g in names]
+                for m in methods
+                for mt in mets
+                for js in sets
+            ]
+            out += ["", f"### By {kind.replace('_', ' ')}", "", _md_table(header_g, rows, 3)]
+    if per_joint:
+        for js in sets:
+            names = list(block(methods[0], js, mets[0]).get("per_joint", {}))
+            header_j = ["joint"] + [f"{m} {_METRIC_LABEL.get(mt, mt)}" for m in methods for mt in mets]
+            rows = [
+                [name] + [fmt(block(m, js, mt).get("per_joint", {}).get(name)) for m in methods for mt in mets]
+                for name in names
+            ]
+            out += ["", f"### Per joint, {js}", "", _md_table(header_j, rows)]
+    return "\n".join(out) + "\n"

@@ -1,0 +1,480 @@
+"""Tests of deepfuse.metrics against hand-computed cases and independent references."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import least_squares
+from scipy.spatial import procrustes as scipy_procrustes
+from scipy.spatial.transform import Rotation
+
+from deepfuse import metrics as M
+from deepfuse import skeleton
+from deepfuse.errors import NonFiniteError, ShapeError
+
+
+def _poses(rng, n=5, j=21, spread=400.0):
+    return rng.normal(size=(n, j, 3)) * spread + np.array([100.0, -2000.0, 900.0])
+
+
+def _similar(gt, s, rot, t):
+    """s * R @ gt_j + t for every frame (rot: (3, 3) or (N, 3, 3))."""
+    return s * np.einsum("...ik,...jk->...ji", rot, gt) + t
+
+
+def _reference_scipy(pred, gt):
+    """Per-joint PA error rebuilt from scipy.spatial.procrustes (standardised -> gt units)."""
+    out = []
+    for p, g in zip(pred, gt):
+        mtx1, mtx2, _ = scipy_procrustes(g, p)  # mtx2 = aligned p, in g's standardised frame
+        g_c = g - g.mean(axis=0)
+        norm = np.linalg.norm(g_c)
+        aligned = mtx2 * norm + g.mean(axis=0)
+        np.testing.assert_allclose(mtx1 * norm + g.mean(axis=0), g, atol=1e-9)
+        out.append(np.linalg.norm(aligned - g, axis=-1))
+    return np.array(out)
+
+
+def _reference_lsq(p, g):
+    """Independent least-squares fit of (rotation vector, log scale, translation) for one frame."""
+
+    def resid(x):
+        rot = Rotation.from_rotvec(x[:3]).as_matrix()
+        return (np.exp(x[3]) * p @ rot.T + x[4:] - g).ravel()
+
+    x0 = np.zeros(7)
+    x0[4:] = g.mean(0) - p.mean(0)
+    best = None
+    for start in Rotation.random(8, random_state=1).as_rotvec():  # several starts: global optimum
+        x0[:3] = start
+        r = least_squares(resid, x0, xtol=1e-14, ftol=1e-14, gtol=1e-14)
+        if best is None or r.cost < best.cost:
+            best = r
+    x = best.x
+    rot = Rotation.from_rotvec(x[:3]).as_matrix()
+    aligned = np.exp(x[3]) * p @ rot.T + x[4:]
+    return np.linalg.norm(aligned - g, axis=-1)
+
+
+# ------------------------------------------------------------------------------------------------
+# mpjpe / procrustes / pa_mpjpe
+# ------------------------------------------------------------------------------------------------
+
+
+def test_mpjpe_hand_computed():
+    gt = np.zeros((2, 3, 3))
+    pred = np.array([[[0, 0, 0], [3, 4, 0], [0, 0, -2]], [[1, 2, 2], [0, 0, 0], [6, 0, 8]]], float)
+    e = M.mpjpe(pred, gt)
+    assert e.shape == (2, 3)
+    np.testing.assert_allclose(e, [[0, 5, 2], [3, 0, 10]])
+    assert M.mpjpe(gt + 7.0, gt + 7.0).max() == 0.0
+
+
+def test_mpjpe_bad_input():
+    with pytest.raises(ShapeError, match="same shape"):
+        M.mpjpe(np.zeros((2, 21, 3)), np.zeros((2, 17, 3)))
+    with pytest.raises(ShapeError, match="pred"):
+        M.mpjpe(np.zeros((2, 21, 2)), np.zeros((2, 21, 2)))
+    bad = np.zeros((2, 4, 3))
+    bad[1, 2, 0] = np.nan
+    with pytest.raises(NonFiniteError, match="gt"):
+        M.mpjpe(np.zeros((2, 4, 3)), bad)
+
+
+def test_pa_identity_is_zero():
+    rng = np.random.default_rng(0)
+    gt = _poses(rng)
+    np.testing.assert_allclose(M.pa_mpjpe(gt, gt), 0.0, atol=1e-9)
+    np.testing.assert_allclose(M.procrustes_align(gt, gt), gt, atol=1e-9)
+
+
+def test_known_similarity_recovered_exactly():
+    rng = np.random.default_rng(1)
+    gt = _poses(rng, n=4)
+    rots = Rotation.random(4, random_state=2).as_matrix()
+    s, t = 1.7, np.array([250.0, -40.0, 1300.0])
+    pred = _similar(gt, s, rots, t)
+    aligned, s_hat, r_hat, t_hat = M.procrustes_align(pred, gt, return_transform=True)
+    np.testing.assert_allclose(aligned, gt, atol=1e-8)
+    np.testing.assert_allclose(s_hat, 1 / s, rtol=1e-12)
+    np.testing.assert_allclose(r_hat, np.transpose(rots, (0, 2, 1)), atol=1e-12)
+    np.testing.assert_allclose(t_hat, -np.einsum("nki,k->ni", rots, t) / s, atol=1e-8)
+    np.testing.assert_allclose(s_hat[:, None, None] * pred @ np.transpose(r_hat, (0, 2, 1)) + t_hat[:, None], gt, atol=1e-8)
+    np.testing.assert_allclose(M.pa_mpjpe(pred, gt), 0.0, atol=1e-8)
+    # MPJPE of the same prediction is large: PA really did the work.
+    assert M.mpjpe(pred, gt).mean() > 100
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    njoints=st.integers(3, 32),
+    log_scale=st.floats(-3.0, 3.0),
+    trans=st.lists(st.floats(-1e4, 1e4), min_size=3, max_size=3),
+)
+def test_pa_of_similarity_transform_is_zero(seed, njoints, log_scale, trans):
+    rng = np.random.default_rng(seed)
+    gt = _poses(rng, n=2, j=njoints)
+    rot = Rotation.random(random_state=seed).as_matrix()
+    s = float(np.exp(log_scale))
+    pred = _similar(gt, s, rot, np.array(trans))
+    e = M.pa_mpjpe(pred, gt)
+    assert e.shape == (2, njoints)
+    assert e.max() < 1e-6 * (1 + np.abs(gt).max())
+
+
+def test_pa_non_similar_matches_independent_references():
+    rng = np.random.default_rng(3)
+    gt = _poses(rng, n=3, j=17)
+    rot = Rotation.random(random_state=4).as_matrix()
+    pred = _similar(gt, 0.8, rot, np.array([10.0, 20.0, 30.0])) + rng.normal(size=gt.shape) * 40.0
+    e = M.pa_mpjpe(pred, gt)
+    # Not the authors' bug (aligned prediction compared with itself gives 0 everywhere).
+    assert e.mean() > 5.0
+    buggy = np.linalg.norm(M.procrustes_align(pred, gt) - M.procrustes_align(pred, gt), axis=-1)
+    assert buggy.max() == 0.0 and not np.allclose(e, buggy)
+    np.testing.assert_allclose(e, _reference_scipy(pred, gt), rtol=1e-7, atol=1e-7)
+    for f in range(3):
+        np.testing.assert_allclose(e[f], _reference_lsq(pred[f], gt[f]), rtol=1e-5, atol=1e-5)
+
+
+def test_pa_never_uses_a_reflection():
+    rng = np.random.default_rng(5)
+    gt = _poses(rng, n=1, j=12)
+    mirrored = gt * np.array([-1.0, 1.0, 1.0])  # a reflection is not a similarity transform
+    aligned, s, rot, _ = M.procrustes_align(mirrored, gt, return_transform=True)
+    assert np.linalg.det(rot[0]) == pytest.approx(1.0)
+    assert s[0] > 0
+    e = M.pa_mpjpe(mirrored, gt)
+    assert e.mean() > 10.0  # an unconstrained orthogonal Procrustes fit would give 0
+    np.testing.assert_allclose(e[0], _reference_lsq(mirrored[0], gt[0]), rtol=1e-5, atol=1e-5)
+
+
+def test_pa_rms_not_above_mpjpe_rms():
+    rng = np.random.default_rng(6)
+    gt = _poses(rng, n=20)
+    pred = gt + rng.normal(size=gt.shape) * 30 + 15
+    rms = lambda e: np.sqrt((e**2).mean(axis=1))  # noqa: E731
+    assert np.all(rms(M.pa_mpjpe(pred, gt)) <= rms(M.mpjpe(pred, gt)) + 1e-9)
+
+
+def test_pa_without_scale_is_rigid():
+    rng = np.random.default_rng(7)
+    gt = _poses(rng, n=2)
+    rot = Rotation.random(random_state=8).as_matrix()
+    np.testing.assert_allclose(M.pa_mpjpe(_similar(gt, 1.0, rot, 5.0), gt, scale=False), 0, atol=1e-8)
+    assert M.pa_mpjpe(_similar(gt, 2.0, rot, 5.0), gt, scale=False).mean() > 50
+    np.testing.assert_allclose(M.pa_mpjpe(_similar(gt, 2.0, rot, 5.0), gt), 0, atol=1e-8)
+
+
+def test_pa_degenerate_and_leading_dims():
+    rng = np.random.default_rng(9)
+    gt = _poses(rng, n=2, j=6)
+    collapsed = np.zeros_like(gt)
+    aligned = M.procrustes_align(collapsed, gt)
+    assert np.all(np.isfinite(aligned))
+    np.testing.assert_allclose(aligned, np.broadcast_to(gt.mean(axis=1, keepdims=True), gt.shape), atol=1e-9)
+    g4 = _poses(rng, n=6, j=5).reshape(2, 3, 5, 3)
+    p4 = g4 + rng.normal(size=g4.shape) * 10
+    e4 = M.pa_mpjpe(p4, g4)
+    assert e4.shape == (2, 3, 5)
+    np.testing.assert_allclose(e4.reshape(6, 5), M.pa_mpjpe(p4.reshape(6, 5, 3), g4.reshape(6, 5, 3)))
+
+
+# ------------------------------------------------------------------------------------------------
+# Joint sets
+# ------------------------------------------------------------------------------------------------
+
+
+def test_default_joint_sets():
+    tc = M.default_joint_sets(21)
+    assert [s.name for s in tc] == ["tc21", "tc16"]
+    assert tc[1].indices == skeleton.TC_EVAL16
+    assert tc[1].names[1] == "RightUpLeg" and tc[0].names == skeleton.TC_JOINTS
+    h17 = M.default_joint_sets(17)
+    assert [s.name for s in h17] == ["h36m17", "h36m14"]
+    # H36M_14 are indices into the 32 joints; within the 17 they are positions.
+    assert [skeleton.H36M_17[i] for i in h17[1].indices] == list(skeleton.H36M_14)
+    assert len(h17[1].indices) == 14 and 0 not in h17[1].indices
+    h32 = M.default_joint_sets(32)
+    assert h32[0].indices == skeleton.H36M_17 and h32[1].indices == skeleton.H36M_14
+    assert h32[1].names == h17[1].names
+    assert M.default_joint_sets(5)[0].name == "all"
+    with pytest.raises(ShapeError):
+        M.default_joint_sets(17, "totalcapture")
+
+
+# ------------------------------------------------------------------------------------------------
+# Evaluator
+# ------------------------------------------------------------------------------------------------
+
+
+def _tc_case(n=30, seed=10):
+    rng = np.random.default_rng(seed)
+    gt = _poses(rng, n=n)
+    preds = {
+        "stage1": gt + rng.normal(size=gt.shape) * 40,
+        "stage2_vision": gt + rng.normal(size=gt.shape) * 30,
+        "stage2_fusion": gt + rng.normal(size=gt.shape) * 20,
+    }
+    subjects = (["S1"] * 12) + (["s2"] * 6) + (["S4"] * 8) + ([5] * 4)
+    sequences = (["walking2"] * 5 + ["acting3"] * 7) + (["freestyle3"] * 6) + (["walking2"] * 8) + (["acting3"] * 4)
+    partial = [i % 3 == 0 for i in range(n)]
+    meta = {
+        "subject": subjects,
+        "sequence": sequences,
+        "partial": partial,
+        "frame": np.arange(n),
+        "camera_subset": "all8",
+        "grid_centre": "hull",
+    }
+    return preds, gt, meta
+
+
+def test_evaluator_groups_counts_and_values():
+    preds, gt, meta = _tc_case()
+    r = M.evaluate_predictions(preds, gt, meta, dataset="totalcapture")
+    assert r["meta"]["methods"] == ["stage1", "stage2_vision", "stage2_fusion"]
+    assert r["meta"]["grid_centre"] == "hull" and r["meta"]["stride"] == 1
+    assert r["meta"]["num_frames"] == 30
+    block = r["results"]["stage2_fusion"]["tc21"]["mpjpe"]
+    e = M.mpjpe(preds["stage2_fusion"], gt)
+    fm = e.mean(axis=1)
+    assert block["overall"]["count"] == 30
+    assert block["overall"]["value"] == pytest.approx(e.mean())
+    assert block["overall"]["median"] == pytest.approx(np.median(fm))
+    g = block["groups"]
+    assert {k: v["count"] for k, v in g["subject"].items()} == {"S1": 12, "s2": 6, "S4": 8, "S5": 4}
+    assert list(g["subject"]) == ["S1", "s2", "S4", "S5"]
+    assert {k: v["count"] for k, v in g["sequence"].items()} == {"acting3": 11, "freestyle3": 6, "walking2": 13}
+    assert {k: v["count"] for k, v in g["action"].items()} == {"acting": 11, "freestyle": 6, "walking": 13}
+    assert {k: v["count"] for k, v in g["seen"].items()} == {"seen": 18, "unseen": 12}
+    assert {k: v["count"] for k, v in g["partial"].items()} == {"full": 20, "partial": 10}
+    assert g["seen_action"]["unseen/acting"]["count"] == 4
+    assert g["seen_action"]["seen/walking"]["count"] == 5
+    seqs = np.array(meta["sequence"])
+    assert g["sequence"]["walking2"]["value"] == pytest.approx(fm[seqs == "walking2"].mean())
+    part = np.array(meta["partial"])
+    assert g["partial"]["partial"]["value"] == pytest.approx(fm[part].mean())
+    assert g["seen"]["unseen"]["value"] == pytest.approx(fm[18:].mean())
+    means = [fm[seqs == s].mean() for s in ("acting3", "freestyle3", "walking2")]
+    assert block["mean_of_actions"] == {"value": pytest.approx(np.mean(means)), "count": 3}
+    pj = block["per_joint"]
+    assert list(pj) == list(skeleton.TC_JOINTS)
+    assert pj["LeftHand"]["value"] == pytest.approx(e[:, 14].mean()) and pj["LeftHand"]["count"] == 30
+    assert set(g) == {"sequence", "action", "subject", "seen", "seen_action", "partial", "camera_subset", "grid_centre"}
+
+
+def test_evaluator_joint_subsets_align_on_the_subset():
+    preds, gt, meta = _tc_case()
+    r = M.evaluate_predictions(preds, gt, meta)
+    idx = list(skeleton.TC_EVAL16)
+    p = preds["stage1"]
+    res = r["results"]["stage1"]
+    assert res["tc16"]["mpjpe"]["overall"]["value"] == pytest.approx(M.mpjpe(p[:, idx], gt[:, idx]).mean())
+    assert res["tc16"]["pa_mpjpe"]["overall"]["value"] == pytest.approx(M.pa_mpjpe(p[:, idx], gt[:, idx]).mean())
+    assert res["tc21"]["pa_mpjpe"]["overall"]["value"] == pytest.approx(M.pa_mpjpe(p, gt).mean())
+    assert list(res["tc16"]["mpjpe"]["per_joint"]) == [skeleton.TC_JOINTS[i] for i in idx]
+
+
+def test_evaluator_h36m_32_and_17_agree():
+    rng = np.random.default_rng(11)
+    gt32 = _poses(rng, n=8, j=32)
+    p32 = gt32 + rng.normal(size=gt32.shape) * 25
+    meta = {"subject": "S11", "sequence": ["Walking 1"] * 4 + ["Directions"] * 4}
+    r32 = M.evaluate_predictions({"m": p32}, gt32, meta)
+    h17 = list(skeleton.H36M_17)
+    r17 = M.evaluate_predictions({"m": p32[:, h17]}, gt32[:, h17], meta)
+    for js in ("h36m17", "h36m14"):
+        for mt in M.METRICS:
+            a, b = r32["results"]["m"][js][mt], r17["results"]["m"][js][mt]
+            assert a["overall"]["value"] == pytest.approx(b["overall"]["value"])
+            assert a["per_joint"].keys() == b["per_joint"].keys()
+    assert r17["meta"]["joint_sets"]["h36m14"]["names"] == r32["meta"]["joint_sets"]["h36m14"]["names"]
+    assert set(r32["results"]["m"]["h36m14"]["mpjpe"]["groups"]["action"]) == {"Walking", "Directions"}
+    assert "seen" not in r32["results"]["m"]["h36m14"]["mpjpe"]["groups"]  # unknown for H36M
+
+
+def test_stride_and_recorded_settings():
+    rng = np.random.default_rng(12)
+    gt = _poses(rng, n=130, j=17)
+    pred = gt + 3.0
+    meta = {"subject": "S9", "sequence": "Eating 1", "grid_centre": "gt"}
+    ev = M.Evaluator(stride=64)
+    assert ev.add({"a": pred}, gt, meta) == 3  # frames 0, 64, 128 (running count)
+    r = ev.result()
+    assert r["meta"]["stride"] == 64 and r["meta"]["num_frames_input"] == 130 and r["meta"]["num_frames"] == 3
+    assert r["meta"]["grid_centre"] == "gt"
+    assert list(ev.frame_meta()["frame"]) == [0, 64, 128]
+    rows = M.result_rows(r)
+    assert all(row["stride"] == 64 and row["grid_centre"] == "gt" for row in rows)
+    # Frame indices from the metadata drive the stride.
+    ev2 = M.Evaluator(stride=2)
+    assert ev2.add({"a": pred[:4]}, gt[:4], {"frame": [3, 4, 5, 6]}) == 2
+    with pytest.raises(ValueError, match="stride"):
+        M.Evaluator(stride=0)
+
+
+def test_mixed_grid_centre_and_defaults():
+    preds, gt, meta = _tc_case()
+    meta = dict(meta, grid_centre=["gt"] * 10 + ["hull"] * 20)
+    r = M.evaluate_predictions(preds, gt, meta)
+    assert r["meta"]["grid_centre"] == "mixed(gt,hull)"
+    assert r["results"]["stage1"]["tc21"]["mpjpe"]["groups"]["grid_centre"]["gt"]["count"] == 10
+    r2 = M.evaluate_predictions({"x": gt}, gt, None)
+    assert r2["meta"]["grid_centre"] == "unspecified"
+    assert r2["results"]["x"]["tc21"]["mpjpe"]["groups"] == {"grid_centre": {"unspecified": {"value": 0.0, "count": 30}}}
+    r3 = M.evaluate_predictions({"x": gt}, gt, None, grid_centre="previous")
+    assert r3["meta"]["grid_centre_modes"] == ["previous"]
+
+
+def test_seen_explicit_overrides_subject_table():
+    preds, gt, meta = _tc_case()
+    r = M.evaluate_predictions(preds, gt, dict(meta, seen=False), dataset="totalcapture")
+    assert r["results"]["stage1"]["tc21"]["mpjpe"]["groups"]["seen"] == {
+        "unseen": {"value": pytest.approx(M.mpjpe(preds["stage1"], gt).mean()), "count": 30}
+    }
+    r2 = M.evaluate_predictions(preds, gt, meta, seen_subjects=["S4"])
+    assert r2["results"]["stage1"]["tc21"]["mpjpe"]["groups"]["seen"]["seen"]["count"] == 8
+
+
+def test_incremental_and_records_equal_one_shot():
+    preds, gt, meta = _tc_case()
+    one = M.evaluate_predictions(preds, gt, meta)
+    ev = M.Evaluator()
+    for sl in (slice(0, 7), slice(7, 19), slice(19, 30)):
+        ev.add({k: v[sl] for k, v in preds.items()}, gt[sl], {k: (v[sl] if not isinstance(v, str) else v) for k, v in meta.items()})
+    assert _close(ev.result(), one)
+    ev2 = M.Evaluator()
+    records = [
+        {"gt": gt[i], "predictions": {k: v[i] for k, v in preds.items()},
+         **{k: (v if isinstance(v, str) else v[i]) for k, v in meta.items()}}
+        for i in range(30)
+    ]  # fmt: skip
+    ev2.add_records(records)
+    assert _close(ev2.result(), one)
+    np.testing.assert_allclose(ev2.frame_errors("stage1"), M.mpjpe(preds["stage1"], gt).mean(axis=1))
+    assert ev2.joint_errors("stage1", "pa_mpjpe", "tc16").shape == (30, 16)
+
+
+def _close(a, b):
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b))
+    if isinstance(a, float):
+        return a == pytest.approx(b, rel=1e-12, abs=1e-12)
+    return a == b
+
+
+def test_root_relative_option():
+    preds, gt, meta = _tc_case()
+    shifted = {"m": gt + np.array([50.0, 0.0, 0.0])}
+    r = M.evaluate_predictions(shifted, gt, meta, root_joint=0)
+    assert r["meta"]["root_joint"] == 0
+    assert r["results"]["m"]["tc21"]["mpjpe"]["overall"]["value"] == pytest.approx(0.0, abs=1e-9)
+    r_abs = M.evaluate_predictions(shifted, gt, meta)
+    assert r_abs["results"]["m"]["tc21"]["mpjpe"]["overall"]["value"] == pytest.approx(50.0)
+
+
+def test_custom_joint_sets():
+    preds, gt, meta = _tc_case()
+    r = M.evaluate_predictions(preds, gt, meta, joint_sets={"legs": [15, 16, 17]})
+    assert list(r["results"]["stage1"]) == ["legs"]
+    assert list(r["results"]["stage1"]["legs"]["mpjpe"]["per_joint"]) == ["RightUpLeg", "RightLeg", "RightFoot"]
+    js = M.JointSet("two", (0, 1), ("a", "b"))
+    r2 = M.evaluate_predictions(preds, gt, meta, joint_sets=[js])
+    assert list(r2["results"]["stage1"]["two"]["mpjpe"]["per_joint"]) == ["a", "b"]
+    with pytest.raises(ShapeError, match="out of range"):
+        M.evaluate_predictions(preds, gt, meta, joint_sets={"bad": [0, 21]})
+
+
+def test_evaluator_bad_input():
+    preds, gt, meta = _tc_case()
+    with pytest.raises(ValueError, match="unknown field 'subjet'"):
+        M.evaluate_predictions(preds, gt, {"subjet": "S1"})
+    with pytest.raises(ShapeError, match="meta\\['sequence'\\]"):
+        M.evaluate_predictions(preds, gt, {"sequence": ["a", "b"]})
+    with pytest.raises(ShapeError, match="stage1"):
+        M.evaluate_predictions(dict(preds, stage1=preds["stage1"][:, :5]), gt, meta)
+    bad = preds["stage1"].copy()
+    bad[3, 4, 1] = np.inf
+    with pytest.raises(NonFiniteError, match="stage1"):
+        M.evaluate_predictions(dict(preds, stage1=bad), gt, meta)
+    ev = M.Evaluator()
+    ev.add(preds, gt, meta)
+    with pytest.raises(ValueError, match="methods"):
+        ev.add({"stage1": gt}, gt, meta)
+    with pytest.raises(ValueError, match="no frames"):
+        M.Evaluator().result()
+
+
+# ------------------------------------------------------------------------------------------------
+# Files and tables
+# ------------------------------------------------------------------------------------------------
+
+
+def test_json_round_trip_and_atomic(tmp_path):
+    preds, gt, meta = _tc_case()
+    r = M.evaluate_predictions(preds, gt, meta)
+    path = M.write_json(r, tmp_path / "sub" / "eval.json")
+    assert path == tmp_path / "sub" / "eval.json"
+    assert M.read_json(path) == r
+    assert json.loads(path.read_text())["meta"]["grid_centre"] == "hull"
+    # A failing write leaves the previous file intact and no temp file behind.
+    with pytest.raises(TypeError):
+        M.write_json({"meta": {}, "results": {"x": object()}}, path)
+    assert M.read_json(path) == r
+    assert os.listdir(tmp_path / "sub") == ["eval.json"]
+
+
+def test_atomic_write_cleans_up_when_rename_fails(tmp_path, monkeypatch):
+    path = M.write_json({"meta": {}, "results": {}}, tmp_path / "eval.json")
+    before = path.read_bytes()
+
+    def boom(src, dst):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(M.os, "replace", boom)
+    with pytest.raises(OSError, match="disk full"):
+        M.write_json({"meta": {"x": 1}, "results": {}}, path)
+    assert path.read_bytes() == before
+    assert os.listdir(tmp_path) == ["eval.json"]
+
+
+def test_csv_round_trip(tmp_path):
+    preds, gt, meta = _tc_case()
+    meta = dict(meta, sequence=["walk, fast"] * 30)  # a comma needs quoting
+    r = M.evaluate_predictions(preds, gt, meta)
+    path = M.write_csv(r, tmp_path / "eval.csv")
+    rows = M.read_csv(path)
+    assert rows == M.result_rows(r)
+    assert path.read_text().splitlines()[0] == ",".join(M.CSV_COLUMNS)
+    kinds = {row["group_kind"] for row in rows}
+    assert {"overall", "mean_of_actions", "joint", "sequence", "subject", "partial"} <= kinds
+    over = [x for x in rows if x["group_kind"] == "overall"]
+    assert len(over) == 3 * 2 * 2  # methods x metrics x joint sets
+    one = next(x for x in rows if x["method"] == "stage2_fusion" and x["metric"] == "pa_mpjpe"
+               and x["group_kind"] == "joint" and x["group"] == "Head" and x["joint_set"] == "tc16")  # fmt: skip
+    assert one["value"] == r["results"]["stage2_fusion"]["tc16"]["pa_mpjpe"]["per_joint"]["Head"]["value"]
+    assert one["count"] == 30
+    assert os.listdir(tmp_path) == ["eval.csv"]
+
+
+def test_format_table():
+    preds, gt, meta = _tc_case()
+    r = M.evaluate_predictions(preds, gt, meta)
+    text = M.format_table(r, per_joint=True)
+    assert "Grid centre: **hull**" in text and "stride: 1" in text
+    v = r["results"]["stage2_fusion"]["tc16"]["pa_mpjpe"]["overall"]["value"]
+    assert f"{v:.1f}" in text
+    assert "| method | MPJPE tc21 | PA-MPJPE tc21 | MPJPE tc16 | PA-MPJPE tc16 |" in text
+    assert "### By partial" in text and "full (n=20)" in text and "### Per joint, tc16" in text
+    assert "### By camera subset" not in text  # a single group adds nothing to the overall table
+    small = M.format_table(r, joint_sets=["tc16"], metrics=["mpjpe"], groups=False)
+    assert "### By" not in small and "stage1" in small
