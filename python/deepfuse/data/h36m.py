@@ -352,7 +352,7 @@ def load_cameras(
     else:
         want = [_subject_name(s) for s in subjects]
     out: dict[str, dict[str, Camera]] = {}
-    bad = [s for s in want if s not in SUBJECTS]
+    bad = [s for s in want if s in UNRELIABLE_SUBJECTS]
     if bad:
         warnings.warn(
             f"{p}: calibration of {', '.join(bad)} is unreliable (S2-S4 disagree between "
@@ -474,8 +474,9 @@ class MatMattes(_LazyFile):
         self.expected_shape = None if expected_shape is None else (int(expected_shape[0]), int(expected_shape[1]))
         self._handle = None
         self._pid = os.getpid()
-        self._refs: np.ndarray | None = None
+        self._refs: np.ndarray | None = None  # HDF5 references: valid for the open handle only
         self._numeric = False
+        self._n = 0
         self._open()
 
     def _open(self):
@@ -507,14 +508,16 @@ class MatMattes(_LazyFile):
                 raise FormatError(f"'Masks': expected a (N, 1) cell array of references, got shape {refs.shape}", self.path)
             self._refs = refs.reshape(-1)
             self._numeric = False
+            self._n = int(self._refs.size)
         elif ds.ndim == 3 and (np.issubdtype(ds.dtype, np.number) or ds.dtype == np.bool_):
             self._refs = None
             self._numeric = True
-            self._n_numeric = int(ds.shape[0])
+            self._n = int(ds.shape[0])
         else:
+            dtype, shape = ds.dtype, ds.shape
             f.close()
             raise FormatError(
-                f"'Masks': expected object references (one per frame), got dtype {ds.dtype} shape {ds.shape}", self.path
+                f"'Masks': expected object references (one per frame), got dtype {dtype} shape {shape}", self.path
             )
         self._handle = f
         self._pid = os.getpid()
@@ -522,9 +525,7 @@ class MatMattes(_LazyFile):
 
     @property
     def num_frames(self) -> int:
-        if self._refs is None and not self._numeric:
-            self._open()
-        return int(self._refs.size) if not self._numeric else self._n_numeric
+        return self._n
 
     def read(self, index: int) -> np.ndarray:
         """Frame ``index`` (0-based, in range) as (H, W) uint8."""
@@ -564,6 +565,11 @@ class MatMattes(_LazyFile):
             )
         return _to_matte_uint8(mask, logical, self.path, index)
 
+    def __getstate__(self) -> dict:
+        d = super().__getstate__()
+        d["_refs"] = None  # h5py references do not pickle; re-read on reopening
+        return d
+
     def __setstate__(self, d: dict) -> None:
         super().__setstate__(d)
         self._pid = -1
@@ -596,6 +602,7 @@ class VideoMattes(_LazyFile):
         self._iter: Iterator | None = None
         self._next = 0
         self._n: int | None = None
+        self._no_seek = False  # set when seeking proved unreliable for this file
         self._open()
         self.num_frames  # noqa: B018 - count once, raising on broken files now
 
@@ -654,8 +661,9 @@ class VideoMattes(_LazyFile):
         return c.decode(self._stream)
 
     def _restart(self, target: int) -> None:
-        c = self._open()
-        if target > 0:
+        """Position the decoder at or before frame ``target``."""
+        if target > 0 and not self._no_seek:
+            c = self._open()
             pts = self._start + int(Fraction(target) / self._rate / self._tb)
             try:
                 c.seek(pts, stream=self._stream, backward=True, any_frame=False)
@@ -663,8 +671,9 @@ class VideoMattes(_LazyFile):
                 self._next = -1  # unknown until the first decoded frame tells us
                 return
             except Exception:  # fall back to decoding from the start
-                self._close_handle()
-                c = self._open()
+                pass
+        self._close_handle()  # a fresh demuxer and decoder: cheap, and immune to EOF state
+        c = self._open()
         self._iter = c.decode(self._stream)
         self._next = 0
 
@@ -686,19 +695,21 @@ class VideoMattes(_LazyFile):
                         ) from None
                     k = self._index_of(frame)
                     if k is None:
-                        k = self._next if self._next >= 0 else 0
+                        if self._next < 0:  # no timestamps after a seek: position unknown
+                            self._no_seek = True
+                            break
+                        k = self._next
                     if self._next >= 0 and k < self._next:
                         k = self._next
                     self._next = k + 1
                     if k < index:
                         continue
-                    if k > index:  # seek overshot (missing keyframe index): decode from the start
+                    if k > index:  # seek overshot (bad keyframe index): decode from the start from now on
+                        self._no_seek = True
                         break
                     return self._convert(frame, index)
             except av.error.FFmpegError as exc:
                 raise FormatError(f"frame {index}: decoding failed ({exc})", self.path) from exc
-            self._close_handle()
-            self._open()
             self._restart(0)
         raise FormatError(f"frame {index}: cannot be located in the video", self.path)
 
