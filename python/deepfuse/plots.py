@@ -1,0 +1,489 @@
+"""Report plots: per-joint errors, errors along a sequence, 3D skeleton overlays, MCV slices
+beside mattes, training curves.
+
+Every function renders with matplotlib's Agg canvas on a private :class:`~matplotlib.figure.Figure`
+(no pyplot, so the caller's backend and open figures are untouched, and it works headless and in
+threads), writes a PNG atomically (temp file + rename) and returns its :class:`~pathlib.Path`.
+The image is exactly ``figsize * dpi`` pixels. Errors are in mm, positions in world mm (+z up).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
+
+from . import skeleton
+from .errors import ShapeError
+from .metrics import _atomic_write
+
+__all__ = [
+    "plot_per_joint_errors",
+    "plot_sequence_errors",
+    "plot_skeletons",
+    "plot_mcv_slices",
+    "plot_training_curves",
+    "load_jsonl",
+]
+
+_GT_COLOR = "black"
+_METHOD_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown",
+                  "tab:pink", "tab:olive", "tab:cyan", "tab:gray")  # fmt: skip
+_LABEL = {"mpjpe": "MPJPE", "pa_mpjpe": "PA-MPJPE"}
+
+
+def _color(i: int) -> str:
+    return _METHOD_COLORS[i % len(_METHOD_COLORS)]
+
+
+def _new_figure(figsize: tuple[float, float], dpi: float, layout: str | None = "constrained") -> Figure:
+    fig = Figure(figsize=figsize, dpi=dpi, layout=layout)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path: str | os.PathLike, dpi: float) -> Path:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    return _atomic_write(path, buf.getvalue())
+
+
+def _array(x: Any, name: str, ndim: int | None = None) -> np.ndarray:
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ShapeError(f"{name}: expected a numeric array ({exc})") from exc
+    if ndim is not None and a.ndim != ndim:
+        raise ShapeError(f"{name}: expected {ndim} dimensions, got shape {a.shape}")
+    return a
+
+
+# ------------------------------------------------------------------------------------------------
+# Per-joint bars
+# ------------------------------------------------------------------------------------------------
+
+
+def plot_per_joint_errors(
+    errors: Mapping[str, Any],
+    path: str | os.PathLike,
+    *,
+    joint_names: Sequence[str] | None = None,
+    joint_set: str | None = None,
+    metric: str = "mpjpe",
+    methods: Sequence[str] | None = None,
+    title: str | None = None,
+    figsize: tuple[float, float] = (11.0, 4.5),
+    dpi: float = 100,
+) -> Path:
+    """Grouped bars of the mean error per joint, several methods side by side.
+
+    errors : either a result of :func:`deepfuse.metrics.evaluate_predictions` (then
+        ``joint_set`` (default: the first), ``metric`` and ``methods`` select what is drawn and
+        the joint names come from it), or a mapping ``method -> (J,)`` mean errors in mm with
+        ``joint_names`` (J names; default ``j0..``).
+    The legend gives each method's mean over the joints. Returns the PNG path.
+    """
+    if "results" in errors and isinstance(errors.get("results"), Mapping):
+        res = errors["results"]
+        methods = list(methods) if methods is not None else list(res)
+        first = res[methods[0]]
+        joint_set = joint_set if joint_set is not None else next(iter(first))
+        pj = {m: res[m][joint_set][metric]["per_joint"] for m in methods}
+        names = list(pj[methods[0]])
+        values = {m: np.array([pj[m][n]["value"] for n in names], dtype=float) for m in methods}
+        grid = errors.get("meta", {}).get("grid_centre")
+        if title is None:
+            title = f"{_LABEL.get(metric, metric)} per joint ({joint_set})" + (f", grid centre: {grid}" if grid else "")
+    else:
+        methods = list(methods) if methods is not None else list(errors)
+        values = {m: _array(errors[m], f"errors[{m!r}]", 1) for m in methods}
+        nj = len(values[methods[0]])
+        for m, v in values.items():
+            if len(v) != nj:
+                raise ShapeError(f"errors[{m!r}]: {len(v)} joints, expected {nj} like {methods[0]!r}")
+        names = list(joint_names) if joint_names is not None else [f"j{i}" for i in range(nj)]
+        if len(names) != nj:
+            raise ShapeError(f"joint_names: expected {nj} names, got {len(names)}")
+        if title is None:
+            title = f"{_LABEL.get(metric, metric)} per joint"
+    if not methods:
+        raise ValueError("errors: needs at least one method")
+
+    fig = _new_figure(figsize, dpi)
+    ax = fig.add_subplot()
+    nj, nm = len(names), len(methods)
+    width = 0.8 / nm
+    x = np.arange(nj)
+    for i, m in enumerate(methods):
+        v = values[m]
+        ax.bar(x - 0.4 + width * (i + 0.5), v, width, color=_color(i), label=f"{m} (mean {np.mean(v):.1f})")
+    ax.set_xticks(x, names, rotation=60, ha="right", fontsize=8)
+    ax.set_xlim(-0.6, nj - 0.4)
+    ax.set_ylabel("error (mm)")
+    ax.set_title(title)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path, dpi)
+
+
+# ------------------------------------------------------------------------------------------------
+# Per-frame error along a sequence
+# ------------------------------------------------------------------------------------------------
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Inclusive (start, end) index pairs of the True runs of a 1-D bool mask."""
+    m = np.concatenate([[False], mask.astype(bool), [False]])
+    d = np.diff(m.astype(np.int8))
+    starts = np.flatnonzero(d == 1)
+    ends = np.flatnonzero(d == -1) - 1
+    return list(zip(starts.tolist(), ends.tolist()))
+
+
+def plot_sequence_errors(
+    errors: Any,
+    path: str | os.PathLike,
+    *,
+    partial: Any = None,
+    frames: Any = None,
+    title: str | None = None,
+    ylabel: str = "mean joint error (mm)",
+    figsize: tuple[float, float] = (11.0, 4.0),
+    dpi: float = 100,
+) -> Path:
+    """Per-frame error along a sequence, partial frames shaded.
+
+    errors : (N,) mm, or a mapping ``method -> (N,)`` mm (e.g. from
+        :meth:`deepfuse.metrics.Evaluator.frame_errors` for the frames of one sequence).
+    partial : optional (N,) bool, True where the frame is partial (some joint outside some
+        camera's image); those frames get a grey band.
+    frames : optional (N,) frame indices for the x axis (default 0..N-1).
+    Returns the PNG path.
+    """
+    series = dict(errors) if isinstance(errors, Mapping) else {"error": errors}
+    if not series:
+        raise ValueError("errors: needs at least one series")
+    series = {k: _array(v, f"errors[{k!r}]", 1) for k, v in series.items()}
+    n = len(next(iter(series.values())))
+    for k, v in series.items():
+        if len(v) != n:
+            raise ShapeError(f"errors[{k!r}]: {len(v)} frames, expected {n}")
+    x = np.arange(n, dtype=float) if frames is None else _array(frames, "frames", 1)
+    if len(x) != n:
+        raise ShapeError(f"frames: expected {n} values, got {len(x)}")
+
+    fig = _new_figure(figsize, dpi)
+    ax = fig.add_subplot()
+    if partial is not None:
+        pm = np.asarray(partial, dtype=bool)
+        if pm.shape != (n,):
+            raise ShapeError(f"partial: expected shape ({n},), got {pm.shape}")
+        half = 0.5 * (float(np.median(np.diff(x))) if n > 1 else 1.0)
+        for i, (a, b) in enumerate(_runs(pm)):
+            ax.axvspan(x[a] - half, x[b] + half, color="0.6", alpha=0.3, lw=0,
+                       label=f"partial frames ({int(pm.sum())})" if i == 0 else None)  # fmt: skip
+    for i, (k, v) in enumerate(series.items()):
+        ax.plot(x, v, color=_color(i), lw=1.2, label=f"{k} (mean {v.mean():.1f})",
+                marker="." if n <= 60 else None)  # fmt: skip
+    ax.set_xlabel("frame")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title or "error along the sequence")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper right")
+    return _save(fig, path, dpi)
+
+
+# ------------------------------------------------------------------------------------------------
+# 3D skeleton overlays
+# ------------------------------------------------------------------------------------------------
+
+
+def _check_pose(a: Any, name: str, parents: Sequence[int]) -> np.ndarray:
+    p = _array(a, name)
+    if p.ndim == 2:
+        p = p[None]
+    if p.ndim != 3 or p.shape[-1] != 3:
+        raise ShapeError(f"{name}: expected shape (N, J, 3), got {p.shape}")
+    if p.shape[1] != len(parents):
+        raise ShapeError(f"{name}: {p.shape[1]} joints but parents has {len(parents)} entries")
+    return p
+
+
+def plot_skeletons(
+    gt: Any,
+    predictions: Mapping[str, Any] | None,
+    path: str | os.PathLike,
+    *,
+    frames: Sequence[int] | None = None,
+    parents: Sequence[int] | None = None,
+    max_frames: int = 4,
+    ncols: int | None = None,
+    titles: Sequence[str] | None = None,
+    elev: float = 15.0,
+    azim: float = -60.0,
+    panel_size: float = 3.6,
+    dpi: float = 100,
+) -> Path:
+    """3D skeletons of ground truth and predictions overlaid, a few frames in a grid.
+
+    gt : (N, J, 3) world mm (+z up); predictions : mapping ``name -> (N, J, 3)`` mm (e.g.
+    ``{"vision only": ..., "fusion": ...}``), may be None or empty.
+    frames : indices into N to show (default: ``max_frames`` evenly spaced frames).
+    parents : parent index per joint, -1 for a root (default
+    :data:`deepfuse.skeleton.TC_PARENTS`; pass your own for Human3.6M or other skeletons).
+    Ground truth is drawn in black, each prediction in its own colour; every panel has equal
+    axis scales. Returns the PNG path.
+    """
+    parents = tuple(skeleton.TC_PARENTS if parents is None else (int(p) for p in parents))
+    g = _check_pose(gt, "gt", parents)
+    preds = {k: _check_pose(v, f"predictions[{k!r}]", parents) for k, v in (predictions or {}).items()}
+    for k, v in preds.items():
+        if v.shape != g.shape:
+            raise ShapeError(f"predictions[{k!r}]: expected shape {g.shape} like gt, got {v.shape}")
+    n = g.shape[0]
+    if frames is None:
+        frames = np.unique(np.linspace(0, n - 1, min(max_frames, n)).round().astype(int)).tolist()
+    frames = [int(f) for f in frames]
+    if not frames:
+        raise ValueError("frames: needs at least one frame")
+    for f in frames:
+        if not 0 <= f < n:
+            raise ShapeError(f"frames: index {f} out of range for {n} frames")
+    if titles is not None and len(titles) != len(frames):
+        raise ShapeError(f"titles: expected {len(frames)} titles, got {len(titles)}")
+    cols = ncols or min(len(frames), 4)
+    rows = math.ceil(len(frames) / cols)
+    # 3D axes and constrained layout clip titles: place the panels by hand.
+    height = (panel_size + 0.5) * rows
+    fig = _new_figure((panel_size * cols, height), dpi, layout=None)
+    fig.subplots_adjust(left=0.01, right=0.97, bottom=0.03, top=1 - 0.45 / height, wspace=0.08, hspace=0.25)
+    bones = [(j, p) for j, p in enumerate(parents) if p >= 0]
+    for pi, f in enumerate(frames):
+        ax = fig.add_subplot(rows, cols, pi + 1, projection="3d")
+        layers = [("ground truth", g[f], _GT_COLOR, 2.2)] + [
+            (k, v[f], _color(i), 1.5) for i, (k, v) in enumerate(preds.items())
+        ]
+        for label, pose, color, lw in layers:
+            for bi, (j, p) in enumerate(bones):
+                seg = pose[[p, j]]
+                ax.plot(seg[:, 0], seg[:, 1], seg[:, 2], color=color, lw=lw,
+                        label=label if bi == 0 else None)  # fmt: skip
+            ax.scatter(pose[:, 0], pose[:, 1], pose[:, 2], color=color, s=6, depthshade=False)
+        pts = np.concatenate([lay[1] for lay in layers])
+        mid = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+        half = 0.5 * float((pts.max(axis=0) - pts.min(axis=0)).max()) * 1.05 or 1.0
+        ax.set_xlim(mid[0] - half, mid[0] + half)
+        ax.set_ylim(mid[1] - half, mid[1] + half)
+        ax.set_zlim(mid[2] - half, mid[2] + half)
+        ax.set_box_aspect((1, 1, 1))
+        ax.view_init(elev=elev, azim=azim)
+        for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+            axis.set_major_locator(MaxNLocator(4))
+        ax.tick_params(labelsize=6)
+        ax.set_xlabel("x (mm)", fontsize=7)
+        ax.set_ylabel("y (mm)", fontsize=7)
+        ax.set_zlabel("z (mm)", fontsize=7)
+        if titles is not None:
+            ax.set_title(str(titles[pi]), fontsize=9)
+        else:
+            errs = "  ".join(f"{k}: {np.linalg.norm(v[f] - g[f], axis=-1).mean():.0f}" for k, v in preds.items())
+            ax.set_title(f"frame {f}" + (f"\n{errs} mm" if errs else ""), fontsize=8)
+        if pi == 0:
+            ax.legend(fontsize=7, loc="upper left")
+    return _save(fig, path, dpi)
+
+
+# ------------------------------------------------------------------------------------------------
+# MCV slices beside mattes
+# ------------------------------------------------------------------------------------------------
+
+
+def _thumb(img: np.ndarray, max_side: int = 480) -> np.ndarray:
+    step = max(1, int(math.ceil(max(img.shape) / max_side)))
+    return img[::step, ::step]
+
+
+def plot_mcv_slices(
+    mattes: Any,
+    mcv: Any,
+    path: str | os.PathLike,
+    *,
+    hull: Any = None,
+    mode: str = "both",
+    slice_index: int | None = None,
+    camera_names: Sequence[str] | None = None,
+    panel_size: float = 2.2,
+    dpi: float = 100,
+) -> Path:
+    """Each camera's matte above slices of that camera's MCV channel (and of the fused hull).
+
+    mattes : (K, H, W) or a list of K (H_k, W_k) arrays (any numeric dtype; shown in grey).
+    mcv : (K, R, R, R) multi-channel volume indexed ``[k, i, j, kz]`` (grid x, y, z).
+    hull : optional (R, R, R) fused visual hull (binary or probabilistic), an extra column.
+    mode : ``"mid"`` (the z-slice ``slice_index``, default ``R // 2``), ``"max"`` (maximum over
+        z, a top view) or ``"both"`` (one row of each). Slices are drawn with grid x to the right
+        and grid y up. Returns the PNG path.
+    """
+    if mode not in ("mid", "max", "both"):
+        raise ValueError(f"mode: expected 'mid', 'max' or 'both', got {mode!r}")
+    vol = np.asarray(mcv)
+    if vol.ndim != 4 or not (vol.shape[1] == vol.shape[2] == vol.shape[3]):
+        raise ShapeError(f"mcv: expected shape (K, R, R, R), got {vol.shape}")
+    k, r = vol.shape[0], vol.shape[1]
+    mats = [np.asarray(m) for m in mattes]
+    if len(mats) != k:
+        raise ShapeError(f"mattes: {len(mats)} cameras but mcv has {k} channels")
+    for i, m in enumerate(mats):
+        if m.ndim != 2:
+            raise ShapeError(f"mattes[{i}]: expected (H, W), got shape {m.shape}")
+    h = None
+    if hull is not None:
+        h = np.asarray(hull, dtype=np.float64)
+        if h.shape != (r, r, r):
+            raise ShapeError(f"hull: expected shape ({r}, {r}, {r}) like mcv, got {h.shape}")
+    names = list(camera_names) if camera_names is not None else [f"cam{i + 1}" for i in range(k)]
+    if len(names) != k:
+        raise ShapeError(f"camera_names: expected {k} names, got {len(names)}")
+    zi = r // 2 if slice_index is None else int(slice_index)
+    if not 0 <= zi < r:
+        raise ShapeError(f"slice_index: {zi} out of range for resolution {r}")
+
+    kinds = ["mid", "max"] if mode == "both" else [mode]
+    ncols = k + (1 if h is not None else 0)
+    nrows = 1 + len(kinds)
+    fig = _new_figure((panel_size * ncols, panel_size * nrows * 0.95 + 0.3), dpi)
+    axes = fig.subplots(nrows, ncols, squeeze=False)
+    for c in range(ncols):
+        ax = axes[0, c]
+        if c < k:
+            m = _thumb(mats[c].astype(np.float32))
+            top = max(1.0, float(m.max()))
+            ax.imshow(m, cmap="gray", vmin=0, vmax=top, interpolation="nearest")
+            ax.set_title(f"{names[c]} matte", fontsize=8)
+        else:
+            ax.text(0.5, 0.5, "fused hull", ha="center", va="center", fontsize=9)
+            ax.set_axis_off()
+        ax.set_xticks([])
+        ax.set_yticks([])
+        for ri, kind in enumerate(kinds, start=1):
+            ax = axes[ri, c]
+            src = vol[c].astype(np.float32) if c < k else h
+            img = src[:, :, zi] if kind == "mid" else src.max(axis=2)
+            vmax = 1.0 if c < k else max(1e-9, float(h.max()))
+            ax.imshow(img.T, origin="lower", cmap="gray" if c < k else "viridis", vmin=0, vmax=vmax,
+                      interpolation="nearest")  # fmt: skip
+            label = f"z-slice {zi}" if kind == "mid" else "max over z"
+            ax.set_title(f"{names[c] if c < k else 'hull'}: {label}", fontsize=7)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if c == 0:
+                ax.set_ylabel("grid y", fontsize=7)
+            if ri == nrows - 1:
+                ax.set_xlabel("grid x", fontsize=7)
+    return _save(fig, path, dpi)
+
+
+# ------------------------------------------------------------------------------------------------
+# Training curves
+# ------------------------------------------------------------------------------------------------
+
+
+def load_jsonl(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """Read a JSON-lines log (one object per line; blank lines skipped)."""
+    out = []
+    with open(path, encoding="utf-8") as fh:
+        for lineno, line in enumerate(fh, start=1):
+            if line.strip():
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError as exc:
+                    from .errors import FormatError
+
+                    raise FormatError(f"not valid JSON ({exc.msg})", path, lineno) from exc
+                if isinstance(rec, dict):
+                    out.append(rec)
+    return out
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def plot_training_curves(
+    records: Iterable[Mapping[str, Any]] | str | os.PathLike,
+    path: str | os.PathLike,
+    *,
+    x: str = "step",
+    keys: Sequence[str] | None = None,
+    logy: bool | str | Iterable[str] = "auto",
+    title: str | None = None,
+    panel_size: tuple[float, float] = (4.0, 3.0),
+    dpi: float = 100,
+) -> Path:
+    """One panel per logged quantity against ``x`` (``step`` by default).
+
+    records : a list of dicts (e.g. ``{"step": 100, "loss": 1.2e4, "val_mpjpe": 48.0}``) or the
+        path of a JSON-lines file of them. A record may lack some keys (validation runs only now
+        and then); a record without ``x`` uses its position in the list.
+    keys : quantities to plot (default: every numeric key except ``x``, in first-seen order).
+    logy : ``"auto"`` (log scale for keys containing "loss" and for ``lr``, where all positive),
+        True/False for all panels, or the collection of keys to draw on a log scale.
+    Returns the PNG path.
+    """
+    if isinstance(records, (str, os.PathLike)):
+        records = load_jsonl(records)
+    recs = [dict(r) for r in records]
+    if not recs:
+        raise ValueError("records: no training records to plot")
+    if keys is None:
+        keys = []
+        for rec in recs:
+            for k, v in rec.items():
+                if k != x and k not in keys and _is_number(v):
+                    keys.append(k)
+    keys = list(keys)
+    if not keys:
+        raise ValueError(f"records: no numeric quantities besides {x!r}")
+    nk = len(keys)
+    cols = min(nk, 3)
+    rows = math.ceil(nk / cols)
+    fig = _new_figure((panel_size[0] * cols, panel_size[1] * rows + (0.3 if title else 0)), dpi)
+    if title:
+        fig.suptitle(title)
+    for i, key in enumerate(keys):
+        ax = fig.add_subplot(rows, cols, i + 1)
+        xs, ys = [], []
+        for pos, rec in enumerate(recs):
+            v = rec.get(key)
+            if _is_number(v) and math.isfinite(float(v)):
+                xv = rec.get(x, pos)
+                xs.append(float(xv) if _is_number(xv) else float(pos))
+                ys.append(float(v))
+        if ys:
+            ax.plot(xs, ys, color=_color(i), lw=1.2, marker="." if len(ys) <= 50 else None)
+            if logy == "auto":
+                low = key.lower()
+                log = ("loss" in low or low == "lr" or low.startswith("lr_")) and min(ys) > 0
+            elif isinstance(logy, bool):
+                log = logy and min(ys) > 0
+            else:
+                log = key in set(logy) and min(ys) > 0
+            if log:
+                ax.set_yscale("log")
+            ax.set_title(f"{key} (last {ys[-1]:.4g})", fontsize=9)
+        else:
+            ax.set_title(f"{key} (no values)", fontsize=9)
+        ax.set_xlabel(x, fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    return _save(fig, path, dpi)
