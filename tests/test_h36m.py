@@ -366,6 +366,7 @@ def test_cdf_poses_and_joint_subsets(tmp_path):
     got = load_poses(p)
     assert got.shape == (9, 32, 3) and got.dtype == np.float64
     np.testing.assert_array_equal(got, poses)
+    assert h36m.count_pose_frames(p) == 9
     j17, j14 = select_joints(got, 17), select_joints(got, 14)
     assert j17.shape == (9, 17, 3) and j14.shape == (9, 14, 3)
     # joint j of the fixture has y = 2000 + j: the subset's y values are the index lists

@@ -24,6 +24,15 @@ Conventions of this module:
   every mismatch is reported in :attr:`H36M.issues`.
 * Protocol strides are taken per sequence from frame 0 (frames 0, 64, 128, ... for testing;
   0, 5, 10, ... for training).
+* Sequence names are the original file names. The literature names trials by metadata.xml's
+  numbering ("Greeting-2"), which does not follow the file names; every lookup accepts either
+  spelling for the sequences that matter (:data:`DAMAGED_SEQUENCES`, S11 "Directions-2"), and
+  ``-``/``_``/space and ``Photo``/``TakingPhoto``, ``WalkDog``/``WalkingDog`` interchangeably.
+* Damaged sequences (S9 "Greeting" = Greeting-2, "SittingDown 1" = SittingDown-2,
+  "Waiting 1" = Waiting-1) are left out of both splits by default (``exclude_damaged``).
+* S11 "Directions" (= Directions-2) has no usable camera 54138969: by default its records carry
+  the other three cameras (``missing_camera="skip_camera"``); ``"skip_sequence"`` drops it,
+  ``"error"`` refuses. Either way it is listed in :attr:`H36M.issues`.
 """
 
 from __future__ import annotations
@@ -37,7 +46,7 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping, Sequence
+from typing import Any, Iterable, Iterator, Mapping
 
 import numpy as np
 
@@ -64,6 +73,7 @@ __all__ = [
     "VideoMattes",
     "open_mattes",
     "load_poses",
+    "count_pose_frames",
     "select_joints",
     "action_of",
     "normalize_sequence_name",
@@ -656,10 +666,6 @@ class VideoMattes(_LazyFile):
             return None
         return int(round((frame.pts - self._start) * self._tb * self._rate))
 
-    def _decode(self) -> Iterator:
-        c = self._open()
-        return c.decode(self._stream)
-
     def _restart(self, target: int) -> None:
         """Position the decoder at or before frame ``target``."""
         if target > 0 and not self._no_seek:
@@ -801,6 +807,25 @@ def load_poses(path: str | os.PathLike) -> np.ndarray:
     return out
 
 
+def count_pose_frames(path: str | os.PathLike) -> int:
+    """Number of frames N of a ``D3_Positions`` CDF, read from the variable's header (the data are
+    only loaded, and checked, when the header is not the usual one record of N x 96)."""
+    import cdflib
+
+    p = Path(path)
+    if not p.is_file():
+        raise FormatError("pose file not found", p)
+    try:
+        cdf = cdflib.CDF(str(p))
+        inq = cdf.varinq("Pose")
+        dims, last = list(inq.Dim_Sizes), int(inq.Last_Rec)
+    except Exception:
+        return int(load_poses(p).shape[0])  # raises the precise FormatError
+    if len(dims) == 2 and dims[1] == 3 * H36M_NUM_JOINTS_RAW and last == 0:
+        return int(dims[0])
+    return int(load_poses(p).shape[0])
+
+
 def select_joints(joints: np.ndarray, subset: int | str = 17) -> np.ndarray:
     """(..., 32, 3) -> (..., 17, 3) (``subset=17``, :data:`deepfuse.skeleton.H36M_17`) or
     (..., 14, 3) (``subset=14``, the authors' :data:`deepfuse.skeleton.H36M_14`); 32 returns a copy."""
@@ -894,6 +919,8 @@ class H36M:
         ``(subject, name)`` pairs; names are matched tolerantly (:func:`normalize_sequence_name`,
         and the metadata.xml trial numbering of the known sequences).
     check_shapes : check each matte's (H, W) against its camera's image size.
+    max_open_files : matte files kept open at once (least recently used are closed).
+    pose_cache : sequences whose (N, 32, 3) poses are kept in memory (least recently used dropped).
 
     Everything found (missing cameras, damaged sequences, sequences without poses, frame-count
     mismatches once lengths are computed) is listed in :attr:`issues` and logged.
@@ -914,6 +941,7 @@ class H36M:
         extra_exclude: Iterable[str | tuple[str, str]] = (),
         check_shapes: bool = True,
         max_open_files: int = 32,
+        pose_cache: int = 64,
     ) -> None:
         self.root = Path(root)
         if not self.root.is_dir():
@@ -928,6 +956,7 @@ class H36M:
         self.exclude_damaged = bool(exclude_damaged)
         self.check_shapes = bool(check_shapes)
         self.max_open_files = max(1, int(max_open_files))
+        self.pose_cache = max(1, int(pose_cache))
         self.issues: list[str] = []
 
         if cameras is None:
@@ -1094,7 +1123,7 @@ class H36M:
         seq = self.sequence(subject, name)
         if seq.key in self._lengths:
             return self._lengths[seq.key]
-        counts = {"poses": int(self.poses(seq.subject, seq.name).shape[0])}
+        counts = {"poses": count_pose_frames(seq.pose_path)}
         for cam in seq.cameras:
             counts[cam] = len(self._reader(seq, cam))
         n = min(counts.values())
@@ -1114,7 +1143,7 @@ class H36M:
             arr = load_poses(seq.pose_path)
             arr.setflags(write=False)
             self._poses[seq.key] = arr
-            while len(self._poses) > 16:
+            while len(self._poses) > self.pose_cache:
                 self._poses.popitem(last=False)
         else:
             self._poses.move_to_end(seq.key)
