@@ -462,6 +462,8 @@ def test_protocol_frames_hand_counted(h36m_root, ds):
     ex = H36M(h36m_root, JSON, extra_exclude=["S11/Directions-2", ("S1", "sitting_2")])
     assert ex.frames(1, "test") == [("S11", "Phoning 2", 0)]
     assert len(ex.frames(1, "train")) == 26 + 13
+    assert not any("matches no sequence" in m for m in ex.issues)
+    assert any("S9/'waiting 2' matches no sequence" in m for m in H36M(h36m_root, JSON, extra_exclude=["S9/Waiting-2"]).issues)
     with pytest.raises(ValueError):
         ds.frames(3, "test")
     with pytest.raises(ValueError):

@@ -992,6 +992,9 @@ class H36M:
         for s in self.subjects:
             self.sequences.extend(self._scan_subject(s))
         self._by_key = {q.key: q for q in self.sequences}
+        for key in sorted(self._exclude):
+            if not any(self._matches(q.subject, q.name, {key}) for q in self.sequences):
+                self._issue(f"extra_exclude {key[0]}/{key[1]!r} matches no sequence on disk")
         self._lengths: dict[tuple[str, str], int] = {}
         self._readers: OrderedDict[Path, MatMattes | VideoMattes] = OrderedDict()
         self._poses: OrderedDict[tuple[str, str], np.ndarray] = OrderedDict()
