@@ -478,3 +478,19 @@ def test_format_table():
     assert "### By camera subset" not in text  # a single group adds nothing to the overall table
     small = M.format_table(r, joint_sets=["tc16"], metrics=["mpjpe"], groups=False)
     assert "### By" not in small and "stage1" in small
+
+
+def test_camera_subsets_on_the_same_frames():
+    rng = np.random.default_rng(13)
+    gt = _poses(rng, n=10)
+    ev = M.Evaluator(stride=3)
+    for name, noise in (("all8", 10.0), ("cams1-4", 30.0)):
+        kept = ev.add({"fusion": gt + rng.normal(size=gt.shape) * noise}, gt,
+                      {"subject": "S1", "sequence": "walking2", "camera_subset": name})  # fmt: skip
+        assert kept == 4  # frames 0, 3, 6, 9 for each subset
+    r = ev.result()
+    groups = r["results"]["fusion"]["tc21"]["mpjpe"]["groups"]["camera_subset"]
+    assert list(groups) == ["all8", "cams1-4"] and groups["all8"]["count"] == 4
+    assert groups["all8"]["value"] < groups["cams1-4"]["value"]
+    assert r["meta"]["camera_subsets"] == ["all8", "cams1-4"]
+    assert list(ev.frame_meta()["frame"]) == [0, 3, 6, 9] * 2

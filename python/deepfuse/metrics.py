@@ -422,10 +422,15 @@ class Evaluator:
 
     Frame metadata (:data:`META_FIELDS`): ``subject``, ``sequence``, ``action`` (default: the
     sequence without its take number, :func:`action_of`), ``frame`` (index within the sequence;
-    default: a running count per subject and sequence), ``partial`` (bool: some joint outside some
+    default: a running count, see below), ``partial`` (bool: some joint outside some
     camera's image), ``seen`` (bool), ``camera_subset`` (name), ``grid_centre`` (``gt``/``hull``/
     ``previous``). Missing fields are allowed; a breakdown kind is reported only for frames that
     carry its fields.
+
+    To compare camera subsets (or grid-centre modes) on the same frames, add the frames once per
+    subset with its ``camera_subset`` name: the ``camera_subset`` breakdown is the comparison (the
+    overall numbers then pool the subsets). The default frame counter runs separately per
+    (subject, sequence, camera subset, grid-centre mode), so the stride picks the same frames.
     """
 
     def __init__(
@@ -556,9 +561,16 @@ class Evaluator:
             (str(a) if a is not None else (action_of(s) if s is not None else None))
             for a, s in zip(cols["action"], sequence)
         ]
+        cams = [
+            str(v) if v is not None else self.default_camera_subset for v in cols["camera_subset"]
+        ]
+        grid = [
+            str(v) if v is not None else (self.default_grid_centre or "unspecified")
+            for v in cols["grid_centre"]
+        ]
         frame: list[int] = []
         for i, f in enumerate(cols["frame"]):
-            key = (subject[i], sequence[i])
+            key = (subject[i], sequence[i], cams[i], grid[i])
             if f is None:
                 f = self._counters.get(key, 0)
             else:
@@ -574,13 +586,6 @@ class Evaluator:
                 (sv if sv is not None else (None if s is None else _subject_key(s) in self.seen_subjects))
                 for sv, s in zip(seen, subject)
             ]
-        cams = [
-            str(v) if v is not None else self.default_camera_subset for v in cols["camera_subset"]
-        ]
-        grid = [
-            str(v) if v is not None else (self.default_grid_centre or "unspecified")
-            for v in cols["grid_centre"]
-        ]
 
         keep = np.array([f % self.stride == 0 for f in frame], dtype=bool)
         idx = np.flatnonzero(keep)
