@@ -1,0 +1,604 @@
+"""The DeepFuse network (Huang et al., WACV 2020) in PyTorch: one file, one config dataclass.
+
+Pipeline (DESIGN section 1)::
+
+    MCV (B, K, R, R, R)  --stage 1: stem + residual 3D blocks + 3D hourglass-->  heatmaps1 (B, J, D, D, D)
+    heatmaps1 --soft-argmax--> J1 (B, J, 3)
+    J1 (start joints) + IMU bone directions (B, 13, 3) --IMU-bone layer--> bones (B, 13, D, D, D)
+    [pooled MCV, heatmaps1, bones] --stage 2: hourglass--> heatmaps2 --soft-argmax--> J2 (B, J, 3)
+
+Frames and units (a contract with the training code)
+----------------------------------------------------
+Everything here lives in the **grid-local frame**: millimetres relative to the grid centre, along
+the grid's own axes, ``local = Rz(yaw)^T (p_world - center)``. Bone directions must be given in
+the same frame (``VoxelGrid.to_grid_frame``). Voxel index ``i`` of a grid of resolution ``R`` and
+voxel size ``s`` has local coordinate ``(i - (R-1)/2) * s`` -- DESIGN's voxel-centre formula with
+centre 0 and yaw 0, so ``VoxelGrid(center, yaw, D, s).to_world(idx)`` maps heatmap indices to world
+mm and ``to_world(local_to_index(local, D, s))`` maps local predictions to world mm. The heatmap
+grid of an input grid ``(R, s)`` is ``(D, s * R / D)``, i.e. ``grid.downsample(R // D)``.
+
+Quick start::
+
+    cfg = DeepFuseConfig.small()
+    net = DeepFuse(cfg)
+    out = net(mcv, bone_dirs)              # mcv (B, 8, 32, 32, 32) uint8, bone_dirs (B, 13, 3)
+    loss = net.loss(out, target_local)     # target_local (B, 21, 3) mm
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .skeleton import IMU_BONE_START
+
+__all__ = [
+    "DeepFuseConfig",
+    "DeepFuse",
+    "soft_argmax_3d",
+    "hard_argmax_3d",
+    "index_to_local",
+    "local_to_index",
+    "bone_volumes",
+    "gaussian_heatmaps",
+    "heatmap_mse_loss",
+    "pose_loss",
+]
+
+HEADS = ("soft", "hard", "fc")
+
+
+# ----------------------------------------------------------------------------------------------
+# Pure functions: index <-> local mm, soft/hard argmax, bone volumes, Gaussian targets, losses
+# ----------------------------------------------------------------------------------------------
+
+
+def index_to_local(idx: Any, resolution: int, voxel_size: float) -> Any:
+    """Continuous voxel indices -> grid-local mm: ``(idx - (resolution - 1) / 2) * voxel_size``.
+
+    idx : (..., 3) tensor or array of ``(i, j, k)``. Returns the same shape and type, in mm.
+    """
+    return (idx - (resolution - 1) / 2.0) * voxel_size
+
+
+def local_to_index(local: Any, resolution: int, voxel_size: float) -> Any:
+    """Grid-local mm -> continuous voxel indices; exact inverse of :func:`index_to_local`.
+
+    local : (..., 3) tensor or array in mm. Returns (..., 3) continuous ``(i, j, k)``.
+    """
+    return local / voxel_size + (resolution - 1) / 2.0
+
+
+def _check_heatmaps(heatmaps: torch.Tensor, name: str = "heatmaps") -> None:
+    if not isinstance(heatmaps, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(heatmaps).__name__}")
+    if heatmaps.dim() != 5:
+        raise ValueError(f"{name}: expected shape (B, J, D, D, D), got {tuple(heatmaps.shape)}")
+
+
+def soft_argmax_3d(heatmaps: torch.Tensor, theta: float = 3.0) -> torch.Tensor:
+    """Differentiable 3D soft-argmax: ``sum_v softmax(theta * h)_v * index_v``.
+
+    heatmaps : (B, J, D1, D2, D3) float, unnormalised scores.
+    theta : softmax temperature multiplier (paper default 3; larger -> closer to hard argmax).
+    Returns (B, J, 3) continuous voxel indices ``(i, j, k)`` in the heatmap's index space, in
+    the heatmap's dtype (float32 and float64 are computed in their own precision, lower
+    precisions in float32). Convert to mm with :func:`index_to_local`.
+    """
+    _check_heatmaps(heatmaps)
+    b, j, d1, d2, d3 = heatmaps.shape
+    h = heatmaps if heatmaps.dtype in (torch.float32, torch.float64) else heatmaps.float()
+    p = torch.softmax(theta * h.reshape(b, j, -1), dim=-1).reshape(b, j, d1, d2, d3)
+    coords = []
+    for axis, n in ((2, d1), (3, d2), (4, d3)):
+        other = tuple(a for a in (2, 3, 4) if a != axis)
+        marginal = p.sum(dim=other)  # (B, J, n)
+        coords.append(marginal @ torch.arange(n, device=p.device, dtype=p.dtype))
+    return torch.stack(coords, dim=-1)
+
+
+def hard_argmax_3d(heatmaps: torch.Tensor) -> torch.Tensor:
+    """Index of each heatmap's maximum (first one on ties), not differentiable.
+
+    heatmaps : (B, J, D1, D2, D3). Returns (B, J, 3) float32 indices ``(i, j, k)`` (whole numbers).
+    """
+    _check_heatmaps(heatmaps)
+    b, j, d1, d2, d3 = heatmaps.shape
+    flat = heatmaps.detach().reshape(b, j, -1).argmax(dim=-1)
+    i = flat // (d2 * d3)
+    jj = (flat // d3) % d2
+    k = flat % d3
+    return torch.stack([i, jj, k], dim=-1).to(torch.float32)
+
+
+def _axis_centres(resolution: int, voxel_size: float, like: torch.Tensor) -> torch.Tensor:
+    """(resolution,) local mm voxel-centre coordinates along one axis, dtype/device of ``like``."""
+    idx = torch.arange(resolution, device=like.device, dtype=like.dtype)
+    return index_to_local(idx, resolution, voxel_size)
+
+
+def bone_volumes(
+    starts: torch.Tensor,
+    directions: torch.Tensor,
+    resolution: int,
+    voxel_size: float,
+    radius: float,
+    max_length: float | None = None,
+    soft: bool = False,
+    temperature: float = 17.5,
+) -> torch.Tensor:
+    """The IMU-bone layer: one volume per bone ray on a centred, unrotated grid (batched, torch).
+
+    starts : (..., 3) ray start points (the bone's start joint), grid-local mm.
+    directions : (..., 3) bone directions in the grid-local frame, same shape as ``starts``. They
+        are normalised here; a zero row means "no IMU" and gives an all-zero volume.
+    resolution, voxel_size : the grid (``D`` voxels of ``voxel_size`` mm, centre 0, yaw 0).
+    radius : mm. max_length : None for a half-line, else the ray is the segment ``t in [0, L]``
+        (a capsule). soft, temperature : see below.
+    Returns (..., D, D, D) volumes on the inputs' device, in their floating dtype (float32 for
+    integer inputs), indexed ``[..., i, j, k]``.
+
+    With ``soft=False`` a voxel is 1 iff the distance from its centre to the half-line
+    ``{a + t d : t >= 0}`` (or the segment) is <= ``radius``: a round cap at the start joint.
+    It is computed in float64 and equals ``deepfuse.bone_cylinders(starts, directions,
+    VoxelGrid((0, 0, 0), 0.0, D, voxel_size), radius, max_length)`` except for voxels whose
+    distance is within ~1e-6 mm of the radius. No gradient flows (inputs are detached).
+
+    With ``soft=True`` the value is ``sigmoid((radius - distance) / temperature)`` (temperature
+    in mm), differentiable with respect to ``starts``; thresholding it at 0.5 gives the binary
+    volume (up to rounding at the boundary).
+    """
+    if not isinstance(starts, torch.Tensor) or not isinstance(directions, torch.Tensor):
+        raise TypeError("bone_volumes: starts and directions must be torch tensors")
+    if starts.shape != directions.shape or starts.shape[-1:] != (3,):
+        raise ValueError(
+            f"bone_volumes: starts and directions must both have shape (..., 3), got "
+            f"{tuple(starts.shape)} and {tuple(directions.shape)}"
+        )
+    if not radius >= 0:
+        raise ValueError(f"bone_volumes: radius must be >= 0 mm, got {radius}")
+    if max_length is not None and not max_length >= 0:
+        raise ValueError(f"bone_volumes: max_length must be None or >= 0 mm, got {max_length}")
+    if soft and not temperature > 0:
+        raise ValueError(f"bone_volumes: temperature must be > 0 mm, got {temperature}")
+    out_dtype = starts.dtype if starts.is_floating_point() else torch.float32
+    lead = starts.shape[:-1]
+    a = starts.reshape(-1, 3).to(torch.float64)
+    d = directions.reshape(-1, 3).detach().to(torch.float64)
+    if not soft:
+        a = a.detach()
+    norm = d.norm(dim=-1, keepdim=True)
+    present = (norm[:, 0] > 0).to(torch.float64)
+    d = d / norm.clamp_min(1e-300)
+    c = _axis_centres(resolution, voxel_size, a)  # (D,)
+    v = c[None, None, :] - a[:, :, None]  # (M, 3, D): per-axis offsets of voxel centres from a
+    # Everything is separable per axis: t = sum_x v_x d_x and |v|^2 = sum_x v_x^2.
+    tv = v * d[:, :, None]
+    t = tv[:, 0, :, None, None] + tv[:, 1, None, :, None] + tv[:, 2, None, None, :]  # (M, D, D, D)
+    v2 = v * v
+    vv = v2[:, 0, :, None, None] + v2[:, 1, None, :, None] + v2[:, 2, None, None, :]
+    tc = t.clamp(min=0.0) if max_length is None else t.clamp(0.0, float(max_length))
+    # |v - tc d|^2 with |d| = 1
+    dist2 = vv - 2.0 * tc * t + tc * tc
+    if soft:
+        dist = dist2.clamp_min(1e-12).sqrt()
+        vol = torch.sigmoid((radius - dist) / temperature)
+    else:
+        vol = (dist2 <= float(radius) ** 2).to(torch.float64)
+    vol = vol * present[:, None, None, None]
+    return vol.to(out_dtype).reshape(*lead, resolution, resolution, resolution)
+
+
+def gaussian_heatmaps(
+    targets_local: torch.Tensor, resolution: int, voxel_size: float, sigma: float
+) -> torch.Tensor:
+    """Gaussian heatmap targets for the "hard" head: ``exp(-|c_v - p|^2 / (2 sigma^2))``, peak 1.
+
+    targets_local : (B, J, 3) grid-local mm. resolution, voxel_size : the heatmap grid.
+    sigma : mm. Returns (B, J, D, D, D) in the targets' floating dtype (float32 otherwise).
+    """
+    t = targets_local if targets_local.is_floating_point() else targets_local.float()
+    if t.dim() != 3 or t.shape[-1] != 3:
+        raise ValueError(f"gaussian_heatmaps: targets_local must be (B, J, 3), got {tuple(t.shape)}")
+    c = _axis_centres(resolution, voxel_size, t)  # (D,)
+    g = torch.exp(-((c - t[..., None]) ** 2) / (2.0 * sigma * sigma))  # (B, J, 3, D)
+    return g[:, :, 0, :, None, None] * g[:, :, 1, None, :, None] * g[:, :, 2, None, None, :]
+
+
+def heatmap_mse_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Heatmap MSE: mean over voxels, sum over joints, mean over the batch.
+
+    pred, target : (B, J, D, D, D). Returns a scalar tensor.
+    """
+    if pred.shape != target.shape:
+        raise ValueError(f"heatmap_mse_loss: shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
+    return ((pred - target.to(pred.dtype)) ** 2).mean(dim=(2, 3, 4)).sum(dim=1).mean()
+
+
+def pose_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """``sum_j |pred_j - target_j|^2`` (mm^2), mean over the batch. pred, target : (B, J, 3)."""
+    if pred.shape != target.shape:
+        raise ValueError(f"pose_loss: shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
+    return ((pred - target.to(pred.dtype)) ** 2).sum(dim=(1, 2)).mean()
+
+
+# ----------------------------------------------------------------------------------------------
+# Configuration
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class DeepFuseConfig:
+    """Everything that defines a DeepFuse network; ``to_dict``/``from_dict`` for checkpoints.
+
+    Geometry: the input MCV is ``(num_cameras, R, R, R)`` with ``R = input_resolution`` voxels of
+    ``voxel_size`` mm; heatmaps and bone volumes are ``D = heatmap_resolution`` voxels of
+    ``voxel_size * R / D`` mm (:attr:`heatmap_voxel_size`). ``R / D`` must be a power of two.
+
+    Network: ``stem_channels`` wide 3^3 conv on the MCV with stride ``stem_stride`` (1 or 2),
+    max-pool / residual steps down to ``D`` ending at width ``channels``, ``num_blocks`` residual
+    3D blocks, then per stage one 3D hourglass with ``depth`` pooling levels whose width grows by
+    ``channel_increase`` per level. ``stage2_features`` also hands stage-1 features to stage 2
+    (1x1 conv, as between stacked hourglasses); the stage-2 input is always
+    ``[max-pooled MCV (K), heatmaps1 (J), bone volumes (num_imus)]``.
+
+    Head: ``"soft"`` (soft-argmax with ``theta``), ``"hard"`` (trained on Gaussian heatmaps of
+    ``heatmap_sigma`` mm with MSE, argmax at inference), ``"fc"`` (heatmap channels average-pooled
+    to ``fc_pool^3`` cells, then a linear layer to mm; ``fc_pool=1`` is a global pool).
+
+    IMU-bone layer: ``bone_radius`` mm (default one heatmap voxel), ``bone_max_length`` (None:
+    half-lines), ``soft_bones`` (sigmoid of ``(radius - distance) / bone_temperature``, lets the
+    stage-2 loss reach stage 1 through J1; binary volumes pass no gradient), ``imu_bone_start``
+    (start joint of each of the ``num_imus`` bones, default ``skeleton.IMU_BONE_START``).
+    ``vision_only`` feeds zeros instead of bone volumes (same capacity: a fair ablation).
+
+    Training knobs stored for the trainer: ``random_shut_p`` (Random Shut probability) and
+    ``loss_scale`` (see :meth:`DeepFuse.loss`).
+    """
+
+    num_cameras: int = 8
+    num_joints: int = 21
+    input_resolution: int = 64
+    voxel_size: float = 35.0
+    heatmap_resolution: int = 32
+    stem_channels: int = 32
+    stem_stride: int = 1
+    channels: int = 64
+    channel_increase: int = 32
+    depth: int = 3
+    num_blocks: int = 1
+    stage2_features: bool = True
+    head: str = "soft"
+    theta: float = 3.0
+    heatmap_sigma: float | None = None  # mm; None -> one heatmap voxel
+    fc_pool: int = 4
+    vision_only: bool = False
+    num_imus: int = 13
+    imu_bone_start: tuple[int, ...] = field(default_factory=lambda: tuple(IMU_BONE_START))
+    bone_radius: float | None = None  # mm; None -> one heatmap voxel
+    bone_max_length: float | None = None
+    soft_bones: bool = False
+    bone_temperature: float | None = None  # mm; None -> a quarter heatmap voxel
+    random_shut_p: float = 0.2
+    loss_scale: float = 1e-6
+
+    def __post_init__(self) -> None:
+        self.imu_bone_start = tuple(int(i) for i in self.imu_bone_start)
+        for name in ("num_cameras", "num_joints", "input_resolution", "heatmap_resolution",
+                     "stem_channels", "channels", "num_imus", "fc_pool"):  # fmt: skip
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 1:
+                raise ValueError(f"DeepFuseConfig.{name}: must be a positive integer, got {v!r}")
+        r, d = self.input_resolution, self.heatmap_resolution
+        f = r // d
+        if r % d or f & (f - 1):
+            raise ValueError(
+                f"DeepFuseConfig: input_resolution / heatmap_resolution must be a power of two, got {r} / {d}"
+            )
+        if self.stem_stride not in (1, 2) or self.stem_stride > f:
+            raise ValueError(f"DeepFuseConfig.stem_stride: must be 1 or 2 (and <= {f}), got {self.stem_stride}")
+        if self.depth < 0 or d % (2**self.depth) or d // (2**self.depth) < 2:
+            raise ValueError(
+                f"DeepFuseConfig.depth: heatmap_resolution {d} must be divisible by 2**depth with at "
+                f"least 2 voxels left at the bottom, got depth={self.depth}"
+            )
+        if self.num_blocks < 0 or self.channel_increase < 0:
+            raise ValueError("DeepFuseConfig: num_blocks and channel_increase must be >= 0")
+        if self.head not in HEADS:
+            raise ValueError(f"DeepFuseConfig.head: expected one of {HEADS}, got {self.head!r}")
+        if not self.theta > 0:
+            raise ValueError(f"DeepFuseConfig.theta: must be > 0, got {self.theta}")
+        if d % self.fc_pool:
+            raise ValueError(f"DeepFuseConfig.fc_pool: must divide heatmap_resolution {d}, got {self.fc_pool}")
+        if len(self.imu_bone_start) != self.num_imus:
+            raise ValueError(
+                f"DeepFuseConfig.imu_bone_start: needs num_imus={self.num_imus} entries, got {len(self.imu_bone_start)}"
+            )
+        if any(not 0 <= i < self.num_joints for i in self.imu_bone_start):
+            raise ValueError(
+                f"DeepFuseConfig.imu_bone_start: indices must be in [0, {self.num_joints}), got {self.imu_bone_start}"
+            )
+        if not 0 <= self.random_shut_p <= 1:
+            raise ValueError(f"DeepFuseConfig.random_shut_p: must be in [0, 1], got {self.random_shut_p}")
+        hv = self.heatmap_voxel_size
+        self.voxel_size = float(self.voxel_size)
+        self.heatmap_sigma = float(hv if self.heatmap_sigma is None else self.heatmap_sigma)
+        self.bone_radius = float(hv if self.bone_radius is None else self.bone_radius)
+        self.bone_temperature = float(hv / 4 if self.bone_temperature is None else self.bone_temperature)
+        if not (self.voxel_size > 0 and self.heatmap_sigma > 0 and self.bone_radius >= 0 and self.bone_temperature > 0):
+            raise ValueError("DeepFuseConfig: voxel_size, heatmap_sigma, bone_temperature must be > 0 and bone_radius >= 0")
+
+    @property
+    def heatmap_voxel_size(self) -> float:
+        """mm per heatmap / bone-volume voxel: ``voxel_size * input_resolution / heatmap_resolution``."""
+        return float(self.voxel_size) * self.input_resolution / self.heatmap_resolution
+
+    def to_dict(self) -> dict:
+        """Plain JSON-/``torch.load(weights_only=True)``-safe dict (tuples become lists)."""
+        d = asdict(self)
+        d["imu_bone_start"] = list(self.imu_bone_start)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DeepFuseConfig":
+        """Inverse of :meth:`to_dict`; unknown keys are an error (they mean a different version)."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"DeepFuseConfig.from_dict: unknown keys {unknown}")
+        return cls(**d)
+
+    @classmethod
+    def paper(cls, num_cameras: int = 8, num_joints: int = 21, **overrides: Any) -> "DeepFuseConfig":
+        """The paper's setting: 64^3 MCV of 35 mm, 32^3 heatmaps of 70 mm, 3-level hourglasses
+        (32 -> 16 -> 8 -> 4, widths 64/96/128/160) of bottleneck residual 3D blocks, one per stage.
+        2.45 M parameters (soft head; 2.62 M with the fc head); for a GPU. Eval forward on 2 CPU
+        cores takes ~0.3 s per sample."""
+        kw: dict[str, Any] = dict(
+            num_cameras=num_cameras, num_joints=num_joints, input_resolution=64, voxel_size=35.0,
+            heatmap_resolution=32, stem_channels=32, stem_stride=1, channels=64,
+            channel_increase=32, depth=3, num_blocks=1,
+        )  # fmt: skip
+        kw.update(overrides)
+        return cls(**kw)
+
+    @classmethod
+    def small(cls, num_cameras: int = 8, num_joints: int = 21, **overrides: Any) -> "DeepFuseConfig":
+        """A CPU demo model: 32^3 MCV of 70 mm (the same 2.24 m cube), 16^3 heatmaps of 140 mm,
+        stride-2 stem, 2-level hourglasses of width 32/48/64. 0.33 M parameters (0.50 M with fc).
+
+        Measured (PyTorch 2.15, 2 shared CPU cores, batch 8, float32): training step
+        (forward + backward + RMSProp) 26 ms/sample best, ~31 ms median (~32-39 samples/s);
+        eval forward ~10 ms/sample."""
+        kw: dict[str, Any] = dict(
+            num_cameras=num_cameras, num_joints=num_joints, input_resolution=32, voxel_size=70.0,
+            heatmap_resolution=16, stem_channels=16, stem_stride=2, channels=32,
+            channel_increase=16, depth=2, num_blocks=1,
+        )  # fmt: skip
+        kw.update(overrides)
+        return cls(**kw)
+
+
+# ----------------------------------------------------------------------------------------------
+# Network blocks
+# ----------------------------------------------------------------------------------------------
+
+
+class Residual(nn.Module):
+    """Pre-activation bottleneck residual 3D block (the hourglass block of Newell et al., in 3D):
+    BN-ReLU-1^3 conv (cout/2) - BN-ReLU-3^3 conv (stride) - BN-ReLU-1^3 conv (cout), plus a skip
+    (1^3 conv when the width or stride changes). (B, cin, n, n, n) -> (B, cout, n/stride, ...)."""
+
+    def __init__(self, cin: int, cout: int, stride: int = 1) -> None:
+        super().__init__()
+        mid = max(cout // 2, 1)
+        self.bn1 = nn.BatchNorm3d(cin)
+        self.conv1 = nn.Conv3d(cin, mid, 1, bias=False)
+        self.bn2 = nn.BatchNorm3d(mid)
+        self.conv2 = nn.Conv3d(mid, mid, 3, stride=stride, padding=1, bias=False)
+        self.bn3 = nn.BatchNorm3d(mid)
+        self.conv3 = nn.Conv3d(mid, cout, 1)
+        self.skip = nn.Conv3d(cin, cout, 1, stride=stride) if (cin != cout or stride != 1) else None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.conv1(F.relu(self.bn1(x)))
+        y = self.conv2(F.relu(self.bn2(y)))
+        y = self.conv3(F.relu(self.bn3(y)))
+        return y + (x if self.skip is None else self.skip(x))
+
+
+class Hourglass(nn.Module):
+    """Recursive 3D hourglass: ``widths[0]`` at full resolution, one max-pool level per further
+    width. (B, widths[0], n, n, n) -> same shape; ``n`` must be divisible by 2**(len(widths)-1)."""
+
+    def __init__(self, widths: list[int]) -> None:
+        super().__init__()
+        c = widths[0]
+        self.skip = Residual(c, c)
+        if len(widths) == 1:
+            self.inner = None
+            return
+        self.down = Residual(c, widths[1])
+        self.inner = Hourglass(widths[1:]) if len(widths) > 2 else Residual(widths[1], widths[1])
+        self.up = Residual(widths[1], c)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.inner is None:
+            return self.skip(x)
+        y = self.up(self.inner(self.down(F.max_pool3d(x, 2))))
+        return self.skip(x) + F.interpolate(y, scale_factor=2, mode="nearest")
+
+
+class Stage(nn.Module):
+    """Hourglass + residual block + 1^3 heatmap conv: (B, c, D, D, D) -> features, heatmaps (B, J, D, D, D)."""
+
+    def __init__(self, cfg: DeepFuseConfig) -> None:
+        super().__init__()
+        widths = [cfg.channels + i * cfg.channel_increase for i in range(cfg.depth + 1)]
+        self.hourglass = Hourglass(widths)
+        self.post = Residual(cfg.channels, cfg.channels)
+        self.bn = nn.BatchNorm3d(cfg.channels)
+        self.heatmap = nn.Conv3d(cfg.channels, cfg.num_joints, 1)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        feat = self.post(self.hourglass(x))
+        return feat, self.heatmap(F.relu(self.bn(feat)))
+
+
+class FCHead(nn.Module):
+    """The "fc" output layer: heatmap channels average-pooled to P^3, linear to (B, J, 3) mm."""
+
+    def __init__(self, cfg: DeepFuseConfig) -> None:
+        super().__init__()
+        self.pool = cfg.fc_pool
+        self.num_joints = cfg.num_joints
+        self.linear = nn.Linear(cfg.num_joints * cfg.fc_pool**3, cfg.num_joints * 3)
+        # outputs of order one map to the half side of the grid
+        self.scale = cfg.heatmap_voxel_size * cfg.heatmap_resolution / 2
+
+    def forward(self, heatmaps: torch.Tensor) -> torch.Tensor:
+        x = F.adaptive_avg_pool3d(heatmaps, self.pool).flatten(1)
+        return self.linear(x).reshape(-1, self.num_joints, 3) * self.scale
+
+
+# ----------------------------------------------------------------------------------------------
+# The model
+# ----------------------------------------------------------------------------------------------
+
+
+class DeepFuse(nn.Module):
+    """Two-stage DeepFuse network. See the module docstring for frames and units."""
+
+    def __init__(self, config: DeepFuseConfig) -> None:
+        super().__init__()
+        cfg = self.config = config
+        k, c = cfg.num_cameras, cfg.channels
+        f = cfg.input_resolution // cfg.heatmap_resolution
+        # stage 1 stem: 3^3 conv at R (or R/2), then pool + residual per remaining factor of 2
+        stem: list[nn.Module] = [
+            nn.Conv3d(k, cfg.stem_channels, 3, stride=cfg.stem_stride, padding=1, bias=False),
+            nn.BatchNorm3d(cfg.stem_channels),
+            nn.ReLU(inplace=True),
+        ]
+        steps = int(math.log2(f // cfg.stem_stride))
+        cin = cfg.stem_channels
+        for s in range(steps):
+            cout = c if s == steps - 1 else max(cin, c // 2)
+            stem += [nn.MaxPool3d(2), Residual(cin, cout)]
+            cin = cout
+        stem += [Residual(cin, c)] + [Residual(c, c) for _ in range(cfg.num_blocks - 1)]
+        self.stem1 = nn.Sequential(*stem)
+        self.stage1 = Stage(cfg)
+        # stage 2: [pooled MCV, heatmaps1, bone volumes] -1^3 conv-> width c (+ stage-1 features)
+        self.pool_factor = f
+        self.stem2 = nn.Sequential(
+            nn.Conv3d(k + cfg.num_joints + cfg.num_imus, c, 1, bias=False),
+            nn.BatchNorm3d(c),
+            nn.ReLU(inplace=True),
+            *[Residual(c, c) for _ in range(max(cfg.num_blocks, 1))],
+        )
+        self.features2 = nn.Conv3d(c, c, 1) if cfg.stage2_features else None
+        self.stage2 = Stage(cfg)
+        if cfg.head == "fc":
+            self.fc1, self.fc2 = FCHead(cfg), FCHead(cfg)
+        self.register_buffer(
+            "bone_start", torch.tensor(cfg.imu_bone_start, dtype=torch.long), persistent=False
+        )
+
+    # --- helpers -------------------------------------------------------------------------------
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def _decode(self, heatmaps: torch.Tensor, fc: nn.Module | None) -> torch.Tensor:
+        """Heatmaps (B, J, D, D, D) -> joints (B, J, 3) local mm with the configured head."""
+        cfg = self.config
+        if cfg.head == "fc":
+            return fc(heatmaps)
+        idx = soft_argmax_3d(heatmaps, cfg.theta) if cfg.head == "soft" else hard_argmax_3d(heatmaps)
+        return index_to_local(idx, cfg.heatmap_resolution, cfg.heatmap_voxel_size)
+
+    def _check_inputs(self, mcv: torch.Tensor, bone_dirs: torch.Tensor | None) -> None:
+        cfg = self.config
+        r = cfg.input_resolution
+        if not isinstance(mcv, torch.Tensor):
+            raise TypeError(f"DeepFuse: mcv must be a torch.Tensor, got {type(mcv).__name__}")
+        if mcv.dim() != 5 or tuple(mcv.shape[1:]) != (cfg.num_cameras, r, r, r):
+            raise ValueError(
+                f"DeepFuse: mcv must have shape (B, {cfg.num_cameras}, {r}, {r}, {r}), got {tuple(mcv.shape)}"
+            )
+        if cfg.vision_only:
+            return
+        if bone_dirs is None:
+            raise ValueError("DeepFuse: bone_dirs (B, num_imus, 3) is required unless config.vision_only")
+        if tuple(bone_dirs.shape) != (mcv.shape[0], cfg.num_imus, 3):
+            raise ValueError(
+                f"DeepFuse: bone_dirs must have shape ({mcv.shape[0]}, {cfg.num_imus}, 3), got {tuple(bone_dirs.shape)}"
+            )
+
+    # --- forward -------------------------------------------------------------------------------
+    def forward(self, mcv: torch.Tensor, bone_dirs: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Run both stages.
+
+        mcv : (B, K, R, R, R) multi-channel volume; uint8/bool occupancy (0/1, values above 1
+            are clipped to 1) or float in [0, 1].
+        bone_dirs : (B, num_imus, 3) unit bone directions in the grid-local frame (ignored and
+            optional when ``config.vision_only``). A zero row marks a missing IMU (empty volume).
+        Returns a dict of
+            ``j1``, ``j2`` : (B, J, 3) stage-1 / stage-2 joints, grid-local mm;
+            ``heatmaps1``, ``heatmaps2`` : (B, J, D, D, D) unnormalised heatmap scores;
+            ``bones`` : (B, num_imus, D, D, D) the IMU-bone volumes fed to stage 2 (zeros when
+            ``vision_only``).
+        """
+        cfg = self.config
+        self._check_inputs(mcv, bone_dirs)
+        dtype = next(self.parameters()).dtype
+        x = mcv.to(dtype)
+        if not mcv.is_floating_point():
+            x = x.clamp(0, 1)
+        d, hv = cfg.heatmap_resolution, cfg.heatmap_voxel_size
+        feat1, h1 = self.stage1(self.stem1(x))
+        j1 = self._decode(h1, getattr(self, "fc1", None))
+        b = mcv.shape[0]
+        if cfg.vision_only:
+            bones = x.new_zeros(b, cfg.num_imus, d, d, d)
+        else:
+            starts = j1[:, self.bone_start]  # (B, num_imus, 3)
+            dirs = torch.as_tensor(bone_dirs, device=x.device).to(dtype)
+            if not cfg.soft_bones:
+                starts = starts.detach()
+            bones = bone_volumes(
+                starts, dirs, d, hv, cfg.bone_radius, cfg.bone_max_length,
+                soft=cfg.soft_bones, temperature=cfg.bone_temperature,
+            )  # fmt: skip
+        pooled = F.max_pool3d(x, self.pool_factor) if self.pool_factor > 1 else x
+        y = self.stem2(torch.cat([pooled, h1, bones], dim=1))
+        if self.features2 is not None:
+            y = y + self.features2(feat1)
+        _, h2 = self.stage2(y)
+        j2 = self._decode(h2, getattr(self, "fc2", None))
+        return {"j1": j1, "j2": j2, "heatmaps1": h1, "heatmaps2": h2, "bones": bones}
+
+    def loss(self, out: dict[str, torch.Tensor], target_local: torch.Tensor) -> torch.Tensor:
+        """Training loss, a scalar averaged over the batch.
+
+        target_local : (B, J, 3) ground-truth joints, grid-local mm.
+        "soft" / "fc" heads: ``loss_scale * (sum_j |J1_j - Jgt_j|^2 + sum_j |J2_j - Jgt_j|^2)``
+        with positions in mm -- the paper's loss up to the constant ``loss_scale`` (default 1e-6,
+        i.e. squared errors in metres, so the loss is O(1) at initialisation and ~0.04 at 30 mm
+        MPJPE for 21 joints). "hard" head: heatmap MSE (:func:`heatmap_mse_loss`) of both stages
+        against :func:`gaussian_heatmaps` of ``heatmap_sigma`` mm.
+        """
+        cfg = self.config
+        tgt = torch.as_tensor(target_local, device=out["j1"].device)
+        if tuple(tgt.shape) != tuple(out["j1"].shape):
+            raise ValueError(f"DeepFuse.loss: target_local must be {tuple(out['j1'].shape)}, got {tuple(tgt.shape)}")
+        if cfg.head == "hard":
+            g = gaussian_heatmaps(tgt.to(out["heatmaps1"].dtype), cfg.heatmap_resolution,
+                                  cfg.heatmap_voxel_size, cfg.heatmap_sigma)  # fmt: skip
+            return heatmap_mse_loss(out["heatmaps1"], g) + heatmap_mse_loss(out["heatmaps2"], g)
+        return cfg.loss_scale * (pose_loss(out["j1"], tgt) + pose_loss(out["j2"], tgt))
