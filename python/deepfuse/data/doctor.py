@@ -1,0 +1,859 @@
+"""``deepfuse doctor ROOT``: check a TotalCapture-format tree before training on it.
+
+Checks, per sequence (every check names the stream, sensor or camera it is about):
+
+* **frame counts** of every stream (IMU, Vicon positions and orientations, each camera's mattes):
+  mismatches are reported; a stream much shorter than the others (e.g. one matte video a third
+  of the rest) is flagged as truncated; missing cameras and files are errors;
+* **units and axes**: gravity in the IMU accelerations (rotated into the Xsens world by ``q_imu``
+  it must point along +z with magnitude ~9.81 m/s^2); ground-truth skeleton size (a file in
+  metres instead of inches gives a skeleton ~40x too small), head above hips (+z up), feet near
+  the floor and the performer inside the capture area; camera heights plausible after
+  conversion (global check);
+* **quaternion order**: global bone orientations from the IMU files must agree with the ground
+  truth: the bone direction ``p_end - p_start`` expressed in the IMU bone frame must be constant
+  over time, and the IMU bone orientation must match the GT orientation of its joint
+  (``skeleton.IMU_JOINT``). When they do not, the doctor re-reads the quaternions in the other
+  component order (w-x-y-z vs x-y-z-w) and says which file's order fixes it;
+* **IMU vs GT error** per sensor (degrees, median over frames);
+* **reprojection** of the GT joints into the mattes on a few sample frames: the fraction of
+  in-image joints that land on foreground, per camera.
+
+It prints a table and writes a JSON manifest of the usable frames of every sequence (atomic
+write: temporary file + ``os.replace``). Exit status 0 when no error was found, 1 otherwise
+(``--strict``: warnings count too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from .. import skeleton
+from ..errors import FormatError
+from ..geometry import Camera
+from .totalcapture import (
+    INCH_MM,
+    IMUData,
+    TCSequence,
+    TotalCapture,
+    _qconj,
+    _qmul,
+    _qrotate,
+    bone_orientations_canonical,
+    read_gt_orientations,
+    read_imu_calibration,
+    read_sensors,
+    vicon_to_canonical_quats,
+)
+
+__all__ = [
+    "Issue",
+    "SequenceReport",
+    "DoctorReport",
+    "diagnose",
+    "diagnose_sequence",
+    "check_cameras",
+    "write_manifest",
+    "format_report",
+    "configure_parser",
+    "run_cli",
+    "MANIFEST_NAME",
+    "THRESHOLDS",
+]
+
+log = logging.getLogger(__name__)
+
+#: Default file name of the manifest, written in ROOT unless ``--manifest`` says otherwise.
+MANIFEST_NAME = "doctor_manifest.json"
+
+#: Thresholds of the checks (degrees, mm, m/s^2, fractions).
+THRESHOLDS: dict[str, float] = {
+    "truncated_fraction": 0.9,  # a stream below this fraction of the longest is "truncated"
+    "gravity_angle_deg": 30.0,  # mean specific force vs +z in the Xsens world
+    "gravity_min": 7.0,
+    "gravity_max": 12.5,
+    "stature_min_mm": 700.0,  # |Head - Hips| + leg length, median over frames
+    "stature_max_mm": 2800.0,
+    "head_above_hips": 0.8,  # fraction of frames
+    "area_half_mm": 8000.0,  # performer within this of the origin (horizontal)
+    "floor_tolerance_mm": 400.0,  # lowest foot within this of z = 0
+    "camera_z_min_mm": 100.0,
+    "camera_z_max_mm": 10000.0,
+    "camera_dist_max_mm": 30000.0,
+    "dir_spread_deg": 25.0,  # median spread of the bone direction in the IMU bone frame
+    "ori_err_warn_deg": 30.0,  # median IMU-vs-GT orientation error per sensor
+    "ori_err_fail_deg": 45.0,
+    "reproj_min_fraction": 0.6,  # fraction of in-image joints on foreground, per camera
+    "gt_dir_spread_deg": 15.0,  # GT orientation vs GT positions self-consistency
+}
+
+SEVERITIES = ("info", "warning", "error")
+
+
+@dataclass
+class Issue:
+    """One finding: ``severity`` in info/warning/error, a stable ``code`` and a message."""
+
+    severity: str
+    code: str
+    message: str
+    subject: int | None = None
+    sequence: str | None = None
+    stream: str | None = None
+
+    def to_dict(self) -> dict:
+        return {k: v for k, v in asdict(self).items() if v is not None}
+
+
+@dataclass
+class SequenceReport:
+    """Everything the doctor found about one sequence."""
+
+    subject: int
+    sequence: str
+    frame_counts: dict[str, int] = field(default_factory=dict)
+    num_frames: int = 0
+    usable_ranges: list[tuple[int, int]] = field(default_factory=list)
+    issues: list[Issue] = field(default_factory=list)
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def status(self) -> str:
+        sev = {i.severity for i in self.issues}
+        return "error" if "error" in sev else "warning" if "warning" in sev else "ok"
+
+    @property
+    def usable(self) -> bool:
+        return self.status != "error" and self.num_usable_frames > 0
+
+    @property
+    def num_usable_frames(self) -> int:
+        return int(sum(b - a for a, b in self.usable_ranges))
+
+    def add(self, severity: str, code: str, message: str, stream: str | None = None) -> None:
+        assert severity in SEVERITIES
+        self.issues.append(Issue(severity, code, message, self.subject, self.sequence, stream))
+
+    def codes(self, min_severity: str = "warning") -> set[str]:
+        lo = SEVERITIES.index(min_severity)
+        return {i.code for i in self.issues if SEVERITIES.index(i.severity) >= lo}
+
+    def to_dict(self) -> dict:
+        usable = self.usable
+        return {
+            "subject": self.subject,
+            "sequence": self.sequence,
+            "status": self.status,
+            "usable": usable,
+            "num_frames": self.num_frames,
+            "num_usable_frames": self.num_usable_frames if usable else 0,
+            "usable_frames": [list(r) for r in self.usable_ranges] if usable else [],
+            "frame_counts": dict(self.frame_counts),
+            "issues": [i.to_dict() for i in self.issues],
+            "metrics": _jsonable(self.metrics),
+        }
+
+
+@dataclass
+class DoctorReport:
+    """The whole tree: global issues (calibration, cameras) and one report per sequence."""
+
+    root: str
+    issues: list[Issue] = field(default_factory=list)
+    sequences: list[SequenceReport] = field(default_factory=list)
+    cameras: list[dict] = field(default_factory=list)
+
+    @property
+    def all_issues(self) -> list[Issue]:
+        return list(self.issues) + [i for s in self.sequences for i in s.issues]
+
+    def count(self, severity: str) -> int:
+        return sum(1 for i in self.all_issues if i.severity == severity)
+
+    def codes(self, min_severity: str = "warning") -> set[str]:
+        lo = SEVERITIES.index(min_severity)
+        return {i.code for i in self.all_issues if SEVERITIES.index(i.severity) >= lo}
+
+    def sequence(self, subject: int, seq: str) -> SequenceReport:
+        for s in self.sequences:
+            if s.subject == int(subject) and s.sequence == seq.lower():
+                return s
+        raise KeyError((subject, seq))
+
+    def to_dict(self) -> dict:
+        return {
+            "format": "deepfuse-doctor-manifest",
+            "version": 1,
+            "root": self.root,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "summary": {
+                "sequences": len(self.sequences),
+                "usable_sequences": sum(1 for s in self.sequences if s.usable),
+                "usable_frames": sum(s.num_usable_frames for s in self.sequences if s.usable),
+                "errors": self.count("error"),
+                "warnings": self.count("warning"),
+            },
+            "issues": [i.to_dict() for i in self.issues],
+            "cameras": self.cameras,
+            "sequences": [s.to_dict() for s in self.sequences],
+            "thresholds": dict(THRESHOLDS),
+        }
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return round(v, 4) if math.isfinite(v) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+# --- small math ---------------------------------------------------------------------------
+def _angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle in degrees between vectors (..., 3) (NaN where one is zero)."""
+    na = np.linalg.norm(a, axis=-1)
+    nb = np.linalg.norm(b, axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = np.sum(a * b, axis=-1) / (na * nb)
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def _quat_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rotation angle in degrees between unit quaternions (..., 4)."""
+    d = np.abs(np.sum(a * b, axis=-1))
+    return np.degrees(2.0 * np.arccos(np.clip(d, 0.0, 1.0)))
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return v / n
+
+
+def _spread_deg(local: np.ndarray) -> float:
+    """Median angle (deg) between per-frame unit directions (N, 3) and their mean direction."""
+    u = _unit(local)
+    ok = np.all(np.isfinite(u), axis=-1)
+    if ok.sum() < 2:
+        return float("nan")
+    m = u[ok].mean(axis=0)
+    if np.linalg.norm(m) < 1e-9:
+        return 90.0
+    return float(np.median(_angle_between(u[ok], m[None])))
+
+
+def _median(x: Iterable[float]) -> float:
+    a = np.asarray([v for v in x if v is not None and math.isfinite(v)], dtype=float)
+    return float(np.median(a)) if a.size else float("nan")
+
+
+def _fmt(v: Any, nd: int = 1) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+# --- global checks ------------------------------------------------------------------------
+def check_cameras(cameras: Sequence[Camera], expected: int | None = 8) -> tuple[list[Issue], list[dict]]:
+    """Plausibility of converted cameras: count, heights (mm, +z up), distance from the origin.
+
+    Returns (issues, per-camera summaries).
+    """
+    issues: list[Issue] = []
+    info: list[dict] = []
+    th = THRESHOLDS
+    if expected is not None and len(cameras) != expected:
+        issues.append(Issue("warning", "camera_count", f"calibration holds {len(cameras)} cameras, expected {expected}"))
+    for cam in cameras:
+        c = cam.center
+        dist = float(np.linalg.norm(c))
+        info.append({"name": cam.name, "center_mm": c.round(1).tolist(), "image_size": list(cam.image_size)})
+        if dist > th["camera_dist_max_mm"]:
+            hint = " (translation in mm instead of metres?)" if dist > 1e5 else ""
+            issues.append(Issue("error", "camera_position", f"{cam.name}: centre {dist / 1000:.1f} m from the origin{hint}", stream=cam.name))
+        elif dist < 300.0:
+            issues.append(Issue("error", "camera_position", f"{cam.name}: centre only {dist:.1f} mm from the origin (translation in mm read as metres, or zero?)", stream=cam.name))
+        elif not th["camera_z_min_mm"] <= c[2] <= th["camera_z_max_mm"]:
+            hint = " (below the floor: axes flipped?)" if c[2] < 0 else ""
+            issues.append(Issue("error", "camera_height", f"{cam.name}: height {c[2]:.0f} mm is implausible{hint}", stream=cam.name))
+        # the optical axis should not point at the sky or straight down through the floor only
+        axis = cam.R[2]  # camera z axis in world coordinates
+        if axis[2] > 0.9:
+            issues.append(Issue("warning", "camera_axis", f"{cam.name}: looks straight up ({axis.round(2).tolist()}): axes?", stream=cam.name))
+    return issues, info
+
+
+# --- per-sequence checks -------------------------------------------------------------------
+def _check_frame_counts(rep: SequenceReport, seq: TCSequence) -> None:
+    counts = rep.frame_counts
+    if not counts:
+        return
+    top = max(counts.values())
+    low = min(counts.values())
+    if low != top:
+        rep.add(
+            "info" if top - low <= 10 else "warning",
+            "frame_count_mismatch",
+            "frame counts differ (" + ", ".join(f"{k}={v}" for k, v in counts.items()) + f"); aligned at the start and truncated to {low}",
+        )
+    for k, v in counts.items():
+        if top and v < THRESHOLDS["truncated_fraction"] * top and top - v > 10:
+            rep.add("warning", "truncated_stream", f"{k} has {v} frames, {v / top:.0%} of the longest stream ({top}): truncated file?", stream=k)
+
+
+def _check_units_axes(rep: SequenceReport, joints: np.ndarray) -> None:
+    """GT size (inches vs metres), +z up, floor and capture area."""
+    th = THRESHOLDS
+    J = skeleton.TC_INDEX
+    hips, head = joints[:, J["Hips"]], joints[:, J["Head"]]
+    legs = []
+    for up, mid, foot in (("LeftUpLeg", "LeftLeg", "LeftFoot"), ("RightUpLeg", "RightLeg", "RightFoot")):
+        legs.append(np.linalg.norm(joints[:, J[mid]] - joints[:, J[up]], axis=-1) + np.linalg.norm(joints[:, J[foot]] - joints[:, J[mid]], axis=-1))
+    stature = float(np.median(np.linalg.norm(head - hips, axis=-1) + 0.5 * (legs[0] + legs[1])))
+    rep.metrics["stature_mm"] = stature
+    if not th["stature_min_mm"] <= stature <= th["stature_max_mm"]:
+        nominal = 1350.0
+        ratio = nominal / max(stature, 1e-9)
+        hint = ""
+        for name, f in (("metres", 1000.0 / INCH_MM), ("centimetres", 10.0 / INCH_MM), ("millimetres", 1.0 / INCH_MM), ("feet", 12.0)):
+            if 0.6 < ratio / f < 1.6:
+                hint = f" (positions look like {name}, not inches: x{f:.3g} off)"
+                break
+        rep.add("error", "units", f"ground-truth skeleton size {stature:.0f} mm (Head-Hips + leg) is implausible{hint}", stream="gt_pos")
+        return  # the other geometric checks are meaningless at the wrong scale
+    up = float(np.mean(head[:, 2] > hips[:, 2]))
+    rep.metrics["head_above_hips"] = up
+    if up < th["head_above_hips"]:
+        rep.add("error", "axes", f"head above hips (+z) in only {up:.0%} of frames: vertical axis wrong?", stream="gt_pos")
+    feet = joints[:, [J["LeftFoot"], J["RightFoot"]], 2]
+    floor = float(np.percentile(feet.min(axis=1), 5))
+    rep.metrics["floor_mm"] = floor
+    if abs(floor) > th["floor_tolerance_mm"]:
+        rep.add("warning", "floor", f"feet are {floor:.0f} mm from z = 0 (floor): world origin or axes off?", stream="gt_pos")
+    horiz = float(np.max(np.linalg.norm(hips[:, :2], axis=-1)))
+    rep.metrics["max_radius_mm"] = horiz
+    if horiz > th["area_half_mm"]:
+        rep.add("warning", "capture_area", f"performer goes {horiz / 1000:.1f} m from the origin: outside the capture volume?", stream="gt_pos")
+
+
+def _check_gravity(rep: SequenceReport, imu: IMUData) -> bool:
+    """Mean specific force in the Xsens world (z-up) per sensor must be ~ +9.81 z. Returns ok."""
+    th = THRESHOLDS
+    g = _qrotate(imu.q_imu, imu.acc).mean(axis=0)  # (13, 3)
+    raw = np.linalg.norm(imu.acc, axis=-1).mean(axis=0)  # (13,)
+    ang = _angle_between(g, np.array([0.0, 0.0, 1.0]))
+    mag = np.linalg.norm(g, axis=-1)
+    rep.metrics["gravity_angle_deg"] = dict(zip(skeleton.IMU_NAMES, ang.tolist()))
+    rep.metrics["gravity_magnitude"] = dict(zip(skeleton.IMU_NAMES, mag.tolist()))
+    ok = True
+    raw_med = float(np.median(raw))
+    if not th["gravity_min"] <= raw_med <= th["gravity_max"]:
+        hint = " (acceleration in g instead of m/s^2?)" if 0.6 < raw_med < 1.4 else ""
+        rep.add("error", "units", f"median |acceleration| {raw_med:.2f}, expected ~9.81 m/s^2{hint}", stream="imu")
+        ok = False
+    bad = [n for n, a in zip(skeleton.IMU_NAMES, ang) if not a <= th["gravity_angle_deg"]]
+    if bad:
+        sev = "error" if len(bad) > len(skeleton.IMU_NAMES) // 2 else "warning"
+        rep.add(
+            sev,
+            "gravity",
+            f"gravity (acceleration rotated by q_imu) is not along +z of the Xsens world for {', '.join(bad)} "
+            f"(angles {', '.join(f'{a:.0f}' for n, a in zip(skeleton.IMU_NAMES, ang) if n in bad)} deg): "
+            "IMU quaternion order or frame wrong?",
+            stream="imu",
+        )
+        ok = False
+    return ok
+
+
+def _bone_vectors(joints: np.ndarray) -> tuple[list[int], np.ndarray]:
+    """(sensor indices with an end joint, (N, B, 3) GT bone vectors p_end - p_start)."""
+    idx = [b for b, e in enumerate(skeleton.IMU_BONE_END) if e >= 0]
+    s = [skeleton.IMU_BONE_START[b] for b in idx]
+    e = [skeleton.IMU_BONE_END[b] for b in idx]
+    return idx, joints[:, e] - joints[:, s]
+
+
+def _orientation_scores(bone_q: np.ndarray, joints: np.ndarray, joint_q: np.ndarray | None) -> dict[str, Any]:
+    """Consistency of bone orientations (N, 13, 4) with GT positions (and orientations)."""
+    idx, vec = _bone_vectors(joints)
+    local = _qrotate(_qconj(bone_q[:, idx]), vec)  # (N, B, 3) bone direction in the IMU bone frame
+    spread = {skeleton.IMU_NAMES[b]: _spread_deg(local[:, k]) for k, b in enumerate(idx)}
+    out: dict[str, Any] = {"dir_spread_deg": spread, "dir_spread_median": _median(spread.values())}
+    o_def = skeleton.IMU_BONE_DIRECTION[idx]
+    derr0 = _angle_between(_qrotate(bone_q[:, idx], np.broadcast_to(o_def, vec.shape)), vec)
+    out["dir_err_table_deg"] = {skeleton.IMU_NAMES[b]: float(np.nanmedian(derr0[:, k])) for k, b in enumerate(idx)}
+    out["dir_err_table_median"] = _median(out["dir_err_table_deg"].values())
+    if joint_q is not None:
+        gtq = joint_q[:, list(skeleton.IMU_JOINT)]
+        err = _quat_angle(bone_q, gtq)  # (N, 13)
+        per = {n: float(np.median(err[:, k])) for k, n in enumerate(skeleton.IMU_NAMES)}
+        out["ori_err_deg"] = per
+        out["ori_err_median"] = _median(per.values())
+        # the GT o_b table from GT itself; IMU direction error against it
+        gl = _qrotate(_qconj(joint_q[:, [skeleton.IMU_JOINT[b] for b in idx]]), vec)
+        o_b = _unit(np.nanmean(_unit(gl), axis=0))  # (B, 3)
+        d_imu = _qrotate(bone_q[:, idx], np.broadcast_to(o_b, vec.shape))
+        derr = _angle_between(d_imu, vec)
+        out["dir_err_deg"] = {skeleton.IMU_NAMES[b]: float(np.nanmedian(derr[:, k])) for k, b in enumerate(idx)}
+    return out
+
+
+def _gt_self_consistency(rep: SequenceReport, joints: np.ndarray, joint_q: np.ndarray) -> bool:
+    """GT orientations must make every bone a constant vector in its joint frame."""
+    ok = True
+    spreads = {}
+    for j, p in enumerate(skeleton.TC_PARENTS):
+        if p < 0:
+            continue
+        vec = joints[:, j] - joints[:, p]
+        spreads[skeleton.TC_JOINTS[j]] = _spread_deg(_qrotate(_qconj(joint_q[:, p]), vec))
+    med = _median(spreads.values())
+    rep.metrics["gt_dir_spread_median"] = med
+    if not med <= THRESHOLDS["gt_dir_spread_deg"]:
+        ok = False
+        rep.add(
+            "error",
+            "quaternion_order",
+            f"gt_skel_gbl_ori.txt is inconsistent with gt_skel_gbl_pos.txt: bones are not fixed in their "
+            f"parent's frame (median spread {med:.0f} deg): wrong quaternion order (x-y-z-w expected) or axes?",
+            stream="gt_ori",
+        )
+    return ok
+
+
+def _reorder_alternatives(
+    seq: TCSequence, joints: np.ndarray, joint_q: np.ndarray | None, n: int
+) -> list[tuple[str, float]]:
+    """Re-read the IMU quaternions in the other component orders; return (description, score)
+    for each variant, lower is better: the median IMU-vs-GT orientation error where GT
+    orientations exist (it sees constant offsets too), else the bone-direction spread."""
+    imu = seq._load_imu()
+    variants = []
+    q_imu, q_ref, q_bone = imu.q_imu[:n], imu.q_ref, imu.q_bone_calib
+    # a file read as w-x-y-z that really holds x-y-z-w: true = stored[[3, 0, 1, 2]]
+    alt_sens = q_imu[..., [3, 0, 1, 2]]
+    # a file read as x-y-z-w that really holds w-x-y-z: stored (w=c3, x=c0, y=c1, z=c2) -> true = stored[[1, 2, 3, 0]]
+    alt_ref = q_ref[..., [1, 2, 3, 0]]
+    alt_bone = q_bone[..., [1, 2, 3, 0]]
+    names = {
+        (0, 0, 0): "as read",
+        (1, 0, 0): ".sensors quaternions as x-y-z-w",
+        (0, 1, 0): "calib_imu_ref as w-x-y-z",
+        (0, 0, 1): "calib_imu_bone as w-x-y-z",
+        (0, 1, 1): "both calib files as w-x-y-z",
+        (1, 1, 1): "all three files in the other order",
+        (1, 1, 0): ".sensors as x-y-z-w and calib_imu_ref as w-x-y-z",
+        (1, 0, 1): ".sensors as x-y-z-w and calib_imu_bone as w-x-y-z",
+    }
+    for key, desc in names.items():
+        qs = alt_sens if key[0] else q_imu
+        qr = alt_ref if key[1] else q_ref
+        qb = alt_bone if key[2] else q_bone
+        bq = bone_orientations_canonical(qs, qr, qb)
+        sc = _orientation_scores(bq, joints, joint_q)
+        score = sc["ori_err_median"] if joint_q is not None else sc["dir_spread_median"]
+        variants.append((desc, max(score, sc["dir_spread_median"])))
+    return variants
+
+
+def _check_orientations(rep: SequenceReport, seq: TCSequence, joints: np.ndarray, joint_q: np.ndarray | None) -> None:
+    th = THRESHOLDS
+    n = joints.shape[0]
+    bone_q = seq.bone_quats[:n]
+    sc = _orientation_scores(bone_q, joints, joint_q)
+    rep.metrics.update(sc)
+    order_bad = sc["dir_spread_median"] > th["dir_spread_deg"]
+    if joint_q is not None and sc["ori_err_median"] > th["ori_err_fail_deg"]:
+        order_bad = True
+    if order_bad:
+        alts = _reorder_alternatives(seq, joints, joint_q, n)
+        current = alts[0][1]
+        best, best_score = sorted(alts, key=lambda v: v[1])[0]
+        hint = ""
+        if best != "as read" and best_score < 0.5 * current and best_score <= th["ori_err_warn_deg"]:
+            hint = f"; reading {best} makes them consistent ({best_score:.0f} deg)"
+        rep.metrics["order_alternatives"] = dict(alts)
+        msg = (
+            f"IMU bone orientations are inconsistent with the ground truth: median spread of the bone "
+            f"direction in the bone frame {sc['dir_spread_median']:.0f} deg"
+        )
+        if joint_q is not None:
+            msg += f", median IMU-vs-GT orientation error {sc['ori_err_median']:.0f} deg"
+        rep.add("error", "quaternion_order", msg + " (wrong quaternion order or calibration files?)" + hint, stream="imu")
+        return
+    if joint_q is None and sc["dir_err_table_median"] > th["ori_err_fail_deg"]:
+        rep.add(
+            "warning",
+            "imu_gt_error",
+            f"IMU bone directions (skeleton.IMU_BONE_DIRECTION table) are {sc['dir_err_table_median']:.0f} deg "
+            "from the GT bones (median): calib_imu_bone.txt order or bone frames wrong? "
+            "(no gt_skel_gbl_ori.txt to check further)",
+            stream="imu",
+        )
+    if joint_q is not None:
+        bad = {k: v for k, v in sc["ori_err_deg"].items() if v > th["ori_err_warn_deg"]}
+        if bad:
+            rep.add(
+                "warning",
+                "imu_gt_error",
+                "IMU-vs-GT bone orientation error above "
+                f"{th['ori_err_warn_deg']:.0f} deg for " + ", ".join(f"{k} {v:.0f}" for k, v in bad.items()),
+                stream="imu",
+            )
+
+
+def _camera_for_size(cam: Camera, size: tuple[int, int]) -> Camera | None:
+    """The camera for mattes of ``size`` (a uniformly resampled image), or None if not uniform."""
+    if tuple(size) == tuple(cam.image_size):
+        return cam
+    fx = size[0] / cam.width
+    fy = size[1] / cam.height
+    if abs(fx - fy) > 0.01 * max(fx, fy):
+        return None
+    c = cam.scaled(fx)
+    return c if tuple(c.image_size) == tuple(size) else Camera(c.K, c.R, c.t, c.dist, c.dist_model, tuple(size), c.name)
+
+
+def _project(cam: Camera, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel (col, row) and visibility of world points (..., 3) with the library's convention
+    (numpy fallback when the compiled core is unavailable)."""
+    try:
+        return cam.pixels(pts)
+    except ImportError:  # pragma: no cover
+        xc = pts @ cam.R.T + cam.t
+        z = xc[..., 2]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            x, y = xc[..., 0] / z, xc[..., 1] / z
+        if cam.dist_model == "opencv" and cam.dist.size:
+            k1, k2, p1, p2, k3 = cam.dist
+            r2 = x * x + y * y
+            rad = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+            x, y = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x), y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        u = cam.K[0, 0] * x + cam.K[0, 1] * y + cam.K[0, 2]
+        v = cam.K[1, 1] * y + cam.K[1, 2]
+        ok = (z > 0) & np.isfinite(u) & np.isfinite(v)
+        px = np.zeros(pts.shape[:-1] + (2,), dtype=np.int64)
+        px[ok, 0] = np.floor(u[ok] + 0.5)
+        px[ok, 1] = np.floor(v[ok] + 0.5)
+        ok &= (px[..., 0] >= 0) & (px[..., 0] < cam.width) & (px[..., 1] >= 0) & (px[..., 1] < cam.height)
+        px[~ok] = 0
+        return px, ok
+
+
+def _check_reprojection(rep: SequenceReport, seq: TCSequence, joints: np.ndarray, sample_frames: int) -> None:
+    th = THRESHOLDS
+    n = joints.shape[0]
+    if n == 0 or sample_frames <= 0:
+        return
+    frames = sorted(set(np.linspace(0, n - 1, num=min(sample_frames, n)).round().astype(int).tolist()))
+    per_cam: dict[str, Any] = {}
+    for k, cam in enumerate(seq.cameras, start=1):
+        key = f"cam{k}"
+        if seq.paths.get(key) is None:
+            continue
+        try:
+            src = seq.matte_source(k)
+            size = src.size
+        except FormatError as exc:
+            rep.add("error", "unreadable", f"{key}: {exc}", stream=key)
+            continue
+        pc = _camera_for_size(cam, size)
+        if tuple(size) != tuple(cam.image_size):
+            if pc is None:
+                rep.add("error", "matte_size", f"{key}: mattes are {size[0]}x{size[1]} but the calibration says {cam.width}x{cam.height} (not a uniform scale)", stream=key)
+                continue
+            rep.add("info", "matte_size", f"{key}: mattes are {size[0]}x{size[1]}, calibration {cam.width}x{cam.height}: using the scaled camera", stream=key)
+        on = seen = 0
+        try:
+            for i in frames:
+                m = src.read(i)
+                px, vis = _project(pc, joints[i])
+                seen += int(vis.sum())
+                if vis.any():
+                    on += int((m[px[vis, 1], px[vis, 0]] >= 128).sum())
+        except (FormatError, IndexError) as exc:
+            rep.add("error", "unreadable", f"{key}: cannot read sample frames ({exc})", stream=key)
+            continue
+        frac = on / seen if seen else float("nan")
+        per_cam[key] = {"on_foreground": frac, "joints_in_image": seen, "frames": len(frames)}
+        if seen == 0:
+            rep.add("warning", "reprojection", f"{key}: no ground-truth joint projects into the image on {len(frames)} sample frames (camera or axes wrong?)", stream=key)
+        elif frac < th["reproj_min_fraction"]:
+            rep.add("error", "reprojection", f"{key}: only {frac:.0%} of the in-image GT joints land on foreground in the mattes (calibration, axes or units wrong?)", stream=key)
+    seq.close()
+    rep.metrics["reprojection"] = per_cam
+    fr = [v["on_foreground"] for v in per_cam.values()]
+    rep.metrics["reprojection_min"] = float(np.nanmin(fr)) if fr and np.any(np.isfinite(fr)) else float("nan")
+
+
+def _usable_ranges(joints: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) ranges of frames whose GT is present (not an all-zero Vicon dropout)."""
+    good = np.any(joints != 0, axis=(1, 2)) & np.all(np.isfinite(joints), axis=(1, 2))
+    out = []
+    i, n = 0, len(good)
+    while i < n:
+        if not good[i]:
+            i += 1
+            continue
+        j = i
+        while j < n and good[j]:
+            j += 1
+        out.append((i, j))
+        i = j
+    return out
+
+
+def diagnose_sequence(
+    ds: TotalCapture,
+    subject: int,
+    sequence: str,
+    *,
+    sample_frames: int = 8,
+    check_mattes: bool = True,
+) -> SequenceReport:
+    """Run every per-sequence check on one sequence; never raises on bad data (it reports it)."""
+    rep = SequenceReport(int(subject), str(sequence).lower())
+    try:
+        seq = ds.open(subject, sequence)
+    except FormatError as exc:
+        rep.add("error", "missing_file", str(exc))
+        return rep
+    paths = seq.paths
+    for key, desc in (("sensors", "IMU .sensors"), ("imu_ref", "calib_imu_ref.txt"), ("imu_bone", "calib_imu_bone.txt"), ("gt_pos", "gt_skel_gbl_pos.txt")):
+        if paths.get(key) is None:
+            rep.add("error", "missing_file", f"{desc} not found", stream=key)
+    if paths.get("gt_ori") is None:
+        rep.add("warning", "missing_file", "gt_skel_gbl_ori.txt not found (no orientation checks)", stream="gt_ori")
+    if paths.get("mattes_dir") is None:
+        rep.add("error", "missing_file", "no mattes folder", stream="mattes")
+    else:
+        for k in range(1, len(seq.cameras) + 1):
+            if paths.get(f"cam{k}") is None:
+                rep.add("error", "missing_camera", f"mattes of camera {k} missing (expected TC_S{subject}_{rep.sequence}_cam{k}.mp4)", stream=f"cam{k}")
+    if any(i.code == "missing_file" and i.severity == "error" and i.stream != "mattes" for i in rep.issues):
+        return rep
+    try:
+        rep.frame_counts = seq.frame_counts
+        rep.num_frames = seq.num_frames
+        joints = seq.joints
+        joint_q = seq.joint_quats
+        imu = seq.imu_raw
+    except FormatError as exc:
+        rep.add("error", "unreadable", str(exc))
+        return rep
+    _check_frame_counts(rep, seq)
+    rep.usable_ranges = _usable_ranges(joints)
+    dropped = rep.num_frames - rep.num_usable_frames
+    if dropped:
+        rep.add("info", "gt_dropout", f"{dropped} frames without ground truth (all-zero joints) excluded")
+    if rep.num_frames == 0:
+        rep.add("error", "empty", "no frames")
+        return rep
+    _check_units_axes(rep, joints)
+    _check_gravity(rep, imu)
+    if joint_q is not None:
+        _gt_self_consistency(rep, joints, joint_q)
+    if "units" not in rep.codes("error"):
+        _check_orientations(rep, seq, joints, joint_q)
+        if check_mattes and paths.get("mattes_dir") is not None:
+            _check_reprojection(rep, seq, joints, sample_frames)
+    return rep
+
+
+def diagnose(
+    root: str | os.PathLike,
+    *,
+    sequences: Sequence[tuple[int, str]] | None = None,
+    sample_frames: int = 8,
+    check_mattes: bool = True,
+    exact_video_count: bool = False,
+    expected_cameras: int | None = 8,
+    progress: bool = False,
+) -> DoctorReport:
+    """Check a TotalCapture-format tree. Returns a :class:`DoctorReport` (nothing is written).
+
+    sequences : (subject, sequence) pairs (default: every one present)
+    sample_frames : frames per sequence used for the reprojection check
+    check_mattes : set False to skip decoding mattes (frame counts are still checked)
+    exact_video_count : count video frames by demuxing instead of the container's index
+    """
+    report = DoctorReport(str(Path(root)))
+    try:
+        ds = TotalCapture(root, exact_video_count=exact_video_count)
+        cams = ds.cameras
+    except FormatError as exc:
+        report.issues.append(Issue("error", "calibration", str(exc)))
+        return report
+    issues, info = check_cameras(cams, expected_cameras)
+    report.issues.extend(issues)
+    report.cameras = info
+    pairs = list(ds.sequences() if sequences is None else [(int(s), str(q).lower()) for s, q in sequences])
+    if not pairs:
+        report.issues.append(Issue("error", "no_sequences", "no sequence found (expected imu/, vicon/ and mattes/ folders)"))
+    it: Iterable = pairs
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(pairs, desc="doctor", unit="seq", file=sys.stderr)
+    for s, q in it:
+        try:
+            report.sequences.append(diagnose_sequence(ds, s, q, sample_frames=sample_frames, check_mattes=check_mattes))
+        except KeyboardInterrupt:
+            raise
+        except Exception as exc:  # a bug or unforeseen data: report it, keep going
+            log.exception("doctor: S%s %s failed", s, q)
+            rep = SequenceReport(s, q)
+            rep.add("error", "internal", f"check failed: {type(exc).__name__}: {exc}")
+            report.sequences.append(rep)
+    return report
+
+
+def write_manifest(report: DoctorReport, path: str | os.PathLike) -> Path:
+    """Write the report as JSON atomically (temporary file in the same folder + ``os.replace``)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = json.dumps(report.to_dict(), indent=2, allow_nan=False, default=_jsonable)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(data + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    return path
+
+
+def format_report(report: DoctorReport, *, verbose: bool = False) -> str:
+    """Human-readable table of the report."""
+    lines = [f"deepfuse doctor: {report.root}"]
+    if report.cameras:
+        hs = ", ".join(f"{c['name']} z={c['center_mm'][2] / 1000:.2f}m" for c in report.cameras)
+        lines.append(f"cameras ({len(report.cameras)}): {hs}")
+    head = f"{'seq':<16} {'status':<8} {'frames':>7} {'usable':>7} {'min/max count':>14} {'IMU-GT deg':>10} {'spread deg':>10} {'reproj':>7} {'stature':>8}"
+    lines += ["", head, "-" * len(head)]
+    for s in report.sequences:
+        c = s.frame_counts
+        mm = f"{min(c.values())}/{max(c.values())}" if c else "-"
+        rp = s.metrics.get("reprojection_min")
+        lines.append(
+            f"{f'S{s.subject} {s.sequence}':<16} {s.status.upper():<8} {s.num_frames:>7} "
+            f"{(s.num_usable_frames if s.usable else 0):>7} {mm:>14} {_fmt(s.metrics.get('ori_err_median')):>10} "
+            f"{_fmt(s.metrics.get('dir_spread_median')):>10} {(_fmt(100 * rp, 0) + '%') if rp is not None and math.isfinite(rp) else '-':>7} "
+            f"{_fmt(s.metrics.get('stature_mm'), 0):>8}"
+        )
+    if verbose:
+        for s in report.sequences:
+            per = s.metrics.get("ori_err_deg")
+            if per:
+                lines.append(f"\nS{s.subject} {s.sequence} IMU-vs-GT orientation error per sensor (deg, median):")
+                lines.append("  " + "  ".join(f"{k} {v:.1f}" for k, v in per.items()))
+            rp = s.metrics.get("reprojection")
+            if rp:
+                lines.append(f"S{s.subject} {s.sequence} joints on foreground per camera:")
+                lines.append("  " + "  ".join(f"{k} {100 * v['on_foreground']:.0f}%" if math.isfinite(v["on_foreground"]) else f"{k} -" for k, v in rp.items()))
+    shown = [i for i in report.all_issues if verbose or i.severity != "info"]
+    if shown:
+        lines += ["", "issues:"]
+        for i in shown:
+            where = f"S{i.subject} {i.sequence}: " if i.subject is not None else ""
+            lines.append(f"  [{i.severity.upper():<7}] {i.code:<20} {where}{i.message}")
+    n_err, n_warn = report.count("error"), report.count("warning")
+    usable = sum(1 for s in report.sequences if s.usable)
+    lines += ["", f"{len(report.sequences)} sequences, {usable} usable, {n_err} errors, {n_warn} warnings"]
+    return "\n".join(lines)
+
+
+# --- CLI ----------------------------------------------------------------------------------
+def _parse_pairs(text: str) -> list[tuple[int, str]]:
+    out = []
+    for item in text.split(","):
+        item = item.strip()
+        if not item:
+            continue
+        subj, _, seq = item.partition(":")
+        s = subj.strip().lower().lstrip("s")
+        if not s.isdigit() or not seq:
+            raise argparse.ArgumentTypeError(f"expected S<N>:<sequence>, got {item!r}")
+        out.append((int(s), seq.strip().lower()))
+    return out
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("root", metavar="ROOT", help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/)")
+    parser.add_argument("--manifest", metavar="PATH", default=None, help=f"where to write the JSON manifest (default ROOT/{MANIFEST_NAME}; '-' for none)")
+    parser.add_argument("--sequences", type=_parse_pairs, default=None, metavar="S1:acting1,...", help="check only these sequences")
+    parser.add_argument("--sample-frames", type=int, default=8, help="frames per sequence for the reprojection check (default 8)")
+    parser.add_argument("--no-mattes", action="store_true", help="skip decoding mattes (no reprojection check)")
+    parser.add_argument("--exact-count", action="store_true", help="count video frames by demuxing, not from the container index")
+    parser.add_argument("--cameras", type=int, default=8, help="expected number of cameras (default 8)")
+    parser.add_argument("--strict", action="store_true", help="exit 1 on warnings too")
+    parser.add_argument("--json", action="store_true", help="print the manifest JSON instead of the table")
+    parser.add_argument("-v", "--verbose", action="store_true", help="per-sensor and per-camera detail, info-level findings")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
+    root = Path(args.root)
+    if not root.is_dir():
+        print(f"deepfuse doctor: {root}: not a folder", file=sys.stderr)
+        return 2
+    report = diagnose(
+        root,
+        sequences=args.sequences,
+        sample_frames=args.sample_frames,
+        check_mattes=not args.no_mattes,
+        exact_video_count=args.exact_count,
+        expected_cameras=args.cameras,
+        progress=sys.stderr.isatty(),
+    )
+    if args.json:
+        print(json.dumps(report.to_dict(), indent=2, default=_jsonable))
+    else:
+        print(format_report(report, verbose=args.verbose))
+    if args.manifest != "-":
+        target = Path(args.manifest) if args.manifest else root / MANIFEST_NAME
+        try:
+            write_manifest(report, target)
+            if not args.json:
+                print(f"manifest: {target}")
+        except OSError as exc:
+            fallback = Path.cwd() / MANIFEST_NAME
+            if args.manifest is None and target != fallback:
+                write_manifest(report, fallback)
+                print(f"manifest: {fallback} ({target} not writable: {exc})", file=sys.stderr)
+            else:
+                print(f"deepfuse doctor: cannot write manifest {target}: {exc}", file=sys.stderr)
+                return 2
+    if report.count("error") or (args.strict and report.count("warning")):
+        return 1
+    return 0

@@ -1,0 +1,349 @@
+"""deepfuse doctor: a clean small tree passes; planted faults (truncated matte video, swapped
+quaternion order, metres instead of inches, missing camera) are each flagged.
+
+The tree is built here (``build_tree``) in the exact TotalCapture formats: a 21-joint skeleton
+with Vicon bone frames walking a circle, 8 studio cameras, capsule-ish mattes rendered at 96x72
+and encoded with PyAV, and virtual IMUs consistent with the ground truth through random
+``q_ref`` / ``q_bone_calib``. When the synthetic generator exists it is exercised too.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deepfuse import skeleton
+from deepfuse.data import doctor
+from deepfuse.data.totalcapture import Q_VICON_TO_CANON, VICON_TO_CANON, TotalCapture, _qconj, _qmul, _qrotate
+
+N_FRAMES = 60
+W, H, F = 96, 72, 90.0
+
+# joint offsets in the parent's frame (mm; Vicon bone frames: x right, y back, z down)
+_OFFSETS = {
+    "Spine": (0, 0, -90), "Spine1": (0, 0, -100), "Spine2": (0, 0, -100), "Spine3": (0, 0, -100),
+    "Neck": (0, 0, -150), "Head": (0, 0, -110),
+    "RightShoulder": (25, 0, -110), "RightArm": (150, 0, 0), "RightForeArm": (290, 0, 0), "RightHand": (250, 0, 0),
+    "LeftShoulder": (-25, 0, -110), "LeftArm": (-150, 0, 0), "LeftForeArm": (-290, 0, 0), "LeftHand": (-250, 0, 0),
+    "RightUpLeg": (90, 0, 70), "RightLeg": (0, 0, 420), "RightFoot": (0, 0, 405),
+    "LeftUpLeg": (-90, 0, 70), "LeftLeg": (0, 0, 420), "LeftFoot": (0, 0, 405),
+}  # fmt: skip
+B0 = np.diag([1.0, -1.0, -1.0])  # rest joint frame in the canonical world: faces +y
+
+
+def _qaxis(axis, angle) -> np.ndarray:
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    angle = np.asarray(angle, float)[..., None]
+    return np.concatenate([np.cos(angle / 2), np.sin(angle / 2) * axis], axis=-1)
+
+
+def _qfrom_matrix(m: np.ndarray) -> np.ndarray:
+    w = math.sqrt(max(0.0, 1 + m[0, 0] + m[1, 1] + m[2, 2])) / 2
+    x = math.copysign(math.sqrt(max(0.0, 1 + m[0, 0] - m[1, 1] - m[2, 2])) / 2, m[2, 1] - m[1, 2])
+    y = math.copysign(math.sqrt(max(0.0, 1 - m[0, 0] + m[1, 1] - m[2, 2])) / 2, m[0, 2] - m[2, 0])
+    z = math.copysign(math.sqrt(max(0.0, 1 - m[0, 0] - m[1, 1] + m[2, 2])) / 2, m[1, 0] - m[0, 1])
+    return np.array([w, x, y, z])
+
+
+def _motion(n: int, phase: float) -> tuple[np.ndarray, np.ndarray]:
+    """Canonical joints (n, 21, 3) mm and orientations (n, 21, 4): walking a circle, swinging limbs."""
+    t = np.arange(n) / 60.0
+    ang = phase + 0.9 * t
+    J = skeleton.TC_INDEX
+    local = np.tile(np.array([1.0, 0, 0, 0]), (n, 21, 1))
+    yaw = ang + math.pi / 2  # face along the circle
+    local[:, 0] = _qmul(_qaxis([0, 0, 1], yaw), np.tile(_qfrom_matrix(B0), (n, 1)))
+    s = np.sin(2 * math.pi * 1.3 * t)
+    for name, axis, amp in (
+        ("RightUpLeg", [1, 0, 0], 0.5), ("LeftUpLeg", [1, 0, 0], -0.5), ("RightLeg", [1, 0, 0], -0.4),
+        ("LeftLeg", [1, 0, 0], 0.4), ("RightArm", [0, 0, 1], 0.8), ("LeftArm", [0, 0, 1], 0.8),
+        ("RightForeArm", [0, 1, 0], 0.6), ("LeftForeArm", [0, 1, 0], -0.6), ("Spine1", [0, 1, 0], 0.2),
+        ("Head", [0, 0, 1], 0.4), ("RightFoot", [1, 0, 0], 0.3), ("LeftFoot", [1, 0, 0], -0.3),
+    ):  # fmt: skip
+        local[:, J[name]] = _qaxis(axis, amp * s + 0.3 * amp * np.cos(3.1 * t))
+    q = np.zeros((n, 21, 4))
+    p = np.zeros((n, 21, 3))
+    p[:, 0] = np.stack([900 * np.cos(ang), 900 * np.sin(ang), np.full(n, 975.0)], axis=-1)
+    for j, par in enumerate(skeleton.TC_PARENTS):
+        if par < 0:
+            q[:, j] = local[:, j]
+            continue
+        q[:, j] = _qmul(q[:, par], local[:, j])
+        p[:, j] = p[:, par] + _qrotate(q[:, par], np.asarray(_OFFSETS[skeleton.TC_JOINTS[j]], float))
+    return p, q
+
+
+def _cameras() -> list[tuple[np.ndarray, np.ndarray]]:
+    """8 canonical (R, t_mm) cameras on a 4.5 m circle at ~2 m looking at (0, 0, 1 m)."""
+    out = []
+    for k in range(8):
+        a = 2 * math.pi * k / 8 + 0.2
+        c = np.array([4500 * math.cos(a), 4500 * math.sin(a), 2000 + 150 * (k % 3)])
+        f = np.array([0, 0, 1000.0]) - c
+        f /= np.linalg.norm(f)
+        x = np.cross(f, [0, 0, 1.0])
+        x /= np.linalg.norm(x)
+        y = np.cross(f, x)
+        R = np.stack([x, y, f])
+        out.append((R, -R @ c))
+    return out
+
+
+def _render(p: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(n, H, W) uint8 mattes: thick lines along every bone."""
+    n = p.shape[0]
+    pts = [p]
+    for j, par in enumerate(skeleton.TC_PARENTS):
+        if par >= 0:
+            for a in np.linspace(0.1, 0.9, 9):
+                pts.append((p[:, par] + a * (p[:, j] - p[:, par]))[:, None])
+    pts = np.concatenate(pts, axis=1)  # (n, P, 3)
+    xc = pts @ R.T + t
+    u = np.floor(F * xc[..., 0] / xc[..., 2] + (W - 1) / 2 + 0.5).astype(int)
+    v = np.floor(F * xc[..., 1] / xc[..., 2] + (H - 1) / 2 + 0.5).astype(int)
+    out = np.zeros((n, H + 8, W + 8), np.uint8)
+    for du in range(-2, 3):
+        for dv in range(-2, 3):
+            uu, vv = np.clip(u + du + 4, 0, W + 7), np.clip(v + dv + 4, 0, H + 7)
+            out[np.arange(n)[:, None], vv, uu] = 255
+    return np.ascontiguousarray(out[:, 4:-4, 4:-4])
+
+
+def make_video(path: Path, frames, rate: int = 60) -> None:
+    import av
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), "w") as out:
+        st = out.add_stream("libx264", rate=rate)
+        st.options = {"crf": "12", "g": "12", "bf": "0"}
+        st.width, st.height, st.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
+        for f in frames:
+            for pkt in st.encode(av.VideoFrame.from_ndarray(np.repeat(f[:, :, None], 3, axis=2), format="rgb24")):
+                out.mux(pkt)
+        for pkt in st.encode():
+            out.mux(pkt)
+
+
+def _write_sequence(root: Path, subj: int, seq: str, phase: float, rng: np.random.Generator, cams) -> None:
+    p, q = _motion(N_FRAMES, phase)
+    qM_inv = _qconj(Q_VICON_TO_CANON)
+    # ground truth in the Vicon world, inches, x-y-z-w
+    pv = (p @ VICON_TO_CANON) / 25.4  # M^T p
+    qv = _qmul(qM_inv, q)
+    vdir = root / "vicon" / f"S{subj}" / seq
+    vdir.mkdir(parents=True)
+    head = "\t".join(skeleton.TC_JOINTS) + "\t\n"
+    with open(vdir / "gt_skel_gbl_pos.txt", "w") as f:
+        f.write(head)
+        for fr in pv:
+            f.write("\t".join(" ".join(f"{v:.5f}" for v in jp) for jp in fr) + "\t\n")
+    with open(vdir / "gt_skel_gbl_ori.txt", "w") as f:
+        f.write(head)
+        for fr in qv:
+            f.write("\t".join(" ".join(f"{v:.6f}" for v in jq[[1, 2, 3, 0]]) for jq in fr) + "\t\n")
+    # IMUs: q_ref maps the z-up Xsens world into the y-up Vicon world; random wear offsets
+    q_ref = _qmul(qM_inv, _qaxis([0, 0, 1], rng.uniform(-math.pi, math.pi, 13)))
+    q_cal = rng.normal(size=(13, 4))
+    q_cal /= np.linalg.norm(q_cal, axis=-1, keepdims=True)
+    q_bone_v = qv[:, list(skeleton.IMU_JOINT)]  # (n, 13, 4)
+    q_imu = _qmul(_qmul(_qconj(q_ref), q_bone_v), q_cal)
+    acc = _qrotate(_qconj(q_imu), np.array([0, 0, 9.81])) + rng.normal(0, 0.05, (N_FRAMES, 13, 3))
+    idir = root / "imu" / f"s{subj}"
+    idir.mkdir(parents=True, exist_ok=True)
+    with open(idir / f"s{subj}_{seq}_Xsens.sensors", "w") as f:
+        f.write(f"13\t{N_FRAMES}\n")
+        for i in range(N_FRAMES):
+            f.write(f"{i + 1}\n")
+            for k, name in enumerate(skeleton.IMU_NAMES):
+                vals = list(q_imu[i, k]) + list(acc[i, k])
+                f.write(name + "\t" + "\t".join(f"{v:.6f}" for v in vals) + "\n")
+    for fname, qq in (("calib_imu_ref", q_ref), ("calib_imu_bone", q_cal)):
+        with open(idir / f"s{subj}_{seq}_{fname}.txt", "w") as f:
+            f.write("13\n")
+            for name, v in zip(skeleton.IMU_NAMES, qq):
+                f.write(f"{name} {v[1]:.7f} {v[2]:.7f} {v[3]:.7f} {v[0]:.7f}\n")
+    mdir = root / "mattes" / f"S{subj}" / seq
+    for k, (R, t) in enumerate(cams, start=1):
+        make_video(mdir / f"TC_S{subj}_{seq}_cam{k}.mp4", list(_render(p, R, t)))
+
+
+def build_tree(root: Path, seed: int = 0) -> Path:
+    """A small, clean TotalCapture-format tree: S1 acting1 and S4 walking2, 60 frames each."""
+    rng = np.random.default_rng(seed)
+    root.mkdir(parents=True, exist_ok=True)
+    cams = _cameras()
+    lines = ["8 1"]
+    for R, t in cams:
+        Rf = R @ VICON_TO_CANON  # R_canon = R_file M^T
+        lines += [f"0 {H - 1} 0 {W - 1}", f"{F} {F} {(W - 1) / 2} {(H - 1) / 2}", "0.0"]
+        lines += [" ".join(f"{v:.9f}" for v in row) for row in Rf]
+        lines += [" ".join(f"{v / 1000:.9f}" for v in t)]
+    (root / "calibration.cal").write_text("\n".join(lines) + "\n")
+    _write_sequence(root, 1, "acting1", 0.0, rng, cams)
+    _write_sequence(root, 4, "walking2", 2.0, rng, cams)
+    return root
+
+
+@pytest.fixture(scope="module")
+def clean_tree(tmp_path_factory) -> Path:
+    return build_tree(tmp_path_factory.mktemp("doctor") / "tc")
+
+
+@pytest.fixture()
+def tree(clean_tree: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "tc"
+    shutil.copytree(clean_tree, dst)
+    return dst
+
+
+def _rewrite_floats(path: Path, fn) -> None:
+    """Apply fn(list_of_tokens, line_number) -> list to every line."""
+    out = []
+    for i, ln in enumerate(path.read_text().splitlines()):
+        out.append(fn(ln, i + 1))
+    path.write_text("\n".join(out) + "\n")
+
+
+# --- clean tree -----------------------------------------------------------------------------
+def test_clean_tree_passes(clean_tree: Path, tmp_path: Path):
+    rep = doctor.diagnose(clean_tree)
+    assert [(s.subject, s.sequence) for s in rep.sequences] == [(1, "acting1"), (4, "walking2")]
+    bad = [i for i in rep.all_issues if i.severity != "info"]
+    assert not bad, doctor.format_report(rep, verbose=True)
+    for s in rep.sequences:
+        assert s.usable and s.num_usable_frames == N_FRAMES
+        assert s.metrics["ori_err_median"] < 2.0
+        assert s.metrics["dir_spread_median"] < 2.0
+        assert s.metrics["reprojection_min"] > 0.9
+        assert 1200 < s.metrics["stature_mm"] < 1600
+        assert max(s.metrics["gravity_angle_deg"].values()) < 5
+    # the reader sees the same numbers
+    seq = TotalCapture(clean_tree).open(1, "acting1")
+    assert seq.num_frames == N_FRAMES and seq.mismatches == []
+    # CLI + manifest (atomic write, no temp file left behind)
+    from deepfuse.cli import main
+
+    out = tmp_path / "m" / "manifest.json"
+    assert main(["doctor", str(clean_tree), "--manifest", str(out)]) == 0
+    m = json.loads(out.read_text())
+    assert m["summary"]["usable_sequences"] == 2 and m["summary"]["usable_frames"] == 2 * N_FRAMES
+    assert m["sequences"][0]["usable_frames"] == [[0, N_FRAMES]]
+    assert [p.name for p in out.parent.iterdir()] == ["manifest.json"]
+
+
+# --- planted faults -------------------------------------------------------------------------
+def test_truncated_matte_video(tree: Path):
+    from deepfuse.data.mattes import VideoMattes
+
+    p = tree / "mattes/S1/acting1/TC_S1_acting1_cam3.mp4"
+    frames = list(VideoMattes(p).iter(0, N_FRAMES // 3))
+    p.unlink()
+    make_video(p, frames)
+    rep = doctor.diagnose(tree, sequences=[(1, "acting1")])
+    s = rep.sequence(1, "acting1")
+    assert "truncated_stream" in s.codes()
+    assert any(i.stream == "cam3" for i in s.issues if i.code == "truncated_stream")
+    assert s.usable and s.num_usable_frames == N_FRAMES // 3
+    assert s.frame_counts["cam3"] == N_FRAMES // 3 and s.frame_counts["cam1"] == N_FRAMES
+
+
+def test_swapped_quaternion_order(tree: Path):
+    p = tree / "imu/s1/s1_acting1_Xsens.sensors"
+
+    def swap(ln: str, _: int) -> str:  # write the .sensors quaternions as x y z w
+        f = ln.split("\t")
+        if len(f) == 8:
+            f[1:5] = [f[2], f[3], f[4], f[1]]
+        return "\t".join(f)
+
+    _rewrite_floats(p, swap)
+    rep = doctor.diagnose(tree, sequences=[(1, "acting1")])
+    s = rep.sequence(1, "acting1")
+    assert "quaternion_order" in s.codes("error"), doctor.format_report(rep)
+    msg = next(i.message for i in s.issues if i.code == "quaternion_order")
+    assert ".sensors quaternions as x-y-z-w" in msg
+    assert not s.usable
+    assert "gravity" in s.codes()
+
+
+def test_swapped_order_in_calibration_file(tree: Path):
+    p = tree / "imu/s1/s1_acting1_calib_imu_bone.txt"
+
+    def swap(ln: str, i: int) -> str:  # w x y z instead of x y z w
+        f = ln.split()
+        return ln if i == 1 else " ".join([f[0], f[4], f[1], f[2], f[3]])
+
+    _rewrite_floats(p, swap)
+    s = doctor.diagnose(tree, sequences=[(1, "acting1")]).sequence(1, "acting1")
+    assert "quaternion_order" in s.codes("error")
+    assert "calib_imu_bone as w-x-y-z" in next(i.message for i in s.issues if i.code == "quaternion_order")
+
+
+def test_positions_in_metres(tree: Path):
+    p = tree / "vicon/S4/walking2/gt_skel_gbl_pos.txt"
+
+    def metres(ln: str, i: int) -> str:
+        if i == 1:
+            return ln
+        return "\t".join(" ".join(f"{float(v) * 0.0254:.6f}" for v in fld.split()) for fld in ln.split("\t"))
+
+    _rewrite_floats(p, metres)
+    rep = doctor.diagnose(tree)
+    s = rep.sequence(4, "walking2")
+    assert "units" in s.codes("error")
+    assert "metres" in next(i.message for i in s.issues if i.code == "units")
+    assert rep.sequence(1, "acting1").status == "ok"
+
+
+def test_missing_camera(tree: Path, tmp_path: Path):
+    (tree / "mattes/S4/walking2/TC_S4_walking2_cam5.mp4").unlink()
+    rep = doctor.diagnose(tree)
+    s = rep.sequence(4, "walking2")
+    assert "missing_camera" in s.codes("error")
+    assert any(i.stream == "cam5" for i in s.issues)
+    assert not s.usable and rep.sequence(1, "acting1").usable
+    from deepfuse.cli import main
+
+    out = tmp_path / "manifest.json"
+    assert main(["doctor", str(tree), "--manifest", str(out)]) == 1
+    m = json.loads(out.read_text())
+    bad = [q for q in m["sequences"] if q["sequence"] == "walking2"][0]
+    assert bad["usable"] is False and bad["usable_frames"] == []
+
+
+def test_wrong_calibration_is_caught_by_reprojection(tree: Path):
+    p = tree / "calibration.cal"
+    lines = p.read_text().splitlines()
+    lines[2] = f"{F} {F} {W - 1} {(H - 1) / 2}"  # camera 1 principal point moved half an image
+    p.write_text("\n".join(lines) + "\n")
+    s = doctor.diagnose(tree, sequences=[(1, "acting1")]).sequence(1, "acting1")
+    assert "reprojection" in s.codes("error")
+    assert {i.stream for i in s.issues if i.code == "reprojection"} == {"cam1"}
+
+
+def test_synthetic_generator_tree_is_clean(tmp_path: Path):
+    synth = pytest.importorskip("deepfuse.synth")
+    if not hasattr(synth, "generate"):
+        pytest.skip("deepfuse.synth.generate not available yet")
+    import inspect
+
+    params = inspect.signature(synth.generate).parameters
+    kw = {}
+    for name, val in (("subjects", [1]), ("sequences", ["acting1"]), ("num_frames", 30), ("frames", 30), ("seed", 0)):
+        if name in params:
+            kw[name] = val
+    for name in ("image_size", "resolution"):
+        if name in params:
+            kw[name] = (160, 90)
+    try:
+        synth.generate(tmp_path / "syn", **kw)
+    except TypeError as exc:  # pragma: no cover - API still moving
+        pytest.skip(f"synth.generate signature not understood: {exc}")
+    rep = doctor.diagnose(tmp_path / "syn", sample_frames=4)
+    errors = [i for i in rep.all_issues if i.severity == "error"]
+    assert not errors, doctor.format_report(rep, verbose=True)
