@@ -19,6 +19,7 @@ from __future__ import annotations
 from . import errors, imu, quat, skeleton
 from ._threads import get_num_threads, set_num_threads
 from .errors import (
+    ArgumentError,
     CameraError,
     DeepfuseError,
     DTypeError,
@@ -52,6 +53,7 @@ __all__ = [
     "set_num_threads",
     "get_num_threads",
     "DeepfuseError",
+    "ArgumentError",
     "ShapeError",
     "DTypeError",
     "NonFiniteError",

@@ -8,7 +8,7 @@
 
 use rayon::prelude::*;
 
-use crate::camera::Camera;
+use crate::camera::{Camera, Distortion};
 use crate::error::{Error, Result};
 use crate::grid::Grid;
 
@@ -33,6 +33,9 @@ fn check_matte(arg: &str, len: usize, h: usize, w: usize, cam: &Camera, ci: usiz
     if len != h * w {
         return Err(Error::shape(arg, format!("holds {len} values, expected {h} x {w}")));
     }
+    if h.saturating_mul(w) >= i32::MAX as usize {
+        return Err(Error::shape(arg, format!("{h} x {w} pixels is more than the supported 2^31")));
+    }
     if h != cam.height || w != cam.width {
         return Err(Error::shape(
             arg,
@@ -42,26 +45,117 @@ fn check_matte(arg: &str, len: usize, h: usize, w: usize, cam: &Camera, ci: usiz
     Ok(())
 }
 
-/// Fill one `R x R` slice (fixed `i`) of camera `cam`'s channel.
-#[inline]
-fn fill_slice(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid, i: usize) {
+/// Distortion coefficients in one layout for the kernels: `(k1, k2, k3, p1, p2)`.
+#[derive(Clone, Copy)]
+struct Coeffs {
+    k1: f64,
+    k2: f64,
+    k3: f64,
+    p1: f64,
+    p2: f64,
+}
+
+const MODEL_NONE: u8 = 0;
+const MODEL_OPENCV: u8 = 1;
+const MODEL_H36M: u8 = 2;
+
+/// Distortion for a compile-time model (so the voxel loop has no branch on the model).
+#[inline(always)]
+fn distort<const M: u8>(x: f64, y: f64, c: &Coeffs) -> (f64, f64) {
+    // Same expressions, in the same order, as `Distortion::apply`, so results are identical.
+    match M {
+        MODEL_OPENCV => {
+            let r2 = x * x + y * y;
+            let radial = 1.0 + r2 * (c.k1 + r2 * (c.k2 + r2 * c.k3));
+            (
+                x * radial + 2.0 * c.p1 * x * y + c.p2 * (r2 + 2.0 * x * x),
+                y * radial + c.p1 * (r2 + 2.0 * y * y) + 2.0 * c.p2 * x * y,
+            )
+        }
+        MODEL_H36M => {
+            let r2 = x * x + y * y;
+            let radial = 1.0 + r2 * (c.k1 + r2 * (c.k2 + r2 * c.k3));
+            let f = radial + (c.p1 * y + c.p2 * x);
+            (x * f + c.p2 * r2, y * f + c.p1 * r2)
+        }
+        _ => (x, y),
+    }
+}
+
+/// Sentinel pixel index for "this voxel sees nothing".
+const OUTSIDE: i32 = -1;
+
+/// Fill one `R x R` slice (fixed `i`) of one camera's channel.
+///
+/// Two passes per row of voxels: first the pixel index of every voxel (pure arithmetic, which
+/// the compiler vectorises), then the matte lookups. The arithmetic is exactly that of
+/// [`Camera::cam_to_pixel`] and [`Camera::pixel_index`]: `floor(u + 0.5)` equals the truncation
+/// of `u + 0.5` once that is known to be `>= 0`.
+#[inline(always)]
+fn fill_slice_impl<const M: u8>(out: &mut [u8], idx: &mut [i32], matte: &Matte, cam: &Camera, grid: &Grid, i: usize, c: &Coeffs) {
     let r = grid.resolution;
     let a = grid.camera_affine(&cam.r, &cam.t);
+    let (fx, fy, cx, cy, skew) = (cam.fx, cam.fy, cam.cx, cam.cy, cam.skew);
+    let (w, h) = (cam.width as f64, cam.height as f64);
+    let wi = cam.width as i32;
+    let (ezx, ezy, ezz) = (a.ez.x, a.ez.y, a.ez.z);
     let thr = matte.threshold;
     let data = matte.data;
     for j in 0..r {
         let row = a.origin + a.ex * i as f64 + a.ey * j as f64;
-        let dst = &mut out[j * r..(j + 1) * r];
-        for (k, o) in dst.iter_mut().enumerate() {
+        let (rx, ry, rz) = (row.x, row.y, row.z);
+        for (k, slot) in idx[..r].iter_mut().enumerate() {
             let kf = k as f64;
-            let xc = row.x + a.ez.x * kf;
-            let yc = row.y + a.ez.y * kf;
-            let zc = row.z + a.ez.z * kf;
-            *o = match cam.cam_to_pixel(xc, yc, zc).and_then(|(u, v)| cam.pixel_index(u, v)) {
-                Some(idx) => (data[idx] >= thr) as u8,
-                None => 0,
-            };
+            let xc = rx + ezx * kf;
+            let yc = ry + ezy * kf;
+            let zc = rz + ezz * kf;
+            let inv = 1.0 / zc;
+            let (xd, yd) = distort::<M>(xc * inv, yc * inv, c);
+            let u = fx * xd + skew * yd + cx + 0.5;
+            let v = fy * yd + cy + 0.5;
+            let ok = zc > 0.0 && u >= 0.0 && u < w && v >= 0.0 && v < h;
+            // SAFETY: when `ok`, 0 <= u < width and 0 <= v < height, both below 2^31, so the
+            // truncating conversions are in range; otherwise the converted value is 0.0.
+            let col = unsafe { (if ok { u } else { 0.0 }).to_int_unchecked::<i32>() };
+            let lin = unsafe { (if ok { v } else { 0.0 }).to_int_unchecked::<i32>() };
+            *slot = if ok { lin * wi + col } else { OUTSIDE };
         }
+        for (o, &p) in out[j * r..(j + 1) * r].iter_mut().zip(&idx[..r]) {
+            *o = if p >= 0 { data.get(p as usize).is_some_and(|&x| x >= thr) as u8 } else { 0 };
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn fill_slice_avx2<const M: u8>(out: &mut [u8], idx: &mut [i32], matte: &Matte, cam: &Camera, grid: &Grid, i: usize, c: &Coeffs) {
+    fill_slice_impl::<M>(out, idx, matte, cam, grid, i, c)
+}
+
+fn fill_slice_dispatch<const M: u8>(out: &mut [u8], idx: &mut [i32], matte: &Matte, cam: &Camera, grid: &Grid, i: usize, c: &Coeffs) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports the features the function was compiled for (checked above).
+            unsafe { fill_slice_avx2::<M>(out, idx, matte, cam, grid, i, c) };
+            return;
+        }
+    }
+    fill_slice_impl::<M>(out, idx, matte, cam, grid, i, c)
+}
+
+/// Fill one `R x R` slice (fixed `i`) of camera `cam`'s channel.
+fn fill_slice(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid, i: usize) {
+    let mut idx = vec![0i32; grid.resolution];
+    let (m, c) = match cam.dist {
+        Distortion::None => (MODEL_NONE, Coeffs { k1: 0.0, k2: 0.0, k3: 0.0, p1: 0.0, p2: 0.0 }),
+        Distortion::OpenCv { k1, k2, p1, p2, k3 } => (MODEL_OPENCV, Coeffs { k1, k2, k3, p1, p2 }),
+        Distortion::H36m { k1, k2, k3, p1, p2 } => (MODEL_H36M, Coeffs { k1, k2, k3, p1, p2 }),
+    };
+    match m {
+        MODEL_OPENCV => fill_slice_dispatch::<MODEL_OPENCV>(out, &mut idx, matte, cam, grid, i, &c),
+        MODEL_H36M => fill_slice_dispatch::<MODEL_H36M>(out, &mut idx, matte, cam, grid, i, &c),
+        _ => fill_slice_dispatch::<MODEL_NONE>(out, &mut idx, matte, cam, grid, i, &c),
     }
 }
 
