@@ -180,6 +180,24 @@ def test_bone_volumes_equal_rust_bone_cylinders(max_length):
         assert ref.sum() > 0
 
 
+def test_model_bone_volumes_are_rust_cylinders_from_stage1_start_joints():
+    cfg = DeepFuseConfig.small(bone_max_length=500.0)
+    torch.manual_seed(0)
+    net = DeepFuse(cfg).eval()
+    mcv, dirs, _ = inputs(cfg, batch=2)
+    with torch.no_grad():
+        out = net(mcv, dirs)
+    starts = out["j1"][:, list(cfg.imu_bone_start)].double().numpy()
+    grid = deepfuse.VoxelGrid(center=(0, 0, 0), yaw=0.0, resolution=16, voxel_size=cfg.heatmap_voxel_size)
+    # the heatmap grid is the input grid downsampled
+    assert grid == deepfuse.VoxelGrid((0, 0, 0), 0.0, 32, cfg.voxel_size).downsample(2)
+    ref = deepfuse.bone_cylinders(starts, dirs.double().numpy(), grid, cfg.bone_radius, 500.0)
+    dist = dist_to_ray(starts.reshape(-1, 3), dirs.double().numpy().reshape(-1, 3), grid.centers(), 500.0)
+    clear = np.abs(dist.reshape(ref.shape) - cfg.bone_radius) > 1e-6
+    np.testing.assert_array_equal(out["bones"].numpy()[clear], ref[clear])
+    assert ref.sum() > 0
+
+
 @pytest.mark.parametrize("max_length", [None, 250.0])
 def test_soft_bone_volumes_threshold_to_binary_and_pass_gradient(max_length):
     rng = np.random.default_rng(3)
@@ -337,6 +355,18 @@ def test_vision_only_ignores_imu_input():
         assert not torch.equal(fused(mcv, dirs)["j2"], fused(mcv, other)["j2"])
     # ... and has exactly the same parameter shapes (a fair ablation)
     assert {n: p.shape for n, p in fused.named_parameters()} == {n: p.shape for n, p in net.named_parameters()}
+
+
+@pytest.mark.parametrize("head", ["soft", "hard", "fc"])
+def test_autocast_keeps_joints_and_loss_in_float32(head):
+    cfg = tiny(head=head, fc_pool=2)
+    net = DeepFuse(cfg)
+    mcv, dirs, target = inputs(cfg)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = net(mcv, dirs)
+        loss = net.loss(out, target)
+    assert out["j1"].dtype == out["j2"].dtype == loss.dtype == torch.float32
+    loss.backward()
 
 
 def test_input_validation():

@@ -87,8 +87,8 @@ def soft_argmax_3d(heatmaps: torch.Tensor, theta: float = 3.0) -> torch.Tensor:
     heatmaps : (B, J, D1, D2, D3) float, unnormalised scores.
     theta : softmax temperature multiplier (paper default 3; larger -> closer to hard argmax).
     Returns (B, J, 3) continuous voxel indices ``(i, j, k)`` in the heatmap's index space, in
-    the heatmap's dtype (float32 and float64 are computed in their own precision, lower
-    precisions in float32). Convert to mm with :func:`index_to_local`.
+    float64 for float64 heatmaps and float32 otherwise (also under autocast: 16-bit heatmaps
+    are upcast). Convert to mm with :func:`index_to_local`.
     """
     _check_heatmaps(heatmaps)
     b, j, d1, d2, d3 = heatmaps.shape
@@ -98,7 +98,8 @@ def soft_argmax_3d(heatmaps: torch.Tensor, theta: float = 3.0) -> torch.Tensor:
     for axis, n in ((2, d1), (3, d2), (4, d3)):
         other = tuple(a for a in (2, 3, 4) if a != axis)
         marginal = p.sum(dim=other)  # (B, J, n)
-        coords.append(marginal @ torch.arange(n, device=p.device, dtype=p.dtype))
+        # elementwise product + sum, not a matmul, so autocast cannot drop it to 16-bit precision
+        coords.append((marginal * torch.arange(n, device=p.device, dtype=p.dtype)).sum(dim=-1))
     return torch.stack(coords, dim=-1)
 
 
@@ -213,18 +214,21 @@ def gaussian_heatmaps(
 def heatmap_mse_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Heatmap MSE: mean over voxels, sum over joints, mean over the batch.
 
-    pred, target : (B, J, D, D, D). Returns a scalar tensor.
+    pred, target : (B, J, D, D, D). Returns a scalar tensor (at least float32).
     """
     if pred.shape != target.shape:
         raise ValueError(f"heatmap_mse_loss: shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
-    return ((pred - target.to(pred.dtype)) ** 2).mean(dim=(2, 3, 4)).sum(dim=1).mean()
+    dt = torch.promote_types(pred.dtype, torch.float32)  # never accumulate in 16 bits
+    return ((pred.to(dt) - target.to(dt)) ** 2).mean(dim=(2, 3, 4)).sum(dim=1).mean()
 
 
 def pose_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """``sum_j |pred_j - target_j|^2`` (mm^2), mean over the batch. pred, target : (B, J, 3)."""
+    """``sum_j |pred_j - target_j|^2`` (mm^2), mean over the batch. pred, target : (B, J, 3).
+    Returns a scalar tensor (at least float32)."""
     if pred.shape != target.shape:
         raise ValueError(f"pose_loss: shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
-    return ((pred - target.to(pred.dtype)) ** 2).sum(dim=(1, 2)).mean()
+    dt = torch.promote_types(pred.dtype, torch.float32)
+    return ((pred.to(dt) - target.to(dt)) ** 2).sum(dim=(1, 2)).mean()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -463,7 +467,7 @@ class FCHead(nn.Module):
 
     def forward(self, heatmaps: torch.Tensor) -> torch.Tensor:
         x = F.adaptive_avg_pool3d(heatmaps, self.pool).flatten(1)
-        return self.linear(x).reshape(-1, self.num_joints, 3) * self.scale
+        return self.linear(x).float().reshape(-1, self.num_joints, 3) * self.scale
 
 
 # ----------------------------------------------------------------------------------------------
