@@ -347,3 +347,15 @@ def test_synthetic_generator_tree_is_clean(tmp_path: Path):
     rep = doctor.diagnose(tmp_path / "syn", sample_frames=4)
     errors = [i for i in rep.all_issues if i.severity == "error"]
     assert not errors, doctor.format_report(rep, verbose=True)
+
+
+def test_corrupt_video_is_reported_per_camera(tree: Path):
+    p = tree / "mattes/S1/acting1/TC_S1_acting1_cam2.mp4"
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 3])  # cut mid-file: the mp4 index is lost
+    s = doctor.diagnose(tree, sequences=[(1, "acting1")]).sequence(1, "acting1")
+    assert any(i.code == "unreadable" and i.stream == "cam2" for i in s.issues), s.issues
+    assert not s.usable
+    # the other streams were still checked
+    assert s.metrics["reprojection"]["cam1"]["on_foreground"] > 0.9
+    assert s.metrics["ori_err_median"] < 2.0

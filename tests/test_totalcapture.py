@@ -431,3 +431,17 @@ def test_truncated_video_is_reported(tree: Path):
     assert seq.num_frames == 2
     assert any("cam2 has 2 frames" in m for m in seq.mismatches)
     assert len(list(seq.iter_mattes())) == 2
+
+
+def test_downscaled_mattes_get_scaled_cameras(tree: Path):
+    mdir = tree / "mattes" / "S1" / "acting1"
+    make_video(mdir / "TC_S1_acting1_cam1.mp4", bar_frames(3, h=24, w=32))  # half of 64x48
+    make_video(mdir / "TC_S1_acting1_cam2.mp4", bar_frames(3, h=24, w=32))  # not 1920x1080 / k
+    seq = tc.TotalCapture(tree).open(1, "acting1")
+    cams = seq.matte_cameras
+    assert cams[0].image_size == (32, 24)
+    np.testing.assert_allclose(cams[0].K[0], [25.0, 0.0, 15.5])  # f/2, (31.5 + .5)/2 - .5
+    assert cams[1].image_size == (1920, 1080)
+    text = "\n".join(seq.mismatches)
+    assert "camera scaled by 0.5" in text and "not a uniform scale" in text
+    assert seq.frame(0).cameras[0].image_size == (32, 24)

@@ -52,10 +52,7 @@ from .totalcapture import (
     _qmul,
     _qrotate,
     bone_orientations_canonical,
-    read_gt_orientations,
-    read_imu_calibration,
-    read_sensors,
-    vicon_to_canonical_quats,
+    camera_for_image_size,
 )
 
 __all__ = [
@@ -480,10 +477,12 @@ def _reorder_alternatives(
     return variants
 
 
-def _check_orientations(rep: SequenceReport, seq: TCSequence, joints: np.ndarray, joint_q: np.ndarray | None) -> None:
+def _check_orientations(
+    rep: SequenceReport, seq: TCSequence, imu: IMUData, joints: np.ndarray, joint_q: np.ndarray | None
+) -> None:
     th = THRESHOLDS
     n = joints.shape[0]
-    bone_q = seq.bone_quats[:n]
+    bone_q = bone_orientations_canonical(imu.q_imu[:n], imu.q_ref, imu.q_bone_calib)
     sc = _orientation_scores(bone_q, joints, joint_q)
     rep.metrics.update(sc)
     order_bad = sc["dir_spread_median"] > th["dir_spread_deg"]
@@ -526,18 +525,6 @@ def _check_orientations(rep: SequenceReport, seq: TCSequence, joints: np.ndarray
             )
 
 
-def _camera_for_size(cam: Camera, size: tuple[int, int]) -> Camera | None:
-    """The camera for mattes of ``size`` (a uniformly resampled image), or None if not uniform."""
-    if tuple(size) == tuple(cam.image_size):
-        return cam
-    fx = size[0] / cam.width
-    fy = size[1] / cam.height
-    if abs(fx - fy) > 0.01 * max(fx, fy):
-        return None
-    c = cam.scaled(fx)
-    return c if tuple(c.image_size) == tuple(size) else Camera(c.K, c.R, c.t, c.dist, c.dist_model, tuple(size), c.name)
-
-
 def _project(cam: Camera, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixel (col, row) and visibility of world points (..., 3) with the library's convention
     (numpy fallback when the compiled core is unavailable)."""
@@ -564,7 +551,9 @@ def _project(cam: Camera, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return px, ok
 
 
-def _check_reprojection(rep: SequenceReport, seq: TCSequence, joints: np.ndarray, sample_frames: int) -> None:
+def _check_reprojection(
+    rep: SequenceReport, seq: TCSequence, joints: np.ndarray, sample_frames: int, skip: set[int] = frozenset()
+) -> None:
     th = THRESHOLDS
     n = joints.shape[0]
     if n == 0 or sample_frames <= 0:
@@ -573,7 +562,7 @@ def _check_reprojection(rep: SequenceReport, seq: TCSequence, joints: np.ndarray
     per_cam: dict[str, Any] = {}
     for k, cam in enumerate(seq.cameras, start=1):
         key = f"cam{k}"
-        if seq.paths.get(key) is None:
+        if seq.paths.get(key) is None or k in skip:
             continue
         try:
             src = seq.matte_source(k)
@@ -581,7 +570,7 @@ def _check_reprojection(rep: SequenceReport, seq: TCSequence, joints: np.ndarray
         except FormatError as exc:
             rep.add("error", "unreadable", f"{key}: {exc}", stream=key)
             continue
-        pc = _camera_for_size(cam, size)
+        pc = camera_for_image_size(cam, size)
         if tuple(size) != tuple(cam.image_size):
             if pc is None:
                 rep.add("error", "matte_size", f"{key}: mattes are {size[0]}x{size[1]} but the calibration says {cam.width}x{cam.height} (not a uniform scale)", stream=key)
@@ -656,15 +645,42 @@ def diagnose_sequence(
                 rep.add("error", "missing_camera", f"mattes of camera {k} missing (expected TC_S{subject}_{rep.sequence}_cam{k}.mp4)", stream=f"cam{k}")
     if any(i.code == "missing_file" and i.severity == "error" and i.stream != "mattes" for i in rep.issues):
         return rep
+    # read every stream separately so that one broken file does not hide the others
+    counts: dict[str, int] = {}
+    imu_full = pos_full = ori_full = None
     try:
-        rep.frame_counts = seq.frame_counts
-        rep.num_frames = seq.num_frames
-        joints = seq.joints
-        joint_q = seq.joint_quats
-        imu = seq.imu_raw
+        imu_full = seq._load_imu()
+        counts["imu"] = imu_full.num_frames
     except FormatError as exc:
-        rep.add("error", "unreadable", str(exc))
+        rep.add("error", "unreadable", str(exc), stream="imu")
+    try:
+        pos_full = seq._load_pos()
+        counts["gt_pos"] = int(pos_full.shape[0])
+    except FormatError as exc:
+        rep.add("error", "unreadable", str(exc), stream="gt_pos")
+    try:
+        ori_full = seq._load_ori()
+        if ori_full is not None:
+            counts["gt_ori"] = int(ori_full.shape[0])
+    except FormatError as exc:
+        rep.add("error", "unreadable", str(exc), stream="gt_ori")
+    broken: set[int] = set()
+    for k in range(1, len(seq.cameras) + 1):
+        if paths.get(f"cam{k}") is None:
+            continue
+        try:
+            counts[f"cam{k}"] = seq.matte_source(k).num_frames
+        except FormatError as exc:
+            rep.add("error", "unreadable", f"cam{k}: {exc} (truncated or corrupt video?)", stream=f"cam{k}")
+            broken.add(k)
+    rep.frame_counts = counts
+    if imu_full is None or pos_full is None:
         return rep
+    n = min(counts.values())
+    rep.num_frames = int(n)
+    joints = pos_full[:n]
+    joint_q = None if ori_full is None else ori_full[:n]
+    imu = imu_full.truncated(n)
     _check_frame_counts(rep, seq)
     rep.usable_ranges = _usable_ranges(joints)
     dropped = rep.num_frames - rep.num_usable_frames
@@ -678,9 +694,9 @@ def diagnose_sequence(
     if joint_q is not None:
         _gt_self_consistency(rep, joints, joint_q)
     if "units" not in rep.codes("error"):
-        _check_orientations(rep, seq, joints, joint_q)
+        _check_orientations(rep, seq, imu, joints, joint_q)
         if check_mattes and paths.get("mattes_dir") is not None:
-            _check_reprojection(rep, seq, joints, sample_frames)
+            _check_reprojection(rep, seq, joints, sample_frames, skip=broken)
     return rep
 
 

@@ -73,6 +73,8 @@ __all__ = [
     "read_gt_positions",
     "read_gt_orientations",
     "find_ci",
+    "camera_for_image_size",
+    "bone_orientations_canonical",
 ]
 
 log = logging.getLogger(__name__)
@@ -675,6 +677,7 @@ class TCSequence:
         self._num_frames: int | None = None
         self._bone: np.ndarray | None = None
         self._sources: dict[int, MatteSource] = {}
+        self._matte_cams: list[Camera] = list(self.cameras)
 
     # --- pickling ------------------------------------------------------------------------
     def __getstate__(self) -> dict:
@@ -764,6 +767,26 @@ class TCSequence:
                         self.matte_source(c)  # raises FormatError naming the expected file
                     continue
                 counts[f"cam{c}"] = self.matte_source(c).num_frames
+        matte_cams = list(self.cameras)
+        for c in range(1, len(self.cameras) + 1):
+            if f"cam{c}" not in counts:
+                continue
+            cam = self.cameras[c - 1]
+            size = self.matte_source(c).size
+            if tuple(size) != tuple(cam.image_size):
+                scaled = camera_for_image_size(cam, size)
+                if scaled is None:
+                    notes.append(
+                        f"{tag}: cam{c} mattes are {size[0]}x{size[1]} but calibration.cal says "
+                        f"{cam.width}x{cam.height} (not a uniform scale): camera left unscaled"
+                    )
+                else:
+                    matte_cams[c - 1] = scaled
+                    notes.append(
+                        f"{tag}: cam{c} mattes are {size[0]}x{size[1]}, calibration {cam.width}x{cam.height}: "
+                        f"camera scaled by {size[0] / cam.width:.4g}"
+                    )
+        self._matte_cams = matte_cams
         n = min(counts.values())
         top = max(counts.values())
         if n != top:
@@ -779,6 +802,13 @@ class TCSequence:
         self._counts = counts
         self._mismatches = notes
         self._num_frames = int(n)
+
+    @property
+    def matte_cameras(self) -> list[Camera]:
+        """The cameras matching the mattes as stored: a calibration camera whose mattes are a
+        uniformly resampled image (e.g. 480x270 for 1920x1080) is :meth:`Camera.scaled` to it."""
+        self._align()
+        return list(self._matte_cams)
 
     @property
     def num_frames(self) -> int:
@@ -867,7 +897,7 @@ class TCSequence:
         jq = self.joint_quats
         return FrameRecord(
             mattes=self.mattes(i),
-            cameras=self.cameras,
+            cameras=self.matte_cameras,
             bone_quats=self.bone_quats[i].copy(),
             joints=self.joints[i].copy(),
             subject=self.subject,
@@ -877,6 +907,21 @@ class TCSequence:
         )
 
     __getitem__ = frame
+
+
+def camera_for_image_size(cam: Camera, size: tuple[int, int]) -> Camera | None:
+    """``cam`` for images of ``size = (W, H)``: the same camera if the size matches, the
+    :meth:`~deepfuse.Camera.scaled` camera if ``size`` is a uniform resampling (to 1%), else None."""
+    size = (int(size[0]), int(size[1]))
+    if size == tuple(cam.image_size):
+        return cam
+    fx, fy = size[0] / cam.width, size[1] / cam.height
+    if abs(fx - fy) > 0.01 * max(fx, fy):
+        return None
+    c = cam.scaled(fx)
+    if tuple(c.image_size) != size:
+        c = Camera(c.K, c.R, c.t, c.dist, c.dist_model, size, c.name)
+    return c
 
 
 def bone_orientations_canonical(q_imu: np.ndarray, q_ref: np.ndarray, q_bone_calib: np.ndarray) -> np.ndarray:
@@ -1022,7 +1067,7 @@ class TotalCapture:
                     found.add((subj, m.group(2).lower()))
         for subj, d in _subject_dirs(find_ci(self.root, "mattes", kind="dir")).items():
             for e in os.scandir(d):
-                if e.is_dir():
+                if e.is_dir() and not e.name.startswith("."):
                     found.add((subj, e.name.lower()))
         return sorted(found, key=lambda p: (p[0], natural_key(p[1])))
 
