@@ -1,0 +1,467 @@
+"""The generator's driver: subjects x sequences -> a dataset in the real TotalCapture layout.
+
+Layout written under ``out_dir`` (DESIGN section 4)::
+
+    calibration.cal
+    imu/s{N}/s{N}_{seq}_Xsens.sensors
+    imu/s{N}/s{N}_{seq}_Xsens_AuxFields.sensors          (only with aux_fields=True)
+    imu/s{N}/s{N}_{seq}_calib_imu_ref.txt
+    imu/s{N}/s{N}_{seq}_calib_imu_bone.txt
+    vicon/S{N}/{seq}/gt_skel_gbl_pos.txt
+    vicon/S{N}/{seq}/gt_skel_gbl_ori.txt
+    mattes/S{N}/{seq}/TC_S{N}_{seq}_cam{K}.mp4            (matte_format="mp4")
+    mattes/S{N}/{seq}/TC_S{N}_{seq}_cam{K}/{i:06d}.png    (matte_format="png", i 0-based)
+    _synth_truth/generation.json                          (what was generated; no timings)
+    _synth_truth/S{N}/{seq}.npz                           (generator truth, canonical world)
+
+Every sequence draws from its own random stream derived from ``(seed, subject, sequence name)``,
+so its files do not depend on which other sequences are generated, in which order, or on the
+number of worker processes: the same seed gives byte-identical text files.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from ..geometry import Camera
+from ..skeleton import IMU_JOINT, TC_JOINTS
+from . import body as _body
+from . import imus as _imus
+from . import motion as _motion
+from . import render as _render
+from . import studio as _studio
+from . import writers as _w
+from ._rot import make_continuous, matrix_to_quat, qmul, quat_from_rotvec
+
+__all__ = [
+    "generate",
+    "resolve_jobs",
+    "SequenceJob",
+    "TRAIN_SEQUENCES",
+    "TEST_SEQUENCES",
+    "SEEN_SUBJECTS",
+    "UNSEEN_SUBJECTS",
+    "PRESETS",
+    "TRUTH_DIR",
+]
+
+#: DESIGN section 4 split.
+TRAIN_SEQUENCES: tuple[str, ...] = ("rom1", "rom2", "rom3", "walking1", "walking3", "freestyle1", "freestyle2", "acting1", "acting2")
+TEST_SEQUENCES: tuple[str, ...] = ("walking2", "freestyle3", "acting3")
+SEEN_SUBJECTS: tuple[int, ...] = (1, 2, 3)
+UNSEEN_SUBJECTS: tuple[int, ...] = (4, 5)
+TRUTH_DIR = "_synth_truth"
+GENERATOR_VERSION = 1
+
+#: Sequence presets: training sequences (seen subjects only), test sequences (every subject),
+#: default frames per sequence.
+PRESETS: dict[str, dict[str, Any]] = {
+    "demo": {"train": ("rom1", "walking1", "freestyle1", "acting1"), "test": TEST_SEQUENCES, "frames": 200},
+    "full": {"train": TRAIN_SEQUENCES, "test": TEST_SEQUENCES, "frames": 1800},
+    "train": {"train": TRAIN_SEQUENCES, "test": (), "frames": 1800},
+    "test": {"train": (), "test": TEST_SEQUENCES, "frames": 1800},
+}
+
+
+@dataclass(frozen=True)
+class SequenceJob:
+    subject: int
+    sequence: str
+    split: str
+    frames: int
+
+
+def _split_of(seq: str) -> str:
+    return "test" if seq.lower() in TEST_SEQUENCES else "train"
+
+
+def resolve_jobs(subjects: Iterable[int], sequences: Any = None, frames: Any = None) -> list[SequenceJob]:
+    """Expand ``subjects`` x ``sequences`` into jobs.
+
+    sequences : ``None`` / ``"demo"`` / ``"full"`` / ``"train"`` / ``"test"`` (presets: training
+    sequences only for the seen subjects S1-S3, test sequences for every subject), a list of
+    sequence names (for every subject), or a mapping ``{subject: [names]}``.
+    frames : ``None`` (the preset's default, 1800 for explicit lists), an int for every
+    sequence, or a mapping ``{sequence_name: int}``.
+    """
+    subjects = [int(s) for s in subjects]
+    if not subjects:
+        raise ValueError("generate: subjects is empty")
+    for s in subjects:
+        if s < 1:
+            raise ValueError(f"generate: subject indices start at 1, got {s}")
+    if len(set(subjects)) != len(subjects):
+        raise ValueError(f"generate: duplicate subjects in {subjects}")
+    default_frames = 1800
+    pairs: list[tuple[int, str]] = []
+    if sequences is None or isinstance(sequences, str):
+        name = sequences or "demo"
+        if name not in PRESETS:
+            # a single sequence name
+            pairs = [(s, name) for s in subjects]
+        else:
+            p = PRESETS[name]
+            default_frames = p["frames"]
+            for s in subjects:
+                if s in SEEN_SUBJECTS:
+                    pairs += [(s, q) for q in p["train"]]
+                pairs += [(s, q) for q in p["test"]]
+    elif isinstance(sequences, Mapping):
+        for s in subjects:
+            for q in sequences.get(s, sequences.get(str(s), ())):
+                pairs.append((s, str(q)))
+    else:
+        seqs = [str(q) for q in sequences]
+        pairs = [(s, q) for s in subjects for q in seqs]
+    jobs = []
+    for s, q in pairs:
+        if not q or any(c in q for c in "/\\ \t"):
+            raise ValueError(f"generate: bad sequence name {q!r}")
+        if frames is None:
+            n = default_frames
+        elif isinstance(frames, Mapping):
+            n = int(frames.get(q, default_frames))
+        else:
+            n = int(frames)
+        if n < 1:
+            raise ValueError(f"generate: frames must be >= 1, got {n} for S{s} {q}")
+        jobs.append(SequenceJob(s, q, _split_of(q), n))
+    if not jobs:
+        raise ValueError("generate: no sequences to generate")
+    return jobs
+
+
+def _seq_seed(seed: int, subject: int, seq: str) -> np.random.SeedSequence:
+    return np.random.SeedSequence([int(seed), 0x7C, int(subject), _body.name_hash(seq.lower())])
+
+
+def _session_calibration(seed: int, subject: int, seq: str) -> _imus.ImuCalibration:
+    """Per-subject wear offsets and alignment, re-estimated per sequence (perturbed by ~1 degree)."""
+    base = _imus.make_calibration(np.random.default_rng(np.random.SeedSequence([int(seed), 0x1A1, int(subject)])))
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x1A2, int(subject), _body.name_hash(seq.lower())]))
+    d1 = quat_from_rotvec(rng.normal(0, 1.0 * math.pi / 180, (base.q_ref.shape[0], 3)) * np.array([0.2, 0.2, 1.0]))
+    d2 = quat_from_rotvec(rng.normal(0, 1.0 * math.pi / 180, (base.q_ref.shape[0], 3)))
+    q_ref = qmul(base.q_ref, d1)
+    q_cal = qmul(base.q_bone_calib, d2)
+    q_ref /= np.linalg.norm(q_ref, axis=1, keepdims=True)
+    q_cal /= np.linalg.norm(q_cal, axis=1, keepdims=True)
+    return _imus.ImuCalibration(q_ref=q_ref, q_bone_calib=q_cal)
+
+
+def _partial(cameras: list[Camera], joints: np.ndarray) -> np.ndarray:
+    """(N, K) number of joints that do not land in camera k's image (behind it or outside)."""
+    uv, z = _render.project_points(cameras, joints)  # (K, N, 21, 2), (K, N, 21)
+    out = np.zeros(uv.shape[:3], dtype=bool)
+    for k, cam in enumerate(cameras):
+        w, h = cam.image_size
+        ok = (z[k] > 0) & np.all(np.isfinite(uv[k]), axis=-1)
+        px = np.floor(np.where(ok[..., None], uv[k], -1.0) + 0.5)
+        ok &= (px[..., 0] >= 0) & (px[..., 0] < w) & (px[..., 1] >= 0) & (px[..., 1] < h)
+        out[k] = ~ok
+    return out.sum(axis=-1).T.astype(np.int16)
+
+
+def _run_job(args: dict) -> dict:
+    """Generate and write one sequence. Runs in a worker process or in-process."""
+    job: SequenceJob = args["job"]
+    out = Path(args["out_dir"])
+    seed = args["seed"]
+    cams = [Camera.from_dict(d) for d in args["cameras"]]
+    subject = _body.make_subjects(seed, [job.subject])[job.subject]
+    progress = args.get("progress_cb")
+    ss = _seq_seed(seed, job.subject, job.sequence)
+    s_motion, s_imu, s_render, s_counts = (np.random.default_rng(x) for x in ss.spawn(4))
+    times = {"motion": 0.0, "imu": 0.0, "render": 0.0, "encode": 0.0, "text": 0.0}
+
+    # per-stream frame counts: aligned at the start, a few frames apart (like the real data)
+    n = job.frames
+    if args["frame_mismatch"]:
+        extra = {"vicon": int(s_counts.integers(0, 3)), "imu": int(s_counts.integers(0, 4)), "mattes": int(s_counts.integers(0, 3))}
+    else:
+        extra = {"vicon": 0, "imu": 0, "mattes": 0}
+    counts = {k: n + v for k, v in extra.items()}
+    n_total = max(counts.values())
+
+    t0 = time.perf_counter()
+    mot = _motion.generate_motion(subject, job.sequence, n_total, s_motion)
+    pos, rot = mot.positions, mot.rotations
+    q_joint = make_continuous(matrix_to_quat(rot), axis=0)
+    times["motion"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    calib = _session_calibration(seed, job.subject, job.sequence)
+    noise = _imus.ImuNoise(**args["imu_noise"]) if args["imu_noise"] is not None else _imus.ImuNoise.none()
+    imu = _imus.simulate_imus(subject, pos, rot, calib, s_imu, noise)
+    times["imu"] = time.perf_counter() - t0
+
+    # text files
+    t0 = time.perf_counter()
+    sl, sv = f"s{job.subject}", f"S{job.subject}"
+    imu_dir = out / "imu" / sl
+    ni = counts["imu"]
+    _w.write_sensors(imu_dir / f"{sl}_{job.sequence}_Xsens.sensors", imu.q_imu[:ni], imu.acc[:ni])
+    if args["aux_fields"]:
+        _w.write_sensors(imu_dir / f"{sl}_{job.sequence}_Xsens_AuxFields.sensors", imu.q_imu[:ni], imu.acc[:ni], imu.gyro[:ni])
+    _w.write_imu_calib(imu_dir / f"{sl}_{job.sequence}_calib_imu_ref.txt", calib.q_ref)
+    _w.write_imu_calib(imu_dir / f"{sl}_{job.sequence}_calib_imu_bone.txt", calib.q_bone_calib)
+    vdir = out / "vicon" / sv / job.sequence
+    nv = counts["vicon"]
+    _w.write_gt_positions(vdir / "gt_skel_gbl_pos.txt", pos[:nv])
+    _w.write_gt_orientations(vdir / "gt_skel_gbl_ori.txt", q_joint[:nv])
+    times["text"] = time.perf_counter() - t0
+
+    # mattes
+    nm = counts["mattes"]
+    mnoise = _render.MatteNoise(**args["matte_noise"]) if args["matte_noise"] is not None else _render.MatteNoise.none()
+    renderer = _render.MatteRenderer(cams, s_render, mnoise, args["render_scale"])
+    a, b, r = _body.capsules(subject, pos[:nm], rot[:nm])
+    mdir = out / "mattes" / sv / job.sequence
+    stem = f"TC_{sv}_{job.sequence}"
+    w, h = cams[0].image_size
+    writers = []
+    try:
+        for k in range(len(cams)):
+            if args["matte_format"] == "png":
+                writers.append(_w.MattePngWriter(mdir / f"{stem}_cam{k + 1}"))
+            else:
+                writers.append(_w.MatteVideoWriter(mdir / f"{stem}_cam{k + 1}.mp4", w, h, _motion.FPS, args["codec"], args["pix_fmt"], args["crf"], args["preset"]))
+        chunk = max(1, int(args["chunk"]))
+        for s in range(0, nm, chunk):
+            e = min(s + chunk, nm)
+            t0 = time.perf_counter()
+            mattes = renderer.render(a[s:e], b[s:e], r, frame0=s)
+            times["render"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            for fi in range(e - s):
+                for k, wr in enumerate(writers):
+                    wr.write(mattes[fi, k])
+            times["encode"] += time.perf_counter() - t0
+            if progress is not None and min(e, n) > min(s, n):
+                progress(min(e, n) - min(s, n))
+        t0 = time.perf_counter()
+        for wr in writers:
+            wr.close()
+        times["encode"] += time.perf_counter() - t0
+    except BaseException:
+        for wr in writers:
+            try:
+                wr.abort()
+            except Exception:
+                pass
+        raise
+
+    # truth sidecar
+    t0 = time.perf_counter()
+    joints_out = _partial(cams, pos)
+    partial = joints_out.sum(axis=1) > 0
+    tdir = out / TRUTH_DIR / sv
+    tdir.mkdir(parents=True, exist_ok=True)
+    tmp = tdir / f".{job.sequence}.tmp.npz"
+    np.savez_compressed(
+        tmp,
+        joints=pos,
+        joint_quats=q_joint,
+        bone_quats=imu.q_bone_true,
+        bone_quats_vicon=imu.q_bone_true_vicon,
+        q_ref=calib.q_ref,
+        q_bone_calib=calib.q_bone_calib,
+        partial=partial,
+        joints_out=joints_out,
+        root_yaw=mot.root_yaw,
+        speed=mot.speed,
+        num_frames=np.array([counts["vicon"], counts["imu"], counts["mattes"]]),
+        num_frames_names=np.array(["vicon", "imu", "mattes"]),
+        imu_joints=np.asarray(IMU_JOINT),
+        joint_names=np.asarray(TC_JOINTS),
+        cameras=np.array(json.dumps(args["cameras"])),
+        subject=np.array(json.dumps(subject.to_dict())),
+        fps=np.array(_motion.FPS),
+    )
+    os.replace(tmp, tdir / f"{job.sequence}.npz")
+    times["text"] += time.perf_counter() - t0
+    return {
+        "subject": job.subject,
+        "sequence": job.sequence,
+        "split": job.split,
+        "kind": mot.kind,
+        "frames": n,
+        "num_frames": counts,
+        "partial_fraction": round(float(partial[:n].mean()), 4),
+        "times": times,
+        "images": nm * len(cams),
+    }
+
+
+def _camera_table_json(cams: list[Camera]) -> list[dict]:
+    out = []
+    for c in cams:
+        d = c.to_dict()
+        d["K"] = [[round(v, 9) for v in row] for row in d["K"]]
+        out.append(d)
+    return out
+
+
+def generate(
+    out_dir: str | os.PathLike,
+    subjects: Sequence[int] = (1, 2, 3, 4, 5),
+    sequences: Any = None,
+    frames: Any = None,
+    seed: int = 0,
+    render_scale: float = 0.25,
+    matte_format: str = "mp4",
+    progress: bool = True,
+    *,
+    workers: int | None = 1,
+    matte_noise: _render.MatteNoise | None = _render.MatteNoise(),
+    imu_noise: _imus.ImuNoise | None = _imus.ImuNoise(),
+    frame_mismatch: bool = True,
+    aux_fields: bool = False,
+    crf: int = 23,
+    preset: str = "veryfast",
+    chunk: int = 64,
+) -> dict:
+    """Generate a synthetic capture in the real TotalCapture layout (see the module docstring).
+
+    Parameters
+    ----------
+    out_dir : folder to write into (created; existing files of the same names are replaced).
+    subjects : subject indices (1-based). S1-S3 are "seen" (train + test sequences), S4, S5 and
+        any others "unseen" (test sequences only, under the presets).
+    sequences : preset name (``"demo"`` (default), ``"full"``, ``"train"``, ``"test"``), a list
+        of sequence names for every subject, or ``{subject: [names]}``. The motion style comes
+        from the name: ``rom*``, ``walking*``, ``freestyle*``, ``acting*``.
+    frames : frames per sequence at 60 Hz: ``None`` (preset default), an int, or
+        ``{sequence: int}``. With ``frame_mismatch`` the streams get 0-3 extra frames each.
+    seed : everything derives from it; same seed -> byte-identical text files.
+    render_scale : matte resolution relative to 1920x1080 (0.25 -> 480x270). The written
+        ``calibration.cal`` holds the scaled intrinsics and image bounds.
+    matte_format : ``"mp4"`` (lossy gray video, libx264 or mpeg4) or ``"png"`` (a folder of PNGs).
+    progress : show a tqdm progress bar (frames rendered).
+    workers : worker processes (``None``: one per CPU, at most one per sequence).
+    matte_noise, imu_noise : noise models; ``None`` for clean data.
+    frame_mismatch : give vicon / IMU / matte streams slightly different lengths (as the real
+        dataset has), aligned at the start.
+    aux_fields : also write ``..._Xsens_AuxFields.sensors`` with gyro (and zero magnetometer).
+    crf, preset : x264 settings. chunk : frames rendered per batch.
+
+    Returns a summary dict: ``out_dir``, ``sequences`` (per-sequence results), ``frames``,
+    ``images``, ``seconds``, ``frames_per_s``, ``times`` (motion, imu, render, encode, text: summed
+    over sequences, seconds of worker time).
+    """
+    t_start = time.perf_counter()
+    out = Path(out_dir)
+    if matte_format not in ("mp4", "png"):
+        raise ValueError(f"generate: matte_format must be 'mp4' or 'png', got {matte_format!r}")
+    rs = float(render_scale)
+    if not (0 < rs <= 1 and math.isfinite(rs)):
+        raise ValueError(f"generate: render_scale must be in (0, 1], got {render_scale!r}")
+    jobs = resolve_jobs(subjects, sequences, frames)
+    out.mkdir(parents=True, exist_ok=True)
+
+    cams_full = _studio.make_cameras(seed)
+    cams = [c.scaled(rs) for c in cams_full]
+    _w.write_calibration(out / "calibration.cal", cams)
+    if matte_format == "mp4":
+        codec, pix_fmt = _w.choose_codec()
+    else:
+        codec, pix_fmt = "png", "gray"
+    subj = _body.make_subjects(seed, sorted({j.subject for j in jobs}))
+
+    common = {
+        "out_dir": str(out),
+        "seed": int(seed),
+        "cameras": _camera_table_json(cams),
+        "render_scale": rs,
+        "matte_format": matte_format,
+        "codec": codec,
+        "pix_fmt": pix_fmt,
+        "crf": int(crf),
+        "preset": str(preset),
+        "chunk": int(chunk),
+        "frame_mismatch": bool(frame_mismatch),
+        "aux_fields": bool(aux_fields),
+        "matte_noise": matte_noise.to_dict() if matte_noise is not None else None,
+        "imu_noise": imu_noise.to_dict() if imu_noise is not None else None,
+    }
+    total_frames = sum(j.frames for j in jobs)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=total_frames, unit="frame", desc="deepfuse synth", dynamic_ncols=True)
+    nworkers = (os.cpu_count() or 1) if workers is None else int(workers)
+    nworkers = max(1, min(nworkers, len(jobs)))
+    results: list[dict] = []
+    try:
+        if nworkers == 1:
+            for job in jobs:
+                a = dict(common, job=job, progress_cb=(bar.update if bar is not None else None))
+                results.append(_run_job(a))
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=nworkers, mp_context=ctx) as ex:
+                futs = [ex.submit(_run_job, dict(common, job=job)) for job in jobs]
+                for fut in futs:
+                    res = fut.result()
+                    results.append(res)
+                    if bar is not None:
+                        bar.update(res["frames"])
+    finally:
+        if bar is not None:
+            bar.close()
+
+    info = {
+        "generator": "deepfuse.synth",
+        "version": GENERATOR_VERSION,
+        "seed": int(seed),
+        "fps": _motion.FPS,
+        "render_scale": rs,
+        "image_size": list(cams[0].image_size),
+        "full_image_size": list(cams_full[0].image_size),
+        "matte_format": matte_format,
+        "codec": codec,
+        "pix_fmt": pix_fmt,
+        "crf": int(crf) if matte_format == "mp4" else None,
+        "frame_mismatch": bool(frame_mismatch),
+        "world": "Vicon files: y up, inches (positions), metres (camera t); truth npz: canonical z up, mm",
+        "split": {
+            "train_sequences": list(TRAIN_SEQUENCES),
+            "test_sequences": list(TEST_SEQUENCES),
+            "seen_subjects": list(SEEN_SUBJECTS),
+            "unseen_subjects": list(UNSEEN_SUBJECTS),
+        },
+        "subjects": {s.name: s.to_dict() for s in subj.values()},
+        "sequences": [{k: v for k, v in r.items() if k not in ("times", "images")} for r in results],
+        "cameras": common["cameras"],
+        "cameras_full_resolution": _camera_table_json(cams_full),
+        "matte_noise": common["matte_noise"],
+        "imu_noise": common["imu_noise"],
+    }
+    _w.atomic_write_text(out / TRUTH_DIR / "generation.json", json.dumps(info, indent=1, sort_keys=True) + "\n")
+
+    seconds = time.perf_counter() - t_start
+    times = {k: sum(r["times"][k] for r in results) for k in ("motion", "imu", "render", "encode", "text")}
+    images = sum(r["images"] for r in results)
+    frames_done = sum(r["num_frames"]["mattes"] for r in results)
+    return {
+        "out_dir": str(out),
+        "sequences": results,
+        "frames": frames_done,
+        "images": images,
+        "seconds": seconds,
+        "frames_per_s": frames_done / seconds if seconds > 0 else float("inf"),
+        "workers": nworkers,
+        "times": times,
+        "codec": codec,
+    }
