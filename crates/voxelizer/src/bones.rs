@@ -28,11 +28,14 @@ pub fn bone_cylinders(starts: &[f64], directions: &[f64], grid: &Grid, radius: f
     let mut dirs = Vec::with_capacity(m);
     for b in 0..m {
         let d = Vector3::new(directions[3 * b], directions[3 * b + 1], directions[3 * b + 2]);
-        let n = d.norm();
-        if !(n > 0.0 && n.is_finite()) {
+        // Scale by the largest component first so tiny (or huge) vectors normalise without
+        // underflow (or overflow).
+        let m = d.amax();
+        if m == 0.0 {
             return Err(Error::value(format!("directions[{b}]"), "is a zero vector; a bone direction must be non-zero"));
         }
-        dirs.push(d / n);
+        let d = d / m;
+        dirs.push(d / d.norm());
     }
     let r = grid.resolution;
     let slice = r * r;

@@ -1,0 +1,55 @@
+"""Bone cylinders against the literal distance-to-half-line definition."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+import deepfuse as df
+from reference import bone_cylinder, grid_centers
+
+
+@given(st.integers(0, 2**31 - 1), st.booleans())
+def test_cylinders_match_reference(seed, capped):
+    rng = np.random.default_rng(seed)
+    grid = df.VoxelGrid(center=tuple(rng.normal(0, 300, 3)), yaw=rng.uniform(-4, 4), resolution=int(rng.integers(2, 14)), voxel_size=rng.uniform(30, 120))
+    b = int(rng.integers(1, 5))
+    starts = rng.normal(grid.center, 300, (2, b, 3))
+    dirs = rng.normal(size=(2, b, 3))
+    radius = rng.uniform(10, 200)
+    max_length = rng.uniform(0, 600) if capped else None
+    vol = df.bone_cylinders(starts, dirs, grid, radius, max_length)
+    assert vol.shape == (2, b) + (grid.resolution,) * 3 and vol.dtype == np.uint8
+    centers = grid_centers(grid.center, grid.yaw, grid.resolution, grid.voxel_size)
+    for f in range(2):
+        for i in range(b):
+            ref, dist = bone_cylinder(starts[f, i], dirs[f, i], centers, radius, max_length)
+            ok = np.abs(dist - radius) > 1e-6
+            np.testing.assert_array_equal(vol[f, i][ok], ref[ok])
+
+
+def test_cylinder_by_hand():
+    grid = df.VoxelGrid(resolution=32, voxel_size=70.0)  # heatmap grid: voxel centres at +-35 + 70 n
+    v = df.bone_cylinders([[35.0, 35.0, 35.0]], [[0, 0, 5.0]], grid, radius=70.0)[0]
+    i = 16  # index of the voxel whose centre is +35
+    assert v[i, i, i:].all()  # along the ray
+    assert v[i + 1, i, i + 5] and not v[i + 1, i + 1, i + 5]  # distance 70 is in, 99 is out
+    assert v[i, i, i - 1] and not v[i, i, i - 2]  # round cap of radius 70 behind the start
+    assert v.sum() == (32 - i) * 5 + 1  # a 5-voxel cross along the 16 voxels k >= 16, plus the cap voxel
+    seg = df.bone_cylinders([[35.0, 35.0, 35.0]], [[0, 0, 1.0]], grid, radius=70.0, max_length=140.0)[0]
+    assert seg[i, i, i + 3] and not seg[i, i, i + 4]
+
+
+def test_bone_errors():
+    grid = df.VoxelGrid(resolution=4)
+    with pytest.raises(df.ArgumentError, match=r"directions\[1\].*zero"):
+        df.bone_cylinders(np.zeros((2, 3)), [[1, 0, 0], [0, 0, 0]], grid, 10.0)
+    with pytest.raises(df.ArgumentError, match="radius"):
+        df.bone_cylinders(np.zeros((1, 3)), [[1, 0, 0]], grid, -1.0)
+    with pytest.raises(df.NonFiniteError, match="starts"):
+        df.bone_cylinders([[np.inf, 0, 0]], [[1, 0, 0]], grid, 1.0)
+    with pytest.raises(df.ShapeError):
+        df.bone_cylinders(np.zeros((2, 3)), np.ones((3, 3)), grid, 1.0)
+    assert df.bone_cylinders(np.zeros((0, 3)), np.ones((0, 3)), grid, 1.0).shape == (0, 4, 4, 4)
