@@ -10,10 +10,19 @@ use crate::grid::Grid;
 
 /// Volumes for `m` bones: `starts` and `directions` are `(m, 3)` row-major (directions need
 /// not be unit length but must be non-zero). Result `(m, R, R, R)`.
-pub fn bone_cylinders(starts: &[f64], directions: &[f64], grid: &Grid, radius: f64, max_length: Option<f64>) -> Result<Vec<u8>> {
+pub fn bone_cylinders(
+    starts: &[f64],
+    directions: &[f64],
+    grid: &Grid,
+    radius: f64,
+    max_length: Option<f64>,
+) -> Result<Vec<u8>> {
     let m = crate::error::rows_of("starts", starts, 3)?;
     if directions.len() != starts.len() {
-        return Err(Error::shape("directions", format!("has {} values, starts has {}", directions.len(), starts.len())));
+        return Err(Error::shape(
+            "directions",
+            format!("has {} values, starts has {}", directions.len(), starts.len()),
+        ));
     }
     check_finite("starts", starts)?;
     check_finite("directions", directions)?;
@@ -32,7 +41,10 @@ pub fn bone_cylinders(starts: &[f64], directions: &[f64], grid: &Grid, radius: f
         // underflow (or overflow).
         let m = d.amax();
         if m == 0.0 {
-            return Err(Error::value(format!("directions[{b}]"), "is a zero vector; a bone direction must be non-zero"));
+            return Err(Error::value(
+                format!("directions[{b}]"),
+                "is a zero vector; a bone direction must be non-zero",
+            ));
         }
         let d = d / m;
         dirs.push(d / d.norm());

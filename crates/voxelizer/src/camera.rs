@@ -15,9 +15,21 @@ pub const PACKED_LEN: usize = 25;
 pub enum Distortion {
     None,
     /// OpenCV's model, coefficients `(k1, k2, p1, p2, k3)`.
-    OpenCv { k1: f64, k2: f64, p1: f64, p2: f64, k3: f64 },
+    OpenCv {
+        k1: f64,
+        k2: f64,
+        p1: f64,
+        p2: f64,
+        k3: f64,
+    },
     /// Human3.6M's model, coefficients `(k1, k2, k3, p1, p2)`.
-    H36m { k1: f64, k2: f64, k3: f64, p1: f64, p2: f64 },
+    H36m {
+        k1: f64,
+        k2: f64,
+        k3: f64,
+        p1: f64,
+        p2: f64,
+    },
 }
 
 impl Distortion {
@@ -65,7 +77,10 @@ impl Camera {
     /// with `model` 0 = none, 1 = opencv `(k1,k2,p1,p2,k3)`, 2 = h36m `(k1,k2,k3,p1,p2)`.
     pub fn from_packed(arg: &str, p: &[f64]) -> Result<Self> {
         if p.len() != PACKED_LEN {
-            return Err(Error::shape(arg, format!("packed camera must have {PACKED_LEN} values, got {}", p.len())));
+            return Err(Error::shape(
+                arg,
+                format!("packed camera must have {PACKED_LEN} values, got {}", p.len()),
+            ));
         }
         check_finite(arg, p)?;
         let (fx, fy, cx, cy, skew) = (p[0], p[1], p[2], p[3], p[4]);
@@ -77,23 +92,52 @@ impl Camera {
         if ortho > 1e-6 || r.determinant() <= 0.0 {
             return Err(Error::camera(
                 arg,
-                format!("R is not a rotation (|R R^T - I| = {ortho:.2e}, det = {:.6})", r.determinant()),
+                format!(
+                    "R is not a rotation (|R R^T - I| = {ortho:.2e}, det = {:.6})",
+                    r.determinant()
+                ),
             ));
         }
         let t = Vector3::new(p[14], p[15], p[16]);
         let d = &p[18..23];
         let dist = match p[17] as i64 {
             0 => Distortion::None,
-            1 => Distortion::OpenCv { k1: d[0], k2: d[1], p1: d[2], p2: d[3], k3: d[4] },
-            2 => Distortion::H36m { k1: d[0], k2: d[1], k3: d[2], p1: d[3], p2: d[4] },
+            1 => Distortion::OpenCv {
+                k1: d[0],
+                k2: d[1],
+                p1: d[2],
+                p2: d[3],
+                k3: d[4],
+            },
+            2 => Distortion::H36m {
+                k1: d[0],
+                k2: d[1],
+                k3: d[2],
+                p1: d[3],
+                p2: d[4],
+            },
             m => return Err(Error::camera(arg, format!("unknown distortion model code {m}"))),
         };
         let (w, h) = (p[23], p[24]);
-        let valid = |v: f64| v >= 1.0 && v <= 1_048_576.0 && v.fract() == 0.0;
+        let valid = |v: f64| (1.0..=1_048_576.0).contains(&v) && v.fract() == 0.0;
         if !valid(w) || !valid(h) {
-            return Err(Error::camera(arg, format!("image size must be positive integers, got {w} x {h}")));
+            return Err(Error::camera(
+                arg,
+                format!("image size must be positive integers, got {w} x {h}"),
+            ));
         }
-        Ok(Camera { fx, fy, cx, cy, skew, r, t, dist, width: w as usize, height: h as usize })
+        Ok(Camera {
+            fx,
+            fy,
+            cx,
+            cy,
+            skew,
+            r,
+            t,
+            dist,
+            width: w as usize,
+            height: h as usize,
+        })
     }
 
     /// Pixel coordinates `(u, v)` of a point already in camera coordinates, `None` if it is
@@ -159,12 +203,26 @@ mod tests {
         let r2: f64 = x * x + y * y;
         let radial = 1.0 + d[0] * r2 + d[1] * r2 * r2 + d[2] * r2 * r2 * r2;
         // h36m: k = (k1,k2,k3), p = (p1,p2) = (d[3], d[4])
-        let h = Distortion::H36m { k1: d[0], k2: d[1], k3: d[2], p1: d[3], p2: d[4] }.apply(x, y);
+        let h = Distortion::H36m {
+            k1: d[0],
+            k2: d[1],
+            k3: d[2],
+            p1: d[3],
+            p2: d[4],
+        }
+        .apply(x, y);
         let tan = d[3] * y + d[4] * x;
         assert!((h.0 - (x * (radial + tan) + d[4] * r2)).abs() < 1e-15);
         assert!((h.1 - (y * (radial + tan) + d[3] * r2)).abs() < 1e-15);
         // opencv with the same physical coefficients reordered (k1,k2,p1,p2,k3)
-        let o = Distortion::OpenCv { k1: d[0], k2: d[1], p1: d[3], p2: d[4], k3: d[2] }.apply(x, y);
+        let o = Distortion::OpenCv {
+            k1: d[0],
+            k2: d[1],
+            p1: d[3],
+            p2: d[4],
+            k3: d[2],
+        }
+        .apply(x, y);
         assert!((o.0 - (x * radial + 2.0 * d[3] * x * y + d[4] * (r2 + 2.0 * x * x))).abs() < 1e-15);
         assert!((o.1 - (y * radial + d[3] * (r2 + 2.0 * y * y) + 2.0 * d[4] * x * y)).abs() < 1e-15);
     }

@@ -31,26 +31,44 @@ pub type Result<T> = std::result::Result<T, Error>;
 
 impl Error {
     pub fn shape(arg: impl Into<String>, msg: impl Into<String>) -> Self {
-        Error::Shape { arg: arg.into(), msg: msg.into() }
+        Error::Shape {
+            arg: arg.into(),
+            msg: msg.into(),
+        }
     }
     pub fn value(arg: impl Into<String>, msg: impl Into<String>) -> Self {
-        Error::Value { arg: arg.into(), msg: msg.into() }
+        Error::Value {
+            arg: arg.into(),
+            msg: msg.into(),
+        }
     }
     pub fn quaternion(arg: impl Into<String>, msg: impl Into<String>) -> Self {
-        Error::Quaternion { arg: arg.into(), msg: msg.into() }
+        Error::Quaternion {
+            arg: arg.into(),
+            msg: msg.into(),
+        }
     }
     pub fn camera(arg: impl Into<String>, msg: impl Into<String>) -> Self {
-        Error::Camera { arg: arg.into(), msg: msg.into() }
+        Error::Camera {
+            arg: arg.into(),
+            msg: msg.into(),
+        }
     }
     pub fn grid(arg: impl Into<String>, msg: impl Into<String>) -> Self {
-        Error::Grid { arg: arg.into(), msg: msg.into() }
+        Error::Grid {
+            arg: arg.into(),
+            msg: msg.into(),
+        }
     }
 }
 
 /// Fail with [`Error::NonFinite`] on the first non-finite element of `data`.
 pub fn check_finite(arg: &str, data: &[f64]) -> Result<()> {
     match data.iter().position(|v| !v.is_finite()) {
-        Some(index) => Err(Error::NonFinite { arg: arg.to_string(), index }),
+        Some(index) => Err(Error::NonFinite {
+            arg: arg.to_string(),
+            index,
+        }),
         None => Ok(()),
     }
 }
@@ -58,7 +76,10 @@ pub fn check_finite(arg: &str, data: &[f64]) -> Result<()> {
 /// Fail unless `data.len()` is a multiple of `width`; returns the number of rows.
 pub fn rows_of(arg: &str, data: &[f64], width: usize) -> Result<usize> {
     if data.len() % width != 0 {
-        return Err(Error::shape(arg, format!("expected rows of {width} values, got {} values", data.len())));
+        return Err(Error::shape(
+            arg,
+            format!("expected rows of {width} values, got {} values", data.len()),
+        ));
     }
     Ok(data.len() / width)
 }

@@ -36,7 +36,10 @@ impl Grid {
     /// Build from `[cx, cy, cz, yaw, voxel_size, resolution]`.
     pub fn from_packed(arg: &str, p: &[f64]) -> Result<Self> {
         if p.len() != 6 {
-            return Err(Error::shape(arg, format!("packed grid must have 6 values, got {}", p.len())));
+            return Err(Error::shape(
+                arg,
+                format!("packed grid must have 6 values, got {}", p.len()),
+            ));
         }
         check_finite(arg, p)?;
         let (s, r) = (p[4], p[5]);
@@ -44,9 +47,17 @@ impl Grid {
             return Err(Error::grid(arg, format!("voxel_size must be positive, got {s}")));
         }
         if r < 1.0 || r.fract() != 0.0 || r > MAX_RESOLUTION as f64 {
-            return Err(Error::grid(arg, format!("resolution must be an integer in 1..={MAX_RESOLUTION}, got {r}")));
+            return Err(Error::grid(
+                arg,
+                format!("resolution must be an integer in 1..={MAX_RESOLUTION}, got {r}"),
+            ));
         }
-        Ok(Grid { center: Vector3::new(p[0], p[1], p[2]), yaw: p[3], voxel_size: s, resolution: r as usize })
+        Ok(Grid {
+            center: Vector3::new(p[0], p[1], p[2]),
+            yaw: p[3],
+            voxel_size: s,
+            resolution: r as usize,
+        })
     }
 
     /// Grid-to-world rotation about +z.
@@ -63,13 +74,23 @@ impl Grid {
         let ex = rot.column(0) * s;
         let ey = rot.column(1) * s;
         let ez = rot.column(2) * s;
-        Affine { origin: self.center - (ex + ey + ez) * half, ex, ey, ez }
+        Affine {
+            origin: self.center - (ex + ey + ez) * half,
+            ex,
+            ey,
+            ez,
+        }
     }
 
     /// Voxel indices -> camera coordinates of `x_cam = r X + t`.
     pub fn camera_affine(&self, r: &Matrix3<f64>, t: &Vector3<f64>) -> Affine {
         let w = self.world_affine();
-        Affine { origin: r * w.origin + t, ex: r * w.ex, ey: r * w.ey, ez: r * w.ez }
+        Affine {
+            origin: r * w.origin + t,
+            ex: r * w.ex,
+            ey: r * w.ey,
+            ez: r * w.ez,
+        }
     }
 
     /// Number of voxels.

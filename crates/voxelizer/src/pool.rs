@@ -35,9 +35,16 @@ pub fn default_num_threads() -> usize {
 
 /// The pool of `num_threads` workers (0 = default) for the current process.
 pub fn pool(num_threads: usize) -> Result<Arc<rayon::ThreadPool>> {
-    let n = if num_threads == 0 { default_num_threads() } else { num_threads };
+    let n = if num_threads == 0 {
+        default_num_threads()
+    } else {
+        num_threads
+    };
     if n > 1024 {
-        return Err(Error::value("num_threads", format!("{n} is more than the supported 1024")));
+        return Err(Error::value(
+            "num_threads",
+            format!("{n} is more than the supported 1024"),
+        ));
     }
     let pid = std::process::id();
     // A poisoned lock only means another thread panicked while holding it; the map is still valid.
@@ -47,7 +54,10 @@ pub fn pool(num_threads: usize) -> Result<Arc<rayon::ThreadPool>> {
             // Inherited from the parent across fork: its worker threads are gone. Never drop it.
             std::mem::forget(old);
         }
-        *guard = Some(Pools { pid, by_size: HashMap::new() });
+        *guard = Some(Pools {
+            pid,
+            by_size: HashMap::new(),
+        });
     }
     let pools = guard.as_mut().expect("initialised above");
     if let Some(p) = pools.by_size.get(&n) {

@@ -26,18 +26,24 @@ fn to_py(py: Python<'_>, e: Error) -> PyErr {
         Error::Pool(_) => return PyRuntimeError::new_err(e.to_string()),
     };
     let msg = e.to_string();
-    match py.import("deepfuse.errors").and_then(|m| m.getattr(class)).and_then(|c| c.call1((msg.clone(),))) {
+    match py
+        .import("deepfuse.errors")
+        .and_then(|m| m.getattr(class))
+        .and_then(|c| c.call1((msg.clone(),)))
+    {
         Ok(exc) => PyErr::from_value(exc),
         Err(_) => pyo3::exceptions::PyValueError::new_err(msg),
     }
 }
 
 fn slice<'a, T: numpy::Element>(py: Python<'_>, arg: &str, a: &'a PyReadonlyArrayDyn<'_, T>) -> PyResult<&'a [T]> {
-    a.as_slice().map_err(|_| to_py(py, Error::shape(arg, "must be C-contiguous")))
+    a.as_slice()
+        .map_err(|_| to_py(py, Error::shape(arg, "must be C-contiguous")))
 }
 
 fn slice2<'a, T: numpy::Element>(py: Python<'_>, arg: &str, a: &'a PyReadonlyArray2<'_, T>) -> PyResult<&'a [T]> {
-    a.as_slice().map_err(|_| to_py(py, Error::shape(arg, "must be C-contiguous")))
+    a.as_slice()
+        .map_err(|_| to_py(py, Error::shape(arg, "must be C-contiguous")))
 }
 
 fn threads(n: Option<usize>) -> usize {
@@ -47,7 +53,17 @@ fn threads(n: Option<usize>) -> usize {
 fn cameras_from(py: Python<'_>, cams: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<Camera>> {
     let shape = cams.shape();
     if shape[1] != crate::camera::PACKED_LEN {
-        return Err(to_py(py, Error::shape("cameras", format!("packed cameras must be (K, {}), got {:?}", crate::camera::PACKED_LEN, shape))));
+        return Err(to_py(
+            py,
+            Error::shape(
+                "cameras",
+                format!(
+                    "packed cameras must be (K, {}), got {:?}",
+                    crate::camera::PACKED_LEN,
+                    shape
+                ),
+            ),
+        ));
     }
     let data = slice2(py, "cameras", cams)?;
     data.chunks(crate::camera::PACKED_LEN)
@@ -59,7 +75,10 @@ fn cameras_from(py: Python<'_>, cams: &PyReadonlyArray2<'_, f64>) -> PyResult<Ve
 fn grids_from(py: Python<'_>, grids: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<Grid>> {
     let shape = grids.shape();
     if shape[1] != 6 {
-        return Err(to_py(py, Error::shape("grids", format!("packed grids must be (N, 6), got {shape:?}"))));
+        return Err(to_py(
+            py,
+            Error::shape("grids", format!("packed grids must be (N, 6), got {shape:?}")),
+        ));
     }
     let data = slice2(py, "grids", grids)?;
     data.chunks(6)
@@ -68,7 +87,11 @@ fn grids_from(py: Python<'_>, grids: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec
         .collect()
 }
 
-fn into_array<'py, T: numpy::Element>(py: Python<'py>, shape: Vec<usize>, data: Vec<T>) -> PyResult<Bound<'py, PyArrayDyn<T>>> {
+fn into_array<'py, T: numpy::Element>(
+    py: Python<'py>,
+    shape: Vec<usize>,
+    data: Vec<T>,
+) -> PyResult<Bound<'py, PyArrayDyn<T>>> {
     let arr = Array::from_shape_vec(IxDyn(&shape), data).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
     Ok(arr.into_pyarray(py))
 }
@@ -88,18 +111,33 @@ fn mcv_batch<'py>(
     let cams = cameras_from(py, &cameras)?;
     let grids = grids_from(py, &grids)?;
     if thresholds.len() != mattes.len() {
-        return Err(to_py(py, Error::shape("thresholds", format!("{} thresholds for {} mattes", thresholds.len(), mattes.len()))));
+        return Err(to_py(
+            py,
+            Error::shape(
+                "thresholds",
+                format!("{} thresholds for {} mattes", thresholds.len(), mattes.len()),
+            ),
+        ));
     }
     let mut views = Vec::with_capacity(mattes.len());
     for (i, (m, &thr)) in mattes.iter().zip(&thresholds).enumerate() {
         let s = m.shape();
         let data = slice2(py, &format!("mattes[{i}]"), m)?;
-        views.push(Matte { data, height: s[0], width: s[1], threshold: thr });
+        views.push(Matte {
+            data,
+            height: s[0],
+            width: s[1],
+            threshold: thr,
+        });
     }
     let (n, k) = (grids.len(), cams.len());
     let r = grids.first().map(|g| g.resolution).unwrap_or(0);
     let out = py
-        .detach(|| pool::install(threads(num_threads), || volumes::multi_channel_volume_batch(&views, &cams, &grids)))
+        .detach(|| {
+            pool::install(threads(num_threads), || {
+                volumes::multi_channel_volume_batch(&views, &cams, &grids)
+            })
+        })
         .and_then(|r| r)
         .map_err(|e| to_py(py, e))?;
     into_array(py, vec![n, k, r, r, r], out)
@@ -117,16 +155,28 @@ fn pvh<'py>(
     num_threads: Option<usize>,
 ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
     let cams = cameras_from(py, &cameras)?;
-    let g = Grid::from_packed("grid", grid.as_slice().map_err(|_| to_py(py, Error::shape("grid", "must be C-contiguous")))?)
-        .map_err(|e| to_py(py, e))?;
+    let g = Grid::from_packed(
+        "grid",
+        grid.as_slice()
+            .map_err(|_| to_py(py, Error::shape("grid", "must be C-contiguous")))?,
+    )
+    .map_err(|e| to_py(py, e))?;
     let mut views = Vec::with_capacity(mattes.len());
     for (i, m) in mattes.iter().enumerate() {
         let s = m.shape();
-        views.push(ProbMatte { data: slice2(py, &format!("mattes[{i}]"), m)?, height: s[0], width: s[1] });
+        views.push(ProbMatte {
+            data: slice2(py, &format!("mattes[{i}]"), m)?,
+            height: s[0],
+            width: s[1],
+        });
     }
     let r = g.resolution;
     let out = py
-        .detach(|| pool::install(threads(num_threads), || volumes::probabilistic_visual_hull(&views, &cams, &g)))
+        .detach(|| {
+            pool::install(threads(num_threads), || {
+                volumes::probabilistic_visual_hull(&views, &cams, &g)
+            })
+        })
         .and_then(|r| r)
         .map_err(|e| to_py(py, e))?;
     into_array(py, vec![r, r, r], out)
@@ -144,14 +194,22 @@ fn bone_cylinders<'py>(
     max_length: Option<f64>,
     num_threads: Option<usize>,
 ) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
-    let g = Grid::from_packed("grid", grid.as_slice().map_err(|_| to_py(py, Error::shape("grid", "must be C-contiguous")))?)
-        .map_err(|e| to_py(py, e))?;
+    let g = Grid::from_packed(
+        "grid",
+        grid.as_slice()
+            .map_err(|_| to_py(py, Error::shape("grid", "must be C-contiguous")))?,
+    )
+    .map_err(|e| to_py(py, e))?;
     let s = slice2(py, "starts", &starts)?;
     let d = slice2(py, "directions", &directions)?;
     let m = starts.shape()[0];
     let r = g.resolution;
     let out = py
-        .detach(|| pool::install(threads(num_threads), || bones::bone_cylinders(s, d, &g, radius, max_length)))
+        .detach(|| {
+            pool::install(threads(num_threads), || {
+                bones::bone_cylinders(s, d, &g, radius, max_length)
+            })
+        })
         .and_then(|r| r)
         .map_err(|e| to_py(py, e))?;
     into_array(py, vec![m, r, r, r], out)
@@ -166,8 +224,13 @@ fn project_points<'py>(
     points: PyReadonlyArray2<'py, f64>,
     num_threads: Option<usize>,
 ) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
-    let cam = Camera::from_packed("camera", camera.as_slice().map_err(|_| to_py(py, Error::shape("camera", "must be C-contiguous")))?)
-        .map_err(|e| to_py(py, e))?;
+    let cam = Camera::from_packed(
+        "camera",
+        camera
+            .as_slice()
+            .map_err(|_| to_py(py, Error::shape("camera", "must be C-contiguous")))?,
+    )
+    .map_err(|e| to_py(py, e))?;
     let p = slice2(py, "points", &points)?;
     let n = points.shape()[0];
     let out = py

@@ -80,7 +80,9 @@ pub fn multiply(a: &[f64], b: &[f64]) -> Result<Vec<f64>> {
         return Err(Error::shape("b", format!("has {m} quaternions, a has {n}")));
     }
     let mut out = vec![0.0; 4 * n];
-    out.par_chunks_mut(4).enumerate().for_each(|(i, o)| o.copy_from_slice(&mul(q_at(a, i), q_at(b, i))));
+    out.par_chunks_mut(4)
+        .enumerate()
+        .for_each(|(i, o)| o.copy_from_slice(&mul(q_at(a, i), q_at(b, i))));
     Ok(out)
 }
 
@@ -93,11 +95,12 @@ pub fn conjugate(q: &[f64]) -> Result<Vec<f64>> {
 /// Unit-norm copies.
 pub fn normalize(q: &[f64]) -> Result<Vec<f64>> {
     validate("q", q, false)?;
-    Ok(q.chunks(4).flat_map(|c| {
-        let n = norm([c[0], c[1], c[2], c[3]]);
-        [c[0] / n, c[1] / n, c[2] / n, c[3] / n]
-    })
-    .collect())
+    Ok(q.chunks(4)
+        .flat_map(|c| {
+            let n = norm([c[0], c[1], c[2], c[3]]);
+            [c[0] / n, c[1] / n, c[2] / n, c[3] / n]
+        })
+        .collect())
 }
 
 /// Rotate `(n, 3)` vectors by `(n, 4)` unit quaternions.
@@ -138,7 +141,10 @@ pub fn from_matrix(m: &[f64]) -> Result<Vec<f64>> {
         if err > 1e-5 || mat.determinant() <= 0.0 {
             return Err(Error::value(
                 format!("m[{i}]"),
-                format!("is not a rotation matrix (|M M^T - I| = {err:.2e}, det = {:.6})", mat.determinant()),
+                format!(
+                    "is not a rotation matrix (|M M^T - I| = {err:.2e}, det = {:.6})",
+                    mat.determinant()
+                ),
             ));
         }
         let (m00, m01, m02, m10, m11, m12, m20, m21, m22) = (r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]);
@@ -196,9 +202,18 @@ mod tests {
     #[test]
     fn invalid_quaternions() {
         assert!(matches!(normalize(&[0.0; 4]), Err(Error::Quaternion { .. })));
-        assert!(matches!(rotate(&[2.0, 0.0, 0.0, 0.0], &[1.0, 0.0, 0.0]), Err(Error::Quaternion { .. })));
-        assert!(matches!(multiply(&[f64::NAN, 0.0, 0.0, 1.0], &[1.0, 0.0, 0.0, 0.0]), Err(Error::NonFinite { .. })));
-        assert!(matches!(from_matrix(&[2.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]), Err(Error::Value { .. })));
+        assert!(matches!(
+            rotate(&[2.0, 0.0, 0.0, 0.0], &[1.0, 0.0, 0.0]),
+            Err(Error::Quaternion { .. })
+        ));
+        assert!(matches!(
+            multiply(&[f64::NAN, 0.0, 0.0, 1.0], &[1.0, 0.0, 0.0, 0.0]),
+            Err(Error::NonFinite { .. })
+        ));
+        assert!(matches!(
+            from_matrix(&[2.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]),
+            Err(Error::Value { .. })
+        ));
         assert!(matches!(conjugate(&[1.0, 0.0, 0.0]), Err(Error::Shape { .. })));
     }
 }

@@ -34,12 +34,18 @@ fn check_matte(arg: &str, len: usize, h: usize, w: usize, cam: &Camera, ci: usiz
         return Err(Error::shape(arg, format!("holds {len} values, expected {h} x {w}")));
     }
     if h.saturating_mul(w) >= i32::MAX as usize {
-        return Err(Error::shape(arg, format!("{h} x {w} pixels is more than the supported 2^31")));
+        return Err(Error::shape(
+            arg,
+            format!("{h} x {w} pixels is more than the supported 2^31"),
+        ));
     }
     if h != cam.height || w != cam.width {
         return Err(Error::shape(
             arg,
-            format!("is {h} x {w} (H x W) but camera {ci} has image size {} x {} (W x H)", cam.width, cam.height),
+            format!(
+                "is {h} x {w} (H x W) but camera {ci} has image size {} x {} (W x H)",
+                cam.width, cam.height
+            ),
         ));
     }
     Ok(())
@@ -92,7 +98,15 @@ const OUTSIDE: i32 = -1;
 /// [`Camera::cam_to_pixel`] and [`Camera::pixel_index`]: `floor(u + 0.5)` equals the truncation
 /// of `u + 0.5` once that is known to be `>= 0`.
 #[inline(always)]
-fn fill_slice_impl<const M: u8>(out: &mut [u8], idx: &mut [i32], matte: &Matte, cam: &Camera, grid: &Grid, i: usize, c: &Coeffs) {
+fn fill_slice_impl<const M: u8>(
+    out: &mut [u8],
+    idx: &mut [i32],
+    matte: &Matte,
+    cam: &Camera,
+    grid: &Grid,
+    i: usize,
+    c: &Coeffs,
+) {
     let r = grid.resolution;
     let a = grid.camera_affine(&cam.r, &cam.t);
     let (fx, fy, cx, cy, skew) = (cam.fx, cam.fy, cam.cx, cam.cy, cam.skew);
@@ -121,18 +135,38 @@ fn fill_slice_impl<const M: u8>(out: &mut [u8], idx: &mut [i32], matte: &Matte, 
             *slot = if ok { lin * wi + col } else { OUTSIDE };
         }
         for (o, &p) in out[j * r..(j + 1) * r].iter_mut().zip(&idx[..r]) {
-            *o = if p >= 0 { data.get(p as usize).is_some_and(|&x| x >= thr) as u8 } else { 0 };
+            *o = if p >= 0 {
+                data.get(p as usize).is_some_and(|&x| x >= thr) as u8
+            } else {
+                0
+            };
         }
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn fill_slice_avx2<const M: u8>(out: &mut [u8], idx: &mut [i32], matte: &Matte, cam: &Camera, grid: &Grid, i: usize, c: &Coeffs) {
+fn fill_slice_avx2<const M: u8>(
+    out: &mut [u8],
+    idx: &mut [i32],
+    matte: &Matte,
+    cam: &Camera,
+    grid: &Grid,
+    i: usize,
+    c: &Coeffs,
+) {
     fill_slice_impl::<M>(out, idx, matte, cam, grid, i, c)
 }
 
-fn fill_slice_dispatch<const M: u8>(out: &mut [u8], idx: &mut [i32], matte: &Matte, cam: &Camera, grid: &Grid, i: usize, c: &Coeffs) {
+fn fill_slice_dispatch<const M: u8>(
+    out: &mut [u8],
+    idx: &mut [i32],
+    matte: &Matte,
+    cam: &Camera,
+    grid: &Grid,
+    i: usize,
+    c: &Coeffs,
+) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
@@ -148,7 +182,16 @@ fn fill_slice_dispatch<const M: u8>(out: &mut [u8], idx: &mut [i32], matte: &Mat
 fn fill_slice(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid, i: usize) {
     let mut idx = vec![0i32; grid.resolution];
     let (m, c) = match cam.dist {
-        Distortion::None => (MODEL_NONE, Coeffs { k1: 0.0, k2: 0.0, k3: 0.0, p1: 0.0, p2: 0.0 }),
+        Distortion::None => (
+            MODEL_NONE,
+            Coeffs {
+                k1: 0.0,
+                k2: 0.0,
+                k3: 0.0,
+                p1: 0.0,
+                p2: 0.0,
+            },
+        ),
         Distortion::OpenCv { k1, k2, p1, p2, k3 } => (MODEL_OPENCV, Coeffs { k1, k2, k3, p1, p2 }),
         Distortion::H36m { k1, k2, k3, p1, p2 } => (MODEL_H36M, Coeffs { k1, k2, k3, p1, p2 }),
     };
@@ -167,15 +210,34 @@ pub fn multi_channel_volume_batch(mattes: &[Matte], cameras: &[Camera], grids: &
     let k = cameras.len();
     let n = grids.len();
     if mattes.len() != n * k {
-        return Err(Error::shape("mattes", format!("expected {n} frames x {k} cameras = {} mattes, got {}", n * k, mattes.len())));
+        return Err(Error::shape(
+            "mattes",
+            format!(
+                "expected {n} frames x {k} cameras = {} mattes, got {}",
+                n * k,
+                mattes.len()
+            ),
+        ));
     }
-    let Some(first) = grids.first() else { return Ok(Vec::new()) };
+    let Some(first) = grids.first() else {
+        return Ok(Vec::new());
+    };
     let r = first.resolution;
     if let Some((gi, g)) = grids.iter().enumerate().find(|(_, g)| g.resolution != r) {
-        return Err(Error::grid(format!("grids[{gi}]"), format!("resolution {} differs from grids[0]'s {r}", g.resolution)));
+        return Err(Error::grid(
+            format!("grids[{gi}]"),
+            format!("resolution {} differs from grids[0]'s {r}", g.resolution),
+        ));
     }
     for (mi, m) in mattes.iter().enumerate() {
-        check_matte(&format!("mattes[{}][{}]", mi / k.max(1), mi % k.max(1)), m.data.len(), m.height, m.width, &cameras[mi % k], mi % k)?;
+        check_matte(
+            &format!("mattes[{}][{}]", mi / k.max(1), mi % k.max(1)),
+            m.data.len(),
+            m.height,
+            m.width,
+            &cameras[mi % k],
+            mi % k,
+        )?;
     }
     let slice = r * r;
     let mut out = vec![0u8; n * k * r * slice];
@@ -194,7 +256,14 @@ pub fn multi_channel_volume_batch(mattes: &[Matte], cameras: &[Camera], grids: &
 /// at the voxel's pixel (0 where a camera does not see the voxel). Result `(R, R, R)`.
 pub fn probabilistic_visual_hull(mattes: &[ProbMatte], cameras: &[Camera], grid: &Grid) -> Result<Vec<f32>> {
     if mattes.len() != cameras.len() {
-        return Err(Error::shape("mattes", format!("expected {} mattes (one per camera), got {}", cameras.len(), mattes.len())));
+        return Err(Error::shape(
+            "mattes",
+            format!(
+                "expected {} mattes (one per camera), got {}",
+                cameras.len(),
+                mattes.len()
+            ),
+        ));
     }
     if cameras.is_empty() {
         return Err(Error::shape("cameras", "at least one camera is required"));
@@ -258,9 +327,14 @@ mod tests {
     fn full_foreground_sees_every_voxel_in_view() {
         let cam = camera(64, 48);
         let data = vec![255u8; 64 * 48];
-        let m = Matte { data: &data, height: 48, width: 64, threshold: 128 };
+        let m = Matte {
+            data: &data,
+            height: 48,
+            width: 64,
+            threshold: 128,
+        };
         let g = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.3, 20.0, 8.0]).unwrap();
-        let v = multi_channel_volume_batch(&[m], &[cam.clone()], &[g.clone()]).unwrap();
+        let v = multi_channel_volume_batch(&[m], std::slice::from_ref(&cam), std::slice::from_ref(&g)).unwrap();
         let a = g.world_affine();
         for i in 0..8 {
             for j in 0..8 {
@@ -279,9 +353,29 @@ mod tests {
         let cam = camera(16, 16);
         let data = vec![127u8; 256];
         let g = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 1.0, 2.0]).unwrap();
-        let v = multi_channel_volume_batch(&[Matte { data: &data, height: 16, width: 16, threshold: 128 }], &[cam.clone()], &[g.clone()]).unwrap();
+        let v = multi_channel_volume_batch(
+            &[Matte {
+                data: &data,
+                height: 16,
+                width: 16,
+                threshold: 128,
+            }],
+            std::slice::from_ref(&cam),
+            std::slice::from_ref(&g),
+        )
+        .unwrap();
         assert!(v.iter().all(|&x| x == 0));
-        let v = multi_channel_volume_batch(&[Matte { data: &data, height: 16, width: 16, threshold: 127 }], &[cam], &[g]).unwrap();
+        let v = multi_channel_volume_batch(
+            &[Matte {
+                data: &data,
+                height: 16,
+                width: 16,
+                threshold: 127,
+            }],
+            &[cam],
+            &[g],
+        )
+        .unwrap();
         assert!(v.iter().all(|&x| x == 1));
     }
 
@@ -290,9 +384,20 @@ mod tests {
         let cam = camera(16, 16);
         let data = vec![0u8; 100];
         let g = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 1.0, 2.0]).unwrap();
-        let m = Matte { data: &data, height: 10, width: 10, threshold: 1 };
-        assert!(matches!(multi_channel_volume_batch(&[m], &[cam.clone()], &[g.clone()]), Err(Error::Shape { .. })));
-        assert!(matches!(multi_channel_volume_batch(&[], &[cam], &[g]), Err(Error::Shape { .. })));
+        let m = Matte {
+            data: &data,
+            height: 10,
+            width: 10,
+            threshold: 1,
+        };
+        assert!(matches!(
+            multi_channel_volume_batch(&[m], std::slice::from_ref(&cam), std::slice::from_ref(&g)),
+            Err(Error::Shape { .. })
+        ));
+        assert!(matches!(
+            multi_channel_volume_batch(&[], &[cam], &[g]),
+            Err(Error::Shape { .. })
+        ));
     }
 
     #[test]
@@ -301,7 +406,18 @@ mod tests {
         let a = vec![0.5f32; 256];
         let b = vec![0.25f32; 256];
         let g = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 1.0, 2.0]).unwrap();
-        let ms = [ProbMatte { data: &a, height: 16, width: 16 }, ProbMatte { data: &b, height: 16, width: 16 }];
+        let ms = [
+            ProbMatte {
+                data: &a,
+                height: 16,
+                width: 16,
+            },
+            ProbMatte {
+                data: &b,
+                height: 16,
+                width: 16,
+            },
+        ];
         let v = probabilistic_visual_hull(&ms, &[cam.clone(), cam], &g).unwrap();
         assert!(v.iter().all(|&x| (x - 0.125).abs() < 1e-7));
     }

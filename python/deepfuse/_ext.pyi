@@ -1,0 +1,48 @@
+"""Type stubs of the Rust extension (private: use the documented wrappers in deepfuse)."""
+
+from typing import Sequence
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+def mcv_batch(
+    mattes: Sequence[npt.NDArray[np.uint8]],
+    thresholds: Sequence[int],
+    cameras: npt.NDArray[np.float64],
+    grids: npt.NDArray[np.float64],
+    num_threads: int | None = None,
+) -> npt.NDArray[np.uint8]:
+    """N*K (H, W) uint8 mattes (frame-major), (K, 25) cameras, (N, 6) grids -> (N, K, R, R, R) uint8."""
+
+def pvh(
+    mattes: Sequence[npt.NDArray[np.float32]],
+    cameras: npt.NDArray[np.float64],
+    grid: npt.NDArray[np.float64],
+    num_threads: int | None = None,
+) -> npt.NDArray[np.float32]:
+    """K (H, W) float32 mattes in [0, 1], (K, 25) cameras, (6,) grid -> (R, R, R) float32."""
+
+def bone_cylinders(
+    starts: npt.NDArray[np.float64],
+    directions: npt.NDArray[np.float64],
+    grid: npt.NDArray[np.float64],
+    radius: float,
+    max_length: float | None = None,
+    num_threads: int | None = None,
+) -> npt.NDArray[np.uint8]:
+    """(M, 3) starts and directions (mm), (6,) grid -> (M, R, R, R) uint8."""
+
+def project_points(
+    camera: npt.NDArray[np.float64], points: npt.NDArray[np.float64], num_threads: int | None = None
+) -> npt.NDArray[np.float64]:
+    """(25,) camera, (N, 3) world mm -> (N, 2) pixel (u, v); NaN behind the camera."""
+
+def quat_multiply(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64], num_threads: int | None = None) -> npt.NDArray[np.float64]: ...
+def quat_conjugate(q: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]: ...
+def quat_normalize(q: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]: ...
+def quat_rotate(q: npt.NDArray[np.float64], v: npt.NDArray[np.float64], num_threads: int | None = None) -> npt.NDArray[np.float64]: ...
+def quat_to_matrix(q: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]: ...
+def quat_from_matrix(m: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]: ...
+def default_num_threads() -> int: ...
