@@ -1,0 +1,543 @@
+"""Where to centre the 64^3 input grid (DESIGN section 3, "Grid centre").
+
+Modes
+-----
+``gt``
+    The ground-truth root joint (TotalCapture ``Hips``, index 0). What the authors' code did; for
+    reproduction only (no ground truth exists at test time).
+``gt_bbox``
+    The centre of the ground-truth joints' axis-aligned bounding box (``(min + max) / 2``).
+``hull``
+    The centroid of a coarse visual hull carved over the whole capture area from the mattes
+    (:class:`HullCenterer`). The default for evaluation and live use.
+``previous``
+    The previous frame's estimate (tracking). The first frame, or a frame without an estimate,
+    falls back to the hull when mattes are given.
+
+Hull carving, precisely (:class:`HullCenterer`):
+
+1. A coarse grid covers the capture area (:class:`CaptureArea`; by default 64^3 voxels centred
+   where the cameras' optical axes meet, side = 1.6 x the median horizontal camera distance, so
+   about 110 mm voxels for a TotalCapture-like studio).
+2. For every voxel, ``n_seen`` = cameras in whose image its centre lies (in front, inside the
+   image) and ``n_fg`` = cameras whose matte is foreground there (``value >= threshold``). The
+   voxel is occupied iff ``n_seen >= min_views`` and
+   ``n_fg >= max(n_seen - miss_tolerance, min(n_seen, min_views))``: foreground in all but
+   ``miss_tolerance`` (default 1) of the cameras that see it, but never fewer than ``min_views``
+   (default 3) cameras. A performer outside some cameras' images (a partial frame) is carved
+   by the others; a hole in one camera's matte does not cut the hull.
+3. The largest 26-connected component is kept (ghosts and matte noise elsewhere are dropped);
+   its centroid is the coarse centre.
+4. ``refine=True`` (default) repeats 2-3 on a finer grid (32^3 of 70 mm, 2.24 m a side, the
+   heatmap grid of the default input) around the coarse centre.
+5. An empty hull falls back to ``previous`` (if given) else to the capture-area centre, and the
+   :class:`CenterResult` says so (``ok=False``, ``source="fallback_previous"`` /
+   ``"fallback_area"``).
+
+All positions are canonical world millimetres (z up).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from .errors import ArgumentError, ShapeError
+from .geometry import Camera, VoxelGrid
+from .volumes import multi_channel_volume_batch
+
+__all__ = [
+    "CENTER_MODES",
+    "CaptureArea",
+    "CenterResult",
+    "HullCenterer",
+    "CenterTracker",
+    "grid_center",
+    "grid_centers",
+    "gt_center",
+    "capture_area_center",
+]
+
+log = logging.getLogger(__name__)
+
+#: Accepted grid-centre modes (``gt-bbox`` is accepted as an alias of ``gt_bbox``).
+CENTER_MODES: tuple[str, ...] = ("gt", "gt_bbox", "hull", "previous")
+
+
+def _mode(mode: str) -> str:
+    m = str(mode).strip().lower().replace("-", "_")
+    if m not in CENTER_MODES:
+        raise ArgumentError(f"mode: unknown grid-centre mode {mode!r}; expected one of {', '.join(CENTER_MODES)}")
+    return m
+
+
+def _cameras(cameras: Any) -> list[Camera]:
+    if cameras is None:
+        raise ArgumentError("cameras: the hull mode needs the calibrated cameras")
+    cams = [cameras] if isinstance(cameras, Camera) else list(cameras)
+    if not cams:
+        raise ShapeError("cameras: at least one camera is required")
+    for i, c in enumerate(cams):
+        if not isinstance(c, Camera):
+            raise ArgumentError(f"cameras[{i}]: expected a deepfuse.Camera, got {type(c).__name__}")
+    return cams
+
+
+# --- ground truth ----------------------------------------------------------------------------
+def gt_center(joints: Any, how: str = "root", root: int = 0) -> np.ndarray:
+    """Ground-truth centre of (..., J, 3) joints (mm): ``"root"`` -> ``joints[..., root, :]``,
+    ``"bbox"`` -> centre of the joints' bounding box. Returns (..., 3) float64."""
+    j = np.asarray(joints, dtype=np.float64)
+    if j.ndim < 2 or j.shape[-1] != 3:
+        raise ShapeError(f"joints: expected shape (..., J, 3), got {j.shape}")
+    if not np.all(np.isfinite(j)):
+        raise ArgumentError("joints: holds NaN or infinity")
+    if how == "root":
+        if not 0 <= root < j.shape[-2]:
+            raise ArgumentError(f"root: joint index {root} out of range for {j.shape[-2]} joints")
+        return j[..., root, :].copy()
+    if how == "bbox":
+        return 0.5 * (j.min(axis=-2) + j.max(axis=-2))
+    raise ArgumentError(f"how: expected 'root' or 'bbox', got {how!r}")
+
+
+# --- capture area ---------------------------------------------------------------------------
+def capture_area_center(cameras: Sequence[Camera]) -> np.ndarray:
+    """(3,) mm: the point closest (least squares) to every camera's optical axis.
+
+    For a studio whose cameras all look at the middle of the floor area this is where they look.
+    With fewer than two non-parallel axes, the point 3 m in front of the first camera."""
+    cams = _cameras(cameras)
+    a = np.zeros((3, 3))
+    b = np.zeros(3)
+    for c in cams:
+        d = c.R[2]  # optical axis (camera +z) in world coordinates: R^T e_z
+        p = np.eye(3) - np.outer(d, d)
+        a += p
+        b += p @ c.center
+    if np.linalg.matrix_rank(a, tol=1e-6 * len(cams)) < 3:
+        return cams[0].center + 3000.0 * cams[0].R[2]
+    return np.linalg.solve(a, b)
+
+
+@dataclass(frozen=True)
+class CaptureArea:
+    """The cube the coarse hull is carved in: ``resolution``^3 voxels of ``voxel_size`` mm
+    centred at ``center`` (mm, world, axis-aligned)."""
+
+    center: tuple[float, float, float]
+    resolution: int = 64
+    voxel_size: float = 80.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center", tuple(float(v) for v in np.asarray(self.center, dtype=float).reshape(3)))
+        if int(self.resolution) < 2:
+            raise ArgumentError(f"CaptureArea.resolution: must be >= 2, got {self.resolution}")
+        if not (float(self.voxel_size) > 0 and math.isfinite(float(self.voxel_size))):
+            raise ArgumentError(f"CaptureArea.voxel_size: must be positive, got {self.voxel_size}")
+        object.__setattr__(self, "resolution", int(self.resolution))
+        object.__setattr__(self, "voxel_size", float(self.voxel_size))
+
+    @classmethod
+    def from_cameras(cls, cameras: Sequence[Camera], resolution: int = 64, side: float | None = None) -> "CaptureArea":
+        """Area centred where the optical axes meet (:func:`capture_area_center`); ``side`` (mm)
+        defaults to 1.6 x the median horizontal distance of the cameras from that centre (cameras
+        stand around the area), at least 2.5 m."""
+        cams = _cameras(cameras)
+        c = capture_area_center(cams)
+        if side is None:
+            dist = [float(np.hypot(*(cam.center - c)[:2])) for cam in cams]
+            side = max(2500.0, 1.6 * float(np.median(dist)))
+        return cls(tuple(c), int(resolution), float(side) / int(resolution))
+
+    @property
+    def grid(self) -> VoxelGrid:
+        return VoxelGrid(self.center, 0.0, self.resolution, self.voxel_size)
+
+    def to_dict(self) -> dict:
+        return {"center": list(self.center), "resolution": self.resolution, "voxel_size": self.voxel_size}
+
+
+# --- results --------------------------------------------------------------------------------
+@dataclass
+class CenterResult:
+    """One frame's grid centre and how it was found.
+
+    center : (3,) float64 world mm.
+    mode : the mode asked for.
+    source : what gave the centre: ``"gt_root"``, ``"gt_bbox"``, ``"hull"`` (coarse only),
+        ``"hull_refined"``, ``"previous"``, ``"fallback_previous"``, ``"fallback_area"``.
+    num_voxels : voxels of the hull component the centroid was taken over (0 if no hull).
+    ok : False when a fallback was used (empty hull).
+    """
+
+    center: np.ndarray
+    mode: str
+    source: str
+    num_voxels: int = 0
+    ok: bool = True
+
+    def to_dict(self) -> dict:
+        return {"center": self.center.tolist(), "mode": self.mode, "source": self.source, "num_voxels": self.num_voxels, "ok": self.ok}
+
+
+# --- the hull ------------------------------------------------------------------------------
+def _largest_component(mask: np.ndarray) -> np.ndarray:
+    """The largest 26-connected component of a (R, R, R) bool mask (ties: lowest label)."""
+    if not mask.any():
+        return mask
+    from scipy import ndimage
+
+    lab, n = ndimage.label(mask, structure=np.ones((3, 3, 3), dtype=bool))
+    if n <= 1:
+        return mask
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    return lab == int(np.argmax(sizes))
+
+
+class HullCenterer:
+    """Grid centres from mattes: centroid of a coarse visual hull (see the module docstring).
+
+    Parameters
+    ----------
+    cameras : K :class:`~deepfuse.Camera` (the mattes' cameras, in order).
+    area : :class:`CaptureArea` or :class:`~deepfuse.VoxelGrid` for the coarse pass (default
+        :meth:`CaptureArea.from_cameras`).
+    threshold : matte foreground threshold on the [0, 1] scale (uint8: 128).
+    min_views : a voxel must be inside at least this many cameras' images, and foreground in at
+        least ``min(n_seen, min_views)`` of them.
+    miss_tolerance : cameras that may miss a seen voxel (holes in mattes).
+    largest_component : keep only the largest 26-connected component before the centroid.
+    refine : run the second, finer pass (``refine_resolution``^3 of ``refine_voxel_size`` mm)
+        around the coarse centre.
+    num_threads : worker threads of the voxeliser (None: the process default).
+
+    The object is reusable and picklable; the coarse grid's "seen" counts are computed once.
+    """
+
+    def __init__(
+        self,
+        cameras: Sequence[Camera],
+        area: CaptureArea | VoxelGrid | None = None,
+        *,
+        threshold: float = 0.5,
+        min_views: int = 3,
+        miss_tolerance: int = 1,
+        largest_component: bool = True,
+        refine: bool = True,
+        refine_resolution: int = 32,
+        refine_voxel_size: float = 70.0,
+        num_threads: int | None = None,
+    ) -> None:
+        self.cameras = _cameras(cameras)
+        if area is None:
+            area = CaptureArea.from_cameras(self.cameras)
+        if isinstance(area, VoxelGrid):
+            if area.yaw != 0.0:
+                raise ArgumentError("area: the capture-area grid must have yaw 0")
+            area = CaptureArea(area.center, area.resolution, area.voxel_size)
+        if not isinstance(area, CaptureArea):
+            raise ArgumentError(f"area: expected a CaptureArea or VoxelGrid, got {type(area).__name__}")
+        if int(min_views) < 1:
+            raise ArgumentError(f"min_views: must be >= 1, got {min_views}")
+        if int(miss_tolerance) < 0:
+            raise ArgumentError(f"miss_tolerance: must be >= 0, got {miss_tolerance}")
+        self.area = area
+        self.threshold = float(threshold)
+        self.min_views = int(min_views)
+        self.miss_tolerance = int(miss_tolerance)
+        self.largest_component = bool(largest_component)
+        self.refine = bool(refine)
+        self.refine_resolution = int(refine_resolution)
+        self.refine_voxel_size = float(refine_voxel_size)
+        self.num_threads = num_threads
+        self._ones: list[np.ndarray] | None = None
+        self._coarse_required: np.ndarray | None = None
+
+    def config(self) -> dict:
+        """JSON-serialisable settings (for manifests and reports)."""
+        return {
+            "area": self.area.to_dict(),
+            "threshold": self.threshold,
+            "min_views": self.min_views,
+            "miss_tolerance": self.miss_tolerance,
+            "largest_component": self.largest_component,
+            "refine": self.refine,
+            "refine_resolution": self.refine_resolution,
+            "refine_voxel_size": self.refine_voxel_size,
+        }
+
+    def __getstate__(self) -> dict:
+        s = self.__dict__.copy()
+        s["_ones"] = None
+        s["_coarse_required"] = None
+        return s
+
+    # --- internals ---------------------------------------------------------------------------
+    def _ones_mattes(self) -> list[np.ndarray]:
+        if self._ones is None:
+            self._ones = [np.full((c.height, c.width), 255, dtype=np.uint8) for c in self.cameras]
+        return self._ones
+
+    def _required(self, grids: Sequence[VoxelGrid]) -> np.ndarray:
+        """(N, R, R, R) uint8 foreground count a voxel needs (255 = never occupied)."""
+        seen = multi_channel_volume_batch(
+            [self._ones_mattes()] * len(grids), self.cameras, list(grids), 0.5, num_threads=self.num_threads
+        ).sum(axis=1, dtype=np.int16)
+        req = np.maximum(seen - self.miss_tolerance, np.minimum(seen, self.min_views))
+        req[seen < self.min_views] = 255
+        return req.astype(np.uint8)
+
+    def _carve(self, mattes: Sequence[Any], grids: Sequence[VoxelGrid], required: np.ndarray) -> list[tuple[np.ndarray, int]]:
+        """Hull centroid index (3,) and voxel count per frame (count 0: empty)."""
+        fg = multi_channel_volume_batch(list(mattes), self.cameras, list(grids), self.threshold, num_threads=self.num_threads)
+        counts = fg.sum(axis=1, dtype=np.uint8)
+        occ = counts >= required  # required broadcasts over frames when (1, R, R, R)
+        out = []
+        for f in range(occ.shape[0]):
+            ii, jj, kk = (np.flatnonzero(occ[f].any(axis=ax)) for ax in ((1, 2), (0, 2), (0, 1)))
+            if ii.size == 0:
+                out.append((np.zeros(3), 0))
+                continue
+            lo = np.array([ii[0], jj[0], kk[0]])
+            m = occ[f, ii[0] : ii[-1] + 1, jj[0] : jj[-1] + 1, kk[0] : kk[-1] + 1]  # bounding box crop
+            if self.largest_component:
+                m = _largest_component(m)
+            idx = np.nonzero(m)
+            n = int(idx[0].size)
+            centroid = lo + np.array([a.mean() for a in idx])
+            out.append((grids[f].to_world(centroid), n))
+        return out
+
+    def hull(self, mattes: Any, grid: VoxelGrid | None = None) -> np.ndarray:
+        """(R, R, R) bool occupied voxels of one frame's hull on ``grid`` (default the coarse
+        area grid), before the largest-component step. mattes: (K, H, W) or K (H_k, W_k)."""
+        g = self.area.grid if grid is None else grid
+        req = self._required([g])
+        fg = multi_channel_volume_batch([mattes], self.cameras, g, self.threshold, num_threads=self.num_threads)
+        return fg[0].sum(axis=0, dtype=np.uint8) >= req[0]
+
+    # --- public --------------------------------------------------------------------------------
+    def __call__(self, mattes: Any, previous: Any = None) -> CenterResult:
+        """Centre of one frame. mattes : (K, H, W) or a list of K (H_k, W_k); previous : (3,) mm
+        fallback for an empty hull."""
+        return self.batch([mattes], previous=previous)[0]
+
+    def batch(self, mattes: Any, previous: Any = None, *, chain: bool = True) -> list[CenterResult]:
+        """Centres of N frames (one voxeliser call per pass for the whole batch).
+
+        mattes : (N, K, H, W) array or a sequence of N frames. previous : (3,) mm fallback for an
+        empty hull in the first frame; with ``chain`` each later frame falls back to the centre of
+        the frame before it (tracking through dropouts), else every frame to ``previous``.
+        """
+        frames = list(mattes)
+        n = len(frames)
+        if n == 0:
+            return []
+        coarse = self.area.grid
+        if self._coarse_required is None:
+            self._coarse_required = self._required([coarse])
+        first = self._carve(frames, [coarse] * n, self._coarse_required)
+        centres: list[np.ndarray | None] = [c if k else None for c, k in first]
+        counts = [k for _, k in first]
+        refined = [False] * n
+        if self.refine:
+            todo = [f for f in range(n) if counts[f] > 0]
+            if todo:
+                grids = [VoxelGrid(tuple(centres[f]), 0.0, self.refine_resolution, self.refine_voxel_size) for f in todo]  # type: ignore[arg-type]
+                req = self._required(grids)
+                fine = self._carve([frames[f] for f in todo], grids, req)
+                for f, (c, k) in zip(todo, fine):
+                    if k > 0:
+                        centres[f], counts[f], refined[f] = c, k, True
+        out: list[CenterResult] = []
+        prev = None if previous is None else np.asarray(previous, dtype=np.float64).reshape(3)
+        for f in range(n):
+            c = centres[f]
+            if c is not None:
+                r = CenterResult(np.asarray(c, dtype=np.float64), "hull", "hull_refined" if refined[f] else "hull", counts[f], True)
+            elif prev is not None:
+                r = CenterResult(prev.copy(), "hull", "fallback_previous", 0, False)
+            else:
+                r = CenterResult(np.asarray(self.area.center, dtype=np.float64), "hull", "fallback_area", 0, False)
+            if not r.ok:
+                log.debug("hull centre: empty hull in frame %d of a batch; %s", f, r.source)
+            out.append(r)
+            if chain:
+                prev = r.center
+        return out
+
+
+# --- one-call API ------------------------------------------------------------------------------
+def grid_center(
+    mode: str,
+    *,
+    mattes: Any = None,
+    cameras: Sequence[Camera] | None = None,
+    joints: Any = None,
+    previous: Any = None,
+    area: CaptureArea | VoxelGrid | None = None,
+    threshold: float = 0.5,
+    centerer: HullCenterer | None = None,
+    full: bool = False,
+) -> np.ndarray | CenterResult:
+    """Grid centre of one frame, (3,) float64 world mm.
+
+    mode : ``"gt"`` (root joint of ``joints`` (J, 3)), ``"gt_bbox"`` (centre of the joints'
+        bounding box), ``"hull"`` (visual-hull centroid from ``mattes`` (K, H, W) and ``cameras``;
+        ``previous`` is the fallback for an empty hull) or ``"previous"`` (``previous`` (3,) or
+        (J, 3) -> its root; without it, the hull if mattes are given).
+    area, threshold : hull settings (see :class:`HullCenterer`); pass ``centerer`` to reuse one
+        (faster: its coarse-grid visibility is computed once).
+    full : return the :class:`CenterResult` instead of the array.
+    """
+    m = _mode(mode)
+    if m in ("gt", "gt_bbox"):
+        if joints is None:
+            raise ArgumentError(f"joints: mode {m!r} needs the ground-truth joints (J, 3)")
+        j = np.asarray(joints, dtype=np.float64)
+        if j.ndim != 2:
+            raise ShapeError(f"joints: expected shape (J, 3), got {j.shape}")
+        c = gt_center(j, "root" if m == "gt" else "bbox")
+        r = CenterResult(c, m, "gt_root" if m == "gt" else "gt_bbox")
+    elif m == "previous" and previous is not None:
+        p = np.asarray(previous, dtype=np.float64)
+        c = p.reshape(3) if p.size == 3 else gt_center(p)
+        r = CenterResult(c.copy(), m, "previous")
+    else:
+        if mattes is None:
+            raise ArgumentError(f"mattes: mode {m!r} needs the mattes (and cameras){' or a previous estimate' if m == 'previous' else ''}")
+        hc = centerer if centerer is not None else HullCenterer(_cameras(cameras), area, threshold=threshold)
+        r = hc(mattes, previous=None if m == "previous" else previous)
+        r.mode = m
+    return r if full else r.center
+
+
+def grid_centers(
+    mode: str,
+    *,
+    mattes: Any = None,
+    cameras: Sequence[Camera] | None = None,
+    joints: Any = None,
+    estimates: Any = None,
+    previous: Any = None,
+    area: CaptureArea | VoxelGrid | None = None,
+    threshold: float = 0.5,
+    centerer: HullCenterer | None = None,
+    return_info: bool = False,
+) -> np.ndarray | tuple[np.ndarray, list[CenterResult]]:
+    """Grid centres of a sequence of N frames, (N, 3) float64 world mm.
+
+    mode ``gt`` / ``gt_bbox`` : from ``joints`` (N, J, 3).
+    mode ``hull`` : from ``mattes`` ((N, K, H, W) or N frames) and ``cameras``; an empty hull
+        falls back to the previous frame's centre (frame 0: ``previous``, else the area centre).
+    mode ``previous`` : frame t uses the estimate of frame t-1, ``estimates`` (N, 3) or
+        (N, J, 3) (root joint taken). Frame 0 uses ``previous`` if given, else its hull.
+    return_info : also return the per-frame :class:`CenterResult` list.
+    """
+    m = _mode(mode)
+    if m in ("gt", "gt_bbox"):
+        if joints is None:
+            raise ArgumentError(f"joints: mode {m!r} needs the ground-truth joints (N, J, 3)")
+        j = np.asarray(joints, dtype=np.float64)
+        if j.ndim != 3:
+            raise ShapeError(f"joints: expected shape (N, J, 3), got {j.shape}")
+        cs = gt_center(j, "root" if m == "gt" else "bbox")
+        info = [CenterResult(c, m, "gt_root" if m == "gt" else "gt_bbox") for c in cs]
+    elif m == "hull":
+        if mattes is None:
+            raise ArgumentError("mattes: mode 'hull' needs the mattes (and cameras)")
+        hc = centerer if centerer is not None else HullCenterer(_cameras(cameras), area, threshold=threshold)
+        info = hc.batch(mattes, previous=previous)
+        cs = np.stack([r.center for r in info]) if info else np.zeros((0, 3))
+    else:
+        if estimates is None:
+            raise ArgumentError("estimates: mode 'previous' needs the per-frame estimates (N, 3) or (N, J, 3)")
+        e = np.asarray(estimates, dtype=np.float64)
+        if e.ndim == 3:
+            e = gt_center(e)
+        if e.ndim != 2 or e.shape[1] != 3:
+            raise ShapeError(f"estimates: expected shape (N, 3) or (N, J, 3), got {np.shape(estimates)}")
+        n = e.shape[0]
+        info = []
+        if n:
+            if previous is not None:
+                info.append(CenterResult(np.asarray(previous, dtype=np.float64).reshape(3).copy(), m, "previous"))
+            elif mattes is not None:
+                first = list(mattes)[0]
+                hc = centerer if centerer is not None else HullCenterer(_cameras(cameras), area, threshold=threshold)
+                r = hc(first)
+                r.mode = m
+                info.append(r)
+            else:
+                raise ArgumentError("previous: mode 'previous' needs a centre for frame 0 (previous=) or its mattes")
+            info += [CenterResult(e[t - 1].copy(), m, "previous") for t in range(1, n)]
+        cs = np.stack([r.center for r in info]) if info else np.zeros((0, 3))
+    return (cs, info) if return_info else cs
+
+
+@dataclass
+class CenterTracker:
+    """Live grid centring: the previous frame's estimate, re-seeded from the hull.
+
+    ``center(mattes)`` returns the centre for the next frame: the last estimate passed to
+    :meth:`update` when there is one (mode ``previous``), else the hull centroid. Every
+    ``reseed_every`` frames (0: never) and whenever the last estimate is missing the hull is
+    used. ``mode="hull"`` uses the hull every frame (previous centre as its fallback).
+
+    Usage::
+
+        tracker = CenterTracker(HullCenterer(cameras))
+        for mattes in stream:
+            c = tracker.center(mattes)            # (3,) mm
+            joints = model(volume_around(c))      # (J, 3) mm
+            tracker.update(joints)
+    """
+
+    centerer: HullCenterer
+    mode: str = "previous"
+    reseed_every: int = 0
+    last: CenterResult | None = field(default=None, init=False)
+    _estimate: np.ndarray | None = field(default=None, init=False, repr=False)
+    _since_seed: int = field(default=0, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.mode = _mode(self.mode)
+        if self.mode not in ("previous", "hull"):
+            raise ArgumentError(f"CenterTracker.mode: expected 'previous' or 'hull', got {self.mode!r}")
+
+    def center(self, mattes: Any) -> np.ndarray:
+        use_prev = (
+            self.mode == "previous"
+            and self._estimate is not None
+            and not (self.reseed_every and self._since_seed >= self.reseed_every)
+        )
+        if use_prev:
+            assert self._estimate is not None
+            self.last = CenterResult(self._estimate.copy(), "previous", "previous")
+            self._since_seed += 1
+        else:
+            fallback = None if self.last is None else self.last.center
+            self.last = self.centerer(mattes, previous=fallback)
+            self.last.mode = self.mode
+            self._since_seed = 0
+        return self.last.center
+
+    def update(self, estimate: Any) -> None:
+        """The frame's estimate: (3,) or (J, 3) mm (root joint taken); None forgets it."""
+        if estimate is None:
+            self._estimate = None
+            return
+        e = np.asarray(estimate, dtype=np.float64)
+        e = e.reshape(3) if e.size == 3 else gt_center(e)
+        self._estimate = e if np.all(np.isfinite(e)) else None
+
+    def reset(self) -> None:
+        self.last = None
+        self._estimate = None
+        self._since_seed = 0
