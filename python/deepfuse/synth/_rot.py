@@ -1,14 +1,16 @@
 """Small vectorised rotation helpers for the generator (numpy only, no validation).
 
 Quaternions are ``(..., 4)`` w-first Hamilton quaternions rotating column vectors
-(``v' = q v q*``), the project convention. These helpers skip the public API's input checks
-because the generator only feeds them its own finite, unit-norm values; the tests check them
-against :mod:`scipy.spatial.transform`.
+(``v' = q v q*``), the project convention. Quaternion algebra goes through
+:mod:`deepfuse.quat`; the axis rotations, continuity and random draws here are the generator's
+own (the tests check them against :mod:`scipy.spatial.transform`).
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from .. import quat as _q
 
 __all__ = [
     "rx",
@@ -56,7 +58,13 @@ def rz(angle) -> np.ndarray:
 
 
 def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product ``a ⊗ b`` of (..., 4) w-first quaternions (broadcasting)."""
+    """Hamilton product ``a ⊗ b`` of (..., 4) w-first quaternions (broadcasting): ``deepfuse.quat.multiply``."""
+    return _q.multiply(a, b)
+
+
+def qmul_raw(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of arbitrary (not necessarily unit, possibly zero) (..., 4) quaternions,
+    e.g. with a time derivative; no validation."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     aw, ax, ay, az = np.moveaxis(a, -1, 0)
@@ -73,77 +81,24 @@ def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def qconj(q: np.ndarray) -> np.ndarray:
-    """Conjugate (inverse for unit quaternions) of (..., 4) w-first quaternions."""
-    q = np.asarray(q, dtype=np.float64)
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
+    """Conjugate of (..., 4) w-first quaternions: ``deepfuse.quat.conjugate``."""
+    return _q.conjugate(q)
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(..., 4) unit w-first quaternions -> (..., 3, 3) rotation matrices."""
-    q = np.asarray(q, dtype=np.float64)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    out = np.empty(q.shape[:-1] + (3, 3))
-    out[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    out[..., 0, 1] = 2 * (x * y - w * z)
-    out[..., 0, 2] = 2 * (x * z + w * y)
-    out[..., 1, 0] = 2 * (x * y + w * z)
-    out[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    out[..., 1, 2] = 2 * (y * z - w * x)
-    out[..., 2, 0] = 2 * (x * z - w * y)
-    out[..., 2, 1] = 2 * (y * z + w * x)
-    out[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return out
+    """(..., 4) unit w-first quaternions -> (..., 3, 3) rotation matrices: ``deepfuse.quat.to_matrix``."""
+    return _q.to_matrix(q)
 
 
 def qrotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate (..., 3) vectors by (..., 4) unit quaternions (broadcasting)."""
-    return np.einsum("...ij,...j->...i", quat_to_matrix(q), np.asarray(v, dtype=np.float64))
+    """Rotate (..., 3) vectors by (..., 4) unit quaternions (broadcasting): ``deepfuse.quat.rotate``."""
+    return _q.rotate(q, v)
 
 
 def matrix_to_quat(m: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotation matrices -> (..., 4) unit w-first quaternions with ``w >= 0``.
-
-    Uses the largest-diagonal branch per element (numerically stable for every rotation).
-    """
-    m = np.asarray(m, dtype=np.float64)
-    shape = m.shape[:-2]
-    m = m.reshape(-1, 3, 3)
-    n = m.shape[0]
-    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    diag = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
-    branch = np.argmax(diag, axis=1)
-    q = np.empty((n, 4))
-    # branch 0: w largest
-    b = branch == 0
-    s = np.sqrt(np.maximum(1.0 + tr[b], 1e-300)) * 2
-    q[b, 0] = 0.25 * s
-    q[b, 1] = (m[b, 2, 1] - m[b, 1, 2]) / s
-    q[b, 2] = (m[b, 0, 2] - m[b, 2, 0]) / s
-    q[b, 3] = (m[b, 1, 0] - m[b, 0, 1]) / s
-    # branch 1: x largest
-    b = branch == 1
-    s = np.sqrt(np.maximum(1.0 + m[b, 0, 0] - m[b, 1, 1] - m[b, 2, 2], 1e-300)) * 2
-    q[b, 0] = (m[b, 2, 1] - m[b, 1, 2]) / s
-    q[b, 1] = 0.25 * s
-    q[b, 2] = (m[b, 0, 1] + m[b, 1, 0]) / s
-    q[b, 3] = (m[b, 0, 2] + m[b, 2, 0]) / s
-    # branch 2: y largest
-    b = branch == 2
-    s = np.sqrt(np.maximum(1.0 + m[b, 1, 1] - m[b, 0, 0] - m[b, 2, 2], 1e-300)) * 2
-    q[b, 0] = (m[b, 0, 2] - m[b, 2, 0]) / s
-    q[b, 1] = (m[b, 0, 1] + m[b, 1, 0]) / s
-    q[b, 2] = 0.25 * s
-    q[b, 3] = (m[b, 1, 2] + m[b, 2, 1]) / s
-    # branch 3: z largest
-    b = branch == 3
-    s = np.sqrt(np.maximum(1.0 + m[b, 2, 2] - m[b, 0, 0] - m[b, 1, 1], 1e-300)) * 2
-    q[b, 0] = (m[b, 1, 0] - m[b, 0, 1]) / s
-    q[b, 1] = (m[b, 0, 2] + m[b, 2, 0]) / s
-    q[b, 2] = (m[b, 1, 2] + m[b, 2, 1]) / s
-    q[b, 3] = 0.25 * s
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q[q[:, 0] < 0] *= -1
-    return q.reshape(shape + (4,))
+    """(..., 3, 3) rotation matrices -> (..., 4) unit w-first quaternions with ``w >= 0``:
+    ``deepfuse.quat.from_matrix``."""
+    return _q.from_matrix(m)
 
 
 def quat_from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:

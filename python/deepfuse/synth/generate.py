@@ -326,7 +326,7 @@ def generate(
     frame_mismatch: bool = True,
     aux_fields: bool = False,
     crf: int = 23,
-    preset: str = "veryfast",
+    preset: str = "superfast",
     chunk: int = 64,
 ) -> dict:
     """Generate a synthetic capture in the real TotalCapture layout (see the module docstring).

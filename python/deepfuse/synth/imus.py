@@ -36,6 +36,7 @@ from ._rot import (
     matrix_to_quat,
     qconj,
     qmul,
+    qmul_raw,
     quat_from_axis_angle,
     quat_from_rotvec,
     quat_to_matrix,
@@ -119,7 +120,7 @@ def _angular_velocity(q: np.ndarray) -> np.ndarray:
     qc = make_continuous(q, axis=0)
     dq = np.gradient(qc, 1.0 / FPS, axis=0)
     # omega_body = 2 * conj(q) ⊗ dq/dt (vector part)
-    w = 2.0 * qmul(qconj(qc), dq)
+    w = 2.0 * qmul_raw(qconj(qc), dq)
     return w[..., 1:]
 
 

@@ -154,18 +154,18 @@ def write_gt_orientations(path: Path, joint_quats: np.ndarray) -> None:
 
 # --- mattes ---------------------------------------------------------------------------------------------
 def choose_codec() -> tuple[str, str]:
-    """(codec, pix_fmt) for lossy gray video: libx264/yuv420p if this PyAV build has it, else
-    mpeg4/yuv420p."""
+    """(codec, pix_fmt) for lossy gray video, the first this PyAV build supports of
+    libx264/gray (H.264 4:0:0, no chroma to convert), libx264/yuv420p, mpeg4/yuv420p."""
     import av
 
-    for codec in ("libx264", "mpeg4"):
+    for codec, pix in (("libx264", "gray"), ("libx264", "yuv420p"), ("mpeg4", "yuv420p")):
         try:
             c = av.codec.Codec(codec, "w")
         except Exception:
             continue
         fmts = [f.name for f in (c.video_formats or [])]
-        if "yuv420p" in fmts or not fmts:
-            return codec, "yuv420p"
+        if pix in fmts or not fmts:
+            return codec, pix
     raise RuntimeError("no usable video encoder (libx264 or mpeg4) in this PyAV build")
 
 
@@ -176,7 +176,7 @@ class MatteVideoWriter:
     """
 
     def __init__(self, path: Path, width: int, height: int, fps: float = 60.0, codec: str | None = None,
-                 pix_fmt: str | None = None, crf: int = 23, preset: str = "veryfast", threads: int = 1):  # fmt: skip
+                 pix_fmt: str | None = None, crf: int = 23, preset: str = "superfast", threads: int = 1):  # fmt: skip
         import av
 
         if codec is None:
