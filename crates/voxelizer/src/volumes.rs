@@ -112,17 +112,20 @@ fn fill_slice_impl<const M: u8>(
     let (fx, fy, cx, cy, skew) = (cam.fx, cam.fy, cam.cx, cam.cy, cam.skew);
     let (w, h) = (cam.width as f64, cam.height as f64);
     let wi = cam.width as i32;
-    let (ezx, ezy, ezz) = (a.ez.x, a.ez.y, a.ez.z);
+    // The inner loop runs along j (horizontal in the world), so consecutive lookups fall in
+    // nearby pixels of the same image rows; along k (vertical) every step would land in another
+    // row, another cache line and often another page.
+    let (eyx, eyy, eyz) = (a.ey.x, a.ey.y, a.ey.z);
     let thr = matte.threshold;
     let data = matte.data;
-    for j in 0..r {
-        let row = a.origin + a.ex * i as f64 + a.ey * j as f64;
+    let jf_table: Vec<f64> = (0..r).map(|j| j as f64).collect();
+    for k in 0..r {
+        let row = a.origin + a.ex * i as f64 + a.ez * k as f64;
         let (rx, ry, rz) = (row.x, row.y, row.z);
-        for (k, slot) in idx[..r].iter_mut().enumerate() {
-            let kf = k as f64;
-            let xc = rx + ezx * kf;
-            let yc = ry + ezy * kf;
-            let zc = rz + ezz * kf;
+        for (slot, &jf) in idx[..r].iter_mut().zip(&jf_table[..r]) {
+            let xc = rx + eyx * jf;
+            let yc = ry + eyy * jf;
+            let zc = rz + eyz * jf;
             let inv = 1.0 / zc;
             let (xd, yd) = distort::<M>(xc * inv, yc * inv, c);
             let u = fx * xd + skew * yd + cx + 0.5;
@@ -134,14 +137,28 @@ fn fill_slice_impl<const M: u8>(
             let lin = unsafe { (if ok { v } else { 0.0 }).to_int_unchecked::<i32>() };
             *slot = if ok { lin * wi + col } else { OUTSIDE };
         }
-        for (o, &p) in out[j * r..(j + 1) * r].iter_mut().zip(&idx[..r]) {
-            *o = if p >= 0 {
+        for (j, &p) in idx[..r].iter().enumerate() {
+            out[j * r + k] = if p >= 0 {
                 data.get(p as usize).is_some_and(|&x| x >= thr) as u8
             } else {
                 0
             };
         }
     }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
+fn fill_slice_avx512<const M: u8>(
+    out: &mut [u8],
+    idx: &mut [i32],
+    matte: &Matte,
+    cam: &Camera,
+    grid: &Grid,
+    i: usize,
+    c: &Coeffs,
+) {
+    fill_slice_impl::<M>(out, idx, matte, cam, grid, i, c)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -169,6 +186,15 @@ fn fill_slice_dispatch<const M: u8>(
 ) {
     #[cfg(target_arch = "x86_64")]
     {
+        if std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+            && std::arch::is_x86_feature_detected!("avx512dq")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+        {
+            // SAFETY: the CPU supports the features the function was compiled for (checked above).
+            unsafe { fill_slice_avx512::<M>(out, idx, matte, cam, grid, i, c) };
+            return;
+        }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU supports the features the function was compiled for (checked above).
             unsafe { fill_slice_avx2::<M>(out, idx, matte, cam, grid, i, c) };
