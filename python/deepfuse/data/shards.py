@@ -1,0 +1,653 @@
+"""Training-ready shards written by ``deepfuse convert`` and the dataset that reads them.
+
+Layout of an output folder::
+
+    OUT/manifest.json            the only index: config + one entry per *complete* shard
+    OUT/S1_acting1_0000.h5       one HDF5 file per sequence part (frames_per_shard frames)
+    OUT/.S1_acting1_0001.h5.tmp-host-pid   a shard being written (never listed, never read)
+
+A shard is an HDF5 file with one row per frame (``n`` frames, ``K`` cameras, grid ``R``^3):
+
+=================  ======================  ====================================================
+dataset            shape, dtype            meaning
+=================  ======================  ====================================================
+``mcv_packed``     (n, K, R, R, R/8) u1    the multi-channel volume, ``np.packbits(mcv,
+                                           axis=-1)`` (big bit order: voxel k=0 is the MSB);
+                                           chunked one frame per chunk, gzip-compressed
+``bone_quats``     (n, 13, 4) f8           IMU global bone orientations, w-first, canonical world
+``joints``         (n, 21, 3) f8           ground-truth joints, canonical mm
+``joint_quats``    (n, 21, 4) f8           ground-truth joint orientations (only if present)
+``center``         (n, 3) f8               grid centre, world mm
+``yaw``            (n,) f8                 grid yaw, radians (0: conversion does not augment)
+``frame``          (n,) i8                 frame index in the aligned sequence (0-based)
+``partial``        (n,) bool               some GT joint projects outside some camera's image
+``joint_visible``  (n, K, 21) bool         joint j projects inside camera k's image
+``center_ok``      (n,) bool               False where the hull was empty and a fallback used
+``center_voxels``  (n,) i4                 voxels of the hull the centre came from (0 for gt)
+=================  ======================  ====================================================
+
+Small arrays are stored contiguous and uncompressed (direct per-row reads); the file's
+attributes hold the subject, sequence, part, split, seen flag, grid, cameras and the config hash.
+
+The checksum of a shard (:func:`shard_checksum`) is a sha256 over, for each array in name
+order, its name, dtype, shape and the sha256 of its C-order bytes, then the canonical JSON of
+the attributes (except ``sha256`` itself). It depends only on the stored values, so two
+conversions of the same data give the same checksum whatever the HDF5 library wrote around it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import socket
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from ..errors import ArgumentError, FormatError
+from ..geometry import Camera, VoxelGrid
+
+__all__ = [
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "MANIFEST_NAME",
+    "ShardDataset",
+    "ShardInfo",
+    "ShardWriter",
+    "shard_checksum",
+    "read_shard_attrs",
+    "read_manifest",
+    "update_manifest",
+    "atomic_write_json",
+    "temp_path",
+    "canonical_json",
+]
+
+FORMAT_NAME = "deepfuse-shards"
+FORMAT_VERSION = 1
+MANIFEST_NAME = "manifest.json"
+SHARD_SUFFIX = ".h5"
+_TMP_MARK = ".tmp-"
+#: rows of the MCV read at a time when checksumming
+_HASH_BLOCK = 64
+
+
+def canonical_json(obj: Any) -> str:
+    """Deterministic JSON (sorted keys, no spaces) used for hashing."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=True)
+
+
+def temp_path(final: Path) -> Path:
+    """The hidden temporary name a shard (or manifest) is written under before its rename."""
+    return final.with_name(f".{final.name}{_TMP_MARK}{socket.gethostname()}-{os.getpid()}")
+
+
+def temp_paths_of(final: Path) -> list[Path]:
+    """Existing temporaries of ``final`` left by any process (for cleanup)."""
+    d = final.parent
+    if not d.is_dir():
+        return []
+    prefix = f".{final.name}{_TMP_MARK}"
+    return [d / e.name for e in os.scandir(d) if e.name.startswith(prefix)]
+
+
+def _fsync_dir(d: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(d, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _fsync_file(p: Path) -> None:
+    fd = os.open(p, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
+    """Write JSON to a temporary file, fsync it, rename it over ``path``."""
+    path = Path(path)
+    tmp = temp_path(path)
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(obj, f, indent=1, sort_keys=True)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    _fsync_dir(path.parent)
+
+
+# --- manifest -----------------------------------------------------------------------------
+def read_manifest(folder: str | os.PathLike) -> dict | None:
+    """The manifest of an output folder, or None if there is none. FormatError if unreadable."""
+    p = Path(folder) / MANIFEST_NAME
+    if not p.is_file():
+        return None
+    try:
+        with open(p, encoding="utf-8") as f:
+            m = json.load(f)
+    except (OSError, ValueError) as exc:
+        raise FormatError(f"cannot read the shard manifest ({exc})", p) from exc
+    if not isinstance(m, dict) or m.get("format") != FORMAT_NAME:
+        raise FormatError(f"not a {FORMAT_NAME} manifest (format={m.get('format') if isinstance(m, dict) else None!r})", p)
+    if int(m.get("version", 0)) > FORMAT_VERSION:
+        raise FormatError(f"manifest version {m.get('version')} is newer than this deepfuse reads ({FORMAT_VERSION})", p)
+    m.setdefault("shards", {})
+    return m
+
+
+@contextlib.contextmanager
+def _locked(folder: Path) -> Iterator[None]:
+    """An exclusive advisory lock on ``folder/.manifest.lock`` (several array jobs may share OUT)."""
+    lock = folder / ".manifest.lock"
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            import fcntl
+
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except (ImportError, OSError):  # pragma: no cover - no flock (Windows, some NFS)
+            pass
+        yield
+    finally:
+        os.close(fd)
+
+
+def update_manifest(folder: str | os.PathLike, update: Any) -> dict:
+    """Read-modify-write the manifest under a lock: ``update(manifest_or_None) -> manifest``.
+    The new manifest is written atomically and returned."""
+    folder = Path(folder)
+    with _locked(folder):
+        m = read_manifest(folder)
+        m = update(m)
+        m["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        atomic_write_json(folder / MANIFEST_NAME, m)
+    return m
+
+
+# --- writing ------------------------------------------------------------------------------
+def _array_specs(n: int, k: int, r: int, with_joint_quats: bool) -> "OrderedDict[str, tuple[tuple[int, ...], np.dtype]]":
+    specs: OrderedDict[str, tuple[tuple[int, ...], np.dtype]] = OrderedDict()
+    specs["mcv_packed"] = ((n, k, r, r, r // 8), np.dtype(np.uint8))
+    specs["bone_quats"] = ((n, 13, 4), np.dtype(np.float64))
+    specs["joints"] = ((n, 21, 3), np.dtype(np.float64))
+    if with_joint_quats:
+        specs["joint_quats"] = ((n, 21, 4), np.dtype(np.float64))
+    specs["center"] = ((n, 3), np.dtype(np.float64))
+    specs["yaw"] = ((n,), np.dtype(np.float64))
+    specs["frame"] = ((n,), np.dtype(np.int64))
+    specs["partial"] = ((n,), np.dtype(np.bool_))
+    specs["joint_visible"] = ((n, k, 21), np.dtype(np.bool_))
+    specs["center_ok"] = ((n,), np.dtype(np.bool_))
+    specs["center_voxels"] = ((n,), np.dtype(np.int32))
+    return specs
+
+
+def _combine(digests: dict[str, tuple[str, tuple[int, ...], bytes]], attrs: dict) -> str:
+    h = hashlib.sha256()
+    h.update(f"{FORMAT_NAME} v{FORMAT_VERSION}\n".encode())
+    for name in sorted(digests):
+        dt, shape, d = digests[name]
+        h.update(f"{name}|{dt}|{','.join(map(str, shape))}\n".encode())
+        h.update(d)
+    a = {k: v for k, v in attrs.items() if k != "sha256"}
+    h.update(b"attrs\n" + canonical_json(a).encode())
+    return h.hexdigest()
+
+
+class ShardWriter:
+    """Writes one shard to a hidden temporary file, row block by row block, hashing as it goes;
+    :meth:`commit` renames it into place atomically. Use as a context manager: leaving the block
+    without :meth:`commit` (an exception, Ctrl-C) deletes the temporary file.
+
+    final : the shard's path; n : frames; k : cameras; resolution : grid R (a multiple of 8);
+    attrs : JSON-serialisable attributes; compression : ``"gzip"`` (level ``compression_level``),
+    ``"lzf"`` or ``"none"`` (applies to the MCV).
+    """
+
+    def __init__(
+        self,
+        final: str | os.PathLike,
+        n: int,
+        k: int,
+        resolution: int,
+        attrs: dict,
+        *,
+        with_joint_quats: bool = True,
+        compression: str = "gzip",
+        compression_level: int = 1,
+    ) -> None:
+        import h5py
+
+        if resolution % 8:
+            raise ArgumentError(f"resolution: must be a multiple of 8 for bit packing, got {resolution}")
+        self.final = Path(final)
+        self.tmp = temp_path(self.final)
+        self.n, self.k, self.r = int(n), int(k), int(resolution)
+        self.attrs = dict(attrs)
+        self.specs = _array_specs(self.n, self.k, self.r, with_joint_quats)
+        self._row = 0
+        self._hash = {name: hashlib.sha256() for name in self.specs}
+        comp: dict[str, Any] = {}
+        if compression == "gzip":
+            comp = {"compression": "gzip", "compression_opts": int(compression_level)}
+        elif compression == "lzf":
+            comp = {"compression": "lzf"}
+        elif compression != "none":
+            raise ArgumentError(f"compression: expected 'gzip', 'lzf' or 'none', got {compression!r}")
+        self.tmp.parent.mkdir(parents=True, exist_ok=True)
+        self._f = h5py.File(self.tmp, "w", track_order=True)
+        self._ds = {}
+        try:
+            for name, (shape, dt) in self.specs.items():
+                if name == "mcv_packed":
+                    chunks = (1,) + shape[1:] if self.n else None
+                    self._ds[name] = self._f.create_dataset(name, shape=shape, dtype=dt, chunks=chunks, **(comp if self.n else {}))
+                else:
+                    self._ds[name] = self._f.create_dataset(name, shape=shape, dtype=dt)
+        except BaseException:
+            self.abort()
+            raise
+
+    def __enter__(self) -> "ShardWriter":
+        return self
+
+    def __exit__(self, exc_type: Any, *exc: Any) -> None:
+        if self._f is not None or self.tmp.exists():
+            if not getattr(self, "_committed", False):
+                self.abort()
+
+    @property
+    def rows_written(self) -> int:
+        return self._row
+
+    def write(self, **arrays: np.ndarray) -> None:
+        """Write the next block of rows: every array of the shard, all with the same row count."""
+        if set(arrays) != set(self.specs):
+            missing = sorted(set(self.specs) - set(arrays))
+            extra = sorted(set(arrays) - set(self.specs))
+            raise ArgumentError(f"ShardWriter.write: missing arrays {missing}, unexpected {extra}")
+        b = None
+        conv = {}
+        for name, (shape, dt) in self.specs.items():
+            a = np.ascontiguousarray(arrays[name], dtype=dt)
+            if a.shape[1:] != shape[1:]:
+                raise ArgumentError(f"ShardWriter.write: {name} rows have shape {a.shape[1:]}, expected {shape[1:]}")
+            if b is None:
+                b = a.shape[0]
+            elif a.shape[0] != b:
+                raise ArgumentError(f"ShardWriter.write: {name} has {a.shape[0]} rows, expected {b}")
+            conv[name] = a
+        assert b is not None
+        if self._row + b > self.n:
+            raise ArgumentError(f"ShardWriter.write: {self._row + b} rows exceed the shard's {self.n}")
+        for name, a in conv.items():
+            self._ds[name][self._row : self._row + b] = a
+            self._hash[name].update(a.tobytes())
+        self._row += b
+
+    def commit(self) -> tuple[str, int]:
+        """Finish: write attributes, close, fsync, rename into place. Returns (sha256, bytes)."""
+        if self._row != self.n:
+            raise ArgumentError(f"ShardWriter.commit: {self._row} of {self.n} rows written")
+        digests = {name: (dt.str, shape, self._hash[name].digest()) for name, (shape, dt) in self.specs.items()}
+        sha = _combine(digests, self.attrs)
+        for key, val in self.attrs.items():
+            self._f.attrs[key] = canonical_json(val)
+        self._f.attrs["sha256"] = canonical_json(sha)
+        self._f.close()
+        self._f = None
+        _fsync_file(self.tmp)
+        os.replace(self.tmp, self.final)
+        _fsync_dir(self.final.parent)
+        self._committed = True
+        return sha, self.final.stat().st_size
+
+    def abort(self) -> None:
+        """Close and delete the temporary file (idempotent)."""
+        f, self._f = self._f, None
+        if f is not None:
+            with contextlib.suppress(Exception):
+                f.close()
+        with contextlib.suppress(OSError):
+            self.tmp.unlink()
+
+
+# --- reading ------------------------------------------------------------------------------
+def _open_h5(path: Path):
+    import h5py
+
+    try:
+        return h5py.File(path, "r", locking=False)
+    except OSError as exc:
+        raise FormatError(f"cannot open shard ({exc})", path) from exc
+
+
+def _decode_attrs(f: Any) -> dict:
+    out = {}
+    for k, v in f.attrs.items():
+        if isinstance(v, bytes):
+            v = v.decode()
+        try:
+            out[k] = json.loads(v)
+        except (TypeError, ValueError):
+            out[k] = v
+    return out
+
+
+def read_shard_attrs(path: str | os.PathLike) -> dict:
+    """The decoded attributes of a shard file (subject, sequence, config_hash, sha256, ...)."""
+    with _open_h5(Path(path)) as f:
+        return _decode_attrs(f)
+
+
+def shard_checksum(path: str | os.PathLike) -> str:
+    """Recompute the checksum of a shard from its stored arrays and attributes (see the module
+    docstring). FormatError if the file cannot be read."""
+    path = Path(path)
+    try:
+        with _open_h5(path) as f:
+            attrs = _decode_attrs(f)
+            digests = {}
+            for name in f.keys():
+                ds = f[name]
+                h = hashlib.sha256()
+                n = ds.shape[0] if ds.ndim else 0
+                step = _HASH_BLOCK if name == "mcv_packed" else max(n, 1)
+                for a in range(0, n, step):
+                    h.update(np.ascontiguousarray(ds[a : a + step]).tobytes())
+                digests[name] = (ds.dtype.str, tuple(ds.shape), h.digest())
+    except FormatError:
+        raise
+    except Exception as exc:  # corrupt chunks, truncated files
+        raise FormatError(f"cannot read shard ({type(exc).__name__}: {exc})", path) from exc
+    return _combine(digests, attrs)
+
+
+@dataclass(frozen=True)
+class ShardInfo:
+    """One shard of a :class:`ShardDataset`: file, frame count and per-shard metadata."""
+
+    name: str
+    path: Path
+    frames: int
+    subject: int
+    sequence: str
+    part: int
+    split: str
+    seen: bool
+    sha256: str | None = None
+
+
+def _info_from_entry(folder: Path, name: str, e: dict) -> ShardInfo:
+    return ShardInfo(
+        name=name,
+        path=folder / name,
+        frames=int(e["frames"]),
+        subject=int(e["subject"]),
+        sequence=str(e["sequence"]),
+        part=int(e.get("part", 0)),
+        split=str(e.get("split", "other")),
+        seen=bool(e.get("seen", False)),
+        sha256=e.get("sha256"),
+    )
+
+
+#: split filters of ShardDataset: name -> (predicate on ShardInfo)
+_SPLIT_FILTERS = {
+    "all": lambda s: True,
+    "train": lambda s: s.split == "train",
+    "test": lambda s: s.split == "test",
+    "other": lambda s: s.split == "other",
+    "test_seen": lambda s: s.split == "test" and s.seen,
+    "test_unseen": lambda s: s.split == "test" and not s.seen,
+    "seen": lambda s: s.seen,
+    "unseen": lambda s: not s.seen,
+}
+
+_SMALL = ("bone_quats", "joints", "joint_quats", "center", "yaw", "frame", "partial", "joint_visible", "center_ok", "center_voxels")
+_FLOATS = ("bone_quats", "joints", "joint_quats", "center")
+
+
+class ShardDataset:
+    """Indexable, torch-free dataset over converted shards (one item per frame).
+
+    Parameters
+    ----------
+    path : an output folder of ``deepfuse convert`` (its ``manifest.json`` lists the complete
+        shards), the manifest file itself, or one shard ``.h5`` file.
+    split : ``None`` / ``"all"``, ``"train"``, ``"test"``, ``"test_seen"``, ``"test_unseen"``,
+        ``"other"`` (sequences of neither standard split), ``"seen"``, ``"unseen"``.
+    unpack : return the MCV unpacked, ``mcv`` (K, R, R, R) uint8 in {0, 1}; with False the
+        packed bytes, ``mcv_packed`` (K, R, R, R/8) uint8.
+    subjects, sequences : further filters (ints; names, case-insensitive).
+    float_dtype : dtype of ``bone_quats``, ``joints``, ``joint_quats``, ``center`` (stored float64).
+
+    ``ds[i]`` is a dict: ``mcv`` or ``mcv_packed``, ``bone_quats`` (13, 4) w-first,
+    ``joints`` (21, 3) mm, ``joint_quats`` (21, 4) (if stored), ``center`` (3,) mm, ``yaw`` float
+    (rad), ``subject`` int, ``sequence`` str, ``frame`` int, ``partial`` bool, ``seen`` bool,
+    ``split`` str, ``center_ok`` bool, ``joint_visible`` (K, 21) bool, ``index`` int.
+
+    Files are opened lazily, per process (a forked DataLoader worker reopens its own handles),
+    and the object pickles without them. Nothing is read at construction beyond the manifest.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        split: str | None = None,
+        unpack: bool = True,
+        *,
+        subjects: Any = None,
+        sequences: Any = None,
+        float_dtype: Any = np.float32,
+        max_open_files: int = 64,
+    ) -> None:
+        p = Path(path)
+        self.unpack = bool(unpack)
+        self.float_dtype = np.dtype(float_dtype)
+        self.max_open_files = int(max_open_files)
+        if p.is_file() and p.name == MANIFEST_NAME:
+            p = p.parent
+        if p.is_dir():
+            m = read_manifest(p)
+            if m is None:
+                raise FormatError(f"no {MANIFEST_NAME} in the folder (not a converted dataset, or no shard finished yet)", p / MANIFEST_NAME)
+            self.root = p
+            self.manifest = m
+            self.config: dict = m.get("config", {})
+            shards = [_info_from_entry(p, name, e) for name, e in sorted(m["shards"].items())]
+        elif p.is_file():
+            attrs = read_shard_attrs(p)
+            if attrs.get("format") != FORMAT_NAME:
+                raise FormatError(f"not a {FORMAT_NAME} shard", p)
+            with _open_h5(p) as f:
+                n = int(f["frame"].shape[0])
+            self.root = p.parent
+            self.manifest = None
+            self.config = attrs.get("config", {})
+            shards = [
+                ShardInfo(p.name, p, n, int(attrs["subject"]), str(attrs["sequence"]), int(attrs.get("part", 0)),
+                          str(attrs.get("split", "other")), bool(attrs.get("seen", False)), attrs.get("sha256"))
+            ]  # fmt: skip
+        else:
+            raise FormatError("no such shard folder or file", p)
+        key = "all" if split is None else str(split).lower()
+        if key not in _SPLIT_FILTERS:
+            raise ArgumentError(f"split: expected one of {sorted(_SPLIT_FILTERS)} or None, got {split!r}")
+        self.split = key
+        shards = [s for s in shards if _SPLIT_FILTERS[key](s)]
+        if subjects is not None:
+            subj = {int(s) for s in ([subjects] if isinstance(subjects, (int, np.integer)) else subjects)}
+            shards = [s for s in shards if s.subject in subj]
+        if sequences is not None:
+            seqs = {str(q).lower() for q in ([sequences] if isinstance(sequences, str) else sequences)}
+            shards = [s for s in shards if s.sequence.lower() in seqs]
+        shards.sort(key=lambda s: (s.subject, s.sequence, s.part))
+        self.shards: list[ShardInfo] = shards
+        self._offsets = np.concatenate([[0], np.cumsum([s.frames for s in shards], dtype=np.int64)])
+        self._files: OrderedDict[int, Any] = OrderedDict()
+        self._pid = os.getpid()
+
+    # --- sizes and metadata ------------------------------------------------------------------
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    def __repr__(self) -> str:
+        return f"ShardDataset({str(self.root)!r}, split={self.split!r}, shards={len(self.shards)}, frames={len(self)})"
+
+    @property
+    def cameras(self) -> list[Camera]:
+        """The cameras the volumes were computed with (from the config)."""
+        return [Camera.from_dict(d) for d in self.config.get("cameras", [])]
+
+    @property
+    def resolution(self) -> int:
+        return int(self.config.get("grid", {}).get("resolution", 64))
+
+    @property
+    def voxel_size(self) -> float:
+        return float(self.config.get("grid", {}).get("voxel_size", 35.0))
+
+    def _shard_index(self, index: int) -> tuple[int, int]:
+        n = len(self)
+        i = int(index)
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError(f"ShardDataset index {index} out of range [0, {n})")
+        s = int(np.searchsorted(self._offsets, i, side="right") - 1)
+        return s, i - int(self._offsets[s])
+
+    def locate(self, index: int) -> tuple[ShardInfo, int]:
+        """(shard, row) of a dataset index (negative indices count from the end)."""
+        s, row = self._shard_index(index)
+        return self.shards[s], row
+
+    # --- file handles ------------------------------------------------------------------------
+    def _file(self, s: int) -> Any:
+        if os.getpid() != self._pid:  # forked: never touch the parent's HDF5 handles
+            self._files = OrderedDict()
+            self._pid = os.getpid()
+        f = self._files.get(s)
+        if f is None:
+            f = _open_h5(self.shards[s].path)
+            self._files[s] = f
+            while len(self._files) > self.max_open_files:
+                _, old = self._files.popitem(last=False)
+                with contextlib.suppress(Exception):
+                    old.close()
+        else:
+            self._files.move_to_end(s)
+        return f
+
+    def close(self) -> None:
+        """Close open shard files (the dataset stays usable)."""
+        if os.getpid() == self._pid:
+            for f in self._files.values():
+                with contextlib.suppress(Exception):
+                    f.close()
+        self._files = OrderedDict()
+
+    def __getstate__(self) -> dict:
+        s = self.__dict__.copy()
+        s["_files"] = OrderedDict()
+        return s
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._files = OrderedDict()
+        self._pid = os.getpid()
+
+    def __del__(self) -> None:  # pragma: no cover - best effort
+        with contextlib.suppress(Exception):
+            self.close()
+
+    # --- items -------------------------------------------------------------------------------
+    def __getitem__(self, index: int) -> dict:
+        if isinstance(index, slice):
+            raise TypeError("ShardDataset indices must be integers (use range(...) for several)")
+        s, row = self._shard_index(index)
+        info = self.shards[s]
+        f = self._file(s)
+        try:
+            packed = f["mcv_packed"][row]
+            item: dict[str, Any] = {}
+            if self.unpack:
+                item["mcv"] = np.unpackbits(packed, axis=-1, count=packed.shape[-1] * 8)
+            else:
+                item["mcv_packed"] = packed
+            for name in _SMALL:
+                if name not in f:
+                    continue
+                v = f[name][row]
+                if name in _FLOATS:
+                    v = np.asarray(v, dtype=self.float_dtype)
+                item[name] = v
+        except Exception as exc:
+            raise FormatError(f"cannot read frame row {row} ({type(exc).__name__}: {exc})", info.path) from exc
+        item["yaw"] = float(item["yaw"])
+        item["frame"] = int(item["frame"])
+        item["partial"] = bool(item["partial"])
+        item["center_ok"] = bool(item["center_ok"])
+        item["center_voxels"] = int(item["center_voxels"])
+        item["subject"] = info.subject
+        item["sequence"] = info.sequence
+        item["seen"] = info.seen
+        item["split"] = info.split
+        item["index"] = int(index) % len(self)
+        return item
+
+    def grid(self, index: int) -> VoxelGrid:
+        """The :class:`~deepfuse.VoxelGrid` frame ``index``'s volume was sampled on."""
+        s, row = self._shard_index(index)
+        f = self._file(s)
+        return VoxelGrid(tuple(float(v) for v in f["center"][row]), float(f["yaw"][row]), self.resolution, self.voxel_size)
+
+    def column(self, name: str) -> np.ndarray:
+        """One per-frame array over the whole dataset, concatenated in index order (e.g.
+        ``"joints"`` (N, 21, 3), ``"partial"`` (N,)); ``"subject"`` / ``"sequence"`` / ``"seen"``
+        are expanded from the shard metadata. Not for ``mcv_packed`` (use indexing)."""
+        if name in ("subject", "sequence", "seen", "split"):
+            vals = [getattr(s, name) for s in self.shards]
+            return np.concatenate([np.full(s.frames, v) for s, v in zip(self.shards, vals)]) if vals else np.zeros(0)
+        if name == "mcv_packed":
+            raise ArgumentError("column: read mcv_packed per item, it is too large to concatenate")
+        parts = []
+        for s in range(len(self.shards)):
+            f = self._file(s)
+            if name not in f:
+                raise ArgumentError(f"column: shard {self.shards[s].name} has no array {name!r}")
+            parts.append(f[name][()])
+        if not parts:
+            return np.zeros(0)
+        out = np.concatenate(parts)
+        return out.astype(self.float_dtype) if name in _FLOATS else out
+
+    def verify(self) -> list[str]:
+        """Recompute every shard's checksum; returns the names whose checksum differs from the
+        manifest's (or that cannot be read). Slow: reads everything."""
+        bad = []
+        for s in self.shards:
+            try:
+                ok = s.sha256 is not None and shard_checksum(s.path) == s.sha256
+            except FormatError:
+                ok = False
+            if not ok:
+                bad.append(s.name)
+        return bad
