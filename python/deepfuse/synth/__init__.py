@@ -16,7 +16,7 @@ Example::
 from __future__ import annotations
 
 from .body import Subject, capsules, forward_kinematics, make_subjects
-from .generate import (
+from .pipeline import (
     PRESETS,
     SEEN_SUBJECTS,
     TEST_SEQUENCES,

@@ -28,7 +28,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    from .generate import generate
+    from .pipeline import generate
     from .imus import ImuNoise
     from .render import MatteNoise
 
