@@ -59,7 +59,9 @@ def main() -> int:
     p.add_argument("--render-scale", type=float, default=0.25)
     p.add_argument("--format", default="mp4", choices=("mp4", "png"))
     p.add_argument("--keep", default=None, help="write here and keep the output (default: a temp folder, deleted)")
-    args = p.parse_args()
+    args, unknown = p.parse_known_args()  # `just bench ARGS` hands every benchmark the same ARGS
+    if unknown:
+        print(f"(ignoring arguments meant for other benchmarks: {' '.join(unknown)})")
 
     from deepfuse.synth import generate
 

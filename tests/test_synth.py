@@ -462,3 +462,31 @@ def test_reader_round_trip(dataset):
     np.testing.assert_allclose(sp(seq.joint_quats).as_matrix(), sp(tr["joint_quats"][:n]).as_matrix(), atol=1e-6)
     m = seq.mattes(5)
     assert len(m) == 8 and all(np.asarray(x).shape == (270, 480) for x in m)
+
+
+def test_aux_fields_gyro(tmp_path):
+    """AuxFields: name + q(4) + acc(3) + gyro(3) + mag(3); gyro = body-frame angular velocity."""
+    out = tmp_path / "aux"
+    generate(out, subjects=(3,), sequences=["freestyle1"], frames=30, seed=2, progress=False, matte_format="png",
+             imu_noise=None, aux_fields=True, frame_mismatch=False)  # fmt: skip
+    lines = (out / "imu/s3/s3_freestyle1_Xsens_AuxFields.sensors").read_text().split("\n")
+    assert lines[0] == "13\t30" and lines[1] == "1"
+    rows = np.array([[float(v) for v in ln.split("\t")[1:]] for ln in lines[2:] if "\t" in ln]).reshape(30, 13, 13)
+    q = rows[..., :4]
+    gyro = rows[..., 7:10]
+    # independent: relative rotation between frames i-1 and i+1 in the body frame / (2 dt)
+    r = sp(q)
+    r = Rotation.from_quat(r.as_quat().reshape(30, 13, 4)[1:].reshape(-1, 4)), Rotation.from_quat(r.as_quat().reshape(30, 13, 4)[:-1].reshape(-1, 4))
+    w = (r[1].inv() * r[0]).as_rotvec().reshape(29, 13, 3) * 60.0  # between consecutive frames
+    mid = 0.5 * (gyro[1:] + gyro[:-1])
+    assert np.median(np.linalg.norm(mid[2:-2] - w[2:-2], axis=-1)) < 0.05 * max(1.0, np.median(np.linalg.norm(w, axis=-1)))
+    np.testing.assert_array_equal(rows[..., 10:], 0.0)
+
+
+def test_generate_rejects_bad_arguments(tmp_path):
+    with pytest.raises(ValueError, match="matte_format"):
+        generate(tmp_path / "x", subjects=(1,), sequences=["rom1"], frames=2, matte_format="avi", progress=False)
+    with pytest.raises(ValueError, match="render_scale"):
+        generate(tmp_path / "x", subjects=(1,), sequences=["rom1"], frames=2, render_scale=0, progress=False)
+    with pytest.raises(ValueError, match="subject"):
+        generate(tmp_path / "x", subjects=(0,), sequences=["rom1"], frames=2, progress=False)

@@ -50,6 +50,13 @@ class Motion:
     def num_frames(self) -> int:
         return self.positions.shape[0]
 
+    @property
+    def quaternions(self) -> np.ndarray:
+        """(N, 21, 4) w-first joint-local-to-world orientations (sign-continuous in time)."""
+        from ._rot import make_continuous, matrix_to_quat
+
+        return make_continuous(matrix_to_quat(self.rotations), axis=0)
+
 
 def sequence_kind(name: str) -> str:
     """``rom``, ``walking``, ``acting`` or ``freestyle`` from a sequence name (case-insensitive)."""
