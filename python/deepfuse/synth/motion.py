@@ -398,8 +398,11 @@ def generate_motion(subject: "_body.Subject", name: str, num_frames: int, rng: n
     ch["abd_l"] += g * 4 * D
 
     # --- crouch (squat) ---
-    ch.add(lean=crouch * 35 * D, hip_r=crouch * 110 * D, hip_l=crouch * 110 * D, knee_r=crouch * 125 * D,
+    ch.add(lean=crouch * 35 * D, hip_r=crouch * 75 * D, hip_l=crouch * 75 * D, knee_r=crouch * 125 * D,
            knee_l=crouch * 125 * D, habd_r=crouch * 10 * D, habd_l=crouch * 10 * D, bend=crouch * 8 * D)  # fmt: skip
+
+    # the pelvis tilt ("lean") bends at the hips: thighs keep their own pitch
+    ch.add(hip_r=ch["lean"].copy(), hip_l=ch["lean"].copy())
 
     # shoulder girdle follows arm elevation
     for sd in ("r", "l"):
