@@ -1,0 +1,329 @@
+"""deepfuse convert and ShardDataset on a tiny synthetic TotalCapture-format dataset.
+
+Shards must decode to exactly the MCV the library computes from the reader's mattes; metadata
+must round trip; interrupted runs must resume to byte-identical (by checksum) output; malformed
+input must fail naming the file and leave nothing behind; ``--shard i/n`` partitions sequences.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import deepfuse as df
+from deepfuse.centering import HullCenterer
+from deepfuse.data import convert as cv
+from deepfuse.data.shards import MANIFEST_NAME, ShardDataset, shard_checksum
+from deepfuse.data.totalcapture import TotalCapture
+from deepfuse.errors import FormatError
+
+REPO = Path(__file__).resolve().parents[1]
+SEQS = ["walking2", "acting1"]  # a test and a train sequence
+SUBJECTS = (1, 4)  # a seen and an unseen subject
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory) -> Path:
+    synth = pytest.importorskip("deepfuse.synth")
+    r = tmp_path_factory.mktemp("tc_synth")
+    synth.generate(r, subjects=SUBJECTS, sequences=SEQS, frames=9, render_scale=0.1, progress=False, seed=5)
+    return r
+
+
+def cfg(**kw) -> cv.ConvertConfig:
+    base = dict(frames_per_shard=4, batch=3)
+    base.update(kw)
+    return cv.ConvertConfig(**base)
+
+
+def sums(out: Path) -> dict[str, str]:
+    m = json.loads((out / MANIFEST_NAME).read_text())
+    return {k: v["sha256"] for k, v in m["shards"].items()}
+
+
+def hidden(out: Path) -> list[str]:
+    return sorted(p.name for p in out.iterdir() if p.name.startswith(".") and p.name != ".manifest.lock")
+
+
+@pytest.fixture(scope="module")
+def reference(root, tmp_path_factory) -> Path:
+    """An uninterrupted hull-centred conversion of everything."""
+    out = tmp_path_factory.mktemp("ref") / "out"
+    rep = cv.convert(root, out, cfg(), progress=False)
+    assert rep["converted_frames"] == rep["frames"] > 0
+    return out
+
+
+def test_shards_decode_to_the_library_mcv(root, reference):
+    ds = TotalCapture(root)
+    cams = ds.cameras
+    data = ShardDataset(reference, float_dtype=np.float64)
+    assert len(data) == sum(ds.open(s, q).num_frames for s, q in ds.sequences())
+    seqs = {}
+    for i in range(len(data)):
+        it = data[i]
+        key = (it["subject"], it["sequence"])
+        if key not in seqs:
+            seqs[key] = ds.open(*key)
+        seq = seqs[key]
+        f = it["frame"]
+        grid = df.VoxelGrid(tuple(it["center"]), it["yaw"], 64, 35.0)
+        assert data.grid(i) == grid
+        expect = df.multi_channel_volume(seq.mattes(f), cams, grid)
+        assert it["mcv"].dtype == np.uint8 and it["mcv"].shape == (8, 64, 64, 64)
+        np.testing.assert_array_equal(it["mcv"], expect)
+        np.testing.assert_array_equal(it["joints"], seq.joints[f])
+        np.testing.assert_array_equal(it["bone_quats"], seq.bone_quats[f])
+        np.testing.assert_array_equal(it["joint_quats"], seq.joint_quats[f])
+        vis = np.stack([c.pixels(seq.joints[f])[1] for c in cams])
+        np.testing.assert_array_equal(it["joint_visible"], vis)
+        assert it["partial"] == (not vis.all())
+        assert it["seen"] == (it["subject"] in (1, 2, 3))
+        assert it["split"] == ("test" if it["sequence"] == "walking2" else "train" if it["subject"] <= 3 else "other")
+        assert it["yaw"] == 0.0 and it["center_ok"]
+    # frames of each sequence are consecutive, in order, complete
+    for (s, q), seq in seqs.items():
+        rows = [data[i]["frame"] for i in range(len(data)) if (data[i]["subject"], data[i]["sequence"]) == (s, q)]
+        assert rows == list(range(seq.num_frames))
+
+
+def test_hull_centres_match_the_centerer(root, reference):
+    ds = TotalCapture(root)
+    data = ShardDataset(reference, sequences="walking2", subjects=1, float_dtype=np.float64)
+    seq = ds.open(1, "walking2")
+    hc = HullCenterer(ds.cameras)
+    expect = np.stack([r.center for r in hc.batch(list(seq.iter_mattes()))])
+    got = data.column("center")
+    np.testing.assert_allclose(got, expect, atol=1e-9)
+    np.testing.assert_array_equal(data.column("frame"), np.arange(seq.num_frames))
+
+
+def test_manifest_config_and_checksums(root, reference):
+    m = json.loads((reference / MANIFEST_NAME).read_text())
+    c = m["config"]
+    assert c["grid"] == {"resolution": 64, "voxel_size": 35.0}
+    assert c["center"] == "hull" and c["threshold"] == 0.5 and c["dataset_root"] == str(Path(root).resolve())
+    assert len(c["cameras"]) == 8 and c["camera_numbers"] == list(range(1, 9))
+    for name, e in m["shards"].items():
+        assert (reference / name).is_file()
+        assert shard_checksum(reference / name) == e["sha256"]
+        assert e["frames"] <= 4 and e["mismatches"] is not None
+    # each sequence is split into parts of 4 frames
+    assert sorted(n for n in m["shards"] if n.startswith("S1_walking2_")) == [
+        f"S1_walking2_{p:04d}.h5" for p in range(m["shards"]["S1_walking2_0000.h5"]["num_parts"])
+    ]
+    assert hidden(reference) == []
+
+
+def test_gt_centre_stride_max_frames_and_packed(root, tmp_path):
+    out = tmp_path / "gt"
+    rep = cv.convert(root, out, cfg(center="gt", stride=2, max_frames=3), subjects="1", sequences=["walking2"], progress=False)
+    assert rep["frames"] == 3 and rep["sequences"] == ["S1 walking2"]
+    ds = TotalCapture(root)
+    seq = ds.open(1, "walking2")
+    data = ShardDataset(out, unpack=False, float_dtype=np.float64)
+    assert len(data) == 3
+    for i, f in enumerate([0, 2, 4]):
+        it = data[i]
+        assert it["frame"] == f and "mcv" not in it
+        assert it["mcv_packed"].shape == (8, 64, 64, 8)
+        np.testing.assert_array_equal(it["center"], seq.joints[f, 0])
+        grid = df.VoxelGrid(tuple(seq.joints[f, 0]), 0.0, 64, 35.0)
+        np.testing.assert_array_equal(np.unpackbits(it["mcv_packed"], axis=-1), df.multi_channel_volume(seq.mattes(f), ds.cameras, grid))
+
+
+def test_dataset_splits_pickle_and_fork(reference):
+    full = ShardDataset(reference)
+    train = ShardDataset(reference, "train")
+    test = ShardDataset(reference, "test")
+    assert len(train) + len(test) + len(ShardDataset(reference, "other")) == len(full)
+    assert {s.sequence for s in test.shards} == {"walking2"} and {s.subject for s in train.shards} == {1}
+    assert {s.subject for s in ShardDataset(reference, "test_unseen").shards} == {4}
+    assert full[0]["joints"].dtype == np.float32
+    full[0]  # opens a file handle ...
+    clone = pickle.loads(pickle.dumps(full))  # ... which does not travel
+    np.testing.assert_array_equal(clone[-1]["mcv"], full[len(full) - 1]["mcv"])
+    with pytest.raises(IndexError):
+        full[len(full)]
+    # a forked worker reads through its own handles
+    import multiprocessing as mp
+
+    with mp.get_context("fork").Pool(2) as pool:
+        frames = pool.map(_frame_of, [(full, i) for i in range(len(full))])
+    assert frames == [full[i]["frame"] for i in range(len(full))]
+    # a single shard file works as a dataset too
+    one = ShardDataset(full.shards[0].path)
+    assert len(one) == full.shards[0].frames
+
+
+def _frame_of(args):
+    ds, i = args
+    return ds[i]["frame"]
+
+
+def test_rerun_skips_and_corrupt_shard_is_redone(root, reference, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(reference, out)
+    before = {p.name: p.stat().st_mtime_ns for p in out.glob("*.h5")}
+    rep = cv.convert(root, out, cfg(), progress=False)
+    assert rep["converted_frames"] == 0 and {e["status"] for e in rep["shards"]} == {"skipped"}
+    assert before == {p.name: p.stat().st_mtime_ns for p in out.glob("*.h5")}
+    # damage one shard's data: the checksum no longer matches, so it is converted again
+    victim = out / "S4_acting1_0001.h5"
+    import h5py
+
+    with h5py.File(victim, "r+") as f:
+        f["joints"][0, 0, 0] += 1.0
+    rep = cv.convert(root, out, cfg(), progress=False)
+    assert [e["name"] for e in rep["shards"] if e["status"] == "converted"] == [victim.name]
+    assert sums(out) == sums(reference)
+
+
+def test_killed_run_resumes_to_identical_shards(root, reference, tmp_path):
+    out = tmp_path / "killed"
+    script = textwrap.dedent(
+        f"""
+        import os, signal
+        from deepfuse.data import convert as cv
+        def hook(name, rows):
+            if name == "S1_acting1_0001.h5":   # the second shard, half written
+                os.kill(os.getpid(), signal.SIGKILL)
+        cv._after_batch_hook = hook
+        cv.convert({str(root)!r}, {str(out)!r}, cv.ConvertConfig(frames_per_shard=4, batch=3), progress=False)
+        """
+    )
+    p = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert p.returncode == -9, p.stderr
+    assert list(sums(out)) == ["S1_acting1_0000.h5"]
+    assert len(hidden(out)) == 1 and hidden(out)[0].startswith(".S1_acting1_0001.h5.tmp-")  # the half-written one
+    assert len(ShardDataset(out)) == 4  # only the complete shard is visible
+    rep = cv.convert(root, out, cfg(), progress=False)
+    assert [e["status"] for e in rep["shards"]][0] == "skipped"
+    assert sums(out) == sums(reference)
+    assert hidden(out) == []
+    assert sorted(p.name for p in out.glob("*.h5")) == sorted(sums(reference))
+
+
+def test_complete_but_unlisted_shard_is_adopted(root, reference, tmp_path):
+    out = tmp_path / "adopt"
+    shutil.copytree(reference, out)
+    m = json.loads((out / MANIFEST_NAME).read_text())
+    del m["shards"]["S4_walking2_0002.h5"]  # killed between the rename and the manifest update
+    (out / MANIFEST_NAME).write_text(json.dumps(m))
+    rep = cv.convert(root, out, cfg(), progress=False)
+    st = {e["name"]: e["status"] for e in rep["shards"]}
+    assert st["S4_walking2_0002.h5"] == "adopted" and rep["converted_frames"] == 0
+    assert sums(out) == sums(reference)
+
+
+def test_interrupt_inside_leaves_no_partial_shard(root, tmp_path, monkeypatch):
+    out = tmp_path / "intr"
+    calls = []
+
+    def hook(name, rows):
+        calls.append(name)
+        if len(calls) == 3:  # second batch of the second shard
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(cv, "_after_batch_hook", hook)
+    with pytest.raises(KeyboardInterrupt):
+        cv.convert(root, out, cfg(), progress=False)
+    assert hidden(out) == []
+    assert list(sums(out)) == ["S1_acting1_0000.h5"]
+    assert sorted(p.name for p in out.glob("*.h5")) == ["S1_acting1_0000.h5"]
+
+
+def test_truncated_sensors_file_names_it_and_writes_nothing(root, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(root, bad)
+    sensors = bad / "imu" / "s4" / "s4_walking2_Xsens.sensors"
+    if not sensors.exists():
+        sensors = next((bad / "imu").glob("*4/*walking2*_Xsens.sensors"))
+    lines = sensors.read_text().splitlines(keepends=True)
+    sensors.write_text("".join(lines[: len(lines) // 2]))
+    out = tmp_path / "out"
+    with pytest.raises(FormatError, match=sensors.name):
+        cv.convert(bad, out, cfg(), sequences="walking2", subjects=4, progress=False)
+    assert not list(out.glob("*.h5")) and hidden(out) == []
+    # with keep_going the other sequences are converted and the failure is reported
+    rep = cv.convert(bad, out, cfg(), subjects="4", progress=False, keep_going=True)
+    assert len(rep["failures"]) == 1 and sensors.name in rep["failures"][0]
+    assert {n.split("_")[1] for n in sums(out)} == {"acting1"}
+    # and through the CLI: exit status 1, the file named on stderr
+    p = subprocess.run(
+        [sys.executable, "-m", "deepfuse", "convert", str(bad), str(tmp_path / "cli"), "--subjects", "4", "--sequences", "walking2", "--no-progress"],
+        cwd=REPO, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert p.returncode == 1 and sensors.name in p.stderr
+    assert not list((tmp_path / "cli").glob("*.h5"))
+
+
+def test_missing_camera_mattes_name_the_file(root, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(root, bad)
+    victim = next((bad / "mattes").glob("S1/acting1/*cam3*"))
+    if victim.is_dir():
+        shutil.rmtree(victim)
+    else:
+        victim.unlink()
+    with pytest.raises(FormatError, match="cam3"):
+        cv.convert(bad, tmp_path / "o", cfg(center="gt"), subjects=1, sequences="acting1", progress=False)
+    assert not list((tmp_path / "o").glob("*.h5")) and hidden(tmp_path / "o") == []
+
+
+def test_shard_i_of_n_partitions_sequences(root, reference, tmp_path):
+    avail = TotalCapture(root).sequences()
+    parts = [cv.select_sequences(avail, shard=(i, 3)) for i in range(3)]
+    assert sorted(sum(parts, [])) == sorted(avail)
+    assert sum(len(p) for p in parts) == len(set(sum(parts, [])))
+    out = tmp_path / "jobs"
+    for i in range(2):  # two array jobs filling one folder
+        rc = df_cli(["convert", str(root), str(out), "--shard", f"{i}/2", "--frames-per-shard", "4", "--batch", "3", "--no-progress"])
+        assert rc == 0
+    assert sums(out) == sums(reference)
+    with pytest.raises(ValueError, match="shard"):
+        cv.select_sequences(avail, shard=(2, 2))
+
+
+def test_other_configuration_is_refused_unless_overwrite(root, reference, tmp_path):
+    out = tmp_path / "cfg"
+    shutil.copytree(reference, out)
+    with pytest.raises(cv.ConvertError, match="another configuration"):
+        cv.convert(root, out, cfg(center="gt"), progress=False)
+    rep = cv.convert(root, out, cfg(center="gt"), subjects=1, sequences="walking2", progress=False, overwrite=True)
+    assert rep["converted_frames"] == rep["frames"]
+    assert all(n.startswith("S1_walking2_") for n in sums(out))
+    assert sorted(p.name for p in out.glob("*.h5")) == sorted(sums(out))
+
+
+def test_workers_give_the_same_shards(root, reference, tmp_path):
+    out = tmp_path / "w2"
+    rep = cv.convert(root, out, cfg(), workers=2, threads=1, progress=False)
+    assert rep["converted_frames"] == rep["frames"]
+    assert sums(out) == sums(reference)
+    assert hidden(out) == []
+
+
+def test_cli_split_and_report(root, tmp_path):
+    out = tmp_path / "cli"
+    rc = df_cli(["convert", str(root), str(out), "--split", "test", "--center", "gt", "--max-frames", "2", "--no-progress", "--report", str(tmp_path / "r.json")])
+    assert rc == 0
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert sorted(rep["sequences"]) == ["S1 walking2", "S4 walking2"] and rep["frames"] == 4
+    assert set(rep["timings"]) >= {"decode", "center", "voxelize", "pack", "write"}
+    assert df_cli(["convert", str(root), str(tmp_path / "none"), "--subjects", "9", "--no-progress"]) == 1
+
+
+def df_cli(argv: list[str]) -> int:
+    from deepfuse.cli import main
+
+    return main(argv)
