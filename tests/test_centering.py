@@ -67,9 +67,10 @@ def test_capture_area_center_is_where_the_cameras_look(cams):
     c = capture_area_center(cams)
     np.testing.assert_allclose(c, [0.0, 0.0, 900.0], atol=1e-6)
     area = CaptureArea.from_cameras(cams)
-    assert area.resolution == 64
+    assert area.resolution == 48
     # side = 1.6 x median horizontal distance (4.5 m) = 7.2 m
-    assert area.voxel_size * 64 == pytest.approx(7200.0)
+    assert area.voxel_size * 48 == pytest.approx(7200.0)
+    assert CaptureArea.from_cameras(cams, 64, side=5120.0).voxel_size == pytest.approx(80.0)
 
 
 @pytest.mark.parametrize("centre", [(0.0, 0.0, 1000.0), (1200.0, -700.0, 800.0), (-1500.0, 900.0, 1300.0)])

@@ -16,9 +16,10 @@ Modes
 
 Hull carving, precisely (:class:`HullCenterer`):
 
-1. A coarse grid covers the capture area (:class:`CaptureArea`; by default 64^3 voxels centred
+1. A coarse grid covers the capture area (:class:`CaptureArea`; by default 48^3 voxels centred
    where the cameras' optical axes meet, side = 1.6 x the median horizontal camera distance, so
-   about 110 mm voxels for a TotalCapture-like studio).
+   about 150 mm voxels for a TotalCapture-like studio: 0.42x the cost of one 64^3 volume; with
+   the refinement below it is as accurate as a 64^3 coarse pass on the synthetic data).
 2. For every voxel, ``n_seen`` = cameras in whose image its centre lies (in front, inside the
    image) and ``n_fg`` = cameras whose matte is foreground there (``value >= threshold``). The
    voxel is occupied iff ``n_seen >= min_views`` and
@@ -27,7 +28,8 @@ Hull carving, precisely (:class:`HullCenterer`):
    (default 3) cameras. A performer outside some cameras' images (a partial frame) is carved
    by the others; a hole in one camera's matte does not cut the hull.
 3. The largest 26-connected component is kept (ghosts and matte noise elsewhere are dropped);
-   its centroid is the coarse centre.
+   its centroid (``statistic="centroid"``, default) or the midpoint of its 2nd..98th percentile
+   extent per axis (``statistic="bbox"``) is the coarse centre.
 4. ``refine=True`` (default) repeats 2-3 on a finer grid (32^3 of 70 mm, 2.24 m a side, the
    heatmap grid of the default input) around the coarse centre.
 5. An empty hull falls back to ``previous`` (if given) else to the capture-area centre, and the
@@ -143,7 +145,7 @@ class CaptureArea:
         object.__setattr__(self, "voxel_size", float(self.voxel_size))
 
     @classmethod
-    def from_cameras(cls, cameras: Sequence[Camera], resolution: int = 64, side: float | None = None) -> "CaptureArea":
+    def from_cameras(cls, cameras: Sequence[Camera], resolution: int = 48, side: float | None = None) -> "CaptureArea":
         """Area centred where the optical axes meet (:func:`capture_area_center`); ``side`` (mm)
         defaults to 1.6 x the median horizontal distance of the cameras from that centre (cameras
         stand around the area), at least 2.5 m."""
@@ -213,6 +215,8 @@ class HullCenterer:
         least ``min(n_seen, min_views)`` of them.
     miss_tolerance : cameras that may miss a seen voxel (holes in mattes).
     largest_component : keep only the largest 26-connected component before the centroid.
+    statistic : ``"centroid"`` (mean voxel position) or ``"bbox"`` (robust bounding-box centre,
+        which centres the body's extent rather than its volume).
     refine : run the second, finer pass (``refine_resolution``^3 of ``refine_voxel_size`` mm)
         around the coarse centre.
     num_threads : worker threads of the voxeliser (None: the process default).
@@ -232,6 +236,7 @@ class HullCenterer:
         refine: bool = True,
         refine_resolution: int = 32,
         refine_voxel_size: float = 70.0,
+        statistic: str = "centroid",
         num_threads: int | None = None,
     ) -> None:
         self.cameras = _cameras(cameras)
@@ -255,6 +260,9 @@ class HullCenterer:
         self.refine = bool(refine)
         self.refine_resolution = int(refine_resolution)
         self.refine_voxel_size = float(refine_voxel_size)
+        if statistic not in ("centroid", "bbox"):
+            raise ArgumentError(f"statistic: expected 'centroid' or 'bbox', got {statistic!r}")
+        self.statistic = statistic
         self.num_threads = num_threads
         self._ones: list[np.ndarray] | None = None
         self._coarse_required: np.ndarray | None = None
@@ -270,6 +278,7 @@ class HullCenterer:
             "refine": self.refine,
             "refine_resolution": self.refine_resolution,
             "refine_voxel_size": self.refine_voxel_size,
+            "statistic": self.statistic,
         }
 
     def __getstate__(self) -> dict:
@@ -310,7 +319,10 @@ class HullCenterer:
                 m = _largest_component(m)
             idx = np.nonzero(m)
             n = int(idx[0].size)
-            centroid = lo + np.array([a.mean() for a in idx])
+            if self.statistic == "bbox":  # robust bounding box: 2nd..98th percentile per axis
+                centroid = lo + np.array([0.5 * sum(np.percentile(a, (2.0, 98.0))) for a in idx])
+            else:
+                centroid = lo + np.array([a.mean() for a in idx])
             out.append((grids[f].to_world(centroid), n))
         return out
 

@@ -101,11 +101,12 @@ class ConvertConfig:
     compression: str = "gzip"
     compression_level: int = 1
     batch: int = 16
-    hull_resolution: int = 64
+    hull_resolution: int = 48
     hull_side: float | None = None
     hull_min_views: int = 3
     hull_miss_tolerance: int = 1
     hull_refine: bool = True
+    hull_statistic: str = "centroid"
 
     def validate(self) -> "ConvertConfig":
         c = self
@@ -128,6 +129,10 @@ class ConvertConfig:
             raise ArgumentError(f"batch: must be >= 1, got {c.batch}")
         if c.distortion not in ("apply", "ignore"):
             raise ArgumentError(f"distortion: expected 'apply' or 'ignore', got {c.distortion!r}")
+        if c.hull_statistic not in ("centroid", "bbox"):
+            raise ArgumentError(f"hull_statistic: expected 'centroid' or 'bbox', got {c.hull_statistic!r}")
+        if int(c.hull_resolution) < 2:
+            raise ArgumentError(f"hull_resolution: must be >= 2, got {c.hull_resolution}")
         if c.compression not in ("gzip", "lzf", "none"):
             raise ArgumentError(f"compression: expected 'gzip', 'lzf' or 'none', got {c.compression!r}")
         c.resolution, c.stride, c.frames_per_shard, c.batch = int(c.resolution), int(c.stride), int(c.frames_per_shard), int(c.batch)
@@ -232,6 +237,7 @@ def _centerer(cams: list[Camera], cfg: ConvertConfig, threads: int | None) -> Hu
             min_views=cfg.hull_min_views,
             miss_tolerance=cfg.hull_miss_tolerance,
             refine=cfg.hull_refine,
+            statistic=cfg.hull_statistic,
             num_threads=threads,
         )
         _CENTERERS[key] = hc
@@ -322,7 +328,7 @@ def _adopt(path: Path, config_hash: str, mismatches: list[str]) -> dict | None:
             return None
         import h5py
 
-        with h5py.File(path, "r", locking=False) as f:
+        with h5py.File(path, "r") as f:
             partial = int(np.count_nonzero(f["partial"][()]))
             fallbacks = int(np.count_nonzero(~f["center_ok"][()]))
     except (FormatError, OSError, KeyError):
@@ -764,6 +770,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     v.add_argument("--threshold", type=float, default=d.threshold, help="matte foreground threshold on [0,1] (default 0.5)")
     v.add_argument("--distortion", default=d.distortion, choices=["apply", "ignore"], help="use the calibration's distortion")
     v.add_argument("--hull-side", type=float, default=None, help="side of the coarse hull area in mm (default from the cameras)")
+    v.add_argument("--hull-resolution", type=int, default=d.hull_resolution, help="voxels per side of the coarse hull grid (default 48)")
+    v.add_argument("--hull-statistic", default=d.hull_statistic, choices=["centroid", "bbox"], help="hull centre statistic")
     v.add_argument("--hull-min-views", type=int, default=d.hull_min_views)
     v.add_argument("--hull-miss-tolerance", type=int, default=d.hull_miss_tolerance)
     v.add_argument("--no-hull-refine", action="store_true", help="skip the finer second hull pass")
@@ -799,6 +807,8 @@ def run_cli(args: argparse.Namespace) -> int:
             compression_level=args.compression_level,
             batch=args.batch,
             hull_side=args.hull_side,
+            hull_resolution=args.hull_resolution,
+            hull_statistic=args.hull_statistic,
             hull_min_views=args.hull_min_views,
             hull_miss_tolerance=args.hull_miss_tolerance,
             hull_refine=not args.no_hull_refine,

@@ -43,6 +43,7 @@ import json
 import os
 import socket
 import time
+import zlib
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -333,7 +334,7 @@ def _open_h5(path: Path):
     import h5py
 
     try:
-        return h5py.File(path, "r", locking=False)
+        return h5py.File(path, "r")
     except OSError as exc:
         raise FormatError(f"cannot open shard ({exc})", path) from exc
 
@@ -422,6 +423,60 @@ _SPLIT_FILTERS = {
 
 _SMALL = ("bone_quats", "joints", "joint_quats", "center", "yaw", "frame", "partial", "joint_visible", "center_ok", "center_voxels")
 _FLOATS = ("bone_quats", "joints", "joint_quats", "center")
+
+
+class _ShardReader:
+    """Open shard: small per-frame arrays memory-mapped straight from the file (they are stored
+    contiguous and uncompressed, so the OS page cache is shared between DataLoader workers), the
+    MCV read one chunk at a time (gzip chunks inflated with zlib, bypassing h5py's selection
+    machinery)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.f = _open_h5(path)
+        self.small: dict[str, np.ndarray] = {}
+        for name in _SMALL:
+            if name not in self.f:
+                continue
+            ds = self.f[name]
+            off = ds.id.get_offset() if ds.chunks is None and ds.compression is None else None
+            if off is None or ds.size == 0:
+                self.small[name] = ds[()]  # tiny or unusual layout: load it
+                continue
+            dt = ds.dtype
+            raw = np.dtype(np.uint8) if dt == np.bool_ else dt
+            mm = np.memmap(path, dtype=raw, mode="r", offset=int(off), shape=ds.shape)
+            self.small[name] = mm.view(np.bool_) if dt == np.bool_ else mm
+        self.mcv = self.f["mcv_packed"]
+        comp = self.mcv.compression
+        self.fast = (
+            self.mcv.chunks is not None
+            and self.mcv.chunks[0] == 1
+            and tuple(self.mcv.chunks[1:]) == tuple(self.mcv.shape[1:])
+            and comp in ("gzip", None)
+            and not self.mcv.shuffle
+            and not self.mcv.fletcher32
+            and self.mcv.scaleoffset is None
+        )
+        self.inflate = comp == "gzip"
+
+    def mcv_row(self, row: int) -> np.ndarray:
+        shape = self.mcv.shape[1:]
+        if self.fast:
+            try:
+                mask, data = self.mcv.id.read_direct_chunk((row,) + (0,) * len(shape))
+            except Exception:  # pragma: no cover - never-written chunk and the like
+                mask, data = 1, None
+            if mask == 0 and data is not None:
+                buf = zlib.decompress(data) if self.inflate else data
+                if len(buf) == int(np.prod(shape)):
+                    return np.frombuffer(buf, dtype=np.uint8).reshape(shape)
+        return self.mcv[row]
+
+    def close(self) -> None:
+        self.small = {}
+        with contextlib.suppress(Exception):
+            self.f.close()
 
 
 class ShardDataset:
@@ -546,7 +601,7 @@ class ShardDataset:
             self._pid = os.getpid()
         f = self._files.get(s)
         if f is None:
-            f = _open_h5(self.shards[s].path)
+            f = _ShardReader(self.shards[s].path)
             self._files[s] = f
             while len(self._files) > self.max_open_files:
                 _, old = self._files.popitem(last=False)
@@ -586,19 +641,15 @@ class ShardDataset:
         info = self.shards[s]
         f = self._file(s)
         try:
-            packed = f["mcv_packed"][row]
+            packed = f.mcv_row(row)
             item: dict[str, Any] = {}
             if self.unpack:
                 item["mcv"] = np.unpackbits(packed, axis=-1, count=packed.shape[-1] * 8)
             else:
-                item["mcv_packed"] = packed
-            for name in _SMALL:
-                if name not in f:
-                    continue
-                v = f[name][row]
-                if name in _FLOATS:
-                    v = np.asarray(v, dtype=self.float_dtype)
-                item[name] = v
+                item["mcv_packed"] = np.array(packed)
+            for name, arr in f.small.items():
+                v = arr[row]
+                item[name] = np.array(v, dtype=self.float_dtype) if name in _FLOATS else np.array(v)
         except Exception as exc:
             raise FormatError(f"cannot read frame row {row} ({type(exc).__name__}: {exc})", info.path) from exc
         item["yaw"] = float(item["yaw"])
@@ -617,7 +668,7 @@ class ShardDataset:
         """The :class:`~deepfuse.VoxelGrid` frame ``index``'s volume was sampled on."""
         s, row = self._shard_index(index)
         f = self._file(s)
-        return VoxelGrid(tuple(float(v) for v in f["center"][row]), float(f["yaw"][row]), self.resolution, self.voxel_size)
+        return VoxelGrid(tuple(float(v) for v in f.small["center"][row]), float(f.small["yaw"][row]), self.resolution, self.voxel_size)
 
     def column(self, name: str) -> np.ndarray:
         """One per-frame array over the whole dataset, concatenated in index order (e.g.
@@ -631,9 +682,9 @@ class ShardDataset:
         parts = []
         for s in range(len(self.shards)):
             f = self._file(s)
-            if name not in f:
+            if name not in f.small:
                 raise ArgumentError(f"column: shard {self.shards[s].name} has no array {name!r}")
-            parts.append(f[name][()])
+            parts.append(np.array(f.small[name]))
         if not parts:
             return np.zeros(0)
         out = np.concatenate(parts)

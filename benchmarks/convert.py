@@ -1,0 +1,139 @@
+"""Conversion throughput: ``deepfuse convert`` end to end (decode + centre + voxelise + pack +
+write) on a synthetic TotalCapture-format dataset (or a given one), with the share of time per
+stage, and the read rate of the resulting :class:`~deepfuse.data.shards.ShardDataset`.
+
+Usage::
+
+    python benchmarks/convert.py                        # 2 subjects x 2 sequences x 120 frames, 480x270
+    python benchmarks/convert.py --render-scale 1.0     # full 1920x1080 mattes (like the real data)
+    python benchmarks/convert.py --root /data/TotalCapture --max-frames 500 --subjects 1
+    python benchmarks/convert.py --center gt hull --workers 1 2
+
+Prints the machine, the configuration and, per run, frames/s and seconds per stage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+STAGES = ("meta", "decode", "center", "voxelize", "pack", "write", "commit")
+
+
+def machine() -> str:
+    import deepfuse
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    aff = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return (
+        f"{platform.platform()} | {cpu} | {os.cpu_count()} CPUs ({aff} usable) | Python {platform.python_version()} | "
+        f"numpy {np.__version__} | deepfuse {deepfuse.__version__}, voxeliser threads default {deepfuse.get_num_threads()}"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", default=None, help="existing TotalCapture-format dataset (default: generate a synthetic one)")
+    p.add_argument("--subjects", default=None, help="subjects to convert from --root (e.g. 1,2)")
+    p.add_argument("--sequences", default=None, help="sequences to convert from --root")
+    p.add_argument("--max-frames", type=int, default=None, help="frames per sequence (from --root)")
+    p.add_argument("--frames", type=int, default=120, help="synthetic frames per sequence (default 120)")
+    p.add_argument("--render-scale", type=float, default=0.25, help="synthetic matte scale of 1920x1080 (default 0.25)")
+    p.add_argument("--matte-format", default="mp4", choices=["mp4", "png"])
+    p.add_argument("--center", nargs="+", default=["gt", "hull"], help="centre modes to time (default gt hull)")
+    p.add_argument("--workers", nargs="+", type=int, default=[1], help="worker counts to time (default 1)")
+    p.add_argument("--threads", type=int, default=None, help="voxeliser threads per worker")
+    p.add_argument("--compression", default="gzip", choices=["gzip", "lzf", "none"])
+    p.add_argument("--read-items", type=int, default=300, help="random items read from the shards (0: skip)")
+    p.add_argument("--keep", default=None, help="keep the outputs in this folder")
+    args = p.parse_args(argv)
+
+    import logging
+
+    logging.basicConfig(level=logging.ERROR)
+    from deepfuse.data import convert as cv
+    from deepfuse.data.shards import ShardDataset
+
+    print(f"machine: {machine()}")
+    tmp = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="deepfuse_bench_convert_"))
+    tmp.mkdir(parents=True, exist_ok=True)
+    try:
+        if args.root:
+            root = Path(args.root)
+            sel = dict(subjects=args.subjects, sequences=args.sequences)
+            print(f"dataset: {root}")
+        else:
+            from deepfuse.synth import generate
+
+            root = tmp / "synth"
+            t = time.perf_counter()
+            generate(root, subjects=(1, 2), sequences=["walking2", "acting1"], frames=args.frames,
+                     render_scale=args.render_scale, matte_format=args.matte_format, progress=False, seed=0)  # fmt: skip
+            print(f"dataset: synthetic, 2 subjects x 2 sequences x {args.frames} frames, mattes "
+                  f"{round(1920 * args.render_scale)}x{round(1080 * args.render_scale)} {args.matte_format}, "
+                  f"generated in {time.perf_counter() - t:.1f} s")  # fmt: skip
+            sel = {}
+        from deepfuse.data.totalcapture import TotalCapture
+
+        cams = TotalCapture(root).cameras
+        print(f"cameras: {len(cams)} x {cams[0].image_size[0]}x{cams[0].image_size[1]}; grid 64^3 x 35 mm; "
+              f"compression {args.compression}; threshold 0.5")  # fmt: skip
+        print()
+        hdr = f"{'centre':>6} {'workers':>7} {'threads':>7} {'frames':>7} {'wall s':>7} {'frames/s':>9}  " + " ".join(f"{s:>8}" for s in STAGES) + "   (share of summed stage time)"
+        print(hdr)
+        last_out = None
+        for center in args.center:
+            for w in args.workers:
+                out = tmp / f"out_{center}_{w}"
+                shutil.rmtree(out, ignore_errors=True)
+                cfg = cv.ConvertConfig(center=center, max_frames=args.max_frames, compression=args.compression)
+                rep = cv.convert(root, out, cfg, workers=w, threads=args.threads, progress=False, **sel)
+                tm = rep["timings"]
+                tot = sum(tm.get(s, 0.0) for s in STAGES) or 1.0
+                shares = " ".join(f"{100 * tm.get(s, 0.0) / tot:7.1f}%" for s in STAGES)
+                print(f"{center:>6} {w:>7} {rep['threads']:>7} {rep['converted_frames']:>7} {rep['seconds']:>7.2f} "
+                      f"{rep['frames_per_s']:>9.1f}  {shares}")  # fmt: skip
+                per = " ".join(f"{1e3 * tm.get(s, 0.0) / max(rep['converted_frames'], 1):7.2f}ms" for s in STAGES)
+                print(f"{'':>6} {'':>7} {'':>7} {'':>7} {'':>7} {'per frame':>9}  {per}")
+                size = sum(f.stat().st_size for f in out.glob("*.h5"))
+                print(f"{'':>6} shards {len(list(out.glob('*.h5')))}, {size / 2**20:.1f} MiB "
+                      f"({size / max(rep['converted_frames'], 1) / 1024:.1f} KiB/frame; raw packed 256 KiB/frame), "
+                      f"hull fallbacks {rep['center_fallbacks']}, partial frames {rep['partial_frames']}")  # fmt: skip
+                last_out = out
+        if args.read_items and last_out is not None:
+            print()
+            for unpack in (True, False):
+                ds = ShardDataset(last_out, unpack=unpack)
+                rng = np.random.default_rng(0)
+                idx = rng.integers(0, len(ds), args.read_items)
+                ds[int(idx[0])]
+                t = time.perf_counter()
+                for i in idx:
+                    ds[int(i)]
+                dt = time.perf_counter() - t
+                print(f"ShardDataset random reads (unpack={unpack}): {args.read_items / dt:.0f} items/s "
+                      f"({1e3 * dt / args.read_items:.2f} ms/item, one process)")  # fmt: skip
+    finally:
+        if not args.keep:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
