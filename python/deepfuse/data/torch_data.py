@@ -62,6 +62,8 @@ __all__ = [
     "ShardTorchDataset",
     "TotalCaptureTorchDataset",
     "partial_flags",
+    "MemoryShards",
+    "shard_grid_centre",
 ]
 
 
@@ -373,6 +375,7 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
         object with ``__len__`` and ``__getitem__`` returning the shard item dict (``mcv`` (K, R,
         R, R) uint8, ``bone_quats`` (13, 4), ``joints`` (J, 3) world mm, ``center`` (3,),
         ``yaw``, ``subject``, ``sequence``, ``frame``, ``partial``, ``seen``).
+    split : with a path, the ``ShardDataset`` split filter (``"train"``, ``"test"``, ...).
     train : draw augmentation (else every sample is returned as stored).
     quarter_turns : "random" (a uniformly random multiple of pi/2 per sample when training),
         "none", or a fixed integer number of quarter turns (applied in train and eval; tests).
@@ -388,6 +391,7 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
         self,
         shards: Any,
         *,
+        split: str | None = None,
         train: bool = True,
         quarter_turns: str | int = "random",
         random_shut_p: float = 0.0,
@@ -400,7 +404,9 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
         if isinstance(shards, (str, os.PathLike)):
             from .shards import ShardDataset
 
-            shards = ShardDataset(shards)
+            shards = ShardDataset(shards, split=split, float_dtype=np.float64)
+        elif split is not None:
+            raise ValueError("split: only applies when shards is a path")
         self.shards = shards
         self.train = bool(train)
         if not (quarter_turns in ("random", "none") or isinstance(quarter_turns, (int, np.integer))):
@@ -414,6 +420,7 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
         if voxel_size is None:
             voxel_size = _shard_meta(shards, "voxel_size", 35.0)
         self.voxel_size = float(voxel_size)
+        self.grid_centre = shard_grid_centre(shards)
         self.seed = int(seed)
         self.epoch = 0
         self.indices = None if indices is None else np.asarray(indices, dtype=np.int64)
@@ -465,12 +472,24 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
 
 
 def _shard_meta(shards: Any, key: str, default: Any) -> Any:
-    for attr in ("meta", "metadata", "info"):
+    """A metadata value of a shard source: its attribute, or a key of its ``meta``/``config`` dict."""
+    v = getattr(shards, key, None)
+    if v is not None and not callable(v):
+        return v
+    for attr in ("meta", "metadata", "config", "info"):
         m = getattr(shards, attr, None)
         if isinstance(m, dict) and key in m:
             return m[key]
-    v = getattr(shards, key, None)
-    return default if v is None else v
+    return default
+
+
+def shard_grid_centre(shards: Any) -> str | None:
+    """The grid-centre mode a shard source was made with (``"gt"``, ``"hull"``...), if recorded."""
+    for key in ("grid_centre", "center_mode", "center"):
+        v = _shard_meta(shards, key, None)
+        if isinstance(v, str):
+            return v
+    return None
 
 
 def partial_flags(joints: np.ndarray, cameras: Sequence[Any]) -> np.ndarray:
@@ -581,7 +600,7 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
             self.bone_table = skeleton.estimate_bone_directions(np.concatenate(j_all), np.concatenate(jq_all))
         else:
             self.bone_table = np.asarray(skeleton.IMU_BONE_DIRECTION if bone_directions is None else bone_directions, dtype=np.float64)
-        self._centers: dict[int, np.ndarray] = {}
+        self._centerer: Any = None
 
     def __len__(self) -> int:
         return int(self.index.shape[0])
@@ -592,17 +611,16 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
         return st
 
     def _center(self, si: int, f: int, mattes: Any) -> np.ndarray:
+        from ..centering import HullCenterer, grid_center
+
         joints = self._joints[si][f]
-        if self.center_mode == "gt":
-            try:
-                from ..centering import grid_center
-
-                return np.asarray(grid_center("gt", joints=joints), dtype=np.float64).reshape(3)
-            except (ImportError, TypeError):
-                return joints[skeleton.TC_ROOT].copy()
-        from ..centering import grid_center
-
-        return np.asarray(grid_center(self.center_mode, mattes=mattes, cameras=self.cameras), dtype=np.float64).reshape(3)
+        if self.center_mode in ("gt", "gt_bbox"):
+            return np.asarray(grid_center(self.center_mode, joints=joints), dtype=np.float64).reshape(3)
+        if self.center_mode != "hull":
+            raise ValueError(f"center_mode: expected 'gt', 'gt_bbox' or 'hull' for random access, got {self.center_mode!r}")
+        if self._centerer is None:
+            self._centerer = HullCenterer(self.cameras, threshold=self.threshold)
+        return np.asarray(self._centerer(mattes).center, dtype=np.float64).reshape(3)
 
     def __getitem__(self, index: int) -> dict:
         from ..geometry import VoxelGrid
@@ -638,3 +656,85 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
 
         sample["seen"] = int(s) in SEEN_SUBJECTS
         return self._finish(rng, mcv, sample)
+
+
+class MemoryShards:
+    """Shard-like items held in memory: the ``ShardDataset`` item layout without files.
+
+    For tests, notebooks and quick experiments. ``items`` is a list of dicts with ``mcv``
+    (K, R, R, R) uint8, ``bone_quats`` (13, 4), ``joints`` (J, 3) world mm, ``center`` (3,) mm,
+    ``yaw``, ``subject``, ``sequence``, ``frame``, ``partial``, ``seen``; ``meta`` holds at least
+    ``resolution``, ``voxel_size`` and ``grid_centre``.
+    """
+
+    def __init__(self, items: list[dict], meta: dict | None = None) -> None:
+        self.items = list(items)
+        self.meta = dict(meta or {})
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, index: int) -> dict:
+        return self.items[int(index)]
+
+    @classmethod
+    def from_totalcapture(
+        cls,
+        root: Any,
+        sequences: Sequence[tuple[int, str]] | str | None = None,
+        *,
+        resolution: int = 64,
+        voxel_size: float = 35.0,
+        center_mode: str = "gt",
+        frame_stride: int = 1,
+        max_frames_per_sequence: int | None = None,
+        threshold: float = 0.5,
+    ) -> "MemoryShards":
+        """Voxelise frames of a TotalCapture-format tree (grid yaw 0) into memory.
+
+        center_mode : ``"gt"``, ``"gt_bbox"`` or ``"hull"`` (:mod:`deepfuse.centering`).
+        Memory: K * R^3 bytes per frame (2 MiB at 8 x 64^3, 256 KiB at 8 x 32^3).
+        """
+        from ..centering import grid_centers
+        from ..geometry import VoxelGrid
+        from ..volumes import multi_channel_volume_batch
+        from .totalcapture import SEEN_SUBJECTS, TotalCapture
+
+        ds = root if isinstance(root, TotalCapture) else TotalCapture(root)
+        if sequences is None:
+            pairs = ds.sequences()
+        elif isinstance(sequences, str):
+            pairs = ds.split(sequences)
+        else:
+            pairs = [(int(s), str(q).lower()) for s, q in sequences]
+        cams = ds.cameras
+        items: list[dict] = []
+        stride = max(1, int(frame_stride))
+        for s, q in pairs:
+            seq = ds.open(s, q)
+            n = seq.num_frames
+            frames = list(range(0, n, stride))
+            if max_frames_per_sequence is not None:
+                frames = frames[: int(max_frames_per_sequence)]
+            if not frames:
+                continue
+            stop = frames[-1] + 1
+            mattes = [m for i, m in enumerate(seq.iter_mattes(0, stop)) if i % stride == 0][: len(frames)]
+            joints = np.asarray(seq.joints, dtype=np.float64)[frames]
+            bq = np.asarray(seq.bone_quats, dtype=np.float64)[frames]
+            if center_mode in ("gt", "gt_bbox"):
+                centers = grid_centers(center_mode, joints=joints)
+            else:
+                centers = grid_centers(center_mode, mattes=mattes, cameras=cams, threshold=threshold)
+            grids = [VoxelGrid(tuple(c), 0.0, resolution, voxel_size) for c in centers]
+            mcv = multi_channel_volume_batch(mattes, cams, grids, threshold)
+            part = partial_flags(joints, cams)
+            for t, f in enumerate(frames):
+                items.append({
+                    "mcv": mcv[t], "bone_quats": bq[t], "joints": joints[t], "center": np.asarray(centers[t], dtype=np.float64),
+                    "yaw": 0.0, "subject": f"S{s}", "sequence": q, "frame": f, "partial": bool(part[t]),
+                    "seen": int(s) in SEEN_SUBJECTS,
+                })  # fmt: skip
+        meta = {"resolution": int(resolution), "voxel_size": float(voxel_size), "grid_centre": center_mode,
+                "source": str(ds.root), "num_cameras": len(cams)}  # fmt: skip
+        return cls(items, meta)
