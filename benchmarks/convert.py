@@ -62,7 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--compression", default="gzip", choices=["gzip", "lzf", "none"])
     p.add_argument("--read-items", type=int, default=300, help="random items read from the shards (0: skip)")
     p.add_argument("--keep", default=None, help="keep the outputs in this folder")
-    args = p.parse_args(argv)
+    args, unknown = p.parse_known_args(argv)
+    if unknown:
+        print(f"benchmarks/convert.py: ignoring arguments {unknown}", file=sys.stderr)
 
     import logging
 

@@ -8,7 +8,6 @@ input must fail naming the file and leave nothing behind; ``--shard i/n`` partit
 from __future__ import annotations
 
 import json
-import os
 import pickle
 import shutil
 import subprocess

@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import hashlib
-import json
 import logging
 import math
 import os
@@ -41,7 +40,7 @@ import queue as _queue
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
@@ -681,8 +680,7 @@ def convert(
         if workers == 1 or len(tasks) == 1:
             for task in tasks:
                 try:
-                    for e in _convert_sequence(task, on_event):
-                        pass
+                    _convert_sequence(task, on_event)
                 except (DeepfuseError, OSError, ValueError) as exc:
                     fail(task, exc)
         else:
@@ -738,6 +736,10 @@ def convert(
     for e in report["shards"]:
         for k, v in e.get("timings", {}).items():
             timings[k] = timings.get(k, 0.0) + v
+    # authoritative counts from the shard entries (progress events only drive the bar)
+    report["converted_frames"] = sum(e["frames"] for e in report["shards"] if e["status"] == "converted")
+    report["skipped_frames"] = sum(e["frames"] for e in report["shards"] if e["status"] != "converted")
+    report["frames"] = report["converted_frames"] + report["skipped_frames"]
     report["seconds"] = elapsed
     report["frames_per_s"] = report["converted_frames"] / elapsed if elapsed > 0 else 0.0
     report["timings"] = timings
