@@ -95,7 +95,7 @@ def test_sphere_partly_outside_some_cameras(cams):
     assert not all(seen) and sum(seen) >= 3
     r = hc(render_spheres(cams, [(centre, 300.0)]))
     assert r.ok
-    # fewer, one-sided views elongate the hull: measured 54 mm off (5 mm in the middle)
+    # fewer, one-sided views elongate the hull: measured 55 mm off (2-9 mm in the middle)
     assert np.linalg.norm(r.center - centre) < 80.0
 
 
@@ -212,7 +212,7 @@ def test_hull_close_to_ground_truth_on_synthetic_data(synth_root):
         c = np.stack([r.center for r in res])
         dists.append(np.linalg.norm(c - seq.joints[:, 0], axis=1))
     d = np.concatenate(dists)
-    # Measured (seed 3, 480x270 mattes): mean 40 mm, max 94 mm; the hull centroid sits above
+    # Measured (seed 3, 480x270 mattes): mean 47 mm, max 117 mm; the hull centroid sits above
     # the Hips joint, at the body's centre of volume. A 2.24 m grid keeps the whole body inside with either centre.
     print(f"hull vs gt root over {d.size} frames: mean {d.mean():.1f} mm, max {d.max():.1f} mm")
     assert d.mean() < 150.0 and d.max() < 250.0

@@ -30,6 +30,8 @@ Hull carving, precisely (:class:`HullCenterer`):
 3. The largest 26-connected component is kept (ghosts and matte noise elsewhere are dropped);
    its centroid (``statistic="centroid"``, default) or the midpoint of its 2nd..98th percentile
    extent per axis (``statistic="bbox"``) is the coarse centre.
+   Voxels below the floor (``floor``, default z = 0) are excluded: under the floor the feet's
+   silhouette cones intersect too, and that phantom would bias the centroid.
 4. ``refine=True`` (default) repeats 2-3 on a finer grid (32^3 of 70 mm, 2.24 m a side, the
    heatmap grid of the default input) around the coarse centre.
 5. An empty hull falls back to ``previous`` (if given) else to the capture-area centre, and the
@@ -202,6 +204,38 @@ def _largest_component(mask: np.ndarray) -> np.ndarray:
     return lab == int(np.argmax(sizes))
 
 
+#: a hull voxel should span at least this many matte pixels after decimation
+_PIXELS_PER_VOXEL = 3.0
+
+
+def _auto_step(cameras: Sequence[Camera], area: CaptureArea, voxel_size: float | None = None) -> int:
+    """Matte decimation that keeps a voxel >= ~3 pixels wide in every camera, for a performer
+    anywhere in the area (distance: camera to area centre plus half the area's side)."""
+    v = area.voxel_size if voxel_size is None else float(voxel_size)
+    half = 0.5 * area.resolution * area.voxel_size
+    px = []
+    for c in cameras:
+        d = float(np.linalg.norm(c.center - np.asarray(area.center))) + half
+        px.append(min(c.K[0, 0], c.K[1, 1]) * v / max(d, 1.0))
+    return max(1, int(min(px) / _PIXELS_PER_VOXEL))
+
+
+def _decimated_camera(c: Camera, step: int) -> Camera:
+    """The camera of ``matte[o::step, o::step]`` (o = step // 2): pixel j there is pixel
+    ``o + step * j`` of the full image, so ``fx' = fx / step``, ``cx' = (cx - o) / step``."""
+    if step == 1:
+        return c
+    o = step // 2
+    K = c.K.copy()
+    K[0, 0] /= step
+    K[1, 1] /= step
+    K[0, 1] /= step
+    K[0, 2] = (K[0, 2] - o) / step
+    K[1, 2] = (K[1, 2] - o) / step
+    size = (len(range(o, c.width, step)), len(range(o, c.height, step)))
+    return Camera(K, c.R, c.t, c.dist, c.dist_model, size, c.name)
+
+
 class HullCenterer:
     """Grid centres from mattes: centroid of a coarse visual hull (see the module docstring).
 
@@ -219,6 +253,13 @@ class HullCenterer:
         which centres the body's extent rather than its volume).
     refine : run the second, finer pass (``refine_resolution``^3 of ``refine_voxel_size`` mm)
         around the coarse centre.
+    floor : height (mm) of the floor; voxels whose centre lies below it are never occupied. The
+        feet's silhouette cones also intersect under the floor, a phantom extension of the hull
+        that would pull the centroid down by an amount that depends on where the grid ends.
+        TotalCapture's Vicon world and Human3.6M have the floor at z = 0; None disables.
+    matte_step : carve on mattes decimated to every n-th pixel (``"auto"``: per pass, the largest
+        step that keeps a voxel about 3 pixels wide; 1 for low-resolution mattes). The coarse
+        pass does not need full-resolution images, and small images stay in the CPU cache.
     num_threads : worker threads of the voxeliser (None: the process default).
 
     The object is reusable and picklable; the coarse grid's "seen" counts are computed once.
@@ -236,7 +277,10 @@ class HullCenterer:
         refine: bool = True,
         refine_resolution: int = 32,
         refine_voxel_size: float = 70.0,
+        refine_iterations: int = 2,
         statistic: str = "centroid",
+        matte_step: int | str = "auto",
+        floor: float | None = 0.0,
         num_threads: int | None = None,
     ) -> None:
         self.cameras = _cameras(cameras)
@@ -260,11 +304,25 @@ class HullCenterer:
         self.refine = bool(refine)
         self.refine_resolution = int(refine_resolution)
         self.refine_voxel_size = float(refine_voxel_size)
+        if int(refine_iterations) < 1:
+            raise ArgumentError(f"refine_iterations: must be >= 1, got {refine_iterations}")
+        self.refine_iterations = int(refine_iterations)
         if statistic not in ("centroid", "bbox"):
             raise ArgumentError(f"statistic: expected 'centroid' or 'bbox', got {statistic!r}")
         self.statistic = statistic
         self.num_threads = num_threads
-        self._ones: list[np.ndarray] | None = None
+        if matte_step == "auto":
+            steps = (_auto_step(self.cameras, self.area), _auto_step(self.cameras, self.area, self.refine_voxel_size))
+        else:
+            if isinstance(matte_step, bool) or int(matte_step) < 1:
+                raise ArgumentError(f"matte_step: expected 'auto' or a positive integer, got {matte_step!r}")
+            steps = (int(matte_step), int(matte_step))
+        self.matte_step = matte_step
+        self.floor = None if floor is None else float(floor)
+        #: matte decimation of the (coarse, refine) passes
+        self.steps: tuple[int, int] = steps
+        self._cams: dict[int, list[Camera]] = {}
+        self._ones: dict[int, list[np.ndarray]] = {}
         self._coarse_required: np.ndarray | None = None
 
     def config(self) -> dict:
@@ -278,33 +336,55 @@ class HullCenterer:
             "refine": self.refine,
             "refine_resolution": self.refine_resolution,
             "refine_voxel_size": self.refine_voxel_size,
+            "refine_iterations": self.refine_iterations,
             "statistic": self.statistic,
+            "matte_steps": list(self.steps),
+            "floor": self.floor,
         }
 
     def __getstate__(self) -> dict:
         s = self.__dict__.copy()
-        s["_ones"] = None
+        s["_ones"] = {}
+        s["_cams"] = {}
         s["_coarse_required"] = None
         return s
 
     # --- internals ---------------------------------------------------------------------------
-    def _ones_mattes(self) -> list[np.ndarray]:
-        if self._ones is None:
-            self._ones = [np.full((c.height, c.width), 255, dtype=np.uint8) for c in self.cameras]
-        return self._ones
+    def _cameras_at(self, step: int) -> list[Camera]:
+        """Cameras of mattes decimated to every ``step``-th pixel from ``step // 2``: sample j
+        of the decimated image is full-resolution pixel ``step // 2 + step * j``."""
+        if step not in self._cams:
+            self._cams[step] = [_decimated_camera(c, step) for c in self.cameras]
+        return self._cams[step]
 
-    def _required(self, grids: Sequence[VoxelGrid]) -> np.ndarray:
+    def _ones_mattes(self, step: int) -> list[np.ndarray]:
+        if step not in self._ones:
+            self._ones[step] = [np.full((c.height, c.width), 255, dtype=np.uint8) for c in self._cameras_at(step)]
+        return self._ones[step]
+
+    def _decimate(self, frame: Any, step: int) -> Any:
+        if step == 1:
+            return frame
+        o = step // 2
+        return [np.ascontiguousarray(np.asarray(m)[o::step, o::step]) for m in frame]
+
+    def _required(self, grids: Sequence[VoxelGrid], step: int = 1) -> np.ndarray:
         """(N, R, R, R) uint8 foreground count a voxel needs (255 = never occupied)."""
         seen = multi_channel_volume_batch(
-            [self._ones_mattes()] * len(grids), self.cameras, list(grids), 0.5, num_threads=self.num_threads
+            [self._ones_mattes(step)] * len(grids), self._cameras_at(step), list(grids), 0.5, num_threads=self.num_threads
         ).sum(axis=1, dtype=np.int16)
         req = np.maximum(seen - self.miss_tolerance, np.minimum(seen, self.min_views))
         req[seen < self.min_views] = 255
+        if self.floor is not None:  # below the floor the feet's cones still intersect: drop it
+            for n, g in enumerate(grids):
+                z = g.center[2] + (np.arange(g.resolution) - (g.resolution - 1) / 2.0) * g.voxel_size
+                req[n, :, :, z < self.floor] = 255
         return req.astype(np.uint8)
 
-    def _carve(self, mattes: Sequence[Any], grids: Sequence[VoxelGrid], required: np.ndarray) -> list[tuple[np.ndarray, int]]:
-        """Hull centroid index (3,) and voxel count per frame (count 0: empty)."""
-        fg = multi_channel_volume_batch(list(mattes), self.cameras, list(grids), self.threshold, num_threads=self.num_threads)
+    def _carve(self, mattes: Sequence[Any], grids: Sequence[VoxelGrid], required: np.ndarray, step: int = 1) -> list[tuple[np.ndarray, int]]:
+        """Hull centroid (3,) world mm and voxel count per frame (count 0: empty)."""
+        frames = [self._decimate(m, step) for m in mattes]
+        fg = multi_channel_volume_batch(frames, self._cameras_at(step), list(grids), self.threshold, num_threads=self.num_threads)
         counts = fg.sum(axis=1, dtype=np.uint8)
         occ = counts >= required  # required broadcasts over frames when (1, R, R, R)
         out = []
@@ -330,8 +410,9 @@ class HullCenterer:
         """(R, R, R) bool occupied voxels of one frame's hull on ``grid`` (default the coarse
         area grid), before the largest-component step. mattes: (K, H, W) or K (H_k, W_k)."""
         g = self.area.grid if grid is None else grid
-        req = self._required([g])
-        fg = multi_channel_volume_batch([mattes], self.cameras, g, self.threshold, num_threads=self.num_threads)
+        step = self.steps[0] if grid is None else 1
+        req = self._required([g], step)
+        fg = multi_channel_volume_batch([self._decimate(mattes, step)], self._cameras_at(step), g, self.threshold, num_threads=self.num_threads)
         return fg[0].sum(axis=0, dtype=np.uint8) >= req[0]
 
     # --- public --------------------------------------------------------------------------------
@@ -353,20 +434,21 @@ class HullCenterer:
             return []
         coarse = self.area.grid
         if self._coarse_required is None:
-            self._coarse_required = self._required([coarse])
-        first = self._carve(frames, [coarse] * n, self._coarse_required)
+            self._coarse_required = self._required([coarse], self.steps[0])
+        first = self._carve(frames, [coarse] * n, self._coarse_required, self.steps[0])
         centres: list[np.ndarray | None] = [c if k else None for c, k in first]
         counts = [k for _, k in first]
         refined = [False] * n
-        if self.refine:
-            todo = [f for f in range(n) if counts[f] > 0]
-            if todo:
-                grids = [VoxelGrid(tuple(centres[f]), 0.0, self.refine_resolution, self.refine_voxel_size) for f in todo]  # type: ignore[arg-type]
-                req = self._required(grids)
-                fine = self._carve([frames[f] for f in todo], grids, req)
-                for f, (c, k) in zip(todo, fine):
-                    if k > 0:
-                        centres[f], counts[f], refined[f] = c, k, True
+        todo = [f for f in range(n) if counts[f] > 0] if self.refine else []
+        for _ in range(self.refine_iterations):
+            if not todo:
+                break
+            grids = [VoxelGrid(tuple(centres[f]), 0.0, self.refine_resolution, self.refine_voxel_size) for f in todo]  # type: ignore[arg-type]
+            req = self._required(grids, self.steps[1])
+            fine = self._carve([frames[f] for f in todo], grids, req, self.steps[1])
+            for f, (c, k) in zip(todo, fine):
+                if k > 0:
+                    centres[f], counts[f], refined[f] = c, k, True
         out: list[CenterResult] = []
         prev = None if previous is None else np.asarray(previous, dtype=np.float64).reshape(3)
         for f in range(n):
