@@ -326,3 +326,18 @@ def df_cli(argv: list[str]) -> int:
     from deepfuse.cli import main
 
     return main(argv)
+
+
+def test_camera_subset(root, tmp_path):
+    out = tmp_path / "sub"
+    cv.convert(root, out, cfg(center="gt", cameras=(1, 3, 5, 7), max_frames=2), subjects=4, sequences="acting1", progress=False)
+    ds = TotalCapture(root)
+    seq = ds.open(4, "acting1")
+    data = ShardDataset(out, float_dtype=np.float64)
+    assert len(data.cameras) == 4 and [c.name for c in data.cameras] == ["cam1", "cam3", "cam5", "cam7"]
+    for i in range(2):
+        it = data[i]
+        assert it["mcv"].shape == (4, 64, 64, 64) and it["joint_visible"].shape == (4, 21)
+        cams = [ds.cameras[k] for k in (0, 2, 4, 6)]
+        expect = df.multi_channel_volume(seq.mattes(i)[[0, 2, 4, 6]], cams, data.grid(i))
+        np.testing.assert_array_equal(it["mcv"], expect)

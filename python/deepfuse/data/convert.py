@@ -106,6 +106,7 @@ class ConvertConfig:
     hull_miss_tolerance: int = 1
     hull_refine: bool = True
     hull_statistic: str = "centroid"
+    hull_floor: float | None = 0.0
 
     def validate(self) -> "ConvertConfig":
         c = self
@@ -137,6 +138,7 @@ class ConvertConfig:
         c.resolution, c.stride, c.frames_per_shard, c.batch = int(c.resolution), int(c.stride), int(c.frames_per_shard), int(c.batch)
         c.voxel_size, c.threshold = float(c.voxel_size), float(c.threshold)
         c.max_frames = None if c.max_frames is None else int(c.max_frames)
+        c.hull_floor = None if c.hull_floor is None else float(c.hull_floor)
         c.cameras = None if c.cameras is None else tuple(int(k) for k in c.cameras)
         return c
 
@@ -237,6 +239,7 @@ def _centerer(cams: list[Camera], cfg: ConvertConfig, threads: int | None) -> Hu
             miss_tolerance=cfg.hull_miss_tolerance,
             refine=cfg.hull_refine,
             statistic=cfg.hull_statistic,
+            floor=cfg.hull_floor,
             num_threads=threads,
         )
         _CENTERERS[key] = hc
@@ -773,6 +776,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     v.add_argument("--distortion", default=d.distortion, choices=["apply", "ignore"], help="use the calibration's distortion")
     v.add_argument("--hull-side", type=float, default=None, help="side of the coarse hull area in mm (default from the cameras)")
     v.add_argument("--hull-resolution", type=int, default=d.hull_resolution, help="voxels per side of the coarse hull grid (default 48)")
+    v.add_argument("--hull-floor", default="0", help="floor height in mm below which the hull is cut ('none': no cut; default 0)")
     v.add_argument("--hull-statistic", default=d.hull_statistic, choices=["centroid", "bbox"], help="hull centre statistic")
     v.add_argument("--hull-min-views", type=int, default=d.hull_min_views)
     v.add_argument("--hull-miss-tolerance", type=int, default=d.hull_miss_tolerance)
@@ -811,12 +815,14 @@ def run_cli(args: argparse.Namespace) -> int:
             hull_side=args.hull_side,
             hull_resolution=args.hull_resolution,
             hull_statistic=args.hull_statistic,
+            hull_floor=None if str(args.hull_floor).lower() == "none" else float(args.hull_floor),
             hull_min_views=args.hull_min_views,
             hull_miss_tolerance=args.hull_miss_tolerance,
             hull_refine=not args.no_hull_refine,
         )
         shard = _parse_shard(args.shard)
-    except DeepfuseError as exc:
+        cfg.validate()
+    except (DeepfuseError, ValueError) as exc:
         print(f"deepfuse convert: {exc}", file=sys.stderr)
         return 2
     old = signal.getsignal(signal.SIGTERM)
