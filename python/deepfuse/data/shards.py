@@ -572,6 +572,12 @@ class ShardDataset:
         return [Camera.from_dict(d) for d in self.config.get("cameras", [])]
 
     @property
+    def center_mode(self) -> str | None:
+        """The grid-centre mode the shards were made with (``"hull"``, ``"gt"``, ``"gt_bbox"``)."""
+        v = self.config.get("center_mode", self.config.get("center"))
+        return v if isinstance(v, str) else None
+
+    @property
     def resolution(self) -> int:
         return int(self.config.get("grid", {}).get("resolution", 64))
 
