@@ -445,3 +445,48 @@ def test_downscaled_mattes_get_scaled_cameras(tree: Path):
     text = "\n".join(seq.mismatches)
     assert "camera scaled by 0.5" in text and "not a uniform scale" in text
     assert seq.frame(0).cameras[0].image_size == (32, 24)
+
+
+def test_torch_dataloader_workers(tree: Path):
+    torch = pytest.importorskip("torch")
+    from torch.utils.data import ConcatDataset, DataLoader
+
+    mdir = tree / "mattes" / "S1" / "acting1"
+    for k in (1, 2):
+        make_video(mdir / f"TC_S1_acting1_cam{k}.mp4", bar_frames(3))
+    seq = tc.TotalCapture(tree).open(1, "acting1")
+    seq.frame(0)  # an open decoder in the parent must not break the workers
+    dl = DataLoader(ConcatDataset([seq]), batch_size=2, num_workers=2, collate_fn=tc.collate_frames, timeout=60)
+    batches = list(dl)
+    assert [b["index"].tolist() for b in batches] == [[0, 1], [2]]
+    b = batches[0]
+    assert b["mattes"].shape == (2, 2, 48, 64) and b["mattes"].dtype == torch.uint8
+    assert b["bone_quats"].shape == (2, 13, 4) and b["joints"].dtype == torch.float32
+    assert [bar_index(m) for m in b["mattes"][:, 0].numpy()] == [0, 1]
+    np.testing.assert_allclose(b["joints"][0].numpy(), seq.joints[0], rtol=1e-6)
+
+
+@pytest.mark.parametrize("codec,pix_fmt", [("libx264", "yuv420p"), ("mjpeg", "yuvj420p"), ("ffv1", "gray"), ("png", "rgb24")])
+def test_frame_to_gray_matches_pyav(tmp_path: Path, codec: str, pix_fmt: str):
+    import av
+
+    from deepfuse.data.mattes import frame_to_gray
+
+    p = tmp_path / ("g.mov" if codec == "png" else "g.mkv")
+    ramp = np.tile((np.arange(64) * 4).astype(np.uint8), (48, 1))
+    with av.open(str(p), "w") as out:
+        st = out.add_stream(codec, rate=60)
+        st.width, st.height, st.pix_fmt = 64, 48, pix_fmt
+        if codec == "libx264":
+            st.options = {"crf": "0"}
+        for pkt in st.encode(av.VideoFrame.from_ndarray(ramp, format="gray").reformat(format=pix_fmt)):
+            out.mux(pkt)
+        for pkt in st.encode():
+            out.mux(pkt)
+    with av.open(str(p)) as c:
+        frame = next(c.decode(video=0))
+        ours = frame_to_gray(frame)
+        ref = frame.to_ndarray(format="gray")
+    assert ours.shape == (48, 64) and ours.dtype == np.uint8
+    assert np.abs(ours.astype(int) - ref).max() <= 1
+    assert np.abs(ours.astype(int) - ramp).max() <= 3

@@ -19,6 +19,7 @@ from .totalcapture import (
     IMUData,
     TCSequence,
     TotalCapture,
+    collate_frames,
     joint_subset,
     split_sequences,
 )
@@ -28,6 +29,7 @@ __all__ = [
     "TCSequence",
     "FrameRecord",
     "IMUData",
+    "collate_frames",
     "JOINTS_16",
     "JOINTS_21",
     "SPLITS",

@@ -38,9 +38,29 @@ __all__ = [
     "find_matte_source",
     "count_video_frames",
     "natural_key",
+    "frame_to_gray",
 ]
 
 log = logging.getLogger(__name__)
+
+# Decoders open when the process forks (PyTorch DataLoader workers) must not be used, closed or
+# freed in the child: their codec threads do not exist there and any of those would deadlock.
+# After a fork the child abandons them (keeps a reference forever, never touches them) and every
+# source reopens its file on next use.
+_LIVE_VIDEOS: "weakref.WeakSet[VideoMattes]" = None  # type: ignore[assignment]
+_ABANDONED: list = []
+
+
+def _after_fork_in_child() -> None:
+    for v in list(_LIVE_VIDEOS or ()):
+        v._abandon()
+
+
+import weakref  # noqa: E402
+
+_LIVE_VIDEOS = weakref.WeakSet()
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
 
 VIDEO_EXTENSIONS = (".mp4", ".mkv", ".avi", ".mov", ".webm", ".m4v")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".tif", ".tiff")
@@ -165,7 +185,7 @@ class VideoMattes(MatteSource):
     # --- pickling: never carry an open container into a worker ---------------------------
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        for k in ("_container", "_frames", "_next"):
+        for k in ("_container", "_frames", "_next", "_pid"):
             state.pop(k, None)
         return state
 
@@ -174,11 +194,25 @@ class VideoMattes(MatteSource):
         self._reset_decoder()
 
     def _reset_decoder(self) -> None:
+        self._pid = os.getpid()
+        _LIVE_VIDEOS.add(self)
         self._container = None
         self._frames: Iterator | None = None
         self._next = -1  # index of the frame the open decoder yields next (-1: none open)
 
+    def _abandon(self) -> None:
+        """Forget an open decoder inherited through fork without touching it."""
+        if self._container is not None or self._frames is not None:
+            _ABANDONED.append((self._container, self._frames))
+        self._container = None
+        self._frames = None
+        self._next = -1
+        self._pid = os.getpid()
+
     def close(self) -> None:
+        if getattr(self, "_pid", os.getpid()) != os.getpid():  # inherited through fork
+            self._abandon()
+            return
         if self._container is not None:
             try:
                 self._container.close()
@@ -228,8 +262,7 @@ class VideoMattes(MatteSource):
     # --- decoding --------------------------------------------------------------------------
     @staticmethod
     def _gray(frame) -> np.ndarray:
-        arr = frame.to_ndarray(format="gray")
-        return np.ascontiguousarray(arr, dtype=np.uint8)
+        return frame_to_gray(frame)
 
     def _frame_duration(self, stream) -> float:
         rate = stream.average_rate or stream.guessed_rate or stream.base_rate
@@ -301,6 +334,8 @@ class VideoMattes(MatteSource):
         index = int(index)
         if index < 0 or index >= self.num_frames:
             raise IndexError(f"{self.path}: frame {index} out of range [0, {self.num_frames})")
+        if self._pid != os.getpid():  # forked without the at-fork hook (defensive)
+            self._abandon()
         if self._frames is None or self._next != index:
             self._start_at(index)
         arr = self._next_frame()
@@ -314,6 +349,39 @@ class VideoMattes(MatteSource):
         while i < stop:
             yield self.read(i)
             i += 1
+
+
+#: 8-bit formats whose first plane is the luma, stored row by row.
+_LUMA_FORMATS = {
+    "gray", "yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "yuv440p",
+    "yuvj440p", "yuv411p", "yuv410p", "nv12", "nv21", "nv16", "yuva420p", "yuva444p",
+}  # fmt: skip
+#: Limited-range ("MPEG", 16..235) luma to full range 0..255, as swscale converts to gray.
+_LIMITED_TO_FULL = np.clip(np.round((np.arange(256) - 16) * (255.0 / 219.0)), 0, 255).astype(np.uint8)
+_RGB_FORMATS = {"rgb24": (0, 1, 2), "bgr24": (2, 1, 0), "rgba": (0, 1, 2), "bgra": (2, 1, 0), "argb": (1, 2, 3), "abgr": (3, 2, 1)}
+
+
+def frame_to_gray(frame) -> np.ndarray:
+    """A decoded PyAV video frame -> (H, W) uint8 gray, full range (0 = black, 255 = white).
+
+    For YUV and gray frames the luma plane is read directly (limited-range video expanded to
+    0..255 exactly as ``to_ndarray(format="gray")`` does); this avoids libswscale, whose worker
+    threads do not survive ``fork`` (a swscale context created before a DataLoader forks would
+    deadlock the workers) and is faster. RGB frames use BT.601 luma; other formats fall back to
+    PyAV's conversion.
+    """
+    name = frame.format.name
+    if name in _LUMA_FORMATS:
+        plane = frame.planes[0]
+        h, w = frame.height, frame.width
+        y = np.frombuffer(plane, dtype=np.uint8).reshape(-1, plane.line_size)[:h, :w]
+        full = name == "gray" or name.startswith("yuvj") or int(getattr(frame, "color_range", 0) or 0) == 2
+        return np.ascontiguousarray(y) if full else _LIMITED_TO_FULL[y]
+    if name in _RGB_FORMATS:
+        arr = frame.to_ndarray()
+        r, g, b = (arr[..., i].astype(np.float32) for i in _RGB_FORMATS[name])
+        return np.clip(np.round(0.299 * r + 0.587 * g + 0.114 * b), 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(frame.to_ndarray(format="gray"), dtype=np.uint8)
 
 
 def _prepend(first, rest):

@@ -49,6 +49,7 @@ __all__ = [
     "TCSequence",
     "FrameRecord",
     "IMUData",
+    "collate_frames",
     "QuaternionFormatError",
     "VICON_TO_CANON",
     "Q_VICON_TO_CANON",
@@ -631,6 +632,33 @@ class FrameRecord:
     sequence: str
     index: int
     joint_quats: np.ndarray | None = None
+
+
+def collate_frames(batch: Sequence[FrameRecord]) -> dict[str, Any]:
+    """``collate_fn`` for a torch DataLoader over :class:`TCSequence` / FrameRecords.
+
+    Returns a dict: ``mattes`` (B, K, H, W) uint8, ``bone_quats`` (B, 13, 4) float32, ``joints``
+    (B, 21, 3) float32 mm, ``joint_quats`` (B, 21, 4) float32 or None, ``subject`` / ``index``
+    (B,) int64 as torch tensors; ``sequence`` list of str; ``cameras`` list of per-frame camera
+    lists. Mattes of differing sizes stay a list of per-frame lists of arrays.
+    """
+    import torch
+
+    out: dict[str, Any] = {}
+    mattes = [b.mattes for b in batch]
+    if all(isinstance(m, np.ndarray) for m in mattes) and len({m.shape for m in mattes}) == 1:
+        out["mattes"] = torch.from_numpy(np.stack(mattes))
+    else:
+        out["mattes"] = mattes
+    out["bone_quats"] = torch.from_numpy(np.stack([b.bone_quats for b in batch]).astype(np.float32))
+    out["joints"] = torch.from_numpy(np.stack([b.joints for b in batch]).astype(np.float32))
+    jq = [b.joint_quats for b in batch]
+    out["joint_quats"] = None if any(q is None for q in jq) else torch.from_numpy(np.stack(jq).astype(np.float32))
+    out["subject"] = torch.tensor([b.subject for b in batch], dtype=torch.int64)
+    out["index"] = torch.tensor([b.index for b in batch], dtype=torch.int64)
+    out["sequence"] = [b.sequence for b in batch]
+    out["cameras"] = [b.cameras for b in batch]
+    return out
 
 
 # --- one sequence ---------------------------------------------------------------------------
