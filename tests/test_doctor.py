@@ -189,9 +189,20 @@ def build_tree(root: Path, seed: int = 0) -> Path:
     return root
 
 
-@pytest.fixture(scope="module")
-def clean_tree(tmp_path_factory) -> Path:
-    return build_tree(tmp_path_factory.mktemp("doctor") / "tc")
+def build_synth_tree(root: Path) -> Path:
+    """The same two sequences from the project's synthetic generator (real formats, noise,
+    0-3 frame mismatches between streams)."""
+    synth = pytest.importorskip("deepfuse.synth")
+    if not hasattr(synth, "generate"):
+        pytest.skip("deepfuse.synth.generate not available")
+    synth.generate(root, subjects=(1, 4), sequences={1: ["acting1"], 4: ["walking2"]}, frames=N_FRAMES, seed=3, render_scale=0.1, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module", params=["builder", "synth"])
+def clean_tree(request, tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp(f"doctor_{request.param}") / "tc"
+    return build_tree(root) if request.param == "builder" else build_synth_tree(root)
 
 
 @pytest.fixture()
@@ -216,7 +227,7 @@ def test_clean_tree_passes(clean_tree: Path, tmp_path: Path):
     bad = [i for i in rep.all_issues if i.severity != "info"]
     assert not bad, doctor.format_report(rep, verbose=True)
     for s in rep.sequences:
-        assert s.usable and s.num_usable_frames == N_FRAMES
+        assert s.usable and s.num_usable_frames == s.num_frames >= N_FRAMES
         assert s.metrics["ori_err_median"] < 2.0
         assert s.metrics["dir_spread_median"] < 2.0
         assert s.metrics["reprojection_min"] > 0.9
@@ -224,15 +235,17 @@ def test_clean_tree_passes(clean_tree: Path, tmp_path: Path):
         assert max(s.metrics["gravity_angle_deg"].values()) < 5
     # the reader sees the same numbers
     seq = TotalCapture(clean_tree).open(1, "acting1")
-    assert seq.num_frames == N_FRAMES and seq.mismatches == []
+    assert seq.num_frames == rep.sequence(1, "acting1").num_frames
+    assert all("frame counts differ" in m or "fewer than the longest" in m for m in seq.mismatches)
     # CLI + manifest (atomic write, no temp file left behind)
     from deepfuse.cli import main
 
     out = tmp_path / "m" / "manifest.json"
     assert main(["doctor", str(clean_tree), "--manifest", str(out)]) == 0
     m = json.loads(out.read_text())
-    assert m["summary"]["usable_sequences"] == 2 and m["summary"]["usable_frames"] == 2 * N_FRAMES
-    assert m["sequences"][0]["usable_frames"] == [[0, N_FRAMES]]
+    n = [s.num_frames for s in rep.sequences]
+    assert m["summary"]["usable_sequences"] == 2 and m["summary"]["usable_frames"] == sum(n)
+    assert m["sequences"][0]["usable_frames"] == [[0, n[0]]]
     assert [p.name for p in out.parent.iterdir()] == ["manifest.json"]
 
 
@@ -249,7 +262,7 @@ def test_truncated_matte_video(tree: Path):
     assert "truncated_stream" in s.codes()
     assert any(i.stream == "cam3" for i in s.issues if i.code == "truncated_stream")
     assert s.usable and s.num_usable_frames == N_FRAMES // 3
-    assert s.frame_counts["cam3"] == N_FRAMES // 3 and s.frame_counts["cam1"] == N_FRAMES
+    assert s.frame_counts["cam3"] == N_FRAMES // 3 and s.frame_counts["cam1"] >= N_FRAMES
 
 
 def test_swapped_quaternion_order(tree: Path):
@@ -319,34 +332,13 @@ def test_missing_camera(tree: Path, tmp_path: Path):
 def test_wrong_calibration_is_caught_by_reprojection(tree: Path):
     p = tree / "calibration.cal"
     lines = p.read_text().splitlines()
-    lines[2] = f"{F} {F} {W - 1} {(H - 1) / 2}"  # camera 1 principal point moved half an image
+    width = float(lines[1].split()[3]) + 1
+    fx, fy, cx, cy = lines[2].split()
+    lines[2] = f"{fx} {fy} {float(cx) + width / 2} {cy}"  # camera 1 principal point moved half an image
     p.write_text("\n".join(lines) + "\n")
     s = doctor.diagnose(tree, sequences=[(1, "acting1")]).sequence(1, "acting1")
     assert "reprojection" in s.codes("error")
     assert {i.stream for i in s.issues if i.code == "reprojection"} == {"cam1"}
-
-
-def test_synthetic_generator_tree_is_clean(tmp_path: Path):
-    synth = pytest.importorskip("deepfuse.synth")
-    if not hasattr(synth, "generate"):
-        pytest.skip("deepfuse.synth.generate not available yet")
-    import inspect
-
-    params = inspect.signature(synth.generate).parameters
-    kw = {}
-    for name, val in (("subjects", [1]), ("sequences", ["acting1"]), ("num_frames", 30), ("frames", 30), ("seed", 0)):
-        if name in params:
-            kw[name] = val
-    for name in ("image_size", "resolution"):
-        if name in params:
-            kw[name] = (160, 90)
-    try:
-        synth.generate(tmp_path / "syn", **kw)
-    except TypeError as exc:  # pragma: no cover - API still moving
-        pytest.skip(f"synth.generate signature not understood: {exc}")
-    rep = doctor.diagnose(tmp_path / "syn", sample_frames=4)
-    errors = [i for i in rep.all_issues if i.severity == "error"]
-    assert not errors, doctor.format_report(rep, verbose=True)
 
 
 def test_corrupt_video_is_reported_per_camera(tree: Path):
