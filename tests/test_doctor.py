@@ -351,3 +351,30 @@ def test_corrupt_video_is_reported_per_camera(tree: Path):
     # the other streams were still checked
     assert s.metrics["reprojection"]["cam1"]["on_foreground"] > 0.9
     assert s.metrics["ori_err_median"] < 2.0
+
+
+def test_camera_translation_in_mm_is_flagged(tree: Path, tmp_path: Path):
+    p = tree / "calibration.cal"
+    lines = p.read_text().splitlines()
+    for k in range(8):  # t is the 7th line of each camera block
+        i = 1 + 7 * k + 6
+        lines[i] = " ".join(f"{float(v) * 1000:.6f}" for v in lines[i].split())
+    p.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "m.json"
+    from deepfuse.cli import main
+
+    assert main(["doctor", str(tree), "--no-mattes", "--manifest", str(out)]) == 1
+    m = json.loads(out.read_text())
+    assert {i["code"] for i in m["issues"]} == {"camera_position"}
+    assert "mm instead of metres" in m["issues"][0]["message"]
+    assert m["summary"]["usable_sequences"] == 0 and all(not q["usable"] for q in m["sequences"])
+
+
+def test_cli_json_and_sequence_filter(clean_tree: Path, capsys):
+    from deepfuse.cli import main
+
+    assert main(["doctor", str(clean_tree), "--json", "--no-mattes", "--sequences", "S4:walking2", "--manifest", "-"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert [(q["subject"], q["sequence"]) for q in m["sequences"]] == [(4, "walking2")]
+    assert "reprojection" not in m["sequences"][0]["metrics"]
+    assert not (clean_tree / doctor.MANIFEST_NAME).exists()

@@ -189,7 +189,21 @@ class DoctorReport:
                 return s
         raise KeyError((subject, seq))
 
+    @property
+    def global_error(self) -> bool:
+        """An error that concerns every sequence (calibration, cameras)."""
+        return any(i.severity == "error" for i in self.issues)
+
+    def usable(self, seq: SequenceReport) -> bool:
+        return seq.usable and not self.global_error
+
     def to_dict(self) -> dict:
+        seqs = []
+        for s in self.sequences:
+            d = s.to_dict()
+            if self.global_error and d["usable"]:
+                d.update(usable=False, num_usable_frames=0, usable_frames=[], status="error")
+            seqs.append(d)
         return {
             "format": "deepfuse-doctor-manifest",
             "version": 1,
@@ -197,14 +211,14 @@ class DoctorReport:
             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "summary": {
                 "sequences": len(self.sequences),
-                "usable_sequences": sum(1 for s in self.sequences if s.usable),
-                "usable_frames": sum(s.num_usable_frames for s in self.sequences if s.usable),
+                "usable_sequences": sum(1 for d in seqs if d["usable"]),
+                "usable_frames": sum(d["num_usable_frames"] for d in seqs),
                 "errors": self.count("error"),
                 "warnings": self.count("warning"),
             },
             "issues": [i.to_dict() for i in self.issues],
             "cameras": self.cameras,
-            "sequences": [s.to_dict() for s in self.sequences],
+            "sequences": seqs,
             "thresholds": dict(THRESHOLDS),
         }
 
@@ -783,7 +797,7 @@ def format_report(report: DoctorReport, *, verbose: bool = False) -> str:
         rp = s.metrics.get("reprojection_min")
         lines.append(
             f"{f'S{s.subject} {s.sequence}':<16} {s.status.upper():<8} {s.num_frames:>7} "
-            f"{(s.num_usable_frames if s.usable else 0):>7} {mm:>14} {_fmt(s.metrics.get('ori_err_median')):>10} "
+            f"{(s.num_usable_frames if report.usable(s) else 0):>7} {mm:>14} {_fmt(s.metrics.get('ori_err_median')):>10} "
             f"{_fmt(s.metrics.get('dir_spread_median')):>10} {(_fmt(100 * rp, 0) + '%') if rp is not None and math.isfinite(rp) else '-':>7} "
             f"{_fmt(s.metrics.get('stature_mm'), 0):>8}"
         )
@@ -804,7 +818,7 @@ def format_report(report: DoctorReport, *, verbose: bool = False) -> str:
             where = f"S{i.subject} {i.sequence}: " if i.subject is not None else ""
             lines.append(f"  [{i.severity.upper():<7}] {i.code:<20} {where}{i.message}")
     n_err, n_warn = report.count("error"), report.count("warning")
-    usable = sum(1 for s in report.sequences if s.usable)
+    usable = sum(1 for s in report.sequences if report.usable(s))
     lines += ["", f"{len(report.sequences)} sequences, {usable} usable, {n_err} errors, {n_warn} warnings"]
     return "\n".join(lines)
 
