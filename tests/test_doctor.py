@@ -224,7 +224,7 @@ def _rewrite_floats(path: Path, fn) -> None:
 def test_clean_tree_passes(clean_tree: Path, tmp_path: Path):
     rep = doctor.diagnose(clean_tree)
     assert [(s.subject, s.sequence) for s in rep.sequences] == [(1, "acting1"), (4, "walking2")]
-    bad = [i for i in rep.all_issues if i.severity != "info"]
+    bad = [i for i in rep.all_issues() if i.severity != "info"]
     assert not bad, doctor.format_report(rep, verbose=True)
     for s in rep.sequences:
         assert s.usable and s.num_usable_frames == s.num_frames >= N_FRAMES

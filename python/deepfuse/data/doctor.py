@@ -172,16 +172,16 @@ class DoctorReport:
     sequences: list[SequenceReport] = field(default_factory=list)
     cameras: list[dict] = field(default_factory=list)
 
-    @property
     def all_issues(self) -> list[Issue]:
+        """Global issues followed by every sequence's issues."""
         return list(self.issues) + [i for s in self.sequences for i in s.issues]
 
     def count(self, severity: str) -> int:
-        return sum(1 for i in self.all_issues if i.severity == severity)
+        return sum(1 for i in self.all_issues() if i.severity == severity)
 
     def codes(self, min_severity: str = "warning") -> set[str]:
         lo = SEVERITIES.index(min_severity)
-        return {i.code for i in self.all_issues if SEVERITIES.index(i.severity) >= lo}
+        return {i.code for i in self.all_issues() if SEVERITIES.index(i.severity) >= lo}
 
     def sequence(self, subject: int, seq: str) -> SequenceReport:
         for s in self.sequences:
@@ -811,7 +811,7 @@ def format_report(report: DoctorReport, *, verbose: bool = False) -> str:
             if rp:
                 lines.append(f"S{s.subject} {s.sequence} joints on foreground per camera:")
                 lines.append("  " + "  ".join(f"{k} {100 * v['on_foreground']:.0f}%" if math.isfinite(v["on_foreground"]) else f"{k} -" for k, v in rp.items()))
-    shown = [i for i in report.all_issues if verbose or i.severity != "info"]
+    shown = [i for i in report.all_issues() if verbose or i.severity != "info"]
     if shown:
         lines += ["", "issues:"]
         for i in shown:
