@@ -1125,6 +1125,16 @@ def train(
         if distributed:
             torch.distributed.destroy_process_group()
         raise KeyboardInterrupt
+    if val_loader is not None and (not history or history[-1].get("step") != int(state["global_step"]) or "val_mpjpe_stage2" not in history[-1]):
+        v = run_val()  # the final weights are always validated
+        assert v is not None
+        last_val = v
+        rec = {"step": int(state["global_step"]), "epoch": int(state["epoch"]), **{f"val_{k}": x for k, x in v.items() if k != "num_samples"}}
+        metrics.write(rec)
+        history.append(rec)
+        log(f"final: val MPJPE stage 1 {v['mpjpe_stage1']:.1f} mm, stage 2 {v['mpjpe_stage2']:.1f} mm (grid-centre baseline {v['baseline_grid_centre']:.1f} mm)")
+    elif last_val is None and history and "val_mpjpe_stage2" in history[-1]:
+        last_val = {k[4:]: x for k, x in history[-1].items() if k.startswith("val_")}
 
     summary: dict[str, Any] = {
         "name": cfg["name"],
@@ -1160,7 +1170,7 @@ def train(
         except Exception as exc:  # plotting must never lose a finished run
             log(f"could not plot the training curves: {type(exc).__name__}: {exc}")
         _atomic_text(out / "summary.json", json.dumps(summary, indent=2, default=str) + "\n")
-        if last_val is not None:
+        if last_val:
             log(f"done: {summary['global_step']} steps in {summary['seconds']:.0f} s "
                 f"({summary['samples_per_s'] or 0:.1f} samples/s); val MPJPE stage 2 {last_val['mpjpe_stage2']:.1f} mm; weights {summary['weights']}")  # fmt: skip
     if distributed:

@@ -1,0 +1,420 @@
+"""``deepfuse demo``: the whole pipeline on synthetic data, end to end, with a report.
+
+Stages (each prints its progress and timing; outputs under ``--out``, default ``runs/demo``)::
+
+    1. synth     deepfuse.synth.generate      -> data/            (TotalCapture layout, 5 subjects)
+    2. doctor    deepfuse.data.doctor         -> data/doctor_manifest.json
+    3. convert   deepfuse.data.convert        -> shards/train_gt, shards/test_gt, shards/test_hull
+    4. train     deepfuse.train (small)       -> train_vision/, train_fusion/   (vision-only, fusion)
+    5. evaluate  deepfuse.evaluation          -> eval_hull/, eval_gt/            (both models)
+    6. report                                 -> report.md  (tables + plots)
+
+Training uses ground-truth grid centring with whole-voxel centre jitter (``data.max_shift``),
+quarter-turn yaw augmentation and Random Shut; evaluation is on the test sequences of all five
+subjects (S1-S3 seen, S4-S5 unseen), with the grid centred on the visual hull (the realistic
+setting) and, for comparison, on the ground-truth root. The report states every number as it
+comes out, next to the error of predicting every joint at the grid centre.
+
+``--quick`` runs a tiny version (two subjects, a few dozen frames, a few dozen training steps)
+in about a minute: a smoke test of the pipeline, not a result. Re-running with the same
+``--out`` and settings resumes (finished stages are skipped); ``--fresh`` starts over.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import os
+import platform
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = ["DemoSettings", "run_demo", "configure_parser", "run_cli"]
+
+log = logging.getLogger(__name__)
+
+
+class DemoSettings:
+    """What the demo runs. ``full`` (default) or ``quick``; everything derives from ``seed``."""
+
+    def __init__(self, quick: bool = False, seed: int = 0) -> None:
+        self.quick = bool(quick)
+        self.seed = int(seed)
+        if quick:
+            self.subjects = (1, 4)
+            self.sequences: Any = {1: ["walking1", "acting1", "walking2"], 4: ["walking2"]}
+            self.frames = 40
+            self.render_scale = 0.125
+            self.train_steps = 24
+            self.epochs = 2
+            self.eval_stride = 2
+            self.val_max_samples = 16
+            self.checkpoint_every = 12
+        else:
+            self.subjects = (1, 2, 3, 4, 5)
+            self.sequences = "demo"  # S1-S3: rom1, walking1, freestyle1, acting1 (train) + test; S4-S5: test
+            self.frames = 200
+            self.render_scale = 0.25
+            self.train_steps = None  # epochs decide
+            self.epochs = 3
+            self.eval_stride = 2
+            self.val_max_samples = 160
+            self.checkpoint_every = 200
+
+    def to_dict(self) -> dict:
+        return {k: (v if not isinstance(v, tuple) else list(v)) for k, v in self.__dict__.items()}
+
+    def key(self, stage: str) -> str:
+        return hashlib.sha256(json.dumps([stage, self.to_dict()], sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _fmt_s(s: float) -> str:
+    return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min"
+
+
+class _State:
+    """``demo_state.json``: which stages finished with which settings (for resuming)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.data: dict = {}
+        if path.exists():
+            try:
+                self.data = json.loads(path.read_text())
+            except json.JSONDecodeError:
+                self.data = {}
+
+    def done(self, stage: str, key: str) -> dict | None:
+        rec = self.data.get(stage)
+        return rec if isinstance(rec, dict) and rec.get("key") == key else None
+
+    def mark(self, stage: str, key: str, **info: Any) -> None:
+        self.data[stage] = {"key": key, **info}
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        tmp.write_text(json.dumps(self.data, indent=2, default=str))
+        os.replace(tmp, self.path)
+
+
+def _machine() -> str:
+    import torch
+
+    try:
+        cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), platform.processor())
+    except OSError:
+        cpu = platform.processor() or "unknown CPU"
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return f"{cpu}, {os.cpu_count()} logical cores, {gpu}; Python {platform.python_version()}, torch {torch.__version__}"
+
+
+def _frame_errors(pred: np.ndarray, gt: np.ndarray, joints: Any = None) -> np.ndarray:
+    sel = slice(None) if joints is None else list(joints)
+    return np.linalg.norm(pred[:, sel] - gt[:, sel], axis=-1).mean(axis=1)
+
+
+def _cell(v: float | None) -> str:
+    return "-" if v is None or not np.isfinite(v) else f"{v:.1f}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|"]
+    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+#: report rows: (label, method in the evaluation)
+_ROWS = (
+    ("grid centre (baseline: every joint at the grid centre)", "grid_centre"),
+    ("stage 1, vision-only model", "stage1_vision"),
+    ("stage 2, vision-only model", "stage2_vision"),
+    ("stage 1, fusion model", "stage1_fusion"),
+    ("stage 2, fusion model (vision + IMU)", "stage2_fusion"),
+)
+
+
+def _tables(npz: dict[str, np.ndarray], title_centre: str) -> dict[str, Any]:
+    """Numbers for the report from one evaluation's predictions.npz (MPJPE, mm, 21 joints)."""
+    from .data.totalcapture import SEEN_SUBJECTS
+    from .metrics import pa_mpjpe
+    from .skeleton import TC_EVAL16
+
+    gt = npz["gt"]
+    subj = np.array([int(str(s).lstrip("Ss")) for s in npz["subject"]])
+    unseen = ~np.isin(subj, SEEN_SUBJECTS)
+    partial = npz["partial"].astype(bool)
+    out: dict[str, Any] = {"n": int(gt.shape[0]), "n_unseen": int(unseen.sum()), "n_seen": int((~unseen).sum()),
+                           "n_unseen_partial": int((unseen & partial).sum()), "n_unseen_full": int((unseen & ~partial).sum()),
+                           "methods": {}}  # fmt: skip
+    for _, m in _ROWS:
+        key = f"pred_{m}"
+        if key not in npz:
+            continue
+        p = npz[key]
+        e21 = _frame_errors(p, gt)
+        e16 = _frame_errors(p, gt, TC_EVAL16)
+        pa = pa_mpjpe(p[unseen], gt[unseen]).mean(axis=1) if unseen.any() else np.zeros(0)
+
+        def mean(x: np.ndarray, mask: np.ndarray) -> float | None:
+            return float(x[mask].mean()) if mask.any() else None
+
+        out["methods"][m] = {
+            "unseen_21": mean(e21, unseen), "unseen_16": mean(e16, unseen), "unseen_pa_21": float(pa.mean()) if pa.size else None,
+            "seen_21": mean(e21, ~unseen), "all_21": float(e21.mean()),
+            "unseen_full_21": mean(e21, unseen & ~partial), "unseen_partial_21": mean(e21, unseen & partial),
+            "all_full_21": mean(e21, ~partial), "all_partial_21": mean(e21, partial),
+        }  # fmt: skip
+    return out
+
+
+def _write_report(out: Path, s: DemoSettings, timings: dict[str, float], info: dict[str, Any]) -> Path:
+    hull, gt = info["tables"]["hull"], info["tables"]["gt"]
+    L: list[str] = []
+    L.append("# deepfuse demo report" + (" (quick smoke run: tiny data, not a result)" if s.quick else ""))
+    L.append("")
+    L.append(f"Synthetic data only (generated by `deepfuse.synth`, seed {s.seed}); small CPU model (`DeepFuseConfig.small`: "
+             f"32^3 input of 70 mm pooled from 64^3 of 35 mm, 16^3 heatmaps), short training. Numbers are what this run measured; "
+             "they are not comparable with the paper's real-TotalCapture results (28.9 mm fusion / 32.7 mm vision-only).")  # fmt: skip
+    L.append("")
+    L.append(f"Machine: {info['machine']}. Total time: {_fmt_s(sum(timings.values()))} "
+             f"({', '.join(f'{k} {_fmt_s(v)}' for k, v in timings.items())}).")  # fmt: skip
+    L.append("")
+    d = info["data"]
+    L.append(f"Data: {d['frames']} frames at 60 Hz, {d['subjects']} subjects, 8 cameras at {d['image']} px "
+             f"(doctor: {d['doctor_errors']} errors, {d['doctor_warnings']} warnings). Training: {d['train_frames']} frames "
+             f"(S1-S3, training sequences); test: {d['test_frames']} frames (test sequences of S1-S5; every "
+             f"{s.eval_stride}nd frame evaluated: {hull['n']} frames, {hull['n_unseen']} of the unseen subjects S4-S5).")  # fmt: skip
+    L.append("")
+    L.append("## MPJPE on unseen subjects (S4, S5), grid centred on the visual hull")
+    L.append("")
+    L.append(f"Mean per-joint position error in mm, world frame, over {hull['n_unseen']} frames; 21 and 16 joints; PA = after "
+             "per-frame similarity alignment (Procrustes) to the ground truth.")  # fmt: skip
+    L.append("")
+    rows = []
+    for lab, m in _ROWS:
+        r = hull["methods"].get(m)
+        if r:
+            rows.append([lab, _cell(r["unseen_21"]), _cell(r["unseen_16"]), _cell(r["unseen_pa_21"])])
+    L.append(_table(["method", "MPJPE 21", "MPJPE 16", "PA-MPJPE 21"], rows))
+    L.append("")
+    L.append("## Full vs partial frames (unseen subjects, hull centring)")
+    L.append("")
+    L.append(f"Partial: some joint projects outside some camera's image ({hull['n_unseen_partial']} partial, "
+             f"{hull['n_unseen_full']} full frames). MPJPE 21 joints, mm.")  # fmt: skip
+    L.append("")
+    rows = [[lab, _cell(hull["methods"][m]["unseen_full_21"]), _cell(hull["methods"][m]["unseen_partial_21"])] for lab, m in _ROWS if m in hull["methods"]]
+    L.append(_table(["method", "full frames", "partial frames"], rows))
+    L.append("")
+    L.append("## Grid centre: visual hull vs ground-truth root (unseen subjects)")
+    L.append("")
+    L.append("`hull`: centroid of a coarse visual hull carved from the mattes (usable live). `gt`: the ground-truth Hips joint "
+             "(what the authors' code did; needs ground truth, for reproduction only). MPJPE 21 joints, mm.")  # fmt: skip
+    L.append("")
+    rows = [[lab, _cell(hull["methods"][m]["unseen_21"]), _cell(gt["methods"].get(m, {}).get("unseen_21"))] for lab, m in _ROWS if m in hull["methods"]]
+    L.append(_table(["method", "hull centring", "gt centring"], rows))
+    L.append("")
+    L.append("## Seen vs unseen subjects (hull centring)")
+    L.append("")
+    rows = [[lab, _cell(hull["methods"][m]["seen_21"]), _cell(hull["methods"][m]["unseen_21"])] for lab, m in _ROWS if m in hull["methods"]]
+    L.append(_table(["method", f"seen S1-S3 ({hull['n_seen']} frames)", f"unseen S4-S5 ({hull['n_unseen']} frames)"], rows))
+    L.append("")
+    L.append("## Training")
+    L.append("")
+    rows = []
+    for lab in ("vision", "fusion"):
+        t = info["train"][lab]
+        v0, v1 = t.get("val_initial") or {}, t.get("val") or {}
+        rows.append([lab, str(t["global_step"]), f"{t['samples_per_s'] or 0:.1f}", _fmt_s(t["seconds"]),
+                     _cell(v0.get("mpjpe_stage2")), _cell(v1.get("mpjpe_stage1")), _cell(v1.get("mpjpe_stage2")),
+                     _cell(v1.get("baseline_grid_centre"))])  # fmt: skip
+    L.append(f"Validation during training: {s.val_max_samples} frames of the seen subjects' test sequences, hull centring "
+             "(monitoring only: the final weights are evaluated, no checkpoint is selected on it).")  # fmt: skip
+    L.append("")
+    L.append(_table(["model", "steps", "samples/s", "time", "val MPJPE before", "val stage 1 after", "val stage 2 after", "grid-centre baseline"], rows))
+    L.append("")
+    for lab in ("vision", "fusion"):
+        p = info["train"][lab].get("curves")
+        if p:
+            L.append(f"![training curves, {lab}]({os.path.relpath(p, out)})")
+            L.append("")
+    L.append("## Plots (hull centring)")
+    L.append("")
+    for key, cap in (("per_joint_tc21", "per-joint error, 21 joints"), ("skeletons", "3D skeletons: ground truth (black), vision-only and fusion"),
+                     ("mcv_slices", "MCV slices beside the mattes")):  # fmt: skip
+        p = info["eval_files"].get(key)
+        if p:
+            L.append(f"![{cap}]({os.path.relpath(p, out)})")
+            L.append("")
+    for key, p in info["eval_files"].items():
+        if key.startswith("sequence_"):
+            L.append(f"![per-frame error along {key[9:].replace('_', ' ')} (partial frames shaded)]({os.path.relpath(p, out)})")
+            L.append("")
+    L.append("## Files")
+    L.append("")
+    L.append("- full evaluation (every breakdown, PA-MPJPE, per joint, per sequence/action/subject): `eval_hull/report.md`, "
+             "`eval_hull/metrics.json`, `eval_hull/metrics.csv` (and `eval_gt/` for ground-truth centring)")  # fmt: skip
+    L.append("- weights: `train_fusion/model.safetensors`, `train_vision/model.safetensors` (config in the safetensors metadata)")
+    L.append("- data: `data/` (TotalCapture layout), `data/doctor_manifest.json`, shards in `shards/`")
+    L.append("")
+    p = out / "report.md"
+    p.write_text("\n".join(L) + "\n", encoding="utf-8")
+    return p
+
+
+def run_demo(
+    out: str | os.PathLike = "runs/demo",
+    *,
+    quick: bool = False,
+    seed: int = 0,
+    fresh: bool = False,
+    progress: bool = True,
+    workers: int | None = None,
+    print_fn: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Run the demo; returns ``{"report": path, "timings": {...}, "tables": {...}, ...}``."""
+    say = print_fn or (lambda m: print(m, flush=True))
+    out = Path(out)
+    if fresh and out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    s = DemoSettings(quick, seed)
+    state = _State(out / "demo_state.json")
+    timings: dict[str, float] = {}
+    info: dict[str, Any] = {"machine": _machine(), "settings": s.to_dict()}
+    logging.getLogger("deepfuse").setLevel(logging.ERROR)
+    t_all = time.perf_counter()
+    say(f"deepfuse demo{' --quick' if quick else ''}: output in {out} (seed {seed})")
+
+    def stage(name: str, n: int, text: str) -> float:
+        say(f"[{n}/6] {text}  (elapsed {_fmt_s(time.perf_counter() - t_all)})")
+        return time.perf_counter()
+
+    # 1. synthetic data ------------------------------------------------------------------------
+    data = out / "data"
+    t0 = stage("synth", 1, "generating a synthetic capture in the TotalCapture layout")
+    key = s.key("synth")
+    rec = state.done("synth", key)
+    if rec is None or not (data / "calibration.cal").exists():
+        from .synth import generate
+
+        g = generate(data, subjects=s.subjects, sequences=s.sequences, frames=s.frames, seed=seed, render_scale=s.render_scale,
+                     progress=progress, workers=workers or 1)  # fmt: skip
+        rec = {"frames": int(g["frames"]), "seconds": float(g["seconds"])}
+        state.mark("synth", key, **rec)
+        say(f"      {g['frames']} frames x 8 cameras in {g['seconds']:.0f} s")
+    else:
+        say("      (already generated)")
+    timings["synth"] = time.perf_counter() - t0
+
+    # 2. doctor --------------------------------------------------------------------------------
+    t0 = stage("doctor", 2, "checking the dataset (deepfuse doctor)")
+    from .data.doctor import diagnose, write_manifest
+
+    rep = diagnose(data, sample_frames=4, progress=progress)
+    write_manifest(rep, data / "doctor_manifest.json")
+    n_err, n_warn = rep.count("error"), rep.count("warning")
+    say(f"      {len(rep.sequences)} sequences: {n_err} errors, {n_warn} warnings (manifest: {data / 'doctor_manifest.json'})")
+    if n_err:
+        for i in rep.all_issues():
+            if i.severity == "error":
+                say(f"      error: {i.message}")
+        raise RuntimeError(f"deepfuse demo: the doctor found {n_err} errors in the generated data; see {data / 'doctor_manifest.json'}")
+    timings["doctor"] = time.perf_counter() - t0
+
+    # 3. convert -------------------------------------------------------------------------------
+    t0 = stage("convert", 3, "converting to shards: training split (gt centring), test split (gt and hull centring)")
+    from .data.convert import ConvertConfig, convert
+
+    shards = out / "shards"
+    conv: dict[str, Any] = {}
+    for name, split, centre in (("train_gt", "train", "gt"), ("test_gt", "test", "gt"), ("test_hull", "test", "hull")):
+        r = convert(data, shards / name, ConvertConfig(center=centre), split=split, progress=progress)
+        conv[name] = int(r["frames"])
+        say(f"      {name}: {r['frames']} frames ({r['converted_frames']} converted, {r['skipped_frames']} already done) in {r['seconds']:.0f} s")
+    timings["convert"] = time.perf_counter() - t0
+
+    # 4. train ---------------------------------------------------------------------------------
+    t0 = stage("train", 4, "training the small model, vision-only and fusion")
+    from .train import train
+
+    info["train"] = {}
+    for lab in ("vision", "fusion"):
+        ov: dict[str, Any] = {
+            "seed": seed, "data.train": str(shards / "train_gt"), "data.val": str(shards / "test_hull"),
+            "data.val_sequences": "test_seen", "data.val_max_samples": s.val_max_samples, "train.epochs": s.epochs,
+            "train.checkpoint_every": s.checkpoint_every, "train.progress": progress,
+        }  # fmt: skip
+        if s.quick:
+            ov.update({"train.max_steps": s.train_steps, "optim.lr_step_epochs": 1})
+        run_dir = out / f"train_{lab}"
+        key = s.key(f"train_{lab}")
+        rec = state.done(f"train_{lab}", key)
+        if rec is not None and (run_dir / "model.safetensors").exists():
+            say(f"      {lab}: already trained")
+            info["train"][lab] = rec["summary"]
+            continue
+        say(f"      {lab}: preset demo_small_{lab}")
+        summ = train(f"demo_small_{lab}", overrides=ov, out_dir=run_dir, resume="auto", progress=progress,
+                     log=lambda m: say("      " + m))  # fmt: skip
+        keep = {k: summ.get(k) for k in ("global_step", "samples_per_s", "seconds", "train_seconds", "val", "val_initial", "weights", "curves")}
+        info["train"][lab] = keep
+        state.mark(f"train_{lab}", key, summary=keep)
+    timings["train"] = time.perf_counter() - t0
+
+    # 5. evaluate ------------------------------------------------------------------------------
+    t0 = stage("evaluate", 5, "evaluating both models on the test sequences (hull and gt centring)")
+    from .evaluation import evaluate_checkpoint
+
+    info["tables"] = {}
+    for centre in ("hull", "gt"):
+        res = evaluate_checkpoint(out / "train_fusion" / "model.safetensors", shards / f"test_{centre}", out_dir=out / f"eval_{centre}",
+                                  label="fusion", compare={"vision": out / "train_vision" / "model.safetensors"}, split="test",
+                                  stride=s.eval_stride, plots=(centre == "hull"), progress=progress, mattes_root=data)  # fmt: skip
+        npz = dict(np.load(res["files"]["predictions"]))
+        info["tables"][centre] = _tables(npz, centre)
+        if centre == "hull":
+            info["eval_files"] = res["files"]
+        say(f"      {centre}: {res['num_frames']} frames in {res['seconds']:.0f} s")
+    timings["evaluate"] = time.perf_counter() - t0
+
+    # 6. report --------------------------------------------------------------------------------
+    t0 = stage("report", 6, "writing the report")
+    from .data.totalcapture import TotalCapture
+
+    cams = TotalCapture(data).cameras
+    info["data"] = {"frames": int((state.done("synth", s.key("synth")) or {}).get("frames", 0)), "subjects": len(s.subjects),
+                    "image": f"{cams[0].width}x{cams[0].height}", "doctor_errors": n_err, "doctor_warnings": n_warn,
+                    "train_frames": conv["train_gt"], "test_frames": conv["test_hull"]}  # fmt: skip
+    timings["report"] = time.perf_counter() - t0
+    path = _write_report(out, s, timings, info)
+    (out / "demo_summary.json").write_text(json.dumps({"timings": timings, **info}, indent=2, default=str))
+    total = time.perf_counter() - t_all
+    h = info["tables"]["hull"]["methods"]
+    say("")
+    say(f"unseen subjects, hull centring, MPJPE (21 joints): grid centre {_cell(h.get('grid_centre', {}).get('unseen_21'))} mm, "
+        f"stage 2 vision-only {_cell(h.get('stage2_vision', {}).get('unseen_21'))} mm, "
+        f"stage 2 fusion {_cell(h.get('stage2_fusion', {}).get('unseen_21'))} mm")  # fmt: skip
+    say(f"report: {path}  (total {_fmt_s(total)})")
+    return {"report": str(path), "timings": timings, "total_seconds": total, "tables": info["tables"], "train": info["train"]}
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
+    parser.add_argument("--quick", action="store_true", help="tiny smoke version (about a minute; not a result)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the data, training and augmentation (default 0)")
+    parser.add_argument("--fresh", action="store_true", help="delete --out first instead of resuming finished stages")
+    parser.add_argument("--workers", type=int, default=None, help="processes for data generation (default 1)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    try:
+        run_demo(args.out, quick=args.quick, seed=args.seed, fresh=args.fresh, progress=not args.no_progress, workers=args.workers)
+    except RuntimeError as exc:
+        print(str(exc), file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,358 @@
+"""Tests of the training stack: torch datasets and augmentation (python/deepfuse/data/torch_data.py)
+and the trainer (python/deepfuse/train.py). Small synthetic data, tiny networks, CPU."""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import deepfuse as df
+from deepfuse import quat, skeleton
+from deepfuse.data.torch_data import (
+    MemoryShards,
+    ResumableSampler,
+    ShardTorchDataset,
+    bone_directions_local,
+    local_to_world,
+    pool_mcv,
+    random_shut,
+    rotate_quarter_turns,
+    sample_rng,
+    shift_voxels,
+    world_to_local,
+)
+from deepfuse.train import (
+    apply_overrides,
+    export_safetensors,
+    find_latest_checkpoint,
+    list_presets,
+    load_checkpoint,
+    load_config,
+    load_weights,
+    model_config,
+    train,
+)
+
+#: A tiny network for tests: 16^3 input of 140 mm (pooled from 32^3 of 70 mm), 8^3 heatmaps.
+TINY = dict(
+    preset=None, num_cameras=8, input_resolution=16, voxel_size=140.0, heatmap_resolution=8,
+    stem_channels=8, stem_stride=1, channels=16, channel_increase=8, depth=1, num_blocks=1,
+)  # fmt: skip
+TRAIN_SEQS = [(1, "walking1"), (1, "acting1"), (1, "freestyle1")]
+VAL_SEQS = [(4, "walking2")]
+
+
+@functools.lru_cache(maxsize=None)
+def tiny_capture(base: str) -> tuple[str, MemoryShards, MemoryShards]:
+    """A synthetic TotalCapture-format capture (S1: 3 training sequences, S4: 1 test sequence,
+    64 frames each, 240x135 mattes) and its volumes (32^3 of 70 mm, gt centring) in memory.
+    Cached per base folder so test modules share one copy."""
+    from deepfuse.synth import generate
+
+    root = Path(base) / "tc"
+    if not (root / "calibration.cal").exists():
+        generate(root, subjects=(1, 4), sequences={1: [q for _, q in TRAIN_SEQS], 4: [q for _, q in VAL_SEQS]},
+                 frames=64, seed=1, render_scale=0.125, progress=False)  # fmt: skip
+    logging.getLogger("deepfuse").setLevel(logging.ERROR)
+    tr = MemoryShards.from_totalcapture(root, TRAIN_SEQS, resolution=32, voxel_size=70.0)
+    va = MemoryShards.from_totalcapture(root, VAL_SEQS, resolution=32, voxel_size=70.0, frame_stride=2)
+    return str(root), tr, va
+
+
+@pytest.fixture(scope="session")
+def capture(tmp_path_factory):
+    return tiny_capture(str(tmp_path_factory.getbasetemp() / "tiny_capture"))
+
+
+def tiny_config(**train_kw) -> dict:
+    t = {"epochs": 100, "batch_size": 8, "log_every": 1, "checkpoint_every": 0, "validate_at_start": False, "progress": False}
+    t.update(train_kw)
+    return {"name": "tiny", "seed": 3, "model": dict(TINY), "optim": {"lr": 2e-3, "lr_step_epochs": 100}, "train": t}
+
+
+# ------------------------------------------------------------------------------------------------
+# Frames and exact augmentation
+# ------------------------------------------------------------------------------------------------
+
+
+def test_world_local_round_trip_matches_voxel_grid():
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(5, 21, 3)) * 500
+    c = rng.normal(size=(5, 3)) * 1000
+    y = rng.uniform(-math.pi, math.pi, 5)
+    loc = world_to_local(p, c, y)
+    np.testing.assert_allclose(local_to_world(loc, c, y), p, atol=1e-9)
+    for n in range(5):
+        g = df.VoxelGrid(tuple(c[n]), y[n], 64, 35.0)
+        idx = loc[n] / 35.0 + 31.5
+        np.testing.assert_allclose(g.to_world(idx), p[n], atol=1e-9)
+
+
+def test_bone_directions_local_is_rz_transpose_of_rotated_table():
+    rng = np.random.default_rng(1)
+    q = quat.normalize(rng.normal(size=(4, 13, 4)))
+    y = rng.uniform(-3, 3, 4)
+    got = bone_directions_local(q, y)
+    world = quat.rotate(q, np.broadcast_to(skeleton.IMU_BONE_DIRECTION, (4, 13, 3)))
+    for n in range(4):
+        g = df.VoxelGrid((0, 0, 0), y[n], 8, 1.0)
+        np.testing.assert_allclose(got[n], g.to_grid_frame(world[n]), atol=1e-12)
+    with pytest.raises(ValueError):
+        bone_directions_local(np.zeros((13, 4)), 0.0)
+
+
+def _blob(points: np.ndarray) -> np.ndarray:
+    """An asymmetric solid in world mm (so every rotation of it is distinct)."""
+    x, y, z = points[..., 0], points[..., 1], points[..., 2]
+    return (((x - 300) ** 2 / 4 + (y + 200) ** 2 + (z - 1000) ** 2 < 500**2) & (x > 0.3 * y)).astype(np.uint8)
+
+
+@pytest.mark.parametrize("turns", [1, 2, 3, -1, 5])
+def test_quarter_turn_of_the_sampling_grid_is_exactly_rot90(turns):
+    g0 = df.VoxelGrid((100.0, -50.0, 900.0), 0.3, 16, 100.0)
+    a = _blob(g0.centers())[None]
+    g1 = g0.with_yaw(0.3 + turns * math.pi / 2)
+    b = _blob(g1.centers())[None]
+    vec = np.array([[120.0, -40.0, 7.0]])
+    rot, vec1, yaw1 = rotate_quarter_turns(a, turns, vec, yaw=0.3)
+    np.testing.assert_array_equal(rot, b)
+    np.testing.assert_array_equal(rot, np.rot90(a, -turns, axes=(1, 2)))
+    assert math.isclose(yaw1, g1.yaw, abs_tol=1e-12)
+    # the rotated vector is the same world vector seen from the new grid
+    np.testing.assert_allclose(g1.to_world(vec1 / 100.0 + 7.5), g0.to_world(vec / 100.0 + 7.5), atol=1e-9)
+
+
+def test_quarter_turn_matches_the_voxeliser_for_a_cube_grid():
+    """A yaw of +pi/2 on the grid gives exactly np.rot90 (clockwise on (i, j)) of the yaw-0 MCV."""
+    k = np.array([[510.3, 0, 161.27], [0, 507.9, 118.61], [0, 0, 1.0]])
+
+    def look(c, tgt=(13.1, -7.3, 905.2)):
+        c = np.asarray(c, float)
+        z = (np.asarray(tgt) - c) / np.linalg.norm(np.asarray(tgt) - c)
+        x = np.cross(z, [0, 0, 1.0])
+        x /= np.linalg.norm(x)
+        r = np.stack([x, np.cross(z, x), z])
+        return df.Camera(k, r, -r @ c, image_size=(320, 240))
+
+    cams = [look([3012.7, 101.3, 1003.1]), look([-57.1, 2987.3, 1511.9]), look([-2003.3, -1998.1, 801.7])]
+    yy, xx = np.mgrid[:240, :320]
+    mattes = np.stack([(((xx - 150 - 10 * c) / 60.0) ** 2 + ((yy - 120) / 100.0) ** 2 < 1) for c in range(3)]).astype(np.uint8) * 255
+    g0 = df.VoxelGrid((10.37, 20.11, 900.53), 0.0, 64, 35.0)
+    a = df.multi_channel_volume(mattes, cams, g0)
+    b = df.multi_channel_volume(mattes, cams, g0.with_yaw(math.pi / 2))
+    assert a.sum() > 1000
+    np.testing.assert_array_equal(b, np.rot90(a, -1, axes=(1, 2)))
+    np.testing.assert_array_equal(rotate_quarter_turns(a, 1)[0], b)
+
+
+def test_shift_by_whole_voxels_is_exact():
+    g0 = df.VoxelGrid((100.0, -50.0, 900.0), 0.7, 16, 100.0)
+    a = _blob(g0.centers())[None]
+    n = np.array([2, -1, 3])
+    g1 = g0.with_center(np.asarray(g0.center) + g0.rotation @ (n * 100.0))
+    b = _blob(g1.centers())[None]
+    v = np.array([[10.0, 20.0, 30.0]])
+    s, v1 = shift_voxels(a, n, 100.0, v)
+    # inside the overlap the shifted volume is exact; voxels from outside are zero
+    keep = np.zeros_like(b, dtype=bool)
+    keep[:, : 16 - 2, 1:, : 16 - 3] = True
+    np.testing.assert_array_equal(s[keep], b[keep])
+    assert not s[~keep].any()
+    np.testing.assert_allclose(g1.to_world(v1 / 100.0 + 7.5), g0.to_world(v / 100.0 + 7.5), atol=1e-9)
+
+
+def test_random_shut_zeroes_exactly_one_channel_with_probability_p():
+    mcv = np.ones((8, 4, 4, 4), dtype=np.uint8)
+    n, p = 4000, 0.2
+    shut = []
+    for i in range(n):
+        out, k = random_shut(mcv, sample_rng(7, 0, i), p)
+        zero = [c for c in range(8) if not out[c].any()]
+        assert zero == ([] if k < 0 else [k])
+        assert mcv.all()  # input untouched
+        shut.append(k)
+    shut = np.array(shut)
+    frac = (shut >= 0).mean()
+    assert abs(frac - p) < 4 * math.sqrt(p * (1 - p) / n)  # within 4 sigma
+    counts = np.bincount(shut[shut >= 0], minlength=8)
+    assert counts.min() > 0.5 * counts.mean()  # roughly uniform over cameras
+    # seeded: the same draws again
+    again = [random_shut(mcv, sample_rng(7, 0, i), p)[1] for i in range(50)]
+    assert again == shut[:50].tolist()
+    assert random_shut(mcv, sample_rng(7, 0, 0), 0.0)[1] == -1
+
+
+def test_shard_dataset_augmentation_is_seeded_and_consistent(capture):
+    _, tr, _ = capture
+    ds = ShardTorchDataset(tr, random_shut_p=0.5, max_shift=2, seed=11)
+    s1, s2 = ds[5], ds[5]
+    assert torch.equal(s1["mcv"], s2["mcv"]) and torch.equal(s1["target"], s2["target"])
+    ds.set_epoch(1)
+    assert not torch.equal(ds[5]["target"], s1["target"]) or ds[5]["yaw"] != s1["yaw"]
+    # the target is the world joints seen from the sample's (shifted, turned) grid
+    s = ds[7]
+    loc = world_to_local(s["joints"].numpy(), s["center"].numpy(), s["yaw"])
+    np.testing.assert_allclose(s["target"].numpy(), loc, atol=1e-3)
+    # eval mode returns the stored sample untouched
+    ev = ShardTorchDataset(tr, train=False, random_shut_p=0.5, max_shift=2)
+    e = ev[7]
+    np.testing.assert_array_equal(e["mcv"].numpy(), tr[7]["mcv"])
+    assert e["shut"] == -1 and e["yaw"] == 0.0
+
+
+def test_pool_mcv_mean_and_max():
+    x = torch.zeros(1, 1, 4, 4, 4, dtype=torch.uint8)
+    x[0, 0, 0, 0, 0] = 1
+    assert pool_mcv(x, 2, "mean")[0, 0, 0, 0, 0] == pytest.approx(1 / 8)
+    assert pool_mcv(x, 2, "max")[0, 0, 0, 0, 0] == 1
+    assert pool_mcv(x, 1).dtype == torch.float32
+
+
+def test_resumable_sampler_partitions_and_skips():
+    full = ResumableSampler(10, seed=4)
+    full.set_epoch(2)
+    order = list(full)
+    assert sorted(order) == list(range(10))
+    full.set_start(4)
+    assert list(full) == order[4:] and len(full) == 6
+    parts = [ResumableSampler(10, seed=4, num_replicas=3, rank=r) for r in range(3)]
+    for p in parts:
+        p.set_epoch(2)
+    got = [list(p) for p in parts]
+    assert all(len(g) == 4 for g in got)  # padded to 12 like DistributedSampler
+    assert set(sum(got, [])) == set(range(10))
+    other = ResumableSampler(10, seed=4)
+    other.set_epoch(3)
+    assert list(other) != order
+
+
+# ------------------------------------------------------------------------------------------------
+# Configs
+# ------------------------------------------------------------------------------------------------
+
+
+def test_presets_load_and_extend():
+    names = list_presets()
+    for n in ("demo_small_fusion", "demo_small_vision", "paper_totalcapture"):
+        assert n in names
+    fusion, vision = load_config("demo_small_fusion"), load_config("demo_small_vision")
+    assert not model_config(fusion).vision_only and model_config(vision).vision_only
+    assert vision["optim"] == fusion["optim"] and vision["out_dir"] != fusion["out_dir"]
+    paper = load_config("paper_totalcapture")
+    assert paper["optim"]["lr"] == 1e-5 and paper["optim"]["lr_decay"] == 0.2 and paper["optim"]["lr_step_epochs"] == 5
+    assert load_config("paper_totalcapture_authors_lr")["optim"]["lr"] == 5e-5
+    assert model_config(paper).input_resolution == 64
+    c = load_config("demo_small_fusion", ["train.epochs=2", "optim.lr=1e-4", 'data.train="x"'])
+    assert c["train"]["epochs"] == 2 and c["optim"]["lr"] == 1e-4 and c["data"]["train"] == "x"
+    assert apply_overrides({"a": {"b": 1}}, {"a.c": 2}) == {"a": {"b": 1, "c": 2}}
+    with pytest.raises(ValueError, match="unknown key"):
+        load_config({"train": {"epoch": 3}})
+    with pytest.raises(FileNotFoundError):
+        load_config("no_such_preset")
+
+
+def test_toml_config(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text('extends = "demo_small_fusion"\nname = "t"\n[train]\nepochs = 1\n')
+    c = load_config(p)
+    assert c["name"] == "t" and c["train"]["epochs"] == 1 and c["model"]["preset"] == "small"
+
+
+# ------------------------------------------------------------------------------------------------
+# Training
+# ------------------------------------------------------------------------------------------------
+
+
+def _losses(run: Path) -> list[tuple[int, float]]:
+    recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    return [(r["step"], r["loss"]) for r in recs if "loss" in r]
+
+
+def test_short_training_beats_the_grid_centre_baseline(capture, tmp_path):
+    _, tr, va = capture
+    cfg = tiny_config(max_steps=80, log_every=10, val_every=100)
+    cfg["train"]["validate_at_start"] = True
+    s = train(cfg, out_dir=tmp_path / "run", resume=False,
+              datasets=(ShardTorchDataset(tr, random_shut_p=0.2, max_shift=2), ShardTorchDataset(va, train=False)))  # fmt: skip
+    before, after = s["val_initial"], s["val"]
+    base = after["baseline_grid_centre"]
+    print(f"grid-centre baseline {base:.1f} mm; val MPJPE stage 2 before {before['mpjpe_stage2']:.1f} mm, "
+          f"after 80 steps {after['mpjpe_stage2']:.1f} mm (stage 1 {after['mpjpe_stage1']:.1f} mm)")  # fmt: skip
+    assert before["mpjpe_stage2"] > 0.8 * base  # untrained: no better than the centre
+    assert after["mpjpe_stage2"] < 0.5 * base
+    assert after["mpjpe_stage1"] < 0.6 * base
+    out = tmp_path / "run"
+    for name in ("model.safetensors", "metrics.jsonl", "config.json", "summary.json", "training_curves.png"):
+        assert (out / name).is_file(), name
+
+
+def test_resume_reproduces_the_uninterrupted_losses(capture, tmp_path):
+    _, tr, _ = capture
+    ds = ShardTorchDataset(MemoryShards(tr.items[:36], tr.meta), random_shut_p=0.3, max_shift=2)  # 5 steps/epoch
+    cfg = tiny_config(max_steps=12, checkpoint_every=3)
+    cfg["optim"].update(lr_step_epochs=1, lr_decay=0.5)  # the scheduler changes the lr every epoch
+    a = train(cfg, out_dir=tmp_path / "a", datasets=(ds, None), resume=False)
+    half = apply_overrides(cfg, {"train.max_steps": 7})  # stops mid-epoch 1 (step 2 of 5)
+    b1 = train(half, out_dir=tmp_path / "b", datasets=(ds, None), resume=False)
+    assert b1["global_step"] == 7 and b1["stopped_at_max_steps"]
+    ck = load_checkpoint(find_latest_checkpoint(tmp_path / "b"))
+    assert ck["state"]["global_step"] == 7 and ck["state"]["epoch"] == 1 and ck["state"]["step_in_epoch"] == 2
+    b2 = train(cfg, out_dir=tmp_path / "b", datasets=(ds, None), resume="auto")
+    assert b2["global_step"] == 12
+    la, lb = _losses(tmp_path / "a"), _losses(tmp_path / "b")
+    assert [s for s, _ in la] == list(range(1, 13))
+    assert la == lb  # identical loss sequence, bit for bit
+    wa, _ = load_weights(tmp_path / "a" / "model.safetensors")
+    wb, _ = load_weights(tmp_path / "b" / "model.safetensors")
+    for (ka, va), (kb, vb) in zip(wa.state_dict().items(), wb.state_dict().items()):
+        assert ka == kb and torch.equal(va, vb), ka
+
+
+def test_checkpoints_load_with_weights_only(capture, tmp_path):
+    _, tr, _ = capture
+    ds = ShardTorchDataset(MemoryShards(tr.items[:16], tr.meta))
+    train(tiny_config(max_steps=2, checkpoint_every=1), out_dir=tmp_path / "r", datasets=(ds, None), resume=False)
+    p = find_latest_checkpoint(tmp_path / "r")
+    obj = torch.load(p, weights_only=True)
+    assert obj["state"]["global_step"] == 2 and "optimizer" in obj and "rng" in obj
+    assert len(list((tmp_path / "r" / "checkpoints").glob("step_*.pt"))) <= 2  # keep_checkpoints
+    m, meta = load_weights(p)
+    assert meta["config"]["input_resolution"] == 16 and meta["input"]["pool_factor"] == 2
+
+
+def test_safetensors_round_trip_with_config_metadata(tmp_path):
+    from safetensors import safe_open
+
+    from deepfuse.model import DeepFuse, DeepFuseConfig
+
+    torch.manual_seed(0)
+    cfg = DeepFuseConfig(**{k: v for k, v in TINY.items() if k != "preset"}, vision_only=False, theta=2.5)
+    m = DeepFuse(cfg)
+    with torch.no_grad():  # non-trivial BN statistics
+        for mod in m.modules():
+            if isinstance(mod, torch.nn.BatchNorm3d):
+                mod.running_mean.uniform_(-1, 1)
+                mod.running_var.uniform_(0.5, 2)
+    info = {"mcv_resolution": 32, "mcv_voxel_size": 70.0, "pool_factor": 2, "pooling": "mean",
+            "bone_directions": skeleton.IMU_BONE_DIRECTION.tolist()}  # fmt: skip
+    p = export_safetensors(m, tmp_path / "w.safetensors", info=info, extra={"name": "t", "step": 3})
+    with safe_open(str(p), framework="pt") as f:
+        md = f.metadata()
+    assert json.loads(md["deepfuse_config"]) == cfg.to_dict()
+    m2, meta = load_weights(p)
+    assert meta["config"] == cfg.to_dict() and meta["input"] == info and meta["extra"]["step"] == 3
+    assert m2.config == cfg and not m2.training
+    for (k, v), (k2, v2) in zip(m.state_dict().items(), m2.state_dict().items()):
+        assert k == k2 and torch.equal(v, v2)
+    x = (torch.rand(2, 8, 16, 16, 16) > 0.5).float()
+    d = torch.nn.functional.normalize(torch.randn(2, 13, 3), dim=-1)
+    m.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(m(x, d)["j2"], m2(x, d)["j2"], rtol=0, atol=0)
