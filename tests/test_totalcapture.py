@@ -164,6 +164,8 @@ def test_aux_fields_variant(tree: Path):
         parts = ln.split("\t")
         out.append(ln + ("\t0.1\t0.2\t0.3\t40\t-3\t12" if len(parts) == 8 else ""))
     (tree / "imu/S1/s1_Acting1_Xsens_AuxFields.sensors").write_text("\n".join(out) + "\n")
+    assert tc.TotalCapture(tree).open(1, "acting1").imu_raw.gyro is None  # plain file wins
+    np.testing.assert_allclose(tc.TotalCapture(tree, prefer_aux=True).open(1, "acting1").imu_raw.gyro[0, 0], [0.1, 0.2, 0.3])
     src.unlink()
     imu = tc.TotalCapture(tree).open(1, "Acting1").imu_raw
     np.testing.assert_allclose(imu.gyro[0, 0], [0.1, 0.2, 0.3])

@@ -689,8 +689,10 @@ class TCSequence:
         *,
         require_mattes: bool = False,
         exact_video_count: bool = False,
+        prefer_aux: bool = False,
     ) -> None:
         self.root = Path(root)
+        self.prefer_aux = bool(prefer_aux)
         self.subject = int(subject)
         self.sequence = str(sequence).lower()
         self.cameras = list(cameras)
@@ -728,7 +730,7 @@ class TCSequence:
         """Resolved file paths (None where absent): ``sensors``, ``imu_ref``, ``imu_bone``,
         ``gt_pos``, ``gt_ori``, ``mattes_dir``, ``cam1`` .. ``camK``."""
         if self._paths is None:
-            self._paths = _sequence_paths(self.root, self.subject, self.sequence, len(self.cameras))
+            self._paths = _sequence_paths(self.root, self.subject, self.sequence, len(self.cameras), self.prefer_aux)
         return self._paths
 
     def _require(self, key: str, desc: str) -> Path:
@@ -981,12 +983,14 @@ def _subject_dirs(parent: Path | None) -> dict[int, Path]:
     return out
 
 
-def _imu_files(imu_subject_dir: Path, subject: int, seq: str) -> dict[str, Path | None]:
+def _imu_files(imu_subject_dir: Path, subject: int, seq: str, prefer_aux: bool = False) -> dict[str, Path | None]:
     s = f"s{subject}_{seq}"
     sub = find_ci(imu_subject_dir, seq, kind="dir")
     out: dict[str, Path | None] = {}
+    plain = (f"{s}_Xsens.sensors", f"{seq}_Xsens.sensors")
+    aux = (f"{s}_Xsens_AuxFields.sensors", f"{seq}_Xsens_AuxFields.sensors")
     for key, names in (
-        ("sensors", (f"{s}_Xsens.sensors", f"{s}_Xsens_AuxFields.sensors", f"{seq}_Xsens_AuxFields.sensors", f"{seq}_Xsens.sensors")),
+        ("sensors", aux + plain if prefer_aux else plain + aux),
         ("imu_ref", (f"{s}_calib_imu_ref.txt", f"{seq}_calib_imu_ref.txt", "calib_imu_ref.txt")),
         ("imu_bone", (f"{s}_calib_imu_bone.txt", f"{seq}_calib_imu_bone.txt", "calib_imu_bone.txt")),
     ):
@@ -999,10 +1003,10 @@ def _imu_files(imu_subject_dir: Path, subject: int, seq: str) -> dict[str, Path 
     return out
 
 
-def _sequence_paths(root: Path, subject: int, seq: str, num_cameras: int) -> dict[str, Path | None]:
+def _sequence_paths(root: Path, subject: int, seq: str, num_cameras: int, prefer_aux: bool = False) -> dict[str, Path | None]:
     paths: dict[str, Path | None] = {}
     imu_dir = _subject_dirs(find_ci(root, "imu", kind="dir")).get(subject)
-    paths.update(_imu_files(imu_dir, subject, seq) if imu_dir else {"sensors": None, "imu_ref": None, "imu_bone": None})
+    paths.update(_imu_files(imu_dir, subject, seq, prefer_aux) if imu_dir else {"sensors": None, "imu_ref": None, "imu_bone": None})
     vdir = find_ci(_subject_dirs(find_ci(root, "vicon", kind="dir")).get(subject), seq, kind="dir")
     paths["gt_pos"] = find_ci(vdir, "gt_skel_gbl_pos.txt", kind="file")
     paths["gt_ori"] = find_ci(vdir, "gt_skel_gbl_ori.txt", kind="file")
@@ -1043,6 +1047,9 @@ class TotalCapture:
         by default a missing camera is only reported in ``mismatches`` and raises when its mattes
         are read.
     exact_video_count : count video frames by demuxing rather than from the container's index
+    prefer_aux : read ``*_Xsens_AuxFields.sensors`` (adds gyro and magnetometer) where both it
+        and the plain ``*_Xsens.sensors`` exist; by default the plain file wins and the AuxFields
+        file is used only when it is the only one.
 
     Picklable; everything is read lazily.
     """
@@ -1054,8 +1061,10 @@ class TotalCapture:
         distortion: str = "apply",
         require_mattes: bool = False,
         exact_video_count: bool = False,
+        prefer_aux: bool = False,
     ) -> None:
         self.root = Path(root)
+        self.prefer_aux = bool(prefer_aux)
         if not self.root.is_dir():
             raise FormatError("dataset root is not a folder", self.root)
         self.distortion = distortion
@@ -1112,6 +1121,7 @@ class TotalCapture:
             self.cameras,
             require_mattes=self.require_mattes,
             exact_video_count=self.exact_video_count,
+            prefer_aux=self.prefer_aux,
         )
         p = seq.paths
         if p["gt_pos"] is None and p["sensors"] is None and p["mattes_dir"] is None:
