@@ -260,39 +260,35 @@ quat_unary!(quat_normalize, quat::normalize, [4]);
 quat_unary!(quat_to_matrix, quat::to_matrix, [3, 3]);
 quat_unary!(quat_from_matrix, quat::from_matrix, [4]);
 
-/// Hamilton products of (N, 4) arrays.
-#[pyfunction]
-#[pyo3(signature = (a, b, num_threads=None))]
-fn quat_multiply<'py>(
-    py: Python<'py>,
-    a: PyReadonlyArrayDyn<'py, f64>,
-    b: PyReadonlyArrayDyn<'py, f64>,
-    num_threads: Option<usize>,
-) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
-    let (sa, sb) = (slice(py, "a", &a)?, slice(py, "b", &b)?);
-    let out = py
-        .detach(|| pool::install(threads(num_threads), || quat::multiply(sa, sb)))
-        .and_then(|r| r)
-        .map_err(|e| to_py(py, e))?;
-    into_array(py, vec![out.len() / 4, 4], out)
+macro_rules! quat_binary {
+    ($(#[$doc:meta])* $name:ident, $core:path, $a:literal, $b:literal, $cols:expr) => {
+        $(#[$doc])*
+        #[pyfunction]
+        #[pyo3(signature = (a, b, num_threads=None))]
+        fn $name<'py>(
+            py: Python<'py>,
+            a: PyReadonlyArrayDyn<'py, f64>,
+            b: PyReadonlyArrayDyn<'py, f64>,
+            num_threads: Option<usize>,
+        ) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
+            let (sa, sb) = (slice(py, $a, &a)?, slice(py, $b, &b)?);
+            let out = py
+                .detach(|| pool::install(threads(num_threads), || $core(sa, sb)))
+                .and_then(|r| r)
+                .map_err(|e| to_py(py, e))?;
+            into_array(py, vec![out.len() / $cols, $cols], out)
+        }
+    };
 }
 
-/// Rotate (N, 3) vectors by (N, 4) unit quaternions.
-#[pyfunction]
-#[pyo3(signature = (q, v, num_threads=None))]
-fn quat_rotate<'py>(
-    py: Python<'py>,
-    q: PyReadonlyArrayDyn<'py, f64>,
-    v: PyReadonlyArrayDyn<'py, f64>,
-    num_threads: Option<usize>,
-) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
-    let (sq, sv) = (slice(py, "q", &q)?, slice(py, "v", &v)?);
-    let out = py
-        .detach(|| pool::install(threads(num_threads), || quat::rotate(sq, sv)))
-        .and_then(|r| r)
-        .map_err(|e| to_py(py, e))?;
-    into_array(py, vec![out.len() / 3, 3], out)
-}
+quat_binary!(
+    /// Hamilton products of (N, 4) arrays.
+    quat_multiply, quat::multiply, "a", "b", 4
+);
+quat_binary!(
+    /// Rotate (N, 3) vectors by (N, 4) unit quaternions.
+    quat_rotate, quat::rotate, "q", "v", 3
+);
 
 /// The number of worker threads a call with `num_threads=None` uses.
 #[pyfunction]

@@ -147,32 +147,54 @@ fn fill_slice_impl<const M: u8>(
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
-fn fill_slice_avx512<const M: u8>(
-    out: &mut [u8],
-    idx: &mut [i32],
-    matte: &Matte,
-    cam: &Camera,
-    grid: &Grid,
-    i: usize,
-    c: &Coeffs,
-) {
-    fill_slice_impl::<M>(out, idx, matte, cam, grid, i, c)
+/// One instance of the slice kernel compiled for a set of CPU features.
+macro_rules! kernel_for_features {
+    ($name:ident, $features:literal) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        #[allow(clippy::too_many_arguments)]
+        fn $name<const M: u8>(
+            out: &mut [u8],
+            idx: &mut [i32],
+            matte: &Matte,
+            cam: &Camera,
+            grid: &Grid,
+            i: usize,
+            c: &Coeffs,
+        ) {
+            fill_slice_impl::<M>(out, idx, matte, cam, grid, i, c)
+        }
+    };
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn fill_slice_avx2<const M: u8>(
-    out: &mut [u8],
-    idx: &mut [i32],
-    matte: &Matte,
-    cam: &Camera,
-    grid: &Grid,
-    i: usize,
-    c: &Coeffs,
-) {
-    fill_slice_impl::<M>(out, idx, matte, cam, grid, i, c)
+kernel_for_features!(fill_slice_avx512, "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma");
+kernel_for_features!(fill_slice_avx2, "avx2,fma");
+
+/// The widest instruction set this CPU offers, detected once.
+#[derive(Clone, Copy, PartialEq)]
+enum Isa {
+    Baseline,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+}
+
+fn isa() -> Isa {
+    static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+    *ISA.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx512f") && has!("avx512vl") && has!("avx512dq") && has!("avx512bw") {
+                return Isa::Avx512;
+            }
+            if has!("avx2") && has!("fma") {
+                return Isa::Avx2;
+            }
+        }
+        Isa::Baseline
+    })
 }
 
 fn fill_slice_dispatch<const M: u8>(
@@ -184,24 +206,14 @@ fn fill_slice_dispatch<const M: u8>(
     i: usize,
     c: &Coeffs,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx512vl")
-            && std::arch::is_x86_feature_detected!("avx512dq")
-            && std::arch::is_x86_feature_detected!("avx512bw")
-        {
-            // SAFETY: the CPU supports the features the function was compiled for (checked above).
-            unsafe { fill_slice_avx512::<M>(out, idx, matte, cam, grid, i, c) };
-            return;
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports the features the function was compiled for (checked above).
-            unsafe { fill_slice_avx2::<M>(out, idx, matte, cam, grid, i, c) };
-            return;
-        }
+    match isa() {
+        // SAFETY: `isa()` detected the features these functions were compiled for.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { fill_slice_avx512::<M>(out, idx, matte, cam, grid, i, c) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { fill_slice_avx2::<M>(out, idx, matte, cam, grid, i, c) },
+        Isa::Baseline => fill_slice_impl::<M>(out, idx, matte, cam, grid, i, c),
     }
-    fill_slice_impl::<M>(out, idx, matte, cam, grid, i, c)
 }
 
 /// Fill one `R x R` slice (fixed `i`) of camera `cam`'s channel.
