@@ -58,21 +58,19 @@ pub fn bone_cylinders(
         let (b, i) = (idx / r, idx % r);
         let a = Vector3::new(starts[3 * b], starts[3 * b + 1], starts[3 * b + 2]);
         let d = dirs[b];
+        let (dx, dy, dz) = (d.x, d.y, d.z);
+        let (sx, sy, sz) = (aff.ez.x, aff.ez.y, aff.ez.z);
+        let lmax = max_length.unwrap_or(f64::INFINITY);
         for j in 0..r {
             let row = aff.origin + aff.ex * i as f64 + aff.ey * j as f64 - a;
+            let (rx, ry, rz) = (row.x, row.y, row.z);
+            // Plain scalar arithmetic (no branches) so the loop vectorises.
             for (k, o) in chunk[j * r..(j + 1) * r].iter_mut().enumerate() {
-                let w = row + aff.ez * k as f64;
-                let mut t = w.dot(&d);
-                if t < 0.0 {
-                    t = 0.0;
-                }
-                if let Some(l) = max_length {
-                    if t > l {
-                        t = l;
-                    }
-                }
-                let q = w - d * t;
-                *o = (q.norm_squared() <= r2) as u8;
+                let kf = k as f64;
+                let (wx, wy, wz) = (rx + sx * kf, ry + sy * kf, rz + sz * kf);
+                let t = (wx * dx + wy * dy + wz * dz).max(0.0).min(lmax);
+                let (qx, qy, qz) = (wx - dx * t, wy - dy * t, wz - dz * t);
+                *o = (qx * qx + qy * qy + qz * qz <= r2) as u8;
             }
         }
     });
