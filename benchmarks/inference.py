@@ -1,0 +1,185 @@
+"""Benchmark: end-to-end inference, mattes + IMU in, joints out (voxelise + model).
+
+Input: a short synthetic capture rendered at full resolution (8 cameras, 1920x1080 uint8 mattes,
+13 IMUs), decoded into memory first (decoding video is not part of inference). Per frame:
+grid centre (coarse visual hull, as live use needs), 64^3 MCV of 35 mm (Rust voxeliser), IMU
+bone directions, the network (stage 1 + IMU-bone layer + stage 2) and the map back to world mm.
+
+Reported, for each configuration, in frames/s (Hz):
+
+* ``voxelise``  : hull centring + MCV only (CPU, all cores);
+* ``model``     : network forward only, on the device, batch B (volumes already there);
+* ``end-to-end, batch B`` : :meth:`deepfuse.evaluation.Predictor.predict_batch` (throughput);
+* ``end-to-end, frame by frame`` : :class:`~deepfuse.evaluation.Predictor` called per frame
+  with tracking (``previous``) centring (latency; what a live system sees).
+
+Configurations: ``small`` on the CPU always; ``paper`` on CUDA when available (bfloat16
+autocast), else ``paper`` on the CPU with few frames (``--paper-cpu``). Weights are random
+(speed does not depend on training) unless ``--weights`` gives a file for one configuration.
+
+    python benchmarks/inference.py [--frames 32] [--batch 16] [--threads N] [--paper-cpu]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import deepfuse as df  # noqa: E402
+from _machine import describe  # noqa: E402
+
+
+def make_capture(folder: Path, frames: int, render_scale: float, seed: int = 0):
+    """(mattes list of (K, H, W) uint8, bone_quats (N, 13, 4), joints (N, 21, 3), cameras)."""
+    from deepfuse.synth import generate
+
+    generate(folder, subjects=(4,), sequences=["walking2"], frames=frames, seed=seed, render_scale=render_scale, progress=False)
+    logging.getLogger("deepfuse").setLevel(logging.ERROR)
+    from deepfuse.data import TotalCapture
+
+    tc = TotalCapture(folder)
+    seq = tc.open(4, "walking2")
+    n = min(frames, seq.num_frames)
+    mattes = list(seq.iter_mattes(0, n))
+    return mattes, np.asarray(seq.bone_quats[:n]), np.asarray(seq.joints[:n]), tc.cameras
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def _rate(fn, n_items: int, repeats: int, device: torch.device) -> float:
+    """Best-of-``repeats`` items per second of ``fn()`` (one warm-up call first)."""
+    fn()
+    _sync(device)
+    best = math.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        _sync(device)
+        best = min(best, time.perf_counter() - t)
+    return n_items / best
+
+
+def bench_config(name: str, mattes, bq, joints, cams, device: torch.device, batch: int, repeats: int, weights: str | None = None) -> dict:
+    from deepfuse.centering import HullCenterer
+    from deepfuse.evaluation import ModelEntry, Predictor
+    from deepfuse.model import DeepFuse, DeepFuseConfig
+
+    torch.manual_seed(0)
+    if weights:
+        from deepfuse.train import load_weights
+
+        model, meta = load_weights(weights, device)
+        info = meta["input"]
+    else:
+        cfg = getattr(DeepFuseConfig, name)()
+        model = DeepFuse(cfg)
+        info = {"mcv_resolution": 64, "mcv_voxel_size": 35.0, "pooling": "mean"}
+    model.to(device).eval()
+    entry = ModelEntry(model, info, name)
+    n = len(mattes)
+    b = min(batch, n)
+    pred = Predictor(entry, cams, center_mode="previous", device=device)
+    hc = HullCenterer(cams)
+    r, vs = entry.mcv_grid
+
+    def voxelise():
+        cs = [x.center for x in hc.batch(mattes[:b])]
+        grids = [df.VoxelGrid(tuple(c), 0.0, r, vs) for c in cs]
+        return df.multi_channel_volume_batch(mattes[:b], cams, grids)
+
+    vol = torch.as_tensor(voxelise()).to(device)
+    f = r // model.config.input_resolution
+    from deepfuse.data.torch_data import pool_mcv
+
+    dirs = torch.nn.functional.normalize(torch.randn(b, 13, 3, device=device), dim=-1)
+    amp = device.type == "cuda"
+
+    def model_only():
+        with torch.inference_mode(), torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
+            x = pool_mcv(vol, f)
+            return model(x, dirs)["j2"]
+
+    def e2e_batch():
+        return pred.predict_batch(mattes[:b], bq[:b])
+
+    def e2e_frames():
+        pred.reset()
+        for t in range(n):
+            pred(mattes[t], bq[t])
+
+    out = {
+        "config": name,
+        "params_M": model.num_parameters() / 1e6,
+        "device": str(device) + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else f" ({torch.get_num_threads()} threads)"),
+        "batch": b,
+        "voxelise_hz": _rate(voxelise, b, repeats, device),
+        "model_hz": _rate(model_only, b, repeats, device),
+        "e2e_batch_hz": _rate(e2e_batch, b, repeats, device),
+        "e2e_frame_hz": _rate(e2e_frames, n, max(1, repeats // 2), device),
+    }
+    p = pred.predict_batch(mattes[:b], bq[:b])
+    out["mpjpe_mm"] = float(np.linalg.norm(p["stage2"] - joints[:b], axis=-1).mean())
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--frames", type=int, default=32, help="frames in the test capture (default 32)")
+    ap.add_argument("--batch", type=int, default=16, help="batch for the throughput numbers (default 16)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--render-scale", type=float, default=1.0, help="matte resolution relative to 1920x1080 (default 1)")
+    ap.add_argument("--threads", type=int, default=None, help="torch and voxeliser threads (default: all cores)")
+    ap.add_argument("--paper-cpu", action="store_true", help="also run the paper config on the CPU (slow)")
+    ap.add_argument("--weights", default=None, help="trained weights for the small config (optional)")
+    ap.add_argument("--device", default=None, help="device for the paper config (default cuda if available)")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+        df.set_num_threads(args.threads)
+    print(f"machine: {describe()}")
+    cuda = torch.cuda.is_available()
+    print(f"torch threads {torch.get_num_threads()}, CUDA: {torch.cuda.get_device_name(0) if cuda else 'not available'}")
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        mattes, bq, joints, cams = make_capture(Path(tmp) / "cap", args.frames, args.render_scale)
+        w, h = cams[0].image_size
+        print(f"input: {len(mattes)} frames, {len(cams)} cameras, {w}x{h} uint8 mattes, 13 IMUs "
+              f"(synthetic, made in {time.perf_counter() - t:.1f} s); grid 64^3 x 35 mm, hull centring")  # fmt: skip
+    rows = [bench_config("small", mattes, bq, joints, cams, torch.device("cpu"), args.batch, args.repeats, args.weights)]
+    if cuda or args.device:
+        dev = torch.device(args.device or "cuda")
+        rows.append(bench_config("paper", mattes, bq, joints, cams, dev, args.batch, args.repeats))
+        if dev.type == "cuda":
+            rows.append(bench_config("small", mattes, bq, joints, cams, dev, args.batch, args.repeats, args.weights))
+    elif args.paper_cpu:
+        rows.append(bench_config("paper", mattes[:4], bq[:4], joints[:4], cams, torch.device("cpu"), 4, 1))
+    print()
+    print(f"{'config':7} {'params':>7} {'device':34} {'batch':>5} {'voxelise':>9} {'model':>9} {'e2e batch':>10} {'e2e 1-by-1':>11}   (frames/s)")
+    for r in rows:
+        print(f"{r['config']:7} {r['params_M']:6.2f}M {r['device'][:34]:34} {r['batch']:5d} {r['voxelise_hz']:9.1f} {r['model_hz']:9.1f} "
+              f"{r['e2e_batch_hz']:10.1f} {r['e2e_frame_hz']:11.1f}")  # fmt: skip
+    target = 250.0
+    for r in rows:
+        if r["config"] == "paper" and "cuda" in r["device"]:
+            ok = r["e2e_batch_hz"] >= target
+            print(f"paper config end to end on {r['device']}: {r['e2e_batch_hz']:.0f} Hz batched, {r['e2e_frame_hz']:.0f} Hz frame by frame "
+                  f"(target >= {target:.0f} Hz: {'met' if ok else 'NOT met'}; the paper ran 25 Hz on a GTX 1080Ti)")  # fmt: skip
+    print("(weights random unless --weights: the MPJPE is not meaningful then; speed does not depend on it)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
