@@ -118,6 +118,11 @@ def _frame_errors(pred: np.ndarray, gt: np.ndarray, joints: Any = None) -> np.nd
     return np.linalg.norm(pred[:, sel] - gt[:, sel], axis=-1).mean(axis=1)
 
 
+def _ordinal(n: int) -> str:
+    n = int(n)
+    return "every frame" if n == 1 else "every " + {2: "2nd", 3: "3rd"}.get(n, f"{n}th") + " frame"
+
+
 def _cell(v: float | None) -> str:
     return "-" if v is None or not np.isfinite(v) else f"{v:.1f}"
 
@@ -184,10 +189,13 @@ def _write_report(out: Path, s: DemoSettings, timings: dict[str, float], info: d
              f"({', '.join(f'{k} {_fmt_s(v)}' for k, v in timings.items())}).")  # fmt: skip
     L.append("")
     d = info["data"]
+    seen = [f"S{k}" for k in s.subjects if k <= 3]
+    unseen = [f"S{k}" for k in s.subjects if k > 3]
     L.append(f"Data: {d['frames']} frames at 60 Hz, {d['subjects']} subjects, 8 cameras at {d['image']} px "
              f"(doctor: {d['doctor_errors']} errors, {d['doctor_warnings']} warnings). Training: {d['train_frames']} frames "
-             f"(S1-S3, training sequences); test: {d['test_frames']} frames (test sequences of S1-S5; every "
-             f"{s.eval_stride}nd frame evaluated: {hull['n']} frames, {hull['n_unseen']} of the unseen subjects S4-S5).")  # fmt: skip
+             f"({', '.join(seen)}: training sequences); test: {d['test_frames']} frames (test sequences of "
+             f"{', '.join(seen + unseen)}; {_ordinal(s.eval_stride)} evaluated: {hull['n']} frames, {hull['n_unseen']} of "
+             f"the unseen subjects {', '.join(unseen)}).")  # fmt: skip
     L.append("")
     L.append("## MPJPE on unseen subjects (S4, S5), grid centred on the visual hull")
     L.append("")
@@ -209,6 +217,10 @@ def _write_report(out: Path, s: DemoSettings, timings: dict[str, float], info: d
     rows = [[lab, _cell(hull["methods"][m]["unseen_full_21"]), _cell(hull["methods"][m]["unseen_partial_21"])] for lab, m in _ROWS if m in hull["methods"]]
     L.append(_table(["method", "full frames", "partial frames"], rows))
     L.append("")
+    if hull["n_unseen_partial"] < 50:
+        L.append(f"Only {hull['n_unseen_partial']} partial frames: too few for a reliable comparison (the synthetic performers "
+                 "rarely leave a camera's view; the paper's real-data gap, 18.9 vs 34.5 mm, is not tested here).")  # fmt: skip
+        L.append("")
     L.append("## Grid centre: visual hull vs ground-truth root (unseen subjects)")
     L.append("")
     L.append("`hull`: centroid of a coarse visual hull carved from the mattes (usable live). `gt`: the ground-truth Hips joint "

@@ -983,6 +983,10 @@ def train(
         log(f"resumed from {ckpt_path} (epoch {state['epoch']}, step {state['step_in_epoch']} of {steps_per_epoch}, global step {state['global_step']})")
     else:
         metrics.reset()
+        if is_main and resume is False:  # a fresh start: older checkpoints must not be resumed from later
+            for old in (out / "checkpoints").glob("step_*.pt"):
+                with contextlib.suppress(OSError):
+                    old.unlink()
     if is_main:
         _atomic_text(out / "config.json", json.dumps(cfg, indent=2) + "\n")
 
