@@ -177,7 +177,10 @@ def main(argv=None) -> int:
             ok = r["e2e_batch_hz"] >= target
             print(f"paper config end to end on {r['device']}: {r['e2e_batch_hz']:.0f} Hz batched, {r['e2e_frame_hz']:.0f} Hz frame by frame "
                   f"(target >= {target:.0f} Hz: {'met' if ok else 'NOT met'}; the paper ran 25 Hz on a GTX 1080Ti)")  # fmt: skip
-    print("(weights random unless --weights: the MPJPE is not meaningful then; speed does not depend on it)")
+    for r in rows:
+        print(f"{r['config']} on {r['device']}: stage-2 MPJPE on these frames {r['mpjpe_mm']:.1f} mm"
+              + ("" if args.weights and r["config"] == "small" else " (random weights: not meaningful)"))  # fmt: skip
+    print("voxelise = hull centring + 64^3 MCV; e2e 1-by-1 = Predictor per frame with tracking centring (no hull after the first frame)")
     return 0
 
 
