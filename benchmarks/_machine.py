@@ -6,7 +6,8 @@ import os
 import platform
 
 
-def describe() -> str:
+def describe(extra: str = "") -> str:
+    """One line: platform, CPU model, core counts, Python and library versions (+ ``extra``)."""
     cpu = platform.processor() or "unknown"
     try:
         with open("/proc/cpuinfo") as f:
@@ -24,4 +25,5 @@ def describe() -> str:
     except Exception:  # pragma: no cover
         libs = ""
     affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return f"{platform.platform()} | {cpu} | {os.cpu_count()} CPUs ({affinity} usable) | Python {platform.python_version()} | {libs}"
+    line = f"{platform.platform()} | {cpu} | {os.cpu_count()} CPUs ({affinity} usable) | Python {platform.python_version()} | {libs}"
+    return f"{line} | {extra}" if extra else line

@@ -15,8 +15,6 @@ Prints the machine, the configuration and, per run, frames/s and seconds per sta
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import shutil
 import sys
 import tempfile
@@ -25,26 +23,15 @@ from pathlib import Path
 
 import numpy as np
 
+from _machine import describe
+
 STAGES = ("meta", "decode", "center", "voxelize", "pack", "write", "commit")
 
 
 def machine() -> str:
     import deepfuse
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    aff = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return (
-        f"{platform.platform()} | {cpu} | {os.cpu_count()} CPUs ({aff} usable) | Python {platform.python_version()} | "
-        f"numpy {np.__version__} | deepfuse {deepfuse.__version__}, voxeliser threads default {deepfuse.get_num_threads()}"
-    )
+    return describe(f"deepfuse {deepfuse.__version__}, voxeliser threads default {deepfuse.get_num_threads()}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,26 +12,19 @@ in images/s.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import shutil
 import tempfile
 import time
 
 import numpy as np
 
+from _machine import describe
+
 
 def machine() -> str:
-    try:
-        aff = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover
-        aff = os.cpu_count()
     import av
 
-    return (
-        f"{platform.platform()} | python {platform.python_version()} | cpus {os.cpu_count()} (usable {aff}) | "
-        f"{platform.processor() or platform.machine()} | numpy {np.__version__} | PyAV {av.__version__}"
-    )
+    return describe(f"PyAV {av.__version__}")
 
 
 def bench_renderer(frames: int = 240, scale: float = 0.25) -> dict:
