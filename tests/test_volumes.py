@@ -167,3 +167,15 @@ def test_volume_errors_name_the_argument():
         df.probabilistic_visual_hull([np.full((30, 40), 2.0)], [cam], grid)
     with pytest.raises(df.ArgumentError, match="num_threads"):
         df.multi_channel_volume([good], [cam], grid, num_threads=0)
+
+
+@pytest.mark.parametrize("model,dist", [("opencv", (-0.08,)), ("h36m", (-0.2, 0.05, -0.01, 0.0, 0.0)), ("opencv", (0, 0, 0, 0, 0))])
+def test_mcv_radial_only_and_zero_coefficients(model, dist):
+    """Zero tangential (or all-zero) coefficients take specialised kernels: same volumes."""
+    rng = np.random.default_rng(11)
+    base = [random_camera(rng, model="none", name=str(i)) for i in range(3)]
+    cams = [df.Camera(c.K, c.R, c.t, dist=dist, dist_model=model, image_size=c.image_size, name=c.name) for c in base]
+    mattes = [blob_matte(rng, c.width, c.height) for c in cams]
+    grid = df.VoxelGrid(center=(0.0, 0.0, 1000.0), yaw=0.9, resolution=20, voxel_size=60.0)
+    ref = check_against_reference(mattes, cams, grid, df.multi_channel_volume(mattes, cams, grid))
+    assert 0 < ref.sum() < ref.size

@@ -64,6 +64,10 @@ struct Coeffs {
 const MODEL_NONE: u8 = 0;
 const MODEL_OPENCV: u8 = 1;
 const MODEL_H36M: u8 = 2;
+/// Either model with zero tangential coefficients (TotalCapture's calibration has one radial
+/// coefficient). With `p1 = p2 = 0` both general formulas reduce to `(x radial, y radial)` bit for
+/// bit (the dropped terms are exact zeros), so this is a specialisation, not an approximation.
+const MODEL_RADIAL: u8 = 3;
 
 /// Distortion for a compile-time model (so the voxel loop has no branch on the model).
 #[inline(always)]
@@ -77,6 +81,11 @@ fn distort<const M: u8>(x: f64, y: f64, c: &Coeffs) -> (f64, f64) {
                 x * radial + 2.0 * c.p1 * x * y + c.p2 * (r2 + 2.0 * x * x),
                 y * radial + c.p1 * (r2 + 2.0 * y * y) + 2.0 * c.p2 * x * y,
             )
+        }
+        MODEL_RADIAL => {
+            let r2 = x * x + y * y;
+            let radial = 1.0 + r2 * (c.k1 + r2 * (c.k2 + r2 * c.k3));
+            (x * radial, y * radial)
         }
         MODEL_H36M => {
             let r2 = x * x + y * y;
@@ -233,9 +242,20 @@ fn fill_slice(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid, i: usize
         Distortion::OpenCv { k1, k2, p1, p2, k3 } => (MODEL_OPENCV, Coeffs { k1, k2, k3, p1, p2 }),
         Distortion::H36m { k1, k2, k3, p1, p2 } => (MODEL_H36M, Coeffs { k1, k2, k3, p1, p2 }),
     };
+    // Zero coefficients select the cheaper kernels; the results are identical (see MODEL_RADIAL).
+    let m = if m != MODEL_NONE && c.p1 == 0.0 && c.p2 == 0.0 {
+        if c.k1 == 0.0 && c.k2 == 0.0 && c.k3 == 0.0 {
+            MODEL_NONE
+        } else {
+            MODEL_RADIAL
+        }
+    } else {
+        m
+    };
     match m {
         MODEL_OPENCV => fill_slice_dispatch::<MODEL_OPENCV>(out, &mut idx, matte, cam, grid, i, &c),
         MODEL_H36M => fill_slice_dispatch::<MODEL_H36M>(out, &mut idx, matte, cam, grid, i, &c),
+        MODEL_RADIAL => fill_slice_dispatch::<MODEL_RADIAL>(out, &mut idx, matte, cam, grid, i, &c),
         _ => fill_slice_dispatch::<MODEL_NONE>(out, &mut idx, matte, cam, grid, i, &c),
     }
 }
