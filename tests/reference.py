@@ -7,8 +7,22 @@ attributes), directly from the formulas of DESIGN section 3.
 from __future__ import annotations
 
 import math
+import os
+from pathlib import Path
 
 import numpy as np
+
+
+def h36m_calibration_dir() -> Path:
+    """Folder of the real Human3.6M camera files: ``$DEEPFUSE_H36M_CALIBRATION``, else
+    ``shared/data/h36m`` beside the checkout (where CI puts it), else the workplace copy."""
+    env = os.environ.get("DEEPFUSE_H36M_CALIBRATION")
+    candidates = [Path(env)] if env else []
+    candidates += [Path(__file__).resolve().parents[1].parent / "shared" / "data" / "h36m", Path("/work/shared/data/h36m")]
+    for c in candidates:
+        if (c / "camera-parameters.json").is_file():
+            return c
+    return candidates[0]
 
 
 def rz(yaw: float) -> np.ndarray:

@@ -16,6 +16,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from reference import h36m_calibration_dir
 
 from deepfuse import Camera
 from deepfuse.errors import FormatError
@@ -34,9 +35,7 @@ from deepfuse.data.h36m import (
     select_joints,
 )
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "h36m"
-if not SHARED.is_dir():  # the shared folder sits beside the checkout
-    SHARED = Path("/work/shared/data/h36m")
+SHARED = h36m_calibration_dir()  # the shared folder sits beside the checkout
 JSON = SHARED / "camera-parameters.json"
 H5 = SHARED / "cameras.h5"
 PUBLIC = ("S1", "S5", "S6", "S7", "S8", "S9", "S11")

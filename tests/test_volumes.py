@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import deepfuse as df
-from reference import grid_centers, look_at, mcv, project, random_camera
+from reference import grid_centers, h36m_calibration_dir, look_at, mcv, project, random_camera
 
-H36M = Path(__file__).resolve().parents[2] / "shared" / "data" / "h36m"
+H36M = h36m_calibration_dir()
 
 
 def blob_matte(rng, w, h):
@@ -52,6 +51,7 @@ def test_mcv_matches_reference_random_cameras_and_grids(seed):
     assert 0 < ref.sum() < ref.size  # not trivially all 0 or all 1
 
 
+@pytest.mark.skipif(not (H36M / "camera-parameters.json").is_file(), reason="real H36M calibration not found")
 def test_mcv_real_h36m_cameras():
     calib = json.loads((H36M / "camera-parameters.json").read_text())
     sizes = {"54138969": (1000, 1002), "60457274": (1000, 1002), "55011271": (1000, 1000), "58860488": (1000, 1000)}
