@@ -107,22 +107,37 @@ def main() -> None:
     b = numpy_mcv(mattes[0], cams, grid)
     print(f"agreement: {(a == b).mean() * 100:.4f}% of voxels identical, occupancy {a.mean() * 100:.2f}%")
 
+    # "hot": the same frame again and again (its mattes stay in cache); "cold": a different frame
+    # each call, as when converting a dataset (the batch's mattes do not fit in the caches).
+    def cycling(fn):
+        state = {"f": 0}
+
+        def call():
+            f = state["f"] = (state["f"] + 1) % args.frames
+            fn(f)
+
+        return call
+
     t_np = timeit(lambda: numpy_mcv(mattes[0], cams, grid), args.seconds)
+    t_np_cold = timeit(cycling(lambda f: numpy_mcv(mattes[f], cams, grids[f])), args.seconds)
     t_rs1 = timeit(lambda: df.multi_channel_volume(mattes[0], cams, grid, num_threads=threads), args.seconds)
     t_rs1_1t = timeit(lambda: df.multi_channel_volume(mattes[0], cams, grid, num_threads=1), args.seconds)
+    t_rs_cold = timeit(cycling(lambda f: df.multi_channel_volume(mattes[f], cams, grids[f], num_threads=threads)), args.seconds)
     t_rsb = timeit(lambda: df.multi_channel_volume_batch(mattes, cams, grids, num_threads=threads), args.seconds) / args.frames
     print()
-    print(f"{'implementation':44s} {'frames/s':>10s} {'ms/frame':>10s}")
+    print(f"{'implementation':52s} {'frames/s':>10s} {'ms/frame':>10s}")
     rows = [
-        ("numpy vectorised, single frame", t_np),
-        (f"Rust, single frame, {threads} threads", t_rs1),
-        ("Rust, single frame, 1 thread", t_rs1_1t),
-        (f"Rust, batch of {args.frames} (random yaw), {threads} threads", t_rsb),
+        ("numpy vectorised, one frame (hot)", t_np),
+        ("numpy vectorised, distinct frames (cold)", t_np_cold),
+        (f"Rust, one frame (hot), {threads} threads", t_rs1),
+        ("Rust, one frame (hot), 1 thread", t_rs1_1t),
+        (f"Rust, distinct frames (cold), {threads} threads", t_rs_cold),
+        (f"Rust, batch of {args.frames} distinct frames, {threads} threads", t_rsb),
     ]
     for name, t in rows:
-        print(f"{name:44s} {1 / t:10.1f} {t * 1e3:10.2f}")
-    print(f"\nratio Rust/numpy: single frame {t_np / t_rs1:.1f}x, batched {t_np / t_rsb:.1f}x (target >= 50x)")
-    print(f"Rust batched throughput {1 / t_rsb:.0f} frames/s (target >= 1000 frames/s)")
+        print(f"{name:52s} {1 / t:10.1f} {t * 1e3:10.2f}")
+    print(f"\nratio Rust/numpy: hot {t_np / t_rs1:.1f}x, cold {t_np_cold / t_rs_cold:.1f}x, batch vs cold numpy {t_np_cold / t_rsb:.1f}x (target >= 50x)")
+    print(f"Rust throughput: {1 / t_rs1:.0f} frames/s hot, {1 / t_rsb:.0f} frames/s batched (target >= 1000 frames/s)")
 
     # bone cylinders, 13 x 32^3 per frame
     hm = grid.downsample(2)
