@@ -36,6 +36,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ._atomic import atomic_write_json
+
 __all__ = ["DemoSettings", "run_demo", "configure_parser", "run_cli"]
 
 log = logging.getLogger(__name__)
@@ -97,9 +99,7 @@ class _State:
 
     def mark(self, stage: str, key: str, **info: Any) -> None:
         self.data[stage] = {"key": key, **info}
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.write_text(json.dumps(self.data, indent=2, default=str))
-        os.replace(tmp, self.path)
+        atomic_write_json(self.path, self.data, indent=2, default=str)
 
 
 def _machine() -> str:

@@ -32,7 +32,6 @@ import logging
 import math
 import os
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -40,6 +39,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from .._atomic import atomic_write_json
 from .. import skeleton
 from ..errors import FormatError
 from ..geometry import Camera
@@ -765,21 +765,7 @@ def diagnose(
 def write_manifest(report: DoctorReport, path: str | os.PathLike) -> Path:
     """Write the report as JSON atomically (temporary file in the same folder + ``os.replace``)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    data = json.dumps(report.to_dict(), indent=2, allow_nan=False, default=_jsonable)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(data + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    atomic_write_json(path, report.to_dict(), indent=2, allow_nan=False, default=_jsonable)
     return path
 
 

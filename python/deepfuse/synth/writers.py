@@ -13,10 +13,10 @@ Unit and frame conversions happen here, from the generator's canonical world (z 
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 import numpy as np
 
+from .._atomic import atomic_write_text as _atomic_write_text
 from ..geometry import Camera
 from ..skeleton import IMU_NAMES, TC_JOINTS
 from ._rot import CANON_TO_VICON, Q_CANON_TO_VICON, qmul
@@ -39,20 +39,8 @@ MM_PER_INCH = 25.4
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="ascii", newline="\n") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    """Write ``text`` (ASCII, ``\n`` newlines) to ``path`` through a temporary file and a rename."""
+    _atomic_write_text(path, text, encoding="ascii")
 
 
 def _fmt(arr: np.ndarray, prec: int) -> np.ndarray:
