@@ -49,8 +49,8 @@ def _check_threshold(threshold: float) -> float:
     return t
 
 
-def _binary_matte(m: Any, name: str, cam: Camera, threshold: float) -> tuple[np.ndarray, int]:
-    """A C-contiguous uint8 view/copy of one matte and the uint8 threshold to compare with."""
+def _matte_array(m: Any, name: str, cam: Camera) -> np.ndarray:
+    """``m`` as an array, checked to be 2-D and of camera ``cam``'s image size."""
     try:
         a = np.asarray(m)
     except Exception as exc:
@@ -61,6 +61,12 @@ def _binary_matte(m: Any, name: str, cam: Camera, threshold: float) -> tuple[np.
         raise ShapeError(
             f"{name}: shape {a.shape} (H, W) does not match camera {cam.name!r} image_size {cam.image_size} (W, H)"
         )
+    return a
+
+
+def _binary_matte(m: Any, name: str, cam: Camera, threshold: float) -> tuple[np.ndarray, int]:
+    """A C-contiguous uint8 view/copy of one matte and the uint8 threshold to compare with."""
+    a = _matte_array(m, name, cam)
     if a.dtype == np.uint8:
         return np.ascontiguousarray(a), math.ceil(threshold * 255.0 - 1e-9)
     if a.dtype == np.bool_:
@@ -166,11 +172,7 @@ def multi_channel_volume(
 
 
 def _prob_matte(m: Any, name: str, cam: Camera) -> np.ndarray:
-    a = np.asarray(m)
-    if a.ndim != 2:
-        raise ShapeError(f"{name}: expected a 2-D (H, W) matte, got shape {a.shape}")
-    if a.shape != (cam.height, cam.width):
-        raise ShapeError(f"{name}: shape {a.shape} (H, W) does not match camera {cam.name!r} image_size {cam.image_size} (W, H)")
+    a = _matte_array(m, name, cam)
     if a.dtype == np.uint8:
         return np.ascontiguousarray(a, dtype=np.float32) / np.float32(255.0)
     if a.dtype == np.bool_ or np.issubdtype(a.dtype, np.integer):
