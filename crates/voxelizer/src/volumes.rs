@@ -97,6 +97,16 @@ fn distort<const M: u8>(x: f64, y: f64, c: &Coeffs) -> (f64, f64) {
     }
 }
 
+/// One slice of work: the `i`-th `R x R` slice of one camera's channel.
+#[derive(Clone, Copy)]
+struct SliceJob<'a> {
+    matte: &'a Matte<'a>,
+    cam: &'a Camera,
+    grid: &'a Grid,
+    i: usize,
+    c: &'a Coeffs,
+}
+
 /// Sentinel pixel index for "this voxel sees nothing".
 const OUTSIDE: i32 = -1;
 
@@ -107,15 +117,8 @@ const OUTSIDE: i32 = -1;
 /// [`Camera::cam_to_pixel`] and [`Camera::pixel_index`]: `floor(u + 0.5)` equals the truncation
 /// of `u + 0.5` once that is known to be `>= 0`.
 #[inline(always)]
-fn fill_slice_impl<const M: u8>(
-    out: &mut [u8],
-    idx: &mut [i32],
-    matte: &Matte,
-    cam: &Camera,
-    grid: &Grid,
-    i: usize,
-    c: &Coeffs,
-) {
+fn fill_slice_impl<const M: u8>(out: &mut [u8], idx: &mut [i32], job: &SliceJob) {
+    let SliceJob { matte, cam, grid, i, c } = *job;
     let r = grid.resolution;
     let a = grid.camera_affine(&cam.r, &cam.t);
     let (fx, fy, cx, cy, skew) = (cam.fx, cam.fy, cam.cx, cam.cy, cam.skew);
@@ -161,17 +164,8 @@ macro_rules! kernel_for_features {
     ($name:ident, $features:literal) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $features)]
-        #[allow(clippy::too_many_arguments)]
-        fn $name<const M: u8>(
-            out: &mut [u8],
-            idx: &mut [i32],
-            matte: &Matte,
-            cam: &Camera,
-            grid: &Grid,
-            i: usize,
-            c: &Coeffs,
-        ) {
-            fill_slice_impl::<M>(out, idx, matte, cam, grid, i, c)
+        fn $name<const M: u8>(out: &mut [u8], idx: &mut [i32], job: &SliceJob) {
+            fill_slice_impl::<M>(out, idx, job)
         }
     };
 }
@@ -206,22 +200,14 @@ fn isa() -> Isa {
     })
 }
 
-fn fill_slice_dispatch<const M: u8>(
-    out: &mut [u8],
-    idx: &mut [i32],
-    matte: &Matte,
-    cam: &Camera,
-    grid: &Grid,
-    i: usize,
-    c: &Coeffs,
-) {
+fn fill_slice_dispatch<const M: u8>(out: &mut [u8], idx: &mut [i32], job: &SliceJob) {
     match isa() {
         // SAFETY: `isa()` detected the features these functions were compiled for.
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { fill_slice_avx512::<M>(out, idx, matte, cam, grid, i, c) },
+        Isa::Avx512 => unsafe { fill_slice_avx512::<M>(out, idx, job) },
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { fill_slice_avx2::<M>(out, idx, matte, cam, grid, i, c) },
-        Isa::Baseline => fill_slice_impl::<M>(out, idx, matte, cam, grid, i, c),
+        Isa::Avx2 => unsafe { fill_slice_avx2::<M>(out, idx, job) },
+        Isa::Baseline => fill_slice_impl::<M>(out, idx, job),
     }
 }
 
@@ -252,11 +238,18 @@ fn fill_slice(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid, i: usize
     } else {
         m
     };
+    let job = SliceJob {
+        matte,
+        cam,
+        grid,
+        i,
+        c: &c,
+    };
     match m {
-        MODEL_OPENCV => fill_slice_dispatch::<MODEL_OPENCV>(out, &mut idx, matte, cam, grid, i, &c),
-        MODEL_H36M => fill_slice_dispatch::<MODEL_H36M>(out, &mut idx, matte, cam, grid, i, &c),
-        MODEL_RADIAL => fill_slice_dispatch::<MODEL_RADIAL>(out, &mut idx, matte, cam, grid, i, &c),
-        _ => fill_slice_dispatch::<MODEL_NONE>(out, &mut idx, matte, cam, grid, i, &c),
+        MODEL_OPENCV => fill_slice_dispatch::<MODEL_OPENCV>(out, &mut idx, &job),
+        MODEL_H36M => fill_slice_dispatch::<MODEL_H36M>(out, &mut idx, &job),
+        MODEL_RADIAL => fill_slice_dispatch::<MODEL_RADIAL>(out, &mut idx, &job),
+        _ => fill_slice_dispatch::<MODEL_NONE>(out, &mut idx, &job),
     }
 }
 
