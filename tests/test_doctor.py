@@ -19,7 +19,34 @@ import pytest
 
 from deepfuse import skeleton
 from deepfuse.data import doctor
-from deepfuse.data.totalcapture import Q_VICON_TO_CANON, VICON_TO_CANON, TotalCapture, _qconj, _qmul, _qrotate
+from deepfuse.data.totalcapture import Q_VICON_TO_CANON, VICON_TO_CANON, TotalCapture
+
+
+# Plain numpy quaternion helpers for building fixtures (w-first, Hamilton), independent of the library.
+def _qmul(a, b):
+    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def _qconj(q):
+    return np.asarray(q, dtype=np.float64) * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def _qrotate(q, v):
+    q = np.asarray(q, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    w, u = q[..., :1], q[..., 1:]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
 
 N_FRAMES = 60
 W, H, F = 96, 72, 90.0

@@ -42,15 +42,13 @@ import numpy as np
 from .._atomic import atomic_write_json
 from .. import skeleton
 from ..errors import FormatError
+from .. import quat
 from ..geometry import Camera
 from .totalcapture import (
     INCH_MM,
     IMUData,
     TCSequence,
     TotalCapture,
-    _qconj,
-    _qmul,
-    _qrotate,
     bone_orientations_canonical,
     camera_for_image_size,
 )
@@ -373,7 +371,7 @@ def _check_units_axes(rep: SequenceReport, joints: np.ndarray) -> None:
 def _check_gravity(rep: SequenceReport, imu: IMUData) -> bool:
     """Mean specific force in the Xsens world (z-up) per sensor must be ~ +9.81 z. Returns ok."""
     th = THRESHOLDS
-    g = _qrotate(imu.q_imu, imu.acc).mean(axis=0)  # (13, 3)
+    g = quat.rotate(imu.q_imu, imu.acc).mean(axis=0)  # (13, 3)
     raw = np.linalg.norm(imu.acc, axis=-1).mean(axis=0)  # (13,)
     ang = _angle_between(g, np.array([0.0, 0.0, 1.0]))
     mag = np.linalg.norm(g, axis=-1)
@@ -411,11 +409,11 @@ def _bone_vectors(joints: np.ndarray) -> tuple[list[int], np.ndarray]:
 def _orientation_scores(bone_q: np.ndarray, joints: np.ndarray, joint_q: np.ndarray | None) -> dict[str, Any]:
     """Consistency of bone orientations (N, 13, 4) with GT positions (and orientations)."""
     idx, vec = _bone_vectors(joints)
-    local = _qrotate(_qconj(bone_q[:, idx]), vec)  # (N, B, 3) bone direction in the IMU bone frame
+    local = quat.rotate(quat.conjugate(bone_q[:, idx]), vec)  # (N, B, 3) bone direction in the IMU bone frame
     spread = {skeleton.IMU_NAMES[b]: _spread_deg(local[:, k]) for k, b in enumerate(idx)}
     out: dict[str, Any] = {"dir_spread_deg": spread, "dir_spread_median": _median(spread.values())}
     o_def = skeleton.IMU_BONE_DIRECTION[idx]
-    derr0 = _angle_between(_qrotate(bone_q[:, idx], np.broadcast_to(o_def, vec.shape)), vec)
+    derr0 = _angle_between(quat.rotate(bone_q[:, idx], np.broadcast_to(o_def, vec.shape)), vec)
     out["dir_err_table_deg"] = {skeleton.IMU_NAMES[b]: float(np.nanmedian(derr0[:, k])) for k, b in enumerate(idx)}
     out["dir_err_table_median"] = _median(out["dir_err_table_deg"].values())
     if joint_q is not None:
@@ -425,9 +423,9 @@ def _orientation_scores(bone_q: np.ndarray, joints: np.ndarray, joint_q: np.ndar
         out["ori_err_deg"] = per
         out["ori_err_median"] = _median(per.values())
         # the GT o_b table from GT itself; IMU direction error against it
-        gl = _qrotate(_qconj(joint_q[:, [skeleton.IMU_JOINT[b] for b in idx]]), vec)
+        gl = quat.rotate(quat.conjugate(joint_q[:, [skeleton.IMU_JOINT[b] for b in idx]]), vec)
         o_b = _unit(np.nanmean(_unit(gl), axis=0))  # (B, 3)
-        d_imu = _qrotate(bone_q[:, idx], np.broadcast_to(o_b, vec.shape))
+        d_imu = quat.rotate(bone_q[:, idx], np.broadcast_to(o_b, vec.shape))
         derr = _angle_between(d_imu, vec)
         out["dir_err_deg"] = {skeleton.IMU_NAMES[b]: float(np.nanmedian(derr[:, k])) for k, b in enumerate(idx)}
     return out
@@ -441,7 +439,7 @@ def _gt_self_consistency(rep: SequenceReport, joints: np.ndarray, joint_q: np.nd
         if p < 0:
             continue
         vec = joints[:, j] - joints[:, p]
-        spreads[skeleton.TC_JOINTS[j]] = _spread_deg(_qrotate(_qconj(joint_q[:, p]), vec))
+        spreads[skeleton.TC_JOINTS[j]] = _spread_deg(quat.rotate(quat.conjugate(joint_q[:, p]), vec))
     med = _median(spreads.values())
     rep.metrics["gt_dir_spread_median"] = med
     if not med <= THRESHOLDS["gt_dir_spread_deg"]:

@@ -39,7 +39,8 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from .. import skeleton
+from .. import quat, skeleton
+from ..imu import bone_orientation
 from ..errors import FormatError, QuaternionError
 from ..geometry import Camera
 from .mattes import MatteSource, find_matte_source, natural_key, open_mattes
@@ -138,36 +139,6 @@ def joint_subset(name: str | int) -> tuple[int, ...]:
     raise ValueError(f"joint subset: expected 21 or 16, got {name!r}")
 
 
-# --- small quaternion helpers (w-first, Hamilton) -------------------------------------------
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
-    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
-
-
-def _qconj(q: np.ndarray) -> np.ndarray:
-    q = np.asarray(q, dtype=np.float64)
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
-
-
-def _qrotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4): ``q v q*``."""
-    q = np.asarray(q, dtype=np.float64)
-    v = np.asarray(v, dtype=np.float64)
-    w = q[..., :1]
-    u = q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
-
-
 def _canonical_sign(q: np.ndarray) -> np.ndarray:
     """Flip quaternions to w >= 0 (same rotation) so outputs are deterministic."""
     return np.where(q[..., :1] < 0, -q, q)
@@ -262,7 +233,7 @@ def vicon_to_canonical_points(p: Any, scale: float = INCH_MM) -> np.ndarray:
 
 def vicon_to_canonical_quats(q: Any) -> np.ndarray:
     """(..., 4) w-first orientations into the Vicon world -> into the canonical world (``q_M ⊗ q``)."""
-    return _canonical_sign(_qmul(Q_VICON_TO_CANON, np.asarray(q, dtype=np.float64)))
+    return _canonical_sign(quat.multiply(Q_VICON_TO_CANON, q))
 
 
 # --- calibration.cal ------------------------------------------------------------------------
@@ -957,13 +928,7 @@ def camera_for_image_size(cam: Camera, size: tuple[int, int]) -> Camera | None:
 def bone_orientations_canonical(q_imu: np.ndarray, q_ref: np.ndarray, q_bone_calib: np.ndarray) -> np.ndarray:
     """(N, 13, 4) ``q_M ⊗ q_ref ⊗ q_imu ⊗ conj(q_bone_calib)``: global bone orientations from the
     IMU files, rotated into the canonical z-up world (w-first, w >= 0)."""
-    try:  # the library's implementation (same formula) when available
-        from ..imu import bone_orientation
-
-        q = np.asarray(bone_orientation(q_imu, q_ref, q_bone_calib), dtype=np.float64)
-    except ImportError:  # pragma: no cover
-        q = _qmul(_qmul(q_ref, q_imu), _qconj(q_bone_calib))
-    q = _qmul(Q_VICON_TO_CANON, q)
+    q = quat.multiply(Q_VICON_TO_CANON, bone_orientation(q_imu, q_ref, q_bone_calib))
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     return _canonical_sign(q)
 
