@@ -36,7 +36,9 @@ def machine() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--root", default=None, help="existing TotalCapture-format dataset (default: generate a synthetic one)")
+    p.add_argument(
+        "--root", default=None, help="existing TotalCapture-format dataset (default: generate a synthetic one)"
+    )
     p.add_argument("--subjects", default=None, help="subjects to convert from --root (e.g. 1,2)")
     p.add_argument("--sequences", default=None, help="sequences to convert from --root")
     p.add_argument("--max-frames", type=int, default=None, help="frames per sequence (from --root)")
@@ -84,7 +86,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cameras: {len(cams)} x {cams[0].image_size[0]}x{cams[0].image_size[1]}; grid 64^3 x 35 mm; "
               f"compression {args.compression}; threshold 0.5")  # fmt: skip
         print()
-        hdr = f"{'centre':>6} {'workers':>7} {'threads':>7} {'frames':>7} {'wall s':>7} {'frames/s':>9}  " + " ".join(f"{s:>8}" for s in STAGES) + "   (share of summed stage time)"
+        hdr = (
+            f"{'centre':>6} {'workers':>7} {'threads':>7} {'frames':>7} {'wall s':>7} {'frames/s':>9}  "
+            + " ".join(f"{s:>8}" for s in STAGES)
+            + "   (share of summed stage time)"
+        )
         print(hdr)
         last_out = None
         for center in args.center:

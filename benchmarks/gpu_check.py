@@ -50,15 +50,21 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="output folder (default: a temporary folder)")
     ap.add_argument("--batch", type=int, default=None, help="training batch (default: preset 16; quick 2)")
     ap.add_argument("--workers", type=int, default=None, help="DataLoader workers (default: min(8, cores - 1))")
-    ap.add_argument("--gen-workers", type=int, default=None, help="processes for data generation (default: cores, max 8)")
-    ap.add_argument("--model", default="paper", choices=["paper", "small"], help="network preset to train (default paper)")
+    ap.add_argument(
+        "--gen-workers", type=int, default=None, help="processes for data generation (default: cores, max 8)"
+    )
+    ap.add_argument(
+        "--model", default="paper", choices=["paper", "small"], help="network preset to train (default paper)"
+    )
     args = ap.parse_args(argv)
     logging.getLogger("deepfuse").setLevel(logging.ERROR)
     cuda = torch.cuda.is_available()
     dev = torch.device("cuda" if cuda else "cpu")
     cores = os.cpu_count() or 1
     _say(f"machine: {describe()}")
-    _say(f"device: {torch.cuda.get_device_name(0) if cuda else 'CPU (no CUDA)'}; mode: {'quick' if args.quick else 'full'}")
+    _say(
+        f"device: {torch.cuda.get_device_name(0) if cuda else 'CPU (no CUDA)'}; mode: {'quick' if args.quick else 'full'}"
+    )
     if cuda:
         torch.backends.cudnn.benchmark = True
         torch.backends.cuda.matmul.allow_tf32 = True
@@ -90,9 +96,25 @@ def main(argv=None) -> int:
 
         t0 = time.perf_counter()
         cw = 1 if args.quick else max(1, min(8, cores // 2))
-        r1 = convert(out / "data", out / "shards" / "train_gt", ConvertConfig(center="gt"), split="train", progress=False, workers=cw)
-        r2 = convert(out / "data", out / "shards" / "test_hull", ConvertConfig(center="hull"), split="test", progress=False, workers=cw)
-        _say(f"[2] shards: train {r1['frames']} frames (gt centring), test {r2['frames']} frames (hull centring) in {time.perf_counter() - t0:.0f} s")
+        r1 = convert(
+            out / "data",
+            out / "shards" / "train_gt",
+            ConvertConfig(center="gt"),
+            split="train",
+            progress=False,
+            workers=cw,
+        )
+        r2 = convert(
+            out / "data",
+            out / "shards" / "test_hull",
+            ConvertConfig(center="hull"),
+            split="test",
+            progress=False,
+            workers=cw,
+        )
+        _say(
+            f"[2] shards: train {r1['frames']} frames (gt centring), test {r2['frames']} frames (hull centring) in {time.perf_counter() - t0:.0f} s"
+        )
 
         # 3. training -----------------------------------------------------------------------------
         from deepfuse.train import load_config, train
@@ -118,7 +140,9 @@ def main(argv=None) -> int:
             spe = math.ceil(r1["frames"] / batch)
             ov["train.epochs"] = max(1, math.ceil(steps / spe))
             ov["optim.lr_step_epochs"] = max(1, math.ceil(ov["train.epochs"] / 3))
-            _say(f"[3] probe: {rate:.0f} samples/s at batch {batch} -> {steps} steps ({ov['train.epochs']} epochs of {spe}) for ~{args.minutes:g} min")
+            _say(
+                f"[3] probe: {rate:.0f} samples/s at batch {batch} -> {steps} steps ({ov['train.epochs']} epochs of {spe}) for ~{args.minutes:g} min"
+            )
             del cfg
         t0 = time.perf_counter()
         s = train("paper_synthetic", overrides=ov, out_dir=out / "train", resume=False, log=lambda m: _say("    " + m))
@@ -127,7 +151,13 @@ def main(argv=None) -> int:
         recs = [json.loads(x) for x in (out / "train" / "metrics.jsonl").read_text().splitlines() if x.strip()]
         curve = [(r["step"], r["loss"]) for r in recs if "loss" in r]
         stride = max(1, len(curve) // 15)
-        _say("    loss curve (step: loss): " + ", ".join(f"{st}: {lv:.3g}" for st, lv in curve[::stride] + ([curve[-1]] if curve and (len(curve) - 1) % stride else [])))
+        _say(
+            "    loss curve (step: loss): "
+            + ", ".join(
+                f"{st}: {lv:.3g}"
+                for st, lv in curve[::stride] + ([curve[-1]] if curve and (len(curve) - 1) % stride else [])
+            )
+        )
         v0, v1 = s.get("val_initial") or {}, s.get("val") or {}
         if v1:
             _say(f"    val MPJPE (hull-centred test frames): stage 2 {v0.get('mpjpe_stage2', float('nan')):.1f} mm before -> "
@@ -140,10 +170,14 @@ def main(argv=None) -> int:
         frames = 8 if args.quick else 64
         mattes, bq, joints, cams = inference.make_capture(out / "cap_full", frames, 0.125 if args.quick else 1.0)
         w, h = cams[0].image_size
-        _say(f"[4] inference input: {len(mattes)} frames, 8 cameras, {w}x{h} mattes (made in {time.perf_counter() - t0:.0f} s)")
+        _say(
+            f"[4] inference input: {len(mattes)} frames, 8 cameras, {w}x{h} mattes (made in {time.perf_counter() - t0:.0f} s)"
+        )
         rows = []
         b = 4 if args.quick else 32
-        rows.append(inference.bench_config(args.model, mattes, bq, joints, cams, dev, b, 1 if args.quick else 3, s["weights"]))
+        rows.append(
+            inference.bench_config(args.model, mattes, bq, joints, cams, dev, b, 1 if args.quick else 3, s["weights"])
+        )
         if cuda:
             rows.append(inference.bench_config("small", mattes, bq, joints, cams, dev, b, 3))
         for r in rows:
@@ -153,7 +187,9 @@ def main(argv=None) -> int:
         paper = rows[0]
         if cuda and args.model == "paper":
             ok = paper["e2e_batch_hz"] >= 250
-            _say(f"    target >= 250 Hz end to end (batched) on the GPU: {'MET' if ok else 'NOT MET'} ({paper['e2e_batch_hz']:.0f} Hz)")
+            _say(
+                f"    target >= 250 Hz end to end (batched) on the GPU: {'MET' if ok else 'NOT MET'} ({paper['e2e_batch_hz']:.0f} Hz)"
+            )
         _say(f"done in {time.perf_counter() - t_all:.0f} s")
     finally:
         if tmp is not None:

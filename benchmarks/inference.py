@@ -43,7 +43,15 @@ def make_capture(folder: Path, frames: int, render_scale: float, seed: int = 0):
     """(mattes list of (K, H, W) uint8, bone_quats (N, 13, 4), joints (N, 21, 3), cameras)."""
     from deepfuse.synth import generate
 
-    generate(folder, subjects=(4,), sequences=["walking2"], frames=frames, seed=seed, render_scale=render_scale, progress=False)
+    generate(
+        folder,
+        subjects=(4,),
+        sequences=["walking2"],
+        frames=frames,
+        seed=seed,
+        render_scale=render_scale,
+        progress=False,
+    )
     logging.getLogger("deepfuse").setLevel(logging.ERROR)
     from deepfuse.data import TotalCapture
 
@@ -72,7 +80,9 @@ def _rate(fn, n_items: int, repeats: int, device: torch.device) -> float:
     return n_items / best
 
 
-def bench_config(name: str, mattes, bq, joints, cams, device: torch.device, batch: int, repeats: int, weights: str | None = None) -> dict:
+def bench_config(
+    name: str, mattes, bq, joints, cams, device: torch.device, batch: int, repeats: int, weights: str | None = None
+) -> dict:
     from deepfuse.centering import HullCenterer
     from deepfuse.evaluation import ModelEntry, Predictor
     from deepfuse.model import DeepFuse, DeepFuseConfig
@@ -123,7 +133,12 @@ def bench_config(name: str, mattes, bq, joints, cams, device: torch.device, batc
     out = {
         "config": name,
         "params_M": model.num_parameters() / 1e6,
-        "device": str(device) + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else f" ({torch.get_num_threads()} threads)"),
+        "device": str(device)
+        + (
+            f" ({torch.cuda.get_device_name(device)})"
+            if device.type == "cuda"
+            else f" ({torch.get_num_threads()} threads)"
+        ),
         "batch": b,
         "voxelise_hz": _rate(voxelise, b, repeats, device),
         "model_hz": _rate(model_only, b, repeats, device),
@@ -140,7 +155,9 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=32, help="frames in the test capture (default 32)")
     ap.add_argument("--batch", type=int, default=16, help="batch for the throughput numbers (default 16)")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--render-scale", type=float, default=1.0, help="matte resolution relative to 1920x1080 (default 1)")
+    ap.add_argument(
+        "--render-scale", type=float, default=1.0, help="matte resolution relative to 1920x1080 (default 1)"
+    )
     ap.add_argument("--threads", type=int, default=None, help="torch and voxeliser threads (default: all cores)")
     ap.add_argument("--paper-cpu", action="store_true", help="also run the paper config on the CPU (slow)")
     ap.add_argument("--weights", default=None, help="trained weights for the small config (optional)")
@@ -151,14 +168,18 @@ def main(argv=None) -> int:
         df.set_num_threads(args.threads)
     print(f"machine: {describe()}")
     cuda = torch.cuda.is_available()
-    print(f"torch threads {torch.get_num_threads()}, CUDA: {torch.cuda.get_device_name(0) if cuda else 'not available'}")
+    print(
+        f"torch threads {torch.get_num_threads()}, CUDA: {torch.cuda.get_device_name(0) if cuda else 'not available'}"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         mattes, bq, joints, cams = make_capture(Path(tmp) / "cap", args.frames, args.render_scale)
         w, h = cams[0].image_size
         print(f"input: {len(mattes)} frames, {len(cams)} cameras, {w}x{h} uint8 mattes, 13 IMUs "
               f"(synthetic, made in {time.perf_counter() - t:.1f} s); grid 64^3 x 35 mm, hull centring")  # fmt: skip
-    rows = [bench_config("small", mattes, bq, joints, cams, torch.device("cpu"), args.batch, args.repeats, args.weights)]
+    rows = [
+        bench_config("small", mattes, bq, joints, cams, torch.device("cpu"), args.batch, args.repeats, args.weights)
+    ]
     if cuda or args.device:
         dev = torch.device(args.device or "cuda")
         rows.append(bench_config("paper", mattes, bq, joints, cams, dev, args.batch, args.repeats))
@@ -167,7 +188,9 @@ def main(argv=None) -> int:
     elif args.paper_cpu:
         rows.append(bench_config("paper", mattes[:4], bq[:4], joints[:4], cams, torch.device("cpu"), 4, 1))
     print()
-    print(f"{'config':7} {'params':>7} {'device':34} {'batch':>5} {'voxelise':>9} {'model':>9} {'e2e batch':>10} {'e2e 1-by-1':>11}   (frames/s)")
+    print(
+        f"{'config':7} {'params':>7} {'device':34} {'batch':>5} {'voxelise':>9} {'model':>9} {'e2e batch':>10} {'e2e 1-by-1':>11}   (frames/s)"
+    )
     for r in rows:
         print(f"{r['config']:7} {r['params_M']:6.2f}M {r['device'][:34]:34} {r['batch']:5d} {r['voxelise_hz']:9.1f} {r['model_hz']:9.1f} "
               f"{r['e2e_batch_hz']:10.1f} {r['e2e_frame_hz']:11.1f}")  # fmt: skip
@@ -180,7 +203,9 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"{r['config']} on {r['device']}: stage-2 MPJPE on these frames {r['mpjpe_mm']:.1f} mm"
               + ("" if args.weights and r["config"] == "small" else " (random weights: not meaningful)"))  # fmt: skip
-    print("voxelise = hull centring + 64^3 MCV; e2e 1-by-1 = Predictor per frame with tracking centring (no hull after the first frame)")
+    print(
+        "voxelise = hull centring + 64^3 MCV; e2e 1-by-1 = Predictor per frame with tracking centring (no hull after the first frame)"
+    )
     return 0
 
 

@@ -64,7 +64,9 @@ def main() -> int:
     print(f"config: subjects {args.subjects}, sequences {seqs}, frames/seq {frames or 'preset'}, render_scale {args.render_scale} "
           f"(480x270 at 0.25), format {args.format}, 8 cameras")  # fmt: skip
     rb = bench_renderer(scale=args.render_scale)
-    print(f"renderer alone: {rb['images_per_s']:.0f} images/s ({rb['images']} images in {rb['seconds']:.2f} s, 1 process)")
+    print(
+        f"renderer alone: {rb['images_per_s']:.0f} images/s ({rb['images']} images in {rb['seconds']:.2f} s, 1 process)"
+    )
     for w in args.workers:
         out = args.keep or tempfile.mkdtemp(prefix="df_synth_bench_")
         try:

@@ -1,6 +1,6 @@
 """Benchmark: Rust multi-channel volume vs a straightforward vectorised numpy implementation.
 
-Configuration (DESIGN section 6): 8 cameras around a 4 m studio, 1920x1080 uint8 mattes with a
+Configuration (docs/performance.md): 8 cameras around a 4 m studio, 1920x1080 uint8 mattes with a
 person-sized foreground, 64^3 grid of 35 mm, OpenCV distortion with one radial coefficient (as
 TotalCapture's calibration). Both sides run in this one process on the same machine; the
 ratio uses wall-clock frames/s of each. Also times bone cylinders (13 x 32^3) per frame.
@@ -100,7 +100,9 @@ def main() -> None:
     grids = [grid.with_yaw(y) for y in rng.uniform(-math.pi, math.pi, args.frames)]
     threads = args.threads or df.get_num_threads()
     print(f"machine: {describe()}")
-    print(f"config : 8 cameras 1920x1080 uint8, grid 64^3 x 35 mm, opencv distortion, Rust threads = {threads}, batch = {args.frames}")
+    print(
+        f"config : 8 cameras 1920x1080 uint8, grid 64^3 x 35 mm, opencv distortion, Rust threads = {threads}, batch = {args.frames}"
+    )
 
     # correctness first: both sides agree away from pixel boundaries
     a = df.multi_channel_volume(mattes[0], cams, grid, num_threads=threads)
@@ -122,8 +124,13 @@ def main() -> None:
     t_np_cold = timeit(cycling(lambda f: numpy_mcv(mattes[f], cams, grids[f])), args.seconds)
     t_rs1 = timeit(lambda: df.multi_channel_volume(mattes[0], cams, grid, num_threads=threads), args.seconds)
     t_rs1_1t = timeit(lambda: df.multi_channel_volume(mattes[0], cams, grid, num_threads=1), args.seconds)
-    t_rs_cold = timeit(cycling(lambda f: df.multi_channel_volume(mattes[f], cams, grids[f], num_threads=threads)), args.seconds)
-    t_rsb = timeit(lambda: df.multi_channel_volume_batch(mattes, cams, grids, num_threads=threads), args.seconds) / args.frames
+    t_rs_cold = timeit(
+        cycling(lambda f: df.multi_channel_volume(mattes[f], cams, grids[f], num_threads=threads)), args.seconds
+    )
+    t_rsb = (
+        timeit(lambda: df.multi_channel_volume_batch(mattes, cams, grids, num_threads=threads), args.seconds)
+        / args.frames
+    )
     print()
     print(f"{'implementation':52s} {'frames/s':>10s} {'ms/frame':>10s}")
     rows = [
@@ -136,7 +143,9 @@ def main() -> None:
     ]
     for name, t in rows:
         print(f"{name:52s} {1 / t:10.1f} {t * 1e3:10.2f}")
-    print(f"\nratio Rust/numpy: hot {t_np / t_rs1:.1f}x, cold {t_np_cold / t_rs_cold:.1f}x, batch vs cold numpy {t_np_cold / t_rsb:.1f}x (target >= 50x)")
+    print(
+        f"\nratio Rust/numpy: hot {t_np / t_rs1:.1f}x, cold {t_np_cold / t_rs_cold:.1f}x, batch vs cold numpy {t_np_cold / t_rsb:.1f}x (target >= 50x)"
+    )
     print(f"Rust throughput: {1 / t_rs1:.0f} frames/s hot, {1 / t_rsb:.0f} frames/s batched (target >= 1000 frames/s)")
 
     # bone cylinders, 13 x 32^3 per frame

@@ -1,7 +1,7 @@
 """Straightforward numpy reference implementations used by the tests.
 
 Written independently of the library (no deepfuse imports beyond reading a Camera's public
-attributes), directly from the formulas of DESIGN section 3.
+attributes), directly from the formulas of docs/conventions.md.
 """
 
 from __future__ import annotations
@@ -18,7 +18,10 @@ def h36m_calibration_dir() -> Path:
     ``shared/data/h36m`` beside the checkout (where CI puts it), else the workplace copy."""
     env = os.environ.get("DEEPFUSE_H36M_CALIBRATION")
     candidates = [Path(env)] if env else []
-    candidates += [Path(__file__).resolve().parents[1].parent / "shared" / "data" / "h36m", Path("/work/shared/data/h36m")]
+    candidates += [
+        Path(__file__).resolve().parents[1].parent / "shared" / "data" / "h36m",
+        Path("/work/shared/data/h36m"),
+    ]
     for c in candidates:
         if (c / "camera-parameters.json").is_file():
             return c
@@ -31,7 +34,7 @@ def rz(yaw: float) -> np.ndarray:
 
 
 def grid_centers(center, yaw, res, size) -> np.ndarray:
-    """(res, res, res, 3) world centres, the DESIGN formula evaluated literally."""
+    """(res, res, res, 3) world centres, the formula of docs/conventions.md evaluated literally."""
     out = np.empty((res, res, res, 3))
     rot = rz(math.remainder(yaw, 2 * math.pi))
     h = (res - 1) / 2.0
@@ -132,7 +135,13 @@ def random_camera(rng, model=None, size=None, name="cam"):
     pos = np.array([dist_m * np.cos(ang), dist_m * np.sin(ang), rng.uniform(500, 3000)])
     R, t = look_at(pos, rng.normal(0, 200, 3) + [0, 0, 1000])
     f = rng.uniform(0.6, 1.4) * w
-    K = np.array([[f, rng.uniform(-1, 1), (w - 1) / 2 + rng.normal(0, 3)], [0, f * rng.uniform(0.95, 1.05), (h - 1) / 2 + rng.normal(0, 3)], [0, 0, 1]])
+    K = np.array(
+        [
+            [f, rng.uniform(-1, 1), (w - 1) / 2 + rng.normal(0, 3)],
+            [0, f * rng.uniform(0.95, 1.05), (h - 1) / 2 + rng.normal(0, 3)],
+            [0, 0, 1],
+        ]
+    )
     if model == "none":
         dist = ()
     else:

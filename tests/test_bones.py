@@ -14,7 +14,12 @@ from reference import bone_cylinder, grid_centers
 @given(st.integers(0, 2**31 - 1), st.booleans())
 def test_cylinders_match_reference(seed, capped):
     rng = np.random.default_rng(seed)
-    grid = df.VoxelGrid(center=tuple(rng.normal(0, 300, 3)), yaw=rng.uniform(-4, 4), resolution=int(rng.integers(2, 14)), voxel_size=rng.uniform(30, 120))
+    grid = df.VoxelGrid(
+        center=tuple(rng.normal(0, 300, 3)),
+        yaw=rng.uniform(-4, 4),
+        resolution=int(rng.integers(2, 14)),
+        voxel_size=rng.uniform(30, 120),
+    )
     b = int(rng.integers(1, 5))
     starts = rng.normal(grid.center, 300, (2, b, 3))
     dirs = rng.normal(size=(2, b, 3))

@@ -22,7 +22,9 @@ from deepfuse.centering import (
 from deepfuse.errors import ArgumentError
 
 
-def ring_cameras(n: int = 8, radius: float = 4500.0, height: float = 2500.0, target=(0.0, 0.0, 900.0), size=(240, 136), f=135.0):
+def ring_cameras(
+    n: int = 8, radius: float = 4500.0, height: float = 2500.0, target=(0.0, 0.0, 900.0), size=(240, 136), f=135.0
+):
     """n pinhole cameras on a circle looking at ``target`` (world z up, mm)."""
     cams = []
     w, h = size
@@ -195,7 +197,9 @@ def test_tracker_uses_previous_estimate_then_reseeds(cams):
 def synth_root(tmp_path_factory):
     synth = pytest.importorskip("deepfuse.synth")
     root = tmp_path_factory.mktemp("synth_centering")
-    synth.generate(root, subjects=(1, 4), sequences=["walking2", "acting3"], frames=10, render_scale=0.25, progress=False, seed=3)
+    synth.generate(
+        root, subjects=(1, 4), sequences=["walking2", "acting3"], frames=10, render_scale=0.25, progress=False, seed=3
+    )
     return root
 
 

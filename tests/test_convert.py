@@ -125,7 +125,9 @@ def test_manifest_config_and_checksums(root, reference):
 
 def test_gt_centre_stride_max_frames_and_packed(root, tmp_path):
     out = tmp_path / "gt"
-    rep = cv.convert(root, out, cfg(center="gt", stride=2, max_frames=3), subjects="1", sequences=["walking2"], progress=False)
+    rep = cv.convert(
+        root, out, cfg(center="gt", stride=2, max_frames=3), subjects="1", sequences=["walking2"], progress=False
+    )
     assert rep["frames"] == 3 and rep["sequences"] == ["S1 walking2"]
     ds = TotalCapture(root)
     seq = ds.open(1, "walking2")
@@ -137,7 +139,9 @@ def test_gt_centre_stride_max_frames_and_packed(root, tmp_path):
         assert it["mcv_packed"].shape == (8, 64, 64, 8)
         np.testing.assert_array_equal(it["center"], seq.joints[f, 0])
         grid = df.VoxelGrid(tuple(seq.joints[f, 0]), 0.0, 64, 35.0)
-        np.testing.assert_array_equal(np.unpackbits(it["mcv_packed"], axis=-1), df.multi_channel_volume(seq.mattes(f), ds.cameras, grid))
+        np.testing.assert_array_equal(
+            np.unpackbits(it["mcv_packed"], axis=-1), df.multi_channel_volume(seq.mattes(f), ds.cameras, grid)
+        )
 
 
 def test_dataset_splits_pickle_and_fork(reference):
@@ -286,7 +290,20 @@ def test_shard_i_of_n_partitions_sequences(root, reference, tmp_path):
     assert sum(len(p) for p in parts) == len(set(sum(parts, [])))
     out = tmp_path / "jobs"
     for i in range(2):  # two array jobs filling one folder
-        rc = df_cli(["convert", str(root), str(out), "--shard", f"{i}/2", "--frames-per-shard", "4", "--batch", "3", "--no-progress"])
+        rc = df_cli(
+            [
+                "convert",
+                str(root),
+                str(out),
+                "--shard",
+                f"{i}/2",
+                "--frames-per-shard",
+                "4",
+                "--batch",
+                "3",
+                "--no-progress",
+            ]
+        )
         assert rc == 0
     assert sums(out) == sums(reference)
     with pytest.raises(ValueError, match="shard"):
@@ -314,7 +331,22 @@ def test_workers_give_the_same_shards(root, reference, tmp_path):
 
 def test_cli_split_and_report(root, tmp_path):
     out = tmp_path / "cli"
-    rc = df_cli(["convert", str(root), str(out), "--split", "test", "--center", "gt", "--max-frames", "2", "--no-progress", "--report", str(tmp_path / "r.json")])
+    rc = df_cli(
+        [
+            "convert",
+            str(root),
+            str(out),
+            "--split",
+            "test",
+            "--center",
+            "gt",
+            "--max-frames",
+            "2",
+            "--no-progress",
+            "--report",
+            str(tmp_path / "r.json"),
+        ]
+    )
     assert rc == 0
     rep = json.loads((tmp_path / "r.json").read_text())
     assert sorted(rep["sequences"]) == ["S1 walking2", "S4 walking2"] and rep["frames"] == 4
@@ -330,7 +362,9 @@ def df_cli(argv: list[str]) -> int:
 
 def test_camera_subset(root, tmp_path):
     out = tmp_path / "sub"
-    cv.convert(root, out, cfg(center="gt", cameras=(1, 3, 5, 7), max_frames=2), subjects=4, sequences="acting1", progress=False)
+    cv.convert(
+        root, out, cfg(center="gt", cameras=(1, 3, 5, 7), max_frames=2), subjects=4, sequences="acting1", progress=False
+    )
     ds = TotalCapture(root)
     seq = ds.open(4, "acting1")
     data = ShardDataset(out, float_dtype=np.float64)

@@ -20,7 +20,12 @@ def test_demo_quick_runs_end_to_end(tmp_path, capsys):
     for n in range(1, 7):
         assert f"[{n}/6]" in printed
     report = (out / "report.md").read_text()
-    for heading in ("MPJPE on unseen subjects", "Full vs partial frames", "visual hull vs ground-truth root", "Training"):
+    for heading in (
+        "MPJPE on unseen subjects",
+        "Full vs partial frames",
+        "visual hull vs ground-truth root",
+        "Training",
+    ):
         assert heading in report, heading
     rows = {m.group(1): float(m.group(2)) for m in re.finditer(r"^\| ([^|]+?) \| ([0-9.]+) \|", report, re.M)}
     base = rows["grid centre (baseline: every joint at the grid centre)"]

@@ -48,6 +48,7 @@ def _qrotate(q, v):
     t = 2.0 * np.cross(u, v)
     return v + w * t + np.cross(u, t)
 
+
 N_FRAMES = 60
 W, H, F = 96, 72, 90.0
 
@@ -222,7 +223,15 @@ def build_synth_tree(root: Path) -> Path:
     synth = pytest.importorskip("deepfuse.synth")
     if not hasattr(synth, "generate"):
         pytest.skip("deepfuse.synth.generate not available")
-    synth.generate(root, subjects=(1, 4), sequences={1: ["acting1"], 4: ["walking2"]}, frames=N_FRAMES, seed=3, render_scale=0.1, progress=False)
+    synth.generate(
+        root,
+        subjects=(1, 4),
+        sequences={1: ["acting1"], 4: ["walking2"]},
+        frames=N_FRAMES,
+        seed=3,
+        render_scale=0.1,
+        progress=False,
+    )
     return root
 
 
@@ -400,7 +409,9 @@ def test_camera_translation_in_mm_is_flagged(tree: Path, tmp_path: Path):
 def test_cli_json_and_sequence_filter(clean_tree: Path, capsys):
     from deepfuse.cli import main
 
-    assert main(["doctor", str(clean_tree), "--json", "--no-mattes", "--sequences", "S4:walking2", "--manifest", "-"]) == 0
+    assert (
+        main(["doctor", str(clean_tree), "--json", "--no-mattes", "--sequences", "S4:walking2", "--manifest", "-"]) == 0
+    )
     m = json.loads(capsys.readouterr().out)
     assert [(q["subject"], q["sequence"]) for q in m["sequences"]] == [(4, "walking2")]
     assert "reprojection" not in m["sequences"][0]["metrics"]

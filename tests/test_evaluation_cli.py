@@ -3,7 +3,6 @@ synthetic capture and a tiny checkpoint."""
 
 from __future__ import annotations
 
-import json
 import math
 
 import numpy as np
@@ -12,11 +11,10 @@ import torch
 
 import deepfuse as df
 from deepfuse.cli import main as cli_main
-from deepfuse.data.torch_data import ShardTorchDataset, world_to_local
+from deepfuse.data.torch_data import ShardTorchDataset
 from deepfuse.evaluation import Predictor, evaluate_checkpoint, predict, predict_mattes
 from deepfuse.metrics import read_csv, read_json
 from deepfuse.train import load_weights, train
-
 from test_train import TINY, tiny_capture  # shared, cached tiny capture
 
 
@@ -54,7 +52,9 @@ def test_predict_maps_local_predictions_back_to_world(tiny_run):
 
     with torch.no_grad():
         x = pool_mcv(torch.as_tensor(it["mcv"][None]), 2)
-        d = torch.as_tensor(bone_directions_local(it["bone_quats"][None], 0.0, meta["input"]["bone_directions"]), dtype=torch.float32)
+        d = torch.as_tensor(
+            bone_directions_local(it["bone_quats"][None], 0.0, meta["input"]["bone_directions"]), dtype=torch.float32
+        )
         out = model(x, d)
     grid = df.VoxelGrid(tuple(it["center"]), yaw, 8, 280.0)  # the heatmap grid of the tiny model
     idx = out["j2"][0].double().numpy() / 280.0 + 3.5
@@ -106,7 +106,14 @@ def test_evaluate_cli_writes_json_csv_and_plots(tiny_run, tmp_path, capsys):
     assert 100 < base < 1000
     rows = read_csv(out / "metrics.csv")
     assert {row["method"] for row in rows} >= {"stage2_fusion", "grid_centre"}
-    for name in ("per_joint_tc21.png", "per_joint_tc16.png", "skeletons.png", "mcv_slices.png", "report.md", "predictions.npz"):
+    for name in (
+        "per_joint_tc21.png",
+        "per_joint_tc16.png",
+        "skeletons.png",
+        "mcv_slices.png",
+        "report.md",
+        "predictions.npz",
+    ):
         assert (out / name).is_file(), name
     assert list(out.glob("sequence_*.png"))
     npz = np.load(out / "predictions.npz")

@@ -1,4 +1,4 @@
-"""Cameras and voxel grids against the literal DESIGN formulas (tests/reference.py)."""
+"""Cameras and voxel grids against the literal formulas of docs/conventions.md (tests/reference.py)."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ MODELS = ["none", "opencv", "h36m"]
 @pytest.mark.parametrize("model", MODELS)
 def test_projection_matches_reference(model):
     rng = np.random.default_rng(1)
-    for trial in range(10):
+    for _ in range(10):
         cam = random_camera(rng, model=model)
         pts = rng.normal([0, 0, 1000], [800, 800, 600], size=(500, 3))
         pts[:5] = cam.center + rng.normal(0, 1, (5, 3)) * 10  # some points around/behind the camera
@@ -123,7 +123,14 @@ def test_downsample_keeps_centre_and_yaw():
 
 @pytest.mark.parametrize(
     "kwargs",
-    [dict(resolution=0), dict(resolution=2.5), dict(voxel_size=-1.0), dict(voxel_size=float("nan")), dict(yaw=float("inf")), dict(center=(0, 0))],
+    [
+        dict(resolution=0),
+        dict(resolution=2.5),
+        dict(voxel_size=-1.0),
+        dict(voxel_size=float("nan")),
+        dict(yaw=float("inf")),
+        dict(center=(0, 0)),
+    ],
 )
 def test_grid_validation(kwargs):
     with pytest.raises(df.DeepfuseError):

@@ -16,12 +16,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from reference import h36m_calibration_dir
 
 from deepfuse import Camera
-from deepfuse.errors import FormatError
-from deepfuse.skeleton import H36M_14, H36M_17
-
 from deepfuse.data import h36m
 from deepfuse.data.h36m import (
     CAMERA_IDS,
@@ -34,6 +30,9 @@ from deepfuse.data.h36m import (
     open_mattes,
     select_joints,
 )
+from deepfuse.errors import FormatError
+from deepfuse.skeleton import H36M_14, H36M_17
+from reference import h36m_calibration_dir
 
 SHARED = h36m_calibration_dir()  # the shared folder sits beside the checkout
 JSON = SHARED / "camera-parameters.json"
@@ -51,7 +50,9 @@ def _matlab_header() -> bytes:
     return head
 
 
-def write_v73_masks(path: Path, masks: list[np.ndarray], *, frame_of=None, logical: bool = True, compress: bool = False) -> None:
+def write_v73_masks(
+    path: Path, masks: list[np.ndarray], *, frame_of=None, logical: bool = True, compress: bool = False
+) -> None:
     """Write ``masks`` ((H, W) each) as MATLAB v7.3 does: a 512-byte userblock with the MATLAB
     header, ``#refs#/<name>`` datasets holding each mask transposed (HDF5 shape (W, H)), and
     ``Masks`` a (N, 1) cell array of object references. ``frame_of``: optional list mapping each
@@ -195,7 +196,7 @@ def test_unreliable_subjects_warn_and_differ():
 
 
 def _h36m_project_reference(X, R, T, f, c, k, p):
-    """Independent numpy implementation of the Human3.6M projection (DESIGN section 3), from the
+    """Independent numpy implementation of the Human3.6M projection (docs/conventions.md), from the
     raw cameras.h5 fields: R stored transposed, T the camera centre."""
     Xc = (X - T.reshape(1, 3)) @ R  # == (R.T @ (X - T).T).T, R.T being the world-to-camera rotation
     x = Xc[:, 0] / Xc[:, 2]
@@ -211,7 +212,9 @@ def _h36m_project_reference(X, R, T, f, c, k, p):
 def test_projection_matches_independent_h36m_formula():
     cams = load_cameras(JSON)
     rng = np.random.default_rng(0)
-    pts = np.r_[[[0.0, 0.0, 1000.0], [300.0, -200.0, 1700.0]], rng.uniform([-1500, -1500, 0], [1500, 1500, 2000], (50, 3))]
+    pts = np.r_[
+        [[0.0, 0.0, 1000.0], [300.0, -200.0, 1700.0]], rng.uniform([-1500, -1500, 0], [1500, 1500, 2000], (50, 3))
+    ]
     with h5py.File(H5, "r") as f:
         for s in ("S1", "S9", "S11"):
             for ci, cam in enumerate(CAMERA_IDS, start=1):
@@ -369,7 +372,11 @@ def test_cdf_poses_and_joint_subsets(tmp_path):
     j17, j14 = select_joints(got, 17), select_joints(got, 14)
     assert j17.shape == (9, 17, 3) and j14.shape == (9, 14, 3)
     # joint j of the fixture has y = 2000 + j: the subset's y values are the index lists
-    assert tuple(int(v) - 2000 for v in j17[0, :, 1]) == H36M_17 == (0, 1, 2, 3, 6, 7, 8, 12, 13, 14, 15, 17, 18, 19, 25, 26, 27)
+    assert (
+        tuple(int(v) - 2000 for v in j17[0, :, 1])
+        == H36M_17
+        == (0, 1, 2, 3, 6, 7, 8, 12, 13, 14, 15, 17, 18, 19, 25, 26, 27)
+    )
     assert tuple(int(v) - 2000 for v in j14[4, :, 1]) == H36M_14 == (1, 2, 3, 6, 7, 8, 14, 15, 17, 18, 19, 25, 26, 27)
     with pytest.raises(ValueError):
         select_joints(got[:, :17], 17)
@@ -442,11 +449,18 @@ def test_protocol_frames_hand_counted(h36m_root, ds):
     assert len(ds.frames(1, "train", exclude_damaged=False)) == 52 + 14 + 2 + 1
     # protocol 1 test = S11, every 64th: Directions 129 -> 0, 64, 128; Phoning 2 64 -> 0
     p1_test = ds.frames("p1", "test")
-    assert p1_test == [("S11", "Directions", 0), ("S11", "Directions", 64), ("S11", "Directions", 128), ("S11", "Phoning 2", 0)]
+    assert p1_test == [
+        ("S11", "Directions", 0),
+        ("S11", "Directions", 64),
+        ("S11", "Directions", 128),
+        ("S11", "Phoning 2", 0),
+    ]
     # protocol 2 test = S9 + S11: Greeting 1 65 -> 0, 64 (+ S11's 4)
     p2_test = ds.frames(2, "test")
     assert len(p2_test) == 2 + 4 and p2_test[:2] == [("S9", "Greeting 1", 0), ("S9", "Greeting 1", 64)]
-    assert len(ds.frames(2, "test", exclude_damaged=False)) == 6 + 2 + 1 + 1  # Greeting 70, SittingDown 1 10, Waiting 1 5
+    assert (
+        len(ds.frames(2, "test", exclude_damaged=False)) == 6 + 2 + 1 + 1
+    )  # Greeting 70, SittingDown 1 10, Waiting 1 5
     # protocol 2 train = S1, S5-S8: S1 only
     assert len(ds.frames("protocol2", "train")) == 26 + 13
     assert len(ds.frames(2, "train", stride=1)) == 130 + 64
@@ -462,7 +476,9 @@ def test_protocol_frames_hand_counted(h36m_root, ds):
     assert ex.frames(1, "test") == [("S11", "Phoning 2", 0)]
     assert len(ex.frames(1, "train")) == 26 + 13
     assert not any("matches no sequence" in m for m in ex.issues)
-    assert any("S9/'waiting 2' matches no sequence" in m for m in H36M(h36m_root, JSON, extra_exclude=["S9/Waiting-2"]).issues)
+    assert any(
+        "S9/'waiting 2' matches no sequence" in m for m in H36M(h36m_root, JSON, extra_exclude=["S9/Waiting-2"]).issues
+    )
     with pytest.raises(ValueError):
         ds.frames(3, "test")
     with pytest.raises(ValueError):
@@ -493,7 +509,9 @@ def test_record(ds):
     with pytest.raises(KeyError):
         ds.record("S1", "Nope", 0)
     clone = pickle.loads(pickle.dumps(ds))
-    np.testing.assert_array_equal(clone.record("S9", "Greeting 1", 3).mattes[1], ds.record("S9", "Greeting 1", 3).mattes[1])
+    np.testing.assert_array_equal(
+        clone.record("S9", "Greeting 1", 3).mattes[1], ds.record("S9", "Greeting 1", 3).mattes[1]
+    )
 
 
 def test_dataset_with_mp4_mattes(tmp_path):

@@ -104,7 +104,9 @@ def test_known_similarity_recovered_exactly():
     np.testing.assert_allclose(s_hat, 1 / s, rtol=1e-12)
     np.testing.assert_allclose(r_hat, np.transpose(rots, (0, 2, 1)), atol=1e-12)
     np.testing.assert_allclose(t_hat, -np.einsum("nki,k->ni", rots, t) / s, atol=1e-8)
-    np.testing.assert_allclose(s_hat[:, None, None] * pred @ np.transpose(r_hat, (0, 2, 1)) + t_hat[:, None], gt, atol=1e-8)
+    np.testing.assert_allclose(
+        s_hat[:, None, None] * pred @ np.transpose(r_hat, (0, 2, 1)) + t_hat[:, None], gt, atol=1e-8
+    )
     np.testing.assert_allclose(M.pa_mpjpe(pred, gt), 0.0, atol=1e-8)
     # MPJPE of the same prediction is large: PA really did the work.
     assert M.mpjpe(pred, gt).mean() > 100
@@ -328,7 +330,9 @@ def test_mixed_grid_centre_and_defaults():
     assert r["results"]["stage1"]["tc21"]["mpjpe"]["groups"]["grid_centre"]["gt"]["count"] == 10
     r2 = M.evaluate_predictions({"x": gt}, gt, None)
     assert r2["meta"]["grid_centre"] == "unspecified"
-    assert r2["results"]["x"]["tc21"]["mpjpe"]["groups"] == {"grid_centre": {"unspecified": {"value": 0.0, "count": 30}}}
+    assert r2["results"]["x"]["tc21"]["mpjpe"]["groups"] == {
+        "grid_centre": {"unspecified": {"value": 0.0, "count": 30}}
+    }
     r3 = M.evaluate_predictions({"x": gt}, gt, None, grid_centre="previous")
     assert r3["meta"]["grid_centre_modes"] == ["previous"]
 
@@ -348,7 +352,11 @@ def test_incremental_and_records_equal_one_shot():
     one = M.evaluate_predictions(preds, gt, meta)
     ev = M.Evaluator()
     for sl in (slice(0, 7), slice(7, 19), slice(19, 30)):
-        ev.add({k: v[sl] for k, v in preds.items()}, gt[sl], {k: (v[sl] if not isinstance(v, str) else v) for k, v in meta.items()})
+        ev.add(
+            {k: v[sl] for k, v in preds.items()},
+            gt[sl],
+            {k: (v[sl] if not isinstance(v, str) else v) for k, v in meta.items()},
+        )
     assert _close(ev.result(), one)
     ev2 = M.Evaluator()
     records = [

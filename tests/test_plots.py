@@ -118,7 +118,9 @@ def test_mcv_slices_beside_mattes(tmp_path):
 
 
 def test_training_curves_from_records_and_jsonl(tmp_path):
-    recs = [{"step": s, "loss": 1e5 * np.exp(-s / 300) + 50, "lr": 5e-5 * 0.2 ** (s // 500)} for s in range(0, 2000, 20)]
+    recs = [
+        {"step": s, "loss": 1e5 * np.exp(-s / 300) + 50, "lr": 5e-5 * 0.2 ** (s // 500)} for s in range(0, 2000, 20)
+    ]
     recs += [{"step": s, "val_mpjpe": 80 * np.exp(-s / 700) + 30} for s in range(0, 2000, 200)]
     p = P.plot_training_curves(recs, tmp_path / "tc.png", panel_size=(4, 3), dpi=DPI)
     _check_png(p, 12, 3)

@@ -20,8 +20,11 @@ FLOATS = st.floats(allow_nan=True, allow_infinity=True, width=64)
 
 def any_array(max_dims=4, max_side=5):
     return DTYPES.flatmap(
-        lambda dt: arrays(dt, array_shapes(min_dims=0, max_dims=max_dims, min_side=0, max_side=max_side),
-                          elements=FLOATS.map(lambda x: x) if np.dtype(dt).kind in "fc" else None)
+        lambda dt: arrays(
+            dt,
+            array_shapes(min_dims=0, max_dims=max_dims, min_side=0, max_side=max_side),
+            elements=FLOATS.map(lambda x: x) if np.dtype(dt).kind in "fc" else None,
+        )
     )
 
 
@@ -43,7 +46,12 @@ def test_quaternion_functions_never_crash(a, b):
     call(df.quat.from_matrix, a)
 
 
-@given(any_array(max_dims=3), any_array(max_dims=3), st.floats(allow_nan=True, allow_infinity=True), st.one_of(st.none(), FLOATS))
+@given(
+    any_array(max_dims=3),
+    any_array(max_dims=3),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.one_of(st.none(), FLOATS),
+)
 def test_bone_cylinders_never_crash(starts, dirs, radius, max_length):
     grid = df.VoxelGrid(resolution=3, voxel_size=10.0)
     out = call(df.bone_cylinders, starts, dirs, grid, radius, max_length)
@@ -53,7 +61,9 @@ def test_bone_cylinders_never_crash(starts, dirs, radius, max_length):
 
 @given(any_array(max_dims=3, max_side=6), st.floats(allow_nan=True, allow_infinity=True))
 def test_mcv_never_crashes(mattes, threshold):
-    cam = df.Camera(np.diag([5.0, 5.0, 1.0]) + [[0, 0, 2.5], [0, 0, 2.5], [0, 0, 0]], np.eye(3), [0, 0, 100.0], image_size=(6, 6))
+    cam = df.Camera(
+        np.diag([5.0, 5.0, 1.0]) + [[0, 0, 2.5], [0, 0, 2.5], [0, 0, 0]], np.eye(3), [0, 0, 100.0], image_size=(6, 6)
+    )
     grid = df.VoxelGrid(resolution=2, voxel_size=5.0)
     out = call(df.multi_channel_volume, mattes, [cam], grid, threshold)
     if out is not None:
@@ -70,7 +80,13 @@ def test_raw_bindings_validate_packed_records(cam_values, grid_values):
     cam = np.array(cam_values, dtype=np.float64)
     grid = np.array(grid_values, dtype=np.float64)
     m = np.zeros((4, 4), np.uint8)
-    call(_ext.mcv_batch, [m], [128], cam.reshape(1, -1) if cam.size else np.zeros((1, 0)), grid.reshape(1, -1) if grid.size else np.zeros((1, 0)))
+    call(
+        _ext.mcv_batch,
+        [m],
+        [128],
+        cam.reshape(1, -1) if cam.size else np.zeros((1, 0)),
+        grid.reshape(1, -1) if grid.size else np.zeros((1, 0)),
+    )
     call(_ext.project_points, cam, np.zeros((2, 3)))
     call(_ext.bone_cylinders, np.zeros((1, 3)), np.ones((1, 3)), grid, 1.0)
 

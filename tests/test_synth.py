@@ -18,8 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from deepfuse import skeleton
 from deepfuse.geometry import Camera
-from deepfuse.synth import MatteNoise, generate, make_cameras, make_subjects, resolve_jobs
-from deepfuse.synth import _rot, body, motion, render
+from deepfuse.synth import MatteNoise, _rot, body, generate, make_cameras, make_subjects, motion, render, resolve_jobs
 
 SUBJECTS = (1, 4)
 SEQS = ("walking1", "acting3")
@@ -174,7 +173,7 @@ def test_motion_bone_directions_constant(seq):
         par = skeleton.TC_PARENTS[j]
         local = np.einsum("nji,nj->ni", R[:, par], p[:, j] - p[:, par])
         np.testing.assert_allclose(local, np.broadcast_to(off[j], local.shape), atol=1e-6)
-    # the IMU bones' directions equal the shared table (DESIGN section 3); the head ray
+    # the IMU bones' directions equal the shared table (docs/conventions.md); the head ray
     # (Neck -> Head) is seen in the Head's frame, which nods relative to the neck: approximate
     for b, (st, en, jt) in enumerate(zip(skeleton.IMU_BONE_START, skeleton.IMU_BONE_END, skeleton.IMU_JOINT)):
         if en < 0:
@@ -265,7 +264,9 @@ def test_calibration_file(dataset):
         assert c["bounds"] == [0, 269, 0, 479]
         assert 240 <= c["f"][0] <= 280  # fx 1000-1100 at 1920 wide, scaled by 0.25
         np.testing.assert_allclose(c["f"], [cf.K[0, 0] * 0.25, cf.K[1, 1] * 0.25], atol=1e-5)
-        np.testing.assert_allclose(c["c"], [0.25 * (cf.K[0, 2] + 0.5) - 0.5, 0.25 * (cf.K[1, 2] + 0.5) - 0.5], atol=1e-5)
+        np.testing.assert_allclose(
+            c["c"], [0.25 * (cf.K[0, 2] + 0.5) - 0.5, 0.25 * (cf.K[1, 2] + 0.5) - 0.5], atol=1e-5
+        )
         # hand-computed: canonical point (100, 200, 300) mm is Vicon (0.1, 0.3, -0.2) m
         pc = np.array([100.0, 200.0, 300.0])
         pv_m = np.array([0.1, 0.3, -0.2])
@@ -476,10 +477,15 @@ def test_aux_fields_gyro(tmp_path):
     gyro = rows[..., 7:10]
     # independent: relative rotation between frames i-1 and i+1 in the body frame / (2 dt)
     r = sp(q)
-    r = Rotation.from_quat(r.as_quat().reshape(30, 13, 4)[1:].reshape(-1, 4)), Rotation.from_quat(r.as_quat().reshape(30, 13, 4)[:-1].reshape(-1, 4))
+    r = (
+        Rotation.from_quat(r.as_quat().reshape(30, 13, 4)[1:].reshape(-1, 4)),
+        Rotation.from_quat(r.as_quat().reshape(30, 13, 4)[:-1].reshape(-1, 4)),
+    )
     w = (r[1].inv() * r[0]).as_rotvec().reshape(29, 13, 3) * 60.0  # between consecutive frames
     mid = 0.5 * (gyro[1:] + gyro[:-1])
-    assert np.median(np.linalg.norm(mid[2:-2] - w[2:-2], axis=-1)) < 0.05 * max(1.0, np.median(np.linalg.norm(w, axis=-1)))
+    assert np.median(np.linalg.norm(mid[2:-2] - w[2:-2], axis=-1)) < 0.05 * max(
+        1.0, np.median(np.linalg.norm(w, axis=-1))
+    )
     np.testing.assert_array_equal(rows[..., 10:], 0.0)
 
 

@@ -9,7 +9,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
 import torch
 
 import deepfuse as df
@@ -61,7 +60,13 @@ def test_num_threads_does_not_change_results():
 
 def test_environment_variable_sets_default():
     code = "import deepfuse as df; print(df.get_num_threads())"
-    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "DEEPFUSE_NUM_THREADS": "3"}, capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        env={**os.environ, "DEEPFUSE_NUM_THREADS": "3"},
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert out.stdout.strip() == "3"
 
 

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deepfuse.errors import FormatError, QuaternionError
 from deepfuse.data import totalcapture as tc
 from deepfuse.data.mattes import ImageFolderMattes, VideoMattes, count_video_frames, find_matte_source, open_mattes
+from deepfuse.errors import FormatError, QuaternionError
 
 FIXTURE = Path(__file__).parent / "fixtures" / "tc_mini"
 C = math.sqrt(0.5)
@@ -165,7 +165,9 @@ def test_aux_fields_variant(tree: Path):
         out.append(ln + ("\t0.1\t0.2\t0.3\t40\t-3\t12" if len(parts) == 8 else ""))
     (tree / "imu/S1/s1_Acting1_Xsens_AuxFields.sensors").write_text("\n".join(out) + "\n")
     assert tc.TotalCapture(tree).open(1, "acting1").imu_raw.gyro is None  # plain file wins
-    np.testing.assert_allclose(tc.TotalCapture(tree, prefer_aux=True).open(1, "acting1").imu_raw.gyro[0, 0], [0.1, 0.2, 0.3])
+    np.testing.assert_allclose(
+        tc.TotalCapture(tree, prefer_aux=True).open(1, "acting1").imu_raw.gyro[0, 0], [0.1, 0.2, 0.3]
+    )
     src.unlink()
     imu = tc.TotalCapture(tree).open(1, "Acting1").imu_raw
     np.testing.assert_allclose(imu.gyro[0, 0], [0.1, 0.2, 0.3])
@@ -223,7 +225,7 @@ def test_sequences_and_mismatches():
 def test_missing_imu_file_names_expected_path():
     seq = tc.TotalCapture(FIXTURE).open(2, "walking2")
     with pytest.raises(FormatError) as ei:
-        seq.num_frames
+        _ = seq.num_frames
     assert "s2_walking2_Xsens.sensors" in str(ei.value)
     with pytest.raises(FormatError):
         tc.TotalCapture(FIXTURE).open(3, "acting1")
@@ -231,7 +233,7 @@ def test_missing_imu_file_names_expected_path():
 
 def test_missing_calibration(tmp_path: Path):
     with pytest.raises(FormatError, match="calibration.cal"):
-        tc.TotalCapture(tmp_path).cameras
+        _ = tc.TotalCapture(tmp_path).cameras
 
 
 # --- malformed input: FormatError names file and line --------------------------------------
@@ -468,7 +470,9 @@ def test_torch_dataloader_workers(tree: Path):
     np.testing.assert_allclose(b["joints"][0].numpy(), seq.joints[0], rtol=1e-6)
 
 
-@pytest.mark.parametrize("codec,pix_fmt", [("libx264", "yuv420p"), ("mjpeg", "yuvj420p"), ("ffv1", "gray"), ("png", "rgb24")])
+@pytest.mark.parametrize(
+    "codec,pix_fmt", [("libx264", "yuv420p"), ("mjpeg", "yuvj420p"), ("ffv1", "gray"), ("png", "rgb24")]
+)
 def test_frame_to_gray_matches_pyav(tmp_path: Path, codec: str, pix_fmt: str):
     import av
 

@@ -49,7 +49,7 @@ TRAIN_SEQS = [(1, "walking1"), (1, "acting1"), (1, "freestyle1")]
 VAL_SEQS = [(4, "walking2")]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def tiny_capture(base: str) -> tuple[str, MemoryShards, MemoryShards]:
     """A synthetic TotalCapture-format capture (S1: 3 training sequences, S4: 1 test sequence,
     64 frames each, 240x135 mattes) and its volumes (32^3 of 70 mm, gt centring) in memory.
@@ -72,7 +72,14 @@ def capture(tmp_path_factory):
 
 
 def tiny_config(**train_kw) -> dict:
-    t = {"epochs": 100, "batch_size": 8, "log_every": 1, "checkpoint_every": 0, "validate_at_start": False, "progress": False}
+    t = {
+        "epochs": 100,
+        "batch_size": 8,
+        "log_every": 1,
+        "checkpoint_every": 0,
+        "validate_at_start": False,
+        "progress": False,
+    }
     t.update(train_kw)
     return {"name": "tiny", "seed": 3, "model": dict(TINY), "optim": {"lr": 2e-3, "lr_step_epochs": 100}, "train": t}
 
@@ -143,7 +150,12 @@ def test_quarter_turn_matches_the_voxeliser_for_a_cube_grid():
 
     cams = [look([3012.7, 101.3, 1003.1]), look([-57.1, 2987.3, 1511.9]), look([-2003.3, -1998.1, 801.7])]
     yy, xx = np.mgrid[:240, :320]
-    mattes = np.stack([(((xx - 150 - 10 * c) / 60.0) ** 2 + ((yy - 120) / 100.0) ** 2 < 1) for c in range(3)]).astype(np.uint8) * 255
+    mattes = (
+        np.stack([(((xx - 150 - 10 * c) / 60.0) ** 2 + ((yy - 120) / 100.0) ** 2 < 1) for c in range(3)]).astype(
+            np.uint8
+        )
+        * 255
+    )
     g0 = df.VoxelGrid((10.37, 20.11, 900.53), 0.0, 64, 35.0)
     a = df.multi_channel_volume(mattes, cams, g0)
     b = df.multi_channel_volume(mattes, cams, g0.with_yaw(math.pi / 2))
@@ -298,7 +310,7 @@ def test_resume_reproduces_the_uninterrupted_losses(capture, tmp_path):
     ds = ShardTorchDataset(MemoryShards(tr.items[:36], tr.meta), random_shut_p=0.3, max_shift=2)  # 5 steps/epoch
     cfg = tiny_config(max_steps=12, checkpoint_every=3)
     cfg["optim"].update(lr_step_epochs=1, lr_decay=0.5)  # the scheduler changes the lr every epoch
-    a = train(cfg, out_dir=tmp_path / "a", datasets=(ds, None), resume=False)
+    train(cfg, out_dir=tmp_path / "a", datasets=(ds, None), resume=False)
     half = apply_overrides(cfg, {"train.max_steps": 7})  # stops mid-epoch 1 (step 2 of 5)
     b1 = train(half, out_dir=tmp_path / "b", datasets=(ds, None), resume=False)
     assert b1["global_step"] == 7 and b1["stopped_at_max_steps"]

@@ -43,9 +43,17 @@ def check_against_reference(mattes, cams, grid, vol, threshold=0.5):
 @pytest.mark.parametrize("seed", range(6))
 def test_mcv_matches_reference_random_cameras_and_grids(seed):
     rng = np.random.default_rng(seed)
-    cams = [random_camera(rng, model=m, name=f"c{i}") for i, m in enumerate(["none", "opencv", "h36m", rng.choice(["none", "opencv", "h36m"])])]
+    cams = [
+        random_camera(rng, model=m, name=f"c{i}")
+        for i, m in enumerate(["none", "opencv", "h36m", rng.choice(["none", "opencv", "h36m"])])
+    ]
     mattes = [blob_matte(rng, c.width, c.height) for c in cams]  # several sizes in one call
-    grid = df.VoxelGrid(center=tuple(rng.normal([0, 0, 1000], 300)), yaw=rng.uniform(-7, 7), resolution=int(rng.integers(4, 24)), voxel_size=rng.uniform(20, 120))
+    grid = df.VoxelGrid(
+        center=tuple(rng.normal([0, 0, 1000], 300)),
+        yaw=rng.uniform(-7, 7),
+        resolution=int(rng.integers(4, 24)),
+        voxel_size=rng.uniform(20, 120),
+    )
     vol = df.multi_channel_volume(mattes, cams, grid)
     ref = check_against_reference(mattes, cams, grid, vol)
     assert 0 < ref.sum() < ref.size  # not trivially all 0 or all 1
@@ -60,7 +68,11 @@ def test_mcv_real_h36m_cameras():
         intr = calib["intrinsics"][cid]
         ext = calib["extrinsics"]["S9"][cid]
         k1, k2, p1, p2, k3 = np.ravel(intr["distortion"])
-        cams.append(df.Camera(intr["calibration_matrix"], ext["R"], np.ravel(ext["t"]), (k1, k2, k3, p1, p2), "h36m", (w, h), cid))
+        cams.append(
+            df.Camera(
+                intr["calibration_matrix"], ext["R"], np.ravel(ext["t"]), (k1, k2, k3, p1, p2), "h36m", (w, h), cid
+            )
+        )
     # mattes: the silhouette of a vertical 1.7 m capsule standing in the middle of the room
     grid = df.VoxelGrid(center=(0.0, 0.0, 900.0), yaw=0.4, resolution=32, voxel_size=70.0)
     mattes = []
@@ -81,7 +93,12 @@ def test_batch_equals_single_frames_with_different_grids():
     rng = np.random.default_rng(7)
     cams = [random_camera(rng, size=(64, 48), name=str(i)) for i in range(3)]
     mattes = np.stack([[blob_matte(rng, 64, 48) for _ in cams] for _ in range(5)])
-    grids = [df.VoxelGrid(center=tuple(rng.normal([0, 0, 1000], 200)), yaw=rng.uniform(-3, 3), resolution=10, voxel_size=60.0) for _ in range(5)]
+    grids = [
+        df.VoxelGrid(
+            center=tuple(rng.normal([0, 0, 1000], 200)), yaw=rng.uniform(-3, 3), resolution=10, voxel_size=60.0
+        )
+        for _ in range(5)
+    ]
     batch = df.multi_channel_volume_batch(mattes, cams, grids)
     assert batch.shape == (5, 3, 10, 10, 10)
     for f in range(5):
@@ -91,7 +108,9 @@ def test_batch_equals_single_frames_with_different_grids():
 
 
 def test_threshold_and_dtypes():
-    cam = df.Camera([[50, 0, 15.5], [0, 50, 11.5], [0, 0, 1]], *look_at([0, 0, 3000], [0, 0, 0], up=(0, 1, 0)), image_size=(32, 24))
+    cam = df.Camera(
+        [[50, 0, 15.5], [0, 50, 11.5], [0, 0, 1]], *look_at([0, 0, 3000], [0, 0, 0], up=(0, 1, 0)), image_size=(32, 24)
+    )
     grid = df.VoxelGrid(resolution=8, voxel_size=40.0)
     for value, expect in [(127, 0), (128, 1)]:
         m = np.full((24, 32), value, np.uint8)
@@ -115,7 +134,9 @@ def test_yaw_two_pi_volume_equals_zero_yaw():
     rng = np.random.default_rng(2)
     cams = [random_camera(rng, name=str(i)) for i in range(2)]
     mattes = [blob_matte(rng, c.width, c.height) for c in cams]
-    a = df.multi_channel_volume(mattes, cams, df.VoxelGrid(center=(0, 0, 1000), yaw=2 * math.pi, resolution=16, voxel_size=50))
+    a = df.multi_channel_volume(
+        mattes, cams, df.VoxelGrid(center=(0, 0, 1000), yaw=2 * math.pi, resolution=16, voxel_size=50)
+    )
     b = df.multi_channel_volume(mattes, cams, df.VoxelGrid(center=(0, 0, 1000), yaw=0.0, resolution=16, voxel_size=50))
     np.testing.assert_array_equal(a, b)
 
@@ -136,7 +157,9 @@ def test_pvh_matches_reference_product():
         uu, vv = np.where(ok, u + 0.5, -1), np.where(ok, v + 0.5, -1)
         amb |= ok & ((np.abs(uu - np.round(uu)) < 1e-6) | (np.abs(vv - np.round(vv)) < 1e-6))
         inside = ok & (uu >= 0) & (uu < c.width) & (vv >= 0) & (vv < c.height)
-        val = np.where(inside, p[np.where(inside, np.floor(vv), 0).astype(int), np.where(inside, np.floor(uu), 0).astype(int)], 0.0)
+        val = np.where(
+            inside, p[np.where(inside, np.floor(vv), 0).astype(int), np.where(inside, np.floor(uu), 0).astype(int)], 0.0
+        )
         ref *= val
     np.testing.assert_allclose(pvh[~amb], ref[~amb], rtol=1e-5, atol=1e-7)
     # uint8 mattes are read on the [0, 1] scale
@@ -169,7 +192,9 @@ def test_volume_errors_name_the_argument():
         df.multi_channel_volume([good], [cam], grid, num_threads=0)
 
 
-@pytest.mark.parametrize("model,dist", [("opencv", (-0.08,)), ("h36m", (-0.2, 0.05, -0.01, 0.0, 0.0)), ("opencv", (0, 0, 0, 0, 0))])
+@pytest.mark.parametrize(
+    "model,dist", [("opencv", (-0.08,)), ("h36m", (-0.2, 0.05, -0.01, 0.0, 0.0)), ("opencv", (0, 0, 0, 0, 0))]
+)
 def test_mcv_radial_only_and_zero_coefficients(model, dist):
     """Zero tangential (or all-zero) coefficients take specialised kernels: same volumes."""
     rng = np.random.default_rng(11)

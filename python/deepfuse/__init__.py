@@ -1,6 +1,6 @@
 """deepfuse: real-time 3D human pose estimation fusing multi-view silhouettes with body-worn IMUs.
 
-Public API (DESIGN section 8)::
+Public API (README.md)::
 
     import deepfuse as df
     cam = df.Camera(K, R, t, dist=(), dist_model="none", image_size=(W, H), name="cam1")

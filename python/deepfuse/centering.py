@@ -1,4 +1,4 @@
-"""Where to centre the 64^3 input grid (DESIGN section 3, "Grid centre").
+"""Where to centre the 64^3 input grid (docs/conventions.md, "Grid centre").
 
 Modes
 -----
@@ -45,8 +45,9 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -147,7 +148,7 @@ class CaptureArea:
         object.__setattr__(self, "voxel_size", float(self.voxel_size))
 
     @classmethod
-    def from_cameras(cls, cameras: Sequence[Camera], resolution: int = 48, side: float | None = None) -> "CaptureArea":
+    def from_cameras(cls, cameras: Sequence[Camera], resolution: int = 48, side: float | None = None) -> CaptureArea:
         """Area centred where the optical axes meet (:func:`capture_area_center`); ``side`` (mm)
         defaults to 1.6 x the median horizontal distance of the cameras from that centre (cameras
         stand around the area), at least 2.5 m."""
@@ -186,7 +187,13 @@ class CenterResult:
     ok: bool = True
 
     def to_dict(self) -> dict:
-        return {"center": self.center.tolist(), "mode": self.mode, "source": self.source, "num_voxels": self.num_voxels, "ok": self.ok}
+        return {
+            "center": self.center.tolist(),
+            "mode": self.mode,
+            "source": self.source,
+            "num_voxels": self.num_voxels,
+            "ok": self.ok,
+        }
 
 
 # --- the hull ------------------------------------------------------------------------------
@@ -371,7 +378,11 @@ class HullCenterer:
     def _required(self, grids: Sequence[VoxelGrid], step: int = 1) -> np.ndarray:
         """(N, R, R, R) uint8 foreground count a voxel needs (255 = never occupied)."""
         seen = multi_channel_volume_batch(
-            [self._ones_mattes(step)] * len(grids), self._cameras_at(step), list(grids), 0.5, num_threads=self.num_threads
+            [self._ones_mattes(step)] * len(grids),
+            self._cameras_at(step),
+            list(grids),
+            0.5,
+            num_threads=self.num_threads,
         ).sum(axis=1, dtype=np.int16)
         req = np.maximum(seen - self.miss_tolerance, np.minimum(seen, self.min_views))
         req[seen < self.min_views] = 255
@@ -381,10 +392,14 @@ class HullCenterer:
                 req[n, :, :, z < self.floor] = 255
         return req.astype(np.uint8)
 
-    def _carve(self, mattes: Sequence[Any], grids: Sequence[VoxelGrid], required: np.ndarray, step: int = 1) -> list[tuple[np.ndarray, int]]:
+    def _carve(
+        self, mattes: Sequence[Any], grids: Sequence[VoxelGrid], required: np.ndarray, step: int = 1
+    ) -> list[tuple[np.ndarray, int]]:
         """Hull centroid (3,) world mm and voxel count per frame (count 0: empty)."""
         frames = [self._decimate(m, step) for m in mattes]
-        fg = multi_channel_volume_batch(frames, self._cameras_at(step), list(grids), self.threshold, num_threads=self.num_threads)
+        fg = multi_channel_volume_batch(
+            frames, self._cameras_at(step), list(grids), self.threshold, num_threads=self.num_threads
+        )
         counts = fg.sum(axis=1, dtype=np.uint8)
         occ = counts >= required  # required broadcasts over frames when (1, R, R, R)
         out = []
@@ -412,7 +427,9 @@ class HullCenterer:
         g = self.area.grid if grid is None else grid
         step = self.steps[0] if grid is None else 1
         req = self._required([g], step)
-        fg = multi_channel_volume_batch([self._decimate(mattes, step)], self._cameras_at(step), g, self.threshold, num_threads=self.num_threads)
+        fg = multi_channel_volume_batch(
+            [self._decimate(mattes, step)], self._cameras_at(step), g, self.threshold, num_threads=self.num_threads
+        )
         return fg[0].sum(axis=0, dtype=np.uint8) >= req[0]
 
     # --- public --------------------------------------------------------------------------------
@@ -454,7 +471,9 @@ class HullCenterer:
         for f in range(n):
             c = centres[f]
             if c is not None:
-                r = CenterResult(np.asarray(c, dtype=np.float64), "hull", "hull_refined" if refined[f] else "hull", counts[f], True)
+                r = CenterResult(
+                    np.asarray(c, dtype=np.float64), "hull", "hull_refined" if refined[f] else "hull", counts[f], True
+                )
             elif prev is not None:
                 r = CenterResult(prev.copy(), "hull", "fallback_previous", 0, False)
             else:
@@ -505,7 +524,9 @@ def grid_center(
         r = CenterResult(c.copy(), m, "previous")
     else:
         if mattes is None:
-            raise ArgumentError(f"mattes: mode {m!r} needs the mattes (and cameras){' or a previous estimate' if m == 'previous' else ''}")
+            raise ArgumentError(
+                f"mattes: mode {m!r} needs the mattes (and cameras){' or a previous estimate' if m == 'previous' else ''}"
+            )
         hc = centerer if centerer is not None else HullCenterer(_cameras(cameras), area, threshold=threshold)
         r = hc(mattes, previous=None if m == "previous" else previous)
         r.mode = m

@@ -31,8 +31,9 @@ import platform
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -74,7 +75,9 @@ class DemoSettings:
         return {k: (v if not isinstance(v, tuple) else list(v)) for k, v in self.__dict__.items()}
 
     def key(self, stage: str) -> str:
-        return hashlib.sha256(json.dumps([stage, self.to_dict()], sort_keys=True, default=str).encode()).hexdigest()[:16]
+        return hashlib.sha256(json.dumps([stage, self.to_dict()], sort_keys=True, default=str).encode()).hexdigest()[
+            :16
+        ]
 
 
 def _fmt_s(s: float) -> str:
@@ -106,11 +109,16 @@ def _machine() -> str:
     import torch
 
     try:
-        cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), platform.processor())
+        cpu = next(
+            (ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")),
+            platform.processor(),
+        )
     except OSError:
         cpu = platform.processor() or "unknown CPU"
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
-    return f"{cpu}, {os.cpu_count()} logical cores, {gpu}; Python {platform.python_version()}, torch {torch.__version__}"
+    return (
+        f"{cpu}, {os.cpu_count()} logical cores, {gpu}; Python {platform.python_version()}, torch {torch.__version__}"
+    )
 
 
 def _frame_errors(pred: np.ndarray, gt: np.ndarray, joints: Any = None) -> np.ndarray:
@@ -214,7 +222,11 @@ def _write_report(out: Path, s: DemoSettings, timings: dict[str, float], info: d
     L.append(f"Partial: some joint projects outside some camera's image ({hull['n_unseen_partial']} partial, "
              f"{hull['n_unseen_full']} full frames). MPJPE 21 joints, mm.")  # fmt: skip
     L.append("")
-    rows = [[lab, _cell(hull["methods"][m]["unseen_full_21"]), _cell(hull["methods"][m]["unseen_partial_21"])] for lab, m in _ROWS if m in hull["methods"]]
+    rows = [
+        [lab, _cell(hull["methods"][m]["unseen_full_21"]), _cell(hull["methods"][m]["unseen_partial_21"])]
+        for lab, m in _ROWS
+        if m in hull["methods"]
+    ]
     L.append(_table(["method", "full frames", "partial frames"], rows))
     L.append("")
     if hull["n_unseen_partial"] < 50:
@@ -226,13 +238,23 @@ def _write_report(out: Path, s: DemoSettings, timings: dict[str, float], info: d
     L.append("`hull`: centroid of a coarse visual hull carved from the mattes (usable live). `gt`: the ground-truth Hips joint "
              "(what the authors' code did; needs ground truth, for reproduction only). MPJPE 21 joints, mm.")  # fmt: skip
     L.append("")
-    rows = [[lab, _cell(hull["methods"][m]["unseen_21"]), _cell(gt["methods"].get(m, {}).get("unseen_21"))] for lab, m in _ROWS if m in hull["methods"]]
+    rows = [
+        [lab, _cell(hull["methods"][m]["unseen_21"]), _cell(gt["methods"].get(m, {}).get("unseen_21"))]
+        for lab, m in _ROWS
+        if m in hull["methods"]
+    ]
     L.append(_table(["method", "hull centring", "gt centring"], rows))
     L.append("")
     L.append("## Seen vs unseen subjects (hull centring)")
     L.append("")
-    rows = [[lab, _cell(hull["methods"][m]["seen_21"]), _cell(hull["methods"][m]["unseen_21"])] for lab, m in _ROWS if m in hull["methods"]]
-    L.append(_table(["method", f"seen S1-S3 ({hull['n_seen']} frames)", f"unseen S4-S5 ({hull['n_unseen']} frames)"], rows))
+    rows = [
+        [lab, _cell(hull["methods"][m]["seen_21"]), _cell(hull["methods"][m]["unseen_21"])]
+        for lab, m in _ROWS
+        if m in hull["methods"]
+    ]
+    L.append(
+        _table(["method", f"seen S1-S3 ({hull['n_seen']} frames)", f"unseen S4-S5 ({hull['n_unseen']} frames)"], rows)
+    )
     L.append("")
     L.append("## Training")
     L.append("")
@@ -246,7 +268,21 @@ def _write_report(out: Path, s: DemoSettings, timings: dict[str, float], info: d
     L.append(f"Validation during training: {s.val_max_samples} frames of the seen subjects' test sequences, hull centring "
              "(monitoring only: the final weights are evaluated, no checkpoint is selected on it).")  # fmt: skip
     L.append("")
-    L.append(_table(["model", "steps", "samples/s", "time", "val MPJPE before", "val stage 1 after", "val stage 2 after", "grid-centre baseline"], rows))
+    L.append(
+        _table(
+            [
+                "model",
+                "steps",
+                "samples/s",
+                "time",
+                "val MPJPE before",
+                "val stage 1 after",
+                "val stage 2 after",
+                "grid-centre baseline",
+            ],
+            rows,
+        )
+    )
     L.append("")
     for lab in ("vision", "fusion"):
         p = info["train"][lab].get("curves")
@@ -263,13 +299,17 @@ def _write_report(out: Path, s: DemoSettings, timings: dict[str, float], info: d
             L.append("")
     for key, p in info["eval_files"].items():
         if key.startswith("sequence_"):
-            L.append(f"![per-frame error along {key[9:].replace('_', ' ')} (partial frames shaded)]({os.path.relpath(p, out)})")
+            L.append(
+                f"![per-frame error along {key[9:].replace('_', ' ')} (partial frames shaded)]({os.path.relpath(p, out)})"
+            )
             L.append("")
     L.append("## Files")
     L.append("")
     L.append("- full evaluation (every breakdown, PA-MPJPE, per joint, per sequence/action/subject): `eval_hull/report.md`, "
              "`eval_hull/metrics.json`, `eval_hull/metrics.csv` (and `eval_gt/` for ground-truth centring)")  # fmt: skip
-    L.append("- weights: `train_fusion/model.safetensors`, `train_vision/model.safetensors` (config in the safetensors metadata)")
+    L.append(
+        "- weights: `train_fusion/model.safetensors`, `train_vision/model.safetensors` (config in the safetensors metadata)"
+    )
     L.append("- data: `data/` (TotalCapture layout), `data/doctor_manifest.json`, shards in `shards/`")
     L.append("")
     p = out / "report.md"
@@ -329,12 +369,16 @@ def run_demo(
     rep = diagnose(data, sample_frames=4, progress=progress)
     write_manifest(rep, data / "doctor_manifest.json")
     n_err, n_warn = rep.count("error"), rep.count("warning")
-    say(f"      {len(rep.sequences)} sequences: {n_err} errors, {n_warn} warnings (manifest: {data / 'doctor_manifest.json'})")
+    say(
+        f"      {len(rep.sequences)} sequences: {n_err} errors, {n_warn} warnings (manifest: {data / 'doctor_manifest.json'})"
+    )
     if n_err:
         for i in rep.all_issues():
             if i.severity == "error":
                 say(f"      error: {i.message}")
-        raise RuntimeError(f"deepfuse demo: the doctor found {n_err} errors in the generated data; see {data / 'doctor_manifest.json'}")
+        raise RuntimeError(
+            f"deepfuse demo: the doctor found {n_err} errors in the generated data; see {data / 'doctor_manifest.json'}"
+        )
     timings["doctor"] = time.perf_counter() - t0
 
     # 3. convert -------------------------------------------------------------------------------
@@ -346,7 +390,9 @@ def run_demo(
     for name, split, centre in (("train_gt", "train", "gt"), ("test_gt", "test", "gt"), ("test_hull", "test", "hull")):
         r = convert(data, shards / name, ConvertConfig(center=centre), split=split, progress=progress)
         conv[name] = int(r["frames"])
-        say(f"      {name}: {r['frames']} frames ({r['converted_frames']} converted, {r['skipped_frames']} already done) in {r['seconds']:.0f} s")
+        say(
+            f"      {name}: {r['frames']} frames ({r['converted_frames']} converted, {r['skipped_frames']} already done) in {r['seconds']:.0f} s"
+        )
     timings["convert"] = time.perf_counter() - t0
 
     # 4. train ---------------------------------------------------------------------------------
@@ -372,7 +418,19 @@ def run_demo(
         say(f"      {lab}: preset demo_small_{lab}")
         summ = train(f"demo_small_{lab}", overrides=ov, out_dir=run_dir, resume="auto", progress=progress,
                      log=lambda m: say("      " + m))  # fmt: skip
-        keep = {k: summ.get(k) for k in ("global_step", "samples_per_s", "seconds", "train_seconds", "val", "val_initial", "weights", "curves")}
+        keep = {
+            k: summ.get(k)
+            for k in (
+                "global_step",
+                "samples_per_s",
+                "seconds",
+                "train_seconds",
+                "val",
+                "val_initial",
+                "weights",
+                "curves",
+            )
+        }
         info["train"][lab] = keep
         state.mark(f"train_{lab}", key, summary=keep)
     timings["train"] = time.perf_counter() - t0
@@ -411,7 +469,13 @@ def run_demo(
         f"stage 2 vision-only {_cell(h.get('stage2_vision', {}).get('unseen_21'))} mm, "
         f"stage 2 fusion {_cell(h.get('stage2_fusion', {}).get('unseen_21'))} mm")  # fmt: skip
     say(f"report: {path}  (total {_fmt_s(total)})")
-    return {"report": str(path), "timings": timings, "total_seconds": total, "tables": info["tables"], "train": info["train"]}
+    return {
+        "report": str(path),
+        "timings": timings,
+        "total_seconds": total,
+        "tables": info["tables"],
+        "train": info["train"],
+    }
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -425,7 +489,14 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run_cli(args: argparse.Namespace) -> int:
     try:
-        run_demo(args.out, quick=args.quick, seed=args.seed, fresh=args.fresh, progress=not args.no_progress, workers=args.workers)
+        run_demo(
+            args.out,
+            quick=args.quick,
+            seed=args.seed,
+            fresh=args.fresh,
+            progress=not args.no_progress,
+            workers=args.workers,
+        )
     except RuntimeError as exc:
         print(str(exc), file=sys.stderr)
         return 1

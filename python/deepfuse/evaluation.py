@@ -4,7 +4,7 @@ The model predicts joints in the grid-local frame; predictions are mapped back t
 the grid's own transform (``p = center + Rz(yaw) local``) and scored against the world ground
 truth with :class:`deepfuse.metrics.Evaluator`: MPJPE and PA-MPJPE, per joint, per sequence /
 action / subject / seen-unseen, full vs partial frames, joint sets (21/16), frame stride, camera
-subsets and grid-centre modes (DESIGN section 5), for both stages of every model evaluated.
+subsets and grid-centre modes (docs/model.md), for both stages of every model evaluated.
 
 Method names in the results: ``stage1`` / ``stage2`` for a single model; with ``--compare``
 ``stage1_<label>`` / ``stage2_<label>`` per model (labels default to ``fusion`` / ``vision``
@@ -34,15 +34,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import logging
-import math
 import os
 import sys
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -114,9 +113,15 @@ def _entry(model: Any, label: str | None = None, device: Any = None) -> ModelEnt
         return ModelEntry(m, dict(meta.get("input") or {}), lab, str(model), dict(meta.get("extra") or {}))
     if isinstance(model, tuple) and len(model) == 2:
         m, meta = model
-        return ModelEntry(m, dict((meta or {}).get("input", meta or {})), label or ("vision" if m.config.vision_only else "fusion"))
+        return ModelEntry(
+            m, dict((meta or {}).get("input", meta or {})), label or ("vision" if m.config.vision_only else "fusion")
+        )
     cfg = model.config
-    return ModelEntry(model, {"mcv_resolution": cfg.input_resolution, "mcv_voxel_size": cfg.voxel_size}, label or ("vision" if cfg.vision_only else "fusion"))
+    return ModelEntry(
+        model,
+        {"mcv_resolution": cfg.input_resolution, "mcv_voxel_size": cfg.voxel_size},
+        label or ("vision" if cfg.vision_only else "fusion"),
+    )
 
 
 def _device(device: Any, model: Any = None) -> torch.device:
@@ -191,7 +196,11 @@ def predict(
     n = int(vol.shape[0])
     c = np.asarray(centers, dtype=np.float64).reshape(n, 3)
     y = np.broadcast_to(np.asarray(yaws, dtype=np.float64), (n,)).copy()
-    q = np.asarray(bone_quats, dtype=np.float64) if bone_quats is not None else np.tile(np.array([1.0, 0, 0, 0]), (n, 13, 1))
+    q = (
+        np.asarray(bone_quats, dtype=np.float64)
+        if bone_quats is not None
+        else np.tile(np.array([1.0, 0, 0, 0]), (n, 13, 1))
+    )
     j1s, j2s = [], []
     for a in range(0, n, int(batch_size)):
         b = min(n, a + int(batch_size))
@@ -250,7 +259,11 @@ def predict_mattes(
             cs.append(c)
             c = p["stage2"][0, skeleton.TC_ROOT].copy()
         z = np.zeros((0, entry.config.num_joints, 3))
-        return {"stage1": np.stack(outs1) if n else z, "stage2": np.stack(outs2) if n else z, "centers": np.stack(cs) if n else np.zeros((0, 3))}
+        return {
+            "stage1": np.stack(outs1) if n else z,
+            "stage2": np.stack(outs2) if n else z,
+            "centers": np.stack(cs) if n else np.zeros((0, 3)),
+        }
     if centers is None:
         if center_mode in ("gt", "gt_bbox"):
             centers = grid_centers(center_mode, joints=joints)
@@ -322,7 +335,9 @@ class Predictor:
         r, vs = self.entry.mcv_grid
         grids = [VoxelGrid(tuple(x), 0.0, r, vs) for x in c]
         mcv = multi_channel_volume_batch(frames, self.cameras, grids, self.threshold, num_threads=self.num_threads)
-        out = predict(self.entry, mcv, bone_quats, c, 0.0, device=self.device, batch_size=max(1, len(frames)), amp=self.amp)
+        out = predict(
+            self.entry, mcv, bone_quats, c, 0.0, device=self.device, batch_size=max(1, len(frames)), amp=self.amp
+        )
         out["centers"] = c
         return out
 
@@ -330,7 +345,9 @@ class Predictor:
         """One frame: mattes (K, H, W) or K (H_k, W_k) arrays, bone_quats (13, 4). Returns
         ``{"stage1", "stage2"}`` (J, 3) world mm and ``"center"`` (3,)."""
         c = self._previous if (self.center_mode == "previous" and self._previous is not None) else None
-        out = self.predict_batch([mattes], np.asarray(bone_quats, dtype=np.float64)[None], None if c is None else c[None])
+        out = self.predict_batch(
+            [mattes], np.asarray(bone_quats, dtype=np.float64)[None], None if c is None else c[None]
+        )
         root = out["stage2"][0, skeleton.TC_ROOT]
         self._previous = root.copy() if np.all(np.isfinite(root)) else None
         return {"stage1": out["stage1"][0], "stage2": out["stage2"][0], "center": out["centers"][0]}
@@ -342,7 +359,11 @@ class Predictor:
 
 
 def _is_shards(path: Path) -> bool:
-    return (path.is_dir() and (path / "manifest.json").is_file()) or (path.is_file() and path.suffix == ".h5") or path.name == "manifest.json"
+    return (
+        (path.is_dir() and (path / "manifest.json").is_file())
+        or (path.is_file() and path.suffix == ".h5")
+        or path.name == "manifest.json"
+    )
 
 
 def _subject_label(s: Any) -> str:
@@ -354,7 +375,13 @@ def _iter_shard_batches(path: Path, *, split: str | None, subjects: Any, sequenc
     """Yield (meta dict, batch dict of numpy arrays) over a shard folder."""
     from .data.shards import ShardDataset
 
-    ds = ShardDataset(path, split=None if split in (None, "all") else split, subjects=subjects, sequences=sequences, float_dtype=np.float64)
+    ds = ShardDataset(
+        path,
+        split=None if split in (None, "all") else split,
+        subjects=subjects,
+        sequences=sequences,
+        float_dtype=np.float64,
+    )
     mode = grid_centre or shard_grid_centre(ds) or "unspecified"
     frames = ds.column("frame")
     subj = ds.column("subject")
@@ -374,19 +401,22 @@ def _iter_shard_batches(path: Path, *, split: str | None, subjects: Any, sequenc
     for a in range(0, keep.size, batch_size):
         idx = keep[a : a + batch_size]
         items = [ds[int(i)] for i in idx]
-        yield info, {
-            "mcv": np.stack([it["mcv"] for it in items]),
-            "bone_quats": np.stack([it["bone_quats"] for it in items]),
-            "joints": np.stack([it["joints"] for it in items]),
-            "center": np.stack([it["center"] for it in items]),
-            "yaw": np.array([it["yaw"] for it in items], dtype=np.float64),
-            "subject": [_subject_label(it["subject"]) for it in items],
-            "sequence": [str(it["sequence"]) for it in items],
-            "frame": [int(it["frame"]) for it in items],
-            "partial": [bool(it["partial"]) for it in items],
-            "seen": [bool(it["seen"]) for it in items],
-            "grid_centre": [mode] * len(items),
-        }
+        yield (
+            info,
+            {
+                "mcv": np.stack([it["mcv"] for it in items]),
+                "bone_quats": np.stack([it["bone_quats"] for it in items]),
+                "joints": np.stack([it["joints"] for it in items]),
+                "center": np.stack([it["center"] for it in items]),
+                "yaw": np.array([it["yaw"] for it in items], dtype=np.float64),
+                "subject": [_subject_label(it["subject"]) for it in items],
+                "sequence": [str(it["sequence"]) for it in items],
+                "frame": [int(it["frame"]) for it in items],
+                "partial": [bool(it["partial"]) for it in items],
+                "seen": [bool(it["seen"]) for it in items],
+                "grid_centre": [mode] * len(items),
+            },
+        )
 
 
 def _iter_tc_batches(path: Path, *, split: str | None, subjects: Any, sequences: Any, stride: int, max_frames: int | None,
@@ -566,7 +596,21 @@ def evaluate_checkpoint(
     modes = [grid_centre] if isinstance(grid_centre, str) else list(grid_centre or [])
     modes = [m.strip() for mm in modes for m in mm.split(",") if m.strip()]
     ev = Evaluator(dataset="totalcapture" if entries[0].config.num_joints == 21 else None, stride=int(stride))
-    store: dict[str, list] = {k: [] for k in ("gt", "center", "yaw", "subject", "sequence", "frame", "partial", "grid_centre", "camera_subset", "source")}
+    store: dict[str, list] = {
+        k: []
+        for k in (
+            "gt",
+            "center",
+            "yaw",
+            "subject",
+            "sequence",
+            "frame",
+            "partial",
+            "grid_centre",
+            "camera_subset",
+            "source",
+        )
+    }
     preds_store: dict[str, list] = {}
     first_mcv: dict[str, Any] = {}
     n_frames = 0
@@ -585,7 +629,9 @@ def evaluate_checkpoint(
             grid = entries[0].mcv_grid
             for e in entries[1:]:
                 if e.mcv_grid != grid:
-                    raise ValueError(f"models {entries[0].label!r} and {e.label!r} were trained on different grids ({grid} vs {e.mcv_grid}); evaluate them separately on TotalCapture roots")
+                    raise ValueError(
+                        f"models {entries[0].label!r} and {e.label!r} were trained on different grids ({grid} vs {e.mcv_grid}); evaluate them separately on TotalCapture roots"
+                    )
 
             def prev_fn(b: dict) -> np.ndarray:
                 p = predict(entries[0], b["mcv"], b["bone_quats"], b["center"], b["yaw"], device=dev)
@@ -609,11 +655,22 @@ def evaluate_checkpoint(
             for sname, mask in subsets.items():
                 preds: dict[str, np.ndarray] = {}
                 for e in entries:
-                    p = predict(e, b["mcv"], b["bone_quats"], b["center"], b["yaw"], device=dev, batch_size=batch_size, camera_mask=mask)
+                    p = predict(
+                        e,
+                        b["mcv"],
+                        b["bone_quats"],
+                        b["center"],
+                        b["yaw"],
+                        device=dev,
+                        batch_size=batch_size,
+                        camera_mask=mask,
+                    )
                     n1, n2 = names(e)
                     preds[n1], preds[n2] = p["stage1"], p["stage2"]
                 if baseline:
-                    preds["grid_centre"] = np.repeat(np.asarray(b["center"], dtype=np.float64)[:, None, :], b["joints"].shape[1], axis=1)
+                    preds["grid_centre"] = np.repeat(
+                        np.asarray(b["center"], dtype=np.float64)[:, None, :], b["joints"].shape[1], axis=1
+                    )
                 meta = {"subject": b["subject"], "sequence": b["sequence"], "frame": b["frame"], "partial": b["partial"],
                         "seen": b["seen"], "grid_centre": b["grid_centre"], "camera_subset": [sname] * nb}  # fmt: skip
                 ev.add(preds, b["joints"], meta)
@@ -635,12 +692,16 @@ def evaluate_checkpoint(
     if bar is not None:
         bar.close()
     if n_frames == 0:
-        raise ValueError(f"no frames to evaluate in {', '.join(map(str, paths))} (split={split!r}, subjects={subjects}, sequences={sequences})")
+        raise ValueError(
+            f"no frames to evaluate in {', '.join(map(str, paths))} (split={split!r}, subjects={subjects}, sequences={sequences})"
+        )
     result = ev.result()
     result["meta"]["models"] = {e.label: {"path": e.path, "vision_only": bool(e.config.vision_only), "methods": list(names(e)),
                                           "config": e.config.to_dict(), "training": e.extra} for e in entries}  # fmt: skip
     result["meta"]["data"] = data_info
-    result["meta"]["grid_centre_note"] = "the grid centre used for every frame is in the grid_centre breakdown; 'gt' uses ground truth (reproduction only)"
+    result["meta"]["grid_centre_note"] = (
+        "the grid centre used for every frame is in the grid_centre breakdown; 'gt' uses ground truth (reproduction only)"
+    )
     seconds = time.perf_counter() - t0
     result["meta"]["seconds"] = seconds
     files: dict[str, str] = {}
@@ -687,7 +748,9 @@ def _plots(result: dict, ev: Any, arrays: dict, entries: list[ModelEntry], names
     methods = [m for e in entries for m in names(e)]
     stage2 = [names(e)[1] for e in entries]
     for js in result["meta"]["joint_sets"]:
-        files[f"per_joint_{js}"] = str(plot_per_joint_errors(result, out / f"per_joint_{js}.png", joint_set=js, methods=methods))
+        files[f"per_joint_{js}"] = str(
+            plot_per_joint_errors(result, out / f"per_joint_{js}.png", joint_set=js, methods=methods)
+        )
     # per-frame error along test sequences (one grid-centre mode / camera subset: the first)
     meta = ev.frame_meta()
     key0 = (meta["grid_centre"][0], meta["camera_subset"][0])
@@ -715,7 +778,12 @@ def _plots(result: dict, ev: Any, arrays: dict, entries: list[ModelEntry], names
     # 3D skeletons: ground truth vs each model's stage 2 (vision / fusion), on the sequence plotted first
     if seqs:
         s, q = seqs[0]
-        am = (arrays["subject"] == s) & (arrays["sequence"] == q) & (arrays["grid_centre"] == key0[0]) & (arrays["camera_subset"] == key0[1])
+        am = (
+            (arrays["subject"] == s)
+            & (arrays["sequence"] == q)
+            & (arrays["grid_centre"] == key0[0])
+            & (arrays["camera_subset"] == key0[1])
+        )
         idx = np.flatnonzero(am)
         idx = idx[np.argsort(arrays["frame"][idx])]
         pick = idx[np.unique(np.linspace(0, idx.size - 1, min(4, idx.size)).round().astype(int))]
@@ -751,10 +819,23 @@ def _plots(result: dict, ev: Any, arrays: dict, entries: list[ModelEntry], names
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("checkpoint", metavar="CHECKPOINT", help="weights (.safetensors) or training checkpoint (.pt)")
-    parser.add_argument("data", metavar="DATA", nargs="+", help="shard folder(s) (deepfuse convert output) and/or TotalCapture-format root(s)")
+    parser.add_argument(
+        "data",
+        metavar="DATA",
+        nargs="+",
+        help="shard folder(s) (deepfuse convert output) and/or TotalCapture-format root(s)",
+    )
     parser.add_argument("--out", metavar="DIR", default=None, help="output folder (default: <checkpoint folder>/eval)")
-    parser.add_argument("--label", default=None, help="name of the model in the report (default fusion/vision from its config)")
-    parser.add_argument("--compare", metavar="LABEL=CKPT", action="append", default=[], help="also evaluate this model on the same frames (repeatable)")
+    parser.add_argument(
+        "--label", default=None, help="name of the model in the report (default fusion/vision from its config)"
+    )
+    parser.add_argument(
+        "--compare",
+        metavar="LABEL=CKPT",
+        action="append",
+        default=[],
+        help="also evaluate this model on the same frames (repeatable)",
+    )
     parser.add_argument("--split", default="test", help="test (default), test_seen, test_unseen, train or all")
     parser.add_argument("--subjects", default=None, help="comma-separated subjects, e.g. 4,5")
     parser.add_argument("--sequences", default=None, help="comma-separated sequence names")
@@ -762,10 +843,20 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="TotalCapture roots: centring mode(s) gt, gt_bbox, hull (default), previous; comma-separated to compare")  # fmt: skip
     parser.add_argument("--stride", type=int, default=1, help="evaluate every n-th frame (default 1)")
     parser.add_argument("--max-frames", type=int, default=None, help="at most this many frames per sequence")
-    parser.add_argument("--camera-subset", metavar="NAME=1,2,3", action="append", default=[], help="also evaluate with only these cameras (repeatable)")
+    parser.add_argument(
+        "--camera-subset",
+        metavar="NAME=1,2,3",
+        action="append",
+        default=[],
+        help="also evaluate with only these cameras (repeatable)",
+    )
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if available)")
-    parser.add_argument("--mattes-root", default=None, help="TotalCapture root for the MCV/matte plot when DATA are shards (default: recorded at conversion)")
+    parser.add_argument(
+        "--mattes-root",
+        default=None,
+        help="TotalCapture root for the MCV/matte plot when DATA are shards (default: recorded at conversion)",
+    )
     parser.add_argument("--no-baseline", action="store_true", help="do not report the grid-centre baseline")
     parser.add_argument("--no-plots", action="store_true", help="numbers only")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

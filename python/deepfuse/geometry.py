@@ -13,8 +13,9 @@ Conventions (see ``docs/conventions.md``):
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -77,9 +78,7 @@ class Camera:
         err = float(np.abs(R @ R.T - np.eye(3)).max())
         det = float(np.linalg.det(R))
         if err > 1e-6 or det < 0:
-            raise CameraError(
-                f"Camera({name}).R: not a rotation matrix (|R R^T - I| = {err:.2e}, det = {det:.6f})"
-            )
+            raise CameraError(f"Camera({name}).R: not a rotation matrix (|R R^T - I| = {err:.2e}, det = {det:.6f})")
         t = float_vector(t, 3, f"Camera({name}).t")
         if dist_model not in DISTORTION_MODELS:
             raise CameraError(
@@ -94,7 +93,9 @@ class Camera:
             d = np.zeros(0)
         elif dist_model == "opencv":
             if d.size > n:
-                raise CameraError(f"Camera({name}).dist: opencv takes at most 5 coefficients (k1,k2,p1,p2,k3), got {d.size}")
+                raise CameraError(
+                    f"Camera({name}).dist: opencv takes at most 5 coefficients (k1,k2,p1,p2,k3), got {d.size}"
+                )
             d = np.concatenate([d, np.zeros(n - d.size)])
         elif d.size != n:
             raise CameraError(f"Camera({name}).dist: h36m takes exactly 5 coefficients (k1,k2,k3,p1,p2), got {d.size}")
@@ -171,7 +172,7 @@ class Camera:
         px[~ok] = 0
         return px, ok
 
-    def scaled(self, factor: float) -> "Camera":
+    def scaled(self, factor: float) -> Camera:
         """The same camera for an image resampled by ``factor`` (e.g. 0.25 for 1920x1080 -> 480x270).
 
         Pixel areas scale about the image corner, so with pixel centres at integers
@@ -189,7 +190,7 @@ class Camera:
         size = (int(round(self.width * f)), int(round(self.height * f)))
         return Camera(K, self.R, self.t, self.dist, self.dist_model, size, self.name)
 
-    def isclose(self, other: "Camera", *, rtol: float = 1e-9, atol: float = 1e-9) -> bool:
+    def isclose(self, other: Camera, *, rtol: float = 1e-9, atol: float = 1e-9) -> bool:
         """True if both cameras have the same model, size and parameters to the given tolerance."""
         return (
             isinstance(other, Camera)
@@ -220,8 +221,16 @@ class Camera:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Camera":
-        return cls(d["K"], d["R"], d["t"], d.get("dist", ()), d.get("dist_model", "none"), tuple(d["image_size"]), d.get("name", "cam"))
+    def from_dict(cls, d: dict) -> Camera:
+        return cls(
+            d["K"],
+            d["R"],
+            d["t"],
+            d.get("dist", ()),
+            d.get("dist_model", "none"),
+            tuple(d["image_size"]),
+            d.get("name", "cam"),
+        )
 
     def __repr__(self) -> str:
         return (
@@ -314,7 +323,7 @@ class VoxelGrid:
         check_last_dim(v, 3, "vectors")
         return v @ self._rot
 
-    def downsample(self, factor: int = 2) -> "VoxelGrid":
+    def downsample(self, factor: int = 2) -> VoxelGrid:
         """The grid with ``resolution // factor`` voxels of ``factor * voxel_size``: same centre and yaw."""
         if isinstance(factor, bool) or int(factor) != factor or factor <= 0 or self.resolution % int(factor):
             raise GridError(
@@ -323,11 +332,16 @@ class VoxelGrid:
         f = int(factor)
         return VoxelGrid(self.center, self.yaw, self.resolution // f, self.voxel_size * f)
 
-    def with_center(self, center: Any) -> "VoxelGrid":
+    def with_center(self, center: Any) -> VoxelGrid:
         return VoxelGrid(tuple(np.asarray(center, dtype=float)), self.yaw, self.resolution, self.voxel_size)
 
-    def with_yaw(self, yaw: float) -> "VoxelGrid":
+    def with_yaw(self, yaw: float) -> VoxelGrid:
         return VoxelGrid(self.center, yaw, self.resolution, self.voxel_size)
 
     def to_dict(self) -> dict:
-        return {"center": list(self.center), "yaw": self.yaw, "resolution": self.resolution, "voxel_size": self.voxel_size}
+        return {
+            "center": list(self.center),
+            "yaw": self.yaw,
+            "resolution": self.resolution,
+            "voxel_size": self.voxel_size,
+        }

@@ -1,4 +1,4 @@
-"""Pose-error metrics, breakdowns and report files (DESIGN section 5).
+"""Pose-error metrics, breakdowns and report files (docs/model.md).
 
 Positions are millimetres in a common frame; pose arrays are ``(N, J, 3)`` (frames, joints, xyz).
 
@@ -95,7 +95,7 @@ CSV_COLUMNS: tuple[str, ...] = (
     "method", "metric", "group_kind", "group", "joint_set", "value", "count", "grid_centre",
     "stride",
 )  # fmt: skip
-#: Grid-centre modes of DESIGN section 3 (other strings are accepted and recorded as given).
+#: Grid-centre modes of docs/conventions.md (other strings are accepted and recorded as given).
 GRID_CENTRE_MODES: tuple[str, ...] = ("gt", "hull", "previous")
 
 _METRIC_LABEL = {"mpjpe": "MPJPE", "pa_mpjpe": "PA-MPJPE"}
@@ -221,9 +221,7 @@ class JointSet:
         if not self.indices:
             raise ValueError(f"JointSet {self.name!r}: needs at least one joint index")
         if len(self.names) != len(self.indices):
-            raise ValueError(
-                f"JointSet {self.name!r}: {len(self.indices)} indices but {len(self.names)} names"
-            )
+            raise ValueError(f"JointSet {self.name!r}: {len(self.indices)} indices but {len(self.names)} names")
         if len(set(self.indices)) != len(self.indices) or min(self.indices) < 0:
             raise ValueError(f"JointSet {self.name!r}: indices must be distinct and >= 0")
         if len(set(self.names)) != len(self.names):
@@ -278,9 +276,7 @@ def default_joint_sets(num_joints: int, dataset: str | None = None) -> tuple[Joi
                 JointSet("h36m17", h17, names17),
                 JointSet("h36m14", h14, tuple(names17[p] for p in pos14)),
             )
-        raise ShapeError(
-            f"dataset 'h36m' needs {len(h17)} or {skeleton.H36M_NUM_JOINTS_RAW} joints, arrays have {nj}"
-        )
+        raise ShapeError(f"dataset 'h36m' needs {len(h17)} or {skeleton.H36M_NUM_JOINTS_RAW} joints, arrays have {nj}")
     return (JointSet("all", tuple(range(nj)), tuple(f"j{i}" for i in range(nj))),)
 
 
@@ -328,9 +324,7 @@ def _resolve_joint_sets(spec: Any, nj: int, dataset: str | None, joint_names: An
             raise ValueError(f"joint_sets: duplicate joint set name {s.name!r}")
         seen.add(s.name)
         if max(s.indices) >= nj:
-            raise ShapeError(
-                f"joint set {s.name!r}: index {max(s.indices)} out of range for arrays with {nj} joints"
-            )
+            raise ShapeError(f"joint set {s.name!r}: index {max(s.indices)} out of range for arrays with {nj} joints")
     return tuple(out)
 
 
@@ -561,13 +555,8 @@ class Evaluator:
             (str(a) if a is not None else (action_of(s) if s is not None else None))
             for a, s in zip(cols["action"], sequence)
         ]
-        cams = [
-            str(v) if v is not None else self.default_camera_subset for v in cols["camera_subset"]
-        ]
-        grid = [
-            str(v) if v is not None else (self.default_grid_centre or "unspecified")
-            for v in cols["grid_centre"]
-        ]
+        cams = [str(v) if v is not None else self.default_camera_subset for v in cols["camera_subset"]]
+        grid = [str(v) if v is not None else (self.default_grid_centre or "unspecified") for v in cols["grid_centre"]]
         frame: list[int] = []
         for i, f in enumerate(cols["frame"]):
             key = (subject[i], sequence[i], cams[i], grid[i])
@@ -759,7 +748,10 @@ class Evaluator:
                         name: {"value": float(v), "count": int(e.shape[0])} for name, v in zip(js.names, pj)
                     }
                     block["groups"] = {
-                        kind: {gname: {"value": float(fm[ix].mean()), "count": int(ix.size)} for gname, ix in groups.items()}
+                        kind: {
+                            gname: {"value": float(fm[ix].mean()), "count": int(ix.size)}
+                            for gname, ix in groups.items()
+                        }
                         for kind, groups in group_index.items()
                     }
                     per_metric[metric] = block
@@ -941,7 +933,9 @@ def format_table(
     rows = [[m] + [fmt(block(m, js, mt).get("overall")) for js in all_sets for mt in METRICS] for m in methods]
     out += ["", "### Overall", "", _md_table(header, rows)]
     if any("mean_of_actions" in block(m, js, mt) for m in methods for js in all_sets for mt in METRICS):
-        rows = [[m] + [fmt(block(m, js, mt).get("mean_of_actions")) for js in all_sets for mt in METRICS] for m in methods]
+        rows = [
+            [m] + [fmt(block(m, js, mt).get("mean_of_actions")) for js in all_sets for mt in METRICS] for m in methods
+        ]
         out += ["", "### Mean over actions (unweighted)", "", _md_table(header, rows)]
     if groups:
         first = block(methods[0], sets[0], mets[0]) if sets and mets else {}

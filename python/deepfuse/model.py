@@ -1,6 +1,6 @@
 """The DeepFuse network (Huang et al., WACV 2020) in PyTorch: one file, one config dataclass.
 
-Pipeline (DESIGN section 1)::
+Pipeline (docs/model.md)::
 
     MCV (B, K, R, R, R)  --stage 1: stem + residual 3D blocks + 3D hourglass-->  heatmaps1 (B, J, D, D, D)
     heatmaps1 --soft-argmax--> J1 (B, J, 3)
@@ -12,7 +12,7 @@ Frames and units (a contract with the training code)
 Everything here lives in the **grid-local frame**: millimetres relative to the grid centre, along
 the grid's own axes, ``local = Rz(yaw)^T (p_world - center)``. Bone directions must be given in
 the same frame (``VoxelGrid.to_grid_frame``). Voxel index ``i`` of a grid of resolution ``R`` and
-voxel size ``s`` has local coordinate ``(i - (R-1)/2) * s`` -- DESIGN's voxel-centre formula with
+voxel size ``s`` has local coordinate ``(i - (R-1)/2) * s`` -- the voxel-centre formula of docs/conventions.md with
 centre 0 and yaw 0, so ``VoxelGrid(center, yaw, D, s).to_world(idx)`` maps heatmap indices to world
 mm and ``to_world(local_to_index(local, D, s))`` maps local predictions to world mm. The heatmap
 grid of an input grid ``(R, s)`` is ``(D, s * R / D)``, i.e. ``grid.downsample(R // D)``.
@@ -195,9 +195,7 @@ def bone_volumes(
     return vol.to(out_dtype).reshape(*lead, resolution, resolution, resolution)
 
 
-def gaussian_heatmaps(
-    targets_local: torch.Tensor, resolution: int, voxel_size: float, sigma: float
-) -> torch.Tensor:
+def gaussian_heatmaps(targets_local: torch.Tensor, resolution: int, voxel_size: float, sigma: float) -> torch.Tensor:
     """Gaussian heatmap targets for the "hard" head: ``exp(-|c_v - p|^2 / (2 sigma^2))``, peak 1.
 
     targets_local : (B, J, 3) grid-local mm. resolution, voxel_size : the heatmap grid.
@@ -335,7 +333,9 @@ class DeepFuseConfig:
         self.bone_radius = float(hv if self.bone_radius is None else self.bone_radius)
         self.bone_temperature = float(hv / 4 if self.bone_temperature is None else self.bone_temperature)
         if not (self.voxel_size > 0 and self.heatmap_sigma > 0 and self.bone_radius >= 0 and self.bone_temperature > 0):
-            raise ValueError("DeepFuseConfig: voxel_size, heatmap_sigma, bone_temperature must be > 0 and bone_radius >= 0")
+            raise ValueError(
+                "DeepFuseConfig: voxel_size, heatmap_sigma, bone_temperature must be > 0 and bone_radius >= 0"
+            )
 
     @property
     def heatmap_voxel_size(self) -> float:
@@ -349,7 +349,7 @@ class DeepFuseConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "DeepFuseConfig":
+    def from_dict(cls, d: dict) -> DeepFuseConfig:
         """Inverse of :meth:`to_dict`; unknown keys are an error (they mean a different version)."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
@@ -358,7 +358,7 @@ class DeepFuseConfig:
         return cls(**d)
 
     @classmethod
-    def paper(cls, num_cameras: int = 8, num_joints: int = 21, **overrides: Any) -> "DeepFuseConfig":
+    def paper(cls, num_cameras: int = 8, num_joints: int = 21, **overrides: Any) -> DeepFuseConfig:
         """The paper's setting: 64^3 MCV of 35 mm, 32^3 heatmaps of 70 mm, 3-level hourglasses
         (32 -> 16 -> 8 -> 4, widths 64/96/128/160) of bottleneck residual 3D blocks, one per stage.
         2.45 M parameters (soft head; 2.62 M with the fc head); for a GPU. Eval forward on 2 CPU
@@ -372,7 +372,7 @@ class DeepFuseConfig:
         return cls(**kw)
 
     @classmethod
-    def small(cls, num_cameras: int = 8, num_joints: int = 21, **overrides: Any) -> "DeepFuseConfig":
+    def small(cls, num_cameras: int = 8, num_joints: int = 21, **overrides: Any) -> DeepFuseConfig:
         """A CPU demo model: 32^3 MCV of 70 mm (the same 2.24 m cube), 16^3 heatmaps of 140 mm,
         stride-2 stem, 2-level hourglasses of width 32/48/64. 0.33 M parameters (0.50 M with fc).
 
@@ -510,9 +510,7 @@ class DeepFuse(nn.Module):
         self.stage2 = Stage(cfg)
         if cfg.head == "fc":
             self.fc1, self.fc2 = FCHead(cfg), FCHead(cfg)
-        self.register_buffer(
-            "bone_start", torch.tensor(cfg.imu_bone_start, dtype=torch.long), persistent=False
-        )
+        self.register_buffer("bone_start", torch.tensor(cfg.imu_bone_start, dtype=torch.long), persistent=False)
 
     # --- helpers -------------------------------------------------------------------------------
     def num_parameters(self) -> int:

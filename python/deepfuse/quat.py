@@ -35,7 +35,9 @@ def multiply(a: Any, b: Any, *, num_threads: int | None = None) -> np.ndarray:
     except ValueError as exc:
         raise ShapeError(f"a, b: shapes {a.shape} and {b.shape} do not broadcast") from exc
     shape = a.shape
-    out = _ext.quat_multiply(np.ascontiguousarray(a).reshape(-1, 4), np.ascontiguousarray(b).reshape(-1, 4), resolve(num_threads))
+    out = _ext.quat_multiply(
+        np.ascontiguousarray(a).reshape(-1, 4), np.ascontiguousarray(b).reshape(-1, 4), resolve(num_threads)
+    )
     return out.reshape(shape)
 
 

@@ -1,6 +1,6 @@
 """Joint, bone and IMU tables shared by the readers, the generator, the model and the evaluator.
 
-All indices are 0-based into the dataset's joint order. See DESIGN section 3.
+All indices are 0-based into the dataset's joint order. See docs/conventions.md.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ CONFIG is a JSON or TOML file, or the name of a preset in ``deepfuse/configs/``
 (``demo_small_fusion``, ``demo_small_vision``, ``paper_totalcapture``, ``paper_synthetic``,
 ...). A config may ``"extends"`` another (deep merge). Sections and defaults: :data:`DEFAULTS`.
 
-What a run does (DESIGN section 1, 5, 6):
+What a run does (docs/model.md, docs/performance.md):
 
 * loss ``L = sum_j |J1_j - Jgt_j|^2 + sum_j |J2_j - Jgt_j|^2`` in grid-local mm (times the
   model's constant ``loss_scale``: :meth:`deepfuse.model.DeepFuse.loss`);
@@ -44,15 +44,16 @@ import os
 import random
 import sys
 import time
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from ._atomic import atomic_path, atomic_write_text
 from . import skeleton
+from ._atomic import atomic_path, atomic_write_text
 from .data.torch_data import ResumableSampler, pool_mcv, seed_worker
 from .model import DeepFuse, DeepFuseConfig
 
@@ -168,7 +169,9 @@ def _read_config_file(spec: str | os.PathLike) -> tuple[dict[str, Any], Path | N
                 p = cand
                 break
         else:
-            raise FileNotFoundError(f"config {spec!r}: no such file and no preset of that name (presets: {', '.join(list_presets())})")
+            raise FileNotFoundError(
+                f"config {spec!r}: no such file and no preset of that name (presets: {', '.join(list_presets())})"
+            )
     text = p.read_text(encoding="utf-8")
     if p.suffix.lower() == ".toml":
         import tomllib
@@ -479,7 +482,9 @@ def make_loader(
 # ------------------------------------------------------------------------------------------------
 
 
-def _inputs(batch: Mapping[str, Any], device: torch.device, pool_factor: int, pooling: str, channels_last: bool = False):
+def _inputs(
+    batch: Mapping[str, Any], device: torch.device, pool_factor: int, pooling: str, channels_last: bool = False
+):
     mcv = batch["mcv"].to(device, non_blocking=True)
     x = pool_mcv(mcv, pool_factor, pooling)
     if channels_last:
@@ -650,7 +655,9 @@ def _set_rng_state(st: Mapping[str, Any]) -> None:
     py = st["python"]
     random.setstate((py[0], tuple(py[1]), py[2]))
     n = st["numpy"]
-    np.random.set_state(("MT19937", n["key"].numpy().astype(np.uint32), int(n["pos"]), int(n["has_gauss"]), float(n["gauss"])))
+    np.random.set_state(
+        ("MT19937", n["key"].numpy().astype(np.uint32), int(n["pos"]), int(n["has_gauss"]), float(n["gauss"]))
+    )
     torch.set_rng_state(st["torch"])
     if "cuda" in st and torch.cuda.is_available():
         with contextlib.suppress(Exception):
@@ -924,7 +931,9 @@ def train(
     if distributed and t_cfg["sync_bn"]:
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     optimizer = _make_optimizer(model.parameters(), o_cfg)
-    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=max(1, int(o_cfg["lr_step_epochs"])), gamma=float(o_cfg["lr_decay"]))
+    scheduler = torch.optim.lr_scheduler.StepLR(
+        optimizer, step_size=max(1, int(o_cfg["lr_step_epochs"])), gamma=float(o_cfg["lr_decay"])
+    )
     amp_dtype = _amp_dtype(t_cfg, device)
     scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
 
@@ -957,7 +966,9 @@ def train(
         state.update(ck["state"])
         _set_rng_state(ck["rng"])
         metrics.truncate_after(int(state["global_step"]))
-        log(f"resumed from {ckpt_path} (epoch {state['epoch']}, step {state['step_in_epoch']} of {steps_per_epoch}, global step {state['global_step']})")
+        log(
+            f"resumed from {ckpt_path} (epoch {state['epoch']}, step {state['step_in_epoch']} of {steps_per_epoch}, global step {state['global_step']})"
+        )
     else:
         metrics.reset()
         if is_main and resume is False:  # a fresh start: older checkpoints must not be resumed from later
@@ -969,11 +980,15 @@ def train(
 
     train_model: torch.nn.Module = model
     if distributed:
-        train_model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+        train_model = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None
+        )
 
     val_loader = None
     if val_ds is not None:
-        val_sampler = ResumableSampler(len(val_ds), shuffle=False, num_replicas=world, rank=rank) if distributed else None
+        val_sampler = (
+            ResumableSampler(len(val_ds), shuffle=False, num_replicas=world, rank=rank) if distributed else None
+        )
         val_loader = make_loader(val_ds, batch_size=batch, sampler=val_sampler, num_workers=int(d_cfg["num_workers"]),
                                  seed=seed, pin_memory=device.type == "cuda")  # fmt: skip
 
@@ -993,13 +1008,20 @@ def train(
         f"{'' if val_ds is None else f', {len(val_ds)} validation'}, batch {batch} x {world} replica(s), "
         f"{steps_per_epoch} steps/epoch, device {device}{', AMP ' + str(amp_dtype).split('.')[-1] if amp_dtype else ''}; out {out}"
     )
-    if state["global_step"] == 0 and state["step_in_epoch"] == 0 and t_cfg["validate_at_start"] and val_loader is not None:
+    if (
+        state["global_step"] == 0
+        and state["step_in_epoch"] == 0
+        and t_cfg["validate_at_start"]
+        and val_loader is not None
+    ):
         v0 = run_val()
         state["val_initial"] = v0
         rec = {"step": 0, "epoch": 0, **{f"val_{k}": v for k, v in v0.items() if k != "num_samples"}}
         metrics.write(rec)
         history.append(rec)
-        log(f"before training: val MPJPE stage 1 {v0['mpjpe_stage1']:.1f} mm, stage 2 {v0['mpjpe_stage2']:.1f} mm; grid-centre baseline {v0['baseline_grid_centre']:.1f} mm")
+        log(
+            f"before training: val MPJPE stage 1 {v0['mpjpe_stage1']:.1f} mm, stage 2 {v0['mpjpe_stage2']:.1f} mm; grid-centre baseline {v0['baseline_grid_centre']:.1f} mm"
+        )
 
     bar = None
     show = t_cfg["progress"] if progress is None else progress
@@ -1106,14 +1128,22 @@ def train(
         if distributed:
             torch.distributed.destroy_process_group()
         raise KeyboardInterrupt
-    if val_loader is not None and (not history or history[-1].get("step") != int(state["global_step"]) or "val_mpjpe_stage2" not in history[-1]):
+    if val_loader is not None and (
+        not history or history[-1].get("step") != int(state["global_step"]) or "val_mpjpe_stage2" not in history[-1]
+    ):
         v = run_val()  # the final weights are always validated
         assert v is not None
         last_val = v
-        rec = {"step": int(state["global_step"]), "epoch": int(state["epoch"]), **{f"val_{k}": x for k, x in v.items() if k != "num_samples"}}
+        rec = {
+            "step": int(state["global_step"]),
+            "epoch": int(state["epoch"]),
+            **{f"val_{k}": x for k, x in v.items() if k != "num_samples"},
+        }
         metrics.write(rec)
         history.append(rec)
-        log(f"final: val MPJPE stage 1 {v['mpjpe_stage1']:.1f} mm, stage 2 {v['mpjpe_stage2']:.1f} mm (grid-centre baseline {v['baseline_grid_centre']:.1f} mm)")
+        log(
+            f"final: val MPJPE stage 1 {v['mpjpe_stage1']:.1f} mm, stage 2 {v['mpjpe_stage2']:.1f} mm (grid-centre baseline {v['baseline_grid_centre']:.1f} mm)"
+        )
     elif last_val is None and history and "val_mpjpe_stage2" in history[-1]:
         last_val = {k[4:]: x for k, x in history[-1].items() if k.startswith("val_")}
 
@@ -1177,13 +1207,19 @@ def _read_jsonl(path: Path) -> list[dict[str, Any]]:
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("config", metavar="CONFIG", help=f"JSON/TOML config file or preset name ({', '.join(list_presets()) or 'none found'})")
+    parser.add_argument(
+        "config",
+        metavar="CONFIG",
+        help=f"JSON/TOML config file or preset name ({', '.join(list_presets()) or 'none found'})",
+    )
     parser.add_argument("--out", metavar="DIR", default=None, help="run folder (default from the config: runs/<name>)")
     parser.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
                         help="override a config key, e.g. --set train.epochs=2 --set optim.lr=1e-4 (repeatable)")  # fmt: skip
     parser.add_argument("--train-data", metavar="PATH", default=None, help="shorthand for --set data.train=PATH")
     parser.add_argument("--val-data", metavar="PATH", default=None, help="shorthand for --set data.val=PATH")
-    parser.add_argument("--fresh", action="store_true", help="ignore existing checkpoints in the run folder and start afresh")
+    parser.add_argument(
+        "--fresh", action="store_true", help="ignore existing checkpoints in the run folder and start afresh"
+    )
     parser.add_argument("--resume", metavar="CKPT", default=None, help="resume from this checkpoint")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")

@@ -1,7 +1,7 @@
 """Volumes computed by the Rust core: multi-channel visual hulls, the probabilistic visual hull
 and bone cylinders. All run in parallel with the GIL released.
 
-Matte conventions (DESIGN section 3): a matte is an ``(H, W)`` array for one camera, with
+Matte conventions (docs/conventions.md): a matte is an ``(H, W)`` array for one camera, with
 ``H, W`` equal to that camera's ``image_size`` (W, H). A pixel is foreground iff its value on the
 [0, 1] scale is ``>= threshold``: ``uint8`` values are divided by 255 (threshold 0.5 -> 128),
 ``bool`` and floating mattes are already on [0, 1], other integer dtypes are compared with the
@@ -13,7 +13,8 @@ camera or outside the image gives 0.
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -23,7 +24,13 @@ from ._validate import as_float_array, check_last_dim
 from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError
 from .geometry import Camera, VoxelGrid
 
-__all__ = ["multi_channel_volume", "multi_channel_volume_batch", "probabilistic_visual_hull", "bone_cylinders", "pack_cameras"]
+__all__ = [
+    "multi_channel_volume",
+    "multi_channel_volume_batch",
+    "probabilistic_visual_hull",
+    "bone_cylinders",
+    "pack_cameras",
+]
 
 
 def pack_cameras(cameras: Sequence[Camera]) -> np.ndarray:

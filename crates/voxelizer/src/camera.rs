@@ -1,4 +1,4 @@
-//! Pinhole cameras with the distortion models of DESIGN section 3.
+//! Pinhole cameras with the distortion models of docs/conventions.md.
 //!
 //! `x_cam = R X + t`; `x = x_cam[0]/x_cam[2]`, `y = x_cam[1]/x_cam[2]`; distortion; then
 //! `u = fx x' + skew y' + cx`, `v = fy y' + cy`. Pixel centres are at integer coordinates.

@@ -4,7 +4,7 @@
 //!   visual hull, point projection;
 //! * [`quat`]: batched quaternion algebra (w-first, Hamilton);
 //! * [`bones`]: bone-cylinder volumes;
-//! * [`camera`], [`grid`]: the conventions of DESIGN section 3;
+//! * [`camera`], [`grid`]: the conventions of docs/conventions.md;
 //! * [`pool`]: the fork-safe rayon pools every parallel call runs in.
 //!
 //! The crate has no Python dependency; the bindings live in `python` behind the `python` feature.

@@ -40,9 +40,10 @@ import queue as _queue
 import signal
 import sys
 import time
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -52,7 +53,15 @@ from ..geometry import Camera, VoxelGrid
 from . import shards as _sh
 from .totalcapture import SEEN_SUBJECTS, SPLITS, TotalCapture
 
-__all__ = ["ConvertConfig", "ConvertError", "convert", "select_sequences", "sequence_split", "configure_parser", "run_cli"]
+__all__ = [
+    "ConvertConfig",
+    "ConvertError",
+    "convert",
+    "select_sequences",
+    "sequence_split",
+    "configure_parser",
+    "run_cli",
+]
 
 log = logging.getLogger(__name__)
 
@@ -108,7 +117,7 @@ class ConvertConfig:
     hull_statistic: str = "centroid"
     hull_floor: float | None = 0.0
 
-    def validate(self) -> "ConvertConfig":
+    def validate(self) -> ConvertConfig:
         c = self
         c.center = str(c.center).lower().replace("-", "_")
         if c.center not in ("hull", "gt", "gt_bbox"):
@@ -135,7 +144,12 @@ class ConvertConfig:
             raise ArgumentError(f"hull_resolution: must be >= 2, got {c.hull_resolution}")
         if c.compression not in ("gzip", "lzf", "none"):
             raise ArgumentError(f"compression: expected 'gzip', 'lzf' or 'none', got {c.compression!r}")
-        c.resolution, c.stride, c.frames_per_shard, c.batch = int(c.resolution), int(c.stride), int(c.frames_per_shard), int(c.batch)
+        c.resolution, c.stride, c.frames_per_shard, c.batch = (
+            int(c.resolution),
+            int(c.stride),
+            int(c.frames_per_shard),
+            int(c.batch),
+        )
         c.voxel_size, c.threshold = float(c.voxel_size), float(c.threshold)
         c.max_frames = None if c.max_frames is None else int(c.max_frames)
         c.hull_floor = None if c.hull_floor is None else float(c.hull_floor)
@@ -284,7 +298,9 @@ def _iter_mattes(seq: Any, cam_numbers: list[int], frames: np.ndarray, stride: i
         try:
             fs = [next(it) for it in iters]
         except StopIteration:
-            raise FormatError(f"S{seq.subject} {seq.sequence}: mattes end before frame {i}", seq.paths.get("mattes_dir")) from None
+            raise FormatError(
+                f"S{seq.subject} {seq.sequence}: mattes end before frame {i}", seq.paths.get("mattes_dir")
+            ) from None
         if i in want:
             yield stack(fs)
 
@@ -296,7 +312,17 @@ def _visibility(cams: list[Camera], joints: np.ndarray) -> np.ndarray:
     return np.stack([c.pixels(joints)[1] for c in cams], axis=1)
 
 
-def _entry(attrs: dict, sha: str, nbytes: int, partial: int, fallbacks: int, mismatches: list[str], seconds: float, timings: dict, status: str) -> dict:
+def _entry(
+    attrs: dict,
+    sha: str,
+    nbytes: int,
+    partial: int,
+    fallbacks: int,
+    mismatches: list[str],
+    seconds: float,
+    timings: dict,
+    status: str,
+) -> dict:
     return {
         "subject": attrs["subject"],
         "sequence": attrs["sequence"],
@@ -413,7 +439,15 @@ def _convert_sequence(task: dict, emit: Callable[[str, Any], None]) -> list[dict
         r = cfg.resolution
         for part, name, pf in todo:
             t0 = time.perf_counter()
-            tm = {"meta": meta_s, "decode": 0.0, "center": 0.0, "voxelize": 0.0, "pack": 0.0, "write": 0.0, "commit": 0.0}
+            tm = {
+                "meta": meta_s,
+                "decode": 0.0,
+                "center": 0.0,
+                "voxelize": 0.0,
+                "pack": 0.0,
+                "write": 0.0,
+                "commit": 0.0,
+            }
             meta_s = 0.0
             joints = np.ascontiguousarray(joints_all[pf])
             bone = np.ascontiguousarray(bone_all[pf])
@@ -493,7 +527,9 @@ def _convert_sequence(task: dict, emit: Callable[[str, Any], None]) -> list[dict
                 ts = time.perf_counter()
                 sha, nbytes = w.commit()
                 tm["commit"] += time.perf_counter() - ts
-            e = _entry(attrs, sha, nbytes, int(partial.sum()), fallbacks, mismatches, time.perf_counter() - t0, tm, "converted")
+            e = _entry(
+                attrs, sha, nbytes, int(partial.sum()), fallbacks, mismatches, time.perf_counter() - t0, tm, "converted"
+            )
             entries.append(e)
             emit("shard", (name, e))
         return entries
@@ -597,9 +633,20 @@ def convert(
                     (out / name).unlink()
             m = None
         if m is None:
-            m = {"format": _sh.FORMAT_NAME, "version": _sh.FORMAT_VERSION, "config": full_config, "config_hash": config_hash, "shards": {}}
+            m = {
+                "format": _sh.FORMAT_NAME,
+                "version": _sh.FORMAT_VERSION,
+                "config": full_config,
+                "config_hash": config_hash,
+                "shards": {},
+            }
         elif m["config"].get("dataset_root") != str(root):
-            log.warning("%s: converting %s into shards made from %s (same configuration)", out, root, m["config"].get("dataset_root"))
+            log.warning(
+                "%s: converting %s into shards made from %s (same configuration)",
+                out,
+                root,
+                m["config"].get("dataset_root"),
+            )
         return m
 
     manifest = _sh.update_manifest(out, init)
@@ -615,14 +662,20 @@ def convert(
         "config": full_config,
     }
     if not pairs:
-        report.update(seconds=time.perf_counter() - t_start, frames_per_s=0.0, timings={}, partial_frames=0, center_fallbacks=0)
+        report.update(
+            seconds=time.perf_counter() - t_start, frames_per_s=0.0, timings={}, partial_frames=0, center_fallbacks=0
+        )
         return report
     if threads is None:
         threads = max(1, (os.cpu_count() or 1) // min(workers, len(pairs)))
     tasks = []
     for s, q in pairs:
         prefix = _shard_prefix(s, q)
-        done = {k: v for k, v in manifest["shards"].items() if k.startswith(prefix) and k[len(prefix):].split(".")[0].isdigit()}
+        done = {
+            k: v
+            for k, v in manifest["shards"].items()
+            if k.startswith(prefix) and k[len(prefix) :].split(".")[0].isdigit()
+        }
         tasks.append(
             {"root": str(root), "out": str(out), "subject": s, "sequence": q, "config": asdict(cfg),
              "content": content, "config_hash": config_hash, "done": done, "verify": verify, "threads": threads}
@@ -758,38 +811,68 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``deepfuse convert``."""
     d = ConvertConfig()
     p = parser
-    p.add_argument("root", metavar="ROOT", help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/)")
+    p.add_argument(
+        "root", metavar="ROOT", help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/)"
+    )
     p.add_argument("out", metavar="OUT", help="output folder (shards + manifest.json); resumes if it exists")
     g = p.add_argument_group("selection")
-    g.add_argument("--split", default="all", choices=["all", "train", "test", "test_seen", "test_unseen"], help="standard split to convert (default all)")
+    g.add_argument(
+        "--split",
+        default="all",
+        choices=["all", "train", "test", "test_seen", "test_unseen"],
+        help="standard split to convert (default all)",
+    )
     g.add_argument("--subjects", default=None, help="comma-separated subject numbers, e.g. 1,2,3")
     g.add_argument("--sequences", default=None, help="comma-separated sequence names, e.g. walking2,acting3")
     g.add_argument("--max-frames", type=int, default=None, help="at most this many (strided) frames per sequence")
     g.add_argument("--stride", type=int, default=d.stride, help="take every n-th frame (default 1)")
-    g.add_argument("--shard", default="0/1", metavar="I/N", help="take every N-th selected sequence starting at I (array jobs)")
+    g.add_argument(
+        "--shard", default="0/1", metavar="I/N", help="take every N-th selected sequence starting at I (array jobs)"
+    )
     g.add_argument("--cameras", default=None, help="comma-separated 1-based camera numbers (default all)")
     v = p.add_argument_group("volumes")
-    v.add_argument("--center", default=d.center, choices=["hull", "gt", "gt_bbox", "gt-bbox"], help="grid centre (default hull)")
+    v.add_argument(
+        "--center", default=d.center, choices=["hull", "gt", "gt_bbox", "gt-bbox"], help="grid centre (default hull)"
+    )
     v.add_argument("--resolution", type=int, default=d.resolution, help="grid voxels per side (default 64)")
     v.add_argument("--voxel-size", type=float, default=d.voxel_size, help="voxel size in mm (default 35)")
-    v.add_argument("--threshold", type=float, default=d.threshold, help="matte foreground threshold on [0,1] (default 0.5)")
-    v.add_argument("--distortion", default=d.distortion, choices=["apply", "ignore"], help="use the calibration's distortion")
-    v.add_argument("--hull-side", type=float, default=None, help="side of the coarse hull area in mm (default from the cameras)")
-    v.add_argument("--hull-resolution", type=int, default=d.hull_resolution, help="voxels per side of the coarse hull grid (default 48)")
-    v.add_argument("--hull-floor", default="0", help="floor height in mm below which the hull is cut ('none': no cut; default 0)")
-    v.add_argument("--hull-statistic", default=d.hull_statistic, choices=["centroid", "bbox"], help="hull centre statistic")
+    v.add_argument(
+        "--threshold", type=float, default=d.threshold, help="matte foreground threshold on [0,1] (default 0.5)"
+    )
+    v.add_argument(
+        "--distortion", default=d.distortion, choices=["apply", "ignore"], help="use the calibration's distortion"
+    )
+    v.add_argument(
+        "--hull-side", type=float, default=None, help="side of the coarse hull area in mm (default from the cameras)"
+    )
+    v.add_argument(
+        "--hull-resolution",
+        type=int,
+        default=d.hull_resolution,
+        help="voxels per side of the coarse hull grid (default 48)",
+    )
+    v.add_argument(
+        "--hull-floor", default="0", help="floor height in mm below which the hull is cut ('none': no cut; default 0)"
+    )
+    v.add_argument(
+        "--hull-statistic", default=d.hull_statistic, choices=["centroid", "bbox"], help="hull centre statistic"
+    )
     v.add_argument("--hull-min-views", type=int, default=d.hull_min_views)
     v.add_argument("--hull-miss-tolerance", type=int, default=d.hull_miss_tolerance)
     v.add_argument("--no-hull-refine", action="store_true", help="skip the finer second hull pass")
     o = p.add_argument_group("output and execution")
-    o.add_argument("--frames-per-shard", type=int, default=d.frames_per_shard, help="frames per shard file (default 2048)")
+    o.add_argument(
+        "--frames-per-shard", type=int, default=d.frames_per_shard, help="frames per shard file (default 2048)"
+    )
     o.add_argument("--compression", default=d.compression, choices=["gzip", "lzf", "none"])
     o.add_argument("--compression-level", type=int, default=d.compression_level)
     o.add_argument("--batch", type=int, default=d.batch, help="frames voxelised per call (default 16)")
     o.add_argument("--workers", type=int, default=1, help="processes across sequences (default 1)")
     o.add_argument("--threads", type=int, default=None, help="voxeliser threads per process (default cores / workers)")
     o.add_argument("--overwrite", action="store_true", help="discard shards of another configuration in OUT")
-    o.add_argument("--verify", default="checksum", choices=["checksum", "size"], help="how complete shards are verified on resume")
+    o.add_argument(
+        "--verify", default="checksum", choices=["checksum", "size"], help="how complete shards are verified on resume"
+    )
     o.add_argument("--keep-going", action="store_true", help="report a failing sequence and continue with the others")
     o.add_argument("--no-progress", action="store_true", help="no progress bar")
     o.add_argument("--report", default=None, metavar="FILE", help="also write the run report as JSON")

@@ -33,16 +33,16 @@ import math
 import os
 import sys
 import time
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
+from .. import quat, skeleton
 from .._atomic import atomic_write_json
-from .. import skeleton
 from ..errors import FormatError
-from .. import quat
 from ..geometry import Camera
 from .totalcapture import (
     INCH_MM,
@@ -295,23 +295,50 @@ def check_cameras(cameras: Sequence[Camera], expected: int | None = 8) -> tuple[
     info: list[dict] = []
     th = THRESHOLDS
     if expected is not None and len(cameras) != expected:
-        issues.append(Issue("warning", "camera_count", f"calibration holds {len(cameras)} cameras, expected {expected}"))
+        issues.append(
+            Issue("warning", "camera_count", f"calibration holds {len(cameras)} cameras, expected {expected}")
+        )
     for cam in cameras:
         c = cam.center
         dist = float(np.linalg.norm(c))
         info.append({"name": cam.name, "center_mm": c.round(1).tolist(), "image_size": list(cam.image_size)})
         if dist > th["camera_dist_max_mm"]:
             hint = " (translation in mm instead of metres?)" if dist > 1e5 else ""
-            issues.append(Issue("error", "camera_position", f"{cam.name}: centre {dist / 1000:.1f} m from the origin{hint}", stream=cam.name))
+            issues.append(
+                Issue(
+                    "error",
+                    "camera_position",
+                    f"{cam.name}: centre {dist / 1000:.1f} m from the origin{hint}",
+                    stream=cam.name,
+                )
+            )
         elif dist < 300.0:
-            issues.append(Issue("error", "camera_position", f"{cam.name}: centre only {dist:.1f} mm from the origin (translation in mm read as metres, or zero?)", stream=cam.name))
+            issues.append(
+                Issue(
+                    "error",
+                    "camera_position",
+                    f"{cam.name}: centre only {dist:.1f} mm from the origin (translation in mm read as metres, or zero?)",
+                    stream=cam.name,
+                )
+            )
         elif not th["camera_z_min_mm"] <= c[2] <= th["camera_z_max_mm"]:
             hint = " (below the floor: axes flipped?)" if c[2] < 0 else ""
-            issues.append(Issue("error", "camera_height", f"{cam.name}: height {c[2]:.0f} mm is implausible{hint}", stream=cam.name))
+            issues.append(
+                Issue(
+                    "error", "camera_height", f"{cam.name}: height {c[2]:.0f} mm is implausible{hint}", stream=cam.name
+                )
+            )
         # the optical axis should not point at the sky or straight down through the floor only
         axis = cam.R[2]  # camera z axis in world coordinates
         if axis[2] > 0.9:
-            issues.append(Issue("warning", "camera_axis", f"{cam.name}: looks straight up ({axis.round(2).tolist()}): axes?", stream=cam.name))
+            issues.append(
+                Issue(
+                    "warning",
+                    "camera_axis",
+                    f"{cam.name}: looks straight up ({axis.round(2).tolist()}): axes?",
+                    stream=cam.name,
+                )
+            )
     return issues, info
 
 
@@ -326,11 +353,18 @@ def _check_frame_counts(rep: SequenceReport, seq: TCSequence) -> None:
         rep.add(
             "info" if top - low <= 10 else "warning",
             "frame_count_mismatch",
-            "frame counts differ (" + ", ".join(f"{k}={v}" for k, v in counts.items()) + f"); aligned at the start and truncated to {low}",
+            "frame counts differ ("
+            + ", ".join(f"{k}={v}" for k, v in counts.items())
+            + f"); aligned at the start and truncated to {low}",
         )
     for k, v in counts.items():
         if top and v < THRESHOLDS["truncated_fraction"] * top and top - v > 10:
-            rep.add("warning", "truncated_stream", f"{k} has {v} frames, {v / top:.0%} of the longest stream ({top}): truncated file?", stream=k)
+            rep.add(
+                "warning",
+                "truncated_stream",
+                f"{k} has {v} frames, {v / top:.0%} of the longest stream ({top}): truncated file?",
+                stream=k,
+            )
 
 
 def _check_units_axes(rep: SequenceReport, joints: np.ndarray) -> None:
@@ -340,32 +374,57 @@ def _check_units_axes(rep: SequenceReport, joints: np.ndarray) -> None:
     hips, head = joints[:, J["Hips"]], joints[:, J["Head"]]
     legs = []
     for up, mid, foot in (("LeftUpLeg", "LeftLeg", "LeftFoot"), ("RightUpLeg", "RightLeg", "RightFoot")):
-        legs.append(np.linalg.norm(joints[:, J[mid]] - joints[:, J[up]], axis=-1) + np.linalg.norm(joints[:, J[foot]] - joints[:, J[mid]], axis=-1))
+        legs.append(
+            np.linalg.norm(joints[:, J[mid]] - joints[:, J[up]], axis=-1)
+            + np.linalg.norm(joints[:, J[foot]] - joints[:, J[mid]], axis=-1)
+        )
     stature = float(np.median(np.linalg.norm(head - hips, axis=-1) + 0.5 * (legs[0] + legs[1])))
     rep.metrics["stature_mm"] = stature
     if not th["stature_min_mm"] <= stature <= th["stature_max_mm"]:
         nominal = 1350.0
         ratio = nominal / max(stature, 1e-9)
         hint = ""
-        for name, f in (("metres", 1000.0 / INCH_MM), ("centimetres", 10.0 / INCH_MM), ("millimetres", 1.0 / INCH_MM), ("feet", 12.0)):
+        for name, f in (
+            ("metres", 1000.0 / INCH_MM),
+            ("centimetres", 10.0 / INCH_MM),
+            ("millimetres", 1.0 / INCH_MM),
+            ("feet", 12.0),
+        ):
             if 0.6 < ratio / f < 1.6:
                 hint = f" (positions look like {name}, not inches: x{f:.3g} off)"
                 break
-        rep.add("error", "units", f"ground-truth skeleton size {stature:.0f} mm (Head-Hips + leg) is implausible{hint}", stream="gt_pos")
+        rep.add(
+            "error",
+            "units",
+            f"ground-truth skeleton size {stature:.0f} mm (Head-Hips + leg) is implausible{hint}",
+            stream="gt_pos",
+        )
         return  # the other geometric checks are meaningless at the wrong scale
     up = float(np.mean(head[:, 2] > hips[:, 2]))
     rep.metrics["head_above_hips"] = up
     if up < th["head_above_hips"]:
-        rep.add("error", "axes", f"head above hips (+z) in only {up:.0%} of frames: vertical axis wrong?", stream="gt_pos")
+        rep.add(
+            "error", "axes", f"head above hips (+z) in only {up:.0%} of frames: vertical axis wrong?", stream="gt_pos"
+        )
     feet = joints[:, [J["LeftFoot"], J["RightFoot"]], 2]
     floor = float(np.percentile(feet.min(axis=1), 5))
     rep.metrics["floor_mm"] = floor
     if abs(floor) > th["floor_tolerance_mm"]:
-        rep.add("warning", "floor", f"feet are {floor:.0f} mm from z = 0 (floor): world origin or axes off?", stream="gt_pos")
+        rep.add(
+            "warning",
+            "floor",
+            f"feet are {floor:.0f} mm from z = 0 (floor): world origin or axes off?",
+            stream="gt_pos",
+        )
     horiz = float(np.max(np.linalg.norm(hips[:, :2], axis=-1)))
     rep.metrics["max_radius_mm"] = horiz
     if horiz > th["area_half_mm"]:
-        rep.add("warning", "capture_area", f"performer goes {horiz / 1000:.1f} m from the origin: outside the capture volume?", stream="gt_pos")
+        rep.add(
+            "warning",
+            "capture_area",
+            f"performer goes {horiz / 1000:.1f} m from the origin: outside the capture volume?",
+            stream="gt_pos",
+        )
 
 
 def _check_gravity(rep: SequenceReport, imu: IMUData) -> bool:
@@ -514,7 +573,9 @@ def _check_orientations(
         )
         if joint_q is not None:
             msg += f", median IMU-vs-GT orientation error {sc['ori_err_median']:.0f} deg"
-        rep.add("error", "quaternion_order", msg + " (wrong quaternion order or calibration files?)" + hint, stream="imu")
+        rep.add(
+            "error", "quaternion_order", msg + " (wrong quaternion order or calibration files?)" + hint, stream="imu"
+        )
         return
     if joint_q is None and sc["dir_err_table_median"] > th["ori_err_fail_deg"]:
         rep.add(
@@ -585,9 +646,19 @@ def _check_reprojection(
         pc = camera_for_image_size(cam, size)
         if tuple(size) != tuple(cam.image_size):
             if pc is None:
-                rep.add("error", "matte_size", f"{key}: mattes are {size[0]}x{size[1]} but the calibration says {cam.width}x{cam.height} (not a uniform scale)", stream=key)
+                rep.add(
+                    "error",
+                    "matte_size",
+                    f"{key}: mattes are {size[0]}x{size[1]} but the calibration says {cam.width}x{cam.height} (not a uniform scale)",
+                    stream=key,
+                )
                 continue
-            rep.add("info", "matte_size", f"{key}: mattes are {size[0]}x{size[1]}, calibration {cam.width}x{cam.height}: using the scaled camera", stream=key)
+            rep.add(
+                "info",
+                "matte_size",
+                f"{key}: mattes are {size[0]}x{size[1]}, calibration {cam.width}x{cam.height}: using the scaled camera",
+                stream=key,
+            )
         on = seen = 0
         try:
             for i in frames:
@@ -602,9 +673,19 @@ def _check_reprojection(
         frac = on / seen if seen else float("nan")
         per_cam[key] = {"on_foreground": frac, "joints_in_image": seen, "frames": len(frames)}
         if seen == 0:
-            rep.add("warning", "reprojection", f"{key}: no ground-truth joint projects into the image on {len(frames)} sample frames (camera or axes wrong?)", stream=key)
+            rep.add(
+                "warning",
+                "reprojection",
+                f"{key}: no ground-truth joint projects into the image on {len(frames)} sample frames (camera or axes wrong?)",
+                stream=key,
+            )
         elif frac < th["reproj_min_fraction"]:
-            rep.add("error", "reprojection", f"{key}: only {frac:.0%} of the in-image GT joints land on foreground in the mattes (calibration, axes or units wrong?)", stream=key)
+            rep.add(
+                "error",
+                "reprojection",
+                f"{key}: only {frac:.0%} of the in-image GT joints land on foreground in the mattes (calibration, axes or units wrong?)",
+                stream=key,
+            )
     seq.close()
     rep.metrics["reprojection"] = per_cam
     fr = [v["on_foreground"] for v in per_cam.values()]
@@ -644,7 +725,12 @@ def diagnose_sequence(
         rep.add("error", "missing_file", str(exc))
         return rep
     paths = seq.paths
-    for key, desc in (("sensors", "IMU .sensors"), ("imu_ref", "calib_imu_ref.txt"), ("imu_bone", "calib_imu_bone.txt"), ("gt_pos", "gt_skel_gbl_pos.txt")):
+    for key, desc in (
+        ("sensors", "IMU .sensors"),
+        ("imu_ref", "calib_imu_ref.txt"),
+        ("imu_bone", "calib_imu_bone.txt"),
+        ("gt_pos", "gt_skel_gbl_pos.txt"),
+    ):
         if paths.get(key) is None:
             rep.add("error", "missing_file", f"{desc} not found", stream=key)
     if paths.get("gt_ori") is None:
@@ -654,7 +740,12 @@ def diagnose_sequence(
     else:
         for k in range(1, len(seq.cameras) + 1):
             if paths.get(f"cam{k}") is None:
-                rep.add("error", "missing_camera", f"mattes of camera {k} missing (expected TC_S{subject}_{rep.sequence}_cam{k}.mp4)", stream=f"cam{k}")
+                rep.add(
+                    "error",
+                    "missing_camera",
+                    f"mattes of camera {k} missing (expected TC_S{subject}_{rep.sequence}_cam{k}.mp4)",
+                    stream=f"cam{k}",
+                )
     if any(i.code == "missing_file" and i.severity == "error" and i.stream != "mattes" for i in rep.issues):
         return rep
     # read every stream separately so that one broken file does not hide the others
@@ -741,7 +832,9 @@ def diagnose(
     report.cameras = info
     pairs = list(ds.sequences() if sequences is None else [(int(s), str(q).lower()) for s, q in sequences])
     if not pairs:
-        report.issues.append(Issue("error", "no_sequences", "no sequence found (expected imu/, vicon/ and mattes/ folders)"))
+        report.issues.append(
+            Issue("error", "no_sequences", "no sequence found (expected imu/, vicon/ and mattes/ folders)")
+        )
     it: Iterable = pairs
     if progress:
         from tqdm import tqdm
@@ -794,7 +887,13 @@ def format_report(report: DoctorReport, *, verbose: bool = False) -> str:
             rp = s.metrics.get("reprojection")
             if rp:
                 lines.append(f"S{s.subject} {s.sequence} joints on foreground per camera:")
-                lines.append("  " + "  ".join(f"{k} {100 * v['on_foreground']:.0f}%" if math.isfinite(v["on_foreground"]) else f"{k} -" for k, v in rp.items()))
+                lines.append(
+                    "  "
+                    + "  ".join(
+                        f"{k} {100 * v['on_foreground']:.0f}%" if math.isfinite(v["on_foreground"]) else f"{k} -"
+                        for k, v in rp.items()
+                    )
+                )
     shown = [i for i in report.all_issues() if verbose or i.severity != "info"]
     if shown:
         lines += ["", "issues:"]
@@ -823,16 +922,31 @@ def _parse_pairs(text: str) -> list[tuple[int, str]]:
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("root", metavar="ROOT", help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/)")
-    parser.add_argument("--manifest", metavar="PATH", default=None, help=f"where to write the JSON manifest (default ROOT/{MANIFEST_NAME}; '-' for none)")
-    parser.add_argument("--sequences", type=_parse_pairs, default=None, metavar="S1:acting1,...", help="check only these sequences")
-    parser.add_argument("--sample-frames", type=int, default=8, help="frames per sequence for the reprojection check (default 8)")
+    parser.add_argument(
+        "root", metavar="ROOT", help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/)"
+    )
+    parser.add_argument(
+        "--manifest",
+        metavar="PATH",
+        default=None,
+        help=f"where to write the JSON manifest (default ROOT/{MANIFEST_NAME}; '-' for none)",
+    )
+    parser.add_argument(
+        "--sequences", type=_parse_pairs, default=None, metavar="S1:acting1,...", help="check only these sequences"
+    )
+    parser.add_argument(
+        "--sample-frames", type=int, default=8, help="frames per sequence for the reprojection check (default 8)"
+    )
     parser.add_argument("--no-mattes", action="store_true", help="skip decoding mattes (no reprojection check)")
-    parser.add_argument("--exact-count", action="store_true", help="count video frames by demuxing, not from the container index")
+    parser.add_argument(
+        "--exact-count", action="store_true", help="count video frames by demuxing, not from the container index"
+    )
     parser.add_argument("--cameras", type=int, default=8, help="expected number of cameras (default 8)")
     parser.add_argument("--strict", action="store_true", help="exit 1 on warnings too")
     parser.add_argument("--json", action="store_true", help="print the manifest JSON instead of the table")
-    parser.add_argument("-v", "--verbose", action="store_true", help="per-sensor and per-camera detail, info-level findings")
+    parser.add_argument(
+        "-v", "--verbose", action="store_true", help="per-sensor and per-camera detail, info-level findings"
+    )
 
 
 def run_cli(args: argparse.Namespace) -> int:

@@ -1,4 +1,4 @@
-"""Human3.6M reader: cameras, silhouette mattes, 3D poses, evaluation protocols (DESIGN section 4).
+"""Human3.6M reader: cameras, silhouette mattes, 3D poses, evaluation protocols (docs/data.md).
 
 Layout of a (licensed) Human3.6M copy under ``root``::
 
@@ -43,10 +43,11 @@ import os
 import re
 import warnings
 from collections import OrderedDict
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -372,7 +373,9 @@ def load_cameras(
         )
     for s in sorted(want, key=lambda s: int(s[1:])):
         if s not in allcams:
-            raise FormatError(f"no calibration for subject {s} (file has {sorted(allcams, key=lambda x: int(x[1:]))})", p)
+            raise FormatError(
+                f"no calibration for subject {s} (file has {sorted(allcams, key=lambda x: int(x[1:]))})", p
+            )
         cams = allcams[s]
         missing = [c for c in CAMERA_IDS if c not in cams]
         if missing:
@@ -515,7 +518,9 @@ class MatMattes(_LazyFile):
             refs = ds[()]
             if refs.ndim > 2 or (refs.ndim == 2 and 1 not in refs.shape):
                 f.close()
-                raise FormatError(f"'Masks': expected a (N, 1) cell array of references, got shape {refs.shape}", self.path)
+                raise FormatError(
+                    f"'Masks': expected a (N, 1) cell array of references, got shape {refs.shape}", self.path
+                )
             self._refs = refs.reshape(-1)
             self._numeric = False
             self._n = int(self._refs.size)
@@ -554,7 +559,9 @@ class MatMattes(_LazyFile):
                     raise FormatError(f"'Masks'[{index}]: null object reference", self.path)
                 obj = f[ref]
                 if not isinstance(obj, h5py.Dataset):
-                    raise FormatError(f"'Masks'[{index}]: reference points to a {type(obj).__name__}, not an array", self.path)
+                    raise FormatError(
+                        f"'Masks'[{index}]: reference points to a {type(obj).__name__}, not an array", self.path
+                    )
                 if obj.attrs.get("MATLAB_empty", 0):
                     raise FormatError(f"'Masks'[{index}]: empty array", self.path)
                 raw = obj[()]
@@ -690,7 +697,7 @@ class VideoMattes(_LazyFile):
         self._open()
         if self._iter is None or self._next < 0 or index < self._next or index - self._next > self.SEEK_THRESHOLD:
             self._restart(index)
-        for attempt in range(2):
+        for _attempt in range(2):
             try:
                 while True:
                     try:
@@ -1088,7 +1095,10 @@ class H36M:
                     action = "sequence skipped (no camera left)"
                 self._issue(f"{s}/{name}: missing camera(s) ({what}); {action}")
             if damaged:
-                self._issue(f"{s}/{name} ({seq.canonical_name}): damaged ground truth" + ("; excluded by default" if self.exclude_damaged else ""))
+                self._issue(
+                    f"{s}/{name} ({seq.canonical_name}): damaged ground truth"
+                    + ("; excluded by default" if self.exclude_damaged else "")
+                )
             out.append(seq)
         return out
 
@@ -1170,7 +1180,9 @@ class H36M:
         """The lazy matte reader of one camera of a sequence."""
         seq = self.sequence(subject, name)
         if camera not in seq.matte_paths:
-            raise KeyError(f"{seq.subject}/{seq.name}: no mattes for camera {camera} ({seq.missing_cameras.get(camera, 'unknown camera')})")
+            raise KeyError(
+                f"{seq.subject}/{seq.name}: no mattes for camera {camera} ({seq.missing_cameras.get(camera, 'unknown camera')})"
+            )
         return self._reader(seq, camera)
 
     # --- protocols ---------------------------------------------------------------------------
@@ -1251,7 +1263,7 @@ class H36M:
         d["_readers"] = OrderedDict()  # reopened lazily in the worker
         return d
 
-    def __enter__(self) -> "H36M":
+    def __enter__(self) -> H36M:
         return self
 
     def __exit__(self, *exc) -> None:

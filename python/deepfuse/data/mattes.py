@@ -1,4 +1,4 @@
-"""Silhouette mattes from gray videos or image folders (TotalCapture layout, DESIGN section 4).
+"""Silhouette mattes from gray videos or image folders (TotalCapture layout, docs/data.md).
 
 Each camera's mattes of one sequence are a *matte source*:
 
@@ -20,9 +20,9 @@ import logging
 import math
 import os
 import re
+from collections.abc import Iterator
 from fractions import Fraction
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -47,7 +47,7 @@ log = logging.getLogger(__name__)
 # freed in the child: their codec threads do not exist there and any of those would deadlock.
 # After a fork the child abandons them (keeps a reference forever, never touches them) and every
 # source reopens its file on next use.
-_LIVE_VIDEOS: "weakref.WeakSet[VideoMattes]" = None  # type: ignore[assignment]
+_LIVE_VIDEOS: weakref.WeakSet[VideoMattes] = None  # type: ignore[assignment]
 _ABANDONED: list = []
 
 
@@ -107,7 +107,7 @@ class MatteSource:
     def close(self) -> None:
         """Release any open decoder (the source stays usable: it reopens on demand)."""
 
-    def __enter__(self) -> "MatteSource":
+    def __enter__(self) -> MatteSource:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -358,7 +358,14 @@ _LUMA_FORMATS = {
 }  # fmt: skip
 #: Limited-range ("MPEG", 16..235) luma to full range 0..255, as swscale converts to gray.
 _LIMITED_TO_FULL = np.clip(np.round((np.arange(256) - 16) * (255.0 / 219.0)), 0, 255).astype(np.uint8)
-_RGB_FORMATS = {"rgb24": (0, 1, 2), "bgr24": (2, 1, 0), "rgba": (0, 1, 2), "bgra": (2, 1, 0), "argb": (1, 2, 3), "abgr": (3, 2, 1)}
+_RGB_FORMATS = {
+    "rgb24": (0, 1, 2),
+    "bgr24": (2, 1, 0),
+    "rgba": (0, 1, 2),
+    "bgra": (2, 1, 0),
+    "argb": (1, 2, 3),
+    "abgr": (3, 2, 1),
+}
 
 
 def frame_to_gray(frame) -> np.ndarray:

@@ -45,9 +45,10 @@ import socket
 import time
 import zlib
 from collections import OrderedDict
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -145,9 +146,13 @@ def read_manifest(folder: str | os.PathLike) -> dict | None:
     except (OSError, ValueError) as exc:
         raise FormatError(f"cannot read the shard manifest ({exc})", p) from exc
     if not isinstance(m, dict) or m.get("format") != FORMAT_NAME:
-        raise FormatError(f"not a {FORMAT_NAME} manifest (format={m.get('format') if isinstance(m, dict) else None!r})", p)
+        raise FormatError(
+            f"not a {FORMAT_NAME} manifest (format={m.get('format') if isinstance(m, dict) else None!r})", p
+        )
     if int(m.get("version", 0)) > FORMAT_VERSION:
-        raise FormatError(f"manifest version {m.get('version')} is newer than this deepfuse reads ({FORMAT_VERSION})", p)
+        raise FormatError(
+            f"manifest version {m.get('version')} is newer than this deepfuse reads ({FORMAT_VERSION})", p
+        )
     m.setdefault("shards", {})
     return m
 
@@ -182,7 +187,7 @@ def update_manifest(folder: str | os.PathLike, update: Any) -> dict:
 
 
 # --- writing ------------------------------------------------------------------------------
-def _array_specs(n: int, k: int, r: int, with_joint_quats: bool) -> "OrderedDict[str, tuple[tuple[int, ...], np.dtype]]":
+def _array_specs(n: int, k: int, r: int, with_joint_quats: bool) -> OrderedDict[str, tuple[tuple[int, ...], np.dtype]]:
     specs: OrderedDict[str, tuple[tuple[int, ...], np.dtype]] = OrderedDict()
     specs["mcv_packed"] = ((n, k, r, r, r // 8), np.dtype(np.uint8))
     specs["bone_quats"] = ((n, 13, 4), np.dtype(np.float64))
@@ -258,14 +263,16 @@ class ShardWriter:
             for name, (shape, dt) in self.specs.items():
                 if name == "mcv_packed":
                     chunks = (1,) + shape[1:] if self.n else None
-                    self._ds[name] = self._f.create_dataset(name, shape=shape, dtype=dt, chunks=chunks, **(comp if self.n else {}))
+                    self._ds[name] = self._f.create_dataset(
+                        name, shape=shape, dtype=dt, chunks=chunks, **(comp if self.n else {})
+                    )
                 else:
                     self._ds[name] = self._f.create_dataset(name, shape=shape, dtype=dt)
         except BaseException:
             self.abort()
             raise
 
-    def __enter__(self) -> "ShardWriter":
+    def __enter__(self) -> ShardWriter:
         return self
 
     def __exit__(self, exc_type: Any, *exc: Any) -> None:
@@ -421,7 +428,18 @@ _SPLIT_FILTERS = {
     "unseen": lambda s: not s.seen,
 }
 
-_SMALL = ("bone_quats", "joints", "joint_quats", "center", "yaw", "frame", "partial", "joint_visible", "center_ok", "center_voxels")
+_SMALL = (
+    "bone_quats",
+    "joints",
+    "joint_quats",
+    "center",
+    "yaw",
+    "frame",
+    "partial",
+    "joint_visible",
+    "center_ok",
+    "center_voxels",
+)
 _FLOATS = ("bone_quats", "joints", "joint_quats", "center")
 
 
@@ -522,7 +540,10 @@ class ShardDataset:
         if p.is_dir():
             m = read_manifest(p)
             if m is None:
-                raise FormatError(f"no {MANIFEST_NAME} in the folder (not a converted dataset, or no shard finished yet)", p / MANIFEST_NAME)
+                raise FormatError(
+                    f"no {MANIFEST_NAME} in the folder (not a converted dataset, or no shard finished yet)",
+                    p / MANIFEST_NAME,
+                )
             self.root = p
             self.manifest = m
             self.config: dict = m.get("config", {})
@@ -674,7 +695,12 @@ class ShardDataset:
         """The :class:`~deepfuse.VoxelGrid` frame ``index``'s volume was sampled on."""
         s, row = self._shard_index(index)
         f = self._file(s)
-        return VoxelGrid(tuple(float(v) for v in f.small["center"][row]), float(f.small["yaw"][row]), self.resolution, self.voxel_size)
+        return VoxelGrid(
+            tuple(float(v) for v in f.small["center"][row]),
+            float(f.small["yaw"][row]),
+            self.resolution,
+            self.voxel_size,
+        )
 
     def column(self, name: str) -> np.ndarray:
         """One per-frame array over the whole dataset, concatenated in index order (e.g.

@@ -12,7 +12,7 @@ Two sources, one sample layout:
   DataLoader workers with :func:`deepfuse.multi_channel_volume`, rotating the *sampling grid* by a
   random yaw in ``[-pi, pi]`` (exact: the grid is rotated, the volume is never resampled).
 
-Frames (DESIGN section 3): the network works in the grid-local frame,
+Frames (docs/conventions.md): the network works in the grid-local frame,
 ``local = Rz(yaw)^T (p_world - center)`` in mm. Bone directions in that frame are
 ``Rz(yaw)^T R(q_bone_world) o_b`` with ``o_b`` the bone-frame table
 (:data:`deepfuse.skeleton.IMU_BONE_DIRECTION` or one estimated from training ground truth with
@@ -39,7 +39,8 @@ from __future__ import annotations
 import math
 import os
 import random
-from typing import Any, Iterator, Sequence
+from collections.abc import Iterator, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -141,9 +142,7 @@ def _rz_quarter(m: int) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float64)
 
 
-def rotate_quarter_turns(
-    mcv: np.ndarray, turns: int, *vectors: np.ndarray, yaw: float | None = None
-) -> tuple:
+def rotate_quarter_turns(mcv: np.ndarray, turns: int, *vectors: np.ndarray, yaw: float | None = None) -> tuple:
     """Turn the sampling grid by ``turns * pi/2`` about +z, exactly.
 
     mcv : (K, R, R, R) volume indexed ``[c, i, j, k]`` sampled on a cube grid of yaw ``yaw0``.
@@ -176,7 +175,9 @@ def shift_voxels(mcv: np.ndarray, shift: Sequence[int], voxel_size: float, *vect
     n = [int(x) for x in shift]
     if len(n) != 3:
         raise ValueError(f"shift: expected 3 integers, got {shift!r}")
-    out_vectors = [np.asarray(v, dtype=np.float64) - np.asarray(n, dtype=np.float64) * float(voxel_size) for v in vectors]
+    out_vectors = [
+        np.asarray(v, dtype=np.float64) - np.asarray(n, dtype=np.float64) * float(voxel_size) for v in vectors
+    ]
     if not any(n):
         return (mcv, *out_vectors)
     r = mcv.shape[1]
@@ -192,7 +193,7 @@ def shift_voxels(mcv: np.ndarray, shift: Sequence[int], voxel_size: float, *vect
 
 
 def random_shut(mcv: np.ndarray, rng: np.random.Generator, p: float) -> tuple[np.ndarray, int]:
-    """"Random Shut" (DeepFuse section 3.4): with probability ``p`` zero one random camera channel.
+    """ "Random Shut" (DeepFuse section 3.4): with probability ``p`` zero one random camera channel.
 
     mcv : (K, R, R, R); rng : the sample's generator. Returns ``(mcv, k)`` where ``k`` is the
     zeroed channel (chosen uniformly) or -1 when none was; the input is copied, never modified.
@@ -416,7 +417,9 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
             raise ValueError(f"random_shut_p: must be in [0, 1], got {random_shut_p}")
         self.random_shut_p = float(random_shut_p) if self.train else 0.0
         self.max_shift = int(max_shift) if self.train else 0
-        self.bone_table = np.asarray(skeleton.IMU_BONE_DIRECTION if bone_directions is None else bone_directions, dtype=np.float64)
+        self.bone_table = np.asarray(
+            skeleton.IMU_BONE_DIRECTION if bone_directions is None else bone_directions, dtype=np.float64
+        )
         if voxel_size is None:
             voxel_size = _shard_meta(shards, "voxel_size", 35.0)
         self.voxel_size = float(voxel_size)
@@ -447,7 +450,9 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
         elif self.quarter_turns == "random" and rng is not None:
             turns = int(rng.integers(4))
         if rng is not None:
-            shift = rng.integers(-self.max_shift, self.max_shift + 1, size=3) if self.max_shift > 0 else np.zeros(3, int)
+            shift = (
+                rng.integers(-self.max_shift, self.max_shift + 1, size=3) if self.max_shift > 0 else np.zeros(3, int)
+            )
         else:
             shift = np.zeros(3, int)
         if turns:
@@ -594,12 +599,16 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
         self.index = np.asarray(index, dtype=np.int64).reshape(-1, 2)
         if isinstance(bone_directions, str):
             if bone_directions != "estimate":
-                raise ValueError(f"bone_directions: expected a (13, 3) table, None or 'estimate', got {bone_directions!r}")
+                raise ValueError(
+                    f"bone_directions: expected a (13, 3) table, None or 'estimate', got {bone_directions!r}"
+                )
             if not jq_all:
                 raise ValueError("bone_directions='estimate' needs gt_skel_gbl_ori.txt joint orientations")
             self.bone_table = skeleton.estimate_bone_directions(np.concatenate(j_all), np.concatenate(jq_all))
         else:
-            self.bone_table = np.asarray(skeleton.IMU_BONE_DIRECTION if bone_directions is None else bone_directions, dtype=np.float64)
+            self.bone_table = np.asarray(
+                skeleton.IMU_BONE_DIRECTION if bone_directions is None else bone_directions, dtype=np.float64
+            )
         self._centerer: Any = None
 
     def __len__(self) -> int:
@@ -617,7 +626,9 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
         if self.center_mode in ("gt", "gt_bbox"):
             return np.asarray(grid_center(self.center_mode, joints=joints), dtype=np.float64).reshape(3)
         if self.center_mode != "hull":
-            raise ValueError(f"center_mode: expected 'gt', 'gt_bbox' or 'hull' for random access, got {self.center_mode!r}")
+            raise ValueError(
+                f"center_mode: expected 'gt', 'gt_bbox' or 'hull' for random access, got {self.center_mode!r}"
+            )
         if self._centerer is None:
             self._centerer = HullCenterer(self.cameras, threshold=self.threshold)
         return np.asarray(self._centerer(mattes).center, dtype=np.float64).reshape(3)
@@ -689,7 +700,7 @@ class MemoryShards:
         frame_stride: int = 1,
         max_frames_per_sequence: int | None = None,
         threshold: float = 0.5,
-    ) -> "MemoryShards":
+    ) -> MemoryShards:
         """Voxelise frames of a TotalCapture-format tree (grid yaw 0) into memory.
 
         center_mode : ``"gt"``, ``"gt_bbox"`` or ``"hull"`` (:mod:`deepfuse.centering`).

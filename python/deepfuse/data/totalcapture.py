@@ -1,6 +1,6 @@
 """Reader for TotalCapture-format datasets (the real dataset and deepfuse's synthetic one).
 
-Layout and formats (DESIGN section 4; folder and file names matched case-insensitively)::
+Layout and formats (docs/data.md; folder and file names matched case-insensitively)::
 
     ROOT/calibration.cal
     ROOT/imu/s{N}/s{N}_{seq}_Xsens.sensors            (or ..._Xsens_AuxFields.sensors)
@@ -33,16 +33,17 @@ import logging
 import math
 import os
 import re
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
 from .. import quat, skeleton
-from ..imu import bone_orientation
 from ..errors import FormatError, QuaternionError
 from ..geometry import Camera
+from ..imu import bone_orientation
 from .mattes import MatteSource, find_matte_source, natural_key, open_mattes
 
 __all__ = [
@@ -190,7 +191,7 @@ def find_ci(parent: str | os.PathLike | None, *names: str, kind: str = "any") ->
 
 def _read_lines(path: Path) -> list[str]:
     try:
-        with open(path, "r", encoding="utf-8", errors="replace", newline=None) as f:
+        with open(path, encoding="utf-8", errors="replace", newline=None) as f:
             return f.read().splitlines()
     except FileNotFoundError as exc:
         raise FormatError("file not found", path) from exc
@@ -314,9 +315,7 @@ def read_calibration(path: str | os.PathLike, *, distortion: str = "apply") -> l
         else:
             coeffs, model = (), "none"
         try:
-            cams.append(
-                Camera(K, Rn @ VICON_TO_CANON.T, METRE_MM * t, coeffs, model, (w, h), name=f"cam{c}")
-            )
+            cams.append(Camera(K, Rn @ VICON_TO_CANON.T, METRE_MM * t, coeffs, model, (w, h), name=f"cam{c}"))
         except ValueError as exc:
             raise FormatError(f"camera {c}: {exc}", path, b_line) from exc
     if pos < len(rows):
@@ -349,7 +348,7 @@ class IMUData:
     def num_frames(self) -> int:
         return int(self.q_imu.shape[0])
 
-    def truncated(self, n: int) -> "IMUData":
+    def truncated(self, n: int) -> IMUData:
         return IMUData(
             self.q_imu[:n],
             self.acc[:n],
@@ -367,9 +366,7 @@ _IMU_LOOKUP = {n.lower(): i for i, n in enumerate(skeleton.IMU_NAMES)}
 def _sensor_index(name: str, path: Path, line: int) -> int:
     i = _IMU_LOOKUP.get(name.lower())
     if i is None:
-        raise FormatError(
-            f"unknown sensor name {name!r}; expected one of {', '.join(skeleton.IMU_NAMES)}", path, line
-        )
+        raise FormatError(f"unknown sensor name {name!r}; expected one of {', '.join(skeleton.IMU_NAMES)}", path, line)
     return i
 
 
@@ -458,7 +455,9 @@ def read_sensors(path: str | os.PathLike) -> IMUData:
             raise FormatError(f"frame {f + 1}: missing sensor(s) {', '.join(missing)}", path, i)
         f += 1
     if f < n_frames:
-        raise FormatError(f"header declares {n_frames} frames but the file ends after {f} (truncated)", path, n_lines + 1)
+        raise FormatError(
+            f"header declares {n_frames} frames but the file ends after {f} (truncated)", path, n_lines + 1
+        )
     if ncol is None:
         ncol = 8
     q = _check_quats(vals[..., 0:4], path, line_of, "IMU orientation")
@@ -707,7 +706,10 @@ class TCSequence:
     def _require(self, key: str, desc: str) -> Path:
         p = self.paths.get(key)
         if p is None:
-            raise FormatError(f"S{self.subject} {self.sequence}: {desc} not found", _expected_path(self.root, self.subject, self.sequence, key))
+            raise FormatError(
+                f"S{self.subject} {self.sequence}: {desc} not found",
+                _expected_path(self.root, self.subject, self.sequence, key),
+            )
         return p
 
     # --- raw streams (full length) ----------------------------------------------------------
@@ -759,7 +761,10 @@ class TCSequence:
         if self.paths.get("mattes_dir") is None:
             notes.append(f"{tag}: no mattes folder")
             if self.require_mattes:
-                raise FormatError(f"{tag}: mattes folder not found", _expected_path(self.root, self.subject, self.sequence, "mattes_dir"))
+                raise FormatError(
+                    f"{tag}: mattes folder not found",
+                    _expected_path(self.root, self.subject, self.sequence, "mattes_dir"),
+                )
         else:
             for c in range(1, len(self.cameras) + 1):
                 if self.paths.get(f"cam{c}") is None:
@@ -968,10 +973,16 @@ def _imu_files(imu_subject_dir: Path, subject: int, seq: str, prefer_aux: bool =
     return out
 
 
-def _sequence_paths(root: Path, subject: int, seq: str, num_cameras: int, prefer_aux: bool = False) -> dict[str, Path | None]:
+def _sequence_paths(
+    root: Path, subject: int, seq: str, num_cameras: int, prefer_aux: bool = False
+) -> dict[str, Path | None]:
     paths: dict[str, Path | None] = {}
     imu_dir = _subject_dirs(find_ci(root, "imu", kind="dir")).get(subject)
-    paths.update(_imu_files(imu_dir, subject, seq, prefer_aux) if imu_dir else {"sensors": None, "imu_ref": None, "imu_bone": None})
+    paths.update(
+        _imu_files(imu_dir, subject, seq, prefer_aux)
+        if imu_dir
+        else {"sensors": None, "imu_ref": None, "imu_bone": None}
+    )
     vdir = find_ci(_subject_dirs(find_ci(root, "vicon", kind="dir")).get(subject), seq, kind="dir")
     paths["gt_pos"] = find_ci(vdir, "gt_skel_gbl_pos.txt", kind="file")
     paths["gt_ori"] = find_ci(vdir, "gt_skel_gbl_ori.txt", kind="file")

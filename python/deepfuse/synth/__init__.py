@@ -5,7 +5,7 @@ lengths and widths), smooth seeded motion (walking paths, turning, arm and leg s
 reaching, range of motion), capsule bodies rendered to noisy binary mattes through 8 calibrated
 cameras, and 13 virtual Xsens IMUs, and writes them as ``calibration.cal``, ``imu/``, ``vicon/``
 and ``mattes/`` exactly as the real dataset lays them out, plus the generator's truth in
-``_synth_truth/`` (canonical world, z up, mm) for round-trip tests. See DESIGN section 4.
+``_synth_truth/`` (canonical world, z up, mm) for round-trip tests. See docs/data.md.
 
 Example::
 
@@ -16,6 +16,8 @@ Example::
 from __future__ import annotations
 
 from .body import Subject, capsules, forward_kinematics, make_subjects
+from .imus import ImuNoise
+from .motion import FPS, generate_motion
 from .pipeline import (
     PRESETS,
     SEEN_SUBJECTS,
@@ -26,8 +28,6 @@ from .pipeline import (
     generate,
     resolve_jobs,
 )
-from .imus import ImuNoise
-from .motion import FPS, generate_motion
 from .render import MatteNoise, MatteRenderer
 from .studio import make_cameras
 

@@ -9,15 +9,33 @@ import sys
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", help="output folder (created)")
-    parser.add_argument("--subjects", type=int, nargs="+", default=[1, 2, 3, 4, 5], metavar="N", help="subject indices (default: 1 2 3 4 5)")
+    parser.add_argument(
+        "--subjects",
+        type=int,
+        nargs="+",
+        default=[1, 2, 3, 4, 5],
+        metavar="N",
+        help="subject indices (default: 1 2 3 4 5)",
+    )
     parser.add_argument(
         "--sequences", nargs="+", default=None, metavar="NAME",
         help="sequence names for every subject (e.g. walking1 acting3), or one preset: demo (default), full, train, test",
     )  # fmt: skip
     parser.add_argument("--frames", type=int, default=None, help="frames per sequence at 60 Hz (default: the preset's)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--render-scale", type=float, default=0.25, help="matte resolution relative to 1920x1080 (default 0.25 -> 480x270)")
-    parser.add_argument("--format", choices=("mp4", "png"), default="mp4", dest="matte_format", help="mattes as lossy video or PNG folders")
+    parser.add_argument(
+        "--render-scale",
+        type=float,
+        default=0.25,
+        help="matte resolution relative to 1920x1080 (default 0.25 -> 480x270)",
+    )
+    parser.add_argument(
+        "--format",
+        choices=("mp4", "png"),
+        default="mp4",
+        dest="matte_format",
+        help="mattes as lossy video or PNG folders",
+    )
     parser.add_argument("--workers", type=int, default=None, help="worker processes (default: one per CPU)")
     parser.add_argument("--crf", type=int, default=23, help="x264 quality, higher is lossier (default 23)")
     parser.add_argument("--clean", action="store_true", help="no matte or IMU noise")
@@ -28,8 +46,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    from .pipeline import generate
     from .imus import ImuNoise
+    from .pipeline import generate
     from .render import MatteNoise
 
     seqs = args.sequences

@@ -1,6 +1,6 @@
 """Virtual Xsens IMUs on the 13 TotalCapture sensor sites.
 
-Frames and the calibration chain (DESIGN section 3, "IMUs"):
+Frames and the calibration chain (docs/conventions.md, "IMUs"):
 
 * ``q_bone_vicon(t)``: true orientation of the sensor's bone (= its joint's frame,
   ``skeleton.IMU_JOINT``), bone-local to the **Vicon** world (y up).
@@ -68,7 +68,7 @@ class ImuNoise:
     gyro_std: float = 0.01
 
     @classmethod
-    def none(cls) -> "ImuNoise":
+    def none(cls) -> ImuNoise:
         return cls(0.0, 0.0, 8.0, 0.0, 0.0, 0.0)
 
     def to_dict(self) -> dict:
@@ -125,7 +125,7 @@ def _angular_velocity(q: np.ndarray) -> np.ndarray:
 
 
 def simulate_imus(
-    subject: "_body.Subject",
+    subject: _body.Subject,
     positions: np.ndarray,
     rotations: np.ndarray,
     calibration: ImuCalibration,
@@ -184,7 +184,9 @@ def simulate_imus(
     gyro = _angular_velocity(q_true)
     if nz.gyro_std > 0:
         gyro = gyro + rng.normal(0.0, nz.gyro_std, gyro.shape)
-    return ImuData(q_imu=q_imu, acc=acc, gyro=gyro, q_bone_true=q_bone, q_bone_true_vicon=q_bone_v, calibration=calibration)
+    return ImuData(
+        q_imu=q_imu, acc=acc, gyro=gyro, q_bone_true=q_bone, q_bone_true_vicon=q_bone_v, calibration=calibration
+    )
 
 
 def vicon_rotation(R_canon: np.ndarray) -> np.ndarray:

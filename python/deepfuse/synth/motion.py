@@ -124,17 +124,50 @@ def _gesture_pose(rng, kind: str) -> dict[str, float]:
     o = "l" if side == "r" else "r"
     u = rng.uniform
     if kind == "reach":
-        return {f"flex_{side}": u(40, 165), f"abd_{side}": u(-10, 70), f"elb_{side}": u(-5, 25), "bend": u(0, 25), "turn": u(-20, 20)}
+        return {
+            f"flex_{side}": u(40, 165),
+            f"abd_{side}": u(-10, 70),
+            f"elb_{side}": u(-5, 25),
+            "bend": u(0, 25),
+            "turn": u(-20, 20),
+        }
     if kind == "both_up":
-        return {"flex_r": u(120, 175), "flex_l": u(120, 175), "abd_r": u(0, 40), "abd_l": u(0, 40), "elb_r": u(0, 30), "elb_l": u(0, 30), "nod": -15}
+        return {
+            "flex_r": u(120, 175),
+            "flex_l": u(120, 175),
+            "abd_r": u(0, 40),
+            "abd_l": u(0, 40),
+            "elb_r": u(0, 30),
+            "elb_l": u(0, 30),
+            "nod": -15,
+        }
     if kind == "t_pose":
         return {"abd_r": u(75, 95), "abd_l": u(75, 95), "elb_r": u(0, 10), "elb_l": u(0, 10)}
     if kind == "hand_head":
-        return {f"flex_{side}": u(60, 100), f"abd_{side}": u(40, 80), f"elb_{side}": u(110, 140), f"atw_{side}": u(-30, 10), "nod": u(-5, 20)}
+        return {
+            f"flex_{side}": u(60, 100),
+            f"abd_{side}": u(40, 80),
+            f"elb_{side}": u(110, 140),
+            f"atw_{side}": u(-30, 10),
+            "nod": u(-5, 20),
+        }
     if kind == "hips":
-        return {"abd_r": u(35, 50), "abd_l": u(35, 50), "elb_r": u(80, 110), "elb_l": u(80, 110), "flex_r": -10, "flex_l": -10}
+        return {
+            "abd_r": u(35, 50),
+            "abd_l": u(35, 50),
+            "elb_r": u(80, 110),
+            "elb_l": u(80, 110),
+            "flex_r": -10,
+            "flex_l": -10,
+        }
     if kind == "point":
-        return {f"flex_{side}": u(70, 110), f"abd_{side}": u(0, 60), f"elb_{side}": 0.0, "turn": u(-35, 35), f"flex_{o}": 5}
+        return {
+            f"flex_{side}": u(70, 110),
+            f"abd_{side}": u(0, 60),
+            f"elb_{side}": 0.0,
+            "turn": u(-35, 35),
+            f"flex_{o}": 5,
+        }
     if kind == "wave":
         return {f"flex_{side}": u(20, 60), f"abd_{side}": u(90, 130), f"elb_{side}": u(40, 70)}
     if kind == "bend":
@@ -142,12 +175,25 @@ def _gesture_pose(rng, kind: str) -> dict[str, float]:
     if kind == "side_bend":
         return {"side": rng.choice([-1, 1]) * u(15, 30), "abd_r": u(10, 60), "abd_l": u(10, 60)}
     if kind == "twist":
-        return {"twist": rng.choice([-1, 1]) * u(25, 45), "turn": rng.choice([-1, 1]) * u(0, 30), "elb_r": 60, "elb_l": 60, "flex_r": 30, "flex_l": 30}
+        return {
+            "twist": rng.choice([-1, 1]) * u(25, 45),
+            "turn": rng.choice([-1, 1]) * u(0, 30),
+            "elb_r": 60,
+            "elb_l": 60,
+            "flex_r": 30,
+            "flex_l": 30,
+        }
     if kind == "crouch":
         c = u(0.45, 1.0)
         return {"crouch": c, "flex_r": u(20, 70) * c, "flex_l": u(20, 70) * c, "nod": 10 * c}
     if kind == "lunge":
-        return {f"hip_{side}": u(50, 75), f"knee_{side}": u(60, 85), f"hip_{o}": -10, f"knee_{o}": u(20, 40), "lean": u(5, 20)}
+        return {
+            f"hip_{side}": u(50, 75),
+            f"knee_{side}": u(60, 85),
+            f"hip_{o}": -10,
+            f"knee_{o}": u(20, 40),
+            "lean": u(5, 20),
+        }
     if kind == "leg_raise":
         return {f"hip_{side}": u(40, 80), f"knee_{side}": u(0, 60), "lean": -5, "abd_r": 30, "abd_l": 30}
     raise KeyError(kind)
@@ -282,7 +328,7 @@ def _steer_path(rng, n: int, walk: np.ndarray, v_walk: np.ndarray, start_xy, sta
 
 
 # --- assembling a sequence ----------------------------------------------------------------------------
-def generate_motion(subject: "_body.Subject", name: str, num_frames: int, rng: np.random.Generator) -> Motion:
+def generate_motion(subject: _body.Subject, name: str, num_frames: int, rng: np.random.Generator) -> Motion:
     """Generate ``num_frames`` frames (60 Hz) of motion for ``subject`` in sequence ``name``.
 
     Fully determined by ``rng``'s state. Returns a :class:`Motion` in the canonical world.
@@ -432,7 +478,10 @@ def _pose(subject, ch: _Channels, xy: np.ndarray, yaw: np.ndarray):
     loc[:, J["LeftForeArm"]] = rz(np.maximum(ch["elb_l"], 0))
     loc[:, J["RightHand"]] = rz(-ch["wri_r"])
     loc[:, J["LeftHand"]] = rz(ch["wri_l"])
-    for sd, side_sign, up, leg, foot in (("r", 1.0, "RightUpLeg", "RightLeg", "RightFoot"), ("l", -1.0, "LeftUpLeg", "LeftLeg", "LeftFoot")):
+    for sd, side_sign, up, leg, foot in (
+        ("r", 1.0, "RightUpLeg", "RightLeg", "RightFoot"),
+        ("l", -1.0, "LeftUpLeg", "LeftLeg", "LeftFoot"),
+    ):
         knee = np.maximum(ch[f"knee_{sd}"], 0)
         loc[:, J[up]] = rx(ch[f"hip_{sd}"]) @ ry(side_sign * ch[f"habd_{sd}"]) @ rz(side_sign * ch[f"htw_{sd}"])
         loc[:, J[leg]] = rx(-knee)

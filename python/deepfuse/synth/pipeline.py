@@ -1,6 +1,6 @@
 """The generator's driver: subjects x sequences -> a dataset in the real TotalCapture layout.
 
-Layout written under ``out_dir`` (DESIGN section 4)::
+Layout written under ``out_dir`` (docs/data.md)::
 
     calibration.cal
     imu/s{N}/s{N}_{seq}_Xsens.sensors
@@ -25,10 +25,11 @@ import json
 import math
 import os
 import time
+from collections.abc import Iterable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -54,8 +55,18 @@ __all__ = [
     "TRUTH_DIR",
 ]
 
-#: DESIGN section 4 split.
-TRAIN_SEQUENCES: tuple[str, ...] = ("rom1", "rom2", "rom3", "walking1", "walking3", "freestyle1", "freestyle2", "acting1", "acting2")
+#: the TotalCapture split (docs/data.md).
+TRAIN_SEQUENCES: tuple[str, ...] = (
+    "rom1",
+    "rom2",
+    "rom3",
+    "walking1",
+    "walking3",
+    "freestyle1",
+    "freestyle2",
+    "acting1",
+    "acting2",
+)
 TEST_SEQUENCES: tuple[str, ...] = ("walking2", "freestyle3", "acting3")
 SEEN_SUBJECTS: tuple[int, ...] = (1, 2, 3)
 UNSEEN_SUBJECTS: tuple[int, ...] = (4, 5)
@@ -185,7 +196,11 @@ def _run_job(args: dict) -> dict:
     # per-stream frame counts: aligned at the start, a few frames apart (like the real data)
     n = job.frames
     if args["frame_mismatch"]:
-        extra = {"vicon": int(s_counts.integers(0, 3)), "imu": int(s_counts.integers(0, 4)), "mattes": int(s_counts.integers(0, 3))}
+        extra = {
+            "vicon": int(s_counts.integers(0, 3)),
+            "imu": int(s_counts.integers(0, 4)),
+            "mattes": int(s_counts.integers(0, 3)),
+        }
     else:
         extra = {"vicon": 0, "imu": 0, "mattes": 0}
     counts = {k: n + v for k, v in extra.items()}
@@ -210,7 +225,9 @@ def _run_job(args: dict) -> dict:
     ni = counts["imu"]
     _w.write_sensors(imu_dir / f"{sl}_{job.sequence}_Xsens.sensors", imu.q_imu[:ni], imu.acc[:ni])
     if args["aux_fields"]:
-        _w.write_sensors(imu_dir / f"{sl}_{job.sequence}_Xsens_AuxFields.sensors", imu.q_imu[:ni], imu.acc[:ni], imu.gyro[:ni])
+        _w.write_sensors(
+            imu_dir / f"{sl}_{job.sequence}_Xsens_AuxFields.sensors", imu.q_imu[:ni], imu.acc[:ni], imu.gyro[:ni]
+        )
     _w.write_imu_calib(imu_dir / f"{sl}_{job.sequence}_calib_imu_ref.txt", calib.q_ref)
     _w.write_imu_calib(imu_dir / f"{sl}_{job.sequence}_calib_imu_bone.txt", calib.q_bone_calib)
     vdir = out / "vicon" / sv / job.sequence
@@ -233,7 +250,18 @@ def _run_job(args: dict) -> dict:
             if args["matte_format"] == "png":
                 writers.append(_w.MattePngWriter(mdir / f"{stem}_cam{k + 1}"))
             else:
-                writers.append(_w.MatteVideoWriter(mdir / f"{stem}_cam{k + 1}.mp4", w, h, _motion.FPS, args["codec"], args["pix_fmt"], args["crf"], args["preset"]))
+                writers.append(
+                    _w.MatteVideoWriter(
+                        mdir / f"{stem}_cam{k + 1}.mp4",
+                        w,
+                        h,
+                        _motion.FPS,
+                        args["codec"],
+                        args["pix_fmt"],
+                        args["crf"],
+                        args["preset"],
+                    )
+                )
         chunk = max(1, int(args["chunk"]))
         for s in range(0, nm, chunk):
             e = min(s + chunk, nm)
@@ -310,6 +338,11 @@ def _camera_table_json(cams: list[Camera]) -> list[dict]:
     return out
 
 
+#: default noise models (frozen dataclasses, shared safely as defaults)
+_DEFAULT_MATTE_NOISE = _render.MatteNoise()
+_DEFAULT_IMU_NOISE = _imus.ImuNoise()
+
+
 def generate(
     out_dir: str | os.PathLike,
     subjects: Sequence[int] = (1, 2, 3, 4, 5),
@@ -321,8 +354,8 @@ def generate(
     progress: bool = True,
     *,
     workers: int | None = 1,
-    matte_noise: _render.MatteNoise | None = _render.MatteNoise(),
-    imu_noise: _imus.ImuNoise | None = _imus.ImuNoise(),
+    matte_noise: _render.MatteNoise | None = _DEFAULT_MATTE_NOISE,
+    imu_noise: _imus.ImuNoise | None = _DEFAULT_IMU_NOISE,
     frame_mismatch: bool = True,
     aux_fields: bool = False,
     crf: int = 23,

@@ -32,8 +32,16 @@ from ..geometry import Camera
 
 __all__ = ["MatteNoise", "MatteRenderer", "project_points"]
 
-_BUCKETS = np.concatenate([np.arange(4, 65, 4), np.arange(72, 129, 8), np.arange(144, 257, 16), np.arange(288, 513, 32),
-                           np.arange(576, 1025, 64), np.arange(1152, 4097, 128)])
+_BUCKETS = np.concatenate(
+    [
+        np.arange(4, 65, 4),
+        np.arange(72, 129, 8),
+        np.arange(144, 257, 16),
+        np.arange(288, 513, 32),
+        np.arange(576, 1025, 64),
+        np.arange(1152, 4097, 128),
+    ]
+)
 _NEAR = 100.0  # mm: capsules with an end closer than this to a camera plane are skipped
 
 
@@ -59,7 +67,7 @@ class MatteNoise:
     drift_px: float = 1.5
 
     @classmethod
-    def none(cls) -> "MatteNoise":
+    def none(cls) -> MatteNoise:
         """No noise at all (clean mattes)."""
         return cls(edge_px=0.0, hole_fraction=0.0, blob_rate=0.0)
 
@@ -89,7 +97,9 @@ def project_points(cameras: list[Camera], points: np.ndarray) -> tuple[np.ndarra
     uvs, zs = [], []
     for cam in cameras:
         if cam.dist_model != "none":
-            raise ValueError(f"project_points: camera {cam.name} has distortion model {cam.dist_model!r}; only 'none' is supported")
+            raise ValueError(
+                f"project_points: camera {cam.name} has distortion model {cam.dist_model!r}; only 'none' is supported"
+            )
         xc = pts @ cam.R.T + cam.t
         z = xc[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -113,7 +123,13 @@ class MatteRenderer:
     render_scale : render width / 1920 (scales the noise's pixel sizes).
     """
 
-    def __init__(self, cameras: list[Camera], rng: np.random.Generator, noise: MatteNoise | None = None, render_scale: float = 0.25):
+    def __init__(
+        self,
+        cameras: list[Camera],
+        rng: np.random.Generator,
+        noise: MatteNoise | None = None,
+        render_scale: float = 0.25,
+    ):
         if not cameras:
             raise ValueError("MatteRenderer: need at least one camera")
         sizes = {c.image_size for c in cameras}
@@ -143,7 +159,10 @@ class MatteRenderer:
         self.tex_origin = rng.integers(0, self.tex_size, (k, 2))
         ang = rng.uniform(0, 2 * math.pi, k)
         self.tex_vel = nz.drift_px * self.scale * np.stack([np.cos(ang), np.sin(ang)], axis=1)
-        self.spots = np.stack([rng.uniform(0, self.width, (k, max(nz.spots, 1))), rng.uniform(0, self.height, (k, max(nz.spots, 1)))], axis=-1)
+        self.spots = np.stack(
+            [rng.uniform(0, self.width, (k, max(nz.spots, 1))), rng.uniform(0, self.height, (k, max(nz.spots, 1)))],
+            axis=-1,
+        )
         self.rng = rng
 
     # ------------------------------------------------------------------------------------------
@@ -261,13 +280,36 @@ class MatteRenderer:
             step = max(1, (1 << 16) // (gh * gw))
             for s in range(0, g.size, step):
                 sub = g[s : s + step]
-                self._fill(out, sub, gh, gw, x0, y0, x1, y1, ua, va, ub, vb, ra, rb, ox, oy, prims, amp, mask, edge_flat, hole_flat)
+                self._fill(
+                    out,
+                    sub,
+                    gh,
+                    gw,
+                    x0,
+                    y0,
+                    x1,
+                    y1,
+                    ua,
+                    va,
+                    ub,
+                    vb,
+                    ra,
+                    rb,
+                    ox,
+                    oy,
+                    prims,
+                    amp,
+                    mask,
+                    edge_flat,
+                    hole_flat,
+                )
         return out.reshape(f, k, H, W)
 
-    def _fill(self, out, sub, gh, gw, x0, y0, x1, y1, ua, va, ub, vb, ra, rb, ox, oy, prims, amp, mask, edge_flat, hole_flat):
+    def _fill(
+        self, out, sub, gh, gw, x0, y0, x1, y1, ua, va, ub, vb, ra, rb, ox, oy, prims, amp, mask, edge_flat, hole_flat
+    ):
         H, W = self.height, self.width
         T = self.tex_size
-        m = sub.size
         xs = np.arange(gw, dtype=np.float32)
         ys = np.arange(gh, dtype=np.float32)
         bx = x0[sub]
@@ -291,8 +333,13 @@ class MatteRenderer:
         rad = np.multiply(tt, (rb[sub] - ra[sub])[:, None, None], out=tt)
         np.add(rad, ra[sub][:, None, None], out=rad)
         # texture index, separable in rows and columns
-        ix = (bx.astype(np.int32)[:, None] + np.arange(gw, dtype=np.int32)[None, :] + ox[sub].astype(np.int32)[:, None]) & mask
-        iy = ((by.astype(np.int32)[:, None] + np.arange(gh, dtype=np.int32)[None, :] + oy[sub].astype(np.int32)[:, None]) & mask) * T
+        ix = (
+            bx.astype(np.int32)[:, None] + np.arange(gw, dtype=np.int32)[None, :] + ox[sub].astype(np.int32)[:, None]
+        ) & mask
+        iy = (
+            (by.astype(np.int32)[:, None] + np.arange(gh, dtype=np.int32)[None, :] + oy[sub].astype(np.int32)[:, None])
+            & mask
+        ) * T
         tix = iy[:, :, None] + ix[:, None, :]
         if amp > 0:
             rad += np.float32(amp) * edge_flat[tix]

@@ -1,4 +1,4 @@
-"""Writers for the real TotalCapture file formats (DESIGN section 4).
+"""Writers for the real TotalCapture file formats (docs/data.md).
 
 Every text writer is deterministic (fixed ``%.6f``-style formatting, ``\\n`` line ends) and
 writes atomically (temporary file + rename), so a killed run leaves no half-written file.
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+
 import numpy as np
 
 from .._atomic import atomic_write_text as _atomic_write_text
@@ -82,7 +83,9 @@ def write_calibration(path: Path, cameras: list[Camera], distortion: float = 0.0
 
 
 # --- IMU files -----------------------------------------------------------------------------------
-def write_sensors(path: Path, q_imu: np.ndarray, acc: np.ndarray, gyro: np.ndarray | None = None, mag: np.ndarray | None = None) -> None:
+def write_sensors(
+    path: Path, q_imu: np.ndarray, acc: np.ndarray, gyro: np.ndarray | None = None, mag: np.ndarray | None = None
+) -> None:
     """``s{N}_{seq}_Xsens.sensors``: header ``<num_sensors> <num_frames>``; per frame a line with the
     1-based frame number, then one line per sensor ``Name\\tqw\\tqx\\tqy\\tqz\\tax\\tay\\taz`` (tab
     separated; the AuxFields variant appends ``gx gy gz mx my mz``).
