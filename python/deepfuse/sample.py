@@ -1,0 +1,307 @@
+"""The one frame type every data source yields, and the input contract between training and inference.
+
+:class:`Sample` is what the TotalCapture reader, the Human3.6M reader, the synthetic generator's
+output (read back through the TotalCapture reader) and the shard reader all produce: one frame,
+in the canonical world frame (millimetres, +z up, quaternions w-first; see docs/conventions.md).
+Fields a source does not have are ``None``.
+
+:class:`InputSpec` fixes everything about how samples become model input (grid resolution and
+voxel size, cameras, joints, matte threshold, centring mode, pooling, the bone-direction table).
+Training writes it into the weights file; inference reads it back, so a model is always fed the
+way it was trained.
+
+Subjects are plain integers everywhere (``1`` for TotalCapture's ``s1`` and for Human3.6M's
+``S1``); :func:`subject_id` turns any spelling into that integer and :func:`subject_label` back
+into ``"S1"`` for reports.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .errors import ArgumentError, ShapeError
+
+__all__ = ["Sample", "InputSpec", "subject_id", "subject_label", "CENTER_MODES", "DATASETS"]
+
+#: Grid-centre modes: ``gt`` (ground-truth root, for reproduction only), ``hull`` (centroid of a
+#: coarse visual hull: the default for evaluation and live use), ``previous`` (tracking).
+CENTER_MODES: tuple[str, ...] = ("gt", "hull", "previous")
+#: Dataset families a sample can come from.
+DATASETS: tuple[str, ...] = ("totalcapture", "h36m")
+
+_SUBJECT_RE = re.compile(r"^\s*[sS]?\s*(\d+)\s*$")
+
+
+def subject_id(subject: Any) -> int:
+    """The integer id of a subject given as ``3``, ``"3"``, ``"s3"`` or ``"S3"``.
+
+    Raises :class:`~deepfuse.errors.ArgumentError` for anything else (``"S"``, ``"x1"``, ``-1``).
+    """
+    if isinstance(subject, (bool, np.bool_)):
+        raise ArgumentError(f"subject: expected an integer or 'S<n>', got {subject!r}")
+    if isinstance(subject, (int, np.integer)):
+        value = int(subject)
+    else:
+        m = _SUBJECT_RE.match(str(subject))
+        if m is None:
+            raise ArgumentError(f"subject: expected an integer or 'S<n>', got {subject!r}")
+        value = int(m.group(1))
+    if value < 0:
+        raise ArgumentError(f"subject: must be >= 0, got {subject!r}")
+    return value
+
+
+def subject_label(subject: Any) -> str:
+    """``"S<n>"`` for a subject given in any spelling :func:`subject_id` accepts."""
+    return f"S{subject_id(subject)}"
+
+
+def _opt_array(name: str, value: Any, shape: tuple[int | None, ...], dtype: Any) -> np.ndarray | None:
+    """``value`` as a read-only array of ``dtype`` whose shape matches ``shape`` (None = any size)."""
+    if value is None:
+        return None
+    arr = np.array(value, dtype=dtype, copy=True)
+    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+        want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ")"
+        raise ShapeError(f"Sample.{name}: expected shape {want}, got {arr.shape}")
+    arr.flags.writeable = False
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class Sample:
+    """One frame from any source, in the canonical world frame (mm, +z up, w-first quaternions).
+
+    Attributes
+    ----------
+    subject : int
+        Subject id (TotalCapture ``s3`` and Human3.6M ``S3`` are both ``3``).
+    sequence : str
+        Sequence name as the dataset spells it (``"walking2"``, ``"Directions 1"``).
+    frame : int
+        0-based frame index within the sequence (after the reader's alignment).
+    dataset : str
+        ``"totalcapture"`` or ``"h36m"`` (:data:`DATASETS`).
+    action : str or None
+        Canonical action name for per-action reports (Human3.6M ``"Photo"``, TotalCapture ``"walking"``).
+    cameras : tuple of :class:`~deepfuse.Camera`
+        The K cameras, in channel order (may be empty for a shard sample that only carries volumes).
+    mattes : (K, H, W) uint8 array, tuple of K (H_k, W_k) arrays, or None
+        Silhouette mattes, one per camera (foreground >= 128; an absent camera's entry is an
+        all-zero matte and ``camera_mask`` says it is absent).
+    camera_mask : (K,) bool array or None
+        True where the camera's channel exists; None means all present.
+    bone_quats : (B, 4) float64 or None
+        Global bone orientations from the IMUs (w-first, bone frame -> world), B = 13 on TotalCapture.
+    joints : (J, 3) float64 or None
+        Ground-truth joint positions, world mm (21 TotalCapture joints, 17 Human3.6M joints).
+    joint_quats : (J, 4) float64 or None
+        Ground-truth joint-local -> world orientations (TotalCapture only).
+    joints_raw : (N, 3) float64 or None
+        All joints the dataset has, world mm (Human3.6M: the 32 of ``D3_Positions``).
+    mcv : (K, R, R, R) uint8 or None
+        A precomputed multi-channel volume (shards), voxel ``[k, i, j, k]`` of ``grid()``.
+    center : (3,) float64 or None
+        Grid centre in world mm where the source fixed one (shards; ``center_mode`` says how).
+    yaw : float
+        Grid yaw in radians about +z (0 unless the source rotated the grid).
+    center_mode : str or None
+        How ``center`` was chosen (:data:`CENTER_MODES`).
+    partial : bool or None
+        True if some joint projects outside some camera's image.
+    seen : bool or None
+        True for subjects seen in training (TotalCapture S1-S3).
+    """
+
+    subject: int
+    sequence: str
+    frame: int
+    dataset: str = "totalcapture"
+    action: str | None = None
+    cameras: tuple = ()
+    mattes: Any = None
+    camera_mask: np.ndarray | None = None
+    bone_quats: np.ndarray | None = None
+    joints: np.ndarray | None = None
+    joint_quats: np.ndarray | None = None
+    joints_raw: np.ndarray | None = None
+    mcv: np.ndarray | None = None
+    center: np.ndarray | None = None
+    yaw: float = 0.0
+    center_mode: str | None = None
+    partial: bool | None = None
+    seen: bool | None = None
+
+    def __post_init__(self) -> None:
+        put = object.__setattr__
+        put(self, "subject", subject_id(self.subject))
+        put(self, "sequence", str(self.sequence))
+        put(self, "frame", int(self.frame))
+        if self.dataset not in DATASETS:
+            raise ArgumentError(f"Sample.dataset: expected one of {DATASETS}, got {self.dataset!r}")
+        if self.center_mode is not None and self.center_mode not in CENTER_MODES:
+            raise ArgumentError(f"Sample.center_mode: expected one of {CENTER_MODES}, got {self.center_mode!r}")
+        put(self, "cameras", tuple(self.cameras))
+        put(self, "yaw", float(self.yaw))
+        put(self, "bone_quats", _opt_array("bone_quats", self.bone_quats, (None, 4), np.float64))
+        put(self, "joints", _opt_array("joints", self.joints, (None, 3), np.float64))
+        put(self, "joint_quats", _opt_array("joint_quats", self.joint_quats, (None, 4), np.float64))
+        put(self, "joints_raw", _opt_array("joints_raw", self.joints_raw, (None, 3), np.float64))
+        put(self, "center", _opt_array("center", self.center, (3,), np.float64))
+        put(self, "camera_mask", _opt_array("camera_mask", self.camera_mask, (None,), bool))
+        if self.mcv is not None:
+            mcv = np.asarray(self.mcv)
+            if mcv.ndim != 4 or not (mcv.shape[1] == mcv.shape[2] == mcv.shape[3]):
+                raise ShapeError(f"Sample.mcv: expected shape (K, R, R, R), got {mcv.shape}")
+        for name in ("partial", "seen"):
+            v = getattr(self, name)
+            if v is not None:
+                put(self, name, bool(v))
+        self._check_camera_count()
+
+    def _check_camera_count(self) -> None:
+        counts = {}
+        if self.cameras:
+            counts["cameras"] = len(self.cameras)
+        if self.mattes is not None:
+            counts["mattes"] = len(self.mattes)
+        if self.camera_mask is not None:
+            counts["camera_mask"] = len(self.camera_mask)
+        if self.mcv is not None:
+            counts["mcv"] = int(np.shape(self.mcv)[0])
+        if len(set(counts.values())) > 1:
+            raise ShapeError(f"Sample: the camera counts disagree: {counts}")
+
+    @property
+    def num_cameras(self) -> int:
+        """K, from whichever of cameras / mattes / mcv / camera_mask the sample carries (0 if none)."""
+        for v in (self.cameras, self.mattes, self.mcv, self.camera_mask):
+            if v is not None and len(v):
+                return len(v)
+        return 0
+
+    @property
+    def present(self) -> np.ndarray:
+        """(K,) bool: which camera channels exist (all True when ``camera_mask`` is None)."""
+        if self.camera_mask is not None:
+            return self.camera_mask
+        return np.ones(self.num_cameras, dtype=bool)
+
+    @property
+    def label(self) -> str:
+        """``"S3/walking2#120"``: where the frame comes from, for messages and reports."""
+        return f"{subject_label(self.subject)}/{self.sequence}#{self.frame}"
+
+    def replace(self, **changes: Any) -> Sample:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """How samples become model input; written into the weights by training, read by inference.
+
+    Attributes
+    ----------
+    resolution : int
+        Voxels per side of the multi-channel volume that is computed (before pooling to the model's
+        input resolution; must be a multiple of it).
+    voxel_size : float
+        Voxel edge in mm (64 x 35 mm = a 2.24 m cube).
+    num_cameras : int
+        K, the number of MCV channels.
+    camera_names : tuple of str
+        Names of the cameras in channel order (may be empty when unknown).
+    num_joints : int
+        J, joints the model predicts.
+    joint_set : str
+        Which joint table ``num_joints`` indexes: ``"tc21"`` (TotalCapture) or ``"h36m17"``.
+    threshold : float
+        Matte foreground threshold on the [0, 1] scale (0.5 = uint8 128).
+    center : str
+        Grid-centre mode used to feed the model (:data:`CENTER_MODES`).
+    pooling : str
+        How the MCV is pooled to the model's input resolution: ``"mean"`` or ``"max"``.
+    bone_directions : tuple of (x, y, z) or None
+        The ``o_b`` table, unit bone direction per IMU in the bone's own frame (None: no IMU input).
+    """
+
+    resolution: int = 64
+    voxel_size: float = 35.0
+    num_cameras: int = 8
+    camera_names: tuple[str, ...] = ()
+    num_joints: int = 21
+    joint_set: str = "tc21"
+    threshold: float = 0.5
+    center: str = "hull"
+    pooling: str = "mean"
+    bone_directions: tuple[tuple[float, float, float], ...] | None = None
+
+    def __post_init__(self) -> None:
+        put = object.__setattr__
+        for name in ("resolution", "num_cameras", "num_joints"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or int(v) < 1:
+                raise ArgumentError(f"InputSpec.{name}: must be a positive integer, got {v!r}")
+            put(self, name, int(v))
+        if not np.isfinite(self.voxel_size) or float(self.voxel_size) <= 0:
+            raise ArgumentError(f"InputSpec.voxel_size: must be a positive number of mm, got {self.voxel_size!r}")
+        put(self, "voxel_size", float(self.voxel_size))
+        if not 0.0 < float(self.threshold) <= 1.0:
+            raise ArgumentError(f"InputSpec.threshold: must be in (0, 1], got {self.threshold!r}")
+        put(self, "threshold", float(self.threshold))
+        if self.center not in CENTER_MODES:
+            raise ArgumentError(f"InputSpec.center: expected one of {CENTER_MODES}, got {self.center!r}")
+        if self.pooling not in ("mean", "max"):
+            raise ArgumentError(f"InputSpec.pooling: expected 'mean' or 'max', got {self.pooling!r}")
+        names = tuple(str(n) for n in self.camera_names)
+        if names and len(names) != self.num_cameras:
+            raise ArgumentError(f"InputSpec.camera_names: {len(names)} names for {self.num_cameras} cameras")
+        put(self, "camera_names", names)
+        if self.bone_directions is not None:
+            table = np.asarray(self.bone_directions, dtype=np.float64)
+            if table.ndim != 2 or table.shape[1] != 3 or not np.all(np.isfinite(table)):
+                raise ShapeError(f"InputSpec.bone_directions: expected a finite (B, 3) table, got {table.shape}")
+            put(self, "bone_directions", tuple(tuple(float(x) for x in row) for row in table))
+
+    @property
+    def bone_table(self) -> np.ndarray | None:
+        """``bone_directions`` as a (B, 3) float64 array (None without IMU input)."""
+        return None if self.bone_directions is None else np.array(self.bone_directions, dtype=np.float64)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict (tuples become lists)."""
+        d = dataclasses.asdict(self)
+        d["camera_names"] = list(self.camera_names)
+        if self.bone_directions is not None:
+            d["bone_directions"] = [list(r) for r in self.bone_directions]
+        return d
+
+    def to_json(self) -> str:
+        """Canonical JSON (sorted keys): what training stores in the weights' metadata."""
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> InputSpec:
+        """Inverse of :meth:`to_dict`; unknown keys are an error (a newer or foreign file)."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ArgumentError(f"InputSpec: unknown field(s) {unknown}")
+        d = dict(d)
+        if "camera_names" in d:
+            d["camera_names"] = tuple(d["camera_names"])
+        if d.get("bone_directions") is not None:
+            d["bone_directions"] = tuple(tuple(r) for r in d["bone_directions"])
+        return cls(**d)
+
+    @classmethod
+    def from_json(cls, text: str) -> InputSpec:
+        """Inverse of :meth:`to_json`."""
+        return cls.from_dict(json.loads(text))
