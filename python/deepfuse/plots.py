@@ -219,6 +219,46 @@ def _check_pose(a: Any, name: str, parents: Sequence[int]) -> np.ndarray:
     return p
 
 
+def _skeleton_frames(n: int, frames: Sequence[int] | None, max_frames: int, titles: Sequence[str] | None) -> list[int]:
+    """The frame indices to draw (default: ``max_frames`` evenly spaced of ``n``), checked."""
+    if frames is None:
+        frames = np.unique(np.linspace(0, n - 1, min(max_frames, n)).round().astype(int)).tolist()
+    frames = [int(f) for f in frames]
+    if not frames:
+        raise ValueError("frames: needs at least one frame")
+    for f in frames:
+        if not 0 <= f < n:
+            raise ShapeError(f"frames: index {f} out of range for {n} frames")
+    if titles is not None and len(titles) != len(frames):
+        raise ShapeError(f"titles: expected {len(frames)} titles, got {len(titles)}")
+    return frames
+
+
+def _draw_skeleton_panel(ax: Any, layers: list[tuple[str, np.ndarray, str, float]], bones: list[tuple[int, int]],
+                         elev: float, azim: float) -> None:  # fmt: skip
+    """Draw each ``(label, (J, 3) pose mm, colour, line width)`` layer on a 3D axis with equal scales."""
+    for label, pose, color, lw in layers:
+        for bi, (j, p) in enumerate(bones):
+            seg = pose[[p, j]]
+            ax.plot(seg[:, 0], seg[:, 1], seg[:, 2], color=color, lw=lw,
+                    label=label if bi == 0 else None)  # fmt: skip
+        ax.scatter(pose[:, 0], pose[:, 1], pose[:, 2], color=color, s=6, depthshade=False)
+    pts = np.concatenate([lay[1] for lay in layers])
+    mid = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+    half = 0.5 * float((pts.max(axis=0) - pts.min(axis=0)).max()) * 1.05 or 1.0
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_zlim(mid[2] - half, mid[2] + half)
+    ax.set_box_aspect((1, 1, 1))
+    ax.view_init(elev=elev, azim=azim)
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+        axis.set_major_locator(MaxNLocator(4))
+    ax.tick_params(labelsize=6)
+    ax.set_xlabel("x (mm)", fontsize=7)
+    ax.set_ylabel("y (mm)", fontsize=7)
+    ax.set_zlabel("z (mm)", fontsize=7)
+
+
 def plot_skeletons(
     gt: Any,
     predictions: Mapping[str, Any] | None,
@@ -250,17 +290,7 @@ def plot_skeletons(
     for k, v in preds.items():
         if v.shape != g.shape:
             raise ShapeError(f"predictions[{k!r}]: expected shape {g.shape} like gt, got {v.shape}")
-    n = g.shape[0]
-    if frames is None:
-        frames = np.unique(np.linspace(0, n - 1, min(max_frames, n)).round().astype(int)).tolist()
-    frames = [int(f) for f in frames]
-    if not frames:
-        raise ValueError("frames: needs at least one frame")
-    for f in frames:
-        if not 0 <= f < n:
-            raise ShapeError(f"frames: index {f} out of range for {n} frames")
-    if titles is not None and len(titles) != len(frames):
-        raise ShapeError(f"titles: expected {len(frames)} titles, got {len(titles)}")
+    frames = _skeleton_frames(g.shape[0], frames, max_frames, titles)
     cols = ncols or min(len(frames), 4)
     rows = math.ceil(len(frames) / cols)
     # 3D axes and constrained layout clip titles: place the panels by hand.
@@ -273,26 +303,7 @@ def plot_skeletons(
         layers = [("ground truth", g[f], _GT_COLOR, 2.2)] + [
             (k, v[f], _color(i), 1.5) for i, (k, v) in enumerate(preds.items())
         ]
-        for label, pose, color, lw in layers:
-            for bi, (j, p) in enumerate(bones):
-                seg = pose[[p, j]]
-                ax.plot(seg[:, 0], seg[:, 1], seg[:, 2], color=color, lw=lw,
-                        label=label if bi == 0 else None)  # fmt: skip
-            ax.scatter(pose[:, 0], pose[:, 1], pose[:, 2], color=color, s=6, depthshade=False)
-        pts = np.concatenate([lay[1] for lay in layers])
-        mid = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
-        half = 0.5 * float((pts.max(axis=0) - pts.min(axis=0)).max()) * 1.05 or 1.0
-        ax.set_xlim(mid[0] - half, mid[0] + half)
-        ax.set_ylim(mid[1] - half, mid[1] + half)
-        ax.set_zlim(mid[2] - half, mid[2] + half)
-        ax.set_box_aspect((1, 1, 1))
-        ax.view_init(elev=elev, azim=azim)
-        for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
-            axis.set_major_locator(MaxNLocator(4))
-        ax.tick_params(labelsize=6)
-        ax.set_xlabel("x (mm)", fontsize=7)
-        ax.set_ylabel("y (mm)", fontsize=7)
-        ax.set_zlabel("z (mm)", fontsize=7)
+        _draw_skeleton_panel(ax, layers, bones, elev, azim)
         if titles is not None:
             ax.set_title(str(titles[pi]), fontsize=9)
         else:
