@@ -31,13 +31,14 @@ from deepfuse.data.h36m import (
     select_joints,
 )
 from deepfuse.errors import FormatError
-from deepfuse.skeleton import H36M_14, H36M_17
+from deepfuse.sample import Sample, subject_id
+from deepfuse.skeleton import H36M_14, H36M_17, h36m_joints14
 from reference import h36m_calibration_dir
 
 SHARED = h36m_calibration_dir()  # the shared folder sits beside the checkout
 JSON = SHARED / "camera-parameters.json"
 H5 = SHARED / "cameras.h5"
-PUBLIC = ("S1", "S5", "S6", "S7", "S8", "S9", "S11")
+PUBLIC = (1, 5, 6, 7, 8, 9, 11)  # S1, S5-S9, S11: subjects are ints
 
 pytestmark = pytest.mark.skipif(not (JSON.is_file() and H5.is_file()), reason="real H36M cameras not found")
 
@@ -167,14 +168,14 @@ def test_json_and_h5_cameras_agree_for_public_subjects():
             assert ca.isclose(cb), (s, c)
             assert ca.dist_model == "h36m" and ca.name == c == cb.name
             assert ca.image_size == h36m.IMAGE_SIZES[c]
-    assert a["S1"]["54138969"].image_size == (1000, 1002)
-    assert a["S1"]["55011271"].image_size == (1000, 1000)
+    assert a[1]["54138969"].image_size == (1000, 1002)
+    assert a[1]["55011271"].image_size == (1000, 1000)
 
 
 def test_distortion_reordered_from_json():
     doc = json.loads(JSON.read_text())
     k1, k2, p1, p2, k3 = doc["intrinsics"]["58860488"]["distortion"]
-    cam = load_cameras(JSON, ["S5"])["S5"]["58860488"]
+    cam = load_cameras(JSON, ["S5"])[5]["58860488"]
     np.testing.assert_array_equal(cam.dist, [k1, k2, k3, p1, p2])
     with h5py.File(H5, "r") as f:
         g = f["subject5/camera3"]
@@ -186,13 +187,13 @@ def test_unreliable_subjects_warn_and_differ():
         a = load_cameras(JSON, ["S2", "s1"])
     with pytest.warns(UnreliableCalibrationWarning):
         b = load_cameras(H5, [2])
-    assert set(a) == {"S1", "S2"}
-    assert not a["S2"]["54138969"].isclose(b["S2"]["54138969"])  # the two encodings disagree for S2
+    assert set(a) == {1, 2}
+    assert not a[2]["54138969"].isclose(b[2]["54138969"])  # the two encodings disagree for S2
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert "S2" not in load_cameras(JSON)  # default: public subjects only, no warning
+        assert 2 not in load_cameras(JSON)  # default: public subjects only, no warning
     with pytest.warns(UnreliableCalibrationWarning):
-        assert {"S2", "S3", "S4", "S10"} <= set(load_cameras(JSON, include_unreliable=True))
+        assert {2, 3, 4, 10} <= set(load_cameras(JSON, include_unreliable=True))
 
 
 def _h36m_project_reference(X, R, T, f, c, k, p):
@@ -216,9 +217,9 @@ def test_projection_matches_independent_h36m_formula():
         [[0.0, 0.0, 1000.0], [300.0, -200.0, 1700.0]], rng.uniform([-1500, -1500, 0], [1500, 1500, 2000], (50, 3))
     ]
     with h5py.File(H5, "r") as f:
-        for s in ("S1", "S9", "S11"):
+        for s in (1, 9, 11):
             for ci, cam in enumerate(CAMERA_IDS, start=1):
-                g = f[f"subject{s[1:]}/camera{ci}"]
+                g = f[f"subject{s}/camera{ci}"]
                 raw = {n: g[n][()].ravel() for n in ("T", "f", "c", "k", "p")}
                 ref = _h36m_project_reference(pts, g["R"][()], raw["T"], raw["f"], raw["c"], raw["k"], raw["p"])
                 uv = cams[s][cam].project(pts)
@@ -228,7 +229,7 @@ def test_projection_matches_independent_h36m_formula():
 
 
 def test_h36m_model_is_not_opencv():
-    cam = load_cameras(JSON, ["S1"])["S1"]["54138969"]
+    cam = load_cameras(JSON, ["S1"])[1]["54138969"]
     k1, k2, k3, p1, p2 = cam.dist
     ocv = Camera(cam.K, cam.R, cam.t, (k1, k2, p1, p2, k3), "opencv", cam.image_size, cam.name)
     pts = np.array([[-800.0, 900.0, 200.0], [700.0, -600.0, 1800.0]])
@@ -416,11 +417,12 @@ def test_cdf_errors(tmp_path):
 # --- the dataset -----------------------------------------------------------------------------------
 def test_sequences_listed_and_issues_reported(ds):
     names = {(q.subject, q.name) for q in ds.sequences}
-    assert names == {(s, n) for s, seqs in LAYOUT.items() for n in seqs}
-    assert ds.subjects == ("S1", "S9", "S11")
+    assert names == {(subject_id(s), n) for s, seqs in LAYOUT.items() for n in seqs}
+    assert ds.subjects == (1, 9, 11) and all(type(q.subject) is int for q in ds.sequences)
     d2 = ds.sequence("S11", "Directions")
     assert d2.cameras == ("55011271", "58860488", "60457274") and set(d2.missing_cameras) == {"54138969"}
     assert ds.sequence("S11", "Directions-2") is d2  # metadata.xml numbering resolves to the file
+    assert ds.sequence(11, "Directions") is d2
     assert ds.sequence("s9", "greeting-2").name == "Greeting"
     assert ds.sequence("S1", "Directions-1").name == "Directions 1"
     assert {q.name for q in ds.sequences if q.damaged} == {"Greeting", "SittingDown 1", "Waiting 1"}
@@ -441,23 +443,23 @@ def test_protocol_frames_hand_counted(h36m_root, ds):
     #   S1 Directions 1: min(130 poses, 131/130 mattes) = 130 -> 26, Sitting 2: 64 -> 13; S9 Greeting 1: 65 -> 13
     p1_train = ds.frames(1, "train")
     assert len(p1_train) == 26 + 13 + 13 == _count([130, 64, 65], 5)
-    assert p1_train[:3] == [("S1", "Directions 1", 0), ("S1", "Directions 1", 5), ("S1", "Directions 1", 10)]
-    assert p1_train[25] == ("S1", "Directions 1", 125)
-    assert {s for s, _, _ in p1_train} == {"S1", "S9"}
+    assert p1_train[:3] == [(1, "Directions 1", 0), (1, "Directions 1", 5), (1, "Directions 1", 10)]
+    assert p1_train[25] == (1, "Directions 1", 125)
+    assert {s for s, _, _ in p1_train} == {1, 9}
     assert all(f % 5 == 0 for _, _, f in p1_train)
     # with the damaged S9 sequences: + Greeting 70 -> 14, SittingDown 1 10 -> 2, Waiting 1 5 -> 1
     assert len(ds.frames(1, "train", exclude_damaged=False)) == 52 + 14 + 2 + 1
     # protocol 1 test = S11, every 64th: Directions 129 -> 0, 64, 128; Phoning 2 64 -> 0
     p1_test = ds.frames("p1", "test")
     assert p1_test == [
-        ("S11", "Directions", 0),
-        ("S11", "Directions", 64),
-        ("S11", "Directions", 128),
-        ("S11", "Phoning 2", 0),
+        (11, "Directions", 0),
+        (11, "Directions", 64),
+        (11, "Directions", 128),
+        (11, "Phoning 2", 0),
     ]
     # protocol 2 test = S9 + S11: Greeting 1 65 -> 0, 64 (+ S11's 4)
     p2_test = ds.frames(2, "test")
-    assert len(p2_test) == 2 + 4 and p2_test[:2] == [("S9", "Greeting 1", 0), ("S9", "Greeting 1", 64)]
+    assert len(p2_test) == 2 + 4 and p2_test[:2] == [(9, "Greeting 1", 0), (9, "Greeting 1", 64)]
     assert (
         len(ds.frames(2, "test", exclude_damaged=False)) == 6 + 2 + 1 + 1
     )  # Greeting 70, SittingDown 1 10, Waiting 1 5
@@ -468,12 +470,12 @@ def test_protocol_frames_hand_counted(h36m_root, ds):
     assert any("subject S5 not present" in m for m in ds.issues)
     # S11 Directions-2 policies
     skip_seq = H36M(h36m_root, JSON, missing_camera="skip_sequence")
-    assert skip_seq.frames(1, "test") == [("S11", "Phoning 2", 0)]
+    assert skip_seq.frames(1, "test") == [(11, "Phoning 2", 0)]
     with pytest.raises(FormatError, match="S11/Directions: missing camera"):
         H36M(h36m_root, JSON, missing_camera="error")
     # user exclusions, tolerant names
     ex = H36M(h36m_root, JSON, extra_exclude=["S11/Directions-2", ("S1", "sitting_2")])
-    assert ex.frames(1, "test") == [("S11", "Phoning 2", 0)]
+    assert ex.frames(1, "test") == [(11, "Phoning 2", 0)]
     assert len(ex.frames(1, "train")) == 26 + 13
     assert not any("matches no sequence" in m for m in ex.issues)
     assert any(
@@ -495,15 +497,17 @@ def test_record(ds):
         np.testing.assert_array_equal(m, frame_mask(cam.name, 6 % 4).astype(np.uint8) * 255)
     assert {m.shape for m in r.mattes} == {(1002, 1000), (1000, 1000)}
     j32 = pose_values(130, 0)[6]
-    np.testing.assert_array_equal(r.joints32, j32)
+    np.testing.assert_array_equal(r.joints_raw, j32)
     np.testing.assert_array_equal(r.joints, j32[list(H36M_17)])
-    np.testing.assert_array_equal(r.joints14, j32[list(H36M_14)])
+    np.testing.assert_array_equal(h36m_joints14(r.joints), j32[list(H36M_14)])
     assert r.joints.shape == (17, 3) and r.action == "Directions"
-    cams = load_cameras(H5, ["S1"])["S1"]
+    cams = load_cameras(H5, ["S1"])[1]
     assert all(c.isclose(cams[c.name]) for c in r.cameras)
-    # the missing-camera sequence has 3 cameras; indexing with a frames() triple works
-    r2 = ds[("S11", "Directions", 128)]
+    # the missing-camera sequence, with missing_camera="skip_camera", has 3 cameras; indexing
+    # with a frames() triple works
+    r2 = H36M(ds.root, JSON, missing_camera="skip_camera")[(11, "Directions", 128)]
     assert r2.camera_names == ("55011271", "58860488", "60457274") and len(r2.mattes) == 3
+    assert r2.camera_mask is None
     with pytest.raises(IndexError):
         ds.record("S1", "Directions 1", 130)  # truncated to the shorter pose file
     with pytest.raises(KeyError):
@@ -523,7 +527,7 @@ def test_dataset_with_mp4_mattes(tmp_path):
     for cam in CAMERA_IDS:
         write_gray_mp4(mdir / f"Walking 1.{cam}.mp4", [frame_mask(cam, k % 4).astype(np.uint8) * 255 for k in range(6)])
     d = H36M(tmp_path, H5, matte_format="mp4")
-    assert d.frames(2, "train", stride=2) == [("S5", "Walking 1", f) for f in (0, 2, 4)]
+    assert d.frames(2, "train", stride=2) == [(5, "Walking 1", f) for f in (0, 2, 4)]
     r = d.record("S5", "Walking 1", 5)
     for cam, m in zip(r.cameras, r.mattes):
         assert m.shape == (cam.height, cam.width)
@@ -547,3 +551,150 @@ def test_dataset_errors(tmp_path, h36m_root):
     d = H36M(tmp_path, JSON)
     with pytest.raises(FormatError, match=r"Posing.54138969.mat.*expected 1002x1000"):
         d.record("S6", "Posing", 0)
+
+
+# --- samples -----------------------------------------------------------------------------------------
+def _independent_partial(joints: np.ndarray, cams, present) -> bool:
+    """Some joint outside some present camera's image: straight from Camera.project and the sizes."""
+    for cam, on in zip(cams, present):
+        if not on:
+            continue
+        uv = cam.project(joints)
+        px = np.floor(uv + 0.5)
+        inside = (px[:, 0] >= 0) & (px[:, 0] < cam.width) & (px[:, 1] >= 0) & (px[:, 1] < cam.height)
+        if not inside.all():
+            return True
+    return False
+
+
+def test_record_is_a_sample_with_documented_fields(ds):
+    r = ds.record("S9", "Greeting 1", 7)
+    assert isinstance(r, Sample)
+    assert type(r.subject) is int and r.subject == 9 and r.label == "S9/Greeting 1#7"
+    assert r.dataset == "h36m" and r.sequence == "Greeting 1" and r.frame == 7 and r.action == "Greeting"
+    assert isinstance(r.cameras, tuple) and r.num_cameras == 4 and r.camera_mask is None
+    assert r.present.tolist() == [True] * 4
+    assert isinstance(r.mattes, tuple) and all(m.dtype == np.uint8 for m in r.mattes)
+    assert [m.shape for m in r.mattes] == [(c.height, c.width) for c in r.cameras]
+    assert r.joints.shape == (17, 3) and r.joints.dtype == np.float64 and not r.joints.flags.writeable
+    assert r.joints_raw.shape == (32, 3) and r.joints_raw.dtype == np.float64
+    np.testing.assert_array_equal(r.joints_raw, pose_values(65, 10 * 1 + 1)[7])  # S9 is LAYOUT's 2nd subject
+    assert r.bone_quats is None and r.joint_quats is None and r.seen is None
+    assert r.partial is _independent_partial(r.joints, r.cameras, r.present)
+
+
+def test_partial_flag_follows_the_joints(ds):
+    from deepfuse.sample import partial_flags
+
+    r = ds.record("S1", "Directions 1", 0)
+    assert r.partial is _independent_partial(r.joints, r.cameras, r.present)
+    centre = np.array([0.0, 0.0, 1000.0]) + np.linspace(-100, 100, 51).reshape(17, 3)  # seen by every camera
+    assert _independent_partial(centre, r.cameras, r.present) is False
+    assert bool(partial_flags(centre, r.cameras)) is False
+    far = centre + np.array([[1e6, 0.0, 0.0]] + [[0.0, 0.0, 0.0]] * 16)  # one joint a kilometre away
+    assert bool(partial_flags(far, r.cameras)) is True
+    assert bool(partial_flags(far, r.cameras, [False] * 4)) is False  # no present camera: nothing outside
+    both = partial_flags(np.stack([centre, far]), r.cameras)
+    assert both.shape == (2,) and both.tolist() == [False, True]
+
+
+def test_missing_camera_is_masked_not_dropped(ds):
+    r = ds.record("S11", "Directions", 64)
+    assert r.camera_names == CAMERA_IDS  # all four channels, in the usual order
+    assert r.camera_mask is not None and r.camera_mask.tolist() == [False, True, True, True]
+    assert r.present.tolist() == [False, True, True, True]
+    w, h = h36m.IMAGE_SIZES["54138969"]
+    assert r.mattes[0].shape == (h, w) and not r.mattes[0].any()  # a blank, flagged by the mask
+    for cam, m in zip(r.cameras[1:], r.mattes[1:]):
+        np.testing.assert_array_equal(m, frame_mask(cam.name, 64 % 4).astype(np.uint8) * 255)
+    assert "S11/Directions: missing camera(s) (54138969" in "\n".join(ds.issues)
+    assert "camera(s) masked" in "\n".join(ds.issues)
+    # the absent camera does not count for the partial flag
+    assert r.partial is _independent_partial(r.joints, r.cameras, [False, True, True, True])
+
+
+def test_action_of_one_canonical_name_for_both_spellings():
+    from deepfuse.skeleton import H36M_ACTIONS, action_of
+
+    # file spelling and metadata.xml spelling give the same canonical name
+    assert action_of("Photo 1") == action_of("TakingPhoto 1") == action_of("TakingPhoto-2") == "TakingPhoto"
+    assert action_of("Photo") == action_of("takingphoto_1") == "TakingPhoto"
+    assert action_of("WalkDog 1") == action_of("WalkingDog") == "WalkingDog"
+    assert action_of("WalkTogether 2") == action_of("Walking Together-1") == "WalkTogether"
+    assert action_of("SittingDown 2") == "SittingDown" and action_of("Directions") == "Directions"
+    # TotalCapture names keep their own spelling
+    assert [action_of(s) for s in ("walking2", "rom1", "freestyle3", "acting1")] == [
+        "walking", "rom", "freestyle", "acting",
+    ]  # fmt: skip
+    assert action_of("walking2", "h36m") == "Walking" and action_of("Walking 1", "totalcapture") == "Walking"
+    assert "Photo" not in H36M_ACTIONS and "TakingPhoto" in H36M_ACTIONS and len(H36M_ACTIONS) == 15
+    assert h36m.action_of is action_of  # the reader uses the one definition
+    with pytest.raises(ValueError):
+        action_of("x1", "nope")
+
+
+@pytest.mark.parametrize("action", ["Directions", "TakingPhoto", "WalkingDog", "WalkTogether", "SittingDown"])
+def test_action_of_take_numbers_and_separators(action):
+    from hypothesis import given
+    from hypothesis import strategies as st
+
+    from deepfuse.skeleton import action_of
+
+    spellings = {"TakingPhoto": ["Photo", "TakingPhoto"], "WalkingDog": ["WalkDog", "WalkingDog"],
+                 "WalkTogether": ["WalkTogether", "WalkingTogether"]}.get(action, [action])  # fmt: skip
+
+    @given(st.sampled_from(spellings), st.sampled_from(["", " ", "-", "_"]), st.integers(0, 99))
+    def check(spelling, sep, take):
+        name = spelling + (f"{sep}{take}" if sep or take else "")
+        assert action_of(name) == action
+        assert action_of(name, "h36m") == action
+
+    check()
+
+
+def test_sequence_action_canonical_from_file_name(tmp_path):
+    pdir = tmp_path / "S7" / "MyPoseFeatures" / "D3_Positions"
+    mdir = tmp_path / "S7" / "MySegmentsMat" / "ground_truth_bs"
+    pdir.mkdir(parents=True)
+    mdir.mkdir(parents=True)
+    for name in ("Photo 1", "WalkDog"):
+        write_pose_cdf(pdir / f"{name}.cdf", pose_values(2, 0))
+        for cam in CAMERA_IDS:
+            write_v73_masks(mdir / f"{name}.{cam}.mat", [frame_mask(cam, 0)] * 2)
+    d = H36M(tmp_path, JSON)
+    assert d.sequence(7, "Photo 1").action == "TakingPhoto" == d.record(7, "Photo 1", 1).action
+    assert d.record("S7", "WalkDog", 0).action == "WalkingDog"
+    assert d.sequence(7, "TakingPhoto-1").name == "Photo 1"  # either spelling finds the file
+
+
+def test_video_mattes_decode_like_the_mat_files(tmp_path):
+    """The reader's video path (through deepfuse.data.mattes) gives the frames the .mat path gives
+    and the frames PyAV's own gray conversion gives (what the former private decoder returned)."""
+    import av
+
+    pdir = tmp_path / "S8" / "MyPoseFeatures" / "D3_Positions"
+    mdir = tmp_path / "S8" / "MySegmentsMat" / "ground_truth_bs"
+    pdir.mkdir(parents=True)
+    mdir.mkdir(parents=True)
+    n = 8
+    write_pose_cdf(pdir / "Eating 1.cdf", pose_values(n, 0))
+    for cam in CAMERA_IDS:
+        masks = [frame_mask(cam, k) for k in range(n)]
+        write_v73_masks(mdir / f"Eating 1.{cam}.mat", masks)
+        write_gray_mp4(mdir / f"Eating 1.{cam}.mp4", [m.astype(np.uint8) * 255 for m in masks], gop=3)
+    via_mat = H36M(tmp_path, JSON, matte_format="mat")
+    via_mp4 = H36M(tmp_path, JSON, matte_format="mp4")
+    assert via_mp4.num_frames(8, "Eating 1") == via_mat.num_frames(8, "Eating 1") == n
+    reference = {}
+    for cam in CAMERA_IDS:
+        with av.open(str(mdir / f"Eating 1.{cam}.mp4")) as c:
+            reference[cam] = [f.to_ndarray(format="gray") for f in c.decode(video=0)]
+    for f in (0, 2, 4, 5, 1, 7, 6, 3):  # strided, forward, backward
+        a, b = via_mat.record(8, "Eating 1", f), via_mp4.record(8, "Eating 1", f)
+        assert a.camera_names == b.camera_names == CAMERA_IDS
+        for cam, ma, mb in zip(CAMERA_IDS, a.mattes, b.mattes):
+            assert mb.shape == ma.shape and mb.dtype == np.uint8
+            np.testing.assert_array_equal(mb >= 128, ma >= 128, err_msg=f"{cam} frame {f}")
+            assert np.abs(mb.astype(int) - reference[cam][f]).max() <= 1, (cam, f)
+    assert isinstance(via_mp4.mattes(8, "Eating 1", CAMERA_IDS[0]), VideoMattes)
+    assert isinstance(via_mat.mattes(8, "Eating 1", CAMERA_IDS[0]), MatMattes)

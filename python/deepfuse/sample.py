@@ -27,7 +27,7 @@ import numpy as np
 
 from .errors import ArgumentError, ShapeError
 
-__all__ = ["Sample", "InputSpec", "subject_id", "subject_label", "CENTER_MODES", "DATASETS"]
+__all__ = ["Sample", "InputSpec", "subject_id", "subject_label", "partial_flags", "CENTER_MODES", "DATASETS"]
 
 #: Grid-centre modes: ``gt`` (ground-truth root, for reproduction only), ``hull`` (centroid of a
 #: coarse visual hull: the default for evaluation and live use), ``previous`` (tracking).
@@ -62,6 +62,27 @@ def subject_label(subject: Any) -> str:
     return f"S{subject_id(subject)}"
 
 
+def partial_flags(joints: Any, cameras: Any, present: Any = None) -> np.ndarray:
+    """True where some joint projects outside some present camera's image (or lies behind it).
+
+    joints : (..., J, 3) world mm; cameras : K :class:`~deepfuse.Camera`; present : (K,) bool
+    (default all): absent cameras are not looked at. Returns a bool array of shape
+    ``joints.shape[:-2]`` (a 0-d array for one (J, 3) frame: ``bool()`` it).
+    """
+    j = np.asarray(joints, dtype=np.float64)
+    if j.ndim < 2 or j.shape[-1] != 3:
+        raise ShapeError(f"joints: expected shape (..., J, 3), got {j.shape}")
+    use = np.ones(len(cameras), dtype=bool) if present is None else np.asarray(present, dtype=bool)
+    if use.shape != (len(cameras),):
+        raise ShapeError(f"present: expected shape ({len(cameras)},), got {use.shape}")
+    out = np.zeros(j.shape[:-2], dtype=bool)
+    for cam, on in zip(cameras, use):
+        if on:
+            _, vis = cam.pixels(j)
+            out |= ~np.all(vis, axis=-1)
+    return out
+
+
 def _opt_array(name: str, value: Any, shape: tuple[int | None, ...], dtype: Any) -> np.ndarray | None:
     """``value`` as a read-only array of ``dtype`` whose shape matches ``shape`` (None = any size)."""
     if value is None:
@@ -89,7 +110,8 @@ class Sample:
     dataset : str
         ``"totalcapture"`` or ``"h36m"`` (:data:`DATASETS`).
     action : str or None
-        Canonical action name for per-action reports (Human3.6M ``"Photo"``, TotalCapture ``"walking"``).
+        Canonical action name for per-action reports, :func:`deepfuse.skeleton.action_of` of the
+        sequence (Human3.6M ``"TakingPhoto"`` for ``"Photo 1"``, TotalCapture ``"walking"``).
     cameras : tuple of :class:`~deepfuse.Camera`
         The K cameras, in channel order (may be empty for a shard sample that only carries volumes).
     mattes : (K, H, W) uint8 array, tuple of K (H_k, W_k) arrays, or None
@@ -192,6 +214,11 @@ class Sample:
         if self.camera_mask is not None:
             return self.camera_mask
         return np.ones(self.num_cameras, dtype=bool)
+
+    @property
+    def camera_names(self) -> tuple[str, ...]:
+        """The cameras' names in channel order (``"cam1"``, ``"54138969"``, ...)."""
+        return tuple(c.name for c in self.cameras)
 
     @property
     def label(self) -> str:

@@ -1,9 +1,16 @@
 """Joint, bone and IMU tables shared by the readers, the generator, the model and the evaluator.
 
 All indices are 0-based into the dataset's joint order. See docs/conventions.md.
+
+Also the naming every module shares: the TotalCapture subjects seen in training
+(:data:`SEEN_SUBJECTS`), the canonical Human3.6M action names and :func:`action_of` (the one
+sequence -> action mapping used for per-action reports), and :func:`natural_key` (the one
+"img9 before img10" sort order).
 """
 
 from __future__ import annotations
+
+import re
 
 import numpy as np
 
@@ -21,6 +28,12 @@ TC_PARENTS: tuple[int, ...] = (-1, 0, 1, 2, 3, 4, 5, 4, 7, 8, 9, 4, 11, 12, 13, 
 #: The common 16-joint evaluation subset of the 21 joints.
 TC_EVAL16: tuple[int, ...] = (0, 15, 16, 17, 18, 19, 20, 1, 5, 6, 12, 13, 14, 8, 9, 10)
 TC_ROOT = 0
+
+# --- TotalCapture subjects ----------------------------------------------------------------------
+#: Subjects whose (training) sequences a TotalCapture model is trained on: "seen" in reports.
+SEEN_SUBJECTS: tuple[int, ...] = (1, 2, 3)
+#: Subjects only in the test split: "unseen" in reports.
+UNSEEN_SUBJECTS: tuple[int, ...] = (4, 5)
 
 # --- TotalCapture IMUs ------------------------------------------------------------------------
 IMU_NAMES: tuple[str, ...] = (
@@ -72,6 +85,88 @@ H36M_17_NAMES: tuple[str, ...] = (
     "Hip", "RHip", "RKnee", "RFoot", "LHip", "LKnee", "LFoot", "Spine", "Thorax", "Neck", "Head",
     "LShoulder", "LElbow", "LWrist", "RShoulder", "RElbow", "RWrist",
 )  # fmt: skip
+#: Positions of the 14 joints of :data:`H36M_14` within the 17 of :data:`H36M_17` (every one of the
+#: 14 is among the 17), so ``joints17[..., H36M_14_IN_17, :]`` are the 14.
+H36M_14_IN_17: tuple[int, ...] = tuple(H36M_17.index(i) for i in H36M_14)
+
+#: The 15 Human3.6M actions by their canonical names, those of Human3.6M's metadata.xml, in the
+#: usual order. Sequence files spell two of them differently ("Photo", "WalkDog") and some copies
+#: write "WalkingTogether"; :func:`action_of` maps every spelling to the names here.
+H36M_ACTIONS: tuple[str, ...] = (
+    "Directions", "Discussion", "Eating", "Greeting", "Phoning", "Posing", "Purchases", "Sitting",
+    "SittingDown", "Smoking", "TakingPhoto", "Waiting", "Walking", "WalkingDog", "WalkTogether",
+)  # fmt: skip
+#: Other spellings of Human3.6M actions (key: lower case, separators removed) -> canonical name.
+H36M_ACTION_ALIASES: dict[str, str] = {
+    "photo": "TakingPhoto",
+    "takingphoto": "TakingPhoto",
+    "walkdog": "WalkingDog",
+    "walkingdog": "WalkingDog",
+    "walktogether": "WalkTogether",
+    "walkingtogether": "WalkTogether",
+}
+_H36M_ACTION_BY_KEY: dict[str, str] = {a.lower(): a for a in H36M_ACTIONS} | H36M_ACTION_ALIASES
+_TAKE_RE = re.compile(r"[\s_\-.]*\d+$")
+
+
+def action_key(name: str) -> str:
+    """Comparison key of an action spelling: lower case, spaces, ``_`` and ``-`` removed."""
+    return re.sub(r"[\s_\-]+", "", str(name)).lower()
+
+
+def h36m_action(name: str) -> str | None:
+    """The canonical Human3.6M action (:data:`H36M_ACTIONS`) an action spelling names, or None.
+
+    ``"Photo"``, ``"takingphoto"`` -> ``"TakingPhoto"``; ``"WalkDog"`` -> ``"WalkingDog"``;
+    ``"Walking Together"`` -> ``"WalkTogether"``; ``"rom"`` -> None.
+    """
+    return _H36M_ACTION_BY_KEY.get(action_key(name))
+
+
+def action_of(sequence: str, dataset: str | None = None) -> str:
+    """The action of a sequence name, for per-action reports: the take number and the separator
+    before it removed, Human3.6M spellings made canonical (:data:`H36M_ACTIONS`).
+
+    * Human3.6M file names and metadata.xml names give the same action: ``"Photo 1"``,
+      ``"TakingPhoto-1"`` -> ``"TakingPhoto"``; ``"WalkDog"`` -> ``"WalkingDog"``;
+      ``"SittingDown 2"`` -> ``"SittingDown"``; ``"Walking 1"`` -> ``"Walking"``.
+    * TotalCapture names keep their spelling: ``"walking2"`` -> ``"walking"``, ``"rom1"`` -> ``"rom"``.
+
+    dataset : ``"h36m"`` (every name that spells a Human3.6M action becomes canonical, so
+        ``"walking"`` -> ``"Walking"``), ``"totalcapture"`` (no Human3.6M mapping), or None: a name
+        becomes canonical when it is a Human3.6M-only spelling (``"Photo"``, ``"WalkDog"``) or
+        already has the canonical capitalisation, so TotalCapture's ``"walking"`` stays lower case.
+    A name without a take number is returned whole (``"Directions"``); unknown names stay as given.
+    """
+    text = str(sequence).strip()
+    base = _TAKE_RE.sub("", text) or text
+    if dataset == "totalcapture":
+        return base
+    if dataset not in (None, "h36m"):
+        raise ValueError(f"dataset: expected 'h36m', 'totalcapture' or None, got {dataset!r}")
+    canon = h36m_action(base)
+    if canon is None:
+        return base
+    if dataset == "h36m" or action_key(base) in H36M_ACTION_ALIASES or base.replace(" ", "") == canon:
+        return canon
+    return base
+
+
+def natural_key(name: str) -> tuple:
+    """Sort key that orders embedded integers numerically (``img9`` before ``img10``, ``S2``
+    before ``S11``) and compares the rest case-insensitively."""
+    return tuple(int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", str(name)))
+
+
+def h36m_joints14(joints: np.ndarray) -> np.ndarray:
+    """The 14 joints of :data:`H36M_14` from (..., 17, 3) (:data:`H36M_17` order) or (..., 32, 3)
+    (raw ``D3_Positions``) joint positions; returns (..., 14, 3), same units (mm)."""
+    a = np.asarray(joints)
+    if a.ndim >= 2 and a.shape[-2:] == (len(H36M_17), 3):
+        return a[..., list(H36M_14_IN_17), :]
+    if a.ndim >= 2 and a.shape[-2:] == (H36M_NUM_JOINTS_RAW, 3):
+        return a[..., list(H36M_14), :]
+    raise ValueError(f"joints: expected shape (..., 17, 3) or (..., {H36M_NUM_JOINTS_RAW}, 3), got {a.shape}")
 
 
 def estimate_bone_directions(joints: np.ndarray, joint_quats: np.ndarray) -> np.ndarray:

@@ -1,17 +1,21 @@
-"""Silhouette mattes from gray videos or image folders (TotalCapture layout, docs/data.md).
+"""Silhouette mattes from gray videos, image folders and MATLAB masks (docs/data.md).
 
-Each camera's mattes of one sequence are a *matte source*:
+The one place mattes are decoded: the TotalCapture reader and the Human3.6M reader both read
+through the sources here. Each camera's mattes of one sequence are a *matte source*:
 
 * a video ``mattes/S{N}/{seq}/TC_S{N}_{seq}_cam{K}.mp4`` (any container PyAV reads: mp4, mkv,
   avi, ...), decoded to gray ``uint8`` (the luma plane), streamed and seekable; or
 * an image folder ``mattes/S{N}/{seq}/TC_S{N}_{seq}_cam{K}/`` (also accepted: ``cam{K}/``) of one
   image per frame (PNG, JPEG, BMP, PGM, TIFF), taken in natural sort order of the file names
-  (``frame_000001.png``, ``000002.png``, ``img10.png`` after ``img9.png``, ...).
+  (``frame_000001.png``, ``000002.png``, ``img10.png`` after ``img9.png``, ...); or
+* a MATLAB v7.3 ``.mat`` file (Human3.6M's ``{Seq}.{camera}.mat``) whose ``Masks`` cell array
+  holds one mask per frame (:class:`MatMattes`).
 
 Every frame comes back as an ``(H, W)`` ``uint8`` array (values 0..255; foreground is
 ``>= 128`` by the library's convention). Sources open their files lazily and are picklable, so a
 reader holding them can be handed to PyTorch DataLoader workers; an open decoder is dropped on
-pickling and reopened on first use in the worker.
+pickling and reopened on first use in the worker. A source built with ``expected_shape = (H, W)``
+checks every frame's size and raises :class:`~deepfuse.errors.FormatError` naming the file.
 """
 
 from __future__ import annotations
@@ -19,14 +23,15 @@ from __future__ import annotations
 import logging
 import math
 import os
-import re
 from collections.abc import Iterator
 from fractions import Fraction
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ..errors import FormatError
+from ..skeleton import natural_key
 
 __all__ = [
     "VIDEO_EXTENSIONS",
@@ -34,6 +39,7 @@ __all__ = [
     "MatteSource",
     "VideoMattes",
     "ImageFolderMattes",
+    "MatMattes",
     "open_mattes",
     "find_matte_source",
     "count_video_frames",
@@ -66,11 +72,6 @@ VIDEO_EXTENSIONS = (".mp4", ".mkv", ".avi", ".mov", ".webm", ".m4v")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".tif", ".tiff")
 
 
-def natural_key(name: str) -> tuple:
-    """Sort key that orders embedded integers numerically (``img9`` before ``img10``)."""
-    return tuple(int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name))
-
-
 class MatteSource:
     """One camera's mattes of one sequence. Subclasses: :class:`VideoMattes`, :class:`ImageFolderMattes`.
 
@@ -82,9 +83,15 @@ class MatteSource:
         Number of frames (counted without decoding pixels where the format allows).
     size : (W, H)
         Frame size in pixels.
+    expected_shape : (H, W) or None
+        When set, every frame read is checked to have this shape (FormatError otherwise).
+
+    ``len(src)``, ``src[i]`` (negative from the end), iteration and :meth:`frames` work on every
+    source.
     """
 
     path: Path
+    expected_shape: tuple[int, int] | None = None
 
     @property
     def num_frames(self) -> int:  # pragma: no cover - abstract
@@ -106,6 +113,33 @@ class MatteSource:
 
     def close(self) -> None:
         """Release any open decoder (the source stays usable: it reopens on demand)."""
+
+    def frames(self, start: int = 0, stop: int | None = None, step: int = 1) -> Iterator[np.ndarray]:
+        """Frames ``range(start, stop, step)`` (slice semantics) as ``(H, W)`` uint8 arrays."""
+        for i in range(*slice(start, stop, step).indices(len(self))):
+            yield self.read(i)
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        if isinstance(index, (bool, np.bool_)) or not isinstance(index, (int, np.integer)):
+            raise TypeError(f"{self.path}: frame index must be an int, got {type(index).__name__}")
+        n = len(self)
+        i = int(index) + n if int(index) < 0 else int(index)
+        if not 0 <= i < n:
+            raise IndexError(f"{self.path}: frame {index} out of range [0, {n})")
+        return self.read(i)
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        return self.iter()
+
+    def _checked(self, frame: np.ndarray, index: int, what: str = "matte") -> np.ndarray:
+        """``frame`` after checking its shape against :attr:`expected_shape`."""
+        want = self.expected_shape
+        if want is not None and frame.shape != want:
+            raise FormatError(
+                f"frame {index}: {what} is {frame.shape[0]}x{frame.shape[1]} (HxW), expected {want[0]}x{want[1]}",
+                self.path,
+            )
+        return frame
 
     def __enter__(self) -> MatteSource:
         return self
@@ -168,19 +202,30 @@ class VideoMattes(MatteSource):
     Parameters
     ----------
     path : video file
+    expected_shape : (H, W) every frame must have, or None
     exact_count : bool
         Count frames by demuxing instead of trusting the container's frame count.
+
+    The frames are counted when the source is made, so a file that is not a video fails at once
+    (FormatError naming it).
     """
 
-    def __init__(self, path: str | os.PathLike, *, exact_count: bool = False) -> None:
+    #: forward gaps up to this many frames are decoded through instead of seeking
+    SEEK_THRESHOLD = 32
+
+    def __init__(
+        self, path: str | os.PathLike, expected_shape: tuple[int, int] | None = None, *, exact_count: bool = False
+    ) -> None:
         self.path = Path(path)
         self.exact_count = bool(exact_count)
+        self.expected_shape = None if expected_shape is None else (int(expected_shape[0]), int(expected_shape[1]))
         if not self.path.is_file():
             raise FormatError("matte video not found", self.path)
         self._num_frames: int | None = None
         self._size: tuple[int, int] | None = None
         self._first_pts: int | None = None
         self._reset_decoder()
+        self.num_frames  # noqa: B018 - count now: a broken file fails here, naming itself
 
     # --- pickling: never carry an open container into a worker ---------------------------
     def __getstate__(self) -> dict:
@@ -330,18 +375,34 @@ class VideoMattes(MatteSource):
         self._next += 1
         return self._gray(frame)
 
+    def _skip_to(self, index: int) -> None:
+        """Decode (without converting) through the open decoder up to frame ``index``."""
+        assert self._frames is not None
+        while self._frames is not None and self._next < index:
+            try:
+                frame = next(self._frames, None)
+            except Exception as exc:
+                self.close()
+                raise FormatError(f"cannot decode frame {self._next} ({type(exc).__name__}: {exc})", self.path) from exc
+            if frame is None:
+                self.close()
+                return
+            self._next += 1
+
     def read(self, index: int) -> np.ndarray:
         index = int(index)
         if index < 0 or index >= self.num_frames:
             raise IndexError(f"{self.path}: frame {index} out of range [0, {self.num_frames})")
         if self._pid != os.getpid():  # forked without the at-fork hook (defensive)
             self._abandon()
+        if self._frames is not None and 0 <= self._next < index <= self._next + self.SEEK_THRESHOLD:
+            self._skip_to(index)  # a short forward gap (strided reads): decode through, no seek
         if self._frames is None or self._next != index:
             self._start_at(index)
         arr = self._next_frame()
         if arr is None:
             raise FormatError(f"video ends before frame {index} (container claims {self.num_frames} frames)", self.path)
-        return arr
+        return self._checked(arr, index, "video frame")
 
     def iter(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
         start, stop = _check_range(self, start, stop)
@@ -404,8 +465,9 @@ def _prepend(first, rest):
 class ImageFolderMattes(MatteSource):
     """Mattes stored as one image per frame in a folder, in natural sort order of the names."""
 
-    def __init__(self, path: str | os.PathLike) -> None:
+    def __init__(self, path: str | os.PathLike, expected_shape: tuple[int, int] | None = None) -> None:
         self.path = Path(path)
+        self.expected_shape = None if expected_shape is None else (int(expected_shape[0]), int(expected_shape[1]))
         if not self.path.is_dir():
             raise FormatError("matte image folder not found", self.path)
         self._files: list[str] | None = None
@@ -439,12 +501,17 @@ class ImageFolderMattes(MatteSource):
         return self._size
 
     def read(self, index: int) -> np.ndarray:
-        from PIL import Image
-
         index = int(index)
         if index < 0 or index >= self.num_frames:
             raise IndexError(f"{self.path}: frame {index} out of range [0, {self.num_frames})")
         p = self.path / self.files[index]
+        return self._checked(self._load(p), index)
+
+    @staticmethod
+    def _load(p: Path) -> np.ndarray:
+        """One image file -> (H, W) uint8 (16-bit scaled to 0..255, 1-bit to 0/255, colour to luma)."""
+        from PIL import Image
+
         try:
             with Image.open(p) as im:
                 if im.mode in ("I;16", "I;16B", "I;16L", "I"):
@@ -466,17 +533,222 @@ class ImageFolderMattes(MatteSource):
 
 
 # ------------------------------------------------------------------------------------------
+# MATLAB v7.3 masks (Human3.6M)
+# ------------------------------------------------------------------------------------------
+
+
+def _to_matte_uint8(arr: np.ndarray, logical: bool, path: Path, index: int) -> np.ndarray:
+    """(H, W) mask of any supported dtype -> uint8 with foreground 255 (0/1 and bool masks scaled)."""
+    if arr.dtype == np.bool_:
+        return arr.astype(np.uint8) * np.uint8(255)
+    if np.issubdtype(arr.dtype, np.floating):
+        if not np.all(np.isfinite(arr)):
+            raise FormatError(f"frame {index}: matte holds non-finite values", path)
+        hi = float(arr.max()) if arr.size else 0.0
+        scale = 255.0 if hi <= 1.0 else 1.0
+        return np.clip(np.rint(arr * scale), 0, 255).astype(np.uint8)
+    if np.issubdtype(arr.dtype, np.integer):
+        hi = int(arr.max()) if arr.size else 0
+        lo = int(arr.min()) if arr.size else 0
+        if logical or hi <= 1:  # MATLAB logical, stored as 0/1
+            return (arr != 0).astype(np.uint8) * np.uint8(255)
+        if lo < 0 or hi > 255:
+            raise FormatError(f"frame {index}: matte values {lo}..{hi} outside 0..255", path)
+        return arr.astype(np.uint8)
+    raise FormatError(f"frame {index}: matte has unsupported dtype {arr.dtype}", path)
+
+
+def _matlab_class(obj: Any) -> str:
+    c = obj.attrs.get("MATLAB_class", b"")
+    return c.decode("ascii", "replace") if isinstance(c, bytes) else str(c)
+
+
+class MatMattes(MatteSource):
+    """Masks of one camera of one sequence from a MATLAB v7.3 ``.mat`` (HDF5, 512-byte userblock).
+
+    The file holds a dataset ``Masks`` of HDF5 object references, one per frame (MATLAB cell array,
+    shape (N, 1) or (1, N)); each referenced array is the (H, W) mask stored transposed, i.e. with
+    HDF5 shape (W, H), as MATLAB writes column-major data. A plain numeric ``Masks`` of HDF5 shape
+    (N, W, H) (an H x W x N MATLAB array) is accepted too. Frames come back (H, W) uint8 with
+    foreground 255 (MATLAB ``logical`` 0/1 masks are scaled by 255).
+
+    The HDF5 file stays open between reads; it is reopened after pickling and after a fork (a
+    handle is never shared with a child process).
+    """
+
+    def __init__(self, path: str | os.PathLike, expected_shape: tuple[int, int] | None = None) -> None:
+        self.path = Path(path)
+        self.expected_shape = None if expected_shape is None else (int(expected_shape[0]), int(expected_shape[1]))
+        self._handle: Any = None
+        self._pid = os.getpid()
+        self._refs: np.ndarray | None = None  # HDF5 references: valid for the open handle only
+        self._numeric = False
+        self._n = 0
+        self._size: tuple[int, int] | None = None
+        self._open()
+
+    def _check_file(self) -> None:
+        import h5py
+
+        if not self.path.is_file():
+            raise FormatError("matte file not found", self.path)
+        if not h5py.is_hdf5(str(self.path)):
+            with open(self.path, "rb") as fh:
+                head = fh.read(20)
+            kind = " (a MATLAB v5 MAT-file; save with -v7.3)" if head.startswith(b"MATLAB 5.0") else ""
+            raise FormatError(f"not a MATLAB v7.3 (HDF5) file{kind}", self.path)
+
+    def _open(self) -> Any:
+        import h5py
+
+        if self._handle is not None and self._pid == os.getpid():
+            return self._handle
+        self._handle = None  # after a fork, never reuse the parent's HDF5 handle
+        self._check_file()
+        try:
+            f = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise FormatError(f"cannot open as HDF5 ({exc})", self.path) from exc
+        try:
+            self._index_masks(f)
+        except FormatError:
+            f.close()
+            raise
+        self._handle = f
+        self._pid = os.getpid()
+        return f
+
+    def _index_masks(self, f: Any) -> None:
+        """Find the per-frame masks of an open file (references or a numeric array)."""
+        import h5py
+
+        if "Masks" not in f or not isinstance(f["Masks"], h5py.Dataset):
+            raise FormatError(f"no dataset 'Masks' (file has {list(f.keys())})", self.path)
+        ds = f["Masks"]
+        if h5py.check_dtype(ref=ds.dtype) is h5py.Reference:
+            refs = ds[()]
+            if refs.ndim > 2 or (refs.ndim == 2 and 1 not in refs.shape):
+                raise FormatError(
+                    f"'Masks': expected a (N, 1) cell array of references, got shape {refs.shape}", self.path
+                )
+            self._refs, self._numeric, self._n = refs.reshape(-1), False, int(refs.size)
+        elif ds.ndim == 3 and (np.issubdtype(ds.dtype, np.number) or ds.dtype == np.bool_):
+            self._refs, self._numeric, self._n = None, True, int(ds.shape[0])
+        else:
+            raise FormatError(
+                f"'Masks': expected object references (one per frame), got dtype {ds.dtype} shape {ds.shape}",
+                self.path,
+            )
+
+    def close(self) -> None:
+        h, self._handle = self._handle, None
+        if h is not None and self._pid == os.getpid():
+            try:
+                h.close()
+            except Exception:  # pragma: no cover - closing a broken handle
+                pass
+
+    def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    @property
+    def num_frames(self) -> int:
+        return self._n
+
+    @property
+    def size(self) -> tuple[int, int]:
+        if self._size is None:
+            if self._n == 0:
+                raise FormatError("'Masks' holds no frames", self.path)
+            h, w = self._raw(0)[0].T.shape
+            self._size = (int(w), int(h))
+        return self._size
+
+    def _raw(self, index: int) -> tuple[np.ndarray, bool]:
+        """The stored (W, H) array of frame ``index`` and whether it is a MATLAB logical."""
+        import h5py
+
+        f = self._open()
+        try:
+            if self._numeric:
+                ds = f["Masks"]
+                return np.asarray(ds[index]), _matlab_class(ds) == "logical"
+            ref = self._refs[index]
+            if not ref:
+                raise FormatError(f"'Masks'[{index}]: null object reference", self.path)
+            obj = f[ref]
+            if not isinstance(obj, h5py.Dataset):
+                raise FormatError(
+                    f"'Masks'[{index}]: reference points to a {type(obj).__name__}, not an array", self.path
+                )
+            if obj.attrs.get("MATLAB_empty", 0):
+                raise FormatError(f"'Masks'[{index}]: empty array", self.path)
+            return np.asarray(obj[()]), _matlab_class(obj) == "logical"
+        except FormatError:
+            raise
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise FormatError(f"'Masks'[{index}]: cannot read ({exc})", self.path) from exc
+
+    def read(self, index: int) -> np.ndarray:
+        """Frame ``index`` (0-based) as (H, W) uint8, foreground 255."""
+        index = int(index)
+        if index < 0 or index >= self._n:
+            raise IndexError(f"{self.path}: frame {index} out of range [0, {self._n})")
+        raw, logical = self._raw(index)
+        if raw.ndim != 2:
+            raise FormatError(f"'Masks'[{index}]: expected a 2-D mask, got shape {raw.shape}", self.path)
+        mask = np.ascontiguousarray(raw.T)  # MATLAB column-major: HDF5 (W, H) -> (H, W)
+        want = self.expected_shape
+        if want is not None and mask.shape != want:
+            raise FormatError(
+                f"'Masks'[{index}]: mask is {mask.shape[0]}x{mask.shape[1]} (HxW) after transposing the stored "
+                f"{raw.shape}, expected {want[0]}x{want[1]}",
+                self.path,
+            )
+        return _to_matte_uint8(mask, logical, self.path, index)
+
+    def iter(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
+        start, stop = _check_range(self, start, stop)
+        for i in range(start, stop):
+            yield self.read(i)
+
+    def __getstate__(self) -> dict:
+        d = self.__dict__.copy()
+        d["_handle"] = None
+        d["_refs"] = None  # h5py references do not pickle; re-read on reopening
+        return d
+
+    def __setstate__(self, d: dict) -> None:
+        self.__dict__.update(d)
+        self._pid = -1  # forces a reopen on first use
+
+    def __repr__(self) -> str:
+        return f"MatMattes({str(self.path)!r}, num_frames={self.num_frames})"
+
+
+# ------------------------------------------------------------------------------------------
 # discovery
 # ------------------------------------------------------------------------------------------
 
 
-def open_mattes(path: str | os.PathLike, *, exact_count: bool = False) -> MatteSource:
-    """A :class:`MatteSource` for a video file or an image folder."""
+def open_mattes(
+    path: str | os.PathLike, expected_shape: tuple[int, int] | None = None, *, exact_count: bool = False
+) -> MatteSource:
+    """A :class:`MatteSource` for an image folder, a ``.mat`` file (:class:`MatMattes`) or a video.
+
+    expected_shape : (H, W) every frame must have (checked on read), or None.
+    exact_count : count video frames by demuxing (see :class:`VideoMattes`).
+    """
     p = Path(path)
     if p.is_dir():
-        return ImageFolderMattes(p)
+        return ImageFolderMattes(p, expected_shape)
+    if p.suffix.lower() == ".mat":
+        return MatMattes(p, expected_shape)
     if p.is_file():
-        return VideoMattes(p, exact_count=exact_count)
+        return VideoMattes(p, expected_shape, exact_count=exact_count)
     raise FormatError("matte video or image folder not found", p)
 
 
