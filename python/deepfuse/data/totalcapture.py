@@ -254,73 +254,91 @@ def read_calibration(path: str | os.PathLike, *, distortion: str = "apply") -> l
     path = Path(path)
     if distortion not in ("apply", "ignore"):
         raise ValueError(f"distortion: expected 'apply' or 'ignore', got {distortion!r}")
-    raw = _read_lines(path)
-    # keep (line number, tokens) of non-empty lines
-    rows = [(i + 1, ln.split()) for i, ln in enumerate(raw) if ln.strip()]
-    if not rows:
-        raise FormatError("empty calibration file", path, 1)
-    ln0, tok0 = rows[0]
+    rows = _CalRows(path)
+    ln0, tok0 = rows.rows[0]
     if len(tok0) < 1 or len(tok0) > 2:
         raise FormatError(f"header: expected '<num_cameras> <distortion_order>', got {' '.join(tok0)!r}", path, ln0)
     ncam = _int(tok0[0], path, ln0, "header num_cameras")
     order = _int(tok0[1], path, ln0, "header distortion_order") if len(tok0) > 1 else 0
     if ncam <= 0 or order < 0:
         raise FormatError(f"header: bad camera count {ncam} or distortion order {order}", path, ln0)
-    pos = 1
-    cams: list[Camera] = []
-
-    def take(n_expected: int, what: str, cam: int) -> list[float]:
-        nonlocal pos
-        if pos >= len(rows):
-            last = rows[-1][0] + 1 if rows else 1
-            raise FormatError(f"camera {cam}: file ends before its {what} (truncated?)", path, last)
-        ln, tok = rows[pos]
-        if len(tok) != n_expected:
-            raise FormatError(f"camera {cam} {what}: expected {n_expected} values, got {len(tok)}", path, ln)
-        pos += 1
-        return _floats(tok, path, ln, f"camera {cam} {what}")
-
-    for c in range(1, ncam + 1):
-        b_line = rows[pos][0] if pos < len(rows) else None
-        bounds = take(4, "image bounds 'min_row max_row min_col max_col'", c)
-        fx, fy, cx, cy = take(4, "intrinsics 'fx fy cx cy'", c)
-        if order > 0:
-            dist = take(order, f"distortion ({order} coefficients)", c)
-        else:
-            dist = []
-            if pos < len(rows) and len(rows[pos][1]) != 3:  # an explicit (empty-order) distortion line
-                dist = _floats(rows[pos][1], path, rows[pos][0], f"camera {c} distortion")
-                pos += 1
-        r_line = rows[pos][0] if pos < len(rows) else None
-        R = np.array([take(3, f"rotation row {k + 1}", c) for k in range(3)])
-        t = np.array(take(3, "translation (metres)", c))
-        min_row, max_row, min_col, max_col = bounds
-        w = int(round(max_col - min_col + 1))
-        h = int(round(max_row - min_row + 1))
-        if w <= 0 or h <= 0:
-            raise FormatError(f"camera {c}: empty image bounds {bounds}", path, b_line)
-        if not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
-            raise FormatError(f"camera {c}: non-finite R or t", path, r_line)
-        # re-orthonormalise R to double precision (files carry ~6 digits)
-        u, _, vt = np.linalg.svd(R)
-        Rn = u @ vt
-        if np.abs(Rn - R).max() > 1e-3 or np.linalg.det(Rn) < 0:
-            raise FormatError(f"camera {c}: R is not a rotation matrix ({R.tolist()})", path, r_line)
-        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-        d = [float(v) for v in dist]
-        if distortion == "apply" and any(v != 0 for v in d):
-            # opencv order (k1, k2, p1, p2, k3): radial terms only
-            k = d + [0.0] * (3 - len(d)) if len(d) < 3 else d[:3]
-            coeffs, model = (k[0], k[1], 0.0, 0.0, k[2]), "opencv"
-        else:
-            coeffs, model = (), "none"
-        try:
-            cams.append(Camera(K, Rn @ VICON_TO_CANON.T, METRE_MM * t, coeffs, model, (w, h), name=f"cam{c}"))
-        except ValueError as exc:
-            raise FormatError(f"camera {c}: {exc}", path, b_line) from exc
-    if pos < len(rows):
-        log.warning("%s:%d: %d trailing lines after %d cameras ignored", path, rows[pos][0], len(rows) - pos, ncam)
+    rows.pos = 1
+    cams = [_read_cal_camera(rows, c, order, distortion) for c in range(1, ncam + 1)]
+    if rows.pos < len(rows.rows):
+        left = len(rows.rows) - rows.pos
+        log.warning("%s:%d: %d trailing lines after %d cameras ignored", path, rows.next_line, left, ncam)
     return cams
+
+
+class _CalRows:
+    """The non-empty lines of a calibration file as (1-based line, tokens), read in order."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.rows = [(i + 1, ln.split()) for i, ln in enumerate(_read_lines(path)) if ln.strip()]
+        if not self.rows:
+            raise FormatError("empty calibration file", path, 1)
+        self.pos = 0
+
+    @property
+    def next_line(self) -> int | None:
+        """Line number of the next row (None at the end)."""
+        return self.rows[self.pos][0] if self.pos < len(self.rows) else None
+
+    def take(self, n_expected: int, what: str, cam: int) -> list[float]:
+        """The next row as ``n_expected`` numbers (FormatError naming the line otherwise)."""
+        if self.pos >= len(self.rows):
+            raise FormatError(
+                f"camera {cam}: file ends before its {what} (truncated?)", self.path, self.rows[-1][0] + 1
+            )
+        ln, tok = self.rows[self.pos]
+        if len(tok) != n_expected:
+            raise FormatError(f"camera {cam} {what}: expected {n_expected} values, got {len(tok)}", self.path, ln)
+        self.pos += 1
+        return _floats(tok, self.path, ln, f"camera {cam} {what}")
+
+
+def _read_cal_camera(rows: _CalRows, c: int, order: int, distortion: str) -> Camera:
+    """Camera ``c`` (1-based) of a calibration file, from the rows at ``rows.pos`` on."""
+    path = rows.path
+    b_line = rows.next_line
+    bounds = rows.take(4, "image bounds 'min_row max_row min_col max_col'", c)
+    fx, fy, cx, cy = rows.take(4, "intrinsics 'fx fy cx cy'", c)
+    if order > 0:
+        dist = rows.take(order, f"distortion ({order} coefficients)", c)
+    else:
+        dist = []
+        if rows.pos < len(rows.rows) and len(rows.rows[rows.pos][1]) != 3:  # an explicit (empty-order) line
+            ln, tok = rows.rows[rows.pos]
+            dist = _floats(tok, path, ln, f"camera {c} distortion")
+            rows.pos += 1
+    r_line = rows.next_line
+    R = np.array([rows.take(3, f"rotation row {k + 1}", c) for k in range(3)])
+    t = np.array(rows.take(3, "translation (metres)", c))
+    min_row, max_row, min_col, max_col = bounds
+    w = int(round(max_col - min_col + 1))
+    h = int(round(max_row - min_row + 1))
+    if w <= 0 or h <= 0:
+        raise FormatError(f"camera {c}: empty image bounds {bounds}", path, b_line)
+    if not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
+        raise FormatError(f"camera {c}: non-finite R or t", path, r_line)
+    # re-orthonormalise R to double precision (files carry ~6 digits)
+    u, _, vt = np.linalg.svd(R)
+    Rn = u @ vt
+    if np.abs(Rn - R).max() > 1e-3 or np.linalg.det(Rn) < 0:
+        raise FormatError(f"camera {c}: R is not a rotation matrix ({R.tolist()})", path, r_line)
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    d = [float(v) for v in dist]
+    if distortion == "apply" and any(v != 0 for v in d):
+        # opencv order (k1, k2, p1, p2, k3): radial terms only
+        k = d + [0.0] * (3 - len(d)) if len(d) < 3 else d[:3]
+        coeffs, model = (k[0], k[1], 0.0, 0.0, k[2]), "opencv"
+    else:
+        coeffs, model = (), "none"
+    try:
+        return Camera(K, Rn @ VICON_TO_CANON.T, METRE_MM * t, coeffs, model, (w, h), name=f"cam{c}")
+    except ValueError as exc:
+        raise FormatError(f"camera {c}: {exc}", path, b_line) from exc
 
 
 # --- IMU files ------------------------------------------------------------------------------
@@ -382,84 +400,29 @@ def read_sensors(path: str | os.PathLike) -> IMUData:
     """
     path = Path(path)
     raw = _read_lines(path)
+    i, n_sens, n_frames = _sensors_header(raw, path)
     n_lines = len(raw)
-    i = 0
-    while i < n_lines and not raw[i].strip():
-        i += 1
-    if i >= n_lines:
-        raise FormatError("empty sensors file", path, 1)
-    head = raw[i].split()
-    if len(head) != 2:
-        raise FormatError(f"header: expected '<num_sensors> <num_frames>', got {raw[i].strip()!r}", path, i + 1)
-    n_sens = _int(head[0], path, i + 1, "header num_sensors")
-    n_frames = _int(head[1], path, i + 1, "header num_frames")
-    if n_sens <= 0 or n_frames < 0:
-        raise FormatError(f"header: bad counts {n_sens} sensors, {n_frames} frames", path, i + 1)
-    i += 1
-    n_imu = len(skeleton.IMU_NAMES)
-    ncol: int | None = None
     cap = min(n_frames, n_lines // (n_sens + 1) + 1)  # a corrupt header cannot blow up memory
-    vals = np.full((cap, n_imu, 13), np.nan)
-    line_of = np.zeros((cap, n_imu), dtype=np.int64)
+    vals = np.full((cap, len(skeleton.IMU_NAMES), 13), np.nan)
+    line_of = np.zeros(vals.shape[:2], dtype=np.int64)
+    ncol: int | None = None
     f = 0
     while True:
         while i < n_lines and not raw[i].strip():
             i += 1
         if i >= n_lines:
             break
-        if f >= cap and f < n_frames:  # more frames than lines allow: cannot happen
-            raise FormatError("internal: frame capacity exceeded", path, i + 1)  # pragma: no cover
         if f >= n_frames:
             log.warning("%s:%d: data after the %d frames of the header ignored", path, i + 1, n_frames)
             break
-        tok = raw[i].split()
-        if len(tok) != 1:
-            raise FormatError(
-                f"expected the frame number line '{f + 1}', got {raw[i].strip()[:60]!r} "
-                f"(wrong number of sensor lines in the previous frame?)",
-                path,
-                i + 1,
-            )
-        num = _int(tok[0], path, i + 1, "frame number")
-        if num != f + 1:
-            raise FormatError(f"expected frame number {f + 1}, got {num}", path, i + 1)
-        i += 1
-        seen = np.zeros(n_imu, dtype=bool)
-        for s in range(n_sens):
-            if i >= n_lines or not raw[i].strip():
-                raise FormatError(
-                    f"frame {f + 1}: file ends after {s} of {n_sens} sensor lines (truncated)", path, i + 1
-                )
-            parts = raw[i].strip().split("\t") if "\t" in raw[i] else raw[i].split()
-            parts = [p.strip() for p in parts if p.strip()]
-            if ncol is None:
-                if len(parts) not in (8, 14):
-                    raise FormatError(
-                        f"sensor line: expected 8 fields 'Name qw qx qy qz ax ay az' (or 14 with "
-                        f"gyro and magnetometer), got {len(parts)}",
-                        path,
-                        i + 1,
-                    )
-                ncol = len(parts)
-            elif len(parts) != ncol:
-                raise FormatError(f"sensor line: expected {ncol} fields like the first, got {len(parts)}", path, i + 1)
-            k = _sensor_index(parts[0], path, i + 1)
-            if seen[k]:
-                raise FormatError(f"frame {f + 1}: sensor {parts[0]!r} appears twice", path, i + 1)
-            seen[k] = True
-            vals[f, k, : ncol - 1] = _floats(parts[1:], path, i + 1, f"sensor {parts[0]}")
-            line_of[f, k] = i + 1
-            i += 1
-        if not seen.all():
-            missing = [skeleton.IMU_NAMES[k] for k in np.flatnonzero(~seen)]
-            raise FormatError(f"frame {f + 1}: missing sensor(s) {', '.join(missing)}", path, i)
+        i = _sensors_frame_number(raw, i, f, path)
+        i, ncol = _sensors_frame(raw, i, f, n_sens, ncol, vals, line_of, path)
         f += 1
     if f < n_frames:
         raise FormatError(
             f"header declares {n_frames} frames but the file ends after {f} (truncated)", path, n_lines + 1
         )
-    if ncol is None:
-        ncol = 8
+    ncol = 8 if ncol is None else ncol
     q = _check_quats(vals[..., 0:4], path, line_of, "IMU orientation")
     acc = vals[..., 4:7]
     if not np.all(np.isfinite(acc)):
@@ -468,6 +431,83 @@ def read_sensors(path: str | os.PathLike) -> IMUData:
     gyro = vals[..., 7:10].copy() if ncol == 14 else None
     mag = vals[..., 10:13].copy() if ncol == 14 else None
     return IMUData(q_imu=q, acc=acc.copy(), gyro=gyro, mag=mag)
+
+
+def _sensors_header(raw: list[str], path: Path) -> tuple[int, int, int]:
+    """(index of the line after the header, sensors per frame, frames) of a ``.sensors`` file."""
+    i = 0
+    while i < len(raw) and not raw[i].strip():
+        i += 1
+    if i >= len(raw):
+        raise FormatError("empty sensors file", path, 1)
+    head = raw[i].split()
+    if len(head) != 2:
+        raise FormatError(f"header: expected '<num_sensors> <num_frames>', got {raw[i].strip()!r}", path, i + 1)
+    n_sens = _int(head[0], path, i + 1, "header num_sensors")
+    n_frames = _int(head[1], path, i + 1, "header num_frames")
+    if n_sens <= 0 or n_frames < 0:
+        raise FormatError(f"header: bad counts {n_sens} sensors, {n_frames} frames", path, i + 1)
+    return i + 1, n_sens, n_frames
+
+
+def _sensors_frame_number(raw: list[str], i: int, f: int, path: Path) -> int:
+    """Check that line ``i`` is frame ``f``'s (0-based) number line; the index after it."""
+    tok = raw[i].split()
+    if len(tok) != 1:
+        raise FormatError(
+            f"expected the frame number line '{f + 1}', got {raw[i].strip()[:60]!r} "
+            f"(wrong number of sensor lines in the previous frame?)",
+            path,
+            i + 1,
+        )
+    num = _int(tok[0], path, i + 1, "frame number")
+    if num != f + 1:
+        raise FormatError(f"expected frame number {f + 1}, got {num}", path, i + 1)
+    return i + 1
+
+
+def _sensors_frame(
+    raw: list[str],
+    i: int,
+    f: int,
+    n_sens: int,
+    ncol: int | None,
+    vals: np.ndarray,
+    line_of: np.ndarray,
+    path: Path,
+) -> tuple[int, int]:
+    """Parse the ``n_sens`` sensor lines of frame ``f`` from line ``i`` into ``vals[f]`` (and
+    their line numbers into ``line_of[f]``). ``ncol``: fields per line fixed by the first line
+    of the file (None before it). Returns (index after the frame, ncol)."""
+    seen = np.zeros(len(skeleton.IMU_NAMES), dtype=bool)
+    for s in range(n_sens):
+        if i >= len(raw) or not raw[i].strip():
+            raise FormatError(f"frame {f + 1}: file ends after {s} of {n_sens} sensor lines (truncated)", path, i + 1)
+        parts = raw[i].strip().split("\t") if "\t" in raw[i] else raw[i].split()
+        parts = [p.strip() for p in parts if p.strip()]
+        if ncol is None:
+            if len(parts) not in (8, 14):
+                raise FormatError(
+                    f"sensor line: expected 8 fields 'Name qw qx qy qz ax ay az' (or 14 with "
+                    f"gyro and magnetometer), got {len(parts)}",
+                    path,
+                    i + 1,
+                )
+            ncol = len(parts)
+        elif len(parts) != ncol:
+            raise FormatError(f"sensor line: expected {ncol} fields like the first, got {len(parts)}", path, i + 1)
+        k = _sensor_index(parts[0], path, i + 1)
+        if seen[k]:
+            raise FormatError(f"frame {f + 1}: sensor {parts[0]!r} appears twice", path, i + 1)
+        seen[k] = True
+        vals[f, k, : ncol - 1] = _floats(parts[1:], path, i + 1, f"sensor {parts[0]}")
+        line_of[f, k] = i + 1
+        i += 1
+    if not seen.all():
+        missing = [skeleton.IMU_NAMES[k] for k in np.flatnonzero(~seen)]
+        raise FormatError(f"frame {f + 1}: missing sensor(s) {', '.join(missing)}", path, i)
+    assert ncol is not None
+    return i, ncol
 
 
 def read_imu_calibration(path: str | os.PathLike) -> np.ndarray:
