@@ -17,6 +17,7 @@ import pytest
 from deepfuse.data import totalcapture as tc
 from deepfuse.data.mattes import ImageFolderMattes, VideoMattes, count_video_frames, find_matte_source, open_mattes
 from deepfuse.errors import FormatError, QuaternionError
+from deepfuse.sample import Sample
 
 FIXTURE = Path(__file__).parent / "fixtures" / "tc_mini"
 C = math.sqrt(0.5)
@@ -402,8 +403,8 @@ def test_sequence_mattes_from_videos(tree: Path):
     assert len(stack) == 2 and stack[0].shape == (2, 48, 64) and stack[0].dtype == np.uint8
     assert bar_index(stack[1][0]) == 2 and bar_index(255 - stack[1][1]) == 2
     rec = seq.frame(2)
-    assert isinstance(rec, tc.FrameRecord)
-    assert rec.mattes.shape == (2, 48, 64) and rec.index == 2 and rec.subject == 1 and rec.sequence == "acting1"
+    assert isinstance(rec, Sample)
+    assert rec.mattes.shape == (2, 48, 64) and rec.frame == 2 and rec.subject == 1 and rec.sequence == "acting1"
     assert rec.bone_quats.shape == (13, 4) and rec.joints.shape == (21, 3) and rec.joint_quats.shape == (21, 4)
     assert len(rec.cameras) == 2
     np.testing.assert_allclose(rec.joints, seq.joints[2])
@@ -452,7 +453,7 @@ def test_downscaled_mattes_get_scaled_cameras(tree: Path):
 
 
 def test_torch_dataloader_workers(tree: Path):
-    torch = pytest.importorskip("torch")
+    import torch
     from torch.utils.data import ConcatDataset, DataLoader
 
     mdir = tree / "mattes" / "S1" / "acting1"
@@ -462,7 +463,7 @@ def test_torch_dataloader_workers(tree: Path):
     seq.frame(0)  # an open decoder in the parent must not break the workers
     dl = DataLoader(ConcatDataset([seq]), batch_size=2, num_workers=2, collate_fn=tc.collate_frames, timeout=60)
     batches = list(dl)
-    assert [b["index"].tolist() for b in batches] == [[0, 1], [2]]
+    assert [b["frame"].tolist() for b in batches] == [[0, 1], [2]]
     b = batches[0]
     assert b["mattes"].shape == (2, 2, 48, 64) and b["mattes"].dtype == torch.uint8
     assert b["bone_quats"].shape == (2, 13, 4) and b["joints"].dtype == torch.float32
@@ -496,3 +497,115 @@ def test_frame_to_gray_matches_pyav(tmp_path: Path, codec: str, pix_fmt: str):
     assert ours.shape == (48, 64) and ours.dtype == np.uint8
     assert np.abs(ours.astype(int) - ref).max() <= 1
     assert np.abs(ours.astype(int) - ramp).max() <= 3
+
+
+# --- samples ----------------------------------------------------------------------------------
+def _independent_partial(joints: np.ndarray, cams, present) -> bool:
+    """Some joint outside some present camera's image, from Camera.project and the image sizes."""
+    for cam, on in zip(cams, present):
+        if on:
+            px = np.floor(cam.project(joints) + 0.5)
+            inside = (px[:, 0] >= 0) & (px[:, 0] < cam.width) & (px[:, 1] >= 0) & (px[:, 1] < cam.height)
+            if not inside.all():
+                return True
+    return False
+
+
+def test_frame_is_a_sample_with_documented_fields(tree: Path):
+    from deepfuse import skeleton
+
+    mdir = tree / "mattes" / "S1" / "acting1"
+    for k in (1, 2):
+        make_video(mdir / f"TC_S1_acting1_cam{k}.mp4", bar_frames(3))
+    seq = tc.TotalCapture(tree).open("S1", "acting1")  # any subject spelling opens it
+    rec = seq[1]
+    assert isinstance(rec, Sample) and type(rec.subject) is int and rec.subject == 1
+    assert rec.dataset == "totalcapture" and rec.sequence == "acting1" and rec.frame == 1
+    assert rec.action == "acting" and rec.label == "S1/acting1#1"
+    assert rec.seen is True and tc.SEEN_SUBJECTS is skeleton.SEEN_SUBJECTS == (1, 2, 3)
+    assert isinstance(rec.cameras, tuple) and rec.camera_names == ("cam1", "cam2")
+    assert rec.camera_mask is None and rec.present.tolist() == [True, True]
+    assert rec.mattes.shape == (2, 48, 64) and rec.mattes.dtype == np.uint8
+    for name, shape in (("bone_quats", (13, 4)), ("joints", (21, 3)), ("joint_quats", (21, 4))):
+        arr = getattr(rec, name)
+        assert arr.shape == shape and arr.dtype == np.float64 and not arr.flags.writeable, name
+    np.testing.assert_array_equal(rec.joints, seq.joints[1])
+    np.testing.assert_array_equal(rec.bone_quats, seq.bone_quats[1])
+    np.testing.assert_array_equal(rec.joint_quats, seq.joint_quats[1])
+    assert rec.joints_raw is None and rec.mcv is None
+    assert rec.partial is _independent_partial(rec.joints, rec.cameras, rec.present)
+    # the fixture's 64x48 camera does not see every joint: a partial frame
+    assert rec.partial is True
+    seq.joints[1, 0, 0] += 1.0  # the sample holds its own copy
+    assert rec.joints[0, 0] == seq.joints[1, 0, 0] - 1.0
+
+
+def test_missing_camera_masked_when_asked(tree: Path):
+    mdir = tree / "mattes" / "S1" / "acting1"
+    make_video(mdir / "TC_S1_acting1_cam1.mp4", bar_frames(3))
+    seq = tc.TotalCapture(tree, missing_camera="mask").open(1, "acting1")
+    assert any("camera 2 missing" in m for m in seq.mismatches)
+    rec = seq.frame(2)
+    assert rec.camera_mask is not None and rec.camera_mask.tolist() == [True, False]
+    assert rec.camera_names == ("cam1", "cam2")
+    assert isinstance(rec.mattes, tuple) and len(rec.mattes) == 2  # sizes differ: one array per camera
+    assert bar_index(rec.mattes[0]) == 2
+    assert rec.mattes[1].shape == (1080, 1920) and rec.mattes[1].dtype == np.uint8 and not rec.mattes[1].any()
+    assert rec.partial is _independent_partial(rec.joints, rec.cameras, [True, False])
+    frames = list(seq.iter_mattes(1))
+    assert len(frames) == 2 and [bar_index(f[0]) for f in frames] == [1, 2] and not frames[0][1].any()
+    with pytest.raises(ValueError, match="missing_camera"):
+        tc.TotalCapture(tree, missing_camera="zero")
+
+
+def test_collate_frames_batches_samples(tree: Path):
+    import torch
+
+    mdir = tree / "mattes" / "S1" / "acting1"
+    for k in (1, 2):
+        make_video(mdir / f"TC_S1_acting1_cam{k}.mp4", bar_frames(3, h=24, w=32))
+    seq = tc.TotalCapture(tree).open(1, "acting1")
+    recs = [seq[0], seq[2]]
+    masked = recs[1].replace(camera_mask=[True, False])
+    b = tc.collate_frames([recs[0], masked])
+    assert b["mattes"].shape == (2, 2, 24, 32) and b["mattes"].dtype == torch.uint8
+    assert b["camera_mask"].dtype == torch.bool and b["camera_mask"].tolist() == [[True, True], [True, False]]
+    assert b["joints"].shape == (2, 21, 3) and b["joints"].dtype == torch.float32
+    np.testing.assert_allclose(b["joints"].numpy(), np.stack([r.joints for r in recs]), rtol=1e-6)
+    np.testing.assert_allclose(b["bone_quats"].numpy(), np.stack([r.bone_quats for r in recs]), rtol=1e-6)
+    assert b["joint_quats"].shape == (2, 21, 4) and b["joints_raw"] is None
+    assert b["subject"].tolist() == [1, 1] and b["subject"].dtype == torch.int64 and b["frame"].tolist() == [0, 2]
+    assert b["sequence"] == ["acting1"] * 2 and b["dataset"] == ["totalcapture"] * 2 and b["action"] == ["acting"] * 2
+    assert b["seen"] == [True, True] and b["cameras"][0] == recs[0].cameras
+    # a sample without joint orientations makes the batch's joint_quats None
+    assert tc.collate_frames([recs[0], recs[1].replace(joint_quats=None)])["joint_quats"] is None
+
+
+def test_matte_sources_index_check_shape_and_stride(tmp_path: Path):
+    from PIL import Image
+
+    p = tmp_path / "v.mp4"
+    make_video(p, bar_frames(24), gop=12)
+    strided = VideoMattes(p)
+    got = [bar_index(strided[i]) for i in (0, 5, 10, 15, 20, 23)]  # forward gaps: decoded through
+    assert got == [0, 5, 10, 15, 20, 23]
+    assert [bar_index(VideoMattes(p)[i]) for i in (20, 3)] == [20, 3]  # fresh sources: seek
+    assert bar_index(strided[-1]) == 23 and len(strided) == 24
+    assert [bar_index(f) for f in strided.frames(2, 12, 4)] == [2, 6, 10]
+    with pytest.raises(TypeError):
+        strided[1.0]
+    with pytest.raises(IndexError):
+        strided[24]
+    with pytest.raises(FormatError, match=r"v.mp4.*expected 10x20"):
+        VideoMattes(p, expected_shape=(10, 20)).read(0)
+    junk = tmp_path / "junk.mp4"
+    junk.write_bytes(b"junk" * 50)
+    with pytest.raises(FormatError, match="junk.mp4"):
+        VideoMattes(junk)  # counted when made: a broken file fails at once
+    d = tmp_path / "imgs"
+    d.mkdir()
+    for i, f in enumerate(bar_frames(3)):
+        Image.fromarray(f).save(d / f"{i}.png")
+    assert open_mattes(d, (48, 64))[2].shape == (48, 64)
+    with pytest.raises(FormatError, match=r"2.png|imgs"):
+        open_mattes(d, (64, 48))[2]

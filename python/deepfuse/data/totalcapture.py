@@ -24,11 +24,17 @@ Streams (IMU, Vicon positions, Vicon orientations, one matte source per camera) 
 and aligned at their first frame; a sequence is truncated to its shortest stream and every
 mismatch is reported in :attr:`TCSequence.mismatches` (and logged as a warning).
 
+A frame comes back as a :class:`deepfuse.sample.Sample` (``dataset="totalcapture"``, subject an
+int, ``seen`` for S1-S3 = :data:`deepfuse.skeleton.SEEN_SUBJECTS`, ``partial`` when a joint leaves
+a camera's image). A camera whose mattes are missing raises on read by default; with
+``missing_camera="mask"`` its channel is a blank matte with ``camera_mask`` False.
+
 Malformed files raise :class:`deepfuse.errors.FormatError` naming the file and the 1-based line.
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import os
@@ -44,12 +50,13 @@ from .. import quat, skeleton
 from ..errors import FormatError, QuaternionError
 from ..geometry import Camera
 from ..imu import bone_orientation
-from .mattes import MatteSource, find_matte_source, natural_key, open_mattes
+from ..sample import Sample, partial_flags, subject_id
+from ..skeleton import SEEN_SUBJECTS, UNSEEN_SUBJECTS, action_of, natural_key
+from .mattes import MatteSource, find_matte_source, open_mattes
 
 __all__ = [
     "TotalCapture",
     "TCSequence",
-    "FrameRecord",
     "IMUData",
     "collate_frames",
     "QuaternionFormatError",
@@ -96,10 +103,10 @@ NUM_CAMERAS = 8
 # --- joint sets and the standard split -----------------------------------------------------
 JOINTS_21: tuple[int, ...] = tuple(range(len(skeleton.TC_JOINTS)))
 JOINTS_16: tuple[int, ...] = tuple(skeleton.TC_EVAL16)
-TRAIN_SUBJECTS: tuple[int, ...] = (1, 2, 3)
-TEST_SUBJECTS: tuple[int, ...] = (1, 2, 3, 4, 5)
-SEEN_SUBJECTS: tuple[int, ...] = (1, 2, 3)
-UNSEEN_SUBJECTS: tuple[int, ...] = (4, 5)
+#: Training subjects: the ones "seen" in reports (:data:`deepfuse.skeleton.SEEN_SUBJECTS`, also
+#: importable from here as ``SEEN_SUBJECTS`` / ``UNSEEN_SUBJECTS``).
+TRAIN_SUBJECTS: tuple[int, ...] = SEEN_SUBJECTS
+TEST_SUBJECTS: tuple[int, ...] = SEEN_SUBJECTS + UNSEEN_SUBJECTS
 TRAIN_SEQUENCES: tuple[str, ...] = (
     "rom1", "rom2", "rom3", "walking1", "walking3", "freestyle1", "freestyle2", "acting1", "acting2",
 )  # fmt: skip
@@ -622,35 +629,24 @@ def read_gt_orientations(path: str | os.PathLike) -> np.ndarray:
 
 
 # --- frames ---------------------------------------------------------------------------------
-@dataclass
-class FrameRecord:
-    """One aligned frame of a sequence (canonical frame: z-up, mm, w-first).
+def _stack_or_none(values: list[Any], dtype: Any) -> Any:
+    """``values`` stacked into one tensor of ``dtype``, or None if any is None."""
+    import torch
 
-    mattes : (K, H, W) uint8 (a list of (H_k, W_k) arrays if the cameras differ in size)
-    cameras : list of K :class:`~deepfuse.Camera`
-    bone_quats : (13, 4) global bone orientations from the IMUs
-    joints : (21, 3) ground-truth joint positions, mm
-    joint_quats : (21, 4) ground-truth joint-local -> world orientations (None if absent)
-    subject, sequence, index : where the frame comes from (index 0-based after alignment)
-    """
-
-    mattes: Any
-    cameras: list
-    bone_quats: np.ndarray
-    joints: np.ndarray
-    subject: int
-    sequence: str
-    index: int
-    joint_quats: np.ndarray | None = None
+    if any(v is None for v in values):
+        return None
+    return torch.from_numpy(np.stack(values).astype(dtype))
 
 
-def collate_frames(batch: Sequence[FrameRecord]) -> dict[str, Any]:
-    """``collate_fn`` for a torch DataLoader over :class:`TCSequence` / FrameRecords.
+def collate_frames(batch: Sequence[Sample]) -> dict[str, Any]:
+    """``collate_fn`` for a torch DataLoader over :class:`TCSequence` / H36M samples.
 
-    Returns a dict: ``mattes`` (B, K, H, W) uint8, ``bone_quats`` (B, 13, 4) float32, ``joints``
-    (B, 21, 3) float32 mm, ``joint_quats`` (B, 21, 4) float32 or None, ``subject`` / ``index``
-    (B,) int64 as torch tensors; ``sequence`` list of str; ``cameras`` list of per-frame camera
-    lists. Mattes of differing sizes stay a list of per-frame lists of arrays.
+    Keys are the :class:`~deepfuse.sample.Sample` field names: ``mattes`` (B, K, H, W) uint8
+    (a list of per-sample mattes when sizes differ), ``camera_mask`` (B, K) bool (all True where
+    a sample has no mask), ``bone_quats`` (B, 13, 4) float32, ``joints`` (B, J, 3) float32 mm,
+    ``joint_quats`` (B, J, 4) float32, ``joints_raw`` (B, N, 3) float32 (each None where a sample
+    lacks it), ``subject`` / ``frame`` (B,) int64 tensors; ``sequence``, ``dataset``, ``action``,
+    ``seen``, ``partial`` and ``cameras`` (tuples of Camera) as lists.
     """
     import torch
 
@@ -660,14 +656,14 @@ def collate_frames(batch: Sequence[FrameRecord]) -> dict[str, Any]:
         out["mattes"] = torch.from_numpy(np.stack(mattes))
     else:
         out["mattes"] = mattes
-    out["bone_quats"] = torch.from_numpy(np.stack([b.bone_quats for b in batch]).astype(np.float32))
-    out["joints"] = torch.from_numpy(np.stack([b.joints for b in batch]).astype(np.float32))
-    jq = [b.joint_quats for b in batch]
-    out["joint_quats"] = None if any(q is None for q in jq) else torch.from_numpy(np.stack(jq).astype(np.float32))
+    masks = [b.present for b in batch]
+    out["camera_mask"] = torch.from_numpy(np.stack(masks)) if len({m.shape for m in masks}) == 1 else masks
+    for key in ("bone_quats", "joints", "joint_quats", "joints_raw"):
+        out[key] = _stack_or_none([getattr(b, key) for b in batch], np.float32)
     out["subject"] = torch.tensor([b.subject for b in batch], dtype=torch.int64)
-    out["index"] = torch.tensor([b.index for b in batch], dtype=torch.int64)
-    out["sequence"] = [b.sequence for b in batch]
-    out["cameras"] = [b.cameras for b in batch]
+    out["frame"] = torch.tensor([b.frame for b in batch], dtype=torch.int64)
+    for key in ("sequence", "dataset", "action", "seen", "partial", "cameras"):
+        out[key] = [getattr(b, key) for b in batch]
     return out
 
 
@@ -688,7 +684,13 @@ class TCSequence:
     imu_raw : :class:`IMUData` (q_imu sensor -> Xsens world, acc, gyro, mag, q_ref, q_bone_calib)
     frame_counts : dict stream name -> frames on disk (``imu``, ``gt_pos``, ``gt_ori``, ``cam1``..)
     mismatches : list of str, every disagreement found (frame counts, missing files)
+
+    ``missing_camera`` (see :class:`TotalCapture`): ``"error"`` (reading the mattes of a camera
+    without files raises FormatError) or ``"mask"`` (its matte is blank and the sample's
+    ``camera_mask`` is False there).
     """
+
+    MISSING_CAMERA_POLICIES = ("error", "mask")
 
     def __init__(
         self,
@@ -700,12 +702,16 @@ class TCSequence:
         require_mattes: bool = False,
         exact_video_count: bool = False,
         prefer_aux: bool = False,
+        missing_camera: str = "error",
     ) -> None:
+        if missing_camera not in self.MISSING_CAMERA_POLICIES:
+            raise ValueError(f"missing_camera: expected one of {self.MISSING_CAMERA_POLICIES}, got {missing_camera!r}")
         self.root = Path(root)
         self.prefer_aux = bool(prefer_aux)
-        self.subject = int(subject)
+        self.subject = subject_id(subject)
         self.sequence = str(sequence).lower()
         self.cameras = list(cameras)
+        self.missing_camera = missing_camera
         self.require_mattes = bool(require_mattes)
         self.exact_video_count = bool(exact_video_count)
         self._paths: dict[str, Path | None] | None = None
@@ -907,26 +913,45 @@ class TCSequence:
     def _stack(self, frames: list[np.ndarray]) -> Any:
         if len({f.shape for f in frames}) == 1:
             return np.stack(frames)
-        return frames
+        return tuple(frames)
 
-    def iter_mattes(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
+    @property
+    def camera_mask(self) -> np.ndarray:
+        """(K,) bool: True where the camera's mattes exist (under ``missing_camera="mask"`` the
+        others read as blank mattes; under ``"error"`` reading them raises)."""
+        return np.array([self.paths.get(f"cam{c}") is not None for c in range(1, len(self.cameras) + 1)])
+
+    def _blank(self, camera: int) -> np.ndarray:
+        """The all-zero matte standing in for a missing camera (1-based), or FormatError."""
+        if self.missing_camera != "mask":
+            self.matte_source(camera)  # raises FormatError naming the expected file
+        cam = self.matte_cameras[camera - 1]
+        return np.zeros((cam.height, cam.width), dtype=np.uint8)
+
+    def iter_mattes(self, start: int = 0, stop: int | None = None) -> Iterator[Any]:
         """Yield the mattes of frames ``start .. stop-1`` as (K, H, W) uint8 arrays (streamed;
-        a list of K arrays if camera sizes differ). Raises FormatError if a camera's mattes are
-        missing."""
+        a tuple of K arrays if camera sizes differ). A camera without mattes raises FormatError,
+        or reads blank under ``missing_camera="mask"``."""
         n = self.num_frames
         start = int(start)
         stop = n if stop is None else min(int(stop), n)
         if start < 0:
             raise IndexError(f"{self!r}: start must be >= 0, got {start}")
-        sources = [self.matte_source(c) for c in range(1, len(self.cameras) + 1)]
-        iters = [s.iter(start, stop) for s in sources]
+        present = self.camera_mask
+        iters = [
+            self.matte_source(c).iter(start, stop) if on else itertools.repeat(self._blank(c))
+            for c, on in enumerate(present, start=1)
+        ]
         for _ in range(start, stop):
             yield self._stack([next(it) for it in iters])
 
     def mattes(self, index: int) -> Any:
-        """(K, H, W) uint8 mattes of frame ``index`` (sequential calls reuse open decoders)."""
+        """(K, H, W) uint8 mattes of frame ``index`` (sequential calls reuse open decoders); a
+        camera without mattes raises FormatError, or reads blank under ``missing_camera="mask"``."""
         i = self._index(index)
-        return self._stack([self.matte_source(c).read(i) for c in range(1, len(self.cameras) + 1)])
+        return self._stack(
+            [self.matte_source(c).read(i) if on else self._blank(c) for c, on in enumerate(self.camera_mask, start=1)]
+        )
 
     def _index(self, index: int) -> int:
         n = self.num_frames
@@ -937,19 +962,34 @@ class TCSequence:
             raise IndexError(f"{self!r}: frame {index} out of range [0, {n})")
         return i
 
-    def frame(self, index: int) -> FrameRecord:
-        """The aligned :class:`FrameRecord` of frame ``index`` (0-based; negative from the end)."""
+    def frame(self, index: int) -> Sample:
+        """Frame ``index`` (0-based; negative from the end) as a :class:`~deepfuse.sample.Sample`.
+
+        ``mattes`` (K, H, W) uint8 (a tuple of K arrays if sizes differ), ``cameras`` the
+        :attr:`matte_cameras`, ``camera_mask`` None when every camera has mattes (else the
+        :attr:`camera_mask`), ``bone_quats`` (13, 4), ``joints`` (21, 3) mm, ``joint_quats``
+        (21, 4) or None, ``action`` the sequence without its take number (``"acting"``), ``seen``
+        for :data:`SEEN_SUBJECTS`, ``partial`` if a joint leaves a present camera's image.
+        """
         i = self._index(index)
         jq = self.joint_quats
-        return FrameRecord(
-            mattes=self.mattes(i),
-            cameras=self.matte_cameras,
-            bone_quats=self.bone_quats[i].copy(),
-            joints=self.joints[i].copy(),
+        cams = self.matte_cameras
+        present = self.camera_mask
+        joints = self.joints[i]
+        return Sample(
             subject=self.subject,
             sequence=self.sequence,
-            index=i,
-            joint_quats=None if jq is None else jq[i].copy(),
+            frame=i,
+            dataset="totalcapture",
+            action=action_of(self.sequence, "totalcapture"),
+            cameras=cams,
+            mattes=self.mattes(i),
+            camera_mask=None if present.all() else present,
+            bone_quats=self.bone_quats[i],
+            joints=joints,
+            joint_quats=None if jq is None else jq[i],
+            partial=bool(partial_flags(joints, cams, present)),
+            seen=self.subject in SEEN_SUBJECTS,
         )
 
     __getitem__ = frame
@@ -1060,8 +1100,11 @@ class TotalCapture:
     root : folder holding ``calibration.cal``, ``imu/``, ``vicon/``, ``mattes/``
     distortion : ``"apply"`` or ``"ignore"`` the calibration's radial coefficient(s)
     require_mattes : if True, :meth:`open` fails (FormatError) when a camera's mattes are missing;
-        by default a missing camera is only reported in ``mismatches`` and raises when its mattes
-        are read.
+        by default a missing camera is only reported in ``mismatches`` and handled on read as
+        ``missing_camera`` says.
+    missing_camera : ``"error"`` (default: reading a missing camera's mattes raises FormatError
+        naming the expected file) or ``"mask"`` (the camera's matte is blank and the sample's
+        ``camera_mask`` is False for it: an absent camera is never a silent zero).
     exact_video_count : count video frames by demuxing rather than from the container's index
     prefer_aux : read ``*_Xsens_AuxFields.sensors`` (adds gyro and magnetometer) where both it
         and the plain ``*_Xsens.sensors`` exist; by default the plain file wins and the AuxFields
@@ -1078,11 +1121,17 @@ class TotalCapture:
         require_mattes: bool = False,
         exact_video_count: bool = False,
         prefer_aux: bool = False,
+        missing_camera: str = "error",
     ) -> None:
         self.root = Path(root)
         self.prefer_aux = bool(prefer_aux)
         if not self.root.is_dir():
             raise FormatError("dataset root is not a folder", self.root)
+        if missing_camera not in TCSequence.MISSING_CAMERA_POLICIES:
+            raise ValueError(
+                f"missing_camera: expected one of {TCSequence.MISSING_CAMERA_POLICIES}, got {missing_camera!r}"
+            )
+        self.missing_camera = missing_camera
         self.distortion = distortion
         self.require_mattes = bool(require_mattes)
         self.exact_video_count = bool(exact_video_count)
@@ -1128,8 +1177,9 @@ class TotalCapture:
         """The present (subject, sequence) pairs of a standard split (see :func:`split_sequences`)."""
         return split_sequences(name, self.sequences())
 
-    def open(self, subject: int, sequence: str) -> TCSequence:
-        """A lazily-read :class:`TCSequence` (files are parsed on first use)."""
+    def open(self, subject: int | str, sequence: str) -> TCSequence:
+        """A lazily-read :class:`TCSequence` (files are parsed on first use); ``subject`` as
+        ``1`` or ``"S1"``."""
         seq = TCSequence(
             self.root,
             subject,
@@ -1138,12 +1188,13 @@ class TotalCapture:
             require_mattes=self.require_mattes,
             exact_video_count=self.exact_video_count,
             prefer_aux=self.prefer_aux,
+            missing_camera=self.missing_camera,
         )
         p = seq.paths
         if p["gt_pos"] is None and p["sensors"] is None and p["mattes_dir"] is None:
             raise FormatError(
-                f"no sequence S{subject} {sequence} (no ground truth, IMU or mattes found)",
-                _expected_path(self.root, int(subject), str(sequence).lower(), "gt_pos"),
+                f"no sequence S{seq.subject} {sequence} (no ground truth, IMU or mattes found)",
+                _expected_path(self.root, seq.subject, seq.sequence, "gt_pos"),
             )
         if self.require_mattes:
             seq._align()
