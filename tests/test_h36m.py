@@ -9,6 +9,7 @@ written with cdflib's writer; gray ``.mp4`` written with PyAV. Cameras are the r
 from __future__ import annotations
 
 import json
+import os
 import pickle
 import warnings
 from pathlib import Path
@@ -40,7 +41,10 @@ JSON = SHARED / "camera-parameters.json"
 H5 = SHARED / "cameras.h5"
 PUBLIC = (1, 5, 6, 7, 8, 9, 11)  # S1, S5-S9, S11: subjects are ints
 
-pytestmark = pytest.mark.skipif(not (JSON.is_file() and H5.is_file()), reason="real H36M cameras not found")
+_HAVE_CAMERAS = JSON.is_file() and H5.is_file()
+if not _HAVE_CAMERAS and os.environ.get("CI"):  # in CI the files must be there: fail, never skip
+    raise FileNotFoundError(f"real Human3.6M cameras not found in {SHARED} (set DEEPFUSE_H36M_CALIBRATION)")
+pytestmark = pytest.mark.skipif(not _HAVE_CAMERAS, reason="real H36M cameras not found")
 
 
 # --- fixture writers (the real formats) ------------------------------------------------------------
