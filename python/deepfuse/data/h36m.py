@@ -22,9 +22,10 @@ Conventions of this module:
 * :meth:`H36M.record` returns a :class:`deepfuse.sample.Sample` (``dataset="h36m"``, the 17
   joints in ``joints``, the 32 raw ones in ``joints_raw``; the 14 of the authors' scripts are
   :func:`deepfuse.skeleton.h36m_joints14` of either).
-* Mattes are read through :mod:`deepfuse.data.mattes` (``.mat`` and video alike) and come back as ``(H, W)`` ``uint8`` with foreground 255 (MATLAB ``logical`` masks, stored
-  as 0/1, are scaled by 255 so the library threshold of 128 applies). Cameras 54138969 and
-  60457274 are 1000 x 1002 (W x H), the other two 1000 x 1000.
+* Mattes are read through :mod:`deepfuse.data.mattes` (``.mat`` and video alike) and come back
+  as ``(H, W)`` ``uint8`` with foreground 255 (MATLAB ``logical`` masks, stored as 0/1, are
+  scaled by 255 so the library threshold of 128 applies). Cameras 54138969 and 60457274 are
+  1000 x 1002 (W x H), the other two 1000 x 1000.
 * Frames are 0-based. Poses and mattes are aligned at the start and truncated to the shortest;
   every mismatch is reported in :attr:`H36M.issues`.
 * Protocol strides are taken per sequence from frame 0 (frames 0, 64, 128, ... for testing;
