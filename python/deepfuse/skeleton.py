@@ -188,3 +188,54 @@ def estimate_bone_directions(joints: np.ndarray, joint_quats: np.ndarray) -> np.
         if n > 0:
             out[b] = m / n
     return out
+
+
+# --- Human3.6M's 32 joints from the 21-joint studio skeleton (deepfuse.synth) -----------------
+#: The 32 joint names of Human3.6M's metadata.xml, in D3_Positions order (the five "Site" entries
+#: are end points: toe tips, head top, hand tips).
+H36M_JOINTS32: tuple[str, ...] = (
+    "Hips", "RightUpLeg", "RightLeg", "RightFoot", "RightToeBase", "Site",
+    "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase", "Site",
+    "Spine", "Spine1", "Neck", "Head", "Site",
+    "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand", "LeftHandThumb", "Site", "L_Wrist_End", "Site",
+    "RightShoulder", "RightArm", "RightForeArm", "RightHand", "RightHandThumb", "Site", "R_Wrist_End", "Site",
+)  # fmt: skip
+#: Parent of each of the 32 joints (0-based, -1 for Hips), from metadata.xml.
+H36M_PARENTS32: tuple[int, ...] = (
+    -1, 0, 1, 2, 3, 4, 0, 6, 7, 8, 9, 0, 11, 12, 13, 14, 12, 16, 17, 18, 19, 20, 19, 22, 12, 24, 25, 26, 27, 28, 27, 30,
+)  # fmt: skip
+#: Each Human3.6M joint as a point fixed in one studio (TotalCapture-order) joint's frame:
+#: ``(studio joint, offset (x right, y back, z down) in mm for the nominal 1.75 m subject)``.
+#: Thorax (13 "Neck") is the studio Neck, the 17-joint "Spine" (12 "Spine1") the studio Spine2,
+#: "Neck/Nose" (14 "Head") the studio Head; toes, head top and hand points lie on the axes of
+#: the studio's foot, head and hand capsules, so every joint is inside the rendered body.
+H36M_FROM_STUDIO: tuple[tuple[str, tuple[float, float, float]], ...] = (
+    ("Hips", (0, 0, 0)), ("RightUpLeg", (0, 0, 0)), ("RightLeg", (0, 0, 0)), ("RightFoot", (0, 0, 0)),
+    ("RightFoot", (0, -110, 50)), ("RightFoot", (0, -150, 55)),
+    ("LeftUpLeg", (0, 0, 0)), ("LeftLeg", (0, 0, 0)), ("LeftFoot", (0, 0, 0)),
+    ("LeftFoot", (0, -110, 50)), ("LeftFoot", (0, -150, 55)),
+    ("Spine", (0, 0, 0)), ("Spine2", (0, 0, 0)), ("Neck", (0, 0, 0)), ("Head", (0, 0, 0)), ("Head", (0, -8, -160)),
+    ("LeftShoulder", (0, 0, 0)), ("LeftArm", (0, 0, 0)), ("LeftForeArm", (0, 0, 0)), ("LeftHand", (0, 0, 0)),
+    ("LeftHand", (-35, -20, 0)), ("LeftHand", (-55, -15, 0)), ("LeftHand", (-70, 0, 0)), ("LeftHand", (-85, 0, 0)),
+    ("RightShoulder", (0, 0, 0)), ("RightArm", (0, 0, 0)), ("RightForeArm", (0, 0, 0)), ("RightHand", (0, 0, 0)),
+    ("RightHand", (35, -20, 0)), ("RightHand", (55, -15, 0)), ("RightHand", (70, 0, 0)), ("RightHand", (85, 0, 0)),
+)  # fmt: skip
+
+
+def h36m_from_studio(positions: np.ndarray, rotations: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """Human3.6M's 32 joints (:data:`H36M_JOINTS32` order) from the studio's 21-joint skeleton.
+
+    positions : (..., 21, 3) world mm (:data:`TC_JOINTS` order); rotations : (..., 21, 3, 3)
+    joint-local to world (x right, y back, z down); scale : the subject's size factor (the
+    offsets of :data:`H36M_FROM_STUDIO` are for the nominal subject). Returns (..., 32, 3) mm.
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    r = np.asarray(rotations, dtype=np.float64)
+    if p.shape[-2:] != (len(TC_JOINTS), 3) or r.shape != p.shape[:-1] + (3, 3):
+        raise ValueError(
+            f"positions, rotations: expected (..., {len(TC_JOINTS)}, 3) and (..., {len(TC_JOINTS)}, 3, 3), "
+            f"got {p.shape} and {r.shape}"
+        )
+    idx = [TC_INDEX[name] for name, _ in H36M_FROM_STUDIO]
+    off = float(scale) * np.array([o for _, o in H36M_FROM_STUDIO], dtype=np.float64)
+    return p[..., idx, :] + np.einsum("...jab,jb->...ja", r[..., idx, :, :], off)

@@ -1,0 +1,573 @@
+"""Synthetic Human3.6M archive in the real directory layout and file formats (docs/data.md).
+
+:func:`generate_h36m` writes, deterministically from a seed::
+
+    out/camera-parameters.json, out/cameras.h5           the real calibration (copied, MIT licence files beside)
+    out/S{n}/MyPoseFeatures/D3_Positions/{Seq}.cdf       CDF, zVariable "Pose" (1, N, 96) float64, world mm
+    out/S{n}/MySegmentsMat/ground_truth_bs/{Seq}.{cam}.mat   MATLAB v7.3, "Masks" cell of N logical masks
+    out/_synth_truth/h36m.json                           what was generated (outside the real layout)
+
+for the subjects S1, S5-S9, S11 and the 15 actions with both sub-actions, under the real file
+names of each subject (:data:`SEQUENCE_NAMES`, from Human3.6M's metadata.xml: ``"Photo 1"`` /
+``"TakingPhoto 1"``, ``"WalkDog"`` / ``"WalkingDog"``, ``"Discussion 2"`` and ``"Discussion 3"``
+for S5, ...).
+
+* Bodies and motion come from the synthetic studio (:mod:`deepfuse.synth.body`,
+  :mod:`deepfuse.synth.motion`, 60 Hz) resampled to Human3.6M's 50 Hz by linear interpolation,
+  centred on the point the four cameras look at, and mapped onto the 32-joint Human3.6M skeleton
+  by :func:`deepfuse.skeleton.h36m_from_studio`.
+* Mattes are rendered through the subject's real cameras, lens distortion included: the capsule
+  body is rendered on an undistorted pinhole canvas at ``render_scale`` times the real focal
+  length, then every pixel of the full 1000 x 1002 / 1000 x 1000 image looks up its undistorted
+  position (the ``"h36m"`` distortion model inverted by fixed-point iteration). So the masks
+  have the real image sizes and agree with the real calibration. Noise imitates background
+  subtraction (:class:`deepfuse.synth.render.MatteNoise`, milder holes by default).
+* ``.mat`` files are what MATLAB's ``save -v7.3`` writes: an HDF5 file behind a 512-byte user
+  block with the MATLAB header, a ``Masks`` dataset of HDF5 object references of shape (N, 1)
+  (``MATLAB_class`` ``"cell"``), each pointing into ``#refs#`` at a ``uint8`` 0/1 array with
+  ``MATLAB_class`` ``"logical"``, stored transposed, i.e. HDF5 shape (W, H), gzip-compressed.
+* Known defects of the real data are reproduced (:data:`KNOWN_DEFECTS`): S11 "Directions"
+  (= Directions-2) has no camera 54138969 file; S9 "Greeting" (= Greeting-2), "SittingDown 1"
+  (= SittingDown-2) and "Waiting 1" (= Waiting-1) have ground truth displaced from the images
+  over part of the clip (publicly reported as shifted 2D/3D ground truth, with errors several
+  times those of the other S9 sequences; the size of the real shift is not published: the
+  archive uses a horizontal shift of :data:`DAMAGE_SHIFT_MM` over the second half), and the pose
+  file of S9 "Greeting" is shorter than its masks (publicly reported: 1447 pose frames against
+  longer videos for s_09_act_05_subact_02).
+
+Everything is byte-identical for the same arguments (no time stamps in any file).
+
+Example::
+
+    from deepfuse.synth.h36m import generate_h36m
+    root = generate_h36m("data/h36m_synth", subjects=(1, 11), actions=("Directions",), frames=8)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ArgumentError, FormatError
+from ..geometry import Camera
+from ..skeleton import H36M_ACTIONS, H36M_NUM_JOINTS_RAW, h36m_action, h36m_from_studio
+from . import body as _body
+from . import motion as _motion
+from .render import MatteNoise, MatteRenderer
+
+__all__ = [
+    "SUBJECTS",
+    "CAMERA_IDS",
+    "IMAGE_SIZES",
+    "SEQUENCE_NAMES",
+    "KNOWN_DEFECTS",
+    "DAMAGE_SHIFT_MM",
+    "FPS",
+    "DEFAULT_NOISE",
+    "TRUTH_FILE",
+    "generate_h36m",
+    "sequence_names",
+    "write_mat_masks",
+    "write_pose_cdf",
+    "find_calibration_dir",
+    "LensMap",
+]
+
+SUBJECTS: tuple[int, ...] = (1, 5, 6, 7, 8, 9, 11)
+CAMERA_IDS: tuple[str, ...] = ("54138969", "55011271", "58860488", "60457274")
+#: Image size (W, H) per camera, as the Human3.6M reader expects.
+IMAGE_SIZES: dict[str, tuple[int, int]] = {
+    "54138969": (1000, 1002),
+    "55011271": (1000, 1000),
+    "58860488": (1000, 1000),
+    "60457274": (1000, 1002),
+}
+FPS = 50.0
+#: Generator truth, relative to the output folder.
+TRUTH_FILE = "_synth_truth/h36m.json"
+#: Horizontal ground-truth shift (mm, world x and y) of the damaged S9 sequences' second half.
+DAMAGE_SHIFT_MM: tuple[float, float] = (180.0, -120.0)
+#: Matte noise of the archive: the studio's, with fewer holes (Human3.6M's background-subtraction
+#: masks are mostly solid).
+DEFAULT_NOISE = MatteNoise(hole_fraction=0.01)
+
+#: File name prefixes of every trial, per subject: 15 ``(sub-action 1, sub-action 2)`` pairs in
+#: :data:`deepfuse.skeleton.H36M_ACTIONS` order (metadata.xml's ``<mapping>``).
+SEQUENCE_NAMES: dict[int, tuple[tuple[str, str], ...]] = {
+    1: (
+        ("Directions 1", "Directions"), ("Discussion 1", "Discussion"), ("Eating 2", "Eating"),
+        ("Greeting 1", "Greeting"), ("Phoning 1", "Phoning"), ("Posing 1", "Posing"), ("Purchases 1", "Purchases"),
+        ("Sitting 1", "Sitting 2"), ("SittingDown 2", "SittingDown"), ("Smoking 1", "Smoking"),
+        ("TakingPhoto 1", "TakingPhoto"), ("Waiting 1", "Waiting"), ("Walking 1", "Walking"),
+        ("WalkingDog 1", "WalkingDog"), ("WalkTogether 1", "WalkTogether"),
+    ),
+    5: (
+        ("Directions 1", "Directions 2"), ("Discussion 2", "Discussion 3"), ("Eating 1", "Eating"),
+        ("Greeting 1", "Greeting 2"), ("Phoning 1", "Phoning"), ("Posing 1", "Posing"), ("Purchases 1", "Purchases"),
+        ("Sitting 1", "Sitting"), ("SittingDown", "SittingDown 1"), ("Smoking 1", "Smoking"), ("Photo", "Photo 2"),
+        ("Waiting 1", "Waiting 2"), ("Walking 1", "Walking"), ("WalkDog 1", "WalkDog"),
+        ("WalkTogether 1", "WalkTogether"),
+    ),
+    6: (
+        ("Directions 1", "Directions"), ("Discussion 1", "Discussion"), ("Eating 1", "Eating 2"),
+        ("Greeting 1", "Greeting"), ("Phoning 1", "Phoning"), ("Posing 2", "Posing"), ("Purchases 1", "Purchases"),
+        ("Sitting 1", "Sitting 2"), ("SittingDown 1", "SittingDown"), ("Smoking 1", "Smoking"), ("Photo", "Photo 1"),
+        ("Waiting 3", "Waiting"), ("Walking 1", "Walking"), ("WalkDog 1", "WalkDog"),
+        ("WalkTogether 1", "WalkTogether"),
+    ),
+    7: (
+        ("Directions 1", "Directions"), ("Discussion 1", "Discussion"), ("Eating 1", "Eating"),
+        ("Greeting 1", "Greeting"), ("Phoning 2", "Phoning"), ("Posing 1", "Posing"), ("Purchases 1", "Purchases"),
+        ("Sitting 1", "Sitting"), ("SittingDown", "SittingDown 1"), ("Smoking 1", "Smoking"), ("Photo", "Photo 1"),
+        ("Waiting 1", "Waiting 2"), ("Walking 1", "Walking 2"), ("WalkDog 1", "WalkDog"),
+        ("WalkTogether 1", "WalkTogether"),
+    ),
+    8: (
+        ("Directions 1", "Directions"), ("Discussion 1", "Discussion"), ("Eating 1", "Eating"),
+        ("Greeting 1", "Greeting"), ("Phoning 1", "Phoning"), ("Posing 1", "Posing"), ("Purchases 1", "Purchases"),
+        ("Sitting 1", "Sitting"), ("SittingDown", "SittingDown 1"), ("Smoking 1", "Smoking"), ("Photo 1", "Photo"),
+        ("Waiting 1", "Waiting"), ("Walking 1", "Walking"), ("WalkDog 1", "WalkDog"),
+        ("WalkTogether 1", "WalkTogether 2"),
+    ),
+    9: (
+        ("Directions 1", "Directions"), ("Discussion 1", "Discussion 2"), ("Eating 1", "Eating"),
+        ("Greeting 1", "Greeting"), ("Phoning 1", "Phoning"), ("Posing 1", "Posing"), ("Purchases 1", "Purchases"),
+        ("Sitting 1", "Sitting"), ("SittingDown", "SittingDown 1"), ("Smoking 1", "Smoking"), ("Photo 1", "Photo"),
+        ("Waiting 1", "Waiting"), ("Walking 1", "Walking"), ("WalkDog 1", "WalkDog"),
+        ("WalkTogether 1", "WalkTogether"),
+    ),
+    11: (
+        ("Directions 1", "Directions"), ("Discussion 1", "Discussion 2"), ("Eating 1", "Eating"),
+        ("Greeting 2", "Greeting"), ("Phoning 3", "Phoning 2"), ("Posing 1", "Posing"), ("Purchases 1", "Purchases"),
+        ("Sitting 1", "Sitting"), ("SittingDown", "SittingDown 1"), ("Smoking 2", "Smoking"), ("Photo 1", "Photo"),
+        ("Waiting 1", "Waiting"), ("Walking 1", "Walking"), ("WalkDog 1", "WalkDog"),
+        ("WalkTogether 1", "WalkTogether"),
+    ),
+}  # fmt: skip
+
+#: Reproduced defects of the real data: (subject, file name) -> what is wrong.
+#: ``"no_camera:<id>"``: that camera's mask file is absent; ``"shifted_gt"``: the pose file is
+#: displaced by :data:`DAMAGE_SHIFT_MM` from the body in the masks over the second half;
+#: ``"short_poses"``: the pose file has fewer frames than the masks (an eighth fewer, at least 1).
+KNOWN_DEFECTS: dict[tuple[int, str], tuple[str, ...]] = {
+    (11, "Directions"): ("no_camera:54138969",),
+    (9, "Greeting"): ("shifted_gt", "short_poses"),
+    (9, "SittingDown 1"): ("shifted_gt",),
+    (9, "Waiting 1"): ("shifted_gt",),
+}
+
+# Studio motion style per action (the studio knows walking, acting, freestyle and rom).
+_WALKING = {"Walking", "WalkingDog", "WalkTogether"}
+_FREESTYLE = {"Posing", "Purchases", "Greeting", "Waiting"}
+
+_MAT_HEADER = (
+    (b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Thu Jan  1 00:00:00 2015 HDF5 schema 1.00 .").ljust(
+        116, b" "
+    )
+    + b"\x00" * 8
+    + b"\x00\x02"
+    + b"IM"
+)
+
+
+def sequence_names(subject: int, actions: Iterable[str] | None = None) -> list[tuple[str, int, str]]:
+    """``(canonical action, sub-action 1 or 2, file name)`` of a subject's trials.
+
+    actions : canonical names or any spelling :func:`deepfuse.skeleton.h36m_action` knows
+    (``"Photo"``, ``"WalkDog"``); None for all 15. Raises ArgumentError for an unknown subject or action.
+    """
+    s = int(subject)
+    if s not in SEQUENCE_NAMES:
+        raise ArgumentError(f"subject: expected one of {list(SEQUENCE_NAMES)}, got {subject!r}")
+    want = list(H36M_ACTIONS)
+    if actions is not None:
+        want = []
+        for a in [actions] if isinstance(actions, str) else actions:
+            canon = h36m_action(a)
+            if canon is None:
+                raise ArgumentError(f"actions: unknown Human3.6M action {a!r}; expected one of {list(H36M_ACTIONS)}")
+            want.append(canon)
+    out = []
+    for action, pair in zip(H36M_ACTIONS, SEQUENCE_NAMES[s]):
+        if action in want:
+            out.extend((action, k + 1, name) for k, name in enumerate(pair))
+    return out
+
+
+def find_calibration_dir(path: str | os.PathLike | None = None) -> Path:
+    """Folder holding the real ``camera-parameters.json`` and ``cameras.h5``: ``path``, else
+    ``$DEEPFUSE_H36M_CALIBRATION``, else ``shared/data/h36m`` beside the repository checkout.
+    Raises FormatError naming the folder when a file is missing."""
+    if path is None:
+        env = os.environ.get("DEEPFUSE_H36M_CALIBRATION")
+        path = env if env else Path(__file__).resolve().parents[3].parent / "shared" / "data" / "h36m"
+    p = Path(path)
+    for name in ("camera-parameters.json", "cameras.h5"):
+        if not (p / name).is_file():
+            raise FormatError(
+                f"no {name} in the calibration folder (pass calibration=<folder with the real Human3.6M "
+                "camera-parameters.json and cameras.h5> or set DEEPFUSE_H36M_CALIBRATION)",
+                p,
+            )
+    return p
+
+
+# --- writers -------------------------------------------------------------------------------------
+def _ref_name(i: int) -> str:
+    """``#refs#`` member names in MATLAB's style: a, b, ..., z, ba, bb, ..."""
+    letters = "abcdefghijklmnopqrstuvwxyz"
+    s = letters[i % 26]
+    i //= 26
+    while i:
+        s = letters[i % 26] + s
+        i //= 26
+    return s
+
+
+def write_mat_masks(path: str | os.PathLike, masks: Iterable[np.ndarray], *, compression: int = 3) -> int:
+    """Write masks as a MATLAB v7.3 ``.mat`` holding the cell array ``Masks`` of N logical H x W
+    masks (see the module docstring); returns N.
+
+    masks : an (N, H, W) array or an iterable of (H, W) arrays (bool, or numbers: foreground > 0),
+    consumed one at a time. Written to a temporary file and renamed.
+    """
+    import h5py
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    ref_dt = h5py.special_dtype(ref=h5py.Reference)
+    refs = []
+    with h5py.File(tmp, "w", userblock_size=512, libver="earliest") as f:
+        refs_group = f.create_group("#refs#")
+        for i, mask in enumerate(masks):
+            m = np.asarray(mask)
+            if m.ndim != 2 or m.size == 0 or (refs and m.T.shape != refs[0][1]):
+                raise ArgumentError(
+                    f"masks[{i}]: expected a non-empty (H, W) array like the first, got shape {m.shape}"
+                )
+            data = np.ascontiguousarray((m > 0).T.astype(np.uint8))  # MATLAB column-major: (W, H)
+            ds = refs_group.create_dataset(
+                _ref_name(i), data=data, chunks=data.shape, compression="gzip", compression_opts=compression
+            )
+            ds.attrs["MATLAB_class"] = np.bytes_("logical")
+            ds.attrs["MATLAB_int_decode"] = np.int32(1)
+            refs.append((ds.ref, data.shape))
+        if not refs:
+            raise ArgumentError("masks: expected at least one mask")
+        table = np.empty((len(refs), 1), dtype=ref_dt)
+        for i, (ref, _) in enumerate(refs):
+            table[i, 0] = ref
+        cell = f.create_dataset("Masks", data=table, dtype=ref_dt)
+        cell.attrs["MATLAB_class"] = np.bytes_("cell")
+    with open(tmp, "r+b") as fh:
+        fh.write(_MAT_HEADER)
+    os.replace(tmp, path)
+    return len(refs)
+
+
+def write_pose_cdf(path: str | os.PathLike, joints: np.ndarray) -> None:
+    """Write (N, 32, 3) world mm joints as a ``D3_Positions`` CDF: zVariable ``Pose``, one record
+    of N x 96 float64 (uncompressed, so no gzip time stamp). Written to a temporary file and renamed."""
+    from cdflib.cdfwrite import CDF
+
+    j = np.asarray(joints, dtype=np.float64)
+    if j.ndim != 3 or j.shape[1:] != (H36M_NUM_JOINTS_RAW, 3) or j.shape[0] < 1:
+        raise ArgumentError(f"joints: expected shape (N, {H36M_NUM_JOINTS_RAW}, 3) with N >= 1, got {j.shape}")
+    path = Path(path)
+    tmp = path.with_name(path.stem + ".tmp.cdf")
+    if tmp.exists():
+        tmp.unlink()
+    n = j.shape[0]
+    w = CDF(tmp, cdf_spec={"Majority": "Row_major", "Encoding": 6, "Checksum": False, "Compressed": 0})
+    try:
+        spec = {
+            "Variable": "Pose",
+            "Var_Type": "zVariable",
+            "Data_Type": CDF.CDF_DOUBLE,
+            "Num_Elements": 1,
+            "Rec_Vary": True,
+            "Dim_Sizes": [n, 3 * H36M_NUM_JOINTS_RAW],
+            "Compress": 0,
+        }
+        w.write_var(spec, var_data=j.reshape(1, n, 3 * H36M_NUM_JOINTS_RAW))
+    finally:
+        w.close()
+    os.replace(tmp, path)
+
+
+# --- lens: undistorted canvas -> distorted full image ---------------------------------------------
+def _undistort_normalized(xd: np.ndarray, yd: np.ndarray, dist: np.ndarray, iters: int = 20):
+    """Invert the ``"h36m"`` distortion (k1, k2, k3, p1, p2) by fixed-point iteration: the
+    undistorted normalized coordinates (x, y) whose distortion is (xd, yd)."""
+    k1, k2, k3, p1, p2 = (float(v) for v in dist)
+    x, y = xd.copy(), yd.copy()
+    for _ in range(iters):
+        r2 = x * x + y * y
+        scale = 1.0 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2 + p1 * y + p2 * x
+        x = (xd - p2 * r2) / scale
+        y = (yd - p1 * r2) / scale
+    return x, y
+
+
+def _undistorted_pixels(camera: Camera, step: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Undistorted normalized coordinates (H, W) of every pixel centre of ``camera``: exact on a
+    grid every ``step`` pixels, linearly interpolated between
+    (the distortion field is smooth: the error is below 0.01 px)."""
+    from scipy.ndimage import map_coordinates
+
+    K = camera.K
+    w, h = camera.image_size
+    gu = np.arange(0, w + 2 * step, step, dtype=np.float64)  # uniform, one node past the last pixel
+    gv = np.arange(0, h + 2 * step, step, dtype=np.float64)
+    v, u = np.meshgrid(gv, gu, indexing="ij")
+    yd = (v - K[1, 2]) / K[1, 1]
+    xd = (u - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+    x, y = _undistort_normalized(xd, yd, camera.dist) if camera.dist_model == "h36m" else (xd, yd)
+    coords = np.stack(np.meshgrid(np.arange(h) / step, np.arange(w) / step, indexing="ij"))
+    return (
+        map_coordinates(x, coords, order=1),
+        map_coordinates(y, coords, order=1),
+    )
+
+
+class LensMap:
+    """Rendering through a real Human3.6M camera: an undistorted pinhole *canvas* camera at
+    ``scale`` times the focal length, and for every pixel of the real (H, W) image the flat index
+    of the canvas pixel it shows (nearest neighbour).
+
+    camera : a Human3.6M :class:`~deepfuse.Camera` (``"h36m"`` or ``"none"`` model);
+    canvas_size : (W_c, H_c), or None for the smallest canvas holding the whole image.
+    Attributes: ``canvas`` (the pinhole Camera), ``index`` ((H, W) int64 into the flat canvas).
+    """
+
+    def __init__(self, camera: Camera, scale: float, canvas_size: tuple[int, int] | None = None):
+        self.camera, self.scale = camera, float(scale)
+        K = camera.K
+        x, y = _undistorted_pixels(camera)
+        s = self.scale
+        uc = s * (K[0, 0] * x + K[0, 1] * y + K[0, 2] + 0.5) - 0.5
+        vc = s * (K[1, 1] * y + K[1, 2] + 0.5) - 0.5
+        ox, oy = math.floor(float(uc.min())), math.floor(float(vc.min()))
+        need = (int(math.ceil(float(uc.max()))) - ox + 1, int(math.ceil(float(vc.max()))) - oy + 1)
+        self.canvas_size = need if canvas_size is None else (int(canvas_size[0]), int(canvas_size[1]))
+        if self.canvas_size[0] < need[0] or self.canvas_size[1] < need[1]:
+            raise ArgumentError(f"canvas_size: {self.canvas_size} is smaller than the {need} the image needs")
+        Kc = np.array(
+            [
+                [s * K[0, 0], s * K[0, 1], s * (K[0, 2] + 0.5) - 0.5 - ox],
+                [0.0, s * K[1, 1], s * (K[1, 2] + 0.5) - 0.5 - oy],
+                [0, 0, 1],
+            ]
+        )
+        self.canvas = Camera(Kc, camera.R, camera.t, image_size=self.canvas_size, name=camera.name)
+        cu = np.clip(np.floor(uc - ox + 0.5).astype(np.int64), 0, self.canvas_size[0] - 1)
+        cv = np.clip(np.floor(vc - oy + 0.5).astype(np.int64), 0, self.canvas_size[1] - 1)
+        self.index = cv * self.canvas_size[0] + cu
+
+    def with_pose(self, camera: Camera) -> Camera:
+        """The canvas camera with ``camera``'s extrinsics (same intrinsics as this map's)."""
+        return Camera(self.canvas.K, camera.R, camera.t, image_size=self.canvas_size, name=camera.name)
+
+    def apply(self, canvas_images: np.ndarray) -> np.ndarray:
+        """(F, H_c, W_c) canvas images -> (F, H, W) images of the real camera."""
+        flat = np.asarray(canvas_images).reshape(canvas_images.shape[0], -1)
+        return flat[:, self.index]
+
+
+_LENS_CACHE: dict[tuple, LensMap] = {}
+
+
+def _lens_map(camera: Camera, scale: float) -> LensMap:
+    """:class:`LensMap` of a camera's intrinsics (cached: they are the same for every subject)."""
+    key = (camera.K.tobytes(), camera.dist.tobytes(), camera.dist_model, camera.image_size, float(scale))
+    if key not in _LENS_CACHE:
+        if len(_LENS_CACHE) >= 16:
+            _LENS_CACHE.clear()
+        _LENS_CACHE[key] = LensMap(camera, scale)
+    return _LENS_CACHE[key]
+
+
+# --- motion ----------------------------------------------------------------------------------------
+def _capture_centre(cameras: Sequence[Camera]) -> np.ndarray:
+    """(2,) world xy (mm) of the point closest to every camera's optical axis."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for c in cameras:
+        d = c.R[2]
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ c.center
+    return np.linalg.solve(A, b)[:2]
+
+
+def _seq_rng(seed: int, subject: int, name: str, stream: int) -> np.random.Generator:
+    return np.random.default_rng(
+        np.random.SeedSequence([int(seed), 0x48364D, int(subject), _body.name_hash(name), stream])
+    )
+
+
+def _resample(arr: np.ndarray, n: int) -> np.ndarray:
+    """(M, ...) at the studio's 60 Hz -> (n, ...) at 50 Hz, linear interpolation in time."""
+    t = np.arange(n) * (_motion.FPS / FPS)
+    i0 = np.minimum(np.floor(t).astype(np.int64), arr.shape[0] - 1)
+    i1 = np.minimum(i0 + 1, arr.shape[0] - 1)
+    w = (t - i0).reshape((n,) + (1,) * (arr.ndim - 1))
+    return (1.0 - w) * arr[i0] + w * arr[i1]
+
+
+def _clip(subject: _body.Subject, action: str, sub: int, name: str, n: int, seed: int, centre: np.ndarray):
+    """One trial's body: ``(joints (n, 32, 3), capsule ends a, b (n, C, 3), radii (C, 2))``, world mm,
+    50 Hz, the Hips' mean xy on ``centre``."""
+    style = "walking" if action in _WALKING else ("freestyle" if action in _FREESTYLE else "acting")
+    m = int(math.ceil((n - 1) * _motion.FPS / FPS)) + 1
+    mo = _motion.generate_motion(subject, f"{style}{sub}", m, _seq_rng(seed, subject.index, name, 0))
+    j32 = h36m_from_studio(mo.positions, mo.rotations, subject.scale)
+    a, b, r = _body.capsules(subject, mo.positions, mo.rotations)
+    j32, a, b = (_resample(x, n) for x in (j32, a, b))
+    shift = np.zeros(3)
+    shift[:2] = centre - j32[:, 0, :2].mean(axis=0)
+    return j32 + shift, a + shift, b + shift, r
+
+
+# --- the archive -----------------------------------------------------------------------------------
+def _render_masks(lens: LensMap, cam: Camera, a, b, r, rng, noise: MatteNoise, chunk: int = 8):
+    """Yield the (H, W) masks of one camera of one trial, rendered ``chunk`` frames at a time."""
+    canvas = lens.with_pose(cam)
+    # the studio's noise sizes are in 1920-wide pixels; the canvas is scale * 1000 wide
+    ren = MatteRenderer([canvas], rng, noise, render_scale=lens.scale * cam.width / 1920.0)
+    for s in range(0, a.shape[0], chunk):
+        imgs = ren.render(a[s : s + chunk], b[s : s + chunk], r, frame0=s)[:, 0]
+        yield from lens.apply(imgs)
+
+
+def _write_sequence(out: Path, job: dict, cams: dict[str, Camera], lenses: dict[str, LensMap], ctx: dict) -> dict:
+    """Write one trial's pose file and mask files; returns its truth record."""
+    s, name, n = job["subject"], job["name"], ctx["frames"]
+    subj = ctx["bodies"][s]
+    j32, a, b, r = _clip(subj, job["action"], job["subaction"], name, n, ctx["seed"], ctx["centres"][s])
+    defects = KNOWN_DEFECTS.get((s, name), ())
+    pose = j32.copy()
+    shifted_from = None
+    if "shifted_gt" in defects:
+        shifted_from = n // 2
+        pose[shifted_from:, :, :2] += np.asarray(DAMAGE_SHIFT_MM)
+    if "short_poses" in defects:
+        pose = pose[: n - max(1, n // 8)]
+    sdir = out / f"S{s}"
+    write_pose_cdf(sdir / "MyPoseFeatures" / "D3_Positions" / f"{name}.cdf", pose)
+    written = []
+    for k, cid in enumerate(CAMERA_IDS):
+        if f"no_camera:{cid}" in defects:
+            continue
+        rng = _seq_rng(ctx["seed"], s, name, 1 + k)
+        masks = _render_masks(lenses[cid], cams[cid], a, b, r, rng, ctx["noise"])
+        write_mat_masks(sdir / "MySegmentsMat" / "ground_truth_bs" / f"{name}.{cid}.mat", masks)
+        written.append(cid)
+    return {
+        "subject": s,
+        "name": name,
+        "action": job["action"],
+        "subaction": job["subaction"],
+        "mask_frames": n,
+        "pose_frames": int(pose.shape[0]),
+        "cameras": written,
+        "defects": list(defects),
+        "shifted_from_frame": shifted_from,
+        "shift_mm": list(DAMAGE_SHIFT_MM) if shifted_from is not None else None,
+    }
+
+
+def _copy_calibration(src: Path, out: Path) -> None:
+    for p in sorted(src.iterdir()):
+        if p.name in ("camera-parameters.json", "cameras.h5") or p.name.startswith("LICENSE"):
+            shutil.copyfile(p, out / p.name)
+
+
+def generate_h36m(
+    out_dir: str | os.PathLike,
+    *,
+    subjects: Sequence[int] = SUBJECTS,
+    actions: Iterable[str] | None = None,
+    frames: int = 8,
+    seed: int = 0,
+    render_scale: float = 0.5,
+    noise: MatteNoise | None = DEFAULT_NOISE,
+    calibration: str | os.PathLike | None = None,
+    progress: bool = True,
+) -> Path:
+    """Write a synthetic Human3.6M archive (see the module docstring) and return its root.
+
+    out_dir : folder to write into (created; files of the same names are replaced).
+    subjects : subset of S1, S5-S9, S11 as ints. actions : canonical action names or file
+        spellings (``"Photo"``), None for all 15; both sub-actions of each are written.
+    frames : mask frames per trial at 50 Hz (>= 2); pose files have as many, except the
+        defects of :data:`KNOWN_DEFECTS`.
+    seed : every body, motion and noise field derives from it; same arguments -> same bytes.
+    render_scale : canvas resolution relative to the real focal length (1.0 renders at full
+        resolution; the masks are always written at the real 1000 x 1002 / 1000 x 1000).
+    noise : matte noise, None for clean masks. calibration : folder of the real calibration
+        files (:func:`find_calibration_dir`). progress : one line per subject on stderr.
+    """
+    from ..data.h36m import load_cameras
+
+    subs = sorted({int(s) for s in subjects})
+    bad = [s for s in subs if s not in SEQUENCE_NAMES]
+    if bad or not subs:
+        raise ArgumentError(f"subjects: expected some of {list(SUBJECTS)}, got {list(subjects)!r}")
+    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 2:
+        raise ArgumentError(f"frames: expected an integer >= 2, got {frames!r}")
+    rs = float(render_scale)
+    if not (0.05 <= rs <= 1.0):
+        raise ArgumentError(f"render_scale: expected a number in [0.05, 1], got {render_scale!r}")
+    jobs = [
+        {"subject": s, "action": a, "subaction": k, "name": name}
+        for s in subs
+        for a, k, name in sequence_names(s, actions)
+    ]
+    src = find_calibration_dir(calibration)
+    calib = load_cameras(src / "camera-parameters.json", subs)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _copy_calibration(src, out)
+    lenses = {cid: _lens_map(calib[subs[0]][cid], rs) for cid in CAMERA_IDS}  # intrinsics are per camera
+    ctx = {
+        "frames": int(frames),
+        "seed": int(seed),
+        "noise": noise if noise is not None else MatteNoise.none(),
+        "bodies": _body.make_subjects(seed, subs),
+        "centres": {s: _capture_centre(list(calib[s].values())) for s in subs},
+    }
+    for s in subs:
+        for sub in ("MyPoseFeatures/D3_Positions", "MySegmentsMat/ground_truth_bs"):
+            (out / f"S{s}" / sub).mkdir(parents=True, exist_ok=True)
+    records = []
+    for s in subs:
+        t0 = time.perf_counter()
+        mine = [j for j in jobs if j["subject"] == s]
+        records.extend(_write_sequence(out, j, calib[s], lenses, ctx) for j in mine)
+        if progress:
+            print(
+                f"h36m synth: S{s}: {len(mine)} trials x {frames} frames in {time.perf_counter() - t0:.1f} s",
+                file=sys.stderr,
+            )
+    truth = {
+        "seed": int(seed),
+        "frames": int(frames),
+        "fps": FPS,
+        "render_scale": rs,
+        "noise": ctx["noise"].to_dict(),
+        "subjects": {f"S{s}": ctx["bodies"][s].to_dict() for s in subs},
+        "capture_centre_mm": {f"S{s}": [round(float(v), 3) for v in ctx["centres"][s]] for s in subs},
+        "sequences": records,
+    }
+    (out / TRUTH_FILE).parent.mkdir(parents=True, exist_ok=True)
+    (out / TRUTH_FILE).write_text(json.dumps(truth, indent=1, sort_keys=True) + "\n")
+    return out
