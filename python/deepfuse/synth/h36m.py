@@ -76,6 +76,7 @@ __all__ = [
     "generate_h36m",
     "sequence_names",
     "write_mat_masks",
+    "MatMaskWriter",
     "write_pose_cdf",
     "find_calibration_dir",
     "LensMap",
@@ -232,45 +233,74 @@ def _ref_name(i: int) -> str:
     return s
 
 
-def write_mat_masks(path: str | os.PathLike, masks: Iterable[np.ndarray], *, compression: int = 3) -> int:
-    """Write masks as a MATLAB v7.3 ``.mat`` holding the cell array ``Masks`` of N logical H x W
-    masks (see the module docstring); returns N.
+class MatMaskWriter:
+    """Incremental writer of a MATLAB v7.3 ``.mat`` holding the cell array ``Masks`` of N logical
+    H x W masks (see the module docstring): :meth:`add` one (H, W) mask at a time (bool, or
+    numbers: foreground > 0), then :meth:`close`. Written to a temporary file and renamed on
+    close; :meth:`abort` deletes it."""
 
-    masks : an (N, H, W) array or an iterable of (H, W) arrays (bool, or numbers: foreground > 0),
-    consumed one at a time. Written to a temporary file and renamed.
-    """
-    import h5py
+    def __init__(self, path: str | os.PathLike, *, compression: int = 3):
+        import h5py
 
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    ref_dt = h5py.special_dtype(ref=h5py.Reference)
-    refs = []
-    with h5py.File(tmp, "w", userblock_size=512, libver="earliest") as f:
-        refs_group = f.create_group("#refs#")
-        for i, mask in enumerate(masks):
-            m = np.asarray(mask)
-            if m.ndim != 2 or m.size == 0 or (refs and m.T.shape != refs[0][1]):
-                raise ArgumentError(
-                    f"masks[{i}]: expected a non-empty (H, W) array like the first, got shape {m.shape}"
-                )
-            data = np.ascontiguousarray((m > 0).T.astype(np.uint8))  # MATLAB column-major: (W, H)
-            ds = refs_group.create_dataset(
-                _ref_name(i), data=data, chunks=data.shape, compression="gzip", compression_opts=compression
-            )
-            ds.attrs["MATLAB_class"] = np.bytes_("logical")
-            ds.attrs["MATLAB_int_decode"] = np.int32(1)
-            refs.append((ds.ref, data.shape))
-        if not refs:
+        self.path = Path(path)
+        self._tmp = self.path.with_name(self.path.name + ".tmp")
+        self._f = h5py.File(self._tmp, "w", userblock_size=512, libver="earliest")
+        self._group = self._f.create_group("#refs#")
+        self._refs: list = []
+        self._shape: tuple[int, int] | None = None
+        self.compression = int(compression)
+
+    def add(self, mask: np.ndarray) -> None:
+        m = np.asarray(mask)
+        i = len(self._refs)
+        if m.ndim != 2 or m.size == 0 or (self._shape is not None and m.shape != self._shape):
+            raise ArgumentError(f"masks[{i}]: expected a non-empty (H, W) array like the first, got shape {m.shape}")
+        self._shape = m.shape
+        data = np.ascontiguousarray((m > 0).T.astype(np.uint8))  # MATLAB column-major: (W, H)
+        ds = self._group.create_dataset(
+            _ref_name(i), data=data, chunks=data.shape, compression="gzip", compression_opts=self.compression
+        )
+        ds.attrs["MATLAB_class"] = np.bytes_("logical")
+        ds.attrs["MATLAB_int_decode"] = np.int32(1)
+        self._refs.append(ds.ref)
+
+    def close(self) -> int:
+        """Finish the file; returns the number of masks N."""
+        import h5py
+
+        if not self._refs:
+            self.abort()
             raise ArgumentError("masks: expected at least one mask")
-        table = np.empty((len(refs), 1), dtype=ref_dt)
-        for i, (ref, _) in enumerate(refs):
+        ref_dt = h5py.special_dtype(ref=h5py.Reference)
+        table = np.empty((len(self._refs), 1), dtype=ref_dt)
+        for i, ref in enumerate(self._refs):
             table[i, 0] = ref
-        cell = f.create_dataset("Masks", data=table, dtype=ref_dt)
+        cell = self._f.create_dataset("Masks", data=table, dtype=ref_dt)
         cell.attrs["MATLAB_class"] = np.bytes_("cell")
-    with open(tmp, "r+b") as fh:
-        fh.write(_MAT_HEADER)
-    os.replace(tmp, path)
-    return len(refs)
+        self._f.close()
+        with open(self._tmp, "r+b") as fh:
+            fh.write(_MAT_HEADER)
+        os.replace(self._tmp, self.path)
+        return len(self._refs)
+
+    def abort(self) -> None:
+        self._f.close()
+        self._tmp.unlink(missing_ok=True)
+
+
+def write_mat_masks(path: str | os.PathLike, masks: Iterable[np.ndarray], *, compression: int = 3) -> int:
+    """Write masks as a MATLAB v7.3 ``.mat`` (:class:`MatMaskWriter`); returns N.
+
+    masks : an (N, H, W) array or an iterable of (H, W) arrays (bool, or numbers: foreground > 0).
+    """
+    w = MatMaskWriter(path, compression=compression)
+    try:
+        for m in masks:
+            w.add(m)
+    except BaseException:
+        w.abort()
+        raise
+    return w.close()
 
 
 def write_pose_cdf(path: str | os.PathLike, joints: np.ndarray) -> None:
@@ -338,6 +368,24 @@ def _undistorted_pixels(camera: Camera, step: int = 8) -> tuple[np.ndarray, np.n
     )
 
 
+def _canvas_need(camera: Camera, scale: float) -> tuple[int, int]:
+    """(W_c, H_c) of the smallest canvas at ``scale`` holding the whole undistorted image (from its
+    border pixels), plus a 2-pixel margin."""
+    K = camera.K
+    w, h = camera.image_size
+    u = np.concatenate([np.arange(w), np.arange(w), np.zeros(h), np.full(h, w - 1)]).astype(np.float64)
+    v = np.concatenate([np.zeros(w), np.full(w, h - 1), np.arange(h), np.arange(h)]).astype(np.float64)
+    yd = (v - K[1, 2]) / K[1, 1]
+    xd = (u - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+    x, y = _undistort_normalized(xd, yd, camera.dist) if camera.dist_model == "h36m" else (xd, yd)
+    uc = scale * (K[0, 0] * x + K[0, 1] * y + K[0, 2] + 0.5) - 0.5
+    vc = scale * (K[1, 1] * y + K[1, 2] + 0.5) - 0.5
+    return (
+        math.ceil(float(uc.max())) - math.floor(float(uc.min())) + 3,
+        math.ceil(float(vc.max())) - math.floor(float(vc.min())) + 3,
+    )
+
+
 class LensMap:
     """Rendering through a real Human3.6M camera: an undistorted pinhole *canvas* camera at
     ``scale`` times the focal length, and for every pixel of the real (H, W) image the flat index
@@ -385,14 +433,19 @@ class LensMap:
 _LENS_CACHE: dict[tuple, LensMap] = {}
 
 
-def _lens_map(camera: Camera, scale: float) -> LensMap:
-    """:class:`LensMap` of a camera's intrinsics (cached: they are the same for every subject)."""
-    key = (camera.K.tobytes(), camera.dist.tobytes(), camera.dist_model, camera.image_size, float(scale))
-    if key not in _LENS_CACHE:
-        if len(_LENS_CACHE) >= 16:
-            _LENS_CACHE.clear()
-        _LENS_CACHE[key] = LensMap(camera, scale)
-    return _LENS_CACHE[key]
+def _lens_maps(cameras: dict[str, Camera], scale: float) -> dict[str, LensMap]:
+    """:class:`LensMap` of each camera's intrinsics, all with one common canvas size (so a single
+    renderer draws every view); cached: the intrinsics are the same for every subject."""
+    size = tuple(max(_canvas_need(c, scale)[i] for c in cameras.values()) for i in (0, 1))
+    out = {}
+    for cid, cam in cameras.items():
+        key = (cam.K.tobytes(), cam.dist.tobytes(), cam.dist_model, cam.image_size, float(scale), size)
+        if key not in _LENS_CACHE:
+            if len(_LENS_CACHE) >= 16:
+                _LENS_CACHE.clear()
+            _LENS_CACHE[key] = LensMap(cam, scale, size)
+        out[cid] = _LENS_CACHE[key]
+    return out
 
 
 # --- motion ----------------------------------------------------------------------------------------
@@ -438,14 +491,16 @@ def _clip(subject: _body.Subject, action: str, sub: int, name: str, n: int, seed
 
 
 # --- the archive -----------------------------------------------------------------------------------
-def _render_masks(lens: LensMap, cam: Camera, a, b, r, rng, noise: MatteNoise, chunk: int = 8):
-    """Yield the (H, W) masks of one camera of one trial, rendered ``chunk`` frames at a time."""
-    canvas = lens.with_pose(cam)
+def _render_views(lenses: list[LensMap], cams: list[Camera], a, b, r, rng, noise: MatteNoise, chunk: int = 8):
+    """Yield, frame by frame, the K (H_k, W_k) masks of one trial seen by ``cams``."""
+    canvases = [lens.with_pose(cam) for lens, cam in zip(lenses, cams)]
     # the studio's noise sizes are in 1920-wide pixels; the canvas is scale * 1000 wide
-    ren = MatteRenderer([canvas], rng, noise, render_scale=lens.scale * cam.width / 1920.0)
+    ren = MatteRenderer(canvases, rng, noise, render_scale=lenses[0].scale * cams[0].width / 1920.0)
     for s in range(0, a.shape[0], chunk):
-        imgs = ren.render(a[s : s + chunk], b[s : s + chunk], r, frame0=s)[:, 0]
-        yield from lens.apply(imgs)
+        imgs = ren.render(a[s : s + chunk], b[s : s + chunk], r, frame0=s)  # (F, K, H_c, W_c)
+        views = [lens.apply(imgs[:, k]) for k, lens in enumerate(lenses)]
+        for f in range(imgs.shape[0]):
+            yield [v[f] for v in views]
 
 
 def _write_sequence(out: Path, job: dict, cams: dict[str, Camera], lenses: dict[str, LensMap], ctx: dict) -> dict:
@@ -463,14 +518,21 @@ def _write_sequence(out: Path, job: dict, cams: dict[str, Camera], lenses: dict[
         pose = pose[: n - max(1, n // 8)]
     sdir = out / f"S{s}"
     write_pose_cdf(sdir / "MyPoseFeatures" / "D3_Positions" / f"{name}.cdf", pose)
-    written = []
-    for k, cid in enumerate(CAMERA_IDS):
-        if f"no_camera:{cid}" in defects:
-            continue
-        rng = _seq_rng(ctx["seed"], s, name, 1 + k)
-        masks = _render_masks(lenses[cid], cams[cid], a, b, r, rng, ctx["noise"])
-        write_mat_masks(sdir / "MySegmentsMat" / "ground_truth_bs" / f"{name}.{cid}.mat", masks)
-        written.append(cid)
+    written = [cid for cid in CAMERA_IDS if f"no_camera:{cid}" not in defects]
+    mdir = sdir / "MySegmentsMat" / "ground_truth_bs"
+    writers = [MatMaskWriter(mdir / f"{name}.{cid}.mat") for cid in written]
+    try:
+        rng = _seq_rng(ctx["seed"], s, name, 1)
+        views = _render_views([lenses[c] for c in written], [cams[c] for c in written], a, b, r, rng, ctx["noise"])
+        for masks in views:
+            for w, m in zip(writers, masks):
+                w.add(m)
+    except BaseException:
+        for w in writers:
+            w.abort()
+        raise
+    for w in writers:
+        w.close()
     return {
         "subject": s,
         "name": name,
@@ -537,7 +599,7 @@ def generate_h36m(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _copy_calibration(src, out)
-    lenses = {cid: _lens_map(calib[subs[0]][cid], rs) for cid in CAMERA_IDS}  # intrinsics are per camera
+    lenses = _lens_maps(calib[subs[0]], rs)  # the intrinsics are per camera, not per subject
     ctx = {
         "frames": int(frames),
         "seed": int(seed),
