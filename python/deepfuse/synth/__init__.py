@@ -16,6 +16,7 @@ Example::
 from __future__ import annotations
 
 from .body import Subject, capsules, forward_kinematics, make_subjects
+from .h36m import generate_h36m
 from .imus import ImuNoise
 from .motion import FPS, generate_motion
 from .pipeline import (
@@ -33,6 +34,7 @@ from .studio import make_cameras
 
 __all__ = [
     "generate",
+    "generate_h36m",
     "resolve_jobs",
     "make_subjects",
     "make_cameras",

@@ -26,14 +26,21 @@ for S5, ...).
   block with the MATLAB header, a ``Masks`` dataset of HDF5 object references of shape (N, 1)
   (``MATLAB_class`` ``"cell"``), each pointing into ``#refs#`` at a ``uint8`` 0/1 array with
   ``MATLAB_class`` ``"logical"``, stored transposed, i.e. HDF5 shape (W, H), gzip-compressed.
-* Known defects of the real data are reproduced (:data:`KNOWN_DEFECTS`): S11 "Directions"
-  (= Directions-2) has no camera 54138969 file; S9 "Greeting" (= Greeting-2), "SittingDown 1"
-  (= SittingDown-2) and "Waiting 1" (= Waiting-1) have ground truth displaced from the images
-  over part of the clip (publicly reported as shifted 2D/3D ground truth, with errors several
-  times those of the other S9 sequences; the size of the real shift is not published: the
-  archive uses a horizontal shift of :data:`DAMAGE_SHIFT_MM` over the second half), and the pose
-  file of S9 "Greeting" is shorter than its masks (publicly reported: 1447 pose frames against
-  longer videos for s_09_act_05_subact_02).
+* Known defects of the real data are reproduced (:data:`KNOWN_DEFECTS`), as far as they are public:
+
+  - S11 "Directions" (= Directions-2): no camera 54138969 (its video is unusable; preprocessed
+    copies have no frames for it: learnable-triangulation-pytorch issue 114, 3d-pose-baseline
+    issue 34). The archive has no ``Directions.54138969.mat``.
+  - S9 "Greeting" (= Greeting-2), "SittingDown 1" (= SittingDown-2), "Waiting 1" (= Waiting-1):
+    ground truth that does not match the images over parts of the trials (the learnable
+    triangulation paper: "parts of Greeting, SittingDown and Waiting"; MHFormer issue 92: the 2D
+    ground truth of exactly these three files is shifted; learnable-triangulation-pytorch issue
+    63: S9 Greeting MPJPE 76 mm against about 20 mm for the other actions). How large the real
+    shift is, and where it starts, is not published: the archive shifts the pose file's joints by
+    :data:`DAMAGE_SHIFT_MM` horizontally from the middle frame of the trial on.
+  - S9 "Greeting" (s_09_act_05_subact_02): its pose file has fewer frames than the other
+    streams (integral-human-pose issue 31: 1447 pose frames where the authors' data had more).
+    The archive's pose file is an eighth shorter (at least one frame) than its masks.
 
 Everything is byte-identical for the same arguments (no time stamps in any file).
 
@@ -56,8 +63,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ArgumentError, FormatError
+from ..errors import ArgumentError, DeepfuseError, FormatError
 from ..geometry import Camera
+from ..sample import subject_id
 from ..skeleton import H36M_ACTIONS, H36M_NUM_JOINTS_RAW, h36m_action, h36m_from_studio
 from . import body as _body
 from . import motion as _motion
@@ -556,7 +564,7 @@ def _copy_calibration(src: Path, out: Path) -> None:
 def generate_h36m(
     out_dir: str | os.PathLike,
     *,
-    subjects: Sequence[int] = SUBJECTS,
+    subjects: Sequence[int | str] = SUBJECTS,
     actions: Iterable[str] | None = None,
     frames: int = 8,
     seed: int = 0,
@@ -568,7 +576,7 @@ def generate_h36m(
     """Write a synthetic Human3.6M archive (see the module docstring) and return its root.
 
     out_dir : folder to write into (created; files of the same names are replaced).
-    subjects : subset of S1, S5-S9, S11 as ints. actions : canonical action names or file
+    subjects : subset of S1, S5-S9, S11 (``1`` or ``"S1"``). actions : canonical action names or file
         spellings (``"Photo"``), None for all 15; both sub-actions of each are written.
     frames : mask frames per trial at 50 Hz (>= 2); pose files have as many, except the
         defects of :data:`KNOWN_DEFECTS`.
@@ -580,15 +588,7 @@ def generate_h36m(
     """
     from ..data.h36m import load_cameras
 
-    subs = sorted({int(s) for s in subjects})
-    bad = [s for s in subs if s not in SEQUENCE_NAMES]
-    if bad or not subs:
-        raise ArgumentError(f"subjects: expected some of {list(SUBJECTS)}, got {list(subjects)!r}")
-    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 2:
-        raise ArgumentError(f"frames: expected an integer >= 2, got {frames!r}")
-    rs = float(render_scale)
-    if not (0.05 <= rs <= 1.0):
-        raise ArgumentError(f"render_scale: expected a number in [0.05, 1], got {render_scale!r}")
+    subs, n, rs = _check_args(subjects, frames, render_scale)
     jobs = [
         {"subject": s, "action": a, "subaction": k, "name": name}
         for s in subs
@@ -599,37 +599,61 @@ def generate_h36m(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _copy_calibration(src, out)
-    lenses = _lens_maps(calib[subs[0]], rs)  # the intrinsics are per camera, not per subject
     ctx = {
-        "frames": int(frames),
+        "frames": n,
         "seed": int(seed),
+        "render_scale": rs,
         "noise": noise if noise is not None else MatteNoise.none(),
         "bodies": _body.make_subjects(seed, subs),
         "centres": {s: _capture_centre(list(calib[s].values())) for s in subs},
     }
+    lenses = _lens_maps(calib[subs[0]], rs)  # the intrinsics are per camera, not per subject
+    records = []
     for s in subs:
         for sub in ("MyPoseFeatures/D3_Positions", "MySegmentsMat/ground_truth_bs"):
             (out / f"S{s}" / sub).mkdir(parents=True, exist_ok=True)
-    records = []
-    for s in subs:
         t0 = time.perf_counter()
         mine = [j for j in jobs if j["subject"] == s]
         records.extend(_write_sequence(out, j, calib[s], lenses, ctx) for j in mine)
         if progress:
-            print(
-                f"h36m synth: S{s}: {len(mine)} trials x {frames} frames in {time.perf_counter() - t0:.1f} s",
-                file=sys.stderr,
-            )
+            dt = time.perf_counter() - t0
+            print(f"h36m synth: S{s}: {len(mine)} trials x {n} frames in {dt:.1f} s", file=sys.stderr)
+    _write_truth(out, ctx, records)
+    return out
+
+
+def _check_args(subjects: Sequence[int | str], frames: int, render_scale: float) -> tuple[list[int], int, float]:
+    """Validated ``(sorted subject ids, frames, render_scale)`` of :func:`generate_h36m`."""
+    try:
+        subs = sorted({subject_id(s) for s in subjects})
+    except DeepfuseError:
+        subs = []
+    if not subs or any(s not in SEQUENCE_NAMES for s in subs):
+        raise ArgumentError(f"subjects: expected some of {list(SUBJECTS)} (or 'S1', ...), got {list(subjects)!r}")
+    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 2:
+        raise ArgumentError(f"frames: expected an integer >= 2, got {frames!r}")
+    try:
+        rs = float(render_scale)
+    except (TypeError, ValueError):
+        rs = math.nan
+    if not (0.05 <= rs <= 1.0):
+        raise ArgumentError(f"render_scale: expected a number in [0.05, 1], got {render_scale!r}")
+    return subs, int(frames), rs
+
+
+def _write_truth(out: Path, ctx: dict, records: list[dict]) -> None:
+    """The generator's truth (``TRUTH_FILE``): settings, subjects, capture centres, per-trial records."""
+    subs = sorted(ctx["bodies"])
     truth = {
-        "seed": int(seed),
-        "frames": int(frames),
+        "seed": ctx["seed"],
+        "frames": ctx["frames"],
         "fps": FPS,
-        "render_scale": rs,
+        "render_scale": ctx["render_scale"],
         "noise": ctx["noise"].to_dict(),
         "subjects": {f"S{s}": ctx["bodies"][s].to_dict() for s in subs},
         "capture_centre_mm": {f"S{s}": [round(float(v), 3) for v in ctx["centres"][s]] for s in subs},
         "sequences": records,
     }
-    (out / TRUTH_FILE).parent.mkdir(parents=True, exist_ok=True)
-    (out / TRUTH_FILE).write_text(json.dumps(truth, indent=1, sort_keys=True) + "\n")
-    return out
+    path = out / TRUTH_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(truth, indent=1, sort_keys=True) + "\n")
