@@ -12,6 +12,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
 from deepfuse.data.h36m import H36M, MatMattes, load_poses
 from deepfuse.errors import ArgumentError, FormatError
@@ -208,6 +211,23 @@ def test_independent_writers_read_back_identically(tmp_path):
     # float32 poses (cdflib CDF_FLOAT) read back as the same numbers
     _cdflib_pose(tmp_path / "f32.cdf", joints, CDF.CDF_FLOAT)
     np.testing.assert_array_equal(load_poses(tmp_path / "f32.cdf"), joints.astype(np.float32).astype(np.float64))
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    masks=hnp.arrays(np.bool_, st.tuples(st.integers(1, 4), st.integers(1, 9), st.integers(1, 9))),
+    level=st.integers(0, 9),
+)
+def test_mat_writer_round_trips_through_h5py(tmp_path_factory, masks, level):
+    path = tmp_path_factory.mktemp("mat") / "x.mat"
+    assert sh.write_mat_masks(path, masks, compression=level) == masks.shape[0]
+    with h5py.File(path, "r") as f:  # read back the MATLAB way: dereference, transpose
+        cell = f["Masks"]
+        assert cell.shape == (masks.shape[0], 1)
+        got = np.stack([f[cell[i, 0]][()].T for i in range(masks.shape[0])])
+    np.testing.assert_array_equal(got, masks.astype(np.uint8))
+    with MatMattes(path) as src:
+        np.testing.assert_array_equal(np.stack(list(src)), masks.astype(np.uint8) * 255)
 
 
 # --- geometry: poses inside the masks ----------------------------------------------------------------
