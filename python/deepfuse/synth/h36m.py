@@ -15,7 +15,9 @@ for S5, ...).
 * Bodies and motion come from the synthetic studio (:mod:`deepfuse.synth.body`,
   :mod:`deepfuse.synth.motion`, 60 Hz) resampled to Human3.6M's 50 Hz by linear interpolation,
   centred on the point the four cameras look at, and mapped onto the 32-joint Human3.6M skeleton
-  by :func:`deepfuse.skeleton.h36m_from_studio`.
+  by :func:`deepfuse.skeleton.h36m_from_studio`. The studio's motion styles stand in for the
+  actions (walking for Walking / WalkingDog / WalkTogether, freestyle for Posing, Purchases,
+  Greeting, Waiting, acting for the rest); there is no chair, so Sitting is not sitting.
 * Mattes are rendered through the subject's real cameras, lens distortion included: the capsule
   body is rendered on an undistorted pinhole canvas at ``render_scale`` times the real focal
   length, then every pixel of the full 1000 x 1002 / 1000 x 1000 image looks up its undistorted
