@@ -5,6 +5,24 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 
+__all__ = [
+    "mcv_batch",
+    "pvh",
+    "bone_cylinders",
+    "project_points",
+    "quat_multiply",
+    "quat_conjugate",
+    "quat_normalize",
+    "quat_rotate",
+    "quat_to_matrix",
+    "quat_from_matrix",
+    "default_num_threads",
+    "supported_kernels",
+    "selected_kernel",
+    "_panic_for_tests",
+    "__version__",
+]
+
 __version__: str
 
 def mcv_batch(
@@ -49,4 +67,14 @@ def quat_rotate(
 ) -> npt.NDArray[np.float64]: ...
 def quat_to_matrix(q: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]: ...
 def quat_from_matrix(m: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]: ...
-def default_num_threads() -> int: ...
+def default_num_threads() -> int:
+    """Worker count of a call with num_threads=None (DEEPFUSE_NUM_THREADS, else the cores)."""
+
+def supported_kernels() -> list[str]:
+    """Kernel variants this CPU runs, narrowest first: "baseline", then "avx2", "avx512"."""
+
+def selected_kernel() -> str:
+    """The variant a call made now runs (DEEPFUSE_KERNEL, else the widest supported)."""
+
+def _panic_for_tests(num_threads: int | None = None) -> None:
+    """Panic inside the pool; raises deepfuse.errors.InternalError (for the tests)."""

@@ -2,8 +2,11 @@
 
 Every parallel function takes ``num_threads=None``. ``None`` means the process default: the
 value given to :func:`set_num_threads`, else the ``DEEPFUSE_NUM_THREADS`` environment variable,
-else the number of cores. The Rust core keeps one worker pool per (process, size) and rebuilds
-it in a forked child, so DataLoader workers are safe.
+else the number of cores (an ``DEEPFUSE_NUM_THREADS`` that is not an integer in 1..1024 raises
+:class:`~deepfuse.errors.ArgumentError` naming the variable). Each call borrows a worker pool of
+its size that no concurrent call shares (two Python threads at ``num_threads=1`` run on two
+cores); pools are reused between calls and rebuilt in a forked child, so DataLoader workers are
+safe.
 """
 
 from __future__ import annotations
@@ -20,7 +23,10 @@ def set_num_threads(n: int | None) -> None:
 
 
 def get_num_threads() -> int:
-    """The worker count a call with ``num_threads=None`` uses."""
+    """The worker count a call with ``num_threads=None`` uses.
+
+    Raises :class:`~deepfuse.errors.ArgumentError` if ``DEEPFUSE_NUM_THREADS`` is invalid.
+    """
     from . import _ext
 
     return _default if _default is not None else int(_ext.default_num_threads())

@@ -3,7 +3,9 @@
 Every error the library raises on bad input is a subclass of :class:`DeepfuseError` and also of
 the matching builtin (``ValueError`` or ``TypeError``), so ``except ValueError`` keeps working.
 The Rust core raises these same classes (looked up here by name), so a caller never sees a raw
-Rust error or a panic.
+Rust error or a panic: an output too large for memory raises :class:`AllocationError` (a
+``MemoryError``), a panic inside the core :class:`InternalError` (a ``RuntimeError``), and Ctrl-C
+during a long kernel call the usual ``KeyboardInterrupt``.
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ __all__ = [
     "GridError",
     "ArgumentError",
     "FormatError",
+    "AllocationError",
+    "InternalError",
 ]
 
 
@@ -66,3 +70,13 @@ class FormatError(DeepfuseError, ValueError):
         super().__init__(where + message)
         self.path = path
         self.line = line
+
+
+class AllocationError(DeepfuseError, MemoryError):
+    """An output buffer does not fit in memory. The message gives the requested size in bytes
+    (and the memory available, where the system reports it)."""
+
+
+class InternalError(DeepfuseError, RuntimeError):
+    """The Rust core failed in a way valid or invalid input never should (a panic: a bug in
+    deepfuse), or its worker threads could not be started."""

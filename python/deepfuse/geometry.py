@@ -151,11 +151,13 @@ class Camera:
         :meth:`pixels` for the visible-pixel lookup.
         """
         from . import _ext
+        from ._threads import resolve
 
+        threads = resolve(num_threads)
         pts = as_float_array(points, "points")
         check_last_dim(pts, 3, "points")
         flat = pts.reshape(-1, 3)
-        uv = _ext.project_points(self.packed(), flat, num_threads)
+        uv = _ext.project_points(self.packed(), flat, threads)
         return uv.reshape(pts.shape[:-1] + (2,))
 
     def pixels(self, points: Any) -> tuple[np.ndarray, np.ndarray]:

@@ -5,8 +5,42 @@
 use nalgebra::Vector3;
 use rayon::prelude::*;
 
+use crate::alloc::try_zeroed;
 use crate::error::{check_finite, Error, Result};
-use crate::grid::Grid;
+use crate::exec::{isa_variants, Exec};
+use crate::grid::{Affine, Grid};
+
+/// One bone as the kernel sees it: start `a` (mm), unit direction `d`, squared radius `r2`, and
+/// segment length `lmax` (infinite for a half-line).
+#[derive(Clone, Copy)]
+struct Ray {
+    a: Vector3<f64>,
+    d: Vector3<f64>,
+    r2: f64,
+    lmax: f64,
+}
+
+/// One bone's `R x R` slice (fixed `i`) of a grid of `r` voxels a side.
+#[inline(always)]
+fn bone_slice(chunk: &mut [u8], i: usize, r: usize, aff: &Affine, ray: &Ray) {
+    let Ray { a, d, r2, lmax } = *ray;
+    let (dx, dy, dz) = (d.x, d.y, d.z);
+    let (sx, sy, sz) = (aff.ez.x, aff.ez.y, aff.ez.z);
+    for j in 0..r {
+        let row = aff.origin + aff.ex * i as f64 + aff.ey * j as f64 - a;
+        let (rx, ry, rz) = (row.x, row.y, row.z);
+        // Plain scalar arithmetic (no branches) so the loop vectorises.
+        for (k, o) in chunk[j * r..(j + 1) * r].iter_mut().enumerate() {
+            let kf = k as f64;
+            let (wx, wy, wz) = (rx + sx * kf, ry + sy * kf, rz + sz * kf);
+            let t = (wx * dx + wy * dy + wz * dz).max(0.0).min(lmax);
+            let (qx, qy, qz) = (wx - dx * t, wy - dy * t, wz - dz * t);
+            *o = (qx * qx + qy * qy + qz * qz <= r2) as u8;
+        }
+    }
+}
+
+isa_variants!(fn bone_slice_for(chunk: &mut [u8], i: usize, r: usize, aff: &Affine, ray: &Ray) => bone_slice);
 
 /// Volumes for `m` bones: `starts` and `directions` are `(m, 3)` row-major (directions need
 /// not be unit length but must be non-zero). Result `(m, R, R, R)`.
@@ -16,6 +50,18 @@ pub fn bone_cylinders(
     grid: &Grid,
     radius: f64,
     max_length: Option<f64>,
+) -> Result<Vec<u8>> {
+    bone_cylinders_with(starts, directions, grid, radius, max_length, &Exec::from_env()?)
+}
+
+/// [`bone_cylinders`] with an explicit kernel variant and cancel flag.
+pub fn bone_cylinders_with(
+    starts: &[f64],
+    directions: &[f64],
+    grid: &Grid,
+    radius: f64,
+    max_length: Option<f64>,
+    exec: &Exec,
 ) -> Result<Vec<u8>> {
     let m = crate::error::rows_of("starts", starts, 3)?;
     if directions.len() != starts.len() {
@@ -53,27 +99,24 @@ pub fn bone_cylinders(
     let slice = r * r;
     let aff = grid.world_affine();
     let r2 = radius * radius;
-    let mut out = vec![0u8; m * r * slice];
+    let what = format!("bone cylinders ({m} bones x {r}^3 voxels)");
+    let mut out = try_zeroed(&what, m.saturating_mul(r).saturating_mul(slice))?;
+    let lmax = max_length.unwrap_or(f64::INFINITY);
+    let isa = exec.isa();
     out.par_chunks_mut(slice).enumerate().for_each(|(idx, chunk)| {
-        let (b, i) = (idx / r, idx % r);
-        let a = Vector3::new(starts[3 * b], starts[3 * b + 1], starts[3 * b + 2]);
-        let d = dirs[b];
-        let (dx, dy, dz) = (d.x, d.y, d.z);
-        let (sx, sy, sz) = (aff.ez.x, aff.ez.y, aff.ez.z);
-        let lmax = max_length.unwrap_or(f64::INFINITY);
-        for j in 0..r {
-            let row = aff.origin + aff.ex * i as f64 + aff.ey * j as f64 - a;
-            let (rx, ry, rz) = (row.x, row.y, row.z);
-            // Plain scalar arithmetic (no branches) so the loop vectorises.
-            for (k, o) in chunk[j * r..(j + 1) * r].iter_mut().enumerate() {
-                let kf = k as f64;
-                let (wx, wy, wz) = (rx + sx * kf, ry + sy * kf, rz + sz * kf);
-                let t = (wx * dx + wy * dy + wz * dz).max(0.0).min(lmax);
-                let (qx, qy, qz) = (wx - dx * t, wy - dy * t, wz - dz * t);
-                *o = (qx * qx + qy * qy + qz * qz <= r2) as u8;
-            }
+        if exec.cancel.is_cancelled() {
+            return;
         }
+        let (b, i) = (idx / r, idx % r);
+        let ray = Ray {
+            a: Vector3::new(starts[3 * b], starts[3 * b + 1], starts[3 * b + 2]),
+            d: dirs[b],
+            r2,
+            lmax,
+        };
+        bone_slice_for(isa, chunk, i, r, &aff, &ray);
     });
+    exec.cancel.check()?;
     Ok(out)
 }
 

@@ -32,26 +32,84 @@ pub enum Distortion {
     },
 }
 
+/// Distortion coefficients in one layout for every model: `(k1, k2, k3, p1, p2)`.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Coeffs {
+    pub k1: f64,
+    pub k2: f64,
+    pub k3: f64,
+    pub p1: f64,
+    pub p2: f64,
+}
+
+/// Model codes of [`distort`] (compile-time constants, so a voxel loop has no branch on the model).
+pub const MODEL_NONE: u8 = 0;
+pub const MODEL_OPENCV: u8 = 1;
+pub const MODEL_H36M: u8 = 2;
+/// Either model with zero tangential coefficients (TotalCapture's calibration has one radial
+/// coefficient). With `p1 = p2 = 0` both general formulas reduce to `(x radial, y radial)` bit for
+/// bit (the dropped terms are exact zeros), so this is a specialisation, not an approximation.
+pub const MODEL_RADIAL: u8 = 3;
+
+/// The distortion formulas, the only place they are written: distorted normalised coordinates
+/// `(x', y')` of `(x, y)` under model `M` (a `MODEL_*` code) with coefficients `c`.
+#[inline(always)]
+pub fn distort<const M: u8>(x: f64, y: f64, c: &Coeffs) -> (f64, f64) {
+    match M {
+        MODEL_OPENCV => {
+            let r2 = x * x + y * y;
+            let radial = 1.0 + r2 * (c.k1 + r2 * (c.k2 + r2 * c.k3));
+            (
+                x * radial + 2.0 * c.p1 * x * y + c.p2 * (r2 + 2.0 * x * x),
+                y * radial + c.p1 * (r2 + 2.0 * y * y) + 2.0 * c.p2 * x * y,
+            )
+        }
+        MODEL_RADIAL => {
+            let r2 = x * x + y * y;
+            let radial = 1.0 + r2 * (c.k1 + r2 * (c.k2 + r2 * c.k3));
+            (x * radial, y * radial)
+        }
+        MODEL_H36M => {
+            let r2 = x * x + y * y;
+            let radial = 1.0 + r2 * (c.k1 + r2 * (c.k2 + r2 * c.k3));
+            let f = radial + (c.p1 * y + c.p2 * x);
+            (x * f + c.p2 * r2, y * f + c.p1 * r2)
+        }
+        _ => (x, y),
+    }
+}
+
 impl Distortion {
+    /// The model code and coefficients of this distortion for [`distort`].
+    pub fn coeffs(&self) -> (u8, Coeffs) {
+        match *self {
+            Distortion::None => (MODEL_NONE, Coeffs::default()),
+            Distortion::OpenCv { k1, k2, p1, p2, k3 } => (MODEL_OPENCV, Coeffs { k1, k2, k3, p1, p2 }),
+            Distortion::H36m { k1, k2, k3, p1, p2 } => (MODEL_H36M, Coeffs { k1, k2, k3, p1, p2 }),
+        }
+    }
+
+    /// As [`Distortion::coeffs`], but with the cheapest model that gives identical results:
+    /// [`MODEL_RADIAL`] without tangential terms, [`MODEL_NONE`] with all coefficients zero.
+    pub fn specialised(&self) -> (u8, Coeffs) {
+        let (m, c) = self.coeffs();
+        if m != MODEL_NONE && c.p1 == 0.0 && c.p2 == 0.0 {
+            if c.k1 == 0.0 && c.k2 == 0.0 && c.k3 == 0.0 {
+                return (MODEL_NONE, c);
+            }
+            return (MODEL_RADIAL, c);
+        }
+        (m, c)
+    }
+
     /// Distorted normalised coordinates `(x', y')` of `(x, y)`.
     #[inline(always)]
     pub fn apply(&self, x: f64, y: f64) -> (f64, f64) {
-        match *self {
-            Distortion::None => (x, y),
-            Distortion::OpenCv { k1, k2, p1, p2, k3 } => {
-                let r2 = x * x + y * y;
-                let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
-                let xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x);
-                let yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y;
-                (xd, yd)
-            }
-            Distortion::H36m { k1, k2, k3, p1, p2 } => {
-                let r2 = x * x + y * y;
-                let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
-                let tan = p1 * y + p2 * x;
-                let f = radial + tan;
-                (x * f + p2 * r2, y * f + p1 * r2)
-            }
+        let (m, c) = self.coeffs();
+        match m {
+            MODEL_OPENCV => distort::<MODEL_OPENCV>(x, y, &c),
+            MODEL_H36M => distort::<MODEL_H36M>(x, y, &c),
+            _ => distort::<MODEL_NONE>(x, y, &c),
         }
     }
 }
@@ -225,6 +283,46 @@ mod tests {
         .apply(x, y);
         assert!((o.0 - (x * radial + 2.0 * d[3] * x * y + d[4] * (r2 + 2.0 * x * x))).abs() < 1e-15);
         assert!((o.1 - (y * radial + d[3] * (r2 + 2.0 * y * y) + 2.0 * d[4] * x * y)).abs() < 1e-15);
+    }
+
+    #[test]
+    fn specialised_models_are_exact() {
+        let cases = [
+            Distortion::OpenCv {
+                k1: -0.2,
+                k2: 0.05,
+                p1: 0.0,
+                p2: 0.0,
+                k3: 0.001,
+            },
+            Distortion::H36m {
+                k1: -0.2,
+                k2: 0.0,
+                k3: 0.0,
+                p1: 0.0,
+                p2: 0.0,
+            },
+            Distortion::H36m {
+                k1: 0.0,
+                k2: 0.0,
+                k3: 0.0,
+                p1: 0.0,
+                p2: 0.0,
+            },
+        ];
+        for d in cases {
+            let (m, c) = d.specialised();
+            assert!(m == MODEL_RADIAL || m == MODEL_NONE);
+            for (x, y) in [(0.3, -0.2), (-1.7, 0.9), (1e-8, 4.0)] {
+                let fast = match m {
+                    MODEL_RADIAL => distort::<MODEL_RADIAL>(x, y, &c),
+                    _ => distort::<MODEL_NONE>(x, y, &c),
+                };
+                let general = d.apply(x, y);
+                assert_eq!(fast.0.to_bits(), general.0.to_bits());
+                assert_eq!(fast.1.to_bits(), general.1.to_bits());
+            }
+        }
     }
 
     #[test]

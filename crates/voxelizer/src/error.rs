@@ -25,6 +25,35 @@ pub enum Error {
     /// The worker pool could not be built.
     #[error("thread pool: {0}")]
     Pool(String),
+    /// An output buffer could not be allocated: `bytes` is the request (`None` if it does not
+    /// even fit in an address), `available` what the system reported as free, where known.
+    #[error("{what}: cannot allocate {}{}", describe_bytes(*.bytes), describe_available(*.available))]
+    Alloc {
+        what: String,
+        bytes: Option<usize>,
+        available: Option<u64>,
+    },
+    /// The call was cancelled (Ctrl-C in Python) before it finished.
+    #[error("interrupted")]
+    Interrupted,
+}
+
+fn gib(bytes: f64) -> String {
+    format!("{:.1} GiB", bytes / (1u64 << 30) as f64)
+}
+
+fn describe_bytes(bytes: Option<usize>) -> String {
+    match bytes {
+        Some(b) => format!("{} ({b} bytes)", gib(b as f64)),
+        None => "more bytes than the address space holds".to_string(),
+    }
+}
+
+fn describe_available(available: Option<u64>) -> String {
+    match available {
+        Some(a) => format!("; about {} of memory is available", gib(a as f64)),
+        None => String::new(),
+    }
 }
 
 pub type Result<T> = std::result::Result<T, Error>;

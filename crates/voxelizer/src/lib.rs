@@ -5,13 +5,17 @@
 //! * [`quat`]: batched quaternion algebra (w-first, Hamilton);
 //! * [`bones`]: bone-cylinder volumes;
 //! * [`camera`], [`grid`]: the conventions of docs/conventions.md;
-//! * [`pool`]: the fork-safe rayon pools every parallel call runs in.
+//! * [`pool`]: the fork-safe rayon pools every parallel call runs in;
+//! * [`exec`]: the kernel variant (instruction set) and cancel flag of one call;
+//! * [`alloc`]: fallible allocation of output buffers (an error, not an abort).
 //!
 //! The crate has no Python dependency; the bindings live in `python` behind the `python` feature.
 
+pub mod alloc;
 pub mod bones;
 pub mod camera;
 pub mod error;
+pub mod exec;
 pub mod grid;
 pub mod pool;
 pub mod quat;

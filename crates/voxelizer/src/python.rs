@@ -1,18 +1,33 @@
-//! Python bindings (`deepfuse._ext`). Thin: convert arrays, release the GIL, call the core,
-//! map errors onto `deepfuse.errors`. The public, documented API is the Python layer in
+//! Python bindings (`deepfuse._ext`). Thin: convert arrays, then hand the core call to [`run`],
+//! the one helper every binding goes through. The public, documented API is the Python layer in
 //! `python/deepfuse/`; these functions expect arguments it has already normalised
 //! (C-contiguous float64 / uint8 arrays) but still validate everything themselves.
+//!
+//! [`run`] releases the GIL, runs the call in a leased deepfuse pool (see [`crate::pool`]), maps
+//! the core's [`Error`] onto the `deepfuse.errors` classes, turns a panic into
+//! `deepfuse.errors.InternalError` (never a crash), and for the long kernels watches for Ctrl-C:
+//! while the workers compute, the calling thread wakes every [`SIGNAL_POLL`], re-attaches to the
+//! interpreter and runs its signal handlers; a `KeyboardInterrupt` cancels the kernel (the
+//! workers stop at the next slice) and is raised from the call.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::mpsc;
+use std::time::Duration;
 
 use numpy::ndarray::{Array, IxDyn};
 use numpy::{IntoPyArray, PyArrayDyn, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArrayDyn, PyUntypedArrayMethods};
-use pyo3::exceptions::PyRuntimeError;
+use pyo3::exceptions::{PyKeyboardInterrupt, PyMemoryError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
 use crate::camera::Camera;
 use crate::error::Error;
+use crate::exec::{Cancel, Exec, Isa};
 use crate::grid::Grid;
 use crate::volumes::{Matte, ProbMatte};
 use crate::{bones, pool, quat, volumes};
+
+/// How often a watched call checks for signals while its workers compute.
+const SIGNAL_POLL: Duration = Duration::from_millis(50);
 
 /// Turn a core error into an instance of the matching `deepfuse.errors` class.
 fn to_py(py: Python<'_>, e: Error) -> PyErr {
@@ -23,7 +38,9 @@ fn to_py(py: Python<'_>, e: Error) -> PyErr {
         Error::Camera { .. } => "CameraError",
         Error::Grid { .. } => "GridError",
         Error::Value { .. } => "ArgumentError",
-        Error::Pool(_) => return PyRuntimeError::new_err(e.to_string()),
+        Error::Alloc { .. } => "AllocationError",
+        Error::Pool(_) => "InternalError",
+        Error::Interrupted => return PyKeyboardInterrupt::new_err(e.to_string()),
     };
     let msg = e.to_string();
     match py
@@ -32,22 +49,136 @@ fn to_py(py: Python<'_>, e: Error) -> PyErr {
         .and_then(|c| c.call1((msg.clone(),)))
     {
         Ok(exc) => PyErr::from_value(exc),
-        Err(_) => pyo3::exceptions::PyValueError::new_err(msg),
+        // deepfuse.errors cannot be imported: fall back on the builtin each class extends.
+        Err(_) => match e {
+            Error::Alloc { .. } => PyMemoryError::new_err(msg),
+            Error::Pool(_) => PyRuntimeError::new_err(msg),
+            _ => PyValueError::new_err(msg),
+        },
     }
 }
 
-fn slice<'a, T: numpy::Element>(py: Python<'_>, arg: &str, a: &'a PyReadonlyArrayDyn<'_, T>) -> PyResult<&'a [T]> {
-    a.as_slice()
-        .map_err(|_| to_py(py, Error::shape(arg, "must be C-contiguous")))
+/// `deepfuse.errors.InternalError` for a panic of the core (a bug: the core validates its input).
+fn internal_error(py: Python<'_>, payload: Box<dyn std::any::Any + Send>) -> PyErr {
+    let what = payload
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic".to_string());
+    let msg = format!("the Rust core panicked: {what} (a bug in deepfuse; please report it)");
+    match py
+        .import("deepfuse.errors")
+        .and_then(|m| m.getattr("InternalError"))
+        .and_then(|c| c.call1((msg.clone(),)))
+    {
+        Ok(exc) => PyErr::from_value(exc),
+        Err(_) => PyRuntimeError::new_err(msg),
+    }
 }
 
-fn slice2<'a, T: numpy::Element>(py: Python<'_>, arg: &str, a: &'a PyReadonlyArray2<'_, T>) -> PyResult<&'a [T]> {
-    a.as_slice()
-        .map_err(|_| to_py(py, Error::shape(arg, "must be C-contiguous")))
+/// Where a binding's core call runs.
+#[derive(Clone, Copy)]
+enum Mode {
+    /// On the calling thread (sequential work that needs no pool).
+    Inline,
+    /// In a leased pool of the requested size.
+    Pool(Option<usize>),
+    /// In a leased pool, watching for signals (long kernels).
+    Watched(Option<usize>),
 }
 
-fn threads(n: Option<usize>) -> usize {
-    n.unwrap_or(0)
+/// What a call ended with, computed with the GIL released.
+enum Outcome<T> {
+    Done(crate::Result<T>),
+    Signalled(PyErr),
+    Panicked(Box<dyn std::any::Any + Send>),
+}
+
+/// The worker count for the core (0 = default); `Some(0)` is refused like the Python layer does.
+fn threads(py: Python<'_>, n: Option<usize>) -> PyResult<usize> {
+    match n {
+        None => Ok(0),
+        Some(0) => Err(to_py(
+            py,
+            Error::value("num_threads", "expected an integer in 1..=1024 or None, got 0"),
+        )),
+        Some(n) => Ok(n),
+    }
+}
+
+/// Run `f` in `pool`, waking every [`SIGNAL_POLL`] to run Python's signal handlers; a handler
+/// that raises (Ctrl-C) sets `cancel`, and its exception is returned once the workers stopped.
+fn watched<T: Send>(
+    pool: &rayon::ThreadPool,
+    cancel: &Cancel,
+    f: impl FnOnce() -> crate::Result<T> + Send,
+) -> Outcome<T> {
+    let (tx, rx) = mpsc::sync_channel(1);
+    // The scope waits for the spawned job before returning and re-raises its panic, if any.
+    pool.in_place_scope(|s| {
+        s.spawn(move |_| {
+            // The receiver outlives the job (it is dropped after the scope), so this cannot fail.
+            let _ = tx.send(f());
+        });
+        let mut signalled = None;
+        loop {
+            match rx.recv_timeout(SIGNAL_POLL) {
+                Ok(done) => return signalled.map_or(Outcome::Done(done), Outcome::Signalled),
+                Err(mpsc::RecvTimeoutError::Timeout) => {
+                    if signalled.is_none() {
+                        if let Err(e) = Python::attach(|py| py.check_signals()) {
+                            cancel.cancel();
+                            signalled = Some(e);
+                        }
+                    }
+                }
+                // The job panicked (the sender was dropped unwinding): the scope re-raises it.
+                Err(mpsc::RecvTimeoutError::Disconnected) => {
+                    return signalled.map_or(Outcome::Done(Err(Error::Interrupted)), Outcome::Signalled)
+                }
+            }
+        }
+    })
+}
+
+/// The one path every binding takes into the core: release the GIL, run `f` as `mode` says with
+/// the kernel variant `DEEPFUSE_KERNEL` selects, map errors, turn panics into `InternalError`.
+fn run<T: Send>(py: Python<'_>, mode: Mode, f: impl FnOnce(&Exec) -> crate::Result<T> + Send) -> PyResult<T> {
+    let isa = Isa::from_env().map_err(|e| to_py(py, e))?;
+    let n = match mode {
+        Mode::Inline => 0,
+        Mode::Pool(n) | Mode::Watched(n) => threads(py, n)?,
+    };
+    let cancel = Cancel::new();
+    let exec = Exec::new(isa, &cancel).map_err(|e| to_py(py, e))?;
+    let outcome = py.detach(|| {
+        catch_unwind(AssertUnwindSafe(|| match mode {
+            Mode::Inline => Outcome::Done(f(&exec)),
+            Mode::Pool(_) => match pool::lease(n) {
+                Ok(lease) => Outcome::Done(lease.install(|| f(&exec))),
+                Err(e) => Outcome::Done(Err(e)),
+            },
+            Mode::Watched(_) => match pool::lease(n) {
+                Ok(lease) => watched(lease.pool(), &cancel, || f(&exec)),
+                Err(e) => Outcome::Done(Err(e)),
+            },
+        }))
+        .unwrap_or_else(Outcome::Panicked)
+    });
+    match outcome {
+        Outcome::Done(r) => r.map_err(|e| to_py(py, e)),
+        Outcome::Signalled(e) => Err(e),
+        Outcome::Panicked(payload) => Err(internal_error(py, payload)),
+    }
+}
+
+fn contiguous<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
+    py: Python<'_>,
+    arg: &str,
+    a: &'a numpy::PyReadonlyArray<'_, T, D>,
+) -> PyResult<&'a [T]> {
+    a.as_slice()
+        .map_err(|_| to_py(py, Error::shape(arg, "must be C-contiguous")))
 }
 
 fn cameras_from(py: Python<'_>, cams: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<Camera>> {
@@ -65,7 +196,7 @@ fn cameras_from(py: Python<'_>, cams: &PyReadonlyArray2<'_, f64>) -> PyResult<Ve
             ),
         ));
     }
-    let data = slice2(py, "cameras", cams)?;
+    let data = contiguous(py, "cameras", cams)?;
     data.chunks(crate::camera::PACKED_LEN)
         .enumerate()
         .map(|(i, p)| Camera::from_packed(&format!("cameras[{i}]"), p).map_err(|e| to_py(py, e)))
@@ -80,11 +211,15 @@ fn grids_from(py: Python<'_>, grids: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec
             Error::shape("grids", format!("packed grids must be (N, 6), got {shape:?}")),
         ));
     }
-    let data = slice2(py, "grids", grids)?;
+    let data = contiguous(py, "grids", grids)?;
     data.chunks(6)
         .enumerate()
         .map(|(i, p)| Grid::from_packed(&format!("grids[{i}]"), p).map_err(|e| to_py(py, e)))
         .collect()
+}
+
+fn grid_from(py: Python<'_>, grid: &PyReadonlyArray1<'_, f64>) -> PyResult<Grid> {
+    Grid::from_packed("grid", contiguous(py, "grid", grid)?).map_err(|e| to_py(py, e))
 }
 
 fn into_array<'py, T: numpy::Element>(
@@ -122,9 +257,8 @@ fn mcv_batch<'py>(
     let mut views = Vec::with_capacity(mattes.len());
     for (i, (m, &thr)) in mattes.iter().zip(&thresholds).enumerate() {
         let s = m.shape();
-        let data = slice2(py, &format!("mattes[{i}]"), m)?;
         views.push(Matte {
-            data,
+            data: contiguous(py, &format!("mattes[{i}]"), m)?,
             height: s[0],
             width: s[1],
             threshold: thr,
@@ -132,14 +266,9 @@ fn mcv_batch<'py>(
     }
     let (n, k) = (grids.len(), cams.len());
     let r = grids.first().map(|g| g.resolution).unwrap_or(0);
-    let out = py
-        .detach(|| {
-            pool::install(threads(num_threads), || {
-                volumes::multi_channel_volume_batch(&views, &cams, &grids)
-            })
-        })
-        .and_then(|r| r)
-        .map_err(|e| to_py(py, e))?;
+    let out = run(py, Mode::Watched(num_threads), |exec| {
+        volumes::multi_channel_volume_batch_with(&views, &cams, &grids, exec)
+    })?;
     into_array(py, vec![n, k, r, r, r], out)
 }
 
@@ -155,30 +284,20 @@ fn pvh<'py>(
     num_threads: Option<usize>,
 ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
     let cams = cameras_from(py, &cameras)?;
-    let g = Grid::from_packed(
-        "grid",
-        grid.as_slice()
-            .map_err(|_| to_py(py, Error::shape("grid", "must be C-contiguous")))?,
-    )
-    .map_err(|e| to_py(py, e))?;
+    let g = grid_from(py, &grid)?;
     let mut views = Vec::with_capacity(mattes.len());
     for (i, m) in mattes.iter().enumerate() {
         let s = m.shape();
         views.push(ProbMatte {
-            data: slice2(py, &format!("mattes[{i}]"), m)?,
+            data: contiguous(py, &format!("mattes[{i}]"), m)?,
             height: s[0],
             width: s[1],
         });
     }
     let r = g.resolution;
-    let out = py
-        .detach(|| {
-            pool::install(threads(num_threads), || {
-                volumes::probabilistic_visual_hull(&views, &cams, &g)
-            })
-        })
-        .and_then(|r| r)
-        .map_err(|e| to_py(py, e))?;
+    let out = run(py, Mode::Watched(num_threads), |exec| {
+        volumes::probabilistic_visual_hull_with(&views, &cams, &g, exec)
+    })?;
     into_array(py, vec![r, r, r], out)
 }
 
@@ -194,24 +313,14 @@ fn bone_cylinders<'py>(
     max_length: Option<f64>,
     num_threads: Option<usize>,
 ) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
-    let g = Grid::from_packed(
-        "grid",
-        grid.as_slice()
-            .map_err(|_| to_py(py, Error::shape("grid", "must be C-contiguous")))?,
-    )
-    .map_err(|e| to_py(py, e))?;
-    let s = slice2(py, "starts", &starts)?;
-    let d = slice2(py, "directions", &directions)?;
+    let g = grid_from(py, &grid)?;
+    let s = contiguous(py, "starts", &starts)?;
+    let d = contiguous(py, "directions", &directions)?;
     let m = starts.shape()[0];
     let r = g.resolution;
-    let out = py
-        .detach(|| {
-            pool::install(threads(num_threads), || {
-                bones::bone_cylinders(s, d, &g, radius, max_length)
-            })
-        })
-        .and_then(|r| r)
-        .map_err(|e| to_py(py, e))?;
+    let out = run(py, Mode::Watched(num_threads), |exec| {
+        bones::bone_cylinders_with(s, d, &g, radius, max_length, exec)
+    })?;
     into_array(py, vec![m, r, r, r], out)
 }
 
@@ -224,28 +333,20 @@ fn project_points<'py>(
     points: PyReadonlyArray2<'py, f64>,
     num_threads: Option<usize>,
 ) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
-    let cam = Camera::from_packed(
-        "camera",
-        camera
-            .as_slice()
-            .map_err(|_| to_py(py, Error::shape("camera", "must be C-contiguous")))?,
-    )
-    .map_err(|e| to_py(py, e))?;
-    let p = slice2(py, "points", &points)?;
+    let cam = Camera::from_packed("camera", contiguous(py, "camera", &camera)?).map_err(|e| to_py(py, e))?;
+    let p = contiguous(py, "points", &points)?;
     let n = points.shape()[0];
-    let out = py
-        .detach(|| pool::install(threads(num_threads), || volumes::project_points(&cam, p)))
-        .and_then(|r| r)
-        .map_err(|e| to_py(py, e))?;
+    let out = run(py, Mode::Pool(num_threads), |_| volumes::project_points(&cam, p))?;
     into_array(py, vec![n, 2], out)
 }
 
 macro_rules! quat_unary {
-    ($name:ident, $core:path, $outcols:expr) => {
+    ($(#[$doc:meta])* $name:ident, $core:path, $arg:ident, $outcols:expr) => {
+        $(#[$doc])*
         #[pyfunction]
-        fn $name<'py>(py: Python<'py>, q: PyReadonlyArrayDyn<'py, f64>) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
-            let data = slice(py, "q", &q)?;
-            let out = py.detach(|| $core(data)).map_err(|e| to_py(py, e))?;
+        fn $name<'py>(py: Python<'py>, $arg: PyReadonlyArrayDyn<'py, f64>) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
+            let data = contiguous(py, stringify!($arg), &$arg)?;
+            let out = run(py, Mode::Inline, |_| $core(data))?;
             let cols: &[usize] = &$outcols;
             let per: usize = cols.iter().product();
             let mut shape = vec![out.len() / per];
@@ -255,27 +356,36 @@ macro_rules! quat_unary {
     };
 }
 
-quat_unary!(quat_conjugate, quat::conjugate, [4]);
-quat_unary!(quat_normalize, quat::normalize, [4]);
-quat_unary!(quat_to_matrix, quat::to_matrix, [3, 3]);
-quat_unary!(quat_from_matrix, quat::from_matrix, [4]);
+quat_unary!(
+    /// Conjugates of (N, 4) quaternions.
+    quat_conjugate, quat::conjugate, q, [4]
+);
+quat_unary!(
+    /// Unit-norm copies of (N, 4) quaternions.
+    quat_normalize, quat::normalize, q, [4]
+);
+quat_unary!(
+    /// (N, 3, 3) rotation matrices of (N, 4) unit quaternions.
+    quat_to_matrix, quat::to_matrix, q, [3, 3]
+);
+quat_unary!(
+    /// (N, 4) unit quaternions of (N, 3, 3) rotation matrices.
+    quat_from_matrix, quat::from_matrix, m, [4]
+);
 
 macro_rules! quat_binary {
-    ($(#[$doc:meta])* $name:ident, $core:path, $a:literal, $b:literal, $cols:expr) => {
+    ($(#[$doc:meta])* $name:ident, $core:path, $a:ident, $b:ident, $cols:expr) => {
         $(#[$doc])*
         #[pyfunction]
-        #[pyo3(signature = (a, b, num_threads=None))]
+        #[pyo3(signature = ($a, $b, num_threads=None))]
         fn $name<'py>(
             py: Python<'py>,
-            a: PyReadonlyArrayDyn<'py, f64>,
-            b: PyReadonlyArrayDyn<'py, f64>,
+            $a: PyReadonlyArrayDyn<'py, f64>,
+            $b: PyReadonlyArrayDyn<'py, f64>,
             num_threads: Option<usize>,
         ) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
-            let (sa, sb) = (slice(py, $a, &a)?, slice(py, $b, &b)?);
-            let out = py
-                .detach(|| pool::install(threads(num_threads), || $core(sa, sb)))
-                .and_then(|r| r)
-                .map_err(|e| to_py(py, e))?;
+            let (sa, sb) = (contiguous(py, stringify!($a), &$a)?, contiguous(py, stringify!($b), &$b)?);
+            let out = run(py, Mode::Pool(num_threads), |_| $core(sa, sb))?;
             into_array(py, vec![out.len() / $cols, $cols], out)
         }
     };
@@ -283,17 +393,46 @@ macro_rules! quat_binary {
 
 quat_binary!(
     /// Hamilton products of (N, 4) arrays.
-    quat_multiply, quat::multiply, "a", "b", 4
+    quat_multiply, quat::multiply, a, b, 4
 );
 quat_binary!(
     /// Rotate (N, 3) vectors by (N, 4) unit quaternions.
-    quat_rotate, quat::rotate, "q", "v", 3
+    quat_rotate, quat::rotate, q, v, 3
 );
 
-/// The number of worker threads a call with `num_threads=None` uses.
+/// The number of worker threads a call with `num_threads=None` uses (`DEEPFUSE_NUM_THREADS`,
+/// else the core count); an invalid `DEEPFUSE_NUM_THREADS` raises `ArgumentError`.
 #[pyfunction]
-fn default_num_threads() -> usize {
-    pool::default_num_threads()
+fn default_num_threads(py: Python<'_>) -> PyResult<usize> {
+    pool::default_num_threads().map_err(|e| to_py(py, e))
+}
+
+/// The kernel variants this CPU can run, narrowest first (values for `DEEPFUSE_KERNEL`).
+#[pyfunction]
+fn supported_kernels() -> Vec<&'static str> {
+    Isa::supported().into_iter().map(Isa::name).collect()
+}
+
+/// The kernel variant a call made now would run (`DEEPFUSE_KERNEL`, else the widest supported).
+#[pyfunction]
+fn selected_kernel(py: Python<'_>) -> PyResult<&'static str> {
+    Isa::from_env().map(Isa::name).map_err(|e| to_py(py, e))
+}
+
+/// Panic inside the pool, through the same path as every binding: exercises the conversion of a
+/// Rust panic into `deepfuse.errors.InternalError` (for the tests; never called by deepfuse).
+#[pyfunction]
+#[pyo3(signature = (num_threads=None))]
+fn _panic_for_tests(py: Python<'_>, num_threads: Option<usize>) -> PyResult<()> {
+    run(py, Mode::Watched(num_threads), |_| -> crate::Result<()> {
+        use rayon::prelude::*;
+        (0..64u32).into_par_iter().for_each(|i| {
+            if i == 37 {
+                panic!("deliberate panic for the tests");
+            }
+        });
+        Ok(())
+    })
 }
 
 #[pymodule]
@@ -309,6 +448,9 @@ fn _ext(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(quat_to_matrix, m)?)?;
     m.add_function(wrap_pyfunction!(quat_from_matrix, m)?)?;
     m.add_function(wrap_pyfunction!(default_num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(supported_kernels, m)?)?;
+    m.add_function(wrap_pyfunction!(selected_kernel, m)?)?;
+    m.add_function(wrap_pyfunction!(_panic_for_tests, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

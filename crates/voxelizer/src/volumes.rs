@@ -8,9 +8,11 @@
 
 use rayon::prelude::*;
 
-use crate::camera::{Camera, Distortion};
+use crate::alloc::{try_filled, try_zeroed};
+use crate::camera::{distort, Camera, Coeffs, MODEL_H36M, MODEL_NONE, MODEL_OPENCV, MODEL_RADIAL};
 use crate::error::{Error, Result};
-use crate::grid::Grid;
+use crate::exec::{isa_variants, Exec, Isa};
+use crate::grid::{Affine, Grid};
 
 /// A row-major `height x width` matte. A pixel is foreground iff its value is `>= threshold`.
 #[derive(Debug, Clone, Copy)]
@@ -49,52 +51,6 @@ fn check_matte(arg: &str, len: usize, h: usize, w: usize, cam: &Camera, ci: usiz
         ));
     }
     Ok(())
-}
-
-/// Distortion coefficients in one layout for the kernels: `(k1, k2, k3, p1, p2)`.
-#[derive(Clone, Copy)]
-struct Coeffs {
-    k1: f64,
-    k2: f64,
-    k3: f64,
-    p1: f64,
-    p2: f64,
-}
-
-const MODEL_NONE: u8 = 0;
-const MODEL_OPENCV: u8 = 1;
-const MODEL_H36M: u8 = 2;
-/// Either model with zero tangential coefficients (TotalCapture's calibration has one radial
-/// coefficient). With `p1 = p2 = 0` both general formulas reduce to `(x radial, y radial)` bit for
-/// bit (the dropped terms are exact zeros), so this is a specialisation, not an approximation.
-const MODEL_RADIAL: u8 = 3;
-
-/// Distortion for a compile-time model (so the voxel loop has no branch on the model).
-#[inline(always)]
-fn distort<const M: u8>(x: f64, y: f64, c: &Coeffs) -> (f64, f64) {
-    // Same expressions, in the same order, as `Distortion::apply`, so results are identical.
-    match M {
-        MODEL_OPENCV => {
-            let r2 = x * x + y * y;
-            let radial = 1.0 + r2 * (c.k1 + r2 * (c.k2 + r2 * c.k3));
-            (
-                x * radial + 2.0 * c.p1 * x * y + c.p2 * (r2 + 2.0 * x * x),
-                y * radial + c.p1 * (r2 + 2.0 * y * y) + 2.0 * c.p2 * x * y,
-            )
-        }
-        MODEL_RADIAL => {
-            let r2 = x * x + y * y;
-            let radial = 1.0 + r2 * (c.k1 + r2 * (c.k2 + r2 * c.k3));
-            (x * radial, y * radial)
-        }
-        MODEL_H36M => {
-            let r2 = x * x + y * y;
-            let radial = 1.0 + r2 * (c.k1 + r2 * (c.k2 + r2 * c.k3));
-            let f = radial + (c.p1 * y + c.p2 * x);
-            (x * f + c.p2 * r2, y * f + c.p1 * r2)
-        }
-        _ => (x, y),
-    }
 }
 
 /// One slice of work: the `i`-th `R x R` slice of one camera's channel.
@@ -143,9 +99,10 @@ fn fill_slice_impl<const M: u8>(out: &mut [u8], idx: &mut [i32], job: &SliceJob)
             let u = fx * xd + skew * yd + cx + 0.5;
             let v = fy * yd + cy + 0.5;
             let ok = zc > 0.0 && u >= 0.0 && u < w && v >= 0.0 && v < h;
-            // SAFETY: when `ok`, 0 <= u < width and 0 <= v < height, both below 2^31, so the
-            // truncating conversions are in range; otherwise the converted value is 0.0.
+            // SAFETY: when `ok`, 0 <= u < width < 2^31, so the truncating conversion is in range;
+            // otherwise the converted value is 0.0.
             let col = unsafe { (if ok { u } else { 0.0 }).to_int_unchecked::<i32>() };
+            // SAFETY: likewise 0 <= v < height < 2^31 when `ok`, else 0.0.
             let lin = unsafe { (if ok { v } else { 0.0 }).to_int_unchecked::<i32>() };
             *slot = if ok { lin * wi + col } else { OUTSIDE };
         }
@@ -173,71 +130,24 @@ macro_rules! kernel_for_features {
 kernel_for_features!(fill_slice_avx512, "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma");
 kernel_for_features!(fill_slice_avx2, "avx2,fma");
 
-/// The widest instruction set this CPU offers, detected once.
-#[derive(Clone, Copy, PartialEq)]
-enum Isa {
-    Baseline,
-    #[cfg(target_arch = "x86_64")]
-    Avx2,
-    #[cfg(target_arch = "x86_64")]
-    Avx512,
-}
-
-fn isa() -> Isa {
-    static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
-    *ISA.get_or_init(|| {
-        #[cfg(target_arch = "x86_64")]
-        {
-            use std::arch::is_x86_feature_detected as has;
-            if has!("avx512f") && has!("avx512vl") && has!("avx512dq") && has!("avx512bw") {
-                return Isa::Avx512;
-            }
-            if has!("avx2") && has!("fma") {
-                return Isa::Avx2;
-            }
-        }
-        Isa::Baseline
-    })
-}
-
-fn fill_slice_dispatch<const M: u8>(out: &mut [u8], idx: &mut [i32], job: &SliceJob) {
-    match isa() {
-        // SAFETY: `isa()` detected the features these functions were compiled for.
+fn fill_slice_dispatch<const M: u8>(isa: Isa, out: &mut [u8], idx: &mut [i32], job: &SliceJob) {
+    match isa {
+        // SAFETY: an `Isa` reaches a kernel only through `Exec`, whose constructor checked that
+        // this CPU has the features these functions were compiled for.
         #[cfg(target_arch = "x86_64")]
         Isa::Avx512 => unsafe { fill_slice_avx512::<M>(out, idx, job) },
+        // SAFETY: as above (AVX2 and FMA were detected).
         #[cfg(target_arch = "x86_64")]
         Isa::Avx2 => unsafe { fill_slice_avx2::<M>(out, idx, job) },
-        Isa::Baseline => fill_slice_impl::<M>(out, idx, job),
+        _ => fill_slice_impl::<M>(out, idx, job),
     }
 }
 
-/// Fill one `R x R` slice (fixed `i`) of camera `cam`'s channel.
-fn fill_slice(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid, i: usize) {
+/// Fill one `R x R` slice (fixed `i`) of camera `cam`'s channel with the `isa` variant.
+fn fill_slice(isa: Isa, out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid, i: usize) {
     let mut idx = vec![0i32; grid.resolution];
-    let (m, c) = match cam.dist {
-        Distortion::None => (
-            MODEL_NONE,
-            Coeffs {
-                k1: 0.0,
-                k2: 0.0,
-                k3: 0.0,
-                p1: 0.0,
-                p2: 0.0,
-            },
-        ),
-        Distortion::OpenCv { k1, k2, p1, p2, k3 } => (MODEL_OPENCV, Coeffs { k1, k2, k3, p1, p2 }),
-        Distortion::H36m { k1, k2, k3, p1, p2 } => (MODEL_H36M, Coeffs { k1, k2, k3, p1, p2 }),
-    };
     // Zero coefficients select the cheaper kernels; the results are identical (see MODEL_RADIAL).
-    let m = if m != MODEL_NONE && c.p1 == 0.0 && c.p2 == 0.0 {
-        if c.k1 == 0.0 && c.k2 == 0.0 && c.k3 == 0.0 {
-            MODEL_NONE
-        } else {
-            MODEL_RADIAL
-        }
-    } else {
-        m
-    };
+    let (m, c): (u8, Coeffs) = cam.dist.specialised();
     let job = SliceJob {
         matte,
         cam,
@@ -246,18 +156,29 @@ fn fill_slice(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid, i: usize
         c: &c,
     };
     match m {
-        MODEL_OPENCV => fill_slice_dispatch::<MODEL_OPENCV>(out, &mut idx, &job),
-        MODEL_H36M => fill_slice_dispatch::<MODEL_H36M>(out, &mut idx, &job),
-        MODEL_RADIAL => fill_slice_dispatch::<MODEL_RADIAL>(out, &mut idx, &job),
-        _ => fill_slice_dispatch::<MODEL_NONE>(out, &mut idx, &job),
+        MODEL_OPENCV => fill_slice_dispatch::<MODEL_OPENCV>(isa, out, &mut idx, &job),
+        MODEL_H36M => fill_slice_dispatch::<MODEL_H36M>(isa, out, &mut idx, &job),
+        MODEL_RADIAL => fill_slice_dispatch::<MODEL_RADIAL>(isa, out, &mut idx, &job),
+        _ => fill_slice_dispatch::<MODEL_NONE>(isa, out, &mut idx, &job),
     }
 }
 
 /// Multi-channel volumes of `n = grids.len()` frames.
 ///
 /// `mattes` holds `n * cameras.len()` mattes, frame-major (frame f, camera c at `f*K + c`);
-/// the result is `(n, K, R, R, R)` row-major. All grids must share one resolution.
+/// the result is `(n, K, R, R, R)` row-major. All grids must share one resolution. Runs the
+/// kernel variant `DEEPFUSE_KERNEL` selects (see [`crate::exec`]).
 pub fn multi_channel_volume_batch(mattes: &[Matte], cameras: &[Camera], grids: &[Grid]) -> Result<Vec<u8>> {
+    multi_channel_volume_batch_with(mattes, cameras, grids, &Exec::from_env()?)
+}
+
+/// [`multi_channel_volume_batch`] with an explicit kernel variant and cancel flag.
+pub fn multi_channel_volume_batch_with(
+    mattes: &[Matte],
+    cameras: &[Camera],
+    grids: &[Grid],
+    exec: &Exec,
+) -> Result<Vec<u8>> {
     let k = cameras.len();
     let n = grids.len();
     if mattes.len() != n * k {
@@ -291,21 +212,63 @@ pub fn multi_channel_volume_batch(mattes: &[Matte], cameras: &[Camera], grids: &
         )?;
     }
     let slice = r * r;
-    let mut out = vec![0u8; n * k * r * slice];
+    let what = format!("multi-channel volumes ({n} frames x {k} cameras x {r}^3 voxels)");
+    let mut out = try_zeroed(&what, n.saturating_mul(k).saturating_mul(r).saturating_mul(slice))?;
     if k == 0 {
         return Ok(out);
     }
+    let isa = exec.isa();
     out.par_chunks_mut(slice).enumerate().for_each(|(idx, chunk)| {
+        if exec.cancel.is_cancelled() {
+            return;
+        }
         let i = idx % r;
         let fc = idx / r; // frame * K + camera
-        fill_slice(chunk, &mattes[fc], &cameras[fc % k], &grids[fc / k], i);
+        fill_slice(isa, chunk, &mattes[fc], &cameras[fc % k], &grids[fc / k], i);
     });
+    exec.cancel.check()?;
     Ok(out)
 }
+
+/// One `R x R` slice (fixed `i`) of the probabilistic visual hull, `chunk` starting at 1.
+#[inline(always)]
+fn pvh_slice(chunk: &mut [f32], i: usize, r: usize, mattes: &[ProbMatte], cameras: &[Camera], affines: &[Affine]) {
+    for ((m, cam), a) in mattes.iter().zip(cameras).zip(affines) {
+        for j in 0..r {
+            let row = a.origin + a.ex * i as f64 + a.ey * j as f64;
+            for (k, o) in chunk[j * r..(j + 1) * r].iter_mut().enumerate() {
+                if *o == 0.0 {
+                    continue;
+                }
+                let kf = k as f64;
+                let p = row + a.ez * kf;
+                let val = match cam.cam_to_pixel(p.x, p.y, p.z).and_then(|(u, v)| cam.pixel_index(u, v)) {
+                    Some(idx) => m.data[idx],
+                    None => 0.0,
+                };
+                *o *= val;
+            }
+        }
+    }
+}
+
+isa_variants!(
+    fn pvh_slice_for(chunk: &mut [f32], i: usize, r: usize, mattes: &[ProbMatte], cameras: &[Camera], affines: &[Affine]) => pvh_slice
+);
 
 /// Probabilistic visual hull: per voxel the product over cameras of the foreground probability
 /// at the voxel's pixel (0 where a camera does not see the voxel). Result `(R, R, R)`.
 pub fn probabilistic_visual_hull(mattes: &[ProbMatte], cameras: &[Camera], grid: &Grid) -> Result<Vec<f32>> {
+    probabilistic_visual_hull_with(mattes, cameras, grid, &Exec::from_env()?)
+}
+
+/// [`probabilistic_visual_hull`] with an explicit kernel variant and cancel flag.
+pub fn probabilistic_visual_hull_with(
+    mattes: &[ProbMatte],
+    cameras: &[Camera],
+    grid: &Grid,
+    exec: &Exec,
+) -> Result<Vec<f32>> {
     if mattes.len() != cameras.len() {
         return Err(Error::shape(
             "mattes",
@@ -323,34 +286,22 @@ pub fn probabilistic_visual_hull(mattes: &[ProbMatte], cameras: &[Camera], grid:
         check_matte(&format!("mattes[{ci}]"), m.data.len(), m.height, m.width, c, ci)?;
     }
     let r = grid.resolution;
-    let affines: Vec<_> = cameras.iter().map(|c| grid.camera_affine(&c.r, &c.t)).collect();
-    let mut out = vec![1.0f32; r * r * r];
+    let affines: Vec<Affine> = cameras.iter().map(|c| grid.camera_affine(&c.r, &c.t)).collect();
+    let mut out = try_filled(&format!("probabilistic visual hull ({r}^3 voxels)"), r * r * r, 1.0f32)?;
+    let isa = exec.isa();
     out.par_chunks_mut(r * r).enumerate().for_each(|(i, chunk)| {
-        for ((m, cam), a) in mattes.iter().zip(cameras).zip(&affines) {
-            for j in 0..r {
-                let row = a.origin + a.ex * i as f64 + a.ey * j as f64;
-                for (k, o) in chunk[j * r..(j + 1) * r].iter_mut().enumerate() {
-                    if *o == 0.0 {
-                        continue;
-                    }
-                    let kf = k as f64;
-                    let p = row + a.ez * kf;
-                    let val = match cam.cam_to_pixel(p.x, p.y, p.z).and_then(|(u, v)| cam.pixel_index(u, v)) {
-                        Some(idx) => m.data[idx],
-                        None => 0.0,
-                    };
-                    *o *= val;
-                }
-            }
+        if !exec.cancel.is_cancelled() {
+            pvh_slice_for(isa, chunk, i, r, mattes, cameras, &affines);
         }
     });
+    exec.cancel.check()?;
     Ok(out)
 }
 
 /// Pixel coordinates `(u, v)` of world points `(n, 3)`; NaN for points behind the camera.
 pub fn project_points(camera: &Camera, points: &[f64]) -> Result<Vec<f64>> {
     let n = crate::error::rows_of("points", points, 3)?;
-    let mut out = vec![0.0f64; 2 * n];
+    let mut out = try_zeroed(&format!("projections of {n} points"), 2 * n)?;
     out.par_chunks_mut(2).zip(points.par_chunks(3)).for_each(|(o, p)| {
         let x = nalgebra::Vector3::new(p[0], p[1], p[2]);
         let (u, v) = camera.project(&x).unwrap_or((f64::NAN, f64::NAN));
