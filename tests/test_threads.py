@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import subprocess
 import sys
@@ -9,9 +10,11 @@ import threading
 import time
 
 import numpy as np
+import pytest
 import torch
 
 import deepfuse as df
+from deepfuse import _ext
 from reference import random_camera
 
 
@@ -23,26 +26,61 @@ def _workload(seed=0, n=4, res=40):
     return mattes, cams, grid
 
 
-def test_gil_is_released_during_voxelisation():
-    mattes, cams, grid = _workload(n=6, res=48)
-    df.multi_channel_volume_batch(mattes, cams, grid, num_threads=1)  # warm up
-    barrier = threading.Barrier(2)
-    windows = []
+def _wall(fn):
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def _pair_ratio(fn):
+    """Wall time of two threads each calling ``fn`` once, started together behind a barrier,
+    over the wall time of one call alone (measured just before)."""
+    single = min(_wall(fn) for _ in range(2))
+    barrier = threading.Barrier(3)
 
     def work():
         barrier.wait()
-        t0 = time.perf_counter()
-        df.multi_channel_volume_batch(mattes, cams, grid, num_threads=1)
-        windows.append((t0, time.perf_counter()))
+        fn()
 
     threads = [threading.Thread(target=work) for _ in range(2)]
     for t in threads:
         t.start()
+    barrier.wait()
+    t0 = time.perf_counter()
     for t in threads:
         t.join()
-    (s1, e1), (s2, e2) = windows
-    # With the GIL held, the second thread could not even start its call before the first ended.
-    assert max(s1, s2) < min(e1, e2), windows
+    return (time.perf_counter() - t0) / single
+
+
+def test_gil_is_released_during_voxelisation():
+    """Two Python threads at num_threads=1 take about one call's wall time, not two.
+
+    With the GIL held (or both calls queued on one shared worker) the pair takes twice one call.
+    Whether the machine can run two threads at once right now is measured alongside with a
+    control that certainly releases the GIL (hashlib on a large buffer): the test fails when the
+    control shows two cores but the kernel does not, and is skipped only if the machine never
+    gave two cores in any try.
+    """
+    mattes, cams, grid = _workload(n=12, res=64)  # ~0.1 s a call: long against thread start-up
+
+    def kernel():
+        df.multi_channel_volume_batch(mattes, cams, grid, num_threads=1)
+
+    data = bytes(48 << 20)
+
+    def control():
+        hashlib.sha256(data).digest()
+
+    kernel(), control()  # warm up (pools, page faults)
+    tries = []
+    for _ in range(4):
+        tries.append((_pair_ratio(control), _pair_ratio(kernel)))
+        if tries[-1][1] < 1.6:
+            return
+    report = ", ".join(f"control {c:.2f} / kernel {k:.2f}" for c, k in tries)
+    if any(c < 1.5 for c, _ in tries):
+        pytest.fail(f"two concurrent num_threads=1 calls did not overlap ({report} x one call)")
+    pytest.skip(f"the machine never ran two threads at once ({report})")
 
 
 def test_num_threads_does_not_change_results():
@@ -68,6 +106,52 @@ def test_environment_variable_sets_default():
         check=True,
     )
     assert out.stdout.strip() == "3"
+
+
+@pytest.mark.parametrize("value", ["abc", "99999", "0", "-2", "1.5"])
+def test_invalid_environment_variable_names_it(value, monkeypatch):
+    """The core reads DEEPFUSE_NUM_THREADS at every call with num_threads=None."""
+    mattes, cams, grid = _workload(n=1, res=4)
+    monkeypatch.setenv("DEEPFUSE_NUM_THREADS", value)
+    for call in (
+        df.get_num_threads,
+        lambda: df.multi_channel_volume_batch(mattes, cams, grid),
+        lambda: cams[0].project([[0.0, 0.0, 1000.0]]),
+        lambda: df.quat.rotate([1.0, 0, 0, 0], [1.0, 0, 0]),
+    ):
+        with pytest.raises(df.ArgumentError, match="DEEPFUSE_NUM_THREADS") as info:
+            call()
+        assert value in str(info.value)
+    # An explicit count does not consult the variable.
+    assert df.multi_channel_volume_batch(mattes, cams, grid, num_threads=1).shape == (1, 4, 4, 4, 4)
+
+
+def test_empty_environment_variable_means_unset(monkeypatch):
+    monkeypatch.setenv("DEEPFUSE_NUM_THREADS", "")
+    assert df.get_num_threads() == os.cpu_count() or df.get_num_threads() >= 1
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1025, 1.5, True, "2"])
+def test_every_parallel_call_rejects_bad_thread_counts(bad):
+    mattes, cams, grid = _workload(n=1, res=4)
+    calls = {
+        "multi_channel_volume_batch": lambda: df.multi_channel_volume_batch(mattes, cams, grid, num_threads=bad),
+        "multi_channel_volume": lambda: df.multi_channel_volume(mattes[0], cams, grid, num_threads=bad),
+        "probabilistic_visual_hull": lambda: df.probabilistic_visual_hull(mattes[0], cams, grid, num_threads=bad),
+        "bone_cylinders": lambda: df.bone_cylinders([[0, 0, 0]], [[1, 0, 0]], grid, 10.0, num_threads=bad),
+        "Camera.project": lambda: cams[0].project([[0.0, 0.0, 1000.0]], num_threads=bad),
+        "quat.multiply": lambda: df.quat.multiply([1.0, 0, 0, 0], [1.0, 0, 0, 0], num_threads=bad),
+        "quat.rotate": lambda: df.quat.rotate([1.0, 0, 0, 0], [1.0, 0, 0], num_threads=bad),
+    }
+    for name, call in calls.items():
+        with pytest.raises(df.ArgumentError, match="num_threads"):
+            call()
+            pytest.fail(f"{name} accepted num_threads={bad!r}")
+
+
+def test_raw_bindings_reject_zero_threads():
+    with pytest.raises(df.ArgumentError, match="num_threads"):
+        _ext.project_points(np.zeros(25), np.zeros((1, 3)), 0)
 
 
 class _VoxelDataset(torch.utils.data.Dataset):

@@ -1,0 +1,145 @@
+"""Faults inside the Rust kernels end in Python exceptions, never in a dead interpreter.
+
+- an output too large for memory raises ``MemoryError`` (``deepfuse.errors.AllocationError``)
+  with the requested size, instead of Rust's abort (exit 134);
+- Ctrl-C during a long kernel call raises ``KeyboardInterrupt`` within a fraction of a second;
+- a panic in the core raises ``deepfuse.errors.InternalError``.
+
+The first two run in a child interpreter, so a regression kills the child, not pytest.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import deepfuse as df
+from deepfuse import _ext
+
+PYTHONPATH = os.pathsep.join([str(Path(df.__file__).parents[1]), str(Path(__file__).parent)])
+
+
+def _child(code: str, **kwargs) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": PYTHONPATH, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kwargs,
+    )
+
+
+ALLOCATIONS = """
+import numpy as np
+import deepfuse as df
+
+cam = df.Camera(np.diag([2.0, 2.0, 1.0]), np.eye(3), [0, 0, 1000.0], image_size=(2, 2))
+big = df.VoxelGrid(resolution=1024, voxel_size=1.0)
+calls = {
+    # 200 frames x 3 cameras x 1024^3 voxels = 600 GiB
+    "multi_channel_volume_batch": lambda: df.multi_channel_volume_batch(
+        np.zeros((200, 3, 2, 2), np.uint8), [cam] * 3, big
+    ),
+    # 500 bones x 1024^3 = 500 GiB
+    "bone_cylinders": lambda: df.bone_cylinders(np.zeros((500, 3)), np.ones((500, 3)), big, 10.0),
+}
+for name, call in calls.items():
+    try:
+        call()
+        print(name, "RETURNED")
+    except MemoryError as exc:
+        print(name, type(exc).__name__, isinstance(exc, df.DeepfuseError), "|", exc)
+# The interpreter and the kernels still work afterwards.
+print("after", df.bone_cylinders([[0, 0, 0]], [[1, 0, 0]], df.VoxelGrid(resolution=3, voxel_size=10.0), 5.0).sum())
+"""
+
+
+def test_too_large_outputs_raise_memory_error():
+    child = _child(ALLOCATIONS)
+    out, err = child.communicate(timeout=60)
+    assert child.returncode == 0, f"the interpreter died (exit {child.returncode}): {err[-2000:]}"
+    lines = dict(line.split(" ", 1) for line in out.strip().splitlines())
+    for name, size in [("multi_channel_volume_batch", "600.0 GiB"), ("bone_cylinders", "500.0 GiB")]:
+        kind, _, message = lines[name].partition(" | ")
+        assert kind == "AllocationError True", lines[name]
+        assert size in message and "bytes" in message, message
+    assert "200 frames x 3 cameras x 1024^3" in lines["multi_channel_volume_batch"]
+    assert "500 bones x 1024^3" in lines["bone_cylinders"]
+    assert int(lines["after"]) > 0
+
+
+LONG_CALL = """
+import sys, time
+import numpy as np
+import deepfuse as df
+from reference import random_camera
+
+kind = sys.argv[1]
+rng = np.random.default_rng(0)
+cams = [random_camera(rng, model="opencv", size=(64, 48), name=str(i)) for i in range(32)]
+
+def call(resolution, frames):
+    grid = df.VoxelGrid(center=(0, 0, 1000), resolution=resolution, voxel_size=2000.0 / resolution)
+    if kind == "pvh":
+        return df.probabilistic_visual_hull(np.ones((32, 48, 64), np.float32), cams, grid, num_threads=1)
+    mattes = np.full((frames, 32, 48, 64), 255, np.uint8)
+    return df.multi_channel_volume_batch(mattes, cams, grid, num_threads=1)
+
+res, frames = (320, 1) if kind == "pvh" else (64, 100)
+call(8, 1)  # warm up: the pool and the code
+t0 = time.perf_counter()
+call(res // 4, frames)  # 64 times fewer voxels: the full call takes about 64 times as long
+print("estimate", 64 * (time.perf_counter() - t0), flush=True)
+print("start", flush=True)
+t0 = time.perf_counter()
+try:
+    call(res, frames)
+    print("finished", time.perf_counter() - t0, flush=True)
+except KeyboardInterrupt:
+    print("interrupted", time.perf_counter() - t0, flush=True)
+    # The pools still work after the cancelled call.
+    print("after", call(8, 1).shape, flush=True)
+    sys.exit(3)
+"""
+
+
+@pytest.mark.parametrize("kind", ["mcv_batch", "pvh"])
+def test_ctrl_c_interrupts_a_long_kernel_call(kind):
+    child = _child(LONG_CALL.replace("sys.argv[1]", repr(kind)))
+    estimate = float(child.stdout.readline().split()[1])
+    assert child.stdout.readline().strip() == "start"
+    time.sleep(0.3)
+    sent = time.perf_counter()
+    child.send_signal(signal.SIGINT)
+    out, err = child.communicate(timeout=60)
+    reaction = time.perf_counter() - sent
+    assert child.returncode == 3, f"exit {child.returncode}: {out} {err[-2000:]}"
+    lines = dict(line.split(" ", 1) for line in out.strip().splitlines())
+    elapsed = float(lines["interrupted"])
+    assert lines["after"].strip() != ""
+    # The uninterrupted call would take `estimate` seconds; it stopped well before.
+    assert estimate > 3 * elapsed, (estimate, elapsed)
+    assert reaction < 3.0, reaction
+
+
+def test_a_panic_in_the_core_is_an_internal_error():
+    for threads in (None, 1, 2):
+        with pytest.raises(df.errors.InternalError, match="panicked: deliberate panic") as info:
+            _ext._panic_for_tests(threads)
+        assert isinstance(info.value, df.DeepfuseError) and isinstance(info.value, RuntimeError)
+    # The pools survive the panic.
+    out = df.bone_cylinders([[0, 0, 0]], [[1, 0, 0]], df.VoxelGrid(resolution=5, voxel_size=10.0), 12.0, num_threads=2)
+    assert out.sum() > 0 and np.array_equal(
+        out,
+        df.bone_cylinders([[0, 0, 0]], [[1, 0, 0]], df.VoxelGrid(resolution=5, voxel_size=10.0), 12.0, num_threads=1),
+    )
