@@ -151,7 +151,7 @@ def test_every_parallel_call_rejects_bad_thread_counts(bad):
 
 def test_raw_bindings_reject_zero_threads():
     with pytest.raises(df.ArgumentError, match="num_threads"):
-        _ext.project_points(np.zeros(25), np.zeros((1, 3)), 0)
+        _ext.project_points(_workload(n=1, res=2)[1][0].packed(), np.zeros((1, 3)), 0)
 
 
 class _VoxelDataset(torch.utils.data.Dataset):
