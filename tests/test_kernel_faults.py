@@ -96,10 +96,11 @@ def call(resolution, frames):
     return df.multi_channel_volume_batch(mattes, cams, grid, num_threads=1)
 
 res, frames = (320, 1) if kind == "pvh" else (64, 100)
+shrink = 4 if kind == "pvh" else 2
 call(8, 1)  # warm up: the pool and the code
 t0 = time.perf_counter()
-call(res // 4, frames)  # 64 times fewer voxels: the full call takes about 64 times as long
-print("estimate", 64 * (time.perf_counter() - t0), flush=True)
+call(res // shrink, frames)  # shrink^3 times fewer voxels: the full call takes about that much longer
+print("estimate", shrink**3 * (time.perf_counter() - t0), flush=True)
 print("start", flush=True)
 t0 = time.perf_counter()
 try:

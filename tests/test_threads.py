@@ -83,6 +83,49 @@ def test_gil_is_released_during_voxelisation():
     pytest.skip(f"the machine never ran two threads at once ({report})")
 
 
+def test_python_threads_run_during_a_kernel_call():
+    """While one thread is inside a kernel call, another keeps executing Python bytecode.
+
+    This holds on any number of cores and under any load (the OS time-slices the kernel's worker
+    and the Python thread), so it fails reliably if the call held the GIL: the counting thread
+    would then advance only in the few switch intervals before the call starts.
+    """
+    mattes, cams, grid = _workload(n=24, res=80)  # ~0.4 s: long against a few switch intervals
+    # The binding's arguments, prepared outside the measured window (the Python layer's own
+    # argument handling holds the GIL, as it must).
+    flat = [np.ascontiguousarray(m) for frame in mattes for m in frame]
+    args = (flat, [128] * len(flat), df.volumes.pack_cameras(cams), np.stack([grid.packed()] * len(mattes)), 1)
+    _ext.mcv_batch(*args)  # warm up
+    count = [0]
+    running = threading.Event()
+    stop = threading.Event()
+
+    def spin():
+        running.set()
+        while not stop.is_set():
+            count[0] += 1
+
+    spinner = threading.Thread(target=spin)
+    spinner.start()
+    try:
+        running.wait()
+        rates = []
+        for _ in range(3):
+            c0, t0 = count[0], time.perf_counter()
+            time.sleep(0.1)  # releases the GIL: the spinner's rate alone, under today's load
+            idle = (count[0] - c0) / (time.perf_counter() - t0)
+            c0, t0 = count[0], time.perf_counter()
+            _ext.mcv_batch(*args)
+            during = (count[0] - c0) / (time.perf_counter() - t0)
+            rates.append(during / idle)
+            if rates[-1] > 0.25:
+                break
+    finally:
+        stop.set()
+        spinner.join()
+    assert max(rates) > 0.25, f"the Python thread ran at {rates} of its own speed during the call: GIL held?"
+
+
 def test_num_threads_does_not_change_results():
     mattes, cams, grid = _workload(n=2, res=16)
     a = df.multi_channel_volume_batch(mattes, cams, grid, num_threads=1)
