@@ -8,6 +8,11 @@ Matte conventions (docs/conventions.md): a matte is an ``(H, W)`` array for one 
 threshold as they are (so 0/1 integer masks work). A voxel is 1 in camera k's channel iff its
 centre projects (distortion included) to a foreground pixel of matte k; a centre behind the
 camera or outside the image gives 0.
+
+The kernels run the widest SIMD variant the CPU offers; ``DEEPFUSE_KERNEL=auto|avx512|avx2|baseline``
+forces one (all give identical volumes, bit for bit). Ctrl-C interrupts a long call
+(``KeyboardInterrupt``); an output that does not fit in memory raises
+:class:`~deepfuse.errors.AllocationError` (a ``MemoryError``) naming the requested size.
 """
 
 from __future__ import annotations
