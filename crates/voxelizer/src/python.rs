@@ -125,8 +125,10 @@ fn watched<T: Send>(
             match rx.recv_timeout(SIGNAL_POLL) {
                 Ok(done) => return signalled.map_or(Outcome::Done(done), Outcome::Signalled),
                 Err(mpsc::RecvTimeoutError::Timeout) => {
+                    // `try_attach` gives up instead of blocking when the interpreter is shutting
+                    // down (a daemon thread's call then simply runs to its end).
                     if signalled.is_none() {
-                        if let Err(e) = Python::attach(|py| py.check_signals()) {
+                        if let Some(Err(e)) = Python::try_attach(|py| py.check_signals()) {
                             cancel.cancel();
                             signalled = Some(e);
                         }
