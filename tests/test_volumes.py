@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import deepfuse as df
+from deepfuse import _ext
 from reference import grid_centers, h36m_calibration_dir, look_at, mcv, project, random_camera
 
 H36M = h36m_calibration_dir()
@@ -130,15 +131,20 @@ def test_threshold_and_dtypes():
     assert df.multi_channel_volume([f], [cam], grid, threshold=0.6).max() == 0
 
 
-def test_yaw_two_pi_volume_equals_zero_yaw():
+def test_yaw_is_an_angle_in_the_python_layer_and_in_the_core():
+    """VoxelGrid reduces the yaw; the core must also treat an unreduced yaw as the same angle."""
+    assert df.VoxelGrid(yaw=2 * math.pi).yaw == 0.0
+    assert df.VoxelGrid(yaw=0.3 - 4 * math.pi) == df.VoxelGrid(yaw=0.3 - 4 * math.pi + 4 * math.pi)
     rng = np.random.default_rng(2)
     cams = [random_camera(rng, name=str(i)) for i in range(2)]
     mattes = [blob_matte(rng, c.width, c.height) for c in cams]
-    a = df.multi_channel_volume(
-        mattes, cams, df.VoxelGrid(center=(0, 0, 1000), yaw=2 * math.pi, resolution=16, voxel_size=50)
-    )
-    b = df.multi_channel_volume(mattes, cams, df.VoxelGrid(center=(0, 0, 1000), yaw=0.0, resolution=16, voxel_size=50))
-    np.testing.assert_array_equal(a, b)
+    grid = df.VoxelGrid(center=(0, 0, 1000), yaw=0.3, resolution=16, voxel_size=50)
+    for turns in (1, -3, 10):
+        packed = grid.packed()
+        packed[3] = 0.3 + 2 * math.pi * turns  # bypasses VoxelGrid's reduction
+        vol = _ext.mcv_batch(mattes, [128, 128], df.volumes.pack_cameras(cams), packed[None], None)[0]
+        ref = check_against_reference(mattes, cams, grid, vol)  # the reference of yaw 0.3
+        assert 0 < ref.sum() < ref.size
 
 
 def test_pvh_matches_reference_product():
