@@ -170,8 +170,14 @@ def test_invalid_environment_variable_names_it(value, monkeypatch):
 
 
 def test_empty_environment_variable_means_unset(monkeypatch):
-    monkeypatch.setenv("DEEPFUSE_NUM_THREADS", "")
-    assert df.get_num_threads() == os.cpu_count() or df.get_num_threads() >= 1
+    monkeypatch.delenv("DEEPFUSE_NUM_THREADS", raising=False)
+    unset = df.get_num_threads()
+    assert unset == len(os.sched_getaffinity(0)) or unset == os.cpu_count()
+    for value in ("", "  "):
+        monkeypatch.setenv("DEEPFUSE_NUM_THREADS", value)
+        assert df.get_num_threads() == unset
+    monkeypatch.setenv("DEEPFUSE_NUM_THREADS", " 3 ")
+    assert df.get_num_threads() == 3
 
 
 @pytest.mark.parametrize("bad", [0, -1, 1025, 1.5, True, "2"])
