@@ -7,11 +7,11 @@ default:
 develop:
     bash scripts/dev.sh develop
 
-# Rust unit tests + pytest suite
+# what CI runs: lint, stub check, Rust unit tests, pytest suite
 test *ARGS:
     bash scripts/dev.sh test {{ARGS}}
 
-# rustfmt and clippy (-D warnings), with and without the python feature
+# cargo fmt --check, clippy -D warnings (with and without the python feature), ruff check and format --check
 lint:
     bash scripts/dev.sh lint
 
@@ -22,3 +22,7 @@ bench *ARGS:
 # the end-to-end demo on synthetic data
 demo *ARGS:
     bash scripts/dev.sh demo {{ARGS}}
+
+# a stripped manylinux_2_28 wheel in dist/
+wheel *ARGS:
+    bash scripts/dev.sh wheel {{ARGS}}

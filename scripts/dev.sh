@@ -1,14 +1,17 @@
 #!/usr/bin/env bash
 # Developer entry point: bootstraps a virtual environment in .venv on first use, then runs a task.
 #   bash scripts/dev.sh demo    synthetic data -> doctor -> convert -> train -> evaluate -> runs/demo/report.md
-#   bash scripts/dev.sh test    Rust unit tests (no Python needed) + the pytest suite
-#   bash scripts/dev.sh lint    cargo fmt --check, cargo clippy -D warnings
+#   bash scripts/dev.sh test    lint + stub check + Rust unit tests + the pytest suite (what CI runs)
+#   bash scripts/dev.sh lint    cargo fmt --check, cargo clippy -D warnings (with and without python), ruff
 #   bash scripts/dev.sh bench   the benchmarks in benchmarks/
 #   bash scripts/dev.sh develop rebuild the Rust extension in place (maturin develop --release)
+#   bash scripts/dev.sh wheel   a stripped manylinux_2_28 wheel in dist/ (maturin build --zig)
+# Every install uses the exact versions of constraints.txt (pyproject.toml only declares ranges).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 VENV=${DEEPFUSE_VENV:-.venv}
+PIP=("$VENV/bin/python" -m pip install -q -c constraints.txt)
 
 ensure_env() {
   if [ ! -x "$VENV/bin/python" ]; then
@@ -16,8 +19,32 @@ ensure_env() {
     "$PY" -m venv "$VENV"
     "$VENV/bin/python" -m pip install -q --upgrade pip
   fi
-  echo "==> installing deepfuse (editable, Rust extension in release mode) and test dependencies"
-  "$VENV/bin/python" -m pip install -q -e ".[dev]"
+  echo "==> installing deepfuse[all,dev] (editable, Rust extension in release mode), versions from constraints.txt"
+  "${PIP[@]}" -e ".[all,dev]"
+  # The bindings' build script and clippy must see the same interpreter maturin used.
+  export PYO3_PYTHON="$VENV/bin/python"
+}
+
+lint() {
+  echo "==> cargo fmt --check"
+  cargo fmt --check
+  echo "==> cargo clippy (numeric core)"
+  cargo clippy --quiet --all-targets -- -D warnings
+  echo "==> cargo clippy (with the python bindings)"
+  cargo clippy --quiet --all-targets --features python -- -D warnings
+  echo "==> ruff check, ruff format --check"
+  "$VENV/bin/ruff" check
+  "$VENV/bin/ruff" format --check
+}
+
+stubtest() {
+  # python/deepfuse/_ext.pyi must match the compiled bindings (names, arguments, defaults).
+  local args=(deepfuse._ext)
+  if [ -f tests/stubtest-allowlist.txt ]; then
+    args+=(--allowlist tests/stubtest-allowlist.txt)
+  fi
+  echo "==> stubtest ${args[*]}"
+  "$VENV/bin/python" -m mypy.stubtest "${args[@]}"
 }
 
 task=${1:-help}
@@ -25,20 +52,21 @@ shift || true
 case "$task" in
   test)
     ensure_env
+    lint
+    stubtest
     echo "==> cargo test (numeric core, no Python)"
     cargo test --quiet -p deepfuse-voxelizer
     echo "==> pytest"
     # pytest exits 5 when it collects no test: that is a failure here too (set -e).
     "$VENV/bin/python" -m pytest -q "$@"
     ;;
+  lint)
+    ensure_env
+    lint
+    ;;
   demo)
     ensure_env
     "$VENV/bin/deepfuse" demo "$@"
-    ;;
-  lint)
-    cargo fmt --check
-    cargo clippy --all-targets -- -D warnings
-    cargo clippy --all-targets --features python -- -D warnings
     ;;
   bench)
     ensure_env
@@ -53,8 +81,15 @@ case "$task" in
     ensure_env
     "$VENV/bin/maturin" develop --release
     ;;
+  wheel)
+    ensure_env
+    # zig links against glibc 2.28, so the wheel runs on RHEL/Rocky 8, Ubuntu 20.04, Debian 11 and
+    # newer whatever this machine's glibc is; the `wheel` Cargo profile strips the library.
+    "${PIP[@]}" ziglang
+    "$VENV/bin/maturin" build --zig --out dist "$@"
+    ;;
   *)
-    sed -n '2,8p' "$0"
+    sed -n '2,9p' "$0"
     exit 2
     ;;
 esac
