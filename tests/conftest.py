@@ -2,6 +2,11 @@
 
 Hypothesis profiles are chosen by the ``HYPOTHESIS_PROFILE`` environment variable:
 ``dev`` (default, quick), ``ci`` (more examples, no deadline) and ``thorough``.
+
+The Human3.6M tests read the real camera calibration from ``$DEEPFUSE_H36M_CALIBRATION``, else from
+``../shared/data/h36m`` relative to the checkout (tests/reference.py). Where it is missing they are
+skipped on a developer's machine, and they fail under CI (``CI`` set, as CI services do) or when
+``DEEPFUSE_H36M_CALIBRATION`` names a folder without the files. The header of every run says which.
 """
 
 from __future__ import annotations
@@ -10,7 +15,19 @@ import os
 
 from hypothesis import HealthCheck, settings
 
+from reference import H36M_CALIBRATION_FILES, h36m_calibration_dir, running_in_ci
+
 settings.register_profile("dev", max_examples=40, deadline=None)
 settings.register_profile("ci", max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("thorough", max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "dev"))
+
+
+def pytest_report_header(config) -> str:
+    try:
+        folder = h36m_calibration_dir()
+    except FileNotFoundError as exc:
+        return f"h36m calibration: {exc} (the tests that need it fail)"
+    found = all((folder / name).is_file() for name in H36M_CALIBRATION_FILES)
+    policy = "fail under CI" if running_in_ci() else "skipped when missing (they fail under CI)"
+    return f"h36m calibration: {folder} ({'found' if found else 'missing'}; {policy})"

@@ -12,23 +12,37 @@ from pathlib import Path
 
 import numpy as np
 
+#: Files of the real Human3.6M calibration the tests read.
+H36M_CALIBRATION_FILES = ("camera-parameters.json", "cameras.h5")
+
 
 def h36m_calibration_dir() -> Path:
-    """Folder of the real Human3.6M camera files: ``$DEEPFUSE_H36M_CALIBRATION``, else
-    ``shared/data/h36m`` beside the checkout (where CI puts it), else the workplace copy."""
+    """Folder of the real Human3.6M camera files (``camera-parameters.json``, ``cameras.h5``).
+
+    ``$DEEPFUSE_H36M_CALIBRATION`` if set (it must then hold the files), else ``../shared/data/h36m``
+    relative to the checkout. When the files are missing the tests that need them are skipped,
+    except under CI (``$CI`` set to anything but ``""``/``0``/``false``), where this raises, so the
+    test modules that need the files fail at collection instead of being skipped silently.
+    """
     env = os.environ.get("DEEPFUSE_H36M_CALIBRATION")
-    candidates = [Path(env)] if env else []
-    candidates += [
-        Path(__file__).resolve().parents[1].parent / "shared" / "data" / "h36m",
-        Path("/work/shared/data/h36m"),
-    ]
-    for c in candidates:
-        if (c / "camera-parameters.json").is_file():
-            return c
-    return candidates[0]
+    folder = Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data" / "h36m"
+    missing = [name for name in H36M_CALIBRATION_FILES if not (folder / name).is_file()]
+    if missing and (env or running_in_ci()):
+        why = "$DEEPFUSE_H36M_CALIBRATION" if env else "CI is set and the default location"
+        raise FileNotFoundError(
+            f"Human3.6M calibration: {why} {folder} lacks {', '.join(missing)}; "
+            "point DEEPFUSE_H36M_CALIBRATION at a folder holding camera-parameters.json and cameras.h5"
+        )
+    return folder
+
+
+def running_in_ci() -> bool:
+    """True when ``$CI`` is set to a true value (CI services set ``CI=true``)."""
+    return os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
 
 
 def rz(yaw: float) -> np.ndarray:
+    """(3, 3) rotation about +z by ``yaw`` radians."""
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
@@ -36,7 +50,7 @@ def rz(yaw: float) -> np.ndarray:
 def grid_centers(center, yaw, res, size) -> np.ndarray:
     """(res, res, res, 3) world centres, the formula of docs/conventions.md evaluated literally."""
     out = np.empty((res, res, res, 3))
-    rot = rz(math.remainder(yaw, 2 * math.pi))
+    rot = rz(yaw)
     h = (res - 1) / 2.0
     for i in range(res):
         for j in range(res):

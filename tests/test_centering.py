@@ -195,7 +195,8 @@ def test_tracker_uses_previous_estimate_then_reseeds(cams):
 # --- against ground truth on the synthetic generator's data --------------------------------------
 @pytest.fixture(scope="module")
 def synth_root(tmp_path_factory):
-    synth = pytest.importorskip("deepfuse.synth")
+    from deepfuse import synth
+
     root = tmp_path_factory.mktemp("synth_centering")
     synth.generate(
         root, subjects=(1, 4), sequences=["walking2", "acting3"], frames=10, render_scale=0.25, progress=False, seed=3

@@ -32,7 +32,8 @@ SUBJECTS = (1, 4)  # a seen and an unseen subject
 
 @pytest.fixture(scope="module")
 def root(tmp_path_factory) -> Path:
-    synth = pytest.importorskip("deepfuse.synth")
+    from deepfuse import synth
+
     r = tmp_path_factory.mktemp("tc_synth")
     synth.generate(r, subjects=SUBJECTS, sequences=SEQS, frames=9, render_scale=0.1, progress=False, seed=5)
     return r

@@ -104,11 +104,18 @@ def test_world_index_round_trip(center, yaw, res, size, pts):
     np.testing.assert_allclose(g.to_index(g.to_world(idx)), idx, atol=1e-8)
 
 
-def test_yaw_two_pi_equals_zero():
-    a = df.VoxelGrid(center=(1, 2, 3), yaw=2 * math.pi, resolution=8)
-    b = df.VoxelGrid(center=(1, 2, 3), yaw=0.0, resolution=8)
-    assert a == b
-    np.testing.assert_array_equal(a.centers(), b.centers())
+@pytest.mark.parametrize("turns", [1, -1, 3])
+def test_yaw_full_turns_give_the_yaw_zero_grid(turns):
+    """A yaw of 2 pi n is stored as exactly 0 and gives the literal yaw-0 centres of tests/reference.py
+    (an independent formula, not a second VoxelGrid that would reduce the yaw the same way)."""
+    center = (1.0, -2.0, 3.0)
+    g = df.VoxelGrid(center=center, yaw=2 * math.pi * turns, resolution=8, voxel_size=35.0)
+    assert g.yaw == 0.0
+    np.testing.assert_array_equal(g.centers(), grid_centers(center, 0.0, 8, 35.0))
+    # the reduction keeps a non-zero yaw's grid: 0.3 + 2 pi n is 0.3 (to rounding of the reduction)
+    h = df.VoxelGrid(center=center, yaw=0.3 + 2 * math.pi * turns, resolution=8, voxel_size=35.0)
+    assert abs(h.yaw - 0.3) < 1e-14
+    np.testing.assert_allclose(h.centers(), grid_centers(center, 0.3, 8, 35.0), rtol=0, atol=1e-12)
 
 
 def test_downsample_keeps_centre_and_yaw():

@@ -136,10 +136,17 @@ def test_pa_non_similar_matches_independent_references():
     rot = Rotation.random(random_state=4).as_matrix()
     pred = _similar(gt, 0.8, rot, np.array([10.0, 20.0, 30.0])) + rng.normal(size=gt.shape) * 40.0
     e = M.pa_mpjpe(pred, gt)
-    # Not the authors' bug (aligned prediction compared with itself gives 0 everywhere).
+    # Not the authors' bug (the aligned prediction compared with itself gives 0 everywhere).
     assert e.mean() > 5.0
-    buggy = np.linalg.norm(M.procrustes_align(pred, gt) - M.procrustes_align(pred, gt), axis=-1)
-    assert buggy.max() == 0.0 and not np.allclose(e, buggy)
+    # The aligned prediction itself against scipy.spatial.procrustes, mapped back to gt's units
+    # (scipy standardises both poses: centred, unit Frobenius norm), and the error is its distance to gt.
+    ref_aligned = []
+    for p, g in zip(pred, gt):
+        _, mtx2, _ = scipy_procrustes(g, p)
+        g_mean = g.mean(axis=0)
+        ref_aligned.append(mtx2 * np.linalg.norm(g - g_mean) + g_mean)
+    ref_aligned = np.array(ref_aligned)
+    np.testing.assert_allclose(M.procrustes_align(pred, gt), ref_aligned, rtol=1e-9, atol=1e-7)
     np.testing.assert_allclose(e, _reference_scipy(pred, gt), rtol=1e-7, atol=1e-7)
     for f in range(3):
         np.testing.assert_allclose(e[f], _reference_lsq(pred[f], gt[f]), rtol=1e-5, atol=1e-5)

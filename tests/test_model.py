@@ -157,8 +157,6 @@ def _random_bones(rng, m, res, s):
 
 @pytest.mark.parametrize("max_length", [None, 300.0])
 def test_bone_volumes_equal_rust_bone_cylinders(max_length):
-    if not hasattr(deepfuse, "bone_cylinders"):
-        pytest.skip("deepfuse.bone_cylinders (Rust) is not available in this build")
     rng = np.random.default_rng(2)
     for trial in range(6):
         res = (16, 32, 15)[trial % 3]

@@ -452,7 +452,7 @@ def test_downscaled_mattes_get_scaled_cameras(tree: Path):
 
 
 def test_torch_dataloader_workers(tree: Path):
-    torch = pytest.importorskip("torch")
+    import torch
     from torch.utils.data import ConcatDataset, DataLoader
 
     mdir = tree / "mattes" / "S1" / "acting1"
