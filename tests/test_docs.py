@@ -1,0 +1,172 @@
+"""The documentation runs as written and cites what exists.
+
+Every fenced ```python block of README.md and docs/*.md is executed. The blocks of one file run in
+order in one namespace (a later block may use what an earlier one defined, as a reader would), in
+a temporary working directory. A block may be excluded only by an HTML comment on the line just
+before its fence that gives the reason, ``<!-- docs-test: skip (why it cannot run here) -->``.
+Other fences (bash, text) are not executed.
+
+Also checked: the ``docs/*.md`` files and ``"section"`` names that docstrings and comments cite
+exist, relative links in the docs resolve, the docs name no machine paths, and the sdist carries
+every doc the README links.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import re
+import textwrap
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+
+_FENCE = re.compile(r"^(\s*)(`{3,}|~{3,})\s*([\w+-]*)[^\n]*$")
+_SKIP = re.compile(r"<!--\s*docs-test:\s*skip\s*\((?P<why>[^)]+)\)\s*-->")
+
+
+@dataclass(frozen=True)
+class Block:
+    """One fenced code block: its language, its first code line (1-based) and its dedented text."""
+
+    lang: str
+    line: int
+    code: str
+    skip_reason: str | None
+
+
+def code_blocks(text: str) -> list[Block]:
+    """Fenced code blocks of a Markdown text, in order (indented fences in lists included)."""
+    lines = text.splitlines()
+    blocks: list[Block] = []
+    i = 0
+    while i < len(lines):
+        m = _FENCE.match(lines[i])
+        if not m:
+            i += 1
+            continue
+        indent, fence, lang = m.groups()
+        prev = lines[i - 1] if i > 0 else ""
+        skip = _SKIP.search(prev)
+        body: list[str] = []
+        j = i + 1
+        while j < len(lines) and not (
+            lines[j].strip().startswith(fence[0] * len(fence)) and lines[j].strip().strip(fence[0]) == ""
+        ):
+            body.append(lines[j][len(indent) :] if lines[j].startswith(indent) else lines[j])
+            j += 1
+        if j == len(lines):
+            raise ValueError(f"unclosed code fence opened on line {i + 1}")
+        blocks.append(
+            Block(lang.lower(), i + 2, textwrap.dedent("\n".join(body)) + "\n", skip.group("why") if skip else None)
+        )
+        i = j + 1
+    return blocks
+
+
+def python_blocks(path: Path) -> list[Block]:
+    return [b for b in code_blocks(path.read_text(encoding="utf-8")) if b.lang in ("python", "py", "python3")]
+
+
+def test_block_extraction_by_hand():
+    text = (
+        "intro\n```bash\necho no\n```\n"
+        "```python\nx = 1\n```\n"
+        "- a list item:\n\n  ```python\n  if x:\n      y = 2\n  ```\n"
+        "<!-- docs-test: skip (needs a GPU) -->\n```python\nraise SystemExit\n```\n"
+    )
+    blocks = code_blocks(text)
+    assert [(b.lang, b.line) for b in blocks] == [("bash", 3), ("python", 6), ("python", 11), ("python", 16)]
+    assert blocks[1].code == "x = 1\n"
+    assert blocks[2].code == "if x:\n    y = 2\n"
+    assert blocks[3].skip_reason == "needs a GPU" and blocks[1].skip_reason is None
+    with pytest.raises(ValueError, match="unclosed"):
+        code_blocks("```python\nx = 1\n")
+
+
+def test_readme_has_runnable_python():
+    # guards the extractor: the README's usage example must be found (and so executed below)
+    blocks = python_blocks(REPO / "README.md")
+    assert blocks and all(b.skip_reason is None for b in blocks)
+    assert any("multi_channel_volume(" in b.code for b in blocks)
+
+
+@pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(REPO)))
+def test_python_blocks_run(path: Path, tmp_path, monkeypatch):
+    blocks = python_blocks(path)
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {"__name__": "__docs__"}
+    ran = 0
+    for block in blocks:
+        if block.skip_reason is not None:
+            continue
+        # padded so that tracebacks give the line numbers of the Markdown file itself
+        code = "\n" * (block.line - 1) + block.code
+        exec(compile(code, str(path.relative_to(REPO)), "exec"), namespace)  # noqa: S102 - the point of the test
+        ran += 1
+    assert ran == sum(b.skip_reason is None for b in blocks)
+
+
+# --- what the code cites ----------------------------------------------------------------------------
+_CITE = re.compile(r"docs/([\w-]+\.md)(?:\W{0,3}\"([^\"\n]+)\")?")
+
+
+def _citations():
+    out = []
+    for root in ("python", "tests", "benchmarks", "crates"):
+        for f in sorted((REPO / root).rglob("*")):
+            if f.suffix not in (".py", ".pyi", ".rs") or f == Path(__file__).resolve():
+                continue
+            for m in _CITE.finditer(f.read_text(encoding="utf-8")):
+                out.append((f.relative_to(REPO), m.group(1), m.group(2)))
+    return out
+
+
+def _headings(path: Path) -> list[str]:
+    return [
+        ln.lstrip("#").strip().lower() for ln in path.read_text(encoding="utf-8").splitlines() if ln.startswith("#")
+    ]
+
+
+def test_cited_docs_and_sections_exist():
+    cites = _citations()
+    assert len(cites) > 10  # the code does cite its docs; an empty scan would prove nothing
+    missing = []
+    for src, doc, section in cites:
+        target = REPO / "docs" / doc
+        if not target.is_file():
+            missing.append(f"{src}: docs/{doc} does not exist")
+        elif section and not any(section.lower() in h for h in _headings(target)):
+            missing.append(f'{src}: docs/{doc} has no section "{section}"')
+    assert not missing, "\n".join(missing)
+
+
+_LINK = re.compile(r"\]\(([^)#\s]+)(?:#[^)]*)?\)")
+
+
+@pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(REPO)))
+def test_links_resolve_and_no_machine_paths(path: Path):
+    text = path.read_text(encoding="utf-8")
+    for target in _LINK.findall(text):
+        if "://" in target:
+            continue
+        assert (path.parent / target).exists(), f"{path.name}: link to {target} does not resolve"
+    machine = re.findall(r"(?<![\w.~-])/(?:work|tmp|root|home|Users|mnt)/\S*", text)
+    assert not machine, f"{path.name} names machine paths: {machine}"
+
+
+def test_sdist_carries_the_docs_the_readme_links():
+    config = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))
+    patterns = [
+        item["path"] if isinstance(item, dict) else item
+        for item in config["tool"]["maturin"].get("include", [])
+        if not isinstance(item, dict) or item.get("format", "sdist") == "sdist"
+    ]
+    linked = {t for t in _LINK.findall((REPO / "README.md").read_text(encoding="utf-8")) if "://" not in t}
+    assert "LICENSE" in linked and any(t.startswith("docs/") for t in linked)
+    for target in sorted(linked):
+        assert any(fnmatch.fnmatch(target, p) for p in patterns), f"sdist include lacks {target}"
