@@ -14,6 +14,7 @@ every doc the README links.
 from __future__ import annotations
 
 import fnmatch
+import json
 import re
 import textwrap
 import tomllib
@@ -170,3 +171,42 @@ def test_sdist_carries_the_docs_the_readme_links():
     assert "LICENSE" in linked and any(t.startswith("docs/") for t in linked)
     for target in sorted(linked):
         assert any(fnmatch.fnmatch(target, p) for p in patterns), f"sdist include lacks {target}"
+
+
+# --- the tables of docs/conventions.md against deepfuse.skeleton ----------------------------------
+def _table_after(heading: str, path: Path = REPO / "docs" / "conventions.md") -> list[list[str]]:
+    """Rows (cells stripped, header and rule dropped) of the first Markdown table under ``heading``."""
+    lines = path.read_text(encoding="utf-8").splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.startswith("#") and ln.lstrip("#").strip() == heading)
+    rows = []
+    for ln in lines[start + 1 :]:
+        if ln.startswith("#"):
+            break
+        if ln.startswith("|"):
+            rows.append([c.strip().strip("`") for c in ln.strip().strip("|").split("|")])
+        elif rows:
+            break
+    return rows[2:]
+
+
+def test_conventions_tables_match_the_skeleton_module():
+    from deepfuse import skeleton as S
+
+    joints = _table_after("Joints")
+    assert [int(r[0]) for r in joints] == list(range(len(S.TC_JOINTS)))
+    assert [r[1] for r in joints] == list(S.TC_JOINTS)
+    assert [r[2] for r in joints] == [S.TC_JOINTS[p] if p >= 0 else "(root)" for p in S.TC_PARENTS]
+
+    imus = _table_after("IMUs")
+    assert [r[1] for r in imus] == list(S.IMU_NAMES)
+    assert [r[2] for r in imus] == [S.TC_JOINTS[j] for j in S.IMU_JOINT]
+    assert [r[3] for r in imus] == [S.TC_JOINTS[j] for j in S.IMU_BONE_START]
+    assert [r[4] for r in imus] == [S.TC_JOINTS[j] if j >= 0 else "(toe)" for j in S.IMU_BONE_END]
+    table = [[float(x) for x in r[5].strip("()").split(",")] for r in imus]
+    assert table == S.IMU_BONE_DIRECTION.tolist()
+
+    text = (REPO / "docs" / "conventions.md").read_text(encoding="utf-8")
+    for name in ("TC_EVAL16", "H36M_17", "H36M_14"):
+        listed = re.search(rf"`{name}`\)?[^`\[]*`(\[[\d, ]+\])`", text)
+        assert listed, f"docs/conventions.md does not list {name}"
+        assert json.loads(listed.group(1)) == list(getattr(S, name)), name
