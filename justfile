@@ -3,7 +3,7 @@
 default:
     @just --list
 
-# rebuild the Rust extension into the editable install
+# rebuild the Rust extension into the editable install (optimised, with symbols for profiling)
 develop:
     bash scripts/dev.sh develop
 

@@ -4,8 +4,8 @@
 #   bash scripts/dev.sh test    lint + stub check + Rust unit tests + the pytest suite (what CI runs)
 #   bash scripts/dev.sh lint    cargo fmt --check, cargo clippy -D warnings (with and without python), ruff
 #   bash scripts/dev.sh bench   the benchmarks in benchmarks/
-#   bash scripts/dev.sh develop rebuild the Rust extension in place (maturin develop --release)
-#   bash scripts/dev.sh wheel   a stripped manylinux_2_28 wheel in dist/ (maturin build --zig)
+#   bash scripts/dev.sh develop rebuild the Rust extension in place (optimised, with symbols for profiling)
+#   bash scripts/dev.sh wheel   a stripped manylinux_2_28 wheel in dist/ (maturin build --release --zig)
 # Every install uses the exact versions of constraints.txt (pyproject.toml only declares ranges).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,7 +19,7 @@ ensure_env() {
     "$PY" -m venv "$VENV"
     "$VENV/bin/python" -m pip install -q --upgrade pip
   fi
-  echo "==> installing deepfuse[all,dev] (editable, Rust extension in release mode), versions from constraints.txt"
+  echo "==> installing deepfuse[all,dev] (editable, Rust extension optimised), versions from constraints.txt"
   "${PIP[@]}" -e ".[all,dev]"
   # The bindings' build script and clippy must see the same interpreter maturin used.
   export PYO3_PYTHON="$VENV/bin/python"
@@ -79,14 +79,15 @@ case "$task" in
     ;;
   develop)
     ensure_env
-    "$VENV/bin/maturin" develop --release
+    # the `profiling` Cargo profile: release optimisations plus line tables and symbols (Cargo.toml)
+    "$VENV/bin/maturin" develop --profile profiling
     ;;
   wheel)
     ensure_env
     # zig links against glibc 2.28, so the wheel runs on RHEL/Rocky 8, Ubuntu 20.04, Debian 11 and
-    # newer whatever this machine's glibc is; the `wheel` Cargo profile strips the library.
+    # newer whatever this machine's glibc is; the `release` Cargo profile strips the library.
     "${PIP[@]}" ziglang
-    "$VENV/bin/maturin" build --zig --out dist "$@"
+    "$VENV/bin/maturin" build --release --zig --out dist "$@"
     ;;
   *)
     sed -n '2,9p' "$0"

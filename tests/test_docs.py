@@ -96,7 +96,7 @@ def test_readme_has_runnable_python():
     assert any("multi_channel_volume(" in b.code for b in blocks)
 
 
-@pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(REPO)))
+@pytest.mark.parametrize("path", [p for p in DOCS if python_blocks(p)], ids=lambda p: str(p.relative_to(REPO)))
 def test_python_blocks_run(path: Path, tmp_path, monkeypatch):
     blocks = python_blocks(path)
     monkeypatch.chdir(tmp_path)
