@@ -256,13 +256,13 @@ def test_presets_load_and_extend():
         assert n in names
     fusion, vision = load_config("demo_small_fusion"), load_config("demo_small_vision")
     assert not model_config(fusion).vision_only and model_config(vision).vision_only
-    assert vision["optim"] == fusion["optim"] and vision["out_dir"] != fusion["out_dir"]
+    assert vision.optim == fusion.optim and vision.out_dir != fusion.out_dir
     paper = load_config("paper_totalcapture")
-    assert paper["optim"]["lr"] == 1e-5 and paper["optim"]["lr_decay"] == 0.2 and paper["optim"]["lr_step_epochs"] == 5
-    assert load_config("paper_totalcapture_authors_lr")["optim"]["lr"] == 5e-5
+    assert paper.optim.lr == 1e-5 and paper.optim.lr_decay == 0.2 and paper.optim.lr_step_epochs == 5
+    assert load_config("paper_totalcapture_authors_lr").optim.lr == 5e-5
     assert model_config(paper).input_resolution == 64
     c = load_config("demo_small_fusion", ["train.epochs=2", "optim.lr=1e-4", 'data.train="x"'])
-    assert c["train"]["epochs"] == 2 and c["optim"]["lr"] == 1e-4 and c["data"]["train"] == "x"
+    assert c.train.epochs == 2 and c.optim.lr == 1e-4 and c.data.train == "x"
     assert apply_overrides({"a": {"b": 1}}, {"a.c": 2}) == {"a": {"b": 1, "c": 2}}
     with pytest.raises(ValueError, match="unknown key"):
         load_config({"train": {"epoch": 3}})
@@ -274,7 +274,7 @@ def test_toml_config(tmp_path):
     p = tmp_path / "c.toml"
     p.write_text('extends = "demo_small_fusion"\nname = "t"\n[train]\nepochs = 1\n')
     c = load_config(p)
-    assert c["name"] == "t" and c["train"]["epochs"] == 1 and c["model"]["preset"] == "small"
+    assert c.name == "t" and c.train.epochs == 1 and c.model.preset == "small"
 
 
 # ------------------------------------------------------------------------------------------------

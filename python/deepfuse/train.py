@@ -2,7 +2,9 @@
 
 CONFIG is a JSON or TOML file, or the name of a preset in ``deepfuse/configs/``
 (``demo_small_fusion``, ``demo_small_vision``, ``paper_totalcapture``, ``paper_synthetic``,
-...). A config may ``"extends"`` another (deep merge). Sections and defaults: :data:`DEFAULTS`.
+...). A config may ``"extends"`` another (deep merge). Its keys, types, ranges and defaults are
+the fields of :class:`~deepfuse.train_config.TrainConfig` (sections ``model``, ``data``,
+``optim``, ``train``); ``--set section.key=value`` overrides one, checked against its field.
 
 What a run does (docs/model.md, docs/performance.md):
 
@@ -18,7 +20,10 @@ What a run does (docs/model.md, docs/performance.md):
 * checkpoints every ``train.checkpoint_every`` steps, at each epoch end and on Ctrl-C, written
   atomically, with everything needed for an *exact* resume (model, optimiser, scheduler, AMP
   scaler, Python/numpy/torch RNG states, epoch and step within the epoch): a resumed run
-  reproduces the uninterrupted run's losses. Checkpoints load with ``torch.load(weights_only=True)``;
+  reproduces the uninterrupted run's losses and weights bit for bit. Ctrl-C lets the running
+  step finish and checkpoints at that step boundary (a second Ctrl-C stops at once, without a
+  checkpoint: the last one still resumes exactly). A damaged latest checkpoint is skipped for the
+  one before it. Checkpoints load with ``torch.load(weights_only=True)``;
 * validation MPJPE (stage 1 and 2, mm) every epoch, with the error of predicting every joint at
   the grid centre as a baseline;
 * metrics as JSON lines (``metrics.jsonl``), plotted at the end (``training_curves.png``);
@@ -37,14 +42,17 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import copy
+import dataclasses
 import json
 import math
 import os
 import random
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -55,14 +63,31 @@ from torch.utils.data import DataLoader
 from . import skeleton
 from ._atomic import atomic_path, atomic_write_text
 from .data.torch_data import ResumableSampler, pool_mcv, seed_worker
+from .errors import DeepfuseError, FormatError
 from .model import DeepFuse, DeepFuseConfig
+from .train_config import (
+    CONFIG_DIR,
+    ConfigError,
+    ConfigNotFoundError,
+    TrainConfig,
+    apply_overrides,
+    list_presets,
+    load_config,
+)
 
 __all__ = [
     "DEFAULTS",
     "CONFIG_DIR",
+    "TrainConfig",
+    "ConfigError",
+    "ConfigNotFoundError",
+    "CheckpointError",
+    "CheckpointNotFoundError",
+    "TrainState",
     "list_presets",
     "load_config",
     "apply_overrides",
+    "model_config",
     "build_model",
     "build_datasets",
     "make_loader",
@@ -71,6 +96,7 @@ __all__ = [
     "evaluate",
     "save_checkpoint",
     "load_checkpoint",
+    "list_checkpoints",
     "find_latest_checkpoint",
     "export_safetensors",
     "load_weights",
@@ -79,215 +105,28 @@ __all__ = [
     "run_cli",
 ]
 
-#: Folder of the preset configs shipped with the package.
-CONFIG_DIR = Path(__file__).with_name("configs")
 CHECKPOINT_FORMAT = "deepfuse-checkpoint-1"
 WEIGHTS_FORMAT = "deepfuse-weights-1"
 
-#: Every config key and its default. ``model`` takes ``preset`` (``"paper"`` / ``"small"``)
-#: plus any :class:`~deepfuse.model.DeepFuseConfig` field as an override.
-DEFAULTS: dict[str, Any] = {
-    "name": "run",
-    "out_dir": None,  # default runs/<name>
-    "seed": 0,
-    "model": {"preset": "small"},
-    "data": {
-        "source": "shards",  # "shards" (deepfuse convert output) or "totalcapture" (voxelise on the fly)
-        "train": None,  # shards folder, or TotalCapture root
-        "val": None,  # shards folder, or TotalCapture root (default: data.train for totalcapture)
-        "train_sequences": "train",  # split name (shards: ShardDataset split filter, null = all) or [[subject, "seq"], ...]
-        "val_sequences": "test",
-        "frame_stride": 1,  # totalcapture only
-        "val_frame_stride": 1,
-        "val_max_samples": None,  # evaluate on an evenly spaced subset of the validation set
-        "mcv_resolution": 64,  # totalcapture only: the sampling grid (shards carry their own)
-        "mcv_voxel_size": 35.0,
-        "pooling": "mean",  # stored MCV -> model input when the model's grid is coarser
-        "yaw_augmentation": True,  # shards: random quarter turns (exact); totalcapture: yaw in [-pi, pi]
-        "random_shut_p": None,  # None: model.random_shut_p (0.2)
-        "max_shift": 0,  # shards only: random whole-voxel shift of the grid centre, per axis
-        "bone_directions": "default",  # "default" (skeleton.IMU_BONE_DIRECTION), "estimate", or a 13x3 table
-        "center_mode": "gt",  # totalcapture only
-        "num_workers": 0,
-    },
-    "optim": {
-        "name": "rmsprop",
-        "lr": 5e-5,
-        "alpha": 0.99,
-        "eps": 1e-8,
-        "momentum": 0.0,
-        "weight_decay": 0.0,
-        "lr_decay": 0.2,
-        "lr_step_epochs": 5,
-        "grad_clip": None,
-    },
-    "train": {
-        "epochs": 10,
-        "batch_size": 8,
-        "max_steps": None,
-        "device": "auto",  # "auto", "cpu", "cuda", "cuda:1"
-        "amp": "auto",  # "auto" (on for CUDA), true, false
-        "amp_dtype": "bfloat16",  # or "float16" (with a GradScaler)
-        "checkpoint_every": 500,
-        "keep_checkpoints": 2,
-        "log_every": 10,
-        "val_every": 1,  # epochs
-        "validate_at_start": True,
-        "threads": None,  # torch CPU threads
-        "progress": True,
-        "sync_bn": False,
-        "channels_last": False,
-    },
-}
+#: Every config key and its default, as a plain dict (the defaults of :class:`TrainConfig`).
+DEFAULTS: dict[str, Any] = TrainConfig().to_dict()
 
 
 # ------------------------------------------------------------------------------------------------
-# Configs
+# Configs (the dataclasses and their loading live in deepfuse.train_config)
 # ------------------------------------------------------------------------------------------------
 
 
-def list_presets() -> list[str]:
-    """Names of the preset configs in :data:`CONFIG_DIR`."""
-    return sorted(p.stem for p in CONFIG_DIR.glob("*.json")) + sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+def _as_config(cfg: str | os.PathLike | Mapping[str, Any] | TrainConfig) -> TrainConfig:
+    return cfg if isinstance(cfg, TrainConfig) else load_config(cfg)
 
 
-def _deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
-    out = copy.deepcopy(dict(base))
-    for k, v in over.items():
-        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
-            out[k] = _deep_merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
+def model_config(cfg: str | os.PathLike | Mapping[str, Any] | TrainConfig) -> DeepFuseConfig:
+    """The :class:`DeepFuseConfig` of a run config (``model.preset`` + overrides)."""
+    return _as_config(cfg).network()
 
 
-def _read_config_file(spec: str | os.PathLike) -> tuple[dict[str, Any], Path | None]:
-    p = Path(spec)
-    if not p.exists():
-        for cand in (CONFIG_DIR / f"{spec}.json", CONFIG_DIR / f"{spec}.toml", CONFIG_DIR / str(spec)):
-            if cand.is_file():
-                p = cand
-                break
-        else:
-            raise FileNotFoundError(
-                f"config {spec!r}: no such file and no preset of that name (presets: {', '.join(list_presets())})"
-            )
-    text = p.read_text(encoding="utf-8")
-    if p.suffix.lower() == ".toml":
-        import tomllib
-
-        data = tomllib.loads(text)
-    else:
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            from .errors import FormatError
-
-            raise FormatError(f"config is not valid JSON ({exc.msg})", p, exc.lineno) from exc
-    if not isinstance(data, dict):
-        raise ValueError(f"config {p}: expected a JSON/TOML object at the top level")
-    return data, p
-
-
-def _parse_value(text: str) -> Any:
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
-def apply_overrides(cfg: Mapping[str, Any], overrides: Mapping[str, Any] | Iterable[str] | None) -> dict[str, Any]:
-    """Set dotted keys: ``{"train.epochs": 2}`` or ``["train.epochs=2", "optim.lr=1e-4"]``
-    (values of the string form are parsed as JSON where they can be)."""
-    out = copy.deepcopy(dict(cfg))
-    if not overrides:
-        return out
-    items = overrides.items() if isinstance(overrides, Mapping) else []
-    if not isinstance(overrides, Mapping):
-        parsed = []
-        for s in overrides:
-            key, sep, val = str(s).partition("=")
-            if not sep:
-                raise ValueError(f"override {s!r}: expected KEY=VALUE (e.g. train.epochs=2)")
-            parsed.append((key.strip(), _parse_value(val.strip())))
-        items = parsed
-    for key, val in items:
-        parts = str(key).split(".")
-        d = out
-        for p in parts[:-1]:
-            if not isinstance(d.get(p), dict):
-                d[p] = {}
-            d = d[p]
-        d[parts[-1]] = val
-    return out
-
-
-def load_config(spec: str | os.PathLike | Mapping[str, Any], overrides: Any = None) -> dict[str, Any]:
-    """Resolve a config: a file path, a preset name or a dict; ``extends`` chains are followed
-    (each level deep-merged over its parent), then :data:`DEFAULTS` fill the gaps, then
-    ``overrides`` (see :func:`apply_overrides`). Unknown sections or keys raise ``ValueError``."""
-    chain: list[dict[str, Any]] = []
-    seen: set[str] = set()
-    cur: Any = spec
-    while cur is not None:
-        if isinstance(cur, Mapping):
-            data = dict(cur)
-            here = None
-        else:
-            data, here = _read_config_file(cur)
-            key = str(here.resolve()) if here else str(cur)
-            if key in seen:
-                raise ValueError(f"config {cur}: 'extends' forms a cycle")
-            seen.add(key)
-        chain.append(data)
-        parent = data.get("extends")
-        if parent is not None and here is not None and not Path(parent).is_absolute():
-            rel = here.parent / str(parent)
-            cur = rel if rel.exists() else parent
-        else:
-            cur = parent
-    merged: dict[str, Any] = copy.deepcopy(DEFAULTS)
-    for data in reversed(chain):
-        merged = _deep_merge(merged, {k: v for k, v in data.items() if k != "extends"})
-    merged = apply_overrides(merged, overrides)
-    _validate_config(merged)
-    if merged.get("out_dir") is None:
-        merged["out_dir"] = str(Path("runs") / str(merged["name"]))
-    return merged
-
-
-def _validate_config(cfg: Mapping[str, Any]) -> None:
-    for k in cfg:
-        if k not in DEFAULTS and k != "extends":
-            raise ValueError(f"config: unknown key {k!r} (known: {', '.join(DEFAULTS)})")
-    for section in ("data", "optim", "train"):
-        if not isinstance(cfg[section], Mapping):
-            raise ValueError(f"config.{section}: expected an object")
-        for k in cfg[section]:
-            if k not in DEFAULTS[section]:
-                raise ValueError(f"config.{section}: unknown key {k!r} (known: {', '.join(DEFAULTS[section])})")
-    m = dict(cfg["model"])
-    preset = m.pop("preset", "small")
-    if preset not in ("small", "paper", None):
-        raise ValueError(f"config.model.preset: expected 'small', 'paper' or null, got {preset!r}")
-    if cfg["data"]["source"] not in ("shards", "totalcapture"):
-        raise ValueError(f"config.data.source: expected 'shards' or 'totalcapture', got {cfg['data']['source']!r}")
-    if cfg["optim"]["name"].lower() not in ("rmsprop", "adam", "adamw"):
-        raise ValueError(f"config.optim.name: expected 'rmsprop', 'adam' or 'adamw', got {cfg['optim']['name']!r}")
-    if int(cfg["train"]["batch_size"]) < 1:
-        raise ValueError("config.train.batch_size: must be >= 1")
-
-
-def model_config(cfg: Mapping[str, Any]) -> DeepFuseConfig:
-    """The :class:`DeepFuseConfig` of a resolved run config (``model.preset`` + overrides)."""
-    m = dict(cfg["model"])
-    preset = m.pop("preset", "small")
-    if preset is None:
-        return DeepFuseConfig(**m)
-    return getattr(DeepFuseConfig, preset)(**m)
-
-
-def build_model(cfg: Mapping[str, Any]) -> DeepFuse:
+def build_model(cfg: str | os.PathLike | Mapping[str, Any] | TrainConfig) -> DeepFuse:
     """A freshly initialised :class:`DeepFuse` for the run config (uses torch's global RNG)."""
     return DeepFuse(model_config(cfg))
 
@@ -297,65 +136,78 @@ def build_model(cfg: Mapping[str, Any]) -> DeepFuse:
 # ------------------------------------------------------------------------------------------------
 
 
-def _bone_table(spec: Any, train_ds: Any = None) -> Any:
+def _bone_table(spec: Any) -> Any:
+    """The o_b table of ``data.bone_directions`` (already checked by DataConfig), or "estimate"."""
     if spec in (None, "default"):
         return np.asarray(skeleton.IMU_BONE_DIRECTION, dtype=np.float64)
     if isinstance(spec, str):
-        if spec != "estimate":
-            raise ValueError(f"data.bone_directions: expected 'default', 'estimate' or a 13x3 table, got {spec!r}")
-        return "estimate"
+        return spec
     t = np.asarray(spec, dtype=np.float64)
-    if t.shape != (13, 3):
-        raise ValueError(f"data.bone_directions: expected a 13x3 table, got shape {t.shape}")
     return t / np.linalg.norm(t, axis=-1, keepdims=True)
+
+
+def _split_name(key: str, spec: Any) -> str | None:
+    """A shards split filter from ``data.*_sequences`` (explicit pairs only apply to TotalCapture)."""
+    if spec is None or isinstance(spec, str):
+        return spec
+    raise ConfigError(
+        f"data.{key}: [subject, sequence] pairs only apply to data.source='totalcapture'; for shards give a "
+        "split name (train, test, test_seen, test_unseen, other, all)"
+    )
+
+
+def _not_empty(ds: Any, key: str, spec: Any, where: Any) -> Any:
+    if ds is not None and len(ds) == 0:
+        raise ConfigError(f"data.{key}: {spec!r} selects no frame in {where}")
+    return ds
+
+
+def build_datasets(cfg: str | os.PathLike | Mapping[str, Any] | TrainConfig) -> tuple[Any, Any]:
+    """(train, val) torch datasets of a run config (val may be None). Raises :class:`ConfigError`
+    when the data path is unset or a sequence filter selects nothing."""
+    from .data.torch_data import ShardTorchDataset, TotalCaptureTorchDataset
+
+    cfg = _as_config(cfg)
+    d, seed = cfg.data, cfg.seed
+    shut = cfg.network().random_shut_p if d.random_shut_p is None else d.random_shut_p
+    table = _bone_table(d.bone_directions)
+    if d.train is None:
+        raise ConfigError("data.train: the training data path is not set (--train-data PATH or --set data.train=PATH)")
+    if d.source == "shards":
+        tr_split, va_split = (
+            _split_name("train_sequences", d.train_sequences),
+            _split_name("val_sequences", d.val_sequences),
+        )
+        if isinstance(table, str):
+            table = _estimate_from_shards(d.train, tr_split)
+        tr = ShardTorchDataset(
+            d.train, split=tr_split, train=True, quarter_turns="random" if d.yaw_augmentation else "none",
+            random_shut_p=shut, max_shift=d.max_shift, bone_directions=table, seed=seed,
+        )  # fmt: skip
+        va = None
+        if d.val is not None:
+            va = ShardTorchDataset(d.val, split=va_split, train=False, bone_directions=table, seed=seed)
+            va = _subset(_not_empty(va, "val_sequences", d.val_sequences, d.val), d.val_max_samples)
+        return _not_empty(tr, "train_sequences", d.train_sequences, d.train), va
+    tr = TotalCaptureTorchDataset(
+        d.train, _pairs(d.train_sequences), frame_stride=d.frame_stride, resolution=d.mcv_resolution,
+        voxel_size=d.mcv_voxel_size, train=True, yaw_range=math.pi if d.yaw_augmentation else 0.0,
+        random_shut_p=shut, center_mode=d.center_mode, bone_directions=table, seed=seed,
+    )  # fmt: skip
+    va = None
+    if d.val_sequences is not None:
+        va = TotalCaptureTorchDataset(
+            d.val or d.train, _pairs(d.val_sequences), frame_stride=d.val_frame_stride, resolution=d.mcv_resolution,
+            voxel_size=d.mcv_voxel_size, train=False, center_mode=d.center_mode, bone_directions=tr.bone_table, seed=seed,
+        )  # fmt: skip
+        va = _subset(_not_empty(va, "val_sequences", d.val_sequences, d.val or d.train), d.val_max_samples)
+    return _not_empty(tr, "train_sequences", d.train_sequences, d.train), va
 
 
 def _pairs(spec: Any) -> Any:
     if spec is None or isinstance(spec, str):
         return spec
     return [(int(s), str(q)) for s, q in spec]
-
-
-def build_datasets(cfg: Mapping[str, Any]) -> tuple[Any, Any]:
-    """(train, val) torch datasets of a resolved run config (val may be None)."""
-    from .data.torch_data import ShardTorchDataset, TotalCaptureTorchDataset
-
-    d = cfg["data"]
-    seed = int(cfg["seed"])
-    mc = model_config(cfg)
-    shut = mc.random_shut_p if d["random_shut_p"] is None else float(d["random_shut_p"])
-    table = _bone_table(d["bone_directions"])
-    if d["train"] is None:
-        raise ValueError("config.data.train: the training data path is not set")
-    if d["source"] == "shards":
-        tr_split = d["train_sequences"] if isinstance(d["train_sequences"], str) else None
-        va_split = d["val_sequences"] if isinstance(d["val_sequences"], str) else None
-        if isinstance(table, str):
-            table = _estimate_from_shards(d["train"], tr_split)
-        tr = ShardTorchDataset(
-            d["train"], split=tr_split, train=True, quarter_turns="random" if d["yaw_augmentation"] else "none",
-            random_shut_p=shut, max_shift=int(d["max_shift"]), bone_directions=table, seed=seed,
-        )  # fmt: skip
-        va = None
-        if d["val"] is not None:
-            va = ShardTorchDataset(d["val"], split=va_split, train=False, bone_directions=table, seed=seed)
-            va = _subset(va, d["val_max_samples"])
-        return tr, va
-    tr = TotalCaptureTorchDataset(
-        d["train"], _pairs(d["train_sequences"]), frame_stride=int(d["frame_stride"]),
-        resolution=int(d["mcv_resolution"]), voxel_size=float(d["mcv_voxel_size"]), train=True,
-        yaw_range=math.pi if d["yaw_augmentation"] else 0.0, random_shut_p=shut,
-        center_mode=d["center_mode"], bone_directions=table, seed=seed,
-    )  # fmt: skip
-    va = None
-    if d["val_sequences"] is not None:
-        va = TotalCaptureTorchDataset(
-            d["val"] or d["train"], _pairs(d["val_sequences"]), frame_stride=int(d["val_frame_stride"]),
-            resolution=int(d["mcv_resolution"]), voxel_size=float(d["mcv_voxel_size"]), train=False,
-            center_mode=d["center_mode"], bone_directions=tr.bone_table, seed=seed,
-        )  # fmt: skip
-        va = _subset(va, d["val_max_samples"])
-    return tr, va
 
 
 def _estimate_from_shards(path: Any, split: Any = None) -> np.ndarray:
@@ -366,7 +218,7 @@ def _estimate_from_shards(path: Any, split: Any = None) -> np.ndarray:
     try:
         jq = ds.column("joint_quats")
     except Exception as exc:
-        raise ValueError(
+        raise ConfigError(
             f"data.bone_directions='estimate': the shards in {path} hold no joint orientations ({exc}); "
             "put a 13x3 table in the config or use data.source='totalcapture'"
         ) from exc
@@ -456,6 +308,13 @@ def _collate(batch: list[dict]) -> dict[str, Any]:
     return out
 
 
+def _worker_init(worker_id: int) -> None:
+    """DataLoader worker start: leave Ctrl-C to the main process (which stops at a step boundary
+    and shuts the workers down), then seed the worker (:func:`~deepfuse.data.torch_data.seed_worker`)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    seed_worker(worker_id)
+
+
 def make_loader(
     ds: Any,
     *,
@@ -472,7 +331,7 @@ def make_loader(
     g.manual_seed((int(seed) * 1_000_003 + int(epoch)) % 2**63)
     return DataLoader(
         ds, batch_size=int(batch_size), sampler=sampler, shuffle=False, num_workers=int(num_workers),
-        collate_fn=_collate, worker_init_fn=seed_worker, generator=g, pin_memory=pin_memory,
+        collate_fn=_collate, worker_init_fn=_worker_init, generator=g, pin_memory=pin_memory,
         persistent_workers=False, drop_last=False,
     )  # fmt: skip
 
@@ -624,14 +483,12 @@ def evaluate(
 # ------------------------------------------------------------------------------------------------
 
 
-def _atomic_save(obj: Any, path: Path) -> Path:
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
-    return path
+class CheckpointError(FormatError):
+    """A training checkpoint that cannot be read (truncated, empty, not a deepfuse checkpoint)."""
 
 
-def _atomic_text(path: Path, text: str) -> Path:
-    return atomic_write_text(path, text)
+class CheckpointNotFoundError(DeepfuseError, FileNotFoundError):
+    """A checkpoint path that does not exist, or ``resume=True`` with no checkpoint in the run folder."""
 
 
 def _rng_state() -> dict[str, Any]:
@@ -672,10 +529,10 @@ def save_checkpoint(
     scheduler: Any,
     scaler: Any,
     state: Mapping[str, Any],
-    config: Mapping[str, Any],
+    config: TrainConfig | Mapping[str, Any],
     info: Mapping[str, Any],
 ) -> Path:
-    """Write a resumable training checkpoint atomically (temp file + rename).
+    """Write a resumable training checkpoint atomically (temp file, fsync, rename).
 
     Holds ``model``/``optimizer``/``scheduler``/``scaler`` state dicts, ``state`` (``epoch``,
     ``step_in_epoch``, ``global_step``, running sums), ``rng`` (Python, numpy, torch, CUDA),
@@ -691,35 +548,63 @@ def save_checkpoint(
         "scaler": scaler.state_dict() if scaler is not None else None,
         "state": dict(state),
         "rng": _rng_state(),
-        "config": json.loads(json.dumps(config)),
+        "config": config.to_dict() if isinstance(config, TrainConfig) else json.loads(json.dumps(config)),
         "model_config": core.config.to_dict(),
         "input": json.loads(json.dumps(info)),
     }
-    return _atomic_save(obj, Path(path))
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+    return path
+
+
+#: Entries every checkpoint holds (see :func:`save_checkpoint`).
+_CHECKPOINT_KEYS = ("model", "optimizer", "state", "rng", "model_config")
 
 
 def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict[str, Any]:
-    """Read a checkpoint with ``torch.load(weights_only=True)`` (no arbitrary code runs)."""
-    obj = torch.load(Path(path), map_location=map_location, weights_only=True)
+    """Read a checkpoint with ``torch.load(weights_only=True)`` (no arbitrary code runs).
+
+    Raises :class:`CheckpointNotFoundError` for a missing file and :class:`CheckpointError`
+    (naming the path) for an empty, truncated or foreign one.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointNotFoundError(f"{path}: no such checkpoint file")
+    try:
+        obj = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises RuntimeError, EOFError, UnpicklingError, ... for bad files
+        why = str(exc).strip().splitlines()[0] if str(exc).strip() else "no details"
+        size = path.stat().st_size
+        raise CheckpointError(
+            f"not a readable training checkpoint ({size} bytes; {type(exc).__name__}: {why})", path
+        ) from exc
     if not isinstance(obj, dict) or obj.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a deepfuse training checkpoint")
+        found = obj.get("format") if isinstance(obj, dict) else type(obj).__name__
+        raise CheckpointError(
+            f"not a deepfuse training checkpoint (format {found!r}, expected {CHECKPOINT_FORMAT!r})", path
+        )
+    missing = [k for k in _CHECKPOINT_KEYS if k not in obj]
+    if missing:
+        raise CheckpointError(f"incomplete training checkpoint: no {', '.join(missing)}", path)
     return obj
+
+
+def list_checkpoints(out_dir: str | os.PathLike) -> list[Path]:
+    """The checkpoints ``out_dir/checkpoints/step_*.pt``, highest step first."""
+    d = Path(out_dir) / "checkpoints"
+    found: list[tuple[int, Path]] = []
+    if d.is_dir():
+        for p in d.glob("step_*.pt"):
+            with contextlib.suppress(ValueError):
+                found.append((int(p.stem.split("_", 1)[1]), p))
+    return [p for _, p in sorted(found, reverse=True)]
 
 
 def find_latest_checkpoint(out_dir: str | os.PathLike) -> Path | None:
     """The checkpoint of the highest step in ``out_dir/checkpoints`` (None if there is none)."""
-    d = Path(out_dir) / "checkpoints"
-    if not d.is_dir():
-        return None
-    best: tuple[int, Path] | None = None
-    for p in d.glob("step_*.pt"):
-        try:
-            s = int(p.stem.split("_", 1)[1])
-        except ValueError:
-            continue
-        if best is None or s > best[0]:
-            best = (s, p)
-    return None if best is None else best[1]
+    found = list_checkpoints(out_dir)
+    return found[0] if found else None
 
 
 def export_safetensors(
@@ -794,7 +679,7 @@ def _dist_env() -> tuple[int, int, int]:
         rank = int(os.environ.get("RANK", "0"))
         local = int(os.environ.get("LOCAL_RANK", str(rank)))
     except ValueError as exc:
-        raise RuntimeError(f"RANK/LOCAL_RANK/WORLD_SIZE: not integers ({exc})") from exc
+        raise ConfigError(f"RANK/LOCAL_RANK/WORLD_SIZE: environment variables are not integers ({exc})") from exc
     return rank, local, world
 
 
@@ -804,15 +689,17 @@ def _resolve_device(spec: str, local_rank: int) -> torch.device:
     dev = torch.device(spec)
     if dev.type == "cuda":
         if not torch.cuda.is_available():
-            raise RuntimeError("train.device: CUDA requested but not available")
+            raise ConfigError(f"train.device: {spec!r} requested but CUDA is not available (use 'cpu' or 'auto')")
         if dev.index is None:
             dev = torch.device("cuda", local_rank % max(torch.cuda.device_count(), 1))
+        elif dev.index >= torch.cuda.device_count():
+            raise ConfigError(f"train.device: {spec!r} but only {torch.cuda.device_count()} CUDA device(s) are visible")
         torch.cuda.set_device(dev)
     return dev
 
 
 # ------------------------------------------------------------------------------------------------
-# The run
+# Run state, the pieces of a run
 # ------------------------------------------------------------------------------------------------
 
 
@@ -836,7 +723,7 @@ class _JsonlLog:
                 continue
             if int(rec.get("step", 0)) <= step:
                 keep.append(line)
-        _atomic_text(self.path, "".join(x + "\n" for x in keep))
+        atomic_write_text(self.path, "".join(x + "\n" for x in keep))
 
     def reset(self) -> None:
         if self.enabled and self.path.exists():
@@ -850,341 +737,547 @@ class _JsonlLog:
             fh.write(json.dumps(rec, allow_nan=True) + "\n")
 
 
-def _make_optimizer(params: Iterable[torch.nn.Parameter], o: Mapping[str, Any]) -> torch.optim.Optimizer:
-    name = str(o["name"]).lower()
-    if name == "rmsprop":
-        return torch.optim.RMSprop(params, lr=float(o["lr"]), alpha=float(o["alpha"]), eps=float(o["eps"]),
-                                   momentum=float(o["momentum"]), weight_decay=float(o["weight_decay"]))  # fmt: skip
-    if name == "adam":
-        return torch.optim.Adam(params, lr=float(o["lr"]), eps=float(o["eps"]), weight_decay=float(o["weight_decay"]))
-    return torch.optim.AdamW(params, lr=float(o["lr"]), eps=float(o["eps"]), weight_decay=float(o["weight_decay"]))
+def _make_optimizer(params: Iterable[torch.nn.Parameter], o: Any) -> torch.optim.Optimizer:
+    """The optimiser of an :class:`~deepfuse.train_config.OptimConfig`."""
+    if o.name == "rmsprop":
+        return torch.optim.RMSprop(
+            params, lr=o.lr, alpha=o.alpha, eps=o.eps, momentum=o.momentum, weight_decay=o.weight_decay
+        )
+    if o.name == "adam":
+        return torch.optim.Adam(params, lr=o.lr, eps=o.eps, weight_decay=o.weight_decay)
+    return torch.optim.AdamW(params, lr=o.lr, eps=o.eps, weight_decay=o.weight_decay)
 
 
-def _amp_dtype(t: Mapping[str, Any], device: torch.device) -> torch.dtype | None:
-    amp = t["amp"]
-    on = (device.type == "cuda") if amp == "auto" else bool(amp)
+def _amp_dtype(t: Any, device: torch.device) -> torch.dtype | None:
+    """Autocast dtype of a :class:`~deepfuse.train_config.LoopConfig` on ``device`` (None: off)."""
+    on = (device.type == "cuda") if t.amp == "auto" else bool(t.amp)
     if not on or device.type != "cuda":
         return None
-    name = str(t["amp_dtype"]).lower()
-    if name in ("bfloat16", "bf16"):
-        return torch.bfloat16
-    if name in ("float16", "fp16", "half"):
-        return torch.float16
-    raise ValueError(f"train.amp_dtype: expected 'bfloat16' or 'float16', got {t['amp_dtype']!r}")
+    return torch.bfloat16 if t.amp_dtype == "bfloat16" else torch.float16
 
 
-def train(
-    config: str | os.PathLike | Mapping[str, Any],
-    *,
-    overrides: Any = None,
-    out_dir: str | os.PathLike | None = None,
-    datasets: tuple[Any, Any] | None = None,
-    resume: bool | str | os.PathLike = "auto",
-    progress: bool | None = None,
-    log: Callable[[str], None] | None = None,
-) -> dict[str, Any]:
-    """Train a model; returns a summary dict.
+@dataclass
+class TrainState:
+    """Where a run stands; saved in every checkpoint (as a plain dict) and restored on resume.
 
-    config : path, preset name or dict (see :func:`load_config`); overrides : dotted keys.
-    out_dir : run folder (default ``config.out_dir``, i.e. ``runs/<name>``). It receives
-        ``config.json``, ``metrics.jsonl``, ``checkpoints/step_*.pt``, ``model.safetensors``,
-        ``best.safetensors``, ``training_curves.png`` and ``summary.json``.
-    datasets : ``(train, val)`` torch datasets to use instead of ``config.data`` (val may be None).
-    resume : ``"auto"`` (continue from the latest checkpoint in ``out_dir`` if any), True (the
-        same, but it is an error if there is none), False (start afresh, clearing the metrics
-        log), or a checkpoint path.
-    progress : tqdm bar (default ``train.progress``, rank 0 only). log : line printer (default
-        stderr on rank 0).
-
-    Summary: ``out_dir``, ``weights``, ``best_weights``, ``global_step``, ``epochs_done``,
-    ``val`` (last validation), ``val_initial`` (before training, if run), ``history`` (one
-    record per validation), ``samples_per_s`` (training throughput), ``seconds``, ``interrupted``,
-    ``stopped_at_max_steps``.
+    ``epoch`` (epochs finished), ``step_in_epoch`` (steps done in the current epoch),
+    ``global_step``, the running loss sum/count of the epoch, ``best_val`` (best validation
+    MPJPE stage 2, mm) and ``val_initial`` (validation before training, if run).
     """
-    cfg = load_config(config, overrides)
-    if out_dir is not None:
-        cfg["out_dir"] = str(out_dir)
-    out = Path(cfg["out_dir"])
-    t_cfg, o_cfg, d_cfg = cfg["train"], cfg["optim"], cfg["data"]
+
+    epoch: int = 0
+    step_in_epoch: int = 0
+    global_step: int = 0
+    epoch_loss_sum: float = 0.0
+    epoch_loss_count: int = 0
+    best_val: float | None = None
+    val_initial: dict[str, Any] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> TrainState:
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+class _StopRequest:
+    """Ctrl-C during the epoch loop (a context manager, active in the main thread only).
+
+    The first SIGINT only sets :attr:`requested`: the running step finishes (forward, backward and
+    optimiser step, so no half-applied update or BatchNorm statistics of an unfinished step reach
+    the checkpoint) and the loop stops at that step boundary with a checkpoint. A second SIGINT
+    raises ``KeyboardInterrupt`` at once; then no checkpoint is written and the last one resumes.
+    """
+
+    def __init__(self, log: Callable[[str], None]) -> None:
+        self.log = log
+        self.requested = False
+        self._previous: Any = None
+        self._installed = False
+
+    def __enter__(self) -> _StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._installed = True
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._installed:
+            signal.signal(signal.SIGINT, self._previous if self._previous is not None else signal.default_int_handler)
+            self._installed = False
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        self.log("Ctrl-C: stopping after this step with a checkpoint (Ctrl-C again stops at once, without one)")
+
+    def agreed(self, device: torch.device) -> bool:
+        """Whether to stop now; under DDP every rank must call it at the same step and they agree
+        (any rank's request stops all, at the same step)."""
+        if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
+            return self.requested
+        flag = torch.tensor([1.0 if self.requested else 0.0], device=device)
+        torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+        return bool(flag.item() > 0)
+
+
+@dataclass
+class _Run:
+    """Everything one training run holds: built by :func:`_setup`, advanced by :func:`_fit`."""
+
+    cfg: TrainConfig
+    out: Path
+    log: Callable[[str], None]
+    rank: int
+    world: int
+    device: torch.device
+    train_ds: Any
+    val_ds: Any
+    model: DeepFuse  # the bare model: checkpoints and exports
+    optimizer: torch.optim.Optimizer
+    scheduler: Any
+    scaler: Any
+    amp_dtype: torch.dtype | None
+    info: dict[str, Any]
+    sampler: ResumableSampler
+    steps_per_epoch: int
+    metrics: _JsonlLog
+    stop: _StopRequest
+    train_model: torch.nn.Module | None = None  # the model or its DDP wrapper (set after resuming)
+    val_loader: DataLoader | None = None
+    state: TrainState = field(default_factory=TrainState)
+    history: list[dict[str, Any]] = field(default_factory=list)
+    bar: Any = None
+    train_samples: int = 0
+    train_seconds: float = 0.0
+    last_val: dict[str, Any] | None = None
+    t_start: float = field(default_factory=time.perf_counter)
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world > 1
+
+    @property
+    def max_steps(self) -> int | None:
+        return self.cfg.train.max_steps
+
+    @property
+    def total_steps(self) -> int:
+        n = self.steps_per_epoch * self.cfg.train.epochs
+        return n if self.max_steps is None else min(self.max_steps, n)
+
+
+# ------------------------------------------------------------------------------------------------
+# Setup
+# ------------------------------------------------------------------------------------------------
+
+
+def _setup_runtime(cfg: TrainConfig) -> tuple[int, int, torch.device]:
+    """(rank, world size, device): distributed environment, CPU threads, device, global seeds."""
     rank, local_rank, world = _dist_env()
-    distributed = world > 1
-    is_main = rank == 0
-    if log is None:
-        log = (lambda s: print(s, file=sys.stderr, flush=True)) if is_main else (lambda s: None)
-    if t_cfg["threads"]:
-        torch.set_num_threads(int(t_cfg["threads"]))
-    device = _resolve_device(str(t_cfg["device"]), local_rank)
-    if distributed and not torch.distributed.is_initialized():
+    if cfg.train.threads:
+        torch.set_num_threads(cfg.train.threads)
+    device = _resolve_device(cfg.train.device, local_rank)
+    if world > 1 and not torch.distributed.is_initialized():
         torch.distributed.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
-    seed = int(cfg["seed"])
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
+    random.seed(cfg.seed)
+    np.random.seed(cfg.seed % 2**32)
+    torch.manual_seed(cfg.seed)
+    return rank, world, device
 
-    train_ds, val_ds = datasets if datasets is not None else build_datasets(cfg)
-    mc = model_config(cfg)
-    model = DeepFuse(mc)
-    info = input_info(cfg, mc, train_ds)
-    model.to(device)
-    if t_cfg["channels_last"]:
+
+def _setup_model(cfg: TrainConfig, device: torch.device, distributed: bool) -> tuple[DeepFuse, Any, Any, Any]:
+    """(model, optimizer, scheduler, scaler) freshly initialised from torch's seeded global RNG."""
+    model = DeepFuse(cfg.network()).to(device)
+    if cfg.train.channels_last:
         model = model.to(memory_format=torch.channels_last_3d)
-    if distributed and t_cfg["sync_bn"]:
+    if distributed and cfg.train.sync_bn:
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
-    optimizer = _make_optimizer(model.parameters(), o_cfg)
-    scheduler = torch.optim.lr_scheduler.StepLR(
-        optimizer, step_size=max(1, int(o_cfg["lr_step_epochs"])), gamma=float(o_cfg["lr_decay"])
+    optimizer = _make_optimizer(model.parameters(), cfg.optim)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.optim.lr_step_epochs, gamma=cfg.optim.lr_decay)
+    scaler = torch.amp.GradScaler("cuda") if _amp_dtype(cfg.train, device) == torch.float16 else None
+    return model, optimizer, scheduler, scaler
+
+
+def _check_data(cfg: TrainConfig, mc: DeepFuseConfig, train_ds: Any, val_ds: Any) -> dict[str, Any]:
+    """The :func:`input_info` of the training data, after checking that both datasets are
+    non-empty and give MCVs this model takes (camera count, grid); :class:`ConfigError` if not."""
+    for label, ds in (("the training data", train_ds), ("the validation data", val_ds)):
+        if ds is not None and len(ds) == 0:
+            raise ConfigError(f"{label}: the dataset holds no sample")
+    try:
+        info = input_info(cfg.to_dict(), mc, train_ds)
+    except DeepfuseError:
+        raise
+    except ValueError as exc:
+        raise ConfigError(f"the training data do not fit the model: {exc}") from exc
+    for label, ds in (("the training data", train_ds), ("the validation data", val_ds)):
+        if ds is None:
+            continue
+        k = int(ds[0]["mcv"].shape[0])
+        if k != mc.num_cameras:
+            raise ConfigError(
+                f"{label}: the samples have {k} camera channels but the model takes {mc.num_cameras} (model.num_cameras)"
+            )
+        r, vs = _dataset_grid(ds)
+        if r != info["mcv_resolution"] or (vs is not None and abs(vs - info["mcv_voxel_size"]) > 1e-6):
+            raise ConfigError(
+                f"{label}: the MCVs are {r}^3 voxels of {vs} mm, the model was set up for "
+                f"{info['mcv_resolution']}^3 of {info['mcv_voxel_size']} mm"
+            )
+    return info
+
+
+def _setup(cfg: TrainConfig, datasets: tuple[Any, Any] | None, log: Callable[[str], None]) -> _Run:
+    """Device, distributed environment, seeds, datasets (checked against the model), model,
+    optimiser, scheduler, sampler and validation loader of a run (nothing restored yet)."""
+    rank, world, device = _setup_runtime(cfg)
+    train_ds, val_ds = datasets if datasets is not None else build_datasets(cfg)
+    model, optimizer, scheduler, scaler = _setup_model(cfg, device, world > 1)
+    info = _check_data(cfg, model.config, train_ds, val_ds)
+    sampler = ResumableSampler(len(train_ds), shuffle=True, seed=cfg.seed, num_replicas=world, rank=rank)
+    out = Path(str(cfg.out_dir))
+    run = _Run(
+        cfg=cfg, out=out, log=log, rank=rank, world=world, device=device, train_ds=train_ds, val_ds=val_ds,
+        model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler, amp_dtype=_amp_dtype(cfg.train, device),
+        info=info, sampler=sampler, steps_per_epoch=math.ceil(len(sampler) / cfg.train.batch_size),
+        metrics=_JsonlLog(out / "metrics.jsonl", rank == 0), stop=_StopRequest(log),
+    )  # fmt: skip
+    if val_ds is not None:
+        val_sampler = ResumableSampler(len(val_ds), shuffle=False, num_replicas=world, rank=rank) if world > 1 else None
+        run.val_loader = make_loader(val_ds, batch_size=cfg.train.batch_size, sampler=val_sampler,
+                                     num_workers=cfg.data.num_workers, seed=cfg.seed, pin_memory=device.type == "cuda")  # fmt: skip
+    return run
+
+
+# ------------------------------------------------------------------------------------------------
+# Resume
+# ------------------------------------------------------------------------------------------------
+
+
+def _first_readable(run: _Run, candidates: list[Path]) -> tuple[Path, dict[str, Any]]:
+    """The newest checkpoint that loads; damaged ones are skipped with a warning."""
+    damaged = []
+    for p in candidates:
+        try:
+            return p, load_checkpoint(p, map_location=run.device)
+        except CheckpointError as exc:
+            damaged.append(str(exc))
+            run.log(f"warning: skipping a damaged checkpoint: {exc}")
+    raise CheckpointError(
+        f"no readable checkpoint ({'; '.join(damaged)}); start afresh with --fresh (resume=False)",
+        run.out / "checkpoints",
     )
-    amp_dtype = _amp_dtype(t_cfg, device)
-    scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
 
-    batch = int(t_cfg["batch_size"])
-    sampler = ResumableSampler(len(train_ds), shuffle=True, seed=seed, num_replicas=world, rank=rank)
-    steps_per_epoch = math.ceil(len(sampler) / batch)
-    epochs = int(t_cfg["epochs"])
-    max_steps = t_cfg["max_steps"]
-    max_steps = None if max_steps is None else int(max_steps)
-    total_steps = steps_per_epoch * epochs if max_steps is None else min(max_steps, steps_per_epoch * epochs)
 
-    metrics = _JsonlLog(out / "metrics.jsonl", is_main)
-    state: dict[str, Any] = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "epoch_loss_sum": 0.0,
-                             "epoch_loss_count": 0, "best_val": None, "val_initial": None}  # fmt: skip
-    ckpt_path: Path | None = None
-    if resume not in (False, None, "auto", True):
-        ckpt_path = Path(resume)
-    elif resume in ("auto", True):
-        ckpt_path = find_latest_checkpoint(out)
-        if ckpt_path is None and resume is True:
-            raise FileNotFoundError(f"resume: no checkpoint in {out / 'checkpoints'}")
-    if ckpt_path is not None:
-        ck = load_checkpoint(ckpt_path, map_location=device)
-        model.load_state_dict(ck["model"])
-        optimizer.load_state_dict(ck["optimizer"])
-        if ck.get("scheduler") is not None:
-            scheduler.load_state_dict(ck["scheduler"])
-        if scaler is not None and ck.get("scaler") is not None:
-            scaler.load_state_dict(ck["scaler"])
-        state.update(ck["state"])
-        _set_rng_state(ck["rng"])
-        metrics.truncate_after(int(state["global_step"]))
-        log(
-            f"resumed from {ckpt_path} (epoch {state['epoch']}, step {state['step_in_epoch']} of {steps_per_epoch}, global step {state['global_step']})"
-        )
+def _restore(run: _Run, path: Path, ck: Mapping[str, Any]) -> None:
+    """Model, optimiser, scheduler, scaler, run state and RNG states from a loaded checkpoint."""
+    try:
+        run.model.load_state_dict(ck["model"])
+        run.optimizer.load_state_dict(ck["optimizer"])
+    except (RuntimeError, ValueError, KeyError) as exc:
+        why = str(exc).strip().splitlines()[0]
+        raise CheckpointError(
+            f"written for another model or optimiser than this config's ({why}); use --fresh or another --out", path
+        ) from exc
+    if ck.get("scheduler") is not None:
+        run.scheduler.load_state_dict(ck["scheduler"])
+    if run.scaler is not None and ck.get("scaler") is not None:
+        run.scaler.load_state_dict(ck["scaler"])
+    run.state = TrainState.from_dict(ck["state"])
+    _set_rng_state(ck["rng"])
+    run.metrics.truncate_after(run.state.global_step)
+
+
+def _resume(run: _Run, resume: bool | str | os.PathLike | None) -> None:
+    """Restore a run from a checkpoint: ``"auto"`` (the newest readable one, if any), True (the
+    same, but there must be one), a path (that one), False/None (start afresh: the metrics log
+    and older checkpoints are removed so that a later auto-resume cannot pick them up)."""
+    if resume in ("auto", True):
+        candidates = list_checkpoints(run.out)
+        if not candidates and resume is True:
+            raise CheckpointNotFoundError(f"resume: no checkpoint in {run.out / 'checkpoints'}")
+        found = _first_readable(run, candidates) if candidates else None
+    elif resume not in (False, None):
+        found = (Path(resume), load_checkpoint(resume, map_location=run.device))
     else:
-        metrics.reset()
-        if is_main and resume is False:  # a fresh start: older checkpoints must not be resumed from later
-            for old in (out / "checkpoints").glob("step_*.pt"):
+        found = None
+        if run.is_main:
+            for old in list_checkpoints(run.out):
                 with contextlib.suppress(OSError):
                     old.unlink()
-    if is_main:
-        _atomic_text(out / "config.json", json.dumps(cfg, indent=2) + "\n")
+    if found is None:
+        run.metrics.reset()
+        return
+    _restore(run, *found)
+    st = run.state
+    run.log(f"resumed from {found[0]} (epoch {st.epoch}, step {st.step_in_epoch} of {run.steps_per_epoch}, "
+            f"global step {st.global_step})")  # fmt: skip
 
-    train_model: torch.nn.Module = model
-    if distributed:
-        train_model = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[device.index] if device.type == "cuda" else None
-        )
 
-    val_loader = None
-    if val_ds is not None:
-        val_sampler = (
-            ResumableSampler(len(val_ds), shuffle=False, num_replicas=world, rank=rank) if distributed else None
-        )
-        val_loader = make_loader(val_ds, batch_size=batch, sampler=val_sampler, num_workers=int(d_cfg["num_workers"]),
-                                 seed=seed, pin_memory=device.type == "cuda")  # fmt: skip
-
-    pf, pooling, cl = info["pool_factor"], info["pooling"], bool(t_cfg["channels_last"])
-
-    def run_val() -> dict[str, float] | None:
-        if val_loader is None:
-            return None
-        return evaluate(train_model, val_loader, device=device, pool_factor=pf, pooling=pooling,
-                        amp_dtype=amp_dtype, channels_last=cl, distributed=distributed)  # fmt: skip
-
-    history: list[dict[str, Any]] = []
-    t_start = time.perf_counter()
-    n_params = model.num_parameters()
-    log(
-        f"train {cfg['name']}: {n_params / 1e6:.2f} M parameters, {len(train_ds)} training samples"
-        f"{'' if val_ds is None else f', {len(val_ds)} validation'}, batch {batch} x {world} replica(s), "
-        f"{steps_per_epoch} steps/epoch, device {device}{', AMP ' + str(amp_dtype).split('.')[-1] if amp_dtype else ''}; out {out}"
+def _start(run: _Run, progress: bool | None) -> None:
+    """After setup and resume: config.json, the DDP wrapper, the banner and the progress bar."""
+    cfg = run.cfg
+    if run.is_main:
+        atomic_write_text(run.out / "config.json", str(cfg) + "\n")
+    run.train_model = run.model
+    if run.distributed:
+        ids = [run.device.index] if run.device.type == "cuda" else None
+        run.train_model = torch.nn.parallel.DistributedDataParallel(run.model, device_ids=ids)
+    amp = f", AMP {str(run.amp_dtype).split('.')[-1]}" if run.amp_dtype else ""
+    val = "" if run.val_ds is None else f", {len(run.val_ds)} validation"
+    run.log(
+        f"train {cfg.name}: {run.model.num_parameters() / 1e6:.2f} M parameters, {len(run.train_ds)} training samples"
+        f"{val}, batch {cfg.train.batch_size} x {run.world} replica(s), {run.steps_per_epoch} steps/epoch, "
+        f"device {run.device}{amp}; out {run.out}"
     )
-    if (
-        state["global_step"] == 0
-        and state["step_in_epoch"] == 0
-        and t_cfg["validate_at_start"]
-        and val_loader is not None
-    ):
-        v0 = run_val()
-        state["val_initial"] = v0
-        rec = {"step": 0, "epoch": 0, **{f"val_{k}": v for k, v in v0.items() if k != "num_samples"}}
-        metrics.write(rec)
-        history.append(rec)
-        log(
-            f"before training: val MPJPE stage 1 {v0['mpjpe_stage1']:.1f} mm, stage 2 {v0['mpjpe_stage2']:.1f} mm; grid-centre baseline {v0['baseline_grid_centre']:.1f} mm"
-        )
-
-    bar = None
-    show = t_cfg["progress"] if progress is None else progress
-    if show and is_main:
+    if (cfg.train.progress if progress is None else progress) and run.is_main:
         from tqdm import tqdm
 
-        bar = tqdm(total=total_steps, initial=min(int(state["global_step"]), total_steps), desc=f"train {cfg['name']}",
-                   unit="step", file=sys.stderr, dynamic_ncols=True, leave=True)  # fmt: skip
+        run.bar = tqdm(total=run.total_steps, initial=min(run.state.global_step, run.total_steps), desc=f"train {cfg.name}",
+                       unit="step", file=sys.stderr, dynamic_ncols=True, leave=True)  # fmt: skip
 
-    ckpt_every = int(t_cfg["checkpoint_every"] or 0)
-    log_every = max(1, int(t_cfg["log_every"]))
-    keep = max(1, int(t_cfg["keep_checkpoints"]))
-    train_samples = 0
-    train_seconds = 0.0
 
-    def checkpoint() -> Path | None:
-        if not is_main:
-            return None
-        p = save_checkpoint(out / "checkpoints" / f"step_{int(state['global_step']):08d}.pt", model=model,
-                            optimizer=optimizer, scheduler=scheduler, scaler=scaler, state=state, config=cfg, info=info)  # fmt: skip
-        olds = sorted((out / "checkpoints").glob("step_*.pt"))
-        for old in olds[:-keep]:
-            with contextlib.suppress(OSError):
-                old.unlink()
-        return p
+# ------------------------------------------------------------------------------------------------
+# The epoch loop
+# ------------------------------------------------------------------------------------------------
 
-    interrupted = stopped_max = False
-    last_val: dict[str, Any] | None = None
+
+def _checkpoint(run: _Run) -> Path | None:
+    """Save the run at the current step boundary (rank 0), keeping ``train.keep_checkpoints``."""
+    if not run.is_main:
+        return None
+    d = run.out / "checkpoints"
+    p = save_checkpoint(d / f"step_{run.state.global_step:08d}.pt", model=run.model, optimizer=run.optimizer,
+                        scheduler=run.scheduler, scaler=run.scaler, state=run.state.to_dict(), config=run.cfg,
+                        info=run.info)  # fmt: skip
+    for old in list_checkpoints(run.out)[run.cfg.train.keep_checkpoints :]:
+        with contextlib.suppress(OSError):
+            old.unlink()
+    return p
+
+
+def _validate(run: _Run) -> dict[str, float]:
+    """The validation pass (:func:`evaluate`) on the run's validation loader; kept as ``last_val``."""
+    assert run.val_loader is not None and run.train_model is not None
+    v = evaluate(run.train_model, run.val_loader, device=run.device, pool_factor=run.info["pool_factor"],
+                 pooling=run.info["pooling"], amp_dtype=run.amp_dtype, channels_last=run.cfg.train.channels_last,
+                 distributed=run.distributed)  # fmt: skip
+    run.last_val = v
+    return v
+
+
+def _val_record(step: int, epoch: int, v: Mapping[str, Any]) -> dict[str, Any]:
+    return {"step": step, "epoch": epoch, **{f"val_{k}": x for k, x in v.items() if k != "num_samples"}}
+
+
+def _val_line(v: Mapping[str, Any]) -> str:
+    return (f"val MPJPE stage 1 {v['mpjpe_stage1']:.1f} mm, stage 2 {v['mpjpe_stage2']:.1f} mm "
+            f"(grid-centre baseline {v['baseline_grid_centre']:.1f} mm)")  # fmt: skip
+
+
+def _validate_at_start(run: _Run) -> None:
+    v = _validate(run)
+    run.state.val_initial = v
+    rec = _val_record(0, 0, v)
+    run.metrics.write(rec)
+    run.history.append(rec)
+    run.log(f"before training: {_val_line(v)}")
+
+
+class _StepHook:
+    """``on_step`` of :func:`train_one_epoch` for one epoch of a run: advances the run state,
+    updates the bar, writes metrics and periodic checkpoints, and says when to stop (``max_steps``
+    reached, or Ctrl-C: :attr:`interrupted`)."""
+
+    def __init__(self, run: _Run, epoch: int) -> None:
+        self.run, self.epoch = run, epoch
+        self.interrupted = False
+
+    def __call__(self, s: Mapping[str, Any]) -> bool:
+        run, st, t = self.run, self.run.state, self.run.cfg.train
+        st.step_in_epoch += 1
+        st.global_step += 1
+        st.epoch_loss_sum += s["loss"]
+        st.epoch_loss_count += 1
+        run.train_samples += s["batch_size"] * run.world
+        run.train_seconds += s["seconds"]
+        g = st.global_step
+        if run.bar is not None:
+            run.bar.update(1)
+            run.bar.set_postfix(loss=f"{s['loss']:.4g}", mpjpe=f"{s['mpjpe2']:.0f}mm", ep=self.epoch, refresh=False)
+        if g % t.log_every == 0:
+            run.metrics.write({
+                "step": g, "epoch": self.epoch, "loss": s["loss"], "train_mpjpe_stage1": s["mpjpe1"],
+                "train_mpjpe_stage2": s["mpjpe2"], "lr": run.optimizer.param_groups[0]["lr"],
+                "samples_per_s": s["batch_size"] * run.world / max(s["seconds"], 1e-9),
+            })  # fmt: skip
+        if t.checkpoint_every and g % t.checkpoint_every == 0:
+            _checkpoint(run)
+        if run.stop.agreed(run.device):
+            self.interrupted = True
+            return True
+        return run.max_steps is not None and g >= run.max_steps
+
+
+def _run_epoch(run: _Run) -> str:
+    """Train the current epoch from ``state.step_in_epoch`` on. Returns ``"epoch_done"``,
+    ``"max_steps"`` or ``"interrupted"`` (the last two at a step boundary inside the epoch)."""
+    epoch, cfg = run.state.epoch, run.cfg
+    base = _base_dataset(run.train_ds)
+    if hasattr(base, "set_epoch"):
+        base.set_epoch(epoch)
+    run.sampler.set_epoch(epoch)
+    run.sampler.set_start(run.state.step_in_epoch * cfg.train.batch_size)
+    loader = make_loader(run.train_ds, batch_size=cfg.train.batch_size, sampler=run.sampler,
+                         num_workers=cfg.data.num_workers, seed=cfg.seed, epoch=epoch,
+                         pin_memory=run.device.type == "cuda")  # fmt: skip
+    hook = _StepHook(run, epoch)
     try:
-        while state["epoch"] < epochs:
-            epoch = int(state["epoch"])
-            if max_steps is not None and state["global_step"] >= max_steps:
-                stopped_max = True
-                break
-            base = _base_dataset(train_ds)
-            if hasattr(base, "set_epoch"):
-                base.set_epoch(epoch)
-            sampler.set_epoch(epoch)
-            sampler.set_start(int(state["step_in_epoch"]) * batch)
-            loader = make_loader(train_ds, batch_size=batch, sampler=sampler, num_workers=int(d_cfg["num_workers"]),
-                                 seed=seed, epoch=epoch, pin_memory=device.type == "cuda")  # fmt: skip
+        res = train_one_epoch(run.train_model, loader, run.optimizer, device=run.device, pool_factor=run.info["pool_factor"],
+                              pooling=run.info["pooling"], amp_dtype=run.amp_dtype, scaler=run.scaler,
+                              grad_clip=cfg.optim.grad_clip, channels_last=cfg.train.channels_last, on_step=hook)  # fmt: skip
+    except Exception as exc:
+        if not run.stop.requested:
+            raise
+        run.log(f"the data loader stopped after Ctrl-C ({type(exc).__name__}: {exc})")
+        return "interrupted"  # the state is still that of the last finished step
+    if hook.interrupted:
+        return "interrupted"
+    if res["stopped"] and run.state.step_in_epoch < run.steps_per_epoch:
+        return "max_steps"
+    return "epoch_done"
 
-            def on_step(s: dict[str, Any]) -> bool:
-                nonlocal train_samples, train_seconds
-                state["step_in_epoch"] += 1
-                state["global_step"] += 1
-                state["epoch_loss_sum"] += s["loss"]
-                state["epoch_loss_count"] += 1
-                train_samples += s["batch_size"] * world
-                train_seconds += s["seconds"]
-                g = int(state["global_step"])
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(loss=f"{s['loss']:.4g}", mpjpe=f"{s['mpjpe2']:.0f}mm", ep=epoch, refresh=False)
-                if g % log_every == 0:
-                    metrics.write({
-                        "step": g, "epoch": epoch, "loss": s["loss"], "train_mpjpe_stage1": s["mpjpe1"],
-                        "train_mpjpe_stage2": s["mpjpe2"], "lr": optimizer.param_groups[0]["lr"],
-                        "samples_per_s": s["batch_size"] * world / max(s["seconds"], 1e-9),
-                    })  # fmt: skip
-                if ckpt_every and g % ckpt_every == 0:
-                    checkpoint()
-                return max_steps is not None and g >= max_steps
 
-            res = train_one_epoch(
-                train_model, loader, optimizer, device=device, pool_factor=pf, pooling=pooling, amp_dtype=amp_dtype,
-                scaler=scaler, grad_clip=o_cfg["grad_clip"], channels_last=cl, on_step=on_step,
-            )  # fmt: skip
-            if res["stopped"] and state["step_in_epoch"] < steps_per_epoch:
-                stopped_max = True
-                break
-            # epoch finished
-            ep_loss = state["epoch_loss_sum"] / max(state["epoch_loss_count"], 1)
-            scheduler.step()
-            state.update(epoch=epoch + 1, step_in_epoch=0, epoch_loss_sum=0.0, epoch_loss_count=0)
-            rec: dict[str, Any] = {"step": int(state["global_step"]), "epoch": epoch + 1, "train_loss_epoch": ep_loss}
-            if val_loader is not None and ((epoch + 1) % max(1, int(t_cfg["val_every"])) == 0 or epoch + 1 == epochs):
-                v = run_val()
-                assert v is not None
-                last_val = v
-                rec.update({f"val_{k}": x for k, x in v.items() if k != "num_samples"})
-                if state["best_val"] is None or v["mpjpe_stage2"] < state["best_val"]:
-                    state["best_val"] = v["mpjpe_stage2"]
-                    if is_main:
-                        export_safetensors(model, out / "best.safetensors", info=info,
-                                           extra={"name": cfg["name"], "epoch": epoch + 1, "global_step": int(state["global_step"]), "val": v})  # fmt: skip
-                log(f"epoch {epoch + 1}/{epochs}: train loss {ep_loss:.4g}; val MPJPE stage 1 {v['mpjpe_stage1']:.1f} mm, "
-                    f"stage 2 {v['mpjpe_stage2']:.1f} mm (grid-centre baseline {v['baseline_grid_centre']:.1f} mm)")  # fmt: skip
-            metrics.write(rec)
-            history.append(rec)
-            checkpoint()
-            if max_steps is not None and state["global_step"] >= max_steps:
-                stopped_max = state["epoch"] < epochs
-                break
-    except KeyboardInterrupt:
-        interrupted = True
-        log(f"interrupted at global step {state['global_step']}: writing a checkpoint to resume from")
-    finally:
-        if bar is not None:
-            bar.close()
-    if (interrupted or stopped_max) and is_main:
-        checkpoint()
-    if interrupted:
-        if distributed:
-            torch.distributed.destroy_process_group()
-        raise KeyboardInterrupt
-    if val_loader is not None and (
-        not history or history[-1].get("step") != int(state["global_step"]) or "val_mpjpe_stage2" not in history[-1]
-    ):
-        v = run_val()  # the final weights are always validated
-        assert v is not None
-        last_val = v
-        rec = {
-            "step": int(state["global_step"]),
-            "epoch": int(state["epoch"]),
-            **{f"val_{k}": x for k, x in v.items() if k != "num_samples"},
-        }
-        metrics.write(rec)
-        history.append(rec)
-        log(
-            f"final: val MPJPE stage 1 {v['mpjpe_stage1']:.1f} mm, stage 2 {v['mpjpe_stage2']:.1f} mm (grid-centre baseline {v['baseline_grid_centre']:.1f} mm)"
-        )
-    elif last_val is None and history and "val_mpjpe_stage2" in history[-1]:
-        last_val = {k[4:]: x for k, x in history[-1].items() if k.startswith("val_")}
+def _keep_best(run: _Run, v: Mapping[str, Any]) -> None:
+    st = run.state
+    if st.best_val is None or v["mpjpe_stage2"] < st.best_val:
+        st.best_val = v["mpjpe_stage2"]
+        if run.is_main:
+            extra = {"name": run.cfg.name, "epoch": st.epoch, "global_step": st.global_step, "val": dict(v)}
+            export_safetensors(run.model, run.out / "best.safetensors", info=run.info, extra=extra)
 
-    summary: dict[str, Any] = {
-        "name": cfg["name"],
-        "out_dir": str(out),
-        "global_step": int(state["global_step"]),
-        "epochs_done": int(state["epoch"]),
-        "val": last_val,
-        "val_initial": state.get("val_initial"),
-        "history": history,
-        "samples_per_s": train_samples / train_seconds if train_seconds > 0 else None,
-        "train_seconds": train_seconds,
-        "seconds": time.perf_counter() - t_start,
-        "num_parameters": n_params,
-        "device": str(device),
-        "world_size": world,
+
+def _end_epoch(run: _Run) -> None:
+    """After the last step of an epoch: scheduler step, validation (every ``train.val_every``
+    epochs and after the last), best weights, an epoch record in the metrics, a checkpoint."""
+    st, t = run.state, run.cfg.train
+    done = st.epoch + 1
+    ep_loss = st.epoch_loss_sum / max(st.epoch_loss_count, 1)
+    run.scheduler.step()
+    st.epoch, st.step_in_epoch, st.epoch_loss_sum, st.epoch_loss_count = done, 0, 0.0, 0
+    rec: dict[str, Any] = {"step": st.global_step, "epoch": done, "train_loss_epoch": ep_loss}
+    if run.val_loader is not None and (done % t.val_every == 0 or done == t.epochs):
+        v = _validate(run)
+        rec.update(_val_record(st.global_step, done, v))
+        _keep_best(run, v)
+        run.log(f"epoch {done}/{t.epochs}: train loss {ep_loss:.4g}; {_val_line(v)}")
+    run.metrics.write(rec)
+    run.history.append(rec)
+    _checkpoint(run)
+
+
+def _fit(run: _Run) -> str:
+    """The epoch loop, from wherever the run stands. Returns ``"done"`` (all epochs),
+    ``"max_steps"`` or ``"interrupted"`` (Ctrl-C), each at a step boundary."""
+    st, t = run.state, run.cfg.train
+    if st.global_step == 0 and st.val_initial is None and t.validate_at_start and run.val_loader is not None:
+        _validate_at_start(run)
+    while st.epoch < t.epochs:
+        if run.max_steps is not None and st.global_step >= run.max_steps:
+            return "max_steps"
+        if run.stop.agreed(run.device):
+            return "interrupted"
+        outcome = _run_epoch(run)
+        if outcome != "epoch_done":
+            return outcome
+        _end_epoch(run)
+    return "done"
+
+
+# ------------------------------------------------------------------------------------------------
+# Finalisation
+# ------------------------------------------------------------------------------------------------
+
+
+def _final_validation(run: _Run) -> None:
+    """Validate the final weights unless the last record already did."""
+    h, g = run.history, run.state.global_step
+    if run.val_loader is not None and (not h or h[-1].get("step") != g or "val_mpjpe_stage2" not in h[-1]):
+        v = _validate(run)
+        rec = _val_record(g, run.state.epoch, v)
+        run.metrics.write(rec)
+        h.append(rec)
+        run.log(f"final: {_val_line(v)}")
+    elif run.last_val is None and h and "val_mpjpe_stage2" in h[-1]:
+        run.last_val = {k[4:]: x for k, x in h[-1].items() if k.startswith("val_")}
+
+
+def _plot_curves(run: _Run) -> str | None:
+    """``training_curves.png`` from the metrics log (None, with a log line, if plotting fails)."""
+    try:
+        from .plots import plot_training_curves
+
+        recs = _read_jsonl(run.out / "metrics.jsonl")
+        if not recs:
+            return None
+        keys = [k for k in ("loss", "train_mpjpe_stage2", "val_mpjpe_stage1", "val_mpjpe_stage2", "lr", "samples_per_s")
+                if any(k in r for r in recs)]  # fmt: skip
+        plot_training_curves(recs, run.out / "training_curves.png", keys=keys, title=f"training {run.cfg.name}")
+        return str(run.out / "training_curves.png")
+    except Exception as exc:  # plotting must never lose a finished run
+        run.log(f"could not plot the training curves: {type(exc).__name__}: {exc}")
+        return None
+
+
+def _summary(run: _Run, outcome: str) -> dict[str, Any]:
+    best = run.out / "best.safetensors"
+    return {
+        "name": run.cfg.name,
+        "out_dir": str(run.out),
+        "global_step": run.state.global_step,
+        "epochs_done": run.state.epoch,
+        "val": run.last_val,
+        "val_initial": run.state.val_initial,
+        "history": run.history,
+        "samples_per_s": run.train_samples / run.train_seconds if run.train_seconds > 0 else None,
+        "train_seconds": run.train_seconds,
+        "seconds": time.perf_counter() - run.t_start,
+        "num_parameters": run.model.num_parameters(),
+        "device": str(run.device),
+        "world_size": run.world,
         "interrupted": False,
-        "stopped_at_max_steps": bool(stopped_max),
+        "stopped_at_max_steps": outcome == "max_steps",
         "weights": None,
-        "best_weights": str(out / "best.safetensors") if (out / "best.safetensors").exists() else None,
+        "best_weights": str(best) if best.exists() else None,
     }
-    if is_main:
-        summary["weights"] = str(export_safetensors(model, out / "model.safetensors", info=info, extra={
-            "name": cfg["name"], "epoch": int(state["epoch"]), "global_step": int(state["global_step"]), "val": last_val}))  # fmt: skip
-        try:
-            from .plots import plot_training_curves
 
-            recs = [r for r in _read_jsonl(out / "metrics.jsonl")]
-            if recs:
-                keys = [k for k in ("loss", "train_mpjpe_stage2", "val_mpjpe_stage1", "val_mpjpe_stage2", "lr", "samples_per_s")
-                        if any(k in r for r in recs)]  # fmt: skip
-                plot_training_curves(recs, out / "training_curves.png", keys=keys, title=f"training {cfg['name']}")
-                summary["curves"] = str(out / "training_curves.png")
-        except Exception as exc:  # plotting must never lose a finished run
-            log(f"could not plot the training curves: {type(exc).__name__}: {exc}")
-        _atomic_text(out / "summary.json", json.dumps(summary, indent=2, default=str) + "\n")
-        if last_val:
-            log(f"done: {summary['global_step']} steps in {summary['seconds']:.0f} s "
-                f"({summary['samples_per_s'] or 0:.1f} samples/s); val MPJPE stage 2 {last_val['mpjpe_stage2']:.1f} mm; weights {summary['weights']}")  # fmt: skip
-    if distributed:
+
+def _finish(run: _Run, outcome: str) -> dict[str, Any]:
+    """Final validation, ``model.safetensors``, the curves, ``summary.json``; returns the summary."""
+    _final_validation(run)
+    summary = _summary(run, outcome)
+    if run.is_main:
+        st = run.state
+        extra = {"name": run.cfg.name, "epoch": st.epoch, "global_step": st.global_step, "val": run.last_val}
+        summary["weights"] = str(
+            export_safetensors(run.model, run.out / "model.safetensors", info=run.info, extra=extra)
+        )
+        curves = _plot_curves(run)
+        if curves:
+            summary["curves"] = curves
+        atomic_write_text(run.out / "summary.json", json.dumps(summary, indent=2, default=str) + "\n")
+        if run.last_val:
+            run.log(f"done: {st.global_step} steps in {summary['seconds']:.0f} s ({summary['samples_per_s'] or 0:.1f} "
+                    f"samples/s); val MPJPE stage 2 {run.last_val['mpjpe_stage2']:.1f} mm; weights {summary['weights']}")  # fmt: skip
+    if run.distributed:
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()
     return summary
@@ -1199,6 +1292,87 @@ def _read_jsonl(path: Path) -> list[dict[str, Any]]:
             with contextlib.suppress(json.JSONDecodeError):
                 out.append(json.loads(line))
     return out
+
+
+# ------------------------------------------------------------------------------------------------
+# The run
+# ------------------------------------------------------------------------------------------------
+
+
+def _default_log(rank: int) -> Callable[[str], None]:
+    if rank != 0:
+        return lambda s: None
+    return lambda s: print(s, file=sys.stderr, flush=True)
+
+
+def _stopped_by_ctrl_c(run: _Run, hard: bool) -> KeyboardInterrupt:
+    """Checkpoint at the step boundary (a first Ctrl-C) or not (a second one, mid-step)."""
+    if hard:
+        last = find_latest_checkpoint(run.out)
+        run.log(f"stopped at once after global step {run.state.global_step}: no checkpoint written"
+                f"{f'; a rerun resumes exactly from {last}' if last else ''}")  # fmt: skip
+    else:
+        p = _checkpoint(run)
+        run.log(
+            f"interrupted after global step {run.state.global_step}: {p or 'checkpoint'} written; a rerun resumes from it"
+        )
+    if run.distributed:
+        torch.distributed.destroy_process_group()
+    return KeyboardInterrupt()
+
+
+def train(
+    config: str | os.PathLike | Mapping[str, Any] | TrainConfig,
+    *,
+    overrides: Any = None,
+    out_dir: str | os.PathLike | None = None,
+    datasets: tuple[Any, Any] | None = None,
+    resume: bool | str | os.PathLike = "auto",
+    progress: bool | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Train a model; returns a summary dict.
+
+    config : a :class:`TrainConfig`, path, preset name or dict (see :func:`load_config`);
+        overrides : dotted keys (``{"train.epochs": 2}`` or ``["train.epochs=2"]``).
+    out_dir : run folder (default ``config.out_dir``, i.e. ``runs/<name>``). It receives
+        ``config.json``, ``metrics.jsonl``, ``checkpoints/step_*.pt``, ``model.safetensors``,
+        ``best.safetensors``, ``training_curves.png`` and ``summary.json``.
+    datasets : ``(train, val)`` torch datasets to use instead of ``config.data`` (val may be None).
+    resume : ``"auto"`` (continue from the newest readable checkpoint in ``out_dir`` if any), True
+        (the same, but there must be one), False (start afresh, clearing the metrics log and old
+        checkpoints), or a checkpoint path.
+    progress : tqdm bar (default ``train.progress``, rank 0 only). log : line printer (default
+        stderr on rank 0).
+
+    Summary: ``out_dir``, ``weights``, ``best_weights``, ``global_step``, ``epochs_done``,
+    ``val`` (last validation), ``val_initial`` (before training, if run), ``history`` (one
+    record per validation), ``samples_per_s`` (training throughput), ``seconds``, ``interrupted``,
+    ``stopped_at_max_steps``.
+
+    Raises :class:`~deepfuse.errors.DeepfuseError` subclasses for bad configs and data
+    (:class:`ConfigError`, ``FormatError``, :class:`CheckpointError`); ``KeyboardInterrupt``
+    after Ctrl-C (with a checkpoint at the last finished step, see :class:`_StopRequest`).
+    """
+    cfg = load_config(config, overrides)
+    if out_dir is not None:
+        cfg = dataclasses.replace(cfg, out_dir=str(out_dir))
+    run = _setup(cfg, datasets, log or _default_log(_dist_env()[0]))
+    _resume(run, resume)
+    _start(run, progress)
+    try:
+        with run.stop:
+            outcome = _fit(run)
+    except KeyboardInterrupt:
+        raise _stopped_by_ctrl_c(run, hard=True) from None
+    finally:
+        if run.bar is not None:
+            run.bar.close()
+    if outcome == "interrupted":
+        raise _stopped_by_ctrl_c(run, hard=False)
+    if outcome == "max_steps":
+        _checkpoint(run)
+    return _finish(run, outcome)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1226,20 +1400,27 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args: argparse.Namespace) -> int:
+    """``deepfuse train``: every :class:`~deepfuse.errors.DeepfuseError` (bad config, data,
+    checkpoint) and ``OSError`` (unwritable run folder, full disk) ends in one line and exit 2."""
+    try:
+        return _run_cli(args)
+    except (DeepfuseError, OSError) as exc:
+        msg = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"deepfuse train: {msg}", file=sys.stderr)
+        return 2
+
+
+def _run_cli(args: argparse.Namespace) -> int:
     overrides = list(args.overrides)
     if args.train_data:
-        overrides.append(f"data.train={json.dumps(args.train_data)}")
+        overrides.append(f"data.train={args.train_data}")
     if args.val_data:
-        overrides.append(f"data.val={json.dumps(args.val_data)}")
-    try:
-        cfg = load_config(args.config, overrides)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"deepfuse train: {exc}", file=sys.stderr)
-        return 2
+        overrides.append(f"data.val={args.val_data}")
+    cfg = load_config(args.config, overrides)
     if args.out:
-        cfg["out_dir"] = args.out
+        cfg = dataclasses.replace(cfg, out_dir=args.out)
     if args.print_config:
-        print(json.dumps(cfg, indent=2))
+        print(cfg)
         return 0
     resume: Any = False if args.fresh else (args.resume or "auto")
     summary = train(cfg, resume=resume, progress=False if args.no_progress else None)
@@ -1247,6 +1428,6 @@ def run_cli(args: argparse.Namespace) -> int:
     if summary.get("weights"):
         line = f"weights: {summary['weights']}"
         if v:
-            line += f"  (val MPJPE stage 1 {v['mpjpe_stage1']:.1f} mm, stage 2 {v['mpjpe_stage2']:.1f} mm; grid-centre baseline {v['baseline_grid_centre']:.1f} mm)"
+            line += f"  ({_val_line(v)})"
         print(line)
     return 0

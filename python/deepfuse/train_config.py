@@ -1,0 +1,717 @@
+"""The training configuration: frozen, validated dataclasses, one per section of a config file.
+
+A config file (JSON or TOML) or a preset in ``deepfuse/configs/`` has the top-level keys ``name``,
+``out_dir``, ``seed`` and four sections::
+
+    TrainConfig
+      model : ModelSpec    preset ("small" / "paper" / null) + any DeepFuseConfig field
+      data  : DataConfig   where the samples come from and how they are augmented
+      optim : OptimConfig  optimiser and learning-rate schedule
+      train : LoopConfig   epochs, batch size, device, AMP, checkpoints, logging
+
+Every field is checked when the dataclass is built (type and range; the error names the key, e.g.
+``train.epochs: expected an integer >= 1, got 'two'``), so a config that loads is a config that
+runs. :meth:`TrainConfig.with_overrides` takes ``{"train.epochs": 2}`` or ``["train.epochs=2"]``
+(the command line's ``--set``): the text after ``=`` is parsed for the field's type, an unknown
+key is an error that lists the valid ones.
+
+This module does not import torch (the ``model`` section imports :mod:`deepfuse.model` only when
+a config is built), so reading and printing a config is fast::
+
+    from deepfuse.train_config import load_config
+    cfg = load_config("demo_small_fusion", ["train.epochs=2", "optim.lr=1e-4"])
+    cfg.train.epochs, cfg.optim.lr          # (2, 0.0001)
+    print(cfg)                              # the resolved config as JSON
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import math
+import os
+import re
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, ClassVar
+
+from .errors import ArgumentError
+
+__all__ = [
+    "ConfigError",
+    "ConfigNotFoundError",
+    "ModelSpec",
+    "DataConfig",
+    "OptimConfig",
+    "LoopConfig",
+    "TrainConfig",
+    "CONFIG_DIR",
+    "list_presets",
+    "load_config",
+    "apply_overrides",
+]
+
+#: Folder of the preset configs shipped with the package.
+CONFIG_DIR = Path(__file__).with_name("configs")
+
+
+class ConfigError(ArgumentError):
+    """A training config is invalid; the message names the key (``section.key``) and what was expected."""
+
+
+class ConfigNotFoundError(ConfigError, FileNotFoundError):
+    """A config file or preset that does not exist."""
+
+
+# ------------------------------------------------------------------------------------------------
+# Field checks: each field carries one, which validates a value and parses --set text
+# ------------------------------------------------------------------------------------------------
+
+
+def _json_or_text(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+class _Spec:
+    """How one field is checked (:meth:`check`, returns the normalised value) and parsed from
+    the text of ``--set key=text`` (:meth:`parse`)."""
+
+    expected = "a value"
+
+    def __init__(self, *, optional: bool = False) -> None:
+        self.optional = optional
+
+    def fail(self, key: str, value: Any) -> ConfigError:
+        more = " or null" if self.optional else ""
+        return ConfigError(f"{key}: expected {self.expected}{more}, got {value!r}")
+
+    def check(self, key: str, value: Any) -> Any:
+        if value is None:
+            if self.optional:
+                return None
+            raise self.fail(key, value)
+        return self.check_value(key, value)
+
+    def check_value(self, key: str, value: Any) -> Any:
+        return value
+
+    def parse(self, key: str, text: str) -> Any:
+        if self.optional and text.strip().lower() in ("null", "none"):
+            return None
+        return self.check(key, self.parse_text(key, text.strip()))
+
+    def parse_text(self, key: str, text: str) -> Any:
+        return _json_or_text(text)
+
+
+class _Int(_Spec):
+    def __init__(self, minimum: int | None = None, *, optional: bool = False) -> None:
+        super().__init__(optional=optional)
+        self.minimum = minimum
+        self.expected = "an integer" if minimum is None else f"an integer >= {minimum}"
+
+    def check_value(self, key: str, value: Any) -> Any:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.fail(key, value)
+        if isinstance(value, float) and not (math.isfinite(value) and value.is_integer()):
+            raise self.fail(key, value)
+        value = int(value)
+        if self.minimum is not None and value < self.minimum:
+            raise self.fail(key, value)
+        return value
+
+
+class _Float(_Spec):
+    def __init__(
+        self, minimum: float | None = None, *, above: bool = False, maximum: float | None = None, optional: bool = False
+    ) -> None:
+        super().__init__(optional=optional)
+        self.minimum, self.above, self.maximum = minimum, above, maximum
+        parts = ["a finite number"]
+        if minimum is not None:
+            parts.append(f"{'>' if above else '>='} {minimum:g}")
+        if maximum is not None:
+            parts.append(f"{'and ' if minimum is not None else ''}<= {maximum:g}")
+        self.expected = " ".join(parts)
+
+    def check_value(self, key: str, value: Any) -> Any:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise self.fail(key, value)
+        value = float(value)
+        low = self.minimum
+        if low is not None and (value <= low if self.above else value < low):
+            raise self.fail(key, value)
+        if self.maximum is not None and value > self.maximum:
+            raise self.fail(key, value)
+        return value
+
+
+class _Bool(_Spec):
+    expected = "true or false"
+    words: ClassVar[dict[str, bool]] = {"true": True, "false": False, "yes": True, "no": False, "1": True, "0": False}
+
+    def check_value(self, key: str, value: Any) -> Any:
+        if not isinstance(value, bool):
+            raise self.fail(key, value)
+        return value
+
+    def parse_text(self, key: str, text: str) -> Any:
+        return self.words.get(text.lower(), text)
+
+
+class _Str(_Spec):
+    expected = "a string"
+
+    def check_value(self, key: str, value: Any) -> Any:
+        if isinstance(value, os.PathLike):
+            value = os.fspath(value)
+        if not isinstance(value, str) or not value:
+            raise self.fail(key, value)
+        return value
+
+    def parse_text(self, key: str, text: str) -> Any:
+        v = _json_or_text(text) if text.startswith('"') else text
+        return v
+
+
+class _Choice(_Spec):
+    def __init__(self, *choices: Any, aliases: Mapping[str, str] | None = None, optional: bool = False) -> None:
+        super().__init__(optional=optional)
+        self.choices, self.aliases = choices, dict(aliases or {})
+        self.expected = "one of " + ", ".join(json.dumps(c) for c in choices)
+
+    def check_value(self, key: str, value: Any) -> Any:
+        if isinstance(value, str):
+            value = self.aliases.get(value.lower(), value.lower())
+        if not any(value is c or (type(value) is type(c) and value == c) for c in self.choices):
+            raise self.fail(key, value)
+        return value
+
+
+class _Device(_Spec):
+    expected = '"auto", "cpu", "cuda", "cuda:N" or "mps"'
+    pattern = re.compile(r"auto|cpu|mps|cuda(:\d+)?")
+
+    def check_value(self, key: str, value: Any) -> Any:
+        if not isinstance(value, str) or not self.pattern.fullmatch(value.strip().lower()):
+            raise self.fail(key, value)
+        return value.strip().lower()
+
+    def parse_text(self, key: str, text: str) -> Any:
+        return _json_or_text(text) if text.startswith('"') else text
+
+
+class _Sequences(_Spec):
+    """A split name (a string) or explicit ``[[subject, "sequence"], ...]`` pairs."""
+
+    expected = 'a split name or a list of [subject, "sequence"] pairs'
+
+    def check_value(self, key: str, value: Any) -> Any:
+        if isinstance(value, str):
+            if not value:
+                raise self.fail(key, value)
+            return value
+        if not isinstance(value, (list, tuple)) or not value:
+            raise self.fail(key, value)
+        out = []
+        for pair in value:
+            ok = isinstance(pair, (list, tuple)) and len(pair) == 2
+            if not ok or isinstance(pair[0], bool) or not isinstance(pair[0], int) or not isinstance(pair[1], str):
+                raise ConfigError(
+                    f"{key}: expected [subject, 'sequence'] pairs (an integer and a string), got {pair!r}"
+                )
+            out.append((int(pair[0]), str(pair[1])))
+        return tuple(out)
+
+    def parse_text(self, key: str, text: str) -> Any:
+        return _json_or_text(text) if text[:1] in ("[", '"') else text
+
+
+class _BoneTable(_Spec):
+    """``"default"`` (skeleton.IMU_BONE_DIRECTION), ``"estimate"`` or a 13x3 table of directions."""
+
+    expected = '"default", "estimate" or a 13x3 table of non-zero direction vectors'
+
+    def check_value(self, key: str, value: Any) -> Any:
+        if isinstance(value, str):
+            if value not in ("default", "estimate"):
+                raise self.fail(key, value)
+            return value
+        rows = list(value) if isinstance(value, (list, tuple)) else None
+        if rows is None or len(rows) != 13:
+            raise self.fail(key, value)
+        out = []
+        for row in rows:
+            if not isinstance(row, (list, tuple)) or len(row) != 3:
+                raise self.fail(key, value)
+            vec = tuple(_Float().check(key, x) for x in row)
+            if not any(vec):
+                raise self.fail(key, value)
+            out.append(vec)
+        return tuple(out)
+
+    def parse_text(self, key: str, text: str) -> Any:
+        return _json_or_text(text) if text[:1] in ("[", '"') else text
+
+
+class _IntTuple(_Spec):
+    expected = "a list of integers"
+
+    def check_value(self, key: str, value: Any) -> Any:
+        if not isinstance(value, (list, tuple)):
+            raise self.fail(key, value)
+        return tuple(_Int().check(key, v) for v in value)
+
+
+def _f(default: Any, spec: _Spec, doc: str) -> Any:
+    """A dataclass field with its check and a one-line description."""
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: copy.deepcopy(default), metadata={"spec": spec, "doc": doc})
+    return field(default=default, metadata={"spec": spec, "doc": doc})
+
+
+# ------------------------------------------------------------------------------------------------
+# Sections
+# ------------------------------------------------------------------------------------------------
+
+
+class _Section:
+    """Shared behaviour of the flat sections: validation of every field in ``__post_init__``,
+    ``from_dict`` with unknown keys as errors, ``to_dict`` as plain JSON values."""
+
+    section: ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):  # type: ignore[arg-type]
+            value = f.metadata["spec"].check(self.key(f.name), getattr(self, f.name))
+            object.__setattr__(self, f.name, value)
+
+    @classmethod
+    def key(cls, name: str) -> str:
+        return f"{cls.section}.{name}" if cls.section else name
+
+    @classmethod
+    def keys(cls) -> list[str]:
+        return [f.name for f in fields(cls)]  # type: ignore[arg-type]
+
+    @classmethod
+    def spec(cls, name: str) -> _Spec:
+        return next(f.metadata["spec"] for f in fields(cls) if f.name == name)  # type: ignore[arg-type]
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Any:
+        if not isinstance(d, Mapping):
+            raise ConfigError(f"{cls.section}: expected an object (a table of keys), got {d!r}")
+        unknown = [k for k in d if k not in cls.keys()]
+        if unknown:
+            raise ConfigError(_unknown_message(cls.key(unknown[0]), cls.section, cls.keys()))
+        return cls(**d)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: _plain(getattr(self, f.name)) for f in fields(self)}  # type: ignore[arg-type]
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, tuple):
+        return [_plain(x) for x in v]
+    return v
+
+
+def _unknown_message(key: str, section: str, valid: Iterable[str]) -> str:
+    where = f"the keys of {section} are" if section else "valid keys are"
+    return f"unknown key {key!r}; {where}: {', '.join(valid)}"
+
+
+@dataclass(frozen=True)
+class DataConfig(_Section):
+    """Section ``data``: where the samples come from and how they are augmented."""
+
+    section: ClassVar[str] = "data"
+    source: str = _f(
+        "shards", _Choice("shards", "totalcapture"), "'shards' (convert output) or 'totalcapture' (voxelise on the fly)"
+    )
+    train: str | None = _f(None, _Str(optional=True), "shards folder or TotalCapture root of the training data")
+    val: str | None = _f(None, _Str(optional=True), "validation data (totalcapture default: data.train)")
+    train_sequences: Any = _f("train", _Sequences(optional=True), "split name or [[subject, 'seq'], ...] (null: all)")
+    val_sequences: Any = _f(
+        "test", _Sequences(optional=True), "validation split or pairs (null: no validation on totalcapture)"
+    )
+    frame_stride: int = _f(1, _Int(1), "totalcapture: use every n-th training frame")
+    val_frame_stride: int = _f(1, _Int(1), "totalcapture: use every n-th validation frame")
+    val_max_samples: int | None = _f(None, _Int(1, optional=True), "validate on an evenly spaced subset of this size")
+    mcv_resolution: int = _f(64, _Int(1), "totalcapture: voxels per side of the sampling grid")
+    mcv_voxel_size: float = _f(35.0, _Float(0.0, above=True), "totalcapture: voxel size of the sampling grid, mm")
+    pooling: str = _f("mean", _Choice("mean", "max"), "stored MCV -> model input when the model's grid is coarser")
+    yaw_augmentation: bool = _f(True, _Bool(), "shards: random quarter turns; totalcapture: any yaw")
+    random_shut_p: float | None = _f(
+        None, _Float(0.0, maximum=1.0, optional=True), "Random Shut probability (null: the model's)"
+    )
+    max_shift: int = _f(0, _Int(0), "shards: random whole-voxel shift of the grid centre per axis, voxels")
+    bone_directions: Any = _f("default", _BoneTable(), "'default', 'estimate' or a 13x3 table")
+    center_mode: str = _f("gt", _Choice("gt", "gt_bbox", "hull"), "totalcapture: grid centring")
+    num_workers: int = _f(0, _Int(0), "DataLoader worker processes")
+
+
+@dataclass(frozen=True)
+class OptimConfig(_Section):
+    """Section ``optim``: the optimiser and its step-decay schedule (lr x ``lr_decay`` every
+    ``lr_step_epochs`` epochs)."""
+
+    section: ClassVar[str] = "optim"
+    name: str = _f("rmsprop", _Choice("rmsprop", "adam", "adamw"), "optimiser")
+    lr: float = _f(5e-5, _Float(0.0, above=True), "learning rate")
+    alpha: float = _f(0.99, _Float(0.0, maximum=1.0), "RMSProp smoothing constant")
+    eps: float = _f(1e-8, _Float(0.0, above=True), "denominator epsilon")
+    momentum: float = _f(0.0, _Float(0.0), "RMSProp momentum")
+    weight_decay: float = _f(0.0, _Float(0.0), "L2 weight decay")
+    lr_decay: float = _f(0.2, _Float(0.0, above=True), "learning-rate factor at each step of the schedule")
+    lr_step_epochs: int = _f(5, _Int(1), "epochs between learning-rate steps")
+    grad_clip: float | None = _f(None, _Float(0.0, above=True, optional=True), "gradient-norm clipping (null: off)")
+
+
+@dataclass(frozen=True)
+class LoopConfig(_Section):
+    """Section ``train``: length of the run, device and precision, checkpoints and logging."""
+
+    section: ClassVar[str] = "train"
+    epochs: int = _f(10, _Int(1), "passes over the training set")
+    batch_size: int = _f(8, _Int(1), "samples per step and replica")
+    max_steps: int | None = _f(None, _Int(1, optional=True), "stop after this many steps (null: no limit)")
+    device: str = _f("auto", _Device(), "'auto', 'cpu', 'cuda', 'cuda:N'")
+    amp: Any = _f("auto", _Choice("auto", True, False), "mixed precision: 'auto' (on for CUDA), true, false")
+    amp_dtype: str = _f(
+        "bfloat16",
+        _Choice("bfloat16", "float16", aliases={"bf16": "bfloat16", "fp16": "float16", "half": "float16"}),
+        "autocast dtype (float16 uses a GradScaler)",
+    )
+    checkpoint_every: int = _f(500, _Int(0), "steps between checkpoints (0: epoch ends only)")
+    keep_checkpoints: int = _f(2, _Int(1), "checkpoints kept in out_dir/checkpoints")
+    log_every: int = _f(10, _Int(1), "steps between metrics records")
+    val_every: int = _f(1, _Int(1), "epochs between validations")
+    validate_at_start: bool = _f(True, _Bool(), "validate the untrained model first")
+    threads: int | None = _f(None, _Int(1, optional=True), "torch CPU threads (null: torch's default)")
+    progress: bool = _f(True, _Bool(), "progress bar on stderr")
+    sync_bn: bool = _f(False, _Bool(), "SyncBatchNorm under DDP")
+    channels_last: bool = _f(False, _Bool(), "channels-last 3D memory format")
+
+    def __post_init__(self) -> None:
+        if isinstance(self.amp, str) and self.amp.lower() in _Bool.words:
+            object.__setattr__(self, "amp", _Bool.words[self.amp.lower()])
+        super().__post_init__()
+
+
+#: DeepFuseConfig field annotation -> check of a ``model.<field>`` override.
+_MODEL_SPECS: dict[str, _Spec] = {
+    "int": _Int(),
+    "float": _Float(),
+    "bool": _Bool(),
+    "str": _Str(),
+    "float | None": _Float(optional=True),
+    "tuple[int, ...]": _IntTuple(),
+}
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """Section ``model``: ``preset`` (``"small"``, ``"paper"`` or None for the
+    :class:`~deepfuse.model.DeepFuseConfig` defaults) and ``overrides`` of any DeepFuseConfig
+    field, as ``(name, value)`` pairs. :meth:`network` builds (and so validates) the network config."""
+
+    preset: str | None = "small"
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self) -> None:
+        preset = _Choice("small", "paper", optional=True).check("model.preset", self.preset)
+        object.__setattr__(self, "preset", preset)
+        specs = self.field_specs()
+        checked = []
+        for name, value in dict(self.overrides).items():
+            if name not in specs:
+                raise ConfigError(_unknown_message(f"model.{name}", "model", ["preset", *specs]))
+            checked.append((name, specs[name].check(f"model.{name}", value)))
+        object.__setattr__(self, "overrides", tuple(checked))
+        self.network()
+
+    @staticmethod
+    def field_specs() -> dict[str, _Spec]:
+        """DeepFuseConfig field name -> its check (from the field's annotation)."""
+        from .model import DeepFuseConfig
+
+        return {f.name: _MODEL_SPECS.get(str(f.type), _Spec()) for f in fields(DeepFuseConfig)}
+
+    def network(self) -> Any:
+        """The :class:`~deepfuse.model.DeepFuseConfig` this section describes."""
+        from .model import DeepFuseConfig
+
+        kw = dict(self.overrides)
+        try:
+            return DeepFuseConfig(**kw) if self.preset is None else getattr(DeepFuseConfig, self.preset)(**kw)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"model: {exc}") from exc
+
+    @classmethod
+    def keys(cls) -> list[str]:
+        return ["preset", *cls.field_specs()]
+
+    @classmethod
+    def spec(cls, name: str) -> _Spec:
+        if name == "preset":
+            return _Choice("small", "paper", optional=True)
+        return cls.field_specs()[name]
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> ModelSpec:
+        if not isinstance(d, Mapping):
+            raise ConfigError(f"model: expected an object (a table of keys), got {d!r}")
+        d = dict(d)
+        return cls(preset=d.pop("preset", "small"), overrides=tuple(d.items()))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"preset": self.preset, **{k: _plain(v) for k, v in self.overrides}}
+
+
+_SECTIONS: dict[str, Any] = {"model": ModelSpec, "data": DataConfig, "optim": OptimConfig, "train": LoopConfig}
+
+
+@dataclass(frozen=True)
+class TrainConfig(_Section):
+    """A whole training run: ``name``, ``out_dir`` (None: ``runs/<name>``, resolved by
+    :func:`load_config`), ``seed`` and the sections ``model``, ``data``, ``optim``, ``train``.
+
+    ``str(cfg)`` is the config as JSON (what ``deepfuse train --print-config`` prints and what a
+    run saves as ``config.json``); ``TrainConfig.from_dict(cfg.to_dict()) == cfg``.
+    """
+
+    name: str = _f("run", _Str(), "run name")
+    out_dir: str | None = _f(None, _Str(optional=True), "run folder (null: runs/<name>)")
+    seed: int = _f(0, _Int(0), "seed of every random choice of the run")
+    model: ModelSpec = field(default_factory=ModelSpec)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    train: LoopConfig = field(default_factory=LoopConfig)
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            if f.name in _SECTIONS:
+                if not isinstance(getattr(self, f.name), _SECTIONS[f.name]):
+                    raise ConfigError(f"{f.name}: expected a {_SECTIONS[f.name].__name__}")
+            else:
+                object.__setattr__(self, f.name, f.metadata["spec"].check(f.name, getattr(self, f.name)))
+
+    @classmethod
+    def top_keys(cls) -> list[str]:
+        return [f.name for f in fields(cls) if f.name not in _SECTIONS]
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
+        """Build from a nested dict; missing keys take their defaults, unknown keys are errors."""
+        if not isinstance(d, Mapping):
+            raise ConfigError(f"config: expected an object at the top level, got {type(d).__name__}")
+        unknown = [k for k in d if k not in cls.keys()]
+        if unknown:
+            raise ConfigError(_unknown_message(unknown[0], "", cls.keys()))
+        kw = {k: (_SECTIONS[k].from_dict(v) if k in _SECTIONS else v) for k, v in d.items()}
+        return cls(**kw)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain nested dict of JSON values (tuples as lists)."""
+        return {f.name: (getattr(self, f.name).to_dict() if f.name in _SECTIONS else getattr(self, f.name))
+                for f in fields(self)}  # fmt: skip
+
+    def __str__(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    def network(self) -> Any:
+        """The :class:`~deepfuse.model.DeepFuseConfig` of the ``model`` section."""
+        return self.model.network()
+
+    @classmethod
+    def all_keys(cls) -> list[str]:
+        """Every settable dotted key (``seed``, ``train.epochs``, ``model.vision_only``, ...)."""
+        return cls.top_keys() + [f"{s}.{k}" for s, sec in _SECTIONS.items() for k in sec.keys()]
+
+    def with_overrides(self, overrides: Mapping[str, Any] | Iterable[str] | None) -> TrainConfig:
+        """A copy with dotted keys set: ``{"train.epochs": 2}`` (values as they are) or
+        ``["train.epochs=2", "optim.lr=1e-4"]`` (each text parsed for its field's type: numbers,
+        ``true``/``false``, ``null``, JSON lists, plain strings)."""
+        if not overrides:
+            return self
+        d = self.to_dict()
+        for key, value in _override_items(overrides):
+            section, name = _split_key(key)
+            if isinstance(value, _Text):
+                value = (_SECTIONS[section] if section else TrainConfig).spec(name).parse(key, value.text)
+            if section:
+                d[section][name] = value
+            else:
+                d[name] = value
+        return TrainConfig.from_dict(d)
+
+
+@dataclass(frozen=True)
+class _Text:
+    """The unparsed text of a ``KEY=TEXT`` override."""
+
+    text: str
+
+
+def _override_items(overrides: Mapping[str, Any] | Iterable[str]) -> list[tuple[str, Any]]:
+    if isinstance(overrides, Mapping):
+        return [(str(k), v) for k, v in overrides.items()]
+    if isinstance(overrides, str):
+        overrides = [overrides]
+    items = []
+    for s in overrides:
+        key, sep, text = str(s).partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"override {s!r}: expected KEY=VALUE (e.g. train.epochs=2)")
+        items.append((key.strip(), _Text(text)))
+    return items
+
+
+def _split_key(key: str) -> tuple[str, str]:
+    section, dot, name = key.partition(".")
+    if not dot:
+        if key not in TrainConfig.top_keys():
+            raise ConfigError(_unknown_message(key, "", TrainConfig.all_keys()))
+        return "", key
+    if section not in _SECTIONS:
+        raise ConfigError(_unknown_message(key, "", TrainConfig.all_keys()))
+    if name not in _SECTIONS[section].keys():
+        raise ConfigError(_unknown_message(key, section, _SECTIONS[section].keys()))
+    return section, name
+
+
+# ------------------------------------------------------------------------------------------------
+# Files, presets, extends
+# ------------------------------------------------------------------------------------------------
+
+
+def list_presets() -> list[str]:
+    """Names of the preset configs in :data:`CONFIG_DIR`."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.json")) + sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+
+
+def _deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(dict(base))
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def _find_config_file(spec: str | os.PathLike) -> Path:
+    p = Path(spec)
+    if p.is_file():
+        return p
+    for cand in (CONFIG_DIR / f"{spec}.json", CONFIG_DIR / f"{spec}.toml", CONFIG_DIR / str(spec)):
+        if cand.is_file():
+            return cand
+    raise ConfigNotFoundError(
+        f"config {os.fspath(spec)!r}: no such file and no preset of that name (presets: {', '.join(list_presets())})"
+    )
+
+
+def _read_config_file(spec: str | os.PathLike) -> tuple[dict[str, Any], Path]:
+    from .errors import FormatError
+
+    p = _find_config_file(spec)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FormatError(f"cannot read the config ({exc})", p) from exc
+    if p.suffix.lower() == ".toml":
+        import tomllib
+
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise FormatError(f"config is not valid TOML ({exc})", p) from exc
+    else:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise FormatError(f"config is not valid JSON ({exc.msg})", p, exc.lineno) from exc
+    if not isinstance(data, dict):
+        raise FormatError("expected a JSON/TOML object at the top level", p)
+    return data, p
+
+
+def _resolve_chain(spec: str | os.PathLike | Mapping[str, Any]) -> dict[str, Any]:
+    """The raw config dict of ``spec`` with its ``extends`` chain merged (parents first)."""
+    chain: list[dict[str, Any]] = []
+    seen: set[str] = set()
+    cur: Any = spec
+    while cur is not None:
+        here: Path | None = None
+        if isinstance(cur, Mapping):
+            data = dict(cur)
+        else:
+            data, here = _read_config_file(cur)
+            if str(here.resolve()) in seen:
+                raise ConfigError(f"config {here}: 'extends' forms a cycle")
+            seen.add(str(here.resolve()))
+        chain.append(data)
+        parent = data.get("extends")
+        if parent is not None and not isinstance(parent, (str, os.PathLike)):
+            raise ConfigError(f"extends: expected a file or preset name, got {parent!r}")
+        if parent is not None and here is not None and not Path(parent).is_absolute():
+            rel = here.parent / str(parent)
+            cur = rel if rel.exists() else parent
+        else:
+            cur = parent
+    merged: dict[str, Any] = {}
+    for data in reversed(chain):
+        merged = _deep_merge(merged, {k: v for k, v in data.items() if k != "extends"})
+    return merged
+
+
+def load_config(
+    spec: str | os.PathLike | Mapping[str, Any] | TrainConfig,
+    overrides: Mapping[str, Any] | Iterable[str] | None = None,
+) -> TrainConfig:
+    """Resolve a config: a :class:`TrainConfig`, a dict, a file path or a preset name.
+
+    ``extends`` chains are followed (each level deep-merged over its parent), missing keys take
+    the dataclass defaults, then ``overrides`` are applied (:meth:`TrainConfig.with_overrides`)
+    and a missing ``out_dir`` becomes ``runs/<name>``. Raises :class:`ConfigError` (a
+    ``ValueError``) naming the key for any unknown key or bad value, :class:`ConfigNotFoundError`
+    (a ``FileNotFoundError``) for a missing file, ``FormatError`` for an unparsable one.
+    """
+    cfg = spec if isinstance(spec, TrainConfig) else TrainConfig.from_dict(_resolve_chain(spec))
+    cfg = cfg.with_overrides(overrides)
+    if cfg.out_dir is None:
+        cfg = dataclasses.replace(cfg, out_dir=str(Path("runs") / cfg.name))
+    return cfg
+
+
+def apply_overrides(
+    cfg: TrainConfig | Mapping[str, Any], overrides: Mapping[str, Any] | Iterable[str] | None
+) -> TrainConfig | dict[str, Any]:
+    """Set dotted keys (``{"train.epochs": 2}`` or ``["train.epochs=2"]``).
+
+    On a :class:`TrainConfig`: :meth:`TrainConfig.with_overrides` (parsed, checked, a new
+    TrainConfig). On a plain (possibly partial) dict: a copy with the keys set, the text of the
+    ``KEY=TEXT`` form parsed as JSON where it can be; the dict is checked when it is loaded.
+    """
+    if isinstance(cfg, TrainConfig):
+        return cfg.with_overrides(overrides)
+    out = copy.deepcopy(dict(cfg))
+    for key, value in _override_items(overrides or {}):
+        if isinstance(value, _Text):
+            value = _json_or_text(value.text.strip())
+        parts = key.split(".")
+        d = out
+        for p in parts[:-1]:
+            if not isinstance(d.get(p), dict):
+                d[p] = {}
+            d = d[p]
+        d[parts[-1]] = value
+    return out
