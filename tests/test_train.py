@@ -3,10 +3,13 @@ and the trainer (python/deepfuse/train.py). Small synthetic data, tiny networks,
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import logging
 import math
+import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +32,9 @@ from deepfuse.data.torch_data import (
     world_to_local,
 )
 from deepfuse.train import (
+    CheckpointError,
+    ConfigError,
+    TrainConfig,
     apply_overrides,
     export_safetensors,
     find_latest_checkpoint,
@@ -254,6 +260,8 @@ def test_presets_load_and_extend():
     names = list_presets()
     for n in ("demo_small_fusion", "demo_small_vision", "paper_totalcapture"):
         assert n in names
+    for n in names:  # every shipped preset passes the checks
+        assert isinstance(load_config(n), TrainConfig) and load_config(n).name == n
     fusion, vision = load_config("demo_small_fusion"), load_config("demo_small_vision")
     assert not model_config(fusion).vision_only and model_config(vision).vision_only
     assert vision.optim == fusion.optim and vision.out_dir != fusion.out_dir
@@ -368,3 +376,309 @@ def test_safetensors_round_trip_with_config_metadata(tmp_path):
     m.eval()
     with torch.no_grad():
         torch.testing.assert_close(m(x, d)["j2"], m2(x, d)["j2"], rtol=0, atol=0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Config dataclasses: types, ranges, --set, printing
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("train.epochs=two", "train.epochs"),
+        ("train.epochs=abc", "train.epochs"),
+        ("train.epochs=0", "train.epochs"),
+        ("train.epochs=-1", "train.epochs"),
+        ("train.epochs=1.5", "train.epochs"),
+        ("optim.lr=abc", "optim.lr"),
+        ("optim.lr=-1", "optim.lr"),
+        ("optim.lr=0", "optim.lr"),
+        ("optim.lr=nan", "optim.lr"),
+        ("optim.lr=inf", "optim.lr"),
+        ("train.batch_size=true", "train.batch_size"),
+        ("train.amp=maybe", "train.amp"),
+        ("data.random_shut_p=1.5", "data.random_shut_p"),
+        ("data.source=folder", "data.source"),
+        ("model.vision_only=perhaps", "model.vision_only"),
+        ("seed=-3", "seed"),
+    ],
+)
+def test_set_values_are_parsed_and_checked_against_the_field(override, key):
+    with pytest.raises(ConfigError, match=rf"^{re.escape(key)}: expected") as exc:
+        load_config("demo_small_fusion", [override])
+    assert isinstance(exc.value, df.DeepfuseError) and isinstance(exc.value, ValueError)
+
+
+@pytest.mark.parametrize("epochs", [0, -1, 1.5, "2", True, None])
+def test_bad_values_in_a_config_dict_or_file_name_the_key(tmp_path, epochs):
+    with pytest.raises(ConfigError, match=r"^train\.epochs: expected an integer >= 1"):
+        load_config({"train": {"epochs": epochs}})
+    with pytest.raises(ConfigError, match=r"^train\.epochs: expected an integer >= 1"):
+        load_config("demo_small_fusion", {"train.epochs": epochs})
+    p = tmp_path / "user.json"
+    p.write_text(json.dumps({"extends": "demo_small_fusion", "train": {"epochs": epochs}}))
+    with pytest.raises(ConfigError, match=r"^train\.epochs: expected an integer >= 1"):
+        load_config(p)
+
+
+def test_set_text_is_parsed_for_the_field_type():
+    c = load_config(
+        "demo_small_fusion",
+        ["train.epochs=4", "optim.lr=2.5e-4", "train.amp=false", "data.val=null", "train.max_steps=1e3",
+         'data.train_sequences=[[1, "walking1"], [3, "acting2"]]', "name=123", "data.train=runs/x=y",
+         "model.vision_only=true", "model.imu_bone_start=[0,1,2,3,4,5,6,7,8,9,10,11,12]", "train.amp_dtype=fp16"],
+    )  # fmt: skip
+    assert c.train.epochs == 4 and type(c.train.epochs) is int
+    assert c.optim.lr == 2.5e-4 and c.train.amp is False and c.data.val is None and c.train.max_steps == 1000
+    assert c.data.train_sequences == ((1, "walking1"), (3, "acting2"))
+    assert c.name == "123" and c.data.train == "runs/x=y" and c.train.amp_dtype == "float16"
+    assert c.network().vision_only is True and c.network().imu_bone_start == tuple(range(13))
+    # the Python form takes values as they are, and the result is a new frozen config
+    base = load_config("demo_small_fusion")
+    assert apply_overrides(base, {"train.epochs": 7}).train.epochs == 7 and base.train.epochs == 3
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        base.train.epochs = 5  # type: ignore[misc]
+
+
+def test_unknown_keys_list_the_valid_ones():
+    with pytest.raises(ConfigError, match="unknown key 'train.epoch'") as exc:
+        load_config("demo_small_fusion", ["train.epoch=3"])
+    assert all(k in str(exc.value) for k in ("epochs", "batch_size", "checkpoint_every"))
+    with pytest.raises(ConfigError, match="unknown key 'optimiser.lr'") as exc:
+        load_config("demo_small_fusion", ["optimiser.lr=1"])
+    assert "optim.lr" in str(exc.value) and "train.epochs" in str(exc.value)
+    with pytest.raises(ConfigError, match="unknown key 'model.layers'") as exc:
+        load_config({"model": {"layers": 3}})
+    assert "input_resolution" in str(exc.value) and "preset" in str(exc.value)
+    with pytest.raises(ConfigError, match="expected KEY=VALUE"):
+        load_config("demo_small_fusion", ["train.epochs"])
+
+
+def test_config_prints_as_json_that_loads_back_equal(tmp_path):
+    c = load_config("paper_totalcapture_shards", ["train.epochs=3", 'data.train_sequences=[[1, "walking1"]]'])
+    d = json.loads(str(c))
+    assert d["train"]["epochs"] == 3 and d["optim"]["lr"] == 1e-5 and d["data"]["train_sequences"] == [[1, "walking1"]]
+    assert TrainConfig.from_dict(d) == c
+    p = tmp_path / "again.json"
+    p.write_text(str(c))
+    assert load_config(p) == c
+    # every key of the printed config is a key --set accepts
+    keys = [f"{s}.{k}" if isinstance(v, dict) else s for s, v in d.items() for k in (v if isinstance(v, dict) else [s])]
+    assert set(keys) <= set(TrainConfig.all_keys())
+
+
+def _cli(capsys, *argv: str) -> tuple[int, str, str]:
+    from deepfuse.cli import main
+
+    rc = main(["train", *argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+@pytest.mark.parametrize("override", ["train.epochs=two", "train.epochs=abc", "optim.lr=abc", "optim.lr=-1",
+                                      "train.epochs=0", "train.epochs=1.5", "train.epoch=3"])  # fmt: skip
+def test_cli_rejects_bad_set_values_in_one_line(capsys, override):
+    rc, out, err = _cli(capsys, "demo_small_fusion", "--set", override, "--print-config")
+    key = override.split("=")[0]
+    assert rc == 2 and out == ""
+    assert err.count("\n") == 1 and err.startswith("deepfuse train: ") and key in err and "Traceback" not in err
+
+
+def test_cli_prints_the_checked_config(capsys):
+    rc, out, err = _cli(capsys, "demo_small_fusion", "--set", "train.epochs=2", "--set", "optim.lr=1e-4",
+                        "--train-data", "some/folder", "--print-config")  # fmt: skip
+    assert rc == 0
+    d = json.loads(out)
+    assert d["train"]["epochs"] == 2 and d["optim"]["lr"] == 1e-4 and d["data"]["train"] == "some/folder"
+
+
+# ------------------------------------------------------------------------------------------------
+# Reliability: clean errors, damaged checkpoints, exact resume after Ctrl-C
+# ------------------------------------------------------------------------------------------------
+
+#: An even smaller network for the resume tests: 8^3 input of 280 mm (pooled from 32^3 of 70 mm).
+MICRO = dict(
+    preset=None, num_cameras=8, input_resolution=8, voxel_size=280.0, heatmap_resolution=4, stem_channels=4,
+    stem_stride=1, channels=8, channel_increase=4, depth=1, num_blocks=1,
+)  # fmt: skip
+
+
+def micro_config(**train_kw) -> dict:
+    t = {"epochs": 100, "batch_size": 4, "log_every": 1, "checkpoint_every": 2, "validate_at_start": False,
+         "progress": False, "max_steps": 6}  # fmt: skip
+    t.update(train_kw)
+    return {"name": "micro", "seed": 5, "model": dict(MICRO), "optim": {"lr": 2e-3, "lr_step_epochs": 1, "lr_decay": 0.5},
+            "train": t}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def micro_reference(capture, tmp_path_factory):
+    """(dataset of 16 augmented samples = 4 steps/epoch, config, folder of an uninterrupted 6-step run)."""
+    _, tr, _ = capture
+    ds = ShardTorchDataset(MemoryShards(tr.items[:16], tr.meta), random_shut_p=0.5, max_shift=2, seed=2)
+    out = tmp_path_factory.mktemp("micro_reference")
+    train(micro_config(), out_dir=out, datasets=(ds, None), resume=False)
+    return ds, micro_config(), out
+
+
+def _same_run(a: Path, b: Path) -> None:
+    """Identical loss sequences and final weights, BatchNorm running statistics included."""
+    assert _losses(a) == _losses(b) and [s for s, _ in _losses(a)] == list(range(1, 7))
+    wa, wb = (
+        load_weights(a / "model.safetensors")[0].state_dict(),
+        load_weights(b / "model.safetensors")[0].state_dict(),
+    )
+    assert list(wa) == list(wb) and any("running_mean" in k for k in wa)
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+
+
+@pytest.mark.parametrize("signals", [1, 2])
+def test_ctrl_c_mid_step_then_resume_equals_the_uninterrupted_run(micro_reference, tmp_path, monkeypatch, signals):
+    """SIGINT arrives during the forward pass of step 5 (after BatchNorm updated its statistics).
+    One Ctrl-C: step 5 finishes and is checkpointed. Two: the run stops at once without a
+    checkpoint, the step-4 one is resumed. Either way the resumed run equals the uninterrupted one."""
+    import signal
+
+    from deepfuse.model import DeepFuse
+
+    ds, cfg, ref = micro_reference
+    forward, calls = DeepFuse.forward, []
+
+    def interrupting_forward(self, *args, **kw):
+        out = forward(self, *args, **kw)
+        calls.append(1)
+        if len(calls) == 5:
+            for _ in range(signals):
+                signal.raise_signal(signal.SIGINT)
+        return out
+
+    monkeypatch.setattr(DeepFuse, "forward", interrupting_forward)
+    lines: list[str] = []
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, out_dir=tmp_path, datasets=(ds, None), resume=False, log=lines.append)
+    monkeypatch.setattr(DeepFuse, "forward", forward)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    last = load_checkpoint(find_latest_checkpoint(tmp_path))
+    assert last["state"]["global_step"] == (5 if signals == 1 else 4)
+    s = train(cfg, out_dir=tmp_path, datasets=(ds, None), resume="auto", log=lines.append)
+    assert s["global_step"] == 6
+    _same_run(ref, tmp_path)
+
+
+def _tiny_checkpoint(path: Path) -> Path:
+    from deepfuse.model import DeepFuse, DeepFuseConfig
+    from deepfuse.train import save_checkpoint
+
+    m = DeepFuse(DeepFuseConfig(**{k: v for k, v in MICRO.items() if k != "preset"}))
+    opt = torch.optim.RMSprop(m.parameters(), lr=1e-3)
+    return save_checkpoint(path, model=m, optimizer=opt, scheduler=None, scaler=None, state={"global_step": 1},
+                           config={"name": "x"}, info={})  # fmt: skip
+
+
+def test_load_checkpoint_names_the_path_of_a_damaged_file(tmp_path):
+    good = _tiny_checkpoint(tmp_path / "good.pt")
+    assert load_checkpoint(good)["state"] == {"global_step": 1}
+    data = good.read_bytes()
+    cases = {
+        "empty.pt": b"",
+        "truncated.pt": data[: len(data) // 2],
+        "text.pt": b"not a checkpoint at all\n",
+        "flipped.pt": data[:100] + bytes(b ^ 0xFF for b in data[100:400]) + data[400:],
+    }
+    for name, content in cases.items():
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(CheckpointError, match=re.escape(str(tmp_path / name))) as exc:
+            load_checkpoint(tmp_path / name)
+        assert isinstance(exc.value, df.DeepfuseError) and "\n" not in str(exc.value), name
+    torch.save({"format": "something-else", "model": {}}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="not a deepfuse training checkpoint"):
+        load_checkpoint(tmp_path / "foreign.pt")
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "plain.pt")
+    with pytest.raises(CheckpointError, match=re.escape(str(tmp_path / "plain.pt"))):
+        load_checkpoint(tmp_path / "plain.pt")
+    with pytest.raises(FileNotFoundError, match="no such checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_auto_resume_skips_a_damaged_latest_checkpoint(micro_reference, tmp_path):
+    ds, cfg, ref = micro_reference
+    train(apply_overrides(cfg, {"train.max_steps": 5}), out_dir=tmp_path, datasets=(ds, None), resume=False)
+    latest = find_latest_checkpoint(tmp_path)
+    assert latest.name == "step_00000005.pt"
+    latest.write_bytes(latest.read_bytes()[:1000])  # a torn write
+    lines: list[str] = []
+    s = train(cfg, out_dir=tmp_path, datasets=(ds, None), resume="auto", log=lines.append)
+    assert any(x.startswith("warning: skipping a damaged checkpoint") and str(latest) in x for x in lines)
+    assert any("resumed from" in x and "step_00000004.pt" in x for x in lines)
+    assert s["global_step"] == 6
+    _same_run(ref, tmp_path)
+    # nothing readable left: a clear error, not a silent fresh start
+    for p in (tmp_path / "checkpoints").glob("step_*.pt"):
+        p.write_bytes(b"")
+    with pytest.raises(CheckpointError, match="no readable checkpoint"):
+        train(cfg, out_dir=tmp_path, datasets=(ds, None), resume="auto")
+
+
+@functools.cache
+def four_camera_shards(base: str) -> str:
+    """The test split of the tiny capture converted with cameras 1-4 only (64 frames)."""
+    from deepfuse.data.convert import ConvertConfig, convert
+
+    root, _, _ = tiny_capture(str(Path(base) / "tiny_capture"))
+    out = Path(base) / "shards_4cam"
+    if not (out / "manifest.json").exists():
+        convert(root, out, ConvertConfig(center="gt", resolution=32, voxel_size=70.0, cameras=(1, 2, 3, 4)),
+                split="test", progress=False)  # fmt: skip
+    return str(out)
+
+
+@pytest.fixture(scope="module")
+def shards4(tmp_path_factory):
+    return four_camera_shards(str(tmp_path_factory.getbasetemp()))
+
+
+def _user_config(tmp_path: Path, shards: str, **data) -> Path:
+    cfg = micro_config(max_steps=1, device="cpu")
+    cfg["data"] = {"source": "shards", "train": shards, "train_sequences": "test", **data}
+    p = tmp_path / "user.json"
+    p.write_text(json.dumps(cfg))
+    return p
+
+
+def test_train_errors_are_deepfuse_errors_naming_the_cause(shards4, tmp_path):
+    cfg = _user_config(tmp_path, shards4)
+    with pytest.raises(ConfigError, match=r"4 camera channels but the model takes 8 \(model.num_cameras\)"):
+        train(cfg, out_dir=tmp_path / "r", resume=False)
+    with pytest.raises(ConfigError, match=r"^data\.train_sequences: 'train' selects no frame in .*shards_4cam"):
+        train(cfg, overrides=["data.train_sequences=train"], out_dir=tmp_path / "r", resume=False)
+    with pytest.raises(ConfigError, match=r"^data\.train_sequences: \[subject, sequence\] pairs only apply"):
+        train(cfg, overrides=['data.train_sequences=[[4, "walking2"]]'], out_dir=tmp_path / "r", resume=False)
+    with pytest.raises(ConfigError, match=r"^data\.train: the training data path is not set"):
+        train(cfg, overrides=["data.train=null"], out_dir=tmp_path / "r", resume=False)
+    # with a matching model the same shards train
+    s = train(cfg, overrides=["model.num_cameras=4"], out_dir=tmp_path / "ok", resume=False)
+    assert s["global_step"] == 1
+
+
+def test_cli_turns_train_errors_into_one_line(shards4, tmp_path, capsys):
+    cfg = str(_user_config(tmp_path, shards4))
+    bad = tmp_path / "bad_shards"
+    shutil.copytree(shards4, bad)
+    h5 = next(bad.glob("*.h5"))
+    h5.write_bytes(h5.read_bytes()[: h5.stat().st_size // 2])
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"\x00" * 64)
+    cases = [
+        ([], "4 camera channels"),
+        (["--set", "data.train_sequences=train"], "selects no frame"),
+        (["--set", f"data.train={bad}"], str(h5)),
+        (["--set", "model.num_cameras=4", "--resume", str(junk)], str(junk)),
+        (["--set", "model.num_cameras=4", "--resume", str(tmp_path / "none.pt")], "no such checkpoint"),
+    ]
+    for extra, needle in cases:
+        rc, _, err = _cli(capsys, cfg, "--out", str(tmp_path / "run"), "--no-progress", *extra)
+        lines = [x for x in err.splitlines() if x.strip()]
+        assert rc == 2 and len(lines) == 1 and lines[0].startswith("deepfuse train: "), (extra, err)
+        assert needle in lines[0] and "Traceback" not in err, (extra, err)

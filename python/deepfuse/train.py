@@ -906,10 +906,13 @@ def _setup_model(cfg: TrainConfig, device: torch.device, distributed: bool) -> t
     return model, optimizer, scheduler, scaler
 
 
-def _check_data(cfg: TrainConfig, mc: DeepFuseConfig, train_ds: Any, val_ds: Any) -> dict[str, Any]:
+def _check_data(cfg: TrainConfig, mc: DeepFuseConfig, train_ds: Any, val_ds: Any, from_config: bool) -> dict[str, Any]:
     """The :func:`input_info` of the training data, after checking that both datasets are
     non-empty and give MCVs this model takes (camera count, grid); :class:`ConfigError` if not."""
-    for label, ds in (("the training data", train_ds), ("the validation data", val_ds)):
+    labels = ("the training data", "the validation data")
+    if from_config:
+        labels = (f"the training data ({cfg.data.train})", f"the validation data ({cfg.data.val or cfg.data.train})")
+    for label, ds in zip(labels, (train_ds, val_ds)):
         if ds is not None and len(ds) == 0:
             raise ConfigError(f"{label}: the dataset holds no sample")
     try:
@@ -918,7 +921,7 @@ def _check_data(cfg: TrainConfig, mc: DeepFuseConfig, train_ds: Any, val_ds: Any
         raise
     except ValueError as exc:
         raise ConfigError(f"the training data do not fit the model: {exc}") from exc
-    for label, ds in (("the training data", train_ds), ("the validation data", val_ds)):
+    for label, ds in zip(labels, (train_ds, val_ds)):
         if ds is None:
             continue
         k = int(ds[0]["mcv"].shape[0])
@@ -941,7 +944,7 @@ def _setup(cfg: TrainConfig, datasets: tuple[Any, Any] | None, log: Callable[[st
     rank, world, device = _setup_runtime(cfg)
     train_ds, val_ds = datasets if datasets is not None else build_datasets(cfg)
     model, optimizer, scheduler, scaler = _setup_model(cfg, device, world > 1)
-    info = _check_data(cfg, model.config, train_ds, val_ds)
+    info = _check_data(cfg, model.config, train_ds, val_ds, from_config=datasets is None)
     sampler = ResumableSampler(len(train_ds), shuffle=True, seed=cfg.seed, num_replicas=world, rank=rank)
     out = Path(str(cfg.out_dir))
     run = _Run(
