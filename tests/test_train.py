@@ -463,6 +463,9 @@ def test_config_prints_as_json_that_loads_back_equal(tmp_path):
     p = tmp_path / "again.json"
     p.write_text(str(c))
     assert load_config(p) == c
+    text = c.describe()
+    assert "train.epochs = 3  # passes over the training set" in text and "optim.lr = 1e-05  # learning rate" in text
+    assert 'data.train_sequences = [[1, "walking1"]]' in text and 'model.preset = "paper"' in text
     # every key of the printed config is a key --set accepts
     keys = [f"{s}.{k}" if isinstance(v, dict) else s for s, v in d.items() for k in (v if isinstance(v, dict) else [s])]
     assert set(keys) <= set(TrainConfig.all_keys())
@@ -676,6 +679,7 @@ def test_cli_turns_train_errors_into_one_line(shards4, tmp_path, capsys):
         (["--set", f"data.train={bad}"], str(h5)),
         (["--set", "model.num_cameras=4", "--resume", str(junk)], str(junk)),
         (["--set", "model.num_cameras=4", "--resume", str(tmp_path / "none.pt")], "no such checkpoint"),
+        (["--set", "model.num_cameras=4", "--resume", str(_tiny_checkpoint(tmp_path / "8cam.pt"))], "another model"),
     ]
     for extra, needle in cases:
         rc, _, err = _cli(capsys, cfg, "--out", str(tmp_path / "run"), "--no-progress", *extra)

@@ -175,8 +175,7 @@ class _Str(_Spec):
         return value
 
     def parse_text(self, key: str, text: str) -> Any:
-        v = _json_or_text(text) if text.startswith('"') else text
-        return v
+        return _json_or_text(text) if text.startswith('"') else text
 
 
 class _Choice(_Spec):
@@ -269,9 +268,7 @@ class _IntTuple(_Spec):
 
 
 def _f(default: Any, spec: _Spec, doc: str) -> Any:
-    """A dataclass field with its check and a one-line description."""
-    if isinstance(default, (list, dict)):
-        return field(default_factory=lambda: copy.deepcopy(default), metadata={"spec": spec, "doc": doc})
+    """A dataclass field (immutable default) with its check and a one-line description."""
     return field(default=default, metadata={"spec": spec, "doc": doc})
 
 
@@ -529,6 +526,18 @@ class TrainConfig(_Section):
     def network(self) -> Any:
         """The :class:`~deepfuse.model.DeepFuseConfig` of the ``model`` section."""
         return self.model.network()
+
+    def describe(self) -> str:
+        """One line per key, ``key = value  # what it is`` (values as JSON), for people to read."""
+        rows = [(f.name, getattr(self, f.name), f.metadata["doc"]) for f in fields(self) if f.name not in _SECTIONS]
+        rows.append(
+            ("model.preset", self.model.preset, "network preset: 'small', 'paper' or null (DeepFuseConfig defaults)")
+        )
+        rows += [(f"model.{k}", v, "DeepFuseConfig field") for k, v in self.model.overrides]
+        for name in ("data", "optim", "train"):
+            sec = getattr(self, name)
+            rows += [(f"{name}.{f.name}", getattr(sec, f.name), f.metadata["doc"]) for f in fields(sec)]
+        return "\n".join(f"{k} = {json.dumps(_plain(v))}  # {doc}" for k, v, doc in rows)
 
     @classmethod
     def all_keys(cls) -> list[str]:
