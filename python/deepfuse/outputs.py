@@ -1,0 +1,264 @@
+"""Per-sequence pose outputs: ``.npz``, ``.csv`` and C3D, each written atomically.
+
+A :class:`PoseTrack` holds what a prediction run produces for one sequence: joints per frame in
+world millimetres (+z up), the joint names, the frame indices, the grid centre per frame and a
+per-joint confidence in [0, 1] (:mod:`deepfuse.confidence`). :func:`write_outputs` writes
+
+* ``<name>.npz``: arrays ``names`` (J,) str, ``frames`` (N,) int64, ``joints`` (N, J, 3) float64 mm,
+  ``centers`` (N, 3) float64 mm, ``confidence`` (N, J) float64;
+* ``<name>.csv``: one row per frame, columns ``frame``, then for each joint ``<joint>_x``,
+  ``<joint>_y``, ``<joint>_z`` (mm, 6 decimals) and ``<joint>_conf``;
+* ``<name>.c3d``: the joints as C3D markers (labels = joint names, ``POINT:UNITS`` ``mm``,
+  ``POINT:RATE`` the frame rate, 32-bit float storage so a coordinate ``x`` is kept to within
+  ``|x| * 6e-8`` mm, i.e. better than 1e-3 mm anywhere in a 16 m studio). The C3D file's frame
+  numbers count from ``frames[0] + 1`` (C3D frames are 1-based); its frames are the rows of the
+  track in order.
+
+The readers :func:`read_npz`, :func:`read_csv` and :func:`read_c3d` invert the writers.
+C3D files are written and read with the ``c3d`` package.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._atomic import atomic_path, atomic_write_text
+from ._validate import as_float_array, check_finite
+from .errors import ArgumentError, FormatError, ShapeError
+
+__all__ = ["PoseTrack", "write_outputs", "write_npz", "write_csv", "write_c3d", "read_npz", "read_csv", "read_c3d"]
+
+FORMATS: tuple[str, ...] = ("npz", "csv", "c3d")
+_BAD_NAME_CHARS = set(',"\n\r\t ')
+
+
+def _check_names(names: Any, num_joints: int) -> tuple[str, ...]:
+    out = tuple(str(n) for n in names)
+    if len(out) != num_joints:
+        raise ShapeError(f"names: {len(out)} joint names for {num_joints} joints")
+    for n in out:
+        if not n or _BAD_NAME_CHARS & set(n) or not n.isascii():
+            raise ArgumentError(f"names: joint name {n!r} must be non-empty ASCII without spaces, commas or quotes")
+    if len(set(out)) != len(out):
+        dup = sorted({n for n in out if out.count(n) > 1})
+        raise ArgumentError(f"names: joint names must be unique, repeated: {dup}")
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class PoseTrack:
+    """The poses of one sequence, validated on construction (arrays are copied, read-only).
+
+    Attributes
+    ----------
+    joints : (N, J, 3) float64
+        Joint positions per frame, world mm.
+    names : tuple of J str
+        Joint names (ASCII, unique, no spaces/commas/quotes: they become CSV columns and C3D labels).
+    frames : (N,) int64
+        Frame index of each row (>= 0, strictly increasing).
+    centers : (N, 3) float64
+        Grid centre per frame, world mm.
+    confidence : (N, J) float64
+        Per-joint confidence in [0, 1].
+    """
+
+    joints: np.ndarray
+    names: tuple[str, ...]
+    frames: np.ndarray
+    centers: np.ndarray
+    confidence: np.ndarray
+
+    def __post_init__(self) -> None:
+        put = object.__setattr__
+        j = as_float_array(self.joints, "joints")
+        if j.ndim != 3 or j.shape[-1] != 3:
+            raise ShapeError(f"joints: expected shape (N, J, 3), got {j.shape}")
+        n, nj = j.shape[:2]
+        check_finite(j, "joints")
+        put(self, "names", _check_names(self.names, nj))
+        f = np.asarray(self.frames)
+        if f.shape != (n,):
+            raise ShapeError(f"frames: expected shape ({n},) like joints, got {f.shape}")
+        if f.size and (not np.issubdtype(f.dtype, np.integer) and not np.all(np.mod(f, 1) == 0)):
+            raise ArgumentError("frames: expected integer frame indices")
+        f = f.astype(np.int64)
+        if f.size and (f.min() < 0 or np.any(np.diff(f) <= 0)):
+            raise ArgumentError("frames: expected non-negative, strictly increasing frame indices")
+        c = as_float_array(self.centers, "centers")
+        if c.shape != (n, 3):
+            raise ShapeError(f"centers: expected shape ({n}, 3) like joints, got {c.shape}")
+        check_finite(c, "centers")
+        q = as_float_array(self.confidence, "confidence")
+        if q.shape != (n, nj):
+            raise ShapeError(f"confidence: expected shape ({n}, {nj}) like joints, got {q.shape}")
+        check_finite(q, "confidence")
+        if q.size and (q.min() < 0 or q.max() > 1):
+            raise ArgumentError(f"confidence: expected values in [0, 1], got [{q.min():.3g}, {q.max():.3g}]")
+        for name, arr in (("joints", j), ("frames", f), ("centers", c), ("confidence", q)):
+            arr = arr.copy()
+            arr.setflags(write=False)
+            put(self, name, arr)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.joints.shape[0])
+
+
+# --------------------------------------------------------------------------------------------------
+# Writers
+# --------------------------------------------------------------------------------------------------
+
+
+def write_npz(path: str | os.PathLike, track: PoseTrack) -> Path:
+    """Write ``track`` to an ``.npz`` (arrays ``names``, ``frames``, ``joints``, ``centers``,
+    ``confidence``), atomically. Returns the path."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "xb") as fh:
+            np.savez(fh, names=np.array(track.names), frames=track.frames, joints=track.joints,
+                     centers=track.centers, confidence=track.confidence)  # fmt: skip
+    return Path(path)
+
+
+def write_csv(path: str | os.PathLike, track: PoseTrack) -> Path:
+    """Write ``track`` as CSV: ``frame``, then ``<joint>_x,_y,_z`` (mm, 6 decimals) and
+    ``<joint>_conf`` (6 decimals) per joint; one row per frame. Returns the path."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["frame"] + [f"{n}_{s}" for n in track.names for s in ("x", "y", "z", "conf")])
+    for f, pose, conf in zip(track.frames, track.joints, track.confidence):
+        vals = np.concatenate([pose, conf[:, None]], axis=1).reshape(-1)
+        w.writerow([str(int(f))] + [f"{v:.6f}" for v in vals])
+    return atomic_write_text(path, buf.getvalue())
+
+
+def write_c3d(path: str | os.PathLike, track: PoseTrack, frame_rate: float) -> Path:
+    """Write the joints of ``track`` as C3D markers (mm, float storage, ``frame_rate`` Hz).
+
+    Marker residuals are 0 (valid) and camera masks empty. Returns the path.
+    """
+    import c3d
+
+    rate = float(frame_rate)
+    if not (np.isfinite(rate) and rate > 0):
+        raise ArgumentError(f"frame_rate: expected a positive number of Hz, got {frame_rate!r}")
+    if track.num_frames == 0:
+        raise ArgumentError("track: a C3D file needs at least one frame")
+    writer = c3d.Writer(point_rate=rate, analog_rate=0.0, point_scale=-1.0, point_units="mm  ")
+    nj = len(track.names)
+    analog = np.zeros((0, 0), dtype=np.float32)
+    frames = []
+    for pose in track.joints:
+        pts = np.zeros((nj, 5), dtype=np.float32)
+        pts[:, :3] = pose
+        frames.append((pts, analog))
+    writer.add_frames(frames)
+    writer.set_point_labels(list(track.names))
+    writer.set_start_frame(int(track.frames[0]) + 1)
+    with atomic_path(path) as tmp:
+        with open(tmp, "xb") as fh, warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="No analog data")
+            writer.write(fh)
+    return Path(path)
+
+
+def write_outputs(
+    out_dir: str | os.PathLike,
+    name: str,
+    track: PoseTrack,
+    *,
+    frame_rate: float,
+    formats: Sequence[str] = FORMATS,
+) -> dict[str, Path]:
+    """Write ``track`` as ``out_dir/<name>.<fmt>`` for each of ``formats`` (``npz``, ``csv``, ``c3d``).
+
+    Returns ``{fmt: path}``. Each file is written atomically (a failing write leaves no file).
+    """
+    bad = [f for f in formats if f not in FORMATS]
+    if bad or not formats:
+        raise ArgumentError(f"formats: expected a non-empty subset of {FORMATS}, got {list(formats)}")
+    stem = str(name)
+    if not stem or "/" in stem or "\\" in stem or stem in (".", ".."):
+        raise ArgumentError(f"name: expected a file stem without path separators, got {name!r}")
+    out = Path(out_dir)
+    paths: dict[str, Path] = {}
+    for fmt in formats:
+        p = out / f"{stem}.{fmt}"
+        if fmt == "npz":
+            paths[fmt] = write_npz(p, track)
+        elif fmt == "csv":
+            paths[fmt] = write_csv(p, track)
+        else:
+            paths[fmt] = write_c3d(p, track, frame_rate)
+    return paths
+
+
+# --------------------------------------------------------------------------------------------------
+# Readers
+# --------------------------------------------------------------------------------------------------
+
+
+def read_npz(path: str | os.PathLike) -> PoseTrack:
+    """Read a file written by :func:`write_npz` back into a :class:`PoseTrack`."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in ("names", "frames", "joints", "centers", "confidence")}
+    except KeyError as exc:
+        raise FormatError(f"missing array {exc}", path) from exc
+    except (OSError, ValueError) as exc:
+        raise FormatError(f"not a readable .npz ({exc})", path) from exc
+    return PoseTrack(data["joints"], tuple(data["names"].tolist()), data["frames"], data["centers"],
+                     data["confidence"])  # fmt: skip
+
+
+def read_csv(path: str | os.PathLike, centers: Any = None) -> PoseTrack:
+    """Read a file written by :func:`write_csv`. The CSV holds no grid centres: they are
+    ``centers`` if given, else zeros. Values are as written (6 decimals)."""
+    with open(path, encoding="utf-8", newline="") as fh:
+        rows = list(csv.reader(fh))
+    if not rows or not rows[0] or rows[0][0] != "frame" or (len(rows[0]) - 1) % 4:
+        raise FormatError("expected a header 'frame,<joint>_x,<joint>_y,<joint>_z,<joint>_conf,...'", path, 1)
+    head = rows[0][1:]
+    names = []
+    for i in range(0, len(head), 4):
+        base = head[i][:-2]
+        if [f"{base}_{s}" for s in ("x", "y", "z", "conf")] != head[i : i + 4]:
+            raise FormatError(f"unexpected columns {head[i : i + 4]}", path, 1)
+        names.append(base)
+    try:
+        table = np.array([[float(v) for v in r] for r in rows[1:]], dtype=np.float64).reshape(-1, len(rows[0]))
+    except ValueError as exc:
+        raise FormatError(f"bad row ({exc})", path) from exc
+    vals = table[:, 1:].reshape(len(table), len(names), 4)
+    c = np.zeros((len(table), 3)) if centers is None else centers
+    return PoseTrack(vals[..., :3], tuple(names), table[:, 0].astype(np.int64), c, vals[..., 3])
+
+
+def read_c3d(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray, float, int]:
+    """Read the markers of a C3D file (any C3D, not only ours).
+
+    Returns ``(labels, points, rate, first_frame)``: labels (M,) str, points (N, M, 3) float64
+    in the file's units (mm for ours), the point rate in Hz and the 1-based first frame number.
+    """
+    import c3d
+
+    try:
+        with open(path, "rb") as fh, warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="No analog data")
+            reader = c3d.Reader(fh)
+            labels = tuple(str(s).strip() for s in reader.point_labels)
+            pts = [p[:, :3].astype(np.float64) for _, p, _ in reader.read_frames()]
+            rate, first = float(reader.point_rate), int(reader.first_frame)
+    except (ValueError, EOFError, AssertionError, IndexError) as exc:
+        raise FormatError(f"not a readable C3D file ({exc})", path) from exc
+    points = np.stack(pts) if pts else np.zeros((0, len(labels), 3))
+    return labels, points, rate, first

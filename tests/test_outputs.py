@@ -1,0 +1,158 @@
+"""Per-sequence writers: npz / csv / C3D round trips, C3D read by a second package, bad input."""
+
+from __future__ import annotations
+
+import csv
+
+import c3d
+import ezc3d
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from deepfuse import outputs
+from deepfuse.errors import ArgumentError, DeepfuseError, NonFiniteError, ShapeError
+from deepfuse.skeleton import H36M_17_NAMES, TC_JOINTS
+
+
+def _track(n=6, names=TC_JOINTS, seed=0, first=3, scale=3000.0):
+    rng = np.random.default_rng(seed)
+    nj = len(names)
+    return outputs.PoseTrack(
+        joints=rng.uniform(-scale, scale, (n, nj, 3)),
+        names=names,
+        frames=np.arange(first, first + n) * 2,
+        centers=rng.uniform(-1000, 1000, (n, 3)),
+        confidence=rng.uniform(0, 1, (n, nj)),
+    )
+
+
+def test_write_outputs_writes_all_three_and_npz_round_trips_exactly(tmp_path):
+    t = _track()
+    paths = outputs.write_outputs(tmp_path / "out", "S4_walking2", t, frame_rate=60.0)
+    assert set(paths) == {"npz", "csv", "c3d"}
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
+        "S4_walking2.c3d",
+        "S4_walking2.csv",
+        "S4_walking2.npz",
+    ]
+    back = outputs.read_npz(paths["npz"])
+    assert back.names == TC_JOINTS
+    np.testing.assert_array_equal(back.joints, t.joints)
+    np.testing.assert_array_equal(back.frames, t.frames)
+    np.testing.assert_array_equal(back.centers, t.centers)
+    np.testing.assert_array_equal(back.confidence, t.confidence)
+    with np.load(paths["npz"]) as z:  # the documented array names, readable without deepfuse
+        assert z["joints"].shape == (6, 21, 3) and z["names"].dtype.kind == "U"
+
+
+def test_csv_columns_and_values_with_the_stdlib_reader(tmp_path):
+    t = _track(names=H36M_17_NAMES, n=4)
+    p = outputs.write_csv(tmp_path / "a.csv", t)
+    with open(p, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 4
+    assert list(rows[0])[:5] == ["frame", "Hip_x", "Hip_y", "Hip_z", "Hip_conf"]
+    assert len(rows[0]) == 1 + 4 * 17
+    for i, r in enumerate(rows):
+        assert int(r["frame"]) == t.frames[i]
+        assert float(r["LWrist_y"]) == pytest.approx(t.joints[i, H36M_17_NAMES.index("LWrist"), 1], abs=1e-6)
+        assert float(r["Head_conf"]) == pytest.approx(t.confidence[i, H36M_17_NAMES.index("Head")], abs=1e-6)
+    back = outputs.read_csv(p, centers=t.centers)
+    assert back.names == H36M_17_NAMES
+    np.testing.assert_allclose(back.joints, t.joints, atol=5.1e-7, rtol=0)
+    np.testing.assert_array_equal(back.frames, t.frames)
+
+
+def _ezc3d_points(path):
+    f = ezc3d.c3d(str(path))
+    pts = np.asarray(f["data"]["points"])  # (4, M, N): x, y, z, 1
+    labels = [str(s) for s in f["parameters"]["POINT"]["LABELS"]["value"]]
+    return f, labels, np.transpose(pts[:3], (2, 1, 0))
+
+
+def test_c3d_read_back_by_two_packages_to_1e3_mm(tmp_path):
+    t = _track(n=7, scale=8000.0)
+    p = outputs.write_c3d(tmp_path / "m.c3d", t, frame_rate=50.0)
+    labels, pts, rate, first = outputs.read_c3d(p)
+    assert labels == TC_JOINTS and rate == 50.0 and first == t.frames[0] + 1
+    assert np.abs(pts - t.joints).max() <= 1e-3
+    f, labels2, pts2 = _ezc3d_points(p)  # a second, independent C3D implementation
+    assert tuple(labels2) == TC_JOINTS
+    assert np.abs(pts2 - t.joints).max() <= 1e-3
+    assert [u.strip() for u in f["parameters"]["POINT"]["UNITS"]["value"]] == ["mm"]
+    assert float(f["parameters"]["POINT"]["RATE"]["value"][0]) == 50.0
+    assert f["header"]["points"]["frame_rate"] == 50.0
+
+
+@given(st.integers(1, 5), st.integers(1, 30), st.floats(1.0, 500.0), st.integers(0, 1000))
+def test_c3d_round_trip_property(tmp_path_factory, n, nj, rate, seed):
+    names = tuple(f"m{i}" for i in range(nj))
+    t = _track(n=n, names=names, seed=seed, first=0, scale=9000.0)
+    p = outputs.write_c3d(tmp_path_factory.mktemp("c3d") / "p.c3d", t, frame_rate=rate)
+    labels, pts, got_rate, _ = outputs.read_c3d(p)
+    assert labels == names
+    assert got_rate == pytest.approx(rate, rel=1e-6)
+    assert pts.shape == (n, nj, 3)
+    assert np.abs(pts - t.joints).max() <= 1e-3
+
+
+def test_a_failing_write_leaves_no_file(tmp_path, monkeypatch):
+    def boom(self, handle):
+        handle.write(b"partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(c3d.Writer, "write", boom)
+    with pytest.raises(OSError, match="disk full"):
+        outputs.write_c3d(tmp_path / "x.c3d", _track(), frame_rate=25)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "change, err, match",
+    [
+        (dict(joints=np.zeros((6, 21, 2))), ShapeError, "joints"),
+        (dict(frames=np.arange(5)), ShapeError, "frames"),
+        (dict(frames=np.array([0, 1, 1, 2, 3, 4])), ArgumentError, "increasing"),
+        (dict(centers=np.zeros((6, 2))), ShapeError, "centers"),
+        (dict(confidence=np.zeros((6, 20))), ShapeError, "confidence"),
+        (dict(confidence=np.full((6, 21), 1.5)), ArgumentError, r"\[0, 1\]"),
+        (dict(names=TC_JOINTS[:-1]), ShapeError, "names"),
+        (dict(names=("a,b",) + TC_JOINTS[1:]), ArgumentError, "names"),
+        (dict(names=("Hips",) + TC_JOINTS[:-1]), ArgumentError, "unique"),
+    ],
+)
+def test_bad_input_is_a_clear_error(change, err, match):
+    t = _track()
+    kw = dict(joints=t.joints, names=t.names, frames=t.frames, centers=t.centers, confidence=t.confidence)
+    kw.update(change)
+    with pytest.raises(err, match=match):
+        outputs.PoseTrack(**kw)
+
+
+@pytest.mark.parametrize("field", ["joints", "centers", "confidence"])
+def test_non_finite_is_rejected(field):
+    t = _track()
+    kw = dict(joints=t.joints, names=t.names, frames=t.frames, centers=t.centers, confidence=t.confidence)
+    bad = np.array(kw[field], dtype=float)
+    bad.reshape(-1)[3] = np.nan
+    kw[field] = bad
+    with pytest.raises(NonFiniteError, match=field):
+        outputs.PoseTrack(**kw)
+
+
+def test_bad_arguments_of_the_writers(tmp_path):
+    t = _track()
+    with pytest.raises(ArgumentError, match="frame_rate"):
+        outputs.write_c3d(tmp_path / "a.c3d", t, frame_rate=0)
+    with pytest.raises(ArgumentError, match="formats"):
+        outputs.write_outputs(tmp_path, "a", t, frame_rate=25, formats=("bvh",))
+    with pytest.raises(ArgumentError, match="name"):
+        outputs.write_outputs(tmp_path, "../a", t, frame_rate=25)
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(DeepfuseError, match="bad.npz"):
+        outputs.read_npz(tmp_path / "bad.npz")
+    (tmp_path / "bad.csv").write_text("time,a\n1,2\n")
+    with pytest.raises(DeepfuseError, match="bad.csv"):
+        outputs.read_csv(tmp_path / "bad.csv")
