@@ -266,13 +266,13 @@ class SkeletonRenderer:
         for i, cam in enumerate(self.panel_cameras):
             panel = self._matte_panel(i, mattes)
             for pose, col in layers:
-                _draw_skeleton(panel, cam.project(pose), self.parents, col, 1)
+                _draw_skeleton(panel, cam.project(pose, num_threads=1), self.parents, col, 1)
             x = self.panel_x[i]
             out[self.top : self.top + cam.height, x : x + cam.width] = panel
         if self.view is not None:
             panel = self._view_bg.copy()
             for pose, col in layers:
-                _draw_skeleton(panel, self.view.project(pose), self.parents, col, 1)
+                _draw_skeleton(panel, self.view.project(pose, num_threads=1), self.parents, col, 1)
             x, n = self.panel_x[-1], self.view.height
             out[self.top : self.top + n, x : x + n] = panel
         return out
