@@ -1,26 +1,138 @@
-"""Atomic file writes: a temporary file in the destination folder, fsync, then ``os.replace``.
+"""Durable atomic file writes, owner-tagged temporary names and advisory file locks.
 
-A killed or failing writer never leaves a half-written file under the final name, and the
-temporary file is removed on any exception (Ctrl-C included).
+A write goes to a hidden temporary file in the destination folder, is fsynced, renamed over the
+final name with ``os.replace`` and the folder is fsynced: a killed or failing writer never
+leaves a half-written file under the final name, and the temporary file is removed on any
+exception (Ctrl-C included).
+
+Temporary names carry their owner (``.name.tmp-<host>-<pid>-<random>``) so that cleanup can
+tell the temporaries of a killed run (:func:`stale_temps`) from those of a live process, which
+are never removed.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
+import socket
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "temp_name"]
+__all__ = [
+    "TMP_MARK",
+    "atomic_path",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "atomic_write_json",
+    "temp_name",
+    "temp_owner",
+    "temps_of",
+    "stale_temps",
+    "pid_alive",
+    "fsync_dir",
+    "file_lock",
+    "is_disk_full",
+]
+
+#: Marker between a final name and the owner tag of its temporaries.
+TMP_MARK = ".tmp-"
+#: errno values that mean "no room to write": disk full, quota, file size limit.
+_NO_SPACE = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+
+
+def _host() -> str:
+    return socket.gethostname().replace("-", "_")
 
 
 def temp_name(path: str | os.PathLike) -> Path:
-    """A unique hidden temporary name beside ``path`` (``.name.<pid>.<random>.tmp``)."""
+    """A unique hidden temporary name beside ``path``: ``.name.tmp-<host>-<pid>-<random>``."""
     path = Path(path)
-    return path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+    return path.with_name(f".{path.name}{TMP_MARK}{_host()}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+def temp_owner(name: str) -> tuple[str, int] | None:
+    """(host, pid) of a temporary name made by :func:`temp_name`, None for other names."""
+    _, mark, tag = name.rpartition(TMP_MARK)
+    if not mark:
+        return None
+    parts = tag.split("-")
+    if len(parts) < 2 or not parts[1].isdigit():
+        return None
+    return parts[0], int(parts[1])
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this id exists on this machine."""
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
+
+def temps_of(final: str | os.PathLike) -> list[Path]:
+    """Existing temporaries of ``final`` made by any process (see :func:`temp_name`)."""
+    final = Path(final)
+    if not final.parent.is_dir():
+        return []
+    prefix = f".{final.name}{TMP_MARK}"
+    with os.scandir(final.parent) as it:
+        return [final.parent / e.name for e in it if e.name.startswith(prefix)]
+
+
+def stale_temps(folder: str | os.PathLike, prefix: str = ".") -> list[Path]:
+    """Temporaries in ``folder`` whose names start with ``prefix`` and whose owner process is
+    gone (same host, pid not alive). Temporaries of live processes, or of other hosts (which
+    this machine cannot check), are never listed."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    out = []
+    host = _host()
+    with os.scandir(folder) as it:
+        for e in it:
+            owner = temp_owner(e.name) if e.name.startswith(prefix) else None
+            if owner is not None and owner[0] == host and not pid_alive(owner[1]):
+                out.append(folder / e.name)
+    return out
+
+
+def fsync_dir(folder: str | os.PathLike) -> None:
+    """fsync a folder so that a rename in it survives a power cut (best effort)."""
+    with contextlib.suppress(OSError):
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """Whether an exception (or one it was raised from) says the disk or a size limit is full."""
+    seen = 0
+    while exc is not None and seen < 8:
+        if isinstance(exc, OSError) and exc.errno in _NO_SPACE:
+            return True
+        text = str(exc)
+        if "No space left" in text or "File too large" in text or "Disk quota" in text:
+            return True
+        exc = exc.__cause__ or exc.__context__  # type: ignore[assignment]
+        seen += 1
+    return False
 
 
 @contextlib.contextmanager
@@ -35,20 +147,18 @@ def atomic_path(path: str | os.PathLike, *, fsync: bool = True) -> Iterator[Path
     try:
         yield tmp
         if fsync:
-            fd = os.open(tmp, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
+            _fsync_file(tmp)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
+    if fsync:
+        fsync_dir(path.parent)
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically; returns the path."""
+    """Write ``data`` to ``path`` atomically and durably; returns the path."""
     with atomic_path(path) as tmp:
         with open(tmp, "xb") as fh:
             fh.write(data)
@@ -61,5 +171,53 @@ def atomic_write_text(path: str | os.PathLike, text: str, *, encoding: str = "ut
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any, **dumps: Any) -> Path:
-    """Write ``obj`` as JSON (``json.dumps(obj, **dumps)`` plus a final newline) atomically."""
+    """Write ``obj`` as JSON (``json.dumps(obj, **dumps)`` plus a final newline) atomically.
+
+    The text is built before the file is created, so an unserialisable object leaves nothing."""
     return atomic_write_text(path, json.dumps(obj, **dumps) + "\n")
+
+
+@contextlib.contextmanager
+def file_lock(
+    path: str | os.PathLike,
+    *,
+    shared: bool = False,
+    blocking: bool = True,
+    on_wait: Callable[[str], None] | None = None,
+) -> Iterator[bool]:
+    """Hold an advisory ``flock`` on ``path`` (created if needed) for the ``with`` block.
+
+    The holder's pid is written into an exclusively locked file for the waiting message.
+    blocking=False: yields False at once when the lock is held elsewhere (nothing is locked);
+    otherwise, when the lock is busy, ``on_wait(holder)`` is called once and the call waits.
+    Yields True while the lock is held. Where flock is unavailable (some network file
+    systems) the block runs unlocked. OSError from creating the file propagates.
+    """
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - Windows
+            yield True
+            return
+        mode = fcntl.LOCK_SH if shared else fcntl.LOCK_EX
+        try:
+            fcntl.flock(fd, mode | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if not blocking:
+                yield False
+                return
+            if on_wait is not None:
+                with contextlib.suppress(OSError):
+                    on_wait(os.pread(fd, 64, 0).decode(errors="replace").strip() or "another process")
+            fcntl.flock(fd, mode)
+        except OSError as exc:  # pragma: no cover - no flock on this file system
+            if exc.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.EINVAL):
+                raise
+        if not shared:
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+        yield True
+    finally:
+        os.close(fd)

@@ -1,23 +1,42 @@
-"""The ``deepfuse`` command line. Each subcommand lives in its own module, imported on use.
+"""The ``deepfuse`` command line: one parser per subcommand, one error path for all of them.
 
-A subcommand module provides ``configure_parser(parser: argparse.ArgumentParser) -> None`` and
-``run_cli(args: argparse.Namespace) -> int``.
+Arguments are defined in :mod:`deepfuse._cli_args` (argparse only, so ``--help`` and usage
+errors are instant); the module that does the work is imported only to run the command and
+provides ``run_cli(args: argparse.Namespace) -> int``.
+
+Exit status: 0 success, 1 the command failed (bad data, a file that cannot be read or
+written, a missing optional dependency), 2 a usage error (bad option value), 130 Ctrl-C.
+Every failure ends in one line on stderr naming the file or argument, never a traceback.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
+import contextlib
+import logging
 import sys
+from collections.abc import Callable, Iterator
 
-#: subcommand -> (module, one-line help)
-COMMANDS: dict[str, tuple[str, str]] = {
-    "synth": ("deepfuse.synth.cli", "generate a synthetic capture in the TotalCapture layout"),
-    "doctor": ("deepfuse.data.doctor", "check a TotalCapture-format dataset before training on it"),
-    "convert": ("deepfuse.data.convert", "convert a dataset into training-ready shards"),
-    "train": ("deepfuse.train", "train a DeepFuse model from a config file"),
-    "evaluate": ("deepfuse.evaluation", "evaluate a checkpoint on a dataset"),
-    "demo": ("deepfuse.demo", "synthetic data -> doctor -> convert -> train -> evaluate -> report"),
+from . import _cli_args as A
+
+#: subcommand -> (module with run_cli, argument definitions, one-line help)
+COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], str]] = {
+    "synth": ("deepfuse.synth.cli", A.configure_synth, "generate a synthetic capture in the TotalCapture layout"),
+    "doctor": ("deepfuse.data.doctor", A.configure_doctor, "check a TotalCapture-format dataset before training on it"),
+    "convert": ("deepfuse.data.convert", A.configure_convert, "convert a dataset into training-ready shards"),
+    "train": ("deepfuse.train", A.configure_train, "train a DeepFuse model from a config file"),
+    "evaluate": ("deepfuse.evaluation", A.configure_evaluate, "evaluate a checkpoint on a dataset"),
+    "demo": ("deepfuse.demo", A.configure_demo, "synthetic data -> doctor -> convert -> train -> evaluate -> report"),
+}
+
+#: optional dependency (top-level module) -> (what it is, the extra that installs it)
+EXTRAS: dict[str, tuple[str, str]] = {
+    "torch": ("PyTorch", "train"),
+    "safetensors": ("safetensors", "train"),
+    "matplotlib": ("matplotlib", "train"),
+    "av": ("PyAV (video decoding)", "data"),
+    "h5py": ("h5py (HDF5 shards)", "data"),
+    "cdflib": ("cdflib (Human3.6M CDF files)", "data"),
 }
 
 
@@ -25,12 +44,80 @@ def _top_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="deepfuse", description="3D human pose from multi-view silhouettes and IMUs.")
     p.add_argument("--version", action="store_true", help="print the version and exit")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (_, help_) in COMMANDS.items():
+    for name, (_, _, help_) in COMMANDS.items():
         sub.add_parser(name, help=help_, add_help=False)
     return p
 
 
+def command_parser(name: str) -> argparse.ArgumentParser:
+    """The full parser of one subcommand (with ``--log-level``)."""
+    _, configure, help_ = COMMANDS[name]
+    parser = argparse.ArgumentParser(prog=f"deepfuse {name}", description=help_)
+    configure(parser)
+    parser.add_argument(
+        "--log-level",
+        default="warning",
+        type=str.lower,
+        choices=A.LOG_LEVELS,
+        help="messages shown on stderr: debug, info, warning (default) or error",
+    )
+    return parser
+
+
+@contextlib.contextmanager
+def _logging(level: str) -> Iterator[None]:
+    """Log deepfuse messages at ``level`` to stderr for one command (the level is restored)."""
+    logging.basicConfig(format="%(levelname)s %(name)s: %(message)s")
+    logger = logging.getLogger("deepfuse")
+    old = logger.level
+    logger.setLevel(getattr(logging, level.upper()))
+    try:
+        yield
+    finally:
+        logger.setLevel(old)
+
+
+def missing_extra_message(name: str, exc: ModuleNotFoundError) -> str | None:
+    """The install hint for a missing optional dependency, None for any other module."""
+    top = (exc.name or "").split(".")[0]
+    if top not in EXTRAS:
+        return None
+    what, extra = EXTRAS[top]
+    return f"deepfuse {name} needs {what}, which is not installed: pip install 'deepfuse[{extra}]'"
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
+
+
+def _run(name: str, args: argparse.Namespace) -> int:
+    import importlib
+
+    from .errors import ArgumentError, DeepfuseError
+
+    try:
+        module = importlib.import_module(COMMANDS[name][0])
+        return int(module.run_cli(args) or 0)
+    except KeyboardInterrupt:
+        print(f"deepfuse {name}: interrupted", file=sys.stderr)
+        return 130
+    except ModuleNotFoundError as exc:
+        hint = missing_extra_message(name, exc)
+        if hint is None:
+            raise
+        print(hint, file=sys.stderr)
+        return 1
+    except ArgumentError as exc:
+        print(f"deepfuse {name}: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    except (DeepfuseError, OSError) as exc:
+        print(f"deepfuse {name}: error: {_one_line(exc)}", file=sys.stderr)
+        return 1
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run ``deepfuse`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in COMMANDS:
         parser = _top_parser()
@@ -42,16 +129,13 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         parser.print_help()
         return 2
-    name, rest = argv[0], argv[1:]
-    module = importlib.import_module(COMMANDS[name][0])
-    parser = argparse.ArgumentParser(prog=f"deepfuse {name}", description=COMMANDS[name][1])
-    module.configure_parser(parser)
-    args = parser.parse_args(rest)
+    name = argv[0]
     try:
-        return int(module.run_cli(args) or 0)
-    except KeyboardInterrupt:
-        print(f"deepfuse {name}: interrupted", file=sys.stderr)
-        return 130
+        args = command_parser(name).parse_args(argv[1:])
+    except SystemExit as exc:  # --help (0) or a usage error (2, already printed)
+        return int(exc.code or 0)
+    with _logging(args.log_level):
+        return _run(name, args)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -479,12 +479,11 @@ def run_demo(
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
-    parser.add_argument("--quick", action="store_true", help="tiny smoke version (about a minute; not a result)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the data, training and augmentation (default 0)")
-    parser.add_argument("--fresh", action="store_true", help="delete --out first instead of resuming finished stages")
-    parser.add_argument("--workers", type=int, default=None, help="processes for data generation (default 1)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    """Arguments of ``deepfuse demo``, defined in :mod:`deepfuse._cli_args` (argparse only, so
+    that ``--help`` imports nothing heavy)."""
+    from ._cli_args import configure_demo
+
+    configure_demo(parser)
 
 
 def run_cli(args: argparse.Namespace) -> int:

@@ -818,48 +818,11 @@ def _plots(result: dict, ev: Any, arrays: dict, entries: list[ModelEntry], names
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("checkpoint", metavar="CHECKPOINT", help="weights (.safetensors) or training checkpoint (.pt)")
-    parser.add_argument(
-        "data",
-        metavar="DATA",
-        nargs="+",
-        help="shard folder(s) (deepfuse convert output) and/or TotalCapture-format root(s)",
-    )
-    parser.add_argument("--out", metavar="DIR", default=None, help="output folder (default: <checkpoint folder>/eval)")
-    parser.add_argument(
-        "--label", default=None, help="name of the model in the report (default fusion/vision from its config)"
-    )
-    parser.add_argument(
-        "--compare",
-        metavar="LABEL=CKPT",
-        action="append",
-        default=[],
-        help="also evaluate this model on the same frames (repeatable)",
-    )
-    parser.add_argument("--split", default="test", help="test (default), test_seen, test_unseen, train or all")
-    parser.add_argument("--subjects", default=None, help="comma-separated subjects, e.g. 4,5")
-    parser.add_argument("--sequences", default=None, help="comma-separated sequence names")
-    parser.add_argument("--grid-centre", "--grid-center", dest="grid_centre", default=None,
-                        help="TotalCapture roots: centring mode(s) gt, gt_bbox, hull (default), previous; comma-separated to compare")  # fmt: skip
-    parser.add_argument("--stride", type=int, default=1, help="evaluate every n-th frame (default 1)")
-    parser.add_argument("--max-frames", type=int, default=None, help="at most this many frames per sequence")
-    parser.add_argument(
-        "--camera-subset",
-        metavar="NAME=1,2,3",
-        action="append",
-        default=[],
-        help="also evaluate with only these cameras (repeatable)",
-    )
-    parser.add_argument("--batch-size", type=int, default=16)
-    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if available)")
-    parser.add_argument(
-        "--mattes-root",
-        default=None,
-        help="TotalCapture root for the MCV/matte plot when DATA are shards (default: recorded at conversion)",
-    )
-    parser.add_argument("--no-baseline", action="store_true", help="do not report the grid-centre baseline")
-    parser.add_argument("--no-plots", action="store_true", help="numbers only")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    """Arguments of ``deepfuse evaluate``, defined in :mod:`deepfuse._cli_args` (argparse only, so
+    that ``--help`` imports nothing heavy)."""
+    from ._cli_args import configure_evaluate
+
+    configure_evaluate(parser)
 
 
 def run_cli(args: argparse.Namespace) -> int:

@@ -1207,22 +1207,11 @@ def _read_jsonl(path: Path) -> list[dict[str, Any]]:
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "config",
-        metavar="CONFIG",
-        help=f"JSON/TOML config file or preset name ({', '.join(list_presets()) or 'none found'})",
-    )
-    parser.add_argument("--out", metavar="DIR", default=None, help="run folder (default from the config: runs/<name>)")
-    parser.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
-                        help="override a config key, e.g. --set train.epochs=2 --set optim.lr=1e-4 (repeatable)")  # fmt: skip
-    parser.add_argument("--train-data", metavar="PATH", default=None, help="shorthand for --set data.train=PATH")
-    parser.add_argument("--val-data", metavar="PATH", default=None, help="shorthand for --set data.val=PATH")
-    parser.add_argument(
-        "--fresh", action="store_true", help="ignore existing checkpoints in the run folder and start afresh"
-    )
-    parser.add_argument("--resume", metavar="CKPT", default=None, help="resume from this checkpoint")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    """Arguments of ``deepfuse train``, defined in :mod:`deepfuse._cli_args` (argparse only, so
+    that ``--help`` imports nothing heavy)."""
+    from ._cli_args import configure_train
+
+    configure_train(parser)
 
 
 def run_cli(args: argparse.Namespace) -> int:

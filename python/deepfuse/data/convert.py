@@ -14,14 +14,18 @@ sequence (``S{subject}_{sequence}_{part:04d}.h5``). Reliability:
   with their sha256 checksums; readers only ever see listed shards;
 * a restarted run skips shards that the manifest lists and whose checksum still matches
   (``verify="checksum"``; ``"size"`` only compares the file size), adopts complete shards that a
-  kill left unlisted (their stored checksum is recomputed and must match), deletes stale
-  temporaries, and redoes the rest; results are identical to an uninterrupted run;
+  kill left unlisted (their stored checksum is recomputed and must match), deletes the
+  temporaries of killed runs, and redoes the rest; results are identical to an uninterrupted run;
+* one process at a time converts a sequence into OUT (a lock file ``OUT/.S{n}_{seq}.lock``):
+  a second run on the same folder waits for the sequence (saying so), then finds its shards
+  done; temporaries of live processes are never removed;
 * Ctrl-C or SIGTERM stops workers and deletes their temporaries; a SIGKILL can leave a hidden
   temporary, which the next run deletes;
 * a malformed input file raises :class:`~deepfuse.errors.FormatError` naming the file (before
-  anything of that sequence is written where the IMU / ground-truth files are at fault);
+  anything of that sequence is written where the IMU / ground-truth files are at fault); a full
+  disk or an unwritable OUT raises an error naming the file and leaves no partial shard;
 * the output folder remembers its configuration: converting into it with another
-  configuration is refused (``overwrite=True`` starts over).
+  configuration is refused while it holds shards (``overwrite=True`` starts over).
 
 Parallelism: ``workers`` processes across sequences (spawned, so safe with threads and HDF5),
 ``threads`` rayon threads each; ``shard=(i, n)`` keeps every n-th selected sequence starting at
@@ -36,8 +40,6 @@ import hashlib
 import logging
 import math
 import os
-import queue as _queue
-import signal
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -47,6 +49,7 @@ from typing import Any
 
 import numpy as np
 
+from .._atomic import atomic_write_json, file_lock, stale_temps
 from ..centering import CaptureArea, HullCenterer, gt_center
 from ..errors import ArgumentError, DeepfuseError, FormatError
 from ..geometry import Camera, VoxelGrid
@@ -60,7 +63,9 @@ __all__ = [
     "select_sequences",
     "sequence_split",
     "configure_parser",
+    "config_from_args",
     "run_cli",
+    "STAGES",
 ]
 
 log = logging.getLogger(__name__)
@@ -69,6 +74,8 @@ log = logging.getLogger(__name__)
 MATTE_BATCH_BYTES = 256 * 2**20
 #: Strides at least this large read frames by seeking instead of decoding every frame.
 SEEK_STRIDE = 16
+#: Per-shard timing keys (seconds), summed into the report's ``timings``.
+STAGES = ("meta", "decode", "center", "voxelize", "pack", "write", "commit")
 
 # test hooks (in-process runs only): called after each batch written / each shard committed
 _after_batch_hook: Callable[[str, int], None] | None = None
@@ -76,7 +83,7 @@ _after_shard_hook: Callable[[dict], None] | None = None
 
 
 class ConvertError(DeepfuseError, ValueError):
-    """The conversion cannot proceed (incompatible existing output, empty selection, ...)."""
+    """The conversion cannot proceed (incompatible existing output, unusable OUT, ...)."""
 
 
 @dataclass
@@ -89,9 +96,9 @@ class ConvertConfig:
     stride, max_frames : take frames 0, stride, 2*stride, ... of each sequence, at most
         ``max_frames`` of them (None: all).
     frames_per_shard : selected frames per shard file (the unit of resumption).
-    cameras : 1-based camera numbers to use (None: all of the calibration).
+    cameras : 1-based camera numbers to use, each at most once (None: all of the calibration).
     distortion : ``"apply"`` or ``"ignore"`` the calibration's radial distortion.
-    compression, compression_level : of the MCV (``gzip`` level, ``lzf``, ``none``).
+    compression, compression_level : of the MCV (``gzip`` level 0..9, ``lzf``, ``none``).
     batch : frames voxelised per call (shrunk so the decoded mattes stay under 256 MiB).
     hull_* : :class:`~deepfuse.centering.HullCenterer` settings (``hull_side`` mm of the coarse
         area, None: from the camera layout).
@@ -118,6 +125,7 @@ class ConvertConfig:
     hull_floor: float | None = 0.0
 
     def validate(self) -> ConvertConfig:
+        """Check every field (ArgumentError naming it) and normalise types; returns self."""
         c = self
         c.center = str(c.center).lower().replace("-", "_")
         if c.center not in ("hull", "gt", "gt_bbox"):
@@ -128,32 +136,29 @@ class ConvertConfig:
             raise ArgumentError(f"voxel_size: must be positive, got {c.voxel_size}")
         if not 0.0 <= float(c.threshold) <= 1.0:
             raise ArgumentError(f"threshold: must be in [0, 1], got {c.threshold}")
-        if int(c.stride) < 1:
-            raise ArgumentError(f"stride: must be >= 1, got {c.stride}")
+        for name, low in (("stride", 1), ("frames_per_shard", 1), ("batch", 1), ("hull_resolution", 2)):
+            if int(getattr(c, name)) < low:
+                raise ArgumentError(f"{name}: must be >= {low}, got {getattr(c, name)}")
         if c.max_frames is not None and int(c.max_frames) < 1:
             raise ArgumentError(f"max_frames: must be >= 1, got {c.max_frames}")
-        if int(c.frames_per_shard) < 1:
-            raise ArgumentError(f"frames_per_shard: must be >= 1, got {c.frames_per_shard}")
-        if int(c.batch) < 1:
-            raise ArgumentError(f"batch: must be >= 1, got {c.batch}")
         if c.distortion not in ("apply", "ignore"):
             raise ArgumentError(f"distortion: expected 'apply' or 'ignore', got {c.distortion!r}")
         if c.hull_statistic not in ("centroid", "bbox"):
             raise ArgumentError(f"hull_statistic: expected 'centroid' or 'bbox', got {c.hull_statistic!r}")
-        if int(c.hull_resolution) < 2:
-            raise ArgumentError(f"hull_resolution: must be >= 2, got {c.hull_resolution}")
-        if c.compression not in ("gzip", "lzf", "none"):
-            raise ArgumentError(f"compression: expected 'gzip', 'lzf' or 'none', got {c.compression!r}")
-        c.resolution, c.stride, c.frames_per_shard, c.batch = (
-            int(c.resolution),
-            int(c.stride),
-            int(c.frames_per_shard),
-            int(c.batch),
+        _sh._compression_options(c.compression, c.compression_level)  # ArgumentError if bad
+        if c.cameras is not None:
+            cams = [int(k) for k in c.cameras]
+            dup = sorted({k for k in cams if cams.count(k) > 1})
+            if dup or not cams or min(cams) < 1:
+                why = f"camera {dup[0]} given twice" if dup else "expected 1-based camera numbers"
+                raise ArgumentError(f"cameras: {why}, got {list(c.cameras)}")
+            c.cameras = tuple(cams)
+        c.resolution, c.stride, c.frames_per_shard, c.batch = map(
+            int, (c.resolution, c.stride, c.frames_per_shard, c.batch)
         )
         c.voxel_size, c.threshold = float(c.voxel_size), float(c.threshold)
         c.max_frames = None if c.max_frames is None else int(c.max_frames)
         c.hull_floor = None if c.hull_floor is None else float(c.hull_floor)
-        c.cameras = None if c.cameras is None else tuple(int(k) for k in c.cameras)
         return c
 
     def content(self) -> dict:
@@ -175,6 +180,7 @@ def sequence_split(subject: int, sequence: str) -> str:
 
 
 def _parse_list(value: Any, kind: type) -> list | None:
+    """A list from ``"1,2"`` / ``"S1,S2"`` / ints / names (lower-cased); None stays None."""
     if value is None:
         return None
     if isinstance(value, str):
@@ -225,17 +231,6 @@ def select_sequences(
     return pairs[i::n]
 
 
-def _parse_shard(text: str) -> tuple[int, int]:
-    try:
-        a, b = str(text).split("/")
-        i, n = int(a), int(b)
-    except ValueError:
-        raise ArgumentError(f"--shard: expected i/n (e.g. 0/4), got {text!r}") from None
-    if n < 1 or not 0 <= i < n:
-        raise ArgumentError(f"--shard: expected 0 <= i < n, got {text!r}")
-    return i, n
-
-
 # --- per-process state ------------------------------------------------------------------------
 _CENTERERS: dict[str, HullCenterer] = {}
 
@@ -266,6 +261,11 @@ def _shard_name(subject: int, sequence: str, part: int) -> str:
 
 def _shard_prefix(subject: int, sequence: str) -> str:
     return f"S{subject}_{sequence}_"
+
+
+def _lock_path(out: Path, subject: int, sequence: str) -> Path:
+    """The lock file one process holds while it converts a sequence into ``out``."""
+    return out / f".S{subject}_{sequence}.lock"
 
 
 def _cameras_of(ds: TotalCapture, cfg: ConvertConfig) -> tuple[list[Camera], list[int]]:
@@ -312,37 +312,22 @@ def _visibility(cams: list[Camera], joints: np.ndarray) -> np.ndarray:
     return np.stack([c.pixels(joints)[1] for c in cams], axis=1)
 
 
-def _entry(
-    attrs: dict,
-    sha: str,
-    nbytes: int,
-    partial: int,
-    fallbacks: int,
-    mismatches: list[str],
-    seconds: float,
-    timings: dict,
-    status: str,
-) -> dict:
-    return {
-        "subject": attrs["subject"],
-        "sequence": attrs["sequence"],
-        "part": attrs["part"],
-        "num_parts": attrs["num_parts"],
-        "frames": attrs["frames"],
-        "first_frame": attrs["first_frame"],
-        "last_frame": attrs["last_frame"],
-        "stride": attrs["stride"],
-        "split": attrs["split"],
-        "seen": attrs["seen"],
-        "sha256": sha,
-        "bytes": int(nbytes),
-        "partial_frames": int(partial),
-        "center_fallbacks": int(fallbacks),
-        "mismatches": list(mismatches),
-        "seconds": round(float(seconds), 4),
-        "timings": {k: round(float(v), 5) for k, v in timings.items()},
-        "status": status,
-    }
+_ENTRY_ATTRS = ("subject", "sequence", "part", "num_parts", "frames", "first_frame", "last_frame", "stride")
+
+
+def _entry(attrs: dict, sha: str, nbytes: int, stats: dict, timings: dict, status: str) -> dict:
+    """The manifest entry of a shard. stats: partial_frames, center_fallbacks, mismatches, seconds."""
+    e = {k: attrs[k] for k in _ENTRY_ATTRS}
+    e.update(split=attrs["split"], seen=attrs["seen"], sha256=sha, bytes=int(nbytes))
+    e.update(
+        partial_frames=int(stats["partial_frames"]),
+        center_fallbacks=int(stats["center_fallbacks"]),
+        mismatches=list(stats["mismatches"]),
+        seconds=round(float(stats["seconds"]), 4),
+        timings={k: round(float(v), 5) for k, v in timings.items()},
+        status=status,
+    )
+    return e
 
 
 def _adopt(path: Path, config_hash: str, mismatches: list[str]) -> dict | None:
@@ -361,7 +346,8 @@ def _adopt(path: Path, config_hash: str, mismatches: list[str]) -> dict | None:
             fallbacks = int(np.count_nonzero(~f["center_ok"][()]))
     except (FormatError, OSError, KeyError):
         return None
-    return _entry(attrs, sha, path.stat().st_size, partial, fallbacks, mismatches, 0.0, {}, "adopted")
+    stats = {"partial_frames": partial, "center_fallbacks": fallbacks, "mismatches": mismatches, "seconds": 0.0}
+    return _entry(attrs, sha, path.stat().st_size, stats, {}, "adopted")
 
 
 def _existing_ok(path: Path, entry: dict, verify: str) -> bool:
@@ -376,196 +362,423 @@ def _existing_ok(path: Path, entry: dict, verify: str) -> bool:
 
 
 # --- the per-sequence worker -------------------------------------------------------------------
-def _convert_sequence(task: dict, emit: Callable[[str, Any], None]) -> list[dict]:
-    """Convert (or skip / adopt) every shard of one sequence. Returns the shard entries."""
-    t_open = time.perf_counter()
+@dataclass
+class _Job:
+    """One sequence being converted, as a worker sees it."""
+
+    task: dict
+    cfg: ConvertConfig
+    out: Path
+    subject: int
+    sequence: str
+    cams: list[Camera]
+    cam_numbers: list[int]
+    seq: Any
+    frames: np.ndarray
+    num_parts: int
+    mismatches: list[str]
+
+
+def _open_job(task: dict) -> _Job:
+    """Open a task's sequence; parses IMU + ground truth (FormatError names the file)."""
     cfg = ConvertConfig(**task["config"]).validate()
-    out = Path(task["out"])
-    threads = task["threads"]
     subject, sequence = int(task["subject"]), str(task["sequence"])
     ds = TotalCapture(task["root"], distortion=cfg.distortion)
     cams, cam_numbers = _cameras_of(ds, cfg)
     seq = ds.open(subject, sequence)
     try:
-        n_all = seq.num_frames  # parses IMU + ground truth, counts mattes: FormatError names the file
+        n_all = seq.num_frames
         mismatches = seq.mismatches
-        frames = np.arange(0, n_all, cfg.stride, dtype=np.int64)
-        if cfg.max_frames is not None:
-            frames = frames[: cfg.max_frames]
-        fps = cfg.frames_per_shard
-        num_parts = max(1, math.ceil(frames.size / fps)) if frames.size else 0
-        split = sequence_split(subject, sequence)
-        seen = subject in SEEN_SUBJECTS
-        config_hash = task["config_hash"]
-        done: dict = task["done"]
-        emit("planned", int(frames.size))
-        entries = []
-        todo = []
-        for part in range(num_parts):
-            name = _shard_name(subject, sequence, part)
-            final = out / name
-            for t in _sh.temp_paths_of(final):  # left by a killed run of this job
-                with contextlib.suppress(OSError):
-                    t.unlink()
-            pf = frames[part * fps : (part + 1) * fps]
-            if name in done and _existing_ok(final, done[name], task["verify"]):
-                e = dict(done[name], status="skipped")
-                entries.append(e)
-                emit("shard", (name, e))
-                emit("progress", (int(pf.size), "skipped"))
-                continue
-            if name not in done and final.is_file():
-                e = _adopt(final, config_hash, mismatches)
-                if e is not None:
-                    entries.append(e)
-                    emit("shard", (name, e))
-                    emit("progress", (int(pf.size), "skipped"))
-                    continue
-            if final.exists():
-                log.warning("%s: existing shard does not match the manifest; converting it again", final)
-                final.unlink()
-            todo.append((part, name, pf))
-        if not todo:
-            return entries
-        for c in cam_numbers:  # a missing camera fails here, before any file is written
-            seq.matte_source(c)
-        joints_all = seq.joints
-        bone_all = seq.bone_quats
-        jq_all = seq.joint_quats
-        meta_s = time.perf_counter() - t_open
-        hc = _centerer(cams, cfg, threads) if cfg.center == "hull" else None
-        frame_bytes = sum(c.width * c.height for c in cams)
-        batch = max(1, min(cfg.batch, MATTE_BATCH_BYTES // max(frame_bytes, 1)))
-        r = cfg.resolution
-        for part, name, pf in todo:
-            t0 = time.perf_counter()
-            tm = {
-                "meta": meta_s,
-                "decode": 0.0,
-                "center": 0.0,
-                "voxelize": 0.0,
-                "pack": 0.0,
-                "write": 0.0,
-                "commit": 0.0,
-            }
-            meta_s = 0.0
-            joints = np.ascontiguousarray(joints_all[pf])
-            bone = np.ascontiguousarray(bone_all[pf])
-            jq = None if jq_all is None else np.ascontiguousarray(jq_all[pf])
-            vis = _visibility(cams, joints)
-            partial = ~vis.reshape(vis.shape[0], -1).all(axis=1)
-            attrs = {
-                "format": _sh.FORMAT_NAME,
-                "version": _sh.FORMAT_VERSION,
-                "subject": subject,
-                "sequence": sequence,
-                "part": part,
-                "num_parts": num_parts,
-                "frames": int(pf.size),
-                "first_frame": int(pf[0]),
-                "last_frame": int(pf[-1]),
-                "stride": cfg.stride,
-                "split": split,
-                "seen": bool(seen),
-                "config_hash": config_hash,
-                "config": task["content"],
-            }
-            fallbacks = 0
-            prev_center = None
-            with _sh.ShardWriter(
-                out / name, pf.size, len(cams), r, attrs, with_joint_quats=jq is not None,
-                compression=cfg.compression, compression_level=cfg.compression_level,
-            ) as w:  # fmt: skip
-                it = _iter_mattes(seq, cam_numbers, pf, cfg.stride)
-                for a in range(0, pf.size, batch):
-                    b = min(pf.size, a + batch)
-                    ts = time.perf_counter()
-                    mattes = [next(it) for _ in range(a, b)]
-                    tm["decode"] += time.perf_counter() - ts
-                    ts = time.perf_counter()
-                    if hc is not None:
-                        res = hc.batch(mattes, previous=prev_center)
-                        centers = np.stack([x.center for x in res])
-                        ok = np.array([x.ok for x in res])
-                        nvox = np.array([x.num_voxels for x in res], dtype=np.int32)
-                        prev_center = centers[-1]
-                    else:
-                        centers = gt_center(joints[a:b], "root" if cfg.center == "gt" else "bbox")
-                        ok = np.ones(b - a, dtype=bool)
-                        nvox = np.zeros(b - a, dtype=np.int32)
-                    fallbacks += int(np.count_nonzero(~ok))
-                    tm["center"] += time.perf_counter() - ts
-                    ts = time.perf_counter()
-                    from ..volumes import multi_channel_volume_batch
+    except BaseException:
+        seq.close()
+        raise
+    frames = np.arange(0, n_all, cfg.stride, dtype=np.int64)
+    if cfg.max_frames is not None:
+        frames = frames[: cfg.max_frames]
+    num_parts = max(1, math.ceil(frames.size / cfg.frames_per_shard)) if frames.size else 0
+    out = Path(task["out"])
+    return _Job(task, cfg, out, subject, sequence, cams, cam_numbers, seq, frames, num_parts, mismatches)
 
-                    grids = [VoxelGrid(tuple(c), 0.0, r, cfg.voxel_size) for c in centers]
-                    mcv = multi_channel_volume_batch(mattes, cams, grids, cfg.threshold, num_threads=threads)
-                    tm["voxelize"] += time.perf_counter() - ts
-                    ts = time.perf_counter()
-                    packed = np.packbits(mcv, axis=-1)
-                    tm["pack"] += time.perf_counter() - ts
-                    ts = time.perf_counter()
-                    arrays = {
-                        "mcv_packed": packed,
-                        "bone_quats": bone[a:b],
-                        "joints": joints[a:b],
-                        "center": centers,
-                        "yaw": np.zeros(b - a),
-                        "frame": pf[a:b],
-                        "partial": partial[a:b],
-                        "joint_visible": vis[a:b],
-                        "center_ok": ok,
-                        "center_voxels": nvox,
-                    }
-                    if jq is not None:
-                        arrays["joint_quats"] = jq[a:b]
-                    w.write(**arrays)
-                    tm["write"] += time.perf_counter() - ts
-                    emit("progress", (b - a, "converted"))
-                    if _after_batch_hook is not None:
-                        _after_batch_hook(name, b)
-                ts = time.perf_counter()
-                sha, nbytes = w.commit()
-                tm["commit"] += time.perf_counter() - ts
-            e = _entry(
-                attrs, sha, nbytes, int(partial.sum()), fallbacks, mismatches, time.perf_counter() - t0, tm, "converted"
-            )
+
+def _part_frames(job: _Job, part: int) -> np.ndarray:
+    fps = job.cfg.frames_per_shard
+    return job.frames[part * fps : (part + 1) * fps]
+
+
+def _done_entries(job: _Job) -> dict:
+    """Manifest entries of this sequence, re-read now that the sequence lock is held (another
+    run may have finished shards while this one waited)."""
+    done = dict(job.task["done"])
+    with contextlib.suppress(FormatError):
+        m = _sh.read_manifest(job.out)
+        if m is not None and m.get("config_hash") == job.task["config_hash"]:
+            prefix = _shard_prefix(job.subject, job.sequence)
+            done.update({k: v for k, v in m["shards"].items() if k.startswith(prefix)})
+    return done
+
+
+def _resume(job: _Job, emit: Callable[[str, Any], None]) -> tuple[list[dict], list[tuple[int, str, np.ndarray]]]:
+    """Skip listed shards that verify, adopt complete unlisted ones, remove stale temporaries.
+    Returns (entries of the shards kept, [(part, name, frames)] still to convert)."""
+    entries, todo = [], []
+    done = _done_entries(job)
+    for part in range(job.num_parts):
+        name = _shard_name(job.subject, job.sequence, part)
+        final = job.out / name
+        for t in stale_temps(job.out, f".{name}"):  # left by a killed run
+            with contextlib.suppress(OSError):
+                t.unlink()
+        pf = _part_frames(job, part)
+        e = None
+        if name in done and _existing_ok(final, done[name], job.task["verify"]):
+            e = dict(done[name], status="skipped")
+        elif name not in done and final.is_file():
+            e = _adopt(final, job.task["config_hash"], job.mismatches)
+        if e is not None:
             entries.append(e)
             emit("shard", (name, e))
-        return entries
+            emit("progress", (int(pf.size), "skipped"))
+            continue
+        if final.exists():
+            log.warning("%s: existing shard does not match the manifest; converting it again", final)
+            final.unlink()
+        todo.append((part, name, pf))
+    return entries, todo
+
+
+def _convert_sequence(task: dict, emit: Callable[[str, Any], None]) -> list[dict]:
+    """Convert (or skip / adopt) every shard of one sequence. Returns the shard entries."""
+    t_open = time.perf_counter()
+    job = _open_job(task)
+    try:
+        emit("planned", int(job.frames.size))
+
+        def waiting(holder: str) -> None:
+            log.warning(
+                "%s: S%d %s is being converted by %s; waiting for it", job.out, job.subject, job.sequence, holder
+            )
+
+        with file_lock(_lock_path(job.out, job.subject, job.sequence), on_wait=waiting):
+            entries, todo = _resume(job, emit)
+            if not todo:
+                return entries
+            for c in job.cam_numbers:  # a missing camera fails here, before any file is written
+                job.seq.matte_source(c)
+            meta_s = time.perf_counter() - t_open
+            for part, name, pf in todo:
+                e = _write_part(job, part, name, pf, meta_s, emit)
+                meta_s = 0.0
+                entries.append(e)
+                emit("shard", (name, e))
+            return entries
     finally:
-        seq.close()
+        job.seq.close()
 
 
-# --- worker processes ------------------------------------------------------------------------
-_QUEUE: Any = None
+def _shard_attrs(job: _Job, part: int, pf: np.ndarray) -> dict:
+    return {
+        "format": _sh.FORMAT_NAME,
+        "version": _sh.FORMAT_VERSION,
+        "subject": job.subject,
+        "sequence": job.sequence,
+        "part": part,
+        "num_parts": job.num_parts,
+        "frames": int(pf.size),
+        "first_frame": int(pf[0]),
+        "last_frame": int(pf[-1]),
+        "stride": job.cfg.stride,
+        "split": sequence_split(job.subject, job.sequence),
+        "seen": bool(job.subject in SEEN_SUBJECTS),
+        "config_hash": job.task["config_hash"],
+        "config": job.task["content"],
+    }
 
 
-def _worker_init(q: Any, level: int) -> None:
-    global _QUEUE
-    _QUEUE = q
-    logging.basicConfig(level=level)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and terminates us
-
-    def _term(signum: int, frame: Any) -> None:
-        raise SystemExit(128 + signum)  # unwinds: ShardWriter deletes its temporary file
-
-    signal.signal(signal.SIGTERM, _term)
+def _batch_size(job: _Job) -> int:
+    frame_bytes = sum(c.width * c.height for c in job.cams)
+    return max(1, min(job.cfg.batch, MATTE_BATCH_BYTES // max(frame_bytes, 1)))
 
 
-def _worker_run(task: dict) -> list[dict]:
-    key = (task["subject"], task["sequence"])
+def _write_part(
+    job: _Job, part: int, name: str, pf: np.ndarray, meta_s: float, emit: Callable[[str, Any], None]
+) -> dict:
+    """Convert and commit one shard (frames ``pf`` of the sequence); returns its entry."""
+    t0 = time.perf_counter()
+    tm = dict.fromkeys(STAGES, 0.0)
+    tm["meta"] = meta_s
+    cfg, threads = job.cfg, job.task["threads"]
+    joints = np.ascontiguousarray(job.seq.joints[pf])
+    bone = np.ascontiguousarray(job.seq.bone_quats[pf])
+    jq_all = job.seq.joint_quats
+    jq = None if jq_all is None else np.ascontiguousarray(jq_all[pf])
+    vis = _visibility(job.cams, joints)
+    partial = ~vis.reshape(vis.shape[0], -1).all(axis=1)
+    attrs = _shard_attrs(job, part, pf)
+    hc = _centerer(job.cams, cfg, threads) if cfg.center == "hull" else None
+    batch = _batch_size(job)
+    state = {"prev": None, "fallbacks": 0}
+    with _sh.ShardWriter(
+        job.out / name, pf.size, len(job.cams), cfg.resolution, attrs, with_joint_quats=jq is not None,
+        compression=cfg.compression, compression_level=cfg.compression_level,
+    ) as w:  # fmt: skip
+        it = _iter_mattes(job.seq, job.cam_numbers, pf, cfg.stride)
+        for a in range(0, pf.size, batch):
+            b = min(pf.size, a + batch)
+            ts = time.perf_counter()
+            mattes = [next(it) for _ in range(a, b)]
+            tm["decode"] += time.perf_counter() - ts
+            arrays = _volumes(job, hc, mattes, joints[a:b], state, tm)
+            ts = time.perf_counter()
+            arrays.update(bone_quats=bone[a:b], joints=joints[a:b], yaw=np.zeros(b - a), frame=pf[a:b])
+            arrays.update(partial=partial[a:b], joint_visible=vis[a:b])
+            if jq is not None:
+                arrays["joint_quats"] = jq[a:b]
+            w.write(**arrays)
+            tm["write"] += time.perf_counter() - ts
+            emit("progress", (b - a, "converted"))
+            if _after_batch_hook is not None:
+                _after_batch_hook(name, b)
+        ts = time.perf_counter()
+        sha, nbytes = w.commit()
+        tm["commit"] += time.perf_counter() - ts
+    stats = {
+        "partial_frames": int(partial.sum()),
+        "center_fallbacks": state["fallbacks"],
+        "mismatches": job.mismatches,
+        "seconds": time.perf_counter() - t0,
+    }
+    return _entry(attrs, sha, nbytes, stats, tm, "converted")
 
-    def emit(kind: str, payload: Any) -> None:
-        _QUEUE.put((key, kind, payload))
 
-    return _convert_sequence(task, emit)
+def _volumes(job: _Job, hc: HullCenterer | None, mattes: list, joints: np.ndarray, state: dict, tm: dict) -> dict:
+    """Centres and packed MCVs of one batch of frames (``state`` carries the previous hull
+    centre and the fallback count between batches; ``tm`` accumulates stage seconds)."""
+    from ..volumes import multi_channel_volume_batch
+
+    cfg = job.cfg
+    n = len(mattes)
+    ts = time.perf_counter()
+    if hc is not None:
+        res = hc.batch(mattes, previous=state["prev"])
+        centers = np.stack([x.center for x in res])
+        ok = np.array([x.ok for x in res])
+        nvox = np.array([x.num_voxels for x in res], dtype=np.int32)
+        state["prev"] = centers[-1]
+    else:
+        centers = gt_center(joints, "root" if cfg.center == "gt" else "bbox")
+        ok = np.ones(n, dtype=bool)
+        nvox = np.zeros(n, dtype=np.int32)
+    state["fallbacks"] += int(np.count_nonzero(~ok))
+    tm["center"] += time.perf_counter() - ts
+    ts = time.perf_counter()
+    grids = [VoxelGrid(tuple(c), 0.0, cfg.resolution, cfg.voxel_size) for c in centers]
+    mcv = multi_channel_volume_batch(mattes, job.cams, grids, cfg.threshold, num_threads=job.task["threads"])
+    tm["voxelize"] += time.perf_counter() - ts
+    ts = time.perf_counter()
+    packed = np.packbits(mcv, axis=-1)
+    tm["pack"] += time.perf_counter() - ts
+    return {"mcv_packed": packed, "center": centers, "center_ok": ok, "center_voxels": nvox}
 
 
 # --- the driver ------------------------------------------------------------------------------
 def _config_diff(a: dict, b: dict) -> list[str]:
     keys = sorted(set(a) | set(b))
     return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in keys if a.get(k) != b.get(k)]
+
+
+def _prepare_output(out: Path) -> None:
+    """Create OUT and check that it can be written; ConvertError naming it otherwise."""
+    if out.exists() and not out.is_dir():
+        raise ConvertError(f"{out}: OUT exists and is not a folder")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConvertError(f"{out}: cannot create OUT: {parent} is a file, not a folder")
+            break
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd = os.open(out / _sh.MANIFEST_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        os.close(fd)
+    except OSError as exc:
+        reason = exc.strerror or str(exc)
+        raise ConvertError(f"{out}: the output folder cannot be written ({reason})") from exc
+
+
+@dataclass
+class _Plan:
+    """What a run converts and how its output folder is identified."""
+
+    root: Path
+    out: Path
+    cfg: ConvertConfig
+    pairs: list[tuple[int, str]]
+    content: dict
+    config_hash: str
+    full_config: dict
+
+
+def _plan(root: Any, out: Any, cfg: ConvertConfig, split: str, subjects: Any, sequences: Any, shard: Any) -> _Plan:
+    from .. import __version__
+
+    root = Path(root).resolve()
+    ds = TotalCapture(root, distortion=cfg.distortion)
+    cams, cam_numbers = _cameras_of(ds, cfg)
+    pairs = select_sequences(ds.sequences(), split, subjects, sequences, shard)
+    content = cfg.content()
+    content["cameras"] = [c.to_dict() for c in cams]
+    content["camera_numbers"] = cam_numbers
+    content["grid"] = {"resolution": cfg.resolution, "voxel_size": cfg.voxel_size}
+    content["mcv_packing"] = "np.packbits(mcv, axis=-1, bitorder='big')"
+    content["format_version"] = _sh.FORMAT_VERSION
+    config_hash = hashlib.sha256(_sh.canonical_json(content).encode()).hexdigest()
+    full_config = dict(content, dataset_root=str(root), center_mode=cfg.center, deepfuse_version=__version__)
+    return _Plan(root, Path(out), cfg, pairs, content, config_hash, full_config)
+
+
+def _manifest_init(plan: _Plan, overwrite: bool) -> Callable[[dict | None], dict]:
+    """The manifest update that (re)starts the folder for this configuration.
+
+    A manifest of another configuration is refused while it lists shards (unless
+    ``overwrite``, which deletes them); one that lists none protects nothing and is replaced,
+    so a run that failed before its first shard never blocks the corrected rerun."""
+    out = plan.out
+
+    def init(m: dict | None) -> dict:
+        if m is not None and m.get("config_hash") != plan.config_hash:
+            if m.get("shards") and not overwrite:
+                diff = _config_diff(m.get("config", {}), plan.full_config)
+                diff = [d for d in diff if not d.startswith(("dataset_root", "deepfuse_version"))]
+                raise ConvertError(
+                    f"{out}: holds shards converted with another configuration ({'; '.join(diff[:6]) or 'config hash differs'}); "
+                    "convert into a new folder or pass overwrite=True (--overwrite) to start over"
+                )
+            for name in list(m.get("shards", {})):
+                with contextlib.suppress(OSError):
+                    (out / name).unlink()
+            m = None
+        if m is None:
+            m = {"format": _sh.FORMAT_NAME, "version": _sh.FORMAT_VERSION, "config": plan.full_config,
+                 "config_hash": plan.config_hash, "shards": {}}  # fmt: skip
+        elif m["config"].get("dataset_root") != str(plan.root):
+            log.warning(
+                "%s: converting %s into shards made from %s (same configuration)",
+                out,
+                plan.root,
+                m["config"].get("dataset_root"),
+            )
+        return m
+
+    return init
+
+
+class _Recorder:
+    """The parent's side of a run: progress bar, report and manifest updates per shard."""
+
+    def __init__(self, plan: _Plan, init: Callable[[dict | None], dict], progress: bool, keep_going: bool) -> None:
+        self.plan, self.init, self.keep_going = plan, init, keep_going
+        self.shards: list[dict] = []
+        self.failures: list[str] = []
+        self.recorded: dict[str, str] = {}
+        self.bar = None
+        if progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=0, unit="frame", desc="convert", dynamic_ncols=True, smoothing=0.1, file=sys.stderr)
+
+    def event(self, task: Any, kind: str, payload: Any) -> None:
+        if kind == "planned" and self.bar is not None:
+            self.bar.total += int(payload)
+            self.bar.refresh()
+        elif kind == "progress" and self.bar is not None:
+            self.bar.update(int(payload[0]))
+        elif kind == "shard":
+            self.shard(*payload)
+
+    def shard(self, name: str, e: dict) -> None:
+        if self.recorded.get(name) == e["sha256"]:
+            return
+        self.recorded[name] = e["sha256"]
+        self.shards.append(dict(e, name=name))
+        if e["status"] == "skipped":
+            return
+
+        def add(m: dict | None) -> dict:
+            m = self.init(m)
+            m["shards"][name] = {k: v for k, v in e.items() if k != "status"}
+            return m
+
+        _sh.update_manifest(self.plan.out, add)
+        if _after_shard_hook is not None:
+            _after_shard_hook(dict(e, name=name))
+
+    def result(self, task: dict, entries: list[dict]) -> None:
+        for e in entries:
+            self.shard(_shard_name(e["subject"], e["sequence"], e["part"]), e)
+
+    def failed(self, task: dict, exc: BaseException) -> None:
+        if not self.keep_going:
+            raise exc
+        msg = f"S{task['subject']} {task['sequence']}: {type(exc).__name__}: {exc}"
+        log.error("%s", msg)
+        self.failures.append(msg)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _tasks(plan: _Plan, manifest: dict, verify: str, threads: int) -> list[dict]:
+    tasks = []
+    for s, q in plan.pairs:
+        prefix = _shard_prefix(s, q)
+        done = {
+            k: v
+            for k, v in manifest["shards"].items()
+            if k.startswith(prefix) and k[len(prefix) :].split(".")[0].isdigit()
+        }
+        tasks.append(
+            {"root": str(plan.root), "out": str(plan.out), "subject": s, "sequence": q, "config": asdict(plan.cfg),
+             "content": plan.content, "config_hash": plan.config_hash, "done": done, "verify": verify,
+             "threads": threads}
+        )  # fmt: skip
+    return tasks
+
+
+def _sweep(plan: _Plan) -> None:
+    """After an interrupted run: delete the temporaries its (now dead) workers left."""
+    for s, q in plan.pairs:
+        for t in stale_temps(plan.out, f".{_shard_prefix(s, q)}"):
+            with contextlib.suppress(OSError):
+                t.unlink()
+
+
+def _report(plan: _Plan, rec: _Recorder, seconds: float, workers: int, threads: int | None) -> dict:
+    """The run report (see :func:`convert`); counts come from the shard entries."""
+    shards = rec.shards
+    timings: dict[str, float] = {}
+    for e in shards:
+        for k, v in e.get("timings", {}).items():
+            timings[k] = timings.get(k, 0.0) + v
+    converted = sum(e["frames"] for e in shards if e["status"] == "converted")
+    skipped = sum(e["frames"] for e in shards if e["status"] != "converted")
+    return {
+        "out": str(plan.out),
+        "root": str(plan.root),
+        "sequences": [f"S{s} {q}" for s, q in plan.pairs],
+        "shards": shards,
+        "frames": converted + skipped,
+        "converted_frames": converted,
+        "skipped_frames": skipped,
+        "failures": rec.failures,
+        "config": plan.full_config,
+        "seconds": seconds,
+        "frames_per_s": converted / seconds if seconds > 0 else 0.0,
+        "timings": timings,
+        "partial_frames": sum(e["partial_frames"] for e in shards),
+        "center_fallbacks": sum(e["center_fallbacks"] for e in shards),
+        "workers": workers,
+        "threads": threads,
+    }
 
 
 def convert(
@@ -594,6 +807,8 @@ def convert(
     write, commit), ``partial_frames``, ``center_fallbacks``, ``failures`` (with
     ``keep_going``), ``config``.
     """
+    from .._pool import run_tasks
+
     t_start = time.perf_counter()
     cfg = (config or ConvertConfig()).validate()
     if verify not in ("checksum", "size"):
@@ -601,313 +816,85 @@ def convert(
     workers = int(workers)
     if workers < 1:
         raise ArgumentError(f"workers: must be >= 1, got {workers}")
-    root = Path(root).resolve()
-    out = Path(out)
-    ds = TotalCapture(root, distortion=cfg.distortion)
-    cams, cam_numbers = _cameras_of(ds, cfg)
-    pairs = select_sequences(ds.sequences(), split, subjects, sequences, shard)
-    content = cfg.content()
-    content["cameras"] = [c.to_dict() for c in cams]
-    content["camera_numbers"] = cam_numbers
-    content["grid"] = {"resolution": cfg.resolution, "voxel_size": cfg.voxel_size}
-    content["mcv_packing"] = "np.packbits(mcv, axis=-1, bitorder='big')"
-    content["format_version"] = _sh.FORMAT_VERSION
-    config_hash = hashlib.sha256(_sh.canonical_json(content).encode()).hexdigest()
-    full_config = dict(content, dataset_root=str(root), center_mode=cfg.center)
-    from .. import __version__
-
-    full_config["deepfuse_version"] = __version__
-    out.mkdir(parents=True, exist_ok=True)
-
-    def init(m: dict | None) -> dict:
-        if m is not None and m.get("config_hash") != config_hash:
-            if not overwrite:
-                diff = _config_diff(m.get("config", {}), full_config)
-                diff = [d for d in diff if not d.startswith(("dataset_root", "deepfuse_version"))]
-                raise ConvertError(
-                    f"{out}: holds shards converted with another configuration ({'; '.join(diff[:6]) or 'config hash differs'}); "
-                    "convert into a new folder or pass overwrite=True (--overwrite) to start over"
-                )
-            for name in list(m.get("shards", {})):
-                with contextlib.suppress(OSError):
-                    (out / name).unlink()
-            m = None
-        if m is None:
-            m = {
-                "format": _sh.FORMAT_NAME,
-                "version": _sh.FORMAT_VERSION,
-                "config": full_config,
-                "config_hash": config_hash,
-                "shards": {},
-            }
-        elif m["config"].get("dataset_root") != str(root):
-            log.warning(
-                "%s: converting %s into shards made from %s (same configuration)",
-                out,
-                root,
-                m["config"].get("dataset_root"),
-            )
-        return m
-
-    manifest = _sh.update_manifest(out, init)
-    report: dict[str, Any] = {
-        "out": str(out),
-        "root": str(root),
-        "sequences": [f"S{s} {q}" for s, q in pairs],
-        "shards": [],
-        "frames": 0,
-        "converted_frames": 0,
-        "skipped_frames": 0,
-        "failures": [],
-        "config": full_config,
-    }
-    if not pairs:
-        report.update(
-            seconds=time.perf_counter() - t_start, frames_per_s=0.0, timings={}, partial_frames=0, center_fallbacks=0
-        )
-        return report
-    if threads is None:
-        threads = max(1, (os.cpu_count() or 1) // min(workers, len(pairs)))
-    tasks = []
-    for s, q in pairs:
-        prefix = _shard_prefix(s, q)
-        done = {
-            k: v
-            for k, v in manifest["shards"].items()
-            if k.startswith(prefix) and k[len(prefix) :].split(".")[0].isdigit()
-        }
-        tasks.append(
-            {"root": str(root), "out": str(out), "subject": s, "sequence": q, "config": asdict(cfg),
-             "content": content, "config_hash": config_hash, "done": done, "verify": verify, "threads": threads}
-        )  # fmt: skip
-
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=0, unit="frame", desc="convert", dynamic_ncols=True, smoothing=0.1, file=sys.stderr)
-    recorded: dict[str, str] = {}
-
-    def on_event(kind: str, payload: Any) -> None:
-        if kind == "planned":
-            report["frames"] += int(payload)
-            if bar is not None:
-                bar.total += int(payload)
-                bar.refresh()
-        elif kind == "progress":
-            n, how = payload
-            report["converted_frames" if how == "converted" else "skipped_frames"] += int(n)
-            if bar is not None:
-                bar.update(int(n))
-        elif kind == "shard":
-            name, e = payload
-            if recorded.get(name) == e["sha256"]:
-                return
-            recorded[name] = e["sha256"]
-            report["shards"].append(dict(e, name=name))
-            if e["status"] != "skipped":
-
-                def add(m: dict | None) -> dict:
-                    m = init(m)
-                    m["shards"][name] = {k: v for k, v in e.items() if k != "status"}
-                    return m
-
-                _sh.update_manifest(out, add)
-                if _after_shard_hook is not None:
-                    _after_shard_hook(dict(e, name=name))
-
-    def sweep() -> None:
-        for s, q in pairs:
-            prefix = f".{_shard_prefix(s, q)}"
-            with contextlib.suppress(OSError):
-                for e in os.scandir(out):
-                    if e.name.startswith(prefix) and _sh._TMP_MARK in e.name:
-                        with contextlib.suppress(OSError):
-                            os.unlink(e.path)
-
-    def fail(task: dict, exc: BaseException) -> None:
-        msg = f"S{task['subject']} {task['sequence']}: {type(exc).__name__}: {exc}"
-        if not keep_going:
-            raise exc
-        log.error("%s", msg)
-        report["failures"].append(msg)
-
+    plan = _plan(root, out, cfg, split, subjects, sequences, shard)
+    _prepare_output(plan.out)
+    init = _manifest_init(plan, overwrite)
+    manifest = _sh.update_manifest(plan.out, init)
+    rec = _Recorder(plan, init, progress, keep_going)
+    if plan.pairs and threads is None:
+        threads = max(1, (os.cpu_count() or 1) // min(workers, len(plan.pairs)))
     try:
-        if workers == 1 or len(tasks) == 1:
-            for task in tasks:
-                try:
-                    _convert_sequence(task, on_event)
-                except (DeepfuseError, OSError, ValueError) as exc:
-                    fail(task, exc)
-        else:
-            import multiprocessing as mp
-
-            ctx = mp.get_context("spawn")
-            q = ctx.Queue()
-            pool = ctx.Pool(min(workers, len(tasks)), initializer=_worker_init, initargs=(q, log.getEffectiveLevel()))
-            try:
-                pending = [(t, pool.apply_async(_worker_run, (t,))) for t in tasks]
-
-                def drain(timeout: float) -> None:
-                    try:
-                        key, kind, payload = q.get(timeout=timeout)
-                    except _queue.Empty:
-                        return
-                    on_event(kind, payload)
-                    while True:
-                        try:
-                            key, kind, payload = q.get_nowait()
-                        except _queue.Empty:
-                            return
-                        on_event(kind, payload)
-
-                while pending:
-                    drain(0.1)
-                    still = []
-                    for t, res in pending:
-                        if not res.ready():
-                            still.append((t, res))
-                            continue
-                        try:
-                            for e in res.get():
-                                on_event("shard", (_shard_name(e["subject"], e["sequence"], e["part"]), e))
-                        except (DeepfuseError, OSError, ValueError) as exc:
-                            fail(t, exc)
-                    pending = still
-                drain(0.05)
-                pool.close()
-                pool.join()
-            except BaseException:
-                pool.terminate()
-                pool.join()
-                raise
+        run_tasks(
+            _convert_sequence, _tasks(plan, manifest, verify, threads or 1), workers=workers,
+            on_event=rec.event, on_result=rec.result, on_error=rec.failed,
+            recoverable=(DeepfuseError, OSError, ValueError),
+        )  # fmt: skip
     except BaseException:
-        sweep()
+        _sweep(plan)
         raise
     finally:
-        if bar is not None:
-            bar.close()
-    elapsed = time.perf_counter() - t_start
-    timings: dict[str, float] = {}
-    for e in report["shards"]:
-        for k, v in e.get("timings", {}).items():
-            timings[k] = timings.get(k, 0.0) + v
-    # authoritative counts from the shard entries (progress events only drive the bar)
-    report["converted_frames"] = sum(e["frames"] for e in report["shards"] if e["status"] == "converted")
-    report["skipped_frames"] = sum(e["frames"] for e in report["shards"] if e["status"] != "converted")
-    report["frames"] = report["converted_frames"] + report["skipped_frames"]
-    report["seconds"] = elapsed
-    report["frames_per_s"] = report["converted_frames"] / elapsed if elapsed > 0 else 0.0
-    report["timings"] = timings
-    report["partial_frames"] = sum(e["partial_frames"] for e in report["shards"])
-    report["center_fallbacks"] = sum(e["center_fallbacks"] for e in report["shards"])
-    report["workers"] = workers
-    report["threads"] = threads
-    return report
+        rec.close()
+    return _report(plan, rec, time.perf_counter() - t_start, workers, threads)
 
 
 # --- CLI -------------------------------------------------------------------------------------
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``deepfuse convert``."""
-    d = ConvertConfig()
-    p = parser
-    p.add_argument(
-        "root", metavar="ROOT", help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/)"
+    """Arguments of ``deepfuse convert`` (defined in :mod:`deepfuse._cli_args`)."""
+    from .._cli_args import configure_convert
+
+    configure_convert(parser)
+
+
+def config_from_args(args: argparse.Namespace) -> ConvertConfig:
+    """The validated :class:`ConvertConfig` of parsed ``deepfuse convert`` arguments."""
+    return ConvertConfig(
+        resolution=args.resolution,
+        voxel_size=args.voxel_size,
+        center=args.center,
+        threshold=args.threshold,
+        stride=args.stride,
+        max_frames=args.max_frames,
+        frames_per_shard=args.frames_per_shard,
+        cameras=None if args.cameras is None else tuple(args.cameras),
+        distortion=args.distortion,
+        compression=args.compression,
+        compression_level=args.compression_level,
+        batch=args.batch,
+        hull_side=args.hull_side,
+        hull_resolution=args.hull_resolution,
+        hull_statistic=args.hull_statistic,
+        hull_floor=args.hull_floor,
+        hull_min_views=args.hull_min_views,
+        hull_miss_tolerance=args.hull_miss_tolerance,
+        hull_refine=not args.no_hull_refine,
+    ).validate()
+
+
+def _summary(rep: dict, cfg: ConvertConfig, out: str) -> str:
+    n_conv = sum(1 for e in rep["shards"] if e["status"] == "converted")
+    n_skip = len(rep["shards"]) - n_conv
+    t = rep["timings"]
+    busy = {k: t.get(k, 0.0) for k in ("decode", "center", "voxelize", "pack", "write", "commit")}
+    total = sum(busy.values()) or 1.0
+    split = ", ".join(f"{k} {100 * v / total:.0f}%" for k, v in busy.items())
+    bound = max(busy, key=busy.get) if any(busy.values()) else "-"
+    return (
+        f"deepfuse convert: {len(rep['sequences'])} sequences, {rep['frames']} frames -> {out} "
+        f"({n_conv} shards converted, {n_skip} already complete; {rep['converted_frames']} frames in "
+        f"{rep['seconds']:.1f} s = {rep['frames_per_s']:.1f} frames/s; centre {cfg.center}, "
+        f"{rep['center_fallbacks']} hull fallbacks, {rep['partial_frames']} partial frames)\n"
+        f"deepfuse convert: time split {split}; bound by {bound}"
     )
-    p.add_argument("out", metavar="OUT", help="output folder (shards + manifest.json); resumes if it exists")
-    g = p.add_argument_group("selection")
-    g.add_argument(
-        "--split",
-        default="all",
-        choices=["all", "train", "test", "test_seen", "test_unseen"],
-        help="standard split to convert (default all)",
-    )
-    g.add_argument("--subjects", default=None, help="comma-separated subject numbers, e.g. 1,2,3")
-    g.add_argument("--sequences", default=None, help="comma-separated sequence names, e.g. walking2,acting3")
-    g.add_argument("--max-frames", type=int, default=None, help="at most this many (strided) frames per sequence")
-    g.add_argument("--stride", type=int, default=d.stride, help="take every n-th frame (default 1)")
-    g.add_argument(
-        "--shard", default="0/1", metavar="I/N", help="take every N-th selected sequence starting at I (array jobs)"
-    )
-    g.add_argument("--cameras", default=None, help="comma-separated 1-based camera numbers (default all)")
-    v = p.add_argument_group("volumes")
-    v.add_argument(
-        "--center", default=d.center, choices=["hull", "gt", "gt_bbox", "gt-bbox"], help="grid centre (default hull)"
-    )
-    v.add_argument("--resolution", type=int, default=d.resolution, help="grid voxels per side (default 64)")
-    v.add_argument("--voxel-size", type=float, default=d.voxel_size, help="voxel size in mm (default 35)")
-    v.add_argument(
-        "--threshold", type=float, default=d.threshold, help="matte foreground threshold on [0,1] (default 0.5)"
-    )
-    v.add_argument(
-        "--distortion", default=d.distortion, choices=["apply", "ignore"], help="use the calibration's distortion"
-    )
-    v.add_argument(
-        "--hull-side", type=float, default=None, help="side of the coarse hull area in mm (default from the cameras)"
-    )
-    v.add_argument(
-        "--hull-resolution",
-        type=int,
-        default=d.hull_resolution,
-        help="voxels per side of the coarse hull grid (default 48)",
-    )
-    v.add_argument(
-        "--hull-floor", default="0", help="floor height in mm below which the hull is cut ('none': no cut; default 0)"
-    )
-    v.add_argument(
-        "--hull-statistic", default=d.hull_statistic, choices=["centroid", "bbox"], help="hull centre statistic"
-    )
-    v.add_argument("--hull-min-views", type=int, default=d.hull_min_views)
-    v.add_argument("--hull-miss-tolerance", type=int, default=d.hull_miss_tolerance)
-    v.add_argument("--no-hull-refine", action="store_true", help="skip the finer second hull pass")
-    o = p.add_argument_group("output and execution")
-    o.add_argument(
-        "--frames-per-shard", type=int, default=d.frames_per_shard, help="frames per shard file (default 2048)"
-    )
-    o.add_argument("--compression", default=d.compression, choices=["gzip", "lzf", "none"])
-    o.add_argument("--compression-level", type=int, default=d.compression_level)
-    o.add_argument("--batch", type=int, default=d.batch, help="frames voxelised per call (default 16)")
-    o.add_argument("--workers", type=int, default=1, help="processes across sequences (default 1)")
-    o.add_argument("--threads", type=int, default=None, help="voxeliser threads per process (default cores / workers)")
-    o.add_argument("--overwrite", action="store_true", help="discard shards of another configuration in OUT")
-    o.add_argument(
-        "--verify", default="checksum", choices=["checksum", "size"], help="how complete shards are verified on resume"
-    )
-    o.add_argument("--keep-going", action="store_true", help="report a failing sequence and continue with the others")
-    o.add_argument("--no-progress", action="store_true", help="no progress bar")
-    o.add_argument("--report", default=None, metavar="FILE", help="also write the run report as JSON")
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    """Run ``deepfuse convert`` from parsed arguments; returns the exit status."""
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        cfg = ConvertConfig(
-            resolution=args.resolution,
-            voxel_size=args.voxel_size,
-            center=args.center,
-            threshold=args.threshold,
-            stride=args.stride,
-            max_frames=args.max_frames,
-            frames_per_shard=args.frames_per_shard,
-            cameras=None if args.cameras is None else tuple(_parse_list(args.cameras, int) or ()),
-            distortion=args.distortion,
-            compression=args.compression,
-            compression_level=args.compression_level,
-            batch=args.batch,
-            hull_side=args.hull_side,
-            hull_resolution=args.hull_resolution,
-            hull_statistic=args.hull_statistic,
-            hull_floor=None if str(args.hull_floor).lower() == "none" else float(args.hull_floor),
-            hull_min_views=args.hull_min_views,
-            hull_miss_tolerance=args.hull_miss_tolerance,
-            hull_refine=not args.no_hull_refine,
-        )
-        shard = _parse_shard(args.shard)
-        cfg.validate()
-    except (DeepfuseError, ValueError) as exc:
-        print(f"deepfuse convert: {exc}", file=sys.stderr)
-        return 2
+    """Run ``deepfuse convert`` from parsed arguments; returns the exit status.
+
+    Errors (DeepfuseError, OSError) propagate to :func:`deepfuse.cli.main`, which prints them
+    on one line; SIGTERM is turned into KeyboardInterrupt so that temporaries are removed."""
+    import signal
+
+    cfg = config_from_args(args)
     old = signal.getsignal(signal.SIGTERM)
 
     def _term(signum: int, frame: Any) -> None:
@@ -917,23 +904,10 @@ def run_cli(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, _term)
     try:
         rep = convert(
-            args.root,
-            args.out,
-            cfg,
-            split=args.split,
-            subjects=args.subjects,
-            sequences=args.sequences,
-            shard=shard,
-            workers=args.workers,
-            threads=args.threads,
-            overwrite=args.overwrite,
-            verify=args.verify,
-            progress=not args.no_progress,
-            keep_going=args.keep_going,
-        )
-    except DeepfuseError as exc:
-        print(f"deepfuse convert: error: {exc}", file=sys.stderr)
-        return 1
+            args.root, args.out, cfg, split=args.split, subjects=args.subjects, sequences=args.sequences,
+            shard=args.shard, workers=args.workers, threads=args.threads, overwrite=args.overwrite,
+            verify=args.verify, progress=not args.no_progress, keep_going=args.keep_going,
+        )  # fmt: skip
     finally:
         with contextlib.suppress(ValueError, TypeError):
             signal.signal(signal.SIGTERM, old)
@@ -941,17 +915,8 @@ def run_cli(args: argparse.Namespace) -> int:
         print("deepfuse convert: no sequence matches the selection", file=sys.stderr)
         return 1
     if args.report:
-        _sh.atomic_write_json(args.report, rep)
-    n_conv = sum(1 for e in rep["shards"] if e["status"] == "converted")
-    n_skip = len(rep["shards"]) - n_conv
-    print(
-        f"deepfuse convert: {len(rep['sequences'])} sequences, {rep['frames']} frames -> {args.out} "
-        f"({n_conv} shards converted, {n_skip} already complete; {rep['converted_frames']} frames in "
-        f"{rep['seconds']:.1f} s = {rep['frames_per_s']:.1f} frames/s; centre {cfg.center}, "
-        f"{rep['center_fallbacks']} hull fallbacks, {rep['partial_frames']} partial frames)"
-    )
-    if rep["failures"]:
-        for f in rep["failures"]:
-            print(f"deepfuse convert: failed: {f}", file=sys.stderr)
-        return 1
-    return 0
+        atomic_write_json(args.report, rep, indent=1, sort_keys=True)
+    print(_summary(rep, cfg, args.out))
+    for f in rep["failures"]:
+        print(f"deepfuse convert: failed: {f}", file=sys.stderr)
+    return 1 if rep["failures"] else 0

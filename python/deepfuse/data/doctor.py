@@ -598,32 +598,6 @@ def _check_orientations(
             )
 
 
-def _project(cam: Camera, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel (col, row) and visibility of world points (..., 3) with the library's convention
-    (numpy fallback when the compiled core is unavailable)."""
-    try:
-        return cam.pixels(pts)
-    except ImportError:  # pragma: no cover
-        xc = pts @ cam.R.T + cam.t
-        z = xc[..., 2]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            x, y = xc[..., 0] / z, xc[..., 1] / z
-        if cam.dist_model == "opencv" and cam.dist.size:
-            k1, k2, p1, p2, k3 = cam.dist
-            r2 = x * x + y * y
-            rad = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
-            x, y = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x), y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        u = cam.K[0, 0] * x + cam.K[0, 1] * y + cam.K[0, 2]
-        v = cam.K[1, 1] * y + cam.K[1, 2]
-        ok = (z > 0) & np.isfinite(u) & np.isfinite(v)
-        px = np.zeros(pts.shape[:-1] + (2,), dtype=np.int64)
-        px[ok, 0] = np.floor(u[ok] + 0.5)
-        px[ok, 1] = np.floor(v[ok] + 0.5)
-        ok &= (px[..., 0] >= 0) & (px[..., 0] < cam.width) & (px[..., 1] >= 0) & (px[..., 1] < cam.height)
-        px[~ok] = 0
-        return px, ok
-
-
 def _check_reprojection(
     rep: SequenceReport, seq: TCSequence, joints: np.ndarray, sample_frames: int, skip: set[int] = frozenset()
 ) -> None:
@@ -663,7 +637,7 @@ def _check_reprojection(
         try:
             for i in frames:
                 m = src.read(i)
-                px, vis = _project(pc, joints[i])
+                px, vis = pc.pixels(joints[i])
                 seen += int(vis.sum())
                 if vis.any():
                     on += int((m[px[vis, 1], px[vis, 0]] >= 128).sum())
@@ -709,21 +683,8 @@ def _usable_ranges(joints: np.ndarray) -> list[tuple[int, int]]:
     return out
 
 
-def diagnose_sequence(
-    ds: TotalCapture,
-    subject: int,
-    sequence: str,
-    *,
-    sample_frames: int = 8,
-    check_mattes: bool = True,
-) -> SequenceReport:
-    """Run every per-sequence check on one sequence; never raises on bad data (it reports it)."""
-    rep = SequenceReport(int(subject), str(sequence).lower())
-    try:
-        seq = ds.open(subject, sequence)
-    except FormatError as exc:
-        rep.add("error", "missing_file", str(exc))
-        return rep
+def _check_files(rep: SequenceReport, seq: TCSequence) -> bool:
+    """Report missing files and cameras; False when a stream the other checks need is missing."""
     paths = seq.paths
     for key, desc in (
         ("sensors", "IMU .sensors"),
@@ -743,12 +704,15 @@ def diagnose_sequence(
                 rep.add(
                     "error",
                     "missing_camera",
-                    f"mattes of camera {k} missing (expected TC_S{subject}_{rep.sequence}_cam{k}.mp4)",
+                    f"mattes of camera {k} missing (expected TC_S{rep.subject}_{rep.sequence}_cam{k}.mp4)",
                     stream=f"cam{k}",
                 )
-    if any(i.code == "missing_file" and i.severity == "error" and i.stream != "mattes" for i in rep.issues):
-        return rep
-    # read every stream separately so that one broken file does not hide the others
+    return not any(i.code == "missing_file" and i.severity == "error" and i.stream != "mattes" for i in rep.issues)
+
+
+def _read_streams(rep: SequenceReport, seq: TCSequence) -> tuple[Any, Any, Any, set[int]]:
+    """Read every stream separately so that one broken file does not hide the others; fills
+    ``rep.frame_counts``. Returns (IMU data, GT positions, GT orientations, unreadable cameras)."""
     counts: dict[str, int] = {}
     imu_full = pos_full = ori_full = None
     try:
@@ -769,7 +733,7 @@ def diagnose_sequence(
         rep.add("error", "unreadable", str(exc), stream="gt_ori")
     broken: set[int] = set()
     for k in range(1, len(seq.cameras) + 1):
-        if paths.get(f"cam{k}") is None:
+        if seq.paths.get(f"cam{k}") is None:
             continue
         try:
             counts[f"cam{k}"] = seq.matte_source(k).num_frames
@@ -777,9 +741,30 @@ def diagnose_sequence(
             rep.add("error", "unreadable", f"cam{k}: {exc} (truncated or corrupt video?)", stream=f"cam{k}")
             broken.add(k)
     rep.frame_counts = counts
+    return imu_full, pos_full, ori_full, broken
+
+
+def diagnose_sequence(
+    ds: TotalCapture,
+    subject: int,
+    sequence: str,
+    *,
+    sample_frames: int = 8,
+    check_mattes: bool = True,
+) -> SequenceReport:
+    """Run every per-sequence check on one sequence; never raises on bad data (it reports it)."""
+    rep = SequenceReport(int(subject), str(sequence).lower())
+    try:
+        seq = ds.open(subject, sequence)
+    except FormatError as exc:
+        rep.add("error", "missing_file", str(exc))
+        return rep
+    if not _check_files(rep, seq):
+        return rep
+    imu_full, pos_full, ori_full, broken = _read_streams(rep, seq)
     if imu_full is None or pos_full is None:
         return rep
-    n = min(counts.values())
+    n = min(rep.frame_counts.values())
     rep.num_frames = int(n)
     joints = pos_full[:n]
     joint_q = None if ori_full is None else ori_full[:n]
@@ -798,7 +783,7 @@ def diagnose_sequence(
         _gt_self_consistency(rep, joints, joint_q)
     if "units" not in rep.codes("error"):
         _check_orientations(rep, seq, imu, joints, joint_q)
-        if check_mattes and paths.get("mattes_dir") is not None:
+        if check_mattes and seq.paths.get("mattes_dir") is not None:
             _check_reprojection(rep, seq, joints, sample_frames, skip=broken)
     return rep
 
@@ -866,18 +851,25 @@ def format_report(report: DoctorReport, *, verbose: bool = False) -> str:
     if report.cameras:
         hs = ", ".join(f"{c['name']} z={c['center_mm'][2] / 1000:.2f}m" for c in report.cameras)
         lines.append(f"cameras ({len(report.cameras)}): {hs}")
-    head = f"{'seq':<16} {'status':<8} {'frames':>7} {'usable':>7} {'min/max count':>14} {'IMU-GT deg':>10} {'spread deg':>10} {'reproj':>7} {'stature':>8}"
+    cols = (("sequence", 16), ("status", 8), ("frames", 7), ("usable fr", 9), ("min/max fr", 11),
+            ("IMU-GT deg", 10), ("spread deg", 10), ("on-fg %", 7), ("stature mm", 10))  # fmt: skip
+    head = " ".join(f"{n:<{w}}" if i < 2 else f"{n:>{w}}" for i, (n, w) in enumerate(cols))
     lines += ["", head, "-" * len(head)]
     for s in report.sequences:
         c = s.frame_counts
-        mm = f"{min(c.values())}/{max(c.values())}" if c else "-"
         rp = s.metrics.get("reprojection_min")
-        lines.append(
-            f"{f'S{s.subject} {s.sequence}':<16} {s.status.upper():<8} {s.num_frames:>7} "
-            f"{(s.num_usable_frames if report.usable(s) else 0):>7} {mm:>14} {_fmt(s.metrics.get('ori_err_median')):>10} "
-            f"{_fmt(s.metrics.get('dir_spread_median')):>10} {(_fmt(100 * rp, 0) + '%') if rp is not None and math.isfinite(rp) else '-':>7} "
-            f"{_fmt(s.metrics.get('stature_mm'), 0):>8}"
+        vals = (
+            f"S{s.subject} {s.sequence}",
+            s.status.upper(),
+            s.num_frames,
+            s.num_usable_frames if report.usable(s) else 0,
+            f"{min(c.values())}/{max(c.values())}" if c else "-",
+            _fmt(s.metrics.get("ori_err_median")),
+            _fmt(s.metrics.get("dir_spread_median")),
+            _fmt(100 * rp, 0) if rp is not None and math.isfinite(rp) else "-",
+            _fmt(s.metrics.get("stature_mm"), 0),
         )
+        lines.append(" ".join(f"{v:<{w}}" if i < 2 else f"{v!s:>{w}}" for i, (v, (_, w)) in enumerate(zip(vals, cols))))
     if verbose:
         for s in report.sequences:
             per = s.metrics.get("ori_err_deg")
@@ -907,57 +899,50 @@ def format_report(report: DoctorReport, *, verbose: bool = False) -> str:
 
 
 # --- CLI ----------------------------------------------------------------------------------
-def _parse_pairs(text: str) -> list[tuple[int, str]]:
-    out = []
-    for item in text.split(","):
-        item = item.strip()
-        if not item:
-            continue
-        subj, _, seq = item.partition(":")
-        s = subj.strip().lower().lstrip("s")
-        if not s.isdigit() or not seq:
-            raise argparse.ArgumentTypeError(f"expected S<N>:<sequence>, got {item!r}")
-        out.append((int(s), seq.strip().lower()))
-    return out
+def _selected_pairs(root: Path, subjects: Any, sequences: Any) -> list[tuple[int, str]] | None:
+    """The (subject, sequence) pairs ``--subjects`` / ``--sequences`` select (None: all).
+
+    ``sequences`` holds names (every selected subject) and (subject, name) pairs (the older
+    ``S1:acting1`` form); a pair is kept as given, names are matched against the tree."""
+    if subjects is None and sequences is None:
+        return None
+    names = None if sequences is None else [q for q in sequences if isinstance(q, str)]
+    pairs = [tuple(q) for q in (sequences or ()) if not isinstance(q, str)]
+    if names or subjects is not None and not pairs:
+        try:
+            available = TotalCapture(root).sequences()
+        except FormatError:
+            available = []
+        for s, q in sorted({(int(s), str(q).lower()) for s, q in available}):
+            if (subjects is None or s in subjects) and (not names or q in names):
+                pairs.append((s, q))
+    return sorted(set(pairs))
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "root", metavar="ROOT", help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/)"
-    )
-    parser.add_argument(
-        "--manifest",
-        metavar="PATH",
-        default=None,
-        help=f"where to write the JSON manifest (default ROOT/{MANIFEST_NAME}; '-' for none)",
-    )
-    parser.add_argument(
-        "--sequences", type=_parse_pairs, default=None, metavar="S1:acting1,...", help="check only these sequences"
-    )
-    parser.add_argument(
-        "--sample-frames", type=int, default=8, help="frames per sequence for the reprojection check (default 8)"
-    )
-    parser.add_argument("--no-mattes", action="store_true", help="skip decoding mattes (no reprojection check)")
-    parser.add_argument(
-        "--exact-count", action="store_true", help="count video frames by demuxing, not from the container index"
-    )
-    parser.add_argument("--cameras", type=int, default=8, help="expected number of cameras (default 8)")
-    parser.add_argument("--strict", action="store_true", help="exit 1 on warnings too")
-    parser.add_argument("--json", action="store_true", help="print the manifest JSON instead of the table")
-    parser.add_argument(
-        "-v", "--verbose", action="store_true", help="per-sensor and per-camera detail, info-level findings"
-    )
+    """Arguments of ``deepfuse doctor``, defined in :mod:`deepfuse._cli_args` (argparse only, so
+    that ``--help`` imports nothing heavy)."""
+    from .._cli_args import configure_doctor
+
+    configure_doctor(parser)
+
+
+def _manifest_target(args: argparse.Namespace, root: Path) -> Path | None:
+    return None if args.manifest == "-" else Path(args.manifest) if args.manifest else root / MANIFEST_NAME
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
+    """Run ``deepfuse doctor`` from parsed arguments; returns the exit status.
+
+    The manifest goes where ``--manifest`` says (default ROOT/doctor_manifest.json) and nowhere
+    else: an unwritable target is an error (exit 2) that names it, after the table is printed."""
     root = Path(args.root)
     if not root.is_dir():
         print(f"deepfuse doctor: {root}: not a folder", file=sys.stderr)
         return 2
     report = diagnose(
         root,
-        sequences=args.sequences,
+        sequences=_selected_pairs(root, args.subjects, args.sequences),
         sample_frames=args.sample_frames,
         check_mattes=not args.no_mattes,
         exact_video_count=args.exact_count,
@@ -968,20 +953,16 @@ def run_cli(args: argparse.Namespace) -> int:
         print(json.dumps(report.to_dict(), indent=2, default=_jsonable))
     else:
         print(format_report(report, verbose=args.verbose))
-    if args.manifest != "-":
-        target = Path(args.manifest) if args.manifest else root / MANIFEST_NAME
+    target = _manifest_target(args, root)
+    if target is not None:
         try:
             write_manifest(report, target)
-            if not args.json:
-                print(f"manifest: {target}")
         except OSError as exc:
-            fallback = Path.cwd() / MANIFEST_NAME
-            if args.manifest is None and target != fallback:
-                write_manifest(report, fallback)
-                print(f"manifest: {fallback} ({target} not writable: {exc})", file=sys.stderr)
-            else:
-                print(f"deepfuse doctor: cannot write manifest {target}: {exc}", file=sys.stderr)
-                return 2
+            hint = "; pass --manifest PATH to write it elsewhere, or --manifest - for none" if not args.manifest else ""
+            print(f"deepfuse doctor: cannot write the manifest {target}: {exc.strerror or exc}{hint}", file=sys.stderr)
+            return 2
+        if not args.json:
+            print(f"manifest: {target}")
     if report.count("error") or (args.strict and report.count("warning")):
         return 1
     return 0

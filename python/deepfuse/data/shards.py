@@ -4,7 +4,7 @@ Layout of an output folder::
 
     OUT/manifest.json            the only index: config + one entry per *complete* shard
     OUT/S1_acting1_0000.h5       one HDF5 file per sequence part (frames_per_shard frames)
-    OUT/.S1_acting1_0001.h5.tmp-host-pid   a shard being written (never listed, never read)
+    OUT/.S1_acting1_0001.h5.tmp-host-pid-xxxx   a shard being written (never listed, never read)
 
 A shard is an HDF5 file with one row per frame (``n`` frames, ``K`` cameras, grid ``R``^3):
 
@@ -38,21 +38,21 @@ conversions of the same data give the same checksum whatever the HDF5 library wr
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
-import socket
 import time
 import zlib
 from collections import OrderedDict
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..errors import ArgumentError, FormatError
+from .._atomic import atomic_write_json, file_lock, fsync_dir, is_disk_full, temp_name
+from ..errors import ArgumentError, DeepfuseError, FormatError
 from ..geometry import Camera, VoxelGrid
 
 __all__ = [
@@ -66,16 +66,14 @@ __all__ = [
     "read_shard_attrs",
     "read_manifest",
     "update_manifest",
-    "atomic_write_json",
-    "temp_path",
     "canonical_json",
+    "ShardWriteError",
 ]
 
 FORMAT_NAME = "deepfuse-shards"
 FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 SHARD_SUFFIX = ".h5"
-_TMP_MARK = ".tmp-"
 #: rows of the MCV read at a time when checksumming
 _HASH_BLOCK = 64
 
@@ -85,53 +83,23 @@ def canonical_json(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=True)
 
 
-def temp_path(final: Path) -> Path:
-    """The hidden temporary name a shard (or manifest) is written under before its rename."""
-    return final.with_name(f".{final.name}{_TMP_MARK}{socket.gethostname()}-{os.getpid()}")
+class ShardWriteError(DeepfuseError, OSError):
+    """A shard or the manifest could not be written (disk full, read-only folder, ...). The
+    message names the file; ``errno`` is the operating system's."""
 
 
-def temp_paths_of(final: Path) -> list[Path]:
-    """Existing temporaries of ``final`` left by any process (for cleanup)."""
-    d = final.parent
-    if not d.is_dir():
-        return []
-    prefix = f".{final.name}{_TMP_MARK}"
-    return [d / e.name for e in os.scandir(d) if e.name.startswith(prefix)]
-
-
-def _fsync_dir(d: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(d, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def _fsync_file(p: Path) -> None:
-    fd = os.open(p, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
-    """Write JSON to a temporary file, fsync it, rename it over ``path``."""
-    path = Path(path)
-    tmp = temp_path(path)
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(obj, f, indent=1, sort_keys=True)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
-    _fsync_dir(path.parent)
+def write_error(path: Path, exc: BaseException, what: str = "cannot write") -> ShardWriteError:
+    """A :class:`ShardWriteError` naming ``path`` that says plainly when the disk is full."""
+    code = getattr(exc, "errno", None)
+    if is_disk_full(exc):
+        reason = "no space left on the device (disk full, quota or file size limit reached)"
+        code = code or errno.ENOSPC
+    else:
+        reason = getattr(exc, "strerror", None) or f"{type(exc).__name__}: {exc}"
+    err = ShardWriteError(f"{path}: {what}: {reason}")
+    err.errno = code
+    err.filename = str(path)
+    return err
 
 
 # --- manifest -----------------------------------------------------------------------------
@@ -157,32 +125,25 @@ def read_manifest(folder: str | os.PathLike) -> dict | None:
     return m
 
 
-@contextlib.contextmanager
-def _locked(folder: Path) -> Iterator[None]:
-    """An exclusive advisory lock on ``folder/.manifest.lock`` (several array jobs may share OUT)."""
-    lock = folder / ".manifest.lock"
-    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        try:
-            import fcntl
-
-            fcntl.flock(fd, fcntl.LOCK_EX)
-        except (ImportError, OSError):  # pragma: no cover - no flock (Windows, some NFS)
-            pass
-        yield
-    finally:
-        os.close(fd)
+#: lock file of the manifest's read-modify-write (several processes may share OUT)
+MANIFEST_LOCK = ".manifest.lock"
 
 
 def update_manifest(folder: str | os.PathLike, update: Any) -> dict:
-    """Read-modify-write the manifest under a lock: ``update(manifest_or_None) -> manifest``.
-    The new manifest is written atomically and returned."""
+    """Read-modify-write the manifest under an exclusive lock on ``folder/.manifest.lock``:
+    ``update(manifest_or_None) -> manifest``. The new manifest is written atomically and
+    durably and returned. ShardWriteError naming the file if it cannot be written."""
     folder = Path(folder)
-    with _locked(folder):
-        m = read_manifest(folder)
-        m = update(m)
-        m["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-        atomic_write_json(folder / MANIFEST_NAME, m)
+    target = folder / MANIFEST_NAME
+    try:
+        with file_lock(folder / MANIFEST_LOCK):
+            m = update(read_manifest(folder))
+            m["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+            atomic_write_json(target, m, indent=1, sort_keys=True)
+    except DeepfuseError:
+        raise
+    except OSError as exc:
+        raise write_error(target, exc) from exc
     return m
 
 
@@ -222,8 +183,11 @@ class ShardWriter:
     without :meth:`commit` (an exception, Ctrl-C) deletes the temporary file.
 
     final : the shard's path; n : frames; k : cameras; resolution : grid R (a multiple of 8);
-    attrs : JSON-serialisable attributes; compression : ``"gzip"`` (level ``compression_level``),
-    ``"lzf"`` or ``"none"`` (applies to the MCV).
+    attrs : JSON-serialisable attributes; compression : ``"gzip"`` (level ``compression_level``
+    in 0..9), ``"lzf"`` or ``"none"`` (applies to the MCV).
+
+    A failing write (disk full, read-only folder) raises :class:`ShardWriteError` naming the
+    final file; the temporary file is removed and nothing appears under the final name.
     """
 
     def __init__(
@@ -238,54 +202,53 @@ class ShardWriter:
         compression: str = "gzip",
         compression_level: int = 1,
     ) -> None:
-        import h5py
-
         if resolution % 8:
             raise ArgumentError(f"resolution: must be a multiple of 8 for bit packing, got {resolution}")
         self.final = Path(final)
-        self.tmp = temp_path(self.final)
+        self.tmp = temp_name(self.final)
         self.n, self.k, self.r = int(n), int(k), int(resolution)
         self.attrs = dict(attrs)
         self.specs = _array_specs(self.n, self.k, self.r, with_joint_quats)
         self._row = 0
+        self._committed = False
         self._hash = {name: hashlib.sha256() for name in self.specs}
-        comp: dict[str, Any] = {}
-        if compression == "gzip":
-            comp = {"compression": "gzip", "compression_opts": int(compression_level)}
-        elif compression == "lzf":
-            comp = {"compression": "lzf"}
-        elif compression != "none":
-            raise ArgumentError(f"compression: expected 'gzip', 'lzf' or 'none', got {compression!r}")
+        comp = _compression_options(compression, compression_level)
+        self._f: Any = None
+        self._ds: dict[str, Any] = {}
+        try:
+            self._create(comp)
+        except BaseException as exc:
+            self.abort()
+            if isinstance(exc, OSError):
+                raise write_error(self.final, exc, "cannot create shard") from exc
+            raise
+
+    def _create(self, comp: dict[str, Any]) -> None:
+        import h5py
+
         self.tmp.parent.mkdir(parents=True, exist_ok=True)
         self._f = h5py.File(self.tmp, "w", track_order=True)
-        self._ds = {}
-        try:
-            for name, (shape, dt) in self.specs.items():
-                if name == "mcv_packed":
-                    chunks = (1,) + shape[1:] if self.n else None
-                    self._ds[name] = self._f.create_dataset(
-                        name, shape=shape, dtype=dt, chunks=chunks, **(comp if self.n else {})
-                    )
-                else:
-                    self._ds[name] = self._f.create_dataset(name, shape=shape, dtype=dt)
-        except BaseException:
-            self.abort()
-            raise
+        for name, (shape, dt) in self.specs.items():
+            if name == "mcv_packed":
+                chunks = (1,) + shape[1:] if self.n else None
+                self._ds[name] = self._f.create_dataset(
+                    name, shape=shape, dtype=dt, chunks=chunks, **(comp if self.n else {})
+                )
+            else:
+                self._ds[name] = self._f.create_dataset(name, shape=shape, dtype=dt)
 
     def __enter__(self) -> ShardWriter:
         return self
 
     def __exit__(self, exc_type: Any, *exc: Any) -> None:
-        if self._f is not None or self.tmp.exists():
-            if not getattr(self, "_committed", False):
-                self.abort()
+        if not self._committed:
+            self.abort()
 
     @property
     def rows_written(self) -> int:
         return self._row
 
-    def write(self, **arrays: np.ndarray) -> None:
-        """Write the next block of rows: every array of the shard, all with the same row count."""
+    def _check_block(self, arrays: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], int]:
         if set(arrays) != set(self.specs):
             missing = sorted(set(self.specs) - set(arrays))
             extra = sorted(set(arrays) - set(self.specs))
@@ -304,36 +267,91 @@ class ShardWriter:
         assert b is not None
         if self._row + b > self.n:
             raise ArgumentError(f"ShardWriter.write: {self._row + b} rows exceed the shard's {self.n}")
+        return conv, b
+
+    def write(self, **arrays: np.ndarray) -> None:
+        """Write the next block of rows: every array of the shard, all with the same row count."""
+        if self._f is None:
+            raise ArgumentError(f"ShardWriter.write: {self.final} is already committed or aborted")
+        conv, b = self._check_block(arrays)
+        try:
+            for name, a in conv.items():
+                self._ds[name][self._row : self._row + b] = a
+        except OSError as exc:
+            self.abort()
+            raise write_error(self.final, exc) from exc
         for name, a in conv.items():
-            self._ds[name][self._row : self._row + b] = a
             self._hash[name].update(a.tobytes())
         self._row += b
 
     def commit(self) -> tuple[str, int]:
-        """Finish: write attributes, close, fsync, rename into place. Returns (sha256, bytes)."""
+        """Finish: write attributes, close, fsync, rename into place. Returns (sha256, bytes).
+
+        The HDF5 file is closed exactly once, even when closing fails (closing a handle whose
+        close raised crashes the HDF5 library), and a failure removes the temporary file."""
         if self._row != self.n:
             raise ArgumentError(f"ShardWriter.commit: {self._row} of {self.n} rows written")
+        if self._f is None:
+            raise ArgumentError(f"ShardWriter.commit: {self.final} is already committed or aborted")
         digests = {name: (dt.str, shape, self._hash[name].digest()) for name, (shape, dt) in self.specs.items()}
         sha = _combine(digests, self.attrs)
-        for key, val in self.attrs.items():
-            self._f.attrs[key] = canonical_json(val)
-        self._f.attrs["sha256"] = canonical_json(sha)
-        self._f.close()
-        self._f = None
-        _fsync_file(self.tmp)
-        os.replace(self.tmp, self.final)
-        _fsync_dir(self.final.parent)
+        f, self._f = self._f, None
+        self._ds = {}
+        try:
+            try:
+                for key, val in self.attrs.items():
+                    f.attrs[key] = canonical_json(val)
+                f.attrs["sha256"] = canonical_json(sha)
+            finally:
+                f.close()  # once: h5py must never see this handle again
+            _fsync(self.tmp)
+            os.replace(self.tmp, self.final)
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                self.tmp.unlink()
+            raise write_error(self.final, exc) from exc
+        except BaseException:
+            with contextlib.suppress(OSError):
+                self.tmp.unlink()
+            raise
+        fsync_dir(self.final.parent)
         self._committed = True
         return sha, self.final.stat().st_size
 
     def abort(self) -> None:
-        """Close and delete the temporary file (idempotent)."""
+        """Close and delete the temporary file (idempotent; never closes a handle twice)."""
         f, self._f = self._f, None
+        self._ds = {}
         if f is not None:
             with contextlib.suppress(Exception):
                 f.close()
         with contextlib.suppress(OSError):
             self.tmp.unlink()
+
+
+def _compression_options(compression: str, level: Any) -> dict[str, Any]:
+    """h5py dataset options of a compression choice (ArgumentError for a bad one)."""
+    if compression == "gzip":
+        try:
+            lv = int(level)
+        except (TypeError, ValueError):
+            lv = -1
+        if not 0 <= lv <= 9 or lv != level:
+            raise ArgumentError(f"compression_level: gzip levels are 0..9, got {level!r}")
+        return {"compression": "gzip", "compression_opts": lv}
+    if compression == "lzf":
+        return {"compression": "lzf"}
+    if compression != "none":
+        raise ArgumentError(f"compression: expected 'gzip', 'lzf' or 'none', got {compression!r}")
+    return {}
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 # --- reading ------------------------------------------------------------------------------

@@ -26,7 +26,6 @@ import math
 import os
 import time
 from collections.abc import Iterable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -181,50 +180,23 @@ def _partial(cameras: list[Camera], joints: np.ndarray) -> np.ndarray:
     return out.sum(axis=-1).T.astype(np.int16)
 
 
-def _run_job(args: dict) -> dict:
-    """Generate and write one sequence. Runs in a worker process or in-process."""
-    job: SequenceJob = args["job"]
-    out = Path(args["out_dir"])
-    seed = args["seed"]
-    cams = [Camera.from_dict(d) for d in args["cameras"]]
-    subject = _body.make_subjects(seed, [job.subject])[job.subject]
-    progress = args.get("progress_cb")
-    ss = _seq_seed(seed, job.subject, job.sequence)
-    s_motion, s_imu, s_render, s_counts = (np.random.default_rng(x) for x in ss.spawn(4))
-    times = {"motion": 0.0, "imu": 0.0, "render": 0.0, "encode": 0.0, "text": 0.0}
-
-    # per-stream frame counts: aligned at the start, a few frames apart (like the real data)
-    n = job.frames
-    if args["frame_mismatch"]:
-        extra = {
-            "vicon": int(s_counts.integers(0, 3)),
-            "imu": int(s_counts.integers(0, 4)),
-            "mattes": int(s_counts.integers(0, 3)),
-        }
+def _stream_counts(job: SequenceJob, frame_mismatch: bool, rng: np.random.Generator) -> dict[str, int]:
+    """Per-stream frame counts: aligned at the start, a few frames apart (like the real data)."""
+    if frame_mismatch:
+        extra = {"vicon": int(rng.integers(0, 3)), "imu": int(rng.integers(0, 4)), "mattes": int(rng.integers(0, 3))}
     else:
         extra = {"vicon": 0, "imu": 0, "mattes": 0}
-    counts = {k: n + v for k, v in extra.items()}
-    n_total = max(counts.values())
+    return {k: job.frames + v for k, v in extra.items()}
 
-    t0 = time.perf_counter()
-    mot = _motion.generate_motion(subject, job.sequence, n_total, s_motion)
-    pos, rot = mot.positions, mot.rotations
-    q_joint = make_continuous(matrix_to_quat(rot), axis=0)
-    times["motion"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    calib = _session_calibration(seed, job.subject, job.sequence)
-    noise = _imus.ImuNoise(**args["imu_noise"]) if args["imu_noise"] is not None else _imus.ImuNoise.none()
-    imu = _imus.simulate_imus(subject, pos, rot, calib, s_imu, noise)
-    times["imu"] = time.perf_counter() - t0
-
-    # text files
-    t0 = time.perf_counter()
+def _write_text_files(out: Path, job: SequenceJob, imu: Any, calib: Any, pos: np.ndarray, q_joint: np.ndarray,
+                      counts: dict[str, int], aux_fields: bool) -> None:  # fmt: skip
+    """The IMU (.sensors, calibration) and Vicon ground-truth text files of one sequence."""
     sl, sv = f"s{job.subject}", f"S{job.subject}"
     imu_dir = out / "imu" / sl
     ni = counts["imu"]
     _w.write_sensors(imu_dir / f"{sl}_{job.sequence}_Xsens.sensors", imu.q_imu[:ni], imu.acc[:ni])
-    if args["aux_fields"]:
+    if aux_fields:
         _w.write_sensors(
             imu_dir / f"{sl}_{job.sequence}_Xsens_AuxFields.sensors", imu.q_imu[:ni], imu.acc[:ni], imu.gyro[:ni]
         )
@@ -234,37 +206,47 @@ def _run_job(args: dict) -> dict:
     nv = counts["vicon"]
     _w.write_gt_positions(vdir / "gt_skel_gbl_pos.txt", pos[:nv])
     _w.write_gt_orientations(vdir / "gt_skel_gbl_ori.txt", q_joint[:nv])
-    times["text"] = time.perf_counter() - t0
 
-    # mattes
-    nm = counts["mattes"]
-    mnoise = _render.MatteNoise(**args["matte_noise"]) if args["matte_noise"] is not None else _render.MatteNoise.none()
-    renderer = _render.MatteRenderer(cams, s_render, mnoise, args["render_scale"])
-    a, b, r = _body.capsules(subject, pos[:nm], rot[:nm])
-    mdir = out / "mattes" / sv / job.sequence
-    stem = f"TC_{sv}_{job.sequence}"
+
+def _matte_writers(args: dict, cams: list[Camera], job: SequenceJob) -> list[Any]:
+    mdir = Path(args["out_dir"]) / "mattes" / f"S{job.subject}" / job.sequence
+    stem = f"TC_S{job.subject}_{job.sequence}"
     w, h = cams[0].image_size
-    writers = []
+    writers: list[Any] = []
     try:
         for k in range(len(cams)):
             if args["matte_format"] == "png":
                 writers.append(_w.MattePngWriter(mdir / f"{stem}_cam{k + 1}"))
             else:
-                writers.append(
-                    _w.MatteVideoWriter(
-                        mdir / f"{stem}_cam{k + 1}.mp4",
-                        w,
-                        h,
-                        _motion.FPS,
-                        args["codec"],
-                        args["pix_fmt"],
-                        args["crf"],
-                        args["preset"],
-                    )
-                )
+                writers.append(_w.MatteVideoWriter(mdir / f"{stem}_cam{k + 1}.mp4", w, h, _motion.FPS, args["codec"],
+                                                   args["pix_fmt"], args["crf"], args["preset"]))  # fmt: skip
+    except BaseException:
+        _abort_all(writers)
+        raise
+    return writers
+
+
+def _abort_all(writers: list[Any]) -> None:
+    for wr in writers:
+        try:
+            wr.abort()
+        except Exception:
+            pass
+
+
+def _write_mattes(args: dict, cams: list[Camera], job: SequenceJob, capsules: tuple, num: int,
+                  rng: np.random.Generator, times: dict, emit: Any) -> None:  # fmt: skip
+    """Render and encode ``num`` frames of mattes for every camera, ``args["chunk"]`` at a time;
+    emits ("progress", frames) per chunk (frames beyond ``job.frames`` are not counted)."""
+    mnoise = _render.MatteNoise(**args["matte_noise"]) if args["matte_noise"] is not None else _render.MatteNoise.none()
+    renderer = _render.MatteRenderer(cams, rng, mnoise, args["render_scale"])
+    a, b, r = capsules
+    n = job.frames
+    writers = _matte_writers(args, cams, job)
+    try:
         chunk = max(1, int(args["chunk"]))
-        for s in range(0, nm, chunk):
-            e = min(s + chunk, nm)
+        for s in range(0, num, chunk):
+            e = min(s + chunk, num)
             t0 = time.perf_counter()
             mattes = renderer.render(a[s:e], b[s:e], r, frame0=s)
             times["render"] += time.perf_counter() - t0
@@ -273,25 +255,24 @@ def _run_job(args: dict) -> dict:
                 for k, wr in enumerate(writers):
                     wr.write(mattes[fi, k])
             times["encode"] += time.perf_counter() - t0
-            if progress is not None and min(e, n) > min(s, n):
-                progress(min(e, n) - min(s, n))
+            if min(e, n) > min(s, n):
+                emit("progress", min(e, n) - min(s, n))
         t0 = time.perf_counter()
         for wr in writers:
             wr.close()
         times["encode"] += time.perf_counter() - t0
     except BaseException:
-        for wr in writers:
-            try:
-                wr.abort()
-            except Exception:
-                pass
+        _abort_all(writers)
         raise
 
-    # truth sidecar
-    t0 = time.perf_counter()
+
+def _write_truth(args: dict, job: SequenceJob, cams: list[Camera], subject: Any, mot: Any, q_joint: np.ndarray,
+                 imu: Any, calib: Any, counts: dict[str, int]) -> np.ndarray:  # fmt: skip
+    """The generator-truth sidecar ``_synth_truth/S{N}/{seq}.npz``; returns the per-frame partial flags."""
+    pos = mot.positions
     joints_out = _partial(cams, pos)
     partial = joints_out.sum(axis=1) > 0
-    tdir = out / TRUTH_DIR / sv
+    tdir = Path(args["out_dir"]) / TRUTH_DIR / f"S{job.subject}"
     tdir.mkdir(parents=True, exist_ok=True)
     tmp = tdir / f".{job.sequence}.tmp.npz"
     np.savez_compressed(
@@ -315,15 +296,53 @@ def _run_job(args: dict) -> dict:
         fps=np.array(_motion.FPS),
     )
     os.replace(tmp, tdir / f"{job.sequence}.npz")
+    return partial
+
+
+def _run_job(args: dict, emit: Any = None) -> dict:
+    """Generate and write one sequence (``args``: the common settings plus ``job``). Runs in a
+    worker process or in-process; ``emit("progress", frames)`` reports rendered frames."""
+    emit = emit if emit is not None else (lambda kind, payload: None)
+    job: SequenceJob = args["job"]
+    out = Path(args["out_dir"])
+    seed = args["seed"]
+    cams = [Camera.from_dict(d) for d in args["cameras"]]
+    subject = _body.make_subjects(seed, [job.subject])[job.subject]
+    ss = _seq_seed(seed, job.subject, job.sequence)
+    s_motion, s_imu, s_render, s_counts = (np.random.default_rng(x) for x in ss.spawn(4))
+    times = {"motion": 0.0, "imu": 0.0, "render": 0.0, "encode": 0.0, "text": 0.0}
+    counts = _stream_counts(job, args["frame_mismatch"], s_counts)
+
+    t0 = time.perf_counter()
+    mot = _motion.generate_motion(subject, job.sequence, max(counts.values()), s_motion)
+    pos, rot = mot.positions, mot.rotations
+    q_joint = make_continuous(matrix_to_quat(rot), axis=0)
+    times["motion"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    calib = _session_calibration(seed, job.subject, job.sequence)
+    noise = _imus.ImuNoise(**args["imu_noise"]) if args["imu_noise"] is not None else _imus.ImuNoise.none()
+    imu = _imus.simulate_imus(subject, pos, rot, calib, s_imu, noise)
+    times["imu"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    _write_text_files(out, job, imu, calib, pos, q_joint, counts, args["aux_fields"])
+    times["text"] = time.perf_counter() - t0
+
+    nm = counts["mattes"]
+    _write_mattes(args, cams, job, _body.capsules(subject, pos[:nm], rot[:nm]), nm, s_render, times, emit)
+
+    t0 = time.perf_counter()
+    partial = _write_truth(args, job, cams, subject, mot, q_joint, imu, calib, counts)
     times["text"] += time.perf_counter() - t0
     return {
         "subject": job.subject,
         "sequence": job.sequence,
         "split": job.split,
         "kind": mot.kind,
-        "frames": n,
+        "frames": job.frames,
         "num_frames": counts,
-        "partial_fraction": round(float(partial[:n].mean()), 4),
+        "partial_fraction": round(float(partial[: job.frames].mean()), 4),
         "times": times,
         "images": nm * len(cams),
     }
@@ -403,12 +422,7 @@ def generate(
     cams_full = _studio.make_cameras(seed)
     cams = [c.scaled(rs) for c in cams_full]
     _w.write_calibration(out / "calibration.cal", cams)
-    if matte_format == "mp4":
-        codec, pix_fmt = _w.choose_codec()
-    else:
-        codec, pix_fmt = "png", "gray"
-    subj = _body.make_subjects(seed, sorted({j.subject for j in jobs}))
-
+    codec, pix_fmt = _w.choose_codec() if matte_format == "mp4" else ("png", "gray")
     common = {
         "out_dir": str(out),
         "seed": int(seed),
@@ -425,36 +439,61 @@ def generate(
         "matte_noise": matte_noise.to_dict() if matte_noise is not None else None,
         "imu_noise": imu_noise.to_dict() if imu_noise is not None else None,
     }
-    total_frames = sum(j.frames for j in jobs)
+    nworkers = (os.cpu_count() or 1) if workers is None else int(workers)
+    nworkers = max(1, min(nworkers, len(jobs)))
+    results = _run_jobs([dict(common, job=job) for job in jobs], nworkers, progress)
+    info = _generation_info(common, seed, rs, cams, cams_full, jobs, results)
+    _w.atomic_write_text(out / TRUTH_DIR / "generation.json", json.dumps(info, indent=1, sort_keys=True) + "\n")
+
+    seconds = time.perf_counter() - t_start
+    times = {k: sum(r["times"][k] for r in results) for k in ("motion", "imu", "render", "encode", "text")}
+    frames_done = sum(r["num_frames"]["mattes"] for r in results)
+    return {
+        "out_dir": str(out),
+        "sequences": results,
+        "frames": frames_done,
+        "images": sum(r["images"] for r in results),
+        "seconds": seconds,
+        "frames_per_s": frames_done / seconds if seconds > 0 else float("inf"),
+        "workers": nworkers,
+        "times": times,
+        "codec": codec,
+    }
+
+
+def _run_jobs(tasks: list[dict], workers: int, progress: bool) -> list[dict]:
+    """Run the sequence jobs (in this process or ``workers`` spawned ones); results in job order."""
+    from .._pool import run_tasks
+
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=total_frames, unit="frame", desc="deepfuse synth", dynamic_ncols=True)
-    nworkers = (os.cpu_count() or 1) if workers is None else int(workers)
-    nworkers = max(1, min(nworkers, len(jobs)))
-    results: list[dict] = []
-    try:
-        if nworkers == 1:
-            for job in jobs:
-                a = dict(common, job=job, progress_cb=(bar.update if bar is not None else None))
-                results.append(_run_job(a))
-        else:
-            import multiprocessing as mp
+        bar = tqdm(total=sum(t["job"].frames for t in tasks), unit="frame", desc="deepfuse synth", dynamic_ncols=True)
+    results: dict[int, dict] = {}
+    order = {id(t): i for i, t in enumerate(tasks)}
 
-            ctx = mp.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=nworkers, mp_context=ctx) as ex:
-                futs = [ex.submit(_run_job, dict(common, job=job)) for job in jobs]
-                for fut in futs:
-                    res = fut.result()
-                    results.append(res)
-                    if bar is not None:
-                        bar.update(res["frames"])
+    def on_event(task: dict, kind: str, payload: Any) -> None:
+        if kind == "progress" and bar is not None:
+            bar.update(int(payload))
+
+    def on_result(task: dict, res: dict) -> None:
+        results[order[id(task)]] = res
+
+    try:
+        run_tasks(_run_job, tasks, workers=workers, on_event=on_event, on_result=on_result)
     finally:
         if bar is not None:
             bar.close()
+    return [results[i] for i in range(len(tasks))]
 
-    info = {
+
+def _generation_info(common: dict, seed: int, rs: float, cams: list[Camera], cams_full: list[Camera],
+                     jobs: list[SequenceJob], results: list[dict]) -> dict:  # fmt: skip
+    """The content of ``_synth_truth/generation.json`` (no timings: identical for a seed)."""
+    subj = _body.make_subjects(seed, sorted({j.subject for j in jobs}))
+    mp4 = common["matte_format"] == "mp4"
+    return {
         "generator": "deepfuse.synth",
         "version": GENERATOR_VERSION,
         "seed": int(seed),
@@ -462,11 +501,11 @@ def generate(
         "render_scale": rs,
         "image_size": list(cams[0].image_size),
         "full_image_size": list(cams_full[0].image_size),
-        "matte_format": matte_format,
-        "codec": codec,
-        "pix_fmt": pix_fmt,
-        "crf": int(crf) if matte_format == "mp4" else None,
-        "frame_mismatch": bool(frame_mismatch),
+        "matte_format": common["matte_format"],
+        "codec": common["codec"],
+        "pix_fmt": common["pix_fmt"],
+        "crf": common["crf"] if mp4 else None,
+        "frame_mismatch": common["frame_mismatch"],
         "world": "Vicon files: y up, inches (positions), metres (camera t); truth npz: canonical z up, mm",
         "split": {
             "train_sequences": list(TRAIN_SEQUENCES),
@@ -480,21 +519,4 @@ def generate(
         "cameras_full_resolution": _camera_table_json(cams_full),
         "matte_noise": common["matte_noise"],
         "imu_noise": common["imu_noise"],
-    }
-    _w.atomic_write_text(out / TRUTH_DIR / "generation.json", json.dumps(info, indent=1, sort_keys=True) + "\n")
-
-    seconds = time.perf_counter() - t_start
-    times = {k: sum(r["times"][k] for r in results) for k in ("motion", "imu", "render", "encode", "text")}
-    images = sum(r["images"] for r in results)
-    frames_done = sum(r["num_frames"]["mattes"] for r in results)
-    return {
-        "out_dir": str(out),
-        "sequences": results,
-        "frames": frames_done,
-        "images": images,
-        "seconds": seconds,
-        "frames_per_s": frames_done / seconds if seconds > 0 else float("inf"),
-        "workers": nworkers,
-        "times": times,
-        "codec": codec,
     }

@@ -1,0 +1,350 @@
+"""The arguments of every ``deepfuse`` subcommand, in one light module (argparse only).
+
+:mod:`deepfuse.cli` builds its parsers from here, so ``deepfuse <command> --help`` and argument
+errors never import numpy-heavy or torch modules. One grammar for every command:
+
+* lists are comma-separated: ``--subjects 1,2,3`` (``S1,S2`` also accepted), ``--sequences
+  walking2,acting3``, ``--cameras 1,3,5`` (each camera at most once);
+* the grid centre is ``--center`` (``--grid-centre`` / ``--grid-center`` are hidden aliases);
+* every command takes ``--log-level`` (added by :mod:`deepfuse.cli`);
+* numbers are checked when parsed (``--batch-size 0``, ``--compression-level 99`` are usage
+  errors, exit status 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "LOG_LEVELS",
+    "configure_synth",
+    "configure_doctor",
+    "configure_convert",
+    "configure_train",
+    "configure_evaluate",
+    "configure_demo",
+    "subject_number",
+    "sequence_name",
+]
+
+LOG_LEVELS = ("debug", "info", "warning", "error")
+CENTER_MODES = ("hull", "gt", "gt_bbox")
+EVAL_CENTER_MODES = ("hull", "gt", "gt_bbox", "previous")
+
+
+# --- value types ----------------------------------------------------------------------------
+def subject_number(text: str) -> int:
+    """``"1"`` or ``"S1"`` -> 1 (subjects are numbered from 1)."""
+    s = str(text).strip().lower().removeprefix("s")
+    if not s.isdigit() or int(s) < 1:
+        raise argparse.ArgumentTypeError(f"expected subject numbers like 1,2 or S1,S2, got {text!r}")
+    return int(s)
+
+
+def sequence_name(text: str) -> str:
+    """A sequence name, lower-cased (no path separators or spaces)."""
+    s = str(text).strip().lower()
+    if not s or any(c in s for c in "/\\ \t:="):
+        raise argparse.ArgumentTypeError(f"expected a sequence name like walking2, got {text!r}")
+    return s
+
+
+def _camera_number(text: str) -> int:
+    s = str(text).strip()
+    if not s.isdigit() or int(s) < 1:
+        raise argparse.ArgumentTypeError(f"expected 1-based camera numbers like 1,3,5, got {text!r}")
+    return int(s)
+
+
+def _center_mode(choices: tuple[str, ...]) -> Callable[[str], str]:
+    def parse(text: str) -> str:
+        s = str(text).strip().lower().replace("-", "_")
+        if s not in choices:
+            raise argparse.ArgumentTypeError(f"expected one of {', '.join(choices)}, got {text!r}")
+        return s
+
+    parse.__name__ = "centre mode"
+    return parse
+
+
+def _int_at_least(low: int, high: int | None = None) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if v < low or (high is not None and v > high):
+            want = f"{low}..{high}" if high is not None else f">= {low}"
+            raise argparse.ArgumentTypeError(f"expected an integer {want}, got {v}")
+        return v
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
+
+
+def _float_or_none(text: str) -> float | None:
+    if str(text).strip().lower() == "none":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'none', got {text!r}") from None
+
+
+def _shard_spec(text: str) -> tuple[int, int]:
+    a, sep, b = str(text).partition("/")
+    if not sep or not a.strip().isdigit() or not b.strip().isdigit() or not 0 <= int(a) < int(b):
+        raise argparse.ArgumentTypeError(f"expected I/N with 0 <= I < N (e.g. 0/4), got {text!r}")
+    return int(a), int(b)
+
+
+def _camera_subset(text: str) -> str:
+    """``NAME=1,2,3``: a named camera subset of ``deepfuse evaluate`` (kept as text)."""
+    name, sep, cams = str(text).partition("=")
+    items = [c.strip() for c in cams.split(",") if c.strip()]
+    if not sep or not name.strip() or not items:
+        raise argparse.ArgumentTypeError(f"expected NAME=1,2,3 (a name and at least one camera), got {text!r}")
+    nums = [_camera_number(c) for c in items]
+    if len(set(nums)) != len(nums):
+        raise argparse.ArgumentTypeError(f"a camera is listed twice in {text!r}")
+    return f"{name.strip()}={','.join(map(str, nums))}"
+
+
+class _ListAction(argparse.Action):
+    """A comma-separated list option; with ``nargs="+"`` the old space-separated form is still
+    read (with a deprecation note). ``as_text`` stores the normalised list as ``"a,b"``."""
+
+    def __init__(self, option_strings: list[str], dest: str, *, item: Callable[[str], Any] = str,
+                 as_text: bool = False, unique: bool = False, **kw: Any) -> None:  # fmt: skip
+        super().__init__(option_strings, dest, **kw)
+        self.item, self.as_text, self.unique = item, as_text, unique
+
+    def __call__(self, parser: argparse.ArgumentParser, ns: argparse.Namespace, values: Any, opt: Any = None) -> None:
+        tokens = values if isinstance(values, list) else [values]
+        if len(tokens) > 1:
+            print(
+                f"{parser.prog}: note: space-separated {opt} values are deprecated; write {opt} {','.join(tokens)}",
+                file=sys.stderr,
+            )
+        items = []
+        for tok in tokens:
+            for part in str(tok).split(","):
+                if part.strip():
+                    try:
+                        items.append(self.item(part.strip()))
+                    except argparse.ArgumentTypeError as exc:
+                        parser.error(f"argument {opt}: {exc}")
+        if not items:
+            parser.error(f"argument {opt}: expected a comma-separated list, got {' '.join(tokens)!r}")
+        if self.unique and len(set(items)) != len(items):
+            dup = next(v for v in items if items.count(v) > 1)
+            parser.error(f"argument {opt}: {dup} is listed twice")
+        setattr(ns, self.dest, ",".join(map(str, items)) if self.as_text else items)
+
+
+def _doctor_sequence(text: str) -> Any:
+    """A sequence name, or the older ``S1:acting1`` pair form (one subject's sequence)."""
+    if ":" in text:
+        subj, _, seq = text.partition(":")
+        return subject_number(subj), sequence_name(seq)
+    return sequence_name(text)
+
+
+# --- subcommands ----------------------------------------------------------------------------
+def configure_synth(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``deepfuse synth``."""
+    p.add_argument("out", metavar="OUT", help="output folder (created)")
+    p.add_argument("--subjects", action=_ListAction, item=subject_number, unique=True, nargs="+",
+                   default=[1, 2, 3, 4, 5], metavar="1,2,...", help="subject numbers (default 1,2,3,4,5)")  # fmt: skip
+    p.add_argument("--sequences", action=_ListAction, item=sequence_name, nargs="+", default=None,
+                   metavar="NAME,...", help="sequence names for every subject (e.g. walking1,acting3), or one "
+                   "preset: demo (default), full, train, test")  # fmt: skip
+    p.add_argument("--frames", type=int, default=None, help="frames per sequence at 60 Hz (default: the preset's)")
+    p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives identical files (default 0)")
+    p.add_argument("--render-scale", type=_positive_float, default=0.25,
+                   help="matte resolution relative to 1920x1080 (default 0.25 -> 480x270)")  # fmt: skip
+    p.add_argument("--format", choices=("mp4", "png"), default="mp4", dest="matte_format",
+                   help="mattes as lossy video or PNG folders (default mp4)")  # fmt: skip
+    p.add_argument("--workers", type=_int_at_least(1), default=None, help="worker processes (default: one per CPU)")
+    p.add_argument(
+        "--crf", type=_int_at_least(0, 51), default=23, help="x264 quality 0..51, higher is lossier (default 23)"
+    )
+    p.add_argument("--clean", action="store_true", help="no matte or IMU noise")
+    p.add_argument("--no-frame-mismatch", action="store_true", help="give every stream exactly --frames frames")
+    p.add_argument("--aux-fields", action="store_true", help="also write *_Xsens_AuxFields.sensors with gyro")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def configure_doctor(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``deepfuse doctor``."""
+    p.add_argument(
+        "root", metavar="ROOT", help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/)"
+    )
+    p.add_argument("--manifest", metavar="PATH", default=None,
+                   help="where to write the JSON manifest (default ROOT/doctor_manifest.json; '-' for none)")  # fmt: skip
+    p.add_argument("--subjects", action=_ListAction, item=subject_number, default=None, metavar="1,2,...",
+                   help="check only these subjects (default all)")  # fmt: skip
+    p.add_argument("--sequences", action=_ListAction, item=_doctor_sequence, default=None, metavar="NAME,...",
+                   help="check only these sequences, e.g. walking2,acting1 (the older S1:acting1 form also works)")  # fmt: skip
+    p.add_argument("--sample-frames", type=_int_at_least(0), default=8,
+                   help="frames per sequence for the reprojection check (default 8)")  # fmt: skip
+    p.add_argument("--no-mattes", action="store_true", help="skip decoding mattes (no reprojection check)")
+    p.add_argument(
+        "--exact-count", action="store_true", help="count video frames by demuxing, not from the container index"
+    )
+    p.add_argument("--cameras", type=_int_at_least(1), default=8, help="expected number of cameras (default 8)")
+    p.add_argument("--strict", action="store_true", help="exit 1 on warnings too")
+    p.add_argument("--json", action="store_true", help="print the manifest JSON instead of the table")
+    p.add_argument("-v", "--verbose", action="store_true", help="per-sensor and per-camera detail, info-level findings")
+
+
+def _add_center(p: Any, *, dest: str, default: Any, modes: tuple[str, ...], help: str, as_text: bool) -> None:
+    """``--center`` with the hidden aliases ``--grid-centre`` / ``--grid-center``."""
+    if as_text:
+        kw: dict[str, Any] = {"action": _ListAction, "item": _center_mode(modes), "as_text": True}
+    else:
+        kw = {"type": _center_mode(modes)}
+    p.add_argument("--center", dest=dest, default=default, metavar="|".join(modes), help=help, **kw)
+    p.add_argument("--grid-centre", "--grid-center", dest=dest, help=argparse.SUPPRESS, **kw)
+
+
+def configure_convert(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``deepfuse convert`` (defaults: :class:`deepfuse.data.convert.ConvertConfig`)."""
+    p.add_argument(
+        "root", metavar="ROOT", help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/)"
+    )
+    p.add_argument("out", metavar="OUT", help="output folder (shards + manifest.json); resumes if it exists")
+    g = p.add_argument_group("selection")
+    g.add_argument("--split", default="all", choices=["all", "train", "test", "test_seen", "test_unseen"],
+                   help="standard split to convert (default all)")  # fmt: skip
+    g.add_argument("--subjects", action=_ListAction, item=subject_number, default=None, metavar="1,2,...",
+                   help="subject numbers, e.g. 1,2,3 (default all)")  # fmt: skip
+    g.add_argument("--sequences", action=_ListAction, item=sequence_name, default=None, metavar="NAME,...",
+                   help="sequence names, e.g. walking2,acting3 (default all)")  # fmt: skip
+    g.add_argument(
+        "--max-frames", type=_int_at_least(1), default=None, help="at most this many (strided) frames per sequence"
+    )
+    g.add_argument("--stride", type=_int_at_least(1), default=1, help="take every n-th frame (default 1)")
+    g.add_argument("--shard", type=_shard_spec, default=(0, 1), metavar="I/N",
+                   help="take every N-th selected sequence starting at I (cluster array jobs; default 0/1)")  # fmt: skip
+    g.add_argument("--cameras", action=_ListAction, item=_camera_number, unique=True, default=None, metavar="1,2,...",
+                   help="1-based camera numbers, each at most once (default all)")  # fmt: skip
+    v = p.add_argument_group("volumes")
+    _add_center(v, dest="center", default="hull", modes=CENTER_MODES, as_text=False,
+                help="grid centre: the visual hull, the GT root joint or the GT bounding box (default hull)")  # fmt: skip
+    v.add_argument(
+        "--resolution", type=_int_at_least(8), default=64, help="grid voxels per side, a multiple of 8 (default 64)"
+    )
+    v.add_argument("--voxel-size", type=_positive_float, default=35.0, help="voxel size in mm (default 35)")
+    v.add_argument("--threshold", type=float, default=0.5, help="matte foreground threshold on [0, 1] (default 0.5)")
+    v.add_argument("--distortion", default="apply", choices=["apply", "ignore"],
+                   help="apply or ignore the calibration's radial distortion (default apply)")  # fmt: skip
+    v.add_argument("--hull-side", type=_positive_float, default=None,
+                   help="side of the coarse hull search area in mm (default: from the camera layout)")  # fmt: skip
+    v.add_argument("--hull-resolution", type=_int_at_least(2), default=48,
+                   help="voxels per side of the coarse hull grid (default 48)")  # fmt: skip
+    v.add_argument("--hull-floor", type=_float_or_none, default=0.0, metavar="MM",
+                   help="floor height in mm below which the hull is cut ('none': no cut; default 0)")  # fmt: skip
+    v.add_argument("--hull-statistic", default="centroid", choices=["centroid", "bbox"],
+                   help="hull centre: centroid or bounding-box centre of the hull voxels (default centroid)")  # fmt: skip
+    v.add_argument("--hull-min-views", type=_int_at_least(1), default=3,
+                   help="cameras that must see a voxel for it to count as hull (default 3)")  # fmt: skip
+    v.add_argument("--hull-miss-tolerance", type=_int_at_least(0), default=1,
+                   help="cameras that may miss a hull voxel (matte gaps, occlusion; default 1)")  # fmt: skip
+    v.add_argument("--no-hull-refine", action="store_true", help="skip the finer second hull pass")
+    o = p.add_argument_group("output and execution")
+    o.add_argument("--frames-per-shard", type=_int_at_least(1), default=2048,
+                   help="frames per shard file, the unit of resumption (default 2048)")  # fmt: skip
+    o.add_argument("--compression", default="gzip", choices=["gzip", "lzf", "none"],
+                   help="compression of the stored volumes (default gzip)")  # fmt: skip
+    o.add_argument("--compression-level", type=_int_at_least(0, 9), default=1,
+                   help="gzip level 0..9, higher is smaller and slower (default 1)")  # fmt: skip
+    o.add_argument("--batch", type=_int_at_least(1), default=16, help="frames voxelised per call (default 16)")
+    o.add_argument("--workers", type=_int_at_least(1), default=1, help="processes across sequences (default 1)")
+    o.add_argument("--threads", type=_int_at_least(1), default=None,
+                   help="voxeliser threads per process (default cores / workers)")  # fmt: skip
+    o.add_argument("--overwrite", action="store_true", help="discard shards of another configuration in OUT")
+    o.add_argument("--verify", default="checksum", choices=["checksum", "size"],
+                   help="how complete shards are verified on resume (default checksum)")  # fmt: skip
+    o.add_argument("--keep-going", action="store_true", help="report a failing sequence and continue with the others")
+    o.add_argument("--no-progress", action="store_true", help="no progress bar")
+    o.add_argument("--report", default=None, metavar="FILE", help="also write the run report as JSON")
+
+
+def _train_presets() -> list[str]:
+    d = Path(__file__).with_name("configs")
+    return sorted(p.stem for p in d.glob("*.json")) + sorted(p.stem for p in d.glob("*.toml"))
+
+
+def configure_train(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``deepfuse train``."""
+    p.add_argument("config", metavar="CONFIG",
+                   help=f"JSON/TOML config file or preset name ({', '.join(_train_presets()) or 'none found'})")  # fmt: skip
+    p.add_argument("--out", metavar="DIR", default=None, help="run folder (default from the config: runs/<name>)")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
+                   help="override a config key, e.g. --set train.epochs=2 --set optim.lr=1e-4 (repeatable)")  # fmt: skip
+    p.add_argument("--train-data", metavar="PATH", default=None, help="shorthand for --set data.train=PATH")
+    p.add_argument("--val-data", metavar="PATH", default=None, help="shorthand for --set data.val=PATH")
+    p.add_argument(
+        "--fresh", action="store_true", help="ignore existing checkpoints in the run folder and start afresh"
+    )
+    p.add_argument("--resume", metavar="CKPT", default=None, help="resume from this checkpoint")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+
+
+def configure_evaluate(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``deepfuse evaluate``."""
+    p.add_argument("checkpoint", metavar="CHECKPOINT", help="weights (.safetensors) or training checkpoint (.pt)")
+    p.add_argument("data", metavar="DATA", nargs="+",
+                   help="shard folder(s) (deepfuse convert output) and/or TotalCapture-format root(s)")  # fmt: skip
+    p.add_argument("--out", metavar="DIR", default=None, help="output folder (default: <checkpoint folder>/eval)")
+    p.add_argument(
+        "--label", default=None, help="name of the model in the report (default fusion/vision from its config)"
+    )
+    p.add_argument("--compare", metavar="LABEL=CKPT", action="append", default=[],
+                   help="also evaluate this model on the same frames (repeatable)")  # fmt: skip
+    p.add_argument("--split", default="test", choices=["test", "test_seen", "test_unseen", "train", "all"],
+                   help="frames to evaluate (default test)")  # fmt: skip
+    p.add_argument("--subjects", action=_ListAction, item=subject_number, as_text=True, default=None,
+                   metavar="1,2,...", help="subject numbers, e.g. 4,5 (default all of the split)")  # fmt: skip
+    p.add_argument("--sequences", action=_ListAction, item=sequence_name, as_text=True, default=None,
+                   metavar="NAME,...", help="sequence names, e.g. walking2,acting3 (default all of the split)")  # fmt: skip
+    _add_center(p, dest="grid_centre", default=None, modes=EVAL_CENTER_MODES, as_text=True,
+                help="TotalCapture roots: grid centring mode(s), comma-separated to compare (default hull)")  # fmt: skip
+    p.add_argument("--stride", type=_int_at_least(1), default=1, help="evaluate every n-th frame (default 1)")
+    p.add_argument("--max-frames", type=_int_at_least(1), default=None, help="at most this many frames per sequence")
+    p.add_argument("--camera-subset", metavar="NAME=1,2,3", type=_camera_subset, action="append", default=[],
+                   help="also evaluate with only these cameras (repeatable)")  # fmt: skip
+    p.add_argument("--batch-size", type=_int_at_least(1), default=16, help="frames per forward pass (default 16)")
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if available)")
+    p.add_argument("--mattes-root", default=None,
+                   help="TotalCapture root for the MCV/matte plot when DATA are shards (default: recorded at conversion)")  # fmt: skip
+    p.add_argument("--no-baseline", action="store_true", help="do not report the grid-centre baseline")
+    p.add_argument("--no-plots", action="store_true", help="numbers only")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def configure_demo(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``deepfuse demo``."""
+    p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
+    p.add_argument("--quick", action="store_true", help="tiny smoke version (about a minute; not a result)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the data, training and augmentation (default 0)")
+    p.add_argument("--fresh", action="store_true", help="delete --out first instead of resuming finished stages")
+    p.add_argument("--workers", type=_int_at_least(1), default=None, help="processes for data generation (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
