@@ -42,6 +42,8 @@ __all__ = [
 TMP_MARK = ".tmp-"
 #: errno values that mean "no room to write": disk full, quota, file size limit.
 _NO_SPACE = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+#: how the HDF5 library words them (h5py raises RuntimeError or OSError with this text)
+_NO_SPACE_TEXT = ("no space left", "file too large", "disk quota", *(f"errno = {e}," for e in sorted(_NO_SPACE)))
 
 
 def _host() -> str:
@@ -127,8 +129,8 @@ def is_disk_full(exc: BaseException) -> bool:
     while exc is not None and seen < 8:
         if isinstance(exc, OSError) and exc.errno in _NO_SPACE:
             return True
-        text = str(exc)
-        if "No space left" in text or "File too large" in text or "Disk quota" in text:
+        text = str(exc).lower()
+        if any(m in text for m in _NO_SPACE_TEXT):
             return True
         exc = exc.__cause__ or exc.__context__  # type: ignore[assignment]
         seen += 1

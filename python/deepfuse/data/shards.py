@@ -85,7 +85,16 @@ def canonical_json(obj: Any) -> str:
 
 class ShardWriteError(DeepfuseError, OSError):
     """A shard or the manifest could not be written (disk full, read-only folder, ...). The
-    message names the file; ``errno`` is the operating system's."""
+    message names the file; ``errno`` is the operating system's, ``filename`` the file."""
+
+    def __init__(self, message: str, code: int | None = None, filename: str | None = None) -> None:
+        super().__init__(message)
+        self.message = message
+        self.errno = code
+        self.filename = filename
+
+    def __str__(self) -> str:
+        return self.message
 
 
 def write_error(path: Path, exc: BaseException, what: str = "cannot write") -> ShardWriteError:
@@ -96,10 +105,7 @@ def write_error(path: Path, exc: BaseException, what: str = "cannot write") -> S
         code = code or errno.ENOSPC
     else:
         reason = getattr(exc, "strerror", None) or f"{type(exc).__name__}: {exc}"
-    err = ShardWriteError(f"{path}: {what}: {reason}")
-    err.errno = code
-    err.filename = str(path)
-    return err
+    return ShardWriteError(f"{path}: {what}: {reason}", code, str(path))
 
 
 # --- manifest -----------------------------------------------------------------------------
@@ -177,6 +183,94 @@ def _combine(digests: dict[str, tuple[str, tuple[int, ...], bytes]], attrs: dict
     return h.hexdigest()
 
 
+class _GuardedFile:
+    """The file object a shard is written through (h5py's ``fileobj`` driver): it never lets a
+    failed write reach the HDF5 library.
+
+    HDF5 cannot recover from a write that fails while it closes a file (on a full disk the
+    process crashes with a segmentation fault), so the first failing write (disk full, quota,
+    file size limit, I/O error) is recorded in :attr:`error` and it and every later write are
+    kept in memory instead, where later reads find them. The library sees a healthy file, the
+    writer stops after the current block and :meth:`ShardWriter.commit` / ``abort`` delete the
+    temporary file and raise the recorded error naming the shard.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self._f = open(path, "x+b", buffering=0)  # noqa: SIM115 - closed in close()
+        self._pos = 0
+        self._size = 0
+        self._spill: list[tuple[int, bytes]] = []  # (offset, data) written after the failure
+        self.error: BaseException | None = None
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        self._pos = offset if whence == 0 else self._pos + offset if whence == 1 else self._size + offset
+        return self._pos
+
+    def tell(self) -> int:
+        return self._pos
+
+    def write(self, data: Any) -> int:
+        b = bytes(data)
+        if self.error is None:
+            try:
+                view, pos = memoryview(b), self._pos
+                while view:
+                    k = os.pwrite(self._f.fileno(), view, pos)
+                    if k <= 0:
+                        raise OSError(errno.EIO, "short write")
+                    view, pos = view[k:], pos + k
+            except OSError as exc:
+                self.error = exc
+        if self.error is not None:
+            self._spill.append((self._pos, b))
+        self._pos += len(b)
+        self._size = max(self._size, self._pos)
+        return len(b)
+
+    def readinto(self, buf: Any) -> int:
+        n = len(buf)
+        got = os.pread(self._f.fileno(), n, self._pos)
+        out = bytearray(got.ljust(n, b"\0"))
+        for off, data in self._spill:  # later writes win
+            lo, hi = max(off, self._pos), min(off + len(data), self._pos + n)
+            if lo < hi:
+                out[lo - self._pos : hi - self._pos] = data[lo - off : hi - off]
+        buf[:n] = out
+        self._pos += n
+        return n
+
+    def read(self, n: int = -1) -> bytes:
+        n = max(0, self._size - self._pos) if n is None or n < 0 else n
+        buf = bytearray(n)
+        self.readinto(buf)
+        return bytes(buf)
+
+    def truncate(self, size: int | None = None) -> int:
+        size = self._pos if size is None else int(size)
+        if self.error is None:
+            try:
+                os.ftruncate(self._f.fileno(), size)
+            except OSError as exc:
+                self.error = exc
+        self._size = size
+        return size
+
+    def flush(self) -> None:
+        pass
+
+    def sync(self) -> None:
+        """fsync the data written so far (records a failure like a failed write)."""
+        if self.error is None:
+            try:
+                os.fsync(self._f.fileno())
+            except OSError as exc:
+                self.error = exc
+
+    def close(self) -> None:
+        self._spill = []
+        self._f.close()
+
+
 class ShardWriter:
     """Writes one shard to a hidden temporary file, row block by row block, hashing as it goes;
     :meth:`commit` renames it into place atomically. Use as a context manager: leaving the block
@@ -214,12 +308,13 @@ class ShardWriter:
         self._hash = {name: hashlib.sha256() for name in self.specs}
         comp = _compression_options(compression, compression_level)
         self._f: Any = None
+        self._io: _GuardedFile | None = None
         self._ds: dict[str, Any] = {}
         try:
             self._create(comp)
         except BaseException as exc:
             self.abort()
-            if isinstance(exc, OSError):
+            if isinstance(exc, (OSError, RuntimeError)):
                 raise write_error(self.final, exc, "cannot create shard") from exc
             raise
 
@@ -227,7 +322,8 @@ class ShardWriter:
         import h5py
 
         self.tmp.parent.mkdir(parents=True, exist_ok=True)
-        self._f = h5py.File(self.tmp, "w", track_order=True)
+        self._io = _GuardedFile(self.tmp)
+        self._f = h5py.File(self._io, "w", track_order=True)
         for name, (shape, dt) in self.specs.items():
             if name == "mcv_packed":
                 chunks = (1,) + shape[1:] if self.n else None
@@ -277,21 +373,29 @@ class ShardWriter:
         try:
             for name, a in conv.items():
                 self._ds[name][self._row : self._row + b] = a
-        except OSError as exc:
+        except (OSError, RuntimeError) as exc:  # h5py reports failed writes as either
             self.abort()
             raise write_error(self.final, exc) from exc
+        self._raise_io_error()
         for name, a in conv.items():
             self._hash[name].update(a.tobytes())
         self._row += b
 
+    def _raise_io_error(self) -> None:
+        """Abort and raise if a write to the temporary file has failed (see _GuardedFile)."""
+        exc = self._io.error if self._io is not None else None
+        if exc is not None:
+            self.abort()
+            raise write_error(self.final, exc) from exc
+
     def commit(self) -> tuple[str, int]:
         """Finish: write attributes, close, fsync, rename into place. Returns (sha256, bytes).
 
-        The HDF5 file is closed exactly once, even when closing fails (closing a handle whose
-        close raised crashes the HDF5 library), and a failure removes the temporary file."""
+        The HDF5 file is closed exactly once, and every write failure (a full disk included)
+        removes the temporary file and raises ShardWriteError naming the shard."""
         if self._row != self.n:
             raise ArgumentError(f"ShardWriter.commit: {self._row} of {self.n} rows written")
-        if self._f is None:
+        if self._f is None or self._io is None:
             raise ArgumentError(f"ShardWriter.commit: {self.final} is already committed or aborted")
         digests = {name: (dt.str, shape, self._hash[name].digest()) for name, (shape, dt) in self.specs.items()}
         sha = _combine(digests, self.attrs)
@@ -304,15 +408,18 @@ class ShardWriter:
                 f.attrs["sha256"] = canonical_json(sha)
             finally:
                 f.close()  # once: h5py must never see this handle again
-            _fsync(self.tmp)
+            self._io.sync()
+            self._raise_io_error()
+            self._io.close()
+            self._io = None
             os.replace(self.tmp, self.final)
-        except OSError as exc:
-            with contextlib.suppress(OSError):
-                self.tmp.unlink()
+        except (OSError, RuntimeError) as exc:  # h5py reports failed writes as either
+            self.abort()
+            if isinstance(exc, ShardWriteError):
+                raise
             raise write_error(self.final, exc) from exc
         except BaseException:
-            with contextlib.suppress(OSError):
-                self.tmp.unlink()
+            self.abort()
             raise
         fsync_dir(self.final.parent)
         self._committed = True
@@ -321,10 +428,14 @@ class ShardWriter:
     def abort(self) -> None:
         """Close and delete the temporary file (idempotent; never closes a handle twice)."""
         f, self._f = self._f, None
+        io, self._io = self._io, None
         self._ds = {}
         if f is not None:
             with contextlib.suppress(Exception):
                 f.close()
+        if io is not None:
+            with contextlib.suppress(Exception):
+                io.close()
         with contextlib.suppress(OSError):
             self.tmp.unlink()
 
@@ -344,14 +455,6 @@ def _compression_options(compression: str, level: Any) -> dict[str, Any]:
     if compression != "none":
         raise ArgumentError(f"compression: expected 'gzip', 'lzf' or 'none', got {compression!r}")
     return {}
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 # --- reading ------------------------------------------------------------------------------
