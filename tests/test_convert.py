@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 import deepfuse as df
+from deepfuse import synth
 from deepfuse.centering import HullCenterer
 from deepfuse.data import convert as cv
 from deepfuse.data.shards import MANIFEST_NAME, ShardDataset, shard_checksum
@@ -30,12 +31,24 @@ SEQS = ["walking2", "acting1"]  # a test and a train sequence
 SUBJECTS = (1, 4)  # a seen and an unseen subject
 
 
-@pytest.fixture(scope="module")
-def root(tmp_path_factory) -> Path:
-    synth = pytest.importorskip("deepfuse.synth")
+def make_root(tmp_path_factory) -> Path:
+    """A tiny synthetic TotalCapture-format tree: S1 and S4, walking2 and acting1, 9-11 frames."""
     r = tmp_path_factory.mktemp("tc_synth")
     synth.generate(r, subjects=SUBJECTS, sequences=SEQS, frames=9, render_scale=0.1, progress=False, seed=5)
     return r
+
+
+def make_reference(root: Path, tmp_path_factory, **selection) -> Path:
+    """An uninterrupted hull-centred conversion of ``root`` (``selection``: subjects=...)."""
+    out = tmp_path_factory.mktemp("ref") / "out"
+    rep = cv.convert(root, out, cfg(), progress=False, **selection)
+    assert rep["converted_frames"] == rep["frames"] > 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory) -> Path:
+    return make_root(tmp_path_factory)
 
 
 def cfg(**kw) -> cv.ConvertConfig:
@@ -56,10 +69,7 @@ def hidden(out: Path) -> list[str]:
 @pytest.fixture(scope="module")
 def reference(root, tmp_path_factory) -> Path:
     """An uninterrupted hull-centred conversion of everything."""
-    out = tmp_path_factory.mktemp("ref") / "out"
-    rep = cv.convert(root, out, cfg(), progress=False)
-    assert rep["converted_frames"] == rep["frames"] > 0
-    return out
+    return make_reference(root, tmp_path_factory)
 
 
 def test_shards_decode_to_the_library_mcv(root, reference):
