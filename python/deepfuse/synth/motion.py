@@ -112,6 +112,7 @@ CHANNELS = (
 class _Channels(dict):
     def __init__(self, n: int):
         super().__init__({c: np.zeros(n) for c in CHANNELS})
+        self.n = n
 
     def add(self, **kw):
         for k, v in kw.items():
@@ -338,12 +339,22 @@ def generate_motion(subject: _body.Subject, name: str, num_frames: int, rng: np.
         raise ValueError(f"num_frames must be >= 1, got {num_frames}")
     kind = sequence_kind(name)
     t = np.arange(n) / FPS
-    dur = n / FPS
     ch = _Channels(n)
     crouch = np.zeros(n)
     turn_extra = np.zeros(n)
+    _base_pose(ch, kind, rng)
+    walk, v_walk, events, stand_turn = _activity(ch, crouch, turn_extra, kind, subject, t, rng)
+    crouch = _gestures(ch, crouch, kind, events, walk, t, rng)
+    xy, yaw, speed = _path(kind, walk, v_walk, stand_turn, turn_extra, rng)
+    _gait(ch, subject, speed, rng)
+    _squat_and_girdle(ch, crouch)
+    pos, rot = _pose(subject, ch, xy, yaw)
+    return Motion(pos, rot, yaw, speed, kind)
 
-    # relaxed base pose and idle sway
+
+def _base_pose(ch: _Channels, kind: str, rng: np.random.Generator) -> None:
+    """Relaxed base pose and idle sway (amplitude by sequence kind)."""
+    n = ch.n
     ch.add(abd_r=np.full(n, 8 * D), abd_l=np.full(n, 8 * D), elb_r=np.full(n, 12 * D), elb_l=np.full(n, 12 * D))
     ch.add(flex_r=np.full(n, 3 * D), flex_l=np.full(n, 3 * D), knee_r=np.full(n, 3 * D), knee_l=np.full(n, 3 * D))
     amp = {"rom": 0.5, "walking": 0.7, "freestyle": 1.2, "acting": 1.0}[kind]
@@ -355,7 +366,27 @@ def generate_motion(subject: _body.Subject, name: str, num_frames: int, rng: np.
     ):  # fmt: skip
         ch[c] += amp * a * D * smooth_noise(rng, n, ts)
 
-    # --- activity: walking amount over time ---
+
+def _walk_bouts(
+    rng: np.random.Generator, t: np.ndarray, first: tuple, length: tuple, pause: tuple, ramp: float
+) -> np.ndarray:
+    """Walking amount (0..1 before clipping) of alternating walk bouts and pauses (seconds)."""
+    dur = t.size / FPS
+    walk = np.zeros(t.size)
+    tt = rng.uniform(*first)
+    while tt < dur:
+        d = rng.uniform(*length)
+        walk += window(t, tt, tt + d, ramp)
+        tt += d + rng.uniform(*pause)
+    return walk
+
+
+def _activity(ch: _Channels, crouch: np.ndarray, turn_extra: np.ndarray, kind: str, subject: _body.Subject,
+              t: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, list, float]:  # fmt: skip
+    """Walking amount over time, walking speed (m/s), gesture events (name, rate per second) and
+    the turn allowed while standing (rad), by sequence kind."""
+    n = t.size
+    dur = n / FPS
     if kind == "walking":
         walk = np.ones(n)
         for t0, t1 in schedule(rng, dur, 0.06, (1.0, 2.5), start=3.0):
@@ -364,24 +395,14 @@ def generate_motion(subject: _body.Subject, name: str, num_frames: int, rng: np.
         events = [("reach", 0.02), ("point", 0.02), ("wave", 0.01)]
         stand_turn = math.pi
     elif kind == "freestyle":
-        walk = np.zeros(n)
-        tt = rng.uniform(0.0, 1.0)
-        while tt < dur:
-            d = rng.uniform(2.0, 5.0)
-            walk += window(t, tt, tt + d, 0.7)
-            tt += d + rng.uniform(1.5, 4.0)
+        walk = _walk_bouts(rng, t, (0.0, 1.0), (2.0, 5.0), (1.5, 4.0), 0.7)
         v_walk = (1.2 + 0.35 * smooth_noise(rng, n, 1.5)) * subject.speed
         v_walk = np.clip(v_walk, 0.5, 2.0)
         events = [("crouch", 0.08), ("reach", 0.1), ("both_up", 0.04), ("bend", 0.05), ("twist", 0.04),
                   ("lunge", 0.04), ("leg_raise", 0.03), ("side_bend", 0.03), ("wave", 0.03), ("t_pose", 0.02)]  # fmt: skip
         stand_turn = math.pi
     elif kind == "acting":
-        walk = np.zeros(n)
-        tt = rng.uniform(0.5, 2.0)
-        while tt < dur:
-            d = rng.uniform(1.5, 4.0)
-            walk += window(t, tt, tt + d, 0.8)
-            tt += d + rng.uniform(2.0, 5.0)
+        walk = _walk_bouts(rng, t, (0.5, 2.0), (1.5, 4.0), (2.0, 5.0), 0.8)
         v_walk = np.clip((0.8 + 0.2 * smooth_noise(rng, n, 2.0)) * subject.speed, 0.4, 1.3)
         events = [("hand_head", 0.05), ("point", 0.07), ("wave", 0.05), ("hips", 0.04), ("crouch", 0.05),
                   ("reach", 0.06), ("bend", 0.03), ("twist", 0.03), ("both_up", 0.02)]  # fmt: skip
@@ -392,8 +413,13 @@ def generate_motion(subject: _body.Subject, name: str, num_frames: int, rng: np.
         events = []
         stand_turn = 0.0
         _rom(ch, crouch, turn_extra, t, rng)
-    walk = np.clip(walk, 0.0, 1.0)
+    return np.clip(walk, 0.0, 1.0), v_walk, events, stand_turn
 
+
+def _gestures(ch: _Channels, crouch: np.ndarray, kind: str, events: list, walk: np.ndarray, t: np.ndarray,
+              rng: np.random.Generator) -> np.ndarray:  # fmt: skip
+    """Schedule and apply the gesture events; returns the crouch amount (0..1)."""
+    dur = t.size / FPS
     for ev, rate in events:
         for t0, t1 in schedule(rng, dur, rate, (1.2, 3.5), gap=0.3, start=rng.uniform(0.2, 2.0)):
             env = window(t, t0, t1, min(0.7, 0.3 * (t1 - t0)))
@@ -406,9 +432,13 @@ def generate_motion(subject: _body.Subject, name: str, num_frames: int, rng: np.
             _apply_event(ch, crouch, env, pose)
             if ev == "wave":
                 _wave(ch, t, env, pose, rng)
-    crouch = np.clip(crouch, 0.0, 1.0)
+    return np.clip(crouch, 0.0, 1.0)
 
-    # --- path ---
+
+def _path(kind: str, walk: np.ndarray, v_walk: np.ndarray, stand_turn: float, turn_extra: np.ndarray,
+          rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Root path: (n, 2) position mm, (n,) yaw rad, (n,) speed m/s (smoothed)."""
+    n = walk.size
     if kind == "rom":
         start = rng.uniform(-400, 400, 2)
     else:
@@ -423,8 +453,11 @@ def generate_motion(subject: _body.Subject, name: str, num_frames: int, rng: np.
     yaw = gaussian_filter1d(yaw, sig, mode="nearest")
     speed = np.r_[0.0, np.hypot(*np.diff(xy, axis=0).T) * FPS / 1000.0] if n > 1 else np.zeros(1)
     speed = gaussian_filter1d(speed, 3, mode="nearest")
+    return xy, yaw, speed
 
-    # --- gait ---
+
+def _gait(ch: _Channels, subject: _body.Subject, speed: np.ndarray, rng: np.random.Generator) -> None:
+    """Leg, arm-swing and pelvis channels of walking at ``speed`` (m/s)."""
     cycle_len = 1.35 * subject.stride * subject.scale * subject.leg_ratio  # m per gait cycle
     phase = 2 * math.pi * np.cumsum(speed / FPS) / cycle_len + rng.uniform(0, 2 * math.pi)
     g = np.clip(speed / 1.1, 0.0, 1.35)
@@ -443,20 +476,17 @@ def generate_motion(subject: _body.Subject, name: str, num_frames: int, rng: np.
     ch["abd_r"] += g * 4 * D
     ch["abd_l"] += g * 4 * D
 
-    # --- crouch (squat) ---
+
+def _squat_and_girdle(ch: _Channels, crouch: np.ndarray) -> None:
+    """The crouch (squat) channels, hips following the pelvis tilt, shoulders following the arms."""
     ch.add(lean=crouch * 35 * D, hip_r=crouch * 75 * D, hip_l=crouch * 75 * D, knee_r=crouch * 125 * D,
            knee_l=crouch * 125 * D, habd_r=crouch * 10 * D, habd_l=crouch * 10 * D, bend=crouch * 8 * D)  # fmt: skip
-
     # the pelvis tilt ("lean") bends at the hips: thighs keep their own pitch
     ch.add(hip_r=ch["lean"].copy(), hip_l=ch["lean"].copy())
-
     # shoulder girdle follows arm elevation
     for sd in ("r", "l"):
         elev = np.clip((ch[f"abd_{sd}"] + 0.5 * ch[f"flex_{sd}"]) / (math.pi / 2) - 0.6, 0, 1.2)
         ch[f"clav_{sd}"] += elev * 12 * D
-
-    pos, rot = _pose(subject, ch, xy, yaw)
-    return Motion(pos, rot, yaw, speed, kind)
 
 
 def _pose(subject, ch: _Channels, xy: np.ndarray, yaw: np.ndarray):

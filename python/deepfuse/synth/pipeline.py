@@ -424,21 +424,12 @@ def generate(
     _w.write_calibration(out / "calibration.cal", cams)
     codec, pix_fmt = _w.choose_codec() if matte_format == "mp4" else ("png", "gray")
     common = {
-        "out_dir": str(out),
-        "seed": int(seed),
-        "cameras": _camera_table_json(cams),
-        "render_scale": rs,
-        "matte_format": matte_format,
-        "codec": codec,
-        "pix_fmt": pix_fmt,
-        "crf": int(crf),
-        "preset": str(preset),
-        "chunk": int(chunk),
-        "frame_mismatch": bool(frame_mismatch),
-        "aux_fields": bool(aux_fields),
+        "out_dir": str(out), "seed": int(seed), "cameras": _camera_table_json(cams), "render_scale": rs,
+        "matte_format": matte_format, "codec": codec, "pix_fmt": pix_fmt, "crf": int(crf), "preset": str(preset),
+        "chunk": int(chunk), "frame_mismatch": bool(frame_mismatch), "aux_fields": bool(aux_fields),
         "matte_noise": matte_noise.to_dict() if matte_noise is not None else None,
         "imu_noise": imu_noise.to_dict() if imu_noise is not None else None,
-    }
+    }  # fmt: skip
     nworkers = (os.cpu_count() or 1) if workers is None else int(workers)
     nworkers = max(1, min(nworkers, len(jobs)))
     results = _run_jobs([dict(common, job=job) for job in jobs], nworkers, progress)
