@@ -385,3 +385,23 @@ def test_camera_subset(root, tmp_path):
         cams = [ds.cameras[k] for k in (0, 2, 4, 6)]
         expect = df.multi_channel_volume(seq.mattes(i)[[0, 2, 4, 6]], cams, data.grid(i))
         np.testing.assert_array_equal(it["mcv"], expect)
+
+
+def test_bound_of_the_time_split():
+    # decoding overlaps the main thread: it bounds the run only when it takes longer than all the rest
+    t = {"decode": 0.5, "decode_busy": 9.0, "center": 1.0, "voxelize": 4.0, "pack": 0.5, "write": 1.0, "commit": 0.5}
+    bound, split = cv.bound_of(t)
+    assert bound == "decode" and split["decode"] == 9.0 and split["waited"] == 0.5 and split["write"] == 1.5
+    t["decode_busy"] = 6.0  # < 1 + 4 + 0.5 + 1.5
+    assert cv.bound_of(t)[0] == "voxelize"
+    t.update(center=5.0)
+    assert cv.bound_of(t)[0] == "center"
+    assert cv.bound_of({})[0] == "-"
+
+
+def test_report_times_only_this_runs_shards(root, reference, tmp_path):
+    out = tmp_path / "again"
+    shutil.copytree(reference, out)
+    rep = cv.convert(root, out, cfg(), progress=False)
+    assert rep["converted_frames"] == 0 and rep["timings"] == {}
+    assert cv.bound_of(rep["timings"])[0] == "-"

@@ -64,6 +64,7 @@ __all__ = [
     "sequence_split",
     "configure_parser",
     "config_from_args",
+    "bound_of",
     "run_cli",
     "STAGES",
 ]
@@ -74,8 +75,10 @@ log = logging.getLogger(__name__)
 MATTE_BATCH_BYTES = 256 * 2**20
 #: Strides at least this large read frames by seeking instead of decoding every frame.
 SEEK_STRIDE = 16
-#: Per-shard timing keys (seconds), summed into the report's ``timings``.
-STAGES = ("meta", "decode", "center", "voxelize", "pack", "write", "commit")
+#: Per-shard timing keys (seconds), summed into the report's ``timings``: ``decode`` is the time
+#: spent waiting for decoded mattes (decoding overlaps the other stages), ``decode_busy`` the wall
+#: time of decoding itself.
+STAGES = ("meta", "decode", "center", "voxelize", "pack", "write", "commit", "decode_busy")
 
 # test hooks (in-process runs only): called after each batch written / each shard committed
 _after_batch_hook: Callable[[str, int], None] | None = None
@@ -278,31 +281,77 @@ def _cameras_of(ds: TotalCapture, cfg: ConvertConfig) -> tuple[list[Camera], lis
     return [cams[k - 1] for k in cfg.cameras], list(cfg.cameras)
 
 
-def _iter_mattes(seq: Any, cam_numbers: list[int], frames: np.ndarray, stride: int) -> Iterator[Any]:
-    """Yield the mattes of the given (sorted, evenly spaced) frames: (K, H, W) uint8 or a list."""
+def _camera_frames(src: Any, frames: np.ndarray, stride: int, where: Any) -> Iterator[np.ndarray]:
+    """The mattes (H, W) uint8 of one camera at the given (sorted, evenly spaced) frames: decoded
+    in order, or read by seeking for strides of at least SEEK_STRIDE."""
     if frames.size == 0:
         return
-    sources = [seq.matte_source(c) for c in cam_numbers]
-
-    def stack(fs: list[np.ndarray]) -> Any:
-        return np.stack(fs) if len({f.shape for f in fs}) == 1 else fs
-
     if stride >= SEEK_STRIDE:
         for i in frames:
-            yield stack([s.read(int(i)) for s in sources])
+            yield src.read(int(i))
         return
     start, stop = int(frames[0]), int(frames[-1]) + 1
-    iters = [s.iter(start, stop) for s in sources]
+    it = src.iter(start, stop)
     want = set(int(i) for i in frames)
     for i in range(start, stop):
         try:
-            fs = [next(it) for it in iters]
+            m = next(it)
         except StopIteration:
-            raise FormatError(
-                f"S{seq.subject} {seq.sequence}: mattes end before frame {i}", seq.paths.get("mattes_dir")
-            ) from None
+            raise FormatError(f"{where}: mattes end before frame {i}", src.path) from None
         if i in want:
-            yield stack(fs)
+            yield m
+
+
+class _MatteBatches:
+    """The mattes of one shard's frames, batch by batch, decoded by one thread per camera (PyAV
+    releases the GIL) one batch ahead, so decoding overlaps voxelisation and writing.
+
+    Iterating yields (K, H, W) uint8 arrays (a list of K arrays where sizes differ) per frame
+    of each batch; ``waited`` is the time the caller waited for decoded mattes, ``busy`` the
+    wall time the decode of the batches took (both seconds).
+    """
+
+    def __init__(self, job: _Job, frames: np.ndarray, batch: int) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        where = f"S{job.subject} {job.sequence}"
+        self.streams = [_camera_frames(job.seq.matte_source(c), frames, job.cfg.stride, where) for c in job.cam_numbers]
+        self.bounds = [(a, min(frames.size, a + batch)) for a in range(0, frames.size, batch)]
+        workers = max(1, min(len(self.streams), int(job.task["threads"] or 1)))
+        self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="deepfuse-decode")
+        self.waited = 0.0
+        self.busy = 0.0
+
+    def _decode(self, k: int, n: int) -> tuple[list[np.ndarray], float, float]:
+        t0 = time.perf_counter()
+        out = [next(self.streams[k]) for _ in range(n)]
+        return out, t0, time.perf_counter()
+
+    def _submit(self, i: int) -> list[Any]:
+        a, b = self.bounds[i]
+        return [self.pool.submit(self._decode, k, b - a) for k in range(len(self.streams))]
+
+    def __enter__(self) -> _MatteBatches:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+    def __iter__(self) -> Iterator[tuple[int, int, list]]:
+        """(a, b, mattes of frames a..b-1 of the shard) per batch."""
+        pending = self._submit(0) if self.bounds else []
+        for i, (a, b) in enumerate(self.bounds):
+            ts = time.perf_counter()
+            per_cam = [f.result() for f in pending]
+            self.waited += time.perf_counter() - ts
+            self.busy += max(t1 for _, _, t1 in per_cam) - min(t0 for _, t0, _ in per_cam)
+            # the next batch decodes while this one is voxelised and written
+            pending = self._submit(i + 1) if i + 1 < len(self.bounds) else []
+            yield a, b, [_stack([cam[j] for cam, _, _ in per_cam]) for j in range(b - a)]
+
+
+def _stack(fs: list[np.ndarray]) -> Any:
+    return np.stack(fs) if len({f.shape for f in fs}) == 1 else fs
 
 
 def _visibility(cams: list[Camera], joints: np.ndarray) -> np.ndarray:
@@ -520,13 +569,8 @@ def _write_part(
     with _sh.ShardWriter(
         job.out / name, pf.size, len(job.cams), cfg.resolution, attrs, with_joint_quats=jq is not None,
         compression=cfg.compression, compression_level=cfg.compression_level,
-    ) as w:  # fmt: skip
-        it = _iter_mattes(job.seq, job.cam_numbers, pf, cfg.stride)
-        for a in range(0, pf.size, batch):
-            b = min(pf.size, a + batch)
-            ts = time.perf_counter()
-            mattes = [next(it) for _ in range(a, b)]
-            tm["decode"] += time.perf_counter() - ts
+    ) as w, _MatteBatches(job, pf, batch) as decoder:  # fmt: skip
+        for a, b, mattes in decoder:
             arrays = _volumes(job, hc, mattes, joints[a:b], state, tm)
             ts = time.perf_counter()
             arrays.update(bone_quats=bone[a:b], joints=joints[a:b], yaw=np.zeros(b - a), frame=pf[a:b])
@@ -538,6 +582,7 @@ def _write_part(
             emit("progress", (b - a, "converted"))
             if _after_batch_hook is not None:
                 _after_batch_hook(name, b)
+        tm["decode"], tm["decode_busy"] = decoder.waited, decoder.busy
         ts = time.perf_counter()
         sha, nbytes = w.commit()
         tm["commit"] += time.perf_counter() - ts
@@ -757,6 +802,8 @@ def _report(plan: _Plan, rec: _Recorder, seconds: float, workers: int, threads: 
     shards = rec.shards
     timings: dict[str, float] = {}
     for e in shards:
+        if e["status"] != "converted":
+            continue
         for k, v in e.get("timings", {}).items():
             timings[k] = timings.get(k, 0.0) + v
     converted = sum(e["frames"] for e in shards if e["status"] == "converted")
@@ -803,8 +850,9 @@ def convert(
     ``out``, ``sequences`` (list of ``S{n} seq``), ``shards`` (entries of this run, each with a
     ``status`` of converted / skipped / adopted), ``frames`` (selected), ``converted_frames``,
     ``skipped_frames``, ``seconds``, ``frames_per_s`` (converted frames / wall time),
-    ``timings`` (seconds per stage summed over shards: meta, decode, center, voxelize, pack,
-    write, commit), ``partial_frames``, ``center_fallbacks``, ``failures`` (with
+    ``timings`` (seconds per stage summed over the shards converted by this run: meta, decode
+    (waiting for mattes), center, voxelize, pack, write, commit, decode_busy; see
+    :func:`bound_of`), ``partial_frames``, ``center_fallbacks``, ``failures`` (with
     ``keep_going``), ``config``.
     """
     from .._pool import run_tasks
@@ -870,20 +918,33 @@ def config_from_args(args: argparse.Namespace) -> ConvertConfig:
     ).validate()
 
 
+def bound_of(timings: dict) -> tuple[str, dict[str, float]]:
+    """What limits a conversion, from its summed stage timings (seconds): decoding runs in
+    threads beside the rest, so it is the bound when its wall time exceeds the main thread's work
+    (centre + voxelise + pack + write + commit); otherwise the largest of those is. Returns
+    (bound, {stage: seconds}) with ``decode`` the decode wall time and ``waited`` the part of
+    it the main thread waited for."""
+    t = {k: float(timings.get(k, 0.0)) for k in STAGES}
+    split = {"decode": t["decode_busy"] or t["decode"], "waited": t["decode"], "center": t["center"],
+             "voxelize": t["voxelize"], "pack": t["pack"], "write": t["write"] + t["commit"]}  # fmt: skip
+    main = {k: split[k] for k in ("center", "voxelize", "pack", "write")}
+    if not any(split.values()):
+        return "-", split
+    bound = "decode" if split["decode"] >= sum(main.values()) else max(main, key=lambda k: main[k])
+    return bound, split
+
+
 def _summary(rep: dict, cfg: ConvertConfig, out: str) -> str:
     n_conv = sum(1 for e in rep["shards"] if e["status"] == "converted")
     n_skip = len(rep["shards"]) - n_conv
-    t = rep["timings"]
-    busy = {k: t.get(k, 0.0) for k in ("decode", "center", "voxelize", "pack", "write", "commit")}
-    total = sum(busy.values()) or 1.0
-    split = ", ".join(f"{k} {100 * v / total:.0f}%" for k, v in busy.items())
-    bound = max(busy, key=busy.get) if any(busy.values()) else "-"
+    bound, split = bound_of(rep["timings"])
+    parts = ", ".join(f"{k} {v:.1f}" for k, v in split.items())
+    line = f"\ndeepfuse convert: time split (s): {parts}; bound by {bound}" if rep["converted_frames"] else ""
     return (
         f"deepfuse convert: {len(rep['sequences'])} sequences, {rep['frames']} frames -> {out} "
         f"({n_conv} shards converted, {n_skip} already complete; {rep['converted_frames']} frames in "
         f"{rep['seconds']:.1f} s = {rep['frames_per_s']:.1f} frames/s; centre {cfg.center}, "
-        f"{rep['center_fallbacks']} hull fallbacks, {rep['partial_frames']} partial frames)\n"
-        f"deepfuse convert: time split {split}; bound by {bound}"
+        f"{rep['center_fallbacks']} hull fallbacks, {rep['partial_frames']} partial frames){line}"
     )
 
 
