@@ -436,7 +436,11 @@ def generate(
     info = _generation_info(common, seed, rs, cams, cams_full, jobs, results)
     _w.atomic_write_text(out / TRUTH_DIR / "generation.json", json.dumps(info, indent=1, sort_keys=True) + "\n")
 
-    seconds = time.perf_counter() - t_start
+    return _summary(out, results, time.perf_counter() - t_start, nworkers, codec)
+
+
+def _summary(out: Path, results: list[dict], seconds: float, workers: int, codec: str) -> dict:
+    """The dict :func:`generate` returns."""
     times = {k: sum(r["times"][k] for r in results) for k in ("motion", "imu", "render", "encode", "text")}
     frames_done = sum(r["num_frames"]["mattes"] for r in results)
     return {
@@ -446,7 +450,7 @@ def generate(
         "images": sum(r["images"] for r in results),
         "seconds": seconds,
         "frames_per_s": frames_done / seconds if seconds > 0 else float("inf"),
-        "workers": nworkers,
+        "workers": workers,
         "times": times,
         "codec": codec,
     }
