@@ -215,8 +215,8 @@ def test_temporaries_of_live_processes_are_kept(root, tmp_path):
     out.mkdir()
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     host = socket.gethostname().replace("-", "_")  # the owner tag of deepfuse._atomic.temp_name
-    live_tmp = out / f".S1_walking2_0000.h5.tmp-{host}-{os.getpid()}-00000000"
-    dead_tmp = out / f".S1_walking2_0001.h5.tmp-{host}-{int(dead.stdout)}-00000000"
+    live_tmp = out / f".S1_walking2_0000.h5.tmp-{host}-{os.getpid()}-00000000.tmp"
+    dead_tmp = out / f".S1_walking2_0001.h5.tmp-{host}-{int(dead.stdout)}-00000000.tmp"
     live_tmp.write_bytes(b"being written")
     dead_tmp.write_bytes(b"left by a killed run")
     cv.convert(root, out, cfg(center="gt"), subjects=1, sequences="walking2", progress=False)

@@ -5,7 +5,7 @@ final name with ``os.replace`` and the folder is fsynced: a killed or failing wr
 leaves a half-written file under the final name, and the temporary file is removed on any
 exception (Ctrl-C included).
 
-Temporary names carry their owner (``.name.tmp-<host>-<pid>-<random>``) so that cleanup can
+Temporary names carry their owner (``.name.tmp-<host>-<pid>-<random>.tmp``) so that cleanup can
 tell the temporaries of a killed run (:func:`stale_temps`) from those of a live process, which
 are never removed.
 """
@@ -51,9 +51,9 @@ def _host() -> str:
 
 
 def temp_name(path: str | os.PathLike) -> Path:
-    """A unique hidden temporary name beside ``path``: ``.name.tmp-<host>-<pid>-<random>``."""
+    """A unique hidden temporary name beside ``path``: ``.name.tmp-<host>-<pid>-<random>.tmp``."""
     path = Path(path)
-    return path.with_name(f".{path.name}{TMP_MARK}{_host()}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    return path.with_name(f".{path.name}{TMP_MARK}{_host()}-{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
 
 
 def temp_owner(name: str) -> tuple[str, int] | None:

@@ -4,7 +4,7 @@ Layout of an output folder::
 
     OUT/manifest.json            the only index: config + one entry per *complete* shard
     OUT/S1_acting1_0000.h5       one HDF5 file per sequence part (frames_per_shard frames)
-    OUT/.S1_acting1_0001.h5.tmp-host-pid-xxxx   a shard being written (never listed, never read)
+    OUT/.S1_acting1_0001.h5.tmp-host-pid-xxxx.tmp   a shard being written (never listed, never read)
 
 A shard is an HDF5 file with one row per frame (``n`` frames, ``K`` cameras, grid ``R``^3):
 
