@@ -339,3 +339,21 @@ def test_ctrl_c_exits_130_and_leaves_no_partial_shard(root, tmp_path, monkeypatc
     assert main(["convert", str(root), str(out), "--sequences", SEQS[1], *SMALL]) == 130
     assert "interrupted" in capsys.readouterr().err
     only_complete_shards(out)
+
+
+def test_overwrite_refuses_while_another_run_is_live(root, tmp_path):
+    import fcntl
+
+    out = tmp_path / "ow"
+    cv.convert(root, out, cfg(center="gt"), subjects=1, sequences="walking2", progress=False)
+    before = sums(out)
+    fd = os.open(out / cv.RUN_LOCK, os.O_RDWR)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH)  # as a live convert holds it
+        with pytest.raises(cv.ConvertError, match="another deepfuse convert is running"):
+            cv.convert(root, out, cfg(), subjects=1, sequences="walking2", progress=False, overwrite=True)
+        assert sums(out) == before  # nothing was deleted
+    finally:
+        os.close(fd)
+    rep = cv.convert(root, out, cfg(), subjects=1, sequences="walking2", progress=False, overwrite=True)
+    assert rep["converted_frames"] == rep["frames"] > 0 and sums(out) != before

@@ -18,7 +18,8 @@ sequence (``S{subject}_{sequence}_{part:04d}.h5``). Reliability:
   temporaries of killed runs, and redoes the rest; results are identical to an uninterrupted run;
 * one process at a time converts a sequence into OUT (a lock file ``OUT/.S{n}_{seq}.lock``):
   a second run on the same folder waits for the sequence (saying so), then finds its shards
-  done; temporaries of live processes are never removed;
+  done; temporaries of live processes are never removed; ``overwrite`` refuses to start while
+  another run is live (``OUT/.convert.lock``);
 * Ctrl-C or SIGTERM stops workers and deletes their temporaries; a SIGKILL can leave a hidden
   temporary, which the next run deletes;
 * a malformed input file raises :class:`~deepfuse.errors.FormatError` naming the file (before
@@ -264,6 +265,10 @@ def _shard_name(subject: int, sequence: str, part: int) -> str:
 
 def _shard_prefix(subject: int, sequence: str) -> str:
     return f"S{subject}_{sequence}_"
+
+
+#: lock file every run on OUT holds (shared; exclusive for --overwrite)
+RUN_LOCK = ".convert.lock"
 
 
 def _lock_path(out: Path, subject: int, sequence: str) -> Path:
@@ -866,23 +871,42 @@ def convert(
         raise ArgumentError(f"workers: must be >= 1, got {workers}")
     plan = _plan(root, out, cfg, split, subjects, sequences, shard)
     _prepare_output(plan.out)
-    init = _manifest_init(plan, overwrite)
-    manifest = _sh.update_manifest(plan.out, init)
-    rec = _Recorder(plan, init, progress, keep_going)
     if plan.pairs and threads is None:
         threads = max(1, (os.cpu_count() or 1) // min(workers, len(plan.pairs)))
-    try:
-        run_tasks(
-            _convert_sequence, _tasks(plan, manifest, verify, threads or 1), workers=workers,
-            on_event=rec.event, on_result=rec.result, on_error=rec.failed,
-            recoverable=(DeepfuseError, OSError, ValueError),
-        )  # fmt: skip
-    except BaseException:
-        _sweep(plan)
-        raise
-    finally:
-        rec.close()
+    with _run_lock(plan.out, overwrite):
+        init = _manifest_init(plan, overwrite)
+        manifest = _sh.update_manifest(plan.out, init)
+        rec = _Recorder(plan, init, progress, keep_going)
+        try:
+            run_tasks(
+                _convert_sequence, _tasks(plan, manifest, verify, threads or 1), workers=workers,
+                on_event=rec.event, on_result=rec.result, on_error=rec.failed,
+                recoverable=(DeepfuseError, OSError, ValueError),
+            )  # fmt: skip
+        except BaseException:
+            _sweep(plan)
+            raise
+        finally:
+            rec.close()
     return _report(plan, rec, time.perf_counter() - t_start, workers, threads)
+
+
+@contextlib.contextmanager
+def _run_lock(out: Path, overwrite: bool) -> Iterator[None]:
+    """Every run holds ``OUT/.convert.lock`` shared; ``overwrite`` (which may delete shards)
+    needs it exclusively and refuses while another run is live; a normal run waits for an
+    overwriting one."""
+
+    def waiting(holder: str) -> None:
+        log.warning("%s: waiting for the --overwrite run of %s to finish", out, holder)
+
+    with file_lock(out / RUN_LOCK, shared=not overwrite, blocking=not overwrite, on_wait=waiting) as held:
+        if not held:
+            raise ConvertError(
+                f"{out}: another deepfuse convert is running on this folder; --overwrite (which deletes "
+                "its shards) must wait until it has finished"
+            )
+        yield
 
 
 # --- CLI -------------------------------------------------------------------------------------
