@@ -220,7 +220,8 @@ def build_tree(root: Path, seed: int = 0) -> Path:
 def build_synth_tree(root: Path) -> Path:
     """The same two sequences from the project's synthetic generator (real formats, noise,
     0-3 frame mismatches between streams)."""
-    synth = pytest.importorskip("deepfuse.synth")
+    from deepfuse import synth
+
     if not hasattr(synth, "generate"):
         pytest.skip("deepfuse.synth.generate not available")
     synth.generate(

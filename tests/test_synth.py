@@ -442,7 +442,8 @@ def test_cli(tmp_path, capsys):
 
 
 def test_reader_round_trip(dataset):
-    tc = pytest.importorskip("deepfuse.data.totalcapture")
+    from deepfuse.data import totalcapture as tc
+
     ds = tc.TotalCapture(dataset)
     assert set(ds.sequences()) >= {(s, q) for s in SUBJECTS for q in SEQS}
     cams = ds.cameras
