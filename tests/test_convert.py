@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 import deepfuse as df
+from deepfuse import synth
 from deepfuse.centering import HullCenterer
 from deepfuse.data import convert as cv
 from deepfuse.data.shards import MANIFEST_NAME, ShardDataset, shard_checksum
@@ -30,13 +31,24 @@ SEQS = ["walking2", "acting1"]  # a test and a train sequence
 SUBJECTS = (1, 4)  # a seen and an unseen subject
 
 
-@pytest.fixture(scope="module")
-def root(tmp_path_factory) -> Path:
-    from deepfuse import synth
-
+def make_root(tmp_path_factory) -> Path:
+    """A tiny synthetic TotalCapture-format tree: S1 and S4, walking2 and acting1, 9-11 frames."""
     r = tmp_path_factory.mktemp("tc_synth")
     synth.generate(r, subjects=SUBJECTS, sequences=SEQS, frames=9, render_scale=0.1, progress=False, seed=5)
     return r
+
+
+def make_reference(root: Path, tmp_path_factory, **selection) -> Path:
+    """An uninterrupted hull-centred conversion of ``root`` (``selection``: subjects=...)."""
+    out = tmp_path_factory.mktemp("ref") / "out"
+    rep = cv.convert(root, out, cfg(), progress=False, **selection)
+    assert rep["converted_frames"] == rep["frames"] > 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory) -> Path:
+    return make_root(tmp_path_factory)
 
 
 def cfg(**kw) -> cv.ConvertConfig:
@@ -51,16 +63,13 @@ def sums(out: Path) -> dict[str, str]:
 
 
 def hidden(out: Path) -> list[str]:
-    return sorted(p.name for p in out.iterdir() if p.name.startswith(".") and p.name != ".manifest.lock")
+    return sorted(p.name for p in out.iterdir() if p.name.startswith(".") and not p.name.endswith(".lock"))
 
 
 @pytest.fixture(scope="module")
 def reference(root, tmp_path_factory) -> Path:
     """An uninterrupted hull-centred conversion of everything."""
-    out = tmp_path_factory.mktemp("ref") / "out"
-    rep = cv.convert(root, out, cfg(), progress=False)
-    assert rep["converted_frames"] == rep["frames"] > 0
-    return out
+    return make_reference(root, tmp_path_factory)
 
 
 def test_shards_decode_to_the_library_mcv(root, reference):
@@ -376,3 +385,23 @@ def test_camera_subset(root, tmp_path):
         cams = [ds.cameras[k] for k in (0, 2, 4, 6)]
         expect = df.multi_channel_volume(seq.mattes(i)[[0, 2, 4, 6]], cams, data.grid(i))
         np.testing.assert_array_equal(it["mcv"], expect)
+
+
+def test_bound_of_the_time_split():
+    # decoding overlaps the main thread: it bounds the run only when it takes longer than all the rest
+    t = {"decode": 0.5, "decode_busy": 9.0, "center": 1.0, "voxelize": 4.0, "pack": 0.5, "write": 1.0, "commit": 0.5}
+    bound, split = cv.bound_of(t)
+    assert bound == "decode" and split["decode"] == 9.0 and split["waited"] == 0.5 and split["write"] == 1.5
+    t["decode_busy"] = 6.0  # < 1 + 4 + 0.5 + 1.5
+    assert cv.bound_of(t)[0] == "voxelize"
+    t.update(center=5.0)
+    assert cv.bound_of(t)[0] == "center"
+    assert cv.bound_of({})[0] == "-"
+
+
+def test_report_times_only_this_runs_shards(root, reference, tmp_path):
+    out = tmp_path / "again"
+    shutil.copytree(reference, out)
+    rep = cv.convert(root, out, cfg(), progress=False)
+    assert rep["converted_frames"] == 0 and rep["timings"] == {}
+    assert cv.bound_of(rep["timings"])[0] == "-"
