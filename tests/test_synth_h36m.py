@@ -352,3 +352,17 @@ def test_full_default_archive(tmp_path):
     ds = H36M(root, exclude_damaged=False)
     assert len(ds.sequences) == 7 * 30
     assert len(ds.frames(1, "train", stride=1)) + len(ds.frames(1, "test", stride=1)) == 7 * 30 * 8 - 1
+
+
+def test_cli_writes_an_archive_the_reader_accepts(tmp_path):
+    from deepfuse.cli import main
+
+    out = tmp_path / "h36m"
+    argv = ["synth", str(out), "--dataset", "h36m", "--subjects", "11", "--frames", "2", "--no-progress"]
+    argv += ["--calibration", str(h36m_calibration_dir())]
+    assert main(argv) == 0
+    ds = H36M(out)
+    seqs = [q for q in ds.sequences if q.subject == 11]
+    assert len(seqs) == 30  # 15 actions x 2 sub-actions
+    assert {q.action for q in seqs} == set(H36M_ACTIONS)
+    assert all(ds.num_frames(q.subject, q.name) == 2 for q in seqs)

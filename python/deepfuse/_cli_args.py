@@ -168,15 +168,23 @@ def _doctor_sequence(text: str) -> Any:
 def configure_synth(p: argparse.ArgumentParser) -> None:
     """Arguments of ``deepfuse synth``."""
     p.add_argument("out", metavar="OUT", help="output folder (created)")
+    p.add_argument("--dataset", choices=("totalcapture", "h36m"), default="totalcapture",
+                   help="file layout to write: TotalCapture (default) or Human3.6M (real cameras, .cdf poses, "
+                   "v7.3 .mat masks)")  # fmt: skip
     p.add_argument("--subjects", action=_ListAction, item=subject_number, unique=True, nargs="+",
-                   default=[1, 2, 3, 4, 5], metavar="1,2,...", help="subject numbers (default 1,2,3,4,5)")  # fmt: skip
+                   default=None, metavar="1,2,...",
+                   help="subject numbers (default 1,2,3,4,5; with --dataset h36m 1,5,6,7,8,9,11)")  # fmt: skip
+    p.add_argument("--calibration", default=None, metavar="DIR",
+                   help="--dataset h36m: folder with the real camera-parameters.json and cameras.h5 "
+                   "(default $DEEPFUSE_H36M_CALIBRATION, else shared/data/h36m beside the checkout)")  # fmt: skip
     p.add_argument("--sequences", action=_ListAction, item=sequence_name, nargs="+", default=None,
                    metavar="NAME,...", help="sequence names for every subject (e.g. walking1,acting3), or one "
                    "preset: demo (default), full, train, test")  # fmt: skip
     p.add_argument("--frames", type=int, default=None, help="frames per sequence at 60 Hz (default: the preset's)")
     p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives identical files (default 0)")
-    p.add_argument("--render-scale", type=_positive_float, default=0.25,
-                   help="matte resolution relative to 1920x1080 (default 0.25 -> 480x270)")  # fmt: skip
+    p.add_argument("--render-scale", type=_positive_float, default=None,
+                   help="matte resolution relative to 1920x1080 (default 0.25 -> 480x270); with --dataset h36m "
+                   "the drawing canvas relative to the real focal length (default 0.5; masks stay full size)")  # fmt: skip
     p.add_argument("--format", choices=("mp4", "png"), default="mp4", dest="matte_format",
                    help="mattes as lossy video or PNG folders (default mp4)")  # fmt: skip
     p.add_argument("--workers", type=_int_at_least(1), default=None, help="worker processes (default: one per CPU)")

@@ -15,7 +15,26 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     configure_synth(parser)
 
 
+def _run_h36m(args: argparse.Namespace) -> int:
+    from .h36m import DEFAULT_NOISE, SUBJECTS, generate_h36m
+
+    root = generate_h36m(
+        args.out,
+        subjects=args.subjects or SUBJECTS,
+        frames=args.frames or 8,
+        seed=args.seed,
+        render_scale=0.5 if args.render_scale is None else args.render_scale,
+        noise=None if args.clean else DEFAULT_NOISE,
+        calibration=args.calibration,
+        progress=not args.no_progress,
+    )
+    print(f"wrote a synthetic Human3.6M archive to {root}")
+    return 0
+
+
 def run_cli(args: argparse.Namespace) -> int:
+    if args.dataset == "h36m":
+        return _run_h36m(args)
     from .imus import ImuNoise
     from .pipeline import generate
     from .render import MatteNoise
@@ -26,11 +45,11 @@ def run_cli(args: argparse.Namespace) -> int:
     try:
         summary = generate(
             args.out,
-            subjects=args.subjects,
+            subjects=args.subjects or [1, 2, 3, 4, 5],
             sequences=seqs,
             frames=args.frames,
             seed=args.seed,
-            render_scale=args.render_scale,
+            render_scale=0.25 if args.render_scale is None else args.render_scale,
             matte_format=args.matte_format,
             progress=not args.no_progress,
             workers=args.workers,
