@@ -69,7 +69,7 @@ def test_shards_decode_to_the_library_mcv(root, reference):
     assert len(data) == sum(ds.open(s, q).num_frames for s, q in ds.sequences())
     seqs = {}
     for i in range(len(data)):
-        it = data[i]
+        it = data.row(i)
         key = (it["subject"], it["sequence"])
         if key not in seqs:
             seqs[key] = ds.open(*key)
@@ -91,7 +91,11 @@ def test_shards_decode_to_the_library_mcv(root, reference):
         assert it["yaw"] == 0.0 and it["center_ok"]
     # frames of each sequence are consecutive, in order, complete
     for (s, q), seq in seqs.items():
-        rows = [data[i]["frame"] for i in range(len(data)) if (data[i]["subject"], data[i]["sequence"]) == (s, q)]
+        rows = [
+            data.row(i)["frame"]
+            for i in range(len(data))
+            if (data.row(i)["subject"], data.row(i)["sequence"]) == (s, q)
+        ]
         assert rows == list(range(seq.num_frames))
 
 
@@ -134,7 +138,7 @@ def test_gt_centre_stride_max_frames_and_packed(root, tmp_path):
     data = ShardDataset(out, unpack=False, float_dtype=np.float64)
     assert len(data) == 3
     for i, f in enumerate([0, 2, 4]):
-        it = data[i]
+        it = data.row(i)
         assert it["frame"] == f and "mcv" not in it
         assert it["mcv_packed"].shape == (8, 64, 64, 8)
         np.testing.assert_array_equal(it["center"], seq.joints[f, 0])
@@ -370,7 +374,7 @@ def test_camera_subset(root, tmp_path):
     data = ShardDataset(out, float_dtype=np.float64)
     assert len(data.cameras) == 4 and [c.name for c in data.cameras] == ["cam1", "cam3", "cam5", "cam7"]
     for i in range(2):
-        it = data[i]
+        it = data.row(i)
         assert it["mcv"].shape == (4, 64, 64, 64) and it["joint_visible"].shape == (4, 21)
         cams = [ds.cameras[k] for k in (0, 2, 4, 6)]
         expect = df.multi_channel_volume(seq.mattes(i)[[0, 2, 4, 6]], cams, data.grid(i))

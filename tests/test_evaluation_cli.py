@@ -1,5 +1,5 @@
-"""Tests of ``deepfuse evaluate`` and the prediction API (python/deepfuse/evaluation.py) on a tiny
-synthetic capture and a tiny checkpoint."""
+"""Tests of ``deepfuse evaluate`` (python/deepfuse/evaluation.py) and of estimation from mattes
+(python/deepfuse/inference.py) on a tiny synthetic capture and two tiny trained models."""
 
 from __future__ import annotations
 
@@ -12,9 +12,10 @@ import torch
 import deepfuse as df
 from deepfuse.cli import main as cli_main
 from deepfuse.data.torch_data import ShardTorchDataset
-from deepfuse.evaluation import Predictor, evaluate_checkpoint, predict, predict_mattes
+from deepfuse.evaluation import evaluate_weights
+from deepfuse.inference import predict_world
 from deepfuse.metrics import read_csv, read_json
-from deepfuse.train import load_weights, train
+from deepfuse.train import train
 from test_train import TINY, tiny_capture  # shared, cached tiny capture
 
 
@@ -26,7 +27,8 @@ def tiny_run(tmp_path_factory):
     base = tmp_path_factory.getbasetemp()
     root, tr, va = tiny_capture(str(base / "tiny_capture"))
     shards = base / "eval_shards"
-    convert(root, shards, ConvertConfig(center="gt", resolution=32, voxel_size=70.0), progress=False)
+    if not shards.exists():
+        convert(root, shards, ConvertConfig(center="gt", resolution=32, voxel_size=70.0), progress=False)
     out = {}
     for lab, vision in (("fusion", False), ("vision", True)):
         cfg = {"name": lab, "seed": 0, "model": dict(TINY, vision_only=vision), "optim": {"lr": 2e-3},
@@ -37,49 +39,56 @@ def tiny_run(tmp_path_factory):
     return root, shards, out["fusion"], out["vision"]
 
 
-def test_predict_maps_local_predictions_back_to_world(tiny_run):
-    """predict() on a grid of any centre/yaw returns world coordinates: checked against the
-    model's own local output mapped by hand."""
+def test_predictions_are_the_local_output_mapped_to_the_world(tiny_run):
+    """predict_world() returns the network's grid-local output mapped by the grid's own
+    transform: checked against a hand-built forward pass and VoxelGrid.to_world."""
     root, shards, fusion, _ = tiny_run
-    model, meta = load_weights(fusion)
     from deepfuse.data.shards import ShardDataset
 
-    ds = ShardDataset(shards, float_dtype=np.float64)
-    it = ds[3]
-    yaw = 0.0
-    p = predict((model, meta), it["mcv"][None], it["bone_quats"][None], it["center"][None], yaw)
-    from deepfuse.data.torch_data import bone_directions_local, pool_mcv
-
+    model = df.load_model(fusion, "cpu")
+    assert model.spec.resolution == 32 and model.spec.voxel_size == 70.0 and model.spec.center == "gt"
+    s = ShardDataset(shards, float_dtype=np.float64)[3]
+    p = predict_world(model, [s])
+    table = np.asarray(model.spec.bone_directions)
     with torch.no_grad():
-        x = pool_mcv(torch.as_tensor(it["mcv"][None]), 2)
-        d = torch.as_tensor(
-            bone_directions_local(it["bone_quats"][None], 0.0, meta["input"]["bone_directions"]), dtype=torch.float32
-        )
-        out = model(x, d)
-    grid = df.VoxelGrid(tuple(it["center"]), yaw, 8, 280.0)  # the heatmap grid of the tiny model
+        x = torch.nn.functional.avg_pool3d(torch.as_tensor(s.mcv[None]).float(), 2)
+        d = torch.as_tensor(df.geometry.bone_directions_local(s.bone_quats[None], 0.0, table), dtype=torch.float32)
+        out = model.model(x, d)
+    grid = df.VoxelGrid(tuple(s.center), 0.0, 8, 280.0)  # the heatmap grid of the tiny model
     idx = out["j2"][0].double().numpy() / 280.0 + 3.5
     np.testing.assert_allclose(p["stage2"][0], grid.to_world(idx), atol=1e-3)
     assert p["stage1"].shape == (1, 21, 3)
 
 
-def test_predict_mattes_and_predictor_agree_with_volumes(tiny_run):
-    root, _, fusion, _ = tiny_run
+def test_estimator_from_mattes_matches_the_shard_path(tiny_run):
+    """Voxelising mattes in the Estimator around the same centres gives exactly the predictions
+    of the converted shards: one input path; tracking centres frame t on frame t-1's root."""
+    root, shards, fusion, _ = tiny_run
     from deepfuse.data import TotalCapture
+    from deepfuse.data.shards import ShardDataset
 
     tc = TotalCapture(root)
     seq = tc.open(4, "walking2")
     mattes = [seq.mattes(i) for i in range(3)]
     bq = seq.bone_quats[:3]
-    p = predict_mattes(fusion, mattes, tc.cameras, bq, center_mode="gt", joints=seq.joints[:3])
+    est = df.Estimator(fusion, tc.cameras, center="hull", device="cpu")
+    p = est.predict_batch(mattes, bq, centers=seq.joints[:3, 0])
+    ds = ShardDataset(shards, subjects=[4], sequences=["walking2"], float_dtype=np.float64)
+    ref = predict_world(est.loaded, [ds[i] for i in range(3)])
     np.testing.assert_allclose(p["centers"], seq.joints[:3, 0], atol=1e-9)
-    err_gt = np.linalg.norm(p["stage2"] - seq.joints[:3], axis=-1).mean()
-    live = Predictor(fusion, tc.cameras, center_mode="previous", device="cpu")
+    np.testing.assert_allclose(p["stage2"], ref["stage2"], atol=1e-4)
+    live = df.Estimator(est.loaded, tc.cameras, center="previous", device="cpu")
     outs = [live(m, q) for m, q in zip(mattes, bq)]
     assert all(o["stage2"].shape == (21, 3) for o in outs)
-    # the second frame is centred on the first frame's stage-2 root
     np.testing.assert_allclose(outs[1]["center"], outs[0]["stage2"][0], atol=1e-9)
-    err_live = np.mean([np.linalg.norm(o["stage2"] - j, axis=-1).mean() for o, j in zip(outs, seq.joints[:3])])
-    assert err_gt < 600 and err_live < 600  # a 20-step model: sanity only
+    np.testing.assert_allclose(outs[2]["center"], outs[1]["stage2"][0], atol=1e-9)
+    live.reset()
+    again = live(mattes[0], bq[0])
+    np.testing.assert_allclose(again["center"], outs[0]["center"], atol=1e-9)  # the hull again
+    with pytest.raises(df.ArgumentError, match="center"):
+        df.Estimator(est.loaded, tc.cameras, center="gt")
+    with pytest.raises(df.ArgumentError, match="cameras"):
+        df.Estimator(est.loaded, tc.cameras[:4])
 
 
 def test_evaluate_cli_writes_json_csv_and_plots(tiny_run, tmp_path, capsys):
@@ -91,50 +100,98 @@ def test_evaluate_cli_writes_json_csv_and_plots(tiny_run, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "stage2_fusion" in printed and "grid_centre" in printed
     res = read_json(out / "metrics.json")
-    meta = res["meta"]
+    meta = res.meta
     assert meta["grid_centre"] == "gt" and meta["stride"] == 2
-    assert set(meta["methods"]) == {"stage1_fusion", "stage2_fusion", "stage1_vision", "stage2_vision", "grid_centre"}
+    assert set(res.stages) == {"stage1_fusion", "stage2_fusion", "stage1_vision", "stage2_vision", "grid_centre"}
     assert meta["camera_subsets"] == ["all", "no_cam8"]
-    r = res["results"]["stage2_fusion"]
-    assert set(r) == {"tc21", "tc16"}
-    block = r["tc21"]["mpjpe"]
+    assert res.joint_sets == ["tc21", "tc16"]
     for kind in ("sequence", "subject", "seen", "partial", "camera_subset", "grid_centre"):
-        assert kind in block["groups"], kind
-    assert set(block["groups"]["seen"]) == {"seen", "unseen"}
-    assert len(block["per_joint"]) == 21 and len(r["tc16"]["mpjpe"]["per_joint"]) == 16
-    base = res["results"]["grid_centre"]["tc21"]["mpjpe"]["overall"]["value"]
-    assert 100 < base < 1000
+        assert res.groups(kind, "stage2_fusion", "tc21"), kind
+    assert set(res.groups("seen", "stage2_fusion")) == {"seen", "unseen"}
+    assert len(res.groups("joint", "stage2_fusion", "tc21")) == 21
+    assert len(res.groups("joint", "stage2_fusion", "tc16")) == 16
+    assert 100 < res.value("grid_centre", "tc21") < 1000
+    assert meta["models"]["fusion"]["input_spec"]["resolution"] == 32
     rows = read_csv(out / "metrics.csv")
-    assert {row["method"] for row in rows} >= {"stage2_fusion", "grid_centre"}
-    for name in (
-        "per_joint_tc21.png",
-        "per_joint_tc16.png",
-        "skeletons.png",
-        "mcv_slices.png",
-        "report.md",
-        "predictions.npz",
-    ):
+    assert {row["stage"] for row in rows} >= {"stage2_fusion", "grid_centre"}
+    for name in ("per_joint_tc21.png", "per_joint_tc16.png", "skeletons.png", "mcv_slices.png", "report.md",
+                 "predictions.npz"):  # fmt: skip
         assert (out / name).is_file(), name
     assert list(out.glob("sequence_*.png"))
     npz = np.load(out / "predictions.npz")
     assert npz["pred_stage2_fusion"].shape == npz["gt"].shape
-    # the world-frame predictions reproduce the reported overall error
+    # the world-frame predictions reproduce the reported error of the "all cameras" subset
     all_cams = npz["camera_subset"] == "all"
     e = np.linalg.norm(npz["pred_stage2_fusion"][all_cams] - npz["gt"][all_cams], axis=-1).mean()
-    assert math.isclose(e, block["groups"]["camera_subset"]["all"]["value"], rel_tol=1e-9)
+    assert math.isclose(e, res.value("stage2_fusion", "tc21", "mpjpe", "camera_subset", "all"), rel_tol=1e-9)
+    assert np.all(npz["frame"] % 2 == 0)
 
 
 def test_evaluate_on_a_totalcapture_root_with_two_centring_modes(tiny_run, tmp_path):
     root, _, fusion, _ = tiny_run
-    res = evaluate_checkpoint(fusion, root, out_dir=tmp_path / "ev", split="test", grid_centre="gt,hull", max_frames=6,
-                              plots=False)  # fmt: skip
-    meta = res["result"]["meta"]
-    assert meta["grid_centre_modes"] == ["gt", "hull"]
-    groups = res["result"]["results"]["stage2"]["tc21"]["mpjpe"]["groups"]["grid_centre"]
-    assert groups["gt"]["count"] == groups["hull"]["count"] == 6
+    rep = evaluate_weights(fusion, root, out_dir=tmp_path / "ev", split="test", center="gt,hull,previous",
+                           max_frames=6, plots=False, batch_size=4)  # fmt: skip
+    res = rep.results
+    assert res.meta["grid_centre_modes"] == ["gt", "hull", "previous"]
+    groups = res.groups("grid_centre", "stage2", "tc21")
+    assert groups["gt"].count == groups["hull"].count == groups["previous"].count == 6
     assert (tmp_path / "ev" / "metrics.json").is_file() and (tmp_path / "ev" / "metrics.csv").is_file()
+    npz = np.load(tmp_path / "ev" / "predictions.npz")
+    gt_rows = npz["grid_centre"] == "gt"
+    np.testing.assert_allclose(npz["center"][gt_rows], npz["gt"][gt_rows][:, 0], atol=1e-9)  # root-centred
+    prev = np.flatnonzero(npz["grid_centre"] == "previous")
+    # tracking: frame t is centred on the stage-2 root predicted for frame t-1
+    np.testing.assert_allclose(npz["center"][prev[1:]], npz["pred_stage2"][prev[:-1], 0], atol=1e-9)
 
 
-def test_evaluate_cli_reports_bad_input(tmp_path, capsys):
+# ------------------------------------------------------------------------------------------------
+# Bad input: one-line errors, exit code 2, no traceback (each of these used to be accepted or to
+# end in a traceback)
+# ------------------------------------------------------------------------------------------------
+
+
+def _fails(capsys, argv, *needles):
+    rc = cli_main(["evaluate", *map(str, argv), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    for n in needles:
+        assert n in err, (n, err)
+    return err
+
+
+def test_evaluate_refuses_shards_on_another_grid(tiny_run, tmp_path, capsys):
+    root, _, fusion, _ = tiny_run
+    from deepfuse.data.convert import ConvertConfig, convert
+
+    other = tmp_path / "shards16"
+    convert(root, other, ConvertConfig(center="gt", resolution=16, voxel_size=140.0), subjects="4", progress=False)
+    _fails(capsys, [fusion, other, "--out", tmp_path / "ev", "--no-plots"], "16^3 x 140 mm", "32^3 x 70 mm", str(other))
+    assert not (tmp_path / "ev").exists()
+
+
+def test_evaluate_refuses_to_relabel_the_centre_of_shards(tiny_run, tmp_path, capsys):
+    _, shards, fusion, _ = tiny_run
+    _fails(capsys, [fusion, shards, "--grid-centre", "hull", "--out", tmp_path / "ev"], "'gt'", "recentred", "hull")
+    # the recorded mode itself is fine
+    assert cli_main(["evaluate", str(fusion), str(shards), "--grid-centre", "gt", "--out", str(tmp_path / "ok"),
+                     "--no-plots", "--no-progress", "--max-frames", "2"]) == 0  # fmt: skip
+
+
+def test_evaluate_cli_reports_bad_arguments(tiny_run, tmp_path, capsys, monkeypatch):
+    root, shards, fusion, _ = tiny_run
     assert cli_main(["evaluate", str(tmp_path / "missing.safetensors"), str(tmp_path)]) == 2
     assert "missing.safetensors" in capsys.readouterr().err
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"\x01\x02")
+    _fails(capsys, [junk, shards], str(junk), "safetensors")
+    a_file = tmp_path / "taken"
+    a_file.write_text("x")
+    _fails(capsys, [fusion, shards, "--out", a_file], "out", str(a_file), "not a folder")
+    _fails(capsys, [fusion, shards, "--out", a_file / "sub"], str(a_file), "not a folder")
+    _fails(capsys, [fusion, root, "--grid-centre", "bogus"], "bogus", "gt, gt_bbox, hull, previous")
+    _fails(capsys, [fusion, shards, "--batch-size", "0"], "batch-size", "positive")
+    _fails(capsys, [fusion, shards, "--stride", "-1"], "stride", "positive")
+    _fails(capsys, [fusion, shards, "--device", "tpu"], "device", "tpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    _fails(capsys, [fusion, shards, "--device", "cuda"], "CUDA is not available")

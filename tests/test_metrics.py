@@ -238,38 +238,47 @@ def _tc_case(n=30, seed=10):
     return preds, gt, meta
 
 
+def _counts(rows):
+    return {g: r.count for g, r in rows.items()}
+
+
 def test_evaluator_groups_counts_and_values():
     preds, gt, meta = _tc_case()
     r = M.evaluate_predictions(preds, gt, meta, dataset="totalcapture")
-    assert r["meta"]["methods"] == ["stage1", "stage2_vision", "stage2_fusion"]
-    assert r["meta"]["grid_centre"] == "hull" and r["meta"]["stride"] == 1
-    assert r["meta"]["num_frames"] == 30
-    block = r["results"]["stage2_fusion"]["tc21"]["mpjpe"]
+    assert r.meta["methods"] == r.stages == ["stage1", "stage2_vision", "stage2_fusion"]
+    assert r.meta["grid_centre"] == "hull" and r.meta["stride"] == 1
+    assert r.meta["num_frames"] == 30
     e = M.mpjpe(preds["stage2_fusion"], gt)
     fm = e.mean(axis=1)
-    assert block["overall"]["count"] == 30
-    assert block["overall"]["value"] == pytest.approx(e.mean())
-    assert block["overall"]["median"] == pytest.approx(np.median(fm))
-    g = block["groups"]
-    assert {k: v["count"] for k, v in g["subject"].items()} == {"S1": 12, "s2": 6, "S4": 8, "S5": 4}
-    assert list(g["subject"]) == ["S1", "s2", "S4", "S5"]
-    assert {k: v["count"] for k, v in g["sequence"].items()} == {"acting3": 11, "freestyle3": 6, "walking2": 13}
-    assert {k: v["count"] for k, v in g["action"].items()} == {"acting": 11, "freestyle": 6, "walking": 13}
-    assert {k: v["count"] for k, v in g["seen"].items()} == {"seen": 18, "unseen": 12}
-    assert {k: v["count"] for k, v in g["partial"].items()} == {"full": 20, "partial": 10}
-    assert g["seen_action"]["unseen/acting"]["count"] == 4
-    assert g["seen_action"]["seen/walking"]["count"] == 5
+    over = r.get("stage2_fusion", "tc21", "mpjpe")
+    assert over.count == 30 and over.value == pytest.approx(e.mean())
+    assert r.value("stage2_fusion", "tc21", "mpjpe", "frame_stats", "median") == pytest.approx(np.median(fm))
+    assert r.value("stage2_fusion", "tc21", "mpjpe", "frame_stats", "max") == pytest.approx(fm.max())
+
+    def g(kind):
+        return r.groups(kind, "stage2_fusion", "tc21", "mpjpe")
+
+    assert _counts(g("subject")) == {"S1": 12, "S2": 6, "S4": 8, "S5": 4}  # "s2" and 5: one spelling
+    assert list(g("subject")) == ["S1", "S2", "S4", "S5"]
+    assert _counts(g("sequence")) == {"acting3": 11, "freestyle3": 6, "walking2": 13}
+    assert _counts(g("action")) == {"acting": 11, "freestyle": 6, "walking": 13}
+    assert _counts(g("seen")) == {"seen": 18, "unseen": 12}
+    assert _counts(g("partial")) == {"full": 20, "partial": 10}
+    assert g("seen_action")["unseen/acting"].count == 4
+    assert g("seen_action")["seen/walking"].count == 5
     seqs = np.array(meta["sequence"])
-    assert g["sequence"]["walking2"]["value"] == pytest.approx(fm[seqs == "walking2"].mean())
+    assert g("sequence")["walking2"].value == pytest.approx(fm[seqs == "walking2"].mean())
     part = np.array(meta["partial"])
-    assert g["partial"]["partial"]["value"] == pytest.approx(fm[part].mean())
-    assert g["seen"]["unseen"]["value"] == pytest.approx(fm[18:].mean())
+    assert g("partial")["partial"].value == pytest.approx(fm[part].mean())
+    assert g("seen")["unseen"].value == pytest.approx(fm[18:].mean())
     means = [fm[seqs == s].mean() for s in ("acting3", "freestyle3", "walking2")]
-    assert block["mean_of_actions"] == {"value": pytest.approx(np.mean(means)), "count": 3}
-    pj = block["per_joint"]
+    moa = r.get("stage2_fusion", "tc21", "mpjpe", "mean_of_actions")
+    assert moa.value == pytest.approx(np.mean(means)) and moa.count == 3
+    pj = g("joint")
     assert list(pj) == list(skeleton.TC_JOINTS)
-    assert pj["LeftHand"]["value"] == pytest.approx(e[:, 14].mean()) and pj["LeftHand"]["count"] == 30
-    assert set(g) == {"sequence", "action", "subject", "seen", "seen_action", "partial", "camera_subset", "grid_centre"}
+    assert pj["LeftHand"].value == pytest.approx(e[:, 14].mean()) and pj["LeftHand"].count == 30
+    assert r.breakdowns() == ["sequence", "action", "subject", "seen", "seen_action", "partial", "camera_subset",
+                              "grid_centre"]  # fmt: skip
 
 
 def test_evaluator_joint_subsets_align_on_the_subset():
@@ -277,11 +286,12 @@ def test_evaluator_joint_subsets_align_on_the_subset():
     r = M.evaluate_predictions(preds, gt, meta)
     idx = list(skeleton.TC_EVAL16)
     p = preds["stage1"]
-    res = r["results"]["stage1"]
-    assert res["tc16"]["mpjpe"]["overall"]["value"] == pytest.approx(M.mpjpe(p[:, idx], gt[:, idx]).mean())
-    assert res["tc16"]["pa_mpjpe"]["overall"]["value"] == pytest.approx(M.pa_mpjpe(p[:, idx], gt[:, idx]).mean())
-    assert res["tc21"]["pa_mpjpe"]["overall"]["value"] == pytest.approx(M.pa_mpjpe(p, gt).mean())
-    assert list(res["tc16"]["mpjpe"]["per_joint"]) == [skeleton.TC_JOINTS[i] for i in idx]
+    assert r.value("stage1", "tc16", "mpjpe") == pytest.approx(M.mpjpe(p[:, idx], gt[:, idx]).mean())
+    assert r.value("stage1", "tc16", "pa_mpjpe") == pytest.approx(M.pa_mpjpe(p[:, idx], gt[:, idx]).mean())
+    assert r.value("stage1", "tc21", "pa_mpjpe") == pytest.approx(M.pa_mpjpe(p, gt).mean())
+    assert list(r.groups("joint", "stage1", "tc16")) == [skeleton.TC_JOINTS[i] for i in idx]
+    with pytest.raises(KeyError, match="tc99"):
+        r.value("stage1", "tc99")
 
 
 def test_evaluator_h36m_32_and_17_agree():
@@ -294,12 +304,11 @@ def test_evaluator_h36m_32_and_17_agree():
     r17 = M.evaluate_predictions({"m": p32[:, h17]}, gt32[:, h17], meta)
     for js in ("h36m17", "h36m14"):
         for mt in M.METRICS:
-            a, b = r32["results"]["m"][js][mt], r17["results"]["m"][js][mt]
-            assert a["overall"]["value"] == pytest.approx(b["overall"]["value"])
-            assert a["per_joint"].keys() == b["per_joint"].keys()
-    assert r17["meta"]["joint_sets"]["h36m14"]["names"] == r32["meta"]["joint_sets"]["h36m14"]["names"]
-    assert set(r32["results"]["m"]["h36m14"]["mpjpe"]["groups"]["action"]) == {"Walking", "Directions"}
-    assert "seen" not in r32["results"]["m"]["h36m14"]["mpjpe"]["groups"]  # unknown for H36M
+            assert r32.value("m", js, mt) == pytest.approx(r17.value("m", js, mt))
+            assert r32.groups("joint", "m", js, mt).keys() == r17.groups("joint", "m", js, mt).keys()
+    assert r17.meta["joint_sets"]["h36m14"]["names"] == r32.meta["joint_sets"]["h36m14"]["names"]
+    assert set(r32.groups("action", "m", "h36m14")) == {"Walking", "Directions"}
+    assert r32.groups("seen", "m", "h36m14") == {}  # unknown for H36M
 
 
 def test_stride_and_recorded_settings():
@@ -310,11 +319,10 @@ def test_stride_and_recorded_settings():
     ev = M.Evaluator(stride=64)
     assert ev.add({"a": pred}, gt, meta) == 3  # frames 0, 64, 128 (running count)
     r = ev.result()
-    assert r["meta"]["stride"] == 64 and r["meta"]["num_frames_input"] == 130 and r["meta"]["num_frames"] == 3
-    assert r["meta"]["grid_centre"] == "gt"
+    assert r.meta["stride"] == 64 and r.meta["num_frames_input"] == 130 and r.meta["num_frames"] == 3
+    assert r.meta["grid_centre"] == "gt"
     assert list(ev.frame_meta()["frame"]) == [0, 64, 128]
-    rows = M.result_rows(r)
-    assert all(row["stride"] == 64 and row["grid_centre"] == "gt" for row in rows)
+    assert all(row.count == 3 for row in r.select(breakdown="overall"))
     # Frame indices from the metadata drive the stride.
     ev2 = M.Evaluator(stride=2)
     assert ev2.add({"a": pred[:4]}, gt[:4], {"frame": [3, 4, 5, 6]}) == 2
@@ -326,25 +334,26 @@ def test_mixed_grid_centre_and_defaults():
     preds, gt, meta = _tc_case()
     meta = dict(meta, grid_centre=["gt"] * 10 + ["hull"] * 20)
     r = M.evaluate_predictions(preds, gt, meta)
-    assert r["meta"]["grid_centre"] == "mixed(gt,hull)"
-    assert r["results"]["stage1"]["tc21"]["mpjpe"]["groups"]["grid_centre"]["gt"]["count"] == 10
+    assert r.meta["grid_centre"] == "mixed(gt,hull)"
+    assert r.groups("grid_centre", "stage1", "tc21")["gt"].count == 10
     r2 = M.evaluate_predictions({"x": gt}, gt, None)
-    assert r2["meta"]["grid_centre"] == "unspecified"
-    assert r2["results"]["x"]["tc21"]["mpjpe"]["groups"] == {
-        "grid_centre": {"unspecified": {"value": 0.0, "count": 30}}
+    assert r2.meta["grid_centre"] == "unspecified"
+    assert r2.breakdowns() == ["grid_centre"]
+    assert r2.groups("grid_centre", "x", "tc21") == {
+        "unspecified": M.ResultRow("x", "tc21", "mpjpe", "grid_centre", "unspecified", 0.0, 30)
     }
     r3 = M.evaluate_predictions({"x": gt}, gt, None, grid_centre="previous")
-    assert r3["meta"]["grid_centre_modes"] == ["previous"]
+    assert r3.meta["grid_centre_modes"] == ["previous"]
 
 
 def test_seen_explicit_overrides_subject_table():
     preds, gt, meta = _tc_case()
     r = M.evaluate_predictions(preds, gt, dict(meta, seen=False), dataset="totalcapture")
-    assert r["results"]["stage1"]["tc21"]["mpjpe"]["groups"]["seen"] == {
-        "unseen": {"value": pytest.approx(M.mpjpe(preds["stage1"], gt).mean()), "count": 30}
-    }
-    r2 = M.evaluate_predictions(preds, gt, meta, seen_subjects=["S4"])
-    assert r2["results"]["stage1"]["tc21"]["mpjpe"]["groups"]["seen"]["seen"]["count"] == 8
+    seen = r.groups("seen", "stage1", "tc21")
+    assert list(seen) == ["unseen"] and seen["unseen"].count == 30
+    assert seen["unseen"].value == pytest.approx(M.mpjpe(preds["stage1"], gt).mean())
+    r2 = M.evaluate_predictions(preds, gt, meta, seen_subjects=["s4"])  # any spelling of S4
+    assert r2.groups("seen", "stage1", "tc21")["seen"].count == 8
 
 
 def test_incremental_and_records_equal_one_shot():
@@ -371,33 +380,31 @@ def test_incremental_and_records_equal_one_shot():
 
 
 def _close(a, b):
-    if isinstance(a, dict):
-        return a.keys() == b.keys() and all(_close(a[k], b[k]) for k in a)
-    if isinstance(a, list):
-        return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b))
-    if isinstance(a, float):
-        return a == pytest.approx(b, rel=1e-12, abs=1e-12)
-    return a == b
+    """Same keys and counts, values equal to 1e-12 (summation order may differ)."""
+    if a.meta != b.meta or [r.key() for r in a.rows] != [r.key() for r in b.rows]:
+        return False
+    return all(x.count == y.count and x.value == pytest.approx(y.value, rel=1e-12, abs=1e-12)
+               for x, y in zip(a.rows, b.rows))  # fmt: skip
 
 
 def test_root_relative_option():
     preds, gt, meta = _tc_case()
     shifted = {"m": gt + np.array([50.0, 0.0, 0.0])}
     r = M.evaluate_predictions(shifted, gt, meta, root_joint=0)
-    assert r["meta"]["root_joint"] == 0
-    assert r["results"]["m"]["tc21"]["mpjpe"]["overall"]["value"] == pytest.approx(0.0, abs=1e-9)
+    assert r.meta["root_joint"] == 0
+    assert r.value("m", "tc21") == pytest.approx(0.0, abs=1e-9)
     r_abs = M.evaluate_predictions(shifted, gt, meta)
-    assert r_abs["results"]["m"]["tc21"]["mpjpe"]["overall"]["value"] == pytest.approx(50.0)
+    assert r_abs.value("m", "tc21") == pytest.approx(50.0)
 
 
 def test_custom_joint_sets():
     preds, gt, meta = _tc_case()
     r = M.evaluate_predictions(preds, gt, meta, joint_sets={"legs": [15, 16, 17]})
-    assert list(r["results"]["stage1"]) == ["legs"]
-    assert list(r["results"]["stage1"]["legs"]["mpjpe"]["per_joint"]) == ["RightUpLeg", "RightLeg", "RightFoot"]
+    assert r.joint_sets == ["legs"]
+    assert list(r.groups("joint", "stage1", "legs")) == ["RightUpLeg", "RightLeg", "RightFoot"]
     js = M.JointSet("two", (0, 1), ("a", "b"))
     r2 = M.evaluate_predictions(preds, gt, meta, joint_sets=[js])
-    assert list(r2["results"]["stage1"]["two"]["mpjpe"]["per_joint"]) == ["a", "b"]
+    assert list(r2.groups("joint", "stage1", "two")) == ["a", "b"]
     with pytest.raises(ShapeError, match="out of range"):
         M.evaluate_predictions(preds, gt, meta, joint_sets={"bad": [0, 21]})
 
@@ -414,6 +421,8 @@ def test_evaluator_bad_input():
     bad[3, 4, 1] = np.inf
     with pytest.raises(NonFiniteError, match="stage1"):
         M.evaluate_predictions(dict(preds, stage1=bad), gt, meta)
+    with pytest.raises(ValueError, match="subject"):
+        M.evaluate_predictions(preds, gt, dict(meta, subject="walker"))
     ev = M.Evaluator()
     ev.add(preds, gt, meta)
     with pytest.raises(ValueError, match="methods"):
@@ -432,25 +441,30 @@ def test_json_round_trip_and_atomic(tmp_path):
     r = M.evaluate_predictions(preds, gt, meta)
     path = M.write_json(r, tmp_path / "sub" / "eval.json")
     assert path == tmp_path / "sub" / "eval.json"
-    assert M.read_json(path) == r
-    assert json.loads(path.read_text())["meta"]["grid_centre"] == "hull"
+    back = M.read_json(path)
+    assert back == r and back.value("stage2_fusion", "tc16", "pa_mpjpe") == r.value("stage2_fusion", "tc16", "pa_mpjpe")
+    d = json.loads(path.read_text())
+    assert d["meta"]["grid_centre"] == "hull" and d["columns"] == list(M.RESULT_COLUMNS)
+    assert d["rows"][0] == ["stage1", "tc21", "mpjpe", "overall", "all", r.value("stage1", "tc21"), 30]
     # A failing write leaves the previous file intact and no temp file behind.
     with pytest.raises(TypeError):
-        M.write_json({"meta": {}, "results": {"x": object()}}, path)
+        M.write_json(r.with_meta(x=object()), path)
     assert M.read_json(path) == r
     assert os.listdir(tmp_path / "sub") == ["eval.json"]
+    with pytest.raises(ValueError, match="results table"):
+        M.Results.from_dict({"meta": {}, "results": {}})
 
 
 def test_atomic_write_cleans_up_when_rename_fails(tmp_path, monkeypatch):
-    path = M.write_json({"meta": {}, "results": {}}, tmp_path / "eval.json")
+    path = M.write_json(M.Results(()), tmp_path / "eval.json")
     before = path.read_bytes()
 
     def boom(src, dst):
         raise OSError("disk full")
 
-    monkeypatch.setattr(M.os, "replace", boom)
+    monkeypatch.setattr(os, "replace", boom)
     with pytest.raises(OSError, match="disk full"):
-        M.write_json({"meta": {"x": 1}, "results": {}}, path)
+        M.write_json(M.Results((), {"x": 1}), path)
     assert path.read_bytes() == before
     assert os.listdir(tmp_path) == ["eval.json"]
 
@@ -462,14 +476,16 @@ def test_csv_round_trip(tmp_path):
     path = M.write_csv(r, tmp_path / "eval.csv")
     rows = M.read_csv(path)
     assert rows == M.result_rows(r)
-    assert path.read_text().splitlines()[0] == ",".join(M.CSV_COLUMNS)
-    kinds = {row["group_kind"] for row in rows}
+    assert path.read_text().splitlines()[0] == ",".join(M.RESULT_COLUMNS)
+    kinds = {row["breakdown"] for row in rows}
     assert {"overall", "mean_of_actions", "joint", "sequence", "subject", "partial"} <= kinds
-    over = [x for x in rows if x["group_kind"] == "overall"]
+    over = [x for x in rows if x["breakdown"] == "overall"]
     assert len(over) == 3 * 2 * 2  # methods x metrics x joint sets
-    one = next(x for x in rows if x["method"] == "stage2_fusion" and x["metric"] == "pa_mpjpe"
-               and x["group_kind"] == "joint" and x["group"] == "Head" and x["joint_set"] == "tc16")  # fmt: skip
-    assert one["value"] == r["results"]["stage2_fusion"]["tc16"]["pa_mpjpe"]["per_joint"]["Head"]["value"]
+    one = next(x for x in rows if x["stage"] == "stage2_fusion" and x["metric"] == "pa_mpjpe"
+               and x["breakdown"] == "joint" and x["group"] == "Head" and x["joint_set"] == "tc16")  # fmt: skip
+    head = skeleton.TC_JOINTS.index("Head")
+    expect = M.pa_mpjpe(preds["stage2_fusion"][:, list(skeleton.TC_EVAL16)], gt[:, list(skeleton.TC_EVAL16)])
+    assert one["value"] == pytest.approx(expect[:, list(skeleton.TC_EVAL16).index(head)].mean())
     assert one["count"] == 30
     assert os.listdir(tmp_path) == ["eval.csv"]
 
@@ -479,7 +495,7 @@ def test_format_table():
     r = M.evaluate_predictions(preds, gt, meta)
     text = M.format_table(r, per_joint=True)
     assert "Grid centre: **hull**" in text and "stride: 1" in text
-    v = r["results"]["stage2_fusion"]["tc16"]["pa_mpjpe"]["overall"]["value"]
+    v = r.value("stage2_fusion", "tc16", "pa_mpjpe")
     assert f"{v:.1f}" in text
     assert "| method | MPJPE tc21 | PA-MPJPE tc21 | MPJPE tc16 | PA-MPJPE tc16 |" in text
     assert "### By partial" in text and "full (n=20)" in text and "### Per joint, tc16" in text
@@ -497,8 +513,8 @@ def test_camera_subsets_on_the_same_frames():
                       {"subject": "S1", "sequence": "walking2", "camera_subset": name})  # fmt: skip
         assert kept == 4  # frames 0, 3, 6, 9 for each subset
     r = ev.result()
-    groups = r["results"]["fusion"]["tc21"]["mpjpe"]["groups"]["camera_subset"]
-    assert list(groups) == ["all8", "cams1-4"] and groups["all8"]["count"] == 4
-    assert groups["all8"]["value"] < groups["cams1-4"]["value"]
-    assert r["meta"]["camera_subsets"] == ["all8", "cams1-4"]
+    groups = r.groups("camera_subset", "fusion", "tc21")
+    assert list(groups) == ["all8", "cams1-4"] and groups["all8"].count == 4
+    assert groups["all8"].value < groups["cams1-4"].value
+    assert r.meta["camera_subsets"] == ["all8", "cams1-4"]
     assert list(ev.frame_meta()["frame"]) == [0, 3, 6, 9] * 2

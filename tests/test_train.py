@@ -30,13 +30,13 @@ from deepfuse.data.torch_data import (
 )
 from deepfuse.train import (
     apply_overrides,
-    export_safetensors,
     find_latest_checkpoint,
     list_presets,
     load_checkpoint,
     load_config,
     load_weights,
     model_config,
+    save_weights,
     train,
 )
 
@@ -215,7 +215,7 @@ def test_shard_dataset_augmentation_is_seeded_and_consistent(capture):
     # eval mode returns the stored sample untouched
     ev = ShardTorchDataset(tr, train=False, random_shut_p=0.5, max_shift=2)
     e = ev[7]
-    np.testing.assert_array_equal(e["mcv"].numpy(), tr[7]["mcv"])
+    np.testing.assert_array_equal(e["mcv"].numpy(), tr[7].mcv)
     assert e["shut"] == -1 and e["yaw"] == 0.0
 
 
@@ -336,7 +336,7 @@ def test_checkpoints_load_with_weights_only(capture, tmp_path):
     assert obj["state"]["global_step"] == 2 and "optimizer" in obj and "rng" in obj
     assert len(list((tmp_path / "r" / "checkpoints").glob("step_*.pt"))) <= 2  # keep_checkpoints
     m, meta = load_weights(p)
-    assert meta["config"]["input_resolution"] == 16 and meta["input"]["pool_factor"] == 2
+    assert meta.config["input_resolution"] == 16 and meta.spec.resolution == 32 and meta.spec.pool_factor(m.config) == 2
 
 
 def test_safetensors_round_trip_with_config_metadata(tmp_path):
@@ -352,14 +352,13 @@ def test_safetensors_round_trip_with_config_metadata(tmp_path):
             if isinstance(mod, torch.nn.BatchNorm3d):
                 mod.running_mean.uniform_(-1, 1)
                 mod.running_var.uniform_(0.5, 2)
-    info = {"mcv_resolution": 32, "mcv_voxel_size": 70.0, "pool_factor": 2, "pooling": "mean",
-            "bone_directions": skeleton.IMU_BONE_DIRECTION.tolist()}  # fmt: skip
-    p = export_safetensors(m, tmp_path / "w.safetensors", info=info, extra={"name": "t", "step": 3})
+    info = df.InputSpec(resolution=32, voxel_size=70.0, bone_directions=skeleton.IMU_BONE_DIRECTION.tolist())
+    p = save_weights(m, tmp_path / "w.safetensors", info, extra={"name": "t", "step": 3})
     with safe_open(str(p), framework="pt") as f:
         md = f.metadata()
     assert json.loads(md["deepfuse_config"]) == cfg.to_dict()
     m2, meta = load_weights(p)
-    assert meta["config"] == cfg.to_dict() and meta["input"] == info and meta["extra"]["step"] == 3
+    assert meta.config == cfg.to_dict() and meta.spec == info and meta.extra["step"] == 3
     assert m2.config == cfg and not m2.training
     for (k, v), (k2, v2) in zip(m.state_dict().items(), m2.state_dict().items()):
         assert k == k2 and torch.equal(v, v2)

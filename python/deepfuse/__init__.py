@@ -10,6 +10,11 @@ Public API (README.md)::
     df.probabilistic_visual_hull(mattes, cameras, grid)      # (R, R, R) float32
     df.bone_cylinders(starts, directions, grid, radius)      # (..., B, R, R, R) uint8
     df.quat.multiply(a, b), df.imu.bone_orientation(q_imu, q_ref, q_bone_calib)
+    model = df.load_model("model.safetensors")              # weights + their InputSpec (torch)
+    est = df.Estimator(model, cameras, center="previous")   # est(mattes, bone_quats)["stage2"]: (J, 3) mm
+
+``load_model``, ``Estimator`` and ``LoadedModel`` live in :mod:`deepfuse.inference` and are imported
+on first use, so ``import deepfuse`` does not import torch.
 
 Units are millimetres, the world is +z up, quaternions are w-first.
 """
@@ -30,6 +35,7 @@ from .errors import (
     ShapeError,
 )
 from .geometry import Camera, VoxelGrid
+from .sample import InputSpec, Sample
 from .volumes import (
     bone_cylinders,
     multi_channel_volume,
@@ -39,7 +45,27 @@ from .volumes import (
 
 __version__ = "0.1.0"
 
+_LAZY = {"load_model": "inference", "Estimator": "inference", "LoadedModel": "inference"}
+
+
+def __getattr__(name: str):
+    """Torch-backed names, imported from their module on first access."""
+    mod = _LAZY.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'deepfuse' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f".{mod}", __name__), name)
+    globals()[name] = value
+    return value
+
+
 __all__ = [
+    "load_model",
+    "Estimator",
+    "LoadedModel",
+    "Sample",
+    "InputSpec",
     "Camera",
     "VoxelGrid",
     "multi_channel_volume",

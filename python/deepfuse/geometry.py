@@ -20,9 +20,19 @@ from typing import Any
 import numpy as np
 
 from ._validate import as_float_array, check_finite, check_last_dim, float_vector
-from .errors import CameraError, GridError, ShapeError
+from .errors import CameraError, GridError, NonFiniteError, ShapeError
 
-__all__ = ["Camera", "VoxelGrid", "DISTORTION_MODELS"]
+__all__ = [
+    "Camera",
+    "VoxelGrid",
+    "DISTORTION_MODELS",
+    "rz",
+    "world_to_local",
+    "local_to_world",
+    "bone_directions_local",
+    "index_to_local",
+    "local_to_index",
+]
 
 #: Distortion models and the number of coefficients each takes.
 DISTORTION_MODELS = {"none": 0, "opencv": 5, "h36m": 5}
@@ -241,8 +251,86 @@ class Camera:
 
 
 def _rz(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return rz(float(yaw))
+
+
+# ------------------------------------------------------------------------------------------------
+# The grid-local frame (docs/conventions.md): the frame the network sees, ``local = Rz(yaw)^T (p - c)``
+# ------------------------------------------------------------------------------------------------
+
+
+def rz(yaw: Any) -> np.ndarray:
+    """(..., 3, 3) float64 rotation(s) about +z by ``yaw`` radians (grid-to-world); yaw : (...) radians."""
+    y = np.asarray(yaw, dtype=np.float64)
+    c, s = np.cos(y), np.sin(y)
+    z, o = np.zeros_like(y), np.ones_like(y)
+    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+
+
+def world_to_local(points: Any, center: Any, yaw: Any) -> np.ndarray:
+    """World mm -> grid-local mm: ``Rz(yaw)^T (p - center)``.
+
+    points : (..., J, 3) world mm; center : (..., 3) mm; yaw : (...) radians (leading shapes
+    broadcast, e.g. (N, J, 3), (N, 3), (N,)). Returns (..., J, 3) float64.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    c = np.asarray(center, dtype=np.float64)[..., None, :]
+    # row vectors: v @ R == R^T v
+    return np.einsum("...jc,...cd->...jd", p - c, rz(yaw))
+
+
+def local_to_world(local: Any, center: Any, yaw: Any) -> np.ndarray:
+    """Grid-local mm -> world mm: ``center + Rz(yaw) local``; the inverse of :func:`world_to_local`.
+
+    local : (..., J, 3) mm; center : (..., 3) mm; yaw : (...) radians. Returns (..., J, 3) float64.
+    """
+    v = np.asarray(local, dtype=np.float64)
+    return np.einsum("...jd,...cd->...jc", v, rz(yaw)) + np.asarray(center, dtype=np.float64)[..., None, :]
+
+
+def bone_directions_local(bone_quats: Any, yaw: Any, table: Any = None) -> np.ndarray:
+    """Unit bone directions in the grid-local frame: ``Rz(yaw)^T R(q_b) o_b``.
+
+    bone_quats : (..., B, 4) w-first global bone orientations (bone frame -> world).
+    yaw : (...) radians, the grid's yaw. table : (B, 3) unit ``o_b`` in each bone's own frame
+    (default :data:`deepfuse.skeleton.IMU_BONE_DIRECTION`). Returns (..., B, 3) float64.
+    Non-unit quaternions are normalised; zero or non-finite ones raise
+    :class:`~deepfuse.errors.NonFiniteError` (a ``ValueError``); wrong shapes :class:`ShapeError`.
+    """
+    q = np.asarray(bone_quats, dtype=np.float64)
+    if q.ndim < 2 or q.shape[-1] != 4:
+        raise ShapeError(f"bone_quats: expected shape (..., B, 4), got {q.shape}")
+    if table is None:
+        from .skeleton import IMU_BONE_DIRECTION as table
+    o = np.asarray(table, dtype=np.float64)
+    if o.shape != (q.shape[-2], 3):
+        raise ShapeError(f"table: expected shape ({q.shape[-2]}, 3) for {q.shape[-2]} bones, got {o.shape}")
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if not np.all(np.isfinite(q)) or np.any(n == 0):
+        raise NonFiniteError("bone_quats: holds a non-finite or zero-norm quaternion")
+    q = q / n
+    w, v = q[..., :1], q[..., 1:]
+    # rotate o_b by q: o + 2w (v x o) + 2 v x (v x o)
+    t = 2.0 * np.cross(v, o)
+    world = o + w * t + np.cross(v, t)
+    return np.einsum("...bc,...cd->...bd", world, rz(yaw))
+
+
+def index_to_local(idx: Any, resolution: int, voxel_size: float) -> Any:
+    """Continuous voxel indices -> grid-local mm: ``(idx - (resolution - 1) / 2) * voxel_size``.
+
+    idx : (..., 3) numpy array or torch tensor of ``(i, j, k)``. Returns the same shape and type
+    (plain arithmetic, so it runs on torch tensors, keeping device, dtype and gradient).
+    """
+    return (idx - (resolution - 1) / 2.0) * voxel_size
+
+
+def local_to_index(local: Any, resolution: int, voxel_size: float) -> Any:
+    """Grid-local mm -> continuous voxel indices; exact inverse of :func:`index_to_local`.
+
+    local : (..., 3) numpy array or torch tensor in mm. Returns (..., 3) continuous ``(i, j, k)``.
+    """
+    return local / voxel_size + (resolution - 1) / 2.0
 
 
 @dataclass(frozen=True)
@@ -307,15 +395,13 @@ class VoxelGrid:
         """(..., 3) continuous voxel indices ``(i, j, k)`` -> (..., 3) world mm."""
         idx = as_float_array(indices, "indices")
         check_last_dim(idx, 3, "indices")
-        off = (idx - (self.resolution - 1) / 2.0) * self.voxel_size
-        return off @ self._rot.T + np.asarray(self.center)
+        return index_to_local(idx, self.resolution, self.voxel_size) @ self._rot.T + np.asarray(self.center)
 
     def to_index(self, points: Any) -> np.ndarray:
         """(..., 3) world mm -> (..., 3) continuous voxel indices (inverse of :meth:`to_world`)."""
         pts = as_float_array(points, "points")
         check_last_dim(pts, 3, "points")
-        local = (pts - np.asarray(self.center)) @ self._rot
-        return local / self.voxel_size + (self.resolution - 1) / 2.0
+        return local_to_index((pts - np.asarray(self.center)) @ self._rot, self.resolution, self.voxel_size)
 
     def to_grid_frame(self, vectors: Any) -> np.ndarray:
         """Rotate (..., 3) world direction vectors into the grid's axes (``Rz(yaw)^T v``)."""

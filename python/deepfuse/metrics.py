@@ -40,6 +40,7 @@ Result layout (``evaluate_predictions(...)`` / ``Evaluator.result()``)::
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -56,12 +57,16 @@ from . import skeleton
 from ._atomic import atomic_write_bytes
 from ._validate import as_float_array, check_finite
 from .errors import ShapeError
+from .sample import subject_label
 
 __all__ = [
     "METRICS",
     "GROUP_KINDS",
     "META_FIELDS",
+    "RESULT_COLUMNS",
     "CSV_COLUMNS",
+    "ResultRow",
+    "Results",
     "GRID_CENTRE_MODES",
     "JointSet",
     "default_joint_sets",
@@ -90,11 +95,9 @@ GROUP_KINDS: tuple[str, ...] = (
 META_FIELDS: tuple[str, ...] = (
     "subject", "sequence", "action", "frame", "partial", "seen", "camera_subset", "grid_centre",
 )  # fmt: skip
-#: Columns of the long-format CSV written by :func:`write_csv`.
-CSV_COLUMNS: tuple[str, ...] = (
-    "method", "metric", "group_kind", "group", "joint_set", "value", "count", "grid_centre",
-    "stride",
-)  # fmt: skip
+#: Columns of the flat result table (:class:`Results`) and of the CSV :func:`write_csv` writes.
+RESULT_COLUMNS: tuple[str, ...] = ("stage", "joint_set", "metric", "breakdown", "group", "value", "count")
+CSV_COLUMNS = RESULT_COLUMNS
 #: Grid-centre modes of docs/conventions.md (other strings are accepted and recorded as given).
 GRID_CENTRE_MODES: tuple[str, ...] = ("gt", "hull", "previous")
 
@@ -363,17 +366,6 @@ def action_of(sequence: str) -> str:
     return s or str(sequence)
 
 
-def _subject_label(x: Any) -> str:
-    if isinstance(x, (int, np.integer)):
-        return f"S{int(x)}"
-    return str(x)
-
-
-def _subject_key(x: str) -> str:
-    s = str(x).strip().upper()
-    return f"S{s}" if s.isdigit() else s
-
-
 def _to_bool(x: Any, field: str) -> bool | None:
     if x is None:
         return None
@@ -392,6 +384,140 @@ def _to_bool(x: Any, field: str) -> bool | None:
     if isinstance(x, float) and math.isnan(x):
         return None
     raise ValueError(f"meta[{field!r}]: expected a boolean, got {x!r}")
+
+
+# ------------------------------------------------------------------------------------------------
+# Results: one flat table
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ResultRow:
+    """One number of an evaluation: the mean error in mm of ``stage`` over ``count`` frames.
+
+    stage : the method (``stage1``, ``stage2_fusion``, ``grid_centre``...). joint_set : ``tc21``,
+    ``tc16``, ``h36m17``, ``h36m14`` or a custom set. metric : ``mpjpe`` or ``pa_mpjpe``.
+    breakdown : ``overall`` (group ``all``), ``frame_stats`` (groups ``median``/``std``/``max`` of
+    the per-frame errors), ``mean_of_actions`` (group ``all``, count = actions), ``joint``
+    (group = joint name) or one of :data:`GROUP_KINDS` (group = its label). value : mm (None when
+    not finite).
+    """
+
+    stage: str
+    joint_set: str
+    metric: str
+    breakdown: str
+    group: str
+    value: float | None
+    count: int
+
+    def key(self) -> tuple[str, str, str, str, str]:
+        return (self.stage, self.joint_set, self.metric, self.breakdown, self.group)
+
+
+@dataclass(frozen=True, eq=False)
+class Results:
+    """Evaluation results: :class:`ResultRow` s plus run metadata (``meta``, JSON-ready dict).
+
+    ``results.value("stage2", "tc21")`` is the overall MPJPE; ``results.groups("partial",
+    "stage2")`` the full/partial rows; ``results.to_json()`` / :meth:`from_json` round-trip.
+    """
+
+    rows: tuple[ResultRow, ...]
+    meta: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "rows", tuple(self.rows))
+        object.__setattr__(self, "_index", {r.key(): r for r in self.rows})
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Results) and self.rows == other.rows and _jsonable(self.meta) == _jsonable(other.meta)
+
+    @property
+    def stages(self) -> list[str]:
+        """Methods in report order."""
+        return list(dict.fromkeys(r.stage for r in self.rows))
+
+    @property
+    def joint_sets(self) -> list[str]:
+        return list(dict.fromkeys(r.joint_set for r in self.rows))
+
+    def _js(self, joint_set: str | None) -> str:
+        return self.joint_sets[0] if joint_set is None else joint_set
+
+    def get(self, stage: str, joint_set: str | None = None, metric: str = "mpjpe", breakdown: str = "overall",
+            group: str = "all") -> ResultRow | None:  # fmt: skip
+        """The row of these keys, or None."""
+        return self._index.get((stage, self._js(joint_set), metric, breakdown, group))
+
+    def value(self, stage: str, joint_set: str | None = None, metric: str = "mpjpe", breakdown: str = "overall",
+              group: str = "all") -> float:  # fmt: skip
+        """The mean error in mm of one row; KeyError naming the keys when there is no such row."""
+        row = self.get(stage, joint_set, metric, breakdown, group)
+        if row is None:
+            raise KeyError(f"no result for {(stage, self._js(joint_set), metric, breakdown, group)}")
+        return float("nan") if row.value is None else row.value
+
+    def select(self, **equal: Any) -> list[ResultRow]:
+        """Rows whose fields equal the given values, e.g. ``select(stage="stage2", breakdown="joint")``."""
+        return [r for r in self.rows if all(getattr(r, k) == v for k, v in equal.items())]
+
+    def groups(self, breakdown: str, stage: str | None = None, joint_set: str | None = None,
+               metric: str = "mpjpe") -> dict[str, ResultRow]:  # fmt: skip
+        """``{group: row}`` of one breakdown, in report order (default: the first stage)."""
+        st = self.stages[0] if stage is None else stage
+        return {
+            r.group: r for r in self.select(stage=st, joint_set=self._js(joint_set), metric=metric, breakdown=breakdown)
+        }
+
+    def breakdowns(self) -> list[str]:
+        """The :data:`GROUP_KINDS` present, in report order."""
+        present = {r.breakdown for r in self.rows}
+        return [k for k in GROUP_KINDS if k in present]
+
+    def with_meta(self, **entries: Any) -> Results:
+        """A copy with ``meta`` entries added or replaced."""
+        return Results(self.rows, {**self.meta, **entries})
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"meta": ..., "columns": RESULT_COLUMNS, "rows": [[...], ...]}`` (JSON-ready)."""
+        return _jsonable({"meta": self.meta, "columns": list(RESULT_COLUMNS),
+                          "rows": [[getattr(r, c) for c in RESULT_COLUMNS] for r in self.rows]})  # fmt: skip
+
+    def to_json(self, indent: int | None = 2) -> str:
+        """:meth:`to_dict` as JSON text (non-finite numbers are null)."""
+        return json.dumps(self.to_dict(), indent=indent, allow_nan=False) + "\n"
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Results:
+        """Inverse of :meth:`to_dict`; a ValueError for anything else."""
+        if not isinstance(d, Mapping) or list(d.get("columns") or []) != list(RESULT_COLUMNS) or "rows" not in d:
+            raise ValueError(f"not a deepfuse results table (expected columns {list(RESULT_COLUMNS)})")
+        rows = [ResultRow(*(r[:5]), None if r[5] is None else float(r[5]), int(r[6])) for r in d["rows"]]
+        return cls(tuple(rows), dict(d.get("meta") or {}))
+
+    @classmethod
+    def from_json(cls, text: str) -> Results:
+        return cls.from_dict(json.loads(text))
+
+
+def _block_rows(stage: str, js: JointSet, metric: str, e: np.ndarray, group_index: dict) -> list[ResultRow]:
+    """The rows of one (stage, joint set, metric) from its (N, J') per-joint errors."""
+    fm = e.mean(axis=1)
+    n = int(fm.size)
+    rows = [ResultRow(stage, js.name, metric, "overall", "all", float(fm.mean()), n)]
+    for stat, v in (("median", np.median(fm)), ("std", fm.std()), ("max", fm.max())):
+        rows.append(ResultRow(stage, js.name, metric, "frame_stats", stat, float(v), n))
+    if "action" in group_index:
+        means = [float(fm[ix].mean()) for ix in group_index["action"].values()]
+        rows.append(ResultRow(stage, js.name, metric, "mean_of_actions", "all", float(np.mean(means)), len(means)))
+    pj = e.mean(axis=0)
+    rows += [ResultRow(stage, js.name, metric, "joint", name, float(v), n) for name, v in zip(js.names, pj)]
+    for kind, groups in group_index.items():
+        rows += [
+            ResultRow(stage, js.name, metric, kind, g, float(fm[ix].mean()), int(ix.size)) for g, ix in groups.items()
+        ]
+    return rows
 
 
 class Evaluator:
@@ -449,7 +575,7 @@ class Evaluator:
         self.joint_sets: tuple[JointSet, ...] | None = None
         if seen_subjects is None and self.dataset == "totalcapture":
             seen_subjects = _TC_SEEN_SUBJECTS
-        self.seen_subjects = None if seen_subjects is None else {_subject_key(_subject_label(s)) for s in seen_subjects}
+        self.seen_subjects = None if seen_subjects is None else {subject_label(s) for s in seen_subjects}
         self.root_joint = None if root_joint is None else int(root_joint)
         self.default_grid_centre = grid_centre
         self.default_camera_subset = camera_subset
@@ -501,24 +627,15 @@ class Evaluator:
                 cols[key][i] = v
         return cols
 
-    def add(self, predictions: Any, gt: Any, meta: Any = None) -> int:
-        """Add N frames.
-
-        predictions : mapping ``method name -> (N, J, 3)`` mm (e.g. ``"stage1"``,
-            ``"stage2_vision"``, ``"stage2_fusion"``), or one (N, J, 3) array (method
-            ``"prediction"``). Every call must give the same methods.
-        gt : (N, J, 3) mm ground truth.
-        meta : per-frame metadata: a mapping ``field -> scalar (broadcast) or N values``, or a
-            sequence of N mappings (one per frame). See the class docstring for the fields.
-        Returns the number of frames kept after the stride.
-        """
+    def _check_inputs(self, predictions: Any, gt: Any) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """Validated ``({method: (N, J, 3)}, (N, J, 3))`` float64; fixes the methods and joint sets."""
         g = as_float_array(gt, "gt")
         if g.ndim == 2 and g.shape[-1] == 3:
             g = g[None]
         if g.ndim != 3 or g.shape[-1] != 3:
             raise ShapeError(f"gt: expected shape (N, J, 3), got {g.shape}")
         check_finite(g, "gt")
-        n, nj = g.shape[0], g.shape[1]
+        nj = g.shape[1]
         if not isinstance(predictions, Mapping):
             predictions = {"prediction": predictions}
         if not predictions:
@@ -545,11 +662,11 @@ class Evaluator:
                 )
             if nj != self._num_joints:
                 raise ShapeError(f"gt: {nj} joints, earlier batches had {self._num_joints}")
-        cols = self._columns(meta, n)
-        self._num_input += n
+        return preds, g
 
-        # Normalise the metadata.
-        subject = [None if v is None else _subject_label(v) for v in cols["subject"]]
+    def _normalised_meta(self, cols: dict[str, list]) -> dict[str, list]:
+        """Per-frame metadata with one spelling each (subjects ``"S<n>"``, bools, frame indices)."""
+        subject = [None if v is None else subject_label(v) for v in cols["subject"]]
         sequence = [None if v is None else str(v) for v in cols["sequence"]]
         action = [
             (str(a) if a is not None else (action_of(s) if s is not None else None))
@@ -572,29 +689,38 @@ class Evaluator:
         seen = [_to_bool(v, "seen") for v in cols["seen"]]
         if self.seen_subjects is not None:
             seen = [
-                (sv if sv is not None else (None if s is None else _subject_key(s) in self.seen_subjects))
+                (sv if sv is not None else (None if s is None else s in self.seen_subjects))
                 for sv, s in zip(seen, subject)
             ]
+        return {"subject": subject, "sequence": sequence, "action": action, "frame": frame, "partial": partial,
+                "seen": seen, "camera_subset": cams, "grid_centre": grid}  # fmt: skip
 
-        keep = np.array([f % self.stride == 0 for f in frame], dtype=bool)
-        idx = np.flatnonzero(keep)
-        for field, vals in (
-            ("subject", subject), ("sequence", sequence), ("action", action), ("frame", frame),
-            ("partial", partial), ("seen", seen), ("camera_subset", cams), ("grid_centre", grid),
-        ):  # fmt: skip
-            self._meta[field].extend(vals[i] for i in idx)
+    def add(self, predictions: Any, gt: Any, meta: Any = None) -> int:
+        """Add N frames.
+
+        predictions : mapping ``method name -> (N, J, 3)`` mm (e.g. ``"stage1"``,
+            ``"stage2_vision"``, ``"stage2_fusion"``), or one (N, J, 3) array (method
+            ``"prediction"``). Every call must give the same methods.
+        gt : (N, J, 3) mm ground truth.
+        meta : per-frame metadata: a mapping ``field -> scalar (broadcast) or N values``, or a
+            sequence of N mappings (one per frame). See the class docstring for the fields.
+        Returns the number of frames kept after the stride.
+        """
+        preds, g = self._check_inputs(predictions, gt)
+        cols = self._normalised_meta(self._columns(meta, g.shape[0]))
+        self._num_input += g.shape[0]
+        idx = np.flatnonzero(np.array([f % self.stride == 0 for f in cols["frame"]], dtype=bool))
+        for name, vals in cols.items():
+            self._meta[name].extend(vals[i] for i in idx)
         if idx.size == 0:
             return 0
-
         g = g[idx]
-        if self.root_joint is not None:
-            g_rel = g - g[:, self.root_joint : self.root_joint + 1]
-        else:
-            g_rel = g
+        r = self.root_joint
+        g_rel = g - g[:, r : r + 1] if r is not None else g
         assert self.joint_sets is not None
         for name, p in preds.items():
             p = p[idx]
-            p_rel = p - p[:, self.root_joint : self.root_joint + 1] if self.root_joint is not None else p
+            p_rel = p - p[:, r : r + 1] if r is not None else p
             for js in self.joint_sets:
                 sel = list(js.indices)
                 e = np.linalg.norm(p_rel[:, sel] - g_rel[:, sel], axis=-1)
@@ -692,10 +818,8 @@ class Evaluator:
         ]
         return labels
 
-    def result(self) -> dict[str, Any]:
-        """The nested result dict (layout in the module docstring). JSON-ready."""
-        self._check_ready()
-        assert self.methods is not None and self.joint_sets is not None
+    def _group_index(self) -> dict[str, dict[str, np.ndarray]]:
+        """``{kind: {group: frame indices}}`` of the breakdown kinds the metadata carries."""
         labels = self._group_labels()
         group_index: dict[str, dict[str, np.ndarray]] = {}
         for kind in GROUP_KINDS:
@@ -705,6 +829,13 @@ class Evaluator:
                 continue
             arr = np.array([x if x is not None else "\0" for x in lab], dtype=object)
             group_index[kind] = {gname: np.flatnonzero(arr == gname) for gname in _order(kind, set(known))}
+        return group_index
+
+    def result(self) -> Results:
+        """The :class:`Results` table of every method x joint set x metric x breakdown."""
+        self._check_ready()
+        assert self.methods is not None and self.joint_sets is not None
+        group_index = self._group_index()
         modes = sorted(set(self._meta["grid_centre"]))
         meta = {
             "units": "mm",
@@ -723,41 +854,12 @@ class Evaluator:
             "joint_sets": {js.name: js.to_dict() for js in self.joint_sets},
             "group_kinds": list(group_index),
         }
-        results: dict[str, Any] = {}
+        rows: list[ResultRow] = []
         for method in self.methods:
-            per_set: dict[str, Any] = {}
             for js in self.joint_sets:
-                per_metric: dict[str, Any] = {}
                 for metric in METRICS:
-                    e = self.joint_errors(method, metric, js.name)
-                    fm = e.mean(axis=1)
-                    block: dict[str, Any] = {
-                        "overall": {
-                            "value": float(fm.mean()),
-                            "count": int(fm.size),
-                            "median": float(np.median(fm)),
-                            "std": float(fm.std()),
-                            "max": float(fm.max()),
-                        }
-                    }
-                    if "action" in group_index:
-                        means = [float(fm[ix].mean()) for ix in group_index["action"].values()]
-                        block["mean_of_actions"] = {"value": float(np.mean(means)), "count": len(means)}
-                    pj = e.mean(axis=0)
-                    block["per_joint"] = {
-                        name: {"value": float(v), "count": int(e.shape[0])} for name, v in zip(js.names, pj)
-                    }
-                    block["groups"] = {
-                        kind: {
-                            gname: {"value": float(fm[ix].mean()), "count": int(ix.size)}
-                            for gname, ix in groups.items()
-                        }
-                        for kind, groups in group_index.items()
-                    }
-                    per_metric[metric] = block
-                per_set[js.name] = per_metric
-            results[method] = per_set
-        return {"meta": meta, "results": results}
+                    rows += _block_rows(method, js, metric, self.joint_errors(method, metric, js.name), group_index)
+        return Results(tuple(rows), meta)
 
 
 def evaluate_predictions(
@@ -766,7 +868,7 @@ def evaluate_predictions(
     meta: Any = None,
     joint_sets: Any = None,
     **options: Any,
-) -> dict[str, Any]:
+) -> Results:
     """One-call evaluation: ``Evaluator(joint_sets, **options).add(predictions, gt, meta)`` and
     return its :meth:`~Evaluator.result`.
 
@@ -784,11 +886,6 @@ def evaluate_predictions(
 # ------------------------------------------------------------------------------------------------
 
 
-def _atomic_write(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` via a temp file in the same folder and ``os.replace``."""
-    return atomic_write_bytes(path, data)
-
-
 def _jsonable(x: Any) -> Any:
     if isinstance(x, Mapping):
         return {str(k): _jsonable(v) for k, v in x.items()}
@@ -803,77 +900,47 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, (np.floating, float)):
         v = float(x)
         return v if math.isfinite(v) else None
-    return x
+    if x is None or isinstance(x, str):
+        return x
+    raise TypeError(f"not JSON-serialisable: {type(x).__name__}")
 
 
-def write_json(result: Mapping[str, Any], path: str | os.PathLike, *, indent: int = 2) -> Path:
-    """Write a result dict as JSON (non-finite numbers become null), atomically. Returns the path."""
-    text = json.dumps(_jsonable(result), indent=indent, allow_nan=False) + "\n"
-    return _atomic_write(path, text.encode("utf-8"))
+def write_json(results: Results, path: str | os.PathLike) -> Path:
+    """Write :meth:`Results.to_json` to ``path`` atomically (non-finite numbers become null)."""
+    if not isinstance(results, Results):
+        raise TypeError(f"write_json: expected Results, got {type(results).__name__}")
+    return atomic_write_bytes(path, results.to_json().encode("utf-8"))
 
 
-def read_json(path: str | os.PathLike) -> dict[str, Any]:
-    """Read a result written by :func:`write_json`."""
+def read_json(path: str | os.PathLike) -> Results:
+    """Read a file written by :func:`write_json`."""
     with open(path, encoding="utf-8") as fh:
-        return json.load(fh)
+        return Results.from_dict(json.load(fh))
 
 
-def result_rows(result: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """The result in long format: one dict per (method, metric, group_kind, group, joint_set).
-
-    Keys are :data:`CSV_COLUMNS`. ``group_kind`` is ``overall`` (group ``all``),
-    ``mean_of_actions`` (group ``all``, count = number of actions), ``joint`` (group = joint
-    name) or one of :data:`GROUP_KINDS`. ``value`` is the mean error in mm; ``grid_centre`` and
-    ``stride`` repeat the run's settings on every row.
-    """
-    meta = result.get("meta", {})
-    gc, stride = meta.get("grid_centre"), meta.get("stride")
-    rows: list[dict[str, Any]] = []
-
-    def row(method, metric, kind, group, js, stat):
-        rows.append({
-            "method": method, "metric": metric, "group_kind": kind, "group": group,
-            "joint_set": js, "value": stat["value"], "count": stat["count"],
-            "grid_centre": gc, "stride": stride,
-        })  # fmt: skip
-
-    for method, per_set in result["results"].items():
-        for metric in METRICS:
-            for js, per_metric in per_set.items():
-                block = per_metric.get(metric)
-                if block is None:
-                    continue
-                row(method, metric, "overall", "all", js, block["overall"])
-                if "mean_of_actions" in block:
-                    row(method, metric, "mean_of_actions", "all", js, block["mean_of_actions"])
-                for kind, groups in block.get("groups", {}).items():
-                    for group, stat in groups.items():
-                        row(method, metric, kind, group, js, stat)
-                for name, stat in block.get("per_joint", {}).items():
-                    row(method, metric, "joint", name, js, stat)
-    return rows
+def result_rows(results: Results) -> list[dict[str, Any]]:
+    """The rows as dicts with keys :data:`RESULT_COLUMNS` (what :func:`write_csv` writes)."""
+    return [{c: getattr(r, c) for c in RESULT_COLUMNS} for r in results.rows]
 
 
-def write_csv(result: Mapping[str, Any], path: str | os.PathLike) -> Path:
-    """Write :func:`result_rows` as CSV with header :data:`CSV_COLUMNS`, atomically."""
+def write_csv(results: Results, path: str | os.PathLike) -> Path:
+    """Write the rows as CSV with header :data:`RESULT_COLUMNS`, atomically."""
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(CSV_COLUMNS), lineterminator="\n")
+    w = csv.DictWriter(buf, fieldnames=list(RESULT_COLUMNS), lineterminator="\n")
     w.writeheader()
-    for r in result_rows(result):
+    for r in result_rows(results):
         v = r["value"]
         w.writerow({**r, "value": repr(float(v)) if v is not None else ""})
-    return _atomic_write(path, buf.getvalue().encode("utf-8"))
+    return atomic_write_bytes(path, buf.getvalue().encode("utf-8"))
 
 
 def read_csv(path: str | os.PathLike) -> list[dict[str, Any]]:
-    """Read a CSV written by :func:`write_csv` back into rows (``value`` float, ``count`` and
-    ``stride`` int)."""
+    """Read a CSV written by :func:`write_csv` back into rows (``value`` float, ``count`` int)."""
     with open(path, encoding="utf-8", newline="") as fh:
         rows = list(csv.DictReader(fh))
     for r in rows:
         r["value"] = float(r["value"]) if r["value"] != "" else None
         r["count"] = int(r["count"])
-        r["stride"] = int(r["stride"]) if r.get("stride") not in (None, "") else None
     return rows
 
 
@@ -884,8 +951,35 @@ def _md_table(header: list[str], rows: list[list[str]], text_cols: int = 1) -> s
     return "\n".join(lines)
 
 
+def _fmt(row: ResultRow | None, precision: int) -> str:
+    return "-" if row is None or row.value is None else f"{row.value:.{precision}f}"
+
+
+def _header_line(meta: Mapping[str, Any]) -> str:
+    line = (
+        f"Grid centre: **{meta.get('grid_centre', 'unspecified')}** · stride: {meta.get('stride', 1)}"
+        f" · frames: {meta.get('num_frames', '?')} · errors in mm"
+    )
+    if meta.get("root_joint") is not None:
+        line += f" · MPJPE root-relative (joint {meta['root_joint']})"
+    if meta.get("camera_subsets"):
+        line += " · cameras: " + ", ".join(meta["camera_subsets"])
+    return line
+
+
+def _overall_tables(res: Results, precision: int) -> list[str]:
+    sets, stages = res.joint_sets, res.stages
+    header = ["method"] + [f"{_METRIC_LABEL.get(mt, mt)} {js}" for js in sets for mt in METRICS]
+    out = []
+    for title, bd in (("Overall", "overall"), ("Mean over actions (unweighted)", "mean_of_actions")):
+        rows = [[m] + [_fmt(res.get(m, js, mt, bd), precision) for js in sets for mt in METRICS] for m in stages]
+        if bd == "overall" or any(c != "-" for r in rows for c in r[1:]):
+            out += ["", f"### {title}", "", _md_table(header, rows)]
+    return out
+
+
 def format_table(
-    result: Mapping[str, Any],
+    results: Results,
     *,
     joint_sets: Sequence[str] | None = None,
     metrics: Sequence[str] | None = None,
@@ -893,7 +987,7 @@ def format_table(
     per_joint: bool = False,
     precision: int = 1,
 ) -> str:
-    """Markdown report of a result, errors in mm.
+    """Markdown report of :class:`Results`, errors in mm.
 
     A header line (grid-centre mode, stride, frame count); an overall table (one row per method,
     one column per joint set x metric); the mean over actions where actions are known; then one
@@ -904,61 +998,24 @@ def format_table(
     joint_sets, metrics : restrict the breakdown and per-joint tables (default: all); the overall
     table always lists every joint set and metric.
     """
-    meta = result.get("meta", {})
-    res = result["results"]
-    methods = list(res)
-    all_sets = list(meta.get("joint_sets") or next(iter(res.values())))
-    sets = [s for s in (joint_sets if joint_sets is not None else all_sets)]
+    stages = results.stages
+    sets = list(joint_sets) if joint_sets is not None else results.joint_sets
     mets = list(metrics) if metrics is not None else list(METRICS)
-    ffmt = f"{{:.{precision}f}}"
-
-    def fmt(stat: Mapping[str, Any] | None) -> str:
-        if not stat or stat.get("value") is None:
-            return "-"
-        return ffmt.format(stat["value"])
-
-    def block(m: str, js: str, mt: str) -> Mapping[str, Any]:
-        return res.get(m, {}).get(js, {}).get(mt, {})
-
-    line = (
-        f"Grid centre: **{meta.get('grid_centre', 'unspecified')}** · stride: {meta.get('stride', 1)}"
-        f" · frames: {meta.get('num_frames', '?')} · errors in mm"
-    )
-    if meta.get("root_joint") is not None:
-        line += f" · MPJPE root-relative (joint {meta['root_joint']})"
-    if meta.get("camera_subsets"):
-        line += " · cameras: " + ", ".join(meta["camera_subsets"])
-    out = [line]
-    header = ["method"] + [f"{_METRIC_LABEL.get(mt, mt)} {js}" for js in all_sets for mt in METRICS]
-    rows = [[m] + [fmt(block(m, js, mt).get("overall")) for js in all_sets for mt in METRICS] for m in methods]
-    out += ["", "### Overall", "", _md_table(header, rows)]
-    if any("mean_of_actions" in block(m, js, mt) for m in methods for js in all_sets for mt in METRICS):
-        rows = [
-            [m] + [fmt(block(m, js, mt).get("mean_of_actions")) for js in all_sets for mt in METRICS] for m in methods
-        ]
-        out += ["", "### Mean over actions (unweighted)", "", _md_table(header, rows)]
-    if groups:
-        first = block(methods[0], sets[0], mets[0]) if sets and mets else {}
-        for kind, gr in first.get("groups", {}).items():
+    out = [_header_line(results.meta), *_overall_tables(results, precision)]
+    if groups and sets and mets:
+        for kind in results.breakdowns():
+            gr = results.groups(kind, stages[0], sets[0], mets[0])
             if len(gr) < 2:
                 continue
-            names = list(gr)
-            header_g = ["method", "metric", "joints"] + [f"{g} (n={gr[g]['count']})" for g in names]
-            rows = [
-                [m, _METRIC_LABEL.get(mt, mt), js]
-                + [fmt(block(m, js, mt).get("groups", {}).get(kind, {}).get(g)) for g in names]
-                for m in methods
-                for mt in mets
-                for js in sets
-            ]
+            header_g = ["method", "metric", "joints"] + [f"{g} (n={r.count})" for g, r in gr.items()]
+            rows = [[m, _METRIC_LABEL.get(mt, mt), js] + [_fmt(results.get(m, js, mt, kind, g), precision) for g in gr]
+                    for m in stages for mt in mets for js in sets]  # fmt: skip
             out += ["", f"### By {kind.replace('_', ' ')}", "", _md_table(header_g, rows, 3)]
     if per_joint:
         for js in sets:
-            names = list(block(methods[0], js, mets[0]).get("per_joint", {}))
-            header_j = ["joint"] + [f"{m} {_METRIC_LABEL.get(mt, mt)}" for m in methods for mt in mets]
-            rows = [
-                [name] + [fmt(block(m, js, mt).get("per_joint", {}).get(name)) for m in methods for mt in mets]
-                for name in names
-            ]
+            names = list(results.groups("joint", stages[0], js, mets[0]))
+            header_j = ["joint"] + [f"{m} {_METRIC_LABEL.get(mt, mt)}" for m in stages for mt in mets]
+            rows = [[name] + [_fmt(results.get(m, js, mt, "joint", name), precision) for m in stages for mt in mets]
+                    for name in names]  # fmt: skip
             out += ["", f"### Per joint, {js}", "", _md_table(header_j, rows)]
     return "\n".join(out) + "\n"

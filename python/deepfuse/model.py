@@ -35,6 +35,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .geometry import index_to_local, local_to_index
 from .skeleton import IMU_BONE_START
 
 __all__ = [
@@ -54,24 +55,8 @@ HEADS = ("soft", "hard", "fc")
 
 
 # ----------------------------------------------------------------------------------------------
-# Pure functions: index <-> local mm, soft/hard argmax, bone volumes, Gaussian targets, losses
+# Pure functions (index <-> local mm come from deepfuse.geometry): soft/hard argmax, bone volumes, Gaussian targets, losses
 # ----------------------------------------------------------------------------------------------
-
-
-def index_to_local(idx: Any, resolution: int, voxel_size: float) -> Any:
-    """Continuous voxel indices -> grid-local mm: ``(idx - (resolution - 1) / 2) * voxel_size``.
-
-    idx : (..., 3) tensor or array of ``(i, j, k)``. Returns the same shape and type, in mm.
-    """
-    return (idx - (resolution - 1) / 2.0) * voxel_size
-
-
-def local_to_index(local: Any, resolution: int, voxel_size: float) -> Any:
-    """Grid-local mm -> continuous voxel indices; exact inverse of :func:`index_to_local`.
-
-    local : (..., 3) tensor or array in mm. Returns (..., 3) continuous ``(i, j, k)``.
-    """
-    return local / voxel_size + (resolution - 1) / 2.0
 
 
 def _check_heatmaps(heatmaps: torch.Tensor, name: str = "heatmaps") -> None:

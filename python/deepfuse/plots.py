@@ -23,8 +23,8 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from . import skeleton
+from ._atomic import atomic_write_bytes
 from .errors import ShapeError
-from .metrics import _atomic_write
 
 __all__ = [
     "plot_per_joint_errors",
@@ -54,7 +54,7 @@ def _new_figure(figsize: tuple[float, float], dpi: float, layout: str | None = "
 def _save(fig: Figure, path: str | os.PathLike, dpi: float) -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
-    return _atomic_write(path, buf.getvalue())
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def _array(x: Any, name: str, ndim: int | None = None) -> np.ndarray:
@@ -86,21 +86,19 @@ def plot_per_joint_errors(
 ) -> Path:
     """Grouped bars of the mean error per joint, several methods side by side.
 
-    errors : either a result of :func:`deepfuse.metrics.evaluate_predictions` (then
+    errors : either :class:`deepfuse.metrics.Results` (then
         ``joint_set`` (default: the first), ``metric`` and ``methods`` select what is drawn and
         the joint names come from it), or a mapping ``method -> (J,)`` mean errors in mm with
         ``joint_names`` (J names; default ``j0..``).
     The legend gives each method's mean over the joints. Returns the PNG path.
     """
-    if "results" in errors and isinstance(errors.get("results"), Mapping):
-        res = errors["results"]
-        methods = list(methods) if methods is not None else list(res)
-        first = res[methods[0]]
-        joint_set = joint_set if joint_set is not None else next(iter(first))
-        pj = {m: res[m][joint_set][metric]["per_joint"] for m in methods}
+    if hasattr(errors, "groups") and hasattr(errors, "stages"):  # deepfuse.metrics.Results
+        methods = list(methods) if methods is not None else errors.stages
+        joint_set = joint_set if joint_set is not None else errors.joint_sets[0]
+        pj = {m: errors.groups("joint", m, joint_set, metric) for m in methods}
         names = list(pj[methods[0]])
-        values = {m: np.array([pj[m][n]["value"] for n in names], dtype=float) for m in methods}
-        grid = errors.get("meta", {}).get("grid_centre")
+        values = {m: np.array([pj[m][n].value for n in names], dtype=float) for m in methods}
+        grid = errors.meta.get("grid_centre")
         if title is None:
             title = f"{_LABEL.get(metric, metric)} per joint ({joint_set})" + (f", grid centre: {grid}" if grid else "")
     else:

@@ -25,13 +25,14 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ArgumentError, ShapeError
+from .errors import ArgumentError, GridError, ShapeError
 
 __all__ = ["Sample", "InputSpec", "subject_id", "subject_label", "CENTER_MODES", "DATASETS"]
 
-#: Grid-centre modes: ``gt`` (ground-truth root, for reproduction only), ``hull`` (centroid of a
-#: coarse visual hull: the default for evaluation and live use), ``previous`` (tracking).
-CENTER_MODES: tuple[str, ...] = ("gt", "hull", "previous")
+#: Grid-centre modes: ``gt`` (ground-truth root, for reproduction only), ``gt_bbox`` (centre of the
+#: ground-truth joints' bounding box, reproduction only), ``hull`` (centroid of a coarse visual
+#: hull: the default for evaluation and live use), ``previous`` (tracking).
+CENTER_MODES: tuple[str, ...] = ("gt", "gt_bbox", "hull", "previous")
 #: Dataset families a sample can come from.
 DATASETS: tuple[str, ...] = ("totalcapture", "h36m")
 
@@ -269,6 +270,42 @@ class InputSpec:
             if table.ndim != 2 or table.shape[1] != 3 or not np.all(np.isfinite(table)):
                 raise ShapeError(f"InputSpec.bone_directions: expected a finite (B, 3) table, got {table.shape}")
             put(self, "bone_directions", tuple(tuple(float(x) for x in row) for row in table))
+
+    def pool_factor(self, config: Any) -> int:
+        """How many computed voxels per side the model's input voxel pools (a power of two).
+
+        config : the model's :class:`~deepfuse.model.DeepFuseConfig` (``input_resolution``,
+        ``voxel_size``). Raises :class:`~deepfuse.errors.GridError` when the spec's cube
+        (``resolution x voxel_size`` mm) is not the model's or the ratio is not a power of two.
+        """
+        r, ri = self.resolution, int(config.input_resolution)
+        f = r // ri
+        if r % ri or f < 1 or f & (f - 1):
+            raise GridError(
+                f"InputSpec: {r}^3 voxels cannot be pooled to the model's {ri}^3 input (the ratio must be a power of two)"
+            )
+        if abs(self.voxel_size * r - float(config.voxel_size) * ri) > 1e-6:
+            raise GridError(
+                f"InputSpec: the cube of {r} x {self.voxel_size:g} mm differs from the model's "
+                f"{ri} x {float(config.voxel_size):g} mm"
+            )
+        return f
+
+    def check_grid(self, resolution: int, voxel_size: float, source: Any) -> None:
+        """Raise :class:`~deepfuse.errors.GridError` naming ``source`` unless volumes of
+        ``resolution``^3 voxels of ``voxel_size`` mm are what this spec feeds the model."""
+        if int(resolution) != self.resolution or abs(float(voxel_size) - self.voxel_size) > 1e-9:
+            raise GridError(
+                f"{source}: volumes of {int(resolution)}^3 x {float(voxel_size):g} mm, but the model was trained on "
+                f"{self.resolution}^3 x {self.voxel_size:g} mm (convert the data again with that grid)"
+            )
+
+    def grid(self, center: Any, yaw: float = 0.0) -> Any:
+        """The :class:`~deepfuse.VoxelGrid` of this spec centred at ``center`` (3,) mm, ``yaw`` radians."""
+        from .geometry import VoxelGrid
+
+        return VoxelGrid(tuple(float(v) for v in np.asarray(center, dtype=np.float64).reshape(3)), yaw,
+                         self.resolution, self.voxel_size)  # fmt: skip
 
     @property
     def bone_table(self) -> np.ndarray | None:

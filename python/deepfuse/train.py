@@ -54,8 +54,13 @@ from torch.utils.data import DataLoader
 
 from . import skeleton
 from ._atomic import atomic_path, atomic_write_text
-from .data.torch_data import ResumableSampler, pool_mcv, seed_worker
+from .data.torch_data import ResumableSampler, base_dataset, seed_worker
+from .data.torch_data import collate as _collate
+from .inference import autocast as _autocast
+from .inference import model_input
 from .model import DeepFuse, DeepFuseConfig
+from .sample import InputSpec
+from .weights import load_weights, save_weights
 
 __all__ = [
     "DEFAULTS",
@@ -68,13 +73,13 @@ __all__ = [
     "make_loader",
     "train",
     "train_one_epoch",
-    "evaluate",
+    "validate",
     "save_checkpoint",
     "load_checkpoint",
     "find_latest_checkpoint",
-    "export_safetensors",
+    "save_weights",
     "load_weights",
-    "input_info",
+    "input_spec",
     "configure_parser",
     "run_cli",
 ]
@@ -382,78 +387,16 @@ def _subset(ds: Any, max_samples: Any) -> Any:
     return Subset(ds, idx.tolist())
 
 
-def _base_dataset(ds: Any) -> Any:
-    while hasattr(ds, "dataset") and not hasattr(ds, "shards") and not hasattr(ds, "pairs"):
-        ds = ds.dataset
-    return ds
-
-
-def _dataset_grid(ds: Any) -> tuple[int, float | None]:
-    """(resolution, voxel_size) of the MCVs a dataset yields (voxel size None if unknown)."""
-    base = _base_dataset(ds)
-    sample = ds[0]
-    r = int(sample["mcv"].shape[-1])
-    vs = getattr(base, "voxel_size", None)
-    return r, (None if vs is None else float(vs))
-
-
-def input_info(cfg: Mapping[str, Any], mc: DeepFuseConfig, train_ds: Any) -> dict[str, Any]:
-    """How raw data becomes the model input (stored with the weights, used by inference):
-    ``mcv_resolution``/``mcv_voxel_size`` (the voxelisation grid), ``pool_factor``/``pooling``,
-    ``bone_directions`` (13x3 table), ``threshold``, ``train_center_mode``."""
-    r, vs = _dataset_grid(train_ds)
-    f = r // mc.input_resolution
-    if r % mc.input_resolution or f & (f - 1) or f < 1:
-        raise ValueError(
-            f"data: the MCVs have {r}^3 voxels but the model takes {mc.input_resolution}^3; the ratio must be a power of two"
-        )
-    if vs is None:
-        vs = mc.voxel_size / f
-    if abs(vs * r - mc.voxel_size * mc.input_resolution) > 1e-6:
-        raise ValueError(
-            f"data: the MCV cube ({r} x {vs} mm) differs from the model's ({mc.input_resolution} x {mc.voxel_size} mm)"
-        )
-    base = _base_dataset(train_ds)
-    table = np.asarray(getattr(base, "bone_table", skeleton.IMU_BONE_DIRECTION), dtype=np.float64)
-    centre = getattr(base, "center_mode", None)
-    if centre is None:
-        centre = _shard_grid_centre(base)
-    return {
-        "mcv_resolution": r,
-        "mcv_voxel_size": float(vs),
-        "pool_factor": int(f),
-        "pooling": str(cfg["data"]["pooling"]),
-        "bone_directions": table.tolist(),
-        "threshold": 0.5,
-        "train_center_mode": centre,
-    }
-
-
-def _shard_grid_centre(base: Any) -> str | None:
-    from .data.torch_data import shard_grid_centre
-
-    g = getattr(base, "grid_centre", None)
-    if g is not None:
-        return str(g)
-    shards = getattr(base, "shards", None)
-    return None if shards is None else shard_grid_centre(shards)
-
-
-def _collate(batch: list[dict]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k in batch[0]:
-        vals = [b[k] for b in batch]
-        if isinstance(vals[0], torch.Tensor):
-            out[k] = torch.stack(vals)
-        elif isinstance(vals[0], (bool, np.bool_)):
-            out[k] = torch.tensor([bool(v) for v in vals])
-        elif isinstance(vals[0], (int, np.integer)):
-            out[k] = torch.tensor([int(v) for v in vals], dtype=torch.int64)
-        elif isinstance(vals[0], (float, np.floating)):
-            out[k] = torch.tensor([float(v) for v in vals], dtype=torch.float64)
-        else:
-            out[k] = vals
-    return out
+def input_spec(cfg: Mapping[str, Any], mc: DeepFuseConfig, train_ds: Any) -> InputSpec:
+    """The :class:`~deepfuse.sample.InputSpec` of a run: the training dataset's grid, cameras,
+    centring and bone table, the config's pooling, the model's joints; written into the weights.
+    Raises :class:`~deepfuse.errors.GridError` when the volumes do not pool to the model's input."""
+    base = base_dataset(train_ds)
+    if not hasattr(base, "input_spec"):
+        raise TypeError(f"training dataset {type(base).__name__}: needs an input_spec() (see deepfuse.data.torch_data)")
+    spec = base.input_spec(num_joints=mc.num_joints, pooling=str(cfg["data"]["pooling"]))
+    spec.pool_factor(mc)
+    return spec
 
 
 def make_loader(
@@ -482,22 +425,6 @@ def make_loader(
 # ------------------------------------------------------------------------------------------------
 
 
-def _inputs(
-    batch: Mapping[str, Any], device: torch.device, pool_factor: int, pooling: str, channels_last: bool = False
-):
-    mcv = batch["mcv"].to(device, non_blocking=True)
-    x = pool_mcv(mcv, pool_factor, pooling)
-    if channels_last:
-        x = x.contiguous(memory_format=torch.channels_last_3d)
-    return x, batch["bone_dirs"].to(device, non_blocking=True), batch["target"].to(device, non_blocking=True)
-
-
-def _autocast(device: torch.device, amp_dtype: torch.dtype | None):
-    if amp_dtype is None or device.type != "cuda":
-        return contextlib.nullcontext()
-    return torch.autocast(device_type="cuda", dtype=amp_dtype)
-
-
 def train_one_epoch(
     model: torch.nn.Module,
     loader: Iterable[Mapping[str, Any]],
@@ -505,8 +432,7 @@ def train_one_epoch(
     *,
     device: torch.device,
     loss_fn: Callable[[dict, torch.Tensor], torch.Tensor] | None = None,
-    pool_factor: int = 1,
-    pooling: str = "mean",
+    spec: InputSpec,
     amp_dtype: torch.dtype | None = None,
     scaler: Any = None,
     grad_clip: float | None = None,
@@ -515,8 +441,8 @@ def train_one_epoch(
 ) -> dict[str, Any]:
     """Train over ``loader`` once (or until ``on_step`` returns True).
 
-    Each batch: pool the stored MCV to the model's input (:func:`~deepfuse.data.torch_data.pool_mcv`),
-    forward under autocast (``amp_dtype``, CUDA only), ``loss_fn(out, target)`` (default the model's
+    Each batch becomes model input through :func:`deepfuse.inference.model_input` (``spec``: the
+    run's :class:`~deepfuse.sample.InputSpec`), then forward under autocast (``amp_dtype``, CUDA only), ``loss_fn(out, target)`` (default the model's
     :meth:`~deepfuse.model.DeepFuse.loss`), backward (through ``scaler`` for float16), optional
     gradient-norm clipping, one optimiser step. ``on_step`` gets a dict with ``loss`` (float),
     ``mpjpe1``/``mpjpe2`` (batch mean joint errors, mm), ``batch_size`` and ``seconds``.
@@ -533,7 +459,8 @@ def train_one_epoch(
     stopped = False
     t0 = time.perf_counter()
     for batch in loader:
-        x, dirs, target = _inputs(batch, device, pool_factor, pooling, channels_last)
+        inp = model_input(batch, spec, core.config, device, channels_last=channels_last)
+        x, dirs, target = inp.mcv, inp.bone_dirs, inp.target
         optimizer.zero_grad(set_to_none=True)
         with _autocast(device, amp_dtype):
             out = model(x, dirs)
@@ -576,18 +503,18 @@ def train_one_epoch(
 
 
 @torch.no_grad()
-def evaluate(
+def validate(
     model: torch.nn.Module,
     loader: Iterable[Mapping[str, Any]],
     *,
     device: torch.device,
-    pool_factor: int = 1,
-    pooling: str = "mean",
+    spec: InputSpec,
     amp_dtype: torch.dtype | None = None,
     channels_last: bool = False,
     distributed: bool = False,
 ) -> dict[str, float]:
-    """Validation errors in mm, averaged over frames and joints (grid-local = world distances).
+    """The in-training validation pass: errors in mm, averaged over frames and joints
+    (grid-local = world distances). Batches go through :func:`deepfuse.inference.model_input`.
 
     Returns ``mpjpe_stage1``, ``mpjpe_stage2``, ``baseline_grid_centre`` (every joint predicted
     at the grid centre), ``num_samples``. With ``distributed`` the sums are all-reduced.
@@ -597,10 +524,10 @@ def evaluate(
     core.eval()
     sums = torch.zeros(4, dtype=torch.float64)
     for batch in loader:
-        x, dirs, target = _inputs(batch, device, pool_factor, pooling, channels_last)
+        inp = model_input(batch, spec, core.config, device, channels_last=channels_last)
         with _autocast(device, amp_dtype):
-            out = core(x, dirs)
-        t = target.double()
+            out = core(inp.mcv, inp.bone_dirs)
+        t = inp.target.double()
         sums[0] += (out["j1"].double() - t).norm(dim=-1).mean(dim=-1).sum().cpu()
         sums[1] += (out["j2"].double() - t).norm(dim=-1).mean(dim=-1).sum().cpu()
         sums[2] += t.norm(dim=-1).mean(dim=-1).sum().cpu()
@@ -720,67 +647,6 @@ def find_latest_checkpoint(out_dir: str | os.PathLike) -> Path | None:
         if best is None or s > best[0]:
             best = (s, p)
     return None if best is None else best[1]
-
-
-def export_safetensors(
-    model: torch.nn.Module,
-    path: str | os.PathLike,
-    *,
-    info: Mapping[str, Any] | None = None,
-    extra: Mapping[str, Any] | None = None,
-) -> Path:
-    """Release weights as a ``.safetensors`` file, written atomically.
-
-    Metadata (all JSON strings): ``format`` = ``deepfuse-weights-1``, ``deepfuse_config``
-    (:meth:`DeepFuseConfig.to_dict`), ``deepfuse_input`` (:func:`input_info`: voxelisation grid,
-    pooling, bone-direction table) and ``deepfuse_extra`` (e.g. run name, step, validation MPJPE).
-    """
-    from safetensors.torch import save_file
-
-    core = model.module if hasattr(model, "module") else model
-    tensors = {k: v.detach().cpu().contiguous().clone() for k, v in core.state_dict().items()}
-    meta = {
-        "format": WEIGHTS_FORMAT,
-        "deepfuse_config": json.dumps(core.config.to_dict()),
-        "deepfuse_input": json.dumps(dict(info or {})),
-        "deepfuse_extra": json.dumps(dict(extra or {})),
-    }
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=meta)
-    return path
-
-
-def load_weights(path: str | os.PathLike, device: Any = "cpu") -> tuple[DeepFuse, dict[str, Any]]:
-    """A model in eval mode from released weights (``.safetensors``) or a training checkpoint
-    (``.pt``, read with ``weights_only=True``).
-
-    Returns ``(model, meta)`` with ``meta`` = ``{"config": DeepFuseConfig dict, "input": ...,
-    "extra": ..., "path": str}``.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such weights file")
-    if path.suffix == ".safetensors":
-        from safetensors import safe_open
-        from safetensors.torch import load_file
-
-        with safe_open(str(path), framework="pt") as f:
-            md = f.metadata() or {}
-        if "deepfuse_config" not in md:
-            raise ValueError(f"{path}: safetensors file without deepfuse_config metadata")
-        cfgd = json.loads(md["deepfuse_config"])
-        info = json.loads(md.get("deepfuse_input", "{}"))
-        extra = json.loads(md.get("deepfuse_extra", "{}"))
-        state = load_file(str(path))
-    else:
-        ck = load_checkpoint(path)
-        cfgd, info, state = ck["model_config"], ck.get("input", {}), ck["model"]
-        extra = {"name": ck.get("config", {}).get("name"), "global_step": ck.get("state", {}).get("global_step")}
-    model = DeepFuse(DeepFuseConfig.from_dict(cfgd))
-    model.load_state_dict(state)
-    model.to(device).eval()
-    return model, {"config": cfgd, "input": info, "extra": extra, "path": str(path)}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -924,7 +790,7 @@ def train(
     train_ds, val_ds = datasets if datasets is not None else build_datasets(cfg)
     mc = model_config(cfg)
     model = DeepFuse(mc)
-    info = input_info(cfg, mc, train_ds)
+    info = input_spec(cfg, mc, train_ds)
     model.to(device)
     if t_cfg["channels_last"]:
         model = model.to(memory_format=torch.channels_last_3d)
@@ -992,13 +858,13 @@ def train(
         val_loader = make_loader(val_ds, batch_size=batch, sampler=val_sampler, num_workers=int(d_cfg["num_workers"]),
                                  seed=seed, pin_memory=device.type == "cuda")  # fmt: skip
 
-    pf, pooling, cl = info["pool_factor"], info["pooling"], bool(t_cfg["channels_last"])
+    cl = bool(t_cfg["channels_last"])
 
     def run_val() -> dict[str, float] | None:
         if val_loader is None:
             return None
-        return evaluate(train_model, val_loader, device=device, pool_factor=pf, pooling=pooling,
-                        amp_dtype=amp_dtype, channels_last=cl, distributed=distributed)  # fmt: skip
+        return validate(train_model, val_loader, device=device, spec=info, amp_dtype=amp_dtype, channels_last=cl,
+                        distributed=distributed)  # fmt: skip
 
     history: list[dict[str, Any]] = []
     t_start = time.perf_counter()
@@ -1041,7 +907,7 @@ def train(
         if not is_main:
             return None
         p = save_checkpoint(out / "checkpoints" / f"step_{int(state['global_step']):08d}.pt", model=model,
-                            optimizer=optimizer, scheduler=scheduler, scaler=scaler, state=state, config=cfg, info=info)  # fmt: skip
+                            optimizer=optimizer, scheduler=scheduler, scaler=scaler, state=state, config=cfg, info=info.to_dict())  # fmt: skip
         olds = sorted((out / "checkpoints").glob("step_*.pt"))
         for old in olds[:-keep]:
             with contextlib.suppress(OSError):
@@ -1056,7 +922,7 @@ def train(
             if max_steps is not None and state["global_step"] >= max_steps:
                 stopped_max = True
                 break
-            base = _base_dataset(train_ds)
+            base = base_dataset(train_ds)
             if hasattr(base, "set_epoch"):
                 base.set_epoch(epoch)
             sampler.set_epoch(epoch)
@@ -1087,7 +953,7 @@ def train(
                 return max_steps is not None and g >= max_steps
 
             res = train_one_epoch(
-                train_model, loader, optimizer, device=device, pool_factor=pf, pooling=pooling, amp_dtype=amp_dtype,
+                train_model, loader, optimizer, device=device, spec=info, amp_dtype=amp_dtype,
                 scaler=scaler, grad_clip=o_cfg["grad_clip"], channels_last=cl, on_step=on_step,
             )  # fmt: skip
             if res["stopped"] and state["step_in_epoch"] < steps_per_epoch:
@@ -1106,7 +972,7 @@ def train(
                 if state["best_val"] is None or v["mpjpe_stage2"] < state["best_val"]:
                     state["best_val"] = v["mpjpe_stage2"]
                     if is_main:
-                        export_safetensors(model, out / "best.safetensors", info=info,
+                        save_weights(model, out / "best.safetensors", info,
                                            extra={"name": cfg["name"], "epoch": epoch + 1, "global_step": int(state["global_step"]), "val": v})  # fmt: skip
                 log(f"epoch {epoch + 1}/{epochs}: train loss {ep_loss:.4g}; val MPJPE stage 1 {v['mpjpe_stage1']:.1f} mm, "
                     f"stage 2 {v['mpjpe_stage2']:.1f} mm (grid-centre baseline {v['baseline_grid_centre']:.1f} mm)")  # fmt: skip
@@ -1167,7 +1033,7 @@ def train(
         "best_weights": str(out / "best.safetensors") if (out / "best.safetensors").exists() else None,
     }
     if is_main:
-        summary["weights"] = str(export_safetensors(model, out / "model.safetensors", info=info, extra={
+        summary["weights"] = str(save_weights(model, out / "model.safetensors", info, extra={
             "name": cfg["name"], "epoch": int(state["epoch"]), "global_step": int(state["global_step"]), "val": last_val}))  # fmt: skip
         try:
             from .plots import plot_training_curves

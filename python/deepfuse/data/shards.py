@@ -54,6 +54,7 @@ import numpy as np
 
 from ..errors import ArgumentError, FormatError
 from ..geometry import Camera, VoxelGrid
+from ..sample import CENTER_MODES, Sample
 
 __all__ = [
     "FORMAT_NAME",
@@ -511,10 +512,8 @@ class ShardDataset:
     subjects, sequences : further filters (ints; names, case-insensitive).
     float_dtype : dtype of ``bone_quats``, ``joints``, ``joint_quats``, ``center`` (stored float64).
 
-    ``ds[i]`` is a dict: ``mcv`` or ``mcv_packed``, ``bone_quats`` (13, 4) w-first,
-    ``joints`` (21, 3) mm, ``joint_quats`` (21, 4) (if stored), ``center`` (3,) mm, ``yaw`` float
-    (rad), ``subject`` int, ``sequence`` str, ``frame`` int, ``partial`` bool, ``seen`` bool,
-    ``split`` str, ``center_ok`` bool, ``joint_visible`` (K, 21) bool, ``index`` int.
+    ``ds[i]`` is a :class:`~deepfuse.sample.Sample` (the volume always unpacked); ``ds.row(i)``
+    the stored arrays as a dict (``unpack`` applies to it).
 
     Files are opened lazily, per process (a forked DataLoader worker reopens its own handles),
     and the object pickles without them. Nothing is read at construction beyond the manifest.
@@ -599,6 +598,11 @@ class ShardDataset:
         return v if isinstance(v, str) else None
 
     @property
+    def num_cameras(self) -> int:
+        """K, the number of volume channels (cameras)."""
+        return len(self.config.get("cameras", [])) or len(self.config.get("camera_numbers", []))
+
+    @property
     def resolution(self) -> int:
         return int(self.config.get("grid", {}).get("resolution", 64))
 
@@ -661,7 +665,16 @@ class ShardDataset:
             self.close()
 
     # --- items -------------------------------------------------------------------------------
-    def __getitem__(self, index: int) -> dict:
+    def row(self, index: int) -> dict:
+        """Everything stored for frame ``index``, as a dict (the file's own layout).
+
+        ``mcv`` (K, R, R, R) uint8 in {0, 1} (or ``mcv_packed`` (K, R, R, R/8) uint8 with
+        ``unpack=False``), ``bone_quats`` (13, 4) w-first, ``joints`` (21, 3) mm,
+        ``joint_quats`` (21, 4) (if stored), ``center`` (3,) mm, ``yaw`` float (rad),
+        ``subject`` int, ``sequence`` str, ``frame`` int, ``partial`` bool, ``seen`` bool,
+        ``split`` str, ``center_ok`` bool, ``center_voxels`` int, ``joint_visible`` (K, 21)
+        bool, ``index`` int.
+        """
         if isinstance(index, slice):
             raise TypeError("ShardDataset indices must be integers (use range(...) for several)")
         s, row = self._shard_index(index)
@@ -690,6 +703,31 @@ class ShardDataset:
         item["split"] = info.split
         item["index"] = int(index) % len(self)
         return item
+
+    def __getitem__(self, index: int) -> Sample:
+        """Frame ``index`` as a :class:`~deepfuse.sample.Sample`: ``mcv`` (K, R, R, R) uint8 on
+        :meth:`grid` (unpacked whatever ``unpack`` says), ``bone_quats``, ``joints``,
+        ``joint_quats`` (if stored), ``center``, ``yaw``, ``center_mode``, ``partial``, ``seen``,
+        the cameras. :meth:`row` has every stored array."""
+        item = self.row(index)
+        mcv = item.get("mcv")
+        if mcv is None:
+            packed = item["mcv_packed"]
+            mcv = np.unpackbits(packed, axis=-1, count=packed.shape[-1] * 8)
+        mode = self.center_mode
+        return Sample(
+            item["subject"], item["sequence"], item["frame"], dataset="totalcapture", cameras=self._cameras(),
+            mcv=mcv, bone_quats=item["bone_quats"], joints=item["joints"], joint_quats=item.get("joint_quats"),
+            center=item["center"], yaw=item["yaw"], center_mode=mode if mode in CENTER_MODES else None,
+            partial=item["partial"], seen=item["seen"],
+        )  # fmt: skip
+
+    def _cameras(self) -> tuple[Camera, ...]:
+        cams = getattr(self, "_camera_cache", None)
+        if cams is None:
+            cams = tuple(self.cameras)
+            self._camera_cache = cams
+        return cams
 
     def grid(self, index: int) -> VoxelGrid:
         """The :class:`~deepfuse.VoxelGrid` frame ``index``'s volume was sampled on."""

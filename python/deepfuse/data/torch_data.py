@@ -47,6 +47,8 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from .. import skeleton
+from ..geometry import bone_directions_local, local_to_world, rz, world_to_local
+from ..sample import CENTER_MODES, InputSpec, Sample
 
 __all__ = [
     "rz",
@@ -64,70 +66,13 @@ __all__ = [
     "TotalCaptureTorchDataset",
     "partial_flags",
     "MemoryShards",
-    "shard_grid_centre",
+    "base_dataset",
+    "collate",
 ]
 
 
-# ------------------------------------------------------------------------------------------------
-# Frames
-# ------------------------------------------------------------------------------------------------
-
-
-def rz(yaw: Any) -> np.ndarray:
-    """(..., 3, 3) rotation(s) about +z by ``yaw`` radians (grid-to-world), float64."""
-    y = np.asarray(yaw, dtype=np.float64)
-    c, s = np.cos(y), np.sin(y)
-    z, o = np.zeros_like(y), np.ones_like(y)
-    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
-
-
-def world_to_local(points: Any, center: Any, yaw: Any) -> np.ndarray:
-    """World mm -> grid-local mm: ``Rz(yaw)^T (p - center)``.
-
-    points : (..., J, 3) world mm; center : (..., 3) mm; yaw : (...) radians (leading shapes
-    broadcast, e.g. (N, J, 3), (N, 3), (N,)). Returns (..., J, 3) float64.
-    """
-    p = np.asarray(points, dtype=np.float64)
-    c = np.asarray(center, dtype=np.float64)[..., None, :]
-    r = rz(yaw)
-    # v @ R == R^T v for row vectors
-    return np.einsum("...jc,...cd->...jd", p - c, r)
-
-
-def local_to_world(local: Any, center: Any, yaw: Any) -> np.ndarray:
-    """Grid-local mm -> world mm: ``center + Rz(yaw) local``; the inverse of :func:`world_to_local`.
-
-    local : (..., J, 3) mm; center : (..., 3) mm; yaw : (...) radians. Returns (..., J, 3) float64.
-    """
-    l = np.asarray(local, dtype=np.float64)
-    r = rz(yaw)
-    return np.einsum("...jd,...cd->...jc", l, r) + np.asarray(center, dtype=np.float64)[..., None, :]
-
-
-def bone_directions_local(bone_quats: Any, yaw: Any, table: Any = None) -> np.ndarray:
-    """Unit bone directions in the grid-local frame: ``Rz(yaw)^T R(q_b) o_b``.
-
-    bone_quats : (..., B, 4) w-first global bone orientations (bone frame -> world).
-    yaw : (...) radians, the grid's yaw. table : (B, 3) unit ``o_b`` in each bone's frame
-    (default :data:`deepfuse.skeleton.IMU_BONE_DIRECTION`). Returns (..., B, 3) float64.
-    Non-unit quaternions are normalised; zero or non-finite ones raise ``ValueError``.
-    """
-    q = np.asarray(bone_quats, dtype=np.float64)
-    if q.shape[-1] != 4:
-        raise ValueError(f"bone_quats: expected shape (..., B, 4), got {q.shape}")
-    o = np.asarray(skeleton.IMU_BONE_DIRECTION if table is None else table, dtype=np.float64)
-    if o.shape != (q.shape[-2], 3):
-        raise ValueError(f"table: expected shape ({q.shape[-2]}, 3) for {q.shape[-2]} bones, got {o.shape}")
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
-    if not np.all(np.isfinite(q)) or np.any(n == 0):
-        raise ValueError("bone_quats: holds a non-finite or zero-norm quaternion")
-    q = q / n
-    w, v = q[..., :1], q[..., 1:]
-    # rotate o_b by q: o + 2w (v x o) + 2 v x (v x o)
-    t = 2.0 * np.cross(v, o)
-    world = o + w * t + np.cross(v, t)
-    r = rz(yaw)
-    return np.einsum("...bc,...cd->...bd", world, r)
+# The grid-local frame functions (rz, world_to_local, local_to_world, bone_directions_local) are
+# deepfuse.geometry's, re-exported here for convenience.
 
 
 # ------------------------------------------------------------------------------------------------
@@ -324,26 +269,64 @@ class ResumableSampler(Sampler[int]):
 # ------------------------------------------------------------------------------------------------
 
 
-def _as_bool(x: Any, default: bool = False) -> bool:
-    if x is None:
-        return default
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer, float, np.floating)):
-        return bool(x)
-    if isinstance(x, np.ndarray) and x.size == 1:
-        return bool(x.item())
-    s = str(x).strip().lower()
-    return s in ("1", "true", "yes", "seen", "partial")
+def base_dataset(ds: Any) -> Any:
+    """The dataset under any :class:`torch.utils.data.Subset` wrappers."""
+    from torch.utils.data import Subset
+
+    while isinstance(ds, Subset):
+        ds = ds.dataset
+    return ds
 
 
-def _subject_str(s: Any) -> str:
-    if isinstance(s, (int, np.integer)):
-        return f"S{int(s)}"
-    if isinstance(s, np.ndarray) and s.size == 1:
-        return _subject_str(s.item())
-    t = str(s)
-    return f"S{t}" if t.isdigit() else t.upper() if t.lower().startswith("s") and t[1:].isdigit() else t
+def collate(batch: list[dict]) -> dict[str, Any]:
+    """DataLoader ``collate_fn`` for the items of these datasets: tensors are stacked; bools,
+    ints and floats become (B,) tensors (bool, int64, float64); anything else a list."""
+    out: dict[str, Any] = {}
+    for k in batch[0]:
+        vals = [b[k] for b in batch]
+        if isinstance(vals[0], torch.Tensor):
+            out[k] = torch.stack(vals)
+        elif isinstance(vals[0], (bool, np.bool_)):
+            out[k] = torch.tensor([bool(v) for v in vals])
+        elif isinstance(vals[0], (int, np.integer)):
+            out[k] = torch.tensor([int(v) for v in vals], dtype=torch.int64)
+        elif isinstance(vals[0], (float, np.floating)):
+            out[k] = torch.tensor([float(v) for v in vals], dtype=torch.float64)
+        else:
+            out[k] = vals
+    return out
+
+
+def _item(
+    s: Sample, index: int, mcv: np.ndarray, target: np.ndarray, dirs: np.ndarray, center: Any, yaw: float
+) -> dict:
+    """The item layout of the module docstring, from a sample and its (augmented) grid-local data."""
+    return {
+        "mcv": mcv,
+        "bone_dirs": torch.from_numpy(np.asarray(dirs, dtype=np.float32)),
+        "target": torch.from_numpy(np.asarray(target, dtype=np.float32)),
+        "joints": torch.from_numpy(np.array(s.joints, dtype=np.float64)),
+        "center": torch.from_numpy(np.array(center, dtype=np.float64).reshape(3)),
+        "yaw": float(yaw),
+        "subject": int(s.subject),
+        "sequence": s.sequence,
+        "frame": int(s.frame),
+        "partial": bool(s.partial),
+        "seen": True if s.seen is None else bool(s.seen),
+        "index": int(index),
+    }
+
+
+def _spec(*, resolution: int, voxel_size: float, cameras: Sequence[Any], num_cameras: int, center: Any,
+          bone_table: np.ndarray, threshold: float, pooling: str, num_joints: int) -> InputSpec:  # fmt: skip
+    names = tuple(str(getattr(c, "name", "") or f"cam{i + 1}") for i, c in enumerate(cameras))
+    return InputSpec(
+        resolution=int(resolution), voxel_size=float(voxel_size), num_cameras=int(num_cameras),
+        camera_names=names if len(names) == int(num_cameras) else (), num_joints=int(num_joints),
+        joint_set="tc21" if int(num_joints) == 21 else "h36m17", threshold=float(threshold),
+        center=center if center in CENTER_MODES else "hull", pooling=pooling,
+        bone_directions=tuple(map(tuple, np.asarray(bone_table, dtype=np.float64).tolist())),
+    )  # fmt: skip
 
 
 class _AugmentMixin:
@@ -358,8 +341,9 @@ class _AugmentMixin:
         """Select the epoch whose augmentation is drawn (call before building each epoch's iterator)."""
         self.epoch = int(epoch)
 
-    def _finish(self, rng: np.random.Generator | None, mcv: np.ndarray, sample: dict) -> dict:
+    def _finish(self, rng: np.random.Generator | None, sample: dict) -> dict:
         shut = -1
+        mcv = sample["mcv"]
         if rng is not None and self.random_shut_p > 0:
             mcv, shut = random_shut(mcv, rng, self.random_shut_p)
         sample["mcv"] = torch.from_numpy(np.ascontiguousarray(mcv, dtype=np.uint8))
@@ -372,10 +356,11 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
 
     Parameters
     ----------
-    shards : a folder of shards (opened with :class:`deepfuse.data.shards.ShardDataset`) or an
-        object with ``__len__`` and ``__getitem__`` returning the shard item dict (``mcv`` (K, R,
-        R, R) uint8, ``bone_quats`` (13, 4), ``joints`` (J, 3) world mm, ``center`` (3,),
-        ``yaw``, ``subject``, ``sequence``, ``frame``, ``partial``, ``seen``).
+    shards : a folder of shards (opened with :class:`deepfuse.data.shards.ShardDataset`) or a
+        shard source like :class:`MemoryShards`: ``__len__``, ``__getitem__`` returning a
+        :class:`~deepfuse.sample.Sample` with ``mcv``, ``joints``, ``bone_quats`` and
+        ``center``, and the attributes ``resolution``, ``voxel_size`` (mm), ``center_mode``,
+        ``cameras`` and ``num_cameras``.
     split : with a path, the ``ShardDataset`` split filter (``"train"``, ``"test"``, ...).
     train : draw augmentation (else every sample is returned as stored).
     quarter_turns : "random" (a uniformly random multiple of pi/2 per sample when training),
@@ -383,8 +368,6 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
     random_shut_p : Random Shut probability (training only).
     max_shift : largest whole-voxel shift of the grid centre per axis (training only; 0 = off).
     bone_directions : (13, 3) ``o_b`` table (default :data:`deepfuse.skeleton.IMU_BONE_DIRECTION`).
-    voxel_size : mm per stored voxel (needed for ``max_shift``; default from the shard
-        metadata, else 35).
     seed, indices : augmentation seed; optional subset of shard item indices.
     """
 
@@ -398,7 +381,6 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
         random_shut_p: float = 0.0,
         max_shift: int = 0,
         bone_directions: Any = None,
-        voxel_size: float | None = None,
         seed: int = 0,
         indices: Sequence[int] | None = None,
     ) -> None:
@@ -408,6 +390,9 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
             shards = ShardDataset(shards, split=split, float_dtype=np.float64)
         elif split is not None:
             raise ValueError("split: only applies when shards is a path")
+        for attr in ("resolution", "voxel_size", "center_mode", "num_cameras"):
+            if not hasattr(shards, attr):
+                raise TypeError(f"ShardTorchDataset: the shard source {type(shards).__name__} has no {attr!r}")
         self.shards = shards
         self.train = bool(train)
         if not (quarter_turns in ("random", "none") or isinstance(quarter_turns, (int, np.integer))):
@@ -420,10 +405,9 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
         self.bone_table = np.asarray(
             skeleton.IMU_BONE_DIRECTION if bone_directions is None else bone_directions, dtype=np.float64
         )
-        if voxel_size is None:
-            voxel_size = _shard_meta(shards, "voxel_size", 35.0)
-        self.voxel_size = float(voxel_size)
-        self.grid_centre = shard_grid_centre(shards)
+        self.voxel_size = float(shards.voxel_size)
+        self.resolution = int(shards.resolution)
+        self.center_mode = shards.center_mode
         self.seed = int(seed)
         self.epoch = 0
         self.indices = None if indices is None else np.asarray(indices, dtype=np.int64)
@@ -431,70 +415,45 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
     def __len__(self) -> int:
         return len(self.shards) if self.indices is None else int(self.indices.size)
 
-    def __getitem__(self, index: int) -> dict:
-        index = int(index)
-        src = index if self.indices is None else int(self.indices[index])
-        item = self.shards[src]
-        mcv = np.asarray(item["mcv"])
-        if mcv.ndim != 4 or not (mcv.shape[1] == mcv.shape[2] == mcv.shape[3]):
-            raise ValueError(f"shard item {src}: mcv must be (K, R, R, R), got {mcv.shape}")
-        joints = np.asarray(item["joints"], dtype=np.float64)
-        center = np.asarray(item["center"], dtype=np.float64).reshape(3)
-        yaw = float(item.get("yaw", 0.0))
-        target = world_to_local(joints, center, yaw)
-        dirs = bone_directions_local(item["bone_quats"], yaw, self.bone_table)
-        rng = sample_rng(self.seed, self.epoch, index) if self.train else None
+    def input_spec(self, *, num_joints: int, pooling: str = "mean", threshold: float = 0.5) -> InputSpec:
+        """The :class:`~deepfuse.sample.InputSpec` of the volumes this dataset yields."""
+        return _spec(resolution=self.resolution, voxel_size=self.voxel_size, cameras=list(getattr(self.shards, "cameras", [])),
+                     num_cameras=self.shards.num_cameras, center=self.center_mode, bone_table=self.bone_table,
+                     threshold=threshold, pooling=pooling, num_joints=num_joints)  # fmt: skip
+
+    def _augmentation(self, rng: np.random.Generator | None) -> tuple[int, np.ndarray]:
+        """(quarter turns, (3,) whole-voxel shift) of one sample."""
         turns = 0
         if isinstance(self.quarter_turns, (int, np.integer)):
             turns = int(self.quarter_turns)
         elif self.quarter_turns == "random" and rng is not None:
             turns = int(rng.integers(4))
-        if rng is not None:
-            shift = (
-                rng.integers(-self.max_shift, self.max_shift + 1, size=3) if self.max_shift > 0 else np.zeros(3, int)
+        shift = np.zeros(3, int)
+        if rng is not None and self.max_shift > 0:
+            shift = rng.integers(-self.max_shift, self.max_shift + 1, size=3)
+        return turns, shift
+
+    def __getitem__(self, index: int) -> dict:
+        index = int(index)
+        src = index if self.indices is None else int(self.indices[index])
+        s = self.shards[src]
+        if not isinstance(s, Sample) or s.mcv is None or s.center is None or s.joints is None or s.bone_quats is None:
+            raise TypeError(f"shard item {src}: expected a Sample with mcv, center, joints and bone_quats")
+        mcv, center, yaw = np.asarray(s.mcv), s.center, s.yaw
+        if mcv.shape[-1] != self.resolution:
+            raise ValueError(
+                f"shard item {src} ({s.label}): {mcv.shape[-1]}^3 volume, the source says {self.resolution}^3"
             )
-        else:
-            shift = np.zeros(3, int)
+        target = world_to_local(s.joints, center, yaw)
+        dirs = bone_directions_local(s.bone_quats, yaw, self.bone_table)
+        rng = sample_rng(self.seed, self.epoch, index) if self.train else None
+        turns, shift = self._augmentation(rng)
         if turns:
             mcv, target, dirs, yaw = rotate_quarter_turns(mcv, turns, target, dirs, yaw=yaw)
         if np.any(shift):
             mcv, target = shift_voxels(mcv, shift, self.voxel_size, target)
             center = center + rz(yaw) @ (shift * self.voxel_size)
-        sample = {
-            "bone_dirs": torch.from_numpy(dirs.astype(np.float32)),
-            "target": torch.from_numpy(target.astype(np.float32)),
-            "joints": torch.from_numpy(joints),
-            "center": torch.from_numpy(center),
-            "yaw": float(yaw),
-            "subject": _subject_str(item.get("subject", "")),
-            "sequence": str(item.get("sequence", "")),
-            "frame": int(item.get("frame", index)),
-            "partial": _as_bool(item.get("partial")),
-            "seen": _as_bool(item.get("seen"), True),
-            "index": src,
-        }
-        return self._finish(rng, mcv, sample)
-
-
-def _shard_meta(shards: Any, key: str, default: Any) -> Any:
-    """A metadata value of a shard source: its attribute, or a key of its ``meta``/``config`` dict."""
-    v = getattr(shards, key, None)
-    if v is not None and not callable(v):
-        return v
-    for attr in ("meta", "metadata", "config", "info"):
-        m = getattr(shards, attr, None)
-        if isinstance(m, dict) and key in m:
-            return m[key]
-    return default
-
-
-def shard_grid_centre(shards: Any) -> str | None:
-    """The grid-centre mode a shard source was made with (``"gt"``, ``"hull"``...), if recorded."""
-    for key in ("grid_centre", "center_mode", "center"):
-        v = _shard_meta(shards, key, None)
-        if isinstance(v, str):
-            return v
-    return None
+        return self._finish(rng, _item(s, src, mcv, target, dirs, center, yaw))
 
 
 def partial_flags(joints: np.ndarray, cameras: Sequence[Any]) -> np.ndarray:
@@ -619,74 +578,89 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
         st["_seqs"] = {k: v for k, v in self._seqs.items()}  # TCSequence drops decoders on pickling
         return st
 
-    def _center(self, si: int, f: int, mattes: Any) -> np.ndarray:
+    def sample(self, index: int) -> Sample:
+        """Frame ``index`` as a :class:`~deepfuse.sample.Sample` (mattes, IMU, ground truth; no grid yet)."""
+        from .totalcapture import SEEN_SUBJECTS
+
+        si, f = (int(x) for x in self.index[int(index)])
+        s, q = self.pairs[si]
+        return Sample(s, q, f, cameras=self.cameras, mattes=self._seqs[si].mattes(f), bone_quats=self._bone_quats[si][f],
+                      joints=self._joints[si][f], partial=bool(self._partial[si][f]), seen=int(s) in SEEN_SUBJECTS)  # fmt: skip
+
+    def input_spec(self, *, num_joints: int, pooling: str = "mean", threshold: float | None = None) -> InputSpec:
+        """The :class:`~deepfuse.sample.InputSpec` of the volumes this dataset yields."""
+        return _spec(resolution=self.resolution, voxel_size=self.voxel_size, cameras=self.cameras,
+                     num_cameras=len(self.cameras), center=self.center_mode, bone_table=self.bone_table,
+                     threshold=self.threshold if threshold is None else threshold, pooling=pooling, num_joints=num_joints)  # fmt: skip
+
+    def _center(self, s: Sample) -> np.ndarray:
         from ..centering import HullCenterer, grid_center
 
-        joints = self._joints[si][f]
         if self.center_mode in ("gt", "gt_bbox"):
-            return np.asarray(grid_center(self.center_mode, joints=joints), dtype=np.float64).reshape(3)
+            return np.asarray(grid_center(self.center_mode, joints=s.joints), dtype=np.float64).reshape(3)
         if self.center_mode != "hull":
             raise ValueError(
                 f"center_mode: expected 'gt', 'gt_bbox' or 'hull' for random access, got {self.center_mode!r}"
             )
         if self._centerer is None:
             self._centerer = HullCenterer(self.cameras, threshold=self.threshold)
-        return np.asarray(self._centerer(mattes).center, dtype=np.float64).reshape(3)
+        return np.asarray(self._centerer(s.mattes).center, dtype=np.float64).reshape(3)
 
     def __getitem__(self, index: int) -> dict:
         from ..geometry import VoxelGrid
         from ..volumes import multi_channel_volume
 
         index = int(index)
-        si, f = (int(x) for x in self.index[index])
-        seq = self._seqs[si]
-        mattes = seq.mattes(f)
-        joints = self._joints[si][f]
+        s = self.sample(index)
         rng = sample_rng(self.seed, self.epoch, index) if self.train else None
         yaw = float(rng.uniform(-self.yaw_range, self.yaw_range)) if rng is not None else 0.0
-        center = self._center(si, f, mattes)
+        center = self._center(s)
         grid = VoxelGrid(tuple(center), yaw, self.resolution, self.voxel_size)
-        mcv = multi_channel_volume(mattes, self.cameras, grid, self.threshold)
-        target = world_to_local(joints, center, grid.yaw)
-        dirs = bone_directions_local(self._bone_quats[si][f], grid.yaw, self.bone_table)
-        s, q = self.pairs[si]
-        sample = {
-            "bone_dirs": torch.from_numpy(dirs.astype(np.float32)),
-            "target": torch.from_numpy(target.astype(np.float32)),
-            "joints": torch.from_numpy(joints.copy()),
-            "center": torch.from_numpy(center),
-            "yaw": float(grid.yaw),
-            "subject": f"S{s}",
-            "sequence": q,
-            "frame": f,
-            "partial": bool(self._partial[si][f]),
-            "seen": None,
-            "index": index,
-        }
-        from .totalcapture import SEEN_SUBJECTS
-
-        sample["seen"] = int(s) in SEEN_SUBJECTS
-        return self._finish(rng, mcv, sample)
+        mcv = multi_channel_volume(s.mattes, self.cameras, grid, self.threshold)
+        target = world_to_local(s.joints, center, grid.yaw)
+        dirs = bone_directions_local(s.bone_quats, grid.yaw, self.bone_table)
+        return self._finish(rng, _item(s, index, mcv, target, dirs, center, grid.yaw))
 
 
 class MemoryShards:
-    """Shard-like items held in memory: the ``ShardDataset`` item layout without files.
+    """A shard source held in memory: :class:`~deepfuse.sample.Sample` items without files.
 
-    For tests, notebooks and quick experiments. ``items`` is a list of dicts with ``mcv``
-    (K, R, R, R) uint8, ``bone_quats`` (13, 4), ``joints`` (J, 3) world mm, ``center`` (3,) mm,
-    ``yaw``, ``subject``, ``sequence``, ``frame``, ``partial``, ``seen``; ``meta`` holds at least
-    ``resolution``, ``voxel_size`` and ``grid_centre``.
+    For tests, notebooks and quick experiments. ``items`` is a list of samples with ``mcv``
+    (K, R, R, R) uint8, ``bone_quats`` (13, 4), ``joints`` (J, 3) world mm and ``center`` (3,) mm;
+    ``meta`` holds ``resolution``, ``voxel_size`` (mm), ``grid_centre`` (the centring mode) and
+    optionally ``num_cameras``.
     """
 
-    def __init__(self, items: list[dict], meta: dict | None = None) -> None:
+    def __init__(self, items: list[Sample], meta: dict | None = None) -> None:
         self.items = list(items)
+        bad = [i for i, s in enumerate(self.items) if not isinstance(s, Sample)]
+        if bad:
+            raise TypeError(f"MemoryShards: item {bad[0]} is a {type(self.items[bad[0]]).__name__}, not a Sample")
         self.meta = dict(meta or {})
 
     def __len__(self) -> int:
         return len(self.items)
 
-    def __getitem__(self, index: int) -> dict:
+    def __getitem__(self, index: int) -> Sample:
         return self.items[int(index)]
+
+    @property
+    def resolution(self) -> int:
+        return int(self.meta.get("resolution") or self.items[0].mcv.shape[-1])
+
+    @property
+    def voxel_size(self) -> float:
+        return float(self.meta.get("voxel_size", 35.0))
+
+    @property
+    def center_mode(self) -> str | None:
+        return self.meta.get("grid_centre")
+
+    @property
+    def num_cameras(self) -> int:
+        return int(self.meta.get("num_cameras") or self.items[0].num_cameras)
+
+    cameras: tuple = ()
 
     @classmethod
     def from_totalcapture(
@@ -741,11 +715,8 @@ class MemoryShards:
             mcv = multi_channel_volume_batch(mattes, cams, grids, threshold)
             part = partial_flags(joints, cams)
             for t, f in enumerate(frames):
-                items.append({
-                    "mcv": mcv[t], "bone_quats": bq[t], "joints": joints[t], "center": np.asarray(centers[t], dtype=np.float64),
-                    "yaw": 0.0, "subject": f"S{s}", "sequence": q, "frame": f, "partial": bool(part[t]),
-                    "seen": int(s) in SEEN_SUBJECTS,
-                })  # fmt: skip
+                items.append(Sample(s, q, f, mcv=mcv[t], bone_quats=bq[t], joints=joints[t], center=centers[t],
+                                    center_mode=center_mode, partial=bool(part[t]), seen=int(s) in SEEN_SUBJECTS))  # fmt: skip
         meta = {"resolution": int(resolution), "voxel_size": float(voxel_size), "grid_centre": center_mode,
                 "source": str(ds.root), "num_cameras": len(cams)}  # fmt: skip
         return cls(items, meta)

@@ -1,0 +1,410 @@
+"""Inference: samples in, joints in world millimetres out.
+
+The one path from data to the network (used by training, validation, evaluation and live use)::
+
+    samples (Sample list) or a collated torch batch
+        --model_input(batch, spec, config)-->  ModelInput (pooled MCV, grid-local bone directions,
+                                               grid-local targets, the grids)
+        --forward(model, inp)-->               (j1, j2) grid-local mm
+        --inp.to_world(j)-->                   world mm (``center + Rz(yaw) local``)
+
+Python API::
+
+    import deepfuse as df
+    model = df.load_model("runs/demo/train_fusion/model.safetensors")   # a LoadedModel
+    est = df.Estimator(model, cameras, center="previous")
+    out = est(mattes, bone_quats)        # {"stage1", "stage2"}: (J, 3) world mm; "center": (3,)
+    out = est.predict_batch(mattes_seq, bone_quats_seq)   # (N, J, 3) each, "centers" (N, 3)
+
+Frames and units: docs/conventions.md (world mm, +z up, w-first quaternions); the grid-local
+frame is :func:`deepfuse.geometry.world_to_local`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from .errors import ArgumentError, GridError, ShapeError
+from .geometry import bone_directions_local, local_to_world, world_to_local
+from .sample import InputSpec, Sample
+from .skeleton import IMU_BONE_DIRECTION, TC_ROOT
+from .weights import WeightsInfo, bone_table_or_default, load_weights
+
+__all__ = [
+    "ModelInput",
+    "LoadedModel",
+    "load_model",
+    "resolve_device",
+    "autocast",
+    "model_input",
+    "voxelise",
+    "forward",
+    "Estimator",
+]
+
+
+# ------------------------------------------------------------------------------------------------
+# Devices and mixed precision
+# ------------------------------------------------------------------------------------------------
+
+
+def resolve_device(device: Any = None) -> torch.device:
+    """``device`` as a :class:`torch.device` (None or ``"auto"``: CUDA when available, else CPU).
+
+    Raises :class:`~deepfuse.errors.ArgumentError` for an unknown device string or CUDA
+    requested where torch sees no CUDA device.
+    """
+    if device is None or device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ArgumentError(f"device: expected cpu, cuda or cuda:N, got {device!r}") from exc
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ArgumentError(f"device: {device!r} requested but CUDA is not available")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ArgumentError(f"device: {device!r}, but only {torch.cuda.device_count()} CUDA device(s)")
+    return dev
+
+
+def amp_dtype(amp: Any, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype for ``amp``: None/True -> bfloat16 on CUDA, False -> off, or a dtype.
+    Always None off CUDA."""
+    if device.type != "cuda" or amp is False:
+        return None
+    if isinstance(amp, torch.dtype):
+        return amp
+    return torch.bfloat16
+
+
+def autocast(device: torch.device, dtype: torch.dtype | None) -> Any:
+    """The one mixed-precision context of deepfuse: CUDA autocast to ``dtype`` (None: off).
+
+    The model's heads stay in float32 under it: :func:`deepfuse.model.soft_argmax_3d` upcasts
+    16-bit heatmaps, and the FC head returns float32.
+    """
+    if dtype is None or device.type != "cuda":
+        return contextlib.nullcontext()
+    return torch.autocast(device_type="cuda", dtype=dtype)
+
+
+# ------------------------------------------------------------------------------------------------
+# Loaded models
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class LoadedModel:
+    """A :class:`~deepfuse.model.DeepFuse` in eval mode with the :class:`InputSpec` it was trained with.
+
+    model : the network; spec : how to feed it; label : its name in reports (``fusion`` or
+    ``vision`` by default); path : where it was loaded from; extra : run information.
+    """
+
+    model: Any
+    spec: InputSpec
+    label: str = ""
+    path: str = ""
+    extra: dict | None = None
+
+    def __post_init__(self) -> None:
+        if not self.label:
+            self.label = "vision" if self.config.vision_only else "fusion"
+        self.extra = dict(self.extra or {})
+
+    @property
+    def config(self) -> Any:
+        """The model's :class:`~deepfuse.model.DeepFuseConfig`."""
+        return self.model.config
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    def to(self, device: Any) -> LoadedModel:
+        self.model.to(resolve_device(device)).eval()
+        return self
+
+
+def load_model(path: str | os.PathLike, device: Any = None, *, label: str | None = None) -> LoadedModel:
+    """Load released weights (``.safetensors``) or a training checkpoint (``.pt``).
+
+    device : ``"cpu"``, ``"cuda"``, ``"cuda:1"`` or None (CUDA when available). Raises
+    :class:`FileNotFoundError` or :class:`~deepfuse.errors.FormatError` naming the file.
+    """
+    dev = resolve_device(device)
+    model, info = load_weights(path, dev)
+    return _loaded(model, info, label)
+
+
+def _loaded(model: Any, info: WeightsInfo, label: str | None) -> LoadedModel:
+    return LoadedModel(model, info.spec, label or "", info.path, info.extra)
+
+
+def as_loaded(
+    model: Any, *, spec: InputSpec | None = None, label: str | None = None, device: Any = None
+) -> LoadedModel:
+    """A :class:`LoadedModel` from a path, a ``LoadedModel`` or a bare ``DeepFuse`` (+ ``spec``;
+    default: volumes at the model's own input grid, ``IMU_BONE_DIRECTION`` bone table)."""
+    if isinstance(model, LoadedModel):
+        if label:
+            model.label = label
+        return model
+    if isinstance(model, (str, os.PathLike)):
+        return load_model(model, device, label=label)
+    cfg = model.config
+    if spec is None:
+        spec = InputSpec(
+            resolution=cfg.input_resolution, voxel_size=cfg.voxel_size, num_cameras=cfg.num_cameras,
+            num_joints=cfg.num_joints, joint_set="tc21" if cfg.num_joints == 21 else "h36m17",
+            bone_directions=None if cfg.vision_only else tuple(map(tuple, IMU_BONE_DIRECTION.tolist())),
+        )  # fmt: skip
+    return LoadedModel(model, spec, label or "")
+
+
+# ------------------------------------------------------------------------------------------------
+# Samples -> model input
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ModelInput:
+    """One batch as the network takes it, plus what maps its output back to the world.
+
+    mcv : (B, K, r, r, r) float32, the pooled volume on the model's device (r = the model's
+        ``input_resolution``). bone_dirs : (B, 13, 3) float32 unit bone directions in the
+        grid-local frame (None for a vision-only model). target : (B, J, 3) float32 ground truth
+        in grid-local mm (None without ground truth). centers : (B, 3) float64 grid centres,
+        world mm; yaws : (B,) float64 grid yaws, radians.
+    """
+
+    mcv: torch.Tensor
+    bone_dirs: torch.Tensor | None
+    target: torch.Tensor | None
+    centers: np.ndarray
+    yaws: np.ndarray
+
+    def to_world(self, local: Any) -> np.ndarray:
+        """(B, J, 3) grid-local mm (tensor or array) -> (B, J, 3) float64 world mm."""
+        if isinstance(local, torch.Tensor):
+            local = local.detach().double().cpu().numpy()
+        return local_to_world(local, self.centers, self.yaws)
+
+    def grids(self, spec: InputSpec) -> list[Any]:
+        """The :class:`~deepfuse.VoxelGrid` of each frame's computed volume."""
+        return [spec.grid(c, y) for c, y in zip(self.centers, self.yaws)]
+
+
+def voxelise(samples: Sequence[Sample], spec: InputSpec, *, num_threads: int | None = None) -> np.ndarray:
+    """(N, K, R, R, R) uint8 volumes of samples that carry mattes, cameras and a grid ``center``
+    (yaw from the sample), on the spec's grid with the spec's matte threshold."""
+    from .volumes import multi_channel_volume_batch
+
+    if not samples:
+        return np.zeros((0, spec.num_cameras, spec.resolution, spec.resolution, spec.resolution), np.uint8)
+    cams = samples[0].cameras
+    for s in samples:
+        if s.mattes is None or not s.cameras or s.center is None:
+            raise ArgumentError(f"voxelise: sample {s.label} needs mattes, cameras and a grid center")
+    grids = [spec.grid(s.center, s.yaw) for s in samples]
+    return multi_channel_volume_batch([s.mattes for s in samples], list(cams), grids, spec.threshold,
+                                      num_threads=num_threads)  # fmt: skip
+
+
+def _from_samples(samples: Sequence[Sample], spec: InputSpec, config: Any, num_threads: int | None) -> dict:
+    """The collated-batch layout (numpy) of a list of samples."""
+    if any(s.center is None for s in samples):
+        bad = next(s for s in samples if s.center is None)
+        raise ArgumentError(f"model_input: sample {bad.label} has no grid center (centre it first)")
+    centers = np.stack([s.center for s in samples]).astype(np.float64)
+    yaws = np.array([s.yaw for s in samples], dtype=np.float64)
+    if all(s.mcv is not None for s in samples):
+        mcv = np.stack([np.asarray(s.mcv) for s in samples])
+    else:
+        mcv = voxelise(samples, spec, num_threads=num_threads)
+    out: dict[str, Any] = {"mcv": torch.from_numpy(np.ascontiguousarray(mcv)), "center": centers, "yaw": yaws}
+    if not config.vision_only:
+        if any(s.bone_quats is None for s in samples):
+            raise ArgumentError("model_input: the fusion model needs bone_quats on every sample")
+        q = np.stack([s.bone_quats for s in samples])
+        out["bone_dirs"] = torch.from_numpy(bone_directions_local(q, yaws, bone_table_or_default(spec)))
+    if all(s.joints is not None for s in samples):
+        out["target"] = torch.from_numpy(world_to_local(np.stack([s.joints for s in samples]), centers, yaws))
+    return out
+
+
+def model_input(
+    batch: Mapping[str, Any] | Sequence[Sample],
+    spec: InputSpec,
+    config: Any,
+    device: Any,
+    *,
+    camera_mask: Any = None,
+    channels_last: bool = False,
+    num_threads: int | None = None,
+) -> ModelInput:
+    """Turn samples into network input: the one function training, evaluation and inference use.
+
+    batch : a list of :class:`~deepfuse.sample.Sample` (each with a ``center``, and an ``mcv`` or
+        mattes + cameras to voxelise), or a batch collated from :mod:`deepfuse.data.torch_data`
+        (``mcv`` (B, K, R, R, R), ``bone_dirs`` (B, 13, 3) and ``target`` (B, J, 3) already in
+        the grid-local frame, ``center`` (B, 3), ``yaw`` (B,)).
+    spec : the :class:`InputSpec` (grid, threshold, pooling, bone table); config : the model's
+        :class:`~deepfuse.model.DeepFuseConfig`; device : where the tensors go.
+    camera_mask : optional (K,) 0/1 weights: the channels of cameras left out are zeroed.
+    Raises :class:`~deepfuse.errors.GridError` when the volumes are not on the spec's grid.
+    """
+    dev = torch.device(device)
+    b = _from_samples(list(batch), spec, config, num_threads) if not isinstance(batch, Mapping) else batch
+    mcv = b["mcv"] if isinstance(b["mcv"], torch.Tensor) else torch.as_tensor(np.asarray(b["mcv"]))
+    if mcv.dim() != 5 or mcv.shape[1] != spec.num_cameras:
+        raise ShapeError(f"model_input: mcv must be (B, {spec.num_cameras}, R, R, R), got {tuple(mcv.shape)}")
+    if mcv.shape[-1] != spec.resolution:
+        raise GridError(f"model_input: volumes of {mcv.shape[-1]}^3 voxels, the model takes {spec.resolution}^3")
+    from .data.torch_data import pool_mcv
+
+    x = pool_mcv(mcv.to(dev, non_blocking=True), spec.pool_factor(config), spec.pooling)
+    if camera_mask is not None:
+        x = x * torch.as_tensor(np.asarray(camera_mask, dtype=np.float32), device=dev).view(1, -1, 1, 1, 1)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last_3d)
+    dirs = b.get("bone_dirs")
+    dirs = None if dirs is None or config.vision_only else torch.as_tensor(dirs).to(dev, torch.float32)
+    target = b.get("target")
+    target = None if target is None else torch.as_tensor(target).to(dev, torch.float32, non_blocking=True)
+    n = int(x.shape[0])
+    centers = _float64(b.get("center"), (n, 3))
+    yaws = _float64(b.get("yaw"), (n,))
+    return ModelInput(x, dirs, target, centers, yaws)
+
+
+def _float64(value: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """``value`` (tensor, array, list or None = zeros) as a float64 array broadcast to ``shape``."""
+    if value is None:
+        return np.zeros(shape)
+    if isinstance(value, torch.Tensor):
+        value = value.detach().double().cpu().numpy()
+    return np.broadcast_to(np.asarray(value, dtype=np.float64).reshape(-1, *shape[1:]), shape).copy()
+
+
+def forward(model: Any, inp: ModelInput, amp: torch.dtype | None = None) -> dict[str, torch.Tensor]:
+    """The network on one :class:`ModelInput` under :func:`autocast` (``amp`` dtype, CUDA only)."""
+    with autocast(inp.mcv.device, amp):
+        return model(inp.mcv, inp.bone_dirs)
+
+
+@torch.inference_mode()
+def predict_world(
+    loaded: LoadedModel,
+    samples: Sequence[Sample] | Mapping[str, Any],
+    *,
+    camera_mask: Any = None,
+    amp: Any = None,
+    num_threads: int | None = None,
+) -> dict[str, np.ndarray]:
+    """Both stages in world mm for one batch of samples: ``{"stage1", "stage2"}`` (N, J, 3)
+    float64 and ``"centers"`` (N, 3)."""
+    dev = loaded.device
+    inp = model_input(samples, loaded.spec, loaded.config, dev, camera_mask=camera_mask, num_threads=num_threads)
+    out = forward(loaded.model, inp, amp_dtype(amp, dev))
+    return {"stage1": inp.to_world(out["j1"]), "stage2": inp.to_world(out["j2"]), "centers": inp.centers}
+
+
+# ------------------------------------------------------------------------------------------------
+# Live and batch estimation from mattes + IMU
+# ------------------------------------------------------------------------------------------------
+
+
+class Estimator:
+    """Mattes + IMU bone orientations in, joints in world mm out.
+
+    ::
+
+        est = Estimator("model.safetensors", cameras, center="previous")
+        out = est(mattes, bone_quats)      # one frame: {"stage1", "stage2"} (J, 3) mm, "center" (3,)
+
+    model : a weights path or a :class:`LoadedModel`. cameras : the K calibrated cameras in the
+    model's channel order. center : ``"hull"`` (every frame centred on its visual hull) or
+    ``"previous"`` (tracking: centred on the last stage-2 root; the hull for the first frame,
+    after :meth:`reset`, or when the last estimate is not finite). device : None picks CUDA when
+    available; amp : bfloat16 autocast on CUDA unless False.
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        cameras: Sequence[Any],
+        *,
+        center: str = "previous",
+        device: Any = None,
+        num_threads: int | None = None,
+        amp: Any = None,
+    ) -> None:
+        from .centering import CenterTracker, HullCenterer
+
+        if center not in ("hull", "previous"):
+            raise ArgumentError(f"center: expected 'hull' or 'previous', got {center!r}")
+        self.device = resolve_device(device)
+        self.loaded = as_loaded(model, device=self.device).to(self.device)
+        self.cameras = list(cameras)
+        if len(self.cameras) != self.loaded.spec.num_cameras:
+            raise ArgumentError(f"cameras: the model takes {self.loaded.spec.num_cameras}, got {len(self.cameras)}")
+        self.center = center
+        self.num_threads = num_threads
+        self.amp = amp
+        hull = HullCenterer(self.cameras, threshold=self.loaded.spec.threshold, num_threads=num_threads)
+        self.tracker = CenterTracker(hull, mode=center)
+
+    @property
+    def spec(self) -> InputSpec:
+        return self.loaded.spec
+
+    def reset(self) -> None:
+        """Forget the tracked centre (the next frame is centred on its hull)."""
+        self.tracker.reset()
+
+    def _samples(self, mattes: Sequence[Any], bone_quats: Any, centers: np.ndarray) -> list[Sample]:
+        q = None if bone_quats is None else np.asarray(bone_quats, dtype=np.float64)
+        return [
+            Sample(0, "live", t, cameras=self.cameras, mattes=m, bone_quats=None if q is None else q[t], center=c)
+            for t, (m, c) in enumerate(zip(mattes, centers))
+        ]
+
+    def predict_batch(self, mattes: Sequence[Any], bone_quats: Any, centers: Any = None) -> dict[str, np.ndarray]:
+        """Several frames at once: mattes, a sequence of N frames ((K, H, W) or K (H_k, W_k)
+        arrays); bone_quats (N, 13, 4) w-first; centers (N, 3) mm or None for each frame's hull
+        (``center="previous"`` tracks through the frames one by one instead).
+        Returns ``{"stage1", "stage2"}`` (N, J, 3) world mm and ``"centers"`` (N, 3)."""
+        frames = list(mattes)
+        if centers is None and self.center == "previous":
+            outs = [self(m, None if bone_quats is None else bone_quats[t]) for t, m in enumerate(frames)]
+            j = self.spec.num_joints
+            return {
+                "stage1": np.stack([o["stage1"] for o in outs]) if outs else np.zeros((0, j, 3)),
+                "stage2": np.stack([o["stage2"] for o in outs]) if outs else np.zeros((0, j, 3)),
+                "centers": np.stack([o["center"] for o in outs]) if outs else np.zeros((0, 3)),
+            }
+        if centers is None:
+            centers = np.stack([r.center for r in self.tracker.centerer.batch(frames)]) if frames else np.zeros((0, 3))
+        c = np.asarray(centers, dtype=np.float64).reshape(len(frames), 3)
+        return predict_world(self.loaded, self._samples(frames, bone_quats, c), amp=self.amp,
+                             num_threads=self.num_threads)  # fmt: skip
+
+    def __call__(self, mattes: Any, bone_quats: Any) -> dict[str, np.ndarray]:
+        """One frame: mattes (K, H, W) or K (H_k, W_k) arrays, bone_quats (13, 4). Returns
+        ``{"stage1", "stage2"}`` (J, 3) world mm and ``"center"`` (3,)."""
+        c = self.tracker.center(mattes)
+        q = None if bone_quats is None else np.asarray(bone_quats, dtype=np.float64)[None]
+        out = predict_world(
+            self.loaded, self._samples([mattes], q, c[None]), amp=self.amp, num_threads=self.num_threads
+        )
+        self.tracker.update(out["stage2"][0, TC_ROOT])
+        return {"stage1": out["stage1"][0], "stage2": out["stage2"][0], "center": out["centers"][0]}

@@ -1,0 +1,212 @@
+"""Released weights: the ``.safetensors`` file training writes and inference reads.
+
+A weights file holds the model's tensors and, in its metadata (all JSON strings):
+
+``format``
+    ``"deepfuse-weights-1"``.
+``deepfuse_config``
+    the :class:`~deepfuse.model.DeepFuseConfig` (:meth:`~deepfuse.model.DeepFuseConfig.to_dict`).
+``deepfuse_input_spec``
+    the :class:`~deepfuse.sample.InputSpec`: how samples were turned into model input
+    (voxelisation grid, cameras, joints, matte threshold, centring, pooling, bone directions).
+``deepfuse_extra``
+    free-form run information (run name, step, validation MPJPE).
+
+:func:`load_weights` also reads a training checkpoint (``.pt``, with ``torch.load(weights_only=True)``)
+and files written before the :class:`~deepfuse.sample.InputSpec` existed (their ``deepfuse_input``
+dict is converted). Every failure names the file: a missing, empty, truncated or foreign file
+raises :class:`FileNotFoundError` or :class:`~deepfuse.errors.FormatError`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import FormatError
+from .sample import InputSpec
+
+__all__ = ["WEIGHTS_FORMAT", "CHECKPOINT_FORMAT", "WeightsInfo", "save_weights", "load_weights", "read_weights_info"]
+
+WEIGHTS_FORMAT = "deepfuse-weights-1"
+#: The ``format`` entry of a training checkpoint (written by :mod:`deepfuse.train`).
+CHECKPOINT_FORMAT = "deepfuse-checkpoint-1"
+
+
+@dataclass(frozen=True)
+class WeightsInfo:
+    """What a weights file says about its model.
+
+    spec : the :class:`~deepfuse.sample.InputSpec` the model was trained with.
+    config : the model config as a dict (``DeepFuseConfig.from_dict`` rebuilds it).
+    extra : run information (may be empty). path : the file it was read from.
+    """
+
+    spec: InputSpec
+    config: dict
+    extra: dict = field(default_factory=dict)
+    path: str = ""
+
+
+def _unwrap(model: Any) -> Any:
+    return model.module if hasattr(model, "module") else model
+
+
+def save_weights(model: Any, path: str | os.PathLike, spec: InputSpec, extra: Any = None) -> Path:
+    """Write ``model``'s tensors and ``spec`` to a ``.safetensors`` file, atomically.
+
+    model : a :class:`~deepfuse.model.DeepFuse` (or a DDP wrapper of one). spec : its
+    :class:`~deepfuse.sample.InputSpec`. extra : a JSON-able dict of run information.
+    Returns the path.
+    """
+    from safetensors.torch import save_file
+
+    from ._atomic import atomic_path
+
+    if not isinstance(spec, InputSpec):
+        raise TypeError(f"save_weights: spec must be an InputSpec, got {type(spec).__name__}")
+    core = _unwrap(model)
+    tensors = {k: v.detach().cpu().contiguous().clone() for k, v in core.state_dict().items()}
+    meta = {
+        "format": WEIGHTS_FORMAT,
+        "deepfuse_config": json.dumps(core.config.to_dict()),
+        "deepfuse_input_spec": spec.to_json(),
+        "deepfuse_extra": json.dumps(dict(extra or {}), default=str),
+    }
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=meta)
+    return path
+
+
+def spec_from_legacy(info: dict, config: dict) -> InputSpec:
+    """The :class:`InputSpec` of a file written before it existed (``deepfuse_input`` dict:
+    ``mcv_resolution``, ``mcv_voxel_size``, ``pooling``, ``bone_directions``, ``threshold``,
+    ``train_center_mode``), completed from the model ``config`` dict."""
+    r = int(info.get("mcv_resolution", config["input_resolution"]))
+    vs = float(info.get("mcv_voxel_size", float(config["voxel_size"]) * int(config["input_resolution"]) / r))
+    nj = int(config["num_joints"])
+    centre = info.get("train_center_mode")
+    table = info.get("bone_directions")
+    if table is None and not config.get("vision_only", False):
+        from .skeleton import IMU_BONE_DIRECTION
+
+        table = IMU_BONE_DIRECTION.tolist()
+    return InputSpec(
+        resolution=r, voxel_size=vs, num_cameras=int(config["num_cameras"]), num_joints=nj,
+        joint_set="tc21" if nj == 21 else "h36m17", threshold=float(info.get("threshold", 0.5)),
+        center=centre if centre in ("gt", "gt_bbox", "hull", "previous") else "hull",
+        pooling=str(info.get("pooling", "mean")), bone_directions=None if table is None else tuple(map(tuple, table)),
+    )  # fmt: skip
+
+
+def _json_entry(md: dict, key: str, path: Path, default: str | None = None) -> Any:
+    text = md.get(key, default)
+    if text is None:
+        raise FormatError(f"not a deepfuse weights file (no {key!r} in the safetensors metadata)", path)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise FormatError(f"metadata {key!r} is not valid JSON ({exc})", path) from exc
+
+
+def _safetensors_info(path: Path) -> WeightsInfo:
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            md = f.metadata() or {}
+    except Exception as exc:  # SafetensorError and friends: header too small, invalid JSON header...
+        raise FormatError(f"not a readable safetensors file ({type(exc).__name__}: {exc})", path) from exc
+    cfg = _json_entry(md, "deepfuse_config", path)
+    extra = _json_entry(md, "deepfuse_extra", path, "{}")
+    try:
+        if "deepfuse_input_spec" in md:
+            spec = InputSpec.from_json(md["deepfuse_input_spec"])
+        else:
+            spec = spec_from_legacy(_json_entry(md, "deepfuse_input", path, "{}"), cfg)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise FormatError(f"invalid input description in the metadata ({exc})", path) from exc
+    return WeightsInfo(spec, cfg, extra, str(path))
+
+
+def _checkpoint(path: Path) -> dict:
+    import torch
+
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated zip, pickle error, foreign object
+        raise FormatError(f"not a readable training checkpoint ({type(exc).__name__}: {exc})", path) from exc
+    if not isinstance(obj, dict) or obj.get("format") != CHECKPOINT_FORMAT:
+        raise FormatError("not a deepfuse training checkpoint", path)
+    return obj
+
+
+def _checkpoint_info(path: Path, ck: dict) -> WeightsInfo:
+    cfg = ck["model_config"]
+    info = ck.get("input") or {}
+    try:
+        spec = InputSpec.from_dict(info) if "resolution" in info else spec_from_legacy(info, cfg)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise FormatError(f"invalid input description in the checkpoint ({exc})", path) from exc
+    extra = {"name": (ck.get("config") or {}).get("name"), "global_step": (ck.get("state") or {}).get("global_step")}
+    return WeightsInfo(spec, cfg, extra, str(path))
+
+
+def _existing(path: str | os.PathLike) -> Path:
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: no such weights file")
+    if not p.is_file():
+        raise FormatError("expected a weights file (.safetensors) or a training checkpoint (.pt), got a folder", p)
+    return p
+
+
+def read_weights_info(path: str | os.PathLike) -> WeightsInfo:
+    """The :class:`WeightsInfo` of a weights file or checkpoint, without building the model."""
+    p = _existing(path)
+    if p.suffix == ".pt":
+        return _checkpoint_info(p, _checkpoint(p))
+    return _safetensors_info(p)
+
+
+def load_weights(path: str | os.PathLike, device: Any = "cpu") -> tuple[Any, WeightsInfo]:
+    """A model in eval mode on ``device`` and its :class:`WeightsInfo`, from released weights
+    (``.safetensors``) or a training checkpoint (``.pt``, read with ``weights_only=True``)."""
+    from .model import DeepFuse, DeepFuseConfig
+
+    p = _existing(path)
+    if p.suffix == ".pt":
+        ck = _checkpoint(p)
+        info, state = _checkpoint_info(p, ck), ck["model"]
+    else:
+        from safetensors.torch import load_file
+
+        info = _safetensors_info(p)
+        try:
+            state = load_file(str(p))
+        except Exception as exc:
+            raise FormatError(f"cannot read the tensors ({type(exc).__name__}: {exc})", p) from exc
+    try:
+        model = DeepFuse(DeepFuseConfig.from_dict(info.config))
+        model.load_state_dict(state)
+    except (TypeError, ValueError, RuntimeError, KeyError) as exc:
+        raise FormatError(f"the tensors do not fit the model config stored with them ({exc})", p) from exc
+    if info.spec.num_cameras != model.config.num_cameras or info.spec.num_joints != model.config.num_joints:
+        raise FormatError("the input description disagrees with the model config (cameras or joints)", p)
+    model.to(device).eval()
+    return model, info
+
+
+def bone_table_or_default(spec: InputSpec) -> np.ndarray:
+    """``spec.bone_table``, or the default TotalCapture table when the spec carries none."""
+    if spec.bone_table is not None:
+        return spec.bone_table
+    from .skeleton import IMU_BONE_DIRECTION
+
+    return np.asarray(IMU_BONE_DIRECTION, dtype=np.float64)

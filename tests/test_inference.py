@@ -1,0 +1,203 @@
+"""Tests of inference (python/deepfuse/inference.py) and weights I/O (python/deepfuse/weights.py):
+the one samples -> model-input path, loading errors that name the file, import hygiene, and the
+docs/model.md snippets."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import deepfuse as df
+from deepfuse import skeleton
+from deepfuse.data.torch_data import MemoryShards, ShardTorchDataset, collate
+from deepfuse.errors import FormatError, GridError
+from deepfuse.inference import LoadedModel, autocast, model_input, predict_world
+from deepfuse.model import DeepFuse, DeepFuseConfig
+from deepfuse.sample import InputSpec, Sample
+from deepfuse.weights import load_weights, read_weights_info, save_weights
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = dict(num_cameras=8, input_resolution=16, voxel_size=140.0, heatmap_resolution=8, stem_channels=8, stem_stride=1,
+            channels=16, channel_increase=8, depth=1, num_blocks=1)  # fmt: skip
+SPEC = InputSpec(resolution=32, voxel_size=70.0, center="gt", bone_directions=skeleton.IMU_BONE_DIRECTION.tolist())
+
+
+def _python(code: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+
+
+def test_import_hygiene():
+    """``import deepfuse`` stays torch-free; evaluation and inference never import training."""
+    r = _python("import sys, deepfuse as df; assert 'torch' not in sys.modules; df.load_model; df.Estimator; "
+                "assert 'torch' in sys.modules")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    r = _python("import deepfuse.evaluation, deepfuse.inference, sys; assert 'deepfuse.train' not in sys.modules")
+    assert r.returncode == 0, r.stderr
+    r = _python("import deepfuse.data.torch_data, deepfuse.data.shards, sys; "
+                "assert not {'deepfuse.train', 'deepfuse.evaluation'} & set(sys.modules)")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    with pytest.raises(AttributeError, match="no_such_name"):
+        df.no_such_name  # noqa: B018
+
+
+def _samples(n: int = 5, seed: int = 0) -> list[Sample]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for t in range(n):
+        centre = rng.normal(size=3) * 300 + [0, 0, 900]
+        out.append(Sample(1 + t % 2, "walking2", t, mcv=(rng.random((8, 32, 32, 32)) > 0.7).astype(np.uint8),
+                          bone_quats=rng.normal(size=(13, 4)), joints=centre + rng.normal(size=(21, 3)) * 300,
+                          center=centre, yaw=[0.0, np.pi / 2, np.pi, -np.pi / 2, 0.0][t % 5], partial=t == 3,
+                          seen=True))  # fmt: skip
+    return out
+
+
+def test_collated_batches_and_samples_give_the_same_model_input():
+    """The training path (torch dataset -> collate) and the inference path (Samples) agree, and
+    both match a hand computation: mean-pooled volume, Rz(yaw)^T (p - c), Rz(yaw)^T R(q) o_b."""
+    samples = _samples()
+    src = MemoryShards(samples, {"resolution": 32, "voxel_size": 70.0, "grid_centre": "gt"})
+    ds = ShardTorchDataset(src, train=False)
+    cfg = DeepFuseConfig(**TINY)
+    a = model_input(collate([ds[i] for i in range(len(ds))]), SPEC, cfg, "cpu")
+    b = model_input(samples, SPEC, cfg, "cpu")
+    for x, y in ((a.mcv, b.mcv), (a.bone_dirs, b.bone_dirs), (a.target, b.target)):
+        torch.testing.assert_close(x, y, rtol=0, atol=1e-4)
+    np.testing.assert_allclose(a.centers, b.centers)
+    np.testing.assert_allclose(a.yaws, b.yaws)
+    s = samples[1]
+    c, sn = np.cos(s.yaw), np.sin(s.yaw)
+    r = np.array([[c, -sn, 0], [sn, c, 0], [0, 0, 1]])  # Rz(yaw), grid -> world
+    np.testing.assert_allclose(b.target[1].numpy(), (s.joints - s.center) @ r, atol=1e-3)
+    pooled = s.mcv.reshape(8, 16, 2, 16, 2, 16, 2).mean(axis=(2, 4, 6))
+    np.testing.assert_allclose(b.mcv[1].numpy(), pooled, atol=1e-6)
+    q = s.bone_quats / np.linalg.norm(s.bone_quats, axis=-1, keepdims=True)
+    w, v = q[:, :1], q[:, 1:]
+    o = skeleton.IMU_BONE_DIRECTION
+    world = o + 2 * w * np.cross(v, o) + 2 * np.cross(v, np.cross(v, o))
+    np.testing.assert_allclose(b.bone_dirs[1].numpy(), world @ r, atol=1e-5)
+    np.testing.assert_allclose(b.to_world(b.target.double()), np.stack([x.joints for x in samples]), atol=0.05)
+    assert [g.yaw for g in b.grids(SPEC)][1] == pytest.approx(np.pi / 2)
+
+
+def test_model_input_refuses_volumes_on_another_grid():
+    cfg = DeepFuseConfig(**TINY)
+    s = _samples(1)[0].replace(mcv=np.zeros((8, 16, 16, 16), np.uint8))
+    with pytest.raises(GridError, match=r"16\^3.*32\^3"):
+        model_input([s], SPEC, cfg, "cpu")
+    with pytest.raises(df.ArgumentError, match="center"):
+        model_input([_samples(1)[0].replace(center=None)], SPEC, cfg, "cpu")
+    with pytest.raises(df.ArgumentError, match="mattes, cameras"):
+        model_input([_samples(1)[0].replace(center=[0, 0, 0], mcv=None)], SPEC, cfg, "cpu")
+
+
+def test_autocast_is_off_on_cpu_and_the_heads_stay_float32():
+    net = DeepFuse(DeepFuseConfig(**TINY)).eval()
+    ctx = autocast(torch.device("cpu"), torch.bfloat16)
+    assert not torch.is_autocast_enabled("cpu")
+    with ctx:
+        assert not torch.is_autocast_enabled("cpu")
+    # under a real bfloat16 autocast (CPU here) the soft-argmax still returns float32 joints
+    x = (torch.rand(1, 8, 16, 16, 16) > 0.5).float()
+    d = torch.nn.functional.normalize(torch.randn(1, 13, 3), dim=-1)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = net(x, d)
+    assert out["j1"].dtype == torch.float32 and out["j2"].dtype == torch.float32
+
+
+# ------------------------------------------------------------------------------------------------
+# Weights files
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def weights(tmp_path):
+    torch.manual_seed(0)
+    net = DeepFuse(DeepFuseConfig(**TINY))
+    with torch.no_grad():  # non-trivial BN statistics
+        for mod in net.modules():
+            if isinstance(mod, torch.nn.BatchNorm3d):
+                mod.running_mean.uniform_(-1, 1)
+    return net, save_weights(net, tmp_path / "w.safetensors", SPEC, extra={"name": "t"})
+
+
+def test_weights_round_trip_with_the_spec(weights):
+    net, path = weights
+    model, info = load_weights(path)
+    assert info.spec == SPEC and info.extra == {"name": "t"} and info.config == net.config.to_dict()
+    assert read_weights_info(path).spec == SPEC and not model.training
+    for (k, v), (k2, v2) in zip(net.state_dict().items(), model.state_dict().items()):
+        assert k == k2 and torch.equal(v, v2)
+    loaded = df.load_model(path, "cpu")
+    assert isinstance(loaded, LoadedModel) and loaded.label == "fusion" and loaded.spec == SPEC
+    s = _samples(2)
+    p = predict_world(loaded, s)
+    net.eval()
+    with torch.no_grad():
+        inp = model_input(s, SPEC, net.config, "cpu")
+        j2 = net(inp.mcv, inp.bone_dirs)["j2"]
+    np.testing.assert_allclose(p["stage2"], inp.to_world(j2), atol=1e-9)
+    with pytest.raises(TypeError, match="InputSpec"):
+        save_weights(net, path, {"mcv_resolution": 32})
+
+
+def test_weights_errors_name_the_file(weights, tmp_path):
+    net, path = weights
+    with pytest.raises(FileNotFoundError, match="nope.safetensors"):
+        df.load_model(tmp_path / "nope.safetensors", "cpu")
+    cases = {
+        "empty.safetensors": b"",
+        "short.safetensors": b"\x01\x02",
+        "truncated.safetensors": path.read_bytes()[: len(path.read_bytes()) // 2],
+        "junk.pt": b"not a zip",
+    }
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(FormatError, match=re.escape(str(tmp_path / name))):
+            df.load_model(tmp_path / name, "cpu")
+    from safetensors.torch import save_file
+
+    save_file({"x": torch.zeros(2)}, str(tmp_path / "foreign.safetensors"))
+    with pytest.raises(FormatError, match="not a deepfuse weights file"):
+        df.load_model(tmp_path / "foreign.safetensors", "cpu")
+    torch.save({"format": "something else"}, tmp_path / "foreign.pt")
+    with pytest.raises(FormatError, match="not a deepfuse training checkpoint"):
+        df.load_model(tmp_path / "foreign.pt", "cpu")
+    with pytest.raises(FormatError, match="folder"):
+        df.load_model(tmp_path, "cpu")
+
+
+def test_files_from_before_the_input_spec_still_load(tmp_path):
+    """The ``deepfuse_input`` dict older files carry becomes an InputSpec."""
+    from safetensors.torch import save_file
+
+    net = DeepFuse(DeepFuseConfig(**TINY))
+    info = {"mcv_resolution": 32, "mcv_voxel_size": 70.0, "pool_factor": 2, "pooling": "max", "threshold": 0.5,
+            "bone_directions": skeleton.IMU_BONE_DIRECTION.tolist(), "train_center_mode": "gt"}  # fmt: skip
+    meta = {"format": "deepfuse-weights-1", "deepfuse_config": json.dumps(net.config.to_dict()),
+            "deepfuse_input": json.dumps(info), "deepfuse_extra": "{}"}  # fmt: skip
+    save_file(
+        {k: v.contiguous() for k, v in net.state_dict().items()}, str(tmp_path / "old.safetensors"), metadata=meta
+    )
+    spec = df.load_model(tmp_path / "old.safetensors", "cpu").spec
+    assert (spec.resolution, spec.voxel_size, spec.pooling, spec.center) == (32, 70.0, "max", "gt")
+    assert spec.num_cameras == 8 and spec.num_joints == 21 and spec.joint_set == "tc21"
+
+
+def test_docs_snippets_run_as_written(tmp_path, monkeypatch):
+    """Every python block of docs/model.md runs, in order, in a fresh folder."""
+    text = (ROOT / "docs" / "model.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    assert len(blocks) >= 2
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {}
+    for code in blocks:
+        exec(compile(code, "docs/model.md", "exec"), scope)
+    assert (tmp_path / "eval" / "metrics.json").is_file()
