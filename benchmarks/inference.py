@@ -9,8 +9,8 @@ Reported, for each configuration, in frames/s (Hz):
 
 * ``voxelise``  : hull centring + MCV only (CPU, all cores);
 * ``model``     : network forward only, on the device, batch B (volumes already there);
-* ``end-to-end, batch B`` : :meth:`deepfuse.evaluation.Predictor.predict_batch` (throughput);
-* ``end-to-end, frame by frame`` : :class:`~deepfuse.evaluation.Predictor` called per frame
+* ``end-to-end, batch B`` : :meth:`deepfuse.Estimator.predict_batch` (throughput);
+* ``end-to-end, frame by frame`` : :class:`deepfuse.Estimator` called per frame
   with tracking (``previous``) centring (latency; what a live system sees).
 
 Configurations: ``small`` on the CPU always; ``paper`` on CUDA when available (bfloat16
@@ -84,26 +84,22 @@ def bench_config(
     name: str, mattes, bq, joints, cams, device: torch.device, batch: int, repeats: int, weights: str | None = None
 ) -> dict:
     from deepfuse.centering import HullCenterer
-    from deepfuse.evaluation import ModelEntry, Predictor
+    from deepfuse.inference import Estimator, as_loaded
     from deepfuse.model import DeepFuse, DeepFuseConfig
 
     torch.manual_seed(0)
     if weights:
-        from deepfuse.train import load_weights
-
-        model, meta = load_weights(weights, device)
-        info = meta["input"]
+        loaded = df.load_model(weights, device)
     else:
-        cfg = getattr(DeepFuseConfig, name)()
-        model = DeepFuse(cfg)
-        info = {"mcv_resolution": 64, "mcv_voxel_size": 35.0, "pooling": "mean"}
-    model.to(device).eval()
-    entry = ModelEntry(model, info, name)
+        spec = df.InputSpec(resolution=64, voxel_size=35.0, bone_directions=df.skeleton.IMU_BONE_DIRECTION.tolist())
+        loaded = as_loaded(DeepFuse(getattr(DeepFuseConfig, name)()), spec=spec, label=name)
+    loaded.to(device)
+    model = loaded.model
     n = len(mattes)
     b = min(batch, n)
-    pred = Predictor(entry, cams, center_mode="previous", device=device)
+    pred = Estimator(loaded, cams, center="previous", device=device)
     hc = HullCenterer(cams)
-    r, vs = entry.mcv_grid
+    r, vs = loaded.spec.resolution, loaded.spec.voxel_size
 
     def voxelise():
         cs = [x.center for x in hc.batch(mattes[:b])]
@@ -204,7 +200,7 @@ def main(argv=None) -> int:
         print(f"{r['config']} on {r['device']}: stage-2 MPJPE on these frames {r['mpjpe_mm']:.1f} mm"
               + ("" if args.weights and r["config"] == "small" else " (random weights: not meaningful)"))  # fmt: skip
     print(
-        "voxelise = hull centring + 64^3 MCV; e2e 1-by-1 = Predictor per frame with tracking centring (no hull after the first frame)"
+        "voxelise = hull centring + 64^3 MCV; e2e 1-by-1 = Estimator per frame with tracking centring (no hull after the first frame)"
     )
     return 0
 

@@ -155,10 +155,10 @@ def test_dataset_splits_pickle_and_fork(reference):
     assert len(train) + len(test) + len(ShardDataset(reference, "other")) == len(full)
     assert {s.sequence for s in test.shards} == {"walking2"} and {s.subject for s in train.shards} == {1}
     assert {s.subject for s in ShardDataset(reference, "test_unseen").shards} == {4}
-    assert full[0]["joints"].dtype == np.float32
+    assert full.row(0)["joints"].dtype == np.float32 and full[0].joints.dtype == np.float64  # Samples are float64
     full[0]  # opens a file handle ...
     clone = pickle.loads(pickle.dumps(full))  # ... which does not travel
-    np.testing.assert_array_equal(clone[-1]["mcv"], full[len(full) - 1]["mcv"])
+    np.testing.assert_array_equal(clone[-1].mcv, full[len(full) - 1].mcv)
     with pytest.raises(IndexError):
         full[len(full)]
     # a forked worker reads through its own handles
@@ -166,7 +166,7 @@ def test_dataset_splits_pickle_and_fork(reference):
 
     with mp.get_context("fork").Pool(2) as pool:
         frames = pool.map(_frame_of, [(full, i) for i in range(len(full))])
-    assert frames == [full[i]["frame"] for i in range(len(full))]
+    assert frames == [full[i].frame for i in range(len(full))]
     # a single shard file works as a dataset too
     one = ShardDataset(full.shards[0].path)
     assert len(one) == full.shards[0].frames
@@ -174,7 +174,7 @@ def test_dataset_splits_pickle_and_fork(reference):
 
 def _frame_of(args):
     ds, i = args
-    return ds[i]["frame"]
+    return ds[i].frame
 
 
 def test_rerun_skips_and_corrupt_shard_is_redone(root, reference, tmp_path):

@@ -24,7 +24,8 @@ What a run does (docs/model.md, docs/performance.md):
 * metrics as JSON lines (``metrics.jsonl``), plotted at the end (``training_curves.png``);
 * released weights as safetensors (``model.safetensors``; ``best.safetensors`` by validation
   MPJPE) with the model config, the input description and the bone-direction table in the
-  metadata (:func:`export_safetensors`, :func:`load_weights`).
+  metadata (:func:`deepfuse.weights.save_weights`, :func:`deepfuse.weights.load_weights`: the run's
+  :class:`~deepfuse.sample.InputSpec` from :func:`input_spec`).
 
 Python API::
 

@@ -18,7 +18,9 @@ Frames (docs/conventions.md): the network works in the grid-local frame,
 (:data:`deepfuse.skeleton.IMU_BONE_DIRECTION` or one estimated from training ground truth with
 :func:`deepfuse.skeleton.estimate_bone_directions`).
 
-Every sample is a dict::
+Both read :class:`deepfuse.sample.Sample` s (the shard source's items, or the reader's frames)
+and turn each into an item dict (:func:`collate` stacks them; :func:`deepfuse.inference.model_input`
+makes the batch model input)::
 
     mcv        (K, R, R, R) torch.uint8   occupancy, indexed [camera, i, j, k]
     bone_dirs  (13, 3) float32            unit bone directions, grid-local frame
@@ -27,7 +29,10 @@ Every sample is a dict::
     center     (3,) float64               grid centre, world mm (after any voxel shift)
     yaw        float                      grid yaw, radians (after any quarter turns)
     shut       int                        camera channel zeroed by Random Shut, -1 for none
-    subject, sequence, frame, partial, seen, index   metadata (str, str, int, bool, bool, int)
+    subject, sequence, frame, partial, seen, index   metadata (int, str, int, bool, bool, int)
+
+Each dataset also says what it yields as an :class:`~deepfuse.sample.InputSpec`
+(``input_spec(num_joints=..., pooling=...)``), which training writes into the weights.
 
 Augmentation randomness comes from a generator seeded by ``(seed, epoch, index)`` only, so a
 sample is the same whichever worker loads it, in whatever order: this is what makes training
