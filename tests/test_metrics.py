@@ -136,10 +136,10 @@ def test_pa_non_similar_matches_independent_references():
     rot = Rotation.random(random_state=4).as_matrix()
     pred = _similar(gt, 0.8, rot, np.array([10.0, 20.0, 30.0])) + rng.normal(size=gt.shape) * 40.0
     e = M.pa_mpjpe(pred, gt)
-    # Not the authors' bug (aligned prediction compared with itself gives 0 everywhere).
+    # Not the authors' bug (the aligned prediction compared with itself gives 0 everywhere): the
+    # error against the ground truth is the residual of the best similarity fit, here ~ the noise.
     assert e.mean() > 5.0
-    buggy = np.linalg.norm(M.procrustes_align(pred, gt) - M.procrustes_align(pred, gt), axis=-1)
-    assert buggy.max() == 0.0 and not np.allclose(e, buggy)
+    np.testing.assert_allclose(e, np.linalg.norm(M.procrustes_align(pred, gt) - gt, axis=-1), atol=1e-9)
     np.testing.assert_allclose(e, _reference_scipy(pred, gt), rtol=1e-7, atol=1e-7)
     for f in range(3):
         np.testing.assert_allclose(e[f], _reference_lsq(pred[f], gt[f]), rtol=1e-5, atol=1e-5)

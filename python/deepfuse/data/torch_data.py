@@ -423,7 +423,7 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
     def input_spec(self, *, num_joints: int, pooling: str = "mean", threshold: float = 0.5) -> InputSpec:
         """The :class:`~deepfuse.sample.InputSpec` of the volumes this dataset yields."""
         return _spec(resolution=self.resolution, voxel_size=self.voxel_size, cameras=list(getattr(self.shards, "cameras", [])),
-                     num_cameras=self.shards.num_cameras, center=self.center_mode, bone_table=self.bone_table,
+                     num_cameras=self.shards.num_cameras or self.shards[0].num_cameras, center=self.center_mode, bone_table=self.bone_table,
                      threshold=threshold, pooling=pooling, num_joints=num_joints)  # fmt: skip
 
     def _augmentation(self, rng: np.random.Generator | None) -> tuple[int, np.ndarray]:
