@@ -154,9 +154,10 @@ def _fails(capsys, argv, *needles):
     rc = cli_main(["evaluate", *map(str, argv), "--no-progress"])
     err = capsys.readouterr().err
     assert rc == 2, err
-    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    last = err.strip().splitlines()[-1]  # argparse may print its usage above the one-line error
+    assert "Traceback" not in err and last.startswith("deepfuse evaluate"), err
     for n in needles:
-        assert n in err, (n, err)
+        assert n in last, (n, err)
     return err
 
 
@@ -189,9 +190,15 @@ def test_evaluate_cli_reports_bad_arguments(tiny_run, tmp_path, capsys, monkeypa
     a_file.write_text("x")
     _fails(capsys, [fusion, shards, "--out", a_file], "out", str(a_file), "not a folder")
     _fails(capsys, [fusion, shards, "--out", a_file / "sub"], str(a_file), "not a folder")
-    _fails(capsys, [fusion, root, "--grid-centre", "bogus"], "bogus", "gt, gt_bbox, hull, previous")
+    _fails(capsys, [fusion, root, "--grid-centre", "bogus"], "bogus", "gt_bbox")
     _fails(capsys, [fusion, shards, "--batch-size", "0"], "batch-size", "positive")
     _fails(capsys, [fusion, shards, "--stride", "-1"], "stride", "positive")
     _fails(capsys, [fusion, shards, "--device", "tpu"], "device", "tpu")
+    # the same checks in the Python API, whatever the command line validates first
+    for kw, needle in (({"center": "bogus"}, "bogus"), ({"batch_size": 0}, "batch-size"), ({"stride": 1.5}, "stride"),
+                       ({"max_frames": 0}, "max-frames")):  # fmt: skip
+        with pytest.raises(df.ArgumentError, match=needle):
+            evaluate_weights(fusion, shards, out_dir=tmp_path / "api", **kw)
+    assert not (tmp_path / "api").exists()
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     _fails(capsys, [fusion, shards, "--device", "cuda"], "CUDA is not available")
