@@ -79,7 +79,7 @@ def test_shards_decode_to_the_library_mcv(root, reference):
     assert len(data) == sum(ds.open(s, q).num_frames for s, q in ds.sequences())
     seqs = {}
     for i in range(len(data)):
-        it = data[i]
+        it = data.row(i)
         key = (it["subject"], it["sequence"])
         if key not in seqs:
             seqs[key] = ds.open(*key)
@@ -101,7 +101,11 @@ def test_shards_decode_to_the_library_mcv(root, reference):
         assert it["yaw"] == 0.0 and it["center_ok"]
     # frames of each sequence are consecutive, in order, complete
     for (s, q), seq in seqs.items():
-        rows = [data[i]["frame"] for i in range(len(data)) if (data[i]["subject"], data[i]["sequence"]) == (s, q)]
+        rows = [
+            data.row(i)["frame"]
+            for i in range(len(data))
+            if (data.row(i)["subject"], data.row(i)["sequence"]) == (s, q)
+        ]
         assert rows == list(range(seq.num_frames))
 
 
@@ -144,7 +148,7 @@ def test_gt_centre_stride_max_frames_and_packed(root, tmp_path):
     data = ShardDataset(out, unpack=False, float_dtype=np.float64)
     assert len(data) == 3
     for i, f in enumerate([0, 2, 4]):
-        it = data[i]
+        it = data.row(i)
         assert it["frame"] == f and "mcv" not in it
         assert it["mcv_packed"].shape == (8, 64, 64, 8)
         np.testing.assert_array_equal(it["center"], seq.joints[f, 0])
@@ -161,10 +165,10 @@ def test_dataset_splits_pickle_and_fork(reference):
     assert len(train) + len(test) + len(ShardDataset(reference, "other")) == len(full)
     assert {s.sequence for s in test.shards} == {"walking2"} and {s.subject for s in train.shards} == {1}
     assert {s.subject for s in ShardDataset(reference, "test_unseen").shards} == {4}
-    assert full[0]["joints"].dtype == np.float32
+    assert full.row(0)["joints"].dtype == np.float32 and full[0].joints.dtype == np.float64  # Samples are float64
     full[0]  # opens a file handle ...
     clone = pickle.loads(pickle.dumps(full))  # ... which does not travel
-    np.testing.assert_array_equal(clone[-1]["mcv"], full[len(full) - 1]["mcv"])
+    np.testing.assert_array_equal(clone[-1].mcv, full[len(full) - 1].mcv)
     with pytest.raises(IndexError):
         full[len(full)]
     # a forked worker reads through its own handles
@@ -172,7 +176,7 @@ def test_dataset_splits_pickle_and_fork(reference):
 
     with mp.get_context("fork").Pool(2) as pool:
         frames = pool.map(_frame_of, [(full, i) for i in range(len(full))])
-    assert frames == [full[i]["frame"] for i in range(len(full))]
+    assert frames == [full[i].frame for i in range(len(full))]
     # a single shard file works as a dataset too
     one = ShardDataset(full.shards[0].path)
     assert len(one) == full.shards[0].frames
@@ -180,7 +184,7 @@ def test_dataset_splits_pickle_and_fork(reference):
 
 def _frame_of(args):
     ds, i = args
-    return ds[i]["frame"]
+    return ds[i].frame
 
 
 def test_rerun_skips_and_corrupt_shard_is_redone(root, reference, tmp_path):
@@ -380,7 +384,7 @@ def test_camera_subset(root, tmp_path):
     data = ShardDataset(out, float_dtype=np.float64)
     assert len(data.cameras) == 4 and [c.name for c in data.cameras] == ["cam1", "cam3", "cam5", "cam7"]
     for i in range(2):
-        it = data[i]
+        it = data.row(i)
         assert it["mcv"].shape == (4, 64, 64, 64) and it["joint_visible"].shape == (4, 21)
         cams = [ds.cameras[k] for k in (0, 2, 4, 6)]
         expect = df.multi_channel_volume(seq.mattes(i)[[0, 2, 4, 6]], cams, data.grid(i))

@@ -29,7 +29,8 @@ What a run does (docs/model.md, docs/performance.md):
 * metrics as JSON lines (``metrics.jsonl``), plotted at the end (``training_curves.png``);
 * released weights as safetensors (``model.safetensors``; ``best.safetensors`` by validation
   MPJPE) with the model config, the input description and the bone-direction table in the
-  metadata (:func:`export_safetensors`, :func:`load_weights`).
+  metadata (:func:`deepfuse.weights.save_weights`, :func:`deepfuse.weights.load_weights`: the run's
+  :class:`~deepfuse.sample.InputSpec` from :func:`input_spec`).
 
 Python API::
 
@@ -62,9 +63,13 @@ from torch.utils.data import DataLoader
 
 from . import skeleton
 from ._atomic import atomic_path, atomic_write_text
-from .data.torch_data import ResumableSampler, pool_mcv, seed_worker
+from .data.torch_data import ResumableSampler, base_dataset, seed_worker
+from .data.torch_data import collate as _collate
 from .errors import DeepfuseError, FormatError
+from .inference import autocast as _autocast
+from .inference import model_input
 from .model import DeepFuse, DeepFuseConfig
+from .sample import InputSpec
 from .train_config import (
     CONFIG_DIR,
     ConfigError,
@@ -74,6 +79,7 @@ from .train_config import (
     list_presets,
     load_config,
 )
+from .weights import CHECKPOINT_FORMAT, load_weights, save_weights
 
 __all__ = [
     "DEFAULTS",
@@ -93,20 +99,17 @@ __all__ = [
     "make_loader",
     "train",
     "train_one_epoch",
-    "evaluate",
+    "validate",
     "save_checkpoint",
     "load_checkpoint",
     "list_checkpoints",
     "find_latest_checkpoint",
-    "export_safetensors",
+    "save_weights",
     "load_weights",
-    "input_info",
+    "input_spec",
     "configure_parser",
     "run_cli",
 ]
-
-CHECKPOINT_FORMAT = "deepfuse-checkpoint-1"
-WEIGHTS_FORMAT = "deepfuse-weights-1"
 
 #: Every config key and its default, as a plain dict (the defaults of :class:`TrainConfig`).
 DEFAULTS: dict[str, Any] = TrainConfig().to_dict()
@@ -234,78 +237,18 @@ def _subset(ds: Any, max_samples: Any) -> Any:
     return Subset(ds, idx.tolist())
 
 
-def _base_dataset(ds: Any) -> Any:
-    while hasattr(ds, "dataset") and not hasattr(ds, "shards") and not hasattr(ds, "pairs"):
-        ds = ds.dataset
-    return ds
-
-
-def _dataset_grid(ds: Any) -> tuple[int, float | None]:
-    """(resolution, voxel_size) of the MCVs a dataset yields (voxel size None if unknown)."""
-    base = _base_dataset(ds)
-    sample = ds[0]
-    r = int(sample["mcv"].shape[-1])
-    vs = getattr(base, "voxel_size", None)
-    return r, (None if vs is None else float(vs))
-
-
-def input_info(cfg: Mapping[str, Any], mc: DeepFuseConfig, train_ds: Any) -> dict[str, Any]:
-    """How raw data becomes the model input (stored with the weights, used by inference):
-    ``mcv_resolution``/``mcv_voxel_size`` (the voxelisation grid), ``pool_factor``/``pooling``,
-    ``bone_directions`` (13x3 table), ``threshold``, ``train_center_mode``."""
-    r, vs = _dataset_grid(train_ds)
-    f = r // mc.input_resolution
-    if r % mc.input_resolution or f & (f - 1) or f < 1:
-        raise ValueError(
-            f"data: the MCVs have {r}^3 voxels but the model takes {mc.input_resolution}^3; the ratio must be a power of two"
-        )
-    if vs is None:
-        vs = mc.voxel_size / f
-    if abs(vs * r - mc.voxel_size * mc.input_resolution) > 1e-6:
-        raise ValueError(
-            f"data: the MCV cube ({r} x {vs} mm) differs from the model's ({mc.input_resolution} x {mc.voxel_size} mm)"
-        )
-    base = _base_dataset(train_ds)
-    table = np.asarray(getattr(base, "bone_table", skeleton.IMU_BONE_DIRECTION), dtype=np.float64)
-    centre = getattr(base, "center_mode", None)
-    if centre is None:
-        centre = _shard_grid_centre(base)
-    return {
-        "mcv_resolution": r,
-        "mcv_voxel_size": float(vs),
-        "pool_factor": int(f),
-        "pooling": str(cfg["data"]["pooling"]),
-        "bone_directions": table.tolist(),
-        "threshold": 0.5,
-        "train_center_mode": centre,
-    }
-
-
-def _shard_grid_centre(base: Any) -> str | None:
-    from .data.torch_data import shard_grid_centre
-
-    g = getattr(base, "grid_centre", None)
-    if g is not None:
-        return str(g)
-    shards = getattr(base, "shards", None)
-    return None if shards is None else shard_grid_centre(shards)
-
-
-def _collate(batch: list[dict]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k in batch[0]:
-        vals = [b[k] for b in batch]
-        if isinstance(vals[0], torch.Tensor):
-            out[k] = torch.stack(vals)
-        elif isinstance(vals[0], (bool, np.bool_)):
-            out[k] = torch.tensor([bool(v) for v in vals])
-        elif isinstance(vals[0], (int, np.integer)):
-            out[k] = torch.tensor([int(v) for v in vals], dtype=torch.int64)
-        elif isinstance(vals[0], (float, np.floating)):
-            out[k] = torch.tensor([float(v) for v in vals], dtype=torch.float64)
-        else:
-            out[k] = vals
-    return out
+def input_spec(cfg: TrainConfig | Mapping[str, Any], mc: DeepFuseConfig, train_ds: Any) -> InputSpec:
+    """The :class:`~deepfuse.sample.InputSpec` of a run: the training dataset's grid, cameras,
+    centring and bone table, the config's ``data.pooling``, the model's joints; written into the
+    weights. Raises :class:`~deepfuse.errors.GridError` when the volumes do not pool to the model's
+    input and :class:`TypeError` for a dataset without ``input_spec()``."""
+    base = base_dataset(train_ds)
+    if not hasattr(base, "input_spec"):
+        raise TypeError(f"training dataset {type(base).__name__}: needs an input_spec() (see deepfuse.data.torch_data)")
+    pooling = cfg.data.pooling if isinstance(cfg, TrainConfig) else cfg["data"]["pooling"]
+    spec = base.input_spec(num_joints=mc.num_joints, pooling=str(pooling))
+    spec.pool_factor(mc)
+    return spec
 
 
 def _worker_init(worker_id: int) -> None:
@@ -341,22 +284,6 @@ def make_loader(
 # ------------------------------------------------------------------------------------------------
 
 
-def _inputs(
-    batch: Mapping[str, Any], device: torch.device, pool_factor: int, pooling: str, channels_last: bool = False
-):
-    mcv = batch["mcv"].to(device, non_blocking=True)
-    x = pool_mcv(mcv, pool_factor, pooling)
-    if channels_last:
-        x = x.contiguous(memory_format=torch.channels_last_3d)
-    return x, batch["bone_dirs"].to(device, non_blocking=True), batch["target"].to(device, non_blocking=True)
-
-
-def _autocast(device: torch.device, amp_dtype: torch.dtype | None):
-    if amp_dtype is None or device.type != "cuda":
-        return contextlib.nullcontext()
-    return torch.autocast(device_type="cuda", dtype=amp_dtype)
-
-
 def train_one_epoch(
     model: torch.nn.Module,
     loader: Iterable[Mapping[str, Any]],
@@ -364,8 +291,7 @@ def train_one_epoch(
     *,
     device: torch.device,
     loss_fn: Callable[[dict, torch.Tensor], torch.Tensor] | None = None,
-    pool_factor: int = 1,
-    pooling: str = "mean",
+    spec: InputSpec,
     amp_dtype: torch.dtype | None = None,
     scaler: Any = None,
     grad_clip: float | None = None,
@@ -374,8 +300,9 @@ def train_one_epoch(
 ) -> dict[str, Any]:
     """Train over ``loader`` once (or until ``on_step`` returns True).
 
-    Each batch: pool the stored MCV to the model's input (:func:`~deepfuse.data.torch_data.pool_mcv`),
-    forward under autocast (``amp_dtype``, CUDA only), ``loss_fn(out, target)`` (default the model's
+    Each batch becomes model input through :func:`deepfuse.inference.model_input` (``spec``: the
+    run's :class:`~deepfuse.sample.InputSpec`), then forward under autocast (``amp_dtype``, CUDA
+    only), ``loss_fn(out, target)`` (default the model's
     :meth:`~deepfuse.model.DeepFuse.loss`), backward (through ``scaler`` for float16), optional
     gradient-norm clipping, one optimiser step. ``on_step`` gets a dict with ``loss`` (float),
     ``mpjpe1``/``mpjpe2`` (batch mean joint errors, mm), ``batch_size`` and ``seconds``.
@@ -392,7 +319,8 @@ def train_one_epoch(
     stopped = False
     t0 = time.perf_counter()
     for batch in loader:
-        x, dirs, target = _inputs(batch, device, pool_factor, pooling, channels_last)
+        inp = model_input(batch, spec, core.config, device, channels_last=channels_last)
+        x, dirs, target = inp.mcv, inp.bone_dirs, inp.target
         optimizer.zero_grad(set_to_none=True)
         with _autocast(device, amp_dtype):
             out = model(x, dirs)
@@ -435,18 +363,18 @@ def train_one_epoch(
 
 
 @torch.no_grad()
-def evaluate(
+def validate(
     model: torch.nn.Module,
     loader: Iterable[Mapping[str, Any]],
     *,
     device: torch.device,
-    pool_factor: int = 1,
-    pooling: str = "mean",
+    spec: InputSpec,
     amp_dtype: torch.dtype | None = None,
     channels_last: bool = False,
     distributed: bool = False,
 ) -> dict[str, float]:
-    """Validation errors in mm, averaged over frames and joints (grid-local = world distances).
+    """The in-training validation pass: errors in mm, averaged over frames and joints
+    (grid-local = world distances). Batches go through :func:`deepfuse.inference.model_input`.
 
     Returns ``mpjpe_stage1``, ``mpjpe_stage2``, ``baseline_grid_centre`` (every joint predicted
     at the grid centre), ``num_samples``. With ``distributed`` the sums are all-reduced.
@@ -456,10 +384,10 @@ def evaluate(
     core.eval()
     sums = torch.zeros(4, dtype=torch.float64)
     for batch in loader:
-        x, dirs, target = _inputs(batch, device, pool_factor, pooling, channels_last)
+        inp = model_input(batch, spec, core.config, device, channels_last=channels_last)
         with _autocast(device, amp_dtype):
-            out = core(x, dirs)
-        t = target.double()
+            out = core(inp.mcv, inp.bone_dirs)
+        t = inp.target.double()
         sums[0] += (out["j1"].double() - t).norm(dim=-1).mean(dim=-1).sum().cpu()
         sums[1] += (out["j2"].double() - t).norm(dim=-1).mean(dim=-1).sum().cpu()
         sums[2] += t.norm(dim=-1).mean(dim=-1).sum().cpu()
@@ -605,67 +533,6 @@ def find_latest_checkpoint(out_dir: str | os.PathLike) -> Path | None:
     """The checkpoint of the highest step in ``out_dir/checkpoints`` (None if there is none)."""
     found = list_checkpoints(out_dir)
     return found[0] if found else None
-
-
-def export_safetensors(
-    model: torch.nn.Module,
-    path: str | os.PathLike,
-    *,
-    info: Mapping[str, Any] | None = None,
-    extra: Mapping[str, Any] | None = None,
-) -> Path:
-    """Release weights as a ``.safetensors`` file, written atomically.
-
-    Metadata (all JSON strings): ``format`` = ``deepfuse-weights-1``, ``deepfuse_config``
-    (:meth:`DeepFuseConfig.to_dict`), ``deepfuse_input`` (:func:`input_info`: voxelisation grid,
-    pooling, bone-direction table) and ``deepfuse_extra`` (e.g. run name, step, validation MPJPE).
-    """
-    from safetensors.torch import save_file
-
-    core = model.module if hasattr(model, "module") else model
-    tensors = {k: v.detach().cpu().contiguous().clone() for k, v in core.state_dict().items()}
-    meta = {
-        "format": WEIGHTS_FORMAT,
-        "deepfuse_config": json.dumps(core.config.to_dict()),
-        "deepfuse_input": json.dumps(dict(info or {})),
-        "deepfuse_extra": json.dumps(dict(extra or {})),
-    }
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=meta)
-    return path
-
-
-def load_weights(path: str | os.PathLike, device: Any = "cpu") -> tuple[DeepFuse, dict[str, Any]]:
-    """A model in eval mode from released weights (``.safetensors``) or a training checkpoint
-    (``.pt``, read with ``weights_only=True``).
-
-    Returns ``(model, meta)`` with ``meta`` = ``{"config": DeepFuseConfig dict, "input": ...,
-    "extra": ..., "path": str}``.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such weights file")
-    if path.suffix == ".safetensors":
-        from safetensors import safe_open
-        from safetensors.torch import load_file
-
-        with safe_open(str(path), framework="pt") as f:
-            md = f.metadata() or {}
-        if "deepfuse_config" not in md:
-            raise ValueError(f"{path}: safetensors file without deepfuse_config metadata")
-        cfgd = json.loads(md["deepfuse_config"])
-        info = json.loads(md.get("deepfuse_input", "{}"))
-        extra = json.loads(md.get("deepfuse_extra", "{}"))
-        state = load_file(str(path))
-    else:
-        ck = load_checkpoint(path)
-        cfgd, info, state = ck["model_config"], ck.get("input", {}), ck["model"]
-        extra = {"name": ck.get("config", {}).get("name"), "global_step": ck.get("state", {}).get("global_step")}
-    model = DeepFuse(DeepFuseConfig.from_dict(cfgd))
-    model.load_state_dict(state)
-    model.to(device).eval()
-    return model, {"config": cfgd, "input": info, "extra": extra, "path": str(path)}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -841,7 +708,7 @@ class _Run:
     scheduler: Any
     scaler: Any
     amp_dtype: torch.dtype | None
-    info: dict[str, Any]
+    info: InputSpec  # how samples become model input (saved with weights)
     sampler: ResumableSampler
     steps_per_epoch: int
     metrics: _JsonlLog
@@ -906,9 +773,10 @@ def _setup_model(cfg: TrainConfig, device: torch.device, distributed: bool) -> t
     return model, optimizer, scheduler, scaler
 
 
-def _check_data(cfg: TrainConfig, mc: DeepFuseConfig, train_ds: Any, val_ds: Any, from_config: bool) -> dict[str, Any]:
-    """The :func:`input_info` of the training data, after checking that both datasets are
-    non-empty and give MCVs this model takes (camera count, grid); :class:`ConfigError` if not."""
+def _check_data(cfg: TrainConfig, mc: DeepFuseConfig, train_ds: Any, val_ds: Any, from_config: bool) -> InputSpec:
+    """The :func:`input_spec` of the training data, after checking that both datasets are
+    non-empty and give MCVs this model takes (camera count, grid); :class:`ConfigError` (or
+    :class:`~deepfuse.errors.GridError` from the spec) if not."""
     labels = ("the training data", "the validation data")
     if from_config:
         labels = (f"the training data ({cfg.data.train})", f"the validation data ({cfg.data.val or cfg.data.train})")
@@ -916,26 +784,26 @@ def _check_data(cfg: TrainConfig, mc: DeepFuseConfig, train_ds: Any, val_ds: Any
         if ds is not None and len(ds) == 0:
             raise ConfigError(f"{label}: the dataset holds no sample")
     try:
-        info = input_info(cfg.to_dict(), mc, train_ds)
+        spec = input_spec(cfg, mc, train_ds)
     except DeepfuseError:
         raise
-    except ValueError as exc:
+    except (ValueError, TypeError) as exc:
         raise ConfigError(f"the training data do not fit the model: {exc}") from exc
     for label, ds in zip(labels, (train_ds, val_ds)):
         if ds is None:
             continue
-        k = int(ds[0]["mcv"].shape[0])
-        if k != mc.num_cameras:
+        shape = tuple(ds[0]["mcv"].shape)
+        if shape[0] != mc.num_cameras:
             raise ConfigError(
-                f"{label}: the samples have {k} camera channels but the model takes {mc.num_cameras} (model.num_cameras)"
+                f"{label}: the samples have {shape[0]} camera channels but the model takes {mc.num_cameras} (model.num_cameras)"
             )
-        r, vs = _dataset_grid(ds)
-        if r != info["mcv_resolution"] or (vs is not None and abs(vs - info["mcv_voxel_size"]) > 1e-6):
+        vs = getattr(base_dataset(ds), "voxel_size", None)
+        if shape[-1] != spec.resolution or (vs is not None and abs(float(vs) - spec.voxel_size) > 1e-6):
             raise ConfigError(
-                f"{label}: the MCVs are {r}^3 voxels of {vs} mm, the model was set up for "
-                f"{info['mcv_resolution']}^3 of {info['mcv_voxel_size']} mm"
+                f"{label}: the MCVs are {shape[-1]}^3 voxels of {vs} mm, the model was set up for "
+                f"{spec.resolution}^3 of {spec.voxel_size} mm"
             )
-    return info
+    return spec
 
 
 def _setup(cfg: TrainConfig, datasets: tuple[Any, Any] | None, log: Callable[[str], None]) -> _Run:
@@ -1060,7 +928,7 @@ def _checkpoint(run: _Run) -> Path | None:
     d = run.out / "checkpoints"
     p = save_checkpoint(d / f"step_{run.state.global_step:08d}.pt", model=run.model, optimizer=run.optimizer,
                         scheduler=run.scheduler, scaler=run.scaler, state=run.state.to_dict(), config=run.cfg,
-                        info=run.info)  # fmt: skip
+                        info=run.info.to_dict())  # fmt: skip
     for old in list_checkpoints(run.out)[run.cfg.train.keep_checkpoints :]:
         with contextlib.suppress(OSError):
             old.unlink()
@@ -1068,11 +936,10 @@ def _checkpoint(run: _Run) -> Path | None:
 
 
 def _validate(run: _Run) -> dict[str, float]:
-    """The validation pass (:func:`evaluate`) on the run's validation loader; kept as ``last_val``."""
+    """The validation pass (:func:`validate`) on the run's validation loader; kept as ``last_val``."""
     assert run.val_loader is not None and run.train_model is not None
-    v = evaluate(run.train_model, run.val_loader, device=run.device, pool_factor=run.info["pool_factor"],
-                 pooling=run.info["pooling"], amp_dtype=run.amp_dtype, channels_last=run.cfg.train.channels_last,
-                 distributed=run.distributed)  # fmt: skip
+    v = validate(run.train_model, run.val_loader, device=run.device, spec=run.info, amp_dtype=run.amp_dtype,
+                 channels_last=run.cfg.train.channels_last, distributed=run.distributed)  # fmt: skip
     run.last_val = v
     return v
 
@@ -1134,7 +1001,7 @@ def _run_epoch(run: _Run) -> str:
     """Train the current epoch from ``state.step_in_epoch`` on. Returns ``"epoch_done"``,
     ``"max_steps"`` or ``"interrupted"`` (the last two at a step boundary inside the epoch)."""
     epoch, cfg = run.state.epoch, run.cfg
-    base = _base_dataset(run.train_ds)
+    base = base_dataset(run.train_ds)
     if hasattr(base, "set_epoch"):
         base.set_epoch(epoch)
     run.sampler.set_epoch(epoch)
@@ -1144,8 +1011,8 @@ def _run_epoch(run: _Run) -> str:
                          pin_memory=run.device.type == "cuda")  # fmt: skip
     hook = _StepHook(run, epoch)
     try:
-        res = train_one_epoch(run.train_model, loader, run.optimizer, device=run.device, pool_factor=run.info["pool_factor"],
-                              pooling=run.info["pooling"], amp_dtype=run.amp_dtype, scaler=run.scaler,
+        res = train_one_epoch(run.train_model, loader, run.optimizer, device=run.device, spec=run.info,
+                              amp_dtype=run.amp_dtype, scaler=run.scaler,
                               grad_clip=cfg.optim.grad_clip, channels_last=cfg.train.channels_last, on_step=hook)  # fmt: skip
     except Exception as exc:
         if not run.stop.requested:
@@ -1165,7 +1032,7 @@ def _keep_best(run: _Run, v: Mapping[str, Any]) -> None:
         st.best_val = v["mpjpe_stage2"]
         if run.is_main:
             extra = {"name": run.cfg.name, "epoch": st.epoch, "global_step": st.global_step, "val": dict(v)}
-            export_safetensors(run.model, run.out / "best.safetensors", info=run.info, extra=extra)
+            save_weights(run.model, run.out / "best.safetensors", run.info, extra=extra)
 
 
 def _end_epoch(run: _Run) -> None:
@@ -1270,9 +1137,7 @@ def _finish(run: _Run, outcome: str) -> dict[str, Any]:
     if run.is_main:
         st = run.state
         extra = {"name": run.cfg.name, "epoch": st.epoch, "global_step": st.global_step, "val": run.last_val}
-        summary["weights"] = str(
-            export_safetensors(run.model, run.out / "model.safetensors", info=run.info, extra=extra)
-        )
+        summary["weights"] = str(save_weights(run.model, run.out / "model.safetensors", run.info, extra=extra))
         curves = _plot_curves(run)
         if curves:
             summary["curves"] = curves
