@@ -193,11 +193,11 @@ def test_files_from_before_the_input_spec_still_load(tmp_path):
 
 def test_docs_snippets_run_as_written(tmp_path, monkeypatch):
     """Every python block of docs/model.md runs, in order, in a fresh folder."""
-    text = (ROOT / "docs" / "model.md").read_text()
-    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    doc = ROOT / "docs" / "model.md"
+    blocks = re.findall(r"```python\n(.*?)```", doc.read_text(), re.S)
     assert len(blocks) >= 2
     monkeypatch.chdir(tmp_path)
     scope: dict = {}
     for code in blocks:
-        exec(compile(code, "docs/model.md", "exec"), scope)
+        exec(compile(code, str(doc), "exec"), scope)
     assert (tmp_path / "eval" / "metrics.json").is_file()
