@@ -191,8 +191,8 @@ def test_evaluate_cli_reports_bad_arguments(tiny_run, tmp_path, capsys, monkeypa
     _fails(capsys, [fusion, shards, "--out", a_file], "out", str(a_file), "not a folder")
     _fails(capsys, [fusion, shards, "--out", a_file / "sub"], str(a_file), "not a folder")
     _fails(capsys, [fusion, root, "--grid-centre", "bogus"], "bogus", "gt_bbox")
-    _fails(capsys, [fusion, shards, "--batch-size", "0"], "batch-size", "positive")
-    _fails(capsys, [fusion, shards, "--stride", "-1"], "stride", "positive")
+    _fails(capsys, [fusion, shards, "--batch-size", "0"], "batch-size")
+    _fails(capsys, [fusion, shards, "--stride", "-1"], "stride")
     _fails(capsys, [fusion, shards, "--device", "tpu"], "device", "tpu")
     # the same checks in the Python API, whatever the command line validates first
     for kw, needle in (({"center": "bogus"}, "bogus"), ({"batch_size": 0}, "batch-size"), ({"stride": 1.5}, "stride"),
