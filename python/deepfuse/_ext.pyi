@@ -13,16 +13,20 @@ def mcv_batch(
     cameras: npt.NDArray[np.float64],
     grids: npt.NDArray[np.float64],
     num_threads: int | None = None,
+    method: str | None = None,
 ) -> npt.NDArray[np.uint8]:
-    """N*K (H, W) uint8 mattes (frame-major), (K, 25) cameras, (N, 6) grids -> (N, K, R, R, R) uint8."""
+    """N*K (H, W) uint8 mattes (frame-major), (K, 25) cameras, (N, 6) grids -> (N, K, R, R, R) uint8.
+    method: "culled" (default) or "plain" (the reference kernel); bit-identical."""
 
 def pvh(
     mattes: Sequence[npt.NDArray[np.float32]],
     cameras: npt.NDArray[np.float64],
     grid: npt.NDArray[np.float64],
     num_threads: int | None = None,
+    method: str | None = None,
 ) -> npt.NDArray[np.float32]:
-    """K (H, W) float32 mattes in [0, 1], (K, 25) cameras, (6,) grid -> (R, R, R) float32."""
+    """K (H, W) float32 mattes in [0, 1], (K, 25) cameras, (6,) grid -> (R, R, R) float32.
+    method: "culled" (default) or "plain"; bit-identical."""
 
 def bone_cylinders(
     starts: npt.NDArray[np.float64],

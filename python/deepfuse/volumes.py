@@ -8,6 +8,10 @@ Matte conventions (docs/conventions.md): a matte is an ``(H, W)`` array for one 
 threshold as they are (so 0/1 integer masks work). A voxel is 1 in camera k's channel iff its
 centre projects (distortion included) to a foreground pixel of matte k; a centre behind the
 camera or outside the image gives 0.
+
+Kernels (``method``): ``"culled"`` (the default) decides whole blocks of voxels from uniform
+regions of the mattes and projects only the voxels near silhouette boundaries; ``"plain"``
+projects every voxel (the reference). Both give bit-identical results (docs/performance.md).
 """
 
 from __future__ import annotations
@@ -86,6 +90,15 @@ def _binary_matte(m: Any, name: str, cam: Camera, threshold: float) -> tuple[np.
     return np.ascontiguousarray(a >= threshold).view(np.uint8), 1
 
 
+_METHODS = ("culled", "plain")
+
+
+def _check_method(method: str) -> str:
+    if method not in _METHODS:
+        raise ArgumentError(f"method: expected one of {_METHODS}, got {method!r}")
+    return method
+
+
 def _frame_list(mattes: Any, name: str, k: int) -> list:
     if isinstance(mattes, np.ndarray):
         if mattes.ndim != 3:
@@ -121,6 +134,7 @@ def multi_channel_volume_batch(
     threshold: float = 0.5,
     *,
     num_threads: int | None = None,
+    method: str = "culled",
 ) -> np.ndarray:
     """Multi-channel volumes of N frames.
 
@@ -128,8 +142,10 @@ def multi_channel_volume_batch(
         (H_k, W_k) arrays (cameras may differ in size).
     cameras : K :class:`Camera` objects (shared by all frames).
     grids : one :class:`VoxelGrid` for every frame, or N grids of one resolution R.
+    method : ``"culled"`` (default) or ``"plain"``, bit-identical (see the module docstring).
     Returns (N, K, R, R, R) uint8 in {0, 1}, indexed ``[frame, camera, i, j, k]``.
     """
+    _check_method(method)
     packed = pack_cameras(cameras)
     cams = list(cameras) if not isinstance(cameras, Camera) else [cameras]
     thr = _check_threshold(threshold)
@@ -155,7 +171,7 @@ def multi_channel_volume_batch(
         r = grids.resolution if isinstance(grids, VoxelGrid) else 0
         return np.zeros((0, k, r, r, r), dtype=np.uint8)
     g = np.ascontiguousarray(np.stack([x.packed() for x in gl]))
-    return _ext.mcv_batch(flat, thresholds, packed, g, resolve(num_threads))
+    return _ext.mcv_batch(flat, thresholds, packed, g, resolve(num_threads), method)
 
 
 def multi_channel_volume(
@@ -165,17 +181,19 @@ def multi_channel_volume(
     threshold: float = 0.5,
     *,
     num_threads: int | None = None,
+    method: str = "culled",
 ) -> np.ndarray:
     """Multi-channel volume of one frame: one visual-hull channel per camera, not fused.
 
     mattes : (K, H, W) array or a list of K (H_k, W_k) arrays; cameras : K cameras;
-    grid : the :class:`VoxelGrid` (R voxels a side). Returns (K, R, R, R) uint8 in {0, 1}.
+    grid : the :class:`VoxelGrid` (R voxels a side); method : ``"culled"`` or ``"plain"``.
+    Returns (K, R, R, R) uint8 in {0, 1}.
     """
     if not isinstance(grid, VoxelGrid):
         raise DTypeError(f"grid: expected a deepfuse.VoxelGrid, got {type(grid).__name__}")
     k = 1 if isinstance(cameras, Camera) else len(cameras)
     frame = _frame_list(mattes, "mattes", k)
-    return multi_channel_volume_batch([frame], cameras, grid, threshold, num_threads=num_threads)[0]
+    return multi_channel_volume_batch([frame], cameras, grid, threshold, num_threads=num_threads, method=method)[0]
 
 
 def _prob_matte(m: Any, name: str, cam: Camera) -> np.ndarray:
@@ -196,21 +214,23 @@ def _prob_matte(m: Any, name: str, cam: Camera) -> np.ndarray:
 
 
 def probabilistic_visual_hull(
-    mattes: Any, cameras: Sequence[Camera], grid: VoxelGrid, *, num_threads: int | None = None
+    mattes: Any, cameras: Sequence[Camera], grid: VoxelGrid, *, num_threads: int | None = None, method: str = "culled"
 ) -> np.ndarray:
     """Single-volume probabilistic visual hull (the representation of TotalCapture's authors).
 
     Voxel value = product over cameras of the matte's foreground value on [0, 1] at the voxel's
     pixel (uint8 / 255; 0 where a camera does not see the voxel). mattes as for
-    :func:`multi_channel_volume`. Returns (R, R, R) float32.
+    :func:`multi_channel_volume`; method : ``"culled"`` or ``"plain"``, bit-identical.
+    Returns (R, R, R) float32.
     """
+    _check_method(method)
     packed = pack_cameras(cameras)
     cams = list(cameras) if not isinstance(cameras, Camera) else [cameras]
     if not isinstance(grid, VoxelGrid):
         raise DTypeError(f"grid: expected a deepfuse.VoxelGrid, got {type(grid).__name__}")
     frame = _frame_list(mattes, "mattes", len(cams))
     probs = [_prob_matte(m, f"mattes[{c}]", cams[c]) for c, m in enumerate(frame)]
-    return _ext.pvh(probs, packed, grid.packed(), resolve(num_threads))
+    return _ext.pvh(probs, packed, grid.packed(), resolve(num_threads), method)
 
 
 def bone_cylinders(

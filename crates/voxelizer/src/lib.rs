@@ -4,6 +4,7 @@
 //!   visual hull, point projection;
 //! * [`quat`]: batched quaternion algebra (w-first, Hamilton);
 //! * [`bones`]: bone-cylinder volumes;
+//! * [`cull`]: exact hierarchical culling behind the default volume kernels;
 //! * [`camera`], [`grid`]: the conventions of docs/conventions.md;
 //! * [`pool`]: the fork-safe rayon pools every parallel call runs in.
 //!
@@ -11,6 +12,7 @@
 
 pub mod bones;
 pub mod camera;
+pub mod cull;
 pub mod error;
 pub mod grid;
 pub mod pool;

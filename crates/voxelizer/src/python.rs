@@ -96,10 +96,22 @@ fn into_array<'py, T: numpy::Element>(
     Ok(arr.into_pyarray(py))
 }
 
+/// `method`: "culled" (the default) or "plain" (the reference kernel); both are bit-identical.
+fn method_from(py: Python<'_>, method: Option<&str>) -> PyResult<volumes::Method> {
+    match method {
+        None | Some("culled") => Ok(volumes::Method::Culled),
+        Some("plain") => Ok(volumes::Method::Plain),
+        Some(m) => Err(to_py(
+            py,
+            Error::value("method", format!("expected 'culled' or 'plain', got {m:?}")),
+        )),
+    }
+}
+
 /// Multi-channel volumes: `mattes` is a list of N*K 2-D uint8 arrays (frame-major),
 /// `thresholds` N*K uint8 thresholds, `cameras` (K, 25), `grids` (N, 6). Returns (N, K, R, R, R) uint8.
 #[pyfunction]
-#[pyo3(signature = (mattes, thresholds, cameras, grids, num_threads=None))]
+#[pyo3(signature = (mattes, thresholds, cameras, grids, num_threads=None, method=None))]
 fn mcv_batch<'py>(
     py: Python<'py>,
     mattes: Vec<PyReadonlyArray2<'py, u8>>,
@@ -107,7 +119,9 @@ fn mcv_batch<'py>(
     cameras: PyReadonlyArray2<'py, f64>,
     grids: PyReadonlyArray2<'py, f64>,
     num_threads: Option<usize>,
+    method: Option<&str>,
 ) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
+    let method = method_from(py, method)?;
     let cams = cameras_from(py, &cameras)?;
     let grids = grids_from(py, &grids)?;
     if thresholds.len() != mattes.len() {
@@ -135,7 +149,7 @@ fn mcv_batch<'py>(
     let out = py
         .detach(|| {
             pool::install(threads(num_threads), || {
-                volumes::multi_channel_volume_batch(&views, &cams, &grids)
+                volumes::multi_channel_volume_batch_with(&views, &cams, &grids, method)
             })
         })
         .and_then(|r| r)
@@ -146,14 +160,16 @@ fn mcv_batch<'py>(
 /// Probabilistic visual hull: `mattes` K 2-D float32 arrays in [0, 1], `cameras` (K, 25),
 /// `grid` (6,). Returns (R, R, R) float32.
 #[pyfunction]
-#[pyo3(signature = (mattes, cameras, grid, num_threads=None))]
+#[pyo3(signature = (mattes, cameras, grid, num_threads=None, method=None))]
 fn pvh<'py>(
     py: Python<'py>,
     mattes: Vec<PyReadonlyArray2<'py, f32>>,
     cameras: PyReadonlyArray2<'py, f64>,
     grid: PyReadonlyArray1<'py, f64>,
     num_threads: Option<usize>,
+    method: Option<&str>,
 ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
+    let method = method_from(py, method)?;
     let cams = cameras_from(py, &cameras)?;
     let g = Grid::from_packed(
         "grid",
@@ -174,7 +190,7 @@ fn pvh<'py>(
     let out = py
         .detach(|| {
             pool::install(threads(num_threads), || {
-                volumes::probabilistic_visual_hull(&views, &cams, &g)
+                volumes::probabilistic_visual_hull_with(&views, &cams, &g, method)
             })
         })
         .and_then(|r| r)

@@ -53,25 +53,25 @@ fn check_matte(arg: &str, len: usize, h: usize, w: usize, cam: &Camera, ci: usiz
 
 /// Distortion coefficients in one layout for the kernels: `(k1, k2, k3, p1, p2)`.
 #[derive(Clone, Copy)]
-struct Coeffs {
-    k1: f64,
-    k2: f64,
-    k3: f64,
-    p1: f64,
-    p2: f64,
+pub(crate) struct Coeffs {
+    pub(crate) k1: f64,
+    pub(crate) k2: f64,
+    pub(crate) k3: f64,
+    pub(crate) p1: f64,
+    pub(crate) p2: f64,
 }
 
-const MODEL_NONE: u8 = 0;
-const MODEL_OPENCV: u8 = 1;
-const MODEL_H36M: u8 = 2;
+pub(crate) const MODEL_NONE: u8 = 0;
+pub(crate) const MODEL_OPENCV: u8 = 1;
+pub(crate) const MODEL_H36M: u8 = 2;
 /// Either model with zero tangential coefficients (TotalCapture's calibration has one radial
 /// coefficient). With `p1 = p2 = 0` both general formulas reduce to `(x radial, y radial)` bit for
 /// bit (the dropped terms are exact zeros), so this is a specialisation, not an approximation.
-const MODEL_RADIAL: u8 = 3;
+pub(crate) const MODEL_RADIAL: u8 = 3;
 
 /// Distortion for a compile-time model (so the voxel loop has no branch on the model).
 #[inline(always)]
-fn distort<const M: u8>(x: f64, y: f64, c: &Coeffs) -> (f64, f64) {
+pub(crate) fn distort<const M: u8>(x: f64, y: f64, c: &Coeffs) -> (f64, f64) {
     // Same expressions, in the same order, as `Distortion::apply`, so results are identical.
     match M {
         MODEL_OPENCV => {
@@ -108,7 +108,7 @@ struct SliceJob<'a> {
 }
 
 /// Sentinel pixel index for "this voxel sees nothing".
-const OUTSIDE: i32 = -1;
+pub(crate) const OUTSIDE: i32 = -1;
 
 /// Fill one `R x R` slice (fixed `i`) of one camera's channel.
 ///
@@ -175,7 +175,7 @@ kernel_for_features!(fill_slice_avx2, "avx2,fma");
 
 /// The widest instruction set this CPU offers, detected once.
 #[derive(Clone, Copy, PartialEq)]
-enum Isa {
+pub(crate) enum Isa {
     Baseline,
     #[cfg(target_arch = "x86_64")]
     Avx2,
@@ -183,7 +183,7 @@ enum Isa {
     Avx512,
 }
 
-fn isa() -> Isa {
+pub(crate) fn isa() -> Isa {
     static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
     *ISA.get_or_init(|| {
         #[cfg(target_arch = "x86_64")]
@@ -211,9 +211,9 @@ fn fill_slice_dispatch<const M: u8>(out: &mut [u8], idx: &mut [i32], job: &Slice
     }
 }
 
-/// Fill one `R x R` slice (fixed `i`) of camera `cam`'s channel.
-fn fill_slice(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid, i: usize) {
-    let mut idx = vec![0i32; grid.resolution];
+/// The kernel model and coefficients of a camera's distortion. Zero coefficients select the
+/// cheaper kernels; the results are identical (see MODEL_RADIAL).
+pub(crate) fn kernel_model(cam: &Camera) -> (u8, Coeffs) {
     let (m, c) = match cam.dist {
         Distortion::None => (
             MODEL_NONE,
@@ -228,7 +228,6 @@ fn fill_slice(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid, i: usize
         Distortion::OpenCv { k1, k2, p1, p2, k3 } => (MODEL_OPENCV, Coeffs { k1, k2, k3, p1, p2 }),
         Distortion::H36m { k1, k2, k3, p1, p2 } => (MODEL_H36M, Coeffs { k1, k2, k3, p1, p2 }),
     };
-    // Zero coefficients select the cheaper kernels; the results are identical (see MODEL_RADIAL).
     let m = if m != MODEL_NONE && c.p1 == 0.0 && c.p2 == 0.0 {
         if c.k1 == 0.0 && c.k2 == 0.0 && c.k3 == 0.0 {
             MODEL_NONE
@@ -238,6 +237,13 @@ fn fill_slice(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid, i: usize
     } else {
         m
     };
+    (m, c)
+}
+
+/// Fill one `R x R` slice (fixed `i`) of camera `cam`'s channel.
+fn fill_slice(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid, i: usize) {
+    let mut idx = vec![0i32; grid.resolution];
+    let (m, c) = kernel_model(cam);
     let job = SliceJob {
         matte,
         cam,
@@ -253,11 +259,31 @@ fn fill_slice(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid, i: usize
     }
 }
 
+/// Which kernel computes a volume; both give bit-identical results.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Method {
+    /// Every voxel projected through every camera (the reference).
+    Plain,
+    /// Blocks of voxels decided from the matte where its pixels are uniform (see [`crate::cull`]).
+    #[default]
+    Culled,
+}
+
 /// Multi-channel volumes of `n = grids.len()` frames.
 ///
 /// `mattes` holds `n * cameras.len()` mattes, frame-major (frame f, camera c at `f*K + c`);
 /// the result is `(n, K, R, R, R)` row-major. All grids must share one resolution.
 pub fn multi_channel_volume_batch(mattes: &[Matte], cameras: &[Camera], grids: &[Grid]) -> Result<Vec<u8>> {
+    multi_channel_volume_batch_with(mattes, cameras, grids, Method::default())
+}
+
+/// [`multi_channel_volume_batch`] with an explicit kernel.
+pub fn multi_channel_volume_batch_with(
+    mattes: &[Matte],
+    cameras: &[Camera],
+    grids: &[Grid],
+    method: Method,
+) -> Result<Vec<u8>> {
     let k = cameras.len();
     let n = grids.len();
     if mattes.len() != n * k {
@@ -295,6 +321,12 @@ pub fn multi_channel_volume_batch(mattes: &[Matte], cameras: &[Camera], grids: &
     if k == 0 {
         return Ok(out);
     }
+    if method == Method::Culled {
+        out.par_chunks_mut(r * slice).enumerate().for_each(|(fc, chunk)| {
+            crate::cull::mcv_channel(chunk, &mattes[fc], &cameras[fc % k], &grids[fc / k]);
+        });
+        return Ok(out);
+    }
     out.par_chunks_mut(slice).enumerate().for_each(|(idx, chunk)| {
         let i = idx % r;
         let fc = idx / r; // frame * K + camera
@@ -306,6 +338,17 @@ pub fn multi_channel_volume_batch(mattes: &[Matte], cameras: &[Camera], grids: &
 /// Probabilistic visual hull: per voxel the product over cameras of the foreground probability
 /// at the voxel's pixel (0 where a camera does not see the voxel). Result `(R, R, R)`.
 pub fn probabilistic_visual_hull(mattes: &[ProbMatte], cameras: &[Camera], grid: &Grid) -> Result<Vec<f32>> {
+    probabilistic_visual_hull_with(mattes, cameras, grid, Method::default())
+}
+
+/// [`probabilistic_visual_hull`] with an explicit kernel. The culled kernel is exact for values
+/// in `[+0.0, 1.0]`; mattes holding anything else (the Python layer rejects them) take the plain one.
+pub fn probabilistic_visual_hull_with(
+    mattes: &[ProbMatte],
+    cameras: &[Camera],
+    grid: &Grid,
+    method: Method,
+) -> Result<Vec<f32>> {
     if mattes.len() != cameras.len() {
         return Err(Error::shape(
             "mattes",
@@ -321,6 +364,11 @@ pub fn probabilistic_visual_hull(mattes: &[ProbMatte], cameras: &[Camera], grid:
     }
     for (ci, (m, c)) in mattes.iter().zip(cameras).enumerate() {
         check_matte(&format!("mattes[{ci}]"), m.data.len(), m.height, m.width, c, ci)?;
+    }
+    if method == Method::Culled {
+        if let Some(out) = crate::cull::pvh_culled(mattes, cameras, grid) {
+            return Ok(out);
+        }
     }
     let r = grid.resolution;
     let affines: Vec<_> = cameras.iter().map(|c| grid.camera_affine(&c.r, &c.t)).collect();

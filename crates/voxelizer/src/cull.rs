@@ -1,0 +1,1005 @@
+//! Exact hierarchical culling for the multi-channel volume and the probabilistic visual hull.
+//!
+//! Most voxels' answers are decided by large uniform regions of a matte. Per camera the grid is
+//! visited in blocks (16^3, halved down to 4^3); for each block a conservative rectangle of the
+//! pixels its voxel centres can round to is computed ([`Projector::bound`]) and looked up in a
+//! table of the thresholded matte ([`Table`]): a rectangle without foreground writes 0, a
+//! rectangle entirely inside the image and entirely foreground writes 1, anything else descends;
+//! a 4^3 block that is still undecided is marked, and the marked blocks are then computed voxel
+//! by voxel, in runs along j, with exactly the arithmetic of the plain kernel in [`crate::volumes`]. The result is therefore bit-identical to the plain
+//! kernel whenever the rectangle is conservative.
+//!
+//! # Why the rectangle is conservative
+//! A block's voxel centres lie in the parallelepiped spanned by its 8 corner centres (the voxel
+//! index -> camera coordinate map is affine). If every corner is in front of the camera
+//! (`z > 0`), the perspective division maps that convex set onto the convex hull of the corners'
+//! images, so the bounding box of the 8 divided corners bounds every centre's normalised
+//! coordinates `(x, y)`. The distortion polynomial is then bounded over that box by interval
+//! arithmetic (an enclosure of the real-valued polynomial whatever its monotonicity, so strong
+//! and folding distortion are covered), and the intrinsics map the intervals to pixel
+//! coordinates `u + 0.5`, `v + 0.5` whose floors bound the pixel index.
+//!
+//! Floating point: the kernel evaluates each of these steps in float64 with a handful of
+//! roundings, each of relative size `2^-53`; the error of such an evaluation is bounded by a
+//! small multiple (`n u`, `n < 30`) of the same expression evaluated with absolute values.
+//! Every interval below is widened by `1e-9` times that absolute-value magnitude (a factor of
+//! about 10^6 above the bound, which also covers the roundings of the interval computation
+//! itself), so the rectangle contains the pixel the kernel computes, not only the exact one.
+//! Blocks with a corner closer than that margin to the camera plane, and non-finite bounds, are
+//! never decided: they descend, and at the leaf level take the exact per-voxel path.
+
+use std::cell::RefCell;
+
+use crate::camera::Camera;
+use crate::grid::{Affine, Grid};
+use crate::volumes::{distort, kernel_model, Coeffs, Matte, ProbMatte, MODEL_H36M, MODEL_NONE, MODEL_OPENCV, OUTSIDE};
+
+/// Edge of the top-level blocks (voxels).
+const TOP: usize = 16;
+/// Edge of the blocks computed voxel by voxel when still undecided.
+const LEAF: usize = 4;
+/// Relative widening of every bound (see the module documentation).
+const MARGIN: f64 = 1e-9;
+
+/// A closed interval `[lo, hi]` of reals.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Iv {
+    lo: f64,
+    hi: f64,
+}
+
+impl Iv {
+    fn new(lo: f64, hi: f64) -> Self {
+        Iv { lo, hi }
+    }
+    fn c(x: f64) -> Self {
+        Iv { lo: x, hi: x }
+    }
+    fn add(self, o: Iv) -> Iv {
+        Iv::new(self.lo + o.lo, self.hi + o.hi)
+    }
+    fn mul(self, o: Iv) -> Iv {
+        let (a, b, c, d) = (self.lo * o.lo, self.lo * o.hi, self.hi * o.lo, self.hi * o.hi);
+        Iv::new(a.min(b).min(c).min(d), a.max(b).max(c).max(d))
+    }
+    fn scale(self, s: f64) -> Iv {
+        if s >= 0.0 {
+            Iv::new(self.lo * s, self.hi * s)
+        } else {
+            Iv::new(self.hi * s, self.lo * s)
+        }
+    }
+    fn sq(self) -> Iv {
+        let (a, b) = (self.lo * self.lo, self.hi * self.hi);
+        if self.lo <= 0.0 && self.hi >= 0.0 {
+            Iv::new(0.0, a.max(b))
+        } else {
+            Iv::new(a.min(b), a.max(b))
+        }
+    }
+    fn widen(self, e: f64) -> Iv {
+        Iv::new(self.lo - e, self.hi + e)
+    }
+    fn mag(self) -> f64 {
+        self.lo.abs().max(self.hi.abs())
+    }
+    fn is_finite(self) -> bool {
+        self.lo.is_finite() && self.hi.is_finite()
+    }
+}
+
+/// Inclusive pixel-index ranges (unclipped; clamped to `[-1, W]` x `[-1, H]`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct PixRect {
+    pub c0: i64,
+    pub c1: i64,
+    pub r0: i64,
+    pub r1: i64,
+    /// Every voxel of the block lands inside the image (and is in front of the camera).
+    pub inside: bool,
+}
+
+/// What the bound says about a block of voxels.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) enum View {
+    /// Every voxel centre is behind the camera (all 0).
+    Behind,
+    /// No usable bound (the block straddles the camera plane, or the bound is not finite).
+    Unknown,
+    /// Every voxel centre is in front of the camera and rounds to a pixel of this rectangle
+    /// (or to a position outside the image).
+    Pixels(PixRect),
+}
+
+/// A half-open block of voxel indices.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Block {
+    pub i: (usize, usize),
+    pub j: (usize, usize),
+    pub k: (usize, usize),
+}
+
+/// One camera seen from one grid: the affine voxel -> camera map and the intrinsics.
+pub(crate) struct Projector<'a> {
+    cam: &'a Camera,
+    a: Affine,
+    model: u8,
+    c: Coeffs,
+    /// Per camera axis: `|origin| + (R - 1)(|ex| + |ey| + |ez|)`, the magnitude of any voxel's
+    /// camera coordinate evaluation.
+    mag: [f64; 3],
+}
+
+impl<'a> Projector<'a> {
+    pub(crate) fn new(cam: &'a Camera, grid: &Grid) -> Self {
+        let a = grid.camera_affine(&cam.r, &cam.t);
+        let (model, c) = kernel_model(cam);
+        let n = grid.resolution.saturating_sub(1) as f64;
+        let mag = [0, 1, 2].map(|d| a.origin[d].abs() + n * (a.ex[d].abs() + a.ey[d].abs() + a.ez[d].abs()));
+        Projector { cam, a, model, c, mag }
+    }
+
+    /// Conservative view of the block `b` (non-empty).
+    #[inline(always)]
+    pub(crate) fn bound(&self, b: &Block) -> View {
+        let a = &self.a;
+        let (is, js, ks) = (
+            [b.i.0 as f64, (b.i.1 - 1) as f64],
+            [b.j.0 as f64, (b.j.1 - 1) as f64],
+            [b.k.0 as f64, (b.k.1 - 1) as f64],
+        );
+        // The 8 corners as 8 lanes (one vector each with AVX-512).
+        let (mut px, mut py, mut pz) = ([0.0f64; 8], [0.0f64; 8], [0.0f64; 8]);
+        for n in 0..8 {
+            let (fi, fj, fk) = (is[n & 1], js[(n >> 1) & 1], ks[n >> 2]);
+            px[n] = a.origin.x + a.ex.x * fi + a.ey.x * fj + a.ez.x * fk;
+            py[n] = a.origin.y + a.ex.y * fi + a.ey.y * fj + a.ez.y * fk;
+            pz[n] = a.origin.z + a.ex.z * fi + a.ey.z * fj + a.ez.z * fk;
+        }
+        let zmin = pz.iter().fold(f64::INFINITY, |m, &z| m.min(z));
+        let zmax = pz.iter().fold(f64::NEG_INFINITY, |m, &z| m.max(z));
+        let ez = MARGIN * self.mag[2];
+        if zmax < -ez {
+            return View::Behind;
+        }
+        if zmin <= ez || zmin.is_nan() {
+            return View::Unknown;
+        }
+        let (mut xn, mut yn) = ([0.0f64; 8], [0.0f64; 8]);
+        for n in 0..8 {
+            let inv = 1.0 / pz[n];
+            xn[n] = px[n] * inv;
+            yn[n] = py[n] * inv;
+        }
+        let lo = |v: &[f64; 8]| v.iter().fold(f64::INFINITY, |m, &z| m.min(z));
+        let hi = |v: &[f64; 8]| v.iter().fold(f64::NEG_INFINITY, |m, &z| m.max(z));
+        let (x, y) = (Iv::new(lo(&xn), hi(&xn)), Iv::new(lo(&yn), hi(&yn)));
+        let (xm, ym) = (x.mag(), y.mag());
+        let en = MARGIN * ((self.mag[0] + self.mag[1] + (xm + ym) * self.mag[2]) / zmin + xm + ym);
+        let (x, y) = (x.widen(en), y.widen(en));
+        let (xd, yd) = self.distort_interval(x, y);
+        let cam = self.cam;
+        let u = xd.scale(cam.fx).add(yd.scale(cam.skew)).add(Iv::c(cam.cx + 0.5));
+        let v = yd.scale(cam.fy).add(Iv::c(cam.cy + 0.5));
+        let u = u.widen(MARGIN * (cam.fx.abs() * xd.mag() + cam.skew.abs() * yd.mag() + cam.cx.abs() + 1.0));
+        let v = v.widen(MARGIN * (cam.fy.abs() * yd.mag() + cam.cy.abs() + 1.0));
+        if !(u.is_finite() && v.is_finite()) {
+            return View::Unknown;
+        }
+        let (w, h) = (cam.width as f64, cam.height as f64);
+        let clamp = |t: f64, n: f64| t.floor().clamp(-1.0, n) as i64;
+        let c0 = clamp(u.lo, w);
+        let c1 = clamp(u.hi, w);
+        let r0 = clamp(v.lo, h);
+        let r1 = clamp(v.hi, h);
+        let inside = c0 >= 0 && r0 >= 0 && c1 < cam.width as i64 && r1 < cam.height as i64;
+        View::Pixels(PixRect { c0, c1, r0, r1, inside })
+    }
+
+    /// Enclosures of the distorted coordinates over the box `x` x `y`, widened by the rounding
+    /// margin of the kernel's evaluation.
+    #[inline(always)]
+    fn distort_interval(&self, x: Iv, y: Iv) -> (Iv, Iv) {
+        let c = &self.c;
+        if self.model == MODEL_NONE {
+            return (x, y);
+        }
+        let (xa, ya) = (x.mag(), y.mag());
+        let r2 = x.sq().add(y.sq());
+        let r2a = xa * xa + ya * ya;
+        let radial = Iv::c(1.0).add(r2.mul(Iv::c(c.k1).add(r2.mul(Iv::c(c.k2).add(r2.scale(c.k3))))));
+        let rada = 1.0 + r2a * (c.k1.abs() + r2a * (c.k2.abs() + r2a * c.k3.abs()));
+        let xy = x.mul(y);
+        let (xd, yd, mx, my) = if self.model == MODEL_H36M {
+            let f = radial.add(y.scale(c.p1).add(x.scale(c.p2)));
+            let fa = rada + c.p1.abs() * ya + c.p2.abs() * xa;
+            (
+                x.mul(f).add(r2.scale(c.p2)),
+                y.mul(f).add(r2.scale(c.p1)),
+                xa * fa + c.p2.abs() * r2a,
+                ya * fa + c.p1.abs() * r2a,
+            )
+        } else {
+            // OpenCV, and the radial-only specialisation (p1 = p2 = 0 makes the extra terms 0).
+            (
+                x.mul(radial)
+                    .add(xy.scale(2.0 * c.p1))
+                    .add(r2.add(x.sq().scale(2.0)).scale(c.p2)),
+                y.mul(radial)
+                    .add(r2.add(y.sq().scale(2.0)).scale(c.p1))
+                    .add(xy.scale(2.0 * c.p2)),
+                xa * rada + 2.0 * c.p1.abs() * xa * ya + c.p2.abs() * (r2a + 2.0 * xa * xa),
+                ya * rada + c.p1.abs() * (r2a + 2.0 * ya * ya) + 2.0 * c.p2.abs() * xa * ya,
+            )
+        };
+        (xd.widen(MARGIN * mx), yd.widen(MARGIN * my))
+    }
+}
+
+/// Decision for one block and one camera.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) enum Class {
+    /// Every voxel reads a background pixel or none at all.
+    Bg,
+    /// Every voxel reads a foreground pixel inside the image.
+    Fg,
+    Mixed,
+}
+
+/// Column-wise running counts (mod 256) of a predicate over a crop of an image:
+/// `rows[y * w + x]` = number of pixels `(x0 + x, y0 + y')` with `y' < y` that satisfy it.
+/// A column segment of height `h <= 255` holds no such pixel iff its two counts are equal, and
+/// only such pixels iff they differ by `h`.
+pub(crate) struct Table<'b> {
+    x0: i64,
+    y0: i64,
+    w: i64,
+    h: i64,
+    rows: &'b [u8],
+}
+
+/// Pixel rectangle `[x0, x0 + w) x [y0, y0 + h)` holding every pixel any voxel of the grid can
+/// read (the grid's bound clipped to the image; the whole image without a usable bound).
+/// `None` if no voxel reads any pixel.
+pub(crate) fn crop(p: &Projector, grid: &Grid) -> Option<(usize, usize, usize, usize)> {
+    let r = grid.resolution;
+    let (w, h) = (p.cam.width as i64, p.cam.height as i64);
+    match p.bound(&Block {
+        i: (0, r),
+        j: (0, r),
+        k: (0, r),
+    }) {
+        View::Behind => None,
+        View::Unknown => Some((0, 0, w as usize, h as usize)),
+        View::Pixels(pr) => {
+            let (c0, c1, r0, r1) = (pr.c0.max(0), pr.c1.min(w - 1), pr.r0.max(0), pr.r1.min(h - 1));
+            (c0 <= c1 && r0 <= r1).then(|| (c0 as usize, r0 as usize, (c1 - c0 + 1) as usize, (r1 - r0 + 1) as usize))
+        }
+    }
+}
+
+impl<'b> Table<'b> {
+    /// Build into `buf` the table of `pred` over the crop `(x0, y0, w, h)` of a row-major image
+    /// `width` pixels wide.
+    #[inline(always)]
+    pub(crate) fn build<T: Copy>(
+        buf: &'b mut Vec<u8>,
+        crop: (usize, usize, usize, usize),
+        data: &[T],
+        width: usize,
+        pred: impl Fn(T) -> bool,
+    ) -> Table<'b> {
+        let (x0, y0, w, h) = crop;
+        // Only row 0 needs zeros; the others are written below before they are read.
+        if buf.len() < (h + 1) * w {
+            buf.resize((h + 1) * w, 0);
+        }
+        buf[..w].fill(0);
+        for y in 0..h {
+            let src = &data[(y0 + y) * width + x0..][..w];
+            let (done, rest) = buf.split_at_mut((y + 1) * w);
+            let prev = &done[y * w..];
+            for ((o, &p), &s) in rest[..w].iter_mut().zip(prev).zip(src) {
+                *o = p.wrapping_add(pred(s) as u8);
+            }
+        }
+        Table {
+            x0: x0 as i64,
+            y0: y0 as i64,
+            w: w as i64,
+            h: h as i64,
+            rows: &buf[..(h + 1) * w],
+        }
+    }
+
+    /// Classify the pixels of `r` (clipped to the crop).
+    #[inline(always)]
+    pub(crate) fn classify(&self, r: &PixRect) -> Class {
+        let c0 = r.c0.max(self.x0);
+        let c1 = r.c1.min(self.x0 + self.w - 1);
+        let r0 = r.r0.max(self.y0);
+        let r1 = r.r1.min(self.y0 + self.h - 1);
+        if c0 > c1 || r0 > r1 {
+            return Class::Bg;
+        }
+        let n = (c1 - c0 + 1) as usize;
+        let hgt = r1 - r0 + 1;
+        if hgt > 255 {
+            return Class::Mixed;
+        }
+        let top = ((r0 - self.y0) * self.w + (c0 - self.x0)) as usize;
+        let bot = top + (hgt * self.w) as usize;
+        let (a, b) = (&self.rows[top..top + n], &self.rows[bot..bot + n]);
+        if a == b {
+            return Class::Bg;
+        }
+        let hb = hgt as u8;
+        if r.inside && a.iter().zip(b).all(|(&x, &y)| y.wrapping_sub(x) == hb) {
+            return Class::Fg;
+        }
+        Class::Mixed
+    }
+
+    /// [`Table::classify`] of the view of a block (`Unknown` is `Mixed`).
+    #[inline(always)]
+    pub(crate) fn classify_view(&self, v: &View) -> Class {
+        match v {
+            View::Behind => Class::Bg,
+            View::Unknown => Class::Mixed,
+            View::Pixels(r) => self.classify(r),
+        }
+    }
+}
+
+/// Split `b` (nominal edge `s`) into its up to 8 children of nominal edge `s / 2`.
+#[inline(always)]
+fn children(b: &Block, s: usize, mut f: impl FnMut(Block)) {
+    let h = s / 2;
+    let halves = |(lo, hi): (usize, usize)| [(lo, hi.min(lo + h)), (lo + h, hi)];
+    for i in halves(b.i) {
+        if i.0 >= i.1 {
+            continue;
+        }
+        for j in halves(b.j) {
+            if j.0 >= j.1 {
+                continue;
+            }
+            for k in halves(b.k) {
+                if k.0 < k.1 {
+                    f(Block { i, j, k });
+                }
+            }
+        }
+    }
+}
+
+/// Call `f` for every top-level block of a grid of resolution `r` (or of the slab `i0..i1`).
+#[inline(always)]
+fn top_blocks(r: usize, i: (usize, usize), mut f: impl FnMut(Block)) {
+    for i0 in (i.0..i.1).step_by(TOP) {
+        for j0 in (0..r).step_by(TOP) {
+            for k0 in (0..r).step_by(TOP) {
+                f(Block {
+                    i: (i0, (i0 + TOP).min(i.1)),
+                    j: (j0, (j0 + TOP).min(r)),
+                    k: (k0, (k0 + TOP).min(r)),
+                });
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Multi-channel volume
+// ---------------------------------------------------------------------------------------------
+
+struct McvJob<'a> {
+    p: &'a Projector<'a>,
+    matte: &'a Matte<'a>,
+    r: usize,
+    /// Leaf blocks per axis, `ceil(R / LEAF)`.
+    nb: usize,
+    /// `j as f64` for every `j < R` (as in the plain kernel, so the conversion is not in the loop).
+    jf: &'a [f64],
+}
+
+/// The exact kernel for voxels `(i, j0..j1, k)`: the same operations, in the same order, as the
+/// plain kernel's row loop in [`crate::volumes`].
+#[inline(always)]
+fn mcv_row<const M: u8>(job: &McvJob, out: &mut [u8], idx: &mut [i32], i: usize, k: usize, j0: usize, j1: usize) {
+    let p = job.p;
+    let (a, cam, c) = (&p.a, p.cam, &p.c);
+    let r = job.r;
+    let (fx, fy, cx, cy, skew) = (cam.fx, cam.fy, cam.cx, cam.cy, cam.skew);
+    let (w, h) = (cam.width as f64, cam.height as f64);
+    let wi = cam.width as i32;
+    let (eyx, eyy, eyz) = (a.ey.x, a.ey.y, a.ey.z);
+    let row = a.origin + a.ex * i as f64 + a.ez * k as f64;
+    let (rx, ry, rz) = (row.x, row.y, row.z);
+    let n = j1 - j0;
+    for (slot, &jf) in idx[..n].iter_mut().zip(&job.jf[j0..j1]) {
+        let xc = rx + eyx * jf;
+        let yc = ry + eyy * jf;
+        let zc = rz + eyz * jf;
+        let inv = 1.0 / zc;
+        let (xd, yd) = distort::<M>(xc * inv, yc * inv, c);
+        let u = fx * xd + skew * yd + cx + 0.5;
+        let v = fy * yd + cy + 0.5;
+        let ok = zc > 0.0 && u >= 0.0 && u < w && v >= 0.0 && v < h;
+        // SAFETY: as in the plain kernel, the values converted are in [0, 2^31) when `ok`.
+        let col = unsafe { (if ok { u } else { 0.0 }).to_int_unchecked::<i32>() };
+        let lin = unsafe { (if ok { v } else { 0.0 }).to_int_unchecked::<i32>() };
+        *slot = if ok { lin * wi + col } else { OUTSIDE };
+    }
+    let (thr, data) = (job.matte.threshold, job.matte.data);
+    for (jj, &q) in idx[..n].iter().enumerate() {
+        out[(i * r + j0 + jj) * r + k] = if q >= 0 {
+            data.get(q as usize).is_some_and(|&x| x >= thr) as u8
+        } else {
+            0
+        };
+    }
+}
+
+fn fill_block(out: &mut [u8], r: usize, b: &Block, val: u8) {
+    for i in b.i.0..b.i.1 {
+        for j in b.j.0..b.j.1 {
+            let base = (i * r + j) * r;
+            out[base + b.k.0..base + b.k.1].fill(val);
+        }
+    }
+}
+
+/// Decide the top-level block `top` and its descendants; undecided leaf blocks are marked in
+/// `todo` (indexed `(ib * nb + kb) * nb + jb`) for the exact pass. Iterative (an explicit
+/// stack), so that it all compiles inside the caller's instruction-set context.
+#[inline(always)]
+fn mcv_blocks(job: &McvJob, t: &Table, out: &mut [u8], todo: &mut [bool], top: Block) {
+    let mut stack: [(Block, usize); 32] = [(top, TOP); 32];
+    let mut n = 1;
+    while n > 0 {
+        n -= 1;
+        let (b, s) = stack[n];
+        match t.classify_view(&job.p.bound(&b)) {
+            Class::Bg => {}
+            Class::Fg => fill_block(out, job.r, &b, 1),
+            Class::Mixed => {
+                if s <= LEAF {
+                    let nb = job.nb;
+                    todo[((b.i.0 / LEAF) * nb + b.k.0 / LEAF) * nb + b.j.0 / LEAF] = true;
+                } else {
+                    children(&b, s, |c| {
+                        stack[n] = (c, s / 2);
+                        n += 1;
+                    });
+                }
+            }
+        }
+    }
+}
+
+/// The exact pass over the marked leaf blocks, in runs along j so the rows are long.
+#[inline(always)]
+fn mcv_exact<const M: u8>(job: &McvJob, out: &mut [u8], todo: &[bool]) {
+    let (r, nb) = (job.r, job.nb);
+    let mut idx = vec![0i32; r];
+    for ib in 0..nb {
+        for kb in 0..nb {
+            let flags = &todo[(ib * nb + kb) * nb..][..nb];
+            let mut jb = 0;
+            while jb < nb {
+                if !flags[jb] {
+                    jb += 1;
+                    continue;
+                }
+                let start = jb;
+                while jb < nb && flags[jb] {
+                    jb += 1;
+                }
+                let (j0, j1) = (start * LEAF, (jb * LEAF).min(r));
+                for i in ib * LEAF..((ib + 1) * LEAF).min(r) {
+                    for k in kb * LEAF..((kb + 1) * LEAF).min(r) {
+                        mcv_row::<M>(job, out, &mut idx, i, k, j0, j1);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Reusable scratch memory of one worker thread.
+#[derive(Default)]
+struct Scratch {
+    table: Vec<u8>,
+    todo: Vec<bool>,
+    jf: Vec<f64>,
+}
+
+thread_local! {
+    /// Per worker thread, reused across calls (a fresh multi-megabyte table per channel would
+    /// cost page faults comparable to the work).
+    static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
+}
+
+#[inline(always)]
+fn mcv_channel_impl<const M: u8>(out: &mut [u8], matte: &Matte, p: &Projector, grid: &Grid, sc: &mut Scratch) {
+    let r = grid.resolution;
+    let Some(crop) = crop(p, grid) else {
+        return;
+    };
+    let nb = r.div_ceil(LEAF);
+    if sc.jf.len() < r {
+        sc.jf = (0..r).map(|j| j as f64).collect();
+    }
+    sc.todo.clear();
+    sc.todo.resize(nb * nb * nb, false);
+    let job = McvJob {
+        p,
+        matte,
+        r,
+        nb,
+        jf: &sc.jf,
+    };
+    let thr = matte.threshold;
+    let t = Table::build(&mut sc.table, crop, matte.data, matte.width, |x: u8| x >= thr);
+    let todo = &mut sc.todo;
+    // Plain loops rather than a closure, so this all compiles in the caller's ISA context.
+    for i0 in (0..r).step_by(TOP) {
+        for j0 in (0..r).step_by(TOP) {
+            for k0 in (0..r).step_by(TOP) {
+                let b = Block {
+                    i: (i0, (i0 + TOP).min(r)),
+                    j: (j0, (j0 + TOP).min(r)),
+                    k: (k0, (k0 + TOP).min(r)),
+                };
+                mcv_blocks(&job, &t, out, todo, b);
+            }
+        }
+    }
+    mcv_exact::<M>(&job, out, todo);
+}
+
+macro_rules! mcv_for_features {
+    ($name:ident, $features:literal) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        fn $name<const M: u8>(out: &mut [u8], matte: &Matte, p: &Projector, grid: &Grid, sc: &mut Scratch) {
+            mcv_channel_impl::<M>(out, matte, p, grid, sc)
+        }
+    };
+}
+
+mcv_for_features!(mcv_channel_avx512, "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma");
+mcv_for_features!(mcv_channel_avx2, "avx2,fma");
+
+fn mcv_channel_dispatch<const M: u8>(out: &mut [u8], matte: &Matte, p: &Projector, grid: &Grid) {
+    use crate::volumes::Isa;
+    SCRATCH.with_borrow_mut(|sc| match crate::volumes::isa() {
+        // SAFETY: `isa()` detected the features these functions were compiled for.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { mcv_channel_avx512::<M>(out, matte, p, grid, sc) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { mcv_channel_avx2::<M>(out, matte, p, grid, sc) },
+        Isa::Baseline => mcv_channel_impl::<M>(out, matte, p, grid, sc),
+    })
+}
+
+/// One camera's channel (`R^3` values, zero on entry) of the multi-channel volume, culled;
+/// bit-identical to the plain kernel. The matte must have been checked against the camera.
+pub(crate) fn mcv_channel(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid) {
+    let p = Projector::new(cam, grid);
+    match p.model {
+        MODEL_OPENCV => mcv_channel_dispatch::<MODEL_OPENCV>(out, matte, &p, grid),
+        MODEL_H36M => mcv_channel_dispatch::<MODEL_H36M>(out, matte, &p, grid),
+        crate::volumes::MODEL_RADIAL => mcv_channel_dispatch::<{ crate::volumes::MODEL_RADIAL }>(out, matte, &p, grid),
+        _ => mcv_channel_dispatch::<MODEL_NONE>(out, matte, &p, grid),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Probabilistic visual hull
+// ---------------------------------------------------------------------------------------------
+
+/// Per camera: the tables of "value is not +0.0" and "value is 1.0" over its crop (`None` for a
+/// camera that sees no voxel: every voxel is 0).
+struct PvhCam<'a> {
+    p: Projector<'a>,
+    matte: &'a ProbMatte<'a>,
+    tables: Option<(Table<'a>, Table<'a>)>,
+}
+
+/// Whether the culled hull is exact for these mattes: every value any voxel can read is in
+/// `[+0.0, 1.0]` (no NaN, no sign bit), so a factor of +0.0 makes the product +0.0 whatever the
+/// other factors, and 1.0 leaves it unchanged.
+fn pvh_values_ok(m: &ProbMatte, crop: (usize, usize, usize, usize)) -> bool {
+    let (x0, y0, w, h) = crop;
+    (0..h).all(|y| {
+        m.data[(y0 + y) * m.width + x0..][..w]
+            .iter()
+            .all(|&v| !v.is_sign_negative() && v <= 1.0)
+    })
+}
+
+fn pvh_leaf(cams: &[PvhCam], active: u64, out: &mut [f32], b: &Block, i_base: usize, r: usize) {
+    for i in b.i.0..b.i.1 {
+        for j in b.j.0..b.j.1 {
+            for k in b.k.0..b.k.1 {
+                let o = &mut out[((i - i_base) * r + j) * r + k];
+                for (ci, pc) in cams.iter().enumerate() {
+                    if active & (1 << ci) == 0 {
+                        continue;
+                    }
+                    if *o == 0.0 {
+                        break;
+                    }
+                    let (a, cam) = (&pc.p.a, pc.p.cam);
+                    // `row = origin + ex * i + ey * j`, then `+ ez * k`, as in the plain kernel.
+                    let row = a.origin + a.ex * i as f64 + a.ey * j as f64;
+                    let q = row + a.ez * k as f64;
+                    let val = match cam.cam_to_pixel(q.x, q.y, q.z).and_then(|(u, v)| cam.pixel_index(u, v)) {
+                        Some(idx) => pc.matte.data[idx],
+                        None => 0.0,
+                    };
+                    *o *= val;
+                }
+            }
+        }
+    }
+}
+
+fn fill_block_f32(out: &mut [f32], r: usize, b: &Block, i_base: usize, val: f32) {
+    for i in b.i.0..b.i.1 {
+        for j in b.j.0..b.j.1 {
+            let base = ((i - i_base) * r + j) * r;
+            out[base + b.k.0..base + b.k.1].fill(val);
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn pvh_recurse(cams: &[PvhCam], active: u64, out: &mut [f32], b: &Block, s: usize, i_base: usize, r: usize) {
+    let mut still = 0u64;
+    for (ci, pc) in cams.iter().enumerate() {
+        if active & (1 << ci) == 0 {
+            continue;
+        }
+        let Some((nz, one)) = &pc.tables else {
+            fill_block_f32(out, r, b, i_base, 0.0);
+            return;
+        };
+        let view = pc.p.bound(b);
+        if nz.classify_view(&view) == Class::Bg {
+            fill_block_f32(out, r, b, i_base, 0.0);
+            return;
+        }
+        if one.classify_view(&view) != Class::Fg {
+            still |= 1 << ci;
+        }
+    }
+    if still == 0 {
+        // Every remaining factor is exactly 1.0: the block keeps its initial 1.0.
+        return;
+    }
+    if s <= LEAF {
+        pvh_leaf(cams, still, out, b, i_base, r);
+    } else {
+        children(b, s, |c| pvh_recurse(cams, still, out, &c, s / 2, i_base, r));
+    }
+}
+
+/// The probabilistic visual hull, culled (bit-identical to the plain kernel); `None` when the
+/// mattes hold values outside `[+0.0, 1.0]` where culling is not exact (the caller then runs
+/// the plain kernel). At most 64 cameras. Mattes must have been checked against the cameras.
+pub(crate) fn pvh_culled(mattes: &[ProbMatte], cameras: &[Camera], grid: &Grid) -> Option<Vec<f32>> {
+    use rayon::prelude::*;
+    if cameras.len() > 64 {
+        return None;
+    }
+    let r = grid.resolution;
+    let projectors: Vec<Projector> = cameras.iter().map(|c| Projector::new(c, grid)).collect();
+    let crops: Vec<_> = projectors.iter().map(|p| crop(p, grid)).collect();
+    if !mattes
+        .par_iter()
+        .zip(&crops)
+        .all(|(m, c)| c.is_none_or(|c| pvh_values_ok(m, c)))
+    {
+        return None;
+    }
+    let mut bufs: Vec<(Vec<u8>, Vec<u8>)> = vec![(Vec::new(), Vec::new()); cameras.len()];
+    let tables: Vec<Option<(Table, Table)>> = bufs
+        .par_iter_mut()
+        .zip(mattes.par_iter().zip(&crops))
+        .map(|((b0, b1), (m, c))| {
+            c.map(|c| {
+                (
+                    Table::build(b0, c, m.data, m.width, |v: f32| v != 0.0),
+                    Table::build(b1, c, m.data, m.width, |v: f32| v == 1.0),
+                )
+            })
+        })
+        .collect();
+    let cams: Vec<PvhCam> = projectors
+        .into_iter()
+        .zip(mattes)
+        .zip(tables)
+        .map(|((p, matte), tables)| PvhCam { p, matte, tables })
+        .collect();
+    let all = if cams.len() == 64 {
+        u64::MAX
+    } else {
+        (1u64 << cams.len()) - 1
+    };
+    let mut out = vec![1.0f32; r * r * r];
+    out.par_chunks_mut(TOP * r * r).enumerate().for_each(|(n, slab)| {
+        let i0 = n * TOP;
+        top_blocks(r, (i0, (i0 + TOP).min(r)), |b| {
+            pvh_recurse(&cams, all, slab, &b, TOP, i0, r)
+        });
+    });
+    Some(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::volumes::{multi_channel_volume_batch_with, probabilistic_visual_hull_with, Method};
+
+    /// A small deterministic generator (tests need no dependency).
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> u64 {
+            self.0 = self
+                .0
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            self.0 >> 11
+        }
+        fn unif(&mut self, lo: f64, hi: f64) -> f64 {
+            lo + (hi - lo) * (self.next() as f64 / (1u64 << 53) as f64)
+        }
+    }
+
+    /// A camera at distance `d` looking at `target`, with random intrinsics and distortion.
+    fn random_camera(rng: &mut Rng, model: u8, strong: bool) -> Camera {
+        let (w, h) = (rng.unif(40.0, 300.0).round(), rng.unif(30.0, 200.0).round());
+        let ang = rng.unif(0.0, std::f64::consts::TAU);
+        let d = rng.unif(1500.0, 5000.0);
+        let pos = [d * ang.cos(), d * ang.sin(), rng.unif(200.0, 3000.0)];
+        let target = [
+            rng.unif(-300.0, 300.0),
+            rng.unif(-300.0, 300.0),
+            rng.unif(500.0, 1500.0),
+        ];
+        let mut f = [target[0] - pos[0], target[1] - pos[1], target[2] - pos[2]];
+        let n = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
+        f.iter_mut().for_each(|v| *v /= n);
+        let mut rt = [f[1], -f[0], 0.0];
+        let n = (rt[0] * rt[0] + rt[1] * rt[1]).sqrt();
+        rt.iter_mut().for_each(|v| *v /= n);
+        let dn = [
+            f[1] * rt[2] - f[2] * rt[1],
+            f[2] * rt[0] - f[0] * rt[2],
+            f[0] * rt[1] - f[1] * rt[0],
+        ];
+        let rows = [rt, dn, f];
+        let t: Vec<f64> = rows
+            .iter()
+            .map(|row| -(row[0] * pos[0] + row[1] * pos[1] + row[2] * pos[2]))
+            .collect();
+        let fl = rng.unif(0.5, 1.5) * w;
+        let mut p = vec![fl, fl * rng.unif(0.9, 1.1), w / 2.0, h / 2.0, rng.unif(-2.0, 2.0)];
+        for row in rows {
+            p.extend_from_slice(&row);
+        }
+        p.extend_from_slice(&t);
+        let s = if strong { 10.0 } else { 1.0 };
+        p.push(model as f64);
+        for sd in [0.1, 0.02, 0.002, 0.002, 0.002] {
+            p.push(if model == 0 { 0.0 } else { rng.unif(-sd, sd) * s });
+        }
+        p.extend_from_slice(&[w, h]);
+        Camera::from_packed("cam", &p).unwrap()
+    }
+
+    fn random_grid(rng: &mut Rng, r: usize) -> Grid {
+        let size = rng.unif(10.0, 120.0);
+        Grid::from_packed(
+            "g",
+            &[
+                rng.unif(-500.0, 500.0),
+                rng.unif(-500.0, 500.0),
+                rng.unif(0.0, 2000.0),
+                rng.unif(-3.0, 3.0),
+                size,
+                r as f64,
+            ],
+        )
+        .unwrap()
+    }
+
+    /// The pixel index the plain kernel's arithmetic gives voxel (i, j, k), or None.
+    fn kernel_pixel(cam: &Camera, grid: &Grid, i: usize, j: usize, k: usize) -> Option<(i64, i64)> {
+        let a = grid.camera_affine(&cam.r, &cam.t);
+        let row = a.origin + a.ex * i as f64 + a.ez * k as f64;
+        let (xc, yc, zc) = (
+            row.x + a.ey.x * j as f64,
+            row.y + a.ey.y * j as f64,
+            row.z + a.ey.z * j as f64,
+        );
+        let (u, v) = cam.cam_to_pixel(xc, yc, zc)?;
+        Some(((u + 0.5).floor() as i64, (v + 0.5).floor() as i64))
+    }
+
+    #[test]
+    fn bound_contains_every_voxel_pixel() {
+        let mut rng = Rng(7);
+        let mut checked = 0usize;
+        for trial in 0..300 {
+            let model = (trial % 3) as u8;
+            let cam = random_camera(&mut rng, model, trial % 2 == 0);
+            let r = 12;
+            let g = random_grid(&mut rng, r);
+            let p = Projector::new(&cam, &g);
+            for _ in 0..10 {
+                let lo = |rng: &mut Rng| (rng.next() % r as u64) as usize;
+                let (i0, j0, k0) = (lo(&mut rng), lo(&mut rng), lo(&mut rng));
+                let sz = 1 + (rng.next() % 6) as usize;
+                let b = Block {
+                    i: (i0, (i0 + sz).min(r)),
+                    j: (j0, (j0 + sz).min(r)),
+                    k: (k0, (k0 + sz).min(r)),
+                };
+                let view = p.bound(&b);
+                for i in b.i.0..b.i.1 {
+                    for j in b.j.0..b.j.1 {
+                        for k in b.k.0..b.k.1 {
+                            let px = kernel_pixel(&cam, &g, i, j, k);
+                            match view {
+                                View::Behind => assert!(px.is_none()),
+                                View::Unknown => {}
+                                View::Pixels(pr) => {
+                                    let (c, rr) = px.expect("a bounded block is in front of the camera");
+                                    let inside = c >= 0 && rr >= 0 && c < cam.width as i64 && rr < cam.height as i64;
+                                    if inside {
+                                        assert!(pr.c0 <= c && c <= pr.c1 && pr.r0 <= rr && rr <= pr.r1);
+                                        checked += 1;
+                                    } else {
+                                        assert!(!pr.inside);
+                                        // Off-image pixels only need to lie outside the image or in the
+                                        // rectangle; the clamped rectangle still brackets them.
+                                        assert!(c.clamp(-1, cam.width as i64) >= pr.c0);
+                                        assert!(c.clamp(-1, cam.width as i64) <= pr.c1);
+                                        assert!(rr.clamp(-1, cam.height as i64) >= pr.r0);
+                                        assert!(rr.clamp(-1, cam.height as i64) <= pr.r1);
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        assert!(checked > 10_000, "too few voxels landed in the images: {checked}");
+    }
+
+    #[test]
+    fn bound_is_tight_for_a_single_voxel() {
+        // One voxel: its rectangle is that voxel's pixel, up to the margin.
+        let mut rng = Rng(3);
+        for _ in 0..50 {
+            let cam = random_camera(&mut rng, 1, false);
+            let g = random_grid(&mut rng, 8);
+            let p = Projector::new(&cam, &g);
+            let b = Block {
+                i: (3, 4),
+                j: (4, 5),
+                k: (2, 3),
+            };
+            if let (View::Pixels(pr), Some((c, r))) = (p.bound(&b), kernel_pixel(&cam, &g, 3, 4, 2)) {
+                if pr.inside {
+                    assert!(pr.c1 - pr.c0 <= 1 && pr.r1 - pr.r0 <= 1, "{pr:?} for pixel {c}, {r}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn table_classifies_rectangles() {
+        let (w, h) = (20usize, 300usize);
+        let mut data = vec![0u8; w * h];
+        for y in 5..10 {
+            for x in 3..8 {
+                data[y * w + x] = 200;
+            }
+        }
+        let mut buf = Vec::new();
+        let t = Table::build(&mut buf, (0, 0, w, h), &data, w, |v: u8| v >= 128);
+        let rect = |c0, c1, r0, r1| PixRect {
+            c0,
+            c1,
+            r0,
+            r1,
+            inside: true,
+        };
+        assert_eq!(t.classify(&rect(3, 7, 5, 9)), Class::Fg);
+        assert_eq!(t.classify(&rect(2, 7, 5, 9)), Class::Mixed);
+        assert_eq!(t.classify(&rect(8, 19, 0, 200)), Class::Bg);
+        assert_eq!(t.classify(&rect(0, 19, 10, 299)), Class::Mixed, "taller than 255 rows");
+        assert_eq!(t.classify(&rect(0, 19, 10, 264)), Class::Bg);
+        let mut off = rect(3, 7, 5, 9);
+        off.inside = false;
+        assert_eq!(t.classify(&off), Class::Mixed, "foreground counts only fully inside");
+        assert_eq!(t.classify(&rect(-1, -1, 0, 5)), Class::Bg);
+    }
+
+    fn random_matte(rng: &mut Rng, w: usize, h: usize, kind: u64) -> Vec<u8> {
+        let (cx, cy) = (rng.unif(0.0, w as f64), rng.unif(0.0, h as f64));
+        let rad = rng.unif(3.0, w as f64 / 2.0);
+        (0..w * h)
+            .map(|n| {
+                let (x, y) = ((n % w) as f64, (n / w) as f64);
+                let v = match kind {
+                    0 => 0,
+                    1 => 255,
+                    2 => (rng.next() % 2) as u8 * 255,
+                    3 => ((x - cx).hypot(y - cy) < rad) as u8 * 255,
+                    _ => ((n % w) % 7 == 0) as u8 * 255,
+                };
+                v.saturating_sub((rng.next() % 3) as u8)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn culled_equals_plain_on_random_scenes() {
+        let mut rng = Rng(11);
+        for trial in 0..120u64 {
+            let k = 3;
+            let cams: Vec<Camera> = (0..k)
+                .map(|c| random_camera(&mut rng, ((trial + c) % 3) as u8, trial % 3 == 0))
+                .collect();
+            let r = [7usize, 16, 21][(trial % 3) as usize];
+            let grids = vec![random_grid(&mut rng, r)];
+            let data: Vec<Vec<u8>> = cams
+                .iter()
+                .map(|c| random_matte(&mut rng, c.width, c.height, trial % 5))
+                .collect();
+            let mattes: Vec<Matte> = data
+                .iter()
+                .zip(&cams)
+                .map(|(d, c)| Matte {
+                    data: d,
+                    height: c.height,
+                    width: c.width,
+                    threshold: 128,
+                })
+                .collect();
+            let plain = multi_channel_volume_batch_with(&mattes, &cams, &grids, Method::Plain).unwrap();
+            let culled = multi_channel_volume_batch_with(&mattes, &cams, &grids, Method::Culled).unwrap();
+            assert_eq!(plain, culled, "trial {trial}");
+            let probs: Vec<Vec<f32>> = data
+                .iter()
+                .map(|d| {
+                    d.iter()
+                        .map(|&v| if v >= 250 { 1.0 } else { v as f32 / 255.0 })
+                        .collect()
+                })
+                .collect();
+            let pm: Vec<ProbMatte> = probs
+                .iter()
+                .zip(&cams)
+                .map(|(d, c)| ProbMatte {
+                    data: d,
+                    height: c.height,
+                    width: c.width,
+                })
+                .collect();
+            let plain = probabilistic_visual_hull_with(&pm, &cams, &grids[0], Method::Plain).unwrap();
+            let culled = probabilistic_visual_hull_with(&pm, &cams, &grids[0], Method::Culled).unwrap();
+            assert!(
+                plain.iter().zip(&culled).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "pvh trial {trial}"
+            );
+        }
+    }
+}
