@@ -10,11 +10,13 @@
 //! kernel whenever the rectangle is conservative.
 //!
 //! # Why the rectangle is conservative
-//! A block's voxel centres lie in the parallelepiped spanned by its 8 corner centres (the voxel
-//! index -> camera coordinate map is affine). If every corner is in front of the camera
-//! (`z > 0`), the perspective division maps that convex set onto the convex hull of the corners'
-//! images, so the bounding box of the 8 divided corners bounds every centre's normalised
-//! coordinates `(x, y)`. The distortion polynomial is then bounded over that box by interval
+//! A block's voxel centres lie in a box of voxel indices, on which the camera coordinates
+//! `(x, y, z)` are affine. Over the box, `z` lies in `[z0 - dz, z0 + dz]` (centre value plus the
+//! sum of `|coefficient| x half extent`); if that range is in front of the camera, then for any
+//! `c`, `x / z = c + (x - c z) / z`, where `x - c z` is again affine with a range found the same
+//! way, and a range divided by a positive range is bounded by its endpoint quotients. With `c`
+//! the ratio at the box centre the numerator is small and the enclosure of every centre's
+//! normalised coordinate `x / z` (likewise `y / z`) is tight. The distortion polynomial is then bounded over that box by interval
 //! arithmetic (an enclosure of the real-valued polynomial whatever its monotonicity, so strong
 //! and folding distortion are covered), and the intrinsics map the intervals to pixel
 //! coordinates `u + 0.5`, `v + 0.5` whose floors bound the pixel index.
@@ -38,8 +40,30 @@ use crate::volumes::{distort, kernel_model, Coeffs, Matte, ProbMatte, MODEL_H36M
 const TOP: usize = 16;
 /// Edge of the blocks computed voxel by voxel when still undecided.
 const LEAF: usize = 4;
+/// Voxels per vector of the exact pass (8 float64 lanes of AVX-512).
+const LANES: usize = 8;
 /// Relative widening of every bound (see the module documentation).
 const MARGIN: f64 = 1e-9;
+
+/// Minimum and maximum without NaN handling (cheaper than `f64::min`, and vectorisable). The
+/// bound never meets a NaN: see [`Projector::bound`].
+#[inline(always)]
+fn fmin(a: f64, b: f64) -> f64 {
+    if a < b {
+        a
+    } else {
+        b
+    }
+}
+
+#[inline(always)]
+fn fmax(a: f64, b: f64) -> f64 {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
 
 /// A closed interval `[lo, hi]` of reals.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -60,7 +84,7 @@ impl Iv {
     }
     fn mul(self, o: Iv) -> Iv {
         let (a, b, c, d) = (self.lo * o.lo, self.lo * o.hi, self.hi * o.lo, self.hi * o.hi);
-        Iv::new(a.min(b).min(c).min(d), a.max(b).max(c).max(d))
+        Iv::new(fmin(fmin(a, b), fmin(c, d)), fmax(fmax(a, b), fmax(c, d)))
     }
     fn scale(self, s: f64) -> Iv {
         if s >= 0.0 {
@@ -71,17 +95,18 @@ impl Iv {
     }
     fn sq(self) -> Iv {
         let (a, b) = (self.lo * self.lo, self.hi * self.hi);
-        if self.lo <= 0.0 && self.hi >= 0.0 {
-            Iv::new(0.0, a.max(b))
+        let lo = if self.lo <= 0.0 && self.hi >= 0.0 {
+            0.0
         } else {
-            Iv::new(a.min(b), a.max(b))
-        }
+            fmin(a, b)
+        };
+        Iv::new(lo, fmax(a, b))
     }
     fn widen(self, e: f64) -> Iv {
         Iv::new(self.lo - e, self.hi + e)
     }
     fn mag(self) -> f64 {
-        self.lo.abs().max(self.hi.abs())
+        fmax(self.lo.abs(), self.hi.abs())
     }
     fn is_finite(self) -> bool {
         self.lo.is_finite() && self.hi.is_finite()
@@ -128,6 +153,8 @@ pub(crate) struct Projector<'a> {
     /// Per camera axis: `|origin| + (R - 1)(|ex| + |ey| + |ez|)`, the magnitude of any voxel's
     /// camera coordinate evaluation.
     mag: [f64; 3],
+    /// The magnitudes are finite and far from overflow, so no corner coordinate overflows.
+    finite: bool,
 }
 
 impl<'a> Projector<'a> {
@@ -136,48 +163,134 @@ impl<'a> Projector<'a> {
         let (model, c) = kernel_model(cam);
         let n = grid.resolution.saturating_sub(1) as f64;
         let mag = [0, 1, 2].map(|d| a.origin[d].abs() + n * (a.ex[d].abs() + a.ey[d].abs() + a.ez[d].abs()));
-        Projector { cam, a, model, c, mag }
+        let finite = mag.iter().all(|&m| m < 1e300);
+        Projector {
+            cam,
+            a,
+            model,
+            c,
+            mag,
+            finite,
+        }
     }
 
-    /// Conservative view of the block `b` (non-empty).
+    /// Conservative view of the block `b` (non-empty), by the centred quotient (tight for
+    /// blocks small against their distance; see the module documentation).
+    ///
+    /// No NaN can arise, so the NaN-blind [`fmin`] / [`fmax`] are exact here: the camera
+    /// coordinates are bounded by `mag` (finite), `z > 1e-300` keeps the quotients finite or
+    /// infinite but never NaN, and every later interval endpoint is bounded in magnitude by the
+    /// absolute-value evaluation (`xm`, `mx`, ...) that is checked to be finite before the
+    /// endpoints are used; a product `inf * 0` could only occur where that evaluation overflowed.
     #[inline(always)]
     pub(crate) fn bound(&self, b: &Block) -> View {
-        let a = &self.a;
-        let (is, js, ks) = (
-            [b.i.0 as f64, (b.i.1 - 1) as f64],
-            [b.j.0 as f64, (b.j.1 - 1) as f64],
-            [b.k.0 as f64, (b.k.1 - 1) as f64],
-        );
-        // The 8 corners as 8 lanes (one vector each with AVX-512).
-        let (mut px, mut py, mut pz) = ([0.0f64; 8], [0.0f64; 8], [0.0f64; 8]);
-        for n in 0..8 {
-            let (fi, fj, fk) = (is[n & 1], js[(n >> 1) & 1], ks[n >> 2]);
-            px[n] = a.origin.x + a.ex.x * fi + a.ey.x * fj + a.ez.x * fk;
-            py[n] = a.origin.y + a.ex.y * fi + a.ey.y * fj + a.ez.y * fk;
-            pz[n] = a.origin.z + a.ex.z * fi + a.ey.z * fj + a.ez.z * fk;
+        if !self.finite {
+            return View::Unknown;
         }
-        let zmin = pz.iter().fold(f64::INFINITY, |m, &z| m.min(z));
-        let zmax = pz.iter().fold(f64::NEG_INFINITY, |m, &z| m.max(z));
-        let ez = MARGIN * self.mag[2];
+        let a = &self.a;
+        // Centre and half extents of the box of voxel centres, in index units.
+        let mid = |(lo, hi): (usize, usize)| (0.5 * (lo + hi - 1) as i64 as f64, 0.5 * (hi - 1 - lo) as i64 as f64);
+        let ((ci, hi), (cj, hj), (ck, hk)) = (mid(b.i), mid(b.j), mid(b.k));
+        let at = |d: usize| a.origin[d] + a.ex[d] * ci + a.ey[d] * cj + a.ez[d] * ck;
+        let (xc, yc, zc) = (at(0), at(1), at(2));
+        let spread = |ex: f64, ey: f64, ez: f64| ex.abs() * hi + ey.abs() * hj + ez.abs() * hk;
+        let dz = spread(a.ex.z, a.ey.z, a.ez.z);
+        let (zmin, zmax) = (zc - dz, zc + dz);
+        let ez = fmax(MARGIN * self.mag[2], 1e-300);
         if zmax < -ez {
             return View::Behind;
         }
-        if zmin <= ez || zmin.is_nan() {
+        if zmin <= ez {
             return View::Unknown;
         }
-        let (mut xn, mut yn) = ([0.0f64; 8], [0.0f64; 8]);
-        for n in 0..8 {
-            let inv = 1.0 / pz[n];
-            xn[n] = px[n] * inv;
-            yn[n] = py[n] * inv;
+        // x / z = cx + (x - cx z) / z for the centre's ratio cx: the numerator is an affine
+        // function of the indices that is small over the box, so dividing its range by the
+        // range of z is tight, and the identity holds for any cx (its rounding is immaterial).
+        let inv = 1.0 / zc;
+        let (cx, cy) = (xc * inv, yc * inv);
+        let ratio = |c: f64, q0: f64, (qx, qy, qz): (f64, f64, f64)| {
+            let dq = spread(qx, qy, qz);
+            let (qlo, qhi) = (q0 - dq, q0 + dq);
+            let lo = if qlo >= 0.0 { qlo / zmax } else { qlo / zmin };
+            let hi = if qhi >= 0.0 { qhi / zmin } else { qhi / zmax };
+            Iv::new(c + lo, c + hi)
+        };
+        let x = ratio(
+            cx,
+            xc - cx * zc,
+            (a.ex.x - cx * a.ex.z, a.ey.x - cx * a.ey.z, a.ez.x - cx * a.ez.z),
+        );
+        let y = ratio(
+            cy,
+            yc - cy * zc,
+            (a.ex.y - cy * a.ex.z, a.ey.y - cy * a.ey.z, a.ez.y - cy * a.ez.z),
+        );
+        self.to_pixels(x, y, zmin)
+    }
+
+    /// Conservative view of the block `b` (non-empty) from its 8 corner centres: their
+    /// quotients' bounding box (the perspective image of the block is the convex hull of the
+    /// corners' images). Tighter than [`Projector::bound`] for blocks large against their
+    /// distance (the whole grid); 8 divisions instead of 1.
+    pub(crate) fn bound_corners(&self, b: &Block) -> View {
+        if !self.finite {
+            return View::Unknown;
         }
-        let lo = |v: &[f64; 8]| v.iter().fold(f64::INFINITY, |m, &z| m.min(z));
-        let hi = |v: &[f64; 8]| v.iter().fold(f64::NEG_INFINITY, |m, &z| m.max(z));
-        let (x, y) = (Iv::new(lo(&xn), hi(&xn)), Iv::new(lo(&yn), hi(&yn)));
+        let a = &self.a;
+        let fi = [b.i.0 as i64 as f64, (b.i.1 - 1) as i64 as f64];
+        let fj = [b.j.0 as i64 as f64, (b.j.1 - 1) as i64 as f64];
+        let fk = [b.k.0 as i64 as f64, (b.k.1 - 1) as i64 as f64];
+        let mut p = [[0.0f64; 3]; 8];
+        for (n, q) in p.iter_mut().enumerate() {
+            for (d, v) in q.iter_mut().enumerate() {
+                *v = a.origin[d] + a.ex[d] * fi[n & 1] + a.ey[d] * fj[(n >> 1) & 1] + a.ez[d] * fk[n >> 2];
+            }
+        }
+        let zmin = p.iter().fold(f64::INFINITY, |m, q| fmin(m, q[2]));
+        let zmax = p.iter().fold(f64::NEG_INFINITY, |m, q| fmax(m, q[2]));
+        let ez = fmax(MARGIN * self.mag[2], 1e-300);
+        if zmax < -ez {
+            return View::Behind;
+        }
+        if zmin <= ez {
+            return View::Unknown;
+        }
+        let mut x = Iv::new(f64::INFINITY, f64::NEG_INFINITY);
+        let mut y = x;
+        for q in &p {
+            let inv = 1.0 / q[2];
+            let (xn, yn) = (q[0] * inv, q[1] * inv);
+            x = Iv::new(fmin(x.lo, xn), fmax(x.hi, xn));
+            y = Iv::new(fmin(y.lo, yn), fmax(y.hi, yn));
+        }
+        self.to_pixels(x, y, zmin)
+    }
+
+    /// The bound suited to a block of nominal edge `s`: corners for the top-level blocks,
+    /// the centred quotient below.
+    #[inline(always)]
+    pub(crate) fn view(&self, b: &Block, s: usize) -> View {
+        if s >= TOP {
+            self.bound_corners(b)
+        } else {
+            self.bound(b)
+        }
+    }
+
+    /// The pixel rectangle of normalised coordinates `x` x `y` (exact enclosures of the block's
+    /// voxel centres), `zmin` the least depth: widened for the kernel's rounding, distorted,
+    /// mapped through the intrinsics.
+    #[inline(always)]
+    fn to_pixels(&self, x: Iv, y: Iv, zmin: f64) -> View {
         let (xm, ym) = (x.mag(), y.mag());
         let en = MARGIN * ((self.mag[0] + self.mag[1] + (xm + ym) * self.mag[2]) / zmin + xm + ym);
+        if !en.is_finite() {
+            return View::Unknown;
+        }
         let (x, y) = (x.widen(en), y.widen(en));
-        let (xd, yd) = self.distort_interval(x, y);
+        let Some((xd, yd)) = self.distort_interval(x, y) else {
+            return View::Unknown;
+        };
         let cam = self.cam;
         let u = xd.scale(cam.fx).add(yd.scale(cam.skew)).add(Iv::c(cam.cx + 0.5));
         let v = yd.scale(cam.fy).add(Iv::c(cam.cy + 0.5));
@@ -187,7 +300,7 @@ impl<'a> Projector<'a> {
             return View::Unknown;
         }
         let (w, h) = (cam.width as f64, cam.height as f64);
-        let clamp = |t: f64, n: f64| t.floor().clamp(-1.0, n) as i64;
+        let clamp = |t: f64, n: f64| fmin(fmax(t.floor(), -1.0), n) as i64;
         let c0 = clamp(u.lo, w);
         let c1 = clamp(u.hi, w);
         let r0 = clamp(v.lo, h);
@@ -197,14 +310,17 @@ impl<'a> Projector<'a> {
     }
 
     /// Enclosures of the distorted coordinates over the box `x` x `y`, widened by the rounding
-    /// margin of the kernel's evaluation.
+    /// margin of the kernel's evaluation; `None` if the absolute-value evaluation overflows.
     #[inline(always)]
-    fn distort_interval(&self, x: Iv, y: Iv) -> (Iv, Iv) {
+    fn distort_interval(&self, x: Iv, y: Iv) -> Option<(Iv, Iv)> {
         let c = &self.c;
-        if self.model == MODEL_NONE {
-            return (x, y);
-        }
         let (xa, ya) = (x.mag(), y.mag());
+        if !(xa.is_finite() && ya.is_finite()) {
+            return None;
+        }
+        if self.model == MODEL_NONE {
+            return Some((x, y));
+        }
         let r2 = x.sq().add(y.sq());
         let r2a = xa * xa + ya * ya;
         let radial = Iv::c(1.0).add(r2.mul(Iv::c(c.k1).add(r2.mul(Iv::c(c.k2).add(r2.scale(c.k3))))));
@@ -232,7 +348,10 @@ impl<'a> Projector<'a> {
                 ya * rada + c.p1.abs() * (r2a + 2.0 * ya * ya) + 2.0 * c.p2.abs() * xa * ya,
             )
         };
-        (xd.widen(MARGIN * mx), yd.widen(MARGIN * my))
+        if !(mx.is_finite() && my.is_finite()) {
+            return None;
+        }
+        Some((xd.widen(MARGIN * mx), yd.widen(MARGIN * my)))
     }
 }
 
@@ -264,7 +383,7 @@ pub(crate) struct Table<'b> {
 pub(crate) fn crop(p: &Projector, grid: &Grid) -> Option<(usize, usize, usize, usize)> {
     let r = grid.resolution;
     let (w, h) = (p.cam.width as i64, p.cam.height as i64);
-    match p.bound(&Block {
+    match p.bound_corners(&Block {
         i: (0, r),
         j: (0, r),
         k: (0, r),
@@ -399,14 +518,15 @@ struct McvJob<'a> {
     r: usize,
     /// Leaf blocks per axis, `ceil(R / LEAF)`.
     nb: usize,
-    /// `j as f64` for every `j < R` (as in the plain kernel, so the conversion is not in the loop).
+    /// `j as f64` for every `j < R + LANES` (as in the plain kernel, so the conversion is not in
+    /// the loop).
     jf: &'a [f64],
 }
 
 /// The exact kernel for voxels `(i, j0..j1, k)`: the same operations, in the same order, as the
 /// plain kernel's row loop in [`crate::volumes`].
 #[inline(always)]
-fn mcv_row<const M: u8>(job: &McvJob, out: &mut [u8], idx: &mut [i32], i: usize, k: usize, j0: usize, j1: usize) {
+fn mcv_row<const M: u8>(job: &McvJob, out: &mut [u8], i: usize, k: usize, j0: usize, j1: usize) {
     let p = job.p;
     let (a, cam, c) = (&p.a, p.cam, &p.c);
     let r = job.r;
@@ -416,28 +536,33 @@ fn mcv_row<const M: u8>(job: &McvJob, out: &mut [u8], idx: &mut [i32], i: usize,
     let (eyx, eyy, eyz) = (a.ey.x, a.ey.y, a.ey.z);
     let row = a.origin + a.ex * i as f64 + a.ez * k as f64;
     let (rx, ry, rz) = (row.x, row.y, row.z);
-    let n = j1 - j0;
-    for (slot, &jf) in idx[..n].iter_mut().zip(&job.jf[j0..j1]) {
-        let xc = rx + eyx * jf;
-        let yc = ry + eyy * jf;
-        let zc = rz + eyz * jf;
-        let inv = 1.0 / zc;
-        let (xd, yd) = distort::<M>(xc * inv, yc * inv, c);
-        let u = fx * xd + skew * yd + cx + 0.5;
-        let v = fy * yd + cy + 0.5;
-        let ok = zc > 0.0 && u >= 0.0 && u < w && v >= 0.0 && v < h;
-        // SAFETY: as in the plain kernel, the values converted are in [0, 2^31) when `ok`.
-        let col = unsafe { (if ok { u } else { 0.0 }).to_int_unchecked::<i32>() };
-        let lin = unsafe { (if ok { v } else { 0.0 }).to_int_unchecked::<i32>() };
-        *slot = if ok { lin * wi + col } else { OUTSIDE };
-    }
     let (thr, data) = (job.matte.threshold, job.matte.data);
-    for (jj, &q) in idx[..n].iter().enumerate() {
-        out[(i * r + j0 + jj) * r + k] = if q >= 0 {
-            data.get(q as usize).is_some_and(|&x| x >= thr) as u8
-        } else {
-            0
-        };
+    // Fixed chunks of LANES voxels (the last one runs past `j1`; those lanes are computed and
+    // dropped), so the arithmetic is always one full vector and never a scalar remainder loop.
+    for c0 in (j0..j1).step_by(LANES) {
+        let jfs: &[f64; LANES] = job.jf[c0..c0 + LANES].try_into().expect("jf holds R + LANES values");
+        let mut idx = [OUTSIDE; LANES];
+        for (slot, &jf) in idx.iter_mut().zip(jfs) {
+            let xc = rx + eyx * jf;
+            let yc = ry + eyy * jf;
+            let zc = rz + eyz * jf;
+            let inv = 1.0 / zc;
+            let (xd, yd) = distort::<M>(xc * inv, yc * inv, c);
+            let u = fx * xd + skew * yd + cx + 0.5;
+            let v = fy * yd + cy + 0.5;
+            let ok = zc > 0.0 && u >= 0.0 && u < w && v >= 0.0 && v < h;
+            // SAFETY: as in the plain kernel, the values converted are in [0, 2^31) when `ok`.
+            let col = unsafe { (if ok { u } else { 0.0 }).to_int_unchecked::<i32>() };
+            let lin = unsafe { (if ok { v } else { 0.0 }).to_int_unchecked::<i32>() };
+            *slot = if ok { lin * wi + col } else { OUTSIDE };
+        }
+        for (jj, &q) in idx[..(j1 - c0).min(LANES)].iter().enumerate() {
+            out[(i * r + c0 + jj) * r + k] = if q >= 0 {
+                data.get(q as usize).is_some_and(|&x| x >= thr) as u8
+            } else {
+                0
+            };
+        }
     }
 }
 
@@ -460,7 +585,7 @@ fn mcv_blocks(job: &McvJob, t: &Table, out: &mut [u8], todo: &mut [bool], top: B
     while n > 0 {
         n -= 1;
         let (b, s) = stack[n];
-        match t.classify_view(&job.p.bound(&b)) {
+        match t.classify_view(&job.p.view(&b, s)) {
             Class::Bg => {}
             Class::Fg => fill_block(out, job.r, &b, 1),
             Class::Mixed => {
@@ -482,7 +607,6 @@ fn mcv_blocks(job: &McvJob, t: &Table, out: &mut [u8], todo: &mut [bool], top: B
 #[inline(always)]
 fn mcv_exact<const M: u8>(job: &McvJob, out: &mut [u8], todo: &[bool]) {
     let (r, nb) = (job.r, job.nb);
-    let mut idx = vec![0i32; r];
     for ib in 0..nb {
         for kb in 0..nb {
             let flags = &todo[(ib * nb + kb) * nb..][..nb];
@@ -499,7 +623,7 @@ fn mcv_exact<const M: u8>(job: &McvJob, out: &mut [u8], todo: &[bool]) {
                 let (j0, j1) = (start * LEAF, (jb * LEAF).min(r));
                 for i in ib * LEAF..((ib + 1) * LEAF).min(r) {
                     for k in kb * LEAF..((kb + 1) * LEAF).min(r) {
-                        mcv_row::<M>(job, out, &mut idx, i, k, j0, j1);
+                        mcv_row::<M>(job, out, i, k, j0, j1);
                     }
                 }
             }
@@ -528,8 +652,8 @@ fn mcv_channel_impl<const M: u8>(out: &mut [u8], matte: &Matte, p: &Projector, g
         return;
     };
     let nb = r.div_ceil(LEAF);
-    if sc.jf.len() < r {
-        sc.jf = (0..r).map(|j| j as f64).collect();
+    if sc.jf.len() < r + LANES {
+        sc.jf = (0..r + LANES).map(|j| j as f64).collect();
     }
     sc.todo.clear();
     sc.todo.resize(nb * nb * nb, false);
@@ -667,7 +791,7 @@ fn pvh_recurse(cams: &[PvhCam], active: u64, out: &mut [f32], b: &Block, s: usiz
             fill_block_f32(out, r, b, i_base, 0.0);
             return;
         };
-        let view = pc.p.bound(b);
+        let view = pc.p.view(b, s);
         if nz.classify_view(&view) == Class::Bg {
             fill_block_f32(out, r, b, i_base, 0.0);
             return;
@@ -849,28 +973,30 @@ mod tests {
                     j: (j0, (j0 + sz).min(r)),
                     k: (k0, (k0 + sz).min(r)),
                 };
-                let view = p.bound(&b);
-                for i in b.i.0..b.i.1 {
-                    for j in b.j.0..b.j.1 {
-                        for k in b.k.0..b.k.1 {
-                            let px = kernel_pixel(&cam, &g, i, j, k);
-                            match view {
-                                View::Behind => assert!(px.is_none()),
-                                View::Unknown => {}
-                                View::Pixels(pr) => {
-                                    let (c, rr) = px.expect("a bounded block is in front of the camera");
-                                    let inside = c >= 0 && rr >= 0 && c < cam.width as i64 && rr < cam.height as i64;
-                                    if inside {
-                                        assert!(pr.c0 <= c && c <= pr.c1 && pr.r0 <= rr && rr <= pr.r1);
-                                        checked += 1;
-                                    } else {
-                                        assert!(!pr.inside);
-                                        // Off-image pixels only need to lie outside the image or in the
-                                        // rectangle; the clamped rectangle still brackets them.
-                                        assert!(c.clamp(-1, cam.width as i64) >= pr.c0);
-                                        assert!(c.clamp(-1, cam.width as i64) <= pr.c1);
-                                        assert!(rr.clamp(-1, cam.height as i64) >= pr.r0);
-                                        assert!(rr.clamp(-1, cam.height as i64) <= pr.r1);
+                for view in [p.bound(&b), p.bound_corners(&b)] {
+                    for i in b.i.0..b.i.1 {
+                        for j in b.j.0..b.j.1 {
+                            for k in b.k.0..b.k.1 {
+                                let px = kernel_pixel(&cam, &g, i, j, k);
+                                match view {
+                                    View::Behind => assert!(px.is_none()),
+                                    View::Unknown => {}
+                                    View::Pixels(pr) => {
+                                        let (c, rr) = px.expect("a bounded block is in front of the camera");
+                                        let inside =
+                                            c >= 0 && rr >= 0 && c < cam.width as i64 && rr < cam.height as i64;
+                                        if inside {
+                                            assert!(pr.c0 <= c && c <= pr.c1 && pr.r0 <= rr && rr <= pr.r1);
+                                            checked += 1;
+                                        } else {
+                                            assert!(!pr.inside);
+                                            // Off-image pixels only need to lie outside the image or in the
+                                            // rectangle; the clamped rectangle still brackets them.
+                                            assert!(c.clamp(-1, cam.width as i64) >= pr.c0);
+                                            assert!(c.clamp(-1, cam.width as i64) <= pr.c1);
+                                            assert!(rr.clamp(-1, cam.height as i64) >= pr.r0);
+                                            assert!(rr.clamp(-1, cam.height as i64) <= pr.r1);
+                                        }
                                     }
                                 }
                             }
@@ -895,9 +1021,11 @@ mod tests {
                 j: (4, 5),
                 k: (2, 3),
             };
-            if let (View::Pixels(pr), Some((c, r))) = (p.bound(&b), kernel_pixel(&cam, &g, 3, 4, 2)) {
-                if pr.inside {
-                    assert!(pr.c1 - pr.c0 <= 1 && pr.r1 - pr.r0 <= 1, "{pr:?} for pixel {c}, {r}");
+            for view in [p.bound(&b), p.bound_corners(&b)] {
+                if let (View::Pixels(pr), Some((c, r))) = (view, kernel_pixel(&cam, &g, 3, 4, 2)) {
+                    if pr.inside {
+                        assert!(pr.c1 - pr.c0 <= 1 && pr.r1 - pr.r0 <= 1, "{pr:?} for pixel {c}, {r}");
+                    }
                 }
             }
         }
