@@ -1,0 +1,186 @@
+"""The multi-channel volume in PyTorch, for mattes already on a device (live use on a GPU).
+
+Same conventions as :func:`deepfuse.multi_channel_volume` (docs/conventions.md): a voxel is 1 in
+camera k's channel iff its centre, projected through camera k (distortion included) to pixel
+``(floor(u + 0.5), floor(v + 0.5))``, lands inside the image on a foreground pixel (value
+``>= threshold`` on the [0, 1] scale; uint8 mattes are divided by 255); behind the camera or
+outside the image gives 0. The projection runs in float64 with the operations of the Rust
+kernel in the same order (one PyTorch operation per step, so nothing is fused into an FMA), so
+it agrees with the Rust kernel except, possibly, for a voxel whose centre projects within about
+1e-9 px of a pixel boundary: the per-camera affine coefficients are formed here in numpy,
+whose rounding can differ from the Rust core's in the last bit. tests/test_torch_volumes.py
+checks the agreement.
+
+Typical use (GPU):
+
+.. code-block:: python
+
+    import torch
+    import deepfuse as df
+    from deepfuse.torch_volumes import multi_channel_volume_torch
+
+    cam = df.Camera([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]], [[1.0, 0, 0], [0, -1, 0], [0, 0, -1]],
+                    [0.0, 0.0, 3000.0], image_size=(64, 48))
+    grid = df.VoxelGrid(center=(0.0, 0.0, 0.0), yaw=0.0, resolution=16, voxel_size=40.0)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    mattes = torch.full((1, 48, 64), 255, dtype=torch.uint8, device=device)  # (K, H, W)
+    vol = multi_channel_volume_torch(mattes, [cam], grid)  # (K, R, R, R) uint8 on `device`
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from .errors import ArgumentError, DTypeError, ShapeError
+from .geometry import Camera, VoxelGrid
+
+__all__ = ["multi_channel_volume_torch", "multi_channel_volume_batch_torch"]
+
+
+def _grid_affine(grid: VoxelGrid) -> np.ndarray:
+    """(4, 3) world ``origin, ex, ey, ez`` of voxel index -> world mm, as in the Rust core."""
+    c, s = math.cos(grid.yaw), math.sin(grid.yaw)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    axes = rot.T * grid.voxel_size  # rows: the columns of rot, scaled
+    half = (grid.resolution - 1) / 2.0
+    origin = np.asarray(grid.center, np.float64) - (axes[0] + axes[1] + axes[2]) * half
+    return np.stack([origin, axes[0], axes[1], axes[2]])
+
+
+def _camera_affines(cams: Sequence[Camera], grid: VoxelGrid) -> np.ndarray:
+    """(K, 4, 3) camera-coordinate ``origin, ex, ey, ez`` of every camera for one grid."""
+    w = _grid_affine(grid)
+    out = np.empty((len(cams), 4, 3))
+    for k, cam in enumerate(cams):
+        out[k] = w @ cam.R.T
+        out[k, 0] += cam.t
+    return out
+
+
+def _camera_params(cams: Sequence[Camera]) -> np.ndarray:
+    """(K, 13): fx, fy, cx, cy, skew, model (0 none, 1 opencv, 2 h36m), k1, k2, k3, p1, p2, W, H."""
+    rows = []
+    for cam in cams:
+        d = np.zeros(5) if cam.dist_model == "none" else np.asarray(cam.dist, np.float64)
+        if cam.dist_model == "opencv":  # stored (k1, k2, p1, p2, k3)
+            k1, k2, p1, p2, k3 = d
+        else:  # h36m: stored (k1, k2, k3, p1, p2); none: zeros
+            k1, k2, k3, p1, p2 = d
+        model = {"none": 0, "opencv": 1, "h36m": 2}[cam.dist_model]
+        K = cam.K
+        rows.append([K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1], model, k1, k2, k3, p1, p2, cam.width, cam.height])
+    return np.asarray(rows, np.float64)
+
+
+def _distort(x: torch.Tensor, y: torch.Tensor, p: torch.Tensor, model: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The Rust kernel's distortion (same expressions, same order); p: (K, 1) columns."""
+    if model == 0:
+        return x, y
+    k1, k2, k3, p1, p2 = p[:, 6:7], p[:, 7:8], p[:, 8:9], p[:, 9:10], p[:, 10:11]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    if model == 1:
+        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        return xd, yd
+    f = radial + (p1 * y + p2 * x)
+    return x * f + p2 * r2, y * f + p1 * r2
+
+
+def _pixel_index(aff: torch.Tensor, p: torch.Tensor, r: int, model: int) -> torch.Tensor:
+    """(K, R^3) int64 flat pixel index of every voxel ([i, j, k] order), -1 where not seen.
+
+    aff : (K, 4, 3) float64 camera affines; p : (K, 13) float64 camera parameters (one model).
+    """
+    dev = aff.device
+    ax = torch.arange(r, dtype=torch.float64, device=dev)
+    fi = ax.view(1, r, 1, 1)
+    fj = ax.view(1, 1, r, 1)
+    fk = ax.view(1, 1, 1, r)
+    o, ex, ey, ez = (aff[:, n].reshape(-1, 3, 1, 1, 1) for n in range(4))
+    # row = origin + ex i + ez k, then + ey j (the Rust kernel's order)
+    row = o + ex * fi.unsqueeze(1) + ez * fk.unsqueeze(1)  # (K, 3, R, 1, R)
+    cam = row + ey * fj.unsqueeze(1)  # (K, 3, R, R, R)
+    k = aff.shape[0]
+    xc, yc, zc = (cam[:, d].reshape(k, -1) for d in range(3))
+    inv = 1.0 / zc
+    xd, yd = _distort(xc * inv, yc * inv, p, model)
+    fx, fy, cx, cy, skew = (p[:, n : n + 1] for n in range(5))
+    u = fx * xd + skew * yd + cx + 0.5
+    v = fy * yd + cy + 0.5
+    w, h = p[:, 11:12], p[:, 12:13]
+    ok = (zc > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    col = torch.where(ok, u, 0.0).floor().to(torch.int64)
+    lin = torch.where(ok, v, 0.0).floor().to(torch.int64)
+    return torch.where(ok, lin * w.to(torch.int64) + col, -1)
+
+
+def _foreground(mattes: torch.Tensor, threshold: float) -> torch.Tensor:
+    """(..., H, W) bool foreground of mattes of any dtype on the [0, 1] scale."""
+    if mattes.dtype == torch.bool:
+        return mattes if threshold > 0 else torch.ones_like(mattes)
+    if mattes.dtype == torch.uint8:
+        return mattes >= math.ceil(threshold * 255.0 - 1e-9)
+    if mattes.is_floating_point() or not mattes.is_complex():
+        return mattes >= threshold
+    raise DTypeError(f"mattes: expected a real or bool tensor, got {mattes.dtype}")
+
+
+def multi_channel_volume_batch_torch(
+    mattes: torch.Tensor, cameras: Sequence[Camera], grids: VoxelGrid | Sequence[VoxelGrid], threshold: float = 0.5
+) -> torch.Tensor:
+    """Multi-channel volumes of N frames from mattes on any device.
+
+    mattes : (N, K, H, W) tensor (uint8 0..255, bool, or real on [0, 1]; all K cameras of one
+        image size W x H). cameras : K :class:`Camera`. grids : one :class:`VoxelGrid` or N of
+        one resolution R. threshold : foreground iff value >= threshold on the [0, 1] scale.
+    Returns (N, K, R, R, R) uint8 in {0, 1} on ``mattes.device``, indexed ``[frame, camera, i, j, k]``.
+    """
+    if not isinstance(mattes, torch.Tensor):
+        raise DTypeError(f"mattes: expected a torch.Tensor, got {type(mattes).__name__}")
+    cams = [cameras] if isinstance(cameras, Camera) else list(cameras)
+    for i, c in enumerate(cams):
+        if not isinstance(c, Camera):
+            raise DTypeError(f"cameras[{i}]: expected a deepfuse.Camera, got {type(c).__name__}")
+    if mattes.ndim != 4 or mattes.shape[1] != len(cams):
+        raise ShapeError(f"mattes: expected (N, {len(cams)}, H, W), got shape {tuple(mattes.shape)}")
+    n, k, h, w = mattes.shape
+    for c in cams:
+        if (c.width, c.height) != (w, h):
+            raise ShapeError(f"mattes: (H, W) = ({h}, {w}) does not match camera {c.name!r} image_size {c.image_size}")
+    gl = [grids] * n if isinstance(grids, VoxelGrid) else list(grids)
+    if len(gl) != n or not all(isinstance(g, VoxelGrid) for g in gl):
+        raise ShapeError(f"grids: expected one VoxelGrid or {n} VoxelGrids")
+    if len({g.resolution for g in gl}) > 1:
+        raise ShapeError("grids: all grids of one batch must have the same resolution")
+    if not 0.0 <= float(threshold) <= 1.0:
+        raise ArgumentError(f"threshold: expected a float in [0, 1], got {threshold!r}")
+    r = gl[0].resolution if gl else 0
+    dev = mattes.device
+    fg = _foreground(mattes, float(threshold)).reshape(n, k, h * w)
+    params = torch.as_tensor(_camera_params(cams), device=dev)
+    out = torch.zeros((n, k, r * r * r), dtype=torch.uint8, device=dev)
+    models = sorted({int(m) for m in params[:, 5].tolist()})
+    for f, g in enumerate(gl):
+        aff = torch.as_tensor(_camera_affines(cams, g), device=dev)
+        for model in models:
+            sel = torch.nonzero(params[:, 5] == model).flatten()
+            idx = _pixel_index(aff[sel], params[sel], r, model)
+            seen = torch.gather(fg[f, sel], 1, idx.clamp(min=0)) & (idx >= 0)
+            out[f, sel] = seen.to(torch.uint8)
+    return out.reshape(n, k, r, r, r)
+
+
+def multi_channel_volume_torch(
+    mattes: torch.Tensor, cameras: Sequence[Camera], grid: VoxelGrid, threshold: float = 0.5
+) -> torch.Tensor:
+    """Multi-channel volume of one frame: mattes (K, H, W) tensor -> (K, R, R, R) uint8 on its device."""
+    if not isinstance(mattes, torch.Tensor):
+        raise DTypeError(f"mattes: expected a torch.Tensor, got {type(mattes).__name__}")
+    if mattes.ndim != 3:
+        raise ShapeError(f"mattes: expected (K, H, W), got shape {tuple(mattes.shape)}")
+    return multi_channel_volume_batch_torch(mattes.unsqueeze(0), cameras, grid, threshold)[0]

@@ -1,0 +1,90 @@
+"""The PyTorch multi-channel volume (CPU tensors here) against the Rust kernel and the numpy reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+import deepfuse as df
+from deepfuse.errors import DTypeError, ShapeError
+from deepfuse.torch_volumes import multi_channel_volume_batch_torch, multi_channel_volume_torch
+from reference import grid_centers, mcv
+from test_culling import make_camera, make_matte
+
+
+def assert_matches_rust(vol_t, mattes, cams, grids, threshold=0.5):
+    """Equal to the Rust kernel except where the numpy reference flags a projection within
+    1e-6 px of a pixel boundary (rounding of the affine coefficients may differ there)."""
+    rust = df.multi_channel_volume_batch(mattes, cams, grids, threshold)
+    got = vol_t.cpu().numpy()
+    assert got.dtype == np.uint8 and got.shape == rust.shape
+    for f, g in enumerate(grids):
+        diff = got[f] != rust[f]
+        if diff.any():
+            centers = grid_centers(g.center, g.yaw, g.resolution, g.voxel_size)
+            _, amb = mcv([np.zeros((c.height, c.width), bool) for c in cams], cams, centers)
+            assert not (diff & ~amb).any(), f"{(diff & ~amb).sum()} voxels differ away from pixel boundaries"
+    return rust
+
+
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    model=st.sampled_from(["none", "opencv", "h36m"]),
+    strength=st.sampled_from([0.0, 1.0, 10.0]),
+    kind=st.sampled_from(["blobs", "noise", "lines", "threshold"]),
+    placement=st.sampled_from(["centre", "around_camera"]),
+)
+def test_torch_equals_rust(seed, model, strength, kind, placement):
+    rng = np.random.default_rng(seed)
+    size = (int(rng.integers(20, 90)), int(rng.integers(16, 70)))
+    cams = [make_camera(rng, m, strength, size=size) for m in (model, "none", "opencv")]
+    centre = rng.normal(0, 300, 3) + [0, 0, 1000]
+    if placement == "around_camera":
+        centre = cams[0].center
+    grids = [df.VoxelGrid(center=centre, yaw=y, resolution=10, voxel_size=rng.uniform(20, 150)) for y in (0.0, 1.3)]
+    mattes = np.stack([np.stack([make_matte(rng, kind, *size) for _ in cams]) for _ in grids])
+    vol = multi_channel_volume_batch_torch(torch.from_numpy(mattes), cams, grids)
+    assert_matches_rust(vol, mattes, cams, grids)
+
+
+def test_dtypes_and_thresholds():
+    rng = np.random.default_rng(1)
+    cams = [make_camera(rng, "opencv", 1.0, size=(60, 40)) for _ in range(2)]
+    grid = df.VoxelGrid(center=(0.0, 0.0, 1000.0), yaw=0.2, resolution=12, voxel_size=60.0)
+    m = np.stack([make_matte(rng, "blobs", 60, 40) for _ in cams])
+    probs = (m / 255.0).astype(np.float32)
+    ref = assert_matches_rust(multi_channel_volume_torch(torch.from_numpy(m), cams, grid)[None], [m], cams, [grid])
+    for t in (torch.from_numpy(probs), torch.from_numpy(m > 0)):
+        np.testing.assert_array_equal(multi_channel_volume_torch(t, cams, grid).numpy(), ref[0])
+    assert 0.01 < ref.mean() < 0.9
+    # threshold 0.75 on the [0, 1] scale: uint8 values >= 192
+    m2 = np.where(m > 0, 200, 150).astype(np.uint8)
+    assert_matches_rust(
+        multi_channel_volume_torch(torch.from_numpy(m2), cams, grid, 0.75)[None], [m2], cams, [grid], 0.75
+    )
+
+
+def test_against_numpy_reference_with_distortion():
+    rng = np.random.default_rng(4)
+    cams = [make_camera(rng, model, 1.0, size=(80, 60)) for model in ("none", "opencv", "h36m")]
+    grid = df.VoxelGrid(center=(0.0, 0.0, 1000.0), yaw=0.7, resolution=14, voxel_size=70.0)
+    m = np.stack([make_matte(rng, "blobs", 80, 60) for _ in cams])
+    vol = multi_channel_volume_torch(torch.from_numpy(m), cams, grid).numpy()
+    ref, amb = mcv([x >= 128 for x in m], cams, grid_centers(grid.center, grid.yaw, 14, 70.0))
+    assert not ((vol != ref) & ~amb).any()
+
+
+def test_bad_input_is_rejected():
+    cam = make_camera(np.random.default_rng(0), "none", 0.0, size=(8, 6))
+    grid = df.VoxelGrid(center=(0.0, 0.0, 1000.0), yaw=0.0, resolution=2, voxel_size=10.0)
+    with pytest.raises(ShapeError, match="mattes"):
+        multi_channel_volume_torch(torch.zeros((1, 5, 8)), [cam], grid)
+    with pytest.raises(ShapeError, match="mattes"):
+        multi_channel_volume_torch(torch.zeros((6, 8)), [cam], grid)
+    with pytest.raises(DTypeError, match="mattes"):
+        multi_channel_volume_torch(np.zeros((1, 6, 8)), [cam], grid)
+    with pytest.raises(ShapeError, match="grids"):
+        multi_channel_volume_batch_torch(torch.zeros((2, 1, 6, 8)), [cam], [grid])
