@@ -34,7 +34,9 @@ use std::cell::RefCell;
 
 use crate::camera::Camera;
 use crate::grid::{Affine, Grid};
-use crate::volumes::{distort, kernel_model, Coeffs, Matte, ProbMatte, MODEL_H36M, MODEL_NONE, MODEL_OPENCV, OUTSIDE};
+use crate::volumes::{
+    distort, kernel_model, Coeffs, Matte, ProbMatte, MODEL_H36M, MODEL_NONE, MODEL_OPENCV, MODEL_RADIAL, OUTSIDE,
+};
 
 /// Edge of the top-level blocks (voxels).
 const TOP: usize = 16;
@@ -325,8 +327,9 @@ impl<'a> Projector<'a> {
         let r2a = xa * xa + ya * ya;
         let radial = Iv::c(1.0).add(r2.mul(Iv::c(c.k1).add(r2.mul(Iv::c(c.k2).add(r2.scale(c.k3))))));
         let rada = 1.0 + r2a * (c.k1.abs() + r2a * (c.k2.abs() + r2a * c.k3.abs()));
-        let xy = x.mul(y);
-        let (xd, yd, mx, my) = if self.model == MODEL_H36M {
+        let (xd, yd, mx, my) = if self.model == MODEL_RADIAL {
+            (x.mul(radial), y.mul(radial), xa * rada, ya * rada)
+        } else if self.model == MODEL_H36M {
             let f = radial.add(y.scale(c.p1).add(x.scale(c.p2)));
             let fa = rada + c.p1.abs() * ya + c.p2.abs() * xa;
             (
@@ -336,7 +339,7 @@ impl<'a> Projector<'a> {
                 ya * fa + c.p1.abs() * r2a,
             )
         } else {
-            // OpenCV, and the radial-only specialisation (p1 = p2 = 0 makes the extra terms 0).
+            let xy = x.mul(y);
             (
                 x.mul(radial)
                     .add(xy.scale(2.0 * c.p1))
@@ -715,7 +718,7 @@ pub(crate) fn mcv_channel(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Gr
     match p.model {
         MODEL_OPENCV => mcv_channel_dispatch::<MODEL_OPENCV>(out, matte, &p, grid),
         MODEL_H36M => mcv_channel_dispatch::<MODEL_H36M>(out, matte, &p, grid),
-        crate::volumes::MODEL_RADIAL => mcv_channel_dispatch::<{ crate::volumes::MODEL_RADIAL }>(out, matte, &p, grid),
+        MODEL_RADIAL => mcv_channel_dispatch::<MODEL_RADIAL>(out, matte, &p, grid),
         _ => mcv_channel_dispatch::<MODEL_NONE>(out, matte, &p, grid),
     }
 }
@@ -917,9 +920,15 @@ mod tests {
         }
         p.extend_from_slice(&t);
         let s = if strong { 10.0 } else { 1.0 };
-        p.push(model as f64);
-        for sd in [0.1, 0.02, 0.002, 0.002, 0.002] {
-            p.push(if model == 0 { 0.0 } else { rng.unif(-sd, sd) * s });
+        // Model 3 here: OpenCV with zero tangential terms (the radial specialisation).
+        p.push(if model == 3 { 1.0 } else { model as f64 });
+        for (n, sd) in [0.1, 0.02, 0.002, 0.002, 0.002].into_iter().enumerate() {
+            let tangential = n == 2 || n == 3;
+            p.push(if model == 0 || (model == 3 && tangential) {
+                0.0
+            } else {
+                rng.unif(-sd, sd) * s
+            });
         }
         p.extend_from_slice(&[w, h]);
         Camera::from_packed("cam", &p).unwrap()
@@ -959,7 +968,7 @@ mod tests {
         let mut rng = Rng(7);
         let mut checked = 0usize;
         for trial in 0..300 {
-            let model = (trial % 3) as u8;
+            let model = (trial % 4) as u8;
             let cam = random_camera(&mut rng, model, trial % 2 == 0);
             let r = 12;
             let g = random_grid(&mut rng, r);
@@ -1084,7 +1093,7 @@ mod tests {
         for trial in 0..120u64 {
             let k = 3;
             let cams: Vec<Camera> = (0..k)
-                .map(|c| random_camera(&mut rng, ((trial + c) % 3) as u8, trial % 3 == 0))
+                .map(|c| random_camera(&mut rng, ((trial + c) % 4) as u8, trial % 3 == 0))
                 .collect();
             let r = [7usize, 16, 21][(trial % 3) as usize];
             let grids = vec![random_grid(&mut rng, r)];
