@@ -578,23 +578,65 @@ fn fill_block(out: &mut [u8], r: usize, b: &Block, val: u8) {
     }
 }
 
+/// How often the bounds of each block size decided their block, in one channel. Where blocks of
+/// a size are almost never decided (noise-like mattes), their parents stop descending and hand
+/// the whole block to the exact pass: that only changes which path computes a voxel, never its
+/// value, and keeps the worst case close to the plain kernel.
+#[derive(Default)]
+struct Yield {
+    tried: [u32; 8],
+    decided: [u32; 8],
+}
+
+impl Yield {
+    /// Whether children of nominal edge `s` are still worth bounding.
+    #[inline(always)]
+    fn worth(&self, s: usize) -> bool {
+        let l = s.trailing_zeros() as usize;
+        self.tried[l] < YIELD_PROBE || self.decided[l] * YIELD_MIN > self.tried[l]
+    }
+
+    #[inline(always)]
+    fn record(&mut self, s: usize, decided: bool) {
+        let l = s.trailing_zeros() as usize;
+        self.tried[l] += 1;
+        self.decided[l] += decided as u32;
+    }
+}
+
+/// Blocks of a size bounded before their yield is judged.
+const YIELD_PROBE: u32 = 64;
+/// Children are bounded while more than one in `YIELD_MIN` is decided.
+const YIELD_MIN: u32 = 16;
+
+fn mark_todo(todo: &mut [bool], nb: usize, b: &Block) {
+    for ib in b.i.0 / LEAF..b.i.1.div_ceil(LEAF) {
+        for kb in b.k.0 / LEAF..b.k.1.div_ceil(LEAF) {
+            let row = &mut todo[(ib * nb + kb) * nb..][..nb];
+            row[b.j.0 / LEAF..b.j.1.div_ceil(LEAF)].fill(true);
+        }
+    }
+}
+
 /// Decide the top-level block `top` and its descendants; undecided leaf blocks are marked in
 /// `todo` (indexed `(ib * nb + kb) * nb + jb`) for the exact pass. Iterative (an explicit
-/// stack), so that it all compiles inside the caller's instruction-set context.
+/// stack: depth-first, at most 7 siblings per level are pending), so that it all compiles
+/// inside the caller's instruction-set context.
 #[inline(always)]
-fn mcv_blocks(job: &McvJob, t: &Table, out: &mut [u8], todo: &mut [bool], top: Block) {
+fn mcv_blocks(job: &McvJob, t: &Table, out: &mut [u8], todo: &mut [bool], y: &mut Yield, top: Block) {
     let mut stack: [(Block, usize); 32] = [(top, TOP); 32];
     let mut n = 1;
     while n > 0 {
         n -= 1;
         let (b, s) = stack[n];
-        match t.classify_view(&job.p.view(&b, s)) {
+        let class = t.classify_view(&job.p.view(&b, s));
+        y.record(s, class != Class::Mixed);
+        match class {
             Class::Bg => {}
             Class::Fg => fill_block(out, job.r, &b, 1),
             Class::Mixed => {
-                if s <= LEAF {
-                    let nb = job.nb;
-                    todo[((b.i.0 / LEAF) * nb + b.k.0 / LEAF) * nb + b.j.0 / LEAF] = true;
+                if s <= LEAF || !y.worth(s / 2) {
+                    mark_todo(todo, job.nb, &b);
                 } else {
                     children(&b, s, |c| {
                         stack[n] = (c, s / 2);
@@ -670,6 +712,7 @@ fn mcv_channel_impl<const M: u8>(out: &mut [u8], matte: &Matte, p: &Projector, g
     let thr = matte.threshold;
     let t = Table::build(&mut sc.table, crop, matte.data, matte.width, |x: u8| x >= thr);
     let todo = &mut sc.todo;
+    let mut y = Yield::default();
     // Plain loops rather than a closure, so this all compiles in the caller's ISA context.
     for i0 in (0..r).step_by(TOP) {
         for j0 in (0..r).step_by(TOP) {
@@ -679,7 +722,7 @@ fn mcv_channel_impl<const M: u8>(out: &mut [u8], matte: &Matte, p: &Projector, g
                     j: (j0, (j0 + TOP).min(r)),
                     k: (k0, (k0 + TOP).min(r)),
                 };
-                mcv_blocks(&job, &t, out, todo, b);
+                mcv_blocks(&job, &t, out, todo, &mut y, b);
             }
         }
     }
