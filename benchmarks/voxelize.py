@@ -1,11 +1,14 @@
-"""Benchmark: Rust multi-channel volume vs a straightforward vectorised numpy implementation.
+"""Benchmark: the Rust multi-channel volume (culled, the default, and plain, the reference) vs a
+straightforward vectorised numpy implementation.
 
-Configuration (docs/performance.md): 8 cameras around a 4 m studio, 1920x1080 uint8 mattes with a
-person-sized foreground, 64^3 grid of 35 mm, OpenCV distortion with one radial coefficient (as
-TotalCapture's calibration). Both sides run in this one process on the same machine; the
-ratio uses wall-clock frames/s of each. Also times bone cylinders (13 x 32^3) per frame.
+Realistic case (docs/performance.md): the synthetic studio's 8 cameras at 1920x1080, rendered
+person silhouettes (``deepfuse.synth``: capsule bodies with ragged edges, holes and false-positive
+blobs), a 64^3 grid of 35 mm centred on the person's pelvis (random yaw per frame), and the
+cameras voxelised with one radial OpenCV coefficient (as TotalCapture's calibration). Worst case:
+the same with uniform 50 % noise mattes, where no block is uniform. All sides run in this one
+process on the same machine; ratios use wall-clock frames/s of each. Also times bone cylinders.
 
-    python benchmarks/voxelize.py [--frames 64] [--threads N]
+    python benchmarks/voxelize.py [--frames 16] [--threads N] [--seconds 1.0]
 """
 
 from __future__ import annotations
@@ -18,38 +21,25 @@ import numpy as np
 
 import deepfuse as df
 from _machine import describe
+from deepfuse.synth import body, motion, render, studio
 
 
-def studio_cameras(n=8, size=(1920, 1080)):
-    cams = []
-    for k in range(n):
-        a = 2 * math.pi * k / n
-        pos = np.array([4000 * math.cos(a), 4000 * math.sin(a), 2500.0])
-        f = np.array([0.0, 0.0, 1000.0]) - pos
-        f /= np.linalg.norm(f)
-        r = np.cross(f, [0, 0, 1.0])
-        r /= np.linalg.norm(r)
-        R = np.stack([r, np.cross(f, r), f])
-        K = [[1100.0, 0, (size[0] - 1) / 2], [0, 1100.0, (size[1] - 1) / 2], [0, 0, 1]]
-        cams.append(df.Camera(K, R, -R @ pos, dist=(-0.02,), dist_model="opencv", image_size=size, name=f"cam{k + 1}"))
-    return cams
-
-
-def person_mattes(cams, rng, n_frames):
-    """(N, K, H, W) uint8: a projected 1.8 m tall point cloud body, dilated, plus speckle noise."""
-    out = np.zeros((n_frames, len(cams), cams[0].height, cams[0].width), np.uint8)
-    for f in range(n_frames):
-        pts = rng.normal([0, 0, 1000], [180, 120, 450], (4000, 3)) + rng.normal(0, 100, 3)
-        for c, cam in enumerate(cams):
-            px, vis = cam.pixels(pts)
-            m = out[f, c]
-            for dx in range(-6, 7, 3):
-                for dy in range(-6, 7, 3):
-                    x = np.clip(px[vis, 0] + dx, 0, cam.width - 1)
-                    y = np.clip(px[vis, 1] + dy, 0, cam.height - 1)
-                    m[y, x] = 255
-            m[rng.random(m.shape) < 0.001] = 255
-    return out
+def studio_scene(n_frames, rng):
+    """Cameras (with a radial coefficient), (N, K, H, W) rendered mattes and N person-centred grids."""
+    cams = studio.make_cameras(0)
+    subject = body.make_subjects(0, [1])[1]
+    mot = motion.generate_motion(subject, "walking1", 60 * n_frames, rng)
+    frames = np.arange(0, 60 * n_frames, 60)  # one frame a second: distinct poses and places
+    a, b, r = body.capsules(subject, mot.positions[frames], mot.rotations[frames])
+    mattes = render.MatteRenderer(cams, rng, render_scale=1.0).render(a, b, r)
+    distorted = [
+        df.Camera(c.K, c.R, c.t, dist=(-0.02,), dist_model="opencv", image_size=c.image_size, name=c.name) for c in cams
+    ]
+    grids = [
+        df.VoxelGrid(center=mot.positions[f, 0], yaw=y, resolution=64, voxel_size=35.0)
+        for f, y in zip(frames, rng.uniform(-math.pi, math.pi, n_frames))
+    ]
+    return distorted, mattes, grids
 
 
 def numpy_mcv(mattes, cams, grid, threshold=0.5):
@@ -77,37 +67,21 @@ def numpy_mcv(mattes, cams, grid, threshold=0.5):
 
 
 def timeit(fn, min_time=2.0, min_reps=3):
+    """Least seconds per call over at least ``min_time`` s and ``min_reps`` calls (after one
+    warm-up): the minimum, not the mean, so that load from other processes on a shared machine
+    (which only ever adds time) disturbs the figures as little as possible."""
     fn()
-    reps, t0 = 0, time.perf_counter()
+    times, t0 = [], time.perf_counter()
     while True:
+        t = time.perf_counter()
         fn()
-        reps += 1
-        dt = time.perf_counter() - t0
-        if dt >= min_time and reps >= min_reps:
-            return dt / reps
+        times.append(time.perf_counter() - t)
+        if time.perf_counter() - t0 >= min_time and len(times) >= min_reps:
+            return min(times)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, default=32, help="batch size of the batched runs")
-    ap.add_argument("--threads", type=int, default=None, help="Rust worker threads (default: all cores)")
-    ap.add_argument("--seconds", type=float, default=2.0, help="minimum time per measurement")
-    args = ap.parse_args()
-    rng = np.random.default_rng(0)
-    cams = studio_cameras()
-    mattes = person_mattes(cams, rng, args.frames)
-    grid = df.VoxelGrid(center=(0.0, 0.0, 1000.0), yaw=0.3, resolution=64, voxel_size=35.0)
-    grids = [grid.with_yaw(y) for y in rng.uniform(-math.pi, math.pi, args.frames)]
-    threads = args.threads or df.get_num_threads()
-    print(f"machine: {describe()}")
-    print(
-        f"config : 8 cameras 1920x1080 uint8, grid 64^3 x 35 mm, opencv distortion, Rust threads = {threads}, batch = {args.frames}"
-    )
-
-    # correctness first: both sides agree away from pixel boundaries
-    a = df.multi_channel_volume(mattes[0], cams, grid, num_threads=threads)
-    b = numpy_mcv(mattes[0], cams, grid)
-    print(f"agreement: {(a == b).mean() * 100:.4f}% of voxels identical, occupancy {a.mean() * 100:.2f}%")
+def measure(label, mattes, cams, grids, frames, threads, seconds, with_numpy):
+    """Rows (name, seconds per frame) of every implementation on one scene."""
 
     # "hot": the same frame again and again (its mattes stay in cache); "cold": a different frame
     # each call, as when converting a dataset (the batch's mattes do not fit in the caches).
@@ -115,45 +89,88 @@ def main() -> None:
         state = {"f": 0}
 
         def call():
-            f = state["f"] = (state["f"] + 1) % args.frames
+            f = state["f"] = (state["f"] + 1) % frames
             fn(f)
 
         return call
 
-    t_np = timeit(lambda: numpy_mcv(mattes[0], cams, grid), args.seconds)
-    t_np_cold = timeit(cycling(lambda f: numpy_mcv(mattes[f], cams, grids[f])), args.seconds)
-    t_rs1 = timeit(lambda: df.multi_channel_volume(mattes[0], cams, grid, num_threads=threads), args.seconds)
-    t_rs1_1t = timeit(lambda: df.multi_channel_volume(mattes[0], cams, grid, num_threads=1), args.seconds)
-    t_rs_cold = timeit(
-        cycling(lambda f: df.multi_channel_volume(mattes[f], cams, grids[f], num_threads=threads)), args.seconds
-    )
-    t_rsb = (
-        timeit(lambda: df.multi_channel_volume_batch(mattes, cams, grids, num_threads=threads), args.seconds)
-        / args.frames
-    )
-    print()
-    print(f"{'implementation':52s} {'frames/s':>10s} {'ms/frame':>10s}")
-    rows = [
-        ("numpy vectorised, one frame (hot)", t_np),
-        ("numpy vectorised, distinct frames (cold)", t_np_cold),
-        (f"Rust, one frame (hot), {threads} threads", t_rs1),
-        ("Rust, one frame (hot), 1 thread", t_rs1_1t),
-        (f"Rust, distinct frames (cold), {threads} threads", t_rs_cold),
-        (f"Rust, batch of {args.frames} distinct frames, {threads} threads", t_rsb),
-    ]
+    rows = []
+    if with_numpy:
+        rows.append(
+            ("numpy vectorised, one frame (hot)", timeit(lambda: numpy_mcv(mattes[0], cams, grids[0]), seconds))
+        )
+        rows.append(
+            (
+                "numpy vectorised, distinct frames (cold)",
+                timeit(cycling(lambda f: numpy_mcv(mattes[f], cams, grids[f])), seconds),
+            )
+        )
+    for method in ("plain", "culled"):
+        one = lambda f, n=threads, m=method: df.multi_channel_volume(mattes[f], cams, grids[f], num_threads=n, method=m)  # noqa: E731
+        rows.append((f"Rust {method}, one frame (hot), {threads} threads", timeit(lambda o=one: o(0), seconds)))
+        rows.append((f"Rust {method}, one frame (hot), 1 thread", timeit(lambda o=one: o(0, 1), seconds)))
+        rows.append((f"Rust {method}, distinct frames (cold), {threads} threads", timeit(cycling(one), seconds)))
+        batch = lambda m=method: df.multi_channel_volume_batch(mattes, cams, grids, num_threads=threads, method=m)  # noqa: E731
+        rows.append(
+            (f"Rust {method}, batch of {frames} distinct frames, {threads} threads", timeit(batch, seconds) / frames)
+        )
+    print(f"\n{label}")
+    print(f"{'implementation':60s} {'frames/s':>10s} {'ms/frame':>10s}")
     for name, t in rows:
-        print(f"{name:52s} {1 / t:10.1f} {t * 1e3:10.2f}")
+        print(f"{name:60s} {1 / t:10.1f} {t * 1e3:10.3f}")
+    return dict(rows)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=16, help="distinct frames (batch size of the batched runs)")
+    ap.add_argument("--threads", type=int, default=None, help="Rust worker threads (default: all cores)")
+    ap.add_argument("--seconds", type=float, default=1.0, help="minimum time per measurement")
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    cams, mattes, grids = studio_scene(args.frames, rng)
+    threads = args.threads or df.get_num_threads()
+    print(f"machine: {describe()}")
     print(
-        f"\nratio Rust/numpy: hot {t_np / t_rs1:.1f}x, cold {t_np_cold / t_rs_cold:.1f}x, batch vs cold numpy {t_np_cold / t_rsb:.1f}x (target >= 50x)"
+        f"config : 8 cameras 1920x1080 uint8 rendered person mattes ({time.perf_counter() - t0:.1f} s to render), "
+        f"grid 64^3 x 35 mm on the pelvis, opencv k1 = -0.02, Rust threads = {threads}, frames = {args.frames}"
     )
-    print(f"Rust throughput: {1 / t_rs1:.0f} frames/s hot, {1 / t_rsb:.0f} frames/s batched (target >= 1000 frames/s)")
+
+    # correctness first: culled == plain bit for bit; numpy agrees away from pixel boundaries
+    plain = df.multi_channel_volume_batch(mattes, cams, grids, num_threads=threads, method="plain")
+    culled = df.multi_channel_volume_batch(mattes, cams, grids, num_threads=threads)
+    assert np.array_equal(plain, culled), "culled and plain kernels differ"
+    b = numpy_mcv(mattes[0], cams, grids[0])
+    print(
+        f"agreement: culled == plain on all {plain.size} voxel-channels; numpy {(plain[0] == b).mean() * 100:.4f}% "
+        f"identical; occupancy {plain.mean() * 100:.2f}%"
+    )
+    r = measure("realistic: rendered people", mattes, cams, grids, args.frames, threads, args.seconds, True)
+    np_hot, np_cold = r["numpy vectorised, one frame (hot)"], r["numpy vectorised, distinct frames (cold)"]
+    for method in ("plain", "culled"):
+        hot = r[f"Rust {method}, one frame (hot), {threads} threads"]
+        cold = r[f"Rust {method}, distinct frames (cold), {threads} threads"]
+        bat = r[f"Rust {method}, batch of {args.frames} distinct frames, {threads} threads"]
+        print(
+            f"Rust {method}/numpy: hot {np_hot / hot:.1f}x, cold {np_cold / cold:.1f}x, batch vs cold numpy "
+            f"{np_cold / bat:.1f}x; {1 / hot:.0f} frames/s hot, {1 / bat:.0f} batched (targets >= 50x, >= 1000 frames/s)"
+        )
+
+    nn = min(4, args.frames)
+    noise = rng.integers(0, 2, (nn,) + mattes.shape[1:], dtype=np.uint8) * np.uint8(255)
+    w = measure("worst case: 50 % noise mattes", noise, cams, grids[:nn], nn, threads, args.seconds, False)
+    print(
+        "culled/plain on noise: "
+        f"{w[f'Rust plain, one frame (hot), {threads} threads'] / w[f'Rust culled, one frame (hot), {threads} threads']:.2f}x"
+    )
 
     # bone cylinders, 13 x 32^3 per frame
-    hm = grid.downsample(2)
-    starts = rng.normal(grid.center, 300, (args.frames, 13, 3))
+    hm = grids[0].downsample(2)
+    starts = rng.normal(hm.center, 300, (args.frames, 13, 3))
     dirs = rng.normal(size=(args.frames, 13, 3))
     t_b = timeit(lambda: df.bone_cylinders(starts, dirs, hm, 70.0, num_threads=threads), args.seconds) / args.frames
-    print(f"bone cylinders 13 x 32^3: {1 / t_b:.0f} frames/s ({t_b * 1e3:.3f} ms/frame)")
+    print(f"\nbone cylinders 13 x 32^3: {1 / t_b:.0f} frames/s ({t_b * 1e3:.3f} ms/frame)")
 
 
 if __name__ == "__main__":
