@@ -178,56 +178,87 @@ impl<'a> Projector<'a> {
 
     /// Conservative view of the block `b` (non-empty), by the centred quotient (tight for
     /// blocks small against their distance; see the module documentation).
-    ///
-    /// No NaN can arise, so the NaN-blind [`fmin`] / [`fmax`] are exact here: the camera
-    /// coordinates are bounded by `mag` (finite), `z > 1e-300` keeps the quotients finite or
-    /// infinite but never NaN, and every later interval endpoint is bounded in magnitude by the
-    /// absolute-value evaluation (`xm`, `mx`, ...) that is checked to be finite before the
-    /// endpoints are used; a product `inf * 0` could only occur where that evaluation overflowed.
     #[inline(always)]
     pub(crate) fn bound(&self, b: &Block) -> View {
+        self.bound8(&[*b; 8])[0]
+    }
+
+    /// [`Projector::bound`] of 8 blocks at once, one per vector lane.
+    ///
+    /// No NaN reaches a decided lane, so the NaN-blind [`fmin`] / [`fmax`] are exact here: the
+    /// camera coordinates are bounded by `mag` (finite), a lane is only used if `z > 1e-300`
+    /// over its box (so the quotients are finite or infinite, never NaN), and every later
+    /// interval endpoint is bounded in magnitude by the absolute-value evaluation (`xm`, `mx`,
+    /// ...) that is checked to be finite; a product `inf * 0` could only occur where that
+    /// evaluation overflowed. Lanes never mix.
+    #[inline(always)]
+    pub(crate) fn bound8(&self, bs: &[Block; 8]) -> [View; 8] {
         if !self.finite {
-            return View::Unknown;
+            return [View::Unknown; 8];
         }
         let a = &self.a;
-        // Centre and half extents of the box of voxel centres, in index units.
-        let mid = |(lo, hi): (usize, usize)| (0.5 * (lo + hi - 1) as i64 as f64, 0.5 * (hi - 1 - lo) as i64 as f64);
-        let ((ci, hi), (cj, hj), (ck, hk)) = (mid(b.i), mid(b.j), mid(b.k));
-        let at = |d: usize| a.origin[d] + a.ex[d] * ci + a.ey[d] * cj + a.ez[d] * ck;
-        let (xc, yc, zc) = (at(0), at(1), at(2));
-        let spread = |ex: f64, ey: f64, ez: f64| ex.abs() * hi + ey.abs() * hj + ez.abs() * hk;
-        let dz = spread(a.ex.z, a.ey.z, a.ez.z);
-        let (zmin, zmax) = (zc - dz, zc + dz);
-        let ez = fmax(MARGIN * self.mag[2], 1e-300);
-        if zmax < -ez {
-            return View::Behind;
+        // Centre and half extents of each box of voxel centres, in index units.
+        let (mut ci, mut hi, mut cj, mut hj, mut ck, mut hk) =
+            ([0.0; 8], [0.0; 8], [0.0; 8], [0.0; 8], [0.0; 8], [0.0; 8]);
+        for (n, b) in bs.iter().enumerate() {
+            let mid = |(lo, hi): (usize, usize)| (0.5 * (lo + hi - 1) as i64 as f64, 0.5 * (hi - 1 - lo) as i64 as f64);
+            (ci[n], hi[n]) = mid(b.i);
+            (cj[n], hj[n]) = mid(b.j);
+            (ck[n], hk[n]) = mid(b.k);
         }
-        if zmin <= ez {
-            return View::Unknown;
+        let (mut xc, mut yc, mut zc, mut dz) = ([0.0; 8], [0.0; 8], [0.0; 8], [0.0; 8]);
+        for n in 0..8 {
+            xc[n] = a.origin.x + a.ex.x * ci[n] + a.ey.x * cj[n] + a.ez.x * ck[n];
+            yc[n] = a.origin.y + a.ex.y * ci[n] + a.ey.y * cj[n] + a.ez.y * ck[n];
+            zc[n] = a.origin.z + a.ex.z * ci[n] + a.ey.z * cj[n] + a.ez.z * ck[n];
+            dz[n] = a.ex.z.abs() * hi[n] + a.ey.z.abs() * hj[n] + a.ez.z.abs() * hk[n];
         }
         // x / z = cx + (x - cx z) / z for the centre's ratio cx: the numerator is an affine
         // function of the indices that is small over the box, so dividing its range by the
-        // range of z is tight, and the identity holds for any cx (its rounding is immaterial).
-        let inv = 1.0 / zc;
-        let (cx, cy) = (xc * inv, yc * inv);
-        let ratio = |c: f64, q0: f64, (qx, qy, qz): (f64, f64, f64)| {
-            let dq = spread(qx, qy, qz);
-            let (qlo, qhi) = (q0 - dq, q0 + dq);
-            let lo = if qlo >= 0.0 { qlo / zmax } else { qlo / zmin };
-            let hi = if qhi >= 0.0 { qhi / zmin } else { qhi / zmax };
-            Iv::new(c + lo, c + hi)
-        };
-        let x = ratio(
-            cx,
-            xc - cx * zc,
-            (a.ex.x - cx * a.ex.z, a.ey.x - cx * a.ey.z, a.ez.x - cx * a.ez.z),
-        );
-        let y = ratio(
-            cy,
-            yc - cy * zc,
-            (a.ex.y - cy * a.ex.z, a.ey.y - cy * a.ey.z, a.ez.y - cy * a.ez.z),
-        );
-        self.to_pixels(x, y, zmin)
+        // range of z is tight, and the identity holds for any cx (its rounding is immaterial;
+        // so are the reciprocals' roundings, far below the margin).
+        let mut zmin = [0.0; 8];
+        let (mut x, mut y) = (IvL::splat(0.0), IvL::splat(0.0));
+        for n in 0..8 {
+            zmin[n] = zc[n] - dz[n];
+            let (izmin, izmax) = (1.0 / zmin[n], 1.0 / (zc[n] + dz[n]));
+            let inv = 1.0 / zc[n];
+            let (cx, cy) = (xc[n] * inv, yc[n] * inv);
+            let ratio = |c: f64, q0: f64, qx: f64, qy: f64, qz: f64| {
+                let dq = qx.abs() * hi[n] + qy.abs() * hj[n] + qz.abs() * hk[n];
+                let (qlo, qhi) = (q0 - dq, q0 + dq);
+                let lo = if qlo >= 0.0 { qlo * izmax } else { qlo * izmin };
+                let up = if qhi >= 0.0 { qhi * izmin } else { qhi * izmax };
+                (c + lo, c + up)
+            };
+            (x.lo[n], x.hi[n]) = ratio(
+                cx,
+                xc[n] - cx * zc[n],
+                a.ex.x - cx * a.ex.z,
+                a.ey.x - cx * a.ey.z,
+                a.ez.x - cx * a.ez.z,
+            );
+            (y.lo[n], y.hi[n]) = ratio(
+                cy,
+                yc[n] - cy * zc[n],
+                a.ex.y - cy * a.ex.z,
+                a.ey.y - cy * a.ey.z,
+                a.ez.y - cy * a.ez.z,
+            );
+        }
+        let px = self.to_pixels8(x, y, &zmin);
+        let ez = fmax(MARGIN * self.mag[2], 1e-300);
+        let mut out = [View::Unknown; 8];
+        for n in 0..8 {
+            out[n] = if zc[n] + dz[n] < -ez {
+                View::Behind
+            } else if zmin[n] <= ez {
+                View::Unknown
+            } else {
+                px[n]
+            };
+        }
+        out
     }
 
     /// Conservative view of the block `b` (non-empty) from its 8 corner centres: their
@@ -355,6 +386,198 @@ impl<'a> Projector<'a> {
             return None;
         }
         Some((xd.widen(MARGIN * mx), yd.widen(MARGIN * my)))
+    }
+}
+
+impl Projector<'_> {
+    /// [`Projector::to_pixels`] of 8 lanes (lanes whose inputs are unusable come out `Unknown`
+    /// or garbage; the caller discards those by their depth).
+    #[inline(always)]
+    fn to_pixels8(&self, x: IvL, y: IvL, zmin: &L8) -> [View; 8] {
+        let cam = self.cam;
+        let (xm, ym) = (x.mag(), y.mag());
+        let mut en = [0.0; 8];
+        for n in 0..8 {
+            en[n] = MARGIN * ((self.mag[0] + self.mag[1] + (xm[n] + ym[n]) * self.mag[2]) / zmin[n] + xm[n] + ym[n]);
+        }
+        let (x, y) = (x.widen(&en), y.widen(&en));
+        let (xd, yd, mx, my) = self.distort_interval8(x, y);
+        let u = xd.scale(cam.fx).add(yd.scale(cam.skew)).addc(cam.cx + 0.5);
+        let v = yd.scale(cam.fy).addc(cam.cy + 0.5);
+        let (xdm, ydm) = (xd.mag(), yd.mag());
+        let (w, h) = (cam.width as f64, cam.height as f64);
+        let mut out = [View::Unknown; 8];
+        for n in 0..8 {
+            let eu = MARGIN * (cam.fx.abs() * xdm[n] + cam.skew.abs() * ydm[n] + cam.cx.abs() + 1.0);
+            let ev = MARGIN * (cam.fy.abs() * ydm[n] + cam.cy.abs() + 1.0);
+            let (ulo, uhi, vlo, vhi) = (u.lo[n] - eu, u.hi[n] + eu, v.lo[n] - ev, v.hi[n] + ev);
+            let finite = en[n].is_finite()
+                && xm[n].is_finite()
+                && ym[n].is_finite()
+                && mx[n].is_finite()
+                && my[n].is_finite()
+                && ulo.is_finite()
+                && uhi.is_finite()
+                && vlo.is_finite()
+                && vhi.is_finite();
+            if !finite {
+                continue;
+            }
+            let clamp = |t: f64, m: f64| fmin(fmax(t.floor(), -1.0), m) as i64;
+            let (c0, c1, r0, r1) = (clamp(ulo, w), clamp(uhi, w), clamp(vlo, h), clamp(vhi, h));
+            let inside = c0 >= 0 && r0 >= 0 && c1 < cam.width as i64 && r1 < cam.height as i64;
+            out[n] = View::Pixels(PixRect { c0, c1, r0, r1, inside });
+        }
+        out
+    }
+
+    /// [`Projector::distort_interval`] of 8 lanes, widened, with the absolute-value magnitudes
+    /// `(mx, my)` (checked by the caller).
+    #[inline(always)]
+    fn distort_interval8(&self, x: IvL, y: IvL) -> (IvL, IvL, L8, L8) {
+        let c = &self.c;
+        let (xa, ya) = (x.mag(), y.mag());
+        if self.model == MODEL_NONE {
+            return (x, y, xa, ya);
+        }
+        let r2 = x.sq().add(y.sq());
+        // 1 + r2 (k1 + r2 (k2 + r2 k3))
+        let radial = r2.mul(r2.mul(r2.scale(c.k3).addc(c.k2)).addc(c.k1)).addc(1.0);
+        let mut r2a = [0.0; 8];
+        let mut rada = [0.0; 8];
+        for n in 0..8 {
+            r2a[n] = xa[n] * xa[n] + ya[n] * ya[n];
+            rada[n] = 1.0 + r2a[n] * (c.k1.abs() + r2a[n] * (c.k2.abs() + r2a[n] * c.k3.abs()));
+        }
+        let (mut mx, mut my) = ([0.0; 8], [0.0; 8]);
+        let (xd, yd) = if self.model == MODEL_RADIAL {
+            for n in 0..8 {
+                mx[n] = xa[n] * rada[n];
+                my[n] = ya[n] * rada[n];
+            }
+            (x.mul(radial), y.mul(radial))
+        } else if self.model == MODEL_H36M {
+            let f = radial.add(y.scale(c.p1).add(x.scale(c.p2)));
+            for n in 0..8 {
+                let fa = rada[n] + c.p1.abs() * ya[n] + c.p2.abs() * xa[n];
+                mx[n] = xa[n] * fa + c.p2.abs() * r2a[n];
+                my[n] = ya[n] * fa + c.p1.abs() * r2a[n];
+            }
+            (x.mul(f).add(r2.scale(c.p2)), y.mul(f).add(r2.scale(c.p1)))
+        } else {
+            let xy = x.mul(y);
+            for n in 0..8 {
+                let (xa, ya, r2a) = (xa[n], ya[n], r2a[n]);
+                mx[n] = xa * rada[n] + 2.0 * c.p1.abs() * xa * ya + c.p2.abs() * (r2a + 2.0 * xa * xa);
+                my[n] = ya * rada[n] + c.p1.abs() * (r2a + 2.0 * ya * ya) + 2.0 * c.p2.abs() * xa * ya;
+            }
+            (
+                x.mul(radial)
+                    .add(xy.scale(2.0 * c.p1))
+                    .add(r2.add(x.sq().scale(2.0)).scale(c.p2)),
+                y.mul(radial)
+                    .add(r2.add(y.sq().scale(2.0)).scale(c.p1))
+                    .add(xy.scale(2.0 * c.p2)),
+            )
+        };
+        let (mut ex, mut ey) = ([0.0; 8], [0.0; 8]);
+        for n in 0..8 {
+            ex[n] = MARGIN * mx[n];
+            ey[n] = MARGIN * my[n];
+        }
+        (xd.widen(&ex), yd.widen(&ey), mx, my)
+    }
+}
+
+/// 8 lanes of float64.
+type L8 = [f64; 8];
+
+/// 8 intervals, one per lane (see [`Iv`]).
+#[derive(Clone, Copy, Debug)]
+struct IvL {
+    lo: L8,
+    hi: L8,
+}
+
+// Lane-by-lane loops over fixed arrays are what the vectoriser turns into whole-vector code.
+#[allow(clippy::needless_range_loop)]
+impl IvL {
+    #[inline(always)]
+    fn splat(x: f64) -> Self {
+        IvL { lo: [x; 8], hi: [x; 8] }
+    }
+    #[inline(always)]
+    fn add(self, o: IvL) -> IvL {
+        let mut r = self;
+        for n in 0..8 {
+            r.lo[n] += o.lo[n];
+            r.hi[n] += o.hi[n];
+        }
+        r
+    }
+    #[inline(always)]
+    fn addc(self, c: f64) -> IvL {
+        let mut r = self;
+        for n in 0..8 {
+            r.lo[n] += c;
+            r.hi[n] += c;
+        }
+        r
+    }
+    #[inline(always)]
+    fn mul(self, o: IvL) -> IvL {
+        let mut r = self;
+        for n in 0..8 {
+            let (a, b, c, d) = (
+                self.lo[n] * o.lo[n],
+                self.lo[n] * o.hi[n],
+                self.hi[n] * o.lo[n],
+                self.hi[n] * o.hi[n],
+            );
+            r.lo[n] = fmin(fmin(a, b), fmin(c, d));
+            r.hi[n] = fmax(fmax(a, b), fmax(c, d));
+        }
+        r
+    }
+    #[inline(always)]
+    fn scale(self, s: f64) -> IvL {
+        let mut r = self;
+        for n in 0..8 {
+            let (a, b) = (self.lo[n] * s, self.hi[n] * s);
+            (r.lo[n], r.hi[n]) = if s >= 0.0 { (a, b) } else { (b, a) };
+        }
+        r
+    }
+    #[inline(always)]
+    fn sq(self) -> IvL {
+        let mut r = self;
+        for n in 0..8 {
+            let (a, b) = (self.lo[n] * self.lo[n], self.hi[n] * self.hi[n]);
+            r.lo[n] = if self.lo[n] <= 0.0 && self.hi[n] >= 0.0 {
+                0.0
+            } else {
+                fmin(a, b)
+            };
+            r.hi[n] = fmax(a, b);
+        }
+        r
+    }
+    #[inline(always)]
+    fn widen(self, e: &L8) -> IvL {
+        let mut r = self;
+        for n in 0..8 {
+            r.lo[n] -= e[n];
+            r.hi[n] += e[n];
+        }
+        r
+    }
+    #[inline(always)]
+    fn mag(&self) -> L8 {
+        let mut m = [0.0; 8];
+        for n in 0..8 {
+            m[n] = fmax(self.lo[n].abs(), self.hi[n].abs());
+        }
+        m
     }
 }
 
@@ -622,28 +845,61 @@ fn mark_todo(todo: &mut [bool], nb: usize, b: &Block) {
 /// `todo` (indexed `(ib * nb + kb) * nb + jb`) for the exact pass. Iterative (an explicit
 /// stack: depth-first, at most 7 siblings per level are pending), so that it all compiles
 /// inside the caller's instruction-set context.
-#[inline(always)]
-fn mcv_blocks(job: &McvJob, t: &Table, out: &mut [u8], todo: &mut [bool], y: &mut Yield, top: Block) {
-    let mut stack: [(Block, usize); 32] = [(top, TOP); 32];
-    let mut n = 1;
-    while n > 0 {
-        n -= 1;
-        let (b, s) = stack[n];
-        let class = t.classify_view(&job.p.view(&b, s));
-        y.record(s, class != Class::Mixed);
+/// The state [`mcv_blocks`] updates for each decided or undecided block.
+struct Settle<'a, 'j> {
+    job: &'a McvJob<'j>,
+    out: &'a mut [u8],
+    todo: &'a mut [bool],
+    y: &'a mut Yield,
+    stack: &'a mut [(Block, usize); 32],
+    n: &'a mut usize,
+}
+
+impl Settle<'_, '_> {
+    #[inline(always)]
+    fn settle(&mut self, b: &Block, s: usize, class: Class) {
+        self.y.record(s, class != Class::Mixed);
         match class {
             Class::Bg => {}
-            Class::Fg => fill_block(out, job.r, &b, 1),
+            Class::Fg => fill_block(self.out, self.job.r, b, 1),
             Class::Mixed => {
-                if s <= LEAF || !y.worth(s / 2) {
-                    mark_todo(todo, job.nb, &b);
+                if s <= LEAF || !self.y.worth(s / 2) {
+                    mark_todo(self.todo, self.job.nb, b);
                 } else {
-                    children(&b, s, |c| {
-                        stack[n] = (c, s / 2);
-                        n += 1;
-                    });
+                    self.stack[*self.n] = (*b, s);
+                    *self.n += 1;
                 }
             }
+        }
+    }
+}
+
+#[inline(always)]
+fn mcv_blocks(job: &McvJob, t: &Table, out: &mut [u8], todo: &mut [bool], y: &mut Yield, top: Block) {
+    // The stack holds undecided blocks whose children are to be bounded, 8 at a time.
+    let mut stack: [(Block, usize); 32] = [(top, TOP); 32];
+    let mut n = 0;
+    let mut cx = Settle {
+        job,
+        out,
+        todo,
+        y,
+        stack: &mut stack,
+        n: &mut n,
+    };
+    cx.settle(&top, TOP, t.classify_view(&job.p.bound_corners(&top)));
+    while *cx.n > 0 {
+        *cx.n -= 1;
+        let (b, s) = cx.stack[*cx.n];
+        let mut kids = [b; 8];
+        let mut m = 0;
+        children(&b, s, |c| {
+            kids[m] = c;
+            m += 1;
+        });
+        let views = job.p.bound8(&kids);
+        for (c, v) in kids[..m].iter().zip(&views) {
+            cx.settle(c, s / 2, t.classify_view(v));
         }
     }
 }
@@ -1016,16 +1272,20 @@ mod tests {
             let r = 12;
             let g = random_grid(&mut rng, r);
             let p = Projector::new(&cam, &g);
-            for _ in 0..10 {
+            // 8 different blocks in the 8 lanes of one call, so a lane mix-up shows.
+            let blocks: [Block; 8] = std::array::from_fn(|_| {
                 let lo = |rng: &mut Rng| (rng.next() % r as u64) as usize;
                 let (i0, j0, k0) = (lo(&mut rng), lo(&mut rng), lo(&mut rng));
                 let sz = 1 + (rng.next() % 6) as usize;
-                let b = Block {
+                Block {
                     i: (i0, (i0 + sz).min(r)),
                     j: (j0, (j0 + sz).min(r)),
                     k: (k0, (k0 + sz).min(r)),
-                };
-                for view in [p.bound(&b), p.bound_corners(&b)] {
+                }
+            });
+            let lanes = p.bound8(&blocks);
+            for (b, &lane) in blocks.iter().zip(&lanes) {
+                for view in [lane, p.bound_corners(b)] {
                     for i in b.i.0..b.i.1 {
                         for j in b.j.0..b.j.1 {
                             for k in b.k.0..b.k.1 {
