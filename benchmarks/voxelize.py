@@ -83,14 +83,14 @@ def timeit(fn, min_time=2.0, min_reps=3):
 def measure(label, mattes, cams, grids, frames, threads, seconds, with_numpy):
     """Rows (name, seconds per frame) of every implementation on one scene."""
 
-    # "hot": the same frame again and again (its mattes stay in cache); "cold": a different frame
-    # each call, as when converting a dataset (the batch's mattes do not fit in the caches).
+    # "hot": the same frame again and again (its mattes stay in cache); "cold": every frame in
+    # turn, one call each, as when converting a dataset (the frames' mattes do not fit in the
+    # caches). A cold measurement is one pass over all frames, divided by their number, so the
+    # minimum over passes does not pick the cheapest frame.
     def cycling(fn):
-        state = {"f": 0}
-
         def call():
-            f = state["f"] = (state["f"] + 1) % frames
-            fn(f)
+            for f in range(frames):
+                fn(f)
 
         return call
 
@@ -102,14 +102,16 @@ def measure(label, mattes, cams, grids, frames, threads, seconds, with_numpy):
         rows.append(
             (
                 "numpy vectorised, distinct frames (cold)",
-                timeit(cycling(lambda f: numpy_mcv(mattes[f], cams, grids[f])), seconds),
+                timeit(cycling(lambda f: numpy_mcv(mattes[f], cams, grids[f])), seconds) / frames,
             )
         )
     for method in ("plain", "culled"):
         one = lambda f, n=threads, m=method: df.multi_channel_volume(mattes[f], cams, grids[f], num_threads=n, method=m)  # noqa: E731
         rows.append((f"Rust {method}, one frame (hot), {threads} threads", timeit(lambda o=one: o(0), seconds)))
         rows.append((f"Rust {method}, one frame (hot), 1 thread", timeit(lambda o=one: o(0, 1), seconds)))
-        rows.append((f"Rust {method}, distinct frames (cold), {threads} threads", timeit(cycling(one), seconds)))
+        rows.append(
+            (f"Rust {method}, distinct frames (cold), {threads} threads", timeit(cycling(one), seconds) / frames)
+        )
         batch = lambda m=method: df.multi_channel_volume_batch(mattes, cams, grids, num_threads=threads, method=m)  # noqa: E731
         rows.append(
             (f"Rust {method}, batch of {frames} distinct frames, {threads} threads", timeit(batch, seconds) / frames)
