@@ -2,12 +2,16 @@
 //!
 //! Most voxels' answers are decided by large uniform regions of a matte. Per camera the grid is
 //! visited in blocks (16^3, halved down to 4^3); for each block a conservative rectangle of the
-//! pixels its voxel centres can round to is computed ([`Projector::bound`]) and looked up in a
-//! table of the thresholded matte ([`Table`]): a rectangle without foreground writes 0, a
-//! rectangle entirely inside the image and entirely foreground writes 1, anything else descends;
-//! a 4^3 block that is still undecided is marked, and the marked blocks are then computed voxel
-//! by voxel, in runs along j, with exactly the arithmetic of the plain kernel in [`crate::volumes`]. The result is therefore bit-identical to the plain
-//! kernel whenever the rectangle is conservative.
+//! pixels its voxel centres can round to is computed ([`Projector::bound_corners`] for the
+//! top-level blocks, [`Projector::bound8`] for the 8 children of a block at once, one per vector
+//! lane) and looked up in a table of the thresholded matte ([`Table`]): a rectangle without
+//! foreground writes 0, a rectangle entirely inside the image and entirely foreground writes 1,
+//! anything else descends; a 4^3 block that is still undecided is marked, and the marked blocks
+//! are then computed voxel by voxel, in runs along j, with exactly the arithmetic of the plain
+//! kernel in [`crate::volumes`]. The result is therefore bit-identical to the plain kernel
+//! whenever the rectangle is conservative. Where a block size almost never decides its block
+//! (noise-like mattes), its parents stop descending ([`Yield`]); that changes only which path
+//! computes a voxel.
 //!
 //! # Why the rectangle is conservative
 //! A block's voxel centres lie in a box of voxel indices, on which the camera coordinates
@@ -16,10 +20,12 @@
 //! `c`, `x / z = c + (x - c z) / z`, where `x - c z` is again affine with a range found the same
 //! way, and a range divided by a positive range is bounded by its endpoint quotients. With `c`
 //! the ratio at the box centre the numerator is small and the enclosure of every centre's
-//! normalised coordinate `x / z` (likewise `y / z`) is tight. The distortion polynomial is then bounded over that box by interval
-//! arithmetic (an enclosure of the real-valued polynomial whatever its monotonicity, so strong
-//! and folding distortion are covered), and the intrinsics map the intervals to pixel
-//! coordinates `u + 0.5`, `v + 0.5` whose floors bound the pixel index.
+//! normalised coordinate `x / z` (likewise `y / z`) is tight. For large blocks the 8 corners are
+//! used instead: the perspective image of the box is the convex hull of the corners' images.
+//! The distortion polynomial is then bounded over that box by interval arithmetic (an enclosure
+//! of the real-valued polynomial whatever its monotonicity, so strong and folding distortion are
+//! covered), and the intrinsics map the intervals to pixel coordinates `u + 0.5`, `v + 0.5`
+//! whose floors bound the pixel index.
 //!
 //! Floating point: the kernel evaluates each of these steps in float64 with a handful of
 //! roundings, each of relative size `2^-53`; the error of such an evaluation is bounded by a
@@ -27,8 +33,8 @@
 //! Every interval below is widened by `1e-9` times that absolute-value magnitude (a factor of
 //! about 10^6 above the bound, which also covers the roundings of the interval computation
 //! itself), so the rectangle contains the pixel the kernel computes, not only the exact one.
-//! Blocks with a corner closer than that margin to the camera plane, and non-finite bounds, are
-//! never decided: they descend, and at the leaf level take the exact per-voxel path.
+//! Blocks closer than that margin to the camera plane, and non-finite bounds, are never
+//! decided: they descend, and at the leaf level take the exact per-voxel path.
 
 use std::cell::RefCell;
 

@@ -4,7 +4,7 @@
 //!   visual hull, point projection;
 //! * [`quat`]: batched quaternion algebra (w-first, Hamilton);
 //! * [`bones`]: bone-cylinder volumes;
-//! * [`cull`]: exact hierarchical culling behind the default volume kernels;
+//! * `cull` (private): exact hierarchical culling behind the default volume kernels;
 //! * [`camera`], [`grid`]: the conventions of docs/conventions.md;
 //! * [`pool`]: the fork-safe rayon pools every parallel call runs in.
 //!
@@ -12,7 +12,7 @@
 
 pub mod bones;
 pub mod camera;
-pub mod cull;
+mod cull;
 pub mod error;
 pub mod grid;
 pub mod pool;

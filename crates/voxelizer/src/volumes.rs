@@ -264,7 +264,7 @@ fn fill_slice(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid, i: usize
 pub enum Method {
     /// Every voxel projected through every camera (the reference).
     Plain,
-    /// Blocks of voxels decided from the matte where its pixels are uniform (see [`crate::cull`]).
+    /// Blocks of voxels decided from the matte where its pixels are uniform (module `cull`).
     #[default]
     Culled,
 }
