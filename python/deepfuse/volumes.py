@@ -12,6 +12,11 @@ camera or outside the image gives 0.
 Kernels (``method``): ``"culled"`` (the default) decides whole blocks of voxels from uniform
 regions of the mattes and projects only the voxels near silhouette boundaries; ``"plain"``
 projects every voxel (the reference). Both give bit-identical results (docs/performance.md).
+
+The kernels run the widest SIMD variant the CPU offers; ``DEEPFUSE_KERNEL=auto|avx512|avx2|baseline``
+forces one (all give identical volumes, bit for bit). Ctrl-C interrupts a long call
+(``KeyboardInterrupt``); an output that does not fit in memory raises
+:class:`~deepfuse.errors.AllocationError` (a ``MemoryError``) naming the requested size.
 """
 
 from __future__ import annotations

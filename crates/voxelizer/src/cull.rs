@@ -13,6 +13,10 @@
 //! (noise-like mattes), its parents stop descending ([`Yield`]); that changes only which path
 //! computes a voxel.
 //!
+//! Both kernels run the instruction-set variant of the call's [`Exec`] (`DEEPFUSE_KERNEL`, see
+//! [`crate::exec`]) and poll its cancel flag between top-level blocks. The scratch
+//! tables (a byte per cropped matte pixel, a flag per 4^3 block) are allocated fallibly.
+//!
 //! # Why the rectangle is conservative
 //! A block's voxel centres lie in a box of voxel indices, on which the camera coordinates
 //! `(x, y, z)` are affine. Over the box, `z` lies in `[z0 - dz, z0 + dz]` (centre value plus the
@@ -38,11 +42,12 @@
 
 use std::cell::RefCell;
 
-use crate::camera::Camera;
+use crate::alloc::{try_filled, try_resize};
+use crate::camera::{distort, Camera, Coeffs, MODEL_H36M, MODEL_NONE, MODEL_OPENCV, MODEL_RADIAL};
+use crate::error::Result;
+use crate::exec::{isa_variants, Cancel, Exec, Isa};
 use crate::grid::{Affine, Grid};
-use crate::volumes::{
-    distort, kernel_model, Coeffs, Matte, ProbMatte, MODEL_H36M, MODEL_NONE, MODEL_OPENCV, MODEL_RADIAL, OUTSIDE,
-};
+use crate::volumes::{Matte, ProbMatte, OUTSIDE};
 
 /// Edge of the top-level blocks (voxels).
 const TOP: usize = 16;
@@ -168,7 +173,8 @@ pub(crate) struct Projector<'a> {
 impl<'a> Projector<'a> {
     pub(crate) fn new(cam: &'a Camera, grid: &Grid) -> Self {
         let a = grid.camera_affine(&cam.r, &cam.t);
-        let (model, c) = kernel_model(cam);
+        // The plain kernel's specialisation (zero coefficients select cheaper, identical models).
+        let (model, c) = cam.dist.specialised();
         let n = grid.resolution.saturating_sub(1) as f64;
         let mag = [0, 1, 2].map(|d| a.origin[d].abs() + n * (a.ex[d].abs() + a.ey[d].abs() + a.ez[d].abs()));
         let finite = mag.iter().all(|&m| m < 1e300);
@@ -630,11 +636,17 @@ pub(crate) fn crop(p: &Projector, grid: &Grid) -> Option<(usize, usize, usize, u
 }
 
 impl<'b> Table<'b> {
-    /// Build into `buf` the table of `pred` over the crop `(x0, y0, w, h)` of a row-major image
-    /// `width` pixels wide.
+    /// Bytes of the table over a crop `(x0, y0, w, h)`.
+    pub(crate) fn len_for(crop: (usize, usize, usize, usize)) -> usize {
+        (crop.3 + 1) * crop.2
+    }
+
+    /// Build into `buf` (at least [`Table::len_for`] bytes, allocated fallibly by the caller)
+    /// the table of `pred` over the crop `(x0, y0, w, h)` of a row-major image `width` pixels
+    /// wide.
     #[inline(always)]
     pub(crate) fn build<T: Copy>(
-        buf: &'b mut Vec<u8>,
+        buf: &'b mut [u8],
         crop: (usize, usize, usize, usize),
         data: &[T],
         width: usize,
@@ -642,9 +654,6 @@ impl<'b> Table<'b> {
     ) -> Table<'b> {
         let (x0, y0, w, h) = crop;
         // Only row 0 needs zeros; the others are written below before they are read.
-        if buf.len() < (h + 1) * w {
-            buf.resize((h + 1) * w, 0);
-        }
         buf[..w].fill(0);
         for y in 0..h {
             let src = &data[(y0 + y) * width + x0..][..w];
@@ -783,8 +792,10 @@ fn mcv_row<const M: u8>(job: &McvJob, out: &mut [u8], i: usize, k: usize, j0: us
             let u = fx * xd + skew * yd + cx + 0.5;
             let v = fy * yd + cy + 0.5;
             let ok = zc > 0.0 && u >= 0.0 && u < w && v >= 0.0 && v < h;
-            // SAFETY: as in the plain kernel, the values converted are in [0, 2^31) when `ok`.
+            // SAFETY: when `ok`, 0 <= u < width < 2^31, so the truncating conversion is in range;
+            // otherwise the converted value is 0.0 (as in the plain kernel).
             let col = unsafe { (if ok { u } else { 0.0 }).to_int_unchecked::<i32>() };
+            // SAFETY: likewise 0 <= v < height < 2^31 when `ok`, else 0.0.
             let lin = unsafe { (if ok { v } else { 0.0 }).to_int_unchecked::<i32>() };
             *slot = if ok { lin * wi + col } else { OUTSIDE };
         }
@@ -952,18 +963,37 @@ thread_local! {
     static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
 }
 
-#[inline(always)]
-fn mcv_channel_impl<const M: u8>(out: &mut [u8], matte: &Matte, p: &Projector, grid: &Grid, sc: &mut Scratch) {
-    let r = grid.resolution;
-    let Some(crop) = crop(p, grid) else {
-        return;
-    };
-    let nb = r.div_ceil(LEAF);
-    if sc.jf.len() < r + LANES {
-        sc.jf = (0..r + LANES).map(|j| j as f64).collect();
+impl Scratch {
+    /// Make room for a channel of resolution `r` whose matte table covers `crop`: the table and
+    /// the leaf flags are allocated fallibly (they grow with the image and with `R^3 / 64`), and
+    /// the flags are cleared.
+    fn prepare(&mut self, r: usize, crop: (usize, usize, usize, usize)) -> Result<()> {
+        let nb = r.div_ceil(LEAF);
+        try_resize("culling table of a matte", &mut self.table, Table::len_for(crop), 0)?;
+        self.todo.clear();
+        let leaves = nb.saturating_mul(nb).saturating_mul(nb);
+        try_resize(&format!("culling flags ({nb}^3 blocks)"), &mut self.todo, leaves, false)?;
+        if self.jf.len() < r + LANES {
+            self.jf = (0..r + LANES).map(|j| j as f64).collect();
+        }
+        Ok(())
     }
-    sc.todo.clear();
-    sc.todo.resize(nb * nb * nb, false);
+}
+
+/// The culled channel in the instruction-set context of its caller. `sc` was prepared for `r`
+/// and `crop`. Returns early (the channel incomplete) once `cancel` is set; the caller checks it.
+#[inline(always)]
+fn mcv_channel_impl<const M: u8>(
+    out: &mut [u8],
+    matte: &Matte,
+    p: &Projector,
+    grid: &Grid,
+    crop: (usize, usize, usize, usize),
+    sc: &mut Scratch,
+    cancel: &Cancel,
+) {
+    let r = grid.resolution;
+    let nb = r.div_ceil(LEAF);
     let job = McvJob {
         p,
         matte,
@@ -978,6 +1008,10 @@ fn mcv_channel_impl<const M: u8>(out: &mut [u8], matte: &Matte, p: &Projector, g
     // Plain loops rather than a closure, so this all compiles in the caller's ISA context.
     for i0 in (0..r).step_by(TOP) {
         for j0 in (0..r).step_by(TOP) {
+            // One poll per row of top-level blocks (at most R / 16 blocks of 16^3 voxels).
+            if cancel.is_cancelled() {
+                return;
+            }
             for k0 in (0..r).step_by(TOP) {
                 let b = Block {
                     i: (i0, (i0 + TOP).min(r)),
@@ -988,15 +1022,29 @@ fn mcv_channel_impl<const M: u8>(out: &mut [u8], matte: &Matte, p: &Projector, g
             }
         }
     }
+    if cancel.is_cancelled() {
+        return;
+    }
     mcv_exact::<M>(&job, out, todo);
+}
+
+/// The arguments of one culled channel, so the per-ISA copies take a single parameter list.
+struct Channel<'a, 'm> {
+    out: &'a mut [u8],
+    matte: &'a Matte<'m>,
+    p: &'a Projector<'a>,
+    grid: &'a Grid,
+    crop: (usize, usize, usize, usize),
+    sc: &'a mut Scratch,
+    cancel: &'a Cancel,
 }
 
 macro_rules! mcv_for_features {
     ($name:ident, $features:literal) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $features)]
-        fn $name<const M: u8>(out: &mut [u8], matte: &Matte, p: &Projector, grid: &Grid, sc: &mut Scratch) {
-            mcv_channel_impl::<M>(out, matte, p, grid, sc)
+        fn $name<const M: u8>(ch: Channel) {
+            mcv_channel_impl::<M>(ch.out, ch.matte, ch.p, ch.grid, ch.crop, ch.sc, ch.cancel)
         }
     };
 }
@@ -1004,28 +1052,52 @@ macro_rules! mcv_for_features {
 mcv_for_features!(mcv_channel_avx512, "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma");
 mcv_for_features!(mcv_channel_avx2, "avx2,fma");
 
-fn mcv_channel_dispatch<const M: u8>(out: &mut [u8], matte: &Matte, p: &Projector, grid: &Grid) {
-    use crate::volumes::Isa;
-    SCRATCH.with_borrow_mut(|sc| match crate::volumes::isa() {
-        // SAFETY: `isa()` detected the features these functions were compiled for.
+/// Run the channel with the `isa` variant of the kernel.
+fn mcv_channel_dispatch<const M: u8>(isa: Isa, ch: Channel) {
+    match isa {
+        // SAFETY: an `Isa` reaches a kernel only through `Exec`, whose constructor checked that
+        // this CPU has the features this function was compiled for.
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { mcv_channel_avx512::<M>(out, matte, p, grid, sc) },
+        Isa::Avx512 => unsafe { mcv_channel_avx512::<M>(ch) },
+        // SAFETY: as above (AVX2 and FMA were detected).
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { mcv_channel_avx2::<M>(out, matte, p, grid, sc) },
-        Isa::Baseline => mcv_channel_impl::<M>(out, matte, p, grid, sc),
-    })
+        Isa::Avx2 => unsafe { mcv_channel_avx2::<M>(ch) },
+        _ => mcv_channel_impl::<M>(ch.out, ch.matte, ch.p, ch.grid, ch.crop, ch.sc, ch.cancel),
+    }
 }
 
-/// One camera's channel (`R^3` values, zero on entry) of the multi-channel volume, culled;
-/// bit-identical to the plain kernel. The matte must have been checked against the camera.
-pub(crate) fn mcv_channel(out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid) {
-    let p = Projector::new(cam, grid);
-    match p.model {
-        MODEL_OPENCV => mcv_channel_dispatch::<MODEL_OPENCV>(out, matte, &p, grid),
-        MODEL_H36M => mcv_channel_dispatch::<MODEL_H36M>(out, matte, &p, grid),
-        MODEL_RADIAL => mcv_channel_dispatch::<MODEL_RADIAL>(out, matte, &p, grid),
-        _ => mcv_channel_dispatch::<MODEL_NONE>(out, matte, &p, grid),
+/// One camera's channel (`R^3` values, zero on entry) of the multi-channel volume, culled, with
+/// `exec`'s kernel variant; bit-identical to the plain kernel. The matte must have been checked
+/// against the camera. Fails only if the scratch tables cannot be allocated; once `exec`'s
+/// cancel flag is set it stops early, leaving the channel incomplete (the caller checks the flag).
+pub(crate) fn mcv_channel(exec: &Exec, out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid) -> Result<()> {
+    if exec.cancel.is_cancelled() {
+        return Ok(());
     }
+    let p = Projector::new(cam, grid);
+    let Some(crop) = crop(&p, grid) else {
+        return Ok(());
+    };
+    SCRATCH.with_borrow_mut(|sc| {
+        sc.prepare(grid.resolution, crop)?;
+        let ch = Channel {
+            out,
+            matte,
+            p: &p,
+            grid,
+            crop,
+            sc,
+            cancel: exec.cancel,
+        };
+        let isa = exec.isa();
+        match p.model {
+            MODEL_OPENCV => mcv_channel_dispatch::<MODEL_OPENCV>(isa, ch),
+            MODEL_H36M => mcv_channel_dispatch::<MODEL_H36M>(isa, ch),
+            MODEL_RADIAL => mcv_channel_dispatch::<MODEL_RADIAL>(isa, ch),
+            _ => mcv_channel_dispatch::<MODEL_NONE>(isa, ch),
+        }
+        Ok(())
+    })
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1052,6 +1124,8 @@ fn pvh_values_ok(m: &ProbMatte, crop: (usize, usize, usize, usize)) -> bool {
     })
 }
 
+/// The exact pass over the block `b` for the cameras in `active`: the plain kernel's arithmetic.
+#[inline(always)]
 fn pvh_leaf(cams: &[PvhCam], active: u64, out: &mut [f32], b: &Block, i_base: usize, r: usize) {
     for i in b.i.0..b.i.1 {
         for j in b.j.0..b.j.1 {
@@ -1079,6 +1153,10 @@ fn pvh_leaf(cams: &[PvhCam], active: u64, out: &mut [f32], b: &Block, i_base: us
     }
 }
 
+isa_variants!(
+    fn pvh_leaf_for(cams: &[PvhCam], active: u64, out: &mut [f32], b: &Block, i_base: usize, r: usize) => pvh_leaf
+);
+
 fn fill_block_f32(out: &mut [f32], r: usize, b: &Block, i_base: usize, val: f32) {
     for i in b.i.0..b.i.1 {
         for j in b.j.0..b.j.1 {
@@ -1088,8 +1166,17 @@ fn fill_block_f32(out: &mut [f32], r: usize, b: &Block, i_base: usize, val: f32)
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn pvh_recurse(cams: &[PvhCam], active: u64, out: &mut [f32], b: &Block, s: usize, i_base: usize, r: usize) {
+/// What every block of one slab of the hull shares: the cameras, the kernel variant of the
+/// exact pass, the slab's first slice and the resolution.
+struct PvhSlab<'a, 'c> {
+    cams: &'a [PvhCam<'c>],
+    isa: Isa,
+    i_base: usize,
+    r: usize,
+}
+
+fn pvh_recurse(sl: &PvhSlab, active: u64, out: &mut [f32], b: &Block, s: usize) {
+    let (cams, i_base, r) = (sl.cams, sl.i_base, sl.r);
     let mut still = 0u64;
     for (ci, pc) in cams.iter().enumerate() {
         if active & (1 << ci) == 0 {
@@ -1113,19 +1200,26 @@ fn pvh_recurse(cams: &[PvhCam], active: u64, out: &mut [f32], b: &Block, s: usiz
         return;
     }
     if s <= LEAF {
-        pvh_leaf(cams, still, out, b, i_base, r);
+        pvh_leaf_for(sl.isa, cams, still, out, b, i_base, r);
     } else {
-        children(b, s, |c| pvh_recurse(cams, still, out, &c, s / 2, i_base, r));
+        children(b, s, |c| pvh_recurse(sl, still, out, &c, s / 2));
     }
 }
 
-/// The probabilistic visual hull, culled (bit-identical to the plain kernel); `None` when the
-/// mattes hold values outside `[+0.0, 1.0]` where culling is not exact (the caller then runs
-/// the plain kernel). At most 64 cameras. Mattes must have been checked against the cameras.
-pub(crate) fn pvh_culled(mattes: &[ProbMatte], cameras: &[Camera], grid: &Grid) -> Option<Vec<f32>> {
+/// The probabilistic visual hull, culled, with `exec`'s kernel variant (bit-identical to the
+/// plain kernel); `Ok(None)` when the mattes hold values outside `[+0.0, 1.0]` where culling is
+/// not exact, or for more than 64 cameras (the caller then runs the plain kernel). Mattes must
+/// have been checked against the cameras. Fails if the output or the tables cannot be
+/// allocated, or with [`crate::Error::Interrupted`] once `exec`'s cancel flag is set.
+pub(crate) fn pvh_culled(
+    exec: &Exec,
+    mattes: &[ProbMatte],
+    cameras: &[Camera],
+    grid: &Grid,
+) -> Result<Option<Vec<f32>>> {
     use rayon::prelude::*;
     if cameras.len() > 64 {
-        return None;
+        return Ok(None);
     }
     let r = grid.resolution;
     let projectors: Vec<Projector> = cameras.iter().map(|c| Projector::new(c, grid)).collect();
@@ -1135,9 +1229,14 @@ pub(crate) fn pvh_culled(mattes: &[ProbMatte], cameras: &[Camera], grid: &Grid) 
         .zip(&crops)
         .all(|(m, c)| c.is_none_or(|c| pvh_values_ok(m, c)))
     {
-        return None;
+        return Ok(None);
     }
-    let mut bufs: Vec<(Vec<u8>, Vec<u8>)> = vec![(Vec::new(), Vec::new()); cameras.len()];
+    let mut bufs: Vec<(Vec<u8>, Vec<u8>)> = Vec::with_capacity(cameras.len());
+    for (ci, c) in crops.iter().enumerate() {
+        let n = c.map_or(0, Table::len_for);
+        let what = format!("culling tables of mattes[{ci}]");
+        bufs.push((try_filled(&what, n, 0u8)?, try_filled(&what, n, 0u8)?));
+    }
     let tables: Vec<Option<(Table, Table)>> = bufs
         .par_iter_mut()
         .zip(mattes.par_iter().zip(&crops))
@@ -1161,14 +1260,25 @@ pub(crate) fn pvh_culled(mattes: &[ProbMatte], cameras: &[Camera], grid: &Grid) 
     } else {
         (1u64 << cams.len()) - 1
     };
-    let mut out = vec![1.0f32; r * r * r];
+    let mut out = try_filled(&format!("probabilistic visual hull ({r}^3 voxels)"), r * r * r, 1.0f32)?;
+    let isa = exec.isa();
     out.par_chunks_mut(TOP * r * r).enumerate().for_each(|(n, slab)| {
         let i0 = n * TOP;
+        let sl = PvhSlab {
+            cams: &cams,
+            isa,
+            i_base: i0,
+            r,
+        };
+        // One poll per top-level block (16^3 voxels).
         top_blocks(r, (i0, (i0 + TOP).min(r)), |b| {
-            pvh_recurse(&cams, all, slab, &b, TOP, i0, r)
+            if !exec.cancel.is_cancelled() {
+                pvh_recurse(&sl, all, slab, &b, TOP)
+            }
         });
     });
-    Some(out)
+    exec.cancel.check()?;
+    Ok(Some(out))
 }
 
 #[cfg(test)]
@@ -1358,7 +1468,7 @@ mod tests {
                 data[y * w + x] = 200;
             }
         }
-        let mut buf = Vec::new();
+        let mut buf = vec![0xAAu8; Table::len_for((0, 0, w, h))];
         let t = Table::build(&mut buf, (0, 0, w, h), &data, w, |v: u8| v >= 128);
         let rect = |c0, c1, r0, r1| PixRect {
             c0,
@@ -1420,8 +1530,9 @@ mod tests {
                     threshold: 128,
                 })
                 .collect();
-            let plain = multi_channel_volume_batch_with(&mattes, &cams, &grids, Method::Plain).unwrap();
-            let culled = multi_channel_volume_batch_with(&mattes, &cams, &grids, Method::Culled).unwrap();
+            let exec = Exec::from_env().unwrap();
+            let plain = multi_channel_volume_batch_with(&mattes, &cams, &grids, Method::Plain, &exec).unwrap();
+            let culled = multi_channel_volume_batch_with(&mattes, &cams, &grids, Method::Culled, &exec).unwrap();
             assert_eq!(plain, culled, "trial {trial}");
             let probs: Vec<Vec<f32>> = data
                 .iter()
@@ -1440,8 +1551,8 @@ mod tests {
                     width: c.width,
                 })
                 .collect();
-            let plain = probabilistic_visual_hull_with(&pm, &cams, &grids[0], Method::Plain).unwrap();
-            let culled = probabilistic_visual_hull_with(&pm, &cams, &grids[0], Method::Culled).unwrap();
+            let plain = probabilistic_visual_hull_with(&pm, &cams, &grids[0], Method::Plain, &exec).unwrap();
+            let culled = probabilistic_visual_hull_with(&pm, &cams, &grids[0], Method::Culled, &exec).unwrap();
             assert!(
                 plain.iter().zip(&culled).all(|(a, b)| a.to_bits() == b.to_bits()),
                 "pvh trial {trial}"

@@ -24,11 +24,17 @@ Streams (IMU, Vicon positions, Vicon orientations, one matte source per camera) 
 and aligned at their first frame; a sequence is truncated to its shortest stream and every
 mismatch is reported in :attr:`TCSequence.mismatches` (and logged as a warning).
 
+A frame comes back as a :class:`deepfuse.sample.Sample` (``dataset="totalcapture"``, subject an
+int, ``seen`` for S1-S3 = :data:`deepfuse.skeleton.SEEN_SUBJECTS`, ``partial`` when a joint leaves
+a camera's image). A camera whose mattes are missing raises on read by default; with
+``missing_camera="mask"`` its channel is a blank matte with ``camera_mask`` False.
+
 Malformed files raise :class:`deepfuse.errors.FormatError` naming the file and the 1-based line.
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import os
@@ -44,12 +50,13 @@ from .. import quat, skeleton
 from ..errors import FormatError, QuaternionError
 from ..geometry import Camera
 from ..imu import bone_orientation
-from .mattes import MatteSource, find_matte_source, natural_key, open_mattes
+from ..sample import Sample, partial_flags, subject_id
+from ..skeleton import SEEN_SUBJECTS, UNSEEN_SUBJECTS, action_of, natural_key
+from .mattes import MatteSource, find_matte_source, open_mattes
 
 __all__ = [
     "TotalCapture",
     "TCSequence",
-    "FrameRecord",
     "IMUData",
     "collate_frames",
     "QuaternionFormatError",
@@ -96,10 +103,10 @@ NUM_CAMERAS = 8
 # --- joint sets and the standard split -----------------------------------------------------
 JOINTS_21: tuple[int, ...] = tuple(range(len(skeleton.TC_JOINTS)))
 JOINTS_16: tuple[int, ...] = tuple(skeleton.TC_EVAL16)
-TRAIN_SUBJECTS: tuple[int, ...] = (1, 2, 3)
-TEST_SUBJECTS: tuple[int, ...] = (1, 2, 3, 4, 5)
-SEEN_SUBJECTS: tuple[int, ...] = (1, 2, 3)
-UNSEEN_SUBJECTS: tuple[int, ...] = (4, 5)
+#: Training subjects: the ones "seen" in reports (:data:`deepfuse.skeleton.SEEN_SUBJECTS`, also
+#: importable from here as ``SEEN_SUBJECTS`` / ``UNSEEN_SUBJECTS``).
+TRAIN_SUBJECTS: tuple[int, ...] = SEEN_SUBJECTS
+TEST_SUBJECTS: tuple[int, ...] = SEEN_SUBJECTS + UNSEEN_SUBJECTS
 TRAIN_SEQUENCES: tuple[str, ...] = (
     "rom1", "rom2", "rom3", "walking1", "walking3", "freestyle1", "freestyle2", "acting1", "acting2",
 )  # fmt: skip
@@ -254,73 +261,91 @@ def read_calibration(path: str | os.PathLike, *, distortion: str = "apply") -> l
     path = Path(path)
     if distortion not in ("apply", "ignore"):
         raise ValueError(f"distortion: expected 'apply' or 'ignore', got {distortion!r}")
-    raw = _read_lines(path)
-    # keep (line number, tokens) of non-empty lines
-    rows = [(i + 1, ln.split()) for i, ln in enumerate(raw) if ln.strip()]
-    if not rows:
-        raise FormatError("empty calibration file", path, 1)
-    ln0, tok0 = rows[0]
+    rows = _CalRows(path)
+    ln0, tok0 = rows.rows[0]
     if len(tok0) < 1 or len(tok0) > 2:
         raise FormatError(f"header: expected '<num_cameras> <distortion_order>', got {' '.join(tok0)!r}", path, ln0)
     ncam = _int(tok0[0], path, ln0, "header num_cameras")
     order = _int(tok0[1], path, ln0, "header distortion_order") if len(tok0) > 1 else 0
     if ncam <= 0 or order < 0:
         raise FormatError(f"header: bad camera count {ncam} or distortion order {order}", path, ln0)
-    pos = 1
-    cams: list[Camera] = []
-
-    def take(n_expected: int, what: str, cam: int) -> list[float]:
-        nonlocal pos
-        if pos >= len(rows):
-            last = rows[-1][0] + 1 if rows else 1
-            raise FormatError(f"camera {cam}: file ends before its {what} (truncated?)", path, last)
-        ln, tok = rows[pos]
-        if len(tok) != n_expected:
-            raise FormatError(f"camera {cam} {what}: expected {n_expected} values, got {len(tok)}", path, ln)
-        pos += 1
-        return _floats(tok, path, ln, f"camera {cam} {what}")
-
-    for c in range(1, ncam + 1):
-        b_line = rows[pos][0] if pos < len(rows) else None
-        bounds = take(4, "image bounds 'min_row max_row min_col max_col'", c)
-        fx, fy, cx, cy = take(4, "intrinsics 'fx fy cx cy'", c)
-        if order > 0:
-            dist = take(order, f"distortion ({order} coefficients)", c)
-        else:
-            dist = []
-            if pos < len(rows) and len(rows[pos][1]) != 3:  # an explicit (empty-order) distortion line
-                dist = _floats(rows[pos][1], path, rows[pos][0], f"camera {c} distortion")
-                pos += 1
-        r_line = rows[pos][0] if pos < len(rows) else None
-        R = np.array([take(3, f"rotation row {k + 1}", c) for k in range(3)])
-        t = np.array(take(3, "translation (metres)", c))
-        min_row, max_row, min_col, max_col = bounds
-        w = int(round(max_col - min_col + 1))
-        h = int(round(max_row - min_row + 1))
-        if w <= 0 or h <= 0:
-            raise FormatError(f"camera {c}: empty image bounds {bounds}", path, b_line)
-        if not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
-            raise FormatError(f"camera {c}: non-finite R or t", path, r_line)
-        # re-orthonormalise R to double precision (files carry ~6 digits)
-        u, _, vt = np.linalg.svd(R)
-        Rn = u @ vt
-        if np.abs(Rn - R).max() > 1e-3 or np.linalg.det(Rn) < 0:
-            raise FormatError(f"camera {c}: R is not a rotation matrix ({R.tolist()})", path, r_line)
-        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-        d = [float(v) for v in dist]
-        if distortion == "apply" and any(v != 0 for v in d):
-            # opencv order (k1, k2, p1, p2, k3): radial terms only
-            k = d + [0.0] * (3 - len(d)) if len(d) < 3 else d[:3]
-            coeffs, model = (k[0], k[1], 0.0, 0.0, k[2]), "opencv"
-        else:
-            coeffs, model = (), "none"
-        try:
-            cams.append(Camera(K, Rn @ VICON_TO_CANON.T, METRE_MM * t, coeffs, model, (w, h), name=f"cam{c}"))
-        except ValueError as exc:
-            raise FormatError(f"camera {c}: {exc}", path, b_line) from exc
-    if pos < len(rows):
-        log.warning("%s:%d: %d trailing lines after %d cameras ignored", path, rows[pos][0], len(rows) - pos, ncam)
+    rows.pos = 1
+    cams = [_read_cal_camera(rows, c, order, distortion) for c in range(1, ncam + 1)]
+    if rows.pos < len(rows.rows):
+        left = len(rows.rows) - rows.pos
+        log.warning("%s:%d: %d trailing lines after %d cameras ignored", path, rows.next_line, left, ncam)
     return cams
+
+
+class _CalRows:
+    """The non-empty lines of a calibration file as (1-based line, tokens), read in order."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.rows = [(i + 1, ln.split()) for i, ln in enumerate(_read_lines(path)) if ln.strip()]
+        if not self.rows:
+            raise FormatError("empty calibration file", path, 1)
+        self.pos = 0
+
+    @property
+    def next_line(self) -> int | None:
+        """Line number of the next row (None at the end)."""
+        return self.rows[self.pos][0] if self.pos < len(self.rows) else None
+
+    def take(self, n_expected: int, what: str, cam: int) -> list[float]:
+        """The next row as ``n_expected`` numbers (FormatError naming the line otherwise)."""
+        if self.pos >= len(self.rows):
+            raise FormatError(
+                f"camera {cam}: file ends before its {what} (truncated?)", self.path, self.rows[-1][0] + 1
+            )
+        ln, tok = self.rows[self.pos]
+        if len(tok) != n_expected:
+            raise FormatError(f"camera {cam} {what}: expected {n_expected} values, got {len(tok)}", self.path, ln)
+        self.pos += 1
+        return _floats(tok, self.path, ln, f"camera {cam} {what}")
+
+
+def _read_cal_camera(rows: _CalRows, c: int, order: int, distortion: str) -> Camera:
+    """Camera ``c`` (1-based) of a calibration file, from the rows at ``rows.pos`` on."""
+    path = rows.path
+    b_line = rows.next_line
+    bounds = rows.take(4, "image bounds 'min_row max_row min_col max_col'", c)
+    fx, fy, cx, cy = rows.take(4, "intrinsics 'fx fy cx cy'", c)
+    if order > 0:
+        dist = rows.take(order, f"distortion ({order} coefficients)", c)
+    else:
+        dist = []
+        if rows.pos < len(rows.rows) and len(rows.rows[rows.pos][1]) != 3:  # an explicit (empty-order) line
+            ln, tok = rows.rows[rows.pos]
+            dist = _floats(tok, path, ln, f"camera {c} distortion")
+            rows.pos += 1
+    r_line = rows.next_line
+    R = np.array([rows.take(3, f"rotation row {k + 1}", c) for k in range(3)])
+    t = np.array(rows.take(3, "translation (metres)", c))
+    min_row, max_row, min_col, max_col = bounds
+    w = int(round(max_col - min_col + 1))
+    h = int(round(max_row - min_row + 1))
+    if w <= 0 or h <= 0:
+        raise FormatError(f"camera {c}: empty image bounds {bounds}", path, b_line)
+    if not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
+        raise FormatError(f"camera {c}: non-finite R or t", path, r_line)
+    # re-orthonormalise R to double precision (files carry ~6 digits)
+    u, _, vt = np.linalg.svd(R)
+    Rn = u @ vt
+    if np.abs(Rn - R).max() > 1e-3 or np.linalg.det(Rn) < 0:
+        raise FormatError(f"camera {c}: R is not a rotation matrix ({R.tolist()})", path, r_line)
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    d = [float(v) for v in dist]
+    if distortion == "apply" and any(v != 0 for v in d):
+        # opencv order (k1, k2, p1, p2, k3): radial terms only
+        k = d + [0.0] * (3 - len(d)) if len(d) < 3 else d[:3]
+        coeffs, model = (k[0], k[1], 0.0, 0.0, k[2]), "opencv"
+    else:
+        coeffs, model = (), "none"
+    try:
+        return Camera(K, Rn @ VICON_TO_CANON.T, METRE_MM * t, coeffs, model, (w, h), name=f"cam{c}")
+    except ValueError as exc:
+        raise FormatError(f"camera {c}: {exc}", path, b_line) from exc
 
 
 # --- IMU files ------------------------------------------------------------------------------
@@ -382,84 +407,29 @@ def read_sensors(path: str | os.PathLike) -> IMUData:
     """
     path = Path(path)
     raw = _read_lines(path)
+    i, n_sens, n_frames = _sensors_header(raw, path)
     n_lines = len(raw)
-    i = 0
-    while i < n_lines and not raw[i].strip():
-        i += 1
-    if i >= n_lines:
-        raise FormatError("empty sensors file", path, 1)
-    head = raw[i].split()
-    if len(head) != 2:
-        raise FormatError(f"header: expected '<num_sensors> <num_frames>', got {raw[i].strip()!r}", path, i + 1)
-    n_sens = _int(head[0], path, i + 1, "header num_sensors")
-    n_frames = _int(head[1], path, i + 1, "header num_frames")
-    if n_sens <= 0 or n_frames < 0:
-        raise FormatError(f"header: bad counts {n_sens} sensors, {n_frames} frames", path, i + 1)
-    i += 1
-    n_imu = len(skeleton.IMU_NAMES)
-    ncol: int | None = None
     cap = min(n_frames, n_lines // (n_sens + 1) + 1)  # a corrupt header cannot blow up memory
-    vals = np.full((cap, n_imu, 13), np.nan)
-    line_of = np.zeros((cap, n_imu), dtype=np.int64)
+    vals = np.full((cap, len(skeleton.IMU_NAMES), 13), np.nan)
+    line_of = np.zeros(vals.shape[:2], dtype=np.int64)
+    ncol: int | None = None
     f = 0
     while True:
         while i < n_lines and not raw[i].strip():
             i += 1
         if i >= n_lines:
             break
-        if f >= cap and f < n_frames:  # more frames than lines allow: cannot happen
-            raise FormatError("internal: frame capacity exceeded", path, i + 1)  # pragma: no cover
         if f >= n_frames:
             log.warning("%s:%d: data after the %d frames of the header ignored", path, i + 1, n_frames)
             break
-        tok = raw[i].split()
-        if len(tok) != 1:
-            raise FormatError(
-                f"expected the frame number line '{f + 1}', got {raw[i].strip()[:60]!r} "
-                f"(wrong number of sensor lines in the previous frame?)",
-                path,
-                i + 1,
-            )
-        num = _int(tok[0], path, i + 1, "frame number")
-        if num != f + 1:
-            raise FormatError(f"expected frame number {f + 1}, got {num}", path, i + 1)
-        i += 1
-        seen = np.zeros(n_imu, dtype=bool)
-        for s in range(n_sens):
-            if i >= n_lines or not raw[i].strip():
-                raise FormatError(
-                    f"frame {f + 1}: file ends after {s} of {n_sens} sensor lines (truncated)", path, i + 1
-                )
-            parts = raw[i].strip().split("\t") if "\t" in raw[i] else raw[i].split()
-            parts = [p.strip() for p in parts if p.strip()]
-            if ncol is None:
-                if len(parts) not in (8, 14):
-                    raise FormatError(
-                        f"sensor line: expected 8 fields 'Name qw qx qy qz ax ay az' (or 14 with "
-                        f"gyro and magnetometer), got {len(parts)}",
-                        path,
-                        i + 1,
-                    )
-                ncol = len(parts)
-            elif len(parts) != ncol:
-                raise FormatError(f"sensor line: expected {ncol} fields like the first, got {len(parts)}", path, i + 1)
-            k = _sensor_index(parts[0], path, i + 1)
-            if seen[k]:
-                raise FormatError(f"frame {f + 1}: sensor {parts[0]!r} appears twice", path, i + 1)
-            seen[k] = True
-            vals[f, k, : ncol - 1] = _floats(parts[1:], path, i + 1, f"sensor {parts[0]}")
-            line_of[f, k] = i + 1
-            i += 1
-        if not seen.all():
-            missing = [skeleton.IMU_NAMES[k] for k in np.flatnonzero(~seen)]
-            raise FormatError(f"frame {f + 1}: missing sensor(s) {', '.join(missing)}", path, i)
+        i = _sensors_frame_number(raw, i, f, path)
+        i, ncol = _sensors_frame(raw, i, f, n_sens, ncol, vals, line_of, path)
         f += 1
     if f < n_frames:
         raise FormatError(
             f"header declares {n_frames} frames but the file ends after {f} (truncated)", path, n_lines + 1
         )
-    if ncol is None:
-        ncol = 8
+    ncol = 8 if ncol is None else ncol
     q = _check_quats(vals[..., 0:4], path, line_of, "IMU orientation")
     acc = vals[..., 4:7]
     if not np.all(np.isfinite(acc)):
@@ -468,6 +438,83 @@ def read_sensors(path: str | os.PathLike) -> IMUData:
     gyro = vals[..., 7:10].copy() if ncol == 14 else None
     mag = vals[..., 10:13].copy() if ncol == 14 else None
     return IMUData(q_imu=q, acc=acc.copy(), gyro=gyro, mag=mag)
+
+
+def _sensors_header(raw: list[str], path: Path) -> tuple[int, int, int]:
+    """(index of the line after the header, sensors per frame, frames) of a ``.sensors`` file."""
+    i = 0
+    while i < len(raw) and not raw[i].strip():
+        i += 1
+    if i >= len(raw):
+        raise FormatError("empty sensors file", path, 1)
+    head = raw[i].split()
+    if len(head) != 2:
+        raise FormatError(f"header: expected '<num_sensors> <num_frames>', got {raw[i].strip()!r}", path, i + 1)
+    n_sens = _int(head[0], path, i + 1, "header num_sensors")
+    n_frames = _int(head[1], path, i + 1, "header num_frames")
+    if n_sens <= 0 or n_frames < 0:
+        raise FormatError(f"header: bad counts {n_sens} sensors, {n_frames} frames", path, i + 1)
+    return i + 1, n_sens, n_frames
+
+
+def _sensors_frame_number(raw: list[str], i: int, f: int, path: Path) -> int:
+    """Check that line ``i`` is frame ``f``'s (0-based) number line; the index after it."""
+    tok = raw[i].split()
+    if len(tok) != 1:
+        raise FormatError(
+            f"expected the frame number line '{f + 1}', got {raw[i].strip()[:60]!r} "
+            f"(wrong number of sensor lines in the previous frame?)",
+            path,
+            i + 1,
+        )
+    num = _int(tok[0], path, i + 1, "frame number")
+    if num != f + 1:
+        raise FormatError(f"expected frame number {f + 1}, got {num}", path, i + 1)
+    return i + 1
+
+
+def _sensors_frame(
+    raw: list[str],
+    i: int,
+    f: int,
+    n_sens: int,
+    ncol: int | None,
+    vals: np.ndarray,
+    line_of: np.ndarray,
+    path: Path,
+) -> tuple[int, int]:
+    """Parse the ``n_sens`` sensor lines of frame ``f`` from line ``i`` into ``vals[f]`` (and
+    their line numbers into ``line_of[f]``). ``ncol``: fields per line fixed by the first line
+    of the file (None before it). Returns (index after the frame, ncol)."""
+    seen = np.zeros(len(skeleton.IMU_NAMES), dtype=bool)
+    for s in range(n_sens):
+        if i >= len(raw) or not raw[i].strip():
+            raise FormatError(f"frame {f + 1}: file ends after {s} of {n_sens} sensor lines (truncated)", path, i + 1)
+        parts = raw[i].strip().split("\t") if "\t" in raw[i] else raw[i].split()
+        parts = [p.strip() for p in parts if p.strip()]
+        if ncol is None:
+            if len(parts) not in (8, 14):
+                raise FormatError(
+                    f"sensor line: expected 8 fields 'Name qw qx qy qz ax ay az' (or 14 with "
+                    f"gyro and magnetometer), got {len(parts)}",
+                    path,
+                    i + 1,
+                )
+            ncol = len(parts)
+        elif len(parts) != ncol:
+            raise FormatError(f"sensor line: expected {ncol} fields like the first, got {len(parts)}", path, i + 1)
+        k = _sensor_index(parts[0], path, i + 1)
+        if seen[k]:
+            raise FormatError(f"frame {f + 1}: sensor {parts[0]!r} appears twice", path, i + 1)
+        seen[k] = True
+        vals[f, k, : ncol - 1] = _floats(parts[1:], path, i + 1, f"sensor {parts[0]}")
+        line_of[f, k] = i + 1
+        i += 1
+    if not seen.all():
+        missing = [skeleton.IMU_NAMES[k] for k in np.flatnonzero(~seen)]
+        raise FormatError(f"frame {f + 1}: missing sensor(s) {', '.join(missing)}", path, i)
+    assert ncol is not None
+    return i, ncol
 
 
 def read_imu_calibration(path: str | os.PathLike) -> np.ndarray:
@@ -582,35 +629,24 @@ def read_gt_orientations(path: str | os.PathLike) -> np.ndarray:
 
 
 # --- frames ---------------------------------------------------------------------------------
-@dataclass
-class FrameRecord:
-    """One aligned frame of a sequence (canonical frame: z-up, mm, w-first).
+def _stack_or_none(values: list[Any], dtype: Any) -> Any:
+    """``values`` stacked into one tensor of ``dtype``, or None if any is None."""
+    import torch
 
-    mattes : (K, H, W) uint8 (a list of (H_k, W_k) arrays if the cameras differ in size)
-    cameras : list of K :class:`~deepfuse.Camera`
-    bone_quats : (13, 4) global bone orientations from the IMUs
-    joints : (21, 3) ground-truth joint positions, mm
-    joint_quats : (21, 4) ground-truth joint-local -> world orientations (None if absent)
-    subject, sequence, index : where the frame comes from (index 0-based after alignment)
-    """
-
-    mattes: Any
-    cameras: list
-    bone_quats: np.ndarray
-    joints: np.ndarray
-    subject: int
-    sequence: str
-    index: int
-    joint_quats: np.ndarray | None = None
+    if any(v is None for v in values):
+        return None
+    return torch.from_numpy(np.stack(values).astype(dtype))
 
 
-def collate_frames(batch: Sequence[FrameRecord]) -> dict[str, Any]:
-    """``collate_fn`` for a torch DataLoader over :class:`TCSequence` / FrameRecords.
+def collate_frames(batch: Sequence[Sample]) -> dict[str, Any]:
+    """``collate_fn`` for a torch DataLoader over :class:`TCSequence` / H36M samples.
 
-    Returns a dict: ``mattes`` (B, K, H, W) uint8, ``bone_quats`` (B, 13, 4) float32, ``joints``
-    (B, 21, 3) float32 mm, ``joint_quats`` (B, 21, 4) float32 or None, ``subject`` / ``index``
-    (B,) int64 as torch tensors; ``sequence`` list of str; ``cameras`` list of per-frame camera
-    lists. Mattes of differing sizes stay a list of per-frame lists of arrays.
+    Keys are the :class:`~deepfuse.sample.Sample` field names: ``mattes`` (B, K, H, W) uint8
+    (a list of per-sample mattes when sizes differ), ``camera_mask`` (B, K) bool (all True where
+    a sample has no mask), ``bone_quats`` (B, 13, 4) float32, ``joints`` (B, J, 3) float32 mm,
+    ``joint_quats`` (B, J, 4) float32, ``joints_raw`` (B, N, 3) float32 (each None where a sample
+    lacks it), ``subject`` / ``frame`` (B,) int64 tensors; ``sequence``, ``dataset``, ``action``,
+    ``seen``, ``partial`` and ``cameras`` (tuples of Camera) as lists.
     """
     import torch
 
@@ -620,14 +656,14 @@ def collate_frames(batch: Sequence[FrameRecord]) -> dict[str, Any]:
         out["mattes"] = torch.from_numpy(np.stack(mattes))
     else:
         out["mattes"] = mattes
-    out["bone_quats"] = torch.from_numpy(np.stack([b.bone_quats for b in batch]).astype(np.float32))
-    out["joints"] = torch.from_numpy(np.stack([b.joints for b in batch]).astype(np.float32))
-    jq = [b.joint_quats for b in batch]
-    out["joint_quats"] = None if any(q is None for q in jq) else torch.from_numpy(np.stack(jq).astype(np.float32))
+    masks = [b.present for b in batch]
+    out["camera_mask"] = torch.from_numpy(np.stack(masks)) if len({m.shape for m in masks}) == 1 else masks
+    for key in ("bone_quats", "joints", "joint_quats", "joints_raw"):
+        out[key] = _stack_or_none([getattr(b, key) for b in batch], np.float32)
     out["subject"] = torch.tensor([b.subject for b in batch], dtype=torch.int64)
-    out["index"] = torch.tensor([b.index for b in batch], dtype=torch.int64)
-    out["sequence"] = [b.sequence for b in batch]
-    out["cameras"] = [b.cameras for b in batch]
+    out["frame"] = torch.tensor([b.frame for b in batch], dtype=torch.int64)
+    for key in ("sequence", "dataset", "action", "seen", "partial", "cameras"):
+        out[key] = [getattr(b, key) for b in batch]
     return out
 
 
@@ -648,7 +684,13 @@ class TCSequence:
     imu_raw : :class:`IMUData` (q_imu sensor -> Xsens world, acc, gyro, mag, q_ref, q_bone_calib)
     frame_counts : dict stream name -> frames on disk (``imu``, ``gt_pos``, ``gt_ori``, ``cam1``..)
     mismatches : list of str, every disagreement found (frame counts, missing files)
+
+    ``missing_camera`` (see :class:`TotalCapture`): ``"error"`` (reading the mattes of a camera
+    without files raises FormatError) or ``"mask"`` (its matte is blank and the sample's
+    ``camera_mask`` is False there).
     """
+
+    MISSING_CAMERA_POLICIES = ("error", "mask")
 
     def __init__(
         self,
@@ -660,12 +702,16 @@ class TCSequence:
         require_mattes: bool = False,
         exact_video_count: bool = False,
         prefer_aux: bool = False,
+        missing_camera: str = "error",
     ) -> None:
+        if missing_camera not in self.MISSING_CAMERA_POLICIES:
+            raise ValueError(f"missing_camera: expected one of {self.MISSING_CAMERA_POLICIES}, got {missing_camera!r}")
         self.root = Path(root)
         self.prefer_aux = bool(prefer_aux)
-        self.subject = int(subject)
+        self.subject = subject_id(subject)
         self.sequence = str(sequence).lower()
         self.cameras = list(cameras)
+        self.missing_camera = missing_camera
         self.require_mattes = bool(require_mattes)
         self.exact_video_count = bool(exact_video_count)
         self._paths: dict[str, Path | None] | None = None
@@ -867,26 +913,45 @@ class TCSequence:
     def _stack(self, frames: list[np.ndarray]) -> Any:
         if len({f.shape for f in frames}) == 1:
             return np.stack(frames)
-        return frames
+        return tuple(frames)
 
-    def iter_mattes(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
+    @property
+    def camera_mask(self) -> np.ndarray:
+        """(K,) bool: True where the camera's mattes exist (under ``missing_camera="mask"`` the
+        others read as blank mattes; under ``"error"`` reading them raises)."""
+        return np.array([self.paths.get(f"cam{c}") is not None for c in range(1, len(self.cameras) + 1)])
+
+    def _blank(self, camera: int) -> np.ndarray:
+        """The all-zero matte standing in for a missing camera (1-based), or FormatError."""
+        if self.missing_camera != "mask":
+            self.matte_source(camera)  # raises FormatError naming the expected file
+        cam = self.matte_cameras[camera - 1]
+        return np.zeros((cam.height, cam.width), dtype=np.uint8)
+
+    def iter_mattes(self, start: int = 0, stop: int | None = None) -> Iterator[Any]:
         """Yield the mattes of frames ``start .. stop-1`` as (K, H, W) uint8 arrays (streamed;
-        a list of K arrays if camera sizes differ). Raises FormatError if a camera's mattes are
-        missing."""
+        a tuple of K arrays if camera sizes differ). A camera without mattes raises FormatError,
+        or reads blank under ``missing_camera="mask"``."""
         n = self.num_frames
         start = int(start)
         stop = n if stop is None else min(int(stop), n)
         if start < 0:
             raise IndexError(f"{self!r}: start must be >= 0, got {start}")
-        sources = [self.matte_source(c) for c in range(1, len(self.cameras) + 1)]
-        iters = [s.iter(start, stop) for s in sources]
+        present = self.camera_mask
+        iters = [
+            self.matte_source(c).iter(start, stop) if on else itertools.repeat(self._blank(c))
+            for c, on in enumerate(present, start=1)
+        ]
         for _ in range(start, stop):
             yield self._stack([next(it) for it in iters])
 
     def mattes(self, index: int) -> Any:
-        """(K, H, W) uint8 mattes of frame ``index`` (sequential calls reuse open decoders)."""
+        """(K, H, W) uint8 mattes of frame ``index`` (sequential calls reuse open decoders); a
+        camera without mattes raises FormatError, or reads blank under ``missing_camera="mask"``."""
         i = self._index(index)
-        return self._stack([self.matte_source(c).read(i) for c in range(1, len(self.cameras) + 1)])
+        return self._stack(
+            [self.matte_source(c).read(i) if on else self._blank(c) for c, on in enumerate(self.camera_mask, start=1)]
+        )
 
     def _index(self, index: int) -> int:
         n = self.num_frames
@@ -897,19 +962,34 @@ class TCSequence:
             raise IndexError(f"{self!r}: frame {index} out of range [0, {n})")
         return i
 
-    def frame(self, index: int) -> FrameRecord:
-        """The aligned :class:`FrameRecord` of frame ``index`` (0-based; negative from the end)."""
+    def frame(self, index: int) -> Sample:
+        """Frame ``index`` (0-based; negative from the end) as a :class:`~deepfuse.sample.Sample`.
+
+        ``mattes`` (K, H, W) uint8 (a tuple of K arrays if sizes differ), ``cameras`` the
+        :attr:`matte_cameras`, ``camera_mask`` None when every camera has mattes (else the
+        :attr:`camera_mask`), ``bone_quats`` (13, 4), ``joints`` (21, 3) mm, ``joint_quats``
+        (21, 4) or None, ``action`` the sequence without its take number (``"acting"``), ``seen``
+        for :data:`SEEN_SUBJECTS`, ``partial`` if a joint leaves a present camera's image.
+        """
         i = self._index(index)
         jq = self.joint_quats
-        return FrameRecord(
-            mattes=self.mattes(i),
-            cameras=self.matte_cameras,
-            bone_quats=self.bone_quats[i].copy(),
-            joints=self.joints[i].copy(),
+        cams = self.matte_cameras
+        present = self.camera_mask
+        joints = self.joints[i]
+        return Sample(
             subject=self.subject,
             sequence=self.sequence,
-            index=i,
-            joint_quats=None if jq is None else jq[i].copy(),
+            frame=i,
+            dataset="totalcapture",
+            action=action_of(self.sequence, "totalcapture"),
+            cameras=cams,
+            mattes=self.mattes(i),
+            camera_mask=None if present.all() else present,
+            bone_quats=self.bone_quats[i],
+            joints=joints,
+            joint_quats=None if jq is None else jq[i],
+            partial=bool(partial_flags(joints, cams, present)),
+            seen=self.subject in SEEN_SUBJECTS,
         )
 
     __getitem__ = frame
@@ -1020,8 +1100,11 @@ class TotalCapture:
     root : folder holding ``calibration.cal``, ``imu/``, ``vicon/``, ``mattes/``
     distortion : ``"apply"`` or ``"ignore"`` the calibration's radial coefficient(s)
     require_mattes : if True, :meth:`open` fails (FormatError) when a camera's mattes are missing;
-        by default a missing camera is only reported in ``mismatches`` and raises when its mattes
-        are read.
+        by default a missing camera is only reported in ``mismatches`` and handled on read as
+        ``missing_camera`` says.
+    missing_camera : ``"error"`` (default: reading a missing camera's mattes raises FormatError
+        naming the expected file) or ``"mask"`` (the camera's matte is blank and the sample's
+        ``camera_mask`` is False for it: an absent camera is never a silent zero).
     exact_video_count : count video frames by demuxing rather than from the container's index
     prefer_aux : read ``*_Xsens_AuxFields.sensors`` (adds gyro and magnetometer) where both it
         and the plain ``*_Xsens.sensors`` exist; by default the plain file wins and the AuxFields
@@ -1038,11 +1121,17 @@ class TotalCapture:
         require_mattes: bool = False,
         exact_video_count: bool = False,
         prefer_aux: bool = False,
+        missing_camera: str = "error",
     ) -> None:
         self.root = Path(root)
         self.prefer_aux = bool(prefer_aux)
         if not self.root.is_dir():
             raise FormatError("dataset root is not a folder", self.root)
+        if missing_camera not in TCSequence.MISSING_CAMERA_POLICIES:
+            raise ValueError(
+                f"missing_camera: expected one of {TCSequence.MISSING_CAMERA_POLICIES}, got {missing_camera!r}"
+            )
+        self.missing_camera = missing_camera
         self.distortion = distortion
         self.require_mattes = bool(require_mattes)
         self.exact_video_count = bool(exact_video_count)
@@ -1088,8 +1177,9 @@ class TotalCapture:
         """The present (subject, sequence) pairs of a standard split (see :func:`split_sequences`)."""
         return split_sequences(name, self.sequences())
 
-    def open(self, subject: int, sequence: str) -> TCSequence:
-        """A lazily-read :class:`TCSequence` (files are parsed on first use)."""
+    def open(self, subject: int | str, sequence: str) -> TCSequence:
+        """A lazily-read :class:`TCSequence` (files are parsed on first use); ``subject`` as
+        ``1`` or ``"S1"``."""
         seq = TCSequence(
             self.root,
             subject,
@@ -1098,12 +1188,13 @@ class TotalCapture:
             require_mattes=self.require_mattes,
             exact_video_count=self.exact_video_count,
             prefer_aux=self.prefer_aux,
+            missing_camera=self.missing_camera,
         )
         p = seq.paths
         if p["gt_pos"] is None and p["sensors"] is None and p["mattes_dir"] is None:
             raise FormatError(
-                f"no sequence S{subject} {sequence} (no ground truth, IMU or mattes found)",
-                _expected_path(self.root, int(subject), str(sequence).lower(), "gt_pos"),
+                f"no sequence S{seq.subject} {sequence} (no ground truth, IMU or mattes found)",
+                _expected_path(self.root, seq.subject, seq.sequence, "gt_pos"),
             )
         if self.require_mattes:
             seq._align()

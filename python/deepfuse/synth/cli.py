@@ -8,44 +8,33 @@ import sys
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("out", help="output folder (created)")
-    parser.add_argument(
-        "--subjects",
-        type=int,
-        nargs="+",
-        default=[1, 2, 3, 4, 5],
-        metavar="N",
-        help="subject indices (default: 1 2 3 4 5)",
+    """Arguments of ``deepfuse synth``, defined in :mod:`deepfuse._cli_args` (argparse only, so
+    that ``--help`` imports nothing heavy)."""
+    from .._cli_args import configure_synth
+
+    configure_synth(parser)
+
+
+def _run_h36m(args: argparse.Namespace) -> int:
+    from .h36m import DEFAULT_NOISE, SUBJECTS, generate_h36m
+
+    root = generate_h36m(
+        args.out,
+        subjects=args.subjects or SUBJECTS,
+        frames=args.frames or 8,
+        seed=args.seed,
+        render_scale=0.5 if args.render_scale is None else args.render_scale,
+        noise=None if args.clean else DEFAULT_NOISE,
+        calibration=args.calibration,
+        progress=not args.no_progress,
     )
-    parser.add_argument(
-        "--sequences", nargs="+", default=None, metavar="NAME",
-        help="sequence names for every subject (e.g. walking1 acting3), or one preset: demo (default), full, train, test",
-    )  # fmt: skip
-    parser.add_argument("--frames", type=int, default=None, help="frames per sequence at 60 Hz (default: the preset's)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument(
-        "--render-scale",
-        type=float,
-        default=0.25,
-        help="matte resolution relative to 1920x1080 (default 0.25 -> 480x270)",
-    )
-    parser.add_argument(
-        "--format",
-        choices=("mp4", "png"),
-        default="mp4",
-        dest="matte_format",
-        help="mattes as lossy video or PNG folders",
-    )
-    parser.add_argument("--workers", type=int, default=None, help="worker processes (default: one per CPU)")
-    parser.add_argument("--crf", type=int, default=23, help="x264 quality, higher is lossier (default 23)")
-    parser.add_argument("--clean", action="store_true", help="no matte or IMU noise")
-    parser.add_argument("--no-frame-mismatch", action="store_true", help="give every stream exactly --frames frames")
-    parser.add_argument("--aux-fields", action="store_true", help="also write *_Xsens_AuxFields.sensors with gyro")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    print(f"wrote a synthetic Human3.6M archive to {root}")
+    return 0
 
 
 def run_cli(args: argparse.Namespace) -> int:
+    if args.dataset == "h36m":
+        return _run_h36m(args)
     from .imus import ImuNoise
     from .pipeline import generate
     from .render import MatteNoise
@@ -56,11 +45,11 @@ def run_cli(args: argparse.Namespace) -> int:
     try:
         summary = generate(
             args.out,
-            subjects=args.subjects,
+            subjects=args.subjects or [1, 2, 3, 4, 5],
             sequences=seqs,
             frames=args.frames,
             seed=args.seed,
-            render_scale=args.render_scale,
+            render_scale=0.25 if args.render_scale is None else args.render_scale,
             matte_format=args.matte_format,
             progress=not args.no_progress,
             workers=args.workers,
