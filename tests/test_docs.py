@@ -201,7 +201,8 @@ def test_conventions_tables_match_the_skeleton_module():
     assert [r[1] for r in imus] == list(S.IMU_NAMES)
     assert [r[2] for r in imus] == [S.TC_JOINTS[j] for j in S.IMU_JOINT]
     assert [r[3] for r in imus] == [S.TC_JOINTS[j] for j in S.IMU_BONE_START]
-    assert [r[4] for r in imus] == [S.TC_JOINTS[j] if j >= 0 else "(toe)" for j in S.IMU_BONE_END]
+    ends = ["(head top)" if n == "Head" else "(toe)" for n in S.IMU_NAMES]
+    assert [r[4] for r in imus] == [S.TC_JOINTS[j] if j >= 0 else ends[b] for b, j in enumerate(S.IMU_BONE_END)]
     table = [[float(x) for x in r[5].strip("()").split(",")] for r in imus]
     assert table == S.IMU_BONE_DIRECTION.tolist()
 

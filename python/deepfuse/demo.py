@@ -4,7 +4,7 @@ Stages (each prints its progress and timing; outputs under ``--out``, default ``
 
     1. synth     deepfuse.synth.generate      -> data/            (TotalCapture layout, 5 subjects)
     2. doctor    deepfuse.data.doctor         -> data/doctor_manifest.json
-    3. convert   deepfuse.data.convert        -> shards/train_gt, shards/test_gt, shards/test_hull
+    3. convert   deepfuse.data.convert        -> shards/train_gt, train_hull, test_gt, test_hull
     4. train     deepfuse.train (small)       -> train_vision/, train_fusion/   (vision-only, fusion)
     5. evaluate  deepfuse.evaluation          -> eval_hull/, eval_gt/            (both models)
     6. report                                 -> report.md  (tables + plots)
@@ -265,8 +265,8 @@ def _write_report(out: Path, s: DemoSettings, timings: dict[str, float], info: d
         rows.append([lab, str(t["global_step"]), f"{t['samples_per_s'] or 0:.1f}", _fmt_s(t["seconds"]),
                      _cell(v0.get("mpjpe_stage2")), _cell(v1.get("mpjpe_stage1")), _cell(v1.get("mpjpe_stage2")),
                      _cell(v1.get("baseline_grid_centre"))])  # fmt: skip
-    L.append(f"Validation during training: {s.val_max_samples} frames of the seen subjects' test sequences, hull centring "
-             "(monitoring only: the final weights are evaluated, no checkpoint is selected on it).")  # fmt: skip
+    L.append(f"Validation during training: up to {s.val_max_samples} frames held out of the training sequences (the last "
+             "10 % of each, after a gap), hull centring as at test time; the final weights are evaluated here.")  # fmt: skip
     L.append("")
     L.append(
         _table(
@@ -382,12 +382,20 @@ def run_demo(
     timings["doctor"] = time.perf_counter() - t0
 
     # 3. convert -------------------------------------------------------------------------------
-    t0 = stage("convert", 3, "converting to shards: training split (gt centring), test split (gt and hull centring)")
+    t0 = stage(
+        "convert", 3, "converting to shards: training split (gt and hull centring), test split (gt and hull centring)"
+    )
     from .data.convert import ConvertConfig, convert
 
     shards = out / "shards"
     conv: dict[str, Any] = {}
-    for name, split, centre in (("train_gt", "train", "gt"), ("test_gt", "test", "gt"), ("test_hull", "test", "hull")):
+    jobs = (
+        ("train_gt", "train", "gt"),
+        ("train_hull", "train", "hull"),
+        ("test_gt", "test", "gt"),
+        ("test_hull", "test", "hull"),
+    )
+    for name, split, centre in jobs:
         r = convert(data, shards / name, ConvertConfig(center=centre), split=split, progress=progress)
         conv[name] = int(r["frames"])
         say(
@@ -402,8 +410,8 @@ def run_demo(
     info["train"] = {}
     for lab in ("vision", "fusion"):
         ov: dict[str, Any] = {
-            "seed": seed, "data.train": str(shards / "train_gt"), "data.val": str(shards / "test_hull"),
-            "data.val_sequences": "test_seen", "data.val_max_samples": s.val_max_samples, "train.epochs": s.epochs,
+            "seed": seed, "data.train": str(shards / "train_gt"), "data.val": str(shards / "train_hull"),
+            "data.val_sequences": "val", "data.val_max_samples": s.val_max_samples, "train.epochs": s.epochs,
             "train.checkpoint_every": s.checkpoint_every, "train.progress": progress,
         }  # fmt: skip
         if s.quick:

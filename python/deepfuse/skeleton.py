@@ -11,6 +11,8 @@ sequence -> action mapping used for per-action reports), and :func:`natural_key`
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -46,22 +48,25 @@ IMU_JOINT: tuple[int, ...] = tuple(
     for n in ("Head", "Spine3", "Hips", "LeftArm", "RightArm", "LeftForeArm", "RightForeArm",
               "LeftUpLeg", "RightUpLeg", "LeftLeg", "RightLeg", "LeftFoot", "RightFoot")
 )  # fmt: skip
-#: Start joint of each IMU's bone ray.
+#: Start joint of each IMU's bone ray: a bone that the IMU's own segment carries. The head IMU
+#: rotates with the Head joint, which carries the skull above it (not the Neck -> Head segment,
+#: which the Neck carries), so its ray starts at the Head joint and runs up through the skull.
 IMU_BONE_START: tuple[int, ...] = tuple(
     TC_INDEX[n]
-    for n in ("Neck", "Spine3", "Hips", "LeftArm", "RightArm", "LeftForeArm", "RightForeArm",
+    for n in ("Head", "Spine3", "Hips", "LeftArm", "RightArm", "LeftForeArm", "RightForeArm",
               "LeftUpLeg", "RightUpLeg", "LeftLeg", "RightLeg", "LeftFoot", "RightFoot")
 )  # fmt: skip
-#: End joint of each IMU's bone ray (-1: the feet, whose ray points to the toe, not a joint).
+#: End joint of each IMU's bone ray (-1: no joint; the head's ray points to the top of the head,
+#: the feet's to the toes).
 IMU_BONE_END: tuple[int, ...] = tuple(
     (TC_INDEX[n] if n else -1)
-    for n in ("Head", "Neck", "Spine", "LeftForeArm", "RightForeArm", "LeftHand", "RightHand",
+    for n in (None, "Neck", "Spine", "LeftForeArm", "RightForeArm", "LeftHand", "RightHand",
               "LeftLeg", "RightLeg", "LeftFoot", "RightFoot", None, None)
 )  # fmt: skip
 #: Default unit bone direction o_b in each IMU's bone frame (Vicon bone frames: x = subject's
 #: right, y = back, z = down). Legs point along +z, right arm +x, left arm -x, feet forward (-y),
-#: head/sternum/pelvis up (-z). On real data estimate it from training GT
-#: (:func:`estimate_bone_directions`).
+#: head/sternum/pelvis up (-z). On real data estimate it from the training frames' IMU
+#: orientations against their GT bone vectors (:func:`estimate_imu_bone_directions`).
 IMU_BONE_DIRECTION: np.ndarray = np.array(
     [
         [0, 0, -1], [0, 0, -1], [0, 0, -1],   # Head, Sternum, Pelvis: up
@@ -170,10 +175,12 @@ def h36m_joints14(joints: np.ndarray) -> np.ndarray:
 
 
 def estimate_bone_directions(joints: np.ndarray, joint_quats: np.ndarray) -> np.ndarray:
-    """Estimate the o_b table from ground truth: mean of ``R(q_joint)^T (p_end - p_start)``.
+    """The o_b table from the **Vicon** joint orientations: mean of ``R(q_joint)^T (p_end - p_start)``.
 
+    Superseded by :func:`estimate_imu_bone_directions`, which uses the IMU orientations the table
+    is applied to at test time (so a constant IMU-to-Vicon offset is absorbed).
     joints : (N, 21, 3) world mm; joint_quats : (N, 21, 4) w-first joint-local-to-world.
-    Returns (13, 3) unit vectors. The feet (no end joint) keep the default table entry.
+    Returns (13, 3) unit vectors. Bones without an end joint keep the default table entry.
     """
     from . import quat
 
@@ -188,6 +195,93 @@ def estimate_bone_directions(joints: np.ndarray, joint_quats: np.ndarray) -> np.
         if n > 0:
             out[b] = m / n
     return out
+
+
+@dataclass(frozen=True)
+class BoneDirectionEstimate:
+    """Result of :func:`estimate_imu_bone_directions`.
+
+    table : (13, 3) unit o_b per IMU (bone frame). estimated : (13,) bool, False where the bone
+    has no end joint (the default entry is kept). residual_mean_deg, residual_p95_deg : (13,)
+    mean and 95th percentile over frames of the angle (degrees) between the ray direction
+    ``R(q_b) o_b`` and the GT bone vector ``p_end - p_start``; NaN where not estimated.
+    num_frames : frames used.
+    """
+
+    table: np.ndarray
+    estimated: np.ndarray
+    residual_mean_deg: np.ndarray
+    residual_p95_deg: np.ndarray
+    num_frames: int
+
+    def to_dict(self) -> dict:
+        """``{imu name: {"o_b": [x, y, z], "estimated": bool, "residual_mean_deg", "residual_p95_deg"}}``
+        (None for NaN) plus ``num_frames``: JSON values for logs and summaries."""
+
+        def num(x: float) -> float | None:
+            return None if not np.isfinite(x) else round(float(x), 4)
+
+        per = {
+            name: {"o_b": [float(v) for v in self.table[b]], "estimated": bool(self.estimated[b]),
+                   "residual_mean_deg": num(self.residual_mean_deg[b]), "residual_p95_deg": num(self.residual_p95_deg[b])}
+            for b, name in enumerate(IMU_NAMES)
+        }  # fmt: skip
+        return {"num_frames": int(self.num_frames), "bones": per}
+
+    def lines(self) -> list[str]:
+        """One readable line per estimated bone (``Head: o_b (x, y, z), residual mean / p95 deg``)."""
+        out = []
+        for b, name in enumerate(IMU_NAMES):
+            o = ", ".join(f"{v:+.3f}" for v in self.table[b])
+            if self.estimated[b]:
+                out.append(f"{name}: o_b ({o}), residual {self.residual_mean_deg[b]:.2f} deg mean, "
+                           f"{self.residual_p95_deg[b]:.2f} deg p95")  # fmt: skip
+            else:
+                out.append(f"{name}: o_b ({o}) (default: no end joint)")
+        return out
+
+
+def estimate_imu_bone_directions(joints: Any, bone_quats: Any, default: Any = None) -> BoneDirectionEstimate:
+    """The o_b table from training frames, with the quantity used at test time:
+    ``o_b = normalize(mean_t R(q_b(t))^T (p_end(t) - p_start(t)))``.
+
+    joints : (N, 21, 3) GT joints, world mm. bone_quats : (N, 13, 4) w-first IMU bone
+    orientations (bone-local to world), as the samples carry them. default : (13, 3) table for
+    the bones without an end joint (:data:`IMU_BONE_DIRECTION`). A constant rotation between an
+    IMU and its bone is absorbed into o_b; the residual angles measure what is not constant.
+    Raises :class:`~deepfuse.errors.ShapeError` / :class:`~deepfuse.errors.NonFiniteError`.
+    """
+    from . import quat
+    from .errors import NonFiniteError, ShapeError
+
+    j = np.asarray(joints, dtype=np.float64)
+    q = np.asarray(bone_quats, dtype=np.float64)
+    nb = len(IMU_NAMES)
+    if j.ndim != 3 or j.shape[1:] != (len(TC_JOINTS), 3) or j.shape[0] < 1:
+        raise ShapeError(f"joints: expected (N >= 1, {len(TC_JOINTS)}, 3), got {j.shape}")
+    if q.shape != (j.shape[0], nb, 4):
+        raise ShapeError(f"bone_quats: expected ({j.shape[0]}, {nb}, 4) to match joints, got {q.shape}")
+    if not (np.isfinite(j).all() and np.isfinite(q).all()):
+        raise NonFiniteError("joints / bone_quats: non-finite values")
+    table = np.array(IMU_BONE_DIRECTION if default is None else default, dtype=np.float64).reshape(nb, 3)
+    est = np.zeros(nb, dtype=bool)
+    mean, p95 = np.full(nb, np.nan), np.full(nb, np.nan)
+    for b, (s, e) in enumerate(zip(IMU_BONE_START, IMU_BONE_END)):
+        if e < 0:
+            continue
+        v = j[:, e] - j[:, s]
+        m = quat.rotate(quat.conjugate(q[:, b]), v).mean(axis=0)
+        n = float(np.linalg.norm(m))
+        lengths = np.linalg.norm(v, axis=-1)
+        if n == 0.0 or not np.any(lengths > 0):
+            continue
+        table[b], est[b] = m / n, True
+        ray = quat.rotate(q[:, b], np.broadcast_to(table[b], v.shape))
+        ok = lengths > 0
+        cos = np.einsum("ni,ni->n", ray[ok], v[ok]) / (np.linalg.norm(ray[ok], axis=-1) * lengths[ok])
+        ang = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        mean[b], p95[b] = float(ang.mean()), float(np.percentile(ang, 95))
+    return BoneDirectionEstimate(table, est, mean, p95, int(j.shape[0]))
 
 
 # --- Human3.6M's 32 joints from the 21-joint studio skeleton (deepfuse.synth) -----------------

@@ -90,6 +90,8 @@ __all__ = [
     "model_config",
     "build_model",
     "build_datasets",
+    "build_run_data",
+    "RunData",
     "make_loader",
     "train",
     "train_one_epoch",
@@ -146,13 +148,33 @@ def _bone_table(spec: Any) -> Any:
     return t / np.linalg.norm(t, axis=-1, keepdims=True)
 
 
+@dataclass
+class RunData:
+    """The datasets of a run and what they are (:func:`build_run_data`).
+
+    train, val : torch datasets (val may be None). val_split : ``data.val_sequences`` as
+    configured (None: no validation). val_centre : the grid centring of the validation samples
+    (``"hull"``, ``"gt"``...; what the validation pass uses). selects_best : whether
+    ``best.safetensors`` is chosen on the validation split (False for test-split monitoring).
+    bones : the bone-direction table's origin (``{"source": "default" | "config" | "estimate", ...}``
+    with the estimator's per-bone residual angles).
+    """
+
+    train: Any
+    val: Any
+    val_split: Any = None
+    val_centre: str | None = None
+    selects_best: bool = True
+    bones: dict[str, Any] = field(default_factory=lambda: {"source": "default"})
+
+
 def _split_name(key: str, spec: Any) -> str | None:
     """A shards split filter from ``data.*_sequences`` (explicit pairs only apply to TotalCapture)."""
     if spec is None or isinstance(spec, str):
         return spec
     raise ConfigError(
         f"data.{key}: [subject, sequence] pairs only apply to data.source='totalcapture'; for shards give a "
-        "split name (train, test, test_seen, test_unseen, other, all)"
+        "split name (train, val, train_all, test, test_seen, test_unseen, other, all)"
     )
 
 
@@ -162,67 +184,198 @@ def _not_empty(ds: Any, key: str, spec: Any, where: Any) -> Any:
     return ds
 
 
-def build_datasets(cfg: str | os.PathLike | Mapping[str, Any] | TrainConfig) -> tuple[Any, Any]:
-    """(train, val) torch datasets of a run config (val may be None). Raises :class:`ConfigError`
-    when the data path is unset or a sequence filter selects nothing."""
-    from .data.torch_data import ShardTorchDataset, TotalCaptureTorchDataset
+def _estimate_bones(joints: np.ndarray, bone_quats: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+    """o_b from the training frames (:func:`~deepfuse.skeleton.estimate_imu_bone_directions`)."""
+    if len(joints) == 0:
+        raise ConfigError("data.bone_directions='estimate': no training frame to estimate the bone directions from")
+    est = skeleton.estimate_imu_bone_directions(joints, bone_quats)
+    return est.table, {"source": "estimate", **est.to_dict(), "lines": est.lines()}
 
+
+def _bones_record(spec: Any) -> dict[str, Any]:
+    return {"source": "default" if spec in (None, "default") else "config"}
+
+
+def build_datasets(cfg: str | os.PathLike | Mapping[str, Any] | TrainConfig) -> tuple[Any, Any]:
+    """(train, val) torch datasets of a run config (val may be None); see :func:`build_run_data`."""
+    d = build_run_data(cfg)
+    return d.train, d.val
+
+
+def build_run_data(cfg: str | os.PathLike | Mapping[str, Any] | TrainConfig) -> RunData:
+    """The datasets of a run config with the held-out validation split (docs/model.md).
+
+    ``data.train_sequences="train"`` keeps each training sequence's frames before the gap,
+    ``data.val_sequences="val"`` its last 10 % (:func:`deepfuse.data.totalcapture.holdout_bounds`),
+    so the two are disjoint; validation samples are centred with ``data.test_center_mode``
+    (voxelised so on the fly; shards must have been converted so). An ``"estimate"`` bone table
+    comes from the training frames only. Raises :class:`ConfigError` when the data path is unset,
+    a filter selects nothing or the validation shards were centred otherwise.
+    """
     cfg = _as_config(cfg)
-    d, seed = cfg.data, cfg.seed
-    shut = cfg.network().random_shut_p if d.random_shut_p is None else d.random_shut_p
-    table = _bone_table(d.bone_directions)
-    if d.train is None:
+    if cfg.data.train is None:
         raise ConfigError("data.train: the training data path is not set (--train-data PATH or --set data.train=PATH)")
-    if d.source == "shards":
-        tr_split, va_split = (
-            _split_name("train_sequences", d.train_sequences),
-            _split_name("val_sequences", d.val_sequences),
-        )
-        if isinstance(table, str):
-            table = _estimate_from_shards(d.train, tr_split)
-        tr = ShardTorchDataset(
-            d.train, split=tr_split, train=True, quarter_turns="random" if d.yaw_augmentation else "none",
-            random_shut_p=shut, max_shift=d.max_shift, bone_directions=table, seed=seed,
-        )  # fmt: skip
-        va = None
-        if d.val is not None:
-            va = ShardTorchDataset(d.val, split=va_split, train=False, bone_directions=table, seed=seed)
-            va = _subset(_not_empty(va, "val_sequences", d.val_sequences, d.val), d.val_max_samples)
-        return _not_empty(tr, "train_sequences", d.train_sequences, d.train), va
-    tr = TotalCaptureTorchDataset(
-        d.train, _pairs(d.train_sequences), frame_stride=d.frame_stride, resolution=d.mcv_resolution,
-        voxel_size=d.mcv_voxel_size, train=True, yaw_range=math.pi if d.yaw_augmentation else 0.0,
-        random_shut_p=shut, center_mode=d.center_mode, bone_directions=table, seed=seed,
+    shut = cfg.network().random_shut_p if cfg.data.random_shut_p is None else cfg.data.random_shut_p
+    out = _shard_data(cfg, shut) if cfg.data.source == "shards" else _totalcapture_data(cfg, shut)
+    out.val_split = None if out.val is None else cfg.data.val_sequences
+    out.selects_best = not _on_test(cfg.data.val_sequences)
+    return out
+
+
+def _on_test(spec: Any) -> bool:
+    from .data.totalcapture import SPLITS, TEST_SPLITS
+
+    if spec is None:
+        return False
+    if isinstance(spec, str):
+        return spec.lower() in TEST_SPLITS
+    subjects, seqs = SPLITS["test"]
+    return any(int(s) in subjects and str(q).lower() in seqs for s, q in spec)
+
+
+def _open_shards(path: Any, split: str | None) -> Any:
+    """A ShardDataset of the shards a (frame-level or shard) split draws from."""
+    from .data.shards import ShardDataset
+    from .data.totalcapture import FRAME_SPLITS
+
+    name = None if split is None else split.lower()
+    return ShardDataset(path, split=FRAME_SPLITS[name][0] if name in FRAME_SPLITS else name, float_dtype=np.float64)
+
+
+def _shard_keys(ds: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-frame (subject, sequence, frame) of a ShardDataset."""
+    if len(ds) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, str), np.zeros(0, np.int64)
+    seq = np.char.lower(ds.column("sequence").astype(str))
+    return ds.column("subject").astype(np.int64), seq, ds.column("frame").astype(np.int64)
+
+
+def _shard_indices(keys: tuple, split: str | None, lengths: Mapping[tuple[int, str], int]) -> np.ndarray:
+    """Indices of a ShardDataset's frames in a frame-level split (all of them for other splits)."""
+    from .data.totalcapture import FRAME_SPLITS, split_frame_mask
+
+    subj, seq, frame = keys
+    if split is None or split.lower() not in FRAME_SPLITS:
+        return np.arange(frame.size)
+    keep = np.zeros(frame.size, dtype=bool)
+    for s, q in {(int(a), str(b)) for a, b in zip(subj, seq)}:
+        m = (subj == s) & (seq == q)
+        keep[m] = split_frame_mask(split.lower(), frame[m], lengths[(s, q)])
+    return np.flatnonzero(keep)
+
+
+def _sequence_lengths(*keys: tuple) -> dict[tuple[int, str], int]:
+    """Frames per sequence as the shards know them: the highest stored frame + 1, over every
+    folder of the run (the train and the validation folders agree on the split that way)."""
+    out: dict[tuple[int, str], int] = {}
+    for subj, seq, frame in keys:
+        for s, q, f in zip(subj.tolist(), seq.tolist(), frame.tolist()):
+            out[(s, q)] = max(out.get((s, q), 0), f + 1)
+    return out
+
+
+def _shard_data(cfg: TrainConfig, shut: float) -> RunData:
+    from .data.torch_data import ShardTorchDataset, shard_grid_centre
+
+    d, seed = cfg.data, cfg.seed
+    tr_split = _split_name("train_sequences", d.train_sequences)
+    va_split = _split_name("val_sequences", d.val_sequences)
+    tr_ds = _open_shards(d.train, tr_split)
+    va_ds = _open_shards(d.val, va_split) if d.val is not None and va_split is not None else None
+    tr_keys = _shard_keys(tr_ds)
+    va_keys = _shard_keys(va_ds) if va_ds is not None else None
+    lengths = _sequence_lengths(tr_keys, *([va_keys] if va_keys is not None else []))
+    tr_idx = _shard_indices(tr_keys, tr_split, lengths)
+    table, bones = _bone_table(d.bone_directions), _bones_record(d.bone_directions)
+    if isinstance(table, str):
+        table, bones = _estimate_bones(tr_ds.column("joints")[tr_idx], tr_ds.column("bone_quats")[tr_idx])
+    tr = ShardTorchDataset(
+        tr_ds, train=True, quarter_turns="random" if d.yaw_augmentation else "none", random_shut_p=shut,
+        max_shift=d.max_shift, bone_directions=table, seed=seed, indices=tr_idx,
     )  # fmt: skip
+    va, centre = None, None
+    if va_ds is not None:
+        centre = shard_grid_centre(va_ds)
+        if centre != d.test_center_mode:
+            raise ConfigError(
+                f"data.val: the shards in {d.val} were centred with {centre!r}, but validation must be centred as the "
+                f"test is (data.test_center_mode={d.test_center_mode!r}); convert the training split with "
+                f"--center {d.test_center_mode} for validation"
+            )
+        va_idx = _shard_indices(va_keys, va_split, lengths)
+        va = ShardTorchDataset(va_ds, train=False, bone_directions=table, seed=seed, indices=va_idx)
+        va = _subset(_not_empty(va, "val_sequences", d.val_sequences, d.val), d.val_max_samples)
+    return RunData(_not_empty(tr, "train_sequences", d.train_sequences, d.train), va, val_centre=centre, bones=bones)
+
+
+def _tc_pairs(tc: Any, key: str, spec: Any) -> tuple[list[tuple[int, str]], str | None]:
+    """(sequence pairs, frame-level split or None) of ``data.*_sequences`` on a TotalCapture root."""
+    from .data.totalcapture import FRAME_SPLITS, SPLITS
+
+    if spec is None:
+        return tc.sequences(), None
+    if not isinstance(spec, str):
+        return [(int(s), str(q).lower()) for s, q in spec], None
+    name = spec.lower()
+    if name in FRAME_SPLITS:
+        return tc.split(FRAME_SPLITS[name][0]), name
+    if name in SPLITS:
+        return tc.split(name), None
+    raise ConfigError(f"data.{key}: unknown split {spec!r} for TotalCapture; expected one of {sorted(FRAME_SPLITS)}")
+
+
+def _tc_dataset(tc: Any, key: str, spec: Any, **kw: Any) -> Any:
+    """A TotalCaptureTorchDataset restricted to the frames of a frame-level split (a Subset)."""
+    from torch.utils.data import Subset
+
+    from .data.torch_data import TotalCaptureTorchDataset
+    from .data.totalcapture import split_frame_mask
+
+    pairs, split = _tc_pairs(tc, key, spec)
+    if not pairs:
+        raise ConfigError(f"data.{key}: {spec!r} selects no sequence in {tc.root}")
+    ds = TotalCaptureTorchDataset(tc, pairs, **kw)
+    if split is None:
+        return ds
+    keep = np.zeros(len(ds), dtype=bool)
+    for si in range(len(ds.pairs)):
+        m = ds.index[:, 0] == si
+        keep[m] = split_frame_mask(split, ds.index[m, 1], len(ds._joints[si]))
+    return Subset(ds, np.flatnonzero(keep).tolist())
+
+
+def _tc_arrays(ds: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(joints, bone_quats) of the frames a (Subset of a) TotalCaptureTorchDataset yields."""
+    base = _base_dataset(ds)
+    rows = base.index if base is ds else base.index[np.asarray(ds.indices, dtype=np.int64)]
+    if rows.size == 0:
+        return np.zeros((0, 21, 3)), np.zeros((0, 13, 4))
+    j = np.stack([base._joints[si][f] for si, f in rows])
+    q = np.stack([base._bone_quats[si][f] for si, f in rows])
+    return j, q
+
+
+def _totalcapture_data(cfg: TrainConfig, shut: float) -> RunData:
+    from .data.totalcapture import TotalCapture
+
+    d, seed = cfg.data, cfg.seed
+    table, bones = _bone_table(d.bone_directions), _bones_record(d.bone_directions)
+    grid = {"resolution": d.mcv_resolution, "voxel_size": d.mcv_voxel_size, "seed": seed}
+    tc = TotalCapture(d.train)
+    tr = _tc_dataset(tc, "train_sequences", d.train_sequences, frame_stride=d.frame_stride, train=True,
+                     yaw_range=math.pi if d.yaw_augmentation else 0.0, random_shut_p=shut, center_mode=d.center_mode,
+                     bone_directions=None if isinstance(table, str) else table, **grid)  # fmt: skip
+    _not_empty(tr, "train_sequences", d.train_sequences, d.train)
+    if isinstance(table, str):
+        table, bones = _estimate_bones(*_tc_arrays(tr))
+        _base_dataset(tr).bone_table = table
     va = None
     if d.val_sequences is not None:
-        va = TotalCaptureTorchDataset(
-            d.val or d.train, _pairs(d.val_sequences), frame_stride=d.val_frame_stride, resolution=d.mcv_resolution,
-            voxel_size=d.mcv_voxel_size, train=False, center_mode=d.center_mode, bone_directions=tr.bone_table, seed=seed,
-        )  # fmt: skip
+        root = tc if d.val is None else TotalCapture(d.val)
+        va = _tc_dataset(root, "val_sequences", d.val_sequences, frame_stride=d.val_frame_stride, train=False,
+                         center_mode=d.test_center_mode, bone_directions=table, **grid)  # fmt: skip
         va = _subset(_not_empty(va, "val_sequences", d.val_sequences, d.val or d.train), d.val_max_samples)
-    return _not_empty(tr, "train_sequences", d.train_sequences, d.train), va
-
-
-def _pairs(spec: Any) -> Any:
-    if spec is None or isinstance(spec, str):
-        return spec
-    return [(int(s), str(q)) for s, q in spec]
-
-
-def _estimate_from_shards(path: Any, split: Any = None) -> np.ndarray:
-    """o_b table from the ground truth stored in shards (needs their ``joint_quats``)."""
-    from .data.shards import ShardDataset
-
-    ds = ShardDataset(path, split=split, float_dtype=np.float64)
-    try:
-        jq = ds.column("joint_quats")
-    except Exception as exc:
-        raise ConfigError(
-            f"data.bone_directions='estimate': the shards in {path} hold no joint orientations ({exc}); "
-            "put a 13x3 table in the config or use data.source='totalcapture'"
-        ) from exc
-    return skeleton.estimate_bone_directions(ds.column("joints"), jq)
+    return RunData(tr, va, val_centre=None if va is None else d.test_center_mode, bones=bones)
 
 
 def _subset(ds: Any, max_samples: Any) -> Any:
@@ -762,7 +915,8 @@ class TrainState:
 
     ``epoch`` (epochs finished), ``step_in_epoch`` (steps done in the current epoch),
     ``global_step``, the running loss sum/count of the epoch, ``best_val`` (best validation
-    MPJPE stage 2, mm) and ``val_initial`` (validation before training, if run).
+    MPJPE stage 2, mm) with its ``best_epoch`` / ``best_step``, and ``val_initial`` (validation
+    before training, if run).
     """
 
     epoch: int = 0
@@ -771,6 +925,8 @@ class TrainState:
     epoch_loss_sum: float = 0.0
     epoch_loss_count: int = 0
     best_val: float | None = None
+    best_epoch: int | None = None
+    best_step: int | None = None
     val_initial: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -836,6 +992,7 @@ class _Run:
     device: torch.device
     train_ds: Any
     val_ds: Any
+    data: RunData
     model: DeepFuse  # the bare model: checkpoints and exports
     optimizer: torch.optim.Optimizer
     scheduler: Any
@@ -854,6 +1011,7 @@ class _Run:
     train_samples: int = 0
     train_seconds: float = 0.0
     last_val: dict[str, Any] | None = None
+    val_frames: str | None = None  # validation_frames.npz, once the first validation pass wrote it
     t_start: float = field(default_factory=time.perf_counter)
 
     @property
@@ -938,18 +1096,36 @@ def _check_data(cfg: TrainConfig, mc: DeepFuseConfig, train_ds: Any, val_ds: Any
     return info
 
 
+def _dataset_centre(ds: Any) -> str | None:
+    """The grid centring a dataset's samples were made with, as far as it records it."""
+    if ds is None:
+        return None
+    base = _base_dataset(ds)
+    centre = getattr(base, "center_mode", None)
+    return str(centre) if isinstance(centre, str) else _shard_grid_centre(base)
+
+
+def _given_data(train_ds: Any, val_ds: Any) -> RunData:
+    """The :class:`RunData` of datasets handed to :func:`train` (their split is the caller's)."""
+    table = getattr(_base_dataset(train_ds), "bone_table", None)
+    default = table is None or np.allclose(np.asarray(table), skeleton.IMU_BONE_DIRECTION)
+    return RunData(train_ds, val_ds, val_split=None if val_ds is None else "given", val_centre=_dataset_centre(val_ds),
+                   bones={"source": "default" if default else "given"})  # fmt: skip
+
+
 def _setup(cfg: TrainConfig, datasets: tuple[Any, Any] | None, log: Callable[[str], None]) -> _Run:
     """Device, distributed environment, seeds, datasets (checked against the model), model,
     optimiser, scheduler, sampler and validation loader of a run (nothing restored yet)."""
     rank, world, device = _setup_runtime(cfg)
-    train_ds, val_ds = datasets if datasets is not None else build_datasets(cfg)
+    data = _given_data(*datasets) if datasets is not None else build_run_data(cfg)
+    train_ds, val_ds = data.train, data.val
     model, optimizer, scheduler, scaler = _setup_model(cfg, device, world > 1)
     info = _check_data(cfg, model.config, train_ds, val_ds, from_config=datasets is None)
     sampler = ResumableSampler(len(train_ds), shuffle=True, seed=cfg.seed, num_replicas=world, rank=rank)
     out = Path(str(cfg.out_dir))
     run = _Run(
         cfg=cfg, out=out, log=log, rank=rank, world=world, device=device, train_ds=train_ds, val_ds=val_ds,
-        model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler, amp_dtype=_amp_dtype(cfg.train, device),
+        data=data, model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler, amp_dtype=_amp_dtype(cfg.train, device),
         info=info, sampler=sampler, steps_per_epoch=math.ceil(len(sampler) / cfg.train.batch_size),
         metrics=_JsonlLog(out / "metrics.jsonl", rank == 0), stop=_StopRequest(log),
     )  # fmt: skip
@@ -1035,7 +1211,13 @@ def _start(run: _Run, progress: bool | None) -> None:
         ids = [run.device.index] if run.device.type == "cuda" else None
         run.train_model = torch.nn.parallel.DistributedDataParallel(run.model, device_ids=ids)
     amp = f", AMP {str(run.amp_dtype).split('.')[-1]}" if run.amp_dtype else ""
-    val = "" if run.val_ds is None else f", {len(run.val_ds)} validation"
+    val = ""
+    if run.val_ds is not None:
+        sel = _selection(run)
+        role = "selects best.safetensors" if run.data.selects_best else "monitoring only, no best.safetensors"
+        val = f", {len(run.val_ds)} validation (split {sel['split']!r}, {sel['center_mode']} centring; {role})"
+    for line in run.data.bones.get("lines", []):
+        run.log(f"bone directions estimated from {run.data.bones['num_frames']} training frames: {line}")
     run.log(
         f"train {cfg.name}: {run.model.num_parameters() / 1e6:.2f} M parameters, {len(run.train_ds)} training samples"
         f"{val}, batch {cfg.train.batch_size} x {run.world} replica(s), {run.steps_per_epoch} steps/epoch, "
@@ -1067,12 +1249,50 @@ def _checkpoint(run: _Run) -> Path | None:
     return p
 
 
+class _SeenFrames:
+    """Iterates a loader and keeps, per sample, the subject, sequence, frame and grid centre the
+    validation pass was given (written to ``validation_frames.npz``)."""
+
+    def __init__(self, loader: Iterable[Mapping[str, Any]]) -> None:
+        self.loader = loader
+        self.subject: list[str] = []
+        self.sequence: list[str] = []
+        self.frame: list[np.ndarray] = []
+        self.center: list[np.ndarray] = []
+
+    def __iter__(self) -> Any:
+        for batch in self.loader:
+            self.subject += [str(x) for x in batch["subject"]]
+            self.sequence += [str(x) for x in batch["sequence"]]
+            self.frame.append(np.asarray(batch["frame"], dtype=np.int64).reshape(-1))
+            self.center.append(np.asarray(batch["center"], dtype=np.float64).reshape(-1, 3))
+            yield batch
+
+    def save(self, path: Path, split: Any, centre: str | None) -> Path:
+        arrays = {
+            "subject": np.asarray(self.subject, dtype=str), "sequence": np.asarray(self.sequence, dtype=str),
+            "frame": np.concatenate(self.frame) if self.frame else np.zeros(0, np.int64),
+            "center": np.concatenate(self.center) if self.center else np.zeros((0, 3)),
+            "split": np.asarray(json.dumps(split if not isinstance(split, tuple) else [list(p) for p in split])),
+            "center_mode": np.asarray(str(centre)),
+        }  # fmt: skip
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+        return path
+
+
 def _validate(run: _Run) -> dict[str, float]:
-    """The validation pass (:func:`evaluate`) on the run's validation loader; kept as ``last_val``."""
+    """The validation pass (:func:`evaluate`) on the run's validation loader; kept as ``last_val``.
+    The first pass of a single-process run also writes ``validation_frames.npz`` (the frames and
+    grid centres it was given)."""
     assert run.val_loader is not None and run.train_model is not None
-    v = evaluate(run.train_model, run.val_loader, device=run.device, pool_factor=run.info["pool_factor"],
+    seen = _SeenFrames(run.val_loader)
+    v = evaluate(run.train_model, seen, device=run.device, pool_factor=run.info["pool_factor"],
                  pooling=run.info["pooling"], amp_dtype=run.amp_dtype, channels_last=run.cfg.train.channels_last,
                  distributed=run.distributed)  # fmt: skip
+    if run.val_frames is None and run.is_main and not run.distributed:
+        p = seen.save(run.out / "validation_frames.npz", run.data.val_split, run.data.val_centre)
+        run.val_frames = str(p)
     run.last_val = v
     return v
 
@@ -1159,12 +1379,25 @@ def _run_epoch(run: _Run) -> str:
     return "epoch_done"
 
 
+def _selection(run: _Run) -> dict[str, Any]:
+    """Where ``best.safetensors`` is chosen: the validation split and its grid centring."""
+    split = run.data.val_split
+    return {
+        "split": [list(p) for p in split] if isinstance(split, tuple) else split,
+        "center_mode": run.data.val_centre,
+    }
+
+
 def _keep_best(run: _Run, v: Mapping[str, Any]) -> None:
+    """``best.safetensors`` when the validation MPJPE (stage 2) improves; never on the test split."""
     st = run.state
+    if not run.data.selects_best:
+        return
     if st.best_val is None or v["mpjpe_stage2"] < st.best_val:
-        st.best_val = v["mpjpe_stage2"]
+        st.best_val, st.best_epoch, st.best_step = v["mpjpe_stage2"], st.epoch, st.global_step
         if run.is_main:
-            extra = {"name": run.cfg.name, "epoch": st.epoch, "global_step": st.global_step, "val": dict(v)}
+            extra = {"name": run.cfg.name, "weights": "best", "epoch": st.epoch, "global_step": st.global_step,
+                     "val": dict(v), "selected_on": _selection(run)}  # fmt: skip
             export_safetensors(run.model, run.out / "best.safetensors", info=run.info, extra=extra)
 
 
@@ -1211,13 +1444,14 @@ def _fit(run: _Run) -> str:
 
 
 def _final_validation(run: _Run) -> None:
-    """Validate the final weights unless the last record already did."""
+    """Validate the final weights unless the last record already did (they may be the best)."""
     h, g = run.history, run.state.global_step
     if run.val_loader is not None and (not h or h[-1].get("step") != g or "val_mpjpe_stage2" not in h[-1]):
         v = _validate(run)
         rec = _val_record(g, run.state.epoch, v)
         run.metrics.write(rec)
         h.append(rec)
+        _keep_best(run, v)
         run.log(f"final: {_val_line(v)}")
     elif run.last_val is None and h and "val_mpjpe_stage2" in h[-1]:
         run.last_val = {k[4:]: x for k, x in h[-1].items() if k.startswith("val_")}
@@ -1240,8 +1474,24 @@ def _plot_curves(run: _Run) -> str | None:
         return None
 
 
+def _best_record(run: _Run) -> dict[str, Any] | None:
+    """``best.safetensors`` and where it was chosen (None when no best weights were selected)."""
+    best, st = run.out / "best.safetensors", run.state
+    if not run.data.selects_best or st.best_val is None or not best.exists():
+        return None
+    return {"weights": str(best), **_selection(run), "epoch": st.best_epoch, "global_step": st.best_step,
+            "val_mpjpe_stage2": st.best_val}  # fmt: skip
+
+
+def _validation_record(run: _Run) -> dict[str, Any] | None:
+    if run.val_ds is None:
+        return None
+    return {**_selection(run), "num_samples": len(run.val_ds), "selects_best": run.data.selects_best,
+            "frames_file": run.val_frames}  # fmt: skip
+
+
 def _summary(run: _Run, outcome: str) -> dict[str, Any]:
-    best = run.out / "best.safetensors"
+    best = _best_record(run)
     return {
         "name": run.cfg.name,
         "out_dir": str(run.out),
@@ -1259,7 +1509,11 @@ def _summary(run: _Run, outcome: str) -> dict[str, Any]:
         "interrupted": False,
         "stopped_at_max_steps": outcome == "max_steps",
         "weights": None,
-        "best_weights": str(best) if best.exists() else None,
+        "weights_kind": "final",
+        "best_weights": None if best is None else best["weights"],
+        "best": best,
+        "validation": _validation_record(run),
+        "bone_directions": run.data.bones,
     }
 
 
@@ -1269,7 +1523,8 @@ def _finish(run: _Run, outcome: str) -> dict[str, Any]:
     summary = _summary(run, outcome)
     if run.is_main:
         st = run.state
-        extra = {"name": run.cfg.name, "epoch": st.epoch, "global_step": st.global_step, "val": run.last_val}
+        extra = {"name": run.cfg.name, "weights": "final", "epoch": st.epoch, "global_step": st.global_step,
+                 "val": run.last_val, "validated_on": _selection(run) if run.val_ds is not None else None}  # fmt: skip
         summary["weights"] = str(
             export_safetensors(run.model, run.out / "model.safetensors", info=run.info, extra=extra)
         )
@@ -1279,11 +1534,23 @@ def _finish(run: _Run, outcome: str) -> dict[str, Any]:
         atomic_write_text(run.out / "summary.json", json.dumps(summary, indent=2, default=str) + "\n")
         if run.last_val:
             run.log(f"done: {st.global_step} steps in {summary['seconds']:.0f} s ({summary['samples_per_s'] or 0:.1f} "
-                    f"samples/s); val MPJPE stage 2 {run.last_val['mpjpe_stage2']:.1f} mm; weights {summary['weights']}")  # fmt: skip
+                    f"samples/s); val MPJPE stage 2 {run.last_val['mpjpe_stage2']:.1f} mm; {_weights_line(summary)}")  # fmt: skip
     if run.distributed:
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()
     return summary
+
+
+def _weights_line(summary: Mapping[str, Any]) -> str:
+    """Which weights a run wrote: the final ones, and the best ones with the split they were chosen on."""
+    line = f"final weights {summary['weights']}"
+    b, v = summary.get("best"), summary.get("validation")
+    if b:
+        line += (f"; best weights {b['weights']} (epoch {b['epoch']}, chosen on split {b['split']!r}, "
+                 f"{b['center_mode']} centring)")  # fmt: skip
+    elif v and not v.get("selects_best"):
+        line += f"; no best weights (validation on {v['split']!r} only monitors)"
+    return line
 
 
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:
@@ -1429,7 +1696,7 @@ def _run_cli(args: argparse.Namespace) -> int:
     summary = train(cfg, resume=resume, progress=False if args.no_progress else None)
     v = summary.get("val")
     if summary.get("weights"):
-        line = f"weights: {summary['weights']}"
+        line = _weights_line(summary)
         if v:
             line += f"  ({_val_line(v)})"
         print(line)

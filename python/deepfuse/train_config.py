@@ -336,7 +336,10 @@ class DataConfig(_Section):
     val: str | None = _f(None, _Str(optional=True), "validation data (totalcapture default: data.train)")
     train_sequences: Any = _f("train", _Sequences(optional=True), "split name or [[subject, 'seq'], ...] (null: all)")
     val_sequences: Any = _f(
-        "test", _Sequences(optional=True), "validation split or pairs (null: no validation on totalcapture)"
+        "val", _Sequences(optional=True), "validation split ('val': held out of the training sequences) or pairs"
+    )
+    allow_test_validation: bool = _f(
+        False, _Bool(), "allow val_sequences on the test split: monitoring only, no best.safetensors is chosen"
     )
     frame_stride: int = _f(1, _Int(1), "totalcapture: use every n-th training frame")
     val_frame_stride: int = _f(1, _Int(1), "totalcapture: use every n-th validation frame")
@@ -350,8 +353,45 @@ class DataConfig(_Section):
     )
     max_shift: int = _f(0, _Int(0), "shards: random whole-voxel shift of the grid centre per axis, voxels")
     bone_directions: Any = _f("default", _BoneTable(), "'default', 'estimate' or a 13x3 table")
-    center_mode: str = _f("gt", _Choice("gt", "gt_bbox", "hull"), "totalcapture: grid centring")
+    center_mode: str = _f("gt", _Choice("gt", "gt_bbox", "hull"), "totalcapture: grid centring of the training samples")
+    test_center_mode: str = _f(
+        "hull", _Choice("gt", "gt_bbox", "hull"), "grid centring at test time; validation uses it (shards: check)"
+    )
     num_workers: int = _f(0, _Int(0), "DataLoader worker processes")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_held_out(self)
+
+
+def _check_held_out(d: DataConfig) -> None:
+    """Validation must be held out of both the test split and the training frames (docs/model.md)."""
+    from .data.totalcapture import SPLITS, TEST_SPLITS
+
+    va, tr = d.val_sequences, d.train_sequences
+    if va is None:
+        return
+    if isinstance(va, str):
+        on_test = va.lower() in TEST_SPLITS
+    else:
+        subjects, seqs = SPLITS["test"]
+        on_test = any(s in subjects and q.lower() in seqs for s, q in va)
+    if on_test and not d.allow_test_validation:
+        raise ConfigError(
+            f"data.val_sequences: {_plain(va)!r} holds test-split frames, and choosing best.safetensors on them "
+            "selects the model on the test set; use 'val' (the held-out end of each training sequence), or set "
+            "data.allow_test_validation=true to only monitor on them (then no best.safetensors is written)"
+        )
+    overlap = (isinstance(va, str) and va.lower() in ("train", "train_all")) or (
+        isinstance(tr, str) and tr.lower() == "train_all" and isinstance(va, str) and va.lower() == "val"
+    )
+    if not isinstance(va, str) and not isinstance(tr, str) and tr is not None:
+        overlap = bool({(s, q.lower()) for s, q in va} & {(s, q.lower()) for s, q in tr})
+    if overlap:
+        raise ConfigError(
+            f"data.val_sequences: {_plain(va)!r} overlaps the training frames of data.train_sequences={_plain(tr)!r}; "
+            "use 'val' with train_sequences 'train' (disjoint by construction)"
+        )
 
 
 @dataclass(frozen=True)

@@ -74,6 +74,12 @@ __all__ = [
     "TEST_SEQUENCES",
     "SPLITS",
     "split_sequences",
+    "VAL_PERCENT",
+    "VAL_GAP_FRAMES",
+    "FRAME_SPLITS",
+    "TEST_SPLITS",
+    "holdout_bounds",
+    "split_frame_mask",
     "joint_subset",
     "vicon_to_canonical_points",
     "vicon_to_canonical_quats",
@@ -135,6 +141,59 @@ def split_sequences(split: str, available: Sequence[tuple[int, str]] | None = No
         have = {(int(s), str(q).lower()) for s, q in available}
         pairs = [p for p in pairs if p in have]
     return pairs
+
+
+# --- held-out validation: frame-level splits of the training pipeline (docs/model.md) ---------
+#: Percentage of every training sequence held out for validation: its last ``ceil(n * 10 / 100)``
+#: frames (the end of a take, so the validation frames are one contiguous stretch per sequence).
+VAL_PERCENT: int = 10
+#: Frames between the training part and the held-out part that belong to neither (at most the
+#: held-out length): 60 frames = 1 s at TotalCapture's 60 Hz, so no validation frame is a
+#: near-copy of a training frame.
+VAL_GAP_FRAMES: int = 60
+#: Frame-level split name -> (sequence-level split of :data:`SPLITS`, part of each sequence):
+#: ``"fit"`` (before the gap), ``"holdout"`` (the last :data:`VAL_PERCENT` %) or ``"all"``.
+#: ``train`` is what training uses; ``train_all`` (every frame of the training sequences) is
+#: for a final fit without validation.
+FRAME_SPLITS: dict[str, tuple[str, str]] = {
+    "train": ("train", "fit"),
+    "val": ("train", "holdout"),
+    "train_all": ("train", "all"),
+    "test": ("test", "all"),
+    "test_seen": ("test_seen", "all"),
+    "test_unseen": ("test_unseen", "all"),
+}
+#: Split names (frame-level, sequence-level or of shard folders) that hold test-split frames:
+#: validating on them selects a model on the test set.
+TEST_SPLITS: frozenset[str] = frozenset({"test", "test_seen", "test_unseen", "all", "seen", "unseen"})
+
+
+def holdout_bounds(num_frames: int) -> tuple[int, int]:
+    """``(fit_stop, val_start)`` of a training sequence of ``num_frames`` frames: frames
+    ``[0, fit_stop)`` are trained on, ``[val_start, num_frames)`` validate, the gap between
+    (``min(VAL_GAP_FRAMES, held-out length)`` frames) belongs to neither.
+
+    The held-out length is ``ceil(num_frames * VAL_PERCENT / 100)`` (integer arithmetic).
+    """
+    n = int(num_frames)
+    if n < 0:
+        raise ValueError(f"num_frames: expected an integer >= 0, got {num_frames!r}")
+    n_val = (n * VAL_PERCENT + 99) // 100
+    val_start = n - n_val
+    return max(0, val_start - min(VAL_GAP_FRAMES, n_val)), val_start
+
+
+def split_frame_mask(split: str, frames: Any, num_frames: int) -> np.ndarray:
+    """(N,) bool: which of ``frames`` (0-based frame numbers of one sequence of ``num_frames``
+    frames that belongs to the split's sequences) a frame-level split of :data:`FRAME_SPLITS` keeps."""
+    if split not in FRAME_SPLITS:
+        raise ValueError(f"split: unknown frame-level split {split!r}; expected one of {sorted(FRAME_SPLITS)}")
+    f = np.asarray(frames, dtype=np.int64).reshape(-1)
+    part = FRAME_SPLITS[split][1]
+    if part == "all":
+        return np.ones(f.shape, dtype=bool)
+    fit_stop, val_start = holdout_bounds(num_frames)
+    return f < fit_stop if part == "fit" else f >= val_start
 
 
 def joint_subset(name: str | int) -> tuple[int, ...]:

@@ -1,0 +1,216 @@
+"""Held-out validation (docs/model.md, "Training"): the validation frames are the end of each
+training sequence, disjoint from the training frames and from the test split, for both the
+on-the-fly TotalCapture source and shards; the validation pass is centred as the test is; no
+preset validates on the test split."""
+
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from deepfuse.centering import grid_centers
+from deepfuse.data import totalcapture as tc
+from deepfuse.data.totalcapture import TotalCapture, holdout_bounds
+from deepfuse.train import ConfigError, build_run_data, list_presets, load_config, train
+
+FRAMES = 40
+SEQS = {1: ["walking1", "acting1", "walking2"], 4: ["walking2"]}  # S1: 2 training + 1 test, S4: test
+#: Network small enough for a one-step run: 8^3 input of 280 mm (pooled from 32^3 of 70 mm).
+MICRO = dict(
+    preset=None, num_cameras=8, input_resolution=8, voxel_size=280.0, heatmap_resolution=4, stem_channels=4,
+    stem_stride=1, channels=8, channel_increase=4, depth=1, num_blocks=1,
+)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory) -> str:
+    from deepfuse.synth import generate
+
+    root = tmp_path_factory.mktemp("splits") / "tc"
+    generate(root, subjects=(1, 4), sequences=SEQS, frames=FRAMES, seed=4, render_scale=0.125, progress=False)
+    return str(root)
+
+
+@pytest.fixture(scope="module")
+def shards(capture, tmp_path_factory) -> dict[str, str]:
+    """The training split converted with gt and hull centring, the test split with hull."""
+    from deepfuse.data.convert import ConvertConfig, convert
+
+    out = tmp_path_factory.mktemp("split_shards")
+    paths = {}
+    for name, split, centre in (
+        ("train_gt", "train", "gt"),
+        ("train_hull", "train", "hull"),
+        ("test_hull", "test", "hull"),
+    ):
+        convert(
+            capture,
+            out / name,
+            ConvertConfig(center=centre, resolution=32, voxel_size=70.0),
+            split=split,
+            progress=False,
+        )
+        paths[name] = str(out / name)
+    return paths
+
+
+def _config(**data) -> dict:
+    t = {"epochs": 1, "batch_size": 4, "max_steps": 1, "checkpoint_every": 0, "validate_at_start": False,
+         "progress": False, "device": "cpu"}  # fmt: skip
+    d = {"mcv_resolution": 32, "mcv_voxel_size": 70.0, "bone_directions": "default", **data}
+    return {"name": "splits", "seed": 1, "model": dict(MICRO), "data": d, "train": t}
+
+
+def _tc_frames(ds) -> set[tuple[int, str, int]]:
+    """(subject, sequence, frame) of every sample of a (Subset of a) TotalCaptureTorchDataset."""
+    base = getattr(ds, "dataset", ds)
+    rows = base.index if base is ds else base.index[np.asarray(ds.indices)]
+    return {(base.pairs[si][0], base.pairs[si][1], int(f)) for si, f in rows}
+
+
+def _shard_frames(ds) -> set[tuple[int, str, int]]:
+    """(subject, sequence, frame) of every sample of a ShardTorchDataset over a ShardDataset."""
+    sd = ds.shards
+    s, q, f = sd.column("subject"), sd.column("sequence"), sd.column("frame")
+    idx = np.arange(len(sd)) if ds.indices is None else ds.indices
+    return {(int(s[i]), str(q[i]).lower(), int(f[i])) for i in idx}
+
+
+def _expected_val(num_frames: int) -> set[int]:
+    n_val = math.ceil(Fraction(num_frames * tc.VAL_PERCENT, 100))
+    return set(range(num_frames - n_val, num_frames))
+
+
+# ------------------------------------------------------------------------------------------------
+# The split itself
+# ------------------------------------------------------------------------------------------------
+
+
+@given(st.integers(0, 20000))
+def test_holdout_bounds_leave_a_gap_and_hold_out_the_last_tenth(n):
+    fit_stop, val_start = holdout_bounds(n)
+    n_val = math.ceil(Fraction(n * tc.VAL_PERCENT, 100))
+    assert val_start == n - n_val
+    assert fit_stop == max(0, val_start - min(tc.VAL_GAP_FRAMES, n_val))
+    frames = np.arange(n)
+    fit, val = tc.split_frame_mask("train", frames, n), tc.split_frame_mask("val", frames, n)
+    assert not np.any(fit & val) and val.sum() == n_val
+    if fit.any() and val.any():  # no training frame within the gap of a validation frame
+        assert frames[val].min() - frames[fit].max() > min(tc.VAL_GAP_FRAMES, n_val)
+    assert tc.split_frame_mask("train_all", frames, n).all()
+
+
+def test_on_the_fly_validation_is_held_out_of_training_and_test(capture):
+    cfg = load_config(_config(source="totalcapture", train=capture, train_sequences="train", val_sequences="val"))
+    d = build_run_data(cfg)
+    tr, va = _tc_frames(d.train), _tc_frames(d.val)
+    test = {(s, q, f) for s, q in TotalCapture(capture).split("test") for f in range(FRAMES)}
+    assert tr and va and not tr & va and not va & test and not tr & test
+    for s, q in TotalCapture(capture).split("train"):  # exactly the last 10 % of each training sequence
+        assert {f for s2, q2, f in va if (s2, q2) == (s, q)} == _expected_val(FRAMES)
+        fit = {f for s2, q2, f in tr if (s2, q2) == (s, q)}
+        assert max(fit) < min(_expected_val(FRAMES)) - min(tc.VAL_GAP_FRAMES, len(_expected_val(FRAMES)))
+    # the samples are the frames the index says
+    item = d.val[0]
+    assert (int(item["subject"][1:]), item["sequence"], item["frame"]) in va
+    assert d.val_centre == "hull" and d.selects_best
+
+
+def test_shard_validation_is_the_same_held_out_frames(capture, shards):
+    cfg = load_config(_config(train=shards["train_gt"], val=shards["train_hull"], val_sequences="val"))
+    d = build_run_data(cfg)
+    tr, va = _shard_frames(d.train), _shard_frames(d.val)
+    test = _shard_frames(build_run_data(load_config(_config(train=shards["test_hull"], train_sequences="test"))).train)
+    assert tr and va and not tr & va and not va & test
+    on_the_fly = build_run_data(load_config(_config(source="totalcapture", train=capture)))
+    assert va == _tc_frames(on_the_fly.val) and tr == _tc_frames(on_the_fly.train)
+    assert d.val_centre == "hull"
+
+
+def test_shard_validation_must_be_centred_as_the_test(shards):
+    cfg = load_config(_config(train=shards["train_gt"], val=shards["train_gt"], val_sequences="val"))
+    with pytest.raises(
+        ConfigError, match=r"^data\.val: the shards in .* were centred with 'gt'.*test_center_mode='hull'"
+    ):
+        build_run_data(cfg)
+    d = build_run_data(cfg.with_overrides({"data.test_center_mode": "gt"}))  # configured so: then it is allowed
+    assert d.val_centre == "gt"
+
+
+# ------------------------------------------------------------------------------------------------
+# What the validation pass used
+# ------------------------------------------------------------------------------------------------
+
+
+def _validated(capture: str, out: Path, **data) -> tuple[dict, dict]:
+    cfg = _config(source="totalcapture", train=capture, **data)
+    s = train(cfg, out_dir=out, resume=False)
+    z = np.load(out / "validation_frames.npz")
+    return s, {k: z[k] for k in z.files}
+
+
+def _truth_centres(capture: str, v: dict, mode: str) -> np.ndarray:
+    """Grid centres of the validated frames computed as the test does (evaluation's grid_centers)."""
+    ds = TotalCapture(capture)
+    out = []
+    for s, q, f in zip(v["subject"], v["sequence"], v["frame"]):
+        seq = ds.open(int(str(s)[1:]), str(q))
+        if mode == "gt":
+            out.append(grid_centers("gt", joints=seq.joints[f : f + 1])[0])
+        else:
+            out.append(grid_centers("hull", mattes=seq.mattes(int(f))[None], cameras=ds.cameras)[0])
+    return np.asarray(out)
+
+
+@pytest.mark.parametrize("mode", ["hull", "gt"])
+def test_validation_pass_uses_the_configured_test_time_centring(capture, tmp_path, mode):
+    s, v = _validated(capture, tmp_path / mode, test_center_mode=mode)
+    assert str(v["center_mode"]) == mode and s["validation"]["center_mode"] == mode
+    assert s["validation"]["split"] == "val" and s["validation"]["num_samples"] == v["frame"].size > 0
+    np.testing.assert_allclose(v["center"], _truth_centres(capture, v, mode), atol=1e-6)
+    other = _truth_centres(capture, v, "gt" if mode == "hull" else "hull")
+    assert np.linalg.norm(v["center"] - other, axis=-1).mean() > 5.0  # the two modes differ here
+    # best is chosen on that split, and the summary says which weights are which
+    assert s["weights_kind"] == "final" and s["weights"].endswith("model.safetensors")
+    assert s["best"]["split"] == "val" and s["best"]["center_mode"] == mode
+    assert Path(s["best"]["weights"]).name == "best.safetensors" and Path(s["best"]["weights"]).is_file()
+
+
+def test_monitoring_on_the_test_split_needs_the_flag_and_writes_no_best(capture, tmp_path):
+    with pytest.raises(ConfigError, match=r"^data\.val_sequences: 'test_seen' holds test-split frames"):
+        load_config(_config(source="totalcapture", train=capture, val_sequences="test_seen"))
+    s, v = _validated(capture, tmp_path / "monitor", val_sequences="test_seen", allow_test_validation=True)
+    assert set(map(str, v["sequence"])) == {"walking2"}
+    assert s["best"] is None and s["best_weights"] is None and not (tmp_path / "monitor" / "best.safetensors").exists()
+    assert s["validation"]["selects_best"] is False
+
+
+# ------------------------------------------------------------------------------------------------
+# Presets
+# ------------------------------------------------------------------------------------------------
+
+
+def test_presets_load_and_none_validates_on_the_test_split():
+    names = list_presets()
+    assert len(names) >= 6
+    for n in names:
+        d = load_config(n).data
+        assert d.val_sequences == "val" and not d.allow_test_validation, n
+        assert d.test_center_mode == "hull", n
+        assert d.train_sequences == "train", n
+        for bad in ("test", "test_seen", "test_unseen", "all", '[[4, "walking2"]]'):
+            with pytest.raises(ConfigError, match="holds test-split frames"):
+                load_config(n, [f"data.val_sequences={bad}"])
+        with pytest.raises(ConfigError, match="overlaps the training frames"):
+            load_config(n, ["data.val_sequences=train"])
+
+
+def test_val_split_is_documented_as_in_the_code():
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "model.md").read_text(encoding="utf-8")
+    assert f"last {tc.VAL_PERCENT} %" in doc and f"{tc.VAL_GAP_FRAMES} frames" in doc
