@@ -121,6 +121,81 @@ def test_bone_directions_local_is_rz_transpose_of_rotated_table():
         bone_directions_local(np.zeros((13, 4)), 0.0)
 
 
+def _xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
+    return np.concatenate([q[..., 3:], q[..., :3]], axis=-1)
+
+
+def _bone_case(n: int, noise_deg: float, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Joints whose IMU bones follow known directions: bone b's vector is ``L_b R_b(t) o_b`` with a
+    random bone rotation ``R_b(t)``; the IMU reads ``R_b(t) C_b`` with a random constant
+    IMU-to-bone offset ``C_b``; ``noise_deg`` turns each bone vector by a random rotation of that
+    size. Returns (joints, IMU quaternions w-first, true o_b, offsets C_b as Rotations)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    o_true = rng.normal(size=(13, 3))
+    o_true /= np.linalg.norm(o_true, axis=-1, keepdims=True)
+    offsets = Rotation.random(13, random_state=seed + 1)
+    joints = rng.normal(size=(n, 21, 3)) * 300.0
+    q_imu = np.zeros((n, 13, 4))
+    for b, (s, e) in enumerate(zip(skeleton.IMU_BONE_START, skeleton.IMU_BONE_END)):
+        r_bone = Rotation.random(n, random_state=seed + 10 + b)
+        q_imu[:, b] = _xyzw_to_wxyz((r_bone * offsets[b]).as_quat())
+        if e < 0:
+            continue
+        v = r_bone.apply(o_true[b]) * rng.uniform(100, 400)
+        if noise_deg:
+            axis = rng.normal(size=(n, 3))
+            axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+            v = Rotation.from_rotvec(axis * np.radians(noise_deg)).apply(v)
+        joints[:, e] = joints[:, s] + v  # bones are taken in order: a start is set before its use
+    return joints, q_imu, o_true, offsets
+
+
+def test_bone_direction_estimator_absorbs_a_constant_imu_offset():
+    joints, q, o_true, offsets = _bone_case(200, 0.0, seed=3)
+    est = skeleton.estimate_imu_bone_directions(joints, q)
+    for b, e in enumerate(skeleton.IMU_BONE_END):
+        if e < 0:  # head (to the head top) and feet (to the toes): no end joint, the default stays
+            assert not est.estimated[b] and np.isnan(est.residual_mean_deg[b])
+            np.testing.assert_array_equal(est.table[b], skeleton.IMU_BONE_DIRECTION[b])
+            continue
+        # R(q_imu)^T v = C^T R^T (L R o) = L C^T o: the offset-absorbed direction, exactly
+        np.testing.assert_allclose(est.table[b], offsets[b].inv().apply(o_true[b]), atol=1e-12)
+        assert est.residual_mean_deg[b] < 1e-4 and est.residual_p95_deg[b] < 1e-4
+    assert est.num_frames == 200
+    d = est.to_dict()
+    assert d["bones"]["Head"]["residual_mean_deg"] is None and d["bones"]["Sternum"]["estimated"] is True
+    with pytest.raises(ValueError, match="bone_quats"):
+        skeleton.estimate_imu_bone_directions(joints, q[:, :12])
+
+
+def test_bone_direction_residual_grows_with_injected_noise():
+    means = []
+    for noise in (1.0, 4.0, 16.0):
+        joints, q, o_true, offsets = _bone_case(400, noise, seed=5)
+        est = skeleton.estimate_imu_bone_directions(joints, q)
+        m, p95 = est.residual_mean_deg[est.estimated], est.residual_p95_deg[est.estimated]
+        # each vector is turned by exactly `noise` degrees about a random axis: the residual to
+        # the (slightly shrunk) mean direction is close to it, never above it by much
+        assert np.all(m > 0.5 * noise) and np.all(m < 1.2 * noise) and np.all(p95 >= m)
+        for b in np.flatnonzero(est.estimated):  # the direction is still found, to within the noise
+            true = offsets[b].inv().apply(o_true[b])
+            assert np.degrees(np.arccos(np.clip(est.table[b] @ true, -1, 1))) < 0.3 * noise
+        means.append(m)
+    assert np.all(means[0] < means[1]) and np.all(means[1] < means[2])
+
+
+def test_head_ray_starts_at_the_head_joint():
+    head = skeleton.IMU_NAMES.index("Head")
+    assert skeleton.IMU_JOINT[head] == skeleton.IMU_BONE_START[head] == skeleton.TC_INDEX["Head"]
+    assert skeleton.IMU_BONE_END[head] == -1
+    # every ray starts at the joint its IMU turns with and, where it has an end joint, runs along
+    # a bone that joint carries (the end joint's parent is the start)
+    for j, s, e in zip(skeleton.IMU_JOINT, skeleton.IMU_BONE_START, skeleton.IMU_BONE_END):
+        assert s == j and (e < 0 or skeleton.TC_PARENTS[e] == s)
+
+
 def _blob(points: np.ndarray) -> np.ndarray:
     """An asymmetric solid in world mm (so every rotation of it is distinct)."""
     x, y, z = points[..., 0], points[..., 1], points[..., 2]
