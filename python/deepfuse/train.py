@@ -25,11 +25,16 @@ What a run does (docs/model.md, docs/performance.md):
   checkpoint: the last one still resumes exactly). A damaged latest checkpoint is skipped for the
   one before it. Checkpoints load with ``torch.load(weights_only=True)``;
 * validation MPJPE (stage 1 and 2, mm) every epoch, with the error of predicting every joint at
-  the grid centre as a baseline;
+  the grid centre as a baseline, on the held-out ``val`` split (the last 10 % of each training
+  sequence, after a gap; :func:`build_run_data`) centred as the test is (``data.test_center_mode``);
+  a config cannot validate on the test split except for monitoring
+  (``data.allow_test_validation``, then no best weights are chosen);
 * metrics as JSON lines (``metrics.jsonl``), plotted at the end (``training_curves.png``);
-* released weights as safetensors (``model.safetensors``; ``best.safetensors`` by validation
-  MPJPE) with the model config, the input description and the bone-direction table in the
-  metadata (:func:`export_safetensors`, :func:`load_weights`).
+* released weights as safetensors (``model.safetensors``, the final weights; ``best.safetensors``
+  by validation MPJPE; ``summary.json`` names both and the split best was chosen on) with the
+  model config, the input description and the bone-direction table in the metadata
+  (:func:`export_safetensors`, :func:`load_weights`); an estimated bone-direction table comes
+  from the training frames' IMU orientations, with per-bone residual angles in the summary.
 
 Python API::
 
