@@ -214,3 +214,28 @@ def test_presets_load_and_none_validates_on_the_test_split():
 def test_val_split_is_documented_as_in_the_code():
     doc = (Path(__file__).resolve().parents[1] / "docs" / "model.md").read_text(encoding="utf-8")
     assert f"last {tc.VAL_PERCENT} %" in doc and f"{tc.VAL_GAP_FRAMES} frames" in doc
+
+
+def test_estimated_bone_table_comes_from_the_training_frames_only(capture, shards):
+    from deepfuse import skeleton
+
+    ds = TotalCapture(capture)
+    joints, quats = [], []
+    for s, q in ds.split("train"):  # independent: the fit part of each training sequence
+        seq = ds.open(s, q)
+        stop = holdout_bounds(seq.num_frames)[0]
+        joints.append(seq.joints[:stop])
+        quats.append(seq.bone_quats[:stop])
+    want = skeleton.estimate_imu_bone_directions(np.concatenate(joints), np.concatenate(quats))
+    fly = build_run_data(load_config(_config(source="totalcapture", train=capture, bone_directions="estimate")))
+    sh = build_run_data(
+        load_config(_config(train=shards["train_gt"], val=shards["train_hull"], bone_directions="estimate"))
+    )
+    for d in (fly, sh):
+        base = getattr(d.train, "dataset", d.train)
+        np.testing.assert_allclose(base.bone_table, want.table, atol=1e-9)
+        val_base = getattr(d.val, "dataset", d.val)
+        np.testing.assert_allclose(val_base.bone_table, want.table, atol=1e-9)
+        assert d.bones["source"] == "estimate" and d.bones["num_frames"] == want.num_frames
+        got = d.bones["bones"]["L_UpArm"]["residual_mean_deg"]
+        assert got == pytest.approx(want.residual_mean_deg[skeleton.IMU_NAMES.index("L_UpArm")], abs=1e-3)
