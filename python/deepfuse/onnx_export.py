@@ -1,0 +1,360 @@
+"""ONNX export of the whole two-stage DeepFuse network, and an onnxruntime runner for it.
+
+The exported graph is the network of :class:`deepfuse.model.DeepFuse` in eval mode, both
+stages and the IMU-bone layer between them (bone volumes are built inside the graph from the
+stage-1 joints), in float32 on the CPU:
+
+========== ============================ ==================================================
+name       shape, dtype                 meaning
+========== ============================ ==================================================
+mcv        (B, K, R, R, R) float32      multi-channel volume at the model's
+                                        ``input_resolution`` R, occupancy 0/1 (or [0, 1])
+bone_dirs  (B, num_imus, 3) float32     unit bone directions in the grid-local frame; a
+                                        zero row marks a missing IMU. Absent from a
+                                        ``vision_only`` model's graph.
+j1, j2     (B, J, 3) float32            stage-1 / stage-2 joints, grid-local mm
+heatmaps1, (B, J, D, D, D) float32      unnormalised heatmap scores (``heatmaps=True``,
+heatmaps2                               the default), e.g. for
+                                        :func:`deepfuse.confidence.heatmap_confidence`
+========== ============================ ==================================================
+
+``B`` is a dynamic axis named ``batch`` unless ``dynamic_batch=False``. The model's
+configuration (:meth:`DeepFuseConfig.to_dict`, JSON) is stored in the file's metadata under
+``deepfuse.config``, so :class:`OnnxDeepFuse` knows the grid without the weights file.
+Grid-local millimetres, heatmap grid and frames are those of docs/model.md.
+
+By default :func:`export_onnx` checks the file with onnxruntime against PyTorch on random inputs
+(two batch sizes when the batch is dynamic) before it takes the final name, so a file at
+``path`` always reproduces the network (``j1``/``j2`` within ``atol`` mm).
+
+Needs ``onnx``, ``onnxscript`` (torch's exporter) and ``onnxruntime`` (the check, the runner).
+Usage::
+
+    import numpy as np
+    from deepfuse.model import DeepFuse, DeepFuseConfig
+    from deepfuse.onnx_export import OnnxDeepFuse, export_onnx
+
+    net = DeepFuse(DeepFuseConfig.small(num_cameras=8)).eval()
+    export_onnx(net, "deepfuse_small.onnx")
+    runner = OnnxDeepFuse("deepfuse_small.onnx")
+    mcv = np.zeros((1, 8, 32, 32, 32), np.float32)
+    dirs = np.tile(np.array([0.0, 0.0, -1.0], np.float32), (1, 13, 1))
+    out = runner(mcv, dirs)            # dict of numpy arrays
+    out["j2"].shape                    # (1, 21, 3), grid-local mm
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import io
+import json
+import logging
+import os
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ._atomic import atomic_path
+from .errors import ArgumentError, DeepfuseError, DTypeError, FormatError, ShapeError
+from .model import DeepFuse, DeepFuseConfig
+
+__all__ = ["export_onnx", "OnnxDeepFuse", "OnnxExportError", "SUPPORTED_HEADS", "MIN_OPSET", "DEFAULT_OPSET"]
+
+#: Heads :func:`export_onnx` can express in ONNX ("hard" as ArgMax, "fc" with a fixed-window pool).
+SUPPORTED_HEADS = ("soft", "hard", "fc")
+#: torch's ONNX exporter implements every op from opset 18 on; older opsets need a lossy conversion.
+MIN_OPSET = 18
+DEFAULT_OPSET = 18
+_CONFIG_KEY = "deepfuse.config"
+_OUTPUTS = ("j1", "j2", "heatmaps1", "heatmaps2")
+
+
+class OnnxExportError(DeepfuseError, RuntimeError):
+    """The exporter failed, or the exported graph does not reproduce the PyTorch network."""
+
+
+class _PooledLinearHead(nn.Module):
+    """The "fc" head with ``adaptive_avg_pool3d`` written as a fixed-window ``avg_pool3d``.
+
+    Identical for ``fc_pool`` dividing the heatmap side (the config guarantees it); torch's
+    ONNX exporter has no translation for the adaptive op. Shares the original ``linear``.
+    """
+
+    def __init__(self, head: nn.Module, resolution: int) -> None:
+        super().__init__()
+        self.linear = head.linear
+        self.kernel = resolution // head.pool
+        self.num_joints = head.num_joints
+        self.scale = head.scale
+
+    def forward(self, heatmaps: torch.Tensor) -> torch.Tensor:
+        x = F.avg_pool3d(heatmaps, self.kernel).flatten(1)
+        return self.linear(x).float().reshape(-1, self.num_joints, 3) * self.scale
+
+
+class _Graph(nn.Module):
+    """DeepFuse -> the exported signature: positional inputs, a tuple of outputs."""
+
+    def __init__(self, model: DeepFuse, outputs: tuple[str, ...]) -> None:
+        super().__init__()
+        self.model = model
+        self.outputs = outputs
+
+    def forward(self, mcv: torch.Tensor, bone_dirs: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
+        out = self.model(mcv, bone_dirs)
+        return tuple(out[k] for k in self.outputs)
+
+
+def _exportable_copy(model: DeepFuse) -> tuple[DeepFuse, DeepFuse]:
+    """(reference, exportable): float32 CPU eval copies; the second has ONNX-friendly heads."""
+    ref = copy.deepcopy(model).to(device="cpu", dtype=torch.float32).eval()
+    exp = copy.deepcopy(ref)
+    if exp.config.head == "fc":
+        d = exp.config.heatmap_resolution
+        exp.fc1, exp.fc2 = _PooledLinearHead(exp.fc1, d), _PooledLinearHead(exp.fc2, d)
+    return ref, exp
+
+
+def _example_inputs(cfg: DeepFuseConfig, batch: int, seed: int) -> tuple[torch.Tensor, ...]:
+    """Random occupancy MCV (B, K, R, R, R) and unit bone directions (B, num_imus, 3), the
+    last IMU of the first sample missing (zero row); only the MCV for vision-only models."""
+    g = torch.Generator().manual_seed(seed)
+    r = cfg.input_resolution
+    mcv = (torch.rand(batch, cfg.num_cameras, r, r, r, generator=g) < 0.3).float()
+    if cfg.vision_only:
+        return (mcv,)
+    dirs = F.normalize(torch.randn(batch, cfg.num_imus, 3, generator=g), dim=-1)
+    dirs[0, -1] = 0.0
+    return mcv, dirs
+
+
+def _check_args(model: Any, batch_size: Any, opset: Any, atol: Any) -> None:
+    if not isinstance(model, DeepFuse):
+        raise DTypeError(f"export_onnx: model must be a deepfuse.model.DeepFuse, got {type(model).__name__}")
+    head = model.config.head
+    if head not in SUPPORTED_HEADS:
+        raise ArgumentError(
+            f"export_onnx: model.config.head {head!r} cannot be exported to ONNX: this exporter "
+            f"implements only the heads {SUPPORTED_HEADS} (each needs its own ONNX form)"
+        )
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ArgumentError(f"export_onnx: batch_size must be a positive integer, got {batch_size!r}")
+    if isinstance(opset, bool) or not isinstance(opset, int) or opset < MIN_OPSET:
+        raise ArgumentError(f"export_onnx: opset must be an integer >= {MIN_OPSET}, got {opset!r}")
+    if not (isinstance(atol, (int, float)) and atol > 0):
+        raise ArgumentError(f"export_onnx: atol must be a positive number of mm, got {atol!r}")
+
+
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    """Silence the exporter's progress prints, warnings and log lines (errors still raise)."""
+    loggers = [logging.getLogger(n) for n in ("torch.onnx", "torch.export", "torch._dynamo", "onnxscript")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        for lg, lv in zip(loggers, levels):
+            lg.setLevel(lv)
+
+
+def _lift_tiny_scalars(program: torch.export.ExportedProgram) -> int:
+    """Replace ``clamp_min`` bounds that float32 cannot hold (``0 < |v| <`` float32 tiny, e.g. the
+    ``1e-300`` guard of :func:`deepfuse.model.bone_volumes`) by +-float32 tiny, in place.
+
+    torch's exporter stores scalar bounds as float32 constants, so 1e-300 would become 0 and a
+    missing IMU's ``0 / 0`` a NaN (visible with ``soft_bones``). In float64 the two bounds give
+    the same result for every direction whose norm is 0 or >= 1.2e-38. Returns the count.
+    """
+    tiny = float(np.finfo(np.float32).tiny)
+    count = 0
+    for node in program.graph_module.graph.nodes:
+        if node.op == "call_function" and node.target == torch.ops.aten.clamp_min.default:
+            v = node.args[1]
+            if isinstance(v, float) and 0 < abs(v) < tiny:
+                node.args = (node.args[0], float(np.copysign(tiny, v)))
+                count += 1
+    if count:
+        program.graph_module.recompile()
+    return count
+
+
+def _torch_export(graph: _Graph, args: tuple, names: list[str], dynamic: bool, opset: int, head: str):
+    """torch.export + torch.onnx (dynamo) export of ``graph``; OnnxExportError naming the head."""
+    dyn = None
+    if dynamic:
+        batch = torch.export.Dim("batch", min=1, max=1 << 16)
+        dyn = tuple({0: batch} for _ in args)
+    try:
+        with _quiet(), torch.no_grad():
+            program = torch.export.export(graph, args, dynamic_shapes=dyn, strict=False)
+            _lift_tiny_scalars(program)
+            return torch.onnx.export(
+                program, args, dynamo=True, opset_version=opset,
+                input_names=names, output_names=list(graph.outputs), verbose=False,
+            )  # fmt: skip
+    except Exception as exc:  # the exporter raises many unrelated types
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise OnnxExportError(
+            f"export_onnx: torch.onnx could not export this DeepFuse model (head {head!r}, "
+            f"vision_only={graph.model.config.vision_only}): {first}"
+        ) from exc
+
+
+def _name_batch_axis(model: Any) -> None:
+    """Call the symbolic batch axis of the inputs (``s<n>`` from torch.export) ``batch``, in
+    every value of the graph (an onnx_ir model) whose axis is exactly that symbol."""
+    import onnx_ir as ir
+
+    first = model.graph.inputs[0].shape[0]
+    if not isinstance(first, ir.SymbolicDim) or not isinstance(first.value, str):
+        return
+    old = first.value
+    values = [*model.graph.inputs, *model.graph.outputs]
+    values += [v for node in model.graph.all_nodes() for v in node.outputs]
+    for v in values:
+        if v.shape is not None and any(isinstance(d, ir.SymbolicDim) and d.value == old for d in v.shape):
+            v.shape = ir.Shape(["batch" if isinstance(d, ir.SymbolicDim) and d.value == old else d for d in v.shape])
+
+
+def export_onnx(
+    model: DeepFuse,
+    path: str | os.PathLike,
+    *,
+    batch_size: int = 1,
+    dynamic_batch: bool = True,
+    opset: int = DEFAULT_OPSET,
+    heatmaps: bool = True,
+    verify: bool = True,
+    atol: float = 1e-3,
+) -> Path:
+    """Export ``model`` (both stages and the IMU-bone layer) to an ONNX file at ``path``.
+
+    model : a :class:`DeepFuse` on any device/dtype; it is copied to float32 on the CPU in eval
+        mode (the model itself is left as it is).
+    batch_size : the batch of the graph when ``dynamic_batch=False``; with a dynamic batch the
+        graph takes any B >= 1 (it is traced at ``max(batch_size, 2)``).
+    opset : ONNX opset, >= :data:`MIN_OPSET`. heatmaps : also output ``heatmaps1``/``heatmaps2``.
+    verify : run the file with onnxruntime on random inputs (two batch sizes when dynamic) and
+        require ``j1``/``j2`` within ``atol`` mm of PyTorch (and the heatmaps within ``atol``)
+        before it is written. atol : mm.
+    The file is written atomically: a failed export or check leaves no file (and an older
+    file at ``path`` untouched). Inputs and outputs are described in the module docstring.
+    Returns ``Path(path)``. Raises :class:`ArgumentError` for an unsupported head or bad
+    arguments and :class:`OnnxExportError` when the exporter fails or the check disagrees.
+    """
+    _check_args(model, batch_size, opset, atol)
+    ref, exp = _exportable_copy(model)
+    cfg = ref.config
+    outputs = _OUTPUTS if heatmaps else _OUTPUTS[:2]
+    names = ["mcv"] if cfg.vision_only else ["mcv", "bone_dirs"]
+    trace_batch = max(batch_size, 2) if dynamic_batch else batch_size
+    program = _torch_export(
+        _Graph(exp, outputs).eval(), _example_inputs(cfg, trace_batch, 0), names, dynamic_batch, opset, cfg.head
+    )
+    if dynamic_batch:
+        _name_batch_axis(program.model)
+    program.model.metadata_props[_CONFIG_KEY] = json.dumps(cfg.to_dict())
+    program.model.metadata_props["deepfuse.outputs"] = ",".join(outputs)
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        program.save(tmp, external_data=False)
+        if verify:
+            batches = (batch_size, batch_size + 2) if dynamic_batch else (batch_size,)
+            _verify(ref, tmp, outputs, batches, atol)
+    return path
+
+
+def _verify(ref: DeepFuse, file: Path, outputs: tuple[str, ...], batches: tuple[int, ...], atol: float) -> None:
+    """Compare onnxruntime on ``file`` with ``ref`` on random inputs; OnnxExportError if off."""
+    runner = OnnxDeepFuse(file, threads=None)
+    for i, b in enumerate(batches):
+        args = _example_inputs(ref.config, b, 1 + i)
+        with torch.no_grad():
+            want = ref(*args)
+        got = runner(*(a.numpy() for a in args))
+        for k in outputs:
+            diff = float(np.abs(got[k] - want[k].numpy()).max())
+            if not diff <= atol:  # NaN fails too
+                raise OnnxExportError(
+                    f"export_onnx: the exported graph disagrees with PyTorch on {k!r} at batch {b}: "
+                    f"max |difference| {diff:.3g} > atol {atol:g} (no file written)"
+                )
+
+
+class OnnxDeepFuse:
+    """Run an ONNX file written by :func:`export_onnx` with onnxruntime (CPU by default).
+
+    path : the .onnx file. threads : intra-op threads (None: onnxruntime's default, all cores).
+    providers : onnxruntime execution providers (default ``["CPUExecutionProvider"]``).
+    Attributes: ``config`` (:class:`DeepFuseConfig` from the file's metadata), ``input_names``,
+    ``output_names``, ``batch`` (the fixed batch, or None when dynamic).
+    """
+
+    def __init__(self, path: str | os.PathLike, *, threads: int | None = None, providers: list | None = None) -> None:
+        import onnxruntime as ort
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"OnnxDeepFuse: no ONNX file at {path}")
+        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+            raise ArgumentError(f"OnnxDeepFuse: threads must be None or a positive integer, got {threads!r}")
+        opts = ort.SessionOptions()
+        opts.log_severity_level = 3
+        if threads is not None:
+            opts.intra_op_num_threads = threads
+        try:
+            self.session = ort.InferenceSession(
+                str(path), sess_options=opts, providers=providers or ["CPUExecutionProvider"]
+            )
+        except Exception as exc:
+            raise FormatError(f"not a loadable ONNX model ({str(exc).strip().splitlines()[0]})", path) from exc
+        meta = self.session.get_modelmeta().custom_metadata_map
+        if _CONFIG_KEY not in meta:
+            raise FormatError(f"ONNX file has no {_CONFIG_KEY!r} metadata: not written by export_onnx", path)
+        self.config = DeepFuseConfig.from_dict(json.loads(meta[_CONFIG_KEY]))
+        self.input_names = [i.name for i in self.session.get_inputs()]
+        self.output_names = [o.name for o in self.session.get_outputs()]
+        b = self.session.get_inputs()[0].shape[0]
+        self.batch = b if isinstance(b, int) else None
+
+    def __call__(self, mcv: Any, bone_dirs: Any = None) -> dict[str, np.ndarray]:
+        """mcv : (B, K, R, R, R) array or tensor (uint8/bool occupancy, clipped to 0/1, or float
+        in [0, 1]). bone_dirs : (B, num_imus, 3) grid-local unit vectors (ignored for a vision-only
+        model). Returns {output name: float32 numpy array}, ``j1``/``j2`` (B, J, 3) grid-local mm."""
+        cfg = self.config
+        x = _as_numpy(mcv)
+        r = cfg.input_resolution
+        if x.ndim != 5 or x.shape[1:] != (cfg.num_cameras, r, r, r):
+            raise ShapeError(f"mcv: expected shape (B, {cfg.num_cameras}, {r}, {r}, {r}), got {x.shape}")
+        if self.batch is not None and x.shape[0] != self.batch:
+            raise ShapeError(f"mcv: this ONNX graph has a fixed batch of {self.batch}, got {x.shape[0]}")
+        if x.dtype == np.bool_:
+            x = x.astype(np.float32)
+        elif not np.issubdtype(x.dtype, np.floating):
+            x = np.clip(x, 0, 1)
+        feeds = {"mcv": np.ascontiguousarray(x, dtype=np.float32)}
+        if not cfg.vision_only:
+            if bone_dirs is None:
+                raise ArgumentError("bone_dirs: required (B, num_imus, 3) for a model that is not vision_only")
+            d = _as_numpy(bone_dirs)
+            if d.shape != (x.shape[0], cfg.num_imus, 3):
+                raise ShapeError(f"bone_dirs: expected shape ({x.shape[0]}, {cfg.num_imus}, 3), got {d.shape}")
+            feeds["bone_dirs"] = np.ascontiguousarray(d, dtype=np.float32)
+        return dict(zip(self.output_names, self.session.run(None, feeds)))
+
+
+def _as_numpy(a: Any) -> np.ndarray:
+    if isinstance(a, torch.Tensor):
+        return a.detach().cpu().numpy()
+    return np.asarray(a)
