@@ -95,12 +95,21 @@ pub fn conjugate(q: &[f64]) -> Result<Vec<f64>> {
 /// Unit-norm copies.
 pub fn normalize(q: &[f64]) -> Result<Vec<f64>> {
     validate("q", q, false)?;
-    Ok(q.chunks(4)
-        .flat_map(|c| {
-            let n = norm([c[0], c[1], c[2], c[3]]);
-            [c[0] / n, c[1] / n, c[2] / n, c[3] / n]
-        })
-        .collect())
+    Ok(q.chunks(4).flat_map(|c| unit([c[0], c[1], c[2], c[3]])).collect())
+}
+
+/// `q / |q|` for a finite, non-zero `q`. Where the sum of squares overflows (`|q|` infinite,
+/// components above ~1e154) or loses precision to subnormals, `q` is first divided by its
+/// largest component; otherwise the result is exactly `q / norm(q)`.
+fn unit(q: Q) -> [f64; 4] {
+    let n = norm(q);
+    if (1e-150..=1e150).contains(&n) {
+        return q.map(|c| c / n);
+    }
+    let m = q.iter().fold(0.0f64, |m, c| m.max(c.abs()));
+    let s = q.map(|c| c / m);
+    let n = norm(s);
+    s.map(|c| c / n)
 }
 
 /// Rotate `(n, 3)` vectors by `(n, 4)` unit quaternions.
@@ -172,6 +181,20 @@ pub fn from_matrix(m: &[f64]) -> Result<Vec<f64>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn normalize_survives_overflowing_and_tiny_norms() {
+        // (Smaller components, whose squares all underflow to 0, are refused as zero quaternions.)
+        for scale in [6.7e153, 1e300, f64::MAX / 2.0, 1e-160, 3e-162] {
+            let q = [scale, scale, -scale, scale];
+            let u = normalize(&q).unwrap();
+            assert!((norm([u[0], u[1], u[2], u[3]]) - 1.0).abs() < 1e-15, "{scale}: {u:?}");
+            assert!(
+                u.iter().zip([0.5, 0.5, -0.5, 0.5]).all(|(a, b)| (a - b).abs() < 1e-15),
+                "{u:?}"
+            );
+        }
+    }
 
     #[test]
     fn product_of_axis_rotations() {
