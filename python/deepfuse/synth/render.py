@@ -280,29 +280,8 @@ class MatteRenderer:
             step = max(1, (1 << 16) // (gh * gw))
             for s in range(0, g.size, step):
                 sub = g[s : s + step]
-                self._fill(
-                    out,
-                    sub,
-                    gh,
-                    gw,
-                    x0,
-                    y0,
-                    x1,
-                    y1,
-                    ua,
-                    va,
-                    ub,
-                    vb,
-                    ra,
-                    rb,
-                    ox,
-                    oy,
-                    prims,
-                    amp,
-                    mask,
-                    edge_flat,
-                    hole_flat,
-                )
+                self._fill(out, sub, gh, gw, x0, y0, x1, y1, ua, va, ub, vb, ra, rb, ox, oy, prims, amp, mask,
+                           edge_flat, hole_flat)  # fmt: skip
         return out.reshape(f, k, H, W)
 
     def _fill(
