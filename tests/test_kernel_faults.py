@@ -84,16 +84,18 @@ import numpy as np
 import deepfuse as df
 from reference import random_camera
 
-kind = sys.argv[1]
+kind, method = sys.argv[1], sys.argv[2]
 rng = np.random.default_rng(0)
 cams = [random_camera(rng, model="opencv", size=(64, 48), name=str(i)) for i in range(32)]
+# Noise-like mattes: no block is uniform, so the culled kernel cannot skip the work either.
+probs = rng.uniform(0.05, 0.95, (32, 48, 64)).astype(np.float32)
+masks = ((rng.random((100, 32, 48, 64)) < 0.5) * 255).astype(np.uint8)
 
 def call(resolution, frames):
     grid = df.VoxelGrid(center=(0, 0, 1000), resolution=resolution, voxel_size=2000.0 / resolution)
     if kind == "pvh":
-        return df.probabilistic_visual_hull(np.ones((32, 48, 64), np.float32), cams, grid, num_threads=1)
-    mattes = np.full((frames, 32, 48, 64), 255, np.uint8)
-    return df.multi_channel_volume_batch(mattes, cams, grid, num_threads=1)
+        return df.probabilistic_visual_hull(probs, cams, grid, num_threads=1, method=method)
+    return df.multi_channel_volume_batch(masks[:frames], cams, grid, num_threads=1, method=method)
 
 res, frames = (320, 1) if kind == "pvh" else (64, 100)
 shrink = 4 if kind == "pvh" else 2
@@ -114,9 +116,10 @@ except KeyboardInterrupt:
 """
 
 
+@pytest.mark.parametrize("method", ["culled", "plain"])
 @pytest.mark.parametrize("kind", ["mcv_batch", "pvh"])
-def test_ctrl_c_interrupts_a_long_kernel_call(kind):
-    child = _child(LONG_CALL.replace("sys.argv[1]", repr(kind)))
+def test_ctrl_c_interrupts_a_long_kernel_call(kind, method):
+    child = _child(LONG_CALL.replace("sys.argv[1], sys.argv[2]", f"{kind!r}, {method!r}"))
     estimate = float(child.stdout.readline().split()[1])
     assert child.stdout.readline().strip() == "start"
     time.sleep(0.3)

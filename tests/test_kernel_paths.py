@@ -2,7 +2,9 @@
 
 ``DEEPFUSE_KERNEL`` (auto, baseline, avx2, avx512) is read at every call, so the test switches
 it with ``monkeypatch`` and compares each variant with the portable baseline on random cameras of
-all three distortion models (and the radial-only specialisation), odd resolutions and yaws."""
+all three distortion models (and the radial-only specialisation), odd resolutions and yaws. The
+multi-channel volume and the probabilistic hull are computed with both kernels (``method="culled"``
+and ``"plain"``), every variant of each compared with the baseline's plain kernel."""
 
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ from reference import random_camera
 
 KERNELS = _ext.supported_kernels()
 MODELS = ["none", "opencv", "h36m", "radial"]
+METHODS = ["culled", "plain"]
 
 
 def _camera(rng, model, name):
@@ -50,12 +53,18 @@ def _scene(model, seed):
 
 def _volumes(model, seed):
     cams, mattes, grids, starts, dirs = _scene(model, seed)
-    mcv = df.multi_channel_volume_batch(mattes, cams, grids)
-    probs = [m.astype(np.float32) / 255 * np.float32(0.9) + np.float32(0.05) for m in mattes[0]]
-    pvh = df.probabilistic_visual_hull(probs, cams, grids[0])
-    bones = df.bone_cylinders(starts, dirs, grids[1], radius=120.0)
-    capsules = df.bone_cylinders(starts, dirs, grids[0], radius=90.0, max_length=400.0)
-    return {"mcv": mcv, "pvh": pvh, "bones": bones, "capsules": capsules}
+    # Probabilities with exact 0 and 1 regions (where the culled hull decides whole blocks) and
+    # fractional ones elsewhere.
+    probs = [np.where(m > 0, np.float32(1.0), np.float32(0.0)) for m in mattes[0]]
+    for p in probs:
+        p[: p.shape[0] // 3] *= np.float32(0.6)
+    vols = {}
+    for method in METHODS:
+        vols[f"mcv_{method}"] = df.multi_channel_volume_batch(mattes, cams, grids, method=method)
+        vols[f"pvh_{method}"] = df.probabilistic_visual_hull(probs, cams, grids[0], method=method)
+    vols["bones"] = df.bone_cylinders(starts, dirs, grids[1], radius=120.0)
+    vols["capsules"] = df.bone_cylinders(starts, dirs, grids[0], radius=90.0, max_length=400.0)
+    return vols
 
 
 @pytest.mark.skipif(len(KERNELS) < 2, reason="this CPU runs only the baseline kernel: nothing to compare")
@@ -69,11 +78,12 @@ def test_every_kernel_variant_gives_identical_volumes(model, seed, monkeypatch):
         results[name] = _volumes(model, seed)
     base = results["baseline"]
     # The volumes are not trivial (else identical results would prove nothing).
-    assert 0 < base["mcv"].mean() < 1 and 0 < base["bones"].mean() < 1
-    assert len(np.unique(base["pvh"])) > 2
+    assert 0 < base["mcv_plain"].mean() < 1 and 0 < base["bones"].mean() < 1
+    assert len(np.unique(base["pvh_plain"])) > 2 and (base["pvh_plain"] == 0).any()
     for name, vols in results.items():
         for key, vol in vols.items():
-            a, b = base[key], vol
+            # Every method of a volume is compared with the baseline's plain (reference) kernel.
+            a, b = base[key.replace("_culled", "_plain")], vol
             assert a.dtype == b.dtype and a.shape == b.shape
             # Bit for bit: compare the raw bytes (float32 included).
             assert a.tobytes() == b.tobytes(), f"{key} differs between baseline and {name} ({model}, seed {seed})"

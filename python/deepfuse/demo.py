@@ -4,7 +4,7 @@ Stages (each prints its progress and timing; outputs under ``--out``, default ``
 
     1. synth     deepfuse.synth.generate      -> data/            (TotalCapture layout, 5 subjects)
     2. doctor    deepfuse.data.doctor         -> data/doctor_manifest.json
-    3. convert   deepfuse.data.convert        -> shards/train_gt, shards/test_gt, shards/test_hull
+    3. convert   deepfuse.data.convert        -> shards/train_gt, train_hull, test_gt, test_hull
     4. train     deepfuse.train (small)       -> train_vision/, train_fusion/   (vision-only, fusion)
     5. evaluate  deepfuse.evaluation          -> eval_hull/, eval_gt/            (both models)
     6. report                                 -> report.md  (tables + plots)
@@ -252,8 +252,8 @@ def _report_training(out: Path, s: DemoSettings, info: dict[str, Any]) -> list[s
     header = ["model", "steps", "samples/s", "time", "val MPJPE before", "val stage 1 after", "val stage 2 after",
               "grid-centre baseline"]  # fmt: skip
     L = ["## Training", "",
-         f"Validation during training: {s.val_max_samples} frames of the seen subjects' test sequences, hull centring "
-         "(monitoring only: the final weights are evaluated, no checkpoint is selected on it).", "",
+         f"Validation during training: up to {s.val_max_samples} frames held out of the training sequences (the last "
+         "10 % of each, after a gap), hull centring as at test time; the final weights are evaluated here.", "",
          _table(header, rows), ""]  # fmt: skip
     for lab in ("vision", "fusion"):
         p = info["train"][lab].get("curves")
@@ -344,7 +344,9 @@ def _convert(run: _Run) -> None:
     from .data.convert import ConvertConfig, convert
 
     run.info["convert"] = {}
-    for name, split, centre in (("train_gt", "train", "gt"), ("test_gt", "test", "gt"), ("test_hull", "test", "hull")):
+    jobs = (("train_gt", "train", "gt"), ("train_hull", "train", "hull"), ("test_gt", "test", "gt"),
+            ("test_hull", "test", "hull"))  # fmt: skip
+    for name, split, centre in jobs:
         r = convert(run.data, run.shards / name, ConvertConfig(center=centre), split=split, progress=run.progress)
         run.info["convert"][name] = int(r["frames"])
         run.say(f"      {name}: {r['frames']} frames ({r['converted_frames']} converted, {r['skipped_frames']} already "
@@ -361,8 +363,8 @@ def _train(run: _Run) -> None:
     run.info["train"] = {}
     for lab in ("vision", "fusion"):
         ov: dict[str, Any] = {
-            "seed": s.seed, "data.train": str(run.shards / "train_gt"), "data.val": str(run.shards / "test_hull"),
-            "data.val_sequences": "test_seen", "data.val_max_samples": s.val_max_samples, "train.epochs": s.epochs,
+            "seed": s.seed, "data.train": str(run.shards / "train_gt"), "data.val": str(run.shards / "train_hull"),
+            "data.val_sequences": "val", "data.val_max_samples": s.val_max_samples, "train.epochs": s.epochs,
             "train.checkpoint_every": s.checkpoint_every, "train.progress": run.progress,
         }  # fmt: skip
         if s.quick:
@@ -430,7 +432,7 @@ def run_demo(
     say(f"deepfuse demo{' --quick' if quick else ''}: output in {out} (seed {seed})")
     run.stage("synth", 1, "generating a synthetic capture in the TotalCapture layout", lambda: _synth(run))
     run.stage("doctor", 2, "checking the dataset (deepfuse doctor)", lambda: _doctor(run))
-    run.stage("convert", 3, "converting to shards: training split (gt centring), test split (gt and hull centring)",
+    run.stage("convert", 3, "converting to shards: training split (gt and hull centring), test split (gt and hull centring)",
               lambda: _convert(run))  # fmt: skip
     run.stage("train", 4, "training the small model, vision-only and fusion", lambda: _train(run))
     run.stage(

@@ -105,6 +105,23 @@ pub fn try_filled<T: Copy>(what: &str, n: usize, value: T) -> Result<Vec<T>> {
     Ok(v)
 }
 
+/// Grow `v` to at least `n` elements (new ones `value`), or [`Error::Alloc`] naming `what`; a
+/// vector already that long is left as it is (reusable scratch memory).
+pub fn try_resize<T: Copy>(what: &str, v: &mut Vec<T>, n: usize, value: T) -> Result<()> {
+    if v.len() >= n {
+        return Ok(());
+    }
+    let bytes = byte_count(what, n, size_of::<T>())?;
+    check(what, bytes)?;
+    v.try_reserve_exact(n - v.len()).map_err(|_| Error::Alloc {
+        what: what.to_string(),
+        bytes: Some(bytes),
+        available: available_bytes(),
+    })?;
+    v.resize(n, value);
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -118,6 +135,11 @@ mod tests {
         assert_eq!(f, [0.0; 3]);
         assert!(try_zeroed::<u8>("e", 0).unwrap().is_empty());
         assert_eq!(try_filled("o", 4, 1.0f32).unwrap(), [1.0; 4]);
+        let mut s = vec![7u8; 2];
+        try_resize("s", &mut s, 5, 1).unwrap();
+        assert_eq!(s, [7, 7, 1, 1, 1]);
+        try_resize("s", &mut s, 3, 9).unwrap();
+        assert_eq!(s, [7, 7, 1, 1, 1]);
     }
 
     #[test]
@@ -127,6 +149,10 @@ mod tests {
             assert!(matches!(e, Error::Alloc { .. }), "{e:?}");
             assert!(e.to_string().contains("huge volumes"), "{e}");
             assert!(matches!(try_filled("huge", n, 1.0f32), Err(Error::Alloc { .. })));
+            assert!(matches!(
+                try_resize("huge", &mut Vec::<f64>::new(), n, 0.0),
+                Err(Error::Alloc { .. })
+            ));
         }
     }
 

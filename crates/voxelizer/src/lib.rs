@@ -4,6 +4,7 @@
 //!   visual hull, point projection;
 //! * [`quat`]: batched quaternion algebra (w-first, Hamilton);
 //! * [`bones`]: bone-cylinder volumes;
+//! * `cull` (private): exact hierarchical culling behind the default volume kernels;
 //! * [`camera`], [`grid`]: the conventions of docs/conventions.md;
 //! * [`pool`]: the fork-safe rayon pools every parallel call runs in;
 //! * [`exec`]: the kernel variant (instruction set) and cancel flag of one call;
@@ -14,6 +15,7 @@
 pub mod alloc;
 pub mod bones;
 pub mod camera;
+mod cull;
 pub mod error;
 pub mod exec;
 pub mod grid;

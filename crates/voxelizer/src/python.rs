@@ -233,10 +233,22 @@ fn into_array<'py, T: numpy::Element>(
     Ok(arr.into_pyarray(py))
 }
 
+/// `method`: "culled" (the default) or "plain" (the reference kernel); both are bit-identical.
+fn method_from(py: Python<'_>, method: Option<&str>) -> PyResult<volumes::Method> {
+    match method {
+        None | Some("culled") => Ok(volumes::Method::Culled),
+        Some("plain") => Ok(volumes::Method::Plain),
+        Some(m) => Err(to_py(
+            py,
+            Error::value("method", format!("expected 'culled' or 'plain', got {m:?}")),
+        )),
+    }
+}
+
 /// Multi-channel volumes: `mattes` is a list of N*K 2-D uint8 arrays (frame-major),
 /// `thresholds` N*K uint8 thresholds, `cameras` (K, 25), `grids` (N, 6). Returns (N, K, R, R, R) uint8.
 #[pyfunction]
-#[pyo3(signature = (mattes, thresholds, cameras, grids, num_threads=None))]
+#[pyo3(signature = (mattes, thresholds, cameras, grids, num_threads=None, method=None))]
 fn mcv_batch<'py>(
     py: Python<'py>,
     mattes: Vec<PyReadonlyArray2<'py, u8>>,
@@ -244,7 +256,9 @@ fn mcv_batch<'py>(
     cameras: PyReadonlyArray2<'py, f64>,
     grids: PyReadonlyArray2<'py, f64>,
     num_threads: Option<usize>,
+    method: Option<&str>,
 ) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
+    let method = method_from(py, method)?;
     let cams = cameras_from(py, &cameras)?;
     let grids = grids_from(py, &grids)?;
     if thresholds.len() != mattes.len() {
@@ -269,7 +283,7 @@ fn mcv_batch<'py>(
     let (n, k) = (grids.len(), cams.len());
     let r = grids.first().map(|g| g.resolution).unwrap_or(0);
     let out = run(py, Mode::Watched(num_threads), |exec| {
-        volumes::multi_channel_volume_batch_with(&views, &cams, &grids, exec)
+        volumes::multi_channel_volume_batch_with(&views, &cams, &grids, method, exec)
     })?;
     into_array(py, vec![n, k, r, r, r], out)
 }
@@ -277,14 +291,16 @@ fn mcv_batch<'py>(
 /// Probabilistic visual hull: `mattes` K 2-D float32 arrays in [0, 1], `cameras` (K, 25),
 /// `grid` (6,). Returns (R, R, R) float32.
 #[pyfunction]
-#[pyo3(signature = (mattes, cameras, grid, num_threads=None))]
+#[pyo3(signature = (mattes, cameras, grid, num_threads=None, method=None))]
 fn pvh<'py>(
     py: Python<'py>,
     mattes: Vec<PyReadonlyArray2<'py, f32>>,
     cameras: PyReadonlyArray2<'py, f64>,
     grid: PyReadonlyArray1<'py, f64>,
     num_threads: Option<usize>,
+    method: Option<&str>,
 ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
+    let method = method_from(py, method)?;
     let cams = cameras_from(py, &cameras)?;
     let g = grid_from(py, &grid)?;
     let mut views = Vec::with_capacity(mattes.len());
@@ -298,7 +314,7 @@ fn pvh<'py>(
     }
     let r = g.resolution;
     let out = run(py, Mode::Watched(num_threads), |exec| {
-        volumes::probabilistic_visual_hull_with(&views, &cams, &g, exec)
+        volumes::probabilistic_visual_hull_with(&views, &cams, &g, method, exec)
     })?;
     into_array(py, vec![r, r, r], out)
 }

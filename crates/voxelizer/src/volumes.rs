@@ -64,7 +64,7 @@ struct SliceJob<'a> {
 }
 
 /// Sentinel pixel index for "this voxel sees nothing".
-const OUTSIDE: i32 = -1;
+pub(crate) const OUTSIDE: i32 = -1;
 
 /// Fill one `R x R` slice (fixed `i`) of one camera's channel.
 ///
@@ -163,20 +163,33 @@ fn fill_slice(isa: Isa, out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid
     }
 }
 
+/// Which kernel computes a volume; both give bit-identical results.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Method {
+    /// Every voxel projected through every camera (the reference).
+    Plain,
+    /// Blocks of voxels decided from the matte where its pixels are uniform (module `cull`).
+    #[default]
+    Culled,
+}
+
 /// Multi-channel volumes of `n = grids.len()` frames.
 ///
 /// `mattes` holds `n * cameras.len()` mattes, frame-major (frame f, camera c at `f*K + c`);
 /// the result is `(n, K, R, R, R)` row-major. All grids must share one resolution. Runs the
-/// kernel variant `DEEPFUSE_KERNEL` selects (see [`crate::exec`]).
+/// kernel variant `DEEPFUSE_KERNEL` selects (see [`crate::exec`]) with the default
+/// [`Method`] (culled).
 pub fn multi_channel_volume_batch(mattes: &[Matte], cameras: &[Camera], grids: &[Grid]) -> Result<Vec<u8>> {
-    multi_channel_volume_batch_with(mattes, cameras, grids, &Exec::from_env()?)
+    multi_channel_volume_batch_with(mattes, cameras, grids, Method::default(), &Exec::from_env()?)
 }
 
-/// [`multi_channel_volume_batch`] with an explicit kernel variant and cancel flag.
+/// [`multi_channel_volume_batch`] with an explicit kernel (`method`), kernel variant and cancel
+/// flag (both methods run `exec`'s variant and stop once its flag is set).
 pub fn multi_channel_volume_batch_with(
     mattes: &[Matte],
     cameras: &[Camera],
     grids: &[Grid],
+    method: Method,
     exec: &Exec,
 ) -> Result<Vec<u8>> {
     let k = cameras.len();
@@ -218,6 +231,14 @@ pub fn multi_channel_volume_batch_with(
         return Ok(out);
     }
     let isa = exec.isa();
+    if method == Method::Culled {
+        // One task per channel; the kernel polls the cancel flag between its top-level blocks.
+        out.par_chunks_mut(r * slice).enumerate().try_for_each(|(fc, chunk)| {
+            crate::cull::mcv_channel(exec, chunk, &mattes[fc], &cameras[fc % k], &grids[fc / k])
+        })?;
+        exec.cancel.check()?;
+        return Ok(out);
+    }
     out.par_chunks_mut(slice).enumerate().for_each(|(idx, chunk)| {
         if exec.cancel.is_cancelled() {
             return;
@@ -258,15 +279,19 @@ isa_variants!(
 
 /// Probabilistic visual hull: per voxel the product over cameras of the foreground probability
 /// at the voxel's pixel (0 where a camera does not see the voxel). Result `(R, R, R)`.
+/// Runs the kernel variant `DEEPFUSE_KERNEL` selects with the default [`Method`] (culled).
 pub fn probabilistic_visual_hull(mattes: &[ProbMatte], cameras: &[Camera], grid: &Grid) -> Result<Vec<f32>> {
-    probabilistic_visual_hull_with(mattes, cameras, grid, &Exec::from_env()?)
+    probabilistic_visual_hull_with(mattes, cameras, grid, Method::default(), &Exec::from_env()?)
 }
 
-/// [`probabilistic_visual_hull`] with an explicit kernel variant and cancel flag.
+/// [`probabilistic_visual_hull`] with an explicit kernel (`method`), kernel variant and cancel
+/// flag. The culled kernel is exact for values in `[+0.0, 1.0]`; mattes holding anything else
+/// (the Python layer rejects them) take the plain one.
 pub fn probabilistic_visual_hull_with(
     mattes: &[ProbMatte],
     cameras: &[Camera],
     grid: &Grid,
+    method: Method,
     exec: &Exec,
 ) -> Result<Vec<f32>> {
     if mattes.len() != cameras.len() {
@@ -284,6 +309,11 @@ pub fn probabilistic_visual_hull_with(
     }
     for (ci, (m, c)) in mattes.iter().zip(cameras).enumerate() {
         check_matte(&format!("mattes[{ci}]"), m.data.len(), m.height, m.width, c, ci)?;
+    }
+    if method == Method::Culled {
+        if let Some(out) = crate::cull::pvh_culled(exec, mattes, cameras, grid)? {
+            return Ok(out);
+        }
     }
     let r = grid.resolution;
     let affines: Vec<Affine> = cameras.iter().map(|c| grid.camera_affine(&c.r, &c.t)).collect();

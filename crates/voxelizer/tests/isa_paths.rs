@@ -1,11 +1,14 @@
 //! Every kernel variant this CPU supports gives the baseline's volumes bit for bit, for all
-//! three distortion models (and the radial-only specialisation).
+//! three distortion models (and the radial-only specialisation), with both the plain and the
+//! culled kernel of the multi-channel volume and the probabilistic hull.
 
 use deepfuse_voxelizer::bones::bone_cylinders_with;
 use deepfuse_voxelizer::camera::Camera;
 use deepfuse_voxelizer::exec::{Cancel, Exec, Isa};
 use deepfuse_voxelizer::grid::Grid;
-use deepfuse_voxelizer::volumes::{multi_channel_volume_batch_with, probabilistic_visual_hull_with, Matte, ProbMatte};
+use deepfuse_voxelizer::volumes::{
+    multi_channel_volume_batch_with, probabilistic_visual_hull_with, Matte, Method, ProbMatte,
+};
 
 /// A small deterministic generator (splitmix64) so the test needs no dependency.
 struct Rng(u64);
@@ -115,15 +118,15 @@ fn every_supported_variant_matches_the_baseline() {
             .map(|i| rng.range(-300.0, 300.0) + if i % 3 == 2 { 1000.0 } else { 0.0 })
             .collect();
         let dirs: Vec<f64> = (0..15).map(|_| rng.range(-1.0, 1.0)).collect();
-        let run = |isa: Isa| {
+        let run = |isa: Isa, method: Method| {
             let exec = Exec::new(isa, &cancel).unwrap();
-            let mcv = multi_channel_volume_batch_with(&mattes, &cams, &grids, &exec).unwrap();
-            let pvh = probabilistic_visual_hull_with(&prob_mattes, &cams, &grids[0], &exec).unwrap();
+            let mcv = multi_channel_volume_batch_with(&mattes, &cams, &grids, method, &exec).unwrap();
+            let pvh = probabilistic_visual_hull_with(&prob_mattes, &cams, &grids[0], method, &exec).unwrap();
             let bones = bone_cylinders_with(&starts, &dirs, &grids[1], 120.0, Some(400.0), &exec).unwrap();
             let pvh_bits: Vec<u32> = pvh.iter().map(|v| v.to_bits()).collect();
             (mcv, pvh_bits, bones)
         };
-        let base = run(Isa::Baseline);
+        let base = run(Isa::Baseline, Method::Plain);
         let ones = base.0.iter().filter(|&&v| v == 1).count();
         assert!(ones > 0 && ones < base.0.len(), "model {model}: trivial volume");
         assert!(
@@ -131,10 +134,12 @@ fn every_supported_variant_matches_the_baseline() {
             "model {model}: trivial bones"
         );
         for isa in Isa::supported() {
-            let got = run(isa);
-            assert!(got.0 == base.0, "model {model}: MCV differs for {isa:?}");
-            assert!(got.1 == base.1, "model {model}: PVH differs for {isa:?}");
-            assert!(got.2 == base.2, "model {model}: bones differ for {isa:?}");
+            for method in [Method::Plain, Method::Culled] {
+                let got = run(isa, method);
+                assert!(got.0 == base.0, "model {model}: MCV differs for {isa:?} {method:?}");
+                assert!(got.1 == base.1, "model {model}: PVH differs for {isa:?} {method:?}");
+                assert!(got.2 == base.2, "model {model}: bones differ for {isa:?}");
+            }
         }
     }
 }
@@ -147,4 +152,36 @@ fn a_cancelled_call_stops_with_interrupted() {
     let g = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 10.0, 16.0]).unwrap();
     let r = bone_cylinders_with(&[0.0; 3], &[1.0, 0.0, 0.0], &g, 5.0, None, &exec);
     assert_eq!(r, Err(deepfuse_voxelizer::Error::Interrupted));
+    // A camera 2 m in front of the grid that sees all of it, with a half-foreground matte.
+    let mut p = vec![40.0, 40.0, 20.0, 20.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+    p.extend_from_slice(&[0.0, 0.0, 2000.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 40.0, 40.0]);
+    let cam = Camera::from_packed("cam", &p).unwrap();
+    let data: Vec<u8> = (0..1600).map(|i| if i % 40 < 20 { 255 } else { 0 }).collect();
+    let probs: Vec<f32> = data.iter().map(|&v| f32::from(v) / 255.0).collect();
+    let matte = Matte {
+        data: &data,
+        height: 40,
+        width: 40,
+        threshold: 128,
+    };
+    let prob = ProbMatte {
+        data: &probs,
+        height: 40,
+        width: 40,
+    };
+    for method in [Method::Plain, Method::Culled] {
+        let r = multi_channel_volume_batch_with(
+            &[matte],
+            std::slice::from_ref(&cam),
+            std::slice::from_ref(&g),
+            method,
+            &exec,
+        );
+        assert_eq!(r, Err(deepfuse_voxelizer::Error::Interrupted), "MCV {method:?}");
+        let r = probabilistic_visual_hull_with(&[prob], std::slice::from_ref(&cam), &g, method, &exec);
+        assert!(
+            matches!(r, Err(deepfuse_voxelizer::Error::Interrupted)),
+            "PVH {method:?}"
+        );
+    }
 }
