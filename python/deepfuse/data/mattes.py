@@ -362,7 +362,8 @@ class VideoMattes(MatteSource):
         self._frames = frames
         self._next = index
 
-    def _next_frame(self) -> np.ndarray | None:
+    def _decode(self) -> Any:
+        """The next raw frame of the open decoder (None at the end of the stream, which closes it)."""
         assert self._frames is not None
         try:
             frame = next(self._frames, None)
@@ -371,23 +372,19 @@ class VideoMattes(MatteSource):
             raise FormatError(f"cannot decode frame {self._next} ({type(exc).__name__}: {exc})", self.path) from exc
         if frame is None:
             self.close()
-            return None
-        self._next += 1
-        return self._gray(frame)
+        else:
+            self._next += 1
+        return frame
+
+    def _next_frame(self) -> np.ndarray | None:
+        frame = self._decode()
+        return None if frame is None else self._gray(frame)
 
     def _skip_to(self, index: int) -> None:
         """Decode (without converting) through the open decoder up to frame ``index``."""
-        assert self._frames is not None
         while self._frames is not None and self._next < index:
-            try:
-                frame = next(self._frames, None)
-            except Exception as exc:
-                self.close()
-                raise FormatError(f"cannot decode frame {self._next} ({type(exc).__name__}: {exc})", self.path) from exc
-            if frame is None:
-                self.close()
+            if self._decode() is None:
                 return
-            self._next += 1
 
     def read(self, index: int) -> np.ndarray:
         index = int(index)
