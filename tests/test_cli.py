@@ -42,15 +42,20 @@ def test_every_option_has_help_and_a_log_level(command):
 
 
 def _required(command: str) -> list[str]:
-    return {"synth": ["o"], "doctor": ["r"], "convert": ["r", "o"], "train": ["c"], "evaluate": ["w", "d"]}.get(
-        command, []
-    )
+    return {
+        "synth": ["o"],
+        "doctor": ["r"],
+        "convert": ["r", "o"],
+        "train": ["c"],
+        "evaluate": ["w", "d"],
+        "export": ["w", "--onnx", "o.onnx"],
+    }.get(command, [])
 
 
 def test_help_is_fast_and_imports_no_torch():
     code = (
         "import sys\nfrom deepfuse.cli import main\n"
-        "for c in ('train', 'evaluate', 'demo', 'convert', 'doctor', 'synth'):\n"
+        "for c in ('train', 'evaluate', 'export', 'demo', 'convert', 'doctor', 'synth'):\n"
         "    assert main([c, '--help']) == 0\n"
         "heavy = sorted(m for m in ('torch', 'safetensors', 'matplotlib', 'h5py', 'av') if m in sys.modules)\n"
         "assert not heavy, heavy\n"

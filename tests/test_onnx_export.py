@@ -221,3 +221,36 @@ def test_failed_check_writes_no_file(tmp_path, monkeypatch):
         export_onnx(net, out, dynamic_batch=False, heatmaps=False)
     assert out.read_bytes() == b"old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.onnx"]
+
+
+def test_export_command_writes_a_graph_equal_to_the_weights(tmp_path, capsys):
+    from deepfuse.cli import main
+    from deepfuse.sample import InputSpec
+    from deepfuse.skeleton import IMU_BONE_DIRECTION
+    from deepfuse.weights import save_weights
+
+    net = tiny_model(3)
+    cfg = net.config
+    spec = InputSpec(resolution=cfg.input_resolution, voxel_size=cfg.voxel_size, num_cameras=cfg.num_cameras,
+                     bone_directions=IMU_BONE_DIRECTION.tolist())  # fmt: skip
+    weights = save_weights(net, tmp_path / "model.safetensors", spec)
+    out = tmp_path / "model.onnx"
+    assert main(["export", str(weights), "--onnx", str(out), "--no-heatmaps"]) == 0
+    assert "fusion" in capsys.readouterr().out
+    mcv, dirs = inputs(cfg, 2, seed=5)
+    got = OnnxDeepFuse(out)(mcv.numpy(), dirs.numpy())
+    want = torch_forward(net, mcv, dirs)
+    assert "heatmaps2" not in got
+    for k in ("j1", "j2"):
+        np.testing.assert_allclose(got[k], want[k], atol=1e-3, rtol=0)
+
+
+def test_export_command_names_a_bad_weights_file(tmp_path, capsys):
+    from deepfuse.cli import main
+
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"not weights")
+    assert main(["export", str(junk), "--onnx", str(tmp_path / "x.onnx")]) != 0
+    err = capsys.readouterr().err
+    assert "junk.safetensors" in err and "Traceback" not in err
+    assert not (tmp_path / "x.onnx").exists()

@@ -22,6 +22,7 @@ from typing import Any
 __all__ = [
     "LOG_LEVELS",
     "configure_synth",
+    "configure_export",
     "configure_doctor",
     "configure_convert",
     "configure_train",
@@ -346,6 +347,16 @@ def configure_evaluate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-baseline", action="store_true", help="do not report the grid-centre baseline")
     p.add_argument("--no-plots", action="store_true", help="numbers only")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def configure_export(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``deepfuse export``."""
+    p.add_argument("weights", metavar="WEIGHTS", help="released weights (.safetensors) or a training checkpoint (.pt)")
+    p.add_argument("--onnx", required=True, metavar="OUT.onnx", help="the ONNX file to write (checked against PyTorch)")
+    p.add_argument("--batch-size", type=_int_at_least(1), default=1,
+                   help="batch size of the example inputs (default 1; the batch axis stays dynamic)")  # fmt: skip
+    p.add_argument("--static-batch", action="store_true", help="fix the batch axis to --batch-size")
+    p.add_argument("--no-heatmaps", action="store_true", help="only the joints as outputs (smaller graph)")
 
 
 def configure_demo(p: argparse.ArgumentParser) -> None:

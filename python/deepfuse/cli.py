@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], str]] 
     "convert": ("deepfuse.data.convert", A.configure_convert, "convert a dataset into training-ready shards"),
     "train": ("deepfuse.train", A.configure_train, "train a DeepFuse model from a config file"),
     "evaluate": ("deepfuse.evaluation", A.configure_evaluate, "evaluate a checkpoint on a dataset"),
+    "export": ("deepfuse.onnx_export", A.configure_export, "export trained weights as one ONNX graph (both stages)"),
     "demo": ("deepfuse.demo", A.configure_demo, "synthetic data -> doctor -> convert -> train -> evaluate -> report"),
 }
 
@@ -37,6 +38,9 @@ EXTRAS: dict[str, tuple[str, str]] = {
     "av": ("PyAV (video decoding)", "data"),
     "h5py": ("h5py (HDF5 shards)", "data"),
     "cdflib": ("cdflib (Human3.6M CDF files)", "data"),
+    "onnx": ("onnx", "onnx"),
+    "onnxruntime": ("onnxruntime", "onnx"),
+    "onnxscript": ("onnxscript (the ONNX exporter)", "onnx"),
 }
 
 

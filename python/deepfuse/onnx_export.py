@@ -358,3 +358,16 @@ def _as_numpy(a: Any) -> np.ndarray:
     if isinstance(a, torch.Tensor):
         return a.detach().cpu().numpy()
     return np.asarray(a)
+
+
+def run_cli(args: Any) -> int:
+    """``deepfuse export WEIGHTS --onnx OUT.onnx``: load the weights, export, print the result."""
+    from .weights import load_weights
+
+    model, info = load_weights(args.weights)
+    out = export_onnx(
+        model, args.onnx, batch_size=args.batch_size, dynamic_batch=not args.static_batch, heatmaps=not args.no_heatmaps
+    )
+    kind = "vision-only" if model.config.vision_only else "fusion"
+    print(f"wrote {out} ({kind}, {model.config.num_joints} joints, from {info.path}; checked against PyTorch)")
+    return 0
