@@ -21,8 +21,10 @@ ensure_env() {
   fi
   echo "==> installing deepfuse[all,dev] (editable, Rust extension optimised), versions from constraints.txt"
   "${PIP[@]}" -e ".[all,dev]"
-  # The bindings' build script and clippy must see the same interpreter maturin used.
-  export PYO3_PYTHON="$VENV/bin/python"
+  # The bindings' build script and clippy must see the same interpreter maturin used (an absolute
+  # path: cargo runs build scripts from their own folders).
+  PYO3_PYTHON="$(cd "$(dirname "$VENV/bin/python")" && pwd)/python"
+  export PYO3_PYTHON
 }
 
 lint() {
