@@ -105,22 +105,19 @@ def stale_temps(folder: str | os.PathLike, prefix: str = ".") -> list[Path]:
     return out
 
 
-def fsync_dir(folder: str | os.PathLike) -> None:
-    """fsync a folder so that a rename in it survives a power cut (best effort)."""
-    with contextlib.suppress(OSError):
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def _fsync_file(path: Path) -> None:
+def _fsync_file(path: str | os.PathLike) -> None:
+    """fsync a file or folder by path (errors propagate)."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def fsync_dir(folder: str | os.PathLike) -> None:
+    """fsync a folder so that a rename in it survives a power cut (best effort)."""
+    with contextlib.suppress(OSError):
+        _fsync_file(folder)
 
 
 def is_disk_full(exc: BaseException) -> bool:
