@@ -1,0 +1,117 @@
+"""Bit-packed, cropped mattes: the compact form in which shards keep a camera's silhouette.
+
+A full-HD matte is 2 MB as ``uint8``; the silhouette of one person covers a few percent of it.
+:func:`pack_matte` thresholds the matte (the same ``>= threshold`` rule as
+:func:`deepfuse.multi_channel_volume`, docs/conventions.md), crops it to the bounding box of its
+foreground pixels plus a margin, and packs eight pixels per byte. Every pixel outside the crop
+is background, so voxelising the packed matte gives exactly the volume of the original matte at
+that threshold (a voxel whose centre rounds to a pixel outside the crop gets 0, as one outside
+the image does).
+
+Bit layout (what the Rust kernel reads): ``bits`` has shape ``(h, ceil(w / 8))``; pixel
+``(x, y)`` of the full image, with ``x0 <= x < x0 + w`` and ``y0 <= y < y0 + h``, is foreground iff
+bit ``7 - (c % 8)`` of ``bits[y - y0, c // 8]`` is set, with ``c = x - x0`` (``numpy.packbits``
+with ``bitorder="big"`` along rows). Padding bits at the end of a row are 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .errors import ArgumentError, ShapeError
+
+__all__ = ["PackedMatte", "pack_matte", "unpack_matte"]
+
+
+@dataclass(frozen=True)
+class PackedMatte:
+    """One camera's thresholded matte, cropped and bit-packed.
+
+    Attributes:
+        bits: ``(h, ceil(w / 8))`` uint8, the crop's rows packed eight pixels per byte (module doc).
+        x0, y0: crop origin in full-image pixels (column, row); ``0 <= x0``, ``x0 + w <= width``.
+        w, h: crop size in pixels; ``0`` for a matte with no foreground pixel.
+        width, height: the full image size in pixels (the camera's ``image_size``).
+    """
+
+    bits: np.ndarray
+    x0: int
+    y0: int
+    w: int
+    h: int
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        b = self.bits
+        if not isinstance(b, np.ndarray) or b.dtype != np.uint8 or b.ndim != 2:
+            raise ShapeError("PackedMatte.bits: expected a 2-D uint8 array")
+        if min(self.x0, self.y0, self.w, self.h) < 0 or self.width <= 0 or self.height <= 0:
+            raise ArgumentError(f"PackedMatte: negative crop or empty image ({self._where()})")
+        if self.x0 + self.w > self.width or self.y0 + self.h > self.height:
+            raise ArgumentError(f"PackedMatte: crop reaches outside the image ({self._where()})")
+        if b.shape != (self.h, (self.w + 7) // 8):
+            raise ShapeError(f"PackedMatte.bits: shape {b.shape} does not match the crop ({self._where()})")
+
+    def _where(self) -> str:
+        return f"crop x0={self.x0} y0={self.y0} w={self.w} h={self.h} in image {self.width}x{self.height}"
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """``(width, height)`` of the full image, as :attr:`deepfuse.Camera.image_size`."""
+        return (self.width, self.height)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of packed pixel data (before any compression)."""
+        return int(self.bits.nbytes)
+
+
+def _foreground(matte: Any, threshold: float) -> np.ndarray:
+    a = np.asarray(matte)
+    if a.ndim != 2:
+        raise ShapeError(f"matte: expected a 2-D (H, W) array, got shape {a.shape}")
+    if not 0.0 <= float(threshold) <= 1.0:
+        raise ArgumentError(f"threshold: expected a float in [0, 1], got {threshold!r}")
+    if a.dtype == np.uint8:
+        return a >= int(np.ceil(threshold * 255.0 - 1e-9))
+    if a.dtype == np.bool_:
+        return a if threshold > 0 else np.ones_like(a)
+    return a >= threshold
+
+
+def pack_matte(matte: Any, threshold: float = 0.5, margin: int = 8) -> PackedMatte:
+    """Threshold, crop and bit-pack one matte.
+
+    Args:
+        matte: ``(H, W)`` matte (uint8 on 0..255, bool, or float on [0, 1]; docs/conventions.md).
+        threshold: foreground iff ``value >= threshold`` on the [0, 1] scale (0.5 -> 128 for uint8).
+        margin: pixels added around the foreground's bounding box (clipped to the image).
+
+    Returns:
+        A :class:`PackedMatte`; ``w == h == 0`` when no pixel is foreground.
+    """
+    if int(margin) != margin or margin < 0:
+        raise ArgumentError(f"margin: expected a non-negative integer, got {margin!r}")
+    fg = _foreground(matte, threshold)
+    height, width = fg.shape
+    rows = np.flatnonzero(fg.any(axis=1))
+    if rows.size == 0:
+        return PackedMatte(np.zeros((0, 0), np.uint8), 0, 0, 0, 0, width, height)
+    cols = np.flatnonzero(fg.any(axis=0))
+    y0, y1 = max(int(rows[0]) - margin, 0), min(int(rows[-1]) + 1 + margin, height)
+    x0, x1 = max(int(cols[0]) - margin, 0), min(int(cols[-1]) + 1 + margin, width)
+    bits = np.packbits(fg[y0:y1, x0:x1], axis=1, bitorder="big")
+    return PackedMatte(np.ascontiguousarray(bits), x0, y0, x1 - x0, y1 - y0, width, height)
+
+
+def unpack_matte(p: PackedMatte) -> np.ndarray:
+    """The full ``(height, width)`` uint8 0/1 mask of a :class:`PackedMatte` (background outside the crop)."""
+    out = np.zeros((p.height, p.width), np.uint8)
+    if p.w and p.h:
+        crop = np.unpackbits(p.bits, axis=1, count=p.w, bitorder="big")
+        out[p.y0 : p.y0 + p.h, p.x0 : p.x0 + p.w] = crop
+    return out
