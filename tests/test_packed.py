@@ -35,7 +35,7 @@ def mattes(draw):
 @given(mattes(), st.sampled_from([0.0, 0.3, 0.5, 1.0]), st.integers(0, 5))
 def test_unpack_is_the_thresholded_matte(m, threshold, margin):
     p = pack_matte(m, threshold, margin)
-    want = (m >= np.ceil(threshold * 255 - 1e-9)).astype(np.uint8)
+    want = m >= np.ceil(threshold * 255 - 1e-9)
     np.testing.assert_array_equal(unpack_matte(p), want)
     assert p.image_size == (m.shape[1], m.shape[0])
     if want.any():

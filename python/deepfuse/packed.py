@@ -109,9 +109,12 @@ def pack_matte(matte: Any, threshold: float = 0.5, margin: int = 8) -> PackedMat
 
 
 def unpack_matte(p: PackedMatte) -> np.ndarray:
-    """The full ``(height, width)`` uint8 0/1 mask of a :class:`PackedMatte` (background outside the crop)."""
-    out = np.zeros((p.height, p.width), np.uint8)
+    """The full ``(height, width)`` bool mask of a :class:`PackedMatte` (background outside the crop).
+
+    A bool matte is foreground where True at any threshold in (0, 1], so it voxelises as the original.
+    """
+    out = np.zeros((p.height, p.width), np.bool_)
     if p.w and p.h:
         crop = np.unpackbits(p.bits, axis=1, count=p.w, bitorder="big")
-        out[p.y0 : p.y0 + p.h, p.x0 : p.x0 + p.w] = crop
+        out[p.y0 : p.y0 + p.h, p.x0 : p.x0 + p.w] = crop.view(np.bool_)
     return out
