@@ -1,6 +1,7 @@
 """deepfuse convert and ShardDataset on a tiny synthetic TotalCapture-format dataset.
 
-Shards must decode to exactly the MCV the library computes from the reader's mattes; metadata
+Shards must voxelise to exactly the MCV the library computes from the reader's mattes (on any
+grid: the packed mattes are the original mattes at the packing threshold); metadata
 must round trip; interrupted runs must resume to byte-identical (by checksum) output; malformed
 input must fail naming the file and leave nothing behind; ``--shard i/n`` partitions sequences.
 """
@@ -25,6 +26,7 @@ from deepfuse.data import convert as cv
 from deepfuse.data.shards import MANIFEST_NAME, ShardDataset, shard_checksum
 from deepfuse.data.totalcapture import TotalCapture
 from deepfuse.errors import FormatError
+from deepfuse.packed import unpack_matte
 
 REPO = Path(__file__).resolve().parents[1]
 SEQS = ["walking2", "acting1"]  # a test and a train sequence
@@ -72,7 +74,7 @@ def reference(root, tmp_path_factory) -> Path:
     return make_reference(root, tmp_path_factory)
 
 
-def test_shards_decode_to_the_library_mcv(root, reference):
+def test_shards_voxelise_to_the_library_mcv(root, reference):
     ds = TotalCapture(root)
     cams = ds.cameras
     data = ShardDataset(reference, float_dtype=np.float64)
@@ -85,11 +87,18 @@ def test_shards_decode_to_the_library_mcv(root, reference):
             seqs[key] = ds.open(*key)
         seq = seqs[key]
         f = it["frame"]
-        grid = df.VoxelGrid(tuple(it["center"]), it["yaw"], 64, 35.0)
-        assert data.grid(i) == grid
+        grid = df.VoxelGrid(tuple(it["center"]), 0.3 * i, 32, 70.0)
         expect = df.multi_channel_volume(seq.mattes(f), cams, grid)
-        assert it["mcv"].dtype == np.uint8 and it["mcv"].shape == (8, 64, 64, 64)
-        np.testing.assert_array_equal(it["mcv"], expect)
+        got = data.volume(i, grid)
+        assert got.dtype == np.uint8 and got.shape == (8, 32, 32, 32) and expect.any()
+        np.testing.assert_array_equal(got, expect)
+        # the crop holds every foreground pixel of the original, plus the 8-pixel margin where it fits
+        for k, p in enumerate(it["mattes"]):
+            fg = np.asarray(seq.mattes(f)[k]) >= 128
+            np.testing.assert_array_equal(unpack_matte(p), fg)
+            ys, xs = np.nonzero(fg)
+            assert p.x0 == max(xs.min() - 8, 0) and p.y0 == max(ys.min() - 8, 0)
+        assert it["camera_present"].all() and it["matte_crop"].shape == (8, 4)
         np.testing.assert_array_equal(it["joints"], seq.joints[f])
         np.testing.assert_array_equal(it["bone_quats"], seq.bone_quats[f])
         np.testing.assert_array_equal(it["joint_quats"], seq.joint_quats[f])
@@ -98,7 +107,7 @@ def test_shards_decode_to_the_library_mcv(root, reference):
         assert it["partial"] == (not vis.all())
         assert it["seen"] == (it["subject"] in (1, 2, 3))
         assert it["split"] == ("test" if it["sequence"] == "walking2" else "train" if it["subject"] <= 3 else "other")
-        assert it["yaw"] == 0.0 and it["center_ok"]
+        assert it["center_ok"] and "yaw" not in it
     # frames of each sequence are consecutive, in order, complete
     for (s, q), seq in seqs.items():
         rows = [
@@ -123,7 +132,7 @@ def test_hull_centres_match_the_centerer(root, reference):
 def test_manifest_config_and_checksums(root, reference):
     m = json.loads((reference / MANIFEST_NAME).read_text())
     c = m["config"]
-    assert c["grid"] == {"resolution": 64, "voxel_size": 35.0}
+    assert "grid" not in c and c["margin"] == 8 and c["matte_codec"] == "zlib" and m["version"] == 2
     assert c["center"] == "hull" and c["threshold"] == 0.5 and c["dataset_root"] == str(Path(root).resolve())
     assert len(c["cameras"]) == 8 and c["camera_numbers"] == list(range(1, 9))
     for name, e in m["shards"].items():
@@ -137,25 +146,30 @@ def test_manifest_config_and_checksums(root, reference):
     assert hidden(reference) == []
 
 
-def test_gt_centre_stride_max_frames_and_packed(root, tmp_path):
+def test_gt_default_centre_stride_max_frames(root, tmp_path):
     out = tmp_path / "gt"
     rep = cv.convert(
-        root, out, cfg(center="gt", stride=2, max_frames=3), subjects="1", sequences=["walking2"], progress=False
-    )
+        root, out, cfg(center="gt", stride=2, max_frames=3, compression="none"), subjects="1", sequences=["walking2"],
+        progress=False,
+    )  # fmt: skip
     assert rep["frames"] == 3 and rep["sequences"] == ["S1 walking2"]
     ds = TotalCapture(root)
     seq = ds.open(1, "walking2")
-    data = ShardDataset(out, unpack=False, float_dtype=np.float64)
-    assert len(data) == 3
+    hc = HullCenterer(ds.cameras)
+    data = ShardDataset(out, float_dtype=np.float64)
+    assert len(data) == 3 and data.center_mode == "gt"  # the default the conversion recorded
+    hull = ShardDataset(out, center_mode="hull", float_dtype=np.float64)
     for i, f in enumerate([0, 2, 4]):
         it = data.row(i)
-        assert it["frame"] == f and "mcv" not in it
-        assert it["mcv_packed"].shape == (8, 64, 64, 8)
-        np.testing.assert_array_equal(it["center"], seq.joints[f, 0])
-        grid = df.VoxelGrid(tuple(seq.joints[f, 0]), 0.0, 64, 35.0)
-        np.testing.assert_array_equal(
-            np.unpackbits(it["mcv_packed"], axis=-1), df.multi_channel_volume(seq.mattes(f), ds.cameras, grid)
-        )
+        assert it["frame"] == f
+        np.testing.assert_allclose(it["center"], hc(seq.mattes(f)).center, atol=1e-9)  # the hull, always
+        np.testing.assert_array_equal(data[i].center, seq.joints[f, 0])
+        np.testing.assert_array_equal(hull[i].center, it["center"])
+        s = data[i]
+        assert s.center_mode == "gt" and s.camera_mask.all() and len(s.mattes) == 8
+        grid = df.VoxelGrid(tuple(seq.joints[f, 0]), -1.1, 24, 90.0)
+        np.testing.assert_array_equal(data.volume(i, grid), df.multi_channel_volume(seq.mattes(f), ds.cameras, grid))
+        np.testing.assert_array_equal(df.multi_channel_volume(s.mattes, ds.cameras, grid), data.volume(i, grid))
 
 
 def test_dataset_splits_pickle_and_fork(reference):
@@ -168,7 +182,9 @@ def test_dataset_splits_pickle_and_fork(reference):
     assert full.row(0)["joints"].dtype == np.float32 and full[0].joints.dtype == np.float64  # Samples are float64
     full[0]  # opens a file handle ...
     clone = pickle.loads(pickle.dumps(full))  # ... which does not travel
-    np.testing.assert_array_equal(clone[-1].mcv, full[len(full) - 1].mcv)
+    for a, b in zip(clone.packed(-1), full.packed(len(full) - 1)):
+        assert (a.x0, a.y0, a.w, a.h) == (b.x0, b.y0, b.w, b.h)
+        np.testing.assert_array_equal(a.bits, b.bits)
     with pytest.raises(IndexError):
         full[len(full)]
     # a forked worker reads through its own handles
@@ -364,7 +380,7 @@ def test_cli_split_and_report(root, tmp_path):
     assert rc == 0
     rep = json.loads((tmp_path / "r.json").read_text())
     assert sorted(rep["sequences"]) == ["S1 walking2", "S4 walking2"] and rep["frames"] == 4
-    assert set(rep["timings"]) >= {"decode", "center", "voxelize", "pack", "write"}
+    assert set(rep["timings"]) >= {"decode", "center", "pack", "write"}
     assert df_cli(["convert", str(root), str(tmp_path / "none"), "--subjects", "9", "--no-progress"]) == 1
 
 
@@ -385,19 +401,20 @@ def test_camera_subset(root, tmp_path):
     assert len(data.cameras) == 4 and [c.name for c in data.cameras] == ["cam1", "cam3", "cam5", "cam7"]
     for i in range(2):
         it = data.row(i)
-        assert it["mcv"].shape == (4, 64, 64, 64) and it["joint_visible"].shape == (4, 21)
+        assert len(it["mattes"]) == 4 and it["joint_visible"].shape == (4, 21)
         cams = [ds.cameras[k] for k in (0, 2, 4, 6)]
-        expect = df.multi_channel_volume(seq.mattes(i)[[0, 2, 4, 6]], cams, data.grid(i))
-        np.testing.assert_array_equal(it["mcv"], expect)
+        grid = df.VoxelGrid(tuple(it["center"]), 0.0, 16, 140.0)
+        expect = df.multi_channel_volume(seq.mattes(i)[[0, 2, 4, 6]], cams, grid)
+        np.testing.assert_array_equal(data.volume(i, grid), expect)
 
 
 def test_bound_of_the_time_split():
     # decoding overlaps the main thread: it bounds the run only when it takes longer than all the rest
-    t = {"decode": 0.5, "decode_busy": 9.0, "center": 1.0, "voxelize": 4.0, "pack": 0.5, "write": 1.0, "commit": 0.5}
+    t = {"decode": 0.5, "decode_busy": 9.0, "center": 1.0, "pack": 4.0, "write": 1.0, "commit": 0.5}
     bound, split = cv.bound_of(t)
     assert bound == "decode" and split["decode"] == 9.0 and split["waited"] == 0.5 and split["write"] == 1.5
-    t["decode_busy"] = 6.0  # < 1 + 4 + 0.5 + 1.5
-    assert cv.bound_of(t)[0] == "voxelize"
+    t["decode_busy"] = 6.0  # < 1 + 4 + 1.5
+    assert cv.bound_of(t)[0] == "pack"
     t.update(center=5.0)
     assert cv.bound_of(t)[0] == "center"
     assert cv.bound_of({})[0] == "-"

@@ -167,9 +167,13 @@ def test_writer_failing_at_close_never_closes_twice(tmp_path, monkeypatch):
     """commit(): a failure while closing must not leave the h5py handle set for abort()."""
     import numpy as np
 
-    w = sh.ShardWriter(tmp_path / "a.h5", 1, 1, 8, {"x": 1}, with_joint_quats=False)
-    row = {name: np.zeros((1,) + shape[1:], dt) for name, (shape, dt) in w.specs.items()}
-    w.write(**row)
+    from deepfuse.packed import pack_matte
+
+    w = sh.ShardWriter(tmp_path / "a.h5", 1, 1, {"x": 1}, with_joint_quats=False)
+    row = {
+        name: np.zeros((1,) + shape[1:], dt) for name, (shape, dt) in w.specs.items() if name not in sh._MATTE_ARRAYS
+    }
+    w.write(mattes=[[pack_matte(np.eye(16, dtype=bool))]], **row)
     calls = []
     real_close = w._f.close
 

@@ -40,23 +40,13 @@ def capture(tmp_path_factory) -> str:
 
 @pytest.fixture(scope="module")
 def shards(capture, tmp_path_factory) -> dict[str, str]:
-    """The training split converted with gt and hull centring, the test split with hull."""
+    """The training split and the test split converted to matte shards (any centring can be read)."""
     from deepfuse.data.convert import ConvertConfig, convert
 
     out = tmp_path_factory.mktemp("split_shards")
     paths = {}
-    for name, split, centre in (
-        ("train_gt", "train", "gt"),
-        ("train_hull", "train", "hull"),
-        ("test_hull", "test", "hull"),
-    ):
-        convert(
-            capture,
-            out / name,
-            ConvertConfig(center=centre, resolution=32, voxel_size=70.0),
-            split=split,
-            progress=False,
-        )
+    for name, split in (("train", "train"), ("test", "test")):
+        convert(capture, out / name, ConvertConfig(), split=split, progress=False)
         paths[name] = str(out / name)
     return paths
 
@@ -76,7 +66,7 @@ def _tc_frames(ds) -> set[tuple[int, str, int]]:
 
 
 def _shard_frames(ds) -> set[tuple[int, str, int]]:
-    """(subject, sequence, frame) of every sample of a ShardTorchDataset over a ShardDataset."""
+    """(subject, sequence, frame) of every sample of a MatteShardTorchDataset."""
     sd = ds.shards
     s, q, f = sd.column("subject"), sd.column("sequence"), sd.column("frame")
     idx = np.arange(len(sd)) if ds.indices is None else ds.indices
@@ -124,24 +114,36 @@ def test_on_the_fly_validation_is_held_out_of_training_and_test(capture):
 
 
 def test_shard_validation_is_the_same_held_out_frames(capture, shards):
-    cfg = load_config(_config(train=shards["train_gt"], val=shards["train_hull"], val_sequences="val"))
+    cfg = load_config(_config(train=shards["train"], val=shards["train"], val_sequences="val"))
     d = build_run_data(cfg)
     tr, va = _shard_frames(d.train), _shard_frames(d.val)
-    test = _shard_frames(build_run_data(load_config(_config(train=shards["test_hull"], train_sequences="test"))).train)
+    test = _shard_frames(build_run_data(load_config(_config(train=shards["test"], train_sequences="test"))).train)
     assert tr and va and not tr & va and not va & test
     on_the_fly = build_run_data(load_config(_config(source="totalcapture", train=capture)))
     assert va == _tc_frames(on_the_fly.val) and tr == _tc_frames(on_the_fly.train)
     assert d.val_centre == "hull"
 
 
-def test_shard_validation_must_be_centred_as_the_test(shards):
-    cfg = load_config(_config(train=shards["train_gt"], val=shards["train_gt"], val_sequences="val"))
-    with pytest.raises(
-        ConfigError, match=r"^data\.val: the shards in .* were centred with 'gt'.*test_center_mode='hull'"
-    ):
-        build_run_data(cfg)
-    d = build_run_data(cfg.with_overrides({"data.test_center_mode": "gt"}))  # configured so: then it is allowed
-    assert d.val_centre == "gt"
+@pytest.mark.parametrize("mode", ["hull", "gt"])
+def test_shard_validation_is_centred_as_the_test_whatever_training_uses(capture, shards, mode):
+    """Training centred on the GT root with augmentation; validation on test_center_mode, yaw 0."""
+    cfg = load_config(_config(train=shards["train"], val=shards["train"], val_sequences="val", center_mode="gt",
+                              test_center_mode=mode, center_jitter=50.0))  # fmt: skip
+    d = build_run_data(cfg)
+    assert d.val_centre == mode and d.val.center_mode == mode and d.train.center_mode == "gt"
+    tc_ds = TotalCapture(capture)
+    for i in (0, len(d.val) - 1):
+        item = d.val[i]
+        seq = tc_ds.open(item["subject"], item["sequence"])
+        want = _truth_centres(capture, {"subject": [f"S{item['subject']}"], "sequence": [item["sequence"]],
+                                        "frame": [item["frame"]]}, mode)[0]  # fmt: skip
+        np.testing.assert_allclose(item["center"].numpy(), want, atol=1e-6)
+        assert item["yaw"] == 0.0 and item["shut"] == -1
+        np.testing.assert_allclose(item["target"].numpy(), seq.joints[item["frame"]] - want, atol=1e-3)
+    item = d.train[0]  # training: GT root + at most 50 mm per axis, any yaw
+    seq = tc_ds.open(item["subject"], item["sequence"])
+    off = item["center"].numpy() - seq.joints[item["frame"], 0]
+    assert np.abs(off).max() <= 50.0 + 1e-9 and np.abs(off).max() > 0.0 and item["yaw"] != 0.0
 
 
 # ------------------------------------------------------------------------------------------------
@@ -229,9 +231,7 @@ def test_estimated_bone_table_comes_from_the_training_frames_only(capture, shard
         quats.append(seq.bone_quats[:stop])
     want = skeleton.estimate_imu_bone_directions(np.concatenate(joints), np.concatenate(quats))
     fly = build_run_data(load_config(_config(source="totalcapture", train=capture, bone_directions="estimate")))
-    sh = build_run_data(
-        load_config(_config(train=shards["train_gt"], val=shards["train_hull"], bone_directions="estimate"))
-    )
+    sh = build_run_data(load_config(_config(train=shards["train"], val=shards["train"], bone_directions="estimate")))
     for d in (fly, sh):
         base = getattr(d.train, "dataset", d.train)
         np.testing.assert_allclose(base.bone_table, want.table, atol=1e-9)

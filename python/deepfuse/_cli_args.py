@@ -255,12 +255,12 @@ def configure_convert(p: argparse.ArgumentParser) -> None:
                    help="1-based camera numbers, each at most once (default all)")  # fmt: skip
     v = p.add_argument_group("volumes")
     _add_center(v, dest="center", default="hull", modes=CENTER_MODES, as_text=False,
-                help="grid centre: the visual hull, the GT root joint or the GT bounding box (default hull)")  # fmt: skip
-    v.add_argument(
-        "--resolution", type=_int_at_least(8), default=64, help="grid voxels per side, a multiple of 8 (default 64)"
-    )
-    v.add_argument("--voxel-size", type=_positive_float, default=35.0, help="voxel size in mm (default 35)")
-    v.add_argument("--threshold", type=float, default=0.5, help="matte foreground threshold on [0, 1] (default 0.5)")
+                help="the shards' default grid centre: the visual hull, the GT root joint or the GT bounding box "
+                     "(default hull; the hull centre is stored either way)")  # fmt: skip
+    v.add_argument("--threshold", type=float, default=0.5,
+                   help="matte foreground threshold on [0, 1]; the mattes are packed at it (default 0.5)")  # fmt: skip
+    v.add_argument("--margin", type=_int_at_least(0), default=8,
+                   help="pixels kept around each silhouette's bounding box (default 8)")  # fmt: skip
     v.add_argument("--distortion", default="apply", choices=["apply", "ignore"],
                    help="apply or ignore the calibration's radial distortion (default apply)")  # fmt: skip
     v.add_argument("--hull-side", type=_positive_float, default=None,
@@ -279,11 +279,11 @@ def configure_convert(p: argparse.ArgumentParser) -> None:
     o = p.add_argument_group("output and execution")
     o.add_argument("--frames-per-shard", type=_int_at_least(1), default=2048,
                    help="frames per shard file, the unit of resumption (default 2048)")  # fmt: skip
-    o.add_argument("--compression", default="gzip", choices=["gzip", "lzf", "none"],
-                   help="compression of the stored volumes (default gzip)")  # fmt: skip
+    o.add_argument("--compression", default="gzip", choices=["gzip", "none"],
+                   help="compression of the packed mattes (default gzip: deflate per crop)")  # fmt: skip
     o.add_argument("--compression-level", type=_int_at_least(0, 9), default=1,
                    help="gzip level 0..9, higher is smaller and slower (default 1)")  # fmt: skip
-    o.add_argument("--batch", type=_int_at_least(1), default=16, help="frames voxelised per call (default 16)")
+    o.add_argument("--batch", type=_int_at_least(1), default=16, help="frames packed per block (default 16)")
     o.add_argument("--workers", type=_int_at_least(1), default=1, help="processes across sequences (default 1)")
     o.add_argument("--threads", type=_int_at_least(1), default=None,
                    help="voxeliser threads per process (default cores / workers)")  # fmt: skip

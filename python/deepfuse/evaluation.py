@@ -17,10 +17,12 @@ for a single model; with ``compare`` ``stage1_<label>`` / ``stage2_<label>`` per
 default to ``fusion`` / ``vision``); plus ``grid_centre`` (every joint predicted at the grid
 centre, the trivial baseline) unless ``baseline=False``.
 
-DATA is a shard folder (``deepfuse convert`` output: its grid must be the one the weights were
-trained on, and its grid centres are the ones recorded at conversion) or a TotalCapture-format
-root (mattes are voxelised here; ``center`` picks ``gt``, ``gt_bbox``, ``hull`` (default) and/or
-``previous``, comma-separated to compare). Several DATA arguments are pooled into one evaluation.
+DATA is a shard folder (``deepfuse convert`` output: its packed mattes are voxelised here on the
+weights' grid, yaw 0; ``center`` picks ``hull`` (the hull centre stored at conversion), ``gt``
+and/or ``gt_bbox``, default the shards' own default, ``hull`` unless converted otherwise) or a
+TotalCapture-format root (mattes are voxelised here; ``center`` picks ``gt``, ``gt_bbox``,
+``hull`` (default) and/or ``previous``, comma-separated to compare). Several DATA arguments are
+pooled into one evaluation.
 
 Python API::
 
@@ -173,11 +175,11 @@ def _capped(keys: Sequence[tuple[int, str]], max_frames: int | None) -> np.ndarr
 
 
 class ShardSource:
-    """Frames of a shard folder, as batches of :class:`Sample` (volumes and centres as stored).
-
-    Refuses shards whose grid differs from the models' :class:`~deepfuse.sample.InputSpec` and
-    a ``center`` other than the one recorded at conversion (shards cannot be recentred: their
-    volumes were computed around the recorded centres)."""
+    """Frames of a shard folder, as batches of :class:`Sample` voxelised here from the packed
+    mattes (:func:`deepfuse.data.shards.voxelize_packed`) on the models' grid, yaw 0, around
+    the centres of each ``mode``: ``hull`` (the hull centre stored at conversion: test-time
+    centring), ``gt`` or ``gt_bbox`` (from the ground truth); no mode given: the shards' default
+    (the conversion's ``--center``). Refuses models trained at another matte threshold."""
 
     def __init__(self, path: Path, sel: Selection, models: Sequence[Any], modes: Sequence[str]) -> None:
         from .data.shards import ShardDataset
@@ -186,17 +188,22 @@ class ShardSource:
         self.ds = ShardDataset(
             path, split=split, subjects=sel.subjects, sequences=sel.sequences, float_dtype=np.float64
         )
+        self.spec = models[0].spec
         for m in models:
-            m.spec.check_grid(self.ds.resolution, self.ds.voxel_size, f"{path} (model {m.label!r})")
+            self.ds.check_threshold(m.spec.threshold)
+            if (m.spec.resolution, m.spec.voxel_size) != (self.spec.resolution, self.spec.voxel_size):
+                raise ArgumentError(
+                    f"models {models[0].label!r} and {m.label!r} take different grids; evaluate them separately"
+                )
             if self.ds.num_cameras and self.ds.num_cameras != m.spec.num_cameras:
                 raise ArgumentError(
                     f"{path}: {self.ds.num_cameras} cameras, model {m.label!r} takes {m.spec.num_cameras}"
                 )
-        self.mode = self.ds.center_mode or "unspecified"
-        if modes and list(modes) != [self.mode]:
+        self.modes = list(modes) or [self.ds.center_mode]
+        if "previous" in self.modes:
             raise ArgumentError(
-                f"center: {path} holds volumes computed around {self.mode!r} centres and cannot be recentred to "
-                f"{','.join(modes)!r}; convert the data again with that centre, or evaluate a TotalCapture root"
+                f"center: 'previous' (tracking) is not available on shards ({path}); use hull, gt or gt_bbox, "
+                "or evaluate a TotalCapture root"
             )
         frames = self.ds.column("frame")
         keys = list(zip(self.ds.column("subject").tolist(), self.ds.column("sequence").tolist()))
@@ -204,17 +211,30 @@ class ShardSource:
         self.index = keep[_capped([keys[i] for i in keep], sel.max_frames)]
         self.batch_size = sel.batch_size
         self.path = path
-        self.info = {"kind": "shards", "path": str(path), "grid_centre": self.mode, "num_frames": int(self.index.size),
-                     "dataset_root": self.ds.config.get("dataset_root"), "resolution": self.ds.resolution,
-                     "voxel_size": self.ds.voxel_size}  # fmt: skip
+        self.info = {"kind": "shards", "path": str(path), "grid_centre": ",".join(self.modes),
+                     "num_frames": int(self.index.size), "dataset_root": self.ds.config.get("dataset_root"),
+                     "resolution": self.spec.resolution, "voxel_size": self.spec.voxel_size,
+                     "threshold": self.ds.threshold}  # fmt: skip
         self.num_cameras = self.ds.num_cameras
+
+    def _sample(self, item: dict, mode: str) -> Sample:
+        from .data.shards import voxelize_packed
+
+        center = self.ds.grid_center(item, mode)
+        mcv = voxelize_packed(item["mattes"], self.ds._cameras(), self.spec.grid(center, 0.0), self.ds.threshold)
+        return Sample(item["subject"], item["sequence"], item["frame"], dataset=self.ds.dataset,
+                      cameras=self.ds._cameras(), camera_mask=item["camera_present"], mcv=mcv,
+                      bone_quats=item.get("bone_quats"), joints=item["joints"], center=center, yaw=0.0,
+                      center_mode=mode, partial=item["partial"], seen=item["seen"])  # fmt: skip
 
     def __iter__(self) -> Iterator[tuple[list[Sample], str]]:
         for a in range(0, self.index.size, self.batch_size):
-            yield [self.ds[int(i)] for i in self.index[a : a + self.batch_size]], self.mode
+            rows = [self.ds.row(int(i)) for i in self.index[a : a + self.batch_size]]
+            for mode in self.modes:
+                yield [self._sample(r, mode) for r in rows], mode
 
     def feedback(self, mode: str, stage2_roots: np.ndarray) -> None:
-        """Shards have fixed centres: nothing to track."""
+        """Shard centres do not depend on predictions: nothing to track."""
 
 
 class CaptureSource:

@@ -12,8 +12,10 @@ What a run does (docs/model.md, docs/performance.md):
   model's constant ``loss_scale``: :meth:`deepfuse.model.DeepFuse.loss`);
 * RMSProp with step decay (the paper: lr 1e-5, x0.2 every 5 epochs; the authors' public code
   used 5e-5: both are just ``optim.lr``), optional gradient clipping;
-* yaw augmentation (exact quarter turns on shards, any yaw when voxelising on the fly) and
-  Random Shut (``data.random_shut_p``);
+* volumes made on the fly (from the packed mattes of shards, or from the mattes of a
+  TotalCapture root) on the ``data.mcv_resolution`` x ``data.mcv_voxel_size`` grid, centred as
+  ``data.center_mode`` says, with an exact random yaw in [-pi, pi], optional centre offsets
+  (``data.center_jitter`` mm, ``data.max_shift`` voxels) and Random Shut (``data.random_shut_p``);
 * AMP (bfloat16 autocast by default) on CUDA; DistributedDataParallel when launched by
   ``torchrun`` (``RANK``/``LOCAL_RANK``/``WORLD_SIZE`` from the environment) with a
   DistributedSampler-style partition of a seeded order (:class:`~deepfuse.data.torch_data.ResumableSampler`);
@@ -215,10 +217,11 @@ def build_run_data(cfg: str | os.PathLike | Mapping[str, Any] | TrainConfig) -> 
 
     ``data.train_sequences="train"`` keeps each training sequence's frames before the gap,
     ``data.val_sequences="val"`` its last 10 % (:func:`deepfuse.data.totalcapture.holdout_bounds`),
-    so the two are disjoint; validation samples are centred with ``data.test_center_mode``
-    (voxelised so on the fly; shards must have been converted so). An ``"estimate"`` bone table
-    comes from the training frames only. Raises :class:`ConfigError` when the data path is unset,
-    a filter selects nothing or the validation shards were centred otherwise.
+    so the two are disjoint; validation samples are centred with ``data.test_center_mode`` and
+    never augmented (volumes are made on the fly for both). An ``"estimate"`` bone table comes
+    from the training frames only. Raises :class:`ConfigError` when the data path is unset or a
+    filter selects nothing, :class:`~deepfuse.data.shards.ThresholdMismatchError` when
+    ``data.threshold`` is not the shards' packing threshold.
     """
     cfg = _as_config(cfg)
     if cfg.data.train is None:
@@ -283,7 +286,10 @@ def _sequence_lengths(*keys: tuple) -> dict[tuple[int, str], int]:
 
 
 def _shard_data(cfg: TrainConfig, shut: float) -> RunData:
-    from .data.torch_data import ShardTorchDataset
+    """Train and validation datasets voxelised on the fly from matte shards: training centred
+    with ``data.center_mode`` (+ augmentation), validation with ``data.test_center_mode``, both
+    on the ``data.mcv_resolution`` x ``data.mcv_voxel_size`` grid at the shards' threshold."""
+    from .data.torch_data import MatteShardTorchDataset
 
     d, seed = cfg.data, cfg.seed
     tr_split = _split_name("train_sequences", d.train_sequences)
@@ -297,23 +303,20 @@ def _shard_data(cfg: TrainConfig, shut: float) -> RunData:
     table, bones = _bone_table(d.bone_directions), _bones_record(d.bone_directions)
     if isinstance(table, str):
         table, bones = _estimate_bones(tr_ds.column("joints")[tr_idx], tr_ds.column("bone_quats")[tr_idx])
-    tr = ShardTorchDataset(
-        tr_ds, train=True, quarter_turns="random" if d.yaw_augmentation else "none", random_shut_p=shut,
-        max_shift=d.max_shift, bone_directions=table, seed=seed, indices=tr_idx,
+    _not_empty(tr_idx, "train_sequences", d.train_sequences, d.train)
+    grid = {"resolution": d.mcv_resolution, "voxel_size": d.mcv_voxel_size, "bone_directions": table,
+            "threshold": d.threshold, "seed": seed}  # fmt: skip
+    tr = MatteShardTorchDataset(
+        tr_ds, indices=tr_idx, train=True, center_mode=d.center_mode, yaw_range=math.pi if d.yaw_augmentation else 0.0,
+        center_jitter=d.center_jitter, max_shift=d.max_shift, random_shut_p=shut, **grid,
     )  # fmt: skip
     va, centre = None, None
     if va_ds is not None:
-        centre = va_ds.center_mode
-        if centre != d.test_center_mode:
-            raise ConfigError(
-                f"data.val: the shards in {d.val} were centred with {centre!r}, but validation must be centred as the "
-                f"test is (data.test_center_mode={d.test_center_mode!r}); convert the training split with "
-                f"--center {d.test_center_mode} for validation"
-            )
+        centre = d.test_center_mode
         va_idx = _shard_indices(va_keys, va_split, lengths)
-        va = ShardTorchDataset(va_ds, train=False, bone_directions=table, seed=seed, indices=va_idx)
+        va = MatteShardTorchDataset(va_ds, indices=va_idx, train=False, center_mode=centre, **grid)
         va = _subset(_not_empty(va, "val_sequences", d.val_sequences, d.val), d.val_max_samples)
-    return RunData(_not_empty(tr, "train_sequences", d.train_sequences, d.train), va, val_centre=centre, bones=bones)
+    return RunData(tr, va, val_centre=centre, bones=bones)
 
 
 def _tc_pairs(tc: Any, key: str, spec: Any) -> tuple[list[tuple[int, str]], str | None]:
@@ -367,8 +370,12 @@ def _totalcapture_data(cfg: TrainConfig, shut: float) -> RunData:
     from .data.totalcapture import TotalCapture
 
     d, seed = cfg.data, cfg.seed
+    if d.center_mode == "gt_hull_error":
+        raise ConfigError("data.center_mode: 'gt_hull_error' needs shards (their stored hull centres); "
+                          "with data.source='totalcapture' use 'hull' or 'gt'")  # fmt: skip
     table, bones = _bone_table(d.bone_directions), _bones_record(d.bone_directions)
-    grid = {"resolution": d.mcv_resolution, "voxel_size": d.mcv_voxel_size, "seed": seed}
+    grid = {"resolution": d.mcv_resolution, "voxel_size": d.mcv_voxel_size, "seed": seed,
+            "threshold": 0.5 if d.threshold is None else d.threshold}  # fmt: skip
     tc = TotalCapture(d.train)
     tr = _tc_dataset(tc, "train_sequences", d.train_sequences, frame_stride=d.frame_stride, train=True,
                      yaw_range=math.pi if d.yaw_augmentation else 0.0, random_shut_p=shut, center_mode=d.center_mode,

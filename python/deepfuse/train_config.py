@@ -344,18 +344,31 @@ class DataConfig(_Section):
     frame_stride: int = _f(1, _Int(1), "totalcapture: use every n-th training frame")
     val_frame_stride: int = _f(1, _Int(1), "totalcapture: use every n-th validation frame")
     val_max_samples: int | None = _f(None, _Int(1, optional=True), "validate on an evenly spaced subset of this size")
-    mcv_resolution: int = _f(64, _Int(1), "totalcapture: voxels per side of the sampling grid")
-    mcv_voxel_size: float = _f(35.0, _Float(0.0, above=True), "totalcapture: voxel size of the sampling grid, mm")
+    mcv_resolution: int = _f(64, _Int(1), "voxels per side of the sampling grid (volumes are made on the fly)")
+    mcv_voxel_size: float = _f(35.0, _Float(0.0, above=True), "voxel size of the sampling grid, mm")
+    threshold: float | None = _f(
+        None,
+        _Float(0.0, above=True, maximum=1.0, optional=True),
+        "matte threshold on [0, 1] (null: the shards' packing threshold; shards refuse any other)",
+    )
     pooling: str = _f("mean", _Choice("mean", "max"), "stored MCV -> model input when the model's grid is coarser")
-    yaw_augmentation: bool = _f(True, _Bool(), "shards: random quarter turns; totalcapture: any yaw")
+    yaw_augmentation: bool = _f(True, _Bool(), "random grid yaw, uniform in [-pi, pi] (exact: the grid rotates)")
     random_shut_p: float | None = _f(
         None, _Float(0.0, maximum=1.0, optional=True), "Random Shut probability (null: the model's)"
     )
-    max_shift: int = _f(0, _Int(0), "shards: random whole-voxel shift of the grid centre per axis, voxels")
+    max_shift: int = _f(0, _Int(0), "shards: random whole-voxel shift of the training grid centre per grid axis")
+    center_jitter: float = _f(
+        0.0, _Float(0.0), "shards: random continuous offset of the training grid centre, uniform per axis, +-mm"
+    )
     bone_directions: Any = _f("default", _BoneTable(), "'default', 'estimate' or a 13x3 table")
-    center_mode: str = _f("gt", _Choice("gt", "gt_bbox", "hull"), "totalcapture: grid centring of the training samples")
+    center_mode: str = _f(
+        "hull",
+        _Choice("hull", "gt_hull_error", "gt", "gt_bbox"),
+        "training centring: 'hull' (as at test time), 'gt_hull_error' (shards: GT root + a measured hull error), "
+        "'gt' / 'gt_bbox' (reproduction only)",
+    )
     test_center_mode: str = _f(
-        "hull", _Choice("gt", "gt_bbox", "hull"), "grid centring at test time; validation uses it (shards: check)"
+        "hull", _Choice("gt", "gt_bbox", "hull"), "grid centring at test time; validation is centred so"
     )
     num_workers: int = _f(0, _Int(0), "DataLoader worker processes")
 

@@ -1,10 +1,11 @@
 """``deepfuse convert ROOT OUT``: a TotalCapture-format dataset -> training-ready shards.
 
-Per sequence and frame: decode the mattes, find the grid centre (``--center gt|gt_bbox|hull``,
-see :mod:`deepfuse.centering`), voxelise the multi-channel volume (K x 64^3 of 35 mm,
-:func:`deepfuse.multi_channel_volume_batch` in batches of frames, rayon threads inside), bit-pack
-it, and store it with the IMU bone orientations, the ground-truth joints, the grid centre and
-yaw and per-frame metadata in HDF5 shards (format: :mod:`deepfuse.data.shards`).
+Per sequence and frame: decode the mattes, find the visual-hull centre (the test-time grid
+centre, :class:`deepfuse.centering.HullCenterer`), threshold, crop and bit-pack each camera's
+matte (:func:`deepfuse.packed.pack_matte`), and store the packed mattes (deflate-compressed) with
+the IMU bone orientations, the ground-truth joints, the hull centre and per-frame metadata in
+HDF5 shards (format: :mod:`deepfuse.data.shards`). No volume is stored: the grid (resolution,
+voxel size, yaw, centre) is chosen when the shards are read (:func:`deepfuse.data.shards.voxelize_packed`).
 
 Work is split into shards of at most ``frames_per_shard`` consecutive selected frames of one
 sequence (``S{subject}_{sequence}_{part:04d}.h5``). Reliability:
@@ -51,9 +52,9 @@ from typing import Any
 import numpy as np
 
 from .._atomic import atomic_write_json, file_lock, stale_temps
-from ..centering import CaptureArea, HullCenterer, gt_center
+from ..centering import CaptureArea, HullCenterer
 from ..errors import ArgumentError, DeepfuseError, FormatError
-from ..geometry import Camera, VoxelGrid
+from ..geometry import Camera
 from . import shards as _sh
 from .totalcapture import SEEN_SUBJECTS, SPLITS, TotalCapture
 
@@ -79,7 +80,7 @@ SEEK_STRIDE = 16
 #: Per-shard timing keys (seconds), summed into the report's ``timings``: ``decode`` is the time
 #: spent waiting for decoded mattes (decoding overlaps the other stages), ``decode_busy`` the wall
 #: time of decoding itself.
-STAGES = ("meta", "decode", "center", "voxelize", "pack", "write", "commit", "decode_busy")
+STAGES = ("meta", "decode", "center", "pack", "write", "commit", "decode_busy")
 
 # test hooks (in-process runs only): called after each batch written / each shard committed
 _after_batch_hook: Callable[[str, int], None] | None = None
@@ -94,24 +95,27 @@ class ConvertError(DeepfuseError, ValueError):
 class ConvertConfig:
     """Settings that determine the shards' contents (all recorded in the manifest).
 
-    resolution, voxel_size : the MCV grid (R^3 voxels of ``voxel_size`` mm; R a multiple of 8).
-    center : ``"hull"`` (default), ``"gt"`` (root joint Hips) or ``"gt_bbox"``.
-    threshold : matte foreground threshold on [0, 1] (uint8: 128).
+    center : the shards' default grid centring (``"hull"``, ``"gt"`` root joint Hips, or
+        ``"gt_bbox"``): what :class:`~deepfuse.data.shards.ShardDataset` and ``deepfuse evaluate``
+        use when not told otherwise. The hull centre is stored whatever it says.
+    threshold : matte foreground threshold on [0, 1] (uint8: 128); the mattes are packed at it,
+        and reading them at another threshold is refused.
+    margin : pixels kept around each matte's silhouette bounding box.
     stride, max_frames : take frames 0, stride, 2*stride, ... of each sequence, at most
         ``max_frames`` of them (None: all).
     frames_per_shard : selected frames per shard file (the unit of resumption).
     cameras : 1-based camera numbers to use, each at most once (None: all of the calibration).
     distortion : ``"apply"`` or ``"ignore"`` the calibration's radial distortion.
-    compression, compression_level : of the MCV (``gzip`` level 0..9, ``lzf``, ``none``).
-    batch : frames voxelised per call (shrunk so the decoded mattes stay under 256 MiB).
+    compression, compression_level : of the packed mattes (``gzip``: deflate level 0..9 per
+        crop, or ``none``).
+    batch : frames packed per block (shrunk so the decoded mattes stay under 256 MiB).
     hull_* : :class:`~deepfuse.centering.HullCenterer` settings (``hull_side`` mm of the coarse
         area, None: from the camera layout).
     """
 
-    resolution: int = 64
-    voxel_size: float = 35.0
     center: str = "hull"
     threshold: float = 0.5
+    margin: int = 8
     stride: int = 1
     max_frames: int | None = None
     frames_per_shard: int = 2048
@@ -134,10 +138,8 @@ class ConvertConfig:
         c.center = str(c.center).lower().replace("-", "_")
         if c.center not in ("hull", "gt", "gt_bbox"):
             raise ArgumentError(f"center: expected 'hull', 'gt' or 'gt_bbox', got {c.center!r}")
-        if int(c.resolution) <= 0 or int(c.resolution) % 8:
-            raise ArgumentError(f"resolution: must be a positive multiple of 8 (bit packing), got {c.resolution}")
-        if not (float(c.voxel_size) > 0 and math.isfinite(float(c.voxel_size))):
-            raise ArgumentError(f"voxel_size: must be positive, got {c.voxel_size}")
+        if isinstance(c.margin, bool) or int(c.margin) != c.margin or int(c.margin) < 0:
+            raise ArgumentError(f"margin: must be a non-negative integer of pixels, got {c.margin!r}")
         if not 0.0 <= float(c.threshold) <= 1.0:
             raise ArgumentError(f"threshold: must be in [0, 1], got {c.threshold}")
         for name, low in (("stride", 1), ("frames_per_shard", 1), ("batch", 1), ("hull_resolution", 2)):
@@ -157,10 +159,8 @@ class ConvertConfig:
                 why = f"camera {dup[0]} given twice" if dup else "expected 1-based camera numbers"
                 raise ArgumentError(f"cameras: {why}, got {list(c.cameras)}")
             c.cameras = tuple(cams)
-        c.resolution, c.stride, c.frames_per_shard, c.batch = map(
-            int, (c.resolution, c.stride, c.frames_per_shard, c.batch)
-        )
-        c.voxel_size, c.threshold = float(c.voxel_size), float(c.threshold)
+        c.margin, c.stride, c.frames_per_shard, c.batch = map(int, (c.margin, c.stride, c.frames_per_shard, c.batch))
+        c.threshold = float(c.threshold)
         c.max_frames = None if c.max_frames is None else int(c.max_frames)
         c.hull_floor = None if c.hull_floor is None else float(c.hull_floor)
         return c
@@ -566,20 +566,23 @@ def _write_part(
     jq_all = job.seq.joint_quats
     jq = None if jq_all is None else np.ascontiguousarray(jq_all[pf])
     vis = _visibility(job.cams, joints)
-    partial = ~vis.reshape(vis.shape[0], -1).all(axis=1)
     attrs = _shard_attrs(job, part, pf)
-    hc = _centerer(job.cams, cfg, threads) if cfg.center == "hull" else None
+    hc = _centerer(job.cams, cfg, threads)
     batch = _batch_size(job)
-    state = {"prev": None, "fallbacks": 0}
+    state: dict[str, Any] = {"prev": None, "fallbacks": 0, "partial": 0}
+    codec, level = _sh._compression_options(cfg.compression, cfg.compression_level)
     with _sh.ShardWriter(
-        job.out / name, pf.size, len(job.cams), cfg.resolution, attrs, with_joint_quats=jq is not None,
-        compression=cfg.compression, compression_level=cfg.compression_level,
+        job.out / name, pf.size, len(job.cams), attrs, num_joints=joints.shape[1], num_bones=bone.shape[1],
+        with_joint_quats=jq is not None, codec=codec, level=level,
     ) as w, _MatteBatches(job, pf, batch) as decoder:  # fmt: skip
         for a, b, mattes in decoder:
-            arrays = _volumes(job, hc, mattes, joints[a:b], state, tm)
+            arrays = _packed_batch(job, hc, mattes, state, tm)
             ts = time.perf_counter()
-            arrays.update(bone_quats=bone[a:b], joints=joints[a:b], yaw=np.zeros(b - a), frame=pf[a:b])
-            arrays.update(partial=partial[a:b], joint_visible=vis[a:b])
+            present = np.array([[p is not None for p in fr] for fr in arrays["mattes"]], dtype=bool).reshape(b - a, -1)
+            partial = np.any(present & ~vis[a:b].all(axis=2), axis=1)
+            state["partial"] += int(partial.sum())
+            arrays.update(bone_quats=bone[a:b], joints=joints[a:b], frame=pf[a:b], partial=partial,
+                          joint_visible=vis[a:b])  # fmt: skip
             if jq is not None:
                 arrays["joint_quats"] = jq[a:b]
             w.write(**arrays)
@@ -592,7 +595,7 @@ def _write_part(
         sha, nbytes = w.commit()
         tm["commit"] += time.perf_counter() - ts
     stats = {
-        "partial_frames": int(partial.sum()),
+        "partial_frames": state["partial"],
         "center_fallbacks": state["fallbacks"],
         "mismatches": job.mismatches,
         "seconds": time.perf_counter() - t0,
@@ -600,34 +603,25 @@ def _write_part(
     return _entry(attrs, sha, nbytes, stats, tm, "converted")
 
 
-def _volumes(job: _Job, hc: HullCenterer | None, mattes: list, joints: np.ndarray, state: dict, tm: dict) -> dict:
-    """Centres and packed MCVs of one batch of frames (``state`` carries the previous hull
-    centre and the fallback count between batches; ``tm`` accumulates stage seconds)."""
-    from ..volumes import multi_channel_volume_batch
+def _packed_batch(job: _Job, hc: HullCenterer, mattes: list, state: dict, tm: dict) -> dict:
+    """Hull centres and packed mattes of one batch of frames (``state`` carries the previous hull
+    centre and the fallback count between batches; ``tm`` accumulates stage seconds). A matte
+    that is None (a camera without a matte for that frame) stays None: an absent channel."""
+    from ..packed import pack_matte
 
     cfg = job.cfg
-    n = len(mattes)
     ts = time.perf_counter()
-    if hc is not None:
-        res = hc.batch(mattes, previous=state["prev"])
-        centers = np.stack([x.center for x in res])
-        ok = np.array([x.ok for x in res])
-        nvox = np.array([x.num_voxels for x in res], dtype=np.int32)
-        state["prev"] = centers[-1]
-    else:
-        centers = gt_center(joints, "root" if cfg.center == "gt" else "bbox")
-        ok = np.ones(n, dtype=bool)
-        nvox = np.zeros(n, dtype=np.int32)
+    res = hc.batch(mattes, previous=state["prev"])
+    centers = np.stack([x.center for x in res])
+    ok = np.array([x.ok for x in res])
+    nvox = np.array([x.num_voxels for x in res], dtype=np.int32)
+    state["prev"] = centers[-1]
     state["fallbacks"] += int(np.count_nonzero(~ok))
     tm["center"] += time.perf_counter() - ts
     ts = time.perf_counter()
-    grids = [VoxelGrid(tuple(c), 0.0, cfg.resolution, cfg.voxel_size) for c in centers]
-    mcv = multi_channel_volume_batch(mattes, job.cams, grids, cfg.threshold, num_threads=job.task["threads"])
-    tm["voxelize"] += time.perf_counter() - ts
-    ts = time.perf_counter()
-    packed = np.packbits(mcv, axis=-1)
+    packed = [[None if m is None else pack_matte(m, cfg.threshold, cfg.margin) for m in frame] for frame in mattes]
     tm["pack"] += time.perf_counter() - ts
-    return {"mcv_packed": packed, "center": centers, "center_ok": ok, "center_voxels": nvox}
+    return {"mattes": packed, "center": centers, "center_ok": ok, "center_voxels": nvox}
 
 
 # --- the driver ------------------------------------------------------------------------------
@@ -677,8 +671,9 @@ def _plan(root: Any, out: Any, cfg: ConvertConfig, split: str, subjects: Any, se
     content = cfg.content()
     content["cameras"] = [c.to_dict() for c in cams]
     content["camera_numbers"] = cam_numbers
-    content["grid"] = {"resolution": cfg.resolution, "voxel_size": cfg.voxel_size}
-    content["mcv_packing"] = "np.packbits(mcv, axis=-1, bitorder='big')"
+    content["dataset"] = "totalcapture"
+    content["matte_packing"] = "deepfuse.packed.pack_matte rows, numpy.packbits bitorder='big'"
+    content["matte_codec"] = _sh._compression_options(cfg.compression, cfg.compression_level)[0]
     content["format_version"] = _sh.FORMAT_VERSION
     config_hash = hashlib.sha256(_sh.canonical_json(content).encode()).hexdigest()
     full_config = dict(content, dataset_root=str(root), center_mode=cfg.center, deepfuse_version=__version__)
@@ -856,7 +851,7 @@ def convert(
     ``status`` of converted / skipped / adopted), ``frames`` (selected), ``converted_frames``,
     ``skipped_frames``, ``seconds``, ``frames_per_s`` (converted frames / wall time),
     ``timings`` (seconds per stage summed over the shards converted by this run: meta, decode
-    (waiting for mattes), center, voxelize, pack, write, commit, decode_busy; see
+    (waiting for mattes), center, pack, write, commit, decode_busy; see
     :func:`bound_of`), ``partial_frames``, ``center_fallbacks``, ``failures`` (with
     ``keep_going``), ``config``.
     """
@@ -920,10 +915,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> ConvertConfig:
     """The validated :class:`ConvertConfig` of parsed ``deepfuse convert`` arguments."""
     return ConvertConfig(
-        resolution=args.resolution,
-        voxel_size=args.voxel_size,
         center=args.center,
         threshold=args.threshold,
+        margin=args.margin,
         stride=args.stride,
         max_frames=args.max_frames,
         frames_per_shard=args.frames_per_shard,
@@ -945,13 +939,13 @@ def config_from_args(args: argparse.Namespace) -> ConvertConfig:
 def bound_of(timings: dict) -> tuple[str, dict[str, float]]:
     """What limits a conversion, from its summed stage timings (seconds): decoding runs in
     threads beside the rest, so it is the bound when its wall time exceeds the main thread's work
-    (centre + voxelise + pack + write + commit); otherwise the largest of those is. Returns
+    (centre + pack + write + commit); otherwise the largest of those is. Returns
     (bound, {stage: seconds}) with ``decode`` the decode wall time and ``waited`` the part of
     it the main thread waited for."""
     t = {k: float(timings.get(k, 0.0)) for k in STAGES}
     split = {"decode": t["decode_busy"] or t["decode"], "waited": t["decode"], "center": t["center"],
-             "voxelize": t["voxelize"], "pack": t["pack"], "write": t["write"] + t["commit"]}  # fmt: skip
-    main = {k: split[k] for k in ("center", "voxelize", "pack", "write")}
+             "pack": t["pack"], "write": t["write"] + t["commit"]}  # fmt: skip
+    main = {k: split[k] for k in ("center", "pack", "write")}
     if not any(split.values()):
         return "-", split
     bound = "decode" if split["decode"] >= sum(main.values()) else max(main, key=lambda k: main[k])

@@ -6,28 +6,43 @@ Layout of an output folder::
     OUT/S1_acting1_0000.h5       one HDF5 file per sequence part (frames_per_shard frames)
     OUT/.S1_acting1_0001.h5.tmp-host-pid-xxxx.tmp   a shard being written (never listed, never read)
 
-A shard is an HDF5 file with one row per frame (``n`` frames, ``K`` cameras, grid ``R``^3):
+Shards keep the *mattes*, not volumes (format version 2): per frame and camera the matte
+thresholded, cropped to its silhouette's bounding box plus a margin and bit-packed
+(:class:`deepfuse.packed.PackedMatte`), each crop deflate-compressed on its own. Volumes are
+made from them on demand (:func:`voxelize_packed`) on any grid, so the grid, the yaw and the
+centre are choices of whoever reads the shards. A shard is an HDF5 file with one row per frame
+(``n`` frames, ``K`` cameras, ``J`` joints, ``B`` IMU bones):
 
-=================  ======================  ====================================================
-dataset            shape, dtype            meaning
-=================  ======================  ====================================================
-``mcv_packed``     (n, K, R, R, R/8) u1    the multi-channel volume, ``np.packbits(mcv,
-                                           axis=-1)`` (big bit order: voxel k=0 is the MSB);
-                                           chunked one frame per chunk, gzip-compressed
-``bone_quats``     (n, 13, 4) f8           IMU global bone orientations, w-first, canonical world
-``joints``         (n, 21, 3) f8           ground-truth joints, canonical mm
-``joint_quats``    (n, 21, 4) f8           ground-truth joint orientations (only if present)
-``center``         (n, 3) f8               grid centre, world mm
-``yaw``            (n,) f8                 grid yaw, radians (0: conversion does not augment)
-``frame``          (n,) i8                 frame index in the aligned sequence (0-based)
-``partial``        (n,) bool               some GT joint projects outside some camera's image
-``joint_visible``  (n, K, 21) bool         joint j projects inside camera k's image
-``center_ok``      (n,) bool               False where the hull was empty and a fallback used
-``center_voxels``  (n,) i4                 voxels of the hull the centre came from (0 for gt)
-=================  ======================  ====================================================
+==================  ====================  ====================================================
+dataset             shape, dtype          meaning
+==================  ====================  ====================================================
+``matte_bits``      (L,) u1               every (frame, camera) crop's packed bits, compressed
+                                          (attribute ``matte_codec``: ``"zlib"`` or ``"none"``),
+                                          concatenated frame-major, camera-minor
+``matte_offset``    (n, K) i8             where the crop's bytes start in ``matte_bits``
+``matte_nbytes``    (n, K) i4             how many bytes it has (0 for an absent camera)
+``matte_crop``      (n, K, 4) i4          ``x0, y0, w, h`` of the crop in image pixels
+                                          (``w = h = 0``: no foreground pixel, or absent)
+``camera_present``  (n, K) bool           False where the camera has no matte for the frame
+                                          (an absent channel, never a silent empty matte)
+``bone_quats``      (n, B, 4) f8          IMU global bone orientations, w-first (if B > 0)
+``joints``          (n, J, 3) f8          ground-truth joints, canonical world mm
+``joint_quats``     (n, J, 4) f8          ground-truth joint orientations (only if present)
+``center``          (n, 3) f8             hull centre (test-time grid centre), world mm
+``frame``           (n,) i8               frame index in the aligned sequence (0-based)
+``partial``         (n,) bool             some GT joint projects outside some present camera
+``joint_visible``   (n, K, J) bool        joint j projects inside camera k's image
+``center_ok``       (n,) bool             False where the hull was empty and a fallback used
+``center_voxels``   (n,) i4               voxels of the hull the centre came from
+==================  ====================  ====================================================
 
-Small arrays are stored contiguous and uncompressed (direct per-row reads); the file's
-attributes hold the subject, sequence, part, split, seen flag, grid, cameras and the config hash.
+The crop bytes of camera k in frame i are ``matte_bits[o : o + m]`` with ``o = matte_offset[i, k]``
+and ``m = matte_nbytes[i, k]``; inflated they are the ``(h, ceil(w / 8))`` rows of
+:class:`~deepfuse.packed.PackedMatte` (bit layout in :mod:`deepfuse.packed`); the full image
+size is the camera's ``image_size`` in the config. ``matte_bits`` is chunked and resizable;
+every other array is stored contiguous and uncompressed (direct per-row reads). The file's
+attributes hold the subject, sequence, part, split, seen flag, the matte threshold, margin and
+codec, cameras and the config hash.
 
 The checksum of a shard (:func:`shard_checksum`) is a sha256 over, for each array in name
 order, its name, dtype, shape and the sha256 of its C-order bytes, then the canonical JSON of
@@ -45,6 +60,7 @@ import os
 import time
 import zlib
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,9 +68,10 @@ from typing import Any
 import numpy as np
 
 from .._atomic import atomic_write_json, file_lock, fsync_dir, is_disk_full, temp_name
-from ..errors import ArgumentError, DeepfuseError, FormatError
+from ..errors import ArgumentError, DeepfuseError, FormatError, ShapeError
 from ..geometry import Camera, VoxelGrid
-from ..sample import CENTER_MODES, Sample
+from ..packed import PackedMatte, unpack_matte
+from ..sample import DATASETS, Sample
 
 __all__ = [
     "FORMAT_NAME",
@@ -63,20 +80,27 @@ __all__ = [
     "ShardDataset",
     "ShardInfo",
     "ShardWriter",
+    "ThresholdMismatchError",
     "shard_checksum",
     "read_shard_attrs",
     "read_manifest",
     "update_manifest",
     "canonical_json",
+    "voxelize_packed",
     "ShardWriteError",
 ]
 
 FORMAT_NAME = "deepfuse-shards"
-FORMAT_VERSION = 1
+#: 2: packed mattes (volumes made on demand); 1 (precomputed volumes) is no longer read.
+FORMAT_VERSION = 2
 MANIFEST_NAME = "manifest.json"
 SHARD_SUFFIX = ".h5"
-#: rows of the MCV read at a time when checksumming
-_HASH_BLOCK = 64
+#: bytes of ``matte_bits`` read at a time when checksumming
+_HASH_BYTES = 1 << 24
+#: chunk of the resizable ``matte_bits`` dataset (bytes)
+_BITS_CHUNK = 1 << 15
+#: matte codecs: how each crop's packed bits are stored
+MATTE_CODECS = ("zlib", "none")
 
 
 def canonical_json(obj: Any) -> str:
@@ -155,21 +179,31 @@ def update_manifest(folder: str | os.PathLike, update: Any) -> dict:
 
 
 # --- writing ------------------------------------------------------------------------------
-def _array_specs(n: int, k: int, r: int, with_joint_quats: bool) -> OrderedDict[str, tuple[tuple[int, ...], np.dtype]]:
+def _array_specs(
+    n: int, k: int, *, num_joints: int, num_bones: int, with_joint_quats: bool
+) -> OrderedDict[str, tuple[tuple[int, ...], np.dtype]]:
+    """The per-frame arrays of a shard (``matte_bits`` is not one: it is ragged)."""
     specs: OrderedDict[str, tuple[tuple[int, ...], np.dtype]] = OrderedDict()
-    specs["mcv_packed"] = ((n, k, r, r, r // 8), np.dtype(np.uint8))
-    specs["bone_quats"] = ((n, 13, 4), np.dtype(np.float64))
-    specs["joints"] = ((n, 21, 3), np.dtype(np.float64))
+    specs["matte_offset"] = ((n, k), np.dtype(np.int64))
+    specs["matte_nbytes"] = ((n, k), np.dtype(np.int32))
+    specs["matte_crop"] = ((n, k, 4), np.dtype(np.int32))
+    specs["camera_present"] = ((n, k), np.dtype(np.bool_))
+    if num_bones:
+        specs["bone_quats"] = ((n, num_bones, 4), np.dtype(np.float64))
+    specs["joints"] = ((n, num_joints, 3), np.dtype(np.float64))
     if with_joint_quats:
-        specs["joint_quats"] = ((n, 21, 4), np.dtype(np.float64))
+        specs["joint_quats"] = ((n, num_joints, 4), np.dtype(np.float64))
     specs["center"] = ((n, 3), np.dtype(np.float64))
-    specs["yaw"] = ((n,), np.dtype(np.float64))
     specs["frame"] = ((n,), np.dtype(np.int64))
     specs["partial"] = ((n,), np.dtype(np.bool_))
-    specs["joint_visible"] = ((n, k, 21), np.dtype(np.bool_))
+    specs["joint_visible"] = ((n, k, num_joints), np.dtype(np.bool_))
     specs["center_ok"] = ((n,), np.dtype(np.bool_))
     specs["center_voxels"] = ((n,), np.dtype(np.int32))
     return specs
+
+
+#: the arrays ShardWriter.write derives from its ``mattes`` argument
+_MATTE_ARRAYS = ("matte_offset", "matte_nbytes", "matte_crop", "camera_present")
 
 
 def _combine(digests: dict[str, tuple[str, tuple[int, ...], bytes]], attrs: dict) -> str:
@@ -182,6 +216,41 @@ def _combine(digests: dict[str, tuple[str, tuple[int, ...], bytes]], attrs: dict
     a = {k: v for k, v in attrs.items() if k != "sha256"}
     h.update(b"attrs\n" + canonical_json(a).encode())
     return h.hexdigest()
+
+
+def encode_mattes(
+    mattes: Sequence[Sequence[PackedMatte | None]], k: int, codec: str = "zlib", level: int = 1
+) -> tuple[list[bytes], np.ndarray, np.ndarray, np.ndarray]:
+    """The stored form of a block of frames' packed mattes.
+
+    mattes : per frame, K :class:`~deepfuse.packed.PackedMatte` (None for an absent camera).
+    Returns (blobs in frame-major, camera-minor order; (b, K) int32 byte counts; (b, K, 4) int32
+    crops ``x0, y0, w, h``; (b, K) bool presence). ArgumentError for a wrong camera count.
+    """
+    if codec not in MATTE_CODECS:
+        raise ArgumentError(f"codec: expected one of {MATTE_CODECS}, got {codec!r}")
+    b = len(mattes)
+    nbytes = np.zeros((b, k), np.int32)
+    crop = np.zeros((b, k, 4), np.int32)
+    present = np.zeros((b, k), np.bool_)
+    blobs: list[bytes] = []
+    for i, frame in enumerate(mattes):
+        if len(frame) != k:
+            raise ArgumentError(f"mattes: frame {i} has {len(frame)} cameras, the shard has {k}")
+        for c, p in enumerate(frame):
+            if p is None:
+                continue
+            if not isinstance(p, PackedMatte):
+                raise ArgumentError(
+                    f"mattes: frame {i} camera {c}: expected a PackedMatte or None, got {type(p).__name__}"
+                )
+            raw = p.bits.tobytes() if p.w and p.h else b""
+            blob = zlib.compress(raw, level) if codec == "zlib" and raw else raw
+            blobs.append(blob)
+            nbytes[i, c] = len(blob)
+            crop[i, c] = (p.x0, p.y0, p.w, p.h)
+            present[i, c] = True
+    return blobs, nbytes, crop, present
 
 
 class _GuardedFile:
@@ -277,9 +346,9 @@ class ShardWriter:
     :meth:`commit` renames it into place atomically. Use as a context manager: leaving the block
     without :meth:`commit` (an exception, Ctrl-C) deletes the temporary file.
 
-    final : the shard's path; n : frames; k : cameras; resolution : grid R (a multiple of 8);
-    attrs : JSON-serialisable attributes; compression : ``"gzip"`` (level ``compression_level``
-    in 0..9), ``"lzf"`` or ``"none"`` (applies to the MCV).
+    final : the shard's path; n : frames; k : cameras; attrs : JSON-serialisable attributes
+    (the writer adds ``matte_codec``); num_joints, num_bones : J and B (B = 0: no IMU);
+    codec : ``"zlib"`` (deflate level ``level`` in 0..9) or ``"none"`` for the matte crops.
 
     A failing write (disk full, read-only folder) raises :class:`ShardWriteError` naming the
     final file; the temporary file is removed and nothing appears under the final name.
@@ -290,49 +359,47 @@ class ShardWriter:
         final: str | os.PathLike,
         n: int,
         k: int,
-        resolution: int,
         attrs: dict,
         *,
+        num_joints: int = 21,
+        num_bones: int = 13,
         with_joint_quats: bool = True,
-        compression: str = "gzip",
-        compression_level: int = 1,
+        codec: str = "zlib",
+        level: int = 1,
     ) -> None:
-        if resolution % 8:
-            raise ArgumentError(f"resolution: must be a multiple of 8 for bit packing, got {resolution}")
+        self.codec, self.level = _codec_options(codec, level)
         self.final = Path(final)
         self.tmp = temp_name(self.final)
-        self.n, self.k, self.r = int(n), int(k), int(resolution)
-        self.attrs = dict(attrs)
-        self.specs = _array_specs(self.n, self.k, self.r, with_joint_quats)
+        self.n, self.k = int(n), int(k)
+        self.attrs = dict(attrs, matte_codec=self.codec)
+        self.specs = _array_specs(self.n, self.k, num_joints=int(num_joints), num_bones=int(num_bones),
+                                  with_joint_quats=with_joint_quats)  # fmt: skip
         self._row = 0
+        self._nbits = 0
         self._committed = False
-        self._hash = {name: hashlib.sha256() for name in self.specs}
-        comp = _compression_options(compression, compression_level)
+        self._hash = {name: hashlib.sha256() for name in (*self.specs, "matte_bits")}
         self._f: Any = None
         self._io: _GuardedFile | None = None
         self._ds: dict[str, Any] = {}
         try:
-            self._create(comp)
+            self._create()
         except BaseException as exc:
             self.abort()
             if isinstance(exc, (OSError, RuntimeError)):
                 raise write_error(self.final, exc, "cannot create shard") from exc
             raise
 
-    def _create(self, comp: dict[str, Any]) -> None:
+    def _create(self) -> None:
         import h5py
 
         self.tmp.parent.mkdir(parents=True, exist_ok=True)
         self._io = _GuardedFile(self.tmp)
         self._f = h5py.File(self._io, "w", track_order=True)
+        self._ds["matte_bits"] = self._f.create_dataset(
+            "matte_bits", shape=(0,), maxshape=(None,), dtype=np.uint8, chunks=(_BITS_CHUNK,)
+        )
         for name, (shape, dt) in self.specs.items():
-            if name == "mcv_packed":
-                chunks = (1,) + shape[1:] if self.n else None
-                self._ds[name] = self._f.create_dataset(
-                    name, shape=shape, dtype=dt, chunks=chunks, **(comp if self.n else {})
-                )
-            else:
-                self._ds[name] = self._f.create_dataset(name, shape=shape, dtype=dt)
+            self._ds[name] = self._f.create_dataset(name, shape=shape, dtype=dt)
 
     def __enter__(self) -> ShardWriter:
         return self
@@ -347,7 +414,7 @@ class ShardWriter:
 
     def _check_block(self, arrays: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], int]:
         if set(arrays) != set(self.specs):
-            missing = sorted(set(self.specs) - set(arrays))
+            missing = sorted(set(self.specs) - set(arrays) - set(_MATTE_ARRAYS))
             extra = sorted(set(arrays) - set(self.specs))
             raise ArgumentError(f"ShardWriter.write: missing arrays {missing}, unexpected {extra}")
         b = None
@@ -366,21 +433,37 @@ class ShardWriter:
             raise ArgumentError(f"ShardWriter.write: {self._row + b} rows exceed the shard's {self.n}")
         return conv, b
 
-    def write(self, **arrays: np.ndarray) -> None:
-        """Write the next block of rows: every array of the shard, all with the same row count."""
+    def write(self, mattes: Sequence[Sequence[PackedMatte | None]], **arrays: np.ndarray) -> None:
+        """Write the next block of rows.
+
+        mattes : per frame of the block, K :class:`~deepfuse.packed.PackedMatte` (None: the
+        camera has no matte for that frame). arrays : every other per-frame array of the shard
+        (module docstring), all with ``len(mattes)`` rows.
+        """
         if self._f is None:
             raise ArgumentError(f"ShardWriter.write: {self.final} is already committed or aborted")
+        blobs, nbytes, crop, present = encode_mattes(mattes, self.k, self.codec, self.level)
+        offset = self._nbits + np.concatenate([[0], np.cumsum(nbytes.ravel(), dtype=np.int64)[:-1]])
+        arrays = dict(arrays, matte_offset=offset.reshape(nbytes.shape), matte_nbytes=nbytes, matte_crop=crop,
+                      camera_present=present)  # fmt: skip
         conv, b = self._check_block(arrays)
+        data = np.frombuffer(b"".join(blobs), dtype=np.uint8)
         try:
+            if data.size:
+                ds = self._ds["matte_bits"]
+                ds.resize((self._nbits + data.size,))
+                ds[self._nbits :] = data
             for name, a in conv.items():
                 self._ds[name][self._row : self._row + b] = a
         except (OSError, RuntimeError) as exc:  # h5py reports failed writes as either
             self.abort()
             raise write_error(self.final, exc) from exc
         self._raise_io_error()
+        self._hash["matte_bits"].update(data.tobytes())
         for name, a in conv.items():
             self._hash[name].update(a.tobytes())
         self._row += b
+        self._nbits += int(data.size)
 
     def _raise_io_error(self) -> None:
         """Abort and raise if a write to the temporary file has failed (see _GuardedFile)."""
@@ -399,6 +482,7 @@ class ShardWriter:
         if self._f is None or self._io is None:
             raise ArgumentError(f"ShardWriter.commit: {self.final} is already committed or aborted")
         digests = {name: (dt.str, shape, self._hash[name].digest()) for name, (shape, dt) in self.specs.items()}
+        digests["matte_bits"] = (np.dtype(np.uint8).str, (self._nbits,), self._hash["matte_bits"].digest())
         sha = _combine(digests, self.attrs)
         f, self._f = self._f, None
         self._ds = {}
@@ -441,21 +525,30 @@ class ShardWriter:
             self.tmp.unlink()
 
 
-def _compression_options(compression: str, level: Any) -> dict[str, Any]:
-    """h5py dataset options of a compression choice (ArgumentError for a bad one)."""
+def _codec_options(codec: str, level: Any) -> tuple[str, int]:
+    """(codec, level) of a matte codec choice (ArgumentError for a bad one)."""
+    if codec not in MATTE_CODECS:
+        raise ArgumentError(f"codec: expected one of {MATTE_CODECS}, got {codec!r}")
+    try:
+        lv = int(level)
+    except (TypeError, ValueError):
+        lv = -1
+    if not 0 <= lv <= 9 or lv != level:
+        raise ArgumentError(f"compression_level: deflate levels are 0..9, got {level!r}")
+    return codec, lv
+
+
+def _compression_options(compression: str, level: Any) -> tuple[str, int]:
+    """The matte codec of a conversion's ``compression`` choice: ``"gzip"`` -> deflate (zlib
+    stream per crop) at ``level``, ``"none"`` -> raw packed bits; ``"lzf"`` is refused (the
+    crops are compressed one by one, and deflate is the codec available everywhere)."""
     if compression == "gzip":
-        try:
-            lv = int(level)
-        except (TypeError, ValueError):
-            lv = -1
-        if not 0 <= lv <= 9 or lv != level:
-            raise ArgumentError(f"compression_level: gzip levels are 0..9, got {level!r}")
-        return {"compression": "gzip", "compression_opts": lv}
+        return _codec_options("zlib", level)
+    if compression == "none":
+        return _codec_options("none", 0 if level is None else level)
     if compression == "lzf":
-        return {"compression": "lzf"}
-    if compression != "none":
-        raise ArgumentError(f"compression: expected 'gzip', 'lzf' or 'none', got {compression!r}")
-    return {}
+        raise ArgumentError("compression: 'lzf' is not available for matte shards; use 'gzip' or 'none'")
+    raise ArgumentError(f"compression: expected 'gzip' or 'none', got {compression!r}")
 
 
 # --- reading ------------------------------------------------------------------------------
@@ -498,7 +591,7 @@ def shard_checksum(path: str | os.PathLike) -> str:
                 ds = f[name]
                 h = hashlib.sha256()
                 n = ds.shape[0] if ds.ndim else 0
-                step = _HASH_BLOCK if name == "mcv_packed" else max(n, 1)
+                step = _HASH_BYTES if name == "matte_bits" else max(n, 1)
                 for a in range(0, n, step):
                     h.update(np.ascontiguousarray(ds[a : a + step]).tobytes())
                 digests[name] = (ds.dtype.str, tuple(ds.shape), h.digest())
@@ -551,11 +644,14 @@ _SPLIT_FILTERS = {
 }
 
 _SMALL = (
+    "matte_offset",
+    "matte_nbytes",
+    "matte_crop",
+    "camera_present",
     "bone_quats",
     "joints",
     "joint_quats",
     "center",
-    "yaw",
     "frame",
     "partial",
     "joint_visible",
@@ -565,11 +661,58 @@ _SMALL = (
 _FLOATS = ("bone_quats", "joints", "joint_quats", "center")
 
 
+class ThresholdMismatchError(DeepfuseError, ValueError):
+    """Mattes packed at one threshold were asked for at another: a packed matte keeps only the
+    pixels at or above its threshold, so no other threshold can be recovered from it."""
+
+
+def check_threshold(stored: float, wanted: float | None, source: Any) -> float:
+    """``stored`` if ``wanted`` is None or equal to it (1e-9), else :class:`ThresholdMismatchError`
+    naming ``source``. Thresholds on the [0, 1] scale."""
+    if wanted is None or abs(float(wanted) - float(stored)) <= 1e-9:
+        return float(stored)
+    raise ThresholdMismatchError(
+        f"{source}: the mattes were packed at threshold {float(stored):g}; they cannot be used at threshold "
+        f"{float(wanted):g} (convert again with --threshold {float(wanted):g}, or train at {float(stored):g})"
+    )
+
+
+def voxelize_packed(
+    packed: Sequence[PackedMatte],
+    cameras: Sequence[Camera],
+    grid: VoxelGrid,
+    threshold: float = 0.5,
+    *,
+    num_threads: int | None = None,
+) -> np.ndarray:
+    """The multi-channel volume of one frame's packed mattes: (K, R, R, R) uint8 in {0, 1}.
+
+    The one function every volume made from shards goes through (training, validation,
+    evaluation). packed : K :class:`~deepfuse.packed.PackedMatte` (an absent camera is an empty
+    one: its channel is all zero); cameras : the K cameras (``image_size`` must be the mattes'
+    full size); grid : any :class:`~deepfuse.VoxelGrid` (centre in mm, yaw in radians);
+    threshold : on [0, 1], as :func:`deepfuse.multi_channel_volume` (the packed mattes are
+    already thresholded, so any value in (0, 1] gives the same volume). Identical to
+    :func:`deepfuse.multi_channel_volume` on the original mattes at the packing threshold.
+    """
+    from ..volumes import multi_channel_volume
+
+    if len(packed) != len(cameras):
+        raise ShapeError(f"packed: {len(packed)} mattes for {len(cameras)} cameras")
+    full = []
+    for k, (p, cam) in enumerate(zip(packed, cameras)):
+        if not isinstance(p, PackedMatte):
+            raise ArgumentError(f"packed[{k}]: expected a PackedMatte, got {type(p).__name__}")
+        if tuple(p.image_size) != tuple(cam.image_size):
+            raise ShapeError(f"packed[{k}]: image {p.width}x{p.height}, camera {cam.name!r} has {cam.image_size}")
+        full.append(unpack_matte(p))
+    return multi_channel_volume(full, cameras, grid, threshold, num_threads=num_threads)
+
+
 class _ShardReader:
-    """Open shard: small per-frame arrays memory-mapped straight from the file (they are stored
+    """Open shard: per-frame arrays memory-mapped straight from the file (they are stored
     contiguous and uncompressed, so the OS page cache is shared between DataLoader workers), the
-    MCV read one chunk at a time (gzip chunks inflated with zlib, bypassing h5py's selection
-    machinery)."""
+    matte bytes of a frame read as one slice of ``matte_bits``."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -587,36 +730,48 @@ class _ShardReader:
             raw = np.dtype(np.uint8) if dt == np.bool_ else dt
             mm = np.memmap(path, dtype=raw, mode="r", offset=int(off), shape=ds.shape)
             self.small[name] = mm.view(np.bool_) if dt == np.bool_ else mm
-        self.mcv = self.f["mcv_packed"]
-        comp = self.mcv.compression
-        self.fast = (
-            self.mcv.chunks is not None
-            and self.mcv.chunks[0] == 1
-            and tuple(self.mcv.chunks[1:]) == tuple(self.mcv.shape[1:])
-            and comp in ("gzip", None)
-            and not self.mcv.shuffle
-            and not self.mcv.fletcher32
-            and self.mcv.scaleoffset is None
-        )
-        self.inflate = comp == "gzip"
+        if "matte_bits" not in self.f or "matte_offset" not in self.small:
+            raise FormatError("not a matte shard (no matte_bits / matte_offset)", path)
+        self.bits = self.f["matte_bits"]
+        self.codec = _decode_attrs(self.f).get("matte_codec", "zlib")
+        if self.codec not in MATTE_CODECS:
+            raise FormatError(f"unknown matte codec {self.codec!r}", path)
 
-    def mcv_row(self, row: int) -> np.ndarray:
-        shape = self.mcv.shape[1:]
-        if self.fast:
-            try:
-                mask, data = self.mcv.id.read_direct_chunk((row,) + (0,) * len(shape))
-            except Exception:  # pragma: no cover - never-written chunk and the like
-                mask, data = 1, None
-            if mask == 0 and data is not None:
-                buf = zlib.decompress(data) if self.inflate else data
-                if len(buf) == int(np.prod(shape)):
-                    return np.frombuffer(buf, dtype=np.uint8).reshape(shape)
-        return self.mcv[row]
+    def packed(self, row: int, sizes: Sequence[tuple[int, int]]) -> list[PackedMatte]:
+        """The K packed mattes of a frame (absent cameras: empty ones of the camera's size)."""
+        off, nb = self.small["matte_offset"][row], self.small["matte_nbytes"][row]
+        crop, present = self.small["matte_crop"][row], self.small["camera_present"][row]
+        lo = int(off[0])
+        hi = int(off[-1]) + int(nb[-1])
+        buf = self.bits[lo:hi].tobytes() if hi > lo else b""
+        out = []
+        for k, (w_img, h_img) in enumerate(sizes):
+            x0, y0, w, h = (int(v) for v in crop[k])
+            if not present[k] or not (w and h):
+                out.append(PackedMatte(np.zeros((0, 0), np.uint8), 0, 0, 0, 0, int(w_img), int(h_img)))
+                continue
+            a = int(off[k]) - lo
+            raw = buf[a : a + int(nb[k])]
+            if self.codec == "zlib":
+                raw = zlib.decompress(raw)
+            bits = np.frombuffer(raw, dtype=np.uint8).reshape(h, (w + 7) // 8)
+            out.append(PackedMatte(bits, x0, y0, w, h, int(w_img), int(h_img)))
+        return out
 
     def close(self) -> None:
         self.small = {}
         with contextlib.suppress(Exception):
             self.f.close()
+
+
+def _check_version(version: Any, where: Path) -> None:
+    v = int(version or 0)
+    if v < FORMAT_VERSION:
+        raise FormatError(
+            f"shards of format version {v} hold precomputed volumes, which this deepfuse no longer reads "
+            f"(version {FORMAT_VERSION} keeps the mattes); convert the dataset again",
+            where,
+        )
 
 
 class ShardDataset:
@@ -628,13 +783,16 @@ class ShardDataset:
         shards), the manifest file itself, or one shard ``.h5`` file.
     split : ``None`` / ``"all"``, ``"train"``, ``"test"``, ``"test_seen"``, ``"test_unseen"``,
         ``"other"`` (sequences of neither standard split), ``"seen"``, ``"unseen"``.
-    unpack : return the MCV unpacked, ``mcv`` (K, R, R, R) uint8 in {0, 1}; with False the
-        packed bytes, ``mcv_packed`` (K, R, R, R/8) uint8.
     subjects, sequences : further filters (ints; names, case-insensitive).
     float_dtype : dtype of ``bone_quats``, ``joints``, ``joint_quats``, ``center`` (stored float64).
+    center_mode : grid centre of :meth:`__getitem__`'s samples: ``"hull"`` (the stored hull
+        centre), ``"gt"`` (root joint) or ``"gt_bbox"``; None: the shards' default, the
+        conversion's ``--center`` (``hull`` unless chosen otherwise).
 
-    ``ds[i]`` is a :class:`~deepfuse.sample.Sample` (the volume always unpacked); ``ds.row(i)``
-    the stored arrays as a dict (``unpack`` applies to it).
+    ``ds[i]`` is a :class:`~deepfuse.sample.Sample` with the mattes unpacked (bool arrays),
+    ``camera_mask`` and a grid ``center``; ``ds.packed(i)`` the K packed mattes; ``ds.row(i)`` every
+    stored array as a dict; ``ds.volume(i, grid)`` the multi-channel volume on any grid
+    (:func:`voxelize_packed`).
 
     Files are opened lazily, per process (a forked DataLoader worker reopens its own handles),
     and the object pickles without them. Nothing is read at construction beyond the manifest.
@@ -644,15 +802,14 @@ class ShardDataset:
         self,
         path: str | os.PathLike,
         split: str | None = None,
-        unpack: bool = True,
         *,
         subjects: Any = None,
         sequences: Any = None,
         float_dtype: Any = np.float32,
+        center_mode: str | None = None,
         max_open_files: int = 64,
     ) -> None:
         p = Path(path)
-        self.unpack = bool(unpack)
         self.float_dtype = np.dtype(float_dtype)
         self.max_open_files = int(max_open_files)
         if p.is_file() and p.name == MANIFEST_NAME:
@@ -664,18 +821,18 @@ class ShardDataset:
                     f"no {MANIFEST_NAME} in the folder (not a converted dataset, or no shard finished yet)",
                     p / MANIFEST_NAME,
                 )
-            self.root = p
-            self.manifest = m
+            _check_version(m.get("version"), p / MANIFEST_NAME)
+            self.root, self.manifest = p, m
             self.config: dict = m.get("config", {})
             shards = [_info_from_entry(p, name, e) for name, e in sorted(m["shards"].items())]
         elif p.is_file():
             attrs = read_shard_attrs(p)
             if attrs.get("format") != FORMAT_NAME:
                 raise FormatError(f"not a {FORMAT_NAME} shard", p)
+            _check_version(attrs.get("version"), p)
             with _open_h5(p) as f:
                 n = int(f["frame"].shape[0])
-            self.root = p.parent
-            self.manifest = None
+            self.root, self.manifest = p.parent, None
             self.config = attrs.get("config", {})
             shards = [
                 ShardInfo(p.name, p, n, int(attrs["subject"]), str(attrs["sequence"]), int(attrs.get("part", 0)),
@@ -683,22 +840,22 @@ class ShardDataset:
             ]  # fmt: skip
         else:
             raise FormatError("no such shard folder or file", p)
+        mode = self.config.get("center", "hull") if center_mode is None else center_mode
+        if mode not in ("hull", "gt", "gt_bbox"):
+            raise ArgumentError(f"center_mode: expected 'hull', 'gt' or 'gt_bbox', got {mode!r}")
+        self.center_mode: str = mode
+        self.split = self._key(split)
+        self.shards: list[ShardInfo] = _filtered(shards, self.split, subjects, sequences)
+        self._offsets = np.concatenate([[0], np.cumsum([s.frames for s in self.shards], dtype=np.int64)])
+        self._files: OrderedDict[int, Any] = OrderedDict()
+        self._pid = os.getpid()
+
+    @staticmethod
+    def _key(split: str | None) -> str:
         key = "all" if split is None else str(split).lower()
         if key not in _SPLIT_FILTERS:
             raise ArgumentError(f"split: expected one of {sorted(_SPLIT_FILTERS)} or None, got {split!r}")
-        self.split = key
-        shards = [s for s in shards if _SPLIT_FILTERS[key](s)]
-        if subjects is not None:
-            subj = {int(s) for s in ([subjects] if isinstance(subjects, (int, np.integer)) else subjects)}
-            shards = [s for s in shards if s.subject in subj]
-        if sequences is not None:
-            seqs = {str(q).lower() for q in ([sequences] if isinstance(sequences, str) else sequences)}
-            shards = [s for s in shards if s.sequence.lower() in seqs]
-        shards.sort(key=lambda s: (s.subject, s.sequence, s.part))
-        self.shards: list[ShardInfo] = shards
-        self._offsets = np.concatenate([[0], np.cumsum([s.frames for s in shards], dtype=np.int64)])
-        self._files: OrderedDict[int, Any] = OrderedDict()
-        self._pid = os.getpid()
+        return key
 
     # --- sizes and metadata ------------------------------------------------------------------
     def __len__(self) -> int:
@@ -709,27 +866,29 @@ class ShardDataset:
 
     @property
     def cameras(self) -> list[Camera]:
-        """The cameras the volumes were computed with (from the config)."""
+        """The K cameras, in channel order (from the config)."""
         return [Camera.from_dict(d) for d in self.config.get("cameras", [])]
 
     @property
-    def center_mode(self) -> str | None:
-        """The grid-centre mode the shards were made with (``"hull"``, ``"gt"``, ``"gt_bbox"``)."""
-        v = self.config.get("center_mode", self.config.get("center"))
-        return v if isinstance(v, str) else None
-
-    @property
     def num_cameras(self) -> int:
-        """K, the number of volume channels (cameras)."""
+        """K, the number of cameras (volume channels)."""
         return len(self.config.get("cameras", [])) or len(self.config.get("camera_numbers", []))
 
     @property
-    def resolution(self) -> int:
-        return int(self.config.get("grid", {}).get("resolution", 64))
+    def threshold(self) -> float:
+        """The threshold on [0, 1] the mattes were packed at (foreground iff value >= it)."""
+        return float(self.config.get("threshold", 0.5))
 
     @property
-    def voxel_size(self) -> float:
-        return float(self.config.get("grid", {}).get("voxel_size", 35.0))
+    def dataset(self) -> str:
+        """``"totalcapture"`` or ``"h36m"`` (the source the shards were converted from)."""
+        d = self.config.get("dataset", "totalcapture")
+        return d if d in DATASETS else "totalcapture"
+
+    def check_threshold(self, threshold: float | None) -> float:
+        """The packing threshold, after checking ``threshold`` (None: any) against it
+        (:class:`ThresholdMismatchError` naming the shards otherwise)."""
+        return check_threshold(self.threshold, threshold, self.root)
 
     def _shard_index(self, index: int) -> tuple[int, int]:
         n = len(self)
@@ -786,61 +945,84 @@ class ShardDataset:
             self.close()
 
     # --- items -------------------------------------------------------------------------------
+    def _sizes(self) -> list[tuple[int, int]]:
+        sizes = getattr(self, "_size_cache", None)
+        if sizes is None:
+            sizes = [tuple(int(v) for v in c.image_size) for c in self._cameras()]
+            self._size_cache = sizes
+        return sizes
+
+    def packed(self, index: int) -> list[PackedMatte]:
+        """The K :class:`~deepfuse.packed.PackedMatte` of frame ``index`` (an absent camera's is
+        empty; :meth:`row`'s ``camera_present`` tells them apart from empty mattes)."""
+        s, row = self._shard_index(index)
+        try:
+            return self._file(s).packed(row, self._sizes())
+        except FormatError:
+            raise
+        except Exception as exc:
+            raise FormatError(f"cannot read the mattes of row {row} ({type(exc).__name__}: {exc})",
+                              self.shards[s].path) from exc  # fmt: skip
+
     def row(self, index: int) -> dict:
         """Everything stored for frame ``index``, as a dict (the file's own layout).
 
-        ``mcv`` (K, R, R, R) uint8 in {0, 1} (or ``mcv_packed`` (K, R, R, R/8) uint8 with
-        ``unpack=False``), ``bone_quats`` (13, 4) w-first, ``joints`` (21, 3) mm,
-        ``joint_quats`` (21, 4) (if stored), ``center`` (3,) mm, ``yaw`` float (rad),
-        ``subject`` int, ``sequence`` str, ``frame`` int, ``partial`` bool, ``seen`` bool,
-        ``split`` str, ``center_ok`` bool, ``center_voxels`` int, ``joint_visible`` (K, 21)
-        bool, ``index`` int.
+        ``mattes`` (K PackedMatte), ``camera_present`` (K,) bool, ``matte_crop`` (K, 4),
+        ``bone_quats`` (B, 4) w-first (if stored), ``joints`` (J, 3) mm, ``joint_quats`` (J, 4)
+        (if stored), ``center`` (3,) hull centre mm, ``subject`` int, ``sequence`` str,
+        ``frame`` int, ``partial`` bool, ``seen`` bool, ``split`` str, ``center_ok`` bool,
+        ``center_voxels`` int, ``joint_visible`` (K, J) bool, ``index`` int.
         """
         if isinstance(index, slice):
             raise TypeError("ShardDataset indices must be integers (use range(...) for several)")
         s, row = self._shard_index(index)
         info = self.shards[s]
         f = self._file(s)
+        item: dict[str, Any] = {"mattes": self.packed(index)}
         try:
-            packed = f.mcv_row(row)
-            item: dict[str, Any] = {}
-            if self.unpack:
-                item["mcv"] = np.unpackbits(packed, axis=-1, count=packed.shape[-1] * 8)
-            else:
-                item["mcv_packed"] = np.array(packed)
             for name, arr in f.small.items():
+                if name in ("matte_offset", "matte_nbytes"):
+                    continue
                 v = arr[row]
                 item[name] = np.array(v, dtype=self.float_dtype) if name in _FLOATS else np.array(v)
         except Exception as exc:
             raise FormatError(f"cannot read frame row {row} ({type(exc).__name__}: {exc})", info.path) from exc
-        item["yaw"] = float(item["yaw"])
-        item["frame"] = int(item["frame"])
-        item["partial"] = bool(item["partial"])
-        item["center_ok"] = bool(item["center_ok"])
-        item["center_voxels"] = int(item["center_voxels"])
-        item["subject"] = info.subject
-        item["sequence"] = info.sequence
-        item["seen"] = info.seen
-        item["split"] = info.split
-        item["index"] = int(index) % len(self)
+        for name, kind in (("frame", int), ("partial", bool), ("center_ok", bool), ("center_voxels", int)):
+            item[name] = kind(item[name])
+        item.update(subject=info.subject, sequence=info.sequence, seen=info.seen, split=info.split,
+                    index=int(index) % len(self))  # fmt: skip
         return item
 
+    def grid_center(self, item: dict, mode: str | None = None) -> np.ndarray:
+        """(3,) float64 mm: the grid centre of a :meth:`row` in ``mode`` (default
+        :attr:`center_mode`): the stored hull centre, or the ground-truth root / bounding box."""
+        from ..centering import gt_center
+
+        mode = self.center_mode if mode is None else mode
+        if mode == "hull":
+            return np.asarray(item["center"], dtype=np.float64)
+        if mode in ("gt", "gt_bbox"):
+            return gt_center(np.asarray(item["joints"], dtype=np.float64), "root" if mode == "gt" else "bbox")
+        raise ArgumentError(f"center_mode: expected 'hull', 'gt' or 'gt_bbox', got {mode!r}")
+
+    def volume(self, index: int, grid: VoxelGrid, threshold: float | None = None) -> np.ndarray:
+        """(K, R, R, R) uint8 volume of frame ``index`` on ``grid`` (:func:`voxelize_packed`);
+        ``threshold`` must be the packing threshold if given."""
+        t = self.check_threshold(threshold)
+        return voxelize_packed(self.packed(index), self._cameras(), grid, t)
+
     def __getitem__(self, index: int) -> Sample:
-        """Frame ``index`` as a :class:`~deepfuse.sample.Sample`: ``mcv`` (K, R, R, R) uint8 on
-        :meth:`grid` (unpacked whatever ``unpack`` says), ``bone_quats``, ``joints``,
-        ``joint_quats`` (if stored), ``center``, ``yaw``, ``center_mode``, ``partial``, ``seen``,
+        """Frame ``index`` as a :class:`~deepfuse.sample.Sample`: ``mattes`` (K bool (H, W)
+        arrays, foreground True), ``camera_mask``, ``bone_quats``, ``joints``, ``joint_quats`` (if
+        stored), ``center`` (:meth:`grid_center`), yaw 0, ``center_mode``, ``partial``, ``seen``,
         the cameras. :meth:`row` has every stored array."""
         item = self.row(index)
-        mcv = item.get("mcv")
-        if mcv is None:
-            packed = item["mcv_packed"]
-            mcv = np.unpackbits(packed, axis=-1, count=packed.shape[-1] * 8)
-        mode = self.center_mode
         return Sample(
-            item["subject"], item["sequence"], item["frame"], dataset="totalcapture", cameras=self._cameras(),
-            mcv=mcv, bone_quats=item["bone_quats"], joints=item["joints"], joint_quats=item.get("joint_quats"),
-            center=item["center"], yaw=item["yaw"], center_mode=mode if mode in CENTER_MODES else None,
-            partial=item["partial"], seen=item["seen"],
+            item["subject"], item["sequence"], item["frame"], dataset=self.dataset, cameras=self._cameras(),
+            mattes=tuple(unpack_matte(p) for p in item["mattes"]), camera_mask=item["camera_present"],
+            bone_quats=item.get("bone_quats"), joints=item["joints"], joint_quats=item.get("joint_quats"),
+            center=self.grid_center(item), yaw=0.0, center_mode=self.center_mode, partial=item["partial"],
+            seen=item["seen"],
         )  # fmt: skip
 
     def _cameras(self) -> tuple[Camera, ...]:
@@ -850,26 +1032,15 @@ class ShardDataset:
             self._camera_cache = cams
         return cams
 
-    def grid(self, index: int) -> VoxelGrid:
-        """The :class:`~deepfuse.VoxelGrid` frame ``index``'s volume was sampled on."""
-        s, row = self._shard_index(index)
-        f = self._file(s)
-        return VoxelGrid(
-            tuple(float(v) for v in f.small["center"][row]),
-            float(f.small["yaw"][row]),
-            self.resolution,
-            self.voxel_size,
-        )
-
     def column(self, name: str) -> np.ndarray:
         """One per-frame array over the whole dataset, concatenated in index order (e.g.
-        ``"joints"`` (N, 21, 3), ``"partial"`` (N,)); ``"subject"`` / ``"sequence"`` / ``"seen"``
-        are expanded from the shard metadata. Not for ``mcv_packed`` (use indexing)."""
+        ``"joints"`` (N, J, 3), ``"partial"`` (N,), ``"camera_present"`` (N, K)); ``"subject"`` /
+        ``"sequence"`` / ``"seen"`` / ``"split"`` are expanded from the shard metadata."""
         if name in ("subject", "sequence", "seen", "split"):
             vals = [getattr(s, name) for s in self.shards]
             return np.concatenate([np.full(s.frames, v) for s, v in zip(self.shards, vals)]) if vals else np.zeros(0)
-        if name == "mcv_packed":
-            raise ArgumentError("column: read mcv_packed per item, it is too large to concatenate")
+        if name in ("matte_bits", "mattes"):
+            raise ArgumentError(f"column: read {name} per item (packed())")
         parts = []
         for s in range(len(self.shards)):
             f = self._file(s)
@@ -893,3 +1064,15 @@ class ShardDataset:
             if not ok:
                 bad.append(s.name)
         return bad
+
+
+def _filtered(shards: list[ShardInfo], split: str, subjects: Any, sequences: Any) -> list[ShardInfo]:
+    """The shards of a split and subject / sequence filters, sorted by subject, sequence, part."""
+    shards = [s for s in shards if _SPLIT_FILTERS[split](s)]
+    if subjects is not None:
+        subj = {int(s) for s in ([subjects] if isinstance(subjects, (int, np.integer)) else subjects)}
+        shards = [s for s in shards if s.subject in subj]
+    if sequences is not None:
+        seqs = {str(q).lower() for q in ([sequences] if isinstance(sequences, str) else sequences)}
+        shards = [s for s in shards if s.sequence.lower() in seqs]
+    return sorted(shards, key=lambda s: (s.subject, s.sequence, s.part))

@@ -1,13 +1,17 @@
 """PyTorch datasets for training and evaluating DeepFuse.
 
-Two sources, one sample layout:
+Three sources, one sample layout:
 
-* :class:`ShardTorchDataset` reads pre-voxelised shards (``deepfuse convert`` output, through
-  :class:`deepfuse.data.shards.ShardDataset`). Yaw augmentation is restricted to multiples of
-  ``pi/2`` and applied *exactly*: a quarter turn of the sampling grid about +z is a
-  :func:`numpy.rot90` of the volume on its ``(i, j)`` axes (no interpolation), with the matching
-  rotation of targets and bone directions (:func:`rotate_quarter_turns`). Optional exact
-  translation by whole voxels (:func:`shift_voxels`).
+* :class:`MatteShardTorchDataset` reads the packed mattes of shards (``deepfuse convert``
+  output, through :class:`deepfuse.data.shards.ShardDataset`) and voxelises each sample in the
+  DataLoader worker (:func:`deepfuse.data.shards.voxelize_packed`) on a grid drawn for it: any
+  yaw in ``[-pi, pi]``, a continuous centre offset, the training centring (hull, GT, or GT plus
+  a measured hull error) and a grid resolution / voxel size chosen by the training config.
+* :class:`ShardTorchDataset` reads in-memory pre-voxelised sources (:class:`MemoryShards`).
+  Yaw augmentation is restricted to multiples of ``pi/2`` and applied *exactly*: a quarter turn
+  of the sampling grid about +z is a :func:`numpy.rot90` of the volume on its ``(i, j)`` axes
+  (no interpolation), with the matching rotation of targets and bone directions
+  (:func:`rotate_quarter_turns`). Optional exact translation by whole voxels (:func:`shift_voxels`).
 * :class:`TotalCaptureTorchDataset` voxelises TotalCapture-format mattes on the fly in the
   DataLoader workers with :func:`deepfuse.multi_channel_volume`, rotating the *sampling grid* by a
   random yaw in ``[-pi, pi]`` (exact: the grid is rotated, the volume is never resampled).
@@ -68,6 +72,9 @@ __all__ = [
     "seed_worker",
     "ResumableSampler",
     "ShardTorchDataset",
+    "MatteShardTorchDataset",
+    "TRAIN_CENTER_MODES",
+    "hull_error_offsets",
     "TotalCaptureTorchDataset",
     "partial_flags",
     "MemoryShards",
@@ -357,16 +364,14 @@ class _AugmentMixin:
 
 
 class ShardTorchDataset(_AugmentMixin, Dataset):
-    """Training/evaluation samples from pre-voxelised shards.
+    """Training/evaluation samples from an in-memory source of pre-voxelised volumes.
 
     Parameters
     ----------
-    shards : a folder of shards (opened with :class:`deepfuse.data.shards.ShardDataset`) or a
-        shard source like :class:`MemoryShards`: ``__len__``, ``__getitem__`` returning a
+    shards : a volume source like :class:`MemoryShards`: ``__len__``, ``__getitem__`` returning a
         :class:`~deepfuse.sample.Sample` with ``mcv``, ``joints``, ``bone_quats`` and
         ``center``, and the attributes ``resolution``, ``voxel_size`` (mm), ``center_mode``,
         ``cameras`` and ``num_cameras``.
-    split : with a path, the ``ShardDataset`` split filter (``"train"``, ``"test"``, ...).
     train : draw augmentation (else every sample is returned as stored).
     quarter_turns : "random" (a uniformly random multiple of pi/2 per sample when training),
         "none", or a fixed integer number of quarter turns (applied in train and eval; tests).
@@ -390,11 +395,12 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
         indices: Sequence[int] | None = None,
     ) -> None:
         if isinstance(shards, (str, os.PathLike)):
-            from .shards import ShardDataset
-
-            shards = ShardDataset(shards, split=split, float_dtype=np.float64)
-        elif split is not None:
-            raise ValueError("split: only applies when shards is a path")
+            raise TypeError(
+                f"ShardTorchDataset: {os.fspath(shards)!r} is a path; shards on disk keep mattes, read them with "
+                "MatteShardTorchDataset (ShardTorchDataset takes in-memory volume sources such as MemoryShards)"
+            )
+        if split is not None:
+            raise ValueError("split: only applies to MatteShardTorchDataset")
         for attr in ("resolution", "voxel_size", "center_mode", "num_cameras"):
             if not hasattr(shards, attr):
                 raise TypeError(f"ShardTorchDataset: the shard source {type(shards).__name__} has no {attr!r}")
@@ -625,6 +631,179 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
         target = world_to_local(s.joints, center, grid.yaw)
         dirs = bone_directions_local(s.bone_quats, grid.yaw, self.bone_table)
         return self._finish(rng, _item(s, index, mcv, target, dirs, center, grid.yaw))
+
+
+#: Training centrings of :class:`MatteShardTorchDataset` (``gt_hull_error``: the ground-truth
+#: root plus a hull-minus-root offset drawn from those measured on the training frames).
+TRAIN_CENTER_MODES = ("hull", "gt", "gt_bbox", "gt_hull_error")
+
+
+def hull_error_offsets(shards: Any, indices: Sequence[int] | None = None) -> np.ndarray:
+    """(M, 3) float64 mm: stored hull centre minus ground-truth root joint, over the frames
+    ``indices`` of a :class:`~deepfuse.data.shards.ShardDataset` (all by default) whose hull was
+    found (``center_ok``). The distribution ``gt_hull_error`` centring samples from."""
+    idx = slice(None) if indices is None else np.asarray(indices, dtype=np.int64)
+    hull = np.asarray(shards.column("center"), dtype=np.float64)[idx]
+    root = np.asarray(shards.column("joints"), dtype=np.float64)[idx][:, 0]
+    ok = np.asarray(shards.column("center_ok"), dtype=bool)[idx]
+    off = (hull - root)[ok]
+    if off.shape[0] == 0:
+        raise ValueError("hull_error_offsets: no frame with a hull centre to measure the hull error on")
+    return off
+
+
+class MatteShardTorchDataset(_AugmentMixin, Dataset):
+    """Training/evaluation samples voxelised on the fly from matte shards (``deepfuse convert``).
+
+    Each sample's grid is ``VoxelGrid(center, yaw, resolution, voxel_size)``, built in the
+    DataLoader worker: when training, ``yaw`` is uniform in ``[-yaw_range, yaw_range]`` (exact:
+    the sampling grid rotates, nothing is resampled) and the centre moves by a continuous offset
+    uniform in ``[-center_jitter, center_jitter]`` mm per world axis and by ``max_shift`` whole
+    voxels along the grid axes; the volume comes from the frame's packed mattes through
+    :func:`deepfuse.data.shards.voxelize_packed`. Targets are the joints in that grid's local frame
+    (:func:`deepfuse.geometry.world_to_local`), bone directions ``Rz(yaw)^T R(q_b) o_b``.
+
+    Parameters
+    ----------
+    shards : a shard folder / file or an open :class:`~deepfuse.data.shards.ShardDataset`.
+    split : with a path, the ShardDataset split filter. indices : optional subset of its frames.
+    train : draw augmentation; False: yaw 0, no offset, no Random Shut.
+    resolution, voxel_size : the grid (voxels per side, mm): a training choice.
+    center_mode : ``"hull"`` (the stored hull centre: what the test sees), ``"gt"``,
+        ``"gt_bbox"``, or ``"gt_hull_error"`` (training only: GT root + a random offset from
+        ``hull_errors``, by default :func:`hull_error_offsets` over ``indices``).
+    random_shut_p : Random Shut probability (training only). bone_directions : ``o_b`` table.
+    threshold : the matte threshold training uses; must be the shards' (None: theirs), else
+        :class:`~deepfuse.data.shards.ThresholdMismatchError`.
+    seed : augmentation seed (a sample depends on ``(seed, epoch, index)`` only).
+
+    Items are the module's item dict plus ``camera_mask`` (K,) bool: False for a camera that
+    has no matte in that frame (its channel is all zero) and for the channel Random Shut zeroed.
+    The model sees absent cameras exactly as Random Shut trains it to: a zero channel.
+    """
+
+    def __init__(
+        self,
+        shards: Any,
+        *,
+        split: str | None = None,
+        indices: Sequence[int] | None = None,
+        train: bool = True,
+        resolution: int = 64,
+        voxel_size: float = 35.0,
+        center_mode: str = "hull",
+        yaw_range: float = math.pi,
+        center_jitter: float = 0.0,
+        max_shift: int = 0,
+        random_shut_p: float = 0.0,
+        bone_directions: Any = None,
+        threshold: float | None = None,
+        hull_errors: Any = None,
+        seed: int = 0,
+    ) -> None:
+        from ..geometry import VoxelGrid
+        from .shards import ShardDataset
+
+        if isinstance(shards, (str, os.PathLike)):
+            shards = ShardDataset(shards, split=split, float_dtype=np.float64)
+        elif split is not None:
+            raise ValueError("split: only applies when shards is a path")
+        if not isinstance(shards, ShardDataset):
+            raise TypeError(
+                f"MatteShardTorchDataset: expected a shard path or a ShardDataset, got {type(shards).__name__}"
+            )
+        VoxelGrid((0.0, 0.0, 0.0), 0.0, int(resolution), float(voxel_size))  # GridError if unusable
+        if center_mode not in TRAIN_CENTER_MODES:
+            raise ValueError(f"center_mode: expected one of {TRAIN_CENTER_MODES}, got {center_mode!r}")
+        if center_mode == "gt_hull_error" and not train:
+            raise ValueError("center_mode 'gt_hull_error' is random, for training only; evaluate with 'hull' or 'gt'")
+        if not 0.0 <= float(random_shut_p) <= 1.0:
+            raise ValueError(f"random_shut_p: must be in [0, 1], got {random_shut_p}")
+        for name, v in (("yaw_range", yaw_range), ("center_jitter", center_jitter), ("max_shift", max_shift)):
+            if not (math.isfinite(float(v)) and float(v) >= 0):
+                raise ValueError(f"{name}: must be a finite number >= 0, got {v!r}")
+        self.shards = shards
+        self.threshold = shards.check_threshold(threshold)
+        self.indices = None if indices is None else np.asarray(indices, dtype=np.int64)
+        self.train = bool(train)
+        self.resolution, self.voxel_size = int(resolution), float(voxel_size)
+        self.center_mode = str(center_mode)
+        self.yaw_range = float(yaw_range) if self.train else 0.0
+        self.center_jitter = float(center_jitter) if self.train else 0.0
+        self.max_shift = int(max_shift) if self.train else 0
+        self.random_shut_p = float(random_shut_p) if self.train else 0.0
+        self.bone_table = np.asarray(
+            skeleton.IMU_BONE_DIRECTION if bone_directions is None else bone_directions, dtype=np.float64
+        )
+        self.hull_errors = None
+        if self.center_mode == "gt_hull_error":
+            off = hull_error_offsets(shards, self.indices) if hull_errors is None else hull_errors
+            self.hull_errors = np.asarray(off, dtype=np.float64).reshape(-1, 3)
+            if self.hull_errors.shape[0] == 0:
+                raise ValueError("hull_errors: no offset to draw from")
+        self.seed = int(seed)
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.shards) if self.indices is None else int(self.indices.size)
+
+    @property
+    def num_cameras(self) -> int:
+        return self.shards.num_cameras
+
+    def input_spec(self, *, num_joints: int, pooling: str = "mean", threshold: float | None = None) -> InputSpec:
+        """The :class:`~deepfuse.sample.InputSpec` of the volumes this dataset yields."""
+        t = self.threshold if threshold is None else self.shards.check_threshold(threshold)
+        centre = "hull" if self.center_mode == "gt_hull_error" else self.center_mode
+        return _spec(resolution=self.resolution, voxel_size=self.voxel_size, cameras=self.shards.cameras,
+                     num_cameras=self.num_cameras, center=centre, bone_table=self.bone_table, threshold=t,
+                     pooling=pooling, num_joints=num_joints)  # fmt: skip
+
+    def grid(self, index: int) -> Any:
+        """The :class:`~deepfuse.VoxelGrid` of sample ``index`` this epoch (augmentation included)."""
+        index = int(index)
+        return self._grid(index, self.shards.row(index if self.indices is None else int(self.indices[index])))[0]
+
+    def _grid(self, index: int, item: dict) -> tuple[Any, np.random.Generator | None]:
+        """(grid, the sample's generator after the grid's draws) of sample ``index``."""
+        from ..geometry import VoxelGrid
+
+        rng = sample_rng(self.seed, self.epoch, index) if self.train else None
+        yaw, offset, pick = 0.0, np.zeros(3), None
+        if rng is not None:
+            if self.yaw_range > 0:
+                yaw = float(rng.uniform(-self.yaw_range, self.yaw_range))
+            if self.hull_errors is not None:
+                pick = self.hull_errors[int(rng.integers(self.hull_errors.shape[0]))]
+            if self.center_jitter > 0:
+                offset = offset + rng.uniform(-self.center_jitter, self.center_jitter, size=3)
+            if self.max_shift > 0:
+                n = rng.integers(-self.max_shift, self.max_shift + 1, size=3)
+                offset = offset + rz(yaw) @ (n * self.voxel_size)
+        mode = "gt" if self.center_mode == "gt_hull_error" else self.center_mode
+        center = self.shards.grid_center(item, mode) + offset + (0.0 if pick is None else pick)
+        return VoxelGrid(tuple(float(c) for c in center), yaw, self.resolution, self.voxel_size), rng
+
+    def __getitem__(self, index: int) -> dict:
+        from .shards import voxelize_packed
+
+        index = int(index)
+        src = index if self.indices is None else int(self.indices[index])
+        item = self.shards.row(src)
+        grid, rng = self._grid(index, item)
+        mcv = voxelize_packed(item["mattes"], self.shards._cameras(), grid, self.threshold)
+        center = np.asarray(grid.center, dtype=np.float64)
+        target = world_to_local(item["joints"], center, grid.yaw)
+        bq = item.get("bone_quats")
+        dirs = np.zeros((0, 3)) if bq is None else bone_directions_local(bq, grid.yaw, self.bone_table)
+        s = Sample(item["subject"], item["sequence"], item["frame"], joints=item["joints"], partial=item["partial"],
+                   seen=item["seen"])  # fmt: skip
+        out = self._finish(rng, _item(s, src, mcv, target, dirs, center, grid.yaw))
+        mask = np.array(item["camera_present"], dtype=bool)
+        if out["shut"] >= 0:
+            mask[out["shut"]] = False
+        out["camera_mask"] = torch.from_numpy(mask)
+        return out
 
 
 class MemoryShards:
