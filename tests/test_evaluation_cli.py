@@ -28,7 +28,7 @@ def tiny_run(tmp_path_factory):
     root, tr, va = tiny_capture(str(base / "tiny_capture"))
     shards = base / "eval_shards"
     if not shards.exists():
-        convert(root, shards, ConvertConfig(center="gt", resolution=32, voxel_size=70.0), progress=False)
+        convert(root, shards, ConvertConfig(center="gt"), progress=False)
     out = {}
     for lab, vision in (("fusion", False), ("vision", True)):
         cfg = {"name": lab, "seed": 0, "model": dict(TINY, vision_only=vision), "optim": {"lr": 2e-3},
@@ -47,11 +47,13 @@ def test_predictions_are_the_local_output_mapped_to_the_world(tiny_run):
 
     model = df.load_model(fusion, "cpu")
     assert model.spec.resolution == 32 and model.spec.voxel_size == 70.0 and model.spec.center == "gt"
-    s = ShardDataset(shards, float_dtype=np.float64)[3]
+    ds = ShardDataset(shards, float_dtype=np.float64)
+    s = ds[3]
     p = predict_world(model, [s])
     table = np.asarray(model.spec.bone_directions)
+    mcv = ds.volume(3, model.spec.grid(s.center, 0.0))
     with torch.no_grad():
-        x = torch.nn.functional.avg_pool3d(torch.as_tensor(s.mcv[None]).float(), 2)
+        x = torch.nn.functional.avg_pool3d(torch.as_tensor(mcv[None]).float(), 2)
         d = torch.as_tensor(df.geometry.bone_directions_local(s.bone_quats[None], 0.0, table), dtype=torch.float32)
         out = model.model(x, d)
     grid = df.VoxelGrid(tuple(s.center), 0.0, 8, 280.0)  # the heatmap grid of the tiny model
@@ -161,22 +163,66 @@ def _fails(capsys, argv, *needles):
     return err
 
 
-def test_evaluate_refuses_shards_on_another_grid(tiny_run, tmp_path, capsys):
+def test_shard_evaluation_voxelises_the_mattes_on_the_models_grid(tiny_run, tmp_path):
+    """Shards carry no grid: evaluation voxelises their packed mattes on the weights' grid (32^3 of
+    70 mm), yaw 0, around the stored hull centre: the volume of the original mattes exactly."""
+    root, shards, fusion, _ = tiny_run
+    from deepfuse.data import TotalCapture
+    from deepfuse.data.shards import ShardDataset
+    from deepfuse.evaluation import Selection, ShardSource, _load_models
+
+    models = _load_models(fusion, None, None, "cpu")
+    src = ShardSource(shards, Selection(split="test", subjects=(4,), max_frames=3, batch_size=2), models, ["hull"])
+    batches = list(src)
+    samples = [x for b, mode in batches for x in b]
+    assert len(samples) == 3 and {mode for _, mode in batches} == {"hull"}
+    tc = TotalCapture(root)
+    stored = ShardDataset(shards, subjects=[4], split="test", float_dtype=np.float64)
+    for x in samples:
+        seq = tc.open(x.subject, x.sequence)
+        i = next(
+            i
+            for i in range(len(stored))
+            if (stored.row(i)["sequence"], stored.row(i)["frame"]) == (x.sequence, x.frame)
+        )
+        np.testing.assert_array_equal(x.center, stored.row(i)["center"])  # the hull centre of the conversion
+        assert x.yaw == 0.0 and x.center_mode == "hull" and x.camera_mask.all()
+        grid = df.VoxelGrid(tuple(x.center), 0.0, 32, 70.0)
+        np.testing.assert_array_equal(x.mcv, df.multi_channel_volume(seq.mattes(x.frame), tc.cameras, grid))
+
+
+def test_evaluate_refuses_shards_packed_at_another_threshold(tiny_run, tmp_path, capsys):
     root, _, fusion, _ = tiny_run
     from deepfuse.data.convert import ConvertConfig, convert
 
-    other = tmp_path / "shards16"
-    convert(root, other, ConvertConfig(center="gt", resolution=16, voxel_size=140.0), subjects="4", progress=False)
-    _fails(capsys, [fusion, other, "--out", tmp_path / "ev", "--no-plots"], "16^3 x 140 mm", "32^3 x 70 mm", str(other))
+    other = tmp_path / "shards_t06"
+    convert(root, other, ConvertConfig(threshold=0.6, max_frames=2), subjects="4", progress=False)
+    _fails(
+        capsys, [fusion, other, "--out", tmp_path / "ev", "--no-plots"], "threshold 0.6", "threshold 0.5", str(other)
+    )
     assert not (tmp_path / "ev").exists()
 
 
-def test_evaluate_refuses_to_relabel_the_centre_of_shards(tiny_run, tmp_path, capsys):
+def test_evaluate_recentres_shards_on_the_stored_hull_or_the_ground_truth(tiny_run, tmp_path, capsys):
     _, shards, fusion, _ = tiny_run
-    _fails(capsys, [fusion, shards, "--grid-centre", "hull", "--out", tmp_path / "ev"], "'gt'", "recentred", "hull")
-    # the recorded mode itself is fine
-    assert cli_main(["evaluate", str(fusion), str(shards), "--grid-centre", "gt", "--out", str(tmp_path / "ok"),
+    from deepfuse.data.shards import ShardDataset
+
+    out = tmp_path / "ok"
+    assert cli_main(["evaluate", str(fusion), str(shards), "--grid-centre", "hull,gt", "--out", str(out),
                      "--no-plots", "--no-progress", "--max-frames", "2"]) == 0  # fmt: skip
+    npz = np.load(out / "predictions.npz")
+    assert set(npz["grid_centre"]) == {"hull", "gt"}
+    gt_rows = npz["grid_centre"] == "gt"
+    np.testing.assert_allclose(npz["center"][gt_rows], npz["gt"][gt_rows][:, 0], atol=1e-9)
+    hull = ShardDataset(shards, split="test", center_mode="hull", float_dtype=np.float64)
+    stored = {(f"S{r['subject']}", r["sequence"], r["frame"]): r["center"] for r in map(hull.row, range(len(hull)))}
+    hull_rows = np.flatnonzero(~gt_rows)
+    assert hull_rows.size == gt_rows.sum() > 0
+    for i in hull_rows:
+        key = (str(npz["subject"][i]), str(npz["sequence"][i]), int(npz["frame"][i]))
+        np.testing.assert_allclose(npz["center"][i], stored[key], atol=1e-9)
+    assert np.linalg.norm(npz["center"][hull_rows] - npz["center"][gt_rows], axis=-1).mean() > 5.0
+    _fails(capsys, [fusion, shards, "--grid-centre", "previous", "--out", tmp_path / "ev"], "previous", "shards")
 
 
 def test_evaluate_cli_reports_bad_arguments(tiny_run, tmp_path, capsys, monkeypatch):

@@ -706,8 +706,7 @@ def four_camera_shards(base: str) -> str:
     root, _, _ = tiny_capture(str(Path(base) / "tiny_capture"))
     out = Path(base) / "shards_4cam"
     if not (out / "manifest.json").exists():
-        convert(root, out, ConvertConfig(center="gt", resolution=32, voxel_size=70.0, cameras=(1, 2, 3, 4)),
-                split="test", progress=False)  # fmt: skip
+        convert(root, out, ConvertConfig(cameras=(1, 2, 3, 4)), split="test", progress=False)
     return str(out)
 
 
@@ -718,7 +717,8 @@ def shards4(tmp_path_factory):
 
 def _user_config(tmp_path: Path, shards: str, **data) -> Path:
     cfg = micro_config(max_steps=1, device="cpu")
-    cfg["data"] = {"source": "shards", "train": shards, "train_sequences": "test", **data}
+    cfg["data"] = {"source": "shards", "train": shards, "train_sequences": "test", "mcv_resolution": 16,
+                   "mcv_voxel_size": 140.0, **data}  # fmt: skip
     p = tmp_path / "user.json"
     p.write_text(json.dumps(cfg))
     return p
