@@ -1,4 +1,4 @@
-"""Conversion throughput: ``deepfuse convert`` end to end (decode + centre + voxelise + pack +
+"""Conversion throughput: ``deepfuse convert`` end to end (decode + centre + pack +
 write) on a synthetic TotalCapture-format dataset (or a given one), with the share of time per
 stage, and the read rate of the resulting :class:`~deepfuse.data.shards.ShardDataset`.
 
@@ -25,7 +25,7 @@ import numpy as np
 
 from _machine import describe
 
-STAGES = ("meta", "decode", "center", "voxelize", "pack", "write", "commit")
+STAGES = ("meta", "decode", "center", "pack", "write", "commit")
 
 
 def machine() -> str:
@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--center", nargs="+", default=["gt", "hull"], help="centre modes to time (default gt hull)")
     p.add_argument("--workers", nargs="+", type=int, default=[1], help="worker counts to time (default 1)")
     p.add_argument("--threads", type=int, default=None, help="voxeliser threads per worker")
-    p.add_argument("--compression", default="gzip", choices=["gzip", "lzf", "none"])
+    p.add_argument("--compression", default="gzip", choices=["gzip", "none"])
     p.add_argument("--read-items", type=int, default=300, help="random items read from the shards (0: skip)")
     p.add_argument("--keep", default=None, help="keep the outputs in this folder")
     args, unknown = p.parse_known_args(argv)
@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         from deepfuse.data.totalcapture import TotalCapture
 
         cams = TotalCapture(root).cameras
-        print(f"cameras: {len(cams)} x {cams[0].image_size[0]}x{cams[0].image_size[1]}; grid 64^3 x 35 mm; "
+        print(f"cameras: {len(cams)} x {cams[0].image_size[0]}x{cams[0].image_size[1]}; packed mattes; "
               f"compression {args.compression}; threshold 0.5")  # fmt: skip
         print()
         hdr = (
@@ -108,22 +108,21 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{'':>6} {'':>7} {'':>7} {'':>7} {'':>7} {'per frame':>9}  {per}")
                 size = sum(f.stat().st_size for f in out.glob("*.h5"))
                 print(f"{'':>6} shards {len(list(out.glob('*.h5')))}, {size / 2**20:.1f} MiB "
-                      f"({size / max(rep['converted_frames'], 1) / 1024:.1f} KiB/frame; raw packed 256 KiB/frame), "
+                      f"({size / max(rep['converted_frames'], 1) / 1024:.1f} KiB/frame), "
                       f"hull fallbacks {rep['center_fallbacks']}, partial frames {rep['partial_frames']}")  # fmt: skip
                 last_out = out
         if args.read_items and last_out is not None:
             print()
-            for unpack in (True, False):
-                ds = ShardDataset(last_out, unpack=unpack)
-                rng = np.random.default_rng(0)
-                idx = rng.integers(0, len(ds), args.read_items)
-                ds[int(idx[0])]
-                t = time.perf_counter()
-                for i in idx:
-                    ds[int(i)]
-                dt = time.perf_counter() - t
-                print(f"ShardDataset random reads (unpack={unpack}): {args.read_items / dt:.0f} items/s "
-                      f"({1e3 * dt / args.read_items:.2f} ms/item, one process)")  # fmt: skip
+            ds = ShardDataset(last_out)
+            rng = np.random.default_rng(0)
+            idx = rng.integers(0, len(ds), args.read_items)
+            ds.packed(int(idx[0]))
+            t = time.perf_counter()
+            for i in idx:
+                ds.packed(int(i))
+            dt = time.perf_counter() - t
+            print(f"ShardDataset random reads of the packed mattes: {args.read_items / dt:.0f} items/s "
+                  f"({1e3 * dt / args.read_items:.2f} ms/item, one process; benchmarks/shard_loading.py voxelises)")  # fmt: skip
     finally:
         if not args.keep:
             shutil.rmtree(tmp, ignore_errors=True)
