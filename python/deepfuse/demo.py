@@ -9,8 +9,9 @@ Stages (each prints its progress and timing; outputs under ``--out``, default ``
     5. evaluate  deepfuse.evaluation          -> eval_hull/, eval_gt/            (both models)
     6. report                                 -> report.md  (tables + plots)
 
-Training uses ground-truth grid centring with whole-voxel centre jitter (``data.max_shift``),
-quarter-turn yaw augmentation and Random Shut; evaluation is on the test sequences of all five
+Training voxelises the shards' packed mattes on the fly, centred on the stored hull centre (as at
+test time) with whole-voxel centre jitter (``data.max_shift``), a random yaw in [-pi, pi] and
+Random Shut; evaluation is on the test sequences of all five
 subjects (S1-S3 seen, S4-S5 unseen), with the grid centred on the visual hull (the realistic
 setting) and, for comparison, on the ground-truth root. The report states every number as it
 comes out, next to the error of predicting every joint at the grid centre.
