@@ -4,7 +4,7 @@ worker, and whether training would wait for data.
 Usage::
 
     python benchmarks/shard_loading.py                    # 1920x1080 and 480x270, 64^3 x 35 mm, 8 cameras
-    python benchmarks/shard_loading.py --seconds 2 --frames 24
+    python benchmarks/shard_loading.py --seconds 3 --frames 24
 
 Both sides are measured in one run: (1) a synthetic capture (``deepfuse.synth``) at each matte
 size is converted (``deepfuse convert``, gzip level 1) and the shard bytes per frame are reported
@@ -131,8 +131,9 @@ def _paper_flops() -> float:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--frames", type=int, default=16, help="synthetic frames per capture (default 16)")
-    p.add_argument("--seconds", type=float, default=2.0, help="timing window per measurement (default 2)")
+    p.add_argument("--frames", type=int, default=12, help="synthetic frames of the 480x270 capture (default 12)")
+    p.add_argument("--frames-hd", type=int, default=8, help="synthetic frames of the 1920x1080 capture (default 8)")
+    p.add_argument("--seconds", type=float, default=1.5, help="timing window per measurement (default 1.5)")
     p.add_argument("--batch", type=int, default=8, help="small-model batch on this CPU (default 8)")
     p.add_argument("--paper-batch", type=int, default=16, help="paper-model batch on the GPU (default 16)")
     p.add_argument("--gpu-workers", type=int, default=15, help="DataLoader workers on the 16-core GPU machine")
@@ -147,14 +148,14 @@ def main(argv: list[str] | None = None) -> int:
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"machine: {describe(f'deepfuse {deepfuse.__version__}, torch threads {torch.get_num_threads()}')}")
     print(f"load average at start: {load} (a shared machine slows every figure alike)")
-    print(f"config: 8 cameras, synthetic S1 walking2 x {args.frames} frames, gzip level 1, margin 8 px, "
+    print(f"config: 8 cameras, synthetic S1 walking2 x {args.frames_hd} (1920x1080) / {args.frames} (480x270) frames, gzip level 1, margin 8 px, "
           f"threshold 0.5; samples 64^3 x 35 mm, random yaw, +-100 mm centre jitter, Random Shut 0.2")  # fmt: skip
     tmp = Path(tempfile.mkdtemp(prefix="deepfuse_bench_shards_"))
     try:
         outs = {}
         print("\nbytes per frame on disk (8 cameras):")
         for scale in (1.0, 0.25):
-            out, b = _shards(tmp, scale, args.frames)
+            out, b = _shards(tmp, scale, args.frames_hd if scale == 1.0 else args.frames)
             outs[scale] = out
             w, h = b["size"]
             print(f"  {w}x{h}: {b['file'] / 1024:.1f} KiB/frame in {b['frames']}-frame shards; compressed mattes "
