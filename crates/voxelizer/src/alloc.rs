@@ -4,9 +4,12 @@
 //! and on Linux a request the allocator accepts can still be killed later by the out-of-memory
 //! killer when its pages are first written. The kernels therefore allocate through
 //! [`try_zeroed`] / [`try_filled`], which return [`Error::Alloc`] instead, after checking large
-//! requests against the memory the system reports as available.
+//! requests against the memory the system reports as available, and against the memory limit
+//! of the process's control group where one is set (a container's limit is usually far below
+//! the machine's memory, and exceeding it gets the process killed).
 
 use std::alloc::Layout;
+use std::path::Path;
 
 use crate::error::{Error, Result};
 
@@ -29,16 +32,73 @@ fn byte_count(what: &str, n: usize, size: usize) -> Result<usize> {
     })
 }
 
-/// Memory the system can still give this process (Linux: `MemAvailable + SwapFree` of
-/// `/proc/meminfo`), if known.
+/// Memory the system can still give this process, if known (Linux): `MemAvailable + SwapFree`
+/// of `/proc/meminfo`, or less where the process's cgroup (v2 `memory.max` / v1
+/// `memory.limit_in_bytes`, of its own group or any ancestor) leaves less below its limit.
 pub fn available_bytes() -> Option<u64> {
-    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let system = std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|t| meminfo_available(&t));
+    let group = std::fs::read_to_string("/proc/self/cgroup")
+        .ok()
+        .and_then(|t| cgroup_available(Path::new("/sys/fs/cgroup"), &t));
+    match (system, group) {
+        (Some(s), Some(g)) => Some(s.min(g)),
+        (s, g) => s.or(g),
+    }
+}
+
+/// `MemAvailable + SwapFree` (bytes) of the text of `/proc/meminfo`.
+fn meminfo_available(text: &str) -> Option<u64> {
     let field = |name: &str| -> Option<u64> {
         let line = text.lines().find(|l| l.starts_with(name))?;
         let kib: u64 = line[name.len()..].trim().trim_end_matches("kB").trim().parse().ok()?;
         kib.checked_mul(1024)
     };
     Some(field("MemAvailable:")? + field("SwapFree:").unwrap_or(0))
+}
+
+/// A cgroup memory limit file's value: `None` for no limit (`max`, or v1's "unlimited", a
+/// value near `i64::MAX`) or an unreadable value.
+fn parse_limit(text: &str) -> Option<u64> {
+    let v: u64 = text.trim().parse().ok()?;
+    (v < 1 << 62).then_some(v)
+}
+
+/// The least `limit - usage` (bytes) over the memory cgroup of the process and its ancestors,
+/// given the cgroup file system mounted at `root` and the text of `/proc/self/cgroup`
+/// (`id:controllers:path` lines; v2 is the line `0::path`, v1 the one whose controllers include
+/// `memory`). `None` where no limit is set or the files cannot be read. Inside a container the
+/// listed path may not exist under `root` (its namespace starts at the container's group);
+/// the levels that do exist, the root of the mount included, are read.
+fn cgroup_available(root: &Path, self_cgroup: &str) -> Option<u64> {
+    let mut best: Option<u64> = None;
+    for line in self_cgroup.lines() {
+        let mut parts = line.splitn(3, ':');
+        let (Some(id), Some(ctrl), Some(path)) = (parts.next(), parts.next(), parts.next()) else {
+            continue;
+        };
+        let (base, limit, usage) = if id == "0" && ctrl.is_empty() {
+            (root.to_path_buf(), "memory.max", "memory.current")
+        } else if ctrl.split(',').any(|c| c == "memory") {
+            (root.join("memory"), "memory.limit_in_bytes", "memory.usage_in_bytes")
+        } else {
+            continue;
+        };
+        let mut dir = base.join(path.trim().trim_start_matches('/'));
+        loop {
+            let read = |f: &str| std::fs::read_to_string(dir.join(f)).ok();
+            if let Some(lim) = read(limit).as_deref().and_then(parse_limit) {
+                let used = read(usage).and_then(|t| t.trim().parse::<u64>().ok()).unwrap_or(0);
+                let left = lim.saturating_sub(used);
+                best = Some(best.map_or(left, |b| b.min(left)));
+            }
+            if dir == base || !dir.pop() {
+                break;
+            }
+        }
+    }
+    best
 }
 
 /// Fail with [`Error::Alloc`] if `bytes` cannot be allocated: more than `isize::MAX`, or (for
@@ -154,6 +214,55 @@ mod tests {
                 Err(Error::Alloc { .. })
             ));
         }
+    }
+
+    /// A fresh folder under the system's temporary folder (removed by the caller).
+    fn temp_root(tag: &str) -> std::path::PathBuf {
+        let d = std::env::temp_dir().join(format!("deepfuse-cgroup-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    #[test]
+    fn cgroup_limits_are_parsed() {
+        assert_eq!(parse_limit("max\n"), None);
+        assert_eq!(parse_limit("1073741824\n"), Some(1 << 30));
+        assert_eq!(parse_limit("9223372036854771712"), None, "v1 without a limit");
+        assert_eq!(parse_limit("garbage"), None);
+        let mi = "MemTotal: 100 kB\nMemAvailable:    40 kB\nSwapFree: 2 kB\n";
+        assert_eq!(meminfo_available(mi), Some(42 * 1024));
+
+        // v2: the group's own limit and a tighter one at its parent
+        let root = temp_root("v2");
+        let leaf = root.join("a/b");
+        std::fs::create_dir_all(&leaf).unwrap();
+        std::fs::write(leaf.join("memory.max"), "1073741824\n").unwrap();
+        std::fs::write(leaf.join("memory.current"), "73741824\n").unwrap();
+        assert_eq!(cgroup_available(&root, "0::/a/b\n"), Some(1_000_000_000));
+        std::fs::write(root.join("a/memory.max"), "600000000\n").unwrap();
+        std::fs::write(root.join("a/memory.current"), "100000000\n").unwrap();
+        assert_eq!(cgroup_available(&root, "0::/a/b\n"), Some(500_000_000));
+        std::fs::write(leaf.join("memory.max"), "max\n").unwrap();
+        std::fs::write(root.join("a/memory.max"), "max\n").unwrap();
+        assert_eq!(cgroup_available(&root, "0::/a/b\n"), None, "no limit anywhere");
+        // a path outside the namespace: the mount's root is still read
+        std::fs::write(root.join("memory.max"), "2000\n").unwrap();
+        assert_eq!(cgroup_available(&root, "0::/elsewhere/x\n"), Some(2000));
+        std::fs::remove_dir_all(&root).unwrap();
+
+        // v1: the memory controller's line, usage above the limit saturates at 0
+        let root = temp_root("v1");
+        let g = root.join("memory/job");
+        std::fs::create_dir_all(&g).unwrap();
+        std::fs::write(g.join("memory.limit_in_bytes"), "5000\n").unwrap();
+        std::fs::write(g.join("memory.usage_in_bytes"), "1000\n").unwrap();
+        let text = "9:name=systemd:/\n4:cpu,memory:/job\n0::/\n";
+        assert_eq!(cgroup_available(&root, text), Some(4000));
+        std::fs::write(g.join("memory.usage_in_bytes"), "9000\n").unwrap();
+        assert_eq!(cgroup_available(&root, text), Some(0));
+        assert_eq!(cgroup_available(&root, "4:cpu:/job\n"), None, "no memory controller");
+        std::fs::remove_dir_all(&root).unwrap();
     }
 
     #[test]
