@@ -7,6 +7,7 @@ import numpy.typing as npt
 
 __all__ = [
     "mcv_batch",
+    "mcv_packed_batch",
     "pvh",
     "bone_cylinders",
     "project_points",
@@ -35,6 +36,16 @@ def mcv_batch(
 ) -> npt.NDArray[np.uint8]:
     """N*K (H, W) uint8 mattes (frame-major), (K, 25) cameras, (N, 6) grids -> (N, K, R, R, R) uint8.
     method: "culled" (default) or "plain" (the reference kernel); bit-identical."""
+
+def mcv_packed_batch(
+    bits: Sequence[npt.NDArray[np.uint8]],
+    crops: npt.NDArray[np.int64],
+    cameras: npt.NDArray[np.float64],
+    grids: npt.NDArray[np.float64],
+    num_threads: int | None = None,
+) -> npt.NDArray[np.uint8]:
+    """N*K packed mattes (frame-major): (h, ceil(w/8)) uint8 bits and (N*K, 6) int64 crops
+    [x0, y0, w, h, width, height]; (K, 25) cameras, (N, 6) grids -> (N, K, R, R, R) uint8 (culled)."""
 
 def pvh(
     mattes: Sequence[npt.NDArray[np.float32]],

@@ -13,6 +13,10 @@ Kernels (``method``): ``"culled"`` (the default) decides whole blocks of voxels 
 regions of the mattes and projects only the voxels near silhouette boundaries; ``"plain"``
 projects every voxel (the reference). Both give bit-identical results (docs/performance.md).
 
+Bit-packed mattes (:class:`deepfuse.packed.PackedMatte`, what shards store) are voxelised
+directly by :func:`multi_channel_volume_packed` / :func:`multi_channel_volume_packed_batch`,
+without unpacking: the culled kernel reads only the crop, so its tables and lookups stay small.
+
 The kernels run the widest SIMD variant the CPU offers; ``DEEPFUSE_KERNEL=auto|avx512|avx2|baseline``
 forces one (all give identical volumes, bit for bit). Ctrl-C interrupts a long call
 (``KeyboardInterrupt``); an output that does not fit in memory raises
@@ -32,10 +36,13 @@ from ._threads import resolve
 from ._validate import as_float_array, check_last_dim
 from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError
 from .geometry import Camera, VoxelGrid
+from .packed import PackedMatte, unpack_matte
 
 __all__ = [
     "multi_channel_volume",
     "multi_channel_volume_batch",
+    "multi_channel_volume_packed",
+    "multi_channel_volume_packed_batch",
     "probabilistic_visual_hull",
     "bone_cylinders",
     "pack_cameras",
@@ -199,6 +206,84 @@ def multi_channel_volume(
     k = 1 if isinstance(cameras, Camera) else len(cameras)
     frame = _frame_list(mattes, "mattes", k)
     return multi_channel_volume_batch([frame], cameras, grid, threshold, num_threads=num_threads, method=method)[0]
+
+
+def _packed_frames(frames: Any, cams: list[Camera]) -> list[list[PackedMatte]]:
+    """``frames`` as N lists of K :class:`PackedMatte`, each checked against its camera's image size."""
+    if not isinstance(frames, (list, tuple)):
+        raise DTypeError(f"frames: expected a sequence of frames of PackedMatte, got {type(frames).__name__}")
+    out = []
+    for f, frame in enumerate(frames):
+        if not isinstance(frame, (list, tuple)):
+            raise DTypeError(f"frames[{f}]: expected a sequence of {len(cams)} PackedMatte, got {type(frame).__name__}")
+        if len(frame) != len(cams):
+            raise ShapeError(f"frames[{f}]: {len(frame)} packed mattes for {len(cams)} cameras")
+        for c, (p, cam) in enumerate(zip(frame, cams)):
+            if not isinstance(p, PackedMatte):
+                raise DTypeError(f"frames[{f}][{c}]: expected a deepfuse.packed.PackedMatte, got {type(p).__name__}")
+            if (p.width, p.height) != cam.image_size:
+                raise ShapeError(
+                    f"frames[{f}][{c}]: packed matte of a {p.width}x{p.height} image does not match camera {c} "
+                    f"({cam.name!r}) image_size {cam.image_size} (W, H)"
+                )
+        out.append(list(frame))
+    return out
+
+
+def multi_channel_volume_packed_batch(
+    frames: Sequence[Sequence[PackedMatte]],
+    cameras: Sequence[Camera],
+    grids: VoxelGrid | Sequence[VoxelGrid],
+    *,
+    num_threads: int | None = None,
+    method: str = "culled",
+) -> np.ndarray:
+    """Multi-channel volumes of N frames of bit-packed mattes (:class:`~deepfuse.packed.PackedMatte`).
+
+    frames : N sequences of K packed mattes, ``frames[f][c]`` for camera ``c``, each of its
+        camera's ``image_size``. cameras, grids : as for :func:`multi_channel_volume_batch`.
+    method : ``"culled"`` (default: the crops read directly) or ``"plain"`` (the reference:
+        unpacked, then the plain kernel); bit-identical.
+    Returns (N, K, R, R, R) uint8, exactly ``multi_channel_volume_batch`` of the unpacked
+    mattes (:func:`~deepfuse.packed.unpack_matte`): a voxel whose centre rounds to a pixel outside
+    a crop is 0, like one outside the image.
+    """
+    _check_method(method)
+    packed = pack_cameras(cameras)
+    cams = list(cameras) if not isinstance(cameras, Camera) else [cameras]
+    fl = _packed_frames(frames, cams)
+    n, k = len(fl), len(cams)
+    gl = _grid_list(grids, n)
+    if n == 0:
+        r = grids.resolution if isinstance(grids, VoxelGrid) else 0
+        return np.zeros((0, k, r, r, r), dtype=np.uint8)
+    if method == "plain":
+        full = [[unpack_matte(p) for p in frame] for frame in fl]
+        return multi_channel_volume_batch(full, cams, gl, 0.5, num_threads=num_threads, method="plain")
+    bits = [np.ascontiguousarray(p.bits) for frame in fl for p in frame]
+    crops = np.array([(p.x0, p.y0, p.w, p.h, p.width, p.height) for frame in fl for p in frame], np.int64)
+    g = np.ascontiguousarray(np.stack([x.packed() for x in gl]))
+    return _ext.mcv_packed_batch(bits, crops.reshape(-1, 6), packed, g, resolve(num_threads))
+
+
+def multi_channel_volume_packed(
+    packed: Sequence[PackedMatte],
+    cameras: Sequence[Camera],
+    grid: VoxelGrid,
+    *,
+    num_threads: int | None = None,
+    method: str = "culled",
+) -> np.ndarray:
+    """Multi-channel volume of one frame of K bit-packed mattes (one per camera).
+
+    Exactly ``multi_channel_volume([unpack_matte(p) for p in packed], cameras, grid)``, without
+    unpacking. Returns (K, R, R, R) uint8 in {0, 1}; see :func:`multi_channel_volume_packed_batch`.
+    """
+    if not isinstance(grid, VoxelGrid):
+        raise DTypeError(f"grid: expected a deepfuse.VoxelGrid, got {type(grid).__name__}")
+    if not isinstance(packed, (list, tuple)):
+        raise DTypeError(f"packed: expected a sequence of PackedMatte, got {type(packed).__name__}")
+    return multi_channel_volume_packed_batch([packed], cameras, grid, num_threads=num_threads, method=method)[0]
 
 
 def _prob_matte(m: Any, name: str, cam: Camera) -> np.ndarray:

@@ -47,7 +47,7 @@ use crate::camera::{distort, Camera, Coeffs, MODEL_H36M, MODEL_NONE, MODEL_OPENC
 use crate::error::Result;
 use crate::exec::{isa_variants, Cancel, Exec, Isa};
 use crate::grid::{Affine, Grid};
-use crate::volumes::{Matte, ProbMatte, OUTSIDE};
+use crate::volumes::{Matte, PackedMatte, ProbMatte, OUTSIDE};
 
 /// Edge of the top-level blocks (voxels).
 const TOP: usize = 16;
@@ -613,7 +613,28 @@ pub(crate) struct Table<'b> {
     w: i64,
     h: i64,
     rows: &'b [u8],
+    /// Inclusive pixel window `(c0, c1, r0, r1)` outside which every pixel is background (a
+    /// packed matte's crop; unbounded for a full matte): a rectangle is foreground only inside it.
+    fg: (i64, i64, i64, i64),
 }
+
+/// A pixel rectangle `(x0, y0, w, h)`.
+pub(crate) type Crop = (usize, usize, usize, usize);
+
+/// `EXPAND[b]` = the 8 pixels of a packed byte `b`, most significant bit first, as 0/1 bytes.
+static EXPAND: [[u8; 8]; 256] = {
+    let mut t = [[0u8; 8]; 256];
+    let mut b = 0;
+    while b < 256 {
+        let mut n = 0;
+        while n < 8 {
+            t[b][n] = ((b >> (7 - n)) & 1) as u8;
+            n += 1;
+        }
+        b += 1;
+    }
+    t
+};
 
 /// Pixel rectangle `[x0, x0 + w) x [y0, y0 + h)` holding every pixel any voxel of the grid can
 /// read (the grid's bound clipped to the image; the whole image without a usable bound).
@@ -669,6 +690,44 @@ impl<'b> Table<'b> {
             w: w as i64,
             h: h as i64,
             rows: &buf[..(h + 1) * w],
+            fg: (i64::MIN, i64::MAX, i64::MIN, i64::MAX),
+        }
+    }
+
+    /// Build into `buf` the table of foreground over `region` (inside `pm`'s crop) of the
+    /// bit-packed matte `pm`; `row` is scratch space of at least `8 * ceil(pm.w / 8)` bytes.
+    /// Pixels outside `pm`'s crop are background (the table's foreground window).
+    #[inline(always)]
+    pub(crate) fn build_packed(buf: &'b mut [u8], row: &mut [u8], region: Crop, pm: &PackedMatte) -> Table<'b> {
+        let (x0, y0, w, h) = region;
+        let stride = pm.w.div_ceil(8);
+        let off = x0 - pm.x0;
+        buf[..w].fill(0);
+        for y in 0..h {
+            let bits = &pm.bits[(y0 + y - pm.y0) * stride..][..stride];
+            for (px, &b) in row.chunks_exact_mut(8).zip(bits) {
+                px.copy_from_slice(&EXPAND[b as usize]);
+            }
+            let src = &row[off..off + w];
+            let (done, rest) = buf.split_at_mut((y + 1) * w);
+            let prev = &done[y * w..];
+            for ((o, &p), &s) in rest[..w].iter_mut().zip(prev).zip(src) {
+                *o = p.wrapping_add(s);
+            }
+        }
+        let fg = (
+            pm.x0 as i64,
+            (pm.x0 + pm.w) as i64 - 1,
+            pm.y0 as i64,
+            (pm.y0 + pm.h) as i64 - 1,
+        );
+        Table {
+            x0: x0 as i64,
+            y0: y0 as i64,
+            w: w as i64,
+            h: h as i64,
+            rows: &buf[..(h + 1) * w],
+            fg,
         }
     }
 
@@ -694,7 +753,9 @@ impl<'b> Table<'b> {
             return Class::Bg;
         }
         let hb = hgt as u8;
-        if r.inside && a.iter().zip(b).all(|(&x, &y)| y.wrapping_sub(x) == hb) {
+        let (f0, f1, g0, g1) = self.fg;
+        let in_fg = r.c0 >= f0 && r.c1 <= f1 && r.r0 >= g0 && r.r1 <= g1;
+        if r.inside && in_fg && a.iter().zip(b).all(|(&x, &y)| y.wrapping_sub(x) == hb) {
             return Class::Fg;
         }
         Class::Mixed
@@ -753,9 +814,83 @@ fn top_blocks(r: usize, i: (usize, usize), mut f: impl FnMut(Block)) {
 // Multi-channel volume
 // ---------------------------------------------------------------------------------------------
 
-struct McvJob<'a> {
+/// Where a channel's pixels come from: a full matte ([`Matte`]) or a bit-packed crop
+/// ([`PackedMatte`]). The exact pass computes `index` of every voxel's pixel (vectorised, with
+/// the plain kernel's arithmetic for `col` and `row`) and then `read`s it.
+pub(crate) trait Source: Sync + Copy {
+    /// The pixels the table must cover, given the grid's footprint `grid` (`None`: no voxel can
+    /// read a foreground pixel, the channel is all 0).
+    fn region(&self, grid: Crop) -> Option<Crop>;
+    /// Scratch bytes [`Source::table`] needs beside the table itself.
+    fn row_scratch(&self) -> usize;
+    /// The table of foreground pixels over `region`.
+    fn table<'b>(&self, buf: &'b mut [u8], row: &mut [u8], region: Crop) -> Table<'b>;
+    /// The index of pixel `(col, row)` (inside the image) for [`Source::read`], or [`OUTSIDE`]
+    /// where the pixel is background whatever the matte (outside a packed crop).
+    fn index(&self, col: i32, row: i32) -> i32;
+    /// 1 if the pixel of index `q >= 0` is foreground, else 0.
+    fn read(&self, q: i32) -> u8;
+}
+
+impl Source for Matte<'_> {
+    fn region(&self, grid: Crop) -> Option<Crop> {
+        Some(grid)
+    }
+    fn row_scratch(&self) -> usize {
+        0
+    }
+    #[inline(always)]
+    fn table<'b>(&self, buf: &'b mut [u8], _row: &mut [u8], region: Crop) -> Table<'b> {
+        let thr = self.threshold;
+        Table::build(buf, region, self.data, self.width, |x: u8| x >= thr)
+    }
+    #[inline(always)]
+    fn index(&self, col: i32, row: i32) -> i32 {
+        row.wrapping_mul(self.width as i32).wrapping_add(col)
+    }
+    #[inline(always)]
+    fn read(&self, q: i32) -> u8 {
+        self.data.get(q as usize).is_some_and(|&x| x >= self.threshold) as u8
+    }
+}
+
+impl Source for PackedMatte<'_> {
+    fn region(&self, grid: Crop) -> Option<Crop> {
+        let (gx0, gy0, gw, gh) = grid;
+        let (x0, x1) = (gx0.max(self.x0), (gx0 + gw).min(self.x0 + self.w));
+        let (y0, y1) = (gy0.max(self.y0), (gy0 + gh).min(self.y0 + self.h));
+        (x0 < x1 && y0 < y1).then(|| (x0, y0, x1 - x0, y1 - y0))
+    }
+    fn row_scratch(&self) -> usize {
+        8 * self.w.div_ceil(8)
+    }
+    #[inline(always)]
+    fn table<'b>(&self, buf: &'b mut [u8], row: &mut [u8], region: Crop) -> Table<'b> {
+        Table::build_packed(buf, row, region, self)
+    }
+    /// The bit index `(row - y0) * 8 * ceil(w / 8) + (col - x0)` inside the crop.
+    #[inline(always)]
+    fn index(&self, col: i32, row: i32) -> i32 {
+        let c = col.wrapping_sub(self.x0 as i32);
+        let r = row.wrapping_sub(self.y0 as i32);
+        let inside = (c as u32) < self.w as u32 && (r as u32) < self.h as u32;
+        let q = r.wrapping_mul(8 * self.w.div_ceil(8) as i32).wrapping_add(c);
+        if inside {
+            q
+        } else {
+            OUTSIDE
+        }
+    }
+    #[inline(always)]
+    fn read(&self, q: i32) -> u8 {
+        let q = q as usize;
+        self.bits.get(q >> 3).map_or(0, |&b| (b >> (7 - (q & 7))) & 1)
+    }
+}
+
+struct McvJob<'a, S> {
     p: &'a Projector<'a>,
-    matte: &'a Matte<'a>,
+    src: &'a S,
     r: usize,
     /// Leaf blocks per axis, `ceil(R / LEAF)`.
     nb: usize,
@@ -767,17 +902,18 @@ struct McvJob<'a> {
 /// The exact kernel for voxels `(i, j0..j1, k)`: the same operations, in the same order, as the
 /// plain kernel's row loop in [`crate::volumes`].
 #[inline(always)]
-fn mcv_row<const M: u8>(job: &McvJob, out: &mut [u8], i: usize, k: usize, j0: usize, j1: usize) {
+fn mcv_row<const M: u8, S: Source>(job: &McvJob<S>, out: &mut [u8], i: usize, k: usize, j0: usize, j1: usize) {
     let p = job.p;
     let (a, cam, c) = (&p.a, p.cam, &p.c);
     let r = job.r;
     let (fx, fy, cx, cy, skew) = (cam.fx, cam.fy, cam.cx, cam.cy, cam.skew);
     let (w, h) = (cam.width as f64, cam.height as f64);
-    let wi = cam.width as i32;
     let (eyx, eyy, eyz) = (a.ey.x, a.ey.y, a.ey.z);
     let row = a.origin + a.ex * i as f64 + a.ez * k as f64;
     let (rx, ry, rz) = (row.x, row.y, row.z);
-    let (thr, data) = (job.matte.threshold, job.matte.data);
+    // A local copy: its fields stay in registers (a store to `out` could alias them through the
+    // reference).
+    let src = *job.src;
     // Fixed chunks of LANES voxels (the last one runs past `j1`; those lanes are computed and
     // dropped), so the arithmetic is always one full vector and never a scalar remainder loop.
     for c0 in (j0..j1).step_by(LANES) {
@@ -797,14 +933,12 @@ fn mcv_row<const M: u8>(job: &McvJob, out: &mut [u8], i: usize, k: usize, j0: us
             let col = unsafe { (if ok { u } else { 0.0 }).to_int_unchecked::<i32>() };
             // SAFETY: likewise 0 <= v < height < 2^31 when `ok`, else 0.0.
             let lin = unsafe { (if ok { v } else { 0.0 }).to_int_unchecked::<i32>() };
-            *slot = if ok { lin * wi + col } else { OUTSIDE };
+            // For a full matte `lin * width + col`, as in the plain kernel.
+            let q = src.index(col, lin);
+            *slot = if ok { q } else { OUTSIDE };
         }
         for (jj, &q) in idx[..(j1 - c0).min(LANES)].iter().enumerate() {
-            out[(i * r + c0 + jj) * r + k] = if q >= 0 {
-                data.get(q as usize).is_some_and(|&x| x >= thr) as u8
-            } else {
-                0
-            };
+            out[(i * r + c0 + jj) * r + k] = if q >= 0 { src.read(q) } else { 0 };
         }
     }
 }
@@ -863,8 +997,8 @@ fn mark_todo(todo: &mut [bool], nb: usize, b: &Block) {
 /// stack: depth-first, at most 7 siblings per level are pending), so that it all compiles
 /// inside the caller's instruction-set context.
 /// The state [`mcv_blocks`] updates for each decided or undecided block.
-struct Settle<'a, 'j> {
-    job: &'a McvJob<'j>,
+struct Settle<'a, 'j, S> {
+    job: &'a McvJob<'j, S>,
     out: &'a mut [u8],
     todo: &'a mut [bool],
     y: &'a mut Yield,
@@ -872,7 +1006,7 @@ struct Settle<'a, 'j> {
     n: &'a mut usize,
 }
 
-impl Settle<'_, '_> {
+impl<S> Settle<'_, '_, S> {
     #[inline(always)]
     fn settle(&mut self, b: &Block, s: usize, class: Class) {
         self.y.record(s, class != Class::Mixed);
@@ -892,7 +1026,7 @@ impl Settle<'_, '_> {
 }
 
 #[inline(always)]
-fn mcv_blocks(job: &McvJob, t: &Table, out: &mut [u8], todo: &mut [bool], y: &mut Yield, top: Block) {
+fn mcv_blocks<S>(job: &McvJob<S>, t: &Table, out: &mut [u8], todo: &mut [bool], y: &mut Yield, top: Block) {
     // The stack holds undecided blocks whose children are to be bounded, 8 at a time.
     let mut stack: [(Block, usize); 32] = [(top, TOP); 32];
     let mut n = 0;
@@ -923,7 +1057,7 @@ fn mcv_blocks(job: &McvJob, t: &Table, out: &mut [u8], todo: &mut [bool], y: &mu
 
 /// The exact pass over the marked leaf blocks, in runs along j so the rows are long.
 #[inline(always)]
-fn mcv_exact<const M: u8>(job: &McvJob, out: &mut [u8], todo: &[bool]) {
+fn mcv_exact<const M: u8, S: Source>(job: &McvJob<S>, out: &mut [u8], todo: &[bool]) {
     let (r, nb) = (job.r, job.nb);
     for ib in 0..nb {
         for kb in 0..nb {
@@ -941,7 +1075,7 @@ fn mcv_exact<const M: u8>(job: &McvJob, out: &mut [u8], todo: &[bool]) {
                 let (j0, j1) = (start * LEAF, (jb * LEAF).min(r));
                 for i in ib * LEAF..((ib + 1) * LEAF).min(r) {
                     for k in kb * LEAF..((kb + 1) * LEAF).min(r) {
-                        mcv_row::<M>(job, out, i, k, j0, j1);
+                        mcv_row::<M, S>(job, out, i, k, j0, j1);
                     }
                 }
             }
@@ -953,6 +1087,8 @@ fn mcv_exact<const M: u8>(job: &McvJob, out: &mut [u8], todo: &[bool]) {
 #[derive(Default)]
 struct Scratch {
     table: Vec<u8>,
+    /// One row of a packed matte expanded to a byte per pixel.
+    row: Vec<u8>,
     todo: Vec<bool>,
     jf: Vec<f64>,
 }
@@ -967,9 +1103,10 @@ impl Scratch {
     /// Make room for a channel of resolution `r` whose matte table covers `crop`: the table and
     /// the leaf flags are allocated fallibly (they grow with the image and with `R^3 / 64`), and
     /// the flags are cleared.
-    fn prepare(&mut self, r: usize, crop: (usize, usize, usize, usize)) -> Result<()> {
+    fn prepare(&mut self, r: usize, crop: Crop, row: usize) -> Result<()> {
         let nb = r.div_ceil(LEAF);
         try_resize("culling table of a matte", &mut self.table, Table::len_for(crop), 0)?;
+        try_resize("culling table of a matte", &mut self.row, row, 0)?;
         self.todo.clear();
         let leaves = nb.saturating_mul(nb).saturating_mul(nb);
         try_resize(&format!("culling flags ({nb}^3 blocks)"), &mut self.todo, leaves, false)?;
@@ -983,9 +1120,9 @@ impl Scratch {
 /// The culled channel in the instruction-set context of its caller. `sc` was prepared for `r`
 /// and `crop`. Returns early (the channel incomplete) once `cancel` is set; the caller checks it.
 #[inline(always)]
-fn mcv_channel_impl<const M: u8>(
+fn mcv_channel_impl<const M: u8, S: Source>(
     out: &mut [u8],
-    matte: &Matte,
+    src: &S,
     p: &Projector,
     grid: &Grid,
     crop: (usize, usize, usize, usize),
@@ -996,13 +1133,12 @@ fn mcv_channel_impl<const M: u8>(
     let nb = r.div_ceil(LEAF);
     let job = McvJob {
         p,
-        matte,
+        src,
         r,
         nb,
         jf: &sc.jf,
     };
-    let thr = matte.threshold;
-    let t = Table::build(&mut sc.table, crop, matte.data, matte.width, |x: u8| x >= thr);
+    let t = src.table(&mut sc.table, &mut sc.row, crop);
     let todo = &mut sc.todo;
     let mut y = Yield::default();
     // Plain loops rather than a closure, so this all compiles in the caller's ISA context.
@@ -1025,13 +1161,13 @@ fn mcv_channel_impl<const M: u8>(
     if cancel.is_cancelled() {
         return;
     }
-    mcv_exact::<M>(&job, out, todo);
+    mcv_exact::<M, S>(&job, out, todo);
 }
 
 /// The arguments of one culled channel, so the per-ISA copies take a single parameter list.
-struct Channel<'a, 'm> {
+struct Channel<'a, S> {
     out: &'a mut [u8],
-    matte: &'a Matte<'m>,
+    src: &'a S,
     p: &'a Projector<'a>,
     grid: &'a Grid,
     crop: (usize, usize, usize, usize),
@@ -1043,8 +1179,8 @@ macro_rules! mcv_for_features {
     ($name:ident, $features:literal) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $features)]
-        fn $name<const M: u8>(ch: Channel) {
-            mcv_channel_impl::<M>(ch.out, ch.matte, ch.p, ch.grid, ch.crop, ch.sc, ch.cancel)
+        fn $name<const M: u8, S: Source>(ch: Channel<S>) {
+            mcv_channel_impl::<M, S>(ch.out, ch.src, ch.p, ch.grid, ch.crop, ch.sc, ch.cancel)
         }
     };
 }
@@ -1053,36 +1189,37 @@ mcv_for_features!(mcv_channel_avx512, "avx512f,avx512vl,avx512dq,avx512bw,avx2,f
 mcv_for_features!(mcv_channel_avx2, "avx2,fma");
 
 /// Run the channel with the `isa` variant of the kernel.
-fn mcv_channel_dispatch<const M: u8>(isa: Isa, ch: Channel) {
+fn mcv_channel_dispatch<const M: u8, S: Source>(isa: Isa, ch: Channel<S>) {
     match isa {
         // SAFETY: an `Isa` reaches a kernel only through `Exec`, whose constructor checked that
         // this CPU has the features this function was compiled for.
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { mcv_channel_avx512::<M>(ch) },
+        Isa::Avx512 => unsafe { mcv_channel_avx512::<M, S>(ch) },
         // SAFETY: as above (AVX2 and FMA were detected).
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { mcv_channel_avx2::<M>(ch) },
-        _ => mcv_channel_impl::<M>(ch.out, ch.matte, ch.p, ch.grid, ch.crop, ch.sc, ch.cancel),
+        Isa::Avx2 => unsafe { mcv_channel_avx2::<M, S>(ch) },
+        _ => mcv_channel_impl::<M, S>(ch.out, ch.src, ch.p, ch.grid, ch.crop, ch.sc, ch.cancel),
     }
 }
 
 /// One camera's channel (`R^3` values, zero on entry) of the multi-channel volume, culled, with
-/// `exec`'s kernel variant; bit-identical to the plain kernel. The matte must have been checked
-/// against the camera. Fails only if the scratch tables cannot be allocated; once `exec`'s
+/// `exec`'s kernel variant; bit-identical to the plain kernel on the (unpacked) matte `src`, which
+/// must have been checked against the camera. Fails only if the scratch tables cannot be allocated; once `exec`'s
 /// cancel flag is set it stops early, leaving the channel incomplete (the caller checks the flag).
-pub(crate) fn mcv_channel(exec: &Exec, out: &mut [u8], matte: &Matte, cam: &Camera, grid: &Grid) -> Result<()> {
+pub(crate) fn mcv_channel<S: Source>(exec: &Exec, out: &mut [u8], src: &S, cam: &Camera, grid: &Grid) -> Result<()> {
     if exec.cancel.is_cancelled() {
         return Ok(());
     }
     let p = Projector::new(cam, grid);
-    let Some(crop) = crop(&p, grid) else {
+    // A packed matte whose crop misses the grid's footprint leaves the channel all 0.
+    let Some(crop) = crop(&p, grid).and_then(|c| src.region(c)) else {
         return Ok(());
     };
     SCRATCH.with_borrow_mut(|sc| {
-        sc.prepare(grid.resolution, crop)?;
+        sc.prepare(grid.resolution, crop, src.row_scratch())?;
         let ch = Channel {
             out,
-            matte,
+            src,
             p: &p,
             grid,
             crop,
@@ -1091,15 +1228,14 @@ pub(crate) fn mcv_channel(exec: &Exec, out: &mut [u8], matte: &Matte, cam: &Came
         };
         let isa = exec.isa();
         match p.model {
-            MODEL_OPENCV => mcv_channel_dispatch::<MODEL_OPENCV>(isa, ch),
-            MODEL_H36M => mcv_channel_dispatch::<MODEL_H36M>(isa, ch),
-            MODEL_RADIAL => mcv_channel_dispatch::<MODEL_RADIAL>(isa, ch),
-            _ => mcv_channel_dispatch::<MODEL_NONE>(isa, ch),
+            MODEL_OPENCV => mcv_channel_dispatch::<MODEL_OPENCV, S>(isa, ch),
+            MODEL_H36M => mcv_channel_dispatch::<MODEL_H36M, S>(isa, ch),
+            MODEL_RADIAL => mcv_channel_dispatch::<MODEL_RADIAL, S>(isa, ch),
+            _ => mcv_channel_dispatch::<MODEL_NONE, S>(isa, ch),
         }
         Ok(())
     })
 }
-
 // ---------------------------------------------------------------------------------------------
 // Probabilistic visual hull
 // ---------------------------------------------------------------------------------------------
@@ -1284,7 +1420,9 @@ pub(crate) fn pvh_culled(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::volumes::{multi_channel_volume_batch_with, probabilistic_visual_hull_with, Method};
+    use crate::volumes::{
+        multi_channel_volume_batch_with, multi_channel_volume_packed_batch_with, probabilistic_visual_hull_with, Method,
+    };
 
     /// A small deterministic generator (tests need no dependency).
     struct Rng(u64);
@@ -1504,6 +1642,117 @@ mod tests {
                 v.saturating_sub((rng.next() % 3) as u8)
             })
             .collect()
+    }
+
+    /// Pack `fg` (`w x h`, 0/1) restricted to the crop `(x0, y0, cw, ch)` (the layout of
+    /// [`PackedMatte`]); returns the bits and the unpacked matte (0/255, 0 outside the crop).
+    fn pack(fg: &[u8], w: usize, h: usize, crop: Crop) -> (Vec<u8>, Vec<u8>) {
+        let (x0, y0, cw, ch) = crop;
+        let stride = cw.div_ceil(8);
+        let mut bits = vec![0u8; ch * stride];
+        let mut full = vec![0u8; w * h];
+        for y in 0..ch {
+            for c in 0..cw {
+                if fg[(y0 + y) * w + x0 + c] != 0 {
+                    bits[y * stride + c / 8] |= 0x80 >> (c % 8);
+                    full[(y0 + y) * w + x0 + c] = 255;
+                }
+            }
+        }
+        (bits, full)
+    }
+
+    #[test]
+    fn packed_culled_equals_plain_on_unpacked_mattes() {
+        let mut rng = Rng(23);
+        let exec = Exec::from_env().unwrap();
+        for trial in 0..150u64 {
+            let cam = random_camera(&mut rng, (trial % 4) as u8, trial % 3 == 0);
+            let (w, h) = (cam.width, cam.height);
+            let r = [5usize, 16, 19][(trial % 3) as usize];
+            let grid = random_grid(&mut rng, r);
+            let fg: Vec<u8> = random_matte(&mut rng, w, h, trial % 5)
+                .iter()
+                .map(|&v| (v >= 128) as u8)
+                .collect();
+            let mut pick = |n: usize| (rng.next() % n as u64) as usize;
+            let crop = match trial % 4 {
+                0 => (0, 0, w, h),
+                1 => (0, 0, 0, 0),
+                2 => {
+                    // touching the right and bottom edges
+                    let (x0, y0) = (pick(w), pick(h));
+                    (x0, y0, w - x0, h - y0)
+                }
+                _ => {
+                    let (x0, y0) = (pick(w), pick(h));
+                    (x0, y0, 1 + pick(w - x0), 1 + pick(h - y0))
+                }
+            };
+            let (bits, full) = pack(&fg, w, h, crop);
+            let pm = PackedMatte {
+                bits: &bits,
+                x0: crop.0,
+                y0: crop.1,
+                w: crop.2,
+                h: crop.3,
+                width: w,
+                height: h,
+            };
+            for y in 0..h {
+                for x in 0..w {
+                    assert_eq!(pm.get(x, y), full[y * w + x] != 0);
+                }
+            }
+            let m = Matte {
+                data: &full,
+                height: h,
+                width: w,
+                threshold: 128,
+            };
+            let (cams, grids) = (std::slice::from_ref(&cam), std::slice::from_ref(&grid));
+            let plain = multi_channel_volume_batch_with(&[m], cams, grids, Method::Plain, &exec).unwrap();
+            let packed = multi_channel_volume_packed_batch_with(&[pm], cams, grids, &exec).unwrap();
+            assert_eq!(plain, packed, "trial {trial}, crop {crop:?}");
+        }
+    }
+
+    #[test]
+    fn packed_mattes_are_checked() {
+        let mut rng = Rng(5);
+        let cam = random_camera(&mut rng, 0, false);
+        let grid = random_grid(&mut rng, 4);
+        let (w, h) = (cam.width, cam.height);
+        let bits = vec![0u8; 2];
+        let exec = Exec::from_env().unwrap();
+        let ok = PackedMatte {
+            bits: &bits,
+            x0: 0,
+            y0: 0,
+            w: 9,
+            h: 1,
+            width: w,
+            height: h,
+        };
+        let call = |m: PackedMatte| {
+            multi_channel_volume_packed_batch_with(&[m], std::slice::from_ref(&cam), std::slice::from_ref(&grid), &exec)
+        };
+        assert!(call(ok).is_ok());
+        for bad in [
+            PackedMatte { w: 17, ..ok },
+            PackedMatte { x0: w - 8, ..ok },
+            PackedMatte {
+                width: w + 1,
+                x0: 0,
+                ..ok
+            },
+        ] {
+            let e = call(bad).unwrap_err();
+            assert!(matches!(e, crate::Error::Shape { .. }), "{e:?}");
+            assert!(e.to_string().contains("packed[0][0]"), "{e}");
+        }
+        let e = call(PackedMatte { height: h + 1, ..ok }).unwrap_err();
+        assert!(e.to_string().contains("camera 0"), "{e}");
     }
 
     #[test]

@@ -23,7 +23,7 @@ use crate::camera::Camera;
 use crate::error::Error;
 use crate::exec::{Cancel, Exec, Isa};
 use crate::grid::Grid;
-use crate::volumes::{Matte, ProbMatte};
+use crate::volumes::{Matte, PackedMatte, ProbMatte};
 use crate::{bones, pool, quat, volumes};
 
 /// How often a watched call checks for signals while its workers compute.
@@ -288,6 +288,76 @@ fn mcv_batch<'py>(
     into_array(py, vec![n, k, r, r, r], out)
 }
 
+/// Multi-channel volumes from bit-packed mattes (`deepfuse.packed.PackedMatte`): `bits` N*K 2-D
+/// uint8 arrays (frame-major), `crops` (N*K, 6) int64 rows `[x0, y0, w, h, width, height]`,
+/// `cameras` (K, 25), `grids` (N, 6). Returns (N, K, R, R, R) uint8 (the culled kernel).
+#[pyfunction]
+#[pyo3(signature = (bits, crops, cameras, grids, num_threads=None))]
+fn mcv_packed_batch<'py>(
+    py: Python<'py>,
+    bits: Vec<PyReadonlyArray2<'py, u8>>,
+    crops: PyReadonlyArray2<'py, i64>,
+    cameras: PyReadonlyArray2<'py, f64>,
+    grids: PyReadonlyArray2<'py, f64>,
+    num_threads: Option<usize>,
+) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
+    let cams = cameras_from(py, &cameras)?;
+    let grids = grids_from(py, &grids)?;
+    let shape = crops.shape();
+    if shape[1] != 6 || shape[0] != bits.len() {
+        return Err(to_py(
+            py,
+            Error::shape(
+                "crops",
+                format!(
+                    "expected ({}, 6) for {} packed mattes, got {shape:?}",
+                    bits.len(),
+                    bits.len()
+                ),
+            ),
+        ));
+    }
+    let cd = contiguous(py, "crops", &crops)?;
+    let k = cams.len().max(1);
+    let mut views = Vec::with_capacity(bits.len());
+    for (i, (b, c)) in bits.iter().zip(cd.chunks(6)).enumerate() {
+        let arg = format!("packed[{}][{}]", i / k, i % k);
+        if c.iter().any(|&v| v < 0) || c[4] == 0 || c[5] == 0 {
+            return Err(to_py(
+                py,
+                Error::shape(&arg, format!("crop {c:?} must be non-negative with a non-empty image")),
+            ));
+        }
+        let s = b.shape();
+        let data = contiguous(py, &format!("{arg}.bits"), b)?;
+        let stride = (c[2] as usize).div_ceil(8);
+        if s[0] != c[3] as usize || (s[1] != stride && !data.is_empty()) {
+            return Err(to_py(
+                py,
+                Error::shape(
+                    format!("{arg}.bits"),
+                    format!("shape {s:?} does not match the crop ({}, {stride})", c[3]),
+                ),
+            ));
+        }
+        views.push(PackedMatte {
+            bits: data,
+            x0: c[0] as usize,
+            y0: c[1] as usize,
+            w: c[2] as usize,
+            h: c[3] as usize,
+            width: c[4] as usize,
+            height: c[5] as usize,
+        });
+    }
+    let (n, kk) = (grids.len(), cams.len());
+    let r = grids.first().map(|g| g.resolution).unwrap_or(0);
+    let out = run(py, Mode::Watched(num_threads), |exec| {
+        volumes::multi_channel_volume_packed_batch_with(&views, &cams, &grids, exec)
+    })?;
+    into_array(py, vec![n, kk, r, r, r], out)
+}
+
 /// Probabilistic visual hull: `mattes` K 2-D float32 arrays in [0, 1], `cameras` (K, 25),
 /// `grid` (6,). Returns (R, R, R) float32.
 #[pyfunction]
@@ -456,6 +526,7 @@ fn _panic_for_tests(py: Python<'_>, num_threads: Option<usize>) -> PyResult<()> 
 #[pymodule]
 fn _ext(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(mcv_batch, m)?)?;
+    m.add_function(wrap_pyfunction!(mcv_packed_batch, m)?)?;
     m.add_function(wrap_pyfunction!(pvh, m)?)?;
     m.add_function(wrap_pyfunction!(bone_cylinders, m)?)?;
     m.add_function(wrap_pyfunction!(project_points, m)?)?;

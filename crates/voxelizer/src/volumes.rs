@@ -23,6 +23,76 @@ pub struct Matte<'a> {
     pub threshold: u8,
 }
 
+/// A thresholded matte, cropped and bit-packed (Python's `deepfuse.packed.PackedMatte`): pixel
+/// `(x, y)` of the `width x height` image is foreground iff `x0 <= x < x0 + w`,
+/// `y0 <= y < y0 + h` and bit `7 - (c % 8)` of `bits[(y - y0) * ceil(w / 8) + c / 8]` is set,
+/// with `c = x - x0`. Every pixel outside the crop is background.
+#[derive(Debug, Clone, Copy)]
+pub struct PackedMatte<'a> {
+    pub bits: &'a [u8],
+    pub x0: usize,
+    pub y0: usize,
+    pub w: usize,
+    pub h: usize,
+    pub width: usize,
+    pub height: usize,
+}
+
+impl PackedMatte<'_> {
+    /// Whether pixel `(x, y)` of the full image is foreground.
+    pub fn get(&self, x: usize, y: usize) -> bool {
+        if x < self.x0 || y < self.y0 || x >= self.x0 + self.w || y >= self.y0 + self.h {
+            return false;
+        }
+        let c = x - self.x0;
+        (self.bits[(y - self.y0) * self.w.div_ceil(8) + c / 8] >> (7 - c % 8)) & 1 == 1
+    }
+}
+
+/// Check one packed matte `arg` against camera `ci`: a crop inside the image, bits of the crop's
+/// shape, the image size of the camera.
+fn check_packed(arg: &str, m: &PackedMatte, cam: &Camera, ci: usize) -> Result<()> {
+    let (x1, y1) = (m.x0.checked_add(m.w), m.y0.checked_add(m.h));
+    if x1.is_none_or(|x| x > m.width) || y1.is_none_or(|y| y > m.height) {
+        return Err(Error::shape(
+            arg,
+            format!(
+                "crop x0={} y0={} w={} h={} reaches outside its {} x {} (W x H) image",
+                m.x0, m.y0, m.w, m.h, m.width, m.height
+            ),
+        ));
+    }
+    let stride = m.w.div_ceil(8);
+    if m.bits.len() != m.h * stride {
+        return Err(Error::shape(
+            arg,
+            format!(
+                "holds {} bytes of bits, expected {} x {stride} for a {} x {} crop",
+                m.bits.len(),
+                m.h,
+                m.w,
+                m.h
+            ),
+        ));
+    }
+    if m.width != cam.width || m.height != cam.height {
+        return Err(Error::shape(
+            arg,
+            format!(
+                "image is {} x {} (W x H) but camera {ci} has image size {} x {} (W x H)",
+                m.width, m.height, cam.width, cam.height
+            ),
+        ));
+    }
+    if m.height.saturating_mul(m.width + 8) >= i32::MAX as usize {
+        return Err(Error::shape(
+            arg,
+            format!("{} x {} pixels is more than the supported 2^31", m.width, m.height),
+        ));
+    }
+    Ok(())
+}
+
 /// A row-major `height x width` matte of foreground probabilities in [0, 1].
 #[derive(Debug, Clone, Copy)]
 pub struct ProbMatte<'a> {
@@ -247,6 +317,59 @@ pub fn multi_channel_volume_batch_with(
         let fc = idx / r; // frame * K + camera
         fill_slice(isa, chunk, &mattes[fc], &cameras[fc % k], &grids[fc / k], i);
     });
+    exec.cancel.check()?;
+    Ok(out)
+}
+
+/// Multi-channel volumes of `n = grids.len()` frames from bit-packed mattes (`packed` frame-major,
+/// `n * K` of them), with the culled kernel, `exec`'s kernel variant and cancel flag. The result,
+/// `(n, K, R, R, R)` row-major, is bit-identical to [`multi_channel_volume_batch_with`] (either
+/// method) on the unpacked mattes: a voxel whose pixel lies outside a crop is 0.
+pub fn multi_channel_volume_packed_batch_with(
+    packed: &[PackedMatte],
+    cameras: &[Camera],
+    grids: &[Grid],
+    exec: &Exec,
+) -> Result<Vec<u8>> {
+    let k = cameras.len();
+    let n = grids.len();
+    if packed.len() != n * k {
+        return Err(Error::shape(
+            "packed",
+            format!(
+                "expected {n} frames x {k} cameras = {} packed mattes, got {}",
+                n * k,
+                packed.len()
+            ),
+        ));
+    }
+    let Some(first) = grids.first() else {
+        return Ok(Vec::new());
+    };
+    let r = first.resolution;
+    if let Some((gi, g)) = grids.iter().enumerate().find(|(_, g)| g.resolution != r) {
+        return Err(Error::grid(
+            format!("grids[{gi}]"),
+            format!("resolution {} differs from grids[0]'s {r}", g.resolution),
+        ));
+    }
+    for (mi, m) in packed.iter().enumerate() {
+        let (f, c) = (mi / k.max(1), mi % k.max(1));
+        check_packed(&format!("packed[{f}][{c}]"), m, &cameras[c], c)?;
+    }
+    let chan = r * r * r;
+    let what = format!("multi-channel volumes ({n} frames x {k} cameras x {r}^3 voxels)");
+    let mut out = try_zeroed(&what, n.saturating_mul(k).saturating_mul(chan))?;
+    if k == 0 {
+        return Ok(out);
+    }
+    out.par_chunks_mut(chan).enumerate().try_for_each(|(fc, chunk)| {
+        let m = &packed[fc];
+        if m.w == 0 || m.h == 0 {
+            return Ok(());
+        }
+        crate::cull::mcv_channel(exec, chunk, m, &cameras[fc % k], &grids[fc / k])
+    })?;
     exec.cancel.check()?;
     Ok(out)
 }
