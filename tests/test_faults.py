@@ -357,3 +357,39 @@ def test_overwrite_refuses_while_another_run_is_live(root, tmp_path):
         os.close(fd)
     rep = cv.convert(root, out, cfg(), subjects=1, sequences="walking2", progress=False, overwrite=True)
     assert rep["converted_frames"] == rep["frames"] > 0 and sums(out) != before
+
+
+def test_damaged_mp4_names_the_file_and_the_frame(tmp_path):
+    """A decoding error names the file and the frame being decoded (it said "frame -1", and a
+    seek's decoding raised PyAV's bare InvalidDataError)."""
+    import numpy as np
+
+    from deepfuse.data.mattes import VideoMattes
+    from deepfuse.errors import FormatError
+    from deepfuse.synth.writers import MatteVideoWriter
+
+    rng = np.random.default_rng(0)
+    clean = tmp_path / "clean.mp4"
+    w = MatteVideoWriter(clean, 96, 64)
+    for i in range(40):
+        m = np.zeros((64, 96), np.uint8)
+        m[10:50, 20 + i : 40 + i] = 255
+        m[rng.random(m.shape) < 0.05] ^= 255  # incompressible: the frames fill the file
+        w.write(m)
+    w.close()
+    data = clean.read_bytes()
+    for where in ("start", "middle"):
+        bad = tmp_path / f"damaged_{where}.mp4"
+        start = data.find(b"mdat") + 64 if where == "start" else len(data) // 2
+        bad.write_bytes(data[:start] + bytes(4096) + data[start + 4096 :])
+        v = VideoMattes(bad)
+        with pytest.raises(FormatError) as seq:
+            for i in range(v.num_frames):
+                v.read(i)
+        msg = str(seq.value)
+        assert bad.name in msg and "frame -1" not in msg, msg
+        failed = int(msg.split("cannot decode frame ")[1].split()[0])
+        assert (failed == 0) if where == "start" else (0 < failed < 40), msg
+        with pytest.raises(FormatError) as rnd:  # random access: the seek decodes through the damage
+            VideoMattes(bad).read(39)
+        assert bad.name in str(rnd.value) and "seeking to frame 39" in str(rnd.value), rnd.value

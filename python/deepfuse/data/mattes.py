@@ -316,7 +316,22 @@ class VideoMattes(MatteSource):
         return float(1 / (Fraction(rate) * Fraction(stream.time_base)))
 
     def _start_at(self, index: int) -> None:
-        """Open the decoder positioned so that the next yielded frame is ``index``."""
+        """Open the decoder positioned so that the next yielded frame is ``index``; a decoding
+        error on the way is a FormatError naming the file and the frame that failed."""
+        at = [-1]  # the frame being decoded (-1: none yet)
+        try:
+            self._seek_to(index, at)
+        except FormatError:
+            raise
+        except Exception as exc:  # av.error.InvalidDataError, ...
+            self.close()
+            where = f"frame {at[0]}" if at[0] >= 0 else "the video while opening it"
+            raise FormatError(
+                f"cannot decode {where} (seeking to frame {index}; {type(exc).__name__}: {exc})", self.path
+            ) from exc
+
+    def _seek_to(self, index: int, at: list[int]) -> None:
+        """The body of :meth:`_start_at`; ``at[0]`` follows the frame being decoded."""
         self.close()
         container, stream = self._open()
         self._container = container
@@ -325,6 +340,7 @@ class VideoMattes(MatteSource):
         if index > 0:
             dur = self._frame_duration(stream)
             if self._first_pts is None:
+                at[0] = 0
                 first = next(frames, None)
                 self._first_pts = 0 if first is None or first.pts is None else int(first.pts)
             if dur > 0 and stream.time_base is not None:
@@ -356,7 +372,8 @@ class VideoMattes(MatteSource):
                 self._container = container
                 frames = container.decode(stream)
                 skip = index
-        for _ in range(skip):
+        for n in range(skip):
+            at[0] = index - skip + n
             if next(frames, None) is None:
                 break
         self._frames = frames
@@ -365,11 +382,13 @@ class VideoMattes(MatteSource):
     def _decode(self) -> Any:
         """The next raw frame of the open decoder (None at the end of the stream, which closes it)."""
         assert self._frames is not None
+        at = self._next  # before close() forgets it
         try:
             frame = next(self._frames, None)
         except Exception as exc:
             self.close()
-            raise FormatError(f"cannot decode frame {self._next} ({type(exc).__name__}: {exc})", self.path) from exc
+            where = f"frame {at}" if at >= 0 else "the video while opening it"
+            raise FormatError(f"cannot decode {where} ({type(exc).__name__}: {exc})", self.path) from exc
         if frame is None:
             self.close()
         else:
