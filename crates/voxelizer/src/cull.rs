@@ -703,12 +703,14 @@ impl<'b> Table<'b> {
         let stride = pm.w.div_ceil(8);
         let off = x0 - pm.x0;
         buf[..w].fill(0);
+        // Only the bytes holding the region's columns are expanded.
+        let (b0, b1) = (off / 8, (off + w).div_ceil(8));
         for y in 0..h {
-            let bits = &pm.bits[(y0 + y - pm.y0) * stride..][..stride];
+            let bits = &pm.bits[(y0 + y - pm.y0) * stride..][b0..b1];
             for (px, &b) in row.chunks_exact_mut(8).zip(bits) {
                 px.copy_from_slice(&EXPAND[b as usize]);
             }
-            let src = &row[off..off + w];
+            let src = &row[off - 8 * b0..][..w];
             let (done, rest) = buf.split_at_mut((y + 1) * w);
             let prev = &done[y * w..];
             for ((o, &p), &s) in rest[..w].iter_mut().zip(prev).zip(src) {
@@ -899,18 +901,44 @@ struct McvJob<'a, S> {
     jf: &'a [f64],
 }
 
-/// The exact kernel for voxels `(i, j0..j1, k)`: the same operations, in the same order, as the
-/// plain kernel's row loop in [`crate::volumes`].
+/// Pixel indices ([`Source::index`], or [`OUTSIDE`]) of 8 voxels whose camera coordinates are
+/// `row + ey * jf` lane by lane, `row` being `origin + ex * i + ez * k` of the lane's voxel: the
+/// same operations, in the same order, as the plain kernel's row loop in [`crate::volumes`].
 #[inline(always)]
-fn mcv_row<const M: u8, S: Source>(job: &McvJob<S>, out: &mut [u8], i: usize, k: usize, j0: usize, j1: usize) {
-    let p = job.p;
+fn project8<const M: u8, S: Source>(p: &Projector, src: &S, rx: &L8, ry: &L8, rz: &L8, jf: &L8) -> [i32; LANES] {
     let (a, cam, c) = (&p.a, p.cam, &p.c);
-    let r = job.r;
     let (fx, fy, cx, cy, skew) = (cam.fx, cam.fy, cam.cx, cam.cy, cam.skew);
     let (w, h) = (cam.width as f64, cam.height as f64);
     let (eyx, eyy, eyz) = (a.ey.x, a.ey.y, a.ey.z);
+    let mut idx = [OUTSIDE; LANES];
+    for n in 0..LANES {
+        let xc = rx[n] + eyx * jf[n];
+        let yc = ry[n] + eyy * jf[n];
+        let zc = rz[n] + eyz * jf[n];
+        let inv = 1.0 / zc;
+        let (xd, yd) = distort::<M>(xc * inv, yc * inv, c);
+        let u = fx * xd + skew * yd + cx + 0.5;
+        let v = fy * yd + cy + 0.5;
+        let ok = zc > 0.0 && u >= 0.0 && u < w && v >= 0.0 && v < h;
+        // SAFETY: when `ok`, 0 <= u < width < 2^31, so the truncating conversion is in range;
+        // otherwise the converted value is 0.0 (as in the plain kernel).
+        let col = unsafe { (if ok { u } else { 0.0 }).to_int_unchecked::<i32>() };
+        // SAFETY: likewise 0 <= v < height < 2^31 when `ok`, else 0.0.
+        let lin = unsafe { (if ok { v } else { 0.0 }).to_int_unchecked::<i32>() };
+        // For a full matte `lin * width + col`, as in the plain kernel.
+        let q = src.index(col, lin);
+        idx[n] = if ok { q } else { OUTSIDE };
+    }
+    idx
+}
+
+/// The exact kernel for voxels `(i, j0..j1, k)` (see [`project8`]).
+#[inline(always)]
+fn mcv_row<const M: u8, S: Source>(job: &McvJob<S>, out: &mut [u8], i: usize, k: usize, j0: usize, j1: usize) {
+    let a = &job.p.a;
+    let r = job.r;
     let row = a.origin + a.ex * i as f64 + a.ez * k as f64;
-    let (rx, ry, rz) = (row.x, row.y, row.z);
+    let (rx, ry, rz) = ([row.x; LANES], [row.y; LANES], [row.z; LANES]);
     // A local copy: its fields stay in registers (a store to `out` could alias them through the
     // reference).
     let src = *job.src;
@@ -918,28 +946,29 @@ fn mcv_row<const M: u8, S: Source>(job: &McvJob<S>, out: &mut [u8], i: usize, k:
     // dropped), so the arithmetic is always one full vector and never a scalar remainder loop.
     for c0 in (j0..j1).step_by(LANES) {
         let jfs: &[f64; LANES] = job.jf[c0..c0 + LANES].try_into().expect("jf holds R + LANES values");
-        let mut idx = [OUTSIDE; LANES];
-        for (slot, &jf) in idx.iter_mut().zip(jfs) {
-            let xc = rx + eyx * jf;
-            let yc = ry + eyy * jf;
-            let zc = rz + eyz * jf;
-            let inv = 1.0 / zc;
-            let (xd, yd) = distort::<M>(xc * inv, yc * inv, c);
-            let u = fx * xd + skew * yd + cx + 0.5;
-            let v = fy * yd + cy + 0.5;
-            let ok = zc > 0.0 && u >= 0.0 && u < w && v >= 0.0 && v < h;
-            // SAFETY: when `ok`, 0 <= u < width < 2^31, so the truncating conversion is in range;
-            // otherwise the converted value is 0.0 (as in the plain kernel).
-            let col = unsafe { (if ok { u } else { 0.0 }).to_int_unchecked::<i32>() };
-            // SAFETY: likewise 0 <= v < height < 2^31 when `ok`, else 0.0.
-            let lin = unsafe { (if ok { v } else { 0.0 }).to_int_unchecked::<i32>() };
-            // For a full matte `lin * width + col`, as in the plain kernel.
-            let q = src.index(col, lin);
-            *slot = if ok { q } else { OUTSIDE };
-        }
+        let idx = project8::<M, S>(job.p, &src, &rx, &ry, &rz, jfs);
         for (jj, &q) in idx[..(j1 - c0).min(LANES)].iter().enumerate() {
             out[(i * r + c0 + jj) * r + k] = if q >= 0 { src.read(q) } else { 0 };
         }
+    }
+}
+
+/// The exact kernel for the `LEAF` voxels `(i, j0..j0 + LEAF, k)` and as many at `k + 1`, in one
+/// vector (a run of one leaf block along j fills only half of [`mcv_row`]'s vector).
+#[inline(always)]
+fn mcv_pair<const M: u8, S: Source>(job: &McvJob<S>, out: &mut [u8], i: usize, k: usize, j0: usize) {
+    const _: () = assert!(2 * LEAF == LANES);
+    let a = &job.p.a;
+    let r = job.r;
+    let r0 = a.origin + a.ex * i as f64 + a.ez * k as f64;
+    let r1 = a.origin + a.ex * i as f64 + a.ez * (k + 1) as f64;
+    let half = |u: f64, v: f64| -> L8 { std::array::from_fn(|n| if n < LEAF { u } else { v }) };
+    let (rx, ry, rz) = (half(r0.x, r1.x), half(r0.y, r1.y), half(r0.z, r1.z));
+    let jf: L8 = std::array::from_fn(|n| job.jf[j0 + n % LEAF]);
+    let src = *job.src;
+    let idx = project8::<M, S>(job.p, &src, &rx, &ry, &rz, &jf);
+    for (n, &q) in idx.iter().enumerate() {
+        out[(i * r + j0 + n % LEAF) * r + k + n / LEAF] = if q >= 0 { src.read(q) } else { 0 };
     }
 }
 
@@ -1073,9 +1102,19 @@ fn mcv_exact<const M: u8, S: Source>(job: &McvJob<S>, out: &mut [u8], todo: &[bo
                     jb += 1;
                 }
                 let (j0, j1) = (start * LEAF, (jb * LEAF).min(r));
+                let (k0, k1) = (kb * LEAF, ((kb + 1) * LEAF).min(r));
+                // Whole vectors along j; a last segment of one full leaf block takes two k rows
+                // per vector (where the block is whole along k).
+                let odd = (j1 - j0) % LANES == LEAF && k1 - k0 == LEAF;
+                let jm = if odd { j1 - LEAF } else { j1 };
                 for i in ib * LEAF..((ib + 1) * LEAF).min(r) {
-                    for k in kb * LEAF..((kb + 1) * LEAF).min(r) {
-                        mcv_row::<M, S>(job, out, i, k, j0, j1);
+                    for k in k0..k1 {
+                        if jm > j0 {
+                            mcv_row::<M, S>(job, out, i, k, j0, jm);
+                        }
+                        if odd && (k - k0) % 2 == 0 {
+                            mcv_pair::<M, S>(job, out, i, k, jm);
+                        }
                     }
                 }
             }
