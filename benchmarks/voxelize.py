@@ -1,12 +1,17 @@
-"""Benchmark: the Rust multi-channel volume (culled, the default, and plain, the reference) vs a
-straightforward vectorised numpy implementation.
+"""Benchmark: the Rust multi-channel volume (culled, the default; plain, the reference; packed,
+the culled kernel reading bit-packed cropped mattes as shards store them) vs a straightforward
+vectorised numpy implementation.
 
 Realistic case (docs/performance.md): the synthetic studio's 8 cameras at 1920x1080, rendered
 person silhouettes (``deepfuse.synth``: capsule bodies with ragged edges, holes and false-positive
 blobs), a 64^3 grid of 35 mm centred on the person's pelvis (random yaw per frame), and the
 cameras voxelised with one radial OpenCV coefficient (as TotalCapture's calibration). Worst case:
 the same with uniform 50 % noise mattes, where no block is uniform. All sides run in this one
-process on the same machine; ratios use wall-clock frames/s of each. Also times bone cylinders.
+process on the same machine; ratios use wall-clock frames/s of each. The CPU ms/frame column
+(this process's CPU time, all threads) is the work a frame costs, less disturbed by other jobs
+on a shared machine than the wall clock. The packed rows voxelise
+``deepfuse.packed.pack_matte`` of the same mattes (packing is a conversion-time cost, timed
+separately). Also times bone cylinders.
 
     python benchmarks/voxelize.py [--frames 16] [--threads N] [--seconds 1.0]
 """
@@ -21,7 +26,9 @@ import numpy as np
 
 import deepfuse as df
 from _machine import describe
+from deepfuse.packed import pack_matte
 from deepfuse.synth import body, motion, render, studio
+from deepfuse.volumes import multi_channel_volume_packed, multi_channel_volume_packed_batch
 
 
 def studio_scene(n_frames, rng):
@@ -67,21 +74,24 @@ def numpy_mcv(mattes, cams, grid, threshold=0.5):
 
 
 def timeit(fn, min_time=2.0, min_reps=3):
-    """Least seconds per call over at least ``min_time`` s and ``min_reps`` calls (after one
-    warm-up): the minimum, not the mean, so that load from other processes on a shared machine
-    (which only ever adds time) disturbs the figures as little as possible."""
+    """``(wall, cpu)``: the least wall-clock seconds per call over at least ``min_time`` s and
+    ``min_reps`` calls (after one warm-up) -- the minimum, not the mean, so that load from other
+    processes on a shared machine (which only ever adds time) disturbs the figures as little as
+    possible -- and the median CPU seconds per call of this process (all its threads)."""
     fn()
-    times, t0 = [], time.perf_counter()
+    times, cpus, t0 = [], [], time.perf_counter()
     while True:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
         times.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
         if time.perf_counter() - t0 >= min_time and len(times) >= min_reps:
-            return min(times)
+            return min(times), float(np.median(cpus))
 
 
-def measure(label, mattes, cams, grids, frames, threads, seconds, with_numpy):
-    """Rows (name, seconds per frame) of every implementation on one scene."""
+def measure(label, mattes, packed, cams, grids, frames, threads, seconds, with_numpy):
+    """Print every implementation's frames/s, wall ms/frame (least) and CPU ms/frame (median) on
+    one scene; returns {name: wall seconds per frame}."""
 
     # "hot": the same frame again and again (its mattes stay in cache); "cold": every frame in
     # turn, one call each, as when converting a dataset (the frames' mattes do not fit in the
@@ -95,32 +105,32 @@ def measure(label, mattes, cams, grids, frames, threads, seconds, with_numpy):
         return call
 
     rows = []
+
+    def add(name, fn, per=1):
+        wall, cpu = timeit(fn, seconds)
+        rows.append((name, wall / per, cpu / per))
+
     if with_numpy:
-        rows.append(
-            ("numpy vectorised, one frame (hot)", timeit(lambda: numpy_mcv(mattes[0], cams, grids[0]), seconds))
-        )
-        rows.append(
-            (
-                "numpy vectorised, distinct frames (cold)",
-                timeit(cycling(lambda f: numpy_mcv(mattes[f], cams, grids[f])), seconds) / frames,
+        add("numpy vectorised, one frame (hot)", lambda: numpy_mcv(mattes[0], cams, grids[0]))
+        add("numpy vectorised, distinct frames (cold)", cycling(lambda f: numpy_mcv(mattes[f], cams, grids[f])), frames)
+    for method in ("plain", "culled", "packed"):
+        if method == "packed":
+            one = lambda f, n=threads: multi_channel_volume_packed(packed[f], cams, grids[f], num_threads=n)  # noqa: E731
+            batch = lambda: multi_channel_volume_packed_batch(packed, cams, grids, num_threads=threads)  # noqa: E731
+        else:
+            one = lambda f, n=threads, m=method: df.multi_channel_volume(  # noqa: E731
+                mattes[f], cams, grids[f], num_threads=n, method=m
             )
-        )
-    for method in ("plain", "culled"):
-        one = lambda f, n=threads, m=method: df.multi_channel_volume(mattes[f], cams, grids[f], num_threads=n, method=m)  # noqa: E731
-        rows.append((f"Rust {method}, one frame (hot), {threads} threads", timeit(lambda o=one: o(0), seconds)))
-        rows.append((f"Rust {method}, one frame (hot), 1 thread", timeit(lambda o=one: o(0, 1), seconds)))
-        rows.append(
-            (f"Rust {method}, distinct frames (cold), {threads} threads", timeit(cycling(one), seconds) / frames)
-        )
-        batch = lambda m=method: df.multi_channel_volume_batch(mattes, cams, grids, num_threads=threads, method=m)  # noqa: E731
-        rows.append(
-            (f"Rust {method}, batch of {frames} distinct frames, {threads} threads", timeit(batch, seconds) / frames)
-        )
+            batch = lambda m=method: df.multi_channel_volume_batch(mattes, cams, grids, num_threads=threads, method=m)  # noqa: E731
+        add(f"Rust {method}, one frame (hot), {threads} threads", lambda o=one: o(0))
+        add(f"Rust {method}, one frame (hot), 1 thread", lambda o=one: o(0, 1))
+        add(f"Rust {method}, distinct frames (cold), {threads} threads", cycling(one), frames)
+        add(f"Rust {method}, batch of {frames} distinct frames, {threads} threads", batch, frames)
     print(f"\n{label}")
-    print(f"{'implementation':60s} {'frames/s':>10s} {'ms/frame':>10s}")
-    for name, t in rows:
-        print(f"{name:60s} {1 / t:10.1f} {t * 1e3:10.3f}")
-    return dict(rows)
+    print(f"{'implementation':60s} {'frames/s':>10s} {'ms/frame':>10s} {'CPU ms/frame':>13s}")
+    for name, t, cpu in rows:
+        print(f"{name:60s} {1 / t:10.1f} {t * 1e3:10.3f} {cpu * 1e3:13.3f}")
+    return {name: t for name, t, _ in rows}
 
 
 def main() -> None:
@@ -139,18 +149,28 @@ def main() -> None:
         f"grid 64^3 x 35 mm on the pelvis, opencv k1 = -0.02, Rust threads = {threads}, frames = {args.frames}"
     )
 
-    # correctness first: culled == plain bit for bit; numpy agrees away from pixel boundaries
+    # correctness first: culled == packed == plain bit for bit; numpy agrees away from pixel boundaries
+    t0 = time.perf_counter()
+    packed = [[pack_matte(m) for m in frame] for frame in mattes]
+    t_pack = (time.perf_counter() - t0) / args.frames
     plain = df.multi_channel_volume_batch(mattes, cams, grids, num_threads=threads, method="plain")
     culled = df.multi_channel_volume_batch(mattes, cams, grids, num_threads=threads)
     assert np.array_equal(plain, culled), "culled and plain kernels differ"
+    assert np.array_equal(plain, multi_channel_volume_packed_batch(packed, cams, grids)), "packed and plain differ"
     b = numpy_mcv(mattes[0], cams, grids[0])
+    crop = np.mean([[p.w * p.h / (p.width * p.height) for p in f] for f in packed]) * 100
+    nbytes = np.mean([sum(p.nbytes for p in f) for f in packed])
     print(
-        f"agreement: culled == plain on all {plain.size} voxel-channels; numpy {(plain[0] == b).mean() * 100:.4f}% "
-        f"identical; occupancy {plain.mean() * 100:.2f}%"
+        f"agreement: culled == packed == plain on all {plain.size} voxel-channels; numpy "
+        f"{(plain[0] == b).mean() * 100:.4f}% identical; occupancy {plain.mean() * 100:.2f}%"
     )
-    r = measure("realistic: rendered people", mattes, cams, grids, args.frames, threads, args.seconds, True)
+    print(
+        f"packed mattes: crops {crop:.1f}% of the image, {nbytes / 1024:.0f} KiB of bits per frame "
+        f"(8 uint8 mattes: {mattes[0].nbytes / 1024:.0f} KiB); pack_matte {t_pack * 1e3:.1f} ms/frame (numpy, at conversion)"
+    )
+    r = measure("realistic: rendered people", mattes, packed, cams, grids, args.frames, threads, args.seconds, True)
     np_hot, np_cold = r["numpy vectorised, one frame (hot)"], r["numpy vectorised, distinct frames (cold)"]
-    for method in ("plain", "culled"):
+    for method in ("plain", "culled", "packed"):
         hot = r[f"Rust {method}, one frame (hot), {threads} threads"]
         cold = r[f"Rust {method}, distinct frames (cold), {threads} threads"]
         bat = r[f"Rust {method}, batch of {args.frames} distinct frames, {threads} threads"]
@@ -161,17 +181,20 @@ def main() -> None:
 
     nn = min(4, args.frames)
     noise = rng.integers(0, 2, (nn,) + mattes.shape[1:], dtype=np.uint8) * np.uint8(255)
-    w = measure("worst case: 50 % noise mattes", noise, cams, grids[:nn], nn, threads, args.seconds, False)
+    noise_packed = [[pack_matte(m) for m in frame] for frame in noise]
+    w = measure(
+        "worst case: 50 % noise mattes", noise, noise_packed, cams, grids[:nn], nn, threads, args.seconds, False
+    )
+    hot = {m: w[f"Rust {m}, one frame (hot), {threads} threads"] for m in ("plain", "culled", "packed")}
     print(
-        "culled/plain on noise: "
-        f"{w[f'Rust plain, one frame (hot), {threads} threads'] / w[f'Rust culled, one frame (hot), {threads} threads']:.2f}x"
+        f"on noise, plain/culled {hot['plain'] / hot['culled']:.2f}x, plain/packed {hot['plain'] / hot['packed']:.2f}x"
     )
 
     # bone cylinders, 13 x 32^3 per frame
     hm = grids[0].downsample(2)
     starts = rng.normal(hm.center, 300, (args.frames, 13, 3))
     dirs = rng.normal(size=(args.frames, 13, 3))
-    t_b = timeit(lambda: df.bone_cylinders(starts, dirs, hm, 70.0, num_threads=threads), args.seconds) / args.frames
+    t_b = timeit(lambda: df.bone_cylinders(starts, dirs, hm, 70.0, num_threads=threads), args.seconds)[0] / args.frames
     print(f"\nbone cylinders 13 x 32^3: {1 / t_b:.0f} frames/s ({t_b * 1e3:.3f} ms/frame)")
 
 
