@@ -9,12 +9,18 @@ Usage::
     python benchmarks/convert.py --root /data/TotalCapture --max-frames 500 --subjects 1
     python benchmarks/convert.py --center gt hull --workers 1 2
 
-Prints the machine, the configuration and, per run, frames/s and seconds per stage.
+Prints the machine, the configuration and, per run, frames/s and seconds per stage, the CPU
+time per frame (this process and its workers) and the projected time to convert a dataset of
+``--project-frames`` frames (default: all of TotalCapture, about 236 k frames x 8 cameras) on
+this machine and on ``--project-cores`` cores (CPU time / cores: perfect scaling over workers,
+an optimistic bound that ignores disk and memory bandwidth).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import resource
 import shutil
 import sys
 import tempfile
@@ -34,6 +40,12 @@ def machine() -> str:
     return describe(f"deepfuse {deepfuse.__version__}, voxeliser threads default {deepfuse.get_num_threads()}")
 
 
+def cpu_seconds() -> float:
+    """CPU seconds (user + system) of this process and of its waited-for children."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument(
@@ -51,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--compression", default="gzip", choices=["gzip", "lzf", "none"])
     p.add_argument("--read-items", type=int, default=300, help="random items read from the shards (0: skip)")
     p.add_argument("--keep", default=None, help="keep the outputs in this folder")
+    p.add_argument("--project-frames", type=int, default=236_000, help="frames of the projection (TotalCapture)")
+    p.add_argument("--project-cores", type=int, default=16, help="cores of the second projection")
     args, unknown = p.parse_known_args(argv)
     if unknown:
         print(f"benchmarks/convert.py: ignoring arguments {unknown}", file=sys.stderr)
@@ -85,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         cams = TotalCapture(root).cameras
         print(f"cameras: {len(cams)} x {cams[0].image_size[0]}x{cams[0].image_size[1]}; grid 64^3 x 35 mm; "
               f"compression {args.compression}; threshold 0.5")  # fmt: skip
+        raw = sum(c.width * c.height for c in cams) / 8 / 1024
+        here_cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         print()
         hdr = (
             f"{'centre':>6} {'workers':>7} {'threads':>7} {'frames':>7} {'wall s':>7} {'frames/s':>9}  "
@@ -98,7 +114,9 @@ def main(argv: list[str] | None = None) -> int:
                 out = tmp / f"out_{center}_{w}"
                 shutil.rmtree(out, ignore_errors=True)
                 cfg = cv.ConvertConfig(center=center, max_frames=args.max_frames, compression=args.compression)
+                c0 = cpu_seconds()
                 rep = cv.convert(root, out, cfg, workers=w, threads=args.threads, progress=False, **sel)
+                cpu = (cpu_seconds() - c0) / max(rep["converted_frames"], 1)
                 tm = rep["timings"]
                 tot = sum(tm.get(s, 0.0) for s in STAGES) or 1.0
                 shares = " ".join(f"{100 * tm.get(s, 0.0) / tot:7.1f}%" for s in STAGES)
@@ -108,8 +126,13 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{'':>6} {'':>7} {'':>7} {'':>7} {'':>7} {'per frame':>9}  {per}")
                 size = sum(f.stat().st_size for f in out.glob("*.h5"))
                 print(f"{'':>6} shards {len(list(out.glob('*.h5')))}, {size / 2**20:.1f} MiB "
-                      f"({size / max(rep['converted_frames'], 1) / 1024:.1f} KiB/frame; raw packed 256 KiB/frame), "
+                      f"({size / max(rep['converted_frames'], 1) / 1024:.1f} KiB/frame; uncropped bits {raw:.0f} KiB/frame), "
                       f"hull fallbacks {rep['center_fallbacks']}, partial frames {rep['partial_frames']}")  # fmt: skip
+                wall = args.project_frames / max(rep["frames_per_s"], 1e-9) / 3600
+                ideal = [args.project_frames * cpu / n / 3600 for n in (here_cores, args.project_cores)]
+                print(f"{'':>6} CPU {1e3 * cpu:.1f} ms/frame; {args.project_frames} frames: {wall:.1f} h at this run's "
+                      f"{rep['frames_per_s']:.1f} frames/s; CPU time / cores: {ideal[0]:.1f} h on {here_cores} cores, "
+                      f"{ideal[1]:.1f} h on {args.project_cores}")  # fmt: skip
                 last_out = out
         if args.read_items and last_out is not None:
             print()
