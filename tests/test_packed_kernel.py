@@ -191,3 +191,19 @@ def test_unpack_reference_agrees():
         multi_channel_volume_packed(packed, cams, grid),
         df.multi_channel_volume([unpack_matte(p) for p in packed], cams, grid),
     )
+
+
+@pytest.mark.parametrize("kernel", df._ext.supported_kernels())
+def test_every_kernel_variant_gives_the_same_packed_volumes(kernel, monkeypatch):
+    """``DEEPFUSE_KERNEL`` selects the instruction-set variant; each equals the baseline's plain kernel."""
+    rng = np.random.default_rng(12)
+    cams = [make_camera(rng, m, 3.0, size=(90, 70)) for m in MODELS]
+    cams.append(df.Camera(cams[1].K, cams[1].R, cams[1].t, (0.05, 0.01, 0.0, 0.0, 0.0), "opencv", (90, 70)))  # radial
+    grid = df.VoxelGrid(center=(0.0, 0.0, 1000.0), yaw=0.9, resolution=19, voxel_size=60.0)
+    fgs = [make_matte(rng, "blobs", c.width, c.height) >= 128 for c in cams]
+    packed = [make_crop(rng, f, how) for f, how in zip(fgs, ["bbox", "random", "edges", "bbox"])]
+    monkeypatch.setenv("DEEPFUSE_KERNEL", "baseline")
+    want = df.multi_channel_volume([reference_mask(f, p) for f, p in zip(fgs, packed)], cams, grid, method="plain")
+    monkeypatch.setenv("DEEPFUSE_KERNEL", kernel)
+    np.testing.assert_array_equal(multi_channel_volume_packed(packed, cams, grid), want)
+    assert 0 < want.mean() < 0.5
