@@ -207,3 +207,13 @@ def test_every_kernel_variant_gives_the_same_packed_volumes(kernel, monkeypatch)
     monkeypatch.setenv("DEEPFUSE_KERNEL", kernel)
     np.testing.assert_array_equal(multi_channel_volume_packed(packed, cams, grid), want)
     assert 0 < want.mean() < 0.5
+
+
+def test_too_large_a_batch_is_an_allocation_error():
+    """200 frames x 3 cameras at 1024^3 (644 GB) raise AllocationError instead of aborting."""
+    rng = np.random.default_rng(2)
+    cams = [make_camera(rng, "none", 0.0, size=(16, 12)) for _ in range(3)]
+    empty = pack_matte(np.zeros((12, 16), bool))
+    grid = df.VoxelGrid(center=(0.0, 0.0, 1000.0), yaw=0.0, resolution=1024, voxel_size=1.0)
+    with pytest.raises(df.errors.AllocationError, match="200 frames x 3 cameras"):
+        multi_channel_volume_packed_batch([[empty] * 3] * 200, cams, grid)
