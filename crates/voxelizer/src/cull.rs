@@ -1112,7 +1112,7 @@ fn mcv_exact<const M: u8, S: Source>(job: &McvJob<S>, out: &mut [u8], todo: &[bo
                         if jm > j0 {
                             mcv_row::<M, S>(job, out, i, k, j0, jm);
                         }
-                        if odd && (k - k0) % 2 == 0 {
+                        if odd && (k - k0) & 1 == 0 {
                             mcv_pair::<M, S>(job, out, i, k, jm);
                         }
                     }
