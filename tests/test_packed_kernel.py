@@ -167,11 +167,13 @@ def test_bad_packed_input_is_a_clear_error():
     grid = df.VoxelGrid(center=(0.0, 0.0, 1000.0), yaw=0.0, resolution=4, voxel_size=50.0)
     good = [pack_matte(np.ones((12, 16), bool)), pack_matte(np.ones((10, 20), bool))]
     assert multi_channel_volume_packed(good, cams, grid).shape == (2, 4, 4, 4)
-    with pytest.raises(ShapeError, match=r"frames\[0\]\[1\].*camera 1"):
+    with pytest.raises(ShapeError, match=r"packed\[1\].*camera 1"):
         multi_channel_volume_packed([good[0], good[0]], cams, grid)
+    with pytest.raises(ShapeError, match=r"frames\[1\]\[0\].*camera 0"):
+        multi_channel_volume_packed_batch([good, good[::-1]], cams, grid)
     with pytest.raises(ShapeError, match="2 cameras"):
         multi_channel_volume_packed(good[:1], cams, grid)
-    with pytest.raises(DTypeError, match=r"frames\[0\]\[0\].*PackedMatte"):
+    with pytest.raises(DTypeError, match=r"packed\[0\].*PackedMatte"):
         multi_channel_volume_packed([np.ones((12, 16), bool), good[1]], cams, grid)
     with pytest.raises(DTypeError, match="frames"):
         multi_channel_volume_packed_batch(good, cams, grid)  # a frame, not a list of frames

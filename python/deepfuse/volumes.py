@@ -208,8 +208,9 @@ def multi_channel_volume(
     return multi_channel_volume_batch([frame], cameras, grid, threshold, num_threads=num_threads, method=method)[0]
 
 
-def _packed_frames(frames: Any, cams: list[Camera]) -> list[list[PackedMatte]]:
-    """``frames`` as N lists of K :class:`PackedMatte`, each checked against its camera's image size."""
+def _packed_frames(frames: Any, cams: list[Camera], single: bool = False) -> list[list[PackedMatte]]:
+    """``frames`` as N lists of K :class:`PackedMatte`, each checked against its camera's image size
+    (``single``: one frame, whose mattes the messages call ``packed[c]``)."""
     if not isinstance(frames, (list, tuple)):
         raise DTypeError(f"frames: expected a sequence of frames of PackedMatte, got {type(frames).__name__}")
     out = []
@@ -217,13 +218,16 @@ def _packed_frames(frames: Any, cams: list[Camera]) -> list[list[PackedMatte]]:
         if not isinstance(frame, (list, tuple)):
             raise DTypeError(f"frames[{f}]: expected a sequence of {len(cams)} PackedMatte, got {type(frame).__name__}")
         if len(frame) != len(cams):
-            raise ShapeError(f"frames[{f}]: {len(frame)} packed mattes for {len(cams)} cameras")
+            raise ShapeError(
+                f"{'packed' if single else f'frames[{f}]'}: {len(frame)} packed mattes for {len(cams)} cameras"
+            )
         for c, (p, cam) in enumerate(zip(frame, cams)):
+            name = f"packed[{c}]" if single else f"frames[{f}][{c}]"
             if not isinstance(p, PackedMatte):
-                raise DTypeError(f"frames[{f}][{c}]: expected a deepfuse.packed.PackedMatte, got {type(p).__name__}")
+                raise DTypeError(f"{name}: expected a deepfuse.packed.PackedMatte, got {type(p).__name__}")
             if (p.width, p.height) != cam.image_size:
                 raise ShapeError(
-                    f"frames[{f}][{c}]: packed matte of a {p.width}x{p.height} image does not match camera {c} "
+                    f"{name}: packed matte of a {p.width}x{p.height} image does not match camera {c} "
                     f"({cam.name!r}) image_size {cam.image_size} (W, H)"
                 )
         out.append(list(frame))
@@ -248,10 +252,17 @@ def multi_channel_volume_packed_batch(
     mattes (:func:`~deepfuse.packed.unpack_matte`): a voxel whose centre rounds to a pixel outside
     a crop is 0, like one outside the image.
     """
+    return _packed_batch(frames, cameras, grids, num_threads, method, False)
+
+
+def _packed_batch(
+    frames: Any, cameras: Any, grids: Any, num_threads: int | None, method: str, single: bool
+) -> np.ndarray:
+    """:func:`multi_channel_volume_packed_batch` (``single``: called for one frame)."""
     _check_method(method)
     packed = pack_cameras(cameras)
     cams = list(cameras) if not isinstance(cameras, Camera) else [cameras]
-    fl = _packed_frames(frames, cams)
+    fl = _packed_frames(frames, cams, single)
     n, k = len(fl), len(cams)
     gl = _grid_list(grids, n)
     if n == 0:
@@ -283,7 +294,7 @@ def multi_channel_volume_packed(
         raise DTypeError(f"grid: expected a deepfuse.VoxelGrid, got {type(grid).__name__}")
     if not isinstance(packed, (list, tuple)):
         raise DTypeError(f"packed: expected a sequence of PackedMatte, got {type(packed).__name__}")
-    return multi_channel_volume_packed_batch([packed], cameras, grid, num_threads=num_threads, method=method)[0]
+    return _packed_batch([packed], cameras, grid, num_threads, method, True)[0]
 
 
 def _prob_matte(m: Any, name: str, cam: Camera) -> np.ndarray:
