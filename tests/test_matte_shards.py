@@ -299,7 +299,9 @@ def test_voxelize_packed_checks_its_arguments():
     g = df.VoxelGrid((0.0, 0.0, 1000.0), 0.0, 8, 250.0)
     with pytest.raises(df.ShapeError, match="2 cameras"):
         sh.voxelize_packed([p], cams, g)
-    with pytest.raises(df.ShapeError, match="image 32x48"):
+    with pytest.raises(df.ShapeError, match=r"packed\[1\]: packed matte of a 32x48 image"):
         sh.voxelize_packed([p, pack_matte(np.ones((48, 32), bool))], cams, g)
-    with pytest.raises(df.ArgumentError, match="PackedMatte"):
+    with pytest.raises(df.DTypeError, match=r"packed\[1\].*PackedMatte"):
         sh.voxelize_packed([p, np.ones((48, 64))], cams, g)
+    with pytest.raises(df.ArgumentError, match="already thresholded"):
+        sh.voxelize_packed([p, p], cams, g, threshold=0.0)

@@ -7,6 +7,7 @@ Public API (README.md)::
     grid = df.VoxelGrid(center=(x, y, z), yaw=0.0, resolution=64, voxel_size=35.0)
     df.multi_channel_volume(mattes, cameras, grid)           # (K, R, R, R) uint8
     df.multi_channel_volume_batch(mattes, cameras, grids)    # (N, K, R, R, R) uint8
+    df.multi_channel_volume_packed([df.pack_matte(m) for m in mattes], cameras, grid)  # same, from packed crops
     df.probabilistic_visual_hull(mattes, cameras, grid)      # (R, R, R) float32
     df.bone_cylinders(starts, directions, grid, radius)      # (..., B, R, R, R) uint8
     df.quat.multiply(a, b), df.imu.bone_orientation(q_imu, q_ref, q_bone_calib)
@@ -35,11 +36,14 @@ from .errors import (
     ShapeError,
 )
 from .geometry import Camera, VoxelGrid
+from .packed import PackedMatte, pack_matte, unpack_matte
 from .sample import InputSpec, Sample
 from .volumes import (
     bone_cylinders,
     multi_channel_volume,
     multi_channel_volume_batch,
+    multi_channel_volume_packed,
+    multi_channel_volume_packed_batch,
     probabilistic_visual_hull,
 )
 
@@ -70,6 +74,11 @@ __all__ = [
     "VoxelGrid",
     "multi_channel_volume",
     "multi_channel_volume_batch",
+    "multi_channel_volume_packed",
+    "multi_channel_volume_packed_batch",
+    "PackedMatte",
+    "pack_matte",
+    "unpack_matte",
     "probabilistic_visual_hull",
     "bone_cylinders",
     "quat",

@@ -695,18 +695,15 @@ def voxelize_packed(
     already thresholded, so any value in (0, 1] gives the same volume). Identical to
     :func:`deepfuse.multi_channel_volume` on the original mattes at the packing threshold.
     """
-    from ..volumes import multi_channel_volume
+    from ..volumes import multi_channel_volume_packed
 
     if len(packed) != len(cameras):
         raise ShapeError(f"packed: {len(packed)} mattes for {len(cameras)} cameras")
-    full = []
-    for k, (p, cam) in enumerate(zip(packed, cameras)):
-        if not isinstance(p, PackedMatte):
-            raise ArgumentError(f"packed[{k}]: expected a PackedMatte, got {type(p).__name__}")
-        if tuple(p.image_size) != tuple(cam.image_size):
-            raise ShapeError(f"packed[{k}]: image {p.width}x{p.height}, camera {cam.name!r} has {cam.image_size}")
-        full.append(unpack_matte(p))
-    return multi_channel_volume(full, cameras, grid, threshold, num_threads=num_threads)
+    if not 0.0 < float(threshold) <= 1.0:
+        raise ArgumentError(f"threshold: packed mattes are already thresholded; expected (0, 1], got {threshold!r}")
+    # The Rust kernel reads the crops as they are (outside a crop is background); it checks each
+    # matte's type and image size against its camera and names packed[k] when they differ.
+    return multi_channel_volume_packed(packed, cameras, grid, num_threads=num_threads)
 
 
 class _ShardReader:
