@@ -49,6 +49,8 @@ def _required(command: str) -> list[str]:
         "train": ["c"],
         "evaluate": ["w", "d"],
         "export": ["w", "--onnx", "o.onnx"],
+        "predict": ["w", "r", "--out", "o"],
+        "live": ["r", "--weights", "w"],
     }.get(command, [])
 
 

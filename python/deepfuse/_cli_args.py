@@ -28,6 +28,8 @@ __all__ = [
     "configure_train",
     "configure_evaluate",
     "configure_demo",
+    "configure_predict",
+    "configure_live",
     "subject_number",
     "sequence_name",
 ]
@@ -367,3 +369,74 @@ def configure_demo(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fresh", action="store_true", help="delete --out first instead of resuming finished stages")
     p.add_argument("--workers", type=_int_at_least(1), default=None, help="processes for data generation (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+PREDICT_CENTER_MODES = ("tracked", "hull")
+
+
+def _predict_center(text: str) -> str:
+    s = str(text).strip().lower()
+    s = "tracked" if s == "previous" else s
+    if s not in PREDICT_CENTER_MODES:
+        raise argparse.ArgumentTypeError(f"expected tracked or hull, got {text!r}")
+    return s
+
+
+def _add_inference(p: argparse.ArgumentParser, default_center: str) -> None:
+    """Options shared by ``predict`` and ``live``: centring, backend, device, pictures."""
+    p.add_argument("--center", "--centre", dest="center", type=_predict_center, default=default_center,
+                   metavar="tracked|hull", help="grid centre: the last frame's estimate (tracked; the hull for the "
+                   f"first frame) or every frame's visual hull (default {default_center})")  # fmt: skip
+    p.add_argument("--grid-centre", "--grid-center", dest="center", type=_predict_center, help=argparse.SUPPRESS)
+    p.add_argument("--backend", choices=("torch", "onnx"), default="torch",
+                   help="torch (PyTorch, --device) or onnx (onnxruntime on the CPU, the whole network as one graph)")  # fmt: skip
+    p.add_argument("--onnx", metavar="FILE", default=None,
+                   help="--backend onnx: a graph exported from these weights (deepfuse export); default: export now")  # fmt: skip
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if available; onnx: cpu)")
+    p.add_argument("--threads", type=_int_at_least(1), default=None, help="CPU threads (default: all cores)")
+    p.add_argument("--max-frames", type=_int_at_least(1), default=None, help="at most this many frames per sequence")
+    p.add_argument(
+        "--render", action="store_true", help="also write an mp4 per sequence (skeleton over the mattes + 3D)"
+    )
+    p.add_argument("--render-cameras", action=_ListAction, item=_camera_number, unique=True, default=None,
+                   metavar="1,3,...", help="--render: 1-4 camera numbers to show (default 4 spread evenly)")  # fmt: skip
+
+
+def configure_predict(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``deepfuse predict``."""
+    p.add_argument("weights", metavar="WEIGHTS", help="trained weights (.safetensors) or a training checkpoint (.pt)")
+    p.add_argument("root", metavar="ROOT",
+                   help="TotalCapture-layout capture: calibration.cal, imu/, mattes/ (vicon/ not needed)")  # fmt: skip
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
+    p.add_argument("--split", default="all", choices=["all", "train", "test", "test_seen", "test_unseen"],
+                   help="sequences of a standard split (default all)")  # fmt: skip
+    p.add_argument("--subjects", action=_ListAction, item=subject_number, default=None, metavar="1,2,...",
+                   help="subject numbers (default all)")  # fmt: skip
+    p.add_argument("--sequences", action=_ListAction, item=sequence_name, default=None, metavar="NAME,...",
+                   help="sequence names, e.g. walking2,acting3 (default all)")  # fmt: skip
+    p.add_argument("--stride", type=_int_at_least(1), default=1, help="predict every n-th frame (default 1)")
+    p.add_argument("--batch-size", type=_int_at_least(1), default=16,
+                   help="frames per forward pass with hull centring (default 16; tracked runs frame by frame)")  # fmt: skip
+    _add_inference(p, "hull")
+    p.add_argument("--rerun", metavar="OUT.rrd", default=None,
+                   help="also record cameras, mattes, MCV, hull, IMU rays and skeletons for the Rerun viewer")  # fmt: skip
+    p.add_argument("--score", action="store_true",
+                   help="compare with the ground truth (needs vicon/): confidence-vs-error correlation and plot")  # fmt: skip
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def configure_live(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``deepfuse live``."""
+    p.add_argument("root", metavar="ROOT", help="TotalCapture-layout capture: calibration.cal, imu/, mattes/")
+    p.add_argument("--weights", required=True, metavar="WEIGHTS", help="trained weights (.safetensors or .pt)")
+    p.add_argument("--subject", type=subject_number, default=None, help="subject of the sequence (default: the first)")
+    p.add_argument("--sequence", type=sequence_name, default=None,
+                   help="sequence to replay, e.g. walking2 (default: the subject's first)")  # fmt: skip
+    p.add_argument("--fps", type=_positive_float, default=None, help="replay rate in Hz (default the capture's, 60)")
+    p.add_argument("--no-throttle", action="store_true", help="as fast as possible instead of at the frame rate")
+    p.add_argument("--warmup", type=_int_at_least(0), default=2,
+                   help="frames run before timing starts (not in the table; default 2)")  # fmt: skip
+    _add_inference(p, "tracked")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="write the poses (npz/csv/c3d), the timing (live.json) and --render's mp4 here")  # fmt: skip
+    p.add_argument("--json", action="store_true", help="print the result as JSON instead of the table")

@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], str]] 
     "train": ("deepfuse.train", A.configure_train, "train a DeepFuse model from a config file"),
     "evaluate": ("deepfuse.evaluation", A.configure_evaluate, "evaluate a checkpoint on a dataset"),
     "export": ("deepfuse.onnx_export", A.configure_export, "export trained weights as one ONNX graph (both stages)"),
+    "predict": ("deepfuse.predict", A.configure_predict, "poses from a capture without ground truth (npz, csv, C3D)"),
+    "live": ("deepfuse.live", A.configure_live, "replay a sequence at its frame rate; Hz and per-stage latency"),
     "demo": ("deepfuse.demo", A.configure_demo, "synthetic data -> doctor -> convert -> train -> evaluate -> report"),
 }
 
@@ -41,6 +43,9 @@ EXTRAS: dict[str, tuple[str, str]] = {
     "onnx": ("onnx", "onnx"),
     "onnxruntime": ("onnxruntime", "onnx"),
     "onnxscript": ("onnxscript (the ONNX exporter)", "onnx"),
+    "c3d": ("c3d (C3D files)", "predict"),
+    "rerun": ("rerun-sdk (Rerun recordings)", "predict"),
+    "tqdm": ("tqdm (progress bars)", "data"),
 }
 
 

@@ -22,7 +22,8 @@ import torch
 
 from .errors import ArgumentError, DTypeError, ShapeError
 
-__all__ = ["heatmap_confidence", "heatmap_spread", "confidence_error_correlation", "plot_confidence_vs_error"]
+__all__ = ["heatmap_confidence", "heatmap_spread", "confidence_error_correlation", "binned_errors",
+           "plot_confidence_vs_error"]  # fmt: skip
 
 
 def _device_type(heatmaps: Any) -> str:
@@ -127,6 +128,25 @@ def confidence_error_correlation(confidence: Any, errors: Any) -> dict[str, floa
         "mean_error_top": float(e[order[-q:]].mean()),
         "mean_error_bottom": float(e[order[:q]].mean()),
     }
+
+
+def binned_errors(confidence: Any, errors: Any, bins: int = 10) -> list[dict[str, float]]:
+    """Error statistics per equal-width confidence bin over [0, 1] (the curve of
+    :func:`plot_confidence_vs_error`): one dict per non-empty bin with ``lo``, ``hi`` (bin edges),
+    ``n`` (pairs), ``mean_mm`` and ``median_mm``. Non-finite pairs are dropped; the last bin
+    includes confidence 1."""
+    if isinstance(bins, bool) or int(bins) < 1:
+        raise ArgumentError(f"bins: expected a positive integer, got {bins!r}")
+    c, e = _paired(confidence, errors)
+    edges = np.linspace(0.0, 1.0, int(bins) + 1)
+    which = np.clip(np.digitize(c, edges) - 1, 0, int(bins) - 1)
+    out = []
+    for b in range(int(bins)):
+        sel = e[which == b]
+        if sel.size:
+            out.append({"lo": float(edges[b]), "hi": float(edges[b + 1]), "n": int(sel.size),
+                        "mean_mm": float(sel.mean()), "median_mm": float(np.median(sel))})  # fmt: skip
+    return out
 
 
 def plot_confidence_vs_error(

@@ -826,6 +826,13 @@ class TCSequence:
             self._imu = imu
         return self._imu
 
+    @property
+    def has_ground_truth(self) -> bool:
+        """True when the sequence has Vicon joint positions (``gt_skel_gbl_pos.txt``). Without
+        them the sequence still reads (IMU + mattes, e.g. for ``deepfuse predict``): samples have
+        ``joints=None`` and :attr:`joints` raises :class:`~deepfuse.errors.FormatError`."""
+        return self.paths.get("gt_pos") is not None
+
     def _load_pos(self) -> np.ndarray:
         if self._gt_pos is None:
             self._gt_pos = vicon_to_canonical_points(read_gt_positions(self._require("gt_pos", "gt_skel_gbl_pos.txt")))
@@ -857,12 +864,15 @@ class TCSequence:
         notes: list[str] = []
         tag = f"S{self.subject} {self.sequence}"
         counts["imu"] = self._load_imu().num_frames
-        counts["gt_pos"] = int(self._load_pos().shape[0])
-        ori = self._load_ori()
-        if ori is None:
-            notes.append(f"{tag}: gt_skel_gbl_ori.txt missing (no joint orientations)")
-        else:
-            counts["gt_ori"] = int(ori.shape[0])
+        if self.has_ground_truth:
+            counts["gt_pos"] = int(self._load_pos().shape[0])
+            ori = self._load_ori()
+            if ori is None:
+                notes.append(f"{tag}: gt_skel_gbl_ori.txt missing (no joint orientations)")
+            else:
+                counts["gt_ori"] = int(ori.shape[0])
+        else:  # a capture without Vicon (prediction): samples carry no ground truth
+            log.info("%s: no ground truth (gt_skel_gbl_pos.txt not found): samples have joints=None", tag)
         if self.paths.get("mattes_dir") is None:
             notes.append(f"{tag}: no mattes folder")
             if self.require_mattes:
@@ -951,7 +961,7 @@ class TCSequence:
     @property
     def joint_quats(self) -> np.ndarray | None:
         """(N, 21, 4) float64 w-first joint-local -> canonical world (None without the file)."""
-        ori = self._load_ori()
+        ori = self._load_ori() if self.has_ground_truth else None
         return None if ori is None else ori[: self.num_frames]
 
     @property
@@ -1029,12 +1039,14 @@ class TCSequence:
         :attr:`camera_mask`), ``bone_quats`` (13, 4), ``joints`` (21, 3) mm, ``joint_quats``
         (21, 4) or None, ``action`` the sequence without its take number (``"acting"``), ``seen``
         for :data:`SEEN_SUBJECTS`, ``partial`` if a joint leaves a present camera's image.
+        Without ground truth (:attr:`has_ground_truth` False) ``joints``, ``joint_quats`` and
+        ``partial`` are None.
         """
         i = self._index(index)
         jq = self.joint_quats
         cams = self.matte_cameras
         present = self.camera_mask
-        joints = self.joints[i]
+        joints = self.joints[i] if self.has_ground_truth else None
         return Sample(
             subject=self.subject,
             sequence=self.sequence,
@@ -1047,7 +1059,7 @@ class TCSequence:
             bone_quats=self.bone_quats[i],
             joints=joints,
             joint_quats=None if jq is None else jq[i],
-            partial=bool(partial_flags(joints, cams, present)),
+            partial=None if joints is None else bool(partial_flags(joints, cams, present)),
             seen=self.subject in SEEN_SUBJECTS,
         )
 

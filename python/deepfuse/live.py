@@ -1,0 +1,176 @@
+"""``deepfuse live``: replay a recorded sequence as if it were live, and measure it.
+
+Frame ``i`` "arrives" at ``t0 + i / fps`` (the capture's 60 Hz unless ``--fps``); it is read
+(decoded from the matte videos), centred (tracked: the last stage-2 root, the hull for the first
+frame), voxelised and run through the network, one frame at a time, through the tracker and model
+of a :class:`deepfuse.Estimator`. With ``--no-throttle`` frames are taken as fast as they can be
+processed. Reported: achieved Hz (timed frames / wall time) and per-stage latency percentiles
+(:mod:`deepfuse.timing`: decode, centre, voxelise, stage 1, IMU-bone layer, stage 2, output;
+the ONNX backend runs the network as one ``network`` stage). The first ``--warmup`` frames are
+predicted but not timed.
+
+Python API (what ``benchmarks/inference.py`` uses too)::
+
+    from deepfuse.live import replay
+    result = replay(loaded, backend, seq, num_frames=100, throttle=False)
+    result["hz"], result["stages"]["stage1"]["p50_ms"]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ArgumentError, FormatError
+from .timing import StageTimer, format_stage_table
+
+__all__ = ["replay", "open_sequence", "format_replay", "run_cli"]
+
+
+def open_sequence(root: Any, subject: int | None = None, sequence: str | None = None) -> Any:
+    """The :class:`~deepfuse.data.totalcapture.TCSequence` to replay: ``subject``/``sequence``,
+    or the first one present (of the subject, when only it is given)."""
+    from .data.totalcapture import TotalCapture
+
+    tc = TotalCapture(root, missing_camera="mask")
+    pairs = [
+        p for p in tc.sequences() if (subject is None or p[0] == subject) and (sequence is None or p[1] == sequence)
+    ]
+    if not pairs:
+        want = f"S{subject if subject is not None else '*'} {sequence or '*'}"
+        raise FormatError(
+            f"no sequence {want} to replay (expected imu/ and mattes/ in the TotalCapture layout)", tc.root
+        )
+    return tc.open(*pairs[0])
+
+
+def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None, fps: float | None = None,
+           throttle: bool = True, warmup: int = 2, center: str = "tracked", num_threads: int | None = None) -> dict:  # fmt: skip
+    """Run frames ``0 .. num_frames-1`` of ``seq`` one by one as they would arrive live.
+
+    backend : :func:`deepfuse.predict.make_backend`. fps : arrival rate (default 60 Hz).
+    throttle : wait for each frame's arrival time (False: as fast as possible). warmup : frames
+    at the start that are predicted but not timed (JIT, caches). center : ``tracked`` or ``hull``.
+    Returns ``{"hz", "fps", "throttled", "frames", "timed_frames", "late_frames", "stages",
+    "stage2", "stage1", "centers", "confidence", "frame_indices"}``; ``stages`` is
+    :meth:`StageTimer.summary` of the timed frames; ``late_frames`` counts timed frames that
+    finished after the next frame had arrived.
+    """
+    from .inference import Estimator
+    from .predict import FRAME_RATE, run_frames
+    from .skeleton import TC_ROOT
+
+    rate = float(fps or FRAME_RATE)
+    if not rate > 0:
+        raise ArgumentError(f"fps: expected a positive frame rate, got {fps!r}")
+    n = seq.num_frames if num_frames is None else min(int(num_frames), seq.num_frames)
+    if n < 1:
+        raise ArgumentError(f"max-frames: the sequence has {seq.num_frames} frames, nothing to replay")
+    cams = seq.matte_cameras
+    est = Estimator(loaded, cams, center="previous" if center == "tracked" else "hull", device=loaded.device,
+                    num_threads=num_threads)  # fmt: skip
+    bq = None if loaded.config.vision_only else np.asarray(seq.bone_quats, dtype=np.float64)
+    timer, scratch = StageTimer(loaded.device), StageTimer(loaded.device)
+    keep: dict[str, list[np.ndarray]] = {k: [] for k in ("stage1", "stage2", "centers", "confidence")}
+    late, it, t0 = 0, seq.iter_mattes(0, n), None
+    warm = min(int(warmup), n - 1)
+    for i in range(n):
+        tm = timer if i >= warm else scratch
+        if i == warm:
+            t0 = time.perf_counter()
+        if throttle and t0 is not None:
+            wait = t0 + (i - warm) / rate - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+        tm.start_frame()
+        with tm("decode"):
+            m = next(it)
+        with tm("centre"):
+            c = est.tracker.center(m)
+        out = run_frames(loaded, backend, cams, [m], None if bq is None else bq[i : i + 1], c[None], tm,
+                         num_threads=num_threads)  # fmt: skip
+        est.tracker.update(out["stage2"][0, TC_ROOT])
+        tm.end_frame()
+        if t0 is not None and time.perf_counter() > t0 + (i - warm + 1) / rate:
+            late += 1
+        for k in keep:
+            keep[k].append(out[k])
+    wall = time.perf_counter() - t0 if t0 is not None else 0.0
+    timed = n - warm
+    res = {k: np.concatenate(v) for k, v in keep.items()}
+    res.update(hz=timed / wall if wall > 0 else float("nan"), fps=rate, throttled=bool(throttle), frames=n,
+               timed_frames=timed, late_frames=late, stages=timer.summary(), frame_indices=np.arange(n))  # fmt: skip
+    return res
+
+
+def format_replay(res: dict, *, label: str = "") -> str:
+    """The live report: achieved Hz, the processing capacity, and the per-stage table."""
+    total = res["stages"].get("total", {})
+    cap = 1e3 / total["mean_ms"] if total.get("mean_ms") else float("nan")
+    mode = f"throttled to {res['fps']:.0f} Hz" if res["throttled"] else "no throttle"
+    head = (f"{label}achieved {res['hz']:.1f} Hz over {res['timed_frames']} timed frames ({mode}; "
+            f"{res['frames'] - res['timed_frames']} warm-up frames not timed); capacity {cap:.1f} Hz "
+            f"(1 / mean latency); {res['late_frames']} frames finished after the next one arrived")  # fmt: skip
+    return head + "\n" + format_stage_table(res["stages"], "latency per frame, ms")
+
+
+def _json_ready(res: dict) -> dict:
+    return {k: v for k, v in res.items() if not isinstance(v, np.ndarray)}
+
+
+def _write_out(out: Path, res: dict, seq: Any, loaded: Any, args: argparse.Namespace) -> dict[str, str]:
+    from ._atomic import atomic_write_json
+    from .predict import _render, _write_track, joint_names, render_cameras
+
+    name = f"S{seq.subject}_{seq.sequence}"
+    track = {"stage2": res["stage2"], "frames": res["frame_indices"], "centers": res["centers"],
+             "confidence": res["confidence"]}  # fmt: skip
+    files = _write_track(out, name, joint_names(loaded.spec), track, res["fps"])
+    if args.render:
+        show = render_cameras(args.render_cameras, len(seq.matte_cameras))
+        files["mp4"] = str(_render(seq, res["frame_indices"], res["stage2"], out / f"{name}.mp4", show, res["fps"]))
+    atomic_write_json(out / "live.json", {**_json_ready(res), "sequence": name, "files": files})
+    return files
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    from .inference import load_model
+    from .predict import _output_folder, make_backend, render_cameras
+
+    if args.render and not args.out:
+        raise ArgumentError("render: --render needs --out DIR for the mp4")
+    if args.threads:
+        import torch
+
+        from . import set_num_threads
+
+        torch.set_num_threads(args.threads)
+        set_num_threads(args.threads)
+    out = _output_folder(args.out) if args.out else None
+    loaded = load_model(args.weights, "cpu" if args.backend == "onnx" else args.device)
+    seq = open_sequence(args.root, args.subject, args.sequence)
+    if len(seq.cameras) != loaded.spec.num_cameras:
+        raise ArgumentError(f"{args.root}: {len(seq.cameras)} cameras, the model takes {loaded.spec.num_cameras}")
+    if args.render:
+        render_cameras(args.render_cameras, len(seq.cameras))  # checked before the replay
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    backend = make_backend(loaded, args.backend, onnx=args.onnx, workdir=out, threads=args.threads)
+    res = replay(loaded, backend, seq, num_frames=args.max_frames, fps=args.fps, throttle=not args.no_throttle,
+                 warmup=args.warmup, center=args.center, num_threads=args.threads)  # fmt: skip
+    label = f"S{seq.subject} {seq.sequence}, backend {backend.name}, device {loaded.device}, centre {args.center}: "
+    if args.json:
+        print(json.dumps({**_json_ready(res), "sequence": f"S{seq.subject}_{seq.sequence}", "backend": backend.name}))
+    else:
+        print(format_replay(res, label=label))
+    if out is not None:
+        files = _write_out(out, res, seq, loaded, args)
+        print(f"outputs in {out}: {', '.join(sorted(files))}, live.json", file=sys.stderr if args.json else sys.stdout)
+    seq.close()
+    return 0

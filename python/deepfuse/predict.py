@@ -1,0 +1,545 @@
+"""``deepfuse predict``: joint positions from a capture that has no ground truth.
+
+Input: trained weights and a TotalCapture-layout root with ``calibration.cal``, ``imu/`` and
+``mattes/`` (``vicon/`` may be missing). Per sequence ``S<n>_<seq>`` it writes, into ``--out``:
+
+* ``S<n>_<seq>.npz`` / ``.csv`` / ``.c3d``: stage-2 joints per frame in world mm (+z up), the
+  joint names, the frame indices, the grid centre per frame and the per-joint confidence
+  (:mod:`deepfuse.outputs`, :func:`deepfuse.confidence.heatmap_confidence` of the stage-2 heatmaps);
+* ``S<n>_<seq>.mp4`` with ``--render`` (skeleton over 1-4 cameras' mattes + a 3D view);
+* a Rerun recording with ``--rerun OUT.rrd`` (one file per sequence when there are several:
+  ``OUT_S<n>_<seq>.rrd``);
+* ``summary.json``: what ran (weights, backend, centring, device), frames and files per
+  sequence, throughput and the per-stage time table (:mod:`deepfuse.timing`).
+
+``--score`` also compares with the ground truth where the root has it (it is an error on a
+capture without ``vicon/``): ``confidence_vs_error.json`` (Spearman and Pearson correlation of
+confidence and per-joint error, binned errors) and ``confidence_vs_error.png``.
+
+Centring (``--center``): ``hull`` (each frame's coarse visual hull, frames batched
+``--batch-size`` at a time) or ``tracked`` (the last frame's stage-2 root, the hull for the first
+frame; inherently frame by frame). Backends (``--backend``): ``torch`` (PyTorch, the device of
+``--device``) or ``onnx`` (onnxruntime on the CPU, the whole network including the IMU-bone layer
+as one graph from :func:`deepfuse.onnx_export.export_onnx`; ``--onnx FILE`` reuses an export).
+
+Python API::
+
+    from deepfuse.predict import predict_capture
+    summary = predict_capture("model.safetensors", "capture_root", "poses/", center="hull")
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .errors import ArgumentError, FormatError
+from .timing import StageTimer, staged_forward
+
+__all__ = ["TorchBackend", "OnnxBackend", "make_backend", "run_frames", "predict_sequence", "predict_capture",
+           "CENTER_MODES", "BACKENDS", "FRAME_RATE"]  # fmt: skip
+
+log = logging.getLogger(__name__)
+
+#: ``--center`` choices of predict and live (``previous`` is accepted as ``tracked``).
+CENTER_MODES: tuple[str, ...] = ("tracked", "hull")
+BACKENDS: tuple[str, ...] = ("torch", "onnx")
+#: TotalCapture's frame rate (mattes, IMU and Vicon), Hz.
+FRAME_RATE = 60.0
+
+
+# ------------------------------------------------------------------------------------------------
+# Backends: the network on one ModelInput
+# ------------------------------------------------------------------------------------------------
+
+
+class TorchBackend:
+    """The PyTorch network of a :class:`~deepfuse.inference.LoadedModel`, timed per stage
+    (``stage1``, ``imu_bones``, ``stage2``); bfloat16 autocast on CUDA unless ``amp=False``."""
+
+    name = "torch"
+
+    def __init__(self, loaded: Any, amp: Any = None) -> None:
+        from .inference import amp_dtype
+
+        self.loaded = loaded
+        self.amp = amp_dtype(amp, loaded.device)
+
+    def __call__(self, inp: Any, timer: StageTimer) -> dict[str, torch.Tensor]:
+        from .inference import autocast
+
+        with torch.inference_mode(), autocast(inp.mcv.device, self.amp):
+            return staged_forward(self.loaded.model, inp.mcv, inp.bone_dirs, timer)
+
+
+class OnnxBackend:
+    """An exported graph (:class:`deepfuse.onnx_export.OnnxDeepFuse`, onnxruntime CPU) standing in
+    for the PyTorch network; timed as one ``network`` stage. The graph must carry ``heatmaps2``
+    (exported without ``--no-heatmaps``) for the per-joint confidence."""
+
+    name = "onnx"
+
+    def __init__(self, runner: Any, loaded: Any, path: Path) -> None:
+        if runner.config != loaded.config:
+            raise ArgumentError(f"onnx: {path} holds another network configuration than the weights {loaded.path}")
+        if "heatmaps2" not in runner.output_names:
+            raise ArgumentError(f"onnx: {path} has no heatmaps2 output (export it without --no-heatmaps)")
+        self.runner, self.loaded, self.path = runner, loaded, Path(path)
+
+    def __call__(self, inp: Any, timer: StageTimer) -> dict[str, torch.Tensor]:
+        with timer("network"):
+            args = [inp.mcv.detach().float().cpu().numpy()]
+            if not self.loaded.config.vision_only:
+                args.append(inp.bone_dirs.detach().float().cpu().numpy())
+            out = self.runner(*args)
+        return {k: torch.from_numpy(np.asarray(v)) for k, v in out.items()}
+
+
+def _onnx_agrees(backend: OnnxBackend, atol: float = 1e-2) -> float:
+    """Max |j2 difference| (mm) between the graph and the weights on one random input."""
+    cfg = backend.loaded.config
+    g = torch.Generator().manual_seed(0)
+    r = cfg.input_resolution
+    mcv = (torch.rand(1, cfg.num_cameras, r, r, r, generator=g) < 0.2).float()
+    dirs = (
+        None if cfg.vision_only else torch.nn.functional.normalize(torch.randn(1, cfg.num_imus, 3, generator=g), dim=-1)
+    )
+    model = backend.loaded.model
+    with torch.inference_mode():
+        want = model(mcv.to(backend.loaded.device), None if dirs is None else dirs.to(backend.loaded.device))["j2"]
+    args = [mcv.numpy()] + ([] if dirs is None else [dirs.numpy()])
+    got = backend.runner(*args)["j2"]
+    diff = float(np.abs(got - want.float().cpu().numpy()).max())
+    if not diff <= atol:
+        raise ArgumentError(
+            f"onnx: {backend.path} does not reproduce the weights {backend.loaded.path} "
+            f"(j2 differs by {diff:.3g} mm on a test input): was it exported from other weights?"
+        )
+    return diff
+
+
+def make_backend(loaded: Any, backend: str = "torch", *, onnx: Any = None, workdir: Any = None,
+                 threads: int | None = None) -> Any:  # fmt: skip
+    """The backend ``"torch"`` or ``"onnx"`` for ``loaded``.
+
+    onnx : an ONNX file exported from these weights (checked: same configuration, same joints on
+    a test input within 0.01 mm); None exports one into ``workdir`` (default: a temporary folder
+    kept for the process). threads : onnxruntime intra-op threads (None: its default).
+    """
+    if backend == "torch":
+        return TorchBackend(loaded)
+    if backend != "onnx":
+        raise ArgumentError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    from .onnx_export import OnnxDeepFuse, export_onnx
+
+    if onnx is None:
+        folder = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="deepfuse-onnx-"))
+        folder.mkdir(parents=True, exist_ok=True)
+        log.info("exporting %s to ONNX in %s", loaded.path, folder)
+        onnx = export_onnx(loaded.model, folder / "model.onnx")
+    path = Path(onnx)
+    if not path.is_file():
+        raise ArgumentError(f"onnx: no ONNX file at {path}")
+    b = OnnxBackend(OnnxDeepFuse(path, threads=threads), loaded, path)
+    _onnx_agrees(b)
+    return b
+
+
+# ------------------------------------------------------------------------------------------------
+# Frames -> joints
+# ------------------------------------------------------------------------------------------------
+
+
+def run_frames(loaded: Any, backend: Any, cameras: Sequence[Any], mattes: Sequence[Any], bone_quats: Any,
+               centers: Any, timer: StageTimer, *, num_threads: int | None = None) -> dict[str, np.ndarray]:  # fmt: skip
+    """Voxelise ``mattes`` around ``centers``, run ``backend`` and map back to the world.
+
+    mattes : n frames of K mattes; bone_quats : (n, 13, 4) w-first (None for a vision-only
+    model); centers : (n, 3) grid centres, mm. Stages timed: ``voxelise`` (MCV + pooling), the
+    backend's, and ``output`` (world mm + confidence). Returns ``stage1``, ``stage2`` (n, J, 3)
+    float64 world mm, ``centers`` (n, 3), ``confidence`` (n, J) in [0, 1] and ``mcv``
+    (n, K, R, R, R) uint8 on the spec's grid.
+    """
+    from .confidence import heatmap_confidence
+    from .inference import model_input, voxelise
+    from .sample import Sample
+
+    spec, cfg = loaded.spec, loaded.config
+    c = np.asarray(centers, dtype=np.float64).reshape(len(mattes), 3)
+    use_q = bone_quats is not None and not cfg.vision_only
+    with timer("voxelise"):
+        samples = [Sample(0, "predict", t, cameras=cameras, mattes=m, center=c[t],
+                          bone_quats=np.asarray(bone_quats[t]) if use_q else None) for t, m in enumerate(mattes)]  # fmt: skip
+        vol = voxelise(samples, spec, num_threads=num_threads)
+        samples = [s.replace(mcv=v, mattes=None) for s, v in zip(samples, vol)]
+        inp = model_input(samples, spec, cfg, loaded.device, num_threads=num_threads)
+    out = backend(inp, timer)
+    with timer("output"):
+        conf = heatmap_confidence(out["heatmaps2"], theta=cfg.theta).double().cpu().numpy()
+        res = {"stage1": inp.to_world(out["j1"]), "stage2": inp.to_world(out["j2"]), "centers": inp.centers}
+    res["confidence"] = conf
+    res["mcv"] = vol
+    return res
+
+
+def _frames(seq: Any, frames: np.ndarray, timer: StageTimer) -> Iterator[tuple[int, Any]]:
+    """``(frame, mattes)`` of the wanted ``frames`` (sorted), decoding the sequence in order."""
+    if frames.size == 0:
+        return
+    wanted = set(frames.tolist())
+    it = seq.iter_mattes(0, int(frames[-1]) + 1)
+    for f in range(int(frames[-1]) + 1):
+        with timer("decode"):
+            m = next(it)
+        if f in wanted:
+            yield f, m
+
+
+def predict_sequence(loaded: Any, backend: Any, seq: Any, frames: np.ndarray, *, center: str = "hull",
+                     batch_size: int = 16, timer: StageTimer | None = None, num_threads: int | None = None,
+                     on_batch: Callable[[list[int], list[Any], dict], None] | None = None) -> dict[str, np.ndarray]:  # fmt: skip
+    """Predict ``frames`` of a :class:`~deepfuse.data.totalcapture.TCSequence`.
+
+    center : ``hull`` (batches of ``batch_size`` frames, each centred on its hull) or ``tracked``
+    (frame by frame through :class:`deepfuse.Estimator`'s tracker). ``on_batch(frames, mattes,
+    result)`` sees every batch (Rerun logging, progress). Returns ``frames`` (N,) and the arrays
+    of :func:`run_frames` concatenated (without ``mcv``).
+    """
+    from .inference import Estimator
+    from .skeleton import TC_ROOT
+
+    if center not in CENTER_MODES:
+        raise ArgumentError(f"center: expected one of {CENTER_MODES}, got {center!r}")
+    timer = timer or StageTimer(loaded.device)
+    cams = seq.matte_cameras
+    est = Estimator(loaded, cams, center="previous" if center == "tracked" else "hull", device=loaded.device,
+                    num_threads=num_threads)  # fmt: skip
+    bq = None if loaded.config.vision_only else np.asarray(seq.bone_quats, dtype=np.float64)
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("stage1", "stage2", "centers", "confidence")}
+    done: list[int] = []
+
+    def flush(chunk: list[tuple[int, Any]]) -> None:
+        fs, ms = [f for f, _ in chunk], [m for _, m in chunk]
+        q = None if bq is None else bq[fs]
+        if center == "tracked":
+            with timer("centre"):
+                cs = est.tracker.center(ms[0])[None]
+        else:
+            with timer("centre"):
+                cs = np.stack([r.center for r in est.tracker.centerer.batch(ms)])
+        out = run_frames(loaded, backend, cams, ms, q, cs, timer, num_threads=num_threads)
+        if center == "tracked":
+            est.tracker.update(out["stage2"][0, TC_ROOT])
+        for k in parts:
+            parts[k].append(out[k])
+        done.extend(fs)
+        if on_batch is not None:
+            on_batch(fs, ms, out)
+
+    step = 1 if center == "tracked" else max(int(batch_size), 1)
+    chunk: list[tuple[int, Any]] = []
+    for f, m in _frames(seq, np.asarray(frames, dtype=np.int64), timer):
+        chunk.append((f, m))
+        if len(chunk) == step:
+            flush(chunk)
+            chunk = []
+    if chunk:
+        flush(chunk)
+    j = loaded.spec.num_joints
+    empty = {"stage1": (0, j, 3), "stage2": (0, j, 3), "centers": (0, 3), "confidence": (0, j)}
+    res = {k: np.concatenate(v) if v else np.zeros(empty[k]) for k, v in parts.items()}
+    res["frames"] = np.asarray(done, dtype=np.int64)
+    return res
+
+
+# ------------------------------------------------------------------------------------------------
+# A whole capture
+# ------------------------------------------------------------------------------------------------
+
+
+def joint_names(spec: Any) -> tuple[str, ...]:
+    """The joint names of a model's outputs (TotalCapture 21 or Human3.6M 17)."""
+    from . import skeleton
+
+    if spec.num_joints == len(skeleton.TC_JOINTS):
+        return tuple(skeleton.TC_JOINTS)
+    if spec.num_joints == len(skeleton.H36M_17_NAMES):
+        return tuple(n.replace(" ", "") for n in skeleton.H36M_17_NAMES)
+    return tuple(f"joint{i}" for i in range(spec.num_joints))
+
+
+def frame_indices(num_frames: int, stride: int = 1, max_frames: int | None = None) -> np.ndarray:
+    """Frames ``0, stride, 2 stride, ...`` below ``num_frames``, at most ``max_frames`` of them."""
+    if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
+        raise ArgumentError(f"stride: expected a positive integer, got {stride!r}")
+    if max_frames is not None and (isinstance(max_frames, bool) or int(max_frames) < 1):
+        raise ArgumentError(f"max-frames: expected a positive integer, got {max_frames!r}")
+    return np.arange(0, int(num_frames), int(stride), dtype=np.int64)[:max_frames]
+
+
+def select_sequences(tc: Any, *, split: str = "all", subjects: Any = None, sequences: Any = None) -> list:
+    """(subject, sequence) pairs of a :class:`~deepfuse.data.TotalCapture` root: ``split``
+    (``all`` or a standard split), then only ``subjects`` / ``sequences`` when given."""
+    pairs = tc.sequences() if split in (None, "all") else tc.split(split)
+    if subjects is not None:
+        pairs = [p for p in pairs if p[0] in {int(s) for s in subjects}]
+    if sequences is not None:
+        pairs = [p for p in pairs if p[1] in {str(q).lower() for q in sequences}]
+    if not pairs:
+        raise FormatError(
+            f"no sequence to predict (split {split}, subjects {subjects or 'all'}, sequences {sequences or 'all'}); "
+            "expected imu/ and mattes/ folders in the TotalCapture layout",
+            tc.root,
+        )
+    return pairs
+
+
+def render_cameras(numbers: Sequence[int] | None, num_cameras: int) -> list[int]:
+    """0-based indices of the cameras to render from 1-based ``numbers`` (default: up to 4
+    cameras spread evenly over the K). ArgumentError for a number out of range or not 1-4 of them."""
+    if numbers is None:
+        k = min(4, num_cameras)
+        return sorted({int(round(x)) for x in np.linspace(0, num_cameras - 1, k)})
+    idx = [int(n) - 1 for n in numbers]
+    if not 1 <= len(idx) <= 4 or any(not 0 <= i < num_cameras for i in idx) or len(set(idx)) != len(idx):
+        raise ArgumentError(
+            f"render-cameras: expected 1-4 distinct camera numbers in 1..{num_cameras}, got {list(numbers)}"
+        )
+    return idx
+
+
+class _Recorder:
+    """Logs every predicted batch of one sequence to a Rerun recording."""
+
+    def __init__(self, path: Path, loaded: Any, cams: Sequence[Any], fps: float, bq: Any) -> None:
+        from .geometry import bone_directions_local
+        from .rerun_log import RerunRecorder
+        from .weights import bone_table_or_default
+
+        self.rec = RerunRecorder(path, cams, fps=fps)
+        self.loaded, self.bq = loaded, bq
+        self._dirs = lambda q: bone_directions_local(q, 0.0, bone_table_or_default(loaded.spec))
+
+    def __call__(self, frames: list[int], mattes: list[Any], out: dict) -> None:
+        spec, cfg = self.loaded.spec, self.loaded.config
+        start = list(cfg.imu_bone_start)
+        for i, f in enumerate(frames):
+            grid = spec.grid(out["centers"][i], 0.0)
+            rays = {}
+            if self.bq is not None:
+                rays = {"bone_starts": out["stage1"][i][start], "bone_dirs": self._dirs(self.bq[f])}
+            self.rec.log_frame(f, mattes=mattes[i], grid=grid, mcv=out["mcv"][i], hull=out["mcv"][i].min(axis=0),
+                               stage1=out["stage1"][i], stage2=out["stage2"][i], **rays)  # fmt: skip
+
+
+def _rerun_path(rerun: Any, name: str, several: bool) -> Path:
+    p = Path(rerun)
+    return p.with_name(f"{p.stem}_{name}{p.suffix or '.rrd'}") if several else p
+
+
+def _render(seq: Any, frames: np.ndarray, pred: np.ndarray, path: Path, show: list[int], fps: float,
+            gt: Any = None) -> Path:  # fmt: skip
+    """An mp4 of ``pred`` (N, J, 3) (and ``gt``) over the mattes of ``frames`` (decoded again)."""
+    from .render import render_sequence
+
+    mattes = (m for _, m in _frames(seq, frames, StageTimer()))
+    return render_sequence(path, mattes, seq.matte_cameras, pred, gt, cameras_to_show=show, fps=fps)
+
+
+def _progress(enabled: bool, total: int) -> Any:
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="predict", unit="frame", file=sys.stderr, dynamic_ncols=True)
+
+
+def _output_folder(out: Any) -> Path:
+    p = Path(out)
+    for q in (p, *p.parents):
+        if q.exists() and not q.is_dir():
+            raise ArgumentError(f"out: {q} is a file, not a folder")
+    return p
+
+
+def _check_args(center: str, backend: str, batch_size: Any, onnx: Any = None) -> None:
+    if center not in CENTER_MODES:
+        raise ArgumentError(f"center: expected one of {CENTER_MODES}, got {center!r}")
+    if backend not in BACKENDS:
+        raise ArgumentError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+        raise ArgumentError(f"batch-size: expected a positive integer, got {batch_size!r}")
+    if onnx is not None and not Path(onnx).is_file():
+        raise ArgumentError(f"onnx: no ONNX file at {onnx}")
+
+
+def _write_track(out: Path, name: str, names: tuple[str, ...], res: dict, fps: float) -> dict[str, str]:
+    from .outputs import PoseTrack, write_outputs
+
+    track = PoseTrack(res["stage2"], names, res["frames"], res["centers"], np.clip(res["confidence"], 0.0, 1.0))
+    return {k: str(v) for k, v in write_outputs(out, name, track, frame_rate=fps).items()}
+
+
+def _score(out: Path, conf: list[np.ndarray], err: list[np.ndarray], bins: int = 10) -> dict[str, Any]:
+    """confidence_vs_error.json and .png over every predicted (frame, joint)."""
+    from ._atomic import atomic_write_json
+    from .confidence import binned_errors, confidence_error_correlation, plot_confidence_vs_error
+
+    c, e = np.concatenate(conf), np.concatenate(err)
+    stats = confidence_error_correlation(c, e)
+    stats["mpjpe_mm"] = float(e.mean())
+    stats["bins"] = binned_errors(c, e, bins)
+    atomic_write_json(out / "confidence_vs_error.json", stats)
+    png = plot_confidence_vs_error(c, e, out / "confidence_vs_error.png", bins=bins,
+                                   title=f"stage-2 joint error vs confidence ({len(c)} joints)")  # fmt: skip
+    return {"stats": stats, "json": str(out / "confidence_vs_error.json"), "png": str(png)}
+
+
+def predict_capture(
+    weights: Any,
+    root: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    center: str = "hull",
+    backend: str = "torch",
+    onnx: Any = None,
+    device: Any = None,
+    batch_size: int = 16,
+    split: str = "all",
+    subjects: Any = None,
+    sequences: Any = None,
+    stride: int = 1,
+    max_frames: int | None = None,
+    render: bool = False,
+    cameras_to_render: Sequence[int] | None = None,
+    rerun: Any = None,
+    score: bool = False,
+    progress: bool = False,
+    num_threads: int | None = None,
+) -> dict[str, Any]:
+    """Predict every selected sequence of a TotalCapture-layout root and write the outputs of
+    the module docstring into ``out``. Returns the summary (also ``out/summary.json``).
+
+    weights : path or :class:`~deepfuse.inference.LoadedModel`; backend ``onnx`` runs on the CPU.
+    cameras_to_render : 1-based camera numbers for ``render`` (default: 4 spread evenly).
+    Bad arguments, a root without the files and ``score`` on a capture without ground truth
+    raise :class:`~deepfuse.errors.DeepfuseError` subclasses before any frame is predicted.
+    """
+    from ._atomic import atomic_write_json
+    from .data.totalcapture import TotalCapture
+    from .inference import as_loaded
+
+    t0 = time.perf_counter()
+    _check_args(center, backend, batch_size, onnx)
+    out = _output_folder(out)
+    loaded = as_loaded(weights, device="cpu" if backend == "onnx" else device)
+    tc = TotalCapture(root, missing_camera="mask")
+    if len(tc.cameras) != loaded.spec.num_cameras:
+        raise ArgumentError(
+            f"{tc.calibration_path}: {len(tc.cameras)} cameras, the model takes {loaded.spec.num_cameras}"
+        )
+    seqs = [tc.open(s, q) for s, q in select_sequences(tc, split=split, subjects=subjects, sequences=sequences)]
+    frames = [frame_indices(seq.num_frames, stride, max_frames) for seq in seqs]
+    missing = [seq for seq in seqs if not seq.has_ground_truth]
+    if score and missing:
+        raise FormatError(f"--score needs ground truth; S{missing[0].subject} {missing[0].sequence} has none",
+                          Path(root) / "vicon" / f"S{missing[0].subject}" / missing[0].sequence / "gt_skel_gbl_pos.txt")  # fmt: skip
+    show = render_cameras(cameras_to_render, len(tc.cameras)) if render else None
+    out.mkdir(parents=True, exist_ok=True)
+    be = make_backend(loaded, backend, onnx=onnx, workdir=out, threads=num_threads)
+    timer = StageTimer(loaded.device)
+    bar = _progress(progress, int(sum(len(f) for f in frames)))
+    fps, names = FRAME_RATE / int(stride), joint_names(loaded.spec)
+    summary: dict[str, Any] = {"weights": str(loaded.path), "root": str(root), "backend": be.name, "center": center,
+                               "device": str(loaded.device), "batch_size": int(batch_size) if center == "hull" else 1,
+                               "stride": int(stride), "frame_rate": fps, "sequences": {}}  # fmt: skip
+    conf, err = [], []
+    for seq, fr in zip(seqs, frames):
+        name = f"S{seq.subject}_{seq.sequence}"
+        bq = None if loaded.config.vision_only else np.asarray(seq.bone_quats)
+        rec = _Recorder(_rerun_path(rerun, name, len(seqs) > 1), loaded, seq.matte_cameras, fps, bq) if rerun else None
+
+        def on_batch(fs: list[int], ms: list[Any], o: dict, rec: Any = rec) -> None:
+            if rec is not None:
+                rec(fs, ms, o)
+            if bar is not None:
+                bar.update(len(fs))
+
+        try:
+            res = predict_sequence(loaded, be, seq, fr, center=center, batch_size=batch_size, timer=timer,
+                                   num_threads=num_threads, on_batch=on_batch)  # fmt: skip
+        except BaseException:
+            if rec is not None:
+                rec.rec.abort()
+            raise
+        files = _write_track(out, name, names, res, fps) if len(fr) else {}
+        if rec is not None:
+            files["rrd"] = str(rec.rec.close())
+        if show is not None and len(fr):
+            files["mp4"] = str(_render(seq, res["frames"], res["stage2"], out / f"{name}.mp4", show, fps))
+        if score and len(fr):
+            conf.append(res["confidence"])
+            err.append(np.linalg.norm(res["stage2"] - seq.joints[res["frames"]], axis=-1))
+        summary["sequences"][name] = {"frames": int(len(fr)), "files": files, "mismatches": seq.mismatches,
+                                      "has_ground_truth": seq.has_ground_truth}  # fmt: skip
+        seq.close()
+    if bar is not None:
+        bar.close()
+    if score:
+        summary["score"] = _score(out, conf, err)
+    n = int(sum(len(f) for f in frames))
+    summary["seconds"] = time.perf_counter() - t0
+    summary["num_frames"] = n
+    summary["stages"] = timer.summary()
+    atomic_write_json(out / "summary.json", summary)
+    return summary
+
+
+# ------------------------------------------------------------------------------------------------
+# CLI
+# ------------------------------------------------------------------------------------------------
+
+
+def _print_summary(s: dict[str, Any]) -> None:
+    from .timing import format_stage_table
+
+    for name, rec in s["sequences"].items():
+        kinds = ", ".join(sorted(rec["files"])) or "no frames"
+        print(f"{name}: {rec['frames']} frames -> {kinds}")
+    rate = s["num_frames"] / s["seconds"] if s["seconds"] > 0 else float("nan")
+    print(f"{s['num_frames']} frames in {s['seconds']:.1f} s ({rate:.1f} frames/s end to end, backend {s['backend']}, "
+          f"centre {s['center']}, device {s['device']})")  # fmt: skip
+    print(format_stage_table(s["stages"], "time per call (a call is one batch, except decode: one frame)"))
+    if "score" in s:
+        st = s["score"]["stats"]
+        print(f"confidence vs error over {st['n']} joints: Spearman {st['spearman']:.3f}, Pearson {st['pearson']:.3f}; "
+              f"mean error of the most / least confident quarter {st['mean_error_top']:.1f} / "
+              f"{st['mean_error_bottom']:.1f} mm")  # fmt: skip
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    if args.threads:
+        from . import set_num_threads
+
+        torch.set_num_threads(args.threads)
+        set_num_threads(args.threads)
+    s = predict_capture(
+        args.weights, args.root, args.out, center=args.center, backend=args.backend, onnx=args.onnx,
+        device=args.device, batch_size=args.batch_size, split=args.split, subjects=args.subjects,
+        sequences=args.sequences, stride=args.stride, max_frames=args.max_frames, render=args.render,
+        cameras_to_render=args.render_cameras, rerun=args.rerun, score=args.score,
+        progress=not args.no_progress and sys.stderr.isatty(), num_threads=args.threads,
+    )  # fmt: skip
+    _print_summary(s)
+    print(f"outputs in {args.out}")
+    return 0

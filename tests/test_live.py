@@ -1,0 +1,134 @@
+"""``deepfuse live`` and the per-stage timing it shares with benchmarks/inference.py."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+import torch
+
+import deepfuse as df
+from deepfuse.cli import main as cli_main
+from deepfuse.data import TotalCapture
+from deepfuse.live import replay
+from deepfuse.model import DeepFuse, DeepFuseConfig
+from deepfuse.predict import make_backend
+from deepfuse.timing import StageTimer, format_stage_table, staged_forward
+from test_predict import TINY, tiny_root, tiny_weights
+
+STAGE_ROWS = ("decode", "centre", "voxelise", "stage 1", "IMU-bone layer", "stage 2", "total per frame")
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    base = tmp_path_factory.mktemp("live")
+    return tiny_root(base, frames=6), tiny_weights(base / "w.safetensors"), base
+
+
+def _table_rows(text):
+    """{stage label: (n, mean, p50, p90, p99)} parsed from the printed table."""
+    rows = {}
+    for line in text.splitlines():
+        m = re.match(r"^(.+?)\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)$", line)
+        if m:
+            rows[m.group(1).strip()] = (int(m.group(2)), *map(float, m.group(3, 4, 5, 6)))
+    return rows
+
+
+def test_live_prints_hz_and_the_stage_table(setup, capsys, tmp_path):
+    root, weights, _ = setup
+    rc = cli_main(["live", str(root), "--weights", str(weights), "--max-frames", "5", "--warmup", "1",
+                   "--no-throttle", "--out", str(tmp_path), "--log-level", "error"])  # fmt: skip
+    assert rc == 0
+    text = capsys.readouterr().out
+    hz = float(re.search(r"achieved ([\d.]+) Hz over 4 timed frames", text).group(1))
+    assert hz > 0
+    rows = _table_rows(text)
+    for label in STAGE_ROWS:
+        n, mean, p50, p90, p99 = rows[label]
+        assert n == 4 and 0 <= p50 <= p90 <= p99, label
+    # the stages of a frame add up to no more than the frame's total
+    parts = sum(rows[k][1] for k in STAGE_ROWS[:-1])
+    assert parts <= rows["total per frame"][1] * 1.001 + 0.01
+    rec = json.loads((tmp_path / "live.json").read_text())
+    assert rec["timed_frames"] == 4 and rec["frames"] == 5
+    assert rec["hz"] == pytest.approx(hz, rel=0.05)
+    assert (tmp_path / "S4_walking2.c3d").is_file()
+
+
+def test_replay_matches_the_estimator_frame_by_frame(setup):
+    """The timed path is the Estimator's computation: tracked centres, same joints."""
+    root, weights, _ = setup
+    seq = TotalCapture(root).open(4, "walking2")
+    loaded = df.load_model(weights, "cpu")
+    res = replay(loaded, make_backend(loaded), seq, num_frames=4, throttle=False, warmup=0)
+    est = df.Estimator(loaded, seq.matte_cameras, center="previous", device="cpu")
+    outs = [est(m, q) for m, q in zip(seq.iter_mattes(0, 4), seq.bone_quats[:4])]
+    np.testing.assert_allclose(res["stage2"], np.stack([o["stage2"] for o in outs]), atol=1e-4)
+    np.testing.assert_allclose(res["centers"], np.stack([o["center"] for o in outs]), atol=1e-9)
+    np.testing.assert_allclose(res["centers"][1:], res["stage2"][:-1, 0], atol=1e-9)
+
+
+def test_throttled_replay_keeps_to_the_frame_rate(setup):
+    root, weights, _ = setup
+    seq = TotalCapture(root).open(4, "walking2")
+    loaded = df.load_model(weights, "cpu")
+    res = replay(loaded, make_backend(loaded), seq, num_frames=5, fps=10.0, throttle=True, warmup=1)
+    # frame i (of 4 timed) starts no earlier than i / 10 s after the first: at most 4 / 0.3 s
+    assert res["throttled"] and res["timed_frames"] == 4
+    assert res["hz"] <= 4 / 0.3 + 1e-6
+
+
+@pytest.mark.parametrize("kw", [{}, {"vision_only": True}, {"head": "fc", "fc_pool": 2}])
+def test_staged_forward_is_the_model_forward(kw):
+    torch.manual_seed(1)
+    net = DeepFuse(DeepFuseConfig(num_cameras=3, **TINY, **kw)).eval()
+    for m in net.modules():  # non-trivial BatchNorm statistics
+        if isinstance(m, torch.nn.BatchNorm3d):
+            m.running_mean.uniform_(-0.2, 0.2)
+    mcv = (torch.rand(2, 3, 16, 16, 16) < 0.3).to(torch.uint8)
+    dirs = torch.nn.functional.normalize(torch.randn(2, 13, 3), dim=-1)
+    timer = StageTimer()
+    with torch.no_grad():
+        want = net(mcv, dirs)
+        got = staged_forward(net, mcv, dirs, timer)
+    for k in want:
+        assert torch.equal(want[k], got[k]), k
+    assert sorted(timer.samples) == ["imu_bones", "stage1", "stage2"]
+
+
+def test_stage_timer_percentiles_and_cuda_sync(monkeypatch):
+    t = StageTimer()
+    for ms in range(1, 101):
+        t.add("voxelise", ms / 1e3)
+    s = t.summary()["voxelise"]
+    # numpy's linear interpolation on 1..100 ms, by hand: p50 = 50.5, p90 = 90.1, p99 = 99.01
+    assert (s["n"], s["mean_ms"]) == (100, pytest.approx(50.5))
+    assert (s["p50_ms"], s["p90_ms"], s["p99_ms"]) == (pytest.approx(50.5), pytest.approx(90.1), pytest.approx(99.01))
+    assert "IMU-bone layer" in format_stage_table({"imu_bones": s})
+    calls = []
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda *a: calls.append(1))
+    cuda = StageTimer("cuda")
+    cuda.start_frame()
+    with cuda("stage1"):
+        pass
+    cuda.end_frame()
+    assert len(calls) == 4  # before and after the stage, at the frame's start and end
+    with pytest.raises(df.ArgumentError, match="start_frame"):
+        cuda.end_frame()
+
+
+def test_live_bad_input_is_one_line(setup, capsys, tmp_path):
+    root, weights, _ = setup
+    for argv, needle in (
+        (["live", str(root), "--weights", str(tmp_path / "x.safetensors")], "x.safetensors"),
+        (["live", str(root), "--weights", str(weights), "--sequence", "acting9"], "no sequence"),
+        (["live", str(root), "--weights", str(weights), "--render"], "--out"),
+        (["live", str(tmp_path / "nothing"), "--weights", str(weights)], "nothing"),
+        (["live", str(root), "--weights", str(weights), "--fps", "0"], "positive"),
+    ):
+        assert cli_main(argv) != 0
+        err = capsys.readouterr().err
+        assert "Traceback" not in err and needle in err.strip().splitlines()[-1], (argv, err)

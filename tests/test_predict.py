@@ -1,0 +1,179 @@
+"""``deepfuse predict`` on a tiny synthetic capture whose ``vicon/`` folder is removed.
+
+The capture (1 sequence, 8 frames, 240x135 mattes) and the random-initialised tiny model (16^3
+input of 140 mm) are made once per module; a whole predict run takes a second or two.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import av
+import ezc3d
+import numpy as np
+import pytest
+import torch
+
+import deepfuse as df
+from deepfuse.cli import main as cli_main
+from deepfuse.data import TotalCapture
+from deepfuse.errors import FormatError
+from deepfuse.model import DeepFuse, DeepFuseConfig
+from deepfuse.outputs import read_c3d, read_csv, read_npz
+from deepfuse.sample import InputSpec
+from deepfuse.skeleton import IMU_BONE_DIRECTION, TC_JOINTS
+from deepfuse.weights import save_weights
+
+FRAMES = 8
+TINY = dict(input_resolution=16, voxel_size=140.0, heatmap_resolution=8, stem_channels=4, stem_stride=1, channels=8,
+            channel_increase=4, depth=1, num_blocks=1)  # fmt: skip
+
+
+def tiny_weights(path, num_cameras: int = 8, seed: int = 0, **kw):
+    torch.manual_seed(seed)
+    net = DeepFuse(DeepFuseConfig(num_cameras=num_cameras, **TINY, **kw))
+    spec = InputSpec(resolution=16, voxel_size=140.0, num_cameras=num_cameras,
+                     bone_directions=None if kw.get("vision_only") else IMU_BONE_DIRECTION.tolist())  # fmt: skip
+    return save_weights(net, path, spec)
+
+
+def tiny_root(base, frames: int = FRAMES, keep_vicon: bool = False):
+    """A TotalCapture-layout capture of S4 walking2 (``vicon/`` removed unless ``keep_vicon``)."""
+    from deepfuse.synth import generate
+
+    root = base / ("tc_gt" if keep_vicon else "tc")
+    generate(root, subjects=(4,), sequences={4: ["walking2"]}, frames=frames, seed=2, render_scale=0.125,
+             progress=False, frame_mismatch=False)  # fmt: skip
+    if not keep_vicon:
+        shutil.rmtree(root / "vicon")
+    return root
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    base = tmp_path_factory.mktemp("predict")
+    return tiny_root(base), tiny_weights(base / "w.safetensors"), base
+
+
+def _run(argv):
+    return cli_main([str(a) for a in argv])
+
+
+def _fails(capsys, argv, *needles, rc=None):
+    code = _run(["predict", *argv, "--no-progress"])
+    err = capsys.readouterr().err
+    assert code != 0 and (rc is None or code == rc), (code, err)
+    lines = [ln for ln in err.strip().splitlines() if ln.startswith("deepfuse predict")]
+    assert "Traceback" not in err and lines, err
+    for n in needles:
+        assert n in lines[-1], (n, err)
+    return lines[-1]
+
+
+def test_reader_without_vicon_gives_samples_without_ground_truth(setup):
+    root, _, _ = setup
+    seq = TotalCapture(root).open(4, "walking2")
+    assert not seq.has_ground_truth and seq.num_frames == FRAMES
+    s = seq.frame(3)
+    assert s.joints is None and s.joint_quats is None and s.partial is None
+    assert s.bone_quats.shape == (13, 4) and np.shape(s.mattes)[0] == 8
+    with pytest.raises(FormatError, match="gt_skel_gbl_pos.txt"):
+        seq.joints  # noqa: B018 -- ground truth is needed here: a clear error naming the file
+
+
+def test_predict_writes_every_output(setup, tmp_path, capsys):
+    root, weights, _ = setup
+    out = tmp_path / "out"
+    rrd = tmp_path / "rec.rrd"
+    assert _run(["predict", weights, root, "--out", out, "--batch-size", "3", "--render", "--render-cameras", "1,5",
+                 "--rerun", rrd, "--no-progress", "--log-level", "error"]) == 0  # fmt: skip
+    printed = capsys.readouterr().out
+    assert "S4_walking2: 8 frames" in printed and "stage 1" in printed
+    names = {p.name for p in out.iterdir()}
+    assert {"S4_walking2.npz", "S4_walking2.csv", "S4_walking2.c3d", "S4_walking2.mp4", "summary.json"} <= names
+    assert rrd.is_file() and rrd.stat().st_size > 1000
+    track = read_npz(out / "S4_walking2.npz")
+    assert track.names == TC_JOINTS and track.frames.tolist() == list(range(FRAMES))
+    assert track.joints.shape == (FRAMES, 21, 3) and track.centers.shape == (FRAMES, 3)
+    assert track.confidence.shape == (FRAMES, 21) and 0 <= track.confidence.min() <= track.confidence.max() <= 1
+    # the same frames through the public Estimator (hull centring, one batch) give the same joints
+    seq = TotalCapture(root).open(4, "walking2")
+    est = df.Estimator(weights, seq.matte_cameras, center="hull", device="cpu")
+    ref = est.predict_batch(list(seq.iter_mattes()), seq.bone_quats)
+    np.testing.assert_allclose(track.centers, ref["centers"], atol=1e-9)
+    np.testing.assert_allclose(track.joints, ref["stage2"], atol=1e-3)
+    # C3D read back by an independent reader (ezc3d) and by ours: the joints to 1e-3 mm
+    c = ezc3d.c3d(str(out / "S4_walking2.c3d"))
+    pts = np.transpose(c["data"]["points"][:3], (2, 1, 0))  # (N, M, 3)
+    assert c["parameters"]["POINT"]["LABELS"]["value"] == list(TC_JOINTS)
+    assert c["parameters"]["POINT"]["UNITS"]["value"][0].strip() == "mm"
+    assert c["parameters"]["POINT"]["RATE"]["value"][0] == pytest.approx(60.0)
+    np.testing.assert_allclose(pts, track.joints, atol=1e-3, rtol=0)
+    labels, pts2, rate, first = read_c3d(out / "S4_walking2.c3d")
+    assert labels == TC_JOINTS and rate == pytest.approx(60.0) and first == 1
+    np.testing.assert_allclose(pts2, track.joints, atol=1e-3, rtol=0)
+    csv = read_csv(out / "S4_walking2.csv")
+    np.testing.assert_allclose(csv.joints, track.joints, atol=1e-6)
+    np.testing.assert_allclose(csv.confidence, track.confidence, atol=1e-6)
+    with av.open(str(out / "S4_walking2.mp4")) as v:
+        frames = [f.to_ndarray(format="rgb24") for f in v.decode(video=0)]
+    assert len(frames) == FRAMES and frames[0].ndim == 3
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["center"] == "hull" and summary["backend"] == "torch" and summary["num_frames"] == FRAMES
+    assert summary["stages"]["voxelise"]["n"] == 3  # 8 frames in batches of 3
+
+
+def test_tracked_centring_follows_the_last_estimate(setup, tmp_path):
+    root, weights, _ = setup
+    assert _run(["predict", weights, root, "--out", tmp_path, "--centre", "tracked", "--max-frames", "5",
+                 "--stride", "2", "--no-progress"]) == 0  # fmt: skip
+    t = read_npz(tmp_path / "S4_walking2.npz")
+    assert t.frames.tolist() == [0, 2, 4, 6]
+    np.testing.assert_allclose(t.centers[1:], t.joints[:-1, 0], atol=1e-9)  # root of the previous frame
+    c3d_labels, pts, rate, _ = read_c3d(tmp_path / "S4_walking2.c3d")
+    assert rate == pytest.approx(30.0)  # every 2nd frame of 60 Hz
+
+
+def test_score_needs_ground_truth_and_reports_the_correlation(setup, tmp_path, capsys):
+    root, weights, base = setup
+    _fails(capsys, [weights, root, "--out", tmp_path / "a", "--score"], "needs ground truth", "gt_skel_gbl_pos.txt")
+    gt_root = tiny_root(base, keep_vicon=True)
+    assert _run(["predict", weights, gt_root, "--out", tmp_path / "b", "--score", "--no-progress"]) == 0
+    stats = json.loads((tmp_path / "b" / "confidence_vs_error.json").read_text())
+    t = read_npz(tmp_path / "b" / "S4_walking2.npz")
+    err = np.linalg.norm(t.joints - TotalCapture(gt_root).open(4, "walking2").joints, axis=-1)
+    from scipy import stats as st
+
+    assert stats["n"] == err.size
+    assert stats["spearman"] == pytest.approx(st.spearmanr(t.confidence.ravel(), err.ravel()).statistic, abs=1e-9)
+    assert stats["mpjpe_mm"] == pytest.approx(err.mean())
+    assert sum(b["n"] for b in stats["bins"]) == err.size
+    assert (tmp_path / "b" / "confidence_vs_error.png").stat().st_size > 1000
+
+
+def test_bad_input_ends_in_one_line_errors(setup, tmp_path, capsys):
+    root, weights, base = setup
+    out = tmp_path / "o"
+    _fails(capsys, [tmp_path / "none.safetensors", root, "--out", out], "none.safetensors")
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"nope")
+    _fails(capsys, [junk, root, "--out", out], "junk.safetensors")
+    _fails(capsys, [weights, tmp_path / "missing_root", "--out", out], "missing_root")
+    empty = tmp_path / "empty"
+    (empty / "imu").mkdir(parents=True)
+    shutil.copy(root / "calibration.cal", empty / "calibration.cal")
+    _fails(capsys, [weights, empty, "--out", out], "no sequence to predict")
+    _fails(capsys, [weights, root, "--out", out, "--render", "--render-cameras", "1,9"], "render-cameras", "1..8",
+           rc=2)  # fmt: skip
+    _fails(capsys, [weights, root, "--out", out, "--sequences", "acting9"], "no sequence")
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    _fails(capsys, [weights, root, "--out", a_file / "sub"], "not a folder", rc=2)
+    four = tiny_weights(base / "w4.safetensors", num_cameras=4)
+    _fails(capsys, [four, root, "--out", out], "8 cameras", "takes 4", rc=2)
+    _fails(capsys, [weights, root, "--out", out, "--backend", "onnx", "--onnx", tmp_path / "no.onnx"], "no.onnx")
+    # argparse errors are one line too (exit 2)
+    _fails(capsys, [weights, root, "--out", out, "--center", "gt"], "tracked or hull", rc=2)
+    _fails(capsys, [weights, root, "--out", out, "--batch-size", "0"], "batch-size", rc=2)
+    assert not out.exists()
