@@ -1,23 +1,23 @@
-"""Benchmark: end-to-end inference, mattes + IMU in, joints out (voxelise + model).
+"""Benchmark: end-to-end inference, mattes + IMU in, joints out (voxelise + model), and its stages.
 
-Input: a short synthetic capture rendered at full resolution (8 cameras, 1920x1080 uint8 mattes,
-13 IMUs), decoded into memory first (decoding video is not part of inference). Per frame:
-grid centre (coarse visual hull, as live use needs), 64^3 MCV of 35 mm (Rust voxeliser), IMU
-bone directions, the network (stage 1 + IMU-bone layer + stage 2) and the map back to world mm.
+Input: a short synthetic capture (8 cameras, 1920x1080 uint8 mattes unless ``--render-scale``,
+13 IMUs). Weights are random (speed does not depend on training) unless ``--weights`` gives a
+file for the small configuration.
 
-Reported, for each configuration, in frames/s (Hz):
+1. Throughput, frames in memory (decoding video is not part of these rows), in frames/s:
+   ``voxelise`` (hull centring + MCV, CPU), ``model`` (network forward only, batch B),
+   ``end-to-end, batch B`` (:meth:`deepfuse.Estimator.predict_batch`) and ``end-to-end, frame by
+   frame`` (:class:`deepfuse.Estimator` per frame, tracking centring). ``small`` on the CPU
+   always; ``paper`` and ``small`` on CUDA when available (bfloat16 autocast).
+2. Per-stage latency, the table ``deepfuse live`` prints (the same code: :func:`deepfuse.live.replay`
+   and :mod:`deepfuse.timing`): the capture's sequence replayed frame by frame from its mp4
+   files without throttling, tracked centring; percentiles of decode, centre, voxelise, stage 1,
+   IMU-bone layer, stage 2 and output. Rows: ``small`` and ``paper`` with PyTorch on the CPU
+   (``paper`` over ``--paper-frames`` frames: seconds each on a laptop-class CPU), ``small`` with
+   onnxruntime on the CPU (the whole network one ONNX graph, exported here; ``--no-onnx`` skips
+   it; ``--onnx-paper`` adds ``paper``), and both configurations on CUDA when available.
 
-* ``voxelise``  : hull centring + MCV only (CPU, all cores);
-* ``model``     : network forward only, on the device, batch B (volumes already there);
-* ``end-to-end, batch B`` : :meth:`deepfuse.Estimator.predict_batch` (throughput);
-* ``end-to-end, frame by frame`` : :class:`deepfuse.Estimator` called per frame
-  with tracking (``previous``) centring (latency; what a live system sees).
-
-Configurations: ``small`` on the CPU always; ``paper`` on CUDA when available (bfloat16
-autocast), else ``paper`` on the CPU with few frames (``--paper-cpu``). Weights are random
-(speed does not depend on training) unless ``--weights`` gives a file for one configuration.
-
-    python benchmarks/inference.py [--frames 32] [--batch 16] [--threads N] [--paper-cpu]
+    python benchmarks/inference.py [--frames 32] [--batch 16] [--threads N] [--paper-frames 3]
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ def make_capture(folder: Path, frames: int, render_scale: float, seed: int = 0):
     seq = tc.open(4, "walking2")
     n = min(frames, seq.num_frames)
     mattes = list(seq.iter_mattes(0, n))
-    return mattes, np.asarray(seq.bone_quats[:n]), np.asarray(seq.joints[:n]), tc.cameras
+    return mattes, np.asarray(seq.bone_quats[:n]), np.asarray(seq.joints[:n]), tc.cameras, seq
 
 
 def _sync(device: torch.device) -> None:
@@ -80,11 +80,9 @@ def _rate(fn, n_items: int, repeats: int, device: torch.device) -> float:
     return n_items / best
 
 
-def bench_config(
-    name: str, mattes, bq, joints, cams, device: torch.device, batch: int, repeats: int, weights: str | None = None
-) -> dict:
-    from deepfuse.centering import HullCenterer
-    from deepfuse.inference import Estimator, as_loaded
+def load(name: str, device: torch.device, weights: str | None = None):
+    """A LoadedModel: ``weights``, or random weights of the named configuration on a 64^3 x 35 mm grid."""
+    from deepfuse.inference import as_loaded
     from deepfuse.model import DeepFuse, DeepFuseConfig
 
     torch.manual_seed(0)
@@ -93,7 +91,32 @@ def bench_config(
     else:
         spec = df.InputSpec(resolution=64, voxel_size=35.0, bone_directions=df.skeleton.IMU_BONE_DIRECTION.tolist())
         loaded = as_loaded(DeepFuse(getattr(DeepFuseConfig, name)()), spec=spec, label=name)
-    loaded.to(device)
+    return loaded.to(device)
+
+
+def stage_table(name: str, seq, device: torch.device, frames: int, backend: str = "torch", weights=None,
+                workdir=None) -> dict:  # fmt: skip
+    """Per-stage latency of ``deepfuse live --no-throttle`` on ``seq`` (one warm-up frame)."""
+    from deepfuse.live import replay
+    from deepfuse.predict import make_backend
+
+    loaded = load(name, device, weights)
+    t = time.perf_counter()
+    be = make_backend(loaded, backend, workdir=workdir)
+    setup_s = time.perf_counter() - t
+    res = replay(loaded, be, seq, num_frames=frames + 1, throttle=False, warmup=1)
+    dev = str(device) + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else "")
+    return {"config": name, "backend": "ONNX Runtime" if backend == "onnx" else "PyTorch", "device": dev,
+            "res": res, "setup_s": setup_s}  # fmt: skip
+
+
+def bench_config(
+    name: str, mattes, bq, joints, cams, device: torch.device, batch: int, repeats: int, weights: str | None = None
+) -> dict:
+    from deepfuse.centering import HullCenterer
+    from deepfuse.inference import Estimator
+
+    loaded = load(name, device, weights)
     model = loaded.model
     n = len(mattes)
     b = min(batch, n)
@@ -146,6 +169,29 @@ def bench_config(
     return out
 
 
+def print_stage_tables(tables: list[dict]) -> None:
+    from deepfuse.live import format_replay
+
+    for t in tables:
+        print()
+        print(format_replay(t["res"], label=f"{t['config']}, {t['backend']}, {t['device']}: "))
+    print()
+    print("summary (latency per frame, frame by frame, tracked centring, no throttle):")
+    print(f"{'config':7} {'backend':13} {'device':28} {'Hz':>7} {'network ms':>11} {'total p50':>10} {'total p99':>10} "
+          f"{'max |dj2| vs PyTorch':>21}")  # fmt: skip
+    ref = {(t["config"], t["device"]): t for t in tables if t["backend"] == "PyTorch"}
+    for t in tables:
+        st = t["res"]["stages"]
+        net = sum(st[k]["mean_ms"] for k in ("stage1", "imu_bones", "stage2", "network") if k in st)
+        base = ref.get((t["config"], t["device"]))
+        diff = "-"
+        if base is not None and base is not t:
+            diff = f"{np.abs(t['res']['stage2'] - base['res']['stage2']).max():.2e} mm"
+        print(f"{t['config']:7} {t['backend']:13} {t['device'][:28]:28} {t['res']['hz']:7.1f} {net:11.2f} "
+              f"{st['total']['p50_ms']:10.2f} {st['total']['p99_ms']:10.2f} {diff:>21}")  # fmt: skip
+    print("network ms = mean of stage 1 + IMU-bone layer + stage 2 (PyTorch) or of the one ONNX graph")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=32, help="frames in the test capture (default 32)")
@@ -155,9 +201,11 @@ def main(argv=None) -> int:
         "--render-scale", type=float, default=1.0, help="matte resolution relative to 1920x1080 (default 1)"
     )
     ap.add_argument("--threads", type=int, default=None, help="torch and voxeliser threads (default: all cores)")
-    ap.add_argument("--paper-cpu", action="store_true", help="also run the paper config on the CPU (slow)")
+    ap.add_argument("--paper-frames", type=int, default=3, help="timed frames of paper on the CPU (0: skip; default 3)")
+    ap.add_argument("--no-onnx", action="store_true", help="skip the onnxruntime rows")
+    ap.add_argument("--onnx-paper", action="store_true", help="also export and time paper with onnxruntime (slow)")
     ap.add_argument("--weights", default=None, help="trained weights for the small config (optional)")
-    ap.add_argument("--device", default=None, help="device for the paper config (default cuda if available)")
+    ap.add_argument("--device", default=None, help="device for the CUDA rows (default cuda if available)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -167,22 +215,29 @@ def main(argv=None) -> int:
     print(
         f"torch threads {torch.get_num_threads()}, CUDA: {torch.cuda.get_device_name(0) if cuda else 'not available'}"
     )
+    cpu = torch.device("cpu")
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
-        mattes, bq, joints, cams = make_capture(Path(tmp) / "cap", args.frames, args.render_scale)
+        mattes, bq, joints, cams, seq = make_capture(Path(tmp) / "cap", args.frames, args.render_scale)
         w, h = cams[0].image_size
         print(f"input: {len(mattes)} frames, {len(cams)} cameras, {w}x{h} uint8 mattes, 13 IMUs "
               f"(synthetic, made in {time.perf_counter() - t:.1f} s); grid 64^3 x 35 mm, hull centring")  # fmt: skip
-    rows = [
-        bench_config("small", mattes, bq, joints, cams, torch.device("cpu"), args.batch, args.repeats, args.weights)
-    ]
-    if cuda or args.device:
-        dev = torch.device(args.device or "cuda")
-        rows.append(bench_config("paper", mattes, bq, joints, cams, dev, args.batch, args.repeats))
-        if dev.type == "cuda":
+        rows = [bench_config("small", mattes, bq, joints, cams, cpu, args.batch, args.repeats, args.weights)]
+        dev = torch.device(args.device) if args.device else (torch.device("cuda") if cuda else None)
+        if dev is not None:
+            rows.append(bench_config("paper", mattes, bq, joints, cams, dev, args.batch, args.repeats))
             rows.append(bench_config("small", mattes, bq, joints, cams, dev, args.batch, args.repeats, args.weights))
-    elif args.paper_cpu:
-        rows.append(bench_config("paper", mattes[:4], bq[:4], joints[:4], cams, torch.device("cpu"), 4, 1))
+        n = len(mattes) - 1
+        tables = [stage_table("small", seq, cpu, n, weights=args.weights)]
+        if not args.no_onnx:
+            tables.append(stage_table("small", seq, cpu, n, "onnx", args.weights, Path(tmp) / "onnx_small"))
+        if args.paper_frames > 0:
+            tables.append(stage_table("paper", seq, cpu, min(args.paper_frames, n)))
+            if args.onnx_paper:
+                tables.append(stage_table("paper", seq, cpu, min(args.paper_frames, n), "onnx", None, Path(tmp) / "op"))
+        if dev is not None:
+            tables += [stage_table("paper", seq, dev, n), stage_table("small", seq, dev, n, weights=args.weights)]
+        seq.close()
     print()
     print(
         f"{'config':7} {'params':>7} {'device':34} {'batch':>5} {'voxelise':>9} {'model':>9} {'e2e batch':>10} {'e2e 1-by-1':>11}   (frames/s)"
@@ -196,12 +251,15 @@ def main(argv=None) -> int:
             ok = r["e2e_batch_hz"] >= target
             print(f"paper config end to end on {r['device']}: {r['e2e_batch_hz']:.0f} Hz batched, {r['e2e_frame_hz']:.0f} Hz frame by frame "
                   f"(target >= {target:.0f} Hz: {'met' if ok else 'NOT met'}; the paper ran 25 Hz on a GTX 1080Ti)")  # fmt: skip
+    if dev is None:
+        print("no CUDA device: no GPU rows (paper/small on CUDA are measured only where a GPU is present)")
     for r in rows:
         print(f"{r['config']} on {r['device']}: stage-2 MPJPE on these frames {r['mpjpe_mm']:.1f} mm"
               + ("" if args.weights and r["config"] == "small" else " (random weights: not meaningful)"))  # fmt: skip
     print(
         "voxelise = hull centring + 64^3 MCV; e2e 1-by-1 = Estimator per frame with tracking centring (no hull after the first frame)"
     )
+    print_stage_tables(tables)
     return 0
 
 

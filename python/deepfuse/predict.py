@@ -37,6 +37,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -401,8 +402,55 @@ def _score(out: Path, conf: list[np.ndarray], err: list[np.ndarray], bins: int =
     stats["bins"] = binned_errors(c, e, bins)
     atomic_write_json(out / "confidence_vs_error.json", stats)
     png = plot_confidence_vs_error(c, e, out / "confidence_vs_error.png", bins=bins,
-                                   title=f"stage-2 joint error vs confidence ({len(c)} joints)")  # fmt: skip
+                                   title=f"stage-2 joint error vs confidence ({c.shape[0]} frames x {c.shape[1]} joints)")  # fmt: skip
     return {"stats": stats, "json": str(out / "confidence_vs_error.json"), "png": str(png)}
+
+
+@dataclass
+class _Run:
+    """What every sequence of one :func:`predict_capture` call shares."""
+
+    loaded: Any
+    backend: Any
+    out: Path
+    center: str
+    batch_size: int
+    timer: StageTimer
+    bar: Any
+    fps: float
+    rerun: Any
+    show: list[int] | None
+    several: bool
+    num_threads: int | None
+
+
+def _predict_one(run: _Run, seq: Any, fr: np.ndarray) -> tuple[str, dict, dict[str, str]]:
+    """Predict one sequence and write its files: ``(name, result, {kind: path})``."""
+    name = f"S{seq.subject}_{seq.sequence}"
+    bq = None if run.loaded.config.vision_only else np.asarray(seq.bone_quats)
+    rec = None
+    if run.rerun is not None:
+        rec = _Recorder(_rerun_path(run.rerun, name, run.several), run.loaded, seq.matte_cameras, run.fps, bq)
+
+    def on_batch(fs: list[int], ms: list[Any], o: dict) -> None:
+        if rec is not None:
+            rec(fs, ms, o)
+        if run.bar is not None:
+            run.bar.update(len(fs))
+
+    try:
+        res = predict_sequence(run.loaded, run.backend, seq, fr, center=run.center, batch_size=run.batch_size,
+                               timer=run.timer, num_threads=run.num_threads, on_batch=on_batch)  # fmt: skip
+    except BaseException:
+        if rec is not None:
+            rec.rec.abort()
+        raise
+    files = _write_track(run.out, name, joint_names(run.loaded.spec), res, run.fps) if len(fr) else {}
+    if rec is not None:
+        files["rrd"] = str(rec.rec.close())
+    if run.show is not None and len(fr):
+        files["mp4"] = str(_render(seq, res["frames"], res["stage2"], run.out / f"{name}.mp4", run.show, run.fps))
+    return name, res, files
 
 
 def predict_capture(
@@ -459,34 +507,15 @@ def predict_capture(
     be = make_backend(loaded, backend, onnx=onnx, workdir=out, threads=num_threads)
     timer = StageTimer(loaded.device)
     bar = _progress(progress, int(sum(len(f) for f in frames)))
-    fps, names = FRAME_RATE / int(stride), joint_names(loaded.spec)
+    fps = FRAME_RATE / int(stride)
     summary: dict[str, Any] = {"weights": str(loaded.path), "root": str(root), "backend": be.name, "center": center,
                                "device": str(loaded.device), "batch_size": int(batch_size) if center == "hull" else 1,
                                "stride": int(stride), "frame_rate": fps, "sequences": {}}  # fmt: skip
+    run = _Run(loaded, be, out, center, int(batch_size), timer, bar, fps, rerun if rerun else None, show,
+               len(seqs) > 1, num_threads)  # fmt: skip
     conf, err = [], []
     for seq, fr in zip(seqs, frames):
-        name = f"S{seq.subject}_{seq.sequence}"
-        bq = None if loaded.config.vision_only else np.asarray(seq.bone_quats)
-        rec = _Recorder(_rerun_path(rerun, name, len(seqs) > 1), loaded, seq.matte_cameras, fps, bq) if rerun else None
-
-        def on_batch(fs: list[int], ms: list[Any], o: dict, rec: Any = rec) -> None:
-            if rec is not None:
-                rec(fs, ms, o)
-            if bar is not None:
-                bar.update(len(fs))
-
-        try:
-            res = predict_sequence(loaded, be, seq, fr, center=center, batch_size=batch_size, timer=timer,
-                                   num_threads=num_threads, on_batch=on_batch)  # fmt: skip
-        except BaseException:
-            if rec is not None:
-                rec.rec.abort()
-            raise
-        files = _write_track(out, name, names, res, fps) if len(fr) else {}
-        if rec is not None:
-            files["rrd"] = str(rec.rec.close())
-        if show is not None and len(fr):
-            files["mp4"] = str(_render(seq, res["frames"], res["stage2"], out / f"{name}.mp4", show, fps))
+        name, res, files = _predict_one(run, seq, fr)
         if score and len(fr):
             conf.append(res["confidence"])
             err.append(np.linalg.norm(res["stage2"] - seq.joints[res["frames"]], axis=-1))
