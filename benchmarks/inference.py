@@ -105,9 +105,23 @@ def stage_table(name: str, seq, device: torch.device, frames: int, backend: str 
     be = make_backend(loaded, backend, workdir=workdir)
     setup_s = time.perf_counter() - t
     res = replay(loaded, be, seq, num_frames=frames + 1, throttle=False, warmup=1)
+    diff = same_input_difference(loaded, be, seq, res["centers"][:4]) if backend == "onnx" else None
     dev = str(device) + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else "")
     return {"config": name, "backend": "ONNX Runtime" if backend == "onnx" else "PyTorch", "device": dev,
-            "res": res, "setup_s": setup_s}  # fmt: skip
+            "res": res, "setup_s": setup_s, "diff_mm": diff}  # fmt: skip
+
+
+def same_input_difference(loaded, backend, seq, centers) -> float:
+    """Max |j1, j2 difference| (mm) of ``backend`` against PyTorch on the same volumes (the first
+    frames of ``seq`` around ``centers``): the replays themselves drift apart through tracking."""
+    from deepfuse.predict import TorchBackend, run_frames
+    from deepfuse.timing import StageTimer
+
+    n = len(centers)
+    mattes, bq = list(seq.iter_mattes(0, n)), seq.bone_quats[:n]
+    a = run_frames(loaded, TorchBackend(loaded), seq.matte_cameras, mattes, bq, centers, StageTimer())
+    b = run_frames(loaded, backend, seq.matte_cameras, mattes, bq, centers, StageTimer())
+    return float(max(np.abs(a[k] - b[k]).max() for k in ("stage1", "stage2")))
 
 
 def bench_config(
@@ -178,18 +192,17 @@ def print_stage_tables(tables: list[dict]) -> None:
     print()
     print("summary (latency per frame, frame by frame, tracked centring, no throttle):")
     print(f"{'config':7} {'backend':13} {'device':28} {'Hz':>7} {'network ms':>11} {'total p50':>10} {'total p99':>10} "
-          f"{'max |dj2| vs PyTorch':>21}")  # fmt: skip
-    ref = {(t["config"], t["device"]): t for t in tables if t["backend"] == "PyTorch"}
+          f"{'max |dj| vs PyTorch':>21}")  # fmt: skip
     for t in tables:
         st = t["res"]["stages"]
         net = sum(st[k]["mean_ms"] for k in ("stage1", "imu_bones", "stage2", "network") if k in st)
-        base = ref.get((t["config"], t["device"]))
-        diff = "-"
-        if base is not None and base is not t:
-            diff = f"{np.abs(t['res']['stage2'] - base['res']['stage2']).max():.2e} mm"
+        diff = "-" if t["diff_mm"] is None else f"{t['diff_mm']:.2e} mm"
         print(f"{t['config']:7} {t['backend']:13} {t['device'][:28]:28} {t['res']['hz']:7.1f} {net:11.2f} "
               f"{st['total']['p50_ms']:10.2f} {st['total']['p99_ms']:10.2f} {diff:>21}")  # fmt: skip
-    print("network ms = mean of stage 1 + IMU-bone layer + stage 2 (PyTorch) or of the one ONNX graph")
+    print(
+        "network ms = mean of stage 1 + IMU-bone layer + stage 2 (PyTorch) or of the one ONNX graph; "
+        "max |dj| = largest joint difference (stage 1 and 2) from PyTorch on the same volumes"
+    )
 
 
 def main(argv=None) -> int:

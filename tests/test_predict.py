@@ -177,3 +177,25 @@ def test_bad_input_ends_in_one_line_errors(setup, tmp_path, capsys):
     _fails(capsys, [weights, root, "--out", out, "--center", "gt"], "tracked or hull", rc=2)
     _fails(capsys, [weights, root, "--out", out, "--batch-size", "0"], "batch-size", rc=2)
     assert not out.exists()
+
+
+def _near(img, color, tol=60):
+    return int((np.abs(img.astype(int) - np.array(color)).max(axis=-1) < tol).sum())
+
+
+def test_evaluate_render_draws_ground_truth_beside_the_prediction(setup, tmp_path, capsys):
+    from deepfuse.render import GT_COLOR, PRED_COLOR
+
+    _, weights, base = setup
+    gt_root = tiny_root(base, keep_vicon=True)
+    out = tmp_path / "ev"
+    rc = _run(["evaluate", weights, gt_root, "--out", out, "--split", "all", "--no-plots", "--render",
+               "--render-cameras", "2,6", "--no-progress", "--device", "cpu"])  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    with av.open(str(out / "video_S4_walking2.mp4")) as v:
+        frames = [f.to_ndarray(format="rgb24") for f in v.decode(video=0)]
+    assert len(frames) == FRAMES
+    assert _near(frames[0], GT_COLOR) > 50 and _near(frames[0], PRED_COLOR) > 50  # both skeletons drawn
+    # a bad camera number is a usage error before anything is evaluated
+    assert _run(["evaluate", weights, gt_root, "--out", tmp_path / "x", "--render", "--render-cameras", "9"]) == 2
+    assert "render-cameras" in capsys.readouterr().err and not (tmp_path / "x").exists()

@@ -348,6 +348,10 @@ def configure_evaluate(p: argparse.ArgumentParser) -> None:
                    help="TotalCapture root for the MCV/matte plot when DATA are shards (default: recorded at conversion)")  # fmt: skip
     p.add_argument("--no-baseline", action="store_true", help="do not report the grid-centre baseline")
     p.add_argument("--no-plots", action="store_true", help="numbers only")
+    p.add_argument("--render", action="store_true",
+                   help="also write mp4s of the prediction beside the ground truth over the mattes (first sequences)")  # fmt: skip
+    p.add_argument("--render-cameras", action=_ListAction, item=_camera_number, unique=True, default=None,
+                   metavar="1,3,...", help="--render: 1-4 camera numbers to show (default 4 spread evenly)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

@@ -465,7 +465,8 @@ def _output_folder(out_dir: Any, models: Sequence[Any]) -> Path:
 
 
 def write_reports(results: Any, preds: Predictions, models: Sequence[Any], out: Path, *, plots: bool = True,
-                  mattes_root: Any = None, max_sequence_plots: int = 3) -> dict[str, str]:  # fmt: skip
+                  mattes_root: Any = None, max_sequence_plots: int = 3, render: bool = False,
+                  render_cameras: Sequence[int] | None = None) -> dict[str, str]:  # fmt: skip
     """Write ``metrics.json``, ``metrics.csv``, ``report.md``, ``predictions.npz`` and (with
     ``plots``) the PNG figures into ``out``. Returns ``{name: path}``; a failing plot is logged
     and recorded as ``files["plots_error"]``, never losing the numbers."""
@@ -489,6 +490,40 @@ def write_reports(results: Any, preds: Predictions, models: Sequence[Any], out: 
         except Exception as exc:  # a plot must never lose the numbers
             log.warning("evaluation plots failed: %s: %s", type(exc).__name__, exc)
             files["plots_error"] = f"{type(exc).__name__}: {exc}"
+    if render:
+        try:
+            files.update(_render_videos(arrays, preds, out, mattes_root, render_cameras, max_sequence_plots))
+        except Exception as exc:  # a video must never lose the numbers
+            log.warning("evaluation videos failed: %s: %s", type(exc).__name__, exc)
+            files["render_error"] = f"{type(exc).__name__}: {exc}"
+    return files
+
+
+def _render_videos(arrays: dict, preds: Predictions, out: Path, mattes_root: Any, cameras: Sequence[int] | None,
+                   max_seq: int) -> dict[str, str]:  # fmt: skip
+    """``video_<S>_<seq>.mp4``: the first model's stage 2 beside the ground truth over the mattes
+    (first centring mode and camera subset; mattes from ``mattes_root`` or the data's root)."""
+    from .data.totalcapture import TotalCapture
+    from .predict import FRAME_RATE, render_cameras, render_video
+
+    root = mattes_root or (preds.data[0].get("dataset_root") if preds.data else None)
+    if not root or not Path(root).is_dir():
+        raise FileNotFoundError(f"no TotalCapture root with the mattes for the videos (got {root!r}; pass mattes_root)")
+    pred = arrays[f"pred_{next(iter(preds.methods.values()))[1]}"]
+    sel = (arrays["grid_centre"] == arrays["grid_centre"][0]) & (arrays["camera_subset"] == arrays["camera_subset"][0])
+    files, tc = {}, TotalCapture(root)
+    for s, q in list(dict.fromkeys(zip(arrays["subject"][sel].tolist(), arrays["sequence"][sel].tolist())))[:max_seq]:
+        rows = np.flatnonzero(sel & (arrays["subject"] == s) & (arrays["sequence"] == q))
+        rows = rows[np.argsort(arrays["frame"][rows])]
+        fr = arrays["frame"][rows].astype(np.int64)
+        seq = tc.open(s, q)
+        step = float(np.median(np.diff(fr))) if len(fr) > 1 else 1.0
+        show = render_cameras(cameras, len(seq.matte_cameras))
+        p = render_video(
+            seq, fr, pred[rows], out / f"video_{s}_{q}.mp4", show, FRAME_RATE / step, gt=arrays["gt"][rows]
+        )
+        files[f"video_{s}_{q}"] = str(p)
+        seq.close()
     return files
 
 
@@ -624,6 +659,8 @@ def evaluate_weights(
     mattes_root: str | os.PathLike | None = None,
     progress: bool = False,
     max_sequence_plots: int = 3,
+    render: bool = False,
+    render_cameras: Sequence[int] | None = None,
     **selection: Any,
 ) -> EvalReport:
     """Evaluate released weights on one or more datasets and write the report files.
@@ -633,6 +670,8 @@ def evaluate_weights(
     compare : more models, ``{label: path}``, evaluated on the same frames.
     data : shard folder(s) and/or TotalCapture root(s). center : TotalCapture roots: the centring
         mode(s) (default ``"hull"``); shards: must be the recorded mode (they cannot be recentred).
+    render : also write ``video_<S>_<seq>.mp4`` (stage 2 beside the ground truth over the mattes of
+        ``render_cameras``, 1-based, default 4 spread evenly) for up to ``max_sequence_plots`` sequences.
     camera_subsets : ``{name: [camera numbers]}`` or ``["name=1,2,3", ...]``: frames are evaluated
         once per subset with the other cameras' channels zeroed. Default: all cameras.
     selection : :class:`Selection` fields (``split``, ``subjects``, ``sequences``, ``stride``,
@@ -644,6 +683,10 @@ def evaluate_weights(
     modes = _center_modes(center)
     models = _load_models(weights, compare, label, device)
     out = _output_folder(out_dir, models)
+    if render:
+        from .predict import render_cameras as _check_cameras
+
+        _check_cameras(render_cameras, models[0].spec.num_cameras)
     paths = [data] if isinstance(data, (str, os.PathLike)) else list(data)
     sources = [open_source(p, sel, models, modes) for p in paths]
     preds = collect_predictions(models, sources, camera_subsets=camera_subsets, baseline=baseline, progress=progress)
@@ -656,7 +699,7 @@ def evaluate_weights(
         grid_centre_note="the grid centre of every frame is in the grid_centre breakdown; 'gt' uses ground truth (reproduction only)",
     )  # fmt: skip
     files = write_reports(results, preds, models, out, plots=plots, mattes_root=mattes_root,
-                          max_sequence_plots=max_sequence_plots)  # fmt: skip
+                          max_sequence_plots=max_sequence_plots, render=render, render_cameras=render_cameras)  # fmt: skip
     return EvalReport(results, files, preds.num_frames, seconds)
 
 
@@ -697,6 +740,7 @@ def run_cli(args: argparse.Namespace) -> int:
             camera_subsets=["all="] + list(args.camera_subset) if args.camera_subset else None,
             batch_size=args.batch_size, device=args.device, baseline=not args.no_baseline, plots=not args.no_plots,
             mattes_root=args.mattes_root, progress=not args.no_progress and sys.stderr.isatty(),
+            render=args.render, render_cameras=args.render_cameras,
         )  # fmt: skip
     except (DeepfuseError, FileNotFoundError, ValueError, OSError) as exc:
         print(f"deepfuse evaluate: {exc}", file=sys.stderr)

@@ -126,7 +126,7 @@ def _json_ready(res: dict) -> dict:
 
 def _write_out(out: Path, res: dict, seq: Any, loaded: Any, args: argparse.Namespace) -> dict[str, str]:
     from ._atomic import atomic_write_json
-    from .predict import _render, _write_track, joint_names, render_cameras
+    from .predict import _write_track, joint_names, render_cameras, render_video
 
     name = f"S{seq.subject}_{seq.sequence}"
     track = {"stage2": res["stage2"], "frames": res["frame_indices"], "centers": res["centers"],
@@ -134,7 +134,7 @@ def _write_out(out: Path, res: dict, seq: Any, loaded: Any, args: argparse.Names
     files = _write_track(out, name, joint_names(loaded.spec), track, res["fps"])
     if args.render:
         show = render_cameras(args.render_cameras, len(seq.matte_cameras))
-        files["mp4"] = str(_render(seq, res["frame_indices"], res["stage2"], out / f"{name}.mp4", show, res["fps"]))
+        files["mp4"] = str(render_video(seq, res["frame_indices"], res["stage2"], out / f"{name}.mp4", show, res["fps"]))
     atomic_write_json(out / "live.json", {**_json_ready(res), "sequence": name, "files": files})
     return files
 

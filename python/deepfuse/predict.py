@@ -48,7 +48,7 @@ from .errors import ArgumentError, FormatError
 from .timing import StageTimer, staged_forward
 
 __all__ = ["TorchBackend", "OnnxBackend", "make_backend", "run_frames", "predict_sequence", "predict_capture",
-           "CENTER_MODES", "BACKENDS", "FRAME_RATE"]  # fmt: skip
+           "render_video", "CENTER_MODES", "BACKENDS", "FRAME_RATE"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -151,9 +151,25 @@ def make_backend(loaded: Any, backend: str = "torch", *, onnx: Any = None, workd
     path = Path(onnx)
     if not path.is_file():
         raise ArgumentError(f"onnx: no ONNX file at {path}")
-    b = OnnxBackend(OnnxDeepFuse(path, threads=threads), loaded, path)
+    runner = OnnxDeepFuse(path, threads=threads)
+    runner.session = _session_without_spinning(path, threads)
+    b = OnnxBackend(runner, loaded, path)
     _onnx_agrees(b)
     return b
+
+
+def _session_without_spinning(path: Path, threads: int | None) -> Any:
+    """An onnxruntime CPU session whose idle threads sleep instead of spinning: in a pipeline
+    the spinning threads of one run took the cores from the voxeliser and from PyTorch's
+    confidence computation between runs (measured: the "output" stage 10x slower on 2 cores)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    if threads is not None:
+        opts.intra_op_num_threads = int(threads)
+    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
 
 
 # ------------------------------------------------------------------------------------------------
@@ -348,9 +364,10 @@ def _rerun_path(rerun: Any, name: str, several: bool) -> Path:
     return p.with_name(f"{p.stem}_{name}{p.suffix or '.rrd'}") if several else p
 
 
-def _render(seq: Any, frames: np.ndarray, pred: np.ndarray, path: Path, show: list[int], fps: float,
-            gt: Any = None) -> Path:  # fmt: skip
-    """An mp4 of ``pred`` (N, J, 3) (and ``gt``) over the mattes of ``frames`` (decoded again)."""
+def render_video(seq: Any, frames: np.ndarray, pred: np.ndarray, path: Path, show: list[int], fps: float,
+                 gt: Any = None) -> Path:  # fmt: skip
+    """An mp4 of ``pred`` (N, J, 3) world mm (and ``gt``, drawn underneath) over the mattes of
+    ``frames`` of ``seq`` (decoded again), cameras ``show`` (0-based) side by side + a 3D view."""
     from .render import render_sequence
 
     mattes = (m for _, m in _frames(seq, frames, StageTimer()))
@@ -449,7 +466,7 @@ def _predict_one(run: _Run, seq: Any, fr: np.ndarray) -> tuple[str, dict, dict[s
     if rec is not None:
         files["rrd"] = str(rec.rec.close())
     if run.show is not None and len(fr):
-        files["mp4"] = str(_render(seq, res["frames"], res["stage2"], run.out / f"{name}.mp4", run.show, run.fps))
+        files["mp4"] = str(render_video(seq, res["frames"], res["stage2"], run.out / f"{name}.mp4", run.show, run.fps))
     return name, res, files
 
 
