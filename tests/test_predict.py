@@ -199,3 +199,36 @@ def test_evaluate_render_draws_ground_truth_beside_the_prediction(setup, tmp_pat
     # a bad camera number is a usage error before anything is evaluated
     assert _run(["evaluate", weights, gt_root, "--out", tmp_path / "x", "--render", "--render-cameras", "9"]) == 2
     assert "render-cameras" in capsys.readouterr().err and not (tmp_path / "x").exists()
+
+
+def test_predict_on_a_human36m_root_without_poses(tmp_path, capsys):
+    """Human3.6M layout, poses removed, a vision-only 4-camera 17-joint model: every output."""
+    from deepfuse.predict import skeleton_parents
+    from deepfuse.skeleton import H36M_17_NAMES
+    from deepfuse.synth import h36m as sh
+    from reference import h36m_calibration_dir
+
+    calib = h36m_calibration_dir()
+    if not (calib / "camera-parameters.json").is_file():
+        pytest.skip("no Human3.6M calibration (see tests/reference.py)")
+    root = sh.generate_h36m(tmp_path / "h36m", subjects=(9,), actions=("Greeting",), frames=3, seed=3,
+                            calibration=calib, progress=False)  # fmt: skip
+    for p in root.glob("S*/MyPoseFeatures"):
+        shutil.rmtree(p)
+    torch.manual_seed(0)
+    cfg = DeepFuseConfig(num_cameras=4, num_joints=17, vision_only=True, imu_bone_start=(0,) * 13, **TINY)
+    spec = InputSpec(resolution=16, voxel_size=140.0, num_cameras=4, num_joints=17, joint_set="h36m17")
+    weights = save_weights(DeepFuse(cfg), tmp_path / "v.safetensors", spec)
+    out = tmp_path / "out"
+    assert _run(["predict", weights, root, "--out", out, "--sequences", "greeting_1", "--render", "--no-progress"]) == 0
+    t = read_npz(out / "S9_Greeting_1.npz")
+    assert t.names == H36M_17_NAMES and t.joints.shape == (3, 17, 3) and t.frames.tolist() == [0, 1, 2]
+    labels, pts, rate, _ = read_c3d(out / "S9_Greeting_1.c3d")
+    assert labels == H36M_17_NAMES and rate == pytest.approx(50.0)
+    np.testing.assert_allclose(pts, t.joints, atol=1e-3, rtol=0)
+    assert (out / "S9_Greeting_1.mp4").is_file()
+    # the drawing tree: each joint's nearest ancestor among the 17 in Human3.6M's 32-joint tree
+    assert skeleton_parents(17) == (-1, 0, 1, 2, 0, 4, 5, 0, 7, 8, 9, 7, 11, 12, 7, 14, 15)
+    capsys.readouterr()
+    _fails(capsys, [tiny_weights(tmp_path / "w.safetensors", num_cameras=4), root, "--out", out], "no IMUs", rc=2)
+    _fails(capsys, [weights, root, "--out", tmp_path / "s", "--score"], "needs ground truth", "D3_Positions")

@@ -410,7 +410,8 @@ def configure_predict(p: argparse.ArgumentParser) -> None:
     """Arguments of ``deepfuse predict``."""
     p.add_argument("weights", metavar="WEIGHTS", help="trained weights (.safetensors) or a training checkpoint (.pt)")
     p.add_argument("root", metavar="ROOT",
-                   help="TotalCapture-layout capture: calibration.cal, imu/, mattes/ (vicon/ not needed)")  # fmt: skip
+                   help="TotalCapture-layout capture: calibration.cal, imu/, mattes/ (vicon/ not needed); or a "
+                   "Human3.6M-layout root (S<n>/MySegmentsMat; poses not needed)")  # fmt: skip
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
     p.add_argument("--split", default="all", choices=["all", "train", "test", "test_seen", "test_unseen"],
                    help="sequences of a standard split (default all)")  # fmt: skip
@@ -424,6 +425,8 @@ def configure_predict(p: argparse.ArgumentParser) -> None:
     _add_inference(p, "hull")
     p.add_argument("--rerun", metavar="OUT.rrd", default=None,
                    help="also record cameras, mattes, MCV, hull, IMU rays and skeletons for the Rerun viewer")  # fmt: skip
+    p.add_argument("--calibration", metavar="FILE", default=None,
+                   help="Human3.6M roots: camera-parameters.json or cameras.h5 (default: the one in ROOT)")  # fmt: skip
     p.add_argument("--score", action="store_true",
                    help="compare with the ground truth (needs vicon/): confidence-vs-error correlation and plot")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -27,34 +27,28 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ArgumentError, FormatError
+from .errors import ArgumentError
 from .timing import StageTimer, format_stage_table
 
 __all__ = ["replay", "open_sequence", "format_replay", "run_cli"]
 
 
 def open_sequence(root: Any, subject: int | None = None, sequence: str | None = None) -> Any:
-    """The :class:`~deepfuse.data.totalcapture.TCSequence` to replay: ``subject``/``sequence``,
-    or the first one present (of the subject, when only it is given)."""
-    from .data.totalcapture import TotalCapture
+    """The sequence to replay (TotalCapture or Human3.6M layout, :func:`deepfuse.predict.open_capture`):
+    ``subject``/``sequence``, or the first one present (of the subject, when only it is given)."""
+    from .predict import open_capture
 
-    tc = TotalCapture(root, missing_camera="mask")
-    pairs = [
-        p for p in tc.sequences() if (subject is None or p[0] == subject) and (sequence is None or p[1] == sequence)
-    ]
-    if not pairs:
-        want = f"S{subject if subject is not None else '*'} {sequence or '*'}"
-        raise FormatError(
-            f"no sequence {want} to replay (expected imu/ and mattes/ in the TotalCapture layout)", tc.root
-        )
-    return tc.open(*pairs[0])
+    seqs, _, _ = open_capture(root, subjects=None if subject is None else [subject],
+                              sequences=None if sequence is None else [sequence])  # fmt: skip
+    return seqs[0]
 
 
 def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None, fps: float | None = None,
            throttle: bool = True, warmup: int = 2, center: str = "tracked", num_threads: int | None = None) -> dict:  # fmt: skip
     """Run frames ``0 .. num_frames-1`` of ``seq`` one by one as they would arrive live.
 
-    backend : :func:`deepfuse.predict.make_backend`. fps : arrival rate (default 60 Hz).
+    backend : :func:`deepfuse.predict.make_backend`. fps : arrival rate (default the capture's:
+    60 Hz TotalCapture, 50 Hz Human3.6M).
     throttle : wait for each frame's arrival time (False: as fast as possible). warmup : frames
     at the start that are predicted but not timed (JIT, caches). center : ``tracked`` or ``hull``.
     Returns ``{"hz", "fps", "throttled", "frames", "timed_frames", "late_frames", "stages",
@@ -66,7 +60,7 @@ def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None
     from .predict import FRAME_RATE, run_frames
     from .skeleton import TC_ROOT
 
-    rate = float(fps or FRAME_RATE)
+    rate = float(fps or getattr(seq, "frame_rate", FRAME_RATE))
     if not rate > 0:
         raise ArgumentError(f"fps: expected a positive frame rate, got {fps!r}")
     n = seq.num_frames if num_frames is None else min(int(num_frames), seq.num_frames)
@@ -134,7 +128,9 @@ def _write_out(out: Path, res: dict, seq: Any, loaded: Any, args: argparse.Names
     files = _write_track(out, name, joint_names(loaded.spec), track, res["fps"])
     if args.render:
         show = render_cameras(args.render_cameras, len(seq.matte_cameras))
-        files["mp4"] = str(render_video(seq, res["frame_indices"], res["stage2"], out / f"{name}.mp4", show, res["fps"]))
+        files["mp4"] = str(
+            render_video(seq, res["frame_indices"], res["stage2"], out / f"{name}.mp4", show, res["fps"])
+        )
     atomic_write_json(out / "live.json", {**_json_ready(res), "sequence": name, "files": files})
     return files
 

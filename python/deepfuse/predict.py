@@ -1,7 +1,9 @@
 """``deepfuse predict``: joint positions from a capture that has no ground truth.
 
 Input: trained weights and a TotalCapture-layout root with ``calibration.cal``, ``imu/`` and
-``mattes/`` (``vicon/`` may be missing). Per sequence ``S<n>_<seq>`` it writes, into ``--out``:
+``mattes/`` (``vicon/`` may be missing), or a Human3.6M-layout root (``S<n>/MySegmentsMat``; the
+``D3_Positions`` poses may be missing; no IMUs, so a vision-only 4-camera model; 50 Hz). Per
+sequence ``S<n>_<seq>`` (spaces of Human3.6M names as ``_``) it writes, into ``--out``:
 
 * ``S<n>_<seq>.npz`` / ``.csv`` / ``.c3d``: stage-2 joints per frame in world mm (+z up), the
   joint names, the frame indices, the grid centre per frame and the per-joint confidence
@@ -284,6 +286,95 @@ def predict_sequence(loaded: Any, backend: Any, seq: Any, frames: np.ndarray, *,
 # ------------------------------------------------------------------------------------------------
 
 
+class H36MSequenceView:
+    """One Human3.6M trial seen through the interface :func:`predict_sequence` uses (that of
+    :class:`~deepfuse.data.totalcapture.TCSequence`): no IMUs, 50 Hz, ground truth optional."""
+
+    frame_rate = 50.0
+
+    def __init__(self, ds: Any, seq: Any) -> None:
+        self.ds, self.seq = ds, seq
+        self.subject, self.sequence = seq.subject, seq.name.replace(" ", "_")
+        calib = ds.calibration[seq.subject]
+        self.matte_cameras = [calib[c] for c in ds._channels(seq)]
+        self.cameras = self.matte_cameras
+
+    @property
+    def num_frames(self) -> int:
+        return self.ds.num_frames(self.seq.subject, self.seq.name)
+
+    @property
+    def bone_quats(self) -> Any:
+        raise ArgumentError(f"{self.seq.label}: Human3.6M has no IMUs; predict it with a vision-only model")
+
+    @property
+    def has_ground_truth(self) -> bool:
+        return self.seq.pose_path is not None
+
+    @property
+    def joints(self) -> np.ndarray:
+        """(N, 17, 3) ground truth, mm (FormatError without a pose file)."""
+        from .skeleton import H36M_17
+
+        return np.asarray(self.ds.poses(self.seq.subject, self.seq.name))[: self.num_frames][:, list(H36M_17)]
+
+    @property
+    def mismatches(self) -> list[str]:
+        return [m for m in self.ds.issues if m.startswith(self.seq.label)]
+
+    def iter_mattes(self, start: int = 0, stop: int | None = None) -> Iterator[Any]:
+        stop = self.num_frames if stop is None else min(int(stop), self.num_frames)
+        for f in range(int(start), stop):
+            yield self.ds.record(self.seq.subject, self.seq.name, f).mattes
+
+    def close(self) -> None:
+        pass
+
+
+def is_h36m_root(root: Any) -> bool:
+    """True for a Human3.6M-layout folder (``S<n>/MySegmentsMat``), False for TotalCapture's."""
+    p = Path(root)
+    return p.is_dir() and any(d.is_dir() and (d / "MySegmentsMat").is_dir() for d in p.glob("S*"))
+
+
+def open_capture(root: Any, *, calibration: Any = None, split: str = "all", subjects: Any = None,
+                 sequences: Any = None) -> tuple[list[Any], float, int]:  # fmt: skip
+    """The sequences to predict of a TotalCapture- or Human3.6M-layout root (ground truth not
+    needed), their frame rate (Hz) and camera count. calibration : Human3.6M only (default: the
+    ``camera-parameters.json`` / ``cameras.h5`` in the root)."""
+    from .data.totalcapture import TotalCapture
+
+    if is_h36m_root(root):
+        from .data.h36m import H36M
+
+        ds = H36M(root, calibration, require_poses=False, subjects=subjects)
+        want = None if sequences is None else {str(q).lower().replace("_", " ") for q in sequences}
+        seqs = [H36MSequenceView(ds, q) for q in ds.sequences if want is None or q.name.lower() in want]
+        if not seqs:
+            raise FormatError("no Human3.6M sequence with mattes to predict (S<n>/MySegmentsMat/ground_truth_bs)", root)
+        return seqs, H36MSequenceView.frame_rate, len(seqs[0].matte_cameras)
+    tc = TotalCapture(root, missing_camera="mask")
+    pairs = select_sequences(tc, split=split, subjects=subjects, sequences=sequences)
+    return [tc.open(s, q) for s, q in pairs], FRAME_RATE, len(tc.cameras)
+
+
+def skeleton_parents(num_joints: int) -> tuple[int, ...] | None:
+    """Parent of each output joint for drawing: None (the TotalCapture default) for 21 joints;
+    for Human3.6M's 17, each joint's nearest ancestor among the 17 in the 32-joint tree."""
+    from . import skeleton
+
+    if num_joints != len(skeleton.H36M_17):
+        return None
+    pos = {j: i for i, j in enumerate(skeleton.H36M_17)}
+    out = []
+    for j in skeleton.H36M_17:
+        p = skeleton.H36M_PARENTS32[j]
+        while p >= 0 and p not in pos:
+            p = skeleton.H36M_PARENTS32[p]
+        out.append(pos[p] if p >= 0 else -1)
+    return tuple(out)
+
+
 def joint_names(spec: Any) -> tuple[str, ...]:
     """The joint names of a model's outputs (TotalCapture 21 or Human3.6M 17)."""
     from . import skeleton
@@ -343,7 +434,7 @@ class _Recorder:
         from .rerun_log import RerunRecorder
         from .weights import bone_table_or_default
 
-        self.rec = RerunRecorder(path, cams, fps=fps)
+        self.rec = RerunRecorder(path, cams, fps=fps, parents=skeleton_parents(loaded.spec.num_joints))
         self.loaded, self.bq = loaded, bq
         self._dirs = lambda q: bone_directions_local(q, 0.0, bone_table_or_default(loaded.spec))
 
@@ -371,7 +462,8 @@ def render_video(seq: Any, frames: np.ndarray, pred: np.ndarray, path: Path, sho
     from .render import render_sequence
 
     mattes = (m for _, m in _frames(seq, frames, StageTimer()))
-    return render_sequence(path, mattes, seq.matte_cameras, pred, gt, cameras_to_show=show, fps=fps)
+    return render_sequence(path, mattes, seq.matte_cameras, pred, gt, cameras_to_show=show, fps=fps,
+                           parents=skeleton_parents(np.shape(pred)[1]))  # fmt: skip
 
 
 def _progress(enabled: bool, total: int) -> Any:
@@ -491,40 +583,43 @@ def predict_capture(
     score: bool = False,
     progress: bool = False,
     num_threads: int | None = None,
+    calibration: Any = None,
 ) -> dict[str, Any]:
-    """Predict every selected sequence of a TotalCapture-layout root and write the outputs of
-    the module docstring into ``out``. Returns the summary (also ``out/summary.json``).
+    """Predict every selected sequence of a TotalCapture- or Human3.6M-layout root and write the
+    outputs of the module docstring into ``out``. Returns the summary (also ``out/summary.json``).
 
     weights : path or :class:`~deepfuse.inference.LoadedModel`; backend ``onnx`` runs on the CPU.
     cameras_to_render : 1-based camera numbers for ``render`` (default: 4 spread evenly).
+    calibration : Human3.6M only, ``camera-parameters.json`` / ``cameras.h5`` (default: in the
+    root). Human3.6M has no IMUs: it needs a vision-only model; ``split`` applies to TotalCapture.
     Bad arguments, a root without the files and ``score`` on a capture without ground truth
     raise :class:`~deepfuse.errors.DeepfuseError` subclasses before any frame is predicted.
     """
     from ._atomic import atomic_write_json
-    from .data.totalcapture import TotalCapture
     from .inference import as_loaded
 
     t0 = time.perf_counter()
     _check_args(center, backend, batch_size, onnx)
     out = _output_folder(out)
     loaded = as_loaded(weights, device="cpu" if backend == "onnx" else device)
-    tc = TotalCapture(root, missing_camera="mask")
-    if len(tc.cameras) != loaded.spec.num_cameras:
-        raise ArgumentError(
-            f"{tc.calibration_path}: {len(tc.cameras)} cameras, the model takes {loaded.spec.num_cameras}"
-        )
-    seqs = [tc.open(s, q) for s, q in select_sequences(tc, split=split, subjects=subjects, sequences=sequences)]
+    seqs, rate, k = open_capture(root, calibration=calibration, split=split, subjects=subjects, sequences=sequences)
+    if k != loaded.spec.num_cameras:
+        raise ArgumentError(f"{root}: {k} cameras, the model takes {loaded.spec.num_cameras}")
+    if not loaded.config.vision_only and isinstance(seqs[0], H36MSequenceView):
+        raise ArgumentError(f"{root}: Human3.6M has no IMUs; the weights {loaded.path} are a fusion model")
     frames = [frame_indices(seq.num_frames, stride, max_frames) for seq in seqs]
     missing = [seq for seq in seqs if not seq.has_ground_truth]
     if score and missing:
-        raise FormatError(f"--score needs ground truth; S{missing[0].subject} {missing[0].sequence} has none",
-                          Path(root) / "vicon" / f"S{missing[0].subject}" / missing[0].sequence / "gt_skel_gbl_pos.txt")  # fmt: skip
-    show = render_cameras(cameras_to_render, len(tc.cameras)) if render else None
+        try:
+            missing[0].joints  # noqa: B018 -- raises the reader's FormatError naming the missing file
+        except FormatError as exc:
+            raise FormatError(f"--score needs ground truth: {exc}") from exc
+    show = render_cameras(cameras_to_render, k) if render else None
     out.mkdir(parents=True, exist_ok=True)
     be = make_backend(loaded, backend, onnx=onnx, workdir=out, threads=num_threads)
     timer = StageTimer(loaded.device)
     bar = _progress(progress, int(sum(len(f) for f in frames)))
-    fps = FRAME_RATE / int(stride)
+    fps = rate / int(stride)
     summary: dict[str, Any] = {"weights": str(loaded.path), "root": str(root), "backend": be.name, "center": center,
                                "device": str(loaded.device), "batch_size": int(batch_size) if center == "hull" else 1,
                                "stride": int(stride), "frame_rate": fps, "sequences": {}}  # fmt: skip
@@ -585,6 +680,7 @@ def run_cli(args: argparse.Namespace) -> int:
         sequences=args.sequences, stride=args.stride, max_frames=args.max_frames, render=args.render,
         cameras_to_render=args.render_cameras, rerun=args.rerun, score=args.score,
         progress=not args.no_progress and sys.stderr.isatty(), num_threads=args.threads,
+        calibration=args.calibration,
     )  # fmt: skip
     _print_summary(s)
     print(f"outputs in {args.out}")

@@ -474,7 +474,7 @@ class H36MSequence:
 
     subject: int
     name: str
-    pose_path: Path
+    pose_path: Path | None  # None: no D3_Positions file (``H36M(require_poses=False)``), no ground truth
     matte_paths: dict[str, Path]
     cameras: tuple[str, ...]
     missing_cameras: dict[str, str] = field(default_factory=dict)
@@ -539,6 +539,9 @@ class H36M:
     check_shapes : check each matte's (H, W) against its camera's image size.
     max_open_files : matte files kept open at once (least recently used are closed).
     pose_cache : sequences whose (N, 32, 3) poses are kept in memory (least recently used dropped).
+    require_poses : True (default): a trial without a ``D3_Positions`` file is skipped. False
+        (prediction without ground truth): it is kept with ``pose_path=None``; its records have
+        ``joints=None`` and :meth:`poses` raises :class:`~deepfuse.errors.FormatError`.
 
     Everything found (missing cameras, damaged sequences, sequences without poses, frame-count
     mismatches once lengths are computed) is listed in :attr:`issues` and logged.
@@ -560,8 +563,10 @@ class H36M:
         check_shapes: bool = True,
         max_open_files: int = 32,
         pose_cache: int = 64,
+        require_poses: bool = True,
     ) -> None:
         self.root = Path(root)
+        self.require_poses = bool(require_poses)
         if not self.root.is_dir():
             raise FormatError("Human3.6M root folder not found", self.root)
         if matte_format not in ("auto", "mat", "mp4"):
@@ -646,30 +651,37 @@ class H36M:
         matte_dir = sdir / "MySegmentsMat" / "ground_truth_bs"
         if not sdir.is_dir():
             raise FormatError(f"subject folder {label} not found", sdir)
-        if not pose_dir.is_dir():
+        if not pose_dir.is_dir() and self.require_poses:
             self._issue(f"{label}: no MyPoseFeatures/D3_Positions folder; subject skipped")
             return []
-        poses = {p.stem: p for p in pose_dir.iterdir() if p.suffix.lower() == ".cdf" and p.is_file()}
+        poses = (
+            {p.stem: p for p in pose_dir.iterdir() if p.suffix.lower() == ".cdf" and p.is_file()}
+            if pose_dir.is_dir()
+            else {}
+        )
         mattes: dict[str, dict[str, dict[str, Path]]] = {}
         if matte_dir.is_dir():
             mattes = _matte_files(matte_dir)
         else:
             self._issue(f"{label}: no MySegmentsMat/ground_truth_bs folder")
         for name in sorted(set(mattes) - set(poses)):
-            self._issue(f"{label}/{name}: mattes without a D3_Positions pose file; skipped")
+            self._issue(
+                f"{label}/{name}: mattes without a D3_Positions pose file; "
+                + ("skipped" if self.require_poses else "no ground truth")
+            )
         calib = self.calibration.get(s)
         if calib is None:
             self._issue(f"{label}: no calibration for this subject; subject skipped")
             return []
         out = []
-        for name in sorted(poses, key=str.lower):
-            seq = self._sequence(s, name, poses[name], mattes.get(name, {}), calib)
+        for name in sorted(set(poses) if self.require_poses else set(poses) | set(mattes), key=str.lower):
+            seq = self._sequence(s, name, poses.get(name), mattes.get(name, {}), calib)
             self._report(seq, matte_dir)
             out.append(seq)
         return out
 
     def _sequence(
-        self, s: int, name: str, pose_path: Path, avail: dict[str, dict[str, Path]], calib: Mapping[str, Camera]
+        self, s: int, name: str, pose_path: Path | None, avail: dict[str, dict[str, Path]], calib: Mapping[str, Camera]
     ) -> H36MSequence:
         """One trial: which cameras' mattes are read, and why the others are not."""
         paths: dict[str, Path] = {}
@@ -750,10 +762,10 @@ class H36M:
         seq = self.sequence(subject, name)
         if seq.key in self._lengths:
             return self._lengths[seq.key]
-        counts = {"poses": count_pose_frames(seq.pose_path)}
+        counts = {"poses": count_pose_frames(seq.pose_path)} if seq.pose_path is not None else {}
         for cam in seq.cameras:
             counts[cam] = len(self._reader(seq, cam))
-        n = min(counts.values())
+        n = min(counts.values()) if counts else 0
         if len(set(counts.values())) > 1:
             self._issue(
                 f"{seq.label}: frame counts differ ({', '.join(f'{k} {v}' for k, v in counts.items())}); "
@@ -767,6 +779,9 @@ class H36M:
         seq = self.sequence(subject, name)
         arr = self._poses.get(seq.key)
         if arr is None:
+            if seq.pose_path is None:
+                raise FormatError(f"{seq.label}: no ground truth (no D3_Positions pose file)",
+                                  self.root / subject_label(seq.subject) / "MyPoseFeatures" / "D3_Positions" / f"{seq.name}.cdf")  # fmt: skip
             arr = load_poses(seq.pose_path)
             arr.setflags(write=False)
             self._poses[seq.key] = arr
@@ -861,7 +876,7 @@ class H36M:
         f = int(frame)
         if not 0 <= f < n:
             raise IndexError(f"{seq.label}: frame {frame} out of range (0..{n - 1})")
-        j32 = np.array(self.poses(seq.subject, seq.name)[f])
+        j32 = np.array(self.poses(seq.subject, seq.name)[f]) if seq.pose_path is not None else None
         calib = self.calibration[seq.subject]
         ids = self._channels(seq)
         cams = tuple(calib[c] for c in ids)
@@ -879,9 +894,9 @@ class H36M:
             cameras=cams,
             mattes=mattes,
             camera_mask=None if present.all() else present,
-            joints=select_joints(j32, 17),
+            joints=None if j32 is None else select_joints(j32, 17),
             joints_raw=j32,
-            partial=bool(partial_flags(j32[list(H36M_17)], cams, present)),
+            partial=None if j32 is None else bool(partial_flags(j32[list(H36M_17)], cams, present)),
         )
 
     def __getitem__(self, key: tuple[Any, str, int]) -> Sample:
