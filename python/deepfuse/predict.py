@@ -562,6 +562,25 @@ def _predict_one(run: _Run, seq: Any, fr: np.ndarray) -> tuple[str, dict, dict[s
     return name, res, files
 
 
+def _open_inputs(loaded: Any, root: Any, calibration: Any, split: str, subjects: Any, sequences: Any, stride: int,
+                 max_frames: int | None, score: bool) -> tuple[list[Any], float, int, list[np.ndarray]]:  # fmt: skip
+    """The sequences, frame rate, camera count and frame lists of a capture, checked against the
+    model (cameras, IMUs) and, with ``score``, for ground truth."""
+    seqs, rate, k = open_capture(root, calibration=calibration, split=split, subjects=subjects, sequences=sequences)
+    if k != loaded.spec.num_cameras:
+        raise ArgumentError(f"{root}: {k} cameras, the model takes {loaded.spec.num_cameras}")
+    if not loaded.config.vision_only and isinstance(seqs[0], H36MSequenceView):
+        raise ArgumentError(f"{root}: Human3.6M has no IMUs; the weights {loaded.path} are a fusion model")
+    frames = [frame_indices(seq.num_frames, stride, max_frames) for seq in seqs]
+    missing = [seq for seq in seqs if not seq.has_ground_truth]
+    if score and missing:
+        try:
+            missing[0].joints  # noqa: B018 -- raises the reader's FormatError naming the missing file
+        except FormatError as exc:
+            raise FormatError(f"--score needs ground truth: {exc}") from exc
+    return seqs, rate, k, frames
+
+
 def predict_capture(
     weights: Any,
     root: str | os.PathLike,
@@ -602,18 +621,8 @@ def predict_capture(
     _check_args(center, backend, batch_size, onnx)
     out = _output_folder(out)
     loaded = as_loaded(weights, device="cpu" if backend == "onnx" else device)
-    seqs, rate, k = open_capture(root, calibration=calibration, split=split, subjects=subjects, sequences=sequences)
-    if k != loaded.spec.num_cameras:
-        raise ArgumentError(f"{root}: {k} cameras, the model takes {loaded.spec.num_cameras}")
-    if not loaded.config.vision_only and isinstance(seqs[0], H36MSequenceView):
-        raise ArgumentError(f"{root}: Human3.6M has no IMUs; the weights {loaded.path} are a fusion model")
-    frames = [frame_indices(seq.num_frames, stride, max_frames) for seq in seqs]
-    missing = [seq for seq in seqs if not seq.has_ground_truth]
-    if score and missing:
-        try:
-            missing[0].joints  # noqa: B018 -- raises the reader's FormatError naming the missing file
-        except FormatError as exc:
-            raise FormatError(f"--score needs ground truth: {exc}") from exc
+    seqs, rate, k, frames = _open_inputs(loaded, root, calibration, split, subjects, sequences, stride, max_frames,
+                                         score)  # fmt: skip
     show = render_cameras(cameras_to_render, k) if render else None
     out.mkdir(parents=True, exist_ok=True)
     be = make_backend(loaded, backend, onnx=onnx, workdir=out, threads=num_threads)
