@@ -232,3 +232,31 @@ def test_predict_on_a_human36m_root_without_poses(tmp_path, capsys):
     capsys.readouterr()
     _fails(capsys, [tiny_weights(tmp_path / "w.safetensors", num_cameras=4), root, "--out", out], "no IMUs", rc=2)
     _fails(capsys, [weights, root, "--out", tmp_path / "s", "--score"], "needs ground truth", "D3_Positions")
+
+
+@pytest.fixture(scope="module")
+def exported(setup):
+    _, weights, base = setup
+    path = base / "w.onnx"
+    assert _run(["export", weights, "--onnx", path]) == 0
+    return path
+
+
+def test_onnx_backend_gives_the_pytorch_joints(setup, exported, tmp_path, capsys):
+    root, weights, base = setup
+    assert _run(["predict", weights, root, "--out", tmp_path / "pt", "--no-progress"]) == 0
+    assert _run(["predict", weights, root, "--out", tmp_path / "ox", "--backend", "onnx", "--onnx", exported,
+                 "--no-progress"]) == 0  # fmt: skip
+    a, b = read_npz(tmp_path / "pt" / "S4_walking2.npz"), read_npz(tmp_path / "ox" / "S4_walking2.npz")
+    np.testing.assert_allclose(b.joints, a.joints, atol=1e-3, rtol=0)
+    np.testing.assert_allclose(b.confidence, a.confidence, atol=1e-4)
+    summary = json.loads((tmp_path / "ox" / "summary.json").read_text())
+    assert summary["backend"] == "onnx" and "network" in summary["stages"] and "stage1" not in summary["stages"]
+    capsys.readouterr()
+    assert _run(["live", root, "--weights", weights, "--backend", "onnx", "--onnx", exported, "--max-frames", "3",
+                 "--no-throttle", "--warmup", "1"]) == 0  # fmt: skip
+    assert "network (ONNX graph)" in capsys.readouterr().out
+    # a graph exported from other weights is refused, not silently used
+    other = tiny_weights(base / "other.safetensors", seed=5)
+    _fails(capsys, [other, root, "--out", tmp_path / "bad", "--backend", "onnx", "--onnx", exported],
+           "does not reproduce", rc=2)  # fmt: skip
