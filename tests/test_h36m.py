@@ -445,14 +445,14 @@ def _count(lengths, stride):
 def test_protocol_frames_hand_counted(h36m_root, ds):
     # protocol 1 train = S1, S5-S9 (only S1, S9 on disk), every 5th frame, damaged S9 excluded:
     #   S1 Directions 1: min(130 poses, 131/130 mattes) = 130 -> 26, Sitting 2: 64 -> 13; S9 Greeting 1: 65 -> 13
-    p1_train = ds.frames(1, "train")
+    p1_train = ds.frames(1, "train", exclude_damaged=True)
     assert len(p1_train) == 26 + 13 + 13 == _count([130, 64, 65], 5)
     assert p1_train[:3] == [(1, "Directions 1", 0), (1, "Directions 1", 5), (1, "Directions 1", 10)]
     assert p1_train[25] == (1, "Directions 1", 125)
     assert {s for s, _, _ in p1_train} == {1, 9}
     assert all(f % 5 == 0 for _, _, f in p1_train)
-    # with the damaged S9 sequences: + Greeting 70 -> 14, SittingDown 1 10 -> 2, Waiting 1 5 -> 1
-    assert len(ds.frames(1, "train", exclude_damaged=False)) == 52 + 14 + 2 + 1
+    # with the damaged S9 sequences (the default): + Greeting 70 -> 14, SittingDown 1 10 -> 2, Waiting 1 5 -> 1
+    assert len(ds.frames(1, "train")) == len(ds.frames(1, "train", exclude_damaged=False)) == 52 + 14 + 2 + 1
     # protocol 1 test = S11, every 64th: Directions 129 -> 0, 64, 128; Phoning 2 64 -> 0
     p1_test = ds.frames("p1", "test")
     assert p1_test == [
@@ -462,11 +462,9 @@ def test_protocol_frames_hand_counted(h36m_root, ds):
         (11, "Phoning 2", 0),
     ]
     # protocol 2 test = S9 + S11: Greeting 1 65 -> 0, 64 (+ S11's 4)
-    p2_test = ds.frames(2, "test")
+    p2_test = ds.frames(2, "test", exclude_damaged=True)
     assert len(p2_test) == 2 + 4 and p2_test[:2] == [(9, "Greeting 1", 0), (9, "Greeting 1", 64)]
-    assert (
-        len(ds.frames(2, "test", exclude_damaged=False)) == 6 + 2 + 1 + 1
-    )  # Greeting 70, SittingDown 1 10, Waiting 1 5
+    assert len(ds.frames(2, "test")) == 6 + 2 + 1 + 1  # + Greeting 70, SittingDown 1 10, Waiting 1 5
     # protocol 2 train = S1, S5-S8: S1 only
     assert len(ds.frames("protocol2", "train")) == 26 + 13
     assert len(ds.frames(2, "train", stride=1)) == 130 + 64
@@ -480,7 +478,8 @@ def test_protocol_frames_hand_counted(h36m_root, ds):
     # user exclusions, tolerant names
     ex = H36M(h36m_root, JSON, extra_exclude=["S11/Directions-2", ("S1", "sitting_2")])
     assert ex.frames(1, "test") == [(11, "Phoning 2", 0)]
-    assert len(ex.frames(1, "train")) == 26 + 13
+    assert len(ex.frames(1, "train", exclude_damaged=True)) == 26 + 13
+    assert len(ex.frames(1, "train")) == 26 + 13 + 14 + 2 + 1  # the damaged S9 trials are kept by default
     assert not any("matches no sequence" in m for m in ex.issues)
     assert any(
         "S9/'waiting 2' matches no sequence" in m for m in H36M(h36m_root, JSON, extra_exclude=["S9/Waiting-2"]).issues

@@ -202,8 +202,10 @@ def configure_synth(p: argparse.ArgumentParser) -> None:
 def configure_doctor(p: argparse.ArgumentParser) -> None:
     """Arguments of ``deepfuse doctor``."""
     p.add_argument(
-        "root", metavar="ROOT", help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/)"
-    )
+        "root", metavar="ROOT",
+        help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/) or Human3.6M root "
+             "(S1/MyPoseFeatures, S1/MySegmentsMat, ...); the layout is detected",
+    )  # fmt: skip
     p.add_argument("--manifest", metavar="PATH", default=None,
                    help="where to write the JSON manifest (default ROOT/doctor_manifest.json; '-' for none)")  # fmt: skip
     p.add_argument("--subjects", action=_ListAction, item=subject_number, default=None, metavar="1,2,...",
@@ -235,12 +237,17 @@ def _add_center(p: Any, *, dest: str, default: Any, modes: tuple[str, ...], help
 def configure_convert(p: argparse.ArgumentParser) -> None:
     """Arguments of ``deepfuse convert`` (defaults: :class:`deepfuse.data.convert.ConvertConfig`)."""
     p.add_argument(
-        "root", metavar="ROOT", help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/)"
-    )
+        "root", metavar="ROOT",
+        help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/) or Human3.6M root "
+             "(S1/MyPoseFeatures, S1/MySegmentsMat, ...); the layout is detected",
+    )  # fmt: skip
     p.add_argument("out", metavar="OUT", help="output folder (shards + manifest.json); resumes if it exists")
     g = p.add_argument_group("selection")
-    g.add_argument("--split", default="all", choices=["all", "train", "test", "test_seen", "test_unseen"],
-                   help="standard split to convert (default all)")  # fmt: skip
+    g.add_argument("--split", default="all",
+                   choices=["all", "train", "test", "test_seen", "test_unseen", "p1_train", "p1_test", "p2_train",
+                            "p2_test"],
+                   help="standard split to convert (default all); Human3.6M: train/test are protocol 2's subjects, "
+                        "p1_*/p2_* a protocol's")  # fmt: skip
     g.add_argument("--subjects", action=_ListAction, item=subject_number, default=None, metavar="1,2,...",
                    help="subject numbers, e.g. 1,2,3 (default all)")  # fmt: skip
     g.add_argument("--sequences", action=_ListAction, item=sequence_name, default=None, metavar="NAME,...",
@@ -248,7 +255,15 @@ def configure_convert(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--max-frames", type=_int_at_least(1), default=None, help="at most this many (strided) frames per sequence"
     )
-    g.add_argument("--stride", type=_int_at_least(1), default=1, help="take every n-th frame (default 1)")
+    g.add_argument("--stride", type=_int_at_least(1), default=None,
+                   help="take every n-th frame (default: TotalCapture 1; Human3.6M the protocols' frames, every 5th "
+                        "of training subjects, every 64th of test subjects, both for S9)")  # fmt: skip
+    g.add_argument(
+        "--calibration",
+        default=None,
+        metavar="FILE",
+        help="Human3.6M: camera-parameters.json or cameras.h5 (default: the one in ROOT)",
+    )
     g.add_argument("--shard", type=_shard_spec, default=(0, 1), metavar="I/N",
                    help="take every N-th selected sequence starting at I (cluster array jobs; default 0/1)")  # fmt: skip
     g.add_argument("--cameras", action=_ListAction, item=_camera_number, unique=True, default=None, metavar="1,2,...",

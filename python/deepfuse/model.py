@@ -28,7 +28,7 @@ Quick start::
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import torch
@@ -36,7 +36,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .geometry import index_to_local, local_to_index
-from .skeleton import IMU_BONE_START
+from .skeleton import IMU_BONE_START, TC_JOINTS
 
 __all__ = [
     "DeepFuseConfig",
@@ -241,8 +241,12 @@ class DeepFuseConfig:
     IMU-bone layer: ``bone_radius`` mm (default one heatmap voxel), ``bone_max_length`` (None:
     half-lines), ``soft_bones`` (sigmoid of ``(radius - distance) / bone_temperature``, lets the
     stage-2 loss reach stage 1 through J1; binary volumes pass no gradient), ``imu_bone_start``
-    (start joint of each of the ``num_imus`` bones, default ``skeleton.IMU_BONE_START``).
-    ``vision_only`` feeds zeros instead of bone volumes (same capacity: a fair ablation).
+    (start joint of each of the ``num_imus`` bones; None: ``skeleton.IMU_BONE_START`` for the 21
+    TotalCapture joints). ``vision_only`` feeds zeros instead of bone volumes (same capacity: a
+    fair ablation). ``num_imus=0`` is a network without an IMU-bone layer (no bone inputs at all,
+    so ``vision_only`` is set):
+    a vision-only config whose joints have no default start table (Human3.6M's 17) gets it
+    automatically, since it has no fusion counterpart to be compared with.
 
     Training knobs stored for the trainer: ``random_shut_p`` (Random Shut probability) and
     ``loss_scale`` (see :meth:`DeepFuse.loss`).
@@ -266,7 +270,7 @@ class DeepFuseConfig:
     fc_pool: int = 4
     vision_only: bool = False
     num_imus: int = 13
-    imu_bone_start: tuple[int, ...] = field(default_factory=lambda: tuple(IMU_BONE_START))
+    imu_bone_start: tuple[int, ...] | None = None
     bone_radius: float | None = None  # mm; None -> one heatmap voxel
     bone_max_length: float | None = None
     soft_bones: bool = False
@@ -275,12 +279,13 @@ class DeepFuseConfig:
     loss_scale: float = 1e-6
 
     def __post_init__(self) -> None:
-        self.imu_bone_start = tuple(int(i) for i in self.imu_bone_start)
         for name in ("num_cameras", "num_joints", "input_resolution", "heatmap_resolution",
                      "stem_channels", "channels", "num_imus", "fc_pool"):  # fmt: skip
             v = getattr(self, name)
-            if isinstance(v, bool) or int(v) != v or v < 1:
-                raise ValueError(f"DeepFuseConfig.{name}: must be a positive integer, got {v!r}")
+            if isinstance(v, bool) or int(v) != v or v < (0 if name == "num_imus" else 1):
+                what = "a non-negative" if name == "num_imus" else "a positive"
+                raise ValueError(f"DeepFuseConfig.{name}: must be {what} integer, got {v!r}")
+        self._resolve_bone_start()
         r, d = self.input_resolution, self.heatmap_resolution
         f = r // d
         if r % d or f & (f - 1):
@@ -321,6 +326,30 @@ class DeepFuseConfig:
             raise ValueError(
                 "DeepFuseConfig: voxel_size, heatmap_sigma, bone_temperature must be > 0 and bone_radius >= 0"
             )
+
+    def _resolve_bone_start(self) -> None:
+        """Fill ``imu_bone_start`` when it is None (see the class docstring)."""
+        if self.num_imus == 0:
+            self.vision_only = True  # nothing to fuse
+        if self.imu_bone_start is not None:
+            self.imu_bone_start = tuple(int(i) for i in self.imu_bone_start)
+            return
+        if self.num_imus == 0:
+            self.imu_bone_start = ()
+        elif self.num_joints == len(TC_JOINTS) and self.num_imus == len(IMU_BONE_START):
+            self.imu_bone_start = tuple(IMU_BONE_START)
+        elif self.vision_only:
+            self.num_imus, self.imu_bone_start = 0, ()
+        else:
+            raise ValueError(
+                f"DeepFuseConfig.imu_bone_start: no default start joints for num_joints={self.num_joints} with "
+                f"num_imus={self.num_imus}; give one start joint per IMU, or num_imus=0 (no IMU-bone layer)"
+            )
+
+    @property
+    def has_bones(self) -> bool:
+        """Whether the network takes bone directions (an IMU-bone layer that is not zeroed)."""
+        return self.num_imus > 0 and not self.vision_only
 
     @property
     def heatmap_voxel_size(self) -> float:
@@ -518,7 +547,7 @@ class DeepFuse(nn.Module):
             raise ValueError(
                 f"DeepFuse: mcv must have shape (B, {cfg.num_cameras}, {r}, {r}, {r}), got {tuple(mcv.shape)}"
             )
-        if cfg.vision_only:
+        if not cfg.has_bones:
             return
         if bone_dirs is None:
             raise ValueError("DeepFuse: bone_dirs (B, num_imus, 3) is required unless config.vision_only")
@@ -551,7 +580,7 @@ class DeepFuse(nn.Module):
         feat1, h1 = self.stage1(self.stem1(x))
         j1 = self._decode(h1, getattr(self, "fc1", None))
         b = mcv.shape[0]
-        if cfg.vision_only:
+        if not cfg.has_bones:
             bones = x.new_zeros(b, cfg.num_imus, d, d, d)
         else:
             starts = j1[:, self.bone_start]  # (B, num_imus, 3)

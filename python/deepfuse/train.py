@@ -232,11 +232,12 @@ def build_run_data(cfg: str | os.PathLike | Mapping[str, Any] | TrainConfig) -> 
 
 def _on_test(spec: Any) -> bool:
     from .data.totalcapture import SPLITS, TEST_SPLITS
+    from .h36m_protocols import is_test_split
 
     if spec is None:
         return False
     if isinstance(spec, str):
-        return spec.lower() in TEST_SPLITS
+        return spec.lower() in TEST_SPLITS or is_test_split(spec)
     subjects, seqs = SPLITS["test"]
     return any(int(s) in subjects and str(q).lower() in seqs for s, q in spec)
 
@@ -245,8 +246,11 @@ def _open_shards(path: Any, split: str | None) -> Any:
     """A ShardDataset of the shards a (frame-level or shard) split draws from."""
     from .data.shards import ShardDataset
     from .data.totalcapture import FRAME_SPLITS
+    from .h36m_protocols import is_split
 
     name = None if split is None else split.lower()
+    if is_split(name):  # Human3.6M protocol splits select by subject and frame (_shard_indices)
+        return ShardDataset(path, float_dtype=np.float64)
     return ShardDataset(path, split=FRAME_SPLITS[name][0] if name in FRAME_SPLITS else name, float_dtype=np.float64)
 
 
@@ -261,8 +265,13 @@ def _shard_keys(ds: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _shard_indices(keys: tuple, split: str | None, lengths: Mapping[tuple[int, str], int]) -> np.ndarray:
     """Indices of a ShardDataset's frames in a frame-level split (all of them for other splits)."""
     from .data.totalcapture import FRAME_SPLITS, split_frame_mask
+    from .h36m_protocols import is_split
+    from .h36m_protocols import split_frame_mask as h36m_mask
 
     subj, seq, frame = keys
+    if is_split(split):
+        n = np.array([lengths[(int(s), str(q))] for s, q in zip(subj, seq)], dtype=np.int64)
+        return np.flatnonzero(h36m_mask(split, subj, frame, n))
     if split is None or split.lower() not in FRAME_SPLITS:
         return np.arange(frame.size)
     keep = np.zeros(frame.size, dtype=bool)

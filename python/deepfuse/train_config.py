@@ -372,7 +372,9 @@ def _check_held_out(d: DataConfig) -> None:
     if va is None:
         return
     if isinstance(va, str):
-        on_test = va.lower() in TEST_SPLITS
+        from .h36m_protocols import is_test_split
+
+        on_test = va.lower() in TEST_SPLITS or is_test_split(va)
     else:
         subjects, seqs = SPLITS["test"]
         on_test = any(s in subjects and q.lower() in seqs for s, q in va)
@@ -450,6 +452,7 @@ _MODEL_SPECS: dict[str, _Spec] = {
     "str": _Str(),
     "float | None": _Float(optional=True),
     "tuple[int, ...]": _IntTuple(),
+    "tuple[int, ...] | None": _IntTuple(optional=True),
 }
 
 

@@ -1,4 +1,12 @@
-"""``deepfuse convert ROOT OUT``: a TotalCapture-format dataset -> training-ready shards.
+"""``deepfuse convert ROOT OUT``: a TotalCapture-format or Human3.6M dataset -> training-ready shards.
+
+The layout of ROOT is detected (:func:`deepfuse.data.h36m_convert.detect_dataset`). A Human3.6M
+root gives 4 cameras per subject (each subject's own extrinsics, stored in the config's
+``cameras_by_subject``), the 17 joints (``joints``) and the 32 raw ones (``joints_raw``), no IMU
+(no ``bone_quats``), a per-frame camera mask (``camera_mask``; S11 "Directions" has no camera
+54138969) and by default the protocols' frames (every 5th of training subjects, every 64th of
+test subjects; :func:`deepfuse.h36m_protocols.convert_frames`); see
+:mod:`deepfuse.data.h36m_convert`.
 
 Per sequence and frame: decode the mattes, find the grid centre (``--center gt|gt_bbox|hull``,
 see :mod:`deepfuse.centering`), voxelise the multi-channel volume (K x 64^3 of 35 mm,
@@ -44,7 +52,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +63,7 @@ from ..centering import CaptureArea, HullCenterer, gt_center
 from ..errors import ArgumentError, DeepfuseError, FormatError
 from ..geometry import Camera, VoxelGrid
 from . import shards as _sh
+from .h36m_convert import H36MSource, detect_dataset
 from .totalcapture import SEEN_SUBJECTS, SPLITS, TotalCapture
 
 __all__ = [
@@ -98,7 +107,8 @@ class ConvertConfig:
     center : ``"hull"`` (default), ``"gt"`` (root joint Hips) or ``"gt_bbox"``.
     threshold : matte foreground threshold on [0, 1] (uint8: 128).
     stride, max_frames : take frames 0, stride, 2*stride, ... of each sequence, at most
-        ``max_frames`` of them (None: all).
+        ``max_frames`` of them (None: all). ``stride=None``: the dataset's default (TotalCapture
+        every frame; Human3.6M the protocols' frames, see the module docstring).
     frames_per_shard : selected frames per shard file (the unit of resumption).
     cameras : 1-based camera numbers to use, each at most once (None: all of the calibration).
     distortion : ``"apply"`` or ``"ignore"`` the calibration's radial distortion.
@@ -112,7 +122,7 @@ class ConvertConfig:
     voxel_size: float = 35.0
     center: str = "hull"
     threshold: float = 0.5
-    stride: int = 1
+    stride: int | None = 1
     max_frames: int | None = None
     frames_per_shard: int = 2048
     cameras: tuple[int, ...] | None = None
@@ -141,6 +151,8 @@ class ConvertConfig:
         if not 0.0 <= float(c.threshold) <= 1.0:
             raise ArgumentError(f"threshold: must be in [0, 1], got {c.threshold}")
         for name, low in (("stride", 1), ("frames_per_shard", 1), ("batch", 1), ("hull_resolution", 2)):
+            if getattr(c, name) is None and name == "stride":
+                continue
             if int(getattr(c, name)) < low:
                 raise ArgumentError(f"{name}: must be >= {low}, got {getattr(c, name)}")
         if c.max_frames is not None and int(c.max_frames) < 1:
@@ -157,9 +169,8 @@ class ConvertConfig:
                 why = f"camera {dup[0]} given twice" if dup else "expected 1-based camera numbers"
                 raise ArgumentError(f"cameras: {why}, got {list(c.cameras)}")
             c.cameras = tuple(cams)
-        c.resolution, c.stride, c.frames_per_shard, c.batch = map(
-            int, (c.resolution, c.stride, c.frames_per_shard, c.batch)
-        )
+        c.resolution, c.frames_per_shard, c.batch = map(int, (c.resolution, c.frames_per_shard, c.batch))
+        c.stride = None if c.stride is None else int(c.stride)
         c.voxel_size, c.threshold = float(c.voxel_size), float(c.threshold)
         c.max_frames = None if c.max_frames is None else int(c.max_frames)
         c.hull_floor = None if c.hull_floor is None else float(c.hull_floor)
@@ -212,13 +223,25 @@ def select_sequences(
     subjects: Any = None,
     sequences: Any = None,
     shard: tuple[int, int] = (0, 1),
+    source: Any = None,
 ) -> list[tuple[int, str]]:
     """The (subject, sequence) pairs a run converts: present on disk, in ``split`` (``all``,
-    ``train``, ``test``, ``test_seen``, ``test_unseen``), in ``subjects`` / ``sequences`` if given,
-    then every n-th of the sorted list starting at i for ``shard=(i, n)``."""
-    pairs = sorted({(int(s), str(q).lower()) for s, q in available})
+    ``train``, ``test``, ``test_seen``, ``test_unseen``; for a Human3.6M ``source`` its
+    :data:`~deepfuse.data.h36m_convert.CONVERT_SPLITS`), in ``subjects`` / ``sequences`` if given,
+    then every n-th of the sorted list starting at i for ``shard=(i, n)``.
+
+    TotalCapture names are lower-cased; Human3.6M trials keep their file names (``"Directions 1"``)
+    and ``sequences`` match them as :func:`deepfuse.data.h36m.normalize_sequence_name` does
+    (``directions-1`` selects ``"Directions 1"``)."""
+    from .h36m import normalize_sequence_name
+
+    h36m = isinstance(source, H36MSource)
+    key = normalize_sequence_name if h36m else str.lower
+    pairs = sorted({(int(s), str(q) if h36m else str(q).lower()) for s, q in available})
     sp = str(split).lower()
-    if sp != "all":
+    if h36m:
+        pairs = source.select(sp, pairs)
+    elif sp != "all":
         if sp not in SPLITS:
             raise ArgumentError(f"split: expected all or one of {sorted(SPLITS)}, got {split!r}")
         subj, seqs = SPLITS[sp]
@@ -228,7 +251,8 @@ def select_sequences(
         pairs = [p for p in pairs if p[0] in set(su)]
     sq = _parse_list(sequences, str)
     if sq is not None:
-        pairs = [p for p in pairs if p[1] in set(sq)]
+        want = {key(q) for q in sq}
+        pairs = [p for p in pairs if key(p[1]) in want]
     i, n = int(shard[0]), int(shard[1])
     if n < 1 or not 0 <= i < n:
         raise ArgumentError(f"shard: expected i/n with 0 <= i < n, got {i}/{n}")
@@ -259,12 +283,17 @@ def _centerer(cams: list[Camera], cfg: ConvertConfig, threads: int | None) -> Hu
     return hc
 
 
+def _file_part(sequence: str) -> str:
+    """A sequence name as it appears in file names (Human3.6M's spaces become ``-``)."""
+    return str(sequence).replace(" ", "-")
+
+
 def _shard_name(subject: int, sequence: str, part: int) -> str:
-    return f"S{subject}_{sequence}_{part:04d}{_sh.SHARD_SUFFIX}"
+    return f"S{subject}_{_file_part(sequence)}_{part:04d}{_sh.SHARD_SUFFIX}"
 
 
 def _shard_prefix(subject: int, sequence: str) -> str:
-    return f"S{subject}_{sequence}_"
+    return f"S{subject}_{_file_part(sequence)}_"
 
 
 #: lock file every run on OUT holds (shared; exclusive for --overwrite)
@@ -273,11 +302,28 @@ RUN_LOCK = ".convert.lock"
 
 def _lock_path(out: Path, subject: int, sequence: str) -> Path:
     """The lock file one process holds while it converts a sequence into ``out``."""
-    return out / f".S{subject}_{sequence}.lock"
+    return out / f".S{subject}_{_file_part(sequence)}.lock"
 
 
-def _cameras_of(ds: TotalCapture, cfg: ConvertConfig) -> tuple[list[Camera], list[int]]:
-    cams = ds.cameras
+def _open_source(root: Any, cfg: ConvertConfig, calibration: Any = None) -> TotalCapture | H36MSource:
+    """The dataset at ``root``, as the layout detected there (:func:`detect_dataset`)."""
+    if detect_dataset(root) == "h36m":
+        return H36MSource(root, distortion=cfg.distortion, calibration=calibration)
+    if calibration is not None:
+        raise ArgumentError("calibration: only applies to a Human3.6M root (TotalCapture has calibration.cal)")
+    return TotalCapture(root, distortion=cfg.distortion)
+
+
+def _cameras_of(
+    ds: TotalCapture | H36MSource, cfg: ConvertConfig, subject: int | None = None
+) -> tuple[list[Camera], list[int]]:
+    """(cameras, 1-based camera numbers) to convert; Human3.6M's are per subject (``subject``
+    None: the first subject's, to check the numbers)."""
+    if isinstance(ds, H36MSource):
+        subj = subject if subject is not None else min(ds.ds.calibration)
+        cams = ds.cameras_of(subj)
+    else:
+        cams = ds.cameras
     if cfg.cameras is None:
         return cams, list(range(1, len(cams) + 1))
     for k in cfg.cameras:
@@ -431,27 +477,40 @@ class _Job:
     frames: np.ndarray
     num_parts: int
     mismatches: list[str]
+    #: per-shard attributes from the source (Human3.6M: dataset, action, split, seen, damaged, ...)
+    info: dict = field(default_factory=dict)
 
 
 def _open_job(task: dict) -> _Job:
     """Open a task's sequence; parses IMU + ground truth (FormatError names the file)."""
+    from ..h36m_protocols import convert_frames
+
     cfg = ConvertConfig(**task["config"]).validate()
     subject, sequence = int(task["subject"]), str(task["sequence"])
-    ds = TotalCapture(task["root"], distortion=cfg.distortion)
-    cams, cam_numbers = _cameras_of(ds, cfg)
-    seq = ds.open(subject, sequence)
+    ds = _open_source(task["root"], cfg, task.get("calibration"))
+    cams, cam_numbers = _cameras_of(ds, cfg, subject)
+    h36m = isinstance(ds, H36MSource)
+    seq = ds.open(subject, sequence, cam_numbers) if h36m else ds.open(subject, sequence)
     try:
         n_all = seq.num_frames
         mismatches = seq.mismatches
     except BaseException:
         seq.close()
         raise
-    frames = np.arange(0, n_all, cfg.stride, dtype=np.int64)
+    if h36m:
+        frames = convert_frames(subject, n_all, cfg.stride)
+        # the shard's ``stride``: the smallest gap between stored frames (the ``frame`` column is
+        # authoritative); .mat masks are read by index, videos decoded at that step
+        step = int(np.diff(frames).min()) if frames.size > 1 else int(cfg.stride or 1)
+        cfg = replace(cfg, stride=max(step, SEEK_STRIDE) if seq.random_access else step)
+    else:
+        frames = np.arange(0, n_all, cfg.stride, dtype=np.int64)
     if cfg.max_frames is not None:
         frames = frames[: cfg.max_frames]
     num_parts = max(1, math.ceil(frames.size / cfg.frames_per_shard)) if frames.size else 0
     out = Path(task["out"])
-    return _Job(task, cfg, out, subject, sequence, cams, cam_numbers, seq, frames, num_parts, mismatches)
+    info = dict(seq.attrs(), stride=step) if h36m else {}
+    return _Job(task, cfg, out, subject, sequence, cams, cam_numbers, seq, frames, num_parts, mismatches, info)
 
 
 def _part_frames(job: _Job, part: int) -> np.ndarray:
@@ -545,6 +604,7 @@ def _shard_attrs(job: _Job, part: int, pf: np.ndarray) -> dict:
         "seen": bool(job.subject in SEEN_SUBJECTS),
         "config_hash": job.task["config_hash"],
         "config": job.task["content"],
+        **job.info,
     }
 
 
@@ -562,7 +622,8 @@ def _write_part(
     tm["meta"] = meta_s
     cfg, threads = job.cfg, job.task["threads"]
     joints = np.ascontiguousarray(job.seq.joints[pf])
-    bone = np.ascontiguousarray(job.seq.bone_quats[pf])
+    bone = None if job.seq.bone_quats is None else np.ascontiguousarray(job.seq.bone_quats[pf])
+    extra = _source_arrays(job, pf)
     jq_all = job.seq.joint_quats
     jq = None if jq_all is None else np.ascontiguousarray(jq_all[pf])
     vis = _visibility(job.cams, joints)
@@ -573,13 +634,17 @@ def _write_part(
     state = {"prev": None, "fallbacks": 0}
     with _sh.ShardWriter(
         job.out / name, pf.size, len(job.cams), cfg.resolution, attrs, with_joint_quats=jq is not None,
-        compression=cfg.compression, compression_level=cfg.compression_level,
+        compression=cfg.compression, compression_level=cfg.compression_level, num_joints=joints.shape[1],
+        num_bones=0 if bone is None else bone.shape[1], num_joints_raw=extra["joints_raw"].shape[1] if "joints_raw" in extra else 0,
+        with_camera_mask="camera_mask" in extra,
     ) as w, _MatteBatches(job, pf, batch) as decoder:  # fmt: skip
         for a, b, mattes in decoder:
             arrays = _volumes(job, hc, mattes, joints[a:b], state, tm)
             ts = time.perf_counter()
-            arrays.update(bone_quats=bone[a:b], joints=joints[a:b], yaw=np.zeros(b - a), frame=pf[a:b])
-            arrays.update(partial=partial[a:b], joint_visible=vis[a:b])
+            arrays.update(joints=joints[a:b], yaw=np.zeros(b - a), frame=pf[a:b])
+            arrays.update(partial=partial[a:b], joint_visible=vis[a:b], **{k: v[a:b] for k, v in extra.items()})
+            if bone is not None:
+                arrays["bone_quats"] = bone[a:b]
             if jq is not None:
                 arrays["joint_quats"] = jq[a:b]
             w.write(**arrays)
@@ -598,6 +663,19 @@ def _write_part(
         "seconds": time.perf_counter() - t0,
     }
     return _entry(attrs, sha, nbytes, stats, tm, "converted")
+
+
+def _source_arrays(job: _Job, pf: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-frame arrays only some sources have: Human3.6M's ``joints_raw`` (n, 32, 3) and the
+    ``camera_mask`` (n, K) bool (False: the camera has no recording; its channel is zeros)."""
+    out: dict[str, np.ndarray] = {}
+    raw = getattr(job.seq, "joints_raw", None)
+    if raw is not None:
+        out["joints_raw"] = np.ascontiguousarray(raw[pf])
+    present = getattr(job.seq, "camera_present", None)
+    if present is not None:
+        out["camera_mask"] = np.repeat(np.asarray(present, dtype=bool)[None], pf.size, axis=0)
+    return out
 
 
 def _volumes(job: _Job, hc: HullCenterer | None, mattes: list, joints: np.ndarray, state: dict, tm: dict) -> dict:
@@ -667,21 +745,46 @@ class _Plan:
     full_config: dict
 
 
-def _plan(root: Any, out: Any, cfg: ConvertConfig, split: str, subjects: Any, sequences: Any, shard: Any) -> _Plan:
+def _h36m_content(ds: H36MSource, cfg: ConvertConfig, pairs: list, cam_numbers: list[int]) -> dict:
+    """What a Human3.6M conversion adds to the recorded configuration: the per-subject cameras
+    (``cameras`` is left empty: no camera set serves every subject), the joint sets, the frame
+    selection and the absence of IMUs."""
+    from ..h36m_protocols import PROTOCOL_METRICS
+
+    subjects = sorted({s for s, _ in pairs})
+    by_subject = {f"S{s}": [c.to_dict() for c in _cameras_of(ds, cfg, s)[0]] for s in subjects}
+    frames = ({"mode": "stride", "stride": cfg.stride} if cfg.stride is not None else
+              {"mode": "protocols", "train_stride": 5, "test_stride": 64, "protocols": sorted(PROTOCOL_METRICS)})  # fmt: skip
+    return {
+        "dataset": "h36m", "cameras": [], "cameras_by_subject": by_subject, "num_joints": 17,
+        "num_joints_raw": 32, "num_imus": 0, "frame_selection": frames,
+        "camera_ids": [ds.cameras_of(subjects[0] if subjects else 1)[c - 1].name for c in cam_numbers],
+    }  # fmt: skip
+
+
+def _plan(root: Any, out: Any, cfg: ConvertConfig, split: str, subjects: Any, sequences: Any, shard: Any,
+          calibration: Any = None) -> _Plan:  # fmt: skip
     from .. import __version__
 
     root = Path(root).resolve()
-    ds = TotalCapture(root, distortion=cfg.distortion)
+    calibration = None if calibration is None else str(Path(calibration).resolve())
+    ds = _open_source(root, cfg, calibration)
+    if cfg.stride is None and not isinstance(ds, H36MSource):
+        cfg.stride = 1  # TotalCapture: every frame
     cams, cam_numbers = _cameras_of(ds, cfg)
-    pairs = select_sequences(ds.sequences(), split, subjects, sequences, shard)
+    pairs = select_sequences(ds.sequences(), split, subjects, sequences, shard, source=ds)
     content = cfg.content()
     content["cameras"] = [c.to_dict() for c in cams]
     content["camera_numbers"] = cam_numbers
+    if isinstance(ds, H36MSource):
+        content.update(_h36m_content(ds, cfg, pairs, cam_numbers))
     content["grid"] = {"resolution": cfg.resolution, "voxel_size": cfg.voxel_size}
     content["mcv_packing"] = "np.packbits(mcv, axis=-1, bitorder='big')"
     content["format_version"] = _sh.FORMAT_VERSION
     config_hash = hashlib.sha256(_sh.canonical_json(content).encode()).hexdigest()
     full_config = dict(content, dataset_root=str(root), center_mode=cfg.center, deepfuse_version=__version__)
+    if calibration is not None:
+        full_config["calibration"] = calibration
     return _Plan(root, Path(out), cfg, pairs, content, config_hash, full_config)
 
 
@@ -789,7 +892,7 @@ def _tasks(plan: _Plan, manifest: dict, verify: str, threads: int) -> list[dict]
         tasks.append(
             {"root": str(plan.root), "out": str(plan.out), "subject": s, "sequence": q, "config": asdict(plan.cfg),
              "content": plan.content, "config_hash": plan.config_hash, "done": done, "verify": verify,
-             "threads": threads}
+             "threads": threads, "calibration": plan.full_config.get("calibration")}
         )  # fmt: skip
     return tasks
 
@@ -848,9 +951,11 @@ def convert(
     verify: str = "checksum",
     progress: bool = True,
     keep_going: bool = False,
+    calibration: str | os.PathLike | None = None,
 ) -> dict:
-    """Convert the selected sequences of a TotalCapture-format tree at ``root`` into shards in
-    ``out`` (see the module docstring). Returns a report dict:
+    """Convert the selected sequences of a TotalCapture-format tree or a Human3.6M root at
+    ``root`` into shards in ``out`` (see the module docstring; ``calibration`` is Human3.6M's
+    ``camera-parameters.json`` / ``cameras.h5``, None: the one in ``root``). Returns a report dict:
 
     ``out``, ``sequences`` (list of ``S{n} seq``), ``shards`` (entries of this run, each with a
     ``status`` of converted / skipped / adopted), ``frames`` (selected), ``converted_frames``,
@@ -869,7 +974,7 @@ def convert(
     workers = int(workers)
     if workers < 1:
         raise ArgumentError(f"workers: must be >= 1, got {workers}")
-    plan = _plan(root, out, cfg, split, subjects, sequences, shard)
+    plan = _plan(root, out, cfg, split, subjects, sequences, shard, calibration)
     _prepare_output(plan.out)
     if plan.pairs and threads is None:
         threads = max(1, (os.cpu_count() or 1) // min(workers, len(plan.pairs)))
@@ -992,6 +1097,7 @@ def run_cli(args: argparse.Namespace) -> int:
             args.root, args.out, cfg, split=args.split, subjects=args.subjects, sequences=args.sequences,
             shard=args.shard, workers=args.workers, threads=args.threads, overwrite=args.overwrite,
             verify=args.verify, progress=not args.no_progress, keep_going=args.keep_going,
+            calibration=getattr(args, "calibration", None),
         )  # fmt: skip
     finally:
         with contextlib.suppress(ValueError, TypeError):

@@ -35,7 +35,8 @@ Conventions of this module:
   spelling for the sequences that matter (:data:`DAMAGED_SEQUENCES`, S11 "Directions-2"), and
   ``-``/``_``/space and ``Photo``/``TakingPhoto``, ``WalkDog``/``WalkingDog`` interchangeably.
 * Damaged sequences (S9 "Greeting" = Greeting-2, "SittingDown 1" = SittingDown-2,
-  "Waiting 1" = Waiting-1) are left out of both splits by default (``exclude_damaged``).
+  "Waiting 1" = Waiting-1) are kept by default, as the DeepFuse paper's Table 2 keeps them;
+  ``exclude_damaged=True`` leaves them out of both splits.
 * S11 "Directions" (= Directions-2) has no usable camera 54138969: by default its records carry
   all four cameras with ``camera_mask`` False (and an all-zero matte) for the absent one
   (``missing_camera="mask"``); ``"skip_camera"`` gives records of the other three cameras,
@@ -532,7 +533,8 @@ class H36M:
         other K-1 cameras), ``"skip_sequence"`` (left out of :meth:`frames`), or ``"error"``
         (raise FormatError).
     drop_known_bad_cameras : treat :data:`KNOWN_MISSING_CAMERAS` as missing even if a file is there.
-    exclude_damaged : default for :meth:`frames`: leave out :data:`DAMAGED_SEQUENCES`.
+    exclude_damaged : default for :meth:`frames`: leave out :data:`DAMAGED_SEQUENCES` (default
+        False: they are in the paper's per-action table).
     extra_exclude : more sequences to leave out, as ``"S9/Greeting-2"``-style strings or
         ``(subject, name)`` pairs; names are matched tolerantly (:func:`normalize_sequence_name`,
         and the metadata.xml trial numbering of the known sequences).
@@ -555,7 +557,7 @@ class H36M:
         matte_format: str = "auto",
         missing_camera: str = "mask",
         drop_known_bad_cameras: bool = True,
-        exclude_damaged: bool = True,
+        exclude_damaged: bool = False,
         extra_exclude: Iterable[str | tuple[Any, str]] = (),
         check_shapes: bool = True,
         max_open_files: int = 32,

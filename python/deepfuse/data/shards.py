@@ -15,13 +15,18 @@ dataset            shape, dtype            meaning
                                            axis=-1)`` (big bit order: voxel k=0 is the MSB);
                                            chunked one frame per chunk, gzip-compressed
 ``bone_quats``     (n, 13, 4) f8           IMU global bone orientations, w-first, canonical world
-``joints``         (n, 21, 3) f8           ground-truth joints, canonical mm
+                                           (absent for Human3.6M: no IMUs)
+``joints``         (n, J, 3) f8            ground-truth joints, canonical mm (J = 21 TotalCapture,
+                                           17 Human3.6M)
+``joints_raw``     (n, 32, 3) f8           Human3.6M only: all 32 joints of the pose files
 ``joint_quats``    (n, 21, 4) f8           ground-truth joint orientations (only if present)
+``camera_mask``    (n, K) bool             Human3.6M only: False where the camera has no
+                                           recording (its MCV channel is zeros, not a view)
 ``center``         (n, 3) f8               grid centre, world mm
 ``yaw``            (n,) f8                 grid yaw, radians (0: conversion does not augment)
 ``frame``          (n,) i8                 frame index in the aligned sequence (0-based)
 ``partial``        (n,) bool               some GT joint projects outside some camera's image
-``joint_visible``  (n, K, 21) bool         joint j projects inside camera k's image
+``joint_visible``  (n, K, J) bool          joint j projects inside camera k's image
 ``center_ok``      (n,) bool               False where the hull was empty and a fallback used
 ``center_voxels``  (n,) i4                 voxels of the hull the centre came from (0 for gt)
 =================  ======================  ====================================================
@@ -155,18 +160,26 @@ def update_manifest(folder: str | os.PathLike, update: Any) -> dict:
 
 
 # --- writing ------------------------------------------------------------------------------
-def _array_specs(n: int, k: int, r: int, with_joint_quats: bool) -> OrderedDict[str, tuple[tuple[int, ...], np.dtype]]:
+def _array_specs(
+    n: int, k: int, r: int, with_joint_quats: bool, num_joints: int = 21, num_bones: int = 13,
+    num_joints_raw: int = 0, with_camera_mask: bool = False,
+) -> OrderedDict[str, tuple[tuple[int, ...], np.dtype]]:  # fmt: skip
     specs: OrderedDict[str, tuple[tuple[int, ...], np.dtype]] = OrderedDict()
     specs["mcv_packed"] = ((n, k, r, r, r // 8), np.dtype(np.uint8))
-    specs["bone_quats"] = ((n, 13, 4), np.dtype(np.float64))
-    specs["joints"] = ((n, 21, 3), np.dtype(np.float64))
+    if num_bones:
+        specs["bone_quats"] = ((n, num_bones, 4), np.dtype(np.float64))
+    specs["joints"] = ((n, num_joints, 3), np.dtype(np.float64))
+    if num_joints_raw:
+        specs["joints_raw"] = ((n, num_joints_raw, 3), np.dtype(np.float64))
+    if with_camera_mask:
+        specs["camera_mask"] = ((n, k), np.dtype(np.bool_))
     if with_joint_quats:
-        specs["joint_quats"] = ((n, 21, 4), np.dtype(np.float64))
+        specs["joint_quats"] = ((n, num_joints, 4), np.dtype(np.float64))
     specs["center"] = ((n, 3), np.dtype(np.float64))
     specs["yaw"] = ((n,), np.dtype(np.float64))
     specs["frame"] = ((n,), np.dtype(np.int64))
     specs["partial"] = ((n,), np.dtype(np.bool_))
-    specs["joint_visible"] = ((n, k, 21), np.dtype(np.bool_))
+    specs["joint_visible"] = ((n, k, num_joints), np.dtype(np.bool_))
     specs["center_ok"] = ((n,), np.dtype(np.bool_))
     specs["center_voxels"] = ((n,), np.dtype(np.int32))
     return specs
@@ -279,7 +292,9 @@ class ShardWriter:
 
     final : the shard's path; n : frames; k : cameras; resolution : grid R (a multiple of 8);
     attrs : JSON-serialisable attributes; compression : ``"gzip"`` (level ``compression_level``
-    in 0..9), ``"lzf"`` or ``"none"`` (applies to the MCV).
+    in 0..9), ``"lzf"`` or ``"none"`` (applies to the MCV). num_joints : J of ``joints``;
+    num_bones : rows of ``bone_quats`` (0: no such array, a source without IMUs);
+    num_joints_raw : rows of ``joints_raw`` (0: none); with_camera_mask : store ``camera_mask``.
 
     A failing write (disk full, read-only folder) raises :class:`ShardWriteError` naming the
     final file; the temporary file is removed and nothing appears under the final name.
@@ -296,6 +311,10 @@ class ShardWriter:
         with_joint_quats: bool = True,
         compression: str = "gzip",
         compression_level: int = 1,
+        num_joints: int = 21,
+        num_bones: int = 13,
+        num_joints_raw: int = 0,
+        with_camera_mask: bool = False,
     ) -> None:
         if resolution % 8:
             raise ArgumentError(f"resolution: must be a multiple of 8 for bit packing, got {resolution}")
@@ -303,7 +322,9 @@ class ShardWriter:
         self.tmp = temp_name(self.final)
         self.n, self.k, self.r = int(n), int(k), int(resolution)
         self.attrs = dict(attrs)
-        self.specs = _array_specs(self.n, self.k, self.r, with_joint_quats)
+        self.specs = _array_specs(
+            self.n, self.k, self.r, with_joint_quats, num_joints, num_bones, num_joints_raw, with_camera_mask
+        )
         self._row = 0
         self._committed = False
         self._hash = {name: hashlib.sha256() for name in self.specs}
@@ -553,6 +574,8 @@ _SPLIT_FILTERS = {
 _SMALL = (
     "bone_quats",
     "joints",
+    "joints_raw",
+    "camera_mask",
     "joint_quats",
     "center",
     "yaw",
@@ -562,7 +585,7 @@ _SMALL = (
     "center_ok",
     "center_voxels",
 )
-_FLOATS = ("bone_quats", "joints", "joint_quats", "center")
+_FLOATS = ("bone_quats", "joints", "joints_raw", "joint_quats", "center")
 
 
 class _ShardReader:
@@ -836,18 +859,45 @@ class ShardDataset:
             packed = item["mcv_packed"]
             mcv = np.unpackbits(packed, axis=-1, count=packed.shape[-1] * 8)
         mode = self.center_mode
+        from ..skeleton import action_of
+
         return Sample(
-            item["subject"], item["sequence"], item["frame"], dataset="totalcapture", cameras=self._cameras(),
-            mcv=mcv, bone_quats=item["bone_quats"], joints=item["joints"], joint_quats=item.get("joint_quats"),
+            item["subject"], item["sequence"], item["frame"], dataset=self.dataset,
+            action=action_of(item["sequence"], self.dataset), cameras=self._cameras(item["subject"]),
+            mcv=mcv, bone_quats=item.get("bone_quats"), joints=item["joints"], joint_quats=item.get("joint_quats"),
+            joints_raw=item.get("joints_raw"), camera_mask=item.get("camera_mask"),
             center=item["center"], yaw=item["yaw"], center_mode=mode if mode in CENTER_MODES else None,
             partial=item["partial"], seen=item["seen"],
         )  # fmt: skip
 
-    def _cameras(self) -> tuple[Camera, ...]:
-        cams = getattr(self, "_camera_cache", None)
+    @property
+    def dataset(self) -> str:
+        """``"totalcapture"`` or ``"h36m"``: the dataset the shards were converted from."""
+        return "h36m" if self.config.get("dataset") == "h36m" else "totalcapture"
+
+    @property
+    def has_imus(self) -> bool:
+        """Whether the shards store IMU bone orientations (Human3.6M shards do not)."""
+        return int(self.config.get("num_imus", 13)) > 0
+
+    def cameras_of(self, subject: int) -> list[Camera]:
+        """The cameras of a subject's frames: Human3.6M's differ per subject (the config's
+        ``cameras_by_subject``); TotalCapture's are :attr:`cameras`."""
+        by = self.config.get("cameras_by_subject")
+        if by:
+            key = f"S{int(subject)}"
+            if key not in by:
+                raise FormatError(f"no cameras recorded for subject {key}", self.root / MANIFEST_NAME)
+            return [Camera.from_dict(d) for d in by[key]]
+        return self.cameras
+
+    def _cameras(self, subject: int) -> tuple[Camera, ...]:
+        cache = self.__dict__.setdefault("_camera_cache", {})
+        key = int(subject) if self.config.get("cameras_by_subject") else None
+        cams = cache.get(key)
         if cams is None:
-            cams = tuple(self.cameras)
-            self._camera_cache = cams
+            cams = tuple(self.cameras_of(subject))
+            cache[key] = cams
         return cams
 
     def grid(self, index: int) -> VoxelGrid:

@@ -330,7 +330,7 @@ def _spec(*, resolution: int, voxel_size: float, cameras: Sequence[Any], num_cam
         camera_names=names if len(names) == int(num_cameras) else (), num_joints=int(num_joints),
         joint_set="tc21" if int(num_joints) == 21 else "h36m17", threshold=float(threshold),
         center=center if center in CENTER_MODES else "hull", pooling=pooling,
-        bone_directions=tuple(map(tuple, np.asarray(bone_table, dtype=np.float64).tolist())),
+        bone_directions=None if bone_table is None else tuple(map(tuple, np.asarray(bone_table, dtype=np.float64).tolist())),
     )  # fmt: skip
 
 
@@ -410,6 +410,8 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
         self.bone_table = np.asarray(
             skeleton.IMU_BONE_DIRECTION if bone_directions is None else bone_directions, dtype=np.float64
         )
+        if not getattr(shards, "has_imus", True):
+            self.bone_table = None  # Human3.6M: no IMU, no bone directions
         self.voxel_size = float(shards.voxel_size)
         self.resolution = int(shards.resolution)
         self.center_mode = shards.center_mode
@@ -442,7 +444,14 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
         index = int(index)
         src = index if self.indices is None else int(self.indices[index])
         s = self.shards[src]
-        if not isinstance(s, Sample) or s.mcv is None or s.center is None or s.joints is None or s.bone_quats is None:
+        bones = self.bone_table is not None
+        if (
+            not isinstance(s, Sample)
+            or s.mcv is None
+            or s.center is None
+            or s.joints is None
+            or (bones and s.bone_quats is None)
+        ):
             raise TypeError(f"shard item {src}: expected a Sample with mcv, center, joints and bone_quats")
         mcv, center, yaw = np.asarray(s.mcv), s.center, s.yaw
         if mcv.shape[-1] != self.resolution:
@@ -450,7 +459,7 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
                 f"shard item {src} ({s.label}): {mcv.shape[-1]}^3 volume, the source says {self.resolution}^3"
             )
         target = world_to_local(s.joints, center, yaw)
-        dirs = bone_directions_local(s.bone_quats, yaw, self.bone_table)
+        dirs = bone_directions_local(s.bone_quats, yaw, self.bone_table) if bones else np.zeros((0, 3))
         rng = sample_rng(self.seed, self.epoch, index) if self.train else None
         turns, shift = self._augmentation(rng)
         if turns:

@@ -1,0 +1,303 @@
+"""Human3.6M protocols 1 and 2: which frames each split holds, and the per-action table (docs/data.md).
+
+Protocols (:data:`deepfuse.data.h36m.PROTOCOLS`):
+
+* **Protocol 1**: train S1, S5, S6, S7, S8, S9; test S11; **PA-MPJPE** (per-frame similarity
+  alignment of the prediction to the ground truth, :func:`deepfuse.metrics.pa_mpjpe`).
+* **Protocol 2**: train S1, S5, S6, S7, S8; test S9, S11; **MPJPE**.
+
+Both train on every 5th frame of each trial and test on every 64th (frames 0, 64, 128, ... of
+each trial, counted from 0), as the DeepFuse paper and its released code did.
+
+Split names used by ``deepfuse convert --split``, the training config (``data.train_sequences``
+/ ``data.val_sequences``) and evaluation: ``p1_train``, ``p1_val``, ``p1_test``, ``p2_train``,
+``p2_val``, ``p2_test``. ``*_train`` is the protocol's training subjects, frames before the
+held-out end of each trial (:func:`deepfuse.data.totalcapture.holdout_bounds`: the last 10 %
+after a gap), every 5th frame; ``*_val`` the held-out end of the same trials, every 5th frame
+(validation is carved from the training subjects and never touches the test subjects);
+``*_test`` the test subjects, every 64th frame, whole trials.
+
+Per-action table (:func:`protocol_table`): each action's value is the mean error over all test
+frames of that action (both sub-actions, and for protocol 2 both subjects, pooled frame by frame,
+as the authors' ``statistics.py`` pools them); ``mean_of_actions`` is the unweighted mean of the 15
+action values (the "Average" of the paper's Table 2) and ``all_frames`` the mean over every frame.
+Damaged trials (:data:`deepfuse.data.h36m.DAMAGED_SEQUENCES`: S9 Greeting-2, SittingDown-2,
+Waiting-1) are included by default, as in the paper's table; ``exclude_damaged=True`` leaves
+them out. Errors are in absolute world coordinates by default (``root_relative=False``: DeepFuse
+predicts positions in the world, and the authors' script compares them so); ``root_relative=True``
+subtracts each pose's hip (joint 0 of the 17) from prediction and ground truth first. PA-MPJPE
+does not depend on that choice (the alignment removes any translation).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .data.h36m import DAMAGED_SEQUENCES, PROTOCOLS, TEST_STRIDE, TRAIN_STRIDE
+from .errors import ArgumentError, ShapeError
+from .sample import subject_id
+
+__all__ = [
+    "SPLITS",
+    "PROTOCOL_METRICS",
+    "parse_split",
+    "is_split",
+    "is_test_split",
+    "convert_frames",
+    "split_frame_mask",
+    "is_damaged",
+    "ProtocolTable",
+    "protocol_table",
+    "protocol_tables",
+    "format_tables",
+]
+
+#: The split names of this module (see the module docstring).
+SPLITS: tuple[str, ...] = ("p1_train", "p1_val", "p1_test", "p2_train", "p2_val", "p2_test")
+#: Metric of each protocol.
+PROTOCOL_METRICS: dict[int, str] = {1: "pa_mpjpe", 2: "mpjpe"}
+
+_SPLIT_RE = re.compile(r"\s*(?:p|protocol)\s*[-_ ]?([12])\s*[-_ ]\s*(train|val|test)\s*")
+
+
+def parse_split(name: Any) -> tuple[int, str]:
+    """``"p1_test"`` (also ``"protocol1-test"``) -> ``(1, "test")``; ArgumentError for anything else."""
+    m = _SPLIT_RE.fullmatch(str(name).lower()) if isinstance(name, str) else None
+    if m is None:
+        raise ArgumentError(f"split: expected one of {', '.join(SPLITS)}, got {name!r}")
+    return int(m.group(1)), m.group(2)
+
+
+def is_split(name: Any) -> bool:
+    """Whether ``name`` is one of the Human3.6M protocol split names."""
+    return isinstance(name, str) and _SPLIT_RE.fullmatch(name.lower()) is not None
+
+
+def is_test_split(name: Any) -> bool:
+    """Whether ``name`` is a protocol test split (``p1_test``, ``p2_test``)."""
+    return is_split(name) and parse_split(name)[1] == "test"
+
+
+def convert_frames(
+    subject: Any, num_frames: int, stride: int | None = None, protocols: Sequence[int] = (1, 2)
+) -> np.ndarray:
+    """Frames of one trial that ``deepfuse convert`` stores: every ``stride``-th from 0 if given,
+    else the union of what the ``protocols`` need of this subject (every 5th frame where it
+    trains, every 64th where it is tested; S9 trains in protocol 1 and is tested in protocol 2, so
+    it gets both). Subjects in no protocol (none has public data) get every 5th frame.
+    Returns sorted int64 frame numbers."""
+    n = int(num_frames)
+    if stride is not None:
+        return np.arange(0, n, int(stride), dtype=np.int64)
+    s = subject_id(subject)
+    keep = np.zeros(n, dtype=bool)
+    f = np.arange(n)
+    for p in protocols:
+        proto = PROTOCOLS[int(p)]
+        if s in proto.train:
+            keep |= f % proto.train_stride == 0
+        if s in proto.test:
+            keep |= f % proto.test_stride == 0
+    if not keep.any() and n:
+        keep = f % TRAIN_STRIDE == 0
+    return np.flatnonzero(keep).astype(np.int64)
+
+
+def split_frame_mask(split: str, subjects: Any, frames: Any, num_frames: Any) -> np.ndarray:
+    """(N,) bool: which frames a protocol split keeps (see the module docstring).
+
+    subjects, frames, num_frames : (N,) per frame: subject id, 0-based frame in its trial, and
+    the trial's length (frames at or past the hold-out bound go to ``*_val``)."""
+    from .data.totalcapture import holdout_bounds
+
+    p, part = parse_split(split)
+    proto = PROTOCOLS[p]
+    s = np.asarray(subjects, dtype=np.int64).reshape(-1)
+    f = np.asarray(frames, dtype=np.int64).reshape(-1)
+    n = np.broadcast_to(np.asarray(num_frames, dtype=np.int64), f.shape)
+    if part == "test":
+        return np.isin(s, proto.test) & (f % proto.test_stride == 0)
+    bounds = {int(k): holdout_bounds(int(k)) for k in np.unique(n)}
+    fit_stop = np.array([bounds[int(k)][0] for k in n], dtype=np.int64)
+    val_start = np.array([bounds[int(k)][1] for k in n], dtype=np.int64)
+    held = f < fit_stop if part == "train" else f >= val_start
+    return np.isin(s, proto.train) & (f % proto.train_stride == 0) & held
+
+
+def is_damaged(subject: Any, sequence: str) -> bool:
+    """Whether a trial (original file name) has damaged ground truth (:data:`DAMAGED_SEQUENCES`)."""
+    return str(sequence) in DAMAGED_SEQUENCES.get(subject_id(subject), {})
+
+
+# ------------------------------------------------------------------------------------------------
+# The per-action table
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ProtocolTable:
+    """One protocol's result for one method.
+
+    protocol : 1 or 2; metric : ``"pa_mpjpe"`` or ``"mpjpe"``; subjects : the test subjects;
+    actions : ``{action: (mean error mm, frames)}`` in :data:`deepfuse.skeleton.H36M_ACTIONS`
+    order (actions without frames left out); mean_of_actions : unweighted mean of the action
+    values (mm); all_frames : mean over every frame (mm); num_frames; root_relative;
+    exclude_damaged; joints : the joint set's name (``"h36m17"`` / ``"h36m14"``).
+    """
+
+    protocol: int
+    metric: str
+    subjects: tuple[int, ...]
+    actions: dict[str, tuple[float, int]] = field(default_factory=dict)
+    mean_of_actions: float = math.nan
+    all_frames: float = math.nan
+    num_frames: int = 0
+    root_relative: bool = False
+    exclude_damaged: bool = False
+    joints: str = "h36m17"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "protocol": self.protocol, "metric": self.metric, "subjects": [f"S{s}" for s in self.subjects],
+            "actions": {a: {"value": v, "count": n} for a, (v, n) in self.actions.items()},
+            "mean_of_actions": self.mean_of_actions, "all_frames": self.all_frames, "num_frames": self.num_frames,
+            "root_relative": self.root_relative, "exclude_damaged": self.exclude_damaged, "joints": self.joints,
+        }  # fmt: skip
+
+
+def _frame_errors(pred: np.ndarray, gt: np.ndarray, metric: str, root_relative: bool) -> np.ndarray:
+    from .metrics import mpjpe, pa_mpjpe
+
+    if root_relative:
+        pred = pred - pred[:, :1]
+        gt = gt - gt[:, :1]
+    e = pa_mpjpe(pred, gt) if metric == "pa_mpjpe" else mpjpe(pred, gt)
+    return np.asarray(e, dtype=np.float64).reshape(len(gt), -1).mean(axis=1)
+
+
+def _joint_columns(joints: str, nj: int) -> list[int]:
+    from .skeleton import H36M_14_IN_17
+
+    if nj != 17:
+        raise ShapeError(f"protocol_table: expected 17 Human3.6M joints per pose, got {nj}")
+    if joints == "h36m17":
+        return list(range(17))
+    if joints == "h36m14":
+        return list(H36M_14_IN_17)
+    raise ArgumentError(f"joints: expected 'h36m17' or 'h36m14', got {joints!r}")
+
+
+def protocol_table(
+    pred: Any,
+    gt: Any,
+    subjects: Any,
+    sequences: Sequence[str],
+    frames: Any,
+    protocol: int,
+    *,
+    exclude_damaged: bool = False,
+    root_relative: bool = False,
+    joints: str = "h36m17",
+) -> ProtocolTable:
+    """The per-action table of one protocol from per-frame predictions.
+
+    pred, gt : (N, 17, 3) world mm (the 17 Human3.6M joints); subjects, frames : (N,) ints;
+    sequences : N original trial names (``"Photo 1"``). Frames outside the protocol's test split
+    (other subjects, frames not a multiple of 64) are ignored. See the module docstring for the
+    options and how the values are pooled.
+    """
+    from .skeleton import H36M_ACTIONS, action_of
+
+    p = int(protocol)
+    if p not in PROTOCOLS:
+        raise ArgumentError(f"protocol: expected 1 or 2, got {protocol!r}")
+    pr, g = np.asarray(pred, dtype=np.float64), np.asarray(gt, dtype=np.float64)
+    if pr.shape != g.shape or pr.ndim != 3 or pr.shape[-1] != 3:
+        raise ShapeError(f"protocol_table: pred and gt must both be (N, 17, 3), got {pr.shape} and {g.shape}")
+    cols = _joint_columns(joints, pr.shape[1])
+    subj = np.asarray(subjects, dtype=np.int64).reshape(-1)
+    fr = np.asarray(frames, dtype=np.int64).reshape(-1)
+    seqs = [str(q) for q in sequences]
+    if not (subj.size == fr.size == len(seqs) == len(g)):
+        raise ShapeError("protocol_table: subjects, sequences and frames need one entry per pose")
+    proto = PROTOCOLS[p]
+    keep = split_frame_mask(f"p{p}_test", subj, fr, fr + 1)
+    if exclude_damaged:
+        keep &= ~np.array([is_damaged(s, q) for s, q in zip(subj.tolist(), seqs)], dtype=bool)
+    idx = np.flatnonzero(keep)
+    metric = PROTOCOL_METRICS[p]
+    out = ProtocolTable(p, metric, tuple(proto.test), root_relative=bool(root_relative),
+                        exclude_damaged=bool(exclude_damaged), joints=joints)  # fmt: skip
+    if idx.size == 0:
+        return out
+    err = _frame_errors(pr[idx][:, cols], g[idx][:, cols], metric, bool(root_relative))
+    acts = np.array([action_of(seqs[i], "h36m") for i in idx])
+    for a in H36M_ACTIONS:
+        m = acts == a
+        if m.any():
+            out.actions[a] = (float(err[m].mean()), int(m.sum()))
+    out.mean_of_actions = float(np.mean([v for v, _ in out.actions.values()]))
+    out.all_frames = float(err.mean())
+    out.num_frames = int(idx.size)
+    return out
+
+
+def protocol_tables(
+    predictions: Mapping[str, Any],
+    gt: Any,
+    meta: Mapping[str, Any],
+    *,
+    protocols: Sequence[int] = (1, 2),
+    exclude_damaged: bool = False,
+    root_relative: bool = False,
+    joints: Sequence[str] = ("h36m17", "h36m14"),
+) -> dict[str, dict[str, ProtocolTable]]:
+    """:func:`protocol_table` for every method, protocol and joint set.
+
+    predictions : ``{method: (N, 17, 3)}``; gt : (N, 17, 3); meta : ``subject``, ``sequence``,
+    ``frame`` columns of length N. Returns ``{method: {"p1/h36m17": table, ...}}``; protocols
+    without test frames among the poses are left out.
+    """
+    out: dict[str, dict[str, ProtocolTable]] = {}
+    for method, pred in predictions.items():
+        tabs = {}
+        for p in protocols:
+            for js in joints:
+                t = protocol_table(pred, gt, meta["subject"], meta["sequence"], meta["frame"], p,
+                                   exclude_damaged=exclude_damaged, root_relative=root_relative, joints=js)  # fmt: skip
+                if t.num_frames:
+                    tabs[f"p{p}/{js}"] = t
+        out[method] = tabs
+    return out
+
+
+def format_tables(tables: Mapping[str, Mapping[str, ProtocolTable]], joints: str = "h36m17") -> str:
+    """Markdown: one row per action, one column per (protocol, method), then the mean over actions
+    and over all frames (mm, one decimal)."""
+    from .skeleton import H36M_ACTIONS
+
+    cols = [(m, k, t) for m, tabs in tables.items() for k, t in tabs.items() if t.joints == joints]
+    if not cols:
+        return "(no Human3.6M protocol test frames)\n"
+    head = [f"P{t.protocol} {t.metric.replace('_', '-').upper()} {m}" for m, _, t in cols]
+    lines = ["| action | " + " | ".join(head) + " |", "|---|" + "---:|" * len(cols)]
+
+    def cell(v: float) -> str:
+        return "-" if not math.isfinite(v) else f"{v:.1f}"
+
+    for a in H36M_ACTIONS:
+        if any(a in t.actions for _, _, t in cols):
+            lines.append(f"| {a} | " + " | ".join(cell(t.actions.get(a, (math.nan, 0))[0]) for _, _, t in cols) + " |")
+    lines.append("| **mean over actions** | " + " | ".join(cell(t.mean_of_actions) for _, _, t in cols) + " |")
+    lines.append("| all frames | " + " | ".join(cell(t.all_frames) for _, _, t in cols) + " |")
+    lines.append("| frames | " + " | ".join(str(t.num_frames) for _, _, t in cols) + " |")
+    t0 = cols[0][2]
+    note = (f"joints {joints}; {'root-relative' if t0.root_relative else 'absolute (world)'} positions; damaged S9 "
+            f"trials {'excluded' if t0.exclude_damaged else 'included'}; test frames every {TEST_STRIDE}th")  # fmt: skip
+    return "\n".join(lines) + "\n\n" + note + "\n"
