@@ -359,6 +359,15 @@ def configure_evaluate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if available)")
     p.add_argument("--mattes-root", default=None,
                    help="TotalCapture root for the MCV/matte plot when DATA are shards (default: recorded at conversion)")  # fmt: skip
+    h = p.add_argument_group("Human3.6M (17-joint models)")
+    h.add_argument("--protocols", action=_ListAction, item=_int_at_least(1, 2), default=None, metavar="1,2",
+                   help="protocol tables to report: 1 (PA-MPJPE, S11), 2 (MPJPE, S9 + S11) (default both)")  # fmt: skip
+    h.add_argument("--exclude-damaged", action="store_true",
+                   help="leave the damaged S9 trials (Greeting-2, SittingDown-2, Waiting-1) out of the protocol "
+                        "tables (default: kept, as in the paper)")  # fmt: skip
+    h.add_argument("--root-relative", action="store_true",
+                   help="protocol errors after moving both poses' hips to the origin (default: absolute world "
+                        "positions, as the authors' script compares them)")  # fmt: skip
     p.add_argument("--no-baseline", action="store_true", help="do not report the grid-centre baseline")
     p.add_argument("--no-plots", action="store_true", help="numbers only")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -204,7 +204,8 @@ class ShardSource:
         self.index = keep[_capped([keys[i] for i in keep], sel.max_frames)]
         self.batch_size = sel.batch_size
         self.path = path
-        self.info = {"kind": "shards", "path": str(path), "grid_centre": self.mode, "num_frames": int(self.index.size),
+        self.info = {"kind": "shards", "dataset": self.ds.dataset, "path": str(path), "grid_centre": self.mode,
+                     "num_frames": int(self.index.size),
                      "dataset_root": self.ds.config.get("dataset_root"), "resolution": self.ds.resolution,
                      "voxel_size": self.ds.voxel_size}  # fmt: skip
         self.num_cameras = self.ds.num_cameras
@@ -599,6 +600,8 @@ class EvalReport:
     files: dict[str, str]
     num_frames: int
     seconds: float
+    #: Human3.6M data: ``{method: {"p1/h36m17": ProtocolTable, ...}}`` (:mod:`deepfuse.h36m_protocols`)
+    protocols: dict | None = None
 
     @property
     def methods(self) -> list[str]:
@@ -624,6 +627,9 @@ def evaluate_weights(
     mattes_root: str | os.PathLike | None = None,
     progress: bool = False,
     max_sequence_plots: int = 3,
+    protocols: Sequence[int] | None = None,
+    exclude_damaged: bool = False,
+    root_relative: bool = False,
     **selection: Any,
 ) -> EvalReport:
     """Evaluate released weights on one or more datasets and write the report files.
@@ -638,6 +644,11 @@ def evaluate_weights(
     selection : :class:`Selection` fields (``split``, ``subjects``, ``sequences``, ``stride``,
         ``max_frames``, ``batch_size``). Bad arguments raise :class:`~deepfuse.errors.DeepfuseError`
         subclasses (or ``FileNotFoundError``) before any frame is processed.
+    protocols, exclude_damaged, root_relative : Human3.6M data (17-joint models): the protocol
+        tables to add (default both, 1 and 2; ``()`` none), whether the damaged S9 trials are left
+        out of them (default kept, as in the paper) and whether errors are taken after moving both
+        poses' hips to the origin (default absolute world positions); written to
+        ``protocols.json`` / ``protocols.md`` (:mod:`deepfuse.h36m_protocols`).
     """
     t0 = time.perf_counter()
     sel = Selection(**selection)
@@ -647,7 +658,9 @@ def evaluate_weights(
     paths = [data] if isinstance(data, (str, os.PathLike)) else list(data)
     sources = [open_source(p, sel, models, modes) for p in paths]
     preds = collect_predictions(models, sources, camera_subsets=camera_subsets, baseline=baseline, progress=progress)
+    h36m = models[0].spec.joint_set == "h36m17"
     results = score(preds, stride=sel.stride, dataset="totalcapture" if models[0].spec.num_joints == 21 else None)
+    tables = _protocol_tables(preds, protocols, exclude_damaged, root_relative) if h36m else None
     seconds = time.perf_counter() - t0
     results = results.with_meta(
         models={m.label: {"path": m.path, "vision_only": bool(m.config.vision_only), "methods": list(preds.methods[m.label]),
@@ -657,7 +670,35 @@ def evaluate_weights(
     )  # fmt: skip
     files = write_reports(results, preds, models, out, plots=plots, mattes_root=mattes_root,
                           max_sequence_plots=max_sequence_plots)  # fmt: skip
-    return EvalReport(results, files, preds.num_frames, seconds)
+    if tables is not None:
+        files.update(_write_protocols(tables, out))
+    return EvalReport(results, files, preds.num_frames, seconds, tables)
+
+
+def _protocol_tables(preds: Predictions, protocols: Any, exclude_damaged: bool, root_relative: bool) -> dict | None:
+    """Human3.6M protocol tables of the predictions (None: no protocol asked for)."""
+    from .h36m_protocols import tables_from_predictions
+
+    chosen = (1, 2) if protocols is None else tuple(int(p) for p in protocols)
+    bad = [p for p in chosen if p not in (1, 2)]
+    if bad:
+        raise ArgumentError(f"protocols: expected 1 and/or 2, got {bad[0]}")
+    if not chosen:
+        return None
+    return tables_from_predictions(
+        preds, protocols=chosen, exclude_damaged=exclude_damaged, root_relative=root_relative
+    )
+
+
+def _write_protocols(tables: dict, out: Path) -> dict[str, str]:
+    from ._atomic import atomic_write_json
+    from .h36m_protocols import format_tables
+
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "protocols.json", {m: {k: t.to_dict() for k, t in tabs.items()} for m, tabs in tables.items()},
+                      indent=1)  # fmt: skip
+    text = "".join(f"## Human3.6M protocols, {js}\n\n{format_tables(tables, js)}\n" for js in ("h36m17", "h36m14"))
+    return {"protocols_json": str(out / "protocols.json"), "protocols_md": str(_write_text(out / "protocols.md", text))}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -697,6 +738,8 @@ def run_cli(args: argparse.Namespace) -> int:
             camera_subsets=["all="] + list(args.camera_subset) if args.camera_subset else None,
             batch_size=args.batch_size, device=args.device, baseline=not args.no_baseline, plots=not args.no_plots,
             mattes_root=args.mattes_root, progress=not args.no_progress and sys.stderr.isatty(),
+            protocols=getattr(args, "protocols", None), exclude_damaged=getattr(args, "exclude_damaged", False),
+            root_relative=getattr(args, "root_relative", False),
         )  # fmt: skip
     except (DeepfuseError, FileNotFoundError, ValueError, OSError) as exc:
         print(f"deepfuse evaluate: {exc}", file=sys.stderr)
@@ -704,5 +747,9 @@ def run_cli(args: argparse.Namespace) -> int:
     from .metrics import format_table
 
     print(format_table(report.results, groups=False))
+    if report.protocols:
+        from .h36m_protocols import format_tables
+
+        print(format_tables({m: t for m, t in report.protocols.items() if m == "stage2"} or report.protocols))
     print(f"{report.num_frames} frames in {report.seconds:.1f} s; files in {Path(report.files['json']).parent}")
     return 0

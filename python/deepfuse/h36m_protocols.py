@@ -56,6 +56,8 @@ __all__ = [
     "protocol_table",
     "protocol_tables",
     "format_tables",
+    "tables_from_predictions",
+    "evaluate_protocols",
 ]
 
 #: The split names of this module (see the module docstring).
@@ -301,3 +303,59 @@ def format_tables(tables: Mapping[str, Mapping[str, ProtocolTable]], joints: str
     note = (f"joints {joints}; {'root-relative' if t0.root_relative else 'absolute (world)'} positions; damaged S9 "
             f"trials {'excluded' if t0.exclude_damaged else 'included'}; test frames every {TEST_STRIDE}th")  # fmt: skip
     return "\n".join(lines) + "\n\n" + note + "\n"
+
+
+def tables_from_predictions(
+    preds: Any,
+    *,
+    protocols: Sequence[int] = (1, 2),
+    exclude_damaged: bool = False,
+    root_relative: bool = False,
+    joints: Sequence[str] = ("h36m17", "h36m14"),
+) -> dict[str, dict[str, ProtocolTable]]:
+    """:func:`protocol_tables` of :class:`deepfuse.evaluation.Predictions` (all camera subsets
+    but the first are left out: a protocol uses every camera)."""
+    subset = np.asarray(preds.meta["camera_subset"])
+    keep = subset == subset[0] if subset.size else np.zeros(0, dtype=bool)
+    gt = np.concatenate(preds.gt)[keep]
+    meta = {k: np.asarray(preds.meta[k])[keep] for k in ("subject", "sequence", "frame")}
+    pr = {m: np.concatenate(v)[keep] for m, v in preds.pred.items() if m != "grid_centre"}
+    return protocol_tables(pr, gt, meta, protocols=protocols, exclude_damaged=exclude_damaged,
+                           root_relative=root_relative, joints=joints)  # fmt: skip
+
+
+def evaluate_protocols(
+    weights: Any,
+    shards: Any,
+    *,
+    protocols: Sequence[int] = (1, 2),
+    exclude_damaged: bool = False,
+    root_relative: bool = False,
+    joints: Sequence[str] = ("h36m17", "h36m14"),
+    device: Any = None,
+    batch_size: int = 16,
+    progress: bool = False,
+) -> dict[str, dict[str, ProtocolTable]]:
+    """The paper's Table 2 rows for trained weights on Human3.6M shards.
+
+    weights : a ``.safetensors`` / ``.pt`` path or a :class:`~deepfuse.inference.LoadedModel`
+    (17 joints, 4 cameras); shards : a ``deepfuse convert`` folder of a Human3.6M root (or a
+    list of them) holding the test subjects (S9, S11). Returns ``{"stage1" | "stage2":
+    {"p1/h36m17": ProtocolTable, "p1/h36m14": ..., "p2/...": ...}}`` (:func:`protocol_table`);
+    :func:`format_tables` prints them. Raises ArgumentError when the shards hold no test frame.
+    """
+    from .evaluation import Selection, _load_models, collect_predictions, open_source
+
+    models = _load_models(weights, None, None, device)
+    test_subjects = sorted({s for p in protocols for s in PROTOCOLS[int(p)].test})
+    sel = Selection(split="all", subjects=tuple(test_subjects), stride=TEST_STRIDE, batch_size=batch_size)
+    paths = [shards] if isinstance(shards, (str, bytes)) or not isinstance(shards, Sequence) else list(shards)
+    sources = [open_source(p, sel, models, ()) for p in paths]
+    preds = collect_predictions(models, sources, baseline=False, progress=progress)
+    if preds.num_frames == 0:
+        raise ArgumentError(f"{paths}: no frames to evaluate")
+    out = tables_from_predictions(preds, protocols=protocols, exclude_damaged=exclude_damaged,
+                                  root_relative=root_relative, joints=joints)  # fmt: skip
+    if not any(out.values()):
+        raise ArgumentError(f"{paths}: no Human3.6M protocol test frame (S11 / S9, every 64th frame) in the shards")
+    return out
