@@ -385,7 +385,10 @@ def configure_export(p: argparse.ArgumentParser) -> None:
 
 def configure_demo(p: argparse.ArgumentParser) -> None:
     """Arguments of ``deepfuse demo``."""
-    p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
+    p.add_argument("--out", default=None, help="output folder (default runs/demo, runs/demo_h36m for --dataset h36m)")
+    p.add_argument("--dataset", default="totalcapture", choices=["totalcapture", "h36m"],
+                   help="synthetic TotalCapture capture with IMUs (default) or the synthetic Human3.6M archive "
+                        "(vision-only, protocols 1 and 2)")  # fmt: skip
     p.add_argument("--quick", action="store_true", help="tiny smoke version (about a minute; not a result)")
     p.add_argument("--seed", type=int, default=0, help="seed of the data, training and augmentation (default 0)")
     p.add_argument("--fresh", action="store_true", help="delete --out first instead of resuming finished stages")

@@ -15,6 +15,9 @@ subjects (S1-S3 seen, S4-S5 unseen), with the grid centred on the visual hull (t
 setting) and, for comparison, on the ground-truth root. The report states every number as it
 comes out, next to the error of predicting every joint at the grid centre.
 
+``--dataset h36m`` runs the Human3.6M chain instead (:mod:`deepfuse.demo_h36m`: synthetic archive
+in the real layout, conversion, vision-only training for protocols 1 and 2, per-action tables).
+
 ``--quick`` runs a tiny version (two subjects, a few dozen frames, a few dozen training steps)
 in about a minute: a smoke test of the pipeline, not a result. Re-running with the same
 ``--out`` and settings resumes (finished stages are skipped); ``--fresh`` starts over.
@@ -461,9 +464,19 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args: argparse.Namespace) -> int:
+    if getattr(args, "dataset", "totalcapture") == "h36m":
+        from .demo_h36m import run_h36m_demo
+
+        try:
+            run_h36m_demo(args.out or "runs/demo_h36m", quick=args.quick, seed=args.seed, fresh=args.fresh,
+                          progress=not args.no_progress, say=lambda m: print(m, flush=True))  # fmt: skip
+        except RuntimeError as exc:
+            print(str(exc), file=sys.stderr)
+            return 1
+        return 0
     try:
         run_demo(
-            args.out,
+            args.out or "runs/demo",
             quick=args.quick,
             seed=args.seed,
             fresh=args.fresh,

@@ -122,7 +122,7 @@ class ConvertConfig:
     voxel_size: float = 35.0
     center: str = "hull"
     threshold: float = 0.5
-    stride: int | None = 1
+    stride: int | None = None
     max_frames: int | None = None
     frames_per_shard: int = 2048
     cameras: tuple[int, ...] | None = None
@@ -305,10 +305,12 @@ def _lock_path(out: Path, subject: int, sequence: str) -> Path:
     return out / f".S{subject}_{_file_part(sequence)}.lock"
 
 
-def _open_source(root: Any, cfg: ConvertConfig, calibration: Any = None) -> TotalCapture | H36MSource:
+def _open_source(
+    root: Any, cfg: ConvertConfig, calibration: Any = None, quiet: bool = False
+) -> TotalCapture | H36MSource:
     """The dataset at ``root``, as the layout detected there (:func:`detect_dataset`)."""
     if detect_dataset(root) == "h36m":
-        return H36MSource(root, distortion=cfg.distortion, calibration=calibration)
+        return H36MSource(root, distortion=cfg.distortion, calibration=calibration, quiet=quiet)
     if calibration is not None:
         raise ArgumentError("calibration: only applies to a Human3.6M root (TotalCapture has calibration.cal)")
     return TotalCapture(root, distortion=cfg.distortion)
@@ -487,7 +489,7 @@ def _open_job(task: dict) -> _Job:
 
     cfg = ConvertConfig(**task["config"]).validate()
     subject, sequence = int(task["subject"]), str(task["sequence"])
-    ds = _open_source(task["root"], cfg, task.get("calibration"))
+    ds = _open_source(task["root"], cfg, task.get("calibration"), quiet=True)
     cams, cam_numbers = _cameras_of(ds, cfg, subject)
     h36m = isinstance(ds, H36MSource)
     seq = ds.open(subject, sequence, cam_numbers) if h36m else ds.open(subject, sequence)

@@ -22,6 +22,7 @@ tested, the union for S9); ``--stride N`` takes every N-th frame of every trial 
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 from typing import Any
@@ -160,19 +161,32 @@ class H36MSource:
     ``cameras.h5`` (None: looked for in ``root``, where the synthetic archive puts it);
     distortion : ``"apply"`` (the ``h36m`` lens model) or ``"ignore"`` (plain pinhole).
     Damaged trials are converted like the others (their shards say ``damaged``); evaluation
-    decides whether to count them.
+    decides whether to count them. quiet : do not log the reader's findings (missing cameras,
+    damaged trials); they stay in ``self.ds.issues`` (conversion workers open the root once per
+    trial and report them as the trial's mismatches).
     """
 
     dataset = "h36m"
 
     def __init__(
-        self, root: str | os.PathLike, distortion: str = "apply", calibration: str | os.PathLike | None = None
+        self,
+        root: str | os.PathLike,
+        distortion: str = "apply",
+        calibration: str | os.PathLike | None = None,
+        quiet: bool = False,
     ) -> None:
         if distortion not in ("apply", "ignore"):
             raise ArgumentError(f"distortion: expected 'apply' or 'ignore', got {distortion!r}")
         self.root = Path(root)
         self.distortion = distortion
-        self.ds = H36M(self.root, cameras=calibration, exclude_damaged=False, missing_camera="mask")
+        logger = logging.getLogger("deepfuse.data.h36m")
+        level = logger.level
+        if quiet:
+            logger.setLevel(logging.ERROR)
+        try:
+            self.ds = H36M(self.root, cameras=calibration, exclude_damaged=False, missing_camera="mask")
+        finally:
+            logger.setLevel(level)
 
     def sequences(self) -> list[tuple[int, str]]:
         """Every trial on disk with at least one camera, as (subject, original file name)."""

@@ -1,0 +1,200 @@
+"""``deepfuse demo --dataset h36m``: the Human3.6M chain on the synthetic archive, end to end.
+
+Stages (outputs under ``--out``, default ``runs/demo_h36m``)::
+
+    1. synth     deepfuse.synth.h36m.generate_h36m  -> data/     (the real Human3.6M layout and calibration)
+    2. convert   deepfuse.data.convert             -> shards/   (4 cameras, 17 + 32 joints, protocol frames, hull centre)
+    3. train     deepfuse.train, presets paper_h36m_p1 / paper_h36m_p2 with the small network
+                                                   -> train_p1/, train_p2/   (vision-only, no IMU layer)
+    4. evaluate  deepfuse.evaluation               -> eval_p1/, eval_p2/     (protocol 1 PA-MPJPE on S11,
+                                                                              protocol 2 MPJPE on S9 + S11)
+    5. report                                      -> report.md  (per-action tables of both protocols)
+
+Each protocol trains its own model on its own training subjects (protocol 1: S1, S5-S9;
+protocol 2: S1, S5-S8), validates on the held-out end of those subjects' trials and is tested
+on every 64th frame of its test subjects, damaged S9 trials included, errors in absolute world
+coordinates (:mod:`deepfuse.h36m_protocols`). The synthetic motion is the studio's, not the
+actions' (there is no chair, Sitting is not sitting), so per-action differences mean little.
+
+``--quick``: three subjects (S1, S9, S11), two actions, 66 frames per trial, a few dozen
+training steps: a smoke test of the chain, not a result. Finished stages are skipped when the
+demo is run again with the same ``--out`` and settings; ``--fresh`` starts over.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+__all__ = ["H36MDemoSettings", "run_h36m_demo"]
+
+
+class H36MDemoSettings:
+    """What the Human3.6M demo runs (``quick`` or full); everything derives from ``seed``."""
+
+    def __init__(self, quick: bool = False, seed: int = 0) -> None:
+        self.quick, self.seed = bool(quick), int(seed)
+        if quick:
+            self.subjects: tuple[int, ...] = (1, 9, 11)
+            self.actions: tuple[str, ...] | None = ("Directions", "Walking")
+            self.frames, self.render_scale = 66, 0.25
+            self.epochs, self.max_steps, self.batch_size = 1, 12, 4
+        else:
+            self.subjects = (1, 5, 6, 7, 8, 9, 11)
+            self.actions = None  # all 15
+            self.frames, self.render_scale = 130, 0.25
+            self.epochs, self.max_steps, self.batch_size = 2, None, 8
+        self.lr = 1e-3  # the short run's rate (the paper's 1e-5 needs the paper's 20 epochs)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
+
+    def key(self, stage: str) -> str:
+        import hashlib
+        import json
+
+        return hashlib.sha256(json.dumps([stage, self.to_dict()], sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _synth(out: Path, s: H36MDemoSettings, state: Any, progress: bool, say: Callable[[str], None]) -> None:
+    from .synth.h36m import generate_h36m
+
+    if state.done("synth", s.key("synth")) is not None and (out / "data" / "camera-parameters.json").exists():
+        say("      (already generated)")
+        return
+    t0 = time.perf_counter()
+    generate_h36m(out / "data", subjects=s.subjects, actions=s.actions, frames=s.frames, seed=s.seed,
+                  render_scale=s.render_scale, progress=progress)  # fmt: skip
+    state.mark("synth", s.key("synth"), seconds=time.perf_counter() - t0)
+    say(
+        f"      {len(s.subjects)} subjects, {s.frames} frames per trial x 4 cameras in {time.perf_counter() - t0:.0f} s"
+    )
+
+
+def _convert(out: Path, progress: bool, say: Callable[[str], None]) -> dict[str, Any]:
+    from .data.convert import ConvertConfig, convert
+
+    r = convert(out / "data", out / "shards", ConvertConfig(stride=None), progress=progress)
+    say(f"      {r['frames']} frames of {len(r['sequences'])} trials ({r['converted_frames']} converted) in "
+        f"{r['seconds']:.0f} s")  # fmt: skip
+    return {"frames": int(r["frames"]), "trials": len(r["sequences"])}
+
+
+def _train(out: Path, s: H36MDemoSettings, state: Any, p: int, progress: bool, say: Callable[[str], None]) -> dict:
+    from .train import train
+
+    run_dir, key = out / f"train_p{p}", s.key(f"train_p{p}")
+    rec = state.done(f"train_p{p}", key)
+    if rec is not None and (run_dir / "model.safetensors").exists():
+        say(f"      protocol {p}: already trained")
+        return rec["summary"]
+    shards = str(out / "shards")
+    ov: dict[str, Any] = {
+        "seed": s.seed, "model.preset": "small", "data.train": shards, "data.val": shards, "data.num_workers": 0,
+        "data.val_max_samples": 64, "optim.lr": s.lr, "optim.lr_step_epochs": 1, "train.epochs": s.epochs,
+        "train.batch_size": s.batch_size, "train.max_steps": s.max_steps, "train.amp": False,
+        "train.checkpoint_every": 100, "train.log_every": 5, "train.progress": progress,
+    }  # fmt: skip
+    say(f"      protocol {p}: preset paper_h36m_p{p}, small network")
+    summ = train(f"paper_h36m_p{p}", overrides=ov, out_dir=run_dir, resume="auto", progress=progress,
+                 log=lambda m: say("      " + m))  # fmt: skip
+    keep = {k: summ.get(k) for k in ("global_step", "samples_per_s", "seconds", "val", "val_initial", "weights")}
+    state.mark(f"train_p{p}", key, summary=keep)
+    return keep
+
+
+def _evaluate(out: Path, p: int, progress: bool, say: Callable[[str], None]) -> Any:
+    from .evaluation import evaluate_weights
+
+    rep = evaluate_weights(out / f"train_p{p}" / "model.safetensors", out / "shards", out_dir=out / f"eval_p{p}",
+                           split="test", protocols=(p,), plots=False, progress=progress)  # fmt: skip
+    say(f"      protocol {p}: {rep.num_frames} frames in {rep.seconds:.0f} s")
+    return rep
+
+
+def _report(out: Path, s: H36MDemoSettings, info: dict[str, Any]) -> Path:
+    from .demo import _fmt_s
+    from .h36m_protocols import format_tables
+
+    lines = [
+        "# deepfuse demo report, Human3.6M" + (" (quick smoke run: tiny data, not a result)" if s.quick else ""),
+        "",
+        f"Synthetic Human3.6M archive (`deepfuse synth --dataset h36m`, seed {s.seed}: {len(s.subjects)} subjects, "
+        f"{'all 15' if s.actions is None else len(s.actions)} actions with both sub-actions, {s.frames} frames per trial, "
+        "the real calibration and file formats); small CPU network (`DeepFuseConfig.small`, vision-only, no IMU layer), "
+        f"{s.epochs} epoch(s) at lr {s.lr:g}. Not comparable with the paper's Table 2 (real data: 13.4 mm protocol 1, "
+        "37.5 mm protocol 2).",
+        "",
+        f"Machine: {info['machine']}. Time: " + ", ".join(f"{k} {_fmt_s(v)}" for k, v in info["timings"].items()) + ".",
+        "",
+        f"Shards: {info['convert']['frames']} frames of {info['convert']['trials']} trials (every 5th frame of training "
+        "subjects, every 64th of test subjects), grid centred on the visual hull.",
+        "",
+    ]
+    for p in (1, 2):
+        t = info["train"][p]
+        v = t.get("val") or {}
+        lines += [f"## Protocol {p}", "",
+                  f"Training: {t.get('global_step')} steps, {float(t.get('samples_per_s') or 0):.1f} samples/s; validation "
+                  f"stage 2 MPJPE {float(v.get('mpjpe_stage2', float('nan'))):.1f} mm (grid-centre baseline "
+                  f"{float(v.get('baseline_grid_centre', float('nan'))):.1f} mm).", "",
+                  format_tables(info["tables"][p], "h36m17"), f"Files: `eval_p{p}/protocols.md`, `eval_p{p}/report.md`.",
+                  ""]  # fmt: skip
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+def run_h36m_demo(
+    out: str | os.PathLike = "runs/demo_h36m",
+    *,
+    quick: bool = False,
+    seed: int = 0,
+    fresh: bool = False,
+    progress: bool = True,
+    say: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Run the Human3.6M demo (see the module docstring); returns ``{"report": path, "timings":
+    {...}, "tables": {1: {...}, 2: {...}}}`` (tables: :func:`deepfuse.h36m_protocols.protocol_tables`)."""
+    import logging
+
+    from .demo import _machine, _State
+
+    logging.getLogger("deepfuse").setLevel(logging.ERROR)
+    out = Path(out)
+    if fresh and out.exists():
+        import shutil
+
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    s = H36MDemoSettings(quick, seed)
+    state = _State(out / "demo_state.json")
+    info: dict[str, Any] = {"machine": _machine(), "timings": {}, "train": {}, "tables": {}}
+    t_all = time.perf_counter()
+
+    def stage(name: str, n: int, text: str, fn: Callable[[], Any]) -> Any:
+        say(f"[{n}/5] {text}  (elapsed {time.perf_counter() - t_all:.0f} s)")
+        t0 = time.perf_counter()
+        r = fn()
+        info["timings"][name] = time.perf_counter() - t0
+        return r
+
+    stage("synth", 1, "generating a synthetic Human3.6M archive", lambda: _synth(out, s, state, progress, say))
+    info["convert"] = stage(
+        "convert", 2, "converting to shards (protocol frames)", lambda: _convert(out, progress, say)
+    )
+    for p in (1, 2):
+        info["train"][p] = stage(f"train_p{p}", 3, f"training for protocol {p}",
+                                 lambda p=p: _train(out, s, state, p, progress, say))  # fmt: skip
+    for p in (1, 2):
+        rep = stage(f"evaluate_p{p}", 4, f"evaluating protocol {p}", lambda p=p: _evaluate(out, p, progress, say))
+        info["tables"][p] = {"stage2": rep.protocols["stage2"]}
+    path = stage("report", 5, "writing the report", lambda: _report(out, s, info))
+    for p in (1, 2):
+        t = info["tables"][p]["stage2"][f"p{p}/h36m17"]
+        say(f"protocol {p} ({t.metric}), mean over actions: {t.mean_of_actions:.1f} mm over {t.num_frames} frames")
+    say(f"report: {path}")
+    return {"report": str(path), "timings": info["timings"], "tables": info["tables"]}

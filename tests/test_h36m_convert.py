@@ -1,0 +1,219 @@
+"""Human3.6M through deepfuse convert, the bone-less presets and the protocol tables.
+
+A tiny synthetic archive (S1, S9, S11; Directions and Greeting, both sub-actions; 12 frames) in
+the real layout is converted; the shards must hold the reference MCV of the reader's mattes
+through each subject's own cameras, the 17 / 32 joints of the pose files at the protocol frames,
+no IMU array and a camera mask that marks S11 Directions' missing camera. The protocol tables are
+checked against straightforward numpy on hand-made poses.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import deepfuse as df
+from deepfuse.data import convert as cv
+from deepfuse.data.h36m import H36M, load_poses, select_joints
+from deepfuse.data.h36m_convert import detect_dataset, is_h36m_root
+from deepfuse.data.shards import ShardDataset
+from deepfuse.errors import ArgumentError, FormatError
+from deepfuse.h36m_protocols import convert_frames, protocol_table, split_frame_mask
+from deepfuse.model import DeepFuse, DeepFuseConfig
+from deepfuse.synth.h36m import generate_h36m
+from deepfuse.train_config import load_config
+from reference import h36m_calibration_dir, mcv
+
+CALIB = h36m_calibration_dir()
+pytestmark = pytest.mark.skipif(not (CALIB / "camera-parameters.json").is_file(), reason="no Human3.6M calibration")
+FRAMES = 12
+RES, VOX = 16, 140.0
+
+
+@pytest.fixture(scope="module")
+def archive(tmp_path_factory):
+    root = tmp_path_factory.mktemp("h36m_arch")
+    return generate_h36m(root, subjects=(1, 9, 11), actions=("Directions", "Greeting"), frames=FRAMES, seed=5,
+                         render_scale=0.125, calibration=CALIB, progress=False)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def shards(archive, tmp_path_factory):
+    out = tmp_path_factory.mktemp("h36m_shards")
+    cfg = cv.ConvertConfig(resolution=RES, voxel_size=VOX, center="gt")
+    rep = cv.convert(archive, out, cfg, progress=False)
+    return out, rep
+
+
+def test_root_detection(archive, tmp_path):
+    assert is_h36m_root(archive) and detect_dataset(archive) == "h36m"
+    tc = tmp_path / "tc"
+    tc.mkdir()
+    (tc / "calibration.cal").write_text("8 0\n")
+    assert not is_h36m_root(tc) and detect_dataset(tc) == "totalcapture"
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FormatError, match="neither a Human3.6M root"):
+        detect_dataset(tmp_path / "empty")
+    with pytest.raises(FormatError, match="not found"):
+        detect_dataset(tmp_path / "missing")
+
+
+def test_protocol_frames_and_splits():
+    # S1 trains in both protocols (every 5th), S11 is tested in both (every 64th), S9 both
+    assert convert_frames(1, 130).tolist() == list(range(0, 130, 5))
+    assert convert_frames(11, 130).tolist() == [0, 64, 128]
+    assert convert_frames(9, 130).tolist() == sorted(set(range(0, 130, 5)) | {0, 64, 128})
+    assert convert_frames(9, 130, protocols=(1,)).tolist() == list(range(0, 130, 5))
+    assert convert_frames(11, 10, stride=3).tolist() == [0, 3, 6, 9]
+    subj = np.array([1, 1, 9, 9, 9, 11, 11, 11])
+    fr = np.array([0, 95, 64, 65, 95, 0, 5, 64])
+    n = np.full(8, 100)  # held out: frames >= 90 (10 %), training stops 10 frames earlier
+    assert split_frame_mask("p1_train", subj, fr, n).tolist() == [1, 0, 0, 1, 0, 0, 0, 0]
+    assert split_frame_mask("p1_val", subj, fr, n).tolist() == [0, 1, 0, 0, 1, 0, 0, 0]
+    assert split_frame_mask("p1_test", subj, fr, n).tolist() == [0, 0, 0, 0, 0, 1, 0, 1]
+    assert split_frame_mask("p2_train", subj, fr, n).tolist() == [1, 0, 0, 0, 0, 0, 0, 0]
+    assert split_frame_mask("p2_test", subj, fr, n).tolist() == [0, 0, 1, 0, 0, 1, 0, 1]
+    with pytest.raises(ArgumentError, match="split"):
+        split_frame_mask("p3_test", subj, fr, n)
+
+
+def test_conversion_layout_joints_and_frames(archive, shards):
+    out, rep = shards
+    ds = ShardDataset(out, float_dtype=np.float64)
+    cfg = ds.config
+    assert cfg["dataset"] == "h36m" and cfg["num_imus"] == 0 and ds.num_cameras == 4 and not ds.has_imus
+    assert sorted(cfg["cameras_by_subject"]) == ["S1", "S11", "S9"]
+    assert len(rep["sequences"]) == 12 and not rep["failures"]
+    reader = H36M(archive)
+    for info in ds.shards:
+        frames = np.array(ds._file(ds.shards.index(info)).small["frame"])
+        want = {1: list(range(0, FRAMES, 5)), 9: list(range(0, FRAMES, 5)), 11: [0]}[info.subject]
+        assert frames.tolist() == want, info.name
+        raw = load_poses(reader.sequence(info.subject, info.sequence).pose_path)[frames]
+        f = ds._file(ds.shards.index(info)).small
+        np.testing.assert_array_equal(f["joints_raw"], raw)
+        np.testing.assert_array_equal(f["joints"], select_joints(raw, 17))
+        assert "bone_quats" not in f
+        assert info.split == ("test" if info.subject in (9, 11) else "train")
+    s = ds[0]
+    assert s.dataset == "h36m" and s.bone_quats is None and s.joints.shape == (17, 3) and s.joints_raw.shape == (32, 3)
+
+
+def test_missing_camera_is_masked_not_silently_zero(archive, shards):
+    out, _ = shards
+    ds = ShardDataset(out, sequences=["Directions"], subjects=[11], float_dtype=np.float64)
+    assert len(ds) == 1
+    s = ds[0]
+    assert s.camera_mask.tolist() == [False, True, True, True]
+    assert s.camera_names == ("54138969", "55011271", "58860488", "60457274")
+    assert not s.mcv[0].any() and all(s.mcv[k].any() for k in (1, 2, 3))
+    # every other trial has all four cameras
+    other = ShardDataset(out, sequences=["Directions 1"], float_dtype=np.float64)
+    assert all(other[i].camera_mask.all() for i in range(len(other)))
+    # the stored volume is the reference MCV of the reader's mattes through S11's own cameras
+    rec = H36M(archive)[(11, "Directions", 0)]
+    grid = df.VoxelGrid(tuple(s.center), 0.0, RES, VOX)
+    ref, amb = mcv([m >= 128 for m in rec.mattes], list(rec.cameras), grid.centers())
+    assert rec.camera_mask.tolist() == [False, True, True, True]
+    np.testing.assert_array_equal(np.where(amb, 0, s.mcv), np.where(amb, 0, ref))
+    assert not np.allclose(ds.cameras_of(11)[1].t, ShardDataset(out).cameras_of(1)[1].t)  # per-subject extrinsics
+
+
+def test_stride_option(archive, tmp_path):
+    cfg = cv.ConvertConfig(resolution=8, voxel_size=280.0, center="gt", stride=4)
+    cv.convert(archive, tmp_path / "s4", cfg, subjects=[11], sequences=["directions-1"], progress=False)
+    ds = ShardDataset(tmp_path / "s4")
+    assert ds.column("frame").tolist() == [0, 4, 8]
+    assert json.loads((tmp_path / "s4" / "manifest.json").read_text())["config"]["frame_selection"]["stride"] == 4
+    with pytest.raises(ArgumentError, match="split"):
+        cv.convert(archive, tmp_path / "bad", cfg, split="test_seen", progress=False)
+
+
+def test_presets_build_a_bone_less_model_that_trains():
+    for name, train, val in (("paper_h36m_p1", "p1_train", "p1_val"), ("paper_h36m_p2", "p2_train", "p2_val")):
+        c = load_config(name)
+        net = c.network()
+        assert (net.num_cameras, net.num_joints, net.num_imus, net.vision_only) == (4, 17, 0, True)
+        assert (c.data.train_sequences, c.data.val_sequences) == (train, val)
+        assert c.optim.name == "rmsprop" and c.optim.lr == 1e-5 and c.data.random_shut_p == 0.2
+    small = load_config("paper_h36m_p2", ["model.preset=small"]).network()
+    torch.manual_seed(0)
+    model = DeepFuse(small)
+    x = (torch.rand(2, 4, 32, 32, 32) > 0.7).to(torch.uint8)
+    out = model(x)
+    assert out["j2"].shape == (2, 17, 3) and out["bones"].shape[1] == 0
+    loss = model.loss(out, torch.zeros(2, 17, 3))
+    loss.backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters() if p.requires_grad)
+    with pytest.raises(ValueError, match="imu_bone_start"):
+        DeepFuseConfig(num_joints=17)  # fusion with 17 joints has no default bone table
+    with pytest.raises(ValueError, match="imu_bone_start"):
+        DeepFuseConfig(num_joints=17, num_imus=0, imu_bone_start=(1,))
+
+
+def _table_inputs():
+    """Poses of S1 (ignored), S9 and S11 with known errors: a constant offset per trial."""
+    rng = np.random.default_rng(0)
+    rows = [  # subject, trial, frame, offset (mm)
+        (1, "Directions 1", 0, 99.0), (9, "Directions 1", 0, 10.0), (9, "Directions 1", 64, 20.0),
+        (9, "Directions 1", 5, 500.0), (9, "Greeting", 0, 40.0), (11, "Directions", 0, 30.0),
+        (11, "Photo 1", 64, 7.0), (11, "Greeting 2", 128, 3.0),
+    ]  # fmt: skip
+    gt = rng.normal(0, 300, (len(rows), 17, 3))
+    pred = gt.copy()
+    for i, (*_, off) in enumerate(rows):
+        pred[i] += np.array([0.6, 0.8, 0.0]) * off  # every joint `off` mm away
+    pred[5, 3, 0] += 50.0  # one joint of S11 Directions further off (in x)
+    s, q, f = zip(*[(r[0], r[1], r[2]) for r in rows])
+    return pred, gt, np.array(s), list(q), np.array(f)
+
+
+def _umeyama_error(p: np.ndarray, g: np.ndarray) -> float:
+    """Mean joint error after the least-squares similarity p -> g (Umeyama 1991), written out."""
+    mp, mg = p.mean(0), g.mean(0)
+    a, b = p - mp, g - mg
+    u, d, vt = np.linalg.svd(b.T @ a)
+    sign = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    rot = u @ sign @ vt
+    scale = np.trace(np.diag(d) @ sign) / (a**2).sum()
+    return float(np.linalg.norm(scale * a @ rot.T + mg - g, axis=1).mean())
+
+
+def test_protocol_tables_against_numpy():
+    pred, gt, s, q, f = _table_inputs()
+    d5 = float(np.mean([30.0] * 16 + [np.linalg.norm(np.array([0.6, 0.8, 0]) * 30 + [50.0, 0, 0])]))
+    p2 = protocol_table(pred, gt, s, q, f, 2)
+    assert p2.metric == "mpjpe" and p2.subjects == (9, 11) and p2.num_frames == 6  # S1 and frame 5 left out
+    assert p2.actions["Directions"][1] == 3 and p2.actions["Directions"][0] == pytest.approx((10 + 20 + d5) / 3)
+    assert p2.actions["Greeting"] == (pytest.approx((40 + 3) / 2), 2)
+    assert p2.actions["TakingPhoto"] == (pytest.approx(7.0), 1)
+    assert p2.mean_of_actions == pytest.approx(((10 + 20 + d5) / 3 + 21.5 + 7.0) / 3)
+    assert p2.all_frames == pytest.approx((10 + 20 + d5 + 40 + 7 + 3) / 6)
+    # the damaged S9 "Greeting" (Greeting-2) is in by default and left out on request
+    p2x = protocol_table(pred, gt, s, q, f, 2, exclude_damaged=True)
+    assert p2x.actions["Greeting"] == (pytest.approx(3.0), 1) and p2x.num_frames == 5
+    # root-relative: constant offsets vanish, only the one displaced joint is left
+    rr = protocol_table(pred, gt, s, q, f, 2, root_relative=True)
+    assert rr.actions["TakingPhoto"][0] == pytest.approx(0.0, abs=1e-9)
+    assert rr.actions["Directions"][0] == pytest.approx(50.0 / 17 / 3)
+    # protocol 1: S11 only, PA-MPJPE (translation removed by the alignment)
+    p1 = protocol_table(pred, gt, s, q, f, 1)
+    assert (
+        p1.metric == "pa_mpjpe" and p1.num_frames == 3 and set(p1.actions) == {"Directions", "TakingPhoto", "Greeting"}
+    )
+    assert p1.actions["TakingPhoto"][0] == pytest.approx(0.0, abs=1e-6)
+    assert p1.actions["Directions"][0] == pytest.approx(_umeyama_error(pred[5], gt[5]))
+    assert 0 < p1.actions["Directions"][0] < 50.0
+    # a known similarity transform is undone exactly
+    theta = 0.3
+    R = np.array([[math.cos(theta), -math.sin(theta), 0], [math.sin(theta), math.cos(theta), 0], [0, 0, 1]])
+    sim = 1.2 * gt @ R.T + np.array([100.0, -50.0, 20.0])
+    assert protocol_table(sim, gt, s, q, f, 1).mean_of_actions == pytest.approx(0.0, abs=1e-6)
+    assert protocol_table(sim, gt, s, q, f, 2).mean_of_actions > 10.0
+    # the 14-joint set of the authors' script
+    p14 = protocol_table(pred, gt, s, q, f, 2, joints="h36m14")
+    assert p14.actions["TakingPhoto"][0] == pytest.approx(7.0)
