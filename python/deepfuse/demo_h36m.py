@@ -16,8 +16,10 @@ on every 64th frame of its test subjects, damaged S9 trials included, errors in 
 coordinates (:mod:`deepfuse.h36m_protocols`). The synthetic motion is the studio's, not the
 actions' (there is no chair, Sitting is not sitting), so per-action differences mean little.
 
-``--quick``: three subjects (S1, S9, S11), two actions, 66 frames per trial, a few dozen
-training steps: a smoke test of the chain, not a result. Finished stages are skipped when the
+The default run has every subject and action but short trials (33 frames: one test frame, frame
+0, per trial) and 40 training steps per protocol, so that it ends in minutes on a CPU.
+``--quick``: three subjects (S1, S9, S11), two actions, 24 frames per trial, 6 training steps
+per protocol: a smoke test of the chain, not a result. Finished stages are skipped when the
 demo is run again with the same ``--out`` and settings; ``--fresh`` starts over.
 """
 
@@ -40,13 +42,13 @@ class H36MDemoSettings:
         if quick:
             self.subjects: tuple[int, ...] = (1, 9, 11)
             self.actions: tuple[str, ...] | None = ("Directions", "Walking")
-            self.frames, self.render_scale = 66, 0.25
-            self.epochs, self.max_steps, self.batch_size = 1, 12, 4
-        else:
+            self.frames, self.render_scale = 24, 0.125
+            self.epochs, self.max_steps, self.batch_size = 1, 6, 4
+        else:  # sized for a short CPU run: one test frame (frame 0) per trial, 40 steps per protocol
             self.subjects = (1, 5, 6, 7, 8, 9, 11)
             self.actions = None  # all 15
-            self.frames, self.render_scale = 130, 0.25
-            self.epochs, self.max_steps, self.batch_size = 2, None, 8
+            self.frames, self.render_scale = 33, 0.125
+            self.epochs, self.max_steps, self.batch_size = 1, 40, 4
         self.lr = 1e-3  # the short run's rate (the paper's 1e-5 needs the paper's 20 epochs)
 
     def to_dict(self) -> dict[str, Any]:
@@ -107,10 +109,12 @@ def _train(out: Path, s: H36MDemoSettings, state: Any, p: int, progress: bool, s
 
 
 def _evaluate(out: Path, p: int, progress: bool, say: Callable[[str], None]) -> Any:
+    from .data.h36m import PROTOCOLS, TEST_STRIDE
     from .evaluation import evaluate_weights
 
     rep = evaluate_weights(out / f"train_p{p}" / "model.safetensors", out / "shards", out_dir=out / f"eval_p{p}",
-                           split="test", protocols=(p,), plots=False, progress=progress)  # fmt: skip
+                           split="test", subjects=PROTOCOLS[p].test, stride=TEST_STRIDE, protocols=(p,), plots=False,
+                           progress=progress)  # fmt: skip
     say(f"      protocol {p}: {rep.num_frames} frames in {rep.seconds:.0f} s")
     return rep
 
