@@ -202,10 +202,12 @@ def test_presets_load_and_none_validates_on_the_test_split():
     assert len(names) >= 6
     for n in names:
         d = load_config(n).data
-        assert d.val_sequences == "val" and not d.allow_test_validation, n
+        h36m = n.startswith("paper_h36m_p")  # Human3.6M: the protocol's own splits
+        p = n[-2:] + "_" if h36m else ""
+        assert d.val_sequences == p + "val" and not d.allow_test_validation, n
         assert d.test_center_mode == "hull", n
-        assert d.train_sequences == "train", n
-        for bad in ("test", "test_seen", "test_unseen", "all", '[[4, "walking2"]]'):
+        assert d.train_sequences == p + "train", n
+        for bad in ("test", "test_seen", "test_unseen", "all", '[[4, "walking2"]]', "p1_test", "p2_test"):
             with pytest.raises(ConfigError, match="holds test-split frames"):
                 load_config(n, [f"data.val_sequences={bad}"])
         with pytest.raises(ConfigError, match="overlaps the training frames"):
