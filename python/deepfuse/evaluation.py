@@ -303,6 +303,10 @@ def open_source(path: str | os.PathLike, sel: Selection, models: Sequence[Any], 
     p = Path(path)
     if _is_shards(p):
         return ShardSource(p, sel, models, modes)
+    from .data.h36m_convert import is_h36m_root
+
+    if is_h36m_root(p):
+        raise FormatError("a Human3.6M root: convert it first (deepfuse convert ROOT OUT) and evaluate the shards", p)
     if p.is_dir():
         return CaptureSource(p, sel, models, modes)
     if p.exists():
