@@ -50,7 +50,8 @@ def test_h36m_demo_quick_and_protocol_evaluation(tmp_path, capsys, monkeypatch):
     }
     assert tabs["stage2"]["p1/h36m17"].mean_of_actions == pytest.approx(p1["p1/h36m17"]["mean_of_actions"], rel=1e-9)
     assert "| Directions |" in format_tables(tabs)
-    assert (
-        cli_main(["evaluate", str(out / "train_p1" / "model.safetensors"), str(out / "shards"), "--protocols", "3"])
-        != 0
-    )
+    weights = str(out / "train_p1" / "model.safetensors")
+    assert cli_main(["evaluate", weights, str(out / "shards"), "--protocols", "3"]) != 0
+    capsys.readouterr()
+    assert cli_main(["evaluate", weights, str(out / "data"), "--no-plots", "--device", "cpu"]) != 0
+    assert "a Human3.6M root: convert it first" in capsys.readouterr().err
