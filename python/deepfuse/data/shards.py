@@ -813,8 +813,9 @@ class ShardDataset:
         """Everything stored for frame ``index``, as a dict (the file's own layout).
 
         ``mcv`` (K, R, R, R) uint8 in {0, 1} (or ``mcv_packed`` (K, R, R, R/8) uint8 with
-        ``unpack=False``), ``bone_quats`` (13, 4) w-first, ``joints`` (21, 3) mm,
-        ``joint_quats`` (21, 4) (if stored), ``center`` (3,) mm, ``yaw`` float (rad),
+        ``unpack=False``), ``bone_quats`` (13, 4) w-first (not for Human3.6M), ``joints`` (J, 3) mm,
+        ``joint_quats`` (21, 4) (if stored), ``joints_raw`` (32, 3) and ``camera_mask`` (K,) bool
+        (Human3.6M), ``center`` (3,) mm, ``yaw`` float (rad),
         ``subject`` int, ``sequence`` str, ``frame`` int, ``partial`` bool, ``seen`` bool,
         ``split`` str, ``center_ok`` bool, ``center_voxels`` int, ``joint_visible`` (K, 21)
         bool, ``index`` int.
