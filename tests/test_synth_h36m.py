@@ -96,10 +96,10 @@ def test_archive_passes_the_reader(archive, truth):
         assert ds.num_frames(q.subject, q.name) == want == short[(q.subject, q.name)]
     assert any("S11/Directions" in i and "54138969" in i for i in ds.issues)
     assert any("S9/Greeting" in i and "frame counts differ" in i for i in ds.issues)
-    # protocol 2 test split: S9 and S11, damaged S9 trials left out by default
-    test = ds.frames(2, "test", stride=1)
+    # protocol 2 test split: S9 and S11, damaged S9 trials kept by default (the paper's table has them)
+    test = ds.frames(2, "test", stride=1, exclude_damaged=True)
     assert {(s, n) for s, n, _ in test} == {(s, n) for s in (9, 11) for n in EXPECTED[s]} - DAMAGED
-    assert len(ds.frames(2, "test", stride=1, exclude_damaged=False)) == len(test) + (FRAMES - 1) + FRAMES
+    assert len(ds.frames(2, "test", stride=1)) == len(test) + (FRAMES - 1) + FRAMES
 
 
 def test_samples_have_the_documented_shapes(archive):
