@@ -1,10 +1,11 @@
 """Human3.6M through deepfuse convert, the bone-less presets and the protocol tables.
 
 A tiny synthetic archive (S1, S9, S11; Directions and Greeting, both sub-actions; 12 frames) in
-the real layout is converted; the shards must hold the reference MCV of the reader's mattes
-through each subject's own cameras, the 17 / 32 joints of the pose files at the protocol frames,
-no IMU array and a camera mask that marks S11 Directions' missing camera. The protocol tables are
-checked against straightforward numpy on hand-made poses.
+the real layout is converted; the volumes made on the fly from the shards' packed mattes must be
+the reference MCV of the reader's mattes through each subject's own cameras, the shards must hold
+the 17 / 32 joints of the pose files at the protocol frames, no IMU array, and S11 Directions'
+missing camera must be absent (``camera_present`` False, a zero channel), never a silent empty
+view. The protocol tables are checked against straightforward numpy on hand-made poses.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from reference import h36m_calibration_dir, mcv
 CALIB = h36m_calibration_dir()
 pytestmark = pytest.mark.skipif(not (CALIB / "camera-parameters.json").is_file(), reason="no Human3.6M calibration")
 FRAMES = 12
-RES, VOX = 16, 140.0
+RES, VOX = 16, 140.0  # the grid of the volumes made from the shards (not a conversion option)
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +45,7 @@ def archive(tmp_path_factory):
 @pytest.fixture(scope="module")
 def shards(archive, tmp_path_factory):
     out = tmp_path_factory.mktemp("h36m_shards")
-    cfg = cv.ConvertConfig(resolution=RES, voxel_size=VOX, center="gt")
+    cfg = cv.ConvertConfig(center="gt")
     rep = cv.convert(archive, out, cfg, progress=False)
     return out, rep
 
@@ -103,28 +104,69 @@ def test_conversion_layout_joints_and_frames(archive, shards):
     assert s.dataset == "h36m" and s.bone_quats is None and s.joints.shape == (17, 3) and s.joints_raw.shape == (32, 3)
 
 
-def test_missing_camera_is_masked_not_silently_zero(archive, shards):
+def test_missing_camera_is_absent_not_silently_zero(archive, shards):
     out, _ = shards
     ds = ShardDataset(out, sequences=["Directions"], subjects=[11], float_dtype=np.float64)
     assert len(ds) == 1
+    row = ds.row(0)
+    assert row["camera_present"].tolist() == [False, True, True, True]
+    assert row["matte_crop"][0].tolist() == [0, 0, 0, 0] and "camera_mask" not in row
     s = ds[0]
     assert s.camera_mask.tolist() == [False, True, True, True]
     assert s.camera_names == ("54138969", "55011271", "58860488", "60457274")
-    assert not s.mcv[0].any() and all(s.mcv[k].any() for k in (1, 2, 3))
+    assert not s.mattes[0].any() and all(s.mattes[k].any() for k in (1, 2, 3))
     # every other trial has all four cameras
     other = ShardDataset(out, sequences=["Directions 1"], float_dtype=np.float64)
-    assert all(other[i].camera_mask.all() for i in range(len(other)))
-    # the stored volume is the reference MCV of the reader's mattes through S11's own cameras
-    rec = H36M(archive)[(11, "Directions", 0)]
-    grid = df.VoxelGrid(tuple(s.center), 0.0, RES, VOX)
-    ref, amb = mcv([m >= 128 for m in rec.mattes], list(rec.cameras), grid.centers())
-    assert rec.camera_mask.tolist() == [False, True, True, True]
-    np.testing.assert_array_equal(np.where(amb, 0, s.mcv), np.where(amb, 0, ref))
+    assert all(other.row(i)["camera_present"].all() for i in range(len(other)))
     assert not np.allclose(ds.cameras_of(11)[1].t, ShardDataset(out).cameras_of(1)[1].t)  # per-subject extrinsics
 
 
+@pytest.mark.parametrize(("subject", "trial"), [(11, "Directions"), (9, "Greeting 1")])
+def test_on_the_fly_volume_is_the_reference_mcv_through_the_subjects_cameras(archive, shards, subject, trial):
+    out, _ = shards
+    ds = ShardDataset(out, sequences=[trial], subjects=[subject], float_dtype=np.float64)
+    s = ds[0]
+    rec = H36M(archive)[(subject, trial, int(ds.row(0)["frame"]))]
+    cams = ds.cameras_of(subject)
+    assert [c.name for c in cams] == [c.name for c in rec.cameras]
+    np.testing.assert_allclose(cams[2].t, rec.cameras[2].t)
+    rng = np.random.default_rng(subject)
+    for _ in range(2):  # a continuous yaw and centre offset: the grid is the reader's choice
+        grid = df.VoxelGrid(tuple(s.center + rng.uniform(-100, 100, 3)), float(rng.uniform(-np.pi, np.pi)), RES, VOX)
+        vol = ds.volume(0, grid)
+        ref, amb = mcv([m >= 128 for m in rec.mattes], list(rec.cameras), grid.centers())
+        np.testing.assert_array_equal(np.where(amb, 0, vol), np.where(amb, 0, ref))
+        assert all(vol[k].any() for k in (1, 2, 3))
+        if subject == 11:  # the missing camera: a zero channel (the reader's blank matte agrees)
+            assert rec.camera_mask.tolist() == [False, True, True, True] and not vol[0].any()
+        # the same as multi_channel_volume on the reader's mattes, and not what S1's cameras give
+        np.testing.assert_array_equal(vol, df.multi_channel_volume(list(rec.mattes), list(rec.cameras), grid, 0.5))
+        wrong = df.multi_channel_volume(list(rec.mattes), ShardDataset(out).cameras_of(1), grid, 0.5)
+        assert not np.array_equal(vol, wrong)
+
+
+def test_torch_items_use_the_subjects_cameras_and_mask_the_missing_one(shards):
+    from deepfuse.data.torch_data import MatteShardTorchDataset
+
+    out, _ = shards
+    ds = ShardDataset(out, float_dtype=np.float64)
+    td = MatteShardTorchDataset(ds, train=False, resolution=RES, voxel_size=VOX, center_mode="gt")
+    assert td.bone_table is None and td.input_spec(num_joints=17).bone_directions is None
+    subjects = ds.column("subject")
+    present = ds.column("camera_present")
+    for i in (int(np.flatnonzero(subjects == 11)[0]), int(np.flatnonzero(subjects == 1)[0])):
+        item = td[i]
+        np.testing.assert_array_equal(item["camera_mask"].numpy(), present[i])
+        assert tuple(item["bone_dirs"].shape) == (0, 3)
+        grid = df.VoxelGrid(tuple(item["center"].tolist()), 0.0, RES, VOX)
+        np.testing.assert_array_equal(item["mcv"].numpy(), ds.volume(i, grid))
+        if not present[i].all():
+            assert not item["mcv"][~torch.from_numpy(present[i])].any()
+    assert (~present).any(axis=0).tolist() == [True, False, False, False]
+
+
 def test_stride_option(archive, tmp_path):
-    cfg = cv.ConvertConfig(resolution=8, voxel_size=280.0, center="gt", stride=4)
+    cfg = cv.ConvertConfig(center="gt", stride=4)
     cv.convert(archive, tmp_path / "s4", cfg, subjects=[11], sequences=["directions-1"], progress=False)
     ds = ShardDataset(tmp_path / "s4")
     assert ds.column("frame").tolist() == [0, 4, 8]

@@ -17,10 +17,12 @@ for a single model; with ``compare`` ``stage1_<label>`` / ``stage2_<label>`` per
 default to ``fusion`` / ``vision``); plus ``grid_centre`` (every joint predicted at the grid
 centre, the trivial baseline) unless ``baseline=False``.
 
-DATA is a shard folder (``deepfuse convert`` output: its grid must be the one the weights were
-trained on, and its grid centres are the ones recorded at conversion) or a TotalCapture-format
-root (mattes are voxelised here; ``center`` picks ``gt``, ``gt_bbox``, ``hull`` (default) and/or
-``previous``, comma-separated to compare). Several DATA arguments are pooled into one evaluation.
+DATA is a shard folder (``deepfuse convert`` output: its packed mattes are voxelised here on the
+weights' grid, yaw 0; ``center`` picks ``hull`` (the hull centre stored at conversion), ``gt``
+and/or ``gt_bbox``, default the shards' own default, ``hull`` unless converted otherwise) or a
+TotalCapture-format root (mattes are voxelised here; ``center`` picks ``gt``, ``gt_bbox``,
+``hull`` (default) and/or ``previous``, comma-separated to compare). Several DATA arguments are
+pooled into one evaluation.
 
 Python API::
 
@@ -173,11 +175,11 @@ def _capped(keys: Sequence[tuple[int, str]], max_frames: int | None) -> np.ndarr
 
 
 class ShardSource:
-    """Frames of a shard folder, as batches of :class:`Sample` (volumes and centres as stored).
-
-    Refuses shards whose grid differs from the models' :class:`~deepfuse.sample.InputSpec` and
-    a ``center`` other than the one recorded at conversion (shards cannot be recentred: their
-    volumes were computed around the recorded centres)."""
+    """Frames of a shard folder, as batches of :class:`Sample` voxelised here from the packed
+    mattes (:func:`deepfuse.data.shards.voxelize_packed`) on the models' grid, yaw 0, around
+    the centres of each ``mode``: ``hull`` (the hull centre stored at conversion: test-time
+    centring), ``gt`` or ``gt_bbox`` (from the ground truth); no mode given: the shards' default
+    (the conversion's ``--center``). Refuses models trained at another matte threshold."""
 
     def __init__(self, path: Path, sel: Selection, models: Sequence[Any], modes: Sequence[str]) -> None:
         from .data.shards import ShardDataset
@@ -186,17 +188,22 @@ class ShardSource:
         self.ds = ShardDataset(
             path, split=split, subjects=sel.subjects, sequences=sel.sequences, float_dtype=np.float64
         )
+        self.spec = models[0].spec
         for m in models:
-            m.spec.check_grid(self.ds.resolution, self.ds.voxel_size, f"{path} (model {m.label!r})")
+            self.ds.check_threshold(m.spec.threshold)
+            if (m.spec.resolution, m.spec.voxel_size) != (self.spec.resolution, self.spec.voxel_size):
+                raise ArgumentError(
+                    f"models {models[0].label!r} and {m.label!r} take different grids; evaluate them separately"
+                )
             if self.ds.num_cameras and self.ds.num_cameras != m.spec.num_cameras:
                 raise ArgumentError(
                     f"{path}: {self.ds.num_cameras} cameras, model {m.label!r} takes {m.spec.num_cameras}"
                 )
-        self.mode = self.ds.center_mode or "unspecified"
-        if modes and list(modes) != [self.mode]:
+        self.modes = list(modes) or [self.ds.center_mode]
+        if "previous" in self.modes:
             raise ArgumentError(
-                f"center: {path} holds volumes computed around {self.mode!r} centres and cannot be recentred to "
-                f"{','.join(modes)!r}; convert the data again with that centre, or evaluate a TotalCapture root"
+                f"center: 'previous' (tracking) is not available on shards ({path}); use hull, gt or gt_bbox, "
+                "or evaluate a TotalCapture root"
             )
         frames = self.ds.column("frame")
         keys = list(zip(self.ds.column("subject").tolist(), self.ds.column("sequence").tolist()))
@@ -204,18 +211,33 @@ class ShardSource:
         self.index = keep[_capped([keys[i] for i in keep], sel.max_frames)]
         self.batch_size = sel.batch_size
         self.path = path
-        self.info = {"kind": "shards", "dataset": self.ds.dataset, "path": str(path), "grid_centre": self.mode,
-                     "num_frames": int(self.index.size),
-                     "dataset_root": self.ds.config.get("dataset_root"), "resolution": self.ds.resolution,
-                     "voxel_size": self.ds.voxel_size}  # fmt: skip
+        self.info = {"kind": "shards", "dataset": self.ds.dataset, "path": str(path),
+                     "grid_centre": ",".join(self.modes), "num_frames": int(self.index.size),
+                     "dataset_root": self.ds.config.get("dataset_root"), "resolution": self.spec.resolution,
+                     "voxel_size": self.spec.voxel_size, "threshold": self.ds.threshold}  # fmt: skip
         self.num_cameras = self.ds.num_cameras
+
+    def _sample(self, item: dict, mode: str) -> Sample:
+        from .data.shards import voxelize_packed
+        from .skeleton import action_of
+
+        center = self.ds.grid_center(item, mode)
+        cams = self.ds._cameras(item["subject"])  # Human3.6M: the subject's own cameras
+        mcv = voxelize_packed(item["mattes"], cams, self.spec.grid(center, 0.0), self.ds.threshold)
+        return Sample(item["subject"], item["sequence"], item["frame"], dataset=self.ds.dataset,
+                      action=action_of(item["sequence"], self.ds.dataset), cameras=cams,
+                      camera_mask=item["camera_present"], mcv=mcv, bone_quats=item.get("bone_quats"),
+                      joints=item["joints"], joints_raw=item.get("joints_raw"), center=center, yaw=0.0,
+                      center_mode=mode, partial=item["partial"], seen=item["seen"])  # fmt: skip
 
     def __iter__(self) -> Iterator[tuple[list[Sample], str]]:
         for a in range(0, self.index.size, self.batch_size):
-            yield [self.ds[int(i)] for i in self.index[a : a + self.batch_size]], self.mode
+            rows = [self.ds.row(int(i)) for i in self.index[a : a + self.batch_size]]
+            for mode in self.modes:
+                yield [self._sample(r, mode) for r in rows], mode
 
     def feedback(self, mode: str, stage2_roots: np.ndarray) -> None:
-        """Shards have fixed centres: nothing to track."""
+        """Shard centres do not depend on predictions: nothing to track."""
 
 
 class CaptureSource:
@@ -470,7 +492,8 @@ def _output_folder(out_dir: Any, models: Sequence[Any]) -> Path:
 
 
 def write_reports(results: Any, preds: Predictions, models: Sequence[Any], out: Path, *, plots: bool = True,
-                  mattes_root: Any = None, max_sequence_plots: int = 3) -> dict[str, str]:  # fmt: skip
+                  mattes_root: Any = None, max_sequence_plots: int = 3, render: bool = False,
+                  render_cameras: Sequence[int] | None = None) -> dict[str, str]:  # fmt: skip
     """Write ``metrics.json``, ``metrics.csv``, ``report.md``, ``predictions.npz`` and (with
     ``plots``) the PNG figures into ``out``. Returns ``{name: path}``; a failing plot is logged
     and recorded as ``files["plots_error"]``, never losing the numbers."""
@@ -494,6 +517,40 @@ def write_reports(results: Any, preds: Predictions, models: Sequence[Any], out: 
         except Exception as exc:  # a plot must never lose the numbers
             log.warning("evaluation plots failed: %s: %s", type(exc).__name__, exc)
             files["plots_error"] = f"{type(exc).__name__}: {exc}"
+    if render:
+        try:
+            files.update(_render_videos(arrays, preds, out, mattes_root, render_cameras, max_sequence_plots))
+        except Exception as exc:  # a video must never lose the numbers
+            log.warning("evaluation videos failed: %s: %s", type(exc).__name__, exc)
+            files["render_error"] = f"{type(exc).__name__}: {exc}"
+    return files
+
+
+def _render_videos(arrays: dict, preds: Predictions, out: Path, mattes_root: Any, cameras: Sequence[int] | None,
+                   max_seq: int) -> dict[str, str]:  # fmt: skip
+    """``video_<S>_<seq>.mp4``: the first model's stage 2 beside the ground truth over the mattes
+    (first centring mode and camera subset; mattes from ``mattes_root`` or the data's root)."""
+    from .data.totalcapture import TotalCapture
+    from .predict import FRAME_RATE, render_cameras, render_video
+
+    root = mattes_root or (preds.data[0].get("dataset_root") if preds.data else None)
+    if not root or not Path(root).is_dir():
+        raise FileNotFoundError(f"no TotalCapture root with the mattes for the videos (got {root!r}; pass mattes_root)")
+    pred = arrays[f"pred_{next(iter(preds.methods.values()))[1]}"]
+    sel = (arrays["grid_centre"] == arrays["grid_centre"][0]) & (arrays["camera_subset"] == arrays["camera_subset"][0])
+    files, tc = {}, TotalCapture(root)
+    for s, q in list(dict.fromkeys(zip(arrays["subject"][sel].tolist(), arrays["sequence"][sel].tolist())))[:max_seq]:
+        rows = np.flatnonzero(sel & (arrays["subject"] == s) & (arrays["sequence"] == q))
+        rows = rows[np.argsort(arrays["frame"][rows])]
+        fr = arrays["frame"][rows].astype(np.int64)
+        seq = tc.open(s, q)
+        step = float(np.median(np.diff(fr))) if len(fr) > 1 else 1.0
+        show = render_cameras(cameras, len(seq.matte_cameras))
+        p = render_video(
+            seq, fr, pred[rows], out / f"video_{s}_{q}.mp4", show, FRAME_RATE / step, gt=arrays["gt"][rows]
+        )
+        files[f"video_{s}_{q}"] = str(p)
+        seq.close()
     return files
 
 
@@ -631,6 +688,8 @@ def evaluate_weights(
     mattes_root: str | os.PathLike | None = None,
     progress: bool = False,
     max_sequence_plots: int = 3,
+    render: bool = False,
+    render_cameras: Sequence[int] | None = None,
     protocols: Sequence[int] | None = None,
     exclude_damaged: bool = False,
     root_relative: bool = False,
@@ -643,6 +702,8 @@ def evaluate_weights(
     compare : more models, ``{label: path}``, evaluated on the same frames.
     data : shard folder(s) and/or TotalCapture root(s). center : TotalCapture roots: the centring
         mode(s) (default ``"hull"``); shards: must be the recorded mode (they cannot be recentred).
+    render : also write ``video_<S>_<seq>.mp4`` (stage 2 beside the ground truth over the mattes of
+        ``render_cameras``, 1-based, default 4 spread evenly) for up to ``max_sequence_plots`` sequences.
     camera_subsets : ``{name: [camera numbers]}`` or ``["name=1,2,3", ...]``: frames are evaluated
         once per subset with the other cameras' channels zeroed. Default: all cameras.
     selection : :class:`Selection` fields (``split``, ``subjects``, ``sequences``, ``stride``,
@@ -659,6 +720,10 @@ def evaluate_weights(
     modes = _center_modes(center)
     models = _load_models(weights, compare, label, device)
     out = _output_folder(out_dir, models)
+    if render:
+        from .predict import render_cameras as _check_cameras
+
+        _check_cameras(render_cameras, models[0].spec.num_cameras)
     paths = [data] if isinstance(data, (str, os.PathLike)) else list(data)
     sources = [open_source(p, sel, models, modes) for p in paths]
     preds = collect_predictions(models, sources, camera_subsets=camera_subsets, baseline=baseline, progress=progress)
@@ -673,7 +738,7 @@ def evaluate_weights(
         grid_centre_note="the grid centre of every frame is in the grid_centre breakdown; 'gt' uses ground truth (reproduction only)",
     )  # fmt: skip
     files = write_reports(results, preds, models, out, plots=plots, mattes_root=mattes_root,
-                          max_sequence_plots=max_sequence_plots)  # fmt: skip
+                          max_sequence_plots=max_sequence_plots, render=render, render_cameras=render_cameras)  # fmt: skip
     if tables is not None:
         files.update(_write_protocols(tables, out))
     return EvalReport(results, files, preds.num_frames, seconds, tables)
@@ -742,6 +807,7 @@ def run_cli(args: argparse.Namespace) -> int:
             camera_subsets=["all="] + list(args.camera_subset) if args.camera_subset else None,
             batch_size=args.batch_size, device=args.device, baseline=not args.no_baseline, plots=not args.no_plots,
             mattes_root=args.mattes_root, progress=not args.no_progress and sys.stderr.isatty(),
+            render=args.render, render_cameras=args.render_cameras,
             protocols=getattr(args, "protocols", None), exclude_damaged=getattr(args, "exclude_damaged", False),
             root_relative=getattr(args, "root_relative", False),
         )  # fmt: skip

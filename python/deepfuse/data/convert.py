@@ -3,16 +3,17 @@
 The layout of ROOT is detected (:func:`deepfuse.data.h36m_convert.detect_dataset`). A Human3.6M
 root gives 4 cameras per subject (each subject's own extrinsics, stored in the config's
 ``cameras_by_subject``), the 17 joints (``joints``) and the 32 raw ones (``joints_raw``), no IMU
-(no ``bone_quats``), a per-frame camera mask (``camera_mask``; S11 "Directions" has no camera
-54138969) and by default the protocols' frames (every 5th of training subjects, every 64th of
-test subjects; :func:`deepfuse.h36m_protocols.convert_frames`); see
-:mod:`deepfuse.data.h36m_convert`.
+(no ``bone_quats``), a camera without recordings stored as absent (``camera_present`` False, no
+matte; S11 "Directions" has no camera 54138969) and by default the protocols' frames (every 5th
+of training subjects, every 64th of test subjects;
+:func:`deepfuse.h36m_protocols.convert_frames`); see :mod:`deepfuse.data.h36m_convert`.
 
-Per sequence and frame: decode the mattes, find the grid centre (``--center gt|gt_bbox|hull``,
-see :mod:`deepfuse.centering`), voxelise the multi-channel volume (K x 64^3 of 35 mm,
-:func:`deepfuse.multi_channel_volume_batch` in batches of frames, rayon threads inside), bit-pack
-it, and store it with the IMU bone orientations, the ground-truth joints, the grid centre and
-yaw and per-frame metadata in HDF5 shards (format: :mod:`deepfuse.data.shards`).
+Per sequence and frame: decode the mattes, find the visual-hull centre (the test-time grid
+centre, :class:`deepfuse.centering.HullCenterer`), threshold, crop and bit-pack each camera's
+matte (:func:`deepfuse.packed.pack_matte`), and store the packed mattes (deflate-compressed) with
+the IMU bone orientations, the ground-truth joints, the hull centre and per-frame metadata in
+HDF5 shards (format: :mod:`deepfuse.data.shards`). No volume is stored: the grid (resolution,
+voxel size, yaw, centre) is chosen when the shards are read (:func:`deepfuse.data.shards.voxelize_packed`).
 
 Work is split into shards of at most ``frames_per_shard`` consecutive selected frames of one
 sequence (``S{subject}_{sequence}_{part:04d}.h5``). Reliability:
@@ -59,9 +60,9 @@ from typing import Any
 import numpy as np
 
 from .._atomic import atomic_write_json, file_lock, stale_temps
-from ..centering import CaptureArea, HullCenterer, gt_center
+from ..centering import CaptureArea, HullCenterer
 from ..errors import ArgumentError, DeepfuseError, FormatError
-from ..geometry import Camera, VoxelGrid
+from ..geometry import Camera
 from . import shards as _sh
 from .h36m_convert import H36MSource, detect_dataset
 from .totalcapture import SEEN_SUBJECTS, SPLITS, TotalCapture
@@ -88,7 +89,7 @@ SEEK_STRIDE = 16
 #: Per-shard timing keys (seconds), summed into the report's ``timings``: ``decode`` is the time
 #: spent waiting for decoded mattes (decoding overlaps the other stages), ``decode_busy`` the wall
 #: time of decoding itself.
-STAGES = ("meta", "decode", "center", "voxelize", "pack", "write", "commit", "decode_busy")
+STAGES = ("meta", "decode", "center", "pack", "write", "commit", "decode_busy")
 
 # test hooks (in-process runs only): called after each batch written / each shard committed
 _after_batch_hook: Callable[[str, int], None] | None = None
@@ -103,25 +104,28 @@ class ConvertError(DeepfuseError, ValueError):
 class ConvertConfig:
     """Settings that determine the shards' contents (all recorded in the manifest).
 
-    resolution, voxel_size : the MCV grid (R^3 voxels of ``voxel_size`` mm; R a multiple of 8).
-    center : ``"hull"`` (default), ``"gt"`` (root joint Hips) or ``"gt_bbox"``.
-    threshold : matte foreground threshold on [0, 1] (uint8: 128).
+    center : the shards' default grid centring (``"hull"``, ``"gt"`` root joint Hips, or
+        ``"gt_bbox"``): what :class:`~deepfuse.data.shards.ShardDataset` and ``deepfuse evaluate``
+        use when not told otherwise. The hull centre is stored whatever it says.
+    threshold : matte foreground threshold on [0, 1] (uint8: 128); the mattes are packed at it,
+        and reading them at another threshold is refused.
+    margin : pixels kept around each matte's silhouette bounding box.
     stride, max_frames : take frames 0, stride, 2*stride, ... of each sequence, at most
         ``max_frames`` of them (None: all). ``stride=None``: the dataset's default (TotalCapture
         every frame; Human3.6M the protocols' frames, see the module docstring).
     frames_per_shard : selected frames per shard file (the unit of resumption).
     cameras : 1-based camera numbers to use, each at most once (None: all of the calibration).
     distortion : ``"apply"`` or ``"ignore"`` the calibration's radial distortion.
-    compression, compression_level : of the MCV (``gzip`` level 0..9, ``lzf``, ``none``).
-    batch : frames voxelised per call (shrunk so the decoded mattes stay under 256 MiB).
+    compression, compression_level : of the packed mattes (``gzip``: deflate level 0..9 per
+        crop, or ``none``).
+    batch : frames packed per block (shrunk so the decoded mattes stay under 256 MiB).
     hull_* : :class:`~deepfuse.centering.HullCenterer` settings (``hull_side`` mm of the coarse
         area, None: from the camera layout).
     """
 
-    resolution: int = 64
-    voxel_size: float = 35.0
     center: str = "hull"
     threshold: float = 0.5
+    margin: int = 8
     stride: int | None = None
     max_frames: int | None = None
     frames_per_shard: int = 2048
@@ -144,10 +148,8 @@ class ConvertConfig:
         c.center = str(c.center).lower().replace("-", "_")
         if c.center not in ("hull", "gt", "gt_bbox"):
             raise ArgumentError(f"center: expected 'hull', 'gt' or 'gt_bbox', got {c.center!r}")
-        if int(c.resolution) <= 0 or int(c.resolution) % 8:
-            raise ArgumentError(f"resolution: must be a positive multiple of 8 (bit packing), got {c.resolution}")
-        if not (float(c.voxel_size) > 0 and math.isfinite(float(c.voxel_size))):
-            raise ArgumentError(f"voxel_size: must be positive, got {c.voxel_size}")
+        if isinstance(c.margin, bool) or int(c.margin) != c.margin or int(c.margin) < 0:
+            raise ArgumentError(f"margin: must be a non-negative integer of pixels, got {c.margin!r}")
         if not 0.0 <= float(c.threshold) <= 1.0:
             raise ArgumentError(f"threshold: must be in [0, 1], got {c.threshold}")
         for name, low in (("stride", 1), ("frames_per_shard", 1), ("batch", 1), ("hull_resolution", 2)):
@@ -169,9 +171,9 @@ class ConvertConfig:
                 why = f"camera {dup[0]} given twice" if dup else "expected 1-based camera numbers"
                 raise ArgumentError(f"cameras: {why}, got {list(c.cameras)}")
             c.cameras = tuple(cams)
-        c.resolution, c.frames_per_shard, c.batch = map(int, (c.resolution, c.frames_per_shard, c.batch))
+        c.margin, c.frames_per_shard, c.batch = map(int, (c.margin, c.frames_per_shard, c.batch))
         c.stride = None if c.stride is None else int(c.stride)
-        c.voxel_size, c.threshold = float(c.voxel_size), float(c.threshold)
+        c.threshold = float(c.threshold)
         c.max_frames = None if c.max_frames is None else int(c.max_frames)
         c.hull_floor = None if c.hull_floor is None else float(c.hull_floor)
         return c
@@ -629,22 +631,24 @@ def _write_part(
     jq_all = job.seq.joint_quats
     jq = None if jq_all is None else np.ascontiguousarray(jq_all[pf])
     vis = _visibility(job.cams, joints)
-    partial = ~vis.reshape(vis.shape[0], -1).all(axis=1)
     attrs = _shard_attrs(job, part, pf)
-    hc = _centerer(job.cams, cfg, threads) if cfg.center == "hull" else None
+    hc = _centerer(job.cams, cfg, threads)
     batch = _batch_size(job)
-    state = {"prev": None, "fallbacks": 0}
+    state: dict[str, Any] = {"prev": None, "fallbacks": 0, "partial": 0}
+    codec, level = _sh._compression_options(cfg.compression, cfg.compression_level)
     with _sh.ShardWriter(
-        job.out / name, pf.size, len(job.cams), cfg.resolution, attrs, with_joint_quats=jq is not None,
-        compression=cfg.compression, compression_level=cfg.compression_level, num_joints=joints.shape[1],
-        num_bones=0 if bone is None else bone.shape[1], num_joints_raw=extra["joints_raw"].shape[1] if "joints_raw" in extra else 0,
-        with_camera_mask="camera_mask" in extra,
+        job.out / name, pf.size, len(job.cams), attrs, num_joints=joints.shape[1],
+        num_bones=0 if bone is None else bone.shape[1], with_joint_quats=jq is not None, codec=codec, level=level,
+        num_joints_raw=extra["joints_raw"].shape[1] if "joints_raw" in extra else 0,
     ) as w, _MatteBatches(job, pf, batch) as decoder:  # fmt: skip
         for a, b, mattes in decoder:
-            arrays = _volumes(job, hc, mattes, joints[a:b], state, tm)
+            arrays = _packed_batch(job, hc, mattes, state, tm)
             ts = time.perf_counter()
-            arrays.update(joints=joints[a:b], yaw=np.zeros(b - a), frame=pf[a:b])
-            arrays.update(partial=partial[a:b], joint_visible=vis[a:b], **{k: v[a:b] for k, v in extra.items()})
+            present = np.array([[p is not None for p in fr] for fr in arrays["mattes"]], dtype=bool).reshape(b - a, -1)
+            partial = np.any(present & ~vis[a:b].all(axis=2), axis=1)
+            state["partial"] += int(partial.sum())
+            arrays.update(joints=joints[a:b], frame=pf[a:b], partial=partial, joint_visible=vis[a:b],
+                          **{k: v[a:b] for k, v in extra.items()})  # fmt: skip
             if bone is not None:
                 arrays["bone_quats"] = bone[a:b]
             if jq is not None:
@@ -659,7 +663,7 @@ def _write_part(
         sha, nbytes = w.commit()
         tm["commit"] += time.perf_counter() - ts
     stats = {
-        "partial_frames": int(partial.sum()),
+        "partial_frames": state["partial"],
         "center_fallbacks": state["fallbacks"],
         "mismatches": job.mismatches,
         "seconds": time.perf_counter() - t0,
@@ -668,46 +672,38 @@ def _write_part(
 
 
 def _source_arrays(job: _Job, pf: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-frame arrays only some sources have: Human3.6M's ``joints_raw`` (n, 32, 3) and the
-    ``camera_mask`` (n, K) bool (False: the camera has no recording; its channel is zeros)."""
-    out: dict[str, np.ndarray] = {}
+    """Per-frame arrays only some sources have: Human3.6M's ``joints_raw`` (n, 32, 3) mm."""
     raw = getattr(job.seq, "joints_raw", None)
-    if raw is not None:
-        out["joints_raw"] = np.ascontiguousarray(raw[pf])
-    present = getattr(job.seq, "camera_present", None)
-    if present is not None:
-        out["camera_mask"] = np.repeat(np.asarray(present, dtype=bool)[None], pf.size, axis=0)
-    return out
+    return {} if raw is None else {"joints_raw": np.ascontiguousarray(raw[pf])}
 
 
-def _volumes(job: _Job, hc: HullCenterer | None, mattes: list, joints: np.ndarray, state: dict, tm: dict) -> dict:
-    """Centres and packed MCVs of one batch of frames (``state`` carries the previous hull
-    centre and the fallback count between batches; ``tm`` accumulates stage seconds)."""
-    from ..volumes import multi_channel_volume_batch
+def _packed_batch(job: _Job, hc: HullCenterer, mattes: list, state: dict, tm: dict) -> dict:
+    """Hull centres and packed mattes of one batch of frames (``state`` carries the previous hull
+    centre and the fallback count between batches; ``tm`` accumulates stage seconds). A matte
+    that is None (a camera without a matte for that frame) stays None: an absent channel. So is
+    every matte of a camera the source marks absent (``camera_present``: Human3.6M's S11
+    "Directions" has no camera 54138969; its all-zero mattes only serve the hull, where they
+    count as a camera that sees nothing)."""
+    from ..packed import pack_matte
 
     cfg = job.cfg
-    n = len(mattes)
     ts = time.perf_counter()
-    if hc is not None:
-        res = hc.batch(mattes, previous=state["prev"])
-        centers = np.stack([x.center for x in res])
-        ok = np.array([x.ok for x in res])
-        nvox = np.array([x.num_voxels for x in res], dtype=np.int32)
-        state["prev"] = centers[-1]
-    else:
-        centers = gt_center(joints, "root" if cfg.center == "gt" else "bbox")
-        ok = np.ones(n, dtype=bool)
-        nvox = np.zeros(n, dtype=np.int32)
+    res = hc.batch(mattes, previous=state["prev"])
+    centers = np.stack([x.center for x in res])
+    ok = np.array([x.ok for x in res])
+    nvox = np.array([x.num_voxels for x in res], dtype=np.int32)
+    state["prev"] = centers[-1]
     state["fallbacks"] += int(np.count_nonzero(~ok))
     tm["center"] += time.perf_counter() - ts
     ts = time.perf_counter()
-    grids = [VoxelGrid(tuple(c), 0.0, cfg.resolution, cfg.voxel_size) for c in centers]
-    mcv = multi_channel_volume_batch(mattes, job.cams, grids, cfg.threshold, num_threads=job.task["threads"])
-    tm["voxelize"] += time.perf_counter() - ts
-    ts = time.perf_counter()
-    packed = np.packbits(mcv, axis=-1)
+    present = getattr(job.seq, "camera_present", None)
+    keep = [True] * len(job.cams) if present is None else [bool(v) for v in present]
+    packed = [
+        [None if m is None or not keep[k] else pack_matte(m, cfg.threshold, cfg.margin) for k, m in enumerate(frame)]
+        for frame in mattes
+    ]
     tm["pack"] += time.perf_counter() - ts
-    return {"mcv_packed": packed, "center": centers, "center_ok": ok, "center_voxels": nvox}
+    return {"mattes": packed, "center": centers, "center_ok": ok, "center_voxels": nvox}
 
 
 # --- the driver ------------------------------------------------------------------------------
@@ -778,10 +774,11 @@ def _plan(root: Any, out: Any, cfg: ConvertConfig, split: str, subjects: Any, se
     content = cfg.content()
     content["cameras"] = [c.to_dict() for c in cams]
     content["camera_numbers"] = cam_numbers
+    content["dataset"] = "totalcapture"
+    content["matte_packing"] = "deepfuse.packed.pack_matte rows, numpy.packbits bitorder='big'"
+    content["matte_codec"] = _sh._compression_options(cfg.compression, cfg.compression_level)[0]
     if isinstance(ds, H36MSource):
         content.update(_h36m_content(ds, cfg, pairs, cam_numbers))
-    content["grid"] = {"resolution": cfg.resolution, "voxel_size": cfg.voxel_size}
-    content["mcv_packing"] = "np.packbits(mcv, axis=-1, bitorder='big')"
     content["format_version"] = _sh.FORMAT_VERSION
     config_hash = hashlib.sha256(_sh.canonical_json(content).encode()).hexdigest()
     full_config = dict(content, dataset_root=str(root), center_mode=cfg.center, deepfuse_version=__version__)
@@ -963,7 +960,7 @@ def convert(
     ``status`` of converted / skipped / adopted), ``frames`` (selected), ``converted_frames``,
     ``skipped_frames``, ``seconds``, ``frames_per_s`` (converted frames / wall time),
     ``timings`` (seconds per stage summed over the shards converted by this run: meta, decode
-    (waiting for mattes), center, voxelize, pack, write, commit, decode_busy; see
+    (waiting for mattes), center, pack, write, commit, decode_busy; see
     :func:`bound_of`), ``partial_frames``, ``center_fallbacks``, ``failures`` (with
     ``keep_going``), ``config``.
     """
@@ -1027,10 +1024,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> ConvertConfig:
     """The validated :class:`ConvertConfig` of parsed ``deepfuse convert`` arguments."""
     return ConvertConfig(
-        resolution=args.resolution,
-        voxel_size=args.voxel_size,
         center=args.center,
         threshold=args.threshold,
+        margin=args.margin,
         stride=args.stride,
         max_frames=args.max_frames,
         frames_per_shard=args.frames_per_shard,
@@ -1052,13 +1048,13 @@ def config_from_args(args: argparse.Namespace) -> ConvertConfig:
 def bound_of(timings: dict) -> tuple[str, dict[str, float]]:
     """What limits a conversion, from its summed stage timings (seconds): decoding runs in
     threads beside the rest, so it is the bound when its wall time exceeds the main thread's work
-    (centre + voxelise + pack + write + commit); otherwise the largest of those is. Returns
+    (centre + pack + write + commit); otherwise the largest of those is. Returns
     (bound, {stage: seconds}) with ``decode`` the decode wall time and ``waited`` the part of
     it the main thread waited for."""
     t = {k: float(timings.get(k, 0.0)) for k in STAGES}
     split = {"decode": t["decode_busy"] or t["decode"], "waited": t["decode"], "center": t["center"],
-             "voxelize": t["voxelize"], "pack": t["pack"], "write": t["write"] + t["commit"]}  # fmt: skip
-    main = {k: split[k] for k in ("center", "voxelize", "pack", "write")}
+             "pack": t["pack"], "write": t["write"] + t["commit"]}  # fmt: skip
+    main = {k: split[k] for k in ("center", "pack", "write")}
     if not any(split.values()):
         return "-", split
     bound = "decode" if split["decode"] >= sum(main.values()) else max(main, key=lambda k: main[k])

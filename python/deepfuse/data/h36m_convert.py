@@ -12,8 +12,8 @@ a Human3.6M copy, through the reader :class:`deepfuse.data.h36m.H36M`:
 * per trial (:class:`H36MConvertSequence`): the 17 evaluation joints (``joints``), the 32 raw
   joints (``joints_raw``), no IMU (``bone_quats`` is None), the per-camera matte sources and the
   cameras that are present. A camera without mattes (S11 "Directions", camera 54138969) reads as
-  all-zero mattes *and* is marked absent in the per-frame camera mask the shard stores, so its
-  channel is never mistaken for an empty view.
+  all-zero mattes (for the hull centre, where it sees nothing) and is stored absent (no matte,
+  ``camera_present`` False), so its channel is never mistaken for an empty view.
 
 Frames: without ``--stride``, each subject's frames are those its protocols use
 (:func:`deepfuse.h36m_protocols.convert_frames`: every 5th where it trains, every 64th where it is
@@ -81,8 +81,8 @@ def detect_dataset(root: str | os.PathLike) -> str:
 
 
 class _AbsentMattes:
-    """The matte source of a camera without recordings: all-zero (H, W) frames (the shard's
-    camera mask marks the channel absent)."""
+    """The matte source of a camera without recordings: all-zero (H, W) frames (the converter
+    stores the camera absent: ``camera_present`` False, no matte)."""
 
     def __init__(self, path: Path, size: tuple[int, int], num_frames: int) -> None:
         self.path = path
