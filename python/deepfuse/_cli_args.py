@@ -204,8 +204,10 @@ def configure_synth(p: argparse.ArgumentParser) -> None:
 def configure_doctor(p: argparse.ArgumentParser) -> None:
     """Arguments of ``deepfuse doctor``."""
     p.add_argument(
-        "root", metavar="ROOT", help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/)"
-    )
+        "root", metavar="ROOT",
+        help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/) or Human3.6M root "
+             "(S1/MyPoseFeatures, S1/MySegmentsMat, ...); the layout is detected",
+    )  # fmt: skip
     p.add_argument("--manifest", metavar="PATH", default=None,
                    help="where to write the JSON manifest (default ROOT/doctor_manifest.json; '-' for none)")  # fmt: skip
     p.add_argument("--subjects", action=_ListAction, item=subject_number, default=None, metavar="1,2,...",
@@ -237,12 +239,17 @@ def _add_center(p: Any, *, dest: str, default: Any, modes: tuple[str, ...], help
 def configure_convert(p: argparse.ArgumentParser) -> None:
     """Arguments of ``deepfuse convert`` (defaults: :class:`deepfuse.data.convert.ConvertConfig`)."""
     p.add_argument(
-        "root", metavar="ROOT", help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/)"
-    )
+        "root", metavar="ROOT",
+        help="TotalCapture-format dataset folder (calibration.cal, imu/, vicon/, mattes/) or Human3.6M root "
+             "(S1/MyPoseFeatures, S1/MySegmentsMat, ...); the layout is detected",
+    )  # fmt: skip
     p.add_argument("out", metavar="OUT", help="output folder (shards + manifest.json); resumes if it exists")
     g = p.add_argument_group("selection")
-    g.add_argument("--split", default="all", choices=["all", "train", "test", "test_seen", "test_unseen"],
-                   help="standard split to convert (default all)")  # fmt: skip
+    g.add_argument("--split", default="all",
+                   choices=["all", "train", "test", "test_seen", "test_unseen", "p1_train", "p1_test", "p2_train",
+                            "p2_test"],
+                   help="standard split to convert (default all); Human3.6M: train/test are protocol 2's subjects, "
+                        "p1_*/p2_* a protocol's")  # fmt: skip
     g.add_argument("--subjects", action=_ListAction, item=subject_number, default=None, metavar="1,2,...",
                    help="subject numbers, e.g. 1,2,3 (default all)")  # fmt: skip
     g.add_argument("--sequences", action=_ListAction, item=sequence_name, default=None, metavar="NAME,...",
@@ -250,7 +257,15 @@ def configure_convert(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--max-frames", type=_int_at_least(1), default=None, help="at most this many (strided) frames per sequence"
     )
-    g.add_argument("--stride", type=_int_at_least(1), default=1, help="take every n-th frame (default 1)")
+    g.add_argument("--stride", type=_int_at_least(1), default=None,
+                   help="take every n-th frame (default: TotalCapture 1; Human3.6M the protocols' frames, every 5th "
+                        "of training subjects, every 64th of test subjects, both for S9)")  # fmt: skip
+    g.add_argument(
+        "--calibration",
+        default=None,
+        metavar="FILE",
+        help="Human3.6M: camera-parameters.json or cameras.h5 (default: the one in ROOT)",
+    )
     g.add_argument("--shard", type=_shard_spec, default=(0, 1), metavar="I/N",
                    help="take every N-th selected sequence starting at I (cluster array jobs; default 0/1)")  # fmt: skip
     g.add_argument("--cameras", action=_ListAction, item=_camera_number, unique=True, default=None, metavar="1,2,...",
@@ -346,6 +361,15 @@ def configure_evaluate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if available)")
     p.add_argument("--mattes-root", default=None,
                    help="TotalCapture root for the MCV/matte plot when DATA are shards (default: recorded at conversion)")  # fmt: skip
+    h = p.add_argument_group("Human3.6M (17-joint models)")
+    h.add_argument("--protocols", action=_ListAction, item=_int_at_least(1, 2), default=None, metavar="1,2",
+                   help="protocol tables to report: 1 (PA-MPJPE, S11), 2 (MPJPE, S9 + S11) (default both)")  # fmt: skip
+    h.add_argument("--exclude-damaged", action="store_true",
+                   help="leave the damaged S9 trials (Greeting-2, SittingDown-2, Waiting-1) out of the protocol "
+                        "tables (default: kept, as in the paper)")  # fmt: skip
+    h.add_argument("--root-relative", action="store_true",
+                   help="protocol errors after moving both poses' hips to the origin (default: absolute world "
+                        "positions, as the authors' script compares them)")  # fmt: skip
     p.add_argument("--no-baseline", action="store_true", help="do not report the grid-centre baseline")
     p.add_argument("--no-plots", action="store_true", help="numbers only")
     p.add_argument("--render", action="store_true",
@@ -367,7 +391,10 @@ def configure_export(p: argparse.ArgumentParser) -> None:
 
 def configure_demo(p: argparse.ArgumentParser) -> None:
     """Arguments of ``deepfuse demo``."""
-    p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
+    p.add_argument("--out", default=None, help="output folder (default runs/demo, runs/demo_h36m for --dataset h36m)")
+    p.add_argument("--dataset", default="totalcapture", choices=["totalcapture", "h36m"],
+                   help="synthetic TotalCapture capture with IMUs (default) or the synthetic Human3.6M archive "
+                        "(vision-only, protocols 1 and 2)")  # fmt: skip
     p.add_argument("--quick", action="store_true", help="tiny smoke version (about a minute; not a result)")
     p.add_argument("--seed", type=int, default=0, help="seed of the data, training and augmentation (default 0)")
     p.add_argument("--fresh", action="store_true", help="delete --out first instead of resuming finished stages")

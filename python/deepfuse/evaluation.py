@@ -211,20 +211,23 @@ class ShardSource:
         self.index = keep[_capped([keys[i] for i in keep], sel.max_frames)]
         self.batch_size = sel.batch_size
         self.path = path
-        self.info = {"kind": "shards", "path": str(path), "grid_centre": ",".join(self.modes),
-                     "num_frames": int(self.index.size), "dataset_root": self.ds.config.get("dataset_root"),
-                     "resolution": self.spec.resolution, "voxel_size": self.spec.voxel_size,
-                     "threshold": self.ds.threshold}  # fmt: skip
+        self.info = {"kind": "shards", "dataset": self.ds.dataset, "path": str(path),
+                     "grid_centre": ",".join(self.modes), "num_frames": int(self.index.size),
+                     "dataset_root": self.ds.config.get("dataset_root"), "resolution": self.spec.resolution,
+                     "voxel_size": self.spec.voxel_size, "threshold": self.ds.threshold}  # fmt: skip
         self.num_cameras = self.ds.num_cameras
 
     def _sample(self, item: dict, mode: str) -> Sample:
         from .data.shards import voxelize_packed
+        from .skeleton import action_of
 
         center = self.ds.grid_center(item, mode)
-        mcv = voxelize_packed(item["mattes"], self.ds._cameras(), self.spec.grid(center, 0.0), self.ds.threshold)
+        cams = self.ds._cameras(item["subject"])  # Human3.6M: the subject's own cameras
+        mcv = voxelize_packed(item["mattes"], cams, self.spec.grid(center, 0.0), self.ds.threshold)
         return Sample(item["subject"], item["sequence"], item["frame"], dataset=self.ds.dataset,
-                      cameras=self.ds._cameras(), camera_mask=item["camera_present"], mcv=mcv,
-                      bone_quats=item.get("bone_quats"), joints=item["joints"], center=center, yaw=0.0,
+                      action=action_of(item["sequence"], self.ds.dataset), cameras=cams,
+                      camera_mask=item["camera_present"], mcv=mcv, bone_quats=item.get("bone_quats"),
+                      joints=item["joints"], joints_raw=item.get("joints_raw"), center=center, yaw=0.0,
                       center_mode=mode, partial=item["partial"], seen=item["seen"])  # fmt: skip
 
     def __iter__(self) -> Iterator[tuple[list[Sample], str]]:
@@ -322,6 +325,10 @@ def open_source(path: str | os.PathLike, sel: Selection, models: Sequence[Any], 
     p = Path(path)
     if _is_shards(p):
         return ShardSource(p, sel, models, modes)
+    from .data.h36m_convert import is_h36m_root
+
+    if is_h36m_root(p):
+        raise FormatError("a Human3.6M root: convert it first (deepfuse convert ROOT OUT) and evaluate the shards", p)
     if p.is_dir():
         return CaptureSource(p, sel, models, modes)
     if p.exists():
@@ -654,6 +661,8 @@ class EvalReport:
     files: dict[str, str]
     num_frames: int
     seconds: float
+    #: Human3.6M data: ``{method: {"p1/h36m17": ProtocolTable, ...}}`` (:mod:`deepfuse.h36m_protocols`)
+    protocols: dict | None = None
 
     @property
     def methods(self) -> list[str]:
@@ -681,6 +690,9 @@ def evaluate_weights(
     max_sequence_plots: int = 3,
     render: bool = False,
     render_cameras: Sequence[int] | None = None,
+    protocols: Sequence[int] | None = None,
+    exclude_damaged: bool = False,
+    root_relative: bool = False,
     **selection: Any,
 ) -> EvalReport:
     """Evaluate released weights on one or more datasets and write the report files.
@@ -697,6 +709,11 @@ def evaluate_weights(
     selection : :class:`Selection` fields (``split``, ``subjects``, ``sequences``, ``stride``,
         ``max_frames``, ``batch_size``). Bad arguments raise :class:`~deepfuse.errors.DeepfuseError`
         subclasses (or ``FileNotFoundError``) before any frame is processed.
+    protocols, exclude_damaged, root_relative : Human3.6M data (17-joint models): the protocol
+        tables to add (default both, 1 and 2; ``()`` none), whether the damaged S9 trials are left
+        out of them (default kept, as in the paper) and whether errors are taken after moving both
+        poses' hips to the origin (default absolute world positions); written to
+        ``protocols.json`` / ``protocols.md`` (:mod:`deepfuse.h36m_protocols`).
     """
     t0 = time.perf_counter()
     sel = Selection(**selection)
@@ -710,7 +727,9 @@ def evaluate_weights(
     paths = [data] if isinstance(data, (str, os.PathLike)) else list(data)
     sources = [open_source(p, sel, models, modes) for p in paths]
     preds = collect_predictions(models, sources, camera_subsets=camera_subsets, baseline=baseline, progress=progress)
+    h36m = models[0].spec.joint_set == "h36m17"
     results = score(preds, stride=sel.stride, dataset="totalcapture" if models[0].spec.num_joints == 21 else None)
+    tables = _protocol_tables(preds, protocols, exclude_damaged, root_relative) if h36m else None
     seconds = time.perf_counter() - t0
     results = results.with_meta(
         models={m.label: {"path": m.path, "vision_only": bool(m.config.vision_only), "methods": list(preds.methods[m.label]),
@@ -720,7 +739,35 @@ def evaluate_weights(
     )  # fmt: skip
     files = write_reports(results, preds, models, out, plots=plots, mattes_root=mattes_root,
                           max_sequence_plots=max_sequence_plots, render=render, render_cameras=render_cameras)  # fmt: skip
-    return EvalReport(results, files, preds.num_frames, seconds)
+    if tables is not None:
+        files.update(_write_protocols(tables, out))
+    return EvalReport(results, files, preds.num_frames, seconds, tables)
+
+
+def _protocol_tables(preds: Predictions, protocols: Any, exclude_damaged: bool, root_relative: bool) -> dict | None:
+    """Human3.6M protocol tables of the predictions (None: no protocol asked for)."""
+    from .h36m_protocols import tables_from_predictions
+
+    chosen = (1, 2) if protocols is None else tuple(int(p) for p in protocols)
+    bad = [p for p in chosen if p not in (1, 2)]
+    if bad:
+        raise ArgumentError(f"protocols: expected 1 and/or 2, got {bad[0]}")
+    if not chosen:
+        return None
+    return tables_from_predictions(
+        preds, protocols=chosen, exclude_damaged=exclude_damaged, root_relative=root_relative
+    )
+
+
+def _write_protocols(tables: dict, out: Path) -> dict[str, str]:
+    from ._atomic import atomic_write_json
+    from .h36m_protocols import format_tables
+
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "protocols.json", {m: {k: t.to_dict() for k, t in tabs.items()} for m, tabs in tables.items()},
+                      indent=1)  # fmt: skip
+    text = "".join(f"## Human3.6M protocols, {js}\n\n{format_tables(tables, js)}\n" for js in ("h36m17", "h36m14"))
+    return {"protocols_json": str(out / "protocols.json"), "protocols_md": str(_write_text(out / "protocols.md", text))}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -761,6 +808,8 @@ def run_cli(args: argparse.Namespace) -> int:
             batch_size=args.batch_size, device=args.device, baseline=not args.no_baseline, plots=not args.no_plots,
             mattes_root=args.mattes_root, progress=not args.no_progress and sys.stderr.isatty(),
             render=args.render, render_cameras=args.render_cameras,
+            protocols=getattr(args, "protocols", None), exclude_damaged=getattr(args, "exclude_damaged", False),
+            root_relative=getattr(args, "root_relative", False),
         )  # fmt: skip
     except (DeepfuseError, FileNotFoundError, ValueError, OSError) as exc:
         print(f"deepfuse evaluate: {exc}", file=sys.stderr)
@@ -768,5 +817,9 @@ def run_cli(args: argparse.Namespace) -> int:
     from .metrics import format_table
 
     print(format_table(report.results, groups=False))
+    if report.protocols:
+        from .h36m_protocols import format_tables
+
+        print(format_tables({m: t for m, t in report.protocols.items() if m == "stage2"} or report.protocols))
     print(f"{report.num_frames} frames in {report.seconds:.1f} s; files in {Path(report.files['json']).parent}")
     return 0

@@ -24,9 +24,13 @@ dataset             shape, dtype          meaning
 ``matte_crop``      (n, K, 4) i4          ``x0, y0, w, h`` of the crop in image pixels
                                           (``w = h = 0``: no foreground pixel, or absent)
 ``camera_present``  (n, K) bool           False where the camera has no matte for the frame
-                                          (an absent channel, never a silent empty matte)
-``bone_quats``      (n, B, 4) f8          IMU global bone orientations, w-first (if B > 0)
-``joints``          (n, J, 3) f8          ground-truth joints, canonical world mm
+                                          (an absent channel, never a silent empty matte;
+                                          Human3.6M S11 "Directions" has no camera 54138969)
+``bone_quats``      (n, B, 4) f8          IMU global bone orientations, w-first (if B > 0;
+                                          Human3.6M has no IMU: B = 0)
+``joints``          (n, J, 3) f8          ground-truth joints, canonical world mm (J = 21
+                                          TotalCapture, 17 Human3.6M)
+``joints_raw``      (n, 32, 3) f8         Human3.6M only: all 32 joints of the pose files, mm
 ``joint_quats``     (n, J, 4) f8          ground-truth joint orientations (only if present)
 ``center``          (n, 3) f8             hull centre (test-time grid centre), world mm
 ``frame``           (n,) i8               frame index in the aligned sequence (0-based)
@@ -180,7 +184,7 @@ def update_manifest(folder: str | os.PathLike, update: Any) -> dict:
 
 # --- writing ------------------------------------------------------------------------------
 def _array_specs(
-    n: int, k: int, *, num_joints: int, num_bones: int, with_joint_quats: bool
+    n: int, k: int, *, num_joints: int, num_bones: int, with_joint_quats: bool, num_joints_raw: int = 0
 ) -> OrderedDict[str, tuple[tuple[int, ...], np.dtype]]:
     """The per-frame arrays of a shard (``matte_bits`` is not one: it is ragged)."""
     specs: OrderedDict[str, tuple[tuple[int, ...], np.dtype]] = OrderedDict()
@@ -191,6 +195,8 @@ def _array_specs(
     if num_bones:
         specs["bone_quats"] = ((n, num_bones, 4), np.dtype(np.float64))
     specs["joints"] = ((n, num_joints, 3), np.dtype(np.float64))
+    if num_joints_raw:
+        specs["joints_raw"] = ((n, num_joints_raw, 3), np.dtype(np.float64))
     if with_joint_quats:
         specs["joint_quats"] = ((n, num_joints, 4), np.dtype(np.float64))
     specs["center"] = ((n, 3), np.dtype(np.float64))
@@ -348,7 +354,8 @@ class ShardWriter:
 
     final : the shard's path; n : frames; k : cameras; attrs : JSON-serialisable attributes
     (the writer adds ``matte_codec``); num_joints, num_bones : J and B (B = 0: no IMU);
-    codec : ``"zlib"`` (deflate level ``level`` in 0..9) or ``"none"`` for the matte crops.
+    codec : ``"zlib"`` (deflate level ``level`` in 0..9) or ``"none"`` for the matte crops;
+    num_joints_raw : rows of ``joints_raw`` (0: no such array; Human3.6M stores its 32).
 
     A failing write (disk full, read-only folder) raises :class:`ShardWriteError` naming the
     final file; the temporary file is removed and nothing appears under the final name.
@@ -366,6 +373,7 @@ class ShardWriter:
         with_joint_quats: bool = True,
         codec: str = "zlib",
         level: int = 1,
+        num_joints_raw: int = 0,
     ) -> None:
         self.codec, self.level = _codec_options(codec, level)
         self.final = Path(final)
@@ -373,7 +381,7 @@ class ShardWriter:
         self.n, self.k = int(n), int(k)
         self.attrs = dict(attrs, matte_codec=self.codec)
         self.specs = _array_specs(self.n, self.k, num_joints=int(num_joints), num_bones=int(num_bones),
-                                  with_joint_quats=with_joint_quats)  # fmt: skip
+                                  with_joint_quats=with_joint_quats, num_joints_raw=int(num_joints_raw))  # fmt: skip
         self._row = 0
         self._nbits = 0
         self._committed = False
@@ -650,6 +658,7 @@ _SMALL = (
     "camera_present",
     "bone_quats",
     "joints",
+    "joints_raw",
     "joint_quats",
     "center",
     "frame",
@@ -658,7 +667,7 @@ _SMALL = (
     "center_ok",
     "center_voxels",
 )
-_FLOATS = ("bone_quats", "joints", "joint_quats", "center")
+_FLOATS = ("bone_quats", "joints", "joints_raw", "joint_quats", "center")
 
 
 class ThresholdMismatchError(DeepfuseError, ValueError):
@@ -942,19 +951,16 @@ class ShardDataset:
             self.close()
 
     # --- items -------------------------------------------------------------------------------
-    def _sizes(self) -> list[tuple[int, int]]:
-        sizes = getattr(self, "_size_cache", None)
-        if sizes is None:
-            sizes = [tuple(int(v) for v in c.image_size) for c in self._cameras()]
-            self._size_cache = sizes
-        return sizes
+    def _sizes(self, subject: int) -> list[tuple[int, int]]:
+        """The K cameras' (width, height) for a subject's frames (see :meth:`cameras_of`)."""
+        return [tuple(int(v) for v in c.image_size) for c in self._cameras(subject)]
 
     def packed(self, index: int) -> list[PackedMatte]:
         """The K :class:`~deepfuse.packed.PackedMatte` of frame ``index`` (an absent camera's is
         empty; :meth:`row`'s ``camera_present`` tells them apart from empty mattes)."""
         s, row = self._shard_index(index)
         try:
-            return self._file(s).packed(row, self._sizes())
+            return self._file(s).packed(row, self._sizes(self.shards[s].subject))
         except FormatError:
             raise
         except Exception as exc:
@@ -966,8 +972,8 @@ class ShardDataset:
 
         ``mattes`` (K PackedMatte), ``camera_present`` (K,) bool, ``matte_crop`` (K, 4),
         ``bone_quats`` (B, 4) w-first (if stored), ``joints`` (J, 3) mm, ``joint_quats`` (J, 4)
-        (if stored), ``center`` (3,) hull centre mm, ``subject`` int, ``sequence`` str,
-        ``frame`` int, ``partial`` bool, ``seen`` bool, ``split`` str, ``center_ok`` bool,
+        (if stored), ``joints_raw`` (32, 3) mm (Human3.6M), ``center`` (3,) hull centre mm,
+        ``subject`` int, ``sequence`` str, ``frame`` int, ``partial`` bool, ``seen`` bool, ``split`` str, ``center_ok`` bool,
         ``center_voxels`` int, ``joint_visible`` (K, J) bool, ``index`` int.
         """
         if isinstance(index, slice):
@@ -1003,10 +1009,12 @@ class ShardDataset:
         raise ArgumentError(f"center_mode: expected 'hull', 'gt' or 'gt_bbox', got {mode!r}")
 
     def volume(self, index: int, grid: VoxelGrid, threshold: float | None = None) -> np.ndarray:
-        """(K, R, R, R) uint8 volume of frame ``index`` on ``grid`` (:func:`voxelize_packed`);
-        ``threshold`` must be the packing threshold if given."""
+        """(K, R, R, R) uint8 volume of frame ``index`` on ``grid`` (:func:`voxelize_packed`),
+        through the cameras of the frame's subject (:meth:`cameras_of`); an absent camera's
+        channel is all zero. ``threshold`` must be the packing threshold if given."""
         t = self.check_threshold(threshold)
-        return voxelize_packed(self.packed(index), self._cameras(), grid, t)
+        info, _ = self.locate(index)
+        return voxelize_packed(self.packed(index), self._cameras(info.subject), grid, t)
 
     def __getitem__(self, index: int) -> Sample:
         """Frame ``index`` as a :class:`~deepfuse.sample.Sample`: ``mattes`` (K bool (H, W)
@@ -1014,19 +1022,40 @@ class ShardDataset:
         stored), ``center`` (:meth:`grid_center`), yaw 0, ``center_mode``, ``partial``, ``seen``,
         the cameras. :meth:`row` has every stored array."""
         item = self.row(index)
+        from ..skeleton import action_of
+
         return Sample(
-            item["subject"], item["sequence"], item["frame"], dataset=self.dataset, cameras=self._cameras(),
+            item["subject"], item["sequence"], item["frame"], dataset=self.dataset,
+            action=action_of(item["sequence"], self.dataset), cameras=self._cameras(item["subject"]),
             mattes=tuple(unpack_matte(p) for p in item["mattes"]), camera_mask=item["camera_present"],
             bone_quats=item.get("bone_quats"), joints=item["joints"], joint_quats=item.get("joint_quats"),
-            center=self.grid_center(item), yaw=0.0, center_mode=self.center_mode, partial=item["partial"],
-            seen=item["seen"],
+            joints_raw=item.get("joints_raw"), center=self.grid_center(item), yaw=0.0,
+            center_mode=self.center_mode, partial=item["partial"], seen=item["seen"],
         )  # fmt: skip
 
-    def _cameras(self) -> tuple[Camera, ...]:
-        cams = getattr(self, "_camera_cache", None)
+    @property
+    def has_imus(self) -> bool:
+        """Whether the shards store IMU bone orientations (Human3.6M shards do not)."""
+        return int(self.config.get("num_imus", 13)) > 0
+
+    def cameras_of(self, subject: int) -> list[Camera]:
+        """The cameras of a subject's frames: Human3.6M's differ per subject (the config's
+        ``cameras_by_subject``); TotalCapture's are :attr:`cameras`."""
+        by = self.config.get("cameras_by_subject")
+        if by:
+            key = f"S{int(subject)}"
+            if key not in by:
+                raise FormatError(f"no cameras recorded for subject {key}", self.root / MANIFEST_NAME)
+            return [Camera.from_dict(d) for d in by[key]]
+        return self.cameras
+
+    def _cameras(self, subject: int) -> tuple[Camera, ...]:
+        cache = self.__dict__.setdefault("_camera_cache", {})
+        key = int(subject) if self.config.get("cameras_by_subject") else None
+        cams = cache.get(key)
         if cams is None:
-            cams = tuple(self.cameras)
-            self._camera_cache = cams
+            cams = tuple(self.cameras_of(subject))
+            cache[key] = cams
         return cams
 
     def column(self, name: str) -> np.ndarray:
