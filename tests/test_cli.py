@@ -49,6 +49,7 @@ def _required(command: str) -> list[str]:
         "train": ["c"],
         "evaluate": ["w", "d"],
         "export": ["w", "--onnx", "o.onnx"],
+        "reproduce": ["o"],
     }.get(command, [])
 
 

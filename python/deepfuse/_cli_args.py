@@ -367,3 +367,16 @@ def configure_demo(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fresh", action="store_true", help="delete --out first instead of resuming finished stages")
     p.add_argument("--workers", type=_int_at_least(1), default=None, help="processes for data generation (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def configure_reproduce(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``deepfuse reproduce``."""
+    p.add_argument("out", help="output folder (one sub-folder per run, report.md and report.json; rerun to resume)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--quick", action="store_true", help="reduced version on the synthetic studio (the default)")
+    src.add_argument("--data", metavar="ROOT", help="a TotalCapture-format root: the paper's preset, unchanged")
+    src.add_argument("--tiny", action="store_true", help=argparse.SUPPRESS)  # smoke size, for tests
+    p.add_argument("--seeds", type=_int_at_least(1), default=None, help="seeds per row (default 2)")
+    p.add_argument("--rows", type=lambda t: [x.strip() for x in t.split(",") if x.strip()], default=None,
+                   help="comma-separated row keys or tables (table3, table6, cameras_shut...; default: all)")  # fmt: skip
+    p.add_argument("--h36m", metavar="ROOT", default=None, help="Human3.6M shards for Table 2 (when supported)")

@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], str]] 
     "evaluate": ("deepfuse.evaluation", A.configure_evaluate, "evaluate a checkpoint on a dataset"),
     "export": ("deepfuse.onnx_export", A.configure_export, "export trained weights as one ONNX graph (both stages)"),
     "demo": ("deepfuse.demo", A.configure_demo, "synthetic data -> doctor -> convert -> train -> evaluate -> report"),
+    "reproduce": ("deepfuse.reproduce", A.configure_reproduce, "the paper's tables (and more) as one resumable run"),
 }
 
 #: optional dependency (top-level module) -> (what it is, the extra that installs it)

@@ -434,9 +434,16 @@ class Stage(nn.Module):
         self.bn = nn.BatchNorm3d(cfg.channels)
         self.heatmap = nn.Conv3d(cfg.channels, cfg.num_joints, 1)
 
+    def head(self, feat: torch.Tensor) -> torch.Tensor:
+        """The heatmap layer (BN-ReLU-1^3 conv), always in float32 (autocast off; 16-bit features are
+        upcast): bf16 heatmap logits would shift the soft-argmax joints by ~1 mm."""
+        with torch.autocast(device_type=feat.device.type, enabled=False):
+            f = feat if feat.dtype in (torch.float32, torch.float64) else feat.float()
+            return self.heatmap(F.relu(self.bn(f)))
+
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         feat = self.post(self.hourglass(x))
-        return feat, self.heatmap(F.relu(self.bn(feat)))
+        return feat, self.head(feat)
 
 
 class FCHead(nn.Module):
@@ -451,8 +458,11 @@ class FCHead(nn.Module):
         self.scale = cfg.heatmap_voxel_size * cfg.heatmap_resolution / 2
 
     def forward(self, heatmaps: torch.Tensor) -> torch.Tensor:
-        x = F.adaptive_avg_pool3d(heatmaps, self.pool).flatten(1)
-        return self.linear(x).float().reshape(-1, self.num_joints, 3) * self.scale
+        """(B, J, D, D, D) heatmaps -> (B, J, 3) float32 mm, in float32 even under autocast."""
+        with torch.autocast(device_type=heatmaps.device.type, enabled=False):
+            h = heatmaps if heatmaps.dtype in (torch.float32, torch.float64) else heatmaps.float()
+            x = F.adaptive_avg_pool3d(h, self.pool).flatten(1)
+            return self.linear(x).float().reshape(-1, self.num_joints, 3) * self.scale
 
 
 # ----------------------------------------------------------------------------------------------

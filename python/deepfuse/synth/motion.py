@@ -30,6 +30,15 @@ D = math.pi / 180.0
 
 #: Half side of the region walking targets are drawn from (mm); the body reaches a bit further.
 AREA_HALF = 2000.0
+#: Share of walking targets drawn out to the edge of the capture area, and how far (x AREA_HALF,
+#: per axis): there the body leaves some cameras' views (feet below the image of a near camera, a
+#: raised hand above it), so a good share of frames is partial, as in a real studio.
+EDGE_TARGET_P = 0.55
+EDGE_TARGET_REACH = 1.4
+#: No walking target lies further than this from the centre of the area (mm).
+EDGE_TARGET_RADIUS = 2700.0
+#: Half side of the square the walking/freestyle/acting start positions are drawn from (mm).
+START_HALF = 2200.0
 
 
 @dataclass
@@ -289,8 +298,10 @@ def _steer_path(rng, n: int, walk: np.ndarray, v_walk: np.ndarray, start_xy, sta
 
     def new_target():
         # mostly inside the area; sometimes out to the edge so the body leaves some views
-        lim = area * (1.12 if rng.random() < 0.3 else 0.85)
-        return rng.uniform(-lim, lim, 2)
+        lim = area * (EDGE_TARGET_REACH if rng.random() < EDGE_TARGET_P else 0.85)
+        xy = rng.uniform(-lim, lim, 2)
+        r = float(np.hypot(*xy))  # never into a corner next to a camera (the cameras stand on a ~4.5 m ring)
+        return xy * (EDGE_TARGET_RADIUS / r) if r > EDGE_TARGET_RADIUS else xy
 
     target = new_target()
     stand_heading = psi
@@ -319,7 +330,7 @@ def _steer_path(rng, n: int, walk: np.ndarray, v_walk: np.ndarray, start_xy, sta
         v += dv
         # soft wall: beyond the area edge, bleed speed (the steering turns back toward a target)
         r = float(np.max(np.abs(p)))
-        if r > area * 1.2:
+        if r > area * (EDGE_TARGET_REACH + 0.1):
             v *= 0.97
         p = p + 1000.0 * v * dt * np.array([-math.sin(psi), math.cos(psi)])
         xy[i] = p
@@ -442,7 +453,7 @@ def _path(kind: str, walk: np.ndarray, v_walk: np.ndarray, stand_turn: float, tu
     if kind == "rom":
         start = rng.uniform(-400, 400, 2)
     else:
-        start = rng.uniform(-1200, 1200, 2)
+        start = rng.uniform(-START_HALF, START_HALF, 2)
     start_yaw = rng.uniform(-math.pi, math.pi)
     xy, yaw, speed = _steer_path(rng, n, walk, v_walk, start, start_yaw, AREA_HALF, stand_turn)
     if kind == "rom":

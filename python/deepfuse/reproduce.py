@@ -1,0 +1,854 @@
+"""``deepfuse reproduce OUT``: the paper's tables (and more) as one resumable command.
+
+What runs (docs/reproduce.md)::
+
+    data      --quick: a synthetic studio per seed (deepfuse.synth -> deepfuse convert);
+              --data ROOT: a TotalCapture-format root converted once into OUT/shards
+    runs      one training run per (configuration, seed) in OUT/runs/<arm>/seed<k>/ (deepfuse.train),
+              evaluated on the test split (deepfuse.evaluation), with test-time variations on the
+              two main models (cameras shut, IMU dropout / noise / drift, bone radius, grid centre,
+              bf16 vs fp32)
+    report    OUT/report.md + OUT/report.json: every row as mean and spread over the seeds, beside
+              the paper's figure, with which differences exceed the seed spread and which of the
+              paper's orderings are reproduced
+
+Rows live in :data:`ROWS` (one :class:`Row` each; :func:`register_row` adds one, e.g. the
+Human3.6M Table 2 once its per-action protocol exists). A finished run leaves ``result.json``
+(written atomically, last) and is skipped on a rerun with the same settings; an interrupted one
+continues from its newest training checkpoint and evaluates again. A run folder made with other
+settings is cleared first.
+
+Seeds: with ``--quick`` seed ``k`` generates its own synthetic data set *and* trains with seed
+``k`` (data and training spread); with ``--data`` the data is fixed and ``k`` is the training seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import fnmatch
+import hashlib
+import json
+import logging
+import math
+import shutil
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._atomic import atomic_write_json, atomic_write_text
+from .errors import ArgumentError
+
+__all__ = ["Settings", "Row", "ROWS", "ARMS", "register_row", "reproduce", "run_cli"]
+
+log = logging.getLogger(__name__)
+
+# ------------------------------------------------------------------------------------------------
+# Settings
+# ------------------------------------------------------------------------------------------------
+
+_TRAIN_SEQS = ["walking1", "freestyle1", "acting1"]
+_TEST_SEQS = ["walking2", "freestyle3", "acting3"]
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What one reproduction runs. Build with :meth:`quick`, :meth:`real` or :meth:`tiny`.
+
+    mode : ``"quick"`` / ``"tiny"`` (synthetic data per seed) or ``"data"`` (a TotalCapture root).
+    preset : the training preset every run starts from; overrides : dotted keys applied to every
+    run (then the run's own). seeds : data/training seeds. synth : :func:`deepfuse.synth.generate`
+    arguments (synthetic modes). eval_stride : every n-th test frame; variant_stride : every n-th
+    test frame for the test-time variations; bf16_frames : at most this many frames per sequence
+    for the bf16 comparison.
+    """
+
+    mode: str
+    preset: str
+    seeds: tuple[int, ...]
+    overrides: tuple[tuple[str, Any], ...] = ()
+    synth: tuple[tuple[str, Any], ...] = ()
+    eval_stride: int = 1
+    variant_stride: int = 1
+    bf16_frames: int | None = None
+    batch_size: int = 16
+    data_root: str | None = None
+
+    @classmethod
+    def quick(cls, seeds: int = 2) -> Settings:
+        """The reduced CPU version: the synthetic studio (S1, S2 seen, S4 unseen; 3 training and 3
+        test sequences of 200 frames), the small model, 100 training steps per run."""
+        seqs = {1: _TRAIN_SEQS + _TEST_SEQS, 2: _TRAIN_SEQS + _TEST_SEQS, 4: _TEST_SEQS}
+        synth = {"subjects": [1, 2, 4], "sequences": seqs, "frames": 200, "render_scale": 0.125}
+        ov = {"train.epochs": 2, "train.max_steps": 100, "optim.lr_step_epochs": 1, "data.val_max_samples": 48,
+              "train.checkpoint_every": 50, "train.validate_at_start": False}  # fmt: skip
+        return cls("quick", "demo_small_fusion", _seed_range(seeds), tuple(ov.items()), _frozen(synth),
+                   eval_stride=4, variant_stride=8, bf16_frames=16)  # fmt: skip
+
+    @classmethod
+    def tiny(cls, seeds: int = 1) -> Settings:
+        """A smoke version for tests (seconds per run; the numbers mean nothing)."""
+        synth = {"subjects": [1, 4], "sequences": {1: ["walking1", "walking2"], 4: ["walking2"]}, "frames": 24,
+                 "render_scale": 0.0625}  # fmt: skip
+        ov = {"train.epochs": 1, "train.max_steps": 2, "train.batch_size": 4, "data.val_max_samples": 4,
+              "train.checkpoint_every": 0, "train.validate_at_start": False, "data.max_shift": 0}  # fmt: skip
+        return cls("tiny", "demo_small_fusion", _seed_range(seeds), tuple(ov.items()), _frozen(synth),
+                   eval_stride=6, variant_stride=12, bf16_frames=2, batch_size=8)  # fmt: skip
+
+    @classmethod
+    def real(cls, root: str, seeds: int = 2) -> Settings:
+        """The paper's preset (``paper_totalcapture_shards``) on a real TotalCapture root, unchanged."""
+        return cls("data", "paper_totalcapture_shards", _seed_range(seeds), (), (), eval_stride=1,
+                   variant_stride=4, bf16_frames=256, batch_size=16, data_root=str(root))  # fmt: skip
+
+    @property
+    def synthetic(self) -> bool:
+        return self.mode != "data"
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["overrides"], d["synth"] = dict(self.overrides), _thaw(self.synth)
+        return json.loads(json.dumps(d, default=str))
+
+    def key(self, *parts: Any) -> str:
+        """A short hash of these settings and ``parts`` (what a folder was made with)."""
+        d = self.to_dict()
+        d.pop("seeds")
+        text = json.dumps([d, [str(p) for p in parts]], sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _seed_range(n: int) -> tuple[int, ...]:
+    if isinstance(n, bool) or int(n) != n or n < 1:
+        raise ArgumentError(f"seeds: expected an integer >= 1, got {n!r}")
+    return tuple(range(int(n)))
+
+
+def _frozen(d: Mapping[str, Any]) -> tuple[tuple[str, Any], ...]:
+    return tuple((k, json.dumps(v, sort_keys=True)) for k, v in d.items())
+
+
+def _thaw(t: tuple[tuple[str, Any], ...]) -> dict[str, Any]:
+    out = {k: json.loads(v) for k, v in t}
+    if isinstance(out.get("sequences"), dict):
+        out["sequences"] = {int(k): v for k, v in out["sequences"].items()}
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# Training configurations ("arms") and report rows
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Arm:
+    """One training configuration: ``overrides`` (dotted keys) on top of the settings."""
+
+    key: str
+    label: str
+    overrides: tuple[tuple[str, Any], ...]
+
+
+def _arm(key: str, label: str, **ov: Any) -> Arm:
+    return Arm(key, label, tuple((k.replace("__", "."), v) for k, v in ov.items()))
+
+
+_V = {"model__vision_only": True}
+_F = {"model__vision_only": False}
+_RS = {"data__random_shut_p": 0.2}
+_NO_RS = {"data__random_shut_p": 0.0}
+THETAS = (1.0, 2.0, 3.0, 5.0, 10.0, 100.0)
+
+#: key -> Arm. ``vision`` (soft head, theta 3, Random Shut) is also Table 5's soft head and
+#: Table 6's theta 3.
+ARMS: dict[str, Arm] = {
+    a.key: a
+    for a in [
+        _arm("vision", "vision-only, Random Shut", **_V, **_RS, model__head="soft", model__theta=3.0),
+        _arm("vision_no_rs", "vision-only, no Random Shut", **_V, **_NO_RS),
+        _arm("fusion", "fusion, Random Shut", **_F, **_RS, model__head="soft", model__theta=3.0),
+        _arm("fusion_no_rs", "fusion, no Random Shut", **_F, **_NO_RS),
+        _arm("vision_hard", "vision-only, hard-argmax head", **_V, **_RS, model__head="hard"),
+        _arm("vision_fc", "vision-only, FC head", **_V, **_RS, model__head="fc"),
+        *[
+            _arm(f"vision_theta{t:g}", f"vision-only, theta {t:g}", **_V, **_RS, model__theta=t)
+            for t in THETAS
+            if t != 3.0
+        ],  # fmt: skip
+    ]
+}
+
+
+def theta_arm(t: float) -> str:
+    return "vision" if t == 3.0 else f"vision_theta{t:g}"
+
+
+@dataclass(frozen=True)
+class Row:
+    """One line of the report. ``arm`` trains the weights, ``measure`` is a dotted path into each
+    seed's result (``hull.stage2_tc21``, ``shut.2.stage2_tc21``...); ``paper`` the paper's mm (None:
+    not in the paper). ``status`` rows (``run`` given) report a reason instead of numbers when their
+    data is absent: ``run(context) -> {"status": ..., ...}``."""
+
+    table: str
+    key: str
+    label: str
+    arm: str | None = None
+    measure: str = "hull.stage2_tc21"
+    paper: float | None = None
+    run: Callable[[dict[str, Any]], dict[str, Any]] | None = field(default=None, compare=False)
+
+
+def _table2(ctx: dict[str, Any]) -> dict[str, Any]:
+    """Table 2 (Human3.6M protocols 1 and 2): runs once a protocol function exists and the data is given."""
+    from . import evaluation
+
+    fn = getattr(evaluation, "h36m_protocols", None)
+    if ctx.get("h36m") is None or fn is None:
+        why = (
+            "needs Human3.6M shards (pass --h36m ROOT)" if ctx.get("h36m") is None else "needs the per-action protocol"
+        )
+        return {"status": f"not run: {why}"}
+    return {"status": "run", **fn(ctx["h36m"])}  # pragma: no cover - the protocol lands with the Human3.6M issue
+
+
+def _rows() -> list[Row]:
+    rows = [
+        Row("Table 2", "h36m", "Human3.6M, protocol 1 (PA-MPJPE) / protocol 2 (MPJPE)", paper=None, run=_table2),
+        Row("Table 3", "t3_vision", "vision-only, Random Shut", "vision", paper=32.7),
+        Row("Table 3", "t3_vision_no_rs", "vision-only, no Random Shut", "vision_no_rs"),
+        Row("Table 3", "t3_fusion", "fusion, Random Shut", "fusion", paper=28.9),
+        Row("Table 3", "t3_fusion_no_rs", "fusion, no Random Shut", "fusion_no_rs", paper=32.4),
+    ]
+    for arm in ("vision", "vision_no_rs", "fusion", "fusion_no_rs"):
+        paper = {"fusion": (18.9, 34.5)}.get(arm, (None, None))
+        for i, part in enumerate(("full", "partial")):
+            rows.append(Row("Table 4", f"t4_{arm}_{part}", f"{ARMS[arm].label}: {part} frames", arm,
+                            f"hull.stage2_{part}_tc21", paper[i]))  # fmt: skip
+    rows += [Row("Table 5", "t5_hard", "hard-argmax head", "vision_hard", paper=39.7),
+             Row("Table 5", "t5_soft", "soft-argmax head", "vision", paper=32.7),
+             Row("Table 5", "t5_fc", "FC regression head", "vision_fc", paper=45.2)]  # fmt: skip
+    paper6 = {1.0: 33.8, 2.0: 33.4, 3.0: 32.7, 5.0: 34.2, 10.0: 38.9, 100.0: 41.0}
+    rows += [Row("Table 6", f"t6_theta{t:g}", f"theta {t:g}", theta_arm(t), paper=paper6[t]) for t in THETAS]
+    rows.append(Row("Input", "pvh", "probabilistic visual hull instead of the MCV", run=_pvh_row))
+    for arm in ("vision", "fusion"):
+        rows += [Row("Cameras shut", f"shut{n}_{arm}", f"{arm}: {n} camera(s) shut at test time", arm,
+                     f"shut.{n}.stage2_tc21") for n in range(5)]  # fmt: skip
+    rows += [Row("IMU at test time", f"imu_{v}", f"fusion: {lab}", "fusion", f"imu.{v}.stage2_tc21")
+             for v, lab in _IMU_LABELS.items()]  # fmt: skip
+    rows += [Row("Bone radius", f"radius{r:g}", f"fusion: bone radius x{r:g} (test time)", "fusion",
+                 f"radius.{r:g}.stage2_tc21") for r in RADII]  # fmt: skip
+    for arm in ("vision", "fusion"):
+        rows += [Row("Grid centre", f"centre_{c}_{arm}", f"{arm}: {c} centring at test time", arm,
+                     f"{c}.stage2_tc21") for c in ("hull", "gt")]  # fmt: skip
+    for arm in ("vision", "fusion"):
+        rows += [Row("bf16 vs fp32", f"bf16_{arm}_{m}", f"{arm}: {lab}", arm, f"bf16.{m}")
+                 for m, lab in (("fp32_tc21", "MPJPE, fp32"), ("bf16_tc21", "MPJPE, bf16 autocast"),
+                                ("mean_shift", "mean joint shift bf16 vs fp32 (mm)"),
+                                ("max_shift", "largest joint shift bf16 vs fp32 (mm)"))]  # fmt: skip
+    return rows
+
+
+def _pvh_row(ctx: dict[str, Any]) -> dict[str, Any]:
+    return {"status": "not run: the model input is the K-channel MCV only (InputSpec has no input-kind field, so a "
+                      "probabilistic-visual-hull input would need a new input type in sample.InputSpec, the shards and "
+                      "the model stem)"}  # fmt: skip
+
+
+#: test-time IMU perturbations of the fusion model: key -> label
+_IMU_LABELS = {"clean": "clean IMUs", "dropout30": "30 % of IMUs dropped per frame",
+               "noise5": "orientation noise 5 deg per frame", "drift2": "heading drift 2 deg/s"}  # fmt: skip
+#: test-time bone radius, in heatmap voxels
+RADII = (0.5, 1.0, 2.0)
+
+ROWS: list[Row] = _rows()
+
+
+def register_row(row: Row, *, replace: bool = True) -> None:
+    """Add ``row`` to :data:`ROWS` (replacing a row of the same key unless ``replace`` is False)."""
+    idx = next((i for i, r in enumerate(ROWS) if r.key == row.key), None)
+    if idx is not None and not replace:
+        raise ArgumentError(f"register_row: a row {row.key!r} exists")
+    if row.arm is not None and row.arm not in ARMS:
+        raise ArgumentError(f"register_row: unknown arm {row.arm!r}; known: {', '.join(ARMS)}")
+    if idx is None:
+        ROWS.append(row)
+    else:
+        ROWS[idx] = row
+
+
+# ------------------------------------------------------------------------------------------------
+# Data
+# ------------------------------------------------------------------------------------------------
+
+_SHARD_JOBS = (("train_gt", "train", "gt"), ("train_hull", "train", "hull"), ("test_gt", "test", "gt"),
+               ("test_hull", "test", "hull"))  # fmt: skip
+
+
+def _convert_all(root: Path, shards: Path) -> None:
+    from .data.convert import ConvertConfig, convert
+
+    for name, split, centre in _SHARD_JOBS:
+        convert(root, shards / name, ConvertConfig(center=centre), split=split, progress=False)
+
+
+def _data_counts(shards: Path) -> dict[str, Any]:
+    """Frames of the training and test shards; full and partial test frames (all and evaluated)."""
+    from .data.shards import ShardDataset
+
+    test = ShardDataset(shards / "test_hull", split="test")
+    part = np.asarray(test.column("partial"), dtype=bool)
+    frames = np.asarray(test.column("frame"))
+    return {"train_frames": len(ShardDataset(shards / "train_gt", split="train")), "test_frames": int(part.size),
+            "test_partial": int(part.sum()), "test_partial_share": float(part.mean()) if part.size else 0.0,
+            "frames": frames, "partial": part}  # fmt: skip
+
+
+def prepare_data(s: Settings, out: Path, seed: int, say: Callable[[str], None]) -> dict[str, Any]:
+    """The shards of one seed (synthetic) or of the real root: ``{"shards": path, counts...}``."""
+    where = out / "data" / (f"seed{seed}" if s.synthetic else "real")
+    marker = where / "done.json"
+    key = s.key("data", seed if s.synthetic else "real")
+    if marker.is_file() and json.loads(marker.read_text()).get("key") == key:
+        rec = json.loads(marker.read_text())
+    else:
+        t0 = time.perf_counter()
+        if s.synthetic:
+            from .synth import generate
+
+            if where.exists():
+                shutil.rmtree(where)  # an interrupted or different generation: start it again
+            say(f"  data seed {seed}: generating the synthetic studio")
+            generate(where / "capture", seed=seed, progress=False, workers=1, **_thaw(s.synth))
+            root = where / "capture"
+        else:
+            root = Path(str(s.data_root))
+            say(f"  data: converting {root} (resumable)")
+        _convert_all(root, where / "shards")
+        c = _data_counts(where / "shards")
+        rec = {"key": key, "root": str(root), "seconds": time.perf_counter() - t0,
+               **{k: v for k, v in c.items() if k not in ("frames", "partial")}}  # fmt: skip
+        atomic_write_json(marker, rec, indent=1)
+    c = _data_counts(where / "shards")
+    rec["evaluated_frames"] = int((c["frames"] % s.eval_stride == 0).sum())
+    rec["evaluated_partial"] = int(c["partial"][c["frames"] % s.eval_stride == 0].sum())
+    return {**rec, "shards": str(where / "shards")}
+
+
+# ------------------------------------------------------------------------------------------------
+# Training + evaluation of one arm and seed
+# ------------------------------------------------------------------------------------------------
+
+
+def _train_overrides(s: Settings, arm: Arm, seed: int, shards: Path) -> dict[str, Any]:
+    ov = {"seed": seed, "data.train": str(shards / "train_gt"), "data.val": str(shards / "train_hull"),
+          "data.train_sequences": "train", "data.val_sequences": "val", "data.test_center_mode": "hull",
+          "train.progress": False}  # fmt: skip
+    ov.update(dict(s.overrides))
+    ov.update(dict(arm.overrides))
+    return ov
+
+
+def _run_folder(s: Settings, out: Path, arm: Arm, seed: int, shards: Path) -> tuple[Path, str]:
+    """The run's folder and settings key; a folder made with other settings is cleared."""
+    run = out / "runs" / arm.key / f"seed{seed}"
+    key = s.key("run", arm.key, seed, sorted(_train_overrides(s, arm, seed, shards).items()))
+    kfile = run / "settings_key.txt"
+    if run.exists() and (not kfile.is_file() or kfile.read_text().strip() != key):
+        shutil.rmtree(run)
+    run.mkdir(parents=True, exist_ok=True)
+    if not kfile.is_file():
+        atomic_write_text(kfile, key + "\n")
+    return run, key
+
+
+def run_arm(s: Settings, out: Path, arm: Arm, seed: int, data: Mapping[str, Any], say: Callable[[str], None],
+            groups: Sequence[str] = ()) -> dict[str, Any]:  # fmt: skip
+    """Train (resuming) and evaluate one arm for one seed (``result.json`` marks it finished), then
+    the test-time variation ``groups`` it is asked for (each cached on its own)."""
+    from .train import train
+
+    shards = Path(data["shards"])
+    run, key = _run_folder(s, out, arm, seed, shards)
+    done = run / "result.json"
+    rec = json.loads(done.read_text()) if done.is_file() else None
+    if rec is not None and rec.get("key") == key:
+        say(f"  {arm.key} seed {seed}: finished before, skipped")
+    else:
+        say(f"  {arm.key} seed {seed}: training ({s.preset})")
+        t0 = time.perf_counter()
+        summ = train(s.preset, overrides=_train_overrides(s, arm, seed, shards), out_dir=run / "train",
+                     resume="auto", progress=False, log=lambda m: log.info("%s seed %d: %s", arm.key, seed, m))  # fmt: skip
+        t_train = time.perf_counter() - t0
+        weights, kind = (summ["best_weights"], "best") if summ.get("best_weights") else (summ["weights"], "final")
+        t0 = time.perf_counter()
+        res = evaluate_arm(s, run, Path(weights), shards)
+        rec = {"key": key, "arm": arm.key, "seed": seed, "weights": str(Path(weights).resolve().relative_to(out.resolve())),
+               "weights_kind": kind, "train_seconds": t_train, "eval_seconds": time.perf_counter() - t0,
+               "steps": summ.get("global_step"), "val": summ.get("val"), "result": res}  # fmt: skip
+        atomic_write_json(done, rec, indent=1, default=float)
+    if groups:
+        v = run_variants(s, run, out / rec["weights"], rec["key"], shards, groups, seed)
+        rec = {**rec, "result": {**rec["result"], **v["results"]}, "variant_seconds": v["seconds"]}
+    return rec
+
+
+def _numbers(res: Any) -> dict[str, float | None]:
+    """``{stage}_{tc21,tc16}`` and ``{stage}_{full,partial}_tc21`` MPJPE (mm) of an evaluation, for
+    stage 1, stage 2 and the grid-centre baseline, plus the frame counts."""
+    out: dict[str, Any] = {}
+    for st in ("stage1", "stage2", "grid_centre"):
+        for js in ("tc21", "tc16"):
+            row = res.get(st, js)
+            out[f"{st}_{js}"] = None if row is None else row.value
+        groups = res.groups("partial", st, "tc21")
+        for part in ("full", "partial"):
+            row = groups.get(part)
+            out[f"{st}_{part}_tc21"] = None if row is None else row.value
+            if st == "stage2":
+                out[f"frames_{part}"] = 0 if row is None else row.count
+    return out
+
+
+class _Net:
+    """Wrappers of a trained network for the test-time variations (built lazily: torch)."""
+
+    @staticmethod
+    def wrap(net: Any, *, bf16: bool = False, dropout: float = 0.0, seed: int = 0) -> Any:
+        """``net`` at a fixed precision (bf16 autocast, or fp32 even where autocast is on), with
+        each IMU's bone direction zeroed (= missing) with probability ``dropout`` per frame."""
+        import torch
+
+        class Wrapped(torch.nn.Module):
+            def __init__(self) -> None:
+                super().__init__()
+                self.net = net
+                self.gen = torch.Generator().manual_seed(int(seed))
+
+            @property
+            def config(self) -> Any:
+                return self.net.config
+
+            def forward(self, mcv: Any, bone_dirs: Any = None) -> Any:
+                if dropout and bone_dirs is not None:
+                    keep = torch.rand(tuple(bone_dirs.shape[:2]), generator=self.gen) >= dropout
+                    bone_dirs = bone_dirs * keep.to(bone_dirs)[..., None]
+                with torch.autocast(device_type=mcv.device.type, dtype=torch.bfloat16, enabled=bool(bf16)):
+                    return self.net(mcv, bone_dirs)
+
+        return Wrapped().eval()
+
+    @staticmethod
+    def loaded(base: Any, label: str, **kw: Any) -> Any:
+        from .inference import LoadedModel
+
+        return LoadedModel(_Net.wrap(base.model, **kw), base.spec, label, base.path, base.extra)
+
+    @staticmethod
+    def radius(base: Any, factor: float) -> Any:
+        from .inference import LoadedModel
+
+        net = copy.deepcopy(base.model)
+        net.config.bone_radius = float(factor) * net.config.heatmap_voxel_size
+        return LoadedModel(_Net.wrap(net), base.spec, f"radius{factor:g}", base.path, base.extra)
+
+
+class _ImuPerturbed:
+    """An evaluation source whose samples' IMU bone orientations are perturbed: ``noise5`` (a
+    world-frame rotation per frame and IMU, 5 deg RMS) or ``drift2`` (a heading rotation about +z
+    growing by 2 deg per second of the sequence, 60 Hz frames). Deterministic from ``seed``."""
+
+    def __init__(self, src: Any, kind: str, seed: int) -> None:
+        self.src, self.kind, self.seed = src, kind, int(seed)
+        self.info, self.num_cameras, self.path = src.info, src.num_cameras, src.path
+
+    def _perturb(self, x: Any) -> Any:
+        import zlib
+
+        from . import quat
+
+        q = np.asarray(x.bone_quats, dtype=np.float64)
+        if self.kind == "noise5":
+            rng = np.random.default_rng([self.seed, int(x.subject), zlib.crc32(str(x.sequence).encode()), int(x.frame)])
+            rv = rng.normal(0.0, math.radians(5.0) / math.sqrt(3.0), (q.shape[0], 3))
+            angle = np.linalg.norm(rv, axis=-1)
+            d = quat.from_axis_angle(rv / np.maximum(angle, 1e-12)[:, None], angle)
+        else:
+            d = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), math.radians(2.0) * int(x.frame) / 60.0)
+            d = np.broadcast_to(d, q.shape)
+        return x.replace(bone_quats=quat.normalize(quat.multiply(d, q)))
+
+    def __iter__(self) -> Any:
+        for samples, mode in self.src:
+            yield [self._perturb(x) for x in samples], mode
+
+    def feedback(self, mode: str, roots: np.ndarray) -> None:
+        self.src.feedback(mode, roots)
+
+
+def _collect(models: Sequence[Any], path: Path, sel: Any, wrap: Callable[[Any], Any] | None = None,
+             subsets: Any = None) -> tuple[Any, Any]:  # fmt: skip
+    """(Predictions, Results) of ``models`` on one shard folder (``wrap``: a source wrapper)."""
+    from .evaluation import collect_predictions, open_source, score
+
+    src = open_source(path, sel, models, [])
+    preds = collect_predictions(models, [wrap(src) if wrap else src], camera_subsets=subsets)
+    return preds, score(preds, stride=sel.stride)
+
+
+def _shut_subsets(k: int) -> dict[str, Any]:
+    """``{"n": camera numbers left on}`` for n = 0..4 cameras shut, spread around the studio (8
+    cameras: 1, then 5, 3, 7)."""
+    order = list(dict.fromkeys([0, k // 2, k // 4, k // 2 + k // 4, *range(k)]))
+    return {str(n): [c + 1 for c in range(k) if c not in order[:n]] for n in range(min(5, k))}
+
+
+def _bf16(base: Any, shards: Path, sel: Any) -> dict[str, float]:
+    """MPJPE in fp32 and under bf16 autocast, and the joint shift between them (mm), same frames."""
+    p32, r32 = _collect([_Net.loaded(base, "fp32")], shards / "test_hull", sel)
+    p16, r16 = _collect([_Net.loaded(base, "bf16", bf16=True)], shards / "test_hull", sel)
+    shift = np.linalg.norm(np.concatenate(p16.pred["stage2"]) - np.concatenate(p32.pred["stage2"]), axis=-1)
+    return {"fp32_tc21": r32.value("stage2", "tc21"), "bf16_tc21": r16.value("stage2", "tc21"),
+            "mean_shift": float(shift.mean()), "max_shift": float(shift.max()), "frames": int(shift.shape[0])}  # fmt: skip
+
+
+def _v_gt(s: Settings, base: Any, shards: Path, sel: Any, seed: int) -> dict[str, Any]:
+    """Ground-truth (root joint) centring at test time, on the frames of the main evaluation."""
+    fp32 = _Net.loaded(base, base.label)
+    return _numbers(_collect([fp32], shards / "test_gt", dataclasses.replace(sel, stride=s.eval_stride))[1])
+
+
+def _v_shut(s: Settings, base: Any, shards: Path, sel: Any, seed: int) -> dict[str, Any]:
+    """0-4 cameras shut (their channels zeroed) at test time."""
+    subsets = _shut_subsets(base.spec.num_cameras)
+    _, res = _collect([_Net.loaded(base, base.label)], shards / "test_hull", sel, subsets=subsets)
+    return {n: {"stage2_tc21": r.value} for n, r in res.groups("camera_subset", "stage2", "tc21").items()}
+
+
+def _v_imu(s: Settings, base: Any, shards: Path, sel: Any, seed: int) -> dict[str, Any]:
+    """Clean IMUs, 30 % dropped per frame, 5 deg RMS orientation noise, 2 deg/s heading drift."""
+    fp32, hull = _Net.loaded(base, base.label), shards / "test_hull"
+    out = {"clean": _collect([fp32], hull, sel)[1],
+           "dropout30": _collect([_Net.loaded(base, base.label, dropout=0.3, seed=seed)], hull, sel)[1]}  # fmt: skip
+    for kind in ("noise5", "drift2"):
+        out[kind] = _collect([fp32], hull, sel, lambda src, k=kind: _ImuPerturbed(src, k, seed))[1]
+    return {k: _numbers(r) for k, r in out.items()}
+
+
+def _v_radius(s: Settings, base: Any, shards: Path, sel: Any, seed: int) -> dict[str, Any]:
+    """The IMU-bone layer's radius changed at test time (x0.5, x1, x2 one heatmap voxel)."""
+    return {f"{f:g}": _numbers(_collect([_Net.radius(base, f)], shards / "test_hull", sel)[1]) for f in RADII}
+
+
+def _v_bf16(s: Settings, base: Any, shards: Path, sel: Any, seed: int) -> dict[str, Any]:
+    return _bf16(base, shards, dataclasses.replace(sel, max_frames=s.bf16_frames))
+
+
+#: test-time variation group -> (function, needs IMUs)
+VARIANTS: dict[str, tuple[Callable[..., dict[str, Any]], bool]] = {
+    "gt": (_v_gt, False), "shut": (_v_shut, False), "imu": (_v_imu, True), "radius": (_v_radius, True),
+    "bf16": (_v_bf16, False),
+}  # fmt: skip
+
+
+def evaluate_arm(s: Settings, run: Path, weights: Path, shards: Path) -> dict[str, Any]:
+    """The test split (hull centring, fp32) of one run's weights. The evaluation's files go to
+    ``run/eval_hull/`` (metrics.json, .csv, report.md, predictions.npz)."""
+    from .evaluation import evaluate_weights
+    from .inference import load_model
+
+    base = load_model(weights, device=None)
+    rep = evaluate_weights(_Net.loaded(base, base.label), shards / "test_hull", out_dir=run / "eval_hull",
+                           split="test", stride=s.eval_stride, batch_size=s.batch_size, plots=False)  # fmt: skip
+    return {"hull": _numbers(rep.results), "frames": rep.num_frames}
+
+
+def run_variants(s: Settings, run: Path, weights: Path, key: str, shards: Path, groups: Sequence[str],
+                 seed: int) -> dict[str, Any]:  # fmt: skip
+    """The test-time variation ``groups`` of a finished run; each is kept in ``run/variants/<group>.json``
+    and skipped when there. Returns ``{"results": {group: ...}, "seconds": {group: s}}``."""
+    from .evaluation import Selection
+    from .inference import load_model
+
+    res, sec, base = {}, {}, None
+    sel = Selection(split="test", stride=s.variant_stride, batch_size=s.batch_size)
+    for g in groups:
+        path = run / "variants" / f"{g}.json"
+        if path.is_file() and json.loads(path.read_text()).get("key") == key:
+            got = json.loads(path.read_text())
+        else:
+            base = base or load_model(weights, device=None)
+            if VARIANTS[g][1] and base.config.vision_only:
+                continue
+            t0 = time.perf_counter()
+            got = {"key": key, "value": VARIANTS[g][0](s, base, shards, sel, seed)}
+            got["seconds"] = time.perf_counter() - t0
+            atomic_write_json(path, got, indent=1, default=float)
+        res[g], sec[g] = got["value"], got["seconds"]
+    return {"results": res, "seconds": sec}
+
+
+# ------------------------------------------------------------------------------------------------
+# Report
+# ------------------------------------------------------------------------------------------------
+
+
+def _dig(d: Any, path: str) -> Any:
+    for part in path.split("."):
+        if not isinstance(d, Mapping) or part not in d:
+            return None
+        d = d[part]
+    return d
+
+
+def _row_seconds(row: Row, recs: Sequence[Mapping[str, Any]]) -> float:
+    """Wall time behind a row: training + test evaluation for a table row, the variation's own
+    evaluation for a test-time row (summed over seeds)."""
+    head = row.measure.split(".")[0]
+    if head == "hull":
+        return float(sum(r["train_seconds"] + r["eval_seconds"] for r in recs))
+    return float(sum((r.get("variant_seconds") or {}).get(head, 0.0) for r in recs))
+
+
+def _aggregate(row: Row, runs: Mapping[str, Mapping[int, Mapping[str, Any]]], ctx: dict[str, Any]) -> dict[str, Any]:
+    """One report row: per-seed values, mean, spread (max - min), std, weights, wall time, config."""
+    base = {"table": row.table, "key": row.key, "label": row.label, "paper": row.paper, "arm": row.arm}
+    if row.run is not None:
+        return {**base, **row.run(ctx)}
+    recs = [runs[row.arm][k] for k in sorted(runs.get(row.arm, {}))]
+    vals = [_dig(r, "result." + row.measure) for r in recs]
+    ok = [float(v) for v in vals if v is not None and math.isfinite(float(v))]
+    arm = ARMS[row.arm]
+    return {**base, "status": "run" if ok else "no value", "measure": row.measure,
+            "seeds": [r["seed"] for r in recs], "per_seed": vals,
+            "mean": float(np.mean(ok)) if ok else None, "spread": float(np.ptp(ok)) if ok else None,
+            "std": float(np.std(ok, ddof=1)) if len(ok) > 1 else None,
+            "weights": sorted({r["weights_kind"] for r in recs}), "weights_files": [r["weights"] for r in recs],
+            "steps": [r.get("steps") for r in recs], "seconds": _row_seconds(row, recs),
+            "config": dict(arm.overrides)}  # fmt: skip
+
+
+def _less(rows: Mapping[str, Mapping[str, Any]], a: str, b: str) -> dict[str, Any] | None:
+    """Is row ``a`` below row ``b``, and by more than the larger seed spread of the two?"""
+    ra, rb = rows.get(a), rows.get(b)
+    if not ra or not rb or ra.get("mean") is None or rb.get("mean") is None:
+        return None
+    diff = rb["mean"] - ra["mean"]
+    spread = max(ra["spread"] or 0.0, rb["spread"] or 0.0)
+    seeds = min(len(ra["seeds"]), len(rb["seeds"]))
+    beyond = abs(diff) > spread if seeds > 1 else None  # one seed: no spread to compare with
+    return {"a": a, "b": b, "diff": diff, "spread": spread, "holds": diff > 0, "beyond_spread": beyond, "seeds": seeds}
+
+
+#: the paper's orderings: (claim, [(lower row, higher row), ...])
+ORDERINGS: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
+    ("fusion < vision-only (Table 3)", (("t3_fusion", "t3_vision"),)),
+    ("Random Shut helps (Table 3, fusion)", (("t3_fusion", "t3_fusion_no_rs"),)),
+    ("Random Shut helps partial frames (Table 4)", (("t4_fusion_partial", "t4_fusion_no_rs_partial"),
+                                                    ("t4_vision_partial", "t4_vision_no_rs_partial"))),
+    ("full frames < partial frames (Table 4)", (("t4_fusion_full", "t4_fusion_partial"),)),
+    ("soft < hard < FC (Table 5)", (("t5_soft", "t5_hard"), ("t5_hard", "t5_fc"))),
+    ("theta curve: down from 1 to 3, up from 3 to 100 (Table 6)",
+     (("t6_theta2", "t6_theta1"), ("t6_theta3", "t6_theta2"), ("t6_theta3", "t6_theta5"),
+      ("t6_theta5", "t6_theta10"), ("t6_theta10", "t6_theta100"))),
+)  # fmt: skip
+
+#: beyond-the-paper comparisons (lower, higher as expected)
+COMPARISONS: tuple[tuple[str, str], ...] = (
+    ("shut0_vision", "shut4_vision"), ("shut0_fusion", "shut4_fusion"), ("shut4_fusion", "shut4_vision"),
+    ("imu_clean", "imu_dropout30"), ("imu_clean", "imu_noise5"), ("imu_clean", "imu_drift2"),
+    ("centre_gt_vision", "centre_hull_vision"), ("centre_gt_fusion", "centre_hull_fusion"),
+    ("radius1", "radius0.5"), ("radius1", "radius2"),
+)  # fmt: skip
+
+
+def _orderings(rows: Mapping[str, Mapping[str, Any]]) -> list[dict[str, Any]]:
+    out = []
+    for claim, pairs in ORDERINGS:
+        checks = [c for c in (_less(rows, a, b) for a, b in pairs) if c is not None]
+        if not checks:
+            continue
+        beyond = (
+            None
+            if any(c["beyond_spread"] is None for c in checks)
+            else all(c["holds"] and c["beyond_spread"] for c in checks)
+        )
+        out.append({"claim": claim, "checks": checks, "reproduced": all(c["holds"] for c in checks),
+                    "beyond_spread": beyond})  # fmt: skip
+    return out
+
+
+def build_report(s: Settings, rows: Sequence[Row], runs: Mapping[str, Any], data: Mapping[int, Any],
+                 ctx: dict[str, Any], seconds: float) -> dict[str, Any]:  # fmt: skip
+    """The report.json content."""
+    from .demo import _machine
+
+    agg = [_aggregate(r, runs, ctx) for r in rows]
+    by_key = {r["key"]: r for r in agg}
+    comps = [c for c in (_less(by_key, a, b) for a, b in COMPARISONS) if c is not None]
+    for t in ("Table 3", "Table 5", "Table 6"):
+        keys = [r["key"] for r in agg if r["table"] == t and r.get("mean") is not None]
+        comps += [c for c in (_less(by_key, a, b) for i, a in enumerate(keys) for b in keys[i + 1 :]) if c]
+    return {"settings": s.to_dict(), "machine": _machine(), "seconds": seconds, "data": {str(k): v for k, v in data.items()},
+            "rows": agg, "orderings": _orderings(by_key), "comparisons": comps,
+            "precision": "fp32 (autocast off) for every row except the bf16 rows",
+            "centring": "hull at test time (the gt rows say otherwise); training on gt-centred shards with centre jitter",
+            "metric": "stage-2 MPJPE, mm, 21 TotalCapture joints, test split (seen and unseen subjects)"}  # fmt: skip
+
+
+def _mm(v: Any) -> str:
+    return "-" if v is None or not math.isfinite(float(v)) else f"{float(v):.1f}"
+
+
+def _fmt_s(s: float) -> str:
+    return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min"
+
+
+def _md_rows(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    head = "| row | paper | ours: mean | spread (max-min) | per seed | weights | wall | config |"
+    out = [head, "|---|---:|---:|---:|---|---|---:|---|"]
+    for r in rows:
+        if "mean" not in r:
+            out.append(f"| {r['label']} | {_mm(r.get('paper'))} | {r['status']} | | | | | |")
+            continue
+        cfg = ", ".join(f"{k}={json.dumps(v)}" for k, v in r["config"].items())
+        seeds = ", ".join(f"s{k}: {_mm(v)}" for k, v in zip(r["seeds"], r["per_seed"]))
+        out.append(f"| {r['label']} | {_mm(r['paper'])} | {_mm(r['mean'])} | {_mm(r['spread'])} | {seeds} | "
+                   f"{'/'.join(r['weights'])} | {_fmt_s(r['seconds'])} | {cfg} |")  # fmt: skip
+    return out
+
+
+def _md_checks(rep: Mapping[str, Any]) -> list[str]:
+    lines = ["## The paper's orderings", "",
+             "A check `a < b` holds when the seed mean of `a` is below that of `b`; it is beyond the seed spread when the "
+             "gap exceeds the larger max-min spread of the two rows.", ""]  # fmt: skip
+    for o in rep["orderings"]:
+        verdict = "reproduced" if o["reproduced"] else "not reproduced"
+        if o["beyond_spread"] is None:
+            verdict += " (one seed: no spread to compare with)"
+        elif o["reproduced"]:
+            verdict += ", beyond the seed spread" if o["beyond_spread"] else ", but within the seed spread"
+        parts = "; ".join(f"{c['a']} < {c['b']}: gap {c['diff']:+.1f} mm vs spread {c['spread']:.1f}"
+                          for c in o["checks"])  # fmt: skip
+        lines.append(f"- **{o['claim']}**: {verdict} ({parts})")
+    lines += ["", "## Differences against the seed spread", "",
+              "| lower (expected) | higher | gap (mm) | seed spread (mm) | holds | beyond spread |",
+              "|---|---|---:|---:|---|---|"]  # fmt: skip
+    for c in rep["comparisons"]:
+        beyond = {True: "yes", False: "no", None: "n/a (one seed)"}[c["beyond_spread"]]
+        lines.append(f"| {c['a']} | {c['b']} | {c['diff']:+.1f} | {c['spread']:.1f} | {'yes' if c['holds'] else 'no'} | "
+                     f"{beyond} |")  # fmt: skip
+    return lines
+
+
+def _md_data(rep: Mapping[str, Any]) -> list[str]:
+    lines = ["## Data", "", "| data | training frames | test frames | partial test frames | evaluated (partial) |",
+             "|---|---:|---:|---:|---:|"]  # fmt: skip
+    for k, d in rep["data"].items():
+        lines.append(f"| {k} | {d['train_frames']} | {d['test_frames']} | {d['test_partial']} "
+                     f"({100 * d['test_partial_share']:.0f} %) | {d['evaluated_frames']} ({d['evaluated_partial']}) |")  # fmt: skip
+    return lines + ["", "Partial: some joint projects outside some camera's image (or lies behind it).", ""]
+
+
+def format_report(rep: Mapping[str, Any]) -> str:
+    """report.md from the report.json content."""
+    s = rep["settings"]
+    intro = {"quick": "reduced run on the synthetic studio (small model, few steps): orderings on synthetic data, "
+                      "not the paper's numbers", "tiny": "smoke run (the numbers mean nothing)",
+             "data": "the paper's preset on a TotalCapture root"}[s["mode"]]  # fmt: skip
+    status = "" if rep.get("complete", True) else " -- IN PROGRESS (rows so far; some seeds missing)"
+    lines = [f"# deepfuse reproduce ({s['mode']}){status}", "", f"{intro}. Preset `{s['preset']}`; seeds {s['seeds']} "
+             f"({'data and training' if s['mode'] != 'data' else 'training'}). Machine: {rep['machine']}. "
+             f"Total wall time {_fmt_s(rep['seconds'])}.", "",
+             f"Metric: {rep['metric']}; every {s['eval_stride']}. test frame (test-time variations: every "
+             f"{s['variant_stride']}.). Grid centre: {rep['centring']}. Precision: {rep['precision']}. Weights: "
+             "`best` = chosen on the validation frames held out of the training sequences (never the test split), "
+             "`final` = the last step.", ""]  # fmt: skip
+    lines += _md_data(rep)
+    for table in dict.fromkeys(r["table"] for r in rep["rows"]):
+        lines += [f"## {table}", "", *_md_rows([r for r in rep["rows"] if r["table"] == table]), ""]
+    return "\n".join(lines + _md_checks(rep)) + "\n"
+
+
+# ------------------------------------------------------------------------------------------------
+# Driver and CLI
+# ------------------------------------------------------------------------------------------------
+
+
+def select_rows(names: Sequence[str] | None) -> list[Row]:
+    """Rows whose key matches a name (``t3_fusion``, shell patterns such as ``imu_*``) or whose table
+    (``table3``, ``cameras_shut``...; case, spaces and underscores ignored) is one."""
+    if not names:
+        return list(ROWS)
+
+    def tag(t: str) -> str:
+        return t.lower().replace(" ", "").replace("_", "").replace("-", "")
+
+    picked = [r for r in ROWS if any(fnmatch.fnmatchcase(r.key, n) or tag(r.table) == tag(n) for n in names)]
+    if not picked:
+        raise ArgumentError(f"rows: nothing matches {list(names)}; tables: {sorted({tag(r.table) for r in ROWS})}")
+    return picked
+
+
+def reproduce(out: str | Path, settings: Settings, *, rows: Sequence[str] | None = None, h36m: Any = None,
+              print_fn: Callable[[str], None] | None = None) -> dict[str, Any]:  # fmt: skip
+    """Run the selected rows (default all) and write ``report.json`` and ``report.md`` in ``out``;
+    returns the report dict (with ``report_md`` / ``report_json`` paths)."""
+    say = print_fn or (lambda m: print(m, flush=True))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    picked = select_rows(rows)
+    arms = list(dict.fromkeys(r.arm for r in picked if r.arm is not None))
+    groups = {a: list(dict.fromkeys(r.measure.split(".")[0] for r in picked if r.arm == a and r.measure.split(".")[0]
+                                    in VARIANTS)) for a in arms}  # fmt: skip
+    t0 = time.perf_counter()
+    say(f"deepfuse reproduce ({settings.mode}): {len(picked)} rows, {len(arms)} training configurations x "
+        f"{len(settings.seeds)} seeds, output in {out}")  # fmt: skip
+    data: dict[Any, Any] = {}
+    runs: dict[str, dict[int, Any]] = {a: {} for a in arms}
+    md, js = out / "report.md", out / "report.json"
+
+    def write(complete: bool) -> dict[str, Any]:
+        rep = build_report(settings, picked, runs, data, {"h36m": h36m}, time.perf_counter() - t0)
+        rep["complete"] = complete
+        atomic_write_json(js, rep, indent=1, default=float)
+        atomic_write_text(md, format_report(rep))
+        return rep
+
+    for seed in settings.seeds:
+        if arms and (settings.synthetic or not data):
+            d = prepare_data(settings, out, seed, say)
+            data[f"seed{seed}" if settings.synthetic else "real"] = d
+        for a in arms:
+            runs[a][seed] = run_arm(settings, out, ARMS[a], seed, d, say, groups[a])
+            write(False)  # the report so far (a long run can be read while it goes on)
+    rep = write(True)
+    say(f"report: {md} ({_fmt_s(rep['seconds'])})")
+    return {**rep, "report_md": str(md), "report_json": str(js)}
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    """``deepfuse reproduce OUT [--quick | --data ROOT] [--seeds N] [--rows ...]``."""
+    if args.data is not None and not Path(args.data).is_dir():
+        raise ArgumentError(f"--data: {args.data} is not a folder (a TotalCapture-format root)")
+    if args.tiny:
+        s = Settings.tiny(args.seeds or 1)
+    elif args.data is not None:
+        s = Settings.real(args.data, args.seeds or 2)
+    else:
+        s = Settings.quick(args.seeds or 2)
+    logging.getLogger("deepfuse").setLevel(logging.ERROR)
+    reproduce(args.out, s, rows=args.rows, h36m=args.h36m)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    from .cli import main
+
+    sys.exit(main(["reproduce", *sys.argv[1:]]))

@@ -1,0 +1,158 @@
+"""``deepfuse reproduce``: a drastically reduced end-to-end run (report contents, resume) and the
+report logic (seed spread, the paper's orderings) on hand-made numbers."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from deepfuse import reproduce as R
+from deepfuse.cli import main as cli_main
+from deepfuse.errors import ArgumentError
+from deepfuse.sample import Sample
+
+ROWS = "t3_fusion,imu_*,h36m,pvh"
+
+
+def _md_row(report: str, label: str) -> list[str]:
+    line = next(ln for ln in report.splitlines() if ln.startswith(f"| {label} |"))
+    return [c.strip() for c in line.strip("|").split("|")]
+
+
+def test_tiny_run_writes_the_report_and_resumes(tmp_path, capsys):
+    out = tmp_path / "rep"
+    assert cli_main(["reproduce", str(out), "--tiny", "--rows", ROWS]) == 0
+    first = capsys.readouterr().out
+    assert "fusion seed 0: training" in first
+    rep = json.loads((out / "report.json").read_text())
+    rows = {r["key"]: r for r in rep["rows"]}
+    assert set(rows) == {"t3_fusion", "imu_clean", "imu_dropout30", "imu_noise5", "imu_drift2", "h36m", "pvh"}
+    t3 = rows["t3_fusion"]
+    assert t3["paper"] == 28.9 and t3["seeds"] == [0] and len(t3["per_seed"]) == 1
+    assert 0 < t3["mean"] < 2000 and t3["spread"] == 0.0 and t3["seconds"] > 0
+    assert t3["weights"][0] in ("best", "final") and t3["config"]["model.vision_only"] is False
+    # the row's number is the stage-2 MPJPE of the run's own evaluation files
+    metrics = json.loads((out / "runs/fusion/seed0/eval_hull/metrics.json").read_text())
+    mp = next(r for r in metrics["rows"] if r[:5] == ["stage2", "tc21", "mpjpe", "overall", "all"])
+    assert math.isclose(mp[5], t3["mean"], rel_tol=1e-9)
+    assert rows["h36m"]["status"].startswith("not run: needs Human3.6M shards")
+    assert rows["pvh"]["status"].startswith("not run")
+    d = rep["data"]["seed0"]
+    assert d["test_frames"] > 0 and 0 <= d["test_partial"] <= d["test_frames"]
+    md = (out / "report.md").read_text()
+    cells = _md_row(md, "fusion, Random Shut")
+    assert cells[1] == "28.9" and cells[2] == f"{t3['mean']:.1f}" and "s0:" in cells[4]
+    assert "needs Human3.6M shards" in md and "## Data" in md and "partial test frames" in md
+    done = out / "runs/fusion/seed0/result.json"
+    stamp = done.stat().st_mtime_ns
+
+    # a second run skips the finished run and writes the same numbers
+    assert cli_main(["reproduce", str(out), "--tiny", "--rows", ROWS]) == 0
+    assert "fusion seed 0: finished before, skipped" in capsys.readouterr().out
+    assert done.stat().st_mtime_ns == stamp
+    again = {r["key"]: r for r in json.loads((out / "report.json").read_text())["rows"]}
+    assert again["t3_fusion"]["per_seed"] == t3["per_seed"]
+
+    # an interrupted run (no result.json yet) is run again: training resumes, evaluation is redone
+    done.unlink()
+    assert cli_main(["reproduce", str(out), "--tiny", "--rows", "t3_fusion"]) == 0
+    assert "fusion seed 0: training" in capsys.readouterr().out
+    rec = json.loads(done.read_text())
+    assert rec["result"]["hull"]["stage2_tc21"] == pytest.approx(t3["mean"], abs=1e-6)
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    assert cli_main(["reproduce", str(tmp_path / "o"), "--data", str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--data" in err and "\n" not in err
+    assert cli_main(["reproduce", str(tmp_path / "o"), "--tiny", "--rows", "nothing_like_this"]) == 2
+    assert "rows" in capsys.readouterr().err
+    assert cli_main(["reproduce", str(tmp_path / "o"), "--quick", "--data", str(tmp_path)]) == 2  # exclusive
+
+
+def _rec(seed: int, value: float) -> dict:
+    return {"seed": seed, "weights_kind": "best", "weights": f"w{seed}", "train_seconds": 1.0, "eval_seconds": 1.0,
+            "result": {"hull": {"stage2_tc21": value}}}  # fmt: skip
+
+
+def test_spread_and_orderings_on_hand_made_numbers():
+    runs = {"fusion": {0: _rec(0, 30.0), 1: _rec(1, 32.0)}, "vision": {0: _rec(0, 40.0), 1: _rec(1, 41.0)},
+            "fusion_no_rs": {0: _rec(0, 31.0), 1: _rec(1, 33.5)}}  # fmt: skip
+    rows = [r for r in R.ROWS if r.key in ("t3_fusion", "t3_vision", "t3_fusion_no_rs")]
+    agg = {r.key: R._aggregate(r, runs, {}) for r in rows}
+    assert agg["t3_fusion"]["mean"] == 31.0 and agg["t3_fusion"]["spread"] == 2.0
+    assert agg["t3_fusion"]["std"] == pytest.approx(np.std([30.0, 32.0], ddof=1))
+    orders = {o["claim"]: o for o in R._orderings(agg)}
+    fv = orders["fusion < vision-only (Table 3)"]
+    assert fv["reproduced"] and fv["beyond_spread"]  # gap 9.5 mm > spread 2 mm
+    rs = orders["Random Shut helps (Table 3, fusion)"]
+    assert rs["reproduced"] and rs["beyond_spread"] is False  # gap 1.25 mm < spread 2.5 mm
+    assert rs["checks"][0]["diff"] == pytest.approx(1.25) and rs["checks"][0]["spread"] == pytest.approx(2.5)
+    text = R._md_checks({"orderings": list(orders.values()), "comparisons": []})
+    assert any("reproduced, but within the seed spread" in ln for ln in text)
+    # a single seed has no spread: no claim about it
+    one = {k: {0: v[0]} for k, v in runs.items()}
+    agg1 = {r.key: R._aggregate(r, one, {}) for r in rows}
+    assert R._less(agg1, "t3_fusion", "t3_vision")["beyond_spread"] is None
+
+
+def test_rows_cover_the_papers_tables():
+    keys = {r.key for r in R.ROWS}
+    assert {f"t6_theta{t:g}" for t in R.THETAS} <= keys
+    assert {"t5_hard", "t5_soft", "t5_fc", "t3_vision", "t3_fusion", "t3_vision_no_rs", "t3_fusion_no_rs"} <= keys
+    assert {
+        f"t4_{a}_{p}" for a in ("vision", "fusion", "vision_no_rs", "fusion_no_rs") for p in ("full", "partial")
+    } <= keys
+    paper = {r.key: r.paper for r in R.ROWS}
+    assert [paper[f"t6_theta{t:g}"] for t in R.THETAS] == [33.8, 33.4, 32.7, 34.2, 38.9, 41.0]
+    assert (paper["t5_hard"], paper["t5_soft"], paper["t5_fc"]) == (39.7, 32.7, 45.2)
+    for r in R.ROWS:
+        assert r.run is not None or r.arm in R.ARMS
+    assert [r.key for r in R.select_rows(["table6"])] == [f"t6_theta{t:g}" for t in R.THETAS]
+    with pytest.raises(ArgumentError, match="rows"):
+        R.select_rows(["table9"])
+    with pytest.raises(ArgumentError, match="arm"):
+        R.register_row(R.Row("Table 2", "h36m_x", "x", arm="no_such_arm"))
+
+
+def test_shut_subsets_spread_the_cameras():
+    sub = R._shut_subsets(8)
+    assert sub["0"] == list(range(1, 9))
+    assert sorted(set(range(1, 9)) - set(sub["4"])) == [1, 3, 5, 7]
+    assert set(range(1, 9)) - set(sub["1"]) == {1} and set(range(1, 9)) - set(sub["2"]) == {1, 5}
+    assert [len(sub[str(n)]) for n in range(5)] == [8, 7, 6, 5, 4]
+
+
+def test_imu_drift_and_noise_rotate_the_bone_orientations():
+    q = Rotation.random(13, random_state=4).as_quat()[:, [3, 0, 1, 2]]  # w-first
+    s = Sample(2, "walking2", 90, bone_quats=q)
+
+    class Src:
+        info, num_cameras, path = {}, 8, "p"
+
+        def __iter__(self):
+            yield [s], "hull"
+
+    (drifted,), _ = next(iter(R._ImuPerturbed(Src(), "drift2", 0)))
+    want = Rotation.from_euler("z", 2.0 * 90 / 60, degrees=True) * Rotation.from_quat(q[:, [1, 2, 3, 0]])
+    got = Rotation.from_quat(np.asarray(drifted.bone_quats)[:, [1, 2, 3, 0]])
+    assert np.allclose((want.inv() * got).magnitude(), 0.0, atol=1e-9)
+    (noisy,), _ = next(iter(R._ImuPerturbed(Src(), "noise5", 0)))
+    ang = np.degrees((Rotation.from_quat(q[:, [1, 2, 3, 0]]).inv() * Rotation.from_quat(
+        np.asarray(noisy.bone_quats)[:, [1, 2, 3, 0]])).magnitude())  # fmt: skip
+    assert 0 < ang.mean() < 15 and np.all(ang < 25)
+    (again,), _ = next(iter(R._ImuPerturbed(Src(), "noise5", 0)))
+    assert np.array_equal(np.asarray(again.bone_quats), np.asarray(noisy.bone_quats))  # deterministic
+
+
+def test_report_table_rows_parse():
+    rep = {"rows": [{"table": "Table 3", "key": "k", "label": "lab", "paper": 28.9, "status": "run", "mean": 30.04,
+                     "spread": 1.0, "seeds": [0, 1], "per_seed": [29.54, 30.54], "weights": ["best"], "seconds": 12.0,
+                     "config": {"model.vision_only": False}}]}  # fmt: skip
+    line = R._md_rows(rep["rows"])[2]
+    assert re.search(r"\| lab \| 28\.9 \| 30\.0 \| 1\.0 \| s0: 29\.5, s1: 30\.5 \| best \| 12 s \|", line)
