@@ -267,7 +267,9 @@ def test_clean_tree_passes(clean_tree: Path, tmp_path: Path):
         assert s.metrics["dir_spread_median"] < 2.0
         assert s.metrics["reprojection_min"] > 0.9
         assert 1200 < s.metrics["stature_mm"] < 1600
-        assert max(s.metrics["gravity_angle_deg"].values()) < 5
+        # mean specific force vs gravity over one second: the body's own acceleration (a walk that
+        # turns back at the edge of the studio) tilts it by a few degrees, the doctor's limit is 30
+        assert max(s.metrics["gravity_angle_deg"].values()) < 10
     # the reader sees the same numbers
     seq = TotalCapture(clean_tree).open(1, "acting1")
     assert seq.num_frames == rep.sequence(1, "acting1").num_frames

@@ -123,6 +123,9 @@ class SequenceReport:
     usable_ranges: list[tuple[int, int]] = field(default_factory=list)
     issues: list[Issue] = field(default_factory=list)
     metrics: dict[str, Any] = field(default_factory=dict)
+    #: every BONE_SAMPLE_STEP-th usable frame's (joints (n, 21, 3), IMU bone orientations (n, 13, 4)),
+    #: for the o_b estimate pooled over sequences (not written to the manifest)
+    bone_samples: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
 
     @property
     def status(self) -> str:
@@ -169,6 +172,9 @@ class DoctorReport:
     issues: list[Issue] = field(default_factory=list)
     sequences: list[SequenceReport] = field(default_factory=list)
     cameras: list[dict] = field(default_factory=list)
+    #: the o_b table estimated from the training sequences' IMU orientations against the GT bones
+    #: (skeleton.estimate_imu_bone_directions) with the residual angle per bone; None without data
+    bone_directions: dict | None = None
 
     def all_issues(self) -> list[Issue]:
         """Global issues followed by every sequence's issues."""
@@ -216,6 +222,7 @@ class DoctorReport:
             },
             "issues": [i.to_dict() for i in self.issues],
             "cameras": self.cameras,
+            "bone_directions": self.bone_directions,
             "sequences": seqs,
             "thresholds": dict(THRESHOLDS),
         }
@@ -548,6 +555,37 @@ def _reorder_alternatives(
     return variants
 
 
+#: every n-th usable frame of a sequence enters the pooled o_b estimate
+BONE_SAMPLE_STEP = 4
+
+
+def _bone_direction_estimate(rep: SequenceReport, joints: np.ndarray, bone_q: np.ndarray) -> None:
+    """``metrics["bone_directions"]``: the o_b table of this sequence and the residual angle per bone
+    (degrees between ``R(q_b) o_b`` and the GT bone, mean and p95 over the usable frames)."""
+    ok = np.isfinite(joints).all(axis=(1, 2)) & np.any(joints != 0, axis=(1, 2)) & np.isfinite(bone_q).all(axis=(1, 2))
+    if not ok.any():
+        return
+    est = skeleton.estimate_imu_bone_directions(joints[ok], bone_q[ok])
+    rep.metrics["bone_directions"] = est.to_dict()
+    rep.bone_samples = (joints[ok][::BONE_SAMPLE_STEP], bone_q[ok][::BONE_SAMPLE_STEP])
+
+
+def pooled_bone_directions(report: DoctorReport, pairs: Sequence[tuple[int, str]] | None = None) -> dict | None:
+    """The o_b estimate over the sampled frames of ``pairs`` (default: every sequence with samples),
+    as :meth:`skeleton.BoneDirectionEstimate.to_dict` plus the ``sequences`` used and the
+    ``frame_step``. None when no sequence has usable IMU and ground truth."""
+    want = None if pairs is None else {(int(s), str(q).lower()) for s, q in pairs}
+    used = [
+        r for r in report.sequences if r.bone_samples is not None and (want is None or (r.subject, r.sequence) in want)
+    ]
+    if not used:
+        return None
+    joints = np.concatenate([r.bone_samples[0] for r in used])
+    bq = np.concatenate([r.bone_samples[1] for r in used])
+    est = skeleton.estimate_imu_bone_directions(joints, bq)
+    return {**est.to_dict(), "sequences": [f"S{r.subject} {r.sequence}" for r in used], "frame_step": BONE_SAMPLE_STEP}
+
+
 def _check_orientations(
     rep: SequenceReport, seq: TCSequence, imu: IMUData, joints: np.ndarray, joint_q: np.ndarray | None
 ) -> None:
@@ -577,6 +615,7 @@ def _check_orientations(
             "error", "quaternion_order", msg + " (wrong quaternion order or calibration files?)" + hint, stream="imu"
         )
         return
+    _bone_direction_estimate(rep, joints, bone_q)
     if joint_q is None and sc["dir_err_table_median"] > th["ori_err_fail_deg"]:
         rep.add(
             "warning",
@@ -835,6 +874,8 @@ def diagnose(
             rep = SequenceReport(s, q)
             rep.add("error", "internal", f"check failed: {type(exc).__name__}: {exc}")
             report.sequences.append(rep)
+    train = [p for p in ds.split("train") if p in set(pairs)]
+    report.bone_directions = pooled_bone_directions(report, train or None)
     return report
 
 
@@ -843,6 +884,23 @@ def write_manifest(report: DoctorReport, path: str | os.PathLike) -> Path:
     path = Path(path)
     atomic_write_json(path, report.to_dict(), indent=2, allow_nan=False, default=_jsonable)
     return path
+
+
+def _bone_direction_lines(est: dict | None) -> list[str]:
+    """The pooled o_b table and its residual angle per bone, one line per IMU."""
+    if not est:
+        return []
+    lines = ["", f"IMU bone directions o_b from {est['num_frames']} frames of {', '.join(est['sequences'])} "
+             "(residual: angle between R(q_b) o_b and the GT bone, deg):"]  # fmt: skip
+    for name, b in est["bones"].items():
+        o = ", ".join(f"{v:+.3f}" for v in b["o_b"])
+        if b["estimated"]:
+            lines.append(
+                f"  {name:<9} o_b ({o})  residual {b['residual_mean_deg']:.2f} mean, {b['residual_p95_deg']:.2f} p95"
+            )
+        else:
+            lines.append(f"  {name:<9} o_b ({o})  (table default: no end joint)")
+    return lines
 
 
 def format_report(report: DoctorReport, *, verbose: bool = False) -> str:
@@ -886,6 +944,7 @@ def format_report(report: DoctorReport, *, verbose: bool = False) -> str:
                         for k, v in rp.items()
                     )
                 )
+    lines += _bone_direction_lines(report.bone_directions)
     shown = [i for i in report.all_issues() if verbose or i.severity != "info"]
     if shown:
         lines += ["", "issues:"]
