@@ -4,6 +4,7 @@ Layout and formats (docs/data.md; folder and file names matched case-insensitive
 
     ROOT/calibration.cal
     ROOT/imu/s{N}/s{N}_{seq}_Xsens.sensors            (or ..._Xsens_AuxFields.sensors)
+    ROOT/gyro_mag/s{N}/{Seq}_Xsens_AuxFields.sensors  (the official archive's AuxFields files)
     ROOT/imu/s{N}/s{N}_{seq}_calib_imu_ref.txt
     ROOT/imu/s{N}/s{N}_{seq}_calib_imu_bone.txt
     ROOT/vicon/S{N}/{seq}/gt_skel_gbl_pos.txt
@@ -1092,23 +1093,27 @@ def _subject_dirs(parent: Path | None) -> dict[int, Path]:
     return out
 
 
-def _imu_files(imu_subject_dir: Path, subject: int, seq: str, prefer_aux: bool = False) -> dict[str, Path | None]:
+def _imu_files(
+    imu_subject_dir: Path, subject: int, seq: str, prefer_aux: bool = False, gyro_mag_dir: Path | None = None
+) -> dict[str, Path | None]:
+    """The IMU files of one sequence. ``.sensors``: the plain file beside the calibration files,
+    else an ``_AuxFields`` file there or in ``gyro_mag_dir`` (the official archive's
+    ``gyro_mag/s{N}/{Seq}_Xsens_AuxFields.sensors``); ``prefer_aux`` tries the AuxFields files first."""
     s = f"s{subject}_{seq}"
     sub = find_ci(imu_subject_dir, seq, kind="dir")
-    out: dict[str, Path | None] = {}
+    here = [d for d in (imu_subject_dir, sub) if d is not None]
+    gm = [d for d in (gyro_mag_dir, find_ci(gyro_mag_dir, seq, kind="dir")) if d is not None]
     plain = (f"{s}_Xsens.sensors", f"{seq}_Xsens.sensors")
     aux = (f"{s}_Xsens_AuxFields.sensors", f"{seq}_Xsens_AuxFields.sensors")
+    tries = [(d, plain) for d in here] + [(d, aux) for d in here + gm]
+    if prefer_aux:
+        tries = tries[len(here) :] + tries[: len(here)]
+    out: dict[str, Path | None] = {"sensors": next((p for d, n in tries if (p := find_ci(d, *n, kind="file"))), None)}
     for key, names in (
-        ("sensors", aux + plain if prefer_aux else plain + aux),
         ("imu_ref", (f"{s}_calib_imu_ref.txt", f"{seq}_calib_imu_ref.txt", "calib_imu_ref.txt")),
         ("imu_bone", (f"{s}_calib_imu_bone.txt", f"{seq}_calib_imu_bone.txt", "calib_imu_bone.txt")),
     ):
-        p = None
-        for d in (imu_subject_dir, sub):
-            p = find_ci(d, *names, kind="file") if d is not None else None
-            if p is not None:
-                break
-        out[key] = p
+        out[key] = next((p for d in here if (p := find_ci(d, *names, kind="file"))), None)
     return out
 
 
@@ -1117,8 +1122,9 @@ def _sequence_paths(
 ) -> dict[str, Path | None]:
     paths: dict[str, Path | None] = {}
     imu_dir = _subject_dirs(find_ci(root, "imu", kind="dir")).get(subject)
+    gm_dir = _subject_dirs(find_ci(root, "gyro_mag", kind="dir")).get(subject)
     paths.update(
-        _imu_files(imu_dir, subject, seq, prefer_aux)
+        _imu_files(imu_dir, subject, seq, prefer_aux, gm_dir)
         if imu_dir
         else {"sensors": None, "imu_ref": None, "imu_bone": None}
     )
@@ -1221,7 +1227,8 @@ class TotalCapture:
             for e in os.scandir(d):
                 if e.is_dir() and find_ci(e.path, "gt_skel_gbl_pos.txt", kind="file") is not None:
                     found.add((subj, e.name.lower()))
-        for subj, d in _subject_dirs(find_ci(self.root, "imu", kind="dir")).items():
+        imu_dirs = [_subject_dirs(find_ci(self.root, name, kind="dir")) for name in ("imu", "gyro_mag")]
+        for subj, d in [item for dirs in imu_dirs for item in dirs.items()]:
             for e in os.scandir(d):
                 m = _SENSORS_RE.match(e.name)
                 if m and e.is_file() and (m.group(1) is None or int(m.group(1)) == subj):
