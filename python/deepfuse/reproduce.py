@@ -86,8 +86,9 @@ class Settings:
         test sequences of 200 frames), the small model, 100 training steps per run."""
         seqs = {1: _TRAIN_SEQS + _TEST_SEQS, 2: _TRAIN_SEQS + _TEST_SEQS, 4: _TEST_SEQS}
         synth = {"subjects": [1, 2, 4], "sequences": seqs, "frames": 200, "render_scale": 0.125}
+        # one torch thread per process: two oversubscribe a shared 2-core machine (0.5-1.2 samples/s seen at load 12)
         ov = {"train.epochs": 2, "train.max_steps": 100, "optim.lr_step_epochs": 1, "data.val_max_samples": 48,
-              "train.checkpoint_every": 50, "train.validate_at_start": False}  # fmt: skip
+              "train.checkpoint_every": 50, "train.validate_at_start": False, "train.threads": 1}  # fmt: skip
         return cls("quick", "demo_small_fusion", _seed_range(seeds), tuple(ov.items()), _frozen(synth),
                    eval_stride=4, variant_stride=8, bf16_frames=16)  # fmt: skip
 
@@ -314,7 +315,11 @@ def prepare_data(s: Settings, out: Path, seed: int, say: Callable[[str], None]) 
     """The shards of one seed (synthetic) or of the real root: ``{"shards": path, counts...}``."""
     where = out / "data" / (f"seed{seed}" if s.synthetic else "real")
     marker = where / "done.json"
-    key = s.key("data", seed if s.synthetic else "real")
+    key = hashlib.sha256(
+        json.dumps(
+            [s.mode != "data", _thaw(s.synth), s.data_root, seed if s.synthetic else "real"], sort_keys=True
+        ).encode()
+    ).hexdigest()[:16]  # the data only, not the training
     if marker.is_file() and json.loads(marker.read_text()).get("key") == key:
         rec = json.loads(marker.read_text())
     else:
