@@ -715,6 +715,10 @@ def _fmt_s(s: float) -> str:
     return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min"
 
 
+def _ordinal(n: int) -> str:
+    return "every" if n == 1 else "every " + {2: "2nd", 3: "3rd"}.get(int(n), f"{int(n)}th")
+
+
 def _md_rows(rows: Sequence[Mapping[str, Any]]) -> list[str]:
     head = "| row | paper | ours: mean | spread (max-min) | per seed | weights | wall | config |"
     out = [head, "|---|---:|---:|---:|---|---|---:|---|"]
@@ -753,11 +757,12 @@ def _md_checks(rep: Mapping[str, Any]) -> list[str]:
 
 
 def _md_data(rep: Mapping[str, Any]) -> list[str]:
-    lines = ["## Data", "", "| data | training frames | test frames | partial test frames | evaluated (partial) |",
-             "|---|---:|---:|---:|---:|"]  # fmt: skip
+    lines = ["## Data", "", "| data | training frames | test frames | partial test frames | evaluated (partial) | made in |",
+             "|---|---:|---:|---:|---:|---:|"]  # fmt: skip
     for k, d in rep["data"].items():
         lines.append(f"| {k} | {d['train_frames']} | {d['test_frames']} | {d['test_partial']} "
-                     f"({100 * d['test_partial_share']:.0f} %) | {d['evaluated_frames']} ({d['evaluated_partial']}) |")  # fmt: skip
+                     f"({100 * d['test_partial_share']:.0f} %) | {d['evaluated_frames']} ({d['evaluated_partial']}) | "
+                     f"{_fmt_s(d.get('seconds', 0.0))} |")  # fmt: skip
     return lines + ["", "Partial: some joint projects outside some camera's image (or lies behind it).", ""]
 
 
@@ -770,9 +775,10 @@ def format_report(rep: Mapping[str, Any]) -> str:
     status = "" if rep.get("complete", True) else " -- IN PROGRESS (rows so far; some seeds missing)"
     lines = [f"# deepfuse reproduce ({s['mode']}){status}", "", f"{intro}. Preset `{s['preset']}`; seeds {s['seeds']} "
              f"({'data and training' if s['mode'] != 'data' else 'training'}). Machine: {rep['machine']}. "
-             f"Total wall time {_fmt_s(rep['seconds'])}.", "",
-             f"Metric: {rep['metric']}; every {s['eval_stride']}. test frame (test-time variations: every "
-             f"{s['variant_stride']}.). Grid centre: {rep['centring']}. Precision: {rep['precision']}. Weights: "
+             f"Wall time of this invocation {_fmt_s(rep['seconds'])} (rows finished earlier and reused are not "
+             "counted again; each row's own time is in its wall column).", "",
+             f"Metric: {rep['metric']}; {_ordinal(s['eval_stride'])} test frame (test-time variations: "
+             f"{_ordinal(s['variant_stride'])}). Grid centre: {rep['centring']}. Precision: {rep['precision']}. Weights: "
              "`best` = chosen on the validation frames held out of the training sequences (never the test split), "
              "`final` = the last step.", ""]  # fmt: skip
     lines += _md_data(rep)
