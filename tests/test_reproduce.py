@@ -156,3 +156,14 @@ def test_report_table_rows_parse():
                      "config": {"model.vision_only": False}}]}  # fmt: skip
     line = R._md_rows(rep["rows"])[2]
     assert re.search(r"\| lab \| 28\.9 \| 30\.0 \| 1\.0 \| s0: 29\.5, s1: 30\.5 \| best \| 12 s \|", line)
+
+
+def test_measures_with_decimal_keys_are_found():
+    # the bone-radius rows index results by "0.5", "1", "2": paths are "/"-separated
+    rec = {"seed": 0, "weights_kind": "best", "weights": "w", "train_seconds": 1.0, "eval_seconds": 1.0,
+           "variant_seconds": {"radius": 3.0},
+           "result": {"radius": {"0.5": {"stage2_tc21": 50.0}, "1": {"stage2_tc21": 40.0}}}}  # fmt: skip
+    rows = {r.key: r for r in R.ROWS}
+    agg = R._aggregate(rows["radius0.5"], {"fusion": {0: rec}}, {})
+    assert agg["mean"] == 50.0 and agg["seconds"] == 3.0
+    assert R._aggregate(rows["radius1"], {"fusion": {0: rec}}, {})["mean"] == 40.0

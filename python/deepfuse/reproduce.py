@@ -192,8 +192,8 @@ def theta_arm(t: float) -> str:
 
 @dataclass(frozen=True)
 class Row:
-    """One line of the report. ``arm`` trains the weights, ``measure`` is a dotted path into each
-    seed's result (``hull.stage2_tc21``, ``shut.2.stage2_tc21``...); ``paper`` the paper's mm (None:
+    """One line of the report. ``arm`` trains the weights, ``measure`` is a ``/``-separated path into
+    each seed's result (``hull/stage2_tc21``, ``radius/0.5/stage2_tc21``...); ``paper`` the paper's mm (None:
     not in the paper). ``status`` rows (``run`` given) report a reason instead of numbers when their
     data is absent: ``run(context) -> {"status": ..., ...}``."""
 
@@ -201,7 +201,7 @@ class Row:
     key: str
     label: str
     arm: str | None = None
-    measure: str = "hull.stage2_tc21"
+    measure: str = "hull/stage2_tc21"
     paper: float | None = None
     run: Callable[[dict[str, Any]], dict[str, Any]] | None = field(default=None, compare=False)
 
@@ -231,7 +231,7 @@ def _rows() -> list[Row]:
         paper = {"fusion": (18.9, 34.5)}.get(arm, (None, None))
         for i, part in enumerate(("full", "partial")):
             rows.append(Row("Table 4", f"t4_{arm}_{part}", f"{ARMS[arm].label}: {part} frames", arm,
-                            f"hull.stage2_{part}_tc21", paper[i]))  # fmt: skip
+                            f"hull/stage2_{part}_tc21", paper[i]))  # fmt: skip
     rows += [Row("Table 5", "t5_hard", "hard-argmax head", "vision_hard", paper=39.7),
              Row("Table 5", "t5_soft", "soft-argmax head", "vision", paper=32.7),
              Row("Table 5", "t5_fc", "FC regression head", "vision_fc", paper=45.2)]  # fmt: skip
@@ -240,16 +240,16 @@ def _rows() -> list[Row]:
     rows.append(Row("Input", "pvh", "probabilistic visual hull instead of the MCV", run=_pvh_row))
     for arm in ("vision", "fusion"):
         rows += [Row("Cameras shut", f"shut{n}_{arm}", f"{arm}: {n} camera(s) shut at test time", arm,
-                     f"shut.{n}.stage2_tc21") for n in range(5)]  # fmt: skip
-    rows += [Row("IMU at test time", f"imu_{v}", f"fusion: {lab}", "fusion", f"imu.{v}.stage2_tc21")
+                     f"shut/{n}/stage2_tc21") for n in range(5)]  # fmt: skip
+    rows += [Row("IMU at test time", f"imu_{v}", f"fusion: {lab}", "fusion", f"imu/{v}/stage2_tc21")
              for v, lab in _IMU_LABELS.items()]  # fmt: skip
     rows += [Row("Bone radius", f"radius{r:g}", f"fusion: bone radius x{r:g} (test time)", "fusion",
-                 f"radius.{r:g}.stage2_tc21") for r in RADII]  # fmt: skip
+                 f"radius/{r:g}/stage2_tc21") for r in RADII]  # fmt: skip
     for arm in ("vision", "fusion"):
         rows += [Row("Grid centre", f"centre_{c}_{arm}", f"{arm}: {c} centring at test time", arm,
-                     f"{c}.stage2_tc21") for c in ("hull", "gt")]  # fmt: skip
+                     f"{c}/stage2_tc21") for c in ("hull", "gt")]  # fmt: skip
     for arm in ("vision", "fusion"):
-        rows += [Row("bf16 vs fp32", f"bf16_{arm}_{m}", f"{arm}: {lab}", arm, f"bf16.{m}")
+        rows += [Row("bf16 vs fp32", f"bf16_{arm}_{m}", f"{arm}: {lab}", arm, f"bf16/{m}")
                  for m, lab in (("fp32_tc21", "MPJPE, fp32"), ("bf16_tc21", "MPJPE, bf16 autocast"),
                                 ("mean_shift", "mean joint shift bf16 vs fp32 (mm)"),
                                 ("max_shift", "largest joint shift bf16 vs fp32 (mm)"))]  # fmt: skip
@@ -605,7 +605,7 @@ def run_variants(s: Settings, run: Path, weights: Path, key: str, shards: Path, 
 
 
 def _dig(d: Any, path: str) -> Any:
-    for part in path.split("."):
+    for part in path.split("/"):
         if not isinstance(d, Mapping) or part not in d:
             return None
         d = d[part]
@@ -615,7 +615,7 @@ def _dig(d: Any, path: str) -> Any:
 def _row_seconds(row: Row, recs: Sequence[Mapping[str, Any]]) -> float:
     """Wall time behind a row: training + test evaluation for a table row, the variation's own
     evaluation for a test-time row (summed over seeds)."""
-    head = row.measure.split(".")[0]
+    head = row.measure.split("/")[0]
     if head == "hull":
         return float(sum(r["train_seconds"] + r["eval_seconds"] for r in recs))
     return float(sum((r.get("variant_seconds") or {}).get(head, 0.0) for r in recs))
@@ -627,7 +627,7 @@ def _aggregate(row: Row, runs: Mapping[str, Mapping[int, Mapping[str, Any]]], ct
     if row.run is not None:
         return {**base, **row.run(ctx)}
     recs = [runs[row.arm][k] for k in sorted(runs.get(row.arm, {}))]
-    vals = [_dig(r, "result." + row.measure) for r in recs]
+    vals = [_dig(r, "result/" + row.measure) for r in recs]
     ok = [float(v) for v in vals if v is not None and math.isfinite(float(v))]
     arm = ARMS[row.arm]
     return {**base, "status": "run" if ok else "no value", "measure": row.measure,
@@ -747,7 +747,8 @@ def _md_checks(rep: Mapping[str, Any]) -> list[str]:
                           for c in o["checks"])  # fmt: skip
         lines.append(f"- **{o['claim']}**: {verdict} ({parts})")
     lines += ["", "## Differences against the seed spread", "",
-              "| lower (expected) | higher | gap (mm) | seed spread (mm) | holds | beyond spread |",
+              "Beyond-the-paper pairs (expected lower first), then every pair of rows within Tables 3, 5 and 6.", "",
+              "| a | b | b - a (mm) | seed spread (mm) | a < b | beyond spread |",
               "|---|---|---:|---:|---|---|"]  # fmt: skip
     for c in rep["comparisons"]:
         beyond = {True: "yes", False: "no", None: "n/a (one seed)"}[c["beyond_spread"]]
@@ -816,7 +817,7 @@ def reproduce(out: str | Path, settings: Settings, *, rows: Sequence[str] | None
     out.mkdir(parents=True, exist_ok=True)
     picked = select_rows(rows)
     arms = list(dict.fromkeys(r.arm for r in picked if r.arm is not None))
-    groups = {a: list(dict.fromkeys(r.measure.split(".")[0] for r in picked if r.arm == a and r.measure.split(".")[0]
+    groups = {a: list(dict.fromkeys(r.measure.split("/")[0] for r in picked if r.arm == a and r.measure.split("/")[0]
                                     in VARIANTS)) for a in arms}  # fmt: skip
     t0 = time.perf_counter()
     say(f"deepfuse reproduce ({settings.mode}): {len(picked)} rows, {len(arms)} training configurations x "
