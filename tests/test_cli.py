@@ -51,6 +51,7 @@ def _required(command: str) -> list[str]:
         "export": ["w", "--onnx", "o.onnx"],
         "predict": ["w", "r", "--out", "o"],
         "live": ["r", "--weights", "w"],
+        "reproduce": ["o"],
     }.get(command, [])
 
 

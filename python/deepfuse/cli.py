@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], str]] 
     "predict": ("deepfuse.predict", A.configure_predict, "poses from a capture without ground truth (npz, csv, C3D)"),
     "live": ("deepfuse.live", A.configure_live, "replay a sequence at its frame rate; Hz and per-stage latency"),
     "demo": ("deepfuse.demo", A.configure_demo, "synthetic data -> doctor -> convert -> train -> evaluate -> report"),
+    "reproduce": ("deepfuse.reproduce", A.configure_reproduce, "the paper's tables (and more) as one resumable run"),
 }
 
 #: optional dependency (top-level module) -> (what it is, the extra that installs it)
