@@ -15,8 +15,10 @@ from deepfuse import reproduce as R
 from deepfuse.cli import main as cli_main
 from deepfuse.errors import ArgumentError
 from deepfuse.sample import Sample
+from reference import h36m_calibration_dir
 
-ROWS = "t3_fusion,imu_*,h36m,pvh"
+ROWS = "t3_fusion,imu_*,pvh"
+CALIB = h36m_calibration_dir()
 
 
 def _md_row(report: str, label: str) -> list[str]:
@@ -31,7 +33,7 @@ def test_tiny_run_writes_the_report_and_resumes(tmp_path, capsys):
     assert "fusion seed 0: training" in first
     rep = json.loads((out / "report.json").read_text())
     rows = {r["key"]: r for r in rep["rows"]}
-    assert set(rows) == {"t3_fusion", "imu_clean", "imu_dropout30", "imu_noise5", "imu_drift2", "h36m", "pvh"}
+    assert set(rows) == {"t3_fusion", "imu_clean", "imu_dropout30", "imu_noise5", "imu_drift2", "pvh"}
     t3 = rows["t3_fusion"]
     assert t3["paper"] == 28.9 and t3["seeds"] == [0] and len(t3["per_seed"]) == 1
     assert 0 < t3["mean"] < 2000 and t3["spread"] == 0.0 and t3["seconds"] > 0
@@ -40,14 +42,13 @@ def test_tiny_run_writes_the_report_and_resumes(tmp_path, capsys):
     metrics = json.loads((out / "runs/fusion/seed0/eval_hull/metrics.json").read_text())
     mp = next(r for r in metrics["rows"] if r[:5] == ["stage2", "tc21", "mpjpe", "overall", "all"])
     assert math.isclose(mp[5], t3["mean"], rel_tol=1e-9)
-    assert rows["h36m"]["status"].startswith("not run: needs Human3.6M shards")
     assert rows["pvh"]["status"].startswith("not run")
     d = rep["data"]["seed0"]
     assert d["test_frames"] > 0 and 0 <= d["test_partial"] <= d["test_frames"]
     md = (out / "report.md").read_text()
     cells = _md_row(md, "fusion, Random Shut")
     assert cells[1] == "28.9" and cells[2] == f"{t3['mean']:.1f}" and "s0:" in cells[4]
-    assert "needs Human3.6M shards" in md and "## Data" in md and "partial test frames" in md
+    assert "## Data" in md and "partial test frames" in md and "## Table 2" not in md
     done = out / "runs/fusion/seed0/result.json"
     stamp = done.stat().st_mtime_ns
 
@@ -73,6 +74,10 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert cli_main(["reproduce", str(tmp_path / "o"), "--tiny", "--rows", "nothing_like_this"]) == 2
     assert "rows" in capsys.readouterr().err
     assert cli_main(["reproduce", str(tmp_path / "o"), "--quick", "--data", str(tmp_path)]) == 2  # exclusive
+    capsys.readouterr()
+    assert cli_main(["reproduce", str(tmp_path / "o"), "--tiny", "--h36m", str(tmp_path / "nope")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--h36m" in err and "Human3.6M archive root" in err and "\n" not in err
 
 
 def _rec(seed: int, value: float) -> dict:
@@ -167,3 +172,90 @@ def test_measures_with_decimal_keys_are_found():
     agg = R._aggregate(rows["radius0.5"], {"fusion": {0: rec}}, {})
     assert agg["mean"] == 50.0 and agg["seconds"] == 3.0
     assert R._aggregate(rows["radius1"], {"fusion": {0: rec}}, {})["mean"] == 40.0
+
+
+def _pa_mpjpe(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """(N,) mean joint error (mm) after the least-squares similarity alignment of each predicted
+    pose to its ground truth (Umeyama, written here from the SVD)."""
+    out = []
+    for x, y in zip(pred.astype(np.float64), gt.astype(np.float64)):
+        xc, yc = x - x.mean(0), y - y.mean(0)
+        u, sig, vt = np.linalg.svd(yc.T @ xc)
+        d = np.sign(np.linalg.det(u @ vt))
+        rot = u @ np.diag([1.0, 1.0, d]) @ vt
+        scale = (sig * [1.0, 1.0, d]).sum() / (xc**2).sum()
+        out.append(np.linalg.norm(scale * xc @ rot.T + y.mean(0) - y, axis=-1).mean())
+    return np.asarray(out)
+
+
+@pytest.mark.skipif(not (CALIB / "camera-parameters.json").is_file(), reason="no Human3.6M calibration")
+def test_tiny_table2_runs_both_protocols_and_resumes(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("DEEPFUSE_H36M_CALIBRATION", str(CALIB))
+    out = tmp_path / "rep"
+    assert cli_main(["reproduce", str(out), "--tiny", "--rows", "table2"]) == 0
+    first = capsys.readouterr().out
+    assert "h36m_p1 seed 0: training (paper_h36m_p1" in first and "h36m_p2 seed 0: training" in first
+    rep = json.loads((out / "report.json").read_text())
+    rows = {r["key"]: r for r in rep["rows"]}
+    assert set(rows) == {"h36m_p1", "h36m_p2"}
+    md = (out / "report.md").read_text()
+    per_action = {}
+    for p, paper, subjects in ((1, 13.4, {"S11"}), (2, 37.5, {"S9", "S11"})):
+        r = rows[f"h36m_p{p}"]
+        assert r["paper"] == paper and r["seeds"] == [0] and r["spread"] == 0.0 and r["seconds"] > 0
+        assert r["config"]["preset"] == f"paper_h36m_p{p}" and r["config"]["model.preset"] == "small"
+        # recompute the per-action errors from the run's own predictions, independently of the library
+        z = np.load(out / f"runs/h36m_p{p}/seed0/eval/predictions.npz")
+        test = np.isin(z["subject"].astype(str), sorted(subjects)) & (z["frame"] % 64 == 0)
+        assert test.sum() == 4 * len(subjects)  # frame 0 of 2 actions x 2 sub-actions per subject
+        pred, gt = z["pred_stage2"][test], z["gt"][test]
+        err = _pa_mpjpe(pred, gt) if p == 1 else np.linalg.norm(pred - gt, axis=-1).mean(-1)
+        seqs = np.array([str(q).split(" ")[0] for q in z["sequence"][test]])
+        want = {a: float(err[seqs == a].mean()) for a in ("Directions", "Walking")}
+        assert r["mean"] == pytest.approx(np.mean(list(want.values())), rel=1e-6)
+        acts = rep["h36m"]["protocols"][f"p{p}"]["actions"]
+        assert set(acts) == set(want)
+        for a, v in want.items():
+            assert acts[a]["mean"] == pytest.approx(v, rel=1e-6) and acts[a]["per_seed"] == [acts[a]["mean"]]
+        cells = _md_row(md, r["label"])
+        assert cells[1] == f"{paper}" and cells[2] == f"{r['mean']:.1f}" and cells[5] in ("best", "final")
+        per_action[p] = want
+    for a in ("Directions", "Walking"):
+        cells = _md_row(md, a)
+        assert cells[1] == "-" and cells[2] == f"{per_action[1][a]:.1f}" and cells[5] == f"{per_action[2][a]:.1f}"
+    assert "P1 PA-MPJPE (S11): mean" in md and "P2 MPJPE (S9 + S11): mean" in md
+    stamps = {p: (out / f"runs/h36m_p{p}/seed0/result.json").stat().st_mtime_ns for p in (1, 2)}
+    data_stamp = (out / "data/h36m_seed0/done.json").stat().st_mtime_ns
+
+    # a second run skips both protocols and the data, and reports the same numbers
+    assert cli_main(["reproduce", str(out), "--tiny", "--rows", "h36m_*"]) == 0
+    again = capsys.readouterr().out
+    assert "h36m_p1 seed 0: finished before, skipped" in again and "h36m_p2 seed 0: finished before, skipped" in again
+    assert ": training" not in again and "generating" not in again
+    assert {p: (out / f"runs/h36m_p{p}/seed0/result.json").stat().st_mtime_ns for p in (1, 2)} == stamps
+    assert (out / "data/h36m_seed0/done.json").stat().st_mtime_ns == data_stamp
+    rows2 = {r["key"]: r for r in json.loads((out / "report.json").read_text())["rows"]}
+    assert [rows2[k]["per_seed"] for k in ("h36m_p1", "h36m_p2")] == [
+        rows[k]["per_seed"] for k in ("h36m_p1", "h36m_p2")
+    ]
+
+
+def test_table2_without_an_archive_says_why(tmp_path):
+    part = R._h36m_part(R.Settings.real(str(tmp_path)), tmp_path, None, print, lambda p: None)
+    assert part["status"] == "not run: needs a Human3.6M archive (pass --h36m ROOT)"
+    assert R._h36m_row({"h36m": part}, 1) == {"status": part["status"]}
+    assert not (tmp_path / "runs").exists()
+    rows = {r.key: r for r in R.ROWS}
+    assert (rows["h36m_p1"].paper, rows["h36m_p2"].paper) == (13.4, 37.5)
+    assert [r.key for r in R.select_rows(["table2"])] == ["h36m_p1", "h36m_p2"]
+
+
+def test_h36m_sizes_change_only_known_settings():
+    from deepfuse.demo_h36m import H36MDemoSettings
+
+    base = H36MDemoSettings(quick=True, seed=3)
+    s = base.replace(**R.H36M_SIZES["quick"])
+    assert (s.seed, s.frames, s.max_steps, s.actions) == (3, 24, 30, ("Directions", "Photo", "Walking"))
+    assert base.max_steps == 6 and base.key("synth") != s.key("synth")  # a copy; the sizes enter the key
+    with pytest.raises(ArgumentError, match="max_step"):
+        base.replace(max_step=3)

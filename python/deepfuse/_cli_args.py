@@ -486,4 +486,6 @@ def configure_reproduce(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=_int_at_least(1), default=None, help="seeds per row (default 2)")
     p.add_argument("--rows", type=lambda t: [x.strip() for x in t.split(",") if x.strip()], default=None,
                    help="comma-separated row keys or tables (table3, table6, cameras_shut...; default: all)")  # fmt: skip
-    p.add_argument("--h36m", metavar="ROOT", default=None, help="Human3.6M shards for Table 2 (when supported)")
+    p.add_argument("--h36m", metavar="ROOT", default=None,
+                   help="a Human3.6M archive root for Table 2: converted, presets paper_h36m_p1/p2 unchanged "
+                   "(default with --quick: a synthetic archive per seed)")  # fmt: skip

@@ -34,7 +34,17 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["H36MDemoSettings", "run_h36m_demo"]
+from .errors import ArgumentError
+
+__all__ = [
+    "H36MDemoSettings",
+    "run_h36m_demo",
+    "synth_archive",
+    "convert_archive",
+    "small_overrides",
+    "train_protocol",
+    "evaluate_protocol",
+]
 
 
 class H36MDemoSettings:
@@ -54,6 +64,19 @@ class H36MDemoSettings:
             self.epochs, self.max_steps, self.batch_size = 1, 40, 4
         self.lr = 1e-3  # the short run's rate (the paper's 1e-5 needs the paper's 20 epochs)
 
+    def replace(self, **changes: Any) -> H36MDemoSettings:
+        """A copy with some sizes changed (``subjects``, ``actions``, ``frames``, ``max_steps``...)."""
+        import copy
+
+        unknown = sorted(set(changes) - set(self.__dict__))
+        if unknown:
+            raise ArgumentError(
+                f"H36MDemoSettings.replace: unknown setting(s) {unknown}; known: {sorted(self.__dict__)}"
+            )
+        new = copy.copy(self)
+        new.__dict__.update({k: tuple(v) if isinstance(v, list) else v for k, v in changes.items()})
+        return new
+
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
 
@@ -64,60 +87,96 @@ class H36MDemoSettings:
         return hashlib.sha256(json.dumps([stage, self.to_dict()], sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _synth(out: Path, s: H36MDemoSettings, state: Any, progress: bool, say: Callable[[str], None]) -> None:
+def synth_archive(root: Path, s: H36MDemoSettings, *, progress: bool = False) -> float:
+    """Write the synthetic Human3.6M archive of ``s`` into ``root``; returns the seconds taken."""
     from .synth.h36m import generate_h36m
 
+    t0 = time.perf_counter()
+    generate_h36m(root, subjects=s.subjects, actions=s.actions, frames=s.frames, seed=s.seed,
+                  render_scale=s.render_scale, progress=progress)  # fmt: skip
+    return time.perf_counter() - t0
+
+
+def convert_archive(root: Path, shards: Path, *, progress: bool = False) -> dict[str, Any]:
+    """``deepfuse convert`` of a Human3.6M ``root`` into ``shards`` with the protocols' frames
+    (every 5th of training subjects, every 64th of test subjects); resumable.
+    Returns ``{"frames", "trials", "converted_frames", "seconds"}``."""
+    from .data.convert import ConvertConfig, convert
+
+    r = convert(root, shards, ConvertConfig(stride=None), progress=progress)
+    return {"frames": int(r["frames"]), "trials": len(r["sequences"]), "converted_frames": int(r["converted_frames"]),
+            "seconds": float(r["seconds"])}  # fmt: skip
+
+
+def small_overrides(s: H36MDemoSettings, shards: Path, *, progress: bool = False) -> dict[str, Any]:
+    """Training overrides of the short CPU run: the ``small`` network, ``s``'s steps and rate."""
+    return {
+        "seed": s.seed, "model.preset": "small", "data.train": str(shards), "data.val": str(shards),
+        "data.num_workers": 0, "data.val_max_samples": 64, "optim.lr": s.lr, "optim.lr_step_epochs": 1,
+        "train.epochs": s.epochs, "train.batch_size": s.batch_size, "train.max_steps": s.max_steps,
+        "train.amp": False, "train.checkpoint_every": 100, "train.log_every": 5, "train.progress": progress,
+    }  # fmt: skip
+
+
+def train_protocol(p: int, run_dir: Path, overrides: dict[str, Any], *, progress: bool = False,
+                   log: Callable[[str], None] | None = None) -> dict[str, Any]:  # fmt: skip
+    """Train preset ``paper_h36m_p{p}`` with ``overrides`` into ``run_dir`` (resuming a checkpoint
+    there). Returns the summary's ``global_step``, ``samples_per_s``, ``seconds``, ``val``,
+    ``val_initial``, ``weights`` (final) and ``best_weights`` (None without validation)."""
+    from .train import train
+
+    summ = train(f"paper_h36m_p{p}", overrides=overrides, out_dir=run_dir, resume="auto", progress=progress,
+                 log=log or (lambda m: None))  # fmt: skip
+    keys = ("global_step", "samples_per_s", "seconds", "val", "val_initial", "weights", "best_weights")
+    return {k: summ.get(k) for k in keys}
+
+
+def evaluate_protocol(weights: Path, shards: Path, p: int, *, out_dir: Path | None = None, batch_size: int = 16,
+                      progress: bool = False) -> Any:  # fmt: skip
+    """Protocol ``p``'s test split (its test subjects, every 64th frame) of ``weights``: a
+    :class:`deepfuse.evaluation.EvaluationReport` whose ``protocols["stage2"]["p{p}/h36m17"]`` is
+    the per-action table (mm)."""
+    from .data.h36m import PROTOCOLS, TEST_STRIDE
+    from .evaluation import evaluate_weights
+
+    return evaluate_weights(weights, shards, out_dir=out_dir, split="test", subjects=PROTOCOLS[p].test,
+                            stride=TEST_STRIDE, protocols=(p,), plots=False, batch_size=batch_size,
+                            progress=progress)  # fmt: skip
+
+
+def _synth(out: Path, s: H36MDemoSettings, state: Any, progress: bool, say: Callable[[str], None]) -> None:
     if state.done("synth", s.key("synth")) is not None and (out / "data" / "camera-parameters.json").exists():
         say("      (already generated)")
         return
-    t0 = time.perf_counter()
-    generate_h36m(out / "data", subjects=s.subjects, actions=s.actions, frames=s.frames, seed=s.seed,
-                  render_scale=s.render_scale, progress=progress)  # fmt: skip
-    state.mark("synth", s.key("synth"), seconds=time.perf_counter() - t0)
-    say(
-        f"      {len(s.subjects)} subjects, {s.frames} frames per trial x 4 cameras in {time.perf_counter() - t0:.0f} s"
-    )
+    sec = synth_archive(out / "data", s, progress=progress)
+    state.mark("synth", s.key("synth"), seconds=sec)
+    say(f"      {len(s.subjects)} subjects, {s.frames} frames per trial x 4 cameras in {sec:.0f} s")
 
 
 def _convert(out: Path, progress: bool, say: Callable[[str], None]) -> dict[str, Any]:
-    from .data.convert import ConvertConfig, convert
-
-    r = convert(out / "data", out / "shards", ConvertConfig(stride=None), progress=progress)
-    say(f"      {r['frames']} frames of {len(r['sequences'])} trials ({r['converted_frames']} converted) in "
-        f"{r['seconds']:.0f} s")  # fmt: skip
-    return {"frames": int(r["frames"]), "trials": len(r["sequences"])}
+    r = convert_archive(out / "data", out / "shards", progress=progress)
+    say(
+        f"      {r['frames']} frames of {r['trials']} trials ({r['converted_frames']} converted) in {r['seconds']:.0f} s"
+    )
+    return {"frames": r["frames"], "trials": r["trials"]}
 
 
 def _train(out: Path, s: H36MDemoSettings, state: Any, p: int, progress: bool, say: Callable[[str], None]) -> dict:
-    from .train import train
-
     run_dir, key = out / f"train_p{p}", s.key(f"train_p{p}")
     rec = state.done(f"train_p{p}", key)
     if rec is not None and (run_dir / "model.safetensors").exists():
         say(f"      protocol {p}: already trained")
         return rec["summary"]
-    shards = str(out / "shards")
-    ov: dict[str, Any] = {
-        "seed": s.seed, "model.preset": "small", "data.train": shards, "data.val": shards, "data.num_workers": 0,
-        "data.val_max_samples": 64, "optim.lr": s.lr, "optim.lr_step_epochs": 1, "train.epochs": s.epochs,
-        "train.batch_size": s.batch_size, "train.max_steps": s.max_steps, "train.amp": False,
-        "train.checkpoint_every": 100, "train.log_every": 5, "train.progress": progress,
-    }  # fmt: skip
     say(f"      protocol {p}: preset paper_h36m_p{p}, small network")
-    summ = train(f"paper_h36m_p{p}", overrides=ov, out_dir=run_dir, resume="auto", progress=progress,
-                 log=lambda m: say("      " + m))  # fmt: skip
-    keep = {k: summ.get(k) for k in ("global_step", "samples_per_s", "seconds", "val", "val_initial", "weights")}
+    keep = train_protocol(p, run_dir, small_overrides(s, out / "shards", progress=progress), progress=progress,
+                          log=lambda m: say("      " + m))  # fmt: skip
     state.mark(f"train_p{p}", key, summary=keep)
     return keep
 
 
 def _evaluate(out: Path, p: int, progress: bool, say: Callable[[str], None]) -> Any:
-    from .data.h36m import PROTOCOLS, TEST_STRIDE
-    from .evaluation import evaluate_weights
-
-    rep = evaluate_weights(out / f"train_p{p}" / "model.safetensors", out / "shards", out_dir=out / f"eval_p{p}",
-                           split="test", subjects=PROTOCOLS[p].test, stride=TEST_STRIDE, protocols=(p,), plots=False,
-                           progress=progress)  # fmt: skip
+    rep = evaluate_protocol(out / f"train_p{p}" / "model.safetensors", out / "shards", p, out_dir=out / f"eval_p{p}",
+                            progress=progress)  # fmt: skip
     say(f"      protocol {p}: {rep.num_frames} frames in {rep.seconds:.0f} s")
     return rep
 

@@ -12,8 +12,11 @@ What runs (docs/reproduce.md)::
               the paper's figure, with which differences exceed the seed spread and which of the
               paper's orderings are reproduced
 
-Rows live in :data:`ROWS` (one :class:`Row` each; :func:`register_row` adds one, e.g. the
-Human3.6M Table 2 once its per-action protocol exists). A finished run leaves ``result.json``
+Rows live in :data:`ROWS` (one :class:`Row` each; :func:`register_row` adds one). Table 2
+(Human3.6M protocols 1 and 2) trains presets ``paper_h36m_p1`` / ``paper_h36m_p2`` in
+``OUT/runs/h36m_p<p>/seed<k>/`` with :mod:`deepfuse.demo_h36m`'s stages: on a synthetic
+Human3.6M archive per seed (synthetic modes, the small network) or, with ``--h36m ROOT``, on that
+archive with the presets unchanged. A finished run leaves ``result.json``
 (written atomically, last) and is skipped on a rerun with the same settings; an interrupted one
 continues from its newest training checkpoint and evaluates again. A run folder made with other
 settings is cleared first.
@@ -206,22 +209,22 @@ class Row:
     run: Callable[[dict[str, Any]], dict[str, Any]] | None = field(default=None, compare=False)
 
 
-def _table2(ctx: dict[str, Any]) -> dict[str, Any]:
-    """Table 2 (Human3.6M protocols 1 and 2): runs once a protocol function exists and the data is given."""
-    from . import evaluation
-
-    fn = getattr(evaluation, "h36m_protocols", None)
-    if ctx.get("h36m") is None or fn is None:
-        why = (
-            "needs Human3.6M shards (pass --h36m ROOT)" if ctx.get("h36m") is None else "needs the per-action protocol"
-        )
-        return {"status": f"not run: {why}"}
-    return {"status": "run", **fn(ctx["h36m"])}  # pragma: no cover - the protocol lands with the Human3.6M issue
-
-
 def _rows() -> list[Row]:
     rows = [
-        Row("Table 2", "h36m", "Human3.6M, protocol 1 (PA-MPJPE) / protocol 2 (MPJPE)", paper=None, run=_table2),
+        Row(
+            "Table 2",
+            "h36m_p1",
+            "Human3.6M protocol 1: PA-MPJPE on S11, mean over actions",
+            paper=13.4,
+            run=lambda ctx: _h36m_row(ctx, 1),
+        ),
+        Row(
+            "Table 2",
+            "h36m_p2",
+            "Human3.6M protocol 2: MPJPE on S9 + S11, mean over actions",
+            paper=37.5,
+            run=lambda ctx: _h36m_row(ctx, 2),
+        ),
         Row("Table 3", "t3_vision", "vision-only, Random Shut", "vision", paper=32.7),
         Row("Table 3", "t3_vision_no_rs", "vision-only, no Random Shut", "vision_no_rs"),
         Row("Table 3", "t3_fusion", "fusion, Random Shut", "fusion", paper=28.9),
@@ -360,17 +363,21 @@ def _train_overrides(s: Settings, arm: Arm, seed: int, shards: Path) -> dict[str
     return ov
 
 
-def _run_folder(s: Settings, out: Path, arm: Arm, seed: int, shards: Path) -> tuple[Path, str]:
-    """The run's folder and settings key; a folder made with other settings is cleared."""
-    run = out / "runs" / arm.key / f"seed{seed}"
-    key = s.key("run", arm.key, seed, sorted(_train_overrides(s, arm, seed, shards).items()))
-    kfile = run / "settings_key.txt"
-    if run.exists() and (not kfile.is_file() or kfile.read_text().strip() != key):
-        shutil.rmtree(run)
-    run.mkdir(parents=True, exist_ok=True)
+def _keyed_folder(path: Path, key: str) -> Path:
+    """``path`` created, cleared first when it was made with another settings key."""
+    kfile = path / "settings_key.txt"
+    if path.exists() and (not kfile.is_file() or kfile.read_text().strip() != key):
+        shutil.rmtree(path)
+    path.mkdir(parents=True, exist_ok=True)
     if not kfile.is_file():
         atomic_write_text(kfile, key + "\n")
-    return run, key
+    return path
+
+
+def _run_folder(s: Settings, out: Path, arm: Arm, seed: int, shards: Path) -> tuple[Path, str]:
+    """The run's folder and settings key; a folder made with other settings is cleared."""
+    key = s.key("run", arm.key, seed, sorted(_train_overrides(s, arm, seed, shards).items()))
+    return _keyed_folder(out / "runs" / arm.key / f"seed{seed}", key), key
 
 
 def run_arm(s: Settings, out: Path, arm: Arm, seed: int, data: Mapping[str, Any], say: Callable[[str], None],
@@ -600,6 +607,159 @@ def run_variants(s: Settings, run: Path, weights: Path, key: str, shards: Path, 
 
 
 # ------------------------------------------------------------------------------------------------
+# Table 2: Human3.6M, protocols 1 and 2 (deepfuse.demo_h36m's stages)
+# ------------------------------------------------------------------------------------------------
+
+#: sizes of the synthetic Human3.6M part per mode (:meth:`deepfuse.demo_h36m.H36MDemoSettings.replace`):
+#: S1 (trains both protocols), S9 (trains protocol 1, tested in 2), S11 (tested in both); one test
+#: frame (frame 0) per trial, since test frames are every 64th
+H36M_SIZES: dict[str, dict[str, Any]] = {
+    "quick": {"subjects": (1, 9, 11), "actions": ("Directions", "Photo", "Walking"), "frames": 24, "epochs": 4,
+              "max_steps": 30, "batch_size": 4},
+    "tiny": {"subjects": (1, 9, 11), "actions": ("Directions", "Walking"), "frames": 24, "max_steps": 2,
+             "batch_size": 2},
+}  # fmt: skip
+
+
+def _h36m_synth_settings(s: Settings, seed: int) -> Any:
+    from .demo_h36m import H36MDemoSettings
+
+    return H36MDemoSettings(quick=True, seed=seed).replace(**H36M_SIZES[s.mode])
+
+
+def prepare_h36m(s: Settings, out: Path, seed: int, root: str | None, say: Callable[[str], None]) -> dict[str, Any]:
+    """Human3.6M shards: of the archive ``root`` (converted once into ``OUT/data/h36m/``), else of
+    seed ``seed``'s synthetic archive (``OUT/data/h36m_seed<k>/``). ``{"shards", "frames", ...}``."""
+    from .demo_h36m import convert_archive, synth_archive
+
+    synth = root is None
+    hs = _h36m_synth_settings(s, seed) if synth else None
+    desc = [hs.subjects, hs.actions, hs.frames, hs.render_scale, seed] if hs else str(Path(str(root)).resolve())
+    where = out / "data" / (f"h36m_seed{seed}" if synth else "h36m")
+    key = hashlib.sha256(json.dumps(["h36m", desc], sort_keys=True).encode()).hexdigest()[:16]
+    marker = where / "done.json"
+    if marker.is_file() and json.loads(marker.read_text()).get("key") == key:
+        return {**json.loads(marker.read_text()), "shards": str(where / "shards")}
+    t0 = time.perf_counter()
+    if synth:
+        if where.exists():
+            shutil.rmtree(where)  # an interrupted or different generation: start it again
+        say(f"  Human3.6M data seed {seed}: generating the synthetic archive")
+        synth_archive(where / "archive", hs)
+    else:
+        say(f"  Human3.6M data: converting {root} (resumable)")
+    conv = convert_archive(where / "archive" if synth else Path(str(root)), where / "shards")
+    rec = {"key": key, "root": "synthetic" if synth else str(root), "frames": conv["frames"],
+           "trials": conv["trials"], "seconds": time.perf_counter() - t0}  # fmt: skip
+    atomic_write_json(marker, rec, indent=1)
+    return {**rec, "shards": str(where / "shards")}
+
+
+def _h36m_overrides(s: Settings, seed: int, shards: Path, synth: bool) -> dict[str, Any]:
+    """Synthetic: the demo's short run (small network; the rate decays only after the last
+    epoch); a real root: the paper preset unchanged (only the seed and the shard folder)."""
+    from .demo_h36m import small_overrides
+
+    if synth:
+        hs = _h36m_synth_settings(s, seed)
+        return {**small_overrides(hs, shards), "optim.lr_step_epochs": hs.epochs, "train.log_every": 1000}
+    return {"seed": seed, "data.train": str(shards), "data.val": str(shards), "train.progress": False}
+
+
+def run_h36m(s: Settings, out: Path, p: int, seed: int, data: Mapping[str, Any], synth: bool,
+             say: Callable[[str], None]) -> dict[str, Any]:  # fmt: skip
+    """Train preset ``paper_h36m_p{p}`` (resuming) and evaluate protocol ``p`` in
+    ``OUT/runs/h36m_p<p>/seed<k>/``; ``result.json`` (written last) marks it finished."""
+    from .demo_h36m import evaluate_protocol, train_protocol
+
+    shards = Path(data["shards"])
+    ov = _h36m_overrides(s, seed, shards, synth)
+    text = json.dumps(["h36m", p, seed, data["key"], sorted(ov.items()), s.batch_size], default=str)
+    key = hashlib.sha256(text.encode()).hexdigest()[:16]  # the Human3.6M part only, not the TotalCapture settings
+    run = _keyed_folder(out / "runs" / f"h36m_p{p}" / f"seed{seed}", key)
+    done = run / "result.json"
+    rec = json.loads(done.read_text()) if done.is_file() else None
+    if rec is not None and rec.get("key") == key:
+        say(f"  h36m_p{p} seed {seed}: finished before, skipped")
+        return rec
+    say(f"  h36m_p{p} seed {seed}: training (paper_h36m_p{p}{', small network' if synth else ''})")
+    t0 = time.perf_counter()
+    summ = train_protocol(p, run / "train", ov, log=lambda m: log.info("h36m_p%d seed %d: %s", p, seed, m))
+    t_train = time.perf_counter() - t0
+    weights, kind = (summ["best_weights"], "best") if summ.get("best_weights") else (summ["weights"], "final")
+    t0 = time.perf_counter()
+    rep = evaluate_protocol(Path(weights), shards, p, out_dir=run / "eval", batch_size=s.batch_size)
+    table = rep.protocols["stage2"][f"p{p}/h36m17"].to_dict()
+    rec = {"key": key, "protocol": p, "seed": seed, "weights": str(Path(weights).resolve().relative_to(out.resolve())),
+           "weights_kind": kind, "train_seconds": t_train, "eval_seconds": time.perf_counter() - t0,
+           "steps": summ.get("global_step"), "val": summ.get("val"), "preset": f"paper_h36m_p{p}",
+           "config": {k: v for k, v in ov.items() if not k.startswith("data.") and k != "seed"}, "table": table}  # fmt: skip
+    atomic_write_json(done, rec, indent=1, default=float)
+    return rec
+
+
+def _h36m_part(s: Settings, out: Path, root: str | None, say: Callable[[str], None],
+               after: Callable[[dict[str, Any]], Any]) -> dict[str, Any]:  # fmt: skip
+    """Every (protocol, seed) of Table 2: ``{"runs": {p: {seed: rec}}, "data": {...}, "source"}``,
+    or ``{"status": "not run: ..."}`` where nothing can run. ``after(part so far)`` follows each run."""
+    synth = root is None
+    if synth and not s.synthetic:
+        return {"status": "not run: needs a Human3.6M archive (pass --h36m ROOT)"}
+    if synth:
+        from .errors import FormatError
+        from .synth.h36m import find_calibration_dir
+
+        try:
+            find_calibration_dir()
+        except FormatError as e:
+            return {"status": f"not run: the synthetic archive needs the real calibration ({e})"}
+    part: dict[str, Any] = {"runs": {1: {}, 2: {}}, "data": {}, "source": "synthetic" if synth else str(root)}
+    data = None
+    for seed in s.seeds:
+        if synth or data is None:
+            data = prepare_h36m(s, out, seed, root, say)
+            part["data"][f"seed{seed}" if synth else "real"] = {k: v for k, v in data.items() if k != "shards"}
+        for p in (1, 2):
+            part["runs"][p][seed] = run_h36m(s, out, p, seed, data, synth, say)
+            after(part)
+    return part
+
+
+def _h36m_row(ctx: Mapping[str, Any], p: int) -> dict[str, Any]:
+    """A Table 2 row: protocol ``p``'s mean over actions (stage 2, 17 joints) per seed, aggregated."""
+    part = ctx.get("h36m") or {"status": "not run"}
+    recs = [part["runs"][p][k] for k in sorted(part.get("runs", {}).get(p, {}))]
+    if not recs:
+        return {"status": part.get("status", "not run")}
+    vals = [r["table"]["mean_of_actions"] for r in recs]
+    return {"status": "run", "measure": f"stage2 p{p}/h36m17 mean of actions", **_seed_stats(recs, vals),
+            "seconds": float(sum(r["train_seconds"] + r["eval_seconds"] for r in recs)),
+            "config": {"preset": recs[0]["preset"], **recs[0]["config"]}}  # fmt: skip
+
+
+def _h36m_actions(part: Mapping[str, Any]) -> dict[str, Any]:
+    """Per protocol: per action the mean, spread and per-seed values over seeds, and the frames."""
+    from .skeleton import H36M_ACTIONS
+
+    out: dict[str, Any] = {}
+    for p, runs in part.get("runs", {}).items():
+        recs = [runs[k] for k in sorted(runs)]
+        if not recs:
+            continue
+        acts = {}
+        for a in H36M_ACTIONS:
+            got = [(r["seed"], r["table"]["actions"][a]) for r in recs if a in r["table"]["actions"]]
+            if got:
+                v = [float(x["value"]) for _, x in got]
+                acts[a] = {"mean": float(np.mean(v)), "spread": float(np.ptp(v)), "seeds": [k for k, _ in got],
+                           "per_seed": v, "frames": [int(x["count"]) for _, x in got]}  # fmt: skip
+        t = recs[0]["table"]
+        out[f"p{p}"] = {"protocol": int(p), "metric": t["metric"], "subjects": t["subjects"], "actions": acts,
+                        "root_relative": t["root_relative"], "exclude_damaged": t["exclude_damaged"]}  # fmt: skip
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
 # Report
 # ------------------------------------------------------------------------------------------------
 
@@ -628,15 +788,19 @@ def _aggregate(row: Row, runs: Mapping[str, Mapping[int, Mapping[str, Any]]], ct
         return {**base, **row.run(ctx)}
     recs = [runs[row.arm][k] for k in sorted(runs.get(row.arm, {}))]
     vals = [_dig(r, "result/" + row.measure) for r in recs]
+    st = _seed_stats(recs, vals)
+    return {**base, "status": "run" if st["mean"] is not None else "no value", "measure": row.measure, **st,
+            "seconds": _row_seconds(row, recs), "config": dict(ARMS[row.arm].overrides)}  # fmt: skip
+
+
+def _seed_stats(recs: Sequence[Mapping[str, Any]], vals: Sequence[Any]) -> dict[str, Any]:
+    """Per-seed values (mm) of one row and their mean, spread (max - min), std; weights and steps."""
     ok = [float(v) for v in vals if v is not None and math.isfinite(float(v))]
-    arm = ARMS[row.arm]
-    return {**base, "status": "run" if ok else "no value", "measure": row.measure,
-            "seeds": [r["seed"] for r in recs], "per_seed": vals,
+    return {"seeds": [r["seed"] for r in recs], "per_seed": list(vals),
             "mean": float(np.mean(ok)) if ok else None, "spread": float(np.ptp(ok)) if ok else None,
             "std": float(np.std(ok, ddof=1)) if len(ok) > 1 else None,
             "weights": sorted({r["weights_kind"] for r in recs}), "weights_files": [r["weights"] for r in recs],
-            "steps": [r.get("steps") for r in recs], "seconds": _row_seconds(row, recs),
-            "config": dict(arm.overrides)}  # fmt: skip
+            "steps": [r.get("steps") for r in recs]}  # fmt: skip
 
 
 def _less(rows: Mapping[str, Mapping[str, Any]], a: str, b: str) -> dict[str, Any] | None:
@@ -700,8 +864,13 @@ def build_report(s: Settings, rows: Sequence[Row], runs: Mapping[str, Any], data
     for t in ("Table 3", "Table 5", "Table 6"):
         keys = [r["key"] for r in agg if r["table"] == t and r.get("mean") is not None]
         comps += [c for c in (_less(by_key, a, b) for i, a in enumerate(keys) for b in keys[i + 1 :]) if c]
+    part = ctx.get("h36m") or {}
+    h36m = None
+    if any(r.table == "Table 2" for r in rows):
+        h36m = {"source": part.get("source"), "status": part.get("status", "run"), "data": part.get("data", {}),
+                "protocols": _h36m_actions(part)}  # fmt: skip
     return {"settings": s.to_dict(), "machine": _machine(), "seconds": seconds, "data": {str(k): v for k, v in data.items()},
-            "rows": agg, "orderings": _orderings(by_key), "comparisons": comps,
+            "h36m": h36m, "rows": agg, "orderings": _orderings(by_key), "comparisons": comps,
             "precision": "fp32 (autocast off) for every row except the bf16 rows",
             "centring": "hull at test time (the gt rows say otherwise); training on gt-centred shards with centre jitter",
             "metric": "stage-2 MPJPE, mm, 21 TotalCapture joints, test split (seen and unseen subjects)"}  # fmt: skip
@@ -758,6 +927,8 @@ def _md_checks(rep: Mapping[str, Any]) -> list[str]:
 
 
 def _md_data(rep: Mapping[str, Any]) -> list[str]:
+    if not rep["data"]:
+        return []  # no TotalCapture row selected
     lines = ["## Data", "", "| data | training frames | test frames | partial test frames | evaluated (partial) | made in |",
              "|---|---:|---:|---:|---:|---:|"]  # fmt: skip
     for k, d in rep["data"].items():
@@ -765,6 +936,40 @@ def _md_data(rep: Mapping[str, Any]) -> list[str]:
                      f"({100 * d['test_partial_share']:.0f} %) | {d['evaluated_frames']} ({d['evaluated_partial']}) | "
                      f"{_fmt_s(d.get('seconds', 0.0))} |")  # fmt: skip
     return lines + ["", "Partial: some joint projects outside some camera's image (or lies behind it).", ""]
+
+
+def _md_h36m(h: Mapping[str, Any]) -> list[str]:
+    """Table 2's data and per-action table (mean over seeds, stage 2, 17 joints)."""
+    protos = h.get("protocols") or {}
+    if not protos:
+        return []
+    src = "the synthetic Human3.6M archive (a new one per seed; the studio's motion, not the actions')" if (
+        h["source"] == "synthetic") else f"the Human3.6M archive `{h['source']}`"  # fmt: skip
+    lines = [f"Human3.6M: {src}, converted with the protocols' frames (every 5th of training subjects, every 64th of "
+             "test subjects); each protocol trains its own model (preset `paper_h36m_p1` / `paper_h36m_p2`, vision-only, "
+             "4 cameras, 17 joints) and is tested on its test subjects, damaged S9 trials included, absolute world "
+             "positions. The paper gives only the averages here (13.4 / 37.5 mm); its per-action figures are not "
+             "listed in docs/, so the paper column of the per-action table is empty.", "",
+             "| data | frames | trials | made in |", "|---|---:|---:|---:|"]  # fmt: skip
+    for k, d in h.get("data", {}).items():
+        lines.append(f"| {k} | {d['frames']} | {d['trials']} | {_fmt_s(d.get('seconds', 0.0))} |")
+    cols = [protos[k] for k in sorted(protos)]
+    head = " | ".join(f"P{c['protocol']} {c['metric'].replace('_', '-').upper()} ({' + '.join(c['subjects'])}): "
+                      "mean | spread | per seed" for c in cols)  # fmt: skip
+    lines += ["", f"| action | paper | {head} |", "|---|---:|" + "---:|---:|---|" * len(cols)]
+    from .skeleton import H36M_ACTIONS
+
+    for a in H36M_ACTIONS:
+        if not any(a in c["actions"] for c in cols):
+            continue
+        cells = []
+        for c in cols:
+            v = c["actions"].get(a)
+            cells += ["-", "-", "-"] if v is None else [_mm(v["mean"]), _mm(v["spread"]), ", ".join(
+                f"s{k}: {_mm(x)}" for k, x in zip(v["seeds"], v["per_seed"]))]  # fmt: skip
+        lines.append(f"| {a} | - | " + " | ".join(cells) + " |")
+    return lines + ["", "Each action pools its test frames (both sub-actions; both subjects in protocol 2); spread = "
+                        "max - min over seeds.", ""]  # fmt: skip
 
 
 def format_report(rep: Mapping[str, Any]) -> str:
@@ -785,6 +990,8 @@ def format_report(rep: Mapping[str, Any]) -> str:
     lines += _md_data(rep)
     for table in dict.fromkeys(r["table"] for r in rep["rows"]):
         lines += [f"## {table}", "", *_md_rows([r for r in rep["rows"] if r["table"] == table]), ""]
+        if table == "Table 2" and rep.get("h36m"):
+            lines += _md_h36m(rep["h36m"])
     return "\n".join(lines + _md_checks(rep)) + "\n"
 
 
@@ -825,9 +1032,10 @@ def reproduce(out: str | Path, settings: Settings, *, rows: Sequence[str] | None
     data: dict[Any, Any] = {}
     runs: dict[str, dict[int, Any]] = {a: {} for a in arms}
     md, js = out / "report.md", out / "report.json"
+    ctx: dict[str, Any] = {"h36m": None}
 
     def write(complete: bool) -> dict[str, Any]:
-        rep = build_report(settings, picked, runs, data, {"h36m": h36m}, time.perf_counter() - t0)
+        rep = build_report(settings, picked, runs, data, ctx, time.perf_counter() - t0)
         rep["complete"] = complete
         atomic_write_json(js, rep, indent=1, default=float)
         atomic_write_text(md, format_report(rep))
@@ -840,15 +1048,20 @@ def reproduce(out: str | Path, settings: Settings, *, rows: Sequence[str] | None
         for a in arms:
             runs[a][seed] = run_arm(settings, out, ARMS[a], seed, d, say, groups[a])
             write(False)  # the report so far (a long run can be read while it goes on)
+    if any(r.table == "Table 2" for r in picked):
+        ctx["h36m"] = _h36m_part(settings, out, None if h36m is None else str(h36m), say,
+                                 lambda part: (ctx.update(h36m=part), write(False)))  # fmt: skip
     rep = write(True)
     say(f"report: {md} ({_fmt_s(rep['seconds'])})")
     return {**rep, "report_md": str(md), "report_json": str(js)}
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    """``deepfuse reproduce OUT [--quick | --data ROOT] [--seeds N] [--rows ...]``."""
+    """``deepfuse reproduce OUT [--quick | --data ROOT] [--seeds N] [--rows ...] [--h36m ROOT]``."""
     if args.data is not None and not Path(args.data).is_dir():
         raise ArgumentError(f"--data: {args.data} is not a folder (a TotalCapture-format root)")
+    if args.h36m is not None and not Path(args.h36m).is_dir():
+        raise ArgumentError(f"--h36m: {args.h36m} is not a folder (a Human3.6M archive root)")
     if args.tiny:
         s = Settings.tiny(args.seeds or 1)
     elif args.data is not None:
