@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from deepfuse import reproduce as R
 from deepfuse.cli import main as cli_main
 from deepfuse.errors import ArgumentError
 from deepfuse.sample import Sample
+from deepfuse.train_config import load_config
 from reference import h36m_calibration_dir
 
 ROWS = "t3_fusion,imu_*,pvh"
@@ -238,6 +240,26 @@ def test_tiny_table2_runs_both_protocols_and_resumes(tmp_path, capsys, monkeypat
     assert [rows2[k]["per_seed"] for k in ("h36m_p1", "h36m_p2")] == [
         rows[k]["per_seed"] for k in ("h36m_p1", "h36m_p2")
     ]
+
+    # --h36m ROOT: the archive is converted once into OUT/data/h36m/shards and the paper presets
+    # train unchanged (only the seed and the shard folder are set)
+    real = R.Settings.real(str(tmp_path), seeds=1)
+    d = R.prepare_h36m(real, tmp_path / "r", 0, str(out / "data/h36m_seed0/archive"), print)
+    assert d["shards"] == str(tmp_path / "r/data/h36m/shards") and d["root"].endswith("archive")
+    assert (d["frames"], d["trials"]) == (rep["h36m"]["data"]["seed0"]["frames"], 12)  # 3 subjects x 2 x 2
+    ov = R._h36m_overrides(real, 1, Path(d["shards"]), synth=False)
+    assert ov == {"seed": 1, "data.train": d["shards"], "data.val": d["shards"], "train.progress": False}
+    for p in (1, 2):
+        cfg, preset = load_config(f"paper_h36m_p{p}", ov).to_dict(), load_config(f"paper_h36m_p{p}").to_dict()
+        for k in ("model", "optim"):
+            assert cfg[k] == preset[k]
+        assert cfg["data"]["train"] == d["shards"] and cfg["data"]["train_sequences"] == f"p{p}_train"
+        assert {k: v for k, v in cfg["data"].items() if k not in ("train", "val")} == {
+            k: v for k, v in preset["data"].items() if k not in ("train", "val")
+        }
+        assert {k: v for k, v in cfg["train"].items() if k != "progress"} == {
+            k: v for k, v in preset["train"].items() if k != "progress"
+        }
 
 
 def test_table2_without_an_archive_says_why(tmp_path):
