@@ -872,7 +872,7 @@ def build_report(s: Settings, rows: Sequence[Row], runs: Mapping[str, Any], data
     return {"settings": s.to_dict(), "machine": _machine(), "seconds": seconds, "data": {str(k): v for k, v in data.items()},
             "h36m": h36m, "rows": agg, "orderings": _orderings(by_key), "comparisons": comps,
             "precision": "fp32 (autocast off) for every row except the bf16 rows",
-            "centring": "hull at test time (the gt rows say otherwise); training on gt-centred shards with centre jitter",
+            "centring": "hull at test time (the gt rows say otherwise); training grids centred on the hull too (data.center_mode), with continuous yaw and whole-voxel shifts",
             "metric": "stage-2 MPJPE, mm, 21 TotalCapture joints, test split (seen and unseen subjects)"}  # fmt: skip
 
 
