@@ -176,6 +176,19 @@ def test_measures_with_decimal_keys_are_found():
     assert R._aggregate(rows["radius1"], {"fusion": {0: rec}}, {})["mean"] == 40.0
 
 
+def test_training_centring_rows_read_validation_and_test():
+    # "val/..." rows read the run's own validation record, the test rows its test results
+    rec = {"seed": 0, "weights_kind": "best", "weights": "w", "train_seconds": 2.0, "eval_seconds": 1.0,
+           "val": {"mpjpe_stage2": 61.5}, "result": {"hull": {"stage2_tc21": 70.25}}}  # fmt: skip
+    rows = {r.key: r for r in R.ROWS}
+    val = R._aggregate(rows["tc_gt_err_val"], {"fusion_gt_err": {0: rec}}, {})
+    test = R._aggregate(rows["tc_gt_err_test"], {"fusion_gt_err": {0: rec}}, {})
+    assert (val["mean"], test["mean"]) == (61.5, 70.25)
+    assert val["seconds"] == test["seconds"] == 3.0
+    assert dict(R.ARMS["fusion_gt_err"].overrides)["data.center_mode"] == "gt_hull_error"
+    assert ("tc_hull_val", "tc_gt_err_val") in R.COMPARISONS
+
+
 def _pa_mpjpe(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """(N,) mean joint error (mm) after the least-squares similarity alignment of each predicted
     pose to its ground truth (Umeyama, written here from the SVD)."""

@@ -178,6 +178,15 @@ ARMS: dict[str, Arm] = {
         _arm("vision_no_rs", "vision-only, no Random Shut", **_V, **_NO_RS),
         _arm("fusion", "fusion, Random Shut", **_F, **_RS, model__head="soft", model__theta=3.0),
         _arm("fusion_no_rs", "fusion, no Random Shut", **_F, **_NO_RS),
+        _arm(
+            "fusion_gt_err",
+            "fusion, trained on GT root + measured hull error",
+            **_F,
+            **_RS,
+            model__head="soft",
+            model__theta=3.0,
+            data__center_mode="gt_hull_error",
+        ),  # fmt: skip
         _arm("vision_hard", "vision-only, hard-argmax head", **_V, **_RS, model__head="hard"),
         _arm("vision_fc", "vision-only, FC head", **_V, **_RS, model__head="fc"),
         *[
@@ -251,6 +260,12 @@ def _rows() -> list[Row]:
     for arm in ("vision", "fusion"):
         rows += [Row("Grid centre", f"centre_{c}_{arm}", f"{arm}: {c} centring at test time", arm,
                      f"{c}/stage2_tc21") for c in ("hull", "gt")]  # fmt: skip
+    # training-time centring (issue: train as the test is centred); chosen on validation, never the test
+    for arm, lab in (("fusion", "hull centre"), ("fusion_gt_err", "GT root + measured hull error")):
+        tag = "hull" if arm == "fusion" else "gt_err"
+        rows += [Row("Training centring", f"tc_{tag}_val", f"fusion trained on {lab}: validation (final weights)", arm,
+                     "val/mpjpe_stage2"),
+                 Row("Training centring", f"tc_{tag}_test", f"fusion trained on {lab}: test", arm)]  # fmt: skip
     for arm in ("vision", "fusion"):
         rows += [Row("bf16 vs fp32", f"bf16_{arm}_{m}", f"{arm}: {lab}", arm, f"bf16/{m}")
                  for m, lab in (("fp32_tc21", "MPJPE, fp32"), ("bf16_tc21", "MPJPE, bf16 autocast"),
@@ -776,7 +791,7 @@ def _row_seconds(row: Row, recs: Sequence[Mapping[str, Any]]) -> float:
     """Wall time behind a row: training + test evaluation for a table row, the variation's own
     evaluation for a test-time row (summed over seeds)."""
     head = row.measure.split("/")[0]
-    if head == "hull":
+    if head in ("hull", "val"):
         return float(sum(r["train_seconds"] + r["eval_seconds"] for r in recs))
     return float(sum((r.get("variant_seconds") or {}).get(head, 0.0) for r in recs))
 
@@ -787,7 +802,8 @@ def _aggregate(row: Row, runs: Mapping[str, Mapping[int, Mapping[str, Any]]], ct
     if row.run is not None:
         return {**base, **row.run(ctx)}
     recs = [runs[row.arm][k] for k in sorted(runs.get(row.arm, {}))]
-    vals = [_dig(r, "result/" + row.measure) for r in recs]
+    # "val/..." reads the run's own validation (a training output), anything else its test results
+    vals = [_dig(r, row.measure if row.measure.startswith("val/") else "result/" + row.measure) for r in recs]
     st = _seed_stats(recs, vals)
     return {**base, "status": "run" if st["mean"] is not None else "no value", "measure": row.measure, **st,
             "seconds": _row_seconds(row, recs), "config": dict(ARMS[row.arm].overrides)}  # fmt: skip
@@ -833,7 +849,8 @@ COMPARISONS: tuple[tuple[str, str], ...] = (
     ("shut0_vision", "shut4_vision"), ("shut0_fusion", "shut4_fusion"), ("shut4_fusion", "shut4_vision"),
     ("imu_clean", "imu_dropout30"), ("imu_clean", "imu_noise5"), ("imu_clean", "imu_drift2"),
     ("centre_gt_vision", "centre_hull_vision"), ("centre_gt_fusion", "centre_hull_fusion"),
-    ("radius1", "radius0.5"), ("radius1", "radius2"),
+    ("radius1", "radius0.5"), ("radius1", "radius2"), ("tc_hull_val", "tc_gt_err_val"),
+    ("tc_hull_test", "tc_gt_err_test"),
 )  # fmt: skip
 
 
