@@ -1676,7 +1676,7 @@ mod tests {
                     1 => 255,
                     2 => (rng.next() % 2) as u8 * 255,
                     3 => ((x - cx).hypot(y - cy) < rad) as u8 * 255,
-                    _ => ((n % w) % 7 == 0) as u8 * 255,
+                    _ => (n % w).is_multiple_of(7) as u8 * 255,
                 };
                 v.saturating_sub((rng.next() % 3) as u8)
             })

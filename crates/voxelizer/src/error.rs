@@ -104,7 +104,7 @@ pub fn check_finite(arg: &str, data: &[f64]) -> Result<()> {
 
 /// Fail unless `data.len()` is a multiple of `width`; returns the number of rows.
 pub fn rows_of(arg: &str, data: &[f64], width: usize) -> Result<usize> {
-    if data.len() % width != 0 {
+    if !data.len().is_multiple_of(width) {
         return Err(Error::shape(
             arg,
             format!("expected rows of {width} values, got {} values", data.len()),
