@@ -44,7 +44,11 @@ def test_tiny_run_writes_the_report_and_resumes(tmp_path, capsys):
     metrics = json.loads((out / "runs/fusion/seed0/eval_hull/metrics.json").read_text())
     mp = next(r for r in metrics["rows"] if r[:5] == ["stage2", "tc21", "mpjpe", "overall", "all"])
     assert math.isclose(mp[5], t3["mean"], rel_tol=1e-9)
-    assert rows["pvh"]["status"].startswith("not run")
+    pvh = rows["pvh"]  # its own arm: one hull channel, the model's stem takes one channel
+    assert pvh["config"]["data.volume"] == "pvh" and pvh["config"]["model.num_cameras"] == 1
+    assert 0 < pvh["mean"] < 2000 and pvh["mean"] != t3["mean"]
+    spec = json.loads((out / "runs/vision_pvh/seed0/result.json").read_text())
+    assert spec["arm"] == "vision_pvh"
     d = rep["data"]["seed0"]
     assert d["test_frames"] > 0 and 0 <= d["test_partial"] <= d["test_frames"]
     md = (out / "report.md").read_text()

@@ -44,6 +44,7 @@ __all__ = [
     "resolve_device",
     "autocast",
     "model_input",
+    "pvh_from_mcv",
     "voxelise",
     "forward",
     "Estimator",
@@ -236,6 +237,9 @@ def _from_samples(samples: Sequence[Sample], spec: InputSpec, config: Any, num_t
             raise ArgumentError("model_input: the fusion model needs bone_quats on every sample")
         q = np.stack([s.bone_quats for s in samples])
         out["bone_dirs"] = torch.from_numpy(bone_directions_local(q, yaws, bone_table_or_default(spec)))
+    if any(s.camera_mask is not None for s in samples):
+        out["camera_mask"] = np.stack([np.ones(len(s.cameras) or spec.num_cameras, bool) if s.camera_mask is None
+                                       else np.asarray(s.camera_mask, bool) for s in samples])  # fmt: skip
     if all(s.joints is not None for s in samples):
         out["target"] = torch.from_numpy(world_to_local(np.stack([s.joints for s in samples]), centers, yaws))
     return out
@@ -271,7 +275,11 @@ def model_input(
         raise GridError(f"model_input: volumes of {mcv.shape[-1]}^3 voxels, the model takes {spec.resolution}^3")
     from .data.torch_data import pool_mcv
 
-    x = pool_mcv(mcv.to(dev, non_blocking=True), spec.pool_factor(config), spec.pooling)
+    mcv = mcv.to(dev, non_blocking=True)
+    if spec.volume == "pvh":
+        mcv = pvh_from_mcv(mcv, _channel_mask(b.get("camera_mask"), camera_mask, mcv.shape[:2], dev))
+        camera_mask = None  # the cameras left out have left the product
+    x = pool_mcv(mcv, spec.pool_factor(config), spec.pooling)
     if camera_mask is not None:
         x = x * torch.as_tensor(np.asarray(camera_mask, dtype=np.float32), device=dev).view(1, -1, 1, 1, 1)
     if channels_last:
@@ -284,6 +292,39 @@ def model_input(
     centers = _float64(b.get("center"), (n, 3))
     yaws = _float64(b.get("yaw"), (n,))
     return ModelInput(x, dirs, target, centers, yaws)
+
+
+def pvh_from_mcv(mcv: torch.Tensor, present: torch.Tensor | None = None) -> torch.Tensor:
+    """The probabilistic visual hull of thresholded mattes from their multi-channel volume.
+
+    mcv : (B, K, R, R, R) 0/1 (uint8 or float); present : optional (B, K) bool, the cameras that
+    take part (absent or shut ones leave the product instead of zeroing it). Returns
+    (B, 1, R, R, R), same dtype: the product over the present cameras of each camera's 0/1 value,
+    i.e. what :func:`deepfuse.probabilistic_visual_hull` gives on the thresholded mattes; 0 where
+    no camera is present.
+    """
+    if mcv.dim() != 5:
+        raise ShapeError(f"pvh_from_mcv: mcv must be (B, K, R, R, R), got {tuple(mcv.shape)}")
+    if present is None:
+        return mcv.amin(dim=1, keepdim=True)
+    if tuple(present.shape) != tuple(mcv.shape[:2]):
+        raise ShapeError(f"pvh_from_mcv: present must be {tuple(mcv.shape[:2])}, got {tuple(present.shape)}")
+    keep = present.to(device=mcv.device, dtype=torch.bool).view(*present.shape, 1, 1, 1)
+    hull = torch.where(keep, mcv, torch.ones((), dtype=mcv.dtype, device=mcv.device)).amin(dim=1, keepdim=True)
+    return hull * keep.any(dim=1, keepdim=True).to(mcv.dtype)
+
+
+def _channel_mask(batch_mask: Any, camera_mask: Any, shape: Any, dev: torch.device) -> torch.Tensor | None:
+    """(B, K) bool: the batch's own ``camera_mask`` (absent / shut cameras) and the caller's (K,) one."""
+    if batch_mask is None and camera_mask is None:
+        return None
+    out = torch.ones(tuple(shape), dtype=torch.bool, device=dev)
+    if batch_mask is not None:
+        out &= torch.as_tensor(np.asarray(batch_mask) if not isinstance(batch_mask, torch.Tensor) else batch_mask,
+                               device=dev).to(torch.bool).view(out.shape)  # fmt: skip
+    if camera_mask is not None:
+        out &= torch.as_tensor(np.asarray(camera_mask, dtype=np.float32) > 0, device=dev).view(1, -1)
+    return out
 
 
 def _float64(value: Any, shape: tuple[int, ...]) -> np.ndarray:

@@ -187,6 +187,16 @@ ARMS: dict[str, Arm] = {
             model__theta=3.0,
             data__center_mode="gt_hull_error",
         ),  # fmt: skip
+        _arm(
+            "vision_pvh",
+            "vision-only, probabilistic-visual-hull input",
+            **_V,
+            **_RS,
+            model__head="soft",
+            model__theta=3.0,
+            data__volume="pvh",
+            model__num_cameras=1,
+        ),  # fmt: skip
         _arm("vision_hard", "vision-only, hard-argmax head", **_V, **_RS, model__head="hard"),
         _arm("vision_fc", "vision-only, FC head", **_V, **_RS, model__head="fc"),
         *[
@@ -249,7 +259,7 @@ def _rows() -> list[Row]:
              Row("Table 5", "t5_fc", "FC regression head", "vision_fc", paper=45.2)]  # fmt: skip
     paper6 = {1.0: 33.8, 2.0: 33.4, 3.0: 32.7, 5.0: 34.2, 10.0: 38.9, 100.0: 41.0}
     rows += [Row("Table 6", f"t6_theta{t:g}", f"theta {t:g}", theta_arm(t), paper=paper6[t]) for t in THETAS]
-    rows.append(Row("Input", "pvh", "probabilistic visual hull instead of the MCV", run=_pvh_row))
+    rows.append(Row("Input", "pvh", "vision-only, probabilistic visual hull instead of the MCV", "vision_pvh"))
     for arm in ("vision", "fusion"):
         rows += [Row("Cameras shut", f"shut{n}_{arm}", f"{arm}: {n} camera(s) shut at test time", arm,
                      f"shut/{n}/stage2_tc21") for n in range(5)]  # fmt: skip
@@ -272,12 +282,6 @@ def _rows() -> list[Row]:
                                 ("mean_shift", "mean joint shift bf16 vs fp32 (mm)"),
                                 ("max_shift", "largest joint shift bf16 vs fp32 (mm)"))]  # fmt: skip
     return rows
-
-
-def _pvh_row(ctx: dict[str, Any]) -> dict[str, Any]:
-    return {"status": "not run: the model input is the K-channel MCV only (InputSpec has no input-kind field, so a "
-                      "probabilistic-visual-hull input would need a new input type in sample.InputSpec, the shards and "
-                      "the model stem)"}  # fmt: skip
 
 
 #: test-time IMU perturbations of the fusion model: key -> label
@@ -850,7 +854,7 @@ COMPARISONS: tuple[tuple[str, str], ...] = (
     ("imu_clean", "imu_dropout30"), ("imu_clean", "imu_noise5"), ("imu_clean", "imu_drift2"),
     ("centre_gt_vision", "centre_hull_vision"), ("centre_gt_fusion", "centre_hull_fusion"),
     ("radius1", "radius0.5"), ("radius1", "radius2"), ("tc_hull_val", "tc_gt_err_val"),
-    ("tc_hull_test", "tc_gt_err_test"),
+    ("tc_hull_test", "tc_gt_err_test"), ("t3_vision", "pvh"),
 )  # fmt: skip
 
 

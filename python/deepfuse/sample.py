@@ -27,12 +27,15 @@ import numpy as np
 
 from .errors import ArgumentError, GridError, ShapeError
 
-__all__ = ["Sample", "InputSpec", "subject_id", "subject_label", "partial_flags", "CENTER_MODES", "DATASETS"]
+__all__ = ["Sample", "InputSpec", "subject_id", "subject_label", "partial_flags", "CENTER_MODES", "DATASETS", "VOLUMES"]
 
 #: Grid-centre modes: ``gt`` (ground-truth root, for reproduction only), ``gt_bbox`` (centre of the
 #: ground-truth joints' bounding box, reproduction only), ``hull`` (centroid of a coarse visual
 #: hull: the default for evaluation and live use), ``previous`` (tracking).
 CENTER_MODES: tuple[str, ...] = ("gt", "gt_bbox", "hull", "previous")
+#: Model input volumes: the multi-channel volume (one channel per camera) or the probabilistic
+#: visual hull (one channel).
+VOLUMES: tuple[str, ...] = ("mcv", "pvh")
 #: Dataset families a sample can come from.
 DATASETS: tuple[str, ...] = ("totalcapture", "h36m")
 
@@ -258,6 +261,11 @@ class InputSpec:
         How the MCV is pooled to the model's input resolution: ``"mean"`` or ``"max"``.
     bone_directions : tuple of (x, y, z) or None
         The ``o_b`` table, unit bone direction per IMU in the bone's own frame (None: no IMU input).
+    volume : str
+        What the network sees (:data:`VOLUMES`): ``"mcv"``, the K-channel multi-channel volume (the
+        paper), or ``"pvh"``, one channel holding the probabilistic visual hull of the thresholded
+        mattes, the product over the cameras present (absent or shut cameras leave the product), so
+        the model's stem takes :attr:`input_channels` channels.
     """
 
     resolution: int = 64
@@ -270,6 +278,7 @@ class InputSpec:
     center: str = "hull"
     pooling: str = "mean"
     bone_directions: tuple[tuple[float, float, float], ...] | None = None
+    volume: str = "mcv"
 
     def __post_init__(self) -> None:
         put = object.__setattr__
@@ -286,6 +295,8 @@ class InputSpec:
         put(self, "threshold", float(self.threshold))
         if self.center not in CENTER_MODES:
             raise ArgumentError(f"InputSpec.center: expected one of {CENTER_MODES}, got {self.center!r}")
+        if self.volume not in VOLUMES:
+            raise ArgumentError(f"InputSpec.volume: expected one of {VOLUMES}, got {self.volume!r}")
         if self.pooling not in ("mean", "max"):
             raise ArgumentError(f"InputSpec.pooling: expected 'mean' or 'max', got {self.pooling!r}")
         names = tuple(str(n) for n in self.camera_names)
@@ -297,6 +308,11 @@ class InputSpec:
             if table.ndim != 2 or table.shape[1] != 3 or not np.all(np.isfinite(table)):
                 raise ShapeError(f"InputSpec.bone_directions: expected a finite (B, 3) table, got {table.shape}")
             put(self, "bone_directions", tuple(tuple(float(x) for x in row) for row in table))
+
+    @property
+    def input_channels(self) -> int:
+        """Channels of the network input: K for the MCV, 1 for the probabilistic visual hull."""
+        return self.num_cameras if self.volume == "mcv" else 1
 
     def pool_factor(self, config: Any) -> int:
         """How many computed voxels per side the model's input voxel pools (a power of two).

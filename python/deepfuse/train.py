@@ -420,7 +420,8 @@ def input_spec(cfg: TrainConfig | Mapping[str, Any], mc: DeepFuseConfig, train_d
     if not hasattr(base, "input_spec"):
         raise TypeError(f"training dataset {type(base).__name__}: needs an input_spec() (see deepfuse.data.torch_data)")
     pooling = cfg.data.pooling if isinstance(cfg, TrainConfig) else cfg["data"]["pooling"]
-    spec = base.input_spec(num_joints=mc.num_joints, pooling=str(pooling))
+    volume = cfg.data.volume if isinstance(cfg, TrainConfig) else cfg["data"].get("volume", "mcv")
+    spec = dataclasses.replace(base.input_spec(num_joints=mc.num_joints, pooling=str(pooling)), volume=str(volume))
     spec.pool_factor(mc)
     return spec
 
@@ -972,7 +973,10 @@ def _check_data(cfg: TrainConfig, mc: DeepFuseConfig, train_ds: Any, val_ds: Any
         if ds is None:
             continue
         shape = tuple(ds[0]["mcv"].shape)
-        if shape[0] != mc.num_cameras:
+        if spec.volume == "pvh" and mc.num_cameras != 1:
+            raise ConfigError(f"data.volume=pvh feeds the model one channel; set model.num_cameras=1 "
+                              f"(got {mc.num_cameras})")  # fmt: skip
+        if spec.volume == "mcv" and shape[0] != mc.num_cameras:
             raise ConfigError(
                 f"{label}: the samples have {shape[0]} camera channels but the model takes {mc.num_cameras} (model.num_cameras)"
             )

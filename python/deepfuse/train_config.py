@@ -352,6 +352,12 @@ class DataConfig(_Section):
         "matte threshold on [0, 1] (null: the shards' packing threshold; shards refuse any other)",
     )
     pooling: str = _f("mean", _Choice("mean", "max"), "stored MCV -> model input when the model's grid is coarser")
+    volume: str = _f(
+        "mcv",
+        _Choice("mcv", "pvh"),
+        "model input: 'mcv' (one channel per camera, the paper) or 'pvh' (one channel, the probabilistic visual "
+        "hull of the thresholded mattes over the cameras present; needs model.num_cameras=1)",
+    )
     yaw_augmentation: bool = _f(True, _Bool(), "random grid yaw, uniform in [-pi, pi] (exact: the grid rotates)")
     random_shut_p: float | None = _f(
         None, _Float(0.0, maximum=1.0, optional=True), "Random Shut probability (null: the model's)"

@@ -197,8 +197,8 @@ def load_weights(path: str | os.PathLike, device: Any = "cpu") -> tuple[Any, Wei
         model.load_state_dict(state)
     except (TypeError, ValueError, RuntimeError, KeyError) as exc:
         raise FormatError(f"the tensors do not fit the model config stored with them ({exc})", p) from exc
-    if info.spec.num_cameras != model.config.num_cameras or info.spec.num_joints != model.config.num_joints:
-        raise FormatError("the input description disagrees with the model config (cameras or joints)", p)
+    if info.spec.input_channels != model.config.num_cameras or info.spec.num_joints != model.config.num_joints:
+        raise FormatError("the input description disagrees with the model config (input channels or joints)", p)
     model.to(device).eval()
     return model, info
 

@@ -37,8 +37,10 @@ EDGE_TARGET_P = 0.55
 EDGE_TARGET_REACH = 1.4
 #: No walking target lies further than this from the centre of the area (mm).
 EDGE_TARGET_RADIUS = 2700.0
-#: Half side of the square the walking/freestyle/acting start positions are drawn from (mm).
-START_HALF = 2200.0
+#: Radius of the disc the walking/freestyle/acting start positions are drawn from, uniformly by area
+#: (mm): out to the edge of the capture area, so that short clips have partial frames too, but
+#: clear of the cameras (which stand further out, in the corners' directions as well).
+START_RADIUS = 2700.0
 
 
 @dataclass
@@ -453,7 +455,8 @@ def _path(kind: str, walk: np.ndarray, v_walk: np.ndarray, stand_turn: float, tu
     if kind == "rom":
         start = rng.uniform(-400, 400, 2)
     else:
-        start = rng.uniform(-START_HALF, START_HALF, 2)
+        u = rng.uniform(0.0, 1.0, 2)
+        start = START_RADIUS * math.sqrt(u[0]) * np.array([math.cos(2 * math.pi * u[1]), math.sin(2 * math.pi * u[1])])
     start_yaw = rng.uniform(-math.pi, math.pi)
     xy, yaw, speed = _steer_path(rng, n, walk, v_walk, start, start_yaw, AREA_HALF, stand_turn)
     if kind == "rom":
