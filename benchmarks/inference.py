@@ -143,7 +143,21 @@ def bench_config(
         grids = [df.VoxelGrid(tuple(c), 0.0, r, vs) for c in cs]
         return df.multi_channel_volume_batch(mattes[:b], cams, grids)
 
+    # the same volumes made by PyTorch on the device from mattes already there (the live CUDA path)
+    from deepfuse.torch_volumes import multi_channel_volume_batch_torch
+
+    cs0 = [x.center for x in hc.batch(mattes[:b])]
+    grids0 = [df.VoxelGrid(tuple(c), 0.0, r, vs) for c in cs0]
+    on_dev = torch.stack([torch.as_tensor(np.stack(m)) for m in mattes[:b]]).to(device)
+
+    def voxelise_torch():
+        return multi_channel_volume_batch_torch(on_dev, cams, grids0)
+
+    def voxelise_rust_only():
+        return df.multi_channel_volume_batch(mattes[:b], cams, grids0)
+
     vol = torch.as_tensor(voxelise()).to(device)
+    assert torch.equal(voxelise_torch().cpu(), torch.as_tensor(voxelise_rust_only())), "torch voxeliser differs"
     f = r // model.config.input_resolution
     from deepfuse.data.torch_data import pool_mcv
 
@@ -174,11 +188,15 @@ def bench_config(
         ),
         "batch": b,
         "voxelise_hz": _rate(voxelise, b, repeats, device),
+        "mcv_rust_hz": _rate(voxelise_rust_only, b, repeats, device),
+        "mcv_torch_hz": _rate(voxelise_torch, b, repeats, device),
+        "estimator_voxeliser": "",
         "model_hz": _rate(model_only, b, repeats, device),
         "e2e_batch_hz": _rate(e2e_batch, b, repeats, device),
         "e2e_frame_hz": _rate(e2e_frames, n, max(1, repeats // 2), device),
     }
     p = pred.predict_batch(mattes[:b], bq[:b])
+    out["estimator_voxeliser"] = pred.voxeliser
     out["mpjpe_mm"] = float(np.linalg.norm(p["stage2"] - joints[:b], axis=-1).mean())
     return out
 
@@ -258,6 +276,13 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"{r['config']:7} {r['params_M']:6.2f}M {r['device'][:34]:34} {r['batch']:5d} {r['voxelise_hz']:9.1f} {r['model_hz']:9.1f} "
               f"{r['e2e_batch_hz']:10.1f} {r['e2e_frame_hz']:11.1f}")  # fmt: skip
+    print(
+        "MCV alone (64^3 of the batch, hull centres given), frames/s: Rust kernel vs PyTorch on the device; "
+        "the Estimator's auto choice"
+    )
+    for r in rows:
+        print(f"  {r['config']:7} {r['device'][:34]:34} rust {r['mcv_rust_hz']:9.1f}  torch {r['mcv_torch_hz']:9.1f}  "
+              f"estimator: {r['estimator_voxeliser']}")  # fmt: skip
     target = 250.0
     for r in rows:
         if r["config"] == "paper" and "cuda" in r["device"]:

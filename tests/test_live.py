@@ -132,3 +132,46 @@ def test_live_bad_input_is_one_line(setup, capsys, tmp_path):
         assert cli_main(argv) != 0
         err = capsys.readouterr().err
         assert "Traceback" not in err and needle in err.strip().splitlines()[-1], (argv, err)
+
+
+def test_the_torch_voxeliser_gives_the_rust_kernels_volumes_and_joints(setup):
+    """The PyTorch voxeliser (issue: a CUDA path for live use), run here on CPU tensors, makes the
+    Rust kernel's volumes bit for bit, so the Estimator and the live replay give the same joints."""
+    root, weights, _ = setup
+    seq = TotalCapture(root).open(4, "walking2")
+    loaded = df.load_model(weights, "cpu")
+    frames = list(seq.iter_mattes(0, 3))
+    rust = df.Estimator(loaded, seq.matte_cameras, center="hull", device="cpu", voxeliser="rust")
+    tv = df.Estimator(loaded, seq.matte_cameras, center="hull", device="cpu", voxeliser="torch")
+    samples = rust._samples(frames, seq.bone_quats[:3], np.stack([rust.tracker.center(m) for m in frames]))
+    a, b = rust.make_volumes(samples), tv.make_volumes(samples)
+    assert isinstance(a, np.ndarray) and isinstance(b, torch.Tensor) and a.sum() > 0
+    np.testing.assert_array_equal(b.numpy(), a)
+    pa = rust.predict_batch(frames, seq.bone_quats[:3])
+    pb = tv.predict_batch(frames, seq.bone_quats[:3])
+    np.testing.assert_array_equal(pa["stage2"], pb["stage2"])
+    res = replay(loaded, make_backend(loaded), seq, num_frames=3, throttle=False, warmup=0, voxeliser="torch")
+    ref = replay(loaded, make_backend(loaded), seq, num_frames=3, throttle=False, warmup=0, voxeliser="rust")
+    assert res["voxeliser"] == "torch" and ref["voxeliser"] == "rust"
+    np.testing.assert_array_equal(res["stage2"], ref["stage2"])
+
+
+def test_auto_voxeliser_is_rust_on_the_cpu_and_the_faster_one_elsewhere():
+    from deepfuse.inference import pick_voxeliser
+
+    calls = []
+    assert pick_voxeliser("cpu", calls.append) == "rust" and calls == []
+    slow = {"rust": 0.02, "torch": 0.0}
+
+    def trial(name):
+        calls.append(name)
+        import time
+
+        time.sleep(slow[name])
+
+    assert pick_voxeliser("meta", trial, repeats=2) == "torch"
+    assert calls == ["rust"] * 3 + ["torch"] * 3  # one warm-up + 2 timed each
+    slow.update(rust=0.0, torch=0.02)
+    assert pick_voxeliser("meta", trial, repeats=2) == "rust"
+    with pytest.raises(df.ArgumentError, match="voxeliser"):
+        df.Estimator(None, [], voxeliser="gpu")

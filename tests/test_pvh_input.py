@@ -7,13 +7,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from reference import random_camera
 
 import deepfuse as df
 from deepfuse.inference import model_input, pvh_from_mcv
 from deepfuse.model import DeepFuseConfig
 from deepfuse.sample import InputSpec, Sample
 from deepfuse.train_config import ConfigError, TrainConfig
+from reference import random_camera
 
 R = 16
 TINY = dict(num_cameras=1, input_resolution=16, voxel_size=100.0, heatmap_resolution=8, stem_channels=8,

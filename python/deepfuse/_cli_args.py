@@ -424,6 +424,9 @@ def _add_inference(p: argparse.ArgumentParser, default_center: str) -> None:
     p.add_argument("--onnx", metavar="FILE", default=None,
                    help="--backend onnx: a graph exported from these weights (deepfuse export); default: export now")  # fmt: skip
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if available; onnx: cpu)")
+    p.add_argument("--voxeliser", "--voxelizer", dest="voxeliser", choices=("auto", "rust", "torch"), default="auto",
+                   help="who makes the volumes: the Rust kernel, PyTorch on --device (identical volumes), or auto "
+                   "(Rust on the CPU; elsewhere both timed on the first frame, the faster kept; default)")  # fmt: skip
     p.add_argument("--threads", type=_int_at_least(1), default=None, help="CPU threads (default: all cores)")
     p.add_argument("--max-frames", type=_int_at_least(1), default=None, help="at most this many frames per sequence")
     p.add_argument(

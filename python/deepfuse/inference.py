@@ -44,6 +44,8 @@ __all__ = [
     "resolve_device",
     "autocast",
     "model_input",
+    "pick_voxeliser",
+    "VOXELISERS",
     "pvh_from_mcv",
     "voxelise",
     "forward",
@@ -204,11 +206,27 @@ class ModelInput:
         return [spec.grid(c, y) for c, y in zip(self.centers, self.yaws)]
 
 
-def voxelise(samples: Sequence[Sample], spec: InputSpec, *, num_threads: int | None = None) -> np.ndarray:
-    """(N, K, R, R, R) uint8 volumes of samples that carry mattes, cameras and a grid ``center``
-    (yaw from the sample), on the spec's grid with the spec's matte threshold."""
-    from .volumes import multi_channel_volume_batch
+#: Voxelisers of :func:`voxelise`: the Rust kernel (numpy out) or PyTorch on the model's device
+#: (:mod:`deepfuse.torch_volumes`, identical volumes); ``auto`` picks by :func:`pick_voxeliser`.
+VOXELISERS: tuple[str, ...] = ("auto", "rust", "torch")
 
+
+def voxelise(
+    samples: Sequence[Sample],
+    spec: InputSpec,
+    *,
+    num_threads: int | None = None,
+    voxeliser: str = "rust",
+    device: Any = None,
+) -> np.ndarray | torch.Tensor:
+    """(N, K, R, R, R) uint8 volumes of samples that carry mattes, cameras and a grid ``center``
+    (yaw from the sample), on the spec's grid with the spec's matte threshold.
+
+    voxeliser : ``"rust"`` (the Rust kernel; a numpy array) or ``"torch"`` (a tensor on ``device``;
+    the mattes, numpy arrays or tensors already on the device, must share one image size).
+    """
+    if voxeliser not in ("rust", "torch"):
+        raise ArgumentError(f"voxeliser: expected 'rust' or 'torch', got {voxeliser!r}")
     if not samples:
         return np.zeros((0, spec.num_cameras, spec.resolution, spec.resolution, spec.resolution), np.uint8)
     cams = samples[0].cameras
@@ -216,8 +234,48 @@ def voxelise(samples: Sequence[Sample], spec: InputSpec, *, num_threads: int | N
         if s.mattes is None or not s.cameras or s.center is None:
             raise ArgumentError(f"voxelise: sample {s.label} needs mattes, cameras and a grid center")
     grids = [spec.grid(s.center, s.yaw) for s in samples]
+    if voxeliser == "torch":
+        from .torch_volumes import multi_channel_volume_batch_torch
+
+        dev = torch.device("cpu" if device is None else device)
+        frames = [s.mattes if isinstance(s.mattes, torch.Tensor) else _stack_mattes(s) for s in samples]
+        mattes = torch.stack([torch.as_tensor(m).to(dev, non_blocking=True) for m in frames])
+        return multi_channel_volume_batch_torch(mattes, list(cams), grids, spec.threshold)
+    from .volumes import multi_channel_volume_batch
+
     return multi_channel_volume_batch([s.mattes for s in samples], list(cams), grids, spec.threshold,
                                       num_threads=num_threads)  # fmt: skip
+
+
+def _stack_mattes(s: Sample) -> np.ndarray:
+    sizes = {np.shape(m) for m in s.mattes}
+    if len(sizes) != 1:
+        raise ShapeError(f"voxelise: the torch voxeliser needs one image size for all cameras, sample {s.label} has "
+                         f"{sorted(sizes)} (use voxeliser='rust')")  # fmt: skip
+    return np.stack([np.asarray(m) for m in s.mattes])
+
+
+def pick_voxeliser(device: Any, trial: Any, repeats: int = 3) -> str:
+    """``"rust"`` or ``"torch"``: whichever is faster on ``device`` for the caller's frames.
+
+    On the CPU the Rust kernel (parallel, culled) always; on another device ``trial(name)``
+    voxelises one batch with that voxeliser and the best of ``repeats`` wall times decides
+    (the first call of each is a warm-up, not counted).
+    """
+    import time
+
+    if torch.device(device).type == "cpu":
+        return "rust"
+    best = {}
+    for name in ("rust", "torch"):
+        trial(name)
+        times = []
+        for _ in range(int(repeats)):
+            t0 = time.perf_counter()
+            trial(name)
+            times.append(time.perf_counter() - t0)
+        best[name] = min(times)
+    return min(best, key=lambda k: best[k])
 
 
 def _from_samples(samples: Sequence[Sample], spec: InputSpec, config: Any, num_threads: int | None) -> dict:
@@ -227,11 +285,13 @@ def _from_samples(samples: Sequence[Sample], spec: InputSpec, config: Any, num_t
         raise ArgumentError(f"model_input: sample {bad.label} has no grid center (centre it first)")
     centers = np.stack([s.center for s in samples]).astype(np.float64)
     yaws = np.array([s.yaw for s in samples], dtype=np.float64)
-    if all(s.mcv is not None for s in samples):
-        mcv = np.stack([np.asarray(s.mcv) for s in samples])
+    if all(isinstance(s.mcv, torch.Tensor) for s in samples):  # volumes made on the device
+        mcv: Any = torch.stack([s.mcv for s in samples])
+    elif all(s.mcv is not None for s in samples):
+        mcv = torch.from_numpy(np.ascontiguousarray(np.stack([np.asarray(s.mcv) for s in samples])))
     else:
-        mcv = voxelise(samples, spec, num_threads=num_threads)
-    out: dict[str, Any] = {"mcv": torch.from_numpy(np.ascontiguousarray(mcv)), "center": centers, "yaw": yaws}
+        mcv = torch.from_numpy(np.ascontiguousarray(voxelise(samples, spec, num_threads=num_threads)))
+    out: dict[str, Any] = {"mcv": mcv, "center": centers, "yaw": yaws}
     if not config.vision_only:
         if any(s.bone_quats is None for s in samples):
             raise ArgumentError("model_input: the fusion model needs bone_quats on every sample")
@@ -376,7 +436,10 @@ class Estimator:
     model's channel order. center : ``"hull"`` (every frame centred on its visual hull) or
     ``"previous"`` (tracking: centred on the last stage-2 root; the hull for the first frame,
     after :meth:`reset`, or when the last estimate is not finite). device : None picks CUDA when
-    available; amp : bfloat16 autocast on CUDA unless False.
+    available; amp : bfloat16 autocast on CUDA unless False. voxeliser : ``"rust"``, ``"torch"``
+    (the volume made on ``device`` by :mod:`deepfuse.torch_volumes`, identical) or ``"auto"``:
+    the Rust kernel on the CPU; elsewhere both are timed on the first frame and the faster one is
+    kept (:func:`pick_voxeliser`; :attr:`voxeliser` holds the choice afterwards).
     """
 
     def __init__(
@@ -388,8 +451,12 @@ class Estimator:
         device: Any = None,
         num_threads: int | None = None,
         amp: Any = None,
+        voxeliser: str = "auto",
     ) -> None:
         from .centering import CenterTracker, HullCenterer
+
+        if voxeliser not in VOXELISERS:
+            raise ArgumentError(f"voxeliser: expected one of {VOXELISERS}, got {voxeliser!r}")
 
         if center not in ("hull", "previous"):
             raise ArgumentError(f"center: expected 'hull' or 'previous', got {center!r}")
@@ -403,6 +470,25 @@ class Estimator:
         self.amp = amp
         hull = HullCenterer(self.cameras, threshold=self.loaded.spec.threshold, num_threads=num_threads)
         self.tracker = CenterTracker(hull, mode=center)
+        self.voxeliser = "rust" if voxeliser == "auto" and self.device.type == "cpu" else voxeliser
+
+    def make_volumes(self, samples: Sequence[Sample]) -> np.ndarray | torch.Tensor:
+        """(N, K, R, R, R) uint8 volumes of ``samples`` (with mattes and centres) made by
+        :attr:`voxeliser` (chosen here on first use when ``"auto"``): an array, or a tensor on
+        the device."""
+        if self.voxeliser == "auto":
+            self.voxeliser = pick_voxeliser(self.device, lambda v: self._sync(voxelise(
+                samples, self.spec, num_threads=self.num_threads, voxeliser=v, device=self.device)))  # fmt: skip
+        return voxelise(samples, self.spec, num_threads=self.num_threads, voxeliser=self.voxeliser, device=self.device)
+
+    def volumes(self, samples: Sequence[Sample]) -> list[Sample]:
+        """The samples with their ``mcv`` from :meth:`make_volumes` and their mattes dropped."""
+        return [s.replace(mcv=v, mattes=None) for s, v in zip(samples, self.make_volumes(samples))]
+
+    def _sync(self, vol: Any) -> Any:
+        if isinstance(vol, torch.Tensor) and vol.device.type == "cuda":
+            torch.cuda.synchronize(vol.device)
+        return vol
 
     @property
     def spec(self) -> InputSpec:
@@ -436,7 +522,7 @@ class Estimator:
         if centers is None:
             centers = np.stack([r.center for r in self.tracker.centerer.batch(frames)]) if frames else np.zeros((0, 3))
         c = np.asarray(centers, dtype=np.float64).reshape(len(frames), 3)
-        return predict_world(self.loaded, self._samples(frames, bone_quats, c), amp=self.amp,
+        return predict_world(self.loaded, self.volumes(self._samples(frames, bone_quats, c)), amp=self.amp,
                              num_threads=self.num_threads)  # fmt: skip
 
     def __call__(self, mattes: Any, bone_quats: Any) -> dict[str, np.ndarray]:
@@ -445,7 +531,7 @@ class Estimator:
         c = self.tracker.center(mattes)
         q = None if bone_quats is None else np.asarray(bone_quats, dtype=np.float64)[None]
         out = predict_world(
-            self.loaded, self._samples([mattes], q, c[None]), amp=self.amp, num_threads=self.num_threads
+            self.loaded, self.volumes(self._samples([mattes], q, c[None])), amp=self.amp, num_threads=self.num_threads
         )
         self.tracker.update(out["stage2"][0, TC_ROOT])
         return {"stage1": out["stage1"][0], "stage2": out["stage2"][0], "center": out["centers"][0]}

@@ -44,13 +44,15 @@ def open_sequence(root: Any, subject: int | None = None, sequence: str | None = 
 
 
 def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None, fps: float | None = None,
-           throttle: bool = True, warmup: int = 2, center: str = "tracked", num_threads: int | None = None) -> dict:  # fmt: skip
+           throttle: bool = True, warmup: int = 2, center: str = "tracked", num_threads: int | None = None,
+           voxeliser: str = "auto") -> dict:  # fmt: skip
     """Run frames ``0 .. num_frames-1`` of ``seq`` one by one as they would arrive live.
 
     backend : :func:`deepfuse.predict.make_backend`. fps : arrival rate (default the capture's:
     60 Hz TotalCapture, 50 Hz Human3.6M).
     throttle : wait for each frame's arrival time (False: as fast as possible). warmup : frames
     at the start that are predicted but not timed (JIT, caches). center : ``tracked`` or ``hull``.
+    voxeliser : ``auto``, ``rust`` or ``torch`` (:class:`deepfuse.Estimator`).
     Returns ``{"hz", "fps", "throttled", "frames", "timed_frames", "late_frames", "stages",
     "stage2", "stage1", "centers", "confidence", "frame_indices"}``; ``stages`` is
     :meth:`StageTimer.summary` of the timed frames; ``late_frames`` counts timed frames that
@@ -68,7 +70,7 @@ def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None
         raise ArgumentError(f"max-frames: the sequence has {seq.num_frames} frames, nothing to replay")
     cams = seq.matte_cameras
     est = Estimator(loaded, cams, center="previous" if center == "tracked" else "hull", device=loaded.device,
-                    num_threads=num_threads)  # fmt: skip
+                    num_threads=num_threads, voxeliser=voxeliser)  # fmt: skip
     bq = None if loaded.config.vision_only else np.asarray(seq.bone_quats, dtype=np.float64)
     timer, scratch = StageTimer(loaded.device), StageTimer(loaded.device)
     keep: dict[str, list[np.ndarray]] = {k: [] for k in ("stage1", "stage2", "centers", "confidence")}
@@ -88,7 +90,7 @@ def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None
         with tm("centre"):
             c = est.tracker.center(m)
         out = run_frames(loaded, backend, cams, [m], None if bq is None else bq[i : i + 1], c[None], tm,
-                         num_threads=num_threads)  # fmt: skip
+                         num_threads=num_threads, estimator=est)  # fmt: skip
         est.tracker.update(out["stage2"][0, TC_ROOT])
         tm.end_frame()
         if t0 is not None and time.perf_counter() > t0 + (i - warm + 1) / rate:
@@ -99,7 +101,8 @@ def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None
     timed = n - warm
     res = {k: np.concatenate(v) for k, v in keep.items()}
     res.update(hz=timed / wall if wall > 0 else float("nan"), fps=rate, throttled=bool(throttle), frames=n,
-               timed_frames=timed, late_frames=late, stages=timer.summary(), frame_indices=np.arange(n))  # fmt: skip
+               timed_frames=timed, late_frames=late, stages=timer.summary(), frame_indices=np.arange(n),
+               voxeliser=est.voxeliser)  # fmt: skip
     return res
 
 
@@ -159,8 +162,9 @@ def run_cli(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     backend = make_backend(loaded, args.backend, onnx=args.onnx, workdir=out, threads=args.threads)
     res = replay(loaded, backend, seq, num_frames=args.max_frames, fps=args.fps, throttle=not args.no_throttle,
-                 warmup=args.warmup, center=args.center, num_threads=args.threads)  # fmt: skip
-    label = f"S{seq.subject} {seq.sequence}, backend {backend.name}, device {loaded.device}, centre {args.center}: "
+                 warmup=args.warmup, center=args.center, num_threads=args.threads, voxeliser=args.voxeliser)  # fmt: skip
+    label = (f"S{seq.subject} {seq.sequence}, backend {backend.name}, device {loaded.device}, centre {args.center}, "
+             f"voxeliser {res['voxeliser']}: ")  # fmt: skip
     if args.json:
         print(json.dumps({**_json_ready(res), "sequence": f"S{seq.subject}_{seq.sequence}", "backend": backend.name}))
     else:

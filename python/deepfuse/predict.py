@@ -180,14 +180,16 @@ def _session_without_spinning(path: Path, threads: int | None) -> Any:
 
 
 def run_frames(loaded: Any, backend: Any, cameras: Sequence[Any], mattes: Sequence[Any], bone_quats: Any,
-               centers: Any, timer: StageTimer, *, num_threads: int | None = None) -> dict[str, np.ndarray]:  # fmt: skip
+               centers: Any, timer: StageTimer, *, num_threads: int | None = None,
+               estimator: Any = None) -> dict[str, np.ndarray]:  # fmt: skip
     """Voxelise ``mattes`` around ``centers``, run ``backend`` and map back to the world.
 
     mattes : n frames of K mattes; bone_quats : (n, 13, 4) w-first (None for a vision-only
     model); centers : (n, 3) grid centres, mm. Stages timed: ``voxelise`` (MCV + pooling), the
     backend's, and ``output`` (world mm + confidence). Returns ``stage1``, ``stage2`` (n, J, 3)
     float64 world mm, ``centers`` (n, 3), ``confidence`` (n, J) in [0, 1] and ``mcv``
-    (n, K, R, R, R) uint8 on the spec's grid.
+    (n, K, R, R, R) uint8 on the spec's grid. estimator : a :class:`deepfuse.Estimator` whose
+    voxeliser (Rust, or PyTorch on the model's device) makes the volumes; None: the Rust kernel.
     """
     from .confidence import heatmap_confidence
     from .inference import model_input, voxelise
@@ -199,7 +201,10 @@ def run_frames(loaded: Any, backend: Any, cameras: Sequence[Any], mattes: Sequen
     with timer("voxelise"):
         samples = [Sample(0, "predict", t, cameras=cameras, mattes=m, center=c[t],
                           bone_quats=np.asarray(bone_quats[t]) if use_q else None) for t, m in enumerate(mattes)]  # fmt: skip
-        vol = voxelise(samples, spec, num_threads=num_threads)
+        if estimator is None:
+            vol = voxelise(samples, spec, num_threads=num_threads)
+        else:
+            vol = estimator.make_volumes(samples)
         samples = [s.replace(mcv=v, mattes=None) for s, v in zip(samples, vol)]
         inp = model_input(samples, spec, cfg, loaded.device, num_threads=num_threads)
     out = backend(inp, timer)
@@ -207,7 +212,7 @@ def run_frames(loaded: Any, backend: Any, cameras: Sequence[Any], mattes: Sequen
         conf = heatmap_confidence(out["heatmaps2"], theta=cfg.theta).double().cpu().numpy()
         res = {"stage1": inp.to_world(out["j1"]), "stage2": inp.to_world(out["j2"]), "centers": inp.centers}
     res["confidence"] = conf
-    res["mcv"] = vol
+    res["mcv"] = vol.cpu().numpy() if isinstance(vol, torch.Tensor) else vol
     return res
 
 
@@ -226,7 +231,8 @@ def _frames(seq: Any, frames: np.ndarray, timer: StageTimer) -> Iterator[tuple[i
 
 def predict_sequence(loaded: Any, backend: Any, seq: Any, frames: np.ndarray, *, center: str = "hull",
                      batch_size: int = 16, timer: StageTimer | None = None, num_threads: int | None = None,
-                     on_batch: Callable[[list[int], list[Any], dict], None] | None = None) -> dict[str, np.ndarray]:  # fmt: skip
+                     on_batch: Callable[[list[int], list[Any], dict], None] | None = None,
+                     voxeliser: str = "auto") -> dict[str, np.ndarray]:  # fmt: skip
     """Predict ``frames`` of a :class:`~deepfuse.data.totalcapture.TCSequence`.
 
     center : ``hull`` (batches of ``batch_size`` frames, each centred on its hull) or ``tracked``
@@ -242,7 +248,7 @@ def predict_sequence(loaded: Any, backend: Any, seq: Any, frames: np.ndarray, *,
     timer = timer or StageTimer(loaded.device)
     cams = seq.matte_cameras
     est = Estimator(loaded, cams, center="previous" if center == "tracked" else "hull", device=loaded.device,
-                    num_threads=num_threads)  # fmt: skip
+                    num_threads=num_threads, voxeliser=voxeliser)  # fmt: skip
     bq = None if loaded.config.vision_only else np.asarray(seq.bone_quats, dtype=np.float64)
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("stage1", "stage2", "centers", "confidence")}
     done: list[int] = []
@@ -256,7 +262,7 @@ def predict_sequence(loaded: Any, backend: Any, seq: Any, frames: np.ndarray, *,
         else:
             with timer("centre"):
                 cs = np.stack([r.center for r in est.tracker.centerer.batch(ms)])
-        out = run_frames(loaded, backend, cams, ms, q, cs, timer, num_threads=num_threads)
+        out = run_frames(loaded, backend, cams, ms, q, cs, timer, num_threads=num_threads, estimator=est)
         if center == "tracked":
             est.tracker.update(out["stage2"][0, TC_ROOT])
         for k in parts:
@@ -531,6 +537,7 @@ class _Run:
     show: list[int] | None
     several: bool
     num_threads: int | None
+    voxeliser: str = "auto"
 
 
 def _predict_one(run: _Run, seq: Any, fr: np.ndarray) -> tuple[str, dict, dict[str, str]]:
@@ -549,7 +556,8 @@ def _predict_one(run: _Run, seq: Any, fr: np.ndarray) -> tuple[str, dict, dict[s
 
     try:
         res = predict_sequence(run.loaded, run.backend, seq, fr, center=run.center, batch_size=run.batch_size,
-                               timer=run.timer, num_threads=run.num_threads, on_batch=on_batch)  # fmt: skip
+                               timer=run.timer, num_threads=run.num_threads, on_batch=on_batch,
+                               voxeliser=run.voxeliser)  # fmt: skip
     except BaseException:
         if rec is not None:
             rec.rec.abort()
@@ -603,6 +611,7 @@ def predict_capture(
     progress: bool = False,
     num_threads: int | None = None,
     calibration: Any = None,
+    voxeliser: str = "auto",
 ) -> dict[str, Any]:
     """Predict every selected sequence of a TotalCapture- or Human3.6M-layout root and write the
     outputs of the module docstring into ``out``. Returns the summary (also ``out/summary.json``).
@@ -611,6 +620,7 @@ def predict_capture(
     cameras_to_render : 1-based camera numbers for ``render`` (default: 4 spread evenly).
     calibration : Human3.6M only, ``camera-parameters.json`` / ``cameras.h5`` (default: in the
     root). Human3.6M has no IMUs: it needs a vision-only model; ``split`` applies to TotalCapture.
+    voxeliser : ``auto``, ``rust`` or ``torch`` (:class:`deepfuse.Estimator`).
     Bad arguments, a root without the files and ``score`` on a capture without ground truth
     raise :class:`~deepfuse.errors.DeepfuseError` subclasses before any frame is predicted.
     """
@@ -633,7 +643,7 @@ def predict_capture(
                                "device": str(loaded.device), "batch_size": int(batch_size) if center == "hull" else 1,
                                "stride": int(stride), "frame_rate": fps, "sequences": {}}  # fmt: skip
     run = _Run(loaded, be, out, center, int(batch_size), timer, bar, fps, rerun if rerun else None, show,
-               len(seqs) > 1, num_threads)  # fmt: skip
+               len(seqs) > 1, num_threads, voxeliser)  # fmt: skip
     conf, err = [], []
     for seq, fr in zip(seqs, frames):
         name, res, files = _predict_one(run, seq, fr)
@@ -689,7 +699,7 @@ def run_cli(args: argparse.Namespace) -> int:
         sequences=args.sequences, stride=args.stride, max_frames=args.max_frames, render=args.render,
         cameras_to_render=args.render_cameras, rerun=args.rerun, score=args.score,
         progress=not args.no_progress and sys.stderr.isatty(), num_threads=args.threads,
-        calibration=args.calibration,
+        calibration=args.calibration, voxeliser=args.voxeliser,
     )  # fmt: skip
     _print_summary(s)
     print(f"outputs in {args.out}")

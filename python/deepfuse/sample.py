@@ -131,7 +131,7 @@ class Sample:
         Ground-truth joint-local -> world orientations (TotalCapture only).
     joints_raw : (N, 3) float64 or None
         All joints the dataset has, world mm (Human3.6M: the 32 of ``D3_Positions``).
-    mcv : (K, R, R, R) uint8 or None
+    mcv : (K, R, R, R) uint8 (array, or a tensor already on the model's device) or None
         A precomputed multi-channel volume (shards), voxel ``[k, i, j, k]`` of ``grid()``.
     center : (3,) float64 or None
         Grid centre in world mm where the source fixed one (shards; ``center_mode`` says how).
@@ -181,10 +181,10 @@ class Sample:
         put(self, "joints_raw", _opt_array("joints_raw", self.joints_raw, (None, 3), np.float64))
         put(self, "center", _opt_array("center", self.center, (3,), np.float64))
         put(self, "camera_mask", _opt_array("camera_mask", self.camera_mask, (None,), bool))
-        if self.mcv is not None:
-            mcv = np.asarray(self.mcv)
-            if mcv.ndim != 4 or not (mcv.shape[1] == mcv.shape[2] == mcv.shape[3]):
-                raise ShapeError(f"Sample.mcv: expected shape (K, R, R, R), got {mcv.shape}")
+        if self.mcv is not None:  # an array, or a tensor already on the model's device (kept as it is)
+            shape = tuple(np.shape(self.mcv))  # .shape: no copy off the device
+            if len(shape) != 4 or not (shape[1] == shape[2] == shape[3]):
+                raise ShapeError(f"Sample.mcv: expected shape (K, R, R, R), got {shape}")
         for name in ("partial", "seen"):
             v = getattr(self, name)
             if v is not None:
