@@ -4,7 +4,7 @@ Stages (each prints its progress and timing; outputs under ``--out``, default ``
 
     1. synth     deepfuse.synth.generate      -> data/            (TotalCapture layout, 5 subjects)
     2. doctor    deepfuse.data.doctor         -> data/doctor_manifest.json
-    3. convert   deepfuse.data.convert        -> shards/train_gt, train_hull, test_gt, test_hull
+    3. convert   deepfuse.data.convert        -> shards/train, shards/test (packed mattes + hull centres)
     4. train     deepfuse.train (small)       -> train_vision/, train_fusion/   (vision-only, fusion)
     5. evaluate  deepfuse.evaluation          -> eval_hull/, eval_gt/            (both models)
     6. report                                 -> report.md  (tables + plots)
@@ -348,9 +348,8 @@ def _convert(run: _Run) -> None:
     from .data.convert import ConvertConfig, convert
 
     run.info["convert"] = {}
-    jobs = (("train_gt", "train", "gt"), ("train_hull", "train", "hull"), ("test_gt", "test", "gt"),
-            ("test_hull", "test", "hull"))  # fmt: skip
-    for name, split, centre in jobs:
+    # the shards keep the mattes: one folder per split serves every grid centring (hull and gt)
+    for name, split, centre in (("train", "train", "hull"), ("test", "test", "hull")):
         r = convert(run.data, run.shards / name, ConvertConfig(center=centre), split=split, progress=run.progress)
         run.info["convert"][name] = int(r["frames"])
         run.say(f"      {name}: {r['frames']} frames ({r['converted_frames']} converted, {r['skipped_frames']} already "
@@ -367,7 +366,7 @@ def _train(run: _Run) -> None:
     run.info["train"] = {}
     for lab in ("vision", "fusion"):
         ov: dict[str, Any] = {
-            "seed": s.seed, "data.train": str(run.shards / "train_gt"), "data.val": str(run.shards / "train_hull"),
+            "seed": s.seed, "data.train": str(run.shards / "train"), "data.val": str(run.shards / "train"),
             "data.val_sequences": "val", "data.val_max_samples": s.val_max_samples, "train.epochs": s.epochs,
             "train.checkpoint_every": s.checkpoint_every, "train.progress": run.progress,
         }  # fmt: skip
@@ -392,7 +391,7 @@ def _evaluate(run: _Run) -> None:
 
     run.info["tables"] = {}
     for centre in ("hull", "gt"):
-        rep = evaluate_weights(run.out / "train_fusion" / "model.safetensors", run.shards / f"test_{centre}",
+        rep = evaluate_weights(run.out / "train_fusion" / "model.safetensors", run.shards / "test", center=centre,
                                out_dir=run.out / f"eval_{centre}", label="fusion",
                                compare={"vision": run.out / "train_vision" / "model.safetensors"}, split="test",
                                stride=run.s.eval_stride, plots=(centre == "hull"), progress=run.progress,
@@ -411,8 +410,8 @@ def _report(run: _Run) -> None:
     conv = run.info.pop("convert")
     run.info["data"] = {"frames": int((run.state.done("synth", run.s.key("synth")) or {}).get("frames", 0)),
                         "subjects": len(run.s.subjects), "image": f"{cams[0].width}x{cams[0].height}",
-                        "doctor_errors": n_err, "doctor_warnings": n_warn, "train_frames": conv["train_gt"],
-                        "test_frames": conv["test_hull"]}  # fmt: skip
+                        "doctor_errors": n_err, "doctor_warnings": n_warn, "train_frames": conv["train"],
+                        "test_frames": conv["test"]}  # fmt: skip
 
 
 def run_demo(
@@ -436,7 +435,7 @@ def run_demo(
     say(f"deepfuse demo{' --quick' if quick else ''}: output in {out} (seed {seed})")
     run.stage("synth", 1, "generating a synthetic capture in the TotalCapture layout", lambda: _synth(run))
     run.stage("doctor", 2, "checking the dataset (deepfuse doctor)", lambda: _doctor(run))
-    run.stage("convert", 3, "converting to shards: training split (gt and hull centring), test split (gt and hull centring)",
+    run.stage("convert", 3, "converting to shards: training split, test split (mattes packed, hull centres stored)",
               lambda: _convert(run))  # fmt: skip
     run.stage("train", 4, "training the small model, vision-only and fusion", lambda: _train(run))
     run.stage(

@@ -27,7 +27,7 @@ pooled into one evaluation.
 Python API::
 
     from deepfuse.evaluation import evaluate_weights
-    report = evaluate_weights("runs/demo/train_fusion/model.safetensors", "runs/demo/data/shards_test_hull",
+    report = evaluate_weights("runs/demo/train_fusion/model.safetensors", "runs/demo/shards/test",
                               out_dir="runs/demo/eval")
     report.results.value("stage2", "tc21", "mpjpe")        # overall MPJPE, mm
 """
@@ -700,8 +700,10 @@ def evaluate_weights(
     weights : a weights path (``.safetensors``, or a training checkpoint ``.pt``) or a
         :class:`~deepfuse.inference.LoadedModel`; label : its name (default ``fusion``/``vision``).
     compare : more models, ``{label: path}``, evaluated on the same frames.
-    data : shard folder(s) and/or TotalCapture root(s). center : TotalCapture roots: the centring
-        mode(s) (default ``"hull"``); shards: must be the recorded mode (they cannot be recentred).
+    data : shard folder(s) and/or TotalCapture root(s). center : the centring mode(s), ``hull``,
+        ``gt`` or ``gt_bbox`` (TotalCapture roots also ``previous``; default ``"hull"``, shards: the
+        centring they were converted with); shards keep the mattes and are voxelised again
+        around each centre.
     render : also write ``video_<S>_<seq>.mp4`` (stage 2 beside the ground truth over the mattes of
         ``render_cameras``, 1-based, default 4 spread evenly) for up to ``max_sequence_plots`` sequences.
     camera_subsets : ``{name: [camera numbers]}`` or ``["name=1,2,3", ...]``: frames are evaluated
