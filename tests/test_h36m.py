@@ -9,7 +9,6 @@ written with cdflib's writer; gray ``.mp4`` written with PyAV. Cameras are the r
 from __future__ import annotations
 
 import json
-import os
 import pickle
 import warnings
 from pathlib import Path
@@ -34,7 +33,7 @@ from deepfuse.data.h36m import (
 from deepfuse.errors import FormatError
 from deepfuse.sample import Sample, subject_id
 from deepfuse.skeleton import H36M_14, H36M_17, h36m_joints14
-from reference import h36m_calibration_dir
+from reference import h36m_calibration_dir, running_in_ci
 
 SHARED = h36m_calibration_dir()  # the shared folder sits beside the checkout
 JSON = SHARED / "camera-parameters.json"
@@ -42,7 +41,7 @@ H5 = SHARED / "cameras.h5"
 PUBLIC = (1, 5, 6, 7, 8, 9, 11)  # S1, S5-S9, S11: subjects are ints
 
 _HAVE_CAMERAS = JSON.is_file() and H5.is_file()
-if not _HAVE_CAMERAS and os.environ.get("CI"):  # in CI the files must be there: fail, never skip
+if not _HAVE_CAMERAS and running_in_ci():  # in CI the files must be there: fail, never skip
     raise FileNotFoundError(f"real Human3.6M cameras not found in {SHARED} (set DEEPFUSE_H36M_CALIBRATION)")
 pytestmark = pytest.mark.skipif(not _HAVE_CAMERAS, reason="real H36M cameras not found")
 

@@ -20,12 +20,12 @@ from deepfuse.data.h36m import H36M, MatMattes, load_poses
 from deepfuse.errors import ArgumentError, FormatError
 from deepfuse.skeleton import H36M_17, H36M_ACTIONS, TC_INDEX, action_of, h36m_from_studio
 from deepfuse.synth import h36m as sh
-from reference import h36m_calibration_dir
+from reference import h36m_calibration_dir, running_in_ci
 from reference import project as ref_project
 
 SHARED = h36m_calibration_dir()
 _HAVE_CAMERAS = (SHARED / "camera-parameters.json").is_file() and (SHARED / "cameras.h5").is_file()
-if not _HAVE_CAMERAS and os.environ.get("CI"):  # in CI the files must be there: fail, never skip
+if not _HAVE_CAMERAS and running_in_ci():  # in CI the files must be there: fail, never skip
     raise FileNotFoundError(f"real Human3.6M cameras not found in {SHARED} (set DEEPFUSE_H36M_CALIBRATION)")
 pytestmark = pytest.mark.skipif(not _HAVE_CAMERAS, reason="real H36M cameras not found")
 

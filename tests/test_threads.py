@@ -57,9 +57,10 @@ def test_gil_is_released_during_voxelisation():
 
     With the GIL held (or both calls queued on one shared worker) the pair takes twice one call.
     Whether the machine can run two threads at once right now is measured alongside with a
-    control that certainly releases the GIL (hashlib on a large buffer): the test fails when the
-    control shows two cores but the kernel does not, and is skipped only if the machine never
-    gave two cores in any try.
+    control that certainly releases the GIL (hashlib on a large buffer), right before and right
+    after the kernel's pair: the test fails when, in one try, both controls show two cores but
+    the kernel does not, and is skipped only if no try had two cores on both sides of the
+    kernel's measurement (a shared machine can hand out its second core by the moment).
     """
     mattes, cams, grid = _workload(n=12, res=64)  # ~0.1 s a call: long against thread start-up
 
@@ -73,14 +74,14 @@ def test_gil_is_released_during_voxelisation():
 
     kernel(), control()  # warm up (pools, page faults)
     tries = []
-    for _ in range(4):
-        tries.append((_pair_ratio(control), _pair_ratio(kernel)))
+    for _ in range(6):
+        tries.append((_pair_ratio(control), _pair_ratio(kernel), _pair_ratio(control)))
         if tries[-1][1] < 1.6:
             return
-    report = ", ".join(f"control {c:.2f} / kernel {k:.2f}" for c, k in tries)
-    if any(c < 1.5 for c, _ in tries):
+    report = ", ".join(f"control {a:.2f} / kernel {k:.2f} / control {b:.2f}" for a, k, b in tries)
+    if any(a < 1.5 and b < 1.5 for a, _, b in tries):
         pytest.fail(f"two concurrent num_threads=1 calls did not overlap ({report} x one call)")
-    pytest.skip(f"the machine never ran two threads at once ({report})")
+    pytest.skip(f"the machine never ran two threads at once around a kernel measurement ({report})")
 
 
 def test_python_threads_run_during_a_kernel_call():
