@@ -814,7 +814,7 @@ def run_cli(args: argparse.Namespace) -> int:
             root_relative=getattr(args, "root_relative", False),
         )  # fmt: skip
     except (DeepfuseError, FileNotFoundError, ValueError, OSError) as exc:
-        print(f"deepfuse evaluate: {exc}", file=sys.stderr)
+        print(f"deepfuse evaluate: error: {' '.join(str(exc).split()) or type(exc).__name__}", file=sys.stderr)
         return 2
     from .metrics import format_table
 

@@ -1555,7 +1555,7 @@ def run_cli(args: argparse.Namespace) -> int:
         return _run_cli(args)
     except (DeepfuseError, OSError) as exc:
         msg = " ".join(str(exc).split()) or type(exc).__name__
-        print(f"deepfuse train: {msg}", file=sys.stderr)
+        print(f"deepfuse train: error: {msg}", file=sys.stderr)
         return 2
 
 
