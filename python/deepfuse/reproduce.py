@@ -310,8 +310,9 @@ def register_row(row: Row, *, replace: bool = True) -> None:
 # Data
 # ------------------------------------------------------------------------------------------------
 
-_SHARD_JOBS = (("train_gt", "train", "gt"), ("train_hull", "train", "hull"), ("test_gt", "test", "gt"),
-               ("test_hull", "test", "hull"))  # fmt: skip
+#: One folder per split: the shards keep the packed mattes and both centres, so every grid centring
+#: (hull for training and the test, gt for the test-time variation) is made from the same folder.
+_SHARD_JOBS = (("train", "train", "hull"), ("test", "test", "hull"))
 
 
 def _convert_all(root: Path, shards: Path) -> None:
@@ -325,10 +326,10 @@ def _data_counts(shards: Path) -> dict[str, Any]:
     """Frames of the training and test shards; full and partial test frames (all and evaluated)."""
     from .data.shards import ShardDataset
 
-    test = ShardDataset(shards / "test_hull", split="test")
+    test = ShardDataset(shards / "test", split="test")
     part = np.asarray(test.column("partial"), dtype=bool)
     frames = np.asarray(test.column("frame"))
-    return {"train_frames": len(ShardDataset(shards / "train_gt", split="train")), "test_frames": int(part.size),
+    return {"train_frames": len(ShardDataset(shards / "train", split="train")), "test_frames": int(part.size),
             "test_partial": int(part.sum()), "test_partial_share": float(part.mean()) if part.size else 0.0,
             "frames": frames, "partial": part}  # fmt: skip
 
@@ -339,7 +340,8 @@ def prepare_data(s: Settings, out: Path, seed: int, say: Callable[[str], None]) 
     marker = where / "done.json"
     key = hashlib.sha256(
         json.dumps(
-            [s.mode != "data", _thaw(s.synth), s.data_root, seed if s.synthetic else "real"], sort_keys=True
+            [s.mode != "data", _thaw(s.synth), s.data_root, seed if s.synthetic else "real", _SHARD_JOBS],
+            sort_keys=True,
         ).encode()
     ).hexdigest()[:16]  # the data only, not the training
     if marker.is_file() and json.loads(marker.read_text()).get("key") == key:
@@ -374,7 +376,7 @@ def prepare_data(s: Settings, out: Path, seed: int, say: Callable[[str], None]) 
 
 
 def _train_overrides(s: Settings, arm: Arm, seed: int, shards: Path) -> dict[str, Any]:
-    ov = {"seed": seed, "data.train": str(shards / "train_gt"), "data.val": str(shards / "train_hull"),
+    ov = {"seed": seed, "data.train": str(shards / "train"), "data.val": str(shards / "train"),
           "data.train_sequences": "train", "data.val_sequences": "val", "data.test_center_mode": "hull",
           "train.progress": False}  # fmt: skip
     ov.update(dict(s.overrides))
@@ -524,11 +526,12 @@ class _ImuPerturbed:
 
 
 def _collect(models: Sequence[Any], path: Path, sel: Any, wrap: Callable[[Any], Any] | None = None,
-             subsets: Any = None) -> tuple[Any, Any]:  # fmt: skip
-    """(Predictions, Results) of ``models`` on one shard folder (``wrap``: a source wrapper)."""
+             subsets: Any = None, center: str | None = None) -> tuple[Any, Any]:  # fmt: skip
+    """(Predictions, Results) of ``models`` on one shard folder (``wrap``: a source wrapper;
+    ``center``: the grid centring, default the folder's, hull)."""
     from .evaluation import collect_predictions, open_source, score
 
-    src = open_source(path, sel, models, [])
+    src = open_source(path, sel, models, [center] if center else [])
     preds = collect_predictions(models, [wrap(src) if wrap else src], camera_subsets=subsets)
     return preds, score(preds, stride=sel.stride)
 
@@ -542,8 +545,8 @@ def _shut_subsets(k: int) -> dict[str, Any]:
 
 def _bf16(base: Any, shards: Path, sel: Any) -> dict[str, float]:
     """MPJPE in fp32 and under bf16 autocast, and the joint shift between them (mm), same frames."""
-    p32, r32 = _collect([_Net.loaded(base, "fp32")], shards / "test_hull", sel)
-    p16, r16 = _collect([_Net.loaded(base, "bf16", bf16=True)], shards / "test_hull", sel)
+    p32, r32 = _collect([_Net.loaded(base, "fp32")], shards / "test", sel)
+    p16, r16 = _collect([_Net.loaded(base, "bf16", bf16=True)], shards / "test", sel)
     shift = np.linalg.norm(np.concatenate(p16.pred["stage2"]) - np.concatenate(p32.pred["stage2"]), axis=-1)
     return {"fp32_tc21": r32.value("stage2", "tc21"), "bf16_tc21": r16.value("stage2", "tc21"),
             "mean_shift": float(shift.mean()), "max_shift": float(shift.max()), "frames": int(shift.shape[0])}  # fmt: skip
@@ -552,19 +555,19 @@ def _bf16(base: Any, shards: Path, sel: Any) -> dict[str, float]:
 def _v_gt(s: Settings, base: Any, shards: Path, sel: Any, seed: int) -> dict[str, Any]:
     """Ground-truth (root joint) centring at test time, on the frames of the main evaluation."""
     fp32 = _Net.loaded(base, base.label)
-    return _numbers(_collect([fp32], shards / "test_gt", dataclasses.replace(sel, stride=s.eval_stride))[1])
+    return _numbers(_collect([fp32], shards / "test", dataclasses.replace(sel, stride=s.eval_stride), center="gt")[1])
 
 
 def _v_shut(s: Settings, base: Any, shards: Path, sel: Any, seed: int) -> dict[str, Any]:
     """0-4 cameras shut (their channels zeroed) at test time."""
     subsets = _shut_subsets(base.spec.num_cameras)
-    _, res = _collect([_Net.loaded(base, base.label)], shards / "test_hull", sel, subsets=subsets)
+    _, res = _collect([_Net.loaded(base, base.label)], shards / "test", sel, subsets=subsets)
     return {n: {"stage2_tc21": r.value} for n, r in res.groups("camera_subset", "stage2", "tc21").items()}
 
 
 def _v_imu(s: Settings, base: Any, shards: Path, sel: Any, seed: int) -> dict[str, Any]:
     """Clean IMUs, 30 % dropped per frame, 5 deg RMS orientation noise, 2 deg/s heading drift."""
-    fp32, hull = _Net.loaded(base, base.label), shards / "test_hull"
+    fp32, hull = _Net.loaded(base, base.label), shards / "test"
     out = {"clean": _collect([fp32], hull, sel)[1],
            "dropout30": _collect([_Net.loaded(base, base.label, dropout=0.3, seed=seed)], hull, sel)[1]}  # fmt: skip
     for kind in ("noise5", "drift2"):
@@ -574,7 +577,7 @@ def _v_imu(s: Settings, base: Any, shards: Path, sel: Any, seed: int) -> dict[st
 
 def _v_radius(s: Settings, base: Any, shards: Path, sel: Any, seed: int) -> dict[str, Any]:
     """The IMU-bone layer's radius changed at test time (x0.5, x1, x2 one heatmap voxel)."""
-    return {f"{f:g}": _numbers(_collect([_Net.radius(base, f)], shards / "test_hull", sel)[1]) for f in RADII}
+    return {f"{f:g}": _numbers(_collect([_Net.radius(base, f)], shards / "test", sel)[1]) for f in RADII}
 
 
 def _v_bf16(s: Settings, base: Any, shards: Path, sel: Any, seed: int) -> dict[str, Any]:
@@ -595,7 +598,7 @@ def evaluate_arm(s: Settings, run: Path, weights: Path, shards: Path) -> dict[st
     from .inference import load_model
 
     base = load_model(weights, device=None)
-    rep = evaluate_weights(_Net.loaded(base, base.label), shards / "test_hull", out_dir=run / "eval_hull",
+    rep = evaluate_weights(_Net.loaded(base, base.label), shards / "test", out_dir=run / "eval_hull",
                            split="test", stride=s.eval_stride, batch_size=s.batch_size, plots=False)  # fmt: skip
     return {"hull": _numbers(rep.results), "frames": rep.num_frames}
 
