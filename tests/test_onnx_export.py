@@ -203,7 +203,7 @@ def test_exporter_failure_leaves_old_file(tmp_path, monkeypatch):
 
 
 def test_failed_check_writes_no_file(tmp_path, monkeypatch):
-    """A graph that disagrees with PyTorch (simulated: 0.01 mm added to j2) never takes the name."""
+    """A graph that disagrees with PyTorch (simulated: 0.05 mm added to j2) never takes the name."""
     import deepfuse.onnx_export as ox
 
     out = tmp_path / "m.onnx"
@@ -212,12 +212,12 @@ def test_failed_check_writes_no_file(tmp_path, monkeypatch):
 
     def off_by_a_bit(self, *a, **k):
         res = real(self, *a, **k)
-        res["j2"] = res["j2"] + 0.01
+        res["j2"] = res["j2"] + 0.05
         return res
 
     monkeypatch.setattr(ox.OnnxDeepFuse, "__call__", off_by_a_bit)
     net = tiny_model(5, vision_only=True)
-    with pytest.raises(OnnxExportError, match=r"'j2' at batch 1: max \|difference\| 0.01\d* > atol 0.001"):
+    with pytest.raises(OnnxExportError, match=r"'j2' at batch 1: max \|difference\| 0.05\d* > atol 0.01"):
         export_onnx(net, out, dynamic_batch=False, heatmaps=False)
     assert out.read_bytes() == b"old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.onnx"]
