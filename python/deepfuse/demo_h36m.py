@@ -17,10 +17,10 @@ coordinates (:mod:`deepfuse.h36m_protocols`). The synthetic motion is the studio
 actions' (there is no chair, Sitting is not sitting), so per-action differences mean little.
 
 The default run has every subject and action but short trials (33 frames: one test frame, frame
-0, per trial) and 40 training steps per protocol (measured on 2 heavily shared CPU cores: synth
-20 min, convert 2.3 min, training 4.6 + 3.4 min, evaluation 22 s; protocol 1 PA-MPJPE 106 mm,
-protocol 2 MPJPE 129 mm, against a grid-centre baseline of about 460 mm; measured with the
-format-1 shards of precomputed volumes, before volumes were made on the fly from packed mattes).
+0, per trial) and 40 training steps per protocol (measured on 2 CPU cores shared with one other
+job, 2026-12-16, matte shards: 4.7 min in all, synth 3.0 min, convert 28 s, training 35 + 31 s,
+evaluation 4 s; protocol 1 PA-MPJPE 102.2 mm over 30 frames, protocol 2 MPJPE 134.3 mm over 60,
+against a grid-centre baseline of about 460 mm).
 ``--quick``: three subjects (S1, S9, S11), two actions, 24 frames per trial, 6 training steps
 per protocol: a smoke test of the chain, not a result. Finished stages are skipped when the
 demo is run again with the same ``--out`` and settings; ``--fresh`` starts over.
