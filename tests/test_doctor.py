@@ -265,7 +265,9 @@ def test_clean_tree_passes(clean_tree: Path, tmp_path: Path):
         assert s.usable and s.num_usable_frames == s.num_frames >= N_FRAMES
         assert s.metrics["ori_err_median"] < 2.0
         assert s.metrics["dir_spread_median"] < 2.0
-        assert s.metrics["reprojection_min"] > 0.9
+        # > 0.85, not 1: at render_scale 0.1 (192x108 px) a performer at the far edge of the studio
+        # is ~30 px tall and a joint near a 1-2 px limb can round onto the background
+        assert s.metrics["reprojection_min"] > 0.85
         assert 1200 < s.metrics["stature_mm"] < 1600
         # mean specific force vs gravity over one second: the body's own acceleration (a walk that
         # turns back at the edge of the studio) tilts it by a few degrees, the doctor's limit is 30
@@ -371,7 +373,10 @@ def test_wrong_calibration_is_caught_by_reprojection(tree: Path):
     lines = p.read_text().splitlines()
     width = float(lines[1].split()[3]) + 1
     fx, fy, cx, cy = lines[2].split()
-    lines[2] = f"{fx} {fy} {float(cx) + width / 2} {cy}"  # camera 1 principal point moved half an image
+    # camera 1's principal point moved by 15 % of the image width: the joints still project into the
+    # image (a larger shift can push a performer near the image edge out of it, which is only a
+    # warning) but beside the silhouette
+    lines[2] = f"{fx} {fy} {float(cx) + 0.15 * width} {cy}"
     p.write_text("\n".join(lines) + "\n")
     s = doctor.diagnose(tree, sequences=[(1, "acting1")]).sequence(1, "acting1")
     assert "reprojection" in s.codes("error")
