@@ -155,3 +155,17 @@ def test_bad_input():
         cf.confidence_error_correlation(np.zeros(4), np.zeros(5))
     with pytest.raises(ArgumentError, match="at least 3"):
         cf.confidence_error_correlation([0.1, np.nan, 0.3], [1.0, 2.0, np.inf])
+
+
+def test_per_joint_statistics_see_a_score_whose_level_differs_by_joint():
+    """Joint 0 scores 0.0-0.1 and joint 1 0.9-1.0, each perfectly anti-ranked with its own error,
+    but joint 0's errors are the smaller: pooled, the correlation is positive; per joint it is -1."""
+    n = 50
+    u = np.linspace(0.0, 1.0, n)
+    conf = np.stack([0.1 * u, 0.9 + 0.1 * u], axis=1)
+    err = np.stack([20.0 - 10.0 * u, 120.0 - 10.0 * u], axis=1)
+    st = cf.confidence_error_correlation(conf, err)
+    assert st["spearman"] > 0.5
+    assert st["spearman_per_joint"] == pytest.approx(-1.0)
+    assert st["spearman_within_joint"] < -0.4
+    assert "spearman_per_joint" not in cf.confidence_error_correlation(conf.ravel(), err.ravel())

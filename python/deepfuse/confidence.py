@@ -111,10 +111,14 @@ def confidence_error_correlation(confidence: Any, errors: Any) -> dict[str, floa
     "n", "mean_error_top", "mean_error_bottom"}``: rank and linear correlation coefficients
     (negative when confident joints have lower errors), the number of pairs used, and the mean
     error (mm) of the most and the least confident quarter of the pairs. NaN coefficients when
-    either input is constant.
+    either input is constant. For (N, J) inputs also ``"spearman_per_joint"`` (the median over
+    joints of each joint's own rank correlation) and ``"spearman_within_joint"`` (the rank
+    correlation after each joint's scores are replaced by their rank among that joint's frames):
+    a score can rank one joint's frames well while its level differs from joint to joint.
     """
     from scipy import stats
 
+    out = _within_joint(confidence, errors)
     c, e = _paired(confidence, errors)
     const = np.ptp(c) == 0 or np.ptp(e) == 0
     rho = float("nan") if const else float(stats.spearmanr(c, e).statistic)
@@ -127,7 +131,29 @@ def confidence_error_correlation(confidence: Any, errors: Any) -> dict[str, floa
         "n": int(len(c)),
         "mean_error_top": float(e[order[-q:]].mean()),
         "mean_error_bottom": float(e[order[:q]].mean()),
+        **out,
     }
+
+
+def _within_joint(confidence: Any, errors: Any) -> dict[str, float]:
+    """The per-joint statistics of :func:`confidence_error_correlation` for (N, J) inputs."""
+    from scipy import stats
+
+    c = np.asarray(confidence, dtype=np.float64)
+    e = np.asarray(errors, dtype=np.float64)
+    if c.ndim != 2 or c.shape != e.shape or c.shape[0] < 3:
+        return {}
+    per, ranks = [], np.full(c.shape, np.nan)
+    for j in range(c.shape[1]):
+        keep = np.isfinite(c[:, j]) & np.isfinite(e[:, j])
+        if keep.sum() < 3:
+            continue
+        ranks[keep, j] = stats.rankdata(c[keep, j]) / keep.sum()
+        if np.ptp(c[keep, j]) > 0 and np.ptp(e[keep, j]) > 0:
+            per.append(float(stats.spearmanr(c[keep, j], e[keep, j]).statistic))
+    both = np.isfinite(ranks) & np.isfinite(e)
+    within = float(stats.spearmanr(ranks[both], e[both]).statistic) if both.sum() >= 3 else float("nan")
+    return {"spearman_per_joint": float(np.median(per)) if per else float("nan"), "spearman_within_joint": within}
 
 
 def binned_errors(confidence: Any, errors: Any, bins: int = 10) -> list[dict[str, float]]:

@@ -685,6 +685,9 @@ def _print_summary(s: dict[str, Any]) -> None:
         print(f"confidence vs error over {st['n']} joints: Spearman {st['spearman']:.3f}, Pearson {st['pearson']:.3f}; "
               f"mean error of the most / least confident quarter {st['mean_error_top']:.1f} / "
               f"{st['mean_error_bottom']:.1f} mm")  # fmt: skip
+        if "spearman_within_joint" in st:
+            print(f"  each joint on its own: median Spearman {st['spearman_per_joint']:.3f}; scores ranked within "
+                  f"each joint: Spearman {st['spearman_within_joint']:.3f}")  # fmt: skip
 
 
 def run_cli(args: argparse.Namespace) -> int:
