@@ -253,6 +253,29 @@ pub fn multi_channel_volume_batch(mattes: &[Matte], cameras: &[Camera], grids: &
     multi_channel_volume_batch_with(mattes, cameras, grids, Method::default(), &Exec::from_env()?)
 }
 
+/// The common resolution of a batch's `grids`, after checking that `count` inputs (named `arg`,
+/// `what` in the message) are `grids.len()` frames x `k` cameras; `None` for an empty batch.
+fn batch_resolution(arg: &str, what: &str, count: usize, k: usize, grids: &[Grid]) -> Result<Option<usize>> {
+    let n = grids.len();
+    if count != n * k {
+        return Err(Error::shape(
+            arg,
+            format!("expected {n} frames x {k} cameras = {} {what}, got {count}", n * k),
+        ));
+    }
+    let Some(first) = grids.first() else {
+        return Ok(None);
+    };
+    let r = first.resolution;
+    if let Some((gi, g)) = grids.iter().enumerate().find(|(_, g)| g.resolution != r) {
+        return Err(Error::grid(
+            format!("grids[{gi}]"),
+            format!("resolution {} differs from grids[0]'s {r}", g.resolution),
+        ));
+    }
+    Ok(Some(r))
+}
+
 /// [`multi_channel_volume_batch`] with an explicit kernel (`method`), kernel variant and cancel
 /// flag (both methods run `exec`'s variant and stop once its flag is set).
 pub fn multi_channel_volume_batch_with(
@@ -264,26 +287,9 @@ pub fn multi_channel_volume_batch_with(
 ) -> Result<Vec<u8>> {
     let k = cameras.len();
     let n = grids.len();
-    if mattes.len() != n * k {
-        return Err(Error::shape(
-            "mattes",
-            format!(
-                "expected {n} frames x {k} cameras = {} mattes, got {}",
-                n * k,
-                mattes.len()
-            ),
-        ));
-    }
-    let Some(first) = grids.first() else {
+    let Some(r) = batch_resolution("mattes", "mattes", mattes.len(), k, grids)? else {
         return Ok(Vec::new());
     };
-    let r = first.resolution;
-    if let Some((gi, g)) = grids.iter().enumerate().find(|(_, g)| g.resolution != r) {
-        return Err(Error::grid(
-            format!("grids[{gi}]"),
-            format!("resolution {} differs from grids[0]'s {r}", g.resolution),
-        ));
-    }
     for (mi, m) in mattes.iter().enumerate() {
         check_matte(
             &format!("mattes[{}][{}]", mi / k.max(1), mi % k.max(1)),
@@ -333,26 +339,9 @@ pub fn multi_channel_volume_packed_batch_with(
 ) -> Result<Vec<u8>> {
     let k = cameras.len();
     let n = grids.len();
-    if packed.len() != n * k {
-        return Err(Error::shape(
-            "packed",
-            format!(
-                "expected {n} frames x {k} cameras = {} packed mattes, got {}",
-                n * k,
-                packed.len()
-            ),
-        ));
-    }
-    let Some(first) = grids.first() else {
+    let Some(r) = batch_resolution("packed", "packed mattes", packed.len(), k, grids)? else {
         return Ok(Vec::new());
     };
-    let r = first.resolution;
-    if let Some((gi, g)) = grids.iter().enumerate().find(|(_, g)| g.resolution != r) {
-        return Err(Error::grid(
-            format!("grids[{gi}]"),
-            format!("resolution {} differs from grids[0]'s {r}", g.resolution),
-        ));
-    }
     for (mi, m) in packed.iter().enumerate() {
         let (f, c) = (mi / k.max(1), mi % k.max(1));
         check_packed(&format!("packed[{f}][{c}]"), m, &cameras[c], c)?;
