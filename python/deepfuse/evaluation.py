@@ -39,7 +39,7 @@ import logging
 import os
 import sys
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -512,18 +512,21 @@ def write_reports(results: Any, preds: Predictions, models: Sequence[Any], out: 
     np.savez_compressed(out / "predictions.npz", **arrays)
     files["predictions"] = str(out / "predictions.npz")
     if plots:
-        try:
-            files.update(_plots(results, arrays, preds, out, mattes_root, max_sequence_plots))
-        except Exception as exc:  # a plot must never lose the numbers
-            log.warning("evaluation plots failed: %s: %s", type(exc).__name__, exc)
-            files["plots_error"] = f"{type(exc).__name__}: {exc}"
+        _optional(files, "plots", lambda: _plots(results, arrays, preds, out, mattes_root, max_sequence_plots))
     if render:
-        try:
-            files.update(_render_videos(arrays, preds, out, mattes_root, render_cameras, max_sequence_plots))
-        except Exception as exc:  # a video must never lose the numbers
-            log.warning("evaluation videos failed: %s: %s", type(exc).__name__, exc)
-            files["render_error"] = f"{type(exc).__name__}: {exc}"
+        _optional(files, "render",
+                  lambda: _render_videos(arrays, preds, out, mattes_root, render_cameras, max_sequence_plots))  # fmt: skip
     return files
+
+
+def _optional(files: dict[str, str], kind: str, make: Callable[[], dict[str, str]]) -> None:
+    """Add the files ``make()`` writes (plots, videos); a failure is logged and recorded as
+    ``files[kind + "_error"]``, never raised: pictures must never lose the numbers."""
+    try:
+        files.update(make())
+    except Exception as exc:
+        log.warning("evaluation %s failed: %s: %s", kind, type(exc).__name__, exc)
+        files[f"{kind}_error"] = f"{type(exc).__name__}: {exc}"
 
 
 def _render_videos(arrays: dict, preds: Predictions, out: Path, mattes_root: Any, cameras: Sequence[int] | None,

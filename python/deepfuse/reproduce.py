@@ -203,7 +203,7 @@ ARMS: dict[str, Arm] = {
             _arm(f"vision_theta{t:g}", f"vision-only, theta {t:g}", **_V, **_RS, model__theta=t)
             for t in THETAS
             if t != 3.0
-        ],  # fmt: skip
+        ],
     ]
 }
 
@@ -229,21 +229,18 @@ class Row:
 
 
 def _rows() -> list[Row]:
+    h36m = {1: ("PA-MPJPE on S11", 13.4), 2: ("MPJPE on S9 + S11", 37.5)}
     rows = [
-        Row(
-            "Table 2",
-            "h36m_p1",
-            "Human3.6M protocol 1: PA-MPJPE on S11, mean over actions",
-            paper=13.4,
-            run=lambda ctx: _h36m_row(ctx, 1),
-        ),
-        Row(
-            "Table 2",
-            "h36m_p2",
-            "Human3.6M protocol 2: MPJPE on S9 + S11, mean over actions",
-            paper=37.5,
-            run=lambda ctx: _h36m_row(ctx, 2),
-        ),
+        *[
+            Row(
+                "Table 2",
+                f"h36m_p{p}",
+                f"Human3.6M protocol {p}: {what}, mean over actions",
+                paper=paper,
+                run=lambda ctx, p=p: _h36m_row(ctx, p),
+            )
+            for p, (what, paper) in h36m.items()
+        ],
         Row("Table 3", "t3_vision", "vision-only, Random Shut", "vision", paper=32.7),
         Row("Table 3", "t3_vision_no_rs", "vision-only, no Random Shut", "vision_no_rs"),
         Row("Table 3", "t3_fusion", "fusion, Random Shut", "fusion", paper=28.9),
