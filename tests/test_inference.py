@@ -8,6 +8,7 @@ import json
 import re
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -199,5 +200,5 @@ def test_docs_snippets_run_as_written(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     scope: dict = {}
     for code in blocks:
-        exec(compile(code, str(doc), "exec"), scope)
+        exec(compile(textwrap.dedent(code), str(doc), "exec"), scope)  # blocks inside list items are indented
     assert (tmp_path / "eval" / "metrics.json").is_file()

@@ -152,6 +152,51 @@ def test_score_needs_ground_truth_and_reports_the_correlation(setup, tmp_path, c
     assert (tmp_path / "b" / "confidence_vs_error.png").stat().st_size > 1000
 
 
+def test_calibrated_weights_give_expected_errors_everywhere(setup, tmp_path, capsys):
+    """Weights with a confidence calibration: predict writes the expected errors it gives for the
+    written confidences, --score compares them with the actual errors, the Estimator returns them."""
+    from scipy import stats as st
+
+    from deepfuse.confidence import ConfidenceCalibration
+    from deepfuse.weights import add_calibration
+
+    root, weights, base = setup
+    rng = np.random.default_rng(1)
+    c = rng.uniform(0, 0.2, size=(40, 21))
+    cal = ConfidenceCalibration.fit(c, 50 + 400 * (0.2 - c) + np.arange(21), source="test")
+    w = add_calibration(weights, cal, out=tmp_path / "cal.safetensors")
+    gt_root = base / "tc_gt" if (base / "tc_gt").exists() else tiny_root(base, keep_vicon=True)
+    assert _run(["predict", w, gt_root, "--out", tmp_path / "p", "--score", "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    t = read_npz(tmp_path / "p" / "S4_walking2.npz")
+    np.testing.assert_allclose(t.expected_error, cal.expected_error(t.confidence), rtol=1e-12)
+    rows = read_csv(tmp_path / "p" / "S4_walking2.csv")
+    np.testing.assert_allclose(rows.expected_error, t.expected_error, atol=1e-6)
+    x = json.loads((tmp_path / "p" / "confidence_vs_error.json").read_text())["expected_error"]
+    err = np.linalg.norm(t.joints - TotalCapture(gt_root).open(4, "walking2").joints, axis=-1)
+    assert x["n"] == err.size and sum(b["n"] for b in x["bins"]) == err.size
+    assert x["spearman"] == pytest.approx(st.spearmanr(t.expected_error.ravel(), err.ravel()).statistic, abs=1e-9)
+    assert x["mean_abs_diff_mm"] == pytest.approx(np.abs(t.expected_error - err).mean())
+    assert (tmp_path / "p" / "expected_vs_error.png").stat().st_size > 1000
+    assert "expected error (the weights' calibration) vs error" in printed
+    # Uncalibrated weights write no expected errors.
+    assert _run(["predict", weights, root, "--out", tmp_path / "u", "--no-progress"]) == 0
+    assert read_npz(tmp_path / "u" / "S4_walking2.npz").expected_error is None
+    # The Estimator: confidence always, expected errors for calibrated weights.
+    ds = TotalCapture(gt_root)
+    seq = ds.open(4, "walking2")
+    mattes = [seq.mattes(f) for f in range(2)]
+    for path, calibrated in ((w, True), (weights, False)):
+        est = df.Estimator(path, seq.matte_cameras, center="hull", device="cpu")
+        one = est(mattes[0], seq.bone_quats[0])
+        many = est.predict_batch(mattes, seq.bone_quats[:2])
+        assert one["confidence"].shape == (21,) and many["confidence"].shape == (2, 21)
+        assert ("expected_error" in one) == calibrated == ("expected_error" in many)
+        if calibrated:
+            np.testing.assert_allclose(one["expected_error"], cal.expected_error(one["confidence"]))
+            np.testing.assert_allclose(many["expected_error"], cal.expected_error(many["confidence"]))
+
+
 def test_bad_input_ends_in_one_line_errors(setup, tmp_path, capsys):
     root, weights, base = setup
     out = tmp_path / "o"

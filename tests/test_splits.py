@@ -19,6 +19,7 @@ from deepfuse.data import totalcapture as tc
 from deepfuse.data.totalcapture import TotalCapture, holdout_bounds
 from deepfuse.sample import subject_id
 from deepfuse.train import ConfigError, build_run_data, list_presets, load_config, train
+from deepfuse.weights import read_weights_info
 
 FRAMES = 40
 SEQS = {1: ["walking1", "acting1", "walking2"], 4: ["walking2"]}  # S1: 2 training + 1 test, S4: test
@@ -183,6 +184,12 @@ def test_validation_pass_uses_the_configured_test_time_centring(capture, tmp_pat
     assert s["weights_kind"] == "final" and s["weights"].endswith("model.safetensors")
     assert s["best"]["split"] == "val" and s["best"]["center_mode"] == mode
     assert Path(s["best"]["weights"]).name == "best.safetensors" and Path(s["best"]["weights"]).is_file()
+    # Both weights carry a confidence calibration fitted on every validation joint.
+    pairs = v["frame"].size * 21
+    assert s["confidence_calibration"] == {"final": pairs, "best": pairs}
+    for w in (s["weights"], s["best"]["weights"]):
+        cal = read_weights_info(w).confidence_calibration
+        assert cal is not None and cal.pairs == pairs and "'val'" in cal.source and mode in cal.source
 
 
 def test_monitoring_on_the_test_split_needs_the_flag_and_writes_no_best(capture, tmp_path):
@@ -192,6 +199,9 @@ def test_monitoring_on_the_test_split_needs_the_flag_and_writes_no_best(capture,
     assert set(map(str, v["sequence"])) == {"walking2"}
     assert s["best"] is None and s["best_weights"] is None and not (tmp_path / "monitor" / "best.safetensors").exists()
     assert s["validation"]["selects_best"] is False
+    # Nor a confidence calibration: fitting it on test frames would leak them into the weights.
+    assert s["confidence_calibration"] == {"final": None}
+    assert read_weights_info(s["weights"]).confidence_calibration is None
 
 
 # ------------------------------------------------------------------------------------------------

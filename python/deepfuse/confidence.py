@@ -14,6 +14,8 @@ means something: on good data a higher confidence goes with a lower error (negat
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +25,8 @@ import torch
 from .errors import ArgumentError, DTypeError, ShapeError
 
 __all__ = ["heatmap_confidence", "heatmap_spread", "confidence_error_correlation", "binned_errors",
-           "plot_confidence_vs_error"]  # fmt: skip
+           "plot_confidence_vs_error", "ConfidenceCalibration", "isotonic_decreasing", "expected_error_stats",
+           "plot_expected_error", "collect_confidence", "CALIBRATION_FORMAT"]  # fmt: skip
 
 
 def _device_type(heatmaps: Any) -> str:
@@ -221,3 +224,251 @@ def plot_confidence_vs_error(
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, path, dpi)
+
+
+# ------------------------------------------------------------------------------------------------
+# Calibration: raw confidence -> expected error, per joint
+# ------------------------------------------------------------------------------------------------
+
+#: The ``deepfuse_confidence_calibration`` format tag (see :meth:`ConfidenceCalibration.to_dict`).
+CALIBRATION_FORMAT = "deepfuse-confidence-calibration-1"
+
+
+def isotonic_decreasing(y: Any, w: Any = None) -> np.ndarray:
+    """The non-increasing sequence closest to ``y`` in weighted least squares (pool adjacent
+    violators). y : (n,) values in order; w : (n,) positive weights (default 1). Returns (n,)
+    float64; the weighted mean is preserved."""
+    y = np.asarray(y, dtype=np.float64).reshape(-1)
+    w = np.ones_like(y) if w is None else np.asarray(w, dtype=np.float64).reshape(-1)
+    if w.shape != y.shape:
+        raise ShapeError(f"w: expected shape {y.shape} like y, got {w.shape}")
+    if y.size and (not np.all(np.isfinite(y)) or not np.all(np.isfinite(w)) or w.min() <= 0):
+        raise ArgumentError("isotonic_decreasing: expected finite values and positive finite weights")
+    # Blocks as (mean, weight, count); merge while a block's mean exceeds the one before it.
+    means: list[float] = []
+    weights: list[float] = []
+    counts: list[int] = []
+    for yi, wi in zip(y.tolist(), w.tolist()):
+        means.append(yi)
+        weights.append(wi)
+        counts.append(1)
+        while len(means) > 1 and means[-1] > means[-2]:
+            m2, w2, c2 = means.pop(), weights.pop(), counts.pop()
+            m1, w1 = means[-1], weights[-1]
+            means[-1] = (m1 * w1 + m2 * w2) / (w1 + w2)
+            weights[-1] = w1 + w2
+            counts[-1] += c2
+    return np.repeat(np.asarray(means), counts) if means else np.zeros(0)
+
+
+@dataclass(frozen=True)
+class ConfidenceCalibration:
+    """Per joint, the expected stage-2 error (mm) as a non-increasing function of the raw
+    :func:`heatmap_confidence`, fitted on held-out frames (training fits it on its validation
+    split and stores it with the weights, :mod:`deepfuse.weights`).
+
+    The raw score ranks one joint's frames well but its level differs from joint to joint (a
+    wrist is rarely as confident as the hips at the same error); the expected error puts every
+    joint on one scale, in mm, so that scores of different joints compare.
+
+    knots : J tuples of confidence values (increasing) at which ``errors`` are given.
+    errors : J tuples of expected errors (mm, non-increasing), same lengths as ``knots``.
+    pairs : (frame, joint) pairs it was fitted on. source : where (free text, e.g. the split).
+    Between knots the expected error is interpolated linearly; beyond them it is held constant.
+    """
+
+    knots: tuple[tuple[float, ...], ...]
+    errors: tuple[tuple[float, ...], ...]
+    pairs: int = 0
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        put = object.__setattr__
+        k = tuple(tuple(float(x) for x in row) for row in self.knots)
+        e = tuple(tuple(float(x) for x in row) for row in self.errors)
+        if not k or len(k) != len(e):
+            raise ArgumentError(f"calibration: expected one knot row and one error row per joint, "
+                                f"got {len(k)} and {len(e)}")  # fmt: skip
+        for j, (kr, er) in enumerate(zip(k, e)):
+            if not kr or len(kr) != len(er):
+                raise ArgumentError(f"calibration: joint {j}: {len(kr)} knots but {len(er)} errors")
+            if not (np.all(np.isfinite(kr)) and np.all(np.isfinite(er))):
+                raise ArgumentError(f"calibration: joint {j}: non-finite knots or errors")
+            if np.any(np.diff(kr) <= 0) or np.any(np.diff(er) > 1e-9) or min(er) < 0:
+                raise ArgumentError(f"calibration: joint {j}: knots must increase and errors (>= 0 mm) "
+                                    "must not increase")  # fmt: skip
+        put(self, "knots", k)
+        put(self, "errors", e)
+        put(self, "pairs", int(self.pairs))
+        put(self, "source", str(self.source))
+
+    @property
+    def num_joints(self) -> int:
+        return len(self.knots)
+
+    @classmethod
+    def fit(cls, confidence: Any, errors: Any, bins: int = 10, source: str = "") -> ConfidenceCalibration:
+        """Fit on (N, J) raw confidences and (N, J) errors (mm) of the same (frame, joint) pairs.
+
+        Per joint the pairs are sorted by confidence and cut into ``bins`` groups of equal size
+        (fewer when a joint has fewer than ``2 * bins`` pairs); each group gives a knot (its mean
+        confidence) and its mean error; the errors are then made non-increasing
+        (:func:`isotonic_decreasing`, weighted by group size). Non-finite pairs are dropped; a
+        joint needs at least 2 finite pairs.
+        """
+        c = np.asarray(confidence, dtype=np.float64)
+        e = np.asarray(errors, dtype=np.float64)
+        if c.ndim != 2 or c.shape != e.shape:
+            raise ShapeError(
+                f"confidence, errors: expected two (N, J) arrays of one shape, got {c.shape} and {e.shape}"
+            )
+        if isinstance(bins, bool) or int(bins) < 1:
+            raise ArgumentError(f"bins: expected a positive integer, got {bins!r}")
+        knots, errs, total = [], [], 0
+        for j in range(c.shape[1]):
+            keep = np.isfinite(c[:, j]) & np.isfinite(e[:, j])
+            cj, ej = c[keep, j], e[keep, j]
+            if cj.size < 2:
+                raise ArgumentError(f"calibration: joint {j} has {cj.size} finite (confidence, error) pairs, need 2")
+            total += cj.size
+            order = np.argsort(cj, kind="stable")
+            groups = np.array_split(order, max(1, min(int(bins), cj.size // 2)))
+            kx = np.array([cj[g].mean() for g in groups])
+            ky = np.array([ej[g].mean() for g in groups])
+            kw = np.array([float(g.size) for g in groups])
+            # Equal confidences in neighbouring groups: one knot (weighted mean of their errors).
+            ux, inv = np.unique(kx, return_inverse=True)
+            uw = np.bincount(inv, weights=kw)
+            uy = np.bincount(inv, weights=ky * kw) / uw
+            knots.append(tuple(ux.tolist()))
+            errs.append(tuple(np.maximum(isotonic_decreasing(uy, uw), 0.0).tolist()))
+        return cls(tuple(knots), tuple(errs), pairs=total, source=source)
+
+    def expected_error(self, confidence: Any) -> np.ndarray:
+        """(..., J) raw confidences -> (..., J) expected errors in mm (float64; NaN where the
+        confidence is not finite)."""
+        c = np.asarray(confidence, dtype=np.float64)
+        if c.ndim < 1 or c.shape[-1] != self.num_joints:
+            raise ShapeError(f"confidence: expected shape (..., {self.num_joints}), got {c.shape}")
+        out = np.empty_like(c)
+        for j in range(self.num_joints):
+            out[..., j] = np.interp(c[..., j], self.knots[j], self.errors[j])
+        out[~np.isfinite(c)] = np.nan
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"format": CALIBRATION_FORMAT, "knots": [list(k) for k in self.knots],
+                "errors": [list(e) for e in self.errors], "pairs": self.pairs, "source": self.source}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> ConfidenceCalibration:
+        if not isinstance(d, Mapping) or d.get("format") != CALIBRATION_FORMAT:
+            raise ArgumentError(f"calibration: expected a dict with format {CALIBRATION_FORMAT!r}")
+        return cls(tuple(map(tuple, d["knots"])), tuple(map(tuple, d["errors"])), int(d.get("pairs", 0)),
+                   str(d.get("source", "")))  # fmt: skip
+
+
+def expected_error_stats(expected: Any, errors: Any, bins: int = 8) -> dict[str, Any]:
+    """How well expected errors (mm, e.g. :meth:`ConfidenceCalibration.expected_error`) predict
+    the errors (mm) over every (frame, joint) pair: ``spearman`` and ``pearson`` (positive when
+    larger expected errors go with larger errors), ``n``, ``mean_abs_diff_mm`` (mean of
+    ``|expected - error|``), and ``bins``: per equal-count bin of expected error its ``n``,
+    ``expected_mm`` and ``actual_mm`` (means; a calibrated score has the two close).
+
+    For (N, J) inputs also the two references that say where the ranking comes from:
+    ``spearman_joint_level`` (the rank correlation reached by each joint's own mean error on these
+    very frames, an oracle that knows only which joint it is) and ``spearman_per_joint`` (the
+    median over joints of each joint's own rank correlation: the ranking of one joint's frames).
+    """
+    from scipy import stats
+
+    x, y = _paired(expected, errors)
+    const = np.ptp(x) == 0 or np.ptp(y) == 0
+    order = np.argsort(x, kind="stable")
+    rows = [{"n": int(g.size), "expected_mm": float(x[g].mean()), "actual_mm": float(y[g].mean())}
+            for g in np.array_split(order, max(1, min(int(bins), len(x))))]  # fmt: skip
+    out = {
+        "spearman": float("nan") if const else float(stats.spearmanr(x, y).statistic),
+        "pearson": float("nan") if const else float(stats.pearsonr(x, y).statistic),
+        "n": int(len(x)),
+        "mean_abs_diff_mm": float(np.abs(x - y).mean()),
+        "bins": rows,
+    }
+    xa, ya = np.asarray(expected, dtype=np.float64), np.asarray(errors, dtype=np.float64)
+    if xa.ndim == 2 and xa.shape == ya.shape and xa.shape[0] >= 3:
+        ok = np.isfinite(xa) & np.isfinite(ya)
+        level = np.where(ok, ya, 0.0).sum(axis=0) / np.maximum(ok.sum(axis=0), 1)
+        lv = np.broadcast_to(level, ya.shape)[ok]
+        out["spearman_joint_level"] = float("nan") if np.ptp(lv) == 0 else float(stats.spearmanr(lv, ya[ok]).statistic)
+        per = [float(stats.spearmanr(xa[ok[:, j], j], ya[ok[:, j], j]).statistic) for j in range(xa.shape[1])
+               if ok[:, j].sum() >= 3 and np.ptp(xa[ok[:, j], j]) > 0 and np.ptp(ya[ok[:, j], j]) > 0]  # fmt: skip
+        out["spearman_per_joint"] = float(np.median(per)) if per else float("nan")
+    return out
+
+
+def plot_expected_error(
+    expected: Any, errors: Any, path: str | os.PathLike, *, bins: int = 8, title: str | None = None,
+    dpi: float = 100,
+) -> Path:  # fmt: skip
+    """Reliability plot: the mean actual error against the mean expected error per equal-count
+    bin of expected error (a calibrated score lies on the diagonal), over a faint scatter of all
+    (frame, joint) pairs; written to a PNG atomically. Returns the path."""
+    from .plots import _new_figure, _save
+
+    x, y = _paired(expected, errors)
+    st = expected_error_stats(x, y, bins=bins)
+    fig = _new_figure((6.0, 4.5), dpi)
+    ax = fig.add_subplot()
+    ax.scatter(x, y, s=4, color="tab:blue", alpha=float(np.clip(300.0 / len(x), 0.03, 0.6)), lw=0,
+               label=f"joints (n={len(x)})")  # fmt: skip
+    bx = [b["expected_mm"] for b in st["bins"]]
+    by = [b["actual_mm"] for b in st["bins"]]
+    ax.plot(bx, by, color="tab:red", marker="o", lw=1.5, label="mean error per bin")
+    top = float(max(max(bx), max(by))) * 1.1
+    ax.plot([0, top], [0, top], color="0.4", lw=1.0, ls=":", label="calibrated")
+    ax.set_xlim(0, top)
+    ax.set_ylim(bottom=0)
+    ax.set_xlabel("expected error (mm)")
+    ax.set_ylabel("joint error (mm)")
+    head = title or "error vs expected error"
+    ax.set_title(f"{head}\nSpearman {st['spearman']:.3f}, mean |expected - actual| {st['mean_abs_diff_mm']:.1f} mm",
+                 fontsize=10)  # fmt: skip
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path, dpi)
+
+
+@torch.no_grad()
+def collect_confidence(
+    model: Any, loader: Any, spec: Any, device: Any, *, amp_dtype: Any = None, max_batches: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Raw confidences and stage-2 errors over a loader of samples with ground truth.
+
+    model : a :class:`~deepfuse.model.DeepFuse` (or DDP wrapper); loader : batches that
+    :func:`deepfuse.inference.model_input` accepts (lists of samples or collated batches);
+    spec : the :class:`~deepfuse.sample.InputSpec`. Returns ``(confidence, errors)``, both (N, J)
+    float64 (errors in mm). The model is put back in the mode it was in.
+    """
+    from .inference import autocast, model_input
+
+    core = model.module if hasattr(model, "module") else model
+    was = core.training
+    core.eval()
+    conf, err = [], []
+    try:
+        for b, batch in enumerate(loader):
+            if max_batches is not None and b >= max_batches:
+                break
+            inp = model_input(batch, spec, core.config, device)
+            if inp.target is None:
+                raise ArgumentError("collect_confidence: the samples carry no ground-truth joints")
+            with autocast(inp.mcv.device, amp_dtype):
+                out = core(inp.mcv, inp.bone_dirs)
+            conf.append(heatmap_confidence(out["heatmaps2"], theta=core.config.theta).double().cpu().numpy())
+            err.append((out["j2"].double() - inp.target.double()).norm(dim=-1).cpu().numpy())
+    finally:
+        core.train(was)
+    j = core.config.num_joints
+    if not conf:
+        return np.zeros((0, j)), np.zeros((0, j))
+    return np.concatenate(conf), np.concatenate(err)

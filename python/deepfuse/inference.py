@@ -109,7 +109,9 @@ class LoadedModel:
     """A :class:`~deepfuse.model.DeepFuse` in eval mode with the :class:`InputSpec` it was trained with.
 
     model : the network; spec : how to feed it; label : its name in reports (``fusion`` or
-    ``vision`` by default); path : where it was loaded from; extra : run information.
+    ``vision`` by default); path : where it was loaded from; extra : run information;
+    confidence_calibration : the :class:`~deepfuse.confidence.ConfidenceCalibration` stored with the
+    weights (None when they carry none).
     """
 
     model: Any
@@ -117,6 +119,7 @@ class LoadedModel:
     label: str = ""
     path: str = ""
     extra: dict | None = None
+    confidence_calibration: Any = None
 
     def __post_init__(self) -> None:
         if not self.label:
@@ -149,7 +152,7 @@ def load_model(path: str | os.PathLike, device: Any = None, *, label: str | None
 
 
 def _loaded(model: Any, info: WeightsInfo, label: str | None) -> LoadedModel:
-    return LoadedModel(model, info.spec, label or "", info.path, info.extra)
+    return LoadedModel(model, info.spec, label or "", info.path, info.extra, info.confidence_calibration)
 
 
 def as_loaded(
@@ -412,11 +415,20 @@ def predict_world(
     num_threads: int | None = None,
 ) -> dict[str, np.ndarray]:
     """Both stages in world mm for one batch of samples: ``{"stage1", "stage2"}`` (N, J, 3)
-    float64 and ``"centers"`` (N, 3)."""
+    float64, ``"centers"`` (N, 3), ``"confidence"`` (N, J) in [0, 1]
+    (:func:`~deepfuse.confidence.heatmap_confidence` of the stage-2 heatmaps) and, when the
+    weights carry a calibration, ``"expected_error"`` (N, J) mm."""
+    from .confidence import heatmap_confidence
+
     dev = loaded.device
     inp = model_input(samples, loaded.spec, loaded.config, dev, camera_mask=camera_mask, num_threads=num_threads)
     out = forward(loaded.model, inp, amp_dtype(amp, dev))
-    return {"stage1": inp.to_world(out["j1"]), "stage2": inp.to_world(out["j2"]), "centers": inp.centers}
+    conf = heatmap_confidence(out["heatmaps2"], theta=loaded.config.theta).double().cpu().numpy()
+    res = {"stage1": inp.to_world(out["j1"]), "stage2": inp.to_world(out["j2"]), "centers": inp.centers,
+           "confidence": conf}  # fmt: skip
+    if loaded.confidence_calibration is not None:
+        res["expected_error"] = loaded.confidence_calibration.expected_error(conf)
+    return res
 
 
 # ------------------------------------------------------------------------------------------------
@@ -509,16 +521,17 @@ class Estimator:
         """Several frames at once: mattes, a sequence of N frames ((K, H, W) or K (H_k, W_k)
         arrays); bone_quats (N, 13, 4) w-first; centers (N, 3) mm or None for each frame's hull
         (``center="previous"`` tracks through the frames one by one instead).
-        Returns ``{"stage1", "stage2"}`` (N, J, 3) world mm and ``"centers"`` (N, 3)."""
+        Returns ``{"stage1", "stage2"}`` (N, J, 3) world mm, ``"centers"`` (N, 3),
+        ``"confidence"`` (N, J) and, for calibrated weights, ``"expected_error"`` (N, J) mm."""
         frames = list(mattes)
         if centers is None and self.center == "previous":
             outs = [self(m, None if bone_quats is None else bone_quats[t]) for t, m in enumerate(frames)]
             j = self.spec.num_joints
-            return {
-                "stage1": np.stack([o["stage1"] for o in outs]) if outs else np.zeros((0, j, 3)),
-                "stage2": np.stack([o["stage2"] for o in outs]) if outs else np.zeros((0, j, 3)),
-                "centers": np.stack([o["center"] for o in outs]) if outs else np.zeros((0, 3)),
-            }
+            shapes = {"stage1": (j, 3), "stage2": (j, 3), "center": (3,), "confidence": (j,)}
+            if self.loaded.confidence_calibration is not None:
+                shapes["expected_error"] = (j,)
+            return {("centers" if k == "center" else k): np.stack([o[k] for o in outs]) if outs else np.zeros((0, *v))
+                    for k, v in shapes.items()}  # fmt: skip
         if centers is None:
             centers = np.stack([r.center for r in self.tracker.centerer.batch(frames)]) if frames else np.zeros((0, 3))
         c = np.asarray(centers, dtype=np.float64).reshape(len(frames), 3)
@@ -527,11 +540,16 @@ class Estimator:
 
     def __call__(self, mattes: Any, bone_quats: Any) -> dict[str, np.ndarray]:
         """One frame: mattes (K, H, W) or K (H_k, W_k) arrays, bone_quats (13, 4). Returns
-        ``{"stage1", "stage2"}`` (J, 3) world mm and ``"center"`` (3,)."""
+        ``{"stage1", "stage2"}`` (J, 3) world mm, ``"center"`` (3,), ``"confidence"`` (J,) and,
+        for calibrated weights, ``"expected_error"`` (J,) mm."""
         c = self.tracker.center(mattes)
         q = None if bone_quats is None else np.asarray(bone_quats, dtype=np.float64)[None]
         out = predict_world(
             self.loaded, self.volumes(self._samples([mattes], q, c[None])), amp=self.amp, num_threads=self.num_threads
         )
         self.tracker.update(out["stage2"][0, TC_ROOT])
-        return {"stage1": out["stage1"][0], "stage2": out["stage2"][0], "center": out["centers"][0]}
+        res = {"stage1": out["stage1"][0], "stage2": out["stage2"][0], "center": out["centers"][0],
+               "confidence": out["confidence"][0]}  # fmt: skip
+        if "expected_error" in out:
+            res["expected_error"] = out["expected_error"][0]
+        return res

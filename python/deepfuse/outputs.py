@@ -70,6 +70,9 @@ class PoseTrack:
         Grid centre per frame, world mm.
     confidence : (N, J) float64
         Per-joint confidence in [0, 1].
+    expected_error : (N, J) float64 or None
+        Per-joint expected error in mm from the weights' confidence calibration
+        (:class:`deepfuse.confidence.ConfidenceCalibration`); None when the weights carry none.
     """
 
     joints: np.ndarray
@@ -77,6 +80,7 @@ class PoseTrack:
     frames: np.ndarray
     centers: np.ndarray
     confidence: np.ndarray
+    expected_error: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         put = object.__setattr__
@@ -104,7 +108,16 @@ class PoseTrack:
         check_finite(q, "confidence")
         if q.size and (q.min() < 0 or q.max() > 1):
             raise ArgumentError(f"confidence: expected values in [0, 1], got [{q.min():.3g}, {q.max():.3g}]")
-        for name, arr in (("joints", j), ("frames", f), ("centers", c), ("confidence", q)):
+        arrays = [("joints", j), ("frames", f), ("centers", c), ("confidence", q)]
+        if self.expected_error is not None:
+            x = as_float_array(self.expected_error, "expected_error")
+            if x.shape != (n, nj):
+                raise ShapeError(f"expected_error: expected shape ({n}, {nj}) like joints, got {x.shape}")
+            check_finite(x, "expected_error")
+            if x.size and x.min() < 0:
+                raise ArgumentError(f"expected_error: expected mm >= 0, got a minimum of {x.min():.3g}")
+            arrays.append(("expected_error", x))
+        for name, arr in arrays:
             arr = arr.copy()
             arr.setflags(write=False)
             put(self, name, arr)
@@ -121,22 +134,27 @@ class PoseTrack:
 
 def write_npz(path: str | os.PathLike, track: PoseTrack) -> Path:
     """Write ``track`` to an ``.npz`` (arrays ``names``, ``frames``, ``joints``, ``centers``,
-    ``confidence``), atomically. Returns the path."""
+    ``confidence`` and, when the track has it, ``expected_error_mm``), atomically. Returns the path."""
+    extra = {} if track.expected_error is None else {"expected_error_mm": track.expected_error}
     with atomic_path(path) as tmp:
         with open(tmp, "xb") as fh:
             np.savez(fh, names=np.array(track.names), frames=track.frames, joints=track.joints,
-                     centers=track.centers, confidence=track.confidence)  # fmt: skip
+                     centers=track.centers, confidence=track.confidence, **extra)  # fmt: skip
     return Path(path)
 
 
 def write_csv(path: str | os.PathLike, track: PoseTrack) -> Path:
-    """Write ``track`` as CSV: ``frame``, then ``<joint>_x,_y,_z`` (mm, 6 decimals) and
-    ``<joint>_conf`` (6 decimals) per joint; one row per frame. Returns the path."""
+    """Write ``track`` as CSV: ``frame``, then ``<joint>_x,_y,_z`` (mm, 6 decimals),
+    ``<joint>_conf`` (6 decimals) and, when the track has expected errors, ``<joint>_err_mm``
+    (6 decimals) per joint; one row per frame. Returns the path."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["frame"] + [f"{n}_{s}" for n in track.names for s in ("x", "y", "z", "conf")])
-    for f, pose, conf in zip(track.frames, track.joints, track.confidence):
-        vals = np.concatenate([pose, conf[:, None]], axis=1).reshape(-1)
+    cols = ("x", "y", "z", "conf") if track.expected_error is None else ("x", "y", "z", "conf", "err_mm")
+    w.writerow(["frame"] + [f"{n}_{s}" for n in track.names for s in cols])
+    nj = len(track.names)
+    exp = track.expected_error if track.expected_error is not None else np.zeros((track.num_frames, nj, 0))
+    for f, pose, conf, x in zip(track.frames, track.joints, track.confidence, exp):
+        vals = np.concatenate([pose, conf[:, None], np.asarray(x).reshape(nj, -1)], axis=1).reshape(-1)
         w.writerow([str(int(f))] + [f"{v:.6f}" for v in vals])
     return atomic_write_text(path, buf.getvalue())
 
@@ -212,12 +230,13 @@ def read_npz(path: str | os.PathLike) -> PoseTrack:
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in ("names", "frames", "joints", "centers", "confidence")}
+            extra = z["expected_error_mm"] if "expected_error_mm" in z.files else None
     except KeyError as exc:
         raise FormatError(f"missing array {exc}", path) from exc
     except (OSError, ValueError) as exc:
         raise FormatError(f"not a readable .npz ({exc})", path) from exc
     return PoseTrack(data["joints"], tuple(data["names"].tolist()), data["frames"], data["centers"],
-                     data["confidence"])  # fmt: skip
+                     data["confidence"], extra)  # fmt: skip
 
 
 def read_csv(path: str | os.PathLike, centers: Any = None) -> PoseTrack:
@@ -225,22 +244,29 @@ def read_csv(path: str | os.PathLike, centers: Any = None) -> PoseTrack:
     ``centers`` if given, else zeros. Values are as written (6 decimals)."""
     with open(path, encoding="utf-8", newline="") as fh:
         rows = list(csv.reader(fh))
-    if not rows or not rows[0] or rows[0][0] != "frame" or (len(rows[0]) - 1) % 4:
+    if not rows or not rows[0] or rows[0][0] != "frame" or len(rows[0]) < 5:
         raise FormatError("expected a header 'frame,<joint>_x,<joint>_y,<joint>_z,<joint>_conf,...'", path, 1)
     head = rows[0][1:]
+    cols = (
+        ("x", "y", "z", "conf", "err_mm") if len(head) > 4 and head[4].endswith("_err_mm") else ("x", "y", "z", "conf")
+    )
+    w = len(cols)
+    if len(head) % w:
+        raise FormatError(f"expected {w} columns per joint, got {len(head)} columns after 'frame'", path, 1)
     names = []
-    for i in range(0, len(head), 4):
+    for i in range(0, len(head), w):
         base = head[i][:-2]
-        if [f"{base}_{s}" for s in ("x", "y", "z", "conf")] != head[i : i + 4]:
-            raise FormatError(f"unexpected columns {head[i : i + 4]}", path, 1)
+        if [f"{base}_{s}" for s in cols] != head[i : i + w]:
+            raise FormatError(f"unexpected columns {head[i : i + w]}", path, 1)
         names.append(base)
     try:
         table = np.array([[float(v) for v in r] for r in rows[1:]], dtype=np.float64).reshape(-1, len(rows[0]))
     except ValueError as exc:
         raise FormatError(f"bad row ({exc})", path) from exc
-    vals = table[:, 1:].reshape(len(table), len(names), 4)
+    vals = table[:, 1:].reshape(len(table), len(names), w)
     c = np.zeros((len(table), 3)) if centers is None else centers
-    return PoseTrack(vals[..., :3], tuple(names), table[:, 0].astype(np.int64), c, vals[..., 3])
+    extra = vals[..., 4] if w == 5 else None
+    return PoseTrack(vals[..., :3], tuple(names), table[:, 0].astype(np.int64), c, vals[..., 3], extra)
 
 
 def read_c3d(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray, float, int]:

@@ -187,7 +187,8 @@ def run_frames(loaded: Any, backend: Any, cameras: Sequence[Any], mattes: Sequen
     mattes : n frames of K mattes; bone_quats : (n, 13, 4) w-first (None for a vision-only
     model); centers : (n, 3) grid centres, mm. Stages timed: ``voxelise`` (MCV + pooling), the
     backend's, and ``output`` (world mm + confidence). Returns ``stage1``, ``stage2`` (n, J, 3)
-    float64 world mm, ``centers`` (n, 3), ``confidence`` (n, J) in [0, 1] and ``mcv``
+    float64 world mm, ``centers`` (n, 3), ``confidence`` (n, J) in [0, 1], ``expected_error``
+    (n, J) mm (NaN when the weights carry no confidence calibration) and ``mcv``
     (n, K, R, R, R) uint8 on the spec's grid. estimator : a :class:`deepfuse.Estimator` whose
     voxeliser (Rust, or PyTorch on the model's device) makes the volumes; None: the Rust kernel.
     """
@@ -212,6 +213,8 @@ def run_frames(loaded: Any, backend: Any, cameras: Sequence[Any], mattes: Sequen
         conf = heatmap_confidence(out["heatmaps2"], theta=cfg.theta).double().cpu().numpy()
         res = {"stage1": inp.to_world(out["j1"]), "stage2": inp.to_world(out["j2"]), "centers": inp.centers}
     res["confidence"] = conf
+    cal = loaded.confidence_calibration
+    res["expected_error"] = np.full(conf.shape, np.nan) if cal is None else cal.expected_error(conf)
     res["mcv"] = vol.cpu().numpy() if isinstance(vol, torch.Tensor) else vol
     return res
 
@@ -250,7 +253,9 @@ def predict_sequence(loaded: Any, backend: Any, seq: Any, frames: np.ndarray, *,
     est = Estimator(loaded, cams, center="previous" if center == "tracked" else "hull", device=loaded.device,
                     num_threads=num_threads, voxeliser=voxeliser)  # fmt: skip
     bq = None if loaded.config.vision_only else np.asarray(seq.bone_quats, dtype=np.float64)
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("stage1", "stage2", "centers", "confidence")}
+    parts: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("stage1", "stage2", "centers", "confidence", "expected_error")
+    }
     done: list[int] = []
 
     def flush(chunk: list[tuple[int, Any]]) -> None:
@@ -281,7 +286,13 @@ def predict_sequence(loaded: Any, backend: Any, seq: Any, frames: np.ndarray, *,
     if chunk:
         flush(chunk)
     j = loaded.spec.num_joints
-    empty = {"stage1": (0, j, 3), "stage2": (0, j, 3), "centers": (0, 3), "confidence": (0, j)}
+    empty = {
+        "stage1": (0, j, 3),
+        "stage2": (0, j, 3),
+        "centers": (0, 3),
+        "confidence": (0, j),
+        "expected_error": (0, j),
+    }
     res = {k: np.concatenate(v) if v else np.zeros(empty[k]) for k, v in parts.items()}
     res["frames"] = np.asarray(done, dtype=np.int64)
     return res
@@ -502,23 +513,35 @@ def _check_args(center: str, backend: str, batch_size: Any, onnx: Any = None) ->
 def _write_track(out: Path, name: str, names: tuple[str, ...], res: dict, fps: float) -> dict[str, str]:
     from .outputs import PoseTrack, write_outputs
 
-    track = PoseTrack(res["stage2"], names, res["frames"], res["centers"], np.clip(res["confidence"], 0.0, 1.0))
+    x = res.get("expected_error")
+    x = None if x is None or np.isnan(x).all() else x
+    track = PoseTrack(res["stage2"], names, res["frames"], res["centers"], np.clip(res["confidence"], 0.0, 1.0), x)
     return {k: str(v) for k, v in write_outputs(out, name, track, frame_rate=fps).items()}
 
 
-def _score(out: Path, conf: list[np.ndarray], err: list[np.ndarray], bins: int = 10) -> dict[str, Any]:
-    """confidence_vs_error.json and .png over every predicted (frame, joint)."""
+def _score(out: Path, conf: list[np.ndarray], err: list[np.ndarray], expected: list[np.ndarray] | None = None,
+           bins: int = 10) -> dict[str, Any]:  # fmt: skip
+    """confidence_vs_error.json and .png over every predicted (frame, joint); with ``expected``
+    (the calibration's expected errors) also ``expected_vs_error.png`` and the ``expected_error``
+    entry of the statistics."""
+    from . import confidence as cf
     from ._atomic import atomic_write_json
-    from .confidence import binned_errors, confidence_error_correlation, plot_confidence_vs_error
 
     c, e = np.concatenate(conf), np.concatenate(err)
-    stats = confidence_error_correlation(c, e)
+    stats = cf.confidence_error_correlation(c, e)
     stats["mpjpe_mm"] = float(e.mean())
-    stats["bins"] = binned_errors(c, e, bins)
+    stats["bins"] = cf.binned_errors(c, e, bins)
+    shape = f"{c.shape[0]} frames x {c.shape[1]} joints"
+    res: dict[str, Any] = {"stats": stats, "json": str(out / "confidence_vs_error.json")}
+    x = None if not expected else np.concatenate(expected)
+    if x is not None and not np.isnan(x).all():
+        stats["expected_error"] = cf.expected_error_stats(x, e)
+        res["expected_png"] = str(cf.plot_expected_error(x, e, out / "expected_vs_error.png",
+                                                      title=f"stage-2 joint error vs expected error ({shape})"))  # fmt: skip
     atomic_write_json(out / "confidence_vs_error.json", stats)
-    png = plot_confidence_vs_error(c, e, out / "confidence_vs_error.png", bins=bins,
-                                   title=f"stage-2 joint error vs confidence ({c.shape[0]} frames x {c.shape[1]} joints)")  # fmt: skip
-    return {"stats": stats, "json": str(out / "confidence_vs_error.json"), "png": str(png)}
+    res["png"] = str(cf.plot_confidence_vs_error(c, e, out / "confidence_vs_error.png", bins=bins,
+                                              title=f"stage-2 joint error vs confidence ({shape})"))  # fmt: skip
+    return res
 
 
 @dataclass
@@ -644,11 +667,12 @@ def predict_capture(
                                "stride": int(stride), "frame_rate": fps, "sequences": {}}  # fmt: skip
     run = _Run(loaded, be, out, center, int(batch_size), timer, bar, fps, rerun if rerun else None, show,
                len(seqs) > 1, num_threads, voxeliser)  # fmt: skip
-    conf, err = [], []
+    conf, err, expected = [], [], []
     for seq, fr in zip(seqs, frames):
         name, res, files = _predict_one(run, seq, fr)
         if score and len(fr):
             conf.append(res["confidence"])
+            expected.append(res["expected_error"])
             err.append(np.linalg.norm(res["stage2"] - seq.joints[res["frames"]], axis=-1))
         summary["sequences"][name] = {"frames": int(len(fr)), "files": files, "mismatches": seq.mismatches,
                                       "has_ground_truth": seq.has_ground_truth}  # fmt: skip
@@ -656,7 +680,7 @@ def predict_capture(
     if bar is not None:
         bar.close()
     if score:
-        summary["score"] = _score(out, conf, err)
+        summary["score"] = _score(out, conf, err, expected)
     n = int(sum(len(f) for f in frames))
     summary["seconds"] = time.perf_counter() - t0
     summary["num_frames"] = n
@@ -688,6 +712,11 @@ def _print_summary(s: dict[str, Any]) -> None:
         if "spearman_within_joint" in st:
             print(f"  each joint on its own: median Spearman {st['spearman_per_joint']:.3f}; scores ranked within "
                   f"each joint: Spearman {st['spearman_within_joint']:.3f}")  # fmt: skip
+        if "expected_error" in st:
+            x = st["expected_error"]
+            print(f"  expected error (the weights' calibration) vs error: Spearman {x['spearman']:.3f}, "
+                  f"Pearson {x['pearson']:.3f}, mean |expected - actual| {x['mean_abs_diff_mm']:.1f} mm; each joint's own "
+                  f"mean error alone: Spearman {x.get('spearman_joint_level', float('nan')):.3f}")  # fmt: skip
 
 
 def run_cli(args: argparse.Namespace) -> int:

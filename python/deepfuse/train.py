@@ -1417,7 +1417,12 @@ def _finish(run: _Run, outcome: str) -> dict[str, Any]:
         st = run.state
         extra = {"name": run.cfg.name, "weights": "final", "epoch": st.epoch, "global_step": st.global_step,
                  "val": run.last_val, "validated_on": _selection(run) if run.val_ds is not None else None}  # fmt: skip
-        summary["weights"] = str(save_weights(run.model, run.out / "model.safetensors", run.info, extra=extra))
+        cal = _calibration(run, run.model, "final")
+        summary["weights"] = str(save_weights(run.model, run.out / "model.safetensors", run.info, extra=extra,
+                                              calibration=cal))  # fmt: skip
+        summary["confidence_calibration"] = {"final": None if cal is None else cal.pairs}
+        if summary["best_weights"] and cal is not None:
+            summary["confidence_calibration"]["best"] = _calibrate_best(run, Path(summary["best_weights"]))
         curves = _plot_curves(run)
         if curves:
             summary["curves"] = curves
@@ -1429,6 +1434,39 @@ def _finish(run: _Run, outcome: str) -> dict[str, Any]:
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()
     return summary
+
+
+def _calibration(run: _Run, model: Any, which: str) -> Any:
+    """The :class:`~deepfuse.confidence.ConfidenceCalibration` of ``model`` on the validation
+    split, or None: when ``train.calibrate_confidence`` is off, when there is no held-out
+    validation split (validation on the test split only monitors: fitting there would leak the
+    test into the weights), or when the pass fails (logged; the weights are written anyway)."""
+    from .confidence import ConfidenceCalibration, collect_confidence
+
+    if not run.cfg.train.calibrate_confidence or run.val_loader is None or not run.data.selects_best:
+        return None
+    try:
+        c, e = collect_confidence(model, run.val_loader, run.info, run.device, amp_dtype=run.amp_dtype)
+        split = _selection(run)
+        cal = ConfidenceCalibration.fit(c, e, source=f"validation split {split['split']!r}, "
+                                                     f"{split['center_mode']} centring, {which} weights")  # fmt: skip
+    except (DeepfuseError, ValueError, RuntimeError) as exc:
+        run.log(f"no confidence calibration for the {which} weights: {type(exc).__name__}: {exc}")
+        return None
+    run.log(f"confidence calibration ({which} weights) fitted on {cal.pairs} validation joints")
+    return cal
+
+
+def _calibrate_best(run: _Run, path: Path) -> int | None:
+    """Fit the calibration of ``best.safetensors`` and store it in the file; the pair count."""
+    from .weights import add_calibration
+
+    model, _ = load_weights(path, run.device)
+    cal = _calibration(run, model, "best")
+    if cal is None:
+        return None
+    add_calibration(path, cal)
+    return cal.pairs
 
 
 def _weights_line(summary: Mapping[str, Any]) -> str:

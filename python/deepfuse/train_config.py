@@ -452,6 +452,9 @@ class LoopConfig(_Section):
     log_every: int = _f(10, _Int(1), "steps between metrics records")
     val_every: int = _f(1, _Int(1), "epochs between validations")
     validate_at_start: bool = _f(True, _Bool(), "validate the untrained model first")
+    calibrate_confidence: bool = _f(
+        True, _Bool(), "fit the per-joint confidence calibration on the validation split and store it with the weights"
+    )
     threads: int | None = _f(None, _Int(1, optional=True), "torch CPU threads (null: torch's default)")
     progress: bool = _f(True, _Bool(), "progress bar on stderr")
     sync_bn: bool = _f(False, _Bool(), "SyncBatchNorm under DDP")

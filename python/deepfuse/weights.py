@@ -11,6 +11,9 @@ A weights file holds the model's tensors and, in its metadata (all JSON strings)
     (voxelisation grid, cameras, joints, matte threshold, centring, pooling, bone directions).
 ``deepfuse_extra``
     free-form run information (run name, step, validation MPJPE).
+``deepfuse_confidence_calibration`` (optional)
+    the :class:`~deepfuse.confidence.ConfidenceCalibration` fitted on the run's validation split:
+    per joint, the expected error (mm) for a raw heatmap confidence.
 
 :func:`load_weights` also reads a training checkpoint (``.pt``, with ``torch.load(weights_only=True)``)
 and files written before the :class:`~deepfuse.sample.InputSpec` existed (their ``deepfuse_input``
@@ -31,9 +34,12 @@ import numpy as np
 from .errors import FormatError
 from .sample import InputSpec
 
-__all__ = ["WEIGHTS_FORMAT", "CHECKPOINT_FORMAT", "WeightsInfo", "save_weights", "load_weights", "read_weights_info"]
+__all__ = ["WEIGHTS_FORMAT", "CHECKPOINT_FORMAT", "CALIBRATION_KEY", "WeightsInfo", "save_weights", "load_weights",
+           "read_weights_info", "add_calibration"]  # fmt: skip
 
 WEIGHTS_FORMAT = "deepfuse-weights-1"
+#: The metadata entry holding the confidence calibration (optional).
+CALIBRATION_KEY = "deepfuse_confidence_calibration"
 #: The ``format`` entry of a training checkpoint (written by :mod:`deepfuse.train`).
 CHECKPOINT_FORMAT = "deepfuse-checkpoint-1"
 
@@ -45,24 +51,29 @@ class WeightsInfo:
     spec : the :class:`~deepfuse.sample.InputSpec` the model was trained with.
     config : the model config as a dict (``DeepFuseConfig.from_dict`` rebuilds it).
     extra : run information (may be empty). path : the file it was read from.
+    confidence_calibration : the :class:`~deepfuse.confidence.ConfidenceCalibration` stored with the
+    weights, or None.
     """
 
     spec: InputSpec
     config: dict
     extra: dict = field(default_factory=dict)
     path: str = ""
+    confidence_calibration: Any = None
 
 
 def _unwrap(model: Any) -> Any:
     return model.module if hasattr(model, "module") else model
 
 
-def save_weights(model: Any, path: str | os.PathLike, spec: InputSpec, extra: Any = None) -> Path:
+def save_weights(model: Any, path: str | os.PathLike, spec: InputSpec, extra: Any = None,
+                 calibration: Any = None) -> Path:  # fmt: skip
     """Write ``model``'s tensors and ``spec`` to a ``.safetensors`` file, atomically.
 
     model : a :class:`~deepfuse.model.DeepFuse` (or a DDP wrapper of one). spec : its
     :class:`~deepfuse.sample.InputSpec`. extra : a JSON-able dict of run information.
-    Returns the path.
+    calibration : a :class:`~deepfuse.confidence.ConfidenceCalibration` for the model's joints,
+    or None. Returns the path.
     """
     from safetensors.torch import save_file
 
@@ -78,6 +89,11 @@ def save_weights(model: Any, path: str | os.PathLike, spec: InputSpec, extra: An
         "deepfuse_input_spec": spec.to_json(),
         "deepfuse_extra": json.dumps(dict(extra or {}), default=str),
     }
+    if calibration is not None:
+        if calibration.num_joints != core.config.num_joints:
+            raise ValueError(f"save_weights: the calibration has {calibration.num_joints} joints, "
+                             f"the model {core.config.num_joints}")  # fmt: skip
+        meta[CALIBRATION_KEY] = json.dumps(calibration.to_dict())
     path = Path(path)
     with atomic_path(path) as tmp:
         save_file(tensors, str(tmp), metadata=meta)
@@ -132,7 +148,39 @@ def _safetensors_info(path: Path) -> WeightsInfo:
             spec = spec_from_legacy(_json_entry(md, "deepfuse_input", path, "{}"), cfg)
     except (ValueError, KeyError, TypeError) as exc:
         raise FormatError(f"invalid input description in the metadata ({exc})", path) from exc
-    return WeightsInfo(spec, cfg, extra, str(path))
+    calibration = None
+    if CALIBRATION_KEY in md:
+        from .confidence import ConfidenceCalibration
+
+        try:
+            calibration = ConfidenceCalibration.from_dict(_json_entry(md, CALIBRATION_KEY, path))
+        except (ValueError, KeyError, TypeError) as exc:
+            raise FormatError(f"invalid confidence calibration in the metadata ({exc})", path) from exc
+    return WeightsInfo(spec, cfg, extra, str(path), calibration)
+
+
+def add_calibration(path: str | os.PathLike, calibration: Any, out: str | os.PathLike | None = None) -> Path:
+    """Store ``calibration`` (a :class:`~deepfuse.confidence.ConfidenceCalibration`) with the
+    released weights at ``path`` (a ``.safetensors`` file), replacing any stored one: written to
+    ``out`` (default: ``path`` itself, atomically). The tensors are copied unchanged."""
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    from ._atomic import atomic_path
+
+    p = _existing(path)
+    info = _safetensors_info(p)
+    nj = int(info.config["num_joints"])
+    if calibration.num_joints != nj:
+        raise ValueError(f"add_calibration: the calibration has {calibration.num_joints} joints, the model {nj}")
+    with safe_open(str(p), framework="pt") as f:
+        md = dict(f.metadata() or {})
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    md[CALIBRATION_KEY] = json.dumps(calibration.to_dict())
+    dest = Path(out) if out is not None else p
+    with atomic_path(dest) as tmp:
+        save_file(tensors, str(tmp), metadata=md)
+    return dest
 
 
 def _checkpoint(path: Path) -> dict:
