@@ -48,6 +48,7 @@ def _required(command: str) -> list[str]:
         "convert": ["r", "o"],
         "train": ["c"],
         "evaluate": ["w", "d"],
+        "calibrate": ["w", "d"],
         "export": ["w", "--onnx", "o.onnx"],
         "predict": ["w", "r", "--out", "o"],
         "live": ["r", "--weights", "w"],

@@ -248,3 +248,56 @@ def test_evaluate_cli_reports_bad_arguments(tiny_run, tmp_path, capsys, monkeypa
     assert not (tmp_path / "api").exists()
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     _fails(capsys, [fusion, shards, "--device", "cuda"], "CUDA is not available")
+
+
+def test_calibrate_then_evaluate_reports_the_expected_error(tiny_run, tmp_path, capsys):
+    """``deepfuse calibrate`` fits the calibration on the held-out validation frames of the shards
+    and writes new weights; ``evaluate`` then reports expected-error statistics on the test split
+    (and only the raw-confidence ones for the uncalibrated original)."""
+    import json
+
+    from deepfuse.data.shards import ShardDataset
+    from deepfuse.data.totalcapture import holdout_bounds
+    from deepfuse.weights import read_weights_info
+
+    _, shards, fusion, _ = tiny_run
+    out = tmp_path / "cal.safetensors"
+    assert cli_main(["calibrate", str(fusion), str(shards), "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    # The held-out end of each training sequence, counted by hand from holdout_bounds.
+    tr = ShardDataset(shards, split="train")
+    subj, seq, frame = (tr.column(k) for k in ("subject", "sequence", "frame"))
+    n_val = 0
+    for key in set(zip(subj.tolist(), seq.tolist())):
+        f = frame[(subj == key[0]) & (seq == key[1])]
+        n_val += int((f >= holdout_bounds(int(f.max()) + 1)[1]).sum())
+    cal = read_weights_info(out).confidence_calibration
+    assert n_val > 0 and cal.pairs == n_val * 21 and "split 'val'" in cal.source
+    assert f"fitted on {n_val * 21} joints" in printed and "in sample" in printed
+    assert read_weights_info(fusion).confidence_calibration is None  # the original is untouched
+    for w, calibrated in ((out, True), (fusion, False)):
+        ev = tmp_path / f"eval_{calibrated}"
+        assert cli_main(["evaluate", str(w), str(shards), "--out", str(ev), "--no-plots", "--no-progress"]) == 0
+        printed = capsys.readouterr().out
+        st = json.loads((ev / "confidence.json").read_text())["fusion"]
+        assert st["calibrated"] is calibrated and ("expected_error" in st) is calibrated
+        assert ("expected error vs error Spearman" in printed) is calibrated
+        z = np.load(ev / "predictions.npz")
+        err = np.linalg.norm(z["pred_stage2"] - z["gt"], axis=-1)
+        assert st["n"] == err.size and z["conf_stage2"].shape == err.shape
+        if calibrated:
+            x = cal.expected_error(z["conf_stage2"])
+            assert st["expected_error"]["mean_abs_diff_mm"] == pytest.approx(np.abs(x - err).mean())
+
+
+def test_calibrate_reports_bad_arguments(tiny_run, tmp_path, capsys):
+    root, shards, fusion, _ = tiny_run
+    cases = [
+        ([str(tmp_path / "w.pt"), str(shards)], "expected released weights (.safetensors)"),
+        ([str(fusion), str(root)], "is not a shard folder"),
+        ([str(fusion), str(shards), "--subjects", "9"], "no frames to calibrate on"),
+    ]
+    for argv, needle in cases:
+        assert cli_main(["calibrate", *argv, "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("deepfuse calibrate: error:") and needle in err, err

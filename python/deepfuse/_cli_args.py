@@ -236,6 +236,32 @@ def _add_center(p: Any, *, dest: str, default: Any, modes: tuple[str, ...], help
     p.add_argument("--grid-centre", "--grid-center", dest=dest, help=argparse.SUPPRESS, **kw)
 
 
+def configure_calibrate(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``deepfuse calibrate``."""
+    p.add_argument("weights", metavar="WEIGHTS", help="released weights (.safetensors)")
+    p.add_argument(
+        "data", metavar="SHARDS", nargs="+", help="shard folder(s) with ground truth (deepfuse convert output)"
+    )
+    p.add_argument("--out", metavar="FILE", default=None,
+                   help="write the calibrated weights here (default: replace WEIGHTS, atomically)")  # fmt: skip
+    p.add_argument("--split", default="val", choices=["val", "train", "train_all", "test", "test_seen", "test_unseen",
+                                                      "all"],
+                   help="frames to fit on (default val, the held-out end of the training sequences; calibrating on "
+                        "the frames a model is then tested on makes its test scores optimistic)")  # fmt: skip
+    p.add_argument("--subjects", action=_ListAction, item=subject_number, as_text=True, default=None,
+                   metavar="1,2,...", help="subject numbers (default all of the split)")  # fmt: skip
+    p.add_argument("--sequences", action=_ListAction, item=sequence_name, as_text=True, default=None,
+                   metavar="NAME,...", help="sequence names (default all of the split)")  # fmt: skip
+    _add_center(p, dest="grid_centre", default=None, modes=("hull", "gt", "gt_bbox"), as_text=True,
+                help="grid centring (default: the shards' own, as evaluate)")  # fmt: skip
+    p.add_argument("--bins", type=_int_at_least(1), default=10, help="confidence groups per joint (default 10)")
+    p.add_argument("--stride", type=_int_at_least(1), default=1, help="every n-th frame (default 1)")
+    p.add_argument("--max-frames", type=_int_at_least(1), default=None, help="at most this many frames per sequence")
+    p.add_argument("--batch-size", type=_int_at_least(1), default=16, help="frames per forward pass (default 16)")
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if available)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
 def configure_convert(p: argparse.ArgumentParser) -> None:
     """Arguments of ``deepfuse convert`` (defaults: :class:`deepfuse.data.convert.ConvertConfig`)."""
     p.add_argument(

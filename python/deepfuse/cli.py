@@ -26,6 +26,11 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], str]] 
     "convert": ("deepfuse.data.convert", A.configure_convert, "convert a dataset into training-ready shards"),
     "train": ("deepfuse.train", A.configure_train, "train a DeepFuse model from a config file"),
     "evaluate": ("deepfuse.evaluation", A.configure_evaluate, "evaluate a checkpoint on a dataset"),
+    "calibrate": (
+        "deepfuse.calibrate",
+        A.configure_calibrate,
+        "fit the per-joint confidence calibration of weights on held-out frames",
+    ),
     "export": ("deepfuse.onnx_export", A.configure_export, "export trained weights as one ONNX graph (both stages)"),
     "predict": ("deepfuse.predict", A.configure_predict, "poses from a capture without ground truth (npz, csv, C3D)"),
     "live": ("deepfuse.live", A.configure_live, "replay a sequence at its frame rate; Hz and per-stage latency"),

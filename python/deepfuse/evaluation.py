@@ -70,8 +70,9 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class Selection:
-    """Which frames to evaluate: ``split`` (``test``, ``test_seen``, ``test_unseen``, ``train``,
-    ``all``/None), ``subjects`` (ints), ``sequences`` (names), every ``stride``-th frame, at most
+    """Which frames to evaluate: ``split`` (``test``, ``test_seen``, ``test_unseen``, ``train``
+    (every frame of the training sequences), ``val`` (shards only: their held-out end, the
+    frames training validates on), ``all``/None), ``subjects`` (ints), ``sequences`` (names), every ``stride``-th frame, at most
     ``max_frames`` per sequence, ``batch_size`` frames per forward pass."""
 
     split: str | None = "test"
@@ -182,12 +183,24 @@ class ShardSource:
     (the conversion's ``--center``). Refuses models trained at another matte threshold."""
 
     def __init__(self, path: Path, sel: Selection, models: Sequence[Any], modes: Sequence[str]) -> None:
-        from .data.shards import ShardDataset
+        from .data.shards import ShardDataset, open_split, sequence_lengths, shard_keys, split_indices
+        from .data.totalcapture import FRAME_SPLITS
 
         split = None if sel.split in (None, "all") else sel.split
-        self.ds = ShardDataset(
-            path, split=split, subjects=sel.subjects, sequences=sel.sequences, float_dtype=np.float64
-        )
+        if split == "val":
+            # the held-out end of each training sequence, exactly the frames training validates on
+            base = open_split(path, split)
+            keys = shard_keys(base)
+            rows = split_indices(keys, split, sequence_lengths(keys))
+            self.ds = ShardDataset(path, split=FRAME_SPLITS[split][0], subjects=sel.subjects, sequences=sel.sequences,
+                                   float_dtype=np.float64)  # fmt: skip
+            want = {(int(a), str(b).lower(), int(c)) for a, b, c in zip(*(k[rows] for k in keys))}
+            self._frames = want
+        else:
+            self.ds = ShardDataset(
+                path, split=split, subjects=sel.subjects, sequences=sel.sequences, float_dtype=np.float64
+            )
+            self._frames = None
         self.spec = models[0].spec
         for m in models:
             self.ds.check_threshold(m.spec.threshold)
@@ -207,7 +220,11 @@ class ShardSource:
             )
         frames = self.ds.column("frame")
         keys = list(zip(self.ds.column("subject").tolist(), self.ds.column("sequence").tolist()))
-        keep = np.flatnonzero(frames % sel.stride == 0)
+        ok = frames % sel.stride == 0
+        if self._frames is not None:
+            ok &= np.array([(int(s), str(q).lower(), int(f)) in self._frames for (s, q), f in zip(keys, frames.tolist())],
+                           dtype=bool)  # fmt: skip
+        keep = np.flatnonzero(ok)
         self.index = keep[_capped([keys[i] for i in keep], sel.max_frames)]
         self.batch_size = sel.batch_size
         self.path = path
@@ -363,12 +380,17 @@ class Predictions:
     first: dict[str, Any] = field(default_factory=dict)
     data: list[dict] = field(default_factory=list)
     num_frames: int = 0
+    #: ``{stage-2 method: [(n, J) arrays]}``: the heatmap confidence of each stage-2 joint
+    conf: dict[str, list[np.ndarray]] = field(default_factory=dict)
 
     def add(self, preds: Mapping[str, np.ndarray], samples: Sequence[Sample], centers: np.ndarray, mode: str,
-            subset: str, source: str) -> None:  # fmt: skip
-        """Record one batch: ``preds`` (n, J, 3) world mm per method for ``samples``."""
+            subset: str, source: str, conf: Mapping[str, np.ndarray] | None = None) -> None:  # fmt: skip
+        """Record one batch: ``preds`` (n, J, 3) world mm per method for ``samples`` and
+        ``conf`` (n, J) per stage-2 method."""
         for k, v in preds.items():
             self.pred.setdefault(k, []).append(np.asarray(v, dtype=np.float64))
+        for k, v in (conf or {}).items():
+            self.conf.setdefault(k, []).append(np.asarray(v, dtype=np.float64))
         n = len(samples)
         self.gt.append(np.stack([s.joints for s in samples]))
         self.center.append(np.asarray(centers, dtype=np.float64).reshape(n, 3))
@@ -393,25 +415,38 @@ class Predictions:
         out["subject"] = np.asarray([subject_label(s) for s in self.meta["subject"]])
         for k, v in self.pred.items():
             out[f"pred_{k}"] = np.concatenate(v)
+        for k, v in self.conf.items():
+            out[f"conf_{k}"] = np.concatenate(v)
         return out
+
+    def stage2_confidence(self, method: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(confidence, errors)`` (N, J) of a stage-2 ``method`` over the frames of the first
+        camera subset (errors in mm against the ground truth)."""
+        subset = np.asarray(self.meta["camera_subset"])
+        keep = subset == subset[0] if subset.size else np.zeros(0, dtype=bool)
+        err = np.linalg.norm(np.concatenate(self.pred[method]) - np.concatenate(self.gt), axis=-1)
+        return np.concatenate(self.conf[method])[keep], err[keep]
 
 
 def _predict_batch(models: Sequence[Any], names: dict[str, tuple[str, str]], samples: list[Sample], mask: Any,
                    baseline: bool) -> tuple[dict[str, np.ndarray], np.ndarray]:  # fmt: skip
-    """Every model on one batch: ``({method: (n, J, 3) world mm}, (n, 3) centres)``."""
+    """Every model on one batch: ``({method: (n, J, 3) world mm}, (n, 3) centres, {stage-2
+    method: (n, J) confidence})``."""
     from .inference import predict_world
 
     preds: dict[str, np.ndarray] = {}
+    conf: dict[str, np.ndarray] = {}
     centers = None
     for m in models:
         p = predict_world(m, samples, camera_mask=mask)
         n1, n2 = names[m.label]
         preds[n1], preds[n2] = p["stage1"], p["stage2"]
+        conf[n2] = p["confidence"]
         centers = p["centers"] if centers is None else centers
     assert centers is not None
     if baseline:
         preds["grid_centre"] = np.repeat(centers[:, None, :], models[0].spec.num_joints, axis=1)
-    return preds, centers
+    return preds, centers, conf
 
 
 def collect_predictions(
@@ -433,8 +468,8 @@ def collect_predictions(
         out.data.append(dict(src.info))
         for samples, mode in src:
             for sname, mask in subsets.items():
-                preds, centers = _predict_batch(models, names, samples, mask, baseline)
-                out.add(preds, samples, centers, mode, sname, str(src.path))
+                preds, centers, conf = _predict_batch(models, names, samples, mask, baseline)
+                out.add(preds, samples, centers, mode, sname, str(src.path), conf)
                 if sname == next(iter(subsets)):
                     src.feedback(mode, preds[first_stage2][:, 0])
             if not out.first and samples and samples[0].mcv is not None:
@@ -666,6 +701,8 @@ class EvalReport:
     seconds: float
     #: Human3.6M data: ``{method: {"p1/h36m17": ProtocolTable, ...}}`` (:mod:`deepfuse.h36m_protocols`)
     protocols: dict | None = None
+    #: ``{model label: statistics}`` of :func:`confidence_report` (also ``confidence.json``)
+    confidence: dict | None = None
 
     @property
     def methods(self) -> list[str]:
@@ -746,7 +783,33 @@ def evaluate_weights(
                           max_sequence_plots=max_sequence_plots, render=render, render_cameras=render_cameras)  # fmt: skip
     if tables is not None:
         files.update(_write_protocols(tables, out))
-    return EvalReport(results, files, preds.num_frames, seconds, tables)
+    conf = confidence_report(preds, models)
+    from ._atomic import atomic_write_json
+
+    files["confidence"] = str(atomic_write_json(out / "confidence.json", conf, indent=1))
+    return EvalReport(results, files, preds.num_frames, seconds, tables, conf)
+
+
+def confidence_report(preds: Predictions, models: Sequence[Any]) -> dict[str, dict]:
+    """Per model, how its stage-2 confidence goes with the error on the evaluated frames (first
+    camera subset): :func:`~deepfuse.confidence.confidence_error_correlation` and, for weights
+    with a confidence calibration, ``expected_error``
+    (:func:`~deepfuse.confidence.expected_error_stats`)."""
+    from . import confidence as cf
+
+    out: dict[str, dict] = {}
+    for m in models:
+        c, e = preds.stage2_confidence(preds.methods[m.label][1])
+        if c.shape[0] < 3:
+            continue
+        st = cf.confidence_error_correlation(c, e)
+        cal = m.confidence_calibration
+        st["calibrated"] = cal is not None
+        if cal is not None:
+            st["expected_error"] = cf.expected_error_stats(cal.expected_error(c), e)
+            st["calibration_source"] = cal.source
+        out[m.label] = st
+    return out
 
 
 def _protocol_tables(preds: Predictions, protocols: Any, exclude_damaged: bool, root_relative: bool) -> dict | None:
@@ -826,5 +889,13 @@ def run_cli(args: argparse.Namespace) -> int:
         from .h36m_protocols import format_tables
 
         print(format_tables({m: t for m, t in report.protocols.items() if m == "stage2"} or report.protocols))
+    for lab, st in (report.confidence or {}).items():
+        line = f"{lab}: confidence vs error Spearman {st['spearman']:.3f}"
+        if "expected_error" in st:
+            x = st["expected_error"]
+            line += (f"; expected error vs error Spearman {x['spearman']:.3f}, mean |expected - actual| "
+                     f"{x['mean_abs_diff_mm']:.1f} mm (each joint's mean error alone: "
+                     f"{x.get('spearman_joint_level', float('nan')):.3f})")  # fmt: skip
+        print(line)
     print(f"{report.num_frames} frames in {report.seconds:.1f} s; files in {Path(report.files['json']).parent}")
     return 0

@@ -70,6 +70,7 @@ from torch.utils.data import DataLoader
 
 from . import skeleton
 from ._atomic import atomic_path, atomic_write_text
+from .data.shards import open_split, sequence_lengths, shard_keys, split_indices
 from .data.torch_data import ResumableSampler, base_dataset, seed_worker
 from .data.torch_data import collate as _collate
 from .errors import DeepfuseError, FormatError
@@ -245,55 +246,6 @@ def _on_test(spec: Any) -> bool:
     return any(int(s) in subjects and str(q).lower() in seqs for s, q in spec)
 
 
-def _open_shards(path: Any, split: str | None) -> Any:
-    """A ShardDataset of the shards a (frame-level or shard) split draws from."""
-    from .data.shards import ShardDataset
-    from .data.totalcapture import FRAME_SPLITS
-    from .h36m_protocols import is_split
-
-    name = None if split is None else split.lower()
-    if is_split(name):  # Human3.6M protocol splits select by subject and frame (_shard_indices)
-        return ShardDataset(path, float_dtype=np.float64)
-    return ShardDataset(path, split=FRAME_SPLITS[name][0] if name in FRAME_SPLITS else name, float_dtype=np.float64)
-
-
-def _shard_keys(ds: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-frame (subject, sequence, frame) of a ShardDataset."""
-    if len(ds) == 0:
-        return np.zeros(0, np.int64), np.zeros(0, str), np.zeros(0, np.int64)
-    seq = np.char.lower(ds.column("sequence").astype(str))
-    return ds.column("subject").astype(np.int64), seq, ds.column("frame").astype(np.int64)
-
-
-def _shard_indices(keys: tuple, split: str | None, lengths: Mapping[tuple[int, str], int]) -> np.ndarray:
-    """Indices of a ShardDataset's frames in a frame-level split (all of them for other splits)."""
-    from .data.totalcapture import FRAME_SPLITS, split_frame_mask
-    from .h36m_protocols import is_split
-    from .h36m_protocols import split_frame_mask as h36m_mask
-
-    subj, seq, frame = keys
-    if is_split(split):
-        n = np.array([lengths[(int(s), str(q))] for s, q in zip(subj, seq)], dtype=np.int64)
-        return np.flatnonzero(h36m_mask(split, subj, frame, n))
-    if split is None or split.lower() not in FRAME_SPLITS:
-        return np.arange(frame.size)
-    keep = np.zeros(frame.size, dtype=bool)
-    for s, q in {(int(a), str(b)) for a, b in zip(subj, seq)}:
-        m = (subj == s) & (seq == q)
-        keep[m] = split_frame_mask(split.lower(), frame[m], lengths[(s, q)])
-    return np.flatnonzero(keep)
-
-
-def _sequence_lengths(*keys: tuple) -> dict[tuple[int, str], int]:
-    """Frames per sequence as the shards know them: the highest stored frame + 1, over every
-    folder of the run (the train and the validation folders agree on the split that way)."""
-    out: dict[tuple[int, str], int] = {}
-    for subj, seq, frame in keys:
-        for s, q, f in zip(subj.tolist(), seq.tolist(), frame.tolist()):
-            out[(s, q)] = max(out.get((s, q), 0), f + 1)
-    return out
-
-
 def _shard_data(cfg: TrainConfig, shut: float) -> RunData:
     """Train and validation datasets voxelised on the fly from matte shards: training centred
     with ``data.center_mode`` (+ augmentation), validation with ``data.test_center_mode``, both
@@ -303,12 +255,12 @@ def _shard_data(cfg: TrainConfig, shut: float) -> RunData:
     d, seed = cfg.data, cfg.seed
     tr_split = _split_name("train_sequences", d.train_sequences)
     va_split = _split_name("val_sequences", d.val_sequences)
-    tr_ds = _open_shards(d.train, tr_split)
-    va_ds = _open_shards(d.val, va_split) if d.val is not None and va_split is not None else None
-    tr_keys = _shard_keys(tr_ds)
-    va_keys = _shard_keys(va_ds) if va_ds is not None else None
-    lengths = _sequence_lengths(tr_keys, *([va_keys] if va_keys is not None else []))
-    tr_idx = _shard_indices(tr_keys, tr_split, lengths)
+    tr_ds = open_split(d.train, tr_split)
+    va_ds = open_split(d.val, va_split) if d.val is not None and va_split is not None else None
+    tr_keys = shard_keys(tr_ds)
+    va_keys = shard_keys(va_ds) if va_ds is not None else None
+    lengths = sequence_lengths(tr_keys, *([va_keys] if va_keys is not None else []))
+    tr_idx = split_indices(tr_keys, tr_split, lengths)
     table, bones = _bone_table(d.bone_directions), _bones_record(d.bone_directions)
     if isinstance(table, str):
         table, bones = _estimate_bones(tr_ds.column("joints")[tr_idx], tr_ds.column("bone_quats")[tr_idx])
@@ -322,7 +274,7 @@ def _shard_data(cfg: TrainConfig, shut: float) -> RunData:
     va, centre = None, None
     if va_ds is not None:
         centre = d.test_center_mode
-        va_idx = _shard_indices(va_keys, va_split, lengths)
+        va_idx = split_indices(va_keys, va_split, lengths)
         va = MatteShardTorchDataset(va_ds, indices=va_idx, train=False, center_mode=centre, **grid)
         va = _subset(_not_empty(va, "val_sequences", d.val_sequences, d.val), d.val_max_samples)
     return RunData(tr, va, val_centre=centre, bones=bones)

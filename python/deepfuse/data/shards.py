@@ -78,6 +78,10 @@ from ..packed import PackedMatte, unpack_matte
 from ..sample import DATASETS, Sample
 
 __all__ = [
+    "open_split",
+    "shard_keys",
+    "split_indices",
+    "sequence_lengths",
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "MANIFEST_NAME",
@@ -1102,3 +1106,59 @@ def _filtered(shards: list[ShardInfo], split: str, subjects: Any, sequences: Any
         seqs = {str(q).lower() for q in ([sequences] if isinstance(sequences, str) else sequences)}
         shards = [s for s in shards if s.sequence.lower() in seqs]
     return sorted(shards, key=lambda s: (s.subject, s.sequence, s.part))
+
+
+# ------------------------------------------------------------------------------------------------
+# Frame-level splits of shard folders (training's validation split, evaluation, calibration)
+# ------------------------------------------------------------------------------------------------
+
+
+def open_split(path: Any, split: str | None) -> Any:
+    """A :class:`ShardDataset` of the shards a split draws from: a frame-level split of
+    :data:`deepfuse.data.totalcapture.FRAME_SPLITS` (``train``, ``val``, ``train_all``...; its
+    sequence-level split here, then :func:`split_indices`), a Human3.6M protocol split (every
+    shard here), or a shard split."""
+    from ..h36m_protocols import is_split
+    from .totalcapture import FRAME_SPLITS
+
+    name = None if split is None else split.lower()
+    if is_split(name):  # Human3.6M protocol splits select by subject and frame (split_indices)
+        return ShardDataset(path, float_dtype=np.float64)
+    return ShardDataset(path, split=FRAME_SPLITS[name][0] if name in FRAME_SPLITS else name, float_dtype=np.float64)
+
+
+def shard_keys(ds: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-frame (subject, sequence, frame) of a ShardDataset."""
+    if len(ds) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, str), np.zeros(0, np.int64)
+    seq = np.char.lower(ds.column("sequence").astype(str))
+    return ds.column("subject").astype(np.int64), seq, ds.column("frame").astype(np.int64)
+
+
+def split_indices(keys: tuple, split: str | None, lengths: dict[tuple[int, str], int]) -> np.ndarray:
+    """Indices of a ShardDataset's frames in a frame-level split (all of them for other splits)."""
+    from ..h36m_protocols import is_split
+    from ..h36m_protocols import split_frame_mask as h36m_mask
+    from .totalcapture import FRAME_SPLITS, split_frame_mask
+
+    subj, seq, frame = keys
+    if is_split(split):
+        n = np.array([lengths[(int(s), str(q))] for s, q in zip(subj, seq)], dtype=np.int64)
+        return np.flatnonzero(h36m_mask(split, subj, frame, n))
+    if split is None or split.lower() not in FRAME_SPLITS:
+        return np.arange(frame.size)
+    keep = np.zeros(frame.size, dtype=bool)
+    for s, q in {(int(a), str(b)) for a, b in zip(subj, seq)}:
+        m = (subj == s) & (seq == q)
+        keep[m] = split_frame_mask(split.lower(), frame[m], lengths[(s, q)])
+    return np.flatnonzero(keep)
+
+
+def sequence_lengths(*keys: tuple) -> dict[tuple[int, str], int]:
+    """Frames per sequence as the shards know them: the highest stored frame + 1, over every
+    folder of the run (the train and the validation folders agree on the split that way)."""
+    out: dict[tuple[int, str], int] = {}
+    for subj, seq, frame in keys:
+        for s, q, f in zip(subj.tolist(), seq.tolist(), frame.tolist()):
+            out[(s, q)] = max(out.get((s, q), 0), f + 1)
+    return out
