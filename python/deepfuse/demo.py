@@ -266,6 +266,33 @@ def _report_training(out: Path, s: DemoSettings, info: dict[str, Any]) -> list[s
     return L
 
 
+def _report_confidence(out: Path, info: dict[str, Any]) -> list[str]:
+    """How each model's per-joint confidence (and its calibration) goes with the error."""
+    conf = info.get("confidence") or {}
+    if not conf:
+        return []
+    rows = []
+    for lab in ("vision", "fusion"):
+        st = conf.get(lab)
+        if st is None:
+            continue
+        x = st.get("expected_error") or {}
+        rows.append([lab, f"{st['spearman']:.3f}", f"{st.get('spearman_within_joint', float('nan')):.3f}",
+                     f"{x['spearman']:.3f}" if x else "-", f"{x['spearman_joint_level']:.3f}" if x else "-",
+                     f"{x['mean_abs_diff_mm']:.1f}" if x else "-"])  # fmt: skip
+    L = ["## Per-joint confidence (test frames, hull centring)", "",
+         "Rank correlation (Spearman) with the stage-2 joint error over every (frame, joint): the raw heatmap confidence "
+         "(negative is good), the same with each joint's scores ranked within that joint, and the expected error of the "
+         "confidence calibration that training fitted on its validation split (positive is good), beside an oracle that "
+         "knows only each joint's mean test error.", "",
+         _table(["model", "confidence", "confidence, within joint", "expected error", "joint mean only",
+                 "mean abs(expected - actual), mm"], rows), ""]  # fmt: skip
+    p = (info.get("eval_files") or {}).get("expected_vs_error_fusion")
+    if p:
+        L += [f"![error vs expected error, fusion]({os.path.relpath(p, out)})", ""]
+    return L
+
+
 def _report_plots(out: Path, files: dict[str, str]) -> list[str]:
     L = ["## Plots (hull centring)", ""]
     for key, cap in (("per_joint_tc21", "per-joint error, 21 joints"), ("skeletons", "3D skeletons: ground truth (black), vision-only and fusion"),
@@ -289,6 +316,7 @@ def _report_plots(out: Path, files: dict[str, str]) -> list[str]:
 def _write_report(out: Path, s: DemoSettings, timings: dict[str, float], info: dict[str, Any]) -> Path:
     """``report.md``: intro, result tables, training, plots and files."""
     lines = _report_intro(s, timings, info) + _report_results(info) + _report_training(out, s, info)
+    lines += _report_confidence(out, info)
     lines += _report_plots(out, info["eval_files"])
     p = out / "report.md"
     p.write_text("\n".join(lines) + "\n", encoding="utf-8")
@@ -399,6 +427,7 @@ def _evaluate(run: _Run) -> None:
         run.info["tables"][centre] = _tables(dict(np.load(rep.files["predictions"])), centre)
         if centre == "hull":
             run.info["eval_files"] = rep.files
+            run.info["confidence"] = rep.confidence or {}
         run.say(f"      {centre}: {rep.num_frames} frames in {rep.seconds:.0f} s")
 
 

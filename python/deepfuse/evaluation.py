@@ -787,7 +787,25 @@ def evaluate_weights(
     from ._atomic import atomic_write_json
 
     files["confidence"] = str(atomic_write_json(out / "confidence.json", conf, indent=1))
+    if plots:
+        _optional(files, "confidence_plots", lambda: _confidence_plots(preds, models, out))
     return EvalReport(results, files, preds.num_frames, seconds, tables, conf)
+
+
+def _confidence_plots(preds: Predictions, models: Sequence[Any], out: Path) -> dict[str, str]:
+    """``expected_vs_error_<label>.png`` for each model with a confidence calibration."""
+    from .confidence import plot_expected_error
+
+    files = {}
+    for m in models:
+        if m.confidence_calibration is None:
+            continue
+        c, e = preds.stage2_confidence(preds.methods[m.label][1])
+        if c.shape[0] >= 3:
+            p = plot_expected_error(m.confidence_calibration.expected_error(c), e, out / f"expected_vs_error_{m.label}.png",
+                                    title=f"{m.label}: stage-2 joint error vs expected error ({c.shape[0]} frames)")  # fmt: skip
+            files[f"expected_vs_error_{m.label}"] = str(p)
+    return files
 
 
 def confidence_report(preds: Predictions, models: Sequence[Any]) -> dict[str, dict]:
