@@ -25,8 +25,12 @@ def test_demo_quick_runs_end_to_end(tmp_path, capsys):
         "Full vs partial frames",
         "visual hull vs ground-truth root",
         "Training",
+        "Per-joint confidence",
     ):
         assert heading in report, heading
+    # Both models were calibrated on the validation split; the report shows it and the plot.
+    assert re.search(r"^\| fusion \| -?[0-9.]+ \| -?[0-9.]+ \| -?[0-9.]+ \|", report, re.M), report
+    assert "eval_hull/expected_vs_error_fusion.png" in report
     rows = {m.group(1): float(m.group(2)) for m in re.finditer(r"^\| ([^|]+?) \| ([0-9.]+) \|", report, re.M)}
     base = rows["grid centre (baseline: every joint at the grid centre)"]
     assert 100 < base < 1000
