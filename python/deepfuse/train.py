@@ -1392,7 +1392,8 @@ def _calibration(run: _Run, model: Any, which: str) -> Any:
     """The :class:`~deepfuse.confidence.ConfidenceCalibration` of ``model`` on the validation
     split, or None: when ``train.calibrate_confidence`` is off, when there is no held-out
     validation split (validation on the test split only monitors: fitting there would leak the
-    test into the weights), or when the pass fails (logged; the weights are written anyway)."""
+    test into the weights), or when the pass fails (logged; the weights are written anyway).
+    Under DDP the main process fits it on the validation frames its own sampler gives it."""
     from .confidence import ConfidenceCalibration, collect_confidence
 
     if not run.cfg.train.calibrate_confidence or run.val_loader is None or not run.data.selects_best:
