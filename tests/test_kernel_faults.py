@@ -79,10 +79,14 @@ def test_too_large_outputs_raise_memory_error():
 
 
 LONG_CALL = """
-import sys, time
+import signal, sys, time
 import numpy as np
 import deepfuse as df
 from reference import random_camera
+
+# Python leaves SIGINT ignored when it starts with it ignored (a background job of a shell without
+# job control, as some CI runners start the suite): Ctrl-C must reach this child all the same.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 
 kind, method = sys.argv[1], sys.argv[2]
 rng = np.random.default_rng(0)
