@@ -290,11 +290,30 @@ def test_calibrate_then_evaluate_reports_the_expected_error(tiny_run, tmp_path, 
             assert st["expected_error"]["mean_abs_diff_mm"] == pytest.approx(np.abs(x - err).mean())
 
 
+def test_calibrate_on_a_capture_root_uses_the_same_validation_frames(tiny_run, tmp_path, capsys):
+    """On the TotalCapture root the ``val`` split is the same held-out frames as on its shards:
+    the same pair count and, with the same (hull) centring, the same calibration."""
+    from deepfuse.weights import read_weights_info
+
+    root, shards, fusion, _ = tiny_run
+    cals = []
+    for name, data in (("shards", shards), ("root", root)):
+        out = tmp_path / f"{name}.safetensors"
+        argv = ["calibrate", str(fusion), str(data), "--out", str(out), "--center", "hull", "--no-progress"]
+        assert cli_main(argv) == 0, capsys.readouterr().err
+        cals.append(read_weights_info(out).confidence_calibration)
+    capsys.readouterr()
+    a, b = cals
+    assert a.pairs == b.pairs > 0
+    for ka, kb, ea, eb in zip(a.knots, b.knots, a.errors, b.errors):
+        np.testing.assert_allclose(ka, kb, atol=1e-5)
+        np.testing.assert_allclose(ea, eb, atol=1e-3)
+
+
 def test_calibrate_reports_bad_arguments(tiny_run, tmp_path, capsys):
     root, shards, fusion, _ = tiny_run
     cases = [
         ([str(tmp_path / "w.pt"), str(shards)], "expected released weights (.safetensors)"),
-        ([str(fusion), str(root)], "is not a shard folder"),
         ([str(fusion), str(shards), "--subjects", "9"], "no frames to calibrate on"),
     ]
     for argv, needle in cases:

@@ -240,7 +240,10 @@ def configure_calibrate(p: argparse.ArgumentParser) -> None:
     """Arguments of ``deepfuse calibrate``."""
     p.add_argument("weights", metavar="WEIGHTS", help="released weights (.safetensors)")
     p.add_argument(
-        "data", metavar="SHARDS", nargs="+", help="shard folder(s) with ground truth (deepfuse convert output)"
+        "data",
+        metavar="DATA",
+        nargs="+",
+        help="shard folder(s) (deepfuse convert output) and/or TotalCapture-format root(s), with ground truth",
     )
     p.add_argument("--out", metavar="FILE", default=None,
                    help="write the calibrated weights here (default: replace WEIGHTS, atomically)")  # fmt: skip
@@ -371,8 +374,8 @@ def configure_evaluate(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--compare", metavar="LABEL=CKPT", action="append", default=[],
                    help="also evaluate this model on the same frames (repeatable)")  # fmt: skip
-    p.add_argument("--split", default="test", choices=["test", "test_seen", "test_unseen", "train", "all"],
-                   help="frames to evaluate (default test)")  # fmt: skip
+    p.add_argument("--split", default="test", choices=["test", "test_seen", "test_unseen", "train", "val", "all"],
+                   help="frames to evaluate (default test; val: the held-out end of each training sequence)")  # fmt: skip
     p.add_argument("--subjects", action=_ListAction, item=subject_number, as_text=True, default=None,
                    metavar="1,2,...", help="subject numbers, e.g. 4,5 (default all of the split)")  # fmt: skip
     p.add_argument("--sequences", action=_ListAction, item=sequence_name, as_text=True, default=None,

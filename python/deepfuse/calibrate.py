@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ArgumentError, DeepfuseError
-from .evaluation import Selection, _center_modes, _csv_list, _is_shards, _load_models, collect_predictions, open_source
+from .evaluation import Selection, _center_modes, _csv_list, _load_models, collect_predictions, open_source
 
 __all__ = ["calibrate_weights", "run_cli"]
 
@@ -37,7 +37,8 @@ def calibrate_weights(
     """Fit the per-joint confidence calibration of released weights on frames with ground truth
     and store it with the weights (:func:`deepfuse.weights.add_calibration`).
 
-    weights : a ``.safetensors`` file; data : shard folder(s) (``deepfuse convert`` output);
+    weights : a ``.safetensors`` file; data : shard folder(s) (``deepfuse convert`` output) and/or
+    TotalCapture-format root(s) with ground truth;
     out : where to write the calibrated weights (default: ``weights`` itself, atomically).
     center : the grid centring (default as :func:`evaluate_weights`: use the test's);
     selection : :class:`Selection` fields; the default split is ``val`` (the held-out end of
@@ -56,9 +57,6 @@ def calibrate_weights(
     modes = _center_modes(center)
     models = _load_models(path, None, None, device)
     paths = [data] if isinstance(data, (str, os.PathLike)) else list(data)
-    for p in paths:
-        if not _is_shards(Path(p)):
-            raise ArgumentError(f"data: {p} is not a shard folder (deepfuse convert output, with manifest.json)")
     sources = [open_source(p, sel, models, modes) for p in paths]
     preds = collect_predictions(models, sources, baseline=False, progress=progress)
     if preds.num_frames == 0:

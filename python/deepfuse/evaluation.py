@@ -71,8 +71,8 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class Selection:
     """Which frames to evaluate: ``split`` (``test``, ``test_seen``, ``test_unseen``, ``train``
-    (every frame of the training sequences), ``val`` (shards only: their held-out end, the
-    frames training validates on), ``all``/None), ``subjects`` (ints), ``sequences`` (names), every ``stride``-th frame, at most
+    (every frame of the training sequences), ``val`` (the held-out end of the training
+    sequences, the frames training validates on), ``all``/None), ``subjects`` (ints), ``sequences`` (names), every ``stride``-th frame, at most
     ``max_frames`` per sequence, ``batch_size`` frames per forward pass."""
 
     split: str | None = "test"
@@ -268,7 +268,10 @@ class CaptureSource:
         from .data.totalcapture import TotalCapture
 
         self.tc = TotalCapture(path)
-        pairs = self.tc.sequences() if sel.split in (None, "all") else self.tc.split(sel.split)
+        # ``val``: the held-out end of each training sequence (the frames training validates on)
+        self.holdout = sel.split == "val"
+        pairs = (self.tc.sequences() if sel.split in (None, "all")
+                 else self.tc.split("train" if self.holdout else sel.split))  # fmt: skip
         if sel.subjects is not None:
             pairs = [p for p in pairs if p[0] in sel.subjects]
         if sel.sequences is not None:
@@ -288,11 +291,14 @@ class CaptureSource:
 
     def _frames(self, s: int, q: str) -> Iterator[list[Sample]]:
         from .data.torch_data import partial_flags
-        from .data.totalcapture import SEEN_SUBJECTS
+        from .data.totalcapture import SEEN_SUBJECTS, split_frame_mask
 
         seq = self.tc.open(s, q)
         try:
-            fr = np.arange(0, seq.num_frames, self.sel.stride)[: self.sel.max_frames]
+            fr = np.arange(0, seq.num_frames, self.sel.stride)
+            if self.holdout:
+                fr = fr[split_frame_mask("val", fr, seq.num_frames)]
+            fr = fr[: self.sel.max_frames]
             if fr.size == 0:
                 return
             joints, bq = np.asarray(seq.joints, dtype=np.float64), np.asarray(seq.bone_quats, dtype=np.float64)
