@@ -397,3 +397,11 @@ def test_damaged_mp4_names_the_file_and_the_frame(tmp_path):
         with pytest.raises(FormatError) as rnd:  # random access: the seek decodes through the damage
             VideoMattes(bad).read(39)
         assert bad.name in str(rnd.value) and "seeking to frame 39" in str(rnd.value), rnd.value
+
+
+def test_a_bad_thread_variable_fails_before_anything_is_written(root, tmp_path, monkeypatch):
+    monkeypatch.setenv("DEEPFUSE_NUM_THREADS", "abc")
+    out = tmp_path / "o"
+    with pytest.raises(ArgumentError, match="DEEPFUSE_NUM_THREADS"):
+        cv.convert(root, out, cv.ConvertConfig(), subjects=[1], progress=False)
+    assert not out.exists()

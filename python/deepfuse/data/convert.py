@@ -965,9 +965,11 @@ def convert(
     ``keep_going``), ``config``.
     """
     from .._pool import run_tasks
+    from .._threads import get_num_threads
 
     t_start = time.perf_counter()
     cfg = (config or ConvertConfig()).validate()
+    get_num_threads()  # a bad DEEPFUSE_NUM_THREADS fails here, before anything is written
     if verify not in ("checksum", "size"):
         raise ArgumentError(f"verify: expected 'checksum' or 'size', got {verify!r}")
     workers = int(workers)
