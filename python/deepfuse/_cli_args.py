@@ -247,7 +247,7 @@ def configure_calibrate(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", metavar="FILE", default=None,
                    help="write the calibrated weights here (default: replace WEIGHTS, atomically)")  # fmt: skip
-    p.add_argument("--split", default="val", choices=["val", "train", "train_all", "test", "test_seen", "test_unseen",
+    p.add_argument("--split", default="val", choices=["val", "train", "test", "test_seen", "test_unseen",
                                                       "all"],
                    help="frames to fit on (default val, the held-out end of the training sequences; calibrating on "
                         "the frames a model is then tested on makes its test scores optimistic)")  # fmt: skip
@@ -256,7 +256,7 @@ def configure_calibrate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sequences", action=_ListAction, item=sequence_name, as_text=True, default=None,
                    metavar="NAME,...", help="sequence names (default all of the split)")  # fmt: skip
     _add_center(p, dest="grid_centre", default=None, modes=("hull", "gt", "gt_bbox"), as_text=True,
-                help="grid centring (default: the shards' own, as evaluate)")  # fmt: skip
+                help="grid centring (default as evaluate: the shards' own, hull for a TotalCapture root)")  # fmt: skip
     p.add_argument("--bins", type=_int_at_least(1), default=10, help="confidence groups per joint (default 10)")
     p.add_argument("--stride", type=_int_at_least(1), default=1, help="every n-th frame (default 1)")
     p.add_argument("--max-frames", type=_int_at_least(1), default=None, help="at most this many frames per sequence")
