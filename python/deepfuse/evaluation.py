@@ -72,8 +72,9 @@ log = logging.getLogger(__name__)
 class Selection:
     """Which frames to evaluate: ``split`` (``test``, ``test_seen``, ``test_unseen``, ``train``
     (every frame of the training sequences), ``val`` (the held-out end of the training
-    sequences, the frames training validates on), ``all``/None), ``subjects`` (ints), ``sequences`` (names), every ``stride``-th frame, at most
-    ``max_frames`` per sequence, ``batch_size`` frames per forward pass."""
+    sequences, the frames training validates on), ``all``/None), ``subjects`` (ints),
+    ``sequences`` (names), every ``stride``-th frame, at most ``max_frames`` per sequence,
+    ``batch_size`` frames per forward pass."""
 
     split: str | None = "test"
     subjects: tuple[int, ...] | None = None
@@ -183,24 +184,15 @@ class ShardSource:
     (the conversion's ``--center``). Refuses models trained at another matte threshold."""
 
     def __init__(self, path: Path, sel: Selection, models: Sequence[Any], modes: Sequence[str]) -> None:
-        from .data.shards import ShardDataset, open_split, sequence_lengths, shard_keys, split_indices
+        from .data.shards import ShardDataset, sequence_lengths, shard_keys, split_indices
         from .data.totalcapture import FRAME_SPLITS
 
         split = None if sel.split in (None, "all") else sel.split
-        if split == "val":
-            # the held-out end of each training sequence, exactly the frames training validates on
-            base = open_split(path, split)
-            keys = shard_keys(base)
-            rows = split_indices(keys, split, sequence_lengths(keys))
-            self.ds = ShardDataset(path, split=FRAME_SPLITS[split][0], subjects=sel.subjects, sequences=sel.sequences,
-                                   float_dtype=np.float64)  # fmt: skip
-            want = {(int(a), str(b).lower(), int(c)) for a, b, c in zip(*(k[rows] for k in keys))}
-            self._frames = want
-        else:
-            self.ds = ShardDataset(
-                path, split=split, subjects=sel.subjects, sequences=sel.sequences, float_dtype=np.float64
-            )
-            self._frames = None
+        # ``val``: the held-out end of each training sequence, the frames training validates on
+        # (selecting subjects or sequences drops whole sequences, so their lengths stay right)
+        holdout = split == "val"
+        self.ds = ShardDataset(path, split=FRAME_SPLITS[split][0] if holdout else split, subjects=sel.subjects,
+                               sequences=sel.sequences, float_dtype=np.float64)  # fmt: skip
         self.spec = models[0].spec
         for m in models:
             self.ds.check_threshold(m.spec.threshold)
@@ -221,9 +213,11 @@ class ShardSource:
         frames = self.ds.column("frame")
         keys = list(zip(self.ds.column("subject").tolist(), self.ds.column("sequence").tolist()))
         ok = frames % sel.stride == 0
-        if self._frames is not None:
-            ok &= np.array([(int(s), str(q).lower(), int(f)) in self._frames for (s, q), f in zip(keys, frames.tolist())],
-                           dtype=bool)  # fmt: skip
+        if holdout:
+            held = shard_keys(self.ds)
+            mask = np.zeros(ok.shape, dtype=bool)
+            mask[split_indices(held, "val", sequence_lengths(held))] = True
+            ok &= mask
         keep = np.flatnonzero(ok)
         self.index = keep[_capped([keys[i] for i in keep], sel.max_frames)]
         self.batch_size = sel.batch_size

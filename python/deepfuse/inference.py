@@ -418,17 +418,22 @@ def predict_world(
     float64, ``"centers"`` (N, 3), ``"confidence"`` (N, J) in [0, 1]
     (:func:`~deepfuse.confidence.heatmap_confidence` of the stage-2 heatmaps) and, when the
     weights carry a calibration, ``"expected_error"`` (N, J) mm."""
-    from .confidence import heatmap_confidence
-
     dev = loaded.device
     inp = model_input(samples, loaded.spec, loaded.config, dev, camera_mask=camera_mask, num_threads=num_threads)
     out = forward(loaded.model, inp, amp_dtype(amp, dev))
-    conf = heatmap_confidence(out["heatmaps2"], theta=loaded.config.theta).double().cpu().numpy()
-    res = {"stage1": inp.to_world(out["j1"]), "stage2": inp.to_world(out["j2"]), "centers": inp.centers,
-           "confidence": conf}  # fmt: skip
-    if loaded.confidence_calibration is not None:
-        res["expected_error"] = loaded.confidence_calibration.expected_error(conf)
-    return res
+    res = {"stage1": inp.to_world(out["j1"]), "stage2": inp.to_world(out["j2"]), "centers": inp.centers}
+    return {**res, **confidence_outputs(loaded, out["heatmaps2"])}
+
+
+def confidence_outputs(loaded: LoadedModel, heatmaps: torch.Tensor) -> dict[str, np.ndarray]:
+    """``{"confidence"}`` (N, J) float64 in [0, 1] (:func:`~deepfuse.confidence.heatmap_confidence`
+    of stage-2 ``heatmaps`` (N, J, D, D, D)) and, for weights with a confidence calibration,
+    ``"expected_error"`` (N, J) mm."""
+    from .confidence import heatmap_confidence
+
+    conf = heatmap_confidence(heatmaps, theta=loaded.config.theta).double().cpu().numpy()
+    cal = loaded.confidence_calibration
+    return {"confidence": conf} if cal is None else {"confidence": conf, "expected_error": cal.expected_error(conf)}
 
 
 # ------------------------------------------------------------------------------------------------

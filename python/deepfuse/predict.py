@@ -192,8 +192,7 @@ def run_frames(loaded: Any, backend: Any, cameras: Sequence[Any], mattes: Sequen
     (n, K, R, R, R) uint8 on the spec's grid. estimator : a :class:`deepfuse.Estimator` whose
     voxeliser (Rust, or PyTorch on the model's device) makes the volumes; None: the Rust kernel.
     """
-    from .confidence import heatmap_confidence
-    from .inference import model_input, voxelise
+    from .inference import confidence_outputs, model_input, voxelise
     from .sample import Sample
 
     spec, cfg = loaded.spec, loaded.config
@@ -210,11 +209,9 @@ def run_frames(loaded: Any, backend: Any, cameras: Sequence[Any], mattes: Sequen
         inp = model_input(samples, spec, cfg, loaded.device, num_threads=num_threads)
     out = backend(inp, timer)
     with timer("output"):
-        conf = heatmap_confidence(out["heatmaps2"], theta=cfg.theta).double().cpu().numpy()
-        res = {"stage1": inp.to_world(out["j1"]), "stage2": inp.to_world(out["j2"]), "centers": inp.centers}
-    res["confidence"] = conf
-    cal = loaded.confidence_calibration
-    res["expected_error"] = np.full(conf.shape, np.nan) if cal is None else cal.expected_error(conf)
+        res = {"stage1": inp.to_world(out["j1"]), "stage2": inp.to_world(out["j2"]), "centers": inp.centers,
+               **confidence_outputs(loaded, out["heatmaps2"])}  # fmt: skip
+    res.setdefault("expected_error", np.full(res["confidence"].shape, np.nan))
     res["mcv"] = vol.cpu().numpy() if isinstance(vol, torch.Tensor) else vol
     return res
 
