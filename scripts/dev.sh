@@ -11,16 +11,43 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 VENV=${DEEPFUSE_VENV:-.venv}
-PIP=("$VENV/bin/python" -m pip install -q -c constraints.txt)
+# --resume-retries: PyTorch's CUDA libraries are wheels of several hundred MB each, and a dropped
+# connection part-way through one should resume the download rather than fail the whole install.
+PIP=("$VENV/bin/python" -m pip install -q -c constraints.txt --retries 10 --resume-retries 20)
+
+# pip_retrying ARGS...: `pip install ARGS` (versions from constraints.txt), run again up to twice
+# more, after a pause, when it failed on the network (a download cut short, a connection reset or
+# timed out); any other failure (a resolver conflict, a build error) stops at once. Wheels already
+# downloaded stay in pip's cache, so a second attempt only fetches what the first one lacked.
+pip_retrying() {
+  local attempt log rc
+  log=$(mktemp)
+  for attempt in 1 2 3; do
+    rc=0
+    "${PIP[@]}" "$@" 2>&1 | tee "$log" || rc=$?
+    if [ "$rc" -eq 0 ]; then
+      rm -f "$log"
+      return 0
+    fi
+    if [ "$attempt" -lt 3 ] && grep -qiE 'incomplete-download|network connectivity|connection (reset|aborted|interrupted|broken)|read ?timed ?out|timeout|temporary failure in name resolution|max retries exceeded|remote end closed' "$log"; then
+      echo "==> pip failed on the network (attempt $attempt of 3); trying again in $((attempt * 30)) s"
+      sleep $((attempt * 30))
+      continue
+    fi
+    rm -f "$log"
+    return "$rc"
+  done
+}
 
 ensure_env() {
   if [ ! -x "$VENV/bin/python" ]; then
     echo "==> creating $VENV"
     "$PY" -m venv "$VENV"
-    "$VENV/bin/python" -m pip install -q --upgrade pip
+    # the venv's own pip may predate --resume-retries: this first upgrade uses only its own options
+    "$VENV/bin/python" -m pip install -q -c constraints.txt --upgrade pip
   fi
   echo "==> installing deepfuse[all,dev] (editable, Rust extension optimised), versions from constraints.txt"
-  "${PIP[@]}" -e ".[all,dev]"
+  pip_retrying -e ".[all,dev]"
   # The bindings' build script and clippy must see the same interpreter maturin used (an absolute
   # path: cargo runs build scripts from their own folders).
   PYO3_PYTHON="$(cd "$(dirname "$VENV/bin/python")" && pwd)/python"
@@ -88,7 +115,7 @@ case "$task" in
     ensure_env
     # zig links against glibc 2.28, so the wheel runs on RHEL/Rocky 8, Ubuntu 20.04, Debian 11 and
     # newer whatever this machine's glibc is; the `release` Cargo profile strips the library.
-    "${PIP[@]}" ziglang
+    pip_retrying ziglang
     "$VENV/bin/maturin" build --release --zig --out dist "$@"
     ;;
   *)
