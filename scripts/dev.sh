@@ -10,6 +10,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
+# cargo fetches the crate's dependencies from crates.io (inside pip's build, clippy and cargo test):
+# more attempts on a flaky connection than its default of 3
+export CARGO_NET_RETRY=${CARGO_NET_RETRY:-10}
 VENV=${DEEPFUSE_VENV:-.venv}
 # --resume-retries: PyTorch's CUDA libraries are wheels of several hundred MB each, and a dropped
 # connection part-way through one should resume the download rather than fail the whole install.
@@ -43,8 +46,15 @@ ensure_env() {
   if [ ! -x "$VENV/bin/python" ]; then
     echo "==> creating $VENV"
     "$PY" -m venv "$VENV"
-    # the venv's own pip may predate --resume-retries: this first upgrade uses only its own options
-    "$VENV/bin/python" -m pip install -q -c constraints.txt --upgrade pip
+    # the venv's own pip may predate --resume-retries: this first upgrade (a small wheel) uses only
+    # its own options, and is simply tried again after a pause if it fails
+    local attempt
+    for attempt in 1 2 3; do
+      "$VENV/bin/python" -m pip install -q -c constraints.txt --upgrade pip && break
+      [ "$attempt" -lt 3 ] || return 1
+      echo "==> upgrading pip failed (attempt $attempt of 3); trying again in $((attempt * 30)) s"
+      sleep $((attempt * 30))
+    done
   fi
   echo "==> installing deepfuse[all,dev] (editable, Rust extension optimised), versions from constraints.txt"
   pip_retrying -e ".[all,dev]"
