@@ -221,6 +221,19 @@ def test_rerun_skips_and_corrupt_shard_is_redone(root, reference, tmp_path):
     assert sums(out) == sums(reference)
 
 
+def test_progress_bar_counts_frames_and_sequences(root, reference, tmp_path, capsys):
+    # the frame total grows as workers open sequences, so the bar also says how many of all the
+    # sequences are finished; at the end every frame and every sequence is accounted for
+    out = tmp_path / "out"
+    shutil.copytree(reference, out)
+    rep = cv.convert(root, out, cfg(), progress=True)
+    n_seq, n_frames = len(rep["sequences"]), rep["frames"]
+    assert n_seq == len(SUBJECTS) * len(SEQS)
+    last = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
+    assert f"{n_frames}/{n_frames}" in last, last
+    assert f"sequences {n_seq}/{n_seq} finished, 0 running" in last, last
+
+
 def test_killed_run_resumes_to_identical_shards(root, reference, tmp_path):
     out = tmp_path / "killed"
     script = textwrap.dedent(

@@ -835,11 +835,26 @@ class _Recorder:
         if progress:
             from tqdm import tqdm
 
+            # A sequence's frame count is known only once a worker has opened it, so the bar's
+            # total grows sequence by sequence; the postfix says how many sequences are finished
+            # (and how many have started) out of all, the honest measure of the whole run.
             self.bar = tqdm(total=0, unit="frame", desc="convert", dynamic_ncols=True, smoothing=0.1, file=sys.stderr)
+        self.sequences_started = self.sequences_done = 0
+        self._postfix()
+
+    def _postfix(self) -> None:
+        if self.bar is not None:
+            n = len(self.plan.pairs)
+            self.bar.set_postfix_str(
+                f"sequences {self.sequences_done}/{n} finished, {self.sequences_started - self.sequences_done} running",
+                refresh=False,
+            )
 
     def event(self, task: Any, kind: str, payload: Any) -> None:
         if kind == "planned" and self.bar is not None:
+            self.sequences_started += 1
             self.bar.total += int(payload)
+            self._postfix()
             self.bar.refresh()
         elif kind == "progress" and self.bar is not None:
             self.bar.update(int(payload[0]))
@@ -866,6 +881,14 @@ class _Recorder:
     def result(self, task: dict, entries: list[dict]) -> None:
         for e in entries:
             self.shard(_shard_name(e["subject"], e["sequence"], e["part"]), e)
+        self._sequence_finished()
+
+    def _sequence_finished(self) -> None:
+        self.sequences_done += 1
+        self.sequences_started = max(self.sequences_started, self.sequences_done)
+        if self.bar is not None:
+            self._postfix()
+            self.bar.refresh()
 
     def failed(self, task: dict, exc: BaseException) -> None:
         if not self.keep_going:
@@ -873,6 +896,7 @@ class _Recorder:
         msg = f"S{task['subject']} {task['sequence']}: {type(exc).__name__}: {exc}"
         log.error("%s", msg)
         self.failures.append(msg)
+        self._sequence_finished()
 
     def close(self) -> None:
         if self.bar is not None:
