@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hypothesis import given
+from hypothesis import strategies as st
 
 import deepfuse as df
 from deepfuse import quat, skeleton
@@ -324,6 +326,21 @@ def test_resumable_sampler_partitions_and_skips():
     other = ResumableSampler(10, seed=4)
     other.set_epoch(3)
     assert list(other) != order
+
+
+@given(n=st.integers(1, 60), world=st.integers(1, 9), shuffle=st.booleans(), epoch=st.integers(0, 5))
+def test_unpadded_sampler_takes_every_sample_exactly_once(n, world, shuffle, epoch):
+    # what validation under DDP uses: the shares are disjoint and cover the set, sizes differ by <= 1
+    parts = [ResumableSampler(n, shuffle=shuffle, seed=7, num_replicas=world, rank=r, pad=False) for r in range(world)]
+    for p in parts:
+        p.set_epoch(epoch)
+    got = [list(p) for p in parts]
+    assert sorted(sum(got, [])) == list(range(n))
+    assert [len(p) for p in parts] == [len(g) for g in got]
+    assert max(map(len, got)) - min(map(len, got)) <= 1
+    padded = ResumableSampler(n, shuffle=shuffle, seed=7, num_replicas=world, rank=0)
+    padded.set_epoch(epoch)
+    assert got[0] == list(padded)  # the same order as the padded sampler, less the wrapped tail
 
 
 # ------------------------------------------------------------------------------------------------

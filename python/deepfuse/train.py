@@ -975,7 +975,10 @@ def _setup(cfg: TrainConfig, datasets: tuple[Any, Any] | None, log: Callable[[st
         metrics=_JsonlLog(out / "metrics.jsonl", rank == 0), stop=_StopRequest(log),
     )  # fmt: skip
     if val_ds is not None:
-        val_sampler = ResumableSampler(len(val_ds), shuffle=False, num_replicas=world, rank=rank) if world > 1 else None
+        # unpadded: every validation sample counted once over the replicas (a padded share would
+        # count the wrapped-around samples twice in the all-reduced sums and the calibration)
+        val_sampler = (ResumableSampler(len(val_ds), shuffle=False, num_replicas=world, rank=rank, pad=False)
+                       if world > 1 else None)  # fmt: skip
         run.val_loader = make_loader(val_ds, batch_size=cfg.train.batch_size, sampler=val_sampler,
                                      num_workers=cfg.data.num_workers, seed=cfg.seed, pin_memory=device.type == "cuda")  # fmt: skip
     return run
@@ -1365,16 +1368,26 @@ def _finish(run: _Run, outcome: str) -> dict[str, Any]:
     """Final validation, ``model.safetensors``, the curves, ``summary.json``; returns the summary."""
     _final_validation(run)
     summary = _summary(run, outcome)
+    # every process takes part in the calibration passes (under DDP each one collects its own
+    # share of the validation frames); the main process fits and writes
+    cal = _calibration(run, run.model, "final")
+    best_cal = None
+    if run.cfg.train.calibrate_confidence and run.data.selects_best and run.state.best_val is not None:
+        if run.distributed:
+            torch.distributed.barrier()  # best.safetensors is complete before the others read it
+        best_cal = _calibration(run, load_weights(run.out / "best.safetensors", run.device)[0], "best")
     if run.is_main:
         st = run.state
         extra = {"name": run.cfg.name, "weights": "final", "epoch": st.epoch, "global_step": st.global_step,
                  "val": run.last_val, "validated_on": _selection(run) if run.val_ds is not None else None}  # fmt: skip
-        cal = _calibration(run, run.model, "final")
         summary["weights"] = str(save_weights(run.model, run.out / "model.safetensors", run.info, extra=extra,
                                               calibration=cal))  # fmt: skip
         summary["confidence_calibration"] = {"final": None if cal is None else cal.pairs}
-        if summary["best_weights"] and cal is not None:
-            summary["confidence_calibration"]["best"] = _calibrate_best(run, Path(summary["best_weights"]))
+        if summary["best_weights"] and best_cal is not None:
+            from .weights import add_calibration
+
+            add_calibration(Path(summary["best_weights"]), best_cal)
+            summary["confidence_calibration"]["best"] = best_cal.pairs
         curves = _plot_curves(run)
         if curves:
             summary["curves"] = curves
@@ -1393,33 +1406,37 @@ def _calibration(run: _Run, model: Any, which: str) -> Any:
     split, or None: when ``train.calibrate_confidence`` is off, when there is no held-out
     validation split (validation on the test split only monitors: fitting there would leak the
     test into the weights), or when the pass fails (logged; the weights are written anyway).
-    Under DDP the main process fits it on the validation frames its own sampler gives it."""
+    Under DDP every process must call it: each collects the confidences of its own share of the
+    validation frames (disjoint shares covering the split), the main process fits on all of
+    them and gets the calibration, the others get None."""
     from .confidence import ConfidenceCalibration, collect_confidence
 
     if not run.cfg.train.calibrate_confidence or run.val_loader is None or not run.data.selects_best:
         return None
     try:
-        c, e = collect_confidence(model, run.val_loader, run.info, run.device, amp_dtype=run.amp_dtype)
+        mine: tuple[Any, Any, str | None] = (
+            *collect_confidence(model, run.val_loader, run.info, run.device, amp_dtype=run.amp_dtype), None)  # fmt: skip
+    except (DeepfuseError, ValueError, RuntimeError) as exc:
+        mine = (None, None, f"{type(exc).__name__}: {exc}")
+    parts = [mine]
+    if run.distributed:
+        parts = [None] * run.world
+        torch.distributed.all_gather_object(parts, mine)
+    if not run.is_main:
+        return None
+    failed = [f"process {r}: {p[2]}" for r, p in enumerate(parts) if p[2] is not None]
+    try:
+        if failed:
+            raise RuntimeError("; ".join(failed))
         split = _selection(run)
-        cal = ConfidenceCalibration.fit(c, e, source=f"validation split {split['split']!r}, "
-                                                     f"{split['center_mode']} centring, {which} weights")  # fmt: skip
+        cal = ConfidenceCalibration.fit(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
+                                        source=f"validation split {split['split']!r}, "
+                                               f"{split['center_mode']} centring, {which} weights")  # fmt: skip
     except (DeepfuseError, ValueError, RuntimeError) as exc:
         run.log(f"no confidence calibration for the {which} weights: {type(exc).__name__}: {exc}")
         return None
     run.log(f"confidence calibration ({which} weights) fitted on {cal.pairs} validation joints")
     return cal
-
-
-def _calibrate_best(run: _Run, path: Path) -> int | None:
-    """Fit the calibration of ``best.safetensors`` and store it in the file; the pair count."""
-    from .weights import add_calibration
-
-    model, _ = load_weights(path, run.device)
-    cal = _calibration(run, model, "best")
-    if cal is None:
-        return None
-    add_calibration(path, cal)
-    return cal.pairs
 
 
 def _weights_line(summary: Mapping[str, Any]) -> str:

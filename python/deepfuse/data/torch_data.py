@@ -220,6 +220,8 @@ class ResumableSampler(Sampler[int]):
     position ``rank``. :meth:`set_epoch` selects the epoch and :meth:`set_start` skips the first
     ``start`` indices of this replica's share (the samples already consumed when a checkpoint was
     written), so a resumed run sees exactly the samples the uninterrupted one would have.
+    ``pad=False`` (evaluation: every sample exactly once over all replicas) neither pads nor
+    truncates: the first ``n % num_replicas`` replicas take one sample more than the others.
     """
 
     def __init__(
@@ -231,6 +233,7 @@ class ResumableSampler(Sampler[int]):
         num_replicas: int = 1,
         rank: int = 0,
         drop_last: bool = False,
+        pad: bool = True,
     ) -> None:
         if num_samples < 1:
             raise ValueError(f"ResumableSampler: needs at least one sample, got {num_samples}")
@@ -242,6 +245,7 @@ class ResumableSampler(Sampler[int]):
         self.num_replicas = int(num_replicas)
         self.rank = int(rank)
         self.drop_last = bool(drop_last)
+        self.pad = bool(pad)
         self.epoch = 0
         self.start = 0
 
@@ -255,6 +259,8 @@ class ResumableSampler(Sampler[int]):
     def _per_replica(self) -> int:
         if self.drop_last:
             return self.n // self.num_replicas
+        if not self.pad:
+            return len(range(self.rank, self.n, self.num_replicas))
         return -(-self.n // self.num_replicas)
 
     def order(self) -> np.ndarray:
@@ -263,6 +269,8 @@ class ResumableSampler(Sampler[int]):
             idx = np.random.default_rng([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF, 0x5A3]).permutation(self.n)
         else:
             idx = np.arange(self.n)
+        if not self.pad and not self.drop_last:
+            return idx[self.rank :: self.num_replicas]
         total = self._per_replica() * self.num_replicas
         if total > self.n:
             idx = np.concatenate([idx, np.resize(idx, total - self.n)])

@@ -1,0 +1,94 @@
+"""Training under DDP on the CPU: two processes started by ``torchrun`` (gloo), as a user runs
+``torchrun --nproc_per_node N -m deepfuse.cli train ...`` on a multi-GPU machine.
+
+Checks what only a multi-process run can get wrong: the run finishes in every process, the
+validation pass counts each held-out sample exactly once over the processes (no padding), and
+the confidence calibration stored with the weights is fitted on every process's share of the
+validation split, not only the main process's.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from deepfuse.data.convert import ConvertConfig, convert
+from deepfuse.weights import read_weights_info
+from test_train import micro_config, tiny_capture
+
+pytestmark = pytest.mark.skipif(
+    not (torch.distributed.is_available() and torch.distributed.is_gloo_available()),
+    reason="needs torch.distributed with the gloo backend",
+)
+
+VAL_SAMPLES = 7  # odd: two processes cannot split it evenly, a padded share would count one twice
+
+
+@pytest.fixture(scope="module")
+def train_shards(tmp_path_factory) -> str:
+    """The training split of the tiny capture (S1: 3 sequences of 64 frames) as matte shards."""
+    base = tmp_path_factory.getbasetemp()
+    root, _, _ = tiny_capture(str(base / "tiny_capture"))
+    out = base / "shards_train"
+    if not (out / "manifest.json").exists():
+        convert(root, out, ConvertConfig(), split="train", progress=False)
+    return str(out)
+
+
+def _config(tmp_path: Path, shards: str) -> Path:
+    cfg = micro_config(max_steps=6, device="cpu", threads=1, checkpoint_every=0)
+    cfg["data"] = {"source": "shards", "train": shards, "val": shards, "train_sequences": "train",
+                   "val_sequences": "val", "val_max_samples": VAL_SAMPLES, "center_mode": "gt",
+                   "test_center_mode": "gt", "mcv_resolution": 16, "mcv_voxel_size": 140.0}  # fmt: skip
+    p = tmp_path / "ddp.json"
+    p.write_text(json.dumps(cfg))
+    return p
+
+
+def _torchrun(cfg: Path, out: Path, nproc: int) -> subprocess.CompletedProcess:
+    env = dict(os.environ, OMP_NUM_THREADS="1", DEEPFUSE_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
+           "-m", "deepfuse.cli", "train", str(cfg), "--out", str(out), "--no-progress"]  # fmt: skip
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+
+
+def test_two_process_training_validates_and_calibrates_on_the_whole_split(train_shards, tmp_path):
+    cfg = _config(tmp_path, train_shards)
+    p = _torchrun(cfg, tmp_path / "ddp", 2)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    s = json.loads((tmp_path / "ddp" / "summary.json").read_text())
+    assert s["world_size"] == 2 and s["global_step"] == 6
+    # each validation sample once: the all-reduced count is the split's size, not a padded 8
+    assert s["validation"]["num_samples"] == VAL_SAMPLES
+    assert s["val"]["num_samples"] == VAL_SAMPLES
+    info = read_weights_info(tmp_path / "ddp" / "model.safetensors")
+    pairs = VAL_SAMPLES * info.config["num_joints"]  # every joint of every validation sample
+    assert s["confidence_calibration"]["final"] == pairs
+    assert info.confidence_calibration is not None and info.confidence_calibration.pairs == pairs
+    assert s["best_weights"] and s["confidence_calibration"]["best"] == pairs
+    best = read_weights_info(s["best_weights"])
+    assert best.confidence_calibration is not None and best.confidence_calibration.pairs == pairs
+
+
+def test_one_process_sees_the_same_validation_numbers(train_shards, tmp_path):
+    # the grid-centre baseline of a validation pass depends on the samples only (not on the
+    # weights, which differ: two processes train on twice the batch), so split over two
+    # processes it is the one-process value when both cover the same samples once each
+    cfg = _config(tmp_path, train_shards)
+    one = _torchrun(cfg, tmp_path / "one", 1)
+    two = _torchrun(cfg, tmp_path / "two", 2)
+    assert one.returncode == 0 and two.returncode == 0, one.stderr[-2000:] + two.stderr[-2000:]
+
+    def first_val(run: str) -> dict:
+        recs = [json.loads(x) for x in (tmp_path / run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+        return next(r for r in recs if "val_mpjpe_stage2" in r)
+
+    a, b = first_val("one"), first_val("two")
+    np.testing.assert_allclose(a["val_baseline_grid_centre"], b["val_baseline_grid_centre"], rtol=1e-12)
