@@ -42,8 +42,8 @@ def train_shards(tmp_path_factory) -> str:
     return str(out)
 
 
-def _config(tmp_path: Path, shards: str) -> Path:
-    cfg = micro_config(max_steps=6, device="cpu", threads=1, checkpoint_every=0)
+def _config(tmp_path: Path, shards: str, checkpoint_every: int = 0) -> Path:
+    cfg = micro_config(max_steps=6, device="cpu", threads=1, checkpoint_every=checkpoint_every)
     cfg["data"] = {"source": "shards", "train": shards, "val": shards, "train_sequences": "train",
                    "val_sequences": "val", "val_max_samples": VAL_SAMPLES, "center_mode": "gt",
                    "test_center_mode": "gt", "mcv_resolution": 16, "mcv_voxel_size": 140.0}  # fmt: skip
@@ -52,11 +52,16 @@ def _config(tmp_path: Path, shards: str) -> Path:
     return p
 
 
-def _torchrun(cfg: Path, out: Path, nproc: int) -> subprocess.CompletedProcess:
+def _torchrun(cfg: Path, out: Path, nproc: int, *extra: str) -> subprocess.CompletedProcess:
     env = dict(os.environ, OMP_NUM_THREADS="1", DEEPFUSE_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
-           "-m", "deepfuse.cli", "train", str(cfg), "--out", str(out), "--no-progress"]  # fmt: skip
+           "-m", "deepfuse.cli", "train", str(cfg), "--out", str(out), "--no-progress", *extra]  # fmt: skip
     return subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+
+
+def _losses(run: Path) -> list[tuple[int, float]]:
+    recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    return [(r["step"], r["loss"]) for r in recs if "loss" in r]
 
 
 def test_two_process_training_validates_and_calibrates_on_the_whole_split(train_shards, tmp_path):
@@ -92,3 +97,27 @@ def test_one_process_sees_the_same_validation_numbers(train_shards, tmp_path):
 
     a, b = first_val("one"), first_val("two")
     np.testing.assert_allclose(a["val_baseline_grid_centre"], b["val_baseline_grid_centre"], rtol=1e-12)
+
+
+def test_two_process_run_stopped_and_resumed_equals_the_uninterrupted_one(train_shards, tmp_path):
+    # exact resume under DDP: each process's sampler position, the RNGs and the optimiser state
+    # come back from the main process's checkpoint, so the loss sequence and the final weights
+    # are those of the run that was never stopped, bit for bit
+    cfg = _config(tmp_path, train_shards, checkpoint_every=3)
+    whole = _torchrun(cfg, tmp_path / "whole", 2)
+    first = _torchrun(cfg, tmp_path / "split", 2, "--set", "train.max_steps=3")
+    assert whole.returncode == 0 and first.returncode == 0, whole.stderr[-2000:] + first.stderr[-2000:]
+    assert json.loads((tmp_path / "split" / "summary.json").read_text())["global_step"] == 3
+    second = _torchrun(cfg, tmp_path / "split", 2)  # resume="auto": the step-3 checkpoint
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert "resum" in (second.stdout + second.stderr).lower()
+    la, lb = _losses(tmp_path / "whole"), _losses(tmp_path / "split")
+    assert [s for s, _ in la] == list(range(1, 7))
+    assert la == lb
+    from safetensors.numpy import load_file
+
+    wa = load_file(tmp_path / "whole" / "model.safetensors")
+    wb = load_file(tmp_path / "split" / "model.safetensors")
+    assert sorted(wa) == sorted(wb) and any("running_mean" in k for k in wa)
+    for k in wa:
+        np.testing.assert_array_equal(wa[k], wb[k], err_msg=k)
