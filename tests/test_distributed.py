@@ -11,8 +11,11 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -42,8 +45,8 @@ def train_shards(tmp_path_factory) -> str:
     return str(out)
 
 
-def _config(tmp_path: Path, shards: str, checkpoint_every: int = 0) -> Path:
-    cfg = micro_config(max_steps=6, device="cpu", threads=1, checkpoint_every=checkpoint_every)
+def _config(tmp_path: Path, shards: str, checkpoint_every: int = 0, max_steps: int = 6) -> Path:
+    cfg = micro_config(max_steps=max_steps, device="cpu", threads=1, checkpoint_every=checkpoint_every)
     cfg["data"] = {"source": "shards", "train": shards, "val": shards, "train_sequences": "train",
                    "val_sequences": "val", "val_max_samples": VAL_SAMPLES, "center_mode": "gt",
                    "test_center_mode": "gt", "mcv_resolution": 16, "mcv_voxel_size": 140.0}  # fmt: skip
@@ -52,11 +55,16 @@ def _config(tmp_path: Path, shards: str, checkpoint_every: int = 0) -> Path:
     return p
 
 
+ENV = dict(os.environ, OMP_NUM_THREADS="1", DEEPFUSE_NUM_THREADS="1")
+
+
+def _command(cfg: Path, out: Path, nproc: int, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
+            "-m", "deepfuse.cli", "train", str(cfg), "--out", str(out), "--no-progress", *extra]  # fmt: skip
+
+
 def _torchrun(cfg: Path, out: Path, nproc: int, *extra: str) -> subprocess.CompletedProcess:
-    env = dict(os.environ, OMP_NUM_THREADS="1", DEEPFUSE_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
-           "-m", "deepfuse.cli", "train", str(cfg), "--out", str(out), "--no-progress", *extra]  # fmt: skip
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    return subprocess.run(_command(cfg, out, nproc, *extra), capture_output=True, text=True, timeout=600, env=ENV)
 
 
 def _losses(run: Path) -> list[tuple[int, float]]:
@@ -114,10 +122,77 @@ def test_two_process_run_stopped_and_resumed_equals_the_uninterrupted_one(train_
     la, lb = _losses(tmp_path / "whole"), _losses(tmp_path / "split")
     assert [s for s, _ in la] == list(range(1, 7))
     assert la == lb
+    _same_weights(tmp_path / "whole", tmp_path / "split")
+
+
+def _same_weights(a: Path, b: Path) -> None:
     from safetensors.numpy import load_file
 
-    wa = load_file(tmp_path / "whole" / "model.safetensors")
-    wb = load_file(tmp_path / "split" / "model.safetensors")
+    wa, wb = load_file(a / "model.safetensors"), load_file(b / "model.safetensors")
     assert sorted(wa) == sorted(wb) and any("running_mean" in k for k in wa)
     for k in wa:
         np.testing.assert_array_equal(wa[k], wb[k], err_msg=k)
+
+
+def _children(pid: int) -> list[int]:
+    """Every descendant process of ``pid`` (from /proc)."""
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            kids.append(int(stat.parent.name))
+    return kids + [g for k in kids for g in _children(k)]
+
+
+def _rank_of(pid: int) -> int | None:
+    try:
+        env = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+    except OSError:
+        return None
+    ranks = [int(e.split(b"=", 1)[1]) for e in env if e.startswith(b"RANK=")]
+    return ranks[0] if ranks else None
+
+
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="finds the worker processes through /proc")
+def test_ctrl_c_on_one_process_stops_all_at_one_step_and_resumes_exactly(train_shards, tmp_path):
+    # SIGINT reaches the rank-1 worker only (as when a user interrupts one node's job): both
+    # processes stop at the same step boundary, the main one writes the checkpoint of that step,
+    # and resuming from it gives the uninterrupted run's losses and weights
+    steps = 150
+    cfg = _config(tmp_path, train_shards, max_steps=steps)
+    whole = _torchrun(cfg, tmp_path / "whole", 2)
+    assert whole.returncode == 0, whole.stderr[-3000:]
+    out = tmp_path / "split"
+    proc = subprocess.Popen(_command(cfg, out, 2), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=ENV)  # fmt: skip
+    try:
+        deadline, worker = time.monotonic() + 300, None
+        while time.monotonic() < deadline and proc.poll() is None:
+            metrics = out / "metrics.jsonl"
+            if worker is None:
+                worker = next((p for p in _children(proc.pid) if _rank_of(p) == 1), None)
+            if worker is not None and metrics.exists() and len(_losses(out)) >= 3:
+                os.kill(worker, signal.SIGINT)
+                break
+            time.sleep(0.01)
+        else:
+            pytest.fail(f"the run ended or stalled before it could be interrupted: {proc.poll()}")
+        log, _ = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    # each worker exits as `deepfuse train` does after Ctrl-C (130), so torchrun reports failure
+    assert proc.returncode != 0 and log.count("exitcode  : 130") == 2, log[-3000:]
+    m = re.search(r"interrupted after global step (\d+): (\S+) written", log)
+    assert m, log[-3000:]
+    stopped = int(m.group(1))
+    assert 3 <= stopped < steps and Path(m.group(2)).is_file()
+    assert not (out / "model.safetensors").exists()
+    again = _torchrun(cfg, out, 2)  # resume="auto": the checkpoint of the interrupted step
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert _losses(out) == _losses(tmp_path / "whole")
+    assert [s for s, _ in _losses(out)] == list(range(1, steps + 1))
+    _same_weights(tmp_path / "whole", out)
