@@ -196,3 +196,13 @@ def test_ctrl_c_on_one_process_stops_all_at_one_step_and_resumes_exactly(train_s
     assert _losses(out) == _losses(tmp_path / "whole")
     assert [s for s, _ in _losses(out)] == list(range(1, steps + 1))
     _same_weights(tmp_path / "whole", out)
+
+
+def test_sync_bn_on_the_cpu_is_one_line_naming_the_key(train_shards, tmp_path):
+    # SyncBatchNorm needs CUDA; under torchrun on the CPU each worker says so in one line (the
+    # traceback torch would raise from inside DistributedDataParallel is not shown)
+    p = _torchrun(_config(tmp_path, train_shards), tmp_path / "r", 2, "--set", "train.sync_bn=true")
+    assert p.returncode != 0
+    err = p.stderr
+    assert err.count("train.sync_bn: SyncBatchNorm works on CUDA devices only") == 2, err[-3000:]
+    assert "[rank0]: Traceback" not in err and "[rank1]: Traceback" not in err

@@ -894,6 +894,11 @@ def _setup_runtime(cfg: TrainConfig) -> tuple[int, int, torch.device]:
 
 def _setup_model(cfg: TrainConfig, device: torch.device, distributed: bool) -> tuple[DeepFuse, Any, Any, Any]:
     """(model, optimizer, scheduler, scaler) freshly initialised from torch's seeded global RNG."""
+    if distributed and cfg.train.sync_bn and device.type != "cuda":
+        raise ConfigError(
+            f"train.sync_bn: SyncBatchNorm works on CUDA devices only, and this run is on {device.type} "
+            "(set train.sync_bn=false: each process then keeps its own BatchNorm statistics)"
+        )
     model = DeepFuse(cfg.network()).to(device)
     if cfg.train.channels_last:
         model = model.to(memory_format=torch.channels_last_3d)
