@@ -570,6 +570,30 @@ def _cli(capsys, *argv: str) -> tuple[int, str, str]:
     return rc, out, err
 
 
+@pytest.mark.parametrize(
+    ("env", "needle"),
+    [
+        ({"WORLD_SIZE": "2", "RANK": "0"}, "WORLD_SIZE=2 but MASTER_ADDR and MASTER_PORT are not set: start"),
+        ({"WORLD_SIZE": "2", "RANK": "1", "MASTER_ADDR": "127.0.0.1"}, "WORLD_SIZE=2 but MASTER_PORT is not set"),
+        ({"WORLD_SIZE": "2", "RANK": "2", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": "1"}, "0 <= RANK < WORLD_SIZE"),
+        ({"WORLD_SIZE": "0"}, "need WORLD_SIZE >= 1"),
+        ({"WORLD_SIZE": "two"}, "environment variables are not integers"),
+    ],
+)
+def test_cli_names_a_bad_distributed_environment_in_one_line(capsys, monkeypatch, shards4, tmp_path, env, needle):
+    # a world of several processes set by hand, without torchrun's rendezvous address: torch
+    # would raise from deep inside init_process_group (or wait for peers that never come)
+    for k in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        monkeypatch.delenv(k, raising=False)
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    cfg = str(_user_config(tmp_path, shards4))
+    rc, _, err = _cli(capsys, cfg, "--out", str(tmp_path / "run"), "--no-progress", "--set", "model.num_cameras=4")
+    lines = [x for x in err.splitlines() if x.strip()]
+    assert rc == 2 and len(lines) == 1 and needle in lines[0], err  # 2: a configuration error
+    assert "Traceback" not in err and not (tmp_path / "run").exists()
+
+
 @pytest.mark.parametrize("override", ["train.epochs=two", "train.epochs=abc", "optim.lr=abc", "optim.lr=-1",
                                       "train.epochs=0", "train.epochs=1.5", "train.epoch=3"])  # fmt: skip
 def test_cli_rejects_bad_set_values_in_one_line(capsys, override):

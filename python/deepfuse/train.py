@@ -668,12 +668,26 @@ def find_latest_checkpoint(out_dir: str | os.PathLike) -> Path | None:
 
 
 def _dist_env() -> tuple[int, int, int]:
+    """(rank, local rank, world size) from torchrun's environment (RANK, LOCAL_RANK, WORLD_SIZE;
+    none set: one process). Raises :class:`ConfigError` for values that are not integers or out
+    of range, and for a world of several processes without the rendezvous address torchrun sets
+    (MASTER_ADDR, MASTER_PORT), which torch would only report from deep inside its setup."""
     try:
         world = int(os.environ.get("WORLD_SIZE", "1"))
         rank = int(os.environ.get("RANK", "0"))
         local = int(os.environ.get("LOCAL_RANK", str(rank)))
     except ValueError as exc:
         raise ConfigError(f"RANK/LOCAL_RANK/WORLD_SIZE: environment variables are not integers ({exc})") from exc
+    if world < 1 or not 0 <= rank < world or local < 0:
+        raise ConfigError(f"RANK={rank}, LOCAL_RANK={local}, WORLD_SIZE={world}: need WORLD_SIZE >= 1, "
+                          "0 <= RANK < WORLD_SIZE and LOCAL_RANK >= 0")  # fmt: skip
+    missing = [k for k in ("MASTER_ADDR", "MASTER_PORT") if world > 1 and not os.environ.get(k)]
+    if missing:
+        raise ConfigError(
+            f"WORLD_SIZE={world} but {' and '.join(missing)} {'is' if len(missing) == 1 else 'are'} not set: start "
+            "several processes with torchrun (torchrun --nproc_per_node N -m deepfuse.cli train CONFIG ...), "
+            "which sets them, or set them to the rendezvous address and port yourself"
+        )
     return rank, local, world
 
 
