@@ -1392,9 +1392,9 @@ def _finish(run: _Run, outcome: str) -> dict[str, Any]:
     cal = _calibration(run, run.model, "final")
     best_cal = None
     if run.cfg.train.calibrate_confidence and run.data.selects_best and run.state.best_val is not None:
-        if run.distributed:
-            torch.distributed.barrier()  # best.safetensors is complete before the others read it
-        best_cal = _calibration(run, load_weights(run.out / "best.safetensors", run.device)[0], "best")
+        best = _best_model(run)
+        if best is not None:
+            best_cal = _calibration(run, best, "best")
     if run.is_main:
         st = run.state
         extra = {"name": run.cfg.name, "weights": "final", "epoch": st.epoch, "global_step": st.global_step,
@@ -1418,6 +1418,25 @@ def _finish(run: _Run, outcome: str) -> dict[str, Any]:
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()
     return summary
+
+
+def _best_model(run: _Run) -> DeepFuse | None:
+    """The weights of ``best.safetensors`` as a model on ``run.device`` in every process, or None
+    where the main process finds no such file. The main process reads the file; under DDP it
+    sends the tensors to the others, so their run folders need not be on a shared file system."""
+    state = None
+    if run.is_main and (run.out / "best.safetensors").is_file():
+        state = load_weights(run.out / "best.safetensors", "cpu")[0].state_dict()
+    if run.distributed:
+        box = [state]
+        torch.distributed.broadcast_object_list(box, src=0)
+        state = box[0]
+    if state is None:
+        return None
+    core = run.model.module if hasattr(run.model, "module") else run.model
+    model = DeepFuse(core.config)
+    model.load_state_dict(state)
+    return model.to(run.device)
 
 
 def _calibration(run: _Run, model: Any, which: str) -> Any:
