@@ -24,7 +24,7 @@ import torch
 
 from deepfuse.data.convert import ConvertConfig, convert
 from deepfuse.weights import read_weights_info
-from test_train import micro_config, tiny_capture
+from test_train import _losses, micro_config, tiny_capture
 
 pytestmark = pytest.mark.skipif(
     not (torch.distributed.is_available() and torch.distributed.is_gloo_available()),
@@ -65,11 +65,6 @@ def _command(cfg: Path, out: Path, nproc: int, *extra: str) -> list[str]:
 
 def _torchrun(cfg: Path, out: Path, nproc: int, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run(_command(cfg, out, nproc, *extra), capture_output=True, text=True, timeout=600, env=ENV)
-
-
-def _losses(run: Path) -> list[tuple[int, float]]:
-    recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
-    return [(r["step"], r["loss"]) for r in recs if "loss" in r]
 
 
 def test_two_process_training_validates_and_calibrates_on_the_whole_split(train_shards, tmp_path):
