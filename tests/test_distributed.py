@@ -201,3 +201,16 @@ def test_sync_bn_on_the_cpu_is_one_line_naming_the_key(train_shards, tmp_path):
     err = p.stderr
     assert err.count("train.sync_bn: SyncBatchNorm works on CUDA devices only") == 2, err[-3000:]
     assert "[rank0]: Traceback" not in err and "[rank1]: Traceback" not in err
+
+
+def test_dataloader_workers_do_not_change_a_two_process_run(train_shards, tmp_path):
+    # each sample's augmentation is seeded by the sample, not by the process that loads it, and
+    # forked workers voxelise with their own Rust thread pool: two workers per process give the
+    # same losses and weights as loading in the training processes themselves
+    cfg = _config(tmp_path, train_shards)
+    inline = _torchrun(cfg, tmp_path / "inline", 2)
+    workers = _torchrun(cfg, tmp_path / "workers", 2, "--set", "data.num_workers=2")
+    assert inline.returncode == 0 and workers.returncode == 0, inline.stderr[-2000:] + workers.stderr[-2000:]
+    assert _losses(tmp_path / "inline") == _losses(tmp_path / "workers")
+    assert [s for s, _ in _losses(tmp_path / "workers")] == list(range(1, 7))
+    _same_weights(tmp_path / "inline", tmp_path / "workers")
