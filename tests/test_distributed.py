@@ -179,8 +179,9 @@ def test_ctrl_c_on_one_process_stops_all_at_one_step_and_resumes_exactly(train_s
     finally:
         if proc.poll() is None:
             proc.kill()
-    # each worker exits as `deepfuse train` does after Ctrl-C (130), so torchrun reports failure
-    assert proc.returncode != 0 and log.count("exitcode  : 130") == 2, log[-3000:]
+    # the workers exit as `deepfuse train` does after Ctrl-C (130), so torchrun reports failure
+    # (and stops whichever worker is still shutting down: its code may then be -15 instead)
+    assert proc.returncode != 0 and "exitcode  : 130" in log, log[-3000:]
     m = re.search(r"interrupted after global step (\d+): (\S+) written", log)
     assert m, log[-3000:]
     stopped = int(m.group(1))

@@ -1519,6 +1519,11 @@ def _stopped_by_ctrl_c(run: _Run, hard: bool) -> KeyboardInterrupt:
                 f"{f'; a rerun resumes exactly from {last}' if last else ''}")  # fmt: skip
     else:
         p = _checkpoint(run)
+        if run.distributed:
+            # Every process stopped at this step boundary (agreed): none may exit before the main
+            # one has written the checkpoint, since torchrun SIGTERMs the others as soon as one
+            # exits with an error code (seen in a CI run: rank 1 exited 130 first, rank 0 got -15).
+            torch.distributed.barrier()
         run.log(
             f"interrupted after global step {run.state.global_step}: {p or 'checkpoint'} written; a rerun resumes from it"
         )
