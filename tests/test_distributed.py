@@ -200,7 +200,8 @@ def test_sync_bn_on_the_cpu_is_one_line_naming_the_key(train_shards, tmp_path):
     p = _torchrun(_config(tmp_path, train_shards), tmp_path / "r", 2, "--set", "train.sync_bn=true")
     assert p.returncode != 0
     err = p.stderr
-    assert err.count("train.sync_bn: SyncBatchNorm works on CUDA devices only") == 2, err[-3000:]
+    # (torchrun stops the other worker once the first exits, so it may not get to print its line)
+    assert "train.sync_bn: SyncBatchNorm works on CUDA devices only" in err, err[-3000:]
     assert "[rank0]: Traceback" not in err and "[rank1]: Traceback" not in err
 
 
