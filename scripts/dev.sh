@@ -18,16 +18,16 @@ VENV=${DEEPFUSE_VENV:-.venv}
 # connection part-way through one should resume the download rather than fail the whole install.
 PIP=("$VENV/bin/python" -m pip install -q -c constraints.txt --retries 10 --resume-retries 20)
 
-# pip_retrying ARGS...: `pip install ARGS` (versions from constraints.txt), run again up to twice
-# more, after a pause, when it failed on the network (a download cut short, a connection reset or
-# timed out); any other failure (a resolver conflict, a build error) stops at once. Wheels already
-# downloaded stay in pip's cache, so a second attempt only fetches what the first one lacked.
-pip_retrying() {
+# retrying CMD...: run CMD, and run it again up to twice more, after a pause, when it failed on
+# the network (a download cut short, a connection reset or timed out); any other failure (a
+# resolver conflict, a build error) stops at once. Wheels already downloaded stay in pip's cache,
+# so a second attempt only fetches what the first one lacked.
+retrying() {
   local attempt log rc
   log=$(mktemp)
   for attempt in 1 2 3; do
     rc=0
-    "${PIP[@]}" "$@" 2>&1 | tee "$log" || rc=$?
+    "$@" 2>&1 | tee "$log" || rc=$?
     if [ "$rc" -eq 0 ]; then
       rm -f "$log"
       return 0
@@ -42,19 +42,18 @@ pip_retrying() {
   done
 }
 
+# pip_retrying ARGS...: `pip install ARGS` (versions from constraints.txt), retrying network failures.
+pip_retrying() {
+  retrying "${PIP[@]}" "$@"
+}
+
 ensure_env() {
   if [ ! -x "$VENV/bin/python" ]; then
     echo "==> creating $VENV"
     "$PY" -m venv "$VENV"
     # the venv's own pip may predate --resume-retries: this first upgrade (a small wheel) uses only
-    # its own options, and is simply tried again after a pause if it fails
-    local attempt
-    for attempt in 1 2 3; do
-      "$VENV/bin/python" -m pip install -q -c constraints.txt --upgrade pip && break
-      [ "$attempt" -lt 3 ] || return 1
-      echo "==> upgrading pip failed (attempt $attempt of 3); trying again in $((attempt * 30)) s"
-      sleep $((attempt * 30))
-    done
+    # its own options
+    retrying "$VENV/bin/python" -m pip install -q -c constraints.txt --upgrade pip
   fi
   echo "==> installing deepfuse[all,dev] (editable, Rust extension optimised), versions from constraints.txt"
   pip_retrying -e ".[all,dev]"

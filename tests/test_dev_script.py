@@ -1,7 +1,8 @@
 """scripts/dev.sh's install retries: a network failure of pip is retried, any other failure is not.
 
-The function under test, ``pip_retrying``, is read out of the script and run by bash with a fake
-pip (a shell function standing in for ``PIP``) and a ``sleep`` that only records its argument.
+The functions under test, ``retrying`` and ``pip_retrying``, are read out of the script and run by
+bash with a fake pip (a shell function standing in for ``PIP``) and a ``sleep`` that only records
+its argument.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ def _run(fake_pip_body: str, tmp_path: Path) -> tuple[int, str, int, list[str]]:
     sleeps.write_text("")
     prog = f"""
 set -euo pipefail
+{_function("retrying")}
 {_function("pip_retrying")}
 sleep() {{ echo "$1" >> {sleeps}; }}
 fake_pip() {{
