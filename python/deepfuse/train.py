@@ -1463,9 +1463,10 @@ def _calibration(run: _Run, model: Any, which: str) -> Any:
     if not run.is_main:
         return None
     failed = [f"process {r}: {p[2]}" for r, p in enumerate(parts) if p[2] is not None]
+    if failed:
+        run.log(f"no confidence calibration for the {which} weights: {'; '.join(failed)}")
+        return None
     try:
-        if failed:
-            raise RuntimeError("; ".join(failed))
         split = _selection(run)
         cal = ConfidenceCalibration.fit(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
                                         source=f"validation split {split['split']!r}, "
