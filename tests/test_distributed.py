@@ -67,16 +67,23 @@ def _torchrun(cfg: Path, out: Path, nproc: int, *extra: str) -> subprocess.Compl
     return subprocess.run(_command(cfg, out, nproc, *extra), capture_output=True, text=True, timeout=600, env=ENV)
 
 
-def test_two_process_training_validates_and_calibrates_on_the_whole_split(train_shards, tmp_path):
-    cfg = _config(tmp_path, train_shards)
-    p = _torchrun(cfg, tmp_path / "ddp", 2)
+@pytest.fixture(scope="module")
+def reference(train_shards, tmp_path_factory) -> Path:
+    """The run folder of one uninterrupted 2-process, 6-step run of the default test config (the
+    run the tests below compare with)."""
+    base = tmp_path_factory.mktemp("ddp_reference")
+    p = _torchrun(_config(base, train_shards), base / "run", 2)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
-    s = json.loads((tmp_path / "ddp" / "summary.json").read_text())
+    return base / "run"
+
+
+def test_two_process_training_validates_and_calibrates_on_the_whole_split(reference):
+    s = json.loads((reference / "summary.json").read_text())
     assert s["world_size"] == 2 and s["global_step"] == 6
     # each validation sample once: the all-reduced count is the split's size, not a padded 8
     assert s["validation"]["num_samples"] == VAL_SAMPLES
     assert s["val"]["num_samples"] == VAL_SAMPLES
-    info = read_weights_info(tmp_path / "ddp" / "model.safetensors")
+    info = read_weights_info(reference / "model.safetensors")
     pairs = VAL_SAMPLES * info.config["num_joints"]  # every joint of every validation sample
     assert s["confidence_calibration"]["final"] == pairs
     assert info.confidence_calibration is not None and info.confidence_calibration.pairs == pairs
@@ -85,39 +92,38 @@ def test_two_process_training_validates_and_calibrates_on_the_whole_split(train_
     assert best.confidence_calibration is not None and best.confidence_calibration.pairs == pairs
 
 
-def test_one_process_sees_the_same_validation_numbers(train_shards, tmp_path):
+def test_one_process_sees_the_same_validation_numbers(train_shards, reference, tmp_path):
     # the grid-centre baseline of a validation pass depends on the samples only (not on the
     # weights, which differ: two processes train on twice the batch), so split over two
     # processes it is the one-process value when both cover the same samples once each
     cfg = _config(tmp_path, train_shards)
     one = _torchrun(cfg, tmp_path / "one", 1)
-    two = _torchrun(cfg, tmp_path / "two", 2)
-    assert one.returncode == 0 and two.returncode == 0, one.stderr[-2000:] + two.stderr[-2000:]
+    assert one.returncode == 0, one.stderr[-2000:]
 
-    def first_val(run: str) -> dict:
-        recs = [json.loads(x) for x in (tmp_path / run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    def first_val(run: Path) -> dict:
+        recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
         return next(r for r in recs if "val_mpjpe_stage2" in r)
 
-    a, b = first_val("one"), first_val("two")
+    a, b = first_val(tmp_path / "one"), first_val(reference)
     np.testing.assert_allclose(a["val_baseline_grid_centre"], b["val_baseline_grid_centre"], rtol=1e-12)
 
 
-def test_two_process_run_stopped_and_resumed_equals_the_uninterrupted_one(train_shards, tmp_path):
+def test_two_process_run_stopped_and_resumed_equals_the_uninterrupted_one(train_shards, reference, tmp_path):
     # exact resume under DDP: each process's sampler position, the RNGs and the optimiser state
     # come back from the main process's checkpoint, so the loss sequence and the final weights
     # are those of the run that was never stopped, bit for bit
+    # (checkpoints do not change a run: the reference writes none)
     cfg = _config(tmp_path, train_shards, checkpoint_every=3)
-    whole = _torchrun(cfg, tmp_path / "whole", 2)
     first = _torchrun(cfg, tmp_path / "split", 2, "--set", "train.max_steps=3")
-    assert whole.returncode == 0 and first.returncode == 0, whole.stderr[-2000:] + first.stderr[-2000:]
+    assert first.returncode == 0, first.stderr[-2000:]
     assert json.loads((tmp_path / "split" / "summary.json").read_text())["global_step"] == 3
     second = _torchrun(cfg, tmp_path / "split", 2)  # resume="auto": the step-3 checkpoint
     assert second.returncode == 0, second.stderr[-3000:]
     assert "resum" in (second.stdout + second.stderr).lower()
-    la, lb = _losses(tmp_path / "whole"), _losses(tmp_path / "split")
+    la, lb = _losses(reference), _losses(tmp_path / "split")
     assert [s for s, _ in la] == list(range(1, 7))
     assert la == lb
-    _same_weights(tmp_path / "whole", tmp_path / "split")
+    _same_weights(reference, tmp_path / "split")
 
 
 def _same_weights(a: Path, b: Path) -> None:
@@ -205,14 +211,12 @@ def test_sync_bn_on_the_cpu_is_one_line_naming_the_key(train_shards, tmp_path):
     assert "[rank0]: Traceback" not in err and "[rank1]: Traceback" not in err
 
 
-def test_dataloader_workers_do_not_change_a_two_process_run(train_shards, tmp_path):
+def test_dataloader_workers_do_not_change_a_two_process_run(train_shards, reference, tmp_path):
     # each sample's augmentation is seeded by the sample, not by the process that loads it, and
     # forked workers voxelise with their own Rust thread pool: two workers per process give the
     # same losses and weights as loading in the training processes themselves
-    cfg = _config(tmp_path, train_shards)
-    inline = _torchrun(cfg, tmp_path / "inline", 2)
-    workers = _torchrun(cfg, tmp_path / "workers", 2, "--set", "data.num_workers=2")
-    assert inline.returncode == 0 and workers.returncode == 0, inline.stderr[-2000:] + workers.stderr[-2000:]
-    assert _losses(tmp_path / "inline") == _losses(tmp_path / "workers")
+    workers = _torchrun(_config(tmp_path, train_shards), tmp_path / "workers", 2, "--set", "data.num_workers=2")
+    assert workers.returncode == 0, workers.stderr[-2000:]
+    assert _losses(reference) == _losses(tmp_path / "workers")
     assert [s for s, _ in _losses(tmp_path / "workers")] == list(range(1, 7))
-    _same_weights(tmp_path / "inline", tmp_path / "workers")
+    _same_weights(reference, tmp_path / "workers")
