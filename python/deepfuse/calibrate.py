@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from .errors import ArgumentError, DeepfuseError
+from .errors import ArgumentError, DeepfuseError, one_line
 from .evaluation import Selection, _center_modes, _csv_list, _load_models, collect_predictions, open_source
 
 __all__ = ["calibrate_weights", "run_cli"]
@@ -81,7 +81,7 @@ def run_cli(args: argparse.Namespace) -> int:
             max_frames=args.max_frames, batch_size=args.batch_size,
         )  # fmt: skip
     except (DeepfuseError, FileNotFoundError, ValueError, OSError) as exc:
-        print(f"deepfuse calibrate: error: {' '.join(str(exc).split()) or type(exc).__name__}", file=sys.stderr)
+        print(f"deepfuse calibrate: error: {one_line(exc)}", file=sys.stderr)
         return 2
     x = r["in_sample"]
     print(f"confidence calibration fitted on {r['pairs']} joints ({r['source']}); on those frames expected error vs "

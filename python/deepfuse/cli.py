@@ -101,15 +101,10 @@ def missing_extra_message(name: str, exc: ModuleNotFoundError) -> str | None:
     return f"deepfuse {name} needs {what}, which is not installed: pip install 'deepfuse[{extra}]'"
 
 
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return text or type(exc).__name__
-
-
 def _run(name: str, args: argparse.Namespace) -> int:
     import importlib
 
-    from .errors import ArgumentError, DeepfuseError
+    from .errors import ArgumentError, DeepfuseError, one_line
 
     try:
         module = importlib.import_module(COMMANDS[name][0])
@@ -124,10 +119,10 @@ def _run(name: str, args: argparse.Namespace) -> int:
         print(hint, file=sys.stderr)
         return 1
     except ArgumentError as exc:
-        print(f"deepfuse {name}: error: {_one_line(exc)}", file=sys.stderr)
+        print(f"deepfuse {name}: error: {one_line(exc)}", file=sys.stderr)
         return 2
     except (DeepfuseError, OSError) as exc:
-        print(f"deepfuse {name}: error: {_one_line(exc)}", file=sys.stderr)
+        print(f"deepfuse {name}: error: {one_line(exc)}", file=sys.stderr)
         return 1
 
 

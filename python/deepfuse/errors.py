@@ -80,3 +80,9 @@ class AllocationError(DeepfuseError, MemoryError):
 class InternalError(DeepfuseError, RuntimeError):
     """The Rust core failed in a way valid or invalid input never should (a panic: a bug in
     deepfuse), or its worker threads could not be started."""
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line (whitespace runs folded), or its type name if empty:
+    what the command-line tools print after ``error:``."""
+    return " ".join(str(exc).split()) or type(exc).__name__

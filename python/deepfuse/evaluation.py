@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ArgumentError, DeepfuseError, FormatError
+from .errors import ArgumentError, DeepfuseError, FormatError, one_line
 from .sample import CENTER_MODES, Sample
 
 __all__ = [
@@ -898,7 +898,7 @@ def run_cli(args: argparse.Namespace) -> int:
             root_relative=getattr(args, "root_relative", False),
         )  # fmt: skip
     except (DeepfuseError, FileNotFoundError, ValueError, OSError) as exc:
-        print(f"deepfuse evaluate: error: {' '.join(str(exc).split()) or type(exc).__name__}", file=sys.stderr)
+        print(f"deepfuse evaluate: error: {one_line(exc)}", file=sys.stderr)
         return 2
     from .metrics import format_table
 
