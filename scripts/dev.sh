@@ -16,7 +16,7 @@ export CARGO_NET_RETRY=${CARGO_NET_RETRY:-10}
 VENV=${DEEPFUSE_VENV:-.venv}
 # --resume-retries: PyTorch's CUDA libraries are wheels of several hundred MB each, and a dropped
 # connection part-way through one should resume the download rather than fail the whole install.
-PIP=("$VENV/bin/python" -m pip install -q -c constraints.txt --retries 10 --resume-retries 20)
+PIP=("$VENV/bin/python" -m pip install -q -c constraints.txt --build-constraint constraints.txt --retries 10 --resume-retries 20)
 
 # retrying CMD...: run CMD, and run it again up to twice more, after a pause, when it failed on
 # the network (a download cut short, a connection reset or timed out); any other failure (a
