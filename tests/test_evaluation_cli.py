@@ -169,9 +169,9 @@ def test_shard_evaluation_voxelises_the_mattes_on_the_models_grid(tiny_run, tmp_
     root, shards, fusion, _ = tiny_run
     from deepfuse.data import TotalCapture
     from deepfuse.data.shards import ShardDataset
-    from deepfuse.evaluation import Selection, ShardSource, _load_models
+    from deepfuse.evaluation import Selection, ShardSource, load_models
 
-    models = _load_models(fusion, None, None, "cpu")
+    models = load_models(fusion, None, None, "cpu")
     src = ShardSource(shards, Selection(split="test", subjects=(4,), max_frames=3, batch_size=2), models, ["hull"])
     batches = list(src)
     samples = [x for b, mode in batches for x in b]

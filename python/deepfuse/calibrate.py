@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ArgumentError, DeepfuseError, one_line
-from .evaluation import Selection, _center_modes, _csv_list, _load_models, collect_predictions, open_source
+from .evaluation import Selection, collect_predictions, load_models, open_source, parse_center_modes, parse_csv_list
 
 __all__ = ["calibrate_weights", "run_cli"]
 
@@ -54,8 +54,8 @@ def calibrate_weights(
         raise ArgumentError(f"weights: expected released weights (.safetensors), got {path.name!r}")
     selection.setdefault("split", "val")
     sel = Selection(**selection)
-    modes = _center_modes(center)
-    models = _load_models(path, None, None, device)
+    modes = parse_center_modes(center)
+    models = load_models(path, None, None, device)
     paths = [data] if isinstance(data, (str, os.PathLike)) else list(data)
     sources = [open_source(p, sel, models, modes) for p in paths]
     preds = collect_predictions(models, sources, baseline=False, progress=progress)
@@ -77,7 +77,7 @@ def run_cli(args: argparse.Namespace) -> int:
         r = calibrate_weights(
             args.weights, args.data, out=args.out, center=args.grid_centre, bins=args.bins, device=args.device,
             progress=not args.no_progress and sys.stderr.isatty(), split=args.split,
-            subjects=_csv_list(args.subjects), sequences=_csv_list(args.sequences), stride=args.stride,
+            subjects=parse_csv_list(args.subjects), sequences=parse_csv_list(args.sequences), stride=args.stride,
             max_frames=args.max_frames, batch_size=args.batch_size,
         )  # fmt: skip
     except (DeepfuseError, FileNotFoundError, ValueError, OSError) as exc:

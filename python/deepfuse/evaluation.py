@@ -98,8 +98,12 @@ class Selection:
             object.__setattr__(self, "sequences", tuple(str(q).lower() for q in self.sequences))
 
 
-def _center_modes(center: str | Sequence[str] | None) -> list[str]:
-    """``"gt,hull"`` / ``["gt", "hull"]`` -> validated mode list (empty: the source's default)."""
+def parse_center_modes(center: str | Sequence[str] | None) -> list[str]:
+    """``"gt,hull"`` / ``["gt", "hull"]`` -> validated mode list (empty: the source's default).
+
+    Shared with ``deepfuse calibrate`` and the Human3.6M protocols, which take the same option.
+    Raises :class:`~deepfuse.errors.ArgumentError` naming an unknown mode.
+    """
     items = [center] if isinstance(center, str) else list(center or [])
     modes = [m.strip().lower().replace("-", "_") for mm in items for m in str(mm).split(",") if m.strip()]
     bad = [m for m in modes if m not in CENTER_MODES]
@@ -108,7 +112,13 @@ def _center_modes(center: str | Sequence[str] | None) -> list[str]:
     return list(dict.fromkeys(modes))
 
 
-def _load_models(weights: Any, compare: Mapping[str, Any] | None, label: str | None, device: Any) -> list[Any]:
+def load_models(weights: Any, compare: Mapping[str, Any] | None, label: str | None, device: Any) -> list[Any]:
+    """The model under evaluation plus the ``compare`` ones (``{label: weights}``), all on ``device``.
+
+    Each item is a weights path, a ``LoadedModel`` or a bare ``DeepFuse`` (whatever
+    :func:`deepfuse.inference.as_loaded` accepts). Raises :class:`~deepfuse.errors.ArgumentError`
+    when two labels repeat or the models take different cameras or joints.
+    """
     from .inference import as_loaded, resolve_device
 
     dev = resolve_device(device)
@@ -759,8 +769,8 @@ def evaluate_weights(
     """
     t0 = time.perf_counter()
     sel = Selection(**selection)
-    modes = _center_modes(center)
-    models = _load_models(weights, compare, label, device)
+    modes = parse_center_modes(center)
+    models = load_models(weights, compare, label, device)
     out = _output_folder(out_dir, models)
     if render:
         from .predict import render_cameras as _check_cameras
@@ -869,7 +879,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     configure_evaluate(parser)
 
 
-def _csv_list(text: str | None) -> list[str] | None:
+def parse_csv_list(text: str | None) -> list[str] | None:
+    """``"a, b,,c"`` -> ``["a", "b", "c"]``; ``None`` stays ``None`` (the option was not given)."""
     return None if text is None else [s.strip() for s in text.split(",") if s.strip()]
 
 
@@ -888,7 +899,7 @@ def run_cli(args: argparse.Namespace) -> int:
     try:
         report = evaluate_weights(
             args.checkpoint, args.data, out_dir=args.out, label=args.label, compare=_compare_arg(args.compare),
-            split=args.split, subjects=_csv_list(args.subjects), sequences=_csv_list(args.sequences),
+            split=args.split, subjects=parse_csv_list(args.subjects), sequences=parse_csv_list(args.sequences),
             center=args.grid_centre, stride=args.stride, max_frames=args.max_frames,
             camera_subsets=["all="] + list(args.camera_subset) if args.camera_subset else None,
             batch_size=args.batch_size, device=args.device, baseline=not args.no_baseline, plots=not args.no_plots,

@@ -344,9 +344,9 @@ def evaluate_protocols(
     {"p1/h36m17": ProtocolTable, "p1/h36m14": ..., "p2/...": ...}}`` (:func:`protocol_table`);
     :func:`format_tables` prints them. Raises ArgumentError when the shards hold no test frame.
     """
-    from .evaluation import Selection, _load_models, collect_predictions, open_source
+    from .evaluation import Selection, collect_predictions, load_models, open_source
 
-    models = _load_models(weights, None, None, device)
+    models = load_models(weights, None, None, device)
     test_subjects = sorted({s for p in protocols for s in PROTOCOLS[int(p)].test})
     sel = Selection(split="all", subjects=tuple(test_subjects), stride=TEST_STRIDE, batch_size=batch_size)
     paths = [shards] if isinstance(shards, (str, bytes)) or not isinstance(shards, Sequence) else list(shards)
