@@ -6,12 +6,17 @@
 //! on two threads at once, instead of queueing on one shared worker.
 //!
 //! A rayon pool created before `fork()` has no threads in the child, and any job handed to it
-//! there waits forever (PyTorch DataLoader workers fork). The idle lists are therefore keyed by
-//! the process id: a child sees a different pid, forgets the parent's pools (their threads do
-//! not exist in the child, so they are leaked rather than dropped) and builds its own.
+//! there waits forever (PyTorch DataLoader workers fork). The idle lists are therefore kept per
+//! process id: a child sees a different pid, forgets the parent's pools (their threads do not
+//! exist in the child, so they are leaked rather than dropped) and builds its own. The lock
+//! that guards a list belongs to that list, so a child never takes a lock inherited from its
+//! parent: had another thread of the parent held it at the moment of `fork()`, it would stay
+//! locked in the child forever (a hang seen once in ~100-300 forks of a parent whose other
+//! threads were calling the kernels).
 
 use std::collections::HashMap;
-use std::sync::Mutex;
+use std::sync::atomic::{AtomicPtr, AtomicU64, Ordering};
+use std::sync::{Mutex, MutexGuard};
 
 use crate::error::{Error, Result};
 
@@ -24,10 +29,11 @@ pub const MAX_THREADS: usize = 1024;
 /// Idle pools kept per size; a pool returned when this many are idle is dropped.
 const MAX_IDLE_PER_SIZE: usize = 16;
 
+/// One process's idle pools, with their own lock. Never freed once published (a child
+/// inherits its parent's as memory it must not touch), so a `&'static` to it stays valid.
 struct Idle {
     pid: u32,
-    by_size: HashMap<usize, Vec<Pooled>>,
-    next_id: u64,
+    by_size: Mutex<HashMap<usize, Vec<Pooled>>>,
 }
 
 struct Pooled {
@@ -35,7 +41,45 @@ struct Pooled {
     pool: rayon::ThreadPool,
 }
 
-static IDLE: Mutex<Option<Idle>> = Mutex::new(None);
+/// The current process's [`Idle`] (null before the first call). A lock-free pointer, so
+/// reading it after `fork()` cannot block.
+static IDLE: AtomicPtr<Idle> = AtomicPtr::new(std::ptr::null_mut());
+
+/// Pool identifiers, unique in a process and never reused after a fork.
+static NEXT_ID: AtomicU64 = AtomicU64::new(1);
+
+/// This process's idle pools: the published ones if they are this pid's, else a fresh set
+/// that replaces the parent's (which is leaked, never dropped: its threads are not ours).
+fn idle_here() -> &'static Idle {
+    let pid = std::process::id();
+    loop {
+        let cur = IDLE.load(Ordering::Acquire);
+        // SAFETY: a published `Idle` is never freed (see `Idle`).
+        if let Some(idle) = unsafe { cur.as_ref() } {
+            if idle.pid == pid {
+                return idle;
+            }
+        }
+        let fresh = Box::into_raw(Box::new(Idle {
+            pid,
+            by_size: Mutex::new(HashMap::new()),
+        }));
+        match IDLE.compare_exchange(cur, fresh, Ordering::AcqRel, Ordering::Acquire) {
+            // SAFETY: just published, never freed.
+            Ok(_) => return unsafe { &*fresh },
+            // Another thread of this process published its own first: use that one.
+            Err(_) => {
+                // SAFETY: `fresh` came from `Box::into_raw` above and was never published.
+                drop(unsafe { Box::from_raw(fresh) })
+            }
+        }
+    }
+}
+
+fn lock(idle: &'static Idle) -> MutexGuard<'static, HashMap<usize, Vec<Pooled>>> {
+    // A poisoned lock only means another thread panicked while holding it; the lists are valid.
+    idle.by_size.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 /// The number of threads used when the caller passes 0: `DEEPFUSE_NUM_THREADS` if set, else
 /// the number of available cores. An unset or empty variable means "not set"; anything but an
@@ -95,36 +139,16 @@ impl Lease {
     }
 }
 
-fn lock_idle() -> std::sync::MutexGuard<'static, Option<Idle>> {
-    // A poisoned lock only means another thread panicked while holding it; the lists are valid.
-    let mut guard = IDLE.lock().unwrap_or_else(|e| e.into_inner());
-    let pid = std::process::id();
-    if guard.as_ref().map(|p| p.pid) != Some(pid) {
-        let next_id = guard.as_ref().map_or(0, |p| p.next_id);
-        if let Some(old) = guard.take() {
-            // Inherited from the parent across fork: its worker threads are gone. Never drop it.
-            std::mem::forget(old);
-        }
-        *guard = Some(Idle {
-            pid,
-            by_size: HashMap::new(),
-            next_id,
-        });
-    }
-    guard
-}
-
 impl Drop for Lease {
     fn drop(&mut self) {
         let Some(pooled) = self.pooled.take() else { return };
-        let mut guard = lock_idle();
-        let idle = guard.as_mut().expect("initialised by lock_idle");
-        if idle.pid != self.pid {
+        if std::process::id() != self.pid {
             // Leased before a fork; the threads belong to the parent.
             std::mem::forget(pooled);
             return;
         }
-        let list = idle.by_size.entry(self.size).or_default();
+        let mut lists = lock(idle_here());
+        let list = lists.entry(self.size).or_default();
         if list.len() < MAX_IDLE_PER_SIZE {
             list.push(pooled);
         }
@@ -135,19 +159,14 @@ impl Drop for Lease {
 pub fn lease(num_threads: usize) -> Result<Lease> {
     let n = resolve(num_threads)?;
     let pid = std::process::id();
-    let id = {
-        let mut guard = lock_idle();
-        let idle = guard.as_mut().expect("initialised by lock_idle");
-        if let Some(pooled) = idle.by_size.get_mut(&n).and_then(Vec::pop) {
-            return Ok(Lease {
-                pooled: Some(pooled),
-                size: n,
-                pid,
-            });
-        }
-        idle.next_id += 1;
-        idle.next_id
-    };
+    if let Some(pooled) = lock(idle_here()).get_mut(&n).and_then(Vec::pop) {
+        return Ok(Lease {
+            pooled: Some(pooled),
+            size: n,
+            pid,
+        });
+    }
+    let id = NEXT_ID.fetch_add(1, Ordering::Relaxed);
     // Built outside the lock: starting threads takes a while.
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(n)
@@ -192,5 +211,43 @@ mod tests {
         assert!(matches!(lease(100_000), Err(Error::Value { .. })));
         assert!(matches!(resolve(MAX_THREADS + 1), Err(Error::Value { .. })));
         assert_eq!(resolve(7).unwrap(), 7);
+    }
+
+    /// A child forked while another thread of the parent holds the idle list's lock must not
+    /// wait for it (nobody in the child would ever release it). Deterministic: the forking
+    /// thread itself holds the lock across `fork()`, and the child then leases a pool.
+    #[cfg(unix)]
+    #[test]
+    fn a_child_forked_while_the_lock_is_held_gets_its_own_pools() {
+        drop(lease(2).unwrap());
+        let held = lock(idle_here());
+        // SAFETY: the child only leases a pool, runs one job and leaves with `_exit`.
+        let pid = unsafe { libc::fork() };
+        assert!(pid >= 0, "fork failed");
+        if pid == 0 {
+            let ok = matches!(install(2, rayon::current_num_threads), Ok(2));
+            // SAFETY: `_exit` ends the child without running the parent's exit handlers.
+            unsafe { libc::_exit(if ok { 0 } else { 1 }) };
+        }
+        drop(held);
+        let mut status = 0;
+        let start = std::time::Instant::now();
+        loop {
+            // SAFETY: `pid` is our child; `status` is a valid out-pointer.
+            let r = unsafe { libc::waitpid(pid, &mut status, libc::WNOHANG) };
+            if r == pid {
+                break;
+            }
+            if start.elapsed() > std::time::Duration::from_secs(30) {
+                // SAFETY: killing our own child, which hangs.
+                unsafe { libc::kill(pid, libc::SIGKILL) };
+                panic!("the forked child hung on the lock inherited from its parent");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        assert!(
+            libc::WIFEXITED(status) && libc::WEXITSTATUS(status) == 0,
+            "child status {status}"
+        );
     }
 }
