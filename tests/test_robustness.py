@@ -7,6 +7,7 @@ kernel that rejects valid input fails these tests as surely as one that accepts 
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -400,3 +401,67 @@ def test_huge_values_are_handled():
     assert df.bone_cylinders([[1e300, 0, 0]], [[1e-300, 0, 0]], grid, 1e300).shape == (1, 2, 2, 2)
     uv = cam.project([[1e308, 1e308, 1e308]])
     assert uv.shape == (1, 2)
+
+
+def test_raw_bindings_refuse_fortran_order_and_wrong_trailing_shapes():
+    """The bindings read inputs flat in C order: a Fortran-ordered array (contiguous, but
+    column-major) or a wrong trailing shape raises ShapeError naming the argument instead of
+    being reinterpreted silently."""
+    camera = random_camera(np.random.default_rng(3), size=(8, 6))
+    cam = camera.packed()
+    grid = df.VoxelGrid(center=(0, 0, 0), resolution=2, voxel_size=10.0).packed()
+    pts = np.array([[10.0, 20, 30], [400, -100, 5], [0, 0, 0]])
+    q = np.array([[1.0, 0, 0, 0], [0.5, 0.5, 0.5, 0.5]])
+    fortran = {
+        "points": lambda: _ext.project_points(cam, np.asfortranarray(pts)),
+        "q": lambda: _ext.quat_conjugate(np.asfortranarray(q)),
+        "starts": lambda: _ext.bone_cylinders(np.asfortranarray(pts), np.ones((3, 3)), grid, 1.0),
+        "mattes[0]": lambda: _ext.mcv_batch(
+            [np.asfortranarray(np.zeros((6, 8), np.uint8))], [128], cam.reshape(1, -1), grid.reshape(1, -1)
+        ),
+    }
+    for arg, call in fortran.items():
+        with pytest.raises(ShapeError, match=re.escape(arg) + ".*C-contiguous"):
+            call()
+    wrong = {
+        "points": lambda: _ext.project_points(cam, np.ones((1, 6))),
+        "starts": lambda: _ext.bone_cylinders(np.zeros((3, 1)), np.ones((3, 1)), grid, 1.0),
+        "a": lambda: _ext.quat_multiply(np.ones((2, 2)), np.ones((1, 4))),
+        "v": lambda: _ext.quat_rotate(np.ones((1, 4)), np.ones((4, 1))),
+        "q": lambda: _ext.quat_conjugate(np.ones((2, 2))),
+        "m": lambda: _ext.quat_from_matrix(np.ones((1, 9))),
+    }
+    for arg, call in wrong.items():
+        with pytest.raises(ShapeError, match=rf"^{arg}\b.*expected shape"):
+            call()
+    # the C-ordered inputs give the public functions' answers
+    np.testing.assert_array_equal(_ext.project_points(cam, pts), camera.project(pts))
+    np.testing.assert_array_equal(
+        _ext.quat_from_matrix(df.quat.to_matrix(q)), df.quat.from_matrix(df.quat.to_matrix(q))
+    )
+
+
+@pytest.mark.parametrize("code", [1.5, 2.9, -0.5])
+def test_raw_bindings_refuse_a_fractional_distortion_code(code):
+    cam = random_camera(np.random.default_rng(4), size=(4, 4)).packed()
+    cam[17] = code
+    with pytest.raises(CameraError, match="distortion model code"):
+        _ext.project_points(cam, np.zeros((1, 3)))
+
+
+def test_whole_numbers_only_for_pixel_counts():
+    with pytest.raises(CameraError, match=r"image_size: must be whole pixels"):
+        df.Camera(np.eye(3), np.eye(3), np.zeros(3), image_size=(64.9, 48.2))
+    assert df.Camera(np.eye(3), np.eye(3), np.zeros(3), image_size=(64.0, np.int64(48))).image_size == (64, 48)
+    bits = np.full((10, 2), 255, np.uint8)
+    with pytest.raises(ArgumentError, match=r"PackedMatte\.x0: expected an integer"):
+        df.PackedMatte(bits, 5.5, 5, 16, 10, 70, 50)
+    with pytest.raises(ArgumentError, match=r"PackedMatte\.w: expected an integer"):
+        df.PackedMatte(bits, 5, 5, 15.5, 10, 70, 50)
+    p = df.PackedMatte(bits, np.int64(5), 5, 16, 10, 70, np.int32(50))
+    assert (type(p.x0), type(p.height)) == (int, int)
+    # numpy integers are thread counts; bools and floats are not
+    assert df.quat.multiply(q := np.array([1.0, 0, 0, 0]), q, num_threads=np.int64(2)).tolist() == [1, 0, 0, 0]
+    for bad in (True, 2.0, np.bool_(True)):
+        with pytest.raises(ArgumentError, match="num_threads"):
+            df.quat.multiply(q, q, num_threads=bad)

@@ -11,6 +11,8 @@ safe.
 
 from __future__ import annotations
 
+import numpy as np
+
 from .errors import ArgumentError
 
 _default: int | None = None
@@ -33,9 +35,10 @@ def get_num_threads() -> int:
 
 
 def _check(n: object) -> int:
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1 or n > 1024:
+    # numpy integers count (a count read from an array or a config); bools and floats do not
+    if isinstance(n, (bool, np.bool_)) or not isinstance(n, (int, np.integer)) or not 1 <= n <= 1024:
         raise ArgumentError(f"num_threads: expected an integer in 1..1024 or None, got {n!r}")
-    return n
+    return int(n)
 
 
 def resolve(num_threads: int | None) -> int | None:

@@ -110,9 +110,12 @@ class Camera:
         elif d.size != n:
             raise CameraError(f"Camera({name}).dist: h36m takes exactly 5 coefficients (k1,k2,k3,p1,p2), got {d.size}")
         try:
-            w, h = (int(v) for v in image_size)
+            wf, hf = (float(v) for v in image_size)
         except Exception as exc:
             raise ShapeError(f"Camera({name}).image_size: expected (W, H), got {image_size!r}") from exc
+        if not (wf.is_integer() and hf.is_integer()):
+            raise CameraError(f"Camera({name}).image_size: must be whole pixels, got {(wf, hf)}")
+        w, h = int(wf), int(hf)
         if w <= 0 or h <= 0:
             raise CameraError(f"Camera({name}).image_size: must be positive, got {(w, h)}")
         for arr in (K, R, t, d):

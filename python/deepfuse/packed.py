@@ -46,6 +46,11 @@ class PackedMatte:
     height: int
 
     def __post_init__(self) -> None:
+        for name in ("x0", "y0", "w", "h", "width", "height"):
+            v = getattr(self, name)
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+                raise ArgumentError(f"PackedMatte.{name}: expected an integer number of pixels, got {v!r}")
+            object.__setattr__(self, name, int(v))
         b = self.bits
         if not isinstance(b, np.ndarray) or b.dtype != np.uint8 or b.ndim != 2:
             raise ShapeError("PackedMatte.bits: expected a 2-D uint8 array")

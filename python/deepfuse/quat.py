@@ -78,7 +78,7 @@ def from_matrix(m: Any) -> np.ndarray:
     m = as_float_array(m, "m")
     if m.ndim < 2 or m.shape[-2:] != (3, 3):
         raise ShapeError(f"m: expected shape (..., 3, 3), got {m.shape}")
-    return _ext.quat_from_matrix(m.reshape(-1, 9)).reshape(m.shape[:-2] + (4,))
+    return _ext.quat_from_matrix(m.reshape(-1, 3, 3)).reshape(m.shape[:-2] + (4,))
 
 
 def identity(shape: tuple[int, ...] = ()) -> np.ndarray:

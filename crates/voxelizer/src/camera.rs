@@ -158,7 +158,11 @@ impl Camera {
         }
         let t = Vector3::new(p[14], p[15], p[16]);
         let d = &p[18..23];
-        let dist = match p[17] as i64 {
+        let code = p[17];
+        if code.fract() != 0.0 {
+            return Err(Error::camera(arg, format!("unknown distortion model code {code}")));
+        }
+        let dist = match code as i64 {
             0 => Distortion::None,
             1 => Distortion::OpenCv {
                 k1: d[0],
@@ -342,6 +346,14 @@ mod tests {
         p[17] = 0.0;
         p[23] = 0.5;
         assert!(Camera::from_packed("c", &p).is_err());
+        // a fractional model code is no model (it used to be truncated: 1.5 read as OpenCV)
+        for code in [1.5, 2.9, -0.5] {
+            let p = packed(code, [0.0; 5]);
+            assert!(
+                matches!(Camera::from_packed("c", &p), Err(Error::Camera { .. })),
+                "{code}"
+            );
+        }
     }
 
     #[test]

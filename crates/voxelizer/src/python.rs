@@ -179,8 +179,27 @@ fn contiguous<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
     arg: &str,
     a: &'a numpy::PyReadonlyArray<'_, T, D>,
 ) -> PyResult<&'a [T]> {
+    // `as_slice` also accepts Fortran-ordered arrays, whose elements it would hand over in
+    // column-major order: only C order is the layout the kernels read.
+    if !a.is_c_contiguous() {
+        return Err(to_py(py, Error::shape(arg, "must be C-contiguous")));
+    }
     a.as_slice()
         .map_err(|_| to_py(py, Error::shape(arg, "must be C-contiguous")))
+}
+
+/// Checks that `shape` ends in `cols` (for example `[3]` for (N, 3) points, `[3, 3]` for
+/// matrices): the kernels read the data flat, so a wrong trailing shape would otherwise be
+/// reinterpreted silently.
+fn trailing(py: Python<'_>, arg: &str, shape: &[usize], cols: &[usize]) -> PyResult<()> {
+    if shape.len() < cols.len() || shape[shape.len() - cols.len()..] != *cols {
+        let want: Vec<String> = cols.iter().map(usize::to_string).collect();
+        return Err(to_py(
+            py,
+            Error::shape(arg, format!("expected shape (..., {}), got {shape:?}", want.join(", "))),
+        ));
+    }
+    Ok(())
 }
 
 fn cameras_from(py: Python<'_>, cams: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<Camera>> {
@@ -402,6 +421,8 @@ fn bone_cylinders<'py>(
     num_threads: Option<usize>,
 ) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
     let g = grid_from(py, &grid)?;
+    trailing(py, "starts", starts.shape(), &[3])?;
+    trailing(py, "directions", directions.shape(), &[3])?;
     let s = contiguous(py, "starts", &starts)?;
     let d = contiguous(py, "directions", &directions)?;
     let m = starts.shape()[0];
@@ -422,6 +443,7 @@ fn project_points<'py>(
     num_threads: Option<usize>,
 ) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
     let cam = Camera::from_packed("camera", contiguous(py, "camera", &camera)?).map_err(|e| to_py(py, e))?;
+    trailing(py, "points", points.shape(), &[3])?;
     let p = contiguous(py, "points", &points)?;
     let n = points.shape()[0];
     let out = run(py, Mode::Pool(num_threads), |_| volumes::project_points(&cam, p))?;
@@ -429,10 +451,11 @@ fn project_points<'py>(
 }
 
 macro_rules! quat_unary {
-    ($(#[$doc:meta])* $name:ident, $core:path, $arg:ident, $outcols:expr) => {
+    ($(#[$doc:meta])* $name:ident, $core:path, $arg:ident, $incols:expr, $outcols:expr) => {
         $(#[$doc])*
         #[pyfunction]
         fn $name<'py>(py: Python<'py>, $arg: PyReadonlyArrayDyn<'py, f64>) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
+            trailing(py, stringify!($arg), $arg.shape(), &$incols)?;
             let data = contiguous(py, stringify!($arg), &$arg)?;
             let out = run(py, Mode::Inline, |_| $core(data))?;
             let cols: &[usize] = &$outcols;
@@ -446,23 +469,23 @@ macro_rules! quat_unary {
 
 quat_unary!(
     /// Conjugates of (N, 4) quaternions.
-    quat_conjugate, quat::conjugate, q, [4]
+    quat_conjugate, quat::conjugate, q, [4], [4]
 );
 quat_unary!(
     /// Unit-norm copies of (N, 4) quaternions.
-    quat_normalize, quat::normalize, q, [4]
+    quat_normalize, quat::normalize, q, [4], [4]
 );
 quat_unary!(
     /// (N, 3, 3) rotation matrices of (N, 4) unit quaternions.
-    quat_to_matrix, quat::to_matrix, q, [3, 3]
+    quat_to_matrix, quat::to_matrix, q, [4], [3, 3]
 );
 quat_unary!(
     /// (N, 4) unit quaternions of (N, 3, 3) rotation matrices.
-    quat_from_matrix, quat::from_matrix, m, [4]
+    quat_from_matrix, quat::from_matrix, m, [3, 3], [4]
 );
 
 macro_rules! quat_binary {
-    ($(#[$doc:meta])* $name:ident, $core:path, $a:ident, $b:ident, $cols:expr) => {
+    ($(#[$doc:meta])* $name:ident, $core:path, $a:ident, $acols:expr, $b:ident, $cols:expr) => {
         $(#[$doc])*
         #[pyfunction]
         #[pyo3(signature = ($a, $b, num_threads=None))]
@@ -472,6 +495,8 @@ macro_rules! quat_binary {
             $b: PyReadonlyArrayDyn<'py, f64>,
             num_threads: Option<usize>,
         ) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
+            trailing(py, stringify!($a), $a.shape(), &[$acols])?;
+            trailing(py, stringify!($b), $b.shape(), &[$cols])?;
             let (sa, sb) = (contiguous(py, stringify!($a), &$a)?, contiguous(py, stringify!($b), &$b)?);
             let out = run(py, Mode::Pool(num_threads), |_| $core(sa, sb))?;
             into_array(py, vec![out.len() / $cols, $cols], out)
@@ -481,11 +506,11 @@ macro_rules! quat_binary {
 
 quat_binary!(
     /// Hamilton products of (N, 4) arrays.
-    quat_multiply, quat::multiply, a, b, 4
+    quat_multiply, quat::multiply, a, 4, b, 4
 );
 quat_binary!(
     /// Rotate (N, 3) vectors by (N, 4) unit quaternions.
-    quat_rotate, quat::rotate, q, v, 3
+    quat_rotate, quat::rotate, q, 4, v, 3
 );
 
 /// The number of worker threads a call with `num_threads=None` uses (`DEEPFUSE_NUM_THREADS`,
