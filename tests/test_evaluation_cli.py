@@ -147,15 +147,16 @@ def test_evaluate_on_a_totalcapture_root_with_two_centring_modes(tiny_run, tmp_p
 
 
 # ------------------------------------------------------------------------------------------------
-# Bad input: one-line errors, exit code 2, no traceback (each of these used to be accepted or to
-# end in a traceback)
+# Bad input: one-line errors, no traceback, exit code 2 for a bad option value and 1 for a
+# command that failed on its files or data (each of these used to be accepted or to end in a
+# traceback)
 # ------------------------------------------------------------------------------------------------
 
 
-def _fails(capsys, argv, *needles):
-    rc = cli_main(["evaluate", *map(str, argv), "--no-progress"])
+def _fails(capsys, argv, *needles, rc=2):
+    got = cli_main(["evaluate", *map(str, argv), "--no-progress"])
     err = capsys.readouterr().err
-    assert rc == 2, err
+    assert got == rc, err
     last = err.strip().splitlines()[-1]  # argparse may print its usage above the one-line error
     assert "Traceback" not in err and last.startswith("deepfuse evaluate"), err
     for n in needles:
@@ -198,7 +199,12 @@ def test_evaluate_refuses_shards_packed_at_another_threshold(tiny_run, tmp_path,
     other = tmp_path / "shards_t06"
     convert(root, other, ConvertConfig(threshold=0.6, max_frames=2), subjects="4", progress=False)
     _fails(
-        capsys, [fusion, other, "--out", tmp_path / "ev", "--no-plots"], "threshold 0.6", "threshold 0.5", str(other)
+        capsys,
+        [fusion, other, "--out", tmp_path / "ev", "--no-plots"],
+        "threshold 0.6",
+        "threshold 0.5",
+        str(other),
+        rc=1,
     )
     assert not (tmp_path / "ev").exists()
 
@@ -227,11 +233,11 @@ def test_evaluate_recentres_shards_on_the_stored_hull_or_the_ground_truth(tiny_r
 
 def test_evaluate_cli_reports_bad_arguments(tiny_run, tmp_path, capsys, monkeypatch):
     root, shards, fusion, _ = tiny_run
-    assert cli_main(["evaluate", str(tmp_path / "missing.safetensors"), str(tmp_path)]) == 2
+    assert cli_main(["evaluate", str(tmp_path / "missing.safetensors"), str(tmp_path)]) == 1
     assert "missing.safetensors" in capsys.readouterr().err
     junk = tmp_path / "junk.safetensors"
     junk.write_bytes(b"\x01\x02")
-    _fails(capsys, [junk, shards], str(junk), "safetensors")
+    _fails(capsys, [junk, shards], str(junk), "safetensors", rc=1)
     a_file = tmp_path / "taken"
     a_file.write_text("x")
     _fails(capsys, [fusion, shards, "--out", a_file], "out", str(a_file), "not a folder")
@@ -320,3 +326,8 @@ def test_calibrate_reports_bad_arguments(tiny_run, tmp_path, capsys):
         assert cli_main(["calibrate", *argv, "--no-progress"]) == 2
         err = capsys.readouterr().err
         assert err.startswith("deepfuse calibrate: error:") and needle in err, err
+    # a command that fails on its files exits 1, as every other command does (it used to be 2)
+    missing = tmp_path / "missing.safetensors"
+    assert cli_main(["calibrate", str(missing), str(shards), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("deepfuse calibrate: error:") and str(missing) in err, err

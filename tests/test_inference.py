@@ -202,3 +202,81 @@ def test_docs_snippets_run_as_written(tmp_path, monkeypatch):
     for code in blocks:
         exec(compile(textwrap.dedent(code), str(doc), "exec"), scope)  # blocks inside list items are indented
     assert (tmp_path / "eval" / "metrics.json").is_file()
+
+
+def _estimator(path, **kw):
+    from reference import random_camera
+
+    rng = np.random.default_rng(0)
+    cams = [random_camera(rng, size=(40, 30), name=f"cam{k}") for k in range(8)]
+    frames = [(rng.random((8, 30, 40)) > 0.5).astype(np.uint8) for _ in range(3)]
+    q = rng.normal(size=(3, 13, 4))
+    centers = rng.normal(size=(3, 3)) * 100 + [0, 0, 1000]
+    return df.Estimator(path, cams, device="cpu", **kw), frames, q, centers
+
+
+def test_estimator_checks_frame_counts_and_returns_empty_batches(weights):
+    """Mattes, bone_quats and centers of different frame counts are refused naming the argument
+    (they used to raise IndexError or be cut silently); no frame gives empty arrays (hull mode
+    used to fail in np.stack)."""
+    _, path = weights
+    for center in ("hull", "previous"):
+        est, frames, q, centers = _estimator(path, center=center)
+        for out in (est.predict_batch([], None), est.predict_batch([], np.zeros((0, 13, 4)))):
+            assert {k: v.shape for k, v in out.items()} == {
+                "stage1": (0, 21, 3), "stage2": (0, 21, 3), "centers": (0, 3), "confidence": (0, 21)}  # fmt: skip
+        with pytest.raises(
+            df.ShapeError, match=r"bone_quats: expected shape \(3, 13, 4\) \(13 IMU bones for 3 frames\)"
+        ):
+            est.predict_batch(frames, q[:2], centers)
+        with pytest.raises(df.ShapeError, match=r"bone_quats: expected shape \(2, 13, 4\)"):
+            est.predict_batch(frames[:2], q, centers[:2])
+        with pytest.raises(df.ShapeError, match=r"centers: expected shape \(3, 3\) for 3 frames"):
+            est.predict_batch(frames, q, centers[:2])
+        with pytest.raises(df.ArgumentError, match="bone_quats: the fusion model needs"):
+            est.predict_batch(frames, None, centers)
+        with pytest.raises(
+            df.ShapeError, match=r"bone_quats: expected shape \(13, 4\) \(13 IMU bones\), got \(12, 4\)"
+        ):
+            est(frames[0], q[0][:12])
+
+
+def test_estimator_quaternions_are_normalised_and_bad_ones_named(weights):
+    _, path = weights
+    est, frames, q, centers = _estimator(path, center="hull")
+    a = est.predict_batch(frames, q, centers)
+    b = est.predict_batch(frames, q * 5.0, centers)  # IMU output off unit norm: normalised
+    np.testing.assert_allclose(a["stage2"], b["stage2"], atol=1e-4)
+    bad = q.copy()
+    bad[2, 4] = 0.0
+    with pytest.raises(df.QuaternionError, match=r"bone_quats\[2, 4\]: zero quaternion .*IMU bone 4, frame 2"):
+        est.predict_batch(frames, bad, centers)
+    bad[2, 4] = [np.nan, 0, 0, 1]
+    with pytest.raises(df.QuaternionError, match=r"non-finite .*IMU bone 4, frame 2"):
+        est.predict_batch(frames, bad, centers)
+
+
+def test_estimator_options_are_checked_at_construction(weights):
+    _, path = weights
+    est, *_ = _estimator(path, center="tracked")  # the CLI's name for tracking
+    assert est.center == "previous"
+    for bad in (0, -1, 1.5):
+        with pytest.raises(df.ArgumentError, match="num_threads"):
+            _estimator(path, num_threads=bad)
+    loaded = df.load_model(path, "cpu")
+    for dev in ("meta", "mps"):
+        with pytest.raises(df.ArgumentError, match=rf"device: expected cpu, cuda or cuda:N, got '{dev}'"):
+            df.Estimator(loaded, est.cameras, device=dev)
+    assert loaded.device.type == "cpu"  # not moved by the refused call
+
+
+def test_save_weights_refuses_a_spec_load_would_refuse(weights, tmp_path):
+    net, _ = weights
+    for spec, needle in (
+        (InputSpec(resolution=32, voxel_size=70.0, num_cameras=4), "4 input channels, the model takes 8 cameras"),
+        (InputSpec(resolution=32, voxel_size=70.0, num_joints=17), "17 joints, the model has 21"),
+        (InputSpec(resolution=24, voxel_size=70.0), "cannot be pooled"),
+    ):
+        with pytest.raises(df.ArgumentError, match=needle):
+            save_weights(net, tmp_path / "bad.safetensors", spec)
+    assert not (tmp_path / "bad.safetensors").exists()

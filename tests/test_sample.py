@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 import deepfuse as df
 from deepfuse import geometry as G
 from deepfuse import skeleton
-from deepfuse.errors import ArgumentError, GridError, NonFiniteError, ShapeError
+from deepfuse.errors import ArgumentError, GridError, QuaternionError, ShapeError
 from deepfuse.model import DeepFuseConfig
 from deepfuse.sample import InputSpec, Sample, subject_id, subject_label
 
@@ -147,8 +147,12 @@ def test_bone_directions_local_matches_scipy():
         world = Rotation.from_quat(q[n][:, [1, 2, 3, 0]]).apply(table)  # scipy is x, y, z, w
         np.testing.assert_allclose(got[n], Rotation.from_euler("z", yaw[n]).inv().apply(world), atol=1e-9)
     np.testing.assert_allclose(G.bone_directions_local(q[0], 0.0), G.bone_directions_local(q[0], 0.0, table))
-    with pytest.raises(NonFiniteError):
+    with pytest.raises(QuaternionError, match=r"bone_quats\[0\]: zero quaternion .*IMU bone 0\)"):
         G.bone_directions_local(np.zeros((13, 4)), 0.0)
+    bad = q.copy()
+    bad[2, 5, 1] = np.nan
+    with pytest.raises(QuaternionError, match=r"bone_quats\[2, 5\]: non-finite .*IMU bone 5, frame 2\); 1 bad"):
+        G.bone_directions_local(bad, yaw)
     with pytest.raises(ShapeError, match="table"):
         G.bone_directions_local(q[0], 0.0, table[:5])
 

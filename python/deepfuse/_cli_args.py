@@ -37,6 +37,8 @@ __all__ = [
 LOG_LEVELS = ("debug", "info", "warning", "error")
 CENTER_MODES = ("hull", "gt", "gt_bbox")
 EVAL_CENTER_MODES = ("hull", "gt", "gt_bbox", "previous")
+#: ``split`` values of evaluation and calibration (``val``: the held-out end of each training sequence)
+EVAL_SPLITS = ("test", "test_seen", "test_unseen", "train", "val", "all")
 
 
 # --- value types ----------------------------------------------------------------------------
@@ -374,7 +376,7 @@ def configure_evaluate(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--compare", metavar="LABEL=CKPT", action="append", default=[],
                    help="also evaluate this model on the same frames (repeatable)")  # fmt: skip
-    p.add_argument("--split", default="test", choices=["test", "test_seen", "test_unseen", "train", "val", "all"],
+    p.add_argument("--split", default="test", choices=EVAL_SPLITS,
                    help="frames to evaluate (default test; val: the held-out end of each training sequence)")  # fmt: skip
     p.add_argument("--subjects", action=_ListAction, item=subject_number, as_text=True, default=None,
                    metavar="1,2,...", help="subject numbers, e.g. 4,5 (default all of the split)")  # fmt: skip

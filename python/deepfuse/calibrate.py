@@ -57,6 +57,8 @@ def calibrate_weights(
     modes = parse_center_modes(center)
     models = load_models(path, None, None, device)
     paths = [data] if isinstance(data, (str, os.PathLike)) else list(data)
+    if not paths:
+        raise ArgumentError("data: no shard folder or capture root given")
     sources = [open_source(p, sel, models, modes) for p in paths]
     preds = collect_predictions(models, sources, baseline=False, progress=progress)
     if preds.num_frames == 0:
@@ -80,9 +82,12 @@ def run_cli(args: argparse.Namespace) -> int:
             subjects=parse_csv_list(args.subjects), sequences=parse_csv_list(args.sequences), stride=args.stride,
             max_frames=args.max_frames, batch_size=args.batch_size,
         )  # fmt: skip
-    except (DeepfuseError, FileNotFoundError, ValueError, OSError) as exc:
+    except ArgumentError as exc:  # a bad option value
         print(f"deepfuse calibrate: error: {one_line(exc)}", file=sys.stderr)
         return 2
+    except (DeepfuseError, ValueError, OSError) as exc:  # the command failed (files, data, model)
+        print(f"deepfuse calibrate: error: {one_line(exc)}", file=sys.stderr)
+        return 1
     x = r["in_sample"]
     print(f"confidence calibration fitted on {r['pairs']} joints ({r['source']}); on those frames expected error vs "
           f"error Spearman {x['spearman']:.3f}, mean |expected - actual| {x['mean_abs_diff_mm']:.1f} mm (in sample)")  # fmt: skip

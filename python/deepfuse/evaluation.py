@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from ._cli_args import EVAL_SPLITS
 from .errors import ArgumentError, DeepfuseError, FormatError, one_line
 from .sample import CENTER_MODES, Sample
 
@@ -86,6 +87,8 @@ class Selection:
     def __post_init__(self) -> None:
         from .sample import subject_id
 
+        if self.split is not None and self.split not in EVAL_SPLITS:
+            raise ArgumentError(f"split: unknown split {self.split!r}; expected one of {', '.join(EVAL_SPLITS)}")
         for name in ("stride", "batch_size"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or int(v) < 1:
@@ -777,6 +780,8 @@ def evaluate_weights(
 
         _check_cameras(render_cameras, models[0].spec.num_cameras)
     paths = [data] if isinstance(data, (str, os.PathLike)) else list(data)
+    if not paths:
+        raise ArgumentError("data: no shard folder or capture root given")
     sources = [open_source(p, sel, models, modes) for p in paths]
     preds = collect_predictions(models, sources, camera_subsets=camera_subsets, baseline=baseline, progress=progress)
     h36m = models[0].spec.joint_set == "h36m17"
@@ -908,9 +913,12 @@ def run_cli(args: argparse.Namespace) -> int:
             protocols=getattr(args, "protocols", None), exclude_damaged=getattr(args, "exclude_damaged", False),
             root_relative=getattr(args, "root_relative", False),
         )  # fmt: skip
-    except (DeepfuseError, FileNotFoundError, ValueError, OSError) as exc:
+    except ArgumentError as exc:  # a bad option value
         print(f"deepfuse evaluate: error: {one_line(exc)}", file=sys.stderr)
         return 2
+    except (DeepfuseError, ValueError, OSError) as exc:  # the command failed (files, data, model)
+        print(f"deepfuse evaluate: error: {one_line(exc)}", file=sys.stderr)
+        return 1
     from .metrics import format_table
 
     print(format_table(report.results, groups=False))

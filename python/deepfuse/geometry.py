@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from ._validate import as_float_array, check_finite, check_last_dim, float_vector
-from .errors import CameraError, GridError, NonFiniteError, ShapeError
+from .errors import CameraError, GridError, QuaternionError, ShapeError
 
 __all__ = [
     "Camera",
@@ -299,8 +299,9 @@ def bone_directions_local(bone_quats: Any, yaw: Any, table: Any = None) -> np.nd
     bone_quats : (..., B, 4) w-first global bone orientations (bone frame -> world).
     yaw : (...) radians, the grid's yaw. table : (B, 3) unit ``o_b`` in each bone's own frame
     (default :data:`deepfuse.skeleton.IMU_BONE_DIRECTION`). Returns (..., B, 3) float64.
-    Non-unit quaternions are normalised; zero or non-finite ones raise
-    :class:`~deepfuse.errors.NonFiniteError` (a ``ValueError``); wrong shapes :class:`ShapeError`.
+    Non-unit quaternions are normalised (IMU output drifts off unit norm); a zero or non-finite
+    one raises :class:`~deepfuse.errors.QuaternionError` (a ``ValueError``) naming its index;
+    wrong shapes :class:`ShapeError`.
     """
     q = np.asarray(bone_quats, dtype=np.float64)
     if q.ndim < 2 or q.shape[-1] != 4:
@@ -311,8 +312,13 @@ def bone_directions_local(bone_quats: Any, yaw: Any, table: Any = None) -> np.nd
     if o.shape != (q.shape[-2], 3):
         raise ShapeError(f"table: expected shape ({q.shape[-2]}, 3) for {q.shape[-2]} bones, got {o.shape}")
     n = np.linalg.norm(q, axis=-1, keepdims=True)
-    if not np.all(np.isfinite(q)) or np.any(n == 0):
-        raise NonFiniteError("bone_quats: holds a non-finite or zero-norm quaternion")
+    bad = ~np.all(np.isfinite(q), axis=-1) | (n[..., 0] == 0)
+    if np.any(bad):
+        at = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise QuaternionError(
+            f"bone_quats[{', '.join(map(str, at))}]: {'zero' if np.all(q[at] == 0) else 'non-finite'} quaternion "
+            f"{q[at].tolist()} (IMU bone {at[-1]}{f', frame {at[0]}' if len(at) == 2 else ''}); {int(bad.sum())} bad in all"
+        )
     q = q / n
     w, v = q[..., :1], q[..., 1:]
     # rotate o_b by q: o + 2w (v x o) + 2 v x (v x o)

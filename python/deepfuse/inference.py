@@ -61,8 +61,9 @@ __all__ = [
 def resolve_device(device: Any = None) -> torch.device:
     """``device`` as a :class:`torch.device` (None or ``"auto"``: CUDA when available, else CPU).
 
-    Raises :class:`~deepfuse.errors.ArgumentError` for an unknown device string or CUDA
-    requested where torch sees no CUDA device.
+    Raises :class:`~deepfuse.errors.ArgumentError` for an unknown device string, a device type
+    deepfuse does not run on (``mps``, ``meta``, ...) or CUDA requested where torch sees no CUDA
+    device.
     """
     if device is None or device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -70,6 +71,8 @@ def resolve_device(device: Any = None) -> torch.device:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as exc:
         raise ArgumentError(f"device: expected cpu, cuda or cuda:N, got {device!r}") from exc
+    if dev.type not in ("cpu", "cuda"):
+        raise ArgumentError(f"device: expected cpu, cuda or cuda:N, got {device!r}")
     if dev.type == "cuda":
         if not torch.cuda.is_available():
             raise ArgumentError(f"device: {device!r} requested but CUDA is not available")
@@ -456,7 +459,14 @@ class Estimator:
     available; amp : bfloat16 autocast on CUDA unless False. voxeliser : ``"rust"``, ``"torch"``
     (the volume made on ``device`` by :mod:`deepfuse.torch_volumes`, identical) or ``"auto"``:
     the Rust kernel on the CPU; elsewhere both are timed on the first frame and the faster one is
-    kept (:func:`pick_voxeliser`; :attr:`voxeliser` holds the choice afterwards).
+    kept (:func:`pick_voxeliser`; :attr:`voxeliser` holds the choice afterwards). num_threads :
+    Rust worker threads (None: the process default).
+
+    A :class:`LoadedModel` passed in is shared, not copied: it is moved to ``device``.
+    ``bone_quats`` are w-first (13, 4) per frame in the weights' IMU order; they need not be unit
+    (each is normalised, as IMU output drifts off unit norm), but a zero or non-finite one
+    raises :class:`~deepfuse.errors.QuaternionError` naming the frame and IMU. Vision-only models
+    ignore them (None is accepted).
     """
 
     def __init__(
@@ -475,8 +485,13 @@ class Estimator:
         if voxeliser not in VOXELISERS:
             raise ArgumentError(f"voxeliser: expected one of {VOXELISERS}, got {voxeliser!r}")
 
+        center = "previous" if center == "tracked" else center  # the CLI's name for it
         if center not in ("hull", "previous"):
-            raise ArgumentError(f"center: expected 'hull' or 'previous', got {center!r}")
+            raise ArgumentError(f"center: expected 'hull' or 'previous' (tracking), got {center!r}")
+        if num_threads is not None:
+            from ._threads import resolve
+
+            resolve(num_threads)  # refused here, not at the first frame
         self.device = resolve_device(device)
         self.loaded = as_loaded(model, device=self.device).to(self.device)
         self.cameras = list(cameras)
@@ -515,8 +530,32 @@ class Estimator:
         """Forget the tracked centre (the next frame is centred on its hull)."""
         self.tracker.reset()
 
-    def _samples(self, mattes: Sequence[Any], bone_quats: Any, centers: np.ndarray) -> list[Sample]:
-        q = None if bone_quats is None else np.asarray(bone_quats, dtype=np.float64)
+    def _empty(self) -> dict[str, np.ndarray]:
+        """The result of a batch of no frame: every array with a leading 0."""
+        j = self.spec.num_joints
+        shapes = {"stage1": (j, 3), "stage2": (j, 3), "centers": (3,), "confidence": (j,)}
+        if self.loaded.confidence_calibration is not None:
+            shapes["expected_error"] = (j,)
+        return {k: np.zeros((0, *v)) for k, v in shapes.items()}
+
+    def _quats(self, bone_quats: Any, n: int | None) -> np.ndarray | None:
+        """``bone_quats`` as float64 (13, 4) (``n`` None) or (n, 13, 4); None for a vision-only
+        model. Raises ShapeError naming the expected shape (IMU count from the bone table)."""
+        if self.loaded.config.vision_only:
+            return None
+        bones = len(bone_table_or_default(self.spec))
+        want = (bones, 4) if n is None else (n, bones, 4)
+        if bone_quats is None and n == 0:
+            return None
+        if bone_quats is None:
+            raise ArgumentError(f"bone_quats: the fusion model needs {want} w-first IMU bone orientations, got None")
+        q = np.asarray(bone_quats, dtype=np.float64)
+        if q.shape != want:
+            what = f"{bones} IMU bones" + ("" if n is None else f" for {n} frames")
+            raise ShapeError(f"bone_quats: expected shape {want} ({what}), got {q.shape}")
+        return q
+
+    def _samples(self, mattes: Sequence[Any], q: np.ndarray | None, centers: np.ndarray) -> list[Sample]:
         return [
             Sample(0, "live", t, cameras=self.cameras, mattes=m, bone_quats=None if q is None else q[t], center=c)
             for t, (m, c) in enumerate(zip(mattes, centers))
@@ -529,26 +568,29 @@ class Estimator:
         Returns ``{"stage1", "stage2"}`` (N, J, 3) world mm, ``"centers"`` (N, 3),
         ``"confidence"`` (N, J) and, for calibrated weights, ``"expected_error"`` (N, J) mm."""
         frames = list(mattes)
+        n = len(frames)
+        q = self._quats(bone_quats, n)
+        if centers is not None:
+            c = np.asarray(centers, dtype=np.float64)
+            if c.shape != (n, 3):
+                raise ShapeError(f"centers: expected shape ({n}, 3) for {n} frames of mattes, got {c.shape}")
+        if n == 0:
+            return self._empty()
         if centers is None and self.center == "previous":
-            outs = [self(m, None if bone_quats is None else bone_quats[t]) for t, m in enumerate(frames)]
-            j = self.spec.num_joints
-            shapes = {"stage1": (j, 3), "stage2": (j, 3), "center": (3,), "confidence": (j,)}
-            if self.loaded.confidence_calibration is not None:
-                shapes["expected_error"] = (j,)
-            return {("centers" if k == "center" else k): np.stack([o[k] for o in outs]) if outs else np.zeros((0, *v))
-                    for k, v in shapes.items()}  # fmt: skip
+            outs = [self(m, None if q is None else q[t]) for t, m in enumerate(frames)]
+            return {("centers" if k == "center" else k): np.stack([o[k] for o in outs]) for k in outs[0]}
         if centers is None:
-            centers = np.stack([r.center for r in self.tracker.centerer.batch(frames)]) if frames else np.zeros((0, 3))
-        c = np.asarray(centers, dtype=np.float64).reshape(len(frames), 3)
-        return predict_world(self.loaded, self.volumes(self._samples(frames, bone_quats, c)), amp=self.amp,
+            c = np.stack([r.center for r in self.tracker.centerer.batch(frames)])
+        return predict_world(self.loaded, self.volumes(self._samples(frames, q, c)), amp=self.amp,
                              num_threads=self.num_threads)  # fmt: skip
 
     def __call__(self, mattes: Any, bone_quats: Any) -> dict[str, np.ndarray]:
         """One frame: mattes (K, H, W) or K (H_k, W_k) arrays, bone_quats (13, 4). Returns
         ``{"stage1", "stage2"}`` (J, 3) world mm, ``"center"`` (3,), ``"confidence"`` (J,) and,
         for calibrated weights, ``"expected_error"`` (J,) mm."""
+        q = self._quats(bone_quats, None)
         c = self.tracker.center(mattes)
-        q = None if bone_quats is None else np.asarray(bone_quats, dtype=np.float64)[None]
+        q = None if q is None else q[None]
         out = predict_world(
             self.loaded, self.volumes(self._samples([mattes], q, c[None])), amp=self.amp, num_threads=self.num_threads
         )

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import FormatError
+from .errors import ArgumentError, FormatError, GridError
 from .sample import InputSpec
 
 __all__ = ["WEIGHTS_FORMAT", "CHECKPOINT_FORMAT", "CALIBRATION_KEY", "WeightsInfo", "save_weights", "load_weights",
@@ -82,6 +82,7 @@ def save_weights(model: Any, path: str | os.PathLike, spec: InputSpec, extra: An
     if not isinstance(spec, InputSpec):
         raise TypeError(f"save_weights: spec must be an InputSpec, got {type(spec).__name__}")
     core = _unwrap(model)
+    _check_spec(spec, core.config)  # what load_weights checks, so no file is written that it refuses
     tensors = {k: v.detach().cpu().contiguous().clone() for k, v in core.state_dict().items()}
     meta = {
         "format": WEIGHTS_FORMAT,
@@ -91,13 +92,26 @@ def save_weights(model: Any, path: str | os.PathLike, spec: InputSpec, extra: An
     }
     if calibration is not None:
         if calibration.num_joints != core.config.num_joints:
-            raise ValueError(f"save_weights: the calibration has {calibration.num_joints} joints, "
-                             f"the model {core.config.num_joints}")  # fmt: skip
+            raise ArgumentError(f"save_weights: the calibration has {calibration.num_joints} joints, "
+                                f"the model {core.config.num_joints}")  # fmt: skip
         meta[CALIBRATION_KEY] = json.dumps(calibration.to_dict())
     path = Path(path)
     with atomic_path(path) as tmp:
         save_file(tensors, str(tmp), metadata=meta)
     return path
+
+
+def _check_spec(spec: InputSpec, config: Any) -> None:
+    """Raises :class:`~deepfuse.errors.ArgumentError` when ``spec`` does not describe the input
+    of a model of ``config`` (channels, joints, a grid that pools to the model's input)."""
+    if spec.input_channels != config.num_cameras:
+        raise ArgumentError(f"spec: {spec.input_channels} input channels, the model takes {config.num_cameras} cameras")
+    if spec.num_joints != config.num_joints:
+        raise ArgumentError(f"spec: {spec.num_joints} joints, the model has {config.num_joints}")
+    try:
+        spec.pool_factor(config)
+    except GridError as exc:
+        raise ArgumentError(f"spec: {exc}") from exc
 
 
 def spec_from_legacy(info: dict, config: dict) -> InputSpec:
@@ -245,8 +259,10 @@ def load_weights(path: str | os.PathLike, device: Any = "cpu") -> tuple[Any, Wei
         model.load_state_dict(state)
     except (TypeError, ValueError, RuntimeError, KeyError) as exc:
         raise FormatError(f"the tensors do not fit the model config stored with them ({exc})", p) from exc
-    if info.spec.input_channels != model.config.num_cameras or info.spec.num_joints != model.config.num_joints:
-        raise FormatError("the input description disagrees with the model config (input channels or joints)", p)
+    try:
+        _check_spec(info.spec, model.config)
+    except ArgumentError as exc:
+        raise FormatError(f"the input description disagrees with the model config ({exc})", p) from exc
     model.to(device).eval()
     return model, info
 
