@@ -175,3 +175,39 @@ def test_auto_voxeliser_is_rust_on_the_cpu_and_the_faster_one_elsewhere():
     assert pick_voxeliser("meta", trial, repeats=2) == "rust"
     with pytest.raises(df.ArgumentError, match="voxeliser"):
         df.Estimator(None, [], voxeliser="gpu")
+
+
+def test_warmup_not_below_the_frames_replayed_is_refused(setup, capsys):
+    """--warmup 1 with --max-frames 1 used to be lowered to 0 in silence, reporting the cold first
+    frame as the achieved rate; it is an ArgumentError giving both numbers, raised before the
+    weights are even loaded (here they do not exist)."""
+    root, weights, base = setup
+    argv = ["live", str(root), "--weights", str(base / "absent.safetensors"), "--max-frames", "1", "--warmup", "1"]
+    assert cli_main(argv) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "--warmup 1" in last and "--max-frames 1" in last and "absent" not in last, last
+    # the sequence's own length counts too (6 frames here), and the Python API refuses the same
+    assert cli_main(["live", str(root), "--weights", str(weights), "--warmup", "6", "--log-level", "error"]) == 2
+    assert "--warmup 6" in capsys.readouterr().err
+    loaded = df.load_model(weights, "cpu")
+    seq = TotalCapture(root).open(4, "walking2")
+    with pytest.raises(df.errors.ArgumentError, match="--warmup 2 must be less than the 2 frames"):
+        replay(loaded, make_backend(loaded), seq, num_frames=2, throttle=False, warmup=2)
+    with pytest.raises(df.errors.ArgumentError, match="warmup"):
+        replay(loaded, make_backend(loaded), seq, num_frames=2, throttle=False, warmup=-1)
+
+
+@pytest.mark.parametrize("command", ["predict", "live"])
+def test_onnx_backend_refuses_a_cuda_device(setup, capsys, tmp_path, command):
+    """The ONNX backend runs on the CPU only: --device cuda with it is refused (naming --device),
+    whether or not CUDA is available, instead of running on the CPU in silence."""
+    root, weights, _ = setup
+    if command == "predict":
+        argv = ["predict", str(weights), str(root), "--out", str(tmp_path / "p"), "--no-progress"]
+    else:
+        argv = ["live", str(root), "--weights", str(weights), "--out", str(tmp_path / "p")]
+    assert cli_main([*argv, "--backend", "onnx", "--device", "cuda", "--max-frames", "3"]) == 2
+    err = capsys.readouterr().err
+    last = err.strip().splitlines()[-1]
+    assert "Traceback" not in err and "--device cuda" in last and "--backend onnx" in last, err
+    assert not (tmp_path / "p").exists()  # refused before any output or export

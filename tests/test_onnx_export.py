@@ -254,3 +254,30 @@ def test_export_command_names_a_bad_weights_file(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "junk.safetensors" in err and "Traceback" not in err
     assert not (tmp_path / "x.onnx").exists()
+
+
+def test_export_to_a_folder_is_refused_before_any_work(tmp_path, capsys, monkeypatch):
+    """An existing folder as the output used to be found only at the final rename, after the
+    whole export, as "[Errno 21] Is a directory: '.o1.tmp-...' -> 'o1'"; it is now refused up
+    front in one line that names the folder and no temporary file."""
+    import deepfuse.onnx_export as ox
+    import deepfuse.weights
+    from deepfuse.cli import main
+
+    def no_work(*a, **k):
+        raise AssertionError("the export ran")
+
+    monkeypatch.setattr(ox, "_torch_export", no_work)
+    monkeypatch.setattr(deepfuse.weights, "load_weights", no_work)
+    folder = tmp_path / "o1"
+    folder.mkdir()
+    with pytest.raises(ArgumentError, match="o1 is a folder, not a file"):
+        export_onnx(tiny_model(6), folder)
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(ArgumentError, match="f is a file, not a folder"):
+        export_onnx(tiny_model(6), tmp_path / "f" / "m.onnx")
+    assert main(["export", str(tmp_path / "w.safetensors"), "--onnx", str(folder)]) == 2
+    err = capsys.readouterr().err
+    assert err.strip().splitlines()[-1] == f"deepfuse export: error: onnx: {folder} is a folder, not a file", err
+    assert ".tmp-" not in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f", "o1"] and list(folder.iterdir()) == []

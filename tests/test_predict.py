@@ -305,3 +305,15 @@ def test_onnx_backend_gives_the_pytorch_joints(setup, exported, tmp_path, capsys
     other = tiny_weights(base / "other.safetensors", seed=5)
     _fails(capsys, [other, root, "--out", tmp_path / "bad", "--backend", "onnx", "--onnx", exported],
            "does not reproduce", rc=2)  # fmt: skip
+
+
+def test_predict_capture_names_every_split_and_takes_previous_for_tracked(setup, tmp_path):
+    from deepfuse.predict import predict_capture
+
+    root, weights, _ = setup
+    with pytest.raises(df.ArgumentError, match=r"split: unknown split 'bogus'; expected one of all, train, test"):
+        predict_capture(weights, root, tmp_path / "a", split="bogus", progress=False)
+    with pytest.raises(df.ArgumentError, match=r"center: expected one of tracked, hull \(or previous\)"):
+        predict_capture(weights, root, tmp_path / "b", center="gt", progress=False)
+    s = predict_capture(weights, root, tmp_path / "c", center="previous", max_frames=2, progress=False)
+    assert s["center"] == "tracked" and s["num_frames"] == 2

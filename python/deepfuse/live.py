@@ -7,7 +7,8 @@ of a :class:`deepfuse.Estimator`. With ``--no-throttle`` frames are taken as fas
 processed. Reported: achieved Hz (timed frames / wall time) and per-stage latency percentiles
 (:mod:`deepfuse.timing`: decode, centre, voxelise, stage 1, IMU-bone layer, stage 2, output;
 the ONNX backend runs the network as one ``network`` stage). The first ``--warmup`` frames are
-predicted but not timed.
+predicted but not timed; a ``--warmup`` not below the frames replayed (``--max-frames``, or the
+sequence's length) is an error, since no frame would be left to time.
 
 Python API (what ``benchmarks/inference.py`` uses too)::
 
@@ -43,6 +44,29 @@ def open_sequence(root: Any, subject: int | None = None, sequence: str | None = 
     return seqs[0]
 
 
+def _frames_to_replay(total: int, num_frames: int | None, warmup: int) -> tuple[int, int]:
+    """``(n, warm)``: the frames to replay of a sequence of ``total`` (``num_frames``, None: all)
+    and the warm-up frames among them. :class:`ArgumentError` when there is no frame to replay,
+    for a negative ``warmup``, and when ``warmup >= n`` (no frame would be left to time; the
+    message gives both numbers)."""
+    n = total if num_frames is None else min(int(num_frames), total)
+    if n < 1:
+        raise ArgumentError(f"max-frames: the sequence has {total} frames, nothing to replay")
+    try:
+        warm = int(warmup)
+    except (TypeError, ValueError):
+        warm = -1
+    if isinstance(warmup, bool) or warm != warmup or warm < 0:
+        raise ArgumentError(f"warmup: expected a number of frames >= 0, got {warmup!r}")
+    if warm >= n:
+        why = f"--max-frames {num_frames}" if num_frames is not None and n == int(num_frames) else "the whole sequence"
+        raise ArgumentError(
+            f"warmup: --warmup {warm} must be less than the {n} frames replayed ({why}): warm-up frames are "
+            "not timed, so no frame would be left to time"
+        )
+    return n, warm
+
+
 def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None, fps: float | None = None,
            throttle: bool = True, warmup: int = 2, center: str = "tracked", num_threads: int | None = None,
            voxeliser: str = "auto") -> dict:  # fmt: skip
@@ -51,7 +75,9 @@ def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None
     backend : :func:`deepfuse.predict.make_backend`. fps : arrival rate (default the capture's:
     60 Hz TotalCapture, 50 Hz Human3.6M).
     throttle : wait for each frame's arrival time (False: as fast as possible). warmup : frames
-    at the start that are predicted but not timed (JIT, caches). center : ``tracked`` or ``hull``.
+    at the start that are predicted but not timed (JIT, caches); it must be less than the frames
+    replayed (else :class:`ArgumentError`, so a cold frame is never reported as the rate).
+    center : ``tracked`` or ``hull``.
     voxeliser : ``auto``, ``rust`` or ``torch`` (:class:`deepfuse.Estimator`).
     Returns ``{"hz", "fps", "throttled", "frames", "timed_frames", "late_frames", "stages",
     "stage2", "stage1", "centers", "confidence", "frame_indices"}``; ``stages`` is
@@ -65,9 +91,7 @@ def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None
     rate = float(fps or getattr(seq, "frame_rate", FRAME_RATE))
     if not rate > 0:
         raise ArgumentError(f"fps: expected a positive frame rate, got {fps!r}")
-    n = seq.num_frames if num_frames is None else min(int(num_frames), seq.num_frames)
-    if n < 1:
-        raise ArgumentError(f"max-frames: the sequence has {seq.num_frames} frames, nothing to replay")
+    n, warm = _frames_to_replay(seq.num_frames, num_frames, warmup)
     cams = seq.matte_cameras
     est = Estimator(loaded, cams, center="previous" if center == "tracked" else "hull", device=loaded.device,
                     num_threads=num_threads, voxeliser=voxeliser)  # fmt: skip
@@ -75,7 +99,6 @@ def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None
     timer, scratch = StageTimer(loaded.device), StageTimer(loaded.device)
     keep: dict[str, list[np.ndarray]] = {k: [] for k in ("stage1", "stage2", "centers", "confidence")}
     late, it, t0 = 0, seq.iter_mattes(0, n), None
-    warm = min(int(warmup), n - 1)
     for i in range(n):
         tm = timer if i >= warm else scratch
         if i == warm:
@@ -140,7 +163,7 @@ def _write_out(out: Path, res: dict, seq: Any, loaded: Any, args: argparse.Names
 
 def run_cli(args: argparse.Namespace) -> int:
     from .inference import load_model
-    from .predict import _output_folder, make_backend, render_cameras
+    from .predict import _onnx_device, _output_folder, make_backend, render_cameras
 
     if args.render and not args.out:
         raise ArgumentError("render: --render needs --out DIR for the mp4")
@@ -152,8 +175,11 @@ def run_cli(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
         set_num_threads(args.threads)
     out = _output_folder(args.out) if args.out else None
-    loaded = load_model(args.weights, "cpu" if args.backend == "onnx" else args.device)
+    if args.max_frames is not None:
+        _frames_to_replay(args.max_frames, args.max_frames, args.warmup)  # before anything is loaded
+    loaded = load_model(args.weights, _onnx_device(args.device) if args.backend == "onnx" else args.device)
     seq = open_sequence(args.root, args.subject, args.sequence)
+    _frames_to_replay(seq.num_frames, args.max_frames, args.warmup)  # before the backend (an ONNX export) is made
     if len(seq.cameras) != loaded.spec.num_cameras:
         raise ArgumentError(f"{args.root}: {len(seq.cameras)} cameras, the model takes {loaded.spec.num_cameras}")
     if args.render:

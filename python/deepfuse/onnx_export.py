@@ -64,6 +64,7 @@ import torch.nn.functional as F
 from ._atomic import atomic_path
 from .errors import ArgumentError, DeepfuseError, DTypeError, FormatError, ShapeError
 from .model import DeepFuse, DeepFuseConfig
+from .outputs import _check_file_path
 
 __all__ = ["export_onnx", "OnnxDeepFuse", "OnnxExportError", "SUPPORTED_HEADS", "MIN_OPSET", "DEFAULT_OPSET"]
 
@@ -252,10 +253,12 @@ def export_onnx(
         volumes the graph agrees to well under 1e-3 mm (tests/test_predict.py, benchmarks/inference.py).
     The file is written atomically: a failed export or check leaves no file (and an older
     file at ``path`` untouched). Inputs and outputs are described in the module docstring.
-    Returns ``Path(path)``. Raises :class:`ArgumentError` for an unsupported head or bad
-    arguments and :class:`OnnxExportError` when the exporter fails or the check disagrees.
+    Returns ``Path(path)``. Raises :class:`ArgumentError` for an unsupported head, bad
+    arguments or a ``path`` that is a folder (or lies below a file), all before any export
+    work, and :class:`OnnxExportError` when the exporter fails or the check disagrees.
     """
     _check_args(model, batch_size, opset, atol)
+    _check_file_path(path, "export_onnx: path")
     ref, exp = _exportable_copy(model)
     cfg = ref.config
     outputs = _OUTPUTS if heatmaps else _OUTPUTS[:2]
@@ -363,9 +366,12 @@ def _as_numpy(a: Any) -> np.ndarray:
 
 
 def run_cli(args: Any) -> int:
-    """``deepfuse export WEIGHTS --onnx OUT.onnx``: load the weights, export, print the result."""
+    """``deepfuse export WEIGHTS --onnx OUT.onnx``: load the weights, export, print the result.
+
+    An ``--onnx`` that is a folder (or lies below a file) is refused before the weights load."""
     from .weights import load_weights
 
+    _check_file_path(args.onnx, "onnx")
     model, info = load_weights(args.weights)
     out = export_onnx(
         model, args.onnx, batch_size=args.batch_size, dynamic_batch=not args.static_batch, heatmaps=not args.no_heatmaps

@@ -16,6 +16,11 @@ per-joint confidence in [0, 1] (:mod:`deepfuse.confidence`). :func:`write_output
 
 The readers :func:`read_npz`, :func:`read_csv` and :func:`read_c3d` invert the writers.
 C3D files are written and read with the ``c3d`` package.
+
+Errors: a writer given a folder as its file (or a path below a file) raises
+:class:`~deepfuse.errors.ArgumentError` before it writes anything. A reader raises the builtin
+:class:`FileNotFoundError` (naming the path) for a missing file, and
+:class:`~deepfuse.errors.FormatError` naming the file for one that is malformed or truncated.
 """
 
 from __future__ import annotations
@@ -23,7 +28,9 @@ from __future__ import annotations
 import csv
 import io
 import os
+import struct
 import warnings
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,6 +59,19 @@ def _check_names(names: Any, num_joints: int) -> tuple[str, ...]:
         dup = sorted({n for n in out if out.count(n) > 1})
         raise ArgumentError(f"names: joint names must be unique, repeated: {dup}")
     return out
+
+
+def _check_file_path(path: str | os.PathLike, what: str = "path") -> Path:
+    """``Path(path)`` if a file can be written there; else :class:`ArgumentError`
+    ``"<what>: X is a folder, not a file"`` (or ``"X is a file, not a folder"`` for a parent).
+    Checked before any work, so the error never names a temporary file."""
+    p = Path(path)
+    if p.is_dir():
+        raise ArgumentError(f"{what}: {p} is a folder, not a file")
+    for q in p.parents:
+        if q.exists() and not q.is_dir():
+            raise ArgumentError(f"{what}: {q} is a file, not a folder")
+    return p
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,7 +154,9 @@ class PoseTrack:
 
 def write_npz(path: str | os.PathLike, track: PoseTrack) -> Path:
     """Write ``track`` to an ``.npz`` (arrays ``names``, ``frames``, ``joints``, ``centers``,
-    ``confidence`` and, when the track has it, ``expected_error_mm``), atomically. Returns the path."""
+    ``confidence`` and, when the track has it, ``expected_error_mm``), atomically. Returns the path.
+    A ``path`` that is a folder raises :class:`ArgumentError`."""
+    _check_file_path(path)
     extra = {} if track.expected_error is None else {"expected_error_mm": track.expected_error}
     with atomic_path(path) as tmp:
         with open(tmp, "xb") as fh:
@@ -146,7 +168,9 @@ def write_npz(path: str | os.PathLike, track: PoseTrack) -> Path:
 def write_csv(path: str | os.PathLike, track: PoseTrack) -> Path:
     """Write ``track`` as CSV: ``frame``, then ``<joint>_x,_y,_z`` (mm, 6 decimals),
     ``<joint>_conf`` (6 decimals) and, when the track has expected errors, ``<joint>_err_mm``
-    (6 decimals) per joint; one row per frame. Returns the path."""
+    (6 decimals) per joint; one row per frame. Returns the path. A ``path`` that is a folder
+    raises :class:`ArgumentError`."""
+    _check_file_path(path)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     cols = ("x", "y", "z", "conf") if track.expected_error is None else ("x", "y", "z", "conf", "err_mm")
@@ -162,10 +186,12 @@ def write_csv(path: str | os.PathLike, track: PoseTrack) -> Path:
 def write_c3d(path: str | os.PathLike, track: PoseTrack, frame_rate: float) -> Path:
     """Write the joints of ``track`` as C3D markers (mm, float storage, ``frame_rate`` Hz).
 
-    Marker residuals are 0 (valid) and camera masks empty. Returns the path.
+    Marker residuals are 0 (valid) and camera masks empty. Returns the path. A ``path`` that
+    is a folder raises :class:`ArgumentError`.
     """
     import c3d
 
+    _check_file_path(path)
     rate = float(frame_rate)
     if not (np.isfinite(rate) and rate > 0):
         raise ArgumentError(f"frame_rate: expected a positive number of Hz, got {frame_rate!r}")
@@ -200,6 +226,8 @@ def write_outputs(
     """Write ``track`` as ``out_dir/<name>.<fmt>`` for each of ``formats`` (``npz``, ``csv``, ``c3d``).
 
     Returns ``{fmt: path}``. Each file is written atomically (a failing write leaves no file).
+    An ``out_dir`` that is a file, or a ``<name>.<fmt>`` that is a folder, raises
+    :class:`ArgumentError` before any file is written.
     """
     bad = [f for f in formats if f not in FORMATS]
     if bad or not formats:
@@ -208,6 +236,8 @@ def write_outputs(
     if not stem or "/" in stem or "\\" in stem or stem in (".", ".."):
         raise ArgumentError(f"name: expected a file stem without path separators, got {name!r}")
     out = Path(out_dir)
+    for fmt in formats:
+        _check_file_path(out / f"{stem}.{fmt}")
     paths: dict[str, Path] = {}
     for fmt in formats:
         p = out / f"{stem}.{fmt}"
@@ -226,22 +256,31 @@ def write_outputs(
 
 
 def read_npz(path: str | os.PathLike) -> PoseTrack:
-    """Read a file written by :func:`write_npz` back into a :class:`PoseTrack`."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in ("names", "frames", "joints", "centers", "confidence")}
-            extra = z["expected_error_mm"] if "expected_error_mm" in z.files else None
-    except KeyError as exc:
-        raise FormatError(f"missing array {exc}", path) from exc
-    except (OSError, ValueError) as exc:
-        raise FormatError(f"not a readable .npz ({exc})", path) from exc
+    """Read a file written by :func:`write_npz` back into a :class:`PoseTrack`.
+
+    A missing file raises :class:`FileNotFoundError` (other errors opening it their
+    :class:`OSError`); a file that is not such an ``.npz`` (junk, truncated, an array
+    missing) raises :class:`FormatError` naming the file.
+    """
+    with open(path, "rb") as fh:
+        try:
+            with np.load(fh, allow_pickle=False) as z:
+                data = {k: z[k] for k in ("names", "frames", "joints", "centers", "confidence")}
+                extra = z["expected_error_mm"] if "expected_error_mm" in z.files else None
+        except KeyError as exc:
+            raise FormatError(f"missing array {exc}", path) from exc
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            raise FormatError(f"not a readable .npz ({exc})", path) from exc
     return PoseTrack(data["joints"], tuple(data["names"].tolist()), data["frames"], data["centers"],
                      data["confidence"], extra)  # fmt: skip
 
 
 def read_csv(path: str | os.PathLike, centers: Any = None) -> PoseTrack:
     """Read a file written by :func:`write_csv`. The CSV holds no grid centres: they are
-    ``centers`` if given, else zeros. Values are as written (6 decimals)."""
+    ``centers`` if given, else zeros. Values are as written (6 decimals).
+
+    A missing file raises :class:`FileNotFoundError`; a malformed one :class:`FormatError`
+    naming the file (and the line, for a bad header)."""
     with open(path, encoding="utf-8", newline="") as fh:
         rows = list(csv.reader(fh))
     if not rows or not rows[0] or rows[0][0] != "frame" or len(rows[0]) < 5:
@@ -274,17 +313,27 @@ def read_c3d(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray, floa
 
     Returns ``(labels, points, rate, first_frame)``: labels (M,) str, points (N, M, 3) float64
     in the file's units (mm for ours), the point rate in Hz and the 1-based first frame number.
+    A missing file raises :class:`FileNotFoundError`; junk, a cut header or fewer frames than
+    the header declares (a truncated file) raise :class:`FormatError` naming the file.
     """
     import c3d
 
-    try:
-        with open(path, "rb") as fh, warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message="No analog data")
-            reader = c3d.Reader(fh)
-            labels = tuple(str(s).strip() for s in reader.point_labels)
-            pts = [p[:, :3].astype(np.float64) for _, p, _ in reader.read_frames()]
-            rate, first = float(reader.point_rate), int(reader.first_frame)
-    except (ValueError, EOFError, AssertionError, IndexError) as exc:
-        raise FormatError(f"not a readable C3D file ({exc})", path) from exc
+    with open(path, "rb") as fh:
+        try:
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="No analog data")
+                warnings.filterwarnings("ignore", message="reached end of file")  # checked below
+                reader = c3d.Reader(fh)
+                labels = tuple(str(s).strip() for s in reader.point_labels)
+                pts = [p[:, :3].astype(np.float64) for _, p, _ in reader.read_frames()]
+                rate, first = float(reader.point_rate), int(reader.first_frame)
+                declared = int(reader.last_frame) - first + 1
+        except (ValueError, EOFError, AssertionError, IndexError, KeyError, struct.error) as exc:
+            raise FormatError(f"not a readable C3D file ({exc})", path) from exc
+    if len(pts) < declared:
+        raise FormatError(
+            f"truncated C3D file: it holds {len(pts)} complete frames, fewer than the {declared} its header declares",
+            path,
+        )
     points = np.stack(pts) if pts else np.zeros((0, len(labels), 3))
     return labels, points, rate, first

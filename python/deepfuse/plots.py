@@ -24,7 +24,7 @@ from matplotlib.ticker import MaxNLocator
 
 from . import skeleton
 from ._atomic import atomic_write_bytes
-from .errors import ShapeError
+from .errors import ArgumentError, ShapeError
 
 __all__ = [
     "plot_per_joint_errors",
@@ -72,6 +72,19 @@ def _array(x: Any, name: str, ndim: int | None = None) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------
 
 
+def _pick_methods(methods: Sequence[str] | None, available: list[str]) -> list[str]:
+    """``methods`` (default: all of ``available``), checked: at least one, each available."""
+    picked = list(available) if methods is None else list(methods)
+    if not available:
+        raise ArgumentError("errors: no method to plot (the errors hold none)")
+    if not picked:
+        raise ArgumentError(f"methods: expected at least one method; available: {available}")
+    unknown = [m for m in picked if m not in available]
+    if unknown:
+        raise ArgumentError(f"methods: {unknown} not in the errors; available: {available}")
+    return picked
+
+
 def plot_per_joint_errors(
     errors: Mapping[str, Any],
     path: str | os.PathLike,
@@ -91,18 +104,32 @@ def plot_per_joint_errors(
         the joint names come from it), or a mapping ``method -> (J,)`` mean errors in mm with
         ``joint_names`` (J names; default ``j0..``).
     The legend gives each method's mean over the joints. Returns the PNG path.
+    Raises :class:`ArgumentError` (naming the available ones) when there is no method to draw
+    (empty ``errors`` or ``methods``), for a method of ``methods`` that ``errors`` does not hold,
+    and for a ``joint_set`` a ``Results`` does not hold or one without per-joint rows of
+    ``metric``; :class:`ShapeError` when a method lacks joints of the first method (or, for a
+    mapping, its joint count differs).
     """
     if hasattr(errors, "groups") and hasattr(errors, "stages"):  # deepfuse.metrics.Results
-        methods = list(methods) if methods is not None else errors.stages
-        joint_set = joint_set if joint_set is not None else errors.joint_sets[0]
+        methods = _pick_methods(methods, errors.stages)
+        sets = errors.joint_sets
+        joint_set = joint_set if joint_set is not None else sets[0]
+        if joint_set not in sets:
+            raise ArgumentError(f"joint_set: {joint_set!r} is not in the results; available: {sets}")
         pj = {m: errors.groups("joint", m, joint_set, metric) for m in methods}
         names = list(pj[methods[0]])
+        if not names:
+            raise ArgumentError(f"errors: the results hold no per-joint {metric} of {methods[0]!r} ({joint_set})")
+        for m in methods:
+            missing = [n for n in names if n not in pj[m]]
+            if missing:
+                raise ShapeError(f"errors: {m!r} has no per-joint {metric} for {missing} (which {methods[0]!r} has)")
         values = {m: np.array([pj[m][n].value for n in names], dtype=float) for m in methods}
         grid = errors.meta.get("grid_centre")
         if title is None:
             title = f"{_LABEL.get(metric, metric)} per joint ({joint_set})" + (f", grid centre: {grid}" if grid else "")
     else:
-        methods = list(methods) if methods is not None else list(errors)
+        methods = _pick_methods(methods, list(errors))
         values = {m: _array(errors[m], f"errors[{m!r}]", 1) for m in methods}
         nj = len(values[methods[0]])
         for m, v in values.items():
@@ -113,8 +140,6 @@ def plot_per_joint_errors(
             raise ShapeError(f"joint_names: expected {nj} names, got {len(names)}")
         if title is None:
             title = f"{_LABEL.get(metric, metric)} per joint"
-    if not methods:
-        raise ValueError("errors: needs at least one method")
 
     fig = _new_figure(figsize, dpi)
     ax = fig.add_subplot()

@@ -56,6 +56,17 @@ log = logging.getLogger(__name__)
 
 #: ``--center`` choices of predict and live (``previous`` is accepted as ``tracked``).
 CENTER_MODES: tuple[str, ...] = ("tracked", "hull")
+
+
+def _center_mode(center: str) -> str:
+    """``center`` checked against :data:`CENTER_MODES` (``previous``, the Estimator's and the
+    evaluation's name for tracking, is taken as ``tracked``)."""
+    c = "tracked" if center == "previous" else center
+    if c not in CENTER_MODES:
+        raise ArgumentError(f"center: expected one of {', '.join(CENTER_MODES)} (or previous), got {center!r}")
+    return c
+
+
 BACKENDS: tuple[str, ...] = ("torch", "onnx")
 #: TotalCapture's frame rate (mattes, IMU and Vicon), Hz.
 FRAME_RATE = 60.0
@@ -160,6 +171,27 @@ def make_backend(loaded: Any, backend: str = "torch", *, onnx: Any = None, workd
     return b
 
 
+def _onnx_device(device: Any) -> str:
+    """The device of the ONNX backend, always ``"cpu"`` (it runs onnxruntime's CPU provider only).
+
+    ``device`` None, ``"auto"`` or a CPU device is accepted; any other (``--device cuda``,
+    whether or not CUDA is available) raises :class:`ArgumentError` naming ``--device``, rather
+    than running silently on the CPU.
+    """
+    if device is None or (isinstance(device, str) and device.strip().lower() in ("auto", "")):
+        return "cpu"
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError) as exc:
+        raise ArgumentError(f"device: expected cpu, cuda or cuda:N, got {device!r}") from exc
+    if dev.type != "cpu":
+        raise ArgumentError(
+            f"device: --device {device} cannot be used with --backend onnx, which runs on the CPU only "
+            "(onnxruntime's CPUExecutionProvider); leave --device out, or use --backend torch"
+        )
+    return "cpu"
+
+
 def _session_without_spinning(path: Path, threads: int | None) -> Any:
     """An onnxruntime CPU session whose idle threads sleep instead of spinning: in a pipeline
     the spinning threads of one run took the cores from the voxeliser and from PyTorch's
@@ -243,8 +275,7 @@ def predict_sequence(loaded: Any, backend: Any, seq: Any, frames: np.ndarray, *,
     from .inference import Estimator
     from .skeleton import TC_ROOT
 
-    if center not in CENTER_MODES:
-        raise ArgumentError(f"center: expected one of {CENTER_MODES}, got {center!r}")
+    center = _center_mode(center)
     timer = timer or StageTimer(loaded.device)
     cams = seq.matte_cameras
     est = Estimator(loaded, cams, center="previous" if center == "tracked" else "hull", device=loaded.device,
@@ -412,6 +443,10 @@ def frame_indices(num_frames: int, stride: int = 1, max_frames: int | None = Non
 def select_sequences(tc: Any, *, split: str = "all", subjects: Any = None, sequences: Any = None) -> list:
     """(subject, sequence) pairs of a :class:`~deepfuse.data.TotalCapture` root: ``split``
     (``all`` or a standard split), then only ``subjects`` / ``sequences`` when given."""
+    from .data.totalcapture import SPLITS
+
+    if split not in (None, "all", *SPLITS):
+        raise ArgumentError(f"split: unknown split {split!r}; expected one of all, {', '.join(SPLITS)}")
     pairs = tc.sequences() if split in (None, "all") else tc.split(split)
     if subjects is not None:
         pairs = [p for p in pairs if p[0] in {int(s) for s in subjects}]
@@ -496,15 +531,16 @@ def _output_folder(out: Any) -> Path:
     return p
 
 
-def _check_args(center: str, backend: str, batch_size: Any, onnx: Any = None) -> None:
-    if center not in CENTER_MODES:
-        raise ArgumentError(f"center: expected one of {CENTER_MODES}, got {center!r}")
+def _check_args(center: str, backend: str, batch_size: Any, onnx: Any = None) -> str:
+    """Checks the options of :func:`predict_capture`; returns ``center`` as a :data:`CENTER_MODES` name."""
+    center = _center_mode(center)
     if backend not in BACKENDS:
         raise ArgumentError(f"backend: expected one of {BACKENDS}, got {backend!r}")
     if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
         raise ArgumentError(f"batch-size: expected a positive integer, got {batch_size!r}")
     if onnx is not None and not Path(onnx).is_file():
         raise ArgumentError(f"onnx: no ONNX file at {onnx}")
+    return center
 
 
 def _write_track(out: Path, name: str, names: tuple[str, ...], res: dict, fps: float) -> dict[str, str]:
@@ -636,7 +672,8 @@ def predict_capture(
     """Predict every selected sequence of a TotalCapture- or Human3.6M-layout root and write the
     outputs of the module docstring into ``out``. Returns the summary (also ``out/summary.json``).
 
-    weights : path or :class:`~deepfuse.inference.LoadedModel`; backend ``onnx`` runs on the CPU.
+    weights : path or :class:`~deepfuse.inference.LoadedModel`; backend ``onnx`` runs on the CPU
+    (a ``device`` other than None, ``"auto"`` or ``"cpu"`` with it is an :class:`ArgumentError`).
     cameras_to_render : 1-based camera numbers for ``render`` (default: 4 spread evenly).
     calibration : Human3.6M only, ``camera-parameters.json`` / ``cameras.h5`` (default: in the
     root). Human3.6M has no IMUs: it needs a vision-only model; ``split`` applies to TotalCapture.
@@ -648,9 +685,9 @@ def predict_capture(
     from .inference import as_loaded
 
     t0 = time.perf_counter()
-    _check_args(center, backend, batch_size, onnx)
+    center = _check_args(center, backend, batch_size, onnx)
     out = _output_folder(out)
-    loaded = as_loaded(weights, device="cpu" if backend == "onnx" else device)
+    loaded = as_loaded(weights, device=_onnx_device(device) if backend == "onnx" else device)
     seqs, rate, k, frames = _open_inputs(loaded, root, calibration, split, subjects, sequences, stride, max_frames,
                                          score)  # fmt: skip
     show = render_cameras(cameras_to_render, k) if render else None
