@@ -383,7 +383,8 @@ def configure_evaluate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sequences", action=_ListAction, item=sequence_name, as_text=True, default=None,
                    metavar="NAME,...", help="sequence names, e.g. walking2,acting3 (default all of the split)")  # fmt: skip
     _add_center(p, dest="grid_centre", default=None, modes=EVAL_CENTER_MODES, as_text=True,
-                help="TotalCapture roots: grid centring mode(s), comma-separated to compare (default hull)")  # fmt: skip
+                help="grid centring mode(s), comma-separated to compare (default: hull for capture roots, the "
+                "shards' own for shard folders)")  # fmt: skip
     p.add_argument("--stride", type=_int_at_least(1), default=1, help="evaluate every n-th frame (default 1)")
     p.add_argument("--max-frames", type=_int_at_least(1), default=None, help="at most this many frames per sequence")
     p.add_argument("--camera-subset", metavar="NAME=1,2,3", type=_camera_subset, action="append", default=[],

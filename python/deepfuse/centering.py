@@ -9,7 +9,8 @@ Modes
     The centre of the ground-truth joints' axis-aligned bounding box (``(min + max) / 2``).
 ``hull``
     The centroid of a coarse visual hull carved over the whole capture area from the mattes
-    (:class:`HullCenterer`). The default for evaluation and live use.
+    (:class:`HullCenterer`). The default for evaluation and ``deepfuse predict``; live use
+    (``deepfuse live``, :class:`~deepfuse.Estimator`) tracks (``previous``), starting from it.
 ``previous``
     The previous frame's estimate (tracking). The first frame, or a frame without an estimate,
     falls back to the hull when mattes are given.

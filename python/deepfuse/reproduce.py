@@ -267,8 +267,10 @@ def _rows() -> list[Row]:
     for arm in ("vision", "fusion"):
         rows += [Row("Grid centre", f"centre_{c}_{arm}", f"{arm}: {c} centring at test time", arm,
                      f"{c}/stage2_tc21") for c in ("hull", "gt")]  # fmt: skip
-    # training-time centring (issue: train as the test is centred); chosen on validation, never the test
-    for arm, lab in (("fusion", "hull centre"), ("fusion_gt_err", "GT root + measured hull error")):
+    # training-time centring (train as the test is centred?); chosen on validation, never the test. The
+    # fusion arm trains on its preset's data.center_mode: hull (demo_small_fusion, --quick) or the GT
+    # root (paper_totalcapture_shards, --data, as the paper)
+    for arm, lab in (("fusion", "its preset's centre"), ("fusion_gt_err", "GT root + measured hull error")):
         tag = "hull" if arm == "fusion" else "gt_err"
         rows += [Row("Training centring", f"tc_{tag}_val", f"fusion trained on {lab}: validation (final weights)", arm,
                      "val/mpjpe_stage2"),

@@ -132,7 +132,8 @@ class Sample:
     joints_raw : (N, 3) float64 or None
         All joints the dataset has, world mm (Human3.6M: the 32 of ``D3_Positions``).
     mcv : (K, R, R, R) uint8 (array, or a tensor already on the model's device) or None
-        A precomputed multi-channel volume (shards), voxel ``[k, i, j, k]`` of ``grid()``.
+        A precomputed multi-channel volume (shards): ``mcv[c, i, j, k]`` is camera ``c`` at voxel
+        ``(i, j, k)`` of ``grid()``.
     center : (3,) float64 or None
         Grid centre in world mm where the source fixed one (shards; ``center_mode`` says how).
     yaw : float
