@@ -201,6 +201,8 @@ def configure_synth(p: argparse.ArgumentParser) -> None:
     p.add_argument("--aux-fields", action="store_true", help="also write *_Xsens_AuxFields.sensors with gyro")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--overwrite", action="store_true",
+                   help="OUT holds another generated dataset: delete what synth wrote there first (nothing else)")  # fmt: skip
 
 
 def configure_doctor(p: argparse.ArgumentParser) -> None:

@@ -241,12 +241,14 @@ class ShardSource:
                      "voxel_size": self.spec.voxel_size, "threshold": self.ds.threshold}  # fmt: skip
         self.num_cameras = self.ds.num_cameras
 
-    def _sample(self, item: dict, mode: str) -> Sample:
+    def _sample(self, item: dict, mode: str, cams: Sequence[Any]) -> Sample:
+        """``cams``: the cameras the frame's mattes were packed for (:meth:`ShardDataset.cameras_at`:
+        Human3.6M's per-subject ones, or a shard's own where its mattes are stored at another
+        resolution than the calibration's)."""
         from .data.shards import voxelize_packed
         from .skeleton import action_of
 
         center = self.ds.grid_center(item, mode)
-        cams = self.ds._cameras(item["subject"])  # Human3.6M: the subject's own cameras
         mcv = voxelize_packed(item["mattes"], cams, self.spec.grid(center, 0.0), self.ds.threshold)
         return Sample(item["subject"], item["sequence"], item["frame"], dataset=self.ds.dataset,
                       action=action_of(item["sequence"], self.ds.dataset), cameras=cams,
@@ -256,9 +258,10 @@ class ShardSource:
 
     def __iter__(self) -> Iterator[tuple[list[Sample], str]]:
         for a in range(0, self.index.size, self.batch_size):
-            rows = [self.ds.row(int(i)) for i in self.index[a : a + self.batch_size]]
+            idx = [int(i) for i in self.index[a : a + self.batch_size]]
+            rows = [(self.ds.row(i), self.ds.cameras_at(i)) for i in idx]
             for mode in self.modes:
-                yield [self._sample(r, mode) for r in rows], mode
+                yield [self._sample(r, mode, cams) for r, cams in rows], mode
 
     def feedback(self, mode: str, stage2_roots: np.ndarray) -> None:
         """Shard centres do not depend on predictions: nothing to track."""
@@ -289,19 +292,27 @@ class CaptureSource:
         if len(self.cameras) != spec.num_cameras:
             raise ArgumentError(f"{path}: {len(self.cameras)} cameras, the model takes {spec.num_cameras}")
         self.num_cameras = len(self.cameras)
-        hull = HullCenterer(self.cameras, threshold=spec.threshold)
-        self.tracker = CenterTracker(hull, mode="previous")
+        self._threshold = spec.threshold
+        self.tracker = CenterTracker(HullCenterer(self.cameras, threshold=spec.threshold), mode="previous")
+        self._tracked_cameras = self.cameras
         self.path = path
         self.info = {"kind": "totalcapture", "path": str(path), "grid_centre": ",".join(self.modes),
                      "dataset_root": str(path), "resolution": spec.resolution, "voxel_size": spec.voxel_size,
                      "pairs": [list(p) for p in pairs]}  # fmt: skip
 
     def _frames(self, s: int, q: str) -> Iterator[list[Sample]]:
+        from .centering import CenterTracker, HullCenterer
         from .data.torch_data import partial_flags
         from .data.totalcapture import SEEN_SUBJECTS, split_frame_mask
 
         seq = self.tc.open(s, q)
         try:
+            # the cameras of the mattes as stored (the calibration's, scaled where the videos are
+            # smaller than the calibrated image)
+            cams = list(seq.matte_cameras)
+            if cams != self._tracked_cameras:
+                self.tracker = CenterTracker(HullCenterer(cams, threshold=self._threshold), mode="previous")
+                self._tracked_cameras = cams
             fr = np.arange(0, seq.num_frames, self.sel.stride)
             if self.holdout:
                 fr = fr[split_frame_mask("val", fr, seq.num_frames)]
@@ -309,11 +320,11 @@ class CaptureSource:
             if fr.size == 0:
                 return
             joints, bq = np.asarray(seq.joints, dtype=np.float64), np.asarray(seq.bone_quats, dtype=np.float64)
-            part = dict(zip(fr.tolist(), partial_flags(joints[fr], self.cameras)))
+            part = dict(zip(fr.tolist(), partial_flags(joints[fr], cams)))
             chunk: list[Sample] = []
             for f, m in enumerate(seq.iter_mattes(0, int(fr[-1]) + 1)):
                 if f in part:
-                    chunk.append(Sample(s, q, f, cameras=self.cameras, mattes=m, bone_quats=bq[f], joints=joints[f],
+                    chunk.append(Sample(s, q, f, cameras=cams, mattes=m, bone_quats=bq[f], joints=joints[f],
                                         partial=part[f], seen=s in SEEN_SUBJECTS))  # fmt: skip
                 if len(chunk) == self.sel.batch_size:
                     yield chunk

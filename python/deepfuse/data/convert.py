@@ -336,6 +336,29 @@ def _cameras_of(
     return [cams[k - 1] for k in cfg.cameras], list(cfg.cameras)
 
 
+def _sequence_cameras(seq: Any, cams: list[Camera], cam_numbers: list[int]) -> list[Camera]:
+    """The cameras of a TotalCapture sequence as its mattes are stored: the calibration camera,
+    :meth:`~deepfuse.Camera.scaled` where the sequence's mattes are a uniformly resampled image
+    (:attr:`TCSequence.matte_cameras`, what the reader and ``deepfuse doctor`` use). FormatError
+    naming the matte file and the sequence where a camera's mattes are another size that no
+    uniform scale explains."""
+    matte_cams = seq.matte_cameras
+    out = []
+    for cam, c in zip(cams, cam_numbers):
+        mc = matte_cams[c - 1]
+        path = seq.paths.get(f"cam{c}")
+        if path is not None:
+            size = tuple(int(v) for v in seq.matte_source(c).size)
+            if size != tuple(int(v) for v in mc.image_size):
+                raise FormatError(
+                    f"S{seq.subject} {seq.sequence}: cam{c} mattes are {size[0]}x{size[1]} but the calibration "
+                    f"says {cam.width}x{cam.height}, which no uniform scale maps to the mattes' size",
+                    path,
+                )
+        out.append(mc)
+    return out
+
+
 def _camera_frames(src: Any, frames: np.ndarray, stride: int, where: Any) -> Iterator[np.ndarray]:
     """The mattes (H, W) uint8 of one camera at the given (sorted, evenly spaced) frames: decoded
     in order, or read by seeking for strides of at least SEEK_STRIDE."""
@@ -422,6 +445,8 @@ _ENTRY_ATTRS = ("subject", "sequence", "part", "num_parts", "frames", "first_fra
 def _entry(attrs: dict, sha: str, nbytes: int, stats: dict, timings: dict, status: str) -> dict:
     """The manifest entry of a shard. stats: partial_frames, center_fallbacks, mismatches, seconds."""
     e = {k: attrs[k] for k in _ENTRY_ATTRS}
+    if attrs.get("cameras"):
+        e["cameras"] = attrs["cameras"]
     e.update(split=attrs["split"], seen=attrs["seen"], sha256=sha, bytes=int(nbytes))
     e.update(
         partial_frames=int(stats["partial_frames"]),
@@ -498,6 +523,8 @@ def _open_job(task: dict) -> _Job:
     try:
         n_all = seq.num_frames
         mismatches = seq.mismatches
+        if not h36m:
+            cams = _sequence_cameras(seq, cams, cam_numbers)
     except BaseException:
         seq.close()
         raise
@@ -539,6 +566,7 @@ def _resume(job: _Job, emit: Callable[[str, Any], None]) -> tuple[list[dict], li
     Returns (entries of the shards kept, [(part, name, frames)] still to convert)."""
     entries, todo = [], []
     done = _done_entries(job)
+    _drop_stale_parts(job, done, emit)
     for part in range(job.num_parts):
         name = _shard_name(job.subject, job.sequence, part)
         final = job.out / name
@@ -547,10 +575,20 @@ def _resume(job: _Job, emit: Callable[[str, Any], None]) -> tuple[list[dict], li
                 t.unlink()
         pf = _part_frames(job, part)
         e = None
-        if name in done and _existing_ok(final, done[name], job.task["verify"]):
+        planned = _planned_part(job, part, pf)
+        if name in done and not _same_part(done[name], planned):
+            log.warning(
+                "%s: S%d %s changed since %s was converted (%s); converting it again",
+                job.out, job.subject, job.sequence, name, _part_change(done[name], planned),
+            )  # fmt: skip
+            with contextlib.suppress(OSError):
+                final.unlink()
+        elif name in done and _existing_ok(final, done[name], job.task["verify"]):
             e = dict(done[name], status="skipped")
         elif name not in done and final.is_file():
             e = _adopt(final, job.task["config_hash"], job.mismatches)
+            if e is not None and not _same_part(e, planned):
+                e = None
         if e is not None:
             entries.append(e)
             emit("shard", (name, e))
@@ -561,6 +599,51 @@ def _resume(job: _Job, emit: Callable[[str, Any], None]) -> tuple[list[dict], li
             final.unlink()
         todo.append((part, name, pf))
     return entries, todo
+
+
+#: what a shard entry records of the sequence's plan: a shard whose values differ from the
+#: current plan (the source got longer or shorter, another --max-frames) is converted again
+_PLAN_ATTRS = ("num_parts", "frames", "first_frame", "last_frame", "stride")
+
+
+def _planned_part(job: _Job, part: int, pf: np.ndarray) -> dict:
+    return {"num_parts": job.num_parts, "frames": int(pf.size), "first_frame": int(pf[0]),
+            "last_frame": int(pf[-1]), "stride": job.cfg.stride}  # fmt: skip
+
+
+def _same_part(entry: dict, planned: dict) -> bool:
+    return all(entry.get(k) == planned[k] for k in _PLAN_ATTRS)
+
+
+def _part_change(entry: dict, planned: dict) -> str:
+    return ", ".join(f"{k} {entry.get(k)} -> {planned[k]}" for k in _PLAN_ATTRS if entry.get(k) != planned[k])
+
+
+def _drop_stale_parts(job: _Job, done: dict, emit: Callable[[str, Any], None]) -> None:
+    """Delete the shards of parts the sequence no longer has (its source got shorter) and have
+    the parent drop them from the manifest (event ``drop``), so the folder equals a fresh
+    conversion."""
+    prefix = _shard_prefix(job.subject, job.sequence)
+    names = set(done)
+    with contextlib.suppress(OSError):
+        names.update(p.name for p in job.out.glob(f"{prefix}*{_sh.SHARD_SUFFIX}"))
+    stale = []
+    for name in sorted(names):
+        tail = name[len(prefix) :] if name.startswith(prefix) else ""
+        number = tail[: -len(_sh.SHARD_SUFFIX)] if tail.endswith(_sh.SHARD_SUFFIX) else ""
+        if number.isdigit() and int(number) >= job.num_parts:
+            stale.append(name)
+    if not stale:
+        return
+    log.warning(
+        "%s: S%d %s now has %d part(s); removing %s left from a conversion of a longer source",
+        job.out, job.subject, job.sequence, job.num_parts, ", ".join(stale),
+    )  # fmt: skip
+    for name in stale:
+        with contextlib.suppress(OSError):
+            (job.out / name).unlink()
+        done.pop(name, None)
+    emit("drop", stale)
 
 
 def _convert_sequence(task: dict, emit: Callable[[str, Any], None]) -> list[dict]:
@@ -608,8 +691,18 @@ def _shard_attrs(job: _Job, part: int, pf: np.ndarray) -> dict:
         "seen": bool(job.subject in SEEN_SUBJECTS),
         "config_hash": job.task["config_hash"],
         "config": job.task["content"],
+        **_own_cameras(job),
         **job.info,
     }
+
+
+def _own_cameras(job: _Job) -> dict:
+    """``{"cameras": [...]}`` where a sequence's cameras differ from the configuration's (mattes
+    stored at another resolution than the calibration's: the scaled cameras the shard's mattes
+    were packed and its hull carved with, which :class:`ShardDataset` then uses), else ``{}``."""
+    own = [c.to_dict() for c in job.cams]
+    configured = job.task["content"].get("cameras") or []
+    return {} if not configured or own == configured else {"cameras": own}
 
 
 def _batch_size(job: _Job) -> int:
@@ -860,6 +953,19 @@ class _Recorder:
             self.bar.update(int(payload[0]))
         elif kind == "shard":
             self.shard(*payload)
+        elif kind == "drop":
+            self.drop(list(payload))
+
+    def drop(self, names: list[str]) -> None:
+        """Remove shards the worker deleted (parts a shortened sequence no longer has)."""
+
+        def remove(m: dict | None) -> dict:
+            m = self.init(m)
+            for name in names:
+                m["shards"].pop(name, None)
+            return m
+
+        _sh.update_manifest(self.plan.out, remove)
 
     def shard(self, name: str, e: dict) -> None:
         if self.recorded.get(name) == e["sha256"]:
@@ -1005,7 +1111,15 @@ def convert(
         threads = max(1, (os.cpu_count() or 1) // min(workers, len(plan.pairs)))
     with _run_lock(plan.out, overwrite):
         init = _manifest_init(plan, overwrite)
-        manifest = _sh.update_manifest(plan.out, init)
+        try:
+            manifest = _sh.update_manifest(plan.out, init, replace_unreadable=overwrite)
+        except FormatError as exc:
+            if getattr(exc, "path", None) != plan.out / _sh.MANIFEST_NAME:
+                raise
+            raise ConvertError(
+                f"{exc}; OUT's manifest is unusable: rerun with overwrite=True (--overwrite) to start over "
+                "(complete shards of this configuration are checked and kept), or delete the file"
+            ) from exc
         rec = _Recorder(plan, init, progress, keep_going)
         try:
             run_tasks(
@@ -1101,6 +1215,22 @@ def _summary(rep: dict, cfg: ConvertConfig, out: str) -> str:
     )
 
 
+def _check_report_target(path: Path) -> None:
+    """ConvertError naming ``--report PATH`` when it cannot be written (checked up front)."""
+    import tempfile
+
+    parent = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise ConvertError(f"--report {path}: is a folder, expected a file path")
+    if not parent.is_dir():
+        raise ConvertError(f"--report {path}: the folder {parent} does not exist")
+    try:
+        with tempfile.NamedTemporaryFile(dir=parent, prefix=f".{path.name}.", suffix=".check"):
+            pass
+    except OSError as exc:
+        raise ConvertError(f"--report {path}: cannot be written ({exc.strerror or exc})") from exc
+
+
 def run_cli(args: argparse.Namespace) -> int:
     """Run ``deepfuse convert`` from parsed arguments; returns the exit status.
 
@@ -1109,6 +1239,8 @@ def run_cli(args: argparse.Namespace) -> int:
     import signal
 
     cfg = config_from_args(args)
+    if args.report:
+        _check_report_target(Path(args.report))  # before the conversion, not after it
     old = signal.getsignal(signal.SIGTERM)
 
     def _term(signum: int, frame: Any) -> None:
@@ -1130,7 +1262,10 @@ def run_cli(args: argparse.Namespace) -> int:
         print("deepfuse convert: no sequence matches the selection", file=sys.stderr)
         return 1
     if args.report:
-        atomic_write_json(args.report, rep, indent=1, sort_keys=True)
+        try:
+            atomic_write_json(args.report, rep, indent=1, sort_keys=True)
+        except OSError as exc:
+            raise ConvertError(f"--report {args.report}: cannot be written ({exc.strerror or exc})") from exc
     print(_summary(rep, cfg, args.out))
     for f in rep["failures"]:
         print(f"deepfuse convert: failed: {f}", file=sys.stderr)

@@ -19,6 +19,10 @@ Checks, per sequence (every check names the stream, sensor or camera it is about
 * **reprojection** of the GT joints into the mattes on a few sample frames: the fraction of
   in-image joints that land on foreground, per camera.
 
+On a Human3.6M root (detected like ``deepfuse convert`` does) :func:`diagnose_h36m` runs instead:
+calibration, each trial's pose file and mattes (openable, decodable), frame counts and the
+reprojection check; there are no IMUs to check.
+
 It prints a table and writes a JSON manifest of the usable frames of every sequence (atomic
 write: temporary file + ``os.replace``). Exit status 0 when no error was found, 1 otherwise
 (``--strict``: warnings count too).
@@ -777,7 +781,8 @@ def _read_streams(rep: SequenceReport, seq: TCSequence) -> tuple[Any, Any, Any, 
         try:
             counts[f"cam{k}"] = seq.matte_source(k).num_frames
         except FormatError as exc:
-            rep.add("error", "unreadable", f"cam{k}: {exc} (truncated or corrupt video?)", stream=f"cam{k}")
+            hint = "" if Path(seq.paths[f"cam{k}"]).is_dir() else " (truncated or corrupt video?)"
+            rep.add("error", "unreadable", f"cam{k}: {exc}{hint}", stream=f"cam{k}")
             broken.add(k)
     rep.frame_counts = counts
     return imu_full, pos_full, ori_full, broken
@@ -844,6 +849,11 @@ def diagnose(
     check_mattes : set False to skip decoding mattes (frame counts are still checked)
     exact_video_count : count video frames by demuxing instead of the container's index
     """
+    from .h36m_convert import detect_dataset
+
+    if detect_dataset(root) == "h36m":
+        return diagnose_h36m(root, sequences=sequences, sample_frames=sample_frames, check_mattes=check_mattes,
+                             progress=progress)  # fmt: skip
     report = DoctorReport(str(Path(root)))
     try:
         ds = TotalCapture(root, exact_video_count=exact_video_count)
@@ -856,9 +866,7 @@ def diagnose(
     report.cameras = info
     pairs = list(ds.sequences() if sequences is None else [(int(s), str(q).lower()) for s, q in sequences])
     if not pairs:
-        report.issues.append(
-            Issue("error", "no_sequences", "no sequence found (expected imu/, vicon/ and mattes/ folders)")
-        )
+        report.issues.append(_no_sequences_issue(sequences, ds.sequences()))
     it: Iterable = pairs
     if progress:
         from tqdm import tqdm
@@ -957,6 +965,174 @@ def format_report(report: DoctorReport, *, verbose: bool = False) -> str:
     return "\n".join(lines)
 
 
+def _no_sequences_issue(selection: Any, available: Sequence[tuple[int, str]], layout: str | None = None) -> Issue:
+    """The error of a run with nothing to check: the selection matched nothing (listing what
+    the tree holds), or the tree holds no sequence at all."""
+    if selection is not None and available:
+        have = ", ".join(f"S{s} {q}" for s, q in sorted(available)[:12]) + (", ..." if len(available) > 12 else "")
+        return Issue("error", "no_sequences", f"the selection (--subjects / --sequences) matches no sequence; "
+                     f"the tree has {len(available)}: {have}")  # fmt: skip
+    return Issue(
+        "error", "no_sequences", f"no sequence found (expected {layout or 'imu/, vicon/ and mattes/ folders'})"
+    )
+
+
+def diagnose_h36m(
+    root: str | os.PathLike,
+    *,
+    sequences: Sequence[tuple[int, str]] | None = None,
+    sample_frames: int = 8,
+    check_mattes: bool = True,
+    calibration: str | os.PathLike | None = None,
+    progress: bool = False,
+) -> DoctorReport:
+    """Check a Human3.6M root (what :func:`diagnose` runs on one): the calibration (readable,
+    four plausible cameras per subject), and per trial its pose file (readable, finite, in mm),
+    each camera's mattes (openable; first and last frame decodable), the frame counts of the
+    streams and, on ``sample_frames`` frames, the fraction of joints projecting onto foreground.
+    There are no IMUs, so the IMU checks of TotalCapture do not apply. ``sequences`` are
+    (subject, name) pairs, names matched case-insensitively."""
+    from .h36m import CAMERA_IDS
+    from .h36m_convert import H36MSource
+
+    report = DoctorReport(str(Path(root)))
+    try:
+        src = H36MSource(root, calibration=calibration, quiet=True)
+    except (FormatError, OSError) as exc:
+        report.issues.append(Issue("error", "calibration", f"Human3.6M root: {exc}"))
+        return report
+    available = src.sequences()
+    for s in sorted({s for s, _ in available}):
+        try:
+            cams = src.cameras_of(s)
+        except FormatError as exc:
+            report.issues.append(Issue("error", "calibration", str(exc), subject=s))
+            continue
+        issues, info = check_cameras(cams, len(CAMERA_IDS))
+        for i in issues:
+            i.subject = s
+        report.issues.extend(issues)
+        report.cameras += [dict(c, subject=s) for c in info] if not report.cameras else []
+    if sequences is None:
+        pairs = list(available)
+    else:
+        by_key = {(s, q.lower()): (s, q) for s, q in available}
+        pairs = [by_key.get((int(s), str(q).lower()), (int(s), str(q))) for s, q in sequences]
+    if not pairs:
+        report.issues.append(_no_sequences_issue(sequences, available, "S1/MyPoseFeatures/D3_Positions/*.cdf"))
+    it: Iterable = pairs
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(pairs, desc="doctor", unit="seq", file=sys.stderr)
+    for s, q in it:
+        try:
+            report.sequences.append(_diagnose_h36m_trial(src, s, q, sample_frames, check_mattes))
+        except KeyboardInterrupt:
+            raise
+        except Exception as exc:  # a bug or unforeseen data: report it, keep going
+            log.exception("doctor: S%s %s failed", s, q)
+            rep = SequenceReport(s, q)
+            rep.add("error", "internal", f"check failed: {type(exc).__name__}: {exc}")
+            report.sequences.append(rep)
+    for m in src.ds.issues:  # the reader's other findings (damaged trials, ...)
+        if "missing camera" in m:  # reported per trial above
+            continue
+        reps = [
+            r for r in report.sequences if m.startswith((f"S{r.subject} {r.sequence}:", f"S{r.subject}/{r.sequence}:"))
+        ]
+        for rep in reps:
+            rep.add("warning", "reader", m)
+        if not reps and (sequences is None or any(m.startswith((f"S{s}/", f"S{s} ")) for s, _ in pairs)):
+            report.issues.append(Issue("warning", "reader", m))
+    return report
+
+
+def _diagnose_h36m_trial(src: Any, subject: int, name: str, sample_frames: int, check_mattes: bool) -> SequenceReport:
+    """Per-trial checks of :func:`diagnose_h36m`; never raises on bad data (it reports it)."""
+    from .h36m import CAMERA_IDS, KNOWN_MISSING_CAMERAS, count_pose_frames
+
+    rep = SequenceReport(int(subject), str(name))
+    ds = src.ds
+    try:
+        seq = ds.sequence(subject, name)
+    except (KeyError, FormatError) as exc:
+        rep.add("error", "missing_file", f"no such trial ({exc})")
+        return rep
+    joints = None
+    if seq.pose_path is None:
+        rep.add("error", "missing_file", "no D3_Positions pose file", stream="poses")
+    else:
+        try:
+            rep.frame_counts["poses"] = count_pose_frames(seq.pose_path)
+            joints = np.asarray(ds.poses(subject, seq.name), dtype=np.float64)
+        except (FormatError, OSError, ValueError) as exc:
+            rep.add("error", "unreadable", str(exc), stream="poses")
+    sources = {}
+    for k, cid in enumerate(CAMERA_IDS, start=1):
+        if cid not in seq.matte_paths:
+            why = seq.missing_cameras.get(cid, "no matte file")
+            known = cid in KNOWN_MISSING_CAMERAS.get((seq.subject, seq.name), ())
+            rep.add("info" if known else "warning", "missing_camera",
+                    f"cam{k} ({cid}): no mattes ({why}); its channel is stored absent", stream=f"cam{k}")  # fmt: skip
+            continue
+        try:
+            m = ds.mattes(subject, seq.name, cid)
+            n = len(m)
+            rep.frame_counts[f"cam{k}"] = int(n)
+            if check_mattes and n:
+                m.read(0)
+                m.read(n - 1)
+            sources[k] = m
+        except (FormatError, OSError, ValueError, KeyError) as exc:
+            rep.add("error", "unreadable", f"cam{k} ({cid}): {exc}", stream=f"cam{k}")
+    counts = rep.frame_counts
+    if counts and len(set(counts.values())) > 1:
+        detail = ", ".join(f"{k}={v}" for k, v in counts.items())
+        rep.add(
+            "warning", "frame_count_mismatch", f"frame counts differ ({detail}); truncated to {min(counts.values())}"
+        )
+    n = min(counts.values()) if counts else 0
+    rep.num_frames = int(n)
+    if joints is None or rep.codes("error"):
+        return rep
+    if n == 0:
+        rep.add("error", "empty", "no frames")
+        return rep
+    joints = joints[:n]
+    bad = ~np.all(np.isfinite(joints), axis=(1, 2))
+    if bad.any():
+        rep.add("error", "non_finite", f"{int(bad.sum())} frames of the pose file hold NaN or infinity", stream="poses")
+        return rep
+    rep.usable_ranges = [(0, int(n))]
+    height = float(np.median(joints[..., 2].max(axis=1) - joints[..., 2].min(axis=1)))
+    rep.metrics["stature_mm"] = height
+    if not 800.0 <= height <= 2500.0:
+        rep.add("error", "units", f"performer {height:.0f} mm tall (poses not in mm, or not +z up?)", stream="poses")
+        return rep
+    if check_mattes and sources:
+        cams = src.cameras_of(subject)
+        frames = np.unique(np.linspace(0, n - 1, max(1, int(sample_frames))).round().astype(int))
+        on: dict[str, Any] = {}
+        for k, m in sources.items():
+            hit = total = 0
+            for f in frames:
+                px, ok = cams[k - 1].pixels(joints[f])
+                matte = m.read(int(f))
+                hit += int(np.count_nonzero(matte[px[ok, 1], px[ok, 0]] >= 128))
+                total += int(np.count_nonzero(ok))
+            on[f"cam{k}"] = {"on_foreground": hit / total if total else float("nan")}
+        rep.metrics["reprojection"] = on
+        finite = [v["on_foreground"] for v in on.values() if math.isfinite(v["on_foreground"])]
+        if finite:
+            rep.metrics["reprojection_min"] = min(finite)
+            if min(finite) < THRESHOLDS["reproj_min_fraction"]:
+                worst = min(on, key=lambda c: on[c]["on_foreground"] if math.isfinite(on[c]["on_foreground"]) else 2)
+                rep.add("warning", "reprojection", f"{worst}: only {100 * min(finite):.0f}% of the joints project "
+                        "onto foreground (calibration or mattes of another trial?)", stream=worst)  # fmt: skip
+    return rep
+
+
 # --- CLI ----------------------------------------------------------------------------------
 def _selected_pairs(root: Path, subjects: Any, sequences: Any) -> list[tuple[int, str]] | None:
     """The (subject, sequence) pairs ``--subjects`` / ``--sequences`` select (None: all).
@@ -968,12 +1144,16 @@ def _selected_pairs(root: Path, subjects: Any, sequences: Any) -> list[tuple[int
     names = None if sequences is None else [q for q in sequences if isinstance(q, str)]
     pairs = [tuple(q) for q in (sequences or ()) if not isinstance(q, str)]
     if names or subjects is not None and not pairs:
+        from .h36m_convert import H36MSource, detect_dataset
+
+        h36m = detect_dataset(root) == "h36m"
         try:
-            available = TotalCapture(root).sequences()
+            available = H36MSource(root, quiet=True).sequences() if h36m else TotalCapture(root).sequences()
         except FormatError:
             available = []
-        for s, q in sorted({(int(s), str(q).lower()) for s, q in available}):
-            if (subjects is None or s in subjects) and (not names or q in names):
+        wanted = None if not names else {str(n).lower() for n in names}
+        for s, q in sorted({(int(s), str(q) if h36m else str(q).lower()) for s, q in available}):
+            if (subjects is None or s in subjects) and (wanted is None or q.lower() in wanted):
                 pairs.append((s, q))
     return sorted(set(pairs))
 

@@ -610,7 +610,7 @@ class H36M:
             if cameras is None:
                 raise FormatError(
                     "no calibration given and none found in the root (camera-parameters.json or cameras.h5); "
-                    "pass cameras=<path>",
+                    "pass cameras=<path> (deepfuse convert: --calibration FILE)",
                     self.root,
                 )
         if isinstance(cameras, Mapping):

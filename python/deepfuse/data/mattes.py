@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
 from collections.abc import Iterator
 from fractions import Fraction
 from pathlib import Path
@@ -478,6 +479,39 @@ def _prepend(first, rest):
 # ------------------------------------------------------------------------------------------
 
 
+_NUMBERED = re.compile(r"^(.*?)(\d+)(\D*)$")
+
+
+def _check_numbering(names: list[str], folder: Path) -> None:
+    """FormatError naming ``folder`` where numbered frame images (``000000.png``, ``img_12.png``:
+    one common prefix and extension) skip or repeat a number: the images are taken in order, so a
+    missing one would silently shift every later frame of the camera. Names without one common
+    numbering pattern are not checked."""
+    parts = [_NUMBERED.match(n) for n in names]
+    if len(names) < 2 or not all(parts):
+        return
+    if len({(m.group(1).lower(), m.group(3).lower()) for m in parts}) != 1:
+        return
+    nums = [int(m.group(2)) for m in parts]
+    seen: dict[int, str] = {}
+    for n, name in zip(nums, names):
+        if n in seen:
+            raise FormatError(f"matte images {seen[n]} and {name} have the same frame number {n}", folder)
+        seen[n] = name
+    missing = sorted(set(range(min(nums), max(nums) + 1)) - set(nums))
+    if missing:
+        width = len(parts[0].group(2))
+        pre, ext = parts[0].group(1), parts[0].group(3)
+        shown = ", ".join(f"{pre}{k:0{width}d}{ext}" for k in missing[:8]) + (", ..." if len(missing) > 8 else "")
+        raise FormatError(
+            f"matte image folder lacks {len(missing)} numbered frame image(s) between {names[0]} and "
+            f"{names[-1]}: frame number(s) {', '.join(str(k) for k in missing[:8])}"
+            f"{', ...' if len(missing) > 8 else ''} ({shown}); the images are taken in order, so every "
+            "later frame of this camera would be shifted: restore the missing file(s)",
+            folder,
+        )
+
+
 class ImageFolderMattes(MatteSource):
     """Mattes stored as one image per frame in a folder, in natural sort order of the names."""
 
@@ -498,7 +532,9 @@ class ImageFolderMattes(MatteSource):
                 for e in os.scandir(self.path)
                 if e.is_file() and os.path.splitext(e.name)[1].lower() in IMAGE_EXTENSIONS
             ]
-            self._files = sorted(names, key=natural_key)
+            names = sorted(names, key=natural_key)
+            _check_numbering(names, self.path)
+            self._files = names
         return self._files
 
     @property
@@ -772,7 +808,8 @@ def find_matte_source(seq_dir: str | os.PathLike | None, subject: int, seq: str,
     """Find camera ``camera``'s (1-based) mattes in ``seq_dir`` (``mattes/S{N}/{seq}``).
 
     Names are matched case-insensitively: ``TC_S{N}_{seq}_cam{K}`` with a video extension, or a
-    folder of that name, or a folder ``cam{K}``. A video wins over a folder. Returns None if none.
+    folder of that name, or a folder ``cam{K}``. A video wins over a folder (with a warning
+    naming both: one of them is likely stale). Returns None if none.
     """
     if seq_dir is None:
         return None
@@ -789,7 +826,15 @@ def find_matte_source(seq_dir: str | os.PathLike | None, subject: int, seq: str,
         elif e.is_dir() and name in (stem, f"cam{int(camera)}"):
             folders.append(Path(e.path))
     if videos:
-        return sorted(videos, key=lambda p: VIDEO_EXTENSIONS.index(p.suffix.lower()))[0]
+        video = sorted(videos, key=lambda p: VIDEO_EXTENSIONS.index(p.suffix.lower()))[0]
+        if folders or len(videos) > 1:
+            others = sorted(str(p) for p in [*videos, *folders] if p != video)
+            log.warning(
+                "%s: camera %d has several matte sources (%s); reading the video %s (delete the others if "
+                "they are stale, e.g. left by an earlier deepfuse synth into the same folder)",
+                d, int(camera), ", ".join(others), video.name,
+            )  # fmt: skip
+        return video
     if folders:
         return sorted(folders, key=lambda p: (p.name.lower() != stem, p.name))[0]
     return None

@@ -60,6 +60,7 @@ import contextlib
 import errno
 import hashlib
 import json
+import logging
 import os
 import time
 import zlib
@@ -76,6 +77,8 @@ from ..errors import ArgumentError, DeepfuseError, FormatError, ShapeError
 from ..geometry import Camera, VoxelGrid
 from ..packed import PackedMatte, unpack_matte
 from ..sample import DATASETS, Sample
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "open_split",
@@ -168,15 +171,24 @@ def read_manifest(folder: str | os.PathLike) -> dict | None:
 MANIFEST_LOCK = ".manifest.lock"
 
 
-def update_manifest(folder: str | os.PathLike, update: Any) -> dict:
+def update_manifest(folder: str | os.PathLike, update: Any, *, replace_unreadable: bool = False) -> dict:
     """Read-modify-write the manifest under an exclusive lock on ``folder/.manifest.lock``:
     ``update(manifest_or_None) -> manifest``. The new manifest is written atomically and
-    durably and returned. ShardWriteError naming the file if it cannot be written."""
+    durably and returned. ShardWriteError naming the file if it cannot be written; FormatError if
+    the existing manifest is unreadable (corrupt, empty, not a manifest), unless
+    ``replace_unreadable``: then it counts as absent (a warning names it) and is replaced."""
     folder = Path(folder)
     target = folder / MANIFEST_NAME
     try:
         with file_lock(folder / MANIFEST_LOCK):
-            m = update(read_manifest(folder))
+            try:
+                old = read_manifest(folder)
+            except FormatError as exc:
+                if not replace_unreadable:
+                    raise
+                log.warning("%s; replacing it", exc)
+                old = None
+            m = update(old)
             m["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
             atomic_write_json(target, m, indent=1, sort_keys=True)
     except DeepfuseError:
@@ -627,6 +639,9 @@ class ShardInfo:
     split: str
     seen: bool
     sha256: str | None = None
+    #: the shard's own cameras (camera dicts) where they differ from the configuration's: mattes
+    #: stored at another resolution than the calibration (None: the configuration's)
+    cameras: tuple | None = None
 
 
 def _info_from_entry(folder: Path, name: str, e: dict) -> ShardInfo:
@@ -640,6 +655,7 @@ def _info_from_entry(folder: Path, name: str, e: dict) -> ShardInfo:
         split=str(e.get("split", "other")),
         seen=bool(e.get("seen", False)),
         sha256=e.get("sha256"),
+        cameras=tuple(e["cameras"]) if e.get("cameras") else None,
     )
 
 
@@ -846,7 +862,8 @@ class ShardDataset:
             self.config = attrs.get("config", {})
             shards = [
                 ShardInfo(p.name, p, n, int(attrs["subject"]), str(attrs["sequence"]), int(attrs.get("part", 0)),
-                          str(attrs.get("split", "other")), bool(attrs.get("seen", False)), attrs.get("sha256"))
+                          str(attrs.get("split", "other")), bool(attrs.get("seen", False)), attrs.get("sha256"),
+                          tuple(attrs["cameras"]) if attrs.get("cameras") else None)
             ]  # fmt: skip
         else:
             raise FormatError("no such shard folder or file", p)
@@ -964,7 +981,7 @@ class ShardDataset:
         empty; :meth:`row`'s ``camera_present`` tells them apart from empty mattes)."""
         s, row = self._shard_index(index)
         try:
-            return self._file(s).packed(row, self._sizes(self.shards[s].subject))
+            return self._file(s).packed(row, [tuple(int(v) for v in c.image_size) for c in self._shard_cameras(s)])
         except FormatError:
             raise
         except Exception as exc:
@@ -1017,8 +1034,8 @@ class ShardDataset:
         through the cameras of the frame's subject (:meth:`cameras_of`); an absent camera's
         channel is all zero. ``threshold`` must be the packing threshold if given."""
         t = self.check_threshold(threshold)
-        info, _ = self.locate(index)
-        return voxelize_packed(self.packed(index), self._cameras(info.subject), grid, t)
+        s, _ = self._shard_index(index)
+        return voxelize_packed(self.packed(index), self._shard_cameras(s), grid, t)
 
     def __getitem__(self, index: int) -> Sample:
         """Frame ``index`` as a :class:`~deepfuse.sample.Sample`: ``mattes`` (K bool (H, W)
@@ -1026,11 +1043,12 @@ class ShardDataset:
         stored), ``center`` (:meth:`grid_center`), yaw 0, ``center_mode``, ``partial``, ``seen``,
         the cameras. :meth:`row` has every stored array."""
         item = self.row(index)
+        s, _ = self._shard_index(index)
         from ..skeleton import action_of
 
         return Sample(
             item["subject"], item["sequence"], item["frame"], dataset=self.dataset,
-            action=action_of(item["sequence"], self.dataset), cameras=self._cameras(item["subject"]),
+            action=action_of(item["sequence"], self.dataset), cameras=self._shard_cameras(s),
             mattes=tuple(unpack_matte(p) for p in item["mattes"]), camera_mask=item["camera_present"],
             bone_quats=item.get("bone_quats"), joints=item["joints"], joint_quats=item.get("joint_quats"),
             joints_raw=item.get("joints_raw"), center=self.grid_center(item), yaw=0.0,
@@ -1059,6 +1077,26 @@ class ShardDataset:
         cams = cache.get(key)
         if cams is None:
             cams = tuple(self.cameras_of(subject))
+            cache[key] = cams
+        return cams
+
+    def cameras_at(self, index: int) -> tuple[Camera, ...]:
+        """The K cameras of frame ``index``, the ones its mattes were packed for: the shard's own
+        where its mattes are stored at another resolution than the calibration's, else its
+        subject's (:meth:`cameras_of`)."""
+        return self._shard_cameras(self._shard_index(index)[0])
+
+    def _shard_cameras(self, s: int) -> tuple[Camera, ...]:
+        """The cameras of shard ``s``'s frames: its own where it records them (mattes stored at
+        another resolution than the calibration's), else its subject's (:meth:`cameras_of`)."""
+        info = self.shards[s]
+        if info.cameras is None:
+            return self._cameras(info.subject)
+        cache = self.__dict__.setdefault("_camera_cache", {})
+        key = ("shard", info.name)
+        cams = cache.get(key)
+        if cams is None:
+            cams = tuple(Camera.from_dict(d) for d in info.cameras)
             cache[key] = cams
         return cams
 

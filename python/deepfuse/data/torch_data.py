@@ -810,8 +810,9 @@ class MatteShardTorchDataset(_AugmentMixin, Dataset):
         src = index if self.indices is None else int(self.indices[index])
         item = self.shards.row(src)
         grid, rng = self._grid(index, item)
-        # each subject's own cameras (Human3.6M's extrinsics differ per subject)
-        mcv = voxelize_packed(item["mattes"], self.shards._cameras(item["subject"]), grid, self.threshold)
+        # the frame's own cameras (Human3.6M's extrinsics differ per subject; mattes stored at
+        # another resolution than the calibration's have scaled cameras)
+        mcv = voxelize_packed(item["mattes"], self.shards.cameras_at(src), grid, self.threshold)
         center = np.asarray(grid.center, dtype=np.float64)
         target = world_to_local(item["joints"], center, grid.yaw)
         bq = item.get("bone_quats")

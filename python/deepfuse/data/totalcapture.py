@@ -333,6 +333,25 @@ def read_calibration(path: str | os.PathLike, *, distortion: str = "apply") -> l
     cams = [_read_cal_camera(rows, c, order, distortion) for c in range(1, ncam + 1)]
     if rows.pos < len(rows.rows):
         left = len(rows.rows) - rows.pos
+        start, line = rows.pos, rows.next_line
+        try:  # trailing lines that parse as a camera block: the header under-counts the cameras
+            _read_cal_camera(rows, ncam + 1, order, distortion)
+        except FormatError:
+            rows.pos = start
+        else:
+            more = 1
+            while rows.pos < len(rows.rows):
+                try:
+                    _read_cal_camera(rows, ncam + more + 1, order, distortion)
+                except FormatError:
+                    break
+                more += 1
+            raise FormatError(
+                f"the header (line {ln0}) says {ncam} cameras, but line {line} starts camera block "
+                f"{ncam + 1} ({ncam + more} cameras in the file): fix the camera count in the header",
+                path,
+                line,
+            )
         log.warning("%s:%d: %d trailing lines after %d cameras ignored", path, rows.next_line, left, ncam)
     return cams
 
@@ -562,6 +581,14 @@ def _sensors_frame(
                 )
             ncol = len(parts)
         elif len(parts) != ncol:
+            if len(parts) == 1 and parts[0].lstrip("+-").isdigit():  # the next frame's number line
+                absent = [skeleton.IMU_NAMES[k] for k in range(len(seen)) if not seen[k]]
+                raise FormatError(
+                    f"frame {f + 1}: {s} of {n_sens} sensor lines before the next frame number "
+                    f"(missing: {', '.join(absent) or 'none'})",
+                    path,
+                    i + 1,
+                )
             raise FormatError(f"sensor line: expected {ncol} fields like the first, got {len(parts)}", path, i + 1)
         k = _sensor_index(parts[0], path, i + 1)
         if seen[k]:

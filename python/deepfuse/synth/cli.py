@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from ..errors import ArgumentError
+
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``deepfuse synth``, defined in :mod:`deepfuse._cli_args` (argparse only, so
@@ -15,20 +17,61 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     configure_synth(parser)
 
 
-def _run_h36m(args: argparse.Namespace) -> int:
-    from .h36m import DEFAULT_NOISE, SUBJECTS, generate_h36m
+#: options of the TotalCapture generator that --dataset h36m has no use for: (attribute, flag,
+#: default, why)
+_NOT_H36M = (
+    ("workers", "--workers", None, "it writes in one process"),
+    ("matte_format", "--format", "mp4", "Human3.6M masks are MATLAB v7.3 .mat files"),
+    ("crf", "--crf", 23, "no video is encoded"),
+    ("no_frame_mismatch", "--no-frame-mismatch", False, "trial lengths follow the real archive's"),
+    ("aux_fields", "--aux-fields", False, "Human3.6M has no IMUs"),
+)
+_PRESETS = ("demo", "full")
 
+
+def _h36m_actions(sequences: list[str] | None) -> list[str] | None:
+    """--sequences as Human3.6M actions (None: all 15; the presets demo / full: all)."""
+    if not sequences or (len(sequences) == 1 and sequences[0].lower() in _PRESETS):
+        return None
+    for name in sequences:
+        if name.lower() in ("train", "test"):
+            raise ArgumentError(
+                f"--sequences {name}: TotalCapture presets do not apply to --dataset h36m; give actions "
+                "(e.g. Directions,Walking) or subjects (--subjects; protocol splits are by subject)"
+            )
+    return list(sequences)
+
+
+def _run_h36m(args: argparse.Namespace) -> int:
+    from .h36m import DEFAULT_NOISE, SUBJECTS, generate_h36m, sequence_names
+
+    bad = [f"{flag} ({why})" for attr, flag, default, why in _NOT_H36M if getattr(args, attr, default) != default]
+    if bad:
+        raise ArgumentError(f"options that do not apply to --dataset h36m: {'; '.join(bad)}")
+    actions = _h36m_actions(args.sequences)
+    subjects = args.subjects or SUBJECTS
     root = generate_h36m(
         args.out,
-        subjects=args.subjects or SUBJECTS,
+        subjects=subjects,
+        actions=actions,
         frames=args.frames or 8,
         seed=args.seed,
         render_scale=0.5 if args.render_scale is None else args.render_scale,
         noise=None if args.clean else DEFAULT_NOISE,
         calibration=args.calibration,
         progress=not args.no_progress,
+        overwrite=bool(args.overwrite),
     )
-    print(f"wrote a synthetic Human3.6M archive to {root}")
+    trials = [f"S{int(s)} {name}" for s in sorted({int(str(s).lstrip("Ss")) for s in subjects})
+              for _, _, name in sequence_names(int(s), actions)]  # fmt: skip
+    if args.json:
+        print(
+            json.dumps(
+                {"out_dir": str(root), "dataset": "h36m", "trials": trials, "frames": args.frames or 8}, indent=1
+            )
+        )
+    else:
+        print(f"wrote a synthetic Human3.6M archive to {root} ({len(trials)} trials)")
     return 0
 
 
@@ -58,6 +101,7 @@ def run_cli(args: argparse.Namespace) -> int:
             frame_mismatch=not args.no_frame_mismatch,
             aux_fields=args.aux_fields,
             crf=args.crf,
+            overwrite=bool(args.overwrite),
         )
     except ValueError as exc:
         print(f"deepfuse synth: {exc}", file=sys.stderr)

@@ -574,6 +574,7 @@ def generate_h36m(
     noise: MatteNoise | None = DEFAULT_NOISE,
     calibration: str | os.PathLike | None = None,
     progress: bool = True,
+    overwrite: bool | None = None,
 ) -> Path:
     """Write a synthetic Human3.6M archive (see the module docstring) and return its root.
 
@@ -587,6 +588,9 @@ def generate_h36m(
         resolution; the masks are always written at the real 1000 x 1002 / 1000 x 1000).
     noise : matte noise, None for clean masks. calibration : folder of the real calibration
         files (:func:`find_calibration_dir`). progress : one line per subject on stderr.
+    overwrite : what to do when ``out_dir`` already holds another generated dataset (see
+        :func:`deepfuse.synth.generate`): False raises ArgumentError, True first deletes what
+        synth writes, None (default) logs a warning and replaces files of the same names.
     """
     from ..data.h36m import load_cameras
 
@@ -599,6 +603,11 @@ def generate_h36m(
     src = find_calibration_dir(calibration)
     calib = load_cameras(src / "camera-parameters.json", subs)
     out = Path(out_dir)
+    from ._outdir import prepare
+
+    request = {"dataset": "h36m", "trials": [[j["subject"], j["name"]] for j in jobs], "frames": n,
+               "seed": int(seed), "render_scale": rs, "noise": noise.to_dict() if noise is not None else None}  # fmt: skip
+    prepare(out, request, TRUTH_FILE, overwrite)
     out.mkdir(parents=True, exist_ok=True)
     _copy_calibration(src, out)
     ctx = {
@@ -620,7 +629,7 @@ def generate_h36m(
         if progress:
             dt = time.perf_counter() - t0
             print(f"h36m synth: S{s}: {len(mine)} trials x {n} frames in {dt:.1f} s", file=sys.stderr)
-    _write_truth(out, ctx, records)
+    _write_truth(out, ctx, records, request)
     return out
 
 
@@ -643,7 +652,7 @@ def _check_args(subjects: Sequence[int | str], frames: int, render_scale: float)
     return subs, int(frames), rs
 
 
-def _write_truth(out: Path, ctx: dict, records: list[dict]) -> None:
+def _write_truth(out: Path, ctx: dict, records: list[dict], request: dict | None = None) -> None:
     """The generator's truth (``TRUTH_FILE``): settings, subjects, capture centres, per-trial records."""
     subs = sorted(ctx["bodies"])
     truth = {
@@ -655,6 +664,7 @@ def _write_truth(out: Path, ctx: dict, records: list[dict]) -> None:
         "subjects": {f"S{s}": ctx["bodies"][s].to_dict() for s in subs},
         "capture_centre_mm": {f"S{s}": [round(float(v), 3) for v in ctx["centres"][s]] for s in subs},
         "sequences": records,
+        "request": request,
     }
     path = out / TRUTH_FILE
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -380,6 +380,7 @@ def generate(
     crf: int = 23,
     preset: str = "superfast",
     chunk: int = 64,
+    overwrite: bool | None = None,
 ) -> dict:
     """Generate a synthetic capture in the real TotalCapture layout (see the module docstring).
 
@@ -404,6 +405,11 @@ def generate(
         dataset has), aligned at the start.
     aux_fields : also write ``..._Xsens_AuxFields.sensors`` with gyro (and zero magnetometer).
     crf, preset : x264 settings. chunk : frames rendered per batch.
+    overwrite : what to do when ``out_dir`` already holds another generated dataset (other
+        subjects, sequences, frames, format, ... than this call's; a rerun of the same call is
+        always fine): ``False`` raises ArgumentError, ``True`` first deletes what synth writes
+        (calibration.cal, imu/, vicon/, mattes/, _synth_truth/, the Human3.6M files; nothing
+        else), ``None`` (default) logs a warning and replaces files of the same names.
 
     Returns a summary dict: ``out_dir``, ``sequences`` (per-sequence results), ``frames``,
     ``images``, ``seconds``, ``frames_per_s``, ``times`` (motion, imu, render, encode, text: summed
@@ -417,6 +423,16 @@ def generate(
     if not (0 < rs <= 1 and math.isfinite(rs)):
         raise ValueError(f"generate: render_scale must be in (0, 1], got {render_scale!r}")
     jobs = resolve_jobs(subjects, sequences, frames)
+    from ._outdir import prepare
+
+    request = {
+        "jobs": [[j.subject, j.sequence, j.frames] for j in jobs], "seed": int(seed), "render_scale": rs,
+        "matte_format": matte_format, "frame_mismatch": bool(frame_mismatch), "aux_fields": bool(aux_fields),
+        "crf": int(crf), "preset": str(preset),
+        "matte_noise": matte_noise.to_dict() if matte_noise is not None else None,
+        "imu_noise": imu_noise.to_dict() if imu_noise is not None else None,
+    }  # fmt: skip
+    prepare(out, request, f"{TRUTH_DIR}/generation.json", overwrite)
     out.mkdir(parents=True, exist_ok=True)
 
     cams_full = _studio.make_cameras(seed)
@@ -433,7 +449,7 @@ def generate(
     nworkers = (os.cpu_count() or 1) if workers is None else int(workers)
     nworkers = max(1, min(nworkers, len(jobs)))
     results = _run_jobs([dict(common, job=job) for job in jobs], nworkers, progress)
-    info = _generation_info(common, seed, rs, cams, cams_full, jobs, results)
+    info = dict(_generation_info(common, seed, rs, cams, cams_full, jobs, results), request=request)
     _w.atomic_write_text(out / TRUTH_DIR / "generation.json", json.dumps(info, indent=1, sort_keys=True) + "\n")
 
     return _summary(out, results, time.perf_counter() - t_start, nworkers, codec)

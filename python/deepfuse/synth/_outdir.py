@@ -1,0 +1,86 @@
+"""The output folder of ``deepfuse synth``: what a generator writes there, whether a folder
+already holds another generated dataset, and clearing exactly what the generators write.
+
+A rerun with the same request (same subjects, sequences, frames, seed, format, ...) replaces
+every file with an identical one, so it is allowed; a folder holding another dataset (another
+request, or the generators' files without a record of the request) would end up mixing old and
+new sequences (stale trials, a camera with both a video and a PNG folder), so the generators
+refuse it unless told to overwrite, which deletes only what they write.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from pathlib import Path
+from typing import Any
+
+from ..errors import ArgumentError
+
+log = logging.getLogger(__name__)
+
+#: what the TotalCapture-layout generator writes at the top of OUT
+TC_ENTRIES = ("calibration.cal", "imu", "vicon", "mattes", "_synth_truth")
+#: what the Human3.6M generator writes at the top of OUT (besides ``S{n}/MyPoseFeatures`` and
+#: ``S{n}/MySegmentsMat``)
+H36M_FILES = ("camera-parameters.json", "cameras.h5", "_synth_truth")
+H36M_SUBJECT_DIRS = ("MyPoseFeatures", "MySegmentsMat")
+
+
+def _written(out: Path) -> list[Path]:
+    """The entries of ``out`` a generator (either layout) writes."""
+    found = [out / n for n in (*TC_ENTRIES, *H36M_FILES) if (out / n).exists()]
+    found += sorted(p for p in out.glob("LICENSE*") if p.is_file())
+    for d in sorted(out.glob("S*")):
+        if d.is_dir() and d.name[1:].isdigit():
+            found += [d / n for n in H36M_SUBJECT_DIRS if (d / n).exists()]
+    return sorted(set(found))
+
+
+def _recorded(out: Path, record: str) -> Any:
+    try:
+        return json.loads((out / record).read_text(encoding="utf-8")).get("request")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def prepare(out: Path, request: dict, record: str, overwrite: bool | None) -> None:
+    """Check (and with ``overwrite`` clear) OUT before a generator writes ``request`` into it.
+
+    record : the generator's JSON record (relative to OUT) whose ``request`` key holds the
+        request that produced the folder. overwrite : True: delete what the generators wrote
+        there first; False: ArgumentError if OUT holds another dataset; None (the library's
+        default, kept for callers that regenerate in place): a warning instead of the error.
+    """
+    if not out.is_dir():
+        return
+    written = _written(out)
+    if not written:
+        return
+    same = _recorded(out, record) == json.loads(json.dumps(request))
+    if overwrite:
+        if same:
+            return
+        log.warning("%s: deleting the previously generated data (%s)", out, ", ".join(p.name for p in written))
+        for p in written:
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+        for d in {p.parent for p in written if p.parent != out}:
+            if d.is_dir() and not any(d.iterdir()):
+                d.rmdir()
+        return
+    if same:
+        return
+    names = ", ".join(str(p.relative_to(out)) for p in written[:8]) + (", ..." if len(written) > 8 else "")
+    msg = (
+        f"{out}: already holds another generated dataset ({names}); writing into it would mix old and new "
+        "data (stale sequences, a camera with both a video and a PNG folder). Choose an empty folder, or "
+        "delete those entries first (the Python API's overwrite=True does that, and deletes nothing else)"
+    )
+    if overwrite is None:
+        log.warning("%s; files of the same names are replaced", msg)
+        return
+    raise ArgumentError(msg)
