@@ -4,8 +4,8 @@ Hypothesis profiles are chosen by the ``HYPOTHESIS_PROFILE`` environment variabl
 ``dev`` (default, quick), ``ci`` (more examples, no deadline) and ``thorough``.
 
 The Human3.6M tests read the real camera calibration from ``$DEEPFUSE_H36M_CALIBRATION``, else from
-``../shared/data/h36m`` relative to the checkout (tests/reference.py). Where it is missing they are
-skipped on a developer's machine, and they fail under CI (``CI`` set, as CI services do) or when
+the copy bundled in the package (tests/reference.py). Where it is missing they are skipped on a
+developer's machine, and they fail under CI (``CI`` set, as CI services do) or when
 ``DEEPFUSE_H36M_CALIBRATION`` names a folder without the files. The header of every run says which.
 """
 

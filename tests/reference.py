@@ -14,18 +14,24 @@ import numpy as np
 
 #: Files of the real Human3.6M calibration the tests read.
 H36M_CALIBRATION_FILES = ("camera-parameters.json", "cameras.h5")
+#: The copy of them bundled in the package (a path in the checkout, not an import of deepfuse).
+BUNDLED_H36M_CALIBRATION = Path(__file__).resolve().parents[1] / "python" / "deepfuse" / "data" / "h36m_calibration"
+#: Where the project's shared data keeps the originals, beside the checkout (present on CI).
+SHARED_H36M_CALIBRATION = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "h36m"
 
 
 def h36m_calibration_dir() -> Path:
     """Folder of the real Human3.6M camera files (``camera-parameters.json``, ``cameras.h5``).
 
-    ``$DEEPFUSE_H36M_CALIBRATION`` if set (it must then hold the files), else ``../shared/data/h36m``
-    relative to the checkout. When the files are missing the tests that need them are skipped,
-    except under CI (``$CI`` set to anything but ``""``/``0``/``false``), where this raises, so the
-    test modules that need the files fail at collection instead of being skipped silently.
+    ``$DEEPFUSE_H36M_CALIBRATION`` if set (it must then hold the files), else the copy bundled in
+    the package (``python/deepfuse/data/h36m_calibration``; tests/test_h36m.py checks it against
+    the shared original where that is present). When the files are missing the tests that need
+    them are skipped, except under CI (``$CI`` set to anything but ``""``/``0``/``false``), where
+    this raises, so the test modules that need the files fail at collection instead of being
+    skipped silently.
     """
     env = os.environ.get("DEEPFUSE_H36M_CALIBRATION")
-    folder = Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data" / "h36m"
+    folder = Path(env) if env else BUNDLED_H36M_CALIBRATION
     missing = [name for name in H36M_CALIBRATION_FILES if not (folder / name).is_file()]
     if missing and (env or running_in_ci()):
         why = "$DEEPFUSE_H36M_CALIBRATION" if env else "CI is set and the default location"

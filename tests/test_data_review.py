@@ -319,12 +319,14 @@ def test_doctor_selection_matching_nothing_lists_what_exists(tc_root):
     assert "matches no sequence" in issue.message and "S1 walking2" in issue.message
 
 
-def test_h36m_without_calibration_names_the_cli_option(tmp_path):
-    from deepfuse.data.h36m import H36M
+def test_h36m_without_calibration_uses_the_bundled_one(tmp_path):
+    from deepfuse.data.h36m import BUNDLED_CALIBRATION, H36M, load_cameras
 
     (tmp_path / "S1" / "MyPoseFeatures" / "D3_Positions").mkdir(parents=True)
-    with pytest.raises(FormatError, match="--calibration"):
-        H36M(tmp_path)
+    ds = H36M(tmp_path)
+    want = load_cameras(BUNDLED_CALIBRATION)
+    got = ds.calibration[1]
+    assert list(got) == list(want[1]) and all(np.array_equal(got[c].K, want[1][c].K) for c in got)
 
 
 def test_imu_frame_missing_a_sensor_line_names_frame_and_sensor(tc_root, tmp_path):

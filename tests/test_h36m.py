@@ -2,8 +2,8 @@
 
 Fixtures: MATLAB v7.3 ``.mat`` (HDF5 with a 512-byte userblock holding a MATLAB header, ``Masks``
 a cell array of object references to transposed logical arrays) written with h5py; ``.cdf``
-written with cdflib's writer; gray ``.mp4`` written with PyAV. Cameras are the real ones from
-``shared/data/h36m``.
+written with cdflib's writer; gray ``.mp4`` written with PyAV. Cameras are the real ones, the
+copy bundled in the package (checked here against the project's shared originals).
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from deepfuse.sample import Sample, subject_id
 from deepfuse.skeleton import H36M_14, H36M_17, h36m_joints14
 from reference import h36m_calibration_dir, running_in_ci
 
-SHARED = h36m_calibration_dir()  # the shared folder sits beside the checkout
+SHARED = h36m_calibration_dir()  # the bundled copy, or $DEEPFUSE_H36M_CALIBRATION
 JSON = SHARED / "camera-parameters.json"
 H5 = SHARED / "cameras.h5"
 PUBLIC = (1, 5, 6, 7, 8, 9, 11)  # S1, S5-S9, S11: subjects are ints
@@ -44,6 +44,29 @@ _HAVE_CAMERAS = JSON.is_file() and H5.is_file()
 if not _HAVE_CAMERAS and running_in_ci():  # in CI the files must be there: fail, never skip
     raise FileNotFoundError(f"real Human3.6M cameras not found in {SHARED} (set DEEPFUSE_H36M_CALIBRATION)")
 pytestmark = pytest.mark.skipif(not _HAVE_CAMERAS, reason="real H36M cameras not found")
+
+
+def test_the_bundled_calibration_is_the_shared_original():
+    """The package's copy of the real calibration (what H36M and synth use by default) is byte
+    for byte the project's shared original, with both MIT licences; the reader takes it when no
+    calibration is given or found in the root."""
+    from deepfuse.data.h36m import BUNDLED_CALIBRATION, BUNDLED_CALIBRATION_DIR
+    from reference import BUNDLED_H36M_CALIBRATION, SHARED_H36M_CALIBRATION
+
+    assert BUNDLED_CALIBRATION_DIR == BUNDLED_H36M_CALIBRATION
+    names = ("camera-parameters.json", "cameras.h5", "LICENSE-camera-parameters.txt", "LICENSE-cameras-h5.txt")
+    for name in names:
+        assert (BUNDLED_CALIBRATION_DIR / name).is_file(), name
+    if SHARED_H36M_CALIBRATION.is_dir():
+        for name in names:
+            assert (BUNDLED_CALIBRATION_DIR / name).read_bytes() == (SHARED_H36M_CALIBRATION / name).read_bytes(), name
+    elif running_in_ci():
+        raise FileNotFoundError(f"CI is set but the shared originals are not at {SHARED_H36M_CALIBRATION}")
+    a = load_cameras(BUNDLED_CALIBRATION)
+    b = load_cameras(BUNDLED_CALIBRATION_DIR / "cameras.h5")
+    for s in PUBLIC:
+        for cam in a[s]:
+            np.testing.assert_allclose(a[s][cam].R, b[s][cam].R, atol=1e-9)
 
 
 # --- fixture writers (the real formats) ------------------------------------------------------------
@@ -539,8 +562,11 @@ def test_dataset_with_mp4_mattes(tmp_path):
 def test_dataset_errors(tmp_path, h36m_root):
     with pytest.raises(FormatError, match="root folder not found"):
         H36M(tmp_path / "none", JSON)
-    with pytest.raises(FormatError, match="pass cameras="):
-        H36M(h36m_root)
+    # no calibration given or in the root: the bundled real one, the same as passing it
+    assert (
+        H36M(h36m_root).calibration[1]["54138969"].K.tolist()
+        == H36M(h36m_root, JSON).calibration[1]["54138969"].K.tolist()
+    )
     # a matte of the wrong size names the file
     pdir = tmp_path / "S6" / "MyPoseFeatures" / "D3_Positions"
     mdir = tmp_path / "S6" / "MySegmentsMat" / "ground_truth_bs"

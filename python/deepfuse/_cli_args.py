@@ -181,7 +181,7 @@ def configure_synth(p: argparse.ArgumentParser) -> None:
                    help="subject numbers (default 1,2,3,4,5; with --dataset h36m 1,5,6,7,8,9,11)")  # fmt: skip
     p.add_argument("--calibration", default=None, metavar="DIR",
                    help="--dataset h36m: folder with the real camera-parameters.json and cameras.h5 "
-                   "(default $DEEPFUSE_H36M_CALIBRATION, else shared/data/h36m beside the checkout)")  # fmt: skip
+                   "(default $DEEPFUSE_H36M_CALIBRATION, else the copy bundled with deepfuse)")  # fmt: skip
     p.add_argument("--sequences", action=_ListAction, item=sequence_name, nargs="+", default=None,
                    metavar="NAME,...", help="sequence names for every subject (e.g. walking1,acting3), or one "
                    "preset: demo (default), full, train, test")  # fmt: skip

@@ -10,9 +10,10 @@ Layout of a (licensed) Human3.6M copy under ``root``::
 ``"Sitting 2"``, ``"Photo 1"``, ``"WalkDog"`` (a space before the trial number, the number
 sometimes missing); ``{cam}`` one of :data:`CAMERA_IDS`.
 
-Calibration is not part of those folders: pass ``camera-parameters.json`` or ``cameras.h5`` (the
-real, MIT-licensed copies in the project's ``shared/data/h36m/``) to :func:`load_cameras` or to
-:class:`H36M`. Human3.6M's world frame already is the library's (+z up, millimetres), so nothing is
+Calibration is not part of those folders. deepfuse ships the real one (MIT-licensed copies of
+``camera-parameters.json`` and ``cameras.h5`` in ``deepfuse/data/h36m_calibration/``,
+:data:`BUNDLED_CALIBRATION`); :class:`H36M` uses a file in the root if there is one, else that,
+unless given another to :func:`load_cameras` or to :class:`H36M`. Human3.6M's world frame already is the library's (+z up, millimetres), so nothing is
 converted. Cameras use the ``"h36m"`` distortion model, ``dist = (k1, k2, k3, p1, p2)``.
 
 Conventions of this module:
@@ -68,6 +69,8 @@ from ..skeleton import H36M_14, H36M_17, H36M_ACTIONS, H36M_NUM_JOINTS_RAW, acti
 from .mattes import MatMattes, MatteSource, VideoMattes, open_mattes
 
 __all__ = [
+    "BUNDLED_CALIBRATION",
+    "BUNDLED_CALIBRATION_DIR",
     "CAMERA_IDS",
     "IMAGE_SIZES",
     "SUBJECTS",
@@ -496,6 +499,13 @@ class H36MSequence:
         return f"{subject_label(self.subject)}/{self.name}"
 
 
+#: Folder of the real Human3.6M calibration shipped with deepfuse (``camera-parameters.json``,
+#: ``cameras.h5``, their MIT licences and a README).
+BUNDLED_CALIBRATION_DIR: Path = Path(__file__).resolve().with_name("h36m_calibration")
+#: The bundled calibration file :class:`H36M` reads when none is given or found in the root.
+BUNDLED_CALIBRATION: Path = BUNDLED_CALIBRATION_DIR / "camera-parameters.json"
+
+
 def _find_cameras_file(root: Path) -> Path | None:
     for name in ("camera-parameters.json", "cameras.h5", "metadata/camera-parameters.json", "metadata/cameras.h5"):
         if (root / name).is_file():
@@ -523,8 +533,8 @@ class H36M:
     ----------
     root : folder holding ``S1``, ``S5``, ... (see the module docstring for the layout).
     cameras : calibration: a path to ``camera-parameters.json`` / ``cameras.h5``, or the dict
-        :func:`load_cameras` returns (keys in any subject spelling). ``None``: look for either
-        file in ``root``.
+        :func:`load_cameras` returns (keys in any subject spelling). ``None``: either file in
+        ``root`` if there is one, else the bundled real calibration (:data:`BUNDLED_CALIBRATION`).
     subjects : restrict to these subjects (``1``, ``"S1"``; default: every ``S{n}`` folder in ``root``).
     matte_format : ``"auto"`` (``.mat`` where present, else ``.mp4``), ``"mat"`` or ``"mp4"``.
     missing_camera : what to do with a sequence lacking a camera's mattes (S11 Directions has no
@@ -608,11 +618,9 @@ class H36M:
         if cameras is None:
             cameras = _find_cameras_file(self.root)
             if cameras is None:
-                raise FormatError(
-                    "no calibration given and none found in the root (camera-parameters.json or cameras.h5); "
-                    "pass cameras=<path> (deepfuse convert: --calibration FILE)",
-                    self.root,
-                )
+                log.info("H36M %s: no calibration in the root; using the bundled one (%s)", self.root,
+                         BUNDLED_CALIBRATION)  # fmt: skip
+                cameras = BUNDLED_CALIBRATION
         if isinstance(cameras, Mapping):
             return {subject_id(s): dict(c) for s, c in cameras.items()}
         with warnings.catch_warnings():

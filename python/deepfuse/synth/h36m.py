@@ -215,11 +215,14 @@ def sequence_names(subject: int, actions: Iterable[str] | None = None) -> list[t
 
 def find_calibration_dir(path: str | os.PathLike | None = None) -> Path:
     """Folder holding the real ``camera-parameters.json`` and ``cameras.h5``: ``path``, else
-    ``$DEEPFUSE_H36M_CALIBRATION``, else ``shared/data/h36m`` beside the repository checkout.
-    Raises FormatError naming the folder when a file is missing."""
+    ``$DEEPFUSE_H36M_CALIBRATION``, else the copy bundled with deepfuse
+    (:data:`deepfuse.data.h36m.BUNDLED_CALIBRATION_DIR`). Raises FormatError naming the folder
+    when a file is missing."""
     if path is None:
+        from ..data.h36m import BUNDLED_CALIBRATION_DIR
+
         env = os.environ.get("DEEPFUSE_H36M_CALIBRATION")
-        path = env if env else Path(__file__).resolve().parents[3].parent / "shared" / "data" / "h36m"
+        path = env if env else BUNDLED_CALIBRATION_DIR
     p = Path(path)
     for name in ("camera-parameters.json", "cameras.h5"):
         if not (p / name).is_file():
