@@ -37,7 +37,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -867,6 +867,18 @@ def diagnose(
     pairs = list(ds.sequences() if sequences is None else [(int(s), str(q).lower()) for s, q in sequences])
     if not pairs:
         report.issues.append(_no_sequences_issue(sequences, ds.sequences()))
+    _check_each(report, pairs, progress,
+                lambda s, q: diagnose_sequence(ds, s, q, sample_frames=sample_frames, check_mattes=check_mattes))  # fmt: skip
+    train = [p for p in ds.split("train") if p in set(pairs)]
+    report.bone_directions = pooled_bone_directions(report, train or None)
+    return report
+
+
+def _check_each(report: DoctorReport, pairs: Sequence[tuple[int, str]], progress: bool,
+                check: Callable[[int, str], SequenceReport]) -> None:  # fmt: skip
+    """``check(subject, sequence)`` of every pair into ``report.sequences`` (a tqdm bar when
+    ``progress``); a check that fails unexpectedly is reported as an internal error of that
+    sequence and the others still run (Ctrl-C still stops)."""
     it: Iterable = pairs
     if progress:
         from tqdm import tqdm
@@ -874,7 +886,7 @@ def diagnose(
         it = tqdm(pairs, desc="doctor", unit="seq", file=sys.stderr)
     for s, q in it:
         try:
-            report.sequences.append(diagnose_sequence(ds, s, q, sample_frames=sample_frames, check_mattes=check_mattes))
+            report.sequences.append(check(s, q))
         except KeyboardInterrupt:
             raise
         except Exception as exc:  # a bug or unforeseen data: report it, keep going
@@ -882,9 +894,6 @@ def diagnose(
             rep = SequenceReport(s, q)
             rep.add("error", "internal", f"check failed: {type(exc).__name__}: {exc}")
             report.sequences.append(rep)
-    train = [p for p in ds.split("train") if p in set(pairs)]
-    report.bone_directions = pooled_bone_directions(report, train or None)
-    return report
 
 
 def write_manifest(report: DoctorReport, path: str | os.PathLike) -> Path:
@@ -1020,21 +1029,7 @@ def diagnose_h36m(
         pairs = [by_key.get((int(s), str(q).lower()), (int(s), str(q))) for s, q in sequences]
     if not pairs:
         report.issues.append(_no_sequences_issue(sequences, available, "S1/MyPoseFeatures/D3_Positions/*.cdf"))
-    it: Iterable = pairs
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(pairs, desc="doctor", unit="seq", file=sys.stderr)
-    for s, q in it:
-        try:
-            report.sequences.append(_diagnose_h36m_trial(src, s, q, sample_frames, check_mattes))
-        except KeyboardInterrupt:
-            raise
-        except Exception as exc:  # a bug or unforeseen data: report it, keep going
-            log.exception("doctor: S%s %s failed", s, q)
-            rep = SequenceReport(s, q)
-            rep.add("error", "internal", f"check failed: {type(exc).__name__}: {exc}")
-            report.sequences.append(rep)
+    _check_each(report, pairs, progress, lambda s, q: _diagnose_h36m_trial(src, s, q, sample_frames, check_mattes))
     for m in src.ds.issues:  # the reader's other findings (damaged trials, ...)
         if "missing camera" in m:  # reported per trial above
             continue
