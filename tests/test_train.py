@@ -788,16 +788,18 @@ def test_cli_turns_train_errors_into_one_line(shards4, tmp_path, capsys):
     h5.write_bytes(h5.read_bytes()[: h5.stat().st_size // 2])
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"\x00" * 64)
+    eight = str(_tiny_checkpoint(tmp_path / "8cam.pt"))
+    # exit 2: a config value (the data or the checkpoint do not fit it); 1: bad data or files
     cases = [
-        ([], "4 camera channels"),
-        (["--set", "data.train_sequences=train"], "selects no frame"),
-        (["--set", f"data.train={bad}"], str(h5)),
-        (["--set", "model.num_cameras=4", "--resume", str(junk)], str(junk)),
-        (["--set", "model.num_cameras=4", "--resume", str(tmp_path / "none.pt")], "no such checkpoint"),
-        (["--set", "model.num_cameras=4", "--resume", str(_tiny_checkpoint(tmp_path / "8cam.pt"))], "another model"),
+        ([], "4 camera channels", 2),
+        (["--set", "data.train_sequences=train"], "selects no frame", 2),
+        (["--set", f"data.train={bad}"], str(h5), 1),
+        (["--set", "model.num_cameras=4", "--resume", str(junk)], str(junk), 1),
+        (["--set", "model.num_cameras=4", "--resume", str(tmp_path / "none.pt")], "no such checkpoint", 1),
+        (["--set", "model.num_cameras=4", "--resume", eight], "model.num_cameras: 8 in the checkpoint, 4 now", 2),
     ]
-    for extra, needle in cases:
+    for extra, needle, code in cases:
         rc, _, err = _cli(capsys, cfg, "--out", str(tmp_path / "run"), "--no-progress", *extra)
         lines = [x for x in err.splitlines() if x.strip()]
-        assert rc == 2 and len(lines) == 1 and lines[0].startswith("deepfuse train: "), (extra, err)
+        assert rc == code and len(lines) == 1 and lines[0].startswith("deepfuse train: "), (extra, err)
         assert needle in lines[0] and "Traceback" not in err, (extra, err)

@@ -317,6 +317,12 @@ class DeepFuseConfig:
             )
         if not 0 <= self.random_shut_p <= 1:
             raise ValueError(f"DeepFuseConfig.random_shut_p: must be in [0, 1], got {self.random_shut_p}")
+        if not (math.isfinite(self.loss_scale) and self.loss_scale > 0):  # <= 0: gradient ascent or no training
+            raise ValueError(f"DeepFuseConfig.loss_scale: must be a finite number > 0, got {self.loss_scale}")
+        if self.bone_max_length is not None and not self.bone_max_length > 0:
+            raise ValueError(
+                f"DeepFuseConfig.bone_max_length: must be > 0 (or None: half-lines), got {self.bone_max_length}"
+            )
         hv = self.heatmap_voxel_size
         self.voxel_size = float(self.voxel_size)
         self.heatmap_sigma = float(hv if self.heatmap_sigma is None else self.heatmap_sigma)

@@ -25,7 +25,11 @@ What a run does (docs/model.md, docs/performance.md):
   reproduces the uninterrupted run's losses and weights bit for bit. Ctrl-C lets the running
   step finish and checkpoints at that step boundary (a second Ctrl-C stops at once, without a
   checkpoint: the last one still resumes exactly). A damaged latest checkpoint is skipped for the
-  one before it. Checkpoints load with ``torch.load(weights_only=True)``;
+  one before it. Checkpoints load with ``torch.load(weights_only=True)``. A resume refuses a
+  config that differs from the checkpoint's in any key but :data:`RESUME_MAY_CHANGE`, and writes
+  the same ``metrics.jsonl`` and ``summary.json`` history as the uninterrupted run;
+* a non-finite training loss (or weights) stops the run at that step (``NonFiniteError``), with
+  nothing of that step written;
 * validation MPJPE (stage 1 and 2, mm) every epoch, with the error of predicting every joint at
   the grid centre as a baseline, on the held-out ``val`` split (the last 10 % of each training
   sequence, after a gap; :func:`build_run_data`) centred as the test is (``data.test_center_mode``);
@@ -69,11 +73,11 @@ import torch
 from torch.utils.data import DataLoader
 
 from . import skeleton
-from ._atomic import atomic_path, atomic_write_text
+from ._atomic import atomic_path, atomic_write_text, is_disk_full
 from .data.shards import open_split, sequence_lengths, shard_keys, split_indices
 from .data.torch_data import ResumableSampler, base_dataset, seed_worker
 from .data.torch_data import collate as _collate
-from .errors import DeepfuseError, FormatError
+from .errors import ArgumentError, DeepfuseError, FormatError, GridError, NonFiniteError
 from .inference import autocast as _autocast
 from .inference import model_input
 from .model import DeepFuse, DeepFuseConfig
@@ -97,6 +101,10 @@ __all__ = [
     "ConfigNotFoundError",
     "CheckpointError",
     "CheckpointNotFoundError",
+    "CheckpointWriteError",
+    "OutputWriteError",
+    "RunFolderError",
+    "RESUME_MAY_CHANGE",
     "TrainState",
     "list_presets",
     "load_config",
@@ -273,9 +281,18 @@ def _shard_data(cfg: TrainConfig, shut: float) -> RunData:
     )  # fmt: skip
     va, centre = None, None
     if va_ds is not None:
+        from .data.shards import ThresholdMismatchError
+
         centre = d.test_center_mode
         va_idx = split_indices(va_keys, va_split, lengths)
-        va = MatteShardTorchDataset(va_ds, indices=va_idx, train=False, center_mode=centre, **grid)
+        # validated at the training threshold (data.threshold, or the training shards' packing
+        # threshold): validation shards packed at another one are refused like training shards
+        try:
+            va = MatteShardTorchDataset(va_ds, indices=va_idx, train=False, center_mode=centre,
+                                        **{**grid, "threshold": tr.threshold})  # fmt: skip
+        except ThresholdMismatchError as exc:
+            raise ThresholdMismatchError(f"data.val (validation data): {exc}; validation must use the training "
+                                         f"data's threshold {tr.threshold:g}") from exc  # fmt: skip
         va = _subset(_not_empty(va, "val_sequences", d.val_sequences, d.val), d.val_max_samples)
     return RunData(tr, va, val_centre=centre, bones=bones)
 
@@ -546,6 +563,39 @@ class CheckpointNotFoundError(DeepfuseError, FileNotFoundError):
     """A checkpoint path that does not exist, or ``resume=True`` with no checkpoint in the run folder."""
 
 
+class OutputWriteError(DeepfuseError, OSError):
+    """An output of a run (a checkpoint, the weights) could not be written: the message names the
+    file and the cause (a full disk, a file size limit, ...)."""
+
+
+class CheckpointWriteError(OutputWriteError):
+    """A training checkpoint could not be written (see :class:`OutputWriteError`)."""
+
+
+class RunFolderError(DeepfuseError, NotADirectoryError):
+    """The run folder (``--out`` / ``out_dir``) exists and is not a folder."""
+
+
+def _write_failure(exc: BaseException, folder: Path) -> str:
+    """Why writing into ``folder`` failed, for people: the disk or a size limit where that is the
+    cause (torch reports a file size limit as an ``unexpected pos`` RuntimeError), else the error."""
+    import shutil
+
+    first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+    if is_disk_full(exc):
+        return f"no room to write: the disk is full or a size limit (quota, ulimit -f) was reached ({first})"
+    with contextlib.suppress(ImportError, OSError, ValueError):
+        import resource
+
+        soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+        if soft != resource.RLIM_INFINITY:
+            return f"the file size limit (ulimit -f: {soft} bytes) was probably reached ({type(exc).__name__}: {first})"
+    with contextlib.suppress(OSError):
+        if shutil.disk_usage(folder).free < 64 * 2**20:
+            return f"the disk is full ({type(exc).__name__}: {first})"
+    return f"{type(exc).__name__}: {first}"
+
+
 def _rng_state() -> dict[str, Any]:
     np_state = np.random.get_state()
     st: dict[str, Any] = {
@@ -608,8 +658,11 @@ def save_checkpoint(
         "input": json.loads(json.dumps(info)),
     }
     path = Path(path)
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+    try:
+        with atomic_path(path) as tmp:
+            torch.save(obj, tmp)
+    except (OSError, RuntimeError) as exc:  # torch reports a short write as a RuntimeError
+        raise CheckpointWriteError(f"{path}: cannot write the checkpoint: {_write_failure(exc, path.parent)}") from exc
     return path
 
 
@@ -711,38 +764,68 @@ def _resolve_device(spec: str, local_rank: int) -> torch.device:
 # ------------------------------------------------------------------------------------------------
 
 
+def _json_safe(obj: Any) -> Any:
+    """``obj`` with every non-finite float (NaN, inf) replaced by None: what the JSON outputs
+    hold (JSON has no NaN; ``json.dumps`` would write a bare ``NaN`` token)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, Mapping):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
 class _JsonlLog:
-    """Append-only JSON-lines metrics log (rank 0); truncated to a step on resume."""
+    """Append-only JSON-lines metrics log (rank 0). :attr:`count` is the number of records in
+    the file; a checkpoint stores it, and a resume cuts the file back to it (the records written
+    after the checkpoint, the final validation of a run stopped at ``train.max_steps`` included,
+    are written again by the resumed run where it gets there)."""
 
     def __init__(self, path: Path, enabled: bool) -> None:
         self.path = path
         self.enabled = enabled
+        self.count = 0
 
-    def truncate_after(self, step: int) -> None:
+    def _lines(self) -> list[tuple[str, dict[str, Any]]]:
+        out = []
+        if self.path.exists():
+            for line in self.path.read_text(encoding="utf-8").splitlines():
+                with contextlib.suppress(json.JSONDecodeError):
+                    rec = json.loads(line) if line.strip() else None
+                    if isinstance(rec, dict):
+                        out.append((line, rec))
+        return out
+
+    def _keep(self, lines: list[tuple[str, dict[str, Any]]]) -> list[dict[str, Any]]:
+        atomic_write_text(self.path, "".join(x + "\n" for x, _ in lines))
+        self.count = len(lines)
+        return [r for _, r in lines]
+
+    def truncate_to(self, count: int) -> list[dict[str, Any]]:
+        """Keep the first ``count`` records (those a checkpoint saw); returns them."""
         if not self.enabled or not self.path.exists():
-            return
-        keep = []
-        for line in self.path.read_text(encoding="utf-8").splitlines():
-            if not line.strip():
-                continue
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if int(rec.get("step", 0)) <= step:
-                keep.append(line)
-        atomic_write_text(self.path, "".join(x + "\n" for x in keep))
+            return []
+        return self._keep(self._lines()[: max(int(count), 0)])
+
+    def truncate_after(self, step: int) -> list[dict[str, Any]]:
+        """Keep the records up to ``step`` (checkpoints that do not record :attr:`count`)."""
+        if not self.enabled or not self.path.exists():
+            return []
+        return self._keep([(x, r) for x, r in self._lines() if int(r.get("step", 0)) <= step])
 
     def reset(self) -> None:
         if self.enabled and self.path.exists():
             self.path.unlink()
+        self.count = 0
 
     def write(self, rec: Mapping[str, Any]) -> None:
         if not self.enabled:
             return
         self.path.parent.mkdir(parents=True, exist_ok=True)
         with open(self.path, "a", encoding="utf-8") as fh:
-            fh.write(json.dumps(rec, allow_nan=True) + "\n")
+            fh.write(json.dumps(_json_safe(rec), allow_nan=False) + "\n")
+        self.count += 1
 
 
 def _make_optimizer(params: Iterable[torch.nn.Parameter], o: Any) -> torch.optim.Optimizer:
@@ -828,11 +911,35 @@ class _StopRequest:
     def agreed(self, device: torch.device) -> bool:
         """Whether to stop now; under DDP every rank must call it at the same step and they agree
         (any rank's request stops all, at the same step)."""
+        return self.poll(device)[0]
+
+    def poll(self, device: torch.device, diverged: bool = False) -> tuple[bool, bool]:
+        """(stop requested, diverged) agreed over the ranks (either on any rank counts for all):
+        one all-reduce per step under DDP, so a non-finite loss on one rank stops every rank at
+        the same step."""
         if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
-            return self.requested
-        flag = torch.tensor([1.0 if self.requested else 0.0], device=device)
+            return self.requested, diverged
+        flag = torch.tensor([1.0 if self.requested else 0.0, 1.0 if diverged else 0.0], device=device)
         torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
-        return bool(flag.item() > 0)
+        return bool(flag[0].item() > 0), bool(flag[1].item() > 0)
+
+
+class _Log:
+    """The run's line printer: while the progress bar is open (:attr:`bar`), each line is written
+    around it (``tqdm.external_write_mode``, what ``tqdm.write`` does) instead of gluing to it."""
+
+    def __init__(self, emit: Callable[[str], None]) -> None:
+        self.emit = emit
+        self.bar: Any = None
+
+    def __call__(self, line: str) -> None:
+        if self.bar is None:
+            self.emit(line)
+            return
+        from tqdm import tqdm
+
+        with tqdm.external_write_mode(file=sys.stderr):
+            self.emit(line)
 
 
 @dataclass
@@ -936,6 +1043,16 @@ def _check_data(cfg: TrainConfig, mc: DeepFuseConfig, train_ds: Any, val_ds: Any
             raise ConfigError(f"{label}: the dataset holds no sample")
     try:
         spec = input_spec(cfg, mc, train_ds)
+    except GridError as exc:
+        base = base_dataset(train_ds)
+        grid = (f"data.mcv_resolution={cfg.data.mcv_resolution}, data.mcv_voxel_size={cfg.data.mcv_voxel_size:g}"
+                if from_config else f"the given training dataset's {getattr(base, 'resolution', '?')}^3 x "
+                f"{getattr(base, 'voxel_size', '?')} mm")  # fmt: skip
+        raise ConfigError(
+            f"the training data's grid ({grid}) does not pool to the model's input (model.input_resolution="
+            f"{mc.input_resolution}, model.voxel_size={mc.voxel_size:g}): {exc}; the cube side (resolution x "
+            "voxel size) must be the same and the ratio of the resolutions a power of two"
+        ) from exc
     except DeepfuseError:
         raise
     except (ValueError, TypeError) as exc:
@@ -1008,6 +1125,65 @@ def _setup(cfg: TrainConfig, datasets: tuple[Any, Any] | None, log: Callable[[st
 # ------------------------------------------------------------------------------------------------
 
 
+#: Config keys that may differ between a checkpoint and the run that resumes from it: they extend
+#: the run (``train.epochs``, ``train.max_steps``) or change only how it is watched, logged and
+#: checkpointed, where it runs and how fast (docs/model.md). Any other difference is refused when
+#: resuming (:func:`_check_resume_config`): the restored optimiser, schedule, sampler position and
+#: RNG states belong to the checkpoint's config, so a changed one would be partly ignored.
+RESUME_MAY_CHANGE: tuple[str, ...] = (
+    "name", "out_dir", "train.epochs", "train.max_steps", "train.progress", "train.log_every",
+    "train.checkpoint_every", "train.keep_checkpoints", "train.validate_at_start", "train.calibrate_confidence",
+    "train.device", "train.threads", "data.num_workers",
+)  # fmt: skip
+
+
+def _flat_config(d: Mapping[str, Any], network: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``{"train.epochs": 3, ...}`` of a config dict; the model section as the resolved network
+    (``model.<DeepFuseConfig field>``), so a preset and the same fields written out compare equal."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if k == "model":
+            continue
+        if isinstance(v, Mapping):
+            out.update({f"{k}.{n}": x for n, x in v.items()})
+        else:
+            out[k] = v
+    if isinstance(network, Mapping):
+        out.update({f"model.{n}": x for n, x in network.items()})
+    return out
+
+
+def _same_setting(key: str, a: Any, b: Any) -> bool:
+    if isinstance(a, bool) != isinstance(b, bool):
+        return False
+    if a == b:
+        return True
+    if key in ("data.train", "data.val") and isinstance(a, str) and isinstance(b, str):
+        with contextlib.suppress(OSError, RuntimeError):
+            return Path(a).resolve() == Path(b).resolve()
+    return False
+
+
+def _check_resume_config(run: _Run, path: Path, ck: Mapping[str, Any]) -> None:
+    """Refuse (:class:`ConfigError`) to resume from a checkpoint written with another config than
+    ``run.cfg`` in any key but :data:`RESUME_MAY_CHANGE`; the message lists each differing key
+    with both values. Keys the checkpoint does not record are not compared."""
+    saved = ck.get("config")
+    if not isinstance(saved, Mapping):
+        return
+    then = _flat_config(saved, ck.get("model_config"))
+    now = _flat_config(run.cfg.to_dict(), run.cfg.network().to_dict())
+    diffs = [f"{k}: {json.dumps(then[k], default=str)} in the checkpoint, {json.dumps(now[k], default=str)} now"
+             for k in now if k in then and k not in RESUME_MAY_CHANGE and not _same_setting(k, then[k], now[k])]  # fmt: skip
+    if diffs:
+        raise ConfigError(
+            f"resume: {path} was written by a run with another config ({'; '.join(diffs)}). A resumed run "
+            "continues the run of its checkpoint, so only these keys may change: "
+            f"{', '.join(RESUME_MAY_CHANGE)}. Resume with the checkpoint's values, or start a new run: another "
+            "--out (a new run folder), or --fresh (start afresh in this folder, removing its checkpoints)"
+        )
+
+
 def _first_readable(run: _Run, candidates: list[Path]) -> tuple[Path, dict[str, Any]]:
     """The newest checkpoint that loads; damaged ones are skipped with a warning."""
     damaged = []
@@ -1039,7 +1215,50 @@ def _restore(run: _Run, path: Path, ck: Mapping[str, Any]) -> None:
         run.scaler.load_state_dict(ck["scaler"])
     run.state = TrainState.from_dict(ck["state"])
     _set_rng_state(ck["rng"])
-    run.metrics.truncate_after(run.state.global_step)
+    saved = ck["state"]
+    count = saved.get("metrics_records")
+    if isinstance(count, int) and not isinstance(count, bool):
+        run.metrics.truncate_to(count)  # drops what was written after the checkpoint
+        kept = None
+    else:  # a checkpoint of an older version: the records up to its step
+        kept = run.metrics.truncate_after(run.state.global_step)
+    history = saved.get("history")
+    if isinstance(history, list):
+        run.history = [dict(r) for r in history if isinstance(r, Mapping)]
+    elif kept is not None:
+        run.history = [r for r in kept if "train_loss_epoch" in r or "val_mpjpe_stage2" in r]
+    _restore_best(run)
+
+
+#: Where the final validation of a run stopped at ``train.max_steps`` keeps the best weights it
+#: replaced, so that a resume (which does not replay that validation) can put them back.
+_BEST_BEFORE_STOP = Path("checkpoints") / "best_before_stop.safetensors"
+
+
+def _restore_best(run: _Run) -> None:
+    """After a restore: make ``best.safetensors`` the best weights the restored state knows of.
+    The final validation of a run stopped at ``train.max_steps`` runs after its last checkpoint;
+    where it chose new best weights, the ones it replaced come back (or, if there were none, the
+    file goes), as an uninterrupted run never validated at that step."""
+    from .weights import read_weights_info
+
+    best, prev, st = run.out / "best.safetensors", run.out / _BEST_BEFORE_STOP, run.state
+    if not run.is_main or not best.is_file():
+        return
+
+    def step_of(p: Path) -> Any:
+        try:
+            return read_weights_info(p).extra.get("global_step")
+        except (DeepfuseError, OSError):
+            return "unreadable"
+
+    if step_of(best) == st.best_step:
+        return
+    if prev.is_file() and step_of(prev) == st.best_step:
+        os.replace(prev, best)
+        run.log(f"best.safetensors: back to the best weights of step {st.best_step} (the checkpoint's)")
+    elif st.best_step is None:
+        best.unlink()
 
 
 def _resume(run: _Run, resume: bool | str | os.PathLike | None) -> None:
@@ -1056,12 +1275,13 @@ def _resume(run: _Run, resume: bool | str | os.PathLike | None) -> None:
     else:
         found = None
         if run.is_main:
-            for old in list_checkpoints(run.out):
+            for old in [*list_checkpoints(run.out), run.out / _BEST_BEFORE_STOP]:
                 with contextlib.suppress(OSError):
                     old.unlink()
     if found is None:
         run.metrics.reset()
         return
+    _check_resume_config(run, *found)
     _restore(run, *found)
     st = run.state
     run.log(f"resumed from {found[0]} (epoch {st.epoch}, step {st.step_in_epoch} of {run.steps_per_epoch}, "
@@ -1095,6 +1315,8 @@ def _start(run: _Run, progress: bool | None) -> None:
 
         run.bar = tqdm(total=run.total_steps, initial=min(run.state.global_step, run.total_steps), desc=f"train {cfg.name}",
                        unit="step", file=sys.stderr, dynamic_ncols=True, leave=True)  # fmt: skip
+        if isinstance(run.log, _Log):
+            run.log.bar = run.bar
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1102,13 +1324,39 @@ def _start(run: _Run, progress: bool | None) -> None:
 # ------------------------------------------------------------------------------------------------
 
 
+def _diverged(run: _Run, step: int, epoch: int, what: str) -> NonFiniteError:
+    """The error that stops a diverged run (nothing of the step is written; the last checkpoint,
+    of a finite step, stays)."""
+    last = find_latest_checkpoint(run.out) if run.is_main else None
+    keep = f"; the last checkpoint, {last}, holds the last finite state" if last else ""
+    return NonFiniteError(
+        f"training diverged at global step {step} (epoch {epoch + 1}): {what}; no checkpoint or weights were written for it"
+        f"{keep}. Lower optim.lr (now {run.cfg.optim.lr:g}) or set optim.grad_clip, and start again with --fresh"
+    )
+
+
+def _check_finite_weights(run: _Run) -> None:
+    """Raise :func:`_diverged` when a weight or BatchNorm statistic is NaN or infinite (a step
+    whose loss was still finite can make them so): no checkpoint, validation or weights file is
+    made of a diverged model."""
+    bad = [n for n, t in run.model.state_dict().items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    if bad:
+        st = run.state
+        raise _diverged(run, st.global_step, max(st.epoch - (st.step_in_epoch == 0), 0),
+                        f"{len(bad)} weight tensor(s) hold NaN or infinity ({', '.join(bad[:3])})")  # fmt: skip
+
+
 def _checkpoint(run: _Run) -> Path | None:
-    """Save the run at the current step boundary (rank 0), keeping ``train.keep_checkpoints``."""
+    """Save the run at the current step boundary (rank 0), keeping ``train.keep_checkpoints``.
+    The saved state also holds the validation ``history`` and the number of metrics records so
+    far (``metrics_records``), which a resume restores."""
+    _check_finite_weights(run)
     if not run.is_main:
         return None
     d = run.out / "checkpoints"
+    state = {**run.state.to_dict(), "history": _json_safe(run.history), "metrics_records": run.metrics.count}
     p = save_checkpoint(d / f"step_{run.state.global_step:08d}.pt", model=run.model, optimizer=run.optimizer,
-                        scheduler=run.scheduler, scaler=run.scaler, state=run.state.to_dict(), config=run.cfg,
+                        scheduler=run.scheduler, scaler=run.scaler, state=state, config=run.cfg,
                         info=run.info.to_dict())  # fmt: skip
     for old in list_checkpoints(run.out)[run.cfg.train.keep_checkpoints :]:
         with contextlib.suppress(OSError):
@@ -1199,9 +1447,17 @@ class _StepHook:
         run.train_samples += s["batch_size"] * run.world
         run.train_seconds += s["seconds"]
         g = st.global_step
-        if run.bar is not None:
+        # one all-reduce under DDP: a Ctrl-C or a non-finite loss on any rank counts for all
+        stop, diverged = run.stop.poll(run.device, not math.isfinite(s["loss"]))
+        if diverged:
+            what = (
+                f"the loss is {s['loss']}" if not math.isfinite(s["loss"]) else "another process's loss is not finite"
+            )
+            raise _diverged(run, g, self.epoch, what)
+        if run.bar is not None:  # the postfix first: update() draws the bar with it
+            run.bar.set_postfix(loss=f"{s['loss']:.4g}", mpjpe=f"{s['mpjpe2']:.0f}mm", ep=f"{self.epoch + 1}/{t.epochs}",
+                                refresh=False)  # fmt: skip
             run.bar.update(1)
-            run.bar.set_postfix(loss=f"{s['loss']:.4g}", mpjpe=f"{s['mpjpe2']:.0f}mm", ep=self.epoch, refresh=False)
         if g % t.log_every == 0:
             run.metrics.write({
                 "step": g, "epoch": self.epoch, "loss": s["loss"], "train_mpjpe_stage1": s["mpjpe1"],
@@ -1210,7 +1466,7 @@ class _StepHook:
             })  # fmt: skip
         if t.checkpoint_every and g % t.checkpoint_every == 0:
             _checkpoint(run)
-        if run.stop.agreed(run.device):
+        if stop:
             self.interrupted = True
             return True
         return run.max_steps is not None and g >= run.max_steps
@@ -1254,23 +1510,44 @@ def _selection(run: _Run) -> dict[str, Any]:
     }
 
 
-def _keep_best(run: _Run, v: Mapping[str, Any]) -> None:
-    """``best.safetensors`` when the validation MPJPE (stage 2) improves; never on the test split."""
+def _save_weights(run: _Run, path: Path, **kw: Any) -> Path:
+    """:func:`~deepfuse.weights.save_weights` of the run's model, a failed write as
+    :class:`OutputWriteError` naming the file and the cause."""
+    try:
+        return save_weights(run.model, path, run.info, **kw)
+    except DeepfuseError:
+        raise
+    except Exception as exc:  # OSError, or safetensors' own error for a short write
+        raise OutputWriteError(f"{path}: cannot write the weights: {_write_failure(exc, path.parent)}") from exc
+
+
+def _keep_best(run: _Run, v: Mapping[str, Any], *, before_stop: bool = False) -> None:
+    """``best.safetensors`` when the validation MPJPE (stage 2) improves; never on the test split,
+    never on a non-finite MPJPE. ``before_stop``: the final validation of a run stopped at
+    ``train.max_steps``, which may be resumed: the weights it replaces are kept for the resume
+    (:func:`_restore_best`)."""
     st = run.state
-    if not run.data.selects_best:
+    if not run.data.selects_best or not math.isfinite(v["mpjpe_stage2"]):
         return
     if st.best_val is None or v["mpjpe_stage2"] < st.best_val:
         st.best_val, st.best_epoch, st.best_step = v["mpjpe_stage2"], st.epoch, st.global_step
         if run.is_main:
+            best, prev = run.out / "best.safetensors", run.out / _BEST_BEFORE_STOP
+            if before_stop and best.is_file():
+                prev.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(best, prev)
+            elif before_stop:
+                prev.unlink(missing_ok=True)
             extra = {"name": run.cfg.name, "weights": "best", "epoch": st.epoch, "global_step": st.global_step,
                      "val": dict(v), "selected_on": _selection(run)}  # fmt: skip
-            save_weights(run.model, run.out / "best.safetensors", run.info, extra=extra)
+            _save_weights(run, best, extra=_json_safe(extra))
 
 
 def _end_epoch(run: _Run) -> None:
     """After the last step of an epoch: scheduler step, validation (every ``train.val_every``
     epochs and after the last), best weights, an epoch record in the metrics, a checkpoint."""
     st, t = run.state, run.cfg.train
+    _check_finite_weights(run)
     done = st.epoch + 1
     ep_loss = st.epoch_loss_sum / max(st.epoch_loss_count, 1)
     run.scheduler.step()
@@ -1309,7 +1586,7 @@ def _fit(run: _Run) -> str:
 # ------------------------------------------------------------------------------------------------
 
 
-def _final_validation(run: _Run) -> None:
+def _final_validation(run: _Run, outcome: str) -> None:
     """Validate the final weights unless the last record already did (they may be the best)."""
     h, g = run.history, run.state.global_step
     if run.val_loader is not None and (not h or h[-1].get("step") != g or "val_mpjpe_stage2" not in h[-1]):
@@ -1317,7 +1594,7 @@ def _final_validation(run: _Run) -> None:
         rec = _val_record(g, run.state.epoch, v)
         run.metrics.write(rec)
         h.append(rec)
-        _keep_best(run, v)
+        _keep_best(run, v, before_stop=outcome == "max_steps")
         run.log(f"final: {_val_line(v)}")
     elif run.last_val is None and h and "val_mpjpe_stage2" in h[-1]:
         run.last_val = {k[4:]: x for k, x in h[-1].items() if k.startswith("val_")}
@@ -1385,7 +1662,7 @@ def _summary(run: _Run, outcome: str) -> dict[str, Any]:
 
 def _finish(run: _Run, outcome: str) -> dict[str, Any]:
     """Final validation, ``model.safetensors``, the curves, ``summary.json``; returns the summary."""
-    _final_validation(run)
+    _final_validation(run, outcome)
     summary = _summary(run, outcome)
     # every process takes part in the calibration passes (under DDP each one collects its own
     # share of the validation frames); the main process fits and writes
@@ -1399,18 +1676,19 @@ def _finish(run: _Run, outcome: str) -> dict[str, Any]:
         st = run.state
         extra = {"name": run.cfg.name, "weights": "final", "epoch": st.epoch, "global_step": st.global_step,
                  "val": run.last_val, "validated_on": _selection(run) if run.val_ds is not None else None}  # fmt: skip
-        summary["weights"] = str(save_weights(run.model, run.out / "model.safetensors", run.info, extra=extra,
-                                              calibration=cal))  # fmt: skip
+        summary["weights"] = str(_save_weights(run, run.out / "model.safetensors", extra=_json_safe(extra),
+                                               calibration=cal))  # fmt: skip
         summary["confidence_calibration"] = {"final": None if cal is None else cal.pairs}
         if summary["best_weights"] and best_cal is not None:
             from .weights import add_calibration
 
-            add_calibration(Path(summary["best_weights"]), best_cal)
+            _readable(add_calibration(Path(summary["best_weights"]), best_cal))
             summary["confidence_calibration"]["best"] = best_cal.pairs
         curves = _plot_curves(run)
         if curves:
             summary["curves"] = curves
-        atomic_write_text(run.out / "summary.json", json.dumps(summary, indent=2, default=str) + "\n")
+        text = json.dumps(_json_safe(summary), indent=2, default=str, allow_nan=False)
+        atomic_write_text(run.out / "summary.json", text + "\n")
         if run.last_val:
             run.log(f"done: {st.global_step} steps in {summary['seconds']:.0f} s ({summary['samples_per_s'] or 0:.1f} "
                     f"samples/s); val MPJPE stage 2 {run.last_val['mpjpe_stage2']:.1f} mm; {_weights_line(summary)}")  # fmt: skip
@@ -1418,6 +1696,16 @@ def _finish(run: _Run, outcome: str) -> dict[str, Any]:
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()
     return summary
+
+
+def _readable(path: Path) -> Path:
+    """Give a file the permissions of the run's other outputs (0666 less the umask; safetensors
+    creates its files 0600)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    with contextlib.suppress(OSError):
+        os.chmod(path, 0o666 & ~mask)
+    return path
 
 
 def _best_model(run: _Run) -> DeepFuse | None:
@@ -1563,13 +1851,19 @@ def train(
     ``stopped_at_max_steps``.
 
     Raises :class:`~deepfuse.errors.DeepfuseError` subclasses for bad configs and data
-    (:class:`ConfigError`, ``FormatError``, :class:`CheckpointError`); ``KeyboardInterrupt``
+    (:class:`ConfigError`, also for a resume with a changed config; ``FormatError``,
+    :class:`CheckpointError`), :class:`RunFolderError` when the run folder is a file,
+    :class:`OutputWriteError` when a checkpoint or weights file cannot be written,
+    ``NonFiniteError`` when training diverges; ``KeyboardInterrupt``
     after Ctrl-C (with a checkpoint at the last finished step, see :class:`_StopRequest`).
     """
     cfg = load_config(config, overrides)
     if out_dir is not None:
         cfg = dataclasses.replace(cfg, out_dir=str(out_dir))
-    run = _setup(cfg, datasets, log or _default_log(_dist_env()[0]))
+    out = Path(str(cfg.out_dir))
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"{out}: the run folder (--out / out_dir) is a file, not a folder; give another --out")
+    run = _setup(cfg, datasets, _Log(log or _default_log(_dist_env()[0])))
     _resume(run, resume)
     _start(run, progress)
     try:
@@ -1580,6 +1874,8 @@ def train(
     finally:
         if run.bar is not None:
             run.bar.close()
+        if isinstance(run.log, _Log):
+            run.log.bar = None
     if outcome == "interrupted":
         raise _stopped_by_ctrl_c(run, hard=False)
     if outcome == "max_steps":
@@ -1600,15 +1896,27 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     configure_train(parser)
 
 
+def _error_line(exc: BaseException) -> str:
+    """One line for ``error:``; a plain ``OSError`` as ``FILE: what`` (without ``[Errno N]``)."""
+    if isinstance(exc, OSError) and not isinstance(exc, DeepfuseError) and exc.strerror and exc.filename:
+        return f"{exc.filename}: {exc.strerror}"
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
 def run_cli(args: argparse.Namespace) -> int:
-    """``deepfuse train``: every :class:`~deepfuse.errors.DeepfuseError` (bad config, data,
-    checkpoint) and ``OSError`` (unwritable run folder, full disk) ends in one line and exit 2."""
+    """``deepfuse train``: every failure ends in one line. Exit 2 for a bad option or config
+    value (:class:`ConfigError`, :class:`~deepfuse.errors.ArgumentError`: an unknown key, a value
+    out of range, a config the data or the checkpoint being resumed do not fit), 1 for any other
+    :class:`~deepfuse.errors.DeepfuseError` (bad data, an unreadable checkpoint, a diverged run)
+    or ``OSError`` (a missing or unwritable file or folder, a full disk)."""
     try:
         return _run_cli(args)
-    except (DeepfuseError, OSError) as exc:
-        msg = " ".join(str(exc).split()) or type(exc).__name__
-        print(f"deepfuse train: error: {msg}", file=sys.stderr)
+    except ArgumentError as exc:  # ConfigError is one
+        print(f"deepfuse train: error: {_error_line(exc)}", file=sys.stderr)
         return 2
+    except (DeepfuseError, OSError) as exc:
+        print(f"deepfuse train: error: {_error_line(exc)}", file=sys.stderr)
+        return 1
 
 
 def _run_cli(args: argparse.Namespace) -> int:

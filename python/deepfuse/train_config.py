@@ -110,10 +110,12 @@ class _Spec:
 
 
 class _Int(_Spec):
-    def __init__(self, minimum: int | None = None, *, optional: bool = False) -> None:
+    def __init__(self, minimum: int | None = None, *, maximum: int | None = None, optional: bool = False) -> None:
         super().__init__(optional=optional)
-        self.minimum = minimum
+        self.minimum, self.maximum = minimum, maximum
         self.expected = "an integer" if minimum is None else f"an integer >= {minimum}"
+        if maximum is not None:
+            self.expected += f"{' and' if minimum is not None else ''} <= {maximum}"
 
     def check_value(self, key: str, value: Any) -> Any:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -122,6 +124,8 @@ class _Int(_Spec):
             raise self.fail(key, value)
         value = int(value)
         if self.minimum is not None and value < self.minimum:
+            raise self.fail(key, value)
+        if self.maximum is not None and value > self.maximum:
             raise self.fail(key, value)
         return value
 
@@ -192,9 +196,33 @@ class _Choice(_Spec):
         return value
 
 
+class _Amp(_Spec):
+    """``train.amp``: ``"auto"`` or a boolean, the same words in a file as on the command line
+    (``true``/``false``, ``yes``/``no``, ``1``/``0``, any case)."""
+
+    expected = '"auto", true or false'
+
+    def check_value(self, key: str, value: Any) -> Any:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str):
+            word = value.strip().lower()
+            if word == "auto":
+                return "auto"
+            if word in _Bool.words:
+                return _Bool.words[word]
+        raise self.fail(key, value)
+
+    def parse_text(self, key: str, text: str) -> Any:
+        return _json_or_text(text) if text.startswith('"') else text
+
+
 class _Device(_Spec):
-    expected = '"auto", "cpu", "cuda", "cuda:N" or "mps"'
-    pattern = re.compile(r"auto|cpu|mps|cuda(:\d+)?")
+    """``train.device``: what training runs on (CUDA or the CPU; other torch backends are not
+    supported by the trainer, so they are refused when the config loads)."""
+
+    expected = '"auto", "cpu", "cuda" or "cuda:N"'
+    pattern = re.compile(r"auto|cpu|cuda(:\d+)?")
 
     def check_value(self, key: str, value: Any) -> Any:
         if not isinstance(value, str) or not self.pattern.fullmatch(value.strip().lower()):
@@ -259,12 +287,15 @@ class _BoneTable(_Spec):
 
 
 class _IntTuple(_Spec):
-    expected = "a list of integers"
+    def __init__(self, minimum: int | None = None, *, optional: bool = False) -> None:
+        super().__init__(optional=optional)
+        self.minimum = minimum
+        self.expected = "a list of integers" if minimum is None else f"a list of integers >= {minimum}"
 
     def check_value(self, key: str, value: Any) -> Any:
         if not isinstance(value, (list, tuple)):
             raise self.fail(key, value)
-        return tuple(_Int().check(key, v) for v in value)
+        return tuple(_Int(self.minimum).check(key, v) for v in value)
 
 
 def _f(default: Any, spec: _Spec, doc: str) -> Any:
@@ -441,7 +472,7 @@ class LoopConfig(_Section):
     batch_size: int = _f(8, _Int(1), "samples per step and replica")
     max_steps: int | None = _f(None, _Int(1, optional=True), "stop after this many steps (null: no limit)")
     device: str = _f("auto", _Device(), "'auto', 'cpu', 'cuda', 'cuda:N'")
-    amp: Any = _f("auto", _Choice("auto", True, False), "mixed precision: 'auto' (on for CUDA), true, false")
+    amp: Any = _f("auto", _Amp(), "mixed precision: 'auto' (on for CUDA), true, false")
     amp_dtype: str = _f(
         "bfloat16",
         _Choice("bfloat16", "float16", aliases={"bf16": "bfloat16", "fp16": "float16", "half": "float16"}),
@@ -460,11 +491,6 @@ class LoopConfig(_Section):
     sync_bn: bool = _f(False, _Bool(), "SyncBatchNorm under DDP")
     channels_last: bool = _f(False, _Bool(), "channels-last 3D memory format")
 
-    def __post_init__(self) -> None:
-        if isinstance(self.amp, str) and self.amp.lower() in _Bool.words:
-            object.__setattr__(self, "amp", _Bool.words[self.amp.lower()])
-        super().__post_init__()
-
 
 #: DeepFuseConfig field annotation -> check of a ``model.<field>`` override.
 _MODEL_SPECS: dict[str, _Spec] = {
@@ -475,6 +501,24 @@ _MODEL_SPECS: dict[str, _Spec] = {
     "float | None": _Float(optional=True),
     "tuple[int, ...]": _IntTuple(),
     "tuple[int, ...] | None": _IntTuple(optional=True),
+}
+
+#: The range of each numeric ``model.<field>`` (checked when the config loads, naming the key;
+#: :class:`~deepfuse.model.DeepFuseConfig` checks the same and the relations between fields).
+_MODEL_RANGES: dict[str, _Spec] = {
+    **dict.fromkeys(("num_cameras", "num_joints", "input_resolution", "heatmap_resolution", "stem_channels"), _Int(1)),
+    **dict.fromkeys(("channels", "fc_pool"), _Int(1)),
+    **dict.fromkeys(("channel_increase", "depth", "num_blocks", "num_imus"), _Int(0)),
+    "stem_stride": _Choice(1, 2),
+    "voxel_size": _Float(0.0, above=True),
+    "theta": _Float(0.0, above=True),
+    "heatmap_sigma": _Float(0.0, above=True, optional=True),
+    "bone_radius": _Float(0.0, optional=True),
+    "bone_max_length": _Float(0.0, above=True, optional=True),
+    "bone_temperature": _Float(0.0, above=True, optional=True),
+    "random_shut_p": _Float(0.0, maximum=1.0),
+    "loss_scale": _Float(0.0, above=True),
+    "imu_bone_start": _IntTuple(0, optional=True),
 }
 
 
@@ -502,9 +546,13 @@ class ModelSpec:
     @staticmethod
     def field_specs() -> dict[str, _Spec]:
         """DeepFuseConfig field name -> its check (from the field's annotation)."""
-        from .model import DeepFuseConfig
+        from .model import HEADS, DeepFuseConfig
 
-        return {f.name: _MODEL_SPECS.get(str(f.type), _Spec()) for f in fields(DeepFuseConfig)}
+        specs = {f.name: _MODEL_RANGES.get(f.name) or _MODEL_SPECS.get(str(f.type), _Spec())
+                 for f in fields(DeepFuseConfig)}  # fmt: skip
+        if "head" in specs:
+            specs["head"] = _Choice(*HEADS)
+        return specs
 
     def network(self) -> Any:
         """The :class:`~deepfuse.model.DeepFuseConfig` this section describes."""
@@ -551,7 +599,7 @@ class TrainConfig(_Section):
 
     name: str = _f("run", _Str(), "run name")
     out_dir: str | None = _f(None, _Str(optional=True), "run folder (null: runs/<name>)")
-    seed: int = _f(0, _Int(0), "seed of every random choice of the run")
+    seed: int = _f(0, _Int(0, maximum=2**64 - 1), "seed of every random choice of the run")
     model: ModelSpec = field(default_factory=ModelSpec)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)

@@ -96,8 +96,11 @@ def save_weights(model: Any, path: str | os.PathLike, spec: InputSpec, extra: An
                                 f"the model {core.config.num_joints}")  # fmt: skip
         meta[CALIBRATION_KEY] = json.dumps(calibration.to_dict())
     path = Path(path)
+    mask = os.umask(0o022)
+    os.umask(mask)
     with atomic_path(path) as tmp:
         save_file(tensors, str(tmp), metadata=meta)
+        os.chmod(tmp, 0o666 & ~mask)  # safetensors creates 0600; the file is shared like the run's other outputs
     return path
 
 
