@@ -405,3 +405,22 @@ def test_a_bad_thread_variable_fails_before_anything_is_written(root, tmp_path, 
     with pytest.raises(ArgumentError, match="DEEPFUSE_NUM_THREADS"):
         cv.convert(root, out, cv.ConvertConfig(), subjects=[1], progress=False)
     assert not out.exists()
+
+
+def test_keyed_folder_keeps_a_run_of_the_same_settings_and_clears_another(tmp_path):
+    """The demo and the reproduction resume a training folder only when it was started with the
+    same settings key; another key clears it first (training refuses to resume a changed config)."""
+    from deepfuse._atomic import keyed_folder
+
+    run = keyed_folder(tmp_path / "train_fusion", "key-a")
+    (run / "checkpoints").mkdir()
+    (run / "checkpoints" / "step_00000003.pt").write_bytes(b"x")
+    assert keyed_folder(run, "key-a") == run and (run / "checkpoints" / "step_00000003.pt").is_file()
+    keyed_folder(run, "key-b")
+    assert sorted(p.name for p in run.iterdir()) == ["settings_key.txt"]
+    assert (run / "settings_key.txt").read_text() == "key-b\n"
+    old = tmp_path / "from_before"  # a folder without a key (an older version's run) is cleared
+    old.mkdir()
+    (old / "model.safetensors").write_bytes(b"x")
+    keyed_folder(old, "key-a")
+    assert sorted(p.name for p in old.iterdir()) == ["settings_key.txt"]

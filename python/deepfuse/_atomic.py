@@ -220,3 +220,19 @@ def file_lock(
         yield True
     finally:
         os.close(fd)
+
+
+def keyed_folder(path: str | os.PathLike, key: str) -> Path:
+    """``path`` created, and cleared first when it was made with another settings ``key`` (kept in
+    ``path/settings_key.txt``): a resumable step (a training run of the demo or the reproduction)
+    continues only what was started with the same settings."""
+    import shutil
+
+    path = Path(path)
+    kfile = path / "settings_key.txt"
+    if path.exists() and (not kfile.is_file() or kfile.read_text().strip() != key):
+        shutil.rmtree(path)
+    path.mkdir(parents=True, exist_ok=True)
+    if not kfile.is_file():
+        atomic_write_text(kfile, key + "\n")
+    return path

@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from ._atomic import atomic_write_json
+from ._atomic import atomic_write_json, keyed_folder
 
 __all__ = ["DemoSettings", "run_demo", "configure_parser", "run_cli"]
 
@@ -407,6 +407,7 @@ def _train(run: _Run) -> None:
             run.info["train"][lab] = rec["summary"]
             continue
         run.say(f"      {lab}: preset demo_small_{lab}")
+        keyed_folder(run_dir, key)  # resume only a run started with these settings
         summ = train(f"demo_small_{lab}", overrides=ov, out_dir=run_dir, resume="auto", progress=run.progress,
                      log=lambda m: run.say("      " + m))  # fmt: skip
         keep = {k: summ.get(k) for k in _TRAIN_SUMMARY}

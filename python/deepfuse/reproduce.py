@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from ._atomic import atomic_write_json, atomic_write_text
+from ._atomic import atomic_write_json, atomic_write_text, keyed_folder
 from .errors import ArgumentError
 
 __all__ = ["Settings", "Row", "ROWS", "ARMS", "register_row", "reproduce", "run_cli"]
@@ -383,21 +383,10 @@ def _train_overrides(s: Settings, arm: Arm, seed: int, shards: Path) -> dict[str
     return ov
 
 
-def _keyed_folder(path: Path, key: str) -> Path:
-    """``path`` created, cleared first when it was made with another settings key."""
-    kfile = path / "settings_key.txt"
-    if path.exists() and (not kfile.is_file() or kfile.read_text().strip() != key):
-        shutil.rmtree(path)
-    path.mkdir(parents=True, exist_ok=True)
-    if not kfile.is_file():
-        atomic_write_text(kfile, key + "\n")
-    return path
-
-
 def _run_folder(s: Settings, out: Path, arm: Arm, seed: int, shards: Path) -> tuple[Path, str]:
     """The run's folder and settings key; a folder made with other settings is cleared."""
     key = s.key("run", arm.key, seed, sorted(_train_overrides(s, arm, seed, shards).items()))
-    return _keyed_folder(out / "runs" / arm.key / f"seed{seed}", key), key
+    return keyed_folder(out / "runs" / arm.key / f"seed{seed}", key), key
 
 
 def run_arm(s: Settings, out: Path, arm: Arm, seed: int, data: Mapping[str, Any], say: Callable[[str], None],
@@ -697,7 +686,7 @@ def run_h36m(s: Settings, out: Path, p: int, seed: int, data: Mapping[str, Any],
     ov = _h36m_overrides(s, seed, shards, synth)
     text = json.dumps(["h36m", p, seed, data["key"], sorted(ov.items()), s.batch_size], default=str)
     key = hashlib.sha256(text.encode()).hexdigest()[:16]  # the Human3.6M part only, not the TotalCapture settings
-    run = _keyed_folder(out / "runs" / f"h36m_p{p}" / f"seed{seed}", key)
+    run = keyed_folder(out / "runs" / f"h36m_p{p}" / f"seed{seed}", key)
     done = run / "result.json"
     rec = json.loads(done.read_text()) if done.is_file() else None
     if rec is not None and rec.get("key") == key:
