@@ -441,3 +441,26 @@ def test_weights_are_written_with_the_permissions_of_the_other_outputs(uninterru
     want = 0o666 & ~mask
     for name in ("model.safetensors", "best.safetensors", "summary.json", "metrics.jsonl"):
         assert (out / name).stat().st_mode & 0o777 == want, name
+
+
+def test_a_run_warns_when_most_hull_centres_are_fallbacks(shards4, tmp_path_factory, tmp_path):
+    """Shards whose hulls were empty at conversion (a capture area far too small) centre their
+    grids on fallbacks: the run says so at its start, naming the key, the folder and the count
+    (it validated on them silently); shards with real hull centres give no warning."""
+    from deepfuse.data.convert import ConvertConfig, convert
+    from deepfuse.data.shards import ShardDataset
+
+    root, _, _ = tiny_capture(str(tmp_path_factory.getbasetemp() / "tiny_capture"))
+    bad = tmp_path / "shards_tiny_area"
+    convert(root, bad, ConvertConfig(cameras=(1, 2, 3, 4), hull_side=300.0), split="test", progress=False)
+    n = len(ShardDataset(bad))
+    fallbacks = int((~ShardDataset(bad).column("center_ok")).sum())
+    assert fallbacks > 0.1 * n
+    base = {"allow_test_validation": True, "val_sequences": "test"}
+    data = T.build_run_data(load_config(_user_config(tmp_path, shards4, val=str(bad), **base)))
+    assert len(data.warnings) == 1
+    assert (
+        data.warnings[0].startswith(f"data.val ({bad}): {fallbacks} of {n} frames")
+        and "--hull-side" in data.warnings[0]
+    )
+    assert T.build_run_data(load_config(_user_config(tmp_path, shards4, val=shards4, **base))).warnings == []

@@ -185,6 +185,8 @@ class RunData:
     val_centre: str | None = None
     selects_best: bool = True
     bones: dict[str, Any] = field(default_factory=lambda: {"source": "default"})
+    #: warnings about the data the run prints at its start (for example hull fallbacks)
+    warnings: list[str] = field(default_factory=list)
 
 
 def _split_name(key: str, spec: Any) -> str | None:
@@ -294,7 +296,27 @@ def _shard_data(cfg: TrainConfig, shut: float) -> RunData:
             raise ThresholdMismatchError(f"data.val (validation data): {exc}; validation must use the training "
                                          f"data's threshold {tr.threshold:g}") from exc  # fmt: skip
         va = _subset(_not_empty(va, "val_sequences", d.val_sequences, d.val), d.val_max_samples)
-    return RunData(tr, va, val_centre=centre, bones=bones)
+    warn = [w for w in (_hull_fallbacks(tr_ds, tr_idx, "data.train", d.train) if d.center_mode == "hull" else None,
+                        _hull_fallbacks(va_ds, va_idx, "data.val", d.val) if centre == "hull" else None) if w]  # fmt: skip
+    return RunData(tr, va, val_centre=centre, bones=bones, warnings=warn)
+
+
+#: Share of a split's frames whose stored hull centre is a fallback (empty hull) above which the
+#: run warns: their grids are centred on a neighbour's or the capture area's centre, not the body.
+HULL_FALLBACK_WARN = 0.1
+
+
+def _hull_fallbacks(ds: Any, idx: np.ndarray, key: str, path: Any) -> str | None:
+    """A warning when more than :data:`HULL_FALLBACK_WARN` of the frames ``idx`` of shard dataset
+    ``ds`` have no hull centre of their own (``center_ok`` False), else None: hull-centred grids
+    then miss the body (the mattes, or convert's ``--hull-side``, are the usual cause)."""
+    ok = np.asarray(ds.column("center_ok"), dtype=bool)[np.asarray(idx, dtype=np.int64)]
+    bad = int(ok.size - np.count_nonzero(ok))
+    if not ok.size or bad <= HULL_FALLBACK_WARN * ok.size:
+        return None
+    return (f"{key} ({path}): {bad} of {ok.size} frames ({100 * bad / ok.size:.0f} %) have no hull centre of their "
+            "own (the hull was empty at conversion; a neighbour's or the capture area's centre stands in), so "
+            "hull-centred grids may miss the body: check the mattes and convert's --hull-side")  # fmt: skip
 
 
 def _tc_pairs(tc: Any, key: str, spec: Any) -> tuple[list[tuple[int, str]], str | None]:
@@ -1303,6 +1325,8 @@ def _start(run: _Run, progress: bool | None) -> None:
         sel = _selection(run)
         role = "selects best.safetensors" if run.data.selects_best else "monitoring only, no best.safetensors"
         val = f", {len(run.val_ds)} validation (split {sel['split']!r}, {sel['center_mode']} centring; {role})"
+    for w in run.data.warnings:
+        run.log(f"warning: {w}")
     for line in run.data.bones.get("lines", []):
         run.log(f"bone directions estimated from {run.data.bones['num_frames']} training frames: {line}")
     run.log(
