@@ -377,3 +377,19 @@ def test_evaluation_uses_the_scaled_matte_cameras(tc_root, tmp_path):
     order = np.lexsort((c["frame"], c["sequence"], c["grid_centre"]))
     ref_order = np.lexsort((a["frame"], a["sequence"], a["grid_centre"]))
     np.testing.assert_allclose(c["pred_stage2"][order], a["pred_stage2"][ref_order], atol=1e-3)
+
+
+@pytest.mark.parametrize("overwrite", [None, False, True])
+def test_synth_never_touches_a_folder_it_did_not_write(tc_root, tmp_path, overwrite):
+    """A TotalCapture-layout folder without synth's record (a real dataset, say) is refused
+    whatever ``overwrite`` says, and nothing in it changes (--overwrite used to delete
+    calibration.cal, imu/, vicon/, mattes/ and any LICENSE of such a folder)."""
+    root = _copy(tc_root, tmp_path)
+    shutil.rmtree(root / "_synth_truth")
+    (root / "LICENSE").write_text("the user's own\n")
+    before = sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+    with pytest.raises(ArgumentError, match="no record of deepfuse synth.*nothing was written or deleted"):
+        synth.generate(root, subjects=(1,), sequences=["walking2"], frames=4, render_scale=0.1, progress=False,
+                       workers=1, overwrite=overwrite)  # fmt: skip
+    assert sorted(str(p.relative_to(root)) for p in root.rglob("*")) == before
+    assert (root / "LICENSE").read_text() == "the user's own\n"

@@ -5,7 +5,9 @@ A rerun with the same request (same subjects, sequences, frames, seed, format, .
 every file with an identical one, so it is allowed; a folder holding another dataset (another
 request, or the generators' files without a record of the request) would end up mixing old and
 new sequences (stale trials, a camera with both a video and a PNG folder), so the generators
-refuse it unless told to overwrite, which deletes only what they write.
+refuse it unless told to overwrite, which deletes only what they write. A folder with such
+entries but no record of a generator (a real dataset, say) is always refused: nothing in it is
+deleted or overwritten.
 """
 
 from __future__ import annotations
@@ -26,12 +28,16 @@ TC_ENTRIES = ("calibration.cal", "imu", "vicon", "mattes", "_synth_truth")
 #: ``S{n}/MySegmentsMat``)
 H36M_FILES = ("camera-parameters.json", "cameras.h5", "_synth_truth")
 H36M_SUBJECT_DIRS = ("MyPoseFeatures", "MySegmentsMat")
+#: the records the generators leave (relative to OUT): a folder without one was not written by
+#: them (it may be a real dataset), so nothing in it is ever deleted or overwritten
+RECORDS = ("_synth_truth/generation.json", "_synth_truth/h36m.json")
 
 
 def _written(out: Path) -> list[Path]:
     """The entries of ``out`` a generator (either layout) writes."""
     found = [out / n for n in (*TC_ENTRIES, *H36M_FILES) if (out / n).exists()]
-    found += sorted(p for p in out.glob("LICENSE*") if p.is_file())
+    if (out / RECORDS[1]).is_file():  # the calibration's licences, copied by the Human3.6M generator
+        found += sorted(p for p in out.glob("LICENSE*") if p.is_file())
     for d in sorted(out.glob("S*")):
         if d.is_dir() and d.name[1:].isdigit():
             found += [d / n for n in H36M_SUBJECT_DIRS if (d / n).exists()]
@@ -58,6 +64,12 @@ def prepare(out: Path, request: dict, record: str, overwrite: bool | None) -> No
     written = _written(out)
     if not written:
         return
+    names = ", ".join(str(p.relative_to(out)) for p in written[:8]) + (", ..." if len(written) > 8 else "")
+    if not any((out / r).is_file() for r in RECORDS):
+        raise ArgumentError(
+            f"{out}: holds {names} but no record of deepfuse synth ({' or '.join(RECORDS)}), so it may be a real "
+            "dataset: nothing was written or deleted. Choose an empty folder for the synthetic data"
+        )
     same = _recorded(out, record) == json.loads(json.dumps(request))
     if overwrite:
         if same:
@@ -74,7 +86,6 @@ def prepare(out: Path, request: dict, record: str, overwrite: bool | None) -> No
         return
     if same:
         return
-    names = ", ".join(str(p.relative_to(out)) for p in written[:8]) + (", ..." if len(written) > 8 else "")
     msg = (
         f"{out}: already holds another generated dataset ({names}); writing into it would mix old and new "
         "data (stale sequences, a camera with both a video and a PNG folder). Choose an empty folder, or "
