@@ -356,8 +356,10 @@ def test_cli_names_a_plain_os_error_without_errno(monkeypatch, capsys, tmp_path)
     def fail(*a, **k):
         raise PermissionError(13, "Permission denied", str(tmp_path / "x"))
 
-    monkeypatch.setattr(T, "_run_cli", fail)
-    rc = T.run_cli(SimpleNamespace())
+    from deepfuse import cli
+
+    monkeypatch.setattr(T, "run_cli", fail)
+    rc = cli.main(["train", "config.json"])
     err = capsys.readouterr().err
     assert rc == 1 and err == f"deepfuse train: error: {tmp_path / 'x'}: Permission denied\n"
 

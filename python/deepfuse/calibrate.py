@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from .errors import ArgumentError, DeepfuseError, one_line
+from .errors import ArgumentError
 from .evaluation import Selection, collect_predictions, load_models, open_source, parse_center_modes, parse_csv_list
 
 __all__ = ["calibrate_weights", "run_cli"]
@@ -75,19 +75,13 @@ def calibrate_weights(
 def run_cli(args: argparse.Namespace) -> int:
     """``deepfuse calibrate``."""
     logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        r = calibrate_weights(
-            args.weights, args.data, out=args.out, center=args.grid_centre, bins=args.bins, device=args.device,
-            progress=not args.no_progress and sys.stderr.isatty(), split=args.split,
-            subjects=parse_csv_list(args.subjects), sequences=parse_csv_list(args.sequences), stride=args.stride,
-            max_frames=args.max_frames, batch_size=args.batch_size,
-        )  # fmt: skip
-    except ArgumentError as exc:  # a bad option value
-        print(f"deepfuse calibrate: error: {one_line(exc)}", file=sys.stderr)
-        return 2
-    except (DeepfuseError, ValueError, OSError) as exc:  # the command failed (files, data, model)
-        print(f"deepfuse calibrate: error: {one_line(exc)}", file=sys.stderr)
-        return 1
+    r = calibrate_weights(
+        args.weights, args.data, out=args.out, center=args.grid_centre, bins=args.bins, device=args.device,
+        progress=not args.no_progress and sys.stderr.isatty(), split=args.split,
+        subjects=parse_csv_list(args.subjects), sequences=parse_csv_list(args.sequences), stride=args.stride,
+        max_frames=args.max_frames, batch_size=args.batch_size,
+    )  # fmt: skip
+
     x = r["in_sample"]
     print(f"confidence calibration fitted on {r['pairs']} joints ({r['source']}); on those frames expected error vs "
           f"error Spearman {x['spearman']:.3f}, mean |expected - actual| {x['mean_abs_diff_mm']:.1f} mm (in sample)")  # fmt: skip

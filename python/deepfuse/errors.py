@@ -84,5 +84,8 @@ class InternalError(DeepfuseError, RuntimeError):
 
 def one_line(exc: BaseException) -> str:
     """An exception's message on one line (whitespace runs folded), or its type name if empty:
-    what the command-line tools print after ``error:``."""
+    what the command-line tools print after ``error:``. A plain ``OSError`` reads ``FILE: what``
+    (without ``[Errno N]``)."""
+    if isinstance(exc, OSError) and not isinstance(exc, DeepfuseError) and exc.strerror and exc.filename:
+        return f"{exc.filename}: {exc.strerror}"
     return " ".join(str(exc).split()) or type(exc).__name__

@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from ._cli_args import EVAL_SPLITS
-from .errors import ArgumentError, DeepfuseError, FormatError, one_line
+from .errors import ArgumentError, FormatError
 from .sample import CENTER_MODES, Sample
 
 __all__ = [
@@ -912,24 +912,18 @@ def _compare_arg(items: Sequence[str]) -> dict[str, str]:
 
 def run_cli(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        report = evaluate_weights(
-            args.checkpoint, args.data, out_dir=args.out, label=args.label, compare=_compare_arg(args.compare),
-            split=args.split, subjects=parse_csv_list(args.subjects), sequences=parse_csv_list(args.sequences),
-            center=args.grid_centre, stride=args.stride, max_frames=args.max_frames,
-            camera_subsets=["all="] + list(args.camera_subset) if args.camera_subset else None,
-            batch_size=args.batch_size, device=args.device, baseline=not args.no_baseline, plots=not args.no_plots,
-            mattes_root=args.mattes_root, progress=not args.no_progress and sys.stderr.isatty(),
-            render=args.render, render_cameras=args.render_cameras,
-            protocols=getattr(args, "protocols", None), exclude_damaged=getattr(args, "exclude_damaged", False),
-            root_relative=getattr(args, "root_relative", False),
-        )  # fmt: skip
-    except ArgumentError as exc:  # a bad option value
-        print(f"deepfuse evaluate: error: {one_line(exc)}", file=sys.stderr)
-        return 2
-    except (DeepfuseError, ValueError, OSError) as exc:  # the command failed (files, data, model)
-        print(f"deepfuse evaluate: error: {one_line(exc)}", file=sys.stderr)
-        return 1
+    report = evaluate_weights(
+        args.checkpoint, args.data, out_dir=args.out, label=args.label, compare=_compare_arg(args.compare),
+        split=args.split, subjects=parse_csv_list(args.subjects), sequences=parse_csv_list(args.sequences),
+        center=args.grid_centre, stride=args.stride, max_frames=args.max_frames,
+        camera_subsets=["all="] + list(args.camera_subset) if args.camera_subset else None,
+        batch_size=args.batch_size, device=args.device, baseline=not args.no_baseline, plots=not args.no_plots,
+        mattes_root=args.mattes_root, progress=not args.no_progress and sys.stderr.isatty(),
+        render=args.render, render_cameras=args.render_cameras,
+        protocols=getattr(args, "protocols", None), exclude_damaged=getattr(args, "exclude_damaged", False),
+        root_relative=getattr(args, "root_relative", False),
+    )  # fmt: skip
+
     from .metrics import format_table
 
     print(format_table(report.results, groups=False))

@@ -77,7 +77,7 @@ from ._atomic import atomic_path, atomic_write_text, is_disk_full
 from .data.shards import open_split, sequence_lengths, shard_keys, split_indices
 from .data.torch_data import ResumableSampler, base_dataset, seed_worker
 from .data.torch_data import collate as _collate
-from .errors import ArgumentError, DeepfuseError, FormatError, GridError, NonFiniteError
+from .errors import DeepfuseError, FormatError, GridError, NonFiniteError
 from .inference import autocast as _autocast
 from .inference import model_input
 from .model import DeepFuse, DeepFuseConfig
@@ -1920,30 +1920,13 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     configure_train(parser)
 
 
-def _error_line(exc: BaseException) -> str:
-    """One line for ``error:``; a plain ``OSError`` as ``FILE: what`` (without ``[Errno N]``)."""
-    if isinstance(exc, OSError) and not isinstance(exc, DeepfuseError) and exc.strerror and exc.filename:
-        return f"{exc.filename}: {exc.strerror}"
-    return " ".join(str(exc).split()) or type(exc).__name__
-
-
 def run_cli(args: argparse.Namespace) -> int:
-    """``deepfuse train``: every failure ends in one line. Exit 2 for a bad option or config
-    value (:class:`ConfigError`, :class:`~deepfuse.errors.ArgumentError`: an unknown key, a value
-    out of range, a config the data or the checkpoint being resumed do not fit), 1 for any other
-    :class:`~deepfuse.errors.DeepfuseError` (bad data, an unreadable checkpoint, a diverged run)
-    or ``OSError`` (a missing or unwritable file or folder, a full disk)."""
-    try:
-        return _run_cli(args)
-    except ArgumentError as exc:  # ConfigError is one
-        print(f"deepfuse train: error: {_error_line(exc)}", file=sys.stderr)
-        return 2
-    except (DeepfuseError, OSError) as exc:
-        print(f"deepfuse train: error: {_error_line(exc)}", file=sys.stderr)
-        return 1
-
-
-def _run_cli(args: argparse.Namespace) -> int:
+    """``deepfuse train``. Errors end in one line through :func:`deepfuse.cli.main`: exit 2 for a
+    bad option or config value (:class:`ConfigError`, :class:`~deepfuse.errors.ArgumentError`:
+    an unknown key, a value out of range, a config the data or the checkpoint being resumed do
+    not fit), 1 for any other :class:`~deepfuse.errors.DeepfuseError` (bad data, an unreadable
+    checkpoint, a diverged run) or ``OSError`` (a missing or unwritable file or folder, a full
+    disk)."""
     overrides = list(args.overrides)
     if args.train_data:
         overrides.append(f"data.train={args.train_data}")
