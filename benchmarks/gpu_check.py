@@ -18,6 +18,10 @@ Steps (all timed and printed):
     python benchmarks/gpu_check.py                 # CUDA: ~3 min of training, full data
     python benchmarks/gpu_check.py --quick         # tiny, for a CPU (about a minute or two)
     python benchmarks/gpu_check.py --out DIR       # keep the outputs (default: a temp folder)
+
+Exit status: 0 when every step ran (and, on CUDA with the paper model, the 250 Hz target was
+met); 1 when the target was not met; 2 without a CUDA GPU unless ``--quick`` (the full run is
+sized for a GPU and would take hours on a CPU).
 """
 
 from __future__ import annotations
@@ -44,7 +48,7 @@ def _say(msg: str) -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--minutes", type=float, default=3.0, help="training wall time (default 3)")
     ap.add_argument("--quick", action="store_true", help="tiny data, a few steps, small frames (CPU smoke run)")
     ap.add_argument("--out", default=None, help="output folder (default: a temporary folder)")
@@ -65,6 +69,9 @@ def main(argv=None) -> int:
     _say(
         f"device: {torch.cuda.get_device_name(0) if cuda else 'CPU (no CUDA)'}; mode: {'quick' if args.quick else 'full'}"
     )
+    if not cuda and not args.quick:
+        _say("no CUDA GPU present: the full check is sized for a GPU; use --quick for a CPU smoke run")
+        return 2
     if cuda:
         torch.backends.cudnn.benchmark = True
         torch.backends.cuda.matmul.allow_tf32 = True
@@ -123,6 +130,8 @@ def main(argv=None) -> int:
         workers = args.workers if args.workers is not None else (0 if args.quick else max(1, min(8, cores - 1)))
         ov = {
             "data.train": str(out / "shards" / "train_gt"), "data.val": str(out / "shards" / "test_hull"),
+            # validation on the hull-centred test shards (this check reports, it selects nothing)
+            "data.val_sequences": "test", "data.allow_test_validation": True,
             "data.num_workers": workers, "data.val_max_samples": 16 if args.quick else 512, "train.batch_size": batch,
             "train.checkpoint_every": 0, "train.log_every": 1 if args.quick else 10, "train.progress": False,
             "model.preset": args.model,
@@ -168,7 +177,8 @@ def main(argv=None) -> int:
 
         t0 = time.perf_counter()
         frames = 8 if args.quick else 64
-        mattes, bq, joints, cams = inference.make_capture(out / "cap_full", frames, 0.125 if args.quick else 1.0)
+        mattes, bq, joints, cams, seq = inference.make_capture(out / "cap_full", frames, 0.125 if args.quick else 1.0)
+        seq.close()
         w, h = cams[0].image_size
         _say(
             f"[4] inference input: {len(mattes)} frames, 8 cameras, {w}x{h} mattes (made in {time.perf_counter() - t0:.0f} s)"
@@ -185,8 +195,10 @@ def main(argv=None) -> int:
                  f"end to end {r['e2e_batch_hz']:.0f} Hz batched, {r['e2e_frame_hz']:.0f} Hz frame by frame; "
                  f"MPJPE on these frames {r['mpjpe_mm']:.0f} mm")  # fmt: skip
         paper = rows[0]
+        status = 0
         if cuda and args.model == "paper":
             ok = paper["e2e_batch_hz"] >= 250
+            status = 0 if ok else 1
             _say(
                 f"    target >= 250 Hz end to end (batched) on the GPU: {'MET' if ok else 'NOT MET'} ({paper['e2e_batch_hz']:.0f} Hz)"
             )
@@ -194,7 +206,7 @@ def main(argv=None) -> int:
     finally:
         if tmp is not None:
             tmp.cleanup()
-    return 0
+    return status
 
 
 if __name__ == "__main__":

@@ -40,7 +40,8 @@ from _machine import describe  # noqa: E402
 
 
 def make_capture(folder: Path, frames: int, render_scale: float, seed: int = 0):
-    """(mattes list of (K, H, W) uint8, bone_quats (N, 13, 4), joints (N, 21, 3), cameras)."""
+    """(mattes list of (K, H, W) uint8, bone_quats (N, 13, 4), joints (N, 21, 3), cameras, the open
+    sequence (close it when done))."""
     from deepfuse.synth import generate
 
     generate(
