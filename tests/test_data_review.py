@@ -393,3 +393,22 @@ def test_synth_never_touches_a_folder_it_did_not_write(tc_root, tmp_path, overwr
                        workers=1, overwrite=overwrite)  # fmt: skip
     assert sorted(str(p.relative_to(root)) for p in root.rglob("*")) == before
     assert (root / "LICENSE").read_text() == "the user's own\n"
+
+
+@pytest.mark.parametrize("center_mode", ["hull", "gt"])
+def test_training_from_a_root_uses_the_scaled_matte_cameras(tc_root, tmp_path, center_mode):
+    """TotalCaptureTorchDataset (training straight from a root) voxelises and hull-centres through
+    the cameras of the stored mattes: a root calibrated at twice the mattes' size gives the items
+    of the unscaled root (it voxelised the wrong pixels through the calibration's cameras)."""
+    from deepfuse.data.torch_data import TotalCaptureTorchDataset
+
+    root = _copy(tc_root, tmp_path)
+    _scale_calibration(root / "calibration.cal", 2)
+    kw = dict(sequences=[(1, "walking2")], resolution=16, voxel_size=140.0, train=False, center_mode=center_mode,
+              max_frames_per_sequence=3)  # fmt: skip
+    ref, got = TotalCaptureTorchDataset(tc_root, **kw), TotalCaptureTorchDataset(root, **kw)
+    assert got.sample(0).cameras[0].image_size == ref.sample(0).cameras[0].image_size
+    for i in range(len(ref)):
+        a, b = ref[i], got[i]
+        np.testing.assert_allclose(b["center"], a["center"], atol=1e-6)
+        assert np.array_equal(np.asarray(b["mcv"]), np.asarray(a["mcv"])) and np.asarray(a["mcv"]).any()

@@ -561,6 +561,9 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
         self.seed = int(seed)
         self.epoch = 0
         self._seqs: dict[int, Any] = {}
+        # per sequence, the cameras of its mattes as stored (the calibration's, scaled where the
+        # videos are smaller than the calibrated image)
+        self._cams: dict[int, tuple] = {}
         index: list[tuple[int, int]] = []
         self._joints: list[np.ndarray] = []
         self._bone_quats: list[np.ndarray] = []
@@ -569,6 +572,7 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
         for si, (s, q) in enumerate(pairs):
             seq = self.ds.open(s, q)
             self._seqs[si] = seq
+            self._cams[si] = tuple(seq.matte_cameras)
             n = seq.num_frames
             frames = np.arange(0, n, self.frame_stride)
             if max_frames_per_sequence is not None:
@@ -596,7 +600,7 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
             self.bone_table = np.asarray(
                 skeleton.IMU_BONE_DIRECTION if bone_directions is None else bone_directions, dtype=np.float64
             )
-        self._centerer: Any = None
+        self._centerers: dict[int, Any] = {}  # per sequence (its cameras)
 
     def __len__(self) -> int:
         return int(self.index.shape[0])
@@ -612,7 +616,7 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
 
         si, f = (int(x) for x in self.index[int(index)])
         s, q = self.pairs[si]
-        return Sample(s, q, f, cameras=self.cameras, mattes=self._seqs[si].mattes(f), bone_quats=self._bone_quats[si][f],
+        return Sample(s, q, f, cameras=self._cams[si], mattes=self._seqs[si].mattes(f), bone_quats=self._bone_quats[si][f],
                       joints=self._joints[si][f], partial=bool(self._partial[si][f]), seen=int(s) in SEEN_SUBJECTS)  # fmt: skip
 
     def input_spec(self, *, num_joints: int, pooling: str = "mean", threshold: float | None = None) -> InputSpec:
@@ -621,7 +625,7 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
                      num_cameras=len(self.cameras), center=self.center_mode, bone_table=self.bone_table,
                      threshold=self.threshold if threshold is None else threshold, pooling=pooling, num_joints=num_joints)  # fmt: skip
 
-    def _center(self, s: Sample) -> np.ndarray:
+    def _center(self, s: Sample, si: int) -> np.ndarray:
         from ..centering import HullCenterer, grid_center
 
         if self.center_mode in ("gt", "gt_bbox"):
@@ -630,9 +634,10 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
             raise ValueError(
                 f"center_mode: expected 'gt', 'gt_bbox' or 'hull' for random access, got {self.center_mode!r}"
             )
-        if self._centerer is None:
-            self._centerer = HullCenterer(self.cameras, threshold=self.threshold)
-        return np.asarray(self._centerer(s.mattes).center, dtype=np.float64).reshape(3)
+        hc = self._centerers.get(si)
+        if hc is None:
+            hc = self._centerers[si] = HullCenterer(list(self._cams[si]), threshold=self.threshold)
+        return np.asarray(hc(s.mattes).center, dtype=np.float64).reshape(3)
 
     def __getitem__(self, index: int) -> dict:
         from ..geometry import VoxelGrid
@@ -642,9 +647,10 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
         s = self.sample(index)
         rng = sample_rng(self.seed, self.epoch, index) if self.train else None
         yaw = float(rng.uniform(-self.yaw_range, self.yaw_range)) if rng is not None else 0.0
-        center = self._center(s)
+        si = int(self.index[index][0])
+        center = self._center(s, si)
         grid = VoxelGrid(tuple(center), yaw, self.resolution, self.voxel_size)
-        mcv = multi_channel_volume(s.mattes, self.cameras, grid, self.threshold)
+        mcv = multi_channel_volume(s.mattes, list(self._cams[si]), grid, self.threshold)
         target = world_to_local(s.joints, center, grid.yaw)
         dirs = bone_directions_local(s.bone_quats, grid.yaw, self.bone_table)
         return self._finish(rng, _item(s, index, mcv, target, dirs, center, grid.yaw))
