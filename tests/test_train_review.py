@@ -443,6 +443,14 @@ def test_weights_are_written_with_the_permissions_of_the_other_outputs(uninterru
     want = 0o666 & ~mask
     for name in ("model.safetensors", "best.safetensors", "summary.json", "metrics.jsonl"):
         assert (out / name).stat().st_mode & 0o777 == want, name
+    # deepfuse calibrate's writer too (add_calibration wrote 0600 files)
+    from deepfuse.weights import _umask, add_calibration, read_weights_info
+
+    assert _umask() == mask
+    cal = read_weights_info(out / "model.safetensors").confidence_calibration
+    assert cal is not None
+    dest = add_calibration(out / "model.safetensors", cal, out=out.parent / "recalibrated.safetensors")
+    assert dest.stat().st_mode & 0o777 == want
 
 
 def test_a_run_warns_when_most_hull_centres_are_fallbacks(shards4, tmp_path_factory, tmp_path):

@@ -1706,7 +1706,7 @@ def _finish(run: _Run, outcome: str) -> dict[str, Any]:
         if summary["best_weights"] and best_cal is not None:
             from .weights import add_calibration
 
-            _readable(add_calibration(Path(summary["best_weights"]), best_cal))
+            add_calibration(Path(summary["best_weights"]), best_cal)
             summary["confidence_calibration"]["best"] = best_cal.pairs
         curves = _plot_curves(run)
         if curves:
@@ -1720,16 +1720,6 @@ def _finish(run: _Run, outcome: str) -> dict[str, Any]:
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()
     return summary
-
-
-def _readable(path: Path) -> Path:
-    """Give a file the permissions of the run's other outputs (0666 less the umask; safetensors
-    creates its files 0600)."""
-    mask = os.umask(0o022)
-    os.umask(mask)
-    with contextlib.suppress(OSError):
-        os.chmod(path, 0o666 & ~mask)
-    return path
 
 
 def _best_model(run: _Run) -> DeepFuse | None:

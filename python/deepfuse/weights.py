@@ -23,6 +23,7 @@ raises :class:`FileNotFoundError` or :class:`~deepfuse.errors.FormatError`.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -75,10 +76,6 @@ def save_weights(model: Any, path: str | os.PathLike, spec: InputSpec, extra: An
     calibration : a :class:`~deepfuse.confidence.ConfidenceCalibration` for the model's joints,
     or None. Returns the path.
     """
-    from safetensors.torch import save_file
-
-    from ._atomic import atomic_path
-
     if not isinstance(spec, InputSpec):
         raise TypeError(f"save_weights: spec must be an InputSpec, got {type(spec).__name__}")
     core = _unwrap(model)
@@ -95,13 +92,32 @@ def save_weights(model: Any, path: str | os.PathLike, spec: InputSpec, extra: An
             raise ArgumentError(f"save_weights: the calibration has {calibration.num_joints} joints, "
                                 f"the model {core.config.num_joints}")  # fmt: skip
         meta[CALIBRATION_KEY] = json.dumps(calibration.to_dict())
-    path = Path(path)
+    return _write_safetensors(tensors, Path(path), meta)
+
+
+def _umask() -> int:
+    """The process's umask, read without changing it where Linux tells it (``os.umask`` can only
+    be read by setting it, which is not thread-safe)."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
     mask = os.umask(0o022)
     os.umask(mask)
-    with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=meta)
-        os.chmod(tmp, 0o666 & ~mask)  # safetensors creates 0600; the file is shared like the run's other outputs
-    return path
+    return mask
+
+
+def _write_safetensors(tensors: dict, dest: Path, metadata: dict[str, str]) -> Path:
+    """``tensors`` + ``metadata`` to ``dest`` atomically, with the permissions of any other new
+    file (0666 less the umask; safetensors itself creates its files 0600)."""
+    from safetensors.torch import save_file
+
+    from ._atomic import atomic_path
+
+    with atomic_path(dest) as tmp:
+        save_file(tensors, str(tmp), metadata=metadata)
+        os.chmod(tmp, 0o666 & ~_umask())
+    return dest
 
 
 def _check_spec(spec: InputSpec, config: Any) -> None:
@@ -181,9 +197,6 @@ def add_calibration(path: str | os.PathLike, calibration: Any, out: str | os.Pat
     released weights at ``path`` (a ``.safetensors`` file), replacing any stored one: written to
     ``out`` (default: ``path`` itself, atomically). The tensors are copied unchanged."""
     from safetensors import safe_open
-    from safetensors.torch import save_file
-
-    from ._atomic import atomic_path
 
     p = _existing(path)
     info = _safetensors_info(p)
@@ -194,10 +207,7 @@ def add_calibration(path: str | os.PathLike, calibration: Any, out: str | os.Pat
         md = dict(f.metadata() or {})
         tensors = {k: f.get_tensor(k) for k in f.keys()}
     md[CALIBRATION_KEY] = json.dumps(calibration.to_dict())
-    dest = Path(out) if out is not None else p
-    with atomic_path(dest) as tmp:
-        save_file(tensors, str(tmp), metadata=md)
-    return dest
+    return _write_safetensors(tensors, Path(out) if out is not None else p, md)
 
 
 def _checkpoint(path: Path) -> dict:
