@@ -474,3 +474,27 @@ def test_a_run_warns_when_most_hull_centres_are_fallbacks(shards4, tmp_path_fact
         and "--hull-side" in data.warnings[0]
     )
     assert T.build_run_data(load_config(_user_config(tmp_path, shards4, val=shards4, **base))).warnings == []
+
+
+def test_a_loss_turning_nan_at_step_3_keeps_the_step_2_checkpoint_and_best(data, tmp_path, monkeypatch):
+    """Deterministic divergence (the loss reported NaN at global step 3): the run stops naming
+    step 3, the checkpoints of steps 1 and 2 stay loadable and finite, metrics hold no NaN."""
+    orig = T._StepHook.__call__
+
+    def nan_at_3(self, s):
+        if self.run.state.global_step == 2:  # about to become step 3
+            s = {**s, "loss": float("nan")}
+        return orig(self, s)
+
+    monkeypatch.setattr(T._StepHook, "__call__", nan_at_3)
+    cfg = load_config(_val_config(checkpoint_every=1))
+    with pytest.raises(df.NonFiniteError, match=r"training diverged at global step 3 \(epoch 1\): the loss is nan"):
+        train(cfg, out_dir=tmp_path, datasets=data, resume=False)
+    last = find_latest_checkpoint(tmp_path)
+    assert last is not None and load_checkpoint(last)["state"]["global_step"] == 2
+    assert all(torch.isfinite(t).all() for t in load_checkpoint(last)["model"].values() if t.is_floating_point())
+    recs = _records(tmp_path)
+    assert [r["step"] for r in recs if "loss" in r] == [1, 2] and all(
+        math.isfinite(r["loss"]) for r in recs if "loss" in r
+    )
+    assert not (tmp_path / "model.safetensors").exists()

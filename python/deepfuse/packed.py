@@ -48,6 +48,8 @@ class PackedMatte:
     def __post_init__(self) -> None:
         for name in ("x0", "y0", "w", "h", "width", "height"):
             v = getattr(self, name)
+            if type(v) is int:  # the shard reader's case, once per camera and frame: nothing to do
+                continue
             if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
                 raise ArgumentError(f"PackedMatte.{name}: expected an integer number of pixels, got {v!r}")
             object.__setattr__(self, name, int(v))

@@ -1363,7 +1363,10 @@ def _check_finite_weights(run: _Run) -> None:
     """Raise :func:`_diverged` when a weight or BatchNorm statistic is NaN or infinite (a step
     whose loss was still finite can make them so): no checkpoint, validation or weights file is
     made of a diverged model."""
-    bad = [n for n, t in run.model.state_dict().items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    named = [(n, t) for n, t in run.model.state_dict().items() if t.is_floating_point()]
+    # one reduction on the device and one transfer (a sync per tensor would be ~100 on CUDA)
+    flags = torch.stack([torch.isfinite(t).all() for _, t in named]).tolist() if named else []
+    bad = [n for (n, _), ok in zip(named, flags) if not ok]
     if bad:
         st = run.state
         raise _diverged(run, st.global_step, max(st.epoch - (st.step_in_epoch == 0), 0),

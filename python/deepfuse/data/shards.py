@@ -66,7 +66,7 @@ import time
 import zlib
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -641,7 +641,7 @@ class ShardInfo:
     sha256: str | None = None
     #: the shard's own cameras (camera dicts) where they differ from the configuration's: mattes
     #: stored at another resolution than the calibration (None: the configuration's)
-    cameras: tuple | None = None
+    cameras: tuple | None = field(default=None, compare=False)
 
 
 def _info_from_entry(folder: Path, name: str, e: dict) -> ShardInfo:
@@ -972,10 +972,6 @@ class ShardDataset:
             self.close()
 
     # --- items -------------------------------------------------------------------------------
-    def _sizes(self, subject: int) -> list[tuple[int, int]]:
-        """The K cameras' (width, height) for a subject's frames (see :meth:`cameras_of`)."""
-        return [tuple(int(v) for v in c.image_size) for c in self._cameras(subject)]
-
     def packed(self, index: int) -> list[PackedMatte]:
         """The K :class:`~deepfuse.packed.PackedMatte` of frame ``index`` (an absent camera's is
         empty; :meth:`row`'s ``camera_present`` tells them apart from empty mattes)."""
