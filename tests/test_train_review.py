@@ -498,3 +498,16 @@ def test_a_loss_turning_nan_at_step_3_keeps_the_step_2_checkpoint_and_best(data,
         math.isfinite(r["loss"]) for r in recs if "loss" in r
     )
     assert not (tmp_path / "model.safetensors").exists()
+
+
+def test_config_key_is_what_a_resume_compares(shards4, tmp_path, monkeypatch):
+    """The demo and the reproduction key their run folders with config_key: the same for two
+    configs a resume accepts (another spelling of the data path, more epochs, progress off), and
+    another for a config a resume refuses (the learning rate)."""
+    cfg = _user_config(tmp_path, shards4)
+    base = T.config_key(cfg, None)
+    monkeypatch.chdir(Path(shards4).parent)
+    same = [{"data.train": f"./{Path(shards4).name}/"}, {"train.epochs": 9, "train.progress": False}]
+    for ov in same:
+        assert T.config_key(cfg, ov) == base, ov
+    assert T.config_key(cfg, {"optim.lr": 0.5}) != base

@@ -388,7 +388,7 @@ _TRAIN_SUMMARY = ("global_step", "samples_per_s", "seconds", "train_seconds", "v
 
 
 def _train(run: _Run) -> None:
-    from .train import train
+    from .train import config_key, train
 
     s = run.s
     run.info["train"] = {}
@@ -407,7 +407,8 @@ def _train(run: _Run) -> None:
             run.info["train"][lab] = rec["summary"]
             continue
         run.say(f"      {lab}: preset demo_small_{lab}")
-        keyed_folder(run_dir, key)  # resume only a run started with these settings
+        # resume only a run this one may resume (its settings and resolved config)
+        keyed_folder(run_dir, f"{key}-{config_key(f'demo_small_{lab}', ov)}")
         summ = train(f"demo_small_{lab}", overrides=ov, out_dir=run_dir, resume="auto", progress=run.progress,
                      log=lambda m: run.say("      " + m))  # fmt: skip
         keep = {k: summ.get(k) for k in _TRAIN_SUMMARY}

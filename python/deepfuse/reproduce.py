@@ -384,8 +384,12 @@ def _train_overrides(s: Settings, arm: Arm, seed: int, shards: Path) -> dict[str
 
 
 def _run_folder(s: Settings, out: Path, arm: Arm, seed: int, shards: Path) -> tuple[Path, str]:
-    """The run's folder and settings key; a folder made with other settings is cleared."""
-    key = s.key("run", arm.key, seed, sorted(_train_overrides(s, arm, seed, shards).items()))
+    """The run's folder and settings key (the overrides and the resolved config a resume compares,
+    :func:`deepfuse.train.config_key`); a folder made with other settings is cleared."""
+    from .train import config_key
+
+    ov = _train_overrides(s, arm, seed, shards)
+    key = s.key("run", arm.key, seed, sorted(ov.items()), config_key(s.preset, ov))
     return keyed_folder(out / "runs" / arm.key / f"seed{seed}", key), key
 
 
@@ -684,7 +688,10 @@ def run_h36m(s: Settings, out: Path, p: int, seed: int, data: Mapping[str, Any],
 
     shards = Path(data["shards"])
     ov = _h36m_overrides(s, seed, shards, synth)
-    text = json.dumps(["h36m", p, seed, data["key"], sorted(ov.items()), s.batch_size], default=str)
+    from .train import config_key
+
+    text = json.dumps(["h36m", p, seed, data["key"], sorted(ov.items()), s.batch_size,
+                       config_key(f"paper_h36m_p{p}", ov)], default=str)  # fmt: skip
     key = hashlib.sha256(text.encode()).hexdigest()[:16]  # the Human3.6M part only, not the TotalCapture settings
     run = keyed_folder(out / "runs" / f"h36m_p{p}" / f"seed{seed}", key)
     done = run / "result.json"
@@ -1032,7 +1039,7 @@ def reproduce(out: str | Path, settings: Settings, *, rows: Sequence[str] | None
     """Run the selected rows (default all) and write ``report.json`` and ``report.md`` in ``out``;
     returns the report dict (with ``report_md`` / ``report_json`` paths)."""
     say = print_fn or (lambda m: print(m, flush=True))
-    out = Path(out)
+    out = Path(out).resolve()  # run keys hold data paths: one spelling of OUT ("runs/r", "./runs/r/", absolute)
     out.mkdir(parents=True, exist_ok=True)
     picked = select_rows(rows)
     arms = list(dict.fromkeys(r.arm for r in picked if r.arm is not None))

@@ -105,6 +105,7 @@ __all__ = [
     "OutputWriteError",
     "RunFolderError",
     "RESUME_MAY_CHANGE",
+    "config_key",
     "TrainState",
     "list_presets",
     "load_config",
@@ -1173,6 +1174,23 @@ def _flat_config(d: Mapping[str, Any], network: Mapping[str, Any] | None) -> dic
     if isinstance(network, Mapping):
         out.update({f"model.{n}": x for n, x in network.items()})
     return out
+
+
+def config_key(config: str | os.PathLike | Mapping[str, Any] | TrainConfig, overrides: Any = None) -> str:
+    """A short hash of what a resume compares (:func:`_check_resume_config`): the resolved
+    config minus :data:`RESUME_MAY_CHANGE`, data paths resolved. Two configs with the same key
+    can resume each other's checkpoints; the demo and the reproduction key their run folders
+    with it, so a folder is continued only by a run that may resume it."""
+    import hashlib
+
+    cfg = config if isinstance(config, TrainConfig) else load_config(config, overrides)
+    flat = _flat_config(cfg.to_dict(), cfg.network().to_dict())
+    for k in ("data.train", "data.val"):
+        if isinstance(flat.get(k), str):
+            with contextlib.suppress(OSError, RuntimeError):
+                flat[k] = str(Path(flat[k]).resolve())
+    kept = {k: v for k, v in sorted(flat.items()) if k not in RESUME_MAY_CHANGE}
+    return hashlib.sha256(json.dumps(kept, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def _same_setting(key: str, a: Any, b: Any) -> bool:
