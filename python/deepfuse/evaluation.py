@@ -87,6 +87,8 @@ class Selection:
     def __post_init__(self) -> None:
         from .sample import subject_id
 
+        if isinstance(self.split, str):
+            object.__setattr__(self, "split", self.split.strip().lower())
         if self.split is not None and self.split not in EVAL_SPLITS:
             raise ArgumentError(f"split: unknown split {self.split!r}; expected one of {', '.join(EVAL_SPLITS)}")
         for name in ("stride", "batch_size"):

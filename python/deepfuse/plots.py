@@ -319,7 +319,7 @@ def plot_skeletons(
     # 3D axes and constrained layout clip titles: place the panels by hand.
     height = (panel_size + 0.5) * rows
     fig = _new_figure((panel_size * cols, height), dpi, layout=None)
-    fig.subplots_adjust(left=0.01, right=0.97, bottom=0.03, top=1 - 0.45 / height, wspace=0.08, hspace=0.25)
+    fig.subplots_adjust(left=0.01, right=0.9, bottom=0.03, top=1 - 0.45 / height, wspace=0.08, hspace=0.25)
     bones = [(j, p) for j, p in enumerate(parents) if p >= 0]
     for pi, f in enumerate(frames):
         ax = fig.add_subplot(rows, cols, pi + 1, projection="3d")
@@ -518,6 +518,6 @@ def plot_training_curves(
         else:
             ax.set_title(f"{key} (no values)", fontsize=9)
         ax.set_xlabel(x, fontsize=8)
-        ax.tick_params(labelsize=7)
+        ax.tick_params(which="both", labelsize=7)
         ax.grid(alpha=0.3)
     return _save(fig, path, dpi)
