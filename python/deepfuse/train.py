@@ -1056,8 +1056,8 @@ def _setup_model(cfg: TrainConfig, device: torch.device, distributed: bool) -> t
 
 def _check_data(cfg: TrainConfig, mc: DeepFuseConfig, train_ds: Any, val_ds: Any, from_config: bool) -> InputSpec:
     """The :func:`input_spec` of the training data, after checking that both datasets are
-    non-empty and give MCVs this model takes (camera count, grid); :class:`ConfigError` (or
-    :class:`~deepfuse.errors.GridError` from the spec) if not."""
+    non-empty and give MCVs this model takes (camera count, grid); :class:`ConfigError` naming
+    the config keys if not."""
     labels = ("the training data", "the validation data")
     if from_config:
         labels = (f"the training data ({cfg.data.train})", f"the validation data ({cfg.data.val or cfg.data.train})")

@@ -1027,7 +1027,7 @@ class ShardDataset:
 
     def volume(self, index: int, grid: VoxelGrid, threshold: float | None = None) -> np.ndarray:
         """(K, R, R, R) uint8 volume of frame ``index`` on ``grid`` (:func:`voxelize_packed`),
-        through the cameras of the frame's subject (:meth:`cameras_of`); an absent camera's
+        through the cameras its mattes were packed for (:meth:`cameras_at`); an absent camera's
         channel is all zero. ``threshold`` must be the packing threshold if given."""
         t = self.check_threshold(threshold)
         s, _ = self._shard_index(index)
