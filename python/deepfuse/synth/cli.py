@@ -19,13 +19,25 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 #: options of the TotalCapture generator that --dataset h36m has no use for: (attribute, flag,
 #: default, why)
+#: TotalCapture-only options (attribute, flag, why); their defaults come from the parser itself
 _NOT_H36M = (
-    ("workers", "--workers", None, "it writes in one process"),
-    ("matte_format", "--format", "mp4", "Human3.6M masks are MATLAB v7.3 .mat files"),
-    ("crf", "--crf", 23, "no video is encoded"),
-    ("no_frame_mismatch", "--no-frame-mismatch", False, "trial lengths follow the real archive's"),
-    ("aux_fields", "--aux-fields", False, "Human3.6M has no IMUs"),
+    ("workers", "--workers", "it writes in one process"),
+    ("matte_format", "--format", "Human3.6M masks are MATLAB v7.3 .mat files"),
+    ("crf", "--crf", "no video is encoded"),
+    ("no_frame_mismatch", "--no-frame-mismatch", "trial lengths follow the real archive's"),
+    ("aux_fields", "--aux-fields", "Human3.6M has no IMUs"),
 )
+
+
+def _synth_defaults() -> argparse.Namespace:
+    """The defaults of ``deepfuse synth``'s options, from its own parser (no copies to drift)."""
+    from .._cli_args import configure_synth
+
+    p = argparse.ArgumentParser()
+    configure_synth(p)
+    return p.parse_args(["OUT"])
+
+
 _PRESETS = ("demo", "full")
 
 
@@ -45,7 +57,9 @@ def _h36m_actions(sequences: list[str] | None) -> list[str] | None:
 def _run_h36m(args: argparse.Namespace) -> int:
     from .h36m import DEFAULT_NOISE, SUBJECTS, generate_h36m, sequence_names
 
-    bad = [f"{flag} ({why})" for attr, flag, default, why in _NOT_H36M if getattr(args, attr, default) != default]
+    defaults = _synth_defaults()
+    bad = [f"{flag} ({why})" for attr, flag, why in _NOT_H36M
+           if getattr(args, attr, getattr(defaults, attr)) != getattr(defaults, attr)]  # fmt: skip
     if bad:
         raise ArgumentError(f"options that do not apply to --dataset h36m: {'; '.join(bad)}")
     actions = _h36m_actions(args.sequences)
