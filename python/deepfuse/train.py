@@ -1160,6 +1160,10 @@ RESUME_MAY_CHANGE: tuple[str, ...] = (
 )  # fmt: skip
 
 
+#: Config keys holding paths: a resume compares them, and :func:`config_key` hashes them, resolved.
+_PATH_KEYS: tuple[str, ...] = ("data.train", "data.val", "train.init_weights")
+
+
 def _flat_config(d: Mapping[str, Any], network: Mapping[str, Any] | None) -> dict[str, Any]:
     """``{"train.epochs": 3, ...}`` of a config dict; the model section as the resolved network
     (``model.<DeepFuseConfig field>``), so a preset and the same fields written out compare equal."""
@@ -1185,7 +1189,7 @@ def config_key(config: str | os.PathLike | Mapping[str, Any] | TrainConfig, over
 
     cfg = config if isinstance(config, TrainConfig) else load_config(config, overrides)
     flat = _flat_config(cfg.to_dict(), cfg.network().to_dict())
-    for k in ("data.train", "data.val"):
+    for k in _PATH_KEYS:
         if isinstance(flat.get(k), str):
             with contextlib.suppress(OSError, RuntimeError):
                 flat[k] = str(Path(flat[k]).resolve())
@@ -1198,7 +1202,7 @@ def _same_setting(key: str, a: Any, b: Any) -> bool:
         return False
     if a == b:
         return True
-    if key in ("data.train", "data.val") and isinstance(a, str) and isinstance(b, str):
+    if key in _PATH_KEYS and isinstance(a, str) and isinstance(b, str):
         with contextlib.suppress(OSError, RuntimeError):
             return Path(a).resolve() == Path(b).resolve()
     return False
@@ -1320,12 +1324,59 @@ def _resume(run: _Run, resume: bool | str | os.PathLike | None) -> None:
                     old.unlink()
     if found is None:
         run.metrics.reset()
+        if run.cfg.train.init_weights:
+            _init_weights(run, run.cfg.train.init_weights)
         return
     _check_resume_config(run, *found)
     _restore(run, *found)
     st = run.state
     run.log(f"resumed from {found[0]} (epoch {st.epoch}, step {st.step_in_epoch} of {run.steps_per_epoch}, "
             f"global step {st.global_step})")  # fmt: skip
+
+
+#: ``model.<field>`` settings that shape no parameter: fine-tuning (``train.init_weights``) may
+#: change them; any other difference to the weights' model config is refused.
+_INIT_MAY_CHANGE: frozenset[str] = frozenset(
+    {"heatmap_sigma", "loss_scale", "random_shut_p", "bone_temperature", "bone_radius", "bone_max_length", "theta"}
+)
+
+
+def _init_weights(run: _Run, path: str) -> None:
+    """Fine-tuning: the model's parameters and buffers from the weights file or checkpoint at
+    ``path`` (a run starting afresh; a resume restores its checkpoint instead). The optimiser,
+    schedule and step count start afresh. :class:`ConfigError` naming each differing
+    ``model.<field>`` when the weights' model is built otherwise than this config's; a
+    different grid, centring or threshold of the data the weights were trained on is logged."""
+    from .weights import load_weights
+
+    try:
+        loaded, info = load_weights(path)
+    except FileNotFoundError as exc:
+        raise CheckpointNotFoundError(f"train.init_weights: {exc}") from exc
+    now = run.cfg.network().to_dict()
+    diffs = [f"model.{k}: {json.dumps(info.config.get(k), default=str)} in the weights, {json.dumps(v, default=str)} now"
+             for k, v in now.items() if k not in _INIT_MAY_CHANGE and k in info.config and info.config[k] != v]  # fmt: skip
+    if diffs:
+        raise ConfigError(
+            f"train.init_weights: {path} holds a model built otherwise than this config's ({'; '.join(diffs)}); "
+            "fine-tuning keeps the architecture: set these model keys to the weights' values"
+        )
+    try:
+        run.model.load_state_dict(loaded.state_dict())
+    except RuntimeError as exc:
+        why = str(exc).strip().splitlines()[0]
+        raise ConfigError(f"train.init_weights: {path} does not fit this config's model ({why})") from exc
+    then, spec = info.spec, run.info
+    notes = [f"{name} {a} (now {b})" for name, a, b in (
+        ("grid", f"{then.resolution}^3 x {then.voxel_size:g} mm", f"{spec.resolution}^3 x {spec.voxel_size:g} mm"),
+        ("centring", then.center, spec.center), ("matte threshold", f"{then.threshold:g}", f"{spec.threshold:g}"),
+        ("volume", then.volume, spec.volume), ("joint set", then.joint_set, spec.joint_set),
+    ) if a != b]  # fmt: skip
+    step = info.extra.get("global_step")
+    run.log(f"initialised the model from {path}{f' (its global step {step})' if step is not None else ''}; "
+            "fresh optimiser and schedule")  # fmt: skip
+    if notes:
+        run.log(f"note: those weights were trained with {'; '.join(notes)}")
 
 
 def _start(run: _Run, progress: bool | None) -> None:
@@ -1898,6 +1949,13 @@ def train(
     out = Path(str(cfg.out_dir))
     if out.exists() and not out.is_dir():
         raise RunFolderError(f"{out}: the run folder (--out / out_dir) is a file, not a folder; give another --out")
+    if cfg.train.init_weights:  # before the data are read: the file's header only
+        from .weights import read_weights_info
+
+        try:
+            read_weights_info(cfg.train.init_weights)
+        except FileNotFoundError as exc:
+            raise CheckpointNotFoundError(f"train.init_weights: {exc}") from exc
     run = _setup(cfg, datasets, _Log(log or _default_log(_dist_env()[0])))
     _resume(run, resume)
     _start(run, progress)
@@ -1943,6 +2001,8 @@ def run_cli(args: argparse.Namespace) -> int:
         overrides.append(f"data.train={args.train_data}")
     if args.val_data:
         overrides.append(f"data.val={args.val_data}")
+    if args.init_weights:
+        overrides.append(f"train.init_weights={args.init_weights}")
     cfg = load_config(args.config, overrides)
     if args.out:
         cfg = dataclasses.replace(cfg, out_dir=args.out)

@@ -471,6 +471,12 @@ class LoopConfig(_Section):
     epochs: int = _f(10, _Int(1), "passes over the training set")
     batch_size: int = _f(8, _Int(1), "samples per step and replica")
     max_steps: int | None = _f(None, _Int(1, optional=True), "stop after this many steps (null: no limit)")
+    init_weights: str | None = _f(
+        None,
+        _Str(optional=True),
+        "fine-tuning: weights file (.safetensors) or checkpoint (.pt) the model starts from, with a fresh "
+        "optimiser and schedule (null: random initialisation); its model architecture must be this config's",
+    )
     device: str = _f("auto", _Device(), "'auto', 'cpu', 'cuda', 'cuda:N'")
     amp: Any = _f("auto", _Amp(), "mixed precision: 'auto' (on for CUDA), true, false")
     amp_dtype: str = _f(
