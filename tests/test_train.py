@@ -328,6 +328,24 @@ def test_resumable_sampler_partitions_and_skips():
     assert list(other) != order
 
 
+def test_every_bit_of_a_64_bit_seed_counts_and_small_seeds_keep_their_streams():
+    """``seed`` may be up to 2**64 - 1 (train_config): seeds 2**32 apart used to give the same
+    sampler order and augmentations (only the low 32 bits were used). A seed below 2**32 keeps
+    the stream it always had (numpy's generator seeded with the same words)."""
+    from deepfuse.data.torch_data import sample_rng
+
+    def order(seed: int) -> list[int]:
+        s = ResumableSampler(50, seed=seed)
+        s.set_epoch(1)
+        return list(s)
+
+    big = 2**32 + 7
+    assert order(big) != order(7) and order(2**64 - 1) != order(2**32 - 1)
+    assert sample_rng(big, 1, 3).random() != sample_rng(7, 1, 3).random()
+    assert order(7) == list(np.random.default_rng([7, 1, 0x5A3]).permutation(50))
+    assert sample_rng(7, 1, 3).random() == np.random.default_rng([7, 1, 3, 0x5EED]).random()
+
+
 @given(n=st.integers(1, 60), world=st.integers(1, 9), shuffle=st.booleans(), epoch=st.integers(0, 5))
 def test_unpadded_sampler_takes_every_sample_exactly_once(n, world, shuffle, epoch):
     # what validation under DDP uses: the shares are disjoint and cover the set, sizes differ by <= 1

@@ -191,8 +191,9 @@ def pool_mcv(mcv: torch.Tensor, factor: int, mode: str = "mean") -> torch.Tensor
 
 
 def sample_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
-    """The augmentation generator of one sample: a function of ``(seed, epoch, index)`` only."""
-    return np.random.default_rng([int(seed) & 0xFFFFFFFF, int(epoch) & 0xFFFFFFFF, int(index) & 0xFFFFFFFF, 0x5EED])
+    """The augmentation generator of one sample: a function of ``(seed, epoch, index)`` only
+    (every bit of a seed up to 2**64 - 1 counts; seeds below 2**32 keep their streams)."""
+    return np.random.default_rng([int(seed) % 2**64, int(epoch) & 0xFFFFFFFF, int(index) & 0xFFFFFFFF, 0x5EED])
 
 
 def seed_worker(worker_id: int) -> None:
@@ -266,7 +267,7 @@ class ResumableSampler(Sampler[int]):
     def order(self) -> np.ndarray:
         """(per_replica,) int64 indices of this replica for the current epoch (no skipping)."""
         if self.shuffle:
-            idx = np.random.default_rng([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF, 0x5A3]).permutation(self.n)
+            idx = np.random.default_rng([self.seed % 2**64, self.epoch & 0xFFFFFFFF, 0x5A3]).permutation(self.n)
         else:
             idx = np.arange(self.n)
         if not self.pad and not self.drop_last:
