@@ -1,7 +1,9 @@
 """Shared pytest configuration.
 
-Hypothesis profiles are chosen by the ``HYPOTHESIS_PROFILE`` environment variable:
-``dev`` (default, quick), ``ci`` (more examples, no deadline) and ``thorough``.
+Hypothesis profiles are chosen by the ``HYPOTHESIS_PROFILE`` environment variable: ``dev`` (quick,
+the default on a developer's machine), ``ci`` (more examples, no deadline; the default under CI,
+``CI`` set as CI services do, see ``running_in_ci``) and ``thorough``. The variable, where set,
+wins in both places.
 
 The Human3.6M tests read the real camera calibration from ``$DEEPFUSE_H36M_CALIBRATION``, else from
 the copy bundled in the package (tests/reference.py). Where it is missing they are skipped on a
@@ -20,10 +22,16 @@ from reference import H36M_CALIBRATION_FILES, h36m_calibration_dir, running_in_c
 settings.register_profile("dev", max_examples=40, deadline=None)
 settings.register_profile("ci", max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("thorough", max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "dev"))
+HYPOTHESIS_PROFILE = os.environ.get("HYPOTHESIS_PROFILE") or ("ci" if running_in_ci() else "dev")
+settings.load_profile(HYPOTHESIS_PROFILE)
 
 
-def pytest_report_header(config) -> str:
+def pytest_report_header(config) -> list[str]:
+    source = "$HYPOTHESIS_PROFILE" if os.environ.get("HYPOTHESIS_PROFILE") else "CI" if running_in_ci() else "default"
+    return [f"hypothesis profile: {HYPOTHESIS_PROFILE} ({source})", _calibration_header()]
+
+
+def _calibration_header() -> str:
     try:
         folder = h36m_calibration_dir()
     except FileNotFoundError as exc:

@@ -11,6 +11,8 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from matplotlib.colors import to_rgb
+from matplotlib.image import imread
 from scipy import stats
 
 from deepfuse import confidence as cf
@@ -202,5 +204,11 @@ def test_pose_track_writes_expected_errors_when_given(tmp_path):
 def test_plot_expected_error_writes_a_png(tmp_path):
     c, e, _ = _pairs(500)
     cal = cf.ConfidenceCalibration.fit(c, e)
-    p = cf.plot_expected_error(cal.expected_error(c), e, tmp_path / "sub" / "x.png")
-    assert p.stat().st_size > 1000
+    p = cf.plot_expected_error(cal.expected_error(c), e, tmp_path / "sub" / "x.png", dpi=40)
+    assert p == tmp_path / "sub" / "x.png" and p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    img = imread(p)
+    assert img.shape[:2] == (180, 240)  # the 6 x 4.5 in figure at 40 dpi
+    assert img[..., :3].var() > 1e-3  # not blank
+    red = np.abs(img[..., :3] - to_rgb("tab:red")).max(axis=-1) < 0.1
+    assert red.sum() > 20, red.sum()  # the per-bin curve is drawn
+    assert not [f for f in p.parent.iterdir() if f.name != "x.png"]  # no temporary file left

@@ -109,7 +109,8 @@ def test_python_blocks_run(path: Path, tmp_path, monkeypatch):
         code = "\n" * (block.line - 1) + block.code
         exec(compile(code, str(path.relative_to(REPO)), "exec"), namespace)  # noqa: S102 - the point of the test
         ran += 1
-    assert ran == sum(b.skip_reason is None for b in blocks)
+    # a file whose every python block is marked skip would otherwise execute nothing and pass
+    assert ran > 0, f"{path.name}: all {len(blocks)} python blocks are skipped, none ran"
 
 
 # --- what the code cites ----------------------------------------------------------------------------

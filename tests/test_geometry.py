@@ -129,16 +129,20 @@ def test_downsample_keeps_centre_and_yaw():
 
 
 @pytest.mark.parametrize(
-    "kwargs",
+    ("kwargs", "cls", "match"),
     [
-        dict(resolution=0),
-        dict(resolution=2.5),
-        dict(voxel_size=-1.0),
-        dict(voxel_size=float("nan")),
-        dict(yaw=float("inf")),
-        dict(center=(0, 0)),
+        (dict(resolution=0), df.GridError, r"^VoxelGrid\.resolution: must be a positive integer"),
+        (dict(resolution=2.5), df.GridError, r"^VoxelGrid\.resolution: must be a positive integer"),
+        (dict(resolution=1025), df.GridError, r"^VoxelGrid\.resolution: 1025 is larger than the supported 1024"),
+        (dict(voxel_size=-1.0), df.GridError, r"^VoxelGrid\.voxel_size: must be positive and finite"),
+        (dict(voxel_size=0.0), df.GridError, r"^VoxelGrid\.voxel_size: must be positive and finite"),
+        (dict(voxel_size=float("nan")), df.GridError, r"^VoxelGrid\.voxel_size: must be positive and finite"),
+        (dict(yaw=float("inf")), df.GridError, r"^VoxelGrid\.yaw: must be finite"),
+        (dict(center=(0, 0)), df.ShapeError, r"^VoxelGrid\.center: expected shape \(3,\)"),
+        (dict(center=(0, 0, float("nan"))), df.NonFiniteError, r"^VoxelGrid\.center: holds a non-finite value"),
     ],
 )
-def test_grid_validation(kwargs):
-    with pytest.raises(df.DeepfuseError):
+def test_grid_validation(kwargs, cls, match):
+    with pytest.raises(cls, match=match) as info:
         df.VoxelGrid(**kwargs)
+    assert type(info.value) is cls  # not a subclass raised for some other reason

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import io
 import json
-import math
 
 import numpy as np
 import pytest
@@ -419,4 +418,3 @@ def test_parameter_counts_of_presets_are_sane():
     n_small = DeepFuse(DeepFuseConfig.small()).num_parameters()
     n_paper = DeepFuse(DeepFuseConfig.paper()).num_parameters()
     assert 1e5 < n_small < 1e6 < n_paper < 2e7
-    assert math.isfinite(n_small)

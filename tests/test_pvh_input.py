@@ -20,7 +20,7 @@ TINY = dict(num_cameras=1, input_resolution=16, voxel_size=100.0, heatmap_resolu
             channels=16, channel_increase=8, depth=1, num_blocks=1, vision_only=True)  # fmt: skip
 
 
-def _scene(seed: int, k: int = 4):
+def _scene(seed: int, k: int = 4, resolution: int = R, voxel_size: float = 100.0):
     rng = np.random.default_rng(seed)
     cams = [random_camera(rng, size=(64, 48), name=f"c{i}") for i in range(k)]
     mattes = []
@@ -31,7 +31,7 @@ def _scene(seed: int, k: int = 4):
         blob = (xx - cx) ** 2 + (yy - cy) ** 2 < rad**2
         noise = rng.random((h, w)) < 0.05
         mattes.append(np.where(blob ^ noise, 255, 0).astype(np.uint8))
-    grid = df.VoxelGrid((0.0, 0.0, 1000.0), rng.uniform(-np.pi, np.pi), R, 100.0)
+    grid = df.VoxelGrid((0.0, 0.0, 1000.0), rng.uniform(-np.pi, np.pi), resolution, voxel_size)
     return cams, mattes, grid
 
 
@@ -63,19 +63,39 @@ def test_pvh_with_no_camera_present_is_empty_and_shapes_are_checked():
         pvh_from_mcv(mcv[0])
 
 
+def _mean_pool(v: np.ndarray, f: int) -> np.ndarray:
+    """(..., R, R, R) -> (..., R/f, R/f, R/f): the mean of each f^3 block (numpy, not torch)."""
+    r = v.shape[-1] // f
+    blocks = v.reshape(*v.shape[:-3], r, f, r, f, r, f).astype(np.float64)
+    return blocks.mean(axis=(-5, -3, -1))
+
+
 def test_model_input_feeds_one_pooled_hull_channel_and_honours_the_camera_masks():
-    cams, mattes, grid = _scene(3)
-    spec = InputSpec(resolution=R, voxel_size=100.0, num_cameras=4, volume="pvh", center="gt")
+    # computed on 32^3 voxels of 50 mm, fed to the 16^3 x 100 mm model: each input voxel pools 2^3
+    cams, mattes, grid = _scene(3, resolution=2 * R, voxel_size=50.0)
+    spec = InputSpec(resolution=2 * R, voxel_size=50.0, num_cameras=4, volume="pvh", center="gt")
     assert spec.input_channels == 1 and InputSpec(num_cameras=4).input_channels == 4
     cfg = DeepFuseConfig(**TINY)
+    assert spec.pool_factor(cfg) == 2
     s = Sample(1, "walking2", 0, cameras=tuple(cams), mattes=mattes, center=np.asarray(grid.center), yaw=grid.yaw)
     x = model_input([s], spec, cfg, "cpu").mcv
     mcv = df.multi_channel_volume(mattes, cams, grid, 0.5)
-    assert x.shape == (1, 1, R, R, R)
-    np.testing.assert_array_equal(x[0, 0].numpy(), mcv.min(axis=0).astype(np.float32))
+    assert mcv.shape == (4, 2 * R, 2 * R, 2 * R) and set(np.unique(mcv)) == {0, 1}
+    assert x.shape == (1, 1, R, R, R) and x.dtype == torch.float32
+    # the product over the cameras (of 0/1 values: their minimum) first, then the mean of each 2^3 block
+    want = _mean_pool(mcv.prod(axis=0), 2)
+    np.testing.assert_allclose(x[0, 0].numpy(), want, rtol=0, atol=1e-7)
+    # the order matters in this scene: the product of the pooled channels (and their minimum)
+    # differ, and some input voxels are partly inside the hull
+    pooled_first = _mean_pool(mcv, 2)
+    assert np.abs(pooled_first.prod(axis=0) - want).max() > 0.1
+    assert np.abs(pooled_first.min(axis=0) - want).max() > 0.1
+    assert ((want > 0) & (want < 1)).sum() > 10 and (want == 1).sum() > 0
     # the sample's own mask and the caller's mask both take cameras out of the product
     masked = model_input([s.replace(camera_mask=np.array([1, 1, 0, 1], bool))], spec, cfg, "cpu").mcv
-    np.testing.assert_array_equal(masked[0, 0].numpy(), mcv[[0, 1, 3]].min(axis=0).astype(np.float32))
+    want3 = _mean_pool(mcv[[0, 1, 3]].prod(axis=0), 2)
+    np.testing.assert_allclose(masked[0, 0].numpy(), want3, rtol=0, atol=1e-7)
+    assert np.abs(_mean_pool(mcv[[0, 1, 3]], 2).prod(axis=0) - want3).max() > 0.1
     shut = model_input([s], spec, cfg, "cpu", camera_mask=[1, 1, 0, 1]).mcv
     torch.testing.assert_close(shut, masked, rtol=0, atol=0)
     assert not torch.equal(masked, x)

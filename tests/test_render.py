@@ -6,7 +6,7 @@ import av
 import numpy as np
 import pytest
 
-from deepfuse import Camera, render
+from deepfuse import render
 from deepfuse.errors import ArgumentError, ShapeError
 from deepfuse.skeleton import TC_PARENTS
 from deepfuse.synth.studio import make_cameras
@@ -129,4 +129,3 @@ def test_bad_input(tmp_path):
     with pytest.raises(ShapeError, match="joints_pred"):
         render.SkeletonRenderer(cams, (0,)).frame(None, np.zeros((20, 3)))
     assert list(tmp_path.iterdir()) == []  # no partial video left behind
-    assert isinstance(cams[0], Camera)

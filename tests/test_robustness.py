@@ -11,7 +11,7 @@ import re
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import event, example, given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import array_shapes, arrays
 
@@ -151,6 +151,10 @@ def test_quaternion_products(a, b):
         np.testing.assert_allclose(out, hamilton(x, y), rtol=1e-12, atol=1e-300)
 
 
+# (.5, .5, .5, .5) turns 120 degrees about (1, 1, 1): x -> y -> z -> x, so (1, 2, 3) -> (3, 1, 2); the
+# second example has a component 2^53 times the others (the check's error bound scales with it)
+@example(np.array([[0.5, 0.5, 0.5, 0.5]]), np.array([[1.0, 2.0, 3.0]]))
+@example(np.array([[0.5, 0.5, 0.5, 0.5]]), np.array([[2.0**53, 1.0, 1.0]]))
 @given(QUATS, st.one_of(any_array(), arrays(np.float64, st.tuples(st.integers(0, 4), st.just(3)))))
 def test_quaternion_rotation(q, v):
     err, x = _as_real(q, 4)
@@ -167,8 +171,16 @@ def test_quaternion_rotation(q, v):
         err = _quat_values_error(x, True) or (None if np.all(np.isfinite(y)) else NonFiniteError)
     out = outcome(err, df.quat.rotate, q, v)
     if out is not None:
-        mats = df.quat.to_matrix(x)
-        np.testing.assert_allclose(out, np.einsum("...ij,...j->...i", mats, y), rtol=1e-12, atol=1e-9)
+        # q v q* with v a pure quaternion, from the Hamilton product written out above; v is
+        # scaled to a largest component of 1 first, so the products neither overflow nor lose
+        # the small components of a huge v (the error bound is then relative to that component)
+        qn = x / _norms(x)[..., None]
+        scale = np.abs(y).max(axis=-1, keepdims=True)
+        scale = np.where(scale > 0, scale, 1.0)
+        pure = np.concatenate([np.zeros(y.shape[:-1] + (1,)), y / scale], axis=-1)
+        rotated = scale * hamilton(hamilton(qn, pure), qn * [1, -1, -1, -1])[..., 1:]
+        close = (np.abs(out - rotated) <= 1e-12 * scale + 1e-300) | (out == rotated)
+        assert close.all(), f"q v q*: {rotated[~close.all(-1)]}, rotate gave {out[~close.all(-1)]}"
 
 
 def rotations():
@@ -320,57 +332,167 @@ def test_pvh(mattes):
 # --- the raw bindings ------------------------------------------------------------------------
 
 
-def packed_camera_error(p):
-    """The core's checks of a packed camera record, in its order."""
+def packed_camera_check(p):
+    """(error class, branch) of a packed camera record: the core's checks, in its order."""
     if len(p) != 25:
-        return ShapeError
+        return ShapeError, "length"
     if not np.all(np.isfinite(p)):
-        return NonFiniteError
+        return NonFiniteError, "non-finite"
     if p[0] == 0 or p[1] == 0:
-        return CameraError
+        return CameraError, "zero focal length"
     r = p[5:14].reshape(3, 3)
     with np.errstate(all="ignore"):
         ortho = np.abs(r @ r.T - np.eye(3)).max()
         det = np.linalg.det(r)
     if not (ortho <= 1e-6) or not (det > 0):
-        return CameraError
-    if math.trunc(p[17]) not in (0, 1, 2):
-        return CameraError
+        return CameraError, "not a rotation"
+    if p[17] not in (0, 1, 2):  # a whole number 0, 1 or 2: 1.5 is refused, not truncated
+        return CameraError, "model code"
     if not all(1 <= v <= 2**20 and v == int(v) for v in (p[23], p[24])):
-        return CameraError
-    return None
+        return CameraError, "image size"
+    return None, "valid"
 
 
-def packed_grid_error(g):
+def packed_grid_check(g):
+    """(error class, branch) of a packed grid record."""
     if len(g) != 6:
-        return ShapeError
+        return ShapeError, "length"
     if not np.all(np.isfinite(g)):
-        return NonFiniteError
-    if not g[4] > 0 or not (1 <= g[5] <= 1024 and g[5] == int(g[5])):
-        return GridError
-    return None
+        return NonFiniteError, "non-finite"
+    if not g[4] > 0:
+        return GridError, "voxel size"
+    if not (1 <= g[5] <= 1024 and g[5] == int(g[5])):
+        return GridError, "resolution"
+    return None, "valid"
+
+
+CAMERA_BRANCHES = ("length", "non-finite", "zero focal length", "not a rotation", "model code", "image size", "valid")
+GRID_BRANCHES = ("length", "non-finite", "voxel size", "resolution", "valid")
+NON_FINITE = st.sampled_from([math.nan, math.inf, -math.inf])
 
 
 def _valid_camera_values(seed):
     return list(random_camera(np.random.default_rng(seed), size=(4, 4)).packed())
 
 
+def _with(values, index, value):
+    """``values`` with the one field ``index`` replaced by ``value``."""
+    out = list(values)
+    out[index] = value
+    return out
+
+
+#: Ways to spoil R (p[5:14]) in a valid record, each with an amount e in [1e-5, 10].
+ROTATION_FAULTS = {
+    "reflection": lambda r, e: r @ np.diag([-1.0, 1.0, 1.0]),
+    "scale": lambda r, e: r * (1.0 + e),
+    "shear": lambda r, e: r @ (np.eye(3) + e * np.eye(3, k=1)),
+}
+
+
+def _with_rotation(values, fault, e):
+    out = list(values)
+    out[5:14] = ROTATION_FAULTS[fault](np.reshape(values[5:14], (3, 3)), e).ravel().tolist()
+    return out
+
+
+VALID_CAMERA = st.integers(0, 2**32 - 1).map(_valid_camera_values)
+#: (index, value) faults, each aimed at one check of the oracle; the last, an arbitrary float at
+#: any index, mostly leaves the camera valid or spoils R.
+CAMERA_FAULTS = st.one_of(
+    st.tuples(st.integers(0, 24), NON_FINITE),
+    st.tuples(st.integers(0, 1), st.sampled_from([0.0, -0.0])),
+    st.tuples(st.just(17), st.sampled_from([3.0, 1.5, -1.0, 0.5, 2.9, -0.5, 1e9]) | FLOATS),
+    st.tuples(
+        st.integers(23, 24),
+        st.sampled_from([0.0, 64.5, 2.0**20 + 1, 2.0**21, -4.0]) | st.integers(-2, 2**21).map(float),
+    ),
+    st.tuples(st.integers(0, 24), FLOATS),
+)
 CAMERA_VALUES = st.one_of(
-    st.lists(FLOATS, min_size=0, max_size=30), st.integers(0, 2**32 - 1).map(_valid_camera_values)
+    st.lists(FLOATS, min_size=0, max_size=30),  # almost always the wrong length
+    VALID_CAMERA,
+    st.tuples(VALID_CAMERA, CAMERA_FAULTS).map(lambda t: _with(t[0], *t[1])),
+    st.tuples(VALID_CAMERA, st.sampled_from(sorted(ROTATION_FAULTS)), st.floats(1e-5, 10)).map(
+        lambda t: _with_rotation(*t)
+    ),
+)
+VALID_GRID = st.tuples(*[st.floats(-1e3, 1e3)] * 4, st.floats(1, 50), st.integers(1, 4)).map(list)
+#: Only invalid resolutions and small valid ones: a valid 1024 would allocate a 1 GB volume.
+GRID_FAULTS = st.one_of(
+    st.tuples(st.integers(0, 5), NON_FINITE),
+    st.tuples(st.just(4), st.sampled_from([0.0, -0.0, -1.0, -1e-300]) | FLOATS),
+    st.tuples(
+        st.just(5),
+        st.sampled_from([0.0, 2.5, 1025.0, -1.0, 0.5, 1024.5, 2.0**53])
+        | st.floats(max_value=1.0, exclude_max=True)
+        | st.floats(min_value=1024.0, exclude_min=True)
+        | st.floats(1, 8).filter(lambda v: v != int(v))
+        | st.integers(1, 8).map(float),
+    ),
+    st.tuples(st.integers(0, 3), FLOATS),  # centre and yaw: wrong only when non-finite
 )
 GRID_VALUES = st.one_of(
     st.lists(FLOATS, min_size=0, max_size=8),
-    st.tuples(*[st.floats(-1e3, 1e3)] * 4, st.floats(1, 50), st.integers(1, 4)).map(list),
+    VALID_GRID,
+    st.tuples(VALID_GRID, GRID_FAULTS).map(lambda t: _with(t[0], *t[1])),
 )
 
+# Records for every branch of the oracles, each a valid record with one thing spoilt, with the
+# message the core gives for it (the class alone does not tell the four CameraError checks apart).
+_CAM = _valid_camera_values(0)
+_GRID = [10.0, -20.0, 1000.0, 0.3, 10.0, 2.0]
+CAMERA_CASES = [
+    ("length", _CAM[:24], "must have 25 values"),
+    ("length", _CAM + [4.0], "must have 25 values"),
+    ("non-finite", _with(_CAM, 14, math.nan), "non-finite value at flat index 14"),
+    ("non-finite", _with(_CAM, 24, math.inf), "non-finite value at flat index 24"),
+    ("zero focal length", _with(_CAM, 0, 0.0), "singular intrinsics"),
+    ("zero focal length", _with(_CAM, 1, -0.0), "singular intrinsics"),
+    ("not a rotation", _with_rotation(_CAM, "reflection", 0.0), "R is not a rotation"),
+    ("not a rotation", _with_rotation(_CAM, "scale", 0.01), "R is not a rotation"),
+    ("not a rotation", _with_rotation(_CAM, "shear", 1e-4), "R is not a rotation"),
+    ("model code", _with(_CAM, 17, 3.0), "unknown distortion model code 3"),
+    ("model code", _with(_CAM, 17, 1.5), "unknown distortion model code 1.5"),
+    ("model code", _with(_CAM, 17, -1.0), "unknown distortion model code -1"),
+    ("image size", _with(_CAM, 23, 0.0), "image size must be positive integers"),
+    ("image size", _with(_CAM, 24, 64.5), "image size must be positive integers"),
+    ("image size", _with(_CAM, 23, 2.0**20 + 1), "image size must be positive integers"),
+    ("valid", _CAM, None),
+]
+GRID_CASES = [
+    ("length", _GRID[:5], "must have 6 values"),
+    ("non-finite", _with(_GRID, 3, math.nan), "non-finite value at flat index 3"),
+    ("non-finite", _with(_GRID, 4, math.inf), "non-finite value at flat index 4"),
+    ("voxel size", _with(_GRID, 4, 0.0), "voxel_size must be positive"),
+    ("voxel size", _with(_GRID, 4, -1.0), "voxel_size must be positive"),
+    ("resolution", _with(_GRID, 5, 0.0), "resolution must be an integer"),
+    ("resolution", _with(_GRID, 5, 2.5), "resolution must be an integer"),
+    ("resolution", _with(_GRID, 5, 1025.0), "resolution must be an integer"),
+    ("valid", _GRID, None),
+]
 
+
+def _every_branch(test):
+    """``@example``s: every camera case with a valid grid, every grid case with a valid camera
+    (so each branch of both oracles is reached in every run, whatever the profile)."""
+    cases = [(c, _GRID) for _, c, _ in CAMERA_CASES] + [(_CAM, g) for _, g, _ in GRID_CASES]
+    for cam, grid in reversed(cases):
+        test = example(cam, grid)(test)
+    return test
+
+
+@_every_branch
 @given(CAMERA_VALUES, GRID_VALUES)
 def test_raw_bindings_validate_packed_records(cam_values, grid_values):
-    """The private bindings check their own inputs too (no reliance on the Python layer)."""
+    """The private bindings check their own inputs too (no reliance on the Python layer).
+    ``event`` labels each example with the oracles' branches (``--hypothesis-show-statistics``)."""
     cam = np.array(cam_values, dtype=np.float64)
     grid = np.array(grid_values, dtype=np.float64)
     m = np.zeros((4, 4), np.uint8)
-    cam_err, grid_err = packed_camera_error(cam), packed_grid_error(grid)
+    (cam_err, cam_branch), (grid_err, grid_branch) = packed_camera_check(cam), packed_grid_check(grid)
+    event(f"camera: {cam_branch}")
+    event(f"grid: {grid_branch}")
     mcv_err = cam_err or grid_err
     if mcv_err is None and (cam[23], cam[24]) != (4, 4):
         mcv_err = ShapeError
@@ -394,13 +516,65 @@ def test_raw_bindings_validate_packed_records(cam_values, grid_values):
         assert out.shape == (1, r, r, r)
 
 
+def test_the_cases_cover_every_branch_of_the_oracles():
+    assert sorted({b for b, _, _ in CAMERA_CASES}) == sorted(CAMERA_BRANCHES)
+    assert sorted({b for b, _, _ in GRID_CASES}) == sorted(GRID_BRANCHES)
+
+
+@pytest.mark.parametrize(
+    ("branch", "values", "match"), CAMERA_CASES, ids=[f"{b}-{i}" for i, (b, _, _) in enumerate(CAMERA_CASES)]
+)
+def test_raw_bindings_name_each_bad_camera_record(branch, values, match):
+    """Each camera case takes the oracle branch it is meant for (so the ``@example`` above reaches
+    it), and the core refuses it with that check's message."""
+    cam = np.array(values, dtype=np.float64)
+    err, got = packed_camera_check(cam)
+    assert got == branch
+    if err is None:
+        assert _ext.project_points(cam, np.zeros((2, 3))).shape == (2, 2)
+        return
+    with pytest.raises(err, match=re.escape(match)):
+        _ext.project_points(cam, np.zeros((2, 3)))
+
+
+@pytest.mark.parametrize(
+    ("branch", "values", "match"), GRID_CASES, ids=[f"{b}-{i}" for i, (b, _, _) in enumerate(GRID_CASES)]
+)
+def test_raw_bindings_name_each_bad_grid_record(branch, values, match):
+    grid = np.array(values, dtype=np.float64)
+    err, got = packed_grid_check(grid)
+    assert got == branch
+    if err is None:
+        assert _ext.bone_cylinders(np.zeros((1, 3)), np.ones((1, 3)), grid, 1.0).shape == (1, 2, 2, 2)
+        return
+    with pytest.raises(err, match=re.escape(match)):
+        _ext.bone_cylinders(np.zeros((1, 3)), np.ones((1, 3)), grid, 1.0)
+
+
 def test_huge_values_are_handled():
     cam = df.Camera(np.diag([5.0, 5.0, 1.0]), np.eye(3), [0, 0, 1e300], image_size=(4, 4))
     grid = df.VoxelGrid(center=(1e15, -1e15, 0), resolution=2, voxel_size=1e10)
-    assert df.multi_channel_volume([np.full((4, 4), 255, np.uint8)], [cam], grid).shape == (1, 2, 2, 2)
-    assert df.bone_cylinders([[1e300, 0, 0]], [[1e-300, 0, 0]], grid, 1e300).shape == (1, 2, 2, 2)
+    # The voxel centres are (1e15 +- 5e9, -1e15 +- 5e9, +-5e9) and the camera sits 1e300 mm
+    # behind them on its axis, so each projects to u = 5 x / (z + 1e300) ~ +-5e-285, v likewise:
+    # pixel (floor(u + 0.5), floor(v + 0.5)) = (0, 0) for all eight. Every voxel takes pixel
+    # (0, 0)'s value, and no other pixel counts.
+    full = np.full((4, 4), 255, np.uint8)
+    np.testing.assert_array_equal(df.multi_channel_volume([full], [cam], grid), np.ones((1, 2, 2, 2), np.uint8))
+    hole = full.copy()
+    hole[0, 0] = 0
+    np.testing.assert_array_equal(df.multi_channel_volume([hole], [cam], grid), np.zeros((1, 2, 2, 2), np.uint8))
+    dot = np.zeros((4, 4), np.uint8)
+    dot[0, 0] = 255
+    np.testing.assert_array_equal(df.multi_channel_volume([dot], [cam], grid), np.ones((1, 2, 2, 2), np.uint8))
+    # The bone starts at x = 1e300 and points along +x, away from the grid: each centre's nearest
+    # point is the start, at distance sqrt((1e300 - 1e15)^2 + ...) = 1e300 in float64, well inside
+    # a radius of 2e300 (a tiny direction is normalised without underflow).
+    bones = df.bone_cylinders([[1e300, 0, 0]], [[1e-300, 0, 0]], grid, 2e300)
+    np.testing.assert_array_equal(bones, np.ones((1, 2, 2, 2), np.uint8))
+    # u = v = 5 * 1e308 / (1e308 + 1e300) = 5 / (1 + 1e-8) = 4.99999995 (5 * 1e308 alone would
+    # overflow: the division by z comes first).
     uv = cam.project([[1e308, 1e308, 1e308]])
-    assert uv.shape == (1, 2)
+    np.testing.assert_allclose(uv, [[5 / (1 + 1e-8)] * 2], rtol=1e-12)
 
 
 def test_raw_bindings_refuse_fortran_order_and_wrong_trailing_shapes():

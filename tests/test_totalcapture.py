@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from deepfuse import imu as dimu
 from deepfuse.data import totalcapture as tc
 from deepfuse.data.mattes import ImageFolderMattes, VideoMattes, count_video_frames, find_matte_source, open_mattes
 from deepfuse.errors import FormatError, QuaternionError
@@ -196,15 +197,10 @@ def test_bone_quats_hand_computed():
     # frame 2 Head: q_M (x) (.5,.5,.5,.5) = (0, c, 0, c)
     np.testing.assert_allclose(b[1, IMU["Head"]], [0, C, 0, C], atol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(b, axis=-1), 1.0)
-    # matches the library's bone_orientation where it is built
-    try:
-        from deepfuse import imu as dimu
-
-        imu = seq.imu_raw
-        ref = tc.vicon_to_canonical_quats(dimu.bone_orientation(imu.q_imu, imu.q_ref, imu.q_bone_calib))
-        np.testing.assert_allclose(ref, b, atol=1e-12)
-    except ImportError:  # pragma: no cover
-        pass
+    # matches the library's bone_orientation (the project's own module: a broken import must fail, not skip)
+    imu = seq.imu_raw
+    ref = tc.vicon_to_canonical_quats(dimu.bone_orientation(imu.q_imu, imu.q_ref, imu.q_bone_calib))
+    np.testing.assert_allclose(ref, b, atol=1e-12)
 
 
 # --- sequences, alignment, split ---------------------------------------------------------

@@ -1617,6 +1617,9 @@ mod tests {
     fn bound_is_tight_for_a_single_voxel() {
         // One voxel: its rectangle is that voxel's pixel, up to the margin.
         let mut rng = Rng(3);
+        // how many (trial, bound) pairs reached the assertion: a bound that regressed to
+        // `View::Unknown` or `inside = false` must not pass by skipping it
+        let mut checked = 0;
         for _ in 0..50 {
             let cam = random_camera(&mut rng, 1, false);
             let g = random_grid(&mut rng, 8);
@@ -1630,10 +1633,13 @@ mod tests {
                 if let (View::Pixels(pr), Some((c, r))) = (view, kernel_pixel(&cam, &g, 3, 4, 2)) {
                     if pr.inside {
                         assert!(pr.c1 - pr.c0 <= 1 && pr.r1 - pr.r0 <= 1, "{pr:?} for pixel {c}, {r}");
+                        checked += 1;
                     }
                 }
             }
         }
+        // 80 of the 100 reach it today (the voxel's pixel misses the image in the others)
+        assert!(checked >= 60, "too few bounds were checked: {checked} of 100");
     }
 
     #[test]
