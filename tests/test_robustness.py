@@ -571,6 +571,11 @@ def test_huge_values_are_handled():
     # a radius of 2e300 (a tiny direction is normalised without underflow).
     bones = df.bone_cylinders([[1e300, 0, 0]], [[1e-300, 0, 0]], grid, 2e300)
     np.testing.assert_array_equal(bones, np.ones((1, 2, 2, 2), np.uint8))
+    # ... and outside half that radius: the squared distance and radius (1e600, 2.5e599) are beyond
+    # float64, which once read inf <= inf, inside
+    for start, radius in [(1e300, 5e299), (1e160, 5e159)]:
+        bones = df.bone_cylinders([[start, 0, 0]], [[1, 0, 0]], grid, radius)
+        np.testing.assert_array_equal(bones, np.zeros((1, 2, 2, 2), np.uint8))
     # u = v = 5 * 1e308 / (1e308 + 1e300) = 5 / (1 + 1e-8) = 4.99999995 (5 * 1e308 alone would
     # overflow: the division by z comes first).
     uv = cam.project([[1e308, 1e308, 1e308]])

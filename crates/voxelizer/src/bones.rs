@@ -20,6 +20,10 @@ struct Ray {
     lmax: f64,
 }
 
+/// Inputs larger than this (mm) are scaled down to it first: 2^480, so that coordinates of up to
+/// 1024 voxels from the centre and their squared distances stay finite.
+const SCALE_ABOVE: f64 = 3.1217485503159922e144; // 2^480
+
 /// One bone's `R x R` slice (fixed `i`) of a grid of `r` voxels a side.
 #[inline(always)]
 fn bone_slice(chunk: &mut [u8], i: usize, r: usize, aff: &Affine, ray: &Ray) {
@@ -95,13 +99,33 @@ pub fn bone_cylinders_with(
         let d = d / m;
         dirs.push(d / d.norm());
     }
+    // Squared distances of coordinates beyond ~1e154 mm overflow to infinity (and `inf <= inf`
+    // would put a far voxel inside a huge radius). Such inputs are scaled by a power of two,
+    // which is exact: every smaller input keeps its arithmetic bit for bit.
+    let lmax = max_length.unwrap_or(f64::INFINITY);
+    let big = starts
+        .iter()
+        .chain(grid.center.iter())
+        .map(|v| v.abs())
+        .chain([grid.voxel_size, radius, if lmax.is_finite() { lmax } else { 0.0 }])
+        .fold(0.0_f64, f64::max);
+    let scale = if big > SCALE_ABOVE {
+        2f64.powi(SCALE_ABOVE.log2() as i32 - big.log2().ceil() as i32)
+    } else {
+        1.0
+    };
+    let grid = Grid {
+        center: grid.center * scale,
+        voxel_size: grid.voxel_size * scale,
+        ..grid.clone()
+    };
+    let (radius, lmax) = (radius * scale, lmax * scale);
     let r = grid.resolution;
     let slice = r * r;
     let aff = grid.world_affine();
     let r2 = radius * radius;
     let what = format!("bone cylinders ({m} bones x {r}^3 voxels)");
     let mut out = try_zeroed(&what, m.saturating_mul(r).saturating_mul(slice))?;
-    let lmax = max_length.unwrap_or(f64::INFINITY);
     let isa = exec.isa();
     out.par_chunks_mut(slice).enumerate().for_each(|(idx, chunk)| {
         if exec.cancel.is_cancelled() {
@@ -109,7 +133,7 @@ pub fn bone_cylinders_with(
         }
         let (b, i) = (idx / r, idx % r);
         let ray = Ray {
-            a: Vector3::new(starts[3 * b], starts[3 * b + 1], starts[3 * b + 2]),
+            a: Vector3::new(starts[3 * b], starts[3 * b + 1], starts[3 * b + 2]) * scale,
             d: dirs[b],
             r2,
             lmax,
@@ -123,6 +147,29 @@ pub fn bone_cylinders_with(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn huge_coordinates_do_not_overflow_into_the_cylinder() {
+        // distance ~1e160 (and ~1e300) from the axis, twice the radius: outside; squared, the
+        // distances and radii overflow to infinity without the scaling.
+        let g = Grid::from_packed("g", &[1e15, -1e15, 0.0, 0.0, 1e10, 2.0]).unwrap();
+        for (start, radius) in [(1e160, 5e159), (1e300, 5e299)] {
+            let v = bone_cylinders(&[start, 0.0, 0.0], &[1.0, 0.0, 0.0], &g, radius, None).unwrap();
+            assert!(v.iter().all(|&x| x == 0), "{start} {radius}");
+            let v = bone_cylinders(&[start, 0.0, 0.0], &[1.0, 0.0, 0.0], &g, 4.0 * radius, None).unwrap();
+            assert!(v.iter().all(|&x| x == 1), "{start} {radius}");
+        }
+        // a scaled call equals the plain arithmetic where both are finite: the scale is exact
+        let small = Grid::from_packed("g", &[3.0, -2.0, 1.0, 0.3, 0.7, 6.0]).unwrap();
+        let k = 2f64.powi(600);
+        let huge = Grid::from_packed("g", &[3.0 * k, -2.0 * k, k, 0.3, 0.7 * k, 6.0]).unwrap();
+        let (s, d) = ([0.5, 0.25, -1.0, 1.0, 1.0, 0.0], [1.0, 0.2, 0.1, -0.3, 1.0, 0.5]);
+        let a = bone_cylinders(&s, &d, &small, 1.3, Some(2.0)).unwrap();
+        let sk: Vec<f64> = s.iter().map(|v| v * k).collect();
+        let b = bone_cylinders(&sk, &d, &huge, 1.3 * k, Some(2.0 * k)).unwrap();
+        assert_eq!(a, b);
+        assert!(a.iter().any(|&x| x == 1) && a.iter().any(|&x| x == 0));
+    }
 
     #[test]
     fn ray_along_i_axis() {
