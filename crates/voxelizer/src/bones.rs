@@ -168,7 +168,7 @@ mod tests {
         let sk: Vec<f64> = s.iter().map(|v| v * k).collect();
         let b = bone_cylinders(&sk, &d, &huge, 1.3 * k, Some(2.0 * k)).unwrap();
         assert_eq!(a, b);
-        assert!(a.iter().any(|&x| x == 1) && a.iter().any(|&x| x == 0));
+        assert!(a.contains(&1) && a.contains(&0));
     }
 
     #[test]
