@@ -14,6 +14,7 @@ errors never import numpy-heavy or torch modules. One grammar for every command:
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -105,9 +106,24 @@ def _float_or_none(text: str) -> float | None:
     if str(text).strip().lower() == "none":
         return None
     try:
-        return float(text)
+        v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number or 'none', got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number or 'none', got {text!r}")
+    return v
+
+
+#: ``deepfuse convert --hull-side`` range in mm (:data:`deepfuse.data.convert.HULL_SIDE_RANGE`)
+HULL_SIDE_RANGE = (100.0, 1e6)
+
+
+def _hull_side(text: str) -> float:
+    v = _positive_float(text)
+    lo, hi = HULL_SIDE_RANGE
+    if not lo <= v <= hi:
+        raise argparse.ArgumentTypeError(f"expected a side of {lo:.0f} to {hi:.0f} mm, got {text!r}")
+    return v
 
 
 def _shard_spec(text: str) -> tuple[int, int]:
@@ -186,7 +202,9 @@ def configure_synth(p: argparse.ArgumentParser) -> None:
                    metavar="NAME,...", help="sequence names for every subject (e.g. walking1,acting3), or one "
                    "preset: demo (default), full, train, test")  # fmt: skip
     p.add_argument("--frames", type=int, default=None, help="frames per sequence at 60 Hz (default: the preset's)")
-    p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives identical files (default 0)")
+    p.add_argument(
+        "--seed", type=_int_at_least(0), default=0, help="random seed; the same seed gives identical files (default 0)"
+    )
     p.add_argument("--render-scale", type=_positive_float, default=None,
                    help="matte resolution relative to 1920x1080 (default 0.25 -> 480x270); with --dataset h36m "
                    "the drawing canvas relative to the real focal length (default 0.5; masks stay full size)")  # fmt: skip
@@ -313,7 +331,7 @@ def configure_convert(p: argparse.ArgumentParser) -> None:
                    help="pixels kept around each silhouette's bounding box (default 8)")  # fmt: skip
     v.add_argument("--distortion", default="apply", choices=["apply", "ignore"],
                    help="apply or ignore the calibration's radial distortion (default apply)")  # fmt: skip
-    v.add_argument("--hull-side", type=_positive_float, default=None,
+    v.add_argument("--hull-side", type=_hull_side, default=None,
                    help="side of the coarse hull search area in mm (default: from the camera layout)")  # fmt: skip
     v.add_argument("--hull-resolution", type=_int_at_least(2), default=48,
                    help="voxels per side of the coarse hull grid (default 48)")  # fmt: skip

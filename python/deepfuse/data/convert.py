@@ -60,6 +60,7 @@ from typing import Any
 import numpy as np
 
 from .._atomic import atomic_write_json, file_lock, stale_temps
+from .._cli_args import HULL_SIDE_RANGE
 from ..centering import CaptureArea, HullCenterer
 from ..errors import ArgumentError, DeepfuseError, FormatError
 from ..geometry import Camera
@@ -100,6 +101,14 @@ class ConvertError(DeepfuseError, ValueError):
     """The conversion cannot proceed (incompatible existing output, unusable OUT, ...)."""
 
 
+def _number(value: Any) -> float:
+    """``value`` as a float; NaN for what is not a real number (the checks then fail)."""
+    try:
+        return float(value)
+    except (TypeError, ValueError, OverflowError):
+        return math.nan
+
+
 @dataclass
 class ConvertConfig:
     """Settings that determine the shards' contents (all recorded in the manifest).
@@ -120,7 +129,8 @@ class ConvertConfig:
         crop, or ``none``).
     batch : frames packed per block (shrunk so the decoded mattes stay under 256 MiB).
     hull_* : :class:`~deepfuse.centering.HullCenterer` settings (``hull_side`` mm of the coarse
-        area, None: from the camera layout).
+        area, None: from the camera layout, else in :data:`HULL_SIDE_RANGE`; ``hull_floor`` finite
+        or None; ``hull_min_views`` at most the number of cameras converted).
     """
 
     center: str = "hull"
@@ -175,7 +185,21 @@ class ConvertConfig:
         c.stride = None if c.stride is None else int(c.stride)
         c.threshold = float(c.threshold)
         c.max_frames = None if c.max_frames is None else int(c.max_frames)
+        if c.hull_side is not None:
+            lo, hi = HULL_SIDE_RANGE
+            if not lo <= _number(c.hull_side) <= hi:
+                raise ArgumentError(
+                    f"hull_side: expected a side of {lo:.0f} to {hi:.0f} mm (or None), got {c.hull_side!r}"
+                )
+            c.hull_side = float(c.hull_side)
+        if c.hull_floor is not None and not math.isfinite(_number(c.hull_floor)):
+            raise ArgumentError(f"hull_floor: expected a finite height in mm (or None), got {c.hull_floor!r}")
         c.hull_floor = None if c.hull_floor is None else float(c.hull_floor)
+        for name, low in (("hull_min_views", 1), ("hull_miss_tolerance", 0)):
+            v = getattr(c, name)
+            if isinstance(v, bool) or not _number(v).is_integer() or _number(v) < low:
+                raise ArgumentError(f"{name}: must be an integer >= {low}, got {v!r}")
+            setattr(c, name, int(v))
         return c
 
     def content(self) -> dict:
@@ -329,11 +353,18 @@ def _cameras_of(
     else:
         cams = ds.cameras
     if cfg.cameras is None:
-        return cams, list(range(1, len(cams) + 1))
-    for k in cfg.cameras:
-        if not 1 <= k <= len(cams):
-            raise ArgumentError(f"cameras: camera {k} does not exist (the calibration has {len(cams)})")
-    return [cams[k - 1] for k in cfg.cameras], list(cfg.cameras)
+        numbers = list(range(1, len(cams) + 1))
+    else:
+        for k in cfg.cameras:
+            if not 1 <= k <= len(cams):
+                raise ArgumentError(f"cameras: camera {k} does not exist (the calibration has {len(cams)})")
+        numbers = list(cfg.cameras)
+    if cfg.hull_min_views > len(numbers):
+        raise ArgumentError(
+            f"hull_min_views: {cfg.hull_min_views} is more than the {len(numbers)} cameras converted "
+            "(--hull-min-views, --cameras): no voxel could ever be in the hull"
+        )
+    return [cams[k - 1] for k in numbers], numbers
 
 
 def _sequence_cameras(seq: Any, cams: list[Camera], cam_numbers: list[int]) -> list[Camera]:

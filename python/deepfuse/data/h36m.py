@@ -232,7 +232,7 @@ def _camera(path: Path, where: str, K: Any, R: Any, t: Any, dist: Any, cam: str)
 def _array(path: Path, where: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise FormatError(f"{where}: expected numbers of shape {shape}, got {value!r:.80}", path) from exc
     if arr.size != int(np.prod(shape)):
         raise FormatError(f"{where}: expected shape {shape}, got {arr.shape}", path)
@@ -249,6 +249,14 @@ def _file_subject(path: Path, key: str) -> int:
         raise FormatError(f"extrinsics: subject key {key!r} is not like 'S1'", path) from None
 
 
+def _json_type(value: Any) -> str:
+    """How a JSON value reads in a message: its JSON type and (shortened) text."""
+    kind = {dict: "an object", list: "an array", str: "a string", bool: "a boolean", type(None): "null"}.get(
+        type(value), "a number"
+    )
+    return f"{kind} ({json.dumps(value)[:40]})" if not isinstance(value, dict) else kind
+
+
 def _cameras_json(path: Path) -> dict[int, dict[str, Camera]]:
     try:
         doc = json.loads(path.read_text())
@@ -259,9 +267,14 @@ def _cameras_json(path: Path) -> dict[int, dict[str, Camera]]:
     if not isinstance(doc, dict) or "intrinsics" not in doc or "extrinsics" not in doc:
         raise FormatError("expected an object with 'intrinsics' and 'extrinsics'", path)
     intr, extr = doc["intrinsics"], doc["extrinsics"]
+    for key, value in (("intrinsics", intr), ("extrinsics", extr)):
+        if not isinstance(value, dict):
+            raise FormatError(f"{key}: expected an object, got {_json_type(value)}", path)
     out: dict[int, dict[str, Camera]] = {}
     for subj, cams in extr.items():
         s = _file_subject(path, subj)
+        if not isinstance(cams, dict):
+            raise FormatError(f"extrinsics[{subj!r}]: expected an object of cameras, got {_json_type(cams)}", path)
         out[s] = {}
         for cam, e in cams.items():
             cam = str(cam)
@@ -269,6 +282,10 @@ def _cameras_json(path: Path) -> dict[int, dict[str, Camera]]:
                 raise FormatError(f"extrinsics[{subj!r}]: unknown camera id {cam!r}", path)
             if cam not in intr:
                 raise FormatError(f"intrinsics: no entry for camera {cam}", path)
+            if not isinstance(intr[cam], dict):
+                raise FormatError(f"intrinsics[{cam!r}]: expected an object, got {_json_type(intr[cam])}", path)
+            if not isinstance(e, dict):
+                raise FormatError(f"extrinsics[{subj!r}][{cam!r}]: expected an object, got {_json_type(e)}", path)
             try:
                 K = _array(path, f"intrinsics[{cam}].calibration_matrix", intr[cam]["calibration_matrix"], (3, 3))
                 d = _array(path, f"intrinsics[{cam}].distortion", intr[cam]["distortion"], (5,))

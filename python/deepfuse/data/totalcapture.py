@@ -38,6 +38,7 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+import operator
 import os
 import re
 from collections.abc import Iterator, Sequence
@@ -48,7 +49,7 @@ from typing import Any
 import numpy as np
 
 from .. import quat, skeleton
-from ..errors import FormatError, QuaternionError
+from ..errors import ArgumentError, FormatError, QuaternionError
 from ..geometry import Camera
 from ..imu import bone_orientation
 from ..sample import Sample, partial_flags, subject_id
@@ -305,6 +306,10 @@ def vicon_to_canonical_quats(q: Any) -> np.ndarray:
 
 
 # --- calibration.cal ------------------------------------------------------------------------
+_MAX_IMAGE_SIDE = 1 << 20
+"""Largest image width or height (pixels) a calibration may give: the Rust core's limit."""
+
+
 def read_calibration(path: str | os.PathLike, *, distortion: str = "apply") -> list[Camera]:
     """Parse ``calibration.cal`` into canonical cameras (z-up world, mm).
 
@@ -402,10 +407,19 @@ def _read_cal_camera(rows: _CalRows, c: int, order: int, distortion: str) -> Cam
     R = np.array([rows.take(3, f"rotation row {k + 1}", c) for k in range(3)])
     t = np.array(rows.take(3, "translation (metres)", c))
     min_row, max_row, min_col, max_col = bounds
-    w = int(round(max_col - min_col + 1))
-    h = int(round(max_row - min_row + 1))
+    wf, hf = max_col - min_col + 1, max_row - min_row + 1
+    if not (math.isfinite(wf) and math.isfinite(hf)):
+        raise FormatError(f"camera {c}: non-finite image bounds {bounds}", path, b_line)
+    w, h = round(wf), round(hf)
     if w <= 0 or h <= 0:
         raise FormatError(f"camera {c}: empty image bounds {bounds}", path, b_line)
+    if w > _MAX_IMAGE_SIDE or h > _MAX_IMAGE_SIDE:
+        raise FormatError(
+            f"camera {c}: image bounds {bounds} give a {wf:.7g} x {hf:.7g} pixel image; "
+            f"at most {_MAX_IMAGE_SIDE} pixels a side",
+            path,
+            b_line,
+        )
     if not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
         raise FormatError(f"camera {c}: non-finite R or t", path, r_line)
     # re-orthonormalise R to double precision (files carry ~6 digits)
@@ -618,6 +632,8 @@ def read_imu_calibration(path: str | os.PathLike) -> np.ndarray:
     if len(tok) != 1:
         raise FormatError(f"first line: expected the sensor count, got {first.strip()!r}", path, ln0)
     n = _int(tok[0], path, ln0, "sensor count")
+    if n < 0:
+        raise FormatError(f"first line: negative sensor count {n}", path, ln0)
     n_imu = len(skeleton.IMU_NAMES)
     out = np.full((n_imu, 4), np.nan)
     lines = np.zeros(n_imu, dtype=np.int64)
@@ -755,6 +771,17 @@ def collate_frames(batch: Sequence[Sample]) -> dict[str, Any]:
 
 
 # --- one sequence ---------------------------------------------------------------------------
+def _int_index(value: Any, what: str) -> int:
+    """``value`` as a Python int: an int or numpy integer (not a bool, a float or a string),
+    ArgumentError naming ``what`` otherwise (``int()`` would silently truncate 1.5 to 1)."""
+    if not isinstance(value, (bool, np.bool_)):
+        try:
+            return operator.index(value)
+        except TypeError:
+            pass
+    raise ArgumentError(f"{what}: expected an integer, got {value!r}")
+
+
 class TCSequence:
     """One (subject, sequence) of a TotalCapture-format tree, opened lazily.
 
@@ -873,7 +900,7 @@ class TCSequence:
 
     def matte_source(self, camera: int) -> MatteSource:
         """The matte source of camera ``camera`` (1-based). FormatError if it is missing."""
-        c = int(camera)
+        c = _int_index(camera, "camera")
         if c not in self._sources:
             p = self.paths.get(f"cam{c}")
             if p is None:
@@ -1028,10 +1055,15 @@ class TCSequence:
     def iter_mattes(self, start: int = 0, stop: int | None = None) -> Iterator[Any]:
         """Yield the mattes of frames ``start .. stop-1`` as (K, H, W) uint8 arrays (streamed;
         a tuple of K arrays if camera sizes differ). A camera without mattes raises FormatError,
-        or reads blank under ``missing_camera="mask"``."""
+        or reads blank under ``missing_camera="mask"``. A non-integer ``start`` or ``stop``
+        raises :class:`~deepfuse.errors.ArgumentError` at once."""
+        start = _int_index(start, "start")
+        stop = None if stop is None else _int_index(stop, "stop")
+        return self._iter_mattes(start, stop)
+
+    def _iter_mattes(self, start: int, stop: int | None) -> Iterator[Any]:
         n = self.num_frames
-        start = int(start)
-        stop = n if stop is None else min(int(stop), n)
+        stop = n if stop is None else min(stop, n)
         if start < 0:
             raise IndexError(f"{self!r}: start must be >= 0, got {start}")
         present = self.camera_mask
@@ -1051,8 +1083,8 @@ class TCSequence:
         )
 
     def _index(self, index: int) -> int:
+        i = _int_index(index, "index")
         n = self.num_frames
-        i = int(index)
         if i < 0:
             i += n
         if not 0 <= i < n:

@@ -55,13 +55,15 @@ def _h36m_actions(sequences: list[str] | None) -> list[str] | None:
 
 
 def _run_h36m(args: argparse.Namespace) -> int:
-    from .h36m import DEFAULT_NOISE, SUBJECTS, generate_h36m, sequence_names
+    from .h36m import DEFAULT_NOISE, SUBJECTS, check_h36m_render_scale, generate_h36m, sequence_names
 
     defaults = _synth_defaults()
     bad = [f"{flag} ({why})" for attr, flag, why in _NOT_H36M
            if getattr(args, attr, getattr(defaults, attr)) != getattr(defaults, attr)]  # fmt: skip
     if bad:
         raise ArgumentError(f"options that do not apply to --dataset h36m: {'; '.join(bad)}")
+    if args.render_scale is not None:
+        check_h36m_render_scale(args.render_scale, "--render-scale")
     actions = _h36m_actions(args.sequences)
     subjects = args.subjects or SUBJECTS
     root = generate_h36m(
@@ -93,13 +95,15 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.dataset == "h36m":
         return _run_h36m(args)
     from .imus import ImuNoise
-    from .pipeline import generate
+    from .pipeline import check_render_scale, generate
     from .render import MatteNoise
 
     seqs = args.sequences
     if seqs is not None and len(seqs) == 1:
         seqs = seqs[0]
     try:
+        if args.render_scale is not None:
+            check_render_scale(args.render_scale, "--render-scale")
         summary = generate(
             args.out,
             subjects=args.subjects or [1, 2, 3, 4, 5],

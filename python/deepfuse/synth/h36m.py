@@ -62,6 +62,7 @@ import sys
 import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -71,6 +72,7 @@ from ..sample import subject_id
 from ..skeleton import H36M_ACTIONS, H36M_NUM_JOINTS_RAW, h36m_action, h36m_from_studio
 from . import body as _body
 from . import motion as _motion
+from .pipeline import check_seed
 from .render import MatteNoise, MatteRenderer
 
 __all__ = [
@@ -598,6 +600,7 @@ def generate_h36m(
     from ..data.h36m import load_cameras
 
     subs, n, rs = _check_args(subjects, frames, render_scale)
+    seed = check_seed(seed)
     jobs = [
         {"subject": s, "action": a, "subaction": k, "name": name}
         for s in subs
@@ -650,9 +653,19 @@ def _check_args(subjects: Sequence[int | str], frames: int, render_scale: float)
         rs = float(render_scale)
     except (TypeError, ValueError):
         rs = math.nan
-    if not (0.05 <= rs <= 1.0):
-        raise ArgumentError(f"render_scale: expected a number in [0.05, 1], got {render_scale!r}")
+    check_h36m_render_scale(rs, "render_scale", render_scale)
     return subs, int(frames), rs
+
+
+#: the range of :func:`generate_h36m`'s ``render_scale``
+RENDER_SCALE_RANGE = (0.05, 1.0)
+
+
+def check_h36m_render_scale(rs: float, name: str, given: Any = None) -> None:
+    """ArgumentError naming ``name`` unless ``rs`` is in :data:`RENDER_SCALE_RANGE`."""
+    lo, hi = RENDER_SCALE_RANGE
+    if not (lo <= rs <= hi):
+        raise ArgumentError(f"{name}: expected a number in [{lo:g}, {hi:g}], got {rs if given is None else given!r}")
 
 
 def _write_truth(out: Path, ctx: dict, records: list[dict], request: dict | None = None) -> None:

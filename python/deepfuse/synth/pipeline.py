@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import math
+import operator
 import os
 import time
 from collections.abc import Iterable, Mapping, Sequence
@@ -32,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import ArgumentError
 from ..geometry import Camera
 from ..skeleton import IMU_JOINT, TC_JOINTS
 from . import body as _body
@@ -362,6 +364,38 @@ _DEFAULT_MATTE_NOISE = _render.MatteNoise()
 _DEFAULT_IMU_NOISE = _imus.ImuNoise()
 
 
+def check_seed(seed: Any, name: str = "seed") -> int:
+    """``seed`` as a non-negative int (numpy's seed sequences take no negative or fractional
+    seeds), ArgumentError naming ``name`` otherwise."""
+    if not isinstance(seed, (bool, np.bool_)):
+        try:
+            v = operator.index(seed)
+        except TypeError:
+            pass
+        else:
+            if v >= 0:
+                return v
+    raise ArgumentError(f"{name}: expected a non-negative integer, got {seed!r}")
+
+
+def check_render_scale(value: Any, name: str = "render_scale") -> float:
+    """``value`` as a TotalCapture render scale: in (0, 1] and large enough that the scaled
+    1920x1080 mattes keep at least one pixel a side; ArgumentError naming ``name`` otherwise."""
+    try:
+        rs = float(value)
+    except (TypeError, ValueError):
+        rs = math.nan
+    if not (0 < rs <= 1):
+        raise ArgumentError(f"{name} must be in (0, 1], got {value!r}")
+    w, h = (int(round(n * rs)) for n in _studio.FULL_SIZE)
+    if min(w, h) < 1:
+        raise ArgumentError(
+            f"{name} {value!r} gives {w} x {h} pixel mattes: expected at least "
+            f"{1 / min(_studio.FULL_SIZE):.3g} (one pixel of the {_studio.FULL_SIZE[1]} rows)"
+        )
+    return rs
+
+
 def generate(
     out_dir: str | os.PathLike,
     subjects: Sequence[int] = (1, 2, 3, 4, 5),
@@ -419,9 +453,8 @@ def generate(
     out = Path(out_dir)
     if matte_format not in ("mp4", "png"):
         raise ValueError(f"generate: matte_format must be 'mp4' or 'png', got {matte_format!r}")
-    rs = float(render_scale)
-    if not (0 < rs <= 1 and math.isfinite(rs)):
-        raise ValueError(f"generate: render_scale must be in (0, 1], got {render_scale!r}")
+    rs = check_render_scale(render_scale, "generate: render_scale")
+    seed = check_seed(seed, "generate: seed")
     jobs = resolve_jobs(subjects, sequences, frames)
     from ._outdir import prepare
 
