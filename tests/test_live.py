@@ -211,3 +211,28 @@ def test_onnx_backend_refuses_a_cuda_device(setup, capsys, tmp_path, command):
     last = err.strip().splitlines()[-1]
     assert "Traceback" not in err and "--device cuda" in last and "--backend onnx" in last, err
     assert not (tmp_path / "p").exists()  # refused before any output or export
+
+
+@pytest.mark.parametrize("fps", ["1e-300", "1e-9", "0.0009", "1e10"])
+def test_an_fps_outside_the_sane_range_is_a_usage_error_before_loading(setup, capsys, fps):
+    """--fps 1e-300 ended in an OverflowError traceback from time.sleep and --fps 1e-9 slept for
+    31 years; the rate must be 0.001 Hz (a frame every 1000 s) to 1e9 Hz, checked before the
+    weights are loaded (here they do not exist)."""
+    root, _, base = setup
+    argv = ["live", str(root), "--weights", str(base / "absent.safetensors"), "--fps", fps, "--max-frames", "3",
+            "--warmup", "0"]  # fmt: skip
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err
+    last = err.strip().splitlines()[-1]
+    assert "Traceback" not in err and "--fps" in last and "0.001" in last and "absent" not in last, err
+
+
+def test_replay_refuses_an_fps_outside_the_range(setup):
+    root, weights, _ = setup
+    seq = TotalCapture(root).open(4, "walking2")
+    loaded = df.load_model(weights, "cpu")
+    for fps in (1e-300, 0.0, -5.0, float("inf"), float("nan"), "x", 1e10):
+        with pytest.raises(df.errors.ArgumentError, match=r"fps: .*0\.001 to 1e\+09 Hz"):
+            replay(loaded, make_backend(loaded), seq, num_frames=2, fps=fps, throttle=True, warmup=0)
+    res = replay(loaded, make_backend(loaded), seq, num_frames=2, fps=1e9, throttle=True, warmup=0)
+    assert res["fps"] == 1e9 and res["timed_frames"] == 2

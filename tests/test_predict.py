@@ -224,6 +224,21 @@ def test_bad_input_ends_in_one_line_errors(setup, tmp_path, capsys):
     assert not out.exists()
 
 
+def test_unwritable_outputs_are_refused_before_predicting(setup, tmp_path, capsys):
+    """--rerun DIR used to run the whole prediction, then fail naming a temporary file, leave that
+    file beside DIR and the npz/csv/c3d without summary.json; now exit 2 up front, naming it."""
+    root, weights, _ = setup
+    folder = tmp_path / "wdir"
+    folder.mkdir()
+    out = tmp_path / "p2"
+    last = _fails(capsys, [weights, root, "--out", out, "--rerun", folder], "rerun:", f"{folder} is a folder", rc=2)
+    assert ".tmp-" not in last
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["wdir"]
+    (out / "S4_walking2.c3d").mkdir(parents=True)  # an output file that is a folder
+    _fails(capsys, [weights, root, "--out", out], "out:", "S4_walking2.c3d is a folder", rc=2)
+    assert [p.name for p in out.iterdir()] == ["S4_walking2.c3d"]
+
+
 def _near(img, color, tol=60):
     return int((np.abs(img.astype(int) - np.array(color)).max(axis=-1) < tol).sum())
 

@@ -135,3 +135,33 @@ def test_bad_input(tmp_path):
     with pytest.raises(ShapeError, match="mattes"):
         rerun_log.record_rerun(tmp_path / "a.rrd", cams, mattes=[np.zeros((2, 10, 10), np.uint8)])
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_folder_as_the_recording_is_refused_up_front(tmp_path):
+    """It used to record the whole sequence, then fail naming the temporary file, and leave it."""
+    folder = tmp_path / "w"
+    folder.mkdir()
+    with pytest.raises(ArgumentError, match=r"path: .*w is a folder, not a file") as exc:
+        rerun_log.RerunRecorder(folder, make_cameras(0, 2))
+    assert ".tmp-" not in str(exc.value)
+    with pytest.raises(ArgumentError, match="is a folder"):
+        rerun_log.record_rerun(folder, make_cameras(0, 2), stage2=np.zeros((2, 21, 3)))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["w"] and list(folder.iterdir()) == []
+
+
+def test_a_failed_rename_on_close_removes_the_temporary_file(tmp_path):
+    rec = rerun_log.RerunRecorder(tmp_path / "x.rrd", make_cameras(0, 2))
+    rec.log_frame(0, stage2=np.zeros((21, 3)))
+    (tmp_path / "x.rrd").mkdir()  # appears while recording: the final rename fails
+    with pytest.raises(IsADirectoryError) as exc:
+        rec.close()
+    assert ".tmp-" not in str(exc.value) and "x.rrd" in str(exc.value)
+    assert [p.name for p in tmp_path.iterdir()] == ["x.rrd"]
+
+
+def test_a_failure_while_opening_leaves_no_temporary_file(tmp_path):
+    tiny = df.Camera([[10.0, 0, 0.5], [0, 10.0, 0.5], [0, 0, 1]], np.eye(3), [0, 0, 3000.0], image_size=(1, 1),
+                     name="tiny")  # fmt: skip
+    with pytest.raises(df.errors.CameraError, match="tiny"):
+        rerun_log.RerunRecorder(tmp_path / "x.rrd", [tiny], matte_scale=0.25)  # a 0 x 0 matte
+    assert list(tmp_path.iterdir()) == []

@@ -24,6 +24,7 @@ from typing import Any
 
 __all__ = [
     "TMP_MARK",
+    "check_target",
     "atomic_path",
     "atomic_write_bytes",
     "atomic_write_text",
@@ -134,13 +135,32 @@ def is_disk_full(exc: BaseException) -> bool:
     return False
 
 
+def check_target(path: str | os.PathLike, what: str = "path") -> Path:
+    """``Path(path)`` if a file can be written there; else :class:`~deepfuse.errors.ArgumentError`
+    ``"<what>: X is a folder, not a file"`` (or ``"X is a file, not a folder"`` for a parent).
+    For checks before any work, so that the error never names a temporary file."""
+    from .errors import ArgumentError
+
+    p = Path(path)
+    if p.is_dir():
+        raise ArgumentError(f"{what}: {p} is a folder, not a file")
+    for q in p.parents:
+        if q.exists() and not q.is_dir():
+            raise ArgumentError(f"{what}: {q} is a file, not a folder")
+    return p
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, *, fsync: bool = True) -> Iterator[Path]:
     """Yield a temporary path to write to; on success it is synced and renamed over ``path``.
 
     For writers that want a file name (``torch.save``, ``safetensors.save_file``, h5py).
+    A ``path`` that is a folder raises :class:`IsADirectoryError` naming it before the
+    temporary file is made (the rename would fail, naming the temporary file).
     """
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR), str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_name(path)
     try:

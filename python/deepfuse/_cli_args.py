@@ -524,7 +524,9 @@ def configure_live(p: argparse.ArgumentParser) -> None:
     p.add_argument("--subject", type=subject_number, default=None, help="subject of the sequence (default: the first)")
     p.add_argument("--sequence", type=sequence_name, default=None,
                    help="sequence to replay, e.g. walking2 (default: the subject's first)")  # fmt: skip
-    p.add_argument("--fps", type=_positive_float, default=None, help="replay rate in Hz (default the capture's, 60)")
+    p.add_argument(
+        "--fps", type=_positive_float, default=None, help="replay rate in Hz, 0.001 to 1e9 (default the capture's, 60)"
+    )
     p.add_argument("--no-throttle", action="store_true", help="as fast as possible instead of at the frame rate")
     p.add_argument("--warmup", type=_int_at_least(0), default=2,
                    help="frames run before timing starts (not in the table; default 2)")  # fmt: skip

@@ -1,6 +1,7 @@
 """``deepfuse live``: replay a recorded sequence as if it were live, and measure it.
 
-Frame ``i`` "arrives" at ``t0 + i / fps`` (the capture's 60 Hz unless ``--fps``); it is read
+Frame ``i`` "arrives" at ``t0 + i / fps`` (the capture's 60 Hz unless ``--fps``, which must be
+0.001 Hz, a frame every 1000 s, to 1e9 Hz; checked before anything is loaded); it is read
 (decoded from the matte videos), centred (tracked: the last stage-2 root, the hull for the first
 frame), voxelised and run through the network, one frame at a time, through the tracker and model
 of a :class:`deepfuse.Estimator`. With ``--no-throttle`` frames are taken as fast as they can be
@@ -31,7 +32,26 @@ import numpy as np
 from .errors import ArgumentError
 from .timing import StageTimer, format_stage_table
 
-__all__ = ["replay", "open_sequence", "format_replay", "run_cli"]
+__all__ = ["replay", "open_sequence", "format_replay", "run_cli", "MIN_FPS", "MAX_FPS"]
+
+#: The replay rates accepted (Hz): a frame interval of 1 ns to 1000 s. Below, the arrival times
+#: overflow ``time.sleep`` or amount to years of waiting.
+MIN_FPS, MAX_FPS = 1e-3, 1e9
+
+
+def _check_fps(fps: Any) -> float:
+    """``fps`` as a float within :data:`MIN_FPS` .. :data:`MAX_FPS`, else :class:`ArgumentError`
+    naming ``--fps``."""
+    try:
+        rate = float(fps)
+    except (TypeError, ValueError, OverflowError):
+        rate = float("nan")
+    if isinstance(fps, bool) or not MIN_FPS <= rate <= MAX_FPS:
+        raise ArgumentError(
+            f"fps: --fps expected a rate of {MIN_FPS:g} to {MAX_FPS:g} Hz (a frame interval of 1 ns to "
+            f"{1 / MIN_FPS:g} s), got {fps!r}"
+        )
+    return rate
 
 
 def open_sequence(root: Any, subject: int | None = None, sequence: str | None = None) -> Any:
@@ -73,7 +93,8 @@ def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None
     """Run frames ``0 .. num_frames-1`` of ``seq`` one by one as they would arrive live.
 
     backend : :func:`deepfuse.predict.make_backend`. fps : arrival rate (default the capture's:
-    60 Hz TotalCapture, 50 Hz Human3.6M).
+    60 Hz TotalCapture, 50 Hz Human3.6M), :data:`MIN_FPS` to :data:`MAX_FPS` Hz (else
+    :class:`ArgumentError`).
     throttle : wait for each frame's arrival time (False: as fast as possible). warmup : frames
     at the start that are predicted but not timed (JIT, caches); it must be less than the frames
     replayed (else :class:`ArgumentError`, so a cold frame is never reported as the rate).
@@ -88,9 +109,7 @@ def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None
     from .predict import FRAME_RATE, run_frames
     from .skeleton import TC_ROOT
 
-    rate = float(fps or getattr(seq, "frame_rate", FRAME_RATE))
-    if not rate > 0:
-        raise ArgumentError(f"fps: expected a positive frame rate, got {fps!r}")
+    rate = float(getattr(seq, "frame_rate", FRAME_RATE)) if fps is None else _check_fps(fps)
     n, warm = _frames_to_replay(seq.num_frames, num_frames, warmup)
     cams = seq.matte_cameras
     est = Estimator(loaded, cams, center="previous" if center == "tracked" else "hull", device=loaded.device,
@@ -167,6 +186,8 @@ def run_cli(args: argparse.Namespace) -> int:
 
     if args.render and not args.out:
         raise ArgumentError("render: --render needs --out DIR for the mp4")
+    if args.fps is not None:
+        _check_fps(args.fps)  # before anything is loaded
     if args.threads:
         import torch
 

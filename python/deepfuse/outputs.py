@@ -12,15 +12,21 @@ per-joint confidence in [0, 1] (:mod:`deepfuse.confidence`). :func:`write_output
   ``POINT:RATE`` the frame rate, 32-bit float storage so a coordinate ``x`` is kept to within
   ``|x| * 6e-8`` mm, i.e. better than 1e-3 mm anywhere in a 16 m studio). The C3D file's frame
   numbers count from ``frames[0] + 1`` (C3D frames are 1-based); its frames are the rows of the
-  track in order.
+  track in order. C3D's limits are checked before anything is written (:class:`ArgumentError`):
+  1 to 255 joints, names of at most 255 characters, a first frame number ``frames[0] + 1`` of at
+  most 65535 (a 16-bit header field; longer tracks from there on are fine), coordinates and a
+  positive frame rate within the 32-bit float range.
 
 The readers :func:`read_npz`, :func:`read_csv` and :func:`read_c3d` invert the writers.
 C3D files are written and read with the ``c3d`` package.
 
 Errors: a writer given a folder as its file (or a path below a file) raises
-:class:`~deepfuse.errors.ArgumentError` before it writes anything. A reader raises the builtin
-:class:`FileNotFoundError` (naming the path) for a missing file, and
-:class:`~deepfuse.errors.FormatError` naming the file for one that is malformed or truncated.
+:class:`~deepfuse.errors.ArgumentError` before it writes anything, and so does
+:func:`write_outputs` for any file it cannot write (it writes all of its files or none). A
+``track`` that is not a :class:`PoseTrack` raises :class:`~deepfuse.errors.DTypeError`. A reader
+raises the builtin :class:`FileNotFoundError` (naming the path) for a missing file, and
+:class:`~deepfuse.errors.FormatError` naming the file (and the line, where known) for one that
+is malformed or truncated, or whose values a :class:`PoseTrack` does not accept.
 """
 
 from __future__ import annotations
@@ -28,7 +34,6 @@ from __future__ import annotations
 import csv
 import io
 import os
-import struct
 import warnings
 import zipfile
 from collections.abc import Sequence
@@ -38,17 +43,25 @@ from typing import Any
 
 import numpy as np
 
-from ._atomic import atomic_path, atomic_write_text
+from ._atomic import atomic_path, atomic_write_bytes, atomic_write_text, check_target
 from ._validate import as_float_array, check_finite
-from .errors import ArgumentError, FormatError, ShapeError
+from .errors import ArgumentError, DeepfuseError, DTypeError, FormatError, ShapeError
 
 __all__ = ["PoseTrack", "write_outputs", "write_npz", "write_csv", "write_c3d", "read_npz", "read_csv", "read_c3d"]
 
 FORMATS: tuple[str, ...] = ("npz", "csv", "c3d")
 _BAD_NAME_CHARS = set(',"\n\r\t ')
+#: C3D limits: the header's 16-bit first frame number (the c3d package reads a larger one
+#: back wrongly), one-byte parameter dimensions (markers, label length).
+_C3D_MAX_FIRST_FRAME = 65535
+_C3D_MAX_MARKERS = 255
+_C3D_MAX_LABEL = 255
+_INT64_LIMIT = 2.0**63
 
 
 def _check_names(names: Any, num_joints: int) -> tuple[str, ...]:
+    if isinstance(names, (str, bytes)) or not hasattr(names, "__iter__"):
+        raise DTypeError(f"names: expected a sequence of {num_joints} joint names, got {type(names).__name__}")
     out = tuple(str(n) for n in names)
     if len(out) != num_joints:
         raise ShapeError(f"names: {len(out)} joint names for {num_joints} joints")
@@ -61,17 +74,25 @@ def _check_names(names: Any, num_joints: int) -> tuple[str, ...]:
     return out
 
 
-def _check_file_path(path: str | os.PathLike, what: str = "path") -> Path:
-    """``Path(path)`` if a file can be written there; else :class:`ArgumentError`
-    ``"<what>: X is a folder, not a file"`` (or ``"X is a file, not a folder"`` for a parent).
-    Checked before any work, so the error never names a temporary file."""
-    p = Path(path)
-    if p.is_dir():
-        raise ArgumentError(f"{what}: {p} is a folder, not a file")
-    for q in p.parents:
-        if q.exists() and not q.is_dir():
-            raise ArgumentError(f"{what}: {q} is a file, not a folder")
-    return p
+#: ``Path(path)`` if a file can be written there, else :class:`ArgumentError` naming it.
+_check_file_path = check_target
+
+
+def _frame_indices(frames: Any, n: int) -> np.ndarray:
+    """``frames`` as (n,) int64: integer-valued, within int64, non-negative, strictly increasing."""
+    f = np.asarray(frames)
+    if f.shape != (n,):
+        raise ShapeError(f"frames: expected shape ({n},) like joints, got {f.shape}")
+    if f.dtype.kind not in "iuf":
+        raise DTypeError(f"frames: expected integer frame indices, got dtype {f.dtype}")
+    if f.size and f.dtype.kind == "f" and not np.all(np.mod(f, 1) == 0):
+        raise ArgumentError("frames: expected integer frame indices")
+    if f.size and f.dtype.kind != "i" and not float(np.abs(f).max()) < _INT64_LIMIT:
+        raise ArgumentError(f"frames: frame index {f[np.argmax(np.abs(f))]} does not fit int64")
+    f = f.astype(np.int64)
+    if f.size and (f.min() < 0 or np.any(np.diff(f) <= 0)):
+        raise ArgumentError("frames: expected non-negative, strictly increasing frame indices")
+    return f
 
 
 @dataclass(frozen=True, eq=False)
@@ -110,14 +131,7 @@ class PoseTrack:
         n, nj = j.shape[:2]
         check_finite(j, "joints")
         put(self, "names", _check_names(self.names, nj))
-        f = np.asarray(self.frames)
-        if f.shape != (n,):
-            raise ShapeError(f"frames: expected shape ({n},) like joints, got {f.shape}")
-        if f.size and (not np.issubdtype(f.dtype, np.integer) and not np.all(np.mod(f, 1) == 0)):
-            raise ArgumentError("frames: expected integer frame indices")
-        f = f.astype(np.int64)
-        if f.size and (f.min() < 0 or np.any(np.diff(f) <= 0)):
-            raise ArgumentError("frames: expected non-negative, strictly increasing frame indices")
+        f = _frame_indices(self.frames, n)
         c = as_float_array(self.centers, "centers")
         if c.shape != (n, 3):
             raise ShapeError(f"centers: expected shape ({n}, 3) like joints, got {c.shape}")
@@ -152,11 +166,92 @@ class PoseTrack:
 # --------------------------------------------------------------------------------------------------
 
 
+def _check_track(track: Any) -> PoseTrack:
+    if not isinstance(track, PoseTrack):
+        raise DTypeError(f"track: expected a deepfuse.outputs.PoseTrack, got {type(track).__name__}")
+    return track
+
+
+def _check_c3d(track: PoseTrack, frame_rate: Any) -> float:
+    """The frame rate as a float, after checking ``track`` and ``frame_rate`` against what a C3D
+    file can hold (:class:`ArgumentError` naming the argument); see the module docstring."""
+    try:
+        rate = float(frame_rate)
+    except (TypeError, ValueError, OverflowError):
+        rate = float("nan")
+    with np.errstate(over="ignore", under="ignore"):
+        rate32 = np.float32(rate)
+    if not (np.isfinite(rate32) and rate32 > 0):
+        raise ArgumentError(
+            f"frame_rate: expected a positive number of Hz (a 32-bit float in C3D, below 3.4e38), got {frame_rate!r}"
+        )
+    n, nj = track.joints.shape[:2]
+    if n == 0:
+        raise ArgumentError("track: a C3D file needs at least one frame")
+    if not 1 <= nj <= _C3D_MAX_MARKERS:
+        raise ArgumentError(f"names: a C3D file holds 1 to {_C3D_MAX_MARKERS} markers, the track has {nj} joints")
+    long = [name for name in track.names if len(name) > _C3D_MAX_LABEL]
+    if long:
+        raise ArgumentError(
+            f"names: C3D labels have at most {_C3D_MAX_LABEL} characters, {long[0][:20]!r}... has {len(long[0])}"
+        )
+    first = int(track.frames[0]) + 1
+    if first > _C3D_MAX_FIRST_FRAME:
+        raise ArgumentError(
+            f"frames: a C3D file's frame numbers start at frames[0] + 1, which must be <= {_C3D_MAX_FIRST_FRAME} "
+            f"(a 16-bit header field), got frames[0] = {first - 1}"
+        )
+    with np.errstate(over="ignore", invalid="ignore"):
+        ok = np.isfinite(track.joints.astype(np.float32))
+    if not ok.all():
+        bad = tuple(int(i) for i in np.argwhere(~ok)[0])
+        raise ArgumentError(
+            f"joints: {track.joints[bad]:.3g} mm at index {bad} is beyond the 32-bit float range of C3D (|x| < 3.4e38)"
+        )
+    return rate
+
+
+def _csv_text(track: PoseTrack) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    cols = ("x", "y", "z", "conf") if track.expected_error is None else ("x", "y", "z", "conf", "err_mm")
+    w.writerow(["frame"] + [f"{n}_{s}" for n in track.names for s in cols])
+    nj = len(track.names)
+    exp = track.expected_error if track.expected_error is not None else np.zeros((track.num_frames, nj, 0))
+    for f, pose, conf, x in zip(track.frames, track.joints, track.confidence, exp):
+        vals = np.concatenate([pose, conf[:, None], np.asarray(x).reshape(nj, len(cols) - 4)], axis=1).reshape(-1)
+        w.writerow([str(int(f))] + [f"{v:.6f}" for v in vals])
+    return buf.getvalue()
+
+
+def _c3d_bytes(track: PoseTrack, rate: float) -> bytes:
+    """The C3D file of a track checked by :func:`_check_c3d`."""
+    import c3d
+
+    writer = c3d.Writer(point_rate=rate, analog_rate=0.0, point_scale=-1.0, point_units="mm  ")
+    nj = len(track.names)
+    analog = np.zeros((0, 0), dtype=np.float32)
+    frames = []
+    for pose in track.joints:
+        pts = np.zeros((nj, 5), dtype=np.float32)
+        pts[:, :3] = pose
+        frames.append((pts, analog))
+    writer.add_frames(frames)
+    writer.set_point_labels(list(track.names))
+    writer.set_start_frame(int(track.frames[0]) + 1)
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="No analog data")
+        writer.write(buf)
+    return buf.getvalue()
+
+
 def write_npz(path: str | os.PathLike, track: PoseTrack) -> Path:
     """Write ``track`` to an ``.npz`` (arrays ``names``, ``frames``, ``joints``, ``centers``,
     ``confidence`` and, when the track has it, ``expected_error_mm``), atomically. Returns the path.
     A ``path`` that is a folder raises :class:`ArgumentError`."""
     _check_file_path(path)
+    track = _check_track(track)
     extra = {} if track.expected_error is None else {"expected_error_mm": track.expected_error}
     with atomic_path(path) as tmp:
         with open(tmp, "xb") as fh:
@@ -171,48 +266,20 @@ def write_csv(path: str | os.PathLike, track: PoseTrack) -> Path:
     (6 decimals) per joint; one row per frame. Returns the path. A ``path`` that is a folder
     raises :class:`ArgumentError`."""
     _check_file_path(path)
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    cols = ("x", "y", "z", "conf") if track.expected_error is None else ("x", "y", "z", "conf", "err_mm")
-    w.writerow(["frame"] + [f"{n}_{s}" for n in track.names for s in cols])
-    nj = len(track.names)
-    exp = track.expected_error if track.expected_error is not None else np.zeros((track.num_frames, nj, 0))
-    for f, pose, conf, x in zip(track.frames, track.joints, track.confidence, exp):
-        vals = np.concatenate([pose, conf[:, None], np.asarray(x).reshape(nj, -1)], axis=1).reshape(-1)
-        w.writerow([str(int(f))] + [f"{v:.6f}" for v in vals])
-    return atomic_write_text(path, buf.getvalue())
+    return atomic_write_text(path, _csv_text(_check_track(track)))
 
 
 def write_c3d(path: str | os.PathLike, track: PoseTrack, frame_rate: float) -> Path:
     """Write the joints of ``track`` as C3D markers (mm, float storage, ``frame_rate`` Hz).
 
     Marker residuals are 0 (valid) and camera masks empty. Returns the path. A ``path`` that
-    is a folder raises :class:`ArgumentError`.
+    is a folder, a bad ``frame_rate`` and a track beyond C3D's limits (module docstring) raise
+    :class:`ArgumentError` before anything is written.
     """
-    import c3d
-
     _check_file_path(path)
-    rate = float(frame_rate)
-    if not (np.isfinite(rate) and rate > 0):
-        raise ArgumentError(f"frame_rate: expected a positive number of Hz, got {frame_rate!r}")
-    if track.num_frames == 0:
-        raise ArgumentError("track: a C3D file needs at least one frame")
-    writer = c3d.Writer(point_rate=rate, analog_rate=0.0, point_scale=-1.0, point_units="mm  ")
-    nj = len(track.names)
-    analog = np.zeros((0, 0), dtype=np.float32)
-    frames = []
-    for pose in track.joints:
-        pts = np.zeros((nj, 5), dtype=np.float32)
-        pts[:, :3] = pose
-        frames.append((pts, analog))
-    writer.add_frames(frames)
-    writer.set_point_labels(list(track.names))
-    writer.set_start_frame(int(track.frames[0]) + 1)
-    with atomic_path(path) as tmp:
-        with open(tmp, "xb") as fh, warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message="No analog data")
-            writer.write(fh)
-    return Path(path)
+    track = _check_track(track)
+    rate = _check_c3d(track, frame_rate)
+    return atomic_write_bytes(path, _c3d_bytes(track, rate))
 
 
 def write_outputs(
@@ -226,27 +293,37 @@ def write_outputs(
     """Write ``track`` as ``out_dir/<name>.<fmt>`` for each of ``formats`` (``npz``, ``csv``, ``c3d``).
 
     Returns ``{fmt: path}``. Each file is written atomically (a failing write leaves no file).
-    An ``out_dir`` that is a file, or a ``<name>.<fmt>`` that is a folder, raises
-    :class:`ArgumentError` before any file is written.
+    Everything is checked before the first file is written, so bad input leaves no file at all:
+    an ``out_dir`` that is a file, a ``<name>.<fmt>`` that is a folder and, with ``c3d`` among
+    the formats, a bad ``frame_rate`` or a track beyond C3D's limits (module docstring) raise
+    :class:`ArgumentError`. ``frame_rate`` is only used (and checked) for the C3D file.
     """
-    bad = [f for f in formats if f not in FORMATS]
-    if bad or not formats:
-        raise ArgumentError(f"formats: expected a non-empty subset of {FORMATS}, got {list(formats)}")
+    track = _check_track(track)
+    try:
+        fmts = list(formats)
+    except TypeError:
+        fmts = []
+    bad = [f for f in fmts if f not in FORMATS]
+    if bad or not fmts or isinstance(formats, str):
+        raise ArgumentError(f"formats: expected a non-empty subset of {FORMATS}, got {formats!r}")
     stem = str(name)
     if not stem or "/" in stem or "\\" in stem or stem in (".", ".."):
         raise ArgumentError(f"name: expected a file stem without path separators, got {name!r}")
     out = Path(out_dir)
-    for fmt in formats:
+    for fmt in fmts:
         _check_file_path(out / f"{stem}.{fmt}")
+    # every file's content is made before the first is written: nothing is left half-written
+    c3d_data = _c3d_bytes(track, _check_c3d(track, frame_rate)) if "c3d" in fmts else b""
+    csv_text = _csv_text(track) if "csv" in fmts else ""
     paths: dict[str, Path] = {}
-    for fmt in formats:
+    for fmt in fmts:
         p = out / f"{stem}.{fmt}"
         if fmt == "npz":
             paths[fmt] = write_npz(p, track)
         elif fmt == "csv":
-            paths[fmt] = write_csv(p, track)
+            paths[fmt] = atomic_write_text(p, csv_text)
         else:
-            paths[fmt] = write_c3d(p, track, frame_rate)
+            paths[fmt] = atomic_write_bytes(p, c3d_data)
     return paths
 
 
@@ -255,24 +332,60 @@ def write_outputs(
 # --------------------------------------------------------------------------------------------------
 
 
+def _track_from_file(path: Any, *args: Any) -> PoseTrack:
+    """``PoseTrack(*args)`` of values read from ``path``: what it refuses is a FormatError naming the file."""
+    try:
+        return PoseTrack(*args)
+    except DeepfuseError as exc:
+        raise FormatError(str(exc), path) from exc
+
+
 def read_npz(path: str | os.PathLike) -> PoseTrack:
     """Read a file written by :func:`write_npz` back into a :class:`PoseTrack`.
 
     A missing file raises :class:`FileNotFoundError` (other errors opening it their
     :class:`OSError`); a file that is not such an ``.npz`` (junk, truncated, an array
-    missing) raises :class:`FormatError` naming the file.
+    missing, a single ``.npy`` array, values a :class:`PoseTrack` refuses) raises
+    :class:`FormatError` naming the file.
     """
     with open(path, "rb") as fh:
         try:
-            with np.load(fh, allow_pickle=False) as z:
+            z = np.load(fh, allow_pickle=False)
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            raise FormatError(f"not a readable .npz ({exc})", path) from exc
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise FormatError("not an .npz archive (a single .npy array?)", path)
+        try:
+            with z:
                 data = {k: z[k] for k in ("names", "frames", "joints", "centers", "confidence")}
                 extra = z["expected_error_mm"] if "expected_error_mm" in z.files else None
         except KeyError as exc:
             raise FormatError(f"missing array {exc}", path) from exc
         except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
             raise FormatError(f"not a readable .npz ({exc})", path) from exc
-    return PoseTrack(data["joints"], tuple(data["names"].tolist()), data["frames"], data["centers"],
-                     data["confidence"], extra)  # fmt: skip
+    names = data["names"]
+    if names.ndim != 1 or names.dtype.kind != "U":
+        raise FormatError(
+            f"names: expected a 1-D array of joint name strings, got shape {names.shape} dtype {names.dtype}", path
+        )
+    return _track_from_file(path, data["joints"], tuple(names.tolist()), data["frames"], data["centers"],
+                            data["confidence"], extra)  # fmt: skip
+
+
+def _csv_rows(path: str | os.PathLike) -> list[tuple[int, list[str]]]:
+    """``(line, fields)`` of every row of a UTF-8 CSV file (FormatError for undecodable text or
+    a row the csv module refuses)."""
+    with open(path, encoding="utf-8", newline="") as fh:
+        reader = csv.reader(fh)
+        rows: list[tuple[int, list[str]]] = []
+        try:
+            for row in reader:
+                rows.append((reader.line_num, row))
+        except UnicodeDecodeError as exc:
+            raise FormatError(f"not UTF-8 text ({exc.reason})", path) from exc
+        except csv.Error as exc:
+            raise FormatError(f"not a readable CSV ({exc})", path, reader.line_num) from exc
+    return rows
 
 
 def read_csv(path: str | os.PathLike, centers: Any = None) -> PoseTrack:
@@ -280,9 +393,11 @@ def read_csv(path: str | os.PathLike, centers: Any = None) -> PoseTrack:
     ``centers`` if given, else zeros. Values are as written (6 decimals).
 
     A missing file raises :class:`FileNotFoundError`; a malformed one :class:`FormatError`
-    naming the file (and the line, for a bad header)."""
-    with open(path, encoding="utf-8", newline="") as fh:
-        rows = list(csv.reader(fh))
+    naming the file (and the line, for a bad header, a bad row or a frame number that is not a
+    non-negative integer above the previous one). A ``centers`` of the wrong shape raises
+    :class:`~deepfuse.errors.ShapeError`."""
+    lines = _csv_rows(path)
+    rows = [r for _, r in lines]
     if not rows or not rows[0] or rows[0][0] != "frame" or len(rows[0]) < 5:
         raise FormatError("expected a header 'frame,<joint>_x,<joint>_y,<joint>_z,<joint>_conf,...'", path, 1)
     head = rows[0][1:]
@@ -298,14 +413,33 @@ def read_csv(path: str | os.PathLike, centers: Any = None) -> PoseTrack:
         if [f"{base}_{s}" for s in cols] != head[i : i + w]:
             raise FormatError(f"unexpected columns {head[i : i + w]}", path, 1)
         names.append(base)
-    try:
-        table = np.array([[float(v) for v in r] for r in rows[1:]], dtype=np.float64).reshape(-1, len(rows[0]))
-    except ValueError as exc:
-        raise FormatError(f"bad row ({exc})", path) from exc
+    ncol = len(rows[0])
+    values = []
+    for line, r in lines[1:]:
+        if len(r) != ncol:
+            raise FormatError(f"expected {ncol} fields, got {len(r)}", path, line)
+        try:
+            values.append([float(v) for v in r])
+        except ValueError as exc:
+            raise FormatError(f"bad value ({exc})", path, line) from exc
+    table = np.array(values, dtype=np.float64).reshape(-1, ncol)
+    f = table[:, 0]
+    with np.errstate(invalid="ignore"):
+        bad = np.flatnonzero(~((np.mod(f, 1) == 0) & (np.abs(f) < _INT64_LIMIT)))
+    if bad.size:
+        i = int(bad[0])
+        raise FormatError(f"frame: expected an integer frame number, got {lines[i + 1][1][0]!r}", path, lines[i + 1][0])
+    frames = f.astype(np.int64)
+    for i in np.flatnonzero(frames < 0)[:1]:
+        raise FormatError(f"frame: {frames[i]} is negative", path, lines[i + 1][0])
+    for i in np.flatnonzero(np.diff(frames) <= 0)[:1] + 1:
+        raise FormatError(f"frame: {frames[i]} does not follow {frames[i - 1]}", path, lines[i + 1][0])
     vals = table[:, 1:].reshape(len(table), len(names), w)
-    c = np.zeros((len(table), 3)) if centers is None else centers
     extra = vals[..., 4] if w == 5 else None
-    return PoseTrack(vals[..., :3], tuple(names), table[:, 0].astype(np.int64), c, vals[..., 3], extra)
+    track = _track_from_file(path, vals[..., :3], tuple(names), frames, np.zeros((len(table), 3)), vals[..., 3], extra)
+    if centers is None:
+        return track
+    return PoseTrack(track.joints, track.names, track.frames, centers, track.confidence, track.expected_error)
 
 
 def read_c3d(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray, float, int]:
@@ -313,14 +447,15 @@ def read_c3d(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray, floa
 
     Returns ``(labels, points, rate, first_frame)``: labels (M,) str, points (N, M, 3) float64
     in the file's units (mm for ours), the point rate in Hz and the 1-based first frame number.
-    A missing file raises :class:`FileNotFoundError`; junk, a cut header or fewer frames than
-    the header declares (a truncated file) raise :class:`FormatError` naming the file.
+    A missing file raises :class:`FileNotFoundError`; junk, a cut or corrupted header or
+    parameter section, or fewer frames than the header declares (a truncated file) raise
+    :class:`FormatError` naming the file.
     """
     import c3d
 
     with open(path, "rb") as fh:
         try:
-            with warnings.catch_warnings():
+            with warnings.catch_warnings(), np.errstate(all="ignore"):
                 warnings.filterwarnings("ignore", message="No analog data")
                 warnings.filterwarnings("ignore", message="reached end of file")  # checked below
                 reader = c3d.Reader(fh)
@@ -328,8 +463,8 @@ def read_c3d(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray, floa
                 pts = [p[:, :3].astype(np.float64) for _, p, _ in reader.read_frames()]
                 rate, first = float(reader.point_rate), int(reader.first_frame)
                 declared = int(reader.last_frame) - first + 1
-        except (ValueError, EOFError, AssertionError, IndexError, KeyError, struct.error) as exc:
-            raise FormatError(f"not a readable C3D file ({exc})", path) from exc
+        except Exception as exc:  # the c3d package fails on corrupted files in any way (Attribute-, Type-, OSError...)
+            raise FormatError(f"not a readable C3D file ({type(exc).__name__}: {exc})", path) from exc
     if len(pts) < declared:
         raise FormatError(
             f"truncated C3D file: it holds {len(pts)} complete frames, fewer than the {declared} its header declares",

@@ -5,6 +5,13 @@ Every function renders with matplotlib's Agg canvas on a private :class:`~matplo
 (no pyplot, so the caller's backend and open figures are untouched, and it works headless and in
 threads), writes a PNG atomically (temp file + rename) and returns its :class:`~pathlib.Path`.
 The image is exactly ``figsize * dpi`` pixels. Errors are in mm, positions in world mm (+z up).
+
+Bad input raises a :class:`~deepfuse.errors.DeepfuseError` naming the argument before any file
+is written: :class:`~deepfuse.errors.ArgumentError` for a ``path`` that is a folder, a size or
+``dpi`` that is not positive or gives an image side outside 1..65535 pixels, nothing to draw, a
+``parents`` entry that is no joint; :class:`~deepfuse.errors.ShapeError` for wrong or empty
+shapes; :class:`~deepfuse.errors.NonFiniteError` for a NaN or infinite coordinate of a drawn
+skeleton.
 """
 
 from __future__ import annotations
@@ -23,8 +30,8 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from . import skeleton
-from ._atomic import atomic_write_bytes
-from .errors import ArgumentError, ShapeError
+from ._atomic import atomic_write_bytes, check_target
+from .errors import ArgumentError, DTypeError, FormatError, NonFiniteError, ShapeError
 
 __all__ = [
     "plot_per_joint_errors",
@@ -45,13 +52,40 @@ def _color(i: int) -> str:
     return _METHOD_COLORS[i % len(_METHOD_COLORS)]
 
 
-def _new_figure(figsize: tuple[float, float], dpi: float, layout: str | None = "constrained") -> Figure:
-    fig = Figure(figsize=figsize, dpi=dpi, layout=layout)
+#: Agg renders at most this many pixels along a side.
+_MAX_PIXELS = 65535
+
+
+def _size(value: Any, name: str, n: int) -> tuple[float, ...]:
+    """``value`` (one number, or ``n`` numbers for ``n > 1``) as positive finite floats, else
+    :class:`ArgumentError` naming ``name``."""
+    try:
+        vals = (float(value),) if n == 1 else tuple(float(v) for v in value)
+    except (TypeError, ValueError, OverflowError):
+        vals = ()
+    if len(vals) != n or not all(math.isfinite(v) and v > 0 for v in vals):
+        want = "a positive number" if n == 1 else f"{n} positive numbers"
+        raise ArgumentError(f"{name}: expected {want}, got {value!r}")
+    return vals
+
+
+def _new_figure(figsize: tuple[float, float], dpi: Any, layout: str | None = "constrained", *,
+                size_name: str = "figsize") -> Figure:  # fmt: skip
+    """A figure of ``figsize`` inches (checked, named ``size_name``: the argument it came from)."""
+    (d,) = _size(dpi, "dpi", 1)
+    w, h = _size(figsize, size_name, 2)
+    px = (round(w * d), round(h * d))
+    if not all(1 <= v <= _MAX_PIXELS for v in px):
+        raise ArgumentError(
+            f"dpi, {size_name}: the image would be {px[0]} x {px[1]} pixels; each side must be 1..{_MAX_PIXELS}"
+        )
+    fig = Figure(figsize=(w, h), dpi=d, layout=layout)
     FigureCanvasAgg(fig)
     return fig
 
 
 def _save(fig: Figure, path: str | os.PathLike, dpi: float) -> Path:
+    check_target(path)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
     return atomic_write_bytes(path, buf.getvalue())
@@ -194,7 +228,7 @@ def plot_sequence_errors(
     """
     series = dict(errors) if isinstance(errors, Mapping) else {"error": errors}
     if not series:
-        raise ValueError("errors: needs at least one series")
+        raise ArgumentError("errors: needs at least one series")
     series = {k: _array(v, f"errors[{k!r}]", 1) for k, v in series.items()}
     n = len(next(iter(series.values())))
     for k, v in series.items():
@@ -231,6 +265,21 @@ def plot_sequence_errors(
 # ------------------------------------------------------------------------------------------------
 
 
+def _parents(parents: Sequence[int] | None) -> tuple[int, ...]:
+    """The parent table (default :data:`deepfuse.skeleton.TC_PARENTS`): integers, each -1 (a
+    root) or the index of another joint, else :class:`ArgumentError`."""
+    if parents is None:
+        return tuple(skeleton.TC_PARENTS)
+    try:
+        out = tuple(int(p) for p in parents)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise ArgumentError(f"parents: expected a sequence of joint indices ({exc})") from exc
+    for j, p in enumerate(out):
+        if not -1 <= p < len(out):
+            raise ArgumentError(f"parents: entry {j} is {p}, expected -1 (a root) or a joint index 0..{len(out) - 1}")
+    return out
+
+
 def _check_pose(a: Any, name: str, parents: Sequence[int]) -> np.ndarray:
     p = _array(a, name)
     if p.ndim == 2:
@@ -248,7 +297,7 @@ def _skeleton_frames(n: int, frames: Sequence[int] | None, max_frames: int, titl
         frames = np.unique(np.linspace(0, n - 1, min(max_frames, n)).round().astype(int)).tolist()
     frames = [int(f) for f in frames]
     if not frames:
-        raise ValueError("frames: needs at least one frame")
+        raise ArgumentError("frames: needs at least one frame")
     for f in frames:
         if not 0 <= f < n:
             raise ShapeError(f"frames: index {f} out of range for {n} frames")
@@ -307,18 +356,23 @@ def plot_skeletons(
     Ground truth is drawn in black, each prediction in its own colour; every panel has equal
     axis scales. Returns the PNG path.
     """
-    parents = tuple(skeleton.TC_PARENTS if parents is None else (int(p) for p in parents))
+    parents = _parents(parents)
     g = _check_pose(gt, "gt", parents)
     preds = {k: _check_pose(v, f"predictions[{k!r}]", parents) for k, v in (predictions or {}).items()}
     for k, v in preds.items():
         if v.shape != g.shape:
             raise ShapeError(f"predictions[{k!r}]: expected shape {g.shape} like gt, got {v.shape}")
     frames = _skeleton_frames(g.shape[0], frames, max_frames, titles)
+    for name, pose in (("gt", g), *((f"predictions[{k!r}]", v) for k, v in preds.items())):
+        for f in frames:
+            if not np.isfinite(pose[f]).all():
+                raise NonFiniteError(f"{name}: frame {f} holds a non-finite coordinate")
     cols = ncols or min(len(frames), 4)
     rows = math.ceil(len(frames) / cols)
     # 3D axes and constrained layout clip titles: place the panels by hand.
-    height = (panel_size + 0.5) * rows
-    fig = _new_figure((panel_size * cols, height), dpi, layout=None)
+    (panel,) = _size(panel_size, "panel_size", 1)
+    height = (panel + 0.5) * rows
+    fig = _new_figure((panel * cols, height), dpi, layout=None, size_name="panel_size")
     fig.subplots_adjust(left=0.01, right=0.9, bottom=0.03, top=1 - 0.45 / height, wspace=0.08, hspace=0.25)
     bones = [(j, p) for j, p in enumerate(parents) if p >= 0]
     for pi, f in enumerate(frames):
@@ -369,17 +423,21 @@ def plot_mcv_slices(
         and grid y up. Returns the PNG path.
     """
     if mode not in ("mid", "max", "both"):
-        raise ValueError(f"mode: expected 'mid', 'max' or 'both', got {mode!r}")
+        raise ArgumentError(f"mode: expected 'mid', 'max' or 'both', got {mode!r}")
     vol = np.asarray(mcv)
     if vol.ndim != 4 or not (vol.shape[1] == vol.shape[2] == vol.shape[3]):
         raise ShapeError(f"mcv: expected shape (K, R, R, R), got {vol.shape}")
     k, r = vol.shape[0], vol.shape[1]
+    if k == 0 or r == 0:
+        raise ShapeError(f"mcv: expected at least one camera channel and a resolution >= 1, got shape {vol.shape}")
     mats = [np.asarray(m) for m in mattes]
     if len(mats) != k:
         raise ShapeError(f"mattes: {len(mats)} cameras but mcv has {k} channels")
     for i, m in enumerate(mats):
         if m.ndim != 2:
             raise ShapeError(f"mattes[{i}]: expected (H, W), got shape {m.shape}")
+        if m.size == 0:
+            raise ShapeError(f"mattes[{i}]: the matte is empty, shape {m.shape}")
     h = None
     if hull is not None:
         h = np.asarray(hull, dtype=np.float64)
@@ -395,7 +453,8 @@ def plot_mcv_slices(
     kinds = ["mid", "max"] if mode == "both" else [mode]
     ncols = k + (1 if h is not None else 0)
     nrows = 1 + len(kinds)
-    fig = _new_figure((panel_size * ncols, panel_size * nrows * 0.95 + 0.3), dpi)
+    (panel,) = _size(panel_size, "panel_size", 1)
+    fig = _new_figure((panel * ncols, panel * nrows * 0.95 + 0.3), dpi, size_name="panel_size")
     axes = fig.subplots(nrows, ncols, squeeze=False)
     for c in range(ncols):
         ax = axes[0, c]
@@ -436,21 +495,33 @@ def load_jsonl(path: str | os.PathLike) -> list[dict[str, Any]]:
     """Read a JSON-lines log (one object per line; blank lines skipped)."""
     out = []
     with open(path, encoding="utf-8") as fh:
-        for lineno, line in enumerate(fh, start=1):
-            if line.strip():
-                try:
-                    rec = json.loads(line)
-                except json.JSONDecodeError as exc:
-                    from .errors import FormatError
-
-                    raise FormatError(f"not valid JSON ({exc.msg})", path, lineno) from exc
-                if isinstance(rec, dict):
-                    out.append(rec)
+        try:
+            for lineno, line in enumerate(fh, start=1):
+                if line.strip():
+                    try:
+                        rec = json.loads(line)
+                    except json.JSONDecodeError as exc:
+                        raise FormatError(f"not valid JSON ({exc.msg})", path, lineno) from exc
+                    if isinstance(rec, dict):
+                        out.append(rec)
+        except UnicodeDecodeError as exc:
+            raise FormatError(f"not UTF-8 text ({exc.reason})", path) from exc
     return out
 
 
 def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def _finite(v: Any) -> float | None:
+    """``v`` as a finite float, None for a non-number, NaN, infinity or an int too large for a float."""
+    if not _is_number(v):
+        return None
+    try:
+        f = float(v)
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) else None
 
 
 def plot_training_curves(
@@ -476,9 +547,13 @@ def plot_training_curves(
     """
     if isinstance(records, (str, os.PathLike)):
         records = load_jsonl(records)
-    recs = [dict(r) for r in records]
+    recs = []
+    for i, r in enumerate(records):
+        if not isinstance(r, Mapping):
+            raise DTypeError(f"records[{i}]: expected a mapping, got {type(r).__name__}")
+        recs.append(dict(r))
     if not recs:
-        raise ValueError("records: no training records to plot")
+        raise ArgumentError("records: no training records to plot")
     if keys is None:
         keys = []
         for rec in recs:
@@ -487,22 +562,26 @@ def plot_training_curves(
                     keys.append(k)
     keys = list(keys)
     if not keys:
-        raise ValueError(f"records: no numeric quantities besides {x!r}")
+        raise ArgumentError(f"records: no numeric quantities besides {x!r}")
     nk = len(keys)
     cols = min(nk, 3)
     rows = math.ceil(nk / cols)
-    fig = _new_figure((panel_size[0] * cols, panel_size[1] * rows + (0.3 if title else 0)), dpi)
+    pw, ph = _size(panel_size, "panel_size", 2)
+    fig = _new_figure((pw * cols, ph * rows + (0.3 if title else 0)), dpi, size_name="panel_size")
     if title:
         fig.suptitle(title)
     for i, key in enumerate(keys):
         ax = fig.add_subplot(rows, cols, i + 1)
         xs, ys = [], []
         for pos, rec in enumerate(recs):
-            v = rec.get(key)
-            if _is_number(v) and math.isfinite(float(v)):
+            v = _finite(rec.get(key))
+            if v is not None:
                 xv = rec.get(x, pos)
-                xs.append(float(xv) if _is_number(xv) else float(pos))
-                ys.append(float(v))
+                try:
+                    xs.append(float(xv) if _is_number(xv) else float(pos))
+                except OverflowError:  # an int too large for a float
+                    xs.append(float(pos))
+                ys.append(v)
         if ys:
             ax.plot(xs, ys, color=_color(i), lw=1.2, marker="." if len(ys) <= 50 else None)
             if logy == "auto":

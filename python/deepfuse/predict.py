@@ -543,6 +543,23 @@ def _check_args(center: str, backend: str, batch_size: Any, onnx: Any = None) ->
     return center
 
 
+def _check_targets(out: Path, names: Sequence[str], *, rerun: Any, render: bool, score: bool) -> None:
+    """Every file :func:`predict_capture` will write can be written (none is a folder, no parent
+    is a file): checked before any frame is predicted, so the error names ``--out`` or
+    ``--rerun`` and the file, not a temporary file after the whole run."""
+    from ._atomic import check_target
+    from .outputs import FORMATS
+
+    files = ["summary.json", *(("confidence_vs_error.json", "confidence_vs_error.png") if score else ())]
+    for name in names:
+        files += [f"{name}.{ext}" for ext in (*FORMATS, *(("mp4",) if render else ()))]
+    for f in files:
+        check_target(out / f, "out")
+    if rerun:
+        for name in names:
+            check_target(_rerun_path(rerun, name, len(names) > 1), "rerun")
+
+
 def _write_track(out: Path, name: str, names: tuple[str, ...], res: dict, fps: float) -> dict[str, str]:
     from .outputs import PoseTrack, write_outputs
 
@@ -678,8 +695,10 @@ def predict_capture(
     calibration : Human3.6M only, ``camera-parameters.json`` / ``cameras.h5`` (default: in the
     root). Human3.6M has no IMUs: it needs a vision-only model; ``split`` applies to TotalCapture.
     voxeliser : ``auto``, ``rust`` or ``torch`` (:class:`deepfuse.Estimator`).
-    Bad arguments, a root without the files and ``score`` on a capture without ground truth
-    raise :class:`~deepfuse.errors.DeepfuseError` subclasses before any frame is predicted.
+    Bad arguments, a root without the files, ``score`` on a capture without ground truth and an
+    output file (``out``'s files, ``rerun``'s recordings) that cannot be written because it is a
+    folder or below a file raise :class:`~deepfuse.errors.DeepfuseError` subclasses before any
+    frame is predicted.
     """
     from ._atomic import atomic_write_json
     from .inference import as_loaded
@@ -691,6 +710,7 @@ def predict_capture(
     seqs, rate, k, frames = _open_inputs(loaded, root, calibration, split, subjects, sequences, stride, max_frames,
                                          score)  # fmt: skip
     show = render_cameras(cameras_to_render, k) if render else None
+    _check_targets(out, [f"S{seq.subject}_{seq.sequence}" for seq in seqs], rerun=rerun, render=render, score=score)
     out.mkdir(parents=True, exist_ok=True)
     be = make_backend(loaded, backend, onnx=onnx, workdir=out, threads=num_threads)
     timer = StageTimer(loaded.device)

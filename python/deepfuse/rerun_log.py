@@ -20,6 +20,7 @@ are). Open a recording with ``rerun file.rrd``.
 from __future__ import annotations
 
 import contextlib
+import errno
 import math
 import os
 from collections.abc import Sequence
@@ -29,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from . import skeleton
-from ._atomic import temp_name
+from ._atomic import check_target, temp_name
 from .errors import ArgumentError, ShapeError
 from .geometry import Camera, VoxelGrid
 
@@ -63,6 +64,7 @@ class RerunRecorder:
     matte_scale : mattes are logged resampled by this factor (and the pinholes match them).
     min_views : the MCV points are voxels seen by at least this many cameras (default K - 1).
     ray_length : mm drawn of each IMU-bone ray. Use as a context manager, or call :meth:`close`.
+    A ``path`` that is a folder (or below a file) raises :class:`ArgumentError` before recording.
     """
 
     def __init__(self, path: str | os.PathLike, cameras: Sequence[Camera], *, parents: Sequence[int] | None = None,
@@ -82,19 +84,22 @@ class RerunRecorder:
         self.parents = tuple(skeleton.TC_PARENTS if parents is None else (int(p) for p in parents))
         self.fps = None if fps is None else float(fps)
         self.ray_length = float(ray_length)
-        self.path = Path(path)
+        self.path = check_target(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = temp_name(self.path)
         self._rr = rr
         self._rec = rr.RecordingStream(application_id, recording_id=recording_id)
         self._rec.save(str(self._tmp))
-        self._names = [_entity_name(c.name) for c in self.cameras]
-        if len(set(self._names)) != len(self._names):
+        try:
+            self._names = [_entity_name(c.name) for c in self.cameras]
+            if len(set(self._names)) != len(self._names):
+                raise ArgumentError(f"cameras: names must be unique, got {[c.name for c in self.cameras]}")
+            self._small = [c.scaled(float(matte_scale)) for c in self.cameras]
+            self._index = [self._resample(c, s) for c, s in zip(self.cameras, self._small)]
+            self._log_static()
+        except BaseException:
             self.abort()
-            raise ArgumentError(f"cameras: names must be unique, got {[c.name for c in self.cameras]}")
-        self._small = [c.scaled(float(matte_scale)) for c in self.cameras]
-        self._index = [self._resample(c, s) for c, s in zip(self.cameras, self._small)]
-        self._log_static()
+            raise
         self.frames = 0
 
     @staticmethod
@@ -195,15 +200,22 @@ class RerunRecorder:
 
     # --- closing -------------------------------------------------------------------------------
     def close(self) -> Path:
-        """Flush the recording, then move it to ``path``. Returns the path."""
-        self._rec.flush()
-        self._rec.disconnect()
-        fd = os.open(self._tmp, os.O_RDONLY)
+        """Flush the recording, then move it to ``path``. Returns the path. When that fails
+        (a folder made at ``path`` meanwhile, a full disk), the partial file is removed."""
         try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(self._tmp, self.path)
+            self._rec.flush()
+            self._rec.disconnect()
+            fd = os.open(self._tmp, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            if self.path.is_dir():  # the rename's own error would name the temporary file
+                raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR), str(self.path))
+            os.replace(self._tmp, self.path)
+        except BaseException:
+            self.abort()
+            raise
         return self.path
 
     def abort(self) -> None:
