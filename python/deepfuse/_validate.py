@@ -2,24 +2,29 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
-from .errors import DTypeError, NonFiniteError, ShapeError
+from .errors import ArgumentError, DTypeError, NonFiniteError, ShapeError
 
 
 def as_float_array(x: Any, name: str, *, dtype: Any = np.float64) -> np.ndarray:
-    """Return ``x`` as a C-contiguous float array, rejecting non-numeric dtypes."""
+    """Return ``x`` as a C-contiguous float array (0-d stays 0-d), rejecting non-numeric dtypes
+    (complex, object, string, ...) with :class:`DTypeError` naming ``name``."""
+    if type(x) is np.ndarray and x.dtype == dtype and x.flags.c_contiguous:
+        return x  # the usual case on the hot paths: nothing to check or convert
     try:
         arr = np.asarray(x)
     except Exception as exc:  # ragged lists and the like
         raise DTypeError(f"{name}: cannot be converted to a numeric array ({exc})") from exc
-    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
-        raise DTypeError(f"{name}: expected a real numeric array, got dtype {arr.dtype}")
-    if np.issubdtype(arr.dtype, np.complexfloating):
+    kind = arr.dtype.kind
+    if kind == "c":
         raise DTypeError(f"{name}: expected a real numeric array, got complex dtype {arr.dtype}")
-    return np.ascontiguousarray(arr, dtype=dtype)
+    if kind not in "biuf":
+        raise DTypeError(f"{name}: expected a real numeric array, got dtype {arr.dtype}")
+    return np.asarray(arr, dtype=dtype, order="C")
 
 
 def check_last_dim(arr: np.ndarray, n: int, name: str) -> None:
@@ -39,3 +44,106 @@ def float_vector(x: Any, n: int, name: str) -> np.ndarray:
         raise ShapeError(f"{name}: expected shape ({n},), got {arr.shape}")
     check_finite(arr, name)
     return arr
+
+
+def int_value(x: Any) -> int | None:
+    """``x`` as an int if it is an integer: a Python or numpy integer, or a real number with an
+    integral value (``2.0``, a 0-d array); else None (bools, strings, None, NaN, infinities,
+    fractions, complex numbers, arrays of one or more dimensions, anything else)."""
+    if isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_)):
+        return int(x)
+    f = float_value(x)
+    if f is None or isinstance(x, (bool, np.bool_)) or not f.is_integer():
+        return None
+    return int(f)
+
+
+def float_value(x: Any) -> float | None:
+    """``x`` as a float if it is a real number (Python or numpy scalar, 0-d array, ...), else None
+    (strings, None, complex numbers, arrays of one or more dimensions). NaN and infinities are
+    returned as they are."""
+    if isinstance(x, (str, bytes, complex, np.complexfloating)) or x is None:
+        return None
+    if isinstance(x, np.ndarray) and (x.ndim or not (np.issubdtype(x.dtype, np.number) or x.dtype == np.bool_)
+                                      or np.iscomplexobj(x)):  # fmt: skip
+        return None
+    try:
+        return float(x)
+    except (TypeError, ValueError, OverflowError):
+        return None
+
+
+def as_int(x: Any, name: str, *, minimum: int | None = None, error: type[Exception] = ArgumentError) -> int:
+    """``x`` as an int (see :func:`int_value`), at least ``minimum``; else ``error`` naming ``name``."""
+    v = int_value(x)
+    if v is None or (minimum is not None and v < minimum):
+        want = "an integer" if minimum is None else f"an integer >= {minimum}"
+        raise error(f"{name}: expected {want}, got {x!r}")
+    return v
+
+
+def as_finite_float(x: Any, name: str, *, positive: bool = False, error: type[Exception] = ArgumentError) -> float:
+    """``x`` as a finite float (``positive``: also > 0); else ``error`` naming ``name``."""
+    v = float_value(x)
+    if v is None or not math.isfinite(v) or (positive and v <= 0):
+        raise error(f"{name}: expected a {'positive ' if positive else ''}finite number, got {x!r}")
+    return v
+
+
+def check_threshold(threshold: Any, name: str = "threshold") -> float:
+    """A matte threshold as a float in [0, 1]; else :class:`ArgumentError` naming ``name``."""
+    t = float_value(threshold)
+    if t is None or not 0.0 <= t <= 1.0:
+        raise ArgumentError(f"{name}: expected a float in [0, 1], got {threshold!r}")
+    return t
+
+
+#: Norms outside this range are computed after dividing by the largest component (the Rust
+#: core's quaternion normalisation uses the same range).
+_SAFE_NORM = (1e-150, 1e150)
+
+
+def norm_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(xs, n)`` with ``xs / n`` the unit rows (last axis) of a float array.
+
+    ``xs`` is ``x`` and ``n`` is ``np.linalg.norm(x, axis=-1, keepdims=True)`` for every row whose
+    norm lies in [1e-150, 1e150], so ``xs / n`` there is exactly ``x / norm(x)``; a row whose sum
+    of squares overflows (components above ~1e154) or loses precision to subnormals is first
+    divided by its largest ``|component|``, as the Rust core's quaternion normalisation does.
+    A zero row keeps ``n == 0``, and only a zero row (a non-finite one gives a non-finite ``n``), so
+    the caller can find both in ``n``.
+    """
+    with np.errstate(over="ignore"):  # np.linalg.norm's own expression for a real axis norm, without its overhead
+        n = np.sqrt(np.add.reduce(x * x, axis=-1, keepdims=True))
+    if not n.size or (n.min() >= _SAFE_NORM[0] and n.max() <= _SAFE_NORM[1]):  # the usual case
+        return x, n
+    odd = ~((n >= _SAFE_NORM[0]) & (n <= _SAFE_NORM[1]))[..., 0]
+    m = np.max(np.abs(x[odd]), axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.where(m > 0, x[odd] / m, 0.0)
+        x, n = x.copy(), n.copy()
+        x[odd], n[odd] = s, np.linalg.norm(s, axis=-1, keepdims=True)
+    return x, n
+
+
+def unit_rows(x: np.ndarray) -> np.ndarray:
+    """``x / |x|`` along the last axis of a finite float array with no zero row, exactly
+    ``x / np.linalg.norm(x, ...)`` where that norm is in [1e-150, 1e150] (see :func:`norm_rows`)."""
+    xs, n = norm_rows(x)
+    return xs / n
+
+
+def stable_norm(x: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(x, axis=-1)`` of a finite array, exactly that where it lies in [1e-150,
+    1e150]; elsewhere the rows are scaled by their largest ``|component|`` first, so the norm does
+    not overflow or underflow before the result itself does."""
+    with np.errstate(over="ignore"):  # np.linalg.norm's own expression for a real axis norm
+        n = np.sqrt(np.add.reduce(x * x, axis=-1))
+    if not n.size or (n.min() >= _SAFE_NORM[0] and n.max() <= _SAFE_NORM[1]):  # the usual case
+        return n
+    odd = ~((n >= _SAFE_NORM[0]) & (n <= _SAFE_NORM[1]))
+    if np.any(odd):
+        m = np.max(np.abs(x[odd]), axis=-1)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            n[odd] = np.where(m > 0, m * np.linalg.norm(x[odd] / m[:, None], axis=-1), 0.0)
+    return n

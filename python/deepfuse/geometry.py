@@ -13,14 +13,14 @@ Conventions (see ``docs/conventions.md``):
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from ._validate import as_float_array, check_finite, check_last_dim, float_vector
-from .errors import CameraError, GridError, QuaternionError, ShapeError
+from ._validate import as_float_array, check_finite, check_last_dim, float_value, float_vector, int_value, norm_rows
+from .errors import ArgumentError, CameraError, DTypeError, GridError, QuaternionError, ShapeError
 
 __all__ = [
     "Camera",
@@ -39,6 +39,8 @@ DISTORTION_MODELS = {"none": 0, "opencv": 5, "h36m": 5}
 _MODEL_CODE = {"none": 0, "opencv": 1, "h36m": 2}
 #: Length of the flat float64 record a camera is handed to the Rust core as.
 PACKED_CAMERA_LEN = 25
+#: Largest image width or height (pixels) the Rust core takes.
+MAX_IMAGE_SIDE = 1 << 20
 
 
 class Camera:
@@ -90,7 +92,7 @@ class Camera:
         if err > 1e-6 or det < 0:
             raise CameraError(f"Camera({name}).R: not a rotation matrix (|R R^T - I| = {err:.2e}, det = {det:.6f})")
         t = float_vector(t, 3, f"Camera({name}).t")
-        if dist_model not in DISTORTION_MODELS:
+        if not isinstance(dist_model, str) or dist_model not in DISTORTION_MODELS:
             raise CameraError(
                 f"Camera({name}).dist_model: unknown model {dist_model!r}; expected one of {sorted(DISTORTION_MODELS)}"
             )
@@ -110,6 +112,8 @@ class Camera:
         elif d.size != n:
             raise CameraError(f"Camera({name}).dist: h36m takes exactly 5 coefficients (k1,k2,k3,p1,p2), got {d.size}")
         try:
+            if isinstance(image_size, (str, bytes)):
+                raise TypeError("a string")
             wf, hf = (float(v) for v in image_size)
         except Exception as exc:
             raise ShapeError(f"Camera({name}).image_size: expected (W, H), got {image_size!r}") from exc
@@ -118,6 +122,9 @@ class Camera:
         w, h = int(wf), int(hf)
         if w <= 0 or h <= 0:
             raise CameraError(f"Camera({name}).image_size: must be positive, got {(w, h)}")
+        if w > MAX_IMAGE_SIDE or h > MAX_IMAGE_SIDE:  # the Rust core's limit, named here rather than at first use
+            size = f"{w} x {h}" if max(w, h) < 10**15 else f"{wf:.3g} x {hf:.3g}"
+            raise CameraError(f"Camera({name}).image_size: {size} pixels, at most {MAX_IMAGE_SIDE} a side")
         for arr in (K, R, t, d):
             arr.setflags(write=False)
         self.K, self.R, self.t, self.dist = K, R, t, d
@@ -193,8 +200,8 @@ class Camera:
         Pixel areas scale about the image corner, so with pixel centres at integers
         ``u' = factor*(u + 0.5) - 0.5``. ``image_size`` is rounded to the nearest integer.
         """
-        f = float(factor)
-        if not (f > 0 and math.isfinite(f)):
+        f = float_value(factor)
+        if f is None or not (f > 0 and math.isfinite(f)):
             raise CameraError(f"Camera({self.name}).scaled: factor must be positive, got {factor}")
         K = self.K.copy()
         K[0, 0] *= f
@@ -237,6 +244,14 @@ class Camera:
 
     @classmethod
     def from_dict(cls, d: dict) -> Camera:
+        """The camera of a :meth:`to_dict` description (``K``, ``R``, ``t``, ``image_size`` required)."""
+        if not isinstance(d, Mapping):
+            raise DTypeError(f"Camera.from_dict: expected a mapping, got {type(d).__name__}")
+        missing = [k for k in ("K", "R", "t", "image_size") if k not in d]
+        if missing:
+            raise ArgumentError(
+                f"Camera.from_dict: missing {', '.join(map(repr, missing))} (have {sorted(map(str, d))})"
+            )
         return cls(
             d["K"],
             d["R"],
@@ -255,6 +270,25 @@ class Camera:
         )
 
 
+def camera_list(cameras: Any, name: str = "cameras") -> list[Camera]:
+    """``cameras`` (one :class:`Camera` or an iterable of them, used once) as a list;
+    :class:`~deepfuse.errors.DTypeError` naming ``name`` (and the index) for anything else."""
+    if isinstance(cameras, Camera):
+        return [cameras]
+    if cameras is None or isinstance(cameras, (str, bytes)):
+        raise DTypeError(f"{name}: expected a deepfuse.Camera or a sequence of them, got {type(cameras).__name__}")
+    try:
+        cams = list(cameras)
+    except TypeError as exc:
+        raise DTypeError(
+            f"{name}: expected a deepfuse.Camera or a sequence of them, got {type(cameras).__name__}"
+        ) from exc
+    for i, c in enumerate(cams):
+        if not isinstance(c, Camera):
+            raise DTypeError(f"{name}[{i}]: expected a deepfuse.Camera, got {type(c).__name__}")
+    return cams
+
+
 def _rz(yaw: float) -> np.ndarray:
     return rz(float(yaw))
 
@@ -266,7 +300,7 @@ def _rz(yaw: float) -> np.ndarray:
 
 def rz(yaw: Any) -> np.ndarray:
     """(..., 3, 3) float64 rotation(s) about +z by ``yaw`` radians (grid-to-world); yaw : (...) radians."""
-    y = np.asarray(yaw, dtype=np.float64)
+    y = as_float_array(yaw, "yaw")
     c, s = np.cos(y), np.sin(y)
     z, o = np.zeros_like(y), np.ones_like(y)
     return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
@@ -278,10 +312,17 @@ def world_to_local(points: Any, center: Any, yaw: Any) -> np.ndarray:
     points : (..., J, 3) world mm; center : (..., 3) mm; yaw : (...) radians (leading shapes
     broadcast, e.g. (N, J, 3), (N, 3), (N,)). Returns (..., J, 3) float64.
     """
-    p = np.asarray(points, dtype=np.float64)
-    c = np.asarray(center, dtype=np.float64)[..., None, :]
-    # row vectors: v @ R == R^T v
-    return np.einsum("...jc,...cd->...jd", p - c, rz(yaw))
+    p = as_float_array(points, "points")
+    c = as_float_array(center, "center")
+    check_last_dim(p, 3, "points")
+    check_last_dim(c, 3, "center")
+    r = rz(yaw)
+    try:  # row vectors: v @ R == R^T v
+        return np.einsum("...jc,...cd->...jd", p - c[..., None, :], r)
+    except ValueError as exc:
+        raise ShapeError(
+            f"points, center, yaw: shapes {p.shape}, {c.shape} and {r.shape[:-2]} do not broadcast"
+        ) from exc
 
 
 def local_to_world(local: Any, center: Any, yaw: Any) -> np.ndarray:
@@ -289,8 +330,17 @@ def local_to_world(local: Any, center: Any, yaw: Any) -> np.ndarray:
 
     local : (..., J, 3) mm; center : (..., 3) mm; yaw : (...) radians. Returns (..., J, 3) float64.
     """
-    v = np.asarray(local, dtype=np.float64)
-    return np.einsum("...jd,...cd->...jc", v, rz(yaw)) + np.asarray(center, dtype=np.float64)[..., None, :]
+    v = as_float_array(local, "local")
+    c = as_float_array(center, "center")
+    check_last_dim(v, 3, "local")
+    check_last_dim(c, 3, "center")
+    r = rz(yaw)
+    try:
+        return np.einsum("...jd,...cd->...jc", v, r) + c[..., None, :]
+    except ValueError as exc:
+        raise ShapeError(
+            f"local, center, yaw: shapes {v.shape}, {c.shape} and {r.shape[:-2]} do not broadcast"
+        ) from exc
 
 
 def bone_directions_local(bone_quats: Any, yaw: Any, table: Any = None) -> np.ndarray:
@@ -303,15 +353,15 @@ def bone_directions_local(bone_quats: Any, yaw: Any, table: Any = None) -> np.nd
     one raises :class:`~deepfuse.errors.QuaternionError` (a ``ValueError``) naming its index;
     wrong shapes :class:`ShapeError`.
     """
-    q = np.asarray(bone_quats, dtype=np.float64)
+    q = as_float_array(bone_quats, "bone_quats")
     if q.ndim < 2 or q.shape[-1] != 4:
         raise ShapeError(f"bone_quats: expected shape (..., B, 4), got {q.shape}")
     if table is None:
         from .skeleton import IMU_BONE_DIRECTION as table
-    o = np.asarray(table, dtype=np.float64)
+    o = as_float_array(table, "table")
     if o.shape != (q.shape[-2], 3):
         raise ShapeError(f"table: expected shape ({q.shape[-2]}, 3) for {q.shape[-2]} bones, got {o.shape}")
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    qs, n = norm_rows(q)  # scaled first where |q| would overflow or underflow; 0 only for a zero q
     bad = ~np.all(np.isfinite(q), axis=-1) | (n[..., 0] == 0)
     if np.any(bad):
         at = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -319,7 +369,7 @@ def bone_directions_local(bone_quats: Any, yaw: Any, table: Any = None) -> np.nd
             f"bone_quats[{', '.join(map(str, at))}]: {'zero' if np.all(q[at] == 0) else 'non-finite'} quaternion "
             f"{q[at].tolist()} (IMU bone {at[-1]}{f', frame {at[0]}' if len(at) == 2 else ''}); {int(bad.sum())} bad in all"
         )
-    q = q / n
+    q = qs / n
     w, v = q[..., :1], q[..., 1:]
     # rotate o_b by q: o + 2w (v x o) + 2 v x (v x o)
     t = 2.0 * np.cross(v, o)
@@ -367,17 +417,17 @@ class VoxelGrid:
             raise GridError(f"VoxelGrid.yaw: expected a float, got {self.yaw!r}") from exc
         if not math.isfinite(yaw):
             raise GridError(f"VoxelGrid.yaw: must be finite, got {yaw}")
-        res = self.resolution
-        if isinstance(res, bool) or int(res) != res or int(res) <= 0:
-            raise GridError(f"VoxelGrid.resolution: must be a positive integer, got {res!r}")
-        if int(res) > 1024:
-            raise GridError(f"VoxelGrid.resolution: {res} is larger than the supported 1024")
-        s = float(self.voxel_size)
-        if not (s > 0 and math.isfinite(s)):
+        res = int_value(self.resolution)
+        if res is None or res <= 0:
+            raise GridError(f"VoxelGrid.resolution: must be a positive integer, got {self.resolution!r}")
+        if res > 1024:
+            raise GridError(f"VoxelGrid.resolution: {self.resolution!r} is larger than the supported 1024")
+        s = float_value(self.voxel_size)
+        if s is None or not (s > 0 and math.isfinite(s)):
             raise GridError(f"VoxelGrid.voxel_size: must be positive and finite, got {self.voxel_size!r}")
         object.__setattr__(self, "center", tuple(float(v) for v in c))
         object.__setattr__(self, "yaw", math.remainder(yaw, 2 * math.pi))
-        object.__setattr__(self, "resolution", int(res))
+        object.__setattr__(self, "resolution", res)
         object.__setattr__(self, "voxel_size", s)
         object.__setattr__(self, "_rot", _rz(self.yaw))
 
@@ -422,15 +472,16 @@ class VoxelGrid:
 
     def downsample(self, factor: int = 2) -> VoxelGrid:
         """The grid with ``resolution // factor`` voxels of ``factor * voxel_size``: same centre and yaw."""
-        if isinstance(factor, bool) or int(factor) != factor or factor <= 0 or self.resolution % int(factor):
+        f = int_value(factor)
+        if f is None or f <= 0 or self.resolution % f:
             raise GridError(
                 f"VoxelGrid.downsample: factor must be a positive integer dividing the resolution {self.resolution}, got {factor!r}"
             )
-        f = int(factor)
         return VoxelGrid(self.center, self.yaw, self.resolution // f, self.voxel_size * f)
 
     def with_center(self, center: Any) -> VoxelGrid:
-        return VoxelGrid(tuple(np.asarray(center, dtype=float)), self.yaw, self.resolution, self.voxel_size)
+        """The grid moved to ``center`` (3,) mm: same yaw, resolution and voxel size."""
+        return VoxelGrid(tuple(float_vector(center, 3, "center")), self.yaw, self.resolution, self.voxel_size)
 
     def with_yaw(self, yaw: float) -> VoxelGrid:
         return VoxelGrid(self.center, yaw, self.resolution, self.voxel_size)

@@ -31,8 +31,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from .errors import ArgumentError, GridError, ShapeError
-from .geometry import bone_directions_local, local_to_world, world_to_local
+from ._validate import as_float_array
+from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError
+from .geometry import bone_directions_local, camera_list, local_to_world, world_to_local
 from .sample import InputSpec, Sample
 from .skeleton import IMU_BONE_DIRECTION, TC_ROOT
 from .weights import WeightsInfo, bone_table_or_default, load_weights
@@ -115,6 +116,11 @@ class LoadedModel:
     ``vision`` by default); path : where it was loaded from; extra : run information;
     confidence_calibration : the :class:`~deepfuse.confidence.ConfidenceCalibration` stored with the
     weights (None when they carry none).
+
+    The spec must describe the model's input (what :func:`~deepfuse.weights.load_weights`
+    checks): its input channels, joints, a grid that pools to the model's input grid and, for a
+    model with an IMU-bone layer, one bone direction per IMU; else
+    :class:`~deepfuse.errors.ArgumentError` (a wrong type: :class:`~deepfuse.errors.DTypeError`).
     """
 
     model: Any
@@ -125,6 +131,11 @@ class LoadedModel:
     confidence_calibration: Any = None
 
     def __post_init__(self) -> None:
+        if not hasattr(self.model, "config") or not callable(self.model):
+            raise DTypeError(f"model: expected a deepfuse.model.DeepFuse, got {type(self.model).__name__}")
+        if not isinstance(self.spec, InputSpec):
+            raise DTypeError(f"spec: expected a deepfuse.InputSpec, got {type(self.spec).__name__}")
+        _check_spec_matches(self.spec, self.config)
         if not self.label:
             self.label = "vision" if self.config.vision_only else "fusion"
         self.extra = dict(self.extra or {})
@@ -141,6 +152,17 @@ class LoadedModel:
     def to(self, device: Any) -> LoadedModel:
         self.model.to(resolve_device(device)).eval()
         return self
+
+
+def _check_spec_matches(spec: InputSpec, config: Any) -> None:
+    """ArgumentError unless ``spec`` feeds a model of ``config`` (channels, joints, grid, IMUs)."""
+    from .weights import _check_spec
+
+    _check_spec(spec, config)
+    if getattr(config, "num_imus", 0) > 0 and not config.vision_only:
+        bones = len(bone_table_or_default(spec))
+        if bones != config.num_imus:
+            raise ArgumentError(f"spec: {bones} IMU bone directions, the model has {config.num_imus} IMUs")
 
 
 def load_model(path: str | os.PathLike, device: Any = None, *, label: str | None = None) -> LoadedModel:
@@ -169,6 +191,8 @@ def as_loaded(
         return model
     if isinstance(model, (str, os.PathLike)):
         return load_model(model, device, label=label)
+    if not hasattr(model, "config"):
+        raise DTypeError(f"model: expected a weights path, a LoadedModel or a DeepFuse, got {type(model).__name__}")
     cfg = model.config
     if spec is None:
         spec = InputSpec(
@@ -492,9 +516,10 @@ class Estimator:
             from ._threads import resolve
 
             resolve(num_threads)  # refused here, not at the first frame
+        cams = camera_list(cameras)  # DTypeError naming the argument for anything but cameras
         self.device = resolve_device(device)
         self.loaded = as_loaded(model, device=self.device).to(self.device)
-        self.cameras = list(cameras)
+        self.cameras = cams
         if len(self.cameras) != self.loaded.spec.num_cameras:
             raise ArgumentError(f"cameras: the model takes {self.loaded.spec.num_cameras}, got {len(self.cameras)}")
         self.center = center
@@ -549,7 +574,7 @@ class Estimator:
             return None
         if bone_quats is None:
             raise ArgumentError(f"bone_quats: the fusion model needs {want} w-first IMU bone orientations, got None")
-        q = np.asarray(bone_quats, dtype=np.float64)
+        q = as_float_array(bone_quats, "bone_quats")
         if q.shape != want:
             what = f"{bones} IMU bones" + ("" if n is None else f" for {n} frames")
             raise ShapeError(f"bone_quats: expected shape {want} ({what}), got {q.shape}")
@@ -567,13 +592,22 @@ class Estimator:
         (``center="previous"`` tracks through the frames one by one instead).
         Returns ``{"stage1", "stage2"}`` (N, J, 3) world mm, ``"centers"`` (N, 3),
         ``"confidence"`` (N, J) and, for calibrated weights, ``"expected_error"`` (N, J) mm."""
-        frames = list(mattes)
+        if mattes is None or isinstance(mattes, (str, bytes)):
+            raise DTypeError(f"mattes: expected a sequence of frames of mattes, got {type(mattes).__name__}")
+        try:
+            frames = list(mattes)
+        except TypeError as exc:
+            raise DTypeError(f"mattes: expected a sequence of frames of mattes, got {type(mattes).__name__}") from exc
         n = len(frames)
         q = self._quats(bone_quats, n)
         if centers is not None:
-            c = np.asarray(centers, dtype=np.float64)
+            c = as_float_array(centers, "centers")
             if c.shape != (n, 3):
                 raise ShapeError(f"centers: expected shape ({n}, 3) for {n} frames of mattes, got {c.shape}")
+            bad = ~np.isfinite(c).all(axis=1)
+            if bad.any():
+                f = int(np.argmax(bad))
+                raise NonFiniteError(f"centers[{f}]: non-finite grid centre {c[f].tolist()} (frame {f})")
         if n == 0:
             return self._empty()
         if centers is None and self.center == "previous":

@@ -55,8 +55,8 @@ import numpy as np
 
 from . import skeleton
 from ._atomic import atomic_write_bytes
-from ._validate import as_float_array, check_finite
-from .errors import ShapeError
+from ._validate import as_float_array, as_int, check_finite, int_value, stable_norm
+from .errors import ArgumentError, DTypeError, FormatError, ShapeError
 from .sample import subject_label
 
 __all__ = [
@@ -165,7 +165,16 @@ def procrustes_align(
     mu_g = g.mean(axis=1, keepdims=True)
     pc = p - mu_p
     gc = g - mu_g
-    cov = np.einsum("nji,njk->nik", gc, pc) / nj  # (n, 3, 3): sum_j g_j p_j^T / J
+    # Frames whose coordinates would overflow or underflow the products below are fitted on both
+    # poses divided by one common factor (rotation and scale do not change); others as they are.
+    big = np.maximum(np.abs(pc).max(axis=(1, 2), initial=0.0), np.abs(gc).max(axis=(1, 2), initial=0.0))
+    odd = (big > 1e100) | ((big < 1e-100) & (big > 0))
+    fc, fg = pc, gc
+    if np.any(odd):
+        fc, fg = pc.copy(), gc.copy()
+        fc[odd] /= big[odd, None, None]
+        fg[odd] /= big[odd, None, None]
+    cov = np.einsum("nji,njk->nik", fg, fc) / nj  # (n, 3, 3): sum_j g_j p_j^T / J
     u, d, vt = np.linalg.svd(cov)
     sign = np.sign(np.linalg.det(u) * np.linalg.det(vt))
     sign[sign == 0] = 1.0
@@ -173,7 +182,7 @@ def procrustes_align(
     fix[:, 2] = sign
     rot = (u * fix[:, None, :]) @ vt
     if scale:
-        var_p = np.einsum("nji,nji->n", pc, pc) / nj
+        var_p = np.einsum("nji,nji->n", fc, fc) / nj
         num = (d * fix).sum(axis=1)
         tiny = var_p <= 1e-300
         s = np.where(tiny, 0.0, num / np.where(tiny, 1.0, var_p))
@@ -195,7 +204,7 @@ def pa_mpjpe(pred: Any, gt: Any, *, scale: bool = True) -> np.ndarray:
     """
     aligned = procrustes_align(pred, gt, scale=scale)
     g = np.asarray(gt, dtype=np.float64)
-    return np.linalg.norm(aligned - g, axis=-1)
+    return stable_norm(aligned - g)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -217,21 +226,36 @@ class JointSet:
     names: tuple[str, ...]
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "indices", tuple(int(i) for i in self.indices))
+        object.__setattr__(self, "indices", _indices(self.indices, f"JointSet {self.name!r}"))
         object.__setattr__(self, "names", tuple(str(n) for n in self.names))
         if not self.name:
-            raise ValueError("JointSet: name must be a non-empty string")
+            raise ArgumentError("JointSet: name must be a non-empty string")
         if not self.indices:
-            raise ValueError(f"JointSet {self.name!r}: needs at least one joint index")
+            raise ArgumentError(f"JointSet {self.name!r}: needs at least one joint index")
         if len(self.names) != len(self.indices):
-            raise ValueError(f"JointSet {self.name!r}: {len(self.indices)} indices but {len(self.names)} names")
+            raise ArgumentError(f"JointSet {self.name!r}: {len(self.indices)} indices but {len(self.names)} names")
         if len(set(self.indices)) != len(self.indices) or min(self.indices) < 0:
-            raise ValueError(f"JointSet {self.name!r}: indices must be distinct and >= 0")
+            raise ArgumentError(f"JointSet {self.name!r}: indices must be distinct and >= 0")
         if len(set(self.names)) != len(self.names):
-            raise ValueError(f"JointSet {self.name!r}: joint names must be distinct")
+            raise ArgumentError(f"JointSet {self.name!r}: joint names must be distinct")
 
     def to_dict(self) -> dict[str, list]:
         return {"indices": list(self.indices), "names": list(self.names)}
+
+
+def _indices(idx: Any, where: str) -> tuple[int, ...]:
+    """Joint indices as ints; ArgumentError naming ``where`` for a fraction, a bool or junk."""
+    if isinstance(idx, (str, bytes)):
+        raise ArgumentError(f"{where}: expected a sequence of joint indices, got {idx!r}")
+    try:
+        items = list(idx)
+    except TypeError as exc:
+        raise ArgumentError(f"{where}: expected a sequence of joint indices, got {idx!r}") from exc
+    out = tuple(int_value(i) for i in items)
+    for k, (v, i) in enumerate(zip(out, items)):
+        if v is None:
+            raise ArgumentError(f"{where}: indices[{k}]: expected an integer joint index, got {i!r}")
+    return out  # type: ignore[return-value]
 
 
 def _norm_dataset(dataset: str | None) -> str | None:
@@ -307,7 +331,7 @@ def _resolve_joint_sets(spec: Any, nj: int, dataset: str | None, joint_names: An
     if isinstance(spec, Mapping):
         names = _full_names(nj, dataset, joint_names)
         for name, idx in spec.items():
-            idx = tuple(int(i) for i in idx)
+            idx = _indices(idx, f"joint set {name!r}")
             bad = [i for i in idx if not 0 <= i < nj]
             if bad:
                 raise ShapeError(f"joint set {name!r}: index {bad[0]} out of range for arrays with {nj} joints")
@@ -315,16 +339,16 @@ def _resolve_joint_sets(spec: Any, nj: int, dataset: str | None, joint_names: An
     else:
         for s in spec:
             if not isinstance(s, JointSet):
-                raise TypeError(
+                raise DTypeError(
                     f"joint_sets: expected JointSet items or a mapping name -> indices, got {type(s).__name__}"
                 )
             out.append(s)
     if not out:
-        raise ValueError("joint_sets: needs at least one joint set")
+        raise ArgumentError("joint_sets: needs at least one joint set")
     seen: set[str] = set()
     for s in out:
         if s.name in seen:
-            raise ValueError(f"joint_sets: duplicate joint set name {s.name!r}")
+            raise ArgumentError(f"joint_sets: duplicate joint set name {s.name!r}")
         seen.add(s.name)
         if max(s.indices) >= nj:
             raise ShapeError(f"joint set {s.name!r}: index {max(s.indices)} out of range for arrays with {nj} joints")
@@ -383,7 +407,7 @@ def _to_bool(x: Any, field: str) -> bool | None:
             return v in ("true", "1", "yes")
     if isinstance(x, float) and math.isnan(x):
         return None
-    raise ValueError(f"meta[{field!r}]: expected a boolean, got {x!r}")
+    raise ArgumentError(f"meta[{field!r}]: expected a boolean, got {x!r}")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -492,7 +516,7 @@ class Results:
     def from_dict(cls, d: Mapping[str, Any]) -> Results:
         """Inverse of :meth:`to_dict`; a ValueError for anything else."""
         if not isinstance(d, Mapping) or list(d.get("columns") or []) != list(RESULT_COLUMNS) or "rows" not in d:
-            raise ValueError(f"not a deepfuse results table (expected columns {list(RESULT_COLUMNS)})")
+            raise ArgumentError(f"not a deepfuse results table (expected columns {list(RESULT_COLUMNS)})")
         rows = [ResultRow(*(r[:5]), None if r[5] is None else float(r[5]), int(r[6])) for r in d["rows"]]
         return cls(tuple(rows), dict(d.get("meta") or {}))
 
@@ -566,9 +590,7 @@ class Evaluator:
         camera_subset: str | None = None,
         pa_scale: bool = True,
     ) -> None:
-        if isinstance(stride, bool) or int(stride) != stride or int(stride) < 1:
-            raise ValueError(f"stride: expected an integer >= 1, got {stride!r}")
-        self.stride = int(stride)
+        self.stride = as_int(stride, "stride", minimum=1)
         self.dataset = _norm_dataset(dataset)
         self._joint_sets_spec = joint_sets
         self._joint_names = joint_names
@@ -576,7 +598,7 @@ class Evaluator:
         if seen_subjects is None and self.dataset == "totalcapture":
             seen_subjects = _TC_SEEN_SUBJECTS
         self.seen_subjects = None if seen_subjects is None else {subject_label(s) for s in seen_subjects}
-        self.root_joint = None if root_joint is None else int(root_joint)
+        self.root_joint = None if root_joint is None else as_int(root_joint, "root_joint", minimum=0)
         self.default_grid_centre = grid_centre
         self.default_camera_subset = camera_subset
         self.pa_scale = bool(pa_scale)
@@ -603,7 +625,7 @@ class Evaluator:
             for k, v in meta.items():
                 key = _META_ALIASES.get(k, k)
                 if key not in META_FIELDS:
-                    raise ValueError(f"meta: unknown field {k!r} (known: {', '.join(META_FIELDS)})")
+                    raise ArgumentError(f"meta: unknown field {k!r} (known: {', '.join(META_FIELDS)})")
                 items[key] = v
             for key, v in items.items():
                 if isinstance(v, (str, bytes)) or np.ndim(v) == 0:
@@ -619,11 +641,11 @@ class Evaluator:
             raise ShapeError(f"meta: expected {n} per-frame records, got {len(records)}")
         for i, rec in enumerate(records):
             if not isinstance(rec, Mapping):
-                raise TypeError(f"meta[{i}]: expected a mapping of metadata fields, got {type(rec).__name__}")
+                raise DTypeError(f"meta[{i}]: expected a mapping of metadata fields, got {type(rec).__name__}")
             for k, v in rec.items():
                 key = _META_ALIASES.get(k, k)
                 if key not in META_FIELDS:
-                    raise ValueError(f"meta[{i}]: unknown field {k!r} (known: {', '.join(META_FIELDS)})")
+                    raise ArgumentError(f"meta[{i}]: unknown field {k!r} (known: {', '.join(META_FIELDS)})")
                 cols[key][i] = v
         return cols
 
@@ -639,7 +661,7 @@ class Evaluator:
         if not isinstance(predictions, Mapping):
             predictions = {"prediction": predictions}
         if not predictions:
-            raise ValueError("predictions: needs at least one method")
+            raise ArgumentError("predictions: needs at least one method")
         preds: dict[str, np.ndarray] = {}
         for name, arr in predictions.items():
             p = as_float_array(arr, f"predictions[{name!r}]")
@@ -657,7 +679,7 @@ class Evaluator:
                 raise ShapeError(f"root_joint: {self.root_joint} out of range for {nj} joints")
         else:
             if set(preds) != set(self.methods):
-                raise ValueError(
+                raise ArgumentError(
                     f"predictions: methods {sorted(preds)} differ from earlier batches {sorted(self.methods)}"
                 )
             if nj != self._num_joints:
@@ -680,9 +702,10 @@ class Evaluator:
             if f is None:
                 f = self._counters.get(key, 0)
             else:
-                if isinstance(f, (bool, np.bool_)) or int(f) != f:
-                    raise ValueError(f"meta['frame']: expected an integer frame index, got {f!r}")
-                f = int(f)
+                fi = int_value(f)
+                if fi is None:
+                    raise ArgumentError(f"meta['frame']: expected an integer frame index, got {f!r}")
+                f = fi
             self._counters[key] = f + 1
             frame.append(f)
         partial = [_to_bool(v, "partial") for v in cols["partial"]]
@@ -742,14 +765,14 @@ class Evaluator:
         preds: dict[str, list] = {}
         for i, r in enumerate(recs):
             if "gt" not in r or "predictions" not in r:
-                raise ValueError(f"records[{i}]: needs 'gt' and 'predictions'")
-            gts.append(np.asarray(r["gt"], dtype=np.float64))
+                raise ArgumentError(f"records[{i}]: needs 'gt' and 'predictions'")
+            gts.append(as_float_array(r["gt"], f"records[{i}]['gt']"))
             if i == 0:
                 preds = {str(k): [] for k in r["predictions"]}
             if set(map(str, r["predictions"])) != set(preds):
-                raise ValueError(f"records[{i}]: methods {sorted(r['predictions'])} differ from records[0]")
+                raise ArgumentError(f"records[{i}]: methods {sorted(r['predictions'])} differ from records[0]")
             for k, v in r["predictions"].items():
-                preds[str(k)].append(np.asarray(v, dtype=np.float64))
+                preds[str(k)].append(as_float_array(v, f"records[{i}]['predictions'][{k!r}]"))
             meta.append({k: v for k, v in r.items() if k not in ("gt", "predictions")})
         shapes = {a.shape for a in gts}
         if len(shapes) != 1:
@@ -764,7 +787,7 @@ class Evaluator:
 
     def _check_ready(self) -> None:
         if self.methods is None or self.num_frames == 0:
-            raise ValueError("Evaluator: no frames to evaluate (nothing added, or the stride dropped all)")
+            raise ArgumentError("Evaluator: no frames to evaluate (nothing added, or the stride dropped all)")
 
     def _joint_set(self, joint_set: str | None) -> JointSet:
         assert self.joint_sets is not None
@@ -902,20 +925,25 @@ def _jsonable(x: Any) -> Any:
         return v if math.isfinite(v) else None
     if x is None or isinstance(x, str):
         return x
-    raise TypeError(f"not JSON-serialisable: {type(x).__name__}")
+    raise DTypeError(f"not JSON-serialisable: {type(x).__name__}")
 
 
 def write_json(results: Results, path: str | os.PathLike) -> Path:
     """Write :meth:`Results.to_json` to ``path`` atomically (non-finite numbers become null)."""
     if not isinstance(results, Results):
-        raise TypeError(f"write_json: expected Results, got {type(results).__name__}")
+        raise DTypeError(f"write_json: expected Results, got {type(results).__name__}")
     return atomic_write_bytes(path, results.to_json().encode("utf-8"))
 
 
 def read_json(path: str | os.PathLike) -> Results:
-    """Read a file written by :func:`write_json`."""
-    with open(path, encoding="utf-8") as fh:
-        return Results.from_dict(json.load(fh))
+    """Read a file written by :func:`write_json`; :class:`~deepfuse.errors.FormatError` naming
+    the file for anything else."""
+    with open(path, "rb") as fh:
+        data = fh.read()
+    try:
+        return Results.from_dict(json.loads(data.decode("utf-8")))
+    except (ValueError, TypeError, KeyError, IndexError, AttributeError) as exc:
+        raise FormatError(f"not a deepfuse results file ({exc})", path) from exc
 
 
 def result_rows(results: Results) -> list[dict[str, Any]]:
@@ -935,12 +963,23 @@ def write_csv(results: Results, path: str | os.PathLike) -> Path:
 
 
 def read_csv(path: str | os.PathLike) -> list[dict[str, Any]]:
-    """Read a CSV written by :func:`write_csv` back into rows (``value`` float, ``count`` int)."""
-    with open(path, encoding="utf-8", newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    for r in rows:
-        r["value"] = float(r["value"]) if r["value"] != "" else None
-        r["count"] = int(r["count"])
+    """Read a CSV written by :func:`write_csv` back into rows (``value`` float, ``count`` int);
+    :class:`~deepfuse.errors.FormatError` naming the file (and line) for anything else."""
+    with open(path, "rb") as fh:
+        data = fh.read()
+    try:
+        reader = csv.DictReader(io.StringIO(data.decode("utf-8"), newline=""))
+        if not set(RESULT_COLUMNS) <= set(reader.fieldnames or []):
+            raise FormatError(f"expected the columns {list(RESULT_COLUMNS)}, got {reader.fieldnames}", path, 1)
+        rows = list(reader)
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise FormatError(f"not a deepfuse results CSV ({exc})", path) from exc
+    for line, r in enumerate(rows, start=2):
+        try:
+            r["value"] = float(r["value"]) if r["value"] != "" else None
+            r["count"] = int(r["count"])
+        except (TypeError, ValueError) as exc:
+            raise FormatError(f"bad value or count ({exc})", path, line) from exc
     return rows
 
 
@@ -998,6 +1037,7 @@ def format_table(
     joint_sets, metrics : restrict the breakdown and per-joint tables (default: all); the overall
     table always lists every joint set and metric.
     """
+    precision = as_int(precision, "precision", minimum=0)
     stages = results.stages
     sets = list(joint_sets) if joint_sets is not None else results.joint_sets
     mets = list(metrics) if metrics is not None else list(METRICS)

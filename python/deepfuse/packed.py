@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ArgumentError, ShapeError
+from ._validate import check_threshold, int_value
+from .errors import ArgumentError, DTypeError, NonFiniteError, ShapeError
 
 __all__ = ["PackedMatte", "pack_matte", "unpack_matte"]
 
@@ -78,15 +79,24 @@ class PackedMatte:
 
 
 def _foreground(matte: Any, threshold: float) -> np.ndarray:
-    a = np.asarray(matte)
+    """The bool foreground of one matte, with the dtype and finiteness rules of
+    :func:`deepfuse.multi_channel_volume` (complex, string or object mattes and NaN / infinity raise)."""
+    try:
+        a = np.asarray(matte)
+    except Exception as exc:  # ragged lists and the like
+        raise DTypeError(f"matte: cannot be converted to an array ({exc})") from exc
     if a.ndim != 2:
         raise ShapeError(f"matte: expected a 2-D (H, W) array, got shape {a.shape}")
-    if not 0.0 <= float(threshold) <= 1.0:
-        raise ArgumentError(f"threshold: expected a float in [0, 1], got {threshold!r}")
+    threshold = check_threshold(threshold)
     if a.dtype == np.uint8:
         return a >= int(np.ceil(threshold * 255.0 - 1e-9))
     if a.dtype == np.bool_:
         return a if threshold > 0 else np.ones_like(a)
+    if np.issubdtype(a.dtype, np.floating):
+        if not np.all(np.isfinite(a)):
+            raise NonFiniteError("matte: holds NaN or infinity")
+    elif not np.issubdtype(a.dtype, np.integer):
+        raise DTypeError(f"matte: expected a numeric or bool matte, got dtype {a.dtype}")
     return a >= threshold
 
 
@@ -101,8 +111,10 @@ def pack_matte(matte: Any, threshold: float = 0.5, margin: int = 8) -> PackedMat
     Returns:
         A :class:`PackedMatte`; ``w == h == 0`` when no pixel is foreground.
     """
-    if int(margin) != margin or margin < 0:
+    m = int_value(margin)
+    if m is None or m < 0:
         raise ArgumentError(f"margin: expected a non-negative integer, got {margin!r}")
+    margin = m
     fg = _foreground(matte, threshold)
     height, width = fg.shape
     rows = np.flatnonzero(fg.any(axis=1))
@@ -120,6 +132,8 @@ def unpack_matte(p: PackedMatte) -> np.ndarray:
 
     A bool matte is foreground where True at any threshold in (0, 1], so it voxelises as the original.
     """
+    if not isinstance(p, PackedMatte):
+        raise DTypeError(f"p: expected a deepfuse.packed.PackedMatte, got {type(p).__name__}")
     out = np.zeros((p.height, p.width), np.bool_)
     if p.w and p.h:
         crop = np.unpackbits(p.bits, axis=1, count=p.w, bitorder="big")

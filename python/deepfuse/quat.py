@@ -15,8 +15,8 @@ import numpy as np
 
 from . import _ext
 from ._threads import resolve
-from ._validate import as_float_array, check_last_dim
-from .errors import ShapeError
+from ._validate import as_float_array, check_finite, check_last_dim, norm_rows
+from .errors import AllocationError, ArgumentError, ShapeError
 
 __all__ = ["multiply", "conjugate", "normalize", "rotate", "to_matrix", "from_matrix", "identity", "from_axis_angle"]
 
@@ -81,20 +81,45 @@ def from_matrix(m: Any) -> np.ndarray:
     return _ext.quat_from_matrix(m.reshape(-1, 3, 3)).reshape(m.shape[:-2] + (4,))
 
 
-def identity(shape: tuple[int, ...] = ()) -> np.ndarray:
-    """Identity quaternions of the given leading shape -> (*shape, 4)."""
-    out = np.zeros(tuple(shape) + (4,))
+def identity(shape: int | tuple[int, ...] = ()) -> np.ndarray:
+    """Identity quaternions of the given leading shape (an int n is ``(n,)``) -> (*shape, 4)."""
+
+    def is_int(d: Any) -> bool:
+        return isinstance(d, (int, np.integer)) and not isinstance(d, (bool, np.bool_))
+
+    items = [shape] if is_int(shape) else list(shape) if isinstance(shape, (tuple, list)) else [None]
+    if not all(is_int(d) and d >= 0 for d in items):
+        raise ArgumentError(f"shape: expected a tuple of non-negative integers, got {shape!r}")
+    dims = [int(d) for d in items]
+    try:
+        out = np.zeros(tuple(dims) + (4,))
+    except (ValueError, MemoryError) as exc:
+        raise AllocationError(f"shape: {tuple(dims)} identity quaternions do not fit in memory ({exc})") from exc
     out[..., 0] = 1.0
     return out
 
 
 def from_axis_angle(axis: Any, angle: Any) -> np.ndarray:
-    """Quaternion of a rotation by ``angle`` radians about ``axis`` (..., 3) -> (..., 4)."""
+    """Quaternion of a rotation by ``angle`` radians about ``axis`` (..., 3) -> (..., 4).
+
+    ``axis`` need not be unit (it is normalised, scaled first where its norm would overflow or
+    underflow); the leading shapes of ``axis`` and ``angle`` broadcast. A zero axis raises
+    :class:`~deepfuse.errors.ArgumentError`, non-finite input :class:`~deepfuse.errors.NonFiniteError`.
+    """
     axis = as_float_array(axis, "axis")
     check_last_dim(axis, 3, "axis")
-    angle = np.asarray(angle, dtype=np.float64)
-    n = np.linalg.norm(axis, axis=-1, keepdims=True)
-    if np.any(n == 0):
-        raise ShapeError("axis: must be non-zero")
+    check_finite(axis, "axis")
+    angle = as_float_array(angle, "angle")
+    check_finite(angle, "angle")
+    try:
+        shape = np.broadcast_shapes(axis.shape[:-1], angle.shape)
+    except ValueError as exc:
+        raise ShapeError(f"axis, angle: leading shapes {axis.shape[:-1]} and {angle.shape} do not broadcast") from exc
+    zero = np.all(axis == 0, axis=-1)
+    if np.any(zero):
+        at = ", ".join(str(int(i)) for i in np.argwhere(zero)[0]) if zero.ndim else ""
+        raise ArgumentError(f"axis{f'[{at}]' if at else ''}: must be non-zero")
+    axis, n = norm_rows(axis)
     half = angle[..., None] / 2.0
-    return np.concatenate([np.cos(half), np.sin(half) * axis / n], axis=-1)
+    v = np.broadcast_to(np.sin(half) * axis / n, shape + (3,))
+    return np.concatenate([np.broadcast_to(np.cos(half), shape + (1,)), v], axis=-1)

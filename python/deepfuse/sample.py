@@ -20,12 +20,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from .errors import ArgumentError, GridError, ShapeError
+from ._validate import as_float_array, float_value, int_value
+from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError
 
 __all__ = ["Sample", "InputSpec", "subject_id", "subject_label", "partial_flags", "CENTER_MODES", "DATASETS", "VOLUMES"]
 
@@ -91,7 +93,10 @@ def _opt_array(name: str, value: Any, shape: tuple[int | None, ...], dtype: Any)
     """``value`` as a read-only array of ``dtype`` whose shape matches ``shape`` (None = any size)."""
     if value is None:
         return None
-    arr = np.array(value, dtype=dtype, copy=True)
+    if dtype is bool:
+        arr = np.array(value, dtype=dtype, copy=True)
+    else:  # complex, string or object input raises instead of being cast
+        arr = np.array(as_float_array(value, f"Sample.{name}", dtype=dtype), copy=True)
     if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
         want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ")"
         raise ShapeError(f"Sample.{name}: expected shape {want}, got {arr.shape}")
@@ -284,30 +289,41 @@ class InputSpec:
     def __post_init__(self) -> None:
         put = object.__setattr__
         for name in ("resolution", "num_cameras", "num_joints"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or int(v) != v or int(v) < 1:
-                raise ArgumentError(f"InputSpec.{name}: must be a positive integer, got {v!r}")
-            put(self, name, int(v))
-        if not np.isfinite(self.voxel_size) or float(self.voxel_size) <= 0:
+            v = int_value(getattr(self, name))
+            if v is None or v < 1:
+                raise ArgumentError(f"InputSpec.{name}: must be a positive integer, got {getattr(self, name)!r}")
+            put(self, name, v)
+        vs = float_value(self.voxel_size)
+        if vs is None or not np.isfinite(vs) or vs <= 0:
             raise ArgumentError(f"InputSpec.voxel_size: must be a positive number of mm, got {self.voxel_size!r}")
-        put(self, "voxel_size", float(self.voxel_size))
-        if not 0.0 < float(self.threshold) <= 1.0:
+        put(self, "voxel_size", vs)
+        thr = float_value(self.threshold)
+        if thr is None or not 0.0 < thr <= 1.0:
             raise ArgumentError(f"InputSpec.threshold: must be in (0, 1], got {self.threshold!r}")
-        put(self, "threshold", float(self.threshold))
+        put(self, "threshold", thr)
         if self.center not in CENTER_MODES:
             raise ArgumentError(f"InputSpec.center: expected one of {CENTER_MODES}, got {self.center!r}")
         if self.volume not in VOLUMES:
             raise ArgumentError(f"InputSpec.volume: expected one of {VOLUMES}, got {self.volume!r}")
         if self.pooling not in ("mean", "max"):
             raise ArgumentError(f"InputSpec.pooling: expected 'mean' or 'max', got {self.pooling!r}")
+        if isinstance(self.camera_names, (str, bytes)) or not isinstance(self.camera_names, Iterable):
+            raise DTypeError(f"InputSpec.camera_names: expected a sequence of names, got {self.camera_names!r}")
         names = tuple(str(n) for n in self.camera_names)
         if names and len(names) != self.num_cameras:
             raise ArgumentError(f"InputSpec.camera_names: {len(names)} names for {self.num_cameras} cameras")
         put(self, "camera_names", names)
         if self.bone_directions is not None:
-            table = np.asarray(self.bone_directions, dtype=np.float64)
-            if table.ndim != 2 or table.shape[1] != 3 or not np.all(np.isfinite(table)):
+            table = as_float_array(self.bone_directions, "InputSpec.bone_directions")
+            if table.ndim != 2 or table.shape[1] != 3:
                 raise ShapeError(f"InputSpec.bone_directions: expected a finite (B, 3) table, got {table.shape}")
+            if not np.all(np.isfinite(table)):
+                b = int(np.argwhere(~np.isfinite(table))[0, 0])
+                raise NonFiniteError(f"InputSpec.bone_directions[{b}]: non-finite direction {table[b].tolist()}")
+            zero = np.all(table == 0, axis=1)
+            if zero.any():
+                b = int(np.argmax(zero))
+                raise ArgumentError(f"InputSpec.bone_directions[{b}]: zero direction (the table holds unit directions)")
             put(self, "bone_directions", tuple(tuple(float(x) for x in row) for row in table))
 
     @property
@@ -371,6 +387,8 @@ class InputSpec:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> InputSpec:
         """Inverse of :meth:`to_dict`; unknown keys are an error (a newer or foreign file)."""
+        if not isinstance(d, Mapping):
+            raise ArgumentError(f"InputSpec: expected a dict of fields, got {type(d).__name__}")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
@@ -384,5 +402,10 @@ class InputSpec:
 
     @classmethod
     def from_json(cls, text: str) -> InputSpec:
-        """Inverse of :meth:`to_json`."""
-        return cls.from_dict(json.loads(text))
+        """Inverse of :meth:`to_json`; :class:`~deepfuse.errors.ArgumentError` for text that is not
+        the JSON of an InputSpec."""
+        try:
+            d = json.loads(text)
+        except (TypeError, ValueError) as exc:
+            raise ArgumentError(f"InputSpec: not valid JSON ({exc})") from exc
+        return cls.from_dict(d)

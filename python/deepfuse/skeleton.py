@@ -16,6 +16,9 @@ from typing import Any
 
 import numpy as np
 
+from ._validate import as_float_array, check_finite
+from .errors import ArgumentError, NonFiniteError, ShapeError
+
 # --- TotalCapture (Vicon skeleton, file order of gt_skel_gbl_pos.txt) -----------------------
 TC_JOINTS: tuple[str, ...] = (
     "Hips", "Spine", "Spine1", "Spine2", "Spine3", "Neck", "Head",
@@ -148,7 +151,7 @@ def action_of(sequence: str, dataset: str | None = None) -> str:
     if dataset == "totalcapture":
         return base
     if dataset not in (None, "h36m"):
-        raise ValueError(f"dataset: expected 'h36m', 'totalcapture' or None, got {dataset!r}")
+        raise ArgumentError(f"dataset: expected 'h36m', 'totalcapture' or None, got {dataset!r}")
     canon = h36m_action(base)
     if canon is None:
         return base
@@ -171,7 +174,7 @@ def h36m_joints14(joints: np.ndarray) -> np.ndarray:
         return a[..., list(H36M_14_IN_17), :]
     if a.ndim >= 2 and a.shape[-2:] == (H36M_NUM_JOINTS_RAW, 3):
         return a[..., list(H36M_14), :]
-    raise ValueError(f"joints: expected shape (..., 17, 3) or (..., {H36M_NUM_JOINTS_RAW}, 3), got {a.shape}")
+    raise ShapeError(f"joints: expected shape (..., 17, 3) or (..., {H36M_NUM_JOINTS_RAW}, 3), got {a.shape}")
 
 
 def estimate_bone_directions(joints: np.ndarray, joint_quats: np.ndarray) -> np.ndarray:
@@ -184,6 +187,13 @@ def estimate_bone_directions(joints: np.ndarray, joint_quats: np.ndarray) -> np.
     """
     from . import quat
 
+    joints = as_float_array(joints, "joints")
+    joint_quats = as_float_array(joint_quats, "joint_quats")
+    nj = len(TC_JOINTS)
+    if joints.ndim != 3 or joints.shape[1:] != (nj, 3):
+        raise ShapeError(f"joints: expected (N, {nj}, 3), got {joints.shape}")
+    if joint_quats.shape != (joints.shape[0], nj, 4):
+        raise ShapeError(f"joint_quats: expected ({joints.shape[0]}, {nj}, 4) to match joints, got {joint_quats.shape}")
     out = IMU_BONE_DIRECTION.copy()
     for b, (s, e, j) in enumerate(zip(IMU_BONE_START, IMU_BONE_END, IMU_JOINT)):
         if e < 0:
@@ -252,10 +262,9 @@ def estimate_imu_bone_directions(joints: Any, bone_quats: Any, default: Any = No
     Raises :class:`~deepfuse.errors.ShapeError` / :class:`~deepfuse.errors.NonFiniteError`.
     """
     from . import quat
-    from .errors import NonFiniteError, ShapeError
 
-    j = np.asarray(joints, dtype=np.float64)
-    q = np.asarray(bone_quats, dtype=np.float64)
+    j = as_float_array(joints, "joints")
+    q = as_float_array(bone_quats, "bone_quats")
     nb = len(IMU_NAMES)
     if j.ndim != 3 or j.shape[1:] != (len(TC_JOINTS), 3) or j.shape[0] < 1:
         raise ShapeError(f"joints: expected (N >= 1, {len(TC_JOINTS)}, 3), got {j.shape}")
@@ -263,7 +272,11 @@ def estimate_imu_bone_directions(joints: Any, bone_quats: Any, default: Any = No
         raise ShapeError(f"bone_quats: expected ({j.shape[0]}, {nb}, 4) to match joints, got {q.shape}")
     if not (np.isfinite(j).all() and np.isfinite(q).all()):
         raise NonFiniteError("joints / bone_quats: non-finite values")
-    table = np.array(IMU_BONE_DIRECTION if default is None else default, dtype=np.float64).reshape(nb, 3)
+    table = np.array(IMU_BONE_DIRECTION if default is None else as_float_array(default, "default"), dtype=np.float64)
+    if table.size != nb * 3:
+        raise ShapeError(f"default: expected a ({nb}, 3) table, got shape {table.shape}")
+    table = table.reshape(nb, 3)
+    check_finite(table, "default")
     est = np.zeros(nb, dtype=bool)
     mean, p95 = np.full(nb, np.nan), np.full(nb, np.nan)
     for b, (s, e) in enumerate(zip(IMU_BONE_START, IMU_BONE_END)):
@@ -323,10 +336,10 @@ def h36m_from_studio(positions: np.ndarray, rotations: np.ndarray, scale: float 
     joint-local to world (x right, y back, z down); scale : the subject's size factor (the
     offsets of :data:`H36M_FROM_STUDIO` are for the nominal subject). Returns (..., 32, 3) mm.
     """
-    p = np.asarray(positions, dtype=np.float64)
-    r = np.asarray(rotations, dtype=np.float64)
+    p = as_float_array(positions, "positions")
+    r = as_float_array(rotations, "rotations")
     if p.shape[-2:] != (len(TC_JOINTS), 3) or r.shape != p.shape[:-1] + (3, 3):
-        raise ValueError(
+        raise ShapeError(
             f"positions, rotations: expected (..., {len(TC_JOINTS)}, 3) and (..., {len(TC_JOINTS)}, 3, 3), "
             f"got {p.shape} and {r.shape}"
         )

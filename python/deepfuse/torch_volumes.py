@@ -9,7 +9,12 @@ kernel in the same order (one PyTorch operation per step, so nothing is fused in
 it agrees with the Rust kernel except, possibly, for a voxel whose centre projects within about
 1e-9 px of a pixel boundary: the per-camera affine coefficients are formed here in numpy,
 whose rounding can differ from the Rust core's in the last bit. tests/test_torch_volumes.py
-checks the agreement.
+checks the agreement. Bad input raises what the Rust path raises: a floating matte holding NaN
+or infinity :class:`~deepfuse.errors.NonFiniteError` naming ``mattes[frame][camera]``. That
+check is one min/max reduction over the mattes on their device per call, for floating mattes
+only (uint8 and bool mattes, the usual live input, skip it); the one device-to-host read of its
+result replaces a read of the camera models this function used to make (they now come from the
+host copy), so a call waits for the device no more often than before.
 
 Typical use (GPU):
 
@@ -35,8 +40,9 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from .errors import ArgumentError, DTypeError, ShapeError
-from .geometry import Camera, VoxelGrid
+from ._validate import check_threshold
+from .errors import DTypeError, NonFiniteError, ShapeError
+from .geometry import Camera, VoxelGrid, camera_list
 
 __all__ = ["multi_channel_volume_torch", "multi_channel_volume_batch_torch"]
 
@@ -130,6 +136,19 @@ def _foreground(mattes: torch.Tensor, threshold: float) -> torch.Tensor:
     raise DTypeError(f"mattes: expected a real or bool tensor, got {mattes.dtype}")
 
 
+def _check_finite(mattes: torch.Tensor) -> None:
+    """NonFiniteError naming ``mattes[f][k]`` where (N, K, H, W) floating ``mattes`` hold NaN or
+    infinity. One reduction on the device (``aminmax``, which propagates NaN: no bool copy of the
+    mattes) and one read of its two values, the only host sync here; the search for the frame and
+    camera runs only on failure."""
+    if not mattes.is_floating_point() or not mattes.numel():
+        return
+    if bool(torch.isfinite(torch.stack(torch.aminmax(mattes))).all()):
+        return
+    f, k = (int(i) for i in torch.nonzero(~torch.isfinite(mattes).flatten(2).all(dim=2))[0])
+    raise NonFiniteError(f"mattes[{f}][{k}]: holds NaN or infinity")
+
+
 def multi_channel_volume_batch_torch(
     mattes: torch.Tensor, cameras: Sequence[Camera], grids: VoxelGrid | Sequence[VoxelGrid], threshold: float = 0.5
 ) -> torch.Tensor:
@@ -142,29 +161,30 @@ def multi_channel_volume_batch_torch(
     """
     if not isinstance(mattes, torch.Tensor):
         raise DTypeError(f"mattes: expected a torch.Tensor, got {type(mattes).__name__}")
-    cams = [cameras] if isinstance(cameras, Camera) else list(cameras)
-    for i, c in enumerate(cams):
-        if not isinstance(c, Camera):
-            raise DTypeError(f"cameras[{i}]: expected a deepfuse.Camera, got {type(c).__name__}")
+    cams = camera_list(cameras)
     if mattes.ndim != 4 or mattes.shape[1] != len(cams):
         raise ShapeError(f"mattes: expected (N, {len(cams)}, H, W), got shape {tuple(mattes.shape)}")
     n, k, h, w = mattes.shape
     for c in cams:
         if (c.width, c.height) != (w, h):
             raise ShapeError(f"mattes: (H, W) = ({h}, {w}) does not match camera {c.name!r} image_size {c.image_size}")
-    gl = [grids] * n if isinstance(grids, VoxelGrid) else list(grids)
+    try:
+        gl = [grids] * n if isinstance(grids, VoxelGrid) else list(grids)
+    except TypeError as exc:
+        raise DTypeError(f"grids: expected one VoxelGrid or {n} VoxelGrids, got {type(grids).__name__}") from exc
     if len(gl) != n or not all(isinstance(g, VoxelGrid) for g in gl):
         raise ShapeError(f"grids: expected one VoxelGrid or {n} VoxelGrids")
     if len({g.resolution for g in gl}) > 1:
         raise ShapeError("grids: all grids of one batch must have the same resolution")
-    if not 0.0 <= float(threshold) <= 1.0:
-        raise ArgumentError(f"threshold: expected a float in [0, 1], got {threshold!r}")
+    thr = check_threshold(threshold)
     r = gl[0].resolution if gl else 0
     dev = mattes.device
-    fg = _foreground(mattes, float(threshold)).reshape(n, k, h * w)
-    params = torch.as_tensor(_camera_params(cams), device=dev)
+    _check_finite(mattes)
+    fg = _foreground(mattes, thr).reshape(n, k, h * w)
+    pnp = _camera_params(cams)
+    params = torch.as_tensor(pnp, device=dev)
     out = torch.zeros((n, k, r * r * r), dtype=torch.uint8, device=dev)
-    models = sorted({int(m) for m in params[:, 5].tolist()})
+    models = sorted({int(m) for m in pnp[:, 5]})  # from the host copy: no device read
     for f, g in enumerate(gl):
         aff = torch.as_tensor(_camera_affines(cams, g), device=dev)
         for model in models:

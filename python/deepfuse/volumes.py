@@ -33,9 +33,9 @@ import numpy as np
 
 from . import _ext
 from ._threads import resolve
-from ._validate import as_float_array, check_last_dim
+from ._validate import as_float_array, check_last_dim, check_threshold
 from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError
-from .geometry import Camera, VoxelGrid
+from .geometry import Camera, VoxelGrid, camera_list
 from .packed import PackedMatte, unpack_matte
 
 __all__ = [
@@ -51,25 +51,13 @@ __all__ = [
 
 def pack_cameras(cameras: Sequence[Camera]) -> np.ndarray:
     """(K, 25) float64 records of the cameras for the Rust core."""
-    if isinstance(cameras, Camera):
-        cameras = [cameras]
-    cams = list(cameras)
-    for i, c in enumerate(cams):
-        if not isinstance(c, Camera):
-            raise DTypeError(f"cameras[{i}]: expected a deepfuse.Camera, got {type(c).__name__}")
+    cams = camera_list(cameras)
     if not cams:
         raise ShapeError("cameras: at least one camera is required")
     return np.ascontiguousarray(np.stack([c.packed() for c in cams]))
 
 
-def _check_threshold(threshold: float) -> float:
-    try:
-        t = float(threshold)
-    except Exception as exc:
-        raise ArgumentError(f"threshold: expected a float in [0, 1], got {threshold!r}") from exc
-    if not (0.0 <= t <= 1.0):
-        raise ArgumentError(f"threshold: expected a float in [0, 1], got {threshold!r}")
-    return t
+_check_threshold = check_threshold
 
 
 def _matte_array(m: Any, name: str, cam: Camera) -> np.ndarray:
@@ -128,7 +116,10 @@ def _frame_list(mattes: Any, name: str, k: int) -> list:
 def _grid_list(grids: Any, n: int) -> list[VoxelGrid]:
     if isinstance(grids, VoxelGrid):
         return [grids] * n
-    gl = list(grids)
+    try:
+        gl = list(grids)
+    except TypeError as exc:
+        raise DTypeError(f"grids: expected a VoxelGrid or a sequence of {n}, got {type(grids).__name__}") from exc
     if len(gl) != n:
         raise ShapeError(f"grids: {len(gl)} grids for {n} frames")
     for i, g in enumerate(gl):
@@ -158,8 +149,8 @@ def multi_channel_volume_batch(
     Returns (N, K, R, R, R) uint8 in {0, 1}, indexed ``[frame, camera, i, j, k]``.
     """
     _check_method(method)
-    packed = pack_cameras(cameras)
-    cams = list(cameras) if not isinstance(cameras, Camera) else [cameras]
+    cams = camera_list(cameras)
+    packed = pack_cameras(cams)
     thr = _check_threshold(threshold)
     k = len(cams)
     if isinstance(mattes, np.ndarray):
@@ -203,9 +194,9 @@ def multi_channel_volume(
     """
     if not isinstance(grid, VoxelGrid):
         raise DTypeError(f"grid: expected a deepfuse.VoxelGrid, got {type(grid).__name__}")
-    k = 1 if isinstance(cameras, Camera) else len(cameras)
-    frame = _frame_list(mattes, "mattes", k)
-    return multi_channel_volume_batch([frame], cameras, grid, threshold, num_threads=num_threads, method=method)[0]
+    cams = camera_list(cameras)
+    frame = _frame_list(mattes, "mattes", len(cams))
+    return multi_channel_volume_batch([frame], cams, grid, threshold, num_threads=num_threads, method=method)[0]
 
 
 def _packed_frames(frames: Any, cams: list[Camera], single: bool = False) -> list[list[PackedMatte]]:
@@ -260,8 +251,8 @@ def _packed_batch(
 ) -> np.ndarray:
     """:func:`multi_channel_volume_packed_batch` (``single``: called for one frame)."""
     _check_method(method)
-    packed = pack_cameras(cameras)
-    cams = list(cameras) if not isinstance(cameras, Camera) else [cameras]
+    cams = camera_list(cameras)
+    packed = pack_cameras(cams)
     fl = _packed_frames(frames, cams, single)
     n, k = len(fl), len(cams)
     gl = _grid_list(grids, n)
@@ -325,8 +316,8 @@ def probabilistic_visual_hull(
     Returns (R, R, R) float32.
     """
     _check_method(method)
-    packed = pack_cameras(cameras)
-    cams = list(cameras) if not isinstance(cameras, Camera) else [cameras]
+    cams = camera_list(cameras)
+    packed = pack_cameras(cams)
     if not isinstance(grid, VoxelGrid):
         raise DTypeError(f"grid: expected a deepfuse.VoxelGrid, got {type(grid).__name__}")
     frame = _frame_list(mattes, "mattes", len(cams))
