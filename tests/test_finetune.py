@@ -10,19 +10,14 @@ from pathlib import Path
 import pytest
 import torch
 
+import test_train_review
 from deepfuse import train as T
-from deepfuse.data.torch_data import MemoryShards, ShardTorchDataset
 from deepfuse.errors import FormatError
 from deepfuse.train import CheckpointNotFoundError, ConfigError, load_weights, train
-from test_train import _cli, micro_config, tiny_capture
+from test_train import _cli, micro_config
 
-
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    """(train: 16 augmented samples = 4 steps/epoch at batch 4, val: 8 samples)."""
-    _, tr, va = tiny_capture(str(tmp_path_factory.getbasetemp() / "tiny_capture"))
-    train_ds = ShardTorchDataset(MemoryShards(tr.items[:16], tr.meta), random_shut_p=0.5, max_shift=2, seed=2)
-    return train_ds, ShardTorchDataset(MemoryShards(va.items[:8], va.meta), train=False)
+#: the fixture (train: 16 augmented samples = 4 steps/epoch at batch 4, val: 8 samples)
+data = test_train_review.data
 
 
 @pytest.fixture(scope="module")

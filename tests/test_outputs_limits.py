@@ -157,28 +157,27 @@ def test_read_csv_refuses_fractional_frame_numbers_naming_the_line(tmp_path, val
         outputs.read_csv(path)
 
 
-def test_read_csv_names_the_file_for_bad_values_and_keeps_centers_errors_as_they_are(tmp_path):
+@pytest.mark.parametrize(
+    ("rows", "match"),
+    [
+        ("0,1,2,3,.5\n0,1,2,3,.5\n", r"f\.csv:3: frame: 0 does not follow 0"),
+        ("-1,1,2,3,.5\n", r"f\.csv:2: frame: -1 is negative"),
+        ("0,nan,2,3,.5\n", r"f\.csv: joints: .*non-finite"),
+        ("0,1,2,3,1.5\n", r"f\.csv: confidence"),
+        ("0,1,2,3,.5\n1,1,2,3\n", r"f\.csv:3: expected 5 fields, got 4"),
+        ("0,1,2,x,.5\n", r"f\.csv:2: bad value"),
+    ],
+)
+def test_read_csv_names_the_file_and_line_of_a_bad_value(tmp_path, rows, match):
     path = tmp_path / "f.csv"
-    head = "frame,a_x,a_y,a_z,a_conf\n"
-    path.write_text(head + "0,1,2,3,.5\n0,1,2,3,.5\n")
-    with pytest.raises(FormatError, match=r"f\.csv:3: frame: 0 does not follow 0"):
+    path.write_text("frame,a_x,a_y,a_z,a_conf\n" + rows)
+    with pytest.raises(FormatError, match=match):
         outputs.read_csv(path)
-    path.write_text(head + "-1,1,2,3,.5\n")
-    with pytest.raises(FormatError, match=r"f\.csv:2: frame: -1 is negative"):
-        outputs.read_csv(path)
-    path.write_text(head + "0,nan,2,3,.5\n")
-    with pytest.raises(FormatError, match=r"f\.csv: joints: .*non-finite"):
-        outputs.read_csv(path)
-    path.write_text(head + "0,1,2,3,1.5\n")
-    with pytest.raises(FormatError, match=r"f\.csv: confidence"):
-        outputs.read_csv(path)
-    path.write_text(head + "0,1,2,3,.5\n1,1,2,3\n")
-    with pytest.raises(FormatError, match=r"f\.csv:3: expected 5 fields, got 4"):
-        outputs.read_csv(path)
-    path.write_text(head + "0,1,2,x,.5\n")
-    with pytest.raises(FormatError, match=r"f\.csv:2: bad value"):
-        outputs.read_csv(path)
-    path.write_text(head + "0,1,2,3,.5\n")
+
+
+def test_read_csv_keeps_the_callers_centers_errors_as_they_are(tmp_path):
+    path = tmp_path / "f.csv"
+    path.write_text("frame,a_x,a_y,a_z,a_conf\n0,1,2,3,.5\n")
     assert outputs.read_csv(path).frames.tolist() == [0]
     # the caller's own argument is not the file's fault
     with pytest.raises(ValueError, match="centers") as exc:
