@@ -126,3 +126,45 @@ def test_cli_init_is_the_config_key_and_a_missing_file_exits_1(source, tmp_path,
                       str(tmp_path / "r"), "--train-data", str(tmp_path / "no_data"))  # fmt: skip
     assert rc == 1 and err.count("\n") == 1 and "none.safetensors: no such weights file" in err
     assert not (tmp_path / "r").exists()
+
+
+def test_configs_without_init_weights_keep_their_config_key():
+    """The demo and the reproduction name (and clear) run folders by config_key: adding the
+    option must not change the key of a config that does not use it. The values below are the
+    keys of these presets before train.init_weights existed (commit a3e7556)."""
+    assert T.config_key("demo_small_vision") == "2aff515487baa8a0"
+    assert T.config_key("paper_totalcapture") == "49ff8d4abacf05c8"
+    assert T.config_key("paper_totalcapture", ["train.init_weights=w.safetensors"]) != "49ff8d4abacf05c8"
+
+
+def test_fresh_with_a_checkpoint_of_the_same_folder_as_init(data, tmp_path):
+    """``--fresh --init OUT/checkpoints/step_N.pt``: the weights are read before --fresh removes
+    the folder's checkpoints (it used to delete the file and then fail)."""
+    out = tmp_path / "run"
+    first = train(micro_config(max_steps=4), out_dir=out, datasets=data, resume=False)
+    ckpt = out / "checkpoints" / "step_00000004.pt"
+    assert ckpt.is_file()
+    cfg = micro_config(max_steps=1, validate_at_start=True, init_weights=str(ckpt))
+    again = train(cfg, out_dir=out, datasets=data, resume=False)
+    assert again["val_initial"] == first["val"] and again["global_step"] == 1
+    assert [p.name for p in T.list_checkpoints(out)] == ["step_00000001.pt"]
+
+
+def test_a_fine_tuning_run_resumes_after_its_init_file_moved(data, source, tmp_path):
+    src, _ = source
+    init = tmp_path / "init.safetensors"
+    init.write_bytes((src / "model.safetensors").read_bytes())
+    train(micro_config(max_steps=2, init_weights=str(init)), out_dir=tmp_path / "ft", datasets=data, resume=False)
+    init.rename(tmp_path / "moved.safetensors")
+    resumed = train(micro_config(max_steps=3, init_weights=str(init)), out_dir=tmp_path / "ft", datasets=data)
+    assert resumed["global_step"] == 3
+    # a fresh start needs the file, and says so before reading any data
+    with pytest.raises(CheckpointNotFoundError, match="init.safetensors: no such weights file"):
+        train(micro_config(max_steps=3, init_weights=str(init)), out_dir=tmp_path / "ft", datasets=data, resume=False)
+
+
+def test_soft_bones_and_the_head_between_soft_and_hard_may_change(data, source, tmp_path):
+    src, _ = source
+    cfg = micro_config(max_steps=1, init_weights=str(src / "model.safetensors"))
+    cfg["model"] = {**cfg["model"], "soft_bones": True, "head": "hard"}
+    assert train(cfg, out_dir=tmp_path / "ft", datasets=data, resume=False)["global_step"] == 1

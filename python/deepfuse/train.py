@@ -1189,6 +1189,8 @@ def config_key(config: str | os.PathLike | Mapping[str, Any] | TrainConfig, over
 
     cfg = config if isinstance(config, TrainConfig) else load_config(config, overrides)
     flat = _flat_config(cfg.to_dict(), cfg.network().to_dict())
+    if flat.get("train.init_weights") is None:  # keys of configs written before the option stay
+        flat.pop("train.init_weights", None)
     for k in _PATH_KEYS:
         if isinstance(flat.get(k), str):
             with contextlib.suppress(OSError, RuntimeError):
@@ -1318,10 +1320,16 @@ def _resume(run: _Run, resume: bool | str | os.PathLike | None) -> None:
         found = (Path(resume), load_checkpoint(resume, map_location=run.device))
     else:
         found = None
+        if run.cfg.train.init_weights:  # first: it may be one of the checkpoints removed below
+            _init_weights(run, run.cfg.train.init_weights)
+            if run.distributed:
+                torch.distributed.barrier()  # every rank has read it before rank 0 removes it
         if run.is_main:
             for old in [*list_checkpoints(run.out), run.out / _BEST_BEFORE_STOP]:
                 with contextlib.suppress(OSError):
                     old.unlink()
+        run.metrics.reset()
+        return
     if found is None:
         run.metrics.reset()
         if run.cfg.train.init_weights:
@@ -1337,8 +1345,9 @@ def _resume(run: _Run, resume: bool | str | os.PathLike | None) -> None:
 #: ``model.<field>`` settings that shape no parameter: fine-tuning (``train.init_weights``) may
 #: change them; any other difference to the weights' model config is refused.
 _INIT_MAY_CHANGE: frozenset[str] = frozenset(
-    {"heatmap_sigma", "loss_scale", "random_shut_p", "bone_temperature", "bone_radius", "bone_max_length", "theta"}
-)
+    {"heatmap_sigma", "loss_scale", "random_shut_p", "theta", "head", "bone_temperature", "bone_radius",
+     "bone_max_length", "soft_bones", "imu_bone_start"}
+)  # fmt: skip
 
 
 def _init_weights(run: _Run, path: str) -> None:
@@ -1949,11 +1958,15 @@ def train(
     out = Path(str(cfg.out_dir))
     if out.exists() and not out.is_dir():
         raise RunFolderError(f"{out}: the run folder (--out / out_dir) is a file, not a folder; give another --out")
-    if cfg.train.init_weights:  # before the data are read: the file's header only
-        from .weights import read_weights_info
+    afresh = resume in (False, None) or (resume == "auto" and not list_checkpoints(out))
+    if cfg.train.init_weights and afresh:  # before the data are read (a resume does not read it)
+        from .weights import _existing, read_weights_info
 
         try:
-            read_weights_info(cfg.train.init_weights)
+            if Path(cfg.train.init_weights).suffix == ".pt":  # a whole checkpoint: loaded once, later
+                _existing(cfg.train.init_weights)
+            else:
+                read_weights_info(cfg.train.init_weights)  # the header only
         except FileNotFoundError as exc:
             raise CheckpointNotFoundError(f"train.init_weights: {exc}") from exc
     run = _setup(cfg, datasets, _Log(log or _default_log(_dist_env()[0])))
