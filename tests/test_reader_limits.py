@@ -186,6 +186,15 @@ def test_convert_hull_min_views_above_the_cameras_is_a_usage_error(studio, tmp_p
     assert not (out / "manifest.json").exists()
 
 
+def test_convert_two_cameras_with_gt_centring_still_converts(studio, tmp_path, capsys):
+    """The camera-count check applies to hull centring only: with --center gt two cameras convert
+    (their hull centres are all fallbacks, as the report counts)."""
+    out = tmp_path / "out"
+    rc = cli.main(["convert", str(studio), str(out), "--no-progress", "--cameras", "1,2", "--center", "gt"])
+    assert rc == 0, capsys.readouterr().err
+    assert (out / "manifest.json").is_file()
+
+
 @pytest.mark.parametrize(
     "kw, name",
     [

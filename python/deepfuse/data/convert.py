@@ -130,7 +130,8 @@ class ConvertConfig:
     batch : frames packed per block (shrunk so the decoded mattes stay under 256 MiB).
     hull_* : :class:`~deepfuse.centering.HullCenterer` settings (``hull_side`` mm of the coarse
         area, None: from the camera layout, else in :data:`HULL_SIDE_RANGE`; ``hull_floor`` finite
-        or None; ``hull_min_views`` at most the number of cameras converted).
+        or None; ``hull_min_views`` at most the number of cameras converted when ``center`` is
+        ``hull``).
     """
 
     center: str = "hull"
@@ -359,10 +360,13 @@ def _cameras_of(
             if not 1 <= k <= len(cams):
                 raise ArgumentError(f"cameras: camera {k} does not exist (the calibration has {len(cams)})")
         numbers = list(cfg.cameras)
-    if cfg.hull_min_views > len(numbers):
+    if cfg.hull_min_views > len(numbers) and cfg.center == "hull":
+        # with --center gt the shards' hull centres are all fallbacks (counted in the report, and
+        # training warns when it centres on them); with hull centring nothing would be usable
         raise ArgumentError(
             f"hull_min_views: {cfg.hull_min_views} is more than the {len(numbers)} cameras converted "
-            "(--hull-min-views, --cameras): no voxel could ever be in the hull"
+            "(--hull-min-views, --cameras): no voxel could ever be in the hull; lower --hull-min-views "
+            "or convert with --center gt"
         )
     return [cams[k - 1] for k in numbers], numbers
 
