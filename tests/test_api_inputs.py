@@ -285,6 +285,14 @@ def test_identity_int_shape():
     np.testing.assert_array_equal(quat.identity(), [1.0, 0, 0, 0])
 
 
+def test_identity_takes_shapes_as_numpy_does():
+    """Shapes given as an integer array or a range, as np.zeros takes them."""
+    for shape in (np.array([2, 3]), range(2), [np.int64(2)], np.int32(4)):
+        np.testing.assert_array_equal(quat.identity(shape)[..., 0], np.ones(np.zeros(shape).shape))
+    with pytest.raises(ArgumentError, match="shape"):
+        quat.identity(np.array([1.5]))
+
+
 # --- A8 / D6: metrics ----------------------------------------------------------------------
 
 

@@ -239,6 +239,20 @@ def test_unwritable_outputs_are_refused_before_predicting(setup, tmp_path, capsy
     assert [p.name for p in out.iterdir()] == ["S4_walking2.c3d"]
 
 
+def test_the_scored_outputs_are_checked_up_front(tmp_path):
+    """With score, predict_capture also writes confidence_vs_error.* and expected_vs_error.png:
+    each is checked before any frame is predicted."""
+    from deepfuse.errors import ArgumentError
+    from deepfuse.predict import _check_targets
+
+    for name in ("confidence_vs_error.json", "confidence_vs_error.png", "expected_vs_error.png"):
+        out = tmp_path / name.replace(".", "_")
+        (out / name).mkdir(parents=True)
+        _check_targets(out, ["S4_walking2"], rerun=None, render=False, score=False)
+        with pytest.raises(ArgumentError, match=f"out: .*{name} is a folder"):
+            _check_targets(out, ["S4_walking2"], rerun=None, render=False, score=True)
+
+
 def _near(img, color, tol=60):
     return int((np.abs(img.astype(int) - np.array(color)).max(axis=-1) < tol).sum())
 

@@ -110,8 +110,8 @@ def norm_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     norm lies in [1e-150, 1e150], so ``xs / n`` there is exactly ``x / norm(x)``; a row whose sum
     of squares overflows (components above ~1e154) or loses precision to subnormals is first
     divided by its largest ``|component|``, as the Rust core's quaternion normalisation does.
-    A zero row keeps ``n == 0``, and only a zero row (a non-finite one gives a non-finite ``n``), so
-    the caller can find both in ``n``.
+    A zero row keeps ``n == 0``; a row with a NaN gives ``n == 0`` or NaN, one with an infinity
+    ``n == 0`` or a non-finite ``n`` (callers check finiteness before, as every caller here does).
     """
     with np.errstate(over="ignore"):  # np.linalg.norm's own expression for a real axis norm, without its overhead
         n = np.sqrt(np.add.reduce(x * x, axis=-1, keepdims=True))

@@ -550,7 +550,8 @@ def _check_targets(out: Path, names: Sequence[str], *, rerun: Any, render: bool,
     from ._atomic import check_target
     from .outputs import FORMATS
 
-    files = ["summary.json", *(("confidence_vs_error.json", "confidence_vs_error.png") if score else ())]
+    scored = ("confidence_vs_error.json", "confidence_vs_error.png", "expected_vs_error.png")
+    files = ["summary.json", *(scored if score else ())]
     for name in names:
         files += [f"{name}.{ext}" for ext in (*FORMATS, *(("mp4",) if render else ()))]
     for f in files:

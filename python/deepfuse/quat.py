@@ -9,6 +9,7 @@ within 1e-3 and use the normalised value.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -87,7 +88,12 @@ def identity(shape: int | tuple[int, ...] = ()) -> np.ndarray:
     def is_int(d: Any) -> bool:
         return isinstance(d, (int, np.integer)) and not isinstance(d, (bool, np.bool_))
 
-    items = [shape] if is_int(shape) else list(shape) if isinstance(shape, (tuple, list)) else [None]
+    if is_int(shape):
+        items = [shape]
+    elif isinstance(shape, (str, bytes)) or not isinstance(shape, (Iterable, np.ndarray)):
+        items = [None]
+    else:  # a tuple, list, range or 1-d integer array, as numpy takes shapes
+        items = list(np.asarray(shape).reshape(-1)) if isinstance(shape, np.ndarray) else list(shape)
     if not all(is_int(d) and d >= 0 for d in items):
         raise ArgumentError(f"shape: expected a tuple of non-negative integers, got {shape!r}")
     dims = [int(d) for d in items]
