@@ -1320,20 +1320,17 @@ def _resume(run: _Run, resume: bool | str | os.PathLike | None) -> None:
         found = (Path(resume), load_checkpoint(resume, map_location=run.device))
     else:
         found = None
-        if run.cfg.train.init_weights:  # first: it may be one of the checkpoints removed below
+    if found is None:  # a run starting afresh
+        if run.cfg.train.init_weights:  # first: with resume=False it may be a checkpoint removed below
             _init_weights(run, run.cfg.train.init_weights)
+        if resume in (False, None):
             if run.distributed:
-                torch.distributed.barrier()  # every rank has read it before rank 0 removes it
-        if run.is_main:
-            for old in [*list_checkpoints(run.out), run.out / _BEST_BEFORE_STOP]:
-                with contextlib.suppress(OSError):
-                    old.unlink()
+                torch.distributed.barrier()  # every rank has read the init before rank 0 removes files
+            if run.is_main:
+                for old in [*list_checkpoints(run.out), run.out / _BEST_BEFORE_STOP]:
+                    with contextlib.suppress(OSError):
+                        old.unlink()
         run.metrics.reset()
-        return
-    if found is None:
-        run.metrics.reset()
-        if run.cfg.train.init_weights:
-            _init_weights(run, run.cfg.train.init_weights)
         return
     _check_resume_config(run, *found)
     _restore(run, *found)
