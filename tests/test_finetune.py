@@ -131,10 +131,12 @@ def test_cli_init_is_the_config_key_and_a_missing_file_exits_1(source, tmp_path,
 def test_configs_without_init_weights_keep_their_config_key():
     """The demo and the reproduction name (and clear) run folders by config_key: adding the
     option must not change the key of a config that does not use it. The values below are the
-    keys of these presets before train.init_weights existed (commit a3e7556)."""
-    assert T.config_key("demo_small_vision") == "2aff515487baa8a0"
-    assert T.config_key("paper_totalcapture") == "49ff8d4abacf05c8"
-    assert T.config_key("paper_totalcapture", ["train.init_weights=w.safetensors"]) != "49ff8d4abacf05c8"
+    keys of these presets before train.init_weights existed (commit a3e7556), with absolute data
+    paths (relative ones are resolved against the working folder)."""
+    data = ["data.train=/nonexistent/shards", "data.val=/nonexistent/val"]
+    assert T.config_key("demo_small_vision", data) == "3c090a6e467e62b8"
+    assert T.config_key("paper_totalcapture", data) == "005a4f3a4097ab83"
+    assert T.config_key("paper_totalcapture", [*data, "train.init_weights=/w.safetensors"]) != "005a4f3a4097ab83"
 
 
 def test_fresh_with_a_checkpoint_of_the_same_folder_as_init(data, tmp_path):
