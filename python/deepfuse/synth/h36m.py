@@ -66,6 +66,7 @@ from typing import Any
 
 import numpy as np
 
+from ..data.h36m import CAMERA_IDS, IMAGE_SIZES, SUBJECTS
 from ..errors import ArgumentError, DeepfuseError, FormatError
 from ..geometry import Camera
 from ..sample import subject_id
@@ -94,15 +95,6 @@ __all__ = [
     "LensMap",
 ]
 
-SUBJECTS: tuple[int, ...] = (1, 5, 6, 7, 8, 9, 11)
-CAMERA_IDS: tuple[str, ...] = ("54138969", "55011271", "58860488", "60457274")
-#: Image size (W, H) per camera, as the Human3.6M reader expects.
-IMAGE_SIZES: dict[str, tuple[int, int]] = {
-    "54138969": (1000, 1002),
-    "55011271": (1000, 1000),
-    "58860488": (1000, 1000),
-    "60457274": (1000, 1002),
-}
 FPS = 50.0
 #: Generator truth, relative to the output folder.
 TRUTH_FILE = "_synth_truth/h36m.json"
