@@ -25,6 +25,7 @@ from typing import Any
 __all__ = [
     "TMP_MARK",
     "check_target",
+    "probe_write",
     "atomic_path",
     "atomic_write_bytes",
     "atomic_write_text",
@@ -135,10 +136,26 @@ def is_disk_full(exc: BaseException) -> bool:
     return False
 
 
-def check_target(path: str | os.PathLike, what: str = "path") -> Path:
+def probe_write(folder: str | os.PathLike, name: str = "") -> None:
+    """Create and at once remove an empty hidden file (``.<name>.<random>.check``) in the existing
+    ``folder``; the :class:`OSError` of creating it (permission denied, a read-only file system,
+    no space, a missing folder) propagates. The one "can a file be made here" test of the
+    up-front output checks (:func:`check_target` with ``writable=True``, ``deepfuse convert
+    --report``)."""
+    import tempfile
+
+    with tempfile.NamedTemporaryFile(dir=folder, prefix=f".{name}.", suffix=".check"):
+        pass
+
+
+def check_target(path: str | os.PathLike, what: str = "path", *, writable: bool = False) -> Path:
     """``Path(path)`` if a file can be written there; else :class:`~deepfuse.errors.ArgumentError`
     ``"<what>: X is a folder, not a file"`` (or ``"X is a file, not a folder"`` for a parent).
-    For checks before any work, so that the error never names a temporary file."""
+    For checks before any work, so that the error never names a temporary file.
+
+    Missing parent folders are fine (the atomic writers create them). ``writable=True`` also
+    makes a probe file in the nearest existing folder at or above the parent
+    (:func:`probe_write`): ``"<what>: X cannot be written (<reason> in FOLDER)"`` when it fails."""
     from .errors import ArgumentError
 
     p = Path(path)
@@ -147,6 +164,12 @@ def check_target(path: str | os.PathLike, what: str = "path") -> Path:
     for q in p.parents:
         if q.exists() and not q.is_dir():
             raise ArgumentError(f"{what}: {q} is a file, not a folder")
+    if writable:
+        folder = next((q for q in p.parents if q.exists()), Path("."))
+        try:
+            probe_write(folder, p.name)
+        except OSError as exc:
+            raise ArgumentError(f"{what}: {p} cannot be written ({exc.strerror or exc} in {folder})") from exc
     return p
 
 

@@ -118,6 +118,13 @@ def _float_or_none(text: str) -> float | None:
 HULL_SIDE_RANGE = (100.0, 1e6)
 
 
+#: ``deepfuse convert --hull-resolution`` range in voxels per side: the least a
+#: :class:`deepfuse.centering.CaptureArea` takes (2) to the most a :class:`deepfuse.geometry.VoxelGrid`
+#: supports (1024); kept here so that argument errors import nothing heavy
+#: (tests/test_cli_limits.py checks it against both)
+HULL_RESOLUTION_RANGE = (2, 1024)
+
+
 def _hull_side(text: str) -> float:
     v = _positive_float(text)
     lo, hi = HULL_SIDE_RANGE
@@ -333,8 +340,8 @@ def configure_convert(p: argparse.ArgumentParser) -> None:
                    help="apply or ignore the calibration's radial distortion (default apply)")  # fmt: skip
     v.add_argument("--hull-side", type=_hull_side, default=None,
                    help="side of the coarse hull search area in mm (default: from the camera layout)")  # fmt: skip
-    v.add_argument("--hull-resolution", type=_int_at_least(2), default=48,
-                   help="voxels per side of the coarse hull grid (default 48)")  # fmt: skip
+    v.add_argument("--hull-resolution", type=_int_at_least(*HULL_RESOLUTION_RANGE), default=48,
+                   help="voxels per side of the coarse hull grid, {} to {} (default 48)".format(*HULL_RESOLUTION_RANGE))  # fmt: skip
     v.add_argument("--hull-floor", type=_float_or_none, default=0.0, metavar="MM",
                    help="floor height in mm below which the hull is cut ('none': no cut; default 0)")  # fmt: skip
     v.add_argument("--hull-statistic", default="centroid", choices=["centroid", "bbox"],
@@ -451,7 +458,8 @@ def configure_demo(p: argparse.ArgumentParser) -> None:
                    help="synthetic TotalCapture capture with IMUs (default) or the synthetic Human3.6M archive "
                         "(vision-only, protocols 1 and 2)")  # fmt: skip
     p.add_argument("--quick", action="store_true", help="tiny smoke version (about a minute; not a result)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the data, training and augmentation (default 0)")
+    p.add_argument("--seed", type=_int_at_least(0), default=0,
+                   help="seed of the data, training and augmentation, >= 0 (default 0)")  # fmt: skip
     p.add_argument("--fresh", action="store_true", help="delete --out first instead of resuming finished stages")
     p.add_argument("--workers", type=_int_at_least(1), default=None, help="processes for data generation (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

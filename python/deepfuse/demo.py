@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_write_json, keyed_folder
+from .errors import ArgumentError
 
 __all__ = ["DemoSettings", "run_demo", "configure_parser", "run_cli"]
 
@@ -49,11 +50,17 @@ log = logging.getLogger(__name__)
 
 
 class DemoSettings:
-    """What the demo runs. ``full`` (default) or ``quick``; everything derives from ``seed``."""
+    """What the demo runs. ``full`` (default) or ``quick``; everything derives from ``seed``
+    (an integer >= 0, else :class:`~deepfuse.errors.ArgumentError` naming ``seed``)."""
 
     def __init__(self, quick: bool = False, seed: int = 0) -> None:
         self.quick = bool(quick)
-        self.seed = int(seed)
+        try:
+            self.seed = int(seed)
+        except (TypeError, ValueError, OverflowError):
+            self.seed = -1
+        if self.seed < 0:  # numpy's seed sequences take no negative seed
+            raise ArgumentError(f"seed: --seed expected an integer >= 0, got {seed!r}")
         if quick:
             self.subjects = (1, 4)
             self.sequences: Any = {1: ["walking1", "acting1", "walking2"], 4: ["walking2"]}
@@ -455,13 +462,17 @@ def run_demo(
     workers: int | None = None,
     print_fn: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Run the demo; returns ``{"report": path, "timings": {...}, "tables": {...}, ...}``."""
+    """Run the demo; returns ``{"report": path, "timings": {...}, "tables": {...}, ...}``.
+
+    A ``seed`` below 0 raises :class:`~deepfuse.errors.ArgumentError` before anything is deleted
+    or written."""
     say = print_fn or (lambda m: print(m, flush=True))
+    settings = DemoSettings(quick, seed)  # a bad seed is refused before --fresh deletes anything
     out = Path(out)
     if fresh and out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
-    run = _Run(out, DemoSettings(quick, seed), progress, workers, say)
+    run = _Run(out, settings, progress, workers, say)
     logging.getLogger("deepfuse").setLevel(logging.ERROR)
     say(f"deepfuse demo{' --quick' if quick else ''}: output in {out} (seed {seed})")
     run.stage("synth", 1, "generating a synthetic capture in the TotalCapture layout", lambda: _synth(run))

@@ -9,7 +9,9 @@ processed. Reported: achieved Hz (timed frames / wall time) and per-stage latenc
 (:mod:`deepfuse.timing`: decode, centre, voxelise, stage 1, IMU-bone layer, stage 2, output;
 the ONNX backend runs the network as one ``network`` stage). The first ``--warmup`` frames are
 predicted but not timed; a ``--warmup`` not below the frames replayed (``--max-frames``, or the
-sequence's length) is an error, since no frame would be left to time.
+sequence's length) is an error, since no frame would be left to time. With ``--out``, every file
+the run will write there is checked before the replay starts (none may be a folder or lie below a
+file, and the folder must accept new files), as ``deepfuse predict`` does.
 
 Python API (what ``benchmarks/inference.py`` uses too)::
 
@@ -163,11 +165,31 @@ def _json_ready(res: dict) -> dict:
     return {k: v for k, v in res.items() if not isinstance(v, np.ndarray)}
 
 
+def _track_name(seq: Any) -> str:
+    """The stem of a sequence's output files: ``S<subject>_<sequence>``."""
+    return f"S{seq.subject}_{seq.sequence}"
+
+
+def _check_targets(out: Path, name: str, *, render: bool, export_onnx: bool) -> None:
+    """Every file :func:`run_cli` writes into ``out`` can be written (none is a folder, no parent
+    is a file, the nearest existing folder accepts a new file): checked before the replay, as
+    ``deepfuse predict`` does, so the error names ``--out`` and the file rather than a temporary
+    file after the whole replay. :class:`ArgumentError` otherwise."""
+    from ._atomic import check_target
+    from .outputs import FORMATS
+
+    files = [f"{name}.{ext}" for ext in (*FORMATS, *(("mp4",) if render else ()))] + ["live.json"]
+    if export_onnx:  # make_backend exports the graph into out
+        files.append("model.onnx")
+    for i, f in enumerate(files):
+        check_target(out / f, "out", writable=i == 0)  # one folder: probed once
+
+
 def _write_out(out: Path, res: dict, seq: Any, loaded: Any, args: argparse.Namespace) -> dict[str, str]:
     from ._atomic import atomic_write_json
     from .predict import _write_track, joint_names, render_cameras, render_video
 
-    name = f"S{seq.subject}_{seq.sequence}"
+    name = _track_name(seq)
     track = {"stage2": res["stage2"], "frames": res["frame_indices"], "centers": res["centers"],
              "confidence": res["confidence"]}  # fmt: skip
     files = _write_track(out, name, joint_names(loaded.spec), track, res["fps"])
@@ -206,6 +228,7 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.render:
         render_cameras(args.render_cameras, len(seq.cameras))  # checked before the replay
     if out is not None:
+        _check_targets(out, _track_name(seq), render=args.render, export_onnx=args.backend == "onnx" and not args.onnx)
         out.mkdir(parents=True, exist_ok=True)
     backend = make_backend(loaded, args.backend, onnx=args.onnx, workdir=out, threads=args.threads)
     res = replay(loaded, backend, seq, num_frames=args.max_frames, fps=args.fps, throttle=not args.no_throttle,
@@ -213,7 +236,7 @@ def run_cli(args: argparse.Namespace) -> int:
     label = (f"S{seq.subject} {seq.sequence}, backend {backend.name}, device {loaded.device}, centre {args.center}, "
              f"voxeliser {res['voxeliser']}: ")  # fmt: skip
     if args.json:
-        print(json.dumps({**_json_ready(res), "sequence": f"S{seq.subject}_{seq.sequence}", "backend": backend.name}))
+        print(json.dumps({**_json_ready(res), "sequence": _track_name(seq), "backend": backend.name}))
     else:
         print(format_replay(res, label=label))
     if out is not None:

@@ -20,7 +20,8 @@ per-joint confidence in [0, 1] (:mod:`deepfuse.confidence`). :func:`write_output
 The readers :func:`read_npz`, :func:`read_csv` and :func:`read_c3d` invert the writers.
 C3D files are written and read with the ``c3d`` package.
 
-Errors: a writer given a folder as its file (or a path below a file) raises
+Errors: a writer given a folder as its file (or a path below a file) or a track without joints
+(which no format could be read back from) raises
 :class:`~deepfuse.errors.ArgumentError` before it writes anything, and so does
 :func:`write_outputs` for any file it cannot write (it writes all of its files or none). A
 ``track`` that is not a :class:`PoseTrack` raises :class:`~deepfuse.errors.DTypeError`. A reader
@@ -211,7 +212,15 @@ def _check_c3d(track: PoseTrack, frame_rate: Any) -> float:
     return rate
 
 
+def _check_joints(track: PoseTrack, fmt: str) -> None:
+    """:class:`ArgumentError` for a track without joints, which ``fmt`` (``"CSV"``, ``".npz"``)
+    could not be read back from (like C3D, which holds 1 to 255 markers)."""
+    if not track.names:
+        raise ArgumentError(f"names: a {fmt} file needs at least one joint, the track has 0 joints")
+
+
 def _csv_text(track: PoseTrack) -> str:
+    _check_joints(track, "CSV")
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     cols = ("x", "y", "z", "conf") if track.expected_error is None else ("x", "y", "z", "conf", "err_mm")
@@ -249,9 +258,11 @@ def _c3d_bytes(track: PoseTrack, rate: float) -> bytes:
 def write_npz(path: str | os.PathLike, track: PoseTrack) -> Path:
     """Write ``track`` to an ``.npz`` (arrays ``names``, ``frames``, ``joints``, ``centers``,
     ``confidence`` and, when the track has it, ``expected_error_mm``), atomically. Returns the path.
-    A ``path`` that is a folder raises :class:`ArgumentError`."""
+    A ``path`` that is a folder and a track without joints raise :class:`ArgumentError` before
+    anything is written."""
     _check_file_path(path)
     track = _check_track(track)
+    _check_joints(track, ".npz")
     extra = {} if track.expected_error is None else {"expected_error_mm": track.expected_error}
     with atomic_path(path) as tmp:
         with open(tmp, "xb") as fh:
@@ -264,7 +275,8 @@ def write_csv(path: str | os.PathLike, track: PoseTrack) -> Path:
     """Write ``track`` as CSV: ``frame``, then ``<joint>_x,_y,_z`` (mm, 6 decimals),
     ``<joint>_conf`` (6 decimals) and, when the track has expected errors, ``<joint>_err_mm``
     (6 decimals) per joint; one row per frame. Returns the path. A ``path`` that is a folder
-    raises :class:`ArgumentError`."""
+    and a track without joints (no column to read back) raise :class:`ArgumentError` before
+    anything is written."""
     _check_file_path(path)
     return atomic_write_text(path, _csv_text(_check_track(track)))
 
@@ -294,9 +306,9 @@ def write_outputs(
 
     Returns ``{fmt: path}``. Each file is written atomically (a failing write leaves no file).
     Everything is checked before the first file is written, so bad input leaves no file at all:
-    an ``out_dir`` that is a file, a ``<name>.<fmt>`` that is a folder and, with ``c3d`` among
-    the formats, a bad ``frame_rate`` or a track beyond C3D's limits (module docstring) raise
-    :class:`ArgumentError`. ``frame_rate`` is only used (and checked) for the C3D file.
+    an ``out_dir`` that is a file, a ``<name>.<fmt>`` that is a folder, a track without joints
+    and, with ``c3d`` among the formats, a bad ``frame_rate`` or a track beyond C3D's limits
+    (module docstring) raise :class:`ArgumentError`. ``frame_rate`` is only used (and checked) for the C3D file.
     """
     track = _check_track(track)
     try:
@@ -315,6 +327,8 @@ def write_outputs(
     # every file's content is made before the first is written: nothing is left half-written
     c3d_data = _c3d_bytes(track, _check_c3d(track, frame_rate)) if "c3d" in fmts else b""
     csv_text = _csv_text(track) if "csv" in fmts else ""
+    if "npz" in fmts:
+        _check_joints(track, ".npz")
     paths: dict[str, Path] = {}
     for fmt in fmts:
         p = out / f"{stem}.{fmt}"

@@ -59,8 +59,8 @@ from typing import Any
 
 import numpy as np
 
-from .._atomic import atomic_write_json, file_lock, stale_temps
-from .._cli_args import HULL_SIDE_RANGE
+from .._atomic import atomic_write_json, file_lock, probe_write, stale_temps
+from .._cli_args import HULL_RESOLUTION_RANGE, HULL_SIDE_RANGE
 from ..centering import CaptureArea, HullCenterer
 from ..errors import ArgumentError, DeepfuseError, FormatError
 from ..geometry import Camera
@@ -129,7 +129,8 @@ class ConvertConfig:
         crop, or ``none``).
     batch : frames packed per block (shrunk so the decoded mattes stay under 256 MiB).
     hull_* : :class:`~deepfuse.centering.HullCenterer` settings (``hull_side`` mm of the coarse
-        area, None: from the camera layout, else in :data:`HULL_SIDE_RANGE`; ``hull_floor`` finite
+        area, None: from the camera layout, else in :data:`HULL_SIDE_RANGE`; ``hull_resolution``
+        voxels per side in :data:`HULL_RESOLUTION_RANGE`; ``hull_floor`` finite
         or None; ``hull_min_views`` at most the number of cameras converted when ``center`` is
         ``hull``).
     """
@@ -163,11 +164,16 @@ class ConvertConfig:
             raise ArgumentError(f"margin: must be a non-negative integer of pixels, got {c.margin!r}")
         if not 0.0 <= float(c.threshold) <= 1.0:
             raise ArgumentError(f"threshold: must be in [0, 1], got {c.threshold}")
-        for name, low in (("stride", 1), ("frames_per_shard", 1), ("batch", 1), ("hull_resolution", 2)):
+        res_lo, res_hi = HULL_RESOLUTION_RANGE
+        for name, low in (("stride", 1), ("frames_per_shard", 1), ("batch", 1), ("hull_resolution", res_lo)):
             if getattr(c, name) is None and name == "stride":
                 continue
             if int(getattr(c, name)) < low:
                 raise ArgumentError(f"{name}: must be >= {low}, got {getattr(c, name)}")
+        if int(c.hull_resolution) > res_hi:  # VoxelGrid's limit: refused here, not deep in the first sequence
+            raise ArgumentError(
+                f"hull_resolution: must be {res_lo} to {res_hi} voxels per side, got {c.hull_resolution}"
+            )
         if c.max_frames is not None and int(c.max_frames) < 1:
             raise ArgumentError(f"max_frames: must be >= 1, got {c.max_frames}")
         if c.distortion not in ("apply", "ignore"):
@@ -1251,17 +1257,15 @@ def _summary(rep: dict, cfg: ConvertConfig, out: str) -> str:
 
 
 def _check_report_target(path: Path) -> None:
-    """ConvertError naming ``--report PATH`` when it cannot be written (checked up front)."""
-    import tempfile
-
+    """ConvertError naming ``--report PATH`` when it cannot be written (checked up front; the
+    folder must exist and accept a file, :func:`deepfuse._atomic.probe_write`)."""
     parent = path.parent if str(path.parent) else Path(".")
     if path.is_dir():
         raise ConvertError(f"--report {path}: is a folder, expected a file path")
     if not parent.is_dir():
         raise ConvertError(f"--report {path}: the folder {parent} does not exist")
     try:
-        with tempfile.NamedTemporaryFile(dir=parent, prefix=f".{path.name}.", suffix=".check"):
-            pass
+        probe_write(parent, path.name)
     except OSError as exc:
         raise ConvertError(f"--report {path}: cannot be written ({exc.strerror or exc})") from exc
 
