@@ -104,16 +104,31 @@ def test_demo_negative_seed_names_the_option(tmp_path, capsys):
     assert command_parser("demo").parse_args(["--seed", "0"]).seed == 0
 
 
-def test_run_demo_refuses_a_negative_seed_before_deleting_anything(tmp_path):
-    from deepfuse.demo import DemoSettings, run_demo
+@pytest.mark.parametrize("which", ["totalcapture", "h36m"])
+def test_run_demo_refuses_a_negative_seed_before_deleting_anything(tmp_path, which):
+    """Both demos' Python entry points (the Human3.6M one used to fail deep inside, after
+    --fresh had deleted the folder)."""
+    if which == "h36m":
+        from deepfuse.demo_h36m import H36MDemoSettings as Settings
+        from deepfuse.demo_h36m import run_h36m_demo as run
+
+        quiet = {"say": lambda m: None}
+    else:
+        from deepfuse.demo import DemoSettings as Settings
+        from deepfuse.demo import run_demo as run
+
+        quiet = {"print_fn": lambda m: None}
 
     out = tmp_path / "demo"
     out.mkdir()
     (out / "keep.txt").write_text("x")
-    with pytest.raises(ArgumentError, match=r"^seed: --seed expected an integer >= 0, got -1$"):
-        run_demo(out, quick=True, seed=-1, fresh=True, progress=False, print_fn=lambda m: None)
+    with pytest.raises(ArgumentError, match=r"^seed: expected a non-negative integer, got -1$"):
+        run(out, quick=True, seed=-1, fresh=True, progress=False, **quiet)
     assert (out / "keep.txt").read_text() == "x"
-    assert DemoSettings(True, 7).seed == 7
+    assert Settings(True, 7).seed == 7
+    for bad in (1.5, "3", None, True):
+        with pytest.raises(ArgumentError, match="^seed: "):
+            Settings(True, bad)
 
 
 # --------------------------------------------------------------------------------------------------

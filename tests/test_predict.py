@@ -253,6 +253,31 @@ def test_the_scored_outputs_are_checked_up_front(tmp_path):
             _check_targets(out, ["S4_walking2"], rerun=None, render=False, score=True)
 
 
+def test_the_onnx_export_and_the_folder_are_checked_up_front(tmp_path, monkeypatch):
+    """The ONNX backend without --onnx exports model.onnx into --out: a folder of that name is
+    refused before any frame (it used to fail after loading, from the exporter); and --out's
+    nearest existing folder must accept a new file (one probe, as live does)."""
+    from deepfuse import _atomic
+    from deepfuse.errors import ArgumentError
+    from deepfuse.predict import _check_targets
+
+    out = tmp_path / "o"
+    (out / "model.onnx").mkdir(parents=True)
+    _check_targets(out, ["S4_walking2"], rerun=None, render=False, score=False)  # torch, or --onnx given
+    with pytest.raises(ArgumentError, match=r"out: .*model\.onnx is a folder"):
+        _check_targets(out, ["S4_walking2"], rerun=None, render=False, score=False, export_onnx=True)
+    probed = []
+
+    def refuse(folder, name=""):
+        probed.append(str(folder))
+        raise PermissionError(13, "Permission denied", str(folder))
+
+    monkeypatch.setattr(_atomic, "probe_write", refuse)
+    with pytest.raises(ArgumentError, match=r"out: .*summary\.json cannot be written \(Permission denied in "):
+        _check_targets(tmp_path / "new" / "p", ["S4_walking2"], rerun=None, render=False, score=False)
+    assert probed == [str(tmp_path)]  # the nearest existing folder, probed once
+
+
 def _near(img, color, tol=60):
     return int((np.abs(img.astype(int) - np.array(color)).max(axis=-1) < tol).sum())
 

@@ -42,7 +42,6 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_write_json, keyed_folder
-from .errors import ArgumentError
 
 __all__ = ["DemoSettings", "run_demo", "configure_parser", "run_cli"]
 
@@ -55,12 +54,9 @@ class DemoSettings:
 
     def __init__(self, quick: bool = False, seed: int = 0) -> None:
         self.quick = bool(quick)
-        try:
-            self.seed = int(seed)
-        except (TypeError, ValueError, OverflowError):
-            self.seed = -1
-        if self.seed < 0:  # numpy's seed sequences take no negative seed
-            raise ArgumentError(f"seed: --seed expected an integer >= 0, got {seed!r}")
+        from .synth.pipeline import check_seed
+
+        self.seed = check_seed(seed, "seed")
         if quick:
             self.subjects = (1, 4)
             self.sequences: Any = {1: ["walking1", "acting1", "walking2"], 4: ["walking2"]}

@@ -51,7 +51,9 @@ class H36MDemoSettings:
     """What the Human3.6M demo runs (``quick`` or full); everything derives from ``seed``."""
 
     def __init__(self, quick: bool = False, seed: int = 0) -> None:
-        self.quick, self.seed = bool(quick), int(seed)
+        from .synth.pipeline import check_seed
+
+        self.quick, self.seed = bool(quick), check_seed(seed, "seed")
         if quick:
             self.subjects: tuple[int, ...] = (1, 9, 11)
             self.actions: tuple[str, ...] | None = ("Directions", "Walking")
@@ -229,6 +231,7 @@ def run_h36m_demo(
 
     from .demo import _machine, _State
 
+    s = H36MDemoSettings(quick, seed)  # a bad seed is refused before --fresh deletes anything
     logging.getLogger("deepfuse").setLevel(logging.ERROR)
     out = Path(out)
     if fresh and out.exists():
@@ -236,7 +239,6 @@ def run_h36m_demo(
 
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
-    s = H36MDemoSettings(quick, seed)
     state = _State(out / "demo_state.json")
     info: dict[str, Any] = {"machine": _machine(), "timings": {}, "train": {}, "tables": {}}
     t_all = time.perf_counter()

@@ -543,10 +543,13 @@ def _check_args(center: str, backend: str, batch_size: Any, onnx: Any = None) ->
     return center
 
 
-def _check_targets(out: Path, names: Sequence[str], *, rerun: Any, render: bool, score: bool) -> None:
+def _check_targets(out: Path, names: Sequence[str], *, rerun: Any, render: bool, score: bool,
+                   export_onnx: bool = False) -> None:  # fmt: skip
     """Every file :func:`predict_capture` will write can be written (none is a folder, no parent
-    is a file): checked before any frame is predicted, so the error names ``--out`` or
-    ``--rerun`` and the file, not a temporary file after the whole run."""
+    is a file, the nearest existing folder of ``out`` accepts a new file): checked before any
+    frame is predicted, so the error names ``--out`` or ``--rerun`` and the file, not a temporary
+    file after the whole run. ``export_onnx``: the ONNX backend exports ``model.onnx`` into
+    ``out`` (no ``--onnx`` file given)."""
     from ._atomic import check_target
     from .outputs import FORMATS
 
@@ -554,8 +557,10 @@ def _check_targets(out: Path, names: Sequence[str], *, rerun: Any, render: bool,
     files = ["summary.json", *(scored if score else ())]
     for name in names:
         files += [f"{name}.{ext}" for ext in (*FORMATS, *(("mp4",) if render else ()))]
-    for f in files:
-        check_target(out / f, "out")
+    if export_onnx:
+        files.append("model.onnx")
+    for i, f in enumerate(files):
+        check_target(out / f, "out", writable=i == 0)  # one folder: probed once
     if rerun:
         for name in names:
             check_target(_rerun_path(rerun, name, len(names) > 1), "rerun")
@@ -711,7 +716,8 @@ def predict_capture(
     seqs, rate, k, frames = _open_inputs(loaded, root, calibration, split, subjects, sequences, stride, max_frames,
                                          score)  # fmt: skip
     show = render_cameras(cameras_to_render, k) if render else None
-    _check_targets(out, [f"S{seq.subject}_{seq.sequence}" for seq in seqs], rerun=rerun, render=render, score=score)
+    _check_targets(out, [f"S{seq.subject}_{seq.sequence}" for seq in seqs], rerun=rerun, render=render, score=score,
+                   export_onnx=backend == "onnx" and onnx is None)  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     be = make_backend(loaded, backend, onnx=onnx, workdir=out, threads=num_threads)
     timer = StageTimer(loaded.device)
