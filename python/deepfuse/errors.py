@@ -2,6 +2,8 @@
 
 Every error the library raises on bad input is a subclass of :class:`DeepfuseError` and also of
 the matching builtin (``ValueError`` or ``TypeError``), so ``except ValueError`` keeps working.
+A lookup by an unknown name (a method, joint set or metric that a result table does not hold)
+raises :class:`UnknownKeyError`, which is also a ``KeyError``.
 The Rust core raises these same classes (looked up here by name), so a caller never sees a raw
 Rust error or a panic: an output too large for memory raises :class:`AllocationError` (a
 ``MemoryError``), a panic inside the core :class:`InternalError` (a ``RuntimeError``), and Ctrl-C
@@ -20,6 +22,7 @@ __all__ = [
     "GridError",
     "ArgumentError",
     "FormatError",
+    "UnknownKeyError",
     "AllocationError",
     "InternalError",
 ]
@@ -70,6 +73,18 @@ class FormatError(DeepfuseError, ValueError):
         super().__init__(where + message)
         self.path = path
         self.line = line
+
+
+class UnknownKeyError(DeepfuseError, KeyError):
+    """A lookup by a key that does not exist (an unknown method, joint set, metric, breakdown or
+    group of a result table). The message names the level and lists the keys that do exist.
+
+    Also a ``KeyError``, so ``except KeyError`` keeps working; unlike a plain ``KeyError`` its
+    ``str()`` is the message itself, not the message in quotes.
+    """
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if len(self.args) == 1 else super().__str__()
 
 
 class AllocationError(DeepfuseError, MemoryError):

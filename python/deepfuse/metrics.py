@@ -56,7 +56,7 @@ import numpy as np
 from . import skeleton
 from ._atomic import atomic_write_bytes
 from ._validate import as_float_array, as_int, check_finite, int_value, stable_norm
-from .errors import ArgumentError, DTypeError, FormatError, ShapeError
+from .errors import ArgumentError, DTypeError, FormatError, ShapeError, UnknownKeyError
 from .sample import subject_label
 
 __all__ = [
@@ -130,14 +130,30 @@ def _pose_pair(pred: Any, gt: Any) -> tuple[np.ndarray, np.ndarray]:
     return p, g
 
 
+def _distance(p: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """``|p - g|`` along the last axis of two finite float64 arrays ``(..., 3)`` -> ``(...)``.
+
+    Exactly ``np.linalg.norm(p - g, axis=-1)`` where that norm lies in [1e-150, 1e150] (every
+    pose in mm); elsewhere the rows are scaled first (:func:`stable_norm`), so the result is
+    finite whenever the true distance is, and ``inf`` only where it overflows float64 itself.
+    """
+    with np.errstate(over="ignore"):  # a difference that overflows is a distance that does too
+        d = p - g
+    e = stable_norm(d)
+    if e.size and np.isnan(e.max()):  # finite inputs: NaN only where ``p - g`` overflowed to inf
+        e[np.isnan(e)] = np.inf
+    return e
+
+
 def mpjpe(pred: Any, gt: Any) -> np.ndarray:
     """Per-joint Euclidean error.
 
     pred, gt : (N, J, 3) positions in mm (any leading shape ``(..., J, 3)`` works).
-    Returns (N, J) float64 errors in mm. Average it for the usual MPJPE number.
+    Returns (N, J) float64 errors in mm. Average it for the usual MPJPE number. Coordinates of
+    any finite magnitude give a finite error (no overflow of the squares near 1e154 mm).
     """
     p, g = _pose_pair(pred, gt)
-    return np.linalg.norm(p - g, axis=-1)
+    return _distance(p, g)
 
 
 def procrustes_align(
@@ -204,7 +220,7 @@ def pa_mpjpe(pred: Any, gt: Any, *, scale: bool = True) -> np.ndarray:
     """
     aligned = procrustes_align(pred, gt, scale=scale)
     g = np.asarray(gt, dtype=np.float64)
-    return stable_norm(aligned - g)
+    return _distance(aligned, g)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -466,8 +482,25 @@ class Results:
     def joint_sets(self) -> list[str]:
         return list(dict.fromkeys(r.joint_set for r in self.rows))
 
-    def _js(self, joint_set: str | None) -> str:
-        return self.joint_sets[0] if joint_set is None else joint_set
+    def _js(self, joint_set: str | None) -> str | None:
+        if joint_set is not None:
+            return joint_set
+        sets = self.joint_sets
+        return sets[0] if sets else None
+
+    def _unknown(self, key: tuple) -> UnknownKeyError:
+        """The error for a key with no row: the first level (stage, joint set, metric, breakdown,
+        group) whose value no row has, with the values that level does have."""
+        rows = list(self.rows)
+        for depth, (level, k) in enumerate(zip(_KEY_LEVELS, key)):
+            have = list(dict.fromkeys(r.key()[depth] for r in rows))
+            if k not in have:
+                within = ", ".join(f"{lv} {v!r}" for lv, v in zip(_KEY_LEVELS[:depth], key[:depth]))
+                return UnknownKeyError(
+                    f"unknown {level} {k!r}{f' for {within}' if within else ''} (have: {_listing(have)})"
+                )
+            rows = [r for r in rows if r.key()[depth] == k]
+        return UnknownKeyError(f"no result for {key}")  # not reached: every level matched a row
 
     def get(self, stage: str, joint_set: str | None = None, metric: str = "mpjpe", breakdown: str = "overall",
             group: str = "all") -> ResultRow | None:  # fmt: skip
@@ -476,10 +509,13 @@ class Results:
 
     def value(self, stage: str, joint_set: str | None = None, metric: str = "mpjpe", breakdown: str = "overall",
               group: str = "all") -> float:  # fmt: skip
-        """The mean error in mm of one row; KeyError naming the keys when there is no such row."""
+        """The mean error in mm of one row (NaN where it was not finite).
+
+        No such row raises :class:`~deepfuse.errors.UnknownKeyError` (a ``KeyError``) naming the
+        first unknown level (stage, joint set, metric, breakdown or group) and the keys it has."""
         row = self.get(stage, joint_set, metric, breakdown, group)
         if row is None:
-            raise KeyError(f"no result for {(stage, self._js(joint_set), metric, breakdown, group)}")
+            raise self._unknown((stage, self._js(joint_set), metric, breakdown, group))
         return float("nan") if row.value is None else row.value
 
     def select(self, **equal: Any) -> list[ResultRow]:
@@ -488,7 +524,10 @@ class Results:
 
     def groups(self, breakdown: str, stage: str | None = None, joint_set: str | None = None,
                metric: str = "mpjpe") -> dict[str, ResultRow]:  # fmt: skip
-        """``{group: row}`` of one breakdown, in report order (default: the first stage)."""
+        """``{group: row}`` of one breakdown, in report order (default: the first stage); empty
+        where there is no such breakdown."""
+        if not self.rows:
+            return {}
         st = self.stages[0] if stage is None else stage
         return {
             r.group: r for r in self.select(stage=st, joint_set=self._js(joint_set), metric=metric, breakdown=breakdown)
@@ -514,15 +553,117 @@ class Results:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Results:
-        """Inverse of :meth:`to_dict`; a ValueError for anything else."""
-        if not isinstance(d, Mapping) or list(d.get("columns") or []) != list(RESULT_COLUMNS) or "rows" not in d:
-            raise ArgumentError(f"not a deepfuse results table (expected columns {list(RESULT_COLUMNS)})")
-        rows = [ResultRow(*(r[:5]), None if r[5] is None else float(r[5]), int(r[6])) for r in d["rows"]]
-        return cls(tuple(rows), dict(d.get("meta") or {}))
+        """Inverse of :meth:`to_dict`; :class:`~deepfuse.errors.FormatError` (a ``ValueError``)
+        naming the field or row for anything else."""
+        return _results_from_dict(d)
 
     @classmethod
-    def from_json(cls, text: str) -> Results:
-        return cls.from_dict(json.loads(text))
+    def from_json(cls, text: str | bytes) -> Results:
+        """Inverse of :meth:`to_json`; :class:`~deepfuse.errors.FormatError` (a ``ValueError``)
+        for text that is not JSON (naming the line and column) or not a results table,
+        :class:`~deepfuse.errors.DTypeError` for an argument that is not ``str`` or ``bytes``."""
+        return _results_from_json(text)
+
+
+_KEY_LEVELS = ("stage", "joint set", "metric", "breakdown", "group")
+
+
+def _listing(keys: Iterable[Any], most: int = 40) -> str:
+    """``'a', 'b', 'c'`` (at most ``most`` of them, then a count), or ``none``."""
+    keys = list(keys)
+    text = ", ".join(repr(k) for k in keys[:most])
+    if len(keys) > most:
+        text += f", ... ({len(keys)} in all)"
+    return text or "none"
+
+
+def _json_type(x: Any) -> str:
+    """The JSON name of a decoded value's type (for messages)."""
+    if x is None:
+        return "null"
+    if isinstance(x, bool):
+        return "a boolean"
+    if isinstance(x, (int, float)):
+        return "a number"
+    if isinstance(x, str):
+        return "a string"
+    if isinstance(x, Mapping):
+        return "an object"
+    if isinstance(x, (list, tuple)):
+        return "an array"
+    return type(x).__name__
+
+
+def _results_from_dict(d: Any, path: Any = None) -> Results:
+    """:class:`Results` of a decoded :meth:`Results.to_dict`; FormatError naming ``path`` (if any)
+    and the field or row otherwise."""
+
+    def bad(what: str) -> FormatError:
+        return FormatError(f"not a deepfuse results table: {what}", path)
+
+    if not isinstance(d, Mapping):
+        raise bad(f"expected an object with 'meta', 'columns' and 'rows', got {_json_type(d)}")
+    missing = [k for k in ("columns", "rows") if k not in d]
+    if missing:
+        raise bad(f"missing {' and '.join(map(repr, missing))} (expected columns {list(RESULT_COLUMNS)})")
+    cols = d["columns"]
+    if isinstance(cols, (str, bytes)) or not isinstance(cols, Sequence) or list(cols) != list(RESULT_COLUMNS):
+        shown = list(cols) if isinstance(cols, Sequence) and not isinstance(cols, (str, bytes)) else _json_type(cols)
+        raise bad(f"'columns' must be {list(RESULT_COLUMNS)}, got {shown}")
+    meta = d.get("meta")
+    if meta is not None and not isinstance(meta, Mapping):
+        raise bad(f"'meta' must be an object, got {_json_type(meta)}")
+    raw = d["rows"]
+    if isinstance(raw, (str, bytes)) or not isinstance(raw, Sequence):
+        raise bad(f"'rows' must be an array of rows, got {_json_type(raw)}")
+    rows = []
+    for i, r in enumerate(raw):
+        if isinstance(r, (str, bytes)) or not isinstance(r, Sequence) or len(r) != len(RESULT_COLUMNS):
+            got = f"{len(r)} values" if isinstance(r, Sequence) and not isinstance(r, (str, bytes)) else _json_type(r)
+            raise bad(f"rows[{i}]: expected {len(RESULT_COLUMNS)} values ({', '.join(RESULT_COLUMNS)}), got {got}")
+        for col, v in zip(RESULT_COLUMNS[:5], r[:5]):
+            if not isinstance(v, str):
+                raise bad(f"rows[{i}]: {col} must be a string, got {_json_type(v)}")
+        v, n = r[5], r[6]
+        if v is not None and (
+            isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating))
+        ):
+            raise bad(f"rows[{i}]: value must be a number of mm or null, got {_json_type(v)}")
+        count = None if isinstance(n, (bool, np.bool_)) else int_value(n)
+        if count is None or count < 0:
+            raise bad(f"rows[{i}]: count must be a non-negative integer, got {n!r}")
+        rows.append(ResultRow(*r[:5], None if v is None else float(v), count))
+    return Results(tuple(rows), dict(meta or {}))
+
+
+def _results_from_json(text: Any, path: Any = None) -> Results:
+    """:class:`Results` of JSON text (str or UTF-8 bytes); FormatError naming ``path`` (if any)
+    and the line and column of a syntax error, or the field or row of a wrong value."""
+    if isinstance(text, (bytes, bytearray, memoryview)):
+        try:
+            text = bytes(text).decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise FormatError(f"not UTF-8 text ({exc})", path) from exc
+    if not isinstance(text, str):
+        raise DTypeError(f"Results.from_json: expected JSON text (str or bytes), got {type(text).__name__}")
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise FormatError(
+            f"not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})", path, exc.lineno
+        ) from exc
+    except RecursionError as exc:
+        raise FormatError("not a deepfuse results table: JSON nested too deeply", path) from exc
+    return _results_from_dict(d, path)
+
+
+def _std(x: np.ndarray) -> float:
+    """``x.std()`` of finite non-negative errors, exactly that up to 1e150 mm; larger ones are
+    scaled by their maximum first so the squares do not overflow."""
+    top = float(x.max(initial=0.0))
+    if top <= 1e150 or not math.isfinite(top):
+        return float(x.std())
+    return top * float((x / top).std())
 
 
 def _block_rows(stage: str, js: JointSet, metric: str, e: np.ndarray, group_index: dict) -> list[ResultRow]:
@@ -530,7 +671,7 @@ def _block_rows(stage: str, js: JointSet, metric: str, e: np.ndarray, group_inde
     fm = e.mean(axis=1)
     n = int(fm.size)
     rows = [ResultRow(stage, js.name, metric, "overall", "all", float(fm.mean()), n)]
-    for stat, v in (("median", np.median(fm)), ("std", fm.std()), ("max", fm.max())):
+    for stat, v in (("median", np.median(fm)), ("std", _std(fm)), ("max", fm.max())):
         rows.append(ResultRow(stage, js.name, metric, "frame_stats", stat, float(v), n))
     if "action" in group_index:
         means = [float(fm[ix].mean()) for ix in group_index["action"].values()]
@@ -746,7 +887,7 @@ class Evaluator:
             p_rel = p - p[:, r : r + 1] if r is not None else p
             for js in self.joint_sets:
                 sel = list(js.indices)
-                e = np.linalg.norm(p_rel[:, sel] - g_rel[:, sel], axis=-1)
+                e = _distance(p_rel[:, sel], g_rel[:, sel])
                 self._errors.setdefault((name, js.name, "mpjpe"), []).append(e.astype(np.float64))
                 e_pa = pa_mpjpe(p[:, sel], g[:, sel], scale=self.pa_scale)
                 self._errors.setdefault((name, js.name, "pa_mpjpe"), []).append(e_pa)
@@ -796,15 +937,20 @@ class Evaluator:
         for js in self.joint_sets:
             if js.name == joint_set:
                 return js
-        raise KeyError(f"joint set {joint_set!r} not evaluated (have {[j.name for j in self.joint_sets]})")
+        raise UnknownKeyError(
+            f"unknown joint set {joint_set!r}: not evaluated (have: {_listing(j.name for j in self.joint_sets)})"
+        )
 
     def joint_errors(self, method: str, metric: str = "mpjpe", joint_set: str | None = None) -> np.ndarray:
-        """Per-frame per-joint errors (N_kept, J_set) mm of one method, metric and joint set."""
+        """Per-frame per-joint errors (N_kept, J_set) mm of one method, metric and joint set.
+
+        An unknown method, metric or joint set raises :class:`~deepfuse.errors.UnknownKeyError`
+        (a ``KeyError``) naming it and listing those evaluated."""
         self._check_ready()
         if metric not in METRICS:
-            raise KeyError(f"metric {metric!r} unknown (have {METRICS})")
+            raise UnknownKeyError(f"unknown metric {metric!r} (have: {_listing(METRICS)})")
         if method not in (self.methods or ()):
-            raise KeyError(f"method {method!r} not evaluated (have {self.methods})")
+            raise UnknownKeyError(f"unknown method {method!r}: not evaluated (have: {_listing(self.methods or ())})")
         js = self._joint_set(joint_set)
         chunks = self._errors[(method, js.name, metric)]
         if len(chunks) > 1:  # consolidate once
@@ -940,10 +1086,7 @@ def read_json(path: str | os.PathLike) -> Results:
     the file for anything else."""
     with open(path, "rb") as fh:
         data = fh.read()
-    try:
-        return Results.from_dict(json.loads(data.decode("utf-8")))
-    except (ValueError, TypeError, KeyError, IndexError, AttributeError) as exc:
-        raise FormatError(f"not a deepfuse results file ({exc})", path) from exc
+    return _results_from_json(data, path)
 
 
 def result_rows(results: Results) -> list[dict[str, Any]]:

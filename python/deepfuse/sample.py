@@ -403,9 +403,19 @@ class InputSpec:
     @classmethod
     def from_json(cls, text: str) -> InputSpec:
         """Inverse of :meth:`to_json`; :class:`~deepfuse.errors.ArgumentError` for text that is not
-        the JSON of an InputSpec."""
+        the JSON of an InputSpec (a syntax error names its line and column; a wrongly typed field
+        names the field)."""
         try:
             d = json.loads(text)
         except (TypeError, ValueError) as exc:
             raise ArgumentError(f"InputSpec: not valid JSON ({exc})") from exc
+        if isinstance(d, Mapping):  # the array fields, which from_dict turns into tuples as given
+            names, table = d.get("camera_names"), d.get("bone_directions")
+            if names is not None and not (isinstance(names, list) and all(isinstance(n, str) for n in names)):
+                raise ArgumentError(f"InputSpec.camera_names: expected an array of name strings, got {names!r}")
+            if table is not None and not isinstance(table, list):
+                raise ArgumentError(f"InputSpec.bone_directions: expected an array of (x, y, z) arrays, got {table!r}")
+            for b, row in enumerate(table or ()):
+                if not isinstance(row, list):
+                    raise ArgumentError(f"InputSpec.bone_directions[{b}]: expected an (x, y, z) array, got {row!r}")
         return cls.from_dict(d)
