@@ -1277,7 +1277,10 @@ def _restore(run: _Run, path: Path, ck: Mapping[str, Any]) -> None:
 
 
 #: Where the final validation of a run stopped at ``train.max_steps`` keeps the best weights it
-#: replaced, so that a resume (which does not replay that validation) can put them back.
+#: replaced, so that a resume (which does not replay that validation) can put them back. Not
+#: weights to use (``best.safetensors`` is the stopped run's best): the log line of the stop and
+#: the summary's ``best_before_stop`` name it, and it goes when a resume puts it back, when the run
+#: finishes all its epochs, or with ``--fresh`` (resume=False).
 _BEST_BEFORE_STOP = Path("checkpoints") / "best_before_stop.safetensors"
 
 
@@ -1400,7 +1403,7 @@ def _start(run: _Run, progress: bool | None) -> None:
         sel = _selection(run)
         role = "selects best.safetensors" if run.data.selects_best else "monitoring only, no best.safetensors"
         val = f", {len(run.val_ds)} validation (split {sel['split']!r}, {sel['center_mode']} centring; {role})"
-    for w in run.data.warnings:
+    for w in run.data.warnings if run.is_main else ():  # found in the same data by every process: said once
         run.log(f"warning: {w}")
     for line in run.data.bones.get("lines", []):
         run.log(f"bone directions estimated from {run.data.bones['num_frames']} training frames: {line}")
@@ -1638,6 +1641,8 @@ def _keep_best(run: _Run, v: Mapping[str, Any], *, before_stop: bool = False) ->
             if before_stop and best.is_file():
                 prev.parent.mkdir(parents=True, exist_ok=True)
                 os.replace(best, prev)
+                run.log(f"best.safetensors: the weights of step {st.global_step} (the final validation); the best "
+                        f"weights they replace are kept in {prev} for a resume, which puts them back")  # fmt: skip
             elif before_stop:
                 prev.unlink(missing_ok=True)
             extra = {"name": run.cfg.name, "weights": "best", "epoch": st.epoch, "global_step": st.global_step,
@@ -1736,7 +1741,7 @@ def _validation_record(run: _Run) -> dict[str, Any] | None:
 
 
 def _summary(run: _Run, outcome: str) -> dict[str, Any]:
-    best = _best_record(run)
+    best, prev = _best_record(run), run.out / _BEST_BEFORE_STOP
     return {
         "name": run.cfg.name,
         "out_dir": str(run.out),
@@ -1757,14 +1762,20 @@ def _summary(run: _Run, outcome: str) -> dict[str, Any]:
         "weights_kind": "final",
         "best_weights": None if best is None else best["weights"],
         "best": best,
+        "best_before_stop": str(prev) if outcome == "max_steps" and prev.is_file() else None,
         "validation": _validation_record(run),
         "bone_directions": run.data.bones,
     }
 
 
 def _finish(run: _Run, outcome: str) -> dict[str, Any]:
-    """Final validation, ``model.safetensors``, the curves, ``summary.json``; returns the summary."""
+    """Final validation, ``model.safetensors``, the curves, ``summary.json``; returns the summary.
+    A run that finished its epochs removes any ``checkpoints/best_before_stop.safetensors`` left
+    from an earlier stop: its last checkpoint agrees with ``best.safetensors``, so no resume needs it."""
     _final_validation(run, outcome)
+    if outcome == "done" and run.is_main:
+        with contextlib.suppress(OSError):
+            (run.out / _BEST_BEFORE_STOP).unlink(missing_ok=True)
     summary = _summary(run, outcome)
     # every process takes part in the calibration passes (under DDP each one collects its own
     # share of the validation frames); the main process fits and writes
@@ -1886,9 +1897,24 @@ def _read_jsonl(path: Path) -> list[dict[str, Any]]:
 # ------------------------------------------------------------------------------------------------
 
 
+#: How the log lines that the other processes of a DDP run print too begin: warnings and errors,
+#: which may concern one process only (a checkpoint only it could not read). Everything else, the
+#: progress of the run, is the main process's to print.
+_EVERY_PROCESS = ("warning:", "error:")
+
+
 def _default_log(rank: int) -> Callable[[str], None]:
+    """The run's default line printer (stderr): every line on the main process (rank 0); on the
+    others only warnings and errors (:data:`_EVERY_PROCESS`), prefixed ``[rank N]`` so that a
+    problem of one process is seen and placed. Exceptions are not logged here: they end the
+    process that raised them, with its own message (``deepfuse train: error: ...``)."""
     if rank != 0:
-        return lambda s: None
+
+        def emit(line: str) -> None:
+            if line.startswith(_EVERY_PROCESS):
+                print(f"[rank {rank}] {line}", file=sys.stderr, flush=True)
+
+        return emit
     return lambda s: print(s, file=sys.stderr, flush=True)
 
 
@@ -1929,18 +1955,23 @@ def train(
         overrides : dotted keys (``{"train.epochs": 2}`` or ``["train.epochs=2"]``).
     out_dir : run folder (default ``config.out_dir``, i.e. ``runs/<name>``). It receives
         ``config.json``, ``metrics.jsonl``, ``checkpoints/step_*.pt``, ``model.safetensors``,
-        ``best.safetensors``, ``training_curves.png`` and ``summary.json``.
+        ``best.safetensors``, ``training_curves.png`` and ``summary.json``. A run stopped at
+        ``train.max_steps`` whose final validation chose new best weights also keeps the ones they
+        replaced in ``checkpoints/best_before_stop.safetensors``, for a resume to put back (the
+        best weights to use are ``best.safetensors``); a resume that puts them back, a run that
+        finishes its epochs and ``resume=False`` remove it.
     datasets : ``(train, val)`` torch datasets to use instead of ``config.data`` (val may be None).
     resume : ``"auto"`` (continue from the newest readable checkpoint in ``out_dir`` if any), True
         (the same, but there must be one), False (start afresh, clearing the metrics log and old
         checkpoints), or a checkpoint path.
     progress : tqdm bar (default ``train.progress``, rank 0 only). log : line printer (default
-        stderr on rank 0).
+        stderr: every line on rank 0; under DDP the other ranks print their warnings, as
+        ``[rank N] warning: ...``, and nothing else).
 
     Summary: ``out_dir``, ``weights``, ``best_weights``, ``global_step``, ``epochs_done``,
     ``val`` (last validation), ``val_initial`` (before training, if run), ``history`` (one
     record per validation), ``samples_per_s`` (training throughput), ``seconds``, ``interrupted``,
-    ``stopped_at_max_steps``.
+    ``stopped_at_max_steps``, ``best_before_stop`` (the file above after such a stop, else None).
 
     Raises :class:`~deepfuse.errors.DeepfuseError` subclasses for bad configs and data
     (:class:`ConfigError`, also for a resume with a changed config; ``FormatError``,
@@ -1957,11 +1988,11 @@ def train(
         raise RunFolderError(f"{out}: the run folder (--out / out_dir) is a file, not a folder; give another --out")
     afresh = resume in (False, None) or (resume == "auto" and not list_checkpoints(out))
     if cfg.train.init_weights and afresh:  # before the data are read (a resume does not read it)
-        from .weights import _existing, read_weights_info
+        from .weights import existing_weights_file, read_weights_info
 
         try:
             if Path(cfg.train.init_weights).suffix == ".pt":  # a whole checkpoint: loaded once, later
-                _existing(cfg.train.init_weights)
+                existing_weights_file(cfg.train.init_weights)
             else:
                 read_weights_info(cfg.train.init_weights)  # the header only
         except FileNotFoundError as exc:

@@ -36,7 +36,7 @@ from .errors import ArgumentError, FormatError, GridError
 from .sample import InputSpec
 
 __all__ = ["WEIGHTS_FORMAT", "CHECKPOINT_FORMAT", "CALIBRATION_KEY", "WeightsInfo", "save_weights", "load_weights",
-           "read_weights_info", "add_calibration"]  # fmt: skip
+           "read_weights_info", "add_calibration", "existing_weights_file"]  # fmt: skip
 
 WEIGHTS_FORMAT = "deepfuse-weights-1"
 #: The metadata entry holding the confidence calibration (optional).
@@ -198,7 +198,7 @@ def add_calibration(path: str | os.PathLike, calibration: Any, out: str | os.Pat
     ``out`` (default: ``path`` itself, atomically). The tensors are copied unchanged."""
     from safetensors import safe_open
 
-    p = _existing(path)
+    p = existing_weights_file(path)
     info = _safetensors_info(p)
     nj = int(info.config["num_joints"])
     if calibration.num_joints != nj:
@@ -233,7 +233,13 @@ def _checkpoint_info(path: Path, ck: dict) -> WeightsInfo:
     return WeightsInfo(spec, cfg, extra, str(path))
 
 
-def _existing(path: str | os.PathLike) -> Path:
+def existing_weights_file(path: str | os.PathLike) -> Path:
+    """``path`` as a :class:`~pathlib.Path` once it names an existing file: the check every reader
+    of weights files and training checkpoints (``.safetensors``, ``.pt``) runs before opening one.
+
+    Raises :class:`FileNotFoundError` (``"<path>: no such weights file"``) when nothing is there,
+    :class:`~deepfuse.errors.FormatError` naming the path when it is a folder. The file's content
+    is not read."""
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"{p}: no such weights file")
@@ -244,7 +250,7 @@ def _existing(path: str | os.PathLike) -> Path:
 
 def read_weights_info(path: str | os.PathLike) -> WeightsInfo:
     """The :class:`WeightsInfo` of a weights file or checkpoint, without building the model."""
-    p = _existing(path)
+    p = existing_weights_file(path)
     if p.suffix == ".pt":
         return _checkpoint_info(p, _checkpoint(p))
     return _safetensors_info(p)
@@ -255,7 +261,7 @@ def load_weights(path: str | os.PathLike, device: Any = "cpu") -> tuple[Any, Wei
     (``.safetensors``) or a training checkpoint (``.pt``, read with ``weights_only=True``)."""
     from .model import DeepFuse, DeepFuseConfig
 
-    p = _existing(path)
+    p = existing_weights_file(path)
     if p.suffix == ".pt":
         ck = _checkpoint(p)
         info, state = _checkpoint_info(p, ck), ck["model"]
