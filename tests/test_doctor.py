@@ -422,3 +422,105 @@ def test_cli_json_and_sequence_filter(clean_tree: Path, capsys):
     assert [(q["subject"], q["sequence"]) for q in m["sequences"]] == [(4, "walking2")]
     assert "reprojection" not in m["sequences"][0]["metrics"]
     assert not (clean_tree / doctor.MANIFEST_NAME).exists()
+
+
+# --- Human3.6M: the TotalCapture checks, with their severities -----------------------------------
+@pytest.fixture(scope="module")
+def h36m_root(tmp_path_factory) -> Path:
+    """A synthetic Human3.6M archive of S9 Greeting (the damaged trial: its pose file is 2 frames
+    shorter than its 16 mask frames) and Greeting 1."""
+    from reference import h36m_calibration_dir
+
+    calib = h36m_calibration_dir()
+    if not (calib / "camera-parameters.json").is_file():
+        pytest.skip("real H36M cameras not found")
+    from deepfuse.synth.h36m import generate_h36m
+
+    return generate_h36m(tmp_path_factory.mktemp("h36m") / "h36", subjects=(9,), actions=("Greeting",), frames=16,
+                         calibration=calib, progress=False)  # fmt: skip
+
+
+def test_h36m_frame_counts_are_checked_as_on_totalcapture(h36m_root: Path):
+    rep = doctor.diagnose(h36m_root, sample_frames=4)
+    s = rep.sequence(9, "Greeting")
+    assert s.frame_counts == {"poses": 14, "cam1": 16, "cam2": 16, "cam3": 16, "cam4": 16}
+    (fc,) = [i for i in s.issues if i.code == "frame_count_mismatch"]
+    # 2 frames short: information, as for a TotalCapture stream (both readers truncate to 14)
+    assert fc.severity == "info" and fc.message.endswith("aligned at the start and truncated to 14")
+    # the reader's finding about this trial is the trial's, not a global one
+    assert [i.message for i in s.issues if i.code == "reader"] == ["S9/Greeting (Greeting-2): damaged ground truth"]
+    assert s.status == "warning" and not any("Greeting" in i.message for i in rep.issues)
+    assert rep.sequence(9, "Greeting 1").status == "ok"
+
+
+@pytest.mark.parametrize(("counts", "want"), [
+    ({"imu": 100, "gt_pos": 100, "cam1": 100}, set()),
+    ({"imu": 100, "gt_pos": 95, "cam1": 100}, {("info", "frame_count_mismatch", None)}),
+    # 11 frames short but 89 % of the longest: a mismatch and a truncated stream
+    ({"poses": 89, "cam1": 100}, {("warning", "frame_count_mismatch", None), ("warning", "truncated_stream", "poses")}),
+    # 11 frames short, 91 % of the longest: no truncated stream
+    ({"poses": 111, "cam1": 122}, {("warning", "frame_count_mismatch", None)}),
+])  # fmt: skip
+def test_frame_count_check_grades_the_mismatch(counts, want):
+    rep = doctor.SequenceReport(1, "x", frame_counts=dict(counts))
+    doctor._check_frame_counts(rep)
+    assert {(i.severity, i.code, i.stream) for i in rep.issues} == want
+
+
+def test_h36m_reprojection_below_the_threshold_is_an_error_per_camera(h36m_root: Path, tmp_path: Path):
+    from deepfuse.data.h36m import BUNDLED_CALIBRATION
+
+    # camera 55011271 (cam2)'s principal point 150 px (15 % of the image) to the right: its joints
+    # still project into the image but beside the silhouette (as the TotalCapture test above)
+    d = json.loads(Path(BUNDLED_CALIBRATION).read_text())
+    d["intrinsics"]["55011271"]["calibration_matrix"][0][2] += 150.0
+    cal = tmp_path / "camera-parameters.json"
+    cal.write_text(json.dumps(d))
+    rep = doctor.diagnose_h36m(h36m_root, sequences=[(9, "Greeting 1")], sample_frames=8, calibration=cal)
+    (s,) = rep.sequences
+    rp = s.metrics["reprojection"]
+    assert rp["cam2"]["on_foreground"] < 0.6 and rp["cam2"]["joints_in_image"] == 8 * 32 and rp["cam2"]["frames"] == 8
+    assert all(rp[k]["on_foreground"] > 0.9 for k in ("cam1", "cam3", "cam4"))
+    # the severity of the TotalCapture check: the mattes do not fit the poses, the trial is not usable
+    assert [(i.severity, i.stream) for i in s.issues if i.code == "reprojection"] == [("error", "cam2")]
+    assert not rep.usable(s) and s.metrics["reprojection_min"] == rp["cam2"]["on_foreground"]
+
+
+class _Cam:
+    """A camera stub: pixel (x, 0) for a joint at x, visible where x >= 0."""
+
+    def pixels(self, joints):
+        x = joints[:, 0].astype(int)
+        return np.stack([np.maximum(x, 0), np.zeros_like(x)], axis=-1), x >= 0
+
+
+class _Mattes:
+    def __init__(self, row, broken_at=None):
+        self.row, self.broken_at = np.asarray(row, np.uint8)[None], broken_at
+
+    def read(self, i):
+        if i == self.broken_at:
+            raise doctor.FormatError("cannot decode frame 1")
+        return self.row
+
+
+def test_reprojection_check_counts_in_image_joints_on_foreground():
+    joints = np.zeros((2, 4, 3))
+    joints[:, :, 0] = [0, 1, 2, -1]  # the last joint is outside every image
+    fg = [255, 255, 0]  # pixels 0 and 1 foreground
+    rep = doctor.SequenceReport(1, "x")
+    views = [("cam1", _Cam(), _Mattes(fg)), ("cam2", _Cam(), _Mattes([255, 0, 0])),
+             ("cam3", _Cam(), _Mattes(fg, broken_at=1))]  # fmt: skip
+    doctor._reprojection(rep, views, joints, [0, 1])
+    rp = rep.metrics["reprojection"]
+    # cam1: 2 of the 3 in-image joints on foreground per frame; cam2: 1 of 3
+    assert rp["cam1"] == {"on_foreground": 4 / 6, "joints_in_image": 6, "frames": 2}
+    assert rp["cam2"]["on_foreground"] == 2 / 6 and "cam3" not in rp
+    assert rep.metrics["reprojection_min"] == 2 / 6
+    got = {(i.severity, i.code, i.stream) for i in rep.issues}
+    assert got == {("error", "reprojection", "cam2"), ("error", "unreadable", "cam3")}
+    # no joint in the image: a warning
+    rep = doctor.SequenceReport(1, "x")
+    doctor._reprojection(rep, [("cam1", _Cam(), _Mattes(fg))], np.full((1, 4, 3), -5.0), [0])
+    assert [(i.severity, i.code) for i in rep.issues] == [("warning", "reprojection")]
+    assert math.isnan(rep.metrics["reprojection_min"])

@@ -21,7 +21,10 @@ Checks, per sequence (every check names the stream, sensor or camera it is about
 
 On a Human3.6M root (detected like ``deepfuse convert`` does) :func:`diagnose_h36m` runs instead:
 calibration, each trial's pose file and mattes (openable, decodable), frame counts and the
-reprojection check; there are no IMUs to check.
+reprojection check; there are no IMUs to check. The frame-count and reprojection checks are the
+TotalCapture ones (same codes, severities and thresholds). A missing camera differs on purpose:
+an error on TotalCapture (``deepfuse convert`` stops at such a sequence), a warning on Human3.6M
+(information for the known ones), whose converter stores the channel as absent.
 
 It prints a table and writes a JSON manifest of the usable frames of every sequence (atomic
 write: temporary file + ``os.replace``). Exit status 0 when no error was found, 1 otherwise
@@ -192,8 +195,10 @@ class DoctorReport:
         return {i.code for i in self.all_issues() if SEVERITIES.index(i.severity) >= lo}
 
     def sequence(self, subject: int, seq: str) -> SequenceReport:
+        """The report of one sequence, its name matched case-insensitively (TotalCapture names
+        are lower case, Human3.6M ones keep their file spelling: ``"Greeting 1"``)."""
         for s in self.sequences:
-            if s.subject == int(subject) and s.sequence == seq.lower():
+            if s.subject == int(subject) and s.sequence.lower() == seq.lower():
                 return s
         raise KeyError((subject, seq))
 
@@ -354,7 +359,11 @@ def check_cameras(cameras: Sequence[Camera], expected: int | None = 8) -> tuple[
 
 
 # --- per-sequence checks -------------------------------------------------------------------
-def _check_frame_counts(rep: SequenceReport, seq: TCSequence) -> None:
+def _check_frame_counts(rep: SequenceReport) -> None:
+    """Streams of different lengths (``rep.frame_counts``), on either layout: both readers align
+    them at the start and truncate to the shortest, so a mismatch of up to 10 frames is
+    information and a longer one a warning; a stream below ``truncated_fraction`` of the longest
+    and more than 10 frames short is also flagged as a truncated file."""
     counts = rep.frame_counts
     if not counts:
         return
@@ -641,15 +650,75 @@ def _check_orientations(
             )
 
 
+def _sample_frames(n: int, sample_frames: int) -> list[int]:
+    """The frames of a sequence of ``n`` the reprojection check reads: ``sample_frames`` spread
+    evenly from the first to the last (all of them when there are fewer; none for 0)."""
+    if n <= 0 or sample_frames <= 0:
+        return []
+    return sorted(set(np.linspace(0, n - 1, num=min(sample_frames, n)).round().astype(int).tolist()))
+
+
+#: What can go wrong reading a matte frame (the readers raise FormatError; a short .mat or video
+#: may surface as one of the others).
+_READ_ERRORS = (FormatError, OSError, ValueError, IndexError, KeyError)
+
+
+def _reprojection(rep: SequenceReport, views: Sequence[tuple[str, Camera, Any]], joints: np.ndarray,
+                  frames: Sequence[int]) -> None:  # fmt: skip
+    """The reprojection check of either layout: the fraction of the GT ``joints`` (N, J, 3) mm that
+    project into each camera's image and land on foreground (matte >= 128) over ``frames``.
+    ``views``: (stream key, camera at the mattes' size, matte source with ``read(i)``).
+
+    Per camera: an error below ``reproj_min_fraction`` (the calibration, the axes, the units or
+    the mattes do not belong to the poses: volumes carved from them would miss the body), a
+    warning when no joint projects into the image, an error when a sample frame cannot be read.
+    Fills ``metrics["reprojection"]`` (per camera: ``on_foreground``, ``joints_in_image``,
+    ``frames``) and ``metrics["reprojection_min"]`` (NaN when no camera saw a joint)."""
+    th = THRESHOLDS
+    per_cam: dict[str, Any] = {}
+    for key, cam, src in views:
+        on = seen = 0
+        try:
+            for i in frames:
+                m = src.read(int(i))
+                px, vis = cam.pixels(joints[i])
+                seen += int(vis.sum())
+                if vis.any():
+                    on += int((m[px[vis, 1], px[vis, 0]] >= 128).sum())
+        except _READ_ERRORS as exc:
+            rep.add("error", "unreadable", f"{key}: cannot read sample frames ({exc})", stream=key)
+            continue
+        frac = on / seen if seen else float("nan")
+        per_cam[key] = {"on_foreground": frac, "joints_in_image": seen, "frames": len(frames)}
+        if seen == 0:
+            rep.add(
+                "warning",
+                "reprojection",
+                f"{key}: no ground-truth joint projects into the image on {len(frames)} sample frames (camera or axes wrong?)",
+                stream=key,
+            )
+        elif frac < th["reproj_min_fraction"]:
+            rep.add(
+                "error",
+                "reprojection",
+                f"{key}: only {frac:.0%} of the in-image GT joints land on foreground in the mattes "
+                "(calibration, axes or units wrong, or the mattes of another trial?)",
+                stream=key,
+            )
+    rep.metrics["reprojection"] = per_cam
+    fr = [v["on_foreground"] for v in per_cam.values()]
+    rep.metrics["reprojection_min"] = float(np.nanmin(fr)) if fr and np.any(np.isfinite(fr)) else float("nan")
+
+
 def _check_reprojection(
     rep: SequenceReport, seq: TCSequence, joints: np.ndarray, sample_frames: int, skip: set[int] = frozenset()
 ) -> None:
-    th = THRESHOLDS
-    n = joints.shape[0]
-    if n == 0 or sample_frames <= 0:
+    """:func:`_reprojection` of a TotalCapture sequence, each camera scaled to its mattes' size
+    (a size that is no uniform scale of the calibration's is an error)."""
+    frames = _sample_frames(joints.shape[0], sample_frames)
+    if not frames:
         return
-    frames = sorted(set(np.linspace(0, n - 1, num=min(sample_frames, n)).round().astype(int).tolist()))
-    per_cam: dict[str, Any] = {}
+    views = []
     for k, cam in enumerate(seq.cameras, start=1):
         key = f"cam{k}"
         if seq.paths.get(key) is None or k in skip:
@@ -676,37 +745,9 @@ def _check_reprojection(
                 f"{key}: mattes are {size[0]}x{size[1]}, calibration {cam.width}x{cam.height}: using the scaled camera",
                 stream=key,
             )
-        on = seen = 0
-        try:
-            for i in frames:
-                m = src.read(i)
-                px, vis = pc.pixels(joints[i])
-                seen += int(vis.sum())
-                if vis.any():
-                    on += int((m[px[vis, 1], px[vis, 0]] >= 128).sum())
-        except (FormatError, IndexError) as exc:
-            rep.add("error", "unreadable", f"{key}: cannot read sample frames ({exc})", stream=key)
-            continue
-        frac = on / seen if seen else float("nan")
-        per_cam[key] = {"on_foreground": frac, "joints_in_image": seen, "frames": len(frames)}
-        if seen == 0:
-            rep.add(
-                "warning",
-                "reprojection",
-                f"{key}: no ground-truth joint projects into the image on {len(frames)} sample frames (camera or axes wrong?)",
-                stream=key,
-            )
-        elif frac < th["reproj_min_fraction"]:
-            rep.add(
-                "error",
-                "reprojection",
-                f"{key}: only {frac:.0%} of the in-image GT joints land on foreground in the mattes (calibration, axes or units wrong?)",
-                stream=key,
-            )
+        views.append((key, pc, src))
+    _reprojection(rep, views, joints, frames)
     seq.close()
-    rep.metrics["reprojection"] = per_cam
-    fr = [v["on_foreground"] for v in per_cam.values()]
-    rep.metrics["reprojection_min"] = float(np.nanmin(fr)) if fr and np.any(np.isfinite(fr)) else float("nan")
 
 
 def _usable_ranges(joints: np.ndarray) -> list[tuple[int, int]]:
@@ -813,7 +854,7 @@ def diagnose_sequence(
     joints = pos_full[:n]
     joint_q = None if ori_full is None else ori_full[:n]
     imu = imu_full.truncated(n)
-    _check_frame_counts(rep, seq)
+    _check_frame_counts(rep)
     rep.usable_ranges = _usable_ranges(joints)
     dropped = rep.num_frames - rep.num_usable_frames
     if dropped:
@@ -986,6 +1027,11 @@ def _no_sequences_issue(selection: Any, available: Sequence[tuple[int, str]], la
     )
 
 
+#: How the Human3.6M reader's messages about one trial begin: ``S9 Greeting:``, ``S9/Greeting:``
+#: and ``S9/Greeting (Greeting-2):`` (its label followed by the canonical name).
+_READER_LABELS = ((" ", ":"), ("/", ":"), ("/", " ("))
+
+
 def diagnose_h36m(
     root: str | os.PathLike,
     *,
@@ -998,7 +1044,8 @@ def diagnose_h36m(
     """Check a Human3.6M root (what :func:`diagnose` runs on one): the calibration (readable,
     four plausible cameras per subject), and per trial its pose file (readable, finite, in mm),
     each camera's mattes (openable; first and last frame decodable), the frame counts of the
-    streams and, on ``sample_frames`` frames, the fraction of joints projecting onto foreground.
+    streams and, on ``sample_frames`` frames, the fraction of joints projecting onto foreground
+    (:func:`_check_frame_counts` and :func:`_reprojection`, the checks of a TotalCapture sequence).
     There are no IMUs, so the IMU checks of TotalCapture do not apply. ``sequences`` are
     (subject, name) pairs, names matched case-insensitively."""
     from .h36m import CAMERA_IDS
@@ -1033,9 +1080,10 @@ def diagnose_h36m(
     for m in src.ds.issues:  # the reader's other findings (damaged trials, ...)
         if "missing camera" in m:  # reported per trial above
             continue
-        reps = [
-            r for r in report.sequences if m.startswith((f"S{r.subject} {r.sequence}:", f"S{r.subject}/{r.sequence}:"))
-        ]
+        # "S9/Greeting: ...", or "S9/Greeting (Greeting-2): damaged ground truth" (the reader's
+        # label, then the canonical name)
+        reps = [r for r in report.sequences if m.startswith(tuple(f"S{r.subject}{sep}{r.sequence}{end}"
+                                                                  for sep, end in _READER_LABELS))]  # fmt: skip
         for rep in reps:
             rep.add("warning", "reader", m)
         if not reps and (sequences is None or any(m.startswith((f"S{s}/", f"S{s} ")) for s, _ in pairs)):
@@ -1082,11 +1130,7 @@ def _diagnose_h36m_trial(src: Any, subject: int, name: str, sample_frames: int, 
         except (FormatError, OSError, ValueError, KeyError) as exc:
             rep.add("error", "unreadable", f"cam{k} ({cid}): {exc}", stream=f"cam{k}")
     counts = rep.frame_counts
-    if counts and len(set(counts.values())) > 1:
-        detail = ", ".join(f"{k}={v}" for k, v in counts.items())
-        rep.add(
-            "warning", "frame_count_mismatch", f"frame counts differ ({detail}); truncated to {min(counts.values())}"
-        )
+    _check_frame_counts(rep)
     n = min(counts.values()) if counts else 0
     rep.num_frames = int(n)
     if joints is None or rep.codes("error"):
@@ -1107,24 +1151,10 @@ def _diagnose_h36m_trial(src: Any, subject: int, name: str, sample_frames: int, 
         return rep
     if check_mattes and sources:
         cams = src.cameras_of(subject)
-        frames = np.unique(np.linspace(0, n - 1, max(1, int(sample_frames))).round().astype(int))
-        on: dict[str, Any] = {}
-        for k, m in sources.items():
-            hit = total = 0
-            for f in frames:
-                px, ok = cams[k - 1].pixels(joints[f])
-                matte = m.read(int(f))
-                hit += int(np.count_nonzero(matte[px[ok, 1], px[ok, 0]] >= 128))
-                total += int(np.count_nonzero(ok))
-            on[f"cam{k}"] = {"on_foreground": hit / total if total else float("nan")}
-        rep.metrics["reprojection"] = on
-        finite = [v["on_foreground"] for v in on.values() if math.isfinite(v["on_foreground"])]
-        if finite:
-            rep.metrics["reprojection_min"] = min(finite)
-            if min(finite) < THRESHOLDS["reproj_min_fraction"]:
-                worst = min(on, key=lambda c: on[c]["on_foreground"] if math.isfinite(on[c]["on_foreground"]) else 2)
-                rep.add("warning", "reprojection", f"{worst}: only {100 * min(finite):.0f}% of the joints project "
-                        "onto foreground (calibration or mattes of another trial?)", stream=worst)  # fmt: skip
+        views = [(f"cam{k}", cams[k - 1], m) for k, m in sources.items()]
+        frames = _sample_frames(n, sample_frames)
+        if frames:
+            _reprojection(rep, views, joints, frames)
     return rep
 
 
