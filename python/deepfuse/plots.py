@@ -32,6 +32,7 @@ from matplotlib.ticker import MaxNLocator
 from . import skeleton
 from ._atomic import atomic_write_bytes, check_target
 from .errors import ArgumentError, DTypeError, FormatError, NonFiniteError, ShapeError
+from .metrics import mpjpe
 
 __all__ = [
     "plot_per_joint_errors",
@@ -384,7 +385,7 @@ def plot_skeletons(
         if titles is not None:
             ax.set_title(str(titles[pi]), fontsize=9)
         else:
-            errs = "  ".join(f"{k}: {np.linalg.norm(v[f] - g[f], axis=-1).mean():.0f}" for k, v in preds.items())
+            errs = "  ".join(f"{k}: {mpjpe(v[f], g[f]).mean():.0f}" for k, v in preds.items())
             ax.set_title(f"frame {f}" + (f"\n{errs} mm" if errs else ""), fontsize=8)
         if pi == 0:
             ax.legend(fontsize=7, loc="upper left")

@@ -537,9 +537,11 @@ def _shut_subsets(k: int) -> dict[str, Any]:
 
 def _bf16(base: Any, shards: Path, sel: Any) -> dict[str, float]:
     """MPJPE in fp32 and under bf16 autocast, and the joint shift between them (mm), same frames."""
+    from .metrics import mpjpe
+
     p32, r32 = _collect([_Net.loaded(base, "fp32")], shards / "test", sel)
     p16, r16 = _collect([_Net.loaded(base, "bf16", bf16=True)], shards / "test", sel)
-    shift = np.linalg.norm(np.concatenate(p16.pred["stage2"]) - np.concatenate(p32.pred["stage2"]), axis=-1)
+    shift = mpjpe(np.concatenate(p16.pred["stage2"]), np.concatenate(p32.pred["stage2"]))  # finite: scored
     return {"fp32_tc21": r32.value("stage2", "tc21"), "bf16_tc21": r16.value("stage2", "tc21"),
             "mean_shift": float(shift.mean()), "max_shift": float(shift.max()), "frames": int(shift.shape[0])}  # fmt: skip
 

@@ -21,15 +21,27 @@ import dataclasses
 import json
 import re
 from collections.abc import Iterable, Mapping
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from ._validate import as_float_array, float_value, int_value
-from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError
+from .errors import ArgumentError, DeepfuseError, DTypeError, GridError, NonFiniteError, ShapeError
 
-__all__ = ["Sample", "InputSpec", "subject_id", "subject_label", "partial_flags", "CENTER_MODES", "DATASETS", "VOLUMES"]
+__all__ = [
+    "Sample",
+    "InputSpec",
+    "subject_id",
+    "subject_label",
+    "partial_flags",
+    "CENTER_MODES",
+    "DATASETS",
+    "JOINT_SETS",
+    "POOLINGS",
+    "VOLUMES",
+]
 
 #: Grid-centre modes: ``gt`` (ground-truth root, for reproduction only), ``gt_bbox`` (centre of the
 #: ground-truth joints' bounding box, reproduction only), ``hull`` (centroid of a coarse visual
@@ -40,6 +52,13 @@ CENTER_MODES: tuple[str, ...] = ("gt", "gt_bbox", "hull", "previous")
 VOLUMES: tuple[str, ...] = ("mcv", "pvh")
 #: Dataset families a sample can come from.
 DATASETS: tuple[str, ...] = ("totalcapture", "h36m")
+#: Joint tables a model predicts (:attr:`InputSpec.joint_set`): ``tc21``, the 21 TotalCapture
+#: joints of :data:`deepfuse.skeleton.TC_JOINTS`, or ``h36m17``, the 17 Human3.6M joints of
+#: :data:`deepfuse.skeleton.H36M_17` (the names of the first joint set
+#: :func:`deepfuse.metrics.default_joint_sets` reports for 21 and 17 joints).
+JOINT_SETS: tuple[str, ...] = ("tc21", "h36m17")
+#: How the computed volume is pooled to the model's input resolution (:attr:`InputSpec.pooling`).
+POOLINGS: tuple[str, ...] = ("mean", "max")
 
 _SUBJECT_RE = re.compile(r"^\s*[sS]?\s*(\d+)\s*$")
 
@@ -102,6 +121,17 @@ def _opt_array(name: str, value: Any, shape: tuple[int | None, ...], dtype: Any)
         raise ShapeError(f"Sample.{name}: expected shape {want}, got {arr.shape}")
     arr.flags.writeable = False
     return arr
+
+
+def _is_array_like(x: Any) -> bool:
+    """True for an iterable that can stand for an array: not a string (it would be split into
+    letters), a set or a mapping (no order)."""
+    return isinstance(x, Iterable) and not isinstance(x, (str, bytes, Mapping, AbstractSet))
+
+
+def _real(x: Any) -> float | None:
+    """``x`` as a float if it is a real number other than a bool (see :func:`float_value`), else None."""
+    return None if isinstance(x, (bool, np.bool_)) else float_value(x)
 
 
 @dataclass(frozen=True, eq=False)
@@ -258,13 +288,15 @@ class InputSpec:
     num_joints : int
         J, joints the model predicts.
     joint_set : str
-        Which joint table ``num_joints`` indexes: ``"tc21"`` (TotalCapture) or ``"h36m17"``.
+        Which joint table ``num_joints`` indexes (:data:`JOINT_SETS`): ``"tc21"`` (TotalCapture)
+        or ``"h36m17"``. Not checked against ``num_joints`` (weights files and datasets write
+        ``"h36m17"`` for every joint count other than 21).
     threshold : float
         Matte foreground threshold on the [0, 1] scale (0.5 = uint8 128).
     center : str
         Grid-centre mode used to feed the model (:data:`CENTER_MODES`).
     pooling : str
-        How the MCV is pooled to the model's input resolution: ``"mean"`` or ``"max"``.
+        How the MCV is pooled to the model's input resolution (:data:`POOLINGS`): ``"mean"`` or ``"max"``.
     bone_directions : tuple of (x, y, z) or None
         The ``o_b`` table, unit bone direction per IMU in the bone's own frame (None: no IMU input).
     volume : str
@@ -272,6 +304,13 @@ class InputSpec:
         paper), or ``"pvh"``, one channel holding the probabilistic visual hull of the thresholded
         mattes, the product over the cameras present (absent or shut cameras leave the product), so
         the model's stem takes :attr:`input_channels` channels.
+
+    Every field is checked on construction (also by :func:`dataclasses.replace`,
+    :meth:`from_dict` and :meth:`from_json`); an invalid one raises an error naming it
+    (``InputSpec.<field>: ...``): :class:`~deepfuse.errors.ArgumentError` for a bad value,
+    :class:`~deepfuse.errors.DTypeError` / :class:`~deepfuse.errors.ShapeError` /
+    :class:`~deepfuse.errors.NonFiniteError` for a wrongly typed, shaped or non-finite
+    ``camera_names`` or ``bone_directions`` (:meth:`from_dict` raises ArgumentError for all).
     """
 
     resolution: int = 64
@@ -287,44 +326,78 @@ class InputSpec:
     volume: str = "mcv"
 
     def __post_init__(self) -> None:
+        # The one place every field is checked (the constructor, dataclasses.replace, from_dict and
+        # from_json all come here); each error names its field as ``InputSpec.<field>``.
         put = object.__setattr__
         for name in ("resolution", "num_cameras", "num_joints"):
             v = int_value(getattr(self, name))
             if v is None or v < 1:
                 raise ArgumentError(f"InputSpec.{name}: must be a positive integer, got {getattr(self, name)!r}")
             put(self, name, v)
-        vs = float_value(self.voxel_size)
+        vs = _real(self.voxel_size)
         if vs is None or not np.isfinite(vs) or vs <= 0:
             raise ArgumentError(f"InputSpec.voxel_size: must be a positive number of mm, got {self.voxel_size!r}")
         put(self, "voxel_size", vs)
-        thr = float_value(self.threshold)
+        thr = _real(self.threshold)
         if thr is None or not 0.0 < thr <= 1.0:
             raise ArgumentError(f"InputSpec.threshold: must be in (0, 1], got {self.threshold!r}")
         put(self, "threshold", thr)
-        if self.center not in CENTER_MODES:
-            raise ArgumentError(f"InputSpec.center: expected one of {CENTER_MODES}, got {self.center!r}")
-        if self.volume not in VOLUMES:
-            raise ArgumentError(f"InputSpec.volume: expected one of {VOLUMES}, got {self.volume!r}")
-        if self.pooling not in ("mean", "max"):
-            raise ArgumentError(f"InputSpec.pooling: expected 'mean' or 'max', got {self.pooling!r}")
-        if isinstance(self.camera_names, (str, bytes)) or not isinstance(self.camera_names, Iterable):
-            raise DTypeError(f"InputSpec.camera_names: expected a sequence of names, got {self.camera_names!r}")
-        names = tuple(str(n) for n in self.camera_names)
+        for name, options in (("joint_set", JOINT_SETS), ("center", CENTER_MODES), ("pooling", POOLINGS),
+                              ("volume", VOLUMES)):  # fmt: skip
+            v = getattr(self, name)
+            if not isinstance(v, str) or v not in options:
+                raise ArgumentError(f"InputSpec.{name}: expected one of {list(options)}, got {v!r}")
+        put(self, "camera_names", self._checked_names())
+        if self.bone_directions is not None:
+            put(self, "bone_directions", self._checked_table())
+
+    def _checked_names(self) -> tuple[str, ...]:
+        """``camera_names`` as a tuple of str: none, or one string per camera, in order."""
+        names = self.camera_names
+        bad = f"InputSpec.camera_names: expected an array of name strings, got {names!r}"
+        if not _is_array_like(names):
+            raise DTypeError(bad)
+        try:
+            names = tuple(names)
+        except TypeError:  # a 0-d array, an object whose iteration fails
+            raise DTypeError(bad) from None
+        if not all(isinstance(n, str) for n in names):
+            raise DTypeError(bad)
         if names and len(names) != self.num_cameras:
             raise ArgumentError(f"InputSpec.camera_names: {len(names)} names for {self.num_cameras} cameras")
-        put(self, "camera_names", names)
-        if self.bone_directions is not None:
-            table = as_float_array(self.bone_directions, "InputSpec.bone_directions")
-            if table.ndim != 2 or table.shape[1] != 3:
-                raise ShapeError(f"InputSpec.bone_directions: expected a finite (B, 3) table, got {table.shape}")
-            if not np.all(np.isfinite(table)):
-                b = int(np.argwhere(~np.isfinite(table))[0, 0])
-                raise NonFiniteError(f"InputSpec.bone_directions[{b}]: non-finite direction {table[b].tolist()}")
-            zero = np.all(table == 0, axis=1)
-            if zero.any():
-                b = int(np.argmax(zero))
-                raise ArgumentError(f"InputSpec.bone_directions[{b}]: zero direction (the table holds unit directions)")
-            put(self, "bone_directions", tuple(tuple(float(x) for x in row) for row in table))
+        return tuple(str(n) for n in names)
+
+    def _checked_table(self) -> tuple[tuple[float, float, float], ...]:
+        """``bone_directions`` as a tuple of B >= 1 finite, non-zero (x, y, z) float rows."""
+        table = self.bone_directions
+        bad = f"InputSpec.bone_directions: expected an array of (x, y, z) arrays, got {table!r}"
+        if not _is_array_like(table):
+            raise DTypeError(bad)
+        if not isinstance(table, np.ndarray):
+            try:
+                table = list(table)
+            except TypeError:  # an object whose iteration fails
+                raise DTypeError(bad) from None
+            for b, row in enumerate(table):
+                if not _is_array_like(row):
+                    raise DTypeError(f"InputSpec.bone_directions[{b}]: expected an (x, y, z) array, got {row!r}")
+        arr = as_float_array(table, "InputSpec.bone_directions")
+        if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] < 1:
+            raise ShapeError(f"InputSpec.bone_directions: expected a finite (B, 3) table with B >= 1, got {arr.shape}")
+        if isinstance(table, np.ndarray):
+            booleans = table.dtype.kind == "b"
+        else:
+            booleans = any(isinstance(x, (bool, np.bool_)) for row in table for x in row)
+        if booleans:
+            raise DTypeError("InputSpec.bone_directions: expected real numbers, got booleans")
+        if not np.all(np.isfinite(arr)):
+            b = int(np.argwhere(~np.isfinite(arr))[0, 0])
+            raise NonFiniteError(f"InputSpec.bone_directions[{b}]: non-finite direction {arr[b].tolist()}")
+        zero = np.all(arr == 0, axis=1)
+        if zero.any():
+            b = int(np.argmax(zero))
+            raise ArgumentError(f"InputSpec.bone_directions[{b}]: zero direction (the table holds unit directions)")
+        return tuple(tuple(float(x) for x in row) for row in arr)
 
     @property
     def input_channels(self) -> int:
@@ -385,37 +458,34 @@ class InputSpec:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> InputSpec:
-        """Inverse of :meth:`to_dict`; unknown keys are an error (a newer or foreign file)."""
+    def from_dict(cls, d: Mapping[str, Any]) -> InputSpec:
+        """Inverse of :meth:`to_dict`; unknown keys are an error (a newer or foreign file), missing
+        ones take their defaults (files from before a field existed).
+
+        Anything wrong raises :class:`~deepfuse.errors.ArgumentError` naming the field
+        (``InputSpec.joint_set: expected one of [...], got 5``), whatever the constructor would
+        raise for the same value (a wrongly typed or shaped field is a malformed description).
+        """
         if not isinstance(d, Mapping):
             raise ArgumentError(f"InputSpec: expected a dict of fields, got {type(d).__name__}")
         known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
+        unknown = sorted(set(d) - known, key=str)
         if unknown:
             raise ArgumentError(f"InputSpec: unknown field(s) {unknown}")
-        d = dict(d)
-        if "camera_names" in d:
-            d["camera_names"] = tuple(d["camera_names"])
-        if d.get("bone_directions") is not None:
-            d["bone_directions"] = tuple(tuple(r) for r in d["bone_directions"])
-        return cls(**d)
+        try:
+            return cls(**d)
+        except DeepfuseError as exc:
+            if isinstance(exc, ArgumentError):
+                raise
+            raise ArgumentError(str(exc)) from exc
 
     @classmethod
     def from_json(cls, text: str) -> InputSpec:
         """Inverse of :meth:`to_json`; :class:`~deepfuse.errors.ArgumentError` for text that is not
-        the JSON of an InputSpec (a syntax error names its line and column; a wrongly typed field
-        names the field)."""
+        the JSON of an InputSpec (a syntax error names its line and column; a wrongly typed or
+        invalid field names the field, as :meth:`from_dict`)."""
         try:
             d = json.loads(text)
         except (TypeError, ValueError) as exc:
             raise ArgumentError(f"InputSpec: not valid JSON ({exc})") from exc
-        if isinstance(d, Mapping):  # the array fields, which from_dict turns into tuples as given
-            names, table = d.get("camera_names"), d.get("bone_directions")
-            if names is not None and not (isinstance(names, list) and all(isinstance(n, str) for n in names)):
-                raise ArgumentError(f"InputSpec.camera_names: expected an array of name strings, got {names!r}")
-            if table is not None and not isinstance(table, list):
-                raise ArgumentError(f"InputSpec.bone_directions: expected an array of (x, y, z) arrays, got {table!r}")
-            for b, row in enumerate(table or ()):
-                if not isinstance(row, list):
-                    raise ArgumentError(f"InputSpec.bone_directions[{b}]: expected an (x, y, z) array, got {row!r}")
         return cls.from_dict(d)
