@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -146,3 +147,16 @@ def test_grid_validation(kwargs, cls, match):
     with pytest.raises(cls, match=match) as info:
         df.VoxelGrid(**kwargs)
     assert type(info.value) is cls  # not a subclass raised for some other reason
+
+
+def test_scaled_refuses_an_image_beyond_the_side_limit():
+    """A factor whose image would exceed MAX_IMAGE_SIDE (or overflow to infinity: a raw
+    OverflowError from int() before) is a CameraError naming the factor; the limit itself is fine."""
+    from deepfuse.errors import CameraError
+    from deepfuse.geometry import MAX_IMAGE_SIDE
+
+    cam = df.Camera(np.eye(3), np.eye(3), [0, 0, 1.0], image_size=(1024, 512), name="c1")
+    assert cam.scaled(MAX_IMAGE_SIDE / 1024).image_size == (MAX_IMAGE_SIDE, MAX_IMAGE_SIDE // 2)
+    for f in (MAX_IMAGE_SIDE / 1000, 2.2e307, 1e308):
+        with pytest.raises(CameraError, match=re.escape(f"Camera(c1).scaled: factor {f} gives an image of ")):
+            cam.scaled(f)

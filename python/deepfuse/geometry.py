@@ -203,13 +203,19 @@ class Camera:
         f = float_value(factor)
         if f is None or not (f > 0 and math.isfinite(f)):
             raise CameraError(f"Camera({self.name}).scaled: factor must be positive, got {factor}")
+        w, h = self.width * f, self.height * f
+        if max(w, h) > MAX_IMAGE_SIDE:  # also a product that overflowed to infinity
+            raise CameraError(
+                f"Camera({self.name}).scaled: factor {factor} gives an image of {w:.6g} x {h:.6g} pixels, at most "
+                f"{MAX_IMAGE_SIDE} a side"
+            )
         K = self.K.copy()
         K[0, 0] *= f
         K[1, 1] *= f
         K[0, 1] *= f
         K[0, 2] = f * (K[0, 2] + 0.5) - 0.5
         K[1, 2] = f * (K[1, 2] + 0.5) - 0.5
-        size = (int(round(self.width * f)), int(round(self.height * f)))
+        size = (int(round(w)), int(round(h)))
         return Camera(K, self.R, self.t, self.dist, self.dist_model, size, self.name)
 
     def isclose(self, other: Camera, *, rtol: float = 1e-9, atol: float = 1e-9) -> bool:
