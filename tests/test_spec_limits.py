@@ -293,3 +293,17 @@ def test_bf16_shift_is_the_joint_distance(monkeypatch):
     assert out["frames"] == 2
     assert out["max_shift"] == pytest.approx(5e200, rel=1e-15)
     assert out["mean_shift"] == pytest.approx((5.0 + 5e200) / 6, rel=1e-15)
+
+
+@pytest.mark.parametrize("num_joints", [21, 17, 32, 5])
+def test_joint_set_for_is_the_rule_of_every_spec_writer(num_joints):
+    """One rule for the trainer, inference and old weights files: 21 joints are tc21 (the first
+    set metrics reports for TotalCapture), anything else h36m17."""
+    from deepfuse.metrics import default_joint_sets
+    from deepfuse.sample import JOINT_SETS, joint_set_for
+
+    name = joint_set_for(num_joints)
+    assert name in JOINT_SETS
+    assert name == ("tc21" if num_joints == 21 else "h36m17")
+    if num_joints in (21, 17):
+        assert default_joint_sets(num_joints)[0].name == name

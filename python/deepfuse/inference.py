@@ -34,7 +34,7 @@ import torch
 from ._validate import as_float_array
 from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError
 from .geometry import bone_directions_local, camera_list, local_to_world, world_to_local
-from .sample import InputSpec, Sample
+from .sample import InputSpec, Sample, joint_set_for
 from .skeleton import IMU_BONE_DIRECTION, TC_ROOT
 from .weights import WeightsInfo, bone_table_or_default, load_weights
 
@@ -197,7 +197,7 @@ def as_loaded(
     if spec is None:
         spec = InputSpec(
             resolution=cfg.input_resolution, voxel_size=cfg.voxel_size, num_cameras=cfg.num_cameras,
-            num_joints=cfg.num_joints, joint_set="tc21" if cfg.num_joints == 21 else "h36m17",
+            num_joints=cfg.num_joints, joint_set=joint_set_for(cfg.num_joints),
             bone_directions=None if cfg.vision_only else tuple(map(tuple, IMU_BONE_DIRECTION.tolist())),
         )  # fmt: skip
     return LoadedModel(model, spec, label or "")

@@ -40,6 +40,7 @@ __all__ = [
     "DATASETS",
     "JOINT_SETS",
     "POOLINGS",
+    "joint_set_for",
     "VOLUMES",
 ]
 
@@ -59,6 +60,14 @@ DATASETS: tuple[str, ...] = ("totalcapture", "h36m")
 JOINT_SETS: tuple[str, ...] = ("tc21", "h36m17")
 #: How the computed volume is pooled to the model's input resolution (:attr:`InputSpec.pooling`).
 POOLINGS: tuple[str, ...] = ("mean", "max")
+
+
+def joint_set_for(num_joints: int) -> str:
+    """The :data:`JOINT_SETS` name a model of ``num_joints`` joints is written with: ``tc21`` for
+    21 (TotalCapture), ``h36m17`` otherwise (the rule of every spec the trainer, inference and
+    old weights files produce)."""
+    return "tc21" if int(num_joints) == 21 else "h36m17"
+
 
 _SUBJECT_RE = re.compile(r"^\s*[sS]?\s*(\d+)\s*$")
 

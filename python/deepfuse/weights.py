@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ArgumentError, FormatError, GridError
-from .sample import InputSpec
+from .sample import CENTER_MODES, InputSpec, joint_set_for
 
 __all__ = ["WEIGHTS_FORMAT", "CHECKPOINT_FORMAT", "CALIBRATION_KEY", "WeightsInfo", "save_weights", "load_weights",
            "read_weights_info", "add_calibration", "existing_weights_file"]  # fmt: skip
@@ -148,8 +148,8 @@ def spec_from_legacy(info: dict, config: dict) -> InputSpec:
         table = IMU_BONE_DIRECTION.tolist()
     return InputSpec(
         resolution=r, voxel_size=vs, num_cameras=int(config["num_cameras"]), num_joints=nj,
-        joint_set="tc21" if nj == 21 else "h36m17", threshold=float(info.get("threshold", 0.5)),
-        center=centre if centre in ("gt", "gt_bbox", "hull", "previous") else "hull",
+        joint_set=joint_set_for(nj), threshold=float(info.get("threshold", 0.5)),
+        center=centre if centre in CENTER_MODES else "hull",
         pooling=str(info.get("pooling", "mean")), bone_directions=None if table is None else tuple(map(tuple, table)),
     )  # fmt: skip
 

@@ -57,7 +57,7 @@ from torch.utils.data import Dataset, Sampler
 
 from .. import skeleton
 from ..geometry import bone_directions_local, local_to_world, rz, world_to_local
-from ..sample import CENTER_MODES, InputSpec, Sample
+from ..sample import CENTER_MODES, InputSpec, Sample, joint_set_for
 
 __all__ = [
     "rz",
@@ -344,7 +344,7 @@ def _spec(*, resolution: int, voxel_size: float, cameras: Sequence[Any], num_cam
     return InputSpec(
         resolution=int(resolution), voxel_size=float(voxel_size), num_cameras=int(num_cameras),
         camera_names=names if len(names) == int(num_cameras) else (), num_joints=int(num_joints),
-        joint_set="tc21" if int(num_joints) == 21 else "h36m17", threshold=float(threshold),
+        joint_set=joint_set_for(num_joints), threshold=float(threshold),
         center=center if center in CENTER_MODES else "hull", pooling=pooling,
         bone_directions=None if bone_table is None else tuple(map(tuple, np.asarray(bone_table, dtype=np.float64).tolist())),
     )  # fmt: skip
