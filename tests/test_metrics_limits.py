@@ -352,3 +352,16 @@ def test_world_to_local_and_back_bit_for_bit_with_the_old_formula():
         l2w = np.einsum("...jd,...cd->...jc", p, r) + c[..., None, :]
         assert G.world_to_local(p, c, y).tobytes() == w2l.tobytes()
         assert G.local_to_world(p, c, y).tobytes() == l2w.tobytes()
+
+
+def test_stable_norm_keeps_nan_and_infinity_as_numpy_does():
+    """A row with a NaN is NaN and one with an infinity is inf (the scaled path gave 0 and NaN),
+    also beside rows that take the scaled path; normal rows are np.linalg.norm bit for bit."""
+    from deepfuse._validate import stable_norm
+
+    x = np.array([[np.nan, 1, 2], [np.inf, 1, 2], [-np.inf, np.nan, 0], [3, 4, 0], [1e200, 1e200, 0],
+                  [0, 0, 0], [1e-200, 0, 0]])  # fmt: skip
+    got = stable_norm(x)
+    assert np.isnan(got[0]) and got[1] == np.inf and np.isnan(got[2])
+    assert got[3] == 5.0 and got[4] == math.hypot(1e200, 1e200) and got[5] == 0.0 and got[6] == 1e-200
+    assert np.isnan(stable_norm(np.array([[np.nan, 0, 0], [1, 0, 0]]))[0])  # the fast path too

@@ -134,16 +134,18 @@ def unit_rows(x: np.ndarray) -> np.ndarray:
 
 
 def stable_norm(x: np.ndarray) -> np.ndarray:
-    """``np.linalg.norm(x, axis=-1)`` of a finite array, exactly that where it lies in [1e-150,
+    """``np.linalg.norm(x, axis=-1)`` of a float array, exactly that where it lies in [1e-150,
     1e150]; elsewhere the rows are scaled by their largest ``|component|`` first, so the norm does
-    not overflow or underflow before the result itself does."""
+    not overflow or underflow before the result itself does. A row with a NaN gives NaN and one
+    with an infinity (and no NaN) infinity, as ``np.linalg.norm`` does."""
     with np.errstate(over="ignore"):  # np.linalg.norm's own expression for a real axis norm
         n = np.sqrt(np.add.reduce(x * x, axis=-1))
     if not n.size or (n.min() >= _SAFE_NORM[0] and n.max() <= _SAFE_NORM[1]):  # the usual case
         return n
     odd = ~((n >= _SAFE_NORM[0]) & (n <= _SAFE_NORM[1]))
     if np.any(odd):
-        m = np.max(np.abs(x[odd]), axis=-1)
+        m = np.max(np.abs(x[odd]), axis=-1)  # NaN for a row with a NaN
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            n[odd] = np.where(m > 0, m * np.linalg.norm(x[odd] / m[:, None], axis=-1), 0.0)
+            scaled = np.where(m > 0, m * np.linalg.norm(x[odd] / m[:, None], axis=-1), 0.0)
+        n[odd] = np.where(np.isfinite(m), scaled, m)  # m is NaN or inf there: the norm itself
     return n

@@ -139,10 +139,7 @@ def _distance(p: np.ndarray, g: np.ndarray) -> np.ndarray:
     """
     with np.errstate(over="ignore"):  # a difference that overflows is a distance that does too
         d = p - g
-    e = stable_norm(d)
-    if e.size and np.isnan(e.max()):  # finite inputs: NaN only where ``p - g`` overflowed to inf
-        e[np.isnan(e)] = np.inf
-    return e
+    return stable_norm(d)  # inf where ``p - g`` overflowed
 
 
 def mpjpe(pred: Any, gt: Any) -> np.ndarray:
