@@ -25,7 +25,9 @@ What a run does (docs/model.md, docs/performance.md):
   reproduces the uninterrupted run's losses and weights bit for bit. Ctrl-C lets the running
   step finish and checkpoints at that step boundary (a second Ctrl-C stops at once, without a
   checkpoint: the last one still resumes exactly). A damaged latest checkpoint is skipped for the
-  one before it. Checkpoints load with ``torch.load(weights_only=True)``. A resume refuses a
+  one before it. Checkpoints load with ``torch.load(weights_only=True)``. Under DDP only the
+  main process writes checkpoints and every process must find the same one to resume from (else
+  :class:`RunFolderNotSharedError` on every process). A resume refuses a
   config that differs from the checkpoint's in any key but :data:`RESUME_MAY_CHANGE`, and writes
   the same ``metrics.jsonl`` and ``summary.json`` history as the uninterrupted run;
 * a non-finite training loss (or weights) stops the run at that step (``NonFiniteError``), with
@@ -77,7 +79,7 @@ from ._atomic import atomic_path, atomic_write_text, is_disk_full
 from .data.shards import open_split, sequence_lengths, shard_keys, split_indices
 from .data.torch_data import ResumableSampler, base_dataset, seed_worker
 from .data.torch_data import collate as _collate
-from .errors import DeepfuseError, FormatError, GridError, NonFiniteError
+from .errors import DeepfuseError, FormatError, GridError, NonFiniteError, one_line
 from .inference import autocast as _autocast
 from .inference import model_input
 from .model import DeepFuse, DeepFuseConfig
@@ -104,6 +106,7 @@ __all__ = [
     "CheckpointWriteError",
     "OutputWriteError",
     "RunFolderError",
+    "RunFolderNotSharedError",
     "RESUME_MAY_CHANGE",
     "config_key",
     "TrainState",
@@ -597,6 +600,13 @@ class CheckpointWriteError(OutputWriteError):
 
 class RunFolderError(DeepfuseError, NotADirectoryError):
     """The run folder (``--out`` / ``out_dir``) exists and is not a folder."""
+
+
+class RunFolderNotSharedError(DeepfuseError, OSError):
+    """Under DDP, the processes of a run do not find the same checkpoint to resume from in the run
+    folder (``--out`` / ``out_dir``): it is not on a file system every process sees (several
+    nodes, each with its own disk), while only the main process writes checkpoints. Raised on
+    every process; the message says what each one found."""
 
 
 def _write_failure(exc: BaseException, folder: Path) -> str:
@@ -1310,19 +1320,91 @@ def _restore_best(run: _Run) -> None:
         best.unlink()
 
 
+def _find_checkpoint(run: _Run, resume: bool | str | os.PathLike) -> tuple[Path, dict[str, Any]] | None:
+    """The checkpoint (path, loaded) that ``resume`` (``"auto"``, True or a path) asks for, as
+    this process sees the run folder; None for ``"auto"``/True when there is none."""
+    if resume in ("auto", True):
+        candidates = list_checkpoints(run.out)
+        return _first_readable(run, candidates) if candidates else None
+    return Path(resume), load_checkpoint(resume, map_location=run.device)
+
+
+#: What one process found to resume from (:func:`_agreed_checkpoint`): ``("resume", path,
+#: global step)``, ``("none", checkpoints folder, None)`` or ``("error", message, None)``.
+_Found = tuple[str, str, int | None]
+
+
+def _checkpoint_disagreement(views: list[_Found]) -> str | None:
+    """None when every process (``views[rank]``) found the same: the same checkpoint (file name
+    and global step; the folder may be spelled otherwise), none, or an error (each then raises
+    its own). Otherwise the message of :class:`RunFolderNotSharedError`, saying what each
+    process found (processes that found the same are named together)."""
+
+    def key(v: _Found) -> tuple[Any, ...]:
+        return (v[0], Path(v[1]).name, v[2]) if v[0] == "resume" else (v[0],)
+
+    groups: dict[tuple[Any, ...], list[int]] = {}
+    for rank, v in enumerate(views):
+        groups.setdefault(key(v), []).append(rank)
+    if len(groups) <= 1:
+        return None
+    parts = []
+    for ranks in groups.values():
+        kind, what, step = views[ranks[0]]
+        who = f"rank {ranks[0]}" if len(ranks) == 1 else f"ranks {', '.join(map(str, ranks))}"
+        if kind == "resume":
+            parts.append(f"{who} found {what} (global step {step})")
+        elif kind == "none":
+            parts.append(f"{who} found no checkpoint in {what}")
+        else:
+            parts.append(f"{who} could not read a checkpoint ({what})")
+    return (
+        f"resume: the processes of this run do not see the same checkpoints: {'; '.join(parts)}. Every process "
+        "resumes from the run folder as it sees it, but only rank 0 writes checkpoints there: the run folder "
+        "(--out) must be on a file system every process sees (across nodes, a shared one). Nothing was resumed"
+    )
+
+
+def _agreed_checkpoint(run: _Run, resume: bool | str | os.PathLike) -> tuple[Path, dict[str, Any]] | None:
+    """:func:`_find_checkpoint` under DDP, where every process reads the run folder it sees: what
+    each found is gathered, and unless all found the same (:func:`_checkpoint_disagreement`)
+    every process raises :class:`RunFolderNotSharedError` (instead of one resuming while
+    another starts afresh or from another step: DDP syncs the gradients, not the step count,
+    the schedule or the data order). A process whose checkpoint could not be read re-raises
+    its own error when every process failed."""
+    failure: DeepfuseError | OSError | None = None
+    try:
+        found = _find_checkpoint(run, resume)
+    except (DeepfuseError, OSError) as exc:
+        found, failure = None, exc
+    if failure is not None:
+        mine: _Found = ("error", one_line(failure), None)
+    elif found is None:
+        mine = ("none", str(run.out / "checkpoints"), None)
+    else:
+        state = found[1].get("state")
+        step = state.get("global_step") if isinstance(state, Mapping) else None
+        mine = ("resume", str(found[0]), step)
+    views: list[Any] = [None] * run.world
+    torch.distributed.all_gather_object(views, mine)
+    why = _checkpoint_disagreement(views)
+    if why is not None:
+        raise RunFolderNotSharedError(why) from failure
+    if failure is not None:
+        raise failure
+    return found
+
+
 def _resume(run: _Run, resume: bool | str | os.PathLike | None) -> None:
     """Restore a run from a checkpoint: ``"auto"`` (the newest readable one, if any), True (the
     same, but there must be one), a path (that one), False/None (start afresh: the metrics log
-    and older checkpoints are removed so that a later auto-resume cannot pick them up)."""
-    if resume in ("auto", True):
-        candidates = list_checkpoints(run.out)
-        if not candidates and resume is True:
+    and older checkpoints are removed so that a later auto-resume cannot pick them up). Under
+    DDP the processes must find the same checkpoint (or all none): :func:`_agreed_checkpoint`."""
+    found = None
+    if resume not in (False, None):
+        found = _agreed_checkpoint(run, resume) if run.distributed else _find_checkpoint(run, resume)
+        if found is None and resume is True:
             raise CheckpointNotFoundError(f"resume: no checkpoint in {run.out / 'checkpoints'}")
-        found = _first_readable(run, candidates) if candidates else None
-    elif resume not in (False, None):
-        found = (Path(resume), load_checkpoint(resume, map_location=run.device))
-    else:
-        found = None
     if found is None:  # a run starting afresh
         if run.cfg.train.init_weights:  # first: with resume=False it may be a checkpoint removed below
             _init_weights(run, run.cfg.train.init_weights)
@@ -1597,7 +1679,8 @@ def _run_epoch(run: _Run) -> str:
     except Exception as exc:
         if not run.stop.requested:
             raise
-        run.log(f"the data loader stopped after Ctrl-C ({type(exc).__name__}: {exc})")
+        # a warning: printed by every process (the one whose loader stopped may not be the main one)
+        run.log(f"warning: the data loader stopped after Ctrl-C ({type(exc).__name__}: {exc})")
         return "interrupted"  # the state is still that of the last finished step
     if hook.interrupted:
         return "interrupted"
@@ -1922,7 +2005,8 @@ def _stopped_by_ctrl_c(run: _Run, hard: bool) -> KeyboardInterrupt:
     """Checkpoint at the step boundary (a first Ctrl-C) or not (a second one, mid-step)."""
     if hard:
         last = find_latest_checkpoint(run.out)
-        run.log(f"stopped at once after global step {run.state.global_step}: no checkpoint written"
+        # a warning: printed by every process (a second Ctrl-C may reach one process only)
+        run.log(f"warning: stopped at once after global step {run.state.global_step}: no checkpoint written"
                 f"{f'; a rerun resumes exactly from {last}' if last else ''}")  # fmt: skip
     else:
         p = _checkpoint(run)
@@ -1976,6 +2060,8 @@ def train(
     Raises :class:`~deepfuse.errors.DeepfuseError` subclasses for bad configs and data
     (:class:`ConfigError`, also for a resume with a changed config; ``FormatError``,
     :class:`CheckpointError`), :class:`RunFolderError` when the run folder is a file,
+    :class:`RunFolderNotSharedError` when the processes of a DDP run do not find the same
+    checkpoint to resume from (a run folder not on a file system every process sees),
     :class:`OutputWriteError` when a checkpoint or weights file cannot be written,
     ``NonFiniteError`` when training diverges; ``KeyboardInterrupt``
     after Ctrl-C (with a checkpoint at the last finished step, see :class:`_StopRequest`).
