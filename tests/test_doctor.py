@@ -524,3 +524,186 @@ def test_reprojection_check_counts_in_image_joints_on_foreground():
     doctor._reprojection(rep, [("cam1", _Cam(), _Mattes(fg))], np.full((1, 4, 3), -5.0), [0])
     assert [(i.severity, i.code) for i in rep.issues] == [("warning", "reprojection")]
     assert math.isnan(rep.metrics["reprojection_min"])
+
+
+# --- units: one check (one measure, one threshold pair) on both layouts -------------------------
+# Joints of the measure in each layout, by position: TotalCapture's gt_skel_gbl_pos.txt names its
+# columns in its header; Human3.6M's D3_Positions order is that of metadata.xml (0 Hips, 1-3 right
+# hip-knee-ankle, 6-8 left, 14 Head).
+_H36M_MEASURE = {"Hips": 0, "Head": 14, "RightUpLeg": 1, "RightLeg": 2, "RightFoot": 3,
+                 "LeftUpLeg": 6, "LeftLeg": 7, "LeftFoot": 8}  # fmt: skip
+
+
+def _size_ref(p: np.ndarray, at: dict[str, int]) -> float:
+    """Plain numpy: median over frames of |Head - Hips| + the mean of the two legs' lengths."""
+
+    def seg(a, b):
+        return np.sqrt(((p[:, at[a]] - p[:, at[b]]) ** 2).sum(-1))
+
+    legs = [seg(f"{s}UpLeg", f"{s}Leg") + seg(f"{s}Leg", f"{s}Foot") for s in ("Left", "Right")]
+    return float(np.median(seg("Head", "Hips") + (legs[0] + legs[1]) / 2))
+
+
+def test_body_size_is_bone_lengths_in_both_skeletons():
+    # hips at 1 m, head 600 mm above, thighs 450 mm, shins 430 mm: 600 + 880 = 1480 mm
+    pts = {"Hips": (0, 0, 1000), "Head": (0, 0, 1600), "RightUpLeg": (90, 0, 950), "RightLeg": (90, 0, 500),
+           "RightFoot": (90, 0, 70), "LeftUpLeg": (-90, 0, 950), "LeftLeg": (-90, 0, 500), "LeftFoot": (-90, 0, 70)}  # fmt: skip
+    rng = np.random.default_rng(0)
+    lying = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], float)  # 90 deg about x: the same bones
+    tc_at = {n: skeleton.TC_JOINTS.index(n) for n in pts}
+    for nj, at, index in ((21, tc_at, doctor._TC_SIZE_INDEX), (32, _H36M_MEASURE, doctor._H36M_SIZE_INDEX)):
+        j = rng.normal(0, 500, (2, nj, 3))  # the other joints do not count
+        for n, v in pts.items():
+            j[0, at[n]] = v
+            j[1, at[n]] = lying @ np.asarray(v, float)
+        assert doctor.body_size_mm(j[:1], index) == pytest.approx(1480.0)
+        assert doctor.body_size_mm(j[1:], index) == pytest.approx(1480.0)  # pose and axes do not matter
+        assert doctor.body_size_mm(j, index) == pytest.approx(_size_ref(j, at))
+
+
+def _tc_gt_mm(path: Path) -> np.ndarray:
+    """gt_skel_gbl_pos.txt read with plain numpy: (N, 21, 3) mm in the header's joint order."""
+    lines = path.read_text().splitlines()
+    rows = [[float(v) for v in ln.split()] for ln in lines[1:] if ln.strip()]
+    return np.asarray(rows).reshape(len(rows), -1, 3) * 25.4
+
+
+def _scaled_tc(clean_tree: Path, tmp_path: Path, scale: float) -> tuple[doctor.SequenceReport, float]:
+    root = tmp_path / "tc"
+    shutil.copytree(clean_tree, root)
+    p = root / "vicon/S4/walking2/gt_skel_gbl_pos.txt"
+    names = p.read_text().splitlines()[0].split()
+    clean = _tc_gt_mm(p)
+    _rewrite_floats(p, lambda ln, i: ln if i == 1 else "\t".join(
+        " ".join(f"{float(v) * scale:.9g}" for v in fld.split()) for fld in ln.split("\t")))  # fmt: skip
+    s = doctor.diagnose(root, sequences=[(4, "walking2")], check_mattes=False).sequence(4, "walking2")
+    return s, _size_ref(clean[: s.num_frames], {n: names.index(n) for n in _H36M_MEASURE})
+
+
+def _scaled_h36m(h36m_root: Path, tmp_path: Path, scale: float) -> tuple[doctor.SequenceReport, float]:
+    from deepfuse.data.h36m import load_poses
+    from deepfuse.synth.h36m import write_pose_cdf
+
+    root = tmp_path / "h36"
+    shutil.copytree(h36m_root, root)
+    p = root / "S9/MyPoseFeatures/D3_Positions/Greeting 1.cdf"
+    clean = load_poses(p)
+    write_pose_cdf(p, clean * scale)
+    rep = doctor.diagnose(root, sequences=[(9, "Greeting 1")], check_mattes=False)
+    s = rep.sequence(9, "Greeting 1")
+    return s, _size_ref(clean[: s.num_frames], _H36M_MEASURE)
+
+
+@pytest.mark.parametrize(("scale", "hint"), [
+    (1.0, {}),
+    # metres instead of millimetres: ~1.4 mm; Human3.6M files are in mm, so that is "metres"
+    (0.001, {"h36m": "positions look like metres, not millimetres: x1000 off)"}),
+    # 25.4x too large (mm read as inches on TotalCapture): ~37 m
+    (25.4, {"totalcapture": "positions look like millimetres, not inches: x0.0394 off)"}),
+])  # fmt: skip
+@pytest.mark.parametrize("layout", ["totalcapture", "h36m"])
+def test_units_check_is_the_same_on_both_layouts(layout, scale, hint, request, tmp_path):
+    if layout == "totalcapture":
+        s, ref = _scaled_tc(build_tree(tmp_path / "clean"), tmp_path, scale)
+        stream = "gt_pos"
+    else:
+        s, ref = _scaled_h36m(request.getfixturevalue("h36m_root"), tmp_path, scale)
+        stream = "poses"
+    th = doctor.THRESHOLDS
+    assert th["stature_min_mm"] <= ref <= th["stature_max_mm"]  # the clean data is plausible
+    assert s.metrics["stature_mm"] == pytest.approx(scale * ref, rel=1e-6)
+    units = [i for i in s.issues if i.code == "units"]
+    if scale == 1.0:
+        assert not units and s.status == "ok" and s.usable, s.issues
+        return
+    (u,) = units
+    assert (u.severity, u.stream) == ("error", stream) and not s.usable
+    assert u.message.startswith(f"ground-truth skeleton size {scale * ref:.0f} mm (Head-Hips + leg) is implausible")
+    if layout in hint:
+        assert u.message.endswith(hint[layout])
+    else:
+        assert "look like" not in u.message
+
+
+def test_units_thresholds_are_those_of_thresholds(monkeypatch):
+    """Both layouts read the same THRESHOLDS entries (no constant of their own)."""
+    j = np.zeros((1, 32, 3))
+    for n, z in (
+        ("Head", 700.0),
+        ("RightLeg", -400.0),
+        ("LeftLeg", -400.0),
+        ("RightFoot", -800.0),
+        ("LeftFoot", -800.0),
+    ):
+        j[0, _H36M_MEASURE[n], 2] = z
+    j[0, _H36M_MEASURE["RightUpLeg"], 2] = j[0, _H36M_MEASURE["LeftUpLeg"], 2] = 0.0  # size 700 + 800 = 1500
+    tc = np.zeros((1, 21, 3))
+    for n, i in _H36M_MEASURE.items():
+        tc[0, skeleton.TC_JOINTS.index(n)] = j[0, i]
+    for lo, hi, ok in ((700.0, 2800.0, True), (1600.0, 2800.0, False), (700.0, 1400.0, False)):
+        monkeypatch.setitem(doctor.THRESHOLDS, "stature_min_mm", lo)
+        monkeypatch.setitem(doctor.THRESHOLDS, "stature_max_mm", hi)
+        for joints, index in ((j, doctor._H36M_SIZE_INDEX), (tc, doctor._TC_SIZE_INDEX)):
+            rep = doctor.SequenceReport(1, "x")
+            assert doctor._check_units(rep, joints, index, "millimetres", "poses") is ok
+            assert rep.metrics["stature_mm"] == pytest.approx(1500.0)
+            assert ("units" in rep.codes("error")) is not ok
+
+
+# --- Human3.6M reader messages follow --subjects / --sequences -----------------------------------
+@pytest.fixture()
+def h36m_extra(h36m_root: Path, tmp_path: Path) -> Path:
+    """h36m_root plus S9 Waiting (mattes, no pose file: the reader skips it) and S9 Posing (a pose
+    file, no mattes: no camera left)."""
+    root = tmp_path / "h36"
+    shutil.copytree(h36m_root, root)
+    mats = root / "S9/MySegmentsMat/ground_truth_bs"
+    for f in mats.glob("Greeting 1.*.mat"):
+        shutil.copy(f, mats / f.name.replace("Greeting 1", "Waiting"))
+    poses = root / "S9/MyPoseFeatures/D3_Positions"
+    shutil.copy(poses / "Greeting 1.cdf", poses / "Posing.cdf")
+    return root
+
+
+def _reader_msgs(issues) -> list[str]:
+    return sorted(i.message.split(":")[0] for i in issues if i.code == "reader")
+
+
+def test_h36m_reader_messages_follow_the_selection(h36m_extra: Path, capsys):
+    rep = doctor.diagnose(h36m_extra, check_mattes=False)
+    # no selection: the skipped trials are global warnings (Posing was dropped silently before)
+    assert _reader_msgs(rep.issues) == ["S9/Posing", "S9/Waiting"]
+    assert _reader_msgs(rep.sequence(9, "Greeting").issues) == ["S9/Greeting (Greeting-2)"]
+    # one trial selected: nothing about the trials left out (a global Greeting-2 warning before)
+    rep = doctor.diagnose(h36m_extra, sequences=[(9, "Greeting 1")], check_mattes=False)
+    assert _reader_msgs(rep.all_issues()) == [] and rep.count("warning") == 0
+    rep = doctor.diagnose(h36m_extra, sequences=[(9, "Greeting")], check_mattes=False)
+    assert _reader_msgs(rep.issues) == [] and _reader_msgs(rep.sequences[0].issues) == ["S9/Greeting (Greeting-2)"]
+    # a skipped trial named by the user: the reader's word on it goes with its report
+    rep = doctor.diagnose(h36m_extra, sequences=[(9, "waiting")], check_mattes=False)
+    (s,) = rep.sequences
+    assert _reader_msgs(rep.issues) == [] and _reader_msgs(s.issues) == ["S9/Waiting"]
+    assert "missing_file" in s.codes("error")
+    # the CLI: --sequences selects the same way (S9 Waiting and Posing were global warnings)
+    from deepfuse.cli import main
+
+    argv = ["doctor", str(h36m_extra), "--sequences", "greeting", "--no-mattes", "--json", "--manifest", "-"]
+    assert main(argv) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["issues"] == [] and [q["sequence"] for q in m["sequences"]] == ["Greeting"]
+
+
+@pytest.mark.parametrize(("message", "pairs", "kept"), [
+    ("S9/Waiting: mattes without a D3_Positions pose file; skipped", [(9, "Greeting")], False),
+    ("S9/Waiting: mattes without a D3_Positions pose file; skipped", [(9, "WAITING")], True),
+    ("S9/Greeting (Greeting-2): damaged ground truth", [(9, "Greeting 1")], False),
+    ("S9/Greeting (Greeting-2): damaged ground truth", [(9, "greeting")], True),
+    ("S9/Greeting 1: frame counts differ", [(9, "Greeting")], False),
+    ("S9 Greeting: x", [(9, "Greeting")], True),
+    ("S11/Directions: x", [(1, "Directions")], False),  # S1 is not S11
+    ("S2: calibration is unreliable (no public data for this subject)", [(2, "Walking")], True),
+    ("S2: calibration is unreliable (no public data for this subject)", [(9, "Walking")], False),
+    ("extra_exclude S9/'Greeting-2' matches no sequence on disk", [(1, "Walking")], True),  # about no trial
+])  # fmt: skip
+def test_reader_message_selection(message, pairs, kept):
+    assert doctor._is_selected(message, pairs) is kept

@@ -6,10 +6,12 @@ Checks, per sequence (every check names the stream, sensor or camera it is about
   mismatches are reported; a stream much shorter than the others (e.g. one matte video a third
   of the rest) is flagged as truncated; missing cameras and files are errors;
 * **units and axes**: gravity in the IMU accelerations (rotated into the Xsens world by ``q_imu``
-  it must point along +z with magnitude ~9.81 m/s^2); ground-truth skeleton size (a file in
-  metres instead of inches gives a skeleton ~40x too small), head above hips (+z up), feet near
-  the floor and the performer inside the capture area; camera heights plausible after
-  conversion (global check);
+  it must point along +z with magnitude ~9.81 m/s^2); ground-truth body size (the units check,
+  :func:`body_size_mm`: ``|Head - Hips|`` + leg length, median over frames, must lie within
+  ``THRESHOLDS["stature_min_mm"]`` .. ``["stature_max_mm"]``, 700-2800 mm; a file in metres
+  instead of inches gives a skeleton ~40x too small), head above hips (+z up), feet near the
+  floor and the performer inside the capture area; camera heights plausible after conversion
+  (global check);
 * **quaternion order**: global bone orientations from the IMU files must agree with the ground
   truth: the bone direction ``p_end - p_start`` expressed in the IMU bone frame must be constant
   over time, and the IMU bone orientation must match the GT orientation of its joint
@@ -20,11 +22,15 @@ Checks, per sequence (every check names the stream, sensor or camera it is about
   in-image joints that land on foreground, per camera.
 
 On a Human3.6M root (detected like ``deepfuse convert`` does) :func:`diagnose_h36m` runs instead:
-calibration, each trial's pose file and mattes (openable, decodable), frame counts and the
-reprojection check; there are no IMUs to check. The frame-count and reprojection checks are the
-TotalCapture ones (same codes, severities and thresholds). A missing camera differs on purpose:
+calibration, each trial's pose file and mattes (openable, decodable), frame counts, the units
+check and the reprojection check; there are no IMUs to check. The frame-count, units and
+reprojection checks are the TotalCapture ones (same codes, severities, thresholds and, for the
+units, the same body-size measure on the same joints). A missing camera differs on purpose:
 an error on TotalCapture (``deepfuse convert`` stops at such a sequence), a warning on Human3.6M
-(information for the known ones), whose converter stores the channel as absent.
+(information for the known ones), whose converter stores the channel as absent. The Human3.6M
+reader's messages (damaged trials, trials it skips) are warnings of the trial they name, or
+global ones for a trial not checked; with a selection, those about trials or subjects outside
+it are left out.
 
 It prints a table and writes a JSON manifest of the usable frames of every sequence (atomic
 write: temporary file + ``os.replace``). Exit status 0 when no error was found, 1 otherwise
@@ -73,6 +79,7 @@ __all__ = [
     "run_cli",
     "MANIFEST_NAME",
     "THRESHOLDS",
+    "body_size_mm",
 ]
 
 log = logging.getLogger(__name__)
@@ -86,7 +93,7 @@ THRESHOLDS: dict[str, float] = {
     "gravity_angle_deg": 30.0,  # mean specific force vs +z in the Xsens world
     "gravity_min": 7.0,
     "gravity_max": 12.5,
-    "stature_min_mm": 700.0,  # |Head - Hips| + leg length, median over frames
+    "stature_min_mm": 700.0,  # body_size_mm: |Head - Hips| + leg length, median over frames (both layouts)
     "stature_max_mm": 2800.0,
     "head_above_hips": 0.8,  # fraction of frames
     "area_half_mm": 8000.0,  # performer within this of the origin (horizontal)
@@ -387,38 +394,82 @@ def _check_frame_counts(rep: SequenceReport) -> None:
             )
 
 
-def _check_units_axes(rep: SequenceReport, joints: np.ndarray) -> None:
-    """GT size (inches vs metres), +z up, floor and capture area."""
-    th = THRESHOLDS
-    J = skeleton.TC_INDEX
-    hips, head = joints[:, J["Hips"]], joints[:, J["Head"]]
+#: Where a skeleton's joints sit in the positions array, by the joint names the body-size measure
+#: uses: TotalCapture's 21 (:data:`skeleton.TC_JOINTS`) and Human3.6M's 32
+#: (:data:`skeleton.H36M_JOINTS32`, whose unnamed "Site" end points are not needed) share them.
+_TC_SIZE_INDEX: dict[str, int] = dict(skeleton.TC_INDEX)
+_H36M_SIZE_INDEX: dict[str, int] = {n: i for i, n in enumerate(skeleton.H36M_JOINTS32) if n != "Site"}
+
+#: Body size (:func:`body_size_mm`) of the nominal performer, mm: the reference of the unit hints.
+_NOMINAL_BODY_SIZE_MM = 1350.0
+
+#: Units a positions file might be in, with their size in mm (the hints of :func:`_check_units`).
+_LENGTH_UNITS_MM = (
+    ("metres", 1000.0),
+    ("centimetres", 10.0),
+    ("millimetres", 1.0),
+    ("inches", INCH_MM),
+    ("feet", 12.0 * INCH_MM),
+)
+
+
+def body_size_mm(joints: np.ndarray, index: dict[str, int]) -> float:
+    """The doctor's measure of body size: ``|Head - Hips|`` plus the mean of the two legs'
+    lengths (hip-knee + knee-ankle: ``UpLeg -> Leg -> Foot``), median over frames, in the units
+    of ``joints``. It depends on bone lengths only (not on the pose or the axes), so a sitting
+    performer measures the same as a standing one.
+
+    joints : (N, J, 3) positions (mm); index : joint name -> position in J (``_TC_SIZE_INDEX``,
+    ``_H36M_SIZE_INDEX``). Returns a float.
+    """
+    hips, head = joints[:, index["Hips"]], joints[:, index["Head"]]
     legs = []
     for up, mid, foot in (("LeftUpLeg", "LeftLeg", "LeftFoot"), ("RightUpLeg", "RightLeg", "RightFoot")):
         legs.append(
-            np.linalg.norm(joints[:, J[mid]] - joints[:, J[up]], axis=-1)
-            + np.linalg.norm(joints[:, J[foot]] - joints[:, J[mid]], axis=-1)
+            np.linalg.norm(joints[:, index[mid]] - joints[:, index[up]], axis=-1)
+            + np.linalg.norm(joints[:, index[foot]] - joints[:, index[mid]], axis=-1)
         )
-    stature = float(np.median(np.linalg.norm(head - hips, axis=-1) + 0.5 * (legs[0] + legs[1])))
+    return float(np.median(np.linalg.norm(head - hips, axis=-1) + 0.5 * (legs[0] + legs[1])))
+
+
+def _fmt_factor(f: float) -> str:
+    return f"{f:.3g}" if f < 1000 else f"{f:.0f}"
+
+
+def _check_units(rep: SequenceReport, joints: np.ndarray, index: dict[str, int], file_unit: str, stream: str) -> bool:
+    """The units check of both layouts: :func:`body_size_mm` of ``joints`` (N, J, 3) mm must lie
+    in ``THRESHOLDS["stature_min_mm"]`` .. ``["stature_max_mm"]``; outside, an error ``units``
+    (on ``stream``) with, where the size fits, the unit the file looks like it is in instead of
+    ``file_unit`` (the unit the reader takes it to be in: TotalCapture "inches", Human3.6M
+    "millimetres"). Stores ``metrics["stature_mm"]``; returns True when the size is plausible."""
+    th = THRESHOLDS
+    stature = body_size_mm(joints, index)
     rep.metrics["stature_mm"] = stature
-    if not th["stature_min_mm"] <= stature <= th["stature_max_mm"]:
-        nominal = 1350.0
-        ratio = nominal / max(stature, 1e-9)
-        hint = ""
-        for name, f in (
-            ("metres", 1000.0 / INCH_MM),
-            ("centimetres", 10.0 / INCH_MM),
-            ("millimetres", 1.0 / INCH_MM),
-            ("feet", 12.0),
-        ):
-            if 0.6 < ratio / f < 1.6:
-                hint = f" (positions look like {name}, not inches: x{f:.3g} off)"
-                break
-        rep.add(
-            "error",
-            "units",
-            f"ground-truth skeleton size {stature:.0f} mm (Head-Hips + leg) is implausible{hint}",
-            stream="gt_pos",
-        )
+    if th["stature_min_mm"] <= stature <= th["stature_max_mm"]:
+        return True
+    ratio = _NOMINAL_BODY_SIZE_MM / max(stature, 1e-9)
+    expected = dict(_LENGTH_UNITS_MM)[file_unit]
+    hint, best = "", math.inf
+    for name, unit_mm in _LENGTH_UNITS_MM:
+        f = unit_mm / expected  # a file in `name` read as `file_unit` is f times too small
+        if name != file_unit and 0.6 < ratio / f < 1.6 and abs(math.log(ratio / f)) < best:
+            hint = f" (positions look like {name}, not {file_unit}: x{_fmt_factor(f)} off)"
+            best = abs(math.log(ratio / f))  # the nearest unit, where two windows overlap
+    rep.add(
+        "error",
+        "units",
+        f"ground-truth skeleton size {stature:.0f} mm (Head-Hips + leg) is implausible{hint}",
+        stream=stream,
+    )
+    return False
+
+
+def _check_units_axes(rep: SequenceReport, joints: np.ndarray) -> None:
+    """GT size (:func:`_check_units`: inches vs metres), +z up, floor and capture area."""
+    th = THRESHOLDS
+    J = skeleton.TC_INDEX
+    hips, head = joints[:, J["Hips"]], joints[:, J["Head"]]
+    if not _check_units(rep, joints, _TC_SIZE_INDEX, "inches", "gt_pos"):
         return  # the other geometric checks are meaningless at the wrong scale
     up = float(np.mean(head[:, 2] > hips[:, 2]))
     rep.metrics["head_above_hips"] = up
@@ -1045,7 +1096,8 @@ def diagnose_h36m(
     four plausible cameras per subject), and per trial its pose file (readable, finite, in mm),
     each camera's mattes (openable; first and last frame decodable), the frame counts of the
     streams and, on ``sample_frames`` frames, the fraction of joints projecting onto foreground
-    (:func:`_check_frame_counts` and :func:`_reprojection`, the checks of a TotalCapture sequence).
+    (:func:`_check_frame_counts`, :func:`_check_units` and :func:`_reprojection`, the checks of a
+    TotalCapture sequence).
     There are no IMUs, so the IMU checks of TotalCapture do not apply. ``sequences`` are
     (subject, name) pairs, names matched case-insensitively."""
     from .h36m import CAMERA_IDS
@@ -1078,17 +1130,37 @@ def diagnose_h36m(
         report.issues.append(_no_sequences_issue(sequences, available, "S1/MyPoseFeatures/D3_Positions/*.cdf"))
     _check_each(report, pairs, progress, lambda s, q: _diagnose_h36m_trial(src, s, q, sample_frames, check_mattes))
     for m in src.ds.issues:  # the reader's other findings (damaged trials, ...)
-        if "missing camera" in m:  # reported per trial above
-            continue
         # "S9/Greeting: ...", or "S9/Greeting (Greeting-2): damaged ground truth" (the reader's
         # label, then the canonical name)
-        reps = [r for r in report.sequences if m.startswith(tuple(f"S{r.subject}{sep}{r.sequence}{end}"
-                                                                  for sep, end in _READER_LABELS))]  # fmt: skip
+        reps = [r for r in report.sequences if _is_about_trial(m, r.subject, r.sequence)]
+        if "missing camera" in m and reps:  # reported per trial above
+            continue
         for rep in reps:
             rep.add("warning", "reader", m)
-        if not reps and (sequences is None or any(m.startswith((f"S{s}/", f"S{s} ")) for s, _ in pairs)):
+        if not reps and (sequences is None or _is_selected(m, pairs)):
             report.issues.append(Issue("warning", "reader", m))
     return report
+
+
+def _is_about_trial(message: str, subject: int, name: str) -> bool:
+    """Whether a Human3.6M reader message is about trial ``(subject, name)`` (names matched
+    case-insensitively, as the selection is)."""
+    m = message.lower()
+    return m.startswith(tuple(f"s{subject}{sep}{name.lower()}{end}" for sep, end in _READER_LABELS))
+
+
+def _is_selected(message: str, pairs: Sequence[tuple[int, str]]) -> bool:
+    """Whether a reader message that no checked trial took is kept under a selection: one about
+    a trial (``S9/Waiting: ...``) only when that trial is selected, one about a subject
+    (``S2: calibration is unreliable``) when one of its trials is, any other one always."""
+    subjects = {int(s) for s, _ in pairs}
+    head = message.split(":", 1)[0].split("/", 1)[0].split(" ", 1)[0]
+    if len(head) < 2 or head[0] != "S" or not head[1:].isdigit():
+        return True  # about no subject or trial
+    subject = int(head[1:])
+    if message.startswith(f"{head}:"):
+        return subject in subjects
+    return any(_is_about_trial(message, s, q) for s, q in pairs if int(s) == subject)
 
 
 def _diagnose_h36m_trial(src: Any, subject: int, name: str, sample_frames: int, check_mattes: bool) -> SequenceReport:
@@ -1144,10 +1216,7 @@ def _diagnose_h36m_trial(src: Any, subject: int, name: str, sample_frames: int, 
         rep.add("error", "non_finite", f"{int(bad.sum())} frames of the pose file hold NaN or infinity", stream="poses")
         return rep
     rep.usable_ranges = [(0, int(n))]
-    height = float(np.median(joints[..., 2].max(axis=1) - joints[..., 2].min(axis=1)))
-    rep.metrics["stature_mm"] = height
-    if not 800.0 <= height <= 2500.0:
-        rep.add("error", "units", f"performer {height:.0f} mm tall (poses not in mm, or not +z up?)", stream="poses")
+    if not _check_units(rep, joints, _H36M_SIZE_INDEX, "millimetres", "poses"):
         return rep
     if check_mattes and sources:
         cams = src.cameras_of(subject)
