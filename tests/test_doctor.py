@@ -693,6 +693,19 @@ def test_h36m_reader_messages_follow_the_selection(h36m_extra: Path, capsys):
     assert m["issues"] == [] and [q["sequence"] for q in m["sequences"]] == ["Greeting"]
 
 
+@pytest.mark.parametrize("typed", ["greeting-1", "Greeting_1", "GREETING-1"])
+def test_h36m_sequence_names_on_the_command_line_match_as_convert_matches(h36m_extra: Path, typed, capsys):
+    """``--sequences greeting-1`` selects "Greeting 1", as it does for convert (a name cannot
+    hold a space on the command line); it matched nothing before (exit 1, no_sequences)."""
+    from deepfuse.cli import main
+
+    argv = ["doctor", str(h36m_extra), "--sequences", typed, "--no-mattes", "--json", "--manifest", "-"]
+    assert main(argv) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert [q["sequence"] for q in m["sequences"]] == ["Greeting 1"]
+    assert doctor._selected_pairs(h36m_extra, None, [typed]) == [(9, "Greeting 1")]
+
+
 @pytest.mark.parametrize(("message", "pairs", "kept"), [
     ("S9/Waiting: mattes without a D3_Positions pose file; skipped", [(9, "Greeting")], False),
     ("S9/Waiting: mattes without a D3_Positions pose file; skipped", [(9, "WAITING")], True),

@@ -1232,7 +1232,9 @@ def _selected_pairs(root: Path, subjects: Any, sequences: Any) -> list[tuple[int
     """The (subject, sequence) pairs ``--subjects`` / ``--sequences`` select (None: all).
 
     ``sequences`` holds names (every selected subject) and (subject, name) pairs (the older
-    ``S1:acting1`` form); a pair is kept as given, names are matched against the tree."""
+    ``S1:acting1`` form); a pair is kept as given, names are matched against the tree: lower-cased
+    for TotalCapture, as ``deepfuse convert`` matches Human3.6M trials
+    (:func:`deepfuse.data.h36m.normalize_sequence_name`: ``greeting-1`` selects ``"Greeting 1"``)."""
     if subjects is None and sequences is None:
         return None
     names = None if sequences is None else [q for q in sequences if isinstance(q, str)]
@@ -1245,9 +1247,12 @@ def _selected_pairs(root: Path, subjects: Any, sequences: Any) -> list[tuple[int
             available = H36MSource(root, quiet=True).sequences() if h36m else TotalCapture(root).sequences()
         except FormatError:
             available = []
-        wanted = None if not names else {str(n).lower() for n in names}
+        from .h36m import normalize_sequence_name
+
+        key = normalize_sequence_name if h36m else str.lower
+        wanted = None if not names else {key(str(n)) for n in names}
         for s, q in sorted({(int(s), str(q) if h36m else str(q).lower()) for s, q in available}):
-            if (subjects is None or s in subjects) and (wanted is None or q.lower() in wanted):
+            if (subjects is None or s in subjects) and (wanted is None or key(q) in wanted):
                 pairs.append((s, q))
     return sorted(set(pairs))
 
