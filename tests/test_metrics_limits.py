@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from deepfuse import errors
 from deepfuse import geometry as G
 from deepfuse import metrics as M
-from deepfuse.errors import DeepfuseError, DTypeError, FormatError, NonFiniteError, UnknownKeyError
+from deepfuse.errors import DeepfuseError, DTypeError, FormatError, NonFiniteError, ShapeError, UnknownKeyError
 from deepfuse.sample import InputSpec
 
 
@@ -365,3 +365,20 @@ def test_stable_norm_keeps_nan_and_infinity_as_numpy_does():
     assert np.isnan(got[0]) and got[1] == np.inf and np.isnan(got[2])
     assert got[3] == 5.0 and got[4] == math.hypot(1e200, 1e200) and got[5] == 0.0 and got[6] == 1e-200
     assert np.isnan(stable_norm(np.array([[np.nan, 0, 0], [1, 0, 0]]))[0])  # the fast path too
+
+
+def test_joint_distances_keep_missing_joints_as_nan():
+    """mpjpe's distance bit for bit on finite joints, NaN (not a raise, not inf or 0) for a joint
+    with a non-finite coordinate on either side, finite for huge coordinates."""
+    rng = np.random.default_rng(3)
+    p, g = rng.normal(0, 500, (4, 21, 3)), rng.normal(0, 500, (4, 21, 3))
+    np.testing.assert_array_equal(M.joint_distances(p, g), M.mpjpe(p, g))
+    p[1, 2, 0], g[2, 5, 1], p[3, 7] = np.nan, np.inf, [np.inf, -np.inf, 0]
+    got = M.joint_distances(p, g)
+    bad = np.zeros((4, 21), bool)
+    bad[1, 2] = bad[2, 5] = bad[3, 7] = True
+    assert np.isnan(got[bad]).all() and np.isfinite(got[~bad]).all()
+    np.testing.assert_array_equal(got[~bad], np.linalg.norm(p - g, axis=-1)[~bad])
+    assert M.joint_distances([[[1e200, 0, 0]]], [[[-1e200, 0, 0]]])[0, 0] == 2e200
+    with pytest.raises(ShapeError, match="pred, gt"):
+        M.joint_distances(np.zeros((2, 3)), np.zeros((3, 3)))

@@ -26,7 +26,8 @@ import deepfuse as df
 from deepfuse import metrics, reproduce, skeleton
 from deepfuse import plots as P
 from deepfuse.errors import ArgumentError, DeepfuseError
-from deepfuse.evaluation import Predictions, _joint_errors
+from deepfuse.evaluation import Predictions
+from deepfuse.metrics import joint_distances as _joint_errors
 from deepfuse.sample import CENTER_MODES, JOINT_SETS, POOLINGS, VOLUMES, InputSpec
 
 # ------------------------------------------------------------------------------------------------

@@ -130,7 +130,9 @@ def _machine() -> str:
 
 def _frame_errors(pred: np.ndarray, gt: np.ndarray, joints: Any = None) -> np.ndarray:
     sel = slice(None) if joints is None else list(joints)
-    return np.linalg.norm(pred[:, sel] - gt[:, sel], axis=-1).mean(axis=1)
+    from .metrics import joint_distances
+
+    return joint_distances(pred[:, sel], gt[:, sel]).mean(axis=1)
 
 
 def _ordinal(n: int) -> str:

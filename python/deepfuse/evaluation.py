@@ -450,23 +450,10 @@ class Predictions:
         camera subset (errors in mm against the ground truth)."""
         subset = np.asarray(self.meta["camera_subset"])
         keep = subset == subset[0] if subset.size else np.zeros(0, dtype=bool)
-        err = _joint_errors(np.concatenate(self.pred[method]), np.concatenate(self.gt))
+        from .metrics import joint_distances
+
+        err = joint_distances(np.concatenate(self.pred[method]), np.concatenate(self.gt))
         return np.concatenate(self.conf[method])[keep], err[keep]
-
-
-def _joint_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """(..., J) Euclidean error in mm of (..., J, 3) float64 world-mm predictions against ground
-    truth: the distance of :func:`deepfuse.metrics.mpjpe` (the one formula, finite for any
-    finite coordinates), NaN for a joint whose prediction or ground truth is not finite (where
-    mpjpe raises; a confidence calibration drops such pairs)."""
-    from .metrics import _distance
-
-    ok = np.isfinite(pred).all(axis=-1) & np.isfinite(gt).all(axis=-1)
-    if ok.all():
-        return _distance(pred, gt)
-    err = np.full(ok.shape, np.nan)
-    err[ok] = _distance(pred[ok], gt[ok])
-    return err
 
 
 def _predict_batch(models: Sequence[Any], names: dict[str, tuple[str, str]], samples: list[Sample], mask: Any,

@@ -72,6 +72,7 @@ __all__ = [
     "default_joint_sets",
     "action_of",
     "mpjpe",
+    "joint_distances",
     "procrustes_align",
     "pa_mpjpe",
     "Evaluator",
@@ -151,6 +152,26 @@ def mpjpe(pred: Any, gt: Any) -> np.ndarray:
     """
     p, g = _pose_pair(pred, gt)
     return _distance(p, g)
+
+
+def joint_distances(pred: Any, gt: Any) -> np.ndarray:
+    """Per-joint Euclidean distance of poses that may hold missing joints.
+
+    pred, gt : (..., J, 3) positions in mm of the same shape. Returns (..., J) float64 mm: the
+    distance of :func:`mpjpe` (bit for bit where both joints are finite) and NaN for a joint
+    whose prediction or ground truth holds NaN or infinity, where :func:`mpjpe` raises (a
+    capture's ground truth may lack markers; callers drop NaN pairs, e.g. confidence scoring).
+    """
+    p = as_float_array(pred, "pred")
+    g = as_float_array(gt, "gt")
+    if p.shape != g.shape or p.ndim < 2 or p.shape[-1] != 3:
+        raise ShapeError(f"pred, gt: expected two arrays of one shape (..., J, 3), got {p.shape} and {g.shape}")
+    ok = np.isfinite(p).all(axis=-1) & np.isfinite(g).all(axis=-1)
+    if ok.all():
+        return _distance(p, g)
+    err = np.full(ok.shape, np.nan)
+    err[ok] = _distance(p[ok], g[ok])
+    return err
 
 
 def procrustes_align(

@@ -708,6 +708,7 @@ def predict_capture(
     """
     from ._atomic import atomic_write_json
     from .inference import as_loaded
+    from .metrics import joint_distances
 
     t0 = time.perf_counter()
     center = _check_args(center, backend, batch_size, onnx)
@@ -734,7 +735,7 @@ def predict_capture(
         if score and len(fr):
             conf.append(res["confidence"])
             expected.append(res["expected_error"])
-            err.append(np.linalg.norm(res["stage2"] - seq.joints[res["frames"]], axis=-1))
+            err.append(joint_distances(res["stage2"], seq.joints[res["frames"]]))
         summary["sequences"][name] = {"frames": int(len(fr)), "files": files, "mismatches": seq.mismatches,
                                       "has_ground_truth": seq.has_ground_truth}  # fmt: skip
         seq.close()
