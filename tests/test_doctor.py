@@ -526,6 +526,42 @@ def test_reprojection_check_counts_in_image_joints_on_foreground():
     assert math.isnan(rep.metrics["reprojection_min"])
 
 
+def test_reprojection_of_a_damaged_trial_is_a_warning():
+    """A trial whose ground truth is known to be damaged keeps its low fraction as a warning that
+    says so (it stays usable: convert keeps such trials, evaluation decides); any other trial's is
+    an error."""
+    joints = np.zeros((1, 4, 3))
+    joints[:, :, 0] = [0, 1, 2, 2]
+    views = [("cam1", _Cam(), _Mattes([255, 0, 0]))]  # 1 of 4 on foreground
+    for damaged, severity in ((False, "error"), (True, "warning")):
+        rep = doctor.SequenceReport(9, "Greeting")
+        doctor._reprojection(rep, views, joints, [0], damaged=damaged)
+        (issue,) = rep.issues
+        assert (issue.severity, issue.code, issue.stream) == (severity, "reprojection", "cam1")
+        assert ("damaged ground truth" in issue.message) is damaged
+
+
+def test_h36m_damaged_trial_at_the_demo_length_stays_usable(tmp_path):
+    """S9 Greeting (Greeting-2, damaged ground truth) at the Human3.6M demo's 33 frames: two
+    cameras fall below the reprojection threshold, which made the trial an error (exit 1,
+    unusable) although convert and the demo use it; now warnings, exit 0."""
+    from deepfuse.cli import main
+    from deepfuse.synth.h36m import generate_h36m
+    from reference import h36m_calibration_dir
+
+    calib = h36m_calibration_dir()
+    if not (calib / "camera-parameters.json").is_file():
+        pytest.skip("real H36M cameras not found")
+    root = generate_h36m(tmp_path / "h36", subjects=(9,), actions=("Greeting",), frames=33, calibration=calib,
+                         progress=False)  # fmt: skip
+    rep = doctor.diagnose(root)
+    s = rep.sequence(9, "Greeting")
+    low = [i for i in s.issues if i.code == "reprojection"]
+    assert low and all(i.severity == "warning" and "damaged ground truth" in i.message for i in low)
+    assert rep.usable(s) and s.metrics["reprojection_min"] < doctor.THRESHOLDS["reproj_min_fraction"]
+    assert main(["doctor", str(root), "--manifest", "-"]) == 0
+
+
 # --- units: one check (one measure, one threshold pair) on both layouts -------------------------
 # Joints of the measure in each layout, by position: TotalCapture's gt_skel_gbl_pos.txt names its
 # columns in its header; Human3.6M's D3_Positions order is that of metadata.xml (0 Hips, 1-3 right

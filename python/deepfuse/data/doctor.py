@@ -715,7 +715,7 @@ _READ_ERRORS = (FormatError, OSError, ValueError, IndexError, KeyError)
 
 
 def _reprojection(rep: SequenceReport, views: Sequence[tuple[str, Camera, Any]], joints: np.ndarray,
-                  frames: Sequence[int]) -> None:  # fmt: skip
+                  frames: Sequence[int], *, damaged: bool = False) -> None:  # fmt: skip
     """The reprojection check of either layout: the fraction of the GT ``joints`` (N, J, 3) mm that
     project into each camera's image and land on foreground (matte >= 128) over ``frames``.
     ``views``: (stream key, camera at the mattes' size, matte source with ``read(i)``).
@@ -723,6 +723,9 @@ def _reprojection(rep: SequenceReport, views: Sequence[tuple[str, Camera, Any]],
     Per camera: an error below ``reproj_min_fraction`` (the calibration, the axes, the units or
     the mattes do not belong to the poses: volumes carved from them would miss the body), a
     warning when no joint projects into the image, an error when a sample frame cannot be read.
+    ``damaged``: a trial whose ground truth is known to be damaged (Human3.6M's
+    ``DAMAGED_SEQUENCES``, kept by the reader as the paper keeps them): a low fraction is a
+    warning saying so, and the trial stays usable (convert converts it; evaluation decides).
     Fills ``metrics["reprojection"]`` (per camera: ``on_foreground``, ``joints_in_image``,
     ``frames``) and ``metrics["reprojection_min"]`` (NaN when no camera saw a joint)."""
     th = THRESHOLDS
@@ -749,11 +752,15 @@ def _reprojection(rep: SequenceReport, views: Sequence[tuple[str, Camera, Any]],
                 stream=key,
             )
         elif frac < th["reproj_min_fraction"]:
+            why = (
+                "expected of this trial's damaged ground truth"
+                if damaged
+                else "calibration, axes or units wrong, or the mattes of another trial?"
+            )
             rep.add(
-                "error",
+                "warning" if damaged else "error",
                 "reprojection",
-                f"{key}: only {frac:.0%} of the in-image GT joints land on foreground in the mattes "
-                "(calibration, axes or units wrong, or the mattes of another trial?)",
+                f"{key}: only {frac:.0%} of the in-image GT joints land on foreground in the mattes ({why})",
                 stream=key,
             )
     rep.metrics["reprojection"] = per_cam
@@ -1223,7 +1230,7 @@ def _diagnose_h36m_trial(src: Any, subject: int, name: str, sample_frames: int, 
         views = [(f"cam{k}", cams[k - 1], m) for k, m in sources.items()]
         frames = _sample_frames(n, sample_frames)
         if frames:
-            _reprojection(rep, views, joints, frames)
+            _reprojection(rep, views, joints, frames, damaged=bool(getattr(seq, "damaged", False)))
     return rep
 
 
