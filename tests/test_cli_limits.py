@@ -180,6 +180,17 @@ def test_live_refuses_a_render_target_that_is_a_folder(live_setup, tmp_path, cap
     assert no_replay == []
 
 
+def test_live_onnx_backend_checks_its_export_target(live_setup, tmp_path, capsys, no_replay):
+    """--backend onnx without --onnx exports model.onnx into --out: a folder of that name is
+    refused before the export and the replay (the call site's condition, not only the helper)."""
+    root, weights = live_setup
+    out = tmp_path / "out"
+    (out / "model.onnx").mkdir(parents=True)
+    assert _live(root, weights, out, "--backend", "onnx") == 2
+    assert "model.onnx is a folder" in _last_line(capsys)
+    assert no_replay == [] and [p.name for p in out.iterdir()] == ["model.onnx"]
+
+
 def test_live_refuses_a_folder_that_takes_no_file(live_setup, tmp_path, capsys, monkeypatch, no_replay):
     """The write probe's failure (permission denied, read-only file system) is one line naming
     --out, before the replay. (As root a chmod cannot make a folder unwritable: the probe fails

@@ -280,3 +280,23 @@ def test_save_weights_refuses_a_spec_load_would_refuse(weights, tmp_path):
         with pytest.raises(df.ArgumentError, match=needle):
             save_weights(net, tmp_path / "bad.safetensors", spec)
     assert not (tmp_path / "bad.safetensors").exists()
+
+
+def test_a_non_finite_prediction_names_the_network_not_an_argument():
+    """Diverged or damaged weights: the error names the network's output and the first bad frame
+    and joint (it said ``local: holds a non-finite value``, an internal parameter); finite
+    predictions map to the world as local_to_world does."""
+    from deepfuse.errors import NonFiniteError
+    from deepfuse.geometry import local_to_world
+    from deepfuse.inference import ModelInput
+
+    inp = ModelInput(mcv=torch.zeros(2, 1, 2, 2, 2), bone_dirs=None, target=None,
+                     centers=np.array([[10.0, 20.0, 30.0], [0.0, 0.0, 900.0]]), yaws=np.array([0.3, -1.2]))  # fmt: skip
+    out = torch.arange(2 * 21 * 3, dtype=torch.float32).reshape(2, 21, 3)
+    np.testing.assert_array_equal(inp.to_world(out), local_to_world(out.double().numpy(), inp.centers, inp.yaws))
+    out[1, 3, 1] = float("nan")
+    out[1, 7, 0] = float("inf")
+    with pytest.raises(
+        NonFiniteError, match=r"^the network predicted NaN or infinity \(frame 1 of the batch, joint 3\)"
+    ):
+        inp.to_world(out)

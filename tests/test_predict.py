@@ -253,6 +253,16 @@ def test_the_scored_outputs_are_checked_up_front(tmp_path):
             _check_targets(out, ["S4_walking2"], rerun=None, render=False, score=True)
 
 
+def test_predict_onnx_backend_checks_its_export_target(setup, tmp_path, capsys):
+    """The call site's condition: --backend onnx without --onnx refuses a model.onnx folder in
+    --out before exporting or predicting (exit 2)."""
+    root, weights, _ = setup
+    out = tmp_path / "onnx_out"
+    (out / "model.onnx").mkdir(parents=True)
+    _fails(capsys, [weights, root, "--out", out, "--backend", "onnx"], "out:", "model.onnx is a folder", rc=2)
+    assert [p.name for p in out.iterdir()] == ["model.onnx"]
+
+
 def test_the_onnx_export_and_the_folder_are_checked_up_front(tmp_path, monkeypatch):
     """The ONNX backend without --onnx exports model.onnx into --out: a folder of that name is
     refused before any frame (it used to fail after loading, from the exporter); and --out's

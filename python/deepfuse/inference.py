@@ -226,10 +226,21 @@ class ModelInput:
     yaws: np.ndarray
 
     def to_world(self, local: Any) -> np.ndarray:
-        """(B, J, 3) grid-local mm (tensor or array) -> (B, J, 3) float64 world mm."""
+        """(B, J, 3) grid-local mm (tensor or array) -> (B, J, 3) float64 world mm.
+
+        A non-finite prediction (weights that diverged or were damaged) raises
+        :class:`~deepfuse.errors.NonFiniteError` naming the network's output and the first bad
+        frame and joint."""
         if isinstance(local, torch.Tensor):
             local = local.detach().double().cpu().numpy()
-        return local_to_world(local, self.centers, self.yaws)
+        a = np.asarray(local, dtype=np.float64)
+        if a.ndim == 3 and not np.isfinite(a).all():
+            b, j = (int(v[0]) for v in np.nonzero(~np.isfinite(a).all(axis=-1)))
+            raise NonFiniteError(
+                f"the network predicted NaN or infinity (frame {b} of the batch, joint {j}): the weights are "
+                "damaged or diverged"
+            )
+        return local_to_world(a, self.centers, self.yaws)
 
     def grids(self, spec: InputSpec) -> list[Any]:
         """The :class:`~deepfuse.VoxelGrid` of each frame's computed volume."""
