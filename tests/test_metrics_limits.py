@@ -19,7 +19,15 @@ from hypothesis import strategies as st
 from deepfuse import errors
 from deepfuse import geometry as G
 from deepfuse import metrics as M
-from deepfuse.errors import DeepfuseError, DTypeError, FormatError, NonFiniteError, ShapeError, UnknownKeyError
+from deepfuse.errors import (
+    ArgumentError,
+    DeepfuseError,
+    DTypeError,
+    FormatError,
+    NonFiniteError,
+    ShapeError,
+    UnknownKeyError,
+)
 from deepfuse.sample import InputSpec
 
 
@@ -382,3 +390,13 @@ def test_joint_distances_keep_missing_joints_as_nan():
     assert M.joint_distances([[[1e200, 0, 0]]], [[[-1e200, 0, 0]]])[0, 0] == 2e200
     with pytest.raises(ShapeError, match="pred, gt"):
         M.joint_distances(np.zeros((2, 3)), np.zeros((3, 3)))
+
+
+@pytest.mark.parametrize("name", ["camera_subset", "grid_centre"])
+def test_evaluator_default_names_must_be_strings(name):
+    """An int camera subset gave a raw TypeError later, when the rows were sorted; refused at
+    construction, naming the argument. Strings and None stay accepted."""
+    with pytest.raises(ArgumentError, match=rf"^{name}: expected a name \(str\) or None, got 8$"):
+        M.Evaluator(**{name: 8})
+    assert getattr(M.Evaluator(**{name: "all8"}), f"default_{name}") == "all8"
+    assert getattr(M.Evaluator(), f"default_{name}") is None

@@ -758,6 +758,9 @@ class Evaluator:
             seen_subjects = _TC_SEEN_SUBJECTS
         self.seen_subjects = None if seen_subjects is None else {subject_label(s) for s in seen_subjects}
         self.root_joint = None if root_joint is None else as_int(root_joint, "root_joint", minimum=0)
+        for name, v in (("grid_centre", grid_centre), ("camera_subset", camera_subset)):
+            if v is not None and not isinstance(v, str):  # a name: it labels rows and sorts with others
+                raise ArgumentError(f"{name}: expected a name (str) or None, got {v!r}")
         self.default_grid_centre = grid_centre
         self.default_camera_subset = camera_subset
         self.pa_scale = bool(pa_scale)
