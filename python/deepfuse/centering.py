@@ -35,9 +35,11 @@ Hull carving, precisely (:class:`HullCenterer`):
    silhouette cones intersect too, and that phantom would bias the centroid.
 4. ``refine=True`` (default) repeats 2-3 on a finer grid (32^3 of 70 mm, 2.24 m a side, the
    heatmap grid of the default input) around the coarse centre.
-5. An empty hull falls back to ``previous`` (if given) else to the capture-area centre, and the
+5. An empty hull, or a coarse hull that fills every voxel that can be occupied at all (mattes
+   that are foreground everywhere: the "hull" is then the capture area itself, not a person),
+   falls back to ``previous`` (if given) else to the capture-area centre, and the
    :class:`CenterResult` says so (``ok=False``, ``source="fallback_previous"`` /
-   ``"fallback_area"``).
+   ``"fallback_area"``). A capture area that does not hold the person gives an empty hull.
 
 All positions are canonical world millimetres (z up).
 """
@@ -52,7 +54,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ArgumentError, ShapeError
+from ._validate import as_finite_float, as_float_array, as_int, check_finite, check_threshold, int_value
+from .errors import ArgumentError, DTypeError, GridError, ShapeError
 from .geometry import Camera, VoxelGrid
 from .volumes import multi_channel_volume_batch
 
@@ -84,7 +87,17 @@ def _mode(mode: str) -> str:
 def _cameras(cameras: Any) -> list[Camera]:
     if cameras is None:
         raise ArgumentError("cameras: the hull mode needs the calibrated cameras")
-    cams = [cameras] if isinstance(cameras, Camera) else list(cameras)
+    if isinstance(cameras, Camera):
+        cams = [cameras]
+    elif isinstance(cameras, (str, bytes)):
+        raise ArgumentError(f"cameras: expected a sequence of deepfuse.Camera, got {type(cameras).__name__}")
+    else:
+        try:
+            cams = list(cameras)
+        except TypeError:
+            raise ArgumentError(
+                f"cameras: expected a sequence of deepfuse.Camera, got {type(cameras).__name__}"
+            ) from None
     if not cams:
         raise ShapeError("cameras: at least one camera is required")
     for i, c in enumerate(cams):
@@ -93,22 +106,53 @@ def _cameras(cameras: Any) -> list[Camera]:
     return cams
 
 
+def _point(x: Any, name: str) -> np.ndarray:
+    """``x`` as a finite (3,) float64 point (mm): any array of 3 numbers (``(3,)``, ``(1, 3)``...)."""
+    p = as_float_array(x, name)
+    if p.size != 3:
+        raise ShapeError(f"{name}: expected a (3,) point (mm), got shape {p.shape}")
+    p = p.reshape(3)
+    check_finite(p, name)
+    return p
+
+
+def _joints(joints: Any, name: str) -> np.ndarray:
+    """(..., J, 3) float64 joints with J >= 1 (not checked for finiteness)."""
+    j = as_float_array(joints, name)
+    if j.ndim < 2 or j.shape[-1] != 3:
+        raise ShapeError(f"{name}: expected shape (..., J, 3), got {j.shape}")
+    if j.shape[-2] == 0:
+        raise ShapeError(f"{name}: expected at least one joint, got shape {j.shape}")
+    return j
+
+
 # --- ground truth ----------------------------------------------------------------------------
 def gt_center(joints: Any, how: str = "root", root: int = 0) -> np.ndarray:
     """Ground-truth centre of (..., J, 3) joints (mm): ``"root"`` -> ``joints[..., root, :]``,
-    ``"bbox"`` -> centre of the joints' bounding box. Returns (..., 3) float64."""
-    j = np.asarray(joints, dtype=np.float64)
-    if j.ndim < 2 or j.shape[-1] != 3:
-        raise ShapeError(f"joints: expected shape (..., J, 3), got {j.shape}")
-    if not np.all(np.isfinite(j)):
-        raise ArgumentError("joints: holds NaN or infinity")
+    ``"bbox"`` -> centre of the joints' bounding box. Returns (..., 3) float64.
+
+    Raises :class:`~deepfuse.errors.ShapeError` (no joints, wrong shape),
+    :class:`~deepfuse.errors.NonFiniteError`, :class:`~deepfuse.errors.DTypeError` and
+    :class:`~deepfuse.errors.ArgumentError` (unknown ``how``, ``root`` not a joint index)."""
+    return _gt_center(joints, how, root, "joints")
+
+
+def _gt_center(joints: Any, how: str, root: Any, name: str) -> np.ndarray:
+    if not isinstance(how, str) or how not in ("root", "bbox"):
+        raise ArgumentError(f"how: expected 'root' or 'bbox', got {how!r}")
+    j = _joints(joints, name)
+    check_finite(j, name)
     if how == "root":
-        if not 0 <= root < j.shape[-2]:
-            raise ArgumentError(f"root: joint index {root} out of range for {j.shape[-2]} joints")
-        return j[..., root, :].copy()
-    if how == "bbox":
-        return 0.5 * (j.min(axis=-2) + j.max(axis=-2))
-    raise ArgumentError(f"how: expected 'root' or 'bbox', got {how!r}")
+        r = as_int(root, "root")
+        if not 0 <= r < j.shape[-2]:
+            raise ArgumentError(f"root: joint index {root!r} out of range for {j.shape[-2]} joints")
+        return j[..., r, :].copy()
+    lo, hi = j.min(axis=-2), j.max(axis=-2)
+    with np.errstate(over="ignore"):
+        c = 0.5 * (lo + hi)
+    if not np.all(np.isfinite(c)):  # lo + hi overflowed: coordinates near the float64 limit
+        c = np.where(np.isfinite(c), c, 0.5 * lo + 0.5 * hi)
+    return c
 
 
 # --- capture area ---------------------------------------------------------------------------
@@ -133,20 +177,29 @@ def capture_area_center(cameras: Sequence[Camera]) -> np.ndarray:
 @dataclass(frozen=True)
 class CaptureArea:
     """The cube the coarse hull is carved in: ``resolution``^3 voxels of ``voxel_size`` mm
-    centred at ``center`` (mm, world, axis-aligned)."""
+    centred at ``center`` (mm, world, axis-aligned).
+
+    ``center``: 3 finite numbers; ``resolution``: an integer in 2..1024; ``voxel_size``: a positive
+    finite number (integral floats are taken, fractions are refused). Raises ShapeError,
+    DTypeError, NonFiniteError, ArgumentError or GridError naming the field."""
 
     center: tuple[float, float, float]
     resolution: int = 64
     voxel_size: float = 80.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "center", tuple(float(v) for v in np.asarray(self.center, dtype=float).reshape(3)))
-        if int(self.resolution) < 2:
-            raise ArgumentError(f"CaptureArea.resolution: must be >= 2, got {self.resolution}")
-        if not (float(self.voxel_size) > 0 and math.isfinite(float(self.voxel_size))):
-            raise ArgumentError(f"CaptureArea.voxel_size: must be positive, got {self.voxel_size}")
-        object.__setattr__(self, "resolution", int(self.resolution))
-        object.__setattr__(self, "voxel_size", float(self.voxel_size))
+        c = _point(self.center, "CaptureArea.center")
+        res = as_int(self.resolution, "CaptureArea.resolution", minimum=2)
+        size = as_finite_float(self.voxel_size, "CaptureArea.voxel_size", positive=True)
+        if not math.isfinite(res * size):
+            raise GridError(f"CaptureArea: side {res} x {size!r} mm is not finite")
+        object.__setattr__(self, "center", tuple(float(v) for v in c))
+        object.__setattr__(self, "resolution", res)
+        object.__setattr__(self, "voxel_size", size)
+        try:  # the grid's own limits (resolution <= 1024, a finite extent)
+            self.grid  # noqa: B018
+        except GridError as exc:
+            raise GridError(f"CaptureArea: {exc}") from exc
 
     @classmethod
     def from_cameras(cls, cameras: Sequence[Camera], resolution: int = 48, side: float | None = None) -> CaptureArea:
@@ -154,11 +207,14 @@ class CaptureArea:
         defaults to 1.6 x the median horizontal distance of the cameras from that centre (cameras
         stand around the area), at least 2.5 m."""
         cams = _cameras(cameras)
+        res = as_int(resolution, "resolution", minimum=2)
+        if side is not None:
+            side = as_finite_float(side, "side", positive=True)
         c = capture_area_center(cams)
         if side is None:
             dist = [float(np.hypot(*(cam.center - c)[:2])) for cam in cams]
             side = max(2500.0, 1.6 * float(np.median(dist)))
-        return cls(tuple(c), int(resolution), float(side) / int(resolution))
+        return cls(tuple(c), res, float(side) / res)
 
     @property
     def grid(self) -> VoxelGrid:
@@ -225,7 +281,8 @@ def _auto_step(cameras: Sequence[Camera], area: CaptureArea, voxel_size: float |
     for c in cameras:
         d = float(np.linalg.norm(c.center - np.asarray(area.center))) + half
         px.append(min(c.K[0, 0], c.K[1, 1]) * v / max(d, 1.0))
-    return max(1, int(min(px) / _PIXELS_PER_VOXEL))
+    # at most the smallest image side, so every decimated image keeps a pixel
+    return max(1, min(int(min(px) / _PIXELS_PER_VOXEL), min(min(c.width, c.height) for c in cameras)))
 
 
 def _decimated_camera(c: Camera, step: int) -> Camera:
@@ -271,6 +328,9 @@ class HullCenterer:
     num_threads : worker threads of the voxeliser (None: the process default).
 
     The object is reusable and picklable; the coarse grid's "seen" counts are computed once.
+    Settings are checked here (ArgumentError / GridError naming the parameter): counts must be
+    integers (``2.0`` is taken, ``1.5`` refused), sizes positive and finite, ``threshold`` in
+    [0, 1], ``matte_step`` must leave every camera's decimated image a pixel.
     """
 
     def __init__(
@@ -300,33 +360,43 @@ class HullCenterer:
             area = CaptureArea(area.center, area.resolution, area.voxel_size)
         if not isinstance(area, CaptureArea):
             raise ArgumentError(f"area: expected a CaptureArea or VoxelGrid, got {type(area).__name__}")
-        if int(min_views) < 1:
-            raise ArgumentError(f"min_views: must be >= 1, got {min_views}")
-        if int(miss_tolerance) < 0:
-            raise ArgumentError(f"miss_tolerance: must be >= 0, got {miss_tolerance}")
         self.area = area
-        self.threshold = float(threshold)
-        self.min_views = int(min_views)
-        self.miss_tolerance = int(miss_tolerance)
+        self.threshold = check_threshold(threshold)
+        self.min_views = as_int(min_views, "min_views", minimum=1)
+        self.miss_tolerance = as_int(miss_tolerance, "miss_tolerance", minimum=0)
+        if self.min_views > len(self.cameras):
+            log.warning(
+                "hull centre: min_views=%d is more than the %d cameras; no voxel can be occupied and every "
+                "frame falls back", self.min_views, len(self.cameras),
+            )  # fmt: skip
         self.largest_component = bool(largest_component)
         self.refine = bool(refine)
-        self.refine_resolution = int(refine_resolution)
-        self.refine_voxel_size = float(refine_voxel_size)
-        if int(refine_iterations) < 1:
-            raise ArgumentError(f"refine_iterations: must be >= 1, got {refine_iterations}")
-        self.refine_iterations = int(refine_iterations)
-        if statistic not in ("centroid", "bbox"):
+        self.refine_resolution = as_int(refine_resolution, "refine_resolution", minimum=1)
+        self.refine_voxel_size = as_finite_float(refine_voxel_size, "refine_voxel_size", positive=True)
+        try:  # the grid's own limits (resolution <= 1024)
+            VoxelGrid(self.area.center, 0.0, self.refine_resolution, self.refine_voxel_size)
+        except GridError as exc:
+            raise GridError(f"refine_resolution, refine_voxel_size: {exc}") from exc
+        self.refine_iterations = as_int(refine_iterations, "refine_iterations", minimum=1)
+        if not isinstance(statistic, str) or statistic not in ("centroid", "bbox"):
             raise ArgumentError(f"statistic: expected 'centroid' or 'bbox', got {statistic!r}")
         self.statistic = statistic
         self.num_threads = num_threads
-        if matte_step == "auto":
+        if isinstance(matte_step, str) and matte_step.strip().lower() == "auto":
+            matte_step = "auto"
             steps = (_auto_step(self.cameras, self.area), _auto_step(self.cameras, self.area, self.refine_voxel_size))
         else:
-            if isinstance(matte_step, bool) or int(matte_step) < 1:
+            step = None if isinstance(matte_step, str) else int_value(matte_step)
+            if step is None or step < 1:
                 raise ArgumentError(f"matte_step: expected 'auto' or a positive integer, got {matte_step!r}")
-            steps = (int(matte_step), int(matte_step))
+            for c in self.cameras:
+                if step // 2 >= min(c.width, c.height):
+                    raise ArgumentError(
+                        f"matte_step: {matte_step!r} leaves no pixel of camera {c.name!r} ({c.width} x {c.height})"
+                    )
+            steps = (step, step)
         self.matte_step = matte_step
-        self.floor = None if floor is None else float(floor)
+        self.floor = None if floor is None else as_finite_float(floor, "floor")
         #: matte decimation of the (coarse, refine) passes
         self.steps: tuple[int, int] = steps
         self._cams: dict[int, list[Camera]] = {}
@@ -394,20 +464,30 @@ class HullCenterer:
         return req.astype(np.uint8)
 
     def _carve(
-        self, mattes: Sequence[Any], grids: Sequence[VoxelGrid], required: np.ndarray, step: int = 1
-    ) -> list[tuple[np.ndarray, int]]:
-        """Hull centroid (3,) world mm and voxel count per frame (count 0: empty)."""
+        self,
+        mattes: Sequence[Any],
+        grids: Sequence[VoxelGrid],
+        required: np.ndarray,
+        step: int = 1,
+        *,
+        reject_full: bool = False,
+    ) -> list[tuple[np.ndarray, int, bool]]:
+        """Hull centroid (3,) world mm, voxel count (0: empty) and whether the hull filled every
+        voxel that can be occupied, per frame. ``reject_full``: such a hull counts as empty."""
         frames = [self._decimate(m, step) for m in mattes]
         fg = multi_channel_volume_batch(
             frames, self._cameras_at(step), list(grids), self.threshold, num_threads=self.num_threads
         )
         counts = fg.sum(axis=1, dtype=np.uint8)
         occ = counts >= required  # required broadcasts over frames when (1, R, R, R)
+        if reject_full:  # all-foreground mattes: every voxel that can be occupied is
+            can = np.broadcast_to((required < 255).reshape(len(required), -1).sum(axis=1), (occ.shape[0],))
+            full = occ.reshape(occ.shape[0], -1).sum(axis=1) == can
         out = []
         for f in range(occ.shape[0]):
             ii, jj, kk = (np.flatnonzero(occ[f].any(axis=ax)) for ax in ((1, 2), (0, 2), (0, 1)))
-            if ii.size == 0:
-                out.append((np.zeros(3), 0))
+            if ii.size == 0 or (reject_full and full[f]):
+                out.append((np.zeros(3), 0, bool(ii.size)))
                 continue
             lo = np.array([ii[0], jj[0], kk[0]])
             m = occ[f, ii[0] : ii[-1] + 1, jj[0] : jj[-1] + 1, kk[0] : kk[-1] + 1]  # bounding box crop
@@ -419,12 +499,14 @@ class HullCenterer:
                 centroid = lo + np.array([0.5 * sum(np.percentile(a, (2.0, 98.0))) for a in idx])
             else:
                 centroid = lo + np.array([a.mean() for a in idx])
-            out.append((grids[f].to_world(centroid), n))
+            out.append((grids[f].to_world(centroid), n, False))
         return out
 
     def hull(self, mattes: Any, grid: VoxelGrid | None = None) -> np.ndarray:
         """(R, R, R) bool occupied voxels of one frame's hull on ``grid`` (default the coarse
         area grid), before the largest-component step. mattes: (K, H, W) or K (H_k, W_k)."""
+        if grid is not None and not isinstance(grid, VoxelGrid):
+            raise DTypeError(f"grid: expected a deepfuse.VoxelGrid or None, got {type(grid).__name__}")
         g = self.area.grid if grid is None else grid
         step = self.steps[0] if grid is None else 1
         req = self._required([g], step)
@@ -445,17 +527,26 @@ class HullCenterer:
         mattes : (N, K, H, W) array or a sequence of N frames. previous : (3,) mm fallback for an
         empty hull in the first frame; with ``chain`` each later frame falls back to the centre of
         the frame before it (tracking through dropouts), else every frame to ``previous``.
+        A frame whose mattes are foreground everywhere falls back as an empty hull does.
         """
-        frames = list(mattes)
+        if mattes is None or isinstance(mattes, (str, bytes)):
+            raise DTypeError(f"mattes: expected (N, K, H, W) mattes or a sequence of N frames, got {mattes!r}")
+        try:
+            frames = list(mattes)
+        except TypeError:
+            raise DTypeError(
+                f"mattes: expected (N, K, H, W) mattes or a sequence of N frames, got {type(mattes).__name__}"
+            ) from None
+        prev = None if previous is None else _point(previous, "previous")
         n = len(frames)
         if n == 0:
             return []
         coarse = self.area.grid
         if self._coarse_required is None:
             self._coarse_required = self._required([coarse], self.steps[0])
-        first = self._carve(frames, [coarse] * n, self._coarse_required, self.steps[0])
-        centres: list[np.ndarray | None] = [c if k else None for c, k in first]
-        counts = [k for _, k in first]
+        first = self._carve(frames, [coarse] * n, self._coarse_required, self.steps[0], reject_full=True)
+        centres: list[np.ndarray | None] = [c if k else None for c, k, _ in first]
+        counts = [k for _, k, _ in first]
         refined = [False] * n
         todo = [f for f in range(n) if counts[f] > 0] if self.refine else []
         for _ in range(self.refine_iterations):
@@ -464,11 +555,10 @@ class HullCenterer:
             grids = [VoxelGrid(tuple(centres[f]), 0.0, self.refine_resolution, self.refine_voxel_size) for f in todo]  # type: ignore[arg-type]
             req = self._required(grids, self.steps[1])
             fine = self._carve([frames[f] for f in todo], grids, req, self.steps[1])
-            for f, (c, k) in zip(todo, fine):
+            for f, (c, k, _) in zip(todo, fine):
                 if k > 0:
                     centres[f], counts[f], refined[f] = c, k, True
         out: list[CenterResult] = []
-        prev = None if previous is None else np.asarray(previous, dtype=np.float64).reshape(3)
         for f in range(n):
             c = centres[f]
             if c is not None:
@@ -480,7 +570,8 @@ class HullCenterer:
             else:
                 r = CenterResult(np.asarray(self.area.center, dtype=np.float64), "hull", "fallback_area", 0, False)
             if not r.ok:
-                log.debug("hull centre: empty hull in frame %d of a batch; %s", f, r.source)
+                why = "hull fills the whole capture area (all-foreground mattes)" if first[f][2] else "empty hull"
+                log.debug("hull centre: %s in frame %d of a batch; %s", why, f, r.source)
             out.append(r)
             if chain:
                 prev = r.center
@@ -511,17 +602,18 @@ def grid_center(
     full : return the :class:`CenterResult` instead of the array.
     """
     m = _mode(mode)
+    _check_centerer(centerer)
     if m in ("gt", "gt_bbox"):
         if joints is None:
             raise ArgumentError(f"joints: mode {m!r} needs the ground-truth joints (J, 3)")
-        j = np.asarray(joints, dtype=np.float64)
+        j = as_float_array(joints, "joints")
         if j.ndim != 2:
             raise ShapeError(f"joints: expected shape (J, 3), got {j.shape}")
         c = gt_center(j, "root" if m == "gt" else "bbox")
         r = CenterResult(c, m, "gt_root" if m == "gt" else "gt_bbox")
     elif m == "previous" and previous is not None:
-        p = np.asarray(previous, dtype=np.float64)
-        c = p.reshape(3) if p.size == 3 else gt_center(p)
+        p = as_float_array(previous, "previous")
+        c = _point(p, "previous") if p.size == 3 else _gt_center(p, "root", 0, "previous")
         r = CenterResult(c.copy(), m, "previous")
     else:
         if mattes is None:
@@ -557,10 +649,11 @@ def grid_centers(
     return_info : also return the per-frame :class:`CenterResult` list.
     """
     m = _mode(mode)
+    _check_centerer(centerer)
     if m in ("gt", "gt_bbox"):
         if joints is None:
             raise ArgumentError(f"joints: mode {m!r} needs the ground-truth joints (N, J, 3)")
-        j = np.asarray(joints, dtype=np.float64)
+        j = as_float_array(joints, "joints")
         if j.ndim != 3:
             raise ShapeError(f"joints: expected shape (N, J, 3), got {j.shape}")
         cs = gt_center(j, "root" if m == "gt" else "bbox")
@@ -574,18 +667,30 @@ def grid_centers(
     else:
         if estimates is None:
             raise ArgumentError("estimates: mode 'previous' needs the per-frame estimates (N, 3) or (N, J, 3)")
-        e = np.asarray(estimates, dtype=np.float64)
+        e = as_float_array(estimates, "estimates")
         if e.ndim == 3:
-            e = gt_center(e)
+            e = _gt_center(e, "root", 0, "estimates")
         if e.ndim != 2 or e.shape[1] != 3:
             raise ShapeError(f"estimates: expected shape (N, 3) or (N, J, 3), got {np.shape(estimates)}")
+        check_finite(e, "estimates")
         n = e.shape[0]
         info = []
         if n:
             if previous is not None:
-                info.append(CenterResult(np.asarray(previous, dtype=np.float64).reshape(3).copy(), m, "previous"))
+                info.append(CenterResult(_point(previous, "previous").copy(), m, "previous"))
             elif mattes is not None:
-                first = list(mattes)[0]
+                if isinstance(mattes, (str, bytes)):
+                    raise DTypeError(f"mattes: expected (N, K, H, W) mattes or a sequence of N frames, got {mattes!r}")
+                try:
+                    first = next(iter(mattes))
+                except TypeError:
+                    raise DTypeError(
+                        f"mattes: expected (N, K, H, W) mattes or a sequence of N frames, got {type(mattes).__name__}"
+                    ) from None
+                except StopIteration:
+                    raise ShapeError(
+                        "mattes: no frame; mode 'previous' needs frame 0's mattes (or previous=)"
+                    ) from None
                 hc = centerer if centerer is not None else HullCenterer(_cameras(cameras), area, threshold=threshold)
                 r = hc(first)
                 r.mode = m
@@ -595,6 +700,11 @@ def grid_centers(
             info += [CenterResult(e[t - 1].copy(), m, "previous") for t in range(1, n)]
         cs = np.stack([r.center for r in info]) if info else np.zeros((0, 3))
     return (cs, info) if return_info else cs
+
+
+def _check_centerer(centerer: Any) -> None:
+    if centerer is not None and not isinstance(centerer, HullCenterer):
+        raise ArgumentError(f"centerer: expected a HullCenterer or None, got {type(centerer).__name__}")
 
 
 @dataclass
@@ -623,9 +733,12 @@ class CenterTracker:
     _since_seed: int = field(default=0, init=False, repr=False)
 
     def __post_init__(self) -> None:
+        if not callable(self.centerer):
+            raise ArgumentError(f"CenterTracker.centerer: expected a HullCenterer, got {type(self.centerer).__name__}")
         self.mode = _mode(self.mode)
         if self.mode not in ("previous", "hull"):
             raise ArgumentError(f"CenterTracker.mode: expected 'previous' or 'hull', got {self.mode!r}")
+        self.reseed_every = as_int(self.reseed_every, "CenterTracker.reseed_every", minimum=0)
 
     def center(self, mattes: Any) -> np.ndarray:
         use_prev = (
@@ -645,13 +758,16 @@ class CenterTracker:
         return self.last.center
 
     def update(self, estimate: Any) -> None:
-        """The frame's estimate: (3,) or (J, 3) mm (root joint taken); None forgets it."""
+        """The frame's estimate: (3,) or (J, 3) mm (root joint taken); None, or a root with NaN or
+        infinity (a failed prediction), forgets it (the next frame uses the hull)."""
         if estimate is None:
             self._estimate = None
             return
-        e = np.asarray(estimate, dtype=np.float64)
-        e = e.reshape(3) if e.size == 3 else gt_center(e)
-        self._estimate = e if np.all(np.isfinite(e)) else None
+        e = as_float_array(estimate, "estimate")
+        e = e.reshape(3) if e.size == 3 else _joints(e, "estimate")[..., 0, :]
+        if e.shape != (3,):
+            raise ShapeError(f"estimate: expected (3,) or (J, 3), got shape {np.shape(estimate)}")
+        self._estimate = e.copy() if np.all(np.isfinite(e)) else None
 
     def reset(self) -> None:
         self.last = None

@@ -39,8 +39,9 @@ from typing import Any
 
 import numpy as np
 
+from ._validate import as_float_array, as_int, check_finite, int_value
 from .data.h36m import DAMAGED_SEQUENCES, PROTOCOLS, TEST_STRIDE, TRAIN_STRIDE
-from .errors import ArgumentError, ShapeError
+from .errors import AllocationError, ArgumentError, DTypeError, ShapeError
 from .sample import subject_id
 
 __all__ = [
@@ -68,6 +69,92 @@ PROTOCOL_METRICS: dict[int, str] = {1: "pa_mpjpe", 2: "mpjpe"}
 _SPLIT_RE = re.compile(r"\s*(?:p|protocol)\s*[-_ ]?([12])\s*[-_ ]\s*(train|val|test)\s*")
 
 
+#: The joint sets of the per-action tables.
+_JOINT_SETS: tuple[str, ...] = ("h36m17", "h36m14")
+
+
+# --- argument checks (messages name the argument) ------------------------------------------------
+def _protocol(p: Any, name: str = "protocol") -> int:
+    v = int_value(p)
+    if v is None or v not in PROTOCOLS:
+        raise ArgumentError(f"{name}: expected 1 or 2, got {p!r}")
+    return v
+
+
+def _items(x: Any, name: str, what: str) -> list:
+    """The items of a sequence (not a string; a 0-d array is no sequence); else ArgumentError."""
+    if not isinstance(x, (str, bytes)):
+        try:
+            return list(x)
+        except TypeError:
+            pass
+    raise ArgumentError(f"{name}: expected {what}, got {x!r}")
+
+
+def _protocols(ps: Any, name: str = "protocols") -> tuple[int, ...]:
+    """A sequence of protocol numbers (a lone number is one protocol) as a tuple of ints."""
+    items = [ps] if int_value(ps) is not None else _items(ps, name, "a sequence of protocol numbers (1, 2)")
+    return tuple(_protocol(p, f"{name}[{i}]") for i, p in enumerate(items))
+
+
+def _joint_set(js: Any, name: str = "joints") -> str:
+    k = js.strip().lower() if isinstance(js, str) else None
+    if k not in _JOINT_SETS:
+        raise ArgumentError(f"{name}: expected 'h36m17' or 'h36m14', got {js!r}")
+    return k
+
+
+def _joint_sets(jss: Any, name: str = "joints") -> tuple[str, ...]:
+    """A sequence of joint-set names (a lone name is one set) as a tuple of canonical names."""
+    items = [jss] if isinstance(jss, str) else _items(jss, name, "a sequence of joint sets ('h36m17', 'h36m14')")
+    return tuple(_joint_set(js, f"{name}[{i}]") for i, js in enumerate(items))
+
+
+def _flag(x: Any, name: str) -> bool:
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if int_value(x) in (0, 1):
+        return bool(int_value(x))
+    raise ArgumentError(f"{name}: expected True or False, got {x!r}")
+
+
+def _int_array(x: Any, name: str, minimum: int = 0) -> np.ndarray:
+    """``x`` flattened to int64: integers, or floats with integral values, all >= ``minimum``."""
+    a = as_float_array(x, name, dtype=None)  # DTypeError for complex, strings, ragged lists
+    if a.dtype.kind == "b":  # a mask passed for numbers
+        raise DTypeError(f"{name}: expected integers, got a bool array")
+    if a.dtype.kind == "f":
+        check_finite(a, name)
+        bad = np.flatnonzero((a != np.floor(a)).reshape(-1))
+        if bad.size:
+            raise ArgumentError(f"{name}[{int(bad[0])}]: expected an integer, got {float(a.reshape(-1)[bad[0]])!r}")
+    if a.size and a.dtype.kind in "fu" and (a.max() >= 2**63 or (a.dtype.kind == "f" and a.min() < -(2**63))):
+        raise ArgumentError(f"{name}: values beyond the int64 range ({float(a.min())!r} .. {float(a.max())!r})")
+    out = np.asarray(a, dtype=np.int64).reshape(-1)
+    low = np.flatnonzero(out < minimum)
+    if low.size:
+        raise ArgumentError(f"{name}[{int(low[0])}]: expected an integer >= {minimum}, got {int(out[low[0]])}")
+    return out
+
+
+def _subjects(x: Any, name: str = "subjects") -> np.ndarray:
+    """(N,) int64 subject ids from ints (``11``) or labels (``"S11"``, as ``predictions.npz`` holds)."""
+    try:
+        kind = np.asarray(x).dtype.kind
+    except Exception:  # ragged: as_float_array names it
+        kind = "f"
+    if kind not in "USO":
+        return _int_array(x, name)
+    flat = np.asarray(x).reshape(-1).tolist()
+    out = np.empty(len(flat), dtype=np.int64)
+    for i, v in enumerate(flat):
+        try:
+            out[i] = subject_id(v)
+        except ArgumentError:
+            raise ArgumentError(f"{name}[{i}]: expected a subject id (11 or 'S11'), got {v!r}") from None
+    return out
+
+
 def parse_split(name: Any) -> tuple[int, str]:
     """``"p1_test"`` (also ``"protocol1-test"``) -> ``(1, "test")``; ArgumentError for anything else."""
     m = _SPLIT_RE.fullmatch(str(name).lower()) if isinstance(name, str) else None
@@ -93,36 +180,54 @@ def convert_frames(
     else the union of what the ``protocols`` need of this subject (every 5th frame where it
     trains, every 64th where it is tested; S9 trains in protocol 1 and is tested in protocol 2, so
     it gets both). Subjects in no protocol (none has public data) get every 5th frame.
-    Returns sorted int64 frame numbers."""
-    n = int(num_frames)
-    if stride is not None:
-        return np.arange(0, n, int(stride), dtype=np.int64)
+    Returns sorted int64 frame numbers. Raises ArgumentError for a negative or fractional
+    ``num_frames``, a ``stride`` < 1, an unknown subject or protocol."""
+    n = as_int(num_frames, "num_frames", minimum=0)
+    step = None if stride is None else as_int(stride, "stride", minimum=1)
     s = subject_id(subject)
-    keep = np.zeros(n, dtype=bool)
-    f = np.arange(n)
-    for p in protocols:
-        proto = PROTOCOLS[int(p)]
-        if s in proto.train:
-            keep |= f % proto.train_stride == 0
-        if s in proto.test:
-            keep |= f % proto.test_stride == 0
-    if not keep.any() and n:
-        keep = f % TRAIN_STRIDE == 0
-    return np.flatnonzero(keep).astype(np.int64)
+    ps = _protocols(protocols)
+    try:
+        if step is not None:
+            return np.arange(0, n, step, dtype=np.int64)
+        keep = np.zeros(n, dtype=bool)
+        f = np.arange(n)
+        for p in ps:
+            proto = PROTOCOLS[p]
+            if s in proto.train:
+                keep |= f % proto.train_stride == 0
+            if s in proto.test:
+                keep |= f % proto.test_stride == 0
+        if not keep.any() and n:
+            keep = f % TRAIN_STRIDE == 0
+        return np.flatnonzero(keep).astype(np.int64)
+    except (ValueError, MemoryError) as exc:  # numpy's "array is too big" / "maximum dimension"
+        raise AllocationError(f"num_frames: {num_frames!r} frames do not fit in memory ({exc})") from exc
 
 
 def split_frame_mask(split: str, subjects: Any, frames: Any, num_frames: Any) -> np.ndarray:
     """(N,) bool: which frames a protocol split keeps (see the module docstring).
 
-    subjects, frames, num_frames : (N,) per frame: subject id, 0-based frame in its trial, and
-    the trial's length (frames at or past the hold-out bound go to ``*_val``)."""
+    subjects, frames, num_frames : (N,) per frame: subject id (``11`` or ``"S11"``), 0-based frame
+    in its trial, and the trial's length (one number for all: a scalar); frames at or past the
+    hold-out bound go to ``*_val``. Raises ShapeError (lengths differ), ArgumentError (negative or
+    fractional frame numbers, a frame at or past its trial's end, an unknown split)."""
     from .data.totalcapture import holdout_bounds
 
     p, part = parse_split(split)
     proto = PROTOCOLS[p]
-    s = np.asarray(subjects, dtype=np.int64).reshape(-1)
-    f = np.asarray(frames, dtype=np.int64).reshape(-1)
-    n = np.broadcast_to(np.asarray(num_frames, dtype=np.int64), f.shape)
+    s = _subjects(subjects)
+    f = _int_array(frames, "frames")
+    n = _int_array(num_frames, "num_frames")
+    if s.size != f.size or n.size not in (1, f.size) or (n.size == 1 and np.ndim(num_frames) > 1):
+        raise ShapeError(
+            f"subjects, frames, num_frames: expected (N,) each (num_frames may be one number), got "
+            f"{np.shape(subjects)}, {np.shape(frames)} and {np.shape(num_frames)}"
+        )
+    n = np.broadcast_to(n, f.shape)
+    past = np.flatnonzero(f >= n)
+    if past.size:
+        i = int(past[0])
+        raise ArgumentError(f"frames[{i}]: frame {int(f[i])} is past the end of its trial ({int(n[i])} frames)")
     if part == "test":
         return np.isin(s, proto.test) & (f % proto.test_stride == 0)
     bounds = {int(k): holdout_bounds(int(k)) for k in np.unique(n)}
@@ -188,11 +293,7 @@ def _joint_columns(joints: str, nj: int) -> list[int]:
 
     if nj != 17:
         raise ShapeError(f"protocol_table: expected 17 Human3.6M joints per pose, got {nj}")
-    if joints == "h36m17":
-        return list(range(17))
-    if joints == "h36m14":
-        return list(H36M_14_IN_17)
-    raise ArgumentError(f"joints: expected 'h36m17' or 'h36m14', got {joints!r}")
+    return list(range(17)) if joints == "h36m17" else list(H36M_14_IN_17)
 
 
 def protocol_table(
@@ -209,23 +310,28 @@ def protocol_table(
 ) -> ProtocolTable:
     """The per-action table of one protocol from per-frame predictions.
 
-    pred, gt : (N, 17, 3) world mm (the 17 Human3.6M joints); subjects, frames : (N,) ints;
-    sequences : N original trial names (``"Photo 1"``). Frames outside the protocol's test split
-    (other subjects, frames not a multiple of 64) are ignored. See the module docstring for the
-    options and how the values are pooled.
+    pred, gt : (N, 17, 3) world mm (the 17 Human3.6M joints); subjects, frames : (N,) ints
+    (subjects also as ``"S11"``); sequences : N original trial names (``"Photo 1"``). Frames
+    outside the protocol's test split (other subjects, frames not a multiple of 64) are ignored,
+    NaN in them too. See the module docstring for the options and how the values are pooled.
+    No test frame gives an empty table (``num_frames`` 0, NaN means). Raises ShapeError,
+    DTypeError, NonFiniteError (a test frame's pose) and ArgumentError (an unknown protocol or
+    joint set, a test frame whose trial name is no Human3.6M action, frame numbers that are
+    negative or fractional).
     """
     from .skeleton import H36M_ACTIONS, action_of
 
-    p = int(protocol)
-    if p not in PROTOCOLS:
-        raise ArgumentError(f"protocol: expected 1 or 2, got {protocol!r}")
-    pr, g = np.asarray(pred, dtype=np.float64), np.asarray(gt, dtype=np.float64)
+    p = _protocol(protocol)
+    joints = _joint_set(joints)
+    root_relative = _flag(root_relative, "root_relative")
+    exclude_damaged = _flag(exclude_damaged, "exclude_damaged")
+    pr, g = as_float_array(pred, "pred"), as_float_array(gt, "gt")
     if pr.shape != g.shape or pr.ndim != 3 or pr.shape[-1] != 3:
         raise ShapeError(f"protocol_table: pred and gt must both be (N, 17, 3), got {pr.shape} and {g.shape}")
     cols = _joint_columns(joints, pr.shape[1])
-    subj = np.asarray(subjects, dtype=np.int64).reshape(-1)
-    fr = np.asarray(frames, dtype=np.int64).reshape(-1)
-    seqs = [str(q) for q in sequences]
+    subj = _subjects(subjects)
+    fr = _int_array(frames, "frames")
+    seqs = [str(q) for q in _items(sequences, "sequences", "N trial names")]
     if not (subj.size == fr.size == len(seqs) == len(g)):
         raise ShapeError("protocol_table: subjects, sequences and frames need one entry per pose")
     proto = PROTOCOLS[p]
@@ -234,12 +340,24 @@ def protocol_table(
         keep &= ~np.array([is_damaged(s, q) for s, q in zip(subj.tolist(), seqs)], dtype=bool)
     idx = np.flatnonzero(keep)
     metric = PROTOCOL_METRICS[p]
-    out = ProtocolTable(p, metric, tuple(proto.test), root_relative=bool(root_relative),
-                        exclude_damaged=bool(exclude_damaged), joints=joints)  # fmt: skip
+    out = ProtocolTable(p, metric, tuple(proto.test), root_relative=root_relative,
+                        exclude_damaged=exclude_damaged, joints=joints)  # fmt: skip
     if idx.size == 0:
         return out
-    err = _frame_errors(pr[idx][:, cols], g[idx][:, cols], metric, bool(root_relative))
+    for name, a in (("pred", pr), ("gt", g)):
+        fin = np.isfinite(a[idx]).all(axis=(1, 2))
+        if not fin.all():
+            i = int(idx[np.argmin(fin)])
+            check_finite(a[i], f"{name}[{i}] (S{subj[i]} {seqs[i]!r} frame {fr[i]})")
     acts = np.array([action_of(seqs[i], "h36m") for i in idx])
+    unknown = np.flatnonzero(~np.isin(acts, H36M_ACTIONS))
+    if unknown.size:
+        i = int(idx[unknown[0]])
+        raise ArgumentError(
+            f"sequences[{i}]: {seqs[i]!r} (a test frame of S{subj[i]}) names no Human3.6M action; "
+            f"expected a trial of one of {', '.join(H36M_ACTIONS)}"
+        )
+    err = _frame_errors(pr[idx][:, cols], g[idx][:, cols], metric, root_relative)
     for a in H36M_ACTIONS:
         m = acts == a
         if m.any():
@@ -264,13 +382,21 @@ def protocol_tables(
 
     predictions : ``{method: (N, 17, 3)}``; gt : (N, 17, 3); meta : ``subject``, ``sequence``,
     ``frame`` columns of length N. Returns ``{method: {"p1/h36m17": table, ...}}``; protocols
-    without test frames among the poses are left out.
+    without test frames among the poses are left out (no test frame at all: ``{method: {}}``).
     """
+    if not isinstance(predictions, Mapping):
+        raise ArgumentError(f"predictions: expected {{method: (N, 17, 3) array}}, got {type(predictions).__name__}")
+    if not isinstance(meta, Mapping):
+        raise ArgumentError(f"meta: expected a mapping of per-frame columns, got {type(meta).__name__}")
+    missing = [k for k in ("subject", "sequence", "frame") if k not in meta]
+    if missing:
+        raise ArgumentError(f"meta: missing column {missing[0]!r} (needs subject, sequence, frame; has {sorted(meta)})")
+    ps, jss = _protocols(protocols), _joint_sets(joints)
     out: dict[str, dict[str, ProtocolTable]] = {}
     for method, pred in predictions.items():
         tabs = {}
-        for p in protocols:
-            for js in joints:
+        for p in ps:
+            for js in jss:
                 t = protocol_table(pred, gt, meta["subject"], meta["sequence"], meta["frame"], p,
                                    exclude_damaged=exclude_damaged, root_relative=root_relative, joints=js)  # fmt: skip
                 if t.num_frames:
@@ -281,9 +407,19 @@ def protocol_tables(
 
 def format_tables(tables: Mapping[str, Mapping[str, ProtocolTable]], joints: str = "h36m17") -> str:
     """Markdown: one row per action, one column per (protocol, method), then the mean over actions
-    and over all frames (mm, one decimal)."""
+    and over all frames (mm, one decimal). tables: as :func:`protocol_tables` returns them;
+    joints : ``"h36m17"`` or ``"h36m14"``."""
     from .skeleton import H36M_ACTIONS
 
+    joints = _joint_set(joints)
+    if not isinstance(tables, Mapping):
+        raise ArgumentError(f"tables: expected {{method: {{'p1/h36m17': ProtocolTable}}}}, got {type(tables).__name__}")
+    for m, tabs in tables.items():
+        if not isinstance(tabs, Mapping):
+            raise ArgumentError(f"tables[{m!r}]: expected {{'p1/h36m17': ProtocolTable}}, got {type(tabs).__name__}")
+        for k, t in tabs.items():
+            if not isinstance(t, ProtocolTable):
+                raise ArgumentError(f"tables[{m!r}][{k!r}]: expected a ProtocolTable, got {type(t).__name__}")
     cols = [(m, k, t) for m, tabs in tables.items() for k, t in tabs.items() if t.joints == joints]
     if not cols:
         return "(no Human3.6M protocol test frames)\n"
@@ -314,8 +450,13 @@ def tables_from_predictions(
     joints: Sequence[str] = ("h36m17", "h36m14"),
 ) -> dict[str, dict[str, ProtocolTable]]:
     """:func:`protocol_tables` of :class:`deepfuse.evaluation.Predictions` (all camera subsets
-    but the first are left out: a protocol uses every camera)."""
+    but the first are left out: a protocol uses every camera). No frame: ``{method: {}}``."""
+    if not all(hasattr(preds, a) for a in ("meta", "gt", "pred")):
+        raise ArgumentError(f"preds: expected a deepfuse.evaluation.Predictions, got {type(preds).__name__}")
+    protocols, joints = _protocols(protocols), _joint_sets(joints)
     subset = np.asarray(preds.meta["camera_subset"])
+    if not len(preds.gt) or not subset.size:
+        return {m: {} for m in preds.pred if m != "grid_centre"}
     keep = subset == subset[0] if subset.size else np.zeros(0, dtype=bool)
     gt = np.concatenate(preds.gt)[keep]
     meta = {k: np.asarray(preds.meta[k])[keep] for k in ("subject", "sequence", "frame")}
@@ -346,8 +487,11 @@ def evaluate_protocols(
     """
     from .evaluation import Selection, collect_predictions, load_models, open_source
 
+    protocols, joints = _protocols(protocols), _joint_sets(joints)  # before the (slow) model load
+    root_relative = _flag(root_relative, "root_relative")
+    exclude_damaged = _flag(exclude_damaged, "exclude_damaged")
     models = load_models(weights, None, None, device)
-    test_subjects = sorted({s for p in protocols for s in PROTOCOLS[int(p)].test})
+    test_subjects = sorted({s for p in protocols for s in PROTOCOLS[p].test})
     sel = Selection(split="all", subjects=tuple(test_subjects), stride=TEST_STRIDE, batch_size=batch_size)
     paths = [shards] if isinstance(shards, (str, bytes)) or not isinstance(shards, Sequence) else list(shards)
     sources = [open_source(p, sel, models, ()) for p in paths]

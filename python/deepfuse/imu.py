@@ -7,8 +7,25 @@ from typing import Any
 import numpy as np
 
 from . import quat
+from ._validate import as_float_array, check_finite, check_last_dim
+from .errors import QuaternionError, ShapeError
 
 __all__ = ["bone_orientation"]
+
+
+def _orientation(q: Any, name: str) -> np.ndarray:
+    """(..., 4) finite float64 quaternions, none zero; errors name ``name`` and the index."""
+    a = as_float_array(q, name)
+    check_last_dim(a, 4, name)
+    check_finite(a, name)
+    with np.errstate(over="ignore", under="ignore"):  # as the quaternion core tests it: tiny norms underflow
+        zero = np.add.reduce(a * a, axis=-1) == 0
+    if zero.any():
+        bad = tuple(int(i) for i in np.argwhere(zero)[0])
+        raise QuaternionError(
+            f"{name}{list(bad) if bad else ''}: is a zero quaternion (or one whose norm underflows), not an orientation"
+        )
+    return a
 
 
 def bone_orientation(q_imu: Any, q_ref: Any, q_bone_calib: Any) -> np.ndarray:
@@ -16,6 +33,36 @@ def bone_orientation(q_imu: Any, q_ref: Any, q_bone_calib: Any) -> np.ndarray:
 
     q_imu : (..., 4) w-first sensor-to-IMU-world orientations (one per frame and sensor);
     q_ref : (..., 4) IMU world to Vicon world; q_bone_calib : (..., 4) sensor-to-bone offset.
-    All broadcast (typically (N, 13, 4), (13, 4), (13, 4)). Returns (..., 4) bone-to-world.
+    All broadcast (typically (N, 13, 4), (13, 4), (13, 4)). Returns (..., 4) bone-to-world (the
+    product as it is: unit when the inputs are).
+
+    Raises :class:`~deepfuse.errors.DTypeError`, :class:`~deepfuse.errors.ShapeError` (not
+    (..., 4), shapes that do not broadcast), :class:`~deepfuse.errors.NonFiniteError` and
+    :class:`~deepfuse.errors.QuaternionError` (a zero quaternion; a product that over- or
+    underflows, from inputs far from unit norm), each naming the argument.
     """
-    return quat.multiply(quat.multiply(q_ref, q_imu), quat.conjugate(q_bone_calib))
+    a = _orientation(q_imu, "q_imu")
+    r = _orientation(q_ref, "q_ref")
+    c = _orientation(q_bone_calib, "q_bone_calib")
+    try:
+        np.broadcast_shapes(a.shape, r.shape, c.shape)
+    except ValueError:
+        raise ShapeError(
+            f"q_imu, q_ref, q_bone_calib: shapes {a.shape}, {r.shape} and {c.shape} do not broadcast"
+        ) from None
+    out = _product(quat.multiply(_product(quat.multiply(r, a)), quat.conjugate(c)))
+    return out
+
+
+def _product(q: np.ndarray) -> np.ndarray:
+    """``q`` (a product of valid quaternions) if no row of it over- or underflowed; else QuaternionError."""
+    fin = np.isfinite(q).all(axis=-1)
+    with np.errstate(over="ignore", under="ignore"):
+        bad = ~fin | (np.add.reduce(q * q, axis=-1) == 0)
+    if bad.any():
+        i = tuple(int(k) for k in np.argwhere(bad)[0])
+        raise QuaternionError(
+            f"q_ref ⊗ q_imu ⊗ conj(q_bone_calib){list(i) if i else ''}: the product "
+            f"{'overflows' if not fin[i] else 'underflows to zero'}; the inputs should be unit quaternions"
+        )
+    return q

@@ -10,14 +10,17 @@ sequence -> action mapping used for per-action reports), and :func:`natural_key`
 
 from __future__ import annotations
 
+import contextlib
+import os
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from ._validate import as_float_array, check_finite
-from .errors import ArgumentError, NonFiniteError, ShapeError
+from ._validate import _SAFE_NORM, as_finite_float, as_float_array, check_finite, stable_norm
+from .errors import ArgumentError, QuaternionError, ShapeError
 
 # --- TotalCapture (Vicon skeleton, file order of gt_skel_gbl_pos.txt) -----------------------
 TC_JOINTS: tuple[str, ...] = (
@@ -117,16 +120,25 @@ _H36M_ACTION_BY_KEY: dict[str, str] = {a.lower(): a for a in H36M_ACTIONS} | H36
 _TAKE_RE = re.compile(r"[\s_\-.]*\d+$")
 
 
+def _text(x: Any, name: str) -> str:
+    """``x`` if it is a ``str`` (numpy's ``str_`` included); else :class:`ArgumentError` naming ``name``."""
+    if not isinstance(x, str):
+        raise ArgumentError(f"{name}: expected a name (str), got {x!r}")
+    return x
+
+
 def action_key(name: str) -> str:
-    """Comparison key of an action spelling: lower case, spaces, ``_`` and ``-`` removed."""
-    return re.sub(r"[\s_\-]+", "", str(name)).lower()
+    """Comparison key of an action spelling: lower case, spaces, ``_`` and ``-`` removed.
+    Raises :class:`~deepfuse.errors.ArgumentError` for anything but a string."""
+    return re.sub(r"[\s_\-]+", "", _text(name, "name")).lower()
 
 
 def h36m_action(name: str) -> str | None:
     """The canonical Human3.6M action (:data:`H36M_ACTIONS`) an action spelling names, or None.
 
     ``"Photo"``, ``"takingphoto"`` -> ``"TakingPhoto"``; ``"WalkDog"`` -> ``"WalkingDog"``;
-    ``"Walking Together"`` -> ``"WalkTogether"``; ``"rom"`` -> None.
+    ``"Walking Together"`` -> ``"WalkTogether"``; ``"rom"`` -> None. A non-string raises
+    :class:`~deepfuse.errors.ArgumentError`.
     """
     return _H36M_ACTION_BY_KEY.get(action_key(name))
 
@@ -144,14 +156,18 @@ def action_of(sequence: str, dataset: str | None = None) -> str:
         ``"walking"`` -> ``"Walking"``), ``"totalcapture"`` (no Human3.6M mapping), or None: a name
         becomes canonical when it is a Human3.6M-only spelling (``"Photo"``, ``"WalkDog"``) or
         already has the canonical capitalisation, so TotalCapture's ``"walking"`` stays lower case.
+        Case and surrounding spaces do not matter (``"H36M"``).
     A name without a take number is returned whole (``"Directions"``); unknown names stay as given.
+    A ``sequence`` that is not a string raises :class:`~deepfuse.errors.ArgumentError`.
     """
-    text = str(sequence).strip()
+    text = _text(sequence, "sequence").strip()
+    if isinstance(dataset, str):
+        dataset = dataset.strip().lower()
+    if not (dataset is None or isinstance(dataset, str)) or dataset not in (None, "h36m", "totalcapture"):
+        raise ArgumentError(f"dataset: expected 'h36m', 'totalcapture' or None, got {dataset!r}")
     base = _TAKE_RE.sub("", text) or text
     if dataset == "totalcapture":
         return base
-    if dataset not in (None, "h36m"):
-        raise ArgumentError(f"dataset: expected 'h36m', 'totalcapture' or None, got {dataset!r}")
     canon = h36m_action(base)
     if canon is None:
         return base
@@ -160,16 +176,20 @@ def action_of(sequence: str, dataset: str | None = None) -> str:
     return base
 
 
-def natural_key(name: str) -> tuple:
+def natural_key(name: str | os.PathLike) -> tuple:
     """Sort key that orders embedded integers numerically (``img9`` before ``img10``, ``S2``
-    before ``S11``) and compares the rest case-insensitively."""
-    return tuple(int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", str(name)))
+    before ``S11``) and compares the rest case-insensitively. ``name``: a string or a path;
+    anything else raises :class:`~deepfuse.errors.ArgumentError`."""
+    text = os.fspath(name) if isinstance(name, os.PathLike) else name
+    # odd items of the split are the digit runs (a non-digit part may still pass str.isdigit: "²")
+    return tuple(int(t) if i % 2 else t.lower() for i, t in enumerate(re.split(r"(\d+)", _text(text, "name"))))
 
 
 def h36m_joints14(joints: np.ndarray) -> np.ndarray:
     """The 14 joints of :data:`H36M_14` from (..., 17, 3) (:data:`H36M_17` order) or (..., 32, 3)
-    (raw ``D3_Positions``) joint positions; returns (..., 14, 3), same units (mm)."""
-    a = np.asarray(joints)
+    (raw ``D3_Positions``) joint positions; returns (..., 14, 3), same units and dtype (mm).
+    NaN (a missing joint) passes through; complex, string or ragged input raises."""
+    a = as_float_array(joints, "joints", dtype=None)  # the dtype is kept
     if a.ndim >= 2 and a.shape[-2:] == (len(H36M_17), 3):
         return a[..., list(H36M_14_IN_17), :]
     if a.ndim >= 2 and a.shape[-2:] == (H36M_NUM_JOINTS_RAW, 3):
@@ -190,21 +210,52 @@ def estimate_bone_directions(joints: np.ndarray, joint_quats: np.ndarray) -> np.
     joints = as_float_array(joints, "joints")
     joint_quats = as_float_array(joint_quats, "joint_quats")
     nj = len(TC_JOINTS)
-    if joints.ndim != 3 or joints.shape[1:] != (nj, 3):
-        raise ShapeError(f"joints: expected (N, {nj}, 3), got {joints.shape}")
+    if joints.ndim != 3 or joints.shape[1:] != (nj, 3) or joints.shape[0] < 1:
+        raise ShapeError(f"joints: expected (N >= 1, {nj}, 3), got {joints.shape}")
     if joint_quats.shape != (joints.shape[0], nj, 4):
         raise ShapeError(f"joint_quats: expected ({joints.shape[0]}, {nj}, 4) to match joints, got {joint_quats.shape}")
+    check_finite(joints, "joints")
+    check_finite(joint_quats, "joint_quats")
     out = IMU_BONE_DIRECTION.copy()
     for b, (s, e, j) in enumerate(zip(IMU_BONE_START, IMU_BONE_END, IMU_JOINT)):
         if e < 0:
             continue
-        d = joints[:, e] - joints[:, s]
-        local = quat.rotate(quat.conjugate(joint_quats[:, j]), d)
+        d = _bone_vectors(joints, s, e)
+        with _quat_names("joint_quats", j, TC_JOINTS[j]):
+            local = quat.rotate(quat.conjugate(joint_quats[:, j]), d)
         m = local.mean(axis=0)
-        n = np.linalg.norm(m)
+        n = _norm(m)
         if n > 0:
             out[b] = m / n
     return out
+
+
+def _bone_vectors(joints: np.ndarray, s: int, e: int) -> np.ndarray:
+    """(N, 3) ``joints[:, e] - joints[:, s]`` of finite joints, divided by its largest component
+    where that lies outside [1e-150, 1e150] (only directions are used, and norms of such vectors
+    would over- or underflow)."""
+    with np.errstate(over="ignore"):
+        d = joints[:, e] - joints[:, s]
+    check_finite(d, f"joints[:, {e}] - joints[:, {s}] ({TC_JOINTS[s]} -> {TC_JOINTS[e]})")
+    top = float(np.max(np.abs(d))) if d.size else 0.0
+    return d / top if top > _SAFE_NORM[1] or 0.0 < top < _SAFE_NORM[0] else d
+
+
+def _norm(m: np.ndarray) -> float:
+    """``np.linalg.norm`` of a (3,) vector, scaled first where it would over- or underflow."""
+    n = float(np.linalg.norm(m))
+    return n if _SAFE_NORM[0] <= n <= _SAFE_NORM[1] else float(stable_norm(m[None])[0])
+
+
+@contextlib.contextmanager
+def _quat_names(name: str, column: int, label: str) -> Iterator[None]:
+    """Re-raise the quaternion core's ``q[i]: ...`` errors as ``{name}[i, {column}] ({label}): ...``."""
+    try:
+        yield
+    except QuaternionError as exc:
+        m = re.match(r"q\[(\d+)\]: (.*)", str(exc), re.S)
+        where = f"{name}[{m.group(1)}, {column}]" if m else f"{name}[:, {column}]"
+        raise QuaternionError(f"{where} ({label}): {m.group(2) if m else exc}") from exc
 
 
 @dataclass(frozen=True)
@@ -270,8 +321,8 @@ def estimate_imu_bone_directions(joints: Any, bone_quats: Any, default: Any = No
         raise ShapeError(f"joints: expected (N >= 1, {len(TC_JOINTS)}, 3), got {j.shape}")
     if q.shape != (j.shape[0], nb, 4):
         raise ShapeError(f"bone_quats: expected ({j.shape[0]}, {nb}, 4) to match joints, got {q.shape}")
-    if not (np.isfinite(j).all() and np.isfinite(q).all()):
-        raise NonFiniteError("joints / bone_quats: non-finite values")
+    check_finite(j, "joints")
+    check_finite(q, "bone_quats")
     table = np.array(IMU_BONE_DIRECTION if default is None else as_float_array(default, "default"), dtype=np.float64)
     if table.size != nb * 3:
         raise ShapeError(f"default: expected a ({nb}, 3) table, got shape {table.shape}")
@@ -282,18 +333,27 @@ def estimate_imu_bone_directions(joints: Any, bone_quats: Any, default: Any = No
     for b, (s, e) in enumerate(zip(IMU_BONE_START, IMU_BONE_END)):
         if e < 0:
             continue
-        v = j[:, e] - j[:, s]
-        m = quat.rotate(quat.conjugate(q[:, b]), v).mean(axis=0)
-        n = float(np.linalg.norm(m))
+        v = _bone_vectors(j, s, e)
+        with _quat_names("bone_quats", b, IMU_NAMES[b]):
+            m = quat.rotate(quat.conjugate(q[:, b]), v).mean(axis=0)
+        n = _norm(m)
         lengths = np.linalg.norm(v, axis=-1)
         if n == 0.0 or not np.any(lengths > 0):
             continue
         table[b], est[b] = m / n, True
-        ray = quat.rotate(q[:, b], np.broadcast_to(table[b], v.shape))
+        with _quat_names("bone_quats", b, IMU_NAMES[b]):
+            ray = quat.rotate(q[:, b], np.broadcast_to(table[b], v.shape))
         ok = lengths > 0
         cos = np.einsum("ni,ni->n", ray[ok], v[ok]) / (np.linalg.norm(ray[ok], axis=-1) * lengths[ok])
         ang = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
         mean[b], p95[b] = float(ang.mean()), float(np.percentile(ang, 95))
+    zero = np.flatnonzero(~est & ~table.any(axis=1))
+    if zero.size:
+        b = int(zero[0])
+        raise ArgumentError(
+            f"default[{b}] ({IMU_NAMES[b]}): is a zero vector, and the bone's o_b is not estimated "
+            f"({'it has no end joint' if IMU_BONE_END[b] < 0 else 'no usable frame'}); o_b must be a direction"
+        )
     return BoneDirectionEstimate(table, est, mean, p95, int(j.shape[0]))
 
 
@@ -334,15 +394,22 @@ def h36m_from_studio(positions: np.ndarray, rotations: np.ndarray, scale: float 
 
     positions : (..., 21, 3) world mm (:data:`TC_JOINTS` order); rotations : (..., 21, 3, 3)
     joint-local to world (x right, y back, z down); scale : the subject's size factor (the
-    offsets of :data:`H36M_FROM_STUDIO` are for the nominal subject). Returns (..., 32, 3) mm.
+    offsets of :data:`H36M_FROM_STUDIO` are for the nominal subject), a positive finite number.
+    Returns (..., 32, 3) mm. Raises ShapeError, DTypeError, NonFiniteError, ArgumentError (scale).
     """
     p = as_float_array(positions, "positions")
     r = as_float_array(rotations, "rotations")
+    k = as_finite_float(scale, "scale", positive=True)
     if p.shape[-2:] != (len(TC_JOINTS), 3) or r.shape != p.shape[:-1] + (3, 3):
         raise ShapeError(
             f"positions, rotations: expected (..., {len(TC_JOINTS)}, 3) and (..., {len(TC_JOINTS)}, 3, 3), "
             f"got {p.shape} and {r.shape}"
         )
+    check_finite(p, "positions")
+    check_finite(r, "rotations")
     idx = [TC_INDEX[name] for name, _ in H36M_FROM_STUDIO]
-    off = float(scale) * np.array([o for _, o in H36M_FROM_STUDIO], dtype=np.float64)
-    return p[..., idx, :] + np.einsum("...jab,jb->...ja", r[..., idx, :, :], off)
+    with np.errstate(over="ignore", invalid="ignore"):
+        off = k * np.array([o for _, o in H36M_FROM_STUDIO], dtype=np.float64)
+        out = p[..., idx, :] + np.einsum("...jab,jb->...ja", r[..., idx, :, :], off)
+    check_finite(out, "h36m_from_studio: the joints (positions + rotations x scale x offsets overflow)")
+    return out
