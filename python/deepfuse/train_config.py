@@ -10,10 +10,15 @@ A config file (JSON or TOML) or a preset in ``deepfuse/configs/`` has the top-le
       train : LoopConfig   epochs, batch size, device, AMP, checkpoints, logging
 
 Every field is checked when the dataclass is built (type and range; the error names the key, e.g.
-``train.epochs: expected an integer >= 1, got 'two'``), so a config that loads is a config that
-runs. :meth:`TrainConfig.with_overrides` takes ``{"train.epochs": 2}`` or ``["train.epochs=2"]``
-(the command line's ``--set``): the text after ``=`` is parsed for the field's type, an unknown
-key is an error that lists the valid ones.
+``train.epochs: expected an integer >= 1, got 'two'``, and for a key set in a file ends with
+``(set at FILE:LINE)``), so a config that loads is a config that runs. :meth:`TrainConfig.with_overrides`
+takes ``{"train.epochs": 2}`` or ``["train.epochs=2"]`` (the command line's ``--set``): the text
+after ``=`` is parsed for the field's type (text that starts with ``[`` or ``"`` must be JSON), an
+unknown key is an error that suggests the nearest keys and lists the valid ones. A config file is
+UTF-8 JSON, or TOML with the ``.toml`` suffix; an empty file, one that does not parse or (JSON) an
+object with a key twice is a ``FormatError`` naming the file and line. An integer field reads a
+number written as a float (``1e3``, ``2.0``) exactly from its text, so ``seed = 9007199254740993.0``
+is not rounded to a neighbouring float.
 
 This module does not import torch (the ``model`` section imports :mod:`deepfuse.model` only when
 a config is built), so reading and printing a config is fast::
@@ -28,10 +33,13 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import decimal
+import difflib
 import json
 import math
 import os
 import re
+import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -58,7 +66,18 @@ CONFIG_DIR = Path(__file__).with_name("configs")
 
 
 class ConfigError(ArgumentError):
-    """A training config is invalid; the message names the key (``section.key``) and what was expected."""
+    """A training config is invalid; the message names the key (``section.key``) and what was expected.
+
+    ``key`` is that dotted key where the error is about one (None otherwise); for a config read from
+    a file the message ends with where the key is set, ``(set at FILE:LINE)``."""
+
+    key: str | None = None
+
+
+def _config_error(key: str | None, message: str, cls: type[ConfigError] = ConfigError) -> ConfigError:
+    exc = cls(message)
+    exc.key = key
+    return exc
 
 
 class ConfigNotFoundError(ConfigError, FileNotFoundError):
@@ -70,11 +89,57 @@ class ConfigNotFoundError(ConfigError, FileNotFoundError):
 # ------------------------------------------------------------------------------------------------
 
 
-def _json_or_text(text: str) -> Any:
+class _Number(float):
+    """A float read from a config file or ``--set`` text that keeps its literal (``text``), so
+    that an integer field reads ``9007199254740993.0`` or ``1e19`` exactly rather than through a
+    rounded float. Every check turns it into a plain ``float`` or ``int``: it never leaves this
+    module."""
+
+    text: str
+
+    def __new__(cls, text: str) -> _Number:
+        obj = super().__new__(cls, text)
+        obj.text = text
+        return obj
+
+    def __copy__(self) -> _Number:
+        return self
+
+    def __deepcopy__(self, memo: Any) -> _Number:
+        return self
+
+    def __reduce__(self) -> Any:
+        return (_Number, (self.text,))
+
+
+def _json_or_text(text: str, *, exact: bool = False) -> Any:
     try:
-        return json.loads(text)
-    except json.JSONDecodeError:
+        return json.loads(text, parse_float=_Number) if exact else json.loads(text)
+    except (ValueError, RecursionError):  # not JSON (or an integer too long to convert): the text itself
         return text
+
+
+def _json_text(key: str, text: str) -> Any:
+    """``--set`` text that must be JSON (it starts with ``[`` or ``"``), parsed; a
+    :class:`ConfigError` naming ``key`` when it is not (an unclosed bracket or quote)."""
+    try:
+        return json.loads(text, parse_float=_Number)
+    except json.JSONDecodeError as exc:
+        raise _config_error(key, f"{key}: {_short(text)} is not valid JSON ({exc.msg}, column {exc.colno})") from None
+    except (ValueError, RecursionError) as exc:
+        raise _config_error(key, f"{key}: {_short(text)} cannot be read ({type(exc).__name__})") from None
+
+
+def _short(value: Any, limit: int = 120) -> str:
+    """``repr(value)`` for a message: shortened past ``limit`` characters, and safe for integers
+    too long to print."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 400:
+        return f"an integer of about {int(value.bit_length() * math.log10(2)) + 1} digits"
+    try:
+        text = repr(value)
+    except (ValueError, RecursionError):
+        return f"a {type(value).__name__}"
+    return text if len(text) <= limit else text[: limit - 5] + "[...]"
 
 
 class _Spec:
@@ -86,16 +151,17 @@ class _Spec:
     def __init__(self, *, optional: bool = False) -> None:
         self.optional = optional
 
-    def fail(self, key: str, value: Any) -> ConfigError:
+    def fail(self, key: str, value: Any, why: str = "") -> ConfigError:
         more = " or null" if self.optional else ""
-        return ConfigError(f"{key}: expected {self.expected}{more}, got {value!r}")
+        return _config_error(key, f"{key}: expected {self.expected}{more}, got {_short(value)}{why}")
 
     def check(self, key: str, value: Any) -> Any:
         if value is None:
             if self.optional:
                 return None
             raise self.fail(key, value)
-        return self.check_value(key, value)
+        value = self.check_value(key, value)
+        return float(value) if isinstance(value, _Number) else value
 
     def check_value(self, key: str, value: Any) -> Any:
         return value
@@ -106,7 +172,11 @@ class _Spec:
         return self.check(key, self.parse_text(key, text.strip()))
 
     def parse_text(self, key: str, text: str) -> Any:
-        return _json_or_text(text)
+        return _json_or_text(text, exact=True)
+
+
+#: Largest magnitude of an integer field without its own maximum (torch takes them as int64).
+_INT_LIMIT = 2**63 - 1
 
 
 class _Int(_Spec):
@@ -118,39 +188,64 @@ class _Int(_Spec):
             self.expected += f"{' and' if minimum is not None else ''} <= {maximum}"
 
     def check_value(self, key: str, value: Any) -> Any:
+        given = value
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.fail(key, value)
+            raise self.fail(key, given)
         if isinstance(value, float) and not (math.isfinite(value) and value.is_integer()):
-            raise self.fail(key, value)
+            raise self.fail(key, given)
+        if isinstance(value, _Number):  # the literal, exactly (a float rounds past 2**53)
+            try:
+                exact = decimal.Decimal(value.text)
+            except (decimal.InvalidOperation, TypeError, ValueError):
+                exact = decimal.Decimal(float(value))
+            if exact.adjusted() > 40:
+                raise self.fail(key, given, " (too large)")
+            if exact != exact.to_integral_value():
+                raise self.fail(key, given)
+            value = int(exact)
         value = int(value)
         if self.minimum is not None and value < self.minimum:
-            raise self.fail(key, value)
+            raise self.fail(key, given)
         if self.maximum is not None and value > self.maximum:
-            raise self.fail(key, value)
+            raise self.fail(key, given)
+        if self.maximum is None and abs(value) > _INT_LIMIT:
+            raise self.fail(key, given, " (too large: at most 2**63 - 1)")
         return value
 
 
 class _Float(_Spec):
     def __init__(
-        self, minimum: float | None = None, *, above: bool = False, maximum: float | None = None, optional: bool = False
+        self,
+        minimum: float | None = None,
+        *,
+        above: bool = False,
+        maximum: float | None = None,
+        below: bool = False,
+        optional: bool = False,
     ) -> None:
         super().__init__(optional=optional)
-        self.minimum, self.above, self.maximum = minimum, above, maximum
+        self.minimum, self.above, self.maximum, self.below = minimum, above, maximum, below
         parts = ["a finite number"]
         if minimum is not None:
             parts.append(f"{'>' if above else '>='} {minimum:g}")
         if maximum is not None:
-            parts.append(f"{'and ' if minimum is not None else ''}<= {maximum:g}")
+            parts.append(f"{'and ' if minimum is not None else ''}{'<' if below else '<='} {maximum:g}")
         self.expected = " ".join(parts)
 
     def check_value(self, key: str, value: Any) -> Any:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.fail(key, value)
-        value = float(value)
-        low = self.minimum
+        try:
+            number = float(value)
+        except OverflowError:  # an integer beyond the float range
+            raise self.fail(key, value) from None
+        if not math.isfinite(number):
+            raise self.fail(key, value)
+        value = number
+        low, high = self.minimum, self.maximum
         if low is not None and (value <= low if self.above else value < low):
             raise self.fail(key, value)
-        if self.maximum is not None and value > self.maximum:
+        if high is not None and (value >= high if self.below else value > high):
             raise self.fail(key, value)
         return value
 
@@ -176,10 +271,31 @@ class _Str(_Spec):
             value = os.fspath(value)
         if not isinstance(value, str) or not value:
             raise self.fail(key, value)
+        if "\0" in value:  # names and paths become file names: the OS refuses these
+            raise self.fail(key, value, " (a NUL character)")
+        try:
+            value.encode("utf-8", "surrogateescape")
+        except UnicodeEncodeError:
+            raise self.fail(key, value, " (a lone surrogate, not text)") from None
         return value
 
     def parse_text(self, key: str, text: str) -> Any:
-        return _json_or_text(text) if text.startswith('"') else text
+        return _json_text(key, text) if text.startswith('"') else text
+
+
+class _Name(_Str):
+    """``name``: a string that, as ``runs/<name>`` (the default run folder), stays inside
+    ``runs/`` (``"/"`` made the file system's root the run folder, ``".."`` the working
+    folder's parent)."""
+
+    expected = "a run name (a relative path without '..': runs/<name> is the default run folder)"
+
+    def check_value(self, key: str, value: Any) -> Any:
+        value = super().check_value(key, value)
+        parts = Path(value).parts
+        if not parts or Path(value).is_absolute() or ".." in parts:
+            raise self.fail(key, value)
+        return value
 
 
 class _Choice(_Spec):
@@ -214,7 +330,7 @@ class _Amp(_Spec):
         raise self.fail(key, value)
 
     def parse_text(self, key: str, text: str) -> Any:
-        return _json_or_text(text) if text.startswith('"') else text
+        return _json_text(key, text) if text.startswith('"') else text
 
 
 class _Device(_Spec):
@@ -230,7 +346,7 @@ class _Device(_Spec):
         return value.strip().lower()
 
     def parse_text(self, key: str, text: str) -> Any:
-        return _json_or_text(text) if text.startswith('"') else text
+        return _json_text(key, text) if text.startswith('"') else text
 
 
 class _Sequences(_Spec):
@@ -249,14 +365,20 @@ class _Sequences(_Spec):
         for pair in value:
             ok = isinstance(pair, (list, tuple)) and len(pair) == 2
             if not ok or isinstance(pair[0], bool) or not isinstance(pair[0], int) or not isinstance(pair[1], str):
-                raise ConfigError(
-                    f"{key}: expected [subject, 'sequence'] pairs (an integer and a string), got {pair!r}"
+                raise _config_error(
+                    key, f"{key}: expected [subject, 'sequence'] pairs (an integer and a string), got {_short(pair)}"
+                )
+            if pair[0] < 1 or not pair[1].strip():
+                raise _config_error(
+                    key,
+                    f"{key}: expected [subject, 'sequence'] pairs with a subject number >= 1 and a sequence name, "
+                    f"got {_short(pair)}",
                 )
             out.append((int(pair[0]), str(pair[1])))
         return tuple(out)
 
     def parse_text(self, key: str, text: str) -> Any:
-        return _json_or_text(text) if text[:1] in ("[", '"') else text
+        return _json_text(key, text) if text[:1] in ("[", '"') else text
 
 
 class _BoneTable(_Spec):
@@ -283,7 +405,7 @@ class _BoneTable(_Spec):
         return tuple(out)
 
     def parse_text(self, key: str, text: str) -> Any:
-        return _json_or_text(text) if text[:1] in ("[", '"') else text
+        return _json_text(key, text) if text[:1] in ("[", '"') else text
 
 
 class _IntTuple(_Spec):
@@ -296,6 +418,9 @@ class _IntTuple(_Spec):
         if not isinstance(value, (list, tuple)):
             raise self.fail(key, value)
         return tuple(_Int(self.minimum).check(key, v) for v in value)
+
+    def parse_text(self, key: str, text: str) -> Any:
+        return _json_text(key, text) if text[:1] == "[" else _json_or_text(text, exact=True)
 
 
 def _f(default: Any, spec: _Spec, doc: str) -> Any:
@@ -334,10 +459,10 @@ class _Section:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Any:
         if not isinstance(d, Mapping):
-            raise ConfigError(f"{cls.section}: expected an object (a table of keys), got {d!r}")
+            raise _config_error(cls.section, f"{cls.section}: expected an object (a table of keys), got {_short(d)}")
         unknown = [k for k in d if k not in cls.keys()]
         if unknown:
-            raise ConfigError(_unknown_message(cls.key(unknown[0]), cls.section, cls.keys()))
+            raise _config_error(cls.key(unknown[0]), _unknown_message(cls.key(unknown[0]), cls.section, cls.keys()))
         return cls(**d)
 
     def to_dict(self) -> dict[str, Any]:
@@ -350,9 +475,41 @@ def _plain(v: Any) -> Any:
     return v
 
 
-def _unknown_message(key: str, section: str, valid: Iterable[str]) -> str:
+def _unknown_message(key: Any, section: str, valid: Iterable[str]) -> str:
+    """``unknown key 'train.epoch' (did you mean 'train.epochs'?); the keys of train are: ...``"""
+    valid = list(valid)
     where = f"the keys of {section} are" if section else "valid keys are"
-    return f"unknown key {key!r}; {where}: {', '.join(valid)}"
+    text = str(key)
+    guess = _suggest(text, [f"{section}.{v}" if section else v for v in valid])
+    hint = f" (did you mean {' or '.join(repr(g) for g in guess)}?)" if guess else ""
+    top, dot, name = text.partition(".")
+    if not section and dot and top in _SECTIONS and text not in valid:
+        hint = f' (a dotted key in a file or dict: write it nested, {{"{top}": {{"{name}": ...}}}})'
+    return f"unknown key {_short(key)}{hint}; {where}: {', '.join(valid)}"
+
+
+def _suggest(key: str, candidates: list[str]) -> list[str]:
+    """Up to three keys ``key`` may be a misspelling of: the key in another case, the same name in
+    another section (``train.lr`` -> ``optim.lr``, ``epochs`` -> ``train.epochs``), else the
+    closest spellings of its name among ``candidates`` (one section's keys), or of the whole key
+    among every key."""
+    try:
+        every = list(dict.fromkeys([*candidates, *TrainConfig.all_keys(), "extends"]))
+    except ImportError:  # a hint only: never let it hide the error itself
+        every = list(candidates)
+    low = key.lower()
+    name = low.rsplit(".", 1)[-1]
+    out = [k for k in every if k.lower() == low]
+    out += [k for k in every if "." in k and k.rsplit(".", 1)[-1].lower() == name]
+    section, _, rest = low.rpartition(".")
+    if section and candidates and all(c.lower().startswith(section + ".") for c in candidates):
+        by_name = {c.rsplit(".", 1)[-1].lower(): c for c in candidates}
+        out += [c for n, c in by_name.items() if len(rest) >= 3 and n.startswith(rest)]
+        out += [by_name[m] for m in difflib.get_close_matches(rest, list(by_name), n=3, cutoff=0.7)]
+    else:
+        by_lower = {k.lower(): k for k in every}
+        out += [by_lower[m] for m in difflib.get_close_matches(low, list(by_lower), n=3, cutoff=0.8)]
+    return [k for k in dict.fromkeys(out) if k != key][:3]
 
 
 @dataclass(frozen=True)
@@ -429,10 +586,11 @@ def _check_held_out(d: DataConfig) -> None:
         subjects, seqs = SPLITS["test"]
         on_test = any(s in subjects and q.lower() in seqs for s, q in va)
     if on_test and not d.allow_test_validation:
-        raise ConfigError(
+        raise _config_error(
+            "data.val_sequences",
             f"data.val_sequences: {_plain(va)!r} holds test-split frames, and choosing best.safetensors on them "
             "selects the model on the test set; use 'val' (the held-out end of each training sequence), or set "
-            "data.allow_test_validation=true to only monitor on them (then no best.safetensors is written)"
+            "data.allow_test_validation=true to only monitor on them (then no best.safetensors is written)",
         )
     overlap = (isinstance(va, str) and va.lower() in ("train", "train_all")) or (
         isinstance(tr, str) and tr.lower() == "train_all" and isinstance(va, str) and va.lower() == "val"
@@ -440,9 +598,10 @@ def _check_held_out(d: DataConfig) -> None:
     if not isinstance(va, str) and not isinstance(tr, str) and tr is not None:
         overlap = bool({(s, q.lower()) for s, q in va} & {(s, q.lower()) for s, q in tr})
     if overlap:
-        raise ConfigError(
+        raise _config_error(
+            "data.val_sequences",
             f"data.val_sequences: {_plain(va)!r} overlaps the training frames of data.train_sequences={_plain(tr)!r}; "
-            "use 'val' with train_sequences 'train' (disjoint by construction)"
+            "use 'val' with train_sequences 'train' (disjoint by construction)",
         )
 
 
@@ -454,11 +613,15 @@ class OptimConfig(_Section):
     section: ClassVar[str] = "optim"
     name: str = _f("rmsprop", _Choice("rmsprop", "adam", "adamw"), "optimiser")
     lr: float = _f(5e-5, _Float(0.0, above=True), "learning rate")
-    alpha: float = _f(0.99, _Float(0.0, maximum=1.0), "RMSProp smoothing constant")
+    alpha: float = _f(
+        0.99, _Float(0.0, maximum=1.0, below=True), "RMSProp smoothing constant, [0, 1) (1 would never update)"
+    )
     eps: float = _f(1e-8, _Float(0.0, above=True), "denominator epsilon")
-    momentum: float = _f(0.0, _Float(0.0), "RMSProp momentum")
+    momentum: float = _f(0.0, _Float(0.0, maximum=1.0, below=True), "RMSProp momentum, [0, 1)")
     weight_decay: float = _f(0.0, _Float(0.0), "L2 weight decay")
-    lr_decay: float = _f(0.2, _Float(0.0, above=True), "learning-rate factor at each step of the schedule")
+    lr_decay: float = _f(
+        0.2, _Float(0.0, above=True, maximum=1.0), "learning-rate factor at each step of the schedule, (0, 1]"
+    )
     lr_step_epochs: int = _f(5, _Int(1), "epochs between learning-rate steps")
     grad_clip: float | None = _f(None, _Float(0.0, above=True, optional=True), "gradient-norm clipping (null: off)")
 
@@ -544,7 +707,7 @@ class ModelSpec:
         checked = []
         for name, value in dict(self.overrides).items():
             if name not in specs:
-                raise ConfigError(_unknown_message(f"model.{name}", "model", ["preset", *specs]))
+                raise _config_error(f"model.{name}", _unknown_message(f"model.{name}", "model", ["preset", *specs]))
             checked.append((name, specs[name].check(f"model.{name}", value)))
         object.__setattr__(self, "overrides", tuple(checked))
         self.network()
@@ -583,7 +746,7 @@ class ModelSpec:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ModelSpec:
         if not isinstance(d, Mapping):
-            raise ConfigError(f"model: expected an object (a table of keys), got {d!r}")
+            raise _config_error("model", f"model: expected an object (a table of keys), got {_short(d)}")
         d = dict(d)
         return cls(preset=d.pop("preset", "small"), overrides=tuple(d.items()))
 
@@ -603,7 +766,7 @@ class TrainConfig(_Section):
     run saves as ``config.json``); ``TrainConfig.from_dict(cfg.to_dict()) == cfg``.
     """
 
-    name: str = _f("run", _Str(), "run name")
+    name: str = _f("run", _Name(), "run name")
     out_dir: str | None = _f(None, _Str(optional=True), "run folder (null: runs/<name>)")
     seed: int = _f(0, _Int(0, maximum=2**64 - 1), "seed of every random choice of the run")
     model: ModelSpec = field(default_factory=ModelSpec)
@@ -615,7 +778,7 @@ class TrainConfig(_Section):
         for f in fields(self):
             if f.name in _SECTIONS:
                 if not isinstance(getattr(self, f.name), _SECTIONS[f.name]):
-                    raise ConfigError(f"{f.name}: expected a {_SECTIONS[f.name].__name__}")
+                    raise _config_error(f.name, f"{f.name}: expected a {_SECTIONS[f.name].__name__}")
             else:
                 object.__setattr__(self, f.name, f.metadata["spec"].check(f.name, getattr(self, f.name)))
 
@@ -630,7 +793,7 @@ class TrainConfig(_Section):
             raise ConfigError(f"config: expected an object at the top level, got {type(d).__name__}")
         unknown = [k for k in d if k not in cls.keys()]
         if unknown:
-            raise ConfigError(_unknown_message(unknown[0], "", cls.keys()))
+            raise _config_error(str(unknown[0]), _unknown_message(unknown[0], "", cls.keys()))
         kw = {k: (_SECTIONS[k].from_dict(v) if k in _SECTIONS else v) for k, v in d.items()}
         return cls(**kw)
 
@@ -697,7 +860,7 @@ def _override_items(overrides: Mapping[str, Any] | Iterable[str]) -> list[tuple[
     for s in overrides:
         key, sep, text = str(s).partition("=")
         if not sep or not key.strip():
-            raise ConfigError(f"override {s!r}: expected KEY=VALUE (e.g. train.epochs=2)")
+            raise ConfigError(f"override {_short(s)}: expected KEY=VALUE (e.g. train.epochs=2)")
         items.append((key.strip(), _Text(text)))
     return items
 
@@ -706,12 +869,12 @@ def _split_key(key: str) -> tuple[str, str]:
     section, dot, name = key.partition(".")
     if not dot:
         if key not in TrainConfig.top_keys():
-            raise ConfigError(_unknown_message(key, "", TrainConfig.all_keys()))
+            raise _config_error(key, _unknown_message(key, "", TrainConfig.all_keys()))
         return "", key
     if section not in _SECTIONS:
-        raise ConfigError(_unknown_message(key, "", TrainConfig.all_keys()))
+        raise _config_error(key, _unknown_message(key, "", TrainConfig.all_keys()))
     if name not in _SECTIONS[section].keys():
-        raise ConfigError(_unknown_message(key, section, _SECTIONS[section].keys()))
+        raise _config_error(key, _unknown_message(key, section, _SECTIONS[section].keys()))
     return section, name
 
 
@@ -742,63 +905,227 @@ def _find_config_file(spec: str | os.PathLike) -> Path:
     for cand in (CONFIG_DIR / f"{spec}.json", CONFIG_DIR / f"{spec}.toml", CONFIG_DIR / str(spec)):
         if cand.is_file():
             return cand
+    if p.is_dir():
+        raise ConfigNotFoundError(f"config {os.fspath(spec)!r}: a folder, not a config file")
     raise ConfigNotFoundError(
         f"config {os.fspath(spec)!r}: no such file and no preset of that name (presets: {', '.join(list_presets())})"
     )
 
 
-def _read_config_file(spec: str | os.PathLike) -> tuple[dict[str, Any], Path]:
+class _DuplicateKey(Exception):
+    """A JSON object with a key twice (raised by :func:`_no_duplicates` while parsing)."""
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        raise _DuplicateKey(next(k for i, (k, _) in enumerate(pairs) if any(k == q for q, _ in pairs[:i])))
+    return out
+
+
+def _json_key_lines(text: str) -> tuple[dict[tuple[str, ...], int], list[tuple[tuple[str, ...], int, int]]]:
+    """``(lines, duplicates)`` of a JSON text: the line of each object key by its path from the
+    top (the last occurrence: the one ``json`` keeps) and each ``(path, first line, line)`` of a
+    key repeated in its object, in document order. A plain scan (arrays add nothing to a path),
+    for messages only: it assumes the text parses."""
+    lines: dict[tuple[str, ...], int] = {}
+    dups: list[tuple[tuple[str, ...], int, int]] = []
+    stack: list[list[Any]] = []  # [bracket, current key, {key: first line}]
+    i, n, line = 0, len(text), 1
+    while i < n:
+        c = text[i]
+        if c == "\n":
+            line += 1
+        elif c == '"':
+            j = i + 1
+            while j < n and text[j] != '"':
+                j += 2 if text[j] == "\\" else 1
+            k = j + 1
+            while k < n and text[k] in " \t\r\n":
+                k += 1
+            if stack and stack[-1][0] == "{" and k < n and text[k] == ":":
+                try:
+                    key = json.loads(text[i : j + 1])
+                except ValueError:
+                    key = text[i + 1 : j]
+                top = stack[-1]
+                top[1] = key
+                path = tuple(e[1] for e in stack if e[0] == "{")
+                if key in top[2]:
+                    dups.append((path, top[2][key], line))
+                else:
+                    top[2][key] = line
+                lines[path] = line
+            i = j
+        elif c in "{[":
+            stack.append([c, None, {}])
+        elif c in "}]" and stack:
+            stack.pop()
+        i += 1
+    return lines, dups
+
+
+_TOML_KEY = r"""(?:[A-Za-z0-9_-]+|"(?:[^"\\]|\\.)*"|'[^']*')"""
+_TOML_DOTTED = rf"{_TOML_KEY}(?:\s*\.\s*{_TOML_KEY})*"
+_TOML_TABLE = re.compile(rf"\[\[?\s*({_TOML_DOTTED})\s*\]\]?\s*(?:#.*)?")
+_TOML_ASSIGN = re.compile(rf"({_TOML_DOTTED})\s*=")
+
+
+def _toml_key_parts(dotted: str) -> tuple[str, ...]:
+    parts = re.findall(_TOML_KEY, dotted)
+    return tuple(json.loads(q) if q.startswith('"') else q.strip("'") for q in parts)
+
+
+def _toml_key_lines(text: str) -> dict[tuple[str, ...], int]:
+    """The line of each ``[table]`` header and ``key = value`` of a TOML text by its key path
+    (keys inside inline tables and multi-line values are not seen), for messages only."""
+    lines: dict[tuple[str, ...], int] = {}
+    table: tuple[str, ...] = ()
+    for number, raw in enumerate(text.splitlines(), 1):
+        s = raw.strip()
+        try:
+            m = _TOML_TABLE.fullmatch(s)
+            if m:
+                table = _toml_key_parts(m.group(1))
+                lines.setdefault(table, number)
+            elif m := _TOML_ASSIGN.match(s):
+                lines[table + _toml_key_parts(m.group(1))] = number
+        except ValueError:  # a quoted key json cannot read: no line for it
+            continue
+    return lines
+
+
+def _key_line(path: Path, text: str, key: tuple[str, ...]) -> int | None:
+    """Line of ``key`` in the config text of ``path``, else of the nearest table holding it (a
+    TOML inline table), None where it cannot be told."""
+    lines = _toml_key_lines(text) if path.suffix.lower() == ".toml" else _json_key_lines(text)[0]
+    for n in range(len(key), 0, -1):
+        if key[:n] in lines:
+            return lines[key[:n]]
+    return None
+
+
+def _read_config_file(spec: str | os.PathLike) -> tuple[dict[str, Any], Path, str]:
+    """``(data, path, text)`` of a config file or preset: UTF-8 (a byte-order mark is allowed),
+    JSON or, with the ``.toml`` suffix, TOML; a ``FormatError`` naming the file and line for
+    text that is not UTF-8, empty, not valid JSON/TOML, or (JSON) has a key twice in one object."""
     from .errors import FormatError
 
     p = _find_config_file(spec)
     try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise FormatError(f"cannot read the config ({exc})", p) from exc
-    if p.suffix.lower() == ".toml":
-        import tomllib
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise FormatError(f"cannot read the config ({exc.strerror or exc})", p) from exc
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        col = exc.start - (raw.rfind(b"\n", 0, exc.start) + 1) + 1
+        byte = raw[exc.start : exc.start + 1].hex()
+        raise FormatError(
+            f"config is not UTF-8 text (byte 0x{byte} at column {col}); save it as UTF-8", p, line
+        ) from None
+    text = text.replace("\r\n", "\n").replace("\r", "\n")  # universal newlines, as read_text() reads
+    if not text.strip():
+        raise FormatError("the config file is empty (a config is a JSON object or a TOML table of keys)", p)
+    toml = p.suffix.lower() == ".toml"
+    try:
+        if toml:
+            import tomllib
 
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise FormatError(f"config is not valid TOML ({exc})", p) from exc
-    else:
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise FormatError(f"config is not valid JSON ({exc.msg})", p, exc.lineno) from exc
+            data = tomllib.loads(text, parse_float=_Number)
+        else:
+            data = json.loads(text, parse_float=_Number, object_pairs_hook=_no_duplicates)
+    except json.JSONDecodeError as exc:
+        hint = "" if p.suffix.lower() == ".json" else "; a config is JSON, or TOML with the .toml suffix"
+        raise FormatError(f"config is not valid JSON ({exc.msg}, column {exc.colno}){hint}", p, exc.lineno) from None
+    except _DuplicateKey as exc:
+        _, dups = _json_key_lines(text)
+        if not dups:
+            raise FormatError(f"the key {_short(exc.args[0])} is given twice in one object", p) from None
+        key, first, line = dups[0]
+        raise FormatError(
+            f"the key {'.'.join(key)!r} is given twice (also at line {first}); keep one", p, line
+        ) from None
+    except RecursionError:
+        raise FormatError("config is nested too deeply to read", p) from None
+    except ValueError as exc:  # a TOMLDecodeError, or an integer too long to convert
+        msg = " ".join(str(exc).split())
+        m = re.search(r"\(at line (\d+), column (\d+)\)", msg)
+        if toml and m:
+            msg = f"{msg[: m.start()].rstrip()}, column {m.group(2)}{msg[m.end() :]}"
+        if "integer string conversion" in msg:
+            msg = f"a number of more than {sys.get_int_max_str_digits()} digits"
+        what = "TOML" if toml else "JSON"
+        raise FormatError(f"config is not valid {what} ({msg})", p, int(m.group(1)) if m else None) from None
     if not isinstance(data, dict):
         raise FormatError("expected a JSON/TOML object at the top level", p)
-    return data, p
+    return data, p, text
 
 
-def _resolve_chain(spec: str | os.PathLike | Mapping[str, Any]) -> dict[str, Any]:
-    """The raw config dict of ``spec`` with its ``extends`` chain merged (parents first)."""
-    chain: list[dict[str, Any]] = []
+#: One level of an ``extends`` chain: (file or None for a dict, its text or None, its raw data).
+_Source = tuple[Path | None, str | None, dict[str, Any]]
+
+
+def _resolve_chain(spec: str | os.PathLike | Mapping[str, Any]) -> tuple[dict[str, Any], list[_Source]]:
+    """The raw config dict of ``spec`` with its ``extends`` chain merged (parents first), and
+    the chain itself (``spec`` first) for :func:`_where`."""
+    chain: list[_Source] = []
     seen: set[str] = set()
     cur: Any = spec
     while cur is not None:
         here: Path | None = None
+        text: str | None = None
         if isinstance(cur, Mapping):
             data = dict(cur)
         else:
-            data, here = _read_config_file(cur)
+            try:
+                data, here, text = _read_config_file(cur)
+            except ConfigNotFoundError as exc:
+                if not chain:
+                    raise
+                child = chain[-1][0]
+                where = f"{child}: " if child is not None else ""
+                raise _config_error("extends", f"{where}extends: {exc}", ConfigNotFoundError) from None
             if str(here.resolve()) in seen:
                 raise ConfigError(f"config {here}: 'extends' forms a cycle")
             seen.add(str(here.resolve()))
-        chain.append(data)
+        chain.append((here, text, data))
         parent = data.get("extends")
-        if parent is not None and not isinstance(parent, (str, os.PathLike)):
-            raise ConfigError(f"extends: expected a file or preset name, got {parent!r}")
+        if parent is not None and (not isinstance(parent, (str, os.PathLike)) or not os.fspath(parent).strip()):
+            where = _where(chain[-1:], "extends")
+            raise _config_error(
+                "extends",
+                f"extends: expected a file or preset name, got {_short(parent)}"
+                + (f" (set at {where})" if where else ""),
+            )
         if parent is not None and here is not None and not Path(parent).is_absolute():
             rel = here.parent / str(parent)
             cur = rel if rel.exists() else parent
         else:
             cur = parent
     merged: dict[str, Any] = {}
-    for data in reversed(chain):
+    for _, _, data in reversed(chain):
         merged = _deep_merge(merged, {k: v for k, v in data.items() if k != "extends"})
-    return merged
+    return merged, chain
+
+
+def _where(chain: list[_Source], key: str) -> str | None:
+    """``FILE:LINE`` (or ``FILE``) of the level of ``chain`` that sets the dotted ``key`` last,
+    None where it is not set in a file (a dict, a default)."""
+    path = tuple(key.split("."))
+    for file, text, data in chain:
+        node: Any = data
+        for part in path:
+            if not isinstance(node, Mapping) or part not in node:
+                break
+            node = node[part]
+        else:
+            if file is None or text is None:
+                return None
+            line = _key_line(file, text, path)
+            return f"{file}:{line}" if line is not None else str(file)
+    return None
 
 
 def load_config(
@@ -810,10 +1137,22 @@ def load_config(
     ``extends`` chains are followed (each level deep-merged over its parent), missing keys take
     the dataclass defaults, then ``overrides`` are applied (:meth:`TrainConfig.with_overrides`)
     and a missing ``out_dir`` becomes ``runs/<name>``. Raises :class:`ConfigError` (a
-    ``ValueError``) naming the key for any unknown key or bad value, :class:`ConfigNotFoundError`
-    (a ``FileNotFoundError``) for a missing file, ``FormatError`` for an unparsable one.
+    ``ValueError``) naming the key for any unknown key or bad value (for a key set in a file,
+    ending with ``(set at FILE:LINE)``), :class:`ConfigNotFoundError` (a ``FileNotFoundError``)
+    for a missing file, ``FormatError`` for an unreadable one (not UTF-8, empty, not valid
+    JSON/TOML, a JSON key given twice in one object), naming the file and line.
     """
-    cfg = spec if isinstance(spec, TrainConfig) else TrainConfig.from_dict(_resolve_chain(spec))
+    if isinstance(spec, TrainConfig):
+        cfg = spec
+    else:
+        merged, chain = _resolve_chain(spec)
+        try:
+            cfg = TrainConfig.from_dict(merged)
+        except ConfigError as exc:
+            where = _where(chain, exc.key) if exc.key else None
+            if where is None:
+                raise
+            raise _config_error(exc.key, f"{exc} (set at {where})", type(exc)) from None
     cfg = cfg.with_overrides(overrides)
     if cfg.out_dir is None:
         cfg = dataclasses.replace(cfg, out_dir=str(Path("runs") / cfg.name))
