@@ -10,6 +10,7 @@ an expected error in mm; ``deepfuse predict`` and :class:`deepfuse.Estimator` th
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import os
 import sys
@@ -17,8 +18,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from .errors import ArgumentError
+from .errors import ArgumentError, DTypeError
 from .evaluation import Selection, collect_predictions, load_models, open_source, parse_center_modes, parse_csv_list
+
+#: The fewest frames a calibration is fitted on (each joint needs 2 (confidence, error) pairs).
+MIN_FRAMES = 2
 
 __all__ = ["calibrate_weights", "run_cli"]
 
@@ -39,30 +43,63 @@ def calibrate_weights(
 
     weights : a ``.safetensors`` file; data : shard folder(s) (``deepfuse convert`` output) and/or
     TotalCapture-format root(s) with ground truth;
-    out : where to write the calibrated weights (default: ``weights`` itself, atomically).
+    out : where to write the calibrated weights, a ``.safetensors`` file (default: ``weights``
+    itself, atomically).
     center : the grid centring (default as :func:`evaluate_weights`: use the test's);
+    bins : confidence groups per joint (a positive integer, :meth:`ConfidenceCalibration.fit`);
     selection : :class:`Selection` fields; the default split is ``val`` (the held-out end of
     the training sequences): never calibrate on the frames the model is then tested on.
     Returns ``{"weights", "pairs", "source", "in_sample"}`` (``in_sample``: the expected-error
     statistics on the calibration frames themselves, optimistic by construction).
+
+    The arguments, ``out`` (or the weights' folder: not a folder, not below a file, writable)
+    and the data paths' presence are checked before the weights load. Raises
+    :class:`ArgumentError` for bad arguments or fewer than :data:`MIN_FRAMES` frames selected.
     """
     from . import confidence as cf
     from .weights import add_calibration
 
+    for name, value in (("weights", weights), ("out", out)):
+        if value is None and name == "out":
+            continue
+        if not isinstance(value, (str, os.PathLike)) or not isinstance(os.fspath(value), str):
+            raise DTypeError(f"{name}: expected a file path (str or os.PathLike), got {type(value).__name__}")
+        if name == "out":  # a folder or a file's child is named as such, before its suffix
+            cf._file_path(value, name, writable=True)
+        if Path(value).suffix != ".safetensors":
+            raise ArgumentError(f"{name}: expected released weights (.safetensors), got {Path(value).name!r}")
     path = Path(weights)
-    if path.suffix != ".safetensors":
-        raise ArgumentError(f"weights: expected released weights (.safetensors), got {path.name!r}")
+    if out is None:  # the calibrated weights replace the file: its folder must take a new file
+        cf._file_path(path, "weights", writable=True)
+    bins = cf._bins(bins)
+    fields = {f.name for f in dataclasses.fields(Selection)}
+    unknown = sorted(set(selection) - fields)
+    if unknown:
+        raise ArgumentError(f"calibrate_weights: unknown selection field(s) {', '.join(unknown)}; "
+                            f"expected {', '.join(sorted(fields))}")  # fmt: skip
     selection.setdefault("split", "val")
-    sel = Selection(**selection)
+    try:
+        sel = Selection(**selection)
+    except TypeError as exc:  # e.g. int(None) inside Selection's checks
+        raise ArgumentError(f"selection: {exc}") from exc
     modes = parse_center_modes(center)
-    models = load_models(path, None, None, device)
-    paths = [data] if isinstance(data, (str, os.PathLike)) else list(data)
+    paths = [data] if isinstance(data, (str, os.PathLike)) else list(data or [])
     if not paths:
         raise ArgumentError("data: no shard folder or capture root given")
+    bad = [p for p in paths if not isinstance(p, (str, os.PathLike))]
+    if bad:
+        raise DTypeError(f"data: expected folder paths (str or os.PathLike), got {type(bad[0]).__name__}")
+    missing = [p for p in paths if not Path(p).exists()]
+    if missing:
+        raise FileNotFoundError(f"{missing[0]}: no such shard folder or TotalCapture root")
+    models = load_models(path, None, None, device)
     sources = [open_source(p, sel, models, modes) for p in paths]
     preds = collect_predictions(models, sources, baseline=False, progress=progress)
     if preds.num_frames == 0:
         raise ArgumentError(f"no frames to calibrate on (split {sel.split!r}; check the split, subjects, sequences)")
+    if preds.num_frames < MIN_FRAMES:
+        raise ArgumentError(f"{preds.num_frames} frame to calibrate on (split {sel.split!r}): need at least "
+                            f"{MIN_FRAMES} (check the split, subjects, sequences, stride, max-frames)")  # fmt: skip
     c, e = preds.stage2_confidence(preds.methods[models[0].label][1])
     where = ", ".join(str(p) for p in paths)
     cal = cf.ConfidenceCalibration.fit(c, e, bins=bins, source=f"{where}, split {sel.split!r}, "

@@ -13,6 +13,7 @@ means something: on good data a higher confidence goes with a lower error (negat
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -22,11 +23,47 @@ from typing import Any
 import numpy as np
 import torch
 
+from ._atomic import check_target
+from ._validate import as_float_array, float_value, int_value
 from .errors import ArgumentError, DTypeError, ShapeError
 
 __all__ = ["heatmap_confidence", "heatmap_spread", "confidence_error_correlation", "binned_errors",
            "plot_confidence_vs_error", "ConfidenceCalibration", "isotonic_decreasing", "expected_error_stats",
            "plot_expected_error", "collect_confidence", "CALIBRATION_FORMAT"]  # fmt: skip
+
+
+#: The most equal-width bins :func:`binned_errors` and :func:`plot_confidence_vs_error` take (each
+#: bin is an array entry and a loop step; confidences are float32 at best, ~1e-7 apart).
+MAX_BINS = 1_000_000
+
+
+def _positive(x: Any, name: str, what: str) -> float:
+    """``x`` as a finite float > 0 (not a bool); else :class:`ArgumentError` ``"<name>: expected <what>"``."""
+    v = None if isinstance(x, (bool, np.bool_)) else float_value(x)
+    if v is None or not (v > 0 and math.isfinite(v)):
+        raise ArgumentError(f"{name}: expected {what}, got {x!r}")
+    return v
+
+
+def _bins(bins: Any, limit: int | None = None) -> int:
+    """``bins`` as an int >= 1 (and <= ``limit``): an integer or an integral float, not a bool or a
+    string; else :class:`ArgumentError` naming ``bins``."""
+    v = int_value(bins)
+    if v is None or v < 1:
+        raise ArgumentError(f"bins: expected a positive integer, got {bins!r}")
+    if limit is not None and v > limit:
+        raise ArgumentError(f"bins: expected a positive integer <= {limit}, got {bins!r}")
+    return v
+
+
+def _file_path(path: Any, name: str = "path", *, writable: bool = False) -> Path:
+    """``path`` (str or os.PathLike) checked as a file to write (not a folder, not below a file;
+    ``writable``: a file can be made there, :func:`deepfuse._atomic.check_target`)."""
+    if not isinstance(path, (str, os.PathLike)) or not isinstance(os.fspath(path), str):
+        raise DTypeError(f"{name}: expected a file path (str or os.PathLike), got {type(path).__name__}")
+    if "\x00" in os.fspath(path):
+        raise ArgumentError(f"{name}: a file path cannot hold a NUL character, got {os.fspath(path)!r}")
+    return check_target(path, name, writable=writable)
 
 
 def _device_type(heatmaps: Any) -> str:
@@ -41,12 +78,22 @@ def _probabilities(heatmaps: torch.Tensor, theta: float) -> tuple[torch.Tensor, 
         raise ShapeError(f"heatmaps: expected a non-empty shape (B, J, D, D, D), got {tuple(heatmaps.shape)}")
     if not heatmaps.is_floating_point():
         raise DTypeError(f"heatmaps: expected a floating-point tensor, got {heatmaps.dtype}")
-    if not (float(theta) > 0 and np.isfinite(float(theta))):
-        raise ArgumentError(f"theta: expected a positive softmax multiplier, got {theta!r}")
+    theta = _positive(theta, "theta", "a positive softmax multiplier")
     h = heatmaps.detach()
     h = h if h.dtype == torch.float64 else h.float()
     b, j = h.shape[:2]
-    p = torch.softmax(float(theta) * h.reshape(b, j, -1), dim=-1).reshape(h.shape)
+    x = theta * h.reshape(b, j, -1)
+    p = torch.softmax(x, dim=-1)
+    if not bool(torch.isfinite(x.sum())):  # cheap: a NaN or an infinity anywhere makes the sum non-finite
+        # theta * h overflowed (|theta * h| beyond the dtype's range, or theta itself beyond
+        # float32) where h is finite: softmax(theta * (h - max h)) in float64 instead, only for
+        # those joints (the same distribution; a heatmap with NaN or +inf still gives NaN).
+        flat = h.reshape(b, j, -1)
+        over = (~torch.isfinite(x) & torch.isfinite(flat)).any(dim=-1, keepdim=True)
+        h64 = flat.double()
+        stable = torch.softmax(theta * (h64 - h64.amax(dim=-1, keepdim=True)), dim=-1).to(p.dtype)
+        p = torch.where(over, stable, p)
+    p = p.reshape(h.shape)
     mu = []
     for axis in (2, 3, 4):
         marginal = p.sum(dim=tuple(a for a in (2, 3, 4) if a != axis))
@@ -72,13 +119,18 @@ def heatmap_confidence(heatmaps: torch.Tensor, theta: float = 3.0, radius: float
     radius : ball radius in heatmap voxels (> 0); a voxel counts when its centre index lies
         within ``radius`` of the soft-argmax index.
     Returns (B, J) in [0, 1], float64 for float64 heatmaps and float32 otherwise (also for
-    16-bit heatmaps under autocast), on the heatmaps' device, without gradient.
+    16-bit heatmaps under autocast), on the heatmaps' device, without gradient; NaN for a joint
+    whose heatmap holds NaN or +inf (finite scores of any size are fine: where ``theta * h``
+    would overflow, the softmax is taken of ``theta * (h - max h)``).
     """
-    if not (float(radius) > 0 and np.isfinite(float(radius))):
-        raise ArgumentError(f"radius: expected a positive number of voxels, got {radius!r}")
+    radius = _positive(radius, "radius", "a positive number of voxels")
+    try:
+        r2 = radius**2
+    except OverflowError:  # a ball wider than any grid: every voxel is inside
+        r2 = math.inf
     with torch.no_grad(), torch.autocast(device_type=_device_type(heatmaps), enabled=False):
         p, mu = _probabilities(heatmaps, theta)
-        inside = (_offsets2(p, mu) <= float(radius) ** 2).to(p.dtype)
+        inside = (_offsets2(p, mu) <= r2).to(p.dtype)
         return (p * inside).sum(dim=(2, 3, 4)).clamp(0.0, 1.0)
 
 
@@ -86,24 +138,44 @@ def heatmap_spread(heatmaps: torch.Tensor, theta: float = 3.0) -> torch.Tensor:
     """Per-joint spread: ``sqrt(sum_v p_v |index_v - mu|^2)`` of ``p = softmax(theta * h)``, in voxels.
 
     heatmaps : (B, J, D1, D2, D3) float tensor. Returns (B, J) >= 0 (0 for a single-voxel peak),
-    float32 (float64 for float64 heatmaps), without gradient. Multiply by the heatmap voxel size
-    for mm.
+    float32 (float64 for float64 heatmaps), without gradient (NaN for a joint whose heatmap holds
+    NaN or +inf). Multiply by the heatmap voxel size for mm.
     """
     with torch.no_grad(), torch.autocast(device_type=_device_type(heatmaps), enabled=False):
         p, mu = _probabilities(heatmaps, theta)
         return (p * _offsets2(p, mu)).sum(dim=(2, 3, 4)).clamp_min(0.0).sqrt()
 
 
-def _paired(confidence: Any, errors: Any) -> tuple[np.ndarray, np.ndarray]:
-    c = np.asarray(confidence, dtype=np.float64)
-    e = np.asarray(errors, dtype=np.float64)
-    if c.shape != e.shape:
-        raise ShapeError(f"confidence, errors: shapes differ: {c.shape} vs {e.shape}")
+def _arrays(a: Any, b: Any, names: tuple[str, str] = ("confidence", "errors")) -> tuple[np.ndarray, np.ndarray]:
+    """Both as float64 arrays of one shape: :class:`DTypeError` for non-numeric input (strings,
+    complex, objects, ragged lists), :class:`ShapeError` for different shapes."""
+    x, y = as_float_array(a, names[0]), as_float_array(b, names[1])
+    if x.shape != y.shape:
+        raise ShapeError(f"{names[0]}, {names[1]}: shapes differ: {x.shape} vs {y.shape}")
+    return x, y
+
+
+def _paired(
+    confidence: Any, errors: Any, names: tuple[str, str] = ("confidence", "errors")
+) -> tuple[np.ndarray, np.ndarray]:
+    c, e = _arrays(confidence, errors, names)
     c, e = c.reshape(-1), e.reshape(-1)
     keep = np.isfinite(c) & np.isfinite(e)
     if keep.sum() < 3:
-        raise ArgumentError(f"confidence, errors: need at least 3 finite pairs, got {int(keep.sum())}")
+        raise ArgumentError(f"{names[0]}, {names[1]}: need at least 3 finite pairs, got {int(keep.sum())}")
     return c[keep], e[keep]
+
+
+def _in_unit_interval(c: np.ndarray, e: np.ndarray, name: str = "confidence") -> None:
+    """:class:`ArgumentError` naming (by its index in ``c``) the first confidence of a finite
+    (confidence, error) pair outside [0, 1]: the range of the equal-width bins, which would
+    otherwise take it into the first or last bin."""
+    bad = np.isfinite(c) & np.isfinite(e) & ((c < 0.0) | (c > 1.0))
+    if bad.any():
+        at = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ArgumentError(
+            f"{name}: expected scores in [0, 1] (heatmap_confidence), got {float(c[at])!r} at index {at}"
+        )
 
 
 def confidence_error_correlation(confidence: Any, errors: Any) -> dict[str, float]:
@@ -121,6 +193,7 @@ def confidence_error_correlation(confidence: Any, errors: Any) -> dict[str, floa
     """
     from scipy import stats
 
+    confidence, errors = _arrays(confidence, errors)
     out = _within_joint(confidence, errors)
     c, e = _paired(confidence, errors)
     const = np.ptp(c) == 0 or np.ptp(e) == 0
@@ -155,7 +228,8 @@ def _within_joint(confidence: Any, errors: Any) -> dict[str, float]:
         if np.ptp(c[keep, j]) > 0 and np.ptp(e[keep, j]) > 0:
             per.append(float(stats.spearmanr(c[keep, j], e[keep, j]).statistic))
     both = np.isfinite(ranks) & np.isfinite(e)
-    within = float(stats.spearmanr(ranks[both], e[both]).statistic) if both.sum() >= 3 else float("nan")
+    ok = both.sum() >= 3 and np.ptp(ranks[both]) > 0 and np.ptp(e[both]) > 0  # NaN, without scipy's warning, if not
+    within = float(stats.spearmanr(ranks[both], e[both]).statistic) if ok else float("nan")
     return {"spearman_per_joint": float(np.median(per)) if per else float("nan"), "spearman_within_joint": within}
 
 
@@ -163,14 +237,16 @@ def binned_errors(confidence: Any, errors: Any, bins: int = 10) -> list[dict[str
     """Error statistics per equal-width confidence bin over [0, 1] (the curve of
     :func:`plot_confidence_vs_error`): one dict per non-empty bin with ``lo``, ``hi`` (bin edges),
     ``n`` (pairs), ``mean_mm`` and ``median_mm``. Non-finite pairs are dropped; the last bin
-    includes confidence 1."""
-    if isinstance(bins, bool) or int(bins) < 1:
-        raise ArgumentError(f"bins: expected a positive integer, got {bins!r}")
-    c, e = _paired(confidence, errors)
-    edges = np.linspace(0.0, 1.0, int(bins) + 1)
-    which = np.clip(np.digitize(c, edges) - 1, 0, int(bins) - 1)
+    includes confidence 1. bins : 1 to :data:`MAX_BINS`. Raises :class:`ArgumentError` for a
+    finite confidence outside [0, 1]."""
+    bins = _bins(bins, MAX_BINS)
+    ca, ea = _arrays(confidence, errors)
+    _in_unit_interval(ca, ea)
+    c, e = _paired(ca, ea)
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    which = np.clip(np.digitize(c, edges) - 1, 0, bins - 1)
     out = []
-    for b in range(int(bins)):
+    for b in np.unique(which).tolist():  # the non-empty bins, in order (not a loop over every bin)
         sel = e[which == b]
         if sel.size:
             out.append({"lo": float(edges[b]), "hi": float(edges[b + 1]), "n": int(sel.size),
@@ -191,23 +267,28 @@ def plot_confidence_vs_error(
     """Scatter of per-joint error (mm) against confidence, with the mean and median error per
     confidence bin and the correlations in the title; written to a PNG atomically.
 
-    confidence, errors : same shape (e.g. (N, J)); non-finite pairs are dropped.
-    bins : equal-width confidence bins over [0, 1] for the binned curves. Returns the PNG path.
+    confidence, errors : same shape (e.g. (N, J)); non-finite pairs are dropped; finite
+        confidences must lie in [0, 1].
+    bins : equal-width confidence bins over [0, 1] for the binned curves (1 to :data:`MAX_BINS`).
+    Returns the PNG path. ``path`` (a folder, below a file) and the arguments are checked before
+    anything is drawn.
     """
     from .plots import _new_figure, _save
 
-    if int(bins) < 1:
-        raise ArgumentError(f"bins: expected a positive integer, got {bins!r}")
-    c, e = _paired(confidence, errors)
+    bins = _bins(bins, MAX_BINS)
+    _file_path(path)
+    ca, ea = _arrays(confidence, errors)
+    _in_unit_interval(ca, ea)
+    c, e = _paired(ca, ea)
     stats_ = confidence_error_correlation(c, e)
     fig = _new_figure(figsize, dpi)
     ax = fig.add_subplot()
     alpha = float(np.clip(300.0 / len(c), 0.03, 0.6))
     ax.scatter(c, e, s=4, color="tab:blue", alpha=alpha, lw=0, label=f"joints (n={len(c)})")
-    edges = np.linspace(0.0, 1.0, int(bins) + 1)
-    which = np.clip(np.digitize(c, edges) - 1, 0, int(bins) - 1)
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    which = np.clip(np.digitize(c, edges) - 1, 0, bins - 1)
     mids, means, medians = [], [], []
-    for b in range(int(bins)):
+    for b in np.unique(which).tolist():
         sel = e[which == b]
         if sel.size:
             mids.append(0.5 * (edges[b] + edges[b + 1]))
@@ -236,14 +317,32 @@ CALIBRATION_FORMAT = "deepfuse-confidence-calibration-1"
 
 def isotonic_decreasing(y: Any, w: Any = None) -> np.ndarray:
     """The non-increasing sequence closest to ``y`` in weighted least squares (pool adjacent
-    violators). y : (n,) values in order; w : (n,) positive weights (default 1). Returns (n,)
-    float64; the weighted mean is preserved."""
-    y = np.asarray(y, dtype=np.float64).reshape(-1)
-    w = np.ones_like(y) if w is None else np.asarray(w, dtype=np.float64).reshape(-1)
+    violators). y : (n,) values in order (a scalar counts as (1,)); w : (n,) positive weights
+    (default 1) whose sum is finite. Returns (n,) float64; the weighted mean is preserved.
+    Raises :class:`ShapeError` for arrays of more than one dimension or unequal lengths and
+    :class:`ArgumentError` naming the first non-finite value or non-positive weight."""
+    y = as_float_array(y, "y")
+    if y.ndim > 1:
+        raise ShapeError(f"y: expected a (n,) sequence, got shape {y.shape}")
+    y = y.reshape(-1)
+    if w is None:
+        w = np.ones_like(y)
+    else:
+        w = as_float_array(w, "w")
+        if w.ndim > 1:
+            raise ShapeError(f"w: expected a (n,) sequence like y, got shape {w.shape}")
+        w = w.reshape(-1)
     if w.shape != y.shape:
         raise ShapeError(f"w: expected shape {y.shape} like y, got {w.shape}")
-    if y.size and (not np.all(np.isfinite(y)) or not np.all(np.isfinite(w)) or w.min() <= 0):
-        raise ArgumentError("isotonic_decreasing: expected finite values and positive finite weights")
+    for name, a, bad in (("y", y, ~np.isfinite(y)), ("w", w, ~(np.isfinite(w) & (w > 0)))):
+        if bad.any():
+            i = int(np.argmax(bad))
+            want = "finite values" if name == "y" else "positive finite weights"
+            raise ArgumentError(f"isotonic_decreasing: {name}: expected {want}, got {float(a[i])!r} at index {i}")
+    with np.errstate(over="ignore"):
+        total = w.sum()
+    if w.size and not np.isfinite(total):
+        raise ArgumentError("isotonic_decreasing: w: the weights sum to more than float64 holds")
     # Blocks as (mean, weight, count); merge while a block's mean exceeds the one before it.
     means: list[float] = []
     weights: list[float] = []
@@ -255,7 +354,10 @@ def isotonic_decreasing(y: Any, w: Any = None) -> np.ndarray:
         while len(means) > 1 and means[-1] > means[-2]:
             m2, w2, c2 = means.pop(), weights.pop(), counts.pop()
             m1, w1 = means[-1], weights[-1]
-            means[-1] = (m1 * w1 + m2 * w2) / (w1 + w2)
+            m = (m1 * w1 + m2 * w2) / (w1 + w2)
+            if not math.isfinite(m):  # m * w overflowed: the same mean as a convex combination
+                m = m1 * (w1 / (w1 + w2)) + m2 * (w2 / (w1 + w2))
+            means[-1] = m
             weights[-1] = w1 + w2
             counts[-1] += c2
     return np.repeat(np.asarray(means), counts) if means else np.zeros(0)
@@ -284,8 +386,11 @@ class ConfidenceCalibration:
 
     def __post_init__(self) -> None:
         put = object.__setattr__
-        k = tuple(tuple(float(x) for x in row) for row in self.knots)
-        e = tuple(tuple(float(x) for x in row) for row in self.errors)
+        k = _number_rows(self.knots, "knots")
+        e = _number_rows(self.errors, "errors")
+        pairs = int_value(self.pairs)
+        if pairs is None or pairs < 0:
+            raise ArgumentError(f"calibration: pairs: expected a count >= 0, got {self.pairs!r}")
         if not k or len(k) != len(e):
             raise ArgumentError(f"calibration: expected one knot row and one error row per joint, "
                                 f"got {len(k)} and {len(e)}")  # fmt: skip
@@ -299,7 +404,7 @@ class ConfidenceCalibration:
                                     "must not increase")  # fmt: skip
         put(self, "knots", k)
         put(self, "errors", e)
-        put(self, "pairs", int(self.pairs))
+        put(self, "pairs", pairs)
         put(self, "source", str(self.source))
 
     @property
@@ -314,16 +419,23 @@ class ConfidenceCalibration:
         (fewer when a joint has fewer than ``2 * bins`` pairs); each group gives a knot (its mean
         confidence) and its mean error; the errors are then made non-increasing
         (:func:`isotonic_decreasing`, weighted by group size). Non-finite pairs are dropped; a
-        joint needs at least 2 finite pairs.
+        joint needs at least 2 finite pairs. Raises :class:`DTypeError` for non-numeric input,
+        :class:`ShapeError` for other shapes or no joints, :class:`ArgumentError` for a negative
+        finite error (errors are distances) or a joint with too few pairs.
         """
-        c = np.asarray(confidence, dtype=np.float64)
-        e = np.asarray(errors, dtype=np.float64)
+        c = as_float_array(confidence, "confidence")
+        e = as_float_array(errors, "errors")
         if c.ndim != 2 or c.shape != e.shape:
             raise ShapeError(
                 f"confidence, errors: expected two (N, J) arrays of one shape, got {c.shape} and {e.shape}"
             )
-        if isinstance(bins, bool) or int(bins) < 1:
-            raise ArgumentError(f"bins: expected a positive integer, got {bins!r}")
+        if c.shape[1] == 0:
+            raise ShapeError(f"confidence, errors: expected (N, J) arrays with J >= 1 joints, got shape {c.shape}")
+        bins = _bins(bins)
+        neg = np.isfinite(c) & np.isfinite(e) & (e < 0)  # non-finite pairs are dropped below
+        if neg.any():
+            at = tuple(int(i) for i in np.argwhere(neg)[0])
+            raise ArgumentError(f"errors: expected distances >= 0 mm, got {float(e[at])!r} at (frame, joint) {at}")
         knots, errs, total = [], [], 0
         for j in range(c.shape[1]):
             keep = np.isfinite(c[:, j]) & np.isfinite(e[:, j])
@@ -332,9 +444,13 @@ class ConfidenceCalibration:
                 raise ArgumentError(f"calibration: joint {j} has {cj.size} finite (confidence, error) pairs, need 2")
             total += cj.size
             order = np.argsort(cj, kind="stable")
-            groups = np.array_split(order, max(1, min(int(bins), cj.size // 2)))
-            kx = np.array([cj[g].mean() for g in groups])
-            ky = np.array([ej[g].mean() for g in groups])
+            groups = np.array_split(order, max(1, min(bins, cj.size // 2)))
+            with np.errstate(over="ignore"):  # an overflow is refused just below
+                kx = np.array([cj[g].mean() for g in groups])
+                ky = np.array([ej[g].mean() for g in groups])
+            if not (np.all(np.isfinite(kx)) and np.all(np.isfinite(ky))):
+                raise ArgumentError(f"calibration: joint {j}: the mean confidence or error of a group overflows "
+                                    "float64 (values near 1e308)")  # fmt: skip
             kw = np.array([float(g.size) for g in groups])
             # Equal confidences in neighbouring groups: one knot (weighted mean of their errors).
             ux, inv = np.unique(kx, return_inverse=True)
@@ -347,7 +463,7 @@ class ConfidenceCalibration:
     def expected_error(self, confidence: Any) -> np.ndarray:
         """(..., J) raw confidences -> (..., J) expected errors in mm (float64; NaN where the
         confidence is not finite)."""
-        c = np.asarray(confidence, dtype=np.float64)
+        c = as_float_array(confidence, "confidence")
         if c.ndim < 1 or c.shape[-1] != self.num_joints:
             raise ShapeError(f"confidence: expected shape (..., {self.num_joints}), got {c.shape}")
         out = np.empty_like(c)
@@ -362,10 +478,35 @@ class ConfidenceCalibration:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ConfidenceCalibration:
+        """The calibration of a :meth:`to_dict` dict; :class:`ArgumentError` naming the missing or
+        malformed field otherwise."""
         if not isinstance(d, Mapping) or d.get("format") != CALIBRATION_FORMAT:
             raise ArgumentError(f"calibration: expected a dict with format {CALIBRATION_FORMAT!r}")
-        return cls(tuple(map(tuple, d["knots"])), tuple(map(tuple, d["errors"])), int(d.get("pairs", 0)),
-                   str(d.get("source", "")))  # fmt: skip
+        missing = [k for k in ("knots", "errors") if k not in d]
+        if missing:
+            raise ArgumentError(f"calibration: no {' and no '.join(map(repr, missing))} entry")
+        return cls(d["knots"], d["errors"], d.get("pairs", 0), str(d.get("source", "")))
+
+
+def _number_rows(x: Any, name: str) -> tuple[tuple[float, ...], ...]:
+    """A sequence of sequences of real numbers (J rows) as a tuple of float tuples; else
+    :class:`ArgumentError` naming ``name`` (strings are not rows of numbers)."""
+    if isinstance(x, (str, bytes)) or x is None:
+        raise ArgumentError(f"calibration: {name}: expected one sequence of numbers per joint, got {x!r}")
+    try:
+        rows = list(x)
+    except TypeError:
+        raise ArgumentError(f"calibration: {name}: expected one sequence of numbers per joint, got {x!r}") from None
+    out = []
+    for j, row in enumerate(rows):
+        try:
+            vals = None if isinstance(row, (str, bytes)) else [float_value(v) for v in row]
+        except TypeError:
+            vals = None
+        if vals is None or any(v is None for v in vals):
+            raise ArgumentError(f"calibration: {name}: joint {j}: expected a sequence of numbers, got {row!r}")
+        out.append(tuple(vals))
+    return tuple(out)
 
 
 def expected_error_stats(expected: Any, errors: Any, bins: int = 8) -> dict[str, Any]:
@@ -382,11 +523,13 @@ def expected_error_stats(expected: Any, errors: Any, bins: int = 8) -> dict[str,
     """
     from scipy import stats
 
-    x, y = _paired(expected, errors)
+    bins = _bins(bins)
+    xa, ya = _arrays(expected, errors, ("expected", "errors"))
+    x, y = _paired(xa, ya, ("expected", "errors"))
     const = np.ptp(x) == 0 or np.ptp(y) == 0
     order = np.argsort(x, kind="stable")
     rows = [{"n": int(g.size), "expected_mm": float(x[g].mean()), "actual_mm": float(y[g].mean())}
-            for g in np.array_split(order, max(1, min(int(bins), len(x))))]  # fmt: skip
+            for g in np.array_split(order, max(1, min(bins, len(x))))]  # fmt: skip
     out = {
         "spearman": float("nan") if const else float(stats.spearmanr(x, y).statistic),
         "pearson": float("nan") if const else float(stats.pearsonr(x, y).statistic),
@@ -394,7 +537,6 @@ def expected_error_stats(expected: Any, errors: Any, bins: int = 8) -> dict[str,
         "mean_abs_diff_mm": float(np.abs(x - y).mean()),
         "bins": rows,
     }
-    xa, ya = np.asarray(expected, dtype=np.float64), np.asarray(errors, dtype=np.float64)
     if xa.ndim == 2 and xa.shape == ya.shape and xa.shape[0] >= 3:
         ok = np.isfinite(xa) & np.isfinite(ya)
         level = np.where(ok, ya, 0.0).sum(axis=0) / np.maximum(ok.sum(axis=0), 1)
@@ -412,10 +554,13 @@ def plot_expected_error(
 ) -> Path:  # fmt: skip
     """Reliability plot: the mean actual error against the mean expected error per equal-count
     bin of expected error (a calibrated score lies on the diagonal), over a faint scatter of all
-    (frame, joint) pairs; written to a PNG atomically. Returns the path."""
+    (frame, joint) pairs; written to a PNG atomically. Returns the path. ``path`` (a folder, below
+    a file) and ``bins`` are checked before anything is drawn."""
     from .plots import _new_figure, _save
 
-    x, y = _paired(expected, errors)
+    bins = _bins(bins)
+    _file_path(path)
+    x, y = _paired(expected, errors, ("expected", "errors"))
     st = expected_error_stats(x, y, bins=bins)
     fig = _new_figure((6.0, 4.5), dpi)
     ax = fig.add_subplot()
@@ -425,6 +570,7 @@ def plot_expected_error(
     by = [b["actual_mm"] for b in st["bins"]]
     ax.plot(bx, by, color="tab:red", marker="o", lw=1.5, label="mean error per bin")
     top = float(max(max(bx), max(by))) * 1.1
+    top = top if top > 0 else 1.0  # every error 0 mm: still a visible (non-singular) range
     ax.plot([0, top], [0, top], color="0.4", lw=1.0, ls=":", label="calibrated")
     ax.set_xlim(0, top)
     ax.set_ylim(bottom=0)
@@ -451,6 +597,8 @@ def collect_confidence(
     """
     from .inference import autocast, model_input
 
+    if max_batches is not None and (int_value(max_batches) is None or int_value(max_batches) < 0):
+        raise ArgumentError(f"max_batches: expected None or an integer >= 0, got {max_batches!r}")
     core = model.module if hasattr(model, "module") else model
     was = core.training
     core.eval()

@@ -62,17 +62,28 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ._atomic import atomic_path
-from .errors import ArgumentError, DeepfuseError, DTypeError, FormatError, ShapeError
+from ._validate import float_value
+from .errors import AllocationError, ArgumentError, DeepfuseError, DTypeError, FormatError, NonFiniteError, ShapeError
 from .model import DeepFuse, DeepFuseConfig
 from .outputs import _check_file_path
 
-__all__ = ["export_onnx", "OnnxDeepFuse", "OnnxExportError", "SUPPORTED_HEADS", "MIN_OPSET", "DEFAULT_OPSET"]
+__all__ = [
+    "export_onnx",
+    "OnnxDeepFuse",
+    "OnnxExportError",
+    "SUPPORTED_HEADS",
+    "MIN_OPSET",
+    "DEFAULT_OPSET",
+    "MAX_BATCH",
+]
 
 #: Heads :func:`export_onnx` can express in ONNX ("hard" as ArgMax, "fc" with a fixed-window pool).
 SUPPORTED_HEADS = ("soft", "hard", "fc")
 #: torch's ONNX exporter implements every op from opset 18 on; older opsets need a lossy conversion.
 MIN_OPSET = 18
 DEFAULT_OPSET = 18
+#: The largest batch :func:`export_onnx` takes (the upper bound of the dynamic batch axis).
+MAX_BATCH = 1 << 16
 _CONFIG_KEY = "deepfuse.config"
 _OUTPUTS = ("j1", "j2", "heatmaps1", "heatmaps2")
 
@@ -125,10 +136,20 @@ def _exportable_copy(model: DeepFuse) -> tuple[DeepFuse, DeepFuse]:
 
 def _example_inputs(cfg: DeepFuseConfig, batch: int, seed: int) -> tuple[torch.Tensor, ...]:
     """Random occupancy MCV (B, K, R, R, R) and unit bone directions (B, num_imus, 3), the
-    last IMU of the first sample missing (zero row); only the MCV for vision-only models."""
+    last IMU of the first sample missing (zero row); only the MCV for vision-only models.
+    :class:`AllocationError` naming the batch size when they do not fit in memory."""
     g = torch.Generator().manual_seed(seed)
     r = cfg.input_resolution
-    mcv = (torch.rand(batch, cfg.num_cameras, r, r, r, generator=g) < 0.3).float()
+    try:
+        mcv = (torch.rand(batch, cfg.num_cameras, r, r, r, generator=g) < 0.3).float()
+    except (RuntimeError, MemoryError) as exc:  # torch's CPU allocator raises RuntimeError
+        if not _out_of_memory(exc):
+            raise
+        need = batch * cfg.num_cameras * r**3 * 4
+        raise AllocationError(
+            f"export_onnx: batch_size: example inputs of batch {batch} (MCV {need} bytes) do not fit in memory "
+            f"({str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__})"
+        ) from exc
     if cfg.vision_only:
         return (mcv,)
     dirs = F.normalize(torch.randn(batch, cfg.num_imus, 3, generator=g), dim=-1)
@@ -136,7 +157,13 @@ def _example_inputs(cfg: DeepFuseConfig, batch: int, seed: int) -> tuple[torch.T
     return mcv, dirs
 
 
-def _check_args(model: Any, batch_size: Any, opset: Any, atol: Any) -> None:
+def _out_of_memory(exc: BaseException) -> bool:
+    """Whether ``exc`` is an allocation failure (``MemoryError``, torch's out-of-memory errors)."""
+    return isinstance(exc, (MemoryError, torch.OutOfMemoryError)) or "allocate" in str(exc).lower()
+
+
+def _check_args(model: Any, batch_size: Any, opset: Any, atol: Any, flags: dict[str, Any]) -> tuple[int, int, float]:
+    """The checked ``(batch_size, opset, atol)``; raises before any export work."""
     if not isinstance(model, DeepFuse):
         raise DTypeError(f"export_onnx: model must be a deepfuse.model.DeepFuse, got {type(model).__name__}")
     head = model.config.head
@@ -145,12 +172,29 @@ def _check_args(model: Any, batch_size: Any, opset: Any, atol: Any) -> None:
             f"export_onnx: model.config.head {head!r} cannot be exported to ONNX: this exporter "
             f"implements only the heads {SUPPORTED_HEADS} (each needs its own ONNX form)"
         )
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise ArgumentError(f"export_onnx: batch_size must be a positive integer, got {batch_size!r}")
-    if isinstance(opset, bool) or not isinstance(opset, int) or opset < MIN_OPSET:
+    b = _strict_int(batch_size)
+    if b is None or not 1 <= b <= MAX_BATCH:
+        raise ArgumentError(f"export_onnx: batch_size must be a positive integer <= {MAX_BATCH}, got {batch_size!r}")
+    o = _strict_int(opset)
+    if o is None or o < MIN_OPSET:
         raise ArgumentError(f"export_onnx: opset must be an integer >= {MIN_OPSET}, got {opset!r}")
-    if not (isinstance(atol, (int, float)) and atol > 0):
-        raise ArgumentError(f"export_onnx: atol must be a positive number of mm, got {atol!r}")
+    a = None if isinstance(atol, (bool, np.bool_)) else float_value(atol)
+    if a is None or not (a > 0 and np.isfinite(a)):
+        raise ArgumentError(f"export_onnx: atol must be a positive finite number of mm, got {atol!r}")
+    for name, v in flags.items():
+        if not isinstance(v, (bool, np.bool_)):
+            raise ArgumentError(f"export_onnx: {name} must be True or False, got {v!r}")
+    for name, t in [*model.named_parameters(), *model.named_buffers()]:
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise NonFiniteError(f"export_onnx: model tensor {name!r} holds NaN or infinity (a diverged training run?)")
+    return b, o, a
+
+
+def _strict_int(x: Any) -> int | None:
+    """``x`` as an int if it is a Python or numpy integer (not a bool, not a float), else None."""
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)):
+        return None
+    return int(x)
 
 
 @contextlib.contextmanager
@@ -254,11 +298,16 @@ def export_onnx(
     The file is written atomically: a failed export or check leaves no file (and an older
     file at ``path`` untouched). Inputs and outputs are described in the module docstring.
     Returns ``Path(path)``. Raises :class:`ArgumentError` for an unsupported head, bad
-    arguments or a ``path`` that is a folder (or lies below a file), all before any export
-    work, and :class:`OnnxExportError` when the exporter fails or the check disagrees.
+    arguments (``batch_size`` 1 to :data:`MAX_BATCH`, the flags ``True``/``False``) or a ``path``
+    that is a folder (or lies below a file), :class:`DTypeError` for a ``path`` that is not a
+    path, :class:`NonFiniteError` for a model with NaN/infinite weights, all before any export
+    work; :class:`AllocationError` when the example inputs of ``batch_size`` do not fit in memory
+    and :class:`OnnxExportError` when the exporter fails or the check disagrees.
     """
-    _check_args(model, batch_size, opset, atol)
-    _check_file_path(path, "export_onnx: path")
+    batch_size, opset, atol = _check_args(
+        model, batch_size, opset, atol, {"dynamic_batch": dynamic_batch, "heatmaps": heatmaps, "verify": verify}
+    )
+    _check_path(path, "export_onnx: path")
     ref, exp = _exportable_copy(model)
     cfg = ref.config
     outputs = _OUTPUTS if heatmaps else _OUTPUTS[:2]
@@ -280,13 +329,34 @@ def export_onnx(
     return path
 
 
+def _check_path(path: Any, what: str) -> Path:
+    """``path`` checked as a file to write (:func:`deepfuse._atomic.check_target`); a value that is
+    not a path (None, a number, bytes) is a :class:`DTypeError` naming ``what``."""
+    if not isinstance(path, (str, os.PathLike)) or not isinstance(os.fspath(path), str):
+        raise DTypeError(f"{what}: expected a file path (str or os.PathLike), got {type(path).__name__}")
+    if "\x00" in os.fspath(path):
+        raise ArgumentError(f"{what}: a file path cannot hold a NUL character, got {os.fspath(path)!r}")
+    return _check_file_path(path, what)
+
+
 def _verify(ref: DeepFuse, file: Path, outputs: tuple[str, ...], batches: tuple[int, ...], atol: float) -> None:
     """Compare onnxruntime on ``file`` with ``ref`` on random inputs; OnnxExportError if off."""
     runner = OnnxDeepFuse(file, threads=None)
     for i, b in enumerate(batches):
         args = _example_inputs(ref.config, b, 1 + i)
-        with torch.no_grad():
-            want = ref(*args)
+        try:
+            with torch.no_grad():
+                want = ref(*args)
+        except (RuntimeError, MemoryError) as exc:
+            if not _out_of_memory(exc):
+                raise
+            raise AllocationError(f"export_onnx: the check's forward pass at batch {b} does not fit in memory") from exc
+        for k in outputs:
+            if not bool(torch.isfinite(want[k]).all()):
+                raise OnnxExportError(
+                    f"export_onnx: the PyTorch network itself gives a non-finite {k!r} on the check's random "
+                    f"input at batch {b}, so the graph cannot be checked (no file written)"
+                )
         got = runner(*(a.numpy() for a in args))
         for k in outputs:
             diff = float(np.abs(got[k] - want[k].numpy()).max())
@@ -309,11 +379,22 @@ class OnnxDeepFuse:
     def __init__(self, path: str | os.PathLike, *, threads: int | None = None, providers: list | None = None) -> None:
         import onnxruntime as ort
 
+        if not isinstance(path, (str, os.PathLike)) or not isinstance(os.fspath(path), str):
+            raise DTypeError(
+                f"OnnxDeepFuse: path: expected a file path (str or os.PathLike), got {type(path).__name__}"
+            )
+        if "\x00" in os.fspath(path):
+            raise ArgumentError(f"OnnxDeepFuse: path: a file path cannot hold a NUL character, got {path!r}")
         path = Path(path)
+        if path.is_dir():
+            raise FormatError("expected an ONNX file, got a folder", path)
         if not path.is_file():
             raise FileNotFoundError(f"OnnxDeepFuse: no ONNX file at {path}")
-        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        if threads is not None and (_strict_int(threads) is None or threads < 1):
             raise ArgumentError(f"OnnxDeepFuse: threads must be None or a positive integer, got {threads!r}")
+        if threads is not None:
+            threads = int(threads)
+        providers = _check_providers(providers, ort.get_available_providers())
         opts = ort.SessionOptions()
         opts.log_severity_level = 3
         if threads is not None:
@@ -327,21 +408,35 @@ class OnnxDeepFuse:
         meta = self.session.get_modelmeta().custom_metadata_map
         if _CONFIG_KEY not in meta:
             raise FormatError(f"ONNX file has no {_CONFIG_KEY!r} metadata: not written by export_onnx", path)
-        self.config = DeepFuseConfig.from_dict(json.loads(meta[_CONFIG_KEY]))
+        try:
+            cfg = json.loads(meta[_CONFIG_KEY])
+            if not isinstance(cfg, dict):
+                raise TypeError(f"expected a JSON object, got {type(cfg).__name__}")
+            self.config = DeepFuseConfig.from_dict(cfg)
+        except (ValueError, TypeError, KeyError) as exc:  # JSONDecodeError is a ValueError
+            raise FormatError(f"invalid {_CONFIG_KEY!r} metadata ({type(exc).__name__}: {exc})", path) from exc
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.output_names = [o.name for o in self.session.get_outputs()]
+        _check_signature(self.session, self.config, path)
         b = self.session.get_inputs()[0].shape[0]
         self.batch = b if isinstance(b, int) else None
 
     def __call__(self, mcv: Any, bone_dirs: Any = None) -> dict[str, np.ndarray]:
         """mcv : (B, K, R, R, R) array or tensor (uint8/bool occupancy, clipped to 0/1, or float
         in [0, 1]). bone_dirs : (B, num_imus, 3) grid-local unit vectors (ignored for a vision-only
-        model). Returns {output name: float32 numpy array}, ``j1``/``j2`` (B, J, 3) grid-local mm."""
+        model). Returns {output name: float32 numpy array}, ``j1``/``j2`` (B, J, 3) grid-local mm.
+        Raises :class:`DTypeError` for a non-numeric array (strings, complex, objects),
+        :class:`ShapeError` for another shape or no frames (B = 0), :class:`NonFiniteError` for
+        NaN or infinity in either input."""
         cfg = self.config
         x = _as_numpy(mcv)
+        _check_numeric(x, "mcv")
         r = cfg.input_resolution
         if x.ndim != 5 or x.shape[1:] != (cfg.num_cameras, r, r, r):
             raise ShapeError(f"mcv: expected shape (B, {cfg.num_cameras}, {r}, {r}, {r}), got {x.shape}")
+        if x.shape[0] == 0:
+            raise ShapeError(f"mcv: expected at least one frame (B >= 1), got shape {x.shape}")
+        _check_finite(x, "mcv")
         if self.batch is not None and x.shape[0] != self.batch:
             raise ShapeError(f"mcv: this ONNX graph has a fixed batch of {self.batch}, got {x.shape[0]}")
         if x.dtype == np.bool_:
@@ -353,25 +448,89 @@ class OnnxDeepFuse:
             if bone_dirs is None:
                 raise ArgumentError("bone_dirs: required (B, num_imus, 3) for a model that is not vision_only")
             d = _as_numpy(bone_dirs)
+            _check_numeric(d, "bone_dirs")
             if d.shape != (x.shape[0], cfg.num_imus, 3):
                 raise ShapeError(f"bone_dirs: expected shape ({x.shape[0]}, {cfg.num_imus}, 3), got {d.shape}")
+            _check_finite(d, "bone_dirs")
             feeds["bone_dirs"] = np.ascontiguousarray(d, dtype=np.float32)
         return dict(zip(self.output_names, self.session.run(None, feeds)))
 
 
 def _as_numpy(a: Any) -> np.ndarray:
     if isinstance(a, torch.Tensor):
+        if a.dtype == torch.bfloat16:  # numpy has no bfloat16
+            a = a.float()
         return a.detach().cpu().numpy()
-    return np.asarray(a)
+    try:
+        return np.asarray(a)
+    except (ValueError, TypeError) as exc:  # ragged lists
+        raise DTypeError(f"cannot be converted to a numeric array ({exc})") from exc
+
+
+def _check_numeric(a: np.ndarray, name: str) -> None:
+    """:class:`DTypeError` unless ``a`` is a bool, integer or real floating-point array."""
+    if a.dtype.kind not in "biuf":
+        raise DTypeError(f"{name}: expected a real numeric array (bool, integer or float), got dtype {a.dtype}")
+
+
+def _check_finite(a: np.ndarray, name: str) -> None:
+    """:class:`NonFiniteError` naming the index of the first NaN or infinity of a float ``a``."""
+    if a.dtype.kind != "f":
+        return
+    with np.errstate(over="ignore", invalid="ignore"):
+        if np.isfinite(a.sum(dtype=np.float64)):  # one cheap pass: a NaN or an infinity makes it non-finite
+            return
+    bad = ~np.isfinite(a)
+    if bad.any():
+        at = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise NonFiniteError(f"{name}: holds a non-finite value ({float(a[at])}) at index {at}")
+
+
+def _check_providers(providers: Any, available: list[str]) -> list:
+    """onnxruntime providers: None or [] for the CPU, else a list of available provider names
+    (or ``(name, options dict)`` pairs); :class:`ArgumentError` naming the unknown one (onnxruntime
+    itself only prints a warning and falls back to the CPU)."""
+    if providers is None:
+        return ["CPUExecutionProvider"]
+    if isinstance(providers, (str, bytes)) or not isinstance(providers, (list, tuple)):
+        raise ArgumentError(f"OnnxDeepFuse: providers must be a list of provider names, got {providers!r}")
+    for p in providers:
+        name = p[0] if isinstance(p, tuple) and len(p) == 2 and isinstance(p[1], dict) else p
+        if not isinstance(name, str) or name not in available:
+            raise ArgumentError(
+                f"OnnxDeepFuse: providers: {p!r} is not an available onnxruntime provider "
+                f"(available: {', '.join(available)})"
+            )
+    return list(providers) or ["CPUExecutionProvider"]
+
+
+def _check_signature(session: Any, cfg: DeepFuseConfig, path: Path) -> None:
+    """:class:`FormatError` when the graph's inputs are not those :func:`export_onnx` writes for the
+    configuration in its metadata (input names, channels, resolution, IMUs)."""
+    r = cfg.input_resolution
+    want = {"mcv": (cfg.num_cameras, r, r, r)} if cfg.vision_only else {
+        "mcv": (cfg.num_cameras, r, r, r), "bone_dirs": (cfg.num_imus, 3)}  # fmt: skip
+    got = {i.name: tuple(i.shape[1:]) for i in session.get_inputs()}
+    if got != want:
+        raise FormatError(
+            f"the graph's inputs {got} (beyond the batch) do not match its {_CONFIG_KEY!r} metadata, which "
+            f"describes {want}: not a graph written by export_onnx, or its metadata was changed",
+            path,
+        )
 
 
 def run_cli(args: Any) -> int:
     """``deepfuse export WEIGHTS --onnx OUT.onnx``: load the weights, export, print the result.
 
-    An ``--onnx`` that is a folder (or lies below a file) is refused before the weights load."""
+    An ``--onnx`` that is a folder (or lies below a file), or the weights file itself, and a
+    ``--batch-size`` above :data:`MAX_BATCH` are refused before the weights load."""
     from .weights import load_weights
 
     _check_file_path(args.onnx, "onnx")
+    if Path(args.onnx).resolve() == Path(args.weights).resolve():
+        raise ArgumentError(f"onnx: {args.onnx} is the weights file itself (it would be overwritten)")
+    if args.batch_size > MAX_BATCH:
+        raise ArgumentError(f"batch-size: expected an integer 1..{MAX_BATCH}, got {args.batch_size}")
     model, info = load_weights(args.weights)
     out = export_onnx(
         model, args.onnx, batch_size=args.batch_size, dynamic_batch=not args.static_batch, heatmaps=not args.no_heatmaps
