@@ -518,7 +518,7 @@ def _bad_values(key: str, spec: Any) -> list[Any]:
     if isinstance(spec, tc._BoneTable):
         return ["foo", [[0, 0, 0]], 3]
     if isinstance(spec, tc._Name):
-        return ["", 5, ["a"], "a\0b", "/", "/tmp/x", "..", "a/../..", "."]
+        return ["", 5, ["a"], "a\0b", "/", "/abs/run", "..", "a/../..", "."]
     if isinstance(spec, tc._Str):
         return ["", 5, ["a"], "a\0b"]
     raise AssertionError(f"no bad values for {key}")
