@@ -84,7 +84,10 @@ def _probabilities(heatmaps: torch.Tensor, theta: float) -> tuple[torch.Tensor, 
     b, j = h.shape[:2]
     x = theta * h.reshape(b, j, -1)
     p = torch.softmax(x, dim=-1)
-    if not bool(torch.isfinite(x.sum())):  # cheap: a NaN or an infinity anywhere makes the sum non-finite
+    # Cheap: a NaN or an infinity anywhere makes the sum non-finite. CPU only: on an accelerator the
+    # test is a host sync on every call of the real-time path, for scores (|theta * h| > 3e38) no
+    # trained network produces; there such a joint's confidence is NaN, as for a NaN heatmap.
+    if x.device.type == "cpu" and not bool(torch.isfinite(x.sum())):
         # theta * h overflowed (|theta * h| beyond the dtype's range, or theta itself beyond
         # float32) where h is finite: softmax(theta * (h - max h)) in float64 instead, only for
         # those joints (the same distribution; a heatmap with NaN or +inf still gives NaN).
@@ -120,8 +123,9 @@ def heatmap_confidence(heatmaps: torch.Tensor, theta: float = 3.0, radius: float
         within ``radius`` of the soft-argmax index.
     Returns (B, J) in [0, 1], float64 for float64 heatmaps and float32 otherwise (also for
     16-bit heatmaps under autocast), on the heatmaps' device, without gradient; NaN for a joint
-    whose heatmap holds NaN or +inf (finite scores of any size are fine: where ``theta * h``
-    would overflow, the softmax is taken of ``theta * (h - max h)``).
+    whose heatmap holds NaN or +inf (finite scores of any size are fine on the CPU: where
+    ``theta * h`` would overflow, the softmax is taken of ``theta * (h - max h)``; on an
+    accelerator that test would cost a host sync per call, so there such a joint is NaN too).
     """
     radius = _positive(radius, "radius", "a positive number of voxels")
     try:
