@@ -320,3 +320,19 @@ def test_one_joint_csv_still_round_trips(tmp_path):
     assert back.names == ("root",) and back.frames.tolist() == [3, 7]
     np.testing.assert_array_equal(back.joints, [[[1.5, -2.0, 3.25]], [[4.0, 5.0, 6.0]]])
     np.testing.assert_array_equal(back.confidence, [[0.5], [1.0]])
+
+
+@pytest.mark.parametrize(("bad", "cls", "message"), [
+    (None, "DTypeError", "out: expected a file path (str or os.PathLike), got NoneType"),
+    (5, "DTypeError", "out: expected a file path (str or os.PathLike), got int"),
+    (b"f.npz", "DTypeError", "out: expected a file path (str or os.PathLike), got bytes"),
+    ("a\0b.npz", "ArgumentError", "out: a file path cannot hold a NUL character, got 'a\\x00b.npz'"),
+])  # fmt: skip
+def test_check_target_names_a_value_that_is_no_path(bad, cls, message):
+    """The one place every up-front output check goes through (it gave a raw TypeError for None
+    and a raw ValueError from the probe for a NUL; confidence and onnx_export guarded it each)."""
+    import deepfuse.errors as errors
+
+    with pytest.raises(getattr(errors, cls)) as info:
+        _atomic.check_target(bad, "out", writable=True)
+    assert str(info.value) == message

@@ -155,9 +155,15 @@ def check_target(path: str | os.PathLike, what: str = "path", *, writable: bool 
 
     Missing parent folders are fine (the atomic writers create them). ``writable=True`` also
     makes a probe file in the nearest existing folder at or above the parent
-    (:func:`probe_write`): ``"<what>: X cannot be written (<reason> in FOLDER)"`` when it fails."""
-    from .errors import ArgumentError
+    (:func:`probe_write`): ``"<what>: X cannot be written (<reason> in FOLDER)"`` when it fails.
+    A value that is not a path (None, a number, bytes) is a :class:`~deepfuse.errors.DTypeError`
+    and a NUL character an ArgumentError, both naming ``what``."""
+    from .errors import ArgumentError, DTypeError
 
+    if not isinstance(path, (str, os.PathLike)) or not isinstance(os.fspath(path), str):
+        raise DTypeError(f"{what}: expected a file path (str or os.PathLike), got {type(path).__name__}")
+    if "\x00" in os.fspath(path):
+        raise ArgumentError(f"{what}: a file path cannot hold a NUL character, got {os.fspath(path)!r}")
     p = Path(path)
     if p.is_dir():
         raise ArgumentError(f"{what}: {p} is a folder, not a file")

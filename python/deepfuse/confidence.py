@@ -59,10 +59,6 @@ def _bins(bins: Any, limit: int | None = None) -> int:
 def _file_path(path: Any, name: str = "path", *, writable: bool = False) -> Path:
     """``path`` (str or os.PathLike) checked as a file to write (not a folder, not below a file;
     ``writable``: a file can be made there, :func:`deepfuse._atomic.check_target`)."""
-    if not isinstance(path, (str, os.PathLike)) or not isinstance(os.fspath(path), str):
-        raise DTypeError(f"{name}: expected a file path (str or os.PathLike), got {type(path).__name__}")
-    if "\x00" in os.fspath(path):
-        raise ArgumentError(f"{name}: a file path cannot hold a NUL character, got {os.fspath(path)!r}")
     return check_target(path, name, writable=writable)
 
 

@@ -332,10 +332,6 @@ def export_onnx(
 def _check_path(path: Any, what: str) -> Path:
     """``path`` checked as a file to write (:func:`deepfuse._atomic.check_target`); a value that is
     not a path (None, a number, bytes) is a :class:`DTypeError` naming ``what``."""
-    if not isinstance(path, (str, os.PathLike)) or not isinstance(os.fspath(path), str):
-        raise DTypeError(f"{what}: expected a file path (str or os.PathLike), got {type(path).__name__}")
-    if "\x00" in os.fspath(path):
-        raise ArgumentError(f"{what}: a file path cannot hold a NUL character, got {os.fspath(path)!r}")
     return _check_file_path(path, what)
 
 
