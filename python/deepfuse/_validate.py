@@ -98,9 +98,51 @@ def check_threshold(threshold: Any, name: str = "threshold") -> float:
     return t
 
 
-#: Norms outside this range are computed after dividing by the largest component (the Rust
-#: core's quaternion normalisation uses the same range).
-_SAFE_NORM = (1e-150, 1e150)
+def as_bool(x: Any, name: str) -> bool:
+    """``x`` as a bool: a Python or numpy bool, or an integer-valued 0 or 1 (``1``, ``0.0``, a 0-d
+    array); else :class:`ArgumentError` ``"<name>: expected True or False"``."""
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if int_value(x) in (0, 1):
+        return bool(int_value(x))
+    raise ArgumentError(f"{name}: expected True or False, got {x!r}")
+
+
+def as_name(x: Any, name: str) -> str:
+    """``x`` if it is a ``str`` (numpy's ``str_`` included); else :class:`ArgumentError` naming ``name``."""
+    if not isinstance(x, str):
+        raise ArgumentError(f"{name}: expected a name (str), got {x!r}")
+    return x
+
+
+def as_int_array(x: Any, name: str, minimum: int = 0) -> np.ndarray:
+    """``x`` (any shape) flattened to a (N,) int64 array: integers, or finite floats with integral
+    values, within int64 and all >= ``minimum``. Errors name ``name`` (and the flat index of the
+    first bad value): :class:`DTypeError` for bools, complex, strings and ragged lists,
+    :class:`NonFiniteError` for NaN or infinities, :class:`ArgumentError` for fractions, values
+    beyond int64 and values below ``minimum``."""
+    a = as_float_array(x, name, dtype=None)  # DTypeError for complex, strings, ragged lists
+    if a.dtype.kind == "b":  # a mask passed for numbers
+        raise DTypeError(f"{name}: expected integers, got a bool array")
+    if a.dtype.kind == "f":
+        check_finite(a, name)
+        bad = np.flatnonzero((a != np.floor(a)).reshape(-1))
+        if bad.size:
+            raise ArgumentError(f"{name}[{int(bad[0])}]: expected an integer, got {float(a.reshape(-1)[bad[0]])!r}")
+    if a.size and a.dtype.kind in "fu" and (a.max() >= 2**63 or (a.dtype.kind == "f" and a.min() < -(2**63))):
+        raise ArgumentError(f"{name}: values beyond the int64 range ({float(a.min())!r} .. {float(a.max())!r})")
+    out = np.asarray(a, dtype=np.int64).reshape(-1)
+    low = np.flatnonzero(out < minimum)
+    if low.size:
+        raise ArgumentError(f"{name}[{int(low[0])}]: expected an integer >= {minimum}, got {int(out[low[0]])}")
+    return out
+
+
+#: ``(low, high)``: norms outside this range are computed after dividing by the largest
+#: component (:func:`norm_rows`, :func:`stable_norm`; the Rust core's quaternion normalisation
+#: uses the same range). Inside it a sum of squares of float64 components neither overflows nor
+#: loses precision to subnormals.
+SAFE_NORM_RANGE = (1e-150, 1e150)
 
 
 def norm_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -115,9 +157,10 @@ def norm_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     with np.errstate(over="ignore"):  # np.linalg.norm's own expression for a real axis norm, without its overhead
         n = np.sqrt(np.add.reduce(x * x, axis=-1, keepdims=True))
-    if not n.size or (n.min() >= _SAFE_NORM[0] and n.max() <= _SAFE_NORM[1]):  # the usual case
+    lo, hi = SAFE_NORM_RANGE
+    if not n.size or (n.min() >= lo and n.max() <= hi):  # the usual case
         return x, n
-    odd = ~((n >= _SAFE_NORM[0]) & (n <= _SAFE_NORM[1]))[..., 0]
+    odd = ~((n >= lo) & (n <= hi))[..., 0]
     m = np.max(np.abs(x[odd]), axis=-1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
         s = np.where(m > 0, x[odd] / m, 0.0)
@@ -140,9 +183,10 @@ def stable_norm(x: np.ndarray) -> np.ndarray:
     with an infinity (and no NaN) infinity, as ``np.linalg.norm`` does."""
     with np.errstate(over="ignore"):  # np.linalg.norm's own expression for a real axis norm
         n = np.sqrt(np.add.reduce(x * x, axis=-1))
-    if not n.size or (n.min() >= _SAFE_NORM[0] and n.max() <= _SAFE_NORM[1]):  # the usual case
+    lo, hi = SAFE_NORM_RANGE
+    if not n.size or (n.min() >= lo and n.max() <= hi):  # the usual case
         return n
-    odd = ~((n >= _SAFE_NORM[0]) & (n <= _SAFE_NORM[1]))
+    odd = ~((n >= lo) & (n <= hi))
     if np.any(odd):
         m = np.max(np.abs(x[odd]), axis=-1)  # NaN for a row with a NaN
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):

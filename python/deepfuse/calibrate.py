@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ._atomic import check_target
 from .errors import ArgumentError, DTypeError
 from .evaluation import Selection, collect_predictions, load_models, open_source, parse_center_modes, parse_csv_list
 
@@ -65,12 +66,12 @@ def calibrate_weights(
         if not isinstance(value, (str, os.PathLike)) or not isinstance(os.fspath(value), str):
             raise DTypeError(f"{name}: expected a file path (str or os.PathLike), got {type(value).__name__}")
         if name == "out":  # a folder or a file's child is named as such, before its suffix
-            cf._file_path(value, name, writable=True)
+            check_target(value, name, writable=True)
         if Path(value).suffix != ".safetensors":
             raise ArgumentError(f"{name}: expected released weights (.safetensors), got {Path(value).name!r}")
     path = Path(weights)
     if out is None:  # the calibrated weights replace the file: its folder must take a new file
-        cf._file_path(path, "weights", writable=True)
+        check_target(path, "weights", writable=True)
     bins = cf._bins(bins)
     fields = {f.name for f in dataclasses.fields(Selection)}
     unknown = sorted(set(selection) - fields)

@@ -56,12 +56,6 @@ def _bins(bins: Any, limit: int | None = None) -> int:
     return v
 
 
-def _file_path(path: Any, name: str = "path", *, writable: bool = False) -> Path:
-    """``path`` (str or os.PathLike) checked as a file to write (not a folder, not below a file;
-    ``writable``: a file can be made there, :func:`deepfuse._atomic.check_target`)."""
-    return check_target(path, name, writable=writable)
-
-
 def _device_type(heatmaps: Any) -> str:
     if not isinstance(heatmaps, torch.Tensor):
         raise DTypeError(f"heatmaps: expected a torch.Tensor, got {type(heatmaps).__name__}")
@@ -276,7 +270,7 @@ def plot_confidence_vs_error(
     from .plots import _new_figure, _save
 
     bins = _bins(bins, MAX_BINS)
-    _file_path(path)
+    check_target(path)
     ca, ea = _arrays(confidence, errors)
     _in_unit_interval(ca, ea)
     c, e = _paired(ca, ea)
@@ -559,7 +553,7 @@ def plot_expected_error(
     from .plots import _new_figure, _save
 
     bins = _bins(bins)
-    _file_path(path)
+    check_target(path)
     x, y = _paired(expected, errors, ("expected", "errors"))
     st = expected_error_stats(x, y, bins=bins)
     fig = _new_figure((6.0, 4.5), dpi)

@@ -39,9 +39,9 @@ from typing import Any
 
 import numpy as np
 
-from ._validate import as_float_array, as_int, check_finite, int_value
+from ._validate import as_bool, as_float_array, as_int, as_int_array, check_finite, int_value
 from .data.h36m import DAMAGED_SEQUENCES, PROTOCOLS, TEST_STRIDE, TRAIN_STRIDE
-from .errors import AllocationError, ArgumentError, DTypeError, ShapeError
+from .errors import AllocationError, ArgumentError, ShapeError
 from .sample import subject_id
 
 __all__ = [
@@ -110,33 +110,6 @@ def _joint_sets(jss: Any, name: str = "joints") -> tuple[str, ...]:
     return tuple(_joint_set(js, f"{name}[{i}]") for i, js in enumerate(items))
 
 
-def _flag(x: Any, name: str) -> bool:
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if int_value(x) in (0, 1):
-        return bool(int_value(x))
-    raise ArgumentError(f"{name}: expected True or False, got {x!r}")
-
-
-def _int_array(x: Any, name: str, minimum: int = 0) -> np.ndarray:
-    """``x`` flattened to int64: integers, or floats with integral values, all >= ``minimum``."""
-    a = as_float_array(x, name, dtype=None)  # DTypeError for complex, strings, ragged lists
-    if a.dtype.kind == "b":  # a mask passed for numbers
-        raise DTypeError(f"{name}: expected integers, got a bool array")
-    if a.dtype.kind == "f":
-        check_finite(a, name)
-        bad = np.flatnonzero((a != np.floor(a)).reshape(-1))
-        if bad.size:
-            raise ArgumentError(f"{name}[{int(bad[0])}]: expected an integer, got {float(a.reshape(-1)[bad[0]])!r}")
-    if a.size and a.dtype.kind in "fu" and (a.max() >= 2**63 or (a.dtype.kind == "f" and a.min() < -(2**63))):
-        raise ArgumentError(f"{name}: values beyond the int64 range ({float(a.min())!r} .. {float(a.max())!r})")
-    out = np.asarray(a, dtype=np.int64).reshape(-1)
-    low = np.flatnonzero(out < minimum)
-    if low.size:
-        raise ArgumentError(f"{name}[{int(low[0])}]: expected an integer >= {minimum}, got {int(out[low[0]])}")
-    return out
-
-
 def _subjects(x: Any, name: str = "subjects") -> np.ndarray:
     """(N,) int64 subject ids from ints (``11``) or labels (``"S11"``, as ``predictions.npz`` holds)."""
     try:
@@ -144,7 +117,7 @@ def _subjects(x: Any, name: str = "subjects") -> np.ndarray:
     except Exception:  # ragged: as_float_array names it
         kind = "f"
     if kind not in "USO":
-        return _int_array(x, name)
+        return as_int_array(x, name)
     flat = np.asarray(x).reshape(-1).tolist()
     out = np.empty(len(flat), dtype=np.int64)
     for i, v in enumerate(flat):
@@ -216,8 +189,8 @@ def split_frame_mask(split: str, subjects: Any, frames: Any, num_frames: Any) ->
     p, part = parse_split(split)
     proto = PROTOCOLS[p]
     s = _subjects(subjects)
-    f = _int_array(frames, "frames")
-    n = _int_array(num_frames, "num_frames")
+    f = as_int_array(frames, "frames")
+    n = as_int_array(num_frames, "num_frames")
     if s.size != f.size or n.size not in (1, f.size) or (n.size == 1 and np.ndim(num_frames) > 1):
         raise ShapeError(
             f"subjects, frames, num_frames: expected (N,) each (num_frames may be one number), got "
@@ -323,14 +296,14 @@ def protocol_table(
 
     p = _protocol(protocol)
     joints = _joint_set(joints)
-    root_relative = _flag(root_relative, "root_relative")
-    exclude_damaged = _flag(exclude_damaged, "exclude_damaged")
+    root_relative = as_bool(root_relative, "root_relative")
+    exclude_damaged = as_bool(exclude_damaged, "exclude_damaged")
     pr, g = as_float_array(pred, "pred"), as_float_array(gt, "gt")
     if pr.shape != g.shape or pr.ndim != 3 or pr.shape[-1] != 3:
         raise ShapeError(f"protocol_table: pred and gt must both be (N, 17, 3), got {pr.shape} and {g.shape}")
     cols = _joint_columns(joints, pr.shape[1])
     subj = _subjects(subjects)
-    fr = _int_array(frames, "frames")
+    fr = as_int_array(frames, "frames")
     seqs = [str(q) for q in _items(sequences, "sequences", "N trial names")]
     if not (subj.size == fr.size == len(seqs) == len(g)):
         raise ShapeError("protocol_table: subjects, sequences and frames need one entry per pose")
@@ -488,8 +461,8 @@ def evaluate_protocols(
     from .evaluation import Selection, collect_predictions, load_models, open_source
 
     protocols, joints = _protocols(protocols), _joint_sets(joints)  # before the (slow) model load
-    root_relative = _flag(root_relative, "root_relative")
-    exclude_damaged = _flag(exclude_damaged, "exclude_damaged")
+    root_relative = as_bool(root_relative, "root_relative")
+    exclude_damaged = as_bool(exclude_damaged, "exclude_damaged")
     models = load_models(weights, None, None, device)
     test_subjects = sorted({s for p in protocols for s in PROTOCOLS[p].test})
     sel = Selection(split="all", subjects=tuple(test_subjects), stride=TEST_STRIDE, batch_size=batch_size)

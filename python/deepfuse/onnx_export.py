@@ -61,11 +61,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ._atomic import atomic_path
+from ._atomic import atomic_path, check_target
 from ._validate import float_value
 from .errors import AllocationError, ArgumentError, DeepfuseError, DTypeError, FormatError, NonFiniteError, ShapeError
 from .model import DeepFuse, DeepFuseConfig
-from .outputs import _check_file_path
 
 __all__ = [
     "export_onnx",
@@ -332,7 +331,7 @@ def export_onnx(
 def _check_path(path: Any, what: str) -> Path:
     """``path`` checked as a file to write (:func:`deepfuse._atomic.check_target`); a value that is
     not a path (None, a number, bytes) is a :class:`DTypeError` naming ``what``."""
-    return _check_file_path(path, what)
+    return check_target(path, what)
 
 
 def _verify(ref: DeepFuse, file: Path, outputs: tuple[str, ...], batches: tuple[int, ...], atol: float) -> None:
@@ -522,7 +521,7 @@ def run_cli(args: Any) -> int:
     ``--batch-size`` above :data:`MAX_BATCH` are refused before the weights load."""
     from .weights import load_weights
 
-    _check_file_path(args.onnx, "onnx")
+    check_target(args.onnx, "onnx")
     if Path(args.onnx).resolve() == Path(args.weights).resolve():
         raise ArgumentError(f"onnx: {args.onnx} is the weights file itself (it would be overwritten)")
     if args.batch_size > MAX_BATCH:

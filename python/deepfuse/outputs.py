@@ -75,10 +75,6 @@ def _check_names(names: Any, num_joints: int) -> tuple[str, ...]:
     return out
 
 
-#: ``Path(path)`` if a file can be written there, else :class:`ArgumentError` naming it.
-_check_file_path = check_target
-
-
 def _frame_indices(frames: Any, n: int) -> np.ndarray:
     """``frames`` as (n,) int64: integer-valued, within int64, non-negative, strictly increasing."""
     f = np.asarray(frames)
@@ -260,7 +256,7 @@ def write_npz(path: str | os.PathLike, track: PoseTrack) -> Path:
     ``confidence`` and, when the track has it, ``expected_error_mm``), atomically. Returns the path.
     A ``path`` that is a folder and a track without joints raise :class:`ArgumentError` before
     anything is written."""
-    _check_file_path(path)
+    check_target(path)
     track = _check_track(track)
     _check_joints(track, ".npz")
     extra = {} if track.expected_error is None else {"expected_error_mm": track.expected_error}
@@ -277,7 +273,7 @@ def write_csv(path: str | os.PathLike, track: PoseTrack) -> Path:
     (6 decimals) per joint; one row per frame. Returns the path. A ``path`` that is a folder
     and a track without joints (no column to read back) raise :class:`ArgumentError` before
     anything is written."""
-    _check_file_path(path)
+    check_target(path)
     return atomic_write_text(path, _csv_text(_check_track(track)))
 
 
@@ -288,7 +284,7 @@ def write_c3d(path: str | os.PathLike, track: PoseTrack, frame_rate: float) -> P
     is a folder, a bad ``frame_rate`` and a track beyond C3D's limits (module docstring) raise
     :class:`ArgumentError` before anything is written.
     """
-    _check_file_path(path)
+    check_target(path)
     track = _check_track(track)
     rate = _check_c3d(track, frame_rate)
     return atomic_write_bytes(path, _c3d_bytes(track, rate))
@@ -323,7 +319,7 @@ def write_outputs(
         raise ArgumentError(f"name: expected a file stem without path separators, got {name!r}")
     out = Path(out_dir)
     for fmt in fmts:
-        _check_file_path(out / f"{stem}.{fmt}")
+        check_target(out / f"{stem}.{fmt}")
     # every file's content is made before the first is written: nothing is left half-written
     c3d_data = _c3d_bytes(track, _check_c3d(track, frame_rate)) if "c3d" in fmts else b""
     csv_text = _csv_text(track) if "csv" in fmts else ""

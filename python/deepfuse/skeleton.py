@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validate import _SAFE_NORM, as_finite_float, as_float_array, check_finite, stable_norm
+from ._validate import SAFE_NORM_RANGE, as_finite_float, as_float_array, as_name, check_finite, stable_norm
 from .errors import ArgumentError, QuaternionError, ShapeError
 
 # --- TotalCapture (Vicon skeleton, file order of gt_skel_gbl_pos.txt) -----------------------
@@ -120,17 +120,10 @@ _H36M_ACTION_BY_KEY: dict[str, str] = {a.lower(): a for a in H36M_ACTIONS} | H36
 _TAKE_RE = re.compile(r"[\s_\-.]*\d+$")
 
 
-def _text(x: Any, name: str) -> str:
-    """``x`` if it is a ``str`` (numpy's ``str_`` included); else :class:`ArgumentError` naming ``name``."""
-    if not isinstance(x, str):
-        raise ArgumentError(f"{name}: expected a name (str), got {x!r}")
-    return x
-
-
 def action_key(name: str) -> str:
     """Comparison key of an action spelling: lower case, spaces, ``_`` and ``-`` removed.
     Raises :class:`~deepfuse.errors.ArgumentError` for anything but a string."""
-    return re.sub(r"[\s_\-]+", "", _text(name, "name")).lower()
+    return re.sub(r"[\s_\-]+", "", as_name(name, "name")).lower()
 
 
 def h36m_action(name: str) -> str | None:
@@ -160,7 +153,7 @@ def action_of(sequence: str, dataset: str | None = None) -> str:
     A name without a take number is returned whole (``"Directions"``); unknown names stay as given.
     A ``sequence`` that is not a string raises :class:`~deepfuse.errors.ArgumentError`.
     """
-    text = _text(sequence, "sequence").strip()
+    text = as_name(sequence, "sequence").strip()
     if isinstance(dataset, str):
         dataset = dataset.strip().lower()
     if not (dataset is None or isinstance(dataset, str)) or dataset not in (None, "h36m", "totalcapture"):
@@ -182,7 +175,7 @@ def natural_key(name: str | os.PathLike) -> tuple:
     anything else raises :class:`~deepfuse.errors.ArgumentError`."""
     text = os.fspath(name) if isinstance(name, os.PathLike) else name
     # odd items of the split are the digit runs (a non-digit part may still pass str.isdigit: "²")
-    return tuple(int(t) if i % 2 else t.lower() for i, t in enumerate(re.split(r"(\d+)", _text(text, "name"))))
+    return tuple(int(t) if i % 2 else t.lower() for i, t in enumerate(re.split(r"(\d+)", as_name(text, "name"))))
 
 
 def h36m_joints14(joints: np.ndarray) -> np.ndarray:
@@ -237,14 +230,19 @@ def _bone_vectors(joints: np.ndarray, s: int, e: int) -> np.ndarray:
     with np.errstate(over="ignore"):
         d = joints[:, e] - joints[:, s]
     check_finite(d, f"joints[:, {e}] - joints[:, {s}] ({TC_JOINTS[s]} -> {TC_JOINTS[e]})")
+    lo, hi = SAFE_NORM_RANGE
     top = float(np.max(np.abs(d))) if d.size else 0.0
-    return d / top if top > _SAFE_NORM[1] or 0.0 < top < _SAFE_NORM[0] else d
+    return d / top if top > hi or 0.0 < top < lo else d
 
 
 def _norm(m: np.ndarray) -> float:
-    """``np.linalg.norm`` of a (3,) vector, scaled first where it would over- or underflow."""
+    """``np.linalg.norm`` of a (3,) vector, scaled first where it would over- or underflow.
+
+    Not plain :func:`stable_norm`: the in-range value is ``np.linalg.norm`` of a 1-d vector (a
+    BLAS dot product), which need not equal the axis-wise sum of squares to the last bit."""
     n = float(np.linalg.norm(m))
-    return n if _SAFE_NORM[0] <= n <= _SAFE_NORM[1] else float(stable_norm(m[None])[0])
+    lo, hi = SAFE_NORM_RANGE
+    return n if lo <= n <= hi else float(stable_norm(m[None])[0])
 
 
 @contextlib.contextmanager
