@@ -72,7 +72,7 @@ def calibrate_weights(
     path = Path(weights)
     if out is None:  # the calibrated weights replace the file: its folder must take a new file
         check_target(path, "weights", writable=True)
-    bins = cf._bins(bins)
+    bins = cf.check_bins(bins)
     fields = {f.name for f in dataclasses.fields(Selection)}
     unknown = sorted(set(selection) - fields)
     if unknown:

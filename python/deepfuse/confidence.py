@@ -45,7 +45,7 @@ def _positive(x: Any, name: str, what: str) -> float:
     return v
 
 
-def _bins(bins: Any, limit: int | None = None) -> int:
+def check_bins(bins: Any, limit: int | None = None) -> int:
     """``bins`` as an int >= 1 (and <= ``limit``): an integer or an integral float, not a bool or a
     string; else :class:`ArgumentError` naming ``bins``."""
     v = int_value(bins)
@@ -233,7 +233,7 @@ def binned_errors(confidence: Any, errors: Any, bins: int = 10) -> list[dict[str
     ``n`` (pairs), ``mean_mm`` and ``median_mm``. Non-finite pairs are dropped; the last bin
     includes confidence 1. bins : 1 to :data:`MAX_BINS`. Raises :class:`ArgumentError` for a
     finite confidence outside [0, 1]."""
-    bins = _bins(bins, MAX_BINS)
+    bins = check_bins(bins, MAX_BINS)
     ca, ea = _arrays(confidence, errors)
     _in_unit_interval(ca, ea)
     c, e = _paired(ca, ea)
@@ -269,7 +269,7 @@ def plot_confidence_vs_error(
     """
     from .plots import _new_figure, _save
 
-    bins = _bins(bins, MAX_BINS)
+    bins = check_bins(bins, MAX_BINS)
     check_target(path)
     ca, ea = _arrays(confidence, errors)
     _in_unit_interval(ca, ea)
@@ -425,7 +425,7 @@ class ConfidenceCalibration:
             )
         if c.shape[1] == 0:
             raise ShapeError(f"confidence, errors: expected (N, J) arrays with J >= 1 joints, got shape {c.shape}")
-        bins = _bins(bins)
+        bins = check_bins(bins)
         neg = np.isfinite(c) & np.isfinite(e) & (e < 0)  # non-finite pairs are dropped below
         if neg.any():
             at = tuple(int(i) for i in np.argwhere(neg)[0])
@@ -517,7 +517,7 @@ def expected_error_stats(expected: Any, errors: Any, bins: int = 8) -> dict[str,
     """
     from scipy import stats
 
-    bins = _bins(bins)
+    bins = check_bins(bins)
     xa, ya = _arrays(expected, errors, ("expected", "errors"))
     x, y = _paired(xa, ya, ("expected", "errors"))
     const = np.ptp(x) == 0 or np.ptp(y) == 0
@@ -552,7 +552,7 @@ def plot_expected_error(
     a file) and ``bins`` are checked before anything is drawn."""
     from .plots import _new_figure, _save
 
-    bins = _bins(bins)
+    bins = check_bins(bins)
     check_target(path)
     x, y = _paired(expected, errors, ("expected", "errors"))
     st = expected_error_stats(x, y, bins=bins)
