@@ -218,9 +218,13 @@ class CaptureArea:
 
     @property
     def grid(self) -> VoxelGrid:
+        """The area as an axis-aligned :class:`~deepfuse.VoxelGrid` (yaw 0): ``resolution``^3
+        voxels of ``voxel_size`` mm centred at ``center`` (world mm)."""
         return VoxelGrid(self.center, 0.0, self.resolution, self.voxel_size)
 
     def to_dict(self) -> dict:
+        """JSON-ready dict ``{"center": [x, y, z] (mm), "resolution": int, "voxel_size": float
+        (mm)}``; ``CaptureArea(**d)`` rebuilds an equal area (there is no ``from_dict``)."""
         return {"center": list(self.center), "resolution": self.resolution, "voxel_size": self.voxel_size}
 
 
@@ -244,6 +248,8 @@ class CenterResult:
     ok: bool = True
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the fields: ``center`` as a list of 3 floats (mm), ``mode``,
+        ``source``, ``num_voxels``, ``ok`` (there is no ``from_dict``)."""
         return {
             "center": self.center.tolist(),
             "mode": self.mode,
@@ -741,6 +747,12 @@ class CenterTracker:
         self.reseed_every = as_int(self.reseed_every, "CenterTracker.reseed_every", minimum=0)
 
     def center(self, mattes: Any) -> np.ndarray:
+        """(3,) float64 world mm: the grid centre for this frame.
+
+        mattes : (K, H, W) or a list of K (H_k, W_k) mattes of the frame, as for
+        :class:`HullCenterer`; only carved when the hull is used (no usable last estimate, a
+        reseed is due, or ``mode="hull"``); the previous centre is the hull's fallback. The
+        :class:`CenterResult` is kept in :attr:`last`."""
         use_prev = (
             self.mode == "previous"
             and self._estimate is not None
@@ -770,6 +782,9 @@ class CenterTracker:
         self._estimate = e.copy() if np.all(np.isfinite(e)) else None
 
     def reset(self) -> None:
+        """Forget the last result and estimate (a new sequence): the next :meth:`center` uses the
+        hull, without a previous centre to fall back to (an empty hull gives the capture-area
+        centre)."""
         self.last = None
         self._estimate = None
         self._since_seed = 0

@@ -79,9 +79,15 @@ class DemoSettings:
             self.checkpoint_every = 200
 
     def to_dict(self) -> dict:
+        """Every setting (``quick``, ``seed``, ``subjects``, ``sequences``, ``frames``,
+        ``render_scale``, ``train_steps``, ``epochs``, ...) in a new dict, tuples as lists;
+        JSON-serialisable (``sequences`` may be a dict keyed by subject int). There is no
+        ``from_dict`` (``DemoSettings(quick, seed)`` rebuilds the settings)."""
         return {k: (v if not isinstance(v, tuple) else list(v)) for k, v in self.__dict__.items()}
 
     def key(self, stage: str) -> str:
+        """16 hex characters (SHA-256 of ``stage`` and :meth:`to_dict` as sorted-key JSON): a
+        finished stage is resumed only when its recorded key equals this one."""
         return hashlib.sha256(json.dumps([stage, self.to_dict()], sort_keys=True, default=str).encode()).hexdigest()[
             :16
         ]
@@ -504,6 +510,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args: argparse.Namespace) -> int:
+    """``deepfuse demo``: run :func:`run_demo` (or, with ``--dataset h36m``,
+    :func:`deepfuse.demo_h36m.run_h36m_demo`) with the options parsed by :func:`configure_parser`
+    (``out``, ``quick``, ``seed``, ``fresh``, ``no_progress``, ``workers``). Returns the exit
+    status: 0 when it finished, 1 after printing a RuntimeError's message to stderr."""
     if getattr(args, "dataset", "totalcapture") == "h36m":
         from .demo_h36m import run_h36m_demo
 

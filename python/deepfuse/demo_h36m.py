@@ -80,9 +80,15 @@ class H36MDemoSettings:
         return new
 
     def to_dict(self) -> dict[str, Any]:
+        """Every setting (``quick``, ``seed``, ``subjects``, ``actions``, ``frames``,
+        ``render_scale``, ``epochs``, ``max_steps``, ``batch_size``, ``lr``) in a new dict, tuples
+        as lists; JSON-ready. There is no ``from_dict`` (``H36MDemoSettings(quick, seed)`` and
+        :meth:`replace` rebuild settings)."""
         return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
 
     def key(self, stage: str) -> str:
+        """16 hex characters (SHA-256 of ``stage`` and :meth:`to_dict` as sorted-key JSON): a
+        finished stage is resumed only when its recorded key equals this one."""
         import hashlib
         import json
 

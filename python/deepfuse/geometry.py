@@ -135,10 +135,12 @@ class Camera:
     # --- derived quantities -------------------------------------------------------------
     @property
     def width(self) -> int:
+        """Image width W in pixels (``image_size[0]``)."""
         return self.image_size[0]
 
     @property
     def height(self) -> int:
+        """Image height H in pixels (``image_size[1]``)."""
         return self.image_size[1]
 
     @property
@@ -521,9 +523,14 @@ class VoxelGrid:
         return VoxelGrid(tuple(float_vector(center, 3, "center")), self.yaw, self.resolution, self.voxel_size)
 
     def with_yaw(self, yaw: float) -> VoxelGrid:
+        """The grid turned to ``yaw`` (radians about +z, reduced to ``[-pi, pi]``): same centre,
+        resolution and voxel size. GridError for a yaw that is not a finite number."""
         return VoxelGrid(self.center, yaw, self.resolution, self.voxel_size)
 
     def to_dict(self) -> dict:
+        """JSON-ready dict ``{"center": [x, y, z] (mm), "yaw": float (radians), "resolution": int,
+        "voxel_size": float (mm)}``; ``VoxelGrid(**d)`` rebuilds an equal grid (there is no
+        ``from_dict``)."""
         return {
             "center": list(self.center),
             "yaw": self.yaw,

@@ -147,9 +147,14 @@ class LoadedModel:
 
     @property
     def device(self) -> torch.device:
+        """The :class:`torch.device` the network's parameters are on (its first parameter's)."""
         return next(self.model.parameters()).device
 
     def to(self, device: Any) -> LoadedModel:
+        """Move the network to ``device`` (``"cpu"``, ``"cuda"``, ``"cuda:1"``, a
+        :class:`torch.device`, or None / ``"auto"``: CUDA when available) in place, keep it in eval
+        mode, and return ``self``. ArgumentError for a device deepfuse cannot use
+        (:func:`resolve_device`)."""
         self.model.to(resolve_device(device)).eval()
         return self
 
@@ -560,6 +565,8 @@ class Estimator:
 
     @property
     def spec(self) -> InputSpec:
+        """The model's :class:`~deepfuse.sample.InputSpec` (grid, cameras, threshold, joints):
+        how the volumes are made."""
         return self.loaded.spec
 
     def reset(self) -> None:

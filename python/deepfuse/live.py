@@ -203,6 +203,13 @@ def _write_out(out: Path, res: dict, seq: Any, loaded: Any, args: argparse.Names
 
 
 def run_cli(args: argparse.Namespace) -> int:
+    """``deepfuse live``: replay ``args.subject``/``args.sequence`` of ``args.root`` through
+    ``args.weights`` (:func:`replay`) and print the rate and per-stage latencies (``--json``: one
+    JSON line); with ``--out``, also write the track, ``live.json`` and (``--render``) an mp4.
+    Returns 0. Option values that can be checked alone (``--render`` without ``--out``, ``--fps``,
+    ``--max-frames`` against ``--warmup``) raise :class:`~deepfuse.errors.ArgumentError` before
+    anything is loaded (exit 2 from the ``deepfuse`` command); missing or bad data raise a
+    :class:`~deepfuse.errors.DeepfuseError` or OSError (exit 1)."""
     from .inference import load_model
     from .predict import _onnx_device, _output_folder, make_backend, render_cameras
 

@@ -274,6 +274,8 @@ class JointSet:
             raise ArgumentError(f"JointSet {self.name!r}: joint names must be distinct")
 
     def to_dict(self) -> dict[str, list]:
+        """JSON-ready ``{"indices": [int, ...], "names": [str, ...]}`` without the name (results
+        metadata keys it by name); ``JointSet(name, **d)`` rebuilds an equal set."""
         return {"indices": list(self.indices), "names": list(self.names)}
 
 
@@ -470,6 +472,8 @@ class ResultRow:
     count: int
 
     def key(self) -> tuple[str, str, str, str, str]:
+        """``(stage, joint_set, metric, breakdown, group)``: what identifies the row in
+        :class:`Results` (its lookup key; ``value`` and ``count`` are left out)."""
         return (self.stage, self.joint_set, self.metric, self.breakdown, self.group)
 
 
@@ -498,6 +502,8 @@ class Results:
 
     @property
     def joint_sets(self) -> list[str]:
+        """Names of the joint sets of the rows (``"tc21"``, ...), distinct, in row order; the
+        first is the default ``joint_set`` of :meth:`get` and :meth:`value`."""
         return list(dict.fromkeys(r.joint_set for r in self.rows))
 
     def _js(self, joint_set: str | None) -> str | None:

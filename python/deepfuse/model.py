@@ -544,6 +544,8 @@ class DeepFuse(nn.Module):
 
     # --- helpers -------------------------------------------------------------------------------
     def num_parameters(self) -> int:
+        """Total number of parameter elements (trainable or not) of the network; buffers are not
+        counted."""
         return sum(p.numel() for p in self.parameters())
 
     def _decode(self, heatmaps: torch.Tensor, fc: nn.Module | None) -> torch.Tensor:

@@ -113,9 +113,14 @@ class Settings:
 
     @property
     def synthetic(self) -> bool:
+        """True for the synthetic modes (``"quick"``, ``"tiny"``), False for ``"data"`` (a real
+        TotalCapture root)."""
         return self.mode != "data"
 
     def to_dict(self) -> dict[str, Any]:
+        """Every field as plain JSON values (passed through ``json`` once: tuples are lists, dict
+        keys strings, anything else its ``str``); ``overrides`` and ``synth`` as dicts. The
+        ``settings`` of :func:`build_report` and hashed by :meth:`key`; there is no ``from_dict``."""
         d = dataclasses.asdict(self)
         d["overrides"], d["synth"] = dict(self.overrides), _thaw(self.synth)
         return json.loads(json.dumps(d, default=str))

@@ -93,6 +93,8 @@ class StageTimer:
         self.samples.setdefault(str(name), []).append(float(seconds))
 
     def start_frame(self) -> None:
+        """Start timing a frame (after a CUDA synchronise when on CUDA); :meth:`end_frame` records
+        its wall time. Calling it again before :meth:`end_frame` restarts the frame."""
         self._sync()
         self._frame_start = time.perf_counter()
 

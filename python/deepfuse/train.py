@@ -901,10 +901,14 @@ class TrainState:
     val_initial: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
+        """The fields as a plain dict (a deep copy; ints, floats, None and the ``val_initial``
+        dict), as stored in a checkpoint; :meth:`from_dict` inverts it exactly."""
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TrainState:
+        """The state of a :meth:`to_dict` dict: keys that are not fields are ignored (checkpoints
+        of other versions), missing ones take their defaults; values are not checked."""
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})
 

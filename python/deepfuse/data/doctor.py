@@ -123,6 +123,8 @@ class Issue:
     stream: str | None = None
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the fields, those that are None (``subject``, ``sequence``,
+        ``stream``) left out; ``Issue(**d)`` rebuilds it (there is no ``from_dict``)."""
         return {k: v for k, v in asdict(self).items() if v is not None}
 
 
@@ -143,26 +145,41 @@ class SequenceReport:
 
     @property
     def status(self) -> str:
+        """``"error"`` if any issue is an error, else ``"warning"`` if any is a warning, else
+        ``"ok"`` (info issues do not count)."""
         sev = {i.severity for i in self.issues}
         return "error" if "error" in sev else "warning" if "warning" in sev else "ok"
 
     @property
     def usable(self) -> bool:
+        """True when the sequence has no error and at least one usable frame (global errors are
+        not seen here: see :meth:`DoctorReport.usable`)."""
         return self.status != "error" and self.num_usable_frames > 0
 
     @property
     def num_usable_frames(self) -> int:
+        """Frames in ``usable_ranges`` (half-open ``[start, stop)`` frame ranges), whatever the
+        status."""
         return int(sum(b - a for a, b in self.usable_ranges))
 
     def add(self, severity: str, code: str, message: str, stream: str | None = None) -> None:
+        """Append an :class:`Issue` about this sequence (its subject and sequence filled in).
+        ``severity`` must be one of ``"info"``, ``"warning"``, ``"error"`` (asserted)."""
         assert severity in SEVERITIES
         self.issues.append(Issue(severity, code, message, self.subject, self.sequence, stream))
 
     def codes(self, min_severity: str = "warning") -> set[str]:
+        """The codes of this sequence's issues of ``min_severity`` or worse (``"info"`` <
+        ``"warning"`` < ``"error"``; another value raises ValueError)."""
         lo = SEVERITIES.index(min_severity)
         return {i.code for i in self.issues if SEVERITIES.index(i.severity) >= lo}
 
     def to_dict(self) -> dict:
+        """The sequence's manifest entry: subject, sequence, status, usable, num_frames,
+        num_usable_frames and usable_frames (``[start, stop)`` frame ranges; 0 and ``[]`` when not
+        usable), frame_counts per stream, issues (:meth:`Issue.to_dict`) and metrics (numpy values
+        made plain, non-finite floats None, floats rounded to 4 decimals). JSON-ready; there is no
+        ``from_dict``; ``bone_samples`` is left out."""
         usable = self.usable
         return {
             "subject": self.subject,
@@ -195,9 +212,12 @@ class DoctorReport:
         return list(self.issues) + [i for s in self.sequences for i in s.issues]
 
     def count(self, severity: str) -> int:
+        """Number of issues (global and per sequence) of exactly ``severity``."""
         return sum(1 for i in self.all_issues() if i.severity == severity)
 
     def codes(self, min_severity: str = "warning") -> set[str]:
+        """The codes of all issues (global and per sequence) of ``min_severity`` or worse
+        (``"info"`` < ``"warning"`` < ``"error"``; another value raises ValueError)."""
         lo = SEVERITIES.index(min_severity)
         return {i.code for i in self.all_issues() if SEVERITIES.index(i.severity) >= lo}
 
@@ -215,9 +235,18 @@ class DoctorReport:
         return any(i.severity == "error" for i in self.issues)
 
     def usable(self, seq: SequenceReport) -> bool:
+        """Whether ``seq`` may be trained on: :attr:`SequenceReport.usable` and no global error
+        (:attr:`global_error`)."""
         return seq.usable and not self.global_error
 
     def to_dict(self) -> dict:
+        """The manifest :func:`write_manifest` writes: format/version tag, root, creation time,
+        a summary (sequence, usable-sequence and usable-frame counts, error and warning counts),
+        the global issues, cameras, bone_directions, one :meth:`SequenceReport.to_dict` per
+        sequence (all marked unusable when there is a global error) and the :data:`THRESHOLDS`
+        used. Metric values are plain; ``cameras`` and ``bone_directions`` are passed through
+        as stored (:func:`write_manifest` converts any numpy value left). There is no
+        ``from_dict``."""
         seqs = []
         for s in self.sequences:
             d = s.to_dict()

@@ -153,10 +153,15 @@ class Protocol:
     test_stride: int = TEST_STRIDE
 
     def subjects(self, split: str) -> tuple[int, ...]:
+        """The subject ids of ``split``: ``"train"``/``"training"`` give :attr:`train`;
+        ``"test"``, ``"testing"``, ``"val"``, ``"validation"``, ``"eval"`` give :attr:`test` (case
+        and surrounding spaces ignored); another value raises ValueError."""
         s = _split_name(split)
         return self.train if s == "train" else self.test
 
     def stride(self, split: str) -> int:
+        """Frame stride (every n-th frame, at 50 fps) of ``split``: :attr:`train_stride` or
+        :attr:`test_stride`; ``split`` as for :meth:`subjects` (ValueError otherwise)."""
         return self.train_stride if _split_name(split) == "train" else self.test_stride
 
 
@@ -504,10 +509,13 @@ class H36MSequence:
 
     @property
     def action(self) -> str:
+        """The canonical action of the trial (:func:`deepfuse.skeleton.action_of` of
+        :attr:`name`): ``"Greeting 1"`` -> ``"Greeting"``, ``"Photo 1"`` -> ``"TakingPhoto"``."""
         return action_of(self.name, "h36m")
 
     @property
     def key(self) -> tuple[int, str]:
+        """``(subject, name)``, e.g. ``(11, "Greeting 1")``: the trial's identity."""
         return (self.subject, self.name)
 
     @property

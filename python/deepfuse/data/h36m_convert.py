@@ -151,6 +151,8 @@ class H36MConvertSequence:
         }  # fmt: skip
 
     def close(self) -> None:
+        """Close the matte files the shared :class:`~deepfuse.data.h36m.H36M` reader has open
+        (matte sources taken before are closed too; :meth:`matte_source` opens them again)."""
         self.ds.close()
 
 
@@ -202,6 +204,7 @@ class H36MSource:
 
     @property
     def num_cameras(self) -> int:
+        """4: the cameras of every subject (:data:`~deepfuse.data.h36m.CAMERA_IDS`)."""
         return len(CAMERA_IDS)
 
     def cameras_of(self, subject: int) -> list[Camera]:
@@ -217,4 +220,8 @@ class H36MSource:
         return out
 
     def open(self, subject: int, name: str, cam_numbers: list[int]) -> H36MConvertSequence:
+        """The trial ``(subject, name)`` (``name`` matched as :meth:`H36M.sequence
+        <deepfuse.data.h36m.H36M.sequence>` does; KeyError when there is none) for the converter,
+        with the cameras ``cam_numbers`` (1-based, :data:`~deepfuse.data.h36m.CAMERA_IDS` order).
+        Its poses are read now; it shares this source's reader."""
         return H36MConvertSequence(self.ds, int(subject), str(name), cam_numbers)

@@ -96,10 +96,12 @@ class MatteSource:
 
     @property
     def num_frames(self) -> int:  # pragma: no cover - abstract
+        """Number of frames of the source (what ``len(src)`` returns)."""
         raise NotImplementedError
 
     @property
     def size(self) -> tuple[int, int]:  # pragma: no cover - abstract
+        """``(W, H)``: frame width and height in pixels (note the order: arrays are ``(H, W)``)."""
         raise NotImplementedError
 
     def read(self, index: int) -> np.ndarray:
@@ -256,6 +258,8 @@ class VideoMattes(MatteSource):
         self._pid = os.getpid()
 
     def close(self) -> None:
+        """Close the open decoder, if any; the source stays usable (the next read reopens the
+        file and seeks). A decoder inherited through ``fork`` is abandoned, never touched."""
         if getattr(self, "_pid", os.getpid()) != os.getpid():  # inherited through fork
             self._abandon()
             return
@@ -291,12 +295,16 @@ class VideoMattes(MatteSource):
 
     @property
     def num_frames(self) -> int:
+        """Number of video frames, counted once without decoding pixels
+        (:func:`count_video_frames`, ``exact=exact_count``); FormatError for an unreadable file."""
         if self._num_frames is None:
             self._num_frames = count_video_frames(self.path, exact=self.exact_count)
         return self._num_frames
 
     @property
     def size(self) -> tuple[int, int]:
+        """``(W, H)`` in pixels of the video stream (read from its codec, once); FormatError when
+        the file does not open or has no video stream."""
         if self._size is None:
             container, stream = self._open()
             try:
@@ -407,6 +415,12 @@ class VideoMattes(MatteSource):
                 return
 
     def read(self, index: int) -> np.ndarray:
+        """Frame ``index`` (0-based) as an ``(H, W)`` uint8 gray array (the luma, full range).
+
+        Continues the open decoder when ``index`` is the next frame or at most
+        :attr:`SEEK_THRESHOLD` ahead, else seeks. IndexError outside ``[0, num_frames)``;
+        FormatError naming the file for a decoding error, a video shorter than its count, or a
+        frame whose shape is not ``expected_shape``."""
         index = int(index)
         if index < 0 or index >= self.num_frames:
             raise IndexError(f"{self.path}: frame {index} out of range [0, {self.num_frames})")
@@ -422,6 +436,9 @@ class VideoMattes(MatteSource):
         return self._checked(arr, index, "video frame")
 
     def iter(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
+        """Yield frames ``start, start+1, ..., stop-1`` as ``(H, W)`` uint8 arrays; ``stop`` (None:
+        the end) is clipped to :attr:`num_frames`, a negative ``start`` raises IndexError.
+        At most one seek (to ``start``), then sequential decoding; errors as :meth:`read`."""
         start, stop = _check_range(self, start, stop)
         i = start
         while i < stop:
@@ -539,10 +556,14 @@ class ImageFolderMattes(MatteSource):
 
     @property
     def num_frames(self) -> int:
+        """Number of image files (:attr:`files`; FormatError when numbered frames are missing or
+        repeated)."""
         return len(self.files)
 
     @property
     def size(self) -> tuple[int, int]:
+        """``(W, H)`` in pixels of the first image (read once); FormatError when the folder holds
+        no images."""
         if self._size is None:
             if not self.files:
                 raise FormatError("matte image folder holds no images", self.path)
@@ -553,6 +574,10 @@ class ImageFolderMattes(MatteSource):
         return self._size
 
     def read(self, index: int) -> np.ndarray:
+        """Frame ``index`` (0-based, the ``index``-th file of :attr:`files`) as an ``(H, W)``
+        uint8 array: 16-bit images scaled to 0..255, 1-bit ones to 0/255, colour converted to
+        luma. IndexError outside ``[0, num_frames)``; FormatError naming the file when it does
+        not decode or its shape is not ``expected_shape``."""
         index = int(index)
         if index < 0 or index >= self.num_frames:
             raise IndexError(f"{self.path}: frame {index} out of range [0, {self.num_frames})")
@@ -579,6 +604,9 @@ class ImageFolderMattes(MatteSource):
             raise FormatError(f"cannot read matte image ({type(exc).__name__}: {exc})", p) from exc
 
     def iter(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
+        """Yield frames ``start, start+1, ..., stop-1`` as ``(H, W)`` uint8 arrays; ``stop`` (None:
+        the end) is clipped to :attr:`num_frames`, a negative ``start`` raises IndexError. Errors as
+        :meth:`read`."""
         start, stop = _check_range(self, start, stop)
         for i in range(start, stop):
             yield self.read(i)
@@ -693,6 +721,8 @@ class MatMattes(MatteSource):
             )
 
     def close(self) -> None:
+        """Close the HDF5 file (not one inherited through ``fork``); the source stays usable:
+        the next read reopens it."""
         h, self._handle = self._handle, None
         if h is not None and self._pid == os.getpid():
             try:
@@ -708,10 +738,13 @@ class MatMattes(MatteSource):
 
     @property
     def num_frames(self) -> int:
+        """Number of masks in ``Masks`` (found when the file was opened)."""
         return self._n
 
     @property
     def size(self) -> tuple[int, int]:
+        """``(W, H)`` in pixels of the first mask (read once, after undoing MATLAB's transpose);
+        FormatError when ``Masks`` holds no frames or the first one does not read."""
         if self._size is None:
             if self._n == 0:
                 raise FormatError("'Masks' holds no frames", self.path)
@@ -763,6 +796,9 @@ class MatMattes(MatteSource):
         return _to_matte_uint8(mask, logical, self.path, index)
 
     def iter(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
+        """Yield frames ``start, start+1, ..., stop-1`` as ``(H, W)`` uint8 arrays; ``stop`` (None:
+        the end) is clipped to :attr:`num_frames`, a negative ``start`` raises IndexError. Errors as
+        :meth:`read`."""
         start, stop = _check_range(self, start, stop)
         for i in range(start, stop):
             yield self.read(i)

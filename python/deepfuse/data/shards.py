@@ -434,6 +434,7 @@ class ShardWriter:
 
     @property
     def rows_written(self) -> int:
+        """Rows (frames) written so far by :meth:`write`, 0..``n``; :meth:`commit` needs all ``n``."""
         return self._row
 
     def _check_block(self, arrays: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], int]:

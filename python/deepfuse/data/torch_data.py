@@ -251,6 +251,8 @@ class ResumableSampler(Sampler[int]):
         self.start = 0
 
     def set_epoch(self, epoch: int) -> None:
+        """Select the epoch whose order is drawn (its shuffle is seeded by ``(seed, epoch)``);
+        call before iterating each epoch. Does not reset :meth:`set_start`'s skip."""
         self.epoch = int(epoch)
 
     def set_start(self, start: int) -> None:
@@ -775,6 +777,7 @@ class MatteShardTorchDataset(_AugmentMixin, Dataset):
 
     @property
     def num_cameras(self) -> int:
+        """K: the shards' cameras, the channels of every item's ``mcv``."""
         return self.shards.num_cameras
 
     def input_spec(self, *, num_joints: int, pooling: str = "mean", threshold: float | None = None) -> InputSpec:
@@ -859,18 +862,23 @@ class MemoryShards:
 
     @property
     def resolution(self) -> int:
+        """R: voxels per grid side, ``meta["resolution"]`` or else the first item's ``mcv`` size."""
         return int(self.meta.get("resolution") or self.items[0].mcv.shape[-1])
 
     @property
     def voxel_size(self) -> float:
+        """Voxel edge in mm, ``meta["voxel_size"]`` (35.0 when absent)."""
         return float(self.meta.get("voxel_size", 35.0))
 
     @property
     def center_mode(self) -> str | None:
+        """The grid-centring mode the volumes were made with, ``meta["grid_centre"]`` (None when
+        absent)."""
         return self.meta.get("grid_centre")
 
     @property
     def num_cameras(self) -> int:
+        """K: ``meta["num_cameras"]`` or else the first item's camera count."""
         return int(self.meta.get("num_cameras") or self.items[0].num_cameras)
 
     cameras: tuple = ()

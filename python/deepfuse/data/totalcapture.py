@@ -464,9 +464,13 @@ class IMUData:
 
     @property
     def num_frames(self) -> int:
+        """N: frames of the streams (rows of ``q_imu``)."""
         return int(self.q_imu.shape[0])
 
     def truncated(self, n: int) -> IMUData:
+        """A new IMUData with the per-frame streams (``q_imu``, ``acc``, ``gyro``, ``mag``) cut to
+        their first ``n`` frames (slice views, not copies); ``q_ref``, ``q_bone_calib`` and
+        ``names`` are shared."""
         return IMUData(
             self.q_imu[:n],
             self.acc[:n],
@@ -988,18 +992,28 @@ class TCSequence:
 
     @property
     def num_frames(self) -> int:
+        """N: frames common to every stream present (the shortest of :attr:`frame_counts`).
+        The first access reads the IMU file, the ground truth and the matte frame counts
+        (FormatError when the IMU files are missing, or a camera's mattes with
+        ``require_mattes``); disagreements are logged and kept in :attr:`mismatches`."""
         self._align()
         assert self._num_frames is not None
         return self._num_frames
 
     @property
     def frame_counts(self) -> dict[str, int]:
+        """Frames on disk per stream present (a new dict): ``imu``, ``gt_pos``, ``gt_ori`` and
+        ``cam1`` .. ``camK`` (a missing file has no entry), before truncation to
+        :attr:`num_frames`."""
         self._align()
         assert self._counts is not None
         return dict(self._counts)
 
     @property
     def mismatches(self) -> list[str]:
+        """Every disagreement found while aligning (a new list of messages, each starting
+        ``"S{n} {sequence}: "``): missing files, differing frame counts, matte sizes that differ
+        from the calibration; empty when everything agrees."""
         self._align()
         assert self._mismatches is not None
         return list(self._mismatches)
@@ -1278,6 +1292,8 @@ class TotalCapture:
 
     @property
     def calibration_path(self) -> Path:
+        """The ``calibration.cal`` in :attr:`root` (name matched case-insensitively);
+        FormatError when there is none."""
         p = find_ci(self.root, "calibration.cal", kind="file")
         if p is None:
             raise FormatError("calibration.cal not found", self.root / "calibration.cal")

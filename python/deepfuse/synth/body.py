@@ -88,9 +88,13 @@ class Subject:
 
     @property
     def name(self) -> str:
+        """``"S{index}"``, e.g. ``"S1"``: the subject's name in the TotalCapture layout."""
         return f"S{self.index}"
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the fields (``seed`` included) plus ``name`` and ``height_mm`` (the
+        approximate standing height, mm, 1 decimal). No ``from_dict``: drop ``name`` and
+        ``height_mm`` and ``Subject(**d)`` rebuilds it."""
         d = asdict(self)
         d["name"] = self.name
         d["height_mm"] = round(float(standing_height(self)), 1)

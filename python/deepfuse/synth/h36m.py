@@ -258,6 +258,9 @@ class MatMaskWriter:
         self.compression = int(compression)
 
     def add(self, mask: np.ndarray) -> None:
+        """Append the next frame's (H, W) mask (bool, or numbers: foreground > 0), stored as a
+        MATLAB logical (gzip level :attr:`compression`). ArgumentError naming the mask's index
+        for an empty or non-2-D array, or a shape other than the first mask's."""
         m = np.asarray(mask)
         i = len(self._refs)
         if m.ndim != 2 or m.size == 0 or (self._shape is not None and m.shape != self._shape):
@@ -291,6 +294,7 @@ class MatMaskWriter:
         return len(self._refs)
 
     def abort(self) -> None:
+        """Close and delete the temporary file; nothing is written under :attr:`path`."""
         self._f.close()
         self._tmp.unlink(missing_ok=True)
 

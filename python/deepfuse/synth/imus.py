@@ -69,9 +69,12 @@ class ImuNoise:
 
     @classmethod
     def none(cls) -> ImuNoise:
+        """No noise at all (every std 0; the drift timescale keeps its default 8 s)."""
         return cls(0.0, 0.0, 8.0, 0.0, 0.0, 0.0)
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the fields (degrees, seconds, m/s^2, rad/s as documented above);
+        ``ImuNoise(**d)`` rebuilds an equal object (there is no ``from_dict``)."""
         return asdict(self)
 
 

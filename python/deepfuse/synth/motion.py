@@ -59,6 +59,7 @@ class Motion:
 
     @property
     def num_frames(self) -> int:
+        """N: frames of the sequence (rows of :attr:`positions`)."""
         return self.positions.shape[0]
 
     @property

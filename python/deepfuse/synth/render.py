@@ -72,6 +72,8 @@ class MatteNoise:
         return cls(edge_px=0.0, hole_fraction=0.0, blob_rate=0.0)
 
     def to_dict(self) -> dict:
+        """Dict of the fields (``blob_radius_px`` stays a tuple; JSON-serialisable);
+        ``MatteNoise(**d)`` rebuilds an equal object (there is no ``from_dict``)."""
         return asdict(self)
 
 

@@ -190,6 +190,9 @@ class MatteVideoWriter:
         self.frames = 0
 
     def write(self, matte: np.ndarray) -> None:
+        """Encode the next frame: an (H, W) matte of the writer's ``height`` x ``width`` pixels,
+        0..255 (cast to uint8), converted to the stream's pixel format if that is not gray; counts
+        :attr:`frames`."""
         frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(matte, dtype=np.uint8), format="gray")
         if self._pix != "gray":
             frame = frame.reformat(format=self._pix)
@@ -198,12 +201,15 @@ class MatteVideoWriter:
         self.frames += 1
 
     def close(self) -> None:
+        """Flush the encoder, close the temporary file and rename it to :attr:`path` (replacing
+        any file there)."""
         for pkt in self._st.encode():
             self._c.mux(pkt)
         self._c.close()
         os.replace(self._tmp, self.path)
 
     def abort(self) -> None:
+        """Close and delete the temporary file; nothing is written under :attr:`path`."""
         try:
             self._c.close()
         finally:
@@ -227,6 +233,8 @@ class MattePngWriter:
         self.frames = 0
 
     def write(self, matte: np.ndarray) -> None:
+        """Save the next frame, an (H, W) matte 0..255 (cast to uint8), as
+        ``{frames:06d}.png`` in the temporary folder (lossless); counts :attr:`frames`."""
         from PIL import Image
 
         Image.fromarray(np.ascontiguousarray(matte, dtype=np.uint8)).save(
@@ -235,6 +243,7 @@ class MattePngWriter:
         self.frames += 1
 
     def close(self) -> None:
+        """Rename the temporary folder to :attr:`path`, deleting a folder already there first."""
         if self.path.exists():
             import shutil
 
@@ -242,6 +251,7 @@ class MattePngWriter:
         os.replace(self._tmp, self.path)
 
     def abort(self) -> None:
+        """Delete the temporary folder and what it holds; :attr:`path` is left as it was."""
         import shutil
 
         shutil.rmtree(self._tmp, ignore_errors=True)
