@@ -55,7 +55,7 @@ import numpy as np
 
 from .. import quat, skeleton
 from .._atomic import atomic_write_json
-from ..errors import FormatError
+from ..errors import ArgumentError, FormatError
 from ..geometry import Camera
 from .totalcapture import (
     INCH_MM,
@@ -111,6 +111,13 @@ THRESHOLDS: dict[str, float] = {
 SEVERITIES = ("info", "warning", "error")
 
 
+def _severity_rank(severity: Any, name: str) -> int:
+    """Position of ``severity`` in :data:`SEVERITIES`; :class:`ArgumentError` naming ``name``."""
+    if not isinstance(severity, str) or severity not in SEVERITIES:
+        raise ArgumentError(f"{name}: expected one of {', '.join(map(repr, SEVERITIES))}, got {severity!r}")
+    return SEVERITIES.index(severity)
+
+
 @dataclass
 class Issue:
     """One finding: ``severity`` in info/warning/error, a stable ``code`` and a message."""
@@ -164,14 +171,15 @@ class SequenceReport:
 
     def add(self, severity: str, code: str, message: str, stream: str | None = None) -> None:
         """Append an :class:`Issue` about this sequence (its subject and sequence filled in).
-        ``severity`` must be one of ``"info"``, ``"warning"``, ``"error"`` (asserted)."""
-        assert severity in SEVERITIES
+        ``severity`` must be one of ``"info"``, ``"warning"``, ``"error"``, else
+        :class:`~deepfuse.errors.ArgumentError`."""
+        _severity_rank(severity, "severity")
         self.issues.append(Issue(severity, code, message, self.subject, self.sequence, stream))
 
     def codes(self, min_severity: str = "warning") -> set[str]:
         """The codes of this sequence's issues of ``min_severity`` or worse (``"info"`` <
-        ``"warning"`` < ``"error"``; another value raises ValueError)."""
-        lo = SEVERITIES.index(min_severity)
+        ``"warning"`` < ``"error"``; another value raises ArgumentError)."""
+        lo = _severity_rank(min_severity, "min_severity")
         return {i.code for i in self.issues if SEVERITIES.index(i.severity) >= lo}
 
     def to_dict(self) -> dict:
@@ -217,8 +225,8 @@ class DoctorReport:
 
     def codes(self, min_severity: str = "warning") -> set[str]:
         """The codes of all issues (global and per sequence) of ``min_severity`` or worse
-        (``"info"`` < ``"warning"`` < ``"error"``; another value raises ValueError)."""
-        lo = SEVERITIES.index(min_severity)
+        (``"info"`` < ``"warning"`` < ``"error"``; another value raises ArgumentError)."""
+        lo = _severity_rank(min_severity, "min_severity")
         return {i.code for i in self.all_issues() if SEVERITIES.index(i.severity) >= lo}
 
     def sequence(self, subject: int, seq: str) -> SequenceReport:
