@@ -403,6 +403,7 @@ class ConfidenceCalibration:
 
     @property
     def num_joints(self) -> int:
+        """J, the number of joints the calibration covers (one knot row per joint)."""
         return len(self.knots)
 
     @classmethod
@@ -467,6 +468,9 @@ class ConfidenceCalibration:
         return out
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict: ``format`` (the calibration format version), ``knots`` and ``errors``
+        (J lists of floats, errors in mm), ``pairs`` and ``source``; :meth:`from_dict` reads it
+        back to an equal calibration."""
         return {"format": CALIBRATION_FORMAT, "knots": [list(k) for k in self.knots],
                 "errors": [list(e) for e in self.errors], "pairs": self.pairs, "source": self.source}  # fmt: skip
 

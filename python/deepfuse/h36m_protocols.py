@@ -243,6 +243,8 @@ class ProtocolTable:
     joints: str = "h36m17"
 
     def to_dict(self) -> dict[str, Any]:
+        """Dict of the fields (errors in mm, NaN where no frame was evaluated), subjects spelled ``"S9"``, each action as
+        ``{"value": mean error mm, "count": frames}``."""
         return {
             "protocol": self.protocol, "metric": self.metric, "subjects": [f"S{s}" for s in self.subjects],
             "actions": {a: {"value": v, "count": n} for a, (v, n) in self.actions.items()},

@@ -155,6 +155,7 @@ class PoseTrack:
 
     @property
     def num_frames(self) -> int:
+        """N, the number of frames (rows of ``joints``)."""
         return int(self.joints.shape[0])
 
 
