@@ -300,3 +300,16 @@ def test_a_non_finite_prediction_names_the_network_not_an_argument():
         NonFiniteError, match=r"^the network predicted NaN or infinity \(frame 1 of the batch, joint 3\)"
     ):
         inp.to_world(out)
+
+
+@pytest.mark.parametrize("bad", [None, "abcdefgh", b"12345678"])
+def test_estimator_names_a_frame_of_mattes_that_is_none_or_text(weights, bad):
+    """A string used to be read as one matte per character (then a camera-count mismatch), None
+    as a sample without mattes; both now name the argument (and the frame in a batch)."""
+    _, path = weights
+    est, frames, q, centers = _estimator(path, center="hull")
+    with pytest.raises(df.DTypeError, match=r"^mattes: expected the 8 mattes of one frame .* got (NoneType|str|bytes)"):
+        est(bad, q[0])
+    with pytest.raises(df.DTypeError, match=r"^mattes\[1\]: expected the 8 mattes of one frame"):
+        est.predict_batch([frames[0], bad, frames[2]], q, centers)
+    assert est(frames[0], q[0])["stage2"].shape == (21, 3)  # the estimator is still usable

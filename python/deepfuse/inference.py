@@ -598,6 +598,16 @@ class Estimator:
             raise ShapeError(f"bone_quats: expected shape {want} ({what}), got {q.shape}")
         return q
 
+    def _check_frame(self, mattes: Any, name: str) -> None:
+        """:class:`DTypeError` naming ``name`` for a frame of mattes that is None or text (a
+        string would otherwise be read as one "matte" per character)."""
+        if mattes is None or isinstance(mattes, (str, bytes)):
+            k = len(self.cameras)
+            raise DTypeError(
+                f"{name}: expected the {k} mattes of one frame (a ({k}, H, W) array or {k} (H, W) arrays), "
+                f"got {type(mattes).__name__}"
+            )
+
     def _samples(self, mattes: Sequence[Any], q: np.ndarray | None, centers: np.ndarray) -> list[Sample]:
         return [
             Sample(0, "live", t, cameras=self.cameras, mattes=m, bone_quats=None if q is None else q[t], center=c)
@@ -617,6 +627,8 @@ class Estimator:
         except TypeError as exc:
             raise DTypeError(f"mattes: expected a sequence of frames of mattes, got {type(mattes).__name__}") from exc
         n = len(frames)
+        for t, m in enumerate(frames):
+            self._check_frame(m, f"mattes[{t}]")
         q = self._quats(bone_quats, n)
         if centers is not None:
             c = as_float_array(centers, "centers")
@@ -640,6 +652,7 @@ class Estimator:
         """One frame: mattes (K, H, W) or K (H_k, W_k) arrays, bone_quats (13, 4). Returns
         ``{"stage1", "stage2"}`` (J, 3) world mm, ``"center"`` (3,), ``"confidence"`` (J,) and,
         for calibrated weights, ``"expected_error"`` (J,) mm."""
+        self._check_frame(mattes, "mattes")
         q = self._quats(bone_quats, None)
         c = self.tracker.center(mattes)
         q = None if q is None else q[None]
