@@ -114,7 +114,7 @@ def test_every_bundled_preset_loads_the_values_its_file_sets(name):
         # numbers beyond a float or an int64 (an OverflowError, or torch's, before)
         ("optim.lr=1" + "0" * 400, "optim.lr", "expected a finite number > 0"),
         ("data.mcv_voxel_size=1" + "0" * 400, "data.mcv_voxel_size", "expected a finite number > 0"),
-        (f"train.epochs={2**63}", "train.epochs", "at most 2**63 - 1"),
+        (f"train.epochs={2**63}", "train.epochs", "in 1..100000"),
         ("train.batch_size=1e30", "train.batch_size", "too large"),
         ("data.num_workers=1e300", "data.num_workers", "too large"),
         # a float literal that is not an integer, though the nearest float is one
@@ -138,7 +138,7 @@ def test_bad_set_values_name_the_key(override, key, needle):
         ("optim.momentum=0.9", ("optim", "momentum"), 0.9),
         ("train.epochs=2.0", ("train", "epochs"), 2),
         ("train.max_steps=1e3", ("train", "max_steps"), 1000),
-        ("train.epochs=9223372036854775807", ("train", "epochs"), 2**63 - 1),
+        ("train.epochs=100000", ("train", "epochs"), 100000),  # the upper limit still loads
         ("seed=18446744073709551615", ("", "seed"), 2**64 - 1),
         ("seed=1e19", ("", "seed"), 10**19),
         # read exactly from the text: the float 9007199254740993.0 is ...992

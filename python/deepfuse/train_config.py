@@ -11,7 +11,11 @@ A config file (JSON or TOML) or a preset in ``deepfuse/configs/`` has the top-le
 
 Every field is checked when the dataclass is built (type and range; the error names the key, e.g.
 ``train.epochs: expected an integer >= 1, got 'two'``, and for a key set in a file ends with
-``(set at FILE:LINE)``), so a config that loads is a config that runs. :meth:`TrainConfig.with_overrides`
+``(set at FILE:LINE)``), so a config that loads is a config that runs. A numeric field also has a
+limit, the most the library runs (a grid of 1024 voxels a side as the Rust kernel, 100000 epochs,
+a batch of 65536, lengths up to 1e6 mm, ...: each field's doc in :meth:`TrainConfig.describe`
+names its own); a value past it is refused with the whole range, ``train.epochs: expected an
+integer in 1..100000, got 1000000 (too large)``, rather than failing an hour later. :meth:`TrainConfig.with_overrides`
 takes ``{"train.epochs": 2}`` or ``["train.epochs=2"]`` (the command line's ``--set``): the text
 after ``=`` is parsed for the field's type (text that starts with ``[`` or ``"`` must be JSON), an
 unknown key is an error that suggests the nearest keys and lists the valid ones. A config file is
@@ -45,6 +49,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar
 
+from ._cli_args import HULL_RESOLUTION_RANGE, HULL_SIDE_RANGE
 from .errors import ArgumentError
 
 __all__ = [
@@ -151,9 +156,10 @@ class _Spec:
     def __init__(self, *, optional: bool = False) -> None:
         self.optional = optional
 
-    def fail(self, key: str, value: Any, why: str = "") -> ConfigError:
+    def fail(self, key: str, value: Any, why: str = "", *, expected: str | None = None) -> ConfigError:
         more = " or null" if self.optional else ""
-        return _config_error(key, f"{key}: expected {self.expected}{more}, got {_short(value)}{why}")
+        want = self.expected if expected is None else expected
+        return _config_error(key, f"{key}: expected {want}{more}, got {_short(value)}{why}")
 
     def check(self, key: str, value: Any) -> Any:
         if value is None:
@@ -180,12 +186,30 @@ _INT_LIMIT = 2**63 - 1
 
 
 class _Int(_Spec):
-    def __init__(self, minimum: int | None = None, *, maximum: int | None = None, optional: bool = False) -> None:
+    """An integer field: ``minimum`` and ``maximum`` bound what the value means (named in every
+    message: ``an integer >= 0 and <= 18446744073709551615``); ``limit`` is the most the library
+    runs (a value above it failed far from the config, in an overflow, out of memory or in a loop
+    of hours), named where a value passes it: ``train.epochs: expected an integer in 1..100000,
+    got 1000000 (too large)``, while ``0`` still reads ``expected an integer >= 1, got 0``."""
+
+    def __init__(
+        self,
+        minimum: int | None = None,
+        *,
+        maximum: int | None = None,
+        limit: int | None = None,
+        optional: bool = False,
+    ) -> None:
         super().__init__(optional=optional)
-        self.minimum, self.maximum = minimum, maximum
+        if limit is not None and (maximum is not None or minimum is None):
+            raise TypeError("_Int: a limit needs a minimum and no maximum")
+        self.minimum, self.maximum = minimum, maximum if limit is None else limit
         self.expected = "an integer" if minimum is None else f"an integer >= {minimum}"
         if maximum is not None:
             self.expected += f"{' and' if minimum is not None else ''} <= {maximum}"
+        #: what a value above ``maximum`` is told (the whole range where it is a limit)
+        self.too_large = self.expected if limit is None else f"an integer in {minimum}..{limit}"
+        self.limited = limit is not None
 
     def check_value(self, key: str, value: Any) -> Any:
         given = value
@@ -199,7 +223,7 @@ class _Int(_Spec):
             except (decimal.InvalidOperation, TypeError, ValueError):
                 exact = decimal.Decimal(float(value))
             if exact.adjusted() > 40:
-                raise self.fail(key, given, " (too large)")
+                raise self.fail(key, given, " (too large)", expected=self.too_large if exact > 0 else None)
             if exact != exact.to_integral_value():
                 raise self.fail(key, given)
             value = int(exact)
@@ -207,13 +231,18 @@ class _Int(_Spec):
         if self.minimum is not None and value < self.minimum:
             raise self.fail(key, given)
         if self.maximum is not None and value > self.maximum:
-            raise self.fail(key, given)
+            raise self.fail(key, given, " (too large)" if self.limited else "", expected=self.too_large)
         if self.maximum is None and abs(value) > _INT_LIMIT:
             raise self.fail(key, given, " (too large: at most 2**63 - 1)")
         return value
 
 
 class _Float(_Spec):
+    """A finite float field: ``minimum`` / ``maximum`` (exclusive with ``above`` / ``below``)
+    bound what the value means and are named in every message; ``limit`` (inclusive) is the most
+    the library runs, named where a finite value passes it: ``optim.lr: expected a finite number
+    > 0 and <= 1e+08, got 1e+300 (too large)`` (see :class:`_Int`)."""
+
     def __init__(
         self,
         minimum: float | None = None,
@@ -221,9 +250,12 @@ class _Float(_Spec):
         above: bool = False,
         maximum: float | None = None,
         below: bool = False,
+        limit: float | None = None,
         optional: bool = False,
     ) -> None:
         super().__init__(optional=optional)
+        if limit is not None and (maximum is not None or minimum is None):
+            raise TypeError("_Float: a limit needs a minimum and no maximum")
         self.minimum, self.above, self.maximum, self.below = minimum, above, maximum, below
         parts = ["a finite number"]
         if minimum is not None:
@@ -231,6 +263,11 @@ class _Float(_Spec):
         if maximum is not None:
             parts.append(f"{'and ' if minimum is not None else ''}{'<' if below else '<='} {maximum:g}")
         self.expected = " ".join(parts)
+        #: what a value above ``maximum`` is told (the whole range where it is a limit)
+        self.too_large = self.expected if limit is None else f"{self.expected} and <= {limit:g}"
+        self.limited = limit is not None
+        if limit is not None:
+            self.maximum = float(limit)
 
     def check_value(self, key: str, value: Any) -> Any:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -246,7 +283,7 @@ class _Float(_Spec):
         if low is not None and (value <= low if self.above else value < low):
             raise self.fail(key, value)
         if high is not None and (value >= high if self.below else value > high):
-            raise self.fail(key, value)
+            raise self.fail(key, value, " (too large)" if self.limited else "", expected=self.too_large)
         return value
 
 
@@ -381,6 +418,11 @@ class _Sequences(_Spec):
         return _json_text(key, text) if text[:1] in ("[", '"') else text
 
 
+#: Length range of a ``data.bone_directions`` vector: each is divided by its length, which
+#: (computed as the sum of squares) overflows past about 1e154 and is 0 under about 1e-154.
+_BONE_LENGTH = (1e-6, 1e6)
+
+
 class _BoneTable(_Spec):
     """``"default"`` (skeleton.IMU_BONE_DIRECTION), ``"estimate"`` or a 13x3 table of directions."""
 
@@ -401,6 +443,11 @@ class _BoneTable(_Spec):
             vec = tuple(_Float().check(key, x) for x in row)
             if not any(vec):
                 raise self.fail(key, value)
+            length = math.fsum(x * x for x in vec)  # what the normalisation divides by, squared
+            if not _BONE_LENGTH[0] ** 2 <= length <= _BONE_LENGTH[1] ** 2:  # 0 or inf in float64
+                raise self.fail(
+                    key, value, f" (a vector of length {math.hypot(*vec):g}: each needs a length in 1e-06..1e+06)"
+                )
             out.append(vec)
         return tuple(out)
 
@@ -421,6 +468,31 @@ class _IntTuple(_Spec):
 
     def parse_text(self, key: str, text: str) -> Any:
         return _json_text(key, text) if text[:1] == "[" else _json_or_text(text, exact=True)
+
+
+#: The most the library runs, per kind of field (each field's doc names its limit). Past these a
+#: value failed far from the config line: an overflow, memory running out, a loop of hours.
+#: Epochs (and epoch intervals) of a run: 100000 epochs of even 100 samples are 10^7 steps.
+_MAX_EPOCHS = 100_000
+#: Samples per step: :data:`deepfuse.onnx_export.MAX_BATCH`, the most an exported network takes.
+_MAX_BATCH = 1 << 16
+#: Counts of steps or samples (steps between checkpoints or records, samples validated): 10^9.
+_MAX_STEPS = 10**9
+#: Frames skipped between two used ones: beyond a sequence's length (TotalCapture's and
+#: Human3.6M's are under 10^5 frames) a stride keeps only its first frame.
+_MAX_STRIDE = 100_000
+#: Voxels per side of a grid: :class:`deepfuse.geometry.VoxelGrid` and the Rust kernel's
+#: ``MAX_RESOLUTION`` (``deepfuse convert --hull-resolution`` takes 2..1024).
+_MAX_GRID = HULL_RESOLUTION_RANGE[1]
+#: Lengths in mm (voxel sizes, offsets, radii): the largest capture-area side ``deepfuse convert
+#: --hull-side`` takes, 1e6 mm (1 km; a person is under 3e3 mm).
+_MAX_MM = HULL_SIDE_RANGE[1]
+#: Threads and worker processes: the Rust thread pool's (and :mod:`deepfuse._threads`') 1024.
+_MAX_THREADS = 1024
+#: Cameras, joints, IMUs of a network (each a channel or a head output).
+_MAX_COUNT = 1024
+#: Feature channels of a network layer (the paper's widest is 160).
+_MAX_WIDTH = 4096
 
 
 def _f(default: Any, spec: _Spec, doc: str) -> Any:
@@ -450,14 +522,18 @@ class _Section:
 
     @classmethod
     def keys(cls) -> list[str]:
+        """The section's key names, in declaration order."""
         return [f.name for f in fields(cls)]  # type: ignore[arg-type]
 
     @classmethod
     def spec(cls, name: str) -> _Spec:
+        """The check (type, range, limit) of key ``name`` of this section."""
         return next(f.metadata["spec"] for f in fields(cls) if f.name == name)  # type: ignore[arg-type]
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Any:
+        """The section from a ``{key: value}`` mapping: missing keys take their defaults, an
+        unknown key or a bad value is a :class:`ConfigError` naming it."""
         if not isinstance(d, Mapping):
             raise _config_error(cls.section, f"{cls.section}: expected an object (a table of keys), got {_short(d)}")
         unknown = [k for k in d if k not in cls.keys()]
@@ -466,6 +542,7 @@ class _Section:
         return cls(**d)
 
     def to_dict(self) -> dict[str, Any]:
+        """``{key: value}`` of plain JSON values (tuples as lists); :meth:`from_dict` reads it back."""
         return {f.name: _plain(getattr(self, f.name)) for f in fields(self)}  # type: ignore[arg-type]
 
 
@@ -529,11 +606,25 @@ class DataConfig(_Section):
     allow_test_validation: bool = _f(
         False, _Bool(), "allow val_sequences on the test split: monitoring only, no best.safetensors is chosen"
     )
-    frame_stride: int = _f(1, _Int(1), "totalcapture: use every n-th training frame")
-    val_frame_stride: int = _f(1, _Int(1), "totalcapture: use every n-th validation frame")
-    val_max_samples: int | None = _f(None, _Int(1, optional=True), "validate on an evenly spaced subset of this size")
-    mcv_resolution: int = _f(64, _Int(1), "voxels per side of the sampling grid (volumes are made on the fly)")
-    mcv_voxel_size: float = _f(35.0, _Float(0.0, above=True), "voxel size of the sampling grid, mm")
+    frame_stride: int = _f(
+        1, _Int(1, limit=_MAX_STRIDE), f"totalcapture: use every n-th training frame, 1..{_MAX_STRIDE}"
+    )
+    val_frame_stride: int = _f(
+        1, _Int(1, limit=_MAX_STRIDE), f"totalcapture: use every n-th validation frame, 1..{_MAX_STRIDE}"
+    )
+    val_max_samples: int | None = _f(
+        None,
+        _Int(1, limit=_MAX_STEPS, optional=True),
+        f"validate on an evenly spaced subset of this size, 1..{_MAX_STEPS}",
+    )
+    mcv_resolution: int = _f(
+        64,
+        _Int(1, limit=_MAX_GRID),
+        f"voxels per side of the sampling grid (volumes are made on the fly), 1..{_MAX_GRID} (the Rust kernel's most)",
+    )
+    mcv_voxel_size: float = _f(
+        35.0, _Float(0.0, above=True, limit=_MAX_MM), f"voxel size of the sampling grid, mm, (0, {_MAX_MM:g}]"
+    )
     threshold: float | None = _f(
         None,
         _Float(0.0, above=True, maximum=1.0, optional=True),
@@ -550,9 +641,15 @@ class DataConfig(_Section):
     random_shut_p: float | None = _f(
         None, _Float(0.0, maximum=1.0, optional=True), "Random Shut probability (null: the model's)"
     )
-    max_shift: int = _f(0, _Int(0), "shards: random whole-voxel shift of the training grid centre per grid axis")
+    max_shift: int = _f(
+        0,
+        _Int(0, limit=_MAX_GRID),
+        f"shards: random whole-voxel shift of the training grid centre per grid axis, 0..{_MAX_GRID} (a grid's most)",
+    )
     center_jitter: float = _f(
-        0.0, _Float(0.0), "shards: random continuous offset of the training grid centre, uniform per axis, +-mm"
+        0.0,
+        _Float(0.0, limit=_MAX_MM),
+        f"shards: random continuous offset of the training grid centre, uniform per axis, +-mm, [0, {_MAX_MM:g}]",
     )
     bone_directions: Any = _f("default", _BoneTable(), "'default', 'estimate' or a 13x3 table")
     center_mode: str = _f(
@@ -564,7 +661,7 @@ class DataConfig(_Section):
     test_center_mode: str = _f(
         "hull", _Choice("gt", "gt_bbox", "hull"), "grid centring at test time; validation is centred so"
     )
-    num_workers: int = _f(0, _Int(0), "DataLoader worker processes")
+    num_workers: int = _f(0, _Int(0, limit=_MAX_THREADS), f"DataLoader worker processes, 0..{_MAX_THREADS}")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -612,18 +709,26 @@ class OptimConfig(_Section):
 
     section: ClassVar[str] = "optim"
     name: str = _f("rmsprop", _Choice("rmsprop", "adam", "adamw"), "optimiser")
-    lr: float = _f(5e-5, _Float(0.0, above=True), "learning rate")
+    lr: float = _f(
+        5e-5,
+        _Float(0.0, above=True, limit=1e8),
+        "learning rate, (0, 1e+08] (1e8 still runs: a divergence on purpose; the presets use 1e-5..1e-3)",
+    )
     alpha: float = _f(
         0.99, _Float(0.0, maximum=1.0, below=True), "RMSProp smoothing constant, [0, 1) (1 would never update)"
     )
-    eps: float = _f(1e-8, _Float(0.0, above=True), "denominator epsilon")
+    eps: float = _f(1e-8, _Float(0.0, above=True, limit=1.0), "denominator epsilon, (0, 1]")
     momentum: float = _f(0.0, _Float(0.0, maximum=1.0, below=True), "RMSProp momentum, [0, 1)")
-    weight_decay: float = _f(0.0, _Float(0.0), "L2 weight decay")
+    weight_decay: float = _f(
+        0.0, _Float(0.0, limit=10.0), "L2 weight decay, [0, 10] (adamw: above 1 / lr it flips the weights' sign)"
+    )
     lr_decay: float = _f(
         0.2, _Float(0.0, above=True, maximum=1.0), "learning-rate factor at each step of the schedule, (0, 1]"
     )
-    lr_step_epochs: int = _f(5, _Int(1), "epochs between learning-rate steps")
-    grad_clip: float | None = _f(None, _Float(0.0, above=True, optional=True), "gradient-norm clipping (null: off)")
+    lr_step_epochs: int = _f(5, _Int(1, limit=_MAX_EPOCHS), f"epochs between learning-rate steps, 1..{_MAX_EPOCHS}")
+    grad_clip: float | None = _f(
+        None, _Float(0.0, above=True, limit=1e6, optional=True), "gradient-norm clipping, (0, 1e+06] (null: off)"
+    )
 
 
 @dataclass(frozen=True)
@@ -631,9 +736,17 @@ class LoopConfig(_Section):
     """Section ``train``: length of the run, device and precision, checkpoints and logging."""
 
     section: ClassVar[str] = "train"
-    epochs: int = _f(10, _Int(1), "passes over the training set")
-    batch_size: int = _f(8, _Int(1), "samples per step and replica")
-    max_steps: int | None = _f(None, _Int(1, optional=True), "stop after this many steps (null: no limit)")
+    epochs: int = _f(10, _Int(1, limit=_MAX_EPOCHS), f"passes over the training set, 1..{_MAX_EPOCHS}")
+    batch_size: int = _f(
+        8,
+        _Int(1, limit=_MAX_BATCH),
+        f"samples per step and replica, 1..{_MAX_BATCH} (the most an exported network takes)",
+    )
+    max_steps: int | None = _f(
+        None,
+        _Int(1, limit=_MAX_STEPS, optional=True),
+        f"stop after this many steps, 1..{_MAX_STEPS} (null: no limit)",
+    )
     init_weights: str | None = _f(
         None,
         _Str(optional=True),
@@ -647,15 +760,23 @@ class LoopConfig(_Section):
         _Choice("bfloat16", "float16", aliases={"bf16": "bfloat16", "fp16": "float16", "half": "float16"}),
         "autocast dtype (float16 uses a GradScaler)",
     )
-    checkpoint_every: int = _f(500, _Int(0), "steps between checkpoints (0: epoch ends only)")
-    keep_checkpoints: int = _f(2, _Int(1), "checkpoints kept in out_dir/checkpoints")
-    log_every: int = _f(10, _Int(1), "steps between metrics records")
-    val_every: int = _f(1, _Int(1), "epochs between validations")
+    checkpoint_every: int = _f(
+        500, _Int(0, limit=_MAX_STEPS), f"steps between checkpoints, 0..{_MAX_STEPS} (0: epoch ends only)"
+    )
+    keep_checkpoints: int = _f(
+        2, _Int(1, limit=_MAX_EPOCHS), f"checkpoints kept in out_dir/checkpoints, 1..{_MAX_EPOCHS}"
+    )
+    log_every: int = _f(10, _Int(1, limit=_MAX_STEPS), f"steps between metrics records, 1..{_MAX_STEPS}")
+    val_every: int = _f(1, _Int(1, limit=_MAX_EPOCHS), f"epochs between validations, 1..{_MAX_EPOCHS}")
     validate_at_start: bool = _f(True, _Bool(), "validate the untrained model first")
     calibrate_confidence: bool = _f(
         True, _Bool(), "fit the per-joint confidence calibration on the validation split and store it with the weights"
     )
-    threads: int | None = _f(None, _Int(1, optional=True), "torch CPU threads (null: torch's default)")
+    threads: int | None = _f(
+        None,
+        _Int(1, limit=_MAX_THREADS, optional=True),
+        f"torch CPU threads, 1..{_MAX_THREADS} (null: torch's default)",
+    )
     progress: bool = _f(True, _Bool(), "progress bar on stderr")
     sync_bn: bool = _f(False, _Bool(), "SyncBatchNorm under DDP")
     channels_last: bool = _f(False, _Bool(), "channels-last 3D memory format")
@@ -673,20 +794,28 @@ _MODEL_SPECS: dict[str, _Spec] = {
 }
 
 #: The range of each numeric ``model.<field>`` (checked when the config loads, naming the key;
-#: :class:`~deepfuse.model.DeepFuseConfig` checks the same and the relations between fields).
+#: :class:`~deepfuse.model.DeepFuseConfig` checks the same and the relations between fields), up
+#: to what the library runs: grids of at most 1024 voxels per side (``input_resolution``,
+#: ``heatmap_resolution``, ``fc_pool``; ``depth`` <= 9 leaves 2 voxels of a 1024 grid), at most
+#: 1024 cameras, joints, IMUs, 4096 channels a layer, 256 residual blocks, lengths up to 1e6 mm,
+#: and ``theta`` / ``loss_scale`` up to 1e6 (both scale float32 tensors; 1e300 made them inf).
 _MODEL_RANGES: dict[str, _Spec] = {
-    **dict.fromkeys(("num_cameras", "num_joints", "input_resolution", "heatmap_resolution", "stem_channels"), _Int(1)),
-    **dict.fromkeys(("channels", "fc_pool"), _Int(1)),
-    **dict.fromkeys(("channel_increase", "depth", "num_blocks", "num_imus"), _Int(0)),
+    **dict.fromkeys(("num_cameras", "num_joints"), _Int(1, limit=_MAX_COUNT)),
+    **dict.fromkeys(("input_resolution", "heatmap_resolution", "fc_pool"), _Int(1, limit=_MAX_GRID)),
+    **dict.fromkeys(("stem_channels", "channels"), _Int(1, limit=_MAX_WIDTH)),
+    "channel_increase": _Int(0, limit=_MAX_WIDTH),
+    "depth": _Int(0, limit=9),
+    "num_blocks": _Int(0, limit=256),
+    "num_imus": _Int(0, limit=_MAX_COUNT),
     "stem_stride": _Choice(1, 2),
-    "voxel_size": _Float(0.0, above=True),
-    "theta": _Float(0.0, above=True),
-    "heatmap_sigma": _Float(0.0, above=True, optional=True),
-    "bone_radius": _Float(0.0, optional=True),
-    "bone_max_length": _Float(0.0, above=True, optional=True),
-    "bone_temperature": _Float(0.0, above=True, optional=True),
+    "voxel_size": _Float(0.0, above=True, limit=_MAX_MM),
+    "theta": _Float(0.0, above=True, limit=1e6),
+    "heatmap_sigma": _Float(0.0, above=True, limit=_MAX_MM, optional=True),
+    "bone_radius": _Float(0.0, limit=_MAX_MM, optional=True),
+    "bone_max_length": _Float(0.0, above=True, limit=_MAX_MM, optional=True),
+    "bone_temperature": _Float(0.0, above=True, limit=_MAX_MM, optional=True),
     "random_shut_p": _Float(0.0, maximum=1.0),
-    "loss_scale": _Float(0.0, above=True),
+    "loss_scale": _Float(0.0, above=True, limit=1e6),
     "imu_bone_start": _IntTuple(0, optional=True),
 }
 
@@ -735,22 +864,27 @@ class ModelSpec:
 
     @classmethod
     def keys(cls) -> list[str]:
+        """``"preset"`` and every :class:`~deepfuse.model.DeepFuseConfig` field name."""
         return ["preset", *cls.field_specs()]
 
     @classmethod
     def spec(cls, name: str) -> _Spec:
+        """The check of key ``name`` (``"preset"`` or a DeepFuseConfig field) of section ``model``."""
         if name == "preset":
             return _Choice("small", "paper", optional=True)
         return cls.field_specs()[name]
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ModelSpec:
+        """Section ``model`` from ``{"preset": ..., field: value, ...}`` (``preset`` defaults to
+        ``"small"``); every other key is an override, checked as :class:`ModelSpec` does."""
         if not isinstance(d, Mapping):
             raise _config_error("model", f"model: expected an object (a table of keys), got {_short(d)}")
         d = dict(d)
         return cls(preset=d.pop("preset", "small"), overrides=tuple(d.items()))
 
     def to_dict(self) -> dict[str, Any]:
+        """``{"preset": ..., override: value, ...}`` of plain JSON values; :meth:`from_dict` reads it back."""
         return {"preset": self.preset, **{k: _plain(v) for k, v in self.overrides}}
 
 
@@ -784,6 +918,7 @@ class TrainConfig(_Section):
 
     @classmethod
     def top_keys(cls) -> list[str]:
+        """The top-level keys that are not sections (``name``, ``out_dir``, ``seed``)."""
         return [f.name for f in fields(cls) if f.name not in _SECTIONS]
 
     @classmethod
