@@ -47,7 +47,8 @@ from typing import Any
 import numpy as np
 
 from ._cli_args import EVAL_SPLITS
-from .errors import ArgumentError, FormatError
+from ._validate import float_value, int_value
+from .errors import ArgumentError, DTypeError, FormatError
 from .sample import CENTER_MODES, Sample
 
 __all__ = [
@@ -75,7 +76,18 @@ class Selection:
     (every frame of the training sequences), ``val`` (the held-out end of the training
     sequences, the frames training validates on), ``all``/None), ``subjects`` (ints),
     ``sequences`` (names), every ``stride``-th frame, at most ``max_frames`` per sequence,
-    ``batch_size`` frames per forward pass."""
+    ``batch_size`` frames per forward pass.
+
+    ``subjects`` takes subject ids in any spelling :func:`deepfuse.sample.subject_id` reads
+    (``3``, ``"S3"``), as an iterable or one of them alone; ``sequences`` takes names, as an
+    iterable of strings or one string. A string is a comma-separated list, as the command line
+    gives it (``"S1,S2"``, ``"walking1,acting3"``; see :func:`parse_csv_list`). ``stride``,
+    ``batch_size`` and ``max_frames`` are stored as Python ints (an integral float such as
+    ``2.0`` is taken as that int).
+
+    A value of the wrong type raises :class:`~deepfuse.errors.DTypeError`, a bad value of the
+    right type :class:`~deepfuse.errors.ArgumentError`, both naming the field.
+    """
 
     split: str | None = "test"
     subjects: tuple[int, ...] | None = None
@@ -85,22 +97,73 @@ class Selection:
     batch_size: int = 16
 
     def __post_init__(self) -> None:
-        from .sample import subject_id
-
+        if self.split is not None and not isinstance(self.split, str):
+            raise DTypeError(f"split: expected a split name (str) or None, got {type(self.split).__name__}")
         if isinstance(self.split, str):
             object.__setattr__(self, "split", self.split.strip().lower())
         if self.split is not None and self.split not in EVAL_SPLITS:
             raise ArgumentError(f"split: unknown split {self.split!r}; expected one of {', '.join(EVAL_SPLITS)}")
-        for name in ("stride", "batch_size"):
+        for name in ("stride", "batch_size", "max_frames"):
             v = getattr(self, name)
-            if isinstance(v, bool) or int(v) != v or int(v) < 1:
-                raise ArgumentError(f"{name.replace('_', '-')}: must be a positive integer, got {v!r}")
-        if self.max_frames is not None and (int(self.max_frames) != self.max_frames or self.max_frames < 1):
-            raise ArgumentError(f"max-frames: must be a positive integer, got {self.max_frames!r}")
+            if v is not None or name != "max_frames":
+                object.__setattr__(self, name, _positive_int(v, name.replace("_", "-")))
         if self.subjects is not None:
-            object.__setattr__(self, "subjects", tuple(subject_id(s) for s in self.subjects))
+            object.__setattr__(self, "subjects", _subject_ids(self.subjects))
         if self.sequences is not None:
-            object.__setattr__(self, "sequences", tuple(str(q).lower() for q in self.sequences))
+            object.__setattr__(self, "sequences", _sequence_names(self.sequences))
+
+
+def _positive_int(v: Any, name: str) -> int:
+    """``v`` as a Python int >= 1 (an integral float is taken as its int). A non-number (None, a
+    string, a list) is a :class:`~deepfuse.errors.DTypeError`; NaN, an infinity, a fraction or a
+    value below 1 an :class:`~deepfuse.errors.ArgumentError`; both read ``"<name>: must be a
+    positive integer, got <v>"``. A bool is a number here, so an ArgumentError (as in
+    :func:`deepfuse.sample.subject_id`)."""
+    if float_value(v) is None:
+        raise DTypeError(f"{name}: must be a positive integer, got {v!r}")
+    n = int_value(v)
+    if n is None or n < 1:
+        raise ArgumentError(f"{name}: must be a positive integer, got {v!r}")
+    return n
+
+
+def _items(value: Any, name: str, what: str) -> list:
+    """The items of a ``subjects`` / ``sequences`` value: a string is a comma-separated list (as
+    :func:`parse_csv_list` splits it), any other iterable its items; else a
+    :class:`~deepfuse.errors.DTypeError` naming ``name``."""
+    if isinstance(value, str):
+        return parse_csv_list(value) or []
+    if not isinstance(value, (bytes, bytearray)):
+        try:
+            return list(value)
+        except TypeError:  # not iterable: a number, a 0-d array, ...
+            pass
+    raise DTypeError(f"{name}: expected {what}, got {type(value).__name__}")
+
+
+def _subject_ids(value: Any) -> tuple[int, ...]:
+    """``Selection.subjects`` as a tuple of subject ids (see :class:`Selection`)."""
+    from .sample import subject_id
+
+    what = "subject ids (ints or 'S<n>' strings, or an iterable of them)"
+    out = []
+    for s in [value] if isinstance(value, (int, np.integer, np.bool_)) else _items(value, "subjects", what):
+        if not isinstance(s, (int, np.integer, np.bool_, str)):  # a bool: subject_id's ArgumentError
+            raise DTypeError(f"subjects: expected an integer or 'S<n>', got {type(s).__name__} {s!r}")
+        try:
+            out.append(subject_id(s))
+        except ArgumentError as exc:
+            raise ArgumentError(f"subjects: {str(exc).removeprefix('subject: ')}") from exc
+    return tuple(out)
+
+
+def _sequence_names(value: Any) -> tuple[str, ...]:
+    """``Selection.sequences`` as a tuple of lower-case names (see :class:`Selection`)."""
+    names = _items(value, "sequences", "sequence names (a str or an iterable of str)")
+    bad = [q for q in names if not isinstance(q, str)]
+    if bad:
+        raise DTypeError(f"sequences: expected sequence names (str), got {type(bad[0]).__name__} {bad[0]!r}")
+    return tuple(str(q).lower() for q in names)
 
 
 def parse_center_modes(center: str | Sequence[str] | None) -> list[str]:

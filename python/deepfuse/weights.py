@@ -18,7 +18,9 @@ A weights file holds the model's tensors and, in its metadata (all JSON strings)
 :func:`load_weights` also reads a training checkpoint (``.pt``, with ``torch.load(weights_only=True)``)
 and files written before the :class:`~deepfuse.sample.InputSpec` existed (their ``deepfuse_input``
 dict is converted). Every failure names the file: a missing, empty, truncated or foreign file
-raises :class:`FileNotFoundError` or :class:`~deepfuse.errors.FormatError`.
+raises :class:`FileNotFoundError` or :class:`~deepfuse.errors.FormatError`, and so does a file
+whose metadata (or checkpoint entries) lack an entry or hold one of the wrong type (a model
+config that is no JSON object, ...): the message names the file and the entry.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ArgumentError, FormatError, GridError
+from .errors import ArgumentError, DTypeError, FormatError, GridError
 from .sample import CENTER_MODES, InputSpec, joint_set_for
 
 __all__ = ["WEIGHTS_FORMAT", "CHECKPOINT_FORMAT", "CALIBRATION_KEY", "WeightsInfo", "save_weights", "load_weights",
@@ -77,7 +79,8 @@ def save_weights(model: Any, path: str | os.PathLike, spec: InputSpec, extra: An
     or None. Returns the path.
     """
     if not isinstance(spec, InputSpec):
-        raise TypeError(f"save_weights: spec must be an InputSpec, got {type(spec).__name__}")
+        raise DTypeError(f"save_weights: spec must be an InputSpec, got {type(spec).__name__}")
+    _check_calibration_type(calibration, "save_weights", optional=True)
     core = _unwrap(model)
     _check_spec(spec, core.config)  # what load_weights checks, so no file is written that it refuses
     tensors = {k: v.detach().cpu().contiguous().clone() for k, v in core.state_dict().items()}
@@ -93,6 +96,18 @@ def save_weights(model: Any, path: str | os.PathLike, spec: InputSpec, extra: An
                                 f"the model {core.config.num_joints}")  # fmt: skip
         meta[CALIBRATION_KEY] = json.dumps(calibration.to_dict())
     return _write_safetensors(tensors, Path(path), meta)
+
+
+def _check_calibration_type(calibration: Any, where: str, *, optional: bool = False) -> None:
+    """Raises :class:`~deepfuse.errors.DTypeError` unless ``calibration`` is a
+    :class:`~deepfuse.confidence.ConfidenceCalibration` (or None, where ``optional``)."""
+    if calibration is None and optional:
+        return
+    from .confidence import ConfidenceCalibration
+
+    if not isinstance(calibration, ConfidenceCalibration):
+        want = "a ConfidenceCalibration" + (" or None" if optional else "")
+        raise DTypeError(f"{where}: calibration must be {want}, got {type(calibration).__name__}")
 
 
 def _umask() -> int:
@@ -164,6 +179,29 @@ def _json_entry(md: dict, key: str, path: Path, default: str | None = None) -> A
         raise FormatError(f"metadata {key!r} is not valid JSON ({exc})", path) from exc
 
 
+def _json_object(md: dict, key: str, path: Path, default: str | None = None) -> dict:
+    """The metadata entry ``key`` (see :func:`_json_entry`), which must be a JSON object."""
+    value = _json_entry(md, key, path, default)
+    if not isinstance(value, dict):
+        raise FormatError(f"metadata {key!r} is not a JSON object (got a JSON {_json_kind(value)})", path)
+    return value
+
+
+def _json_kind(value: Any) -> str:
+    """The JSON name of a decoded value's type (``list`` -> ``array``, ...)."""
+    names = {list: "array", str: "string", bool: "boolean", int: "number", float: "number", type(None): "null"}
+    return names.get(type(value), type(value).__name__)
+
+
+def _why(exc: Exception) -> str:
+    """An error from reading an input description, for a message. A ``KeyError`` (its own
+    ``str()`` is only the quoted key) comes from :func:`spec_from_legacy` reading the model
+    config: it reads ``the model config has no 'key' entry``."""
+    if type(exc) is KeyError and len(exc.args) == 1:
+        return f"the model config has no {exc.args[0]!r} entry"
+    return str(exc)
+
+
 def _safetensors_info(path: Path) -> WeightsInfo:
     from safetensors import safe_open
 
@@ -172,15 +210,16 @@ def _safetensors_info(path: Path) -> WeightsInfo:
             md = f.metadata() or {}
     except Exception as exc:  # SafetensorError and friends: header too small, invalid JSON header...
         raise FormatError(f"not a readable safetensors file ({type(exc).__name__}: {exc})", path) from exc
-    cfg = _json_entry(md, "deepfuse_config", path)
-    extra = _json_entry(md, "deepfuse_extra", path, "{}")
+    cfg = _json_object(md, "deepfuse_config", path)
+    extra = _json_object(md, "deepfuse_extra", path, "{}")
+    legacy = None if "deepfuse_input_spec" in md else _json_object(md, "deepfuse_input", path, "{}")
     try:
-        if "deepfuse_input_spec" in md:
+        if legacy is None:
             spec = InputSpec.from_json(md["deepfuse_input_spec"])
         else:
-            spec = spec_from_legacy(_json_entry(md, "deepfuse_input", path, "{}"), cfg)
+            spec = spec_from_legacy(legacy, cfg)
     except (ValueError, KeyError, TypeError) as exc:
-        raise FormatError(f"invalid input description in the metadata ({exc})", path) from exc
+        raise FormatError(f"invalid input description in the metadata ({_why(exc)})", path) from exc
     calibration = None
     if CALIBRATION_KEY in md:
         from .confidence import ConfidenceCalibration
@@ -189,20 +228,29 @@ def _safetensors_info(path: Path) -> WeightsInfo:
             calibration = ConfidenceCalibration.from_dict(_json_entry(md, CALIBRATION_KEY, path))
         except (ValueError, KeyError, TypeError) as exc:
             raise FormatError(f"invalid confidence calibration in the metadata ({exc})", path) from exc
+        if calibration.num_joints != spec.num_joints:  # save_weights and add_calibration never write one
+            raise FormatError(f"the confidence calibration in the metadata has {calibration.num_joints} joints, "
+                              f"the model {spec.num_joints}", path)  # fmt: skip
     return WeightsInfo(spec, cfg, extra, str(path), calibration)
 
 
 def add_calibration(path: str | os.PathLike, calibration: Any, out: str | os.PathLike | None = None) -> Path:
     """Store ``calibration`` (a :class:`~deepfuse.confidence.ConfidenceCalibration`) with the
     released weights at ``path`` (a ``.safetensors`` file), replacing any stored one: written to
-    ``out`` (default: ``path`` itself, atomically). The tensors are copied unchanged."""
+    ``out`` (default: ``path`` itself, atomically). The tensors are copied unchanged.
+
+    Raises :class:`~deepfuse.errors.DTypeError` when ``calibration`` is no
+    ``ConfidenceCalibration``, :class:`~deepfuse.errors.ArgumentError` when its joint count is not
+    the model's, :class:`FileNotFoundError` or :class:`~deepfuse.errors.FormatError` (naming the
+    file) for a file that is not released weights or whose model config is invalid."""
     from safetensors import safe_open
 
+    _check_calibration_type(calibration, "add_calibration")
     p = existing_weights_file(path)
     info = _safetensors_info(p)
-    nj = int(info.config["num_joints"])
+    nj = _model_config(info.config, p, "metadata").num_joints  # what load_weights builds the model with
     if calibration.num_joints != nj:
-        raise ValueError(f"add_calibration: the calibration has {calibration.num_joints} joints, the model {nj}")
+        raise ArgumentError(f"add_calibration: the calibration has {calibration.num_joints} joints, the model {nj}")
     with safe_open(str(p), framework="pt") as f:
         md = dict(f.metadata() or {})
         tensors = {k: f.get_tensor(k) for k in f.keys()}
@@ -218,18 +266,66 @@ def _checkpoint(path: Path) -> dict:
     except Exception as exc:  # truncated zip, pickle error, foreign object
         raise FormatError(f"not a readable training checkpoint ({type(exc).__name__}: {exc})", path) from exc
     if not isinstance(obj, dict) or obj.get("format") != CHECKPOINT_FORMAT:
-        raise FormatError("not a deepfuse training checkpoint", path)
+        raise FormatError(f"not a deepfuse training checkpoint ({_looks_like(obj)})", path)
     return obj
 
 
+def _model_config(config: dict, path: Path, where: str) -> Any:
+    """The :class:`~deepfuse.model.DeepFuseConfig` of a stored config dict; an invalid one (an
+    unknown key, a value of the wrong type or out of range) raises
+    :class:`~deepfuse.errors.FormatError` naming the file."""
+    from .model import DeepFuseConfig
+
+    try:
+        return DeepFuseConfig.from_dict(config)
+    except (TypeError, ValueError, KeyError, AttributeError) as exc:
+        raise FormatError(f"invalid model config in the {where} ({exc})", path) from exc
+
+
+def _entry_list(obj: dict, most: int = 8) -> str:
+    """The first ``most`` keys of ``obj``, comma-separated, for a message."""
+    names = [repr(k) if not isinstance(k, str) else k for k in list(obj)[:most]]
+    return ", ".join(names) + (", ..." if len(obj) > most else "") if names else "none"
+
+
+def _looks_like(obj: Any) -> str:
+    """What a loaded ``.pt`` object that is no deepfuse checkpoint looks like, for a message."""
+    import torch
+
+    if not isinstance(obj, dict):
+        return f"it holds a {type(obj).__name__}, not a dict"
+    if "format" in obj:
+        return f"format {obj['format']!r}, expected {CHECKPOINT_FORMAT!r}"
+    if obj and all(isinstance(v, torch.Tensor) for v in obj.values()):
+        return f"it looks like a bare PyTorch state dict of {len(obj)} tensors, with no 'format' entry"
+    return f"no 'format' entry; entries: {_entry_list(obj)}"
+
+
+def _ck_entry(ck: dict, key: str, what: str, path: Path, *, required: bool = True) -> dict | None:
+    """The checkpoint entry ``key``, which must be a dict (None where it is not ``required`` and
+    missing or None); else :class:`~deepfuse.errors.FormatError` naming the entry."""
+    value = ck.get(key)
+    if value is None:
+        if not required:
+            return None
+        raise FormatError(f"training checkpoint without a {key!r} entry ({what}); "
+                          f"its entries: {_entry_list(ck)}", path)  # fmt: skip
+    if not isinstance(value, dict):
+        raise FormatError(f"training checkpoint entry {key!r} ({what}) is a {type(value).__name__}, "
+                          "expected a dict", path)  # fmt: skip
+    return value
+
+
 def _checkpoint_info(path: Path, ck: dict) -> WeightsInfo:
-    cfg = ck["model_config"]
-    info = ck.get("input") or {}
+    cfg = _ck_entry(ck, "model_config", "the model config", path)
+    info = _ck_entry(ck, "input", "the input description", path, required=False) or {}
     try:
         spec = InputSpec.from_dict(info) if "resolution" in info else spec_from_legacy(info, cfg)
     except (ValueError, KeyError, TypeError) as exc:
-        raise FormatError(f"invalid input description in the checkpoint ({exc})", path) from exc
-    extra = {"name": (ck.get("config") or {}).get("name"), "global_step": (ck.get("state") or {}).get("global_step")}
+        raise FormatError(f"invalid input description in the checkpoint ({_why(exc)})", path) from exc
+    run = _ck_entry(ck, "config", "the run config", path, required=False) or {}
+    state = _ck_entry(ck, "state", "the training state", path, required=False) or {}
+    extra = {"name": run.get("name"), "global_step": state.get("global_step")}
     return WeightsInfo(spec, cfg, extra, str(path))
 
 
@@ -239,7 +335,12 @@ def existing_weights_file(path: str | os.PathLike) -> Path:
 
     Raises :class:`FileNotFoundError` (``"<path>: no such weights file"``) when nothing is there,
     :class:`~deepfuse.errors.FormatError` naming the path when it is a folder. The file's content
-    is not read."""
+    is not read. A value that is no path is a :class:`~deepfuse.errors.DTypeError`, a path with a
+    NUL character an :class:`~deepfuse.errors.ArgumentError`."""
+    if not isinstance(path, (str, os.PathLike)) or not isinstance(os.fspath(path), str):
+        raise DTypeError(f"weights: expected a file path (str or os.PathLike), got {type(path).__name__}")
+    if "\x00" in os.fspath(path):
+        raise ArgumentError(f"weights: a file path cannot hold a NUL character, got {os.fspath(path)!r}")
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"{p}: no such weights file")
@@ -259,12 +360,12 @@ def read_weights_info(path: str | os.PathLike) -> WeightsInfo:
 def load_weights(path: str | os.PathLike, device: Any = "cpu") -> tuple[Any, WeightsInfo]:
     """A model in eval mode on ``device`` and its :class:`WeightsInfo`, from released weights
     (``.safetensors``) or a training checkpoint (``.pt``, read with ``weights_only=True``)."""
-    from .model import DeepFuse, DeepFuseConfig
+    from .model import DeepFuse
 
     p = existing_weights_file(path)
     if p.suffix == ".pt":
         ck = _checkpoint(p)
-        info, state = _checkpoint_info(p, ck), ck["model"]
+        info, state = _checkpoint_info(p, ck), _ck_entry(ck, "model", "the network's tensors", p)
     else:
         from safetensors.torch import load_file
 
@@ -273,8 +374,9 @@ def load_weights(path: str | os.PathLike, device: Any = "cpu") -> tuple[Any, Wei
             state = load_file(str(p))
         except Exception as exc:
             raise FormatError(f"cannot read the tensors ({type(exc).__name__}: {exc})", p) from exc
+    config = _model_config(info.config, p, "checkpoint" if p.suffix == ".pt" else "metadata")
     try:
-        model = DeepFuse(DeepFuseConfig.from_dict(info.config))
+        model = DeepFuse(config)
         model.load_state_dict(state)
     except (TypeError, ValueError, RuntimeError, KeyError) as exc:
         raise FormatError(f"the tensors do not fit the model config stored with them ({exc})", p) from exc
