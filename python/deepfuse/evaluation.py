@@ -797,10 +797,14 @@ class EvalReport:
 
     @property
     def methods(self) -> list[str]:
+        """The methods of ``results`` (``"stage1"``, ``"stage2"``, baselines and compared models)
+        in report order (the first row's first)."""
         return self.results.stages
 
     @property
     def frames_per_s(self) -> float | None:
+        """Evaluated frames per wall-clock second (``num_frames / seconds``); None when no time
+        was measured."""
         return self.num_frames / self.seconds if self.seconds > 0 else None
 
 
@@ -978,6 +982,10 @@ def _compare_arg(items: Sequence[str]) -> dict[str, str]:
 
 
 def run_cli(args: argparse.Namespace) -> int:
+    """``deepfuse evaluate``: run :func:`evaluate_weights` with the parsed command-line options,
+    print the metrics table (and the Human3.6M protocol tables and confidence statistics when
+    there are any) and where the files went. Returns the exit status, 0; bad input raises the
+    library's errors, which the CLI turns into a one-line message and exit status 1 or 2."""
     logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
     report = evaluate_weights(
         args.checkpoint, args.data, out_dir=args.out, label=args.label, compare=_compare_arg(args.compare),
