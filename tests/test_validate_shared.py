@@ -182,3 +182,46 @@ def test_calibrate_checks_out_and_weights_with_check_target(tmp_path):
     assert _message(check_target, below_a_file, "weights", writable=True) == want
     assert re.fullmatch(r"ArgumentError: out: .* is a file, not a folder",
                         _message(calibrate.calibrate_weights, tmp_path / "w.safetensors", tmp_path, out=below_a_file))  # fmt: skip
+
+
+# ------------------------------------------------------------------------------------------------
+# as_path: the one check of a path argument's type
+# ------------------------------------------------------------------------------------------------
+
+
+def test_as_path_takes_str_and_pathlike_and_names_the_argument(tmp_path):
+    from pathlib import Path
+
+    from deepfuse._validate import as_path
+
+    assert as_path("a/b.txt", "out") == Path("a/b.txt")
+    assert as_path(tmp_path, "root", "folder") == tmp_path
+    for bad, cls in ((None, "NoneType"), (3, "int"), (b"x", "bytes"), (["a"], "list")):
+        with pytest.raises(DTypeError, match=rf"^out: expected a file path \(str or os.PathLike\), got {cls}$"):
+            as_path(bad, "out")
+    with pytest.raises(DTypeError, match=r"^root: expected a folder path"):
+        as_path(None, "root", "folder")
+    with pytest.raises(ArgumentError, match=r"^root: a folder path cannot hold a NUL character"):
+        as_path("a\x00b", "root", "folder")
+
+
+@pytest.mark.parametrize("bad", [None, 3.5, b"capture"])
+def test_dataset_readers_name_a_root_that_is_no_path(bad):
+    """TotalCapture / H36M roots used to fail in pathlib with a bare TypeError."""
+    from deepfuse.data import TotalCapture
+    from deepfuse.data.h36m import H36M
+    from deepfuse.data.totalcapture import TCSequence
+
+    with pytest.raises(DTypeError, match=r"^root: expected a folder path"):
+        TotalCapture(bad)
+    with pytest.raises(DTypeError, match=r"^root: expected a folder path"):
+        H36M(bad)
+    with pytest.raises(DTypeError, match=r"^root: expected a folder path"):
+        TCSequence(bad, 1, "walking1", [])
+
+
+def test_tc_sequence_missing_camera_policy_is_an_argument_error(tmp_path):
+    from deepfuse.data.totalcapture import TCSequence
+
+    with pytest.raises(ArgumentError, match=r"^missing_camera: expected one of \('error', 'mask'\), got 'skip'"):
+        TCSequence(tmp_path, 1, "walking1", [], missing_camera="skip")

@@ -158,13 +158,10 @@ def check_target(path: str | os.PathLike, what: str = "path", *, writable: bool 
     (:func:`probe_write`): ``"<what>: X cannot be written (<reason> in FOLDER)"`` when it fails.
     A value that is not a path (None, a number, bytes) is a :class:`~deepfuse.errors.DTypeError`
     and a NUL character an ArgumentError, both naming ``what``."""
-    from .errors import ArgumentError, DTypeError
+    from ._validate import as_path
+    from .errors import ArgumentError
 
-    if not isinstance(path, (str, os.PathLike)) or not isinstance(os.fspath(path), str):
-        raise DTypeError(f"{what}: expected a file path (str or os.PathLike), got {type(path).__name__}")
-    if "\x00" in os.fspath(path):
-        raise ArgumentError(f"{what}: a file path cannot hold a NUL character, got {os.fspath(path)!r}")
-    p = Path(path)
+    p = as_path(path, what)
     if p.is_dir():
         raise ArgumentError(f"{what}: {p} is a folder, not a file")
     for q in p.parents:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -106,6 +108,18 @@ def as_bool(x: Any, name: str) -> bool:
     if int_value(x) in (0, 1):
         return bool(int_value(x))
     raise ArgumentError(f"{name}: expected True or False, got {x!r}")
+
+
+def as_path(x: Any, name: str, kind: str = "file") -> Path:
+    """``Path(x)`` for a ``str`` or ``os.PathLike`` path (``kind``: ``"file"`` or ``"folder"``,
+    for the message). A value that is no path (None, a number, bytes) is a :class:`DTypeError`
+    ``"<name>: expected a file path (str or os.PathLike), got NoneType"``; a NUL character,
+    which no file system takes, an :class:`ArgumentError`. Nothing is looked up on disk."""
+    if not isinstance(x, (str, os.PathLike)) or not isinstance(os.fspath(x), str):
+        raise DTypeError(f"{name}: expected a {kind} path (str or os.PathLike), got {type(x).__name__}")
+    if "\x00" in os.fspath(x):
+        raise ArgumentError(f"{name}: a {kind} path cannot hold a NUL character, got {os.fspath(x)!r}")
+    return Path(x)
 
 
 def as_name(x: Any, name: str) -> str:

@@ -62,7 +62,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ._atomic import atomic_path, check_target
-from ._validate import float_value
+from ._validate import as_path, float_value
 from .errors import AllocationError, ArgumentError, DeepfuseError, DTypeError, FormatError, NonFiniteError, ShapeError
 from .model import DeepFuse, DeepFuseConfig
 
@@ -374,13 +374,7 @@ class OnnxDeepFuse:
     def __init__(self, path: str | os.PathLike, *, threads: int | None = None, providers: list | None = None) -> None:
         import onnxruntime as ort
 
-        if not isinstance(path, (str, os.PathLike)) or not isinstance(os.fspath(path), str):
-            raise DTypeError(
-                f"OnnxDeepFuse: path: expected a file path (str or os.PathLike), got {type(path).__name__}"
-            )
-        if "\x00" in os.fspath(path):
-            raise ArgumentError(f"OnnxDeepFuse: path: a file path cannot hold a NUL character, got {path!r}")
-        path = Path(path)
+        path = as_path(path, "OnnxDeepFuse: path")
         if path.is_dir():
             raise FormatError("expected an ONNX file, got a folder", path)
         if not path.is_file():

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from ._validate import as_path
 from .errors import ArgumentError, DTypeError, FormatError, GridError
 from .sample import CENTER_MODES, InputSpec, joint_set_for
 
@@ -337,11 +338,7 @@ def existing_weights_file(path: str | os.PathLike) -> Path:
     :class:`~deepfuse.errors.FormatError` naming the path when it is a folder. The file's content
     is not read. A value that is no path is a :class:`~deepfuse.errors.DTypeError`, a path with a
     NUL character an :class:`~deepfuse.errors.ArgumentError`."""
-    if not isinstance(path, (str, os.PathLike)) or not isinstance(os.fspath(path), str):
-        raise DTypeError(f"weights: expected a file path (str or os.PathLike), got {type(path).__name__}")
-    if "\x00" in os.fspath(path):
-        raise ArgumentError(f"weights: a file path cannot hold a NUL character, got {os.fspath(path)!r}")
-    p = Path(path)
+    p = as_path(path, "weights")
     if not p.exists():
         raise FileNotFoundError(f"{p}: no such weights file")
     if not p.is_file():

@@ -62,6 +62,7 @@ from typing import Any
 
 import numpy as np
 
+from .._validate import as_path
 from ..errors import DeepfuseError, FormatError
 from ..geometry import Camera
 from ..sample import Sample, partial_flags, subject_id, subject_label
@@ -602,7 +603,7 @@ class H36M:
         pose_cache: int = 64,
         require_poses: bool = True,
     ) -> None:
-        self.root = Path(root)
+        self.root = as_path(root, "root", "folder")
         self.require_poses = bool(require_poses)
         if not self.root.is_dir():
             raise FormatError("Human3.6M root folder not found", self.root)

@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from .. import quat, skeleton
+from .._validate import as_path
 from ..errors import ArgumentError, FormatError, QuaternionError
 from ..geometry import Camera
 from ..imu import bone_orientation
@@ -823,8 +824,10 @@ class TCSequence:
         missing_camera: str = "error",
     ) -> None:
         if missing_camera not in self.MISSING_CAMERA_POLICIES:
-            raise ValueError(f"missing_camera: expected one of {self.MISSING_CAMERA_POLICIES}, got {missing_camera!r}")
-        self.root = Path(root)
+            raise ArgumentError(
+                f"missing_camera: expected one of {self.MISSING_CAMERA_POLICIES}, got {missing_camera!r}"
+            )
+        self.root = as_path(root, "root", "folder")
         self.prefer_aux = bool(prefer_aux)
         self.subject = subject_id(subject)
         self.sequence = str(sequence).lower()
@@ -1273,7 +1276,7 @@ class TotalCapture:
         prefer_aux: bool = False,
         missing_camera: str = "error",
     ) -> None:
-        self.root = Path(root)
+        self.root = as_path(root, "root", "folder")
         self.prefer_aux = bool(prefer_aux)
         if not self.root.is_dir():
             raise FormatError("dataset root is not a folder", self.root)
