@@ -125,18 +125,19 @@ def fsync_dir(folder: str | os.PathLike) -> None:
 def is_disk_full(exc: BaseException) -> bool:
     """Whether an exception (or one it was raised from) says the disk or a size limit is full."""
     seen = 0
-    while exc is not None and seen < 8:
-        if isinstance(exc, OSError) and exc.errno in _NO_SPACE:
+    cur: BaseException | None = exc
+    while cur is not None and seen < 8:
+        if isinstance(cur, OSError) and cur.errno in _NO_SPACE:
             return True
-        text = str(exc).lower()
+        text = str(cur).lower()
         if any(m in text for m in _NO_SPACE_TEXT):
             return True
-        exc = exc.__cause__ or exc.__context__  # type: ignore[assignment]
+        cur = cur.__cause__ or cur.__context__
         seen += 1
     return False
 
 
-def probe_write(folder: str | os.PathLike, name: str = "") -> None:
+def probe_write(folder: str | os.PathLike[str], name: str = "") -> None:
     """Create and at once remove an empty hidden file (``.<name>.<random>.check``) in the existing
     ``folder``; the :class:`OSError` of creating it (permission denied, a read-only file system,
     no space, a missing folder) propagates. The one "can a file be made here" test of the

@@ -13,6 +13,7 @@ their ``finally`` blocks and context managers (temporary files) unwind before th
 
 from __future__ import annotations
 
+import functools
 import logging
 import queue as _queue
 import signal
@@ -92,7 +93,7 @@ def run_tasks(
     if workers == 1:
         for i, task in enumerate(tasks):
             try:
-                res = fn(task, lambda kind, payload, i=i: event(i, kind, payload))
+                res = fn(task, functools.partial(event, i))
             except recoverable as exc:
                 failed(task, exc)
                 continue

@@ -558,12 +558,16 @@ class HullCenterer:
         for _ in range(self.refine_iterations):
             if not todo:
                 break
-            grids = [VoxelGrid(tuple(centres[f]), 0.0, self.refine_resolution, self.refine_voxel_size) for f in todo]  # type: ignore[arg-type]
+            grids = []
+            for f in todo:
+                centre = centres[f]
+                assert centre is not None  # todo holds the frames with a hull (k > 0), which have a centre
+                grids.append(VoxelGrid(tuple(centre), 0.0, self.refine_resolution, self.refine_voxel_size))
             req = self._required(grids, self.steps[1])
             fine = self._carve([frames[f] for f in todo], grids, req, self.steps[1])
-            for f, (c, k, _) in zip(todo, fine):
+            for f, (fc, k, _) in zip(todo, fine):
                 if k > 0:
-                    centres[f], counts[f], refined[f] = c, k, True
+                    centres[f], counts[f], refined[f] = fc, k, True
         out: list[CenterResult] = []
         for f in range(n):
             c = centres[f]

@@ -497,14 +497,27 @@ def _number_rows(x: Any, name: str) -> tuple[tuple[float, ...], ...]:
         raise ArgumentError(f"calibration: {name}: expected one sequence of numbers per joint, got {x!r}") from None
     out = []
     for j, row in enumerate(rows):
-        try:
-            vals = None if isinstance(row, (str, bytes)) else [float_value(v) for v in row]
-        except TypeError:
-            vals = None
-        if vals is None or any(v is None for v in vals):
+        vals = _number_row(row)
+        if vals is None:
             raise ArgumentError(f"calibration: {name}: joint {j}: expected a sequence of numbers, got {row!r}")
-        out.append(tuple(vals))
+        out.append(vals)
     return tuple(out)
+
+
+def _number_row(row: Any) -> tuple[float, ...] | None:
+    """``row`` as a tuple of floats if it is a (non-string) iterable of real numbers, else None."""
+    if isinstance(row, (str, bytes)):
+        return None
+    try:
+        vals = [float_value(v) for v in row]
+    except TypeError:
+        return None
+    nums: list[float] = []
+    for v in vals:
+        if v is None:
+            return None
+        nums.append(v)
+    return tuple(nums)
 
 
 def expected_error_stats(expected: Any, errors: Any, bins: int = 8) -> dict[str, Any]:
@@ -595,7 +608,7 @@ def collect_confidence(
     """
     from .inference import autocast, model_input
 
-    if max_batches is not None and (int_value(max_batches) is None or int_value(max_batches) < 0):
+    if max_batches is not None and ((limit := int_value(max_batches)) is None or limit < 0):
         raise ArgumentError(f"max_batches: expected None or an integer >= 0, got {max_batches!r}")
     core = model.module if hasattr(model, "module") else model
     was = core.training

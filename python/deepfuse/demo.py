@@ -58,11 +58,11 @@ class DemoSettings:
 
         self.seed = check_seed(seed, "seed")
         if quick:
-            self.subjects = (1, 4)
-            self.sequences: Any = {1: ["walking1", "acting1", "walking2"], 4: ["walking2"]}
+            self.subjects: tuple[int, ...] = (1, 4)
+            self.sequences: str | dict[int, list[str]] = {1: ["walking1", "acting1", "walking2"], 4: ["walking2"]}
             self.frames = 40
             self.render_scale = 0.125
-            self.train_steps = 24
+            self.train_steps: int | None = 24
             self.epochs = 2
             self.eval_stride = 2
             self.val_max_samples = 16

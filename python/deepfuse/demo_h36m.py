@@ -28,6 +28,7 @@ demo is run again with the same ``--out`` and settings; ``--fresh`` starts over.
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from collections.abc import Callable
@@ -262,9 +263,11 @@ def run_h36m_demo(
     )
     for p in (1, 2):
         info["train"][p] = stage(f"train_p{p}", 3, f"training for protocol {p}",
-                                 lambda p=p: _train(out, s, state, p, progress, say))  # fmt: skip
+                                 functools.partial(_train, out, s, state, p, progress, say))  # fmt: skip
     for p in (1, 2):
-        rep = stage(f"evaluate_p{p}", 4, f"evaluating protocol {p}", lambda p=p: _evaluate(out, p, progress, say))
+        rep = stage(
+            f"evaluate_p{p}", 4, f"evaluating protocol {p}", functools.partial(_evaluate, out, p, progress, say)
+        )
         info["tables"][p] = {"stage2": rep.protocols["stage2"]}
     path = stage("report", 5, "writing the report", lambda: _report(out, s, info))
     for p in (1, 2):

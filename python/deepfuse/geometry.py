@@ -13,11 +13,12 @@ Conventions (see ``docs/conventions.md``):
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ._validate import as_float_array, check_finite, check_last_dim, float_value, float_vector, int_value, norm_rows
 from .errors import ArgumentError, CameraError, DTypeError, GridError, QuaternionError, ShapeError
@@ -54,8 +55,8 @@ class Camera:
         World-to-camera rotation (must be a proper rotation to 1e-6).
     t : (3,) array
         Translation in mm, ``x_cam = R @ X + t``.
-    dist : sequence of float
-        Distortion coefficients: ``()`` for ``none``; ``(k1, k2, p1, p2, k3)`` for ``opencv``
+    dist : (D,) array-like of float, or None
+        Distortion coefficients (None is ``()``): ``()`` for ``none``; ``(k1, k2, p1, p2, k3)`` for ``opencv``
         (shorter sequences are zero-padded); ``(k1, k2, k3, p1, p2)`` for ``h36m``.
     dist_model : {"none", "opencv", "h36m"}
     image_size : (W, H)
@@ -70,7 +71,7 @@ class Camera:
         K: Any,
         R: Any,
         t: Any,
-        dist: Sequence[float] = (),
+        dist: ArrayLike | None = (),
         dist_model: str = "none",
         image_size: tuple[int, int] = (1920, 1080),
         name: str = "cam",
@@ -236,7 +237,7 @@ class Camera:
     def __eq__(self, other: object) -> bool:
         return isinstance(other, Camera) and self.isclose(other, rtol=0.0, atol=0.0) and self.name == other.name
 
-    __hash__ = None  # type: ignore[assignment]
+    __hash__ = None  # type: ignore[assignment]  # unhashable (value equality); typeshed declares a method
 
     def to_dict(self) -> dict:
         """JSON-serialisable description; ``Camera.from_dict`` inverts it exactly."""

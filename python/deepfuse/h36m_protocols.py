@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validate import as_bool, as_float_array, as_int, as_int_array, check_finite, int_value
+from ._validate import as_bool, as_float_array, as_int, as_int_array, as_path, check_finite, int_value
 from .data.h36m import DAMAGED_SEQUENCES, PROTOCOLS, TEST_STRIDE, TRAIN_STRIDE
 from .errors import AllocationError, ArgumentError, ShapeError
 from .sample import subject_id
@@ -333,10 +333,10 @@ def protocol_table(
             f"expected a trial of one of {', '.join(H36M_ACTIONS)}"
         )
     err = _frame_errors(pr[idx][:, cols], g[idx][:, cols], metric, root_relative)
-    for a in H36M_ACTIONS:
-        m = acts == a
+    for act in H36M_ACTIONS:
+        m = acts == act
         if m.any():
-            out.actions[a] = (float(err[m].mean()), int(m.sum()))
+            out.actions[act] = (float(err[m].mean()), int(m.sum()))
     out.mean_of_actions = float(np.mean([v for v, _ in out.actions.values()]))
     out.all_frames = float(err.mean())
     out.num_frames = int(idx.size)
@@ -458,18 +458,22 @@ def evaluate_protocols(
     (17 joints, 4 cameras); shards : a ``deepfuse convert`` folder of a Human3.6M root (or a
     list of them) holding the test subjects (S9, S11). Returns ``{"stage1" | "stage2":
     {"p1/h36m17": ProtocolTable, "p1/h36m14": ..., "p2/...": ...}}`` (:func:`protocol_table`);
-    :func:`format_tables` prints them. Raises ArgumentError when the shards hold no test frame.
+    :func:`format_tables` prints them. Raises ArgumentError when the shards hold no test frame,
+    :class:`~deepfuse.errors.DTypeError` (before loading the model) for a ``shards`` value that
+    is no path (bytes, None, ...).
     """
     from .evaluation import Selection, collect_predictions, load_models, open_source
 
     protocols, joints = _protocols(protocols), _joint_sets(joints)  # before the (slow) model load
     root_relative = as_bool(root_relative, "root_relative")
     exclude_damaged = as_bool(exclude_damaged, "exclude_damaged")
+    one = isinstance(shards, (str, bytes)) or not isinstance(shards, Sequence)
+    paths = [shards] if one else list(shards)
+    folders = [as_path(p, "shards" if one else f"shards[{i}]", "folder") for i, p in enumerate(paths)]
     models = load_models(weights, None, None, device)
     test_subjects = sorted({s for p in protocols for s in PROTOCOLS[p].test})
     sel = Selection(split="all", subjects=tuple(test_subjects), stride=TEST_STRIDE, batch_size=batch_size)
-    paths = [shards] if isinstance(shards, (str, bytes)) or not isinstance(shards, Sequence) else list(shards)
-    sources = [open_source(p, sel, models, ()) for p in paths]
+    sources = [open_source(p, sel, models, ()) for p in folders]
     preds = collect_predictions(models, sources, baseline=False, progress=progress)
     if preds.num_frames == 0:
         raise ArgumentError(f"{paths}: no frames to evaluate")

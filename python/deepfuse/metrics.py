@@ -49,7 +49,7 @@ import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, overload
 
 import numpy as np
 
@@ -174,6 +174,18 @@ def joint_distances(pred: Any, gt: Any) -> np.ndarray:
     return err
 
 
+@overload
+def procrustes_align(
+    pred: Any, gt: Any, *, scale: bool = ..., return_transform: Literal[False] = ...
+) -> np.ndarray: ...
+@overload
+def procrustes_align(
+    pred: Any, gt: Any, *, scale: bool = ..., return_transform: Literal[True]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]: ...
+@overload
+def procrustes_align(
+    pred: Any, gt: Any, *, scale: bool = ..., return_transform: bool
+) -> np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]: ...
 def procrustes_align(
     pred: Any, gt: Any, *, scale: bool = True, return_transform: bool = False
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -287,11 +299,13 @@ def _indices(idx: Any, where: str) -> tuple[int, ...]:
         items = list(idx)
     except TypeError as exc:
         raise ArgumentError(f"{where}: expected a sequence of joint indices, got {idx!r}") from exc
-    out = tuple(int_value(i) for i in items)
-    for k, (v, i) in enumerate(zip(out, items)):
+    out: list[int] = []
+    for k, i in enumerate(items):
+        v = int_value(i)
         if v is None:
             raise ArgumentError(f"{where}: indices[{k}]: expected an integer joint index, got {i!r}")
-    return out  # type: ignore[return-value]
+        out.append(v)
+    return tuple(out)
 
 
 def _norm_dataset(dataset: str | None) -> str | None:
@@ -487,6 +501,8 @@ class Results:
 
     rows: tuple[ResultRow, ...]
     meta: dict = dataclasses.field(default_factory=dict)
+    #: The rows by :meth:`ResultRow.key` (built in ``__post_init__``; not an argument).
+    _index: dict[tuple[str, str, str, str, str], ResultRow] = dataclasses.field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rows", tuple(self.rows))
@@ -529,7 +545,8 @@ class Results:
     def get(self, stage: str, joint_set: str | None = None, metric: str = "mpjpe", breakdown: str = "overall",
             group: str = "all") -> ResultRow | None:  # fmt: skip
         """The row of these keys, or None."""
-        return self._index.get((stage, self._js(joint_set), metric, breakdown, group))
+        js = self._js(joint_set)  # None only when there are no rows
+        return None if js is None else self._index.get((stage, js, metric, breakdown, group))
 
     def value(self, stage: str, joint_set: str | None = None, metric: str = "mpjpe", breakdown: str = "overall",
               group: str = "all") -> float:  # fmt: skip
@@ -656,7 +673,7 @@ def _results_from_dict(d: Any, path: Any = None) -> Results:
         count = None if isinstance(n, (bool, np.bool_)) else int_value(n)
         if count is None or count < 0:
             raise bad(f"rows[{i}]: count must be a non-negative integer, got {n!r}")
-        rows.append(ResultRow(*r[:5], None if v is None else float(v), count))
+        rows.append(ResultRow(r[0], r[1], r[2], r[3], r[4], None if v is None else float(v), count))
     return Results(tuple(rows), dict(meta or {}))
 
 

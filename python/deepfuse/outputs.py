@@ -40,7 +40,7 @@ import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 
@@ -252,6 +252,12 @@ def _c3d_bytes(track: PoseTrack, rate: float) -> bytes:
     return buf.getvalue()
 
 
+class _NpzExtra(TypedDict, total=False):
+    """The optional arrays of :func:`write_npz`."""
+
+    expected_error_mm: np.ndarray
+
+
 def write_npz(path: str | os.PathLike, track: PoseTrack) -> Path:
     """Write ``track`` to an ``.npz`` (arrays ``names``, ``frames``, ``joints``, ``centers``,
     ``confidence`` and, when the track has it, ``expected_error_mm``), atomically. Returns the path.
@@ -260,7 +266,7 @@ def write_npz(path: str | os.PathLike, track: PoseTrack) -> Path:
     check_target(path)
     track = _check_track(track)
     _check_joints(track, ".npz")
-    extra = {} if track.expected_error is None else {"expected_error_mm": track.expected_error}
+    extra: _NpzExtra = {} if track.expected_error is None else {"expected_error_mm": track.expected_error}
     with atomic_path(path) as tmp:
         with open(tmp, "xb") as fh:
             np.savez(fh, names=np.array(track.names), frames=track.frames, joints=track.joints,

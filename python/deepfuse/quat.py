@@ -88,6 +88,7 @@ def identity(shape: int | tuple[int, ...] = ()) -> np.ndarray:
     def is_int(d: Any) -> bool:
         return isinstance(d, (int, np.integer)) and not isinstance(d, (bool, np.bool_))
 
+    items: list[Any]  # the dimensions as given (anything for a bad shape), checked below
     if is_int(shape):
         items = [shape]
     elif isinstance(shape, (str, bytes)) or not isinstance(shape, (Iterable, np.ndarray)):

@@ -45,7 +45,7 @@ import os
 import re
 import sys
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import Field, dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -510,9 +510,11 @@ class _Section:
     ``from_dict`` with unknown keys as errors, ``to_dict`` as plain JSON values."""
 
     section: ClassVar[str] = ""
+    #: Set on every subclass by ``@dataclass`` (declared here for type checkers: ``fields(self)``).
+    __dataclass_fields__: ClassVar[dict[str, Field[Any]]]
 
     def __post_init__(self) -> None:
-        for f in fields(self):  # type: ignore[arg-type]
+        for f in fields(self):
             value = f.metadata["spec"].check(self.key(f.name), getattr(self, f.name))
             object.__setattr__(self, f.name, value)
 
@@ -523,12 +525,12 @@ class _Section:
     @classmethod
     def keys(cls) -> list[str]:
         """The section's key names, in declaration order."""
-        return [f.name for f in fields(cls)]  # type: ignore[arg-type]
+        return [f.name for f in fields(cls)]
 
     @classmethod
     def spec(cls, name: str) -> _Spec:
         """The check (type, range, limit) of key ``name`` of this section."""
-        return next(f.metadata["spec"] for f in fields(cls) if f.name == name)  # type: ignore[arg-type]
+        return next(f.metadata["spec"] for f in fields(cls) if f.name == name)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Any:
@@ -543,7 +545,7 @@ class _Section:
 
     def to_dict(self) -> dict[str, Any]:
         """``{key: value}`` of plain JSON values (tuples as lists); :meth:`from_dict` reads it back."""
-        return {f.name: _plain(getattr(self, f.name)) for f in fields(self)}  # type: ignore[arg-type]
+        return {f.name: _plain(getattr(self, f.name)) for f in fields(self)}
 
 
 def _plain(v: Any) -> Any:
@@ -1228,11 +1230,11 @@ def _resolve_chain(spec: str | os.PathLike | Mapping[str, Any]) -> tuple[dict[st
         chain.append((here, text, data))
         parent = data.get("extends")
         if parent is not None and (not isinstance(parent, (str, os.PathLike)) or not os.fspath(parent).strip()):
-            where = _where(chain[-1:], "extends")
+            set_at = _where(chain[-1:], "extends")
             raise _config_error(
                 "extends",
                 f"extends: expected a file or preset name, got {_short(parent)}"
-                + (f" (set at {where})" if where else ""),
+                + (f" (set at {set_at})" if set_at else ""),
             )
         if parent is not None and here is not None and not Path(parent).is_absolute():
             rel = here.parent / str(parent)

@@ -30,7 +30,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, overload
 
 import numpy as np
 
@@ -302,6 +302,10 @@ def _looks_like(obj: Any) -> str:
     return f"no 'format' entry; entries: {_entry_list(obj)}"
 
 
+@overload
+def _ck_entry(ck: dict, key: str, what: str, path: Path, *, required: Literal[True] = ...) -> dict: ...
+@overload
+def _ck_entry(ck: dict, key: str, what: str, path: Path, *, required: bool) -> dict | None: ...
 def _ck_entry(ck: dict, key: str, what: str, path: Path, *, required: bool = True) -> dict | None:
     """The checkpoint entry ``key``, which must be a dict (None where it is not ``required`` and
     missing or None); else :class:`~deepfuse.errors.FormatError` naming the entry."""

@@ -16,8 +16,10 @@ import os
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .._atomic import atomic_write_text as _atomic_write_text
+from ..errors import ArgumentError
 from ..geometry import Camera
 from ..skeleton import IMU_NAMES, TC_JOINTS
 from ._rot import CANON_TO_VICON, Q_CANON_TO_VICON, qmul
@@ -44,8 +46,8 @@ def atomic_write_text(path: Path, text: str) -> None:
     _atomic_write_text(path, text, encoding="ascii")
 
 
-def _fmt(arr: np.ndarray, prec: int) -> np.ndarray:
-    """Element-wise fixed-point strings; ``-0.000`` normalised to ``0.000``."""
+def _fmt(arr: ArrayLike, prec: int) -> np.ndarray:
+    """Element-wise fixed-point strings (same shape as ``arr``); ``-0.000`` normalised to ``0.000``."""
     a = np.round(np.asarray(arr, dtype=np.float64), prec) + 0.0  # +0.0 turns -0.0 into 0.0
     out = np.char.mod(f"%.{prec}f", a)
     zero = "-" + "0." + "0" * prec
@@ -163,12 +165,14 @@ def choose_codec() -> tuple[str, str]:
 class MatteVideoWriter:
     """Write (H, W) uint8 mattes to a lossy gray video (``.mp4``), atomically on :meth:`close`.
 
-    codec/pix_fmt : see :func:`choose_codec`. crf : x264 quality (higher = lossier).
+    codec/pix_fmt : see :func:`choose_codec` (a codec that is no video encoder, e.g. ``"aac"``, is
+    an :class:`~deepfuse.errors.ArgumentError`). crf : x264 quality (higher = lossier).
     """
 
     def __init__(self, path: Path, width: int, height: int, fps: float = 60.0, codec: str | None = None,
                  pix_fmt: str | None = None, crf: int = 23, preset: str = "superfast", threads: int = 1):  # fmt: skip
         import av
+        from av.video.stream import VideoStream
 
         if codec is None:
             codec, pix_fmt = choose_codec()
@@ -177,6 +181,9 @@ class MatteVideoWriter:
         self._tmp = self.path.with_name("." + self.path.name + ".tmp.mp4")
         self._c = av.open(str(self._tmp), "w", format="mp4")
         st = self._c.add_stream(codec, rate=int(round(fps)))
+        if not isinstance(st, VideoStream):
+            self._c.close()
+            raise ArgumentError(f"codec: {codec!r} is not a video encoder ({st.type} codec)")
         st.width, st.height = int(width), int(height)
         st.pix_fmt = pix_fmt or "yuv420p"
         if codec == "libx264":
