@@ -368,8 +368,13 @@ def test_calibrate_api_arguments_are_checked_first(tmp_path, no_loading):
             calib.calibrate_weights(w, tmp_path, bins=bad)
     with pytest.raises(ArgumentError, match="unknown selection field.*splitt"):
         calib.calibrate_weights(w, tmp_path, splitt="val")  # was a raw TypeError from Selection
-    with pytest.raises(ArgumentError, match="selection"):
-        calib.calibrate_weights(w, tmp_path, stride=None)  # int(None) inside Selection
+    # Selection's own errors come through as they are, naming the field (not re-wrapped)
+    with pytest.raises(DTypeError, match=r"^stride: must be a positive integer, got None$"):
+        calib.calibrate_weights(w, tmp_path, stride=None)
+    with pytest.raises(ArgumentError, match=r"^stride: must be a positive integer, got 0$"):
+        calib.calibrate_weights(w, tmp_path, stride=0)
+    with pytest.raises(DTypeError, match=r"^split: expected a split name \(str\) or None, got int$"):
+        calib.calibrate_weights(w, tmp_path, split=3)
     with pytest.raises(DTypeError, match="weights"):
         calib.calibrate_weights(None, tmp_path)
     with pytest.raises(DTypeError, match="out"):

@@ -79,10 +79,7 @@ def calibrate_weights(
         raise ArgumentError(f"calibrate_weights: unknown selection field(s) {', '.join(unknown)}; "
                             f"expected {', '.join(sorted(fields))}")  # fmt: skip
     selection.setdefault("split", "val")
-    try:
-        sel = Selection(**selection)
-    except TypeError as exc:  # e.g. int(None) inside Selection's checks
-        raise ArgumentError(f"selection: {exc}") from exc
+    sel = Selection(**selection)  # DTypeError / ArgumentError naming the field
     modes = parse_center_modes(center)
     paths = [data] if isinstance(data, (str, os.PathLike)) else list(data or [])
     if not paths:

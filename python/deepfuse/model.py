@@ -28,13 +28,17 @@ Quick start::
 from __future__ import annotations
 
 import math
+import numbers
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .errors import ArgumentError, DTypeError
 from .geometry import index_to_local, local_to_index
 from .skeleton import IMU_BONE_START, TC_JOINTS
 
@@ -219,6 +223,87 @@ def pose_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 # ----------------------------------------------------------------------------------------------
 
 
+#: What None means for each optional mm field of :class:`DeepFuseConfig` (for messages).
+_DEFAULT_MM = {
+    "heatmap_sigma": "one heatmap voxel",
+    "bone_radius": "one heatmap voxel",
+    "bone_temperature": "a quarter heatmap voxel",
+}
+
+
+def _short(value: Any, limit: int = 120) -> str:
+    """``repr(value)`` for a message: shortened past ``limit`` characters, and safe for integers
+    too long to print (``repr`` of one past ``sys.get_int_max_str_digits()`` digits raises)."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 400:
+        return f"an integer of about {int(value.bit_length() * math.log10(2)) + 1} digits"
+    try:
+        text = repr(value)
+    except (ValueError, RecursionError):
+        return f"a {type(value).__name__}"
+    return text if len(text) <= limit else text[: limit - 5] + "[...]"
+
+
+def _is_bool(value: Any) -> bool:
+    """Whether ``value`` is a Python or NumPy bool (never a number here)."""
+    return isinstance(value, (bool, np.bool_))
+
+
+def _config_int(name: str, value: Any, what: str, lowest: int | None = None, message: str | None = None) -> int:
+    """``DeepFuseConfig.<name>`` as an ``int`` (>= ``lowest`` unless None): an integer (Python or
+    NumPy) or a float holding one. Raises DTypeError for a non-number or a bool, ArgumentError
+    for a fraction, a non-finite float or a value below ``lowest``; ``message`` replaces the
+    default ``"DeepFuseConfig.<name>: must be <what>, got <value>"``."""
+    msg = message or f"DeepFuseConfig.{name}: must be {what}, got {_short(value)}"
+    if _is_bool(value) or not isinstance(value, numbers.Real):
+        raise DTypeError(msg)
+    if isinstance(value, numbers.Integral):
+        n = int(value)
+    else:
+        try:
+            f = float(value)
+        except OverflowError:
+            raise ArgumentError(msg) from None
+        if not (math.isfinite(f) and f.is_integer()):
+            raise ArgumentError(msg)
+        n = int(f)
+    if lowest is not None and n < lowest:
+        raise ArgumentError(msg)
+    return n
+
+
+def _config_real(name: str, value: Any, what: str) -> float:
+    """``DeepFuseConfig.<name>`` as a float (inf for a number too large for one; the caller
+    checks the range): DTypeError naming the field for a non-number or a bool."""
+    if _is_bool(value) or not isinstance(value, numbers.Real):
+        raise DTypeError(f"DeepFuseConfig.{name}: must be {what}, got {_short(value)}")
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf if value > 0 else -math.inf
+
+
+def _config_bool(name: str, value: Any) -> bool:
+    """``DeepFuseConfig.<name>`` as a ``bool``: DTypeError naming the field for anything else."""
+    if not _is_bool(value):
+        raise DTypeError(f"DeepFuseConfig.{name}: must be True or False, got {_short(value)}")
+    return bool(value)
+
+
+def _config_joint_indices(value: Any) -> tuple[int, ...]:
+    """``DeepFuseConfig.imu_bone_start`` as a tuple of ``int``: a sequence of integers (Python or
+    NumPy, or floats holding one). DTypeError for a non-sequence (a string included) or an entry
+    that is no number, ArgumentError for a fractional or non-finite entry."""
+    msg = f"DeepFuseConfig.imu_bone_start: must be a sequence of joint indices (or None), got {_short(value)}"
+    if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, Iterable):
+        raise DTypeError(msg)
+    try:
+        entries = tuple(value)
+    except TypeError:  # an Iterable that cannot be iterated (a 0-d NumPy array)
+        raise DTypeError(msg) from None
+    msg = f"DeepFuseConfig.imu_bone_start: indices must be integers, got {_short(entries)}"
+    return tuple(_config_int("imu_bone_start", i, "", message=msg) for i in entries)
+
+
 @dataclass
 class DeepFuseConfig:
     """Everything that defines a DeepFuse network; ``to_dict``/``from_dict`` for checkpoints.
@@ -279,66 +364,107 @@ class DeepFuseConfig:
     loss_scale: float = 1e-6
 
     def __post_init__(self) -> None:
+        """Check every field (:class:`~deepfuse.errors.DTypeError` for a wrong type,
+        :class:`~deepfuse.errors.ArgumentError` for a bad value, both naming the field) and
+        normalise: integer fields to ``int``, flags to ``bool``, ``imu_bone_start`` to a tuple of
+        ``int``, the mm fields ``voxel_size`` / ``heatmap_sigma`` / ``bone_radius`` /
+        ``bone_temperature`` to ``float`` (None resolved to its default)."""
         for name in ("num_cameras", "num_joints", "input_resolution", "heatmap_resolution",
                      "stem_channels", "channels", "num_imus", "fc_pool"):  # fmt: skip
-            v = getattr(self, name)
-            if isinstance(v, bool) or int(v) != v or v < (0 if name == "num_imus" else 1):
-                what = "a non-negative" if name == "num_imus" else "a positive"
-                raise ValueError(f"DeepFuseConfig.{name}: must be {what} integer, got {v!r}")
+            lowest = 0 if name == "num_imus" else 1
+            what = "a non-negative integer" if lowest == 0 else "a positive integer"
+            setattr(self, name, _config_int(name, getattr(self, name), what, lowest))
+        for name in ("channel_increase", "depth", "num_blocks"):
+            setattr(self, name, _config_int(name, getattr(self, name), "a non-negative integer", 0))
+        for name in ("stage2_features", "vision_only", "soft_bones"):
+            setattr(self, name, _config_bool(name, getattr(self, name)))
         self._resolve_bone_start()
         r, d = self.input_resolution, self.heatmap_resolution
         f = r // d
         if r % d or f & (f - 1):
-            raise ValueError(
-                f"DeepFuseConfig: input_resolution / heatmap_resolution must be a power of two, got {r} / {d}"
+            raise ArgumentError(
+                "DeepFuseConfig: input_resolution / heatmap_resolution must be a power of two, "
+                f"got {_short(r)} / {_short(d)}"
             )
+        stride_msg = f"DeepFuseConfig.stem_stride: must be 1 or 2 (and <= {_short(f)}), got {_short(self.stem_stride)}"
+        self.stem_stride = _config_int("stem_stride", self.stem_stride, "1 or 2", 1, message=stride_msg)
         if self.stem_stride not in (1, 2) or self.stem_stride > f:
-            raise ValueError(f"DeepFuseConfig.stem_stride: must be 1 or 2 (and <= {f}), got {self.stem_stride}")
-        if self.depth < 0 or d % (2**self.depth) or d // (2**self.depth) < 2:
-            raise ValueError(
-                f"DeepFuseConfig.depth: heatmap_resolution {d} must be divisible by 2**depth with at "
-                f"least 2 voxels left at the bottom, got depth={self.depth}"
+            raise ArgumentError(stride_msg)
+        # 2**depth > d (depth >= d.bit_length()) leaves < 2 voxels: refused before computing the power
+        if self.depth >= d.bit_length() or d % (2**self.depth) or d // (2**self.depth) < 2:
+            raise ArgumentError(
+                f"DeepFuseConfig.depth: heatmap_resolution {_short(d)} must be divisible by 2**depth with at "
+                f"least 2 voxels left at the bottom, got depth={_short(self.depth)}"
             )
-        if self.num_blocks < 0 or self.channel_increase < 0:
-            raise ValueError("DeepFuseConfig: num_blocks and channel_increase must be >= 0")
+        if not isinstance(self.head, str):
+            raise DTypeError(f"DeepFuseConfig.head: expected one of {HEADS}, got {_short(self.head)}")
         if self.head not in HEADS:
-            raise ValueError(f"DeepFuseConfig.head: expected one of {HEADS}, got {self.head!r}")
-        if not self.theta > 0:
-            raise ValueError(f"DeepFuseConfig.theta: must be > 0, got {self.theta}")
+            raise ArgumentError(f"DeepFuseConfig.head: expected one of {HEADS}, got {_short(self.head)}")
+        theta = _config_real("theta", self.theta, "a finite number > 0")
+        if not (math.isfinite(theta) and theta > 0):
+            raise ArgumentError(f"DeepFuseConfig.theta: must be a finite number > 0, got {_short(self.theta)}")
         if d % self.fc_pool:
-            raise ValueError(f"DeepFuseConfig.fc_pool: must divide heatmap_resolution {d}, got {self.fc_pool}")
+            raise ArgumentError(
+                f"DeepFuseConfig.fc_pool: must divide heatmap_resolution {_short(d)}, got {_short(self.fc_pool)}"
+            )
         if len(self.imu_bone_start) != self.num_imus:
-            raise ValueError(
-                f"DeepFuseConfig.imu_bone_start: needs num_imus={self.num_imus} entries, got {len(self.imu_bone_start)}"
+            raise ArgumentError(
+                f"DeepFuseConfig.imu_bone_start: needs num_imus={_short(self.num_imus)} entries, "
+                f"got {len(self.imu_bone_start)}"
             )
         if any(not 0 <= i < self.num_joints for i in self.imu_bone_start):
-            raise ValueError(
-                f"DeepFuseConfig.imu_bone_start: indices must be in [0, {self.num_joints}), got {self.imu_bone_start}"
+            raise ArgumentError(
+                f"DeepFuseConfig.imu_bone_start: indices must be in [0, {_short(self.num_joints)}), "
+                f"got {_short(self.imu_bone_start)}"
             )
-        if not 0 <= self.random_shut_p <= 1:
-            raise ValueError(f"DeepFuseConfig.random_shut_p: must be in [0, 1], got {self.random_shut_p}")
-        if not (math.isfinite(self.loss_scale) and self.loss_scale > 0):  # <= 0: gradient ascent or no training
-            raise ValueError(f"DeepFuseConfig.loss_scale: must be a finite number > 0, got {self.loss_scale}")
-        if self.bone_max_length is not None and not self.bone_max_length > 0:
-            raise ValueError(
-                f"DeepFuseConfig.bone_max_length: must be > 0 (or None: half-lines), got {self.bone_max_length}"
+        p = _config_real("random_shut_p", self.random_shut_p, "in [0, 1]")
+        if not 0 <= p <= 1:
+            raise ArgumentError(f"DeepFuseConfig.random_shut_p: must be in [0, 1], got {_short(self.random_shut_p)}")
+        scale = _config_real("loss_scale", self.loss_scale, "a finite number > 0")
+        if not (math.isfinite(scale) and scale > 0):  # <= 0: gradient ascent or no training
+            raise ArgumentError(
+                f"DeepFuseConfig.loss_scale: must be a finite number > 0, got {_short(self.loss_scale)}"
             )
-        hv = self.heatmap_voxel_size
-        self.voxel_size = float(self.voxel_size)
-        self.heatmap_sigma = float(hv if self.heatmap_sigma is None else self.heatmap_sigma)
-        self.bone_radius = float(hv if self.bone_radius is None else self.bone_radius)
-        self.bone_temperature = float(hv / 4 if self.bone_temperature is None else self.bone_temperature)
-        if not (self.voxel_size > 0 and self.heatmap_sigma > 0 and self.bone_radius >= 0 and self.bone_temperature > 0):
-            raise ValueError(
-                "DeepFuseConfig: voxel_size, heatmap_sigma, bone_temperature must be > 0 and bone_radius >= 0"
+        if self.bone_max_length is not None:
+            what = "a finite number > 0 (or None: half-lines)"
+            length = _config_real("bone_max_length", self.bone_max_length, what)
+            if not (math.isfinite(length) and length > 0):
+                raise ArgumentError(
+                    f"DeepFuseConfig.bone_max_length: must be {what}, got {_short(self.bone_max_length)}"
+                )
+        voxel_size = _config_real("voxel_size", self.voxel_size, "a finite number > 0")
+        if not (math.isfinite(voxel_size) and voxel_size > 0):
+            raise ArgumentError(
+                f"DeepFuseConfig.voxel_size: must be a finite number > 0, got {_short(self.voxel_size)}"
             )
+        self.voxel_size = voxel_size
+        try:
+            hv = self.heatmap_voxel_size
+        except OverflowError:  # a resolution too large for a float
+            hv = math.inf
+        if not (math.isfinite(hv) and hv > 0):
+            raise ArgumentError(
+                "DeepFuseConfig.voxel_size: the heatmap voxel size voxel_size * input_resolution / "
+                f"heatmap_resolution must be a finite number > 0, got {hv!r}"
+            )
+        for name, default, lowest in (("heatmap_sigma", hv, "> 0"), ("bone_radius", hv, ">= 0"),
+                                      ("bone_temperature", hv / 4, "> 0")):  # fmt: skip
+            what = f"a finite number {lowest} (or None: {_DEFAULT_MM[name]})"
+            given = getattr(self, name)
+            value = default if given is None else _config_real(name, given, what)
+            if not (math.isfinite(value) and (value >= 0 if lowest == ">= 0" else value > 0)):
+                raise ArgumentError(
+                    f"DeepFuseConfig.{name}: must be {what}, got {_short(value if given is None else given)}"
+                )
+            setattr(self, name, value)
 
     def _resolve_bone_start(self) -> None:
-        """Fill ``imu_bone_start`` when it is None (see the class docstring)."""
+        """Fill ``imu_bone_start`` when it is None (see the class docstring); check a given one is
+        a sequence of integers and make it a tuple of ``int``."""
         if self.num_imus == 0:
             self.vision_only = True  # nothing to fuse
         if self.imu_bone_start is not None:
-            self.imu_bone_start = tuple(int(i) for i in self.imu_bone_start)
+            self.imu_bone_start = _config_joint_indices(self.imu_bone_start)
             return
         if self.num_imus == 0:
             self.imu_bone_start = ()
@@ -347,9 +473,9 @@ class DeepFuseConfig:
         elif self.vision_only:
             self.num_imus, self.imu_bone_start = 0, ()
         else:
-            raise ValueError(
-                f"DeepFuseConfig.imu_bone_start: no default start joints for num_joints={self.num_joints} with "
-                f"num_imus={self.num_imus}; give one start joint per IMU, or num_imus=0 (no IMU-bone layer)"
+            raise ArgumentError(
+                f"DeepFuseConfig.imu_bone_start: no default start joints for num_joints={_short(self.num_joints)} "
+                f"with num_imus={_short(self.num_imus)}; give one start joint per IMU, or num_imus=0 (no IMU-bone layer)"
             )
 
     @property
@@ -371,10 +497,12 @@ class DeepFuseConfig:
     @classmethod
     def from_dict(cls, d: dict) -> DeepFuseConfig:
         """Inverse of :meth:`to_dict`; unknown keys are an error (they mean a different version)."""
+        if not isinstance(d, Mapping):
+            raise DTypeError(f"DeepFuseConfig.from_dict: expected a dict, got {type(d).__name__}")
         known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
+        unknown = sorted(set(d) - known, key=str)  # key: non-string keys do not compare with strings
         if unknown:
-            raise ValueError(f"DeepFuseConfig.from_dict: unknown keys {unknown}")
+            raise ArgumentError(f"DeepFuseConfig.from_dict: unknown keys {_short(unknown, 400)}")
         return cls(**d)
 
     @classmethod
