@@ -279,7 +279,7 @@ def _config_real(name: str, value: Any, what: str) -> float:
     try:
         return float(value)
     except OverflowError:
-        return math.inf if value > 0 else -math.inf
+        return -math.inf if value < 0 else math.inf
 
 
 def _config_bool(name: str, value: Any) -> bool:
@@ -407,12 +407,13 @@ class DeepFuseConfig:
             raise ArgumentError(
                 f"DeepFuseConfig.fc_pool: must divide heatmap_resolution {_short(d)}, got {_short(self.fc_pool)}"
             )
-        if len(self.imu_bone_start) != self.num_imus:
+        starts = self.imu_bone_start
+        assert starts is not None  # _resolve_bone_start filled it
+        if len(starts) != self.num_imus:
             raise ArgumentError(
-                f"DeepFuseConfig.imu_bone_start: needs num_imus={_short(self.num_imus)} entries, "
-                f"got {len(self.imu_bone_start)}"
+                f"DeepFuseConfig.imu_bone_start: needs num_imus={_short(self.num_imus)} entries, got {len(starts)}"
             )
-        if any(not 0 <= i < self.num_joints for i in self.imu_bone_start):
+        if any(not 0 <= i < self.num_joints for i in starts):
             raise ArgumentError(
                 f"DeepFuseConfig.imu_bone_start: indices must be in [0, {_short(self.num_joints)}), "
                 f"got {_short(self.imu_bone_start)}"
@@ -447,16 +448,16 @@ class DeepFuseConfig:
                 "DeepFuseConfig.voxel_size: the heatmap voxel size voxel_size * input_resolution / "
                 f"heatmap_resolution must be a finite number > 0, got {hv!r}"
             )
-        for name, default, lowest in (("heatmap_sigma", hv, "> 0"), ("bone_radius", hv, ">= 0"),
-                                      ("bone_temperature", hv / 4, "> 0")):  # fmt: skip
-            what = f"a finite number {lowest} (or None: {_DEFAULT_MM[name]})"
-            given = getattr(self, name)
-            value = default if given is None else _config_real(name, given, what)
-            if not (math.isfinite(value) and (value >= 0 if lowest == ">= 0" else value > 0)):
+        for key, default, bound in (("heatmap_sigma", hv, "> 0"), ("bone_radius", hv, ">= 0"),
+                                    ("bone_temperature", hv / 4, "> 0")):  # fmt: skip
+            want = f"a finite number {bound} (or None: {_DEFAULT_MM[key]})"
+            given = getattr(self, key)
+            value = default if given is None else _config_real(key, given, want)
+            if not (math.isfinite(value) and (value >= 0 if bound == ">= 0" else value > 0)):
                 raise ArgumentError(
-                    f"DeepFuseConfig.{name}: must be {what}, got {_short(value if given is None else given)}"
+                    f"DeepFuseConfig.{key}: must be {want}, got {_short(value if given is None else given)}"
                 )
-            setattr(self, name, value)
+            setattr(self, key, value)
 
     def _resolve_bone_start(self) -> None:
         """Fill ``imu_bone_start`` when it is None (see the class docstring); check a given one is
@@ -491,7 +492,7 @@ class DeepFuseConfig:
     def to_dict(self) -> dict:
         """Plain JSON-/``torch.load(weights_only=True)``-safe dict (tuples become lists)."""
         d = asdict(self)
-        d["imu_bone_start"] = list(self.imu_bone_start)
+        d["imu_bone_start"] = list(self.imu_bone_start or ())  # never None after __post_init__
         return d
 
     @classmethod
@@ -636,6 +637,9 @@ class FCHead(nn.Module):
 class DeepFuse(nn.Module):
     """Two-stage DeepFuse network. See the module docstring for frames and units."""
 
+    #: (num_imus,) int64 buffer: the joint each IMU bone starts at (``config.imu_bone_start``)
+    bone_start: torch.Tensor
+
     def __init__(self, config: DeepFuseConfig) -> None:
         super().__init__()
         cfg = self.config = config
@@ -680,6 +684,7 @@ class DeepFuse(nn.Module):
         """Heatmaps (B, J, D, D, D) -> joints (B, J, 3) local mm with the configured head."""
         cfg = self.config
         if cfg.head == "fc":
+            assert fc is not None  # built in __init__ for the "fc" head
             return fc(heatmaps)
         idx = soft_argmax_3d(heatmaps, cfg.theta) if cfg.head == "soft" else hard_argmax_3d(heatmaps)
         return index_to_local(idx, cfg.heatmap_resolution, cfg.heatmap_voxel_size)
@@ -733,10 +738,11 @@ class DeepFuse(nn.Module):
             dirs = torch.as_tensor(bone_dirs, device=x.device).to(dtype)
             if not cfg.soft_bones:
                 starts = starts.detach()
+            radius, temperature = cfg.bone_radius, cfg.bone_temperature
+            assert radius is not None and temperature is not None  # resolved in DeepFuseConfig.__post_init__
             bones = bone_volumes(
-                starts, dirs, d, hv, cfg.bone_radius, cfg.bone_max_length,
-                soft=cfg.soft_bones, temperature=cfg.bone_temperature,
-            )  # fmt: skip
+                starts, dirs, d, hv, radius, cfg.bone_max_length, soft=cfg.soft_bones, temperature=temperature
+            )
         pooled = F.max_pool3d(x, self.pool_factor) if self.pool_factor > 1 else x
         y = self.stem2(torch.cat([pooled, h1, bones], dim=1))
         if self.features2 is not None:
@@ -760,7 +766,8 @@ class DeepFuse(nn.Module):
         if tuple(tgt.shape) != tuple(out["j1"].shape):
             raise ValueError(f"DeepFuse.loss: target_local must be {tuple(out['j1'].shape)}, got {tuple(tgt.shape)}")
         if cfg.head == "hard":
-            g = gaussian_heatmaps(tgt.to(out["heatmaps1"].dtype), cfg.heatmap_resolution,
-                                  cfg.heatmap_voxel_size, cfg.heatmap_sigma)  # fmt: skip
+            sigma = cfg.heatmap_sigma
+            assert sigma is not None  # resolved in DeepFuseConfig.__post_init__
+            g = gaussian_heatmaps(tgt.to(out["heatmaps1"].dtype), cfg.heatmap_resolution, cfg.heatmap_voxel_size, sigma)
             return heatmap_mse_loss(out["heatmaps1"], g) + heatmap_mse_loss(out["heatmaps2"], g)
         return cfg.loss_scale * (pose_loss(out["j1"], tgt) + pose_loss(out["j2"], tgt))
