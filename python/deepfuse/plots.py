@@ -22,7 +22,7 @@ import math
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, TypeGuard
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -32,7 +32,7 @@ from matplotlib.ticker import MaxNLocator
 from . import skeleton
 from ._atomic import atomic_write_bytes, check_target
 from .errors import ArgumentError, DTypeError, FormatError, NonFiniteError, ShapeError
-from .metrics import mpjpe
+from .metrics import Results, mpjpe
 
 __all__ = [
     "plot_per_joint_errors",
@@ -70,7 +70,7 @@ def _size(value: Any, name: str, n: int) -> tuple[float, ...]:
     return vals
 
 
-def _new_figure(figsize: tuple[float, float], dpi: Any, layout: str | None = "constrained", *,
+def _new_figure(figsize: tuple[float, float], dpi: Any, layout: Literal["constrained", "compressed", "tight"] | None = "constrained", *,
                 size_name: str = "figsize") -> Figure:  # fmt: skip
     """A figure of ``figsize`` inches (checked, named ``size_name``: the argument it came from)."""
     (d,) = _size(dpi, "dpi", 1)
@@ -120,8 +120,14 @@ def _pick_methods(methods: Sequence[str] | None, available: list[str]) -> list[s
     return picked
 
 
+def _is_results(x: object) -> TypeGuard[Results]:
+    """True for an object with the ``groups`` and ``stages`` of a :class:`deepfuse.metrics.Results`
+    (duck-typed, so an equivalent results object is drawn the same way)."""
+    return hasattr(x, "groups") and hasattr(x, "stages")
+
+
 def plot_per_joint_errors(
-    errors: Mapping[str, Any],
+    errors: Results | Mapping[str, Any],
     path: str | os.PathLike,
     *,
     joint_names: Sequence[str] | None = None,
@@ -145,7 +151,7 @@ def plot_per_joint_errors(
     ``metric``; :class:`ShapeError` when a method lacks joints of the first method (or, for a
     mapping, its joint count differs).
     """
-    if hasattr(errors, "groups") and hasattr(errors, "stages"):  # deepfuse.metrics.Results
+    if isinstance(errors, Results) or _is_results(errors):
         methods = _pick_methods(methods, errors.stages)
         sets = errors.joint_sets
         joint_set = joint_set if joint_set is not None else sets[0]
@@ -471,9 +477,12 @@ def plot_mcv_slices(
         ax.set_yticks([])
         for ri, kind in enumerate(kinds, start=1):
             ax = axes[ri, c]
-            src = vol[c].astype(np.float32) if c < k else h
+            if c < k:
+                src, vmax = vol[c].astype(np.float32), 1.0
+            else:
+                assert h is not None  # the column after the K cameras exists only with a hull
+                src, vmax = h, max(1e-9, float(h.max()))
             img = src[:, :, zi] if kind == "mid" else src.max(axis=2)
-            vmax = 1.0 if c < k else max(1e-9, float(h.max()))
             ax.imshow(img.T, origin="lower", cmap="gray" if c < k else "viridis", vmin=0, vmax=vmax,
                       interpolation="nearest")  # fmt: skip
             label = f"z-slice {zi}" if kind == "mid" else "max over z"

@@ -79,8 +79,8 @@ def _draw_line(img: np.ndarray, p0: np.ndarray, p1: np.ndarray, half: int, color
 def _draw_skeleton(img: np.ndarray, uv: np.ndarray, parents: Sequence[int], color: Sequence[int], half: int) -> None:
     """Bones then joint dots of one (J, 2) projected skeleton (NaN joints are skipped)."""
     h, w = img.shape[:2]
-    segs = [_line_pixels(uv[p], uv[j], w, h) for j, p in enumerate(parents) if p >= 0]
-    segs = [s for s in segs if s is not None]
+    lines = [_line_pixels(uv[p], uv[j], w, h) for j, p in enumerate(parents) if p >= 0]
+    segs = [s for s in lines if s is not None]
     if segs:
         _stamp(img, np.concatenate(segs), half, color)
     for x, y in uv:
@@ -220,18 +220,19 @@ class SkeletonRenderer:
             names.append(("3D view", self.panel_x[-1]))
         self._header = _legend_strip(self.size[0], names, with_gt)
         self._index = [_resample_index(c, b, f) for c, b, f in zip(self.panel_cameras, self._crops, self._factors)]
-        self._view_bg = self._floor_grid() if self.view is not None else None
+        self._view_bg = self._floor_grid(self.view) if self.view is not None else None
 
-    def _floor_grid(self) -> np.ndarray:
-        n = self.view.height
+    def _floor_grid(self, view: Camera) -> np.ndarray:
+        """(n, n, 3) uint8 background of the 3D panel: the floor grid seen by ``view`` (n x n px)."""
+        n = view.height
         img = np.full((n, n, 3), 18, dtype=np.uint8)
         z, lo, hi = self._floor
         lo, hi = np.floor(lo / 500.0) * 500.0, np.ceil(hi / 500.0) * 500.0
         for x in np.arange(lo[0], hi[0] + 1, 500.0):
-            uv = self.view.project([[x, lo[1], z], [x, hi[1], z]])
+            uv = view.project([[x, lo[1], z], [x, hi[1], z]])
             _draw_line(img, uv[0], uv[1], 0, _GRID_COLOR)
         for y in np.arange(lo[1], hi[1] + 1, 500.0):
-            uv = self.view.project([[lo[0], y, z], [hi[0], y, z]])
+            uv = view.project([[lo[0], y, z], [hi[0], y, z]])
             _draw_line(img, uv[0], uv[1], 0, _GRID_COLOR)
         return img
 
@@ -271,6 +272,7 @@ class SkeletonRenderer:
             x = self.panel_x[i]
             out[self.top : self.top + cam.height, x : x + cam.width] = panel
         if self.view is not None:
+            assert self._view_bg is not None  # drawn in __init__ whenever there is a 3D view
             panel = self._view_bg.copy()
             for pose, col in layers:
                 _draw_skeleton(panel, self.view.project(pose, num_threads=1), self.parents, col, 1)

@@ -23,7 +23,7 @@ import re
 from collections.abc import Iterable, Mapping
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 
@@ -132,7 +132,7 @@ def _opt_array(name: str, value: Any, shape: tuple[int | None, ...], dtype: Any)
     return arr
 
 
-def _is_array_like(x: Any) -> bool:
+def _is_array_like(x: object) -> TypeGuard[Iterable[Any]]:
     """True for an iterable that can stand for an array: not a string (it would be split into
     letters), a set or a mapping (no order)."""
     return isinstance(x, Iterable) and not isinstance(x, (str, bytes, Mapping, AbstractSet))
@@ -378,13 +378,17 @@ class InputSpec:
 
     def _checked_table(self) -> tuple[tuple[float, float, float], ...]:
         """``bone_directions`` as a tuple of B >= 1 finite, non-zero (x, y, z) float rows."""
-        table = self.bone_directions
-        bad = f"InputSpec.bone_directions: expected an array of (x, y, z) arrays, got {table!r}"
-        if not _is_array_like(table):
+        # The field holds whatever the caller passed (a list, an ndarray, ...) until this check.
+        raw: object = self.bone_directions
+        bad = f"InputSpec.bone_directions: expected an array of (x, y, z) arrays, got {raw!r}"
+        if not _is_array_like(raw):
             raise DTypeError(bad)
-        if not isinstance(table, np.ndarray):
+        table: np.ndarray | list[Any]
+        if isinstance(raw, np.ndarray):
+            table = raw
+        else:
             try:
-                table = list(table)
+                table = list(raw)
             except TypeError:  # an object whose iteration fails
                 raise DTypeError(bad) from None
             for b, row in enumerate(table):
@@ -406,7 +410,7 @@ class InputSpec:
         if zero.any():
             b = int(np.argmax(zero))
             raise ArgumentError(f"InputSpec.bone_directions[{b}]: zero direction (the table holds unit directions)")
-        return tuple(tuple(float(x) for x in row) for row in arr)
+        return tuple((float(row[0]), float(row[1]), float(row[2])) for row in arr)
 
     @property
     def input_channels(self) -> int:
@@ -446,8 +450,8 @@ class InputSpec:
         """The :class:`~deepfuse.VoxelGrid` of this spec centred at ``center`` (3,) mm, ``yaw`` radians."""
         from .geometry import VoxelGrid
 
-        return VoxelGrid(tuple(float(v) for v in np.asarray(center, dtype=np.float64).reshape(3)), yaw,
-                         self.resolution, self.voxel_size)  # fmt: skip
+        c = np.asarray(center, dtype=np.float64).reshape(3)
+        return VoxelGrid((float(c[0]), float(c[1]), float(c[2])), yaw, self.resolution, self.voxel_size)
 
     @property
     def bone_table(self) -> np.ndarray | None:

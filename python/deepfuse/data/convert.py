@@ -65,8 +65,8 @@ from ..centering import CaptureArea, HullCenterer
 from ..errors import ArgumentError, DeepfuseError, FormatError
 from ..geometry import Camera
 from . import shards as _sh
-from .h36m_convert import H36MSource, detect_dataset
-from .totalcapture import SEEN_SUBJECTS, SPLITS, TotalCapture
+from .h36m_convert import H36MConvertSequence, H36MSource, detect_dataset
+from .totalcapture import SEEN_SUBJECTS, SPLITS, TCSequence, TotalCapture
 
 __all__ = [
     "ConvertConfig",
@@ -231,13 +231,14 @@ def _parse_list(value: Any, kind: type) -> list | None:
     """A list from ``"1,2"`` / ``"S1,S2"`` / ints / names (lower-cased); None stays None."""
     if value is None:
         return None
+    items: list[Any]
     if isinstance(value, str):
         items = [v.strip() for v in value.replace(";", ",").split(",") if v.strip()]
     elif isinstance(value, (int, np.integer)):
         items = [value]
     else:
         items = list(value)
-    out = []
+    out: list[int | str] = []
     for v in items:
         if kind is int:
             s = str(v).strip().lower().lstrip("s")
@@ -434,6 +435,7 @@ class _MatteBatches:
         from concurrent.futures import ThreadPoolExecutor
 
         where = f"S{job.subject} {job.sequence}"
+        assert job.cfg.stride is not None  # fixed for every job: _plan (TotalCapture) or _open_job (Human3.6M)
         self.streams = [_camera_frames(job.seq.matte_source(c), frames, job.cfg.stride, where) for c in job.cam_numbers]
         self.bounds = [(a, min(frames.size, a + batch)) for a in range(0, frames.size, batch)]
         workers = max(1, min(len(self.streams), int(job.task["threads"] or 1)))
@@ -559,29 +561,33 @@ def _open_job(task: dict) -> _Job:
     subject, sequence = int(task["subject"]), str(task["sequence"])
     ds = _open_source(task["root"], cfg, task.get("calibration"), quiet=True)
     cams, cam_numbers = _cameras_of(ds, cfg, subject)
-    h36m = isinstance(ds, H36MSource)
-    seq = ds.open(subject, sequence, cam_numbers) if h36m else ds.open(subject, sequence)
+    h36m_seq: H36MConvertSequence | None = None
+    seq: TCSequence | H36MConvertSequence
+    if isinstance(ds, H36MSource):
+        seq = h36m_seq = ds.open(subject, sequence, cam_numbers)
+    else:
+        seq = ds.open(subject, sequence)
     try:
         n_all = seq.num_frames
         mismatches = seq.mismatches
-        if not h36m:
+        if h36m_seq is None:
             cams = _sequence_cameras(seq, cams, cam_numbers)
     except BaseException:
         seq.close()
         raise
-    if h36m:
+    if h36m_seq is not None:
         frames = convert_frames(subject, n_all, cfg.stride)
         # the shard's ``stride``: the smallest gap between stored frames (the ``frame`` column is
         # authoritative); .mat masks are read by index, videos decoded at that step
         step = int(np.diff(frames).min()) if frames.size > 1 else int(cfg.stride or 1)
-        cfg = replace(cfg, stride=max(step, SEEK_STRIDE) if seq.random_access else step)
+        cfg = replace(cfg, stride=max(step, SEEK_STRIDE) if h36m_seq.random_access else step)
     else:
         frames = np.arange(0, n_all, cfg.stride, dtype=np.int64)
     if cfg.max_frames is not None:
         frames = frames[: cfg.max_frames]
     num_parts = max(1, math.ceil(frames.size / cfg.frames_per_shard)) if frames.size else 0
     out = Path(task["out"])
-    info = dict(seq.attrs(), stride=step) if h36m else {}
+    info = dict(h36m_seq.attrs(), stride=step) if h36m_seq is not None else {}
     return _Job(task, cfg, out, subject, sequence, cams, cam_numbers, seq, frames, num_parts, mismatches, info)
 
 

@@ -47,6 +47,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Set as AbstractSet
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -630,6 +631,7 @@ def _reorder_alternatives(
     imu = seq._load_imu()
     variants = []
     q_imu, q_ref, q_bone = imu.q_imu[:n], imu.q_ref, imu.q_bone_calib
+    assert q_ref is not None and q_bone is not None  # _load_imu reads both calibration files
     # a file read as w-x-y-z that really holds x-y-z-w: true = stored[[3, 0, 1, 2]]
     alt_sens = q_imu[..., [3, 0, 1, 2]]
     # a file read as x-y-z-w that really holds w-x-y-z: stored (w=c3, x=c0, y=c1, z=c2) -> true = stored[[1, 2, 3, 0]]
@@ -677,14 +679,17 @@ def pooled_bone_directions(report: DoctorReport, pairs: Sequence[tuple[int, str]
     ``frame_step``. None when no sequence has usable IMU and ground truth."""
     want = None if pairs is None else {(int(s), str(q).lower()) for s, q in pairs}
     used = [
-        r for r in report.sequences if r.bone_samples is not None and (want is None or (r.subject, r.sequence) in want)
+        (r, r.bone_samples)
+        for r in report.sequences
+        if r.bone_samples is not None and (want is None or (r.subject, r.sequence) in want)
     ]
     if not used:
         return None
-    joints = np.concatenate([r.bone_samples[0] for r in used])
-    bq = np.concatenate([r.bone_samples[1] for r in used])
+    joints = np.concatenate([bs[0] for _, bs in used])
+    bq = np.concatenate([bs[1] for _, bs in used])
     est = skeleton.estimate_imu_bone_directions(joints, bq)
-    return {**est.to_dict(), "sequences": [f"S{r.subject} {r.sequence}" for r in used], "frame_step": BONE_SAMPLE_STEP}
+    names = [f"S{r.subject} {r.sequence}" for r, _ in used]
+    return {**est.to_dict(), "sequences": names, "frame_step": BONE_SAMPLE_STEP}
 
 
 def _check_orientations(
@@ -692,6 +697,7 @@ def _check_orientations(
 ) -> None:
     th = THRESHOLDS
     n = joints.shape[0]
+    assert imu.q_ref is not None and imu.q_bone_calib is not None  # read with the IMU file (seq._load_imu)
     bone_q = bone_orientations_canonical(imu.q_imu[:n], imu.q_ref, imu.q_bone_calib)
     sc = _orientation_scores(bone_q, joints, joint_q)
     rep.metrics.update(sc)
@@ -806,7 +812,7 @@ def _reprojection(rep: SequenceReport, views: Sequence[tuple[str, Camera, Any]],
 
 
 def _check_reprojection(
-    rep: SequenceReport, seq: TCSequence, joints: np.ndarray, sample_frames: int, skip: set[int] = frozenset()
+    rep: SequenceReport, seq: TCSequence, joints: np.ndarray, sample_frames: int, skip: AbstractSet[int] = frozenset()
 ) -> None:
     """:func:`_reprojection` of a TotalCapture sequence, each camera scaled to its mattes' size
     (a size that is no uniform scale of the calibration's is an error)."""
@@ -825,15 +831,15 @@ def _check_reprojection(
             rep.add("error", "unreadable", f"{key}: {exc}", stream=key)
             continue
         pc = camera_for_image_size(cam, size)
+        if pc is None:  # only for a size other than the calibration's
+            rep.add(
+                "error",
+                "matte_size",
+                f"{key}: mattes are {size[0]}x{size[1]} but the calibration says {cam.width}x{cam.height} (not a uniform scale)",
+                stream=key,
+            )
+            continue
         if tuple(size) != tuple(cam.image_size):
-            if pc is None:
-                rep.add(
-                    "error",
-                    "matte_size",
-                    f"{key}: mattes are {size[0]}x{size[1]} but the calibration says {cam.width}x{cam.height} (not a uniform scale)",
-                    stream=key,
-                )
-                continue
             rep.add(
                 "info",
                 "matte_size",
@@ -912,12 +918,13 @@ def _read_streams(rep: SequenceReport, seq: TCSequence) -> tuple[Any, Any, Any, 
         rep.add("error", "unreadable", str(exc), stream="gt_ori")
     broken: set[int] = set()
     for k in range(1, len(seq.cameras) + 1):
-        if seq.paths.get(f"cam{k}") is None:
+        cam_path = seq.paths.get(f"cam{k}")
+        if cam_path is None:
             continue
         try:
             counts[f"cam{k}"] = seq.matte_source(k).num_frames
         except FormatError as exc:
-            hint = "" if Path(seq.paths[f"cam{k}"]).is_dir() else " (truncated or corrupt video?)"
+            hint = "" if Path(cam_path).is_dir() else " (truncated or corrupt video?)"
             rep.add("error", "unreadable", f"cam{k}: {exc}{hint}", stream=f"cam{k}")
             broken.add(k)
     rep.frame_counts = counts

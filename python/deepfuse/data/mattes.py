@@ -504,8 +504,9 @@ def _check_numbering(names: list[str], folder: Path) -> None:
     one common prefix and extension) skip or repeat a number: the images are taken in order, so a
     missing one would silently shift every later frame of the camera. Names without one common
     numbering pattern are not checked."""
-    parts = [_NUMBERED.match(n) for n in names]
-    if len(names) < 2 or not all(parts):
+    found = [_NUMBERED.match(n) for n in names]
+    parts = [m for m in found if m is not None]
+    if len(names) < 2 or len(parts) != len(names):
         return
     if len({(m.group(1).lower(), m.group(3).lower()) for m in parts}) != 1:
         return
@@ -761,6 +762,7 @@ class MatMattes(MatteSource):
             if self._numeric:
                 ds = f["Masks"]
                 return np.asarray(ds[index]), _matlab_class(ds) == "logical"
+            assert self._refs is not None  # _open indexed the references of a non-numeric 'Masks'
             ref = self._refs[index]
             if not ref:
                 raise FormatError(f"'Masks'[{index}]: null object reference", self.path)

@@ -839,6 +839,7 @@ class ShardDataset:
         p = Path(path)
         self.float_dtype = np.dtype(float_dtype)
         self.max_open_files = int(max_open_files)
+        self.manifest: dict | None  # None when opened on one shard file
         if p.is_file() and p.name == MANIFEST_NAME:
             p = p.parent
         if p.is_dir():
@@ -1177,7 +1178,7 @@ def split_indices(keys: tuple, split: str | None, lengths: dict[tuple[int, str],
     from .totalcapture import FRAME_SPLITS, split_frame_mask
 
     subj, seq, frame = keys
-    if is_split(split):
+    if split is not None and is_split(split):
         n = np.array([lengths[(int(s), str(q))] for s, q in zip(subj, seq)], dtype=np.int64)
         return np.flatnonzero(h36m_mask(split, subj, frame, n))
     if split is None or split.lower() not in FRAME_SPLITS:

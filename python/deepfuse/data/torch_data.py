@@ -56,6 +56,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from .. import skeleton
+from ..errors import DTypeError
 from ..geometry import bone_directions_local, local_to_world, rz, world_to_local
 from ..sample import CENTER_MODES, InputSpec, Sample, joint_set_for
 
@@ -120,7 +121,7 @@ def rotate_quarter_turns(mcv: np.ndarray, turns: int, *vectors: np.ndarray, yaw:
     return tuple(out)
 
 
-def shift_voxels(mcv: np.ndarray, shift: Sequence[int], voxel_size: float, *vectors: np.ndarray) -> tuple:
+def shift_voxels(mcv: np.ndarray, shift: Sequence[int] | np.ndarray, voxel_size: float, *vectors: np.ndarray) -> tuple:
     """Move the grid centre by whole voxels along the grid axes, exactly.
 
     mcv : (K, R, R, R). shift : (3,) integers ``n``: the new centre is ``center + Rz(yaw) n s``,
@@ -341,7 +342,7 @@ def _item(
 
 
 def _spec(*, resolution: int, voxel_size: float, cameras: Sequence[Any], num_cameras: int, center: Any,
-          bone_table: np.ndarray, threshold: float, pooling: str, num_joints: int) -> InputSpec:  # fmt: skip
+          bone_table: np.ndarray | None, threshold: float, pooling: str, num_joints: int) -> InputSpec:  # fmt: skip
     names = tuple(str(getattr(c, "name", "") or f"cam{i + 1}") for i, c in enumerate(cameras))
     return InputSpec(
         resolution=int(resolution), voxel_size=float(voxel_size), num_cameras=int(num_cameras),
@@ -403,7 +404,7 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
         max_shift: int = 0,
         bone_directions: Any = None,
         seed: int = 0,
-        indices: Sequence[int] | None = None,
+        indices: Sequence[int] | np.ndarray | None = None,
     ) -> None:
         if isinstance(shards, (str, os.PathLike)):
             raise TypeError(
@@ -424,7 +425,7 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
             raise ValueError(f"random_shut_p: must be in [0, 1], got {random_shut_p}")
         self.random_shut_p = float(random_shut_p) if self.train else 0.0
         self.max_shift = int(max_shift) if self.train else 0
-        self.bone_table = np.asarray(
+        self.bone_table: np.ndarray | None = np.asarray(
             skeleton.IMU_BONE_DIRECTION if bone_directions is None else bone_directions, dtype=np.float64
         )
         if not getattr(shards, "has_imus", True):
@@ -664,7 +665,7 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
 TRAIN_CENTER_MODES = ("hull", "gt", "gt_bbox", "gt_hull_error")
 
 
-def hull_error_offsets(shards: Any, indices: Sequence[int] | None = None) -> np.ndarray:
+def hull_error_offsets(shards: Any, indices: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
     """(M, 3) float64 mm: stored hull centre minus ground-truth root joint, over the frames
     ``indices`` of a :class:`~deepfuse.data.shards.ShardDataset` (all by default) whose hull was
     found (``center_ok``). The distribution ``gt_hull_error`` centring samples from."""
@@ -713,7 +714,7 @@ class MatteShardTorchDataset(_AugmentMixin, Dataset):
         shards: Any,
         *,
         split: str | None = None,
-        indices: Sequence[int] | None = None,
+        indices: Sequence[int] | np.ndarray | None = None,
         train: bool = True,
         resolution: int = 64,
         voxel_size: float = 35.0,
@@ -758,12 +759,12 @@ class MatteShardTorchDataset(_AugmentMixin, Dataset):
         self.center_jitter = float(center_jitter) if self.train else 0.0
         self.max_shift = int(max_shift) if self.train else 0
         self.random_shut_p = float(random_shut_p) if self.train else 0.0
-        self.bone_table = np.asarray(
+        self.bone_table: np.ndarray | None = np.asarray(
             skeleton.IMU_BONE_DIRECTION if bone_directions is None else bone_directions, dtype=np.float64
         )
         if not shards.has_imus:
             self.bone_table = None  # Human3.6M: no IMU, no bone directions
-        self.hull_errors = None
+        self.hull_errors: np.ndarray | None = None
         if self.center_mode == "gt_hull_error":
             off = hull_error_offsets(shards, self.indices) if hull_errors is None else hull_errors
             self.hull_errors = np.asarray(off, dtype=np.float64).reshape(-1, 3)
@@ -811,7 +812,9 @@ class MatteShardTorchDataset(_AugmentMixin, Dataset):
                 offset = offset + rz(yaw) @ (n * self.voxel_size)
         mode = "gt" if self.center_mode == "gt_hull_error" else self.center_mode
         center = self.shards.grid_center(item, mode) + offset + (0.0 if pick is None else pick)
-        return VoxelGrid(tuple(float(c) for c in center), yaw, self.resolution, self.voxel_size), rng
+        # (3,): grid_center is a (3,) centre, offset and pick (3,) mm
+        xyz = (float(center[0]), float(center[1]), float(center[2]))
+        return VoxelGrid(xyz, yaw, self.resolution, self.voxel_size), rng
 
     def __getitem__(self, index: int) -> dict:
         from .shards import voxelize_packed
@@ -862,8 +865,15 @@ class MemoryShards:
 
     @property
     def resolution(self) -> int:
-        """R: voxels per grid side, ``meta["resolution"]`` or else the first item's ``mcv`` size."""
-        return int(self.meta.get("resolution") or self.items[0].mcv.shape[-1])
+        """R: voxels per grid side, ``meta["resolution"]`` or else the first item's ``mcv`` size
+        (:class:`~deepfuse.errors.DTypeError`, a ``TypeError``, when that item has no ``mcv``)."""
+        res = self.meta.get("resolution")
+        if res:
+            return int(res)
+        mcv = self.items[0].mcv
+        if mcv is None:
+            raise DTypeError("MemoryShards: item 0 has no mcv and meta has no 'resolution' to take R from")
+        return int(mcv.shape[-1])
 
     @property
     def voxel_size(self) -> float:
@@ -914,7 +924,7 @@ class MemoryShards:
         else:
             pairs = [(int(s), str(q).lower()) for s, q in sequences]
         cams = ds.cameras
-        items: list[dict] = []
+        items: list[Sample] = []
         stride = max(1, int(frame_stride))
         for s, q in pairs:
             seq = ds.open(s, q)
@@ -932,6 +942,7 @@ class MemoryShards:
                 centers = grid_centers(center_mode, joints=joints)
             else:
                 centers = grid_centers(center_mode, mattes=mattes, cameras=cams, threshold=threshold)
+            assert isinstance(centers, np.ndarray)  # (N, 3) mm: no return_info, so no CenterResult list
             grids = [VoxelGrid(tuple(c), 0.0, resolution, voxel_size) for c in centers]
             mcv = multi_channel_volume_batch(mattes, cams, grids, threshold)
             part = partial_flags(joints, cams)

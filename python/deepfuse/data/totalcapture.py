@@ -430,6 +430,7 @@ def _read_cal_camera(rows: _CalRows, c: int, order: int, distortion: str) -> Cam
         raise FormatError(f"camera {c}: R is not a rotation matrix ({R.tolist()})", path, r_line)
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     d = [float(v) for v in dist]
+    coeffs: tuple[float, ...]
     if distortion == "apply" and any(v != 0 for v in d):
         # opencv order (k1, k2, p1, p2, k3): radial terms only
         k = d + [0.0] * (3 - len(d)) if len(d) < 3 else d[:3]
@@ -814,7 +815,7 @@ class TCSequence:
     def __init__(
         self,
         root: str | os.PathLike,
-        subject: int,
+        subject: int | str,
         sequence: str,
         cameras: list[Camera],
         *,
@@ -901,8 +902,8 @@ class TCSequence:
         return self._gt_pos
 
     def _load_ori(self) -> np.ndarray | None:
-        if self._gt_ori is None and self.paths.get("gt_ori") is not None:
-            self._gt_ori = vicon_to_canonical_quats(read_gt_orientations(self.paths["gt_ori"]))
+        if self._gt_ori is None and (path := self.paths.get("gt_ori")) is not None:
+            self._gt_ori = vicon_to_canonical_quats(read_gt_orientations(path))
         return self._gt_ori
 
     def matte_source(self, camera: int) -> MatteSource:
@@ -1047,6 +1048,7 @@ class TCSequence:
         ``q_M ⊗ q_ref ⊗ q_imu ⊗ conj(q_bone_calib)``."""
         if self._bone is None:
             imu = self._load_imu()
+            assert imu.q_ref is not None and imu.q_bone_calib is not None  # _load_imu reads both calibrations
             self._bone = bone_orientations_canonical(imu.q_imu, imu.q_ref, imu.q_bone_calib)
         return self._bone[: self.num_frames]
 
@@ -1130,7 +1132,7 @@ class TCSequence:
             frame=i,
             dataset="totalcapture",
             action=action_of(self.sequence, "totalcapture"),
-            cameras=cams,
+            cameras=tuple(cams),
             mattes=self.mattes(i),
             camera_mask=None if present.all() else present,
             bone_quats=self.bone_quats[i],
