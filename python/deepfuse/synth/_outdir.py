@@ -14,10 +14,12 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
 from pathlib import Path
 from typing import Any
 
+from .._validate import as_path
 from ..errors import ArgumentError
 
 log = logging.getLogger(__name__)
@@ -49,6 +51,24 @@ def _recorded(out: Path, record: str) -> Any:
         return json.loads((out / record).read_text(encoding="utf-8")).get("request")
     except (OSError, ValueError, AttributeError):
         return None
+
+
+def check_out_dir(out_dir: Any, name: str = "out_dir") -> Path:
+    """``out_dir`` as a Path, checked before a generator writes anything: DTypeError unless it is
+    a ``str`` or ``os.PathLike``, ArgumentError naming ``name`` (and the path) when it is empty,
+    names an existing file or a dangling link, or lies below a file. An existing folder, or one
+    that can be created, passes. Looks at the disk only; writes nothing."""
+    out = as_path(out_dir, name, "folder")
+    if os.fspath(out_dir) == "":
+        raise ArgumentError(f"{name}: expected a folder, got an empty path")
+    for p in (out, *out.parents):
+        if p.is_dir():
+            break
+        if p.exists() or p.is_symlink():
+            what = "a file, not a folder" if p.exists() else "a dangling link"
+            where = f"{out}" if p == out else f"{out}: {p}"
+            raise ArgumentError(f"{name}: {where} is {what}; choose a folder to write into")
+    return out
 
 
 def prepare(out: Path, request: dict, record: str, overwrite: bool | None) -> None:

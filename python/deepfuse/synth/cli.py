@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from ..errors import ArgumentError
+from ..errors import ArgumentError, one_line
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -66,11 +66,12 @@ def _run_h36m(args: argparse.Namespace) -> int:
         check_h36m_render_scale(args.render_scale, "--render-scale")
     actions = _h36m_actions(args.sequences)
     subjects = args.subjects or SUBJECTS
+    frames = 8 if args.frames is None else args.frames  # --frames 0 is an error, not the default
     root = generate_h36m(
         args.out,
         subjects=subjects,
         actions=actions,
-        frames=args.frames or 8,
+        frames=frames,
         seed=args.seed,
         render_scale=0.5 if args.render_scale is None else args.render_scale,
         noise=None if args.clean else DEFAULT_NOISE,
@@ -81,11 +82,7 @@ def _run_h36m(args: argparse.Namespace) -> int:
     trials = [f"S{int(s)} {name}" for s in sorted({int(str(s).lstrip("Ss")) for s in subjects})
               for _, _, name in sequence_names(int(s), actions)]  # fmt: skip
     if args.json:
-        print(
-            json.dumps(
-                {"out_dir": str(root), "dataset": "h36m", "trials": trials, "frames": args.frames or 8}, indent=1
-            )
-        )
+        print(json.dumps({"out_dir": str(root), "dataset": "h36m", "trials": trials, "frames": frames}, indent=1))
     else:
         print(f"wrote a synthetic Human3.6M archive to {root} ({len(trials)} trials)")
     return 0
@@ -121,8 +118,8 @@ def run_cli(args: argparse.Namespace) -> int:
             crf=args.crf,
             overwrite=bool(args.overwrite),
         )
-    except ValueError as exc:
-        print(f"deepfuse synth: {exc}", file=sys.stderr)
+    except ArgumentError as exc:  # a bad option value; other failures exit 1 (deepfuse.cli)
+        print(f"deepfuse synth: error: {one_line(exc)}", file=sys.stderr)
         return 2
     if args.json:
         print(json.dumps(summary, indent=1, default=float))

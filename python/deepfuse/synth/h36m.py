@@ -60,20 +60,21 @@ import os
 import shutil
 import sys
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .._validate import as_bool, as_path, float_value
 from ..data.h36m import CAMERA_IDS, IMAGE_SIZES, SUBJECTS
-from ..errors import ArgumentError, DeepfuseError, FormatError
+from ..errors import ArgumentError, DTypeError, FormatError
 from ..geometry import Camera
-from ..sample import subject_id
 from ..skeleton import H36M_ACTIONS, H36M_NUM_JOINTS_RAW, h36m_action, h36m_from_studio
 from . import body as _body
 from . import motion as _motion
-from .pipeline import check_seed
+from ._outdir import check_out_dir
+from .pipeline import check_int, check_noise, check_seed, check_subject, subject_list
 from .render import MatteNoise, MatteRenderer
 
 __all__ = [
@@ -187,15 +188,23 @@ def sequence_names(subject: int, actions: Iterable[str] | None = None) -> list[t
     """``(canonical action, sub-action 1 or 2, file name)`` of a subject's trials.
 
     actions : canonical names or any spelling :func:`deepfuse.skeleton.h36m_action` knows
-    (``"Photo"``, ``"WalkDog"``); None for all 15. Raises ArgumentError for an unknown subject or action.
+    (``"Photo"``, ``"WalkDog"``), one name or an iterable of them; None for all 15. subject :
+    ``9`` or ``"S9"``. Raises DTypeError for a value of the wrong type, ArgumentError for an
+    unknown subject or action.
     """
-    s = int(subject)
+    s = check_subject(subject, "subject")
     if s not in SEQUENCE_NAMES:
         raise ArgumentError(f"subject: expected one of {list(SEQUENCE_NAMES)}, got {subject!r}")
     want = list(H36M_ACTIONS)
     if actions is not None:
+        if not isinstance(actions, (str, Iterable)) or isinstance(actions, (bytes, Mapping)):
+            raise DTypeError(f"actions: expected an action name or a list of them, got {actions!r}")
         want = []
-        for a in [actions] if isinstance(actions, str) else actions:
+        for i, a in enumerate([actions] if isinstance(actions, str) else actions):
+            if not isinstance(a, str):
+                raise DTypeError(
+                    f"actions[{i}]: expected a Human3.6M action name (str), got {a!r} ({type(a).__name__})"
+                )
             canon = h36m_action(a)
             if canon is None:
                 raise ArgumentError(f"actions: unknown Human3.6M action {a!r}; expected one of {list(H36M_ACTIONS)}")
@@ -595,16 +604,23 @@ def generate_h36m(
     """
     from ..data.h36m import load_cameras
 
+    out = check_out_dir(out_dir, "out_dir")
     subs, n, rs = _check_args(subjects, frames, render_scale)
     seed = check_seed(seed)
+    if isinstance(actions, Iterable) and not isinstance(actions, (str, bytes, Mapping)):
+        actions = list(actions)  # read once (an iterator would be used up by the first subject)
     jobs = [
         {"subject": s, "action": a, "subaction": k, "name": name}
         for s in subs
         for a, k, name in sequence_names(s, actions)
     ]
-    src = find_calibration_dir(calibration)
+    if not jobs:
+        raise ArgumentError(f"actions: expected at least one Human3.6M action, got {actions!r}")
+    check_noise(noise, MatteNoise, "noise")
+    progress = as_bool(progress, "progress")
+    overwrite = None if overwrite is None else as_bool(overwrite, "overwrite")
+    src = find_calibration_dir(None if calibration is None else as_path(calibration, "calibration", "folder"))
     calib = load_cameras(src / "camera-parameters.json", subs)
-    out = Path(out_dir)
     from ._outdir import prepare
 
     request = {"dataset": "h36m", "trials": [[j["subject"], j["name"]] for j in jobs], "frames": n,
@@ -636,21 +652,21 @@ def generate_h36m(
 
 
 def _check_args(subjects: Sequence[int | str], frames: int, render_scale: float) -> tuple[list[int], int, float]:
-    """Validated ``(sorted subject ids, frames, render_scale)`` of :func:`generate_h36m`."""
+    """Validated ``(sorted subject ids, frames, render_scale)`` of :func:`generate_h36m`: one
+    subject (``1``, ``"S1"``) or several; DTypeError for a value of the wrong type."""
     try:
-        subs = sorted({subject_id(s) for s in subjects})
-    except DeepfuseError:
+        subs = sorted(set(subject_list(subjects, "subjects")))
+    except ArgumentError:
         subs = []
     if not subs or any(s not in SEQUENCE_NAMES for s in subs):
-        raise ArgumentError(f"subjects: expected some of {list(SUBJECTS)} (or 'S1', ...), got {list(subjects)!r}")
-    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 2:
-        raise ArgumentError(f"frames: expected an integer >= 2, got {frames!r}")
-    try:
-        rs = float(render_scale)
-    except (TypeError, ValueError):
-        rs = math.nan
+        shown = list(subjects) if isinstance(subjects, Iterable) and not isinstance(subjects, str) else subjects
+        raise ArgumentError(f"subjects: expected some of {list(SUBJECTS)} (or 'S1', ...), got {shown!r}")
+    n = check_int(frames, "frames", 2)
+    rs = float_value(render_scale)
+    if rs is None or isinstance(render_scale, (bool, np.bool_)):
+        raise DTypeError(f"render_scale: expected a number, got {render_scale!r} ({type(render_scale).__name__})")
     check_h36m_render_scale(rs, "render_scale", render_scale)
-    return subs, int(frames), rs
+    return subs, n, rs
 
 
 #: the range of :func:`generate_h36m`'s ``render_scale``

@@ -33,7 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ArgumentError
+from .._validate import as_bool, float_value, int_value
+from ..errors import ArgumentError, DTypeError
 from ..geometry import Camera
 from ..skeleton import IMU_JOINT, TC_JOINTS
 from . import body as _body
@@ -96,30 +97,106 @@ def _split_of(seq: str) -> str:
     return "test" if seq.lower() in TEST_SEQUENCES else "train"
 
 
-def resolve_jobs(subjects: Iterable[int], sequences: Any = None, frames: Any = None) -> list[SequenceJob]:
+def check_int(value: Any, name: str, low: int, high: int | None = None) -> int:
+    """``value`` as an int in ``low..high`` (``high`` None: no upper bound): a Python or numpy
+    integer, or a real number with an integral value (``2.0``). A value that is no number (a
+    string, None, a bool) raises DTypeError, a fractional, non-finite or out-of-range number
+    ArgumentError; both name ``name``."""
+    want = f"an integer >= {low}" if high is None else f"an integer in {low}..{high}"
+    if isinstance(value, (bool, np.bool_)) or float_value(value) is None:
+        raise DTypeError(f"{name}: expected {want}, got {value!r} ({type(value).__name__})")
+    v = int_value(value)
+    if v is None or v < low or (high is not None and v > high):
+        raise ArgumentError(f"{name}: expected {want}, got {value!r}")
+    return v
+
+
+def check_subject(value: Any, name: str) -> int:
+    """One subject number: an integer (``4``, ``4.0``) or a string ``"4"`` / ``"S4"``."""
+    if isinstance(value, str):
+        from ..sample import subject_id
+
+        try:
+            return subject_id(value)
+        except ArgumentError:
+            raise ArgumentError(f"{name}: expected a subject number like 4 or 'S4', got {value!r}") from None
+    if isinstance(value, (bool, np.bool_)) or float_value(value) is None:
+        raise DTypeError(f"{name}: expected a subject number like 4 or 'S4', got {value!r} ({type(value).__name__})")
+    v = int_value(value)
+    if v is None:
+        raise ArgumentError(f"{name}: expected a whole subject number, got {value!r}")
+    return v
+
+
+def subject_list(subjects: Any, name: str = "subjects") -> list[int]:
+    """``subjects`` as a list of subject numbers, in the given order: one subject (an integer or a
+    string ``"4"`` / ``"S4"``) or an iterable of them. DTypeError / ArgumentError naming ``name``
+    (and the index of a bad element)."""
+    if isinstance(subjects, str) or float_value(subjects) is not None:
+        return [check_subject(subjects, name)]
+    if isinstance(subjects, (bytes, Mapping)) or not isinstance(subjects, Iterable):
+        raise DTypeError(
+            f"{name}: expected a subject number or a list of them, got {subjects!r} ({type(subjects).__name__})"
+        )
+    return [check_subject(s, f"{name}[{i}]") for i, s in enumerate(subjects)]
+
+
+def _names(value: Any, name: str) -> list[str]:
+    """Sequence names: one ``str`` or an iterable of ``str`` (plain ``str`` copies)."""
+    if isinstance(value, str):
+        return [str(value)]
+    if isinstance(value, (bytes, Mapping)) or not isinstance(value, Iterable):
+        raise DTypeError(f"{name}: expected a sequence name or a list of names, got {value!r} ({type(value).__name__})")
+    out = []
+    for i, q in enumerate(value):
+        if not isinstance(q, str):
+            raise DTypeError(f"{name}[{i}]: expected a sequence name (str), got {q!r} ({type(q).__name__})")
+        out.append(str(q))
+    return out
+
+
+def _by_subject(sequences: Mapping, subjects: list[int]) -> dict[int, list[str]]:
+    """``{subject: [names]}`` from a mapping keyed by subject (``1``, ``"1"`` or ``"S1"``); keys of
+    subjects not in ``subjects`` are ignored."""
+    keys: dict[int, Any] = {}
+    for key in sequences:
+        s = check_subject(key, f"generate: sequences key {key!r}")
+        if s in keys:
+            raise ArgumentError(f"generate: sequences: subject {s} is given twice ({keys[s]!r} and {key!r})")
+        keys[s] = key
+    return {s: _names(sequences[keys[s]], f"generate: sequences[{keys[s]!r}]") for s in subjects if s in keys}
+
+
+def resolve_jobs(subjects: Any, sequences: Any = None, frames: Any = None) -> list[SequenceJob]:
     """Expand ``subjects`` x ``sequences`` into jobs.
 
+    subjects : subject numbers (1-based): one (``4`` or ``"S4"``) or an iterable of them
+        (integers or ``"S<n>"`` strings), each at most once.
     sequences : ``None`` / ``"demo"`` / ``"full"`` / ``"train"`` / ``"test"`` (presets: training
-    sequences only for the seen subjects S1-S3, test sequences for every subject), a list of
-    sequence names (for every subject), or a mapping ``{subject: [names]}``.
-    frames : ``None`` (the preset's default, 1800 for explicit lists), an int for every
-    sequence, or a mapping ``{sequence_name: int}``.
+        sequences only for the seen subjects S1-S3, test sequences for every subject), one
+        sequence name, a list of sequence names (for every subject), or a mapping
+        ``{subject: [names]}`` (keys ``1``, ``"1"`` or ``"S1"``; keys of other subjects are
+        ignored). Names are ``str``, each at most once per subject (case-insensitively).
+    frames : ``None`` (the preset's default, 1800 for explicit lists), an int >= 1 for every
+        sequence, or a mapping ``{sequence_name: int}`` (sequences it does not name get the default).
+
+    Raises DTypeError for a value of the wrong type, ArgumentError for a bad value (both name it).
     """
-    subjects = [int(s) for s in subjects]
+    subjects = subject_list(subjects, "generate: subjects")
     if not subjects:
-        raise ValueError("generate: subjects is empty")
+        raise ArgumentError("generate: subjects is empty")
     for s in subjects:
         if s < 1:
-            raise ValueError(f"generate: subject indices start at 1, got {s}")
+            raise ArgumentError(f"generate: subject indices start at 1, got {s}")
     if len(set(subjects)) != len(subjects):
-        raise ValueError(f"generate: duplicate subjects in {subjects}")
+        raise ArgumentError(f"generate: duplicate subjects in {subjects}")
     default_frames = 1800
     pairs: list[tuple[int, str]] = []
     if sequences is None or isinstance(sequences, str):
         name = sequences or "demo"
         if name not in PRESETS:
             # a single sequence name
-            pairs = [(s, name) for s in subjects]
+            pairs = [(s, str(name)) for s in subjects]
         else:
             p = PRESETS[name]
             default_frames = p["frames"]
@@ -128,27 +205,30 @@ def resolve_jobs(subjects: Iterable[int], sequences: Any = None, frames: Any = N
                     pairs += [(s, q) for q in p["train"]]
                 pairs += [(s, q) for q in p["test"]]
     elif isinstance(sequences, Mapping):
-        for s in subjects:
-            for q in sequences.get(s, sequences.get(str(s), ())):
-                pairs.append((s, str(q)))
+        per = _by_subject(sequences, subjects)
+        pairs = [(s, q) for s in subjects for q in per.get(s, ())]
     else:
-        seqs = [str(q) for q in sequences]
+        seqs = _names(sequences, "generate: sequences")
         pairs = [(s, q) for s in subjects for q in seqs]
+    if frames is not None and not isinstance(frames, Mapping):
+        frames = check_int(frames, "generate: frames", 1)
     jobs = []
+    seen: set[tuple[int, str]] = set()
     for s, q in pairs:
         if not q or any(c in q for c in "/\\ \t"):
-            raise ValueError(f"generate: bad sequence name {q!r}")
+            raise ArgumentError(f"generate: bad sequence name {q!r}")
+        if (s, q.lower()) in seen:
+            raise ArgumentError(f"generate: sequence {q!r} is given twice for S{s}")
+        seen.add((s, q.lower()))
         if frames is None:
             n = default_frames
         elif isinstance(frames, Mapping):
-            n = int(frames.get(q, default_frames))
+            n = check_int(frames.get(q, default_frames), f"generate: frames[{q!r}] (S{s} {q})", 1)
         else:
-            n = int(frames)
-        if n < 1:
-            raise ValueError(f"generate: frames must be >= 1, got {n} for S{s} {q}")
+            n = frames
         jobs.append(SequenceJob(s, q, _split_of(q), n))
     if not jobs:
-        raise ValueError("generate: no sequences to generate")
+        raise ArgumentError("generate: no sequences to generate")
     return jobs
 
 
@@ -380,11 +460,11 @@ def check_seed(seed: Any, name: str = "seed") -> int:
 
 def check_render_scale(value: Any, name: str = "render_scale") -> float:
     """``value`` as a TotalCapture render scale: in (0, 1] and large enough that the scaled
-    1920x1080 mattes keep at least one pixel a side; ArgumentError naming ``name`` otherwise."""
-    try:
-        rs = float(value)
-    except (TypeError, ValueError):
-        rs = math.nan
+    1920x1080 mattes keep at least one pixel a side; ArgumentError naming ``name`` otherwise
+    (DTypeError for a value that is no number: a string, None, a bool)."""
+    rs = float_value(value)
+    if rs is None or isinstance(value, (bool, np.bool_)):
+        raise DTypeError(f"{name} must be a number in (0, 1], got {value!r} ({type(value).__name__})")
     if not (0 < rs <= 1):
         raise ArgumentError(f"{name} must be in (0, 1], got {value!r}")
     w, h = (int(round(n * rs)) for n in _studio.FULL_SIZE)
@@ -394,6 +474,31 @@ def check_render_scale(value: Any, name: str = "render_scale") -> float:
             f"{1 / min(_studio.FULL_SIZE):.3g} (one pixel of the {_studio.FULL_SIZE[1]} rows)"
         )
     return rs
+
+
+#: x264's quality range (``crf``), as ``deepfuse synth --crf`` takes it
+CRF_RANGE = (0, 51)
+#: x264's presets, fastest first (``preset``; x264 takes them in any case)
+X264_PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow",
+                "placebo")  # fmt: skip
+#: most frames rendered per batch (``chunk``): a batch holds chunk x 8 cameras x H x W bytes of mattes
+MAX_CHUNK = 4096
+
+
+def _check_preset(preset: Any) -> None:
+    """DTypeError / ArgumentError unless ``preset`` is one of :data:`X264_PRESETS` (any case)."""
+    if not isinstance(preset, str):
+        raise DTypeError(f"generate: preset: expected one of {', '.join(X264_PRESETS)}, got {preset!r}")
+    if preset.lower() not in X264_PRESETS:
+        raise ArgumentError(f"generate: preset: expected one of {', '.join(X264_PRESETS)}, got {preset!r}")
+
+
+def check_noise(noise: Any, cls: type, name: str) -> None:
+    """DTypeError unless ``noise`` is None or a ``cls`` (a noise model of :mod:`render` / :mod:`imus`)."""
+    if noise is not None and not isinstance(noise, cls):
+        raise DTypeError(
+            f"{name}: expected a noise model ({cls.__name__}) or None, got {noise!r} ({type(noise).__name__})"
+        )
 
 
 def generate(
@@ -420,43 +525,66 @@ def generate(
 
     Parameters
     ----------
-    out_dir : folder to write into (created; existing files of the same names are replaced).
-    subjects : subject indices (1-based). S1-S3 are "seen" (train + test sequences), S4, S5 and
-        any others "unseen" (test sequences only, under the presets).
-    sequences : preset name (``"demo"`` (default), ``"full"``, ``"train"``, ``"test"``), a list
-        of sequence names for every subject, or ``{subject: [names]}``. The motion style comes
-        from the name: ``rom*``, ``walking*``, ``freestyle*``, ``acting*``.
-    frames : frames per sequence at 60 Hz: ``None`` (preset default), an int, or
+    out_dir : folder to write into (created, with its parents; existing files of the same names
+        are replaced). A ``str`` or ``os.PathLike``; it must not name an existing file.
+    subjects : subject numbers (1-based): one (``4`` or ``"S4"``) or several, each at most once.
+        S1-S3 are "seen" (train + test sequences), S4, S5 and any others "unseen" (test
+        sequences only, under the presets).
+    sequences : preset name (``"demo"`` (default), ``"full"``, ``"train"``, ``"test"``), one
+        sequence name or a list of them for every subject, or ``{subject: [names]}``. The motion
+        style comes from the name: ``rom*``, ``walking*``, ``freestyle*``, ``acting*``.
+    frames : frames per sequence at 60 Hz: ``None`` (preset default), an int >= 1, or
         ``{sequence: int}``. With ``frame_mismatch`` the streams get 0-3 extra frames each.
     seed : everything derives from it; same seed -> byte-identical text files.
     render_scale : matte resolution relative to 1920x1080 (0.25 -> 480x270). The written
         ``calibration.cal`` holds the scaled intrinsics and image bounds.
     matte_format : ``"mp4"`` (lossy gray video, libx264 or mpeg4) or ``"png"`` (a folder of PNGs).
     progress : show a tqdm progress bar (frames rendered).
-    workers : worker processes (``None``: one per CPU, at most one per sequence).
+    workers : worker processes, >= 1 (``None``: one per CPU; at most one per sequence is started).
     matte_noise, imu_noise : noise models; ``None`` for clean data.
     frame_mismatch : give vicon / IMU / matte streams slightly different lengths (as the real
         dataset has), aligned at the start.
     aux_fields : also write ``..._Xsens_AuxFields.sensors`` with gyro (and zero magnetometer).
-    crf, preset : x264 settings. chunk : frames rendered per batch.
+    crf, preset : x264 settings: quality 0..51 (higher is lossier) and one of
+        :data:`X264_PRESETS`; checked whatever the format and codec. chunk : frames rendered per
+        batch, 1..:data:`MAX_CHUNK` (the matte noise is drawn per batch, so the mattes depend on it).
     overwrite : what to do when ``out_dir`` already holds another generated dataset (other
         subjects, sequences, frames, format, ... than this call's; a rerun of the same call is
         always fine): ``False`` raises ArgumentError, ``True`` first deletes what synth writes
         (calibration.cal, imu/, vicon/, mattes/, _synth_truth/, the Human3.6M files; nothing
         else), ``None`` (default) logs a warning and replaces files of the same names.
 
+    Every argument is checked before anything is written: DTypeError for a value of the wrong
+    type (``frames="x"``, ``subjects=[None]``, ``out_dir=None``), ArgumentError for a bad value
+    (``frames=1.5``, ``crf=60``, ``preset="fastest"``, an ``out_dir`` that is a file), each
+    naming the argument.
+
     Returns a summary dict: ``out_dir``, ``sequences`` (per-sequence results), ``frames``,
     ``images``, ``seconds``, ``frames_per_s``, ``times`` (motion, imu, render, encode, text: summed
     over sequences, seconds of worker time).
     """
     t_start = time.perf_counter()
-    out = Path(out_dir)
+    from ._outdir import check_out_dir, prepare
+
+    out = check_out_dir(out_dir, "generate: out_dir")
+    if not isinstance(matte_format, str):
+        raise DTypeError(f"generate: matte_format must be 'mp4' or 'png', got {matte_format!r}")
     if matte_format not in ("mp4", "png"):
-        raise ValueError(f"generate: matte_format must be 'mp4' or 'png', got {matte_format!r}")
+        raise ArgumentError(f"generate: matte_format must be 'mp4' or 'png', got {matte_format!r}")
     rs = check_render_scale(render_scale, "generate: render_scale")
     seed = check_seed(seed, "generate: seed")
     jobs = resolve_jobs(subjects, sequences, frames)
-    from ._outdir import prepare
+    workers = None if workers is None else check_int(workers, "generate: workers", 1)
+    crf = check_int(crf, "generate: crf", *CRF_RANGE)
+    _check_preset(preset)
+    chunk = check_int(chunk, "generate: chunk", 1, MAX_CHUNK)
+    check_noise(matte_noise, _render.MatteNoise, "generate: matte_noise")
+    check_noise(imu_noise, _imus.ImuNoise, "generate: imu_noise")
+    progress, frame_mismatch, aux_fields = (
+        as_bool(v, f"generate: {n}")
+        for v, n in ((progress, "progress"), (frame_mismatch, "frame_mismatch"), (aux_fields, "aux_fields"))
+    )
+    overwrite = None if overwrite is None else as_bool(overwrite, "generate: overwrite")
 
     request = {
         "jobs": [[j.subject, j.sequence, j.frames] for j in jobs], "seed": int(seed), "render_scale": rs,
@@ -479,7 +607,7 @@ def generate(
         "matte_noise": matte_noise.to_dict() if matte_noise is not None else None,
         "imu_noise": imu_noise.to_dict() if imu_noise is not None else None,
     }  # fmt: skip
-    nworkers = (os.cpu_count() or 1) if workers is None else int(workers)
+    nworkers = (os.cpu_count() or 1) if workers is None else workers
     nworkers = max(1, min(nworkers, len(jobs)))
     results = _run_jobs([dict(common, job=job) for job in jobs], nworkers, progress)
     info = dict(_generation_info(common, seed, rs, cams, cams_full, jobs, results), request=request)

@@ -1,0 +1,301 @@
+"""Junk and edge cases at the entry points of the synthetic generators: ``deepfuse.synth.generate``
+/ ``resolve_jobs`` (TotalCapture layout), ``generate_h36m`` (Human3.6M layout) and ``deepfuse
+synth``.
+
+Each case is one that gave a raw builtin exception, a silently truncated or reinterpreted value
+(``frames=1.5`` -> 1 frame, ``subjects="12"`` -> S1 and S2) or an error from deep inside the
+encoder after files were written. Bad values must raise a :class:`~deepfuse.errors.DeepfuseError`
+(DTypeError for a wrong type, ArgumentError for a bad value) naming the argument, before anything
+is written. Valid spellings of the same request (``4`` / ``"S4"`` / ``(4,)``, ``2`` / ``2.0``, any
+case of an x264 preset) must give the same bytes. Generations are tiny (2 frames, 1/8 scale).
+"""
+
+from __future__ import annotations
+
+import filecmp
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deepfuse.cli import main as cli_main
+from deepfuse.errors import ArgumentError, DeepfuseError, DTypeError
+from deepfuse.synth import generate, resolve_jobs
+from deepfuse.synth import h36m as sh
+from deepfuse.synth.pipeline import MAX_CHUNK, X264_PRESETS, _check_preset
+from reference import h36m_calibration_dir
+
+TINY = {"subjects": (4,), "sequences": ["walking2"], "frames": 2, "render_scale": 0.125, "progress": False}
+_HAVE_H36M = (h36m_calibration_dir() / "camera-parameters.json").is_file()
+
+
+def jobs(*args, **kw) -> list[tuple[int, str, int]]:
+    return [(j.subject, j.sequence, j.frames) for j in resolve_jobs(*args, **kw)]
+
+
+def tree(root: Path) -> list[str]:
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+
+
+# --- resolve_jobs: subjects ----------------------------------------------------------------------
+def test_one_subject_is_one_subject_not_its_digits():
+    # a string was iterated: "12" meant S1 and S2, "4" worked only by accident
+    assert jobs("12", "walking2", 3) == [(12, "walking2", 3)]
+    assert jobs("S4", "walking2", 3) == jobs("4", "walking2", 3) == jobs(4, "walking2", 3) == [(4, "walking2", 3)]
+    assert jobs(np.int64(5), "walking2", 3) == [(5, "walking2", 3)]
+    # lists of integers or "S<n>" strings, integral floats as before
+    assert jobs([np.int32(2), "s5", 4.0], "walking2", 3) == [(2, "walking2", 3), (5, "walking2", 3), (4, "walking2", 3)]
+
+
+@pytest.mark.parametrize(
+    "subjects, error, match",
+    [
+        ([4.7], ArgumentError, r"subjects\[0\]: expected a whole subject number, got 4.7"),  # was int() -> 4
+        (4.5, ArgumentError, "expected a whole subject number"),
+        ([None], DTypeError, r"subjects\[0\]: expected a subject number"),  # raw TypeError
+        ([1, True], DTypeError, r"subjects\[1\]"),
+        (None, DTypeError, "subjects: expected a subject number or a list"),
+        ("S4x", ArgumentError, "subjects: expected a subject number like 4 or 'S4', got 'S4x'"),
+        (["1,2"], ArgumentError, r"subjects\[0\]"),
+        ({1: 2}, DTypeError, "subjects"),
+        ([math.nan], ArgumentError, r"subjects\[0\]"),
+        ([0], ArgumentError, "subject indices start at 1, got 0"),
+        ([], ArgumentError, "subjects is empty"),
+        ((1, "S1"), ArgumentError, r"duplicate subjects in \[1, 1\]"),
+    ],
+)
+def test_bad_subjects(subjects, error, match):
+    with pytest.raises(error, match=match):
+        resolve_jobs(subjects, "walking2", 2)
+
+
+# --- resolve_jobs: frames ------------------------------------------------------------------------
+def test_frames_integral_values_and_mapping_default():
+    assert jobs(1, ["walking2"], 2.0) == jobs(1, ["walking2"], np.int16(2)) == [(1, "walking2", 2)]
+    # a mapping: named sequences get theirs, the others the default (1800 for explicit lists)
+    assert jobs(1, ["walking2", "acting3"], {"walking2": 3}) == [(1, "walking2", 3), (1, "acting3", 1800)]
+    assert [j[2] for j in jobs(4, "demo")] == [200, 200, 200]  # the preset's default
+
+
+@pytest.mark.parametrize(
+    "frames, error, match",
+    [
+        (1.5, ArgumentError, "frames: expected an integer >= 1, got 1.5"),  # was silently 1 frame
+        (0, ArgumentError, "frames: expected an integer >= 1, got 0"),
+        (-1, ArgumentError, "got -1"),
+        (math.nan, ArgumentError, "got nan"),  # raw "cannot convert float NaN"
+        (math.inf, ArgumentError, "got inf"),  # raw OverflowError
+        ("x", DTypeError, "frames: expected an integer >= 1, got 'x'"),  # raw int() ValueError
+        ("2", DTypeError, "got '2'"),
+        (True, DTypeError, "got True"),  # was 1 frame
+        ({"walking2": None}, DTypeError, r"frames\['walking2'\] \(S1 walking2\): expected an integer"),  # raw TypeError
+        ({"walking2": 2.5}, ArgumentError, r"frames\['walking2'\]"),
+    ],
+)
+def test_bad_frames(frames, error, match):
+    with pytest.raises(error, match=match) as info:
+        resolve_jobs((1,), ["walking2"], frames)
+    assert isinstance(info.value, DeepfuseError)
+
+
+# --- resolve_jobs: sequences ---------------------------------------------------------------------
+def test_sequence_mapping_values_and_keys():
+    # a single name as a mapping value is one sequence (it was split into one-letter sequences)
+    assert jobs((1, 4), {1: "walking2", 4: ["acting3"]}, 2) == [(1, "walking2", 2), (4, "acting3", 2)]
+    # keys 1, "1" and "S1" name S1; keys of other subjects are ignored, as before
+    for key in (1, "1", "S1", np.int64(1)):
+        assert jobs((1,), {key: ["walking2"], 9: ["rom1"]}, 2) == [(1, "walking2", 2)]
+
+
+@pytest.mark.parametrize(
+    "sequences, error, match",
+    [
+        (5, DTypeError, "sequences: expected a sequence name or a list of names, got 5"),  # raw TypeError
+        ([1], DTypeError, r"sequences\[0\]: expected a sequence name \(str\), got 1"),  # was the sequence "1"
+        (["walking2", None], DTypeError, r"sequences\[1\]"),
+        (b"walking2", DTypeError, "sequences"),  # was the sequences "119", "97", ...
+        ({1: [2]}, DTypeError, r"sequences\[1\]\[0\]"),
+        ({1: 7}, DTypeError, r"sequences\[1\]: expected a sequence name"),
+        ({"x": ["walking2"]}, ArgumentError, "sequences key 'x'"),
+        ({1: ["walking2"], "1": ["rom1"]}, ArgumentError, "subject 1 is given twice"),
+        (["walking2", "Walking2"], ArgumentError, "sequence 'Walking2' is given twice for S1"),
+        (["bad/name"], ArgumentError, "bad sequence name"),
+        ([], ArgumentError, "no sequences to generate"),
+    ],
+)
+def test_bad_sequences(sequences, error, match):
+    with pytest.raises(error, match=match):
+        resolve_jobs((1,), sequences, 2)
+
+
+# --- generate: every other argument, checked before anything is written --------------------------
+@pytest.mark.parametrize(
+    "kw, error, match",
+    [
+        ({"workers": 0}, ArgumentError, "workers: expected an integer >= 1, got 0"),  # was clamped to 1
+        ({"workers": -2}, ArgumentError, "workers"),
+        ({"workers": "x"}, DTypeError, "workers"),  # raw int() ValueError
+        ({"workers": 1.5}, ArgumentError, "workers"),
+        ({"crf": 52}, ArgumentError, r"crf: expected an integer in 0\.\.51, got 52"),  # was accepted
+        ({"crf": -1}, ArgumentError, "crf"),
+        ({"crf": 23.5}, ArgumentError, "crf"),  # was truncated to 23
+        ({"crf": None}, DTypeError, "crf"),
+        ({"preset": "bogus"}, ArgumentError, "preset: expected one of ultrafast, .*placebo, got 'bogus'"),
+        ({"preset": 3}, DTypeError, "preset"),
+        ({"chunk": 0}, ArgumentError, "chunk"),  # was clamped to 1
+        ({"chunk": MAX_CHUNK + 1}, ArgumentError, f"chunk: expected an integer in 1..{MAX_CHUNK}"),
+        ({"chunk": "x"}, DTypeError, "chunk"),
+        ({"matte_format": ["png"]}, DTypeError, "matte_format"),
+        ({"matte_format": "avi"}, ArgumentError, "matte_format must be 'mp4' or 'png'"),
+        (
+            {"matte_noise": "none"},
+            DTypeError,
+            r"matte_noise: expected a noise model \(MatteNoise\) or None",
+        ),  # raw AttributeError
+        ({"imu_noise": {}}, DTypeError, r"imu_noise: expected a noise model \(ImuNoise\)"),
+        ({"frame_mismatch": "no"}, ArgumentError, "frame_mismatch: expected True or False"),  # was True
+        ({"aux_fields": 2}, ArgumentError, "aux_fields"),
+        ({"overwrite": "yes"}, ArgumentError, "overwrite"),
+        ({"render_scale": "0.25"}, DTypeError, "render_scale must be a number"),  # was float("0.25")
+        ({"render_scale": True}, DTypeError, "render_scale"),  # was 1.0
+        ({"render_scale": math.nan}, ArgumentError, "render_scale must be in"),
+    ],
+)
+def test_generate_bad_arguments_write_nothing(tmp_path, kw, error, match):
+    out = tmp_path / "out"
+    with pytest.raises(error, match=match) as info:
+        generate(out, **{**TINY, "matte_format": "mp4", **kw})
+    assert isinstance(info.value, DeepfuseError)
+    assert not out.exists()
+
+
+def test_generate_out_dir_that_is_no_folder(tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("keep")
+    # was a raw FileExistsError from mkdir (after the checks), or a raw TypeError
+    with pytest.raises(ArgumentError, match=f"out_dir: {afile} is a file, not a folder"):
+        generate(afile, **TINY)
+    with pytest.raises(ArgumentError, match=f"out_dir: {afile / 'sub'}: {afile} is a file"):
+        generate(afile / "sub", **TINY)  # was a raw NotADirectoryError
+    (tmp_path / "link").symlink_to(tmp_path / "nowhere")
+    with pytest.raises(ArgumentError, match="is a dangling link"):
+        generate(tmp_path / "link", **TINY)
+    with pytest.raises(DTypeError, match="out_dir: expected a folder path"):
+        generate(None, **TINY)
+    with pytest.raises(DTypeError, match="out_dir"):
+        generate(5, **TINY)
+    with pytest.raises(ArgumentError, match="out_dir: expected a folder, got an empty path"):
+        generate("", **TINY)  # was the current folder
+    assert afile.read_text() == "keep" and sorted(p.name for p in tmp_path.iterdir()) == ["afile", "link"]
+
+
+def test_valid_spellings_give_the_same_bytes(tmp_path):
+    """The canonical call and one with every argument spelled differently (but meaning the same)
+    write the same files, byte for byte (mp4 included; the record differs only in the preset's
+    spelling)."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    generate(a, **{**TINY, "matte_format": "mp4"}, preset="ultrafast", crf=30, chunk=64, workers=1)
+    generate(str(b), subjects="S4", sequences={"S4": "walking2"}, frames=np.int64(2), render_scale=0.125,
+             progress=np.False_, matte_format="mp4", preset="UltraFast", crf=30.0, chunk=np.int64(64), workers=np.int8(1))  # fmt: skip
+    assert tree(a) == tree(b) and len(tree(a)) > 20
+    record = "_synth_truth/generation.json"
+    for rel in tree(a):
+        if (a / rel).is_file() and rel != record and not rel.endswith(".npz"):
+            assert filecmp.cmp(a / rel, b / rel, shallow=False), rel
+    ra, rb = (json.loads((d / record).read_text()) for d in (a, b))
+    assert rb["request"].pop("preset") == "UltraFast" and ra["request"].pop("preset") == "ultrafast"
+    assert ra == rb
+    ta, tb = np.load(a / "_synth_truth/S4/walking2.npz"), np.load(b / "_synth_truth/S4/walking2.npz")
+    assert ta.files == tb.files and all(np.array_equal(ta[k], tb[k]) for k in ta.files)
+
+
+def test_every_x264_preset_is_accepted_in_any_case():
+    # x264's own list (x264.h, x264_preset_names), fastest first; x264 compares them ignoring case
+    want = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow", "placebo")
+    assert X264_PRESETS == want
+    for name in (*want, "Medium", "VERYSLOW"):
+        _check_preset(name)  # no error
+    with pytest.raises(ArgumentError, match="preset"):
+        _check_preset(" medium")  # x264 refuses it (avcodec_open2 returned 22)
+
+
+# --- generate_h36m -------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "kw, error, match",
+    [
+        ({"subjects": 2}, ArgumentError, r"subjects: expected some of \[1, 5, 6, 7, 8, 9, 11\].*got 2"),
+        ({"subjects": "12"}, ArgumentError, "got '12'"),  # not S1 and S2
+        ({"subjects": [None]}, DTypeError, r"subjects\[0\]"),
+        ({"subjects": None}, DTypeError, "subjects"),  # raw TypeError
+        ({"frames": 1}, ArgumentError, "frames: expected an integer >= 2, got 1"),
+        ({"frames": 2.5}, ArgumentError, "frames"),
+        ({"frames": "8"}, DTypeError, "frames"),
+        ({"actions": 5}, DTypeError, "actions: expected an action name or a list"),  # raw TypeError
+        ({"actions": [1]}, DTypeError, r"actions\[0\]: expected a Human3.6M action name \(str\), got 1"),
+        ({"actions": []}, ArgumentError, "actions: expected at least one"),  # wrote an archive without trials
+        ({"noise": "x"}, DTypeError, r"noise: expected a noise model \(MatteNoise\)"),  # raw AttributeError
+        ({"calibration": 5}, DTypeError, "calibration: expected a folder path"),  # raw TypeError
+        ({"render_scale": "0.5"}, DTypeError, "render_scale: expected a number"),
+        ({"progress": "no"}, ArgumentError, "progress"),
+    ],
+)
+def test_generate_h36m_bad_arguments_write_nothing(tmp_path, kw, error, match):
+    out = tmp_path / "out"
+    args = {"subjects": (1,), "actions": ("Directions",), "frames": 2, "render_scale": 0.05, "progress": False, **kw}
+    with pytest.raises(error, match=match):
+        sh.generate_h36m(out, **args)
+    assert not out.exists()
+
+
+def test_generate_h36m_out_dir_and_sequence_names(tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("keep")
+    with pytest.raises(ArgumentError, match=f"out_dir: {afile} is a file"):
+        sh.generate_h36m(afile, subjects=(1,), frames=2, progress=False)
+    with pytest.raises(DTypeError, match="out_dir"):
+        sh.generate_h36m(None, subjects=(1,), frames=2, progress=False)
+    assert afile.read_text() == "keep"
+    # one subject, in any spelling; "11" is S11 (it was S1: the digits "1", "1")
+    assert sh._check_args("11", 2, 0.5)[0] == [11] and sh._check_args(9, 2, 0.5)[0] == [9]
+    assert sh._check_args(["S1", 11.0, np.int64(5)], 2.0, 0.5) == ([1, 5, 11], 2, 0.5)
+    # sequence_names: int() truncated 1.5 to S1, raw ValueError for "S9"
+    assert sh.sequence_names("S9", "Photo") == sh.sequence_names(9, ["Photo"]) == [
+        ("TakingPhoto", 1, "Photo 1"), ("TakingPhoto", 2, "Photo")]  # fmt: skip
+    with pytest.raises(ArgumentError, match="subject"):
+        sh.sequence_names(1.5)
+    with pytest.raises(DTypeError, match="subject"):
+        sh.sequence_names(None)
+
+
+@pytest.mark.skipif(not _HAVE_H36M, reason="real H36M cameras not found")
+def test_generate_h36m_reads_an_actions_iterator_once_for_every_subject(tmp_path):
+    root = sh.generate_h36m(tmp_path / "h", subjects=("S1", 11), actions=iter(["Directions"]), frames=2.0,
+                            render_scale=0.05, calibration=h36m_calibration_dir(), progress=False)  # fmt: skip
+    truth = json.loads((root / sh.TRUTH_FILE).read_text())
+    # by hand: both sub-actions of Directions for S1 and S11 (an iterator gave S11 none)
+    names = sorted((r["subject"], r["name"]) for r in truth["sequences"])
+    assert names == [(1, "Directions"), (1, "Directions 1"), (11, "Directions"), (11, "Directions 1")]
+    assert truth["frames"] == 2 and truth["request"]["frames"] == 2
+
+
+# --- deepfuse synth ------------------------------------------------------------------------------
+def test_cli_h36m_frames_zero_is_an_error_not_the_default(tmp_path, capsys):
+    out = tmp_path / "h"
+    # "--frames 0" became 8 frames (args.frames or 8) and wrote a whole archive
+    assert cli_main(["synth", str(out), "--dataset", "h36m", "--subjects", "1", "--frames", "0", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "frames: expected an integer >= 2, got 0" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_cli_out_is_a_file(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("keep")
+    # was "afile: File exists" (exit 1) from mkdir, after the checks
+    assert cli_main(["synth", str(afile), "--subjects", "4", "--sequences", "walking2", "--frames", "2",
+                     "--no-progress"]) == 2  # fmt: skip
+    err = capsys.readouterr().err
+    assert f"deepfuse synth: error: generate: out_dir: {afile} is a file, not a folder" in err
+    assert len(err.strip().splitlines()) == 1 and afile.read_text() == "keep"
