@@ -209,7 +209,7 @@ def sequence_names(subject: int, actions: Iterable[str] | None = None) -> list[t
             if canon is None:
                 raise ArgumentError(f"actions: unknown Human3.6M action {a!r}; expected one of {list(H36M_ACTIONS)}")
             want.append(canon)
-    out = []
+    out: list[tuple[str, int, str]] = []
     for action, pair in zip(H36M_ACTIONS, SEQUENCE_NAMES[s]):
         if action in want:
             out.extend((action, k + 1, name) for k, name in enumerate(pair))
@@ -456,7 +456,8 @@ _LENS_CACHE: dict[tuple, LensMap] = {}
 def _lens_maps(cameras: dict[str, Camera], scale: float) -> dict[str, LensMap]:
     """:class:`LensMap` of each camera's intrinsics, all with one common canvas size (so a single
     renderer draws every view); cached: the intrinsics are the same for every subject."""
-    size = tuple(max(_canvas_need(c, scale)[i] for c in cameras.values()) for i in (0, 1))
+    w, h = (max(_canvas_need(c, scale)[i] for c in cameras.values()) for i in (0, 1))
+    size = (w, h)
     out = {}
     for cid, cam in cameras.items():
         key = (cam.K.tobytes(), cam.dist.tobytes(), cam.dist_model, cam.image_size, float(scale), size)
@@ -637,7 +638,7 @@ def generate_h36m(
         "centres": {s: _capture_centre(list(calib[s].values())) for s in subs},
     }
     lenses = _lens_maps(calib[subs[0]], rs)  # the intrinsics are per camera, not per subject
-    records = []
+    records: list[dict] = []
     for s in subs:
         for sub in ("MyPoseFeatures/D3_Positions", "MySegmentsMat/ground_truth_bs"):
             (out / f"S{s}" / sub).mkdir(parents=True, exist_ok=True)
