@@ -299,3 +299,16 @@ def test_cli_out_is_a_file(tmp_path, capsys):
     err = capsys.readouterr().err
     assert f"deepfuse synth: error: generate: out_dir: {afile} is a file, not a folder" in err
     assert len(err.strip().splitlines()) == 1 and afile.read_text() == "keep"
+
+
+def test_chunk_is_part_of_the_request(tmp_path):
+    """The matte noise is drawn per batch of ``chunk`` frames, so another chunk gives other mattes:
+    a rerun with another chunk is another dataset (refused with overwrite=False), the same one is
+    still a rerun."""
+    out = tmp_path / "cap"
+    generate(out, chunk=1, **TINY)
+    rec = json.loads((out / "_synth_truth" / "generation.json").read_text())
+    assert rec["request"]["chunk"] == 1
+    generate(out, chunk=1, overwrite=False, **TINY)  # same request: fine
+    with pytest.raises(ArgumentError, match="another"):
+        generate(out, chunk=2, overwrite=False, **TINY)

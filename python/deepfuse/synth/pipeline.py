@@ -547,7 +547,8 @@ def generate(
     aux_fields : also write ``..._Xsens_AuxFields.sensors`` with gyro (and zero magnetometer).
     crf, preset : x264 settings: quality 0..51 (higher is lossier) and one of
         :data:`X264_PRESETS`; checked whatever the format and codec. chunk : frames rendered per
-        batch, 1..:data:`MAX_CHUNK` (the matte noise is drawn per batch, so the mattes depend on it).
+        batch, 1..:data:`MAX_CHUNK` (the matte noise is drawn per batch, so the mattes depend on it:
+        it is part of the request, and a rerun with another ``chunk`` is another dataset).
     overwrite : what to do when ``out_dir`` already holds another generated dataset (other
         subjects, sequences, frames, format, ... than this call's; a rerun of the same call is
         always fine): ``False`` raises ArgumentError, ``True`` first deletes what synth writes
@@ -589,7 +590,7 @@ def generate(
     request = {
         "jobs": [[j.subject, j.sequence, j.frames] for j in jobs], "seed": int(seed), "render_scale": rs,
         "matte_format": matte_format, "frame_mismatch": bool(frame_mismatch), "aux_fields": bool(aux_fields),
-        "crf": int(crf), "preset": str(preset),
+        "crf": int(crf), "preset": str(preset), "chunk": int(chunk),
         "matte_noise": matte_noise.to_dict() if matte_noise is not None else None,
         "imu_noise": imu_noise.to_dict() if imu_noise is not None else None,
     }  # fmt: skip
