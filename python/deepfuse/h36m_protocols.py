@@ -35,7 +35,7 @@ import math
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 
@@ -136,7 +136,7 @@ def parse_split(name: Any) -> tuple[int, str]:
     return int(m.group(1)), m.group(2)
 
 
-def is_split(name: Any) -> bool:
+def is_split(name: Any) -> TypeGuard[str]:
     """Whether ``name`` is one of the Human3.6M protocol split names."""
     return isinstance(name, str) and _SPLIT_RE.fullmatch(name.lower()) is not None
 
