@@ -11,7 +11,7 @@ develop:
 test *ARGS:
     bash scripts/dev.sh test {{ARGS}}
 
-# cargo fmt --check, clippy -D warnings (with and without the python feature), ruff check and format --check
+# cargo fmt --check, clippy -D warnings (with and without the python feature), ruff check and format --check, mypy
 lint:
     bash scripts/dev.sh lint
 

@@ -2,7 +2,7 @@
 # Developer entry point: bootstraps a virtual environment in .venv on first use, then runs a task.
 #   bash scripts/dev.sh demo    synthetic data -> doctor -> convert -> train -> evaluate -> runs/demo/report.md
 #   bash scripts/dev.sh test    lint + stub check + Rust unit tests + the pytest suite (what CI runs)
-#   bash scripts/dev.sh lint    cargo fmt --check, cargo clippy -D warnings (with and without python), ruff
+#   bash scripts/dev.sh lint    cargo fmt --check, cargo clippy -D warnings (with and without python), ruff, mypy
 #   bash scripts/dev.sh bench   the benchmarks in benchmarks/
 #   bash scripts/dev.sh develop rebuild the Rust extension in place (optimised, with symbols for profiling)
 #   bash scripts/dev.sh wheel   a stripped manylinux_2_28 wheel in dist/ (maturin build --release --zig)
@@ -73,6 +73,9 @@ lint() {
   echo "==> ruff check, ruff format --check"
   "$VENV/bin/ruff" check
   "$VENV/bin/ruff" format --check
+  # the package ships py.typed: its annotations must hold (configuration: pyproject.toml [tool.mypy])
+  echo "==> mypy (python/deepfuse)"
+  "$VENV/bin/python" -m mypy
 }
 
 stubtest() {
