@@ -254,6 +254,16 @@ def _capped(keys: Sequence[tuple[int, str]], max_frames: int | None) -> np.ndarr
     return np.asarray(keep, dtype=np.int64)
 
 
+def _ground_truth(samples: Sequence[Sample], where: str) -> np.ndarray:
+    """(n, J, 3) ground-truth joints, world mm, of ``samples``; :class:`ArgumentError` naming
+    ``where`` and the first sample that carries none (evaluation scores against them)."""
+    joints = [s.joints for s in samples if s.joints is not None]
+    if len(joints) < len(samples):
+        bad = next(s for s in samples if s.joints is None)
+        raise ArgumentError(f"{where}: sample {bad.label} has no ground-truth joints (evaluation needs them)")
+    return np.stack(joints)
+
+
 class ShardSource:
     """Frames of a shard folder, as batches of :class:`Sample` voxelised here from the packed
     mattes (:func:`deepfuse.data.shards.voxelize_packed`) on the models' grid, yaw 0, around
@@ -269,7 +279,7 @@ class ShardSource:
         # ``val``: the held-out end of each training sequence, the frames training validates on
         # (selecting subjects or sequences drops whole sequences, so their lengths stay right)
         holdout = split == "val"
-        self.ds = ShardDataset(path, split=FRAME_SPLITS[split][0] if holdout else split, subjects=sel.subjects,
+        self.ds = ShardDataset(path, split=FRAME_SPLITS["val"][0] if holdout else split, subjects=sel.subjects,
                                sequences=sel.sequences, float_dtype=np.float64)  # fmt: skip
         self.spec = models[0].spec
         for m in models:
@@ -316,7 +326,7 @@ class ShardSource:
         center = self.ds.grid_center(item, mode)
         mcv = voxelize_packed(item["mattes"], cams, self.spec.grid(center, 0.0), self.ds.threshold)
         return Sample(item["subject"], item["sequence"], item["frame"], dataset=self.ds.dataset,
-                      action=action_of(item["sequence"], self.ds.dataset), cameras=cams,
+                      action=action_of(item["sequence"], self.ds.dataset), cameras=tuple(cams),
                       camera_mask=item["camera_present"], mcv=mcv, bone_quats=item.get("bone_quats"),
                       joints=item["joints"], joints_raw=item.get("joints_raw"), center=center, yaw=0.0,
                       center_mode=mode, partial=item["partial"], seen=item["seen"])  # fmt: skip
@@ -375,6 +385,7 @@ class CaptureSource:
             # the cameras of the mattes as stored (the calibration's, scaled where the videos are
             # smaller than the calibrated image)
             cams = list(seq.matte_cameras)
+            frame_cams = tuple(cams)
             if cams != self._tracked_cameras:
                 self.tracker = CenterTracker(HullCenterer(cams, threshold=self._threshold), mode="previous")
                 self._tracked_cameras = cams
@@ -389,7 +400,7 @@ class CaptureSource:
             chunk: list[Sample] = []
             for f, m in enumerate(seq.iter_mattes(0, int(fr[-1]) + 1)):
                 if f in part:
-                    chunk.append(Sample(s, q, f, cameras=cams, mattes=m, bone_quats=bq[f], joints=joints[f],
+                    chunk.append(Sample(s, q, f, cameras=frame_cams, mattes=m, bone_quats=bq[f], joints=joints[f],
                                         partial=part[f], seen=s in SEEN_SUBJECTS))  # fmt: skip
                 if len(chunk) == self.sel.batch_size:
                     yield chunk
@@ -403,7 +414,7 @@ class CaptureSource:
         from .centering import grid_centers
 
         if mode in ("gt", "gt_bbox"):
-            cs = grid_centers(mode, joints=np.stack([x.joints for x in chunk]))
+            cs = grid_centers(mode, joints=_ground_truth(chunk, f"center {mode}"))
         else:
             cs = np.stack([r.center for r in self.tracker.centerer.batch([x.mattes for x in chunk])])
         return [x.replace(center=c, center_mode=mode) for x, c in zip(chunk, cs)]
@@ -476,12 +487,13 @@ class Predictions:
             subset: str, source: str, conf: Mapping[str, np.ndarray] | None = None) -> None:  # fmt: skip
         """Record one batch: ``preds`` (n, J, 3) world mm per method for ``samples`` and
         ``conf`` (n, J) per stage-2 method."""
+        gt = _ground_truth(samples, "Predictions.add")  # before anything is recorded
         for k, v in preds.items():
             self.pred.setdefault(k, []).append(np.asarray(v, dtype=np.float64))
         for k, v in (conf or {}).items():
             self.conf.setdefault(k, []).append(np.asarray(v, dtype=np.float64))
         n = len(samples)
-        self.gt.append(np.stack([s.joints for s in samples]))
+        self.gt.append(gt)
         self.center.append(np.asarray(centers, dtype=np.float64).reshape(n, 3))
         self.yaw.append(np.array([s.yaw for s in samples], dtype=np.float64))
         for s in samples:
@@ -490,8 +502,8 @@ class Predictions:
             self.meta["frame"].append(s.frame)
             self.meta["partial"].append(bool(s.partial))
             self.meta["seen"].append(s.seen)
-        for k, v in (("grid_centre", mode), ("camera_subset", subset), ("source", source)):
-            self.meta[k].extend([v] * n)
+        for col, value in (("grid_centre", mode), ("camera_subset", subset), ("source", source)):
+            self.meta[col].extend([value] * n)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The ``predictions.npz`` layout: ``gt``, ``center``, ``yaw``, the metadata columns
@@ -520,7 +532,7 @@ class Predictions:
 
 
 def _predict_batch(models: Sequence[Any], names: dict[str, tuple[str, str]], samples: list[Sample], mask: Any,
-                   baseline: bool) -> tuple[dict[str, np.ndarray], np.ndarray]:  # fmt: skip
+                   baseline: bool) -> tuple[dict[str, np.ndarray], np.ndarray, dict[str, np.ndarray]]:  # fmt: skip
     """Every model on one batch: ``({method: (n, J, 3) world mm}, (n, 3) centres, {stage-2
     method: (n, J) confidence})``."""
     from .inference import predict_world
@@ -635,7 +647,8 @@ def write_reports(results: Any, preds: Predictions, models: Sequence[Any], out: 
             f"{format_table(results, per_joint=False)}")  # fmt: skip
     files["report"] = str(_write_text(out / "report.md", text))
     arrays = preds.arrays()
-    np.savez_compressed(out / "predictions.npz", **arrays)
+    # allow_pickle: numpy's default, named so that mypy does not match ``**arrays`` against it
+    np.savez_compressed(out / "predictions.npz", allow_pickle=True, **arrays)
     files["predictions"] = str(out / "predictions.npz")
     if plots:
         _optional(files, "plots", lambda: _plots(results, arrays, preds, out, mattes_root, max_sequence_plots))
@@ -917,7 +930,7 @@ def confidence_report(preds: Predictions, models: Sequence[Any]) -> dict[str, di
         c, e = preds.stage2_confidence(preds.methods[m.label][1])
         if c.shape[0] < 3:
             continue
-        st = cf.confidence_error_correlation(c, e)
+        st: dict[str, Any] = cf.confidence_error_correlation(c, e)  # + the calibration entries
         cal = m.confidence_calibration
         st["calibrated"] = cal is not None
         if cal is not None:

@@ -326,28 +326,33 @@ def pick_voxeliser(device: Any, trial: Any, repeats: int = 3) -> str:
 
 def _from_samples(samples: Sequence[Sample], spec: InputSpec, config: Any, num_threads: int | None) -> dict:
     """The collated-batch layout (numpy) of a list of samples."""
-    if any(s.center is None for s in samples):
+    given = [s.center for s in samples if s.center is not None]
+    if len(given) < len(samples):
         bad = next(s for s in samples if s.center is None)
         raise ArgumentError(f"model_input: sample {bad.label} has no grid center (centre it first)")
-    centers = np.stack([s.center for s in samples]).astype(np.float64)
+    centers = np.stack(given).astype(np.float64)
     yaws = np.array([s.yaw for s in samples], dtype=np.float64)
-    if all(isinstance(s.mcv, torch.Tensor) for s in samples):  # volumes made on the device
-        mcv: Any = torch.stack([s.mcv for s in samples])
+    given_mcv: list[object] = [s.mcv for s in samples]  # arrays, or tensors on the device (Sample.mcv)
+    on_device = [v for v in given_mcv if isinstance(v, torch.Tensor)]
+    if len(on_device) == len(samples):  # volumes made on the device
+        mcv: Any = torch.stack(on_device)
     elif all(s.mcv is not None for s in samples):
         mcv = torch.from_numpy(np.ascontiguousarray(np.stack([np.asarray(s.mcv) for s in samples])))
     else:
         mcv = torch.from_numpy(np.ascontiguousarray(voxelise(samples, spec, num_threads=num_threads)))
     out: dict[str, Any] = {"mcv": mcv, "center": centers, "yaw": yaws}
     if not config.vision_only:
-        if any(s.bone_quats is None for s in samples):
+        quats = [s.bone_quats for s in samples if s.bone_quats is not None]
+        if len(quats) < len(samples):
             raise ArgumentError("model_input: the fusion model needs bone_quats on every sample")
-        q = np.stack([s.bone_quats for s in samples])
+        q = np.stack(quats)
         out["bone_dirs"] = torch.from_numpy(bone_directions_local(q, yaws, bone_table_or_default(spec)))
     if any(s.camera_mask is not None for s in samples):
         out["camera_mask"] = np.stack([np.ones(len(s.cameras) or spec.num_cameras, bool) if s.camera_mask is None
                                        else np.asarray(s.camera_mask, bool) for s in samples])  # fmt: skip
-    if all(s.joints is not None for s in samples):
-        out["target"] = torch.from_numpy(world_to_local(np.stack([s.joints for s in samples]), centers, yaws))
+    joints = [s.joints for s in samples if s.joints is not None]
+    if len(joints) == len(samples):
+        out["target"] = torch.from_numpy(world_to_local(np.stack(joints), centers, yaws))
     return out
 
 
@@ -609,8 +614,9 @@ class Estimator:
             )
 
     def _samples(self, mattes: Sequence[Any], q: np.ndarray | None, centers: np.ndarray) -> list[Sample]:
+        cams = tuple(self.cameras)
         return [
-            Sample(0, "live", t, cameras=self.cameras, mattes=m, bone_quats=None if q is None else q[t], center=c)
+            Sample(0, "live", t, cameras=cams, mattes=m, bone_quats=None if q is None else q[t], center=c)
             for t, (m, c) in enumerate(zip(mattes, centers))
         ]
 

@@ -143,7 +143,7 @@ def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None
             keep[k].append(out[k])
     wall = time.perf_counter() - t0 if t0 is not None else 0.0
     timed = n - warm
-    res = {k: np.concatenate(v) for k, v in keep.items()}
+    res: dict[str, Any] = {k: np.concatenate(v) for k, v in keep.items()}
     res.update(hz=timed / wall if wall > 0 else float("nan"), fps=rate, throttled=bool(throttle), frames=n,
                timed_frames=timed, late_frames=late, stages=timer.summary(), frame_indices=np.arange(n),
                voxeliser=est.voxeliser)  # fmt: skip

@@ -64,7 +64,7 @@ import torch.nn.functional as F
 from ._atomic import atomic_path, check_target
 from ._validate import as_path, float_value
 from .errors import AllocationError, ArgumentError, DeepfuseError, DTypeError, FormatError, NonFiniteError, ShapeError
-from .model import DeepFuse, DeepFuseConfig
+from .model import DeepFuse, DeepFuseConfig, FCHead
 
 __all__ = [
     "export_onnx",
@@ -91,15 +91,17 @@ class OnnxExportError(DeepfuseError, RuntimeError):
     """The exporter failed, or the exported graph does not reproduce the PyTorch network."""
 
 
-class _PooledLinearHead(nn.Module):
+class _PooledLinearHead(FCHead):
     """The "fc" head with ``adaptive_avg_pool3d`` written as a fixed-window ``avg_pool3d``.
 
     Identical for ``fc_pool`` dividing the heatmap side (the config guarantees it); torch's
-    ONNX exporter has no translation for the adaptive op. Shares the original ``linear``.
+    ONNX exporter has no translation for the adaptive op. An :class:`FCHead` (it takes the
+    original's place in the exportable copy) sharing the original's ``linear``.
     """
 
-    def __init__(self, head: nn.Module, resolution: int) -> None:
-        super().__init__()
+    def __init__(self, head: FCHead, resolution: int) -> None:
+        nn.Module.__init__(self)  # not FCHead's, which would make a new ``linear``
+        self.pool = head.pool
         self.linear = head.linear
         self.kernel = resolution // head.pool
         self.num_joints = head.num_joints

@@ -231,7 +231,8 @@ def run_frames(loaded: Any, backend: Any, cameras: Sequence[Any], mattes: Sequen
     c = np.asarray(centers, dtype=np.float64).reshape(len(mattes), 3)
     use_q = bone_quats is not None and not cfg.vision_only
     with timer("voxelise"):
-        samples = [Sample(0, "predict", t, cameras=cameras, mattes=m, center=c[t],
+        cams = tuple(cameras)
+        samples = [Sample(0, "predict", t, cameras=cams, mattes=m, center=c[t],
                           bone_quats=np.asarray(bone_quats[t]) if use_q else None) for t, m in enumerate(mattes)]  # fmt: skip
         if estimator is None:
             vol = voxelise(samples, spec, num_threads=num_threads)
@@ -584,7 +585,7 @@ def _score(out: Path, conf: list[np.ndarray], err: list[np.ndarray], expected: l
     from ._atomic import atomic_write_json
 
     c, e = np.concatenate(conf), np.concatenate(err)
-    stats = cf.confidence_error_correlation(c, e)
+    stats: dict[str, Any] = cf.confidence_error_correlation(c, e)  # + the bins and expected_error entries
     stats["mpjpe_mm"] = float(e.mean())
     stats["bins"] = cf.binned_errors(c, e, bins)
     shape = f"{c.shape[0]} frames x {c.shape[1]} joints"

@@ -31,6 +31,7 @@ import argparse
 import copy
 import dataclasses
 import fnmatch
+import functools
 import hashlib
 import json
 import logging
@@ -233,6 +234,11 @@ class Row:
     run: Callable[[dict[str, Any]], dict[str, Any]] | None = field(default=None, compare=False)
 
 
+def _h36m_run(p: int) -> Callable[[dict[str, Any]], dict[str, Any]]:
+    """The ``run`` of protocol ``p``'s Table 2 row (:func:`_h36m_row`, looked up when it runs)."""
+    return lambda ctx: _h36m_row(ctx, p)
+
+
 def _rows() -> list[Row]:
     h36m = {1: ("PA-MPJPE on S11", 13.4), 2: ("MPJPE on S9 + S11", 37.5)}
     rows = [
@@ -242,7 +248,7 @@ def _rows() -> list[Row]:
                 f"h36m_p{p}",
                 f"Human3.6M protocol {p}: {what}, mean over actions",
                 paper=paper,
-                run=lambda ctx, p=p: _h36m_row(ctx, p),
+                run=_h36m_run(p),
             )
             for p, (what, paper) in h36m.items()
         ],
@@ -298,12 +304,15 @@ ROWS: list[Row] = _rows()
 
 
 def register_row(row: Row, *, replace: bool = True) -> None:
-    """Add ``row`` to :data:`ROWS` (replacing a row of the same key unless ``replace`` is False)."""
+    """Add ``row`` to :data:`ROWS` (replacing a row of the same key unless ``replace`` is False).
+    :class:`ArgumentError` for an unknown arm or a row with neither an arm nor a ``run``."""
     idx = next((i for i, r in enumerate(ROWS) if r.key == row.key), None)
     if idx is not None and not replace:
         raise ArgumentError(f"register_row: a row {row.key!r} exists")
     if row.arm is not None and row.arm not in ARMS:
         raise ArgumentError(f"register_row: unknown arm {row.arm!r}; known: {', '.join(ARMS)}")
+    if row.arm is None and row.run is None:
+        raise ArgumentError(f"register_row: row {row.key!r} needs an arm (whose runs it reads) or a run")
     if idx is None:
         ROWS.append(row)
     else:
@@ -570,7 +579,7 @@ def _v_imu(s: Settings, base: Any, shards: Path, sel: Any, seed: int) -> dict[st
     out = {"clean": _collect([fp32], hull, sel)[1],
            "dropout30": _collect([_Net.loaded(base, base.label, dropout=0.3, seed=seed)], hull, sel)[1]}  # fmt: skip
     for kind in ("noise5", "drift2"):
-        out[kind] = _collect([fp32], hull, sel, lambda src, k=kind: _ImuPerturbed(src, k, seed))[1]
+        out[kind] = _collect([fp32], hull, sel, functools.partial(_ImuPerturbed, kind=kind, seed=seed))[1]
     return {k: _numbers(r) for k, r in out.items()}
 
 
@@ -662,7 +671,7 @@ def prepare_h36m(s: Settings, out: Path, seed: int, root: str | None, say: Calla
     if marker.is_file() and json.loads(marker.read_text()).get("key") == key:
         return {**json.loads(marker.read_text()), "shards": str(where / "shards")}
     t0 = time.perf_counter()
-    if synth:
+    if hs is not None:  # synthetic
         if where.exists():
             shutil.rmtree(where)  # an interrupted or different generation: start it again
         say(f"  Human3.6M data seed {seed}: generating the synthetic archive")
@@ -810,6 +819,7 @@ def _aggregate(row: Row, runs: Mapping[str, Mapping[int, Mapping[str, Any]]], ct
     base = {"table": row.table, "key": row.key, "label": row.label, "paper": row.paper, "arm": row.arm}
     if row.run is not None:
         return {**base, **row.run(ctx)}
+    assert row.arm is not None  # a row without ``run`` reads an arm's runs (register_row)
     recs = [runs[row.arm][k] for k in sorted(runs.get(row.arm, {}))]
     # "val/..." reads the run's own validation (a training output), anything else its test results
     vals = [_dig(r, row.measure if row.measure.startswith("val/") else "result/" + row.measure) for r in recs]

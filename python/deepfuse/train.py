@@ -68,7 +68,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -79,7 +79,7 @@ from ._atomic import atomic_path, atomic_write_text, is_disk_full
 from .data.shards import open_split, sequence_lengths, shard_keys, split_indices
 from .data.torch_data import ResumableSampler, base_dataset, seed_worker
 from .data.torch_data import collate as _collate
-from .errors import DeepfuseError, FormatError, GridError, NonFiniteError, one_line
+from .errors import ArgumentError, DeepfuseError, FormatError, GridError, NonFiniteError, one_line
 from .inference import autocast as _autocast
 from .inference import model_input
 from .model import DeepFuse, DeepFuseConfig
@@ -286,7 +286,7 @@ def _shard_data(cfg: TrainConfig, shut: float) -> RunData:
         center_jitter=d.center_jitter, max_shift=d.max_shift, random_shut_p=shut, **grid,
     )  # fmt: skip
     va, centre = None, None
-    if va_ds is not None:
+    if va_ds is not None and va_keys is not None:  # both or neither
         from .data.shards import ThresholdMismatchError
 
         centre = d.test_center_mode
@@ -380,6 +380,7 @@ def _totalcapture_data(cfg: TrainConfig, shut: float) -> RunData:
     table, bones = _bone_table(d.bone_directions), _bones_record(d.bone_directions)
     grid = {"resolution": d.mcv_resolution, "voxel_size": d.mcv_voxel_size, "seed": seed,
             "threshold": 0.5 if d.threshold is None else d.threshold}  # fmt: skip
+    assert d.train is not None  # build_run_data refuses an unset data.train
     tc = TotalCapture(d.train)
     tr = _tc_dataset(tc, "train_sequences", d.train_sequences, frame_stride=d.frame_stride, train=True,
                      yaw_range=math.pi if d.yaw_augmentation else 0.0, random_shut_p=shut, center_mode=d.center_mode,
@@ -454,6 +455,12 @@ def make_loader(
 # ------------------------------------------------------------------------------------------------
 
 
+def _network(model: torch.nn.Module) -> DeepFuse:
+    """The :class:`DeepFuse` that ``model`` is, or that its wrapper (DDP) holds as ``module``."""
+    core = model.module if hasattr(model, "module") else model
+    return cast(DeepFuse, core)  # nn.Module.__getattr__ is typed Tensor | Module
+
+
 def train_one_epoch(
     model: torch.nn.Module,
     loader: Iterable[Mapping[str, Any]],
@@ -480,7 +487,7 @@ def train_one_epoch(
     Returns ``{"steps", "samples", "loss_mean", "mpjpe2_mean", "seconds", "stopped"}``.
     """
     model.train()
-    core = model.module if hasattr(model, "module") else model
+    core = _network(model)
     if loss_fn is None:
         loss_fn = core.loss
     steps = samples = 0
@@ -491,6 +498,8 @@ def train_one_epoch(
     for batch in loader:
         inp = model_input(batch, spec, core.config, device, channels_last=channels_last)
         x, dirs, target = inp.mcv, inp.bone_dirs, inp.target
+        if target is None:
+            raise ArgumentError("train_one_epoch: a batch carries no ground-truth joints (training needs them)")
         optimizer.zero_grad(set_to_none=True)
         with _autocast(device, amp_dtype):
             out = model(x, dirs)
@@ -549,12 +558,14 @@ def validate(
     Returns ``mpjpe_stage1``, ``mpjpe_stage2``, ``baseline_grid_centre`` (every joint predicted
     at the grid centre), ``num_samples``. With ``distributed`` the sums are all-reduced.
     """
-    core = model.module if hasattr(model, "module") else model
+    core = _network(model)
     was_training = core.training
     core.eval()
     sums = torch.zeros(4, dtype=torch.float64)
     for batch in loader:
         inp = model_input(batch, spec, core.config, device, channels_last=channels_last)
+        if inp.target is None:
+            raise ArgumentError("validate: a batch carries no ground-truth joints (validation needs them)")
         with _autocast(device, amp_dtype):
             out = core(inp.mcv, inp.bone_dirs)
         t = inp.target.double()
@@ -630,7 +641,8 @@ def _write_failure(exc: BaseException, folder: Path) -> str:
 
 
 def _rng_state() -> dict[str, Any]:
-    np_state = np.random.get_state()
+    np_state = np.random.get_state(legacy=True)  # numpy's default (its stub picks the legacy=False overload)
+    assert isinstance(np_state, tuple)  # the legacy global RandomState is MT19937: a tuple
     st: dict[str, Any] = {
         "python": random.getstate(),
         "numpy": {
@@ -677,7 +689,7 @@ def save_checkpoint(
     the run ``config``, the ``model_config`` and the ``input`` description. Only plain containers,
     numbers, strings and tensors: loadable with ``torch.load(weights_only=True)``.
     """
-    core = model.module if hasattr(model, "module") else model
+    core = _network(model)
     obj = {
         "format": CHECKPOINT_FORMAT,
         "model": core.state_dict(),
@@ -1330,6 +1342,7 @@ def _find_checkpoint(run: _Run, resume: bool | str | os.PathLike) -> tuple[Path,
     if resume in ("auto", True):
         candidates = list_checkpoints(run.out)
         return _first_readable(run, candidates) if candidates else None
+    assert not isinstance(resume, bool)  # False: no resume, never asked for here (_resume)
     return Path(resume), load_checkpoint(resume, map_location=run.device)
 
 
@@ -1583,7 +1596,7 @@ class _SeenFrames:
             "center_mode": np.asarray(str(centre)),
         }  # fmt: skip
         with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
+            np.savez(fh, allow_pickle=True, **arrays)  # numpy's default, named: mypy matches ** against it
         return path
 
 
@@ -1676,6 +1689,7 @@ def _run_epoch(run: _Run) -> str:
                          num_workers=cfg.data.num_workers, seed=cfg.seed, epoch=epoch,
                          pin_memory=run.device.type == "cuda")  # fmt: skip
     hook = _StepHook(run, epoch)
+    assert run.train_model is not None  # set once the run is resumed, before the first epoch
     try:
         res = train_one_epoch(run.train_model, loader, run.optimizer, device=run.device, spec=run.info,
                               amp_dtype=run.amp_dtype, scaler=run.scaler,
@@ -1911,8 +1925,7 @@ def _best_model(run: _Run) -> DeepFuse | None:
         state = box[0]
     if state is None:
         return None
-    core = run.model.module if hasattr(run.model, "module") else run.model
-    model = DeepFuse(core.config)
+    model = DeepFuse(_network(run.model).config)
     model.load_state_dict(state)
     return model.to(run.device)
 
@@ -1936,8 +1949,9 @@ def _calibration(run: _Run, model: Any, which: str) -> Any:
         mine = (None, None, f"{type(exc).__name__}: {exc}")
     parts = [mine]
     if run.distributed:
-        parts = [None] * run.world
-        torch.distributed.all_gather_object(parts, mine)
+        gathered: list[Any] = [None] * run.world  # every process's ``mine``, once gathered
+        torch.distributed.all_gather_object(gathered, mine)
+        parts = gathered
     if not run.is_main:
         return None
     failed = [f"process {r}: {p[2]}" for r, p in enumerate(parts) if p[2] is not None]
