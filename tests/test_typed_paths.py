@@ -70,8 +70,10 @@ def test_train_one_epoch_with_ground_truth_still_steps():
 
 def test_validate_refuses_a_batch_without_ground_truth_and_scores_one_with_it():
     net = _net()
+    net.train()
     with pytest.raises(ArgumentError, match="validate: a batch carries no ground-truth joints"):
         validate(net, [_samples(joints=False)], device=CPU, spec=SPEC)
+    assert net.training  # back in training mode after the failed pass
     s = _samples()
     res = validate(net, [s], device=CPU, spec=SPEC)
     # the grid-centre baseline: every joint at the centre, the mean joint distance to it (yaw 0)

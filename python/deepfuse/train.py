@@ -562,22 +562,24 @@ def validate(
     was_training = core.training
     core.eval()
     sums = torch.zeros(4, dtype=torch.float64)
-    for batch in loader:
-        inp = model_input(batch, spec, core.config, device, channels_last=channels_last)
-        if inp.target is None:
-            raise ArgumentError("validate: a batch carries no ground-truth joints (validation needs them)")
-        with _autocast(device, amp_dtype):
-            out = core(inp.mcv, inp.bone_dirs)
-        t = inp.target.double()
-        sums[0] += (out["j1"].double() - t).norm(dim=-1).mean(dim=-1).sum().cpu()
-        sums[1] += (out["j2"].double() - t).norm(dim=-1).mean(dim=-1).sum().cpu()
-        sums[2] += t.norm(dim=-1).mean(dim=-1).sum().cpu()
-        sums[3] += t.shape[0]
-    if distributed and torch.distributed.is_initialized():
-        s = sums.to(device)
-        torch.distributed.all_reduce(s)
-        sums = s.cpu()
-    core.train(was_training)
+    try:  # the model goes back to its mode whatever happens (a bad batch, an interrupt)
+        for batch in loader:
+            inp = model_input(batch, spec, core.config, device, channels_last=channels_last)
+            if inp.target is None:
+                raise ArgumentError("validate: a batch carries no ground-truth joints (validation needs them)")
+            with _autocast(device, amp_dtype):
+                out = core(inp.mcv, inp.bone_dirs)
+            t = inp.target.double()
+            sums[0] += (out["j1"].double() - t).norm(dim=-1).mean(dim=-1).sum().cpu()
+            sums[1] += (out["j2"].double() - t).norm(dim=-1).mean(dim=-1).sum().cpu()
+            sums[2] += t.norm(dim=-1).mean(dim=-1).sum().cpu()
+            sums[3] += t.shape[0]
+        if distributed and torch.distributed.is_initialized():
+            s = sums.to(device)
+            torch.distributed.all_reduce(s)
+            sums = s.cpu()
+    finally:
+        core.train(was_training)
     n = max(float(sums[3]), 1.0)
     return {
         "mpjpe_stage1": float(sums[0]) / n,
