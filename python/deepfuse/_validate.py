@@ -110,6 +110,19 @@ def as_bool(x: Any, name: str) -> bool:
     raise ArgumentError(f"{name}: expected True or False, got {x!r}")
 
 
+def short_repr(value: Any, limit: int = 120) -> str:
+    """``repr(value)`` for an error message: shortened past ``limit`` characters, and safe for
+    integers too long to print (``repr`` of one past ``sys.get_int_max_str_digits()`` digits
+    raises) and for objects whose ``repr`` fails."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 400:
+        return f"an integer of about {int(value.bit_length() * math.log10(2)) + 1} digits"
+    try:
+        text = repr(value)
+    except (ValueError, RecursionError):
+        return f"a {type(value).__name__}"
+    return text if len(text) <= limit else text[: limit - 5] + "[...]"
+
+
 def as_path(x: Any, name: str, kind: str = "file") -> Path:
     """``Path(x)`` for a ``str`` or ``os.PathLike`` path (``kind``: ``"file"`` or ``"folder"``,
     for the message). A value that is no path (None, a number, bytes) is a :class:`DTypeError`

@@ -38,6 +38,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ._validate import short_repr as _short
 from .errors import ArgumentError, DTypeError
 from .geometry import index_to_local, local_to_index
 from .skeleton import IMU_BONE_START, TC_JOINTS
@@ -229,18 +230,6 @@ _DEFAULT_MM = {
     "bone_radius": "one heatmap voxel",
     "bone_temperature": "a quarter heatmap voxel",
 }
-
-
-def _short(value: Any, limit: int = 120) -> str:
-    """``repr(value)`` for a message: shortened past ``limit`` characters, and safe for integers
-    too long to print (``repr`` of one past ``sys.get_int_max_str_digits()`` digits raises)."""
-    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 400:
-        return f"an integer of about {int(value.bit_length() * math.log10(2)) + 1} digits"
-    try:
-        text = repr(value)
-    except (ValueError, RecursionError):
-        return f"a {type(value).__name__}"
-    return text if len(text) <= limit else text[: limit - 5] + "[...]"
 
 
 def _is_bool(value: Any) -> bool:

@@ -50,6 +50,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from ._cli_args import HULL_RESOLUTION_RANGE, HULL_SIDE_RANGE
+from ._validate import short_repr as _short
 from .errors import ArgumentError
 
 __all__ = [
@@ -133,18 +134,6 @@ def _json_text(key: str, text: str) -> Any:
         raise _config_error(key, f"{key}: {_short(text)} is not valid JSON ({exc.msg}, column {exc.colno})") from None
     except (ValueError, RecursionError) as exc:
         raise _config_error(key, f"{key}: {_short(text)} cannot be read ({type(exc).__name__})") from None
-
-
-def _short(value: Any, limit: int = 120) -> str:
-    """``repr(value)`` for a message: shortened past ``limit`` characters, and safe for integers
-    too long to print."""
-    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 400:
-        return f"an integer of about {int(value.bit_length() * math.log10(2)) + 1} digits"
-    try:
-        text = repr(value)
-    except (ValueError, RecursionError):
-        return f"a {type(value).__name__}"
-    return text if len(text) <= limit else text[: limit - 5] + "[...]"
 
 
 class _Spec:
