@@ -646,9 +646,10 @@ def write_reports(results: Any, preds: Predictions, models: Sequence[Any], out: 
     text = (f"# Evaluation\n\nModels: {', '.join(f'{m.label} ({m.path})' for m in models)}\n\nData: {data}\n\n"
             f"{format_table(results, per_joint=False)}")  # fmt: skip
     files["report"] = str(_write_text(out / "report.md", text))
-    arrays = preds.arrays()
-    # allow_pickle: numpy's default, named so that mypy does not match ``**arrays`` against it
-    np.savez_compressed(out / "predictions.npz", allow_pickle=True, **arrays)
+    # Any values: numpy >= 2.1 types ``**kwds`` beside its ``allow_pickle: bool`` keyword, which must not be
+    # passed (before 2.1 it would be stored as one more array)
+    arrays: dict[str, Any] = preds.arrays()
+    np.savez_compressed(out / "predictions.npz", **arrays)
     files["predictions"] = str(out / "predictions.npz")
     if plots:
         _optional(files, "plots", lambda: _plots(results, arrays, preds, out, mattes_root, max_sequence_plots))

@@ -1590,7 +1590,8 @@ class _SeenFrames:
             yield batch
 
     def save(self, path: Path, split: Any, centre: str | None) -> Path:
-        arrays = {
+        # Any values: see evaluation's predictions.npz (``allow_pickle`` must not be passed)
+        arrays: dict[str, Any] = {
             "subject": np.asarray(self.subject, dtype=str), "sequence": np.asarray(self.sequence, dtype=str),
             "frame": np.concatenate(self.frame) if self.frame else np.zeros(0, np.int64),
             "center": np.concatenate(self.center) if self.center else np.zeros((0, 3)),
@@ -1598,7 +1599,7 @@ class _SeenFrames:
             "center_mode": np.asarray(str(centre)),
         }  # fmt: skip
         with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-            np.savez(fh, allow_pickle=True, **arrays)  # numpy's default, named: mypy matches ** against it
+            np.savez(fh, **arrays)
         return path
 
 
