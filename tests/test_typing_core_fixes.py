@@ -43,6 +43,28 @@ def test_matte_video_writer_rejects_a_codec_that_is_no_video_encoder(tmp_path, c
     assert list(tmp_path.iterdir()) == []  # nothing written, no temporary left
 
 
+def test_matte_video_writer_names_an_unknown_codec(tmp_path):
+    """PyAV's UnknownCodecError (a bare ValueError carrying only the name) became an ArgumentError
+    naming the argument; nothing is left on disk."""
+    pytest.importorskip("av")
+    from deepfuse.synth.writers import MatteVideoWriter
+
+    with pytest.raises(ArgumentError, match=r"^codec: 'no_such_codec' is not an encoder this PyAV/FFmpeg build has$"):
+        MatteVideoWriter(tmp_path / "m.mp4", 16, 16, codec="no_such_codec", pix_fmt="gray")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_write_calibration_refuses_distorted_cameras_with_an_argument_error(tmp_path):
+    from deepfuse.geometry import Camera
+    from deepfuse.synth.writers import write_calibration
+
+    k = np.array([[500.0, 0.0, 32.0], [0.0, 500.0, 24.0], [0.0, 0.0, 1.0]])
+    cam = Camera(k, np.eye(3), [0.0, 0.0, 3000.0], dist=(0.1,), dist_model="opencv", image_size=(64, 48), name="c1")
+    with pytest.raises(ArgumentError, match=r"^write_calibration: camera c1 must be distortion- and skew-free$"):
+        write_calibration(tmp_path / "calibration.cal", [cam])
+    assert not (tmp_path / "calibration.cal").exists()
+
+
 def test_evaluate_protocols_rejects_shards_that_are_no_path_before_the_model_load():
     from deepfuse.h36m_protocols import evaluate_protocols
 

@@ -71,7 +71,7 @@ def write_calibration(path: Path, cameras: list[Camera], distortion: float = 0.0
     lines = [f"{len(cameras)} 1"]
     for cam in cameras:
         if cam.dist_model != "none" or abs(cam.K[0, 1]) > 0:
-            raise ValueError(f"write_calibration: camera {cam.name} must be distortion- and skew-free")
+            raise ArgumentError(f"write_calibration: camera {cam.name} must be distortion- and skew-free")
         w, h = cam.image_size
         lines.append(f"0 {h - 1} 0 {w - 1}")
         K = cam.K
@@ -180,7 +180,11 @@ class MatteVideoWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = self.path.with_name("." + self.path.name + ".tmp.mp4")
         self._c = av.open(str(self._tmp), "w", format="mp4")
-        st = self._c.add_stream(codec, rate=int(round(fps)))
+        try:
+            st = self._c.add_stream(codec, rate=int(round(fps)))
+        except ValueError as exc:  # av.codec.codec.UnknownCodecError: no such encoder in this FFmpeg build
+            self._c.close()
+            raise ArgumentError(f"codec: {codec!r} is not an encoder this PyAV/FFmpeg build has") from exc
         if not isinstance(st, VideoStream):
             self._c.close()
             raise ArgumentError(f"codec: {codec!r} is not a video encoder ({st.type} codec)")
