@@ -607,10 +607,11 @@ def collect_confidence(
     float64 (errors in mm). The model is put back in the mode it was in.
     """
     from .inference import autocast, model_input
+    from .model import unwrap
 
     if max_batches is not None and ((limit := int_value(max_batches)) is None or limit < 0):
         raise ArgumentError(f"max_batches: expected None or an integer >= 0, got {max_batches!r}")
-    core = model.module if hasattr(model, "module") else model
+    core = unwrap(model)
     was = core.training
     core.eval()
     conf, err = [], []

@@ -31,7 +31,7 @@ import math
 import numbers
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -621,6 +621,13 @@ class FCHead(nn.Module):
 # ----------------------------------------------------------------------------------------------
 # The model
 # ----------------------------------------------------------------------------------------------
+
+
+def unwrap(model: nn.Module) -> DeepFuse:
+    """The :class:`DeepFuse` that ``model`` is, or that its wrapper (DistributedDataParallel)
+    holds as ``module``: the one place training, checkpoints, weights and calibration unwrap it."""
+    core = model.module if hasattr(model, "module") else model
+    return cast(DeepFuse, core)  # nn.Module.__getattr__ is typed Tensor | Module
 
 
 class DeepFuse(nn.Module):

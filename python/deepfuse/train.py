@@ -68,7 +68,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 import torch
@@ -82,7 +82,7 @@ from .data.torch_data import collate as _collate
 from .errors import ArgumentError, DeepfuseError, FormatError, GridError, NonFiniteError, one_line
 from .inference import autocast as _autocast
 from .inference import model_input
-from .model import DeepFuse, DeepFuseConfig
+from .model import DeepFuse, DeepFuseConfig, unwrap
 from .sample import InputSpec, subject_label
 from .train_config import (
     CONFIG_DIR,
@@ -455,12 +455,6 @@ def make_loader(
 # ------------------------------------------------------------------------------------------------
 
 
-def _network(model: torch.nn.Module) -> DeepFuse:
-    """The :class:`DeepFuse` that ``model`` is, or that its wrapper (DDP) holds as ``module``."""
-    core = model.module if hasattr(model, "module") else model
-    return cast(DeepFuse, core)  # nn.Module.__getattr__ is typed Tensor | Module
-
-
 def train_one_epoch(
     model: torch.nn.Module,
     loader: Iterable[Mapping[str, Any]],
@@ -487,7 +481,7 @@ def train_one_epoch(
     Returns ``{"steps", "samples", "loss_mean", "mpjpe2_mean", "seconds", "stopped"}``.
     """
     model.train()
-    core = _network(model)
+    core = unwrap(model)
     if loss_fn is None:
         loss_fn = core.loss
     steps = samples = 0
@@ -558,7 +552,7 @@ def validate(
     Returns ``mpjpe_stage1``, ``mpjpe_stage2``, ``baseline_grid_centre`` (every joint predicted
     at the grid centre), ``num_samples``. With ``distributed`` the sums are all-reduced.
     """
-    core = _network(model)
+    core = unwrap(model)
     was_training = core.training
     core.eval()
     sums = torch.zeros(4, dtype=torch.float64)
@@ -691,7 +685,7 @@ def save_checkpoint(
     the run ``config``, the ``model_config`` and the ``input`` description. Only plain containers,
     numbers, strings and tensors: loadable with ``torch.load(weights_only=True)``.
     """
-    core = _network(model)
+    core = unwrap(model)
     obj = {
         "format": CHECKPOINT_FORMAT,
         "model": core.state_dict(),
@@ -1928,7 +1922,7 @@ def _best_model(run: _Run) -> DeepFuse | None:
         state = box[0]
     if state is None:
         return None
-    model = DeepFuse(_network(run.model).config)
+    model = DeepFuse(unwrap(run.model).config)
     model.load_state_dict(state)
     return model.to(run.device)
 

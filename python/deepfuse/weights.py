@@ -66,10 +66,6 @@ class WeightsInfo:
     confidence_calibration: Any = None
 
 
-def _unwrap(model: Any) -> Any:
-    return model.module if hasattr(model, "module") else model
-
-
 def save_weights(model: Any, path: str | os.PathLike, spec: InputSpec, extra: Any = None,
                  calibration: Any = None) -> Path:  # fmt: skip
     """Write ``model``'s tensors and ``spec`` to a ``.safetensors`` file, atomically.
@@ -82,7 +78,9 @@ def save_weights(model: Any, path: str | os.PathLike, spec: InputSpec, extra: An
     if not isinstance(spec, InputSpec):
         raise DTypeError(f"save_weights: spec must be an InputSpec, got {type(spec).__name__}")
     _check_calibration_type(calibration, "save_weights", optional=True)
-    core = _unwrap(model)
+    from .model import unwrap
+
+    core = unwrap(model)
     _check_spec(spec, core.config)  # what load_weights checks, so no file is written that it refuses
     tensors = {k: v.detach().cpu().contiguous().clone() for k, v in core.state_dict().items()}
     meta = {
