@@ -79,6 +79,19 @@ def test_frames_integral_values_and_mapping_default():
     assert [j[2] for j in jobs(4, "demo")] == [200, 200, 200]  # the preset's default
 
 
+def test_frames_mapping_keys_must_name_generated_sequences():
+    # a typo ("walkin2") or another preset's sequence was ignored: every sequence got the default
+    with pytest.raises(ArgumentError, match=r"frames names sequences that are not generated: 'walkin2' "
+                                            r"\(the sequences are acting3, walking2\)"):
+        resolve_jobs((1,), ["walking2", "acting3"], {"walkin2": 3})
+    with pytest.raises(ArgumentError, match=r"not generated: 'Walking2', 7"):
+        resolve_jobs((1,), ["walking2"], {"walking2": 3, "Walking2": 3, 7: 2})
+    # a sequence of the preset named in the mapping is set for every subject that has it
+    got = jobs((1, 4), "demo", {"walking2": 5})
+    assert [j for j in got if j[1] == "walking2"] == [(1, "walking2", 5), (4, "walking2", 5)]
+    assert {j[2] for j in got if j[1] != "walking2"} == {200}
+
+
 @pytest.mark.parametrize(
     "frames, error, match",
     [

@@ -178,7 +178,8 @@ def resolve_jobs(subjects: Any, sequences: Any = None, frames: Any = None) -> li
         ``{subject: [names]}`` (keys ``1``, ``"1"`` or ``"S1"``; keys of other subjects are
         ignored). Names are ``str``, each at most once per subject (case-insensitively).
     frames : ``None`` (the preset's default, 1800 for explicit lists), an int >= 1 for every
-        sequence, or a mapping ``{sequence_name: int}`` (sequences it does not name get the default).
+        sequence, or a mapping ``{sequence_name: int}`` (sequences it does not name get the default; a name
+        that is not one of the generated sequences is an ArgumentError).
 
     Raises DTypeError for a value of the wrong type, ArgumentError for a bad value (both name it).
     """
@@ -229,6 +230,16 @@ def resolve_jobs(subjects: Any, sequences: Any = None, frames: Any = None) -> li
         jobs.append(SequenceJob(s, q, _split_of(q), n))
     if not jobs:
         raise ArgumentError("generate: no sequences to generate")
+    if isinstance(frames, Mapping):
+        # A key that names no generated sequence (a typo, a sequence of another preset) would
+        # otherwise be ignored without a word.
+        names = {q for _, q in pairs}
+        unknown = [k for k in frames if k not in names]
+        if unknown:
+            raise ArgumentError(
+                f"generate: frames names sequences that are not generated: {', '.join(map(repr, unknown))} "
+                f"(the sequences are {', '.join(sorted(names))})"
+            )
     return jobs
 
 
