@@ -81,8 +81,11 @@ def test_frames_integral_values_and_mapping_default():
 
 def test_frames_mapping_keys_must_name_generated_sequences():
     # a typo ("walkin2") or another preset's sequence was ignored: every sequence got the default
-    with pytest.raises(ArgumentError, match=r"frames names sequences that are not generated: 'walkin2' "
-                                            r"\(the sequences are acting3, walking2\)"):
+    with pytest.raises(
+        ArgumentError,
+        match=r"frames names sequences that are not generated: 'walkin2' "
+        r"\(the sequences are acting3, walking2\)",
+    ):
         resolve_jobs((1,), ["walking2", "acting3"], {"walkin2": 3})
     with pytest.raises(ArgumentError, match=r"not generated: 'Walking2', 7"):
         resolve_jobs((1,), ["walking2"], {"walking2": 3, "Walking2": 3, 7: 2})
