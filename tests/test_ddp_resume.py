@@ -5,7 +5,8 @@ Only the main process writes checkpoints, but every process resumes from the run
 sees it. On several nodes without a shared file system, rank 1 finds no checkpoint while rank 0
 finds one: the processes must not then train from different states (DDP syncs the gradients, not
 the step count, the schedule or the data order); every one stops with one line saying what each
-found. The two-process tests start ``torchrun`` (gloo, CPU) on a small script that gives each
+found (a file of the same name with other contents counts as another checkpoint). The
+two-process tests start ``torchrun`` (gloo, CPU) on a small script that gives each
 rank its own working directory, so that the same relative ``--out`` is a different folder on
 each rank, as on two nodes.
 """
@@ -70,16 +71,22 @@ def node0_checkpoint(train_shards, tmp_path) -> tuple[Path, Path]:  # noqa: F811
 # 1. every process must find the same checkpoint
 # ------------------------------------------------------------------------------------------------
 
-RESUME = ("resume", "run/checkpoints/step_00000003.pt", 3)
+SHA = "ab" * 32
+RESUME = ("resume", "run/checkpoints/step_00000003.pt", 3, SHA)
 
 
 def test_processes_that_found_the_same_agree():
     assert T._checkpoint_disagreement([RESUME, RESUME]) is None
     # the same file and step, the folder spelled otherwise (another mount point): the same
-    assert T._checkpoint_disagreement([RESUME, ("resume", "/mnt/b/run/checkpoints/step_00000003.pt", 3)]) is None
-    assert T._checkpoint_disagreement([("none", "a/checkpoints", None), ("none", "b/checkpoints", None)]) is None
+    assert T._checkpoint_disagreement([RESUME, ("resume", "/mnt/b/run/checkpoints/step_00000003.pt", 3, SHA)]) is None
+    assert (
+        T._checkpoint_disagreement([("none", "a/checkpoints", None, None), ("none", "b/checkpoints", None, None)])
+        is None
+    )
     # every process failed: each raises its own error
-    assert T._checkpoint_disagreement([("error", "x: damaged", None), ("error", "y: damaged", None)]) is None
+    assert (
+        T._checkpoint_disagreement([("error", "x: damaged", None, None), ("error", "y: damaged", None, None)]) is None
+    )
     assert T._checkpoint_disagreement([RESUME]) is None
 
 
@@ -88,13 +95,13 @@ def test_processes_that_found_different_checkpoints_are_named():
             "the run folder (--out) must be on a file system every process sees (across nodes, a shared one). "
             "Nothing was resumed")  # fmt: skip
     head = "resume: the processes of this run do not see the same checkpoints: "
-    none = ("none", "run/checkpoints", None)
+    none = ("none", "run/checkpoints", None, None)
     assert T._checkpoint_disagreement([RESUME, none]) == (
         head + "rank 0 found run/checkpoints/step_00000003.pt (global step 3); "
         "rank 1 found no checkpoint in run/checkpoints" + tail
     )
-    older = ("resume", "run/checkpoints/step_00000002.pt", 2)
-    bad = ("error", "run/checkpoints/step_00000003.pt: not a readable training checkpoint", None)
+    older = ("resume", "run/checkpoints/step_00000002.pt", 2, "cd" * 32)
+    bad = ("error", "run/checkpoints/step_00000003.pt: not a readable training checkpoint", None, None)
     assert T._checkpoint_disagreement([RESUME, older, RESUME, none, bad, none]) == (
         head + "ranks 0, 2 found run/checkpoints/step_00000003.pt (global step 3); "
         "rank 1 found run/checkpoints/step_00000002.pt (global step 2); "
@@ -102,6 +109,30 @@ def test_processes_that_found_different_checkpoints_are_named():
         "rank 4 could not read a checkpoint (run/checkpoints/step_00000003.pt: not a readable training checkpoint)"
         + tail
     )
+
+
+def test_checkpoints_of_the_same_name_and_step_with_other_contents_disagree():
+    # e.g. a copy of another run's checkpoint on a node: same name and step, other weights.
+    # Before, only the names and steps were compared, and the processes resumed from different states.
+    other = ("resume", "run/checkpoints/step_00000003.pt", 3, "0f" * 32)
+    assert T._checkpoint_disagreement([RESUME, other, RESUME]) == (
+        "resume: the processes of this run do not see the same checkpoints: "
+        "ranks 0, 2 found run/checkpoints/step_00000003.pt (global step 3, contents sha256 abababababab...); "
+        "rank 1 found run/checkpoints/step_00000003.pt (global step 3, contents sha256 0f0f0f0f0f0f...). Every "
+        "process resumes from the run folder as it sees it, but only rank 0 writes checkpoints there: the run "
+        "folder (--out) must be on a file system every process sees (across nodes, a shared one). Nothing was resumed"
+    )
+
+
+def test_the_checkpoint_digest_is_the_sha256_of_the_file(tmp_path):
+    import hashlib
+
+    f = tmp_path / "ck.pt"
+    data = bytes(range(256)) * 9000  # over one 1 MiB piece
+    f.write_bytes(data)
+    assert T._file_sha256(f) == hashlib.sha256(data).hexdigest()
+    f.write_bytes(b"")
+    assert T._file_sha256(f) == hashlib.sha256(b"").hexdigest()
 
 
 def test_the_error_is_an_os_error_of_deepfuse():
@@ -130,6 +161,26 @@ def test_rank_1_without_the_checkpoint_of_rank_0_stops_both(node0_checkpoint, tm
     assert sorted(p.name for p in (tmp_path / "node0" / "run" / "checkpoints").iterdir()) == [ck.name]
     assert weights.read_bytes() == before
     assert not (tmp_path / "node1" / "run" / "model.safetensors").exists()
+
+
+@gloo
+def test_rank_1_with_other_contents_under_the_same_name_stops_both(node0_checkpoint, tmp_path):
+    # rank 1's folder holds a checkpoint of the same name and step whose weights differ (a stale
+    # copy from another run): before, both resumed, each from its own state.
+    cfg, ck = node0_checkpoint
+    obj = torch.load(ck, weights_only=True)
+    name = next(iter(obj["model"]))
+    obj["model"][name] = obj["model"][name] + 1.0
+    (tmp_path / "node1" / "run" / "checkpoints").mkdir(parents=True)
+    torch.save(obj, tmp_path / "node1" / "run" / "checkpoints" / ck.name)
+    p = _two_nodes(tmp_path, cfg, "--set", "train.max_steps=2")
+    assert p.returncode != 0
+    err = p.stderr
+    assert ("resume: the processes of this run do not see the same checkpoints: rank 0 found "
+            "run/checkpoints/step_00000001.pt (global step 1, contents sha256 ") in err, err[-3000:]  # fmt: skip
+    assert "rank 1 found run/checkpoints/step_00000001.pt (global step 1, contents sha256 " in err, err[-3000:]
+    assert "resumed from" not in err, err[-3000:]
+    assert sorted(p.name for p in (tmp_path / "node0" / "run" / "checkpoints").iterdir()) == [ck.name]
 
 
 # ------------------------------------------------------------------------------------------------

@@ -57,6 +57,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -1343,30 +1344,47 @@ def _find_checkpoint(run: _Run, resume: bool | str | os.PathLike) -> tuple[Path,
 
 
 #: What one process found to resume from (:func:`_agreed_checkpoint`): ``("resume", path,
-#: global step)``, ``("none", checkpoints folder, None)`` or ``("error", message, None)``.
-_Found = tuple[str, str, int | None]
+#: global step, sha256 of the file)``, ``("none", checkpoints folder, None, None)`` or
+#: ``("error", message, None, None)``.
+_Found = tuple[str, str, int | None, str | None]
+
+
+def _file_sha256(path: Path) -> str:
+    """Hex SHA-256 of a file's bytes (read in 1 MiB pieces)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while piece := f.read(1 << 20):
+            h.update(piece)
+    return h.hexdigest()
 
 
 def _checkpoint_disagreement(views: list[_Found]) -> str | None:
-    """None when every process (``views[rank]``) found the same: the same checkpoint (file name
-    and global step; the folder may be spelled otherwise), none, or an error (each then raises
-    its own). Otherwise the message of :class:`RunFolderNotSharedError`, saying what each
-    process found (processes that found the same are named together)."""
+    """None when every process (``views[rank]``) found the same: the same checkpoint (file name,
+    global step and contents; the folder may be spelled otherwise), none, or an error (each then
+    raises its own). Otherwise the message of :class:`RunFolderNotSharedError`, saying what each
+    process found (processes that found the same are named together; where files of the same name
+    and step differ, the start of each one's SHA-256 is given)."""
 
     def key(v: _Found) -> tuple[Any, ...]:
-        return (v[0], Path(v[1]).name, v[2]) if v[0] == "resume" else (v[0],)
+        return (v[0], Path(v[1]).name, v[2], v[3]) if v[0] == "resume" else (v[0],)
 
     groups: dict[tuple[Any, ...], list[int]] = {}
     for rank, v in enumerate(views):
         groups.setdefault(key(v), []).append(rank)
     if len(groups) <= 1:
         return None
+    # (name, step) pairs found with different contents
+    seen: dict[tuple[Any, ...], int] = {}
+    for k in groups:
+        if k[0] == "resume":
+            seen[k[1:3]] = seen.get(k[1:3], 0) + 1
     parts = []
-    for ranks in groups.values():
-        kind, what, step = views[ranks[0]]
+    for k, ranks in groups.items():
+        kind, what, step, digest = views[ranks[0]]
         who = f"rank {ranks[0]}" if len(ranks) == 1 else f"ranks {', '.join(map(str, ranks))}"
         if kind == "resume":
-            parts.append(f"{who} found {what} (global step {step})")
+            contents = f", contents sha256 {digest[:12]}..." if seen[k[1:3]] > 1 and digest else ""
+            parts.append(f"{who} found {what} (global step {step}{contents})")
         elif kind == "none":
             parts.append(f"{who} found no checkpoint in {what}")
         else:
@@ -1380,24 +1398,32 @@ def _checkpoint_disagreement(views: list[_Found]) -> str | None:
 
 def _agreed_checkpoint(run: _Run, resume: bool | str | os.PathLike) -> tuple[Path, dict[str, Any]] | None:
     """:func:`_find_checkpoint` under DDP, where every process reads the run folder it sees: what
-    each found is gathered, and unless all found the same (:func:`_checkpoint_disagreement`)
-    every process raises :class:`RunFolderNotSharedError` (instead of one resuming while
+    each found (the file, its step and the SHA-256 of its bytes) is gathered, and unless all
+    found the same (:func:`_checkpoint_disagreement`) every process raises :class:`RunFolderNotSharedError` (instead of one resuming while
     another starts afresh or from another step: DDP syncs the gradients, not the step count,
     the schedule or the data order). A process whose checkpoint could not be read re-raises
     its own error when every process failed."""
     failure: DeepfuseError | OSError | None = None
+    digest: str | None = None
     try:
         found = _find_checkpoint(run, resume)
     except (DeepfuseError, OSError) as exc:
         found, failure = None, exc
+    if failure is None and found is not None:
+        # The contents too: a copy of another run's (or an older) checkpoint under the same name
+        # would resume the processes from different weights and optimiser states.
+        try:
+            digest = _file_sha256(found[0])
+        except OSError as exc:
+            found, failure = None, exc
     if failure is not None:
-        mine: _Found = ("error", one_line(failure), None)
+        mine: _Found = ("error", one_line(failure), None, None)
     elif found is None:
-        mine = ("none", str(run.out / "checkpoints"), None)
+        mine = ("none", str(run.out / "checkpoints"), None, None)
     else:
         state = found[1].get("state")
         step = state.get("global_step") if isinstance(state, Mapping) else None
-        mine = ("resume", str(found[0]), step)
+        mine = ("resume", str(found[0]), step, digest)
     views: list[Any] = [None] * run.world
     torch.distributed.all_gather_object(views, mine)
     why = _checkpoint_disagreement(views)
