@@ -259,3 +259,22 @@ def test_protocol_tables_against_numpy():
     # the 14-joint set of the authors' script
     p14 = protocol_table(pred, gt, s, q, f, 2, joints="h36m14")
     assert p14.actions["TakingPhoto"][0] == pytest.approx(7.0)
+
+
+def test_closing_one_trial_leaves_the_other_trials_files_open(archive):
+    # the converter's trial sequences share one reader: closing a trial closed every trial's files
+    from deepfuse.data.h36m_convert import H36MSource
+
+    src = H36MSource(archive, quiet=True)
+    a = src.open(1, "Directions", [1, 2, 3, 4])
+    b = src.open(1, "Greeting", [1, 2, 3, 4])
+    first, own = b.matte_source(2).read(0).copy(), a.matte_source(1).read(0).copy()
+    a_paths, b_paths = set(a.seq.matte_paths.values()), set(b.seq.matte_paths.values())
+    assert a_paths and b_paths and not a_paths & b_paths
+    assert a_paths | b_paths <= set(src.ds._readers)  # both trials' files are open
+    a.close()
+    assert not a_paths & set(src.ds._readers) and b_paths <= set(src.ds._readers)
+    assert np.array_equal(b.matte_source(2).read(0), first)
+    assert np.array_equal(a.matte_source(1).read(0), own)  # reopened on demand
+    src.ds.close()
+    assert not src.ds._readers

@@ -939,11 +939,18 @@ class H36M:
         subject, name, frame = key
         return self.record(subject, name, frame)
 
-    def close(self) -> None:
-        """Close every open matte file."""
-        for r in self._readers.values():
-            r.close()
-        self._readers.clear()
+    def close(self, paths: Iterable[str | os.PathLike] | None = None) -> None:
+        """Close every open matte file, or only those of ``paths`` (files not open are skipped);
+        a matte source taken before reopens its file when read again."""
+        if paths is None:
+            for r in self._readers.values():
+                r.close()
+            self._readers.clear()
+            return
+        for p in paths:
+            r = self._readers.pop(Path(p), None)
+            if r is not None:
+                r.close()
 
     def __getstate__(self) -> dict:
         d = self.__dict__.copy()

@@ -151,9 +151,9 @@ class H36MConvertSequence:
         }  # fmt: skip
 
     def close(self) -> None:
-        """Close the matte files the shared :class:`~deepfuse.data.h36m.H36M` reader has open
-        (matte sources taken before are closed too; :meth:`matte_source` opens them again)."""
-        self.ds.close()
+        """Close this trial's matte files in the shared :class:`~deepfuse.data.h36m.H36M`
+        reader (other trials' open files stay open; :meth:`matte_source` opens them again)."""
+        self.ds.close(self.seq.matte_paths.values())
 
 
 class H36MSource:
