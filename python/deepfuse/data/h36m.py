@@ -947,10 +947,9 @@ class H36M:
                 r.close()
             self._readers.clear()
             return
-        for p in paths:
-            r = self._readers.pop(Path(p), None)
-            if r is not None:
-                r.close()
+        for p in map(Path, paths):
+            if p in self._readers:
+                self._readers.pop(p).close()
 
     def __getstate__(self) -> dict:
         d = self.__dict__.copy()
