@@ -171,7 +171,7 @@ def test_a_huge_depth_is_refused_at_once():
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
     assert run.returncode == 0, run.stderr
     lines = run.stdout.splitlines()
-    head = "ArgumentError DeepFuseConfig.depth: heatmap_resolution 32 must be divisible by 2**depth with at least 2 voxels left at the bottom, got depth="  # fmt: skip
+    head = "ArgumentError DeepFuseConfig.depth: must be at most 9 (the most the library runs), got "
     assert lines[:3] == [head + "1000000000000000000", head + "an integer of about 1205 digits",
                          head + "an integer of about 5001 digits"]  # fmt: skip
     assert float(lines[3]) < 0.5
@@ -181,14 +181,14 @@ def test_huge_integers_are_named_without_printing_them():
     """``repr`` of an integer past ``sys.get_int_max_str_digits()`` digits raises ValueError."""
     _raises(
         ArgumentError,
-        "DeepFuseConfig.imu_bone_start: no default start joints for num_joints=an integer of about 5001 digits "
-        "with num_imus=13; give one start joint per IMU, or num_imus=0 (no IMU-bone layer)",
+        "DeepFuseConfig.num_joints: must be at most 1024 (the most the library runs), got an integer of about 5001 "
+        "digits",
         num_joints=10**5000,
     )
     _raises(
-        ArgumentError,
-        "DeepFuseConfig.voxel_size: the heatmap voxel size voxel_size * input_resolution / heatmap_resolution "
-        "must be a finite number > 0, got inf",  # float * 2**2000 raised OverflowError
+        ArgumentError,  # float * 2**2000 raised OverflowError
+        "DeepFuseConfig.input_resolution: must be at most 1024 (the most the library runs), got an integer of about "
+        "603 digits",
         input_resolution=2**2000,
         heatmap_resolution=2**2000,
         depth=0,
@@ -281,3 +281,49 @@ def test_bundled_configs_give_plain_field_types(path):
         assert type(getattr(cfg, k)) is t, (k, getattr(cfg, k))
     assert all(type(i) is int for i in cfg.imu_bone_start)
     assert DeepFuseConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+# ------------------------------------------------------------------------------------------------
+# Upper limits: the most the library runs, the same table as the training config's model ranges
+# ------------------------------------------------------------------------------------------------
+
+#: Written out by hand (the limits stated in docs/model.md); the code's table must hold exactly these.
+LIMITS = {"num_cameras": 1024, "num_joints": 1024, "num_imus": 1024, "input_resolution": 1024,
+          "heatmap_resolution": 1024, "fc_pool": 1024, "stem_channels": 4096, "channels": 4096,
+          "channel_increase": 4096, "depth": 9, "num_blocks": 256, "voxel_size": 1e6, "heatmap_sigma": 1e6,
+          "bone_radius": 1e6, "bone_max_length": 1e6, "bone_temperature": 1e6, "theta": 1e6,
+          "loss_scale": 1e6}  # fmt: skip
+
+
+def test_the_limits_table_is_the_documented_one_and_the_training_config_uses_it():
+    from deepfuse.train_config import _MODEL_RANGES, MODEL_FIELD_LIMITS
+
+    assert MODEL_FIELD_LIMITS == LIMITS
+    for name, most in LIMITS.items():
+        assert _MODEL_RANGES[name].limited and _MODEL_RANGES[name].maximum == most, name
+
+
+@pytest.mark.parametrize(
+    "kw, message",
+    [
+        # was accepted: DeepFuse() then asked torch for 5000 x 5000 x 27 weights per layer
+        (dict(channels=5000), "DeepFuseConfig.channels: must be at most 4096 (the most the library runs), got 5000"),
+        (dict(num_cameras=1025), "DeepFuseConfig.num_cameras: must be at most 1024 (the most the library runs), got 1025"),
+        (dict(num_blocks=257), "DeepFuseConfig.num_blocks: must be at most 256 (the most the library runs), got 257"),
+        (dict(theta=10**7), "DeepFuseConfig.theta: must be at most 1e6 (the most the library runs), got 10000000"),
+        (dict(voxel_size=2e6), "DeepFuseConfig.voxel_size: must be at most 1e6 (the most the library runs), got 2000000.0"),
+        (dict(bone_max_length=1.5e6),
+         "DeepFuseConfig.bone_max_length: must be at most 1e6 (the most the library runs), got 1500000.0"),
+        (dict(heatmap_sigma=1e7), "DeepFuseConfig.heatmap_sigma: must be at most 1e6 (the most the library runs), got 10000000.0"),
+    ],
+)  # fmt: skip
+def test_values_above_the_limits_are_refused(kw, message):
+    _raises(ArgumentError, message, **kw)
+
+
+def test_the_limits_themselves_are_accepted_and_defaults_derived_from_them_are_not_limited():
+    c = DeepFuseConfig(channels=4096, stem_channels=4096, channel_increase=4096, num_blocks=256, theta=1e6,
+                       loss_scale=1e6, bone_max_length=1e6, voxel_size=1e6)  # fmt: skip
+    assert (c.channels, c.num_blocks, c.theta, c.voxel_size) == (4096, 256, 1e6, 1e6)
+    # the default heatmap sigma is one heatmap voxel: 1e6 mm x 64 / 32, past the limit of a given one
+    assert c.heatmap_sigma == 2e6 and c.bone_radius == 2e6 and c.bone_temperature == 5e5

@@ -237,6 +237,13 @@ def _is_bool(value: Any) -> bool:
     return isinstance(value, (bool, np.bool_))
 
 
+#: The integer and the real fields of :class:`DeepFuseConfig` with an upper limit.
+_INT_FIELDS = ("num_cameras", "num_joints", "num_imus", "input_resolution", "heatmap_resolution", "fc_pool",
+               "stem_channels", "channels", "channel_increase", "depth", "num_blocks")  # fmt: skip
+_REAL_FIELDS = ("voxel_size", "heatmap_sigma", "bone_radius", "bone_max_length", "bone_temperature", "theta",
+                "loss_scale")  # fmt: skip
+
+
 def _config_int(name: str, value: Any, what: str, lowest: int | None = None, message: str | None = None) -> int:
     """``DeepFuseConfig.<name>`` as an ``int`` (>= ``lowest`` unless None): an integer (Python or
     NumPy) or a float holding one. Raises DTypeError for a non-number or a bool, ArgumentError
@@ -367,6 +374,7 @@ class DeepFuseConfig:
             setattr(self, name, _config_int(name, getattr(self, name), "a non-negative integer", 0))
         for name in ("stage2_features", "vision_only", "soft_bones"):
             setattr(self, name, _config_bool(name, getattr(self, name)))
+        self._check_limits(_INT_FIELDS)
         self._resolve_bone_start()
         r, d = self.input_resolution, self.heatmap_resolution
         f = r // d
@@ -437,6 +445,8 @@ class DeepFuseConfig:
                 "DeepFuseConfig.voxel_size: the heatmap voxel size voxel_size * input_resolution / "
                 f"heatmap_resolution must be a finite number > 0, got {hv!r}"
             )
+        # a default derived from the grid (one heatmap voxel) is not the user's value to limit
+        defaulted = {k for k in ("heatmap_sigma", "bone_radius", "bone_temperature") if getattr(self, k) is None}
         for key, default, bound in (("heatmap_sigma", hv, "> 0"), ("bone_radius", hv, ">= 0"),
                                     ("bone_temperature", hv / 4, "> 0")):  # fmt: skip
             want = f"a finite number {bound} (or None: {_DEFAULT_MM[key]})"
@@ -447,6 +457,21 @@ class DeepFuseConfig:
                     f"DeepFuseConfig.{key}: must be {want}, got {_short(value if given is None else given)}"
                 )
             setattr(self, key, value)
+        self._check_limits(tuple(n for n in _REAL_FIELDS if n not in defaulted))
+
+    def _check_limits(self, names: tuple[str, ...]) -> None:
+        """ArgumentError for a field of ``names`` (already checked as a number, or None) above its
+        entry in :data:`deepfuse.train_config.MODEL_FIELD_LIMITS`, the most the library runs (past
+        it a network failed far from the config: memory running out, float32 overflow)."""
+        from .train_config import MODEL_FIELD_LIMITS
+
+        for name in names:
+            value, most = getattr(self, name), MODEL_FIELD_LIMITS[name]
+            if value is not None and value > most:
+                shown = f"{most:.0e}".replace("e+0", "e") if isinstance(most, float) else str(most)
+                raise ArgumentError(
+                    f"DeepFuseConfig.{name}: must be at most {shown} (the most the library runs), got {_short(value)}"
+                )
 
     def _resolve_bone_start(self) -> None:
         """Fill ``imu_bone_start`` when it is None (see the class docstring); check a given one is

@@ -483,6 +483,23 @@ _MAX_COUNT = 1024
 #: Feature channels of a network layer (the paper's widest is 160).
 _MAX_WIDTH = 4096
 
+#: The most each numeric :class:`~deepfuse.model.DeepFuseConfig` field takes, the one table of
+#: both the config's own check and the training config's ``model.<field>`` ranges: grids of at
+#: most 1024 voxels per side (``input_resolution``, ``heatmap_resolution``, ``fc_pool``;
+#: ``depth`` <= 9 leaves 2 voxels of a 1024 grid), at most 1024 cameras, joints, IMUs, 4096
+#: channels a layer, 256 residual blocks, lengths up to 1e6 mm, and ``theta`` / ``loss_scale``
+#: up to 1e6 (both scale float32 tensors; 1e300 made them inf).
+MODEL_FIELD_LIMITS: dict[str, int | float] = {
+    **dict.fromkeys(("num_cameras", "num_joints", "num_imus"), _MAX_COUNT),
+    **dict.fromkeys(("input_resolution", "heatmap_resolution", "fc_pool"), _MAX_GRID),
+    **dict.fromkeys(("stem_channels", "channels", "channel_increase"), _MAX_WIDTH),
+    "depth": 9,
+    "num_blocks": 256,
+    **dict.fromkeys(("voxel_size", "heatmap_sigma", "bone_radius", "bone_max_length", "bone_temperature"), _MAX_MM),
+    "theta": 1e6,
+    "loss_scale": 1e6,
+}
+
 
 def _f(default: Any, spec: _Spec, doc: str) -> Any:
     """A dataclass field (immutable default) with its check and a one-line description."""
@@ -785,28 +802,32 @@ _MODEL_SPECS: dict[str, _Spec] = {
 }
 
 #: The range of each numeric ``model.<field>`` (checked when the config loads, naming the key;
-#: :class:`~deepfuse.model.DeepFuseConfig` checks the same and the relations between fields), up
-#: to what the library runs: grids of at most 1024 voxels per side (``input_resolution``,
-#: ``heatmap_resolution``, ``fc_pool``; ``depth`` <= 9 leaves 2 voxels of a 1024 grid), at most
-#: 1024 cameras, joints, IMUs, 4096 channels a layer, 256 residual blocks, lengths up to 1e6 mm,
-#: and ``theta`` / ``loss_scale`` up to 1e6 (both scale float32 tensors; 1e300 made them inf).
+#: :class:`~deepfuse.model.DeepFuseConfig` checks the same limits, :data:`MODEL_FIELD_LIMITS`,
+#: and the relations between fields).
+_L = MODEL_FIELD_LIMITS
 _MODEL_RANGES: dict[str, _Spec] = {
-    **dict.fromkeys(("num_cameras", "num_joints"), _Int(1, limit=_MAX_COUNT)),
-    **dict.fromkeys(("input_resolution", "heatmap_resolution", "fc_pool"), _Int(1, limit=_MAX_GRID)),
-    **dict.fromkeys(("stem_channels", "channels"), _Int(1, limit=_MAX_WIDTH)),
-    "channel_increase": _Int(0, limit=_MAX_WIDTH),
-    "depth": _Int(0, limit=9),
-    "num_blocks": _Int(0, limit=256),
-    "num_imus": _Int(0, limit=_MAX_COUNT),
+    **{
+        k: _Int(1, limit=int(_L[k]))
+        for k in (
+            "num_cameras",
+            "num_joints",
+            "input_resolution",
+            "heatmap_resolution",
+            "fc_pool",
+            "stem_channels",
+            "channels",
+        )
+    },
+    **{k: _Int(0, limit=int(_L[k])) for k in ("channel_increase", "depth", "num_blocks", "num_imus")},
     "stem_stride": _Choice(1, 2),
-    "voxel_size": _Float(0.0, above=True, limit=_MAX_MM),
-    "theta": _Float(0.0, above=True, limit=1e6),
-    "heatmap_sigma": _Float(0.0, above=True, limit=_MAX_MM, optional=True),
-    "bone_radius": _Float(0.0, limit=_MAX_MM, optional=True),
-    "bone_max_length": _Float(0.0, above=True, limit=_MAX_MM, optional=True),
-    "bone_temperature": _Float(0.0, above=True, limit=_MAX_MM, optional=True),
+    "voxel_size": _Float(0.0, above=True, limit=_L["voxel_size"]),
+    "theta": _Float(0.0, above=True, limit=_L["theta"]),
+    "heatmap_sigma": _Float(0.0, above=True, limit=_L["heatmap_sigma"], optional=True),
+    "bone_radius": _Float(0.0, limit=_L["bone_radius"], optional=True),
+    "bone_max_length": _Float(0.0, above=True, limit=_L["bone_max_length"], optional=True),
+    "bone_temperature": _Float(0.0, above=True, limit=_L["bone_temperature"], optional=True),
     "random_shut_p": _Float(0.0, maximum=1.0),
-    "loss_scale": _Float(0.0, above=True, limit=1e6),
+    "loss_scale": _Float(0.0, above=True, limit=_L["loss_scale"]),
     "imu_bone_start": _IntTuple(0, optional=True),
 }
 
