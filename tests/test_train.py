@@ -821,3 +821,20 @@ def test_cli_turns_train_errors_into_one_line(shards4, tmp_path, capsys):
         lines = [x for x in err.splitlines() if x.strip()]
         assert rc == code and len(lines) == 1 and lines[0].startswith("deepfuse train: "), (extra, err)
         assert needle in lines[0] and "Traceback" not in err, (extra, err)
+
+
+def test_the_demo_presets_point_at_the_shards_the_demo_writes():
+    # the presets named the format-1 folders shards/train_gt and shards/train_hull, which the demo
+    # no longer writes (one folder of matte shards per split serves every centring): a
+    # `deepfuse train demo_small_fusion` after the demo found no data
+    import inspect
+
+    from deepfuse import demo
+
+    out = Path(inspect.signature(demo.run_demo).parameters["out"].default)
+    for name in ("demo_small_fusion", "demo_small_vision"):
+        c = load_config(name)
+        assert Path(c.data.train) == Path(c.data.val) == out / "shards" / "train", name
+    # the synthetic and TotalCapture paper presets name one folder per split as well
+    assert load_config("paper_synthetic").data.train.endswith("shards/train")
+    assert load_config("paper_totalcapture_shards").data.train == "data/totalcapture_shards/train"
