@@ -266,11 +266,13 @@ MCV_CAM = df.Camera(
     np.diag([5.0, 5.0, 1.0]) + [[0, 0, 2.5], [0, 0, 2.5], [0, 0, 0]], np.eye(3), [0, 0, 100.0], image_size=(6, 6)
 )
 MCV_GRID = df.VoxelGrid(resolution=2, voxel_size=5.0)
+_WIDTH = {np.float64: 64, np.float32: 32, np.float16: 16}
 MATTES = st.one_of(
     any_array(max_dims=3, max_side=6),
-    st.sampled_from([np.uint8, np.bool_, np.float64, np.int8]).flatmap(
-        lambda dt: arrays(dt, (1, 6, 6), elements=st.floats(0, 1) if dt == np.float64 else None)
+    st.sampled_from([np.uint8, np.bool_, np.float64, np.float32, np.float16, np.int8]).flatmap(
+        lambda dt: arrays(dt, (1, 6, 6), elements=st.floats(0, 1, width=_WIDTH[dt]) if dt in _WIDTH else None)
     ),
+    arrays(np.int8, (1, 6, 6), elements=st.integers(0, 1)),  # a 0/1 integer mask
 )
 
 
@@ -288,12 +290,13 @@ def matte_error(m, threshold=0.5):
 
 
 def foreground(m, thr):
-    """The documented threshold rule: uint8 / 255, bool and floats as they are, other ints raw."""
+    """The documented threshold rule: uint8 / 255, bool as it is, floats compared exactly (in
+    float64, whatever their precision), other ints only as 0/1 masks (see test_mcv)."""
     if m.dtype == np.uint8:
         return m >= math.ceil(thr * 255.0 - 1e-9)
     if m.dtype == np.bool_:
         return m if thr > 0 else np.ones_like(m)
-    return m >= thr
+    return m.astype(np.float64) >= thr
 
 
 @given(MATTES, st.one_of(st.floats(0, 1), FLOATS))
@@ -301,6 +304,8 @@ def test_mcv(mattes, threshold):
     err = matte_error(mattes, threshold)
     if err is None and mattes.dtype.kind == "f" and not np.all(np.isfinite(mattes)):
         err = NonFiniteError
+    if err is None and mattes.dtype.kind in "iu" and mattes.dtype != np.uint8 and not np.isin(mattes, (0, 1)).all():
+        err = ArgumentError  # an integer matte other than uint8 has no scale unless it is a 0/1 mask
     out = outcome(err, df.multi_channel_volume, mattes, [MCV_CAM], MCV_GRID, threshold)
     if out is not None:
         centers = grid_centers(MCV_GRID.center, MCV_GRID.yaw, 2, MCV_GRID.voxel_size)

@@ -16,6 +16,7 @@ with ``bitorder="big"`` along rows). Padding bits at the end of a row are 0.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -78,26 +79,64 @@ class PackedMatte:
         return int(self.bits.nbytes)
 
 
+def uint8_threshold(threshold: float) -> int:
+    """The uint8 value a threshold on the [0, 1] scale means: ``v / 255 >= threshold`` iff
+    ``v >= uint8_threshold(threshold)`` (0.5 -> 128)."""
+    return math.ceil(threshold * 255.0 - 1e-9)
+
+
+def float_threshold(threshold: float, dtype: Any) -> Any:
+    """The least value of the floating ``dtype`` that is ``>= threshold`` (a float64), so that
+    ``a >= float_threshold(t, a.dtype)`` computed in ``a``'s own precision is exactly ``value >=
+    t`` of the values themselves: comparing float16 or float32 mattes with the threshold rounded
+    to their precision (0.5002 -> 0.5 in float16) gave another answer than the same values as
+    float64."""
+    t = np.asarray(threshold, dtype=dtype)[()]
+    return np.nextafter(t, np.inf, dtype=dtype) if float(t) < threshold else t
+
+
+def check_mask_values(a: np.ndarray, name: str) -> None:
+    """ArgumentError unless the integer (not uint8, not bool) matte ``a`` holds only 0 and 1:
+    such a matte is a 0/1 mask (compared with the threshold as it is); other values have no
+    scale (a 0-255 matte turned into a list or int64 array read 100 as foreground at 0.5)."""
+    if a.size:
+        lo, hi = int(a.min()), int(a.max())
+        if lo < 0 or hi > 1:
+            raise ArgumentError(
+                f"{name}: an integer matte of dtype {a.dtype} must hold only 0 and 1 (a mask), got values "
+                f"{lo}..{hi}; pass uint8 for a 0-255 matte (np.asarray(m, dtype=np.uint8)) or floats on [0, 1]"
+            )
+
+
+def foreground(a: np.ndarray, threshold: float, name: str) -> np.ndarray:
+    """The bool foreground (``value >= threshold`` on the [0, 1] scale, docs/conventions.md) of a
+    matte array of any shape: ``uint8`` divided by 255, ``bool`` as it is (True is foreground at
+    any threshold in (0, 1]), floats compared exactly whatever their precision (NaN / infinity:
+    NonFiniteError), other integers only as 0/1 masks (:func:`check_mask_values`); complex,
+    string or object mattes raise DTypeError. ``threshold`` is already checked; errors name ``name``."""
+    if a.dtype == np.uint8:
+        return a >= uint8_threshold(threshold)
+    if a.dtype == np.bool_:
+        return a if threshold > 0 else np.ones_like(a)
+    if np.issubdtype(a.dtype, np.floating):
+        if not np.all(np.isfinite(a)):
+            raise NonFiniteError(f"{name}: holds NaN or infinity")
+        return a >= float_threshold(threshold, a.dtype)
+    if not np.issubdtype(a.dtype, np.integer):
+        raise DTypeError(f"{name}: expected a numeric or bool matte, got dtype {a.dtype}")
+    check_mask_values(a, name)
+    return a >= threshold
+
+
 def _foreground(matte: Any, threshold: float) -> np.ndarray:
-    """The bool foreground of one matte, with the dtype and finiteness rules of
-    :func:`deepfuse.multi_channel_volume` (complex, string or object mattes and NaN / infinity raise)."""
+    """The bool foreground of one 2-D matte (:func:`foreground`, errors naming ``matte``)."""
     try:
         a = np.asarray(matte)
     except Exception as exc:  # ragged lists and the like
         raise DTypeError(f"matte: cannot be converted to an array ({exc})") from exc
     if a.ndim != 2:
         raise ShapeError(f"matte: expected a 2-D (H, W) array, got shape {a.shape}")
-    threshold = check_threshold(threshold)
-    if a.dtype == np.uint8:
-        return a >= int(np.ceil(threshold * 255.0 - 1e-9))
-    if a.dtype == np.bool_:
-        return a if threshold > 0 else np.ones_like(a)
-    if np.issubdtype(a.dtype, np.floating):
-        if not np.all(np.isfinite(a)):
-            raise NonFiniteError("matte: holds NaN or infinity")
-    elif not np.issubdtype(a.dtype, np.integer):
-        raise DTypeError(f"matte: expected a numeric or bool matte, got dtype {a.dtype}")
-    return a >= threshold
+    return foreground(a, check_threshold(threshold), "matte")
 
 
 def pack_matte(matte: Any, threshold: float = 0.5, margin: int = 8) -> PackedMatte:

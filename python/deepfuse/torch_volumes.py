@@ -41,8 +41,9 @@ import numpy as np
 import torch
 
 from ._validate import check_threshold
-from .errors import DTypeError, NonFiniteError, ShapeError
+from .errors import ArgumentError, DTypeError, NonFiniteError, ShapeError
 from .geometry import Camera, VoxelGrid, camera_list
+from .packed import uint8_threshold
 
 __all__ = ["multi_channel_volume_torch", "multi_channel_volume_batch_torch"]
 
@@ -125,15 +126,39 @@ def _pixel_index(aff: torch.Tensor, p: torch.Tensor, r: int, model: int) -> torc
     return torch.where(ok, lin * w.to(torch.int64) + col, -1)
 
 
+def _float_threshold(threshold: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """The least value of the floating ``dtype`` that is ``>= threshold`` (as
+    :func:`deepfuse.packed.float_threshold`: a comparison in the mattes' own precision is then
+    exactly ``value >= threshold``), a 0-d tensor on ``device`` (no host sync)."""
+    t = torch.tensor(threshold, dtype=dtype)
+    if float(t) < threshold:  # the next value up; threshold >= 0, so one more in the bits
+        if dtype in (torch.float16, torch.bfloat16):
+            t = (t.view(torch.int16) + 1).view(dtype)
+        else:
+            t = torch.nextafter(t, torch.tensor(math.inf, dtype=dtype))
+    return t.to(device)
+
+
 def _foreground(mattes: torch.Tensor, threshold: float) -> torch.Tensor:
-    """(..., H, W) bool foreground of mattes of any dtype on the [0, 1] scale."""
+    """(..., H, W) bool foreground of mattes on the [0, 1] scale, by the rule of
+    :func:`deepfuse.packed.foreground`: uint8 / 255, bool as it is, floats compared exactly,
+    other integers only as 0/1 masks (one ``aminmax`` and a read of it, for those only)."""
     if mattes.dtype == torch.bool:
         return mattes if threshold > 0 else torch.ones_like(mattes)
     if mattes.dtype == torch.uint8:
-        return mattes >= math.ceil(threshold * 255.0 - 1e-9)
-    if mattes.is_floating_point() or not mattes.is_complex():
-        return mattes >= threshold
-    raise DTypeError(f"mattes: expected a real or bool tensor, got {mattes.dtype}")
+        return mattes >= uint8_threshold(threshold)
+    if mattes.is_floating_point():
+        return mattes >= _float_threshold(threshold, mattes.dtype, mattes.device)
+    if mattes.is_complex():
+        raise DTypeError(f"mattes: expected a real or bool tensor, got {mattes.dtype}")
+    if mattes.numel():
+        lo, hi = (int(v) for v in torch.stack(torch.aminmax(mattes)).tolist())
+        if lo < 0 or hi > 1:
+            raise ArgumentError(
+                f"mattes: an integer matte of dtype {mattes.dtype} must hold only 0 and 1 (a mask), got values "
+                f"{lo}..{hi}; pass uint8 for a 0-255 matte or floats on [0, 1]"
+            )
+    return mattes >= threshold
 
 
 def _check_finite(mattes: torch.Tensor) -> None:

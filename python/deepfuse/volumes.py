@@ -4,8 +4,8 @@ and bone cylinders. All run in parallel with the GIL released.
 Matte conventions (docs/conventions.md): a matte is an ``(H, W)`` array for one camera, with
 ``H, W`` equal to that camera's ``image_size`` (W, H). A pixel is foreground iff its value on the
 [0, 1] scale is ``>= threshold``: ``uint8`` values are divided by 255 (threshold 0.5 -> 128),
-``bool`` and floating mattes are already on [0, 1], other integer dtypes are compared with the
-threshold as they are (so 0/1 integer masks work). A voxel is 1 in camera k's channel iff its
+``bool`` and floating mattes are already on [0, 1] (compared exactly, whatever their precision),
+other integer dtypes must be 0/1 masks (any other value is an ArgumentError: it has no scale). A voxel is 1 in camera k's channel iff its
 centre projects (distortion included) to a foreground pixel of matte k; a centre behind the
 camera or outside the image gives 0.
 
@@ -25,7 +25,6 @@ forces one (all give identical volumes, bit for bit). Ctrl-C interrupts a long c
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -36,7 +35,7 @@ from ._threads import resolve
 from ._validate import as_float_array, check_last_dim, check_threshold
 from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError
 from .geometry import Camera, VoxelGrid, camera_list
-from .packed import PackedMatte, unpack_matte
+from .packed import PackedMatte, foreground, uint8_threshold, unpack_matte
 
 __all__ = [
     "multi_channel_volume",
@@ -78,16 +77,11 @@ def _matte_array(m: Any, name: str, cam: Camera) -> np.ndarray:
 def _binary_matte(m: Any, name: str, cam: Camera, threshold: float) -> tuple[np.ndarray, int]:
     """A C-contiguous uint8 view/copy of one matte and the uint8 threshold to compare with."""
     a = _matte_array(m, name, cam)
-    if a.dtype == np.uint8:
-        return np.ascontiguousarray(a), math.ceil(threshold * 255.0 - 1e-9)
+    if a.dtype == np.uint8:  # thresholded by the kernel
+        return np.ascontiguousarray(a), uint8_threshold(threshold)
     if a.dtype == np.bool_:
         return np.ascontiguousarray(a).view(np.uint8), (1 if threshold > 0 else 0)
-    if np.issubdtype(a.dtype, np.floating):
-        if not np.all(np.isfinite(a)):
-            raise NonFiniteError(f"{name}: holds NaN or infinity")
-    elif not np.issubdtype(a.dtype, np.integer):
-        raise DTypeError(f"{name}: expected a numeric or bool matte, got dtype {a.dtype}")
-    return np.ascontiguousarray(a >= threshold).view(np.uint8), 1
+    return np.ascontiguousarray(foreground(a, threshold, name)).view(np.uint8), 1
 
 
 _METHODS = ("culled", "plain")
