@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ._validate import as_float_array
+from ._validate import as_float_array, check_finite, short_repr
 from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError
 from .geometry import bone_directions_local, camera_list, local_to_world, world_to_local
 from .sample import InputSpec, Sample, joint_set_for
@@ -325,7 +325,14 @@ def pick_voxeliser(device: Any, trial: Any, repeats: int = 3) -> str:
 
 
 def _from_samples(samples: Sequence[Sample], spec: InputSpec, config: Any, num_threads: int | None) -> dict:
-    """The collated-batch layout (numpy) of a list of samples."""
+    """The collated-batch layout (numpy) of a list of samples (empty arrays for no sample)."""
+    if not samples:
+        r = spec.resolution
+        out: dict[str, Any] = {"mcv": torch.zeros((0, spec.num_cameras, r, r, r), dtype=torch.uint8),
+                               "center": np.zeros((0, 3)), "yaw": np.zeros(0)}  # fmt: skip
+        if not config.vision_only:
+            out["bone_dirs"] = torch.zeros((0, len(bone_table_or_default(spec)), 3), dtype=torch.float64)
+        return out
     given = [s.center for s in samples if s.center is not None]
     if len(given) < len(samples):
         bad = next(s for s in samples if s.center is None)
@@ -340,7 +347,7 @@ def _from_samples(samples: Sequence[Sample], spec: InputSpec, config: Any, num_t
         mcv = torch.from_numpy(np.ascontiguousarray(np.stack([np.asarray(s.mcv) for s in samples])))
     else:
         mcv = torch.from_numpy(np.ascontiguousarray(voxelise(samples, spec, num_threads=num_threads)))
-    out: dict[str, Any] = {"mcv": mcv, "center": centers, "yaw": yaws}
+    out = {"mcv": mcv, "center": centers, "yaw": yaws}
     if not config.vision_only:
         quats = [s.bone_quats for s in samples if s.bone_quats is not None]
         if len(quats) < len(samples):
@@ -373,17 +380,34 @@ def model_input(
         (``mcv`` (B, K, R, R, R), ``bone_dirs`` (B, 13, 3) and ``target`` (B, J, 3) already in
         the grid-local frame, ``center`` (B, 3), ``yaw`` (B,)).
     spec : the :class:`InputSpec` (grid, threshold, pooling, bone table); config : the model's
-        :class:`~deepfuse.model.DeepFuseConfig`; device : where the tensors go.
+        :class:`~deepfuse.model.DeepFuseConfig`; device : where the tensors go (``"cpu"``,
+        ``"cuda"``, ``"cuda:1"``, a :class:`torch.device`, or None / ``"auto"``: CUDA when
+        available; :func:`resolve_device`).
     camera_mask : optional (K,) 0/1 weights: the channels of cameras left out are zeroed.
-    Raises :class:`~deepfuse.errors.GridError` when the volumes are not on the spec's grid.
+    An empty batch (no sample, or a collated batch of 0 volumes) gives a :class:`ModelInput` of
+    B = 0 (as :func:`voxelise` and :meth:`Estimator.predict_batch` do).
+    Raises :class:`~deepfuse.errors.GridError` when the volumes are not on the spec's grid,
+    :class:`~deepfuse.errors.ShapeError` naming ``camera_mask``, ``center`` or ``yaw`` when
+    their sizes do not match the K cameras or the B volumes, and
+    :class:`~deepfuse.errors.ArgumentError` for a device deepfuse cannot use.
     """
-    dev = torch.device(device)
+    dev = resolve_device(device)
     b = _from_samples(list(batch), spec, config, num_threads) if not isinstance(batch, Mapping) else batch
     mcv = b["mcv"] if isinstance(b["mcv"], torch.Tensor) else torch.as_tensor(np.asarray(b["mcv"]))
     if mcv.dim() != 5 or mcv.shape[1] != spec.num_cameras:
         raise ShapeError(f"model_input: mcv must be (B, {spec.num_cameras}, R, R, R), got {tuple(mcv.shape)}")
     if mcv.shape[-1] != spec.resolution:
         raise GridError(f"model_input: volumes of {mcv.shape[-1]}^3 voxels, the model takes {spec.resolution}^3")
+    if camera_mask is not None:
+        mask = as_float_array(camera_mask, "camera_mask")
+        if mask.shape != (spec.num_cameras,):
+            raise ShapeError(
+                f"camera_mask: expected shape ({spec.num_cameras},), one weight per camera, got {mask.shape}"
+            )
+        check_finite(mask, "camera_mask")
+    n = int(mcv.shape[0])
+    centers = _float64(b.get("center"), (n, 3), "center")
+    yaws = _float64(b.get("yaw"), (n,), "yaw")
     from .data.torch_data import pool_mcv
 
     mcv = mcv.to(dev, non_blocking=True)
@@ -399,9 +423,6 @@ def model_input(
     dirs = None if dirs is None or config.vision_only else torch.as_tensor(dirs).to(dev, torch.float32)
     target = b.get("target")
     target = None if target is None else torch.as_tensor(target).to(dev, torch.float32, non_blocking=True)
-    n = int(x.shape[0])
-    centers = _float64(b.get("center"), (n, 3))
-    yaws = _float64(b.get("yaw"), (n,))
     return ModelInput(x, dirs, target, centers, yaws)
 
 
@@ -409,20 +430,43 @@ def pvh_from_mcv(mcv: torch.Tensor, present: torch.Tensor | None = None) -> torc
     """The probabilistic visual hull of thresholded mattes from their multi-channel volume.
 
     mcv : (B, K, R, R, R) 0/1 (uint8 or float); present : optional (B, K) bool, the cameras that
-    take part (absent or shut ones leave the product instead of zeroing it). Returns
-    (B, 1, R, R, R), same dtype: the product over the present cameras of each camera's 0/1 value,
-    i.e. what :func:`deepfuse.probabilistic_visual_hull` gives on the thresholded mattes; 0 where
-    no camera is present.
+    take part (absent or shut ones leave the product instead of zeroing it). Both are tensors, or
+    numpy arrays (taken as CPU tensors of their dtype, as :func:`model_input` takes volumes).
+    Returns a (B, 1, R, R, R) tensor, same dtype: the product over the present cameras of each
+    camera's 0/1 value, i.e. what :func:`deepfuse.probabilistic_visual_hull` gives on the
+    thresholded mattes; 0 where no camera is present. A complex, string or object input raises
+    :class:`~deepfuse.errors.DTypeError` naming it.
     """
+    mcv = _real_tensor(mcv, "pvh_from_mcv: mcv")
     if mcv.dim() != 5:
         raise ShapeError(f"pvh_from_mcv: mcv must be (B, K, R, R, R), got {tuple(mcv.shape)}")
     if present is None:
         return mcv.amin(dim=1, keepdim=True)
+    present = _real_tensor(present, "pvh_from_mcv: present")
     if tuple(present.shape) != tuple(mcv.shape[:2]):
         raise ShapeError(f"pvh_from_mcv: present must be {tuple(mcv.shape[:2])}, got {tuple(present.shape)}")
     keep = present.to(device=mcv.device, dtype=torch.bool).view(*present.shape, 1, 1, 1)
     hull = torch.where(keep, mcv, torch.ones((), dtype=mcv.dtype, device=mcv.device)).amin(dim=1, keepdim=True)
     return hull * keep.any(dim=1, keepdim=True).to(mcv.dtype)
+
+
+def _real_tensor(x: Any, name: str) -> torch.Tensor:
+    """``x`` as a tensor: a real (bool, integer or float) tensor as it is, a numpy array or nested
+    list as a CPU tensor of its dtype (as :func:`model_input` takes volumes); else
+    :class:`DTypeError` naming ``name``. Only the dtype is looked at (no device sync)."""
+    if not isinstance(x, torch.Tensor):
+        if x is None or isinstance(x, (str, bytes)):
+            raise DTypeError(f"{name}: expected a tensor or numeric array, got {type(x).__name__}")
+        try:
+            arr = np.asarray(x)
+        except Exception as exc:  # ragged lists and the like
+            raise DTypeError(f"{name}: cannot be converted to a numeric array ({exc})") from exc
+        if arr.dtype.kind not in "biuf":
+            raise DTypeError(f"{name}: expected a real numeric array, got dtype {arr.dtype}")
+        x = torch.as_tensor(np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("=")))
+    if x.is_complex():
+        raise DTypeError(f"{name}: expected a real tensor, got {x.dtype}")
+    return x
 
 
 def _channel_mask(batch_mask: Any, camera_mask: Any, shape: Any, dev: torch.device) -> torch.Tensor | None:
@@ -431,20 +475,30 @@ def _channel_mask(batch_mask: Any, camera_mask: Any, shape: Any, dev: torch.devi
         return None
     out = torch.ones(tuple(shape), dtype=torch.bool, device=dev)
     if batch_mask is not None:
-        out &= torch.as_tensor(np.asarray(batch_mask) if not isinstance(batch_mask, torch.Tensor) else batch_mask,
-                               device=dev).to(torch.bool).view(out.shape)  # fmt: skip
+        m = torch.as_tensor(np.asarray(batch_mask) if not isinstance(batch_mask, torch.Tensor) else batch_mask,
+                            device=dev)  # fmt: skip
+        if m.numel() != out.numel():
+            raise ShapeError(f"camera_mask: the batch's (or samples') camera_mask must be {tuple(out.shape)} "
+                             f"(volumes, cameras), got {tuple(m.shape)}")  # fmt: skip
+        out &= m.to(torch.bool).view(out.shape)
     if camera_mask is not None:
         out &= torch.as_tensor(np.asarray(camera_mask, dtype=np.float32) > 0, device=dev).view(1, -1)
     return out
 
 
-def _float64(value: Any, shape: tuple[int, ...]) -> np.ndarray:
-    """``value`` (tensor, array, list or None = zeros) as a float64 array broadcast to ``shape``."""
+def _float64(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
+    """``value`` (tensor, array, list or None = zeros) as a float64 array broadcast to ``shape``
+    (one row for the whole batch, or one per volume): :class:`ShapeError` naming ``name`` else."""
     if value is None:
         return np.zeros(shape)
     if isinstance(value, torch.Tensor):
         value = value.detach().double().cpu().numpy()
-    return np.broadcast_to(np.asarray(value, dtype=np.float64).reshape(-1, *shape[1:]), shape).copy()
+    a = as_float_array(value, name)
+    row = int(np.prod(shape[1:]))
+    if a.size % row or a.size // row not in (1, shape[0]):
+        what = f"({shape[0]}, 3) grid centres (mm)" if len(shape) == 2 else f"({shape[0]},) grid yaws (radians)"
+        raise ShapeError(f"{name}: expected {what}, one per volume of the batch or one for all, got shape {a.shape}")
+    return np.broadcast_to(a.reshape(-1, *shape[1:]), shape).copy()
 
 
 def forward(model: Any, inp: ModelInput, amp: torch.dtype | None = None) -> dict[str, torch.Tensor]:
@@ -500,7 +554,9 @@ class Estimator:
     model : a weights path or a :class:`LoadedModel`. cameras : the K calibrated cameras in the
     model's channel order. center : ``"hull"`` (every frame centred on its visual hull) or
     ``"previous"`` (tracking: centred on the last stage-2 root; the hull for the first frame,
-    after :meth:`reset`, or when the last estimate is not finite). device : None picks CUDA when
+    after :meth:`reset`, or when the last estimate is not finite; ``"tracked"``, the CLI's name,
+    is the same). Anything else (a fixed point included: give fixed centres to
+    :meth:`predict_batch` as ``centers``) raises :class:`~deepfuse.errors.ArgumentError`. device : None picks CUDA when
     available; amp : bfloat16 autocast on CUDA unless False. voxeliser : ``"rust"``, ``"torch"``
     (the volume made on ``device`` by :mod:`deepfuse.torch_volumes`, identical) or ``"auto"``:
     the Rust kernel on the CPU; elsewhere both are timed on the first frame and the faster one is
@@ -530,9 +586,12 @@ class Estimator:
         if voxeliser not in VOXELISERS:
             raise ArgumentError(f"voxeliser: expected one of {VOXELISERS}, got {voxeliser!r}")
 
+        if not isinstance(center, str) or center not in ("hull", "previous", "tracked"):
+            raise ArgumentError(
+                f"center: expected 'hull' or 'previous' (tracking), got {short_repr(center)} (a fixed grid centre "
+                "goes to predict_batch(..., centers=))"
+            )
         center = "previous" if center == "tracked" else center  # the CLI's name for it
-        if center not in ("hull", "previous"):
-            raise ArgumentError(f"center: expected 'hull' or 'previous' (tracking), got {center!r}")
         if num_threads is not None:
             from ._threads import resolve
 

@@ -38,8 +38,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ._validate import float_value as _float_value
 from ._validate import short_repr as _short
-from .errors import ArgumentError, DTypeError
+from .errors import ArgumentError, DTypeError, ShapeError
 from .geometry import index_to_local, local_to_index
 from .skeleton import IMU_BONE_START, TC_JOINTS
 
@@ -62,6 +63,24 @@ HEADS = ("soft", "hard", "fc")
 # ----------------------------------------------------------------------------------------------
 # Pure functions (index <-> local mm come from deepfuse.geometry): soft/hard argmax, bone volumes, Gaussian targets, losses
 # ----------------------------------------------------------------------------------------------
+
+
+def _check_real_tensor(x: Any, name: str) -> None:
+    """:class:`DTypeError` naming ``name`` unless ``x`` is a real (integer, float or bool) torch
+    tensor: shape-free and sync-free, cheap enough for every forward pass."""
+    if not isinstance(x, torch.Tensor):
+        raise DTypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    if x.is_complex():
+        raise DTypeError(f"{name}: expected a real tensor, got {x.dtype}")
+
+
+def _real_at_least(value: Any, low: float, strict: bool = False) -> bool:
+    """Whether ``value`` is a real number (no bool, string or array) ``>= low`` (``> low`` if
+    ``strict``); NaN never is."""
+    v = _float_value(value)
+    if v is None or _is_bool(value):
+        return False
+    return v > low if strict else v >= low
 
 
 def _check_heatmaps(heatmaps: torch.Tensor, name: str = "heatmaps") -> None:
@@ -143,20 +162,29 @@ def bone_volumes(
     With ``soft=True`` the value is ``sigmoid((radius - distance) / temperature)`` (temperature
     in mm), differentiable with respect to ``starts``; thresholding it at 0.5 gives the binary
     volume (up to rounding at the boundary).
+
+    Raises :class:`~deepfuse.errors.DTypeError` for inputs that are not real torch tensors,
+    :class:`~deepfuse.errors.ShapeError` for mismatched shapes and
+    :class:`~deepfuse.errors.ArgumentError` for a bad resolution, voxel size, radius, length or
+    temperature (each naming the argument).
     """
-    if not isinstance(starts, torch.Tensor) or not isinstance(directions, torch.Tensor):
-        raise TypeError("bone_volumes: starts and directions must be torch tensors")
+    for name, t in (("starts", starts), ("directions", directions)):
+        _check_real_tensor(t, f"bone_volumes: {name}")
     if starts.shape != directions.shape or starts.shape[-1:] != (3,):
-        raise ValueError(
+        raise ShapeError(
             f"bone_volumes: starts and directions must both have shape (..., 3), got "
             f"{tuple(starts.shape)} and {tuple(directions.shape)}"
         )
-    if not radius >= 0:
-        raise ValueError(f"bone_volumes: radius must be >= 0 mm, got {radius}")
-    if max_length is not None and not max_length >= 0:
-        raise ValueError(f"bone_volumes: max_length must be None or >= 0 mm, got {max_length}")
-    if soft and not temperature > 0:
-        raise ValueError(f"bone_volumes: temperature must be > 0 mm, got {temperature}")
+    if _is_bool(resolution) or not isinstance(resolution, numbers.Integral) or resolution < 1:
+        raise ArgumentError(f"bone_volumes: resolution must be an integer >= 1, got {_short(resolution)}")
+    if not _real_at_least(voxel_size, 0.0, strict=True) or not math.isfinite(voxel_size):
+        raise ArgumentError(f"bone_volumes: voxel_size must be a finite number > 0 mm, got {_short(voxel_size)}")
+    if not _real_at_least(radius, 0.0):
+        raise ArgumentError(f"bone_volumes: radius must be a number >= 0 mm, got {_short(radius)}")
+    if max_length is not None and not _real_at_least(max_length, 0.0):
+        raise ArgumentError(f"bone_volumes: max_length must be None or a number >= 0 mm, got {_short(max_length)}")
+    if soft and not _real_at_least(temperature, 0.0, strict=True):
+        raise ArgumentError(f"bone_volumes: temperature must be a number > 0 mm, got {_short(temperature)}")
     out_dtype = starts.dtype if starts.is_floating_point() else torch.float32
     lead = starts.shape[:-1]
     a = starts.reshape(-1, 3).to(torch.float64)
@@ -710,23 +738,35 @@ class DeepFuse(nn.Module):
         idx = soft_argmax_3d(heatmaps, cfg.theta) if cfg.head == "soft" else hard_argmax_3d(heatmaps)
         return index_to_local(idx, cfg.heatmap_resolution, cfg.heatmap_voxel_size)
 
-    def _check_inputs(self, mcv: torch.Tensor, bone_dirs: torch.Tensor | None) -> None:
+    def _check_inputs(self, mcv: torch.Tensor, bone_dirs: Any) -> Any:
+        """Type, dtype and shape checks of :meth:`forward`'s inputs (no look at the values, so no
+        device sync). Returns ``bone_dirs``, an array-like (list, numpy array) as a CPU tensor.
+        Raises :class:`DTypeError` / :class:`ShapeError` / :class:`ArgumentError` naming the argument."""
         cfg = self.config
         r = cfg.input_resolution
-        if not isinstance(mcv, torch.Tensor):
-            raise TypeError(f"DeepFuse: mcv must be a torch.Tensor, got {type(mcv).__name__}")
+        _check_real_tensor(mcv, "DeepFuse: mcv")
         if mcv.dim() != 5 or tuple(mcv.shape[1:]) != (cfg.num_cameras, r, r, r):
-            raise ValueError(
+            raise ShapeError(
                 f"DeepFuse: mcv must have shape (B, {cfg.num_cameras}, {r}, {r}, {r}), got {tuple(mcv.shape)}"
             )
         if not cfg.has_bones:
-            return
+            return bone_dirs
         if bone_dirs is None:
-            raise ValueError("DeepFuse: bone_dirs (B, num_imus, 3) is required unless config.vision_only")
+            raise ArgumentError("DeepFuse: bone_dirs (B, num_imus, 3) is required unless config.vision_only")
+        if not isinstance(bone_dirs, torch.Tensor):
+            try:
+                arr = np.asarray(bone_dirs)
+            except Exception as exc:  # ragged lists and the like
+                raise DTypeError(f"DeepFuse: bone_dirs: cannot be converted to a numeric array ({exc})") from exc
+            if arr.dtype.kind not in "biuf":
+                raise DTypeError(f"DeepFuse: bone_dirs: expected a real numeric array, got dtype {arr.dtype}")
+            bone_dirs = torch.as_tensor(np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("=")))
+        _check_real_tensor(bone_dirs, "DeepFuse: bone_dirs")
         if tuple(bone_dirs.shape) != (mcv.shape[0], cfg.num_imus, 3):
-            raise ValueError(
+            raise ShapeError(
                 f"DeepFuse: bone_dirs must have shape ({mcv.shape[0]}, {cfg.num_imus}, 3), got {tuple(bone_dirs.shape)}"
             )
+        return bone_dirs
 
     # --- forward -------------------------------------------------------------------------------
     def forward(self, mcv: torch.Tensor, bone_dirs: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
@@ -734,8 +774,13 @@ class DeepFuse(nn.Module):
 
         mcv : (B, K, R, R, R) multi-channel volume; uint8/bool occupancy (0/1, values above 1
             are clipped to 1) or float in [0, 1].
-        bone_dirs : (B, num_imus, 3) unit bone directions in the grid-local frame (ignored and
-            optional when ``config.vision_only``). A zero row marks a missing IMU (empty volume).
+        bone_dirs : (B, num_imus, 3) unit bone directions in the grid-local frame, a tensor or
+            array-like (ignored and optional when ``config.vision_only``). A zero row marks a
+            missing IMU (empty volume).
+        Only types, dtypes and shapes are checked (nothing that would sync a CUDA device): a
+        non-tensor or complex ``mcv`` or a non-numeric ``bone_dirs`` raises
+        :class:`~deepfuse.errors.DTypeError`, a wrong shape :class:`~deepfuse.errors.ShapeError`,
+        a missing ``bone_dirs`` :class:`~deepfuse.errors.ArgumentError`, each naming the argument.
         Returns a dict of
             ``j1``, ``j2`` : (B, J, 3) stage-1 / stage-2 joints, grid-local mm;
             ``heatmaps1``, ``heatmaps2`` : (B, J, D, D, D) unnormalised heatmap scores;
@@ -743,7 +788,7 @@ class DeepFuse(nn.Module):
             ``vision_only``).
         """
         cfg = self.config
-        self._check_inputs(mcv, bone_dirs)
+        bone_dirs = self._check_inputs(mcv, bone_dirs)
         dtype = next(self.parameters()).dtype
         x = mcv.to(dtype)
         if not mcv.is_floating_point():
