@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import re
 from collections.abc import Iterable, Mapping
 from collections.abc import Set as AbstractSet
@@ -27,8 +28,9 @@ from typing import Any, TypeGuard
 
 import numpy as np
 
-from ._validate import as_float_array, float_value, int_value
+from ._validate import as_bool, as_float_array, check_finite, float_value, int_value, short_repr
 from .errors import ArgumentError, DeepfuseError, DTypeError, GridError, NonFiniteError, ShapeError
+from .geometry import camera_list
 
 __all__ = [
     "Sample",
@@ -99,30 +101,100 @@ def subject_label(subject: Any) -> str:
 def partial_flags(joints: Any, cameras: Any, present: Any = None) -> np.ndarray:
     """True where some joint projects outside some present camera's image (or lies behind it).
 
-    joints : (..., J, 3) world mm; cameras : K :class:`~deepfuse.Camera`; present : (K,) bool
-    (default all): absent cameras are not looked at. Returns a bool array of shape
-    ``joints.shape[:-2]`` (a 0-d array for one (J, 3) frame: ``bool()`` it).
+    joints : (..., J, 3) world mm, real numbers; cameras : K :class:`~deepfuse.Camera` (one
+    camera is taken as a list of one); present : (K,) bools or 0/1 (default all): absent
+    cameras are not looked at. Returns a bool array of shape ``joints.shape[:-2]`` (a 0-d array
+    for one (J, 3) frame: ``bool()`` it). Errors name the argument: :class:`DTypeError` for
+    non-numeric or complex joints and for anything but cameras, :class:`ShapeError` for wrong
+    shapes, :class:`ArgumentError` for a ``present`` value other than 0/1.
     """
-    j = np.asarray(joints, dtype=np.float64)
+    j = as_float_array(joints, "joints")  # DTypeError for complex, strings, objects, ragged lists
     if j.ndim < 2 or j.shape[-1] != 3:
         raise ShapeError(f"joints: expected shape (..., J, 3), got {j.shape}")
-    use = np.ones(len(cameras), dtype=bool) if present is None else np.asarray(present, dtype=bool)
-    if use.shape != (len(cameras),):
-        raise ShapeError(f"present: expected shape ({len(cameras)},), got {use.shape}")
+    cams = camera_list(cameras)
+    use = np.ones(len(cams), dtype=bool) if present is None else _flag_array(present, "present")
+    if use.shape != (len(cams),):
+        raise ShapeError(f"present: expected shape ({len(cams)},), got {use.shape}")
     out = np.zeros(j.shape[:-2], dtype=bool)
-    for cam, on in zip(cameras, use):
+    for cam, on in zip(cams, use):
         if on:
             _, vis = cam.pixels(j)
             out |= ~np.all(vis, axis=-1)
     return out
 
 
+def _flag_array(value: Any, name: str) -> np.ndarray:
+    """``value`` (any shape) as a bool array: bools, or real numbers that are all exactly 0 or 1
+    (a 0/1 integer or float mask; a bool array is returned as it is, not copied). Errors name
+    ``name``: :class:`DTypeError` for strings, objects, complex numbers or ragged lists,
+    :class:`ArgumentError` (with the index of the first) for any other value (0.5, 2, NaN).
+    One vectorised comparison: cheap enough for per-frame use."""
+    try:
+        a = np.asarray(value)
+    except Exception as exc:  # ragged lists and the like
+        raise DTypeError(f"{name}: expected an array of True/False (or 0/1), got {short_repr(value)}") from exc
+    if a.dtype.kind == "b":
+        return a
+    if a.dtype.kind not in "iuf":
+        raise DTypeError(f"{name}: expected an array of True/False (or 0/1), got dtype {a.dtype}")
+    bad = (a != 0) & (a != 1)  # NaN is neither
+    if bad.any():
+        i = tuple(int(x) for x in np.argwhere(bad)[0])
+        where = "".join(f"[{x}]" for x in i)
+        raise ArgumentError(f"{name}{where}: expected True/False or 0/1, got {a[i].item()!r}")
+    return np.asarray(a, dtype=bool)
+
+
+def _frame_index(value: Any) -> int:
+    """``Sample.frame`` as an int: a Python or numpy integer, or a real number with an integral
+    value (``2.0``, a 0-d array); :class:`DTypeError` for a non-number (None, a string, a bool),
+    :class:`ArgumentError` for a fraction, NaN or infinity (``int()`` truncated 1.7 to 1)."""
+    v = int_value(value)
+    if v is not None:
+        return v
+    error = DTypeError if _real(value) is None else ArgumentError
+    raise error(f"Sample.frame: expected an integer frame index, got {short_repr(value)}")
+
+
+def _yaw(value: Any) -> float:
+    """``Sample.yaw`` as a float: a real number other than a bool (Python, numpy, a 0-d array or
+    tensor); :class:`DTypeError` for anything else (None, ``"0.5"``, True), :class:`NonFiniteError`
+    for NaN or infinity."""
+    v = _real(value)
+    if v is None:
+        raise DTypeError(f"Sample.yaw: expected a real number of radians, got {short_repr(value)}")
+    if not math.isfinite(v):
+        raise NonFiniteError(f"Sample.yaw: must be finite, got {v}")
+    return v
+
+
+def _check_mattes(value: Any) -> None:
+    """:class:`DTypeError` unless ``value`` is None or a sized, indexable container of K mattes
+    (a (K, H, W) array or tensor, a tuple or list of K (H, W) arrays): a generator or iterator
+    (no length, read once), a string (one "matte" per character), a mapping, a set or a 0-d
+    array is refused. The mattes themselves are checked where they are used."""
+    if value is None:
+        return
+    ok = not isinstance(value, (str, bytes, Mapping, AbstractSet)) and hasattr(value, "__getitem__")
+    if ok:
+        try:
+            len(value)
+        except TypeError:  # a 0-d array or tensor
+            ok = False
+    if not ok:
+        raise DTypeError(
+            "Sample.mattes: expected a (K, H, W) array or a sequence of K (H, W) arrays (or None), "
+            f"got {type(value).__name__}"
+        )
+
+
 def _opt_array(name: str, value: Any, shape: tuple[int | None, ...], dtype: Any) -> np.ndarray | None:
-    """``value`` as a read-only array of ``dtype`` whose shape matches ``shape`` (None = any size)."""
+    """``value`` as a read-only array of ``dtype`` whose shape matches ``shape`` (None = any size);
+    for ``dtype=bool``, bools or 0/1 values only (:func:`_flag_array`)."""
     if value is None:
         return None
     if dtype is bool:
-        arr = np.array(value, dtype=dtype, copy=True)
+        arr = np.array(_flag_array(value, f"Sample.{name}"), dtype=dtype, copy=True)
     else:  # complex, string or object input raises instead of being cast
         arr = np.array(as_float_array(value, f"Sample.{name}", dtype=dtype), copy=True)
     if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
@@ -188,6 +260,14 @@ class Sample:
         True if some joint projects outside some camera's image.
     seen : bool or None
         True for subjects seen in training (TotalCapture S1-S3).
+
+    Every field is checked on construction (also by :meth:`replace`); an invalid one raises an
+    error naming it (``Sample.<field>: ...``), nothing is silently cast: ``frame`` must be an
+    integer (``2.0`` is taken, ``1.7`` is an :class:`~deepfuse.errors.ArgumentError`), ``yaw`` a
+    finite real number, ``partial`` / ``seen`` bools or 0/1 (Python, numpy or 0-d arrays),
+    ``camera_mask`` bools or 0/1 values, ``cameras`` a :class:`~deepfuse.Camera` or a sequence of
+    them (one camera is taken as a tuple of one) and ``mattes`` an array or a sequence (not a
+    generator). A value of the wrong type raises :class:`~deepfuse.errors.DTypeError`.
     """
 
     subject: int
@@ -213,13 +293,14 @@ class Sample:
         put = object.__setattr__
         put(self, "subject", subject_id(self.subject))
         put(self, "sequence", str(self.sequence))
-        put(self, "frame", int(self.frame))
+        put(self, "frame", _frame_index(self.frame))
         if self.dataset not in DATASETS:
             raise ArgumentError(f"Sample.dataset: expected one of {DATASETS}, got {self.dataset!r}")
         if self.center_mode is not None and self.center_mode not in CENTER_MODES:
             raise ArgumentError(f"Sample.center_mode: expected one of {CENTER_MODES}, got {self.center_mode!r}")
-        put(self, "cameras", tuple(self.cameras))
-        put(self, "yaw", float(self.yaw))
+        put(self, "cameras", tuple(camera_list(self.cameras, "Sample.cameras")))
+        _check_mattes(self.mattes)
+        put(self, "yaw", _yaw(self.yaw))
         put(self, "bone_quats", _opt_array("bone_quats", self.bone_quats, (None, 4), np.float64))
         put(self, "joints", _opt_array("joints", self.joints, (None, 3), np.float64))
         put(self, "joint_quats", _opt_array("joint_quats", self.joint_quats, (None, 4), np.float64))
@@ -233,7 +314,7 @@ class Sample:
         for name in ("partial", "seen"):
             v = getattr(self, name)
             if v is not None:
-                put(self, name, bool(v))
+                put(self, name, as_bool(v, f"Sample.{name}"))
         self._check_camera_count()
 
     def _check_camera_count(self) -> None:
@@ -447,10 +528,21 @@ class InputSpec:
             )
 
     def grid(self, center: Any, yaw: float = 0.0) -> Any:
-        """The :class:`~deepfuse.VoxelGrid` of this spec centred at ``center`` (3,) mm, ``yaw`` radians."""
+        """The :class:`~deepfuse.VoxelGrid` of this spec centred at ``center`` (3,) mm, ``yaw`` radians.
+
+        ``center`` may have any shape holding three values (``(3,)``, ``(1, 3)``, ``(3, 1)``); one
+        of another size raises :class:`~deepfuse.errors.ShapeError`, a non-numeric one
+        :class:`~deepfuse.errors.DTypeError`, a non-finite one
+        :class:`~deepfuse.errors.NonFiniteError` (each naming ``center``); ``yaw`` is checked by
+        :class:`~deepfuse.VoxelGrid`.
+        """
         from .geometry import VoxelGrid
 
-        c = np.asarray(center, dtype=np.float64).reshape(3)
+        c = as_float_array(center, "center")  # DTypeError for strings, complex, objects, ragged lists
+        if c.size != 3:
+            raise ShapeError(f"center: expected 3 coordinates (shape (3,)), got shape {c.shape}")
+        c = c.reshape(3)
+        check_finite(c, "center")
         return VoxelGrid((float(c[0]), float(c[1]), float(c[2])), yaw, self.resolution, self.voxel_size)
 
     @property
