@@ -292,9 +292,12 @@ def test_bone_orientation_zero_quaternions_name_the_argument(arg):
     # before: "a[0]" / "b[0]" (the quaternion core's names), or no error for q_bone_calib
     with pytest.raises(QuaternionError, match=rf"^{arg}{where}: is a zero quaternion"):
         imu.bone_orientation(**args)
-    args[arg] = np.array([1e-170, 0.0, 0.0, 0.0])  # its norm underflows to 0
-    with pytest.raises(QuaternionError, match=rf"^{arg}: is a zero quaternion"):
-        imu.bone_orientation(**args)
+    # a tiny quaternion whose sum of squares underflows is not a zero one: it was refused as
+    # "a zero quaternion"; its product is 1e-170 times the product with the unit one
+    args[arg] = np.array([1e-170, 0.0, 0.0, 0.0])
+    tiny = imu.bone_orientation(**args)
+    args[arg] = np.array([1.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(tiny, 1e-170 * imu.bone_orientation(**args), rtol=1e-12, atol=0)
 
 
 def test_bone_orientation_junk_names_the_argument():

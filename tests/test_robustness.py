@@ -79,7 +79,8 @@ def _quat_values_error(x, unit):
         return NonFiniteError
     with np.errstate(over="ignore", under="ignore"):
         n = _norms(x)
-    if np.any(n == 0) or (unit and np.any(np.abs(n - 1.0) > 1e-3)):
+    # only an all-zero quaternion is a zero one (a tiny one whose norm underflows is scaled first)
+    if np.any(~x.any(axis=-1)) or (unit and np.any(np.abs(n - 1.0) > 1e-3)):
         return QuaternionError
     return None
 

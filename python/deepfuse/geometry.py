@@ -20,8 +20,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ._validate import as_float_array, check_finite, check_last_dim, float_value, float_vector, int_value, norm_rows
-from .errors import ArgumentError, CameraError, DTypeError, GridError, QuaternionError, ShapeError
+from ._validate import (
+    as_float_array,
+    check_finite,
+    check_last_dim,
+    float_value,
+    float_vector,
+    int_value,
+    norm_rows,
+    short_repr,
+)
+from .errors import ArgumentError, CameraError, DTypeError, GridError, NonFiniteError, QuaternionError, ShapeError
 
 __all__ = [
     "Camera",
@@ -202,15 +211,27 @@ class Camera:
 
         Pixel areas scale about the image corner, so with pixel centres at integers
         ``u' = factor*(u + 0.5) - 0.5``. ``image_size`` is rounded to the nearest integer.
+
+        factor : a positive finite real number (not a string or a bool). A factor that is none, or
+        whose image would be under 1 or over :data:`MAX_IMAGE_SIDE` pixels a side, raises
+        :class:`~deepfuse.errors.CameraError` naming ``factor``.
         """
-        f = float_value(factor)
+        f = _real_number(factor)
         if f is None or not (f > 0 and math.isfinite(f)):
-            raise CameraError(f"Camera({self.name}).scaled: factor must be positive, got {factor}")
+            raise CameraError(
+                f"Camera({self.name}).scaled: factor must be a positive finite real number, got {short_repr(factor)}"
+            )
         w, h = self.width * f, self.height * f
         if max(w, h) > MAX_IMAGE_SIDE:  # also a product that overflowed to infinity
             raise CameraError(
                 f"Camera({self.name}).scaled: factor {factor} gives an image of {w:.6g} x {h:.6g} pixels, at most "
                 f"{MAX_IMAGE_SIDE} a side"
+            )
+        size = (int(round(w)), int(round(h)))
+        if min(size) < 1:  # named here: Camera() would blame image_size, which the caller never passed
+            raise CameraError(
+                f"Camera({self.name}).scaled: factor {factor} gives an image of {w:.6g} x {h:.6g} pixels "
+                f"(rounded to {size[0]} x {size[1]}), at least 1 a side"
             )
         K = self.K.copy()
         K[0, 0] *= f
@@ -218,7 +239,6 @@ class Camera:
         K[0, 1] *= f
         K[0, 2] = f * (K[0, 2] + 0.5) - 0.5
         K[1, 2] = f * (K[1, 2] + 0.5) - 0.5
-        size = (int(round(w)), int(round(h)))
         return Camera(K, self.R, self.t, self.dist, self.dist_model, size, self.name)
 
     def isclose(self, other: Camera, *, rtol: float = 1e-9, atol: float = 1e-9) -> bool:
@@ -298,6 +318,15 @@ def camera_list(cameras: Any, name: str = "cameras") -> list[Camera]:
     return cams
 
 
+def _real_number(x: Any) -> float | None:
+    """``x`` as a float if it is a real number (see :func:`~deepfuse._validate.float_value`) and
+    not a bool (``True`` is no yaw, voxel size or scale factor); else None. NaN and infinities are
+    returned as they are."""
+    if isinstance(x, (bool, np.bool_)) or (isinstance(x, np.ndarray) and x.dtype == np.bool_):
+        return None
+    return float_value(x)
+
+
 def _rz(yaw: float) -> np.ndarray:
     return rz(float(yaw))
 
@@ -346,7 +375,8 @@ def world_to_local(points: Any, center: Any, yaw: Any) -> np.ndarray:
     """World mm -> grid-local mm: ``Rz(yaw)^T (p - center)``.
 
     points : (..., J, 3) world mm; center : (..., 3) mm; yaw : (...) radians (leading shapes
-    broadcast, e.g. (N, J, 3), (N, 3), (N,)). Returns (..., J, 3) float64. A NaN or infinity in
+    broadcast, e.g. (N, J, 3), (N, 3), (N,)). Returns (..., J, 3) float64. A single point (3,) is
+    one joint, (1, 3), as in :func:`local_to_world`: it gives (..., 1, 3). A NaN or infinity in
     any argument raises :class:`~deepfuse.errors.NonFiniteError` naming it.
     """
     p = as_float_array(points, "points")
@@ -367,11 +397,15 @@ def local_to_world(local: Any, center: Any, yaw: Any) -> np.ndarray:
     """Grid-local mm -> world mm: ``center + Rz(yaw) local``; the inverse of :func:`world_to_local`.
 
     local : (..., J, 3) mm; center : (..., 3) mm; yaw : (...) radians. Returns (..., J, 3) float64.
-    A NaN or infinity in any argument raises :class:`~deepfuse.errors.NonFiniteError` naming it.
+    A single point (3,) is one joint, (1, 3), as in :func:`world_to_local`: it gives (..., 1, 3),
+    so ``local_to_world(world_to_local(p, c, y), c, y)`` has one shape for any ``p``. A NaN or
+    infinity in any argument raises :class:`~deepfuse.errors.NonFiniteError` naming it.
     """
     v = as_float_array(local, "local")
     c = as_float_array(center, "center")
     check_last_dim(v, 3, "local")
+    if v.ndim == 1:  # one point: J = 1, the shape world_to_local gives it (its p - c[..., None, :])
+        v = v[None, :]
     check_last_dim(c, 3, "center")
     r = rz(yaw)
     try:
@@ -391,7 +425,11 @@ def bone_directions_local(bone_quats: Any, yaw: Any, table: Any = None) -> np.nd
     (default :data:`deepfuse.skeleton.IMU_BONE_DIRECTION`). Returns (..., B, 3) float64.
     Non-unit quaternions are normalised (IMU output drifts off unit norm); a zero or non-finite
     one raises :class:`~deepfuse.errors.QuaternionError` (a ``ValueError``) naming its index;
-    wrong shapes :class:`ShapeError`.
+    wrong shapes (also leading shapes of ``bone_quats`` and ``yaw`` that do not broadcast)
+    :class:`ShapeError`. A ``table`` row that is non-finite raises
+    :class:`~deepfuse.errors.NonFiniteError`, a zero row :class:`~deepfuse.errors.ArgumentError`,
+    a boolean table :class:`~deepfuse.errors.DTypeError`, each naming ``table[b]`` (the checks
+    :class:`~deepfuse.InputSpec` makes of its ``bone_directions``).
     """
     q = as_float_array(bone_quats, "bone_quats")
     if q.ndim < 2 or q.shape[-1] != 4:
@@ -401,6 +439,7 @@ def bone_directions_local(bone_quats: Any, yaw: Any, table: Any = None) -> np.nd
     o = as_float_array(table, "table")
     if o.shape != (q.shape[-2], 3):
         raise ShapeError(f"table: expected shape ({q.shape[-2]}, 3) for {q.shape[-2]} bones, got {o.shape}")
+    _check_table(table, o)
     qs, n = norm_rows(q)  # scaled first where |q| would overflow or underflow; 0 only for a zero q
     bad = ~np.all(np.isfinite(q), axis=-1) | (n[..., 0] == 0)
     if np.any(bad):
@@ -414,7 +453,28 @@ def bone_directions_local(bone_quats: Any, yaw: Any, table: Any = None) -> np.nd
     # rotate o_b by q: o + 2w (v x o) + 2 v x (v x o)
     t = 2.0 * np.cross(v, o)
     world = o + w * t + np.cross(v, t)
-    return np.einsum("...bc,...cd->...bd", world, rz(yaw))
+    r = rz(yaw)
+    try:
+        return np.einsum("...bc,...cd->...bd", world, r)
+    except ValueError as exc:
+        raise ShapeError(
+            f"bone_quats, yaw: leading shapes {q.shape[:-2]} and {r.shape[:-2]} do not broadcast "
+            f"(bone_quats is (..., B, 4), yaw (...))"
+        ) from exc
+
+
+def _check_table(table: Any, o: np.ndarray) -> None:
+    """Refuse a bone-direction ``table`` (its float64 copy ``o``, (B, 3)) of booleans, or with a
+    non-finite or zero row, naming ``table[b]``."""
+    if np.asarray(table).dtype == np.bool_:  # as_float_array took it as 0.0 / 1.0
+        raise DTypeError("table: expected real numbers (unit directions), got booleans")
+    if not np.isfinite(o).all():
+        b = int(np.argwhere(~np.isfinite(o))[0, 0])
+        raise NonFiniteError(f"table[{b}]: non-finite direction {o[b].tolist()}")
+    zero = ~o.any(axis=1)
+    if zero.any():
+        b = int(np.argmax(zero))
+        raise ArgumentError(f"table[{b}]: zero direction (the table holds unit directions o_b)")
 
 
 def index_to_local(idx: Any, resolution: int, voxel_size: float) -> Any:
@@ -440,7 +500,9 @@ class VoxelGrid:
     ``yaw`` (radians, about +z).
 
     The yaw is stored reduced to ``[-pi, pi]`` (``math.remainder``), so a yaw of ``2*pi`` gives
-    exactly the grid of yaw 0.
+    exactly the grid of yaw 0. ``yaw`` and ``voxel_size`` must be real numbers (Python or numpy
+    scalars, 0-d arrays), not strings or bools; anything else raises
+    :class:`~deepfuse.errors.GridError` naming the field.
     """
 
     center: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -451,10 +513,9 @@ class VoxelGrid:
 
     def __post_init__(self) -> None:
         c = float_vector(self.center, 3, "VoxelGrid.center")
-        try:
-            yaw = float(self.yaw)
-        except Exception as exc:
-            raise GridError(f"VoxelGrid.yaw: expected a float, got {self.yaw!r}") from exc
+        yaw = _real_number(self.yaw)
+        if yaw is None:  # a string, a bool, None, an array, ...: float() took "0.3" and True
+            raise GridError(f"VoxelGrid.yaw: expected a real number (radians), got {short_repr(self.yaw)}")
         if not math.isfinite(yaw):
             raise GridError(f"VoxelGrid.yaw: must be finite, got {yaw}")
         res = int_value(self.resolution)
@@ -462,9 +523,11 @@ class VoxelGrid:
             raise GridError(f"VoxelGrid.resolution: must be a positive integer, got {self.resolution!r}")
         if res > 1024:
             raise GridError(f"VoxelGrid.resolution: {self.resolution!r} is larger than the supported 1024")
-        s = float_value(self.voxel_size)
+        s = _real_number(self.voxel_size)
         if s is None or not (s > 0 and math.isfinite(s)):
-            raise GridError(f"VoxelGrid.voxel_size: must be positive and finite, got {self.voxel_size!r}")
+            raise GridError(
+                f"VoxelGrid.voxel_size: must be positive and finite (a real number in mm), got {short_repr(self.voxel_size)}"
+            )
         object.__setattr__(self, "center", tuple(float(v) for v in c))
         object.__setattr__(self, "yaw", math.remainder(yaw, 2 * math.pi))
         object.__setattr__(self, "resolution", res)

@@ -14,17 +14,18 @@ __all__ = ["bone_orientation"]
 
 
 def _orientation(q: Any, name: str) -> np.ndarray:
-    """(..., 4) finite float64 quaternions, none zero; errors name ``name`` and the index."""
+    """(..., 4) finite float64 quaternions, none zero; errors name ``name`` and the index.
+
+    Only a quaternion with four zero components is zero: a tiny one (a sum of squares that
+    underflows, components below ~1e-162) is an orientation like any other, as
+    :func:`deepfuse.quat.multiply` and :func:`deepfuse.geometry.bone_directions_local` take it."""
     a = as_float_array(q, name)
     check_last_dim(a, 4, name)
     check_finite(a, name)
-    with np.errstate(over="ignore", under="ignore"):  # as the quaternion core tests it: tiny norms underflow
-        zero = np.add.reduce(a * a, axis=-1) == 0
+    zero = ~a.any(axis=-1)
     if zero.any():
         bad = tuple(int(i) for i in np.argwhere(zero)[0])
-        raise QuaternionError(
-            f"{name}{list(bad) if bad else ''}: is a zero quaternion (or one whose norm underflows), not an orientation"
-        )
+        raise QuaternionError(f"{name}{list(bad) if bad else ''}: is a zero quaternion, not an orientation")
     return a
 
 
@@ -38,8 +39,9 @@ def bone_orientation(q_imu: Any, q_ref: Any, q_bone_calib: Any) -> np.ndarray:
 
     Raises :class:`~deepfuse.errors.DTypeError`, :class:`~deepfuse.errors.ShapeError` (not
     (..., 4), shapes that do not broadcast), :class:`~deepfuse.errors.NonFiniteError` and
-    :class:`~deepfuse.errors.QuaternionError` (a zero quaternion; a product that over- or
-    underflows, from inputs far from unit norm), each naming the argument.
+    :class:`~deepfuse.errors.QuaternionError` (a zero quaternion; a product that overflows or
+    underflows to zero or to subnormal values, from inputs far from unit norm), each naming the
+    argument. Tiny non-zero inputs are fine while their products stay normal float64 values.
     """
     a = _orientation(q_imu, "q_imu")
     r = _orientation(q_ref, "q_ref")
@@ -55,14 +57,16 @@ def bone_orientation(q_imu: Any, q_ref: Any, q_bone_calib: Any) -> np.ndarray:
 
 
 def _product(q: np.ndarray) -> np.ndarray:
-    """``q`` (a product of valid quaternions) if no row of it over- or underflowed; else QuaternionError."""
+    """``q`` (a product of valid quaternions) if no row of it overflowed or underflowed (to zero,
+    or to subnormal values that have lost precision: every ``|component|`` below the smallest
+    normal float64); else QuaternionError."""
     fin = np.isfinite(q).all(axis=-1)
-    with np.errstate(over="ignore", under="ignore"):
-        bad = ~fin | (np.add.reduce(q * q, axis=-1) == 0)
+    bad = ~fin | (np.abs(q).max(axis=-1, initial=0.0) < np.finfo(np.float64).tiny)
     if bad.any():
         i = tuple(int(k) for k in np.argwhere(bad)[0])
         raise QuaternionError(
             f"q_ref ⊗ q_imu ⊗ conj(q_bone_calib){list(i) if i else ''}: the product "
-            f"{'overflows' if not fin[i] else 'underflows to zero'}; the inputs should be unit quaternions"
+            f"{'overflows' if not fin[i] else 'underflows to zero or to subnormal values'}; the inputs should be "
+            "unit quaternions"
         )
     return q

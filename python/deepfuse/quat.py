@@ -1,10 +1,13 @@
 """Batched quaternion algebra (Rust core).
 
 Arrays are ``(..., 4)`` **w-first** ``(w, x, y, z)``, Hamilton product, rotating column vectors
-(``v' = q v q*``). Leading dimensions broadcast. Zero-norm or non-finite quaternions raise
+(``v' = q v q*``). Leading dimensions broadcast. Zero or non-finite quaternions raise
 :class:`~deepfuse.errors.QuaternionError` / :class:`~deepfuse.errors.NonFiniteError`; functions that
 treat a quaternion as a rotation (:func:`rotate`, :func:`to_matrix`) also require unit norm to
-within 1e-3 and use the normalised value.
+within 1e-3 and use the normalised value. A non-zero quaternion is never taken for a zero one,
+however small: one whose sum of squares underflows to 0 (components below ~1e-162) is normalised
+after scaling by its largest component (:data:`~deepfuse._validate.SAFE_NORM_RANGE`), as the
+core does for norms outside that range, and is multiplied and conjugated as it is.
 """
 
 from __future__ import annotations
@@ -16,8 +19,8 @@ import numpy as np
 
 from . import _ext
 from ._threads import resolve
-from ._validate import as_float_array, check_finite, check_last_dim, norm_rows
-from .errors import AllocationError, ArgumentError, ShapeError
+from ._validate import as_float_array, check_finite, check_last_dim, norm_rows, stable_norm
+from .errors import AllocationError, ArgumentError, QuaternionError, ShapeError
 
 __all__ = ["multiply", "conjugate", "normalize", "rotate", "to_matrix", "from_matrix", "identity", "from_axis_angle"]
 
@@ -28,30 +31,124 @@ def _quat(q: Any, name: str) -> np.ndarray:
     return arr
 
 
+def _underflowing(flat: np.ndarray) -> np.ndarray:
+    """(n,) bool: the rows of finite (n, 4) ``flat`` that are non-zero but whose sum of squares
+    underflows to 0, which the core's check (``|q| == 0``) takes for zero quaternions.
+
+    Only called once the core has refused an array with a QuaternionError, so valid input pays
+    nothing for it."""
+    with np.errstate(under="ignore", over="ignore"):
+        zero_norm = np.add.reduce(flat * flat, axis=-1) == 0
+    return zero_norm & flat.any(axis=-1)
+
+
+def _scaled(flat: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """A copy of (n, 4) ``flat`` with ``rows`` divided by their largest ``|component|``: the
+    scaling the core's normalisation applies to a norm outside SAFE_NORM_RANGE, here so that the
+    core's zero check sees the non-zero quaternion it is."""
+    out = flat.copy()
+    out[rows] = flat[rows] / np.abs(flat[rows]).max(axis=-1, keepdims=True)
+    return out
+
+
+def _hamilton(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n, 4) Hamilton products of (n, 4) rows, term for term in the core's order (so the same
+    float64 values, bit for bit)."""
+    aw, ax, ay, az = a.T
+    bw, bx, by, bz = b.T
+    with np.errstate(under="ignore"):
+        return np.stack(
+            [
+                aw * bw - ax * bx - ay * by - az * bz,
+                aw * bx + ax * bw + ay * bz - az * by,
+                aw * by - ax * bz + ay * bw + az * bx,
+                aw * bz + ax * by - ay * bx + az * bw,
+            ],
+            axis=-1,
+        )
+
+
 def multiply(a: Any, b: Any, *, num_threads: int | None = None) -> np.ndarray:
-    """Hamilton product ``a ⊗ b`` of (..., 4) arrays (broadcasting) -> (..., 4)."""
+    """Hamilton product ``a ⊗ b`` of (..., 4) arrays (broadcasting) -> (..., 4).
+
+    Zero quaternions raise :class:`~deepfuse.errors.QuaternionError` naming ``a[i]`` or ``b[i]``
+    (``i`` the flat index after broadcasting); tiny non-zero ones are multiplied as they are."""
     a, b = _quat(a, "a"), _quat(b, "b")
     try:
         a, b = np.broadcast_arrays(a, b)
     except ValueError as exc:
         raise ShapeError(f"a, b: shapes {a.shape} and {b.shape} do not broadcast") from exc
     shape = a.shape
-    out = _ext.quat_multiply(
-        np.ascontiguousarray(a).reshape(-1, 4), np.ascontiguousarray(b).reshape(-1, 4), resolve(num_threads)
-    )
+    fa, fb = np.ascontiguousarray(a).reshape(-1, 4), np.ascontiguousarray(b).reshape(-1, 4)
+    threads = resolve(num_threads)
+    try:
+        return _ext.quat_multiply(fa, fb, threads).reshape(shape)
+    except QuaternionError:
+        tiny_a, tiny_b = _underflowing(fa), _underflowing(fb)
+        if not (tiny_a.any() or tiny_b.any()):
+            raise  # a zero quaternion: the core's message
+    # Checked again with the tiny rows scaled up (a zero one still raises, named as before); the
+    # products of the rows with a tiny factor are then computed here, as the core would have.
+    out = _ext.quat_multiply(_scaled(fa, tiny_a), _scaled(fb, tiny_b), threads)
+    rows = tiny_a | tiny_b
+    out[rows] = _hamilton(fa[rows], fb[rows])
     return out.reshape(shape)
 
 
 def conjugate(q: Any) -> np.ndarray:
     """Conjugate ``(w, -x, -y, -z)``; the inverse of a unit quaternion. (..., 4) -> (..., 4)."""
     q = _quat(q, "q")
-    return _ext.quat_conjugate(q.reshape(-1, 4)).reshape(q.shape)
+    flat = q.reshape(-1, 4)
+    try:
+        return _ext.quat_conjugate(flat).reshape(q.shape)
+    except QuaternionError:
+        tiny = _underflowing(flat)
+        if not tiny.any():
+            raise
+    out = _ext.quat_conjugate(_scaled(flat, tiny))  # a zero quaternion still raises
+    out[tiny] = flat[tiny] * np.array([1.0, -1.0, -1.0, -1.0])  # exact, as the core's negation
+    return out.reshape(q.shape)
 
 
 def normalize(q: Any) -> np.ndarray:
-    """Unit-norm copy of (..., 4) quaternions (zero or non-finite ones raise)."""
+    """Unit-norm copy of (..., 4) quaternions (zero or non-finite ones raise).
+
+    Tiny non-zero quaternions, whose sum of squares underflows, are divided by their largest
+    component first, as the core does for any norm outside ``SAFE_NORM_RANGE``."""
     q = _quat(q, "q")
-    return _ext.quat_normalize(q.reshape(-1, 4)).reshape(q.shape)
+    flat = q.reshape(-1, 4)
+    try:
+        return _ext.quat_normalize(flat).reshape(q.shape)
+    except QuaternionError:
+        tiny = _underflowing(flat)
+        if not tiny.any():
+            raise
+    # q / max|q| is the first step of the core's own scaled normalisation, so the result is the
+    # one the core gives every other norm outside SAFE_NORM_RANGE (a zero quaternion still raises)
+    return _ext.quat_normalize(_scaled(flat, tiny)).reshape(q.shape)
+
+
+def _unit_checked(flat: np.ndarray, name: str, call: Any) -> np.ndarray:
+    """``call(flat)`` (a core function that takes (n, 4) unit quaternions); where the core refuses
+    a tiny non-zero quaternion as a zero one, a QuaternionError saying it is not unit instead,
+    with its norm (the core's other errors as they are)."""
+    try:
+        return call(flat)
+    except QuaternionError:
+        tiny = _underflowing(flat)
+        if not tiny.any():
+            raise
+        # the core reports the first row that fails its check (zero, or | |q| - 1 | > 1e-3),
+        # summing squares in its order; tiny rows fail it, so it is this row or an earlier one
+        with np.errstate(under="ignore", over="ignore", invalid="ignore"):
+            x = flat
+            n = np.sqrt(((x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1]) + x[:, 2] * x[:, 2]) + x[:, 3] * x[:, 3])
+            fail = (n == 0) | (np.abs(n - 1.0) > 1e-3)
+        i = int(np.argmax(fail))
+        if not tiny[i]:
+            raise
+        norm = float(stable_norm(flat[i : i + 1])[0])
+    raise QuaternionError(f"{name}[{i}]: has norm {norm:.6g}, expected a unit quaternion (normalize it first)")
 
 
 def rotate(q: Any, v: Any, *, num_threads: int | None = None) -> np.ndarray:
@@ -65,13 +162,14 @@ def rotate(q: Any, v: Any, *, num_threads: int | None = None) -> np.ndarray:
         raise ShapeError(f"q, v: leading shapes {q.shape[:-1]} and {v.shape[:-1]} do not broadcast") from exc
     qb = np.ascontiguousarray(np.broadcast_to(q, shape + (4,))).reshape(-1, 4)
     vb = np.ascontiguousarray(np.broadcast_to(v, shape + (3,))).reshape(-1, 3)
-    return _ext.quat_rotate(qb, vb, resolve(num_threads)).reshape(shape + (3,))
+    threads = resolve(num_threads)
+    return _unit_checked(qb, "q", lambda f: _ext.quat_rotate(f, vb, threads)).reshape(shape + (3,))
 
 
 def to_matrix(q: Any) -> np.ndarray:
     """(..., 4) unit quaternions -> (..., 3, 3) rotation matrices."""
     q = _quat(q, "q")
-    return _ext.quat_to_matrix(q.reshape(-1, 4)).reshape(q.shape[:-1] + (3, 3))
+    return _unit_checked(q.reshape(-1, 4), "q", _ext.quat_to_matrix).reshape(q.shape[:-1] + (3, 3))
 
 
 def from_matrix(m: Any) -> np.ndarray:
