@@ -14,6 +14,10 @@ on a shared machine than the wall clock. The packed rows voxelise
 separately). Also times bone cylinders.
 
     python benchmarks/voxelize.py [--frames 16] [--threads N] [--seconds 1.0]
+
+``--export-scene DIR`` writes the realistic scene (cameras, grids, packed mattes and the plain
+kernel's volumes) to files instead of timing, for the Rust-only timing without Python:
+``cargo run --release --manifest-path crates/voxelizer/Cargo.toml --example packed_scene -- DIR``.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -47,6 +52,23 @@ def studio_scene(n_frames, rng):
         for f, y in zip(frames, rng.uniform(-math.pi, math.pi, n_frames))
     ]
     return distorted, mattes, grids
+
+
+def export_scene(out: Path, cams, packed, grids, plain) -> None:
+    """The scene as the files crates/voxelizer/examples/packed_scene.rs reads (little-endian):
+    ``cams.bin`` K x 25 float64 camera records (``Camera.packed``), ``grids.bin`` N x 6 float64
+    (``VoxelGrid.packed``), ``mattes.bin`` per matte, frame-major, 7 uint64 (x0, y0, w, h, width,
+    height, number of bytes) then its bits, and ``ref.bin`` the plain kernel's (N, K, R, R, R) uint8."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "cams.bin").write_bytes(np.stack([c.packed() for c in cams]).astype("<f8").tobytes())
+    (out / "grids.bin").write_bytes(np.stack([g.packed() for g in grids]).astype("<f8").tobytes())
+    with open(out / "mattes.bin", "wb") as f:
+        for frame in packed:
+            for p in frame:
+                bits = np.ascontiguousarray(p.bits, dtype=np.uint8)
+                f.write(np.array([p.x0, p.y0, p.w, p.h, p.width, p.height, bits.nbytes], "<u8").tobytes())
+                f.write(bits.tobytes())
+    (out / "ref.bin").write_bytes(np.ascontiguousarray(plain, dtype=np.uint8).tobytes())
 
 
 def numpy_mcv(mattes, cams, grid, threshold=0.5):
@@ -138,6 +160,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=16, help="distinct frames (batch size of the batched runs)")
     ap.add_argument("--threads", type=int, default=None, help="Rust worker threads (default: all cores)")
     ap.add_argument("--seconds", type=float, default=1.0, help="minimum time per measurement")
+    ap.add_argument("--export-scene", metavar="DIR", type=Path, default=None,
+                    help="write the realistic scene to DIR for crates/voxelizer/examples/packed_scene.rs, no timing")  # fmt: skip
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
@@ -168,6 +192,10 @@ def main() -> None:
         f"packed mattes: crops {crop:.1f}% of the image, {nbytes / 1024:.0f} KiB of bits per frame "
         f"(8 uint8 mattes: {mattes[0].nbytes / 1024:.0f} KiB); pack_matte {t_pack * 1e3:.1f} ms/frame (numpy, at conversion)"
     )
+    if args.export_scene is not None:
+        export_scene(args.export_scene, cams, packed, grids, plain)
+        print(f"scene written to {args.export_scene} ({args.frames} frames)")
+        return
     r = measure("realistic: rendered people", mattes, packed, cams, grids, args.frames, threads, args.seconds, True)
     np_hot, np_cold = r["numpy vectorised, one frame (hot)"], r["numpy vectorised, distinct frames (cold)"]
     for method in ("plain", "culled", "packed"):

@@ -38,3 +38,40 @@ def test_gpu_check_quick_runs_every_step(tmp_path):
                  "[4] inference input:", "end to end", "done in"):  # fmt: skip
         assert line in out, (line, out)
     assert (tmp_path / "out" / "train" / "model.safetensors").is_file()
+
+
+def test_voxelize_exports_the_scene_the_rust_example_reads(tmp_path):
+    # benchmarks/voxelize.py --export-scene writes what crates/voxelizer/examples/packed_scene.rs
+    # reads; read it back here with numpy and recompute the volumes from it
+    import numpy as np
+
+    import deepfuse as df
+    from deepfuse.packed import PackedMatte
+    from deepfuse.volumes import multi_channel_volume_packed_batch
+
+    out = tmp_path / "scene"
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "voxelize.py"), "--frames", "1", "--export-scene",
+                        str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT / "benchmarks")  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "scene written to" in r.stdout
+    cams = np.frombuffer((out / "cams.bin").read_bytes(), "<f8").reshape(-1, 25)
+    grids = np.frombuffer((out / "grids.bin").read_bytes(), "<f8").reshape(-1, 6)
+    assert cams.shape == (8, 25) and grids.shape == (1, 6)
+    blob, off, packed = (out / "mattes.bin").read_bytes(), 0, []
+    while off < len(blob):
+        x0, y0, w, h, width, height, n = (int(v) for v in np.frombuffer(blob[off : off + 56], "<u8"))
+        bits = np.frombuffer(blob[off + 56 : off + 56 + n], np.uint8).reshape(h, -1)
+        packed.append(PackedMatte(bits, x0, y0, w, h, width, height))
+        off += 56 + n
+    assert len(packed) == 8 and off == len(blob)
+    ref = np.frombuffer((out / "ref.bin").read_bytes(), np.uint8).reshape(1, 8, 64, 64, 64)
+    assert ref.any()
+    # the benchmark's cameras: the synthetic studio's, voxelised with one radial coefficient
+    from deepfuse.synth import studio
+
+    cameras = [df.Camera(c.K, c.R, c.t, dist=(-0.02,), dist_model="opencv", image_size=c.image_size, name=c.name)
+               for c in studio.make_cameras(0)]  # fmt: skip
+    assert np.array_equal(cams, np.stack([c.packed() for c in cameras]))
+    grid = df.VoxelGrid(center=grids[0, :3], yaw=grids[0, 3], voxel_size=grids[0, 4], resolution=int(grids[0, 5]))
+    assert np.array_equal(grids[0], grid.packed())
+    assert np.array_equal(multi_channel_volume_packed_batch([packed], cameras, [grid]), ref)
