@@ -133,6 +133,29 @@ def _hull_side(text: str) -> float:
     return v
 
 
+#: ``--threads`` range of every command and the worker counts :func:`deepfuse.set_num_threads` and
+#: every ``num_threads=`` accept (:mod:`deepfuse._threads` checks with it, the training config
+#: bounds its thread counts by it; the Rust pool's ``MAX_THREADS`` is the same 1024, which
+#: tests/test_cli_options_review.py checks). Values are checked by :mod:`deepfuse._threads`
+#: itself (:func:`_thread_count`).
+THREADS_RANGE = (1, 1024)
+
+
+def _thread_count(text: str) -> int:
+    """A ``--threads`` value, refused while parsing (exit 2) unless :mod:`deepfuse._threads`
+    accepts it: a larger count would reach ``torch.set_num_threads`` before the library's own
+    check, which crashes the process for counts in the tens of thousands."""
+    v = _int_at_least(1)(text)
+    from ._threads import _check  # the one limit (imported on use: the module imports numpy)
+    from .errors import ArgumentError
+
+    try:
+        return _check(v)
+    except ArgumentError:
+        lo, hi = THREADS_RANGE
+        raise argparse.ArgumentTypeError(f"expected an integer {lo}..{hi}, got {v}") from None
+
+
 def _shard_spec(text: str) -> tuple[int, int]:
     a, sep, b = str(text).partition("/")
     if not sep or not a.strip().isdigit() or not b.strip().isdigit() or not 0 <= int(a) < int(b):
@@ -360,8 +383,8 @@ def configure_convert(p: argparse.ArgumentParser) -> None:
                    help="gzip level 0..9, higher is smaller and slower (default 1)")  # fmt: skip
     o.add_argument("--batch", type=_int_at_least(1), default=16, help="frames packed per block (default 16)")
     o.add_argument("--workers", type=_int_at_least(1), default=1, help="processes across sequences (default 1)")
-    o.add_argument("--threads", type=_int_at_least(1), default=None,
-                   help="voxeliser threads per process (default cores / workers)")  # fmt: skip
+    o.add_argument("--threads", type=_thread_count, default=None,
+                   help="voxeliser threads per process, {}..{} (default cores / workers)".format(*THREADS_RANGE))  # fmt: skip
     o.add_argument("--overwrite", action="store_true", help="discard shards of another configuration in OUT")
     o.add_argument("--verify", default="checksum", choices=["checksum", "size"],
                    help="how complete shards are verified on resume (default checksum)")  # fmt: skip
@@ -387,10 +410,13 @@ def configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--init", metavar="WEIGHTS", default=None, dest="init_weights",
                    help="fine-tune: start the model from these weights (.safetensors or checkpoint .pt) with a fresh "
                         "optimiser; shorthand for --set train.init_weights=WEIGHTS")  # fmt: skip
-    p.add_argument(
+    start = p.add_mutually_exclusive_group()  # --fresh --resume CKPT: a usage error naming both
+    start.add_argument(
         "--fresh", action="store_true", help="ignore existing checkpoints in the run folder and start afresh"
     )
-    p.add_argument("--resume", metavar="CKPT", default=None, help="resume from this checkpoint")
+    start.add_argument("--resume", metavar="CKPT", default=None,
+                       help="resume from this checkpoint file (checkpoints/step_*.pt; default: the newest one in "
+                       "the run folder, if any)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
 
@@ -490,7 +516,8 @@ def _add_inference(p: argparse.ArgumentParser, default_center: str) -> None:
     p.add_argument("--voxeliser", "--voxelizer", dest="voxeliser", choices=("auto", "rust", "torch"), default="auto",
                    help="who makes the volumes: the Rust kernel, PyTorch on --device (identical volumes), or auto "
                    "(Rust on the CPU; elsewhere both timed on the first frame, the faster kept; default)")  # fmt: skip
-    p.add_argument("--threads", type=_int_at_least(1), default=None, help="CPU threads (default: all cores)")
+    p.add_argument("--threads", type=_thread_count, default=None,
+                   help="CPU threads, {}..{} (default: all cores)".format(*THREADS_RANGE))  # fmt: skip
     p.add_argument("--max-frames", type=_int_at_least(1), default=None, help="at most this many frames per sequence")
     p.add_argument(
         "--render", action="store_true", help="also write an mp4 per sequence (skeleton over the mattes + 3D)"
@@ -535,7 +562,9 @@ def configure_live(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--fps", type=_positive_float, default=None, help="replay rate in Hz, 0.001 to 1e9 (default the capture's, 60)"
     )
-    p.add_argument("--no-throttle", action="store_true", help="as fast as possible instead of at the frame rate")
+    p.add_argument(
+        "--no-throttle", action="store_true", help="as fast as possible instead of at the frame rate (not with --fps)"
+    )
     p.add_argument("--warmup", type=_int_at_least(0), default=2,
                    help="frames run before timing starts (not in the table; default 2)")  # fmt: skip
     _add_inference(p, "tracked")
@@ -552,7 +581,7 @@ def configure_reproduce(p: argparse.ArgumentParser) -> None:
     src.add_argument("--data", metavar="ROOT", help="a TotalCapture-format root: the paper's preset, unchanged")
     src.add_argument("--tiny", action="store_true", help=argparse.SUPPRESS)  # smoke size, for tests
     p.add_argument("--seeds", type=_int_at_least(1), default=None, help="seeds per row (default 2)")
-    p.add_argument("--rows", type=lambda t: [x.strip() for x in t.split(",") if x.strip()], default=None,
+    p.add_argument("--rows", action=_ListAction, default=None,
                    help="comma-separated row keys or tables (table3, table6, cameras_shut...; default: all)")  # fmt: skip
     p.add_argument("--h36m", metavar="ROOT", default=None,
                    help="a Human3.6M archive root for Table 2: converted, presets paper_h36m_p1/p2 unchanged "

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._cli_args import THREADS_RANGE
 from .errors import ArgumentError
 
 _default: int | None = None
@@ -36,8 +37,9 @@ def get_num_threads() -> int:
 
 def _check(n: object) -> int:
     # numpy integers count (a count read from an array or a config); bools and floats do not
-    if isinstance(n, (bool, np.bool_)) or not isinstance(n, (int, np.integer)) or not 1 <= n <= 1024:
-        raise ArgumentError(f"num_threads: expected an integer in 1..1024 or None, got {n!r}")
+    lo, hi = THREADS_RANGE
+    if isinstance(n, (bool, np.bool_)) or not isinstance(n, (int, np.integer)) or not lo <= n <= hi:
+        raise ArgumentError(f"num_threads: expected an integer in {lo}..{hi} or None, got {n!r}")
     return int(n)
 
 

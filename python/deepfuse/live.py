@@ -206,24 +206,30 @@ def run_cli(args: argparse.Namespace) -> int:
     """``deepfuse live``: replay ``args.subject``/``args.sequence`` of ``args.root`` through
     ``args.weights`` (:func:`replay`) and print the rate and per-stage latencies (``--json``: one
     JSON line); with ``--out``, also write the track, ``live.json`` and (``--render``) an mp4.
-    Returns 0. Option values that can be checked alone (``--render`` without ``--out``, ``--fps``,
-    ``--max-frames`` against ``--warmup``) raise :class:`~deepfuse.errors.ArgumentError` before
-    anything is loaded (exit 2 from the ``deepfuse`` command); missing or bad data raise a
-    :class:`~deepfuse.errors.DeepfuseError` or OSError (exit 1)."""
+    Returns 0. Option values that can be checked alone (``--render`` without ``--out``,
+    ``--render-cameras`` without ``--render``, ``--onnx`` without ``--backend onnx``, ``--fps``,
+    also with ``--no-throttle``, ``--max-frames`` against ``--warmup``) raise
+    :class:`~deepfuse.errors.ArgumentError` before anything is loaded (exit 2 from the ``deepfuse``
+    command); missing or bad data raise a :class:`~deepfuse.errors.DeepfuseError` or OSError (exit 1)."""
     from .inference import load_model
-    from .predict import _onnx_device, _output_folder, make_backend, render_cameras
+    from .predict import (
+        _check_cli_options,
+        _onnx_device,
+        _output_folder,
+        _set_cli_threads,
+        make_backend,
+        render_cameras,
+    )
 
+    _check_cli_options(args)  # --onnx without --backend onnx, --render-cameras without --render
     if args.render and not args.out:
         raise ArgumentError("render: --render needs --out DIR for the mp4")
     if args.fps is not None:
+        if args.no_throttle:
+            raise ArgumentError("fps: --fps sets the replay rate and --no-throttle replays as fast as possible: "
+                                "give one of them")  # fmt: skip
         _check_fps(args.fps)  # before anything is loaded
-    if args.threads:
-        import torch
-
-        from . import set_num_threads
-
-        torch.set_num_threads(args.threads)
-        set_num_threads(args.threads)
+    _set_cli_threads(args.threads)
     out = _output_folder(args.out) if args.out else None
     if args.max_frames is not None:
         _frames_to_replay(args.max_frames, args.max_frames, args.warmup)  # before anything is loaded

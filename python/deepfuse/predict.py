@@ -782,12 +782,36 @@ def _print_summary(s: dict[str, Any]) -> None:
                   f"mean error alone: Spearman {x.get('spearman_joint_level', float('nan')):.3f}")  # fmt: skip
 
 
-def run_cli(args: argparse.Namespace) -> int:
-    if args.threads:
+def _check_cli_options(args: argparse.Namespace) -> None:
+    """Options of ``deepfuse predict`` and ``deepfuse live`` that only apply with another one
+    (``--onnx`` with ``--backend onnx``, ``--render-cameras`` with ``--render``): refused with an
+    :class:`ArgumentError` naming both (exit 2) rather than silently ignored."""
+    if args.onnx is not None and args.backend != "onnx":
+        raise ArgumentError(f"onnx: --onnx needs --backend onnx (the {args.backend} backend reads no ONNX graph)")
+    if args.render_cameras is not None and not args.render:
+        raise ArgumentError("render-cameras: --render-cameras needs --render (it picks the cameras of the mp4)")
+
+
+def _set_cli_threads(threads: int | None) -> None:
+    """``--threads``: the deepfuse default first (:func:`deepfuse.set_num_threads` checks the
+    range, an :class:`ArgumentError` otherwise), then torch's, which must never see a count out of
+    that range (tens of thousands crash the process)."""
+    if threads:
         from . import set_num_threads
 
-        torch.set_num_threads(args.threads)
-        set_num_threads(args.threads)
+        set_num_threads(threads)
+        torch.set_num_threads(threads)
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    """``deepfuse predict``: :func:`predict_capture` with the options of ``args``, then the summary.
+    Options that do not apply (:func:`_check_cli_options`; ``--calibration`` on a root that is not
+    a Human3.6M one) raise :class:`ArgumentError` (exit 2) before anything is read."""
+    _check_cli_options(args)
+    if args.calibration is not None and Path(args.root).is_dir() and not is_h36m_root(args.root):
+        raise ArgumentError(f"calibration: --calibration only applies to a Human3.6M root (S<n>/MySegmentsMat); "
+                            f"{args.root} is not one (a TotalCapture root's cameras are in its calibration.cal)")  # fmt: skip
+    _set_cli_threads(args.threads)
     s = predict_capture(
         args.weights, args.root, args.out, center=args.center, backend=args.backend, onnx=args.onnx,
         device=args.device, batch_size=args.batch_size, split=args.split, subjects=args.subjects,

@@ -2157,13 +2157,31 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     configure_train(parser)
 
 
+def _check_resume_option(resume: str) -> None:
+    """``--resume`` takes a checkpoint file; a folder (the run folder or its ``checkpoints``) is
+    refused with a :class:`CheckpointNotFoundError` that says so and names the newest checkpoint
+    in it, if any (the run folder itself is resumed by giving it as ``--out`` without ``--resume``)."""
+    folder = Path(resume)
+    if not folder.is_dir():
+        return
+    found = list_checkpoints(folder.parent if folder.name == "checkpoints" else folder)  # highest step first
+    hint = f" such as {found[0]} (the newest there)" if found else " (checkpoints/step_*.pt)"
+    raise CheckpointNotFoundError(
+        f"--resume: {resume} is a folder; --resume takes a checkpoint file{hint}; to continue the newest "
+        "checkpoint of a run folder, give the folder as --out and leave --resume out"
+    )
+
+
 def run_cli(args: argparse.Namespace) -> int:
     """``deepfuse train``. Errors end in one line through :func:`deepfuse.cli.main`: exit 2 for a
     bad option or config value (:class:`ConfigError`, :class:`~deepfuse.errors.ArgumentError`:
     an unknown key, a value out of range, a config the data or the checkpoint being resumed do
     not fit), 1 for any other :class:`~deepfuse.errors.DeepfuseError` (bad data, an unreadable
     checkpoint, a diverged run) or ``OSError`` (a missing or unwritable file or folder, a full
-    disk)."""
+    disk). ``--fresh`` with ``--resume`` is refused by the parser (exit 2); a ``--resume`` folder
+    by :func:`_check_resume_option` (exit 1)."""
+    if args.resume is not None:
+        _check_resume_option(args.resume)
     overrides = list(args.overrides)
     if args.train_data:
         overrides.append(f"data.train={args.train_data}")

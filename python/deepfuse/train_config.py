@@ -49,7 +49,7 @@ from dataclasses import Field, dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar
 
-from ._cli_args import HULL_RESOLUTION_RANGE, HULL_SIDE_RANGE
+from ._cli_args import HULL_RESOLUTION_RANGE, HULL_SIDE_RANGE, THREADS_RANGE
 from ._validate import short_repr as _short
 from .errors import ArgumentError
 
@@ -477,7 +477,7 @@ _MAX_GRID = HULL_RESOLUTION_RANGE[1]
 #: --hull-side`` takes, 1e6 mm (1 km; a person is under 3e3 mm).
 _MAX_MM = HULL_SIDE_RANGE[1]
 #: Threads and worker processes: the Rust thread pool's (and :mod:`deepfuse._threads`') 1024.
-_MAX_THREADS = 1024
+_MAX_THREADS = THREADS_RANGE[1]
 #: Cameras, joints, IMUs of a network (each a channel or a head output).
 _MAX_COUNT = 1024
 #: Feature channels of a network layer (the paper's widest is 160).
