@@ -155,7 +155,7 @@ def test_forward_raises_deepfuse_errors_naming_the_argument():
         ((mcv, None), df.ArgumentError, r"^DeepFuse: bone_dirs \(B, num_imus, 3\) is required"),
         ((mcv, dirs[:, :12]), df.ShapeError, r"^DeepFuse: bone_dirs must have shape \(2, 13, 3\), got \(2, 12, 3\)"),
         ((mcv, dirs.tolist()[:1]), df.ShapeError, r"^DeepFuse: bone_dirs must have shape \(2, 13, 3\)"),
-        ((mcv, "up"), df.DTypeError, r"^DeepFuse: bone_dirs: expected a real numeric array"),
+        ((mcv, "up"), df.DTypeError, r"^DeepFuse: bone_dirs: expected a tensor or numeric array, got str"),
         ((mcv, [[1, 2], [3]]), df.DTypeError, r"^DeepFuse: bone_dirs: cannot be converted"),
         ((mcv, dirs.to(torch.complex64)), df.DTypeError, r"^DeepFuse: bone_dirs: expected a real tensor"),
     ]

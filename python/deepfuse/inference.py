@@ -34,6 +34,7 @@ import torch
 from ._validate import as_float_array, check_finite, short_repr
 from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError
 from .geometry import bone_directions_local, camera_list, local_to_world, world_to_local
+from .model import real_tensor
 from .sample import InputSpec, Sample, joint_set_for
 from .skeleton import IMU_BONE_DIRECTION, TC_ROOT
 from .weights import WeightsInfo, bone_table_or_default, load_weights
@@ -437,36 +438,17 @@ def pvh_from_mcv(mcv: torch.Tensor, present: torch.Tensor | None = None) -> torc
     thresholded mattes; 0 where no camera is present. A complex, string or object input raises
     :class:`~deepfuse.errors.DTypeError` naming it.
     """
-    mcv = _real_tensor(mcv, "pvh_from_mcv: mcv")
+    mcv = real_tensor(mcv, "pvh_from_mcv: mcv")
     if mcv.dim() != 5:
         raise ShapeError(f"pvh_from_mcv: mcv must be (B, K, R, R, R), got {tuple(mcv.shape)}")
     if present is None:
         return mcv.amin(dim=1, keepdim=True)
-    present = _real_tensor(present, "pvh_from_mcv: present")
+    present = real_tensor(present, "pvh_from_mcv: present")
     if tuple(present.shape) != tuple(mcv.shape[:2]):
         raise ShapeError(f"pvh_from_mcv: present must be {tuple(mcv.shape[:2])}, got {tuple(present.shape)}")
     keep = present.to(device=mcv.device, dtype=torch.bool).view(*present.shape, 1, 1, 1)
     hull = torch.where(keep, mcv, torch.ones((), dtype=mcv.dtype, device=mcv.device)).amin(dim=1, keepdim=True)
     return hull * keep.any(dim=1, keepdim=True).to(mcv.dtype)
-
-
-def _real_tensor(x: Any, name: str) -> torch.Tensor:
-    """``x`` as a tensor: a real (bool, integer or float) tensor as it is, a numpy array or nested
-    list as a CPU tensor of its dtype (as :func:`model_input` takes volumes); else
-    :class:`DTypeError` naming ``name``. Only the dtype is looked at (no device sync)."""
-    if not isinstance(x, torch.Tensor):
-        if x is None or isinstance(x, (str, bytes)):
-            raise DTypeError(f"{name}: expected a tensor or numeric array, got {type(x).__name__}")
-        try:
-            arr = np.asarray(x)
-        except Exception as exc:  # ragged lists and the like
-            raise DTypeError(f"{name}: cannot be converted to a numeric array ({exc})") from exc
-        if arr.dtype.kind not in "biuf":
-            raise DTypeError(f"{name}: expected a real numeric array, got dtype {arr.dtype}")
-        x = torch.as_tensor(np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("=")))
-    if x.is_complex():
-        raise DTypeError(f"{name}: expected a real tensor, got {x.dtype}")
-    return x
 
 
 def _channel_mask(batch_mask: Any, camera_mask: Any, shape: Any, dev: torch.device) -> torch.Tensor | None:

@@ -74,6 +74,25 @@ def _check_real_tensor(x: Any, name: str) -> None:
         raise DTypeError(f"{name}: expected a real tensor, got {x.dtype}")
 
 
+def real_tensor(x: Any, name: str) -> torch.Tensor:
+    """``x`` as a tensor: a real (bool, integer or float) tensor as it is, a numpy array or nested
+    list as a CPU tensor of its dtype (as :func:`deepfuse.inference.model_input` takes volumes); else
+    :class:`DTypeError` naming ``name``. Only the dtype is looked at (no device sync)."""
+    if not isinstance(x, torch.Tensor):
+        if x is None or isinstance(x, (str, bytes)):
+            raise DTypeError(f"{name}: expected a tensor or numeric array, got {type(x).__name__}")
+        try:
+            arr = np.asarray(x)
+        except Exception as exc:  # ragged lists and the like
+            raise DTypeError(f"{name}: cannot be converted to a numeric array ({exc})") from exc
+        if arr.dtype.kind not in "biuf":
+            raise DTypeError(f"{name}: expected a real numeric array, got dtype {arr.dtype}")
+        x = torch.as_tensor(np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("=")))
+    if x.is_complex():
+        raise DTypeError(f"{name}: expected a real tensor, got {x.dtype}")
+    return x
+
+
 def _real_at_least(value: Any, low: float, strict: bool = False) -> bool:
     """Whether ``value`` is a real number (no bool, string or array) ``>= low`` (``> low`` if
     ``strict``); NaN never is."""
@@ -753,15 +772,7 @@ class DeepFuse(nn.Module):
             return bone_dirs
         if bone_dirs is None:
             raise ArgumentError("DeepFuse: bone_dirs (B, num_imus, 3) is required unless config.vision_only")
-        if not isinstance(bone_dirs, torch.Tensor):
-            try:
-                arr = np.asarray(bone_dirs)
-            except Exception as exc:  # ragged lists and the like
-                raise DTypeError(f"DeepFuse: bone_dirs: cannot be converted to a numeric array ({exc})") from exc
-            if arr.dtype.kind not in "biuf":
-                raise DTypeError(f"DeepFuse: bone_dirs: expected a real numeric array, got dtype {arr.dtype}")
-            bone_dirs = torch.as_tensor(np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("=")))
-        _check_real_tensor(bone_dirs, "DeepFuse: bone_dirs")
+        bone_dirs = real_tensor(bone_dirs, "DeepFuse: bone_dirs")
         if tuple(bone_dirs.shape) != (mcv.shape[0], cfg.num_imus, 3):
             raise ShapeError(
                 f"DeepFuse: bone_dirs must have shape ({mcv.shape[0]}, {cfg.num_imus}, 3), got {tuple(bone_dirs.shape)}"

@@ -51,11 +51,13 @@ def _scaled(flat: np.ndarray, rows: np.ndarray) -> np.ndarray:
     return out
 
 
-def _hamilton(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(n, 4) Hamilton products of (n, 4) rows, term for term in the core's order (so the same
-    float64 values, bit for bit)."""
-    aw, ax, ay, az = a.T
-    bw, bx, by, bz = b.T
+def hamilton_raw(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton products ``a ⊗ b`` of float64 (..., 4) w-first quaternions of the same shape, not
+    checked (any norm, zero included), term for term in the Rust core's order (so the same
+    float64 values as :func:`multiply`, bit for bit, where that accepts them); underflow is
+    silent."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
     with np.errstate(under="ignore"):
         return np.stack(
             [
@@ -91,7 +93,7 @@ def multiply(a: Any, b: Any, *, num_threads: int | None = None) -> np.ndarray:
     # products of the rows with a tiny factor are then computed here, as the core would have.
     out = _ext.quat_multiply(_scaled(fa, tiny_a), _scaled(fb, tiny_b), threads)
     rows = tiny_a | tiny_b
-    out[rows] = _hamilton(fa[rows], fb[rows])
+    out[rows] = hamilton_raw(fa[rows], fb[rows])
     return out.reshape(shape)
 
 

@@ -65,19 +65,8 @@ def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def qmul_raw(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product of arbitrary (not necessarily unit, possibly zero) (..., 4) quaternions,
     e.g. with a time derivative; no validation."""
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
+    a, b = np.broadcast_arrays(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64))
+    return _q.hamilton_raw(a, b)
 
 
 def qconj(q: np.ndarray) -> np.ndarray:
