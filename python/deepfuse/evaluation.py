@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from ._cli_args import EVAL_SPLITS
-from ._validate import float_value, int_value
+from ._validate import as_path, float_value, int_value
 from .errors import ArgumentError, DTypeError, FormatError
 from .sample import CENTER_MODES, Sample
 
@@ -618,6 +618,42 @@ def score(preds: Predictions, *, stride: int = 1, dataset: str | None = "totalca
 # ------------------------------------------------------------------------------------------------
 
 
+def _data_paths(data: Any) -> list[Any]:
+    """``data`` (one path or several) as a list; ArgumentError when it is empty or names one
+    folder twice (compared after resolving ``..`` and links): its frames would count twice."""
+    paths = [data] if isinstance(data, (str, os.PathLike)) else list(data)
+    if not paths:
+        raise ArgumentError("data: no shard folder or capture root given")
+    seen: dict[Path, Any] = {}
+    for p in paths:
+        key = Path(p).resolve()
+        if key in seen:
+            same = f"{str(p)!r} is given twice" if str(seen[key]) == str(p) else (
+                f"{str(seen[key])!r} and {str(p)!r} are the same folder")  # fmt: skip
+            raise ArgumentError(f"data: {same}; every frame of it would be evaluated and counted twice")
+        seen[key] = p
+    return paths
+
+
+def _check_mattes_root(mattes_root: Any) -> Path | None:
+    """``mattes_root`` (None: the data's own root) as a Path, checked before any evaluation:
+    FileNotFoundError when it does not exist, FormatError when it is a file or a folder without
+    the TotalCapture layout's ``calibration.cal`` and ``mattes/`` (the MCV plot and the videos
+    would be left out without a word). Messages name ``--mattes-root``."""
+    if mattes_root is None:
+        return None
+    root = as_path(mattes_root, "--mattes-root", "folder")
+    if not root.exists():
+        raise FileNotFoundError(f"--mattes-root {root}: no such folder (expected a TotalCapture root with mattes/)")
+    if not root.is_dir():
+        raise FormatError(f"--mattes-root {root}: a file, not a folder (expected a TotalCapture root with mattes/)")
+    missing = [n for n, ok in (("calibration.cal", (root / "calibration.cal").is_file()),
+                               ("mattes/", (root / "mattes").is_dir())) if not ok]  # fmt: skip
+    if missing:
+        raise FormatError(f"--mattes-root {root}: not a TotalCapture root (no {' or '.join(missing)})")
+    return root
+
+
 def _output_folder(out_dir: Any, models: Sequence[Any]) -> Path:
     """The report folder (default ``<first weights' folder>/eval``); an error if it is a file."""
     if out_dir is None:
@@ -849,10 +885,14 @@ def evaluate_weights(
     weights : a weights path (``.safetensors``, or a training checkpoint ``.pt``) or a
         :class:`~deepfuse.inference.LoadedModel`; label : its name (default ``fusion``/``vision``).
     compare : more models, ``{label: path}``, evaluated on the same frames.
-    data : shard folder(s) and/or TotalCapture root(s). center : the centring mode(s), ``hull``,
-        ``gt`` or ``gt_bbox`` (TotalCapture roots also ``previous``; default ``"hull"``, shards: the
+    data : shard folder(s) and/or TotalCapture root(s), each at most once (ArgumentError for a
+        folder named twice, however spelled). center : the centring mode(s), ``hull``, ``gt`` or
+        ``gt_bbox`` (TotalCapture roots also ``previous``; default ``"hull"``, shards: the
         centring they were converted with); shards keep the mattes and are voxelised again
         around each centre.
+    mattes_root : the TotalCapture root whose mattes the MCV plot and the videos show (default:
+        the data's own root, as recorded in the shards); checked before any evaluation
+        (FileNotFoundError when missing, FormatError for a file or a folder that is no such root).
     render : also write ``video_<S>_<seq>.mp4`` (stage 2 beside the ground truth over the mattes of
         ``render_cameras``, 1-based, default 4 spread evenly) for up to ``max_sequence_plots`` sequences.
     camera_subsets : ``{name: [camera numbers]}`` or ``["name=1,2,3", ...]``: frames are evaluated
@@ -869,15 +909,14 @@ def evaluate_weights(
     t0 = time.perf_counter()
     sel = Selection(**selection)
     modes = parse_center_modes(center)
+    paths = _data_paths(data)
+    mattes_root = _check_mattes_root(mattes_root)
     models = load_models(weights, compare, label, device)
     out = _output_folder(out_dir, models)
     if render:
         from .predict import render_cameras as _check_cameras
 
         _check_cameras(render_cameras, models[0].spec.num_cameras)
-    paths = [data] if isinstance(data, (str, os.PathLike)) else list(data)
-    if not paths:
-        raise ArgumentError("data: no shard folder or capture root given")
     sources = [open_source(p, sel, models, modes) for p in paths]
     preds = collect_predictions(models, sources, camera_subsets=camera_subsets, baseline=baseline, progress=progress)
     h36m = models[0].spec.joint_set == "h36m17"

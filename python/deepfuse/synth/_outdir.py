@@ -8,6 +8,11 @@ new sequences (stale trials, a camera with both a video and a PNG folder), so th
 refuse it unless told to overwrite, which deletes only what they write. A folder with such
 entries but no record of a generator (a real dataset, say) is always refused: nothing in it is
 deleted or overwritten.
+
+A generator writes its record twice: first (:func:`record_start`) with the request alone, before
+any data, then complete at the end. A generation that fails half way (out of memory, interrupted)
+so leaves a folder that a rerun of the same request completes and ``overwrite`` clears, instead of
+data without a record, which every later run would refuse as a possible real dataset.
 """
 
 from __future__ import annotations
@@ -69,6 +74,17 @@ def check_out_dir(out_dir: Any, name: str = "out_dir") -> Path:
             where = f"{out}" if p == out else f"{out}: {p}"
             raise ArgumentError(f"{name}: {where} is {what}; choose a folder to write into")
     return out
+
+
+def record_start(out: Path, request: dict, record: str) -> None:
+    """Write the generator's record ``record`` (relative to ``out``) holding only ``request``
+    (and ``"complete": false``), before the generator writes any data; the generator replaces it
+    with the full record when it has written everything."""
+    from .._atomic import atomic_write_json
+
+    path = out / record
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(path, {"request": request, "complete": False}, indent=1, sort_keys=True)
 
 
 def prepare(out: Path, request: dict, record: str, overwrite: bool | None) -> None:

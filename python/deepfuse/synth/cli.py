@@ -55,7 +55,8 @@ def _h36m_actions(sequences: list[str] | None) -> list[str] | None:
 
 
 def _run_h36m(args: argparse.Namespace) -> int:
-    from .h36m import DEFAULT_NOISE, SUBJECTS, check_h36m_render_scale, generate_h36m, sequence_names
+    from .h36m import DEFAULT_NOISE, FPS, SUBJECTS, check_h36m_render_scale, generate_h36m, sequence_names
+    from .pipeline import check_frames
 
     defaults = _synth_defaults()
     bad = [f"{flag} ({why})" for attr, flag, why in _NOT_H36M
@@ -66,7 +67,7 @@ def _run_h36m(args: argparse.Namespace) -> int:
         check_h36m_render_scale(args.render_scale, "--render-scale")
     actions = _h36m_actions(args.sequences)
     subjects = args.subjects or SUBJECTS
-    frames = 8 if args.frames is None else args.frames  # --frames 0 is an error, not the default
+    frames = 8 if args.frames is None else check_frames(args.frames, "--frames", 2, FPS)  # --frames 0: an error
     root = generate_h36m(
         args.out,
         subjects=subjects,
@@ -92,7 +93,7 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.dataset == "h36m":
         return _run_h36m(args)
     from .imus import ImuNoise
-    from .pipeline import check_render_scale, generate
+    from .pipeline import PRESETS, check_frames, check_render_scale, check_sequence_name, generate
     from .render import MatteNoise
 
     seqs = args.sequences
@@ -101,6 +102,11 @@ def run_cli(args: argparse.Namespace) -> int:
     try:
         if args.render_scale is not None:
             check_render_scale(args.render_scale, "--render-scale")
+        if args.frames is not None:
+            check_frames(args.frames, "--frames")  # before OUT is touched (generate checks it too)
+        if not (isinstance(seqs, str) and seqs in PRESETS):
+            for name in args.sequences or ():
+                check_sequence_name(name, "--sequences")
         summary = generate(
             args.out,
             subjects=args.subjects or [1, 2, 3, 4, 5],

@@ -74,7 +74,7 @@ from ..skeleton import H36M_ACTIONS, H36M_NUM_JOINTS_RAW, h36m_action, h36m_from
 from . import body as _body
 from . import motion as _motion
 from ._outdir import check_out_dir
-from .pipeline import check_int, check_noise, check_seed, check_subject, subject_list
+from .pipeline import check_frames, check_noise, check_seed, check_subject, subject_list
 from .render import MatteNoise, MatteRenderer
 
 __all__ = [
@@ -592,8 +592,8 @@ def generate_h36m(
     out_dir : folder to write into (created; files of the same names are replaced).
     subjects : subset of S1, S5-S9, S11 (``1`` or ``"S1"``). actions : canonical action names or file
         spellings (``"Photo"``), None for all 15; both sub-actions of each are written.
-    frames : mask frames per trial at 50 Hz (>= 2); pose files have as many, except the
-        defects of :data:`KNOWN_DEFECTS`.
+    frames : mask frames per trial at 50 Hz, 2..:data:`~deepfuse.synth.pipeline.MAX_FRAMES`; pose
+        files have as many, except the defects of :data:`KNOWN_DEFECTS`.
     seed : every body, motion and noise field derives from it; same arguments -> same bytes.
     render_scale : canvas resolution relative to the real focal length (1.0 renders at full
         resolution; the masks are always written at the real 1000 x 1002 / 1000 x 1000).
@@ -622,12 +622,13 @@ def generate_h36m(
     overwrite = None if overwrite is None else as_bool(overwrite, "overwrite")
     src = find_calibration_dir(None if calibration is None else as_path(calibration, "calibration", "folder"))
     calib = load_cameras(src / "camera-parameters.json", subs)
-    from ._outdir import prepare
+    from ._outdir import prepare, record_start
 
     request = {"dataset": "h36m", "trials": [[j["subject"], j["name"]] for j in jobs], "frames": n,
                "seed": int(seed), "render_scale": rs, "noise": noise.to_dict() if noise is not None else None}  # fmt: skip
     prepare(out, request, TRUTH_FILE, overwrite)
     out.mkdir(parents=True, exist_ok=True)
+    record_start(out, request, TRUTH_FILE)  # a failure half way leaves a folder synth can clear
     _copy_calibration(src, out)
     ctx = {
         "frames": n,
@@ -662,7 +663,7 @@ def _check_args(subjects: Sequence[int | str], frames: int, render_scale: float)
     if not subs or any(s not in SEQUENCE_NAMES for s in subs):
         shown = list(subjects) if isinstance(subjects, Iterable) and not isinstance(subjects, str) else subjects
         raise ArgumentError(f"subjects: expected some of {list(SUBJECTS)} (or 'S1', ...), got {shown!r}")
-    n = check_int(frames, "frames", 2)
+    n = check_frames(frames, "frames", 2, FPS)
     rs = float_value(render_scale)
     if rs is None or isinstance(render_scale, (bool, np.bool_)):
         raise DTypeError(f"render_scale: expected a number, got {render_scale!r} ({type(render_scale).__name__})")

@@ -25,6 +25,7 @@ import json
 import math
 import operator
 import os
+import re
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -55,6 +56,9 @@ __all__ = [
     "UNSEEN_SUBJECTS",
     "PRESETS",
     "TRUTH_DIR",
+    "MAX_FRAMES",
+    "check_frames",
+    "check_sequence_name",
 ]
 
 #: the TotalCapture split (docs/data.md).
@@ -74,6 +78,16 @@ SEEN_SUBJECTS: tuple[int, ...] = (1, 2, 3)
 UNSEEN_SUBJECTS: tuple[int, ...] = (4, 5)
 TRUTH_DIR = "_synth_truth"
 GENERATOR_VERSION = 1
+#: Most frames per sequence, for both generators (TotalCapture at 60 Hz, Human3.6M at 50 Hz). The
+#: real sequences and trials last minutes (a few thousand frames, well under 10^5); 10^6 frames is
+#: 4.6 h at 60 Hz (5.6 h at 50 Hz). A TotalCapture sequence's motion, IMU and capsule arrays,
+#: held in memory while it is written, take about 9 kB a frame (measured), so a sequence at the
+#: limit needs some 10 GB; what lies beyond it is a typo (``--frames 99999999999`` asked for
+#: 745 GiB in one array, after OUT was written to).
+MAX_FRAMES = 10**6
+#: The TotalCapture form of a sequence name (any case): a motion style and a take number
+#: (rom1, walking2, freestyle3, acting1, ...); the style sets the motion (:mod:`.motion`).
+_TC_SEQUENCE = re.compile(r"(rom|walking|freestyle|acting)[1-9][0-9]*", re.IGNORECASE | re.ASCII)
 
 #: Sequence presets: training sequences (seen subjects only), test sequences (every subject),
 #: default frames per sequence.
@@ -109,6 +123,36 @@ def check_int(value: Any, name: str, low: int, high: int | None = None) -> int:
     if v is None or v < low or (high is not None and v > high):
         raise ArgumentError(f"{name}: expected {want}, got {value!r}")
     return v
+
+
+def check_frames(value: Any, name: str, low: int = 1, fps: float = _motion.FPS) -> int:
+    """``value`` as a frame count in ``low..``:data:`MAX_FRAMES` (see :func:`check_int` for the
+    accepted types); DTypeError / ArgumentError naming ``name``, raised before anything is
+    allocated or written. ``fps`` (Hz) only words the message."""
+    v = check_int(value, name, low)
+    if v > MAX_FRAMES:
+        raise ArgumentError(
+            f"{name}: expected an integer in {low}..{MAX_FRAMES}, got {value!r} (the most frames a sequence "
+            f"may have: {MAX_FRAMES / fps / 3600:.1f} h at {fps:g} Hz)"
+        )
+    return v
+
+
+def check_sequence_name(name: str, where: str, presets: bool = True) -> str:
+    """``name`` unless it is no TotalCapture sequence name: ArgumentError naming ``where`` for a
+    name with a path separator or a space, or one not of the form rom/walking/freestyle/acting
+    followed by a take number (any case; ``presets``: the message also offers the presets). Such a
+    name (a typo like ``wakling2``, a preset inside a list) was generated as a "freestyle" training
+    sequence without a word."""
+    if not name or any(c in name for c in "/\\ \t"):
+        raise ArgumentError(f"{where}: bad sequence name {name!r}")
+    if not _TC_SEQUENCE.fullmatch(name):
+        raise ArgumentError(
+            f"{where}: {name!r} is no TotalCapture sequence name: expected rom, walking, freestyle or acting "
+            f"followed by a take number (e.g. walking2, acting3)"
+            + (f", or one preset alone ({', '.join(PRESETS)})" if presets else "")
+        )
+    return name
 
 
 def check_subject(value: Any, name: str) -> int:
@@ -176,10 +220,13 @@ def resolve_jobs(subjects: Any, sequences: Any = None, frames: Any = None) -> li
         sequences only for the seen subjects S1-S3, test sequences for every subject), one
         sequence name, a list of sequence names (for every subject), or a mapping
         ``{subject: [names]}`` (keys ``1``, ``"1"`` or ``"S1"``; keys of other subjects are
-        ignored). Names are ``str``, each at most once per subject (case-insensitively).
-    frames : ``None`` (the preset's default, 1800 for explicit lists), an int >= 1 for every
-        sequence, or a mapping ``{sequence_name: int}`` (sequences it does not name get the default; a name
-        that is not one of the generated sequences is an ArgumentError).
+        ignored). Names are ``str`` of the TotalCapture form: ``rom``, ``walking``,
+        ``freestyle`` or ``acting`` followed by a take number (any case, e.g. ``walking2``;
+        :func:`check_sequence_name`), each at most once per subject (case-insensitively).
+    frames : ``None`` (the preset's default, 1800 for explicit lists), an int in
+        1..:data:`MAX_FRAMES` for every sequence, or a mapping ``{sequence_name: int}`` (sequences
+        it does not name get the default; a name that is not one of the generated sequences is an
+        ArgumentError).
 
     Raises DTypeError for a value of the wrong type, ArgumentError for a bad value (both name it).
     """
@@ -212,19 +259,21 @@ def resolve_jobs(subjects: Any, sequences: Any = None, frames: Any = None) -> li
         seqs = _names(sequences, "generate: sequences")
         pairs = [(s, q) for s in subjects for q in seqs]
     if frames is not None and not isinstance(frames, Mapping):
-        frames = check_int(frames, "generate: frames", 1)
+        frames = check_frames(frames, "generate: frames")
     jobs = []
     seen: set[tuple[int, str]] = set()
     for s, q in pairs:
-        if not q or any(c in q for c in "/\\ \t"):
-            raise ArgumentError(f"generate: bad sequence name {q!r}")
+        if isinstance(sequences, Mapping):
+            check_sequence_name(q, f"generate: sequences[S{s}]", presets=False)
+        else:
+            check_sequence_name(q, "generate: sequences")
         if (s, q.lower()) in seen:
             raise ArgumentError(f"generate: sequence {q!r} is given twice for S{s}")
         seen.add((s, q.lower()))
         if frames is None:
             n = default_frames
         elif isinstance(frames, Mapping):
-            n = check_int(frames.get(q, default_frames), f"generate: frames[{q!r}] (S{s} {q})", 1)
+            n = check_frames(frames.get(q, default_frames), f"generate: frames[{q!r}] (S{s} {q})")
         else:
             n = frames
         jobs.append(SequenceJob(s, q, _split_of(q), n))
@@ -542,10 +591,12 @@ def generate(
         S1-S3 are "seen" (train + test sequences), S4, S5 and any others "unseen" (test
         sequences only, under the presets).
     sequences : preset name (``"demo"`` (default), ``"full"``, ``"train"``, ``"test"``), one
-        sequence name or a list of them for every subject, or ``{subject: [names]}``. The motion
-        style comes from the name: ``rom*``, ``walking*``, ``freestyle*``, ``acting*``.
-    frames : frames per sequence at 60 Hz: ``None`` (preset default), an int >= 1, or
-        ``{sequence: int}``. With ``frame_mismatch`` the streams get 0-3 extra frames each.
+        sequence name or a list of them for every subject, or ``{subject: [names]}``. Names have
+        the TotalCapture form, whose style sets the motion: ``rom<n>``, ``walking<n>``,
+        ``freestyle<n>``, ``acting<n>`` (any other name is an ArgumentError).
+    frames : frames per sequence at 60 Hz: ``None`` (preset default), an int in
+        1..:data:`MAX_FRAMES`, or ``{sequence: int}``. With ``frame_mismatch`` the streams get 0-3
+        extra frames each.
     seed : everything derives from it; same seed -> byte-identical text files.
     render_scale : matte resolution relative to 1920x1080 (0.25 -> 480x270). The written
         ``calibration.cal`` holds the scaled intrinsics and image bounds.
@@ -576,7 +627,7 @@ def generate(
     over sequences, seconds of worker time).
     """
     t_start = time.perf_counter()
-    from ._outdir import check_out_dir, prepare
+    from ._outdir import check_out_dir, prepare, record_start
 
     out = check_out_dir(out_dir, "generate: out_dir")
     if not isinstance(matte_format, str):
@@ -607,6 +658,7 @@ def generate(
     }  # fmt: skip
     prepare(out, request, f"{TRUTH_DIR}/generation.json", overwrite)
     out.mkdir(parents=True, exist_ok=True)
+    record_start(out, request, f"{TRUTH_DIR}/generation.json")  # a failure half way leaves a folder synth can clear
 
     cams_full = _studio.make_cameras(seed)
     cams = [c.scaled(rs) for c in cams_full]
