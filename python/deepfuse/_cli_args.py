@@ -229,9 +229,11 @@ def configure_synth(p: argparse.ArgumentParser) -> None:
                    help="--dataset h36m: folder with the real camera-parameters.json and cameras.h5 "
                    "(default $DEEPFUSE_H36M_CALIBRATION, else the copy bundled with deepfuse)")  # fmt: skip
     p.add_argument("--sequences", action=_ListAction, item=sequence_name, nargs="+", default=None,
-                   metavar="NAME,...", help="sequence names for every subject (e.g. walking1,acting3), or one "
-                   "preset: demo (default), full, train, test")  # fmt: skip
-    p.add_argument("--frames", type=int, default=None, help="frames per sequence at 60 Hz (default: the preset's)")
+                   metavar="NAME,...", help="sequence names for every subject, rom|walking|freestyle|acting and a "
+                   "take number (e.g. walking1,acting3), or one preset: demo (default), full, train, test")  # fmt: skip
+    p.add_argument("--frames", type=int, default=None,
+                   help="frames per sequence, 1..1000000 (TotalCapture at 60 Hz; default: the preset's; "
+                   "--dataset h36m: 2..1000000 at 50 Hz, default 8)")  # fmt: skip
     p.add_argument(
         "--seed", type=_int_at_least(0), default=0, help="random seed; the same seed gives identical files (default 0)"
     )
@@ -486,8 +488,10 @@ def configure_demo(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="tiny smoke version (about a minute; not a result)")
     p.add_argument("--seed", type=_int_at_least(0), default=0,
                    help="seed of the data, training and augmentation, >= 0 (default 0)")  # fmt: skip
-    p.add_argument("--fresh", action="store_true", help="delete --out first instead of resuming finished stages")
-    p.add_argument("--workers", type=_int_at_least(1), default=None, help="processes for data generation (default 1)")
+    p.add_argument("--fresh", action="store_true",
+                   help="delete --out first (only a folder the demo made) instead of resuming finished stages")  # fmt: skip
+    p.add_argument("--workers", type=_int_at_least(1), default=None,
+                   help="processes for data generation, --dataset totalcapture only (default 1)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
