@@ -42,8 +42,9 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_write_json, keyed_folder
+from .errors import ArgumentError, DeepfuseError
 
-__all__ = ["DemoSettings", "run_demo", "configure_parser", "run_cli"]
+__all__ = ["DemoSettings", "OutFolderError", "check_out_folder", "run_demo", "configure_parser", "run_cli"]
 
 log = logging.getLogger(__name__)
 
@@ -97,8 +98,73 @@ def _fmt_s(s: float) -> str:
     return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min"
 
 
+#: the demo's state file in OUT: its presence marks a folder the demo made (:func:`check_out_folder`)
+STATE_FILE = "demo_state.json"
+#: the key of :data:`STATE_FILE` recording which demo made the folder (no stage has this name)
+_MADE_BY = "_made_by"
+
+
+class OutFolderError(DeepfuseError, FileExistsError):
+    """The output folder of ``deepfuse demo`` / ``deepfuse reproduce`` cannot be used: it is a
+    file (or lies below one), a dangling link, or a non-empty folder that the command did not
+    make. Raised before anything is deleted or written; the CLI exits 1."""
+
+
+def _entries(folder: Path, n: int = 5) -> str:
+    names = sorted(e.name for e in folder.iterdir())
+    return ", ".join(names[:n]) + (", ..." if len(names) > n else "")
+
+
+def check_out_folder(out: str | os.PathLike, state_file: str, command: str, what: str = "out", hint: str = "") -> Path:
+    """``Path(out)`` when ``command`` may write into it; else :class:`OutFolderError` naming
+    ``what`` and the path, with ``hint`` appended.
+
+    Allowed: a missing path (below existing folders or missing ones), an empty folder, or a
+    folder holding ``state_file`` (a folder that ``command`` made before: it is resumed, or
+    deleted by ``--fresh``). Refused: a file, a path below a file, a dangling link, and any other
+    non-empty folder (a dataset, someone's files), so that nothing the command did not write is
+    ever mixed with its output or deleted. Looks at the disk only; writes nothing."""
+    out = Path(out)
+    for p in out.parents:
+        if p.exists() and not p.is_dir():
+            raise OutFolderError(f"{what}: {out}: {p} is a file, not a folder; nothing was written or deleted{hint}")
+    if out.is_symlink() and not out.exists():
+        raise OutFolderError(f"{what}: {out} is a dangling link; nothing was written or deleted{hint}")
+    if out.exists() and not out.is_dir():
+        raise OutFolderError(
+            f"{what}: {out} is a file, not a folder; {command} writes a folder there: nothing was written or "
+            f"deleted{hint}"
+        )
+    if out.is_dir() and not (out / state_file).is_file() and any(out.iterdir()):
+        raise OutFolderError(
+            f"{what}: {out} is not empty ({_entries(out)}) and holds no {state_file}, so {command} did not make "
+            f"it: nothing was written or deleted; choose a new or empty folder{hint}"
+        )
+    return out
+
+
+_FRESH_HINT = " (--fresh deletes only a folder that deepfuse demo made)"
+
+
+def _check_demo_out(out: str | os.PathLike, dataset: str, fresh: bool, what: str = "out") -> Path:
+    """:func:`check_out_folder` for the demo of ``dataset`` (``"totalcapture"`` or ``"h36m"``);
+    without ``fresh`` also refuses a folder that the other dataset's demo made (its data would be
+    mixed with this one's)."""
+    out = check_out_folder(out, STATE_FILE, "deepfuse demo", what, _FRESH_HINT)
+    if not fresh and (out / STATE_FILE).is_file():
+        made = _State(out / STATE_FILE).data.get(_MADE_BY)
+        other = made.get("dataset") if isinstance(made, dict) else None
+        if other is not None and other != dataset:
+            raise OutFolderError(
+                f"{what}: {out} holds the demo of --dataset {other}, not {dataset}: nothing was written or deleted; "
+                "choose another folder (or --fresh to replace that demo)"
+            )
+    return out
+
+
 class _State:
-    """``demo_state.json``: which stages finished with which settings (for resuming)."""
+    """``demo_state.json``: which stages finished with which settings (for resuming), and which
+    demo made the folder (key ``_made_by``, written by :meth:`claim` before the first stage)."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -108,6 +174,16 @@ class _State:
                 self.data = json.loads(path.read_text())
             except json.JSONDecodeError:
                 self.data = {}
+            if not isinstance(self.data, dict):
+                self.data = {}
+
+    def claim(self, dataset: str) -> None:
+        """Mark the folder as this demo's (writes the file when it does not record that yet), so
+        that a run interrupted before its first stage finished is still resumed."""
+        made = {"command": "deepfuse demo", "dataset": dataset}
+        if self.data.get(_MADE_BY) != made or not self.path.is_file():
+            self.data[_MADE_BY] = made
+            atomic_write_json(self.path, self.data, indent=2, default=str)
 
     def done(self, stage: str, key: str) -> dict | None:
         rec = self.data.get(stage)
@@ -341,7 +417,7 @@ class _Run:
         self, out: Path, s: DemoSettings, progress: bool, workers: int | None, say: Callable[[str], None]
     ) -> None:
         self.out, self.s, self.progress, self.workers, self.say = out, s, progress, workers, say
-        self.state = _State(out / "demo_state.json")
+        self.state = _State(out / STATE_FILE)
         self.timings: dict[str, float] = {}
         self.info: dict[str, Any] = {"machine": _machine(), "settings": s.to_dict()}
         self.t_all = time.perf_counter()
@@ -468,14 +544,18 @@ def run_demo(
 ) -> dict[str, Any]:
     """Run the demo; returns ``{"report": path, "timings": {...}, "tables": {...}, ...}``.
 
-    A ``seed`` below 0 raises :class:`~deepfuse.errors.ArgumentError` before anything is deleted
-    or written."""
+    ``out`` must be missing, an empty folder or a folder this demo made (it holds
+    ``demo_state.json``): that one is resumed, or with ``fresh`` deleted first. Anything else (a
+    file, a dataset, someone's files, the Human3.6M demo's folder without ``fresh``) raises
+    :class:`OutFolderError`, and a ``seed`` below 0 :class:`~deepfuse.errors.ArgumentError`,
+    both before anything is deleted or written."""
     say = print_fn or (lambda m: print(m, flush=True))
     settings = DemoSettings(quick, seed)  # a bad seed is refused before --fresh deletes anything
-    out = Path(out)
+    out = _check_demo_out(out, "totalcapture", fresh)
     if fresh and out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
+    _State(out / STATE_FILE).claim("totalcapture")
     run = _Run(out, settings, progress, workers, say)
     logging.getLogger("deepfuse").setLevel(logging.ERROR)
     say(f"deepfuse demo{' --quick' if quick else ''}: output in {out} (seed {seed})")
@@ -513,8 +593,18 @@ def run_cli(args: argparse.Namespace) -> int:
     """``deepfuse demo``: run :func:`run_demo` (or, with ``--dataset h36m``,
     :func:`deepfuse.demo_h36m.run_h36m_demo`) with the options parsed by :func:`configure_parser`
     (``out``, ``quick``, ``seed``, ``fresh``, ``no_progress``, ``workers``). Returns the exit
-    status: 0 when it finished, 1 after printing a RuntimeError's message to stderr."""
-    if getattr(args, "dataset", "totalcapture") == "h36m":
+    status: 0 when it finished, 1 after printing a RuntimeError's message to stderr.
+
+    Before anything runs: ``--workers`` with ``--dataset h36m`` (whose generator has no worker
+    processes) raises :class:`~deepfuse.errors.ArgumentError` (exit 2), an unusable ``--out``
+    :class:`OutFolderError` (exit 1, one line)."""
+    dataset = getattr(args, "dataset", "totalcapture")
+    if dataset == "h36m" and args.workers is not None:
+        raise ArgumentError(
+            "--workers: applies to --dataset totalcapture only (the Human3.6M archive is generated in one process)"
+        )
+    _check_demo_out(args.out or ("runs/demo_h36m" if dataset == "h36m" else "runs/demo"), dataset, args.fresh, "--out")
+    if dataset == "h36m":
         from .demo_h36m import run_h36m_demo
 
         try:

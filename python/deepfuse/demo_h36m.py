@@ -233,20 +233,27 @@ def run_h36m_demo(
     say: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Run the Human3.6M demo (see the module docstring); returns ``{"report": path, "timings":
-    {...}, "tables": {1: {...}, 2: {...}}}`` (tables: :func:`deepfuse.h36m_protocols.protocol_tables`)."""
+    {...}, "tables": {1: {...}, 2: {...}}}`` (tables: :func:`deepfuse.h36m_protocols.protocol_tables`).
+
+    ``out`` must be missing, an empty folder or a folder this demo made (it holds
+    ``demo_state.json``): that one is resumed, or with ``fresh`` deleted first. Anything else (a
+    file, a dataset, someone's files, the TotalCapture demo's folder without ``fresh``) raises
+    :class:`deepfuse.demo.OutFolderError`, and a ``seed`` below 0
+    :class:`~deepfuse.errors.ArgumentError`, both before anything is deleted or written."""
     import logging
 
-    from .demo import _machine, _State
+    from .demo import STATE_FILE, _check_demo_out, _machine, _State
 
     s = H36MDemoSettings(quick, seed)  # a bad seed is refused before --fresh deletes anything
+    out = _check_demo_out(out, "h36m", fresh)
     logging.getLogger("deepfuse").setLevel(logging.ERROR)
-    out = Path(out)
     if fresh and out.exists():
         import shutil
 
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
-    state = _State(out / "demo_state.json")
+    state = _State(out / STATE_FILE)
+    state.claim("h36m")
     info: dict[str, Any] = {"machine": _machine(), "timings": {}, "train": {}, "tables": {}}
     t_all = time.perf_counter()
 

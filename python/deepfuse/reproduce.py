@@ -1038,9 +1038,13 @@ def format_report(rep: Mapping[str, Any]) -> str:
 
 def select_rows(names: Sequence[str] | None) -> list[Row]:
     """Rows whose key matches a name (``t3_fusion``, shell patterns such as ``imu_*``) or whose table
-    (``table3``, ``cameras_shut``...; case, spaces and underscores ignored) is one."""
-    if not names:
+    (``table3``, ``cameras_shut``...; case, spaces and underscores ignored) is one; None: every row.
+    An empty sequence (or one of empty names only) selects nothing: :class:`ArgumentError`."""
+    if names is None:
         return list(ROWS)
+    names = [n for n in names if n]
+    if not names:
+        raise ArgumentError("rows: an empty list; give row keys or tables (t3_fusion,imu_*,table6...), or None for all")
 
     def tag(t: str) -> str:
         return t.lower().replace(" ", "").replace("_", "").replace("-", "")
@@ -1051,14 +1055,52 @@ def select_rows(names: Sequence[str] | None) -> list[Row]:
     return picked
 
 
+#: written into OUT before anything else: its presence marks a folder the reproduction made
+STATE_FILE = "reproduce_state.json"
+
+
+def _made_by_reproduce(out: Path) -> bool:
+    """Whether ``out`` is a reproduction's folder: it holds :data:`STATE_FILE`, or (made before
+    that file existed) a ``report.json`` with the report's ``settings`` and ``rows``."""
+    if (out / STATE_FILE).is_file():
+        return True
+    try:
+        rep = json.loads((out / "report.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(rep, dict) and "settings" in rep and "rows" in rep
+
+
+def check_out(out: str | Path, what: str = "out") -> Path:
+    """``Path(out)`` when the reproduction may write into it: missing, an empty folder, or a
+    folder a reproduction made (:func:`_made_by_reproduce`; it is resumed). Anything else (a
+    file, a dataset, a demo's folder, someone's files) raises
+    :class:`deepfuse.demo.OutFolderError` naming ``what``; writes nothing. A reproduction
+    clears its own sub-folders made with other settings (``data/seed<k>``, ``runs/<arm>/seed<k>``),
+    so a folder it did not make is never written into."""
+    from .demo import check_out_folder
+
+    out = Path(out)
+    if out.is_dir() and _made_by_reproduce(out):
+        return out
+    return check_out_folder(out, STATE_FILE, "deepfuse reproduce", what)
+
+
 def reproduce(out: str | Path, settings: Settings, *, rows: Sequence[str] | None = None, h36m: Any = None,
               print_fn: Callable[[str], None] | None = None) -> dict[str, Any]:  # fmt: skip
     """Run the selected rows (default all) and write ``report.json`` and ``report.md`` in ``out``;
-    returns the report dict (with ``report_md`` / ``report_json`` paths)."""
+    returns the report dict (with ``report_md`` / ``report_json`` paths).
+
+    ``out`` must be missing, an empty folder or one a reproduction made (resumed); else
+    :class:`deepfuse.demo.OutFolderError` (:func:`check_out`), and an empty ``rows``
+    :class:`ArgumentError`, both before anything is written."""
     say = print_fn or (lambda m: print(m, flush=True))
+    picked = select_rows(rows)
+    check_out(out)
     out = Path(out).resolve()  # run keys hold data paths: one spelling of OUT ("runs/r", "./runs/r/", absolute)
     out.mkdir(parents=True, exist_ok=True)
-    picked = select_rows(rows)
+    if not (out / STATE_FILE).is_file():
+        atomic_write_json(out / STATE_FILE, {"command": "deepfuse reproduce"}, indent=1)
     arms = list(dict.fromkeys(r.arm for r in picked if r.arm is not None))
     groups = {a: list(dict.fromkeys(r.measure.split("/")[0] for r in picked if r.arm == a and r.measure.split("/")[0]
                                     in VARIANTS)) for a in arms}  # fmt: skip
@@ -1093,7 +1135,16 @@ def reproduce(out: str | Path, settings: Settings, *, rows: Sequence[str] | None
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    """``deepfuse reproduce OUT [--quick | --data ROOT] [--seeds N] [--rows ...] [--h36m ROOT]``."""
+    """``deepfuse reproduce OUT [--quick | --data ROOT] [--seeds N] [--rows ...] [--h36m ROOT]``.
+
+    Usage errors (an empty ``--rows``, a missing ``--data`` / ``--h36m`` folder) raise
+    :class:`ArgumentError` (exit 2), an unusable OUT :class:`deepfuse.demo.OutFolderError`
+    (exit 1), before anything is written."""
+    if args.rows is not None and not args.rows:
+        raise ArgumentError(
+            "--rows: an empty list; give comma-separated row keys or tables (t3_fusion,imu_*,table6...), or leave "
+            "--rows out for every row"
+        )
     if args.data is not None and not Path(args.data).is_dir():
         raise ArgumentError(f"--data: {args.data} is not a folder (a TotalCapture-format root)")
     if args.h36m is not None and not Path(args.h36m).is_dir():
@@ -1104,6 +1155,8 @@ def run_cli(args: argparse.Namespace) -> int:
         s = Settings.real(args.data, args.seeds or 2)
     else:
         s = Settings.quick(args.seeds or 2)
+    select_rows(args.rows)  # an unknown row is a usage error (exit 2), reported before OUT
+    check_out(args.out, "OUT")
     logging.getLogger("deepfuse").setLevel(logging.ERROR)
     reproduce(args.out, s, rows=args.rows, h36m=args.h36m)
     return 0
