@@ -47,6 +47,22 @@ def running_in_ci() -> bool:
     return os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
 
 
+def hamilton(a, b) -> np.ndarray:
+    """Hamilton product ``a ⊗ b`` of (..., 4) w-first quaternions (broadcasting), written out in
+    float64: the tests' reference, independent of deepfuse.quat and the Rust core."""
+    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
 def rz(yaw: float) -> np.ndarray:
     """(3, 3) rotation about +z by ``yaw`` radians."""
     c, s = math.cos(yaw), math.sin(yaw)

@@ -23,6 +23,7 @@ from deepfuse.errors import (
     QuaternionError,
     ShapeError,
 )
+from reference import hamilton
 
 
 def to_scipy(q):
@@ -31,21 +32,6 @@ def to_scipy(q):
 
 def canon(q):
     return q * np.where(q[..., :1] < 0, -1.0, 1.0)
-
-
-def hamilton(a, b):
-    """Hamilton product of (..., 4) w-first arrays, written out."""
-    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=float), -1, 0)
-    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=float), -1, 0)
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
 
 
 def random_unit(rng, n):

@@ -20,21 +20,10 @@ import pytest
 from deepfuse import skeleton
 from deepfuse.data import doctor
 from deepfuse.data.totalcapture import Q_VICON_TO_CANON, VICON_TO_CANON, TotalCapture
-
+from reference import hamilton
 
 # Plain numpy quaternion helpers for building fixtures (w-first, Hamilton), independent of the library.
-def _qmul(a, b):
-    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
-    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
+_qmul = hamilton
 
 
 def _qconj(q):

@@ -26,7 +26,7 @@ from deepfuse.errors import (
     QuaternionError,
     ShapeError,
 )
-from reference import bone_cylinder, grid_centers, mcv, project, random_camera
+from reference import bone_cylinder, grid_centers, hamilton, mcv, project, random_camera
 
 pytestmark = pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
 
@@ -99,20 +99,6 @@ def unit_quats():
 
 
 QUATS = st.one_of(any_array(), unit_quats())
-
-
-def hamilton(a, b):
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
 
 
 @given(QUATS)
