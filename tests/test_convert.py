@@ -439,3 +439,22 @@ def test_report_times_only_this_runs_shards(root, reference, tmp_path):
     rep = cv.convert(root, out, cfg(), progress=False)
     assert rep["converted_frames"] == 0 and rep["timings"] == {}
     assert cv.bound_of(rep["timings"])[0] == "-"
+
+
+@pytest.mark.parametrize("kw", [dict(subjects=[7]), dict(sequences=["nosuch1"]), dict(shard=(9, 10))])
+def test_an_empty_selection_writes_nothing(root, tmp_path, kw):
+    # OUT was created with a manifest and lock files although nothing was selected
+    out = tmp_path / "o"
+    rep = cv.convert(root, out, cv.ConvertConfig(center="gt"), progress=False, **kw)
+    assert rep["sequences"] == [] and rep["shards"] == [] and rep["frames"] == 0 and rep["failures"] == []
+    assert not out.exists()
+
+
+def test_the_cli_says_an_empty_selection_wrote_nothing(root, tmp_path, capsys):
+    from deepfuse.cli import main
+
+    out = tmp_path / "o"
+    assert main(["convert", str(root), str(out), "--subjects", "7", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "deepfuse convert: error: no sequence of" in err and "nothing was written" in err
+    assert not out.exists()

@@ -1081,9 +1081,8 @@ def _sweep(plan: _Plan) -> None:
                 t.unlink()
 
 
-def _report(plan: _Plan, rec: _Recorder, seconds: float, workers: int, threads: int | None) -> dict:
+def _report(plan: _Plan, shards: list, failures: list, seconds: float, workers: int, threads: int | None) -> dict:
     """The run report (see :func:`convert`); counts come from the shard entries."""
-    shards = rec.shards
     timings: dict[str, float] = {}
     for e in shards:
         if e["status"] != "converted":
@@ -1100,7 +1099,7 @@ def _report(plan: _Plan, rec: _Recorder, seconds: float, workers: int, threads: 
         "frames": converted + skipped,
         "converted_frames": converted,
         "skipped_frames": skipped,
-        "failures": rec.failures,
+        "failures": failures,
         "config": plan.full_config,
         "seconds": seconds,
         "frames_per_s": converted / seconds if seconds > 0 else 0.0,
@@ -1153,6 +1152,8 @@ def convert(
     if workers < 1:
         raise ArgumentError(f"workers: must be >= 1, got {workers}")
     plan = _plan(root, out, cfg, split, subjects, sequences, shard, calibration)
+    if not plan.pairs:  # nothing selected: OUT is not created, nor a manifest or locks left in it
+        return _report(plan, [], [], time.perf_counter() - t_start, workers, threads)
     _prepare_output(plan.out)
     if plan.pairs and threads is None:
         threads = max(1, (os.cpu_count() or 1) // min(workers, len(plan.pairs)))
@@ -1179,7 +1180,7 @@ def convert(
             raise
         finally:
             rec.close()
-    return _report(plan, rec, time.perf_counter() - t_start, workers, threads)
+    return _report(plan, rec.shards, rec.failures, time.perf_counter() - t_start, workers, threads)
 
 
 @contextlib.contextmanager
@@ -1304,7 +1305,8 @@ def run_cli(args: argparse.Namespace) -> int:
         with contextlib.suppress(ValueError, TypeError):
             signal.signal(signal.SIGTERM, old)
     if not rep["sequences"]:
-        print("deepfuse convert: no sequence matches the selection", file=sys.stderr)
+        print(f"deepfuse convert: error: no sequence of {args.root} matches the selection (--split, --subjects, "
+              "--sequences, --shard); nothing was written", file=sys.stderr)  # fmt: skip
         return 1
     if args.report:
         try:
