@@ -483,10 +483,7 @@ class DeepFuseConfig:
                 f"DeepFuseConfig.voxel_size: must be a finite number > 0, got {_short(self.voxel_size)}"
             )
         self.voxel_size = voxel_size
-        try:
-            hv = self.heatmap_voxel_size
-        except OverflowError:  # a resolution too large for a float
-            hv = math.inf
+        hv = self.heatmap_voxel_size  # resolutions are <= 1024 here (_check_limits), so no int overflows a float
         if not (math.isfinite(hv) and hv > 0):
             raise ArgumentError(
                 "DeepFuseConfig.voxel_size: the heatmap voxel size voxel_size * input_resolution / "
