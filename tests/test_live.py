@@ -81,6 +81,21 @@ def test_throttled_replay_keeps_to_the_frame_rate(setup):
     assert res["hz"] <= 4 / 0.3 + 1e-6
 
 
+def test_the_track_files_keep_the_capture_rate_whatever_the_replay_rate(setup, tmp_path):
+    """``--fps`` sets when frames arrive, not when they were captured: a replay at 200 Hz of a
+    60 Hz sequence wrote C3D files at 200 Hz, so every time stamp was off by 200 / 60."""
+    from deepfuse import outputs
+
+    root, weights, _ = setup
+    rc = cli_main(["live", str(root), "--weights", str(weights), "--max-frames", "3", "--warmup", "1",
+                   "--fps", "200", "--out", str(tmp_path), "--log-level", "error"])  # fmt: skip
+    assert rc == 0
+    rec = json.loads((tmp_path / "live.json").read_text())
+    assert (rec["fps"], rec["capture_fps"]) == (200.0, 60.0)
+    _, pts, rate, first = outputs.read_c3d(tmp_path / "S4_walking2.c3d")
+    assert rate == 60.0 and first == 1 and pts.shape[0] == 3
+
+
 @pytest.mark.parametrize("kw", [{}, {"vision_only": True}, {"head": "fc", "fc_pool": 2}])
 def test_staged_forward_is_the_model_forward(kw):
     torch.manual_seed(1)

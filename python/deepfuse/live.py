@@ -102,8 +102,10 @@ def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None
     replayed (else :class:`ArgumentError`, so a cold frame is never reported as the rate).
     center : ``tracked`` or ``hull``.
     voxeliser : ``auto``, ``rust`` or ``torch`` (:class:`deepfuse.Estimator`).
-    Returns ``{"hz", "fps", "throttled", "frames", "timed_frames", "late_frames", "stages",
-    "stage2", "stage1", "centers", "confidence", "frame_indices"}``; ``stages`` is
+    Returns ``{"hz", "fps", "capture_fps", "throttled", "frames", "timed_frames", "late_frames",
+    "stages", "stage2", "stage1", "centers", "confidence", "frame_indices"}``: ``fps`` is the
+    replay (arrival) rate, ``capture_fps`` the sequence's own, which the written track files and
+    video keep whatever ``fps`` was (frame ``i`` is at ``i / capture_fps`` s); ``stages`` is
     :meth:`StageTimer.summary` of the timed frames; ``late_frames`` counts timed frames that
     finished after the next frame had arrived.
     """
@@ -111,7 +113,8 @@ def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None
     from .predict import FRAME_RATE, run_frames
     from .skeleton import TC_ROOT
 
-    rate = float(getattr(seq, "frame_rate", FRAME_RATE)) if fps is None else _check_fps(fps)
+    capture = float(getattr(seq, "frame_rate", FRAME_RATE))
+    rate = capture if fps is None else _check_fps(fps)
     n, warm = _frames_to_replay(seq.num_frames, num_frames, warmup)
     cams = seq.matte_cameras
     est = Estimator(loaded, cams, center="previous" if center == "tracked" else "hull", device=loaded.device,
@@ -144,7 +147,7 @@ def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None
     wall = time.perf_counter() - t0 if t0 is not None else 0.0
     timed = n - warm
     res: dict[str, Any] = {k: np.concatenate(v) for k, v in keep.items()}
-    res.update(hz=timed / wall if wall > 0 else float("nan"), fps=rate, throttled=bool(throttle), frames=n,
+    res.update(hz=timed / wall if wall > 0 else float("nan"), fps=rate, capture_fps=capture, throttled=bool(throttle), frames=n,
                timed_frames=timed, late_frames=late, stages=timer.summary(), frame_indices=np.arange(n),
                voxeliser=est.voxeliser)  # fmt: skip
     return res
@@ -192,12 +195,11 @@ def _write_out(out: Path, res: dict, seq: Any, loaded: Any, args: argparse.Names
     name = _track_name(seq)
     track = {"stage2": res["stage2"], "frames": res["frame_indices"], "centers": res["centers"],
              "confidence": res["confidence"]}  # fmt: skip
-    files = _write_track(out, name, joint_names(loaded.spec), track, res["fps"])
+    rate = res["capture_fps"]  # the capture's time line, not the replay's (--fps)
+    files = _write_track(out, name, joint_names(loaded.spec), track, rate)
     if args.render:
         show = render_cameras(args.render_cameras, len(seq.matte_cameras))
-        files["mp4"] = str(
-            render_video(seq, res["frame_indices"], res["stage2"], out / f"{name}.mp4", show, res["fps"])
-        )
+        files["mp4"] = str(render_video(seq, res["frame_indices"], res["stage2"], out / f"{name}.mp4", show, rate))
     atomic_write_json(out / "live.json", {**_json_ready(res), "sequence": name, "files": files})
     return files
 
