@@ -253,12 +253,15 @@ class ProtocolTable:
         }  # fmt: skip
 
 
-def _frame_errors(pred: np.ndarray, gt: np.ndarray, metric: str, root_relative: bool) -> np.ndarray:
+def _frame_errors(pred: np.ndarray, gt: np.ndarray, metric: str, root_relative: bool, cols: list[int]) -> np.ndarray:
+    """(N,) mean error (mm) over the joints ``cols`` of (N, 17, 3) poses; ``root_relative``
+    subtracts the hip (joint 0 of the 17) first, also for the 14, which do not hold it."""
     from .metrics import mpjpe, pa_mpjpe
 
     if root_relative:
         pred = pred - pred[:, :1]
         gt = gt - gt[:, :1]
+    pred, gt = pred[:, cols], gt[:, cols]
     e = pa_mpjpe(pred, gt) if metric == "pa_mpjpe" else mpjpe(pred, gt)
     return np.asarray(e, dtype=np.float64).reshape(len(gt), -1).mean(axis=1)
 
@@ -332,7 +335,7 @@ def protocol_table(
             f"sequences[{i}]: {seqs[i]!r} (a test frame of S{subj[i]}) names no Human3.6M action; "
             f"expected a trial of one of {', '.join(H36M_ACTIONS)}"
         )
-    err = _frame_errors(pr[idx][:, cols], g[idx][:, cols], metric, root_relative)
+    err = _frame_errors(pr[idx], g[idx], metric, root_relative, cols)
     for act in H36M_ACTIONS:
         m = acts == act
         if m.any():
