@@ -747,7 +747,9 @@ class Evaluator:
     pa_scale : fit the scale in PA-MPJPE (True, the standard) or only rotation + translation.
 
     Frame metadata (:data:`META_FIELDS`): ``subject``, ``sequence``, ``action`` (default: the
-    sequence without its take number, :func:`action_of`), ``frame`` (index within the sequence;
+    sequence without its take number, :func:`action_of`; with ``dataset="h36m"`` the canonical
+    Human3.6M action, :func:`deepfuse.skeleton.action_of`, so ``"Photo 1"`` and ``"TakingPhoto"``
+    are one action), ``frame`` (index within the sequence;
     default: a running count, see below), ``partial`` (bool: some joint outside some
     camera's image), ``seen`` (bool), ``camera_subset`` (name), ``grid_centre`` (``gt``/``hull``/
     ``previous``). Missing fields are allowed; a breakdown kind is reported only for frames that
@@ -875,8 +877,11 @@ class Evaluator:
         """Per-frame metadata with one spelling each (subjects ``"S<n>"``, bools, frame indices)."""
         subject = [None if v is None else subject_label(v) for v in cols["subject"]]
         sequence = [None if v is None else str(v) for v in cols["sequence"]]
+        # Human3.6M spells two actions two ways ("Photo" / "TakingPhoto", "WalkDog" / "WalkingDog"):
+        # one canonical name each, or the mean over actions would count them twice
+        default_action = (lambda q: skeleton.action_of(q, "h36m")) if self.dataset == "h36m" else action_of
         action = [
-            (str(a) if a is not None else (action_of(s) if s is not None else None))
+            (str(a) if a is not None else (default_action(s) if s is not None else None))
             for a, s in zip(cols["action"], sequence)
         ]
         cams = [str(v) if v is not None else self.default_camera_subset for v in cols["camera_subset"]]
