@@ -4,7 +4,9 @@ The network decodes each joint as the soft-argmax of ``p = softmax(theta * h)`` 
 of its heatmap ``h`` (:func:`deepfuse.model.soft_argmax_3d`). :func:`heatmap_confidence` is the
 probability mass of ``p`` within ``radius`` heatmap voxels of that soft-argmax: 1 when the
 distribution is a single peak, near 0 when it is spread out or has several modes far apart
-(a flat heatmap of ``D^3`` voxels scores about ``(4/3) pi radius^3 / D^3``).
+(a flat heatmap of ``D^3`` voxels scores the number of voxel centres within ``radius`` of the
+grid's centre over ``D^3``: for radius 1, ``7 / D^3`` on odd grids and ``8 / D^3`` on even ones;
+about ``(4/3) pi radius^3 / D^3`` for radii of several voxels).
 :func:`heatmap_spread` is the distribution's RMS distance from its mean, in voxels.
 
 :func:`confidence_error_correlation` and :func:`plot_confidence_vs_error` check that the score
@@ -103,6 +105,24 @@ def _offsets2(p: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
     return o[0][..., :, None, None] + o[1][..., None, :, None] + o[2][..., None, None, :]
 
 
+#: Rounding allowance of the ball test of :func:`heatmap_confidence`, in units of ``eps * (max(D) + radius)``
+#: voxels: the soft-argmax of a symmetric heatmap measured up to 6 of them off the centre (D = 127,
+#: float32), the squared distances up to 3 ``eps * radius^2``.
+_BALL_TOL_ULPS = 64
+
+
+def _ball_bound(radius: float, size: int, dtype: torch.dtype) -> float:
+    """The largest squared distance (voxels^2) :func:`heatmap_confidence` counts as inside a ball
+    of ``radius`` voxels on a grid of at most ``size`` voxels a side: ``(radius + tol)^2`` with
+    ``tol = _BALL_TOL_ULPS * eps(dtype) * (size + radius)``; ``inf`` where that overflows (a
+    ball wider than any grid: every voxel is inside)."""
+    tol = _BALL_TOL_ULPS * torch.finfo(dtype).eps * (size + radius)
+    try:
+        return (radius + tol) ** 2
+    except OverflowError:
+        return math.inf
+
+
 def heatmap_confidence(heatmaps: torch.Tensor, theta: float = 3.0, radius: float = 1.0) -> torch.Tensor:
     """Per-joint confidence: the mass of ``softmax(theta * h)`` within ``radius`` voxels of its mean.
 
@@ -110,7 +130,12 @@ def heatmap_confidence(heatmaps: torch.Tensor, theta: float = 3.0, radius: float
         :class:`deepfuse.model.DeepFuse`), any device.
     theta : the softmax multiplier the model decodes with (``config.theta``).
     radius : ball radius in heatmap voxels (> 0); a voxel counts when its centre index lies
-        within ``radius`` of the soft-argmax index.
+        within ``radius`` of the soft-argmax index, the boundary included. The soft-argmax
+        carries the rounding of its sums (a few units in the last place of the grid size), so
+        the test allows ``64 * eps * (max(D) + radius)`` voxels (``eps`` of the computation
+        dtype; 2.4e-4 voxels for a 32^3 float32 heatmap): a voxel exactly on the sphere, as the
+        6 neighbours of the centre voxel of a symmetric heatmap on an odd grid are, counts on
+        every side and in every dtype, instead of on whichever side the rounding fell.
     Returns (B, J) in [0, 1], float64 for float64 heatmaps and float32 otherwise (also for
     16-bit heatmaps under autocast), on the heatmaps' device, without gradient; NaN for a joint
     whose heatmap holds NaN or +inf (finite scores of any size are fine on the CPU: where
@@ -118,13 +143,9 @@ def heatmap_confidence(heatmaps: torch.Tensor, theta: float = 3.0, radius: float
     accelerator that test would cost a host sync per call, so there such a joint is NaN too).
     """
     radius = _positive(radius, "radius", "a positive number of voxels")
-    try:
-        r2 = radius**2
-    except OverflowError:  # a ball wider than any grid: every voxel is inside
-        r2 = math.inf
     with torch.no_grad(), torch.autocast(device_type=_device_type(heatmaps), enabled=False):
         p, mu = _probabilities(heatmaps, theta)
-        inside = (_offsets2(p, mu) <= r2).to(p.dtype)
+        inside = (_offsets2(p, mu) <= _ball_bound(radius, max(p.shape[2:]), p.dtype)).to(p.dtype)
         return (p * inside).sum(dim=(2, 3, 4)).clamp(0.0, 1.0)
 
 
