@@ -76,9 +76,9 @@ def test_torch_voxeliser_rejects_non_finite_mattes(bad):
     cams, grid = _cams(2), df.VoxelGrid(center=(0, 0, 0), resolution=4, voxel_size=50.0)
     m = np.stack([_matte(), _matte()])
     m[1, 3, 4] = bad
-    with pytest.raises(NonFiniteError, match=r"^mattes\[0\]\[1\]: holds NaN or infinity"):
+    with pytest.raises(NonFiniteError, match=r"^mattes\[1\]: holds NaN or infinity"):
         df.multi_channel_volume(m, cams, grid)  # the Rust path: the message the torch path copies
-    with pytest.raises(NonFiniteError, match=r"^mattes\[0\]\[1\]: holds NaN or infinity"):
+    with pytest.raises(NonFiniteError, match=r"^mattes\[1\]: holds NaN or infinity"):
         multi_channel_volume_torch(torch.from_numpy(m), cams, grid)
     batch = torch.from_numpy(np.stack([np.stack([_matte(), _matte()]), m])).float()
     with pytest.raises(NonFiniteError, match=r"^mattes\[1\]\[1\]: holds NaN or infinity"):
@@ -88,6 +88,15 @@ def test_torch_voxeliser_rejects_non_finite_mattes(bad):
     for t in (torch.from_numpy(ok), torch.from_numpy((ok * 255).astype(np.uint8)), torch.from_numpy(ok > 0)):
         np.testing.assert_array_equal(multi_channel_volume_torch(t, cams, grid).numpy(),
                                       df.multi_channel_volume(ok, cams, grid))  # fmt: skip
+
+
+def test_torch_voxeliser_single_frame_names_its_own_shape():
+    """A single frame's call named the batch's (N, K, H, W) and shape (1, 3, 8, 8)."""
+    cams, grid = _cams(2), df.VoxelGrid(center=(0, 0, 0), resolution=4, voxel_size=50.0)
+    with pytest.raises(ShapeError, match=r"^mattes: expected \(2, H, W\), got shape \(3, 8, 8\)$"):
+        multi_channel_volume_torch(torch.zeros((3, 8, 8)), cams, grid)
+    with pytest.raises(ShapeError, match=r"^mattes: expected \(N, 2, H, W\), got shape \(1, 3, 8, 8\)$"):
+        multi_channel_volume_batch_torch(torch.zeros((1, 3, 8, 8)), cams, grid)
 
 
 def test_torch_voxeliser_threshold_and_cameras_junk():

@@ -78,7 +78,7 @@ def test_a_list_of_a_uint8_matte_is_refused_not_read_unscaled():
     u8 = [(x * 255).astype(np.uint8) for x in _soft_mattes(np.float64)]
     soft = [np.where(x > 0, 100, 0).astype(np.uint8) for x in u8]  # 100/255 < 0.5: background
     assert not df.multi_channel_volume(soft, CAMS, GRID, 0.5).any()
-    with pytest.raises(ArgumentError, match=r"mattes\[0\]\[0\]: an integer matte of dtype int64 must hold only 0 "
+    with pytest.raises(ArgumentError, match=r"mattes\[0\]: an integer matte of dtype int64 must hold only 0 "
                                             r"and 1 \(a mask\), got values 0\.\.100") as e:  # fmt: skip
         df.multi_channel_volume([x.tolist() for x in soft], CAMS, GRID, 0.5)  # was all foreground
     assert isinstance(e.value, DeepfuseError)

@@ -178,7 +178,7 @@ def test_volume_errors_name_the_argument():
     cam = random_camera(rng, size=(40, 30), name="left")
     grid = df.VoxelGrid(resolution=4, voxel_size=100.0)
     good = np.zeros((30, 40), np.uint8)
-    with pytest.raises(df.ShapeError, match=r"mattes\[0\]\[0\].*left"):
+    with pytest.raises(df.ShapeError, match=r"^mattes\[0\]: .*left"):
         df.multi_channel_volume([np.zeros((31, 40), np.uint8)], [cam], grid)
     with pytest.raises(df.ShapeError, match="2 mattes for 1 cameras"):
         df.multi_channel_volume([good, good], [cam], grid)

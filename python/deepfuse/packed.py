@@ -58,8 +58,10 @@ class PackedMatte:
         b = self.bits
         if not isinstance(b, np.ndarray) or b.dtype != np.uint8 or b.ndim != 2:
             raise ShapeError("PackedMatte.bits: expected a 2-D uint8 array")
-        if min(self.x0, self.y0, self.w, self.h) < 0 or self.width <= 0 or self.height <= 0:
-            raise ArgumentError(f"PackedMatte: negative crop or empty image ({self._where()})")
+        if self.width <= 0 or self.height <= 0:
+            raise ArgumentError(f"PackedMatte: empty image, width and height must be positive ({self._where()})")
+        if min(self.x0, self.y0, self.w, self.h) < 0:
+            raise ArgumentError(f"PackedMatte: negative crop ({self._where()})")
         if self.x0 + self.w > self.width or self.y0 + self.h > self.height:
             raise ArgumentError(f"PackedMatte: crop reaches outside the image ({self._where()})")
         if b.shape != (self.h, (self.w + 7) // 8):
@@ -136,6 +138,8 @@ def _foreground(matte: Any, threshold: float) -> np.ndarray:
         raise DTypeError(f"matte: cannot be converted to an array ({exc})") from exc
     if a.ndim != 2:
         raise ShapeError(f"matte: expected a 2-D (H, W) array, got shape {a.shape}")
+    if a.size == 0:
+        raise ShapeError(f"matte: is empty, shape {a.shape} (H, W); a matte needs at least one pixel")
     return foreground(a, check_threshold(threshold), "matte")
 
 
@@ -143,7 +147,8 @@ def pack_matte(matte: Any, threshold: float = 0.5, margin: int = 8) -> PackedMat
     """Threshold, crop and bit-pack one matte.
 
     Args:
-        matte: ``(H, W)`` matte (uint8 on 0..255, bool, or float on [0, 1]; docs/conventions.md).
+        matte: ``(H, W)`` matte (uint8 on 0..255, bool, or float on [0, 1]; docs/conventions.md),
+            at least one pixel (an empty one, ``H == 0`` or ``W == 0``, is a ShapeError).
         threshold: foreground iff ``value >= threshold`` on the [0, 1] scale (0.5 -> 128 for uint8).
         margin: pixels added around the foreground's bounding box (clipped to the image).
 

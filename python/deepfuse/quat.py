@@ -8,21 +8,87 @@ within 1e-3 and use the normalised value. A non-zero quaternion is never taken f
 however small: one whose sum of squares underflows to 0 (components below ~1e-162) is normalised
 after scaling by its largest component (:data:`~deepfuse._validate.SAFE_NORM_RANGE`), as the
 core does for norms outside that range, and is multiplied and conjugated as it is.
+
+Errors name the bad element by its index in the caller's array: a zero quaternion at ``q[1, 3]``
+of an (N, 4, 4) input is ``q[1, 3]`` (a single (4,) quaternion has no index: ``q``), whatever the
+core saw after broadcasting and flattening; a NaN or infinity also says which component holds it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
-from typing import Any
+import math
+import re
+from collections.abc import Callable, Iterable
+from typing import Any, TypeVar
 
 import numpy as np
 
 from . import _ext
 from ._threads import resolve
 from ._validate import as_float_array, check_finite, check_last_dim, norm_rows, stable_norm
-from .errors import AllocationError, ArgumentError, QuaternionError, ShapeError
+from .errors import AllocationError, ArgumentError, DeepfuseError, QuaternionError, ShapeError
 
 __all__ = ["multiply", "conjugate", "normalize", "rotate", "to_matrix", "from_matrix", "identity", "from_axis_angle"]
+
+
+_T = TypeVar("_T")
+
+#: The core's messages that name an element by its flat index: ``"q[7]: is a zero quaternion"``
+#: (row 7 of the (n, 4) array it was given) and ``"q: holds a non-finite value at flat index 28"``.
+_ROW_MESSAGE = re.compile(r"(?P<name>\w+)\[(?P<row>\d+)\]: (?P<rest>.*)", re.S)
+_NONFINITE_MESSAGE = re.compile(r"(?P<name>\w+): holds a non-finite value at flat index (?P<flat>\d+)")
+_COMPONENTS = {(4,): "wxyz", (3,): "xyz"}
+
+
+def _caller_index(row: int, lead: tuple[int, ...], own: tuple[int, ...]) -> tuple[int, ...]:
+    """The index, into an argument of leading shape ``own``, of row ``row`` of the flat (n, ...)
+    array the core saw: the argument broadcast to leading shape ``lead`` (``own`` itself where it
+    was not broadcast) and flattened. An axis of size 1 that was broadcast is index 0; leading
+    axes the argument lacks are left out (a (4,) quaternion broadcast to (2, 4, 4) is ``()``)."""
+    idx = np.unravel_index(row, lead) if lead else ()
+    idx = idx[len(lead) - len(own) :]
+    return tuple(0 if d == 1 else int(i) for i, d in zip(idx, own))
+
+
+def _index_text(idx: tuple[int, ...]) -> str:
+    """``"[1, 3]"`` for ``(1, 3)``; ``""`` for ``()`` (a single quaternion, vector or matrix)."""
+    return f"[{', '.join(str(i) for i in idx)}]" if idx else ""
+
+
+def _renamed(exc: DeepfuseError, args: dict[str, tuple[np.ndarray, tuple[int, ...], tuple[int, ...]]]) -> DeepfuseError:
+    """``exc`` (an error of the core, or of this module, naming a row of a flattened argument) with
+    the element named by its index in the caller's array; ``exc`` itself for any other message.
+
+    args : name -> ``(a, lead, item)``: the argument as the caller gave it (after conversion to
+    float64, before broadcasting), the leading shape it was broadcast to before flattening and
+    the shape of one element (``(4,)`` a quaternion, ``(3,)`` a vector, ``(3, 3)`` a matrix)."""
+    text = str(exc)
+    m = _NONFINITE_MESSAGE.fullmatch(text)
+    if m and m["name"] in args:
+        a, lead, item = args[m["name"]]
+        row, within = divmod(int(m["flat"]), math.prod(item))
+        idx = _caller_index(row, lead, a.shape[: a.ndim - len(item)])
+        comp = tuple(int(i) for i in np.unravel_index(within, item))
+        value = float(a[idx + comp])
+        which = f"component {_COMPONENTS[item][comp[0]]}" if item in _COMPONENTS else f"element {list(comp)}"
+        return type(exc)(f"{m['name']}{_index_text(idx)}: holds a non-finite value ({which} is {value})")
+    m = _ROW_MESSAGE.fullmatch(text)
+    if m and m["name"] in args:
+        a, lead, item = args[m["name"]]
+        idx = _caller_index(int(m["row"]), lead, a.shape[: a.ndim - len(item)])
+        return type(exc)(f"{m['name']}{_index_text(idx)}: {m['rest']}")
+    return exc
+
+
+def _named(call: Callable[[], _T], **args: tuple[np.ndarray, tuple[int, ...], tuple[int, ...]]) -> _T:
+    """``call()``, its errors naming elements by their index in the caller's arrays (:func:`_renamed`)."""
+    try:
+        return call()
+    except DeepfuseError as exc:
+        new = _renamed(exc, args)
+        if new is exc:
+            raise
+        raise new from None
 
 
 def _quat(q: Any, name: str) -> np.ndarray:
@@ -73,13 +139,20 @@ def hamilton_raw(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def multiply(a: Any, b: Any, *, num_threads: int | None = None) -> np.ndarray:
     """Hamilton product ``a ⊗ b`` of (..., 4) arrays (broadcasting) -> (..., 4).
 
-    Zero quaternions raise :class:`~deepfuse.errors.QuaternionError` naming ``a[i]`` or ``b[i]``
-    (``i`` the flat index after broadcasting); tiny non-zero ones are multiplied as they are."""
-    a, b = _quat(a, "a"), _quat(b, "b")
+    Zero quaternions raise :class:`~deepfuse.errors.QuaternionError` naming ``a[i, j]`` or
+    ``b[i, j]`` (the index into that argument as given, before broadcasting); tiny non-zero ones
+    are multiplied as they are."""
+    a0, b0 = _quat(a, "a"), _quat(b, "b")
     try:
-        a, b = np.broadcast_arrays(a, b)
+        a, b = np.broadcast_arrays(a0, b0)
     except ValueError as exc:
-        raise ShapeError(f"a, b: shapes {a.shape} and {b.shape} do not broadcast") from exc
+        raise ShapeError(f"a, b: shapes {a0.shape} and {b0.shape} do not broadcast") from exc
+    lead = a.shape[:-1]
+    return _named(lambda: _multiply(a, b, num_threads), a=(a0, lead, (4,)), b=(b0, lead, (4,)))
+
+
+def _multiply(a: np.ndarray, b: np.ndarray, num_threads: int | None) -> np.ndarray:
+    """:func:`multiply` of broadcast (..., 4) float64 ``a``, ``b`` (errors name flat rows)."""
     shape = a.shape
     fa, fb = np.ascontiguousarray(a).reshape(-1, 4), np.ascontiguousarray(b).reshape(-1, 4)
     threads = resolve(num_threads)
@@ -100,6 +173,11 @@ def multiply(a: Any, b: Any, *, num_threads: int | None = None) -> np.ndarray:
 def conjugate(q: Any) -> np.ndarray:
     """Conjugate ``(w, -x, -y, -z)``; the inverse of a unit quaternion. (..., 4) -> (..., 4)."""
     q = _quat(q, "q")
+    return _named(lambda: _conjugate(q), q=(q, q.shape[:-1], (4,)))
+
+
+def _conjugate(q: np.ndarray) -> np.ndarray:
+    """:func:`conjugate` of (..., 4) float64 ``q`` (errors name flat rows)."""
     flat = q.reshape(-1, 4)
     try:
         return _ext.quat_conjugate(flat).reshape(q.shape)
@@ -118,6 +196,11 @@ def normalize(q: Any) -> np.ndarray:
     Tiny non-zero quaternions, whose sum of squares underflows, are divided by their largest
     component first, as the core does for any norm outside ``SAFE_NORM_RANGE``."""
     q = _quat(q, "q")
+    return _named(lambda: _normalize(q), q=(q, q.shape[:-1], (4,)))
+
+
+def _normalize(q: np.ndarray) -> np.ndarray:
+    """:func:`normalize` of (..., 4) float64 ``q`` (errors name flat rows)."""
     flat = q.reshape(-1, 4)
     try:
         return _ext.quat_normalize(flat).reshape(q.shape)
@@ -165,13 +248,19 @@ def rotate(q: Any, v: Any, *, num_threads: int | None = None) -> np.ndarray:
     qb = np.ascontiguousarray(np.broadcast_to(q, shape + (4,))).reshape(-1, 4)
     vb = np.ascontiguousarray(np.broadcast_to(v, shape + (3,))).reshape(-1, 3)
     threads = resolve(num_threads)
-    return _unit_checked(qb, "q", lambda f: _ext.quat_rotate(f, vb, threads)).reshape(shape + (3,))
+
+    def core(f: np.ndarray) -> np.ndarray:
+        return _ext.quat_rotate(f, vb, threads)
+
+    out = _named(lambda: _unit_checked(qb, "q", core), q=(q, shape, (4,)), v=(v, shape, (3,)))
+    return out.reshape(shape + (3,))
 
 
 def to_matrix(q: Any) -> np.ndarray:
     """(..., 4) unit quaternions -> (..., 3, 3) rotation matrices."""
     q = _quat(q, "q")
-    return _unit_checked(q.reshape(-1, 4), "q", _ext.quat_to_matrix).reshape(q.shape[:-1] + (3, 3))
+    out = _named(lambda: _unit_checked(q.reshape(-1, 4), "q", _ext.quat_to_matrix), q=(q, q.shape[:-1], (4,)))
+    return out.reshape(q.shape[:-1] + (3, 3))
 
 
 def from_matrix(m: Any) -> np.ndarray:
@@ -179,7 +268,8 @@ def from_matrix(m: Any) -> np.ndarray:
     m = as_float_array(m, "m")
     if m.ndim < 2 or m.shape[-2:] != (3, 3):
         raise ShapeError(f"m: expected shape (..., 3, 3), got {m.shape}")
-    return _ext.quat_from_matrix(m.reshape(-1, 3, 3)).reshape(m.shape[:-2] + (4,))
+    out = _named(lambda: _ext.quat_from_matrix(m.reshape(-1, 3, 3)), m=(m, m.shape[:-2], (3, 3)))
+    return out.reshape(m.shape[:-2] + (4,))
 
 
 def identity(shape: int | tuple[int, ...] = ()) -> np.ndarray:

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -161,17 +162,19 @@ def _foreground(mattes: torch.Tensor, threshold: float) -> torch.Tensor:
     return mattes >= threshold
 
 
-def _check_finite(mattes: torch.Tensor) -> None:
-    """NonFiniteError naming ``mattes[f][k]`` where (N, K, H, W) floating ``mattes`` hold NaN or
-    infinity. One reduction on the device (``aminmax``, which propagates NaN: no bool copy of the
-    mattes) and one read of its two values, the only host sync here; the search for the frame and
-    camera runs only on failure."""
+def _check_finite(mattes: torch.Tensor, single: bool = False) -> None:
+    """NonFiniteError naming ``mattes[f][k]`` (``mattes[k]`` for a ``single`` frame's call)
+    where (N, K, H, W) floating ``mattes`` hold NaN or infinity. One reduction on the device
+    (``aminmax``, which propagates NaN: no bool copy of the mattes) and one read of its two
+    values, the only host sync here; the search for the frame and camera runs only on failure."""
     if not mattes.is_floating_point() or not mattes.numel():
         return
     if bool(torch.isfinite(torch.stack(torch.aminmax(mattes))).all()):
         return
     f, k = (int(i) for i in torch.nonzero(~torch.isfinite(mattes).flatten(2).all(dim=2))[0])
-    raise NonFiniteError(f"mattes[{f}][{k}]: holds NaN or infinity")
+    raise NonFiniteError(
+        f"mattes[{k}]: holds NaN or infinity" if single else f"mattes[{f}][{k}]: holds NaN or infinity"
+    )
 
 
 def multi_channel_volume_batch_torch(
@@ -186,9 +189,16 @@ def multi_channel_volume_batch_torch(
     """
     if not isinstance(mattes, torch.Tensor):
         raise DTypeError(f"mattes: expected a torch.Tensor, got {type(mattes).__name__}")
-    cams = camera_list(cameras)
+    return _batch_torch(mattes, camera_list(cameras), grids, threshold, single=False)
+
+
+def _batch_torch(mattes: torch.Tensor, cams: list[Camera], grids: Any, threshold: float, single: bool) -> torch.Tensor:
+    """:func:`multi_channel_volume_batch_torch` of (N, K, H, W) ``mattes``; ``single``: the call is
+    :func:`multi_channel_volume_torch`'s (N = 1), whose errors name ``mattes[k]`` and (K, H, W)."""
     if mattes.ndim != 4 or mattes.shape[1] != len(cams):
-        raise ShapeError(f"mattes: expected (N, {len(cams)}, H, W), got shape {tuple(mattes.shape)}")
+        shape = tuple(mattes.shape[1:]) if single else tuple(mattes.shape)
+        want = f"({len(cams)}, H, W)" if single else f"(N, {len(cams)}, H, W)"
+        raise ShapeError(f"mattes: expected {want}, got shape {shape}")
     n, k, h, w = mattes.shape
     for c in cams:
         if (c.width, c.height) != (w, h):
@@ -204,7 +214,7 @@ def multi_channel_volume_batch_torch(
     thr = check_threshold(threshold)
     r = gl[0].resolution if gl else 0
     dev = mattes.device
-    _check_finite(mattes)
+    _check_finite(mattes, single)
     fg = _foreground(mattes, thr).reshape(n, k, h * w)
     pnp = _camera_params(cams)
     params = torch.as_tensor(pnp, device=dev)
@@ -228,4 +238,4 @@ def multi_channel_volume_torch(
         raise DTypeError(f"mattes: expected a torch.Tensor, got {type(mattes).__name__}")
     if mattes.ndim != 3:
         raise ShapeError(f"mattes: expected (K, H, W), got shape {tuple(mattes.shape)}")
-    return multi_channel_volume_batch_torch(mattes.unsqueeze(0), cameras, grid, threshold)[0]
+    return _batch_torch(mattes.unsqueeze(0), camera_list(cameras), grid, threshold, single=True)[0]

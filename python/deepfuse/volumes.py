@@ -146,7 +146,6 @@ def multi_channel_volume_batch(
     cams = camera_list(cameras)
     packed = pack_cameras(cams)
     thr = _check_threshold(threshold)
-    k = len(cams)
     if isinstance(mattes, np.ndarray):
         if mattes.ndim != 4:
             raise ShapeError(f"mattes: expected (N, K, H, W), got shape {mattes.shape}")
@@ -155,13 +154,31 @@ def multi_channel_volume_batch(
         frames = list(mattes)
     else:
         raise DTypeError(f"mattes: expected an array or a list of frames, got {type(mattes).__name__}")
+    return _mcv_frames(frames, cams, packed, thr, grids, num_threads, method, single=False)
+
+
+def _mcv_frames(
+    frames: list,
+    cams: list[Camera],
+    packed: np.ndarray,
+    thr: float,
+    grids: Any,
+    num_threads: int | None,
+    method: str,
+    single: bool,
+) -> np.ndarray:
+    """The volumes of :func:`multi_channel_volume_batch` of N ``frames`` (each a (K, H, W) array or
+    a list of K mattes), once ``method``, the cameras (``packed``: :func:`pack_cameras`) and the
+    threshold ``thr`` are checked. ``single``: the one frame of :func:`multi_channel_volume`,
+    whose mattes the messages call ``mattes[c]`` (else ``mattes[f][c]``, f the frame)."""
+    k = len(cams)
     n = len(frames)
     gl = _grid_list(grids, n)
     flat: list[np.ndarray] = []
     thresholds: list[int] = []
     for f, frame in enumerate(frames):
-        for c, m in enumerate(_frame_list(frame, f"mattes[{f}]", k)):
-            arr, t = _binary_matte(m, f"mattes[{f}][{c}]", cams[c], thr)
+        for c, m in enumerate(_frame_list(frame, "mattes" if single else f"mattes[{f}]", k)):
+            arr, t = _binary_matte(m, f"mattes[{c}]" if single else f"mattes[{f}][{c}]", cams[c], thr)
             flat.append(arr)
             thresholds.append(t)
     if n == 0:
@@ -190,7 +207,9 @@ def multi_channel_volume(
         raise DTypeError(f"grid: expected a deepfuse.VoxelGrid, got {type(grid).__name__}")
     cams = camera_list(cameras)
     frame = _frame_list(mattes, "mattes", len(cams))
-    return multi_channel_volume_batch([frame], cams, grid, threshold, num_threads=num_threads, method=method)[0]
+    _check_method(method)
+    packed, thr = pack_cameras(cams), _check_threshold(threshold)
+    return _mcv_frames([frame], cams, packed, thr, grid, num_threads, method, single=True)[0]
 
 
 def _packed_frames(frames: Any, cams: list[Camera], single: bool = False) -> list[list[PackedMatte]]:

@@ -61,6 +61,7 @@ import errno
 import hashlib
 import json
 import logging
+import operator
 import os
 import time
 import zlib
@@ -73,7 +74,8 @@ from typing import Any
 import numpy as np
 
 from .._atomic import atomic_write_json, file_lock, fsync_dir, is_disk_full, temp_name
-from ..errors import ArgumentError, DeepfuseError, FormatError, ShapeError
+from .._validate import short_repr
+from ..errors import ArgumentError, DeepfuseError, DTypeError, FormatError, ShapeError
 from ..geometry import Camera, VoxelGrid
 from ..packed import PackedMatte, unpack_matte
 from ..sample import DATASETS, Sample
@@ -801,6 +803,18 @@ def _check_version(version: Any, where: Path) -> None:
         )
 
 
+def _as_index(index: Any) -> int:
+    """``index`` as an int: a Python or numpy integer (anything with ``__index__``, not a bool);
+    else :class:`~deepfuse.errors.DTypeError` naming ``index`` (``int()`` would truncate 1.5 to 1
+    and take ``True`` or ``"3"``)."""
+    if not isinstance(index, (bool, np.bool_)):
+        try:
+            return operator.index(index)
+        except TypeError:
+            pass
+    raise DTypeError(f"index: expected an integer (int or numpy integer), got {short_repr(index)}")
+
+
 class ShardDataset:
     """Indexable, torch-free dataset over converted shards (one item per frame).
 
@@ -819,7 +833,10 @@ class ShardDataset:
     ``ds[i]`` is a :class:`~deepfuse.sample.Sample` with the mattes unpacked (bool arrays),
     ``camera_mask`` and a grid ``center``; ``ds.packed(i)`` the K packed mattes; ``ds.row(i)`` every
     stored array as a dict; ``ds.volume(i, grid)`` the multi-channel volume on any grid
-    (:func:`voxelize_packed`).
+    (:func:`voxelize_packed`). Every method taking a frame index ``i`` (also :meth:`locate`,
+    :meth:`cameras_at`) takes an int or numpy integer, negative from the end; a bool, float or
+    string raises :class:`~deepfuse.errors.DTypeError` (a ``TypeError``), one out of range
+    ``IndexError``.
 
     Files are opened lazily, per process (a forked DataLoader worker reopens its own handles),
     and the object pickles without them. Nothing is read at construction beyond the manifest.
@@ -920,8 +937,12 @@ class ShardDataset:
         return check_threshold(self.threshold, threshold, self.root)
 
     def _shard_index(self, index: int) -> tuple[int, int]:
+        """(shard, row) of a dataset index: an int or numpy integer (negative from the end), as
+        :meth:`deepfuse.data.totalcapture.TCSequence.frame` takes; a bool, float, string or other
+        value is a :class:`~deepfuse.errors.DTypeError` (a ``TypeError``) naming ``index``, one
+        out of range an ``IndexError``."""
         n = len(self)
-        i = int(index)
+        i = _as_index(index)
         if i < 0:
             i += n
         if not 0 <= i < n:
@@ -996,7 +1017,7 @@ class ShardDataset:
         ``center_voxels`` int, ``joint_visible`` (K, J) bool, ``index`` int.
         """
         if isinstance(index, slice):
-            raise TypeError("ShardDataset indices must be integers (use range(...) for several)")
+            raise DTypeError(f"index: expected an integer, got a slice {index!r} (use range(...) for several)")
         s, row = self._shard_index(index)
         info = self.shards[s]
         f = self._file(s)
