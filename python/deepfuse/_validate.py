@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 import os
 from pathlib import Path
 from typing import Any
@@ -48,14 +49,20 @@ def float_vector(x: Any, n: int, name: str) -> np.ndarray:
     return arr
 
 
+def is_bool(x: Any) -> bool:
+    """Whether ``x`` is a bool: a Python or numpy bool, or a 0-d bool array (never a number here)."""
+    return isinstance(x, (bool, np.bool_)) or (isinstance(x, np.ndarray) and x.ndim == 0 and x.dtype == np.bool_)
+
+
 def int_value(x: Any) -> int | None:
-    """``x`` as an int if it is an integer: a Python or numpy integer, or a real number with an
-    integral value (``2.0``, a 0-d array); else None (bools, strings, None, NaN, infinities,
-    fractions, complex numbers, arrays of one or more dimensions, anything else)."""
-    if isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_)):
+    """``x`` as an int if it is an integer: a Python or numpy integer (any ``numbers.Integral``
+    but a bool), or a real number with an integral value (``2.0``, a 0-d array); else None
+    (bools, 0-d bool arrays included, strings, None, NaN, infinities, fractions, complex numbers,
+    arrays of one or more dimensions, anything else)."""
+    if isinstance(x, numbers.Integral) and not isinstance(x, (bool, np.bool_)):  # int, np.integer, ...
         return int(x)
     f = float_value(x)
-    if f is None or isinstance(x, (bool, np.bool_)) or not f.is_integer():
+    if f is None or is_bool(x) or not f.is_integer():
         return None
     return int(f)
 
@@ -75,13 +82,57 @@ def float_value(x: Any) -> float | None:
         return None
 
 
+def check_int(
+    x: Any,
+    name: str,
+    low: int | None = None,
+    high: int | None = None,
+    *,
+    requirement: str | None = None,
+    message: str | None = None,
+) -> int:
+    """``x`` as a Python int in ``low..high`` (a bound that is None: no limit on that side): the
+    one integer check of the library's arguments, fields and options.
+
+    Accepted: a Python or numpy integer, or a real number with an integral value (``2.0``,
+    ``np.float32(3)``, a 0-d numeric array); see :func:`int_value`. Refused with
+    :class:`DTypeError` (a ``TypeError``): a value that is no real number (None, a string or
+    bytes, a complex number, a list, an array of one or more dimensions) and every bool (Python,
+    numpy or a 0-d bool array: ``True`` is no count). Refused with :class:`ArgumentError` (a
+    ``ValueError``): a fraction, NaN, an infinity, a number too large for a float that is no
+    integer, or a value outside ``low..high``.
+
+    Both read ``"<name>: <requirement>, got <x>"`` (``x`` by :func:`short_repr`), the requirement
+    by default ``"expected an integer"``, ``"expected an integer >= <low>"``, ``"expected an
+    integer <= <high>"`` or ``"expected an integer in <low>..<high>"``; pass ``requirement`` to
+    word it otherwise (``"must be a positive integer"``), or ``message`` for the whole text (a
+    message about more than this one value, such as a whole list)."""
+    v = None if is_bool(x) else int_value(x)
+    if v is not None and (low is None or v >= low) and (high is None or v <= high):
+        return v
+    if message is None:
+        if requirement is None:
+            if low is None and high is None:
+                requirement = "expected an integer"
+            elif high is None:
+                requirement = f"expected an integer >= {low}"
+            else:
+                requirement = (
+                    f"expected an integer <= {high}" if low is None else f"expected an integer in {low}..{high}"
+                )
+        message = f"{name}: {requirement}, got {short_repr(x)}"
+    if v is None and (is_bool(x) or (float_value(x) is None and not isinstance(x, numbers.Real))):
+        raise DTypeError(message)
+    raise ArgumentError(message)
+
+
 def as_int(x: Any, name: str, *, minimum: int | None = None, error: type[Exception] = ArgumentError) -> int:
-    """``x`` as an int (see :func:`int_value`), at least ``minimum``; else ``error`` naming ``name``."""
-    v = int_value(x)
-    if v is None or (minimum is not None and v < minimum):
-        want = "an integer" if minimum is None else f"an integer >= {minimum}"
-        raise error(f"{name}: expected {want}, got {x!r}")
-    return v
+    """``x`` as an int, at least ``minimum``, by :func:`check_int` (same values accepted, same
+    message), but with every failure, a wrong type included, raised as ``error`` naming ``name``."""
+    try:
+        return check_int(x, name, minimum)
+    except (ArgumentError, DTypeError) as exc:
+        raise error(str(exc)) from None
 
 
 def as_finite_float(x: Any, name: str, *, positive: bool = False, error: type[Exception] = ArgumentError) -> float:
@@ -101,9 +152,10 @@ def check_threshold(threshold: Any, name: str = "threshold") -> float:
 
 
 def as_bool(x: Any, name: str) -> bool:
-    """``x`` as a bool: a Python or numpy bool, or an integer-valued 0 or 1 (``1``, ``0.0``, a 0-d
-    array); else :class:`ArgumentError` ``"<name>: expected True or False"``."""
-    if isinstance(x, (bool, np.bool_)):
+    """``x`` as a bool: a Python or numpy bool (or a 0-d bool array), or an integer-valued 0 or 1
+    (``1``, ``0.0``, a 0-d numeric array); else :class:`ArgumentError` ``"<name>: expected True
+    or False"``."""
+    if is_bool(x):
         return bool(x)
     if int_value(x) in (0, 1):
         return bool(int_value(x))

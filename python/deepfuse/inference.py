@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from ._validate import as_float_array, check_finite, short_repr
-from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError
+from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError, UnknownKeyError
 from .geometry import bone_directions_local, camera_list, local_to_world, world_to_local
 from .model import real_tensor
 from .sample import InputSpec, Sample, joint_set_for
@@ -387,14 +387,21 @@ def model_input(
     camera_mask : optional (K,) 0/1 weights: the channels of cameras left out are zeroed.
     An empty batch (no sample, or a collated batch of 0 volumes) gives a :class:`ModelInput` of
     B = 0 (as :func:`voxelise` and :meth:`Estimator.predict_batch` do).
-    Raises :class:`~deepfuse.errors.GridError` when the volumes are not on the spec's grid,
+    Raises :class:`~deepfuse.errors.UnknownKeyError` (a ``KeyError``) for a collated batch
+    without an ``mcv`` key, :class:`~deepfuse.errors.DTypeError` for an ``mcv`` that is no
+    numeric array, :class:`~deepfuse.errors.GridError` when the volumes are not on the spec's grid,
     :class:`~deepfuse.errors.ShapeError` naming ``camera_mask``, ``center`` or ``yaw`` when
     their sizes do not match the K cameras or the B volumes, and
     :class:`~deepfuse.errors.ArgumentError` for a device deepfuse cannot use.
     """
     dev = resolve_device(device)
+    if isinstance(batch, Mapping) and "mcv" not in batch:
+        raise UnknownKeyError(
+            f"model_input: the batch has no 'mcv' key (the volumes, (B, K, R, R, R)); its keys are "
+            f"{short_repr(list(batch), 400)}"
+        )
     b = _from_samples(list(batch), spec, config, num_threads) if not isinstance(batch, Mapping) else batch
-    mcv = b["mcv"] if isinstance(b["mcv"], torch.Tensor) else torch.as_tensor(np.asarray(b["mcv"]))
+    mcv = b["mcv"] if isinstance(b["mcv"], torch.Tensor) else real_tensor(b["mcv"], "model_input: mcv")
     if mcv.dim() != 5 or mcv.shape[1] != spec.num_cameras:
         raise ShapeError(f"model_input: mcv must be (B, {spec.num_cameras}, R, R, R), got {tuple(mcv.shape)}")
     if mcv.shape[-1] != spec.resolution:

@@ -38,6 +38,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ._validate import check_int as _check_int
 from ._validate import float_value as _float_value
 from ._validate import short_repr as _short
 from .errors import ArgumentError, DTypeError, ShapeError
@@ -116,12 +117,13 @@ def soft_argmax_3d(heatmaps: torch.Tensor, theta: float = 3.0) -> torch.Tensor:
     theta : softmax temperature multiplier (paper default 3; larger -> closer to hard argmax).
     Returns (B, J, 3) continuous voxel indices ``(i, j, k)`` in the heatmap's index space, in
     float64 for float64 heatmaps and float32 otherwise (also under autocast: 16-bit heatmaps
-    are upcast). Convert to mm with :func:`index_to_local`.
+    are upcast); (0, J, 3) for an empty batch. Convert to mm with :func:`index_to_local`.
     """
     _check_heatmaps(heatmaps)
     b, j, d1, d2, d3 = heatmaps.shape
     h = heatmaps if heatmaps.dtype in (torch.float32, torch.float64) else heatmaps.float()
-    p = torch.softmax(theta * h.reshape(b, j, -1), dim=-1).reshape(b, j, d1, d2, d3)
+    # the voxel count is spelled out: reshape(b, j, -1) is ambiguous for an empty batch (b == 0)
+    p = torch.softmax(theta * h.reshape(b, j, d1 * d2 * d3), dim=-1).reshape(b, j, d1, d2, d3)
     coords = []
     for axis, n in ((2, d1), (3, d2), (4, d3)):
         other = tuple(a for a in (2, 3, 4) if a != axis)
@@ -134,11 +136,12 @@ def soft_argmax_3d(heatmaps: torch.Tensor, theta: float = 3.0) -> torch.Tensor:
 def hard_argmax_3d(heatmaps: torch.Tensor) -> torch.Tensor:
     """Index of each heatmap's maximum (first one on ties), not differentiable.
 
-    heatmaps : (B, J, D1, D2, D3). Returns (B, J, 3) float32 indices ``(i, j, k)`` (whole numbers).
+    heatmaps : (B, J, D1, D2, D3). Returns (B, J, 3) float32 indices ``(i, j, k)`` (whole numbers),
+    (0, J, 3) for an empty batch.
     """
     _check_heatmaps(heatmaps)
     b, j, d1, d2, d3 = heatmaps.shape
-    flat = heatmaps.detach().reshape(b, j, -1).argmax(dim=-1)
+    flat = heatmaps.detach().reshape(b, j, d1 * d2 * d3).argmax(dim=-1)  # not -1: ambiguous for b == 0
     i = flat // (d2 * d3)
     jj = (flat // d3) % d2
     k = flat % d3
@@ -292,26 +295,12 @@ _REAL_FIELDS = ("voxel_size", "heatmap_sigma", "bone_radius", "bone_max_length",
 
 
 def _config_int(name: str, value: Any, what: str, lowest: int | None = None, message: str | None = None) -> int:
-    """``DeepFuseConfig.<name>`` as an ``int`` (>= ``lowest`` unless None): an integer (Python or
-    NumPy) or a float holding one. Raises DTypeError for a non-number or a bool, ArgumentError
-    for a fraction, a non-finite float or a value below ``lowest``; ``message`` replaces the
-    default ``"DeepFuseConfig.<name>: must be <what>, got <value>"``."""
-    msg = message or f"DeepFuseConfig.{name}: must be {what}, got {_short(value)}"
-    if _is_bool(value) or not isinstance(value, numbers.Real):
-        raise DTypeError(msg)
-    if isinstance(value, numbers.Integral):
-        n = int(value)
-    else:
-        try:
-            f = float(value)
-        except OverflowError:
-            raise ArgumentError(msg) from None
-        if not (math.isfinite(f) and f.is_integer()):
-            raise ArgumentError(msg)
-        n = int(f)
-    if lowest is not None and n < lowest:
-        raise ArgumentError(msg)
-    return n
+    """``DeepFuseConfig.<name>`` as an ``int`` (>= ``lowest`` unless None) by
+    :func:`deepfuse._validate.check_int`: an integer (Python or NumPy) or a real number holding
+    one. DTypeError for a non-number or a bool, ArgumentError for a fraction, a non-finite number
+    or a value below ``lowest``, reading ``"DeepFuseConfig.<name>: must be <what>, got <value>"``
+    (``message``: this text instead)."""
+    return _check_int(value, f"DeepFuseConfig.{name}", lowest, requirement=f"must be {what}", message=message)
 
 
 def _config_real(name: str, value: Any, what: str) -> float:
@@ -789,6 +778,7 @@ class DeepFuse(nn.Module):
         non-tensor or complex ``mcv`` or a non-numeric ``bone_dirs`` raises
         :class:`~deepfuse.errors.DTypeError`, a wrong shape :class:`~deepfuse.errors.ShapeError`,
         a missing ``bone_dirs`` :class:`~deepfuse.errors.ArgumentError`, each naming the argument.
+        An empty batch (B = 0) gives the outputs below with B = 0 (nothing to compute).
         Returns a dict of
             ``j1``, ``j2`` : (B, J, 3) stage-1 / stage-2 joints, grid-local mm;
             ``heatmaps1``, ``heatmaps2`` : (B, J, D, D, D) unnormalised heatmap scores;
