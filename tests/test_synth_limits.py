@@ -313,7 +313,7 @@ def test_cli_out_is_a_file(tmp_path, capsys):
     assert cli_main(["synth", str(afile), "--subjects", "4", "--sequences", "walking2", "--frames", "2",
                      "--no-progress"]) == 2  # fmt: skip
     err = capsys.readouterr().err
-    assert f"deepfuse synth: error: generate: out_dir: {afile} is a file, not a folder" in err
+    assert f"deepfuse synth: error: OUT: {afile} is a file, not a folder" in err
     assert len(err.strip().splitlines()) == 1 and afile.read_text() == "keep"
 
 

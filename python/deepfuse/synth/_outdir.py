@@ -122,10 +122,13 @@ def prepare(out: Path, request: dict, record: str, overwrite: bool | None) -> No
         return
     if same:
         return
+    from .pipeline import argument_name
+
+    how = argument_name("overwrite", "the Python API's overwrite=True")  # "--overwrite" for the command line
     msg = (
         f"{out}: already holds another generated dataset ({names}); writing into it would mix old and new "
         "data (stale sequences, a camera with both a video and a PNG folder). Choose an empty folder, or "
-        "delete those entries first (the Python API's overwrite=True does that, and deletes nothing else)"
+        f"delete those entries first ({how} does that, and deletes nothing else)"
     )
     if overwrite is None:
         log.warning("%s; files of the same names are replaced", msg)

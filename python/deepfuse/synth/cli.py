@@ -89,9 +89,22 @@ def _run_h36m(args: argparse.Namespace) -> int:
     return 0
 
 
+#: The generators' arguments by the names a command-line user typed them (their errors name these)
+CLI_NAMES = {"out_dir": "OUT", "subjects": "--subjects", "sequences": "--sequences", "actions": "--sequences",
+             "frames": "--frames", "seed": "--seed", "render_scale": "--render-scale", "matte_format": "--format",
+             "workers": "--workers", "crf": "--crf", "overwrite": "--overwrite", "calibration": "--calibration"}  # fmt: skip
+
+
 def run_cli(args: argparse.Namespace) -> int:
-    if args.dataset == "h36m":
-        return _run_h36m(args)
+    """``deepfuse synth``: errors about an argument name the option (``--sequences``), not the
+    Python parameter (``generate: sequences``)."""
+    from .pipeline import argument_names
+
+    with argument_names(CLI_NAMES):
+        return _run_h36m(args) if args.dataset == "h36m" else _run_totalcapture(args)
+
+
+def _run_totalcapture(args: argparse.Namespace) -> int:
     from .imus import ImuNoise
     from .pipeline import PRESETS, check_frames, check_render_scale, check_sequence_name, generate
     from .render import MatteNoise

@@ -74,7 +74,7 @@ from ..skeleton import H36M_ACTIONS, H36M_NUM_JOINTS_RAW, h36m_action, h36m_from
 from . import body as _body
 from . import motion as _motion
 from ._outdir import check_out_dir
-from .pipeline import check_frames, check_noise, check_seed, check_subject, subject_list
+from .pipeline import argument_name, check_frames, check_noise, check_seed, check_subject, subject_list
 from .render import MatteNoise, MatteRenderer
 
 __all__ = [
@@ -197,17 +197,18 @@ def sequence_names(subject: int, actions: Iterable[str] | None = None) -> list[t
         raise ArgumentError(f"subject: expected one of {list(SEQUENCE_NAMES)}, got {subject!r}")
     want = list(H36M_ACTIONS)
     if actions is not None:
+        where = argument_name("actions", "actions")  # "--sequences" for deepfuse synth (argument_names)
         if not isinstance(actions, (str, Iterable)) or isinstance(actions, (bytes, Mapping)):
-            raise DTypeError(f"actions: expected an action name or a list of them, got {actions!r}")
+            raise DTypeError(f"{where}: expected an action name or a list of them, got {actions!r}")
         want = []
         for i, a in enumerate([actions] if isinstance(actions, str) else actions):
             if not isinstance(a, str):
                 raise DTypeError(
-                    f"actions[{i}]: expected a Human3.6M action name (str), got {a!r} ({type(a).__name__})"
+                    f"{where}[{i}]: expected a Human3.6M action name (str), got {a!r} ({type(a).__name__})"
                 )
             canon = h36m_action(a)
             if canon is None:
-                raise ArgumentError(f"actions: unknown Human3.6M action {a!r}; expected one of {list(H36M_ACTIONS)}")
+                raise ArgumentError(f"{where}: unknown Human3.6M action {a!r}; expected one of {list(H36M_ACTIONS)}")
             want.append(canon)
     out: list[tuple[str, int, str]] = []
     for action, pair in zip(H36M_ACTIONS, SEQUENCE_NAMES[s]):
@@ -229,8 +230,10 @@ def find_calibration_dir(path: str | os.PathLike | None = None) -> Path:
     p = Path(path)
     for name in ("camera-parameters.json", "cameras.h5"):
         if not (p / name).is_file():
+            flag = argument_name("calibration", "")  # "--calibration" for deepfuse synth (argument_names)
+            how = f"{flag} <folder" if flag else "calibration=<folder"
             raise FormatError(
-                f"no {name} in the calibration folder (pass calibration=<folder with the real Human3.6M "
+                f"no {name} in the calibration folder (pass {how} with the real Human3.6M "
                 "camera-parameters.json and cameras.h5> or set DEEPFUSE_H36M_CALIBRATION)",
                 p,
             )
@@ -605,9 +608,9 @@ def generate_h36m(
     """
     from ..data.h36m import load_cameras
 
-    out = check_out_dir(out_dir, "out_dir")
+    out = check_out_dir(out_dir, argument_name("out_dir", "out_dir"))
     subs, n, rs = _check_args(subjects, frames, render_scale)
-    seed = check_seed(seed)
+    seed = check_seed(seed, argument_name("seed", "seed"))
     if isinstance(actions, Iterable) and not isinstance(actions, (str, bytes, Mapping)):
         actions = list(actions)  # read once (an iterator would be used up by the first subject)
     jobs = [
@@ -616,11 +619,14 @@ def generate_h36m(
         for a, k, name in sequence_names(s, actions)
     ]
     if not jobs:
-        raise ArgumentError(f"actions: expected at least one Human3.6M action, got {actions!r}")
-    check_noise(noise, MatteNoise, "noise")
-    progress = as_bool(progress, "progress")
-    overwrite = None if overwrite is None else as_bool(overwrite, "overwrite")
-    src = find_calibration_dir(None if calibration is None else as_path(calibration, "calibration", "folder"))
+        raise ArgumentError(
+            f"{argument_name('actions', 'actions')}: expected at least one Human3.6M action, got {actions!r}"
+        )
+    check_noise(noise, MatteNoise, argument_name("noise", "noise"))
+    progress = as_bool(progress, argument_name("progress", "progress"))
+    overwrite = None if overwrite is None else as_bool(overwrite, argument_name("overwrite", "overwrite"))
+    where = argument_name("calibration", "calibration")
+    src = find_calibration_dir(None if calibration is None else as_path(calibration, where, "folder"))
     calib = load_cameras(src / "camera-parameters.json", subs)
     from ._outdir import prepare, record_start
 
@@ -656,18 +662,20 @@ def generate_h36m(
 def _check_args(subjects: Sequence[int | str], frames: int, render_scale: float) -> tuple[list[int], int, float]:
     """Validated ``(sorted subject ids, frames, render_scale)`` of :func:`generate_h36m`: one
     subject (``1``, ``"S1"``) or several; DTypeError for a value of the wrong type."""
+    where = argument_name("subjects", "subjects")
     try:
-        subs = sorted(set(subject_list(subjects, "subjects")))
+        subs = sorted(set(subject_list(subjects, where)))
     except ArgumentError:
         subs = []
     if not subs or any(s not in SEQUENCE_NAMES for s in subs):
         shown = list(subjects) if isinstance(subjects, Iterable) and not isinstance(subjects, str) else subjects
-        raise ArgumentError(f"subjects: expected some of {list(SUBJECTS)} (or 'S1', ...), got {shown!r}")
-    n = check_frames(frames, "frames", 2, FPS)
+        raise ArgumentError(f"{where}: expected some of {list(SUBJECTS)} (or 'S1', ...), got {shown!r}")
+    n = check_frames(frames, argument_name("frames", "frames"), 2, FPS)
     rs = float_value(render_scale)
+    where = argument_name("render_scale", "render_scale")
     if rs is None or isinstance(render_scale, (bool, np.bool_)):
-        raise DTypeError(f"render_scale: expected a number, got {render_scale!r} ({type(render_scale).__name__})")
-    check_h36m_render_scale(rs, "render_scale", render_scale)
+        raise DTypeError(f"{where}: expected a number, got {render_scale!r} ({type(render_scale).__name__})")
+    check_h36m_render_scale(rs, where, render_scale)
     return subs, n, rs
 
 

@@ -21,20 +21,22 @@ number of worker processes: the same seed gives byte-identical text files.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import operator
 import os
 import re
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextvars import ContextVar
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .._validate import as_bool, float_value, int_value
+from .._validate import as_bool, check_int, float_value, int_value, short_repr
 from ..errors import ArgumentError, DTypeError
 from ..geometry import Camera
 from ..skeleton import IMU_JOINT, TC_JOINTS
@@ -59,6 +61,8 @@ __all__ = [
     "MAX_FRAMES",
     "check_frames",
     "check_sequence_name",
+    "argument_names",
+    "argument_name",
 ]
 
 #: the TotalCapture split (docs/data.md).
@@ -99,6 +103,41 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+#: The names the errors of the generators give their arguments, by parameter (set by
+#: :func:`argument_names`; a parameter it does not name keeps its Python name).
+_ARGUMENT_NAMES: ContextVar[Mapping[str, str] | None] = ContextVar("deepfuse_synth_argument_names", default=None)
+
+
+@contextlib.contextmanager
+def argument_names(names: Mapping[str, str]) -> Iterator[None]:
+    """Within the block, an error of :func:`generate`, :func:`resolve_jobs` or
+    :func:`deepfuse.synth.h36m.generate_h36m` about one of the arguments named in ``names`` (by
+    Python parameter: ``"out_dir"``, ``"subjects"``, ``"sequences"``, ``"actions"``,
+    ``"frames"``, ``"overwrite"``, ``"calibration"``, ...) names it by its entry instead:
+    how a command line reports a bad value as the option the user typed, e.g.
+    ``{"out_dir": "OUT", "sequences": "--sequences"}`` turns ``"generate: out_dir: f is a file,
+    not a folder; ..."`` into ``"OUT: f is a file, not a folder; ..."``. Only the messages change
+    (and only in this thread or task: a context variable); the checks are the same."""
+    token = _ARGUMENT_NAMES.set(dict(names))
+    try:
+        yield
+    finally:
+        _ARGUMENT_NAMES.reset(token)
+
+
+def argument_name(param: str, default: str) -> str:
+    """What an error message calls the generators' argument ``param``: its entry in the
+    :func:`argument_names` in force, else ``default`` (the Python API's name for it, such as
+    ``"generate: out_dir"``)."""
+    names = _ARGUMENT_NAMES.get()
+    return default if names is None else names.get(param, default)
+
+
+def _arg(param: str) -> str:
+    """:func:`argument_name` of a parameter of :func:`generate` (default ``"generate: <param>"``)."""
+    return argument_name(param, f"generate: {param}")
+
+
 @dataclass(frozen=True)
 class SequenceJob:
     subject: int
@@ -111,28 +150,15 @@ def _split_of(seq: str) -> str:
     return "test" if seq.lower() in TEST_SEQUENCES else "train"
 
 
-def check_int(value: Any, name: str, low: int, high: int | None = None) -> int:
-    """``value`` as an int in ``low..high`` (``high`` None: no upper bound): a Python or numpy
-    integer, or a real number with an integral value (``2.0``). A value that is no number (a
-    string, None, a bool) raises DTypeError, a fractional, non-finite or out-of-range number
-    ArgumentError; both name ``name``."""
-    want = f"an integer >= {low}" if high is None else f"an integer in {low}..{high}"
-    if isinstance(value, (bool, np.bool_)) or float_value(value) is None:
-        raise DTypeError(f"{name}: expected {want}, got {value!r} ({type(value).__name__})")
-    v = int_value(value)
-    if v is None or v < low or (high is not None and v > high):
-        raise ArgumentError(f"{name}: expected {want}, got {value!r}")
-    return v
-
-
 def check_frames(value: Any, name: str, low: int = 1, fps: float = _motion.FPS) -> int:
-    """``value`` as a frame count in ``low..``:data:`MAX_FRAMES` (see :func:`check_int` for the
-    accepted types); DTypeError / ArgumentError naming ``name``, raised before anything is
-    allocated or written. ``fps`` (Hz) only words the message."""
+    """``value`` as a frame count in ``low..``:data:`MAX_FRAMES` (see
+    :func:`deepfuse._validate.check_int` for the accepted types); DTypeError / ArgumentError
+    naming ``name``, raised before anything is allocated or written. ``fps`` (Hz) only words the
+    message."""
     v = check_int(value, name, low)
     if v > MAX_FRAMES:
         raise ArgumentError(
-            f"{name}: expected an integer in {low}..{MAX_FRAMES}, got {value!r} (the most frames a sequence "
+            f"{name}: expected an integer in {low}..{MAX_FRAMES}, got {short_repr(value)} (the most frames a sequence "
             f"may have: {MAX_FRAMES / fps / 3600:.1f} h at {fps:g} Hz)"
         )
     return v
@@ -230,14 +256,15 @@ def resolve_jobs(subjects: Any, sequences: Any = None, frames: Any = None) -> li
 
     Raises DTypeError for a value of the wrong type, ArgumentError for a bad value (both name it).
     """
-    subjects = subject_list(subjects, "generate: subjects")
+    subjects_name, sequences_name = _arg("subjects"), _arg("sequences")
+    subjects = subject_list(subjects, subjects_name)
     if not subjects:
-        raise ArgumentError("generate: subjects is empty")
+        raise ArgumentError(f"{subjects_name} is empty")
     for s in subjects:
         if s < 1:
-            raise ArgumentError(f"generate: subject indices start at 1, got {s}")
+            raise ArgumentError(f"{subjects_name}: subject indices start at 1, got {s}")
     if len(set(subjects)) != len(subjects):
-        raise ArgumentError(f"generate: duplicate subjects in {subjects}")
+        raise ArgumentError(f"{subjects_name}: duplicate subjects in {subjects}")
     default_frames = 1800
     pairs: list[tuple[int, str]] = []
     if sequences is None or isinstance(sequences, str):
@@ -256,29 +283,34 @@ def resolve_jobs(subjects: Any, sequences: Any = None, frames: Any = None) -> li
         per = _by_subject(sequences, subjects)
         pairs = [(s, q) for s in subjects for q in per.get(s, ())]
     else:
-        seqs = _names(sequences, "generate: sequences")
+        seqs = _names(sequences, sequences_name)
         pairs = [(s, q) for s in subjects for q in seqs]
     if frames is not None and not isinstance(frames, Mapping):
-        frames = check_frames(frames, "generate: frames")
+        frames = check_frames(frames, _arg("frames"))
     jobs = []
     seen: set[tuple[int, str]] = set()
     for s, q in pairs:
         if isinstance(sequences, Mapping):
-            check_sequence_name(q, f"generate: sequences[S{s}]", presets=False)
+            check_sequence_name(q, f"{sequences_name}[S{s}]", presets=False)
         else:
-            check_sequence_name(q, "generate: sequences")
+            check_sequence_name(q, sequences_name)
         if (s, q.lower()) in seen:
-            raise ArgumentError(f"generate: sequence {q!r} is given twice for S{s}")
+            raise ArgumentError(f"{sequences_name}: sequence {q!r} is given twice for S{s}")
         seen.add((s, q.lower()))
         if frames is None:
             n = default_frames
         elif isinstance(frames, Mapping):
-            n = check_frames(frames.get(q, default_frames), f"generate: frames[{q!r}] (S{s} {q})")
+            n = check_frames(frames.get(q, default_frames), f"{_arg('frames')}[{q!r}] (S{s} {q})")
         else:
             n = frames
         jobs.append(SequenceJob(s, q, _split_of(q), n))
     if not jobs:
-        raise ArgumentError("generate: no sequences to generate")
+        why = ""
+        if (sequences is None or isinstance(sequences, str)) and (sequences or "demo") in PRESETS:
+            seen_only = ", ".join(f"S{s}" for s in SEEN_SUBJECTS)
+            why = (f": the preset {sequences or 'demo'!r} has sequences only for the seen subjects {seen_only}, "
+                   f"and {subjects_name} is {', '.join(map(str, subjects))}")  # fmt: skip
+        raise ArgumentError(f"{sequences_name}: no sequences to generate{why}")
     if isinstance(frames, Mapping):
         # A key that names no generated sequence (a typo, a sequence of another preset) would
         # otherwise be ignored without a word.
@@ -286,7 +318,7 @@ def resolve_jobs(subjects: Any, sequences: Any = None, frames: Any = None) -> li
         unknown = [k for k in frames if k not in names]
         if unknown:
             raise ArgumentError(
-                f"generate: frames names sequences that are not generated: {', '.join(map(repr, unknown))} "
+                f"{_arg('frames')} names sequences that are not generated: {', '.join(map(repr, unknown))} "
                 f"(the sequences are {', '.join(sorted(names))})"
             )
     return jobs
@@ -548,9 +580,9 @@ MAX_CHUNK = 4096
 def _check_preset(preset: Any) -> None:
     """DTypeError / ArgumentError unless ``preset`` is one of :data:`X264_PRESETS` (any case)."""
     if not isinstance(preset, str):
-        raise DTypeError(f"generate: preset: expected one of {', '.join(X264_PRESETS)}, got {preset!r}")
+        raise DTypeError(f"{_arg('preset')}: expected one of {', '.join(X264_PRESETS)}, got {preset!r}")
     if preset.lower() not in X264_PRESETS:
-        raise ArgumentError(f"generate: preset: expected one of {', '.join(X264_PRESETS)}, got {preset!r}")
+        raise ArgumentError(f"{_arg('preset')}: expected one of {', '.join(X264_PRESETS)}, got {preset!r}")
 
 
 def check_noise(noise: Any, cls: type, name: str) -> None:
@@ -629,25 +661,25 @@ def generate(
     t_start = time.perf_counter()
     from ._outdir import check_out_dir, prepare, record_start
 
-    out = check_out_dir(out_dir, "generate: out_dir")
+    out = check_out_dir(out_dir, _arg("out_dir"))
     if not isinstance(matte_format, str):
-        raise DTypeError(f"generate: matte_format must be 'mp4' or 'png', got {matte_format!r}")
+        raise DTypeError(f"{_arg('matte_format')} must be 'mp4' or 'png', got {matte_format!r}")
     if matte_format not in ("mp4", "png"):
-        raise ArgumentError(f"generate: matte_format must be 'mp4' or 'png', got {matte_format!r}")
-    rs = check_render_scale(render_scale, "generate: render_scale")
-    seed = check_seed(seed, "generate: seed")
+        raise ArgumentError(f"{_arg('matte_format')} must be 'mp4' or 'png', got {matte_format!r}")
+    rs = check_render_scale(render_scale, _arg("render_scale"))
+    seed = check_seed(seed, _arg("seed"))
     jobs = resolve_jobs(subjects, sequences, frames)
-    workers = None if workers is None else check_int(workers, "generate: workers", 1)
-    crf = check_int(crf, "generate: crf", *CRF_RANGE)
+    workers = None if workers is None else check_int(workers, _arg("workers"), 1)
+    crf = check_int(crf, _arg("crf"), *CRF_RANGE)
     _check_preset(preset)
-    chunk = check_int(chunk, "generate: chunk", 1, MAX_CHUNK)
-    check_noise(matte_noise, _render.MatteNoise, "generate: matte_noise")
-    check_noise(imu_noise, _imus.ImuNoise, "generate: imu_noise")
+    chunk = check_int(chunk, _arg("chunk"), 1, MAX_CHUNK)
+    check_noise(matte_noise, _render.MatteNoise, _arg("matte_noise"))
+    check_noise(imu_noise, _imus.ImuNoise, _arg("imu_noise"))
     progress, frame_mismatch, aux_fields = (
-        as_bool(v, f"generate: {n}")
+        as_bool(v, _arg(n))
         for v, n in ((progress, "progress"), (frame_mismatch, "frame_mismatch"), (aux_fields, "aux_fields"))
     )
-    overwrite = None if overwrite is None else as_bool(overwrite, "generate: overwrite")
+    overwrite = None if overwrite is None else as_bool(overwrite, _arg("overwrite"))
 
     request = {
         "jobs": [[j.subject, j.sequence, j.frames] for j in jobs], "seed": int(seed), "render_scale": rs,
