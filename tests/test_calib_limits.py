@@ -418,7 +418,9 @@ def test_calibrate_needs_two_frames(tmp_path, monkeypatch):
     net, spec = _tiny_weights()
     w = save_weights(net, tmp_path / "w.safetensors", spec)
     _fake_pipeline(monkeypatch, np.full((1, 21), 0.5), np.full((1, 21), 10.0))
-    with pytest.raises(ArgumentError, match="1 frame to calibrate on .*need at least 2.*max-frames"):
+    from deepfuse.evaluation import EmptySelectionError  # a ValueError, exit 1 (it was an ArgumentError, 2)
+
+    with pytest.raises(EmptySelectionError, match="1 frame to calibrate on .*need at least 2.*max-frames"):
         calib.calibrate_weights(w, tmp_path)
     c = np.tile([[0.2], [0.8]], (1, 21))
     e = np.tile([[30.0], [10.0]], (1, 21))

@@ -117,8 +117,9 @@ def test_errors_are_one_line_with_the_file(tmp_path, capsys):
     assert cli.main(["convert", str(missing), str(tmp_path / "o"), "--no-progress"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("deepfuse convert: error: ") and str(missing) in err[0]
-    assert cli.main(["doctor", str(missing)]) == 2
-    assert str(missing) in capsys.readouterr().err
+    assert cli.main(["doctor", str(missing)]) == 1  # a missing input is 1 on every command (it was 2 here)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("deepfuse doctor: error: ") and str(missing) in err[0]
 
 
 def test_log_level_is_set_once_for_the_command_and_restored(monkeypatch):

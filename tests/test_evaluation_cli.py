@@ -318,12 +318,12 @@ def test_calibrate_on_a_capture_root_uses_the_same_validation_frames(tiny_run, t
 
 def test_calibrate_reports_bad_arguments(tiny_run, tmp_path, capsys):
     root, shards, fusion, _ = tiny_run
-    cases = [
-        ([str(tmp_path / "w.pt"), str(shards)], "expected released weights (.safetensors)"),
-        ([str(fusion), str(shards), "--subjects", "9"], "no frames to calibrate on"),
+    cases = [  # a bad value is 2; a selection that leaves no frame is 1, as for predict and convert (it was 2)
+        ([str(tmp_path / "w.pt"), str(shards)], "expected released weights (.safetensors)", 2),
+        ([str(fusion), str(shards), "--subjects", "9"], "no frames to calibrate on", 1),
     ]
-    for argv, needle in cases:
-        assert cli_main(["calibrate", *argv, "--no-progress"]) == 2
+    for argv, needle, code in cases:
+        assert cli_main(["calibrate", *argv, "--no-progress"]) == code
         err = capsys.readouterr().err
         assert err.startswith("deepfuse calibrate: error:") and needle in err, err
     # a command that fails on its files exits 1, as every other command does (it used to be 2)

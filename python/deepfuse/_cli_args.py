@@ -263,7 +263,8 @@ def configure_doctor(p: argparse.ArgumentParser) -> None:
              "(S1/MyPoseFeatures, S1/MySegmentsMat, ...); the layout is detected",
     )  # fmt: skip
     p.add_argument("--manifest", metavar="PATH", default=None,
-                   help="where to write the JSON manifest (default ROOT/doctor_manifest.json; '-' for none)")  # fmt: skip
+                   help="where to write the JSON manifest (default ROOT/doctor_manifest.json; '-' for none); "
+                        "checked before anything runs")  # fmt: skip
     p.add_argument("--subjects", action=_ListAction, item=subject_number, default=None, metavar="1,2,...",
                    help="check only these subjects (default all)")  # fmt: skip
     p.add_argument("--sequences", action=_ListAction, item=_doctor_sequence, default=None, metavar="NAME,...",
@@ -274,7 +275,9 @@ def configure_doctor(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--exact-count", action="store_true", help="count video frames by demuxing, not from the container index"
     )
-    p.add_argument("--cameras", type=_int_at_least(1), default=8, help="expected number of cameras (default 8)")
+    p.add_argument("--cameras", type=_int_at_least(1), default=None,
+                   help="expected number of cameras (default: the layout's, 8 for TotalCapture, 4 per trial for "
+                        "Human3.6M); another count is a warning")  # fmt: skip
     p.add_argument("--strict", action="store_true", help="exit 1 on warnings too")
     p.add_argument("--json", action="store_true", help="print the manifest JSON instead of the table")
     p.add_argument("-v", "--verbose", action="store_true", help="per-sensor and per-camera detail, info-level findings")

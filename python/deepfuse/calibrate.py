@@ -20,7 +20,15 @@ from typing import Any
 
 from ._atomic import check_target
 from .errors import ArgumentError, DTypeError
-from .evaluation import Selection, collect_predictions, load_models, open_source, parse_center_modes, parse_csv_list
+from .evaluation import (
+    EmptySelectionError,
+    Selection,
+    collect_predictions,
+    load_models,
+    open_source,
+    parse_center_modes,
+    parse_csv_list,
+)
 
 #: The fewest frames a calibration is fitted on (each joint needs 2 (confidence, error) pairs).
 MIN_FRAMES = 2
@@ -55,7 +63,9 @@ def calibrate_weights(
 
     The arguments, ``out`` (or the weights' folder: not a folder, not below a file, writable)
     and the data paths' presence are checked before the weights load. Raises
-    :class:`ArgumentError` for bad arguments or fewer than :data:`MIN_FRAMES` frames selected.
+    :class:`ArgumentError` for bad arguments, ``FileNotFoundError`` for missing data, and
+    :class:`~deepfuse.evaluation.EmptySelectionError` (a ``ValueError``) for fewer than
+    :data:`MIN_FRAMES` frames selected (exit status 1 on the command line, 2 for the former).
     """
     from . import confidence as cf
     from .weights import add_calibration
@@ -94,10 +104,11 @@ def calibrate_weights(
     sources = [open_source(p, sel, models, modes) for p in paths]
     preds = collect_predictions(models, sources, baseline=False, progress=progress)
     if preds.num_frames == 0:
-        raise ArgumentError(f"no frames to calibrate on (split {sel.split!r}; check the split, subjects, sequences)")
+        raise EmptySelectionError(f"no frames to calibrate on (split {sel.split!r}; check the split, subjects, "
+                                  "sequences)")  # fmt: skip
     if preds.num_frames < MIN_FRAMES:
-        raise ArgumentError(f"{preds.num_frames} frame to calibrate on (split {sel.split!r}): need at least "
-                            f"{MIN_FRAMES} (check the split, subjects, sequences, stride, max-frames)")  # fmt: skip
+        raise EmptySelectionError(f"{preds.num_frames} frame to calibrate on (split {sel.split!r}): need at least "
+                                  f"{MIN_FRAMES} (check the split, subjects, sequences, stride, max-frames)")  # fmt: skip
     c, e = preds.stage2_confidence(preds.methods[models[0].label][1])
     where = ", ".join(str(p) for p in paths)
     cal = cf.ConfidenceCalibration.fit(c, e, bins=bins, source=f"{where}, split {sel.split!r}, "

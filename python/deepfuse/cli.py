@@ -4,9 +4,13 @@ Arguments are defined in :mod:`deepfuse._cli_args` (argparse only, so ``--help``
 errors are instant); the module that does the work is imported only to run the command and
 provides ``run_cli(args: argparse.Namespace) -> int``.
 
-Exit status: 0 success, 1 the command failed (bad data, a file that cannot be read or
-written, a missing optional dependency), 2 a usage error (bad option value), 130 Ctrl-C.
-Every failure ends in one line on stderr naming the file or argument, never a traceback.
+Exit status: 0 success, 1 the command failed (bad data, a missing input file or folder, a file
+that cannot be read or written, a selection that leaves nothing to do, a missing optional
+dependency), 2 a usage error (bad option value, no or an unknown command), 130 Ctrl-C. Every
+failure ends in one line on stderr naming the file or argument, never a traceback. A missing
+input file is exit 1 even where the library raises it as an
+:class:`~deepfuse.errors.ArgumentError` that is also an ``OSError``
+(:class:`deepfuse.train_config.ConfigNotFoundError`: ``deepfuse train nope.json``).
 """
 
 from __future__ import annotations
@@ -104,7 +108,7 @@ def missing_extra_message(name: str, exc: ModuleNotFoundError) -> str | None:
 def _run(name: str, args: argparse.Namespace) -> int:
     import importlib
 
-    from .errors import ArgumentError, DeepfuseError, one_line
+    from .errors import DeepfuseError, one_line
 
     try:
         module = importlib.import_module(COMMANDS[name][0])
@@ -118,12 +122,19 @@ def _run(name: str, args: argparse.Namespace) -> int:
             raise
         print(hint, file=sys.stderr)
         return 1
-    except ArgumentError as exc:
-        print(f"deepfuse {name}: error: {one_line(exc)}", file=sys.stderr)
-        return 2
     except (DeepfuseError, OSError) as exc:
         print(f"deepfuse {name}: error: {one_line(exc)}", file=sys.stderr)
-        return 1
+        return exit_status(exc)
+
+
+def exit_status(exc: BaseException) -> int:
+    """The exit status of a command that raised ``exc``: 2 for a bad option value (an
+    :class:`~deepfuse.errors.ArgumentError`), 1 for any other failure, a missing or unreadable
+    file included even where it is raised as an ArgumentError (an ``OSError`` too, such as
+    :class:`deepfuse.train_config.ConfigNotFoundError`)."""
+    from .errors import ArgumentError
+
+    return 2 if isinstance(exc, ArgumentError) and not isinstance(exc, OSError) else 1
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -131,14 +142,16 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in COMMANDS:
         parser = _top_parser()
-        args = parser.parse_args(argv)
-        if args.version:
-            from . import __version__
+        try:  # --help (0), an unknown command or option (2, already printed)
+            args = parser.parse_args(argv)
+            if not args.version:  # no command: argparse's usage error (usage + one line on stderr)
+                parser.error(f"a command is required, one of {', '.join(COMMANDS)} (deepfuse --help describes them)")
+        except SystemExit as exc:
+            return int(exc.code or 0)
+        from . import __version__
 
-            print(__version__)
-            return 0
-        parser.print_help()
-        return 2
+        print(__version__)
+        return 0
     name = argv[0]
     try:
         args = command_parser(name).parse_args(argv[1:])

@@ -48,10 +48,11 @@ import numpy as np
 
 from ._cli_args import EVAL_SPLITS
 from ._validate import as_path, float_value, int_value
-from .errors import ArgumentError, DTypeError, FormatError
+from .errors import ArgumentError, DeepfuseError, DTypeError, FormatError
 from .sample import CENTER_MODES, Sample
 
 __all__ = [
+    "EmptySelectionError",
     "EvalReport",
     "Predictions",
     "evaluate_weights",
@@ -63,6 +64,14 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+
+class EmptySelectionError(DeepfuseError, ValueError):
+    """The selection (split, subjects, sequences, stride, max frames) leaves no frame of the
+    data, or fewer than the step needs: every value is valid, the data do not hold what they
+    select. A ``ValueError`` (as the :class:`~deepfuse.errors.ArgumentError` raised before
+    was); not an ArgumentError, so the command line exits 1 (the command failed) rather than 2
+    (a bad option value), as ``deepfuse predict`` and ``deepfuse convert`` do."""
 
 
 # ------------------------------------------------------------------------------------------------
@@ -600,11 +609,12 @@ def _progress_bar(enabled: bool, total: int) -> Any:
 
 def score(preds: Predictions, *, stride: int = 1, dataset: str | None = "totalcapture") -> Any:
     """:class:`deepfuse.metrics.Results` of collected predictions (``dataset`` picks the joint
-    sets and the seen subjects; None guesses from the joint count)."""
+    sets and the seen subjects; None guesses from the joint count). No frame collected:
+    :class:`EmptySelectionError`."""
     from .metrics import Evaluator
 
     if preds.num_frames == 0:
-        raise ArgumentError("no frames to evaluate (check the split, subjects and sequences)")
+        raise EmptySelectionError("no frames to evaluate (check the split, subjects and sequences)")
     ev = Evaluator(dataset=dataset, stride=int(stride))
     meta = {
         k: preds.meta[k] for k in ("subject", "sequence", "frame", "partial", "seen", "grid_centre", "camera_subset")
@@ -899,7 +909,9 @@ def evaluate_weights(
         once per subset with the other cameras' channels zeroed. Default: all cameras.
     selection : :class:`Selection` fields (``split``, ``subjects``, ``sequences``, ``stride``,
         ``max_frames``, ``batch_size``). Bad arguments raise :class:`~deepfuse.errors.DeepfuseError`
-        subclasses (or ``FileNotFoundError``) before any frame is processed.
+        subclasses (or ``FileNotFoundError``) before any frame is processed; a selection that
+        leaves no frame raises :class:`EmptySelectionError` (a ``ValueError``) before anything is
+        written.
     protocols, exclude_damaged, root_relative : Human3.6M data (17-joint models): the protocol
         tables to add (default both, 1 and 2; ``()`` none), whether the damaged S9 trials are left
         out of them (default kept, as in the paper) and whether errors are taken after moving both

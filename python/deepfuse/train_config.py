@@ -87,7 +87,9 @@ def _config_error(key: str | None, message: str, cls: type[ConfigError] = Config
 
 
 class ConfigNotFoundError(ConfigError, FileNotFoundError):
-    """A config file or preset that does not exist."""
+    """A config file or preset that does not exist (or a folder given as one). A missing file:
+    ``deepfuse train`` exits 1 for it, not 2 as for the other ConfigErrors (bad values)
+    (:func:`deepfuse.cli.exit_status`)."""
 
 
 # ------------------------------------------------------------------------------------------------

@@ -34,7 +34,9 @@ it are left out.
 
 It prints a table and writes a JSON manifest of the usable frames of every sequence (atomic
 write: temporary file + ``os.replace``). Exit status 0 when no error was found, 1 otherwise
-(``--strict``: warnings count too).
+(``--strict``: warnings count too) and when ROOT is missing or the manifest cannot be written
+after all; 2 for a bad option value, found before anything is printed (a ``--manifest`` that
+is a folder, below a file or cannot be written, ROOT's default manifest included).
 """
 
 from __future__ import annotations
@@ -87,6 +89,10 @@ log = logging.getLogger(__name__)
 
 #: Default file name of the manifest, written in ROOT unless ``--manifest`` says otherwise.
 MANIFEST_NAME = "doctor_manifest.json"
+
+#: Cameras of a TotalCapture studio: what :func:`diagnose` expects of such a tree by default
+#: (``expected_cameras="layout"``; a Human3.6M root has its own 4 per trial).
+TOTALCAPTURE_CAMERAS = 8
 
 #: Thresholds of the checks (degrees, mm, m/s^2, fractions).
 THRESHOLDS: dict[str, float] = {
@@ -982,7 +988,7 @@ def diagnose(
     sample_frames: int = 8,
     check_mattes: bool = True,
     exact_video_count: bool = False,
-    expected_cameras: int | None = 8,
+    expected_cameras: int | str | None = "layout",
     progress: bool = False,
 ) -> DoctorReport:
     """Check a TotalCapture-format tree. Returns a :class:`DoctorReport` (nothing is written).
@@ -991,12 +997,20 @@ def diagnose(
     sample_frames : frames per sequence used for the reprojection check
     check_mattes : set False to skip decoding mattes (frame counts are still checked)
     exact_video_count : count video frames by demuxing instead of the container's index
+    expected_cameras : the camera count to expect, a warning (``camera_count``) when the data
+        hold another: ``"layout"`` (default) the layout's own, 8 for TotalCapture and the 4 per
+        trial of a Human3.6M root; an int >= 1 that count on either layout; None no count check
+        on TotalCapture (a Human3.6M root's calibration is still checked for its 4 cameras)
     """
     from .h36m_convert import detect_dataset
 
+    expected_cameras = _expected_cameras(expected_cameras)
     if detect_dataset(root) == "h36m":
         return diagnose_h36m(root, sequences=sequences, sample_frames=sample_frames, check_mattes=check_mattes,
-                             progress=progress)  # fmt: skip
+                             progress=progress, expected_cameras=None if expected_cameras == "layout"
+                             else expected_cameras)  # fmt: skip
+    if expected_cameras == "layout":
+        expected_cameras = TOTALCAPTURE_CAMERAS
     report = DoctorReport(str(Path(root)))
     try:
         ds = TotalCapture(root, exact_video_count=exact_video_count)
@@ -1015,6 +1029,18 @@ def diagnose(
     train = [p for p in ds.split("train") if p in set(pairs)]
     report.bone_directions = pooled_bone_directions(report, train or None)
     return report
+
+
+def _expected_cameras(value: Any) -> int | str | None:
+    """``expected_cameras`` of :func:`diagnose` checked: ``"layout"``, None or an int >= 1
+    (DTypeError / ArgumentError naming it)."""
+    if value is None or (isinstance(value, str) and value == "layout"):
+        return value
+    if isinstance(value, str):
+        raise ArgumentError(f"expected_cameras: expected an integer >= 1, 'layout' or None, got {value!r}")
+    from .._validate import check_int
+
+    return check_int(value, "expected_cameras", 1)
 
 
 def _check_each(report: DoctorReport, pairs: Sequence[tuple[int, str]], progress: bool,
@@ -1142,10 +1168,12 @@ def diagnose_h36m(
     check_mattes: bool = True,
     calibration: str | os.PathLike | None = None,
     progress: bool = False,
+    expected_cameras: int | None = None,
 ) -> DoctorReport:
     """Check a Human3.6M root (what :func:`diagnose` runs on one): the calibration (readable,
-    four plausible cameras per subject), and per trial its pose file (readable, finite, in mm),
-    each camera's mattes (openable; first and last frame decodable), the frame counts of the
+    four plausible cameras per subject; an ``expected_cameras`` other than 4 is a ``camera_count``
+    warning that the root has 4 cameras per trial; None: no such check), and per trial its pose
+    file (readable, finite, in mm), each camera's mattes (openable; first and last frame decodable), the frame counts of the
     streams and, on ``sample_frames`` frames, the fraction of joints projecting onto foreground
     (:func:`_check_frame_counts`, :func:`_check_units` and :func:`_reprojection`, the checks of a
     TotalCapture sequence).
@@ -1160,6 +1188,9 @@ def diagnose_h36m(
     except (FormatError, OSError) as exc:
         report.issues.append(Issue("error", "calibration", f"Human3.6M root: {exc}"))
         return report
+    if expected_cameras is not None and int(expected_cameras) != len(CAMERA_IDS):
+        report.issues.append(Issue("warning", "camera_count", f"a Human3.6M root has {len(CAMERA_IDS)} cameras per "
+                                   f"trial ({', '.join(CAMERA_IDS)}), expected {int(expected_cameras)}"))  # fmt: skip
     available = src.sequences()
     for s in sorted({s for s, _ in available}):
         try:
@@ -1320,36 +1351,59 @@ def _manifest_target(args: argparse.Namespace, root: Path) -> Path | None:
     return None if args.manifest == "-" else Path(args.manifest) if args.manifest else root / MANIFEST_NAME
 
 
+def _check_manifest_target(target: Path, *, default: bool) -> None:
+    """ArgumentError naming ``--manifest`` when the manifest cannot go to ``target``: a folder, a
+    path below a file, a place where no file can be made (:func:`deepfuse._atomic.check_target`,
+    a probe file made and removed at once). Checked before anything else runs or is printed,
+    so that the diagnosis is not run for nothing."""
+    from .._atomic import check_target
+
+    try:
+        check_target(target, "--manifest", writable=True)
+    except ArgumentError as exc:
+        if not default:
+            raise
+        hint = "pass --manifest PATH to write the manifest elsewhere, or --manifest - for none"
+        raise ArgumentError(f"{str(exc).removeprefix('--manifest: ')}: {hint}") from None
+
+
 def run_cli(args: argparse.Namespace) -> int:
     """Run ``deepfuse doctor`` from parsed arguments; returns the exit status.
 
-    The manifest goes where ``--manifest`` says (default ROOT/doctor_manifest.json) and nowhere
-    else: an unwritable target is an error (exit 2) that names it, after the table is printed."""
+    Exit status 0: no error found (``--strict``: no warning either); 1: errors found, ROOT is
+    missing or no folder, or the manifest could not be written after the table was printed; 2 (an
+    :class:`~deepfuse.errors.ArgumentError`, before anything is printed): a bad option value. The
+    manifest goes where ``--manifest`` says (default ROOT/doctor_manifest.json) and nowhere else:
+    a target that is a folder, below a file or not writable is such an option error, naming it."""
+    if args.manifest not in (None, "-"):
+        _check_manifest_target(Path(args.manifest), default=False)
     root = Path(args.root)
+    if not root.exists():
+        raise FileNotFoundError(f"{root}: dataset root folder not found")
     if not root.is_dir():
-        print(f"deepfuse doctor: {root}: not a folder", file=sys.stderr)
-        return 2
+        raise NotADirectoryError(f"{root}: a file, not a dataset root folder")
+    target = _manifest_target(args, root)
+    if args.manifest is None:
+        _check_manifest_target(target, default=True)
     report = diagnose(
         root,
         sequences=_selected_pairs(root, args.subjects, args.sequences),
         sample_frames=args.sample_frames,
         check_mattes=not args.no_mattes,
         exact_video_count=args.exact_count,
-        expected_cameras=args.cameras,
+        expected_cameras="layout" if args.cameras is None else args.cameras,
         progress=sys.stderr.isatty(),
     )
     if args.json:
         print(json.dumps(report.to_dict(), indent=2, default=_jsonable))
     else:
         print(format_report(report, verbose=args.verbose))
-    target = _manifest_target(args, root)
     if target is not None:
         try:
             write_manifest(report, target)
-        except OSError as exc:
-            hint = "; pass --manifest PATH to write it elsewhere, or --manifest - for none" if not args.manifest else ""
-            print(f"deepfuse doctor: cannot write the manifest {target}: {exc.strerror or exc}{hint}", file=sys.stderr)
-            return 2
+        except OSError as exc:  # checked up front: a full disk, a folder changed meanwhile
+            print(f"deepfuse doctor: error: cannot write the manifest {target}: {exc.strerror or exc}", file=sys.stderr)
+            return 1
         if not args.json:
             print(f"manifest: {target}")
     if report.count("error") or (args.strict and report.count("warning")):

@@ -1,0 +1,291 @@
+"""Exit codes of the command line, every command alike (python/deepfuse/cli.py, README "Command
+line"): 1 when the command fails (a missing input path, bad data, a selection that leaves no
+frame), 2 for a usage error found before anything runs (a bad option value, no command).
+
+Each test reproduces one of the inconsistencies found by the exit-code review:
+
+* ``deepfuse doctor /nope`` and ``deepfuse train nope.json`` exited 2, ``deepfuse convert /nope``
+  and ``deepfuse train bad.json`` 1: a missing input is 1 everywhere;
+* ``deepfuse evaluate`` / ``deepfuse calibrate`` with an empty selection exited 2, ``predict`` /
+  ``convert`` 1: 1 everywhere;
+* ``deepfuse doctor --manifest FOLDER`` printed the whole table, then exited 2: now a usage
+  error before anything is printed; a write that still fails after the table is 1;
+* ``deepfuse`` alone printed its help to stdout and exited 2: now argparse's convention for a
+  missing subcommand (usage and one error line on stderr, exit 2);
+* ``deepfuse doctor --cameras 8`` on a Human3.6M root (4 cameras per trial) said nothing.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from deepfuse import cli
+from deepfuse.cli import main as cli_main
+from deepfuse.errors import ArgumentError, DeepfuseError, FormatError
+
+#: the four cameras of every Human3.6M trial (the dataset's camera ids, in its order)
+H36M_CAMERAS = ("54138969", "55011271", "58860488", "60457274")
+
+
+def _outcome(capsys, argv: list[str]) -> tuple[int, str, list[str]]:
+    """(exit status, stdout, stderr lines) of ``deepfuse argv``; never a traceback."""
+    rc = cli_main([str(a) for a in argv])
+    cap = capsys.readouterr()
+    assert "Traceback" not in cap.err, cap.err
+    return rc, cap.out, cap.err.strip().splitlines()
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    """A 4-frame TotalCapture-layout capture (S4 walking2, with ground truth) and random tiny
+    weights for it."""
+    from test_predict import tiny_root, tiny_weights
+
+    base = tmp_path_factory.mktemp("exit_codes")
+    return tiny_root(base, frames=4, keep_vicon=True), tiny_weights(base / "w.safetensors")
+
+
+@pytest.fixture(scope="module")
+def h36m_root(tmp_path_factory) -> Path:
+    """A synthetic Human3.6M root: S1 Walking, 2 frames (the real 4 cameras)."""
+    from reference import h36m_calibration_dir
+
+    calib = h36m_calibration_dir()
+    if not (calib / "camera-parameters.json").is_file():
+        pytest.skip("real H36M cameras not found")
+    from deepfuse.synth.h36m import generate_h36m
+
+    return generate_h36m(tmp_path_factory.mktemp("h36m") / "h36", subjects=(1,), actions=("Walking",), frames=2,
+                         calibration=calib, progress=False)  # fmt: skip
+
+
+# --------------------------------------------------------------------------------------------------
+# the rule itself
+# --------------------------------------------------------------------------------------------------
+
+
+def test_exit_status_of_each_error_class():
+    """2 only for a bad value (an ArgumentError); a missing file is 1 even where it is raised as an
+    ArgumentError, as a missing training config is (ConfigNotFoundError: a ConfigError)."""
+    from deepfuse.evaluation import EmptySelectionError
+    from deepfuse.train_config import ConfigError, ConfigNotFoundError
+
+    cases = [
+        (ArgumentError("x"), 2),
+        (ConfigError("train.epochs: bad"), 2),
+        (ConfigNotFoundError("config 'nope.json': no such file"), 1),
+        (FormatError("bad", "f.txt", 3), 1),
+        (FileNotFoundError("gone"), 1),
+        (PermissionError(errno.EACCES, "Permission denied", "f"), 1),
+        (EmptySelectionError("no frames"), 1),
+    ]
+    for exc, code in cases:
+        assert cli.exit_status(exc) == code, exc
+    # an empty selection stays a ValueError (as the ArgumentError it was) and a DeepfuseError
+    assert issubclass(EmptySelectionError, ValueError) and issubclass(EmptySelectionError, DeepfuseError)
+    assert not issubclass(EmptySelectionError, ArgumentError)
+
+
+# --------------------------------------------------------------------------------------------------
+# 1: a missing input path is 1, on every command
+# --------------------------------------------------------------------------------------------------
+
+
+def test_missing_input_paths_exit_1_naming_the_path(tmp_path, capsys):
+    missing = tmp_path / "nope"
+    a_file = tmp_path / "f.txt"
+    a_file.write_text("x")
+    cases = [
+        (["doctor", missing], f"deepfuse doctor: error: {missing}: dataset root folder not found"),  # was 2
+        (["doctor", a_file], f"deepfuse doctor: error: {a_file}: a file, not a dataset root folder"),  # was 2
+        (["train", tmp_path / "nope.json"], f"deepfuse train: error: config '{tmp_path / 'nope.json'}': no such file"),
+        (["train", tmp_path], f"deepfuse train: error: config '{tmp_path}': a folder, not a config file"),  # was 2
+        (["convert", missing, tmp_path / "o", "--no-progress"], f"deepfuse convert: error: {missing}: "),  # as before
+    ]
+    for argv, start in cases:
+        rc, out, err = _outcome(capsys, argv)
+        assert (rc, out, len(err)) == (1, "", 1), (argv, rc, out, err)
+        assert err[0].startswith(start), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.txt"]  # nothing written anywhere
+    # a config that exists but does not parse was 1 already; a bad value in it stays 2
+    bad = tmp_path / "bad.json"
+    bad.write_text("{bad")
+    assert _outcome(capsys, ["train", bad])[0] == 1
+    bad.write_text('{"train": {"epochs": 0}}')
+    rc, _, err = _outcome(capsys, ["train", bad, "--print-config"])
+    assert rc == 2 and err[-1].startswith("deepfuse train: error: train.epochs: "), err
+
+
+def test_missing_extends_of_a_config_is_a_missing_file(tmp_path, capsys):
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"extends": str(tmp_path / "base.json")}))
+    rc, out, err = _outcome(capsys, ["train", cfg, "--print-config"])
+    assert (rc, out, len(err)) == (1, "", 1) and "extends" in err[0] and "base.json" in err[0], err
+
+
+# --------------------------------------------------------------------------------------------------
+# 2: an empty selection is 1, on every command
+# --------------------------------------------------------------------------------------------------
+
+
+def test_empty_selection_exits_1_on_every_command(capture, tmp_path, capsys):
+    root, weights = capture
+    cases = [
+        (["evaluate", weights, root, "--subjects", "9", "--out", tmp_path / "e", "--device", "cpu"],
+         "deepfuse evaluate: error: no frames to evaluate"),  # was 2
+        (["evaluate", weights, root, "--sequences", "acting3", "--out", tmp_path / "e", "--device", "cpu"],
+         "deepfuse evaluate: error: no frames to evaluate"),  # was 2
+        (["calibrate", weights, root, "--subjects", "9", "--out", tmp_path / "c.safetensors", "--device", "cpu"],
+         "deepfuse calibrate: error: no frames to calibrate on"),  # was 2
+        (["calibrate", weights, root, "--split", "all", "--max-frames", "1", "--out", tmp_path / "c.safetensors",
+          "--device", "cpu"], "deepfuse calibrate: error: 1 frame to calibrate on"),  # was 2
+        (["predict", weights, root, "--subjects", "9", "--out", tmp_path / "p", "--device", "cpu"],
+         "deepfuse predict: error: "),  # 1 already
+        (["convert", root, tmp_path / "s", "--subjects", "9"], "deepfuse convert: error: no sequence"),  # 1 already
+    ]  # fmt: skip
+    for argv, start in cases:
+        rc, out, err = _outcome(capsys, [*argv, "--no-progress"])
+        assert (rc, out) == (1, ""), (argv, rc, err)
+        assert err[-1].startswith(start), err
+    assert list(tmp_path.iterdir()) == []  # nothing written: no report folder, no weights file
+
+
+def test_empty_selection_through_the_api_is_a_value_error(capture, tmp_path):
+    from deepfuse.calibrate import calibrate_weights
+    from deepfuse.evaluation import EmptySelectionError, evaluate_weights
+
+    root, weights = capture
+    with pytest.raises(EmptySelectionError, match="no frames to evaluate"):
+        evaluate_weights(weights, root, out_dir=tmp_path / "e", device="cpu", subjects=[9])
+    with pytest.raises(ValueError, match="no frames to calibrate on"):
+        calibrate_weights(weights, root, out=tmp_path / "c.safetensors", device="cpu", subjects=[9])
+    assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------------------------------
+# 3: doctor --manifest
+# --------------------------------------------------------------------------------------------------
+
+
+def test_doctor_manifest_that_cannot_be_a_file_is_a_usage_error_before_any_output(capture, tmp_path, capsys):
+    root, _ = capture
+    folder = tmp_path / "m"
+    folder.mkdir()
+    a_file = tmp_path / "f.txt"
+    a_file.write_text("x")
+    cases = [
+        (folder, f"deepfuse doctor: error: --manifest: {folder} is a folder, not a file"),  # was 2 after the table
+        (a_file / "m.json", f"deepfuse doctor: error: --manifest: {a_file} is a file, not a folder"),
+    ]
+    for manifest, line in cases:
+        rc, out, err = _outcome(capsys, ["doctor", root, "--no-mattes", "--manifest", manifest])
+        assert (rc, out, err) == (2, "", [line])
+    # before the ROOT is looked at: a usage error first, as argparse's own come first
+    rc, out, err = _outcome(capsys, ["doctor", tmp_path / "nope", "--manifest", folder])
+    assert (rc, out, len(err)) == (2, "", 1) and "--manifest" in err[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.txt", "m"] and list(folder.iterdir()) == []
+    assert not (root / "doctor_manifest.json").exists()
+    # the default target, ROOT/doctor_manifest.json, is checked as well, with the way out
+    copy = tmp_path / "root"
+    shutil.copytree(root, copy)
+    (copy / "doctor_manifest.json").mkdir()
+    rc, out, err = _outcome(capsys, ["doctor", copy, "--no-mattes"])
+    assert (rc, out) == (2, "") and err == [
+        f"deepfuse doctor: error: {copy / 'doctor_manifest.json'} is a folder, not a file: pass --manifest PATH to "
+        "write the manifest elsewhere, or --manifest - for none"
+    ]
+
+
+def test_doctor_manifest_write_failing_after_the_table_is_1(capture, tmp_path, capsys, monkeypatch):
+    """The target was checked up front; should the write fail anyway (a full disk), the table is
+    out already: the command failed (1), it is no usage error (2)."""
+    from deepfuse.data import doctor
+
+    root, _ = capture
+
+    def full(report, path):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(doctor, "write_manifest", full)
+    target = tmp_path / "m.json"
+    rc, out, err = _outcome(capsys, ["doctor", root, "--no-mattes", "--manifest", target])
+    assert rc == 1 and out.startswith(f"deepfuse doctor: {root}\n") and "S4 walking2" in out, out
+    assert err == [f"deepfuse doctor: error: cannot write the manifest {target}: No space left on device"]
+    monkeypatch.undo()
+    rc, out, _ = _outcome(capsys, ["doctor", root, "--no-mattes", "--manifest", target])  # the same run, writable
+    assert rc == 0 and out.endswith(f"manifest: {target}\n")
+    assert json.loads(target.read_text())["summary"]["errors"] == 0
+
+
+def test_doctor_report_with_errors_is_1(capture, capsys):
+    root, _ = capture
+    rc, out, _ = _outcome(capsys, ["doctor", root, "--no-mattes", "--subjects", "9", "--manifest", "-"])
+    assert rc == 1 and "matches no sequence" in out
+
+
+# --------------------------------------------------------------------------------------------------
+# 4: no command
+# --------------------------------------------------------------------------------------------------
+
+
+def test_no_command_is_a_usage_error_on_stderr(capsys):
+    rc, out, err = _outcome(capsys, [])
+    assert (rc, out, len(err)) == (2, "", 2), (rc, out, err)  # was: the help on stdout, exit 2
+    assert err[0].startswith("usage: deepfuse ")
+    assert err[1].startswith("deepfuse: error: a command is required, one of synth, doctor, convert, ")
+    # help and version stay on stdout with 0; an unknown command or option is 2 (returned, not raised)
+    rc, out, err = _outcome(capsys, ["--help"])
+    assert rc == 0 and out.startswith("usage: deepfuse ") and "reproduce" in out and err == []
+    rc, out, err = _outcome(capsys, ["--version"])
+    from deepfuse import __version__
+
+    assert (rc, out, err) == (0, f"{__version__}\n", [])
+    for argv, needle in ((["bogus"], "invalid choice: 'bogus'"), (["--bogus"], "unrecognized arguments: --bogus")):
+        rc, out, err = _outcome(capsys, argv)
+        assert (rc, out, len(err)) == (2, "", 2) and needle in err[1], err
+
+
+# --------------------------------------------------------------------------------------------------
+# 5: doctor --cameras on a Human3.6M root
+# --------------------------------------------------------------------------------------------------
+
+
+def test_doctor_cameras_on_a_human36m_root(h36m_root, capsys):
+    warning = f"a Human3.6M root has 4 cameras per trial ({', '.join(H36M_CAMERAS)}), expected 8"
+    rc, out, _ = _outcome(capsys, ["doctor", h36m_root, "--cameras", "8", "--manifest", "-"])
+    assert rc == 0 and f"[WARNING] camera_count         {warning}" in out, out  # was: nothing said
+    assert "0 errors, 1 warnings" in out
+    rc, out, _ = _outcome(capsys, ["doctor", h36m_root, "--cameras", "8", "--manifest", "-", "--strict"])
+    assert rc == 1
+    for extra in ([], ["--cameras", "4"]):  # the layout's own count: nothing to say
+        rc, out, _ = _outcome(capsys, ["doctor", h36m_root, *extra, "--manifest", "-"])
+        assert rc == 0 and "camera_count" not in out and "0 errors, 0 warnings" in out, out
+
+
+def test_diagnose_expected_cameras(h36m_root, capture):
+    from deepfuse.data import doctor
+    from deepfuse.errors import DTypeError
+
+    def counts(rep):
+        return [(i.severity, i.message) for i in rep.issues if i.code == "camera_count"]
+
+    assert counts(doctor.diagnose(h36m_root, check_mattes=False)) == []  # default: the layout's 4
+    assert counts(doctor.diagnose(h36m_root, check_mattes=False, expected_cameras=None)) == []
+    assert counts(doctor.diagnose(h36m_root, check_mattes=False, expected_cameras=4)) == []
+    assert counts(doctor.diagnose(h36m_root, check_mattes=False, expected_cameras=2)) == [
+        ("warning", f"a Human3.6M root has 4 cameras per trial ({', '.join(H36M_CAMERAS)}), expected 2")
+    ]
+    root, _ = capture  # TotalCapture: 8 by default, as before; None: no count check, as before
+    assert counts(doctor.diagnose(root, check_mattes=False)) == []
+    assert counts(doctor.diagnose(root, check_mattes=False, expected_cameras=None)) == []
+    assert counts(doctor.diagnose(root, check_mattes=False, expected_cameras=6)) == [
+        ("warning", "calibration holds 8 cameras, expected 6")
+    ]
+    for bad, cls in (("eight", ArgumentError), (0, ArgumentError), (1.5, ArgumentError), (True, DTypeError)):
+        with pytest.raises(cls, match="^expected_cameras: "):
+            doctor.diagnose(root, check_mattes=False, expected_cameras=bad)
