@@ -86,7 +86,7 @@ def test_subject_values_that_are_no_subject(subjects):
 
 
 @pytest.mark.parametrize("name", ["stride", "batch_size", "max_frames"])
-@pytest.mark.parametrize("bad", [None, "x", "3", [3], 1j])
+@pytest.mark.parametrize("bad", [None, "x", "3", [3], 1j, True])
 def test_counts_of_the_wrong_type(name, bad):
     """``stride=None`` / ``batch_size="x"`` raised a raw TypeError / ValueError from ``int()``."""
     if name == "max_frames" and bad is None:
@@ -98,7 +98,7 @@ def test_counts_of_the_wrong_type(name, bad):
 
 
 @pytest.mark.parametrize("name", ["stride", "batch_size", "max_frames"])
-@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf"), 0, -1, 2.5, True])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf"), 0, -1, 2.5])
 def test_counts_of_a_bad_value(name, bad):
     """``max_frames=nan`` raised a raw ValueError, ``inf`` an OverflowError."""
     field = name.replace("_", "-")

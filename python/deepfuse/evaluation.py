@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from ._cli_args import EVAL_SPLITS
-from ._validate import as_path, float_value, int_value
+from ._validate import as_path, check_int
 from .errors import ArgumentError, DeepfuseError, DTypeError, FormatError
 from .sample import CENTER_MODES, Sample
 
@@ -123,17 +123,11 @@ class Selection:
 
 
 def _positive_int(v: Any, name: str) -> int:
-    """``v`` as a Python int >= 1 (an integral float is taken as its int). A non-number (None, a
-    string, a list) is a :class:`~deepfuse.errors.DTypeError`; NaN, an infinity, a fraction or a
-    value below 1 an :class:`~deepfuse.errors.ArgumentError`; both read ``"<name>: must be a
-    positive integer, got <v>"``. A bool is a number here, so an ArgumentError (as in
-    :func:`deepfuse.sample.subject_id`)."""
-    if float_value(v) is None:
-        raise DTypeError(f"{name}: must be a positive integer, got {v!r}")
-    n = int_value(v)
-    if n is None or n < 1:
-        raise ArgumentError(f"{name}: must be a positive integer, got {v!r}")
-    return n
+    """``v`` as a Python int >= 1 (an integral float is taken as its int), by the library's one
+    integer check (:func:`deepfuse._validate.check_int`): a non-number or a bool is a
+    :class:`~deepfuse.errors.DTypeError`; NaN, an infinity, a fraction or a value below 1 an
+    :class:`~deepfuse.errors.ArgumentError`; both read ``"<name>: must be a positive integer, got <v>"``."""
+    return check_int(v, name, 1, requirement="must be a positive integer")
 
 
 def _items(value: Any, name: str, what: str) -> list:
