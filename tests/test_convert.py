@@ -299,7 +299,7 @@ def test_truncated_sensors_file_names_it_and_writes_nothing(root, tmp_path):
     out = tmp_path / "out"
     with pytest.raises(FormatError, match=sensors.name):
         cv.convert(bad, out, cfg(), sequences="walking2", subjects=4, progress=False)
-    assert not list(out.glob("*.h5")) and hidden(out) == []
+    assert not out.exists()  # the run wrote no shard: it leaves no OUT (nor a manifest or lock files)
     # with keep_going the other sequences are converted and the failure is reported
     rep = cv.convert(bad, out, cfg(), subjects="4", progress=False, keep_going=True)
     assert len(rep["failures"]) == 1 and sensors.name in rep["failures"][0]
@@ -323,7 +323,7 @@ def test_missing_camera_mattes_name_the_file(root, tmp_path):
         victim.unlink()
     with pytest.raises(FormatError, match="cam3"):
         cv.convert(bad, tmp_path / "o", cfg(center="gt"), subjects=1, sequences="acting1", progress=False)
-    assert not list((tmp_path / "o").glob("*.h5")) and hidden(tmp_path / "o") == []
+    assert not (tmp_path / "o").exists()
 
 
 def test_shard_i_of_n_partitions_sequences(root, reference, tmp_path):

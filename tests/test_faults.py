@@ -131,8 +131,7 @@ def test_full_disk_is_a_clean_error_and_the_rerun_completes(root, reference, tmp
     p = run_cli("convert", str(root), str(out), "--subjects", "1", *SMALL, preexec=_fsize_limit(40_000))
     line = clean_error(p, 1, "no space left", ".h5")
     assert str(out) in line
-    only_complete_shards(out)
-    assert sums(out) == {}
+    assert not out.exists()  # no shard fitted: the run leaves no OUT behind
     # room again: the rerun gives exactly the shards of an uninterrupted run
     assert main(["convert", str(root), str(out), "--subjects", "1", *SMALL]) == 0
     assert sums(out) == sums(reference)
@@ -288,7 +287,7 @@ def test_failed_run_without_shards_does_not_block_the_corrected_rerun(root, tmp_
     monkeypatch.setattr(cv, "_after_batch_hook", boom)
     with pytest.raises(KeyboardInterrupt):
         cv.convert(root, out, cfg(), subjects=1, sequences="walking2", progress=False)
-    assert json.loads((out / MANIFEST_NAME).read_text())["shards"] == {}
+    assert not out.exists()  # interrupted before its first shard: nothing is left
     monkeypatch.setattr(cv, "_after_batch_hook", None)
     rep = cv.convert(root, out, cfg(center="gt"), subjects=1, sequences="walking2", progress=False)
     assert rep["converted_frames"] == rep["frames"] > 0
@@ -325,7 +324,7 @@ def test_damaged_mp4_is_named_by_convert_and_doctor(root, tmp_path, capsys):
     out = tmp_path / "o"
     assert main(["convert", str(bad), str(out), "--subjects", "1", "--sequences", "walking2", *SMALL]) == 1
     clean_error(capsys.readouterr().err, 1, video.name)
-    only_complete_shards(out)
+    assert not out.exists()  # the only sequence failed: no shard, no OUT
     assert main(["doctor", str(bad), "--sequences", "walking2", "--subjects", "1", "--manifest", "-"]) == 1
     assert video.name in capsys.readouterr().out
 
@@ -342,7 +341,7 @@ def test_ctrl_c_exits_130_and_leaves_no_partial_shard(root, tmp_path, monkeypatc
     out = tmp_path / "ctrlc"
     assert main(["convert", str(root), str(out), "--sequences", SEQS[1], *SMALL]) == 130
     assert "interrupted" in capsys.readouterr().err
-    only_complete_shards(out)
+    assert not out.exists()  # interrupted inside the first shard: nothing is left
 
 
 def test_overwrite_refuses_while_another_run_is_live(root, tmp_path):

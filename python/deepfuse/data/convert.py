@@ -20,7 +20,10 @@ sequence (``S{subject}_{sequence}_{part:04d}.h5``). Reliability:
 
 * each shard is written under a hidden temporary name and renamed into place when complete; the
   manifest (``OUT/manifest.json``, written atomically under a lock) lists only complete shards,
-  with their sha256 checksums; readers only ever see listed shards;
+  with their sha256 checksums; readers only ever see listed shards; a listed shard that is
+  converted again (it no longer verifies, its sequence changed length) leaves the manifest
+  before its file is deleted, and ``overwrite`` deletes another configuration's shards only
+  once the new manifest no longer lists them, so the manifest never lists a missing file;
 * a restarted run skips shards that the manifest lists and whose checksum still matches
   (``verify="checksum"``; ``"size"`` only compares the file size), adopts complete shards that a
   kill left unlisted (their stored checksum is recomputed and must match), deletes the
@@ -35,7 +38,12 @@ sequence (``S{subject}_{sequence}_{part:04d}.h5``). Reliability:
   anything of that sequence is written where the IMU / ground-truth files are at fault); a full
   disk or an unwritable OUT raises an error naming the file and leaves no partial shard;
 * the output folder remembers its configuration: converting into it with another
-  configuration is refused while it holds shards (``overwrite=True`` starts over).
+  configuration is refused while it holds shards (``overwrite=True`` starts over);
+* a run that leaves no shard (every sequence failed, an interruption before the first one)
+  removes the manifest and lock files it made, and OUT itself where it created it; an existing
+  OUT keeps all it held before. With ``keep_going`` a failing sequence is reported (the report's
+  ``failed_sequences``; the CLI's summary counts sequences converted, already done and failed,
+  and exits 1) and the others are converted.
 
 Parallelism: ``workers`` processes across sequences (spawned, so safe with threads and HDF5),
 ``threads`` rayon threads each; ``shard=(i, n)`` keeps every n-th selected sequence starting at
@@ -610,10 +618,15 @@ def _done_entries(job: _Job) -> dict:
 
 def _resume(job: _Job, emit: Callable[[str, Any], None]) -> tuple[list[dict], list[tuple[int, str, np.ndarray]]]:
     """Skip listed shards that verify, adopt complete unlisted ones, remove stale temporaries.
-    Returns (entries of the shards kept, [(part, name, frames)] still to convert)."""
+    Returns (entries of the shards kept, [(part, name, frames)] still to convert).
+
+    A listed shard that is converted again (it fails verification, or the sequence's plan
+    changed) leaves the manifest before its file is deleted: an interrupted or failed rewrite
+    never leaves the manifest listing a missing file, or an entry that describes another file."""
     entries, todo = [], []
     done = _done_entries(job)
-    _drop_stale_parts(job, done, emit)
+    _drop_stale_parts(job, done)
+    changed: set[str] = set()
     for part in range(job.num_parts):
         name = _shard_name(job.subject, job.sequence, part)
         final = job.out / name
@@ -628,8 +641,7 @@ def _resume(job: _Job, emit: Callable[[str, Any], None]) -> tuple[list[dict], li
                 "%s: S%d %s changed since %s was converted (%s); converting it again",
                 job.out, job.subject, job.sequence, name, _part_change(done[name], planned),
             )  # fmt: skip
-            with contextlib.suppress(OSError):
-                final.unlink()
+            changed.add(name)
         elif name in done and _existing_ok(final, done[name], job.task["verify"]):
             e = dict(done[name], status="skipped")
         elif name not in done and final.is_file():
@@ -641,11 +653,39 @@ def _resume(job: _Job, emit: Callable[[str, Any], None]) -> tuple[list[dict], li
             emit("shard", (name, e))
             emit("progress", (int(pf.size), "skipped"))
             continue
-        if final.exists():
+        todo.append((part, name, pf))
+    _unlist(job, [name for _, name, _ in todo if name in done])
+    for _, name, _ in todo:
+        final = job.out / name
+        if name in changed:
+            with contextlib.suppress(OSError):
+                final.unlink()
+        elif final.exists():
             log.warning("%s: existing shard does not match the manifest; converting it again", final)
             final.unlink()
-        todo.append((part, name, pf))
     return entries, todo
+
+
+def _unlist(job: _Job, names: list[str]) -> None:
+    """Remove ``names`` from OUT's manifest (done by the worker itself, before it deletes their
+    files, so that no reader or later run ever sees a listed shard that is gone)."""
+    if not names:
+        return
+
+    def remove(m: dict | None) -> dict:
+        if m is None:  # nothing lists them (the manifest was deleted by hand meanwhile)
+            raise _NothingListed
+        if m.get("config_hash") == job.task["config_hash"]:
+            for name in names:
+                m["shards"].pop(name, None)
+        return m
+
+    with contextlib.suppress(_NothingListed):
+        _sh.update_manifest(job.out, remove)
+
+
+class _NothingListed(Exception):
+    """Internal: OUT has no manifest to remove entries from."""
 
 
 #: what a shard entry records of the sequence's plan: a shard whose values differ from the
@@ -666,10 +706,9 @@ def _part_change(entry: dict, planned: dict) -> str:
     return ", ".join(f"{k} {entry.get(k)} -> {planned[k]}" for k in _PLAN_ATTRS if entry.get(k) != planned[k])
 
 
-def _drop_stale_parts(job: _Job, done: dict, emit: Callable[[str, Any], None]) -> None:
-    """Delete the shards of parts the sequence no longer has (its source got shorter) and have
-    the parent drop them from the manifest (event ``drop``), so the folder equals a fresh
-    conversion."""
+def _drop_stale_parts(job: _Job, done: dict) -> None:
+    """Delete the shards of parts the sequence no longer has (its source got shorter), taking
+    them off the manifest first, so the folder equals a fresh conversion."""
     prefix = _shard_prefix(job.subject, job.sequence)
     names = set(done)
     with contextlib.suppress(OSError):
@@ -686,11 +725,11 @@ def _drop_stale_parts(job: _Job, done: dict, emit: Callable[[str, Any], None]) -
         "%s: S%d %s now has %d part(s); removing %s left from a conversion of a longer source",
         job.out, job.subject, job.sequence, job.num_parts, ", ".join(stale),
     )  # fmt: skip
+    _unlist(job, [name for name in stale if name in done])
     for name in stale:
         with contextlib.suppress(OSError):
             (job.out / name).unlink()
         done.pop(name, None)
-    emit("drop", stale)
 
 
 def _convert_sequence(task: dict, emit: Callable[[str, Any], None]) -> list[dict]:
@@ -927,13 +966,17 @@ def _plan(root: Any, out: Any, cfg: ConvertConfig, split: str, subjects: Any, se
     return _Plan(root, Path(out), cfg, pairs, content, config_hash, full_config)
 
 
-def _manifest_init(plan: _Plan, overwrite: bool) -> Callable[[dict | None], dict]:
-    """The manifest update that (re)starts the folder for this configuration.
+def _manifest_init(plan: _Plan, overwrite: bool) -> tuple[Callable[[dict | None], dict], list[str]]:
+    """The manifest update that (re)starts the folder for this configuration, and the list it
+    fills with the shards of the replaced manifest (``overwrite``), which the caller deletes
+    once the new manifest is written: an interrupted or failed overwrite leaves the old
+    manifest with all its files, never a manifest listing deleted shards.
 
     A manifest of another configuration is refused while it lists shards (unless
     ``overwrite``, which deletes them); one that lists none protects nothing and is replaced,
     so a run that failed before its first shard never blocks the corrected rerun."""
     out = plan.out
+    replaced: list[str] = []
 
     def init(m: dict | None) -> dict:
         if m is not None and m.get("config_hash") != plan.config_hash:
@@ -944,9 +987,7 @@ def _manifest_init(plan: _Plan, overwrite: bool) -> Callable[[dict | None], dict
                     f"{out}: holds shards converted with another configuration ({'; '.join(diff[:6]) or 'config hash differs'}); "
                     "convert into a new folder or pass overwrite=True (--overwrite) to start over"
                 )
-            for name in list(m.get("shards", {})):
-                with contextlib.suppress(OSError):
-                    (out / name).unlink()
+            replaced[:] = list(m.get("shards", {}))
             m = None
         if m is None:
             m = {"format": _sh.FORMAT_NAME, "version": _sh.FORMAT_VERSION, "config": plan.full_config,
@@ -960,7 +1001,7 @@ def _manifest_init(plan: _Plan, overwrite: bool) -> Callable[[dict | None], dict
             )
         return m
 
-    return init
+    return init, replaced
 
 
 class _Recorder:
@@ -970,6 +1011,8 @@ class _Recorder:
         self.plan, self.init, self.keep_going = plan, init, keep_going
         self.shards: list[dict] = []
         self.failures: list[str] = []
+        #: "S{n} seq" -> "converted" / "skipped" (every shard already complete) / "failed"
+        self.outcomes: dict[str, str] = {}
         self.recorded: dict[str, str] = {}
         self.bar = None
         if progress:
@@ -1000,19 +1043,6 @@ class _Recorder:
             self.bar.update(int(payload[0]))
         elif kind == "shard":
             self.shard(*payload)
-        elif kind == "drop":
-            self.drop(list(payload))
-
-    def drop(self, names: list[str]) -> None:
-        """Remove shards the worker deleted (parts a shortened sequence no longer has)."""
-
-        def remove(m: dict | None) -> dict:
-            m = self.init(m)
-            for name in names:
-                m["shards"].pop(name, None)
-            return m
-
-        _sh.update_manifest(self.plan.out, remove)
 
     def shard(self, name: str, e: dict) -> None:
         if self.recorded.get(name) == e["sha256"]:
@@ -1034,6 +1064,8 @@ class _Recorder:
     def result(self, task: dict, entries: list[dict]) -> None:
         for e in entries:
             self.shard(_shard_name(e["subject"], e["sequence"], e["part"]), e)
+        done = bool(entries) and all(e["status"] != "converted" for e in entries)
+        self.outcomes[f"S{task['subject']} {task['sequence']}"] = "skipped" if done else "converted"
         self._sequence_finished()
 
     def _sequence_finished(self) -> None:
@@ -1049,6 +1081,7 @@ class _Recorder:
         msg = f"S{task['subject']} {task['sequence']}: {type(exc).__name__}: {exc}"
         log.error("%s", msg)
         self.failures.append(msg)
+        self.outcomes[f"S{task['subject']} {task['sequence']}"] = "failed"
         self._sequence_finished()
 
     def close(self) -> None:
@@ -1081,8 +1114,17 @@ def _sweep(plan: _Plan) -> None:
                 t.unlink()
 
 
-def _report(plan: _Plan, shards: list, failures: list, seconds: float, workers: int, threads: int | None) -> dict:
-    """The run report (see :func:`convert`); counts come from the shard entries."""
+def _report(
+    plan: _Plan,
+    shards: list,
+    failures: list,
+    seconds: float,
+    workers: int,
+    threads: int | None,
+    outcomes: dict[str, str] | None = None,
+) -> dict:
+    """The run report (see :func:`convert`); frame counts come from the shard entries, the
+    sequence lists from ``outcomes`` ("S{n} seq" -> converted / skipped / failed)."""
     timings: dict[str, float] = {}
     for e in shards:
         if e["status"] != "converted":
@@ -1091,10 +1133,15 @@ def _report(plan: _Plan, shards: list, failures: list, seconds: float, workers: 
             timings[k] = timings.get(k, 0.0) + v
     converted = sum(e["frames"] for e in shards if e["status"] == "converted")
     skipped = sum(e["frames"] for e in shards if e["status"] != "converted")
+    names = [f"S{s} {q}" for s, q in plan.pairs]
+    outcomes = outcomes or {}
     return {
         "out": str(plan.out),
         "root": str(plan.root),
-        "sequences": [f"S{s} {q}" for s, q in plan.pairs],
+        "sequences": names,
+        "converted_sequences": [n for n in names if outcomes.get(n) == "converted"],
+        "skipped_sequences": [n for n in names if outcomes.get(n) == "skipped"],
+        "failed_sequences": [n for n in names if outcomes.get(n) == "failed"],
         "shards": shards,
         "frames": converted + skipped,
         "converted_frames": converted,
@@ -1132,13 +1179,22 @@ def convert(
     ``root`` into shards in ``out`` (see the module docstring; ``calibration`` is Human3.6M's
     ``camera-parameters.json`` / ``cameras.h5``, None: the one in ``root``). Returns a report dict:
 
-    ``out``, ``sequences`` (list of ``S{n} seq``), ``shards`` (entries of this run, each with a
-    ``status`` of converted / skipped / adopted), ``frames`` (selected), ``converted_frames``,
+    ``out``, ``sequences`` (list of ``S{n} seq``), ``converted_sequences`` (at least one shard
+    converted by this run, or nothing to convert), ``skipped_sequences`` (every shard already
+    complete), ``failed_sequences`` (with ``keep_going``), ``shards`` (entries of this run, each
+    with a ``status`` of converted / skipped / adopted), ``frames`` (selected, of the sequences
+    that did not fail), ``converted_frames``,
     ``skipped_frames``, ``seconds``, ``frames_per_s`` (converted frames / wall time),
     ``timings`` (seconds per stage summed over the shards converted by this run: meta, decode
     (waiting for mattes), center, pack, write, commit, decode_busy; see
     :func:`bound_of`), ``partial_frames``, ``center_fallbacks``, ``failures`` (with
     ``keep_going``), ``config``.
+
+    A run that leaves no shard in ``out`` (every sequence failed, an interruption before the
+    first shard, nothing to convert) removes what it created there: the manifest, the lock
+    files, and ``out`` itself (with the parent folders it made) where it did not exist; a folder
+    that existed keeps everything it held before. Nothing is removed while another run is live
+    on ``out``.
     """
     from .._pool import run_tasks
     from .._threads import get_num_threads
@@ -1154,33 +1210,120 @@ def convert(
     plan = _plan(root, out, cfg, split, subjects, sequences, shard, calibration)
     if not plan.pairs:  # nothing selected: OUT is not created, nor a manifest or locks left in it
         return _report(plan, [], [], time.perf_counter() - t_start, workers, threads)
-    _prepare_output(plan.out)
-    if plan.pairs and threads is None:
+    if threads is None:
         threads = max(1, (os.cpu_count() or 1) // min(workers, len(plan.pairs)))
-    with _run_lock(plan.out, overwrite):
-        init = _manifest_init(plan, overwrite)
-        try:
-            manifest = _sh.update_manifest(plan.out, init, replace_unreadable=overwrite)
-        except FormatError as exc:
-            if getattr(exc, "path", None) != plan.out / _sh.MANIFEST_NAME:
+    before = _folder_state(plan.out)
+    try:
+        with _locked_output(plan.out, overwrite):
+            init, replaced = _manifest_init(plan, overwrite)
+            try:
+                manifest = _sh.update_manifest(plan.out, init, replace_unreadable=overwrite)
+            except FormatError as exc:
+                if getattr(exc, "path", None) != plan.out / _sh.MANIFEST_NAME:
+                    raise
+                raise ConvertError(
+                    f"{exc}; OUT's manifest is unusable: rerun with overwrite=True (--overwrite) to start over "
+                    "(complete shards of this configuration are checked and kept), or delete the file"
+                ) from exc
+            for name in replaced:  # another configuration's, no longer listed
+                with contextlib.suppress(OSError):
+                    (plan.out / name).unlink()
+            rec = _Recorder(plan, init, progress, keep_going)
+            try:
+                run_tasks(
+                    _convert_sequence, _tasks(plan, manifest, verify, threads or 1), workers=workers,
+                    on_event=rec.event, on_result=rec.result, on_error=rec.failed,
+                    recoverable=(DeepfuseError, OSError, ValueError),
+                )  # fmt: skip
+            except BaseException:
+                _sweep(plan)
                 raise
-            raise ConvertError(
-                f"{exc}; OUT's manifest is unusable: rerun with overwrite=True (--overwrite) to start over "
-                "(complete shards of this configuration are checked and kept), or delete the file"
-            ) from exc
-        rec = _Recorder(plan, init, progress, keep_going)
-        try:
-            run_tasks(
-                _convert_sequence, _tasks(plan, manifest, verify, threads or 1), workers=workers,
-                on_event=rec.event, on_result=rec.result, on_error=rec.failed,
-                recoverable=(DeepfuseError, OSError, ValueError),
-            )  # fmt: skip
-        except BaseException:
-            _sweep(plan)
-            raise
-        finally:
-            rec.close()
-    return _report(plan, rec.shards, rec.failures, time.perf_counter() - t_start, workers, threads)
+            finally:
+                rec.close()
+        return _report(plan, rec.shards, rec.failures, time.perf_counter() - t_start, workers, threads, rec.outcomes)
+    finally:
+        _remove_if_empty(plan, before)
+
+
+@dataclass(frozen=True)
+class _FolderState:
+    """OUT before a run: whether it existed, the names it held, and the topmost of OUT and its
+    parents that did not exist (what the run creates)."""
+
+    existed: bool
+    names: frozenset[str]
+    top_created: Path | None
+
+
+def _folder_state(out: Path) -> _FolderState:
+    existed = out.is_dir()
+    names: frozenset[str] = frozenset()
+    if existed:
+        with contextlib.suppress(OSError):
+            names = frozenset(os.listdir(out))
+    top = None
+    if not out.exists():
+        top = out
+        for parent in out.parents:
+            if parent.exists():
+                break
+            top = parent
+    return _FolderState(existed, names, top)
+
+
+def _remove_if_empty(plan: _Plan, before: _FolderState) -> None:
+    """After a run: where OUT holds no shard (its manifest lists none, and nothing but the
+    converter's own files appeared), delete the files this run created (manifest, lock files)
+    and, if the run created OUT, OUT and the parent folders it made. Only while no other run is
+    live (the run lock is free); never anything that was there before the run. Best effort: a
+    failure to remove leaves the files (they are harmless to a later run)."""
+    out = plan.out
+    ours = {_sh.MANIFEST_NAME, _sh.MANIFEST_LOCK, RUN_LOCK} | {_lock_path(out, s, q).name for s, q in plan.pairs}
+    made = ours - before.names
+    if not made or not out.is_dir():
+        return
+    try:
+        with file_lock(out / RUN_LOCK, blocking=False) as alone:
+            if not alone:  # another run converts into OUT: it is that run's folder too
+                return
+            try:
+                m = _sh.read_manifest(out)
+            except FormatError:
+                return
+            now = set(os.listdir(out))
+            if (m is not None and m.get("shards")) or not now <= before.names | ours:
+                return  # a shard (or a temporary, or another file) is there: keep the folder as it is
+            for name in sorted(made & now, key=lambda n: n == RUN_LOCK):  # the held run lock last
+                (out / name).unlink()
+    except OSError as exc:
+        log.warning("%s: could not remove the files of a run that wrote no shard (%s)", out, exc)
+        return
+    if before.top_created is not None:
+        with contextlib.suppress(OSError):
+            folder = out
+            while True:
+                folder.rmdir()  # fails, and stops, at a folder something else was put in
+                if folder == before.top_created:
+                    break
+                folder = folder.parent
+
+
+@contextlib.contextmanager
+def _locked_output(out: Path, overwrite: bool) -> Iterator[None]:
+    """Create OUT (:func:`_prepare_output`) and hold its run lock (:func:`_run_lock`). A run
+    that waited for the lock while a run that wrote no shard removed OUT (see
+    :func:`_remove_if_empty`) holds the lock of a deleted file: it creates OUT again and retries."""
+    for _ in range(8):
+        _prepare_output(out)
+        with contextlib.ExitStack() as stack:
+            try:
+                stack.enter_context(_run_lock(out, overwrite))
+            except FileNotFoundError:  # OUT was removed between its creation and the lock
+                continue
+            if (out / RUN_LOCK).is_file():
+                yield
+                return
+    raise ConvertError(f"{out}: the output folder was removed repeatedly while this run started")
 
 
 @contextlib.contextmanager
@@ -1250,13 +1393,19 @@ def bound_of(timings: dict) -> tuple[str, dict[str, float]]:
 
 
 def _summary(rep: dict, cfg: ConvertConfig, out: str) -> str:
+    """The one-line summary of a run (and the time split where it converted frames): the
+    sequences converted, already done and failed, then the shards and frames."""
     n_conv = sum(1 for e in rep["shards"] if e["status"] == "converted")
     n_skip = len(rep["shards"]) - n_conv
+    seqs = (
+        f"{len(rep['sequences'])} sequences ({len(rep['converted_sequences'])} converted, "
+        f"{len(rep['skipped_sequences'])} already done, {len(rep['failed_sequences'])} failed)"
+    )
     bound, split = bound_of(rep["timings"])
     parts = ", ".join(f"{k} {v:.1f}" for k, v in split.items())
     line = f"\ndeepfuse convert: time split (s): {parts}; bound by {bound}" if rep["converted_frames"] else ""
     return (
-        f"deepfuse convert: {len(rep['sequences'])} sequences, {rep['frames']} frames -> {out} "
+        f"deepfuse convert: {seqs}, {rep['frames']} frames -> {out} "
         f"({n_conv} shards converted, {n_skip} already complete; {rep['converted_frames']} frames in "
         f"{rep['seconds']:.1f} s = {rep['frames_per_s']:.1f} frames/s; centre {cfg.center}, "
         f"{rep['center_fallbacks']} hull fallbacks, {rep['partial_frames']} partial frames){line}"
@@ -1316,4 +1465,6 @@ def run_cli(args: argparse.Namespace) -> int:
     print(_summary(rep, cfg, args.out))
     for f in rep["failures"]:
         print(f"deepfuse convert: failed: {f}", file=sys.stderr)
+    if rep["failures"] and not Path(args.out).exists():
+        print(f"deepfuse convert: no shard was written; {args.out} was not kept", file=sys.stderr)
     return 1 if rep["failures"] else 0

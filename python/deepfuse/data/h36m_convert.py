@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ArgumentError, FormatError
+from ..errors import ArgumentError, DeepfuseError, FormatError
 from ..geometry import Camera
 from .h36m import CAMERA_IDS, H36M, PROTOCOLS, select_joints
 
@@ -110,6 +110,9 @@ class H36MConvertSequence:
     ``joint_quats`` None; ``num_frames`` N (poses and mattes aligned at the start and truncated
     to the shortest); ``mismatches`` the reader's messages about this trial; ``camera_present``
     (K,) bool for the converted cameras; :meth:`matte_source` by 1-based camera number.
+    A mask file that cannot be opened (h5py's KeyError for a damaged object header included)
+    raises :class:`~deepfuse.errors.FormatError` naming it, so that the converter counts the
+    trial as failed (``--keep-going``) instead of stopping.
     """
 
     bone_quats = None
@@ -119,6 +122,18 @@ class H36MConvertSequence:
         self.ds = ds
         self.seq = ds.sequence(subject, name)
         self.subject, self.name = self.seq.subject, self.seq.name
+        for cid in self.seq.cameras:
+            path = self.seq.matte_paths[cid]
+            try:
+                ds.mattes(self.subject, self.name, cid)  # opened once here, kept by the reader
+            except DeepfuseError:
+                raise
+            except (OSError, ValueError, KeyError, RuntimeError, TypeError) as exc:
+                # h5py's error for a damaged object header of a mask file is a KeyError: it must
+                # fail this trial as a malformed file (named), not stop the whole conversion
+                raise FormatError(
+                    f"{self.seq.label}: cannot read the masks ({type(exc).__name__}: {exc})", path
+                ) from exc
         self.num_frames = ds.num_frames(self.subject, self.name)
         j32 = np.asarray(ds.poses(self.subject, self.name)[: self.num_frames], dtype=np.float64)
         self.joints_raw = j32
