@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import operator
 import os
 from pathlib import Path
 from typing import Any
@@ -272,3 +273,15 @@ def stable_norm(x: np.ndarray) -> np.ndarray:
             scaled = np.where(m > 0, m * np.linalg.norm(x[odd] / m[:, None], axis=-1), 0.0)
         n[odd] = np.where(np.isfinite(m), scaled, m)  # m is NaN or inf there: the norm itself
     return n
+
+
+def as_index(index: Any, name: str = "index") -> int:
+    """``index`` as an int: a Python or numpy integer (anything with ``__index__``, not a bool);
+    else :class:`~deepfuse.errors.DTypeError` naming ``name`` (``int()`` would truncate 1.5 to 1
+    and take ``True`` or ``"3"``). The range is the caller's to check."""
+    if not isinstance(index, (bool, np.bool_)):
+        try:
+            return operator.index(index)
+        except TypeError:
+            pass
+    raise DTypeError(f"{name}: expected an integer (int or numpy integer), got {short_repr(index)}")

@@ -105,9 +105,9 @@ def _real_at_least(value: Any, low: float, strict: bool = False) -> bool:
 
 def _check_heatmaps(heatmaps: torch.Tensor, name: str = "heatmaps") -> None:
     if not isinstance(heatmaps, torch.Tensor):
-        raise TypeError(f"{name}: expected a torch.Tensor, got {type(heatmaps).__name__}")
+        raise DTypeError(f"{name}: expected a torch.Tensor, got {type(heatmaps).__name__}")
     if heatmaps.dim() != 5:
-        raise ValueError(f"{name}: expected shape (B, J, D, D, D), got {tuple(heatmaps.shape)}")
+        raise ArgumentError(f"{name}: expected shape (B, J, D, D, D), got {tuple(heatmaps.shape)}")
 
 
 def soft_argmax_3d(heatmaps: torch.Tensor, theta: float = 3.0) -> torch.Tensor:
@@ -243,7 +243,7 @@ def gaussian_heatmaps(targets_local: torch.Tensor, resolution: int, voxel_size: 
     """
     t = targets_local if targets_local.is_floating_point() else targets_local.float()
     if t.dim() != 3 or t.shape[-1] != 3:
-        raise ValueError(f"gaussian_heatmaps: targets_local must be (B, J, 3), got {tuple(t.shape)}")
+        raise ArgumentError(f"gaussian_heatmaps: targets_local must be (B, J, 3), got {tuple(t.shape)}")
     c = _axis_centres(resolution, voxel_size, t)  # (D,)
     g = torch.exp(-((c - t[..., None]) ** 2) / (2.0 * sigma * sigma))  # (B, J, 3, D)
     return g[:, :, 0, :, None, None] * g[:, :, 1, None, :, None] * g[:, :, 2, None, None, :]
@@ -255,7 +255,7 @@ def heatmap_mse_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     pred, target : (B, J, D, D, D). Returns a scalar tensor (at least float32).
     """
     if pred.shape != target.shape:
-        raise ValueError(f"heatmap_mse_loss: shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
+        raise ArgumentError(f"heatmap_mse_loss: shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
     dt = torch.promote_types(pred.dtype, torch.float32)  # never accumulate in 16 bits
     return ((pred.to(dt) - target.to(dt)) ** 2).mean(dim=(2, 3, 4)).sum(dim=1).mean()
 
@@ -264,7 +264,7 @@ def pose_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """``sum_j |pred_j - target_j|^2`` (mm^2), mean over the batch. pred, target : (B, J, 3).
     Returns a scalar tensor (at least float32)."""
     if pred.shape != target.shape:
-        raise ValueError(f"pose_loss: shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
+        raise ArgumentError(f"pose_loss: shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
     dt = torch.promote_types(pred.dtype, torch.float32)
     return ((pred.to(dt) - target.to(dt)) ** 2).sum(dim=(1, 2)).mean()
 
@@ -828,7 +828,7 @@ class DeepFuse(nn.Module):
         cfg = self.config
         tgt = torch.as_tensor(target_local, device=out["j1"].device)
         if tuple(tgt.shape) != tuple(out["j1"].shape):
-            raise ValueError(f"DeepFuse.loss: target_local must be {tuple(out['j1'].shape)}, got {tuple(tgt.shape)}")
+            raise ArgumentError(f"DeepFuse.loss: target_local must be {tuple(out['j1'].shape)}, got {tuple(tgt.shape)}")
         if cfg.head == "hard":
             sigma = cfg.heatmap_sigma
             assert sigma is not None  # resolved in DeepFuseConfig.__post_init__

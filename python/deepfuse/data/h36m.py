@@ -63,7 +63,7 @@ from typing import Any
 import numpy as np
 
 from .._validate import as_path
-from ..errors import DeepfuseError, FormatError
+from ..errors import ArgumentError, DeepfuseError, FormatError
 from ..geometry import Camera
 from ..sample import Sample, partial_flags, subject_id, subject_label
 from ..skeleton import H36M_14, H36M_17, H36M_ACTIONS, H36M_NUM_JOINTS_RAW, action_key, action_of, h36m_action
@@ -184,7 +184,7 @@ def _split_name(split: str) -> str:
         return "train"
     if s in ("test", "testing", "val", "validation", "eval"):
         return "test"
-    raise ValueError(f"split: expected 'train' or 'test', got {split!r}")
+    raise ArgumentError(f"split: expected 'train' or 'test', got {split!r}")
 
 
 def _protocol(protocol: int | str | Protocol) -> Protocol:
@@ -192,7 +192,7 @@ def _protocol(protocol: int | str | Protocol) -> Protocol:
         return protocol
     m = re.fullmatch(r"\s*(?:p|protocol)?\s*[-_ #]?\s*([12])\s*", str(protocol).lower())
     if not m:
-        raise ValueError(f"protocol: expected 1 or 2 (or a Protocol), got {protocol!r}")
+        raise ArgumentError(f"protocol: expected 1 or 2 (or a Protocol), got {protocol!r}")
     return PROTOCOLS[int(m.group(1))]
 
 
@@ -477,7 +477,7 @@ def select_joints(joints: np.ndarray, subset: int | str = 17) -> np.ndarray:
     (..., 14, 3) (``subset=14``, the authors' :data:`deepfuse.skeleton.H36M_14`); 32 returns a copy."""
     a = np.asarray(joints)
     if a.ndim < 2 or a.shape[-2:] != (H36M_NUM_JOINTS_RAW, 3):
-        raise ValueError(f"joints: expected shape (..., {H36M_NUM_JOINTS_RAW}, 3), got {a.shape}")
+        raise ArgumentError(f"joints: expected shape (..., {H36M_NUM_JOINTS_RAW}, 3), got {a.shape}")
     s = str(subset)
     if s == "17":
         return a[..., list(H36M_17), :]
@@ -485,7 +485,7 @@ def select_joints(joints: np.ndarray, subset: int | str = 17) -> np.ndarray:
         return a[..., list(H36M_14), :]
     if s == "32":
         return a.copy()
-    raise ValueError(f"subset: expected 17, 14 or 32, got {subset!r}")
+    raise ArgumentError(f"subset: expected 17, 14 or 32, got {subset!r}")
 
 
 # --- the dataset ---------------------------------------------------------------------------------
@@ -608,9 +608,11 @@ class H36M:
         if not self.root.is_dir():
             raise FormatError("Human3.6M root folder not found", self.root)
         if matte_format not in ("auto", "mat", "mp4"):
-            raise ValueError(f"matte_format: expected 'auto', 'mat' or 'mp4', got {matte_format!r}")
+            raise ArgumentError(f"matte_format: expected 'auto', 'mat' or 'mp4', got {matte_format!r}")
         if missing_camera not in self.MISSING_CAMERA_POLICIES:
-            raise ValueError(f"missing_camera: expected one of {self.MISSING_CAMERA_POLICIES}, got {missing_camera!r}")
+            raise ArgumentError(
+                f"missing_camera: expected one of {self.MISSING_CAMERA_POLICIES}, got {missing_camera!r}"
+            )
         self.matte_format = matte_format
         self.missing_camera = missing_camera
         self.drop_known_bad_cameras = bool(drop_known_bad_cameras)
@@ -662,7 +664,7 @@ class H36M:
         if isinstance(x, str):
             parts = re.split(r"[/\\:]", x, maxsplit=1)
             if len(parts) != 2:
-                raise ValueError(f"extra_exclude: expected 'S9/Greeting-2' or (subject, name), got {x!r}")
+                raise ArgumentError(f"extra_exclude: expected 'S9/Greeting-2' or (subject, name), got {x!r}")
             subject, name = parts
         else:
             subject, name = x
@@ -872,7 +874,7 @@ class H36M:
         proto = _protocol(protocol)
         st = proto.stride(split) if stride is None else int(stride)
         if st <= 0:
-            raise ValueError(f"stride: must be a positive integer, got {stride!r}")
+            raise ArgumentError(f"stride: must be a positive integer, got {stride!r}")
         want = proto.subjects(split)
         have = set(self.subjects)
         for s in want:

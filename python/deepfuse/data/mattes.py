@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import FormatError
+from ..errors import DTypeError, FormatError
 from ..skeleton import natural_key
 
 __all__ = [
@@ -124,7 +124,7 @@ class MatteSource:
 
     def __getitem__(self, index: int) -> np.ndarray:
         if isinstance(index, (bool, np.bool_)) or not isinstance(index, (int, np.integer)):
-            raise TypeError(f"{self.path}: frame index must be an int, got {type(index).__name__}")
+            raise DTypeError(f"{self.path}: frame index must be an int, got {type(index).__name__}")
         n = len(self)
         i = int(index) + n if int(index) < 0 else int(index)
         if not 0 <= i < n:

@@ -61,7 +61,6 @@ import errno
 import hashlib
 import json
 import logging
-import operator
 import os
 import time
 import zlib
@@ -74,7 +73,7 @@ from typing import Any
 import numpy as np
 
 from .._atomic import atomic_write_json, file_lock, fsync_dir, is_disk_full, temp_name
-from .._validate import short_repr
+from .._validate import as_index as _as_index
 from ..errors import ArgumentError, DeepfuseError, DTypeError, FormatError, ShapeError
 from ..geometry import Camera, VoxelGrid
 from ..packed import PackedMatte, unpack_matte
@@ -801,18 +800,6 @@ def _check_version(version: Any, where: Path) -> None:
             f"(version {FORMAT_VERSION} keeps the mattes); convert the dataset again",
             where,
         )
-
-
-def _as_index(index: Any) -> int:
-    """``index`` as an int: a Python or numpy integer (anything with ``__index__``, not a bool);
-    else :class:`~deepfuse.errors.DTypeError` naming ``index`` (``int()`` would truncate 1.5 to 1
-    and take ``True`` or ``"3"``)."""
-    if not isinstance(index, (bool, np.bool_)):
-        try:
-            return operator.index(index)
-        except TypeError:
-            pass
-    raise DTypeError(f"index: expected an integer (int or numpy integer), got {short_repr(index)}")
 
 
 class ShardDataset:

@@ -56,7 +56,8 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from .. import skeleton
-from ..errors import DTypeError
+from .._validate import as_index
+from ..errors import ArgumentError, DTypeError
 from ..geometry import bone_directions_local, local_to_world, rz, world_to_local
 from ..sample import CENTER_MODES, InputSpec, Sample, joint_set_for
 
@@ -132,7 +133,7 @@ def shift_voxels(mcv: np.ndarray, shift: Sequence[int] | np.ndarray, voxel_size:
     """
     n = [int(x) for x in shift]
     if len(n) != 3:
-        raise ValueError(f"shift: expected 3 integers, got {shift!r}")
+        raise ArgumentError(f"shift: expected 3 integers, got {shift!r}")
     out_vectors = [
         np.asarray(v, dtype=np.float64) - np.asarray(n, dtype=np.float64) * float(voxel_size) for v in vectors
     ]
@@ -183,7 +184,7 @@ def pool_mcv(mcv: torch.Tensor, factor: int, mode: str = "mean") -> torch.Tensor
         return torch.nn.functional.avg_pool3d(x, factor)
     if mode == "max":
         return torch.nn.functional.max_pool3d(x, factor)
-    raise ValueError(f"pool_mcv: mode must be 'mean' or 'max', got {mode!r}")
+    raise ArgumentError(f"pool_mcv: mode must be 'mean' or 'max', got {mode!r}")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -238,9 +239,9 @@ class ResumableSampler(Sampler[int]):
         pad: bool = True,
     ) -> None:
         if num_samples < 1:
-            raise ValueError(f"ResumableSampler: needs at least one sample, got {num_samples}")
+            raise ArgumentError(f"ResumableSampler: needs at least one sample, got {num_samples}")
         if not 0 <= rank < num_replicas:
-            raise ValueError(f"ResumableSampler: rank {rank} out of range for {num_replicas} replicas")
+            raise ArgumentError(f"ResumableSampler: rank {rank} out of range for {num_replicas} replicas")
         self.n = int(num_samples)
         self.shuffle = bool(shuffle)
         self.seed = int(seed)
@@ -407,22 +408,22 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
         indices: Sequence[int] | np.ndarray | None = None,
     ) -> None:
         if isinstance(shards, (str, os.PathLike)):
-            raise TypeError(
+            raise DTypeError(
                 f"ShardTorchDataset: {os.fspath(shards)!r} is a path; shards on disk keep mattes, read them with "
                 "MatteShardTorchDataset (ShardTorchDataset takes in-memory volume sources such as MemoryShards)"
             )
         if split is not None:
-            raise ValueError("split: only applies to MatteShardTorchDataset")
+            raise ArgumentError("split: only applies to MatteShardTorchDataset")
         for attr in ("resolution", "voxel_size", "center_mode", "num_cameras"):
             if not hasattr(shards, attr):
-                raise TypeError(f"ShardTorchDataset: the shard source {type(shards).__name__} has no {attr!r}")
+                raise DTypeError(f"ShardTorchDataset: the shard source {type(shards).__name__} has no {attr!r}")
         self.shards = shards
         self.train = bool(train)
         if not (quarter_turns in ("random", "none") or isinstance(quarter_turns, (int, np.integer))):
-            raise ValueError(f"quarter_turns: expected 'random', 'none' or an integer, got {quarter_turns!r}")
+            raise ArgumentError(f"quarter_turns: expected 'random', 'none' or an integer, got {quarter_turns!r}")
         self.quarter_turns = quarter_turns
         if not 0.0 <= float(random_shut_p) <= 1.0:
-            raise ValueError(f"random_shut_p: must be in [0, 1], got {random_shut_p}")
+            raise ArgumentError(f"random_shut_p: must be in [0, 1], got {random_shut_p}")
         self.random_shut_p = float(random_shut_p) if self.train else 0.0
         self.max_shift = int(max_shift) if self.train else 0
         self.bone_table: np.ndarray | None = np.asarray(
@@ -459,7 +460,7 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
         return turns, shift
 
     def __getitem__(self, index: int) -> dict:
-        index = int(index)
+        index = as_index(index)
         src = index if self.indices is None else int(self.indices[index])
         s = self.shards[src]
         bones = self.bone_table is not None
@@ -470,10 +471,10 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
             or s.joints is None
             or (bones and s.bone_quats is None)
         ):
-            raise TypeError(f"shard item {src}: expected a Sample with mcv, center, joints and bone_quats")
+            raise DTypeError(f"shard item {src}: expected a Sample with mcv, center, joints and bone_quats")
         mcv, center, yaw = np.asarray(s.mcv), s.center, s.yaw
         if mcv.shape[-1] != self.resolution:
-            raise ValueError(
+            raise ArgumentError(
                 f"shard item {src} ({s.label}): {mcv.shape[-1]}^3 volume, the source says {self.resolution}^3"
             )
         target = world_to_local(s.joints, center, yaw)
@@ -551,7 +552,7 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
         else:
             pairs = [(int(s), str(q).lower()) for s, q in sequences]
         if not pairs:
-            raise ValueError(f"TotalCaptureTorchDataset: no sequences selected in {self.ds.root}")
+            raise ArgumentError(f"TotalCaptureTorchDataset: no sequences selected in {self.ds.root}")
         self.pairs = pairs
         self.cameras = self.ds.cameras
         self.frame_stride = max(1, int(frame_stride))
@@ -594,11 +595,11 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
         self.index = np.asarray(index, dtype=np.int64).reshape(-1, 2)
         if isinstance(bone_directions, str):
             if bone_directions != "estimate":
-                raise ValueError(
+                raise ArgumentError(
                     f"bone_directions: expected a (13, 3) table, None or 'estimate', got {bone_directions!r}"
                 )
             if not jq_all:
-                raise ValueError("bone_directions='estimate' needs gt_skel_gbl_ori.txt joint orientations")
+                raise ArgumentError("bone_directions='estimate' needs gt_skel_gbl_ori.txt joint orientations")
             self.bone_table = skeleton.estimate_bone_directions(np.concatenate(j_all), np.concatenate(jq_all))
         else:
             self.bone_table = np.asarray(
@@ -618,7 +619,7 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
         """Frame ``index`` as a :class:`~deepfuse.sample.Sample` (mattes, IMU, ground truth; no grid yet)."""
         from .totalcapture import SEEN_SUBJECTS
 
-        si, f = (int(x) for x in self.index[int(index)])
+        si, f = (int(x) for x in self.index[as_index(index)])
         s, q = self.pairs[si]
         return Sample(s, q, f, cameras=self._cams[si], mattes=self._seqs[si].mattes(f), bone_quats=self._bone_quats[si][f],
                       joints=self._joints[si][f], partial=bool(self._partial[si][f]), seen=int(s) in SEEN_SUBJECTS)  # fmt: skip
@@ -635,7 +636,7 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
         if self.center_mode in ("gt", "gt_bbox"):
             return np.asarray(grid_center(self.center_mode, joints=s.joints), dtype=np.float64).reshape(3)
         if self.center_mode != "hull":
-            raise ValueError(
+            raise ArgumentError(
                 f"center_mode: expected 'gt', 'gt_bbox' or 'hull' for random access, got {self.center_mode!r}"
             )
         hc = self._centerers.get(si)
@@ -647,7 +648,7 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
         from ..geometry import VoxelGrid
         from ..volumes import multi_channel_volume
 
-        index = int(index)
+        index = as_index(index)
         s = self.sample(index)
         rng = sample_rng(self.seed, self.epoch, index) if self.train else None
         yaw = float(rng.uniform(-self.yaw_range, self.yaw_range)) if rng is not None else 0.0
@@ -675,7 +676,7 @@ def hull_error_offsets(shards: Any, indices: Sequence[int] | np.ndarray | None =
     ok = np.asarray(shards.column("center_ok"), dtype=bool)[idx]
     off = (hull - root)[ok]
     if off.shape[0] == 0:
-        raise ValueError("hull_error_offsets: no frame with a hull centre to measure the hull error on")
+        raise ArgumentError("hull_error_offsets: no frame with a hull centre to measure the hull error on")
     return off
 
 
@@ -734,21 +735,23 @@ class MatteShardTorchDataset(_AugmentMixin, Dataset):
         if isinstance(shards, (str, os.PathLike)):
             shards = ShardDataset(shards, split=split, float_dtype=np.float64)
         elif split is not None:
-            raise ValueError("split: only applies when shards is a path")
+            raise ArgumentError("split: only applies when shards is a path")
         if not isinstance(shards, ShardDataset):
-            raise TypeError(
+            raise DTypeError(
                 f"MatteShardTorchDataset: expected a shard path or a ShardDataset, got {type(shards).__name__}"
             )
         VoxelGrid((0.0, 0.0, 0.0), 0.0, int(resolution), float(voxel_size))  # GridError if unusable
         if center_mode not in TRAIN_CENTER_MODES:
-            raise ValueError(f"center_mode: expected one of {TRAIN_CENTER_MODES}, got {center_mode!r}")
+            raise ArgumentError(f"center_mode: expected one of {TRAIN_CENTER_MODES}, got {center_mode!r}")
         if center_mode == "gt_hull_error" and not train:
-            raise ValueError("center_mode 'gt_hull_error' is random, for training only; evaluate with 'hull' or 'gt'")
+            raise ArgumentError(
+                "center_mode 'gt_hull_error' is random, for training only; evaluate with 'hull' or 'gt'"
+            )
         if not 0.0 <= float(random_shut_p) <= 1.0:
-            raise ValueError(f"random_shut_p: must be in [0, 1], got {random_shut_p}")
+            raise ArgumentError(f"random_shut_p: must be in [0, 1], got {random_shut_p}")
         for name, v in (("yaw_range", yaw_range), ("center_jitter", center_jitter), ("max_shift", max_shift)):
             if not (math.isfinite(float(v)) and float(v) >= 0):
-                raise ValueError(f"{name}: must be a finite number >= 0, got {v!r}")
+                raise ArgumentError(f"{name}: must be a finite number >= 0, got {v!r}")
         self.shards = shards
         self.threshold = shards.check_threshold(threshold)
         self.indices = None if indices is None else np.asarray(indices, dtype=np.int64)
@@ -769,7 +772,7 @@ class MatteShardTorchDataset(_AugmentMixin, Dataset):
             off = hull_error_offsets(shards, self.indices) if hull_errors is None else hull_errors
             self.hull_errors = np.asarray(off, dtype=np.float64).reshape(-1, 3)
             if self.hull_errors.shape[0] == 0:
-                raise ValueError("hull_errors: no offset to draw from")
+                raise ArgumentError("hull_errors: no offset to draw from")
         self.seed = int(seed)
         self.epoch = 0
 
@@ -791,7 +794,7 @@ class MatteShardTorchDataset(_AugmentMixin, Dataset):
 
     def grid(self, index: int) -> Any:
         """The :class:`~deepfuse.VoxelGrid` of sample ``index`` this epoch (augmentation included)."""
-        index = int(index)
+        index = as_index(index)
         return self._grid(index, self.shards.row(index if self.indices is None else int(self.indices[index])))[0]
 
     def _grid(self, index: int, item: dict) -> tuple[Any, np.random.Generator | None]:
@@ -819,7 +822,7 @@ class MatteShardTorchDataset(_AugmentMixin, Dataset):
     def __getitem__(self, index: int) -> dict:
         from .shards import voxelize_packed
 
-        index = int(index)
+        index = as_index(index)
         src = index if self.indices is None else int(self.indices[index])
         item = self.shards.row(src)
         grid, rng = self._grid(index, item)
@@ -854,14 +857,14 @@ class MemoryShards:
         self.items = list(items)
         bad = [i for i, s in enumerate(self.items) if not isinstance(s, Sample)]
         if bad:
-            raise TypeError(f"MemoryShards: item {bad[0]} is a {type(self.items[bad[0]]).__name__}, not a Sample")
+            raise DTypeError(f"MemoryShards: item {bad[0]} is a {type(self.items[bad[0]]).__name__}, not a Sample")
         self.meta = dict(meta or {})
 
     def __len__(self) -> int:
         return len(self.items)
 
     def __getitem__(self, index: int) -> Sample:
-        return self.items[int(index)]
+        return self.items[as_index(index)]
 
     @property
     def resolution(self) -> int:

@@ -137,7 +137,7 @@ def split_sequences(split: str, available: Sequence[tuple[int, str]] | None = No
     available : if given (e.g. ``TotalCapture.sequences()``), only pairs present in it are listed.
     """
     if split not in SPLITS:
-        raise ValueError(f"split: unknown split {split!r}; expected one of {sorted(SPLITS)}")
+        raise ArgumentError(f"split: unknown split {split!r}; expected one of {sorted(SPLITS)}")
     subjects, seqs = SPLITS[split]
     pairs = [(s, q) for s in subjects for q in seqs]
     if available is not None:
@@ -180,7 +180,7 @@ def holdout_bounds(num_frames: int) -> tuple[int, int]:
     """
     n = int(num_frames)
     if n < 0:
-        raise ValueError(f"num_frames: expected an integer >= 0, got {num_frames!r}")
+        raise ArgumentError(f"num_frames: expected an integer >= 0, got {num_frames!r}")
     n_val = (n * VAL_PERCENT + 99) // 100
     val_start = n - n_val
     return max(0, val_start - min(VAL_GAP_FRAMES, n_val)), val_start
@@ -190,7 +190,7 @@ def split_frame_mask(split: str, frames: Any, num_frames: int) -> np.ndarray:
     """(N,) bool: which of ``frames`` (0-based frame numbers of one sequence of ``num_frames``
     frames that belongs to the split's sequences) a frame-level split of :data:`FRAME_SPLITS` keeps."""
     if split not in FRAME_SPLITS:
-        raise ValueError(f"split: unknown frame-level split {split!r}; expected one of {sorted(FRAME_SPLITS)}")
+        raise ArgumentError(f"split: unknown frame-level split {split!r}; expected one of {sorted(FRAME_SPLITS)}")
     f = np.asarray(frames, dtype=np.int64).reshape(-1)
     part = FRAME_SPLITS[split][1]
     if part == "all":
@@ -206,7 +206,7 @@ def joint_subset(name: str | int) -> tuple[int, ...]:
         return JOINTS_21
     if key in ("16", "eval16", "tc16"):
         return JOINTS_16
-    raise ValueError(f"joint subset: expected 21 or 16, got {name!r}")
+    raise ArgumentError(f"joint subset: expected 21 or 16, got {name!r}")
 
 
 def _canonical_sign(q: np.ndarray) -> np.ndarray:
@@ -326,7 +326,7 @@ def read_calibration(path: str | os.PathLike, *, distortion: str = "apply") -> l
     """
     path = Path(path)
     if distortion not in ("apply", "ignore"):
-        raise ValueError(f"distortion: expected 'apply' or 'ignore', got {distortion!r}")
+        raise ArgumentError(f"distortion: expected 'apply' or 'ignore', got {distortion!r}")
     rows = _CalRows(path)
     ln0, tok0 = rows.rows[0]
     if len(tok0) < 1 or len(tok0) > 2:
@@ -1283,7 +1283,7 @@ class TotalCapture:
         if not self.root.is_dir():
             raise FormatError("dataset root is not a folder", self.root)
         if missing_camera not in TCSequence.MISSING_CAMERA_POLICIES:
-            raise ValueError(
+            raise ArgumentError(
                 f"missing_camera: expected one of {TCSequence.MISSING_CAMERA_POLICIES}, got {missing_camera!r}"
             )
         self.missing_camera = missing_camera

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
+from ..errors import ArgumentError
 from ..skeleton import TC_INDEX
 from . import body as _body
 from ._rot import rx, ry, rz
@@ -350,7 +351,7 @@ def generate_motion(subject: _body.Subject, name: str, num_frames: int, rng: np.
     """
     n = int(num_frames)
     if n < 1:
-        raise ValueError(f"num_frames must be >= 1, got {num_frames}")
+        raise ArgumentError(f"num_frames must be >= 1, got {num_frames}")
     kind = sequence_kind(name)
     t = np.arange(n) / FPS
     ch = _Channels(n)

@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
+from ..errors import ArgumentError
 from ..geometry import Camera
 
 __all__ = ["MatteNoise", "MatteRenderer", "project_points"]
@@ -99,7 +100,7 @@ def project_points(cameras: list[Camera], points: np.ndarray) -> tuple[np.ndarra
     uvs, zs = [], []
     for cam in cameras:
         if cam.dist_model != "none":
-            raise ValueError(
+            raise ArgumentError(
                 f"project_points: camera {cam.name} has distortion model {cam.dist_model!r}; only 'none' is supported"
             )
         xc = pts @ cam.R.T + cam.t
@@ -133,10 +134,10 @@ class MatteRenderer:
         render_scale: float = 0.25,
     ):
         if not cameras:
-            raise ValueError("MatteRenderer: need at least one camera")
+            raise ArgumentError("MatteRenderer: need at least one camera")
         sizes = {c.image_size for c in cameras}
         if len(sizes) != 1:
-            raise ValueError(f"MatteRenderer: all cameras must have the same image size, got {sorted(sizes)}")
+            raise ArgumentError(f"MatteRenderer: all cameras must have the same image size, got {sorted(sizes)}")
         self.cameras = list(cameras)
         self.width, self.height = cameras[0].image_size
         self.noise = noise if noise is not None else MatteNoise()
@@ -150,7 +151,7 @@ class MatteRenderer:
         self.cy = np.array([c.K[1, 2] for c in cameras])
         for c in cameras:
             if c.dist_model != "none":
-                raise ValueError(f"MatteRenderer: camera {c.name} has distortion; only 'none' is supported")
+                raise ArgumentError(f"MatteRenderer: camera {c.name} has distortion; only 'none' is supported")
         nz = self.noise
         k = len(cameras)
         self.tex_size = 512
