@@ -72,7 +72,9 @@ def h36m_root(tmp_path_factory) -> Path:
 def test_exit_status_of_each_error_class():
     """2 only for a bad value (an ArgumentError); a missing file is 1 even where it is raised as an
     ArgumentError, as a missing training config is (ConfigNotFoundError: a ConfigError)."""
+    from deepfuse.errors import MissingInputError
     from deepfuse.evaluation import EmptySelectionError
+    from deepfuse.train import EmptySplitError
     from deepfuse.train_config import ConfigError, ConfigNotFoundError
 
     cases = [
@@ -83,7 +85,10 @@ def test_exit_status_of_each_error_class():
         (FileNotFoundError("gone"), 1),
         (PermissionError(errno.EACCES, "Permission denied", "f"), 1),
         (EmptySelectionError("no frames"), 1),
+        (MissingInputError("onnx: no ONNX file at x.onnx"), 1),
+        (EmptySplitError("data.train_sequences: 'train' selects no frame in shards"), 1),  # a ConfigError too
     ]
+    assert issubclass(EmptySplitError, ConfigError) and issubclass(MissingInputError, FileNotFoundError)
     for exc, code in cases:
         assert cli.exit_status(exc) == code, exc
     # an empty selection stays a ValueError (as the ArgumentError it was) and a DeepfuseError

@@ -74,14 +74,14 @@ def test_tiny_run_writes_the_report_and_resumes(tmp_path, capsys):
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
-    assert cli_main(["reproduce", str(tmp_path / "o"), "--data", str(tmp_path / "missing")]) == 2
+    assert cli_main(["reproduce", str(tmp_path / "o"), "--data", str(tmp_path / "missing")]) == 1  # a missing input
     err = capsys.readouterr().err.strip()
     assert "--data" in err and "\n" not in err
     assert cli_main(["reproduce", str(tmp_path / "o"), "--tiny", "--rows", "nothing_like_this"]) == 2
     assert "rows" in capsys.readouterr().err
     assert cli_main(["reproduce", str(tmp_path / "o"), "--quick", "--data", str(tmp_path)]) == 2  # exclusive
     capsys.readouterr()
-    assert cli_main(["reproduce", str(tmp_path / "o"), "--tiny", "--h36m", str(tmp_path / "nope")]) == 2
+    assert cli_main(["reproduce", str(tmp_path / "o"), "--tiny", "--h36m", str(tmp_path / "nope")]) == 1
     err = capsys.readouterr().err.strip()
     assert "--h36m" in err and "Human3.6M archive root" in err and "\n" not in err
 

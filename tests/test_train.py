@@ -807,10 +807,11 @@ def test_cli_turns_train_errors_into_one_line(shards4, tmp_path, capsys):
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"\x00" * 64)
     eight = str(_tiny_checkpoint(tmp_path / "8cam.pt"))
-    # exit 2: a config value (the data or the checkpoint do not fit it); 1: bad data or files
+    # exit 2: a config value (the data or the checkpoint do not fit it); 1: bad data or files, or a
+    # selection that leaves no frame (as for evaluate and calibrate)
     cases = [
         ([], "4 camera channels", 2),
-        (["--set", "data.train_sequences=train"], "selects no frame", 2),
+        (["--set", "data.train_sequences=train"], "selects no frame", 1),
         (["--set", f"data.train={bad}"], str(h5), 1),
         (["--set", "model.num_cameras=4", "--resume", str(junk)], str(junk), 1),
         (["--set", "model.num_cameras=4", "--resume", str(tmp_path / "none.pt")], "no such checkpoint", 1),

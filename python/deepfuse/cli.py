@@ -130,11 +130,14 @@ def _run(name: str, args: argparse.Namespace) -> int:
 def exit_status(exc: BaseException) -> int:
     """The exit status of a command that raised ``exc``: 2 for a bad option value (an
     :class:`~deepfuse.errors.ArgumentError`), 1 for any other failure, a missing or unreadable
-    file included even where it is raised as an ArgumentError (an ``OSError`` too, such as
-    :class:`deepfuse.train_config.ConfigNotFoundError`)."""
-    from .errors import ArgumentError
+    file and a selection that leaves nothing to do included even where they are raised as an
+    ArgumentError (an ``OSError`` too, such as :class:`deepfuse.train_config.ConfigNotFoundError`;
+    an :class:`~deepfuse.errors.EmptySelectionError` too, such as
+    :class:`deepfuse.train.EmptySplitError`)."""
+    from .errors import ArgumentError, EmptySelectionError
 
-    return 2 if isinstance(exc, ArgumentError) and not isinstance(exc, OSError) else 1
+    usage = isinstance(exc, ArgumentError) and not isinstance(exc, (OSError, EmptySelectionError))
+    return 2 if usage else 1
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,6 +22,8 @@ __all__ = [
     "GridError",
     "ArgumentError",
     "FormatError",
+    "EmptySelectionError",
+    "MissingInputError",
     "UnknownKeyError",
     "AllocationError",
     "InternalError",
@@ -73,6 +75,18 @@ class FormatError(DeepfuseError, ValueError):
         super().__init__(where + message)
         self.path = path
         self.line = line
+
+
+class EmptySelectionError(DeepfuseError, ValueError):
+    """The selection (split, subjects, sequences, stride, max frames) leaves no frame of the
+    data, or fewer than the step needs: every value is valid, the data do not hold what they
+    select. A ``ValueError``, not an :class:`ArgumentError`, so the command line exits 1 (the
+    command failed), not 2 (a bad option value)."""
+
+
+class MissingInputError(DeepfuseError, FileNotFoundError):
+    """An input file or folder named by an argument does not exist (or is not the kind of
+    entry the argument names). Also a ``FileNotFoundError``; the command line exits 1."""
 
 
 class UnknownKeyError(DeepfuseError, KeyError):

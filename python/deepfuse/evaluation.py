@@ -48,7 +48,7 @@ import numpy as np
 
 from ._cli_args import EVAL_SPLITS
 from ._validate import as_path, check_int
-from .errors import ArgumentError, DeepfuseError, DTypeError, FormatError
+from .errors import ArgumentError, DTypeError, EmptySelectionError, FormatError
 from .sample import CENTER_MODES, Sample
 
 __all__ = [
@@ -64,14 +64,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-
-class EmptySelectionError(DeepfuseError, ValueError):
-    """The selection (split, subjects, sequences, stride, max frames) leaves no frame of the
-    data, or fewer than the step needs: every value is valid, the data do not hold what they
-    select. A ``ValueError`` (as the :class:`~deepfuse.errors.ArgumentError` raised before
-    was); not an ArgumentError, so the command line exits 1 (the command failed) rather than 2
-    (a bad option value), as ``deepfuse predict`` and ``deepfuse convert`` do."""
 
 
 # ------------------------------------------------------------------------------------------------

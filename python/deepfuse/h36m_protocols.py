@@ -41,7 +41,7 @@ import numpy as np
 
 from ._validate import as_bool, as_float_array, as_int, as_int_array, as_path, check_finite, int_value
 from .data.h36m import DAMAGED_SEQUENCES, PROTOCOLS, TEST_STRIDE, TRAIN_STRIDE
-from .errors import AllocationError, ArgumentError, ShapeError
+from .errors import AllocationError, ArgumentError, EmptySelectionError, ShapeError
 from .sample import subject_id
 
 __all__ = [
@@ -479,7 +479,7 @@ def evaluate_protocols(
     sources = [open_source(p, sel, models, ()) for p in folders]
     preds = collect_predictions(models, sources, baseline=False, progress=progress)
     if preds.num_frames == 0:
-        raise ArgumentError(f"{paths}: no frames to evaluate")
+        raise EmptySelectionError(f"{paths}: no frames to evaluate")
     out = tables_from_predictions(preds, protocols=protocols, exclude_damaged=exclude_damaged,
                                   root_relative=root_relative, joints=joints)  # fmt: skip
     if not any(out.values()):

@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .errors import ArgumentError, FormatError
+from .errors import ArgumentError, FormatError, MissingInputError
 from .timing import StageTimer, staged_forward
 
 __all__ = ["TorchBackend", "OnnxBackend", "make_backend", "run_frames", "predict_sequence", "predict_capture",
@@ -163,7 +163,7 @@ def make_backend(loaded: Any, backend: str = "torch", *, onnx: Any = None, workd
         onnx = export_onnx(loaded.model, folder / "model.onnx")
     path = Path(onnx)
     if not path.is_file():
-        raise ArgumentError(f"onnx: no ONNX file at {path}")
+        raise MissingInputError(f"onnx: no ONNX file at {path}")
     runner = OnnxDeepFuse(path, threads=threads)
     runner.session = _session_without_spinning(path, threads)
     b = OnnxBackend(runner, loaded, path)
@@ -540,7 +540,7 @@ def _check_args(center: str, backend: str, batch_size: Any, onnx: Any = None) ->
     if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
         raise ArgumentError(f"batch-size: expected a positive integer, got {batch_size!r}")
     if onnx is not None and not Path(onnx).is_file():
-        raise ArgumentError(f"onnx: no ONNX file at {onnx}")
+        raise MissingInputError(f"onnx: no ONNX file at {onnx}")
     return center
 
 

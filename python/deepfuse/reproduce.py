@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_write_json, atomic_write_text, keyed_folder
-from .errors import ArgumentError
+from .errors import ArgumentError, MissingInputError
 
 __all__ = ["Settings", "Row", "ROWS", "ARMS", "register_row", "reproduce", "run_cli"]
 
@@ -1146,9 +1146,9 @@ def run_cli(args: argparse.Namespace) -> int:
             "--rows out for every row"
         )
     if args.data is not None and not Path(args.data).is_dir():
-        raise ArgumentError(f"--data: {args.data} is not a folder (a TotalCapture-format root)")
+        raise MissingInputError(f"--data: {args.data} is not a folder (a TotalCapture-format root)")
     if args.h36m is not None and not Path(args.h36m).is_dir():
-        raise ArgumentError(f"--h36m: {args.h36m} is not a folder (a Human3.6M archive root)")
+        raise MissingInputError(f"--h36m: {args.h36m} is not a folder (a Human3.6M archive root)")
     if args.tiny:
         s = Settings.tiny(args.seeds or 1)
     elif args.data is not None:

@@ -80,7 +80,16 @@ from ._atomic import atomic_path, atomic_write_text, is_disk_full
 from .data.shards import open_split, sequence_lengths, shard_keys, split_indices
 from .data.torch_data import ResumableSampler, base_dataset, seed_worker
 from .data.torch_data import collate as _collate
-from .errors import ArgumentError, DeepfuseError, FormatError, GridError, NonFiniteError, one_line
+from .errors import (
+    ArgumentError,
+    DeepfuseError,
+    DTypeError,
+    EmptySelectionError,
+    FormatError,
+    GridError,
+    NonFiniteError,
+    one_line,
+)
 from .inference import autocast as _autocast
 from .inference import model_input
 from .model import DeepFuse, DeepFuseConfig, unwrap
@@ -204,9 +213,15 @@ def _split_name(key: str, spec: Any) -> str | None:
     )
 
 
+class EmptySplitError(ConfigError, EmptySelectionError):
+    """A config's data split selects no frame (or sequence) of the data: every value is valid,
+    the data do not hold what they select; a :class:`ConfigError` that ``deepfuse train`` exits
+    1 for, as ``evaluate`` does for an empty selection (not 2, a bad value)."""
+
+
 def _not_empty(ds: Any, key: str, spec: Any, where: Any) -> Any:
     if ds is not None and len(ds) == 0:
-        raise ConfigError(f"data.{key}: {spec!r} selects no frame in {where}")
+        raise EmptySplitError(f"data.{key}: {spec!r} selects no frame in {where}")
     return ds
 
 
@@ -349,7 +364,7 @@ def _tc_dataset(tc: Any, key: str, spec: Any, **kw: Any) -> Any:
 
     pairs, split = _tc_pairs(tc, key, spec)
     if not pairs:
-        raise ConfigError(f"data.{key}: {spec!r} selects no sequence in {tc.root}")
+        raise EmptySplitError(f"data.{key}: {spec!r} selects no sequence in {tc.root}")
     ds = TotalCaptureTorchDataset(tc, pairs, **kw)
     if split is None:
         return ds
@@ -415,7 +430,9 @@ def input_spec(cfg: TrainConfig | Mapping[str, Any], mc: DeepFuseConfig, train_d
     input and :class:`TypeError` for a dataset without ``input_spec()``."""
     base = base_dataset(train_ds)
     if not hasattr(base, "input_spec"):
-        raise TypeError(f"training dataset {type(base).__name__}: needs an input_spec() (see deepfuse.data.torch_data)")
+        raise DTypeError(
+            f"training dataset {type(base).__name__}: needs an input_spec() (see deepfuse.data.torch_data)"
+        )
     pooling = cfg.data.pooling if isinstance(cfg, TrainConfig) else cfg["data"]["pooling"]
     volume = cfg.data.volume if isinstance(cfg, TrainConfig) else cfg["data"].get("volume", "mcv")
     spec = dataclasses.replace(base.input_spec(num_joints=mc.num_joints, pooling=str(pooling)), volume=str(volume))
