@@ -1004,13 +1004,11 @@ def diagnose(
     """
     from .h36m_convert import detect_dataset
 
-    expected_cameras = _expected_cameras(expected_cameras)
+    wanted = _expected_cameras(expected_cameras)  # a str is "layout": the layout's own count
     if detect_dataset(root) == "h36m":
         return diagnose_h36m(root, sequences=sequences, sample_frames=sample_frames, check_mattes=check_mattes,
-                             progress=progress, expected_cameras=None if expected_cameras == "layout"
-                             else expected_cameras)  # fmt: skip
-    if expected_cameras == "layout":
-        expected_cameras = TOTALCAPTURE_CAMERAS
+                             progress=progress, expected_cameras=None if isinstance(wanted, str) else wanted)  # fmt: skip
+    count: int | None = TOTALCAPTURE_CAMERAS if isinstance(wanted, str) else wanted
     report = DoctorReport(str(Path(root)))
     try:
         ds = TotalCapture(root, exact_video_count=exact_video_count)
@@ -1018,7 +1016,7 @@ def diagnose(
     except FormatError as exc:
         report.issues.append(Issue("error", "calibration", str(exc)))
         return report
-    issues, info = check_cameras(cams, expected_cameras)
+    issues, info = check_cameras(cams, count)
     report.issues.extend(issues)
     report.cameras = info
     pairs = list(ds.sequences() if sequences is None else [(int(s), str(q).lower()) for s, q in sequences])
@@ -1383,7 +1381,7 @@ def run_cli(args: argparse.Namespace) -> int:
     if not root.is_dir():
         raise NotADirectoryError(f"{root}: a file, not a dataset root folder")
     target = _manifest_target(args, root)
-    if args.manifest is None:
+    if args.manifest is None and target is not None:
         _check_manifest_target(target, default=True)
     report = diagnose(
         root,
