@@ -461,8 +461,12 @@ class HullCenterer:
             0.5,
             num_threads=self.num_threads,
         ).sum(axis=1, dtype=np.int16)
-        req = np.maximum(seen - self.miss_tolerance, np.minimum(seen, self.min_views))
-        req[seen < self.min_views] = 255
+        # seen <= K, so a tolerance above K acts as K and min_views above K as K + 1 (no voxel can
+        # be occupied); clamped, the settings fit the int16 counts (a huge one would overflow).
+        k = len(self.cameras)
+        tol, views = min(self.miss_tolerance, k), min(self.min_views, k + 1)
+        req = np.maximum(seen - tol, np.minimum(seen, views))
+        req[seen < views] = 255
         if self.floor is not None:  # below the floor the feet's cones still intersect: drop it
             for n, g in enumerate(grids):
                 z = g.center[2] + (np.arange(g.resolution) - (g.resolution - 1) / 2.0) * g.voxel_size

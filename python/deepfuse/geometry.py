@@ -199,11 +199,13 @@ class Camera:
         visible) and ``visible`` (...,) bool: in front of the camera and inside ``image_size``.
         """
         uv = self.project(points)
-        ok = np.all(np.isfinite(uv), axis=-1)
+        # The image test runs on the rounded floats, before any cast: a point just in front of the
+        # camera plane projects to |u| ~ 1e300, which no int64 holds (the cast would warn and give
+        # a platform-dependent value). NaN (behind the camera) fails every comparison.
+        f = np.floor(uv + 0.5)
+        ok = (f[..., 0] >= 0) & (f[..., 0] < self.width) & (f[..., 1] >= 0) & (f[..., 1] < self.height)
         px = np.zeros(uv.shape, dtype=np.int64)
-        px[ok] = np.floor(uv[ok] + 0.5).astype(np.int64)
-        ok &= (px[..., 0] >= 0) & (px[..., 0] < self.width) & (px[..., 1] >= 0) & (px[..., 1] < self.height)
-        px[~ok] = 0
+        px[ok] = f[ok].astype(np.int64)
         return px, ok
 
     def scaled(self, factor: float) -> Camera:
