@@ -58,3 +58,16 @@ def test_bone_errors():
     with pytest.raises(df.ShapeError):
         df.bone_cylinders(np.zeros((2, 3)), np.ones((3, 3)), grid, 1.0)
     assert df.bone_cylinders(np.zeros((0, 3)), np.ones((0, 3)), grid, 1.0).shape == (0, 4, 4, 4)
+
+
+@pytest.mark.parametrize("kw", [{"radius": "70"}, {"radius": True}, {"radius": None}, {"radius": 70.0, "max_length": "140"},
+                                {"radius": 70.0, "max_length": False}])  # fmt: skip
+def test_bone_cylinder_lengths_must_be_numbers(kw):
+    """``float()`` took the string "70" as 70 mm and True as 1 mm."""
+    grid = df.VoxelGrid(center=(0, 0, 0), resolution=4, voxel_size=50.0)
+    name = "max_length" if "max_length" in kw else "radius"
+    with pytest.raises(df.DTypeError, match=rf"^{name}: expected a number of mm, got "):
+        df.bone_cylinders([[0.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]], grid, **kw)
+    # numpy and integer lengths are still numbers
+    ok = df.bone_cylinders([[0.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]], grid, radius=np.float32(70), max_length=np.int64(140))
+    assert ok.sum() > 0

@@ -32,7 +32,7 @@ import numpy as np
 
 from . import _ext
 from ._threads import resolve
-from ._validate import as_float_array, check_last_dim, check_threshold
+from ._validate import as_float_array, check_last_dim, check_threshold, float_value, is_bool, short_repr
 from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError
 from .geometry import Camera, VoxelGrid, camera_list
 from .packed import PackedMatte, foreground, uint8_threshold, unpack_matte
@@ -338,6 +338,16 @@ def probabilistic_visual_hull(
     return _ext.pvh(probs, packed, grid.packed(), resolve(num_threads), method)
 
 
+def _mm(value: Any, name: str) -> float:
+    """A length argument in mm as a float: a real number (not a bool, not a string: ``float``
+    took ``"70"`` as 70 mm and ``True`` as 1 mm); else :class:`DTypeError` naming ``name``. Its
+    range is checked by the core."""
+    f = None if is_bool(value) else float_value(value)
+    if f is None:
+        raise DTypeError(f"{name}: expected a number of mm, got {short_repr(value)}")
+    return f
+
+
 def bone_cylinders(
     starts: Any,
     directions: Any,
@@ -367,11 +377,8 @@ def bone_cylinders(
         raise ShapeError(f"starts, directions: shapes {s.shape} and {d.shape} do not broadcast") from exc
     sb = np.ascontiguousarray(np.broadcast_to(s, shape)).reshape(-1, 3)
     db = np.ascontiguousarray(np.broadcast_to(d, shape)).reshape(-1, 3)
-    try:
-        rad = float(radius)
-        ml = None if max_length is None else float(max_length)
-    except Exception as exc:
-        raise ArgumentError(f"radius/max_length: expected floats, got {radius!r}, {max_length!r}") from exc
+    rad = _mm(radius, "radius")
+    ml = None if max_length is None else _mm(max_length, "max_length")
     out = _ext.bone_cylinders(sb, db, grid.packed(), rad, ml, resolve(num_threads))
     r = grid.resolution
     return out.reshape(shape[:-1] + (r, r, r))
