@@ -1,13 +1,16 @@
 """Writers for the real TotalCapture file formats (docs/data.md).
 
-Every text writer is deterministic (fixed ``%.6f``-style formatting, ``\\n`` line ends) and
-writes atomically (temporary file + rename), so a killed run leaves no half-written file.
+Every text writer is deterministic (``\\n`` line ends; fixed-point ``%.6f``-style numbers, except
+the ``.sensors`` files, which are written in the real files' ``%g`` style: at most 6 significant
+digits, exponents for small values such as ``-9.55448e-05``) and writes atomically (temporary
+file + rename), so a killed run leaves no half-written file.
 
 Unit and frame conversions happen here, from the generator's canonical world (z up, mm):
 
 * Vicon world (y up): ``vicon = (x, z, -y)`` of canonical (``_rot.CANON_TO_VICON``);
 * joint positions in **inches** (``mm / 25.4``); camera translations in **metres**;
-* quaternions: ``.sensors`` files are w-x-y-z, calibration and ``gt_skel_gbl_ori`` files x-y-z-w.
+* quaternions: ``.sensors`` files are w-x-y-z, calibration and ``gt_skel_gbl_ori`` files x-y-z-w
+  (the ``gt_skel_gbl_ori`` quaternions with ``w >= 0``).
 """
 
 from __future__ import annotations
@@ -55,6 +58,13 @@ def _fmt(arr: ArrayLike, prec: int) -> np.ndarray:
     return out
 
 
+def _fmt_g(arr: ArrayLike) -> np.ndarray:
+    """Element-wise ``%g`` strings (same shape as ``arr``): at most 6 significant digits, an
+    exponent below 1e-4 (``-9.55448e-05``), as the real ``.sensors`` files write; ``-0`` is written ``0``."""
+    a = np.asarray(arr, dtype=np.float64) + 0.0  # +0.0 turns -0.0 into 0.0
+    return np.char.mod("%g", a)
+
+
 # --- calibration.cal ---------------------------------------------------------------------------
 def camera_to_vicon(cam: Camera) -> tuple[np.ndarray, np.ndarray]:
     """A canonical camera (``x_cam = R X + t``, X mm, z up) -> ``(R_v, t_m)`` with
@@ -90,15 +100,16 @@ def write_sensors(
 ) -> None:
     """``s{N}_{seq}_Xsens.sensors``: header ``<num_sensors> <num_frames>``; per frame a line with the
     1-based frame number, then one line per sensor ``Name\\tqw\\tqx\\tqy\\tqz\\tax\\tay\\taz`` (tab
-    separated; the AuxFields variant appends ``gx gy gz mx my mz``).
+    separated; the AuxFields variant appends ``gx gy gz mx my mz``). Numbers in the real files'
+    ``%g`` style (:func:`_fmt_g`).
 
     q_imu : (N, 13, 4) w-first sensor-to-Xsens-world; acc : (N, 13, 3) m/s^2 sensor frame.
     """
     n, s = q_imu.shape[:2]
-    cols = [_fmt(q_imu, 6), _fmt(acc, 6)]
+    cols = [_fmt_g(q_imu), _fmt_g(acc)]
     if gyro is not None:
-        cols.append(_fmt(gyro, 6))
-        cols.append(_fmt(mag if mag is not None else np.zeros_like(gyro), 6))
+        cols.append(_fmt_g(gyro))
+        cols.append(_fmt_g(mag if mag is not None else np.zeros_like(gyro)))
     vals = np.concatenate(cols, axis=-1)  # (N, S, F) strings
     names = np.asarray(IMU_NAMES[:s])
     parts = [f"{s}\t{n}\n"]
@@ -139,9 +150,9 @@ def write_gt_positions(path: Path, joints_mm: np.ndarray) -> None:
 
 def write_gt_orientations(path: Path, joint_quats: np.ndarray) -> None:
     """``gt_skel_gbl_ori.txt``: joint_quats (N, 21, 4) w-first joint-local-to-canonical ->
-    joint-local-to-Vicon, written ``x y z w``."""
+    joint-local-to-Vicon, written ``x y z w`` with ``w >= 0`` (the same rotation either sign)."""
     qv = qmul(Q_CANON_TO_VICON, np.asarray(joint_quats, dtype=np.float64))
-    qv[qv[..., 3] < 0] *= -1.0  # not needed by readers; keeps the files tidy (w >= 0)
+    qv[qv[..., 0] < 0] *= -1.0  # w-first here: w >= 0 (not needed by readers; keeps the files tidy)
     atomic_write_text(path, _gt_table(_fmt(qv[..., [1, 2, 3, 0]], 8)))
 
 
