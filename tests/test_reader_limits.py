@@ -16,7 +16,7 @@ from deepfuse import cli
 from deepfuse.data import totalcapture as tc
 from deepfuse.data.convert import ConvertConfig
 from deepfuse.data.h36m import load_cameras
-from deepfuse.errors import ArgumentError, FormatError
+from deepfuse.errors import ArgumentError, DTypeError, FormatError
 
 TC_FIXTURE = Path(__file__).parent / "fixtures" / "tc_mini"
 H36M_JSON = Path(__file__).resolve().parents[1] / "python/deepfuse/data/h36m_calibration/camera-parameters.json"
@@ -142,7 +142,7 @@ def test_h36m_bundled_calibration_reads_as_before(tmp_path):
 )
 def test_totalcapture_non_integer_index_is_refused(studio, call):
     seq = tc.TotalCapture(studio).open(4, "walking2")
-    with pytest.raises(ArgumentError, match="expected an integer"):
+    with pytest.raises(DTypeError, match="expected an integer"):  # a TypeError, as for ShardDataset
         call(seq)  # iter_mattes refuses at the call, before the first frame is asked for
 
 

@@ -38,7 +38,6 @@ from __future__ import annotations
 import itertools
 import logging
 import math
-import operator
 import os
 import re
 from collections.abc import Iterator, Sequence
@@ -49,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from .. import quat, skeleton
-from .._validate import as_path
+from .._validate import as_index, as_path
 from ..errors import ArgumentError, FormatError, QuaternionError
 from ..geometry import Camera
 from ..imu import bone_orientation
@@ -777,17 +776,6 @@ def collate_frames(batch: Sequence[Sample]) -> dict[str, Any]:
 
 
 # --- one sequence ---------------------------------------------------------------------------
-def _int_index(value: Any, what: str) -> int:
-    """``value`` as a Python int: an int or numpy integer (not a bool, a float or a string),
-    ArgumentError naming ``what`` otherwise (``int()`` would silently truncate 1.5 to 1)."""
-    if not isinstance(value, (bool, np.bool_)):
-        try:
-            return operator.index(value)
-        except TypeError:
-            pass
-    raise ArgumentError(f"{what}: expected an integer, got {value!r}")
-
-
 class TCSequence:
     """One (subject, sequence) of a TotalCapture-format tree, opened lazily.
 
@@ -908,7 +896,7 @@ class TCSequence:
 
     def matte_source(self, camera: int) -> MatteSource:
         """The matte source of camera ``camera`` (1-based). FormatError if it is missing."""
-        c = _int_index(camera, "camera")
+        c = as_index(camera, "camera")
         if c not in self._sources:
             p = self.paths.get(f"cam{c}")
             if p is None:
@@ -1076,8 +1064,8 @@ class TCSequence:
         a tuple of K arrays if camera sizes differ). A camera without mattes raises FormatError,
         or reads blank under ``missing_camera="mask"``. A non-integer ``start`` or ``stop``
         raises :class:`~deepfuse.errors.ArgumentError` at once."""
-        start = _int_index(start, "start")
-        stop = None if stop is None else _int_index(stop, "stop")
+        start = as_index(start, "start")
+        stop = None if stop is None else as_index(stop, "stop")
         return self._iter_mattes(start, stop)
 
     def _iter_mattes(self, start: int, stop: int | None) -> Iterator[Any]:
@@ -1102,7 +1090,7 @@ class TCSequence:
         )
 
     def _index(self, index: int) -> int:
-        i = _int_index(index, "index")
+        i = as_index(index, "index")
         n = self.num_frames
         if i < 0:
             i += n
