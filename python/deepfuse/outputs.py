@@ -5,9 +5,11 @@ world millimetres (+z up), the joint names, the frame indices, the grid centre p
 per-joint confidence in [0, 1] (:mod:`deepfuse.confidence`). :func:`write_outputs` writes
 
 * ``<name>.npz``: arrays ``names`` (J,) str, ``frames`` (N,) int64, ``joints`` (N, J, 3) float64 mm,
-  ``centers`` (N, 3) float64 mm, ``confidence`` (N, J) float64;
+  ``centers`` (N, 3) float64 mm, ``confidence`` (N, J) float64 and, for a track with expected
+  errors (weights with a confidence calibration), ``expected_error_mm`` (N, J) float64 mm;
 * ``<name>.csv``: one row per frame, columns ``frame``, then for each joint ``<joint>_x``,
-  ``<joint>_y``, ``<joint>_z`` (mm, 6 decimals) and ``<joint>_conf``;
+  ``<joint>_y``, ``<joint>_z`` (mm, 6 decimals), ``<joint>_conf`` and, with expected errors,
+  ``<joint>_err_mm``;
 * ``<name>.c3d``: the joints as C3D markers (labels = joint names, ``POINT:UNITS`` ``mm``,
   ``POINT:RATE`` the frame rate, 32-bit float storage so a coordinate ``x`` is kept to within
   ``|x| * 6e-8`` mm, i.e. better than 1e-3 mm anywhere in a 16 m studio). The C3D file's frame

@@ -192,10 +192,11 @@ def plot_per_joint_errors(
         ax.bar(x - 0.4 + width * (i + 0.5), v, width, color=_color(i), label=f"{m} (mean {np.mean(v):.1f})")
     ax.set_xticks(x, names, rotation=60, ha="right", fontsize=8)
     ax.set_xlim(-0.6, nj - 0.4)
-    ax.set_ylabel("error (mm)")
+    ax.set_ylabel(f"{_LABEL.get(metric, metric)} (mm)")
     ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=8)
+    # outside the axes, where no bar can hide under it
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     return _save(fig, path, dpi)
 
 
@@ -263,7 +264,8 @@ def plot_sequence_errors(
     ax.set_title(title or "error along the sequence")
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="upper right")
+    # Outside the axes: a curve can run anywhere, so no corner inside is sure to be free.
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     return _save(fig, path, dpi)
 
 
@@ -314,8 +316,9 @@ def _skeleton_frames(n: int, frames: Sequence[int] | None, max_frames: int, titl
 
 
 def _draw_skeleton_panel(ax: Any, layers: list[tuple[str, np.ndarray, str, float]], bones: list[tuple[int, int]],
-                         elev: float, azim: float) -> None:  # fmt: skip
-    """Draw each ``(label, (J, 3) pose mm, colour, line width)`` layer on a 3D axis with equal scales."""
+                         elev: float, azim: float, zoom: float = 0.85) -> None:  # fmt: skip
+    """Draw each ``(label, (J, 3) pose mm, colour, line width)`` layer on a 3D axis with equal
+    scales; ``zoom`` < 1 shrinks the box so that its tick and axis labels stay inside the axes."""
     for label, pose, color, lw in layers:
         for bi, (j, p) in enumerate(bones):
             seg = pose[[p, j]]
@@ -328,7 +331,7 @@ def _draw_skeleton_panel(ax: Any, layers: list[tuple[str, np.ndarray, str, float
     ax.set_xlim(mid[0] - half, mid[0] + half)
     ax.set_ylim(mid[1] - half, mid[1] + half)
     ax.set_zlim(mid[2] - half, mid[2] + half)
-    ax.set_box_aspect((1, 1, 1))
+    ax.set_box_aspect((1, 1, 1), zoom=zoom)
     ax.view_init(elev=elev, azim=azim)
     for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
         axis.set_major_locator(MaxNLocator(4))
@@ -336,6 +339,21 @@ def _draw_skeleton_panel(ax: Any, layers: list[tuple[str, np.ndarray, str, float
     ax.set_xlabel("x (mm)", fontsize=7)
     ax.set_ylabel("y (mm)", fontsize=7)
     ax.set_zlabel("z (mm)", fontsize=7)
+
+
+def _pack(items: list[str], suffix: str, width: int) -> list[str]:
+    """``items`` joined by two spaces into lines of at most ``width`` characters (an item is never
+    split; one longer than ``width`` has a line of its own), ``suffix`` after the last one. 8 pt
+    text is about 15 characters an inch."""
+    lines: list[str] = []
+    for item in items:
+        if lines and len(lines[-1]) + 2 + len(item) <= width:
+            lines[-1] += "  " + item
+        else:
+            lines.append(item)
+    if lines:
+        lines[-1] += suffix
+    return lines
 
 
 def plot_skeletons(
@@ -360,8 +378,10 @@ def plot_skeletons(
     frames : indices into N to show (default: ``max_frames`` evenly spaced frames).
     parents : parent index per joint, -1 for a root (default
     :data:`deepfuse.skeleton.TC_PARENTS`; pass your own for Human3.6M or other skeletons).
-    Ground truth is drawn in black, each prediction in its own colour; every panel has equal
-    axis scales. Returns the PNG path.
+    titles : one per shown frame, in place of ``frame <index>``; with predictions each panel's
+        title also gives each prediction's mean joint error on that frame (mm).
+    Ground truth is drawn in black, each prediction in its own colour (one legend above the
+    panels); every panel has equal axis scales in mm. Returns the PNG path.
     """
     parents = _parents(parents)
     g = _check_pose(gt, "gt", parents)
@@ -376,25 +396,27 @@ def plot_skeletons(
                 raise NonFiniteError(f"{name}: frame {f} holds a non-finite coordinate")
     cols = ncols or min(len(frames), 4)
     rows = math.ceil(len(frames) / cols)
-    # 3D axes and constrained layout clip titles: place the panels by hand.
+    # 3D axes and constrained layout clip titles: place the panels by hand. The figure is
+    # (panel + 0.5) inches per row: the legend takes the top 0.3, each panel's title sits inside
+    # its own axes (a 3D box leaves that room empty).
     (panel,) = _size(panel_size, "panel_size", 1)
     height = (panel + 0.5) * rows
     fig = _new_figure((panel * cols, height), dpi, layout=None, size_name="panel_size")
-    fig.subplots_adjust(left=0.01, right=0.9, bottom=0.03, top=1 - 0.45 / height, wspace=0.08, hspace=0.25)
+    fig.subplots_adjust(left=0.0, right=1.0, bottom=0.0, top=1 - 0.3 / height, wspace=0.0, hspace=0.0)
     bones = [(j, p) for j, p in enumerate(parents) if p >= 0]
     for pi, f in enumerate(frames):
         ax = fig.add_subplot(rows, cols, pi + 1, projection="3d")
         layers = [("ground truth", g[f], _GT_COLOR, 2.2)] + [
             (k, v[f], _color(i), 1.5) for i, (k, v) in enumerate(preds.items())
         ]
-        _draw_skeleton_panel(ax, layers, bones, elev, azim)
-        if titles is not None:
-            ax.set_title(str(titles[pi]), fontsize=9)
-        else:
-            errs = "  ".join(f"{k}: {mpjpe(v[f], g[f]).mean():.0f}" for k, v in preds.items())
-            ax.set_title(f"frame {f}" + (f"\n{errs} mm" if errs else ""), fontsize=8)
-        if pi == 0:
-            ax.legend(fontsize=7, loc="upper left")
+        # the labels (7 pt, ~0.3 inch) stay inside the panel: the box shrinks more in a small one
+        _draw_skeleton_panel(ax, layers, bones, elev, azim, zoom=min(0.85, max(0.5, 1.0 - 0.6 / panel)))
+        errs = [f"{k}: {mpjpe(v[f], g[f]).mean():.0f}" for k, v in preds.items()]
+        head = str(titles[pi]) if titles is not None else f"frame {f}"
+        ax.set_title("\n".join([head, *_pack(errs, " mm", int(panel * 15))]), fontsize=8, y=0.93)
+    handles, labels = fig.axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", fontsize=8, frameon=False,
+               ncols=max(1, min(len(labels), int(panel * cols / 1.4))))  # fmt: skip
     return _save(fig, path, dpi)
 
 
@@ -417,6 +439,8 @@ def plot_mcv_slices(
     mode: str = "both",
     slice_index: int | None = None,
     camera_names: Sequence[str] | None = None,
+    voxel_size: float | None = None,
+    title: str | None = None,
     panel_size: float = 2.2,
     dpi: float = 100,
 ) -> Path:
@@ -424,10 +448,14 @@ def plot_mcv_slices(
 
     mattes : (K, H, W) or a list of K (H_k, W_k) arrays (any numeric dtype; shown in grey).
     mcv : (K, R, R, R) multi-channel volume indexed ``[k, i, j, kz]`` (grid x, y, z).
-    hull : optional (R, R, R) fused visual hull (binary or probabilistic), an extra column.
+    hull : optional (R, R, R) fused visual hull (binary or probabilistic), an extra column with
+        its colour scale.
     mode : ``"mid"`` (the z-slice ``slice_index``, default ``R // 2``), ``"max"`` (maximum over
         z, a top view) or ``"both"`` (one row of each). Slices are drawn with grid x to the right
-        and grid y up. Returns the PNG path.
+        and grid y up.
+    voxel_size : the grid's voxel side in mm; given, the slices' axes are in grid-local mm
+        (0 at the grid centre) and the z-slice names its height, else they are unscaled.
+    title : a title above the figure (e.g. the sequence, frame and grid). Returns the PNG path.
     """
     if mode not in ("mid", "max", "both"):
         raise ArgumentError(f"mode: expected 'mid', 'max' or 'both', got {mode!r}")
@@ -456,13 +484,20 @@ def plot_mcv_slices(
     zi = r // 2 if slice_index is None else int(slice_index)
     if not 0 <= zi < r:
         raise ShapeError(f"slice_index: {zi} out of range for resolution {r}")
+    step = None if voxel_size is None else _size(voxel_size, "voxel_size", 1)[0]
+    # grid-local mm of the voxel edges (index i has its centre at (i - (R-1)/2) s)
+    extent = None if step is None else (-0.5 * r * step, 0.5 * r * step, -0.5 * r * step, 0.5 * r * step)
+    unit = "" if step is None else " (mm)"
 
     kinds = ["mid", "max"] if mode == "both" else [mode]
     ncols = k + (1 if h is not None else 0)
     nrows = 1 + len(kinds)
     (panel,) = _size(panel_size, "panel_size", 1)
     fig = _new_figure((panel * ncols, panel * nrows * 0.95 + 0.3), dpi, size_name="panel_size")
+    if title:
+        fig.suptitle(title, fontsize=9)
     axes = fig.subplots(nrows, ncols, squeeze=False)
+    hull_image = None
     for c in range(ncols):
         ax = axes[0, c]
         if c < k:
@@ -483,16 +518,32 @@ def plot_mcv_slices(
                 assert h is not None  # the column after the K cameras exists only with a hull
                 src, vmax = h, max(1e-9, float(h.max()))
             img = src[:, :, zi] if kind == "mid" else src.max(axis=2)
-            ax.imshow(img.T, origin="lower", cmap="gray" if c < k else "viridis", vmin=0, vmax=vmax,
-                      interpolation="nearest")  # fmt: skip
-            label = f"z-slice {zi}" if kind == "mid" else "max over z"
+            im = ax.imshow(img.T, origin="lower", cmap="gray" if c < k else "viridis", vmin=0, vmax=vmax,
+                           interpolation="nearest", extent=extent)  # fmt: skip
+            if c == k:
+                hull_image = im
+            if kind == "max":
+                label = "max over z"
+            elif step is None:
+                label = f"z-slice {zi} of {r}"
+            else:
+                label = f"z = {(zi - (r - 1) / 2) * step:+.0f} mm"
             ax.set_title(f"{names[c] if c < k else 'hull'}: {label}", fontsize=7)
-            ax.set_xticks([])
-            ax.set_yticks([])
+            if step is not None and c == 0 and ri == nrows - 1:
+                ax.xaxis.set_major_locator(MaxNLocator(3))
+                ax.yaxis.set_major_locator(MaxNLocator(3))
+                ax.tick_params(labelsize=6)
+            else:
+                ax.set_xticks([])
+                ax.set_yticks([])
             if c == 0:
-                ax.set_ylabel("grid y", fontsize=7)
+                ax.set_ylabel("grid y" + unit, fontsize=7)
             if ri == nrows - 1:
-                ax.set_xlabel("grid x", fontsize=7)
+                ax.set_xlabel("grid x" + unit, fontsize=7)
+    if hull_image is not None:
+        cbar = fig.colorbar(hull_image, ax=list(axes[1:, -1]), shrink=0.8, aspect=25)
+        cbar.ax.tick_params(labelsize=6)
+        cbar.set_label("hull (1: foreground in every camera)", fontsize=7)
     return _save(fig, path, dpi)
 
 
@@ -534,25 +585,70 @@ def _finite(v: Any) -> float | None:
     return f if math.isfinite(f) else None
 
 
+#: Axis labels of the quantities deepfuse's training logs (``metrics.jsonl``, docs/model.md).
+_QUANTITY_LABELS = {"loss": "loss", "train_loss_epoch": "loss", "lr": "learning rate", "samples_per_s": "samples/s",
+                    "val_baseline_grid_centre": "MPJPE (mm)"}  # fmt: skip
+
+
+def _quantity_label(key: str) -> str:
+    """The y-axis label of a logged quantity, with its unit where the name gives it: MPJPE and
+    ``*_mm`` in mm, ``*_ms`` in ms, ``*_per_s`` per second; else the key itself."""
+    low = key.lower()
+    if low in _QUANTITY_LABELS:
+        return _QUANTITY_LABELS[low]
+    if "pa_mpjpe" in low:
+        return "PA-MPJPE (mm)"
+    if "mpjpe" in low:
+        return "MPJPE (mm)"
+    if "loss" in low:
+        return "loss"
+    if low == "lr" or low.startswith("lr_"):
+        return "learning rate"
+    for suffix, unit in (("_mm", "mm"), ("_ms", "ms"), ("_per_s", "per second")):
+        if low.endswith(suffix) and len(low) > len(suffix):
+            return f"{key[: -len(suffix)]} ({unit})"
+    return key
+
+
+def _panels(keys: Sequence[str | Sequence[str]]) -> list[list[str]]:
+    """``keys`` as panels: a string is a panel of its own, a sequence of strings one shared panel."""
+    panels = []
+    for i, entry in enumerate(keys):
+        group = [entry] if isinstance(entry, str) else list(entry) if isinstance(entry, Sequence) else None
+        if not group or not all(isinstance(k, str) for k in group):
+            raise ArgumentError(f"keys[{i}]: expected a key or a non-empty sequence of keys, got {entry!r}")
+        panels.append(group)
+    return panels
+
+
 def plot_training_curves(
     records: Iterable[Mapping[str, Any]] | str | os.PathLike,
     path: str | os.PathLike,
     *,
     x: str = "step",
-    keys: Sequence[str] | None = None,
+    keys: Sequence[str | Sequence[str]] | None = None,
     logy: bool | str | Iterable[str] = "auto",
+    ylabels: Mapping[str, str] | None = None,
     title: str | None = None,
     panel_size: tuple[float, float] = (4.0, 3.0),
     dpi: float = 100,
 ) -> Path:
-    """One panel per logged quantity against ``x`` (``step`` by default).
+    """One panel per logged quantity (or group of quantities) against ``x`` (``step`` by default).
 
     records : a list of dicts (e.g. ``{"step": 100, "loss": 1.2e4, "val_mpjpe": 48.0}``) or the
         path of a JSON-lines file of them. A record may lack some keys (validation runs only now
         and then); a record without ``x`` uses its position in the list.
-    keys : quantities to plot (default: every numeric key except ``x``, in first-seen order).
+    keys : quantities to plot (default: every numeric key except ``x``, in first-seen order, one
+        panel each). An entry that is a sequence of keys (``("val_mpjpe_stage1",
+        "val_mpjpe_stage2")``) draws them in one panel with a legend, so they can be compared on
+        one scale.
     logy : ``"auto"`` (log scale for keys containing "loss" and for ``lr``, where all positive),
-        True/False for all panels, or the collection of keys to draw on a log scale.
+        True/False for all panels, or the collection of keys to draw on a log scale (a shared
+        panel is logarithmic when all its keys are).
+    ylabels : y-axis label per key (a shared panel takes its first key's); default from the
+        name: ``MPJPE (mm)`` for keys containing "mpjpe", ``learning rate`` for ``lr``,
+        ``samples/s``, a unit from the suffixes ``_mm``, ``_ms``, ``_per_s``, else the key.
+    Each panel's title (or, in a shared panel, each legend entry) gives the last value.
     Returns the PNG path.
     """
     if isinstance(records, (str, os.PathLike)):
@@ -565,48 +661,84 @@ def plot_training_curves(
     if not recs:
         raise ArgumentError("records: no training records to plot")
     if keys is None:
-        keys = []
+        found: list[str] = []
         for rec in recs:
             for k, v in rec.items():
-                if k != x and k not in keys and _is_number(v):
-                    keys.append(k)
-    keys = list(keys)
-    if not keys:
+                if k != x and k not in found and _is_number(v):
+                    found.append(k)
+        keys = found
+    panels = _panels([keys] if isinstance(keys, str) else keys)
+    if not panels:
         raise ArgumentError(f"records: no numeric quantities besides {x!r}")
-    nk = len(keys)
+    if ylabels is not None and not isinstance(ylabels, Mapping):
+        raise DTypeError(f"ylabels: expected a mapping key -> label, got {type(ylabels).__name__}")
+    labels = {str(k): str(v) for k, v in (ylabels or {}).items()}
+    if isinstance(logy, str) and logy != "auto":
+        logy = frozenset([logy])  # one key, not the set of its characters
+    elif not isinstance(logy, (bool, str)):
+        logy = frozenset(logy)  # read once: an iterator would be spent after the first panel
+    nk = len(panels)
     cols = min(nk, 3)
     rows = math.ceil(nk / cols)
     pw, ph = _size(panel_size, "panel_size", 2)
     fig = _new_figure((pw * cols, ph * rows + (0.3 if title else 0)), dpi, size_name="panel_size")
     if title:
         fig.suptitle(title)
-    for i, key in enumerate(keys):
+    series = 0
+    for i, group in enumerate(panels):
         ax = fig.add_subplot(rows, cols, i + 1)
-        xs, ys = [], []
-        for pos, rec in enumerate(recs):
-            v = _finite(rec.get(key))
-            if v is not None:
-                xv = rec.get(x, pos)
-                try:
-                    xs.append(float(xv) if _is_number(xv) else float(pos))
-                except OverflowError:  # an int too large for a float
-                    xs.append(float(pos))
-                ys.append(v)
-        if ys:
-            ax.plot(xs, ys, color=_color(i), lw=1.2, marker="." if len(ys) <= 50 else None)
-            if logy == "auto":
-                low = key.lower()
-                log = ("loss" in low or low == "lr" or low.startswith("lr_")) and min(ys) > 0
-            elif isinstance(logy, bool):
-                log = logy and min(ys) > 0
-            else:
-                log = key in set(logy) and min(ys) > 0
-            if log:
-                ax.set_yscale("log")
-            ax.set_title(f"{key} (last {ys[-1]:.4g})", fontsize=9)
+        drawn, logs, whole = [], [], True
+        for key in group:
+            xs, ys = _series(recs, key, x)
+            if not ys:
+                continue
+            whole = whole and all(float(v).is_integer() for v in xs)
+            ax.plot(xs, ys, color=_color(series), lw=1.2, marker="." if len(ys) <= 50 else None,
+                    label=f"{key} (last {ys[-1]:.4g})")  # fmt: skip
+            series += 1
+            drawn.append((key, ys))
+            logs.append(_log_scale(key, ys, logy))
+        if drawn and all(logs):
+            ax.set_yscale("log")
+        ylabel = labels.get(group[0], _quantity_label(group[0]))
+        if not drawn:
+            ax.set_title(f"{', '.join(group)} (no values)", fontsize=9)
+        elif len(group) == 1:
+            ax.set_title(f"{group[0]} (last {drawn[0][1][-1]:.4g})", fontsize=9)
         else:
-            ax.set_title(f"{key} (no values)", fontsize=9)
+            ax.set_title(ylabel, fontsize=9)
+            ax.legend(fontsize=7, loc="best")
         ax.set_xlabel(x, fontsize=8)
+        if drawn and whole:  # steps and epochs: no tick at step 0.25
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_ylabel(ylabel, fontsize=8)
         ax.tick_params(which="both", labelsize=7)
         ax.grid(alpha=0.3)
     return _save(fig, path, dpi)
+
+
+def _series(recs: list[dict[str, Any]], key: str, x: str) -> tuple[list[float], list[float]]:
+    """The finite values of ``key`` and their ``x`` (the record's position where it has none)."""
+    xs, ys = [], []
+    for pos, rec in enumerate(recs):
+        v = _finite(rec.get(key))
+        if v is not None:
+            xv = rec.get(x, pos)
+            try:
+                xs.append(float(xv) if _is_number(xv) else float(pos))
+            except OverflowError:  # an int too large for a float
+                xs.append(float(pos))
+            ys.append(v)
+    return xs, ys
+
+
+def _log_scale(key: str, ys: list[float], logy: bool | str | frozenset[str]) -> bool:
+    """Whether ``key`` (values ``ys``) asks for a log axis under ``logy`` (never with a value <= 0)."""
+    if logy == "auto":
+        low = key.lower()
+        want = "loss" in low or low == "lr" or low.startswith("lr_")
+    elif isinstance(logy, bool):
+        want = logy
+    else:
+        want = key in logy
+    return want and min(ys) > 0

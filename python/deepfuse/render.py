@@ -4,11 +4,12 @@ side by side with a 3D view, encoded to mp4 with PyAV.
 Each frame is, left to right, one panel per chosen camera (its matte in grey, resampled to
 ``panel_height`` rows, the skeletons projected through that camera) and a square 3D panel (the
 skeletons seen by a fixed virtual camera above and in front of the scene, over a floor grid of
-500 mm squares). A strip above the panels names them and gives the colours: prediction orange,
-ground truth cyan (drawn first, so the prediction is on top where they overlap).
+500 mm squares, its scale written in a corner). A strip above the panels names them and gives
+the colours: prediction orange, ground truth cyan (drawn first, so the prediction is on top
+where they overlap).
 
-Everything is drawn with numpy (the legend strip is drawn once with matplotlib), so a frame
-takes a few milliseconds. Joints are world mm (+z up); lens distortion is applied by
+Everything is drawn with numpy (the legend strip and the scale are drawn once with
+matplotlib), so a frame takes a few milliseconds. Joints are world mm (+z up); lens distortion is applied by
 :meth:`deepfuse.Camera.project`.
 """
 
@@ -17,6 +18,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Iterable, Sequence
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +36,16 @@ PRED_COLOR: tuple[int, int, int] = (255, 110, 0)
 #: RGB colour of the ground-truth skeleton.
 GT_COLOR: tuple[int, int, int] = (0, 220, 255)
 _GRID_COLOR = (70, 70, 70)
+_LABEL_COLOR = (150, 150, 150)
 _HEADER = 22
+#: Side of the 3D view's floor squares, mm.
+_FLOOR_SQUARE = 500.0
+#: Half sides (x, y, z) in mm of the box around each frame's mean joint that a crop always shows:
+#: a standing person, so that a prediction far from the silhouette (an untrained or failing model)
+#: still shows the matte around it instead of cutting the body off.
+_BODY_HALF = np.array([400.0, 400.0, 1000.0])
+#: Frame rates a video can have, Hz (both encoders accept these rates as exact fractions).
+MIN_FPS, MAX_FPS = 1e-3, 1e4
 
 
 def _draw_disc(img: np.ndarray, x: float, y: float, r: int, color: Sequence[int]) -> None:
@@ -104,6 +115,20 @@ def _look_at(target: np.ndarray, extent: float, size: int, azim: float, elev: fl
     return Camera(k, rot, -rot @ pos, image_size=(size, size), name="3d view")
 
 
+def _text_mask(text: str, width: int, height: int) -> np.ndarray:
+    """(height, width) float coverage in [0, 1] of ``text`` (7 pt, left aligned, vertically
+    centred), rendered once with matplotlib."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    dpi = 100.0
+    fig = Figure(figsize=(width / dpi, height / dpi), dpi=dpi, facecolor="black")
+    canvas = FigureCanvasAgg(fig)
+    fig.text(4 / width, 0.5, text, color="white", fontsize=7, va="center")
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., 0].astype(np.float64) / 255.0
+
+
 def _legend_strip(width: int, labels: Sequence[tuple[str, int]], with_gt: bool) -> np.ndarray:
     """(_HEADER, width, 3) uint8: panel names at their x offsets and the colour key (matplotlib, once)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -120,6 +145,22 @@ def _legend_strip(width: int, labels: Sequence[tuple[str, int]], with_gt: bool) 
                  va="center", ha="right")  # fmt: skip
     canvas.draw()
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+def _crop_points(scene: Any) -> np.ndarray | None:
+    """(n, 3) world mm a crop must show: the ``scene`` points and the corners of a
+    :data:`_BODY_HALF` box around each frame's mean joint (a (N, J, 3) scene has N frames, any
+    other shape is one frame); None without a scene."""
+    if scene is None:
+        return None
+    pts = np.asarray(scene, dtype=np.float64)
+    frames = pts.reshape(-1, pts.shape[-2], 3) if pts.ndim >= 3 else pts.reshape(1, -1, 3)
+    ok = np.all(np.isfinite(frames), axis=-1)
+    counts = ok.sum(axis=1)
+    keep = counts > 0
+    means = np.where(ok[..., None], frames, 0.0).sum(axis=1)[keep] / counts[keep, None]
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * _BODY_HALF
+    return np.concatenate([pts.reshape(-1, 3), (means[:, None, :] + corners).reshape(-1, 3)])
 
 
 def _crop_box(cam: Camera, scene: Any) -> tuple[int, int, int, int]:
@@ -174,6 +215,10 @@ class SkeletonRenderer:
     show_3d : add the 3D panel.
     crop : show, of each camera, only a box around where ``scene`` projects (fixed for the
         sequence, 25 % margin), so the subject fills the panel; False or no ``scene``: whole images.
+    body_box : the crop also holds a standing person's extent (0.8 x 0.8 x 2 m) around each
+        frame's mean joint (a (N, J, 3) ``scene`` has N frames), so that the matte stays visible
+        where the skeleton is off the silhouette (an untrained or failing model);
+        :func:`render_sequence` sets it.
 
     After construction: ``panel_cameras`` (the chosen cameras rescaled to their panels, so
     ``panel_cameras[i].project(X) + (panel_x[i], top)`` is a point's pixel in the frame),
@@ -183,7 +228,7 @@ class SkeletonRenderer:
     def __init__(self, cameras: Sequence[Camera], cameras_to_show: Sequence[int] = (0, 1, 2, 3), *,
                  parents: Sequence[int] | None = None, panel_height: int = 270, scene: Any = None,
                  show_3d: bool = True, crop: bool = True, azim: float = -60.0, elev: float = 25.0,
-                 with_gt: bool = False) -> None:  # fmt: skip
+                 with_gt: bool = False, body_box: bool = False) -> None:  # fmt: skip
         self.cameras = tuple(cameras)
         show = [int(i) for i in cameras_to_show]
         if not 1 <= len(show) <= 4 or len(set(show)) != len(show) or not all(0 <= i < len(self.cameras) for i in show):
@@ -193,7 +238,8 @@ class SkeletonRenderer:
         self.show = tuple(show)
         self.parents = tuple(skeleton.TC_PARENTS if parents is None else (int(p) for p in parents))
         hgt = int(panel_height)
-        self._crops = [_crop_box(self.cameras[i], scene if crop else None) for i in show]
+        crop_points = None if not crop else _crop_points(scene) if body_box else scene
+        self._crops = [_crop_box(self.cameras[i], crop_points) for i in show]
         self._factors = [hgt / box[3] for box in self._crops]
         self.panel_cameras = tuple(
             _crop_camera(self.cameras[i], box).scaled(f) for i, box, f in zip(show, self._crops, self._factors)
@@ -208,7 +254,7 @@ class SkeletonRenderer:
             pts = pts[np.all(np.isfinite(pts), axis=1)]
             pts = np.zeros((1, 3)) if len(pts) == 0 else pts
             lo, hi = pts.min(axis=0), pts.max(axis=0)
-            self._floor = (float(lo[2]), lo[:2] - 500.0, hi[:2] + 500.0)
+            self._floor = (float(lo[2]), lo[:2] - _FLOOR_SQUARE, hi[:2] + _FLOOR_SQUARE)
             extent = max(0.5 * float(np.linalg.norm(hi - lo)), 500.0)
             self.view = _look_at(0.5 * (lo + hi), extent, hgt, math.radians(azim), math.radians(elev))
             self.panel_x.append(x)
@@ -227,13 +273,19 @@ class SkeletonRenderer:
         n = view.height
         img = np.full((n, n, 3), 18, dtype=np.uint8)
         z, lo, hi = self._floor
-        lo, hi = np.floor(lo / 500.0) * 500.0, np.ceil(hi / 500.0) * 500.0
-        for x in np.arange(lo[0], hi[0] + 1, 500.0):
+        sq = _FLOOR_SQUARE
+        lo, hi = np.floor(lo / sq) * sq, np.ceil(hi / sq) * sq
+        for x in np.arange(lo[0], hi[0] + 1, sq):
             uv = view.project([[x, lo[1], z], [x, hi[1], z]])
             _draw_line(img, uv[0], uv[1], 0, _GRID_COLOR)
-        for y in np.arange(lo[1], hi[1] + 1, 500.0):
+        for y in np.arange(lo[1], hi[1] + 1, sq):
             uv = view.project([[lo[0], y, z], [hi[0], y, z]])
             _draw_line(img, uv[0], uv[1], 0, _GRID_COLOR)
+        if n >= 100:  # the scale, bottom left (a smaller panel has no room for it)
+            alpha = _text_mask(f"floor squares {sq / 1000:g} m", min(n, 160), 14)[..., None]
+            h, w = alpha.shape[:2]
+            corner = img[n - h :, :w].astype(np.float64)
+            img[n - h :, :w] = np.round(corner * (1 - alpha) + np.array(_LABEL_COLOR) * alpha).astype(np.uint8)
         return img
 
     def _check_pose(self, pose: Any, name: str) -> np.ndarray:
@@ -281,11 +333,25 @@ class SkeletonRenderer:
         return out
 
 
-def _open_stream(container: Any, size: tuple[int, int], fps: float) -> Any:
+def _video_rate(fps: Any) -> Fraction:
+    """``fps`` (Hz, :data:`MIN_FPS` .. :data:`MAX_FPS`) as the exact fraction the stream is given
+    (8.571... Hz, 60 Hz at stride 7, is 60/7, not 9), else :class:`ArgumentError` naming ``fps``."""
+    try:
+        rate = float(fps)
+    except (TypeError, ValueError, OverflowError):
+        rate = math.nan
+    if isinstance(fps, bool) or not MIN_FPS <= rate <= MAX_FPS:
+        raise ArgumentError(f"fps: expected a frame rate of {MIN_FPS:g} to {MAX_FPS:g} Hz, got {fps!r}")
+    return Fraction(rate).limit_denominator(65535)  # MPEG-4 time bases have 16-bit terms
+
+
+def _open_stream(container: Any, size: tuple[int, int], fps: Fraction) -> Any:
+    errors = []
     for codec in ("libx264", "mpeg4"):
         try:
-            st = container.add_stream(codec, rate=int(round(fps)))
-        except Exception:
+            st = container.add_stream(codec, rate=fps)
+        except Exception as exc:
+            errors.append(f"{codec}: {type(exc).__name__}: {exc}")
             continue
         st.width, st.height = size
         st.pix_fmt = "yuv420p"
@@ -294,7 +360,7 @@ def _open_stream(container: Any, size: tuple[int, int], fps: float) -> Any:
         else:
             st.bit_rate = 4_000_000
         return st
-    raise RuntimeError("no usable video encoder (libx264 or mpeg4) in this PyAV build")
+    raise RuntimeError(f"no usable video encoder (libx264 or mpeg4) in this PyAV build ({'; '.join(errors)})")
 
 
 def render_sequence(
@@ -318,8 +384,10 @@ def render_sequence(
     cameras : the K cameras. joints_pred : (N, J, 3) world mm; joints_gt : optional (N, J, 3)
         world mm, drawn in :data:`GT_COLOR` under the prediction (:data:`PRED_COLOR`).
     parents : parent per joint (default :data:`deepfuse.skeleton.TC_PARENTS`; pass
-        your own table for other skeletons). fps : frame rate of the video.
-    panel_height, show_3d, crop : see :class:`SkeletonRenderer` (the scene is all the joints).
+        your own table for other skeletons). fps : frame rate of the video in Hz,
+        :data:`MIN_FPS` .. :data:`MAX_FPS`, kept exactly (a capture's rate over a stride).
+    panel_height, show_3d, crop : see :class:`SkeletonRenderer` (the scene is all the joints;
+        a crop also holds a standing person around each frame's joints, ``body_box``).
     The file is H.264 (mpeg4 where this PyAV has no libx264), yuv420p, written atomically.
     Returns the path.
     """
@@ -331,16 +399,15 @@ def render_sequence(
     gt = None if joints_gt is None else np.asarray(joints_gt, dtype=np.float64)
     if gt is not None and gt.shape != pred.shape:
         raise ShapeError(f"joints_gt: expected shape {pred.shape} like joints_pred, got {gt.shape}")
-    if not (float(fps) > 0 and math.isfinite(float(fps))):
-        raise ArgumentError(f"fps: expected a positive frame rate, got {fps!r}")
+    rate = _video_rate(fps)
     scene = pred if gt is None else np.concatenate([pred, gt])
     r = SkeletonRenderer(cameras, cameras_to_show, parents=parents, panel_height=panel_height, scene=scene,
-                         show_3d=show_3d, crop=crop, with_gt=gt is not None)  # fmt: skip
+                         show_3d=show_3d, crop=crop, with_gt=gt is not None, body_box=True)  # fmt: skip
     mattes_iter = iter([None] * len(pred)) if mattes_per_frame is None else iter(mattes_per_frame)
     count = 0
     with atomic_path(path_mp4) as tmp:
         with av.open(str(tmp), "w", format="mp4") as container:
-            st = _open_stream(container, r.size, fps)
+            st = _open_stream(container, r.size, rate)
             for n, mattes in enumerate(mattes_iter):
                 if n >= len(pred):
                     raise ShapeError(f"mattes_per_frame: more frames than the {len(pred)} of joints_pred")
