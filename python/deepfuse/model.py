@@ -238,12 +238,25 @@ def bone_volumes(
 def gaussian_heatmaps(targets_local: torch.Tensor, resolution: int, voxel_size: float, sigma: float) -> torch.Tensor:
     """Gaussian heatmap targets for the "hard" head: ``exp(-|c_v - p|^2 / (2 sigma^2))``, peak 1.
 
-    targets_local : (B, J, 3) grid-local mm. resolution, voxel_size : the heatmap grid.
-    sigma : mm. Returns (B, J, D, D, D) in the targets' floating dtype (float32 otherwise).
+    targets_local : (B, J, 3) grid-local mm. resolution, voxel_size : the heatmap grid (``D``
+    voxels of ``voxel_size`` mm, centre 0, yaw 0; voxel ``v`` has the centre ``c_v =
+    (v - (D-1)/2) voxel_size``, so the peak sits at the target's continuous index
+    :func:`local_to_index`). sigma : mm (the model's default ``heatmap_sigma`` is one heatmap
+    voxel). Returns (B, J, D, D, D) in the targets' floating dtype (float32 otherwise).
+
+    Raises :class:`~deepfuse.errors.DTypeError` for targets that are not a real torch tensor and
+    :class:`~deepfuse.errors.ArgumentError` for a bad shape, resolution, voxel size or sigma (a
+    ``sigma`` of 0 divided by zero: NaN at a target on a voxel centre, 0 everywhere else).
     """
+    _check_real_tensor(targets_local, "gaussian_heatmaps: targets_local")
     t = targets_local if targets_local.is_floating_point() else targets_local.float()
     if t.dim() != 3 or t.shape[-1] != 3:
         raise ArgumentError(f"gaussian_heatmaps: targets_local must be (B, J, 3), got {tuple(t.shape)}")
+    if _is_bool(resolution) or not isinstance(resolution, numbers.Integral) or resolution < 1:
+        raise ArgumentError(f"gaussian_heatmaps: resolution must be an integer >= 1, got {_short(resolution)}")
+    for name, value in (("voxel_size", voxel_size), ("sigma", sigma)):
+        if not _real_at_least(value, 0.0, strict=True) or not math.isfinite(value):
+            raise ArgumentError(f"gaussian_heatmaps: {name} must be a finite number > 0 mm, got {_short(value)}")
     c = _axis_centres(resolution, voxel_size, t)  # (D,)
     g = torch.exp(-((c - t[..., None]) ** 2) / (2.0 * sigma * sigma))  # (B, J, 3, D)
     return g[:, :, 0, :, None, None] * g[:, :, 1, None, :, None] * g[:, :, 2, None, None, :]

@@ -19,8 +19,8 @@ Three sources, one sample layout:
 Frames (docs/conventions.md): the network works in the grid-local frame,
 ``local = Rz(yaw)^T (p_world - center)`` in mm. Bone directions in that frame are
 ``Rz(yaw)^T R(q_bone_world) o_b`` with ``o_b`` the bone-frame table
-(:data:`deepfuse.skeleton.IMU_BONE_DIRECTION` or one estimated from training ground truth with
-:func:`deepfuse.skeleton.estimate_bone_directions`).
+(:data:`deepfuse.skeleton.IMU_BONE_DIRECTION` or one estimated from the training frames' ground
+truth and IMU orientations with :func:`deepfuse.skeleton.estimate_imu_bone_directions`).
 
 Both read :class:`deepfuse.sample.Sample` s (the shard source's items, or the reader's frames)
 and turn each into an item dict (:func:`collate` stacks them; :func:`deepfuse.inference.model_input`
@@ -33,6 +33,10 @@ makes the batch model input)::
     center     (3,) float64               grid centre, world mm (after any voxel shift)
     yaw        float                      grid yaw, radians (after any quarter turns)
     shut       int                        camera channel zeroed by Random Shut, -1 for none
+    camera_mask (K,) torch.bool           False for a camera without mattes in that frame (its
+                                          channel is all zero) and for the channel Random Shut
+                                          zeroed: the cameras a probabilistic visual hull
+                                          (``data.volume=pvh``) multiplies over
     subject, sequence, frame, partial, seen, index   metadata (int, str, int, bool, bool, int)
 
 Each dataset also says what it yields as an :class:`~deepfuse.sample.InputSpec`
@@ -57,7 +61,7 @@ from torch.utils.data import Dataset, Sampler
 
 from .. import skeleton
 from .._validate import as_index
-from ..errors import ArgumentError, DTypeError
+from ..errors import ArgumentError, DTypeError, ShapeError
 from ..geometry import bone_directions_local, local_to_world, rz, world_to_local
 from ..sample import CENTER_MODES, InputSpec, Sample, joint_set_for
 
@@ -366,13 +370,23 @@ class _AugmentMixin:
         """Select the epoch whose augmentation is drawn (call before building each epoch's iterator)."""
         self.epoch = int(epoch)
 
-    def _finish(self, rng: np.random.Generator | None, sample: dict) -> dict:
+    def _finish(self, rng: np.random.Generator | None, sample: dict, present: Any) -> dict:
+        """Random Shut (the sample generator's last draws), the volume as a uint8 tensor, and
+        ``camera_mask``: ``present`` ((K,) bools, the cameras with mattes) less the shut channel.
+        Every dataset yields the mask, so a probabilistic visual hull leaves a shut camera out of
+        its product instead of being zeroed by its empty channel."""
         shut = -1
         mcv = sample["mcv"]
         if rng is not None and self.random_shut_p > 0:
             mcv, shut = random_shut(mcv, rng, self.random_shut_p)
         sample["mcv"] = torch.from_numpy(np.ascontiguousarray(mcv, dtype=np.uint8))
         sample["shut"] = shut
+        mask = np.array(present, dtype=bool).reshape(-1)
+        if mask.shape != (mcv.shape[0],):
+            raise ShapeError(f"camera_mask: {mask.shape[0]} camera flags for a volume of {mcv.shape[0]} channels")
+        if shut >= 0:
+            mask[shut] = False
+        sample["camera_mask"] = torch.from_numpy(mask)
         return sample
 
 
@@ -486,7 +500,7 @@ class ShardTorchDataset(_AugmentMixin, Dataset):
         if np.any(shift):
             mcv, target = shift_voxels(mcv, shift, self.voxel_size, target)
             center = center + rz(yaw) @ (shift * self.voxel_size)
-        return self._finish(rng, _item(s, src, mcv, target, dirs, center, yaw))
+        return self._finish(rng, _item(s, src, mcv, target, dirs, center, yaw), s.present)
 
 
 def partial_flags(joints: np.ndarray, cameras: Sequence[Any]) -> np.ndarray:
@@ -520,8 +534,10 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
     train : draw augmentation. yaw_range : half-width of the random yaw (default pi).
     random_shut_p : Random Shut probability (training only).
     center_mode : ``"gt"`` / ``"hull"`` (see :mod:`deepfuse.centering`).
-    bone_directions : ``o_b`` table, or ``"estimate"`` to estimate it from these sequences'
-        ground truth (:func:`deepfuse.skeleton.estimate_bone_directions`).
+    bone_directions : ``o_b`` table, or ``"estimate"`` to estimate it from the selected frames'
+        ground-truth joints and their IMU bone orientations, the quantity the bone layer uses
+        (:func:`deepfuse.skeleton.estimate_imu_bone_directions`, as training's
+        ``data.bone_directions="estimate"``; a constant IMU-to-bone offset is absorbed).
     threshold : matte threshold on [0, 1]. seed : augmentation seed.
     """
 
@@ -553,6 +569,10 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
             pairs = [(int(s), str(q).lower()) for s, q in sequences]
         if not pairs:
             raise ArgumentError(f"TotalCaptureTorchDataset: no sequences selected in {self.ds.root}")
+        if not 0.0 <= float(random_shut_p) <= 1.0:
+            raise ArgumentError(f"random_shut_p: must be in [0, 1], got {random_shut_p}")
+        if not (math.isfinite(float(yaw_range)) and float(yaw_range) >= 0):
+            raise ArgumentError(f"yaw_range: must be a finite number >= 0, got {yaw_range!r}")
         self.pairs = pairs
         self.cameras = self.ds.cameras
         self.frame_stride = max(1, int(frame_stride))
@@ -569,15 +589,18 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
         # per sequence, the cameras of its mattes as stored (the calibration's, scaled where the
         # videos are smaller than the calibrated image)
         self._cams: dict[int, tuple] = {}
+        # per sequence, (K,) bool: the cameras whose mattes exist (TCSequence.camera_mask)
+        self._present: dict[int, np.ndarray] = {}
         index: list[tuple[int, int]] = []
         self._joints: list[np.ndarray] = []
         self._bone_quats: list[np.ndarray] = []
         self._partial: list[np.ndarray] = []
-        jq_all, j_all = [], []
+        q_all, j_all = [], []
         for si, (s, q) in enumerate(pairs):
             seq = self.ds.open(s, q)
             self._seqs[si] = seq
             self._cams[si] = tuple(seq.matte_cameras)
+            self._present[si] = np.asarray(seq.camera_mask, dtype=bool)
             n = seq.num_frames
             frames = np.arange(0, n, self.frame_stride)
             if max_frames_per_sequence is not None:
@@ -588,19 +611,17 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
             self._partial.append(partial_flags(joints, self.cameras))
             index.extend((si, int(f)) for f in frames)
             if isinstance(bone_directions, str):
-                jq = seq.joint_quats
-                if jq is not None:
-                    jq_all.append(np.asarray(jq)[frames])
-                    j_all.append(joints[frames])
+                q_all.append(self._bone_quats[-1][frames])
+                j_all.append(joints[frames])
         self.index = np.asarray(index, dtype=np.int64).reshape(-1, 2)
         if isinstance(bone_directions, str):
             if bone_directions != "estimate":
                 raise ArgumentError(
                     f"bone_directions: expected a (13, 3) table, None or 'estimate', got {bone_directions!r}"
                 )
-            if not jq_all:
-                raise ArgumentError("bone_directions='estimate' needs gt_skel_gbl_ori.txt joint orientations")
-            self.bone_table = skeleton.estimate_bone_directions(np.concatenate(j_all), np.concatenate(jq_all))
+            # the IMU orientations the table is applied to (R(q_b) o_b), not the Vicon joint frames
+            # of gt_skel_gbl_ori.txt: a bone whose IMU sits turned on it would point off its joints
+            self.bone_table = skeleton.estimate_imu_bone_directions(np.concatenate(j_all), np.concatenate(q_all)).table
         else:
             self.bone_table = np.asarray(
                 skeleton.IMU_BONE_DIRECTION if bone_directions is None else bone_directions, dtype=np.float64
@@ -621,8 +642,10 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
 
         si, f = (int(x) for x in self.index[as_index(index)])
         s, q = self.pairs[si]
+        present = self._present[si]
         return Sample(s, q, f, cameras=self._cams[si], mattes=self._seqs[si].mattes(f), bone_quats=self._bone_quats[si][f],
-                      joints=self._joints[si][f], partial=bool(self._partial[si][f]), seen=int(s) in SEEN_SUBJECTS)  # fmt: skip
+                      joints=self._joints[si][f], partial=bool(self._partial[si][f]), seen=int(s) in SEEN_SUBJECTS,
+                      camera_mask=None if present.all() else present)  # fmt: skip
 
     def input_spec(self, *, num_joints: int, pooling: str = "mean", threshold: float | None = None) -> InputSpec:
         """The :class:`~deepfuse.sample.InputSpec` of the volumes this dataset yields."""
@@ -658,7 +681,7 @@ class TotalCaptureTorchDataset(_AugmentMixin, Dataset):
         mcv = multi_channel_volume(s.mattes, list(self._cams[si]), grid, self.threshold)
         target = world_to_local(s.joints, center, grid.yaw)
         dirs = bone_directions_local(s.bone_quats, grid.yaw, self.bone_table)
-        return self._finish(rng, _item(s, index, mcv, target, dirs, center, grid.yaw))
+        return self._finish(rng, _item(s, index, mcv, target, dirs, center, grid.yaw), s.present)
 
 
 #: Training centrings of :class:`MatteShardTorchDataset` (``gt_hull_error``: the ground-truth
@@ -705,7 +728,7 @@ class MatteShardTorchDataset(_AugmentMixin, Dataset):
         :class:`~deepfuse.data.shards.ThresholdMismatchError`.
     seed : augmentation seed (a sample depends on ``(seed, epoch, index)`` only).
 
-    Items are the module's item dict plus ``camera_mask`` (K,) bool: False for a camera that
+    Items are the module's item dict; its ``camera_mask`` (K,) bool is False for a camera that
     has no matte in that frame (its channel is all zero) and for the channel Random Shut zeroed.
     The model sees absent cameras exactly as Random Shut trains it to: a zero channel.
     """
@@ -836,12 +859,7 @@ class MatteShardTorchDataset(_AugmentMixin, Dataset):
         dirs = bone_directions_local(bq, grid.yaw, self.bone_table) if bones else np.zeros((0, 3))
         s = Sample(item["subject"], item["sequence"], item["frame"], joints=item["joints"], partial=item["partial"],
                    seen=item["seen"])  # fmt: skip
-        out = self._finish(rng, _item(s, src, mcv, target, dirs, center, grid.yaw))
-        mask = np.array(item["camera_present"], dtype=bool)
-        if out["shut"] >= 0:
-            mask[out["shut"]] = False
-        out["camera_mask"] = torch.from_numpy(mask)
-        return out
+        return self._finish(rng, _item(s, src, mcv, target, dirs, center, grid.yaw), item["camera_present"])
 
 
 class MemoryShards:
