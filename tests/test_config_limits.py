@@ -644,3 +644,12 @@ def test_every_field_has_a_strategy_and_bad_values():
         _value_strategy(key, spec)
         assert _bad_values(key, spec), key
     assert set(list_presets()) == {p.stem for p in CONFIG_DIR.glob("*.json")}  # the presets tested above
+
+
+@pytest.mark.parametrize("key, value", [("max_shift", 2), ("center_jitter", 30.0)])
+def test_shard_only_augmentations_are_refused_for_the_totalcapture_source(key, value):
+    """data.source='totalcapture' voxelises on the fly without these: set, they were ignored."""
+    with pytest.raises(ConfigError, match=rf"^data\.{key}: .* applies to data\.source='shards' only"):
+        load_config("paper_totalcapture", [f"data.{key}={value}"])
+    assert getattr(load_config("paper_totalcapture_shards", [f"data.{key}={value}"]).data, key) == value
+    assert load_config("paper_totalcapture", [f"data.{key}=0"]).data.source == "totalcapture"

@@ -676,6 +676,21 @@ class DataConfig(_Section):
     def __post_init__(self) -> None:
         super().__post_init__()
         _check_held_out(self)
+        _check_source_options(self)
+
+
+def _check_source_options(d: DataConfig) -> None:
+    """The shard-only augmentations are refused for ``source='totalcapture'``, which voxelises on
+    the fly without them: set, they were ignored without a word."""
+    if d.source != "totalcapture":
+        return
+    for key, value in (("max_shift", d.max_shift), ("center_jitter", d.center_jitter)):
+        if value:
+            raise _config_error(
+                f"data.{key}",
+                f"data.{key}: {value!r} applies to data.source='shards' only; data.source='totalcapture' voxelises "
+                "on the fly without it (set it to 0, or convert the data to shards)",
+            )
 
 
 def _check_held_out(d: DataConfig) -> None:
