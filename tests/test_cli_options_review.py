@@ -216,7 +216,7 @@ def test_predict_onnx_needs_the_onnx_backend(capture, tmp_path, capsys):
     out = tmp_path / "q"
     assert cli_main(["predict", str(weights), str(root), "--out", str(out), "--onnx", str(graph), "--no-progress"]) == 2
     assert _last_line(capsys) == (
-        "deepfuse predict: error: onnx: --onnx needs --backend onnx (the torch backend reads no ONNX graph)"
+        "deepfuse predict: error: --onnx needs --backend onnx (the torch backend reads no ONNX graph)"
     )
     assert not out.exists()
 
@@ -227,7 +227,7 @@ def test_predict_render_cameras_needs_render(capture, tmp_path, capsys):
     argv = ["predict", str(weights), str(root), "--out", str(out), "--render-cameras", "1,2", "--no-progress"]
     assert cli_main(argv) == 2
     assert _last_line(capsys) == (
-        "deepfuse predict: error: render-cameras: --render-cameras needs --render (it picks the cameras of the mp4)"
+        "deepfuse predict: error: --render-cameras needs --render (it picks the cameras of the mp4)"
     )
     assert not out.exists()
 
@@ -238,7 +238,7 @@ def test_predict_calibration_only_on_a_human36m_root(capture, tmp_path, capsys):
     argv = ["predict", str(weights), str(root), "--out", str(out), "--calibration", str(tmp_path / "cameras.h5")]
     assert cli_main([*argv, "--no-progress"]) == 2
     line = _last_line(capsys)
-    assert line.startswith("deepfuse predict: error: calibration: --calibration only applies to a Human3.6M root")
+    assert line.startswith("deepfuse predict: error: --calibration only applies to a Human3.6M root")
     assert f"{root} is not one" in line, line
     assert not out.exists()
 
@@ -281,7 +281,7 @@ def test_live_fps_with_no_throttle_is_refused(capture, capsys, replay_args):
     root, weights = capture
     assert _live(root, weights, "--no-throttle", "--fps", "5") == 2
     assert _last_line(capsys) == (
-        "deepfuse live: error: fps: --fps sets the replay rate and --no-throttle replays as fast as possible: "
+        "deepfuse live: error: --fps sets the replay rate and --no-throttle replays as fast as possible: "
         "give one of them"
     )
     assert replay_args == []
@@ -300,10 +300,10 @@ def test_live_fps_and_throttle_alone_are_passed_on(capture, capsys, replay_args,
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        (["--onnx", "GRAPH"], "onnx: --onnx needs --backend onnx (the torch backend reads no ONNX graph)"),
+        (["--onnx", "GRAPH"], "--onnx needs --backend onnx (the torch backend reads no ONNX graph)"),
         (
             ["--render-cameras", "1"],
-            "render-cameras: --render-cameras needs --render (it picks the cameras of the mp4)",
+            "--render-cameras needs --render (it picks the cameras of the mp4)",
         ),
     ],
 )

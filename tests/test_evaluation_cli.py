@@ -144,6 +144,14 @@ def test_evaluate_on_a_totalcapture_root_with_two_centring_modes(tiny_run, tmp_p
     prev = np.flatnonzero(npz["grid_centre"] == "previous")
     # tracking: frame t is centred on the stage-2 root predicted for frame t-1
     np.testing.assert_allclose(npz["center"][prev[1:]], npz["pred_stage2"][prev[:-1], 0], atol=1e-9)
+    # each centring scored on its own frames (the report's blocks), never pooled
+    assert list(rep.by_centre) == ["gt", "hull", "previous"] and rep.frames_per_centre == 6
+    for mode, r in rep.by_centre.items():
+        rows = npz["grid_centre"] == mode
+        want = np.linalg.norm(npz["pred_stage2"][rows] - npz["gt"][rows], axis=-1).mean()
+        assert r.meta["num_frames"] == 6 and math.isclose(r.value("stage2", "tc21"), want, rel_tol=1e-9)
+    text = (tmp_path / "ev" / "report.md").read_text()
+    assert "mixed(" not in text and text.count("### Overall\n") == 3 and "frames: 18" not in text
 
 
 # ------------------------------------------------------------------------------------------------

@@ -33,6 +33,7 @@ __all__ = [
     "configure_live",
     "subject_number",
     "sequence_name",
+    "option_needs",
 ]
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
@@ -40,6 +41,15 @@ CENTER_MODES = ("hull", "gt", "gt_bbox")
 EVAL_CENTER_MODES = ("hull", "gt", "gt_bbox", "previous")
 #: ``split`` values of evaluation and calibration (``val``: the held-out end of each training sequence)
 EVAL_SPLITS = ("test", "test_seen", "test_unseen", "train", "val", "all")
+
+
+# --- messages -------------------------------------------------------------------------------
+def option_needs(option: str, needed: str, why: str) -> str:
+    """The one-line message of an option given without the one it applies with, naming each
+    option once: ``option_needs("--render-cameras", "--render", "it picks the cameras of the mp4")``
+    -> ``"--render-cameras needs --render (it picks the cameras of the mp4)"``. The commands raise
+    it as an :class:`~deepfuse.errors.ArgumentError` (exit 2)."""
+    return f"{option} needs {needed} ({why})"
 
 
 # --- value types ----------------------------------------------------------------------------

@@ -284,7 +284,10 @@ def plot_confidence_vs_error(
 
     confidence, errors : same shape (e.g. (N, J)); non-finite pairs are dropped; finite
         confidences must lie in [0, 1].
-    bins : equal-width confidence bins over [0, 1] for the binned curves (1 to :data:`MAX_BINS`).
+    bins : equal-width confidence bins over [0, 1] for the binned curves (1 to :data:`MAX_BINS`);
+        each bin's markers sit at the mean confidence of its points (not at the bin's centre),
+        so a bin whose points crowd one end is drawn where they are. The legend's scatter marker
+        is opaque, whatever the transparency of the points themselves.
     Returns the PNG path. ``path`` (a folder, below a file) and the arguments are checked before
     anything is drawn.
     """
@@ -298,19 +301,23 @@ def plot_confidence_vs_error(
     stats_ = confidence_error_correlation(c, e)
     fig = _new_figure(figsize, dpi)
     ax = fig.add_subplot()
+    from matplotlib.lines import Line2D
+
     alpha = float(np.clip(300.0 / len(c), 0.03, 0.6))
-    ax.scatter(c, e, s=4, color="tab:blue", alpha=alpha, lw=0, label=f"joints (n={len(c)})")
+    ax.scatter(c, e, s=4, color="tab:blue", alpha=alpha, lw=0)
     edges = np.linspace(0.0, 1.0, bins + 1)
     which = np.clip(np.digitize(c, edges) - 1, 0, bins - 1)
-    mids, means, medians = [], [], []
+    xs, means, medians = [], [], []
     for b in np.unique(which).tolist():
-        sel = e[which == b]
-        if sel.size:
-            mids.append(0.5 * (edges[b] + edges[b + 1]))
-            means.append(sel.mean())
-            medians.append(np.median(sel))
-    ax.plot(mids, means, color="tab:red", marker="o", lw=1.5, label="mean per bin")
-    ax.plot(mids, medians, color="tab:orange", marker="s", lw=1.2, ls="--", label="median per bin")
+        inside = which == b
+        if inside.any():
+            xs.append(c[inside].mean())  # where the bin's points are
+            means.append(e[inside].mean())
+            medians.append(np.median(e[inside]))
+    mean_line = ax.plot(xs, means, color="tab:red", marker="o", lw=1.5, label="mean per bin")[0]
+    median_line = ax.plot(xs, medians, color="tab:orange", marker="s", lw=1.2, ls="--", label="median per bin")[0]
+    # the points may be nearly transparent (thousands of them): an opaque marker stands for them
+    points = Line2D([], [], ls="", marker="o", ms=4, color="tab:blue", label=f"joints (n={len(c)})")
     ax.set_xlim(-0.02, 1.02)
     ax.set_ylim(bottom=0)
     ax.set_xlabel("confidence")
@@ -318,7 +325,7 @@ def plot_confidence_vs_error(
     head = title or "error vs confidence"
     ax.set_title(f"{head}\nSpearman {stats_['spearman']:.3f}, Pearson {stats_['pearson']:.3f}", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(handles=[points, mean_line, median_line], fontsize=8)
     return _save(fig, path, dpi)
 
 
@@ -586,7 +593,8 @@ def plot_expected_error(
 ) -> Path:  # fmt: skip
     """Reliability plot: the mean actual error against the mean expected error per equal-count
     bin of expected error (a calibrated score lies on the diagonal), over a faint scatter of all
-    (frame, joint) pairs; written to a PNG atomically. Returns the path. ``path`` (a folder, below
+    (frame, joint) pairs (an opaque marker stands for them in the legend); written to a PNG
+    atomically. Returns the path. ``path`` (a folder, below
     a file) and ``bins`` are checked before anything is drawn."""
     from .plots import _new_figure, _save
 
@@ -596,14 +604,17 @@ def plot_expected_error(
     st = expected_error_stats(x, y, bins=bins)
     fig = _new_figure((6.0, 4.5), dpi)
     ax = fig.add_subplot()
-    ax.scatter(x, y, s=4, color="tab:blue", alpha=float(np.clip(300.0 / len(x), 0.03, 0.6)), lw=0,
-               label=f"joints (n={len(x)})")  # fmt: skip
+    from matplotlib.lines import Line2D
+
+    ax.scatter(x, y, s=4, color="tab:blue", alpha=float(np.clip(300.0 / len(x), 0.03, 0.6)), lw=0)
     bx = [b["expected_mm"] for b in st["bins"]]
     by = [b["actual_mm"] for b in st["bins"]]
-    ax.plot(bx, by, color="tab:red", marker="o", lw=1.5, label="mean error per bin")
+    per_bin = ax.plot(bx, by, color="tab:red", marker="o", lw=1.5, label="mean error per bin")[0]
     top = float(max(max(bx), max(by))) * 1.1
     top = top if top > 0 else 1.0  # every error 0 mm: still a visible (non-singular) range
-    ax.plot([0, top], [0, top], color="0.4", lw=1.0, ls=":", label="calibrated")
+    diagonal = ax.plot([0, top], [0, top], color="0.4", lw=1.0, ls=":", label="calibrated")[0]
+    # an opaque legend marker for the (possibly nearly transparent) points
+    points = Line2D([], [], ls="", marker="o", ms=4, color="tab:blue", label=f"joints (n={len(x)})")
     ax.set_xlim(0, top)
     ax.set_ylim(bottom=0)
     ax.set_xlabel("expected error (mm)")
@@ -612,7 +623,7 @@ def plot_expected_error(
     ax.set_title(f"{head}\nSpearman {st['spearman']:.3f}, mean |expected - actual| {st['mean_abs_diff_mm']:.1f} mm",
                  fontsize=10)  # fmt: skip
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(handles=[points, per_bin, diagonal], fontsize=8)
     return _save(fig, path, dpi)
 
 

@@ -8,6 +8,8 @@ Three steps, each its own function:
 2. :func:`score` turns them into :class:`deepfuse.metrics.Results`: MPJPE and PA-MPJPE overall,
    per joint, per sequence / action / subject / seen-unseen, full vs partial frames, camera
    subsets and grid-centre modes, for both stages of every model (docs/model.md);
+   :func:`score_by_centre` scores each grid-centring mode on its own frames, which is what the
+   reports show when several modes are compared (one block per mode, never a pooled figure);
 3. :func:`write_reports` writes ``metrics.json``, ``metrics.csv``, ``report.md``,
    ``predictions.npz`` and PNG plots (per-joint bars, per-frame error along test sequences with
    partial frames marked, 3D skeletons, MCV slices beside the mattes).
@@ -35,6 +37,7 @@ Python API::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import sys
@@ -58,6 +61,9 @@ __all__ = [
     "evaluate_weights",
     "collect_predictions",
     "score",
+    "score_by_centre",
+    "centre_modes",
+    "format_results",
     "write_reports",
     "configure_parser",
     "run_cli",
@@ -571,7 +577,8 @@ def collect_predictions(
                 if sname == next(iter(subsets)):
                     src.feedback(mode, preds[first_stage2][:, 0])
             if not out.first and samples and samples[0].mcv is not None:
-                out.first = {"sample": samples[0], "root": src.info.get("dataset_root")}
+                out.first = {"sample": samples[0], "root": src.info.get("dataset_root"),
+                             "voxel_size": src.info.get("voxel_size")}  # fmt: skip
             out.num_frames += len(samples)
             if bar is not None:
                 bar.update(len(samples))
@@ -607,6 +614,39 @@ def score(preds: Predictions, *, stride: int = 1, dataset: str | None = "totalca
     }
     ev.add({k: np.concatenate(v) for k, v in preds.pred.items()}, np.concatenate(preds.gt), meta)
     return ev.result()
+
+
+def centre_modes(preds: Predictions) -> list[str]:
+    """The grid-centring modes of the collected frames, in the order they were evaluated (the
+    order ``center`` gives them)."""
+    return list(dict.fromkeys(preds.meta["grid_centre"]))
+
+
+def score_by_centre(preds: Predictions, *, stride: int = 1, dataset: str | None = "totalcapture") -> dict[str, Any]:
+    """``{grid-centring mode: Results}``: each mode scored on its own frames alone, as if it had
+    been evaluated by itself (overall rows, breakdowns, per-joint errors and frame counts of that
+    mode only), in the order of :func:`centre_modes`. With one mode: ``{mode: score(preds)}``.
+
+    :func:`score` pools the modes (its ``grid_centre`` breakdown compares them); an overall
+    figure over several centrings mixes them and counts each frame once per mode, so reports show
+    these per-mode results instead."""
+    modes = centre_modes(preds)
+    if len(modes) <= 1:
+        res = score(preds, stride=stride, dataset=dataset)
+        return {modes[0] if modes else str(res.meta.get("grid_centre")): res}
+    from .metrics import Evaluator
+
+    grid = np.asarray(preds.meta["grid_centre"])
+    pred = {k: np.concatenate(v) for k, v in preds.pred.items()}
+    gt = np.concatenate(preds.gt)
+    cols = ("subject", "sequence", "frame", "partial", "seen", "grid_centre", "camera_subset")
+    out = {}
+    for mode in modes:
+        idx = np.flatnonzero(grid == mode)
+        ev = Evaluator(dataset=dataset, stride=int(stride))
+        ev.add({k: v[idx] for k, v in pred.items()}, gt[idx], {k: [preds.meta[k][i] for i in idx] for k in cols})
+        out[mode] = ev.result()
+    return out
 
 
 # ------------------------------------------------------------------------------------------------
@@ -661,14 +701,67 @@ def _output_folder(out_dir: Any, models: Sequence[Any]) -> Path:
     return out
 
 
+def format_results(results: Any, by_centre: Mapping[str, Any] | None = None, *, groups: bool = True) -> str:
+    """The Markdown tables of an evaluation (:func:`deepfuse.metrics.format_table`): of
+    ``results`` when there is one grid-centring mode; with several (``by_centre``, from
+    :func:`score_by_centre`), a side-by-side table of the overall errors per mode (with
+    ``groups``), then one block per mode, each with its own header line (frames of that mode),
+    overall tables and (with ``groups``) breakdowns: never a figure that mixes the centrings."""
+    from .metrics import format_table
+
+    if not by_centre or len(by_centre) < 2:
+        return format_table(results, groups=groups, per_joint=False)
+    modes = list(by_centre)
+    first = by_centre[modes[0]]
+    head = (f"Grid centres: **{', '.join(modes)}**, each scored on its own (the same "
+            f"{first.meta.get('num_frames', '?')} frames centred {len(modes)} ways): one block per centring below\n")  # fmt: skip
+    parts = [head]
+    if groups:
+        parts.append("\n" + _centre_table(by_centre) + "\n")
+    for mode, res in by_centre.items():
+        parts.append(f"\n## Grid centre {mode}\n\n" + format_table(res, groups=groups, per_joint=False))
+    return "".join(parts)
+
+
+def _centre_table(by_centre: Mapping[str, Any], precision: int = 1) -> str:
+    """``### Overall by grid centre``: rows method x metric x joint set, a column per mode (its
+    frame count in the header)."""
+    from .metrics import METRICS
+
+    labels = {"mpjpe": "MPJPE", "pa_mpjpe": "PA-MPJPE"}
+    res0 = next(iter(by_centre.values()))
+    cols = [f"{mode} (n={res.meta.get('num_frames', '?')})" for mode, res in by_centre.items()]
+    lines = ["### Overall by grid centre", "", "| method | metric | joints | " + " | ".join(cols) + " |",
+             "|---|---|---|" + "---:|" * len(cols)]  # fmt: skip
+    for m in res0.stages:
+        for mt in METRICS:
+            for js in res0.joint_sets:
+                cells = []
+                for res in by_centre.values():
+                    row = res.get(m, js, mt) if m in res.stages else None
+                    cells.append("-" if row is None or row.value is None else f"{row.value:.{precision}f}")
+                lines.append(f"| {m} | {labels.get(mt, mt)} | {js} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def write_reports(results: Any, preds: Predictions, models: Sequence[Any], out: Path, *, plots: bool = True,
                   mattes_root: Any = None, max_sequence_plots: int = 3, render: bool = False,
-                  render_cameras: Sequence[int] | None = None) -> dict[str, str]:  # fmt: skip
+                  render_cameras: Sequence[int] | None = None,
+                  by_centre: Mapping[str, Any] | None = None) -> dict[str, str]:  # fmt: skip
     """Write ``metrics.json``, ``metrics.csv``, ``report.md``, ``predictions.npz`` and (with
     ``plots``) the PNG figures into ``out``. Returns ``{name: path}``; a failing plot is logged
-    and recorded as ``files["plots_error"]``, never losing the numbers."""
-    from .metrics import format_table, write_csv, write_json
+    and recorded as ``files["plots_error"]``, never losing the numbers.
 
+    by_centre : ``{mode: Results}`` (:func:`score_by_centre`; default: computed from ``preds``
+        when they hold several grid-centring modes). With several modes ``report.md`` has one
+        block per mode (:func:`format_results`) and the per-joint figures are drawn per mode,
+        ``per_joint_<joint set>_<mode>.png``; ``metrics.json`` / ``.csv`` hold ``results``, whose
+        ``grid_centre`` breakdown compares the modes."""
+    from .metrics import write_csv, write_json
+
+    if by_centre is None and len(centre_modes(preds)) > 1:
+        by_centre = score_by_centre(preds, stride=int(results.meta.get("stride", 1)),
+                                    dataset=results.meta.get("dataset"))  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     files = {
         "json": str(write_json(results, out / "metrics.json")),
@@ -676,7 +769,7 @@ def write_reports(results: Any, preds: Predictions, models: Sequence[Any], out: 
     }
     data = ", ".join(d["path"] for d in preds.data)
     text = (f"# Evaluation\n\nModels: {', '.join(f'{m.label} ({m.path})' for m in models)}\n\nData: {data}\n\n"
-            f"{format_table(results, per_joint=False)}")  # fmt: skip
+            f"{format_results(results, by_centre)}")  # fmt: skip
     files["report"] = str(_write_text(out / "report.md", text))
     # Any values: numpy >= 2.1 types ``**kwds`` beside its ``allow_pickle: bool`` keyword, which must not be
     # passed (before 2.1 it would be stored as one more array)
@@ -684,7 +777,9 @@ def write_reports(results: Any, preds: Predictions, models: Sequence[Any], out: 
     np.savez_compressed(out / "predictions.npz", **arrays)
     files["predictions"] = str(out / "predictions.npz")
     if plots:
-        _optional(files, "plots", lambda: _plots(results, arrays, preds, out, mattes_root, max_sequence_plots))
+        per_mode = by_centre if by_centre and len(by_centre) > 1 else None
+        _optional(files, "plots",
+                  lambda: _plots(results, arrays, preds, out, mattes_root, max_sequence_plots, per_mode))  # fmt: skip
     if render:
         _optional(files, "render",
                   lambda: _render_videos(arrays, preds, out, mattes_root, render_cameras, max_sequence_plots))  # fmt: skip
@@ -781,8 +876,21 @@ def _plot_skeletons(arrays: dict, names: dict[str, tuple[str, str]], seq: tuple[
     return str(plot_skeletons(arrays["gt"][pick], preds, out / "skeletons.png", titles=titles))
 
 
+def _mcv_title(s: Sample, vol: np.ndarray, voxel_size: float | None) -> str:
+    """The MCV figure's title: sequence, frame, grid (resolution, voxel size) and centring."""
+    from .sample import subject_label
+
+    r = vol.shape[-1]
+    grid = f"{r}^3 voxels of {voxel_size:g} mm" if voxel_size else f"{r}^3 voxels"
+    centre = "" if s.center is None else " at ({:.0f}, {:.0f}, {:.0f}) mm".format(*np.asarray(s.center, float))
+    mode = f"{s.center_mode} centre" if s.center_mode else "centre"
+    return f"{subject_label(s.subject)} {s.sequence} frame {s.frame}: {grid}, {mode}{centre}"
+
+
 def _plot_mcv(first: dict, mattes_root: Any, out: Path) -> dict[str, str]:
-    """The first evaluated frame's volume beside its mattes (shards: read from the dataset root)."""
+    """The first evaluated frame's volume beside its mattes (shards: read from the dataset root),
+    axes in grid-local mm (``first["voxel_size"]``), titled with the sequence, frame, grid and
+    centring."""
     from .data.totalcapture import TotalCapture
     from .plots import plot_mcv_slices
 
@@ -797,20 +905,30 @@ def _plot_mcv(first: dict, mattes_root: Any, out: Path) -> dict[str, str]:
         log.info("no mattes for the MCV slice plot (pass mattes_root)")
         return {}
     vol = np.asarray(s.mcv)
+    vs = first.get("voxel_size")
     p = plot_mcv_slices(mats, vol, out / "mcv_slices.png", hull=vol.min(axis=0),
-                        camera_names=[f"cam{k + 1}" for k in range(vol.shape[0])])  # fmt: skip
+                        camera_names=[f"cam{k + 1}" for k in range(vol.shape[0])], voxel_size=vs,
+                        title=_mcv_title(s, vol, vs))  # fmt: skip
     return {"mcv_slices": str(p)}
 
 
-def _plots(results: Any, arrays: dict, preds: Predictions, out: Path, mattes_root: Any, max_seq: int) -> dict:
+def _plots(results: Any, arrays: dict, preds: Predictions, out: Path, mattes_root: Any, max_seq: int,
+           by_centre: Mapping[str, Any] | None = None) -> dict:  # fmt: skip
+    """The PNG figures. ``by_centre`` (several grid-centring modes): the per-joint bars per mode,
+    ``per_joint_<joint set>_<mode>.png``, each from that mode's frames alone."""
     from .plots import plot_per_joint_errors
 
     names = preds.methods
     methods = [m for pair in names.values() for m in pair]
     files = {}
     for js in results.joint_sets:
-        p = plot_per_joint_errors(results, out / f"per_joint_{js}.png", joint_set=js, methods=methods)
-        files[f"per_joint_{js}"] = str(p)
+        if not by_centre:
+            p = plot_per_joint_errors(results, out / f"per_joint_{js}.png", joint_set=js, methods=methods)
+            files[f"per_joint_{js}"] = str(p)
+            continue
+        for mode, res in by_centre.items():
+            p = plot_per_joint_errors(res, out / f"per_joint_{js}_{mode}.png", joint_set=js, methods=methods)
+            files[f"per_joint_{js}_{mode}"] = str(p)
     series = methods[:1] + [n2 for _, n2 in names.values()] if len(names) > 1 else methods
     seq_files, seqs = _plot_sequences(arrays, series, out, max_seq)
     files.update(seq_files)
@@ -828,8 +946,9 @@ def _plots(results: Any, arrays: dict, preds: Predictions, out: Path, mattes_roo
 
 @dataclass
 class EvalReport:
-    """What :func:`evaluate_weights` returns: ``results`` (:class:`deepfuse.metrics.Results`),
-    ``files`` (``{name: path}``), ``num_frames`` (evaluated frames, once per camera subset) and
+    """What :func:`evaluate_weights` returns: ``results`` (:class:`deepfuse.metrics.Results`,
+    every grid-centring mode pooled, with a ``grid_centre`` breakdown), ``files`` (``{name:
+    path}``), ``num_frames`` (frames predicted: each frame once per grid-centring mode) and
     ``seconds`` (wall time)."""
 
     results: Any
@@ -840,6 +959,20 @@ class EvalReport:
     protocols: dict | None = None
     #: ``{model label: statistics}`` of :func:`confidence_report` (also ``confidence.json``)
     confidence: dict | None = None
+    #: ``{grid-centring mode: Results}`` of that mode's frames alone (:func:`score_by_centre`), in
+    #: the order evaluated; one mode: ``{mode: results}``. ``by_centre["hull"].value("stage2")`` is
+    #: the overall MPJPE of hull centring.
+    by_centre: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def centre_modes(self) -> list[str]:
+        """The grid-centring modes evaluated, in order."""
+        return list(self.by_centre) or list(self.results.meta.get("grid_centre_modes") or [])
+
+    @property
+    def frames_per_centre(self) -> int:
+        """Frames evaluated per grid-centring mode (``num_frames`` over the number of modes)."""
+        return self.num_frames // max(len(self.centre_modes), 1)
 
     @property
     def methods(self) -> list[str]:
@@ -885,7 +1018,11 @@ def evaluate_weights(
         folder named twice, however spelled). center : the centring mode(s), ``hull``, ``gt`` or
         ``gt_bbox`` (TotalCapture roots also ``previous``; default ``"hull"``, shards: the
         centring they were converted with); shards keep the mattes and are voxelised again
-        around each centre.
+        around each centre. Several modes (``"hull,gt"``) are each scored on their own
+        (``EvalReport.by_centre``; ``report.md`` and the printed tables have one block per mode,
+        the per-joint figures are ``per_joint_<joint set>_<mode>.png``); ``EvalReport.results``
+        and ``metrics.json`` pool them, with the per-mode figures in their ``grid_centre``
+        breakdown.
     mattes_root : the TotalCapture root whose mattes the MCV plot and the videos show (default:
         the data's own root, as recorded in the shards); checked before any evaluation
         (FileNotFoundError when missing, FormatError for a file or a folder that is no such root).
@@ -904,6 +1041,47 @@ def evaluate_weights(
         poses' hips to the origin (default absolute world positions); written to
         ``protocols.json`` / ``protocols.md`` (:mod:`deepfuse.h36m_protocols`).
     """
+    with _repeats_silenced(_READER_LOGGERS):
+        return _evaluate_weights(weights, data, out_dir=out_dir, label=label, compare=compare, center=center,
+                                 camera_subsets=camera_subsets, device=device, baseline=baseline, plots=plots,
+                                 mattes_root=mattes_root, progress=progress, max_sequence_plots=max_sequence_plots,
+                                 render=render, render_cameras=render_cameras, protocols=protocols,
+                                 exclude_damaged=exclude_damaged, root_relative=root_relative, **selection)  # fmt: skip
+
+
+#: The data readers' loggers whose notes (frame counts that differ, several matte sources, ...)
+#: an evaluation would repeat each time it opens a sequence again (the MCV plot, the videos).
+_READER_LOGGERS = ("deepfuse.data.totalcapture", "deepfuse.data.mattes")
+
+
+@contextlib.contextmanager
+def _repeats_silenced(names: Sequence[str]) -> Iterator[None]:
+    """Within the block, a message the loggers ``names`` have already passed once is dropped:
+    an evaluation that opens a sequence again for its figures logs its notes once."""
+    seen: set[tuple[int, str]] = set()
+
+    def once(record: logging.LogRecord) -> bool:
+        key = (record.levelno, record.getMessage())
+        if key in seen:
+            return False
+        seen.add(key)
+        return True
+
+    loggers = [logging.getLogger(n) for n in names]
+    for lg in loggers:
+        lg.addFilter(once)
+    try:
+        yield
+    finally:
+        for lg in loggers:
+            lg.removeFilter(once)
+
+
+def _evaluate_weights(weights: Any, data: Any, *, out_dir: Any, label: str | None, compare: Any, center: Any,
+                      camera_subsets: Any, device: Any, baseline: bool, plots: bool, mattes_root: Any,
+                      progress: bool, max_sequence_plots: int, render: bool, render_cameras: Any, protocols: Any,
+                      exclude_damaged: bool, root_relative: bool, **selection: Any) -> EvalReport:  # fmt: skip
+    """:func:`evaluate_weights` itself."""
     t0 = time.perf_counter()
     sel = Selection(**selection)
     modes = parse_center_modes(center)
@@ -927,8 +1105,16 @@ def evaluate_weights(
         data=preds.data, seconds=seconds,
         grid_centre_note="the grid centre of every frame is in the grid_centre breakdown; 'gt' uses ground truth (reproduction only)",
     )  # fmt: skip
+    evaluated = centre_modes(preds)
+    if len(evaluated) > 1:
+        per_mode = score_by_centre(preds, stride=sel.stride, dataset=results.meta.get("dataset"))
+        by_centre = {k: r.with_meta(**{m: results.meta[m] for m in ("models", "data", "seconds")})
+                     for k, r in per_mode.items()}  # fmt: skip
+    else:
+        by_centre = {evaluated[0]: results}
     files = write_reports(results, preds, models, out, plots=plots, mattes_root=mattes_root,
-                          max_sequence_plots=max_sequence_plots, render=render, render_cameras=render_cameras)  # fmt: skip
+                          max_sequence_plots=max_sequence_plots, render=render, render_cameras=render_cameras,
+                          by_centre=by_centre)  # fmt: skip
     if tables is not None:
         files.update(_write_protocols(tables, out))
     conf = confidence_report(preds, models)
@@ -937,7 +1123,7 @@ def evaluate_weights(
     files["confidence"] = str(atomic_write_json(out / "confidence.json", conf, indent=1))
     if plots:
         _optional(files, "confidence_plots", lambda: _confidence_plots(preds, models, out))
-    return EvalReport(results, files, preds.num_frames, seconds, tables, conf)
+    return EvalReport(results, files, preds.num_frames, seconds, tables, conf, by_centre)
 
 
 def _confidence_plots(preds: Predictions, models: Sequence[Any], out: Path) -> dict[str, str]:
@@ -950,8 +1136,11 @@ def _confidence_plots(preds: Predictions, models: Sequence[Any], out: Path) -> d
             continue
         c, e = preds.stage2_confidence(preds.methods[m.label][1])
         if c.shape[0] >= 3:
+            modes = centre_modes(preds)
+            n = f"{c.shape[0]} frames" if len(modes) < 2 else (
+                f"{c.shape[0] // len(modes)} frames x {len(modes)} grid centrings")  # fmt: skip
             p = plot_expected_error(m.confidence_calibration.expected_error(c), e, out / f"expected_vs_error_{m.label}.png",
-                                    title=f"{m.label}: stage-2 joint error vs expected error ({c.shape[0]} frames)")  # fmt: skip
+                                    title=f"{m.label}: stage-2 joint error vs expected error ({n})")  # fmt: skip
             files[f"expected_vs_error_{m.label}"] = str(p)
     return files
 
@@ -1050,9 +1239,7 @@ def run_cli(args: argparse.Namespace) -> int:
         root_relative=getattr(args, "root_relative", False),
     )  # fmt: skip
 
-    from .metrics import format_table
-
-    print(format_table(report.results, groups=False))
+    print(format_results(report.results, report.by_centre, groups=False))
     if report.protocols:
         from .h36m_protocols import format_tables
 
@@ -1065,5 +1252,8 @@ def run_cli(args: argparse.Namespace) -> int:
                      f"{x['mean_abs_diff_mm']:.1f} mm (each joint's mean error alone: "
                      f"{x.get('spearman_joint_level', float('nan')):.3f})")  # fmt: skip
         print(line)
-    print(f"{report.num_frames} frames in {report.seconds:.1f} s; files in {Path(report.files['json']).parent}")
+    modes = report.centre_modes
+    frames = (f"{report.num_frames} frames" if len(modes) < 2 else
+              f"{report.frames_per_centre} frames x {len(modes)} grid centrings ({', '.join(modes)})")  # fmt: skip
+    print(f"{frames} in {report.seconds:.1f} s; files in {Path(report.files['json']).parent}")
     return 0

@@ -51,6 +51,7 @@ import io
 import json
 import logging
 import os
+import sys
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -83,6 +84,9 @@ MIN_OPSET = 18
 DEFAULT_OPSET = 18
 #: The largest batch :func:`export_onnx` takes (the upper bound of the dynamic batch axis).
 MAX_BATCH = 1 << 16
+#: The check's tolerance, mm (:func:`export_onnx` ``atol``): float32 on random occupancy noise, the
+#: numerical worst case, stays well within it.
+DEFAULT_ATOL = 1e-2
 _CONFIG_KEY = "deepfuse.config"
 _OUTPUTS = ("j1", "j2", "heatmaps1", "heatmaps2")
 
@@ -282,7 +286,7 @@ def export_onnx(
     opset: int = DEFAULT_OPSET,
     heatmaps: bool = True,
     verify: bool = True,
-    atol: float = 1e-2,
+    atol: float = DEFAULT_ATOL,
 ) -> Path:
     """Export ``model`` (both stages and the IMU-bone layer) to an ONNX file at ``path``.
 
@@ -305,6 +309,15 @@ def export_onnx(
     work; :class:`AllocationError` when the example inputs of ``batch_size`` do not fit in memory
     and :class:`OnnxExportError` when the exporter fails or the check disagrees.
     """
+    return _export(model, path, batch_size=batch_size, dynamic_batch=dynamic_batch, opset=opset, heatmaps=heatmaps,
+                   verify=verify, atol=atol)[0]  # fmt: skip
+
+
+def _export(model: DeepFuse, path: Any, *, batch_size: Any, dynamic_batch: Any, opset: Any, heatmaps: Any,
+            verify: Any, atol: Any) -> tuple[Path, dict[str, float]]:  # fmt: skip
+    """:func:`export_onnx`, also returning the check's largest ``|onnxruntime - PyTorch|`` per
+    output over the batches checked (``{}`` without ``verify``): ``j1`` / ``j2`` in mm, the
+    heatmaps in their own (probability) units."""
     batch_size, opset, atol = _check_args(
         model, batch_size, opset, atol, {"dynamic_batch": dynamic_batch, "heatmaps": heatmaps, "verify": verify}
     )
@@ -322,12 +335,13 @@ def export_onnx(
     program.model.metadata_props[_CONFIG_KEY] = json.dumps(cfg.to_dict())
     program.model.metadata_props["deepfuse.outputs"] = ",".join(outputs)
     path = Path(path)
+    diffs: dict[str, float] = {}
     with atomic_path(path) as tmp:
         program.save(tmp, external_data=False)
         if verify:
             batches = (batch_size, batch_size + 2) if dynamic_batch else (batch_size,)
-            _verify(ref, tmp, outputs, batches, atol)
-    return path
+            diffs = _verify(ref, tmp, outputs, batches, atol)
+    return path, diffs
 
 
 def _check_path(path: Any, what: str) -> Path:
@@ -336,9 +350,13 @@ def _check_path(path: Any, what: str) -> Path:
     return check_target(path, what)
 
 
-def _verify(ref: DeepFuse, file: Path, outputs: tuple[str, ...], batches: tuple[int, ...], atol: float) -> None:
-    """Compare onnxruntime on ``file`` with ``ref`` on random inputs; OnnxExportError if off."""
+def _verify(
+    ref: DeepFuse, file: Path, outputs: tuple[str, ...], batches: tuple[int, ...], atol: float
+) -> dict[str, float]:
+    """Compare onnxruntime on ``file`` with ``ref`` on random inputs; OnnxExportError if off.
+    Returns the largest ``|difference|`` of each output over the batches."""
     runner = OnnxDeepFuse(file, threads=None)
+    worst = dict.fromkeys(outputs, 0.0)
     for i, b in enumerate(batches):
         args = _example_inputs(ref.config, b, 1 + i)
         try:
@@ -362,6 +380,8 @@ def _verify(ref: DeepFuse, file: Path, outputs: tuple[str, ...], batches: tuple[
                     f"export_onnx: the exported graph disagrees with PyTorch on {k!r} at batch {b}: "
                     f"max |difference| {diff:.3g} > atol {atol:g} (no file written)"
                 )
+            worst[k] = max(worst[k], diff)
+    return worst
 
 
 class OnnxDeepFuse:
@@ -513,19 +533,29 @@ def _check_signature(session: Any, cfg: DeepFuseConfig, path: Path) -> None:
 def run_cli(args: Any) -> int:
     """``deepfuse export WEIGHTS --onnx OUT.onnx``: load the weights, export, print the result.
 
-    An ``--onnx`` that is a folder (or lies below a file), or the weights file itself, and a
-    ``--batch-size`` above :data:`MAX_BATCH` are refused before the weights load."""
+    An ``--onnx`` that is a folder (or lies below a file), in a folder that does not exist (the
+    command makes no folders), or the weights file itself, and a ``--batch-size`` above
+    :data:`MAX_BATCH` are refused before the weights load (exit 2). Says when it starts (the
+    export and its check take a while: about 20 s for the demo's small network on 2 cores), on
+    stderr; the final line gives the check's largest difference to PyTorch."""
     from .weights import load_weights
 
-    check_target(args.onnx, "onnx")
-    if Path(args.onnx).resolve() == Path(args.weights).resolve():
+    target = check_target(args.onnx, "onnx")
+    if not target.parent.is_dir():
+        raise ArgumentError(f"--onnx {args.onnx}: the folder {target.parent} does not exist (create it first)")
+    if target.resolve() == Path(args.weights).resolve():
         raise ArgumentError(f"onnx: {args.onnx} is the weights file itself (it would be overwritten)")
     if args.batch_size > MAX_BATCH:
         raise ArgumentError(f"batch-size: expected an integer 1..{MAX_BATCH}, got {args.batch_size}")
     model, info = load_weights(args.weights)
-    out = export_onnx(
-        model, args.onnx, batch_size=args.batch_size, dynamic_batch=not args.static_batch, heatmaps=not args.no_heatmaps
-    )
+    print(f"deepfuse export: exporting {info.path} to {args.onnx}, then checking the graph against PyTorch "
+          "(onnxruntime on random volumes)", file=sys.stderr, flush=True)  # fmt: skip
+    out, diffs = _export(model, args.onnx, batch_size=args.batch_size, dynamic_batch=not args.static_batch,
+                         heatmaps=not args.no_heatmaps, opset=DEFAULT_OPSET, verify=True, atol=DEFAULT_ATOL)  # fmt: skip
     kind = "vision-only" if model.config.vision_only else "fusion"
-    print(f"wrote {out} ({kind}, {model.config.num_joints} joints, from {info.path}; checked against PyTorch)")
+    joints = max(diffs.get("j1", 0.0), diffs.get("j2", 0.0))
+    heat = [v for k, v in diffs.items() if k.startswith("heatmaps")]
+    check = f"max |difference| to PyTorch {joints:.2g} mm on the joints" + (
+        f", {max(heat):.2g} on the heatmaps" if heat else "")  # fmt: skip
+    print(f"wrote {out} ({kind}, {model.config.num_joints} joints, from {info.path}; checked: {check})")
     return 0

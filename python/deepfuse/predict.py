@@ -186,7 +186,7 @@ def _onnx_device(device: Any) -> str:
         raise ArgumentError(f"device: expected cpu, cuda or cuda:N, got {device!r}") from exc
     if dev.type != "cpu":
         raise ArgumentError(
-            f"device: --device {device} cannot be used with --backend onnx, which runs on the CPU only "
+            f"--device {device} cannot be used with --backend onnx, which runs on the CPU only "
             "(onnxruntime's CPUExecutionProvider); leave --device out, or use --backend torch"
         )
     return "cpu"
@@ -784,12 +784,21 @@ def _print_summary(s: dict[str, Any]) -> None:
 
 def _check_cli_options(args: argparse.Namespace) -> None:
     """Options of ``deepfuse predict`` and ``deepfuse live`` that only apply with another one
-    (``--onnx`` with ``--backend onnx``, ``--render-cameras`` with ``--render``): refused with an
-    :class:`ArgumentError` naming both (exit 2) rather than silently ignored."""
+    (``--onnx`` with ``--backend onnx``, ``--render-cameras`` with ``--render``; ``live``:
+    ``--render`` with ``--out``, ``--fps`` without ``--no-throttle``): refused with an
+    :class:`ArgumentError` naming each option once (exit 2) rather than silently ignored."""
+    from ._cli_args import option_needs
+
     if args.onnx is not None and args.backend != "onnx":
-        raise ArgumentError(f"onnx: --onnx needs --backend onnx (the {args.backend} backend reads no ONNX graph)")
+        raise ArgumentError(option_needs("--onnx", "--backend onnx", f"the {args.backend} backend reads no ONNX graph"))
     if args.render_cameras is not None and not args.render:
-        raise ArgumentError("render-cameras: --render-cameras needs --render (it picks the cameras of the mp4)")
+        raise ArgumentError(option_needs("--render-cameras", "--render", "it picks the cameras of the mp4"))
+    if args.render and not getattr(args, "out", True):  # live: --out is optional
+        raise ArgumentError(option_needs("--render", "--out DIR", "the folder of the mp4"))
+    if getattr(args, "no_throttle", False) and getattr(args, "fps", None) is not None:
+        raise ArgumentError(
+            "--fps sets the replay rate and --no-throttle replays as fast as possible: give one of them"
+        )
 
 
 def _set_cli_threads(threads: int | None) -> None:
@@ -809,7 +818,7 @@ def run_cli(args: argparse.Namespace) -> int:
     a Human3.6M one) raise :class:`ArgumentError` (exit 2) before anything is read."""
     _check_cli_options(args)
     if args.calibration is not None and Path(args.root).is_dir() and not is_h36m_root(args.root):
-        raise ArgumentError(f"calibration: --calibration only applies to a Human3.6M root (S<n>/MySegmentsMat); "
+        raise ArgumentError(f"--calibration only applies to a Human3.6M root (S<n>/MySegmentsMat); "
                             f"{args.root} is not one (a TotalCapture root's cameras are in its calibration.cal)")  # fmt: skip
     _set_cli_threads(args.threads)
     s = predict_capture(

@@ -924,6 +924,12 @@ def _ordinal(n: int) -> str:
     return "every" if n == 1 else "every " + {2: "2nd", 3: "3rd"}.get(int(n), f"{int(n)}th")
 
 
+def _spread_cell(spread: Any, per_seed: Sequence[Any]) -> str:
+    """A spread for the tables: ``-`` unless at least two seeds gave a value (one seed has none)."""
+    values = [v for v in per_seed if v is not None and math.isfinite(float(v))]
+    return _mm(spread) if len(values) > 1 else "-"
+
+
 def _md_rows(rows: Sequence[Mapping[str, Any]]) -> list[str]:
     head = "| row | paper | ours: mean | spread (max-min) | per seed | weights | wall | config |"
     out = [head, "|---|---:|---:|---:|---|---|---:|---|"]
@@ -933,31 +939,38 @@ def _md_rows(rows: Sequence[Mapping[str, Any]]) -> list[str]:
             continue
         cfg = ", ".join(f"{k}={json.dumps(v)}" for k, v in r["config"].items())
         seeds = ", ".join(f"s{k}: {_mm(v)}" for k, v in zip(r["seeds"], r["per_seed"]))
-        out.append(f"| {r['label']} | {_mm(r['paper'])} | {_mm(r['mean'])} | {_mm(r['spread'])} | {seeds} | "
-                   f"{'/'.join(r['weights'])} | {_fmt_s(r['seconds'])} | {cfg} |")  # fmt: skip
+        out.append(f"| {r['label']} | {_mm(r['paper'])} | {_mm(r['mean'])} | {_spread_cell(r['spread'], r['per_seed'])} | "
+                   f"{seeds} | {'/'.join(r['weights'])} | {_fmt_s(r['seconds'])} | {cfg} |")  # fmt: skip
     return out
 
 
 def _md_checks(rep: Mapping[str, Any]) -> list[str]:
-    lines = ["## The paper's orderings", "",
-             "A check `a < b` holds when the seed mean of `a` is below that of `b`; it is beyond the seed spread when the "
-             "gap exceeds the larger max-min spread of the two rows.", ""]  # fmt: skip
+    """The orderings and differences sections; each left out when the rows run give it nothing
+    to compare (e.g. Table 2 alone)."""
+    lines: list[str] = []
+    if rep["orderings"]:
+        lines += ["## The paper's orderings", "",
+                  "A check `a < b` holds when the seed mean of `a` is below that of `b`; it is beyond the seed spread "
+                  "when the gap exceeds the larger max-min spread of the two rows.", ""]  # fmt: skip
     for o in rep["orderings"]:
         verdict = "reproduced" if o["reproduced"] else "not reproduced"
         if o["beyond_spread"] is None:
             verdict += " (one seed: no spread to compare with)"
         elif o["reproduced"]:
             verdict += ", beyond the seed spread" if o["beyond_spread"] else ", but within the seed spread"
-        parts = "; ".join(f"{c['a']} < {c['b']}: gap {c['diff']:+.1f} mm vs spread {c['spread']:.1f}"
-                          for c in o["checks"])  # fmt: skip
+        parts = "; ".join(f"{c['a']} < {c['b']}: gap {c['diff']:+.1f} mm"
+                          + (f" vs spread {c['spread']:.1f}" if c["seeds"] > 1 else "") for c in o["checks"])  # fmt: skip
         lines.append(f"- **{o['claim']}**: {verdict} ({parts})")
+    if not rep["comparisons"]:
+        return lines
     lines += ["", "## Differences against the seed spread", "",
               "Beyond-the-paper pairs (expected lower first), then every pair of rows within Tables 3, 5 and 6.", "",
               "| a | b | b - a (mm) | seed spread (mm) | a < b | beyond spread |",
               "|---|---|---:|---:|---|---|"]  # fmt: skip
     for c in rep["comparisons"]:
         beyond = {True: "yes", False: "no", None: "n/a (one seed)"}[c["beyond_spread"]]
-        lines.append(f"| {c['a']} | {c['b']} | {c['diff']:+.1f} | {c['spread']:.1f} | {'yes' if c['holds'] else 'no'} | "
+        spread = f"{c['spread']:.1f}" if c["seeds"] > 1 else "-"
+        lines.append(f"| {c['a']} | {c['b']} | {c['diff']:+.1f} | {spread} | {'yes' if c['holds'] else 'no'} | "
                      f"{beyond} |")  # fmt: skip
     return lines
 
@@ -1001,8 +1014,8 @@ def _md_h36m(h: Mapping[str, Any]) -> list[str]:
         cells = []
         for c in cols:
             v = c["actions"].get(a)
-            cells += ["-", "-", "-"] if v is None else [_mm(v["mean"]), _mm(v["spread"]), ", ".join(
-                f"s{k}: {_mm(x)}" for k, x in zip(v["seeds"], v["per_seed"]))]  # fmt: skip
+            cells += ["-", "-", "-"] if v is None else [_mm(v["mean"]), _spread_cell(v["spread"], v["per_seed"]),
+                                                         ", ".join(f"s{k}: {_mm(x)}" for k, x in zip(v["seeds"], v["per_seed"]))]  # fmt: skip
         lines.append(f"| {a} | - | " + " | ".join(cells) + " |")
     return lines + ["", "Each action pools its test frames (both sub-actions; both subjects in protocol 2); spread = "
                         "max - min over seeds.", ""]  # fmt: skip
@@ -1015,14 +1028,30 @@ def format_report(rep: Mapping[str, Any]) -> str:
                       "not the paper's numbers", "tiny": "smoke run (the numbers mean nothing)",
              "data": "the paper's preset on a TotalCapture root"}[s["mode"]]  # fmt: skip
     status = "" if rep.get("complete", True) else " -- IN PROGRESS (rows so far; some seeds missing)"
-    lines = [f"# deepfuse reproduce ({s['mode']}){status}", "", f"{intro}. Preset `{s['preset']}`; seeds {s['seeds']} "
-             f"({'data and training' if s['mode'] != 'data' else 'training'}). Machine: {rep['machine']}. "
-             f"Wall time of this invocation {_fmt_s(rep['seconds'])} (rows finished earlier and reused are not "
-             "counted again; each row's own time is in its wall column).", "",
-             f"Metric: {rep['metric']}; {_ordinal(s['eval_stride'])} test frame (test-time variations: "
-             f"{_ordinal(s['variant_stride'])}). Grid centre: {rep['centring']}. Precision: {rep['precision']}. Weights: "
-             "`best` = chosen on the validation frames held out of the training sequences (never the test split), "
-             "`final` = the last step.", ""]  # fmt: skip
+    # what the header describes: the TotalCapture rows (trained from the settings' preset) and/or
+    # Table 2 (Human3.6M, its own presets, described in its section)
+    tc = any(r.get("arm") is not None for r in rep["rows"])
+    h36m = [r for r in rep["rows"] if r["table"] == "Table 2"]
+    lines = [f"# deepfuse reproduce ({s['mode']}){status}", "",
+             f"{intro}. Seeds {s['seeds']} ({'data and training' if s['mode'] != 'data' else 'training'}). "
+             f"Machine: {rep['machine']}. Wall time of this invocation {_fmt_s(rep['seconds'])} (rows finished "
+             "earlier and reused are not counted again; each row's own time is in its wall column).", ""]  # fmt: skip
+    if tc:
+        lines += [f"TotalCapture rows: preset `{s['preset']}`. Metric: {rep['metric']}; {_ordinal(s['eval_stride'])} "
+                  f"test frame (test-time variations: {_ordinal(s['variant_stride'])}). Grid centre: {rep['centring']}. "
+                  f"Precision: {rep['precision']}.", ""]  # fmt: skip
+    if h36m:
+        presets = sorted({str(r["config"]["preset"]) for r in h36m if isinstance(r.get("config"), Mapping)
+                          and "preset" in r["config"]})  # fmt: skip
+        named = f" (presets {' / '.join(f'`{p}`' for p in presets)})" if presets else ""
+        lines += [f"Table 2 rows: Human3.6M{named}. Metric: the protocols' stage-2 error over 17 joints, mm, mean over "
+                  "actions (protocol 1: PA-MPJPE on S11; protocol 2: MPJPE on S9 + S11); the data and the runs are "
+                  "described under Table 2.", ""]  # fmt: skip
+    lines += [
+        "Weights: `best` = chosen on the validation frames held out of the training sequences (never the test "
+        "split), `final` = the last step.",
+        "",
+    ]
     lines += _md_data(rep)
     for table in dict.fromkeys(r["table"] for r in rep["rows"]):
         lines += [f"## {table}", "", *_md_rows([r for r in rep["rows"] if r["table"] == table]), ""]

@@ -66,7 +66,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -1476,8 +1476,11 @@ def _resume(run: _Run, resume: bool | str | os.PathLike | None) -> None:
     _check_resume_config(run, *found)
     _restore(run, *found)
     st = run.state
-    run.log(f"resumed from {found[0]} (epoch {st.epoch}, step {st.step_in_epoch} of {run.steps_per_epoch}, "
-            f"global step {st.global_step})")  # fmt: skip
+    # epochs counted from 1, as the progress bar and the epoch lines count them
+    n = run.cfg.train.epochs
+    where = (f"epoch {st.epoch + 1}/{n}, step {st.step_in_epoch} of {run.steps_per_epoch}" if st.epoch < n
+             else f"all {n} epochs done")  # fmt: skip
+    run.log(f"resumed from {found[0]} ({where}, global step {st.global_step})")
 
 
 #: ``model.<field>`` settings that shape no parameter: fine-tuning (``train.init_weights``) may
@@ -1767,6 +1770,13 @@ def _save_weights(run: _Run, path: Path, **kw: Any) -> Path:
         raise OutputWriteError(f"{path}: cannot write the weights: {_write_failure(exc, path.parent)}") from exc
 
 
+def _epoch_number(st: TrainState) -> int:
+    """The 1-based epoch the state's last step belongs to, as the progress bar (``ep=E/N``) and
+    the log lines (``epoch E/N``) count: ``epoch + 1`` inside an epoch (a stop at
+    ``train.max_steps``), the epoch just finished at an epoch boundary, 0 before the first step."""
+    return st.epoch + 1 if st.step_in_epoch > 0 else st.epoch
+
+
 def _keep_best(run: _Run, v: Mapping[str, Any], *, before_stop: bool = False) -> None:
     """``best.safetensors`` when the validation MPJPE (stage 2) improves; never on the test split,
     never on a non-finite MPJPE. ``before_stop``: the final validation of a run stopped at
@@ -1776,7 +1786,7 @@ def _keep_best(run: _Run, v: Mapping[str, Any], *, before_stop: bool = False) ->
     if not run.data.selects_best or not math.isfinite(v["mpjpe_stage2"]):
         return
     if st.best_val is None or v["mpjpe_stage2"] < st.best_val:
-        st.best_val, st.best_epoch, st.best_step = v["mpjpe_stage2"], st.epoch, st.global_step
+        st.best_val, st.best_epoch, st.best_step = v["mpjpe_stage2"], _epoch_number(st), st.global_step
         if run.is_main:
             best, prev = run.out / "best.safetensors", run.out / _BEST_BEFORE_STOP
             if before_stop and best.is_file():
@@ -1786,7 +1796,7 @@ def _keep_best(run: _Run, v: Mapping[str, Any], *, before_stop: bool = False) ->
                         f"weights they replace are kept in {prev} for a resume, which puts them back")  # fmt: skip
             elif before_stop:
                 prev.unlink(missing_ok=True)
-            extra = {"name": run.cfg.name, "weights": "best", "epoch": st.epoch, "global_step": st.global_step,
+            extra = {"name": run.cfg.name, "weights": "best", "epoch": _epoch_number(st), "global_step": st.global_step,
                      "val": dict(v), "selected_on": _selection(run)}  # fmt: skip
             _save_weights(run, best, extra=_json_safe(extra))
 
@@ -1856,13 +1866,39 @@ def _plot_curves(run: _Run) -> str | None:
         recs = _read_jsonl(run.out / "metrics.jsonl")
         if not recs:
             return None
-        keys = [k for k in ("loss", "train_mpjpe_stage2", "val_mpjpe_stage1", "val_mpjpe_stage2", "lr", "samples_per_s")
-                if any(k in r for r in recs)]  # fmt: skip
-        plot_training_curves(recs, run.out / "training_curves.png", keys=keys, title=f"training {run.cfg.name}")
+        keys = _curve_keys(recs)
+        plot_training_curves(recs, run.out / "training_curves.png", keys=keys, title=f"training {run.cfg.name}",
+                             ylabels={"loss": _loss_label(run.model.config)})  # fmt: skip
         return str(run.out / "training_curves.png")
     except Exception as exc:  # plotting must never lose a finished run
         run.log(f"could not plot the training curves: {type(exc).__name__}: {exc}")
         return None
+
+
+def _curve_keys(recs: Sequence[Mapping[str, Any]]) -> list[str | tuple[str, ...]]:
+    """The panels of ``training_curves.png``: the loss; the training and validation MPJPE in one
+    panel, on one scale; the learning rate; samples/s (each only where the log has it)."""
+    have = [k for k in ("loss", "train_mpjpe_stage2", "val_mpjpe_stage1", "val_mpjpe_stage2", "lr", "samples_per_s")
+            if any(k in r for r in recs)]  # fmt: skip
+    mpjpe = tuple(k for k in have if "mpjpe" in k)
+    keys: list[str | tuple[str, ...]] = []
+    for k in have:
+        if "mpjpe" not in k:
+            keys.append(k)
+        elif k == mpjpe[0]:
+            keys.append(mpjpe if len(mpjpe) > 1 else k)
+    return keys
+
+
+def _loss_label(mc: DeepFuseConfig) -> str:
+    """The loss axis label with its unit (:meth:`deepfuse.model.DeepFuse.loss`): squared joint
+    errors of both stages, summed over the joints, in mm^2 times ``loss_scale`` (m^2 at the
+    default 1e-6); the heatmap MSE of both stages for the hard-argmax head."""
+    if mc.head == "hard":
+        return "loss (heatmap MSE, both stages)"
+    scale = float(mc.loss_scale)
+    unit = {1e-6: "m²", 1.0: "mm²", 1e-2: "cm²"}.get(scale, f"{scale:g} mm²")
+    return f"loss ({unit}, sum of squared joint errors)"
 
 
 def _best_record(run: _Run) -> dict[str, Any] | None:
@@ -1928,7 +1964,7 @@ def _finish(run: _Run, outcome: str) -> dict[str, Any]:
             best_cal = _calibration(run, best, "best")
     if run.is_main:
         st = run.state
-        extra = {"name": run.cfg.name, "weights": "final", "epoch": st.epoch, "global_step": st.global_step,
+        extra = {"name": run.cfg.name, "weights": "final", "epoch": _epoch_number(st), "global_step": st.global_step,
                  "val": run.last_val, "validated_on": _selection(run) if run.val_ds is not None else None}  # fmt: skip
         summary["weights"] = str(_save_weights(run, run.out / "model.safetensors", extra=_json_safe(extra),
                                                calibration=cal))  # fmt: skip
@@ -1943,9 +1979,9 @@ def _finish(run: _Run, outcome: str) -> dict[str, Any]:
             summary["curves"] = curves
         text = json.dumps(_json_safe(summary), indent=2, default=str, allow_nan=False)
         atomic_write_text(run.out / "summary.json", text + "\n")
-        if run.last_val:
-            run.log(f"done: {st.global_step} steps in {summary['seconds']:.0f} s ({summary['samples_per_s'] or 0:.1f} "
-                    f"samples/s); val MPJPE stage 2 {run.last_val['mpjpe_stage2']:.1f} mm; {_weights_line(summary)}")  # fmt: skip
+        val = f"; {_val_line(run.last_val)}" if run.last_val else ""
+        run.log(f"{_DONE}{st.global_step} steps in {summary['seconds']:.0f} s ({summary['samples_per_s'] or 0:.1f} "
+                f"samples/s){val}; {_weights_line(summary)}")  # fmt: skip
     if run.distributed:
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()
@@ -2008,6 +2044,11 @@ def _calibration(run: _Run, model: Any, which: str) -> Any:
         return None
     run.log(f"confidence calibration ({which} weights) fitted on {cal.pairs} validation joints")
     return cal
+
+
+#: How the run's last log line begins (:func:`_finish`): what it did, its validation and the
+#: weights it wrote. ``deepfuse train`` prints that line once, on stdout (:func:`run_cli`).
+_DONE = "done: "
 
 
 def _weights_line(summary: Mapping[str, Any]) -> str:
@@ -2213,11 +2254,17 @@ def run_cli(args: argparse.Namespace) -> int:
         print(cfg)
         return 0
     resume: Any = False if args.fresh else (args.resume or "auto")
-    summary = train(cfg, resume=resume, progress=False if args.no_progress else None)
-    v = summary.get("val")
-    if summary.get("weights"):
-        line = _weights_line(summary)
-        if v:
-            line += f"  ({_val_line(v)})"
-        print(line)
+    emit, done = _default_log(_dist_env()[0]), []
+
+    def log(line: str) -> None:  # the run's last line goes to stdout, once, after the run
+        if line.startswith(_DONE):
+            done.append(line)
+        else:
+            emit(line)
+
+    summary = train(cfg, resume=resume, progress=False if args.no_progress else None, log=log)
+    if done:
+        print(done[-1])
+    elif summary.get("weights"):
+        print(_weights_line(summary))
     return 0

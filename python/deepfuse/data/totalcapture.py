@@ -961,6 +961,10 @@ class TCSequence:
         self._matte_cams = matte_cams
         n = min(counts.values())
         top = max(counts.values())
+        # the per-stream detail of a frame-count mismatch: DEBUG (the summary line, a WARNING,
+        # already lists every count; a few frames apart is the real data's normal state), except
+        # a stream so short that its file may be truncated
+        detail_only: set[int] = set()
         if n != top:
             detail = ", ".join(f"{k}={v}" for k, v in counts.items())
             notes.append(f"{tag}: frame counts differ ({detail}); truncated to {n}")
@@ -968,9 +972,11 @@ class TCSequence:
                 if v != top:
                     frac = v / top if top else 0.0
                     short = f" ({frac:.0%} of the longest: truncated file?)" if frac < 0.9 and top - v > 10 else ""
+                    if not short:
+                        detail_only.add(len(notes))
                     notes.append(f"{tag}: {k} has {v} frames, {top - v} fewer than the longest stream{short}")
-        for msg in notes:
-            log.warning(msg)
+        for i, msg in enumerate(notes):
+            log.log(logging.DEBUG if i in detail_only else logging.WARNING, msg)
         self._counts = counts
         self._mismatches = notes
         self._num_frames = int(n)

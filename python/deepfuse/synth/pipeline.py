@@ -363,6 +363,14 @@ def _stream_counts(job: SequenceJob, frame_mismatch: bool, rng: np.random.Genera
     return {k: job.frames + v for k, v in extra.items()}
 
 
+def _job_counts(args: dict) -> dict[str, int]:
+    """The per-stream frame counts :func:`_run_job` draws for ``args["job"]`` (the same seeded
+    generator), known before it runs: the progress bar's total counts the matte frames written."""
+    job: SequenceJob = args["job"]
+    s_counts = np.random.default_rng(_seq_seed(args["seed"], job.subject, job.sequence).spawn(4)[3])
+    return _stream_counts(job, args["frame_mismatch"], s_counts)
+
+
 def _write_text_files(out: Path, job: SequenceJob, imu: Any, calib: Any, pos: np.ndarray, q_joint: np.ndarray,
                       counts: dict[str, int], aux_fields: bool) -> None:  # fmt: skip
     """The IMU (.sensors, calibration) and Vicon ground-truth text files of one sequence."""
@@ -411,11 +419,11 @@ def _abort_all(writers: list[Any]) -> None:
 def _write_mattes(args: dict, cams: list[Camera], job: SequenceJob, capsules: tuple, num: int,
                   rng: np.random.Generator, times: dict, emit: Any) -> None:  # fmt: skip
     """Render and encode ``num`` frames of mattes for every camera, ``args["chunk"]`` at a time;
-    emits ("progress", frames) per chunk (frames beyond ``job.frames`` are not counted)."""
+    emits ("progress", frames) per chunk: every frame written, those beyond ``job.frames`` (the
+    deliberate frame-count mismatch) included, as the summary counts them."""
     mnoise = _render.MatteNoise(**args["matte_noise"]) if args["matte_noise"] is not None else _render.MatteNoise.none()
     renderer = _render.MatteRenderer(cams, rng, mnoise, args["render_scale"])
     a, b, r = capsules
-    n = job.frames
     writers = _matte_writers(args, cams, job)
     try:
         chunk = max(1, int(args["chunk"]))
@@ -429,8 +437,7 @@ def _write_mattes(args: dict, cams: list[Camera], job: SequenceJob, capsules: tu
                 for k, wr in enumerate(writers):
                     wr.write(mattes[fi, k])
             times["encode"] += time.perf_counter() - t0
-            if min(e, n) > min(s, n):
-                emit("progress", min(e, n) - min(s, n))
+            emit("progress", e - s)
         t0 = time.perf_counter()
         for wr in writers:
             wr.close()
@@ -485,7 +492,7 @@ def _run_job(args: dict, emit: Any = None) -> dict:
     ss = _seq_seed(seed, job.subject, job.sequence)
     s_motion, s_imu, s_render, s_counts = (np.random.default_rng(x) for x in ss.spawn(4))
     times = {"motion": 0.0, "imu": 0.0, "render": 0.0, "encode": 0.0, "text": 0.0}
-    counts = _stream_counts(job, args["frame_mismatch"], s_counts)
+    counts = _stream_counts(job, args["frame_mismatch"], s_counts)  # what _job_counts predicts
 
     t0 = time.perf_counter()
     mot = _motion.generate_motion(subject, job.sequence, max(counts.values()), s_motion)
@@ -737,7 +744,9 @@ def _run_jobs(tasks: list[dict], workers: int, progress: bool) -> list[dict]:
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=sum(t["job"].frames for t in tasks), unit="frame", desc="deepfuse synth", dynamic_ncols=True)
+        # the matte frames written (the deliberate mismatch's extra ones included), as the summary counts
+        total = sum(_job_counts(t)["mattes"] for t in tasks)
+        bar = tqdm(total=total, unit="frame", desc="deepfuse synth", dynamic_ncols=True)
     results: dict[int, dict] = {}
     order = {id(t): i for i, t in enumerate(tasks)}
 
