@@ -16,6 +16,15 @@ Every frame comes back as an ``(H, W)`` ``uint8`` array (values 0..255; foregrou
 reader holding them can be handed to PyTorch DataLoader workers; an open decoder is dropped on
 pickling and reopened on first use in the worker. A source built with ``expected_shape = (H, W)``
 checks every frame's size and raises :class:`~deepfuse.errors.FormatError` naming the file.
+
+Open files are bounded per process, whatever the number of sources: at most
+:data:`MAX_OPEN_SOURCES` videos and ``.mat`` files stay open (opening one more closes the least
+recently read, which reopens and seeks on its next read), and a video decoder runs
+:func:`decoder_threads` threads (at most :data:`MAX_DECODER_THREADS`; one in a DataLoader worker
+seeded by :func:`deepfuse.data.torch_data.seed_worker`, which sets :func:`deepfuse.set_num_threads`
+to 1). So a training set read at random by DataLoader workers does not keep every camera of every
+sequence it touched open, each with a file descriptor, codec threads (one per core) and their
+frame buffers.
 """
 
 from __future__ import annotations
@@ -24,6 +33,8 @@ import logging
 import math
 import os
 import re
+import threading
+from collections import OrderedDict
 from collections.abc import Iterator
 from fractions import Fraction
 from pathlib import Path
@@ -31,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import DTypeError, FormatError
+from ..errors import DeepfuseError, DTypeError, FormatError
 from ..skeleton import natural_key
 
 __all__ = [
@@ -46,6 +57,9 @@ __all__ = [
     "count_video_frames",
     "natural_key",
     "frame_to_gray",
+    "decoder_threads",
+    "MAX_OPEN_SOURCES",
+    "MAX_DECODER_THREADS",
 ]
 
 log = logging.getLogger(__name__)
@@ -59,6 +73,9 @@ _ABANDONED: list = []
 
 
 def _after_fork_in_child() -> None:
+    global _OPEN, _LOCK_INIT
+    _OPEN = _OpenSources()  # the parent's entries (and a lock one of its threads may hold) stay behind
+    _LOCK_INIT = threading.Lock()
     for v in list(_LIVE_VIDEOS or ()):
         v._abandon()
 
@@ -66,6 +83,76 @@ def _after_fork_in_child() -> None:
 import weakref  # noqa: E402
 
 _LIVE_VIDEOS = weakref.WeakSet()
+
+#: The most matte files (videos, MATLAB ``.mat`` masks) kept open at once in one process; opening
+#: one more closes the least recently read (it reopens, and seeks, on its next read: what a read
+#: that is not the next frame does anyway). Eight cameras of eight sequences.
+MAX_OPEN_SOURCES = 64
+#: The most decoding threads of one open video (:func:`decoder_threads`). Matte videos decode at
+#: hundreds of 1080p frames a second on one thread, while every frame thread holds its own frame
+#: buffers: with PyAV's automatic count (one per core, up to 16) a 1080p decoder held ~90 MB.
+MAX_DECODER_THREADS = 2
+
+_LOCK_INIT = threading.Lock()
+
+
+def decoder_threads() -> int:
+    """Threads of each video decoder opened now: deepfuse's worker count
+    (:func:`deepfuse.get_num_threads`: :func:`deepfuse.set_num_threads`, else
+    ``DEEPFUSE_NUM_THREADS``, else the cores), at most :data:`MAX_DECODER_THREADS`. An invalid
+    ``DEEPFUSE_NUM_THREADS`` raises :class:`~deepfuse.errors.ArgumentError` naming it."""
+    from .._threads import get_num_threads
+
+    return max(1, min(int(MAX_DECODER_THREADS), get_num_threads()))
+
+
+class _OpenSources:
+    """The sources holding an open file in this process, least recently read first; touching
+    one beyond :data:`MAX_OPEN_SOURCES` closes the oldest (never one another thread is reading)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.RLock()  # re-entrant: a source freed by the GC inside closes itself
+        self.order: OrderedDict[int, weakref.ref] = OrderedDict()
+
+    def touch(self, src: MatteSource) -> None:
+        """``src`` has an open file and was just read: the most recent; close the oldest beyond the bound."""
+        victims = []
+        with self.lock:
+            key = id(src)
+            ref = self.order.get(key)
+            if ref is None or ref() is not src:
+                self.order[key] = weakref.ref(src)
+            self.order.move_to_end(key)
+            over = len(self.order) - int(MAX_OPEN_SOURCES)
+            if over > 0:
+                for k, r in list(self.order.items()):
+                    if over <= 0:
+                        break
+                    obj = r()
+                    if obj is src:
+                        continue
+                    if obj is None:
+                        self.order.pop(k, None)
+                    else:
+                        victims.append(obj)
+                    over -= 1
+        for v in victims:  # outside the lock: close() forgets itself
+            v._evict()
+
+    def forget(self, src: MatteSource) -> None:
+        """``src`` closed its file."""
+        with self.lock:
+            ref = self.order.get(id(src))
+            obj = None if ref is None else ref()
+            if ref is not None and (obj is None or obj is src):
+                self.order.pop(id(src), None)
+
+    def __len__(self) -> int:
+        return len(self.order)
+
+
+_OPEN = _OpenSources()
+
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_after_fork_in_child)
 
@@ -116,6 +203,29 @@ class MatteSource:
 
     def close(self) -> None:
         """Release any open decoder (the source stays usable: it reopens on demand)."""
+
+    def _io_lock(self) -> Any:
+        """This process's lock of the source's open file, held while reading and closing it: a
+        new one after unpickling or a fork (a lock held by a thread of the parent would never be
+        released in the child)."""
+        lock, pid = self.__dict__.get("_lock"), os.getpid()
+        if lock is None or self.__dict__.get("_lock_pid") != pid:
+            with _LOCK_INIT:
+                lock = self.__dict__.get("_lock")
+                if lock is None or self.__dict__.get("_lock_pid") != pid:
+                    lock = self._lock = threading.RLock()
+                    self._lock_pid = pid
+        return lock
+
+    def _evict(self) -> None:
+        """Close the file to keep within :data:`MAX_OPEN_SOURCES`, unless another thread is
+        reading it right now (then it stays open)."""
+        lock = self._io_lock()
+        if lock.acquire(blocking=False):
+            try:
+                self.close()
+            finally:
+                lock.release()
 
     def frames(self, start: int = 0, stop: int | None = None, step: int = 1) -> Iterator[np.ndarray]:
         """Frames ``range(start, stop, step)`` (slice semantics) as ``(H, W)`` uint8 arrays."""
@@ -233,7 +343,7 @@ class VideoMattes(MatteSource):
     # --- pickling: never carry an open container into a worker ---------------------------
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        for k in ("_container", "_frames", "_next", "_pid"):
+        for k in ("_container", "_frames", "_next", "_pid", "_lock", "_lock_pid"):
             state.pop(k, None)
         return state
 
@@ -263,14 +373,16 @@ class VideoMattes(MatteSource):
         if getattr(self, "_pid", os.getpid()) != os.getpid():  # inherited through fork
             self._abandon()
             return
-        if self._container is not None:
-            try:
-                self._container.close()
-            except Exception:  # pragma: no cover
-                pass
-        self._container = None
-        self._frames = None
-        self._next = -1
+        with self._io_lock():
+            if self._container is not None:
+                try:
+                    self._container.close()
+                except Exception:  # pragma: no cover
+                    pass
+            self._container = None
+            self._frames = None
+            self._next = -1
+        _OPEN.forget(self)
 
     def __del__(self) -> None:  # pragma: no cover - best effort
         try:
@@ -282,6 +394,7 @@ class VideoMattes(MatteSource):
     def _open(self):
         import av
 
+        threads = decoder_threads()  # an invalid DEEPFUSE_NUM_THREADS: ArgumentError naming it
         try:
             container = av.open(str(self.path))
         except Exception as exc:
@@ -291,6 +404,7 @@ class VideoMattes(MatteSource):
             raise FormatError("no video stream", self.path)
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
+        stream.thread_count = threads  # PyAV's automatic count is one thread per core
         return container, stream
 
     @property
@@ -330,7 +444,7 @@ class VideoMattes(MatteSource):
         at = [-1]  # the frame being decoded (-1: none yet)
         try:
             self._seek_to(index, at)
-        except FormatError:
+        except DeepfuseError:  # FormatError naming the file, ArgumentError naming DEEPFUSE_NUM_THREADS
             raise
         except Exception as exc:  # av.error.InvalidDataError, ...
             self.close()
@@ -426,11 +540,14 @@ class VideoMattes(MatteSource):
             raise IndexError(f"{self.path}: frame {index} out of range [0, {self.num_frames})")
         if self._pid != os.getpid():  # forked without the at-fork hook (defensive)
             self._abandon()
-        if self._frames is not None and 0 <= self._next < index <= self._next + self.SEEK_THRESHOLD:
-            self._skip_to(index)  # a short forward gap (strided reads): decode through, no seek
-        if self._frames is None or self._next != index:
-            self._start_at(index)
-        arr = self._next_frame()
+        with self._io_lock():  # not closed under us to keep within MAX_OPEN_SOURCES
+            if self._frames is not None and 0 <= self._next < index <= self._next + self.SEEK_THRESHOLD:
+                self._skip_to(index)  # a short forward gap (strided reads): decode through, no seek
+            if self._frames is None or self._next != index:
+                self._start_at(index)
+            arr = self._next_frame()
+            if self._container is not None:  # still open (not at the end of the stream)
+                _OPEN.touch(self)
         if arr is None:
             raise FormatError(f"video ends before frame {index} (container claims {self.num_frames} frames)", self.path)
         return self._checked(arr, index, "video frame")
@@ -683,6 +800,7 @@ class MatMattes(MatteSource):
         import h5py
 
         if self._handle is not None and self._pid == os.getpid():
+            _OPEN.touch(self)  # the most recently read
             return self._handle
         self._handle = None  # after a fork, never reuse the parent's HDF5 handle
         self._check_file()
@@ -697,6 +815,7 @@ class MatMattes(MatteSource):
             raise
         self._handle = f
         self._pid = os.getpid()
+        _OPEN.touch(self)
         return f
 
     def _index_masks(self, f: Any) -> None:
@@ -724,12 +843,14 @@ class MatMattes(MatteSource):
     def close(self) -> None:
         """Close the HDF5 file (not one inherited through ``fork``); the source stays usable:
         the next read reopens it."""
-        h, self._handle = self._handle, None
-        if h is not None and self._pid == os.getpid():
-            try:
-                h.close()
-            except Exception:  # pragma: no cover - closing a broken handle
-                pass
+        with self._io_lock():
+            h, self._handle = self._handle, None
+            if h is not None and self._pid == os.getpid():
+                try:
+                    h.close()
+                except Exception:  # pragma: no cover - closing a broken handle
+                    pass
+        _OPEN.forget(self)
 
     def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order
         try:
@@ -749,7 +870,8 @@ class MatMattes(MatteSource):
         if self._size is None:
             if self._n == 0:
                 raise FormatError("'Masks' holds no frames", self.path)
-            h, w = self._raw(0)[0].T.shape
+            with self._io_lock():
+                h, w = self._raw(0)[0].T.shape
             self._size = (int(w), int(h))
         return self._size
 
@@ -784,7 +906,8 @@ class MatMattes(MatteSource):
         index = int(index)
         if index < 0 or index >= self._n:
             raise IndexError(f"{self.path}: frame {index} out of range [0, {self._n})")
-        raw, logical = self._raw(index)
+        with self._io_lock():  # not closed under us to keep within MAX_OPEN_SOURCES
+            raw, logical = self._raw(index)
         if raw.ndim != 2:
             raise FormatError(f"'Masks'[{index}]: expected a 2-D mask, got shape {raw.shape}", self.path)
         mask = np.ascontiguousarray(raw.T)  # MATLAB column-major: HDF5 (W, H) -> (H, W)
@@ -809,6 +932,8 @@ class MatMattes(MatteSource):
         d = self.__dict__.copy()
         d["_handle"] = None
         d["_refs"] = None  # h5py references do not pickle; re-read on reopening
+        d.pop("_lock", None)
+        d.pop("_lock_pid", None)
         return d
 
     def __setstate__(self, d: dict) -> None:
