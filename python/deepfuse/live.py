@@ -223,13 +223,9 @@ def run_cli(args: argparse.Namespace) -> int:
         render_cameras,
     )
 
-    _check_cli_options(args)  # --onnx without --backend onnx, --render-cameras without --render
-    if args.render and not args.out:
-        raise ArgumentError("render: --render needs --out DIR for the mp4")
+    # option dependencies (--onnx, --render-cameras, --render without --out, --fps with --no-throttle)
+    _check_cli_options(args)
     if args.fps is not None:
-        if args.no_throttle:
-            raise ArgumentError("fps: --fps sets the replay rate and --no-throttle replays as fast as possible: "
-                                "give one of them")  # fmt: skip
         _check_fps(args.fps)  # before anything is loaded
     _set_cli_threads(args.threads)
     out = _output_folder(args.out) if args.out else None
