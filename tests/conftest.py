@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 
+import pytest
 from hypothesis import HealthCheck, settings
 
 from reference import H36M_CALIBRATION_FILES, h36m_calibration_dir, running_in_ci
@@ -39,3 +40,21 @@ def _calibration_header() -> str:
     found = all((folder / name).is_file() for name in H36M_CALIBRATION_FILES)
     policy = "fail under CI" if running_in_ci() else "skipped when missing (they fail under CI)"
     return f"h36m calibration: {folder} ({'found' if found else 'missing'}; {policy})"
+
+
+@pytest.fixture
+def figures(monkeypatch):
+    """The matplotlib figures :mod:`deepfuse.plots` saves during a test, in order (each drawn by
+    its save, so the boxes of its artists are final)."""
+    from deepfuse import plots
+
+    kept = []
+    save = plots._save
+
+    def keep(fig, path, dpi):
+        out = save(fig, path, dpi)
+        kept.append(fig)
+        return out
+
+    monkeypatch.setattr(plots, "_save", keep)
+    return kept

@@ -223,17 +223,24 @@ def test_failed_check_writes_no_file(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.onnx"]
 
 
-def test_export_command_writes_a_graph_equal_to_the_weights(tmp_path, capsys):
-    from deepfuse.cli import main
+def tiny_weights(path, seed: int = 3):
+    """(net, path): :func:`tiny_model` saved as released weights with its input spec."""
     from deepfuse.sample import InputSpec
     from deepfuse.skeleton import IMU_BONE_DIRECTION
     from deepfuse.weights import save_weights
 
-    net = tiny_model(3)
+    net = tiny_model(seed)
     cfg = net.config
     spec = InputSpec(resolution=cfg.input_resolution, voxel_size=cfg.voxel_size, num_cameras=cfg.num_cameras,
                      bone_directions=IMU_BONE_DIRECTION.tolist())  # fmt: skip
-    weights = save_weights(net, tmp_path / "model.safetensors", spec)
+    return net, save_weights(net, path, spec)
+
+
+def test_export_command_writes_a_graph_equal_to_the_weights(tmp_path, capsys):
+    from deepfuse.cli import main
+
+    net, weights = tiny_weights(tmp_path / "model.safetensors")
+    cfg = net.config
     out = tmp_path / "model.onnx"
     assert main(["export", str(weights), "--onnx", str(out), "--no-heatmaps"]) == 0
     assert "fusion" in capsys.readouterr().out

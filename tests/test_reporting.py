@@ -28,21 +28,6 @@ from deepfuse.sample import Sample
 DPI = 40
 
 
-@pytest.fixture
-def figures(monkeypatch):
-    """The matplotlib figures the plot functions save, in order."""
-    kept = []
-    save = P._save
-
-    def keep(fig, path, dpi):
-        out = save(fig, path, dpi)
-        kept.append(fig)
-        return out
-
-    monkeypatch.setattr(P, "_save", keep)
-    return kept
-
-
 # ------------------------------------------------------------------------------------------------
 # 1. evaluation: one block per grid-centring mode
 # ------------------------------------------------------------------------------------------------
@@ -486,16 +471,10 @@ def test_export_says_it_starts_and_reports_the_measured_difference(tmp_path, cap
 
     from deepfuse.cli import main
     from deepfuse.onnx_export import OnnxDeepFuse, _example_inputs
-    from deepfuse.sample import InputSpec
-    from deepfuse.skeleton import IMU_BONE_DIRECTION
-    from deepfuse.weights import save_weights
-    from test_onnx_export import tiny_model
+    from test_onnx_export import tiny_weights
 
-    net = tiny_model(3)
+    net, weights = tiny_weights(tmp_path / "model.safetensors")
     cfg = net.config
-    spec = InputSpec(resolution=cfg.input_resolution, voxel_size=cfg.voxel_size, num_cameras=cfg.num_cameras,
-                     bone_directions=IMU_BONE_DIRECTION.tolist())  # fmt: skip
-    weights = save_weights(net, tmp_path / "model.safetensors", spec)
     out = tmp_path / "model.onnx"
     assert main(["export", str(weights), "--onnx", str(out)]) == 0
     printed, err = capsys.readouterr()

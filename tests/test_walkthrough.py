@@ -21,21 +21,6 @@ from deepfuse.synth.studio import make_cameras
 DPI = 40
 
 
-@pytest.fixture
-def figures(monkeypatch):
-    """The matplotlib figures the plot functions save, in order (drawn, so their boxes are final)."""
-    kept = []
-    save = P._save
-
-    def keep(fig, path, dpi):
-        out = save(fig, path, dpi)
-        kept.append(fig)
-        return out
-
-    monkeypatch.setattr(P, "_save", keep)
-    return kept
-
-
 def _box(artist, fig):
     return artist.get_window_extent(fig.canvas.get_renderer())
 
