@@ -9,8 +9,10 @@ them, the grid-local targets with scipy's rotation about +z, the hull errors wit
 from __future__ import annotations
 
 import functools
+import gc
 import json
 import math
+import os
 import pickle
 from pathlib import Path
 
@@ -154,6 +156,27 @@ def test_dataloader_with_forked_workers_gives_the_same_items(capture):
     for i in range(len(ds)):
         assert torch.equal(mcv[i], ds[i]["mcv"]) and yaw[i].item() == ds[i]["yaw"]
     assert got[0]["camera_mask"].shape == (3, 8)
+
+
+def _open_fds() -> int:
+    return len(os.listdir("/proc/self/fd"))
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc/self/fd (Linux)")
+def test_an_open_shard_holds_two_file_descriptors_and_releases_them(capture):
+    # h5py's handle plus one map of the file for all its per-frame arrays (a map per array held 14)
+    _, out = capture
+    ds = sh.ShardDataset(out)
+    n = len({str(ds.locate(i)[0].path) for i in range(len(ds))})
+    before = _open_fds()
+    rows = [ds.row(i) for i in range(len(ds))]
+    opened = _open_fds() - before
+    assert n >= 2 and opened == 2 * n, (opened, n)
+    assert rows[-1]["joints"].shape[-1] == 3
+    del rows
+    ds.close()
+    gc.collect()
+    assert _open_fds() == before
 
 
 # ------------------------------------------------------------------------------------------------

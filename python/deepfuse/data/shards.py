@@ -61,6 +61,7 @@ import errno
 import hashlib
 import json
 import logging
+import mmap
 import os
 import time
 import zlib
@@ -746,6 +747,10 @@ class _ShardReader:
         self.path = path
         self.f = _open_h5(path)
         self.small: dict[str, np.ndarray] = {}
+        # One read-only map of the whole file serves every per-frame array (a map per array, as
+        # np.memmap makes, holds a file descriptor each: 13 per shard, ~900 for 64 open shards,
+        # near the usual limit of 1024). The map is released with the last array viewing it.
+        whole: mmap.mmap | None = None
         for name in _SMALL:
             if name not in self.f:
                 continue
@@ -754,10 +759,15 @@ class _ShardReader:
             if off is None or ds.size == 0:
                 self.small[name] = ds[()]  # tiny or unusual layout: load it
                 continue
+            if whole is None:
+                with open(path, "rb") as fh:
+                    whole = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
             dt = ds.dtype
             raw = np.dtype(np.uint8) if dt == np.bool_ else dt
-            mm = np.memmap(path, dtype=raw, mode="r", offset=int(off), shape=ds.shape)
-            self.small[name] = mm.view(np.bool_) if dt == np.bool_ else mm
+            if int(off) + int(ds.size) * raw.itemsize > len(whole):
+                raise FormatError(f"{name}: ends past the end of the file (truncated shard?)", path)
+            a = np.frombuffer(whole, dtype=raw, count=int(ds.size), offset=int(off)).reshape(ds.shape)
+            self.small[name] = a.view(np.bool_) if dt == np.bool_ else a
         if "matte_bits" not in self.f or "matte_offset" not in self.small:
             raise FormatError("not a matte shard (no matte_bits / matte_offset)", path)
         self.bits = self.f["matte_bits"]
