@@ -1,4 +1,7 @@
-"""Type stubs of the Rust extension (private: use the documented wrappers in deepfuse)."""
+"""Type stubs of the Rust extension (private: use the documented wrappers in deepfuse).
+
+Every exception these functions raise carries the attributes ``argument``, ``row``,
+``flat_index`` and ``detail`` (see :class:`deepfuse.errors.DeepfuseError`)."""
 
 from collections.abc import Sequence
 

@@ -11,13 +11,14 @@ core does for norms outside that range, and is multiplied and conjugated as it i
 
 Errors name the bad element by its index in the caller's array: a zero quaternion at ``q[1, 3]``
 of an (N, 4, 4) input is ``q[1, 3]`` (a single (4,) quaternion has no index: ``q``), whatever the
-core saw after broadcasting and flattening; a NaN or infinity also says which component holds it.
+core saw after broadcasting and flattening (read from the ``argument``, ``row`` and ``flat_index``
+attributes of the core's errors, never from their messages); a NaN or infinity also says which
+component holds it.
 """
 
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Callable, Iterable
 from typing import Any, TypeVar
 
@@ -26,17 +27,14 @@ import numpy as np
 from . import _ext
 from ._threads import resolve
 from ._validate import as_float_array, check_finite, check_last_dim, norm_rows, stable_norm
-from .errors import AllocationError, ArgumentError, DeepfuseError, QuaternionError, ShapeError
+from .errors import AllocationError, ArgumentError, DeepfuseError, NonFiniteError, QuaternionError, ShapeError
 
 __all__ = ["multiply", "conjugate", "normalize", "rotate", "to_matrix", "from_matrix", "identity", "from_axis_angle"]
 
 
 _T = TypeVar("_T")
+_E = TypeVar("_E", bound=DeepfuseError)
 
-#: The core's messages that name an element by its flat index: ``"q[7]: is a zero quaternion"``
-#: (row 7 of the (n, 4) array it was given) and ``"q: holds a non-finite value at flat index 28"``.
-_ROW_MESSAGE = re.compile(r"(?P<name>\w+)\[(?P<row>\d+)\]: (?P<rest>.*)", re.S)
-_NONFINITE_MESSAGE = re.compile(r"(?P<name>\w+): holds a non-finite value at flat index (?P<flat>\d+)")
 _COMPONENTS = {(4,): "wxyz", (3,): "xyz"}
 
 
@@ -55,29 +53,45 @@ def _index_text(idx: tuple[int, ...]) -> str:
     return f"[{', '.join(str(i) for i in idx)}]" if idx else ""
 
 
+def _core_error(cls: type[_E], argument: str, row: int | None, detail: str) -> _E:
+    """An error of class ``cls`` for row ``row`` of the flat argument ``argument``, with the
+    attributes the core's errors carry (see :class:`~deepfuse.errors.DeepfuseError`)."""
+    exc = cls(f"{argument}{'' if row is None else f'[{row}]'}: {detail}")
+    for attr, value in (("argument", argument), ("row", row), ("flat_index", None), ("detail", detail)):
+        setattr(exc, attr, value)
+    return exc
+
+
 def _renamed(exc: DeepfuseError, args: dict[str, tuple[np.ndarray, tuple[int, ...], tuple[int, ...]]]) -> DeepfuseError:
-    """``exc`` (an error of the core, or of this module, naming a row of a flattened argument) with
-    the element named by its index in the caller's array; ``exc`` itself for any other message.
+    """``exc`` (an error of the core, or of this module, naming a row of a flattened argument by
+    its ``argument``, ``row`` and ``flat_index`` attributes) with the element named by its index
+    in the caller's array; ``exc`` itself for an error about anything else.
 
     args : name -> ``(a, lead, item)``: the argument as the caller gave it (after conversion to
     float64, before broadcasting), the leading shape it was broadcast to before flattening and
-    the shape of one element (``(4,)`` a quaternion, ``(3,)`` a vector, ``(3, 3)`` a matrix)."""
-    text = str(exc)
-    m = _NONFINITE_MESSAGE.fullmatch(text)
-    if m and m["name"] in args:
-        a, lead, item = args[m["name"]]
-        row, within = divmod(int(m["flat"]), math.prod(item))
-        idx = _caller_index(row, lead, a.shape[: a.ndim - len(item)])
+    the shape of one element (``(4,)`` a quaternion, ``(3,)`` a vector, ``(3, 3)`` a matrix).
+    The new error has the same ``argument``, ``row`` and ``flat_index`` as ``exc`` (positions in
+    the flat array the core saw) and the ``detail`` of its own message."""
+    name = getattr(exc, "argument", None)
+    if name not in args:
+        return exc
+    a, lead, item = args[name]
+    own = a.shape[: a.ndim - len(item)]
+    flat, row, detail = (getattr(exc, attr, None) for attr in ("flat_index", "row", "detail"))
+    if isinstance(exc, NonFiniteError) and flat is not None:
+        flat_row, within = divmod(int(flat), math.prod(item))
+        idx = _caller_index(flat_row, lead, own)
         comp = tuple(int(i) for i in np.unravel_index(within, item))
-        value = float(a[idx + comp])
         which = f"component {_COMPONENTS[item][comp[0]]}" if item in _COMPONENTS else f"element {list(comp)}"
-        return type(exc)(f"{m['name']}{_index_text(idx)}: holds a non-finite value ({which} is {value})")
-    m = _ROW_MESSAGE.fullmatch(text)
-    if m and m["name"] in args:
-        a, lead, item = args[m["name"]]
-        idx = _caller_index(int(m["row"]), lead, a.shape[: a.ndim - len(item)])
-        return type(exc)(f"{m['name']}{_index_text(idx)}: {m['rest']}")
-    return exc
+        detail = f"holds a non-finite value ({which} is {float(a[idx + comp])})"
+    elif row is not None and detail is not None:
+        idx = _caller_index(int(row), lead, own)
+    else:
+        return exc
+    new = type(exc)(f"{name}{_index_text(idx)}: {detail}")
+    for attr, value in (("argument", name), ("row", row), ("flat_index", flat), ("detail", detail)):
+        setattr(new, attr, value)
+    return new
 
 
 def _named(call: Callable[[], _T], **args: tuple[np.ndarray, tuple[int, ...], tuple[int, ...]]) -> _T:
@@ -233,7 +247,7 @@ def _unit_checked(flat: np.ndarray, name: str, call: Any) -> np.ndarray:
         if not tiny[i]:
             raise
         norm = float(stable_norm(flat[i : i + 1])[0])
-    raise QuaternionError(f"{name}[{i}]: has norm {norm:.6g}, expected a unit quaternion (normalize it first)")
+    raise _core_error(QuaternionError, name, i, f"has norm {norm:.6g}, expected a unit quaternion (normalize it first)")
 
 
 def rotate(q: Any, v: Any, *, num_threads: int | None = None) -> np.ndarray:

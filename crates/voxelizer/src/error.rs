@@ -1,7 +1,10 @@
 //! Error type of the numeric core. Every fallible entry point returns [`Error`]; the Python
-//! bindings map each variant onto a specific exception class of `deepfuse.errors`.
+//! bindings map each variant onto a specific exception class of `deepfuse.errors` and copy the
+//! structured parts ([`Error::argument`], [`Error::row`], [`Error::flat_index`],
+//! [`Error::detail`]) onto the exception as attributes, so callers never parse the message.
 
-/// What went wrong, with the name of the offending argument.
+/// What went wrong, with the name of the offending argument and, where one element of it is at
+/// fault, that element's position as data (never baked into the name).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum Error {
     /// Wrong number of elements or dimensions.
@@ -10,18 +13,28 @@ pub enum Error {
     /// A NaN or infinity where a finite number is required.
     #[error("{arg}: holds a non-finite value at flat index {index}")]
     NonFinite { arg: String, index: usize },
-    /// A zero, non-finite or non-unit quaternion.
-    #[error("{arg}: {msg}")]
-    Quaternion { arg: String, msg: String },
+    /// A zero or non-unit quaternion: row `row` of the `(n, 4)` array `arg` (`None`: the
+    /// argument as a whole). Displays as `q[7]: is a zero quaternion`.
+    #[error("{arg}{}: {msg}", describe_row(*.row))]
+    Quaternion {
+        arg: String,
+        row: Option<usize>,
+        msg: String,
+    },
     /// An unusable camera.
     #[error("{arg}: {msg}")]
     Camera { arg: String, msg: String },
     /// An invalid voxel grid.
     #[error("{arg}: {msg}")]
     Grid { arg: String, msg: String },
-    /// Any other invalid argument value.
-    #[error("{arg}: {msg}")]
-    Value { arg: String, msg: String },
+    /// Any other invalid argument value; `row` is the row of a flat `(n, k)` array at fault
+    /// (for example the matrix `m[3]` that is not a rotation), `None` for the argument as a whole.
+    #[error("{arg}{}: {msg}", describe_row(*.row))]
+    Value {
+        arg: String,
+        row: Option<usize>,
+        msg: String,
+    },
     /// The worker pool could not be built.
     #[error("thread pool: {0}")]
     Pool(String),
@@ -36,6 +49,11 @@ pub enum Error {
     /// The call was cancelled (Ctrl-C in Python) before it finished.
     #[error("interrupted")]
     Interrupted,
+}
+
+/// `"[7]"` for row 7, `""` for none.
+fn describe_row(row: Option<usize>) -> String {
+    row.map_or_else(String::new, |r| format!("[{r}]"))
 }
 
 fn gib(bytes: f64) -> String {
@@ -68,12 +86,30 @@ impl Error {
     pub fn value(arg: impl Into<String>, msg: impl Into<String>) -> Self {
         Error::Value {
             arg: arg.into(),
+            row: None,
+            msg: msg.into(),
+        }
+    }
+    /// [`Error::Value`] for row `row` of the flat array `arg`.
+    pub fn value_at(arg: impl Into<String>, row: usize, msg: impl Into<String>) -> Self {
+        Error::Value {
+            arg: arg.into(),
+            row: Some(row),
             msg: msg.into(),
         }
     }
     pub fn quaternion(arg: impl Into<String>, msg: impl Into<String>) -> Self {
         Error::Quaternion {
             arg: arg.into(),
+            row: None,
+            msg: msg.into(),
+        }
+    }
+    /// [`Error::Quaternion`] for row `row` of the flat `(n, 4)` array `arg`.
+    pub fn quaternion_at(arg: impl Into<String>, row: usize, msg: impl Into<String>) -> Self {
+        Error::Quaternion {
+            arg: arg.into(),
+            row: Some(row),
             msg: msg.into(),
         }
     }
@@ -87,6 +123,53 @@ impl Error {
         Error::Grid {
             arg: arg.into(),
             msg: msg.into(),
+        }
+    }
+}
+
+impl Error {
+    /// The name of the offending argument (`"q"`, `"cameras[2]"`, `"DEEPFUSE_NUM_THREADS"`);
+    /// `None` for errors about no argument (allocation, thread pool, interruption).
+    pub fn argument(&self) -> Option<&str> {
+        match self {
+            Error::Shape { arg, .. }
+            | Error::NonFinite { arg, .. }
+            | Error::Quaternion { arg, .. }
+            | Error::Camera { arg, .. }
+            | Error::Grid { arg, .. }
+            | Error::Value { arg, .. } => Some(arg),
+            Error::Pool(_) | Error::Alloc { .. } | Error::Interrupted => None,
+        }
+    }
+
+    /// The row of the flat `(n, k)` array [`Error::argument`] at fault, where one row is.
+    pub fn row(&self) -> Option<usize> {
+        match self {
+            Error::Quaternion { row, .. } | Error::Value { row, .. } => *row,
+            _ => None,
+        }
+    }
+
+    /// The flat index (into the argument's data, row-major) of a non-finite value.
+    pub fn flat_index(&self) -> Option<usize> {
+        match self {
+            Error::NonFinite { index, .. } => Some(*index),
+            _ => None,
+        }
+    }
+
+    /// What is wrong, without the argument and row that the full message starts with
+    /// (`"is a zero quaternion"` of `"q[7]: is a zero quaternion"`); the whole message for
+    /// errors about no argument.
+    pub fn detail(&self) -> String {
+        match self {
+            Error::Shape { msg, .. }
+            | Error::Quaternion { msg, .. }
+            | Error::Camera { msg, .. }
+            | Error::Grid { msg, .. }
+            | Error::Value { msg, .. } => msg.clone(),
+            Error::NonFinite { index, .. } => format!("holds a non-finite value at flat index {index}"),
+            Error::Pool(_) | Error::Alloc { .. } | Error::Interrupted => self.to_string(),
         }
     }
 }
@@ -111,4 +194,57 @@ pub fn rows_of(arg: &str, data: &[f64], width: usize) -> Result<usize> {
         ));
     }
     Ok(data.len() / width)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The message is the argument, its row, then the detail: what the bindings' attributes
+    /// (`argument`, `row`, `detail`) rebuild it from.
+    #[test]
+    fn messages_are_argument_row_and_detail() {
+        let cases = [
+            (
+                Error::quaternion_at("q", 7, "is a zero quaternion"),
+                "q[7]: is a zero quaternion",
+            ),
+            (
+                Error::quaternion("q", "is a zero quaternion"),
+                "q: is a zero quaternion",
+            ),
+            (Error::value_at("m", 3, "is not a rotation"), "m[3]: is not a rotation"),
+            (Error::value("radius", "must be >= 0"), "radius: must be >= 0"),
+            (Error::shape("v", "bad"), "v: bad"),
+            (Error::camera("cameras[2]", "singular"), "cameras[2]: singular"),
+            (Error::grid("grid", "bad"), "grid: bad"),
+            (
+                Error::NonFinite {
+                    arg: "q".into(),
+                    index: 28,
+                },
+                "q: holds a non-finite value at flat index 28",
+            ),
+        ];
+        for (e, text) in cases {
+            assert_eq!(e.to_string(), text);
+            let row = e.row().map_or_else(String::new, |r| format!("[{r}]"));
+            assert_eq!(format!("{}{row}: {}", e.argument().unwrap(), e.detail()), text);
+        }
+        let q = Error::quaternion_at("q", 7, "x");
+        assert_eq!((q.argument(), q.row(), q.flat_index()), (Some("q"), Some(7), None));
+        let nf = check_finite("v", &[1.0, 2.0, f64::NAN]).unwrap_err();
+        assert_eq!((nf.argument(), nf.row(), nf.flat_index()), (Some("v"), None, Some(2)));
+        for e in [Error::Pool("no threads".into()), Error::Interrupted] {
+            assert_eq!((e.argument(), e.row(), e.flat_index()), (None, None, None));
+            assert_eq!(e.detail(), e.to_string());
+        }
+        let alloc = Error::Alloc {
+            what: "volumes".into(),
+            bytes: Some(1 << 30),
+            available: None,
+        };
+        assert_eq!(alloc.argument(), None);
+        assert_eq!(alloc.detail(), "volumes: cannot allocate 1.0 GiB (1073741824 bytes)");
+    }
 }

@@ -29,33 +29,64 @@ use crate::{bones, pool, quat, volumes};
 /// How often a watched call checks for signals while its workers compute.
 const SIGNAL_POLL: Duration = Duration::from_millis(50);
 
-/// Turn a core error into an instance of the matching `deepfuse.errors` class.
-fn to_py(py: Python<'_>, e: Error) -> PyErr {
-    let class = match &e {
-        Error::Shape { .. } => "ShapeError",
-        Error::NonFinite { .. } => "NonFiniteError",
-        Error::Quaternion { .. } => "QuaternionError",
-        Error::Camera { .. } => "CameraError",
-        Error::Grid { .. } => "GridError",
-        Error::Value { .. } => "ArgumentError",
-        Error::Alloc { .. } => "AllocationError",
-        Error::Pool(_) => "InternalError",
-        Error::Interrupted => return PyKeyboardInterrupt::new_err(e.to_string()),
-    };
-    let msg = e.to_string();
+/// Set the structured attributes every exception of the core carries (`argument`, `row`,
+/// `flat_index`, `detail`; see `deepfuse.errors`) on `err`'s instance, so that callers such as
+/// `deepfuse.quat` name elements from data instead of parsing messages.
+fn annotate(
+    py: Python<'_>,
+    err: PyErr,
+    argument: Option<&str>,
+    row: Option<usize>,
+    flat_index: Option<usize>,
+    detail: &str,
+) -> PyErr {
+    let value = err.value(py);
+    // Setting an attribute on a fresh exception instance can only fail for lack of memory; the
+    // exception is then raised without its attributes rather than replaced by that failure.
+    let _ = value.setattr("argument", argument);
+    let _ = value.setattr("row", row);
+    let _ = value.setattr("flat_index", flat_index);
+    let _ = value.setattr("detail", detail);
+    err
+}
+
+/// An instance of `deepfuse.errors.<class>` with message `msg`, else (`deepfuse.errors` cannot
+/// be imported) of the builtin `fallback` makes.
+fn instance(py: Python<'_>, class: &str, msg: String, fallback: fn(String) -> PyErr) -> PyErr {
     match py
         .import("deepfuse.errors")
         .and_then(|m| m.getattr(class))
         .and_then(|c| c.call1((msg.clone(),)))
     {
         Ok(exc) => PyErr::from_value(exc),
-        // deepfuse.errors cannot be imported: fall back on the builtin each class extends.
-        Err(_) => match e {
-            Error::Alloc { .. } => PyMemoryError::new_err(msg),
-            Error::Pool(_) => PyRuntimeError::new_err(msg),
-            _ => PyValueError::new_err(msg),
-        },
+        Err(_) => fallback(msg),
     }
+}
+
+/// Turn a core error into an instance of the matching `deepfuse.errors` class, with the
+/// error's argument, row, flat index and detail as attributes.
+fn to_py(py: Python<'_>, e: Error) -> PyErr {
+    let msg = e.to_string();
+    // Each class with the builtin it extends, should deepfuse.errors not be importable.
+    let err = match &e {
+        Error::Shape { .. } => instance(py, "ShapeError", msg, PyValueError::new_err),
+        Error::NonFinite { .. } => instance(py, "NonFiniteError", msg, PyValueError::new_err),
+        Error::Quaternion { .. } => instance(py, "QuaternionError", msg, PyValueError::new_err),
+        Error::Camera { .. } => instance(py, "CameraError", msg, PyValueError::new_err),
+        Error::Grid { .. } => instance(py, "GridError", msg, PyValueError::new_err),
+        Error::Value { .. } => instance(py, "ArgumentError", msg, PyValueError::new_err),
+        Error::Alloc { .. } => instance(py, "AllocationError", msg, PyMemoryError::new_err),
+        Error::Pool(_) => instance(py, "InternalError", msg, PyRuntimeError::new_err),
+        Error::Interrupted => PyKeyboardInterrupt::new_err(msg),
+    };
+    annotate(py, err, e.argument(), e.row(), e.flat_index(), &e.detail())
+}
+
+/// `deepfuse.errors.InternalError` saying `what` went wrong in the core (a bug in deepfuse).
+fn internal(py: Python<'_>, what: &str) -> PyErr {
+    let msg = format!("the Rust core {what} (a bug in deepfuse; please report it)");
+    let err = instance(py, "InternalError", msg.clone(), PyRuntimeError::new_err);
+    annotate(py, err, None, None, None, &msg)
 }
 
 /// `deepfuse.errors.InternalError` for a panic of the core (a bug: the core validates its input).
@@ -65,15 +96,7 @@ fn internal_error(py: Python<'_>, payload: Box<dyn std::any::Any + Send>) -> PyE
         .map(|s| s.to_string())
         .or_else(|| payload.downcast_ref::<String>().cloned())
         .unwrap_or_else(|| "unknown panic".to_string());
-    let msg = format!("the Rust core panicked: {what} (a bug in deepfuse; please report it)");
-    match py
-        .import("deepfuse.errors")
-        .and_then(|m| m.getattr("InternalError"))
-        .and_then(|c| c.call1((msg.clone(),)))
-    {
-        Ok(exc) => PyErr::from_value(exc),
-        Err(_) => PyRuntimeError::new_err(msg),
-    }
+    internal(py, &format!("panicked: {what}"))
 }
 
 /// Where a binding's core call runs.

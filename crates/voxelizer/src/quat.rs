@@ -42,11 +42,12 @@ fn validate(arg: &str, d: &[f64], unit: bool) -> Result<usize> {
     for i in 0..n {
         let nq = norm(q_at(d, i));
         if nq == 0.0 {
-            return Err(Error::quaternion(format!("{arg}[{i}]"), "is a zero quaternion"));
+            return Err(Error::quaternion_at(arg, i, "is a zero quaternion"));
         }
         if unit && (nq - 1.0).abs() > UNIT_TOLERANCE {
-            return Err(Error::quaternion(
-                format!("{arg}[{i}]"),
+            return Err(Error::quaternion_at(
+                arg,
+                i,
                 format!("has norm {nq:.6}, expected a unit quaternion (normalize it first)"),
             ));
         }
@@ -148,8 +149,9 @@ pub fn from_matrix(m: &[f64]) -> Result<Vec<f64>> {
         let mat = nalgebra::Matrix3::from_row_slice(r);
         let err = (mat * mat.transpose() - nalgebra::Matrix3::identity()).abs().max();
         if err > 1e-5 || mat.determinant() <= 0.0 {
-            return Err(Error::value(
-                format!("m[{i}]"),
+            return Err(Error::value_at(
+                "m",
+                i,
                 format!(
                     "is not a rotation matrix (|M M^T - I| = {err:.2e}, det = {:.6})",
                     mat.determinant()
@@ -224,11 +226,27 @@ mod tests {
 
     #[test]
     fn invalid_quaternions() {
-        assert!(matches!(normalize(&[0.0; 4]), Err(Error::Quaternion { .. })));
+        assert!(matches!(
+            normalize(&[0.0; 4]),
+            Err(Error::Quaternion { row: Some(0), .. })
+        ));
+        // the row is data, apart from the argument's name
+        let e = normalize(&[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).unwrap_err();
+        assert_eq!((e.argument(), e.row()), (Some("q"), Some(1)));
+        assert_eq!(e.to_string(), "q[1]: is a zero quaternion");
+        let e = multiply(&[1.0, 0.0, 0.0, 0.0], &[0.0; 4]).unwrap_err();
+        assert_eq!((e.argument(), e.row()), (Some("b"), Some(0)));
         assert!(matches!(
             rotate(&[2.0, 0.0, 0.0, 0.0], &[1.0, 0.0, 0.0]),
-            Err(Error::Quaternion { .. })
+            Err(Error::Quaternion { row: Some(0), .. })
         ));
+        let e = rotate(&[1.0, 0.0, 0.0, 0.0], &[1.0, f64::INFINITY, 0.0]).unwrap_err();
+        assert_eq!((e.argument(), e.flat_index()), (Some("v"), Some(1)));
+        let mut m = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0].repeat(3);
+        m[2 * 9 + 8] = -1.0;
+        let e = from_matrix(&m).unwrap_err();
+        assert!(matches!(e, Error::Value { row: Some(2), .. }), "{e:?}");
+        assert_eq!(e.argument(), Some("m"));
         assert!(matches!(
             multiply(&[f64::NAN, 0.0, 0.0, 1.0], &[1.0, 0.0, 0.0, 0.0]),
             Err(Error::NonFinite { .. })
