@@ -13,8 +13,12 @@
 //! parent: had another thread of the parent held it at the moment of `fork()`, it would stay
 //! locked in the child forever (a hang seen once in ~100-300 forks of a parent whose other
 //! threads were calling the kernels).
+//!
+//! Idle pools are kept for at most [`MAX_IDLE_SIZES`] sizes (the most recently returned ones)
+//! and [`MAX_IDLE_PER_SIZE`] pools of each: a caller that passes many different thread counts
+//! does not accumulate idle threads without bound. Only idle pools are ever dropped: a leased
+//! pool belongs to its [`Lease`] (it is out of the idle lists) until the lease ends.
 
-use std::collections::HashMap;
 use std::sync::atomic::{AtomicPtr, AtomicU64, Ordering};
 use std::sync::{Mutex, MutexGuard};
 
@@ -27,13 +31,74 @@ pub const NUM_THREADS_ENV: &str = "DEEPFUSE_NUM_THREADS";
 pub const MAX_THREADS: usize = 1024;
 
 /// Idle pools kept per size; a pool returned when this many are idle is dropped.
-const MAX_IDLE_PER_SIZE: usize = 16;
+pub const MAX_IDLE_PER_SIZE: usize = 16;
+
+/// Sizes whose idle pools are kept; returning a pool of another size drops the idle pools of
+/// the least recently returned size.
+pub const MAX_IDLE_SIZES: usize = 4;
 
 /// One process's idle pools, with their own lock. Never freed once published (a child
 /// inherits its parent's as memory it must not touch), so a `&'static` to it stays valid.
 struct Idle {
     pid: u32,
-    by_size: Mutex<HashMap<usize, Vec<Pooled>>>,
+    by_size: Mutex<IdleLists<Pooled>>,
+}
+
+/// Idle items (pools) by size, for at most [`MAX_IDLE_SIZES`] sizes and [`MAX_IDLE_PER_SIZE`]
+/// items of each, least recently returned size first. Generic so its bounds are tested apart
+/// from the process-wide lists (which every test shares).
+struct IdleLists<T> {
+    lists: Vec<(usize, Vec<T>)>,
+}
+
+impl<T> IdleLists<T> {
+    const fn new() -> Self {
+        IdleLists { lists: Vec::new() }
+    }
+
+    /// An idle item of `size`, if there is one (a size left without items is forgotten).
+    fn take(&mut self, size: usize) -> Option<T> {
+        let at = self.lists.iter().position(|(s, _)| *s == size)?;
+        let item = self.lists[at].1.pop();
+        if self.lists[at].1.is_empty() {
+            self.lists.remove(at);
+        }
+        item
+    }
+
+    /// Keep `item` as an idle one of `size` (its size becomes the most recent); returns what
+    /// no longer fits, for the caller to drop outside the lock: `item` itself when its size
+    /// already has [`MAX_IDLE_PER_SIZE`] idle items, else the items of the least recently
+    /// returned size when more than [`MAX_IDLE_SIZES`] sizes have some.
+    fn put(&mut self, size: usize, item: T) -> Vec<T> {
+        let mut list = match self.lists.iter().position(|(s, _)| *s == size) {
+            Some(at) => self.lists.remove(at).1,
+            None => Vec::new(),
+        };
+        let mut dropped = Vec::new();
+        if list.len() < MAX_IDLE_PER_SIZE {
+            list.push(item);
+        } else {
+            dropped.push(item);
+        }
+        self.lists.push((size, list));
+        if self.lists.len() > MAX_IDLE_SIZES {
+            dropped.extend(self.lists.remove(0).1);
+        }
+        dropped
+    }
+
+    /// The number of idle items of `size`.
+    #[cfg(test)]
+    fn count(&self, size: usize) -> usize {
+        self.lists.iter().find(|(s, _)| *s == size).map_or(0, |(_, l)| l.len())
+    }
+
+    /// The sizes with idle items, least recently returned first.
+    #[cfg(test)]
+    fn sizes(&self) -> Vec<usize> {
+        self.lists.iter().map(|(s, _)| *s).collect()
+    }
 }
 
 struct Pooled {
@@ -62,7 +127,7 @@ fn idle_here() -> &'static Idle {
         }
         let fresh = Box::into_raw(Box::new(Idle {
             pid,
-            by_size: Mutex::new(HashMap::new()),
+            by_size: Mutex::new(IdleLists::new()),
         }));
         match IDLE.compare_exchange(cur, fresh, Ordering::AcqRel, Ordering::Acquire) {
             // SAFETY: just published, never freed.
@@ -76,7 +141,7 @@ fn idle_here() -> &'static Idle {
     }
 }
 
-fn lock(idle: &'static Idle) -> MutexGuard<'static, HashMap<usize, Vec<Pooled>>> {
+fn lock(idle: &'static Idle) -> MutexGuard<'static, IdleLists<Pooled>> {
     // A poisoned lock only means another thread panicked while holding it; the lists are valid.
     idle.by_size.lock().unwrap_or_else(|e| e.into_inner())
 }
@@ -147,11 +212,9 @@ impl Drop for Lease {
             std::mem::forget(pooled);
             return;
         }
-        let mut lists = lock(idle_here());
-        let list = lists.entry(self.size).or_default();
-        if list.len() < MAX_IDLE_PER_SIZE {
-            list.push(pooled);
-        }
+        let dropped = lock(idle_here()).put(self.size, pooled);
+        // Dropped after the lock is released: a pool's drop signals its threads to end.
+        drop(dropped);
     }
 }
 
@@ -159,7 +222,8 @@ impl Drop for Lease {
 pub fn lease(num_threads: usize) -> Result<Lease> {
     let n = resolve(num_threads)?;
     let pid = std::process::id();
-    if let Some(pooled) = lock(idle_here()).get_mut(&n).and_then(Vec::pop) {
+    let idle = lock(idle_here()).take(n);
+    if let Some(pooled) = idle {
         return Ok(Lease {
             pooled: Some(pooled),
             size: n,
@@ -189,9 +253,70 @@ pub fn install<R: Send>(num_threads: usize, f: impl FnOnce() -> R + Send) -> Res
 mod tests {
     use super::*;
 
+    /// Held by every test that returns pools to the process-wide lists: returning pools of other
+    /// sizes meanwhile could evict the ones a test expects to find there.
+    static SERIAL: Mutex<()> = Mutex::new(());
+
+    fn serial() -> MutexGuard<'static, ()> {
+        SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    #[test]
+    fn idle_lists_keep_few_sizes_and_few_items_per_size() {
+        let mut idle = IdleLists::new();
+        for size in 1..=MAX_IDLE_SIZES {
+            assert!(idle.put(size, size * 100).is_empty());
+        }
+        assert!(idle.put(1, 101).is_empty(), "size 1 now the most recent");
+        assert_eq!(idle.sizes(), [2, 3, 4, 1]);
+        // a fifth size drops the items of the least recently returned one (size 2)
+        assert_eq!(idle.put(9, 900), [200]);
+        assert_eq!(idle.sizes(), [3, 4, 1, 9]);
+        assert_eq!(idle.count(1), 2);
+        assert_eq!(idle.take(2), None);
+        // taking the last item of a size forgets the size: it no longer counts against the bound
+        assert_eq!(idle.take(3), Some(300));
+        assert_eq!(idle.sizes(), [4, 1, 9]);
+        assert!(idle.put(5, 500).is_empty());
+        // at most MAX_IDLE_PER_SIZE items of one size: the one past it is handed back
+        for i in 1..MAX_IDLE_PER_SIZE {
+            assert!(idle.put(5, 500 + i).is_empty());
+        }
+        assert_eq!(idle.put(5, 999), [999]);
+        assert_eq!(idle.count(5), MAX_IDLE_PER_SIZE);
+        assert_eq!(
+            idle.take(5),
+            Some(500 + MAX_IDLE_PER_SIZE - 1),
+            "the most recently returned first"
+        );
+    }
+
+    #[test]
+    fn many_thread_counts_keep_few_idle_pools_and_never_drop_a_leased_one() {
+        let _serial = serial();
+        let held = lease(6).unwrap();
+        let held_id = held.id();
+        for n in 7..=14 {
+            drop(lease(n).unwrap());
+        }
+        assert_eq!(lock(idle_here()).sizes(), [11, 12, 13, 14]);
+        assert_eq!(lock(idle_here()).count(6), 0);
+        // the leased pool was never in the idle lists: it still runs jobs on its 6 workers
+        assert_eq!(held.install(rayon::current_num_threads), 6);
+        drop(held);
+        assert_eq!(lock(idle_here()).sizes(), [12, 13, 14, 6]);
+        assert_eq!(lease(6).unwrap().id(), held_id, "the returned pool is reused");
+        let evicted = lease(7).unwrap();
+        assert_eq!(evicted.pool().current_num_threads(), 7);
+        assert!(
+            evicted.id() > held_id,
+            "size 7's idle pool was dropped: a new one is built"
+        );
+    }
+
     #[test]
     fn pools_are_reused_but_never_shared() {
-        // Size 5 is used by no other test, so the idle list of that size is this test's alone.
+        let _serial = serial();
         let a = lease(5).unwrap();
         assert_eq!(a.pool().current_num_threads(), 5);
         let b = lease(5).unwrap();
@@ -219,6 +344,7 @@ mod tests {
     #[cfg(unix)]
     #[test]
     fn a_child_forked_while_the_lock_is_held_gets_its_own_pools() {
+        let _serial = serial();
         drop(lease(2).unwrap());
         let held = lock(idle_here());
         // SAFETY: the child only leases a pool, runs one job and leaves with `_exit`.
