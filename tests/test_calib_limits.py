@@ -345,13 +345,13 @@ def test_calibrate_output_is_checked_before_the_weights_load(tmp_path, capsys, n
     data.mkdir()
     (tmp_path / "f").write_text("x")
     w = str(tmp_path / "w.safetensors")
-    cases = [
-        (["--out", str(data)], f"out: {data} is a folder, not a file"),
-        (["--out", str(tmp_path / "f" / "c.safetensors")], f"out: {tmp_path / 'f'} is a file, not a folder"),
-        (["--out", str(tmp_path / "c.pt")], "out: expected released weights (.safetensors), got 'c.pt'"),
+    cases = [  # an unusable output path is 1, a bad value 2
+        (["--out", str(data)], f"out: {data} is a folder, not a file", 1),
+        (["--out", str(tmp_path / "f" / "c.safetensors")], f"out: {tmp_path / 'f'} is a file, not a folder", 1),
+        (["--out", str(tmp_path / "c.pt")], "out: expected released weights (.safetensors), got 'c.pt'", 2),
     ]
-    for extra, msg in cases:
-        assert cli_main(["calibrate", w, str(data), *extra, "--no-progress"]) == 2
+    for extra, msg, code in cases:
+        assert cli_main(["calibrate", w, str(data), *extra, "--no-progress"]) == code
         err = capsys.readouterr().err
         assert err.strip() == f"deepfuse calibrate: error: {msg}", err
     # a missing data folder is named before the weights load (exit 1: a missing file)

@@ -8,8 +8,9 @@ Each test reproduces one of the inconsistencies found by the exit-code review:
   and ``deepfuse train bad.json`` 1: a missing input is 1 everywhere;
 * ``deepfuse evaluate`` / ``deepfuse calibrate`` with an empty selection exited 2, ``predict`` /
   ``convert`` 1: 1 everywhere;
-* ``deepfuse doctor --manifest FOLDER`` printed the whole table, then exited 2: now a usage
-  error before anything is printed; a write that still fails after the table is 1;
+* ``deepfuse doctor --manifest FOLDER`` printed the whole table, then exited 2: now refused
+  before anything is printed, with 1 as for every unusable output path (tests/test_exit_paths.py);
+  a write that still fails after the table is 1 too;
 * ``deepfuse`` alone printed its help to stdout and exited 2: now argparse's convention for a
   missing subcommand (usage and one error line on stderr, exit 2);
 * ``deepfuse doctor --cameras 8`` on a Human3.6M root (4 cameras per trial) said nothing.
@@ -177,7 +178,7 @@ def test_empty_selection_through_the_api_is_a_value_error(capture, tmp_path):
 # --------------------------------------------------------------------------------------------------
 
 
-def test_doctor_manifest_that_cannot_be_a_file_is_a_usage_error_before_any_output(capture, tmp_path, capsys):
+def test_doctor_manifest_that_cannot_be_a_file_is_refused_before_any_output(capture, tmp_path, capsys):
     root, _ = capture
     folder = tmp_path / "m"
     folder.mkdir()
@@ -189,10 +190,10 @@ def test_doctor_manifest_that_cannot_be_a_file_is_a_usage_error_before_any_outpu
     ]
     for manifest, line in cases:
         rc, out, err = _outcome(capsys, ["doctor", root, "--no-mattes", "--manifest", manifest])
-        assert (rc, out, err) == (2, "", [line])
-    # before the ROOT is looked at: a usage error first, as argparse's own come first
+        assert (rc, out, err) == (1, "", [line])  # an unusable output path: 1 (was 2)
+    # before the ROOT is looked at
     rc, out, err = _outcome(capsys, ["doctor", tmp_path / "nope", "--manifest", folder])
-    assert (rc, out, len(err)) == (2, "", 1) and "--manifest" in err[0]
+    assert (rc, out, len(err)) == (1, "", 1) and "--manifest" in err[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f.txt", "m"] and list(folder.iterdir()) == []
     assert not (root / "doctor_manifest.json").exists()
     # the default target, ROOT/doctor_manifest.json, is checked as well, with the way out
@@ -200,7 +201,7 @@ def test_doctor_manifest_that_cannot_be_a_file_is_a_usage_error_before_any_outpu
     shutil.copytree(root, copy)
     (copy / "doctor_manifest.json").mkdir()
     rc, out, err = _outcome(capsys, ["doctor", copy, "--no-mattes"])
-    assert (rc, out) == (2, "") and err == [
+    assert (rc, out) == (1, "") and err == [
         f"deepfuse doctor: error: {copy / 'doctor_manifest.json'} is a folder, not a file: pass --manifest PATH to "
         "write the manifest elsewhere, or --manifest - for none"
     ]

@@ -165,7 +165,7 @@ def test_live_refuses_an_output_file_that_is_a_folder_before_the_replay(live_set
     root, weights = live_setup
     out = tmp_path / "out"
     (out / target).mkdir(parents=True)
-    assert _live(root, weights, out) == 2
+    assert _live(root, weights, out) == 1  # an unusable output path (was 2)
     assert _last_line(capsys) == f"deepfuse live: error: out: {out / target} is a folder, not a file"
     assert no_replay == []
     assert sorted(p.name for p in out.iterdir()) == [target]
@@ -175,7 +175,7 @@ def test_live_refuses_a_render_target_that_is_a_folder(live_setup, tmp_path, cap
     root, weights = live_setup
     out = tmp_path / "out"
     (out / "S4_walking2.mp4").mkdir(parents=True)
-    assert _live(root, weights, out, "--render") == 2
+    assert _live(root, weights, out, "--render") == 1  # an unusable output path (was 2)
     assert "S4_walking2.mp4 is a folder" in _last_line(capsys)
     assert no_replay == []
 
@@ -186,7 +186,7 @@ def test_live_onnx_backend_checks_its_export_target(live_setup, tmp_path, capsys
     root, weights = live_setup
     out = tmp_path / "out"
     (out / "model.onnx").mkdir(parents=True)
-    assert _live(root, weights, out, "--backend", "onnx") == 2
+    assert _live(root, weights, out, "--backend", "onnx") == 1  # an unusable output path (was 2)
     assert "model.onnx is a folder" in _last_line(capsys)
     assert no_replay == [] and [p.name for p in out.iterdir()] == ["model.onnx"]
 
@@ -205,7 +205,7 @@ def test_live_refuses_a_folder_that_takes_no_file(live_setup, tmp_path, capsys, 
         raise PermissionError(13, "Permission denied", str(folder))
 
     monkeypatch.setattr(_atomic, "probe_write", refuse)
-    assert _live(root, weights, out) == 2
+    assert _live(root, weights, out) == 1  # an unusable output path (was 2)
     line = _last_line(capsys)
     assert (
         line == f"deepfuse live: error: out: {out / 'S4_walking2.npz'} cannot be written (Permission denied in {out})"
@@ -221,7 +221,7 @@ def test_live_refuses_a_read_only_folder(live_setup, tmp_path, capsys, no_replay
     out.mkdir()
     out.chmod(0o500)
     try:
-        assert _live(root, weights, out) == 2
+        assert _live(root, weights, out) == 1  # an unusable output path (was 2)
         assert "cannot be written (Permission denied" in _last_line(capsys)
         assert no_replay == []
     finally:

@@ -207,7 +207,7 @@ def test_synth_cli_refuses_a_folder_with_another_dataset(tmp_path, capsys):
     out = str(tmp_path / "s")
     base = [out, "--subjects", "1", "--frames", "4", "--render-scale", "0.1", "--workers", "1", "--no-progress"]
     assert main(["synth", *base, "--sequences", "walking2"]) == 0
-    assert main(["synth", *base, "--sequences", "acting1"]) == 2
+    assert main(["synth", *base, "--sequences", "acting1"]) == 1  # a folder it may not write into: 1
     assert "another generated dataset" in capsys.readouterr().err
     # --overwrite deletes what the first run wrote: only acting1 is left
     assert main(["synth", *base, "--sequences", "acting1", "--overwrite"]) == 0

@@ -276,7 +276,7 @@ def test_the_cli_with_argument_names_prints_the_option(tmp_path, capsys):
 
     afile = tmp_path / "afile"
     afile.write_text("")
-    assert cli_main(["synth", str(afile), "--sequences", "walking2", "--frames", "2", "--no-progress"]) == 2
+    assert cli_main(["synth", str(afile), "--sequences", "walking2", "--frames", "2", "--no-progress"]) == 1
     assert capsys.readouterr().err == (
         f"deepfuse synth: error: OUT: {afile} is a file, not a folder; choose a folder to write into\n"
     )

@@ -283,7 +283,7 @@ def test_export_to_a_folder_is_refused_before_any_work(tmp_path, capsys, monkeyp
     (tmp_path / "f").write_text("x")
     with pytest.raises(ArgumentError, match="f is a file, not a folder"):
         export_onnx(tiny_model(6), tmp_path / "f" / "m.onnx")
-    assert main(["export", str(tmp_path / "w.safetensors"), "--onnx", str(folder)]) == 2
+    assert main(["export", str(tmp_path / "w.safetensors"), "--onnx", str(folder)]) == 1  # an unusable output path
     err = capsys.readouterr().err
     assert err.strip().splitlines()[-1] == f"deepfuse export: error: onnx: {folder} is a folder, not a file", err
     assert ".tmp-" not in err and "Traceback" not in err

@@ -214,7 +214,7 @@ def test_bad_input_ends_in_one_line_errors(setup, tmp_path, capsys):
     _fails(capsys, [weights, root, "--out", out, "--sequences", "acting9"], "no sequence")
     a_file = tmp_path / "file"
     a_file.write_text("x")
-    _fails(capsys, [weights, root, "--out", a_file / "sub"], "not a folder", rc=2)
+    _fails(capsys, [weights, root, "--out", a_file / "sub"], "not a folder", rc=1)  # an unusable output path
     four = tiny_weights(base / "w4.safetensors", num_cameras=4)
     _fails(capsys, [four, root, "--out", out], "8 cameras", "takes 4", rc=2)
     _fails(capsys, [weights, root, "--out", out, "--backend", "onnx", "--onnx", tmp_path / "no.onnx"], "no.onnx", rc=1)
@@ -226,16 +226,17 @@ def test_bad_input_ends_in_one_line_errors(setup, tmp_path, capsys):
 
 def test_unwritable_outputs_are_refused_before_predicting(setup, tmp_path, capsys):
     """--rerun DIR used to run the whole prediction, then fail naming a temporary file, leave that
-    file beside DIR and the npz/csv/c3d without summary.json; now exit 2 up front, naming it."""
+    file beside DIR and the npz/csv/c3d without summary.json; now refused up front, naming it
+    (exit 1, as every unusable output path: it was 2)."""
     root, weights, _ = setup
     folder = tmp_path / "wdir"
     folder.mkdir()
     out = tmp_path / "p2"
-    last = _fails(capsys, [weights, root, "--out", out, "--rerun", folder], "rerun:", f"{folder} is a folder", rc=2)
+    last = _fails(capsys, [weights, root, "--out", out, "--rerun", folder], "rerun:", f"{folder} is a folder", rc=1)
     assert ".tmp-" not in last
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["wdir"]
     (out / "S4_walking2.c3d").mkdir(parents=True)  # an output file that is a folder
-    _fails(capsys, [weights, root, "--out", out], "out:", "S4_walking2.c3d is a folder", rc=2)
+    _fails(capsys, [weights, root, "--out", out], "out:", "S4_walking2.c3d is a folder", rc=1)
     assert [p.name for p in out.iterdir()] == ["S4_walking2.c3d"]
 
 
@@ -255,11 +256,11 @@ def test_the_scored_outputs_are_checked_up_front(tmp_path):
 
 def test_predict_onnx_backend_checks_its_export_target(setup, tmp_path, capsys):
     """The call site's condition: --backend onnx without --onnx refuses a model.onnx folder in
-    --out before exporting or predicting (exit 2)."""
+    --out before exporting or predicting (exit 1: an unusable output path)."""
     root, weights, _ = setup
     out = tmp_path / "onnx_out"
     (out / "model.onnx").mkdir(parents=True)
-    _fails(capsys, [weights, root, "--out", out, "--backend", "onnx"], "out:", "model.onnx is a folder", rc=2)
+    _fails(capsys, [weights, root, "--out", out, "--backend", "onnx"], "out:", "model.onnx is a folder", rc=1)
     assert [p.name for p in out.iterdir()] == ["model.onnx"]
 
 

@@ -309,9 +309,9 @@ def test_cli_h36m_frames_zero_is_an_error_not_the_default(tmp_path, capsys):
 def test_cli_out_is_a_file(tmp_path, capsys):
     afile = tmp_path / "afile"
     afile.write_text("keep")
-    # was "afile: File exists" (exit 1) from mkdir, after the checks
+    # was "afile: File exists" (exit 1) from mkdir, after the checks; exit 1 (an unusable output path)
     assert cli_main(["synth", str(afile), "--subjects", "4", "--sequences", "walking2", "--frames", "2",
-                     "--no-progress"]) == 2  # fmt: skip
+                     "--no-progress"]) == 1  # fmt: skip
     err = capsys.readouterr().err
     assert f"deepfuse synth: error: OUT: {afile} is a file, not a folder" in err
     assert len(err.strip().splitlines()) == 1 and afile.read_text() == "keep"

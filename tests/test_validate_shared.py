@@ -175,12 +175,12 @@ def test_calibrate_checks_out_and_weights_with_check_target(tmp_path):
     (tmp_path / "f").write_text("x")
     below_a_file = tmp_path / "f" / "w.safetensors"
     want = _message(check_target, tmp_path, "out", writable=True)
-    assert want == f"ArgumentError: out: {tmp_path} is a folder, not a file"
+    assert want == f"OutputPathError: out: {tmp_path} is a folder, not a file"
     assert _message(calibrate.calibrate_weights, tmp_path / "w.safetensors", tmp_path, out=tmp_path) == want
-    want = f"ArgumentError: weights: {tmp_path / 'f'} is a file, not a folder"
+    want = f"OutputPathError: weights: {tmp_path / 'f'} is a file, not a folder"
     assert _message(calibrate.calibrate_weights, below_a_file, tmp_path) == want  # out=None: weights is replaced
     assert _message(check_target, below_a_file, "weights", writable=True) == want
-    assert re.fullmatch(r"ArgumentError: out: .* is a file, not a folder",
+    assert re.fullmatch(r"OutputPathError: out: .* is a file, not a folder",
                         _message(calibrate.calibrate_weights, tmp_path / "w.safetensors", tmp_path, out=below_a_file))  # fmt: skip
 
 

@@ -25,6 +25,8 @@ from typing import Any
 __all__ = [
     "TMP_MARK",
     "check_target",
+    "check_folder_target",
+    "check_writable",
     "probe_write",
     "atomic_path",
     "atomic_write_bytes",
@@ -141,39 +143,72 @@ def probe_write(folder: str | os.PathLike[str], name: str = "") -> None:
     """Create and at once remove an empty hidden file (``.<name>.<random>.check``) in the existing
     ``folder``; the :class:`OSError` of creating it (permission denied, a read-only file system,
     no space, a missing folder) propagates. The one "can a file be made here" test of the
-    up-front output checks (:func:`check_target` with ``writable=True``, ``deepfuse convert
-    --report``)."""
+    up-front output checks (:func:`check_writable`, behind :func:`check_target` and
+    :func:`check_folder_target` with ``writable=True``; ``deepfuse convert --report``)."""
     import tempfile
 
     with tempfile.NamedTemporaryFile(dir=folder, prefix=f".{name}.", suffix=".check"):
         pass
 
 
+def check_writable(path: str | os.PathLike, what: str = "path") -> Path:
+    """``Path(path)`` if a file can be made at or below it: the nearest existing folder at or above
+    ``path`` (``"."`` when none is) takes a probe file (:func:`probe_write`, made and removed at
+    once). Else :class:`~deepfuse.errors.OutputPathError` ``"<what>: X cannot be written (<reason>
+    in FOLDER)"`` (permission denied, a read-only file system, no space). Looks at nothing else:
+    :func:`check_target` and :func:`check_folder_target` check the kind of entry first."""
+    from .errors import OutputPathError
+
+    p = Path(path)
+    folder = next((q for q in (p, *p.parents) if q.is_dir()), Path("."))
+    try:
+        probe_write(folder, p.name)
+    except OSError as exc:
+        raise OutputPathError(f"{what}: {p} cannot be written ({exc.strerror or exc} in {folder})") from exc
+    return p
+
+
 def check_target(path: str | os.PathLike, what: str = "path", *, writable: bool = False) -> Path:
-    """``Path(path)`` if a file can be written there; else :class:`~deepfuse.errors.ArgumentError`
+    """``Path(path)`` if a file can be written there; else :class:`~deepfuse.errors.OutputPathError`
     ``"<what>: X is a folder, not a file"`` (or ``"X is a file, not a folder"`` for a parent).
     For checks before any work, so that the error never names a temporary file.
 
     Missing parent folders are fine (the atomic writers create them). ``writable=True`` also
     makes a probe file in the nearest existing folder at or above the parent
-    (:func:`probe_write`): ``"<what>: X cannot be written (<reason> in FOLDER)"`` when it fails.
-    A value that is not a path (None, a number, bytes) is a :class:`~deepfuse.errors.DTypeError`
-    and a NUL character an ArgumentError, both naming ``what``."""
+    (:func:`check_writable`): ``"<what>: X cannot be written (<reason> in FOLDER)"`` when it fails.
+    An OutputPathError is an :class:`~deepfuse.errors.ArgumentError` and an ``OSError``: the
+    command line exits 1 for it (:func:`deepfuse.cli.exit_status`). A value that is not a path
+    (None, a number, bytes) is a :class:`~deepfuse.errors.DTypeError` and a NUL character an
+    ArgumentError (exit 2: wrong on any machine), both naming ``what``."""
     from ._validate import as_path
-    from .errors import ArgumentError
+    from .errors import OutputPathError
 
     p = as_path(path, what)
     if p.is_dir():
-        raise ArgumentError(f"{what}: {p} is a folder, not a file")
+        raise OutputPathError(f"{what}: {p} is a folder, not a file")
     for q in p.parents:
         if q.exists() and not q.is_dir():
-            raise ArgumentError(f"{what}: {q} is a file, not a folder")
+            raise OutputPathError(f"{what}: {q} is a file, not a folder")
     if writable:
-        folder = next((q for q in p.parents if q.exists()), Path("."))
-        try:
-            probe_write(folder, p.name)
-        except OSError as exc:
-            raise ArgumentError(f"{what}: {p} cannot be written ({exc.strerror or exc} in {folder})") from exc
+        check_writable(p, what)
+    return p
+
+
+def check_folder_target(path: str | os.PathLike, what: str = "path", *, writable: bool = False) -> Path:
+    """``Path(path)`` if a folder can be written there (an existing folder, or one that can be
+    made); else :class:`~deepfuse.errors.OutputPathError` ``"<what>: X is a file, not a folder"``,
+    X being ``path`` itself or the parent that is a file. ``writable=True`` also probes the
+    nearest existing folder at or above ``path`` (:func:`check_writable`). Writes nothing that
+    stays; the command line exits 1 for the error, as for :func:`check_target`."""
+    from ._validate import as_path
+    from .errors import OutputPathError
+
+    p = as_path(path, what, "folder")
+    for q in (p, *p.parents):
+        if q.exists() and not q.is_dir():
+            raise OutputPathError(f"{what}: {q} is a file, not a folder")
+    if writable:
+        check_writable(p, what)
     return p
 
 

@@ -63,9 +63,11 @@ def calibrate_weights(
 
     The arguments, ``out`` (or the weights' folder: not a folder, not below a file, writable)
     and the data paths' presence are checked before the weights load. Raises
-    :class:`ArgumentError` for bad arguments, ``FileNotFoundError`` for missing data, and
+    :class:`ArgumentError` for bad arguments (exit status 2 on the command line),
+    :class:`~deepfuse.errors.OutputPathError` for an ``out`` (or weights folder) that cannot be
+    written, ``FileNotFoundError`` for missing data, and
     :class:`~deepfuse.evaluation.EmptySelectionError` (a ``ValueError``) for fewer than
-    :data:`MIN_FRAMES` frames selected (exit status 1 on the command line, 2 for the former).
+    :data:`MIN_FRAMES` frames selected (exit status 1 for these three).
     """
     from . import confidence as cf
     from .weights import add_calibration

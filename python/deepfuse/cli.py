@@ -4,13 +4,16 @@ Arguments are defined in :mod:`deepfuse._cli_args` (argparse only, so ``--help``
 errors are instant); the module that does the work is imported only to run the command and
 provides ``run_cli(args: argparse.Namespace) -> int``.
 
-Exit status: 0 success, 1 the command failed (bad data, a missing input file or folder, a file
-that cannot be read or written, a selection that leaves nothing to do, a missing optional
-dependency), 2 a usage error (bad option value, no or an unknown command), 130 Ctrl-C. Every
-failure ends in one line on stderr naming the file or argument, never a traceback. A missing
-input file is exit 1 even where the library raises it as an
+Exit status: 0 success; 2 the command line is wrong on any machine (an unknown command or
+option, a value out of range, a bad choice); 1 the command failed, anything about the file
+system included (bad data, a missing or unreadable input file or folder, an output path that is
+the wrong kind of entry, lies below a file, cannot be written or is a non-empty folder the
+command may not write into, a selection that leaves nothing to do, a missing optional
+dependency); 130 Ctrl-C. Every failure ends in one line on stderr naming the file or argument,
+never a traceback. A file-system problem is exit 1 even where the library raises it as an
 :class:`~deepfuse.errors.ArgumentError` that is also an ``OSError``
-(:class:`deepfuse.train_config.ConfigNotFoundError`: ``deepfuse train nope.json``).
+(:class:`~deepfuse.errors.OutputPathError`: ``deepfuse predict W ROOT --out a_file``;
+:class:`deepfuse.train_config.ConfigNotFoundError`: ``deepfuse train nope.json``).
 """
 
 from __future__ import annotations
@@ -128,11 +131,15 @@ def _run(name: str, args: argparse.Namespace) -> int:
 
 
 def exit_status(exc: BaseException) -> int:
-    """The exit status of a command that raised ``exc``: 2 for a bad option value (an
-    :class:`~deepfuse.errors.ArgumentError`), 1 for any other failure, a missing or unreadable
-    file and a selection that leaves nothing to do included even where they are raised as an
-    ArgumentError (an ``OSError`` too, such as :class:`deepfuse.train_config.ConfigNotFoundError`;
-    an :class:`~deepfuse.errors.EmptySelectionError` too, such as
+    """The exit status of a command that raised ``exc``: 2 for a command line that is wrong on
+    any machine (an :class:`~deepfuse.errors.ArgumentError`: a bad option or config value), 1 for
+    any other failure. Whatever is about the file system is 1 even where it is raised as an
+    ArgumentError, because it is an ``OSError`` too: an unusable output path
+    (:class:`~deepfuse.errors.OutputPathError`, :class:`deepfuse.demo.OutFolderError`: a folder
+    where a file is wanted, a file where a folder is wanted, a place that cannot be written, a
+    non-empty folder the command may not use), a missing input file
+    (:class:`deepfuse.train_config.ConfigNotFoundError`). So is a selection that leaves nothing to
+    do (an :class:`~deepfuse.errors.EmptySelectionError` too, such as
     :class:`deepfuse.train.EmptySplitError`)."""
     from .errors import ArgumentError, EmptySelectionError
 

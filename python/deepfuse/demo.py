@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_write_json, keyed_folder
-from .errors import ArgumentError, DeepfuseError
+from .errors import ArgumentError, OutputPathError
 
 __all__ = ["DemoSettings", "OutFolderError", "check_out_folder", "run_demo", "configure_parser", "run_cli"]
 
@@ -104,10 +104,12 @@ STATE_FILE = "demo_state.json"
 _MADE_BY = "_made_by"
 
 
-class OutFolderError(DeepfuseError, FileExistsError):
+class OutFolderError(OutputPathError, FileExistsError):
     """The output folder of ``deepfuse demo`` / ``deepfuse reproduce`` cannot be used: it is a
-    file (or lies below one), a dangling link, or a non-empty folder that the command did not
-    make. Raised before anything is deleted or written; the CLI exits 1."""
+    file (or lies below one), a dangling link, a non-empty folder that the command did not make,
+    or a place where no file can be made. Raised before anything is deleted or written. An
+    :class:`~deepfuse.errors.OutputPathError` (an ``ArgumentError`` and an ``OSError``) and a
+    ``FileExistsError``, as before: the CLI exits 1, as for every unusable output path."""
 
 
 def _entries(folder: Path, n: int = 5) -> str:
@@ -123,7 +125,12 @@ def check_out_folder(out: str | os.PathLike, state_file: str, command: str, what
     folder holding ``state_file`` (a folder that ``command`` made before: it is resumed, or
     deleted by ``--fresh``). Refused: a file, a path below a file, a dangling link, and any other
     non-empty folder (a dataset, someone's files), so that nothing the command did not write is
-    ever mixed with its output or deleted. Looks at the disk only; writes nothing."""
+    ever mixed with its output or deleted. Also refused: a place where no file can be made
+    (permission denied, a read-only file system: a probe file, made and removed at once, in the
+    nearest existing folder at or above ``out``, :func:`deepfuse._atomic.check_writable`).
+    Writes nothing that stays."""
+    from ._atomic import check_writable
+
     out = Path(out)
     for p in out.parents:
         if p.exists() and not p.is_dir():
@@ -140,6 +147,10 @@ def check_out_folder(out: str | os.PathLike, state_file: str, command: str, what
             f"{what}: {out} is not empty ({_entries(out)}) and holds no {state_file}, so {command} did not make "
             f"it: nothing was written or deleted; choose a new or empty folder{hint}"
         )
+    try:
+        check_writable(out, what)
+    except OutputPathError as exc:
+        raise OutFolderError(f"{exc}; nothing was written or deleted") from exc.__cause__
     return out
 
 

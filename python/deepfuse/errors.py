@@ -3,7 +3,11 @@
 Every error the library raises on bad input is a subclass of :class:`DeepfuseError` and also of
 the matching builtin (``ValueError`` or ``TypeError``), so ``except ValueError`` keeps working.
 A lookup by an unknown name (a method, joint set or metric that a result table does not hold)
-raises :class:`UnknownKeyError`, which is also a ``KeyError``.
+raises :class:`UnknownKeyError`, which is also a ``KeyError``. An output path that this file
+system does not take (a folder where a file is wanted, a file where a folder is wanted, a place
+that cannot be written) raises :class:`OutputPathError`, an :class:`ArgumentError` that is also
+an ``OSError``: the command line exits 1 for it (the command failed), 2 only for an argument that
+is wrong on any machine (:func:`deepfuse.cli.exit_status`).
 The Rust core raises these same classes (looked up here by name), so a caller never sees a raw
 Rust error or a panic: an output too large for memory raises :class:`AllocationError` (a
 ``MemoryError``), a panic inside the core :class:`InternalError` (a ``RuntimeError``), and Ctrl-C
@@ -24,6 +28,7 @@ __all__ = [
     "FormatError",
     "EmptySelectionError",
     "MissingInputError",
+    "OutputPathError",
     "UnknownKeyError",
     "AllocationError",
     "InternalError",
@@ -31,7 +36,25 @@ __all__ = [
 
 
 class DeepfuseError(Exception):
-    """Base class of every error raised by deepfuse on bad input."""
+    """Base class of every error raised by deepfuse on bad input.
+
+    An error raised by the Rust core (``deepfuse._ext``) carries what it is about as data, so
+    that code never has to parse its message:
+
+    * ``argument`` (``str`` or ``None``): the name of the offending argument as the core calls
+      it (``"q"``, ``"cameras[2]"``, ``"num_threads"``); ``None`` for an error about no argument
+      (an allocation, the thread pool, a panic);
+    * ``row`` (``int`` or ``None``): the row at fault of the flat ``(n, k)`` array the core was
+      given (the zero quaternion ``q[7]``, the matrix ``m[3]`` that is no rotation);
+    * ``flat_index`` (``int`` or ``None``): for a :class:`NonFiniteError`, the index of the NaN
+      or infinity in that argument's data, flattened in C order;
+    * ``detail`` (``str``): the message without the argument and row it starts with
+      (``"is a zero quaternion"`` of ``"q[7]: is a zero quaternion"``).
+
+    The public wrappers turn ``row`` and ``flat_index`` into an index into the caller's array
+    for their messages (:mod:`deepfuse.quat` names ``q[1, 3]``) and keep the attributes. Errors
+    raised by the Python layer itself do not have them; use ``getattr(exc, "row", None)``.
+    """
 
 
 class ShapeError(DeepfuseError, ValueError):
@@ -87,6 +110,19 @@ class EmptySelectionError(DeepfuseError, ValueError):
 class MissingInputError(DeepfuseError, FileNotFoundError):
     """An input file or folder named by an argument does not exist (or is not the kind of
     entry the argument names). Also a ``FileNotFoundError``; the command line exits 1."""
+
+
+class OutputPathError(ArgumentError, OSError):
+    """An output file or folder named by an argument cannot be used: a folder where a file is
+    wanted, a file where a folder is wanted (the path itself or one of its parents), a place where
+    no file can be made (permission denied, a read-only file system), or a non-empty folder that
+    the command may not write into. Raised before anything is written; the message names the
+    argument and the path.
+
+    An :class:`ArgumentError` (so ``except ArgumentError`` and ``except ValueError`` keep catching
+    it) and an ``OSError``: the value is fine on another machine, this file system does not take
+    it, so the command line exits 1 (the command failed), not 2 (a bad option value), as for a
+    missing input file (:func:`deepfuse.cli.exit_status`)."""
 
 
 class UnknownKeyError(DeepfuseError, KeyError):

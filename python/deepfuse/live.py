@@ -177,7 +177,7 @@ def _check_targets(out: Path, name: str, *, render: bool, export_onnx: bool) -> 
     """Every file :func:`run_cli` writes into ``out`` can be written (none is a folder, no parent
     is a file, the nearest existing folder accepts a new file): checked before the replay, as
     ``deepfuse predict`` does, so the error names ``--out`` and the file rather than a temporary
-    file after the whole replay. :class:`ArgumentError` otherwise."""
+    file after the whole replay. :class:`~deepfuse.errors.OutputPathError` otherwise (exit 1)."""
     from ._atomic import check_target
     from .outputs import FORMATS
 

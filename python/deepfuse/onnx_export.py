@@ -62,9 +62,18 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ._atomic import atomic_path, check_target
+from ._atomic import atomic_path, check_target, check_writable
 from ._validate import as_path, float_value
-from .errors import AllocationError, ArgumentError, DeepfuseError, DTypeError, FormatError, NonFiniteError, ShapeError
+from .errors import (
+    AllocationError,
+    ArgumentError,
+    DeepfuseError,
+    DTypeError,
+    FormatError,
+    NonFiniteError,
+    OutputPathError,
+    ShapeError,
+)
 from .model import DeepFuse, DeepFuseConfig, FCHead
 
 __all__ = [
@@ -533,20 +542,23 @@ def _check_signature(session: Any, cfg: DeepFuseConfig, path: Path) -> None:
 def run_cli(args: Any) -> int:
     """``deepfuse export WEIGHTS --onnx OUT.onnx``: load the weights, export, print the result.
 
-    An ``--onnx`` that is a folder (or lies below a file), in a folder that does not exist (the
-    command makes no folders), or the weights file itself, and a ``--batch-size`` above
-    :data:`MAX_BATCH` are refused before the weights load (exit 2). Says when it starts (the
-    export and its check take a while: about 20 s for the demo's small network on 2 cores), on
-    stderr; the final line gives the check's largest difference to PyTorch."""
+    Refused before the weights load: an ``--onnx`` that is a folder (or lies below a file), in a
+    folder that does not exist (the command makes no folders) or that takes no file (permission
+    denied, a read-only file system) with an :class:`~deepfuse.errors.OutputPathError` (exit 1:
+    the file system does not take it); an ``--onnx`` that is the weights file itself and a
+    ``--batch-size`` above :data:`MAX_BATCH` with an :class:`ArgumentError` (exit 2). Says when
+    it starts (the export and its check take a while: about 20 s for the demo's small network on
+    2 cores), on stderr; the final line gives the check's largest difference to PyTorch."""
     from .weights import load_weights
 
     target = check_target(args.onnx, "onnx")
     if not target.parent.is_dir():
-        raise ArgumentError(f"--onnx {args.onnx}: the folder {target.parent} does not exist (create it first)")
+        raise OutputPathError(f"--onnx {args.onnx}: the folder {target.parent} does not exist (create it first)")
     if target.resolve() == Path(args.weights).resolve():
         raise ArgumentError(f"onnx: {args.onnx} is the weights file itself (it would be overwritten)")
     if args.batch_size > MAX_BATCH:
         raise ArgumentError(f"batch-size: expected an integer 1..{MAX_BATCH}, got {args.batch_size}")
+    check_writable(target, "onnx")  # before the export (20 s), not after it naming a temporary file
     model, info = load_weights(args.weights)
     print(f"deepfuse export: exporting {info.path} to {args.onnx}, then checking the graph against PyTorch "
           "(onnxruntime on random volumes)", file=sys.stderr, flush=True)  # fmt: skip

@@ -525,11 +525,10 @@ def _progress(enabled: bool, total: int) -> Any:
 
 
 def _output_folder(out: Any) -> Path:
-    p = Path(out)
-    for q in (p, *p.parents):
-        if q.exists() and not q.is_dir():
-            raise ArgumentError(f"out: {q} is a file, not a folder")
-    return p
+    """``Path(out)``; :class:`~deepfuse.errors.OutputPathError` naming ``out`` if it or a parent is a file."""
+    from ._atomic import check_folder_target
+
+    return check_folder_target(out, "out")
 
 
 def _check_args(center: str, backend: str, batch_size: Any, onnx: Any = None) -> str:
@@ -547,9 +546,10 @@ def _check_args(center: str, backend: str, batch_size: Any, onnx: Any = None) ->
 def _check_targets(out: Path, names: Sequence[str], *, rerun: Any, render: bool, score: bool,
                    export_onnx: bool = False) -> None:  # fmt: skip
     """Every file :func:`predict_capture` will write can be written (none is a folder, no parent
-    is a file, the nearest existing folder of ``out`` accepts a new file): checked before any
-    frame is predicted, so the error names ``--out`` or ``--rerun`` and the file, not a temporary
-    file after the whole run. ``export_onnx``: the ONNX backend exports ``model.onnx`` into
+    is a file, the nearest existing folder of ``out`` and of each ``rerun`` recording accepts a
+    new file): checked before any frame is predicted, so the error (an
+    :class:`~deepfuse.errors.OutputPathError`) names ``--out`` or ``--rerun`` and the file, not a
+    temporary file after the whole run. ``export_onnx``: the ONNX backend exports ``model.onnx`` into
     ``out`` (no ``--onnx`` file given)."""
     from ._atomic import check_target
     from .outputs import FORMATS
@@ -564,7 +564,7 @@ def _check_targets(out: Path, names: Sequence[str], *, rerun: Any, render: bool,
         check_target(out / f, "out", writable=i == 0)  # one folder: probed once
     if rerun:
         for name in names:
-            check_target(_rerun_path(rerun, name, len(names) > 1), "rerun")
+            check_target(_rerun_path(rerun, name, len(names) > 1), "rerun", writable=True)
 
 
 def _write_track(out: Path, name: str, names: tuple[str, ...], res: dict, fps: float) -> dict[str, str]:
@@ -704,8 +704,9 @@ def predict_capture(
     voxeliser : ``auto``, ``rust`` or ``torch`` (:class:`deepfuse.Estimator`).
     Bad arguments, a root without the files, ``score`` on a capture without ground truth and an
     output file (``out``'s files, ``rerun``'s recordings) that cannot be written because it is a
-    folder or below a file raise :class:`~deepfuse.errors.DeepfuseError` subclasses before any
-    frame is predicted.
+    folder, below a file or in a folder that takes no file raise
+    :class:`~deepfuse.errors.DeepfuseError` subclasses before any frame is predicted (the last
+    three an :class:`~deepfuse.errors.OutputPathError`: exit 1 on the command line).
     """
     from ._atomic import atomic_write_json
     from .inference import as_loaded

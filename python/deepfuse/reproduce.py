@@ -1166,9 +1166,10 @@ def reproduce(out: str | Path, settings: Settings, *, rows: Sequence[str] | None
 def run_cli(args: argparse.Namespace) -> int:
     """``deepfuse reproduce OUT [--quick | --data ROOT] [--seeds N] [--rows ...] [--h36m ROOT]``.
 
-    Usage errors (an empty ``--rows``, a missing ``--data`` / ``--h36m`` folder) raise
-    :class:`ArgumentError` (exit 2), an unusable OUT :class:`deepfuse.demo.OutFolderError`
-    (exit 1), before anything is written."""
+    Usage errors (an empty ``--rows``, an unknown row) raise :class:`ArgumentError` (exit 2); a
+    missing ``--data`` / ``--h36m`` folder :class:`~deepfuse.errors.MissingInputError` and an
+    unusable OUT :class:`deepfuse.demo.OutFolderError` (exit 1, as for every file-system
+    problem), before anything is written."""
     if args.rows is not None and not args.rows:
         raise ArgumentError(
             "--rows: an empty list; give comma-separated row keys or tables (t3_fusion,imu_*,table6...), or leave "

@@ -76,7 +76,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from . import skeleton
-from ._atomic import atomic_path, atomic_write_text, is_disk_full
+from ._atomic import atomic_path, atomic_write_text, check_writable, is_disk_full
 from .data.shards import open_split, sequence_lengths, shard_keys, split_indices
 from .data.torch_data import ResumableSampler, base_dataset, seed_worker
 from .data.torch_data import collate as _collate
@@ -88,6 +88,7 @@ from .errors import (
     FormatError,
     GridError,
     NonFiniteError,
+    OutputPathError,
     one_line,
 )
 from .inference import autocast as _autocast
@@ -623,8 +624,9 @@ class CheckpointWriteError(OutputWriteError):
     """A training checkpoint could not be written (see :class:`OutputWriteError`)."""
 
 
-class RunFolderError(DeepfuseError, NotADirectoryError):
-    """The run folder (``--out`` / ``out_dir``) exists and is not a folder."""
+class RunFolderError(OutputPathError, NotADirectoryError):
+    """The run folder (``--out`` / ``out_dir``) exists and is not a folder, or lies below a file.
+    An :class:`~deepfuse.errors.OutputPathError` (exit 1 on the command line)."""
 
 
 class RunFolderNotSharedError(DeepfuseError, OSError):
@@ -2158,7 +2160,9 @@ def train(
 
     Raises :class:`~deepfuse.errors.DeepfuseError` subclasses for bad configs and data
     (:class:`ConfigError`, also for a resume with a changed config; ``FormatError``,
-    :class:`CheckpointError`), :class:`RunFolderError` when the run folder is a file,
+    :class:`CheckpointError`), :class:`RunFolderError` when the run folder is a file or lies
+    below one and :class:`~deepfuse.errors.OutputPathError` when no file can be made there
+    (both before the data are read),
     :class:`RunFolderNotSharedError` when the processes of a DDP run do not find the same
     checkpoint to resume from (a run folder not on a file system every process sees),
     :class:`OutputWriteError` when a checkpoint or weights file cannot be written,
@@ -2171,6 +2175,10 @@ def train(
     out = Path(str(cfg.out_dir))
     if out.exists() and not out.is_dir():
         raise RunFolderError(f"{out}: the run folder (--out / out_dir) is a file, not a folder; give another --out")
+    below = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
+    if below is not None:
+        raise RunFolderError(f"{out}: the run folder (--out / out_dir) lies below {below}, a file; give another --out")
+    check_writable(out, "the run folder (--out / out_dir)")  # before the data are read, not after
     afresh = resume in (False, None) or (resume == "auto" and not list_checkpoints(out))
     if cfg.train.init_weights and afresh:  # before the data are read (a resume does not read it)
         from .weights import existing_weights_file, read_weights_info
@@ -2236,7 +2244,8 @@ def run_cli(args: argparse.Namespace) -> int:
     an unknown key, a value out of range, a config the data or the checkpoint being resumed do
     not fit), 1 for any other :class:`~deepfuse.errors.DeepfuseError` (bad data, an unreadable
     checkpoint, a diverged run) or ``OSError`` (a missing or unwritable file or folder, a full
-    disk). ``--fresh`` with ``--resume`` is refused by the parser (exit 2); a ``--resume`` folder
+    disk; an ``--out`` that is a file, lies below one or takes no file:
+    :class:`~deepfuse.errors.OutputPathError`, an ArgumentError and an ``OSError``). ``--fresh`` with ``--resume`` is refused by the parser (exit 2); a ``--resume`` folder
     by :func:`_check_resume_option` (exit 1)."""
     if args.resume is not None:
         _check_resume_option(args.resume)

@@ -34,9 +34,10 @@ it are left out.
 
 It prints a table and writes a JSON manifest of the usable frames of every sequence (atomic
 write: temporary file + ``os.replace``). Exit status 0 when no error was found, 1 otherwise
-(``--strict``: warnings count too) and when ROOT is missing or the manifest cannot be written
-after all; 2 for a bad option value, found before anything is printed (a ``--manifest`` that
-is a folder, below a file or cannot be written, ROOT's default manifest included).
+(``--strict``: warnings count too), when ROOT is missing and when the manifest cannot be
+written: a ``--manifest`` that is a folder, below a file or cannot be written (ROOT's default
+manifest included) is found before anything is printed, a write that fails after all after the
+table; 2 for a bad option value, found before anything is printed.
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ import numpy as np
 
 from .. import quat, skeleton
 from .._atomic import atomic_write_json
-from ..errors import ArgumentError, FormatError
+from ..errors import ArgumentError, FormatError, OutputPathError
 from ..geometry import Camera
 from .totalcapture import (
     INCH_MM,
@@ -1350,29 +1351,30 @@ def _manifest_target(args: argparse.Namespace, root: Path) -> Path | None:
 
 
 def _check_manifest_target(target: Path, *, default: bool) -> None:
-    """ArgumentError naming ``--manifest`` when the manifest cannot go to ``target``: a folder, a
-    path below a file, a place where no file can be made (:func:`deepfuse._atomic.check_target`,
-    a probe file made and removed at once). Checked before anything else runs or is printed,
-    so that the diagnosis is not run for nothing."""
+    """:class:`~deepfuse.errors.OutputPathError` (exit 1) naming ``--manifest`` when the manifest
+    cannot go to ``target``: a folder, a path below a file, a place where no file can be made
+    (:func:`deepfuse._atomic.check_target`, a probe file made and removed at once). Checked
+    before anything else runs or is printed, so that the diagnosis is not run for nothing."""
     from .._atomic import check_target
 
     try:
         check_target(target, "--manifest", writable=True)
-    except ArgumentError as exc:
+    except OutputPathError as exc:
         if not default:
             raise
         hint = "pass --manifest PATH to write the manifest elsewhere, or --manifest - for none"
-        raise ArgumentError(f"{str(exc).removeprefix('--manifest: ')}: {hint}") from None
+        raise OutputPathError(f"{str(exc).removeprefix('--manifest: ')}: {hint}") from None
 
 
 def run_cli(args: argparse.Namespace) -> int:
     """Run ``deepfuse doctor`` from parsed arguments; returns the exit status.
 
     Exit status 0: no error found (``--strict``: no warning either); 1: errors found, ROOT is
-    missing or no folder, or the manifest could not be written after the table was printed; 2 (an
+    missing or no folder, or the manifest cannot be written; 2 (an
     :class:`~deepfuse.errors.ArgumentError`, before anything is printed): a bad option value. The
     manifest goes where ``--manifest`` says (default ROOT/doctor_manifest.json) and nowhere else:
-    a target that is a folder, below a file or not writable is such an option error, naming it."""
+    a target that is a folder, below a file or not writable is an
+    :class:`~deepfuse.errors.OutputPathError` naming it, found before anything is printed."""
     if args.manifest not in (None, "-"):
         _check_manifest_target(Path(args.manifest), default=False)
     root = Path(args.root)

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from .._validate import as_path
-from ..errors import ArgumentError
+from ..errors import ArgumentError, OutputPathError
 
 log = logging.getLogger(__name__)
 
@@ -60,9 +60,12 @@ def _recorded(out: Path, record: str) -> Any:
 
 def check_out_dir(out_dir: Any, name: str = "out_dir") -> Path:
     """``out_dir`` as a Path, checked before a generator writes anything: DTypeError unless it is
-    a ``str`` or ``os.PathLike``, ArgumentError naming ``name`` (and the path) when it is empty,
-    names an existing file or a dangling link, or lies below a file. An existing folder, or one
-    that can be created, passes. Looks at the disk only; writes nothing."""
+    a ``str`` or ``os.PathLike``, ArgumentError naming ``name`` when it is empty, and
+    :class:`~deepfuse.errors.OutputPathError` (an ArgumentError and an ``OSError``: exit 1 on the
+    command line) naming ``name`` and the path when it names an existing file or a dangling link,
+    lies below a file, or no file can be made there (a probe file in the nearest existing folder,
+    made and removed at once: :func:`deepfuse._atomic.check_writable`). An existing folder, or
+    one that can be created, passes. Writes nothing that stays."""
     out = as_path(out_dir, name, "folder")
     if os.fspath(out_dir) == "":
         raise ArgumentError(f"{name}: expected a folder, got an empty path")
@@ -72,8 +75,10 @@ def check_out_dir(out_dir: Any, name: str = "out_dir") -> Path:
         if p.exists() or p.is_symlink():
             what = "a file, not a folder" if p.exists() else "a dangling link"
             where = f"{out}" if p == out else f"{out}: {p}"
-            raise ArgumentError(f"{name}: {where} is {what}; choose a folder to write into")
-    return out
+            raise OutputPathError(f"{name}: {where} is {what}; choose a folder to write into")
+    from .._atomic import check_writable
+
+    return check_writable(out, name)
 
 
 def record_start(out: Path, request: dict, record: str) -> None:
@@ -92,7 +97,8 @@ def prepare(out: Path, request: dict, record: str, overwrite: bool | None) -> No
 
     record : the generator's JSON record (relative to OUT) whose ``request`` key holds the
         request that produced the folder. overwrite : True: delete what the generators wrote
-        there first; False: ArgumentError if OUT holds another dataset; None (the library's
+        there first; False: :class:`~deepfuse.errors.OutputPathError` if OUT holds another
+        dataset (exit 1 on the command line); None (the library's
         default, kept for callers that regenerate in place): a warning instead of the error.
     """
     if not out.is_dir():
@@ -100,11 +106,14 @@ def prepare(out: Path, request: dict, record: str, overwrite: bool | None) -> No
     written = _written(out)
     if not written:
         return
+    from .pipeline import argument_name
+
+    where = argument_name("out_dir", "out_dir")  # "OUT" for the command line
     names = ", ".join(str(p.relative_to(out)) for p in written[:8]) + (", ..." if len(written) > 8 else "")
     if not any((out / r).is_file() for r in RECORDS):
-        raise ArgumentError(
-            f"{out}: holds {names} but no record of deepfuse synth ({' or '.join(RECORDS)}), so it may be a real "
-            "dataset: nothing was written or deleted. Choose an empty folder for the synthetic data"
+        raise OutputPathError(
+            f"{where}: {out}: holds {names} but no record of deepfuse synth ({' or '.join(RECORDS)}), so it may be "
+            "a real dataset: nothing was written or deleted. Choose an empty folder for the synthetic data"
         )
     same = _recorded(out, record) == json.loads(json.dumps(request))
     if overwrite:
@@ -122,8 +131,6 @@ def prepare(out: Path, request: dict, record: str, overwrite: bool | None) -> No
         return
     if same:
         return
-    from .pipeline import argument_name
-
     how = argument_name("overwrite", "the Python API's overwrite=True")  # "--overwrite" for the command line
     msg = (
         f"{out}: already holds another generated dataset ({names}); writing into it would mix old and new "
@@ -133,4 +140,4 @@ def prepare(out: Path, request: dict, record: str, overwrite: bool | None) -> No
     if overwrite is None:
         log.warning("%s; files of the same names are replaced", msg)
         return
-    raise ArgumentError(msg)
+    raise OutputPathError(f"{where}: {msg}")

@@ -137,9 +137,11 @@ def _run_totalcapture(args: argparse.Namespace) -> int:
             crf=args.crf,
             overwrite=bool(args.overwrite),
         )
-    except ArgumentError as exc:  # a bad option value; other failures exit 1 (deepfuse.cli)
+    except ArgumentError as exc:  # exit 2 for a bad option value, 1 for an unusable OUT (deepfuse.cli)
+        from ..cli import exit_status
+
         print(f"deepfuse synth: error: {one_line(exc)}", file=sys.stderr)
-        return 2
+        return exit_status(exc)
     if args.json:
         print(json.dumps(summary, indent=1, default=float))
     else:

@@ -1,0 +1,280 @@
+"""One exit status for unusable output paths, on every command (python/deepfuse/cli.py, README
+"Command line"): 2 when the command line is wrong on any machine (a bad option value), 1 when
+the command failed, the file system included. An output path that is the wrong kind of entry (a
+folder where a file is wanted, a file where a folder is wanted, a path below a file), a place
+where no file can be made, or a non-empty folder a command may not write into, is exit 1, with
+one line naming the option and the path, and nothing written.
+
+Before, ``deepfuse doctor --manifest``, ``calibrate --out``, ``export --onnx``, ``predict --out``
+/ ``--rerun``, ``live --out``, ``evaluate --out`` and ``synth OUT`` exited 2 for these (an
+``ArgumentError``), ``demo``, ``reproduce``, ``convert`` and ``train`` 1; ``predict --rerun`` in
+a read-only folder ended in a traceback after the run, ``export --onnx`` there failed after the
+export naming a temporary file, and ``train --out`` below a file said only ``Not a directory``.
+
+Each command runs in-process through :func:`deepfuse.cli.main` on a 4-frame capture and random
+tiny weights; every check fails before any real work, so the module takes a few seconds.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from deepfuse import _atomic, cli
+from deepfuse.cli import main as cli_main
+from deepfuse.data import convert as cv
+from deepfuse.errors import ArgumentError, DeepfuseError, OutputPathError
+
+ROOT_USER = hasattr(os, "geteuid") and os.geteuid() == 0
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    """(capture root with ground truth, tiny weights, a train config), made once."""
+    from test_predict import tiny_root, tiny_weights
+
+    base = tmp_path_factory.mktemp("exit_paths")
+    root = tiny_root(base, frames=4, keep_vicon=True)
+    weights = tiny_weights(base / "w.safetensors")
+    config = base / "train.json"
+    config.write_text(json.dumps({"name": "exit_paths"}))
+    return root, weights, config
+
+
+#: (id, argv for the inputs I and the output path T, "file" or "folder" (what T must be), how
+#: the line names the option). The argv use the fast paths: tiny inputs, no plots. I[3] is an
+#: existing empty folder for the other outputs of a command (convert's OUT beside --report,
+#: predict's --out beside --rerun).
+CASES = [
+    ("synth", lambda i, t: ["synth", t, "--subjects", "4", "--sequences", "walking2", "--frames", "2"], "folder", "OUT"),
+    ("doctor --manifest", lambda i, t: ["doctor", i[0], "--no-mattes", "--manifest", t], "file", "--manifest"),
+    ("convert OUT", lambda i, t: ["convert", i[0], t], "folder", "OUT"),
+    ("convert --report", lambda i, t: ["convert", i[0], i[3] / "cv", "--report", t], "file", "--report"),
+    ("train --out", lambda i, t: ["train", i[2], "--out", t], "folder", "--out"),
+    ("evaluate --out", lambda i, t: ["evaluate", i[1], i[0], "--out", t, "--device", "cpu", "--no-plots"], "folder",
+     "out"),
+    ("calibrate --out", lambda i, t: ["calibrate", i[1], i[0], "--out", t, "--device", "cpu"], "file", "out"),
+    ("export --onnx", lambda i, t: ["export", i[1], "--onnx", t], "file", "onnx"),
+    ("predict --out", lambda i, t: ["predict", i[1], i[0], "--out", t, "--device", "cpu"], "folder", "out"),
+    ("predict --rerun", lambda i, t: ["predict", i[1], i[0], "--out", i[3] / "p", "--rerun", t, "--device", "cpu"],
+     "file", "rerun"),
+    ("live --out", lambda i, t: ["live", i[0], "--weights", i[1], "--out", t, "--device", "cpu", "--max-frames", "3"],
+     "folder", "out"),
+    ("demo --out", lambda i, t: ["demo", "--quick", "--out", t], "folder", "--out"),
+    ("reproduce OUT", lambda i, t: ["reproduce", t, "--tiny"], "folder", "OUT"),
+]  # fmt: skip
+IDS = [c[0] for c in CASES]
+#: the file name each file option is given (calibrate takes .safetensors only)
+LEAF = {"calibrate --out": "c.safetensors", "export --onnx": "m.onnx", "predict --rerun": "r.rrd"}
+#: file options whose folder must exist (the command makes none)
+PARENT_MUST_EXIST = {"convert --report", "export --onnx"}
+#: the commands that take no --no-progress
+NO_PROGRESS = {"doctor --manifest", "export --onnx", "live --out", "reproduce OUT"}
+
+
+def _tree(*folders: Path) -> list[str]:
+    """Every entry below ``folders`` (hidden ones included), for "nothing was written"."""
+    return sorted(str(p) for f in folders for p in f.rglob("*"))
+
+
+@pytest.fixture
+def work(inputs, tmp_path):
+    """The inputs and an empty folder ``tmp_path/elsewhere`` for a command's other outputs."""
+    (tmp_path / "elsewhere").mkdir()
+    return (*inputs, tmp_path / "elsewhere")
+
+
+def _run(capsys, case, target: Path, inputs) -> tuple[int, list[str]]:
+    name, argv, _, _ = case
+    args = [str(a) for a in argv(inputs, target)] + ([] if name in NO_PROGRESS else ["--no-progress"])
+    rc = cli_main(args)
+    cap = capsys.readouterr()
+    assert "Traceback" not in cap.err, cap.err
+    return rc, [ln for ln in cap.err.strip().splitlines() if ln.startswith("deepfuse ")]
+
+
+def _target(tmp_path: Path, case) -> Path:
+    return tmp_path / LEAF.get(case[0], "out.json" if case[2] == "file" else "out")
+
+
+def _fails_with_one_line(capsys, case, target, inputs, tmp_path, *needles) -> str:
+    """Run ``case`` on ``target``: exit 1, one error line naming the option and ``needles``, and
+    nothing new on disk (in ``tmp_path``, beside the inputs)."""
+    base = Path(inputs[1]).parent
+    before = _tree(tmp_path, base)
+    rc, lines = _run(capsys, case, target, inputs)
+    cmd = case[0].split()[0]
+    assert rc == 1 and len(lines) == 1, (case[0], rc, lines)
+    line = lines[0]
+    assert line.startswith(f"deepfuse {cmd}: error: "), line
+    assert f"{case[3]}:" in line or f"{case[3]} " in line, (case[3], line)  # the option, as the command names it
+    for n in needles:
+        assert str(n) in line, (n, line)
+    assert _tree(tmp_path, base) == before, "something was written"
+    return line
+
+
+# --------------------------------------------------------------------------------------------------
+# the wrong kind of entry
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("case", CASES, ids=IDS)
+def test_wrong_kind_of_entry_exits_1(work, tmp_path, capsys, case):
+    """A file option given a folder, a folder option given a file: exit 1 naming both."""
+    target = _target(tmp_path, case)
+    if case[2] == "file":
+        target.mkdir()
+        (target / "keep.txt").write_text("mine")
+    else:
+        target.write_text("mine")
+    line = _fails_with_one_line(capsys, case, target, work, tmp_path, target)
+    assert ("folder" if case[2] == "file" else "not a folder") in line, line
+
+
+@pytest.mark.parametrize("case", CASES, ids=IDS)
+def test_a_path_below_a_file_exits_1(work, tmp_path, capsys, case):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("mine")
+    target = a_file / "sub" / _target(tmp_path, case).name
+    _fails_with_one_line(capsys, case, target, work, tmp_path, a_file)
+
+
+# --------------------------------------------------------------------------------------------------
+# a place where no file can be made
+# --------------------------------------------------------------------------------------------------
+
+#: the commands whose up-front check is the shared write probe (convert OUT makes its folder and
+#: lock file instead, which only the real read-only folder below can refuse)
+PROBED = [c for c in CASES if c[0] != "convert OUT"]
+
+
+@pytest.mark.parametrize("case", PROBED, ids=[c[0] for c in PROBED])
+def test_a_folder_that_takes_no_file_exits_1(work, tmp_path, capsys, monkeypatch, case):
+    """The write probe refusing in the nearest existing folder of the target, as a read-only
+    folder does for anyone but root (whom permissions do not stop: the probe is replaced here,
+    the real case is the next test). Other folders are probed for real."""
+    target = tmp_path / "new" / _target(tmp_path, case).name
+    if case[0] in PARENT_MUST_EXIST:
+        target.parent.mkdir()
+    nearest = target.parent if target.parent.is_dir() else tmp_path
+    real, refused = _atomic.probe_write, []
+
+    def probe(folder, name=""):
+        if Path(folder) != nearest:
+            return real(folder, name)
+        refused.append(Path(folder))
+        raise PermissionError(errno.EACCES, "Permission denied", str(folder))
+
+    monkeypatch.setattr(_atomic, "probe_write", probe)
+    monkeypatch.setattr(cv, "probe_write", probe)
+    line = _fails_with_one_line(capsys, case, target, work, tmp_path, target, "cannot be written (Permission denied")
+    assert refused, "no probe"
+    assert f"in {nearest})" in line or case[0] == "convert --report", line  # where it was refused
+
+
+@pytest.mark.skipif(ROOT_USER or os.name != "posix", reason="root writes into read-only folders")
+@pytest.mark.parametrize("case", CASES, ids=IDS)
+def test_a_read_only_folder_exits_1(work, tmp_path, capsys, case):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    target = ro / _target(tmp_path, case).name
+    before = _tree(tmp_path)
+    ro.chmod(0o500)
+    try:
+        rc, lines = _run(capsys, case, target, work)
+    finally:
+        ro.chmod(0o700)
+    assert rc == 1 and len(lines) == 1, (case[0], rc, lines)
+    assert str(target) in lines[0] and "Permission denied" in lines[0], lines
+    assert ".tmp" not in lines[0], lines  # checked before the work, not a temporary file after it
+    assert _tree(tmp_path) == before
+
+
+# --------------------------------------------------------------------------------------------------
+# a non-empty folder without --overwrite
+# --------------------------------------------------------------------------------------------------
+
+_SOMEONES = {"synth": "calibration.cal", "demo --out": "notes.txt", "reproduce OUT": "notes.txt"}
+
+
+@pytest.mark.parametrize("case", [c for c in CASES if c[0] in _SOMEONES], ids=list(_SOMEONES))
+def test_a_folder_the_command_did_not_make_exits_1(work, tmp_path, capsys, case):
+    """A folder holding someone's files (for synth: an entry it writes, but no record of it)."""
+    target = tmp_path / "out"
+    target.mkdir()
+    (target / _SOMEONES[case[0]]).write_text("mine")
+    line = _fails_with_one_line(capsys, case, target, work, tmp_path, target)
+    assert "nothing was written or deleted" in line, line
+
+
+def test_convert_into_shards_of_another_configuration_exits_1(inputs, tmp_path, capsys):
+    root = inputs[0]
+    out = tmp_path / "shards"
+    assert cli_main(["convert", str(root), str(out), "--no-progress", "--hull-resolution", "16"]) == 0
+    capsys.readouterr()
+    before = _tree(tmp_path)
+    assert cli_main(["convert", str(root), str(out), "--no-progress", "--hull-resolution", "20"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith(f"deepfuse convert: error: {out}: holds shards converted with another configuration")
+    assert "--overwrite" in err[-1]
+    assert _tree(tmp_path) == before
+
+
+# --------------------------------------------------------------------------------------------------
+# what stays 2: a command line wrong on any machine
+# --------------------------------------------------------------------------------------------------
+
+
+def test_bad_values_of_output_options_stay_usage_errors(inputs, tmp_path, capsys):
+    root, weights, _ = inputs
+    cases = [
+        (["calibrate", weights, root, "--out", tmp_path / "c.txt"], "out: expected released weights (.safetensors)"),
+        (["export", weights, "--onnx", weights], "is the weights file itself"),
+        (["synth", ""], "OUT: expected a folder, got an empty path"),
+    ]
+    for argv, needle in cases:
+        assert cli_main([str(a) for a in argv]) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err
+    assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------------------------------
+# the classes behind the rule
+# --------------------------------------------------------------------------------------------------
+
+
+def test_one_error_class_for_unusable_output_paths():
+    """OutputPathError is an ArgumentError (``except ArgumentError`` / ``ValueError`` keep working)
+    and an OSError (exit 1); the folder errors of demo/reproduce and train are OutputPathErrors
+    and keep their own builtin."""
+    from deepfuse.demo import OutFolderError
+    from deepfuse.train import RunFolderError
+
+    for cls, builtin in ((OutputPathError, OSError), (OutFolderError, FileExistsError),
+                         (RunFolderError, NotADirectoryError)):  # fmt: skip
+        exc = cls("out: x is a file, not a folder")
+        assert all(isinstance(exc, c) for c in (ArgumentError, DeepfuseError, ValueError, OSError, builtin)), cls
+        assert str(exc) == "out: x is a file, not a folder" and exc.errno is None
+        assert cli.exit_status(exc) == 1, cls
+    assert issubclass(OutFolderError, OutputPathError) and issubclass(RunFolderError, OutputPathError)
+    assert cli.exit_status(ArgumentError("out: expected released weights")) == 2
+    with pytest.raises(ArgumentError):  # an existing caller's except clause still catches it
+        _atomic.check_target(Path(__file__).parent, "out")
+
+
+def test_check_folder_target(tmp_path):
+    a_file = tmp_path / "f"
+    a_file.write_text("x")
+    assert _atomic.check_folder_target(tmp_path / "a" / "b", "out", writable=True) == tmp_path / "a" / "b"
+    assert _atomic.check_folder_target(tmp_path, "out") == tmp_path
+    with pytest.raises(OutputPathError, match=f"^out: {a_file} is a file, not a folder$"):
+        _atomic.check_folder_target(a_file, "out")
+    with pytest.raises(OutputPathError, match=f"^out: {a_file} is a file, not a folder$"):
+        _atomic.check_folder_target(a_file / "sub", "out")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]  # the probe left nothing
