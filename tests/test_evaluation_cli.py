@@ -94,39 +94,70 @@ def test_estimator_from_mattes_matches_the_shard_path(tiny_run):
 
 
 def test_evaluate_cli_writes_json_csv_and_plots(tiny_run, tmp_path, capsys):
+    """Two camera subsets (all 8 cameras, and camera 8 left out): two conditions, each scored on
+    its own frames in every output (numpy on predictions.npz is the reference); no overall
+    figure pools them."""
+    import json
+
+    from deepfuse.confidence import confidence_error_correlation
+    from deepfuse.evaluation import read_conditions
+
     root, shards, fusion, vision = tiny_run
     out = tmp_path / "ev"
     rc = cli_main(["evaluate", str(fusion), str(shards), "--out", str(out), "--compare", f"vision={vision}",
                    "--split", "all", "--stride", "2", "--camera-subset", "no_cam8=1,2,3,4,5,6,7", "--no-progress"])  # fmt: skip
     assert rc == 0
     printed = capsys.readouterr().out
-    assert "stage2_fusion" in printed and "grid_centre" in printed
-    res = read_json(out / "metrics.json")
+    names = ["gt, cameras all", "gt, cameras no_cam8"]
+    assert "stage2_fusion" in printed and "## Grid centre gt, cameras no_cam8 (1,2,3,4,5,6,7)" in printed
+    assert printed.count("### Overall\n") == 2 and f"x 2 conditions ({'; '.join(names)})" in printed
+    res = read_json(out / "metrics.json")  # the rows comparing the conditions
     meta = res.meta
     assert meta["grid_centre"] == "gt" and meta["stride"] == 2
     assert set(res.stages) == {"stage1_fusion", "stage2_fusion", "stage1_vision", "stage2_vision", "grid_centre"}
-    assert meta["camera_subsets"] == ["all", "no_cam8"]
-    assert res.joint_sets == ["tc21", "tc16"]
-    for kind in ("sequence", "subject", "seen", "partial", "camera_subset", "grid_centre"):
-        assert res.groups(kind, "stage2_fusion", "tc21"), kind
-    assert set(res.groups("seen", "stage2_fusion")) == {"seen", "unseen"}
-    assert len(res.groups("joint", "stage2_fusion", "tc21")) == 21
-    assert len(res.groups("joint", "stage2_fusion", "tc16")) == 16
-    assert 100 < res.value("grid_centre", "tc21") < 1000
+    assert meta["camera_subsets"] == ["all", "no_cam8"] and list(meta["conditions"]) == names
+    assert res.breakdowns() == ["camera_subset"] and res.joint_sets == ["tc21", "tc16"]
     assert meta["models"]["fusion"]["input_spec"]["resolution"] == 32
-    rows = read_csv(out / "metrics.csv")
-    assert {row["stage"] for row in rows} >= {"stage2_fusion", "grid_centre"}
-    for name in ("per_joint_tc21.png", "per_joint_tc16.png", "skeletons.png", "mcv_slices.png", "report.md",
-                 "predictions.npz"):  # fmt: skip
-        assert (out / name).is_file(), name
-    assert list(out.glob("sequence_*.png"))
     npz = np.load(out / "predictions.npz")
-    assert npz["pred_stage2_fusion"].shape == npz["gt"].shape
-    # the world-frame predictions reproduce the reported error of the "all cameras" subset
-    all_cams = npz["camera_subset"] == "all"
-    e = np.linalg.norm(npz["pred_stage2_fusion"][all_cams] - npz["gt"][all_cams], axis=-1).mean()
-    assert math.isclose(e, res.value("stage2_fusion", "tc21", "mpjpe", "camera_subset", "all"), rel_tol=1e-9)
-    assert np.all(npz["frame"] % 2 == 0)
+    assert npz["pred_stage2_fusion"].shape == npz["gt"].shape and np.all(npz["frame"] % 2 == 0)
+    err = np.linalg.norm(npz["pred_stage2_fusion"] - npz["gt"], axis=-1)
+    pooled = err.mean()
+    by = read_conditions(out / "metrics.json")
+    assert list(by) == names
+    conf = json.loads((out / "confidence.json").read_text())
+    assert list(conf) == names
+    for name, sub in zip(names, ("all", "no_cam8")):
+        rows = npz["camera_subset"] == sub
+        r = by[name]
+        want = err[rows].mean()
+        assert math.isclose(r.value("stage2_fusion", "tc21", "mpjpe"), want, rel_tol=1e-9)
+        assert math.isclose(res.value("stage2_fusion", "tc21", "mpjpe", "camera_subset", sub), want, rel_tol=1e-9)
+        assert r.meta["num_frames"] == rows.sum() == npz["gt"].shape[0] // 2 and r.meta["camera_subsets"] == [sub]
+        for kind in ("sequence", "subject", "seen", "partial"):
+            assert r.groups(kind, "stage2_fusion", "tc21"), kind
+        assert set(r.groups("seen", "stage2_fusion")) == {"seen", "unseen"}
+        assert len(r.groups("joint", "stage2_fusion", "tc21")) == 21
+        assert len(r.groups("joint", "stage2_fusion", "tc16")) == 16
+        assert 100 < r.value("grid_centre", "tc21") < 1000
+        assert f"| stage2_fusion | {want:.1f} |" in printed
+        # confidence statistics of this condition's frames alone
+        st = conf[name]["fusion"]
+        ref = confidence_error_correlation(npz["conf_stage2_fusion"][rows], err[rows])
+        assert st["n"] == err[rows].size and st["spearman"] == pytest.approx(ref["spearman"], abs=1e-12)
+    if not math.isclose(err[npz["camera_subset"] == "all"].mean(), pooled, rel_tol=1e-3):
+        assert f"| stage2_fusion | {pooled:.1f} |" not in printed
+    with pytest.raises(KeyError, match="overall"):
+        res.value("stage2_fusion")  # no pooled overall figure in metrics.json
+    rows = read_csv(out / "metrics.csv")
+    assert {row["condition"] for row in rows} == {"", *names}
+    assert {row["breakdown"] for row in rows if row["condition"] == ""} == {"camera_subset"}
+    for name in names:
+        for tag in ("tc21", "tc16"):
+            assert (out / f"per_joint_{tag}_gt_{name.split()[-1]}.png").is_file()
+    for name in ("skeletons.png", "mcv_slices.png", "report.md", "predictions.npz"):
+        assert (out / name).is_file(), name
+    assert not (out / "per_joint_tc21.png").exists()
+    assert list(out.glob("sequence_*.png"))
 
 
 def test_evaluate_on_a_totalcapture_root_with_two_centring_modes(tiny_run, tmp_path):
@@ -248,8 +279,8 @@ def test_evaluate_cli_reports_bad_arguments(tiny_run, tmp_path, capsys, monkeypa
     _fails(capsys, [junk, shards], str(junk), "safetensors", rc=1)
     a_file = tmp_path / "taken"
     a_file.write_text("x")
-    _fails(capsys, [fusion, shards, "--out", a_file], "out", str(a_file), "not a folder")
-    _fails(capsys, [fusion, shards, "--out", a_file / "sub"], str(a_file), "not a folder")
+    _fails(capsys, [fusion, shards, "--out", a_file], "out", str(a_file), "not a folder", rc=1)  # an output path: 1
+    _fails(capsys, [fusion, shards, "--out", a_file / "sub"], str(a_file), "not a folder", rc=1)
     _fails(capsys, [fusion, root, "--grid-centre", "bogus"], "bogus", "gt_bbox")
     _fails(capsys, [fusion, shards, "--batch-size", "0"], "batch-size")
     _fails(capsys, [fusion, shards, "--stride", "-1"], "stride")

@@ -8,8 +8,9 @@ Three steps, each its own function:
 2. :func:`score` turns them into :class:`deepfuse.metrics.Results`: MPJPE and PA-MPJPE overall,
    per joint, per sequence / action / subject / seen-unseen, full vs partial frames, camera
    subsets and grid-centre modes, for both stages of every model (docs/model.md);
-   :func:`score_by_centre` scores each grid-centring mode on its own frames, which is what the
-   reports show when several modes are compared (one block per mode, never a pooled figure);
+   :func:`score_by_condition` scores each *condition* (a grid-centring mode with a camera
+   subset, :func:`conditions`) on its own frames, which is what the reports show when several
+   modes or subsets are compared (one block per condition, never a figure that pools them);
 3. :func:`write_reports` writes ``metrics.json``, ``metrics.csv``, ``report.md``,
    ``predictions.npz`` and PNG plots (per-joint bars, per-frame error along test sequences with
    partial frames marked, 3D skeletons, MCV slices beside the mattes).
@@ -62,7 +63,11 @@ __all__ = [
     "collect_predictions",
     "score",
     "score_by_centre",
+    "score_by_condition",
+    "conditions",
     "centre_modes",
+    "read_conditions",
+    "comparison_table",
     "format_results",
     "write_reports",
     "configure_parser",
@@ -469,7 +474,13 @@ class Predictions:
     arrays; meta : per-frame lists (``subject`` int, ``sequence``, ``frame``, ``partial``,
     ``seen``, ``grid_centre``, ``camera_subset``, ``source``); methods : ``{model label:
     (stage-1 name, stage-2 name)}``; first : the first frame's volume for the MCV plot;
-    data : one info dict per source; num_frames : frames evaluated (once per camera subset).
+    data : one info dict per source; num_frames : frames evaluated, each once per grid-centring
+    mode (the camera subsets predict the same frames again and are not counted again); subsets :
+    ``{camera subset: its camera numbers (1-based), or None for every camera}`` as
+    :func:`collect_predictions` evaluated them (empty for hand-made predictions).
+
+    Every row belongs to one *condition*, its (``grid_centre``, ``camera_subset``) pair
+    (:func:`conditions`); the reports score each condition on its own rows.
     """
 
     methods: dict[str, tuple[str, str]]
@@ -483,6 +494,7 @@ class Predictions:
     num_frames: int = 0
     #: ``{stage-2 method: [(n, J) arrays]}``: the heatmap confidence of each stage-2 joint
     conf: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    subsets: dict[str, tuple[int, ...] | None] = field(default_factory=dict)
 
     def add(self, preds: Mapping[str, np.ndarray], samples: Sequence[Sample], centers: np.ndarray, mode: str,
             subset: str, source: str, conf: Mapping[str, np.ndarray] | None = None) -> None:  # fmt: skip
@@ -521,11 +533,19 @@ class Predictions:
             out[f"conf_{k}"] = np.concatenate(v)
         return out
 
-    def stage2_confidence(self, method: str) -> tuple[np.ndarray, np.ndarray]:
-        """``(confidence, errors)`` (N, J) of a stage-2 ``method`` over the frames of the first
-        camera subset (errors in mm against the ground truth)."""
+    def stage2_confidence(
+        self, method: str, *, grid_centre: str | None = None, camera_subset: str | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(confidence, errors)`` (N, J) of a stage-2 ``method`` (errors in mm against the
+        ground truth) over the frames of ``camera_subset`` (default: the first camera subset)
+        and, where ``grid_centre`` is given, of that grid-centring mode alone (default: every
+        mode); one condition of :func:`conditions` is ``grid_centre=mode, camera_subset=subset``.
+        A mode or subset that no frame has gives (0, J) arrays."""
         subset = np.asarray(self.meta["camera_subset"])
-        keep = subset == subset[0] if subset.size else np.zeros(0, dtype=bool)
+        want = camera_subset if camera_subset is not None else (subset[0] if subset.size else None)
+        keep = subset == want if subset.size else np.zeros(0, dtype=bool)
+        if grid_centre is not None:
+            keep &= np.asarray(self.meta["grid_centre"]) == grid_centre
         from .metrics import joint_distances
 
         err = joint_distances(np.concatenate(self.pred[method]), np.concatenate(self.gt))
@@ -566,6 +586,7 @@ def collect_predictions(
     names = _method_names(models)
     out = Predictions(names)
     subsets = _parse_subsets(camera_subsets, sources[0].num_cameras or models[0].spec.num_cameras)
+    out.subsets = {k: None if m is None else tuple(int(i) + 1 for i in np.flatnonzero(m)) for k, m in subsets.items()}
     bar = _progress_bar(progress, sum(int(s.info.get("num_frames") or 0) for s in sources))
     first_stage2 = names[models[0].label][1]
     for src in sources:
@@ -622,31 +643,86 @@ def centre_modes(preds: Predictions) -> list[str]:
     return list(dict.fromkeys(preds.meta["grid_centre"]))
 
 
-def score_by_centre(preds: Predictions, *, stride: int = 1, dataset: str | None = "totalcapture") -> dict[str, Any]:
+def conditions(preds: Predictions) -> dict[str, tuple[str, str]]:
+    """``{name: (grid-centring mode, camera subset)}``: the *conditions* of the collected frames
+    (each frame is predicted once per condition), in the order they were evaluated (the modes in
+    the order ``center`` gives them, within each mode the camera subsets in their order).
+
+    A condition is named by its mode alone (``"hull"``) when every frame was evaluated with one
+    camera subset, else ``"<mode>, cameras <subset>"`` (``"hull, cameras all"``,
+    ``"hull, cameras odd"``): the keys of :func:`score_by_condition`, ``EvalReport.by_condition``,
+    the blocks of ``report.md`` and the ``conditions`` of ``metrics.json``."""
+    pairs = list(dict.fromkeys(zip(map(str, preds.meta["grid_centre"]), map(str, preds.meta["camera_subset"]))))
+    several = len({sub for _, sub in pairs}) > 1
+    return {(f"{mode}, cameras {sub}" if several else mode): (mode, sub) for mode, sub in pairs}
+
+
+def _score_rows(preds: Predictions, keep: np.ndarray, stride: int, dataset: str | None,
+                arrays: tuple[dict[str, np.ndarray], np.ndarray] | None = None) -> Any:  # fmt: skip
+    """:class:`deepfuse.metrics.Results` of the frames ``keep`` (a boolean row mask) alone, as
+    if they had been evaluated by themselves; ``arrays``: the concatenated ``(pred, gt)``."""
+    from .metrics import Evaluator
+
+    pred, gt = arrays or ({k: np.concatenate(v) for k, v in preds.pred.items()}, np.concatenate(preds.gt))
+    idx = np.flatnonzero(keep)
+    cols = ("subject", "sequence", "frame", "partial", "seen", "grid_centre", "camera_subset")
+    ev = Evaluator(dataset=dataset, stride=int(stride))
+    ev.add({k: v[idx] for k, v in pred.items()}, gt[idx], {k: [preds.meta[k][i] for i in idx] for k in cols})
+    return ev.result()
+
+
+def score_by_condition(preds: Predictions, *, stride: int = 1, dataset: str | None = "totalcapture") -> dict[str, Any]:
+    """``{condition: Results}`` (names as :func:`conditions` gives them, in its order): each
+    (grid-centring mode, camera subset) scored on its own frames alone, as if it had been
+    evaluated by itself (overall rows, breakdowns, per-joint errors and frame counts of that
+    condition only; their meta adds ``condition``, the name, and ``subset_cameras``, the
+    subset's camera numbers, ``"all"`` or None where :attr:`Predictions.subsets` does not
+    record them). With one condition: ``{name: score(preds)}``.
+
+    :func:`score` pools the conditions (its ``grid_centre`` and ``camera_subset`` breakdowns
+    compare them): an overall figure over several would mix, say, an 8-camera and a 4-camera
+    system, or two centrings, and count each frame once per condition; the reports show these
+    results instead."""
+    conds = conditions(preds)
+    if len(conds) <= 1:
+        res = score(preds, stride=stride, dataset=dataset)
+        return {next(iter(conds)) if conds else str(res.meta.get("grid_centre")): res}
+    grid, cams = np.asarray(preds.meta["grid_centre"]), np.asarray(preds.meta["camera_subset"])
+    arrays = ({k: np.concatenate(v) for k, v in preds.pred.items()}, np.concatenate(preds.gt))
+    return {name: _score_rows(preds, (grid == mode) & (cams == sub), stride, dataset, arrays).with_meta(
+                condition=name, subset_cameras=_subset_cameras(preds, sub))
+            for name, (mode, sub) in conds.items()}  # fmt: skip
+
+
+def score_by_centre(
+    preds: Predictions, *, stride: int = 1, dataset: str | None = "totalcapture", camera_subset: str | None = None
+) -> dict[str, Any]:
     """``{grid-centring mode: Results}``: each mode scored on its own frames alone, as if it had
     been evaluated by itself (overall rows, breakdowns, per-joint errors and frame counts of that
-    mode only), in the order of :func:`centre_modes`. With one mode: ``{mode: score(preds)}``.
+    mode only), in the order of :func:`centre_modes`. With one mode and one camera subset:
+    ``{mode: score(preds)}``.
 
-    :func:`score` pools the modes (its ``grid_centre`` breakdown compares them); an overall
+    With several camera subsets, each mode's frames of ``camera_subset`` alone (default: the
+    first subset, ``all`` from the command line), never pooled over subsets; every (mode,
+    subset) pair is in :func:`score_by_condition`. An unknown ``camera_subset`` is an
+    :class:`~deepfuse.errors.ArgumentError` naming the ones evaluated.
+
+    :func:`score` pools the modes (its ``grid_centre`` breakdown compares them): an overall
     figure over several centrings mixes them and counts each frame once per mode, so reports show
     these per-mode results instead."""
     modes = centre_modes(preds)
-    if len(modes) <= 1:
+    subsets = list(dict.fromkeys(map(str, preds.meta["camera_subset"])))
+    if camera_subset is not None and str(camera_subset) not in subsets:
+        raise ArgumentError(
+            f"camera_subset: {camera_subset!r} was not evaluated (have: {', '.join(subsets) or 'none'})"
+        )
+    if len(modes) <= 1 and len(subsets) <= 1:
         res = score(preds, stride=stride, dataset=dataset)
         return {modes[0] if modes else str(res.meta.get("grid_centre")): res}
-    from .metrics import Evaluator
-
-    grid = np.asarray(preds.meta["grid_centre"])
-    pred = {k: np.concatenate(v) for k, v in preds.pred.items()}
-    gt = np.concatenate(preds.gt)
-    cols = ("subject", "sequence", "frame", "partial", "seen", "grid_centre", "camera_subset")
-    out = {}
-    for mode in modes:
-        idx = np.flatnonzero(grid == mode)
-        ev = Evaluator(dataset=dataset, stride=int(stride))
-        ev.add({k: v[idx] for k, v in pred.items()}, gt[idx], {k: [preds.meta[k][i] for i in idx] for k in cols})
-        out[mode] = ev.result()
-    return out
+    sub = str(camera_subset) if camera_subset is not None else subsets[0]
+    grid, cams = np.asarray(preds.meta["grid_centre"]), np.asarray(preds.meta["camera_subset"])
+    arrays = ({k: np.concatenate(v) for k, v in preds.pred.items()}, np.concatenate(preds.gt))
+    return {mode: _score_rows(preds, (grid == mode) & (cams == sub), stride, dataset, arrays) for mode in modes}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -691,85 +767,222 @@ def _check_mattes_root(mattes_root: Any) -> Path | None:
 
 
 def _output_folder(out_dir: Any, models: Sequence[Any]) -> Path:
-    """The report folder (default ``<first weights' folder>/eval``); an error if it is a file."""
+    """The report folder (default ``<first weights' folder>/eval``);
+    :class:`~deepfuse.errors.OutputPathError` naming ``out`` if it or a parent is a file or no file
+    can be made there (checked before the evaluation: :func:`deepfuse._atomic.check_folder_target`)."""
+    from ._atomic import check_folder_target
+
     if out_dir is None:
         out_dir = (Path(models[0].path).parent if models[0].path else Path("runs")) / "eval"
-    out = Path(out_dir)
-    for p in (out, *out.parents):
-        if p.exists() and not p.is_dir():
-            raise ArgumentError(f"out: {p} is a file, not a folder")
-    return out
+    return check_folder_target(out_dir, "out", writable=True)
 
 
-def format_results(results: Any, by_centre: Mapping[str, Any] | None = None, *, groups: bool = True) -> str:
+def _several_subsets(by_condition: Mapping[str, Any]) -> bool:
+    """Whether the per-condition results come from more than one camera subset."""
+    subs = {tuple(r.meta.get("camera_subsets") or ()) for r in by_condition.values()}
+    return len(subs) > 1
+
+
+def _condition_title(name: str, res: Any, several_subsets: bool) -> str:
+    """A block's heading: ``Grid centre hull`` (one camera subset) or ``Grid centre hull,
+    cameras odd (1,3,5,7)`` (the subset's camera numbers where they are known)."""
+    if not several_subsets:
+        return f"Grid centre {res.meta.get('grid_centre', name)}"
+    subs = res.meta.get("camera_subsets") or []
+    sub = subs[0] if len(subs) == 1 else name
+    cams = res.meta.get("subset_cameras")
+    nums = (
+        f" ({','.join(map(str, cams))})"
+        if isinstance(cams, list)
+        else (" (every camera)" if cams == "all" and sub != "all" else "")
+    )
+    return f"Grid centre {res.meta.get('grid_centre', '?')}, cameras {sub}{nums}"
+
+
+def format_results(results: Any, by_condition: Mapping[str, Any] | None = None, *, groups: bool = True) -> str:
     """The Markdown tables of an evaluation (:func:`deepfuse.metrics.format_table`): of
-    ``results`` when there is one grid-centring mode; with several (``by_centre``, from
-    :func:`score_by_centre`), a side-by-side table of the overall errors per mode (with
-    ``groups``), then one block per mode, each with its own header line (frames of that mode),
-    overall tables and (with ``groups``) breakdowns: never a figure that mixes the centrings."""
+    ``results`` when there is one condition (one grid-centring mode, one camera subset); with
+    several (``by_condition``, from :func:`score_by_condition`, or :func:`score_by_centre`'s
+    ``{mode: Results}``), a side-by-side table of the overall errors per condition (with
+    ``groups``), then one block per condition, each with its own header line (frames, centring
+    and cameras of that condition), overall tables and (with ``groups``) breakdowns: never a
+    figure that mixes centrings or camera subsets. ``results`` is then not shown (the pooled
+    :func:`score` of several conditions would mix them)."""
     from .metrics import format_table
 
-    if not by_centre or len(by_centre) < 2:
+    if not by_condition or len(by_condition) < 2:
         return format_table(results, groups=groups, per_joint=False)
-    modes = list(by_centre)
-    first = by_centre[modes[0]]
-    head = (f"Grid centres: **{', '.join(modes)}**, each scored on its own (the same "
-            f"{first.meta.get('num_frames', '?')} frames centred {len(modes)} ways): one block per centring below\n")  # fmt: skip
+    names = list(by_condition)
+    first = by_condition[names[0]]
+    several = _several_subsets(by_condition)
+    n = first.meta.get("num_frames", "?")
+    if several:
+        head = (f"Conditions (grid centre, camera subset): **{'; '.join(names)}**, each scored on its own (the same "
+                f"{n} frames evaluated {len(names)} ways): one block per condition below\n")  # fmt: skip
+    else:
+        head = (f"Grid centres: **{', '.join(names)}**, each scored on its own (the same "
+                f"{n} frames centred {len(names)} ways): one block per centring below\n")  # fmt: skip
     parts = [head]
     if groups:
-        parts.append("\n" + _centre_table(by_centre) + "\n")
-    for mode, res in by_centre.items():
-        parts.append(f"\n## Grid centre {mode}\n\n" + format_table(res, groups=groups, per_joint=False))
+        parts.append("\n" + _centre_table(by_condition, title="condition" if several else "grid centre") + "\n")
+    for name, res in by_condition.items():
+        parts.append(
+            f"\n## {_condition_title(name, res, several)}\n\n" + format_table(res, groups=groups, per_joint=False)
+        )
     return "".join(parts)
 
 
-def _centre_table(by_centre: Mapping[str, Any], precision: int = 1) -> str:
-    """``### Overall by grid centre``: rows method x metric x joint set, a column per mode (its
+def _centre_table(by_condition: Mapping[str, Any], precision: int = 1, title: str = "grid centre") -> str:
+    """``### Overall by <title>``: rows method x metric x joint set, a column per condition (its
     frame count in the header)."""
     from .metrics import METRICS
 
     labels = {"mpjpe": "MPJPE", "pa_mpjpe": "PA-MPJPE"}
-    res0 = next(iter(by_centre.values()))
-    cols = [f"{mode} (n={res.meta.get('num_frames', '?')})" for mode, res in by_centre.items()]
-    lines = ["### Overall by grid centre", "", "| method | metric | joints | " + " | ".join(cols) + " |",
+    res0 = next(iter(by_condition.values()))
+    cols = [f"{name} (n={res.meta.get('num_frames', '?')})" for name, res in by_condition.items()]
+    lines = [f"### Overall by {title}", "", "| method | metric | joints | " + " | ".join(cols) + " |",
              "|---|---|---|" + "---:|" * len(cols)]  # fmt: skip
     for m in res0.stages:
         for mt in METRICS:
             for js in res0.joint_sets:
                 cells = []
-                for res in by_centre.values():
+                for res in by_condition.values():
                     row = res.get(m, js, mt) if m in res.stages else None
                     cells.append("-" if row is None or row.value is None else f"{row.value:.{precision}f}")
                 lines.append(f"| {m} | {labels.get(mt, mt)} | {js} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
+#: The breakdowns of the pooled :func:`score` that compare conditions (kept in ``metrics.json``
+#: when there are several; every other row of the pooled table mixes them).
+_COMPARISON_KINDS = ("grid_centre", "camera_subset")
+
+
+def comparison_table(results: Any, conds: Mapping[str, tuple[str, str]]) -> Any:
+    """What ``metrics.json`` and ``EvalReport.results`` hold when there are several conditions
+    ``conds`` (:func:`conditions`): the rows of the pooled ``results`` (:func:`score`) of its
+    ``grid_centre`` and ``camera_subset`` breakdowns that have more than one group (the
+    figures that compare the conditions), no overall, per-joint or other breakdown row (each
+    of those would pool them); its meta adds ``conditions``: ``{name: {"grid_centre",
+    "camera_subset"}}``. One condition: ``results`` itself."""
+    from .metrics import Results
+
+    if len(conds) < 2:
+        return results
+    kinds = [k for k in _COMPARISON_KINDS if len(results.groups(k)) > 1]
+    rows = tuple(r for r in results.rows if r.breakdown in kinds)
+    meta = {**results.meta, "conditions": {n: {"grid_centre": m, "camera_subset": c} for n, (m, c) in conds.items()}}
+    return Results(rows, meta)
+
+
+def _condition_slug(name: str, res: Any, several_subsets: bool) -> str:
+    """The file-name part of a condition: its mode (one camera subset) or ``<mode>_<subset>``
+    (:func:`_safe_name`)."""
+    mode = str(res.meta.get("grid_centre", name))
+    subs = res.meta.get("camera_subsets") or [name]
+    return _safe_name(f"{mode}_{subs[0]}" if several_subsets else mode)
+
+
+def _slugs(by_condition: Mapping[str, Any]) -> dict[str, str]:
+    """``{condition: file-name part}``, distinct (a clash gets ``_2``, ``_3``, ...)."""
+    several = _several_subsets(by_condition)
+    out: dict[str, str] = {}
+    for name, res in by_condition.items():
+        base = slug = _condition_slug(name, res, several)
+        k = 1
+        while slug in out.values():
+            k += 1
+            slug = f"{base}_{k}"
+        out[name] = slug
+    return out
+
+
+def _write_metrics(results: Any, by_condition: Mapping[str, Any] | None, out: Path) -> dict[str, str]:
+    """``metrics.json`` and ``metrics.csv``: ``results`` as they are (one condition), or (several,
+    ``results`` being :func:`comparison_table`'s) its rows plus one table per condition:
+    ``metrics.json`` gets ``"conditions": {name: <results table>}`` beside its own ``meta`` /
+    ``columns`` / ``rows``, ``metrics.csv`` a first column ``condition`` (empty on the rows that
+    compare conditions)."""
+    import csv
+    import io
+    import json
+
+    from ._atomic import atomic_write_bytes
+    from .metrics import RESULT_COLUMNS, result_rows, write_csv, write_json
+
+    if not by_condition or len(by_condition) < 2:
+        return {"json": str(write_json(results, out / "metrics.json")),
+                "csv": str(write_csv(results, out / "metrics.csv"))}  # fmt: skip
+    d = {**results.to_dict(), "conditions": {n: r.to_dict() for n, r in by_condition.items()}}
+    files = {"json": str(atomic_write_bytes(out / "metrics.json",
+                                            (json.dumps(d, indent=2, allow_nan=False) + "\n").encode("utf-8")))}  # fmt: skip
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=["condition", *RESULT_COLUMNS], lineterminator="\n")
+    w.writeheader()
+    for name, res in [("", results), *by_condition.items()]:
+        for r in result_rows(res):
+            v = r["value"]
+            w.writerow({"condition": name, **r, "value": repr(float(v)) if v is not None else ""})
+    files["csv"] = str(atomic_write_bytes(out / "metrics.csv", buf.getvalue().encode("utf-8")))
+    return files
+
+
+def read_conditions(path: str | os.PathLike) -> dict[str, Any]:
+    """``{condition: Results}`` of a ``metrics.json`` that ``deepfuse evaluate`` wrote: its
+    ``conditions`` (several conditions, see :func:`comparison_table`), else ``{its grid-centring
+    mode: the table}``. :class:`~deepfuse.errors.FormatError` naming the file for anything else."""
+    import json
+
+    from .metrics import Results, read_json
+
+    res = read_json(path)  # the checks of a results table, naming the file
+    with open(path, "rb") as fh:
+        d = json.loads(fh.read().decode("utf-8"))
+    conds = d.get("conditions")
+    if conds is None:
+        return {str(res.meta.get("grid_centre", "unspecified")): res}
+    if not isinstance(conds, Mapping):
+        raise FormatError(f"'conditions' must be an object of results tables, got {type(conds).__name__}", path)
+    out = {}
+    for name, t in conds.items():
+        try:
+            out[str(name)] = Results.from_dict(t)
+        except FormatError as exc:
+            raise FormatError(f"conditions[{name!r}]: {exc}", path) from exc
+    return out
+
+
 def write_reports(results: Any, preds: Predictions, models: Sequence[Any], out: Path, *, plots: bool = True,
                   mattes_root: Any = None, max_sequence_plots: int = 3, render: bool = False,
-                  render_cameras: Sequence[int] | None = None,
-                  by_centre: Mapping[str, Any] | None = None) -> dict[str, str]:  # fmt: skip
+                  render_cameras: Sequence[int] | None = None, by_centre: Mapping[str, Any] | None = None,
+                  by_condition: Mapping[str, Any] | None = None) -> dict[str, str]:  # fmt: skip
     """Write ``metrics.json``, ``metrics.csv``, ``report.md``, ``predictions.npz`` and (with
     ``plots``) the PNG figures into ``out``. Returns ``{name: path}``; a failing plot is logged
     and recorded as ``files["plots_error"]``, never losing the numbers.
 
-    by_centre : ``{mode: Results}`` (:func:`score_by_centre`; default: computed from ``preds``
-        when they hold several grid-centring modes). With several modes ``report.md`` has one
-        block per mode (:func:`format_results`) and the per-joint figures are drawn per mode,
-        ``per_joint_<joint set>_<mode>.png``; ``metrics.json`` / ``.csv`` hold ``results``, whose
-        ``grid_centre`` breakdown compares the modes."""
-    from .metrics import write_csv, write_json
-
-    if by_centre is None and len(centre_modes(preds)) > 1:
-        by_centre = score_by_centre(preds, stride=int(results.meta.get("stride", 1)),
-                                    dataset=results.meta.get("dataset"))  # fmt: skip
+    results : :func:`score` of ``preds``. by_condition : ``{condition: Results}``
+        (:func:`score_by_condition`; default: computed from ``preds`` when they hold several
+        conditions, i.e. grid-centring modes and/or camera subsets; ``by_centre``, the older
+        name, is taken for it where ``preds`` hold one camera subset). With one condition the
+        files hold ``results``. With several, nothing pools them: ``report.md`` has one block
+        per condition (:func:`format_results`), the per-joint figures are drawn per condition,
+        ``per_joint_<joint set>_<mode>.png`` (one camera subset) or
+        ``per_joint_<joint set>_<mode>_<subset>.png``, and ``metrics.json`` / ``.csv`` hold
+        :func:`comparison_table` (the ``grid_centre`` / ``camera_subset`` breakdowns comparing
+        them) plus every condition's own table (:func:`read_conditions` reads them back)."""
+    conds = conditions(preds)
+    if by_condition is None and by_centre is not None and len({s for _, s in conds.values()}) <= 1:
+        by_condition = by_centre
+    if by_condition is None and len(conds) > 1:
+        by_condition = score_by_condition(preds, stride=int(results.meta.get("stride", 1)),
+                                          dataset=results.meta.get("dataset"))  # fmt: skip
+    several = by_condition is not None and len(by_condition) > 1
+    table = comparison_table(results, conds) if several else results
     out.mkdir(parents=True, exist_ok=True)
-    files = {
-        "json": str(write_json(results, out / "metrics.json")),
-        "csv": str(write_csv(results, out / "metrics.csv")),
-    }
+    files = _write_metrics(table, by_condition if several else None, out)
     data = ", ".join(d["path"] for d in preds.data)
     text = (f"# Evaluation\n\nModels: {', '.join(f'{m.label} ({m.path})' for m in models)}\n\nData: {data}\n\n"
-            f"{format_results(results, by_centre)}")  # fmt: skip
+            f"{format_results(results, by_condition)}")  # fmt: skip
     files["report"] = str(_write_text(out / "report.md", text))
     # Any values: numpy >= 2.1 types ``**kwds`` beside its ``allow_pickle: bool`` keyword, which must not be
     # passed (before 2.1 it would be stored as one more array)
@@ -777,9 +990,9 @@ def write_reports(results: Any, preds: Predictions, models: Sequence[Any], out: 
     np.savez_compressed(out / "predictions.npz", **arrays)
     files["predictions"] = str(out / "predictions.npz")
     if plots:
-        per_mode = by_centre if by_centre and len(by_centre) > 1 else None
+        per = by_condition if several else None
         _optional(files, "plots",
-                  lambda: _plots(results, arrays, preds, out, mattes_root, max_sequence_plots, per_mode))  # fmt: skip
+                  lambda: _plots(results, arrays, preds, out, mattes_root, max_sequence_plots, per))  # fmt: skip
     if render:
         _optional(files, "render",
                   lambda: _render_videos(arrays, preds, out, mattes_root, render_cameras, max_sequence_plots))  # fmt: skip
@@ -913,22 +1126,28 @@ def _plot_mcv(first: dict, mattes_root: Any, out: Path) -> dict[str, str]:
 
 
 def _plots(results: Any, arrays: dict, preds: Predictions, out: Path, mattes_root: Any, max_seq: int,
-           by_centre: Mapping[str, Any] | None = None) -> dict:  # fmt: skip
-    """The PNG figures. ``by_centre`` (several grid-centring modes): the per-joint bars per mode,
-    ``per_joint_<joint set>_<mode>.png``, each from that mode's frames alone."""
+           by_condition: Mapping[str, Any] | None = None) -> dict:  # fmt: skip
+    """The PNG figures. ``by_condition`` (several conditions): the per-joint bars per condition,
+    ``per_joint_<joint set>_<mode>.png`` (one camera subset) or
+    ``per_joint_<joint set>_<mode>_<subset>.png``, each from that condition's frames alone."""
     from .plots import plot_per_joint_errors
 
     names = preds.methods
     methods = [m for pair in names.values() for m in pair]
     files = {}
+    slugs = _slugs(by_condition) if by_condition else {}
+    several = by_condition is not None and _several_subsets(by_condition)
     for js in results.joint_sets:
-        if not by_centre:
+        if not by_condition:
             p = plot_per_joint_errors(results, out / f"per_joint_{js}.png", joint_set=js, methods=methods)
             files[f"per_joint_{js}"] = str(p)
             continue
-        for mode, res in by_centre.items():
-            p = plot_per_joint_errors(res, out / f"per_joint_{js}_{mode}.png", joint_set=js, methods=methods)
-            files[f"per_joint_{js}_{mode}"] = str(p)
+        for name, res in by_condition.items():
+            title = (f"MPJPE per joint ({js}), {_condition_title(name, res, True).replace('Grid centre', 'grid centre:')}"
+                     if several else None)  # fmt: skip
+            p = plot_per_joint_errors(res, out / f"per_joint_{js}_{slugs[name]}.png", joint_set=js, methods=methods,
+                                      title=title)  # fmt: skip
+            files[f"per_joint_{js}_{slugs[name]}"] = str(p)
     series = methods[:1] + [n2 for _, n2 in names.values()] if len(names) > 1 else methods
     seq_files, seqs = _plot_sequences(arrays, series, out, max_seq)
     files.update(seq_files)
@@ -947,9 +1166,11 @@ def _plots(results: Any, arrays: dict, preds: Predictions, out: Path, mattes_roo
 @dataclass
 class EvalReport:
     """What :func:`evaluate_weights` returns: ``results`` (:class:`deepfuse.metrics.Results`,
-    every grid-centring mode pooled, with a ``grid_centre`` breakdown), ``files`` (``{name:
-    path}``), ``num_frames`` (frames predicted: each frame once per grid-centring mode) and
-    ``seconds`` (wall time)."""
+    what ``metrics.json`` holds: with one condition its whole table; with several grid-centring
+    modes and/or camera subsets only the ``grid_centre`` / ``camera_subset`` breakdowns that
+    compare them, :func:`comparison_table`, no pooled overall row), ``files`` (``{name: path}``),
+    ``num_frames`` (frames predicted: each frame once per grid-centring mode; the camera subsets
+    predict the same frames again) and ``seconds`` (wall time)."""
 
     results: Any
     files: dict[str, str]
@@ -957,12 +1178,22 @@ class EvalReport:
     seconds: float
     #: Human3.6M data: ``{method: {"p1/h36m17": ProtocolTable, ...}}`` (:mod:`deepfuse.h36m_protocols`)
     protocols: dict | None = None
-    #: ``{model label: statistics}`` of :func:`confidence_report` (also ``confidence.json``)
+    #: what ``confidence.json`` holds (:func:`confidence_report`): ``{model label: statistics}``
+    #: with one condition, ``{condition: {model label: statistics}}`` with several
     confidence: dict | None = None
     #: ``{grid-centring mode: Results}`` of that mode's frames alone (:func:`score_by_centre`), in
     #: the order evaluated; one mode: ``{mode: results}``. ``by_centre["hull"].value("stage2")`` is
-    #: the overall MPJPE of hull centring.
+    #: the overall MPJPE of hull centring. With several camera subsets: of the first subset's
+    #: frames (``all`` from the command line); every subset is in ``by_condition``.
     by_centre: dict[str, Any] = field(default_factory=dict)
+    #: ``{condition: Results}`` of each (grid-centring mode, camera subset)'s frames alone
+    #: (:func:`score_by_condition`; names as :func:`conditions` gives them: ``"hull"`` with one
+    #: camera subset, ``"hull, cameras odd"`` with several), in the order evaluated; the blocks of
+    #: ``report.md`` and the printed tables. Empty: ``by_centre`` stands for it.
+    by_condition: dict[str, Any] = field(default_factory=dict)
+    #: ``{condition: {model label: statistics}}`` (:func:`confidence_by_condition`): each model's
+    #: confidence against its error on each condition's frames alone
+    confidence_by_condition: dict[str, dict] = field(default_factory=dict)
 
     @property
     def centre_modes(self) -> list[str]:
@@ -970,8 +1201,14 @@ class EvalReport:
         return list(self.by_centre) or list(self.results.meta.get("grid_centre_modes") or [])
 
     @property
+    def conditions(self) -> list[str]:
+        """The conditions evaluated, in order (``by_condition``'s keys, else ``by_centre``'s)."""
+        return list(self.by_condition or self.by_centre)
+
+    @property
     def frames_per_centre(self) -> int:
-        """Frames evaluated per grid-centring mode (``num_frames`` over the number of modes)."""
+        """Frames evaluated per grid-centring mode (``num_frames`` over the number of modes), which
+        is also the number of frames of each condition."""
         return self.num_frames // max(len(self.centre_modes), 1)
 
     @property
@@ -1018,11 +1255,8 @@ def evaluate_weights(
         folder named twice, however spelled). center : the centring mode(s), ``hull``, ``gt`` or
         ``gt_bbox`` (TotalCapture roots also ``previous``; default ``"hull"``, shards: the
         centring they were converted with); shards keep the mattes and are voxelised again
-        around each centre. Several modes (``"hull,gt"``) are each scored on their own
-        (``EvalReport.by_centre``; ``report.md`` and the printed tables have one block per mode,
-        the per-joint figures are ``per_joint_<joint set>_<mode>.png``); ``EvalReport.results``
-        and ``metrics.json`` pool them, with the per-mode figures in their ``grid_centre``
-        breakdown.
+        around each centre. Several modes (``"hull,gt"``) are each scored on their own (see
+        *conditions* below).
     mattes_root : the TotalCapture root whose mattes the MCV plot and the videos show (default:
         the data's own root, as recorded in the shards); checked before any evaluation
         (FileNotFoundError when missing, FormatError for a file or a folder that is no such root).
@@ -1030,6 +1264,15 @@ def evaluate_weights(
         ``render_cameras``, 1-based, default 4 spread evenly) for up to ``max_sequence_plots`` sequences.
     camera_subsets : ``{name: [camera numbers]}`` or ``["name=1,2,3", ...]``: frames are evaluated
         once per subset with the other cameras' channels zeroed. Default: all cameras.
+    conditions : every (grid-centring mode, camera subset) pair is a condition
+        (:func:`conditions`; named by the mode alone, ``"hull"``, with one camera subset, else
+        ``"hull, cameras odd"``), each scored on its own frames and never pooled with another:
+        ``EvalReport.by_condition`` (and ``by_centre``, per mode, of the first subset), one
+        block per condition in ``report.md`` and the printed tables, per-joint figures
+        ``per_joint_<joint set>_<mode>[_<subset>].png``, ``confidence.json`` per condition;
+        ``metrics.json`` / ``.csv`` (and ``EvalReport.results``) then hold each condition's
+        table and, pooled, only the ``grid_centre`` / ``camera_subset`` breakdowns that compare
+        them (:func:`comparison_table`). With one condition every output is a single table.
     selection : :class:`Selection` fields (``split``, ``subjects``, ``sequences``, ``stride``,
         ``max_frames``, ``batch_size``). Bad arguments raise :class:`~deepfuse.errors.DeepfuseError`
         subclasses (or ``FileNotFoundError``) before any frame is processed; a selection that
@@ -1105,56 +1348,107 @@ def _evaluate_weights(weights: Any, data: Any, *, out_dir: Any, label: str | Non
         data=preds.data, seconds=seconds,
         grid_centre_note="the grid centre of every frame is in the grid_centre breakdown; 'gt' uses ground truth (reproduction only)",
     )  # fmt: skip
-    evaluated = centre_modes(preds)
-    if len(evaluated) > 1:
-        per_mode = score_by_centre(preds, stride=sel.stride, dataset=results.meta.get("dataset"))
-        by_centre = {k: r.with_meta(**{m: results.meta[m] for m in ("models", "data", "seconds")})
-                     for k, r in per_mode.items()}  # fmt: skip
+    conds = conditions(preds)
+    shared = {m: results.meta[m] for m in ("models", "data", "seconds")}
+    if len(conds) > 1:
+        subsets = {s for _, s in conds.values()}
+        per = score_by_condition(preds, stride=sel.stride, dataset=results.meta.get("dataset"))
+        by_condition = {k: r.with_meta(**shared) for k, r in per.items()}
+        first = next(iter(conds.values()))[1]
+        by_centre = ({conds[k][0]: r for k, r in by_condition.items() if conds[k][1] == first} if len(subsets) > 1
+                     else dict(by_condition))  # fmt: skip
     else:
-        by_centre = {evaluated[0]: results}
+        by_condition = {next(iter(conds)): results}
+        by_centre = dict(by_condition)
     files = write_reports(results, preds, models, out, plots=plots, mattes_root=mattes_root,
                           max_sequence_plots=max_sequence_plots, render=render, render_cameras=render_cameras,
-                          by_centre=by_centre)  # fmt: skip
+                          by_condition=by_condition)  # fmt: skip
     if tables is not None:
         files.update(_write_protocols(tables, out))
-    conf = confidence_report(preds, models)
+    conf_by = confidence_by_condition(preds, models)
+    conf = _confidence_file(conf_by)
     from ._atomic import atomic_write_json
 
     files["confidence"] = str(atomic_write_json(out / "confidence.json", conf, indent=1))
     if plots:
         _optional(files, "confidence_plots", lambda: _confidence_plots(preds, models, out))
-    return EvalReport(results, files, preds.num_frames, seconds, tables, conf, by_centre)
+    report = results if len(conds) < 2 else comparison_table(results, conds)
+    return EvalReport(report, files, preds.num_frames, seconds, tables, conf, by_centre, by_condition, conf_by)
+
+
+def _subset_cameras(preds: Predictions, subset: str) -> list[int] | str | None:
+    """The camera numbers of ``subset`` as recorded (``"all"`` for every camera, None unknown)."""
+    if subset not in preds.subsets:
+        return None
+    cams = preds.subsets[subset]
+    return "all" if cams is None else list(cams)
 
 
 def _confidence_plots(preds: Predictions, models: Sequence[Any], out: Path) -> dict[str, str]:
-    """``expected_vs_error_<label>.png`` for each model with a confidence calibration."""
+    """``expected_vs_error_<label>.png`` for each model with a confidence calibration (several
+    conditions: ``expected_vs_error_<label>_<condition>.png``, one per condition, each of its
+    own frames)."""
     from .confidence import plot_expected_error
 
+    conds = conditions(preds)
+    several_subsets = len({s for _, s in conds.values()}) > 1
+    slug = {n: n if not several_subsets else f"{m}_{s}" for n, (m, s) in conds.items()}
     files = {}
     for m in models:
         if m.confidence_calibration is None:
             continue
-        c, e = preds.stage2_confidence(preds.methods[m.label][1])
-        if c.shape[0] >= 3:
-            modes = centre_modes(preds)
-            n = f"{c.shape[0]} frames" if len(modes) < 2 else (
-                f"{c.shape[0] // len(modes)} frames x {len(modes)} grid centrings")  # fmt: skip
-            p = plot_expected_error(m.confidence_calibration.expected_error(c), e, out / f"expected_vs_error_{m.label}.png",
-                                    title=f"{m.label}: stage-2 joint error vs expected error ({n})")  # fmt: skip
-            files[f"expected_vs_error_{m.label}"] = str(p)
+        for name, (mode, sub) in conds.items():
+            c, e = preds.stage2_confidence(preds.methods[m.label][1], grid_centre=mode, camera_subset=sub)
+            if c.shape[0] < 3:
+                continue
+            key = (
+                f"expected_vs_error_{m.label}"
+                if len(conds) < 2
+                else _safe_name(f"expected_vs_error_{m.label}_{slug[name]}")
+            )
+            where = "" if len(conds) < 2 else f", {name}"
+            p = plot_expected_error(m.confidence_calibration.expected_error(c), e, out / f"{key}.png",
+                                    title=f"{m.label}: stage-2 joint error vs expected error ({c.shape[0]} frames{where})")  # fmt: skip
+            files[key] = str(p)
     return files
 
 
-def confidence_report(preds: Predictions, models: Sequence[Any]) -> dict[str, dict]:
-    """Per model, how its stage-2 confidence goes with the error on the evaluated frames (first
-    camera subset): :func:`~deepfuse.confidence.confidence_error_correlation` and, for weights
-    with a confidence calibration, ``expected_error``
-    (:func:`~deepfuse.confidence.expected_error_stats`)."""
+def _safe_name(name: str) -> str:
+    """``name`` with anything but letters, digits, ``_``, ``-`` and ``.`` made ``_`` (a file name)."""
+    import re
+
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
+
+
+def confidence_by_condition(preds: Predictions, models: Sequence[Any]) -> dict[str, dict[str, dict]]:
+    """``{condition: {model label: statistics}}``: :func:`confidence_report` of each condition
+    (:func:`conditions`: grid-centring mode and camera subset) on its own frames alone."""
+    return {name: confidence_report(preds, models, grid_centre=mode, camera_subset=sub)
+            for name, (mode, sub) in conditions(preds).items()}  # fmt: skip
+
+
+def _confidence_file(by_condition: Mapping[str, dict]) -> dict:
+    """What ``confidence.json`` holds: ``{model label: statistics}`` (one condition) or
+    ``{condition: {model label: statistics}}`` (several), never statistics of pooled conditions."""
+    if len(by_condition) == 1:
+        return next(iter(by_condition.values()))
+    return dict(by_condition)
+
+
+def confidence_report(
+    preds: Predictions, models: Sequence[Any], *, grid_centre: str | None = None, camera_subset: str | None = None
+) -> dict[str, dict]:
+    """Per model, how its stage-2 confidence goes with the error on the evaluated frames:
+    :func:`~deepfuse.confidence.confidence_error_correlation` and, for weights with a confidence
+    calibration, ``expected_error`` (:func:`~deepfuse.confidence.expected_error_stats`). The
+    frames: those of ``camera_subset`` (default: the first subset) and ``grid_centre`` (default:
+    every mode); :func:`confidence_by_condition` takes each condition alone, as ``deepfuse
+    evaluate`` does. A model with fewer than 3 such frames is left out."""
     from . import confidence as cf
 
     out: dict[str, dict] = {}
     for m in models:
-        c, e = preds.stage2_confidence(preds.methods[m.label][1])
+        c, e = preds.stage2_confidence(preds.methods[m.label][1], grid_centre=grid_centre, camera_subset=camera_subset)
         if c.shape[0] < 3:
             continue
         st: dict[str, Any] = cf.confidence_error_correlation(c, e)  # + the calibration entries
@@ -1239,21 +1533,28 @@ def run_cli(args: argparse.Namespace) -> int:
         root_relative=getattr(args, "root_relative", False),
     )  # fmt: skip
 
-    print(format_results(report.results, report.by_centre, groups=False))
+    per = report.by_condition or report.by_centre
+    print(format_results(report.results if len(per) < 2 else next(iter(per.values())), per, groups=False))
     if report.protocols:
         from .h36m_protocols import format_tables
 
         print(format_tables({m: t for m, t in report.protocols.items() if m == "stage2"} or report.protocols))
-    for lab, st in (report.confidence or {}).items():
-        line = f"{lab}: confidence vs error Spearman {st['spearman']:.3f}"
-        if "expected_error" in st:
-            x = st["expected_error"]
-            line += (f"; expected error vs error Spearman {x['spearman']:.3f}, mean |expected - actual| "
-                     f"{x['mean_abs_diff_mm']:.1f} mm (each joint's mean error alone: "
-                     f"{x.get('spearman_joint_level', float('nan')):.3f})")  # fmt: skip
-        print(line)
-    modes = report.centre_modes
-    frames = (f"{report.num_frames} frames" if len(modes) < 2 else
-              f"{report.frames_per_centre} frames x {len(modes)} grid centrings ({', '.join(modes)})")  # fmt: skip
+    conf_by = report.confidence_by_condition or {"": report.confidence or {}}
+    for cond, stats in conf_by.items():
+        for lab, st in stats.items():
+            line = f"{lab}{f' ({cond})' if len(conf_by) > 1 else ''}: confidence vs error Spearman {st['spearman']:.3f}"
+            if "expected_error" in st:
+                x = st["expected_error"]
+                line += (f"; expected error vs error Spearman {x['spearman']:.3f}, mean |expected - actual| "
+                         f"{x['mean_abs_diff_mm']:.1f} mm (each joint's mean error alone: "
+                         f"{x.get('spearman_joint_level', float('nan')):.3f})")  # fmt: skip
+            print(line)
+    modes, conds = report.centre_modes, report.conditions
+    if len(conds) > len(modes):  # several camera subsets
+        frames = f"{report.frames_per_centre} frames x {len(conds)} conditions ({'; '.join(conds)})"
+    elif len(modes) > 1:
+        frames = f"{report.frames_per_centre} frames x {len(modes)} grid centrings ({', '.join(modes)})"
+    else:
+        frames = f"{report.num_frames} frames"
     print(f"{frames} in {report.seconds:.1f} s; files in {Path(report.files['json']).parent}")
     return 0

@@ -27,6 +27,16 @@ them out. Errors are in absolute world coordinates by default (``root_relative=F
 predicts positions in the world, and the authors' script compares them so); ``root_relative=True``
 subtracts each pose's hip (joint 0 of the 17) from prediction and ground truth first. PA-MPJPE
 does not depend on that choice (the alignment removes any translation).
+
+Conditions (:func:`tables_from_predictions`): ``deepfuse evaluate`` predicts every frame once per
+*condition*, a grid-centring mode with a camera subset (:func:`deepfuse.evaluation.conditions`),
+and a protocol table never pools two of them. With one condition the tables are keyed
+``"p1/h36m17"``, ``"p2/h36m14"``, ... as always; with several each condition gets its own tables,
+keyed ``"<condition>/p1/h36m17"`` (``"gt/p1/h36m17"``, ``"hull, cameras odd/p2/h36m14"``: the
+condition's name as evaluation spells it, then protocol and joint set), each table naming its
+``condition``, ``grid_centre``, ``camera_subset`` and ``subset_cameras``;
+:func:`tables_by_condition` regroups them per condition and :func:`format_tables` prints one
+block per condition.
 """
 
 from __future__ import annotations
@@ -57,6 +67,7 @@ __all__ = [
     "protocol_table",
     "protocol_tables",
     "format_tables",
+    "tables_by_condition",
     "tables_from_predictions",
     "evaluate_protocols",
 ]
@@ -229,6 +240,11 @@ class ProtocolTable:
     order (actions without frames left out); mean_of_actions : unweighted mean of the action
     values (mm); all_frames : mean over every frame (mm); num_frames; root_relative;
     exclude_damaged; joints : the joint set's name (``"h36m17"`` / ``"h36m14"``).
+
+    condition : the evaluation condition the frames come from (:func:`tables_from_predictions`
+    with several grid-centring modes or camera subsets: ``"gt"``, ``"hull, cameras odd"``), with
+    its grid_centre, camera_subset and subset_cameras (the subset's camera numbers, ``"all"``, or
+    None where not recorded); all None for a table of a single condition.
     """
 
     protocol: int
@@ -241,16 +257,25 @@ class ProtocolTable:
     root_relative: bool = False
     exclude_damaged: bool = False
     joints: str = "h36m17"
+    condition: str | None = None
+    grid_centre: str | None = None
+    camera_subset: str | None = None
+    subset_cameras: list[int] | str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """Dict of the fields (errors in mm, NaN where no frame was evaluated), subjects spelled ``"S9"``, each action as
-        ``{"value": mean error mm, "count": frames}``."""
-        return {
+        ``{"value": mean error mm, "count": frames}``; ``condition``, ``grid_centre``, ``camera_subset`` and
+        ``subset_cameras`` only for a table of one of several conditions (a single condition's dict is as it was)."""
+        out = {
             "protocol": self.protocol, "metric": self.metric, "subjects": [f"S{s}" for s in self.subjects],
             "actions": {a: {"value": v, "count": n} for a, (v, n) in self.actions.items()},
             "mean_of_actions": self.mean_of_actions, "all_frames": self.all_frames, "num_frames": self.num_frames,
             "root_relative": self.root_relative, "exclude_damaged": self.exclude_damaged, "joints": self.joints,
         }  # fmt: skip
+        if self.condition is not None:
+            out.update(condition=self.condition, grid_centre=self.grid_centre, camera_subset=self.camera_subset,
+                       subset_cameras=self.subset_cameras)  # fmt: skip
+        return out
 
 
 def _frame_errors(pred: np.ndarray, gt: np.ndarray, metric: str, root_relative: bool, cols: list[int]) -> np.ndarray:
@@ -383,13 +408,8 @@ def protocol_tables(
     return out
 
 
-def format_tables(tables: Mapping[str, Mapping[str, ProtocolTable]], joints: str = "h36m17") -> str:
-    """Markdown: one row per action, one column per (protocol, method), then the mean over actions
-    and over all frames (mm, one decimal). tables: as :func:`protocol_tables` returns them;
-    joints : ``"h36m17"`` or ``"h36m14"``."""
-    from .skeleton import H36M_ACTIONS
-
-    joints = _joint_set(joints)
+def _check_tables(tables: Any) -> None:
+    """ArgumentError naming the first entry of ``tables`` that is not ``{method: {key: ProtocolTable}}``."""
     if not isinstance(tables, Mapping):
         raise ArgumentError(f"tables: expected {{method: {{'p1/h36m17': ProtocolTable}}}}, got {type(tables).__name__}")
     for m, tabs in tables.items():
@@ -398,6 +418,68 @@ def format_tables(tables: Mapping[str, Mapping[str, ProtocolTable]], joints: str
         for k, t in tabs.items():
             if not isinstance(t, ProtocolTable):
                 raise ArgumentError(f"tables[{m!r}][{k!r}]: expected a ProtocolTable, got {type(t).__name__}")
+
+
+def tables_by_condition(
+    tables: Mapping[str, Mapping[str, ProtocolTable]],
+) -> dict[str | None, dict[str, dict[str, ProtocolTable]]]:
+    """``{condition: {method: {"p1/h36m17": table}}}``: the tables of :func:`tables_from_predictions`
+    regrouped per evaluation condition (in the order they first appear), the condition prefix
+    taken off their keys. Tables of a single condition (no ``condition`` recorded) come under
+    None with their keys as they are. Raises ArgumentError for anything but ``{method: {key:
+    ProtocolTable}}``."""
+    _check_tables(tables)
+    out: dict[str | None, dict[str, dict[str, ProtocolTable]]] = {}
+    for m, tabs in tables.items():
+        for k, t in tabs.items():
+            c = t.condition
+            key = k[len(c) + 1 :] if c is not None and k.startswith(f"{c}/") else k
+            out.setdefault(c, {}).setdefault(m, {})[key] = t
+    return out
+
+
+def _condition_title(t: ProtocolTable) -> str:
+    """A condition block's heading, as ``deepfuse evaluate``'s report spells it: ``Grid centre
+    hull`` (one camera subset) or ``Grid centre hull, cameras odd (1,3,5,7)``."""
+    if t.condition is None or t.condition == t.grid_centre:
+        return f"Grid centre {t.grid_centre or t.condition or '?'}"
+    cams = t.subset_cameras
+    nums = (f" ({','.join(map(str, cams))})" if isinstance(cams, list)
+            else (" (every camera)" if cams == "all" and t.camera_subset != "all" else ""))  # fmt: skip
+    return f"Grid centre {t.grid_centre}, cameras {t.camera_subset}{nums}"
+
+
+def format_tables(tables: Mapping[str, Mapping[str, ProtocolTable]], joints: str = "h36m17") -> str:
+    """Markdown: one row per action, one column per (protocol, method), then the mean over actions
+    and over all frames (mm, one decimal). tables: as :func:`protocol_tables` or
+    :func:`tables_from_predictions` returns them; joints : ``"h36m17"`` or ``"h36m14"``.
+
+    Tables of several evaluation conditions (grid-centring modes, camera subsets) come as one
+    line naming the conditions, then one block per condition, headed ``### Grid centre hull``
+    (or ``### Grid centre hull, cameras odd (1,3,5,7)``), each a table of that condition's
+    frames alone: no column pools two conditions."""
+    joints = _joint_set(joints)
+    groups = tables_by_condition(tables)
+    if None in groups and len(groups) == 1:
+        return _format_block(groups[None], joints)
+    blocks = [
+        (c, g) for c, g in groups.items() if any(t.joints == joints for tabs in g.values() for t in tabs.values())
+    ]
+    if not blocks:
+        return "(no Human3.6M protocol test frames)\n"
+    names = [str(c) for c, _ in blocks]
+    parts = [f"Human3.6M protocol tables per condition (grid centre, camera subset): **{'; '.join(names)}**, each of "
+             "its own frames: one block per condition below\n"]  # fmt: skip
+    for _, g in blocks:
+        first = next(t for tabs in g.values() for t in tabs.values())
+        parts.append(f"\n### {_condition_title(first)}\n\n{_format_block(g, joints)}")
+    return "".join(parts)
+
+
+def _format_block(tables: Mapping[str, Mapping[str, ProtocolTable]], joints: str) -> str:
+    """:func:`format_tables` of the tables of one condition (checked, ``joints`` canonical)."""
+    from .skeleton import H36M_ACTIONS
+
     cols = [(m, k, t) for m, tabs in tables.items() for k, t in tabs.items() if t.joints == joints]
     if not cols:
         return "(no Human3.6M protocol test frames)\n"
@@ -427,20 +509,48 @@ def tables_from_predictions(
     root_relative: bool = False,
     joints: Sequence[str] = ("h36m17", "h36m14"),
 ) -> dict[str, dict[str, ProtocolTable]]:
-    """:func:`protocol_tables` of :class:`deepfuse.evaluation.Predictions` (all camera subsets
-    but the first are left out: a protocol uses every camera). No frame: ``{method: {}}``."""
+    """:func:`protocol_tables` of :class:`deepfuse.evaluation.Predictions`, per evaluation
+    condition (:func:`deepfuse.evaluation.conditions`: a grid-centring mode with a camera
+    subset), each on that condition's frames alone; the ``grid_centre`` baseline is left out.
+
+    One condition: ``{method: {"p1/h36m17": table, ...}}``, as :func:`protocol_tables` gives it.
+    Several: ``{method: {"<condition>/p1/h36m17": table, ...}}`` (``"gt/p1/h36m17"``,
+    ``"hull, cameras odd/p1/h36m17"``), conditions in the order evaluated, each table with its
+    ``condition``, ``grid_centre``, ``camera_subset`` and ``subset_cameras`` set
+    (:func:`tables_by_condition` regroups them). No frame: ``{method: {}}``. Raises
+    ArgumentError for anything but predictions (``meta``, ``gt``, ``pred``; non-empty ones
+    need the ``subject``, ``sequence``, ``frame``, ``grid_centre`` and ``camera_subset``
+    columns)."""
     if not all(hasattr(preds, a) for a in ("meta", "gt", "pred")):
         raise ArgumentError(f"preds: expected a deepfuse.evaluation.Predictions, got {type(preds).__name__}")
     protocols, joints = _protocols(protocols), _joint_sets(joints)
-    subset = np.asarray(preds.meta["camera_subset"])
-    if not len(preds.gt) or not subset.size:
-        return {m: {} for m in preds.pred if m != "grid_centre"}
-    keep = subset == subset[0] if subset.size else np.zeros(0, dtype=bool)
-    gt = np.concatenate(preds.gt)[keep]
-    meta = {k: np.asarray(preds.meta[k])[keep] for k in ("subject", "sequence", "frame")}
-    pr = {m: np.concatenate(v)[keep] for m, v in preds.pred.items() if m != "grid_centre"}
-    return protocol_tables(pr, gt, meta, protocols=protocols, exclude_damaged=exclude_damaged,
-                           root_relative=root_relative, joints=joints)  # fmt: skip
+    methods = [m for m in preds.pred if m != "grid_centre"]
+    if not len(preds.gt) or not len(preds.meta.get("camera_subset", ())):
+        return {m: {} for m in methods}
+    missing = [k for k in ("subject", "sequence", "frame", "grid_centre", "camera_subset") if k not in preds.meta]
+    if missing:
+        raise ArgumentError(f"preds.meta: missing column {missing[0]!r} (has {sorted(preds.meta)})")
+    from .evaluation import conditions
+
+    conds = conditions(preds)
+    grid, cams = np.asarray(preds.meta["grid_centre"]).astype(str), np.asarray(preds.meta["camera_subset"]).astype(str)
+    gt_all = np.concatenate(preds.gt)
+    pred_all = {m: np.concatenate(preds.pred[m]) for m in methods}
+    recorded = getattr(preds, "subsets", None) or {}
+    out: dict[str, dict[str, ProtocolTable]] = {m: {} for m in methods}
+    for name, (mode, sub) in conds.items():
+        keep = (grid == mode) & (cams == sub)
+        meta = {k: np.asarray(preds.meta[k])[keep] for k in ("subject", "sequence", "frame")}
+        tabs = protocol_tables({m: v[keep] for m, v in pred_all.items()}, gt_all[keep], meta, protocols=protocols,
+                               exclude_damaged=exclude_damaged, root_relative=root_relative, joints=joints)  # fmt: skip
+        if len(conds) == 1:
+            return tabs
+        cameras = None if sub not in recorded else ("all" if recorded[sub] is None else [int(c) for c in recorded[sub]])
+        for m, by_key in tabs.items():
+            for k, t in by_key.items():
+                t.condition, t.grid_centre, t.camera_subset, t.subset_cameras = name, mode, sub, cameras
+                out[m][f"{name}/{k}"] = t
+    return out
 
 
 def evaluate_protocols(
