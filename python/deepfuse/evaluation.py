@@ -1176,7 +1176,9 @@ class EvalReport:
     files: dict[str, str]
     num_frames: int
     seconds: float
-    #: Human3.6M data: ``{method: {"p1/h36m17": ProtocolTable, ...}}`` (:mod:`deepfuse.h36m_protocols`)
+    #: Human3.6M data: ``{method: {"p1/h36m17": ProtocolTable, ...}}`` (:mod:`deepfuse.h36m_protocols`);
+    #: with several conditions the keys are ``"<condition>/p1/h36m17"`` (``"gt/p1/h36m17"``), one
+    #: table per condition, never pooled (:func:`deepfuse.h36m_protocols.tables_by_condition`)
     protocols: dict | None = None
     #: what ``confidence.json`` holds (:func:`confidence_report`): ``{model label: statistics}``
     #: with one condition, ``{condition: {model label: statistics}}`` with several
@@ -1282,7 +1284,8 @@ def evaluate_weights(
         tables to add (default both, 1 and 2; ``()`` none), whether the damaged S9 trials are left
         out of them (default kept, as in the paper) and whether errors are taken after moving both
         poses' hips to the origin (default absolute world positions); written to
-        ``protocols.json`` / ``protocols.md`` (:mod:`deepfuse.h36m_protocols`).
+        ``protocols.json`` / ``protocols.md`` (:mod:`deepfuse.h36m_protocols`), one set of tables
+        per condition (centring mode x camera subset) when there are several.
     """
     with _repeats_silenced(_READER_LOGGERS):
         return _evaluate_weights(weights, data, out_dir=out_dir, label=label, compare=compare, center=center,
