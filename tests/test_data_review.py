@@ -235,7 +235,14 @@ def _synth_args(out: Path, **kw) -> argparse.Namespace:
 
 @pytest.mark.parametrize(
     "flag",
-    [{"--workers": "2"}, {"--format": "png"}, {"--crf": "30"}, {"--no-frame-mismatch": True}, {"--aux-fields": True}],
+    [
+        {"--workers": "2"},
+        {"--format": "png"},
+        {"--crf": "30"},
+        {"--no-frame-mismatch": True},
+        {"--aux-fields": True},
+        {"--aux-fields-layout": "beside"},
+    ],
 )
 def test_synth_h36m_refuses_totalcapture_options(flag, tmp_path, monkeypatch):
     from deepfuse.synth import cli, h36m
@@ -351,7 +358,7 @@ def test_convert_report_target_is_checked_before_converting(tc_root, tmp_path, c
     report = tmp_path / "no_such_dir" / "report.json"
     assert main(["convert", str(tc_root), str(out), "--no-progress", "--report", str(report)]) != 0
     err = capsys.readouterr().err
-    assert f"--report {report}" in err and "does not exist" in err
+    assert f"--report: {report}: the folder {report.parent} does not exist" in err
     assert not out.exists() or not list(out.glob("*.h5"))
 
 

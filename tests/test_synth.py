@@ -467,11 +467,14 @@ def test_reader_round_trip(dataset):
 
 
 def test_aux_fields_gyro(tmp_path):
-    """AuxFields: name + q(4) + acc(3) + gyro(3) + mag(3); gyro = body-frame angular velocity."""
+    """AuxFields: name + q(4) + acc(3) + gyro(3) + mag(3); gyro = body-frame angular velocity;
+    clean magnetometer = the Earth field seen through the written orientation (file rounding)."""
     out = tmp_path / "aux"
     generate(out, subjects=(3,), sequences=["freestyle1"], frames=30, seed=2, progress=False, matte_format="png",
              imu_noise=None, aux_fields=True, frame_mismatch=False)  # fmt: skip
-    lines = (out / "imu/s3/s3_freestyle1_Xsens_AuxFields.sensors").read_text().split("\n")
+    # the official archive's place and name (gyro_mag/s{N}/{Seq}_...), not beside the plain file
+    assert not (out / "imu/s3/s3_freestyle1_Xsens_AuxFields.sensors").exists()
+    lines = (out / "gyro_mag/s3/Freestyle1_Xsens_AuxFields.sensors").read_text().split("\n")
     assert lines[0] == "13\t30" and lines[1] == "1"
     rows = np.array([[float(v) for v in ln.split("\t")[1:]] for ln in lines[2:] if "\t" in ln]).reshape(30, 13, 13)
     q = rows[..., :4]
@@ -487,7 +490,10 @@ def test_aux_fields_gyro(tmp_path):
     assert np.median(np.linalg.norm(mid[2:-2] - w[2:-2], axis=-1)) < 0.05 * max(
         1.0, np.median(np.linalg.norm(w, axis=-1))
     )
-    np.testing.assert_array_equal(rows[..., 10:], 0.0)
+    # unit field, 66.5 degrees below the horizontal, towards Xsens +x (north): R(q)^T m_world
+    m_world = np.array([math.cos(math.radians(66.5)), 0.0, -math.sin(math.radians(66.5))])
+    want = sp(q).inv().apply(m_world).reshape(30, 13, 3)
+    np.testing.assert_allclose(rows[..., 10:], want, atol=2e-5)
 
 
 def test_generate_rejects_bad_arguments(tmp_path):

@@ -258,7 +258,15 @@ def configure_synth(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--clean", action="store_true", help="no matte or IMU noise")
     p.add_argument("--no-frame-mismatch", action="store_true", help="give every stream exactly --frames frames")
-    p.add_argument("--aux-fields", action="store_true", help="also write *_Xsens_AuxFields.sensors with gyro")
+    p.add_argument(
+        "--aux-fields",
+        action="store_true",
+        help="also write *_Xsens_AuxFields.sensors (gyro in rad/s and magnetometer after the acceleration)",
+    )
+    p.add_argument("--aux-fields-layout", choices=("official", "beside"), default=None,
+                   help="where --aux-fields writes them: official (the default), as the official archive keeps them, "
+                   "gyro_mag/sN/{Seq}_Xsens_AuxFields.sensors; beside: imu/sN/sN_{seq}_Xsens_AuxFields.sensors next "
+                   "to the plain file")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--overwrite", action="store_true",

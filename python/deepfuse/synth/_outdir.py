@@ -30,7 +30,7 @@ from ..errors import ArgumentError, OutputPathError
 log = logging.getLogger(__name__)
 
 #: what the TotalCapture-layout generator writes at the top of OUT
-TC_ENTRIES = ("calibration.cal", "imu", "vicon", "mattes", "_synth_truth")
+TC_ENTRIES = ("calibration.cal", "imu", "gyro_mag", "vicon", "mattes", "_synth_truth")
 #: what the Human3.6M generator writes at the top of OUT (besides ``S{n}/MyPoseFeatures`` and
 #: ``S{n}/MySegmentsMat``)
 H36M_FILES = ("camera-parameters.json", "cameras.h5", "_synth_truth")

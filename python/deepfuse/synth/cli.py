@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 
+from .._cli_args import option_needs
 from ..errors import ArgumentError, one_line
 
 
@@ -26,6 +27,7 @@ _NOT_H36M = (
     ("crf", "--crf", "no video is encoded"),
     ("no_frame_mismatch", "--no-frame-mismatch", "trial lengths follow the real archive's"),
     ("aux_fields", "--aux-fields", "Human3.6M has no IMUs"),
+    ("aux_fields_layout", "--aux-fields-layout", "Human3.6M has no IMUs"),
 )
 
 
@@ -92,7 +94,8 @@ def _run_h36m(args: argparse.Namespace) -> int:
 #: The generators' arguments by the names a command-line user typed them (their errors name these)
 CLI_NAMES = {"out_dir": "OUT", "subjects": "--subjects", "sequences": "--sequences", "actions": "--sequences",
              "frames": "--frames", "seed": "--seed", "render_scale": "--render-scale", "matte_format": "--format",
-             "workers": "--workers", "crf": "--crf", "overwrite": "--overwrite", "calibration": "--calibration"}  # fmt: skip
+             "workers": "--workers", "crf": "--crf", "overwrite": "--overwrite", "calibration": "--calibration",
+             "aux_fields": "--aux-fields"}  # fmt: skip
 
 
 def run_cli(args: argparse.Namespace) -> int:
@@ -113,6 +116,8 @@ def _run_totalcapture(args: argparse.Namespace) -> int:
     if seqs is not None and len(seqs) == 1:
         seqs = seqs[0]
     try:
+        if args.aux_fields_layout is not None and not args.aux_fields:
+            raise ArgumentError(option_needs("--aux-fields-layout", "--aux-fields", "it places the AuxFields files"))
         if args.render_scale is not None:
             check_render_scale(args.render_scale, "--render-scale")
         if args.frames is not None:
@@ -133,7 +138,7 @@ def _run_totalcapture(args: argparse.Namespace) -> int:
             matte_noise=None if args.clean else MatteNoise(),
             imu_noise=None if args.clean else ImuNoise(),
             frame_mismatch=not args.no_frame_mismatch,
-            aux_fields=args.aux_fields,
+            aux_fields=(args.aux_fields_layout or "official") if args.aux_fields else False,
             crf=args.crf,
             overwrite=bool(args.overwrite),
         )

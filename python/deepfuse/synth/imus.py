@@ -17,6 +17,13 @@ Frames and the calibration chain (docs/conventions.md, "IMUs"):
   frame, m/s^2, with gravity ``(0, 0, -9.81)`` in the Xsens world (a sensor at rest reads
   +9.81 along the Xsens up axis), plus white noise and a constant per-sensor bias.
 * Gyro (optional output): angular velocity of the true sensor frame in sensor coordinates, rad/s.
+* Magnetometer (optional output, the AuxFields files' last three columns): a constant Earth field
+  :data:`EARTH_FIELD_XSENS` in the Xsens world, seen through the sensor's *reported* orientation,
+  ``m(t) = R(q_imu(t))^T (EARTH_FIELD_XSENS + d(t)) + white noise``, with a slow per-sensor
+  disturbance ``d(t)`` in the world frame (nearby iron, varying as the sensor moves). The reported
+  orientation, not the true one: the Xsens filter takes its heading from this very magnetometer,
+  so its world frame is the one in which the field it measures points north; its orientation
+  noise and drift are errors with respect to the bones (the Vicon truth), not to the field.
 """
 
 from __future__ import annotations
@@ -44,10 +51,30 @@ from ._rot import (
 )
 from .motion import FPS, smooth_noise
 
-__all__ = ["ImuNoise", "ImuCalibration", "ImuData", "make_calibration", "simulate_imus", "GRAVITY"]
+__all__ = [
+    "ImuNoise",
+    "ImuCalibration",
+    "ImuData",
+    "make_calibration",
+    "simulate_imus",
+    "GRAVITY",
+    "EARTH_FIELD_XSENS",
+    "MAG_INCLINATION_DEG",
+]
 
 GRAVITY = 9.81
 NUM_IMUS = len(IMU_NAMES)
+
+#: Inclination (dip) of the Earth's field, degrees below the horizontal: about 66.5 in the south
+#: of England (Guildford, where TotalCapture was recorded).
+MAG_INCLINATION_DEG = 66.5
+#: The Earth's field in the Xsens world (x = magnetic north, y = west, z = up, the Xsens legacy
+#: frame), in Xsens' arbitrary units: Xsens normalises the magnetometer to the field strength at
+#: its calibration, so the undisturbed field has unit norm, horizontal ``cos(66.5 deg) = 0.399``
+#: along +x and vertical ``sin(66.5 deg) = 0.917`` downward (-z).
+EARTH_FIELD_XSENS = np.array(
+    [math.cos(math.radians(MAG_INCLINATION_DEG)), 0.0, -math.sin(math.radians(MAG_INCLINATION_DEG))]
+)
 
 
 @dataclass(frozen=True)
@@ -58,6 +85,9 @@ class ImuNoise:
     drift_deg : std of the slow heading drift (timescale ``drift_timescale_s``) about Xsens up.
     accel_std : white accelerometer noise. accel_bias : std of a constant per-sensor bias.
     gyro_std : white gyro noise (rad/s).
+    mag_std : white magnetometer noise, per axis, in the field's units (the undisturbed field
+        has unit norm: :data:`EARTH_FIELD_XSENS`). mag_disturbance : std per axis of the slow
+        per-sensor field disturbance (world frame, timescale ``mag_disturbance_timescale_s``).
     """
 
     orientation_deg: float = 0.7
@@ -66,14 +96,17 @@ class ImuNoise:
     accel_std: float = 0.08
     accel_bias: float = 0.03
     gyro_std: float = 0.01
+    mag_std: float = 0.005
+    mag_disturbance: float = 0.02
+    mag_disturbance_timescale_s: float = 2.0
 
     @classmethod
     def none(cls) -> ImuNoise:
-        """No noise at all (every std 0; the drift timescale keeps its default 8 s)."""
-        return cls(0.0, 0.0, 8.0, 0.0, 0.0, 0.0)
+        """No noise at all (every std 0; the timescales keep their defaults, 8 s and 2 s)."""
+        return cls(0.0, 0.0, 8.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0)
 
     def to_dict(self) -> dict:
-        """JSON-ready dict of the fields (degrees, seconds, m/s^2, rad/s as documented above);
+        """JSON-ready dict of the fields (degrees, seconds, m/s^2, rad/s, field units as documented above);
         ``ImuNoise(**d)`` rebuilds an equal object (there is no ``from_dict``)."""
         return asdict(self)
 
@@ -94,8 +127,9 @@ class ImuData:
     """Simulated sensor streams for one sequence (``skeleton.IMU_NAMES`` order).
 
     q_imu : (N, 13, 4) w-first, sensor to Xsens world. acc : (N, 13, 3) m/s^2 sensor frame.
-    gyro : (N, 13, 3) rad/s sensor frame. q_bone_true_vicon : (N, 13, 4) true bone orientations
-    (bone to Vicon world). q_bone_true : the same in the canonical world.
+    gyro : (N, 13, 3) rad/s sensor frame. mag : (N, 13, 3) magnetometer, sensor frame, in the
+    units of :data:`EARTH_FIELD_XSENS` (about unit norm). q_bone_true_vicon : (N, 13, 4) true bone
+    orientations (bone to Vicon world). q_bone_true : the same in the canonical world.
     """
 
     q_imu: np.ndarray
@@ -104,6 +138,7 @@ class ImuData:
     q_bone_true: np.ndarray
     q_bone_true_vicon: np.ndarray
     calibration: ImuCalibration
+    mag: np.ndarray
 
 
 def make_calibration(rng: np.random.Generator) -> ImuCalibration:
@@ -187,9 +222,34 @@ def simulate_imus(
     gyro = _angular_velocity(q_true)
     if nz.gyro_std > 0:
         gyro = gyro + rng.normal(0.0, nz.gyro_std, gyro.shape)
+    mag = _magnetometer(q_imu, rng, nz)  # drawn last: the streams above do not depend on it
     return ImuData(
-        q_imu=q_imu, acc=acc, gyro=gyro, q_bone_true=q_bone, q_bone_true_vicon=q_bone_v, calibration=calibration
+        q_imu=q_imu,
+        acc=acc,
+        gyro=gyro,
+        q_bone_true=q_bone,
+        q_bone_true_vicon=q_bone_v,
+        calibration=calibration,
+        mag=mag,
     )
+
+
+def _magnetometer(q_imu: np.ndarray, rng: np.random.Generator, nz: ImuNoise) -> np.ndarray:
+    """(N, 13, 4) reported orientations (sensor to Xsens world) -> (N, 13, 3) magnetometer in the
+    sensor frame: ``R(q)^T (EARTH_FIELD_XSENS + d(t))`` plus white noise (module docstring)."""
+    n = q_imu.shape[0]
+    field = np.broadcast_to(EARTH_FIELD_XSENS, (n, NUM_IMUS, 3))
+    if nz.mag_disturbance > 0:
+        d = np.stack(
+            [np.stack([smooth_noise(rng, n, nz.mag_disturbance_timescale_s) for _ in range(3)], axis=-1)
+             for _ in range(NUM_IMUS)],
+            axis=1,
+        )  # fmt: skip
+        field = field + nz.mag_disturbance * d
+    mag = np.einsum("nbji,nbj->nbi", quat_to_matrix(q_imu), field)  # world -> sensor: R^T m
+    if nz.mag_std > 0:
+        mag = mag + rng.normal(0.0, nz.mag_std, mag.shape)
+    return mag
 
 
 def vicon_rotation(R_canon: np.ndarray) -> np.ndarray:

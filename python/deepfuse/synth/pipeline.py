@@ -4,9 +4,10 @@ Layout written under ``out_dir`` (docs/data.md)::
 
     calibration.cal
     imu/s{N}/s{N}_{seq}_Xsens.sensors
-    imu/s{N}/s{N}_{seq}_Xsens_AuxFields.sensors          (only with aux_fields=True)
     imu/s{N}/s{N}_{seq}_calib_imu_ref.txt
     imu/s{N}/s{N}_{seq}_calib_imu_bone.txt
+    gyro_mag/s{N}/{Seq}_Xsens_AuxFields.sensors           (aux_fields="official" or True; Seq: Acting1)
+    imu/s{N}/s{N}_{seq}_Xsens_AuxFields.sensors          (aux_fields="beside", as some copies have it)
     vicon/S{N}/{seq}/gt_skel_gbl_pos.txt
     vicon/S{N}/{seq}/gt_skel_gbl_ori.txt
     mattes/S{N}/{seq}/TC_S{N}_{seq}_cam{K}.mp4            (matte_format="mp4")
@@ -61,6 +62,9 @@ __all__ = [
     "MAX_FRAMES",
     "check_frames",
     "check_sequence_name",
+    "check_aux_fields",
+    "AUX_FIELDS_LAYOUTS",
+    "aux_fields_path",
     "argument_names",
     "argument_name",
 ]
@@ -101,6 +105,33 @@ PRESETS: dict[str, dict[str, Any]] = {
     "train": {"train": TRAIN_SEQUENCES, "test": (), "frames": 1800},
     "test": {"train": (), "test": TEST_SEQUENCES, "frames": 1800},
 }
+
+
+#: Where the AuxFields ``.sensors`` files go (``aux_fields``): ``"official"``, as the official
+#: archive keeps them, ``gyro_mag/s{N}/{Seq}_Xsens_AuxFields.sensors``; ``"beside"``, next to the
+#: plain file, ``imu/s{N}/s{N}_{seq}_Xsens_AuxFields.sensors`` (as some copies have them).
+AUX_FIELDS_LAYOUTS: tuple[str, ...] = ("official", "beside")
+
+
+def check_aux_fields(value: Any, name: str = "aux_fields") -> str | None:
+    """``value`` as an AuxFields layout of :data:`AUX_FIELDS_LAYOUTS`, or None for no AuxFields
+    files: ``False``/``None`` -> None, ``True`` -> ``"official"`` (what ``aux_fields=True`` meant
+    before the layouts existed, now at the official place), a layout name (any case) -> itself;
+    anything else (``2``, ``"gyro_mag"``) is an ArgumentError naming ``name``."""
+    if value is None:
+        return None
+    if isinstance(value, str):
+        if value.lower() in AUX_FIELDS_LAYOUTS:
+            return value.lower()
+    else:
+        try:
+            return "official" if as_bool(value, name) else None
+        except ArgumentError:
+            pass
+    raise ArgumentError(
+        f"{name}: expected one of {', '.join(map(repr, AUX_FIELDS_LAYOUTS))}, True (= 'official') or False, "
+        f"got {short_repr(value)}"
+    )
 
 
 #: The names the errors of the generators give their arguments, by parameter (set by
@@ -372,22 +403,32 @@ def _job_counts(args: dict) -> dict[str, int]:
 
 
 def _write_text_files(out: Path, job: SequenceJob, imu: Any, calib: Any, pos: np.ndarray, q_joint: np.ndarray,
-                      counts: dict[str, int], aux_fields: bool) -> None:  # fmt: skip
-    """The IMU (.sensors, calibration) and Vicon ground-truth text files of one sequence."""
+                      counts: dict[str, int], aux_fields: str | None) -> None:  # fmt: skip
+    """The IMU (.sensors, calibration) and Vicon ground-truth text files of one sequence;
+    ``aux_fields``: None or where the AuxFields file goes (:data:`AUX_FIELDS_LAYOUTS`)."""
     sl, sv = f"s{job.subject}", f"S{job.subject}"
     imu_dir = out / "imu" / sl
     ni = counts["imu"]
     _w.write_sensors(imu_dir / f"{sl}_{job.sequence}_Xsens.sensors", imu.q_imu[:ni], imu.acc[:ni])
-    if aux_fields:
-        _w.write_sensors(
-            imu_dir / f"{sl}_{job.sequence}_Xsens_AuxFields.sensors", imu.q_imu[:ni], imu.acc[:ni], imu.gyro[:ni]
-        )
+    if aux_fields is not None:
+        _w.write_sensors(aux_fields_path(out, job.subject, job.sequence, aux_fields), imu.q_imu[:ni], imu.acc[:ni],
+                         imu.gyro[:ni], imu.mag[:ni])  # fmt: skip
     _w.write_imu_calib(imu_dir / f"{sl}_{job.sequence}_calib_imu_ref.txt", calib.q_ref)
     _w.write_imu_calib(imu_dir / f"{sl}_{job.sequence}_calib_imu_bone.txt", calib.q_bone_calib)
     vdir = out / "vicon" / sv / job.sequence
     nv = counts["vicon"]
     _w.write_gt_positions(vdir / "gt_skel_gbl_pos.txt", pos[:nv])
     _w.write_gt_orientations(vdir / "gt_skel_gbl_ori.txt", q_joint[:nv])
+
+
+def aux_fields_path(out: Path, subject: int, sequence: str, layout: str) -> Path:
+    """Where :func:`generate` writes a sequence's AuxFields file for ``layout``
+    (:data:`AUX_FIELDS_LAYOUTS`): ``"official"`` -> ``out/gyro_mag/s1/Acting1_Xsens_AuxFields.sensors``
+    (the sequence name capitalised, as in the official archive), ``"beside"`` ->
+    ``out/imu/s1/s1_acting1_Xsens_AuxFields.sensors``."""
+    if layout == "official":
+        return out / "gyro_mag" / f"s{subject}" / f"{sequence.capitalize()}_Xsens_AuxFields.sensors"
+    return out / "imu" / f"s{subject}" / f"s{subject}_{sequence}_Xsens_AuxFields.sensors"
 
 
 def _matte_writers(args: dict, cams: list[Camera], job: SequenceJob) -> list[Any]:
@@ -507,7 +548,7 @@ def _run_job(args: dict, emit: Any = None) -> dict:
     times["imu"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    _write_text_files(out, job, imu, calib, pos, q_joint, counts, args["aux_fields"])
+    _write_text_files(out, job, imu, calib, pos, q_joint, counts, args["aux_fields"] or None)
     times["text"] = time.perf_counter() - t0
 
     nm = counts["mattes"]
@@ -614,7 +655,7 @@ def generate(
     matte_noise: _render.MatteNoise | None = _DEFAULT_MATTE_NOISE,
     imu_noise: _imus.ImuNoise | None = _DEFAULT_IMU_NOISE,
     frame_mismatch: bool = True,
-    aux_fields: bool = False,
+    aux_fields: bool | str | None = False,
     crf: int = 23,
     preset: str = "superfast",
     chunk: int = 64,
@@ -645,7 +686,11 @@ def generate(
     matte_noise, imu_noise : noise models; ``None`` for clean data.
     frame_mismatch : give vicon / IMU / matte streams slightly different lengths (as the real
         dataset has), aligned at the start.
-    aux_fields : also write ``..._Xsens_AuxFields.sensors`` with gyro (and zero magnetometer).
+    aux_fields : also write the AuxFields ``.sensors`` files (the plain columns, then gyro in rad/s
+        and magnetometer, both in the sensor frame; see :mod:`.imus`), where
+        :data:`AUX_FIELDS_LAYOUTS` says: ``"official"`` (or ``True``) under
+        ``gyro_mag/s{N}/{Seq}_Xsens_AuxFields.sensors``, ``"beside"`` as
+        ``imu/s{N}/s{N}_{seq}_Xsens_AuxFields.sensors``; ``False`` (default) or ``None``: none.
     crf, preset : x264 settings: quality 0..51 (higher is lossier) and one of
         :data:`X264_PRESETS`; checked whatever the format and codec. chunk : frames rendered per
         batch, 1..:data:`MAX_CHUNK` (the matte noise is drawn per batch, so the mattes depend on it:
@@ -653,8 +698,8 @@ def generate(
     overwrite : what to do when ``out_dir`` already holds another generated dataset (other
         subjects, sequences, frames, format, ... than this call's; a rerun of the same call is
         always fine): ``False`` raises ArgumentError, ``True`` first deletes what synth writes
-        (calibration.cal, imu/, vicon/, mattes/, _synth_truth/, the Human3.6M files; nothing
-        else), ``None`` (default) logs a warning and replaces files of the same names.
+        (calibration.cal, imu/, gyro_mag/, vicon/, mattes/, _synth_truth/, the Human3.6M files;
+        nothing else), ``None`` (default) logs a warning and replaces files of the same names.
 
     Every argument is checked before anything is written: DTypeError for a value of the wrong
     type (``frames="x"``, ``subjects=[None]``, ``out_dir=None``), ArgumentError for a bad value
@@ -682,15 +727,15 @@ def generate(
     chunk = check_int(chunk, _arg("chunk"), 1, MAX_CHUNK)
     check_noise(matte_noise, _render.MatteNoise, _arg("matte_noise"))
     check_noise(imu_noise, _imus.ImuNoise, _arg("imu_noise"))
-    progress, frame_mismatch, aux_fields = (
-        as_bool(v, _arg(n))
-        for v, n in ((progress, "progress"), (frame_mismatch, "frame_mismatch"), (aux_fields, "aux_fields"))
+    progress, frame_mismatch = (
+        as_bool(v, _arg(n)) for v, n in ((progress, "progress"), (frame_mismatch, "frame_mismatch"))
     )
+    aux = check_aux_fields(aux_fields, _arg("aux_fields"))
     overwrite = None if overwrite is None else as_bool(overwrite, _arg("overwrite"))
 
     request = {
         "jobs": [[j.subject, j.sequence, j.frames] for j in jobs], "seed": int(seed), "render_scale": rs,
-        "matte_format": matte_format, "frame_mismatch": bool(frame_mismatch), "aux_fields": bool(aux_fields),
+        "matte_format": matte_format, "frame_mismatch": bool(frame_mismatch), "aux_fields": aux or False,
         "crf": int(crf), "preset": str(preset), "chunk": int(chunk),
         "matte_noise": matte_noise.to_dict() if matte_noise is not None else None,
         "imu_noise": imu_noise.to_dict() if imu_noise is not None else None,
@@ -706,7 +751,7 @@ def generate(
     common = {
         "out_dir": str(out), "seed": int(seed), "cameras": _camera_table_json(cams), "render_scale": rs,
         "matte_format": matte_format, "codec": codec, "pix_fmt": pix_fmt, "crf": int(crf), "preset": str(preset),
-        "chunk": int(chunk), "frame_mismatch": bool(frame_mismatch), "aux_fields": bool(aux_fields),
+        "chunk": int(chunk), "frame_mismatch": bool(frame_mismatch), "aux_fields": aux or False,
         "matte_noise": matte_noise.to_dict() if matte_noise is not None else None,
         "imu_noise": imu_noise.to_dict() if imu_noise is not None else None,
     }  # fmt: skip

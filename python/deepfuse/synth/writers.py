@@ -100,12 +100,23 @@ def write_sensors(
 ) -> None:
     """``s{N}_{seq}_Xsens.sensors``: header ``<num_sensors> <num_frames>``; per frame a line with the
     1-based frame number, then one line per sensor ``Name\\tqw\\tqx\\tqy\\tqz\\tax\\tay\\taz`` (tab
-    separated; the AuxFields variant appends ``gx gy gz mx my mz``). Numbers in the real files'
-    ``%g`` style (:func:`_fmt_g`).
+    separated; the AuxFields variant, written when ``gyro`` is given, appends ``gx gy gz mx my
+    mz``). Numbers in the real files' ``%g`` style (:func:`_fmt_g`).
 
     q_imu : (N, 13, 4) w-first sensor-to-Xsens-world; acc : (N, 13, 3) m/s^2 sensor frame.
+    gyro : (N, 13, 3) rad/s sensor frame, or None (the plain file). mag : (N, 13, 3) magnetometer
+    in the sensor frame (``imus.EARTH_FIELD_XSENS`` units), only with ``gyro``; None writes zeros.
+    A ``gyro`` / ``mag`` of another shape than ``acc``, or ``mag`` without ``gyro``, is an
+    :class:`~deepfuse.errors.ArgumentError`.
     """
     n, s = q_imu.shape[:2]
+    for name, extra in (("gyro", gyro), ("mag", mag)):
+        if extra is not None and np.shape(extra) != np.shape(acc):
+            raise ArgumentError(
+                f"write_sensors: {name} has shape {np.shape(extra)}, acc {np.shape(acc)}: expected the same"
+            )
+    if mag is not None and gyro is None:
+        raise ArgumentError("write_sensors: mag given without gyro (the AuxFields columns are gyro, then mag)")
     cols = [_fmt_g(q_imu), _fmt_g(acc)]
     if gyro is not None:
         cols.append(_fmt_g(gyro))
