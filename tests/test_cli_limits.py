@@ -5,7 +5,7 @@
 * ``live --out`` checks every file it will write before the replay, as ``predict`` does;
 * the pose writers refuse a track without joints instead of writing a file no reader takes;
 * the one write probe (:func:`deepfuse._atomic.probe_write`) behind ``live --out`` and
-  ``convert --report`` leaves nothing behind, and ``convert --report``'s messages are unchanged.
+  ``convert --report`` leaves nothing behind, and ``convert --report``'s messages name the option.
 """
 
 from __future__ import annotations
@@ -72,21 +72,23 @@ def test_convert_config_refuses_a_hull_resolution_above_the_grid_limit():
         cv.ConvertConfig(hull_resolution=1025).validate()
 
 
-def test_convert_report_messages_are_unchanged(tmp_path, capsys, monkeypatch):
-    """--report still names the option, exit 1 (ConvertError), checked before any conversion."""
+def test_convert_report_messages_name_the_option(tmp_path, capsys, monkeypatch):
+    """--report names the option and the path, exit 1 (ConvertOutputError, an OutputPathError and
+    a ConvertError), checked before any conversion (the ROOT here does not even exist)."""
     folder = tmp_path / "r.json"
     folder.mkdir()
     argv = ["convert", str(tmp_path / "no_root"), str(tmp_path / "out"), "--no-progress", "--report"]
     assert cli_main([*argv, str(folder)]) == 1
-    assert _last_line(capsys) == f"deepfuse convert: error: --report {folder}: is a folder, expected a file path"
+    assert _last_line(capsys) == f"deepfuse convert: error: --report: {folder} is a folder, not a file"
 
     def refuse(folder, name=""):
         raise PermissionError(13, "Permission denied", str(folder))
 
-    monkeypatch.setattr(cv, "probe_write", refuse)
+    monkeypatch.setattr(_atomic, "probe_write", refuse)
     report = tmp_path / "rep.json"
     assert cli_main([*argv, str(report)]) == 1
-    assert _last_line(capsys) == f"deepfuse convert: error: --report {report}: cannot be written (Permission denied)"
+    want = f"deepfuse convert: error: --report: {report} cannot be written (Permission denied in {tmp_path})"
+    assert _last_line(capsys) == want
     assert not (tmp_path / "out").exists()
 
 

@@ -10,6 +10,9 @@ Before, ``deepfuse doctor --manifest``, ``calibrate --out``, ``export --onnx``, 
 ``ArgumentError``), ``demo``, ``reproduce``, ``convert`` and ``train`` 1; ``predict --rerun`` in
 a read-only folder ended in a traceback after the run, ``export --onnx`` there failed after the
 export naming a temporary file, and ``train --out`` below a file said only ``Not a directory``.
+``convert`` raised its own ConvertError for OUT and ``--report`` (now ``ConvertOutputError``, an
+OutputPathError and a ConvertError), did not probe OUT, and said ``--report a_file/sub/r.json``:
+"the folder a_file/sub does not exist" where the parent is a file.
 
 Each command runs in-process through :func:`deepfuse.cli.main` on a 4-frame capture and random
 tiny weights; every check fails before any real work, so the module takes a few seconds.
@@ -148,12 +151,23 @@ def test_a_path_below_a_file_exits_1(work, tmp_path, capsys, case):
 # a place where no file can be made
 # --------------------------------------------------------------------------------------------------
 
-#: the commands whose up-front check is the shared write probe (convert OUT makes its folder and
-#: lock file instead, which only the real read-only folder below can refuse)
-PROBED = [c for c in CASES if c[0] != "convert OUT"]
+
+def _refuse_probes_in(monkeypatch, folder: Path) -> list[Path]:
+    """Make the shared write probe refuse in ``folder`` (EACCES, as a read-only folder does for
+    anyone but root); returns the list of refusals."""
+    real, refused = _atomic.probe_write, []
+
+    def probe(where, name=""):
+        if Path(where) != folder:
+            return real(where, name)
+        refused.append(Path(where))
+        raise PermissionError(errno.EACCES, "Permission denied", str(where))
+
+    monkeypatch.setattr(_atomic, "probe_write", probe)
+    return refused
 
 
-@pytest.mark.parametrize("case", PROBED, ids=[c[0] for c in PROBED])
+@pytest.mark.parametrize("case", CASES, ids=IDS)
 def test_a_folder_that_takes_no_file_exits_1(work, tmp_path, capsys, monkeypatch, case):
     """The write probe refusing in the nearest existing folder of the target, as a read-only
     folder does for anyone but root (whom permissions do not stop: the probe is replaced here,
@@ -162,19 +176,10 @@ def test_a_folder_that_takes_no_file_exits_1(work, tmp_path, capsys, monkeypatch
     if case[0] in PARENT_MUST_EXIST:
         target.parent.mkdir()
     nearest = target.parent if target.parent.is_dir() else tmp_path
-    real, refused = _atomic.probe_write, []
-
-    def probe(folder, name=""):
-        if Path(folder) != nearest:
-            return real(folder, name)
-        refused.append(Path(folder))
-        raise PermissionError(errno.EACCES, "Permission denied", str(folder))
-
-    monkeypatch.setattr(_atomic, "probe_write", probe)
-    monkeypatch.setattr(cv, "probe_write", probe)
+    refused = _refuse_probes_in(monkeypatch, nearest)
     line = _fails_with_one_line(capsys, case, target, work, tmp_path, target, "cannot be written (Permission denied")
     assert refused, "no probe"
-    assert f"in {nearest})" in line or case[0] == "convert --report", line  # where it was refused
+    assert f"in {nearest})" in line, line  # where it was refused
 
 
 @pytest.mark.skipif(ROOT_USER or os.name != "posix", reason="root writes into read-only folders")
@@ -220,9 +225,102 @@ def test_convert_into_shards_of_another_configuration_exits_1(inputs, tmp_path, 
     before = _tree(tmp_path)
     assert cli_main(["convert", str(root), str(out), "--no-progress", "--hull-resolution", "20"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].startswith(f"deepfuse convert: error: {out}: holds shards converted with another configuration")
-    assert "--overwrite" in err[-1]
+    assert err[-1].startswith(f"deepfuse convert: error: OUT: {out} holds shards converted with another configuration")
+    assert "hull_resolution: 16 -> 20" in err[-1] and "--overwrite" in err[-1]
     assert _tree(tmp_path) == before
+    with pytest.raises(cv.ConvertOutputError, match=f"^OUT: {out} holds shards converted with another") as exc:
+        cv.convert(root, out, cv.ConvertConfig(hull_resolution=20), progress=False)
+    assert isinstance(exc.value, OutputPathError) and isinstance(exc.value, cv.ConvertError)
+    assert _tree(tmp_path) == before
+
+
+# --------------------------------------------------------------------------------------------------
+# deepfuse convert: each unusable OUT and --report, through the library and the command line
+# --------------------------------------------------------------------------------------------------
+
+
+def _out_case(kind: str, tmp: Path, monkeypatch) -> tuple[Path, str]:
+    """(OUT, the message expected) for one kind of unusable OUT, set up below ``tmp``."""
+    if kind == "a file":
+        out = tmp / "out"
+        out.write_text("mine")
+        return out, f"OUT: {out} is a file, not a folder"
+    if kind == "below a file":
+        (tmp / "a_file").write_text("mine")
+        return tmp / "a_file" / "sub" / "out", f"OUT: {tmp / 'a_file'} is a file, not a folder"
+    if kind == "a new folder that cannot be made":
+        _refuse_probes_in(monkeypatch, tmp)
+        out = tmp / "new" / "out"
+        return out, f"OUT: {out} cannot be written (Permission denied in {tmp})"
+    if kind == "a folder that takes no file":
+        out = tmp / "out"
+        out.mkdir()
+        (out / "keep.txt").write_text("mine")
+        _refuse_probes_in(monkeypatch, out)
+        return out, f"OUT: {out} cannot be written (Permission denied in {out})"
+    assert kind == "its manifest a folder"
+    out = tmp / "out"
+    (out / "manifest.json").mkdir(parents=True)
+    (out / "manifest.json" / "keep.txt").write_text("mine")
+    return out, f"OUT: {out / 'manifest.json'} is a folder, not a file"
+
+
+OUT_KINDS = ["a file", "below a file", "a new folder that cannot be made", "a folder that takes no file",
+             "its manifest a folder"]  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", OUT_KINDS)
+def test_convert_refuses_an_unusable_out(inputs, tmp_path, capsys, monkeypatch, kind):
+    """convert() raises ConvertOutputError (an OutputPathError and a ConvertError) with the message
+    naming OUT and the entry at fault; the command exits 1 with that line; nothing is created or
+    removed (no manifest, lock file or shard: the listing, hidden entries included, is unchanged)."""
+    root = inputs[0]
+    out, message = _out_case(kind, tmp_path, monkeypatch)
+    before = _tree(tmp_path)
+    with pytest.raises(cv.ConvertOutputError) as exc:
+        cv.convert(root, out, progress=False)
+    assert str(exc.value) == message
+    assert all(isinstance(exc.value, c) for c in (OutputPathError, cv.ConvertError, ArgumentError, OSError))
+    assert _tree(tmp_path) == before
+    assert cli_main(["convert", str(root), str(out), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.strip().splitlines() == [f"deepfuse convert: error: {message}"], err
+    assert _tree(tmp_path) == before
+
+
+def _report_case(kind: str, tmp: Path, monkeypatch) -> tuple[Path, str]:
+    """(--report path, the message expected) for one kind of unusable report path."""
+    if kind == "a folder":
+        report = tmp / "r.json"
+        report.mkdir()
+        (report / "keep.txt").write_text("mine")
+        return report, f"--report: {report} is a folder, not a file"
+    if kind == "below a file":
+        (tmp / "a_file").write_text("mine")
+        return tmp / "a_file" / "sub" / "r.json", f"--report: {tmp / 'a_file'} is a file, not a folder"
+    if kind == "in a missing folder":
+        report = tmp / "nope" / "r.json"
+        return report, f"--report: {report}: the folder {tmp / 'nope'} does not exist (create it first)"
+    assert kind == "in a folder that takes no file"
+    _refuse_probes_in(monkeypatch, tmp)
+    report = tmp / "r.json"
+    return report, f"--report: {report} cannot be written (Permission denied in {tmp})"
+
+
+@pytest.mark.parametrize("kind", ["a folder", "below a file", "in a missing folder", "in a folder that takes no file"])
+def test_convert_refuses_an_unusable_report_path_before_converting(inputs, tmp_path, capsys, monkeypatch, kind):
+    """``--report`` is checked before anything is converted: exit 1, the one line naming --report
+    and the entry at fault (a parent that is a file is named as such, not as a missing folder),
+    no OUT made, nothing else written."""
+    report, message = _report_case(kind, tmp_path, monkeypatch)
+    before = _tree(tmp_path)
+    out = tmp_path / "shards"
+    assert cli_main(["convert", str(inputs[0]), str(out), "--no-progress", "--report", str(report)]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.strip().splitlines() == [f"deepfuse convert: error: {message}"], err
+    assert _tree(tmp_path) == before and not out.exists()
+    with pytest.raises(cv.ConvertOutputError, match="^--report: "):  # the check on its own: the same class
+        cv._check_report_target(report)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -257,12 +355,14 @@ def test_one_error_class_for_unusable_output_paths():
     from deepfuse.train import RunFolderError
 
     for cls, builtin in ((OutputPathError, OSError), (OutFolderError, FileExistsError),
-                         (RunFolderError, NotADirectoryError)):  # fmt: skip
+                         (RunFolderError, NotADirectoryError), (cv.ConvertOutputError, cv.ConvertError)):  # fmt: skip
         exc = cls("out: x is a file, not a folder")
         assert all(isinstance(exc, c) for c in (ArgumentError, DeepfuseError, ValueError, OSError, builtin)), cls
         assert str(exc) == "out: x is a file, not a folder" and exc.errno is None
         assert cli.exit_status(exc) == 1, cls
     assert issubclass(OutFolderError, OutputPathError) and issubclass(RunFolderError, OutputPathError)
+    assert issubclass(cv.ConvertOutputError, OutputPathError) and issubclass(cv.ConvertOutputError, cv.ConvertError)
+    assert cli.exit_status(cv.ConvertError("x: holds an unreadable manifest")) == 1  # not a path case: still 1
     assert cli.exit_status(ArgumentError("out: expected released weights")) == 2
     with pytest.raises(ArgumentError):  # an existing caller's except clause still catches it
         _atomic.check_target(Path(__file__).parent, "out")

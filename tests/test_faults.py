@@ -304,7 +304,9 @@ def test_doctor_on_a_read_only_root_writes_nothing_elsewhere(root, tmp_path, mon
     cwd.mkdir()
     monkeypatch.chdir(cwd)
     read_only(ro)
-    assert main(["doctor", str(ro), "--no-mattes"]) == 2
+    assert (
+        main(["doctor", str(ro), "--no-mattes"]) == 1
+    )  # the file system refuses: the command failed (exit 1), not a bad option value
     err = capsys.readouterr().err
     assert str(ro / "doctor_manifest.json") in err and "--manifest" in err and "Traceback" not in err
     assert list(cwd.iterdir()) == []

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import errno
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 import rerun.chunk as rrc
 
 import deepfuse as df
 from deepfuse import rerun_log
-from deepfuse.errors import ArgumentError, ShapeError
+from deepfuse.errors import ArgumentError, OutputPathError, ShapeError
 from deepfuse.skeleton import IMU_BONE_START, TC_PARENTS
 from deepfuse.synth.studio import make_cameras
 
@@ -147,6 +151,69 @@ def test_a_folder_as_the_recording_is_refused_up_front(tmp_path):
     with pytest.raises(ArgumentError, match="is a folder"):
         rerun_log.record_rerun(folder, make_cameras(0, 2), stage2=np.zeros((2, 21, 3)))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["w"] and list(folder.iterdir()) == []
+
+
+def test_a_path_below_a_file_names_the_file(tmp_path):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("mine")
+    with pytest.raises(OutputPathError, match=f"^path: {a_file} is a file, not a folder$"):
+        rerun_log.RerunRecorder(a_file / "sub" / "x.rrd", make_cameras(0, 2))
+    with pytest.raises(OutputPathError, match=f"^path_rrd: {a_file} is a file, not a folder$"):
+        rerun_log.record_rerun(a_file / "x.rrd", make_cameras(0, 2), stage2=np.zeros((2, 21, 3)))
+    assert [p.name for p in tmp_path.iterdir()] == ["a_file"] and a_file.read_text() == "mine"
+
+
+def test_a_folder_that_takes_no_file_is_refused_up_front(tmp_path, monkeypatch):
+    """The shared write probe refusing (as a read-only folder does for anyone but root) is an
+    OutputPathError naming the argument, the path and the folder, before any folder is made."""
+    from deepfuse import _atomic
+
+    real = _atomic.probe_write
+
+    def probe(folder, name=""):
+        if Path(folder) == tmp_path:
+            raise PermissionError(errno.EACCES, "Permission denied", str(folder))
+        return real(folder, name)
+
+    monkeypatch.setattr(_atomic, "probe_write", probe)
+    target = tmp_path / "new" / "x.rrd"
+    with pytest.raises(OutputPathError) as exc:
+        rerun_log.RerunRecorder(target, make_cameras(0, 2))
+    assert str(exc.value) == f"path: {target} cannot be written (Permission denied in {tmp_path})"
+    assert isinstance(exc.value, OSError) and isinstance(exc.value, ArgumentError)
+    with pytest.raises(OutputPathError, match=f"^path_rrd: {target} cannot be written"):
+        rerun_log.record_rerun(target, make_cameras(0, 2), stage2=np.zeros((2, 21, 3)))
+    assert list(tmp_path.iterdir()) == []  # no parent folder, no temporary file
+
+
+def _a_folder_that_takes_no_file(tmp_path) -> Path:
+    """A real folder where no file can be made: a read-only one, or (root ignores permissions)
+    sysfs; skips where there is none."""
+    if not (hasattr(os, "geteuid") and os.geteuid() == 0):
+        ro = tmp_path / "ro"
+        ro.mkdir(mode=0o500)
+        return ro
+    sys_fs = Path("/sys")
+    try:
+        from deepfuse import _atomic
+
+        _atomic.probe_write(sys_fs, "x.rrd")
+    except OSError:
+        return sys_fs
+    pytest.skip("no folder that refuses a file here")
+
+
+def test_a_real_folder_that_takes_no_file_is_an_output_path_error(tmp_path):
+    """The rerun SDK's own error would be a bare RuntimeError ("Failed to create file")."""
+    folder = _a_folder_that_takes_no_file(tmp_path)
+    target = folder / "x.rrd"
+    try:
+        with pytest.raises(OutputPathError, match=rf"^path: {target} cannot be written \(.+ in {folder}\)$"):
+            rerun_log.RerunRecorder(target, make_cameras(0, 2))
+    finally:
+        if folder != Path("/sys"):
+            folder.chmod(0o700)
+    assert not target.exists()
 
 
 def test_a_failed_rename_on_close_removes_the_temporary_file(tmp_path):

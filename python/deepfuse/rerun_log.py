@@ -64,7 +64,11 @@ class RerunRecorder:
     matte_scale : mattes are logged resampled by this factor (and the pinholes match them).
     min_views : the MCV points are voxels seen by at least this many cameras (default K - 1).
     ray_length : mm drawn of each IMU-bone ray. Use as a context manager, or call :meth:`close`.
-    A ``path`` that is a folder (or below a file) raises :class:`ArgumentError` before recording.
+    A ``path`` that is a folder, lies below a file or where no file can be made (a probe file is
+    made and removed at once in the nearest existing folder) raises
+    :class:`~deepfuse.errors.OutputPathError` naming ``path`` before anything is written (an
+    ``ArgumentError`` and an ``OSError``; the rerun SDK would raise a bare ``RuntimeError``).
+    Missing parent folders are made.
     """
 
     def __init__(self, path: str | os.PathLike, cameras: Sequence[Camera], *, parents: Sequence[int] | None = None,
@@ -84,7 +88,7 @@ class RerunRecorder:
         self.parents = tuple(skeleton.TC_PARENTS if parents is None else (int(p) for p in parents))
         self.fps = None if fps is None else float(fps)
         self.ray_length = float(ray_length)
-        self.path = check_target(path)
+        self.path = check_target(path, "path", writable=True)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = temp_name(self.path)
         self._rr = rr
@@ -244,6 +248,8 @@ def record_rerun(path_rrd: str | os.PathLike, cameras: Sequence[Camera], *, fram
     ``stage2``, ``gt`` (N, J, 3) world mm (see :meth:`RerunRecorder.log_frame`).
 
     frames : (N,) frame numbers for the ``frame`` timeline (default 0..N-1). Returns the path.
+    An unusable ``path_rrd`` raises :class:`~deepfuse.errors.OutputPathError` naming it, before
+    anything is recorded (see :class:`RerunRecorder`).
     """
     unknown = sorted(set(series) - set(_SERIES))
     if unknown:
@@ -258,6 +264,7 @@ def record_rerun(path_rrd: str | os.PathLike, cameras: Sequence[Camera], *, fram
     idx = np.arange(n) if frames is None else np.asarray(frames, dtype=np.int64)
     if idx.shape != (n,):
         raise ShapeError(f"frames: expected {n} frame numbers, got shape {idx.shape}")
+    check_target(path_rrd, "path_rrd", writable=True)  # named as this function's argument
     singular = {"mattes": "mattes", "grids": "grid"}
     with RerunRecorder(path_rrd, cameras, parents=parents, fps=fps, matte_scale=matte_scale,
                        min_views=min_views) as rec:  # fmt: skip

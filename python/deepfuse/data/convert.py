@@ -36,9 +36,15 @@ sequence (``S{subject}_{sequence}_{part:04d}.h5``). Reliability:
   temporary, which the next run deletes;
 * a malformed input file raises :class:`~deepfuse.errors.FormatError` naming the file (before
   anything of that sequence is written where the IMU / ground-truth files are at fault); a full
-  disk or an unwritable OUT raises an error naming the file and leaves no partial shard;
+  disk raises an error naming the file and leaves no partial shard;
+* an OUT (or ``--report``) that is the wrong kind of entry, lies below a file or takes no file
+  raises :class:`ConvertOutputError` (an :class:`~deepfuse.errors.OutputPathError`) naming it
+  before the dataset is read, and nothing is written;
 * the output folder remembers its configuration: converting into it with another
-  configuration is refused while it holds shards (``overwrite=True`` starts over);
+  configuration is refused while it holds shards (:class:`ConvertOutputError`;
+  ``overwrite=True`` starts over); a folder holding other files is written into: the converter
+  touches only its own names (the manifest, lock files, ``S{n}_{seq}_{part}.h5`` and their
+  temporaries);
 * a run that leaves no shard (every sequence failed, an interruption before the first one)
   removes the manifest and lock files it made, and OUT itself where it created it; an existing
   OUT keeps all it held before. With ``keep_going`` a failing sequence is reported (the report's
@@ -67,10 +73,10 @@ from typing import Any
 
 import numpy as np
 
-from .._atomic import atomic_write_json, file_lock, probe_write, stale_temps
+from .._atomic import atomic_write_json, check_folder_target, check_target, check_writable, file_lock, stale_temps
 from .._cli_args import HULL_RESOLUTION_RANGE, HULL_SIDE_RANGE
 from ..centering import CaptureArea, HullCenterer
-from ..errors import ArgumentError, DeepfuseError, FormatError
+from ..errors import ArgumentError, DeepfuseError, FormatError, OutputPathError
 from ..geometry import Camera
 from . import shards as _sh
 from .h36m_convert import H36MConvertSequence, H36MSource, detect_dataset
@@ -79,6 +85,7 @@ from .totalcapture import SEEN_SUBJECTS, SPLITS, TCSequence, TotalCapture
 __all__ = [
     "ConvertConfig",
     "ConvertError",
+    "ConvertOutputError",
     "convert",
     "select_sequences",
     "sequence_split",
@@ -106,7 +113,33 @@ _after_shard_hook: Callable[[dict], None] | None = None
 
 
 class ConvertError(DeepfuseError, ValueError):
-    """The conversion cannot proceed (incompatible existing output, unusable OUT, ...)."""
+    """The conversion cannot proceed: OUT's manifest is unreadable, another run holds OUT while
+    ``overwrite`` would delete its shards, ... (an unusable OUT or ``--report`` is the subclass
+    :class:`ConvertOutputError`). The command line exits 1 for it."""
+
+
+class ConvertOutputError(OutputPathError, ConvertError):
+    """OUT or ``--report`` cannot be used, found before any conversion: it is the wrong kind of
+    entry (``"OUT: X is a file, not a folder"``, ``"--report: X is a folder, not a file"``), lies
+    below a file (``"OUT: P is a file, not a folder"``, P the parent), no file can be made there
+    (``"OUT: X cannot be written (Permission denied in FOLDER)"``), or OUT holds shards of another
+    configuration (``"OUT: X holds shards converted with another configuration (...)"``, unless
+    ``overwrite``). Nothing is written; a run that created OUT or its lock files removes them.
+
+    An :class:`~deepfuse.errors.OutputPathError` (an ArgumentError and an ``OSError``: the command
+    line exits 1, as for every command's unusable output path) and a :class:`ConvertError`, so
+    ``except ConvertError`` keeps catching it."""
+
+
+def _checked(check: Callable[..., Path], path: Any, what: str, **kw: Any) -> Path:
+    """``check(path, what, **kw)`` (a check of :mod:`deepfuse._atomic`) with its
+    OutputPathError raised as a :class:`ConvertOutputError` (same message)."""
+    try:
+        return check(path, what, **kw)
+    except ConvertOutputError:
+        raise
+    except OutputPathError as exc:
+        raise ConvertOutputError(str(exc)) from exc
 
 
 def _number(value: Any) -> float:
@@ -892,21 +925,19 @@ def _config_diff(a: dict, b: dict) -> list[str]:
 
 
 def _prepare_output(out: Path) -> None:
-    """Create OUT and check that it can be written; ConvertError naming it otherwise."""
-    if out.exists() and not out.is_dir():
-        raise ConvertError(f"{out}: OUT exists and is not a folder")
-    for parent in out.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise ConvertError(f"{out}: cannot create OUT: {parent} is a file, not a folder")
-            break
+    """Create OUT and its manifest lock file; :class:`ConvertOutputError` naming OUT otherwise.
+    :func:`convert` checked OUT up front; the kind of entry is checked again here because a run
+    that waited for the run lock comes back here (:func:`_locked_output`), and OUT's own files
+    (manifest, lock files) must be files."""
+    _checked(check_folder_target, out, "OUT")
+    for name in (_sh.MANIFEST_NAME, _sh.MANIFEST_LOCK, RUN_LOCK):
+        _checked(check_target, out / name, "OUT")
     try:
         out.mkdir(parents=True, exist_ok=True)
         fd = os.open(out / _sh.MANIFEST_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
         os.close(fd)
     except OSError as exc:
-        reason = exc.strerror or str(exc)
-        raise ConvertError(f"{out}: the output folder cannot be written ({reason})") from exc
+        raise ConvertOutputError(f"OUT: {out} cannot be written ({exc.strerror or exc})") from exc
 
 
 @dataclass
@@ -983,8 +1014,8 @@ def _manifest_init(plan: _Plan, overwrite: bool) -> tuple[Callable[[dict | None]
             if m.get("shards") and not overwrite:
                 diff = _config_diff(m.get("config", {}), plan.full_config)
                 diff = [d for d in diff if not d.startswith(("dataset_root", "deepfuse_version"))]
-                raise ConvertError(
-                    f"{out}: holds shards converted with another configuration ({'; '.join(diff[:6]) or 'config hash differs'}); "
+                raise ConvertOutputError(
+                    f"OUT: {out} holds shards converted with another configuration ({'; '.join(diff[:6]) or 'config hash differs'}); "
                     "convert into a new folder or pass overwrite=True (--overwrite) to start over"
                 )
             replaced[:] = list(m.get("shards", {}))
@@ -1195,6 +1226,11 @@ def convert(
     files, and ``out`` itself (with the parent folders it made) where it did not exist; a folder
     that existed keeps everything it held before. Nothing is removed while another run is live
     on ``out``.
+
+    An ``out`` that is a file, lies below one or takes no file (a probe file is made and removed
+    at once), or holds shards of another configuration (without ``overwrite``), raises
+    :class:`ConvertOutputError` (an :class:`~deepfuse.errors.OutputPathError` and a
+    :class:`ConvertError`) naming ``OUT`` and the path, before anything is written.
     """
     from .._pool import run_tasks
     from .._threads import get_num_threads
@@ -1207,6 +1243,8 @@ def convert(
     workers = int(workers)
     if workers < 1:
         raise ArgumentError(f"workers: must be >= 1, got {workers}")
+    # an unusable OUT fails here, before the dataset is read (a probe file made and removed at once)
+    out = _checked(check_folder_target, out, "OUT", writable=True)
     plan = _plan(root, out, cfg, split, subjects, sequences, shard, calibration)
     if not plan.pairs:  # nothing selected: OUT is not created, nor a manifest or locks left in it
         return _report(plan, [], [], time.perf_counter() - t_start, workers, threads)
@@ -1413,17 +1451,15 @@ def _summary(rep: dict, cfg: ConvertConfig, out: str) -> str:
 
 
 def _check_report_target(path: Path) -> None:
-    """ConvertError naming ``--report PATH`` when it cannot be written (checked up front; the
-    folder must exist and accept a file, :func:`deepfuse._atomic.probe_write`)."""
-    parent = path.parent if str(path.parent) else Path(".")
-    if path.is_dir():
-        raise ConvertError(f"--report {path}: is a folder, expected a file path")
-    if not parent.is_dir():
-        raise ConvertError(f"--report {path}: the folder {parent} does not exist")
-    try:
-        probe_write(parent, path.name)
-    except OSError as exc:
-        raise ConvertError(f"--report {path}: cannot be written ({exc.strerror or exc})") from exc
+    """:class:`ConvertOutputError` naming ``--report`` and the path when the report cannot be
+    written there, checked before the conversion (:func:`deepfuse._atomic.check_target` with a
+    probe file made and removed at once): a folder, a path below a file, a folder that takes no
+    file, or a folder that does not exist (the report is written after the conversion, into an
+    existing folder)."""
+    target = _checked(check_target, path, "--report")
+    if not target.parent.is_dir():
+        raise ConvertOutputError(f"--report: {target}: the folder {target.parent} does not exist (create it first)")
+    _checked(check_writable, target, "--report")
 
 
 def run_cli(args: argparse.Namespace) -> int:
@@ -1461,7 +1497,7 @@ def run_cli(args: argparse.Namespace) -> int:
         try:
             atomic_write_json(args.report, rep, indent=1, sort_keys=True)
         except OSError as exc:
-            raise ConvertError(f"--report {args.report}: cannot be written ({exc.strerror or exc})") from exc
+            raise ConvertError(f"--report: {args.report} cannot be written ({exc.strerror or exc})") from exc
     print(_summary(rep, cfg, args.out))
     for f in rep["failures"]:
         print(f"deepfuse convert: failed: {f}", file=sys.stderr)
