@@ -2,8 +2,8 @@
 
 What runs (docs/reproduce.md)::
 
-    data      --quick: a synthetic studio per seed (deepfuse.synth -> deepfuse convert);
-              --data ROOT: a TotalCapture-format root converted once into OUT/shards
+    data      --quick: a synthetic studio per seed (deepfuse.synth -> deepfuse convert) in OUT/data/seed<k>/;
+              --data ROOT: a TotalCapture-format root converted once into OUT/data/real/shards
     runs      one training run per (configuration, seed) in OUT/runs/<arm>/seed<k>/ (deepfuse.train),
               evaluated on the test split (deepfuse.evaluation), with test-time variations on the
               two main models (cameras shut, IMU dropout / noise / drift, bone radius, grid centre,
