@@ -346,9 +346,9 @@ def test_calibrate_output_is_checked_before_the_weights_load(tmp_path, capsys, n
     (tmp_path / "f").write_text("x")
     w = str(tmp_path / "w.safetensors")
     cases = [  # an unusable output path is 1, a bad value 2
-        (["--out", str(data)], f"out: {data} is a folder, not a file", 1),
-        (["--out", str(tmp_path / "f" / "c.safetensors")], f"out: {tmp_path / 'f'} is a file, not a folder", 1),
-        (["--out", str(tmp_path / "c.pt")], "out: expected released weights (.safetensors), got 'c.pt'", 2),
+        (["--out", str(data)], f"--out: {data} is a folder, not a file", 1),
+        (["--out", str(tmp_path / "f" / "c.safetensors")], f"--out: {tmp_path / 'f'} is a file, not a folder", 1),
+        (["--out", str(tmp_path / "c.pt")], "--out: expected released weights (.safetensors), got 'c.pt'", 2),
     ]
     for extra, msg, code in cases:
         assert cli_main(["calibrate", w, str(data), *extra, "--no-progress"]) == code
@@ -561,8 +561,8 @@ def test_export_command_refuses_to_overwrite_its_weights(tmp_path, capsys, monke
 
     monkeypatch.setattr(deepfuse.weights, "load_weights", no_load)
     monkeypatch.chdir(tmp_path)
-    for onnx, msg in [("w.safetensors", "onnx: w.safetensors is the weights file itself"),
-                      (str(tmp_path / "o.onnx"), "batch-size: expected an integer 1..65536, got 70000")]:  # fmt: skip
+    for onnx, msg in [("w.safetensors", "--onnx: w.safetensors is the weights file itself"),
+                      (str(tmp_path / "o.onnx"), "--batch-size: expected an integer 1..65536, got 70000")]:  # fmt: skip
         argv = ["export", str(w), "--onnx", onnx] + (["--batch-size", "70000"] if "batch" in msg else [])
         assert cli_main(argv) == 2
         err = capsys.readouterr().err.strip()

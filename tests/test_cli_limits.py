@@ -168,7 +168,7 @@ def test_live_refuses_an_output_file_that_is_a_folder_before_the_replay(live_set
     out = tmp_path / "out"
     (out / target).mkdir(parents=True)
     assert _live(root, weights, out) == 1  # an unusable output path (was 2)
-    assert _last_line(capsys) == f"deepfuse live: error: out: {out / target} is a folder, not a file"
+    assert _last_line(capsys) == f"deepfuse live: error: --out: {out / target} is a folder, not a file"
     assert no_replay == []
     assert sorted(p.name for p in out.iterdir()) == [target]
 
@@ -210,7 +210,7 @@ def test_live_refuses_a_folder_that_takes_no_file(live_setup, tmp_path, capsys, 
     assert _live(root, weights, out) == 1  # an unusable output path (was 2)
     line = _last_line(capsys)
     assert (
-        line == f"deepfuse live: error: out: {out / 'S4_walking2.npz'} cannot be written (Permission denied in {out})"
+        line == f"deepfuse live: error: --out: {out / 'S4_walking2.npz'} cannot be written (Permission denied in {out})"
     )
     assert probed == [str(out)] and no_replay == []
     assert list(out.iterdir()) == []

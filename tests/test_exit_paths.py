@@ -59,14 +59,14 @@ CASES = [
     ("convert --report", lambda i, t: ["convert", i[0], i[3] / "cv", "--report", t], "file", "--report"),
     ("train --out", lambda i, t: ["train", i[2], "--out", t], "folder", "--out"),
     ("evaluate --out", lambda i, t: ["evaluate", i[1], i[0], "--out", t, "--device", "cpu", "--no-plots"], "folder",
-     "out"),
-    ("calibrate --out", lambda i, t: ["calibrate", i[1], i[0], "--out", t, "--device", "cpu"], "file", "out"),
-    ("export --onnx", lambda i, t: ["export", i[1], "--onnx", t], "file", "onnx"),
-    ("predict --out", lambda i, t: ["predict", i[1], i[0], "--out", t, "--device", "cpu"], "folder", "out"),
+     "--out"),
+    ("calibrate --out", lambda i, t: ["calibrate", i[1], i[0], "--out", t, "--device", "cpu"], "file", "--out"),
+    ("export --onnx", lambda i, t: ["export", i[1], "--onnx", t], "file", "--onnx"),
+    ("predict --out", lambda i, t: ["predict", i[1], i[0], "--out", t, "--device", "cpu"], "folder", "--out"),
     ("predict --rerun", lambda i, t: ["predict", i[1], i[0], "--out", i[3] / "p", "--rerun", t, "--device", "cpu"],
-     "file", "rerun"),
+     "file", "--rerun"),
     ("live --out", lambda i, t: ["live", i[0], "--weights", i[1], "--out", t, "--device", "cpu", "--max-frames", "3"],
-     "folder", "out"),
+     "folder", "--out"),
     ("demo --out", lambda i, t: ["demo", "--quick", "--out", t], "folder", "--out"),
     ("reproduce OUT", lambda i, t: ["reproduce", t, "--tiny"], "folder", "OUT"),
 ]  # fmt: skip
@@ -331,7 +331,7 @@ def test_convert_refuses_an_unusable_report_path_before_converting(inputs, tmp_p
 def test_bad_values_of_output_options_stay_usage_errors(inputs, tmp_path, capsys):
     root, weights, _ = inputs
     cases = [
-        (["calibrate", weights, root, "--out", tmp_path / "c.txt"], "out: expected released weights (.safetensors)"),
+        (["calibrate", weights, root, "--out", tmp_path / "c.txt"], "--out: expected released weights (.safetensors)"),
         (["export", weights, "--onnx", weights], "is the weights file itself"),
         (["synth", ""], "OUT: expected a folder, got an empty path"),
     ]

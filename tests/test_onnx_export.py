@@ -285,6 +285,6 @@ def test_export_to_a_folder_is_refused_before_any_work(tmp_path, capsys, monkeyp
         export_onnx(tiny_model(6), tmp_path / "f" / "m.onnx")
     assert main(["export", str(tmp_path / "w.safetensors"), "--onnx", str(folder)]) == 1  # an unusable output path
     err = capsys.readouterr().err
-    assert err.strip().splitlines()[-1] == f"deepfuse export: error: onnx: {folder} is a folder, not a file", err
+    assert err.strip().splitlines()[-1] == f"deepfuse export: error: --onnx: {folder} is a folder, not a file", err
     assert ".tmp-" not in err and "Traceback" not in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f", "o1"] and list(folder.iterdir()) == []

@@ -260,7 +260,7 @@ def test_predict_onnx_backend_checks_its_export_target(setup, tmp_path, capsys):
     root, weights, _ = setup
     out = tmp_path / "onnx_out"
     (out / "model.onnx").mkdir(parents=True)
-    _fails(capsys, [weights, root, "--out", out, "--backend", "onnx"], "out:", "model.onnx is a folder", rc=1)
+    _fails(capsys, [weights, root, "--out", out, "--backend", "onnx"], "--out:", "model.onnx is a folder", rc=1)
     assert [p.name for p in out.iterdir()] == ["model.onnx"]
 
 

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ._argnames import argument_name, argument_names
 from ._atomic import check_target
 from .errors import ArgumentError, DTypeError
 from .evaluation import (
@@ -72,18 +73,19 @@ def calibrate_weights(
     from . import confidence as cf
     from .weights import add_calibration
 
-    for name, value in (("weights", weights), ("out", out)):
-        if value is None and name == "out":
+    for param, value in (("weights", weights), ("out", out)):
+        if value is None and param == "out":
             continue
+        name = argument_name(param, param)  # "WEIGHTS", "--out" on the command line (run_cli)
         if not isinstance(value, (str, os.PathLike)) or not isinstance(os.fspath(value), str):
             raise DTypeError(f"{name}: expected a file path (str or os.PathLike), got {type(value).__name__}")
-        if name == "out":  # a folder or a file's child is named as such, before its suffix
+        if param == "out":  # a folder or a file's child is named as such, before its suffix
             check_target(value, name, writable=True)
         if Path(value).suffix != ".safetensors":
             raise ArgumentError(f"{name}: expected released weights (.safetensors), got {Path(value).name!r}")
     path = Path(weights)
     if out is None:  # the calibrated weights replace the file: its folder must take a new file
-        check_target(path, "weights", writable=True)
+        check_target(path, argument_name("weights", "weights"), writable=True)
     bins = cf.check_bins(bins)
     fields = {f.name for f in dataclasses.fields(Selection)}
     unknown = sorted(set(selection) - fields)
@@ -120,8 +122,19 @@ def calibrate_weights(
             "in_sample": cf.expected_error_stats(cal.expected_error(c), e)}  # fmt: skip
 
 
+#: :func:`calibrate_weights`'s arguments by the names a ``deepfuse calibrate`` user typed them (its
+#: errors name these: ``--out: f is a folder, not a file``; the Python API keeps ``out: ...``)
+CLI_NAMES = {"weights": "WEIGHTS", "out": "--out", "device": "--device"}
+
+
 def run_cli(args: argparse.Namespace) -> int:
-    """``deepfuse calibrate``."""
+    """``deepfuse calibrate``: :func:`calibrate_weights` with the options of ``args``, then what it
+    fitted. Errors about an argument name the option (:data:`CLI_NAMES`: ``--out``, ``WEIGHTS``)."""
+    with argument_names(CLI_NAMES):
+        return _run_cli(args)
+
+
+def _run_cli(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
     r = calibrate_weights(
         args.weights, args.data, out=args.out, center=args.grid_centre, bins=args.bins, device=args.device,

@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from ._argnames import argument_name, argument_names
 from ._cli_args import EVAL_SPLITS
 from ._validate import as_path, check_int
 from .errors import ArgumentError, DTypeError, EmptySelectionError, FormatError
@@ -768,13 +769,14 @@ def _check_mattes_root(mattes_root: Any) -> Path | None:
 
 def _output_folder(out_dir: Any, models: Sequence[Any]) -> Path:
     """The report folder (default ``<first weights' folder>/eval``);
-    :class:`~deepfuse.errors.OutputPathError` naming ``out`` if it or a parent is a file or no file
-    can be made there (checked before the evaluation: :func:`deepfuse._atomic.check_folder_target`)."""
+    :class:`~deepfuse.errors.OutputPathError` naming ``out`` (``--out`` on the command line:
+    :func:`~deepfuse._argnames.argument_name`) if it or a parent is a file or no file can be made
+    there (checked before the evaluation: :func:`deepfuse._atomic.check_folder_target`)."""
     from ._atomic import check_folder_target
 
     if out_dir is None:
         out_dir = (Path(models[0].path).parent if models[0].path else Path("runs")) / "eval"
-    return check_folder_target(out_dir, "out", writable=True)
+    return check_folder_target(out_dir, argument_name("out_dir", "out"), writable=True)
 
 
 def _several_subsets(by_condition: Mapping[str, Any]) -> bool:
@@ -1518,11 +1520,22 @@ def _compare_arg(items: Sequence[str]) -> dict[str, str]:
     return compare
 
 
+#: :func:`evaluate_weights`'s arguments by the names a ``deepfuse evaluate`` user typed them (its
+#: errors name these: ``--out: f is a file, not a folder``; the Python API keeps ``out: ...``)
+CLI_NAMES = {"out_dir": "--out", "device": "--device", "render_cameras": "--render-cameras"}
+
+
 def run_cli(args: argparse.Namespace) -> int:
     """``deepfuse evaluate``: run :func:`evaluate_weights` with the parsed command-line options,
     print the metrics table (and the Human3.6M protocol tables and confidence statistics when
     there are any) and where the files went. Returns the exit status, 0; bad input raises the
-    library's errors, which the CLI turns into a one-line message and exit status 1 or 2."""
+    library's errors, which the CLI turns into a one-line message and exit status 1 or 2. Errors
+    about an argument name the option (:data:`CLI_NAMES`: ``--out``), not the Python parameter."""
+    with argument_names(CLI_NAMES):
+        return _run_cli(args)
+
+
+def _run_cli(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
     report = evaluate_weights(
         args.checkpoint, args.data, out_dir=args.out, label=args.label, compare=_compare_arg(args.compare),

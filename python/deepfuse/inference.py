@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ._argnames import argument_name
 from ._validate import as_float_array, check_finite, short_repr
 from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError, UnknownKeyError
 from .geometry import bone_directions_local, camera_list, local_to_world, world_to_local
@@ -69,17 +70,18 @@ def resolve_device(device: Any = None) -> torch.device:
     """
     if device is None or device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    where = argument_name("device", "device")  # "--device" on the command line
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as exc:
-        raise ArgumentError(f"device: expected cpu, cuda or cuda:N, got {device!r}") from exc
+        raise ArgumentError(f"{where}: expected cpu, cuda or cuda:N, got {device!r}") from exc
     if dev.type not in ("cpu", "cuda"):
-        raise ArgumentError(f"device: expected cpu, cuda or cuda:N, got {device!r}")
+        raise ArgumentError(f"{where}: expected cpu, cuda or cuda:N, got {device!r}")
     if dev.type == "cuda":
         if not torch.cuda.is_available():
-            raise ArgumentError(f"device: {device!r} requested but CUDA is not available")
+            raise ArgumentError(f"{where}: {device!r} requested but CUDA is not available")
         if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise ArgumentError(f"device: {device!r}, but only {torch.cuda.device_count()} CUDA device(s)")
+            raise ArgumentError(f"{where}: {device!r}, but only {torch.cuda.device_count()} CUDA device(s)")
     return dev
 
 

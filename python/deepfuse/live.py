@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from ._argnames import argument_name, argument_names
 from .errors import ArgumentError
 from .timing import StageTimer, format_stage_table
 
@@ -43,14 +44,14 @@ MIN_FPS, MAX_FPS = 1e-3, 1e9
 
 def _check_fps(fps: Any) -> float:
     """``fps`` as a float within :data:`MIN_FPS` .. :data:`MAX_FPS`, else :class:`ArgumentError`
-    naming ``--fps``."""
+    naming ``fps`` (``--fps`` on the command line, :func:`~deepfuse._argnames.argument_name`)."""
     try:
         rate = float(fps)
     except (TypeError, ValueError, OverflowError):
         rate = float("nan")
     if isinstance(fps, bool) or not MIN_FPS <= rate <= MAX_FPS:
         raise ArgumentError(
-            f"fps: --fps expected a rate of {MIN_FPS:g} to {MAX_FPS:g} Hz (a frame interval of 1 ns to "
+            f"{argument_name('fps', 'fps')}: expected a rate of {MIN_FPS:g} to {MAX_FPS:g} Hz (a frame interval of 1 ns to "
             f"{1 / MIN_FPS:g} s), got {fps!r}"
         )
     return rate
@@ -184,8 +185,9 @@ def _check_targets(out: Path, name: str, *, render: bool, export_onnx: bool) -> 
     files = [f"{name}.{ext}" for ext in (*FORMATS, *(("mp4",) if render else ()))] + ["live.json"]
     if export_onnx:  # make_backend exports the graph into out
         files.append("model.onnx")
+    where = argument_name("out", "out")  # "--out" (run_cli's CLI_NAMES)
     for i, f in enumerate(files):
-        check_target(out / f, "out", writable=i == 0)  # one folder: probed once
+        check_target(out / f, where, writable=i == 0)  # one folder: probed once
 
 
 def _write_out(out: Path, res: dict, seq: Any, loaded: Any, args: argparse.Namespace) -> dict[str, str]:
@@ -204,6 +206,12 @@ def _write_out(out: Path, res: dict, seq: Any, loaded: Any, args: argparse.Names
     return files
 
 
+#: The arguments of the library calls by the names a ``deepfuse live`` user typed them (its errors
+#: name these: ``--out: f is a file, not a folder``; the Python API keeps ``out: ...``)
+CLI_NAMES = {"out": "--out", "onnx": "--onnx", "device": "--device", "render_cameras": "--render-cameras",
+             "fps": "--fps"}  # fmt: skip
+
+
 def run_cli(args: argparse.Namespace) -> int:
     """``deepfuse live``: replay ``args.subject``/``args.sequence`` of ``args.root`` through
     ``args.weights`` (:func:`replay`) and print the rate and per-stage latencies (``--json``: one
@@ -212,7 +220,13 @@ def run_cli(args: argparse.Namespace) -> int:
     ``--render-cameras`` without ``--render``, ``--onnx`` without ``--backend onnx``, ``--fps``,
     also with ``--no-throttle``, ``--max-frames`` against ``--warmup``) raise
     :class:`~deepfuse.errors.ArgumentError` before anything is loaded (exit 2 from the ``deepfuse``
-    command); missing or bad data raise a :class:`~deepfuse.errors.DeepfuseError` or OSError (exit 1)."""
+    command); missing or bad data raise a :class:`~deepfuse.errors.DeepfuseError` or OSError (exit 1).
+    Errors about an argument name the option (:data:`CLI_NAMES`: ``--out``), not the Python parameter."""
+    with argument_names(CLI_NAMES):
+        return _run_cli(args)
+
+
+def _run_cli(args: argparse.Namespace) -> int:
     from .inference import load_model
     from .predict import (
         _check_cli_options,

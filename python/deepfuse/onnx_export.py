@@ -548,17 +548,18 @@ def run_cli(args: Any) -> int:
     the file system does not take it); an ``--onnx`` that is the weights file itself and a
     ``--batch-size`` above :data:`MAX_BATCH` with an :class:`ArgumentError` (exit 2). Says when
     it starts (the export and its check take a while: about 20 s for the demo's small network on
-    2 cores), on stderr; the final line gives the check's largest difference to PyTorch."""
+    2 cores), on stderr; the final line gives the check's largest difference to PyTorch. The
+    errors name the options as typed (``--onnx: X is a folder, not a file``)."""
     from .weights import load_weights
 
-    target = check_target(args.onnx, "onnx")
+    target = check_target(args.onnx, "--onnx")
     if not target.parent.is_dir():
         raise OutputPathError(f"--onnx {args.onnx}: the folder {target.parent} does not exist (create it first)")
     if target.resolve() == Path(args.weights).resolve():
-        raise ArgumentError(f"onnx: {args.onnx} is the weights file itself (it would be overwritten)")
+        raise ArgumentError(f"--onnx: {args.onnx} is the weights file itself (it would be overwritten)")
     if args.batch_size > MAX_BATCH:
-        raise ArgumentError(f"batch-size: expected an integer 1..{MAX_BATCH}, got {args.batch_size}")
-    check_writable(target, "onnx")  # before the export (20 s), not after it naming a temporary file
+        raise ArgumentError(f"--batch-size: expected an integer 1..{MAX_BATCH}, got {args.batch_size}")
+    check_writable(target, "--onnx")  # before the export (20 s), not after it naming a temporary file
     model, info = load_weights(args.weights)
     print(f"deepfuse export: exporting {info.path} to {args.onnx}, then checking the graph against PyTorch "
           "(onnxruntime on random volumes)", file=sys.stderr, flush=True)  # fmt: skip

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ._argnames import argument_name, argument_names
 from .errors import ArgumentError, FormatError, MissingInputError
 from .timing import StageTimer, staged_forward
 
@@ -105,9 +106,13 @@ class OnnxBackend:
 
     def __init__(self, runner: Any, loaded: Any, path: Path) -> None:
         if runner.config != loaded.config:
-            raise ArgumentError(f"onnx: {path} holds another network configuration than the weights {loaded.path}")
+            raise ArgumentError(
+                f"{argument_name('onnx', 'onnx')}: {path} holds another network configuration than the weights {loaded.path}"
+            )
         if "heatmaps2" not in runner.output_names:
-            raise ArgumentError(f"onnx: {path} has no heatmaps2 output (export it without --no-heatmaps)")
+            raise ArgumentError(
+                f"{argument_name('onnx', 'onnx')}: {path} has no heatmaps2 output (export it without --no-heatmaps)"
+            )
         self.runner, self.loaded, self.path = runner, loaded, Path(path)
 
     def __call__(self, inp: Any, timer: StageTimer) -> dict[str, torch.Tensor]:
@@ -136,7 +141,7 @@ def _onnx_agrees(backend: OnnxBackend, atol: float = 1e-2) -> float:
     diff = float(np.abs(got - want.float().cpu().numpy()).max())
     if not diff <= atol:
         raise ArgumentError(
-            f"onnx: {backend.path} does not reproduce the weights {backend.loaded.path} "
+            f"{argument_name('onnx', 'onnx')}: {backend.path} does not reproduce the weights {backend.loaded.path} "
             f"(j2 differs by {diff:.3g} mm on a test input): was it exported from other weights?"
         )
     return diff
@@ -163,7 +168,7 @@ def make_backend(loaded: Any, backend: str = "torch", *, onnx: Any = None, workd
         onnx = export_onnx(loaded.model, folder / "model.onnx")
     path = Path(onnx)
     if not path.is_file():
-        raise MissingInputError(f"onnx: no ONNX file at {path}")
+        raise MissingInputError(f"{argument_name('onnx', 'onnx')}: no ONNX file at {path}")
     runner = OnnxDeepFuse(path, threads=threads)
     runner.session = _session_without_spinning(path, threads)
     b = OnnxBackend(runner, loaded, path)
@@ -183,7 +188,9 @@ def _onnx_device(device: Any) -> str:
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError, ValueError) as exc:
-        raise ArgumentError(f"device: expected cpu, cuda or cuda:N, got {device!r}") from exc
+        raise ArgumentError(
+            f"{argument_name('device', 'device')}: expected cpu, cuda or cuda:N, got {device!r}"
+        ) from exc
     if dev.type != "cpu":
         raise ArgumentError(
             f"--device {device} cannot be used with --backend onnx, which runs on the CPU only "
@@ -471,7 +478,7 @@ def render_cameras(numbers: Sequence[int] | None, num_cameras: int) -> list[int]
     idx = [int(n) - 1 for n in numbers]
     if not 1 <= len(idx) <= 4 or any(not 0 <= i < num_cameras for i in idx) or len(set(idx)) != len(idx):
         raise ArgumentError(
-            f"render-cameras: expected 1-4 distinct camera numbers in 1..{num_cameras}, got {list(numbers)}"
+            f"{argument_name('render_cameras', 'render-cameras')}: expected 1-4 distinct camera numbers in 1..{num_cameras}, got {list(numbers)}"
         )
     return idx
 
@@ -525,10 +532,11 @@ def _progress(enabled: bool, total: int) -> Any:
 
 
 def _output_folder(out: Any) -> Path:
-    """``Path(out)``; :class:`~deepfuse.errors.OutputPathError` naming ``out`` if it or a parent is a file."""
+    """``Path(out)``; :class:`~deepfuse.errors.OutputPathError` naming ``out`` (the command line's
+    option, :func:`~deepfuse._argnames.argument_name`) if it or a parent is a file."""
     from ._atomic import check_folder_target
 
-    return check_folder_target(out, "out")
+    return check_folder_target(out, argument_name("out", "out"))
 
 
 def _check_args(center: str, backend: str, batch_size: Any, onnx: Any = None) -> str:
@@ -539,7 +547,7 @@ def _check_args(center: str, backend: str, batch_size: Any, onnx: Any = None) ->
     if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
         raise ArgumentError(f"batch-size: expected a positive integer, got {batch_size!r}")
     if onnx is not None and not Path(onnx).is_file():
-        raise MissingInputError(f"onnx: no ONNX file at {onnx}")
+        raise MissingInputError(f"{argument_name('onnx', 'onnx')}: no ONNX file at {onnx}")
     return center
 
 
@@ -560,11 +568,12 @@ def _check_targets(out: Path, names: Sequence[str], *, rerun: Any, render: bool,
         files += [f"{name}.{ext}" for ext in (*FORMATS, *(("mp4",) if render else ()))]
     if export_onnx:
         files.append("model.onnx")
+    where = argument_name("out", "out")
     for i, f in enumerate(files):
-        check_target(out / f, "out", writable=i == 0)  # one folder: probed once
+        check_target(out / f, where, writable=i == 0)  # one folder: probed once
     if rerun:
         for name in names:
-            check_target(_rerun_path(rerun, name, len(names) > 1), "rerun", writable=True)
+            check_target(_rerun_path(rerun, name, len(names) > 1), argument_name("rerun", "rerun"), writable=True)
 
 
 def _write_track(out: Path, name: str, names: tuple[str, ...], res: dict, fps: float) -> dict[str, str]:
@@ -813,10 +822,22 @@ def _set_cli_threads(threads: int | None) -> None:
         torch.set_num_threads(threads)
 
 
+#: :func:`predict_capture`'s arguments by the names a ``deepfuse predict`` user typed them (its
+#: errors name these: ``--out: f is a file, not a folder``; the Python API keeps ``out: ...``)
+CLI_NAMES = {"out": "--out", "rerun": "--rerun", "onnx": "--onnx", "device": "--device",
+             "render_cameras": "--render-cameras"}  # fmt: skip
+
+
 def run_cli(args: argparse.Namespace) -> int:
     """``deepfuse predict``: :func:`predict_capture` with the options of ``args``, then the summary.
     Options that do not apply (:func:`_check_cli_options`; ``--calibration`` on a root that is not
-    a Human3.6M one) raise :class:`ArgumentError` (exit 2) before anything is read."""
+    a Human3.6M one) raise :class:`ArgumentError` (exit 2) before anything is read. Errors about
+    an argument name the option (:data:`CLI_NAMES`: ``--out``), not the Python parameter."""
+    with argument_names(CLI_NAMES):
+        return _run_cli(args)
+
+
+def _run_cli(args: argparse.Namespace) -> int:
     _check_cli_options(args)
     if args.calibration is not None and Path(args.root).is_dir() and not is_h36m_root(args.root):
         raise ArgumentError(f"--calibration only applies to a Human3.6M root (S<n>/MySegmentsMat); "

@@ -101,7 +101,7 @@ CLI_NAMES = {"out_dir": "OUT", "subjects": "--subjects", "sequences": "--sequenc
 def run_cli(args: argparse.Namespace) -> int:
     """``deepfuse synth``: errors about an argument name the option (``--sequences``), not the
     Python parameter (``generate: sequences``)."""
-    from .pipeline import argument_names
+    from .._argnames import argument_names
 
     with argument_names(CLI_NAMES):
         return _run_h36m(args) if args.dataset == "h36m" else _run_totalcapture(args)

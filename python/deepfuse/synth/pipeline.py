@@ -22,21 +22,20 @@ number of worker processes: the same seed gives byte-identical text files.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import operator
 import os
 import re
 import time
-from collections.abc import Iterable, Iterator, Mapping, Sequence
-from contextvars import ContextVar
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .._argnames import argument_name, argument_names
 from .._validate import as_bool, check_int, float_value, int_value, short_repr
 from ..errors import ArgumentError, DTypeError
 from ..geometry import Camera
@@ -132,36 +131,6 @@ def check_aux_fields(value: Any, name: str = "aux_fields") -> str | None:
         f"{name}: expected one of {', '.join(map(repr, AUX_FIELDS_LAYOUTS))}, True (= 'official') or False, "
         f"got {short_repr(value)}"
     )
-
-
-#: The names the errors of the generators give their arguments, by parameter (set by
-#: :func:`argument_names`; a parameter it does not name keeps its Python name).
-_ARGUMENT_NAMES: ContextVar[Mapping[str, str] | None] = ContextVar("deepfuse_synth_argument_names", default=None)
-
-
-@contextlib.contextmanager
-def argument_names(names: Mapping[str, str]) -> Iterator[None]:
-    """Within the block, an error of :func:`generate`, :func:`resolve_jobs` or
-    :func:`deepfuse.synth.h36m.generate_h36m` about one of the arguments named in ``names`` (by
-    Python parameter: ``"out_dir"``, ``"subjects"``, ``"sequences"``, ``"actions"``,
-    ``"frames"``, ``"overwrite"``, ``"calibration"``, ...) names it by its entry instead:
-    how a command line reports a bad value as the option the user typed, e.g.
-    ``{"out_dir": "OUT", "sequences": "--sequences"}`` turns ``"generate: out_dir: f is a file,
-    not a folder; ..."`` into ``"OUT: f is a file, not a folder; ..."``. Only the messages change
-    (and only in this thread or task: a context variable); the checks are the same."""
-    token = _ARGUMENT_NAMES.set(dict(names))
-    try:
-        yield
-    finally:
-        _ARGUMENT_NAMES.reset(token)
-
-
-def argument_name(param: str, default: str) -> str:
-    """What an error message calls the generators' argument ``param``: its entry in the
-    :func:`argument_names` in force, else ``default`` (the Python API's name for it, such as
-    ``"generate: out_dir"``)."""
-    names = _ARGUMENT_NAMES.get()
-    return default if names is None else names.get(param, default)
 
 
 def _arg(param: str) -> str:
