@@ -200,13 +200,16 @@ def test_warmup_not_below_the_frames_replayed_is_refused(setup, capsys):
     argv = ["live", str(root), "--weights", str(base / "absent.safetensors"), "--max-frames", "1", "--warmup", "1"]
     assert cli_main(argv) == 2
     last = capsys.readouterr().err.strip().splitlines()[-1]
-    assert "--warmup 1" in last and "--max-frames 1" in last and "absent" not in last, last
+    assert last.startswith("deepfuse live: error: --warmup: 1 must be less than the 1 frames"), last
+    assert "(--max-frames 1)" in last and "absent" not in last, last
     # the sequence's own length counts too (6 frames here), and the Python API refuses the same
     assert cli_main(["live", str(root), "--weights", str(weights), "--warmup", "6", "--log-level", "error"]) == 2
-    assert "--warmup 6" in capsys.readouterr().err
+    assert "--warmup: 6 must be less than the 6 frames replayed (the whole sequence)" in capsys.readouterr().err
     loaded = df.load_model(weights, "cpu")
     seq = TotalCapture(root).open(4, "walking2")
-    with pytest.raises(df.errors.ArgumentError, match="--warmup 2 must be less than the 2 frames"):
+    with pytest.raises(
+        df.errors.ArgumentError, match=r"^warmup: 2 must be less than the 2 frames replayed \(num_frames 2\)"
+    ):
         replay(loaded, make_backend(loaded), seq, num_frames=2, throttle=False, warmup=2)
     with pytest.raises(df.errors.ArgumentError, match="warmup"):
         replay(loaded, make_backend(loaded), seq, num_frames=2, throttle=False, warmup=-1)

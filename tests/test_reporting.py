@@ -461,7 +461,7 @@ def test_export_refuses_a_missing_folder_before_any_work(tmp_path, capsys, monke
     assert main(["export", str(tmp_path / "w.safetensors"), "--onnx", str(target)]) == 1  # the file system: 1
     err = capsys.readouterr().err
     assert err.strip().splitlines() == [
-        f"deepfuse export: error: --onnx {target}: the folder {target.parent} does not exist (create it first)"
+        f"deepfuse export: error: --onnx: {target}: the folder {target.parent} does not exist (create it first)"
     ]
     assert not (tmp_path / "nope").exists()
 

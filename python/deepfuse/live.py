@@ -74,18 +74,21 @@ def _frames_to_replay(total: int, num_frames: int | None, warmup: int) -> tuple[
     message gives both numbers)."""
     n = total if num_frames is None else min(int(num_frames), total)
     if n < 1:
-        raise ArgumentError(f"max-frames: the sequence has {total} frames, nothing to replay")
+        raise ArgumentError(
+            f"{argument_name('num_frames', 'num_frames')}: the sequence has {total} frames, nothing to replay"
+        )
     try:
         warm = int(warmup)
     except (TypeError, ValueError):
         warm = -1
     if isinstance(warmup, bool) or warm != warmup or warm < 0:
-        raise ArgumentError(f"warmup: expected a number of frames >= 0, got {warmup!r}")
+        raise ArgumentError(f"{argument_name('warmup', 'warmup')}: expected a number of frames >= 0, got {warmup!r}")
     if warm >= n:
-        why = f"--max-frames {num_frames}" if num_frames is not None and n == int(num_frames) else "the whole sequence"
+        frames = argument_name("num_frames", "num_frames")
+        why = f"{frames} {num_frames}" if num_frames is not None and n == int(num_frames) else "the whole sequence"
         raise ArgumentError(
-            f"warmup: --warmup {warm} must be less than the {n} frames replayed ({why}): warm-up frames are "
-            "not timed, so no frame would be left to time"
+            f"{argument_name('warmup', 'warmup')}: {warm} must be less than the {n} frames replayed ({why}): "
+            "warm-up frames are not timed, so no frame would be left to time"
         )
     return n, warm
 
@@ -209,7 +212,7 @@ def _write_out(out: Path, res: dict, seq: Any, loaded: Any, args: argparse.Names
 #: The arguments of the library calls by the names a ``deepfuse live`` user typed them (its errors
 #: name these: ``--out: f is a file, not a folder``; the Python API keeps ``out: ...``)
 CLI_NAMES = {"out": "--out", "onnx": "--onnx", "device": "--device", "render_cameras": "--render-cameras",
-             "fps": "--fps"}  # fmt: skip
+             "fps": "--fps", "warmup": "--warmup", "num_frames": "--max-frames"}  # fmt: skip
 
 
 def run_cli(args: argparse.Namespace) -> int:

@@ -554,7 +554,7 @@ def run_cli(args: Any) -> int:
 
     target = check_target(args.onnx, "--onnx")
     if not target.parent.is_dir():
-        raise OutputPathError(f"--onnx {args.onnx}: the folder {target.parent} does not exist (create it first)")
+        raise OutputPathError(f"--onnx: {args.onnx}: the folder {target.parent} does not exist (create it first)")
     if target.resolve() == Path(args.weights).resolve():
         raise ArgumentError(f"--onnx: {args.onnx} is the weights file itself (it would be overwritten)")
     if args.batch_size > MAX_BATCH:
