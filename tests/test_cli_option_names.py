@@ -72,6 +72,8 @@ def _argv(r: Path, w: Path, s: Path, t: Path) -> dict[str, list]:
         "evaluate --out": [*ev, *cpu, "--out", s / "a_file"],
         "evaluate --device": [*ev, "--device", "bogus", "--out", t / "e"],
         "evaluate --render-cameras": [*ev, *cpu, "--out", t / "e", "--render", "--render-cameras", "9"],
+        "evaluate --camera-subset": [*ev, *cpu, "--out", t / "e", "--camera-subset", "a=9"],
+        "live --warmup": [*live[:-2], *cpu, "--warmup", "3"],
     }
 
 
@@ -99,6 +101,8 @@ CASES = [
     ("evaluate --out", "--out", 1, "a_file is a file, not a folder"),
     ("evaluate --device", "--device", 2, "expected cpu, cuda or cuda:N, got 'bogus'"),
     ("evaluate --render-cameras", "--render-cameras", 2, "expected 1-4 distinct camera numbers in 1..8, got [9]"),
+    ("evaluate --camera-subset", "--camera-subset", 2, "subset 'a': camera numbers must be in 1..8, got [9]"),
+    ("live --warmup", "--warmup", 2, "3 must be less than the 3 frames replayed (--max-frames 3)"),
 ]
 
 
@@ -150,6 +154,8 @@ def test_the_python_api_names_its_parameters(inputs, tmp_path):
         calibrate_weights(scratch / "d.safetensors", root)
     with pytest.raises(OutputPathError, match=rf"^out: {a_file} is a file, not a folder$"):
         evaluate_weights(weights, root, out_dir=a_file, device="cpu", plots=False)
+    with pytest.raises(ArgumentError, match=r"^camera_subsets: subset 'a': camera numbers must be in 1\.\.8, got \[9\]$"):
+        evaluate_weights(weights, root, out_dir=tmp_path / "e", device="cpu", plots=False, camera_subsets=["a=9"])
     assert list(tmp_path.iterdir()) == []
 
 

@@ -121,6 +121,31 @@ def _fails_with_one_line(capsys, case, target, inputs, tmp_path, *needles) -> st
     return line
 
 
+#: the options for which an empty value reaches the path check; the others read "" as "not
+#: given" (their default: demo's runs/demo, live without --out, predict without --rerun, ...)
+_EMPTY_IS_A_PATH = ("synth", "convert OUT", "evaluate --out", "calibrate --out", "export --onnx", "predict --out")
+
+
+@pytest.mark.parametrize("case", [c for c in CASES if c[0] in _EMPTY_IS_A_PATH], ids=list(_EMPTY_IS_A_PATH))
+def test_an_empty_path_is_a_usage_error(work, tmp_path, capsys, monkeypatch, case):
+    # "" would be the current folder (an unset shell variable, not a choice): exit 2, one line
+    # naming the option, and nothing written, neither here nor in the current folder
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+    base = Path(work[1]).parent
+    before = _tree(tmp_path, base)
+    name, argv, kind, option = case
+    args = [str(a) for a in argv(work, Path("x"))]
+    args[args.index("x")] = ""
+    rc = cli_main(args + ([] if name in NO_PROGRESS else ["--no-progress"]))
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.strip().splitlines() if ln.startswith("deepfuse ")]
+    assert "Traceback" not in err and rc == 2 and len(lines) == 1, (name, rc, err)
+    assert lines[0].endswith(f"{option}: expected a {kind}, got an empty path"), lines[0]
+    assert _tree(tmp_path, base) == before, "something was written"
+
+
 # --------------------------------------------------------------------------------------------------
 # the wrong kind of entry
 # --------------------------------------------------------------------------------------------------

@@ -179,11 +179,13 @@ def check_target(path: str | os.PathLike, what: str = "path", *, writable: bool 
     An OutputPathError is an :class:`~deepfuse.errors.ArgumentError` and an ``OSError``: the
     command line exits 1 for it (:func:`deepfuse.cli.exit_status`). A value that is not a path
     (None, a number, bytes) is a :class:`~deepfuse.errors.DTypeError` and a NUL character an
-    ArgumentError (exit 2: wrong on any machine), both naming ``what``."""
+    ArgumentError (exit 2: wrong on any machine), both naming ``what``, as is an empty path."""
     from ._validate import as_path
-    from .errors import OutputPathError
+    from .errors import ArgumentError, OutputPathError
 
     p = as_path(path, what)
+    if not os.fspath(path):  # Path("") is the current folder
+        raise ArgumentError(f"{what}: expected a file, got an empty path")
     if p.is_dir():
         raise OutputPathError(f"{what}: {p} is a folder, not a file")
     for q in p.parents:
@@ -199,11 +201,14 @@ def check_folder_target(path: str | os.PathLike, what: str = "path", *, writable
     made); else :class:`~deepfuse.errors.OutputPathError` ``"<what>: X is a file, not a folder"``,
     X being ``path`` itself or the parent that is a file. ``writable=True`` also probes the
     nearest existing folder at or above ``path`` (:func:`check_writable`). Writes nothing that
-    stays; the command line exits 1 for the error, as for :func:`check_target`."""
+    stays; the command line exits 1 for the error, as for :func:`check_target`. An empty path
+    (which would mean the current folder) is an :class:`~deepfuse.errors.ArgumentError` (exit 2)."""
     from ._validate import as_path
-    from .errors import OutputPathError
+    from .errors import ArgumentError, OutputPathError
 
     p = as_path(path, what, "folder")
+    if not os.fspath(path):  # Path("") is the current folder: an unset variable, not a choice
+        raise ArgumentError(f"{what}: expected a folder, got an empty path")
     for q in (p, *p.parents):
         if q.exists() and not q.is_dir():
             raise OutputPathError(f"{what}: {q} is a file, not a folder")

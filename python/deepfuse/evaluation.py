@@ -228,9 +228,15 @@ def _parse_subsets(spec: Any, k: int) -> dict[str, np.ndarray | None]:
         try:
             nums = [int(c) for c in (cams.split(",") if isinstance(cams, str) else cams)]
         except ValueError as exc:
-            raise ArgumentError(f"camera subset {name!r}: expected camera numbers like 1,2,3, got {cams!r}") from exc
+            raise ArgumentError(
+                f"{argument_name('camera_subsets', 'camera_subsets')}: subset {name!r}: expected camera numbers like "
+                f"1,2,3, got {cams!r}"
+            ) from exc
         if not nums or any(not 1 <= c <= k for c in nums):
-            raise ArgumentError(f"camera subset {name!r}: camera numbers must be in 1..{k}, got {nums}")
+            raise ArgumentError(
+                f"{argument_name('camera_subsets', 'camera_subsets')}: subset {name!r}: camera numbers must be in "
+                f"1..{k}, got {nums}"
+            )
         m = np.zeros(k, dtype=np.float32)
         m[[c - 1 for c in nums]] = 1.0
         out[str(name)] = m
@@ -1522,7 +1528,8 @@ def _compare_arg(items: Sequence[str]) -> dict[str, str]:
 
 #: :func:`evaluate_weights`'s arguments by the names a ``deepfuse evaluate`` user typed them (its
 #: errors name these: ``--out: f is a file, not a folder``; the Python API keeps ``out: ...``)
-CLI_NAMES = {"out_dir": "--out", "device": "--device", "render_cameras": "--render-cameras"}
+CLI_NAMES = {"out_dir": "--out", "device": "--device", "render_cameras": "--render-cameras",
+             "camera_subsets": "--camera-subset"}  # fmt: skip
 
 
 def run_cli(args: argparse.Namespace) -> int:
