@@ -154,7 +154,9 @@ def test_the_python_api_names_its_parameters(inputs, tmp_path):
         calibrate_weights(scratch / "d.safetensors", root)
     with pytest.raises(OutputPathError, match=rf"^out: {a_file} is a file, not a folder$"):
         evaluate_weights(weights, root, out_dir=a_file, device="cpu", plots=False)
-    with pytest.raises(ArgumentError, match=r"^camera_subsets: subset 'a': camera numbers must be in 1\.\.8, got \[9\]$"):
+    with pytest.raises(
+        ArgumentError, match=r"^camera_subsets: subset 'a': camera numbers must be in 1\.\.8, got \[9\]$"
+    ):
         evaluate_weights(weights, root, out_dir=tmp_path / "e", device="cpu", plots=False, camera_subsets=["a=9"])
     assert list(tmp_path.iterdir()) == []
 
