@@ -197,7 +197,9 @@ def job(task, emit):
     if kind == "kill":
         os.kill(os.getpid(), signal.SIGKILL)
     if kind == "deaf":  # a worker the SIGTERM never reaches (stuck in native code)
-        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+        # ignored process-wide: a mask on this thread alone let the signal reach another thread
+        # of the worker now and then, which ended it before the grace (a flaky test)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         emit("deaf", None)
         time.sleep(arg)
         return arg
