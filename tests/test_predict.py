@@ -382,3 +382,16 @@ def test_predict_capture_names_every_split_and_takes_previous_for_tracked(setup,
         predict_capture(weights, root, tmp_path / "b", center="gt", progress=False)
     s = predict_capture(weights, root, tmp_path / "c", center="previous", max_frames=2, progress=False)
     assert s["center"] == "tracked" and s["num_frames"] == 2
+
+
+@pytest.mark.parametrize("bad", [0, -3, 2.5, True, "16"])
+def test_api_batch_size_errors_name_the_parameter(setup, tmp_path, bad):
+    """The Python API's error names ``batch_size`` (the command line says ``--batch-size``, which
+    argparse checks first); nothing is written."""
+    from deepfuse.errors import ArgumentError
+    from deepfuse.predict import predict_capture
+
+    root, weights, _ = setup
+    with pytest.raises(ArgumentError, match=r"^batch_size: expected a positive integer, got "):
+        predict_capture(weights, root, tmp_path / "out", batch_size=bad)
+    assert not (tmp_path / "out").exists()

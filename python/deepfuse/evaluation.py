@@ -678,6 +678,16 @@ def _score_rows(preds: Predictions, keep: np.ndarray, stride: int, dataset: str 
     return ev.result()
 
 
+def _score_pairs(preds: Predictions, pairs: dict[str, tuple[str, str]], stride: int,
+                 dataset: str | None) -> dict[str, Any]:  # fmt: skip
+    """``{key: Results}`` of the frames of each ``pairs[key]`` = ``(grid-centring mode, camera
+    subset)`` alone (:func:`_score_rows`), the predictions concatenated once for all keys."""
+    grid, cams = np.asarray(preds.meta["grid_centre"]), np.asarray(preds.meta["camera_subset"])
+    arrays = ({k: np.concatenate(v) for k, v in preds.pred.items()}, np.concatenate(preds.gt))
+    return {key: _score_rows(preds, (grid == mode) & (cams == sub), stride, dataset, arrays)
+            for key, (mode, sub) in pairs.items()}  # fmt: skip
+
+
 def score_by_condition(preds: Predictions, *, stride: int = 1, dataset: str | None = "totalcapture") -> dict[str, Any]:
     """``{condition: Results}`` (names as :func:`conditions` gives them, in its order): each
     (grid-centring mode, camera subset) scored on its own frames alone, as if it had been
@@ -694,11 +704,9 @@ def score_by_condition(preds: Predictions, *, stride: int = 1, dataset: str | No
     if len(conds) <= 1:
         res = score(preds, stride=stride, dataset=dataset)
         return {next(iter(conds)) if conds else str(res.meta.get("grid_centre")): res}
-    grid, cams = np.asarray(preds.meta["grid_centre"]), np.asarray(preds.meta["camera_subset"])
-    arrays = ({k: np.concatenate(v) for k, v in preds.pred.items()}, np.concatenate(preds.gt))
-    return {name: _score_rows(preds, (grid == mode) & (cams == sub), stride, dataset, arrays).with_meta(
-                condition=name, subset_cameras=_subset_cameras(preds, sub))
-            for name, (mode, sub) in conds.items()}  # fmt: skip
+    scored = _score_pairs(preds, conds, stride, dataset)
+    return {name: res.with_meta(condition=name, subset_cameras=_subset_cameras(preds, conds[name][1]))
+            for name, res in scored.items()}  # fmt: skip
 
 
 def score_by_centre(
@@ -727,9 +735,7 @@ def score_by_centre(
         res = score(preds, stride=stride, dataset=dataset)
         return {modes[0] if modes else str(res.meta.get("grid_centre")): res}
     sub = str(camera_subset) if camera_subset is not None else subsets[0]
-    grid, cams = np.asarray(preds.meta["grid_centre"]), np.asarray(preds.meta["camera_subset"])
-    arrays = ({k: np.concatenate(v) for k, v in preds.pred.items()}, np.concatenate(preds.gt))
-    return {mode: _score_rows(preds, (grid == mode) & (cams == sub), stride, dataset, arrays) for mode in modes}
+    return _score_pairs(preds, {mode: (mode, sub) for mode in modes}, stride, dataset)
 
 
 # ------------------------------------------------------------------------------------------------

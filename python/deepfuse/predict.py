@@ -545,7 +545,9 @@ def _check_args(center: str, backend: str, batch_size: Any, onnx: Any = None) ->
     if backend not in BACKENDS:
         raise ArgumentError(f"backend: expected one of {BACKENDS}, got {backend!r}")
     if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
-        raise ArgumentError(f"batch-size: expected a positive integer, got {batch_size!r}")
+        raise ArgumentError(
+            f"{argument_name('batch_size', 'batch_size')}: expected a positive integer, got {batch_size!r}"
+        )
     if onnx is not None and not Path(onnx).is_file():
         raise MissingInputError(f"{argument_name('onnx', 'onnx')}: no ONNX file at {onnx}")
     return center
@@ -825,7 +827,7 @@ def _set_cli_threads(threads: int | None) -> None:
 #: :func:`predict_capture`'s arguments by the names a ``deepfuse predict`` user typed them (its
 #: errors name these: ``--out: f is a file, not a folder``; the Python API keeps ``out: ...``)
 CLI_NAMES = {"out": "--out", "rerun": "--rerun", "onnx": "--onnx", "device": "--device",
-             "render_cameras": "--render-cameras"}  # fmt: skip
+             "render_cameras": "--render-cameras", "batch_size": "--batch-size"}  # fmt: skip
 
 
 def run_cli(args: argparse.Namespace) -> int:
