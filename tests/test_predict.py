@@ -395,3 +395,25 @@ def test_api_batch_size_errors_name_the_parameter(setup, tmp_path, bad):
     with pytest.raises(ArgumentError, match=r"^batch_size: expected a positive integer, got "):
         predict_capture(weights, root, tmp_path / "out", batch_size=bad)
     assert not (tmp_path / "out").exists()
+
+
+def test_api_frame_and_camera_errors_name_the_parameters(setup, tmp_path):
+    """``predict_capture``'s errors name its parameters (``cameras_to_render``, ``max_frames``,
+    ``stride``), the command line's name the options (``--render-cameras``, ...); the shared
+    :func:`~deepfuse.predict.render_cameras` names ``render_cameras`` by default."""
+    from deepfuse.errors import ArgumentError
+    from deepfuse.predict import frame_indices, predict_capture, render_cameras
+
+    root, weights, _ = setup
+    with pytest.raises(
+        ArgumentError, match=r"^cameras_to_render: expected 1-4 distinct camera numbers in 1\.\.8, got \[9\]"
+    ):
+        predict_capture(weights, root, tmp_path / "out", render=True, cameras_to_render=[9], device="cpu")
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(ArgumentError, match=r"^render_cameras: expected 1-4 distinct"):
+        render_cameras([1, 1], 8)
+    with pytest.raises(ArgumentError, match=r"^max_frames: expected a positive integer, got 0$"):
+        frame_indices(10, 1, 0)
+    with pytest.raises(ArgumentError, match=r"^stride: expected a positive integer, got -1$"):
+        frame_indices(10, -1)
+    assert frame_indices(10, 3, 2).tolist() == [0, 3]

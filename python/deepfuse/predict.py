@@ -442,9 +442,11 @@ def joint_names(spec: Any) -> tuple[str, ...]:
 def frame_indices(num_frames: int, stride: int = 1, max_frames: int | None = None) -> np.ndarray:
     """Frames ``0, stride, 2 stride, ...`` below ``num_frames``, at most ``max_frames`` of them."""
     if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
-        raise ArgumentError(f"stride: expected a positive integer, got {stride!r}")
+        raise ArgumentError(f"{argument_name('stride', 'stride')}: expected a positive integer, got {stride!r}")
     if max_frames is not None and (isinstance(max_frames, bool) or int(max_frames) < 1):
-        raise ArgumentError(f"max-frames: expected a positive integer, got {max_frames!r}")
+        raise ArgumentError(
+            f"{argument_name('max_frames', 'max_frames')}: expected a positive integer, got {max_frames!r}"
+        )
     return np.arange(0, int(num_frames), int(stride), dtype=np.int64)[:max_frames]
 
 
@@ -469,16 +471,17 @@ def select_sequences(tc: Any, *, split: str = "all", subjects: Any = None, seque
     return pairs
 
 
-def render_cameras(numbers: Sequence[int] | None, num_cameras: int) -> list[int]:
+def render_cameras(numbers: Sequence[int] | None, num_cameras: int, *, what: str = "render_cameras") -> list[int]:
     """0-based indices of the cameras to render from 1-based ``numbers`` (default: up to 4
-    cameras spread evenly over the K). ArgumentError for a number out of range or not 1-4 of them."""
+    cameras spread evenly over the K). ArgumentError for a number out of range or not 1-4 of them,
+    naming ``what`` (the caller's parameter; ``--render-cameras`` on the command line)."""
     if numbers is None:
         k = min(4, num_cameras)
         return sorted({int(round(x)) for x in np.linspace(0, num_cameras - 1, k)})
     idx = [int(n) - 1 for n in numbers]
     if not 1 <= len(idx) <= 4 or any(not 0 <= i < num_cameras for i in idx) or len(set(idx)) != len(idx):
         raise ArgumentError(
-            f"{argument_name('render_cameras', 'render-cameras')}: expected 1-4 distinct camera numbers in 1..{num_cameras}, got {list(numbers)}"
+            f"{argument_name('render_cameras', what)}: expected 1-4 distinct camera numbers in 1..{num_cameras}, got {list(numbers)}"
         )
     return idx
 
@@ -729,7 +732,7 @@ def predict_capture(
     loaded = as_loaded(weights, device=_onnx_device(device) if backend == "onnx" else device)
     seqs, rate, k, frames = _open_inputs(loaded, root, calibration, split, subjects, sequences, stride, max_frames,
                                          score)  # fmt: skip
-    show = render_cameras(cameras_to_render, k) if render else None
+    show = render_cameras(cameras_to_render, k, what="cameras_to_render") if render else None
     _check_targets(out, [f"S{seq.subject}_{seq.sequence}" for seq in seqs], rerun=rerun, render=render, score=score,
                    export_onnx=backend == "onnx" and onnx is None)  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
@@ -827,7 +830,8 @@ def _set_cli_threads(threads: int | None) -> None:
 #: :func:`predict_capture`'s arguments by the names a ``deepfuse predict`` user typed them (its
 #: errors name these: ``--out: f is a file, not a folder``; the Python API keeps ``out: ...``)
 CLI_NAMES = {"out": "--out", "rerun": "--rerun", "onnx": "--onnx", "device": "--device",
-             "render_cameras": "--render-cameras", "batch_size": "--batch-size"}  # fmt: skip
+             "render_cameras": "--render-cameras", "batch_size": "--batch-size",
+             "stride": "--stride", "max_frames": "--max-frames"}  # fmt: skip
 
 
 def run_cli(args: argparse.Namespace) -> int:
