@@ -22,7 +22,7 @@ import argparse
 import contextlib
 import logging
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 
 from . import _cli_args as A
 
@@ -59,7 +59,16 @@ EXTRAS: dict[str, tuple[str, str]] = {
     "c3d": ("c3d (C3D files)", "predict"),
     "rerun": ("rerun-sdk (Rerun recordings)", "predict"),
     "tqdm": ("tqdm (progress bars)", "data"),
+    "scipy": ("SciPy", "data"),
 }
+
+#: The extra a whole command needs, where it is more than the one extra of the missing module:
+#: the install hint names it (``deepfuse export`` needs both PyTorch and ONNX), and the commands
+#: that run every stage (``demo``, ``reproduce``) check all of it before they start, so a missing
+#: module stops them before anything is written, not half-way through.
+COMMAND_EXTRAS: dict[str, str] = {"export": "train,onnx", "demo": "all", "reproduce": "all"}
+#: The commands that check every module of :data:`EXTRAS` is installed before they start.
+CHECKED_UP_FRONT = ("demo", "reproduce")
 
 
 def _top_parser() -> argparse.ArgumentParser:
@@ -100,12 +109,35 @@ def _logging(level: str) -> Iterator[None]:
 
 
 def missing_extra_message(name: str, exc: ModuleNotFoundError) -> str | None:
-    """The install hint for a missing optional dependency, None for any other module."""
+    """The install hint for a missing optional dependency of command ``name`` (the extra it names:
+    the command's :data:`COMMAND_EXTRAS` entry, else the module's), None for any other module."""
     top = (exc.name or "").split(".")[0]
     if top not in EXTRAS:
         return None
     what, extra = EXTRAS[top]
+    extra = COMMAND_EXTRAS.get(name, extra)
     return f"deepfuse {name} needs {what}, which is not installed: pip install 'deepfuse[{extra}]'"
+
+
+def missing_modules(modules: Iterable[str] = EXTRAS) -> list[str]:
+    """The names (as :data:`EXTRAS` describes them) of the ``modules`` that are not installed,
+    found without importing them (``importlib.util.find_spec``)."""
+    import importlib.util
+
+    return [EXTRAS[m][0] for m in modules if importlib.util.find_spec(m) is None]
+
+
+def _check_installed(name: str) -> str | None:
+    """For a command of :data:`CHECKED_UP_FRONT`: the install hint if any optional module is
+    missing (all of them named), else None."""
+    if name not in CHECKED_UP_FRONT:
+        return None
+    missing = missing_modules()
+    if not missing:
+        return None
+    which = "is" if len(missing) == 1 else "are"
+    return (f"deepfuse {name} needs {', '.join(missing)}, which {which} not installed: "
+            f"pip install 'deepfuse[{COMMAND_EXTRAS[name]}]'")  # fmt: skip
 
 
 def _run(name: str, args: argparse.Namespace) -> int:
@@ -113,6 +145,10 @@ def _run(name: str, args: argparse.Namespace) -> int:
 
     from .errors import DeepfuseError, one_line
 
+    hint = _check_installed(name)
+    if hint is not None:
+        print(hint, file=sys.stderr)
+        return 1
     try:
         module = importlib.import_module(COMMANDS[name][0])
         return int(module.run_cli(args) or 0)

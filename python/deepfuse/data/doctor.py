@@ -1057,11 +1057,23 @@ def _check_each(report: DoctorReport, pairs: Sequence[tuple[int, str]], progress
             report.sequences.append(check(s, q))
         except KeyboardInterrupt:
             raise
+        except ModuleNotFoundError as exc:
+            from ..cli import EXTRAS
+
+            if (exc.name or "").split(".")[0] in EXTRAS:  # not the data's fault: the command line's install hint
+                raise
+            _internal(report, s, q, exc)
         except Exception as exc:  # a bug or unforeseen data: report it, keep going
-            log.exception("doctor: S%s %s failed", s, q)
-            rep = SequenceReport(s, q)
-            rep.add("error", "internal", f"check failed: {type(exc).__name__}: {exc}")
-            report.sequences.append(rep)
+            _internal(report, s, q, exc)
+
+
+def _internal(report: DoctorReport, s: int, q: str, exc: Exception) -> None:
+    """Reports the unexpected failure ``exc`` of the check of S``s`` ``q`` as an internal error
+    of that sequence (logged with its traceback)."""
+    log.error("doctor: S%s %s failed", s, q, exc_info=exc)
+    rep = SequenceReport(s, q)
+    rep.add("error", "internal", f"check failed: {type(exc).__name__}: {exc}")
+    report.sequences.append(rep)
 
 
 def write_manifest(report: DoctorReport, path: str | os.PathLike) -> Path:
