@@ -7,7 +7,9 @@ parameter (``onnx``, ``out``, ``batch-size``, ``rerun``, ``device``) instead of 
 CLI-only code (``onnx_export.run_cli``) name the option directly; checks shared with the Python
 API name the argument through :func:`deepfuse._argnames.argument_name`, and each command's
 ``run_cli`` sets its own names with :func:`deepfuse._argnames.argument_names` (as ``deepfuse
-synth`` did first, tests/test_model_edges.py).
+synth`` did first, tests/test_model_edges.py). ``deepfuse convert`` went the other way: its
+library said ``OUT: ...``, ``--report: ...`` and ``pass overwrite=True (--overwrite)`` to Python
+callers too; now ``convert(out=a_file)`` says ``out: ...`` and the command ``OUT: ...``.
 
 Each command runs in-process through :func:`deepfuse.cli.main` on a 4-frame capture and random
 tiny weights; every case fails before any real work (a few seconds for the module).
@@ -48,6 +50,7 @@ def _argv(r: Path, w: Path, s: Path, t: Path) -> dict[str, list]:
     live = ["live", r, "--weights", w, "--max-frames", "3", "--warmup", "0"]
     calib = ["calibrate", w, r, "--no-progress"]
     ev = ["evaluate", w, r, "--no-plots", "--no-progress"]
+    conv = ["convert", r, t / "cv", "--no-progress"]
     cpu = ["--device", "cpu"]
     return {
         "export --onnx folder": ["export", w, "--onnx", s / "a_folder"],
@@ -74,6 +77,11 @@ def _argv(r: Path, w: Path, s: Path, t: Path) -> dict[str, list]:
         "evaluate --render-cameras": [*ev, *cpu, "--out", t / "e", "--render", "--render-cameras", "9"],
         "evaluate --camera-subset": [*ev, *cpu, "--out", t / "e", "--camera-subset", "a=9"],
         "live --warmup": [*live[:-2], *cpu, "--warmup", "3"],
+        "convert OUT": ["convert", r, s / "a_file", "--no-progress"],
+        "convert OUT below a file": ["convert", r, s / "a_file" / "sub", "--no-progress"],
+        "convert --report": [*conv, "--report", s / "a_folder"],
+        "convert --calibration": [*conv, "--calibration", t / "cameras.h5"],
+        "convert --cameras": [*conv, "--cameras", "9"],
     }
 
 
@@ -103,6 +111,11 @@ CASES = [
     ("evaluate --render-cameras", "--render-cameras", 2, "expected 1-4 distinct camera numbers in 1..8, got [9]"),
     ("evaluate --camera-subset", "--camera-subset", 2, "subset 'a': camera numbers must be in 1..8, got [9]"),
     ("live --warmup", "--warmup", 2, "3 must be less than the 3 frames replayed (--max-frames 3)"),
+    ("convert OUT", "OUT", 1, "a_file is a file, not a folder"),
+    ("convert OUT below a file", "OUT", 1, "a_file is a file, not a folder"),
+    ("convert --report", "--report", 1, "a_folder is a folder, not a file"),
+    ("convert --calibration", "--calibration", 2, "only applies to a Human3.6M root (TotalCapture has"),
+    ("convert --cameras", "--cameras", 2, "camera 9 does not exist (the calibration has 8)"),
 ]
 
 
@@ -139,7 +152,7 @@ def test_the_python_api_names_its_parameters(inputs, tmp_path):
         predict_capture(weights, root, tmp_path / "p", backend="onnx", onnx=tmp_path / "absent.onnx")
     with pytest.raises(ArgumentError, match=r"^device: expected cpu, cuda or cuda:N, got 'bogus'$"):
         predict_capture(weights, root, tmp_path / "p", device="bogus")
-    with pytest.raises(ArgumentError, match=r"^render-cameras: expected 1-4 distinct camera numbers in 1\.\.8"):
+    with pytest.raises(ArgumentError, match=r"^render_cameras: expected 1-4 distinct camera numbers in 1\.\.8"):
         render_cameras([9], 8)
     loaded = df.load_model(weights, "cpu")
     seq = TotalCapture(root).open(4, "walking2")
@@ -158,6 +171,45 @@ def test_the_python_api_names_its_parameters(inputs, tmp_path):
         ArgumentError, match=r"^camera_subsets: subset 'a': camera numbers must be in 1\.\.8, got \[9\]$"
     ):
         evaluate_weights(weights, root, out_dir=tmp_path / "e", device="cpu", plots=False, camera_subsets=["a=9"])
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_convert_from_python_names_its_parameters(inputs, tmp_path):
+    """convert() names ``out``, ``calibration``, ``cameras`` and, in its advice, ``hull_min_views``
+    and ``center='gt'``; the report check (CLI-only: convert() returns the report) names
+    ``report``. Inside no argument_names block, after ``deepfuse convert`` ran; nothing written."""
+    from deepfuse.data import convert as cv
+
+    root, _, scratch = inputs
+    a_file, a_folder = scratch / "a_file", scratch / "a_folder"
+    assert cli_main(["convert", str(root), str(a_file), "--no-progress"]) == 1
+    with pytest.raises(cv.ConvertOutputError, match=rf"^out: {a_file} is a file, not a folder$"):
+        cv.convert(root, a_file, progress=False)
+    with pytest.raises(cv.ConvertOutputError, match=rf"^out: {a_file} is a file, not a folder$"):
+        cv.convert(root, a_file / "sub", progress=False)
+    with pytest.raises(ArgumentError, match=r"^calibration: only applies to a Human3\.6M root \(TotalCapture has"):
+        cv.convert(root, tmp_path / "cv", calibration=tmp_path / "cameras.h5", progress=False)
+    with pytest.raises(ArgumentError, match=r"^cameras: camera 9 does not exist \(the calibration has 8\)$"):
+        cv.convert(root, tmp_path / "cv", cv.ConvertConfig(cameras=(9,)), progress=False)
+    with pytest.raises(ArgumentError, match=r"^hull_min_views: 9 is more than the 8 cameras converted") as exc:
+        cv.convert(root, tmp_path / "cv", cv.ConvertConfig(hull_min_views=9), progress=False)
+    want = "(hull_min_views, cameras): no voxel could ever be in the hull; lower hull_min_views or convert with center='gt'"
+    assert str(exc.value).endswith(want) and "--" not in str(exc.value), exc.value
+    with pytest.raises(cv.ConvertOutputError, match=rf"^report: {a_folder} is a folder, not a file$"):
+        cv._check_report_target(a_folder)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_convert_advice_names_the_options_on_the_command_line(inputs, tmp_path, capsys):
+    """The advice of the hull_min_views check names the options typed (its lead stays the
+    ConvertConfig field, as tests/test_reader_limits.py pins)."""
+    root = inputs[0]
+    assert cli_main(["convert", str(root), str(tmp_path / "cv"), "--no-progress", "--hull-min-views", "9"]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last == (
+        "deepfuse convert: error: hull_min_views: 9 is more than the 8 cameras converted (--hull-min-views, "
+        "--cameras): no voxel could ever be in the hull; lower --hull-min-views or convert with --center gt"
+    ), last
     assert list(tmp_path.iterdir()) == []
 
 

@@ -178,7 +178,7 @@ def test_corrupt_manifest_says_how_to_recover_and_overwrite_starts_over(tc_root,
     want = _sums(out)
     for content in ("", "{not json"):
         (out / MANIFEST_NAME).write_text(content)
-        with pytest.raises(cv.ConvertError, match=r"manifest\.json.*--overwrite.*delete the file"):
+        with pytest.raises(cv.ConvertError, match=r"manifest\.json.*overwrite=True.*delete the file"):
             cv.convert(tc_root, out, _cfg(), progress=False, sequences=["acting1"])
         cv.convert(tc_root, out, _cfg(), progress=False, sequences=["acting1"], overwrite=True)
         assert _sums(out) == want

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import pytest
 
-from deepfuse import _atomic, cli
+from deepfuse import _argnames, _atomic, cli
 from deepfuse.cli import main as cli_main
 from deepfuse.data import convert as cv
 from deepfuse.errors import ArgumentError, DeepfuseError, OutputPathError
@@ -251,11 +251,38 @@ def test_convert_into_shards_of_another_configuration_exits_1(inputs, tmp_path, 
     assert cli_main(["convert", str(root), str(out), "--no-progress", "--hull-resolution", "20"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith(f"deepfuse convert: error: OUT: {out} holds shards converted with another configuration")
-    assert "hull_resolution: 16 -> 20" in err[-1] and "--overwrite" in err[-1]
+    assert "hull_resolution: 16 -> 20" in err[-1] and err[-1].endswith("or pass --overwrite to start over"), err[-1]
+    assert "overwrite=True" not in err[-1]
     assert _tree(tmp_path) == before
-    with pytest.raises(cv.ConvertOutputError, match=f"^OUT: {out} holds shards converted with another") as exc:
+    # the Python API names its parameters: out, and overwrite=True in the advice
+    with pytest.raises(cv.ConvertOutputError, match=f"^out: {out} holds shards converted with another") as exc:
         cv.convert(root, out, cv.ConvertConfig(hull_resolution=20), progress=False)
     assert isinstance(exc.value, OutputPathError) and isinstance(exc.value, cv.ConvertError)
+    assert "hull_resolution: 16 -> 20" in str(exc.value) and "--overwrite" not in str(exc.value)
+    assert str(exc.value).endswith("convert into a new folder or pass overwrite=True to start over"), exc.value
+    assert _tree(tmp_path) == before
+
+
+def test_convert_with_an_unreadable_manifest_names_the_argument_and_the_option(inputs, tmp_path, capsys):
+    """The way out of an unreadable manifest: ``out``'s manifest and ``overwrite=True`` from
+    Python, ``OUT``'s manifest and ``--overwrite`` on the command line (exit 1); nothing changes."""
+    root = inputs[0]
+    out = tmp_path / "shards"
+    assert cli_main(["convert", str(root), str(out), "--no-progress", "--hull-resolution", "16"]) == 0
+    (out / "manifest.json").write_text("{not json")
+    capsys.readouterr()
+    before = _tree(tmp_path)
+    tail = "to start over (complete shards of this configuration are checked and kept), or delete the file"
+    with pytest.raises(cv.ConvertError) as exc:
+        cv.convert(root, out, cv.ConvertConfig(hull_resolution=16), progress=False)
+    message = str(exc.value)
+    assert message.startswith(f"{out / 'manifest.json'}: ") and "--overwrite" not in message, message
+    assert message.endswith(f"; out's manifest is unusable: rerun with overwrite=True {tail}"), message
+    assert _tree(tmp_path) == before
+    assert cli_main(["convert", str(root), str(out), "--no-progress", "--hull-resolution", "16"]) == 1
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith(f"deepfuse convert: error: {out / 'manifest.json'}: "), last
+    assert last.endswith(f"; OUT's manifest is unusable: rerun with --overwrite {tail}"), last
     assert _tree(tmp_path) == before
 
 
@@ -265,29 +292,30 @@ def test_convert_into_shards_of_another_configuration_exits_1(inputs, tmp_path, 
 
 
 def _out_case(kind: str, tmp: Path, monkeypatch) -> tuple[Path, str]:
-    """(OUT, the message expected) for one kind of unusable OUT, set up below ``tmp``."""
+    """(OUT, the message expected after the argument's name) for one kind of unusable OUT, set up
+    below ``tmp``."""
     if kind == "a file":
         out = tmp / "out"
         out.write_text("mine")
-        return out, f"OUT: {out} is a file, not a folder"
+        return out, f"{out} is a file, not a folder"
     if kind == "below a file":
         (tmp / "a_file").write_text("mine")
-        return tmp / "a_file" / "sub" / "out", f"OUT: {tmp / 'a_file'} is a file, not a folder"
+        return tmp / "a_file" / "sub" / "out", f"{tmp / 'a_file'} is a file, not a folder"
     if kind == "a new folder that cannot be made":
         _refuse_probes_in(monkeypatch, tmp)
         out = tmp / "new" / "out"
-        return out, f"OUT: {out} cannot be written (Permission denied in {tmp})"
+        return out, f"{out} cannot be written (Permission denied in {tmp})"
     if kind == "a folder that takes no file":
         out = tmp / "out"
         out.mkdir()
         (out / "keep.txt").write_text("mine")
         _refuse_probes_in(monkeypatch, out)
-        return out, f"OUT: {out} cannot be written (Permission denied in {out})"
+        return out, f"{out} cannot be written (Permission denied in {out})"
     assert kind == "its manifest a folder"
     out = tmp / "out"
     (out / "manifest.json").mkdir(parents=True)
     (out / "manifest.json" / "keep.txt").write_text("mine")
-    return out, f"OUT: {out / 'manifest.json'} is a folder, not a file"
+    return out, f"{out / 'manifest.json'} is a folder, not a file"
 
 
 OUT_KINDS = ["a file", "below a file", "a new folder that cannot be made", "a folder that takes no file",
@@ -297,39 +325,41 @@ OUT_KINDS = ["a file", "below a file", "a new folder that cannot be made", "a fo
 @pytest.mark.parametrize("kind", OUT_KINDS)
 def test_convert_refuses_an_unusable_out(inputs, tmp_path, capsys, monkeypatch, kind):
     """convert() raises ConvertOutputError (an OutputPathError and a ConvertError) with the message
-    naming OUT and the entry at fault; the command exits 1 with that line; nothing is created or
-    removed (no manifest, lock file or shard: the listing, hidden entries included, is unchanged)."""
+    naming the parameter ``out`` and the entry at fault; the command exits 1 with that line naming
+    ``OUT`` instead; nothing is created or removed (no manifest, lock file or shard: the listing,
+    hidden entries included, is unchanged)."""
     root = inputs[0]
-    out, message = _out_case(kind, tmp_path, monkeypatch)
+    out, rest = _out_case(kind, tmp_path, monkeypatch)
     before = _tree(tmp_path)
     with pytest.raises(cv.ConvertOutputError) as exc:
         cv.convert(root, out, progress=False)
-    assert str(exc.value) == message
+    assert str(exc.value) == f"out: {rest}"
     assert all(isinstance(exc.value, c) for c in (OutputPathError, cv.ConvertError, ArgumentError, OSError))
     assert _tree(tmp_path) == before
     assert cli_main(["convert", str(root), str(out), "--no-progress"]) == 1
     err = capsys.readouterr().err
-    assert "Traceback" not in err and err.strip().splitlines() == [f"deepfuse convert: error: {message}"], err
+    assert "Traceback" not in err and err.strip().splitlines() == [f"deepfuse convert: error: OUT: {rest}"], err
     assert _tree(tmp_path) == before
 
 
 def _report_case(kind: str, tmp: Path, monkeypatch) -> tuple[Path, str]:
-    """(--report path, the message expected) for one kind of unusable report path."""
+    """(--report path, the message expected after the argument's name) for one kind of unusable
+    report path."""
     if kind == "a folder":
         report = tmp / "r.json"
         report.mkdir()
         (report / "keep.txt").write_text("mine")
-        return report, f"--report: {report} is a folder, not a file"
+        return report, f"{report} is a folder, not a file"
     if kind == "below a file":
         (tmp / "a_file").write_text("mine")
-        return tmp / "a_file" / "sub" / "r.json", f"--report: {tmp / 'a_file'} is a file, not a folder"
+        return tmp / "a_file" / "sub" / "r.json", f"{tmp / 'a_file'} is a file, not a folder"
     if kind == "in a missing folder":
         report = tmp / "nope" / "r.json"
-        return report, f"--report: {report}: the folder {tmp / 'nope'} does not exist (create it first)"
+        return report, f"{report}: the folder {tmp / 'nope'} does not exist (create it first)"
     assert kind == "in a folder that takes no file"
     _refuse_probes_in(monkeypatch, tmp)
     report = tmp / "r.json"
-    return report, f"--report: {report} cannot be written (Permission denied in {tmp})"
+    return report, f"{report} cannot be written (Permission denied in {tmp})"
 
 
 @pytest.mark.parametrize("kind", ["a folder", "below a file", "in a missing folder", "in a folder that takes no file"])
@@ -337,15 +367,21 @@ def test_convert_refuses_an_unusable_report_path_before_converting(inputs, tmp_p
     """``--report`` is checked before anything is converted: exit 1, the one line naming --report
     and the entry at fault (a parent that is a file is named as such, not as a missing folder),
     no OUT made, nothing else written."""
-    report, message = _report_case(kind, tmp_path, monkeypatch)
+    report, rest = _report_case(kind, tmp_path, monkeypatch)
     before = _tree(tmp_path)
     out = tmp_path / "shards"
     assert cli_main(["convert", str(inputs[0]), str(out), "--no-progress", "--report", str(report)]) == 1
     err = capsys.readouterr().err
-    assert "Traceback" not in err and err.strip().splitlines() == [f"deepfuse convert: error: {message}"], err
+    assert "Traceback" not in err and err.strip().splitlines() == [f"deepfuse convert: error: --report: {rest}"], err
     assert _tree(tmp_path) == before and not out.exists()
-    with pytest.raises(cv.ConvertOutputError, match="^--report: "):  # the check on its own: the same class
+    # the check on its own: the same class, naming the argument "report" outside the command line
+    with pytest.raises(cv.ConvertOutputError) as exc:
         cv._check_report_target(report)
+    assert str(exc.value) == f"report: {rest}"
+    with _argnames.argument_names(cv.CLI_NAMES), pytest.raises(cv.ConvertOutputError) as exc:
+        cv._check_report_target(report)
+    assert str(exc.value) == f"--report: {rest}"
+    assert _tree(tmp_path) == before
 
 
 # --------------------------------------------------------------------------------------------------

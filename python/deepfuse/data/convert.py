@@ -39,7 +39,9 @@ sequence (``S{subject}_{sequence}_{part:04d}.h5``). Reliability:
   disk raises an error naming the file and leaves no partial shard;
 * an OUT (or ``--report``) that is the wrong kind of entry, lies below a file or takes no file
   raises :class:`ConvertOutputError` (an :class:`~deepfuse.errors.OutputPathError`) naming it
-  before the dataset is read, and nothing is written;
+  before the dataset is read, and nothing is written (the errors name convert's parameters,
+  ``out``, ``overwrite=True``, ...; on the command line the arguments typed, ``OUT``,
+  ``--overwrite``, ...: :data:`CLI_NAMES`);
 * the output folder remembers its configuration: converting into it with another
   configuration is refused while it holds shards (:class:`ConvertOutputError`;
   ``overwrite=True`` starts over); a folder holding other files is written into: the converter
@@ -73,6 +75,7 @@ from typing import Any
 
 import numpy as np
 
+from .._argnames import argument_name, argument_names
 from .._atomic import atomic_write_json, check_folder_target, check_target, check_writable, file_lock, stale_temps
 from .._cli_args import HULL_RESOLUTION_RANGE, HULL_SIDE_RANGE
 from ..centering import CaptureArea, HullCenterer
@@ -113,18 +116,24 @@ _after_shard_hook: Callable[[dict], None] | None = None
 
 
 class ConvertError(DeepfuseError, ValueError):
-    """The conversion cannot proceed: OUT's manifest is unreadable, another run holds OUT while
-    ``overwrite`` would delete its shards, ... (an unusable OUT or ``--report`` is the subclass
-    :class:`ConvertOutputError`). The command line exits 1 for it."""
+    """The conversion cannot proceed: the output folder's manifest is unreadable (``"...; out's
+    manifest is unusable: rerun with overwrite=True ..."``, ``OUT's`` and ``--overwrite`` on the
+    command line), another run holds the folder while ``overwrite`` would delete its shards, ...
+    (an unusable ``out`` or report path is the subclass :class:`ConvertOutputError`). The command
+    line exits 1 for it."""
 
 
 class ConvertOutputError(OutputPathError, ConvertError):
-    """OUT or ``--report`` cannot be used, found before any conversion: it is the wrong kind of
-    entry (``"OUT: X is a file, not a folder"``, ``"--report: X is a folder, not a file"``), lies
-    below a file (``"OUT: P is a file, not a folder"``, P the parent), no file can be made there
-    (``"OUT: X cannot be written (Permission denied in FOLDER)"``), or OUT holds shards of another
-    configuration (``"OUT: X holds shards converted with another configuration (...)"``, unless
-    ``overwrite``). Nothing is written; a run that created OUT or its lock files removes them.
+    """The output folder ``out`` (or the path of ``deepfuse convert --report``) cannot be used,
+    found before any conversion: it is the wrong kind of entry (``"out: X is a file, not a
+    folder"``), lies below a file (``"out: P is a file, not a folder"``, P the parent), no file can
+    be made there (``"out: X cannot be written (Permission denied in FOLDER)"``), or ``out`` holds
+    shards of another configuration (``"out: X holds shards converted with another configuration
+    (...); convert into a new folder or pass overwrite=True to start over"``, unless
+    ``overwrite``). The messages name the Python parameters; ``deepfuse convert`` names the
+    arguments typed instead (:data:`CLI_NAMES`: ``"OUT: X is a file, not a folder"``, ``"...
+    pass --overwrite to start over"``, ``"--report: X is a folder, not a file"``). Nothing is
+    written; a run that created the folder or its lock files removes them.
 
     An :class:`~deepfuse.errors.OutputPathError` (an ArgumentError and an ``OSError``: the command
     line exits 1, as for every command's unusable output path) and a :class:`ConvertError`, so
@@ -140,6 +149,20 @@ def _checked(check: Callable[..., Path], path: Any, what: str, **kw: Any) -> Pat
         raise
     except OutputPathError as exc:
         raise ConvertOutputError(str(exc)) from exc
+
+
+def _name(param: str) -> str:
+    """What an error calls convert's argument ``param``: the Python parameter (``"out"``), or
+    within :func:`run_cli` what the user typed (:data:`CLI_NAMES`: ``"OUT"``, ``"--report"``)."""
+    return argument_name(param, param)
+
+
+def _advice(param: str, python: str, typed_value: str = "") -> str:
+    """How advice names giving ``param`` a value: ``python`` from the API (``"overwrite=True"``,
+    ``"center='gt'"``), the option typed with ``typed_value`` within :func:`run_cli`
+    (``"--overwrite"``, ``"--center gt"``)."""
+    typed = argument_name(param, "")
+    return f"{typed} {typed_value}".rstrip() if typed else python
 
 
 def _number(value: Any) -> float:
@@ -286,7 +309,9 @@ def _parse_list(value: Any, kind: type) -> list | None:
             try:
                 out.append(int(s))
             except ValueError:
-                raise ArgumentError(f"expected subject numbers like 1,2 or S1,S2, got {v!r}") from None
+                raise ArgumentError(
+                    f"{_name('subjects')}: expected subject numbers like 1,2 or S1,S2, got {v!r}"
+                ) from None
         else:
             out.append(str(v).strip().lower())
     return out
@@ -318,7 +343,7 @@ def select_sequences(
         pairs = source.select(sp, pairs)
     elif sp != "all":
         if sp not in SPLITS:
-            raise ArgumentError(f"split: expected all or one of {sorted(SPLITS)}, got {split!r}")
+            raise ArgumentError(f"{_name('split')}: expected all or one of {sorted(SPLITS)}, got {split!r}")
         subj, seqs = SPLITS[sp]
         pairs = [p for p in pairs if p[0] in subj and p[1] in seqs]
     su = _parse_list(subjects, int)
@@ -330,7 +355,7 @@ def select_sequences(
         pairs = [p for p in pairs if key(p[1]) in want]
     i, n = int(shard[0]), int(shard[1])
     if n < 1 or not 0 <= i < n:
-        raise ArgumentError(f"shard: expected i/n with 0 <= i < n, got {i}/{n}")
+        raise ArgumentError(f"{_name('shard')}: expected i/n with 0 <= i < n, got {i}/{n}")
     return pairs[i::n]
 
 
@@ -387,7 +412,9 @@ def _open_source(
     if detect_dataset(root) == "h36m":
         return H36MSource(root, distortion=cfg.distortion, calibration=calibration, quiet=quiet)
     if calibration is not None:
-        raise ArgumentError("calibration: only applies to a Human3.6M root (TotalCapture has calibration.cal)")
+        raise ArgumentError(
+            f"{_name('calibration')}: only applies to a Human3.6M root (TotalCapture has calibration.cal)"
+        )
     return TotalCapture(root, distortion=cfg.distortion)
 
 
@@ -406,15 +433,15 @@ def _cameras_of(
     else:
         for k in cfg.cameras:
             if not 1 <= k <= len(cams):
-                raise ArgumentError(f"cameras: camera {k} does not exist (the calibration has {len(cams)})")
+                raise ArgumentError(f"{_name('cameras')}: camera {k} does not exist (the calibration has {len(cams)})")
         numbers = list(cfg.cameras)
     if cfg.hull_min_views > len(numbers) and cfg.center == "hull":
         # with --center gt the shards' hull centres are all fallbacks (counted in the report, and
         # training warns when it centres on them); with hull centring nothing would be usable
+        views, cameras, gt = _name("hull_min_views"), _name("cameras"), _advice("center", "center='gt'", "gt")
         raise ArgumentError(
             f"hull_min_views: {cfg.hull_min_views} is more than the {len(numbers)} cameras converted "
-            "(--hull-min-views, --cameras): no voxel could ever be in the hull; lower --hull-min-views "
-            "or convert with --center gt"
+            f"({views}, {cameras}): no voxel could ever be in the hull; lower {views} or convert with {gt}"
         )
     return [cams[k - 1] for k in numbers], numbers
 
@@ -925,19 +952,19 @@ def _config_diff(a: dict, b: dict) -> list[str]:
 
 
 def _prepare_output(out: Path) -> None:
-    """Create OUT and its manifest lock file; :class:`ConvertOutputError` naming OUT otherwise.
+    """Create OUT and its manifest lock file; :class:`ConvertOutputError` naming ``out`` otherwise.
     :func:`convert` checked OUT up front; the kind of entry is checked again here because a run
     that waited for the run lock comes back here (:func:`_locked_output`), and OUT's own files
     (manifest, lock files) must be files."""
-    _checked(check_folder_target, out, "OUT")
+    _checked(check_folder_target, out, _name("out"))
     for name in (_sh.MANIFEST_NAME, _sh.MANIFEST_LOCK, RUN_LOCK):
-        _checked(check_target, out / name, "OUT")
+        _checked(check_target, out / name, _name("out"))
     try:
         out.mkdir(parents=True, exist_ok=True)
         fd = os.open(out / _sh.MANIFEST_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
         os.close(fd)
     except OSError as exc:
-        raise ConvertOutputError(f"OUT: {out} cannot be written ({exc.strerror or exc})") from exc
+        raise ConvertOutputError(f"{_name('out')}: {out} cannot be written ({exc.strerror or exc})") from exc
 
 
 @dataclass
@@ -1015,8 +1042,8 @@ def _manifest_init(plan: _Plan, overwrite: bool) -> tuple[Callable[[dict | None]
                 diff = _config_diff(m.get("config", {}), plan.full_config)
                 diff = [d for d in diff if not d.startswith(("dataset_root", "deepfuse_version"))]
                 raise ConvertOutputError(
-                    f"OUT: {out} holds shards converted with another configuration ({'; '.join(diff[:6]) or 'config hash differs'}); "
-                    "convert into a new folder or pass overwrite=True (--overwrite) to start over"
+                    f"{_name('out')}: {out} holds shards converted with another configuration ({'; '.join(diff[:6]) or 'config hash differs'}); "
+                    f"convert into a new folder or pass {_advice('overwrite', 'overwrite=True')} to start over"
                 )
             replaced[:] = list(m.get("shards", {}))
             m = None
@@ -1230,7 +1257,10 @@ def convert(
     An ``out`` that is a file, lies below one or takes no file (a probe file is made and removed
     at once), or holds shards of another configuration (without ``overwrite``), raises
     :class:`ConvertOutputError` (an :class:`~deepfuse.errors.OutputPathError` and a
-    :class:`ConvertError`) naming ``OUT`` and the path, before anything is written.
+    :class:`ConvertError`) naming ``out`` and the path, before anything is written. Errors about
+    an argument name its parameter (``"out: X is a file, not a folder"``, ``"pass
+    overwrite=True"``); :func:`run_cli` names what the user typed (:data:`CLI_NAMES`: ``OUT``,
+    ``--overwrite``).
     """
     from .._pool import run_tasks
     from .._threads import get_num_threads
@@ -1239,12 +1269,12 @@ def convert(
     cfg = (config or ConvertConfig()).validate()
     get_num_threads()  # a bad DEEPFUSE_NUM_THREADS fails here, before anything is written
     if verify not in ("checksum", "size"):
-        raise ArgumentError(f"verify: expected 'checksum' or 'size', got {verify!r}")
+        raise ArgumentError(f"{_name('verify')}: expected 'checksum' or 'size', got {verify!r}")
     workers = int(workers)
     if workers < 1:
-        raise ArgumentError(f"workers: must be >= 1, got {workers}")
+        raise ArgumentError(f"{_name('workers')}: must be >= 1, got {workers}")
     # an unusable OUT fails here, before the dataset is read (a probe file made and removed at once)
-    out = _checked(check_folder_target, out, "OUT", writable=True)
+    out = _checked(check_folder_target, out, _name("out"), writable=True)
     plan = _plan(root, out, cfg, split, subjects, sequences, shard, calibration)
     if not plan.pairs:  # nothing selected: OUT is not created, nor a manifest or locks left in it
         return _report(plan, [], [], time.perf_counter() - t_start, workers, threads)
@@ -1260,8 +1290,8 @@ def convert(
                 if getattr(exc, "path", None) != plan.out / _sh.MANIFEST_NAME:
                     raise
                 raise ConvertError(
-                    f"{exc}; OUT's manifest is unusable: rerun with overwrite=True (--overwrite) to start over "
-                    "(complete shards of this configuration are checked and kept), or delete the file"
+                    f"{exc}; {_name('out')}'s manifest is unusable: rerun with {_advice('overwrite', 'overwrite=True')} "
+                    "to start over (complete shards of this configuration are checked and kept), or delete the file"
                 ) from exc
             for name in replaced:  # another configuration's, no longer listed
                 with contextlib.suppress(OSError):
@@ -1371,13 +1401,13 @@ def _run_lock(out: Path, overwrite: bool) -> Iterator[None]:
     overwriting one."""
 
     def waiting(holder: str) -> None:
-        log.warning("%s: waiting for the --overwrite run of %s to finish", out, holder)
+        log.warning("%s: waiting for the overwriting run of %s to finish", out, holder)
 
     with file_lock(out / RUN_LOCK, shared=not overwrite, blocking=not overwrite, on_wait=waiting) as held:
         if not held:
             raise ConvertError(
-                f"{out}: another deepfuse convert is running on this folder; --overwrite (which deletes "
-                "its shards) must wait until it has finished"
+                f"{out}: another deepfuse convert is running on this folder; {_advice('overwrite', 'overwrite=True')} "
+                "(which deletes its shards) must wait until it has finished"
             )
         yield
 
@@ -1451,22 +1481,43 @@ def _summary(rep: dict, cfg: ConvertConfig, out: str) -> str:
 
 
 def _check_report_target(path: Path) -> None:
-    """:class:`ConvertOutputError` naming ``--report`` and the path when the report cannot be
+    """:class:`ConvertOutputError` naming the report (``report``; ``--report`` within
+    :func:`run_cli`) and the path when the report cannot be
     written there, checked before the conversion (:func:`deepfuse._atomic.check_target` with a
     probe file made and removed at once): a folder, a path below a file, a folder that takes no
     file, or a folder that does not exist (the report is written after the conversion, into an
     existing folder)."""
-    target = _checked(check_target, path, "--report")
+    where = _name("report")
+    target = _checked(check_target, path, where)
     if not target.parent.is_dir():
-        raise ConvertOutputError(f"--report: {target}: the folder {target.parent} does not exist (create it first)")
-    _checked(check_writable, target, "--report")
+        raise ConvertOutputError(f"{where}: {target}: the folder {target.parent} does not exist (create it first)")
+    _checked(check_writable, target, where)
+
+
+#: :func:`convert`'s arguments (and the report path) by the names a ``deepfuse convert`` user
+#: typed them: its errors name these (``OUT: f is a file, not a folder``, ``pass --overwrite``;
+#: the Python API keeps ``out: ...``, ``pass overwrite=True``). :meth:`ConvertConfig.validate`
+#: names its fields on both sides (the command line's parser checks those values first), as
+#: does the lead of the ``hull_min_views: ...`` check; the fields here are the ones checked
+#: against the dataset (``cameras``) or named in advice (``lower --hull-min-views``, ``--center gt``).
+CLI_NAMES = {"root": "ROOT", "out": "OUT", "report": "--report", "overwrite": "--overwrite",
+             "calibration": "--calibration", "split": "--split", "subjects": "--subjects", "shard": "--shard",
+             "workers": "--workers", "verify": "--verify", "cameras": "--cameras",
+             "hull_min_views": "--hull-min-views", "center": "--center"}  # fmt: skip
 
 
 def run_cli(args: argparse.Namespace) -> int:
     """Run ``deepfuse convert`` from parsed arguments; returns the exit status.
 
     Errors (DeepfuseError, OSError) propagate to :func:`deepfuse.cli.main`, which prints them
-    on one line; SIGTERM is turned into KeyboardInterrupt so that temporaries are removed."""
+    on one line; SIGTERM is turned into KeyboardInterrupt so that temporaries are removed.
+    Errors about an argument name what the user typed (:data:`CLI_NAMES`: ``OUT``,
+    ``--report``), not the Python parameter."""
+    with argument_names(CLI_NAMES):
+        return _run_cli(args)
+
+
+def _run_cli(args: argparse.Namespace) -> int:
     import signal
 
     cfg = config_from_args(args)
@@ -1497,7 +1548,7 @@ def run_cli(args: argparse.Namespace) -> int:
         try:
             atomic_write_json(args.report, rep, indent=1, sort_keys=True)
         except OSError as exc:
-            raise ConvertError(f"--report: {args.report} cannot be written ({exc.strerror or exc})") from exc
+            raise ConvertError(f"{_name('report')}: {args.report} cannot be written ({exc.strerror or exc})") from exc
     print(_summary(rep, cfg, args.out))
     for f in rep["failures"]:
         print(f"deepfuse convert: failed: {f}", file=sys.stderr)
