@@ -28,8 +28,16 @@ from . import _cli_args as A
 
 #: subcommand -> (module with run_cli, argument definitions, one-line help)
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], str]] = {
-    "synth": ("deepfuse.synth.cli", A.configure_synth, "generate a synthetic capture in the TotalCapture layout"),
-    "doctor": ("deepfuse.data.doctor", A.configure_doctor, "check a TotalCapture-format dataset before training on it"),
+    "synth": (
+        "deepfuse.synth.cli",
+        A.configure_synth,
+        "generate a synthetic capture (TotalCapture layout, or a Human3.6M archive with --dataset h36m)",
+    ),
+    "doctor": (
+        "deepfuse.data.doctor",
+        A.configure_doctor,
+        "check a TotalCapture-format or Human3.6M dataset before training on it",
+    ),
     "convert": ("deepfuse.data.convert", A.configure_convert, "convert a dataset into training-ready shards"),
     "train": ("deepfuse.train", A.configure_train, "train a DeepFuse model from a config file"),
     "evaluate": ("deepfuse.evaluation", A.configure_evaluate, "evaluate a checkpoint on a dataset"),
