@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import warnings
 
 import numpy as np
@@ -311,7 +312,8 @@ def test_frame_functions_refuse_non_finite(bad):
     y = np.array([0.1, 0.2])
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # refused before cos(inf) or inf - inf could warn
-        with pytest.raises(NonFiniteError, match=r"^yaw: holds a non-finite value at index \(\)$"):
+        # a scalar has no index: its value instead (it said "at index ()")
+        with pytest.raises(NonFiniteError, match=rf"^yaw: holds a non-finite value \({re.escape(str(bad))}\)$"):
             G.rz(bad)
         with pytest.raises(NonFiniteError, match=r"^yaw: .*index \(1,\)$"):
             G.rz([0.0, bad])

@@ -180,7 +180,7 @@ def test_volume_errors_name_the_argument():
     good = np.zeros((30, 40), np.uint8)
     with pytest.raises(df.ShapeError, match=r"^mattes\[0\]: .*left"):
         df.multi_channel_volume([np.zeros((31, 40), np.uint8)], [cam], grid)
-    with pytest.raises(df.ShapeError, match="2 mattes for 1 cameras"):
+    with pytest.raises(df.ShapeError, match="2 mattes for 1 camera$"):
         df.multi_channel_volume([good, good], [cam], grid)
     with pytest.raises(df.DTypeError):
         df.multi_channel_volume([good.astype(complex)], [cam], grid)
@@ -192,7 +192,7 @@ def test_volume_errors_name_the_argument():
         df.multi_channel_volume([good], [cam], "grid")
     with pytest.raises(df.GridError):
         df.multi_channel_volume_batch([[good], [good]], [cam], [grid, df.VoxelGrid(resolution=5)])
-    with pytest.raises(df.ArgumentError, match="probabilities"):
+    with pytest.raises(df.ArgumentError, match=r"^mattes\[0\]: a floating-point matte must lie on \[0, 1\]"):
         df.probabilistic_visual_hull([np.full((30, 40), 2.0)], [cam], grid)
     with pytest.raises(df.ArgumentError, match="num_threads"):
         df.multi_channel_volume([good], [cam], grid, num_threads=0)

@@ -20,7 +20,13 @@ _default: int | None = None
 
 
 def set_num_threads(n: int | None) -> None:
-    """Set the default worker count for this process (``None`` restores the environment default)."""
+    """Set the default worker count of this process: what every ``num_threads=None`` call uses.
+
+    n : an integer in 1..1024 (a Python or numpy integer; not a bool or a float), or None to
+        restore the environment default (``DEEPFUSE_NUM_THREADS``, else the number of cores).
+    Raises :class:`~deepfuse.errors.ArgumentError` ``"num_threads: expected an integer in
+        1..1024 or None, got ..."`` for anything else (the default is then unchanged).
+    """
     global _default
     _default = None if n is None else _check(n)
 

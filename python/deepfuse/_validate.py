@@ -37,7 +37,12 @@ def check_last_dim(arr: np.ndarray, n: int, name: str) -> None:
 
 
 def check_finite(arr: np.ndarray, name: str) -> None:
+    """:class:`NonFiniteError` naming ``name`` unless every value of ``arr`` is finite: ``"x: holds
+    a non-finite value at index (1, 2)"`` (the first, in C order), or for a 0-d array, which has
+    no index, ``"x: holds a non-finite value (nan)"``."""
     if arr.size and not np.all(np.isfinite(arr)):
+        if arr.ndim == 0:
+            raise NonFiniteError(f"{name}: holds a non-finite value ({arr[()]})")
         bad = np.argwhere(~np.isfinite(arr))[0]
         raise NonFiniteError(f"{name}: holds a non-finite value at index {tuple(int(i) for i in bad)}")
 

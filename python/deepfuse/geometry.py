@@ -54,23 +54,27 @@ MAX_IMAGE_SIDE = 1 << 20
 
 
 class Camera:
-    """A calibrated pinhole camera with optional lens distortion.
+    """A calibrated pinhole camera with optional lens distortion (docs/conventions.md).
 
-    Parameters
-    ----------
-    K : (3, 3) array
-        Intrinsics in pixels: ``[[fx, skew, cx], [0, fy, cy], [0, 0, 1]]``.
-    R : (3, 3) array
-        World-to-camera rotation (must be a proper rotation to 1e-6).
-    t : (3,) array
-        Translation in mm, ``x_cam = R @ X + t``.
-    dist : (D,) array-like of float, or None
-        Distortion coefficients (None is ``()``): ``()`` for ``none``; ``(k1, k2, p1, p2, k3)`` for ``opencv``
-        (shorter sequences are zero-padded); ``(k1, k2, k3, p1, p2)`` for ``h36m``.
-    dist_model : {"none", "opencv", "h36m"}
-    image_size : (W, H)
-        Image width and height in pixels.
-    name : str
+    K : (3, 3) real array, intrinsics in pixels ``[[fx, skew, cx], [0, fy, cy], [0, 0, 1]]``,
+        ``fx`` and ``fy`` non-zero.
+    R : (3, 3) real array, world-to-camera rotation: a proper rotation to 1e-6
+        (``max |R R^T - I| <= 1e-6``, ``det R > 0``).
+    t : (3,) translation in mm, ``x_cam = R @ X + t``.
+    dist : (D,) array-like of floats, or None (the same as the default ``()``): ``()`` (or all
+        zeros) for ``"none"``; up to 5 ``(k1, k2, p1, p2, k3)`` for ``"opencv"`` (zero-padded);
+        exactly 5 ``(k1, k2, k3, p1, p2)`` for ``"h36m"``.
+    dist_model : ``"none"`` (default), ``"opencv"`` or ``"h36m"`` (:data:`DISTORTION_MODELS`).
+    image_size : (W, H) image width and height in whole pixels, each in 1..2**20
+        (:data:`MAX_IMAGE_SIDE`); default (1920, 1080).
+    name : str, default ``"cam"``; errors call the camera ``Camera(<name>)``.
+    The arrays are stored as read-only float64 (``dist`` padded to its model's length).
+    Raises (:mod:`deepfuse.errors`): ShapeError for K, R or t of the wrong shape or an
+        image_size that is no (W, H) pair; DTypeError for a non-numeric array; NonFiniteError
+        for NaN or infinity in K, R, t or dist; CameraError for a K whose last row is not
+        (0, 0, 1) or with a zero focal length, an R that is no rotation, an unknown dist_model,
+        the wrong number of coefficients, or an image_size that is not whole, positive pixels
+        within :data:`MAX_IMAGE_SIDE`.
     """
 
     __slots__ = ("K", "R", "t", "dist", "dist_model", "image_size", "name")
@@ -440,7 +444,8 @@ def bone_directions_local(bone_quats: Any, yaw: Any, table: Any = None) -> np.nd
         from .skeleton import IMU_BONE_DIRECTION as table
     o = as_float_array(table, "table")
     if o.shape != (q.shape[-2], 3):
-        raise ShapeError(f"table: expected shape ({q.shape[-2]}, 3) for {q.shape[-2]} bones, got {o.shape}")
+        b = q.shape[-2]
+        raise ShapeError(f"table: expected shape ({b}, 3) for {b} bone{'' if b == 1 else 's'}, got {o.shape}")
     _check_table(table, o)
     qs, n = norm_rows(q)  # scaled first where |q| would overflow or underflow; 0 only for a zero q
     bad = ~np.all(np.isfinite(q), axis=-1) | (n[..., 0] == 0)
@@ -499,12 +504,20 @@ def local_to_index(local: Any, resolution: int, voxel_size: float) -> Any:
 @dataclass(frozen=True)
 class VoxelGrid:
     """A cube of ``resolution**3`` voxels of ``voxel_size`` mm, centred at ``center``, rotated by
-    ``yaw`` (radians, about +z).
+    ``yaw`` about +z (docs/conventions.md gives the voxel centres).
 
-    The yaw is stored reduced to ``[-pi, pi]`` (``math.remainder``), so a yaw of ``2*pi`` gives
-    exactly the grid of yaw 0. ``yaw`` and ``voxel_size`` must be real numbers (Python or numpy
-    scalars, 0-d arrays), not strings or bools; anything else raises
-    :class:`~deepfuse.errors.GridError` naming the field.
+    center : (3,) world mm of the cube's centre, finite; default (0, 0, 0). Stored as a tuple of
+        floats.
+    yaw : radians about +z (grid-to-world), finite; default 0. Stored reduced to ``[-pi, pi]``
+        (``math.remainder``), so a yaw of ``2*pi`` gives exactly the grid of yaw 0.
+    resolution : voxels a side R, an integer in 1..1024; default 64.
+    voxel_size : edge of one voxel in mm, positive and finite; default 35.0 (a 2.24 m cube at 64).
+    ``yaw`` and ``voxel_size`` must be real numbers (Python or numpy scalars, 0-d arrays), not
+    strings or bools.
+    Raises (:mod:`deepfuse.errors`): GridError naming the field for a yaw, resolution or
+        voxel_size that is none of these; ShapeError for a center that is not 3 numbers,
+        NonFiniteError for a non-finite one, DTypeError for a non-numeric one (naming
+        ``VoxelGrid.center``).
     """
 
     center: tuple[float, float, float] = (0.0, 0.0, 0.0)

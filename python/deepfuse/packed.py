@@ -17,6 +17,7 @@ with ``bitorder="big"`` along rows). Padding bits at the end of a row are 0.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,13 +31,18 @@ __all__ = ["PackedMatte", "pack_matte", "unpack_matte"]
 
 @dataclass(frozen=True)
 class PackedMatte:
-    """One camera's thresholded matte, cropped and bit-packed.
+    """One camera's thresholded matte, cropped and bit-packed (what :func:`pack_matte` returns).
 
-    Attributes:
-        bits: ``(h, ceil(w / 8))`` uint8, the crop's rows packed eight pixels per byte (module doc).
-        x0, y0: crop origin in full-image pixels (column, row); ``0 <= x0``, ``x0 + w <= width``.
-        w, h: crop size in pixels; ``0`` for a matte with no foreground pixel.
-        width, height: the full image size in pixels (the camera's ``image_size``).
+    bits : ``(h, ceil(w / 8))`` uint8, the crop's rows packed eight pixels per byte (bit layout:
+        the module docstring); ``(0, 0)`` for a matte with no foreground pixel.
+    x0, y0 : crop origin in full-image pixels (column, row), ``>= 0``.
+    w, h : crop size in pixels, ``>= 0`` with ``x0 + w <= width`` and ``y0 + h <= height``;
+        ``0`` for a matte with no foreground pixel.
+    width, height : the full image size in pixels (the camera's ``image_size``), ``> 0``.
+    The six sizes are integers (Python or numpy; a bool or a float is refused), stored as int.
+    Raises (:mod:`deepfuse.errors`): ArgumentError for a size that is no integer, an empty image,
+        a negative crop or one reaching outside the image; ShapeError for ``bits`` that is not a
+        2-D uint8 array of the crop's ``(h, ceil(w / 8))``.
     """
 
     bits: np.ndarray
@@ -110,19 +116,76 @@ def check_mask_values(a: np.ndarray, name: str) -> None:
             )
 
 
+#: The bits of 1.0 of each native floating dtype, as the unsigned integer of its width: a value of
+#: that dtype lies in [+0, 1] iff its bits, read as that unsigned integer, are at most these
+#: (negative values, -0.0 included, have the sign bit set; infinities and NaN lie above 1.0).
+_ONE_BITS: dict[type, tuple[type, int]] = {
+    np.float16: (np.uint16, 0x3C00),
+    np.float32: (np.uint32, 0x3F800000),
+    np.float64: (np.uint64, 0x3FF0000000000000),
+}
+
+
+def check_unit_matte(a: np.ndarray, name: str) -> None:
+    """Refuse a floating matte ``a`` (any shape) whose values are not all finite and on [0, 1]:
+    :class:`NonFiniteError` for NaN or infinity (naming the first such pixel), else
+    :class:`ArgumentError` with the range found and the usual cause (a 0-255 matte stored as
+    floats: divide it by 255 or pass it as uint8). Messages start with ``name``.
+
+    The one check of every float-matte entry point (:func:`foreground`, so
+    :func:`deepfuse.multi_channel_volume` and :func:`pack_matte`, and
+    :func:`deepfuse.probabilistic_visual_hull`). Valid float16/32/64 mattes cost one integer
+    ``max`` over their bits (cheaper than ``isfinite``); the search for what is wrong runs only
+    when that fails."""
+    if not a.size:
+        return
+    bits = _ONE_BITS.get(a.dtype.type) if a.dtype.isnative else None
+    if bits is not None and int(a.view(bits[0]).max()) <= bits[1]:
+        return  # the usual case: every value in [+0, 1]
+    bad = ~np.isfinite(a)
+    if bad.any():
+        at = tuple(int(i) for i in np.argwhere(bad)[0])
+        where = f"row {at[0]}, column {at[1]}" if len(at) == 2 else f"index {at}"
+        raise NonFiniteError(f"{name}: holds NaN or infinity ({a[at]} at {where})")
+    lo, hi = float(a.min()), float(a.max())
+    if lo < 0 or hi > 1:  # (else only -0.0 failed the bit test: it is 0, on [0, 1])
+        raise ArgumentError(
+            f"{name}: a floating-point matte must lie on [0, 1], got values in [{lo:g}, {hi:g}] "
+            f"(dtype {a.dtype}); divide a 0-255 matte by 255, or pass it as uint8"
+        )
+
+
+def matte_array(m: Any, name: str) -> np.ndarray:
+    """``np.asarray(m)``, or a :class:`DTypeError` naming ``name`` for an object that is no image
+    array at all (a path or file name, None, a dict, ...): ``"mattes[0]: expected an image array
+    (H, W), got PosixPath (load the image first)"``; its number of dimensions is the caller's to
+    check."""
+    if not isinstance(m, np.ndarray):
+        is_path = isinstance(m, (str, bytes, os.PathLike))
+        try:
+            a = None if is_path else np.asarray(m)
+        except Exception as exc:  # ragged lists and the like
+            raise DTypeError(f"{name}: cannot be converted to an array ({exc})") from exc
+        if a is None or (a.ndim == 0 and a.dtype.kind in "OUSV"):
+            hint = " (load the image first)" if is_path else ""
+            raise DTypeError(f"{name}: expected an image array (H, W), got {type(m).__name__}{hint}")
+        return a
+    return m
+
+
 def foreground(a: np.ndarray, threshold: float, name: str) -> np.ndarray:
     """The bool foreground (``value >= threshold`` on the [0, 1] scale, docs/conventions.md) of a
     matte array of any shape: ``uint8`` divided by 255, ``bool`` as it is (True is foreground at
-    any threshold in (0, 1]), floats compared exactly whatever their precision (NaN / infinity:
-    NonFiniteError), other integers only as 0/1 masks (:func:`check_mask_values`); complex,
-    string or object mattes raise DTypeError. ``threshold`` is already checked; errors name ``name``."""
+    any threshold in (0, 1]), floats compared exactly whatever their precision (values outside
+    [0, 1]: ArgumentError, NaN / infinity: NonFiniteError, :func:`check_unit_matte`), other
+    integers only as 0/1 masks (:func:`check_mask_values`); complex, string or object mattes raise
+    DTypeError. ``threshold`` is already checked; errors name ``name``."""
     if a.dtype == np.uint8:
         return a >= uint8_threshold(threshold)
     if a.dtype == np.bool_:
         return a if threshold > 0 else np.ones_like(a)
     if np.issubdtype(a.dtype, np.floating):
-        if not np.all(np.isfinite(a)):
-            raise NonFiniteError(f"{name}: holds NaN or infinity")
+        check_unit_matte(a, name)
         return a >= float_threshold(threshold, a.dtype)
     if not np.issubdtype(a.dtype, np.integer):
         raise DTypeError(f"{name}: expected a numeric or bool matte, got dtype {a.dtype}")
@@ -132,10 +195,7 @@ def foreground(a: np.ndarray, threshold: float, name: str) -> np.ndarray:
 
 def _foreground(matte: Any, threshold: float) -> np.ndarray:
     """The bool foreground of one 2-D matte (:func:`foreground`, errors naming ``matte``)."""
-    try:
-        a = np.asarray(matte)
-    except Exception as exc:  # ragged lists and the like
-        raise DTypeError(f"matte: cannot be converted to an array ({exc})") from exc
+    a = matte_array(matte, "matte")
     if a.ndim != 2:
         raise ShapeError(f"matte: expected a 2-D (H, W) array, got shape {a.shape}")
     if a.size == 0:
@@ -146,14 +206,20 @@ def _foreground(matte: Any, threshold: float) -> np.ndarray:
 def pack_matte(matte: Any, threshold: float = 0.5, margin: int = 8) -> PackedMatte:
     """Threshold, crop and bit-pack one matte.
 
-    Args:
-        matte: ``(H, W)`` matte (uint8 on 0..255, bool, or float on [0, 1]; docs/conventions.md),
-            at least one pixel (an empty one, ``H == 0`` or ``W == 0``, is a ShapeError).
-        threshold: foreground iff ``value >= threshold`` on the [0, 1] scale (0.5 -> 128 for uint8).
-        margin: pixels added around the foreground's bounding box (clipped to the image).
-
-    Returns:
-        A :class:`PackedMatte`; ``w == h == 0`` when no pixel is foreground.
+    matte : ``(H, W)`` array, at least one pixel: uint8 on 0..255, bool, floats on [0, 1] or a
+        0/1 integer mask, thresholded as by :func:`deepfuse.multi_channel_volume_batch`
+        (docs/conventions.md).
+    threshold : float in [0, 1], default 0.5; foreground iff ``value >= threshold`` on the
+        [0, 1] scale (0.5 -> 128 for uint8).
+    margin : non-negative integer, default 8; pixels added around the foreground's bounding box
+        (clipped to the image).
+    Returns a :class:`PackedMatte`; ``w == h == 0`` when no pixel is foreground.
+    Raises (:mod:`deepfuse.errors`): ArgumentError for a negative or non-integer margin, a
+        threshold outside [0, 1], float values outside [0, 1] (a 0-255 matte stored as floats:
+        divide it by 255 or pass uint8) or an integer matte with values other than 0 and 1;
+        NonFiniteError for NaN or infinity; ShapeError for a matte that is not 2-D or is empty
+        (``H == 0`` or ``W == 0``); DTypeError for a matte that is no array (a path: load the
+        image first) or of a complex, string or object dtype. Errors name ``matte``.
     """
     m = int_value(margin)
     if m is None or m < 0:
@@ -175,6 +241,7 @@ def unpack_matte(p: PackedMatte) -> np.ndarray:
     """The full ``(height, width)`` bool mask of a :class:`PackedMatte` (background outside the crop).
 
     A bool matte is foreground where True at any threshold in (0, 1], so it voxelises as the original.
+    Raises :class:`~deepfuse.errors.DTypeError` for ``p`` that is not a PackedMatte.
     """
     if not isinstance(p, PackedMatte):
         raise DTypeError(f"p: expected a deepfuse.packed.PackedMatte, got {type(p).__name__}")

@@ -185,7 +185,14 @@ def _multiply(a: np.ndarray, b: np.ndarray, num_threads: int | None) -> np.ndarr
 
 
 def conjugate(q: Any) -> np.ndarray:
-    """Conjugate ``(w, -x, -y, -z)``; the inverse of a unit quaternion. (..., 4) -> (..., 4)."""
+    """Conjugate ``(w, -x, -y, -z)``; the inverse of a unit quaternion.
+
+    q : (..., 4) w-first ``(w, x, y, z)`` quaternions, any non-zero norm (kept: not normalised).
+    Returns (..., 4) float64, w-first.
+    Raises (:mod:`deepfuse.errors`): QuaternionError for a zero quaternion, NonFiniteError for
+        NaN or infinity (each naming ``q[i, j]``, its index in ``q``); ShapeError for a last axis
+        other than 4; DTypeError for a non-numeric array.
+    """
     q = _quat(q, "q")
     return _named(lambda: _conjugate(q), q=(q, q.shape[:-1], (4,)))
 
@@ -251,7 +258,20 @@ def _unit_checked(flat: np.ndarray, name: str, call: Any) -> np.ndarray:
 
 
 def rotate(q: Any, v: Any, *, num_threads: int | None = None) -> np.ndarray:
-    """Rotate vectors: q (..., 4) unit, v (..., 3), broadcasting -> (..., 3) = ``q v q*``."""
+    """Rotate vectors by unit quaternions: ``q v q*``.
+
+    q : (..., 4) w-first ``(w, x, y, z)`` unit quaternions (norm 1 to within 1e-3; the
+        normalised value is used).
+    v : (..., 3) vectors (any unit: the result has the same); the leading shapes of ``q`` and
+        ``v`` broadcast.
+    num_threads : 1..1024 or None (default: the process default, ``DEEPFUSE_NUM_THREADS``).
+    Returns (..., 3) float64, the broadcast leading shape.
+    Raises (:mod:`deepfuse.errors`): QuaternionError for a zero quaternion or one whose norm is
+        off 1 by more than 1e-3 (normalize it first); NonFiniteError for NaN or infinity in q or
+        v (each naming ``q[i]`` / ``v[i]``); ShapeError for a wrong last axis or leading shapes
+        that do not broadcast; DTypeError for a non-numeric array; ArgumentError for a bad
+        num_threads.
+    """
     q = _quat(q, "q")
     v = as_float_array(v, "v")
     check_last_dim(v, 3, "v")
@@ -271,14 +291,32 @@ def rotate(q: Any, v: Any, *, num_threads: int | None = None) -> np.ndarray:
 
 
 def to_matrix(q: Any) -> np.ndarray:
-    """(..., 4) unit quaternions -> (..., 3, 3) rotation matrices."""
+    """Rotation matrices of unit quaternions.
+
+    q : (..., 4) w-first ``(w, x, y, z)`` unit quaternions (norm 1 to within 1e-3; the
+        normalised value is used).
+    Returns (..., 3, 3) float64 rotation matrices: ``M @ v`` is ``rotate(q, v)`` up to rounding.
+    Raises (:mod:`deepfuse.errors`): QuaternionError for a zero quaternion or one whose norm is
+        off 1 by more than 1e-3; NonFiniteError for NaN or infinity (naming ``q[i]``);
+        ShapeError for a last axis other than 4; DTypeError for a non-numeric array.
+    """
     q = _quat(q, "q")
     out = _named(lambda: _unit_checked(q.reshape(-1, 4), "q", _ext.quat_to_matrix), q=(q, q.shape[:-1], (4,)))
     return out.reshape(q.shape[:-1] + (3, 3))
 
 
 def from_matrix(m: Any) -> np.ndarray:
-    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions with ``w >= 0``."""
+    """Unit quaternions of rotation matrices.
+
+    m : (..., 3, 3) rotation matrices: orthonormal with determinant +1 to within 1e-5
+        (``max |M M^T - I| <= 1e-5`` and ``det M > 0``).
+    Returns (..., 4) float64 w-first ``(w, x, y, z)`` unit quaternions with ``w >= 0`` (``q`` and
+        ``-q`` are the same rotation).
+    Raises (:mod:`deepfuse.errors`): ArgumentError for a matrix that is no rotation within that
+        tolerance (a reflection, a scaled matrix; naming ``m[i]`` and giving ``|M M^T - I|`` and
+        ``det``); NonFiniteError for NaN or infinity; ShapeError for a shape other than
+        (..., 3, 3); DTypeError for a non-numeric array.
+    """
     m = as_float_array(m, "m")
     if m.ndim < 2 or m.shape[-2:] != (3, 3):
         raise ShapeError(f"m: expected shape (..., 3, 3), got {m.shape}")

@@ -4,10 +4,12 @@ and bone cylinders. All run in parallel with the GIL released.
 Matte conventions (docs/conventions.md): a matte is an ``(H, W)`` array for one camera, with
 ``H, W`` equal to that camera's ``image_size`` (W, H). A pixel is foreground iff its value on the
 [0, 1] scale is ``>= threshold``: ``uint8`` values are divided by 255 (threshold 0.5 -> 128),
-``bool`` and floating mattes are already on [0, 1] (compared exactly, whatever their precision),
-other integer dtypes must be 0/1 masks (any other value is an ArgumentError: it has no scale). A voxel is 1 in camera k's channel iff its
-centre projects (distortion included) to a foreground pixel of matte k; a centre behind the
-camera or outside the image gives 0.
+``bool`` and floating mattes are already on [0, 1] (compared exactly, whatever their precision;
+a float outside [0, 1], such as a 0-255 matte stored as floats, is an ArgumentError, NaN or
+infinity a NonFiniteError), other integer dtypes must be 0/1 masks (any other value is an
+ArgumentError: it has no scale). A voxel is 1 in camera k's channel iff its centre projects
+(distortion included) to a foreground pixel of matte k; a centre behind the camera or outside
+the image gives 0.
 
 Kernels (``method``): ``"culled"`` (the default) decides whole blocks of voxels from uniform
 regions of the mattes and projects only the voxels near silhouette boundaries; ``"plain"``
@@ -25,6 +27,7 @@ forces one (all give identical volumes, bit for bit). Ctrl-C interrupts a long c
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from typing import Any
 
@@ -33,9 +36,17 @@ import numpy as np
 from . import _ext
 from ._threads import resolve
 from ._validate import as_float_array, check_last_dim, check_threshold, float_value, is_bool, short_repr
-from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError
+from .errors import ArgumentError, DTypeError, GridError, ShapeError
 from .geometry import Camera, VoxelGrid, camera_list
-from .packed import PackedMatte, foreground, uint8_threshold, unpack_matte
+from .packed import (
+    PackedMatte,
+    check_mask_values,
+    check_unit_matte,
+    foreground,
+    matte_array,
+    uint8_threshold,
+    unpack_matte,
+)
 
 __all__ = [
     "multi_channel_volume",
@@ -49,7 +60,11 @@ __all__ = [
 
 
 def pack_cameras(cameras: Sequence[Camera]) -> np.ndarray:
-    """(K, 25) float64 records of the cameras for the Rust core."""
+    """(K, 25) float64 records of the cameras for the Rust core.
+
+    Raises :class:`~deepfuse.errors.ShapeError` for no camera, DTypeError for an entry that is
+    not a :class:`Camera`.
+    """
     cams = camera_list(cameras)
     if not cams:
         raise ShapeError("cameras: at least one camera is required")
@@ -61,10 +76,7 @@ _check_threshold = check_threshold
 
 def _matte_array(m: Any, name: str, cam: Camera) -> np.ndarray:
     """``m`` as an array, checked to be 2-D and of camera ``cam``'s image size."""
-    try:
-        a = np.asarray(m)
-    except Exception as exc:
-        raise DTypeError(f"{name}: cannot be converted to an array ({exc})") from exc
+    a = matte_array(m, name)
     if a.ndim != 2:
         raise ShapeError(f"{name}: expected a 2-D (H, W) matte, got shape {a.shape}")
     if a.shape != (cam.height, cam.width):
@@ -93,7 +105,21 @@ def _check_method(method: str) -> str:
     return method
 
 
+def _count(n: int, noun: str) -> str:
+    """``"1 camera"``, ``"2 cameras"``: a count and its noun, singular for one."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
+def _not_a_sequence(value: Any, name: str, what: str) -> DTypeError:
+    """The DTypeError for ``value`` given where ``what`` (an array or a list) is expected; a path
+    gets the hint to load the images first."""
+    hint = " (load the images first)" if isinstance(value, (str, bytes, os.PathLike)) else ""
+    return DTypeError(f"{name}: expected {what}, got {type(value).__name__}{hint}")
+
+
 def _frame_list(mattes: Any, name: str, k: int) -> list:
+    """The K mattes of one frame (a (K, H, W) array or a list of K mattes) as a list; errors name
+    ``name``."""
     if isinstance(mattes, np.ndarray):
         if mattes.ndim != 3:
             raise ShapeError(f"{name}: expected (K, H, W) or a list of K (H, W) mattes, got shape {mattes.shape}")
@@ -101,13 +127,15 @@ def _frame_list(mattes: Any, name: str, k: int) -> list:
     elif isinstance(mattes, (list, tuple)):
         items = list(mattes)
     else:
-        raise DTypeError(f"{name}: expected an array or a list of arrays, got {type(mattes).__name__}")
+        raise _not_a_sequence(mattes, name, "an array or a list of arrays")
     if len(items) != k:
-        raise ShapeError(f"{name}: {len(items)} mattes for {k} cameras")
+        raise ShapeError(f"{name}: {_count(len(items), 'matte')} for {_count(k, 'camera')}")
     return items
 
 
 def _grid_list(grids: Any, n: int) -> list[VoxelGrid]:
+    """The N grids of a batch: ``grids`` repeated if it is one :class:`VoxelGrid`, else checked to
+    be N grids of one resolution."""
     if isinstance(grids, VoxelGrid):
         return [grids] * n
     try:
@@ -115,13 +143,26 @@ def _grid_list(grids: Any, n: int) -> list[VoxelGrid]:
     except TypeError as exc:
         raise DTypeError(f"grids: expected a VoxelGrid or a sequence of {n}, got {type(grids).__name__}") from exc
     if len(gl) != n:
-        raise ShapeError(f"grids: {len(gl)} grids for {n} frames")
+        raise ShapeError(f"grids: {_count(len(gl), 'grid')} for {_count(n, 'frame')}")
     for i, g in enumerate(gl):
         if not isinstance(g, VoxelGrid):
             raise DTypeError(f"grids[{i}]: expected a deepfuse.VoxelGrid, got {type(g).__name__}")
     if len({g.resolution for g in gl}) > 1:
         raise GridError("grids: all grids of one batch must have the same resolution")
     return gl
+
+
+def _empty_batch(grids: Any, k: int, name: str) -> np.ndarray:
+    """The (0, K, R, R, R) volumes of a batch of no frames, R the resolution of ``grids`` if it is
+    one :class:`VoxelGrid`; with a sequence of (no) grids R is unknown: ArgumentError naming
+    ``name``, the empty argument."""
+    if isinstance(grids, VoxelGrid):
+        r = grids.resolution
+        return np.zeros((0, k, r, r, r), dtype=np.uint8)
+    raise ArgumentError(
+        f"{name}: no frames, and no grids to give the resolution R of the (0, K, R, R, R) result; "
+        "for an empty batch pass one VoxelGrid as grids"
+    )
 
 
 def multi_channel_volume_batch(
@@ -133,14 +174,35 @@ def multi_channel_volume_batch(
     num_threads: int | None = None,
     method: str = "culled",
 ) -> np.ndarray:
-    """Multi-channel volumes of N frames.
+    """Multi-channel volumes of N frames: one visual-hull channel per camera, not fused.
 
-    mattes : (N, K, H, W) array, or a sequence of N frames each a (K, H, W) array or a list of K
-        (H_k, W_k) arrays (cameras may differ in size).
-    cameras : K :class:`Camera` objects (shared by all frames).
-    grids : one :class:`VoxelGrid` for every frame, or N grids of one resolution R.
+    mattes : (N, K, H, W) array, or a sequence of N frames, each a (K, H, W) array or a list of K
+        (H_k, W_k) arrays, ``H_k, W_k`` camera k's ``image_size`` (W, H) reversed (cameras may
+        differ in size). Accepted dtypes and how each is thresholded (docs/conventions.md):
+        ``uint8`` on 0..255, foreground iff ``v / 255 >= threshold`` (0.5 -> ``v >= 128``);
+        ``bool``, foreground where True (every pixel at ``threshold == 0``); floating on [0, 1],
+        ``v >= threshold`` compared exactly in the matte's own precision (a value outside [0, 1],
+        such as a 0-255 matte stored as floats, is an ArgumentError: divide it by 255 or pass
+        uint8); other integer dtypes only as 0/1 masks.
+    cameras : K :class:`Camera` objects (at least one), shared by all frames.
+    grids : one :class:`VoxelGrid` for every frame, or a sequence of N grids of one resolution R.
+    threshold : float in [0, 1], default 0.5; foreground iff the value on the [0, 1] scale is
+        ``>= threshold``.
+    num_threads : worker threads, an integer in 1..1024, or None (default) for the process
+        default: :func:`deepfuse.set_num_threads`, else ``DEEPFUSE_NUM_THREADS``, else the number
+        of cores.
     method : ``"culled"`` (default) or ``"plain"``, bit-identical (see the module docstring).
-    Returns (N, K, R, R, R) uint8 in {0, 1}, indexed ``[frame, camera, i, j, k]``.
+    Returns (N, K, R, R, R) uint8 in {0, 1}, indexed ``[frame, camera, i, j, k]``. No frames
+        with one VoxelGrid gives (0, K, R, R, R).
+    Raises (:mod:`deepfuse.errors`): ShapeError for a wrong count (mattes per frame, grids per
+        frame, no camera) or a matte that is not 2-D or not its camera's size; DTypeError for a
+        matte that is no array (a path: load the image first), a complex, string or object
+        matte, or cameras / grids of the wrong type; ArgumentError for a threshold, method or
+        num_threads out of range, float values outside [0, 1], an integer matte with values
+        other than 0 and 1, or no frames with a sequence of (no) grids; NonFiniteError for NaN
+        or infinity in a float matte; GridError for grids of different resolutions;
+        AllocationError for an output too large for memory. Errors name the matte
+        ``mattes[f][c]`` (frame f, camera c).
     """
     _check_method(method)
     cams = camera_list(cameras)
@@ -153,7 +215,7 @@ def multi_channel_volume_batch(
     elif isinstance(mattes, (list, tuple)):
         frames = list(mattes)
     else:
-        raise DTypeError(f"mattes: expected an array or a list of frames, got {type(mattes).__name__}")
+        raise _not_a_sequence(mattes, "mattes", "an array or a list of frames")
     return _mcv_frames(frames, cams, packed, thr, grids, num_threads, method, single=False)
 
 
@@ -182,8 +244,7 @@ def _mcv_frames(
             flat.append(arr)
             thresholds.append(t)
     if n == 0:
-        r = grids.resolution if isinstance(grids, VoxelGrid) else 0
-        return np.zeros((0, k, r, r, r), dtype=np.uint8)
+        return _empty_batch(grids, k, "mattes")
     g = np.ascontiguousarray(np.stack([x.packed() for x in gl]))
     return _ext.mcv_batch(flat, thresholds, packed, g, resolve(num_threads), method)
 
@@ -199,16 +260,25 @@ def multi_channel_volume(
 ) -> np.ndarray:
     """Multi-channel volume of one frame: one visual-hull channel per camera, not fused.
 
-    mattes : (K, H, W) array or a list of K (H_k, W_k) arrays; cameras : K cameras;
-    grid : the :class:`VoxelGrid` (R voxels a side); method : ``"culled"`` or ``"plain"``.
-    Returns (K, R, R, R) uint8 in {0, 1}.
+    mattes : (K, H, W) array or a list of K (H_k, W_k) arrays, one per camera, of the dtypes
+        :func:`multi_channel_volume_batch` takes and thresholds (uint8 on 0..255, bool, floats
+        on [0, 1], 0/1 integer masks).
+    cameras : K :class:`Camera` objects (at least one).
+    grid : the :class:`VoxelGrid` (R voxels a side).
+    threshold : float in [0, 1], default 0.5; num_threads : 1..1024 or None (default: the process
+        default, ``DEEPFUSE_NUM_THREADS``); method : ``"culled"`` (default) or ``"plain"``.
+    Returns (K, R, R, R) uint8 in {0, 1}, indexed ``[camera, i, j, k]``.
+    Raises as :func:`multi_channel_volume_batch` (ShapeError, DTypeError, ArgumentError,
+        NonFiniteError, AllocationError), naming the matte ``mattes[c]``; DTypeError for a
+        ``grid`` that is not a VoxelGrid.
     """
     if not isinstance(grid, VoxelGrid):
         raise DTypeError(f"grid: expected a deepfuse.VoxelGrid, got {type(grid).__name__}")
     cams = camera_list(cameras)
+    packed = pack_cameras(cams)  # "at least one camera" before "1 matte for 0 cameras"
     frame = _frame_list(mattes, "mattes", len(cams))
     _check_method(method)
-    packed, thr = pack_cameras(cams), _check_threshold(threshold)
+    thr = _check_threshold(threshold)
     return _mcv_frames([frame], cams, packed, thr, grid, num_threads, method, single=True)[0]
 
 
@@ -223,7 +293,8 @@ def _packed_frames(frames: Any, cams: list[Camera], single: bool = False) -> lis
             raise DTypeError(f"frames[{f}]: expected a sequence of {len(cams)} PackedMatte, got {type(frame).__name__}")
         if len(frame) != len(cams):
             raise ShapeError(
-                f"{'packed' if single else f'frames[{f}]'}: {len(frame)} packed mattes for {len(cams)} cameras"
+                f"{'packed' if single else f'frames[{f}]'}: {_count(len(frame), 'packed matte')} for "
+                f"{_count(len(cams), 'camera')}"
             )
         for c, (p, cam) in enumerate(zip(frame, cams)):
             name = f"packed[{c}]" if single else f"frames[{f}][{c}]"
@@ -249,12 +320,21 @@ def multi_channel_volume_packed_batch(
     """Multi-channel volumes of N frames of bit-packed mattes (:class:`~deepfuse.packed.PackedMatte`).
 
     frames : N sequences of K packed mattes, ``frames[f][c]`` for camera ``c``, each of its
-        camera's ``image_size``. cameras, grids : as for :func:`multi_channel_volume_batch`.
+        camera's ``image_size`` (already thresholded by :func:`~deepfuse.packed.pack_matte`:
+        no threshold here).
+    cameras : K :class:`Camera` objects (at least one); grids : one :class:`VoxelGrid` or N grids
+        of one resolution R; num_threads : 1..1024 or None (default: the process default), as for
+        :func:`multi_channel_volume_batch`.
     method : ``"culled"`` (default: the crops read directly) or ``"plain"`` (the reference:
         unpacked, then the plain kernel); bit-identical.
     Returns (N, K, R, R, R) uint8, exactly ``multi_channel_volume_batch`` of the unpacked
-    mattes (:func:`~deepfuse.packed.unpack_matte`): a voxel whose centre rounds to a pixel outside
-    a crop is 0, like one outside the image.
+        mattes (:func:`~deepfuse.packed.unpack_matte`): a voxel whose centre rounds to a pixel
+        outside a crop is 0, like one outside the image.
+    Raises (:mod:`deepfuse.errors`): DTypeError for frames that are not sequences of
+        PackedMatte; ShapeError for a wrong count or a packed matte of another image size than
+        its camera's (naming ``frames[f][c]``); ArgumentError for a bad method or num_threads,
+        or no frames with a sequence of (no) grids; GridError for grids of different
+        resolutions.
     """
     return _packed_batch(frames, cameras, grids, num_threads, method, False)
 
@@ -270,8 +350,7 @@ def _packed_batch(
     n, k = len(fl), len(cams)
     gl = _grid_list(grids, n)
     if n == 0:
-        r = grids.resolution if isinstance(grids, VoxelGrid) else 0
-        return np.zeros((0, k, r, r, r), dtype=np.uint8)
+        return _empty_batch(grids, k, "frames")
     if method == "plain":
         full = [[unpack_matte(p) for p in frame] for frame in fl]
         return multi_channel_volume_batch(full, cams, gl, 0.5, num_threads=num_threads, method="plain")
@@ -292,7 +371,15 @@ def multi_channel_volume_packed(
     """Multi-channel volume of one frame of K bit-packed mattes (one per camera).
 
     Exactly ``multi_channel_volume([unpack_matte(p) for p in packed], cameras, grid)``, without
-    unpacking. Returns (K, R, R, R) uint8 in {0, 1}; see :func:`multi_channel_volume_packed_batch`.
+    unpacking.
+
+    packed : a list or tuple of K :class:`~deepfuse.packed.PackedMatte`, ``packed[c]`` of camera
+        c's ``image_size``; cameras : K cameras; grid : the :class:`VoxelGrid`; num_threads,
+        method : as for :func:`multi_channel_volume_packed_batch`.
+    Returns (K, R, R, R) uint8 in {0, 1}.
+    Raises as :func:`multi_channel_volume_packed_batch` (ShapeError, DTypeError, ArgumentError),
+        naming ``packed[c]``; DTypeError for a ``grid`` that is not a VoxelGrid or ``packed``
+        that is not a list or tuple.
     """
     if not isinstance(grid, VoxelGrid):
         raise DTypeError(f"grid: expected a deepfuse.VoxelGrid, got {type(grid).__name__}")
@@ -302,20 +389,20 @@ def multi_channel_volume_packed(
 
 
 def _prob_matte(m: Any, name: str, cam: Camera) -> np.ndarray:
+    """One matte of :func:`probabilistic_visual_hull` as C-contiguous float32 foreground values on
+    [0, 1]: uint8 / 255, bool and 0/1 integer masks as 0.0 / 1.0 (other integers: ArgumentError,
+    :func:`~deepfuse.packed.check_mask_values`), floats as they are once checked to be finite and
+    on [0, 1] (:func:`~deepfuse.packed.check_unit_matte`, the check of every float matte)."""
     a = _matte_array(m, name, cam)
     if a.dtype == np.uint8:
         return np.ascontiguousarray(a, dtype=np.float32) / np.float32(255.0)
-    if a.dtype == np.bool_ or np.issubdtype(a.dtype, np.integer):
-        p = np.ascontiguousarray(a, dtype=np.float32)
-    elif np.issubdtype(a.dtype, np.floating):
-        p = np.ascontiguousarray(a, dtype=np.float32)
-    else:
+    if np.issubdtype(a.dtype, np.floating):
+        check_unit_matte(a, name)
+    elif np.issubdtype(a.dtype, np.integer):
+        check_mask_values(a, name)
+    elif a.dtype != np.bool_:
         raise DTypeError(f"{name}: expected a numeric or bool matte, got dtype {a.dtype}")
-    if not np.all(np.isfinite(p)):
-        raise NonFiniteError(f"{name}: holds NaN or infinity")
-    if p.size and (p.min() < 0 or p.max() > 1):
-        raise ArgumentError(f"{name}: foreground probabilities must lie in [0, 1], got range [{p.min()}, {p.max()}]")
-    return p
+    return np.ascontiguousarray(a, dtype=np.float32)
 
 
 def probabilistic_visual_hull(
@@ -324,9 +411,18 @@ def probabilistic_visual_hull(
     """Single-volume probabilistic visual hull (the representation of TotalCapture's authors).
 
     Voxel value = product over cameras of the matte's foreground value on [0, 1] at the voxel's
-    pixel (uint8 / 255; 0 where a camera does not see the voxel). mattes as for
-    :func:`multi_channel_volume`; method : ``"culled"`` or ``"plain"``, bit-identical.
-    Returns (R, R, R) float32.
+    pixel (0 where a camera does not see the voxel).
+
+    mattes : (K, H, W) array or a list of K (H_k, W_k) arrays, as for
+        :func:`multi_channel_volume`: ``uint8`` (divided by 255), ``bool`` or 0/1 integer masks
+        (0.0 / 1.0), or floating probabilities on [0, 1] (used as float32).
+    cameras : K cameras; grid : the :class:`VoxelGrid`; num_threads : 1..1024 or None (default:
+        the process default); method : ``"culled"`` (default) or ``"plain"``, bit-identical.
+    Returns (R, R, R) float32 on [0, 1].
+    Raises (:mod:`deepfuse.errors`): ArgumentError for float values outside [0, 1] (a 0-255
+        matte stored as floats: divide it by 255 or pass uint8), an integer matte with values
+        other than 0 and 1, or a bad method or num_threads; NonFiniteError for NaN or infinity;
+        ShapeError and DTypeError as for :func:`multi_channel_volume`. Errors name ``mattes[c]``.
     """
     _check_method(method)
     cams = camera_list(cameras)
@@ -359,11 +455,24 @@ def bone_cylinders(
 ) -> np.ndarray:
     """Bone-cylinder volumes (the IMU-bone layer's input).
 
-    starts : (..., B, 3) world mm ray origins (the bones' start joints); directions : (..., B, 3)
-    world bone directions (normalised here; zero vectors raise). Leading shapes broadcast.
     A voxel is 1 iff the distance from its centre to the half-line ``{a + t d : t >= 0}`` is
-    ``<= radius`` mm (a round cap at the start); with ``max_length`` (mm) the ray becomes a
-    capsule segment of that length. Returns (..., B, R, R, R) uint8.
+    ``<= radius`` mm (a round cap at the start); with ``max_length`` the ray becomes a capsule
+    segment of that length.
+
+    starts : (..., B, 3) world mm ray origins (the bones' start joints), real numbers.
+    directions : (..., B, 3) world bone directions, any non-zero length (normalised here).
+        The leading shapes of ``starts`` and ``directions`` broadcast.
+    grid : the :class:`VoxelGrid` (R voxels a side).
+    radius : cylinder radius in mm, finite and ``>= 0``.
+    max_length : segment length in mm, finite and ``>= 0``, or None (default: a half-line).
+    num_threads : 1..1024 or None (default: the process default, ``DEEPFUSE_NUM_THREADS``).
+    Returns (..., B, R, R, R) uint8 in {0, 1}.
+    Raises (:mod:`deepfuse.errors`): ArgumentError for a zero direction vector (naming
+        ``directions[i]``), a negative or non-finite radius or max_length, or a bad num_threads;
+        NonFiniteError for NaN or infinity in starts or directions; ShapeError for a last axis
+        other than 3 or leading shapes that do not broadcast; DTypeError for a non-numeric
+        array, a radius or max_length that is no number (a string, a bool), or a ``grid`` that is
+        not a VoxelGrid.
     """
     if not isinstance(grid, VoxelGrid):
         raise DTypeError(f"grid: expected a deepfuse.VoxelGrid, got {type(grid).__name__}")
