@@ -175,6 +175,33 @@ def test_estimator_refuses_a_float_matte_on_0_255():
         est([_blob(255.0), _blob(255.0)], np.tile([1.0, 0, 0, 0], (13, 1)))
 
 
+def test_torch_voxeliser_refuses_the_same_float_mattes():
+    """The PyTorch path (the Estimator's on a GPU, ``voxeliser="torch"``) applies the rule of the
+    numpy/Rust path: a 0-255 float matte is refused with the same words, NaN names the matte, and
+    a valid float matte gives the reference volume."""
+    from deepfuse.torch_volumes import multi_channel_volume_batch_torch, multi_channel_volume_torch
+
+    good = [_blob() for _ in CAMS]
+    bad = _blob(100.0)
+    single = torch.from_numpy(np.stack([good[0], good[1], bad]))
+    with pytest.raises(ArgumentError, match=rf"^mattes\[2\]: {_RANGE}$"):
+        multi_channel_volume_torch(single, CAMS, GRID)
+    batch = torch.from_numpy(np.stack([np.stack(good), np.stack([good[0], good[1], bad])]))
+    with pytest.raises(ArgumentError, match=rf"^mattes\[1\]\[2\]: {_RANGE}$"):
+        multi_channel_volume_batch_torch(batch, CAMS, GRID)
+    low = batch.clone()
+    low[0, 1, 0, 0] = -0.25
+    with pytest.raises(ArgumentError, match=r"^mattes\[0\]\[1\]: .*got values in \[-0\.25, 1\]"):
+        multi_channel_volume_batch_torch(low, CAMS, GRID)
+    nan = batch.clone()
+    nan[1, 0, 5, 5] = float("nan")
+    with pytest.raises(NonFiniteError, match=r"^mattes\[1\]\[0\]: holds NaN or infinity$"):
+        multi_channel_volume_batch_torch(nan, CAMS, GRID)
+    vol = multi_channel_volume_torch(torch.from_numpy(np.stack(good)), CAMS, GRID).numpy()
+    assert np.array_equal(vol, df.multi_channel_volume(good, CAMS, GRID))
+    assert vol.any()
+
+
 # ------------------------------------------------------------------------------------------------
 # 2. empty batches
 # ------------------------------------------------------------------------------------------------

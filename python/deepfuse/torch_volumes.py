@@ -162,18 +162,29 @@ def _foreground(mattes: torch.Tensor, threshold: float) -> torch.Tensor:
     return mattes >= threshold
 
 
-def _check_finite(mattes: torch.Tensor, single: bool = False) -> None:
-    """NonFiniteError naming ``mattes[f][k]`` (``mattes[k]`` for a ``single`` frame's call)
-    where (N, K, H, W) floating ``mattes`` hold NaN or infinity. One reduction on the device
-    (``aminmax``, which propagates NaN: no bool copy of the mattes) and one read of its two
-    values, the only host sync here; the search for the frame and camera runs only on failure."""
+def _check_unit(mattes: torch.Tensor, single: bool = False) -> None:
+    """Refuse (N, K, H, W) floating ``mattes`` that are not all finite and on [0, 1], by the rule of
+    :func:`deepfuse.packed.check_unit_matte`: :class:`NonFiniteError` naming ``mattes[f][k]``
+    (``mattes[k]`` for a ``single`` frame's call) for NaN or infinity, else
+    :class:`ArgumentError` with the range found (a 0-255 matte stored as floats would otherwise be
+    thresholded as if on [0, 1]). One reduction on the device (``aminmax``, which propagates NaN:
+    no bool copy of the mattes) and one read of its two values, the only host sync here; the
+    search for the frame and camera runs only on failure."""
     if not mattes.is_floating_point() or not mattes.numel():
         return
-    if bool(torch.isfinite(torch.stack(torch.aminmax(mattes))).all()):
+    lo, hi = (float(v) for v in torch.stack(torch.aminmax(mattes)).tolist())
+    if 0.0 <= lo and hi <= 1.0:
         return
-    f, k = (int(i) for i in torch.nonzero(~torch.isfinite(mattes).flatten(2).all(dim=2))[0])
-    raise NonFiniteError(
-        f"mattes[{k}]: holds NaN or infinity" if single else f"mattes[{f}][{k}]: holds NaN or infinity"
+    name = (lambda f, k: f"mattes[{k}]") if single else (lambda f, k: f"mattes[{f}][{k}]")
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        f, k = (int(i) for i in torch.nonzero(~torch.isfinite(mattes).flatten(2).all(dim=2))[0])
+        raise NonFiniteError(f"{name(f, k)}: holds NaN or infinity")
+    f, k = (int(i) for i in torch.nonzero(((mattes < 0) | (mattes > 1)).flatten(2).any(dim=2))[0])
+    one = mattes[f, k]
+    raise ArgumentError(
+        f"{name(f, k)}: a floating-point matte must lie on [0, 1], got values in [{float(one.min()):g}, "
+        f"{float(one.max()):g}] (dtype {str(mattes.dtype).removeprefix('torch.')}); divide a 0-255 matte by 255, "
+        "or pass it as uint8"
     )
 
 
@@ -214,7 +225,7 @@ def _batch_torch(mattes: torch.Tensor, cams: list[Camera], grids: Any, threshold
     thr = check_threshold(threshold)
     r = gl[0].resolution if gl else 0
     dev = mattes.device
-    _check_finite(mattes, single)
+    _check_unit(mattes, single)
     fg = _foreground(mattes, thr).reshape(n, k, h * w)
     pnp = _camera_params(cams)
     params = torch.as_tensor(pnp, device=dev)
