@@ -107,8 +107,8 @@ def test_missing_input_paths_exit_1_naming_the_path(tmp_path, capsys):
     a_file = tmp_path / "f.txt"
     a_file.write_text("x")
     cases = [
-        (["doctor", missing], f"deepfuse doctor: error: {missing}: dataset root folder not found"),  # was 2
-        (["doctor", a_file], f"deepfuse doctor: error: {a_file}: a file, not a dataset root folder"),  # was 2
+        (["doctor", missing], f"deepfuse doctor: error: ROOT: {missing}: dataset root folder not found"),  # was 2
+        (["doctor", a_file], f"deepfuse doctor: error: ROOT: {a_file}: a file, not a dataset root folder"),  # was 2
         (["train", tmp_path / "nope.json"], f"deepfuse train: error: config '{tmp_path / 'nope.json'}': no such file"),
         (["train", tmp_path], f"deepfuse train: error: config '{tmp_path}': a folder, not a config file"),  # was 2
         (["convert", missing, tmp_path / "o", "--no-progress"], f"deepfuse convert: error: {missing}: "),  # as before

@@ -193,7 +193,7 @@ def test_convert_from_python_names_its_parameters(inputs, tmp_path):
         cv.convert(root, tmp_path / "cv", cv.ConvertConfig(cameras=(9,)), progress=False)
     with pytest.raises(ArgumentError, match=r"^hull_min_views: 9 is more than the 8 cameras converted") as exc:
         cv.convert(root, tmp_path / "cv", cv.ConvertConfig(hull_min_views=9), progress=False)
-    want = "(hull_min_views, cameras): no voxel could ever be in the hull; lower hull_min_views or convert with center='gt'"
+    want = "(cameras): no voxel could ever be in the hull; lower hull_min_views or convert with center='gt'"
     assert str(exc.value).endswith(want) and "--" not in str(exc.value), exc.value
     with pytest.raises(cv.ConvertOutputError, match=rf"^report: {a_folder} is a folder, not a file$"):
         cv._check_report_target(a_folder)
@@ -201,14 +201,14 @@ def test_convert_from_python_names_its_parameters(inputs, tmp_path):
 
 
 def test_convert_advice_names_the_options_on_the_command_line(inputs, tmp_path, capsys):
-    """The advice of the hull_min_views check names the options typed (its lead stays the
-    ConvertConfig field, as tests/test_reader_limits.py pins)."""
+    """The hull_min_views check names the options typed, its lead included (``--hull-min-views:``,
+    as :data:`deepfuse.data.convert.CLI_NAMES` maps it)."""
     root = inputs[0]
     assert cli_main(["convert", str(root), str(tmp_path / "cv"), "--no-progress", "--hull-min-views", "9"]) == 2
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert last == (
-        "deepfuse convert: error: hull_min_views: 9 is more than the 8 cameras converted (--hull-min-views, "
-        "--cameras): no voxel could ever be in the hull; lower --hull-min-views or convert with --center gt"
+        "deepfuse convert: error: --hull-min-views: 9 is more than the 8 cameras converted (--cameras): no voxel "
+        "could ever be in the hull; lower --hull-min-views or convert with --center gt"
     ), last
     assert list(tmp_path.iterdir()) == []
 

@@ -182,7 +182,8 @@ def test_convert_hull_min_views_above_the_cameras_is_a_usage_error(studio, tmp_p
     out = tmp_path / "out"
     assert cli.main(["convert", str(studio), str(out), "--no-progress", *extra]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "hull_min_views" in err[0] and "--hull-min-views" in err[0], err
+    assert len(err) == 1 and err[0].startswith("deepfuse convert: error: --hull-min-views: "), err
+    assert "hull_min_views" not in err[0], err  # the option typed, not the ConvertConfig field
     assert not (out / "manifest.json").exists()
 
 

@@ -5,7 +5,11 @@ errors never import numpy-heavy or torch modules. One grammar for every command:
 
 * lists are comma-separated: ``--subjects 1,2,3`` (``S1,S2`` also accepted), ``--sequences
   walking2,acting3``, ``--cameras 1,3,5`` (each camera at most once);
-* the grid centre is ``--center`` (``--grid-centre`` / ``--grid-center`` are hidden aliases);
+* the grid centre is ``--center`` (``--centre``, ``--grid-centre`` and ``--grid-center`` are
+  hidden aliases on every command that takes it); tracking the previous frame's estimate is
+  ``previous`` or ``tracked`` wherever a command takes it (:data:`CENTER_ALIASES`);
+* ``--threads`` defaults to ``DEEPFUSE_NUM_THREADS``, else all cores (:data:`THREADS_DEFAULT`);
+  ``--device`` takes ``auto`` (:data:`DEVICE_HELP`);
 * every command takes ``--log-level`` (added by :mod:`deepfuse.cli`);
 * numbers are checked when parsed (``--batch-size 0``, ``--compression-level 99`` are usage
   errors, exit status 2).
@@ -28,9 +32,11 @@ __all__ = [
     "configure_convert",
     "configure_train",
     "configure_evaluate",
+    "configure_calibrate",
     "configure_demo",
     "configure_predict",
     "configure_live",
+    "configure_reproduce",
     "subject_number",
     "sequence_name",
     "option_needs",
@@ -39,6 +45,13 @@ __all__ = [
 LOG_LEVELS = ("debug", "info", "warning", "error")
 CENTER_MODES = ("hull", "gt", "gt_bbox")
 EVAL_CENTER_MODES = ("hull", "gt", "gt_bbox", "previous")
+#: Other names of the grid-centring modes, accepted wherever the mode is: ``tracked`` (predict's
+#: and live's name) is evaluate's ``previous``, and :data:`PREDICT_CENTER_ALIASES` the reverse.
+CENTER_ALIASES = {"tracked": "previous"}
+#: ``--device`` help of every command that takes it (:func:`deepfuse.inference.resolve_device`)
+DEVICE_HELP = "cpu, cuda, cuda:N (e.g. cuda:1) or auto: CUDA when available, else the CPU (default auto)"
+#: The default every ``--threads`` help states (:mod:`deepfuse._threads` reads the variable)
+THREADS_DEFAULT = "the DEEPFUSE_NUM_THREADS environment variable, else all cores"
 #: ``split`` values of evaluation and calibration (``val``: the held-out end of each training sequence)
 EVAL_SPLITS = ("test", "test_seen", "test_unseen", "train", "val", "all")
 
@@ -76,11 +89,17 @@ def _camera_number(text: str) -> int:
     return int(s)
 
 
-def _center_mode(choices: tuple[str, ...]) -> Callable[[str], str]:
+def _center_mode(choices: tuple[str, ...], aliases: dict[str, str] | None = None) -> Callable[[str], str]:
+    """A grid-centring mode of ``choices``; ``aliases`` (other name -> one of ``choices``) are
+    accepted and stored as the mode they name (``tracked`` -> ``previous``)."""
+    other = {a: m for a, m in (aliases or {}).items() if m in choices}
+
     def parse(text: str) -> str:
         s = str(text).strip().lower().replace("-", "_")
+        s = other.get(s, s)
         if s not in choices:
-            raise argparse.ArgumentTypeError(f"expected one of {', '.join(choices)}, got {text!r}")
+            also = "".join(f", {a} (= {m})" for a, m in other.items())
+            raise argparse.ArgumentTypeError(f"expected one of {', '.join(choices)}{also}, got {text!r}")
         return s
 
     parse.__name__ = "centre mode"
@@ -225,9 +244,26 @@ def _doctor_sequence(text: str) -> Any:
     return sequence_name(text)
 
 
+class _OneListFormatter(argparse.HelpFormatter):
+    """Usage and help that show a list option still reading the deprecated space-separated form
+    (a :class:`_ListAction` with ``nargs="+"``) as the one comma-separated list it is written as:
+    ``--subjects 1,2,...``, not ``--subjects 1,2,... [1,2,... ...]``."""
+
+    def _format_args(self, action: argparse.Action, default_metavar: str) -> str:
+        if isinstance(action, _ListAction) and action.nargs == argparse.ONE_OR_MORE:
+            return str(self._metavar_formatter(action, default_metavar)(1)[0])
+        return super()._format_args(action, default_metavar)
+
+
+#: frames per sequence ``deepfuse synth`` writes without ``--frames`` (the presets' counts,
+#: :data:`deepfuse.synth.pipeline.PRESETS`, 1800 for a list of sequences; tests check them)
+SYNTH_DEFAULT_FRAMES = {"demo": 200, "full": 1800, "train": 1800, "test": 1800, "list": 1800}
+
+
 # --- subcommands ----------------------------------------------------------------------------
 def configure_synth(p: argparse.ArgumentParser) -> None:
     """Arguments of ``deepfuse synth``."""
+    p.formatter_class = _OneListFormatter  # one list in the usage (the old space-separated form still read)
     p.add_argument("out", metavar="OUT", help="output folder (created)")
     p.add_argument("--dataset", choices=("totalcapture", "h36m"), default="totalcapture",
                    help="file layout to write: TotalCapture (default) or Human3.6M (real cameras, .cdf poses, "
@@ -242,8 +278,9 @@ def configure_synth(p: argparse.ArgumentParser) -> None:
                    metavar="NAME,...", help="sequence names for every subject, rom|walking|freestyle|acting and a "
                    "take number (e.g. walking1,acting3), or one preset: demo (default), full, train, test")  # fmt: skip
     p.add_argument("--frames", type=int, default=None,
-                   help="frames per sequence, 1..1000000 (TotalCapture at 60 Hz; default: the preset's; "
-                   "--dataset h36m: 2..1000000 at 50 Hz, default 8)")  # fmt: skip
+                   help="frames per sequence, 1..1000000 (TotalCapture at 60 Hz; default {demo} for the demo "
+                   "preset, {full} for full, train and test or a list of sequences; --dataset h36m: 2..1000000 "
+                   "at 50 Hz, default 8)".format(**SYNTH_DEFAULT_FRAMES))  # fmt: skip
     p.add_argument(
         "--seed", type=_int_at_least(0), default=0, help="random seed; the same seed gives identical files (default 0)"
     )
@@ -288,27 +325,33 @@ def configure_doctor(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sequences", action=_ListAction, item=_doctor_sequence, default=None, metavar="NAME,...",
                    help="check only these sequences, e.g. walking2,acting1 (the older S1:acting1 form also works)")  # fmt: skip
     p.add_argument("--sample-frames", type=_int_at_least(0), default=8,
-                   help="frames per sequence for the reprojection check (default 8)")  # fmt: skip
+                   help="frames per sequence for the reprojection check, spread evenly (default 8; 0: no "
+                        "reprojection check, the matte files and frame counts are still checked)")  # fmt: skip
     p.add_argument("--no-mattes", action="store_true", help="skip decoding mattes (no reprojection check)")
     p.add_argument(
         "--exact-count", action="store_true", help="count video frames by demuxing, not from the container index"
     )
-    p.add_argument("--cameras", type=_int_at_least(1), default=None,
+    p.add_argument("--expect-cameras", type=_int_at_least(1), default=None, metavar="N", dest="expect_cameras",
                    help="expected number of cameras (default: the layout's, 8 for TotalCapture, 4 per trial for "
                         "Human3.6M); another count is a warning")  # fmt: skip
+    # the option's old name (an expected count, unlike convert --cameras 1,2,..., a list of cameras)
+    p.add_argument("--cameras", type=_int_at_least(1), dest="expect_cameras", help=argparse.SUPPRESS)
     p.add_argument("--strict", action="store_true", help="exit 1 on warnings too")
     p.add_argument("--json", action="store_true", help="print the manifest JSON instead of the table")
     p.add_argument("-v", "--verbose", action="store_true", help="per-sensor and per-camera detail, info-level findings")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _add_center(p: Any, *, dest: str, default: Any, modes: tuple[str, ...], help: str, as_text: bool) -> None:
-    """``--center`` with the hidden aliases ``--grid-centre`` / ``--grid-center``."""
+    """``--center`` with the hidden aliases ``--centre``, ``--grid-centre`` and ``--grid-center``;
+    the modes' other names (:data:`CENTER_ALIASES`) are accepted too."""
+    parse = _center_mode(modes, CENTER_ALIASES)
     if as_text:
-        kw: dict[str, Any] = {"action": _ListAction, "item": _center_mode(modes), "as_text": True}
+        kw: dict[str, Any] = {"action": _ListAction, "item": parse, "as_text": True}
     else:
-        kw = {"type": _center_mode(modes)}
+        kw = {"type": parse}
     p.add_argument("--center", dest=dest, default=default, metavar="|".join(modes), help=help, **kw)
-    p.add_argument("--grid-centre", "--grid-center", dest=dest, help=argparse.SUPPRESS, **kw)
+    p.add_argument("--centre", "--grid-centre", "--grid-center", dest=dest, help=argparse.SUPPRESS, **kw)
 
 
 def configure_calibrate(p: argparse.ArgumentParser) -> None:
@@ -336,7 +379,7 @@ def configure_calibrate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stride", type=_int_at_least(1), default=1, help="every n-th frame (default 1)")
     p.add_argument("--max-frames", type=_int_at_least(1), default=None, help="at most this many frames per sequence")
     p.add_argument("--batch-size", type=_int_at_least(1), default=16, help="frames per forward pass (default 16)")
-    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if available)")
+    p.add_argument("--device", default=None, help=DEVICE_HELP)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -404,10 +447,14 @@ def configure_convert(p: argparse.ArgumentParser) -> None:
                    help="compression of the packed mattes (default gzip: deflate per crop)")  # fmt: skip
     o.add_argument("--compression-level", type=_int_at_least(0, 9), default=1,
                    help="gzip level 0..9, higher is smaller and slower (default 1)")  # fmt: skip
-    o.add_argument("--batch", type=_int_at_least(1), default=16, help="frames packed per block (default 16)")
+    o.add_argument("--batch", type=_int_at_least(1), default=16, dest="batch",
+                   help="frames decoded, hull-centred and packed per block, fewer for large mattes; the shards "
+                        "do not depend on it (default 16)")  # fmt: skip
+    o.add_argument("--batch-size", type=_int_at_least(1), dest="batch", help=argparse.SUPPRESS)  # the others' name
     o.add_argument("--workers", type=_int_at_least(1), default=1, help="processes across sequences (default 1)")
     o.add_argument("--threads", type=_thread_count, default=None,
-                   help="voxeliser threads per process, {}..{} (default cores / workers)".format(*THREADS_RANGE))  # fmt: skip
+                   help="threads per process for the hull and the matte decoding, {}..{} (default: {}, divided "
+                        "among the --workers)".format(*THREADS_RANGE, THREADS_DEFAULT))  # fmt: skip
     o.add_argument("--overwrite", action="store_true", help="discard shards of another configuration in OUT")
     o.add_argument("--verify", default="checksum", choices=["checksum", "size"],
                    help="how complete shards are verified on resume (default checksum)")  # fmt: skip
@@ -462,14 +509,16 @@ def configure_evaluate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sequences", action=_ListAction, item=sequence_name, as_text=True, default=None,
                    metavar="NAME,...", help="sequence names, e.g. walking2,acting3 (default all of the split)")  # fmt: skip
     _add_center(p, dest="grid_centre", default=None, modes=EVAL_CENTER_MODES, as_text=True,
-                help="grid centring mode(s), comma-separated to compare (default: hull for capture roots, the "
-                "shards' own for shard folders)")  # fmt: skip
+                help="grid centring mode(s), comma-separated to compare: the visual hull, the GT root joint, the "
+                "GT bounding box, or previous (also called tracked, as predict and live call it): the previous "
+                "frame's estimate, TotalCapture roots only (default: hull for capture roots, the shards' own for "
+                "shard folders)")  # fmt: skip
     p.add_argument("--stride", type=_int_at_least(1), default=1, help="evaluate every n-th frame (default 1)")
     p.add_argument("--max-frames", type=_int_at_least(1), default=None, help="at most this many frames per sequence")
     p.add_argument("--camera-subset", metavar="NAME=1,2,3", type=_camera_subset, action="append", default=[],
                    help="also evaluate with only these cameras (repeatable)")  # fmt: skip
     p.add_argument("--batch-size", type=_int_at_least(1), default=16, help="frames per forward pass (default 16)")
-    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if available)")
+    p.add_argument("--device", default=None, help=DEVICE_HELP)
     p.add_argument("--mattes-root", default=None,
                    help="TotalCapture root for the MCV/matte plot when DATA are shards (default: recorded at conversion)")  # fmt: skip
     h = p.add_argument_group("Human3.6M (17-joint models)")
@@ -519,34 +568,34 @@ def configure_demo(p: argparse.ArgumentParser) -> None:
 PREDICT_CENTER_MODES = ("tracked", "hull")
 
 
-def _predict_center(text: str) -> str:
-    s = str(text).strip().lower()
-    s = "tracked" if s == "previous" else s
-    if s not in PREDICT_CENTER_MODES:
-        raise argparse.ArgumentTypeError(f"expected tracked or hull, got {text!r}")
-    return s
+#: predict's and live's other name of a mode (evaluate's ``previous`` is their ``tracked``)
+PREDICT_CENTER_ALIASES = {"previous": "tracked"}
+_predict_center = _center_mode(PREDICT_CENTER_MODES, PREDICT_CENTER_ALIASES)
 
 
-def _add_inference(p: argparse.ArgumentParser, default_center: str) -> None:
-    """Options shared by ``predict`` and ``live``: centring, backend, device, pictures."""
-    p.add_argument("--center", "--centre", dest="center", type=_predict_center, default=default_center,
-                   metavar="tracked|hull", help="grid centre: the last frame's estimate (tracked; the hull for the "
-                   f"first frame) or every frame's visual hull (default {default_center})")  # fmt: skip
-    p.add_argument("--grid-centre", "--grid-center", dest="center", type=_predict_center, help=argparse.SUPPRESS)
+def _add_inference(p: argparse.ArgumentParser, default_center: str, *, one_sequence: bool = False) -> None:
+    """Options shared by ``predict`` and ``live``: centring, backend, device, pictures
+    (``one_sequence``: live's wording, which replays one sequence)."""
+    p.add_argument("--center", dest="center", type=_predict_center, default=default_center,
+                   metavar="tracked|hull", help="grid centre: the last frame's estimate (tracked, also called "
+                   "previous, as evaluate calls it; the hull for the first frame) or every frame's visual hull "
+                   f"(default {default_center})")  # fmt: skip
+    p.add_argument("--centre", "--grid-centre", "--grid-center", dest="center", type=_predict_center,
+                   help=argparse.SUPPRESS)  # fmt: skip
     p.add_argument("--backend", choices=("torch", "onnx"), default="torch",
                    help="torch (PyTorch, --device) or onnx (onnxruntime on the CPU, the whole network as one graph)")  # fmt: skip
     p.add_argument("--onnx", metavar="FILE", default=None,
                    help="--backend onnx: a graph exported from these weights (deepfuse export); default: export now")  # fmt: skip
-    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if available; onnx: cpu)")
+    p.add_argument("--device", default=None, help=f"{DEVICE_HELP}; --backend onnx runs on the CPU")
     p.add_argument("--voxeliser", "--voxelizer", dest="voxeliser", choices=("auto", "rust", "torch"), default="auto",
                    help="who makes the volumes: the Rust kernel, PyTorch on --device (identical volumes), or auto "
                    "(Rust on the CPU; elsewhere both timed on the first frame, the faster kept; default)")  # fmt: skip
     p.add_argument("--threads", type=_thread_count, default=None,
-                   help="CPU threads, {}..{} (default: all cores)".format(*THREADS_RANGE))  # fmt: skip
-    p.add_argument("--max-frames", type=_int_at_least(1), default=None, help="at most this many frames per sequence")
-    p.add_argument(
-        "--render", action="store_true", help="also write an mp4 per sequence (skeleton over the mattes + 3D)"
-    )
+                   help="CPU threads, {}..{} (default: {})".format(*THREADS_RANGE, THREADS_DEFAULT))  # fmt: skip
+    per = "of the sequence" if one_sequence else "per sequence"
+    p.add_argument("--max-frames", type=_int_at_least(1), default=None, help=f"at most this many frames {per}")
+    video = "an mp4 of the sequence" if one_sequence else "an mp4 per sequence"
+    p.add_argument("--render", action="store_true", help=f"also write {video} (skeleton over the mattes + 3D)")
     p.add_argument("--render-cameras", action=_ListAction, item=_camera_number, unique=True, default=None,
                    metavar="1,3,...", help="--render: 1-4 camera numbers to show (default 4 spread evenly)")  # fmt: skip
 
@@ -559,7 +608,8 @@ def configure_predict(p: argparse.ArgumentParser) -> None:
                    "Human3.6M-layout root (S<n>/MySegmentsMat; poses not needed)")  # fmt: skip
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
     p.add_argument("--split", default="all", choices=["all", "train", "test", "test_seen", "test_unseen"],
-                   help="sequences of a standard split (default all)")  # fmt: skip
+                   help="sequences of a standard TotalCapture split (default all); a Human3.6M root takes no "
+                        "split (the protocols' p1_*/p2_* are convert's): select with --subjects and --sequences")  # fmt: skip
     p.add_argument("--subjects", action=_ListAction, item=subject_number, default=None, metavar="1,2,...",
                    help="subject numbers (default all)")  # fmt: skip
     p.add_argument("--sequences", action=_ListAction, item=sequence_name, default=None, metavar="NAME,...",
@@ -592,10 +642,16 @@ def configure_live(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--warmup", type=_int_at_least(0), default=2,
                    help="frames run before timing starts (not in the table; default 2)")  # fmt: skip
-    _add_inference(p, "tracked")
+    _add_inference(p, "tracked", one_sequence=True)
     p.add_argument("--out", metavar="DIR", default=None,
                    help="write the poses (npz/csv/c3d), the timing (live.json) and --render's mp4 here")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the result as JSON instead of the table")
+
+
+#: The tables ``deepfuse reproduce --rows`` takes, as it spells them (the tables of
+#: :data:`deepfuse.reproduce.ROWS` by :func:`deepfuse.reproduce.table_key`; tests check them)
+REPRODUCE_TABLES = ("table2", "table3", "table4", "table5", "table6", "input", "cameras_shut", "imu_at_test_time",
+                    "bone_radius", "grid_centre", "training_centring", "bf16_vs_fp32")  # fmt: skip
 
 
 def configure_reproduce(p: argparse.ArgumentParser) -> None:
@@ -606,8 +662,9 @@ def configure_reproduce(p: argparse.ArgumentParser) -> None:
     src.add_argument("--data", metavar="ROOT", help="a TotalCapture-format root: the paper's preset, unchanged")
     src.add_argument("--tiny", action="store_true", help=argparse.SUPPRESS)  # smoke size, for tests
     p.add_argument("--seeds", type=_int_at_least(1), default=None, help="seeds per row (default 2)")
-    p.add_argument("--rows", action=_ListAction, default=None,
-                   help="comma-separated row keys or tables (table3, table6, cameras_shut...; default: all)")  # fmt: skip
+    p.add_argument("--rows", action=_ListAction, default=None, metavar="KEY,...",
+                   help="comma-separated row keys (t3_fusion; shell patterns such as imu_*) or tables: {} "
+                        "(default: all; docs/reproduce.md lists the rows)".format(", ".join(REPRODUCE_TABLES)))  # fmt: skip
     p.add_argument("--h36m", metavar="ROOT", default=None,
                    help="a Human3.6M archive root for Table 2: converted, presets paper_h36m_p1/p2 unchanged "
                    "(default with --quick: a synthetic archive per seed)")  # fmt: skip

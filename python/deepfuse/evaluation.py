@@ -24,7 +24,8 @@ DATA is a shard folder (``deepfuse convert`` output: its packed mattes are voxel
 weights' grid, yaw 0; ``center`` picks ``hull`` (the hull centre stored at conversion), ``gt``
 and/or ``gt_bbox``, default the shards' own default, ``hull`` unless converted otherwise) or a
 TotalCapture-format root (mattes are voxelised here; ``center`` picks ``gt``, ``gt_bbox``,
-``hull`` (default) and/or ``previous``, comma-separated to compare). Several DATA arguments are
+``hull`` (default) and/or ``previous`` (also called ``tracked``, as ``deepfuse predict`` and
+``deepfuse live`` name it), comma-separated to compare). Several DATA arguments are
 pooled into one evaluation.
 
 Python API::
@@ -51,9 +52,9 @@ from typing import Any
 import numpy as np
 
 from ._argnames import argument_name, argument_names
-from ._cli_args import EVAL_SPLITS
+from ._cli_args import CENTER_ALIASES, EVAL_SPLITS
 from ._validate import as_path, check_int
-from .errors import ArgumentError, DTypeError, EmptySelectionError, FormatError
+from .errors import ArgumentError, DTypeError, EmptySelectionError, FormatError, MissingInputError
 from .sample import CENTER_MODES, Sample
 
 __all__ = [
@@ -174,16 +175,22 @@ def _sequence_names(value: Any) -> tuple[str, ...]:
 
 
 def parse_center_modes(center: str | Sequence[str] | None) -> list[str]:
-    """``"gt,hull"`` / ``["gt", "hull"]`` -> validated mode list (empty: the source's default).
+    """``"gt,hull"`` / ``["gt", "hull"]`` -> validated mode list (empty: the source's default);
+    ``tracked`` (predict's and live's name, :data:`deepfuse._cli_args.CENTER_ALIASES`) is
+    taken as ``previous``.
 
     Shared with ``deepfuse calibrate`` and the Human3.6M protocols, which take the same option.
     Raises :class:`~deepfuse.errors.ArgumentError` naming an unknown mode.
     """
     items = [center] if isinstance(center, str) else list(center or [])
     modes = [m.strip().lower().replace("-", "_") for mm in items for m in str(mm).split(",") if m.strip()]
+    modes = [CENTER_ALIASES.get(m, m) for m in modes]
     bad = [m for m in modes if m not in CENTER_MODES]
     if bad:
-        raise ArgumentError(f"center: unknown grid-centre mode {bad[0]!r}; expected one of {', '.join(CENTER_MODES)}")
+        also = "".join(f", {a} (= {m})" for a, m in CENTER_ALIASES.items())
+        raise ArgumentError(
+            f"center: unknown grid-centre mode {bad[0]!r}; expected one of {', '.join(CENTER_MODES)}{also}"
+        )
     return list(dict.fromkeys(modes))
 
 
@@ -308,7 +315,8 @@ class ShardSource:
         self.modes = list(modes) or [self.ds.center_mode]
         if "previous" in self.modes:
             raise ArgumentError(
-                f"center: 'previous' (tracking) is not available on shards ({path}); use hull, gt or gt_bbox, "
+                f"center: 'previous' (tracking, also called tracked) is not available on shards ({path}); use hull, "
+                "gt or gt_bbox, "
                 "or evaluate a TotalCapture root"
             )
         frames = self.ds.column("frame")
@@ -463,7 +471,7 @@ def open_source(path: str | os.PathLike, sel: Selection, models: Sequence[Any], 
         return CaptureSource(p, sel, models, modes)
     if p.exists():
         raise FormatError("neither a shard folder nor a TotalCapture-format root", p)
-    raise FileNotFoundError(f"{p}: no such shard folder or TotalCapture root")
+    raise MissingInputError(f"{argument_name('data', 'data')}: {p}: no such shard folder or TotalCapture root")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -762,14 +770,15 @@ def _data_paths(data: Any) -> list[Any]:
 
 def _check_mattes_root(mattes_root: Any) -> Path | None:
     """``mattes_root`` (None: the data's own root) as a Path, checked before any evaluation:
-    FileNotFoundError when it does not exist, FormatError when it is a file or a folder without
+    :class:`~deepfuse.errors.MissingInputError` (a FileNotFoundError) when it does not exist,
+    FormatError when it is a file or a folder without
     the TotalCapture layout's ``calibration.cal`` and ``mattes/`` (the MCV plot and the videos
     would be left out without a word). Messages name ``--mattes-root``."""
     if mattes_root is None:
         return None
     root = as_path(mattes_root, "--mattes-root", "folder")
     if not root.exists():
-        raise FileNotFoundError(f"--mattes-root {root}: no such folder (expected a TotalCapture root with mattes/)")
+        raise MissingInputError(f"--mattes-root {root}: no such folder (expected a TotalCapture root with mattes/)")
     if not root.is_dir():
         raise FormatError(f"--mattes-root {root}: a file, not a folder (expected a TotalCapture root with mattes/)")
     missing = [n for n, ok in (("calibration.cal", (root / "calibration.cal").is_file()),
@@ -1032,7 +1041,10 @@ def _render_videos(arrays: dict, preds: Predictions, out: Path, mattes_root: Any
 
     root = mattes_root or (preds.data[0].get("dataset_root") if preds.data else None)
     if not root or not Path(root).is_dir():
-        raise FileNotFoundError(f"no TotalCapture root with the mattes for the videos (got {root!r}; pass mattes_root)")
+        where = argument_name("mattes_root", "mattes_root")
+        raise MissingInputError(
+            f"{where}: no TotalCapture root with the mattes for the videos (got {root!r}; pass {where})"
+        )
     pred = arrays[f"pred_{next(iter(preds.methods.values()))[1]}"]
     sel = (arrays["grid_centre"] == arrays["grid_centre"][0]) & (arrays["camera_subset"] == arrays["camera_subset"][0])
     files, tc = {}, TotalCapture(root)
@@ -1269,13 +1281,14 @@ def evaluate_weights(
     compare : more models, ``{label: path}``, evaluated on the same frames.
     data : shard folder(s) and/or TotalCapture root(s), each at most once (ArgumentError for a
         folder named twice, however spelled). center : the centring mode(s), ``hull``, ``gt`` or
-        ``gt_bbox`` (TotalCapture roots also ``previous``; default ``"hull"``, shards: the
-        centring they were converted with); shards keep the mattes and are voxelised again
+        ``gt_bbox`` (TotalCapture roots also ``previous``, or ``tracked``, its other name; default
+        ``"hull"``, shards: the centring they were converted with); shards keep the mattes and are voxelised again
         around each centre. Several modes (``"hull,gt"``) are each scored on their own (see
         *conditions* below).
     mattes_root : the TotalCapture root whose mattes the MCV plot and the videos show (default:
         the data's own root, as recorded in the shards); checked before any evaluation
-        (FileNotFoundError when missing, FormatError for a file or a folder that is no such root).
+        (MissingInputError, a FileNotFoundError, when missing, FormatError for a file or a folder
+        that is no such root).
     render : also write ``video_<S>_<seq>.mp4`` (stage 2 beside the ground truth over the mattes of
         ``render_cameras``, 1-based, default 4 spread evenly) for up to ``max_sequence_plots`` sequences.
     camera_subsets : ``{name: [camera numbers]}`` or ``["name=1,2,3", ...]``: frames are evaluated
@@ -1291,7 +1304,8 @@ def evaluate_weights(
         them (:func:`comparison_table`). With one condition every output is a single table.
     selection : :class:`Selection` fields (``split``, ``subjects``, ``sequences``, ``stride``,
         ``max_frames``, ``batch_size``). Bad arguments raise :class:`~deepfuse.errors.DeepfuseError`
-        subclasses (or ``FileNotFoundError``) before any frame is processed; a selection that
+        subclasses (a missing DATA folder or ``mattes_root``: :class:`~deepfuse.errors.MissingInputError`,
+        also a ``FileNotFoundError``) before any frame is processed; a selection that
         leaves no frame raises :class:`EmptySelectionError` (a ``ValueError``) before anything is
         written.
     protocols, exclude_damaged, root_relative : Human3.6M data (17-joint models): the protocol
@@ -1535,7 +1549,7 @@ def _compare_arg(items: Sequence[str]) -> dict[str, str]:
 #: :func:`evaluate_weights`'s arguments by the names a ``deepfuse evaluate`` user typed them (its
 #: errors name these: ``--out: f is a file, not a folder``; the Python API keeps ``out: ...``)
 CLI_NAMES = {"out_dir": "--out", "device": "--device", "render_cameras": "--render-cameras",
-             "camera_subsets": "--camera-subset"}  # fmt: skip
+             "camera_subsets": "--camera-subset", "data": "DATA", "mattes_root": "--mattes-root"}  # fmt: skip
 
 
 def run_cli(args: argparse.Namespace) -> int:

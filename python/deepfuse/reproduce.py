@@ -30,12 +30,14 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import difflib
 import fnmatch
 import functools
 import hashlib
 import json
 import logging
 import math
+import re
 import shutil
 import sys
 import time
@@ -46,10 +48,11 @@ from typing import Any
 
 import numpy as np
 
+from ._argnames import argument_name, argument_names
 from ._atomic import atomic_write_json, atomic_write_text, keyed_folder
 from .errors import ArgumentError, MissingInputError
 
-__all__ = ["Settings", "Row", "ROWS", "ARMS", "register_row", "reproduce", "run_cli"]
+__all__ = ["Settings", "Row", "ROWS", "ARMS", "register_row", "select_rows", "table_keys", "reproduce", "run_cli"]
 
 log = logging.getLogger(__name__)
 
@@ -1065,23 +1068,57 @@ def format_report(rep: Mapping[str, Any]) -> str:
 # ------------------------------------------------------------------------------------------------
 
 
+def table_key(table: str) -> str:
+    """How ``rows`` (``deepfuse reproduce --rows``) spells a table of :data:`ROWS`: ``"Table 3"``
+    -> ``"table3"``, ``"Cameras shut"`` -> ``"cameras_shut"``, ``"bf16 vs fp32"`` ->
+    ``"bf16_vs_fp32"`` (lower case, words joined by ``_``, ``table`` and its number by nothing)."""
+    t = re.sub(r"^table[\s_-]*(\d+)$", r"table\1", str(table).strip().lower())
+    return re.sub(r"[\s-]+", "_", t)
+
+
+def table_keys() -> list[str]:
+    """The tables of :data:`ROWS` as ``rows`` spells them (:func:`table_key`), in report order."""
+    return list(dict.fromkeys(table_key(r.table) for r in ROWS))
+
+
+def _loose(name: str) -> str:
+    """A table name with case, spaces, ``_`` and ``-`` ignored (``Cameras shut`` = ``cameras_shut``
+    = ``camerasshut``): how ``rows`` compares tables."""
+    return name.lower().replace(" ", "").replace("_", "").replace("-", "")
+
+
+def _matches(row: Row, name: str) -> bool:
+    return fnmatch.fnmatchcase(row.key, name) or _loose(row.table) == _loose(name)
+
+
 def select_rows(names: Sequence[str] | None) -> list[Row]:
     """Rows whose key matches a name (``t3_fusion``, shell patterns such as ``imu_*``) or whose table
-    (``table3``, ``cameras_shut``...; case, spaces and underscores ignored) is one; None: every row.
-    An empty sequence (or one of empty names only) selects nothing: :class:`ArgumentError`."""
+    (``table3``, ``cameras_shut``...: :func:`table_keys`; case, spaces and underscores ignored) is
+    one, in report order; None: every row.
+
+    Every name must select something: an unknown name (a typo: ``cameras_shutt``, ``nope``) raises
+    :class:`ArgumentError` naming it and listing the tables and row keys (the closest ones
+    first), as does an empty sequence (or one of empty names only). The messages name the argument
+    ``rows`` (``--rows`` within :func:`run_cli`)."""
     if names is None:
         return list(ROWS)
-    names = [n for n in names if n]
+    where = argument_name("rows", "rows")
+    names = [str(n).strip() for n in names if str(n).strip()]
     if not names:
-        raise ArgumentError("rows: an empty list; give row keys or tables (t3_fusion,imu_*,table6...), or None for all")
-
-    def tag(t: str) -> str:
-        return t.lower().replace(" ", "").replace("_", "").replace("-", "")
-
-    picked = [r for r in ROWS if any(fnmatch.fnmatchcase(r.key, n) or tag(r.table) == tag(n) for n in names)]
-    if not picked:
-        raise ArgumentError(f"rows: nothing matches {list(names)}; tables: {sorted({tag(r.table) for r in ROWS})}")
-    return picked
+        raise ArgumentError(
+            f"{where}: an empty list; give row keys or tables (t3_fusion,imu_*,table6...), or None for all"
+        )
+    unknown = [n for n in names if not any(_matches(r, n) for r in ROWS)]
+    if unknown:
+        tables, keys = table_keys(), [r.key for r in ROWS]
+        close = list(dict.fromkeys(c for n in unknown for c in difflib.get_close_matches(n.lower(), tables + keys, 3)))
+        hint = f" (did you mean {' or '.join(close)}?)" if close else ""
+        what = "row key or table" if len(unknown) == 1 else "row keys or tables"
+        raise ArgumentError(
+            f"{where}: unknown {what} {', '.join(map(repr, unknown))}{hint}; tables: {', '.join(tables)}; "
+            f"row keys (shell patterns such as imu_* match them): {', '.join(keys)}"
+        )
+    return [r for r in ROWS if any(_matches(r, n) for n in names)]
 
 
 #: written into OUT before anything else: its presence marks a folder the reproduction made
@@ -1163,18 +1200,34 @@ def reproduce(out: str | Path, settings: Settings, *, rows: Sequence[str] | None
     return {**rep, "report_md": str(md), "report_json": str(js)}
 
 
+#: :func:`reproduce`'s arguments by the names a ``deepfuse reproduce`` user typed them (the
+#: errors of :func:`run_cli`'s checks name these: ``--rows: unknown row key or table 'nope'``)
+CLI_NAMES = {"rows": "--rows"}
+
+
 def run_cli(args: argparse.Namespace) -> int:
     """``deepfuse reproduce OUT [--quick | --data ROOT] [--seeds N] [--rows ...] [--h36m ROOT]``.
 
-    Usage errors (an empty ``--rows``, an unknown row) raise :class:`ArgumentError` (exit 2); a
+    Usage errors (an empty ``--rows``, an unknown row key or table: every name must select a
+    row, :func:`select_rows`) raise :class:`ArgumentError` (exit 2) naming ``--rows``; a
     missing ``--data`` / ``--h36m`` folder :class:`~deepfuse.errors.MissingInputError` and an
     unusable OUT :class:`deepfuse.demo.OutFolderError` (exit 1, as for every file-system
     problem), before anything is written."""
+    with argument_names(CLI_NAMES):
+        s = _checked_args(args)
+    logging.getLogger("deepfuse").setLevel(logging.ERROR)
+    reproduce(args.out, s, rows=args.rows, h36m=args.h36m)
+    return 0
+
+
+def _checked_args(args: argparse.Namespace) -> Settings:
+    """:func:`run_cli`'s checks, in that order (usage errors first), and the settings to run."""
     if args.rows is not None and not args.rows:
         raise ArgumentError(
             "--rows: an empty list; give comma-separated row keys or tables (t3_fusion,imu_*,table6...), or leave "
             "--rows out for every row"
         )
+    select_rows(args.rows)  # an unknown row is a usage error (exit 2), reported before anything else
     if args.data is not None and not Path(args.data).is_dir():
         raise MissingInputError(f"--data: {args.data} is not a folder (a TotalCapture-format root)")
     if args.h36m is not None and not Path(args.h36m).is_dir():
@@ -1185,11 +1238,8 @@ def run_cli(args: argparse.Namespace) -> int:
         s = Settings.real(args.data, args.seeds or 2)
     else:
         s = Settings.quick(args.seeds or 2)
-    select_rows(args.rows)  # an unknown row is a usage error (exit 2), reported before OUT
     check_out(args.out, "OUT")
-    logging.getLogger("deepfuse").setLevel(logging.ERROR)
-    reproduce(args.out, s, rows=args.rows, h36m=args.h36m)
-    return 0
+    return s
 
 
 if __name__ == "__main__":  # pragma: no cover

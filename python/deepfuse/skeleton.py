@@ -22,6 +22,43 @@ import numpy as np
 from ._validate import SAFE_NORM_RANGE, as_finite_float, as_float_array, as_name, check_finite, stable_norm
 from .errors import ArgumentError, QuaternionError, ShapeError
 
+__all__ = [
+    # TotalCapture joints, subjects and IMUs
+    "TC_JOINTS",
+    "TC_INDEX",
+    "TC_PARENTS",
+    "TC_EVAL16",
+    "TC_ROOT",
+    "SEEN_SUBJECTS",
+    "UNSEEN_SUBJECTS",
+    "IMU_NAMES",
+    "IMU_JOINT",
+    "IMU_BONE_START",
+    "IMU_BONE_END",
+    "IMU_BONE_DIRECTION",
+    # Human3.6M joints and actions
+    "H36M_NUM_JOINTS_RAW",
+    "H36M_17",
+    "H36M_14",
+    "H36M_17_NAMES",
+    "H36M_14_IN_17",
+    "H36M_JOINTS32",
+    "H36M_PARENTS32",
+    "H36M_FROM_STUDIO",
+    "H36M_ACTIONS",
+    "H36M_ACTION_ALIASES",
+    "action_key",
+    "h36m_action",
+    "action_of",
+    "h36m_joints14",
+    "h36m_from_studio",
+    # shared helpers
+    "natural_key",
+    "estimate_bone_directions",
+    "estimate_imu_bone_directions",
+    "BoneDirectionEstimate",
+]
+
 # --- TotalCapture (Vicon skeleton, file order of gt_skel_gbl_pos.txt) -----------------------
 TC_JOINTS: tuple[str, ...] = (
     "Hips", "Spine", "Spine1", "Spine2", "Spine3", "Neck", "Head",

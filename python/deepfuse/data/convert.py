@@ -54,7 +54,8 @@ sequence (``S{subject}_{sequence}_{part:04d}.h5``). Reliability:
   and exits 1) and the others are converted.
 
 Parallelism: ``workers`` processes across sequences (spawned, so safe with threads and HDF5),
-``threads`` rayon threads each; ``shard=(i, n)`` keeps every n-th selected sequence starting at
+``threads`` rayon threads each (None: the process default, :func:`deepfuse.get_num_threads`:
+``DEEPFUSE_NUM_THREADS``, else all cores, divided among the workers); ``shard=(i, n)`` keeps every n-th selected sequence starting at
 i, for cluster array jobs sharing one OUT (all jobs must use the same selection options).
 """
 
@@ -223,34 +224,34 @@ class ConvertConfig:
         c = self
         c.center = str(c.center).lower().replace("-", "_")
         if c.center not in ("hull", "gt", "gt_bbox"):
-            raise ArgumentError(f"center: expected 'hull', 'gt' or 'gt_bbox', got {c.center!r}")
+            raise ArgumentError(f"{_name('center')}: expected 'hull', 'gt' or 'gt_bbox', got {c.center!r}")
         if isinstance(c.margin, bool) or int(c.margin) != c.margin or int(c.margin) < 0:
-            raise ArgumentError(f"margin: must be a non-negative integer of pixels, got {c.margin!r}")
+            raise ArgumentError(f"{_name('margin')}: must be a non-negative integer of pixels, got {c.margin!r}")
         if not 0.0 <= float(c.threshold) <= 1.0:
-            raise ArgumentError(f"threshold: must be in [0, 1], got {c.threshold}")
+            raise ArgumentError(f"{_name('threshold')}: must be in [0, 1], got {c.threshold}")
         res_lo, res_hi = HULL_RESOLUTION_RANGE
         for name, low in (("stride", 1), ("frames_per_shard", 1), ("batch", 1), ("hull_resolution", res_lo)):
             if getattr(c, name) is None and name == "stride":
                 continue
             if int(getattr(c, name)) < low:
-                raise ArgumentError(f"{name}: must be >= {low}, got {getattr(c, name)}")
+                raise ArgumentError(f"{_name(name)}: must be >= {low}, got {getattr(c, name)}")
         if int(c.hull_resolution) > res_hi:  # VoxelGrid's limit: refused here, not deep in the first sequence
             raise ArgumentError(
-                f"hull_resolution: must be {res_lo} to {res_hi} voxels per side, got {c.hull_resolution}"
+                f"{_name('hull_resolution')}: must be {res_lo} to {res_hi} voxels per side, got {c.hull_resolution}"
             )
         if c.max_frames is not None and int(c.max_frames) < 1:
-            raise ArgumentError(f"max_frames: must be >= 1, got {c.max_frames}")
+            raise ArgumentError(f"{_name('max_frames')}: must be >= 1, got {c.max_frames}")
         if c.distortion not in ("apply", "ignore"):
-            raise ArgumentError(f"distortion: expected 'apply' or 'ignore', got {c.distortion!r}")
+            raise ArgumentError(f"{_name('distortion')}: expected 'apply' or 'ignore', got {c.distortion!r}")
         if c.hull_statistic not in ("centroid", "bbox"):
-            raise ArgumentError(f"hull_statistic: expected 'centroid' or 'bbox', got {c.hull_statistic!r}")
+            raise ArgumentError(f"{_name('hull_statistic')}: expected 'centroid' or 'bbox', got {c.hull_statistic!r}")
         _sh._compression_options(c.compression, c.compression_level)  # ArgumentError if bad
         if c.cameras is not None:
             cams = [int(k) for k in c.cameras]
             dup = sorted({k for k in cams if cams.count(k) > 1})
             if dup or not cams or min(cams) < 1:
                 why = f"camera {dup[0]} given twice" if dup else "expected 1-based camera numbers"
-                raise ArgumentError(f"cameras: {why}, got {list(c.cameras)}")
+                raise ArgumentError(f"{_name('cameras')}: {why}, got {list(c.cameras)}")
             c.cameras = tuple(cams)
         c.margin, c.frames_per_shard, c.batch = map(int, (c.margin, c.frames_per_shard, c.batch))
         c.stride = None if c.stride is None else int(c.stride)
@@ -260,16 +261,18 @@ class ConvertConfig:
             lo, hi = HULL_SIDE_RANGE
             if not lo <= _number(c.hull_side) <= hi:
                 raise ArgumentError(
-                    f"hull_side: expected a side of {lo:.0f} to {hi:.0f} mm (or None), got {c.hull_side!r}"
+                    f"{_name('hull_side')}: expected a side of {lo:.0f} to {hi:.0f} mm (or None), got {c.hull_side!r}"
                 )
             c.hull_side = float(c.hull_side)
         if c.hull_floor is not None and not math.isfinite(_number(c.hull_floor)):
-            raise ArgumentError(f"hull_floor: expected a finite height in mm (or None), got {c.hull_floor!r}")
+            raise ArgumentError(
+                f"{_name('hull_floor')}: expected a finite height in mm (or None), got {c.hull_floor!r}"
+            )
         c.hull_floor = None if c.hull_floor is None else float(c.hull_floor)
         for name, low in (("hull_min_views", 1), ("hull_miss_tolerance", 0)):
             v = getattr(c, name)
             if isinstance(v, bool) or not _number(v).is_integer() or _number(v) < low:
-                raise ArgumentError(f"{name}: must be an integer >= {low}, got {v!r}")
+                raise ArgumentError(f"{_name(name)}: must be an integer >= {low}, got {v!r}")
             setattr(c, name, int(v))
         return c
 
@@ -440,8 +443,8 @@ def _cameras_of(
         # training warns when it centres on them); with hull centring nothing would be usable
         views, cameras, gt = _name("hull_min_views"), _name("cameras"), _advice("center", "center='gt'", "gt")
         raise ArgumentError(
-            f"hull_min_views: {cfg.hull_min_views} is more than the {len(numbers)} cameras converted "
-            f"({views}, {cameras}): no voxel could ever be in the hull; lower {views} or convert with {gt}"
+            f"{views}: {cfg.hull_min_views} is more than the {len(numbers)} cameras converted "
+            f"({cameras}): no voxel could ever be in the hull; lower {views} or convert with {gt}"
         )
     return [cams[k - 1] for k in numbers], numbers
 
@@ -1267,7 +1270,7 @@ def convert(
 
     t_start = time.perf_counter()
     cfg = (config or ConvertConfig()).validate()
-    get_num_threads()  # a bad DEEPFUSE_NUM_THREADS fails here, before anything is written
+    default_threads = get_num_threads()  # a bad DEEPFUSE_NUM_THREADS fails here, before anything is written
     if verify not in ("checksum", "size"):
         raise ArgumentError(f"{_name('verify')}: expected 'checksum' or 'size', got {verify!r}")
     workers = int(workers)
@@ -1278,8 +1281,8 @@ def convert(
     plan = _plan(root, out, cfg, split, subjects, sequences, shard, calibration)
     if not plan.pairs:  # nothing selected: OUT is not created, nor a manifest or locks left in it
         return _report(plan, [], [], time.perf_counter() - t_start, workers, threads)
-    if threads is None:
-        threads = max(1, (os.cpu_count() or 1) // min(workers, len(plan.pairs)))
+    if threads is None:  # the process default (DEEPFUSE_NUM_THREADS, else all cores), shared by the workers
+        threads = max(1, default_threads // min(workers, len(plan.pairs)))
     before = _folder_state(plan.out)
     try:
         with _locked_output(plan.out, overwrite):
@@ -1496,14 +1499,18 @@ def _check_report_target(path: Path) -> None:
 
 #: :func:`convert`'s arguments (and the report path) by the names a ``deepfuse convert`` user
 #: typed them: its errors name these (``OUT: f is a file, not a folder``, ``pass --overwrite``;
-#: the Python API keeps ``out: ...``, ``pass overwrite=True``). :meth:`ConvertConfig.validate`
-#: names its fields on both sides (the command line's parser checks those values first), as
-#: does the lead of the ``hull_min_views: ...`` check; the fields here are the ones checked
-#: against the dataset (``cameras``) or named in advice (``lower --hull-min-views``, ``--center gt``).
+#: the Python API keeps ``out: ...``, ``pass overwrite=True``), and so do the messages of
+#: :meth:`ConvertConfig.validate` for the fields that have an option (``convert --threshold 2``:
+#: ``--threshold: must be in [0, 1], got 2.0``; the API says ``threshold: ...``) and of the
+#: ``hull_min_views`` check against the cameras (``--hull-min-views: 9 is more than ...``).
 CLI_NAMES = {"root": "ROOT", "out": "OUT", "report": "--report", "overwrite": "--overwrite",
              "calibration": "--calibration", "split": "--split", "subjects": "--subjects", "shard": "--shard",
-             "workers": "--workers", "verify": "--verify", "cameras": "--cameras",
-             "hull_min_views": "--hull-min-views", "center": "--center"}  # fmt: skip
+             "workers": "--workers", "verify": "--verify", "cameras": "--cameras", "center": "--center",
+             "threshold": "--threshold", "margin": "--margin", "stride": "--stride", "max_frames": "--max-frames",
+             "frames_per_shard": "--frames-per-shard", "distortion": "--distortion", "batch": "--batch",
+             "hull_side": "--hull-side", "hull_resolution": "--hull-resolution", "hull_floor": "--hull-floor",
+             "hull_statistic": "--hull-statistic", "hull_min_views": "--hull-min-views",
+             "hull_miss_tolerance": "--hull-miss-tolerance"}  # fmt: skip
 
 
 def run_cli(args: argparse.Namespace) -> int:

@@ -59,7 +59,7 @@ import numpy as np
 
 from .. import quat, skeleton
 from .._atomic import atomic_write_json
-from ..errors import ArgumentError, FormatError, OutputPathError
+from ..errors import ArgumentError, FormatError, MissingInputError, OutputPathError
 from ..geometry import Camera
 from .totalcapture import (
     INCH_MM,
@@ -1382,7 +1382,8 @@ def run_cli(args: argparse.Namespace) -> int:
     """Run ``deepfuse doctor`` from parsed arguments; returns the exit status.
 
     Exit status 0: no error found (``--strict``: no warning either); 1: errors found, ROOT is
-    missing or no folder, or the manifest cannot be written; 2 (an
+    missing or no folder (:class:`~deepfuse.errors.MissingInputError` naming ``ROOT``), or the
+    manifest cannot be written; 2 (an
     :class:`~deepfuse.errors.ArgumentError`, before anything is printed): a bad option value. The
     manifest goes where ``--manifest`` says (default ROOT/doctor_manifest.json) and nowhere else:
     a target that is a folder, below a file or not writable is an
@@ -1391,9 +1392,9 @@ def run_cli(args: argparse.Namespace) -> int:
         _check_manifest_target(Path(args.manifest), default=False)
     root = Path(args.root)
     if not root.exists():
-        raise FileNotFoundError(f"{root}: dataset root folder not found")
+        raise MissingInputError(f"ROOT: {root}: dataset root folder not found")
     if not root.is_dir():
-        raise NotADirectoryError(f"{root}: a file, not a dataset root folder")
+        raise MissingInputError(f"ROOT: {root}: a file, not a dataset root folder")
     target = _manifest_target(args, root)
     if args.manifest is None and target is not None:
         _check_manifest_target(target, default=True)
@@ -1403,8 +1404,8 @@ def run_cli(args: argparse.Namespace) -> int:
         sample_frames=args.sample_frames,
         check_mattes=not args.no_mattes,
         exact_video_count=args.exact_count,
-        expected_cameras="layout" if args.cameras is None else args.cameras,
-        progress=sys.stderr.isatty(),
+        expected_cameras="layout" if args.expect_cameras is None else args.expect_cameras,
+        progress=not args.no_progress and sys.stderr.isatty(),
     )
     if args.json:
         print(json.dumps(report.to_dict(), indent=2, default=_jsonable))

@@ -35,7 +35,9 @@ from typing import Any
 
 import numpy as np
 
-from .._argnames import argument_name, argument_names
+# argument_names is not used here: kept importable from here (not public, not in __all__) for the
+# in-repo code that imports both from this module (synth.h36m, synth._outdir, tests)
+from .._argnames import argument_name, argument_names  # noqa: F401
 from .._validate import as_bool, check_int, float_value, int_value, short_repr
 from ..errors import ArgumentError, DTypeError
 from ..geometry import Camera
@@ -64,8 +66,6 @@ __all__ = [
     "check_aux_fields",
     "AUX_FIELDS_LAYOUTS",
     "aux_fields_path",
-    "argument_names",
-    "argument_name",
 ]
 
 #: the TotalCapture split (docs/data.md).
