@@ -342,6 +342,15 @@ def test_predict_on_a_human36m_root_without_poses(tmp_path, capsys):
     capsys.readouterr()
     _fails(capsys, [tiny_weights(tmp_path / "w.safetensors", num_cameras=4), root, "--out", out], "no IMUs", rc=2)
     _fails(capsys, [weights, root, "--out", tmp_path / "s", "--score"], "needs ground truth", "D3_Positions")
+    # a TotalCapture split on a Human3.6M root is refused (it was ignored: every trial predicted)
+    _fails(capsys, [weights, root, "--out", tmp_path / "t", "--split", "test"], "--split: 'test' is a TotalCapture split",
+           rc=2)  # fmt: skip
+    from deepfuse.errors import ArgumentError
+    from deepfuse.predict import predict_capture
+
+    with pytest.raises(ArgumentError, match=r"^split: 'train' is a TotalCapture split; a Human3\.6M root takes none"):
+        predict_capture(weights, root, tmp_path / "u", split="train", device="cpu")
+    assert not (tmp_path / "t").exists() and not (tmp_path / "u").exists()
 
 
 @pytest.fixture(scope="module")

@@ -400,6 +400,11 @@ def open_capture(root: Any, *, calibration: Any = None, split: str = "all", subj
     if is_h36m_root(root):
         from .data.h36m import H36M
 
+        if split not in (None, "all"):  # not silently ignored: the TotalCapture splits mean nothing here
+            raise ArgumentError(
+                f"{argument_name('split', 'split')}: {split!r} is a TotalCapture split; a Human3.6M root takes none "
+                "(the protocols' subjects are convert's p1_*/p2_* splits): select with subjects and sequences"
+            )
         ds = H36M(root, calibration, require_poses=False, subjects=subjects)
         want = None if sequences is None else {str(q).lower().replace("_", " ") for q in sequences}
         seqs = [H36MSequenceView(ds, q) for q in ds.sequences if want is None or q.name.lower() in want]
@@ -831,7 +836,7 @@ def _set_cli_threads(threads: int | None) -> None:
 #: errors name these: ``--out: f is a file, not a folder``; the Python API keeps ``out: ...``)
 CLI_NAMES = {"out": "--out", "rerun": "--rerun", "onnx": "--onnx", "device": "--device",
              "render_cameras": "--render-cameras", "batch_size": "--batch-size",
-             "stride": "--stride", "max_frames": "--max-frames"}  # fmt: skip
+             "stride": "--stride", "max_frames": "--max-frames", "split": "--split"}  # fmt: skip
 
 
 def run_cli(args: argparse.Namespace) -> int:
