@@ -113,7 +113,7 @@ def test_torch_voxeliser_threshold_and_cameras_junk():
 def test_estimator_torch_voxeliser_rejects_non_finite_mattes(net, spec):
     est = Estimator(LoadedModel(net, spec), _cams(2), center="previous", device="cpu", voxeliser="torch")
     est([_matte(), _matte()], Q_ID)  # the next frame is centred on this one's root: no hull
-    with pytest.raises(NonFiniteError, match=r"^mattes\[0\]\[0\]: holds NaN or infinity"):
+    with pytest.raises(NonFiniteError, match=r"^mattes\[0\]: holds NaN or infinity"):  # camera 0 of the one frame
         est([np.full((8, 8), np.nan)] * 2, Q_ID)
 
 

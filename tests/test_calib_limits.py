@@ -357,7 +357,8 @@ def test_calibrate_output_is_checked_before_the_weights_load(tmp_path, capsys, n
     # a missing data folder is named before the weights load (exit 1: a missing file)
     assert cli_main(["calibrate", w, str(tmp_path / "nodata"), "--no-progress"]) == 1
     err = capsys.readouterr().err
-    assert err.strip() == f"deepfuse calibrate: error: {tmp_path / 'nodata'}: no such shard folder or TotalCapture root"
+    want = f"DATA: {tmp_path / 'nodata'}: no such shard folder or TotalCapture root"
+    assert err.strip() == f"deepfuse calibrate: error: {want}"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f", "shards"]
 
 

@@ -49,7 +49,7 @@ def test_existing_weights_file_names_a_missing_path_or_a_folder(tmp_path):
     f.write_bytes(b"not read")
     assert existing_weights_file(str(f)) == f  # a Path; the content is not looked at
     gone = tmp_path / "none.pt"
-    with pytest.raises(FileNotFoundError, match=f"^{re.escape(str(gone))}: no such weights file$"):
+    with pytest.raises(FileNotFoundError, match=f"^weights: {re.escape(str(gone))}: no such weights file$"):
         existing_weights_file(gone)
     with pytest.raises(FormatError, match="got a folder") as exc:
         existing_weights_file(tmp_path)

@@ -20,7 +20,7 @@ from typing import Any
 
 from ._argnames import argument_name, argument_names
 from ._atomic import check_target
-from .errors import ArgumentError, DTypeError
+from .errors import ArgumentError, DTypeError, MissingInputError
 from .evaluation import (
     EmptySelectionError,
     Selection,
@@ -66,7 +66,8 @@ def calibrate_weights(
     and the data paths' presence are checked before the weights load. Raises
     :class:`ArgumentError` for bad arguments (exit status 2 on the command line),
     :class:`~deepfuse.errors.OutputPathError` for an ``out`` (or weights folder) that cannot be
-    written, ``FileNotFoundError`` for missing data, and
+    written, :class:`~deepfuse.errors.MissingInputError` (a ``FileNotFoundError``) for missing
+    data or weights, naming the argument (``data: <path>: no such shard folder ...``), and
     :class:`~deepfuse.evaluation.EmptySelectionError` (a ``ValueError``) for fewer than
     :data:`MIN_FRAMES` frames selected (exit status 1 for these three).
     """
@@ -103,7 +104,9 @@ def calibrate_weights(
         raise DTypeError(f"data: expected folder paths (str or os.PathLike), got {type(bad[0]).__name__}")
     missing = [p for p in paths if not Path(p).exists()]
     if missing:
-        raise FileNotFoundError(f"{missing[0]}: no such shard folder or TotalCapture root")
+        raise MissingInputError(
+            f"{argument_name('data', 'data')}: {missing[0]}: no such shard folder or TotalCapture root"
+        )
     models = load_models(path, None, None, device)
     sources = [open_source(p, sel, models, modes) for p in paths]
     preds = collect_predictions(models, sources, baseline=False, progress=progress)
@@ -124,12 +127,13 @@ def calibrate_weights(
 
 #: :func:`calibrate_weights`'s arguments by the names a ``deepfuse calibrate`` user typed them (its
 #: errors name these: ``--out: f is a folder, not a file``; the Python API keeps ``out: ...``)
-CLI_NAMES = {"weights": "WEIGHTS", "out": "--out", "device": "--device"}
+CLI_NAMES = {"weights": "WEIGHTS", "data": "DATA", "out": "--out", "device": "--device"}
 
 
 def run_cli(args: argparse.Namespace) -> int:
     """``deepfuse calibrate``: :func:`calibrate_weights` with the options of ``args``, then what it
-    fitted. Errors about an argument name the option (:data:`CLI_NAMES`: ``--out``, ``WEIGHTS``)."""
+    fitted. Errors about an argument name the option (:data:`CLI_NAMES`: ``--out``, ``WEIGHTS``,
+    ``DATA``)."""
     with argument_names(CLI_NAMES):
         return _run_cli(args)
 

@@ -13,8 +13,8 @@ Python API::
     import deepfuse as df
     model = df.load_model("runs/demo/train_fusion/model.safetensors")   # a LoadedModel
     est = df.Estimator(model, cameras, center="previous")
-    out = est(mattes, bone_quats)        # {"stage1", "stage2"}: (J, 3) world mm; "center": (3,)
-    out = est.predict_batch(mattes_seq, bone_quats_seq)   # (N, J, 3) each, "centers" (N, 3)
+    out = est(mattes, bone_quats)        # {"stage1", "stage2"}: (J, 3) world mm; "center": (3,) mm
+    out = est.predict_batch(mattes_seq, bone_quats_seq)   # (N, J, 3) each; "centers": (N, 3) mm
 
 Frames and units: docs/conventions.md (world mm, +z up, w-first quaternions); the grid-local
 frame is :func:`deepfuse.geometry.world_to_local`.
@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,8 +32,16 @@ import numpy as np
 import torch
 
 from ._argnames import argument_name
-from ._validate import as_float_array, check_finite, short_repr
-from .errors import ArgumentError, DTypeError, GridError, NonFiniteError, ShapeError, UnknownKeyError
+from ._validate import as_float_array, check_finite, is_bool, short_repr
+from .errors import (
+    ArgumentError,
+    DeepfuseError,
+    DTypeError,
+    GridError,
+    NonFiniteError,
+    ShapeError,
+    UnknownKeyError,
+)
 from .geometry import bone_directions_local, camera_list, local_to_world, world_to_local
 from .model import real_tensor
 from .sample import InputSpec, Sample, joint_set_for
@@ -85,9 +93,29 @@ def resolve_device(device: Any = None) -> torch.device:
     return dev
 
 
+#: The autocast dtypes ``amp`` may name (besides None, True and False).
+AMP_DTYPES: tuple[torch.dtype, ...] = (torch.bfloat16, torch.float16)
+
+
+def check_amp(amp: Any) -> bool | torch.dtype | None:
+    """``amp`` checked: None or True (bfloat16 autocast on CUDA), False (off), or one of
+    :data:`AMP_DTYPES` (``torch.bfloat16``, ``torch.float16``); a numpy bool is taken as a bool.
+    Anything else (``"yes"``, ``1``, ``torch.float32``) raises
+    :class:`~deepfuse.errors.ArgumentError` naming ``amp`` (``--amp`` where a command maps it)."""
+    if amp is None or (isinstance(amp, torch.dtype) and amp in AMP_DTYPES):
+        return amp
+    if is_bool(amp):
+        return bool(amp)
+    raise ArgumentError(
+        f"{argument_name('amp', 'amp')}: expected None or True (bfloat16 autocast on CUDA), False (off), "
+        f"torch.bfloat16 or torch.float16, got {short_repr(amp)}"
+    )
+
+
 def amp_dtype(amp: Any, device: torch.device) -> torch.dtype | None:
-    """The autocast dtype for ``amp``: None/True -> bfloat16 on CUDA, False -> off, or a dtype.
-    Always None off CUDA."""
+    """The autocast dtype for ``amp`` (:func:`check_amp`: ArgumentError for anything else):
+    None/True -> bfloat16 on CUDA, False -> off, or the dtype given. Always None off CUDA."""
+    amp = check_amp(amp)
     if device.type != "cuda" or amp is False:
         return None
     if isinstance(amp, torch.dtype):
@@ -176,8 +204,19 @@ def _check_spec_matches(spec: InputSpec, config: Any) -> None:
 def load_model(path: str | os.PathLike, device: Any = None, *, label: str | None = None) -> LoadedModel:
     """Load released weights (``.safetensors``) or a training checkpoint (``.pt``).
 
-    device : ``"cpu"``, ``"cuda"``, ``"cuda:1"`` or None (CUDA when available). Raises
-    :class:`FileNotFoundError` or :class:`~deepfuse.errors.FormatError` naming the file.
+    path : the weights file (str or os.PathLike). device : ``"cpu"``, ``"cuda"``, ``"cuda:1"``,
+    a :class:`torch.device`, or None / ``"auto"`` (default: CUDA when available, else the CPU).
+    label : the model's name in reports (default ``"fusion"``, or ``"vision"`` for a
+    vision-only model). Returns a :class:`LoadedModel` in eval mode on ``device``, with the
+    :class:`~deepfuse.sample.InputSpec` the weights were trained with (its grid in mm).
+
+    Raises :class:`~deepfuse.errors.ArgumentError` for a device deepfuse cannot use (an unknown
+    name, ``mps``/``meta``, CUDA where torch sees none, a CUDA index beyond the devices;
+    :func:`resolve_device`), checked before the file is read;
+    :class:`~deepfuse.errors.MissingInputError` (a ``FileNotFoundError``) naming the path when
+    there is no file; :class:`~deepfuse.errors.FormatError` naming the file when it is a folder,
+    truncated, foreign, or its tensors or input description do not fit its model config;
+    :class:`~deepfuse.errors.DTypeError` for a ``path`` that is no path.
     """
     dev = resolve_device(device)
     model, info = load_weights(path, dev)
@@ -535,30 +574,60 @@ def confidence_outputs(loaded: LoadedModel, heatmaps: torch.Tensor) -> dict[str,
 
 
 class Estimator:
-    """Mattes + IMU bone orientations in, joints in world mm out.
+    """Mattes + IMU bone orientations in, joints in world millimetres out.
 
     ::
 
         est = Estimator("model.safetensors", cameras, center="previous")
-        out = est(mattes, bone_quats)      # one frame: {"stage1", "stage2"} (J, 3) mm, "center" (3,)
+        out = est(mattes, bone_quats)                      # one frame
+        out["stage2"], out["center"]                       # (J, 3) and (3,) float64, world mm
+        batch = est.predict_batch(frames, bone_quats_seq)  # N frames
+        batch["stage2"], batch["centers"]                  # (N, J, 3) and (N, 3) float64, world mm
 
-    model : a weights path or a :class:`LoadedModel`. cameras : the K calibrated cameras in the
-    model's channel order. center : ``"hull"`` (every frame centred on its visual hull) or
-    ``"previous"`` (tracking: centred on the last stage-2 root; the hull for the first frame,
-    after :meth:`reset`, or when the last estimate is not finite; ``"tracked"``, the CLI's name,
-    is the same). Anything else (a fixed point included: give fixed centres to
-    :meth:`predict_batch` as ``centers``) raises :class:`~deepfuse.errors.ArgumentError`. device : None picks CUDA when
-    available; amp : bfloat16 autocast on CUDA unless False. voxeliser : ``"rust"``, ``"torch"``
-    (the volume made on ``device`` by :mod:`deepfuse.torch_volumes`, identical) or ``"auto"``:
-    the Rust kernel on the CPU; elsewhere both are timed on the first frame and the faster one is
-    kept (:func:`pick_voxeliser`; :attr:`voxeliser` holds the choice afterwards). num_threads :
-    Rust worker threads (None: the process default).
+    Parameters
+    ----------
+    model : str, os.PathLike, :class:`LoadedModel` or :class:`~deepfuse.model.DeepFuse`
+        A weights path (:func:`load_model`), a loaded model (shared, not copied: it is moved to
+        ``device``), or a bare network (fed at its own input grid, :func:`as_loaded`).
+    cameras : sequence of K :class:`~deepfuse.Camera`
+        The calibrated cameras in the model's channel order (K = the weights' camera count).
+    center : str, default ``"previous"``
+        ``"hull"`` (every frame centred on its visual hull) or ``"previous"`` (tracking: centred
+        on the last stage-2 root; the hull for the first frame, after :meth:`reset`, or when the
+        last estimate is not finite; ``"tracked"``, the CLI's name, is the same). A fixed point
+        is refused: give fixed centres to :meth:`predict_batch` as ``centers``.
+    device : None, ``"auto"``, ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or a :class:`torch.device`
+        Where the network runs; None (default) or ``"auto"``: CUDA when available, else the CPU.
+    num_threads : int or None
+        Rust worker threads for the volumes and the hull (None, default: the process default).
+    amp : None, bool, ``torch.bfloat16`` or ``torch.float16``
+        Mixed precision on CUDA (ignored on the CPU): None or True (default) bfloat16 autocast,
+        False off, or the autocast dtype (:func:`check_amp`).
+    voxeliser : str, default ``"auto"``
+        ``"rust"``, ``"torch"`` (the volume made on ``device`` by :mod:`deepfuse.torch_volumes`,
+        identical; all cameras must share one image size) or ``"auto"``: the Rust kernel on the
+        CPU (or for cameras of different image sizes); elsewhere both are timed on the first
+        frame and the faster one is kept (:func:`pick_voxeliser`; :attr:`voxeliser` holds the
+        choice afterwards).
 
-    A :class:`LoadedModel` passed in is shared, not copied: it is moved to ``device``.
-    ``bone_quats`` are w-first (13, 4) per frame in the weights' IMU order; they need not be unit
-    (each is normalised, as IMU output drifts off unit norm), but a zero or non-finite one
-    raises :class:`~deepfuse.errors.QuaternionError` naming the frame and IMU. Vision-only models
-    ignore them (None is accepted).
+    Inputs per frame: the K mattes, a (K, H, W) array or tensor or a sequence of K (H_k, W_k)
+    arrays, each of its camera's image size (uint8 0-255, bool, or float in [0, 1]; foreground
+    at or above the weights' matte threshold, ``spec.threshold``, 0.5 = uint8 128), and
+    ``bone_quats``, (B, 4) w-first global IMU bone orientations (bone frame -> world; B = 13 for
+    the TotalCapture table) in the weights' IMU order. Quaternions need not be unit (each is
+    normalised, as IMU output drifts off unit norm). Vision-only models ignore ``bone_quats``
+    (None is accepted). Outputs are float64 numpy arrays in the world frame, millimetres
+    (docs/conventions.md: +z up): see :meth:`__call__` and :meth:`predict_batch`.
+
+    Raises (at construction, before any frame): :class:`~deepfuse.errors.ArgumentError` for a
+    ``center``, ``voxeliser``, ``amp``, ``num_threads`` or ``device`` that is not one of the
+    values above, for a camera count that is not the model's, and for ``voxeliser="torch"``
+    with cameras of different image sizes; :class:`~deepfuse.errors.DTypeError` for a
+    ``model`` or ``cameras`` of the wrong type; :class:`~deepfuse.errors.MissingInputError` /
+    :class:`~deepfuse.errors.FormatError` for a weights path that is missing or unreadable.
+    Per frame, errors name the argument as the caller passed it: ``mattes`` (``mattes[c]`` for
+    camera c; ``mattes[t]`` / ``mattes[t][c]`` for frame t of :meth:`predict_batch`) and
+    ``bone_quats`` (``bone_quats[b]``, ``bone_quats[t, b]``).
     """
 
     def __init__(
@@ -574,20 +643,26 @@ class Estimator:
     ) -> None:
         from .centering import CenterTracker, HullCenterer
 
-        if voxeliser not in VOXELISERS:
-            raise ArgumentError(f"voxeliser: expected one of {VOXELISERS}, got {voxeliser!r}")
-
+        if not isinstance(voxeliser, str) or voxeliser not in VOXELISERS:
+            raise ArgumentError(f"voxeliser: expected one of {VOXELISERS}, got {short_repr(voxeliser)}")
         if not isinstance(center, str) or center not in ("hull", "previous", "tracked"):
             raise ArgumentError(
                 f"center: expected 'hull' or 'previous' (tracking), got {short_repr(center)} (a fixed grid centre "
                 "goes to predict_batch(..., centers=))"
             )
         center = "previous" if center == "tracked" else center  # the CLI's name for it
+        amp = check_amp(amp)
         if num_threads is not None:
             from ._threads import resolve
 
             resolve(num_threads)  # refused here, not at the first frame
         cams = camera_list(cameras)  # DTypeError naming the argument for anything but cameras
+        sizes = sorted({tuple(c.image_size) for c in cams})
+        if voxeliser == "torch" and len(sizes) > 1:
+            raise ArgumentError(
+                f"voxeliser: 'torch' needs one image size for all cameras, these have {sizes} (W, H): use 'rust' "
+                "or 'auto'"
+            )
         self.device = resolve_device(device)
         self.loaded = as_loaded(model, device=self.device).to(self.device)
         self.cameras = cams
@@ -598,7 +673,9 @@ class Estimator:
         self.amp = amp
         hull = HullCenterer(self.cameras, threshold=self.loaded.spec.threshold, num_threads=num_threads)
         self.tracker = CenterTracker(hull, mode=center)
-        self.voxeliser = "rust" if voxeliser == "auto" and self.device.type == "cpu" else voxeliser
+        if voxeliser == "auto" and (self.device.type == "cpu" or len(sizes) > 1):
+            voxeliser = "rust"  # the torch voxeliser takes one image size only
+        self.voxeliser = voxeliser
 
     def make_volumes(self, samples: Sequence[Sample]) -> np.ndarray | torch.Tensor:
         """(N, K, R, R, R) uint8 volumes of ``samples`` (with mattes and centres) made by
@@ -637,11 +714,14 @@ class Estimator:
         return {k: np.zeros((0, *v)) for k, v in shapes.items()}
 
     def _quats(self, bone_quats: Any, n: int | None) -> np.ndarray | None:
-        """``bone_quats`` as float64 (13, 4) (``n`` None) or (n, 13, 4); None for a vision-only
-        model. Raises ShapeError naming the expected shape (IMU count from the bone table)."""
+        """``bone_quats`` as float64 (B, 4) (``n`` None) or (n, B, 4); None for a vision-only
+        model. Raises ShapeError naming the expected shape (IMU count B from the bone table) and
+        QuaternionError naming the first zero or non-finite quaternion by its index in
+        ``bone_quats`` as passed (``bone_quats[4]``, ``bone_quats[2, 4]``)."""
         if self.loaded.config.vision_only:
             return None
-        bones = len(bone_table_or_default(self.spec))
+        table = bone_table_or_default(self.spec)
+        bones = len(table)
         want = (bones, 4) if n is None else (n, bones, 4)
         if bone_quats is None and n == 0:
             return None
@@ -651,17 +731,48 @@ class Estimator:
         if q.shape != want:
             what = f"{bones} IMU bones" + ("" if n is None else f" for {n} frames")
             raise ShapeError(f"bone_quats: expected shape {want} ({what}), got {q.shape}")
+        if not (np.isfinite(q).all() and (q != 0).any(axis=-1).all()):
+            bone_directions_local(q, np.zeros(q.shape[:-2]), table)  # its QuaternionError, indexed as passed
         return q
 
     def _check_frame(self, mattes: Any, name: str) -> None:
-        """:class:`DTypeError` naming ``name`` for a frame of mattes that is None or text (a
-        string would otherwise be read as one "matte" per character)."""
-        if mattes is None or isinstance(mattes, (str, bytes)):
-            k = len(self.cameras)
-            raise DTypeError(
-                f"{name}: expected the {k} mattes of one frame (a ({k}, H, W) array or {k} (H, W) arrays), "
-                f"got {type(mattes).__name__}"
-            )
+        """Check the structure of one frame of mattes (``name``: ``mattes``, or ``mattes[t]`` for
+        frame t of a batch) before anything is made of it: :class:`DTypeError` for None, text or
+        a value that is no array or sequence; :class:`ShapeError` for an array that is not
+        (K, H, W), a count other than the K cameras, or a matte (``name[c]``) that is not 2-D or
+        not its camera's image size. Shapes only: the values are checked where they are used."""
+        k = len(self.cameras)
+        want = f"the {k} mattes of one frame (a ({k}, H, W) array or {k} (H, W) arrays)"
+        if isinstance(mattes, (list, tuple)):
+            count = len(mattes)
+            shapes = None
+        else:
+            shape = None if mattes is None or isinstance(mattes, (str, bytes)) else getattr(mattes, "shape", None)
+            if shape is None:
+                raise DTypeError(f"{name}: expected {want}, got {type(mattes).__name__}")
+            shape = tuple(int(s) for s in shape)
+            if len(shape) != 3:
+                hint = "one matte per camera" if len(shape) < 3 else (
+                    "one frame per call (several frames go to predict_batch)" if name == "mattes" else "one frame")  # fmt: skip
+                raise ShapeError(f"{name}: expected (K, H, W) = ({k}, H, W) mattes, got a {len(shape)}-D array "
+                                 f"{shape}: {hint}")  # fmt: skip
+            count = shape[0]
+            shapes = [shape[1:]] * count
+        if count != k:
+            raise ShapeError(f"{name}: {count} mattes for {k} cameras")
+        for c, cam in enumerate(self.cameras):
+            if shapes is None:
+                try:
+                    s = tuple(int(d) for d in np.shape(mattes[c]))
+                except (TypeError, ValueError) as exc:  # ragged lists, objects numpy cannot size
+                    raise DTypeError(f"{name}[{c}]: cannot be read as a 2-D (H, W) matte ({exc})") from exc
+            else:
+                s = shapes[c]
+            if len(s) != 2:
+                raise ShapeError(f"{name}[{c}]: expected a 2-D (H, W) matte, got shape {s}")
+            if s != (cam.height, cam.width):
+                raise ShapeError(f"{name}[{c}]: shape {s} (H, W) does not match camera {cam.name!r} image_size "
+                                 f"{cam.image_size} (W, H)")  # fmt: skip
 
     def _samples(self, mattes: Sequence[Any], q: np.ndarray | None, centers: np.ndarray) -> list[Sample]:
         cams = tuple(self.cameras)
@@ -671,11 +782,29 @@ class Estimator:
         ]
 
     def predict_batch(self, mattes: Sequence[Any], bone_quats: Any, centers: Any = None) -> dict[str, np.ndarray]:
-        """Several frames at once: mattes, a sequence of N frames ((K, H, W) or K (H_k, W_k)
-        arrays); bone_quats (N, 13, 4) w-first; centers (N, 3) mm or None for each frame's hull
-        (``center="previous"`` tracks through the frames one by one instead).
-        Returns ``{"stage1", "stage2"}`` (N, J, 3) world mm, ``"centers"`` (N, 3),
-        ``"confidence"`` (N, J) and, for calibrated weights, ``"expected_error"`` (N, J) mm."""
+        """Several frames at once.
+
+        mattes : N frames, each as one frame of :meth:`__call__` ((K, H, W) or K (H_k, W_k)
+            arrays), as a sequence or an (N, K, H, W) array. bone_quats : (N, B, 4) w-first
+            (None for a vision-only model). centers : (N, 3) float, world mm: fixed grid centres,
+            one per frame; None (default): each frame's visual hull, or, with
+            ``center="previous"``, tracked through the frames one by one (as N calls would).
+
+        Returns a dict of float64 numpy arrays, world frame, mm:
+
+        - ``"stage1"``, ``"stage2"``: (N, J, 3) joints of the two stages;
+        - ``"centers"``: (N, 3) the grid centre each frame was voxelised around (the one-frame
+          :meth:`__call__` names its (3,) centre ``"center"``);
+        - ``"confidence"``: (N, J) per-joint confidence in [0, 1] (unitless);
+        - ``"expected_error"``: (N, J) mm, only for weights with a confidence calibration.
+
+        No frame (N = 0) gives these arrays with a leading 0. Raises
+        :class:`~deepfuse.errors.DTypeError` / :class:`~deepfuse.errors.ShapeError` naming
+        ``mattes[t]`` (or ``mattes[t][c]``) for frame t's mattes, ``bone_quats`` or ``centers``
+        of the wrong type or shape (N frames each), :class:`~deepfuse.errors.QuaternionError`
+        naming ``bone_quats[t, b]`` for a zero or non-finite quaternion,
+        :class:`~deepfuse.errors.NonFiniteError` naming ``centers[t]`` or a matte holding NaN;
+        all before any frame is processed except the matte values."""
         if mattes is None or isinstance(mattes, (str, bytes)):
             raise DTypeError(f"mattes: expected a sequence of frames of mattes, got {type(mattes).__name__}")
         try:
@@ -697,27 +826,63 @@ class Estimator:
         if n == 0:
             return self._empty()
         if centers is None and self.center == "previous":
-            outs = [self(m, None if q is None else q[t]) for t, m in enumerate(frames)]
+            outs = [self._frame(m, None if q is None else q[t], f"mattes[{t}]") for t, m in enumerate(frames)]
             return {("centers" if k == "center" else k): np.stack([o[k] for o in outs]) for k in outs[0]}
-        if centers is None:
+        if centers is None:  # the errors below name frame t's mattes mattes[t], as the caller passed them
             c = np.stack([r.center for r in self.tracker.centerer.batch(frames)])
         return predict_world(self.loaded, self.volumes(self._samples(frames, q, c)), amp=self.amp,
                              num_threads=self.num_threads)  # fmt: skip
 
     def __call__(self, mattes: Any, bone_quats: Any) -> dict[str, np.ndarray]:
-        """One frame: mattes (K, H, W) or K (H_k, W_k) arrays, bone_quats (13, 4). Returns
-        ``{"stage1", "stage2"}`` (J, 3) world mm, ``"center"`` (3,), ``"confidence"`` (J,) and,
-        for calibrated weights, ``"expected_error"`` (J,) mm."""
-        self._check_frame(mattes, "mattes")
+        """One frame.
+
+        mattes : the K mattes, a (K, H, W) array or tensor or K (H_k, W_k) arrays, each of its
+            camera's image size (see the class docstring for dtypes and the threshold).
+        bone_quats : (B, 4) w-first IMU bone orientations (B = 13 for the TotalCapture table;
+            None for a vision-only model).
+
+        Returns a dict of float64 numpy arrays, world frame, mm:
+
+        - ``"stage1"``, ``"stage2"``: (J, 3) joints of the two stages;
+        - ``"center"``: (3,) the grid centre the frame was voxelised around (the hull's, or
+          the tracked one; :meth:`predict_batch` names its (N, 3) centres ``"centers"``);
+        - ``"confidence"``: (J,) per-joint confidence in [0, 1] (unitless);
+        - ``"expected_error"``: (J,) mm, only for weights with a confidence calibration.
+
+        With ``center="previous"`` the stage-2 root is the next frame's grid centre. Raises
+        :class:`~deepfuse.errors.DTypeError` / :class:`~deepfuse.errors.ShapeError` naming
+        ``mattes`` (``mattes: 3 mattes for 8 cameras``) or the camera's matte ``mattes[c]``,
+        and ``bone_quats``; :class:`~deepfuse.errors.QuaternionError` naming ``bone_quats[b]``;
+        :class:`~deepfuse.errors.NonFiniteError` naming ``mattes[c]`` for a matte holding NaN."""
+        return self._frame(mattes, bone_quats, "mattes")
+
+    def _frame(self, mattes: Any, bone_quats: Any, name: str) -> dict[str, np.ndarray]:
+        """:meth:`__call__` on one frame whose mattes the errors call ``name``."""
+        self._check_frame(mattes, name)
         q = self._quats(bone_quats, None)
-        c = self.tracker.center(mattes)
-        q = None if q is None else q[None]
-        out = predict_world(
-            self.loaded, self.volumes(self._samples([mattes], q, c[None])), amp=self.amp, num_threads=self.num_threads
-        )
+        with _frames_named("mattes[0]", name):  # passed on below as a batch of one frame
+            c = self.tracker.center(mattes)
+            q = None if q is None else q[None]
+            out = predict_world(self.loaded, self.volumes(self._samples([mattes], q, c[None])), amp=self.amp,
+                                num_threads=self.num_threads)  # fmt: skip
         self.tracker.update(out["stage2"][0, TC_ROOT])
         res = {"stage1": out["stage1"][0], "stage2": out["stage2"][0], "center": out["centers"][0],
                "confidence": out["confidence"][0]}  # fmt: skip
         if "expected_error" in out:
             res["expected_error"] = out["expected_error"][0]
         return res
+
+
+@contextlib.contextmanager
+def _frames_named(old: str, new: str) -> Iterator[None]:
+    """Within the block, a deepfuse error whose message starts with ``old`` starts with ``new``
+    instead (the same exception, re-raised). :class:`Estimator` passes one frame on as a batch
+    of one, whose checks name it ``mattes[0]`` (``mattes[0][c]``: camera c); the caller passed
+    ``mattes`` (``mattes[c]``) or frame t of its own batch, ``mattes[t]`` (``mattes[t][c]``)."""
+    try:
+        yield
+    except DeepfuseError as exc:
+        msg = exc.args[0] if len(exc.args) == 1 else None
+        if old != new and isinstance(msg, str) and msg.startswith(old):
+            exc.args = (new + msg[len(old) :],)
+        raise

@@ -62,6 +62,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ._argnames import argument_name, argument_names
 from ._atomic import atomic_path, check_target, check_writable
 from ._validate import as_path, float_value
 from .errors import (
@@ -70,6 +71,7 @@ from .errors import (
     DeepfuseError,
     DTypeError,
     FormatError,
+    MissingInputError,
     NonFiniteError,
     OutputPathError,
     ShapeError,
@@ -398,6 +400,10 @@ class OnnxDeepFuse:
 
     path : the .onnx file. threads : intra-op threads (None: onnxruntime's default, all cores).
     providers : onnxruntime execution providers (default ``["CPUExecutionProvider"]``).
+    Raises :class:`~deepfuse.errors.MissingInputError` (a ``FileNotFoundError``) when ``path``
+    does not exist, :class:`~deepfuse.errors.FormatError` naming it for a folder or a file that
+    is not a graph written by :func:`export_onnx`, :class:`ArgumentError` for bad ``threads``
+    or ``providers``.
     Attributes: ``config`` (:class:`DeepFuseConfig` from the file's metadata), ``input_names``,
     ``output_names``, ``batch`` (the fixed batch, or None when dynamic).
     """
@@ -409,7 +415,7 @@ class OnnxDeepFuse:
         if path.is_dir():
             raise FormatError("expected an ONNX file, got a folder", path)
         if not path.is_file():
-            raise FileNotFoundError(f"OnnxDeepFuse: no ONNX file at {path}")
+            raise MissingInputError(f"{argument_name('onnx', 'OnnxDeepFuse: path')}: no ONNX file at {path}")
         if threads is not None and (_strict_int(threads) is None or threads < 1):
             raise ArgumentError(f"OnnxDeepFuse: threads must be None or a positive integer, got {threads!r}")
         if threads is not None:
@@ -539,17 +545,29 @@ def _check_signature(session: Any, cfg: DeepFuseConfig, path: Path) -> None:
         )
 
 
+#: :func:`run_cli`'s arguments by the names a ``deepfuse export`` user typed them (the shared
+#: checks' errors name these: ``WEIGHTS: w.safetensors: no such weights file``).
+CLI_NAMES = {"weights": "WEIGHTS", "onnx": "--onnx"}
+
+
 def run_cli(args: Any) -> int:
     """``deepfuse export WEIGHTS --onnx OUT.onnx``: load the weights, export, print the result.
 
     Refused before the weights load: an ``--onnx`` that is a folder (or lies below a file), in a
     folder that does not exist (the command makes no folders) or that takes no file (permission
     denied, a read-only file system) with an :class:`~deepfuse.errors.OutputPathError` (exit 1:
-    the file system does not take it); an ``--onnx`` that is the weights file itself and a
-    ``--batch-size`` above :data:`MAX_BATCH` with an :class:`ArgumentError` (exit 2). Says when
+    the file system does not take it); an ``--onnx`` that is the weights file itself, one whose
+    name does not end in ``.onnx`` (``--onnx: expected an ONNX file (.onnx), got 'out.txt'``) and
+    a ``--batch-size`` above :data:`MAX_BATCH` with an :class:`ArgumentError` (exit 2). A missing
+    WEIGHTS file is a :class:`~deepfuse.errors.MissingInputError` (exit 1). Says when
     it starts (the export and its check take a while: about 20 s for the demo's small network on
     2 cores), on stderr; the final line gives the check's largest difference to PyTorch. The
-    errors name the options as typed (``--onnx: X is a folder, not a file``)."""
+    errors name the options as typed (``--onnx: X is a folder, not a file``, :data:`CLI_NAMES`)."""
+    with argument_names(CLI_NAMES):
+        return _run_cli(args)
+
+
+def _run_cli(args: Any) -> int:
     from .weights import load_weights
 
     target = check_target(args.onnx, "--onnx")
@@ -557,6 +575,8 @@ def run_cli(args: Any) -> int:
         raise OutputPathError(f"--onnx: {args.onnx}: the folder {target.parent} does not exist (create it first)")
     if target.resolve() == Path(args.weights).resolve():
         raise ArgumentError(f"--onnx: {args.onnx} is the weights file itself (it would be overwritten)")
+    if target.suffix != ".onnx":  # as calibrate refuses an --out that is no .safetensors file
+        raise ArgumentError(f"--onnx: expected an ONNX file (.onnx), got {target.name!r}")
     if args.batch_size > MAX_BATCH:
         raise ArgumentError(f"--batch-size: expected an integer 1..{MAX_BATCH}, got {args.batch_size}")
     check_writable(target, "--onnx")  # before the export (20 s), not after it naming a temporary file

@@ -172,7 +172,9 @@ def _check_mattes(value: Any) -> None:
     """:class:`DTypeError` unless ``value`` is None or a sized, indexable container of K mattes
     (a (K, H, W) array or tensor, a tuple or list of K (H, W) arrays): a generator or iterator
     (no length, read once), a string (one "matte" per character), a mapping, a set or a 0-d
-    array is refused. The mattes themselves are checked where they are used."""
+    array is refused; an array or tensor that is not 3-D (one (H, W) matte, whose rows would be
+    counted as cameras, or a batch of frames) is a :class:`ShapeError`. The mattes themselves
+    are checked where they are used."""
     if value is None:
         return
     ok = not isinstance(value, (str, bytes, Mapping, AbstractSet)) and hasattr(value, "__getitem__")
@@ -185,6 +187,12 @@ def _check_mattes(value: Any) -> None:
         raise DTypeError(
             "Sample.mattes: expected a (K, H, W) array or a sequence of K (H, W) arrays (or None), "
             f"got {type(value).__name__}"
+        )
+    shape = getattr(value, "shape", None)  # arrays and tensors (a list or tuple holds K mattes)
+    if shape is not None and not isinstance(value, (list, tuple)) and len(shape) != 3:
+        raise ShapeError(
+            f"Sample.mattes: expected a (K, H, W) array (one matte per camera), got a {len(shape)}-D array "
+            f"{tuple(int(s) for s in shape)}"
         )
 
 

@@ -17,8 +17,9 @@ A weights file holds the model's tensors and, in its metadata (all JSON strings)
 
 :func:`load_weights` also reads a training checkpoint (``.pt``, with ``torch.load(weights_only=True)``)
 and files written before the :class:`~deepfuse.sample.InputSpec` existed (their ``deepfuse_input``
-dict is converted). Every failure names the file: a missing, empty, truncated or foreign file
-raises :class:`FileNotFoundError` or :class:`~deepfuse.errors.FormatError`, and so does a file
+dict is converted). Every failure names the file: a missing file raises
+:class:`~deepfuse.errors.MissingInputError` (a ``FileNotFoundError``), an empty, truncated or
+foreign one :class:`~deepfuse.errors.FormatError`, and so does a file
 whose metadata (or checkpoint entries) lack an entry or hold one of the wrong type (a model
 config that is no JSON object, ...): the message names the file and the entry.
 """
@@ -34,8 +35,9 @@ from typing import Any, Literal, overload
 
 import numpy as np
 
+from ._argnames import argument_name
 from ._validate import as_path
-from .errors import ArgumentError, DTypeError, FormatError, GridError
+from .errors import ArgumentError, DTypeError, FormatError, GridError, MissingInputError
 from .sample import CENTER_MODES, InputSpec, joint_set_for
 
 __all__ = ["WEIGHTS_FORMAT", "CHECKPOINT_FORMAT", "CALIBRATION_KEY", "WeightsInfo", "save_weights", "load_weights",
@@ -240,8 +242,9 @@ def add_calibration(path: str | os.PathLike, calibration: Any, out: str | os.Pat
 
     Raises :class:`~deepfuse.errors.DTypeError` when ``calibration`` is no
     ``ConfidenceCalibration``, :class:`~deepfuse.errors.ArgumentError` when its joint count is not
-    the model's, :class:`FileNotFoundError` or :class:`~deepfuse.errors.FormatError` (naming the
-    file) for a file that is not released weights or whose model config is invalid."""
+    the model's, :class:`~deepfuse.errors.MissingInputError` (a ``FileNotFoundError``) for a
+    missing file and :class:`~deepfuse.errors.FormatError` (naming the file) for a file that is
+    not released weights or whose model config is invalid."""
     from safetensors import safe_open
 
     _check_calibration_type(calibration, "add_calibration")
@@ -336,13 +339,15 @@ def existing_weights_file(path: str | os.PathLike) -> Path:
     """``path`` as a :class:`~pathlib.Path` once it names an existing file: the check every reader
     of weights files and training checkpoints (``.safetensors``, ``.pt``) runs before opening one.
 
-    Raises :class:`FileNotFoundError` (``"<path>: no such weights file"``) when nothing is there,
-    :class:`~deepfuse.errors.FormatError` naming the path when it is a folder. The file's content
-    is not read. A value that is no path is a :class:`~deepfuse.errors.DTypeError`, a path with a
-    NUL character an :class:`~deepfuse.errors.ArgumentError`."""
+    Raises :class:`~deepfuse.errors.MissingInputError` (a ``FileNotFoundError``: ``"weights:
+    <path>: no such weights file"``, the argument named as a command maps it, ``WEIGHTS: ...``)
+    when nothing is there, :class:`~deepfuse.errors.FormatError` naming the path when it is a
+    folder. The file's content is not read. A value that is no path is a
+    :class:`~deepfuse.errors.DTypeError`, a path with a NUL character an
+    :class:`~deepfuse.errors.ArgumentError`."""
     p = as_path(path, "weights")
     if not p.exists():
-        raise FileNotFoundError(f"{p}: no such weights file")
+        raise MissingInputError(f"{argument_name('weights', 'weights')}: {p}: no such weights file")
     if not p.is_file():
         raise FormatError("expected a weights file (.safetensors) or a training checkpoint (.pt), got a folder", p)
     return p
@@ -358,7 +363,12 @@ def read_weights_info(path: str | os.PathLike) -> WeightsInfo:
 
 def load_weights(path: str | os.PathLike, device: Any = "cpu") -> tuple[Any, WeightsInfo]:
     """A model in eval mode on ``device`` and its :class:`WeightsInfo`, from released weights
-    (``.safetensors``) or a training checkpoint (``.pt``, read with ``weights_only=True``)."""
+    (``.safetensors``) or a training checkpoint (``.pt``, read with ``weights_only=True``).
+
+    Raises :class:`~deepfuse.errors.MissingInputError` (a ``FileNotFoundError``) when ``path``
+    does not exist and :class:`~deepfuse.errors.FormatError` naming the file when it is a
+    folder, unreadable, foreign, or its tensors or input description do not fit its model
+    config (:func:`existing_weights_file`)."""
     from .model import DeepFuse
 
     p = existing_weights_file(path)

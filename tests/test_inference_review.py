@@ -1,0 +1,280 @@
+"""Review of the inference API and the weights / export input checks.
+
+1. A missing input file (weights, calibration data, an ONNX graph) is a
+   :class:`~deepfuse.errors.MissingInputError` (still a ``FileNotFoundError``) naming the argument
+   (as the command line maps it) and the path; it was a bare ``FileNotFoundError``.
+2. :class:`~deepfuse.Estimator` names the mattes as the caller passed them (``mattes``,
+   ``mattes[c]``, ``mattes[t][c]``) and the quaternions likewise (``bone_quats[b]``); it said
+   ``Sample: the camera counts disagree: {'cameras': 8, 'mattes': 68}`` for one (H, W) matte and
+   ``mattes[0][2]`` for camera 2 of a one-frame call.
+3. Its constructor refuses an ``amp`` that is none of None / True / False / a 16-bit dtype.
+4. One frame returns its grid centre as ``"center"`` (3,), a batch as ``"centers"`` (N, 3).
+5. ``deepfuse export W --onnx out.txt`` is a usage error (exit 2) before any work.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import deepfuse as df
+from deepfuse import skeleton
+from deepfuse._argnames import argument_names
+from deepfuse.cli import main as cli_main
+from deepfuse.errors import ArgumentError, DeepfuseError, MissingInputError, QuaternionError, ShapeError
+from deepfuse.inference import AMP_DTYPES, amp_dtype, check_amp
+from deepfuse.model import DeepFuse, DeepFuseConfig
+from deepfuse.sample import InputSpec, Sample
+from deepfuse.weights import add_calibration, existing_weights_file, read_weights_info, save_weights
+from reference import random_camera
+
+TINY = dict(num_cameras=8, input_resolution=16, voxel_size=140.0, heatmap_resolution=8, stem_channels=4, stem_stride=1,
+            channels=8, channel_increase=4, depth=1, num_blocks=1)  # fmt: skip
+SPEC = InputSpec(resolution=16, voxel_size=140.0, bone_directions=skeleton.IMU_BONE_DIRECTION.tolist())
+W, H = 120, 68  # every camera's image size (W, H)
+Q = np.tile([1.0, 0.0, 0.0, 0.0], (13, 1))  # identity bone orientations, w-first
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    torch.manual_seed(0)
+    return save_weights(DeepFuse(DeepFuseConfig(**TINY)), tmp_path_factory.mktemp("w") / "w.safetensors", SPEC)
+
+
+@pytest.fixture(scope="module")
+def cams():
+    rng = np.random.default_rng(0)
+    return [random_camera(rng, size=(W, H), name=f"cam{k}") for k in range(8)]
+
+
+def _mattes(seed: int = 0) -> np.ndarray:
+    """(8, H, W) uint8 mattes: a filled box in the middle of each image (a hull that is not empty)."""
+    m = np.zeros((8, H, W), np.uint8)
+    m[:, 10 + seed : 58, 40 : 80 + seed] = 255
+    return m
+
+
+# ------------------------------------------------------------------------------------------------
+# 1. Missing input files
+# ------------------------------------------------------------------------------------------------
+
+
+def test_a_missing_weights_file_is_a_missing_input_error_naming_the_argument(tmp_path):
+    gone = tmp_path / "nope.safetensors"
+    for call in (lambda: df.load_model(gone, "cpu"), lambda: read_weights_info(gone),
+                 lambda: existing_weights_file(gone)):  # fmt: skip
+        with pytest.raises(MissingInputError, match=rf"^weights: {gone}: no such weights file$") as info:
+            call()
+        assert isinstance(info.value, FileNotFoundError) and isinstance(info.value, DeepfuseError)
+    with argument_names({"weights": "WEIGHTS"}):  # a command's name for it
+        with pytest.raises(MissingInputError, match=rf"^WEIGHTS: {gone}: no such weights file$"):
+            df.load_model(gone, "cpu")
+    from deepfuse.confidence import ConfidenceCalibration
+
+    cal = ConfidenceCalibration.fit(np.random.default_rng(0).random((20, 21)), np.ones((20, 21)), bins=2)
+    with pytest.raises(MissingInputError, match="no such weights file"):
+        add_calibration(gone, cal)
+    assert not gone.exists()
+
+
+def test_load_model_checks_the_device_before_the_file(tmp_path):
+    with pytest.raises(ArgumentError, match=r"^device: expected cpu, cuda or cuda:N, got 'mps'"):
+        df.load_model(tmp_path / "nope.safetensors", "mps")
+
+
+def test_calibrate_names_missing_data_as_the_argument(tmp_path, capsys):
+    from deepfuse.calibrate import calibrate_weights
+
+    nodata = tmp_path / "nodata"
+    with pytest.raises(MissingInputError, match=rf"^data: {nodata}: no such shard folder or TotalCapture root$"):
+        calibrate_weights(tmp_path / "w.safetensors", nodata)
+    assert cli_main(["calibrate", str(tmp_path / "w.safetensors"), str(nodata), "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == f"deepfuse calibrate: error: DATA: {nodata}: no such shard folder or TotalCapture root"
+
+
+def test_a_missing_onnx_file_is_a_missing_input_error(tmp_path):
+    from deepfuse.onnx_export import OnnxDeepFuse
+
+    gone = tmp_path / "missing.onnx"
+    with pytest.raises(MissingInputError, match=rf"^OnnxDeepFuse: path: no ONNX file at {gone}$") as info:
+        OnnxDeepFuse(gone)
+    assert isinstance(info.value, FileNotFoundError)
+    with argument_names({"onnx": "--onnx"}), pytest.raises(MissingInputError, match=r"^--onnx: no ONNX file at "):
+        OnnxDeepFuse(gone)
+
+
+def test_export_names_a_missing_weights_file_as_typed(tmp_path, capsys):
+    gone = tmp_path / "none.safetensors"
+    assert cli_main(["export", str(gone), "--onnx", str(tmp_path / "o.onnx")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == f"deepfuse export: error: WEIGHTS: {gone}: no such weights file", err
+    assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------------------------------------------------------------
+# 2. Estimator: the mattes and quaternions named as passed
+# ------------------------------------------------------------------------------------------------
+
+MODES = [("hull", "rust"), ("previous", "rust"), ("hull", "torch"), ("previous", "torch")]
+
+
+@pytest.mark.parametrize("center, voxeliser", MODES)
+def test_one_frame_of_the_wrong_structure_names_the_mattes(weights, cams, center, voxeliser):
+    est = df.Estimator(weights, cams, center=center, device="cpu", voxeliser=voxeliser)
+    m = _mattes()
+    est(m, Q)  # "previous" now tracks: the next frames are not carved by the hull
+    cases = [
+        (m[:3], r"mattes: 3 mattes for 8 cameras"),
+        (list(m[:7]), r"mattes: 7 mattes for 8 cameras"),
+        (np.concatenate([m, m[:1]]), r"mattes: 9 mattes for 8 cameras"),
+        (m[0], rf"mattes: expected \(K, H, W\) = \(8, H, W\) mattes, got a 2-D array \({H}, {W}\): one matte per camera"),
+        (m[None], rf"mattes: expected \(K, H, W\) = \(8, H, W\) mattes, got a 4-D array \(1, 8, {H}, {W}\)"),
+        ([*m[:5], m[5, :10], *m[6:]], rf"mattes\[5\]: shape \(10, {W}\) \(H, W\) does not match camera 'cam5'"),
+        ([*m[:2], m[2, 0], *m[3:]], rf"mattes\[2\]: expected a 2-D \(H, W\) matte, got shape \({W},\)"),
+    ]  # fmt: skip
+    for bad, msg in cases:
+        with pytest.raises(ShapeError, match=f"^{msg}"):
+            est(bad, Q)
+    nan = m.astype(np.float32) / 255
+    nan[2, 30, 50] = np.nan
+    for frame in (nan, list(nan)):
+        with pytest.raises(df.NonFiniteError, match=r"^mattes\[2\]: holds NaN or infinity"):
+            est(frame, Q)
+    # camera 0's matte (the Rust kernel's per-matte check) or the frame's (the torch voxeliser's)
+    with pytest.raises(df.DTypeError, match=r"^mattes(\[0\])?: expected a (numeric|real) or bool .*complex"):
+        est(m.astype(complex), Q)
+    bad = Q.copy()
+    bad[4] = 0.0
+    with pytest.raises(QuaternionError, match=r"^bone_quats\[4\]: zero quaternion .*\(IMU bone 4\)"):
+        est(m, bad)
+    assert est(m, Q)["stage2"].shape == (21, 3)  # still usable
+
+
+@pytest.mark.parametrize("center, voxeliser", MODES)
+def test_a_batch_names_frame_t_and_camera_c(weights, cams, center, voxeliser):
+    """Tracking runs the frames one by one: its errors said ``mattes[0][2]`` for frame 1."""
+    est = df.Estimator(weights, cams, center=center, device="cpu", voxeliser=voxeliser)
+    m = _mattes()
+    qs = np.stack([Q, Q, Q])
+    with pytest.raises(ShapeError, match=r"^mattes\[1\]: 3 mattes for 8 cameras$"):
+        est.predict_batch([m, m[:3], m], qs)
+    with pytest.raises(ShapeError, match=r"^mattes\[2\]: expected \(K, H, W\) = \(8, H, W\) mattes, got a 2-D array"):
+        est.predict_batch([m, m, m[0]], qs)
+    with pytest.raises(ShapeError, match=r"^mattes\[0\]: expected \(K, H, W\)"):  # one frame given as a batch
+        est.predict_batch(m, np.stack([Q] * 8))
+    nan = m.astype(np.float32) / 255
+    nan[6, 0, 0] = np.inf
+    with pytest.raises(df.NonFiniteError, match=r"^mattes\[2\]\[6\]: holds NaN or infinity"):
+        est.predict_batch([m, m, nan], qs)
+    bad = qs.copy()
+    bad[2, 4] = [np.nan, 0, 0, 1]
+    with pytest.raises(QuaternionError, match=r"^bone_quats\[2, 4\]: non-finite quaternion .*IMU bone 4, frame 2"):
+        est.predict_batch([m, m, m], bad)
+
+
+def test_a_refused_frame_leaves_the_tracked_centre_alone(weights, cams):
+    """The frame's structure is checked before the tracker looks at it: good, bad, good gives what
+    good, good gives."""
+    a, b = _mattes(0), _mattes(6)
+    want = df.Estimator(weights, cams, center="previous", device="cpu")
+    first, second = want(a, Q), want(b, Q)
+    est = df.Estimator(weights, cams, center="previous", device="cpu")
+    np.testing.assert_array_equal(est(a, Q)["stage2"], first["stage2"])
+    for bad in (a[:3], a[0], [*a[:7], a[7, :5]]):
+        with pytest.raises(ShapeError):
+            est(bad, Q)
+    got = est(b, Q)
+    np.testing.assert_array_equal(got["center"], second["center"])
+    np.testing.assert_array_equal(got["stage2"], second["stage2"])
+    np.testing.assert_array_equal(second["center"], first["stage2"][skeleton.TC_ROOT])  # tracked: the last root
+
+
+def test_sample_refuses_mattes_that_are_not_one_frame():
+    cam = random_camera(np.random.default_rng(1), size=(W, H))
+    with pytest.raises(ShapeError, match=rf"^Sample\.mattes: expected a \(K, H, W\) array .*2-D array \({H}, {W}\)$"):
+        Sample(1, "w", 0, cameras=[cam], mattes=np.zeros((H, W), np.uint8))
+    with pytest.raises(ShapeError, match=r"^Sample\.mattes: .*4-D array \(2, 1, 4, 4\)$"):
+        Sample(1, "w", 0, mattes=torch.zeros((2, 1, 4, 4)))
+    assert Sample(1, "w", 0, cameras=[cam], mattes=[np.zeros((H, W), np.uint8)]).num_cameras == 1
+
+
+# ------------------------------------------------------------------------------------------------
+# 3. Constructor arguments
+# ------------------------------------------------------------------------------------------------
+
+
+def test_amp_is_none_a_bool_or_a_16_bit_dtype(weights, cams):
+    loaded = df.load_model(weights, "cpu")
+    for bad in ("yes", "bfloat16", 1, 0, 1.0, torch.float32, [True]):
+        with pytest.raises(ArgumentError, match=r"^amp: expected None or True \(bfloat16 autocast on CUDA\), False"):
+            df.Estimator(loaded, cams, device="cpu", amp=bad)
+    for ok, want in ((None, None), (True, True), (False, False), (np.True_, True), (torch.float16, torch.float16)):
+        est = df.Estimator(loaded, cams, device="cpu", amp=ok)
+        assert est.amp is want or est.amp == want and type(est.amp) is type(want)
+    assert AMP_DTYPES == (torch.bfloat16, torch.float16) and check_amp(np.False_) is False
+    cuda = torch.device("cuda")  # no CUDA needed: the dtype choice only
+    assert [amp_dtype(a, cuda) for a in (None, True, False, torch.float16)] == [
+        torch.bfloat16, torch.bfloat16, None, torch.float16]  # fmt: skip
+    assert amp_dtype(True, torch.device("cpu")) is None
+    with pytest.raises(ArgumentError, match="^amp: "):
+        amp_dtype("yes", torch.device("cpu"))  # refused off CUDA too
+
+
+def test_voxeliser_is_a_name_and_torch_needs_one_image_size(weights, cams):
+    loaded = df.load_model(weights, "cpu")
+    for bad in (np.array(["rust"]), ["rust"], None, "RUST"):
+        with pytest.raises(ArgumentError, match=r"^voxeliser: expected one of \('auto', 'rust', 'torch'\)"):
+            df.Estimator(loaded, cams, device="cpu", voxeliser=bad)
+    mixed = [*cams[:7], random_camera(np.random.default_rng(2), size=(60, 34), name="small")]
+    with pytest.raises(ArgumentError, match=r"^voxeliser: 'torch' needs one image size for all cameras"):
+        df.Estimator(loaded, mixed, device="cpu", voxeliser="torch")
+    assert df.Estimator(loaded, mixed, device="cpu").voxeliser == "rust"
+
+
+# ------------------------------------------------------------------------------------------------
+# 4. "center" (one frame) and "centers" (a batch)
+# ------------------------------------------------------------------------------------------------
+
+
+def test_one_frame_center_and_batch_centers_are_the_same_grid_centres(weights, cams):
+    from deepfuse.centering import HullCenterer
+
+    frames = [_mattes(s) for s in (0, 3, 6)]
+    qs = np.stack([Q] * 3)
+    est = df.Estimator(weights, cams, center="hull", device="cpu")
+    batch = est.predict_batch(frames, qs)
+    assert batch["centers"].shape == (3, 3) and batch["stage2"].shape == (3, 21, 3) and "center" not in batch
+    hull = HullCenterer(cams, threshold=SPEC.threshold)
+    for t, m in enumerate(frames):
+        one = est(m, qs[t])
+        assert one["center"].shape == (3,) and "centers" not in one and one["center"].dtype == np.float64
+        np.testing.assert_array_equal(one["center"], hull(m).center)
+        np.testing.assert_array_equal(batch["centers"][t], one["center"])
+        np.testing.assert_allclose(batch["stage2"][t], one["stage2"], atol=1e-3)
+    fixed = np.array([[0.0, 0.0, 900.0], [10.0, -20.0, 950.0], [5.0, 5.0, 1000.0]])
+    np.testing.assert_array_equal(est.predict_batch(frames, qs, fixed)["centers"], fixed)
+    tracked = df.Estimator(weights, cams, center="previous", device="cpu").predict_batch(frames, qs)
+    np.testing.assert_array_equal(tracked["centers"][1:], tracked["stage2"][:-1, skeleton.TC_ROOT])
+
+
+# ------------------------------------------------------------------------------------------------
+# 5. deepfuse export --onnx: the suffix
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["out.txt", "model.ONNX", "model", "model.onnx.bak"])
+def test_export_refuses_an_output_that_is_no_onnx_file_before_any_work(tmp_path, capsys, monkeypatch, name):
+    import deepfuse.onnx_export as ox
+    import deepfuse.weights
+
+    def no_work(*a, **k):
+        raise AssertionError("the export ran")
+
+    monkeypatch.setattr(ox, "_torch_export", no_work)
+    monkeypatch.setattr(deepfuse.weights, "load_weights", no_work)
+    assert cli_main(["export", str(tmp_path / "w.safetensors"), "--onnx", str(tmp_path / name)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == f"deepfuse export: error: --onnx: expected an ONNX file (.onnx), got {name!r}", err
+    assert list(tmp_path.iterdir()) == []
