@@ -82,6 +82,11 @@ def _argv(r: Path, w: Path, s: Path, t: Path) -> dict[str, list]:
         "convert --report": [*conv, "--report", s / "a_folder"],
         "convert --calibration": [*conv, "--calibration", t / "cameras.h5"],
         "convert --cameras": [*conv, "--cameras", "9"],
+        "predict WEIGHTS missing": ["predict", t / "no.safetensors", r, "--no-progress", *cpu, "--out", t / "p"],
+        "evaluate CHECKPOINT missing": ["evaluate", t / "no.safetensors", r, "--no-plots", *cpu, "--out", t / "e"],
+        "live --weights missing": ["live", r, "--weights", t / "no.safetensors", *cpu],
+        "export WEIGHTS missing": ["export", t / "no.safetensors", "--onnx", t / "m.onnx"],
+        "export --onnx suffix": ["export", w, "--onnx", t / "m.txt"],
     }
 
 
@@ -116,6 +121,11 @@ CASES = [
     ("convert --report", "--report", 1, "a_folder is a folder, not a file"),
     ("convert --calibration", "--calibration", 2, "only applies to a Human3.6M root (TotalCapture has"),
     ("convert --cameras", "--cameras", 2, "camera 9 does not exist (the calibration has 8)"),
+    ("predict WEIGHTS missing", "WEIGHTS", 1, "no.safetensors: no such weights file"),
+    ("evaluate CHECKPOINT missing", "CHECKPOINT", 1, "no.safetensors: no such weights file"),
+    ("live --weights missing", "--weights", 1, "no.safetensors: no such weights file"),
+    ("export WEIGHTS missing", "WEIGHTS", 1, "no.safetensors: no such weights file"),
+    ("export --onnx suffix", "--onnx", 2, "expected an ONNX file (.onnx), got 'm.txt'"),
 ]
 
 

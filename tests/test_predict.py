@@ -219,7 +219,7 @@ def test_bad_input_ends_in_one_line_errors(setup, tmp_path, capsys):
     _fails(capsys, [four, root, "--out", out], "8 cameras", "takes 4", rc=2)
     _fails(capsys, [weights, root, "--out", out, "--backend", "onnx", "--onnx", tmp_path / "no.onnx"], "no.onnx", rc=1)
     # argparse errors are one line too (exit 2)
-    _fails(capsys, [weights, root, "--out", out, "--center", "gt"], "tracked or hull", rc=2)
+    _fails(capsys, [weights, root, "--out", out, "--center", "gt"], "expected one of tracked, hull", rc=2)
     _fails(capsys, [weights, root, "--out", out, "--batch-size", "0"], "batch-size", rc=2)
     assert not out.exists()
 

@@ -1549,7 +1549,8 @@ def _compare_arg(items: Sequence[str]) -> dict[str, str]:
 #: :func:`evaluate_weights`'s arguments by the names a ``deepfuse evaluate`` user typed them (its
 #: errors name these: ``--out: f is a file, not a folder``; the Python API keeps ``out: ...``)
 CLI_NAMES = {"out_dir": "--out", "device": "--device", "render_cameras": "--render-cameras",
-             "camera_subsets": "--camera-subset", "data": "DATA", "mattes_root": "--mattes-root"}  # fmt: skip
+             "camera_subsets": "--camera-subset", "data": "DATA", "mattes_root": "--mattes-root",
+             "weights": "CHECKPOINT"}  # fmt: skip
 
 
 def run_cli(args: argparse.Namespace) -> int:

@@ -212,7 +212,7 @@ def _write_out(out: Path, res: dict, seq: Any, loaded: Any, args: argparse.Names
 #: The arguments of the library calls by the names a ``deepfuse live`` user typed them (its errors
 #: name these: ``--out: f is a file, not a folder``; the Python API keeps ``out: ...``)
 CLI_NAMES = {"out": "--out", "onnx": "--onnx", "device": "--device", "render_cameras": "--render-cameras",
-             "fps": "--fps", "warmup": "--warmup", "num_frames": "--max-frames"}  # fmt: skip
+             "fps": "--fps", "warmup": "--warmup", "num_frames": "--max-frames", "weights": "--weights"}  # fmt: skip
 
 
 def run_cli(args: argparse.Namespace) -> int:

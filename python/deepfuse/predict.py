@@ -836,7 +836,8 @@ def _set_cli_threads(threads: int | None) -> None:
 #: errors name these: ``--out: f is a file, not a folder``; the Python API keeps ``out: ...``)
 CLI_NAMES = {"out": "--out", "rerun": "--rerun", "onnx": "--onnx", "device": "--device",
              "render_cameras": "--render-cameras", "batch_size": "--batch-size",
-             "stride": "--stride", "max_frames": "--max-frames", "split": "--split"}  # fmt: skip
+             "stride": "--stride", "max_frames": "--max-frames", "split": "--split",
+             "weights": "WEIGHTS"}  # fmt: skip
 
 
 def run_cli(args: argparse.Namespace) -> int:
