@@ -5,6 +5,7 @@ tests/test_train.py), CPU."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -87,8 +88,8 @@ def test_settings_that_shape_no_parameter_may_change(data, source, tmp_path):
 def test_missing_and_bad_weights_files_are_named(data, tmp_path):
     missing = tmp_path / "nope.safetensors"
     with pytest.raises(
-        CheckpointNotFoundError, match=r"train\.init_weights: .*nope\.safetensors: no such weights file"
-    ):
+        CheckpointNotFoundError, match=rf"^train\.init_weights: {re.escape(str(missing))}: no such weights file$"
+    ):  # named once (it read "train.init_weights: weights: ...")
         train(micro_config(init_weights=str(missing)), out_dir=tmp_path / "a", datasets=data, resume=False)
     junk = tmp_path / "junk.safetensors"
     junk.write_bytes(b"not a safetensors file")

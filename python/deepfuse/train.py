@@ -76,6 +76,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from . import skeleton
+from ._argnames import argument_names
 from ._atomic import atomic_path, atomic_write_text, check_writable, is_disk_full
 from .data.shards import open_split, sequence_lengths, shard_keys, split_indices
 from .data.torch_data import ResumableSampler, base_dataset, seed_worker
@@ -1493,6 +1494,10 @@ _INIT_MAY_CHANGE: frozenset[str] = frozenset(
 )  # fmt: skip
 
 
+#: how the weights readers' errors name the fine-tuning weights: by their config key
+_INIT_WEIGHTS = {"weights": "train.init_weights"}
+
+
 def _init_weights(run: _Run, path: str) -> None:
     """Fine-tuning: the model's parameters and buffers from the weights file or checkpoint at
     ``path`` (a run starting afresh; a resume restores its checkpoint instead). The optimiser,
@@ -1502,9 +1507,10 @@ def _init_weights(run: _Run, path: str) -> None:
     from .weights import load_weights
 
     try:
-        loaded, info = load_weights(path)
+        with argument_names(_INIT_WEIGHTS):  # "train.init_weights: P: no such weights file"
+            loaded, info = load_weights(path)
     except FileNotFoundError as exc:
-        raise CheckpointNotFoundError(f"train.init_weights: {exc}") from exc
+        raise CheckpointNotFoundError(str(exc)) from exc
     now = run.cfg.network().to_dict()
     diffs = [f"model.{k}: {json.dumps(info.config.get(k), default=str)} in the weights, {json.dumps(v, default=str)} now"
              for k, v in now.items() if k not in _INIT_MAY_CHANGE and k in info.config and info.config[k] != v]  # fmt: skip
@@ -2184,12 +2190,13 @@ def train(
         from .weights import existing_weights_file, read_weights_info
 
         try:
-            if Path(cfg.train.init_weights).suffix == ".pt":  # a whole checkpoint: loaded once, later
-                existing_weights_file(cfg.train.init_weights)
-            else:
-                read_weights_info(cfg.train.init_weights)  # the header only
+            with argument_names(_INIT_WEIGHTS):
+                if Path(cfg.train.init_weights).suffix == ".pt":  # a whole checkpoint: loaded once, later
+                    existing_weights_file(cfg.train.init_weights)
+                else:
+                    read_weights_info(cfg.train.init_weights)  # the header only
         except FileNotFoundError as exc:
-            raise CheckpointNotFoundError(f"train.init_weights: {exc}") from exc
+            raise CheckpointNotFoundError(str(exc)) from exc
     run = _setup(cfg, datasets, _Log(log or _default_log(_dist_env()[0])))
     _resume(run, resume)
     _start(run, progress)
