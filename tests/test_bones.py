@@ -71,3 +71,25 @@ def test_bone_cylinder_lengths_must_be_numbers(kw):
     # numpy and integer lengths are still numbers
     ok = df.bone_cylinders([[0.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]], grid, radius=np.float32(70), max_length=np.int64(140))
     assert ok.sum() > 0
+
+
+@given(lead=st.sampled_from([(3,), (2, 3), (4, 1), (2, 2, 3)]), which=st.integers(0, 10**6), comp=st.integers(0, 2),
+       broadcast_starts=st.booleans())  # fmt: skip
+def test_errors_name_the_element_in_the_callers_array(lead, which, comp, broadcast_starts):
+    """A NaN in ``starts`` or a zero direction is named by its index in the array the caller
+    passed (before broadcasting), not by its row of the flat array the core saw ("flat index
+    14", "directions[5]")."""
+    grid = df.VoxelGrid(resolution=4)
+    idx = np.unravel_index(which % int(np.prod(lead)), lead)
+    starts = np.zeros(lead[-1:] + (3,) if broadcast_starts else lead + (3,))
+    dirs = np.ones((*lead, 3))
+    dirs[idx] = 0.0
+    with pytest.raises(df.ArgumentError) as info:
+        df.bone_cylinders(starts, dirs, grid, 10.0)
+    want = ", ".join(map(str, idx))
+    assert str(info.value) == f"directions[{want}]: is a zero vector; a bone direction must be non-zero"
+    bad = np.zeros((*lead, 3))
+    bad[(*idx, comp)] = np.nan
+    with pytest.raises(df.NonFiniteError) as info:
+        df.bone_cylinders(bad, np.ones(3), grid, 10.0)
+    assert str(info.value) == f"starts[{want}]: holds a non-finite value (component {'xyz'[comp]} is nan)"

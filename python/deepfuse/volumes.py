@@ -47,6 +47,7 @@ from .packed import (
     uint8_threshold,
     unpack_matte,
 )
+from .quat import _named  # errors of the core named by the caller's index
 
 __all__ = [
     "multi_channel_volume",
@@ -488,6 +489,8 @@ def bone_cylinders(
     db = np.ascontiguousarray(np.broadcast_to(d, shape)).reshape(-1, 3)
     rad = _mm(radius, "radius")
     ml = None if max_length is None else _mm(max_length, "max_length")
-    out = _ext.bone_cylinders(sb, db, grid.packed(), rad, ml, resolve(num_threads))
+    lead = shape[:-1]
+    out = _named(lambda: _ext.bone_cylinders(sb, db, grid.packed(), rad, ml, resolve(num_threads)),
+                 starts=(s, lead, (3,)), directions=(d, lead, (3,)))  # fmt: skip
     r = grid.resolution
     return out.reshape(shape[:-1] + (r, r, r))

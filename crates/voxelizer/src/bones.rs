@@ -91,8 +91,9 @@ pub fn bone_cylinders_with(
         // underflow (or overflow).
         let m = d.amax();
         if m == 0.0 {
-            return Err(Error::value(
-                format!("directions[{b}]"),
+            return Err(Error::value_at(
+                "directions",
+                b,
                 "is a zero vector; a bone direction must be non-zero",
             ));
         }
