@@ -31,7 +31,9 @@ from .errors import (
     DTypeError,
     FormatError,
     GridError,
+    MissingInputError,
     NonFiniteError,
+    OutputPathError,
     QuaternionError,
     ShapeError,
 )
@@ -96,4 +98,6 @@ __all__ = [
     "CameraError",
     "GridError",
     "FormatError",
+    "MissingInputError",
+    "OutputPathError",
 ]
