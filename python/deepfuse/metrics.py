@@ -98,6 +98,7 @@ META_FIELDS: tuple[str, ...] = (
 )  # fmt: skip
 #: Columns of the flat result table (:class:`Results`) and of the CSV :func:`write_csv` writes.
 RESULT_COLUMNS: tuple[str, ...] = ("stage", "joint_set", "metric", "breakdown", "group", "value", "count")
+#: Columns of the CSV :func:`write_csv` writes (the same as :data:`RESULT_COLUMNS`).
 CSV_COLUMNS = RESULT_COLUMNS
 #: Grid-centre modes of docs/conventions.md (other strings are accepted and recorded as given).
 GRID_CENTRE_MODES: tuple[str, ...] = ("gt", "hull", "previous")

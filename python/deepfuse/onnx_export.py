@@ -92,6 +92,7 @@ __all__ = [
 SUPPORTED_HEADS = ("soft", "hard", "fc")
 #: torch's ONNX exporter implements every op from opset 18 on; older opsets need a lossy conversion.
 MIN_OPSET = 18
+#: The ONNX opset :func:`export_onnx` writes unless told otherwise.
 DEFAULT_OPSET = 18
 #: The largest batch :func:`export_onnx` takes (the upper bound of the dynamic batch axis).
 MAX_BATCH = 1 << 16

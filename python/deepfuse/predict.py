@@ -68,6 +68,7 @@ def _center_mode(center: str) -> str:
     return c
 
 
+#: The inference backends :func:`make_backend` builds.
 BACKENDS: tuple[str, ...] = ("torch", "onnx")
 #: TotalCapture's frame rate (mattes, IMU and Vicon), Hz.
 FRAME_RATE = 60.0

@@ -303,6 +303,7 @@ _IMU_LABELS = {"clean": "clean IMUs", "dropout30": "30 % of IMUs dropped per fra
 #: test-time bone radius, in heatmap voxels
 RADII = (0.5, 1.0, 2.0)
 
+#: Every line of the report, in report order (:class:`Row`).
 ROWS: list[Row] = _rows()
 
 

@@ -60,6 +60,7 @@ __all__ = [
 ]
 
 # --- TotalCapture (Vicon skeleton, file order of gt_skel_gbl_pos.txt) -----------------------
+#: Names of the 21 TotalCapture joints, in the order of ``gt_skel_gbl_pos.txt``.
 TC_JOINTS: tuple[str, ...] = (
     "Hips", "Spine", "Spine1", "Spine2", "Spine3", "Neck", "Head",
     "RightShoulder", "RightArm", "RightForeArm", "RightHand",
@@ -67,11 +68,13 @@ TC_JOINTS: tuple[str, ...] = (
     "RightUpLeg", "RightLeg", "RightFoot",
     "LeftUpLeg", "LeftLeg", "LeftFoot",
 )  # fmt: skip
+#: Joint name -> index into :data:`TC_JOINTS`.
 TC_INDEX = {n: i for i, n in enumerate(TC_JOINTS)}
 #: Parent of each joint (-1 for the root Hips).
 TC_PARENTS: tuple[int, ...] = (-1, 0, 1, 2, 3, 4, 5, 4, 7, 8, 9, 4, 11, 12, 13, 0, 15, 16, 0, 18, 19)
 #: The common 16-joint evaluation subset of the 21 joints.
 TC_EVAL16: tuple[int, ...] = (0, 15, 16, 17, 18, 19, 20, 1, 5, 6, 12, 13, 14, 8, 9, 10)
+#: Index of the root joint (Hips).
 TC_ROOT = 0
 
 # --- TotalCapture subjects ----------------------------------------------------------------------
@@ -81,6 +84,7 @@ SEEN_SUBJECTS: tuple[int, ...] = (1, 2, 3)
 UNSEEN_SUBJECTS: tuple[int, ...] = (4, 5)
 
 # --- TotalCapture IMUs ------------------------------------------------------------------------
+#: Names of the 13 TotalCapture IMUs, in the order of every per-IMU array.
 IMU_NAMES: tuple[str, ...] = (
     "Head", "Sternum", "Pelvis", "L_UpArm", "R_UpArm", "L_LowArm", "R_LowArm",
     "L_UpLeg", "R_UpLeg", "L_LowLeg", "R_LowLeg", "L_Foot", "R_Foot",
@@ -124,11 +128,13 @@ IMU_BONE_DIRECTION: np.ndarray = np.array(
 IMU_BONE_DIRECTION.setflags(write=False)
 
 # --- Human3.6M ----------------------------------------------------------------------------------
+#: Joints of Human3.6M's raw poses (D3_Positions).
 H36M_NUM_JOINTS_RAW = 32
 #: The 17 joints used by most work (indices into the 32 of D3_Positions).
 H36M_17: tuple[int, ...] = (0, 1, 2, 3, 6, 7, 8, 12, 13, 14, 15, 17, 18, 19, 25, 26, 27)
 #: The 14-joint subset of the authors' scripts (indices into the 32).
 H36M_14: tuple[int, ...] = (1, 2, 3, 6, 7, 8, 14, 15, 17, 18, 19, 25, 26, 27)
+#: Names of the joints of :data:`H36M_17`, in that order.
 H36M_17_NAMES: tuple[str, ...] = (
     "Hip", "RHip", "RKnee", "RFoot", "LHip", "LKnee", "LFoot", "Spine", "Thorax", "Neck", "Head",
     "LShoulder", "LElbow", "LWrist", "RShoulder", "RElbow", "RWrist",

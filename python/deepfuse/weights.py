@@ -43,6 +43,7 @@ from .sample import CENTER_MODES, InputSpec, joint_set_for
 __all__ = ["WEIGHTS_FORMAT", "CHECKPOINT_FORMAT", "CALIBRATION_KEY", "WeightsInfo", "save_weights", "load_weights",
            "read_weights_info", "add_calibration", "existing_weights_file"]  # fmt: skip
 
+#: The ``format`` metadata entry of a released weights file.
 WEIGHTS_FORMAT = "deepfuse-weights-1"
 #: The metadata entry holding the confidence calibration (optional).
 CALIBRATION_KEY = "deepfuse_confidence_calibration"

@@ -120,7 +120,9 @@ UNRELIABLE_SUBJECTS: tuple[int, ...] = (2, 3, 4, 10)
 ACTIONS: tuple[str, ...] = H36M_ACTIONS
 #: Capture rate of poses and mattes, frames per second.
 FPS = 50
+#: Default frame stride of a protocol's training split: every 5th frame (at :data:`FPS`).
 TRAIN_STRIDE = 5
+#: Default frame stride of a protocol's test split: every 64th frame (at :data:`FPS`).
 TEST_STRIDE = 64
 
 #: Sequences with damaged ground truth, by original file name. The literature names them by the

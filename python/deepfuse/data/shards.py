@@ -103,9 +103,11 @@ __all__ = [
     "ShardWriteError",
 ]
 
+#: The ``format`` entry of a shard folder's manifest.
 FORMAT_NAME = "deepfuse-shards"
 #: 2: packed mattes (volumes made on demand); 1 (precomputed volumes) is no longer read.
 FORMAT_VERSION = 2
+#: File name of the manifest in a shard folder.
 MANIFEST_NAME = "manifest.json"
 SHARD_SUFFIX = ".h5"
 #: bytes of ``matte_bits`` read at a time when checksumming

@@ -104,20 +104,27 @@ VICON_TO_CANON.setflags(write=False)
 #: The same rotation as a w-first quaternion.
 Q_VICON_TO_CANON = np.array([math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0])
 Q_VICON_TO_CANON.setflags(write=False)
+#: Millimetres per inch (the unit of TotalCapture's Vicon files).
 INCH_MM = 25.4
 METRE_MM = 1000.0
+#: Cameras of a TotalCapture studio.
 NUM_CAMERAS = 8
 
 # --- joint sets and the standard split -----------------------------------------------------
+#: All 21 joints, in file order (indices into :data:`deepfuse.skeleton.TC_JOINTS`).
 JOINTS_21: tuple[int, ...] = tuple(range(len(skeleton.TC_JOINTS)))
+#: The 16-joint evaluation subset (:data:`deepfuse.skeleton.TC_EVAL16`).
 JOINTS_16: tuple[int, ...] = tuple(skeleton.TC_EVAL16)
 #: Training subjects: the ones "seen" in reports (:data:`deepfuse.skeleton.SEEN_SUBJECTS`, also
 #: importable from here as ``SEEN_SUBJECTS`` / ``UNSEEN_SUBJECTS``).
 TRAIN_SUBJECTS: tuple[int, ...] = SEEN_SUBJECTS
+#: Subjects of the test split: the seen ones and the unseen S4, S5.
 TEST_SUBJECTS: tuple[int, ...] = SEEN_SUBJECTS + UNSEEN_SUBJECTS
+#: Sequences of the training split (of the seen subjects).
 TRAIN_SEQUENCES: tuple[str, ...] = (
     "rom1", "rom2", "rom3", "walking1", "walking3", "freestyle1", "freestyle2", "acting1", "acting2",
 )  # fmt: skip
+#: Sequences of the test split (of every subject).
 TEST_SEQUENCES: tuple[str, ...] = ("walking2", "freestyle3", "acting3")
 #: split name -> (subjects, sequences)
 SPLITS: dict[str, tuple[tuple[int, ...], tuple[str, ...]]] = {

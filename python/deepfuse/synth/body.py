@@ -31,6 +31,7 @@ __all__ = [
     "NUM_JOINTS",
 ]
 
+#: Joints of the synthetic skeleton (the 21 of TotalCapture).
 NUM_JOINTS = len(TC_JOINTS)
 #: Joint-local-to-world rotation of every joint in the rest pose facing +y (x right, y back, z down).
 REST_FRAME = np.diag([1.0, -1.0, -1.0])

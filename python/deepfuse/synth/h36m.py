@@ -96,6 +96,7 @@ __all__ = [
     "LensMap",
 ]
 
+#: Frame rate of the synthetic Human3.6M archive, Hz (Human3.6M's).
 FPS = 50.0
 #: Generator truth, relative to the output folder.
 TRUTH_FILE = "_synth_truth/h36m.json"

@@ -62,6 +62,7 @@ __all__ = [
     "MAG_INCLINATION_DEG",
 ]
 
+#: Gravity the virtual accelerometers measure, m/s^2.
 GRAVITY = 9.81
 NUM_IMUS = len(IMU_NAMES)
 

@@ -25,6 +25,7 @@ from ._rot import rx, ry, rz
 
 __all__ = ["Motion", "generate_motion", "sequence_kind", "FPS"]
 
+#: Frame rate of the generated motion, Hz (TotalCapture's).
 FPS = 60.0
 J = TC_INDEX
 D = math.pi / 180.0

@@ -80,9 +80,13 @@ TRAIN_SEQUENCES: tuple[str, ...] = (
     "acting1",
     "acting2",
 )
+#: The TotalCapture test sequences (every subject).
 TEST_SEQUENCES: tuple[str, ...] = ("walking2", "freestyle3", "acting3")
+#: Subjects with training and test sequences (:data:`deepfuse.skeleton.SEEN_SUBJECTS`).
 SEEN_SUBJECTS: tuple[int, ...] = (1, 2, 3)
+#: Subjects with test sequences only (:data:`deepfuse.skeleton.UNSEEN_SUBJECTS`).
 UNSEEN_SUBJECTS: tuple[int, ...] = (4, 5)
+#: Folder of the output holding the generator's truth (relative to the output folder).
 TRUTH_DIR = "_synth_truth"
 GENERATOR_VERSION = 1
 #: Most frames per sequence, for both generators (TotalCapture at 60 Hz, Human3.6M at 50 Hz). The
@@ -140,6 +144,9 @@ def _arg(param: str) -> str:
 
 @dataclass(frozen=True)
 class SequenceJob:
+    """One sequence to generate: subject number, sequence name, its split (``"train"`` or
+    ``"test"``) and its number of frames."""
+
     subject: int
     sequence: str
     split: str

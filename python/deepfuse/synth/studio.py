@@ -15,6 +15,7 @@ from ..geometry import Camera
 
 __all__ = ["make_cameras", "look_at", "FULL_SIZE"]
 
+#: Full image size of the studio cameras, (width, height) pixels.
 FULL_SIZE = (1920, 1080)
 
 

@@ -41,6 +41,7 @@ __all__ = [
     "choose_codec",
 ]
 
+#: Millimetres per inch (Vicon files are in inches).
 MM_PER_INCH = 25.4
 
 
