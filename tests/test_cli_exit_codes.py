@@ -265,7 +265,7 @@ def test_doctor_cameras_on_a_human36m_root(h36m_root, capsys):
     warning = f"a Human3.6M root has 4 cameras per trial ({', '.join(H36M_CAMERAS)}), expected 8"
     rc, out, _ = _outcome(capsys, ["doctor", h36m_root, "--cameras", "8", "--manifest", "-"])
     assert rc == 0 and f"[WARNING] camera_count         {warning}" in out, out  # was: nothing said
-    assert "0 errors, 1 warnings" in out
+    assert "0 errors, 1 warning\n" in out  # was "1 warnings"
     rc, out, _ = _outcome(capsys, ["doctor", h36m_root, "--cameras", "8", "--manifest", "-", "--strict"])
     assert rc == 1
     for extra in ([], ["--cameras", "4"]):  # the layout's own count: nothing to say

@@ -200,7 +200,7 @@ def test_warmup_not_below_the_frames_replayed_is_refused(setup, capsys):
     argv = ["live", str(root), "--weights", str(base / "absent.safetensors"), "--max-frames", "1", "--warmup", "1"]
     assert cli_main(argv) == 2
     last = capsys.readouterr().err.strip().splitlines()[-1]
-    assert last.startswith("deepfuse live: error: --warmup: 1 must be less than the 1 frames"), last
+    assert last.startswith("deepfuse live: error: --warmup: 1 must be less than the 1 frame replayed"), last
     assert "(--max-frames 1)" in last and "absent" not in last, last
     # the sequence's own length counts too (6 frames here), and the Python API refuses the same
     assert cli_main(["live", str(root), "--weights", str(weights), "--warmup", "6", "--log-level", "error"]) == 2

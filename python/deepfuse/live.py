@@ -11,7 +11,11 @@ the ONNX backend runs the network as one ``network`` stage). The first ``--warmu
 predicted but not timed; a ``--warmup`` not below the frames replayed (``--max-frames``, or the
 sequence's length) is an error, since no frame would be left to time. With ``--out``, every file
 the run will write there is checked before the replay starts (none may be a folder or lie below a
-file, and the folder must accept new files), as ``deepfuse predict`` does.
+file, and the folder must accept new files), as ``deepfuse predict`` does; the track files are
+``deepfuse predict``'s (:func:`deepfuse.outputs.write_outputs`), so weights that carry a confidence
+calibration give the expected error of every joint there too (``expected_error_mm`` (N, J) mm in the
+npz, ``<joint>_err_mm`` in the csv), with either backend. ``--backend onnx`` without ``--onnx``
+first exports the network to ONNX (about 20 s) and says so on stderr, as ``deepfuse export`` does.
 
 Python API (what ``benchmarks/inference.py`` uses too)::
 
@@ -67,6 +71,11 @@ def open_sequence(root: Any, subject: int | None = None, sequence: str | None = 
     return seqs[0]
 
 
+def _count(n: int, noun: str) -> str:
+    """``"1 frame"``, ``"2 frames"``: a count and its noun, singular for one."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 def _frames_to_replay(total: int, num_frames: int | None, warmup: int) -> tuple[int, int]:
     """``(n, warm)``: the frames to replay of a sequence of ``total`` (``num_frames``, None: all)
     and the warm-up frames among them. :class:`ArgumentError` when there is no frame to replay,
@@ -75,7 +84,7 @@ def _frames_to_replay(total: int, num_frames: int | None, warmup: int) -> tuple[
     n = total if num_frames is None else min(int(num_frames), total)
     if n < 1:
         raise ArgumentError(
-            f"{argument_name('num_frames', 'num_frames')}: the sequence has {total} frames, nothing to replay"
+            f"{argument_name('num_frames', 'num_frames')}: the sequence has {_count(total, 'frame')}, nothing to replay"
         )
     try:
         warm = int(warmup)
@@ -87,7 +96,7 @@ def _frames_to_replay(total: int, num_frames: int | None, warmup: int) -> tuple[
         frames = argument_name("num_frames", "num_frames")
         why = f"{frames} {num_frames}" if num_frames is not None and n == int(num_frames) else "the whole sequence"
         raise ArgumentError(
-            f"{argument_name('warmup', 'warmup')}: {warm} must be less than the {n} frames replayed ({why}): "
+            f"{argument_name('warmup', 'warmup')}: {warm} must be less than the {_count(n, 'frame')} replayed ({why}): "
             "warm-up frames are not timed, so no frame would be left to time"
         )
     return n, warm
@@ -107,7 +116,10 @@ def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None
     center : ``tracked`` or ``hull``.
     voxeliser : ``auto``, ``rust`` or ``torch`` (:class:`deepfuse.Estimator`).
     Returns ``{"hz", "fps", "capture_fps", "throttled", "frames", "timed_frames", "late_frames",
-    "stages", "stage2", "stage1", "centers", "confidence", "frame_indices"}``: ``fps`` is the
+    "stages", "stage2", "stage1", "centers", "confidence", "expected_error", "frame_indices"}``:
+    ``expected_error`` (n, J) mm is the weights' calibrated expected error of each joint (NaN when
+    the weights carry no confidence calibration), as :func:`deepfuse.predict.run_frames` gives
+    it; ``fps`` is the
     replay (arrival) rate, ``capture_fps`` the sequence's own, which the written track files and
     video keep whatever ``fps`` was (frame ``i`` is at ``i / capture_fps`` s); ``stages`` is
     :meth:`StageTimer.summary` of the timed frames; ``late_frames`` counts timed frames that
@@ -125,7 +137,7 @@ def replay(loaded: Any, backend: Any, seq: Any, *, num_frames: int | None = None
                     num_threads=num_threads, voxeliser=voxeliser)  # fmt: skip
     bq = None if loaded.config.vision_only else np.asarray(seq.bone_quats, dtype=np.float64)
     timer, scratch = StageTimer(loaded.device), StageTimer(loaded.device)
-    keep: dict[str, list[np.ndarray]] = {k: [] for k in ("stage1", "stage2", "centers", "confidence")}
+    keep: dict[str, list[np.ndarray]] = {k: [] for k in ("stage1", "stage2", "centers", "confidence", "expected_error")}
     late, it, t0 = 0, seq.iter_mattes(0, n), None
     for i in range(n):
         tm = timer if i >= warm else scratch
@@ -162,9 +174,9 @@ def format_replay(res: dict, *, label: str = "") -> str:
     total = res["stages"].get("total", {})
     cap = 1e3 / total["mean_ms"] if total.get("mean_ms") else float("nan")
     mode = f"throttled to {res['fps']:.0f} Hz" if res["throttled"] else "no throttle"
-    head = (f"{label}achieved {res['hz']:.1f} Hz over {res['timed_frames']} timed frames ({mode}; "
-            f"{res['frames'] - res['timed_frames']} warm-up frames not timed); capacity {cap:.1f} Hz "
-            f"(1 / mean latency); {res['late_frames']} frames finished after the next one arrived")  # fmt: skip
+    head = (f"{label}achieved {res['hz']:.1f} Hz over {_count(res['timed_frames'], 'timed frame')} ({mode}; "
+            f"{_count(res['frames'] - res['timed_frames'], 'warm-up frame')} not timed); capacity {cap:.1f} Hz "
+            f"(1 / mean latency); {_count(res['late_frames'], 'frame')} finished after the next one arrived")  # fmt: skip
     return head + "\n" + format_stage_table(res["stages"], "latency per frame, ms")
 
 
@@ -199,7 +211,7 @@ def _write_out(out: Path, res: dict, seq: Any, loaded: Any, args: argparse.Names
 
     name = _track_name(seq)
     track = {"stage2": res["stage2"], "frames": res["frame_indices"], "centers": res["centers"],
-             "confidence": res["confidence"]}  # fmt: skip
+             "confidence": res["confidence"], "expected_error": res.get("expected_error")}  # fmt: skip
     rate = res["capture_fps"]  # the capture's time line, not the replay's (--fps)
     files = _write_track(out, name, joint_names(loaded.spec), track, rate)
     if args.render:
@@ -258,6 +270,10 @@ def _run_cli(args: argparse.Namespace) -> int:
     if out is not None:
         _check_targets(out, _track_name(seq), render=args.render, export_onnx=args.backend == "onnx" and not args.onnx)
         out.mkdir(parents=True, exist_ok=True)
+    if args.backend == "onnx" and not args.onnx:  # as deepfuse export says: the export is long and silent
+        where = out / "model.onnx" if out is not None else "a temporary folder"
+        print(f"deepfuse live: exporting the network to ONNX first (about 20 s), into {where} ...", file=sys.stderr,
+              flush=True)  # fmt: skip
     backend = make_backend(loaded, args.backend, onnx=args.onnx, workdir=out, threads=args.threads)
     res = replay(loaded, backend, seq, num_frames=args.max_frames, fps=args.fps, throttle=not args.no_throttle,
                  warmup=args.warmup, center=args.center, num_threads=args.threads, voxeliser=args.voxeliser)  # fmt: skip

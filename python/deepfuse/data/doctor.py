@@ -5,6 +5,12 @@ Checks, per sequence (every check names the stream, sensor or camera it is about
 * **frame counts** of every stream (IMU, Vicon positions and orientations, each camera's mattes):
   mismatches are reported; a stream much shorter than the others (e.g. one matte video a third
   of the rest) is flagged as truncated; missing cameras and files are errors;
+* **files**: every finding about a missing or unreadable file names it by its path relative to
+  ROOT (``imu/s1/s1_walking2_Xsens.sensors not found``, ``mattes/S4/walking1 not found``); the
+  mattes of cameras the calibration does not hold (``..._cam8.mp4`` beside a 7-camera
+  ``calibration.cal``) are a warning ``unused_mattes`` (the readers ignore them), and so is a
+  subject folder of ``imu/``, ``gyro_mag/``, ``vicon/`` or ``mattes/`` that gives no sequence
+  (``empty_folder``: ``imu/s2 is empty: no sequence found``), a global issue of that subject;
 * **units and axes**: gravity in the IMU accelerations (rotated into the Xsens world by ``q_imu``
   it must point along +z with magnitude ~9.81 m/s^2); ground-truth body size (the units check,
   :func:`body_size_mm`: ``|Head - Hips|`` + leg length, median over frames, must lie within
@@ -47,6 +53,7 @@ import json
 import logging
 import math
 import os
+import re
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -61,13 +68,18 @@ from .. import quat, skeleton
 from .._atomic import atomic_write_json
 from ..errors import ArgumentError, FormatError, MissingInputError, OutputPathError
 from ..geometry import Camera
+from .mattes import VIDEO_EXTENSIONS
 from .totalcapture import (
+    _SENSORS_RE,
     INCH_MM,
     IMUData,
     TCSequence,
     TotalCapture,
+    _expected_path,
+    _subject_dirs,
     bone_orientations_canonical,
     camera_for_image_size,
+    find_ci,
 )
 
 __all__ = [
@@ -353,6 +365,31 @@ def _fmt(v: Any, nd: int = 1) -> str:
     return str(v)
 
 
+def _count(n: int, noun: str, plural: str | None = None) -> str:
+    """``"1 sequence"``, ``"2 sequences"``: a count and its noun, singular for one (``plural``:
+    the plural when it is not ``noun + "s"``)."""
+    return f"{n} {noun}" if n == 1 else f"{n} {plural or noun + 's'}"
+
+
+def _rel(root: str | os.PathLike, path: str | os.PathLike) -> str:
+    """``path`` relative to the dataset ``root`` (``/``-separated), as the doctor's messages name
+    files (the report's first line names ROOT); a path outside ``root`` as given."""
+    try:
+        return Path(path).relative_to(root).as_posix()
+    except ValueError:
+        return str(path)
+
+
+def _relative_messages(issues: Iterable[Issue], root: str | os.PathLike) -> None:
+    """Rewrite in place the paths below ``root`` that the readers' errors name in full
+    (``/data/tc/imu/s1/s1_acting1_Xsens.sensors:12: ...``) relative to it
+    (``imu/s1/s1_acting1_Xsens.sensors:12: ...``), as the doctor's own messages name files."""
+    sep = re.escape(os.sep)
+    below = re.compile(rf"(?<![\w.{sep}-]){re.escape(str(Path(root)))}{sep}")
+    for i in issues:
+        i.message = below.sub("", i.message)
+
+
 # --- global checks ------------------------------------------------------------------------
 def check_cameras(cameras: Sequence[Camera], expected: int | None = 8) -> tuple[list[Issue], list[dict]]:
     """Plausibility of converted cameras: count, heights (mm, +z up), distance from the origin.
@@ -434,7 +471,7 @@ def _check_frame_counts(rep: SequenceReport) -> None:
             rep.add(
                 "warning",
                 "truncated_stream",
-                f"{k} has {v} frames, {v / top:.0%} of the longest stream ({top}): truncated file?",
+                f"{k} has {_count(v, 'frame')}, {v / top:.0%} of the longest stream ({top}): truncated file?",
                 stream=k,
             )
 
@@ -798,7 +835,8 @@ def _reprojection(rep: SequenceReport, views: Sequence[tuple[str, Camera, Any]],
             rep.add(
                 "warning",
                 "reprojection",
-                f"{key}: no ground-truth joint projects into the image on {len(frames)} sample frames (camera or axes wrong?)",
+                f"{key}: no ground-truth joint projects into the image on {_count(len(frames), 'sample frame')} "
+                "(camera or axes wrong?)",
                 stream=key,
             )
         elif frac < th["reproj_min_fraction"]:
@@ -842,7 +880,8 @@ def _check_reprojection(
             rep.add(
                 "error",
                 "matte_size",
-                f"{key}: mattes are {size[0]}x{size[1]} but the calibration says {cam.width}x{cam.height} (not a uniform scale)",
+                f"{key}: mattes are {size[0]}x{size[1]} but the calibration says {cam.width}x{cam.height} "
+                f"(not a uniform scale): {_rel(seq.root, seq.paths[key] or '')}",
                 stream=key,
             )
             continue
@@ -876,30 +915,66 @@ def _usable_ranges(joints: np.ndarray) -> list[tuple[int, int]]:
 
 
 def _check_files(rep: SequenceReport, seq: TCSequence) -> bool:
-    """Report missing files and cameras; False when a stream the other checks need is missing."""
+    """Report missing files and cameras, each by the path it was looked for at (relative to the
+    root: ``imu/s1/s1_walking2_Xsens.sensors not found``), and the matte sources of cameras the
+    calibration does not hold (a warning ``unused_mattes``: they are ignored); False when a stream
+    the other checks need is missing."""
     paths = seq.paths
+
+    def expected(key: str) -> str:
+        return _rel(seq.root, _expected_path(seq.root, rep.subject, rep.sequence, key))
+
     for key, desc in (
-        ("sensors", "IMU .sensors"),
+        ("sensors", "IMU .sensors file"),
         ("imu_ref", "calib_imu_ref.txt"),
         ("imu_bone", "calib_imu_bone.txt"),
         ("gt_pos", "gt_skel_gbl_pos.txt"),
     ):
         if paths.get(key) is None:
-            rep.add("error", "missing_file", f"{desc} not found", stream=key)
+            rep.add("error", "missing_file", f"{expected(key)} not found ({desc})", stream=key)
     if paths.get("gt_ori") is None:
-        rep.add("warning", "missing_file", "gt_skel_gbl_ori.txt not found (no orientation checks)", stream="gt_ori")
-    if paths.get("mattes_dir") is None:
-        rep.add("error", "missing_file", "no mattes folder", stream="mattes")
-    else:
-        for k in range(1, len(seq.cameras) + 1):
-            if paths.get(f"cam{k}") is None:
-                rep.add(
-                    "error",
-                    "missing_camera",
-                    f"mattes of camera {k} missing (expected TC_S{rep.subject}_{rep.sequence}_cam{k}.mp4)",
-                    stream=f"cam{k}",
-                )
+        rep.add("warning", "missing_file", f"{expected('gt_ori')} not found (no orientation checks)", stream="gt_ori")
+    mdir = paths.get("mattes_dir")
+    if mdir is None:
+        rep.add("error", "missing_file", f"{expected('mattes_dir')} not found (the mattes folder)", stream="mattes")
+        return not any(i.code == "missing_file" and i.severity == "error" and i.stream != "mattes" for i in rep.issues)
+    where = _rel(seq.root, mdir)
+    for k in range(1, len(seq.cameras) + 1):
+        if paths.get(f"cam{k}") is None:
+            rep.add(
+                "error",
+                "missing_camera",
+                f"mattes of camera {k} missing (expected {where}/TC_S{rep.subject}_{rep.sequence}_cam{k}.mp4 "
+                f"or a folder {where}/cam{k})",
+                stream=f"cam{k}",
+            )
+    for k, found in sorted(_unused_mattes(mdir, rep.subject, rep.sequence, len(seq.cameras)).items()):
+        rep.add(
+            "warning",
+            "unused_mattes",
+            f"mattes of camera {k} ignored ({', '.join(_rel(seq.root, f) for f in found)}): the calibration "
+            f"holds {_count(len(seq.cameras), 'camera')}",
+            stream=f"cam{k}",
+        )
     return not any(i.code == "missing_file" and i.severity == "error" and i.stream != "mattes" for i in rep.issues)
+
+
+def _unused_mattes(mdir: Path, subject: int, sequence: str, num_cameras: int) -> dict[int, list[Path]]:
+    """The matte sources in the mattes folder ``mdir`` of a sequence of cameras above
+    ``num_cameras`` (named as :func:`~deepfuse.data.mattes.find_matte_source` takes them, case
+    aside: a video ``TC_S{N}_{seq}_cam{K}.mp4``, a folder of that name or ``cam{K}``), by camera
+    number K; the readers never open them."""
+    stem = rf"tc_s{int(subject)}_{re.escape(sequence.lower())}_cam(\d+)"
+    video, folder = re.compile(rf"^{stem}$"), re.compile(rf"^(?:{stem}|cam(\d+))$")
+    found: dict[int, list[Path]] = {}
+    for e in sorted(os.scandir(mdir), key=lambda e: e.name):
+        name = e.name.lower()
+        base, ext = os.path.splitext(name)
+        m = video.match(base) if e.is_file() and ext in VIDEO_EXTENSIONS else folder.match(name) if e.is_dir() else None
+        k = int(next(g for g in m.groups() if g is not None)) if m is not None else 0
+        if k > num_cameras:
+            found.setdefault(k, []).append(Path(e.path))
+    return found
 
 
 def _read_streams(rep: SequenceReport, seq: TCSequence) -> tuple[Any, Any, Any, set[int]]:
@@ -946,18 +1021,26 @@ def diagnose_sequence(
     sample_frames: int = 8,
     check_mattes: bool = True,
 ) -> SequenceReport:
-    """Run every per-sequence check on one sequence; never raises on bad data (it reports it)."""
+    """Run every per-sequence check on one sequence; never raises on bad data (it reports it).
+    Files are named relative to ``ds.root``."""
     rep = SequenceReport(int(subject), str(sequence).lower())
+    _sequence_checks(rep, ds, sample_frames=sample_frames, check_mattes=check_mattes)
+    _relative_messages(rep.issues, ds.root)
+    return rep
+
+
+def _sequence_checks(rep: SequenceReport, ds: TotalCapture, *, sample_frames: int, check_mattes: bool) -> None:
+    """The checks of :func:`diagnose_sequence`, into ``rep``."""
     try:
-        seq = ds.open(subject, sequence)
+        seq = ds.open(rep.subject, rep.sequence)
     except FormatError as exc:
         rep.add("error", "missing_file", str(exc))
-        return rep
+        return
     if not _check_files(rep, seq):
-        return rep
+        return
     imu_full, pos_full, ori_full, broken = _read_streams(rep, seq)
     if imu_full is None or pos_full is None:
-        return rep
+        return
     n = min(rep.frame_counts.values())
     rep.num_frames = int(n)
     joints = pos_full[:n]
@@ -967,10 +1050,10 @@ def diagnose_sequence(
     rep.usable_ranges = _usable_ranges(joints)
     dropped = rep.num_frames - rep.num_usable_frames
     if dropped:
-        rep.add("info", "gt_dropout", f"{dropped} frames without ground truth (all-zero joints) excluded")
+        rep.add("info", "gt_dropout", f"{_count(dropped, 'frame')} without ground truth (all-zero joints) excluded")
     if rep.num_frames == 0:
         rep.add("error", "empty", "no frames")
-        return rep
+        return
     _check_units_axes(rep, joints)
     _check_gravity(rep, imu)
     if joint_q is not None:
@@ -979,7 +1062,6 @@ def diagnose_sequence(
         _check_orientations(rep, seq, imu, joints, joint_q)
         if check_mattes and seq.paths.get("mattes_dir") is not None:
             _check_reprojection(rep, seq, joints, sample_frames, skip=broken)
-    return rep
 
 
 def diagnose(
@@ -1016,6 +1098,7 @@ def diagnose(
         cams = ds.cameras
     except FormatError as exc:
         report.issues.append(Issue("error", "calibration", str(exc)))
+        _relative_messages(report.issues, root)
         return report
     issues, info = check_cameras(cams, count)
     report.issues.extend(issues)
@@ -1023,11 +1106,62 @@ def diagnose(
     pairs = list(ds.sequences() if sequences is None else [(int(s), str(q).lower()) for s, q in sequences])
     if not pairs:
         report.issues.append(_no_sequences_issue(sequences, ds.sequences()))
+    report.issues.extend(_subject_folder_issues(ds.root, None if sequences is None else {s for s, _ in pairs}))
+    _relative_messages(report.issues, ds.root)
     _check_each(report, pairs, progress,
                 lambda s, q: diagnose_sequence(ds, s, q, sample_frames=sample_frames, check_mattes=check_mattes))  # fmt: skip
     train = [p for p in ds.split("train") if p in set(pairs)]
     report.bone_directions = pooled_bone_directions(report, train or None)
     return report
+
+
+#: What makes an entry of a subject folder a sequence, per stream folder of a TotalCapture root
+#: (the rules of :meth:`TotalCapture.sequences`; a sub-folder of ``imu/s2`` holding the IMU files,
+#: which the reader also reads, counts too): the message of a folder without one.
+_SUBJECT_FOLDERS = {
+    "imu": "no s{n}_<sequence>_Xsens.sensors file",
+    "gyro_mag": "no <Sequence>_Xsens_AuxFields.sensors file",
+    "vicon": "no <sequence>/gt_skel_gbl_pos.txt",
+    "mattes": "no <sequence> folder",
+}
+
+
+def _holds_sequence(stream: str, subject: int, entry: os.DirEntry) -> bool:
+    """Whether ``entry`` of the ``stream`` folder of ``subject`` (``imu/s2/...``) is a sequence
+    the reader takes (:data:`_SUBJECT_FOLDERS`)."""
+    if stream == "mattes":
+        return entry.is_dir()
+    if stream == "vicon":
+        return entry.is_dir() and find_ci(entry.path, "gt_skel_gbl_pos.txt", kind="file") is not None
+    if entry.is_dir():
+        return any(e.is_file() and _SENSORS_RE.match(e.name) for e in os.scandir(entry.path))
+    m = _SENSORS_RE.match(entry.name)
+    return m is not None and entry.is_file() and (m.group(1) is None or int(m.group(1)) == subject)
+
+
+def _subject_folder_issues(root: Path, subjects: AbstractSet[int] | None) -> list[Issue]:
+    """A warning ``empty_folder`` of the subject for every subject folder of ``imu/``,
+    ``gyro_mag/``, ``vicon/`` and ``mattes/`` (``imu/s2``, ``vicon/S2``) that gives the reader no
+    sequence (:data:`_SUBJECT_FOLDERS`): ``imu/s2 is empty: no sequence found``, or, when it holds
+    other entries, which it holds (they are ignored). ``subjects``: only those (None: every one),
+    so that a selection leaves the other subjects' folders out. Hidden entries do not count."""
+    out = []
+    for stream, expect in _SUBJECT_FOLDERS.items():
+        for subject, folder in _subject_dirs(find_ci(root, stream, kind="dir")).items():
+            if subjects is not None and subject not in subjects:
+                continue
+            entries = sorted((e for e in os.scandir(folder) if not e.name.startswith(".")), key=lambda e: e.name)
+            if any(_holds_sequence(stream, subject, e) for e in entries):
+                continue
+            where = _rel(root, folder)
+            if not entries:
+                msg = f"{where} is empty: no sequence found"
+            else:
+                names = ", ".join(e.name for e in entries[:3]) + (", ..." if len(entries) > 3 else "")
+                msg = (f"{where} holds no sequence ({expect.format(n=subject)}): "
+                       f"{_count(len(entries), 'entry', 'entries')} ignored ({names})")  # fmt: skip
+            out.append(Issue("warning", "empty_folder", msg, subject=subject, stream=stream))
+    return out
 
 
 def _expected_cameras(value: Any) -> int | str | None:
@@ -1087,7 +1221,7 @@ def _bone_direction_lines(est: dict | None) -> list[str]:
     """The pooled o_b table and its residual angle per bone, one line per IMU."""
     if not est:
         return []
-    lines = ["", f"IMU bone directions o_b from {est['num_frames']} frames of {', '.join(est['sequences'])} "
+    lines = ["", f"IMU bone directions o_b from {_count(est['num_frames'], 'frame')} of {', '.join(est['sequences'])} "
              "(residual: angle between R(q_b) o_b and the GT bone, deg):"]  # fmt: skip
     for name, b in est["bones"].items():
         o = ", ".join(f"{v:+.3f}" for v in b["o_b"])
@@ -1146,11 +1280,14 @@ def format_report(report: DoctorReport, *, verbose: bool = False) -> str:
     if shown:
         lines += ["", "issues:"]
         for i in shown:
-            where = f"S{i.subject} {i.sequence}: " if i.subject is not None else ""
+            where = (
+                "" if i.subject is None else f"S{i.subject}: " if i.sequence is None else f"S{i.subject} {i.sequence}: "
+            )
             lines.append(f"  [{i.severity.upper():<7}] {i.code:<20} {where}{i.message}")
     n_err, n_warn = report.count("error"), report.count("warning")
     usable = sum(1 for s in report.sequences if report.usable(s))
-    lines += ["", f"{len(report.sequences)} sequences, {usable} usable, {n_err} errors, {n_warn} warnings"]
+    lines += ["", f"{_count(len(report.sequences), 'sequence')}, {usable} usable, {_count(n_err, 'error')}, "
+              f"{_count(n_warn, 'warning')}"]  # fmt: skip
     return "\n".join(lines)
 
 
@@ -1198,6 +1335,7 @@ def diagnose_h36m(
         src = H36MSource(root, calibration=calibration, quiet=True)
     except (FormatError, OSError) as exc:
         report.issues.append(Issue("error", "calibration", f"Human3.6M root: {exc}"))
+        _relative_messages(report.issues, root)
         return report
     if expected_cameras is not None and int(expected_cameras) != len(CAMERA_IDS):
         report.issues.append(Issue("warning", "camera_count", f"a Human3.6M root has {len(CAMERA_IDS)} cameras per "
@@ -1232,6 +1370,7 @@ def diagnose_h36m(
             rep.add("warning", "reader", m)
         if not reps and (sequences is None or _is_selected(m, pairs)):
             report.issues.append(Issue("warning", "reader", m))
+    _relative_messages(report.all_issues(), root)
     return report
 
 
@@ -1269,7 +1408,8 @@ def _diagnose_h36m_trial(src: Any, subject: int, name: str, sample_frames: int, 
         return rep
     joints = None
     if seq.pose_path is None:
-        rep.add("error", "missing_file", "no D3_Positions pose file", stream="poses")
+        rep.add("error", "missing_file", f"S{rep.subject}/MyPoseFeatures/D3_Positions/{seq.name}.cdf not found (no "
+                "D3_Positions pose file)", stream="poses")  # fmt: skip
     else:
         try:
             rep.frame_counts["poses"] = count_pose_frames(seq.pose_path)
@@ -1306,7 +1446,9 @@ def _diagnose_h36m_trial(src: Any, subject: int, name: str, sample_frames: int, 
     joints = joints[:n]
     bad = ~np.all(np.isfinite(joints), axis=(1, 2))
     if bad.any():
-        rep.add("error", "non_finite", f"{int(bad.sum())} frames of the pose file hold NaN or infinity", stream="poses")
+        nb = int(bad.sum())
+        rep.add("error", "non_finite", f"{_count(nb, 'frame')} of the pose file {'holds' if nb == 1 else 'hold'} NaN or "
+                "infinity", stream="poses")  # fmt: skip
         return rep
     rep.usable_ranges = [(0, int(n))]
     if not _check_units(rep, joints, _H36M_SIZE_INDEX, "millimetres", "poses"):
