@@ -100,7 +100,7 @@ def test_every_sequence_failing_leaves_no_out(bad, tmp_path, capsys):
     assert not (tmp_path / "new").exists()
     assert main(["convert", str(bad), str(out), "--sequences", "walking2", "--no-progress", "--keep-going"]) == 1
     captured = capsys.readouterr()
-    assert "1 sequences (0 converted, 0 already done, 1 failed)" in captured.out, captured.out
+    assert "1 sequence (0 converted, 0 already done, 1 failed)" in captured.out, captured.out
     assert f"no shard was written; {out} was not kept" in captured.err
     assert not (tmp_path / "new").exists()
 

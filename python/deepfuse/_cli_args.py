@@ -459,6 +459,9 @@ def configure_convert(p: argparse.ArgumentParser) -> None:
     o.add_argument("--verify", default="checksum", choices=["checksum", "size"],
                    help="how complete shards are verified on resume (default checksum)")  # fmt: skip
     o.add_argument("--keep-going", action="store_true", help="report a failing sequence and continue with the others")
+    o.add_argument("--no-imu-check", action="store_true",
+                   help="convert a sequence even where its IMU orientations fail deepfuse doctor's gravity / "
+                        "quaternion-order check (by default such a sequence fails, naming its .sensors file)")  # fmt: skip
     o.add_argument("--no-progress", action="store_true", help="no progress bar")
     o.add_argument("--report", default=None, metavar="FILE", help="also write the run report as JSON")
 

@@ -37,6 +37,19 @@ sequence (``S{subject}_{sequence}_{part:04d}.h5``). Reliability:
 * a malformed input file raises :class:`~deepfuse.errors.FormatError` naming the file (before
   anything of that sequence is written where the IMU / ground-truth files are at fault); a full
   disk raises an error naming the file and leaves no partial shard;
+* the IMU orientations of a TotalCapture sequence must pass ``deepfuse doctor``'s consistency
+  checks (:data:`IMU_CHECK_CODES`: gravity along +z of the Xsens world, bone orientations that
+  agree with the ground truth) before its first shard is written: a sequence that fails
+  (quaternion columns in the wrong order, swapped calibration files) raises
+  :class:`IMUCheckError` naming its ``.sensors`` file and the doctor's hint (``"reading .sensors
+  quaternions as x-y-z-w makes them consistent"``), a failed sequence like an unreadable file;
+  ``imu_check=False`` (``--no-imu-check``) converts it anyway. The check reads nothing more
+  than the conversion does (tens of milliseconds per sequence of ~1500 frames) and is skipped
+  for a sequence whose shards are all complete;
+* a run that stops at a failing sequence (without ``keep_going``) keeps the shards it
+  completed (a rerun resumes there); its exception carries a note saying so (``"stopped at S1
+  walking2: 1 of 4 sequences converted, kept in OUT (a rerun resumes; ...)"``), which the
+  command line prints on the line before its error;
 * an OUT (or ``--report``) that is the wrong kind of entry, lies below a file or takes no file
   raises :class:`ConvertOutputError` (an :class:`~deepfuse.errors.OutputPathError`) naming it
   before the dataset is read, and nothing is written (the errors name convert's parameters,
@@ -79,6 +92,7 @@ import numpy as np
 from .._argnames import argument_name, argument_names
 from .._atomic import atomic_write_json, check_folder_target, check_target, check_writable, file_lock, stale_temps
 from .._cli_args import HULL_RESOLUTION_RANGE, HULL_SIDE_RANGE
+from .._words import count as _count
 from ..centering import CaptureArea, HullCenterer
 from ..errors import ArgumentError, DeepfuseError, FormatError, OutputPathError
 from ..geometry import Camera
@@ -98,6 +112,8 @@ __all__ = [
     "bound_of",
     "run_cli",
     "STAGES",
+    "IMU_CHECK_CODES",
+    "IMUCheckError",
 ]
 
 log = logging.getLogger(__name__)
@@ -108,8 +124,15 @@ MATTE_BATCH_BYTES = 256 * 2**20
 SEEK_STRIDE = 16
 #: Per-shard timing keys (seconds), summed into the report's ``timings``: ``decode`` is the time
 #: spent waiting for decoded mattes (decoding overlaps the other stages), ``decode_busy`` the wall
-#: time of decoding itself.
-STAGES = ("meta", "decode", "center", "pack", "write", "commit", "decode_busy")
+#: time of decoding itself; ``meta`` (opening the sequence) and ``imu_check`` (the IMU
+#: consistency check) are counted once per sequence, in its first shard converted.
+STAGES = ("meta", "imu_check", "decode", "center", "pack", "write", "commit", "decode_busy")
+#: The codes of ``deepfuse doctor``'s IMU checks (:mod:`deepfuse.data.doctor`) whose errors fail a
+#: TotalCapture sequence's conversion (:class:`IMUCheckError`): ``gravity`` (the accelerations
+#: rotated by the sensor quaternions do not point up) and ``quaternion_order`` (the IMU bone
+#: orientations disagree with the ground truth). Their warnings, and the check's other findings
+#: (accelerations in g: the shards store no accelerations), are logged and the sequence converted.
+IMU_CHECK_CODES = ("gravity", "quaternion_order")
 
 # test hooks (in-process runs only): called after each batch written / each shard committed
 _after_batch_hook: Callable[[str, int], None] | None = None
@@ -139,6 +162,16 @@ class ConvertOutputError(OutputPathError, ConvertError):
     An :class:`~deepfuse.errors.OutputPathError` (an ArgumentError and an ``OSError``: the command
     line exits 1, as for every command's unusable output path) and a :class:`ConvertError`, so
     ``except ConvertError`` keeps catching it."""
+
+
+class IMUCheckError(FormatError):
+    """The IMU orientations of a TotalCapture sequence fail ``deepfuse doctor``'s consistency
+    check (:data:`IMU_CHECK_CODES`), found before anything of the sequence is written: the message
+    names the ``.sensors`` file, what the doctor found and its hint where it has one (``"...;
+    reading .sensors quaternions as x-y-z-w makes them consistent (1 deg)"``), the doctor command
+    that shows the details and the option that converts anyway (``imu_check=False``;
+    ``--no-imu-check`` on the command line). A :class:`~deepfuse.errors.FormatError`: a failed
+    sequence like an unreadable file (``keep_going`` converts the others)."""
 
 
 def _checked(check: Callable[..., Path], path: Any, what: str, **kw: Any) -> Path:
@@ -662,6 +695,40 @@ def _open_job(task: dict) -> _Job:
     return _Job(task, cfg, out, subject, sequence, cams, cam_numbers, seq, frames, num_parts, mismatches, info)
 
 
+def _check_imu(job: _Job) -> float:
+    """``deepfuse doctor``'s IMU checks on a TotalCapture sequence (its gravity and quaternion-order
+    checks, :mod:`deepfuse.data.doctor`, on every frame of the aligned streams the conversion has
+    read already). Errors of :data:`IMU_CHECK_CODES` raise :class:`IMUCheckError` naming the
+    ``.sensors`` file; the other findings are logged as warnings. A Human3.6M trial (no IMU), or
+    a sequence without ground truth (its conversion fails on that), is not checked. Returns the
+    seconds the check took."""
+    from . import doctor
+
+    seq = job.seq
+    if not isinstance(seq, TCSequence) or not seq.has_ground_truth:
+        return 0.0
+    t0 = time.perf_counter()
+    rep = doctor.SequenceReport(job.subject, job.sequence)
+    doctor.check_imu(rep, seq)
+    tag = f"S{job.subject} {job.sequence}"
+    failing = [i for i in rep.issues if i.severity == "error" and i.code in IMU_CHECK_CODES]
+    for issue in rep.issues:
+        if issue not in failing and issue.severity in ("warning", "error"):
+            log.warning("%s: IMU check: %s (converted anyway)", tag, issue.message)
+    if failing:
+        order = [i.message for i in failing if i.code == "quaternion_order"]
+        found = order[0] if order else "; ".join(i.message for i in failing)
+        if order and len(order) < len(failing):
+            found += "; the gravity check fails too"
+        doctor_cmd = f"deepfuse doctor {job.task['root']} --subjects {job.subject} --sequences {job.sequence}"
+        raise IMUCheckError(
+            f"deepfuse doctor's IMU check fails: {found}; no shard of {tag} was written ({doctor_cmd} shows "
+            f"the details; {job.task['no_imu_check']} converts anyway)",
+            seq.paths.get("sensors"),
+        )
+    return time.perf_counter() - t0
+
+
 def _part_frames(job: _Job, part: int) -> np.ndarray:
     fps = job.cfg.frames_per_shard
     return job.frames[part * fps : (part + 1) * fps]
@@ -809,14 +876,16 @@ def _convert_sequence(task: dict, emit: Callable[[str, Any], None]) -> list[dict
 
         with file_lock(_lock_path(job.out, job.subject, job.sequence), on_wait=waiting):
             entries, todo = _resume(job, emit)
-            if not todo:
+            if not todo:  # every shard complete: not checked again
                 return entries
             for c in job.cam_numbers:  # a missing camera fails here, before any file is written
                 job.seq.matte_source(c)
-            meta_s = time.perf_counter() - t_open
+            t_check = time.perf_counter()
+            check_s = _check_imu(job) if task.get("imu_check", True) else 0.0  # IMUCheckError: nothing written
+            pre = {"meta": t_check - t_open, "imu_check": check_s}
             for part, name, pf in todo:
-                e = _write_part(job, part, name, pf, meta_s, emit)
-                meta_s = 0.0
+                e = _write_part(job, part, name, pf, pre, emit)
+                pre = {}
                 entries.append(e)
                 emit("shard", (name, e))
             return entries
@@ -860,12 +929,13 @@ def _batch_size(job: _Job) -> int:
 
 
 def _write_part(
-    job: _Job, part: int, name: str, pf: np.ndarray, meta_s: float, emit: Callable[[str, Any], None]
+    job: _Job, part: int, name: str, pf: np.ndarray, pre: dict[str, float], emit: Callable[[str, Any], None]
 ) -> dict:
-    """Convert and commit one shard (frames ``pf`` of the sequence); returns its entry."""
+    """Convert and commit one shard (frames ``pf`` of the sequence); returns its entry. ``pre``:
+    seconds of the per-sequence stages done before it (``meta``, ``imu_check``), counted in it."""
     t0 = time.perf_counter()
     tm = dict.fromkeys(STAGES, 0.0)
-    tm["meta"] = meta_s
+    tm.update(pre)
     cfg, threads = job.cfg, job.task["threads"]
     joints = np.ascontiguousarray(job.seq.joints[pf])
     bone = None if job.seq.bone_quats is None else np.ascontiguousarray(job.seq.bone_quats[pf])
@@ -1065,6 +1135,11 @@ def _manifest_init(plan: _Plan, overwrite: bool) -> tuple[Callable[[dict | None]
     return init, replaced
 
 
+#: ``extra`` of the log record of a sequence that failed with ``keep_going``: the command line,
+#: which lists the failures after its summary, drops these records (each failure is said once).
+_FAILURE_RECORD = {"deepfuse_convert_failure": True}
+
+
 class _Recorder:
     """The parent's side of a run: progress bar, report and manifest updates per shard."""
 
@@ -1075,14 +1150,21 @@ class _Recorder:
         #: "S{n} seq" -> "converted" / "skipped" (every shard already complete) / "failed"
         self.outcomes: dict[str, str] = {}
         self.recorded: dict[str, str] = {}
+        #: the task whose failure stopped the run (without keep_going)
+        self.stopped: dict | None = None
         self.bar = None
+        self._redirect = contextlib.ExitStack()
         if progress:
             from tqdm import tqdm
+            from tqdm.contrib.logging import logging_redirect_tqdm
 
             # A sequence's frame count is known only once a worker has opened it, so the bar's
             # total grows sequence by sequence; the postfix says how many sequences are finished
             # (and how many have started) out of all, the honest measure of the whole run.
             self.bar = tqdm(total=0, unit="frame", desc="convert", dynamic_ncols=True, smoothing=0.1, file=sys.stderr)
+            # log lines of this process (warnings of the sequences converted in it) go above the
+            # bar, each on its own line, instead of after the bar's text
+            self._redirect.enter_context(logging_redirect_tqdm())
         self.sequences_started = self.sequences_done = 0
         self._postfix()
 
@@ -1138,19 +1220,44 @@ class _Recorder:
 
     def failed(self, task: dict, exc: BaseException) -> None:
         if not self.keep_going:
+            self.stopped = task
             raise exc
         msg = f"S{task['subject']} {task['sequence']}: {type(exc).__name__}: {exc}"
-        log.error("%s", msg)
+        log.error("%s", msg, extra=_FAILURE_RECORD)
         self.failures.append(msg)
         self.outcomes[f"S{task['subject']} {task['sequence']}"] = "failed"
         self._sequence_finished()
 
+    def stop_note(self) -> str | None:
+        """What a run stopped by a failing sequence keeps (``"stopped at S1 walking2: 1 of 4
+        sequences converted, kept in OUT (a rerun resumes; ...)"``); None when it keeps no shard."""
+        if self.stopped is None or not self.shards:
+            return None
+        name = f"S{self.stopped['subject']} {self.stopped['sequence']}"
+        done = [o for o in self.outcomes.values() if o in ("converted", "skipped")]
+        skipped = done.count("skipped")
+        what = f"{len(done)} of {_count(len(self.plan.pairs), 'sequence')}"
+        if skipped:
+            what += f" done ({len(done) - skipped} converted, {skipped} already complete)"
+        else:
+            what += " converted"
+        finished = {n for n, o in self.outcomes.items() if o in ("converted", "skipped")}
+        unfinished = [f"S{e['subject']} {e['sequence']}" for e in self.shards]
+        unfinished = [n for n in unfinished if n not in finished]
+        if unfinished:  # the shards the failing sequence (or others still running) completed
+            whose = unfinished[0] if len(set(unfinished)) == 1 else "sequences not finished"
+            what += f" and {_count(len(unfinished), 'shard')} of {whose}"
+        going = _advice("keep_going", "keep_going=True")
+        return (f"stopped at {name}: {what}, kept in {self.plan.out} (a rerun resumes; {going} converts the "
+                "others and lists the failures)")  # fmt: skip
+
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+        self._redirect.close()
 
 
-def _tasks(plan: _Plan, manifest: dict, verify: str, threads: int) -> list[dict]:
+def _tasks(plan: _Plan, manifest: dict, verify: str, threads: int, imu_check: bool = True) -> list[dict]:
     tasks = []
     for s, q in plan.pairs:
         prefix = _shard_prefix(s, q)
@@ -1162,7 +1269,8 @@ def _tasks(plan: _Plan, manifest: dict, verify: str, threads: int) -> list[dict]
         tasks.append(
             {"root": str(plan.root), "out": str(plan.out), "subject": s, "sequence": q, "config": asdict(plan.cfg),
              "content": plan.content, "config_hash": plan.config_hash, "done": done, "verify": verify,
-             "threads": threads, "calibration": plan.full_config.get("calibration")}
+             "threads": threads, "calibration": plan.full_config.get("calibration"), "imu_check": imu_check,
+             "no_imu_check": _advice("imu_check", "imu_check=False")}
         )  # fmt: skip
     return tasks
 
@@ -1183,6 +1291,7 @@ def _report(
     workers: int,
     threads: int | None,
     outcomes: dict[str, str] | None = None,
+    imu_check: bool = True,
 ) -> dict:
     """The run report (see :func:`convert`); frame counts come from the shard entries, the
     sequence lists from ``outcomes`` ("S{n} seq" -> converted / skipped / failed)."""
@@ -1216,6 +1325,7 @@ def _report(
         "center_fallbacks": sum(e["center_fallbacks"] for e in shards),
         "workers": workers,
         "threads": threads,
+        "imu_check": bool(imu_check),
     }
 
 
@@ -1235,6 +1345,7 @@ def convert(
     progress: bool = True,
     keep_going: bool = False,
     calibration: str | os.PathLike | None = None,
+    imu_check: bool = True,
 ) -> dict:
     """Convert the selected sequences of a TotalCapture-format tree or a Human3.6M root at
     ``root`` into shards in ``out`` (see the module docstring; ``calibration`` is Human3.6M's
@@ -1246,10 +1357,25 @@ def convert(
     with a ``status`` of converted / skipped / adopted), ``frames`` (selected, of the sequences
     that did not fail), ``converted_frames``,
     ``skipped_frames``, ``seconds``, ``frames_per_s`` (converted frames / wall time),
-    ``timings`` (seconds per stage summed over the shards converted by this run: meta, decode
-    (waiting for mattes), center, pack, write, commit, decode_busy; see
+    ``timings`` (seconds per stage summed over the shards converted by this run: meta,
+    imu_check, decode (waiting for mattes), center, pack, write, commit, decode_busy; see
     :func:`bound_of`), ``partial_frames``, ``center_fallbacks``, ``failures`` (with
-    ``keep_going``), ``config``.
+    ``keep_going``: ``"S{n} seq: ErrorType: message"``), ``config``, ``workers``, ``threads``,
+    ``imu_check`` (whether the IMU check ran).
+
+    imu_check : run ``deepfuse doctor``'s IMU checks (gravity, quaternion order:
+        :data:`IMU_CHECK_CODES`) on each TotalCapture sequence before its first shard is
+        written (not on one whose shards are all complete). A sequence that fails them is a
+        failed sequence, like one with an unreadable file: :class:`IMUCheckError` (a
+        :class:`~deepfuse.errors.FormatError`) naming its ``.sensors`` file and the doctor's
+        hint; with ``keep_going`` the others are converted and it is listed in
+        ``failed_sequences`` / ``failures``, without it the run stops. False converts such a
+        sequence anyway (its ``bone_quats`` are then what the files say). Human3.6M has no IMU.
+
+    A run stopped by a failing sequence (without ``keep_going``) keeps the shards it completed
+    (the manifest lists them; a rerun resumes there) and adds a note to the exception saying
+    what was kept (``"stopped at S1 walking2: 1 of 4 sequences converted, kept in OUT (a rerun
+    resumes; keep_going=True converts the others and lists the failures)"``).
 
     A run that leaves no shard in ``out`` (every sequence failed, an interruption before the
     first shard, nothing to convert) removes what it created there: the manifest, the lock
@@ -1280,7 +1406,7 @@ def convert(
     out = _checked(check_folder_target, out, _name("out"), writable=True)
     plan = _plan(root, out, cfg, split, subjects, sequences, shard, calibration)
     if not plan.pairs:  # nothing selected: OUT is not created, nor a manifest or locks left in it
-        return _report(plan, [], [], time.perf_counter() - t_start, workers, threads)
+        return _report(plan, [], [], time.perf_counter() - t_start, workers, threads, imu_check=imu_check)
     if threads is None:  # the process default (DEEPFUSE_NUM_THREADS, else all cores), shared by the workers
         threads = max(1, default_threads // min(workers, len(plan.pairs)))
     before = _folder_state(plan.out)
@@ -1302,16 +1428,20 @@ def convert(
             rec = _Recorder(plan, init, progress, keep_going)
             try:
                 run_tasks(
-                    _convert_sequence, _tasks(plan, manifest, verify, threads or 1), workers=workers,
+                    _convert_sequence, _tasks(plan, manifest, verify, threads or 1, imu_check), workers=workers,
                     on_event=rec.event, on_result=rec.result, on_error=rec.failed,
                     recoverable=(DeepfuseError, OSError, ValueError),
                 )  # fmt: skip
-            except BaseException:
+            except BaseException as exc:
                 _sweep(plan)
+                note = rec.stop_note()
+                if note is not None and isinstance(exc, Exception):
+                    exc.add_note(note)
                 raise
             finally:
                 rec.close()
-        return _report(plan, rec.shards, rec.failures, time.perf_counter() - t_start, workers, threads, rec.outcomes)
+        return _report(plan, rec.shards, rec.failures, time.perf_counter() - t_start, workers, threads, rec.outcomes,
+                       imu_check)  # fmt: skip
     finally:
         _remove_if_empty(plan, before)
 
@@ -1469,17 +1599,17 @@ def _summary(rep: dict, cfg: ConvertConfig, out: str) -> str:
     n_conv = sum(1 for e in rep["shards"] if e["status"] == "converted")
     n_skip = len(rep["shards"]) - n_conv
     seqs = (
-        f"{len(rep['sequences'])} sequences ({len(rep['converted_sequences'])} converted, "
+        f"{_count(len(rep['sequences']), 'sequence')} ({len(rep['converted_sequences'])} converted, "
         f"{len(rep['skipped_sequences'])} already done, {len(rep['failed_sequences'])} failed)"
     )
     bound, split = bound_of(rep["timings"])
     parts = ", ".join(f"{k} {v:.1f}" for k, v in split.items())
     line = f"\ndeepfuse convert: time split (s): {parts}; bound by {bound}" if rep["converted_frames"] else ""
     return (
-        f"deepfuse convert: {seqs}, {rep['frames']} frames -> {out} "
-        f"({n_conv} shards converted, {n_skip} already complete; {rep['converted_frames']} frames in "
-        f"{rep['seconds']:.1f} s = {rep['frames_per_s']:.1f} frames/s; centre {cfg.center}, "
-        f"{rep['center_fallbacks']} hull fallbacks, {rep['partial_frames']} partial frames){line}"
+        f"deepfuse convert: {seqs}, {_count(rep['frames'], 'frame')} -> {out} "
+        f"({_count(n_conv, 'shard')} converted, {n_skip} already complete; {_count(rep['converted_frames'], 'frame')} "
+        f"in {rep['seconds']:.1f} s = {rep['frames_per_s']:.1f} frames/s; centre {cfg.center}, "
+        f"{_count(rep['center_fallbacks'], 'hull fallback')}, {_count(rep['partial_frames'], 'partial frame')}){line}"
     )
 
 
@@ -1510,7 +1640,15 @@ CLI_NAMES = {"root": "ROOT", "out": "OUT", "report": "--report", "overwrite": "-
              "frames_per_shard": "--frames-per-shard", "distortion": "--distortion", "batch": "--batch",
              "hull_side": "--hull-side", "hull_resolution": "--hull-resolution", "hull_floor": "--hull-floor",
              "hull_statistic": "--hull-statistic", "hull_min_views": "--hull-min-views",
-             "hull_miss_tolerance": "--hull-miss-tolerance"}  # fmt: skip
+             "hull_miss_tolerance": "--hull-miss-tolerance", "keep_going": "--keep-going",
+             "imu_check": "--no-imu-check"}  # fmt: skip
+
+
+class _DropFailureRecords(logging.Filter):
+    """Drops the log records of sequences that failed with ``keep_going`` (:data:`_FAILURE_RECORD`)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not getattr(record, "deepfuse_convert_failure", False)
 
 
 def run_cli(args: argparse.Namespace) -> int:
@@ -1519,7 +1657,12 @@ def run_cli(args: argparse.Namespace) -> int:
     Errors (DeepfuseError, OSError) propagate to :func:`deepfuse.cli.main`, which prints them
     on one line; SIGTERM is turned into KeyboardInterrupt so that temporaries are removed.
     Errors about an argument name what the user typed (:data:`CLI_NAMES`: ``OUT``,
-    ``--report``), not the Python parameter."""
+    ``--report``), not the Python parameter. A run stopped by a failing sequence prints what it
+    kept in OUT on the line before that error (``deepfuse convert: stopped at S1 walking2: 1 of 4
+    sequences converted, kept in OUT (a rerun resumes; --keep-going converts the others and lists
+    the failures)``); with ``--keep-going`` each failure is printed once, after the summary
+    (``deepfuse convert: failed: S1 walking2: IMUCheckError: ...``). The progress bar is drawn
+    only where stderr is a terminal (and not with ``--no-progress``)."""
     with argument_names(CLI_NAMES):
         return _run_cli(args)
 
@@ -1537,14 +1680,22 @@ def _run_cli(args: argparse.Namespace) -> int:
 
     with contextlib.suppress(ValueError):  # not in the main thread
         signal.signal(signal.SIGTERM, _term)
+    listed_later = _DropFailureRecords()  # the failures are printed after the summary, not logged too
+    log.addFilter(listed_later)
     try:
         rep = convert(
             args.root, args.out, cfg, split=args.split, subjects=args.subjects, sequences=args.sequences,
             shard=args.shard, workers=args.workers, threads=args.threads, overwrite=args.overwrite,
-            verify=args.verify, progress=not args.no_progress, keep_going=args.keep_going,
-            calibration=getattr(args, "calibration", None),
+            verify=args.verify, progress=not args.no_progress and sys.stderr.isatty(), keep_going=args.keep_going,
+            calibration=getattr(args, "calibration", None), imu_check=not getattr(args, "no_imu_check", False),
         )  # fmt: skip
+    except (DeepfuseError, OSError) as exc:
+        for note in getattr(exc, "__notes__", ()):
+            if isinstance(note, str) and note.startswith("stopped at "):  # convert's: what OUT keeps
+                print(f"deepfuse convert: {note}", file=sys.stderr)
+        raise
     finally:
+        log.removeFilter(listed_later)
         with contextlib.suppress(ValueError, TypeError):
             signal.signal(signal.SIGTERM, old)
     if not rep["sequences"]:

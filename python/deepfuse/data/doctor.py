@@ -66,6 +66,7 @@ import numpy as np
 
 from .. import quat, skeleton
 from .._atomic import atomic_write_json
+from .._words import count as _count
 from ..errors import ArgumentError, FormatError, MissingInputError, OutputPathError
 from ..geometry import Camera
 from .mattes import VIDEO_EXTENSIONS
@@ -89,6 +90,7 @@ __all__ = [
     "diagnose",
     "diagnose_sequence",
     "check_cameras",
+    "check_imu",
     "write_manifest",
     "format_report",
     "configure_parser",
@@ -363,12 +365,6 @@ def _fmt(v: Any, nd: int = 1) -> str:
     if isinstance(v, float):
         return f"{v:.{nd}f}"
     return str(v)
-
-
-def _count(n: int, noun: str, plural: str | None = None) -> str:
-    """``"1 sequence"``, ``"2 sequences"``: a count and its noun, singular for one (``plural``:
-    the plural when it is not ``noun + "s"``)."""
-    return f"{n} {noun}" if n == 1 else f"{n} {plural or noun + 's'}"
 
 
 def _rel(root: str | os.PathLike, path: str | os.PathLike) -> str:
@@ -1062,6 +1058,18 @@ def _sequence_checks(rep: SequenceReport, ds: TotalCapture, *, sample_frames: in
         _check_orientations(rep, seq, imu, joints, joint_q)
         if check_mattes and seq.paths.get("mattes_dir") is not None:
             _check_reprojection(rep, seq, joints, sample_frames, skip=broken)
+
+
+def check_imu(rep: SequenceReport, seq: TCSequence) -> None:
+    """The IMU checks of :func:`diagnose_sequence` on every frame of an open TotalCapture
+    sequence with ground truth, added to ``rep``: the gravity check (the accelerations at rest,
+    rotated to the world, point down) and the orientation check (the bone orientations the IMUs
+    give against the ground-truth bones, which finds quaternions stored in another order: codes
+    ``gravity`` and ``quaternion_order``). ``deepfuse convert`` runs it before writing a
+    sequence's shards."""
+    imu = seq.imu_raw
+    _check_gravity(rep, imu)
+    _check_orientations(rep, seq, imu, seq.joints, seq.joint_quats)
 
 
 def diagnose(
