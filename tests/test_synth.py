@@ -10,6 +10,7 @@ from __future__ import annotations
 import filecmp
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -435,7 +436,7 @@ def test_cli(tmp_path, capsys):
     cli.configure_parser(p)
     args = p.parse_args([str(tmp_path / "c"), "--subjects", "5", "--sequences", "walking2", "--frames", "4", "--format", "png", "--no-progress", "--workers", "1"])  # fmt: skip
     assert cli.run_cli(args) == 0
-    assert "wrote 1 sequences" in capsys.readouterr().out
+    assert re.search(r"^wrote 1 sequence, \d+ frames, 48 mattes to .*, 1 worker; ", capsys.readouterr().out)
     assert (tmp_path / "c" / "vicon" / "S5" / "walking2" / "gt_skel_gbl_pos.txt").is_file()
     bad = p.parse_args([str(tmp_path / "d"), "--frames", "0", "--no-progress"])
     assert cli.run_cli(bad) == 2

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from ._argnames import argument_name, argument_names
+from ._words import count as _count
 from .errors import ArgumentError
 from .timing import StageTimer, format_stage_table
 
@@ -69,11 +70,6 @@ def open_sequence(root: Any, subject: int | None = None, sequence: str | None = 
     seqs, _, _ = open_capture(root, subjects=None if subject is None else [subject],
                               sequences=None if sequence is None else [sequence])  # fmt: skip
     return seqs[0]
-
-
-def _count(n: int, noun: str) -> str:
-    """``"1 frame"``, ``"2 frames"``: a count and its noun, singular for one."""
-    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
 
 
 def _frames_to_replay(total: int, num_frames: int | None, warmup: int) -> tuple[int, int]:

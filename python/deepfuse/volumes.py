@@ -36,6 +36,7 @@ import numpy as np
 from . import _ext
 from ._threads import resolve
 from ._validate import as_float_array, check_last_dim, check_threshold, float_value, is_bool, short_repr
+from ._words import count as _count
 from .errors import ArgumentError, DTypeError, GridError, ShapeError
 from .geometry import Camera, VoxelGrid, camera_list
 from .packed import (
@@ -104,11 +105,6 @@ def _check_method(method: str) -> str:
     if method not in _METHODS:
         raise ArgumentError(f"method: expected one of {_METHODS}, got {method!r}")
     return method
-
-
-def _count(n: int, noun: str) -> str:
-    """``"1 camera"``, ``"2 cameras"``: a count and its noun, singular for one."""
-    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
 
 
 def _not_a_sequence(value: Any, name: str, what: str) -> DTypeError:

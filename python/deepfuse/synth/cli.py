@@ -7,6 +7,7 @@ import json
 import sys
 
 from .._cli_args import option_needs
+from .._words import count as _count
 from ..errors import ArgumentError, one_line
 
 
@@ -152,9 +153,9 @@ def _run_totalcapture(args: argparse.Namespace) -> int:
     else:
         t = summary["times"]
         print(
-            f"wrote {len(summary['sequences'])} sequences, {summary['frames']} frames, {summary['images']} mattes "
-            f"to {summary['out_dir']} in {summary['seconds']:.1f} s ({summary['frames_per_s']:.0f} frames/s, "
-            f"{summary['workers']} workers; render {t['render']:.1f} s, encode {t['encode']:.1f} s, "
+            f"wrote {_count(len(summary['sequences']), 'sequence')}, {_count(summary['frames'], 'frame')}, "
+            f"{_count(summary['images'], 'matte')} to {summary['out_dir']} in {summary['seconds']:.1f} s "
+            f"({summary['frames_per_s']:.0f} frames/s, {_count(summary['workers'], 'worker')}; render {t['render']:.1f} s, encode {t['encode']:.1f} s, "
             f"motion+imu {t['motion'] + t['imu']:.1f} s, text {t['text']:.1f} s)"
         )
     return 0
