@@ -627,6 +627,18 @@ def test_cli_prints_the_checked_config(capsys):
     assert rc == 0
     d = json.loads(out)
     assert d["train"]["epochs"] == 2 and d["optim"]["lr"] == 1e-4 and d["data"]["train"] == "some/folder"
+    assert d["train"]["device"] == "auto"
+
+
+@pytest.mark.parametrize("device", ["cpu", "cuda:1", "auto"])
+def test_cli_device_is_a_shorthand_for_train_device(capsys, device):
+    rc, out, _ = _cli(capsys, "demo_small_fusion", "--device", device, "--print-config")
+    assert rc == 0 and json.loads(out)["train"]["device"] == device
+
+
+def test_cli_bad_device_is_a_usage_error_naming_the_key(capsys):
+    rc, out, err = _cli(capsys, "demo_small_fusion", "--device", "tpu", "--print-config")
+    assert rc == 2 and out == "" and err.count("\n") == 1 and "train.device" in err and "'tpu'" in err
 
 
 # ------------------------------------------------------------------------------------------------

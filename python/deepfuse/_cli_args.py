@@ -480,6 +480,9 @@ def configure_train(p: argparse.ArgumentParser) -> None:
                    help="override a config key, e.g. --set train.epochs=2 --set optim.lr=1e-4 (repeatable)")  # fmt: skip
     p.add_argument("--train-data", metavar="PATH", default=None, help="shorthand for --set data.train=PATH")
     p.add_argument("--val-data", metavar="PATH", default=None, help="shorthand for --set data.val=PATH")
+    p.add_argument("--device", metavar="DEVICE", default=None,
+                   help="auto (CUDA when available, else the CPU), cpu, cuda or cuda:N; shorthand for --set "
+                        "train.device=DEVICE (default: the config's, auto)")  # fmt: skip
     p.add_argument("--init", metavar="WEIGHTS", default=None, dest="init_weights",
                    help="fine-tune: start the model from these weights (.safetensors or checkpoint .pt) with a fresh "
                         "optimiser; shorthand for --set train.init_weights=WEIGHTS")  # fmt: skip

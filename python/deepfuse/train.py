@@ -2263,6 +2263,8 @@ def run_cli(args: argparse.Namespace) -> int:
         overrides.append(f"data.val={args.val_data}")
     if args.init_weights:
         overrides.append(f"train.init_weights={args.init_weights}")
+    if args.device is not None:
+        overrides.append(f"train.device={args.device}")
     cfg = load_config(args.config, overrides)
     if args.out:
         cfg = dataclasses.replace(cfg, out_dir=args.out)
