@@ -450,3 +450,43 @@ def test_evaluate_missing_inputs_are_missing_input_errors(tmp_path):
         ev.open_source(missing, ev.Selection(), [], [])
     with pytest.raises(MissingInputError, match=rf"^--mattes-root {missing}: no such folder"):
         ev._check_mattes_root(missing)
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.parametrize(("command", "module", "target"), [
+    ("evaluate", "deepfuse.evaluation", "evaluate_weights"),
+    ("calibrate", "deepfuse.calibrate", "calibrate_weights"),
+])  # fmt: skip
+def test_threads_option_sets_the_voxeliser_and_torch_defaults(monkeypatch, tmp_path, command, module, target):
+    """``evaluate`` and ``calibrate`` take ``--threads`` as predict and live do: the deepfuse
+    default (DEEPFUSE_NUM_THREADS) and PyTorch's intra-op threads, set before the work."""
+    import importlib
+
+    import torch
+
+    import deepfuse as df
+    from deepfuse.cli import command_parser
+
+    mod = importlib.import_module(module)
+    seen = {}
+
+    def record(*args, **kwargs):
+        seen.update(deepfuse=df.get_num_threads(), torch=torch.get_num_threads())
+        raise _Stop
+
+    monkeypatch.setattr(mod, target, record)
+    before = torch.get_num_threads()
+    args = command_parser(command).parse_args(["w.safetensors", str(tmp_path), "--threads", "3"])
+    try:
+        with pytest.raises(_Stop):
+            mod.run_cli(args)
+    finally:
+        df.set_num_threads(None)
+        torch.set_num_threads(before)
+    assert seen == {"deepfuse": 3, "torch": 3}
+    with pytest.raises(SystemExit) as info:
+        command_parser(command).parse_args(["w.safetensors", str(tmp_path), "--threads", "0"])
+    assert info.value.code == 2

@@ -381,6 +381,8 @@ def configure_calibrate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=_int_at_least(1), default=16, help="frames per forward pass (default 16)")
     p.add_argument("--device", default=None, help=DEVICE_HELP)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--threads", type=_thread_count, default=None,
+                   help="CPU threads for the volumes and PyTorch, {}..{} (default: {})".format(*THREADS_RANGE, THREADS_DEFAULT))  # fmt: skip
 
 
 def configure_convert(p: argparse.ArgumentParser) -> None:
@@ -543,6 +545,8 @@ def configure_evaluate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--render-cameras", action=_ListAction, item=_camera_number, unique=True, default=None,
                    metavar="1,3,...", help="--render: 1-4 camera numbers to show (default 4 spread evenly)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--threads", type=_thread_count, default=None,
+                   help="CPU threads for the volumes and PyTorch, {}..{} (default: {})".format(*THREADS_RANGE, THREADS_DEFAULT))  # fmt: skip
 
 
 def configure_export(p: argparse.ArgumentParser) -> None:

@@ -54,3 +54,17 @@ def resolve(num_threads: int | None) -> int | None:
     if num_threads is None:
         return _default
     return _check(num_threads)
+
+
+def set_cli_threads(threads: int | None) -> None:
+    """A command's ``--threads N``: the deepfuse default first (:func:`set_num_threads` checks
+    the range, an :class:`~deepfuse.errors.ArgumentError` otherwise), then PyTorch's intra-op
+    threads (when torch is installed), which must never see a count out of that range (tens of
+    thousands crash the process). None: both keep their defaults."""
+    if threads:
+        set_num_threads(threads)
+        try:
+            import torch
+        except ModuleNotFoundError:  # the numpy-only core: nothing else to set
+            return
+        torch.set_num_threads(threads)

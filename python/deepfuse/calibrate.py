@@ -20,6 +20,7 @@ from typing import Any
 
 from ._argnames import argument_name, argument_names
 from ._atomic import check_target
+from ._threads import set_cli_threads
 from .errors import ArgumentError, DTypeError, MissingInputError
 from .evaluation import (
     EmptySelectionError,
@@ -140,6 +141,7 @@ def run_cli(args: argparse.Namespace) -> int:
 
 def _run_cli(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
+    set_cli_threads(args.threads)
     r = calibrate_weights(
         args.weights, args.data, out=args.out, center=args.grid_centre, bins=args.bins, device=args.device,
         progress=not args.no_progress and sys.stderr.isatty(), split=args.split,

@@ -53,6 +53,7 @@ import numpy as np
 
 from ._argnames import argument_name, argument_names
 from ._cli_args import CENTER_ALIASES, EVAL_SPLITS
+from ._threads import set_cli_threads
 from ._validate import as_path, check_int
 from .errors import ArgumentError, DTypeError, EmptySelectionError, FormatError, MissingInputError
 from .sample import CENTER_MODES, Sample
@@ -1565,6 +1566,7 @@ def run_cli(args: argparse.Namespace) -> int:
 
 def _run_cli(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
+    set_cli_threads(args.threads)
     report = evaluate_weights(
         args.checkpoint, args.data, out_dir=args.out, label=args.label, compare=_compare_arg(args.compare),
         split=args.split, subjects=parse_csv_list(args.subjects), sequences=parse_csv_list(args.sequences),

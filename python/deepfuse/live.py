@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from ._argnames import argument_name, argument_names
+from ._threads import set_cli_threads
 from ._words import count as _count
 from .errors import ArgumentError
 from .timing import StageTimer, format_stage_table
@@ -243,7 +244,6 @@ def _run_cli(args: argparse.Namespace) -> int:
         _check_cli_options,
         _onnx_device,
         _output_folder,
-        _set_cli_threads,
         make_backend,
         render_cameras,
     )
@@ -252,7 +252,7 @@ def _run_cli(args: argparse.Namespace) -> int:
     _check_cli_options(args)
     if args.fps is not None:
         _check_fps(args.fps)  # before anything is loaded
-    _set_cli_threads(args.threads)
+    set_cli_threads(args.threads)
     out = _output_folder(args.out) if args.out else None
     if args.max_frames is not None:
         _frames_to_replay(args.max_frames, args.max_frames, args.warmup)  # before anything is loaded

@@ -47,6 +47,7 @@ import numpy as np
 import torch
 
 from ._argnames import argument_name, argument_names
+from ._threads import set_cli_threads
 from .errors import ArgumentError, FormatError, MissingInputError
 from .timing import StageTimer, staged_forward
 
@@ -822,17 +823,6 @@ def _check_cli_options(args: argparse.Namespace) -> None:
         )
 
 
-def _set_cli_threads(threads: int | None) -> None:
-    """``--threads``: the deepfuse default first (:func:`deepfuse.set_num_threads` checks the
-    range, an :class:`ArgumentError` otherwise), then torch's, which must never see a count out of
-    that range (tens of thousands crash the process)."""
-    if threads:
-        from . import set_num_threads
-
-        set_num_threads(threads)
-        torch.set_num_threads(threads)
-
-
 #: :func:`predict_capture`'s arguments by the names a ``deepfuse predict`` user typed them (its
 #: errors name these: ``--out: f is a file, not a folder``; the Python API keeps ``out: ...``)
 CLI_NAMES = {"out": "--out", "rerun": "--rerun", "onnx": "--onnx", "device": "--device",
@@ -855,7 +845,7 @@ def _run_cli(args: argparse.Namespace) -> int:
     if args.calibration is not None and Path(args.root).is_dir() and not is_h36m_root(args.root):
         raise ArgumentError(f"--calibration only applies to a Human3.6M root (S<n>/MySegmentsMat); "
                             f"{args.root} is not one (a TotalCapture root's cameras are in its calibration.cal)")  # fmt: skip
-    _set_cli_threads(args.threads)
+    set_cli_threads(args.threads)
     s = predict_capture(
         args.weights, args.root, args.out, center=args.center, backend=args.backend, onnx=args.onnx,
         device=args.device, batch_size=args.batch_size, split=args.split, subjects=args.subjects,
