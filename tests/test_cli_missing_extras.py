@@ -93,3 +93,34 @@ def test_every_extra_module_is_declared_in_pyproject():
     assert set(COMMAND_EXTRAS) >= set(CHECKED_UP_FRONT)
     assert missing_modules() == []
     assert missing_modules(["torch", "scipy"]) == []
+
+
+def test_info_reports_versions_kernel_threads_and_missing_extras():
+    """``deepfuse --info`` (for a bug report): one line per item, the optional dependencies that
+    are missing named with the extra that installs them, exit 0 even then."""
+    import importlib.metadata as md
+
+    import numpy as np
+
+    import deepfuse
+    from deepfuse import _ext
+
+    proc = _run_without("scipy", ["--info"])
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    lines = dict(line.split(": ", 1) for line in proc.stdout.splitlines())
+    assert lines["deepfuse"].startswith(f"{deepfuse.__version__} (")
+    assert lines["core kernel"].startswith(f"{_ext.selected_kernel()} (supported here: ")
+    assert lines["threads"].split(" ")[0].isdigit()
+    assert lines["numpy"] == np.__version__
+    assert lines["scipy"] == "not installed (pip install 'deepfuse[data]')"
+    assert lines["torch"] == md.version("torch") and lines["rerun-sdk"] == md.version("rerun-sdk")
+    assert lines["torch CUDA"]  # a CPU build or the CUDA version, and the devices
+
+
+def test_info_names_the_thread_variable_when_set(monkeypatch, capsys):
+    from deepfuse.cli import main
+
+    monkeypatch.setenv("DEEPFUSE_NUM_THREADS", "3")
+    assert main(["--info"]) == 0
+    out = capsys.readouterr().out
+    assert "\nthreads: 3 (DEEPFUSE_NUM_THREADS=3; " in out

@@ -82,6 +82,9 @@ CHECKED_UP_FRONT = ("demo", "reproduce")
 def _top_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="deepfuse", description="3D human pose from multi-view silhouettes and IMUs.")
     p.add_argument("--version", action="store_true", help="print the version and exit")
+    p.add_argument("--info", action="store_true",
+                   help="print the versions, the Rust core's kernel and thread default, PyTorch's devices and "
+                        "which optional dependencies are installed (for a bug report), and exit")  # fmt: skip
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, _, help_) in COMMANDS.items():
         sub.add_parser(name, help=help_, add_help=False)
@@ -174,6 +177,53 @@ def _run(name: str, args: argparse.Namespace) -> int:
         return exit_status(exc)
 
 
+def environment_report() -> str:
+    """What ``deepfuse --info`` prints, one ``name: value`` line each: deepfuse's version and
+    where it is installed, Python and the platform, the Rust core's SIMD kernel (the one chosen
+    for this CPU, and those it supports) and default thread count (``DEEPFUSE_NUM_THREADS`` or
+    the cores), then each optional dependency's version or "not installed" (found without
+    importing those that are missing), and PyTorch's CUDA devices. Never raises for a missing
+    or broken optional module: a bug report needs it most then."""
+    import importlib.metadata as md
+    import os
+    import platform
+
+    from . import __version__, _ext
+    from ._threads import get_num_threads
+
+    env = os.environ.get("DEEPFUSE_NUM_THREADS")
+    lines = [
+        f"deepfuse: {__version__} ({os.path.dirname(__file__)})",
+        f"python: {platform.python_version()} ({platform.python_implementation()}, {platform.platform()})",
+        f"core kernel: {_ext.selected_kernel()} (supported here: {', '.join(_ext.supported_kernels())})",
+        f"threads: {get_num_threads()} ({'DEEPFUSE_NUM_THREADS=' + env if env is not None else 'DEEPFUSE_NUM_THREADS unset'}; "
+        f"{os.cpu_count()} cores)",
+    ]
+    dists = {"numpy": "numpy", "torch": "torch", "av": "av", "h5py": "h5py", "cdflib": "cdflib", "scipy": "scipy",
+             "tqdm": "tqdm", "safetensors": "safetensors", "matplotlib": "matplotlib", "c3d": "c3d",
+             "rerun": "rerun-sdk", "onnx": "onnx", "onnxscript": "onnxscript", "onnxruntime": "onnxruntime"}  # fmt: skip
+    missing = set(missing_modules([m for m in dists if m in EXTRAS]))
+    for module, dist in dists.items():
+        if module in EXTRAS and EXTRAS[module][0] in missing:
+            lines.append(f"{dist}: not installed (pip install 'deepfuse[{EXTRAS[module][1]}]')")
+            continue
+        try:
+            lines.append(f"{dist}: {md.version(dist)}")
+        except md.PackageNotFoundError:
+            lines.append(f"{dist}: installed, version unknown")
+    if EXTRAS["torch"][0] not in missing:
+        try:
+            import torch
+
+            cuda = torch.cuda.is_available()
+            names = [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())] if cuda else []
+            lines.append(f"torch CUDA: {torch.version.cuda or 'none (a CPU build)'}; "
+                         f"devices: {', '.join(names) if names else 'none available'}")  # fmt: skip
+        except Exception as exc:  # a broken CUDA set-up is what the report is for
+            lines.append(f"torch CUDA: error ({type(exc).__name__}: {exc})")
+    return "\n".join(lines)
+
+
 def exit_status(exc: BaseException) -> int:
     """The exit status of a command that raised ``exc``: 2 for a command line that is wrong on
     any machine (an :class:`~deepfuse.errors.ArgumentError`: a bad option or config value), 1 for
@@ -198,6 +248,9 @@ def main(argv: list[str] | None = None) -> int:
         parser = _top_parser()
         try:  # --help (0), an unknown command or option (2, already printed)
             args = parser.parse_args(argv)
+            if args.info:
+                print(environment_report())
+                return 0
             if not args.version:  # no command: argparse's usage error (usage + one line on stderr)
                 parser.error(f"a command is required, one of {', '.join(COMMANDS)} (deepfuse --help describes them)")
         except SystemExit as exc:
