@@ -305,3 +305,35 @@ def test_log_lines_start_on_their_own_line_under_the_bar(root, tmp_path, capsys,
     before = [err[m.start() - 1] for m in re.finditer("a line logged at", err)]
     assert all(c in "\r\n" for c in before), (before, err)
     assert MANIFEST_NAME in {p.name for p in (tmp_path / "o").iterdir()}
+
+
+def test_an_interrupted_run_says_what_it_kept(root, tmp_path, capsys, monkeypatch):
+    """Ctrl-C (SIGTERM) after some shards: the line before ``interrupted`` says what OUT keeps,
+    and the rerun resumes there; an interrupt before any shard is the one line alone."""
+    out = tmp_path / "out"
+    argv = ["convert", str(root), str(out), "--center", "gt", "--frames-per-shard", "4", "--no-progress"]
+
+    def interrupt(entry):
+        if entry["sequence"] == "walking2":
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(cv, "_after_shard_hook", interrupt)
+    assert main(argv) == 130
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.startswith("deepfuse ")]
+    assert err == [
+        f"deepfuse convert: interrupted: 1 of 2 sequences done and 3 shards in all kept in {out} (a rerun resumes)",
+        "deepfuse convert: interrupted",
+    ], err
+    assert listed(out) == ["S1_acting1_0000.h5", "S1_acting1_0001.h5", "S1_walking2_0000.h5"]
+    monkeypatch.setattr(cv, "_after_shard_hook", None)
+    assert main(argv) == 0
+    assert "2 sequences (1 converted, 1 already done, 0 failed)" in capsys.readouterr().out
+
+    def at_once(name, rows):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cv, "_after_batch_hook", at_once)
+    fresh = tmp_path / "fresh"
+    assert main(["convert", str(root), str(fresh), "--center", "gt", "--no-progress"]) == 130
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.startswith("deepfuse ")]
+    assert err == ["deepfuse convert: interrupted"], err

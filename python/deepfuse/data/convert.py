@@ -1251,6 +1251,15 @@ class _Recorder:
         return (f"stopped at {name}: {what}, kept in {self.plan.out} (a rerun resumes; {going} converts the "
                 "others and lists the failures)")  # fmt: skip
 
+    def interrupt_note(self) -> str | None:
+        """What a run stopped by Ctrl-C (or SIGTERM) keeps (``"interrupted: 1 of 4 sequences
+        converted and 3 shards in all kept in OUT (a rerun resumes)"``); None when it keeps no shard."""
+        if not self.shards:
+            return None
+        done = sum(o in ("converted", "skipped") for o in self.outcomes.values())
+        return (f"interrupted: {done} of {_count(len(self.plan.pairs), 'sequence')} done and "
+                f"{_count(len(self.shards), 'shard')} in all kept in {self.plan.out} (a rerun resumes)")  # fmt: skip
+
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
@@ -1434,8 +1443,8 @@ def convert(
                 )  # fmt: skip
             except BaseException as exc:
                 _sweep(plan)
-                note = rec.stop_note()
-                if note is not None and isinstance(exc, Exception):
+                note = rec.interrupt_note() if isinstance(exc, KeyboardInterrupt) else rec.stop_note()
+                if note is not None and isinstance(exc, (Exception, KeyboardInterrupt)):
                     exc.add_note(note)
                 raise
             finally:
@@ -1689,9 +1698,9 @@ def _run_cli(args: argparse.Namespace) -> int:
             verify=args.verify, progress=not args.no_progress and sys.stderr.isatty(), keep_going=args.keep_going,
             calibration=getattr(args, "calibration", None), imu_check=not getattr(args, "no_imu_check", False),
         )  # fmt: skip
-    except (DeepfuseError, OSError) as exc:
+    except (DeepfuseError, OSError, KeyboardInterrupt) as exc:
         for note in getattr(exc, "__notes__", ()):
-            if isinstance(note, str) and note.startswith("stopped at "):  # convert's: what OUT keeps
+            if isinstance(note, str) and note.startswith(("stopped at ", "interrupted: ")):  # what OUT keeps
                 print(f"deepfuse convert: {note}", file=sys.stderr)
         raise
     finally:
