@@ -75,3 +75,30 @@ def test_voxelize_exports_the_scene_the_rust_example_reads(tmp_path):
     grid = df.VoxelGrid(center=grids[0, :3], yaw=grids[0, 3], voxel_size=grids[0, 4], resolution=int(grids[0, 5]))
     assert np.array_equal(grids[0], grid.packed())
     assert np.array_equal(multi_channel_volume_packed_batch([packed], cameras, [grid]), ref)
+
+
+#: Every other benchmark at its smallest size: (script, arguments, lines its output must hold).
+#: The figures are meaningless at these sizes; what is tested is that each still runs against the
+#: current API and prints the machine, the configuration and both sides of its comparisons.
+SMOKE = [
+    ("voxelize.py", ["--frames", "1", "--seconds", "0.02"], ["machine:", "numpy", "Rust packed", "bone cylinders"]),
+    ("synth.py", ["--frames", "4", "--subjects", "1", "--sequences", "walking2", "--workers", "1"],
+     ["machine:", "config:", "renderer alone:", "workers 1:"]),
+    ("convert.py", ["--frames", "6"], ["machine:", "dataset:", "frames/s", "ShardDataset random reads"]),
+    ("shard_loading.py", ["--frames", "2", "--frames-hd", "1", "--seconds", "0.05"],
+     ["machine:", "config:", "bytes per frame on disk", "small model on this CPU"]),
+    ("inference.py", ["--frames", "2", "--repeats", "1", "--batch", "2", "--paper-frames", "1"],
+     ["machine:", "input:", "MCV alone", "ONNX Runtime"]),
+    ("onnx_inference.py", ["--iters", "1"], ["machine:", "both backends:", "speed-up", "onnxruntime"]),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("script", "args", "lines"), SMOKE, ids=[s[0] for s in SMOKE])
+def test_every_benchmark_runs_at_its_smallest_size(tmp_path, script, args, lines):
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *args], capture_output=True, text=True,
+                       timeout=900, cwd=tmp_path)  # fmt: skip
+    out = r.stdout + r.stderr
+    assert r.returncode == 0, out[-3000:]
+    assert "Traceback" not in out, out[-3000:]
+    for line in lines:
+        assert line in out, (line, out[-3000:])
