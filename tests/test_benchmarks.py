@@ -2,7 +2,7 @@
 CPU (``--quick``), and without a GPU its full mode stops at once with exit status 2.
 
 It had failed at its training step in every mode (validation on the test shards without saying
-so) and again at its inference step (a 5-tuple unpacked into 4), unnoticed because nothing ran it.
+so) and again at its inference step (a 5-tuple unpacked into 4), unnoticed because nothing ran it. So the other benchmarks run here too, at their smallest sizes.
 """
 
 from __future__ import annotations
