@@ -130,7 +130,8 @@ class _Sequence:
     def __init__(self, sizes: list[tuple[int, int]]) -> None:
         k = [[50.0, 0.0, 31.5], [0.0, 50.0, 23.5], [0.0, 0.0, 1.0]]
         self.cameras = [Camera(k, np.eye(3), [0.0, 0.0, 3000.0], image_size=(64, 48)) for _ in sizes]
-        self.paths = {f"cam{c}": Path(f"cam{c}.mp4") for c in range(1, len(sizes) + 1)}
+        self.root = Path("root")  # the doctor names files relative to it
+        self.paths = {f"cam{c}": self.root / f"cam{c}.mp4" for c in range(1, len(sizes) + 1)}
         self.sources = {c: _Mattes(s) for c, s in enumerate(sizes, start=1)}
         self.closed = False
 
@@ -153,7 +154,9 @@ def test_reprojection_check_scales_cameras_to_their_mattes():
         ("error", "matte_size", "cam3"),
     ]
     assert rep.issues[0].message == "cam2: mattes are 32x24, calibration 64x48: using the scaled camera"
-    assert rep.issues[1].message == ("cam3: mattes are 50x48 but the calibration says 64x48 (not a uniform scale)")
+    assert (
+        rep.issues[1].message == "cam3: mattes are 50x48 but the calibration says 64x48 (not a uniform scale): cam3.mp4"
+    )
     per_cam = rep.metrics["reprojection"]
     assert sorted(per_cam) == ["cam1", "cam2"]
     for v in per_cam.values():
