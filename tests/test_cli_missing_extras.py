@@ -14,7 +14,7 @@ import sys
 
 import pytest
 
-from deepfuse.cli import CHECKED_UP_FRONT, COMMAND_EXTRAS, EXTRAS, missing_extra_message, missing_modules
+from deepfuse.cli import CHECKED_UP_FRONT, COMMAND_EXTRAS, DISTRIBUTIONS, EXTRAS, missing_extra_message, missing_modules
 
 RUN = "import sys; sys.modules[{name!r}] = None; from deepfuse.cli import main; sys.exit(main({argv!r}))"
 
@@ -86,10 +86,9 @@ def test_every_extra_module_is_declared_in_pyproject():
     extras = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"][
         "optional-dependencies"
     ]
-    dist = {"av": "av", "rerun": "rerun-sdk", "c3d": "c3d"}
     for module, (_, extra) in EXTRAS.items():
         names = {req.split(">")[0].split("<")[0].split("=")[0].strip() for req in extras[extra]}
-        assert dist.get(module, module) in names, (module, extra, names)
+        assert DISTRIBUTIONS.get(module, module) in names, (module, extra, names)
     assert set(COMMAND_EXTRAS) >= set(CHECKED_UP_FRONT)
     assert missing_modules() == []
     assert missing_modules(["torch", "scipy"]) == []

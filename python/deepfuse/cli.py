@@ -69,6 +69,8 @@ EXTRAS: dict[str, tuple[str, str]] = {
     "tqdm": ("tqdm (progress bars)", "data"),
     "scipy": ("SciPy", "data"),
 }
+#: The distribution (pip) name of a module of :data:`EXTRAS` where it is not the module's name.
+DISTRIBUTIONS: dict[str, str] = {"rerun": "rerun-sdk"}
 
 #: The extra a whole command needs, where it is more than the one extra of the missing module:
 #: the install hint names it (``deepfuse export`` needs both PyTorch and ONNX), and the commands
@@ -199,10 +201,8 @@ def environment_report() -> str:
         f"threads: {get_num_threads()} ({'DEEPFUSE_NUM_THREADS=' + env if env is not None else 'DEEPFUSE_NUM_THREADS unset'}; "
         f"{os.cpu_count()} cores)",
     ]
-    dists = {"numpy": "numpy", "torch": "torch", "av": "av", "h5py": "h5py", "cdflib": "cdflib", "scipy": "scipy",
-             "tqdm": "tqdm", "safetensors": "safetensors", "matplotlib": "matplotlib", "c3d": "c3d",
-             "rerun": "rerun-sdk", "onnx": "onnx", "onnxscript": "onnxscript", "onnxruntime": "onnxruntime"}  # fmt: skip
-    missing = set(missing_modules([m for m in dists if m in EXTRAS]))
+    dists = {m: DISTRIBUTIONS.get(m, m) for m in ("numpy", *EXTRAS)}
+    missing = set(missing_modules())
     for module, dist in dists.items():
         if module in EXTRAS and EXTRAS[module][0] in missing:
             lines.append(f"{dist}: not installed (pip install 'deepfuse[{EXTRAS[module][1]}]')")
