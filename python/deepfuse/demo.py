@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from ._atomic import atomic_write_json, keyed_folder
+from ._atomic import atomic_write_json, atomic_write_text, keyed_folder
 from .errors import ArgumentError, OutputPathError
 
 __all__ = ["DemoSettings", "OutFolderError", "check_out_folder", "run_demo", "configure_parser", "run_cli"]
@@ -416,9 +416,7 @@ def _write_report(out: Path, s: DemoSettings, timings: dict[str, float], info: d
     lines = _report_intro(s, timings, info) + _report_results(info) + _report_training(out, s, info)
     lines += _report_confidence(out, info)
     lines += _report_plots(out, info["eval_files"])
-    p = out / "report.md"
-    p.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    return p
+    return atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
 
 
 class _Run:
@@ -581,7 +579,7 @@ def run_demo(
     run.stage("report", 6, "writing the report", lambda: _report(run))
     info, timings = run.info, run.timings
     path = _write_report(out, run.s, timings, info)
-    (out / "demo_summary.json").write_text(json.dumps({"timings": timings, **info}, indent=2, default=str))
+    atomic_write_text(out / "demo_summary.json", json.dumps({"timings": timings, **info}, indent=2, default=str))
     total = time.perf_counter() - run.t_all
     h = info["tables"]["hull"]["methods"]
     say(f"\nunseen subjects, hull centring, MPJPE (21 joints): grid centre {_cell(h.get('grid_centre', {}).get('unseen_21'))} mm, "

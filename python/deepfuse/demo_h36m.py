@@ -35,6 +35,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from ._atomic import atomic_write_text
 from .errors import ArgumentError
 
 __all__ = [
@@ -218,9 +219,7 @@ def _report(out: Path, s: H36MDemoSettings, info: dict[str, Any]) -> Path:
                   f"{float(v.get('baseline_grid_centre', float('nan'))):.1f} mm).", "",
                   format_tables(info["tables"][p], "h36m17"), f"Files: `eval_p{p}/protocols.md`, `eval_p{p}/report.md`.",
                   ""]  # fmt: skip
-    path = out / "report.md"
-    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    return path
+    return atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
 
 
 def run_h36m_demo(

@@ -1011,7 +1011,10 @@ def write_reports(results: Any, preds: Predictions, models: Sequence[Any], out: 
     # Any values: numpy >= 2.1 types ``**kwds`` beside its ``allow_pickle: bool`` keyword, which must not be
     # passed (before 2.1 it would be stored as one more array)
     arrays: dict[str, Any] = preds.arrays()
-    np.savez_compressed(out / "predictions.npz", **arrays)
+    from ._atomic import atomic_path
+
+    with atomic_path(out / "predictions.npz") as tmp, open(tmp, "xb") as fh:  # a killed run leaves no half file
+        np.savez_compressed(fh, **arrays)
     files["predictions"] = str(out / "predictions.npz")
     if plots:
         per = by_condition if several else None
