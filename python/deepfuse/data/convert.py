@@ -69,18 +69,24 @@ sequence (``S{subject}_{sequence}_{part:04d}.h5``). Reliability:
 Parallelism: ``workers`` processes across sequences (spawned, so safe with threads and HDF5),
 ``threads`` rayon threads each (None: the process default, :func:`deepfuse.get_num_threads`:
 ``DEEPFUSE_NUM_THREADS``, else all cores, divided among the workers); ``shard=(i, n)`` keeps every n-th selected sequence starting at
-i, for cluster array jobs sharing one OUT (all jobs must use the same selection options).
+i, for cluster array jobs sharing one OUT (all jobs must use the same selection options). What
+the workers log or print (a sequence's warnings, Python warnings, prints) is sent to the parent
+process and printed by it; while the progress bar is drawn every such line, and every line this
+process logs or prints, goes above the bar on a line of its own, never into the bar's line.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import hashlib
+import io
 import logging
 import math
 import os
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -199,6 +205,14 @@ def _advice(param: str, python: str, typed_value: str = "") -> str:
     return f"{typed} {typed_value}".rstrip() if typed else python
 
 
+def _check_choice(param: str, value: Any, choices: Sequence[str]) -> None:
+    """ArgumentError naming ``param`` unless ``value`` is one of ``choices`` (``"center: expected
+    'hull', 'gt' or 'gt_bbox', got 'x'"``)."""
+    if value not in choices:
+        listed = ", ".join(repr(c) for c in choices[:-1]) + f" or {choices[-1]!r}"
+        raise ArgumentError(f"{_name(param)}: expected {listed}, got {value!r}")
+
+
 def _number(value: Any) -> float:
     """``value`` as a float; NaN for what is not a real number (the checks then fail)."""
     try:
@@ -256,15 +270,15 @@ class ConvertConfig:
         """Check every field (ArgumentError naming it) and normalise types; returns self."""
         c = self
         c.center = str(c.center).lower().replace("-", "_")
-        if c.center not in ("hull", "gt", "gt_bbox"):
-            raise ArgumentError(f"{_name('center')}: expected 'hull', 'gt' or 'gt_bbox', got {c.center!r}")
+        _check_choice("center", c.center, ("hull", "gt", "gt_bbox"))
         if isinstance(c.margin, bool) or int(c.margin) != c.margin or int(c.margin) < 0:
             raise ArgumentError(f"{_name('margin')}: must be a non-negative integer of pixels, got {c.margin!r}")
         if not 0.0 <= float(c.threshold) <= 1.0:
             raise ArgumentError(f"{_name('threshold')}: must be in [0, 1], got {c.threshold}")
         res_lo, res_hi = HULL_RESOLUTION_RANGE
-        for name, low in (("stride", 1), ("frames_per_shard", 1), ("batch", 1), ("hull_resolution", res_lo)):
-            if getattr(c, name) is None and name == "stride":
+        limits = (("stride", 1), ("frames_per_shard", 1), ("batch", 1), ("hull_resolution", res_lo), ("max_frames", 1))
+        for name, low in limits:
+            if getattr(c, name) is None and name in ("stride", "max_frames"):
                 continue
             if int(getattr(c, name)) < low:
                 raise ArgumentError(f"{_name(name)}: must be >= {low}, got {getattr(c, name)}")
@@ -272,12 +286,8 @@ class ConvertConfig:
             raise ArgumentError(
                 f"{_name('hull_resolution')}: must be {res_lo} to {res_hi} voxels per side, got {c.hull_resolution}"
             )
-        if c.max_frames is not None and int(c.max_frames) < 1:
-            raise ArgumentError(f"{_name('max_frames')}: must be >= 1, got {c.max_frames}")
-        if c.distortion not in ("apply", "ignore"):
-            raise ArgumentError(f"{_name('distortion')}: expected 'apply' or 'ignore', got {c.distortion!r}")
-        if c.hull_statistic not in ("centroid", "bbox"):
-            raise ArgumentError(f"{_name('hull_statistic')}: expected 'centroid' or 'bbox', got {c.hull_statistic!r}")
+        _check_choice("distortion", c.distortion, ("apply", "ignore"))
+        _check_choice("hull_statistic", c.hull_statistic, ("centroid", "bbox"))
         _sh._compression_options(c.compression, c.compression_level)  # ArgumentError if bad
         if c.cameras is not None:
             cams = [int(k) for k in c.cameras]
@@ -424,16 +434,51 @@ def _file_part(sequence: str) -> str:
     return str(sequence).replace(" ", "-")
 
 
+def _label(subject: int, sequence: str) -> str:
+    """How messages and the report name a sequence: ``"S1 walking2"``."""
+    return f"S{subject} {sequence}"
+
+
 def _shard_name(subject: int, sequence: str, part: int) -> str:
-    return f"S{subject}_{_file_part(sequence)}_{part:04d}{_sh.SHARD_SUFFIX}"
+    return f"{_shard_prefix(subject, sequence)}{part:04d}{_sh.SHARD_SUFFIX}"
 
 
 def _shard_prefix(subject: int, sequence: str) -> str:
     return f"S{subject}_{_file_part(sequence)}_"
 
 
+def _part_of(name: str, subject: int, sequence: str) -> int | None:
+    """The part number of ``name`` where it is a shard file name of this sequence
+    (``S1_walking2_0003.h5``: 3), else None (another sequence's ``S1_walking2_extra_0000.h5``
+    included)."""
+    prefix = _shard_prefix(subject, sequence)
+    tail = name[len(prefix) :] if name.startswith(prefix) else ""
+    number = tail[: -len(_sh.SHARD_SUFFIX)] if tail.endswith(_sh.SHARD_SUFFIX) else ""
+    return int(number) if number.isdigit() else None
+
+
+def _entries_of(shards: dict, subject: int, sequence: str) -> dict:
+    """The manifest entries (``{name: entry}``) of this sequence's shards."""
+    return {k: v for k, v in shards.items() if _part_of(k, subject, sequence) is not None}
+
+
+def _unlink_quietly(path: Path) -> None:
+    """Delete ``path``; a file already gone (or that cannot be deleted) is left as it is."""
+    with contextlib.suppress(OSError):
+        path.unlink()
+
+
+def _remove_stale_temps(out: Path, prefix: str) -> None:
+    """Delete the temporaries that killed runs left in ``out`` for names starting with ``prefix``
+    (never those of live processes: :func:`deepfuse._atomic.stale_temps`)."""
+    for t in stale_temps(out, f".{prefix}"):
+        _unlink_quietly(t)
+
+
 #: lock file every run on OUT holds (shared; exclusive for --overwrite)
 RUN_LOCK = ".convert.lock"
+#: the files of OUT that every run makes (besides the shards and the per-sequence locks)
+_OWN_FILES = (_sh.MANIFEST_NAME, _sh.MANIFEST_LOCK, RUN_LOCK)
 
 
 def _lock_path(out: Path, subject: int, sequence: str) -> Path:
@@ -497,7 +542,7 @@ def _sequence_cameras(seq: Any, cams: list[Camera], cam_numbers: list[int]) -> l
             size = tuple(int(v) for v in seq.matte_source(c).size)
             if size != tuple(int(v) for v in mc.image_size):
                 raise FormatError(
-                    f"S{seq.subject} {seq.sequence}: cam{c} mattes are {size[0]}x{size[1]} but the calibration "
+                    f"{_label(seq.subject, seq.sequence)}: cam{c} mattes are {size[0]}x{size[1]} but the calibration "
                     f"says {cam.width}x{cam.height}, which no uniform scale maps to the mattes' size",
                     path,
                 )
@@ -538,7 +583,7 @@ class _MatteBatches:
     def __init__(self, job: _Job, frames: np.ndarray, batch: int) -> None:
         from concurrent.futures import ThreadPoolExecutor
 
-        where = f"S{job.subject} {job.sequence}"
+        where = _label(job.subject, job.sequence)
         assert job.cfg.stride is not None  # fixed for every job: _plan (TotalCapture) or _open_job (Human3.6M)
         self.streams = [_camera_frames(job.seq.matte_source(c), frames, job.cfg.stride, where) for c in job.cam_numbers]
         self.bounds = [(a, min(frames.size, a + batch)) for a in range(0, frames.size, batch)]
@@ -586,7 +631,10 @@ def _visibility(cams: list[Camera], joints: np.ndarray) -> np.ndarray:
     return np.stack([c.pixels(joints)[1] for c in cams], axis=1)
 
 
-_ENTRY_ATTRS = ("subject", "sequence", "part", "num_parts", "frames", "first_frame", "last_frame", "stride")
+#: what a shard entry records of the sequence's plan: a shard whose values differ from the
+#: current plan (the source got longer or shorter, another --max-frames) is converted again
+_PLAN_ATTRS = ("num_parts", "frames", "first_frame", "last_frame", "stride")
+_ENTRY_ATTRS = ("subject", "sequence", "part", *_PLAN_ATTRS)
 
 
 def _entry(attrs: dict, sha: str, nbytes: int, stats: dict, timings: dict, status: str) -> dict:
@@ -710,7 +758,7 @@ def _check_imu(job: _Job) -> float:
     t0 = time.perf_counter()
     rep = doctor.SequenceReport(job.subject, job.sequence)
     doctor.check_imu(rep, seq)
-    tag = f"S{job.subject} {job.sequence}"
+    tag = _label(job.subject, job.sequence)
     failing = [i for i in rep.issues if i.severity == "error" and i.code in IMU_CHECK_CODES]
     for issue in rep.issues:
         if issue not in failing and issue.severity in ("warning", "error"):
@@ -741,8 +789,7 @@ def _done_entries(job: _Job) -> dict:
     with contextlib.suppress(FormatError):
         m = _sh.read_manifest(job.out)
         if m is not None and m.get("config_hash") == job.task["config_hash"]:
-            prefix = _shard_prefix(job.subject, job.sequence)
-            done.update({k: v for k, v in m["shards"].items() if k.startswith(prefix)})
+            done.update(_entries_of(m["shards"], job.subject, job.sequence))
     return done
 
 
@@ -760,9 +807,7 @@ def _resume(job: _Job, emit: Callable[[str, Any], None]) -> tuple[list[dict], li
     for part in range(job.num_parts):
         name = _shard_name(job.subject, job.sequence, part)
         final = job.out / name
-        for t in stale_temps(job.out, f".{name}"):  # left by a killed run
-            with contextlib.suppress(OSError):
-                t.unlink()
+        _remove_stale_temps(job.out, name)
         pf = _part_frames(job, part)
         e = None
         planned = _planned_part(job, part, pf)
@@ -788,8 +833,7 @@ def _resume(job: _Job, emit: Callable[[str, Any], None]) -> tuple[list[dict], li
     for _, name, _ in todo:
         final = job.out / name
         if name in changed:
-            with contextlib.suppress(OSError):
-                final.unlink()
+            _unlink_quietly(final)
         elif final.exists():
             log.warning("%s: existing shard does not match the manifest; converting it again", final)
             final.unlink()
@@ -818,12 +862,8 @@ class _NothingListed(Exception):
     """Internal: OUT has no manifest to remove entries from."""
 
 
-#: what a shard entry records of the sequence's plan: a shard whose values differ from the
-#: current plan (the source got longer or shorter, another --max-frames) is converted again
-_PLAN_ATTRS = ("num_parts", "frames", "first_frame", "last_frame", "stride")
-
-
 def _planned_part(job: _Job, part: int, pf: np.ndarray) -> dict:
+    """The :data:`_PLAN_ATTRS` of part ``part`` (frames ``pf``) as the sequence is planned now."""
     return {"num_parts": job.num_parts, "frames": int(pf.size), "first_frame": int(pf[0]),
             "last_frame": int(pf[-1]), "stride": job.cfg.stride}  # fmt: skip
 
@@ -843,12 +883,8 @@ def _drop_stale_parts(job: _Job, done: dict) -> None:
     names = set(done)
     with contextlib.suppress(OSError):
         names.update(p.name for p in job.out.glob(f"{prefix}*{_sh.SHARD_SUFFIX}"))
-    stale = []
-    for name in sorted(names):
-        tail = name[len(prefix) :] if name.startswith(prefix) else ""
-        number = tail[: -len(_sh.SHARD_SUFFIX)] if tail.endswith(_sh.SHARD_SUFFIX) else ""
-        if number.isdigit() and int(number) >= job.num_parts:
-            stale.append(name)
+    parts = {name: _part_of(name, job.subject, job.sequence) for name in sorted(names)}
+    stale = [name for name, part in parts.items() if part is not None and part >= job.num_parts]
     if not stale:
         return
     log.warning(
@@ -857,13 +893,23 @@ def _drop_stale_parts(job: _Job, done: dict) -> None:
     )  # fmt: skip
     _unlist(job, [name for name in stale if name in done])
     for name in stale:
-        with contextlib.suppress(OSError):
-            (job.out / name).unlink()
+        _unlink_quietly(job.out / name)
         done.pop(name, None)
 
 
 def _convert_sequence(task: dict, emit: Callable[[str, Any], None]) -> list[dict]:
-    """Convert (or skip / adopt) every shard of one sequence. Returns the shard entries."""
+    """Convert (or skip / adopt) every shard of one sequence. Returns the shard entries.
+
+    In a worker process (not the one that made the task) what the sequence logs and prints
+    (log records, Python warnings, lines written to ``sys.stdout`` / ``sys.stderr``) goes to the
+    parent as events (:func:`_console_to_parent`), which prints it above its progress bar."""
+    in_parent = os.getpid() == task.get("parent_pid", os.getpid())
+    with contextlib.nullcontext() if in_parent else _console_to_parent(emit):
+        return _convert_opened(task, emit)
+
+
+def _convert_opened(task: dict, emit: Callable[[str, Any], None]) -> list[dict]:
+    """:func:`_convert_sequence` in the process that runs it."""
     t_open = time.perf_counter()
     job = _open_job(task)
     try:
@@ -893,6 +939,94 @@ def _convert_sequence(task: dict, emit: Callable[[str, Any], None]) -> list[dict
         job.seq.close()
 
 
+class _Lines(io.TextIOBase):
+    """A text stream that hands what is written to it to ``write`` in whole lines (``"...\n"``,
+    several at once where they arrive together); the last unfinished line waits for its newline
+    or for :meth:`finish`. What ``sys.stdout`` / ``sys.stderr`` are while a worker's job runs
+    (``write`` sends the lines to the parent) and while the parent's bar is drawn (``write``
+    prints them above the bar). ``isatty``, ``fileno`` and ``encoding`` are those of ``like``."""
+
+    def __init__(self, write: Callable[[str], None], like: Any) -> None:
+        super().__init__()
+        self._write, self._like = write, like
+        self._partial = ""
+        self._lock = threading.Lock()
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, text: str) -> int:
+        with self._lock:
+            done, newline, self._partial = (self._partial + text).rpartition("\n")
+        if newline:
+            self._write(done + newline)
+        return len(text)
+
+    def finish(self) -> None:
+        """Hand on the unfinished line, ended with a newline."""
+        with self._lock:
+            rest, self._partial = self._partial, ""
+        if rest:
+            self._write(rest + "\n")
+
+    def isatty(self) -> bool:
+        return bool(getattr(self._like, "isatty", lambda: False)())
+
+    def fileno(self) -> int:
+        fileno = getattr(self._like, "fileno", None)
+        if fileno is None:
+            raise io.UnsupportedOperation("fileno")
+        return int(fileno())
+
+    @property
+    def encoding(self) -> str:  # type: ignore[override]  # TextIOBase's is a read-only property too
+        return str(getattr(self._like, "encoding", None) or "utf-8")
+
+
+#: what a worker sends of a log record (with ``msg``, the formatted message and traceback)
+_RECORD_FIELDS = ("name", "levelno", "levelname", "pathname", "filename", "module", "lineno", "funcName",
+                  "created", "msecs", "relativeCreated", "thread", "threadName", "process", "processName")  # fmt: skip
+
+
+class _RecordsToParent(logging.Handler):
+    """A worker's log handler: each record goes to the parent as a ``("log", fields)`` event,
+    its message formatted here (the arguments need not pickle), for the parent's
+    :meth:`_Recorder.event` to hand to its own handlers."""
+
+    def __init__(self, emit: Callable[[str, Any], None]) -> None:
+        super().__init__()
+        self._emit = emit
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            fields = {k: getattr(record, k, None) for k in _RECORD_FIELDS}
+            self._emit("log", dict(fields, msg=self.format(record), args=None))
+        except Exception:
+            self.handleError(record)
+
+
+@contextlib.contextmanager
+def _console_to_parent(emit: Callable[[str, Any], None]) -> Iterator[None]:
+    """In a worker process, while it converts a sequence: its log records (every logger's: the
+    root's handlers are replaced by :class:`_RecordsToParent`) and the lines written to
+    ``sys.stdout`` / ``sys.stderr`` (prints, Python warnings) go to the parent as ``"log"`` and
+    ``("output", (stream name, lines))`` events instead of straight to the terminal, where they
+    would land inside the parent's progress bar. Restored afterwards (a worker runs several
+    sequences)."""
+    root = logging.getLogger()
+    handlers = root.handlers
+    out = _Lines(lambda text: emit("output", ("stdout", text)), sys.stdout)
+    err = _Lines(lambda text: emit("output", ("stderr", text)), sys.stderr)
+    root.handlers = [_RecordsToParent(emit)]
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            yield
+    finally:
+        root.handlers = handlers
+        out.finish()
+        err.finish()
+
+
 def _shard_attrs(job: _Job, part: int, pf: np.ndarray) -> dict:
     return {
         "format": _sh.FORMAT_NAME,
@@ -900,11 +1034,7 @@ def _shard_attrs(job: _Job, part: int, pf: np.ndarray) -> dict:
         "subject": job.subject,
         "sequence": job.sequence,
         "part": part,
-        "num_parts": job.num_parts,
-        "frames": int(pf.size),
-        "first_frame": int(pf[0]),
-        "last_frame": int(pf[-1]),
-        "stride": job.cfg.stride,
+        **_planned_part(job, part, pf),
         "split": sequence_split(job.subject, job.sequence),
         "seen": bool(job.subject in SEEN_SUBJECTS),
         "config_hash": job.task["config_hash"],
@@ -1030,7 +1160,7 @@ def _prepare_output(out: Path) -> None:
     that waited for the run lock comes back here (:func:`_locked_output`), and OUT's own files
     (manifest, lock files) must be files."""
     _checked(check_folder_target, out, _name("out"))
-    for name in (_sh.MANIFEST_NAME, _sh.MANIFEST_LOCK, RUN_LOCK):
+    for name in _OWN_FILES:
         _checked(check_target, out / name, _name("out"))
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -1153,6 +1283,8 @@ class _Recorder:
         #: the task whose failure stopped the run (without keep_going)
         self.stopped: dict | None = None
         self.bar = None
+        #: where the workers' printed lines go (the streams as they were before the bar)
+        self.streams = {"stdout": sys.stdout, "stderr": sys.stderr}
         self._redirect = contextlib.ExitStack()
         if progress:
             from tqdm import tqdm
@@ -1162,30 +1294,57 @@ class _Recorder:
             # total grows sequence by sequence; the postfix says how many sequences are finished
             # (and how many have started) out of all, the honest measure of the whole run.
             self.bar = tqdm(total=0, unit="frame", desc="convert", dynamic_ncols=True, smoothing=0.1, file=sys.stderr)
-            # log lines of this process (warnings of the sequences converted in it) go above the
-            # bar, each on its own line, instead of after the bar's text
+            # while the bar is drawn every line printed goes above it, on its own line, instead of
+            # after the bar's text: log records (of this process, and those the workers send),
+            # Python warnings and prints (sys.stdout / sys.stderr), and the workers' printed lines
             self._redirect.enter_context(logging_redirect_tqdm())
+            for name, redirect in (("stdout", contextlib.redirect_stdout), ("stderr", contextlib.redirect_stderr)):
+                stream = self.streams[name]
+                lines = _Lines(functools.partial(self.write, stream=stream), stream)
+                self._redirect.callback(lines.finish)  # after the stream is restored
+                self._redirect.enter_context(redirect(lines))
         self.sequences_started = self.sequences_done = 0
-        self._postfix()
+        self._show_counts()
 
-    def _postfix(self) -> None:
+    def _show_counts(self) -> None:
+        """The bar's postfix: the sequences finished and running, of all."""
         if self.bar is not None:
             n = len(self.plan.pairs)
             self.bar.set_postfix_str(
-                f"sequences {self.sequences_done}/{n} finished, {self.sequences_started - self.sequences_done} running",
-                refresh=False,
+                f"sequences {self.sequences_done}/{n} finished, {self.sequences_started - self.sequences_done} running"
             )
+
+    def write(self, text: str, stream: Any) -> None:
+        """Print ``text`` (whole lines) to ``stream``; while the bar is drawn, above it: the bar is
+        cleared, the text written and the bar drawn again, under tqdm's lock (which its own
+        redraws and ``tqdm.write`` take), so that no line is ever drawn into the bar's."""
+        if self.bar is None:
+            stream.write(text)
+            stream.flush()
+            return
+        with self.bar.get_lock():
+            self.bar.clear(nolock=True)
+            stream.write(text)
+            stream.flush()
+            self.bar.refresh(nolock=True)
 
     def event(self, task: Any, kind: str, payload: Any) -> None:
         if kind == "planned" and self.bar is not None:
             self.sequences_started += 1
             self.bar.total += int(payload)
-            self._postfix()
-            self.bar.refresh()
+            self._show_counts()
         elif kind == "progress" and self.bar is not None:
             self.bar.update(int(payload[0]))
         elif kind == "shard":
             self.shard(*payload)
+        elif kind == "log":  # a worker's log record: this process's handlers print it
+            record = logging.makeLogRecord(payload)
+            logger = logging.getLogger(record.name)
+            if logger.isEnabledFor(record.levelno):
+                logger.handle(record)
+        elif kind == "output":  # lines a worker printed
+            name, text = payload
+            self.write(text, self.streams.get(name, self.streams["stderr"]))
 
     def shard(self, name: str, e: dict) -> None:
         if self.recorded.get(name) == e["sha256"]:
@@ -1208,41 +1367,41 @@ class _Recorder:
         for e in entries:
             self.shard(_shard_name(e["subject"], e["sequence"], e["part"]), e)
         done = bool(entries) and all(e["status"] != "converted" for e in entries)
-        self.outcomes[f"S{task['subject']} {task['sequence']}"] = "skipped" if done else "converted"
-        self._sequence_finished()
+        self._sequence_finished(task, "skipped" if done else "converted")
 
-    def _sequence_finished(self) -> None:
+    def _sequence_finished(self, task: dict, outcome: str) -> None:
+        self.outcomes[_label(task["subject"], task["sequence"])] = outcome
         self.sequences_done += 1
         self.sequences_started = max(self.sequences_started, self.sequences_done)
-        if self.bar is not None:
-            self._postfix()
-            self.bar.refresh()
+        self._show_counts()
+
+    def _finished(self) -> list[str]:
+        """The sequences finished (converted, or every shard already complete)."""
+        return [n for n, o in self.outcomes.items() if o in ("converted", "skipped")]
 
     def failed(self, task: dict, exc: BaseException) -> None:
         if not self.keep_going:
             self.stopped = task
             raise exc
-        msg = f"S{task['subject']} {task['sequence']}: {type(exc).__name__}: {exc}"
+        msg = f"{_label(task['subject'], task['sequence'])}: {type(exc).__name__}: {exc}"
         log.error("%s", msg, extra=_FAILURE_RECORD)
         self.failures.append(msg)
-        self.outcomes[f"S{task['subject']} {task['sequence']}"] = "failed"
-        self._sequence_finished()
+        self._sequence_finished(task, "failed")
 
     def stop_note(self) -> str | None:
         """What a run stopped by a failing sequence keeps (``"stopped at S1 walking2: 1 of 4
         sequences converted, kept in OUT (a rerun resumes; ...)"``); None when it keeps no shard."""
         if self.stopped is None or not self.shards:
             return None
-        name = f"S{self.stopped['subject']} {self.stopped['sequence']}"
-        done = [o for o in self.outcomes.values() if o in ("converted", "skipped")]
-        skipped = done.count("skipped")
-        what = f"{len(done)} of {_count(len(self.plan.pairs), 'sequence')}"
+        name = _label(self.stopped["subject"], self.stopped["sequence"])
+        finished = self._finished()
+        skipped = sum(self.outcomes[n] == "skipped" for n in finished)
+        what = f"{len(finished)} of {_count(len(self.plan.pairs), 'sequence')}"
         if skipped:
-            what += f" done ({len(done) - skipped} converted, {skipped} already complete)"
+            what += f" done ({len(finished) - skipped} converted, {skipped} already complete)"
         else:
             what += " converted"
-        finished = {n for n, o in self.outcomes.items() if o in ("converted", "skipped")}
-        unfinished = [f"S{e['subject']} {e['sequence']}" for e in self.shards]
+        unfinished = [_label(e["subject"], e["sequence"]) for e in self.shards]
         unfinished = [n for n in unfinished if n not in finished]
         if unfinished:  # the shards the failing sequence (or others still running) completed
             whose = unfinished[0] if len(set(unfinished)) == 1 else "sequences not finished"
@@ -1256,30 +1415,25 @@ class _Recorder:
         converted and 3 shards in all kept in OUT (a rerun resumes)"``); None when it keeps no shard."""
         if not self.shards:
             return None
-        done = sum(o in ("converted", "skipped") for o in self.outcomes.values())
+        done = len(self._finished())
         return (f"interrupted: {done} of {_count(len(self.plan.pairs), 'sequence')} done and "
                 f"{_count(len(self.shards), 'shard')} in all kept in {self.plan.out} (a rerun resumes)")  # fmt: skip
 
     def close(self) -> None:
+        self._redirect.close()  # the streams and log handlers restored, unfinished lines printed
         if self.bar is not None:
             self.bar.close()
-        self._redirect.close()
 
 
 def _tasks(plan: _Plan, manifest: dict, verify: str, threads: int, imu_check: bool = True) -> list[dict]:
     tasks = []
     for s, q in plan.pairs:
-        prefix = _shard_prefix(s, q)
-        done = {
-            k: v
-            for k, v in manifest["shards"].items()
-            if k.startswith(prefix) and k[len(prefix) :].split(".")[0].isdigit()
-        }
+        done = _entries_of(manifest["shards"], s, q)
         tasks.append(
             {"root": str(plan.root), "out": str(plan.out), "subject": s, "sequence": q, "config": asdict(plan.cfg),
              "content": plan.content, "config_hash": plan.config_hash, "done": done, "verify": verify,
              "threads": threads, "calibration": plan.full_config.get("calibration"), "imu_check": imu_check,
-             "no_imu_check": _advice("imu_check", "imu_check=False")}
+             "no_imu_check": _advice("imu_check", "imu_check=False"), "parent_pid": os.getpid()}
         )  # fmt: skip
     return tasks
 
@@ -1287,9 +1441,7 @@ def _tasks(plan: _Plan, manifest: dict, verify: str, threads: int, imu_check: bo
 def _sweep(plan: _Plan) -> None:
     """After an interrupted run: delete the temporaries its (now dead) workers left."""
     for s, q in plan.pairs:
-        for t in stale_temps(plan.out, f".{_shard_prefix(s, q)}"):
-            with contextlib.suppress(OSError):
-                t.unlink()
+        _remove_stale_temps(plan.out, _shard_prefix(s, q))
 
 
 def _report(
@@ -1312,7 +1464,7 @@ def _report(
             timings[k] = timings.get(k, 0.0) + v
     converted = sum(e["frames"] for e in shards if e["status"] == "converted")
     skipped = sum(e["frames"] for e in shards if e["status"] != "converted")
-    names = [f"S{s} {q}" for s, q in plan.pairs]
+    names = [_label(s, q) for s, q in plan.pairs]
     outcomes = outcomes or {}
     return {
         "out": str(plan.out),
@@ -1406,8 +1558,7 @@ def convert(
     t_start = time.perf_counter()
     cfg = (config or ConvertConfig()).validate()
     default_threads = get_num_threads()  # a bad DEEPFUSE_NUM_THREADS fails here, before anything is written
-    if verify not in ("checksum", "size"):
-        raise ArgumentError(f"{_name('verify')}: expected 'checksum' or 'size', got {verify!r}")
+    _check_choice("verify", verify, ("checksum", "size"))
     workers = int(workers)
     if workers < 1:
         raise ArgumentError(f"{_name('workers')}: must be >= 1, got {workers}")
@@ -1432,8 +1583,7 @@ def convert(
                     "to start over (complete shards of this configuration are checked and kept), or delete the file"
                 ) from exc
             for name in replaced:  # another configuration's, no longer listed
-                with contextlib.suppress(OSError):
-                    (plan.out / name).unlink()
+                _unlink_quietly(plan.out / name)
             rec = _Recorder(plan, init, progress, keep_going)
             try:
                 run_tasks(
@@ -1488,7 +1638,7 @@ def _remove_if_empty(plan: _Plan, before: _FolderState) -> None:
     live (the run lock is free); never anything that was there before the run. Best effort: a
     failure to remove leaves the files (they are harmless to a later run)."""
     out = plan.out
-    ours = {_sh.MANIFEST_NAME, _sh.MANIFEST_LOCK, RUN_LOCK} | {_lock_path(out, s, q).name for s, q in plan.pairs}
+    ours = set(_OWN_FILES) | {_lock_path(out, s, q).name for s, q in plan.pairs}
     made = ours - before.names
     if not made or not out.is_dir():
         return
@@ -1510,12 +1660,10 @@ def _remove_if_empty(plan: _Plan, before: _FolderState) -> None:
         return
     if before.top_created is not None:
         with contextlib.suppress(OSError):
-            folder = out
-            while True:
+            for folder in (out, *out.parents):
                 folder.rmdir()  # fails, and stops, at a folder something else was put in
                 if folder == before.top_created:
                     break
-                folder = folder.parent
 
 
 @contextlib.contextmanager
