@@ -1,4 +1,5 @@
-"""Small argument checks shared by the public API (messages name the argument)."""
+"""Small argument checks shared by the public API (messages name the argument), and the naming of
+the Rust core's errors by the index in the caller's array (:func:`caller_named`)."""
 
 from __future__ import annotations
 
@@ -6,12 +7,15 @@ import math
 import numbers
 import operator
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
-from .errors import ArgumentError, DTypeError, NonFiniteError, ShapeError
+from .errors import ArgumentError, DeepfuseError, DTypeError, NonFiniteError, ShapeError
+
+_T = TypeVar("_T")
 
 
 def as_float_array(x: Any, name: str, *, dtype: Any = np.float64) -> np.ndarray:
@@ -290,3 +294,84 @@ def as_index(index: Any, name: str = "index") -> int:
         except TypeError:
             pass
     raise DTypeError(f"{name}: expected an integer (int or numpy integer), got {short_repr(index)}")
+
+
+# --- errors of the Rust core, named by the caller's index --------------------------------------
+# The core sees its array arguments broadcast and flattened to (n, ...) rows, and its errors name
+# a row of that flat array: the ``argument`` (``"q"``), the ``row`` and, for a NaN or infinity,
+# the ``flat_index`` of the bad value (attributes of :class:`~deepfuse.errors.DeepfuseError`).
+# These helpers turn that into the element's index in the array the caller passed: ``q[1, 2]``.
+
+#: An argument's element shape -> the names of its components (others: ``element [i, j]``).
+_COMPONENTS = {(4,): "wxyz", (3,): "xyz"}
+
+
+def caller_index(row: int, lead: tuple[int, ...], own: tuple[int, ...]) -> tuple[int, ...]:
+    """The index, into an argument of leading shape ``own``, of row ``row`` of the flat (n, ...)
+    array the core saw: the argument broadcast to leading shape ``lead`` (``own`` itself where it
+    was not broadcast) and flattened in C order. An axis of size 1 that was broadcast is index 0;
+    leading axes the argument lacks are left out (a (4,) quaternion broadcast to (2, 4, 4) is
+    ``()``). Example: row 5 of ``lead`` (2, 3) is ``(1, 2)`` for ``own`` (2, 3), ``(0, 2)`` for
+    (1, 3) and ``(2,)`` for (3,)."""
+    idx = np.unravel_index(row, lead) if lead else ()
+    idx = idx[len(lead) - len(own) :]
+    return tuple(0 if d == 1 else int(i) for i, d in zip(idx, own))
+
+
+def _index_text(idx: tuple[int, ...]) -> str:
+    """``"[1, 3]"`` for ``(1, 3)``; ``""`` for ``()`` (a single quaternion, vector or matrix)."""
+    return f"[{', '.join(str(i) for i in idx)}]" if idx else ""
+
+
+def caller_renamed(
+    exc: DeepfuseError, args: dict[str, tuple[np.ndarray, tuple[int, ...], tuple[int, ...]]]
+) -> DeepfuseError:
+    """``exc`` (an error of the core, or one made like it, naming a row of a flattened argument by
+    its ``argument``, ``row`` and ``flat_index`` attributes) as a new error of the same class that
+    names the element by its index in the caller's array (:func:`caller_index`): ``"q[1, 2]: is
+    a zero quaternion"``, or ``"q: ..."`` for an argument of one element. A non-finite value
+    (``flat_index`` set) also names its component: ``"q[1, 1]: holds a non-finite value
+    (component y is nan)"`` (``wxyz`` for a (4,) element, ``xyz`` for (3,), ``element [2, 1]``
+    for others, such as a (3, 3) matrix). ``exc`` itself for an error about an argument not in
+    ``args``, or about no row.
+
+    args : name -> ``(a, lead, item)``: the argument as the caller gave it (after conversion to
+    float64, before broadcasting), the leading shape it was broadcast to before flattening and
+    the shape of one element (``(4,)`` a quaternion, ``(3,)`` a vector, ``(3, 3)`` a matrix).
+    The new error has the same ``argument``, ``row`` and ``flat_index`` as ``exc`` (positions in
+    the flat array the core saw) and the ``detail`` of its own message."""
+    name = getattr(exc, "argument", None)
+    if name not in args:
+        return exc
+    a, lead, item = args[name]
+    own = a.shape[: a.ndim - len(item)]
+    flat, row, detail = (getattr(exc, attr, None) for attr in ("flat_index", "row", "detail"))
+    if isinstance(exc, NonFiniteError) and flat is not None:
+        flat_row, within = divmod(int(flat), math.prod(item))
+        idx = caller_index(flat_row, lead, own)
+        comp = tuple(int(i) for i in np.unravel_index(within, item))
+        which = f"component {_COMPONENTS[item][comp[0]]}" if item in _COMPONENTS else f"element {list(comp)}"
+        detail = f"holds a non-finite value ({which} is {float(a[idx + comp])})"
+    elif row is not None and detail is not None:
+        idx = caller_index(int(row), lead, own)
+    else:
+        return exc
+    new = type(exc)(f"{name}{_index_text(idx)}: {detail}")
+    for attr, value in (("argument", name), ("row", row), ("flat_index", flat), ("detail", detail)):
+        setattr(new, attr, value)
+    return new
+
+
+def caller_named(call: Callable[[], _T], **args: tuple[np.ndarray, tuple[int, ...], tuple[int, ...]]) -> _T:
+    """``call()`` (a call of the Rust core on broadcast, flattened arguments), its errors naming
+    the bad element by its index in the caller's arrays: a :class:`~deepfuse.errors.DeepfuseError`
+    about one of ``args`` is raised as :func:`caller_renamed` makes it (``from None``: the core's
+    flat-row message is not shown), any other as it is. ``args``: the arguments' layouts, as for
+    :func:`caller_renamed` (``q=(q, q.shape[:-1], (4,))``)."""
+    try:
+        return call()
+    except DeepfuseError as exc:
+        new = caller_renamed(exc, args)
+        if new is exc:
+            raise
+        raise new from None

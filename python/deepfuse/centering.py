@@ -57,7 +57,7 @@ import numpy as np
 from ._validate import as_finite_float, as_float_array, as_int, check_finite, check_threshold, int_value
 from .errors import ArgumentError, DTypeError, GridError, ShapeError
 from .geometry import Camera, VoxelGrid
-from .volumes import multi_channel_volume_batch
+from .volumes import mcv_batch_named, multi_channel_volume_batch
 
 __all__ = [
     "CENTER_MODES",
@@ -481,12 +481,14 @@ class HullCenterer:
         step: int = 1,
         *,
         reject_full: bool = False,
+        names: Sequence[str] | None = None,
     ) -> list[tuple[np.ndarray, int, bool]]:
         """Hull centroid (3,) world mm, voxel count (0: empty) and whether the hull filled every
-        voxel that can be occupied, per frame. ``reject_full``: such a hull counts as empty."""
+        voxel that can be occupied, per frame. ``reject_full``: such a hull counts as empty.
+        ``names``: what errors call each frame (None: ``mattes[f]``)."""
         frames = [self._decimate(m, step) for m in mattes]
-        fg = multi_channel_volume_batch(
-            frames, self._cameras_at(step), list(grids), self.threshold, num_threads=self.num_threads
+        fg = mcv_batch_named(
+            frames, self._cameras_at(step), list(grids), self.threshold, names, num_threads=self.num_threads
         )
         counts = fg.sum(axis=1, dtype=np.uint8)
         occ = counts >= required  # required broadcasts over frames when (1, R, R, R)
@@ -526,18 +528,23 @@ class HullCenterer:
         return fg[0].sum(axis=0, dtype=np.uint8) >= req[0]
 
     # --- public --------------------------------------------------------------------------------
-    def __call__(self, mattes: Any, previous: Any = None) -> CenterResult:
+    def __call__(self, mattes: Any, previous: Any = None, *, name: str | None = None) -> CenterResult:
         """Centre of one frame. mattes : (K, H, W) or a list of K (H_k, W_k); previous : (3,) mm
-        fallback for an empty hull."""
-        return self.batch([mattes], previous=previous)[0]
+        fallback for an empty hull; name : what errors call the frame, ``name[c]`` its camera c's
+        matte (None, default: ``mattes[0]``, the frame of a batch of one, :meth:`batch`)."""
+        return self.batch([mattes], previous=previous, names=None if name is None else [name])[0]
 
-    def batch(self, mattes: Any, previous: Any = None, *, chain: bool = True) -> list[CenterResult]:
+    def batch(
+        self, mattes: Any, previous: Any = None, *, chain: bool = True, names: Sequence[str] | None = None
+    ) -> list[CenterResult]:
         """Centres of N frames (one voxeliser call per pass for the whole batch).
 
         mattes : (N, K, H, W) array or a sequence of N frames. previous : (3,) mm fallback for an
         empty hull in the first frame; with ``chain`` each later frame falls back to the centre of
         the frame before it (tracking through dropouts), else every frame to ``previous``.
         A frame whose mattes are foreground everywhere falls back as an empty hull does.
+        names : what errors about a frame's mattes call frame f, one name per frame (``names[f][c]``
+        camera c's matte); None (default): ``mattes[f]``, ``mattes[f][c]``.
         """
         if mattes is None or isinstance(mattes, (str, bytes)):
             raise DTypeError(f"mattes: expected (N, K, H, W) mattes or a sequence of N frames, got {mattes!r}")
@@ -554,7 +561,7 @@ class HullCenterer:
         coarse = self.area.grid
         if self._coarse_required is None:
             self._coarse_required = self._required([coarse], self.steps[0])
-        first = self._carve(frames, [coarse] * n, self._coarse_required, self.steps[0], reject_full=True)
+        first = self._carve(frames, [coarse] * n, self._coarse_required, self.steps[0], reject_full=True, names=names)
         centres: list[np.ndarray | None] = [c if k else None for c, k, _ in first]
         counts = [k for _, k, _ in first]
         refined = [False] * n
@@ -568,7 +575,8 @@ class HullCenterer:
                 assert centre is not None  # todo holds the frames with a hull (k > 0), which have a centre
                 grids.append(VoxelGrid(tuple(centre), 0.0, self.refine_resolution, self.refine_voxel_size))
             req = self._required(grids, self.steps[1])
-            fine = self._carve([frames[f] for f in todo], grids, req, self.steps[1])
+            fine = self._carve([frames[f] for f in todo], grids, req, self.steps[1],
+                               names=None if names is None else [names[f] for f in todo])  # fmt: skip
             for f, (fc, k, _) in zip(todo, fine):
                 if k > 0:
                     centres[f], counts[f], refined[f] = fc, k, True
@@ -754,13 +762,14 @@ class CenterTracker:
             raise ArgumentError(f"CenterTracker.mode: expected 'previous' or 'hull', got {self.mode!r}")
         self.reseed_every = as_int(self.reseed_every, "CenterTracker.reseed_every", minimum=0)
 
-    def center(self, mattes: Any) -> np.ndarray:
+    def center(self, mattes: Any, *, name: str | None = None) -> np.ndarray:
         """(3,) float64 world mm: the grid centre for this frame.
 
         mattes : (K, H, W) or a list of K (H_k, W_k) mattes of the frame, as for
         :class:`HullCenterer`; only carved when the hull is used (no usable last estimate, a
         reseed is due, or ``mode="hull"``); the previous centre is the hull's fallback. The
-        :class:`CenterResult` is kept in :attr:`last`."""
+        :class:`CenterResult` is kept in :attr:`last`. name : what the hull's errors call the
+        frame (:meth:`HullCenterer.__call__`; None, default: the centerer's own name)."""
         use_prev = (
             self.mode == "previous"
             and self._estimate is not None
@@ -772,7 +781,8 @@ class CenterTracker:
             self._since_seed += 1
         else:
             fallback = None if self.last is None else self.last.center
-            self.last = self.centerer(mattes, previous=fallback)
+            named = {} if name is None else {"name": name}  # a centerer of another kind may not take it
+            self.last = self.centerer(mattes, previous=fallback, **named)
             self.last.mode = self.mode
             self._since_seed = 0
         return self.last.center

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -35,10 +35,10 @@ from ._argnames import argument_name
 from ._validate import as_float_array, check_finite, is_bool, short_repr
 from .errors import (
     ArgumentError,
-    DeepfuseError,
     DTypeError,
     GridError,
     NonFiniteError,
+    QuaternionError,
     ShapeError,
     UnknownKeyError,
 )
@@ -313,6 +313,19 @@ def voxelise(
     voxeliser : ``"rust"`` (the Rust kernel; a numpy array) or ``"torch"`` (a tensor on ``device``;
     the mattes, numpy arrays or tensors already on the device, must share one image size).
     """
+    return _voxelise(samples, spec, num_threads, voxeliser, device, None)
+
+
+def _voxelise(
+    samples: Sequence[Sample],
+    spec: InputSpec,
+    num_threads: int | None,
+    voxeliser: str,
+    device: Any,
+    names: Sequence[str] | None,
+) -> np.ndarray | torch.Tensor:
+    """:func:`voxelise`, errors about sample f's mattes calling them ``names[f]`` (camera c's
+    matte ``names[f][c]``; None: ``mattes[f]``, ``mattes[f][c]``)."""
     if voxeliser not in ("rust", "torch"):
         raise ArgumentError(f"voxeliser: expected 'rust' or 'torch', got {voxeliser!r}")
     if not samples:
@@ -323,16 +336,16 @@ def voxelise(
             raise ArgumentError(f"voxelise: sample {s.label} needs mattes, cameras and a grid center")
     grids = [spec.grid(s.center, s.yaw) for s in samples]
     if voxeliser == "torch":
-        from .torch_volumes import multi_channel_volume_batch_torch
+        from .torch_volumes import mcv_batch_torch_named
 
         dev = torch.device("cpu" if device is None else device)
         frames = [s.mattes if isinstance(s.mattes, torch.Tensor) else _stack_mattes(s) for s in samples]
         mattes = torch.stack([torch.as_tensor(m).to(dev, non_blocking=True) for m in frames])
-        return multi_channel_volume_batch_torch(mattes, list(cams), grids, spec.threshold)
-    from .volumes import multi_channel_volume_batch
+        return mcv_batch_torch_named(mattes, list(cams), grids, spec.threshold, names)
+    from .volumes import mcv_batch_named
 
-    return multi_channel_volume_batch([s.mattes for s in samples], list(cams), grids, spec.threshold,
-                                      num_threads=num_threads)  # fmt: skip
+    return mcv_batch_named([s.mattes for s in samples], list(cams), grids, spec.threshold, names,
+                           num_threads=num_threads)  # fmt: skip
 
 
 def _stack_mattes(s: Sample) -> np.ndarray:
@@ -681,14 +694,25 @@ class Estimator:
         """(N, K, R, R, R) uint8 volumes of ``samples`` (with mattes and centres) made by
         :attr:`voxeliser` (chosen here on first use when ``"auto"``): an array, or a tensor on
         the device."""
+        return self._make_volumes(samples, None)
+
+    def _make_volumes(self, samples: Sequence[Sample], names: Sequence[str] | None) -> np.ndarray | torch.Tensor:
+        """:meth:`make_volumes`, errors calling sample f's mattes ``names[f]`` (:func:`_voxelise`)."""
+
+        def made(voxeliser: str) -> np.ndarray | torch.Tensor:
+            return _voxelise(samples, self.spec, self.num_threads, voxeliser, self.device, names)
+
         if self.voxeliser == "auto":
-            self.voxeliser = pick_voxeliser(self.device, lambda v: self._sync(voxelise(
-                samples, self.spec, num_threads=self.num_threads, voxeliser=v, device=self.device)))  # fmt: skip
-        return voxelise(samples, self.spec, num_threads=self.num_threads, voxeliser=self.voxeliser, device=self.device)
+            self.voxeliser = pick_voxeliser(self.device, lambda v: self._sync(made(v)))
+        return made(self.voxeliser)
 
     def volumes(self, samples: Sequence[Sample]) -> list[Sample]:
         """The samples with their ``mcv`` from :meth:`make_volumes` and their mattes dropped."""
-        return [s.replace(mcv=v, mattes=None) for s, v in zip(samples, self.make_volumes(samples))]
+        return self._volumes(samples, None)
+
+    def _volumes(self, samples: Sequence[Sample], names: Sequence[str] | None) -> list[Sample]:
+        """:meth:`volumes`, errors calling sample f's mattes ``names[f]`` (:func:`_voxelise`)."""
+        return [s.replace(mcv=v, mattes=None) for s, v in zip(samples, self._make_volumes(samples, names))]
 
     def _sync(self, vol: Any) -> Any:
         if isinstance(vol, torch.Tensor) and vol.device.type == "cuda":
@@ -720,8 +744,7 @@ class Estimator:
         ``bone_quats`` as passed (``bone_quats[4]``, ``bone_quats[2, 4]``)."""
         if self.loaded.config.vision_only:
             return None
-        table = bone_table_or_default(self.spec)
-        bones = len(table)
+        bones = len(bone_table_or_default(self.spec))
         want = (bones, 4) if n is None else (n, bones, 4)
         if bone_quats is None and n == 0:
             return None
@@ -731,8 +754,14 @@ class Estimator:
         if q.shape != want:
             what = f"{bones} IMU bones" + ("" if n is None else f" for {n} frames")
             raise ShapeError(f"bone_quats: expected shape {want} ({what}), got {q.shape}")
-        if not (np.isfinite(q).all() and (q != 0).any(axis=-1).all()):
-            bone_directions_local(q, np.zeros(q.shape[:-2]), table)  # its QuaternionError, indexed as passed
+        bad = ~np.isfinite(q).all(axis=-1) | (q == 0).all(axis=-1)  # (B,) or (n, B): non-finite or zero
+        if bad.any():  # the message of geometry.bone_directions_local, which would refuse them too
+            at = tuple(int(i) for i in np.argwhere(bad)[0])
+            frame = "" if n is None else f", frame {at[0]}"
+            raise QuaternionError(
+                f"bone_quats[{', '.join(map(str, at))}]: {'zero' if np.all(q[at] == 0) else 'non-finite'} quaternion "
+                f"{q[at].tolist()} (IMU bone {at[-1]}{frame}); {int(bad.sum())} bad in all"
+            )
         return q
 
     def _check_frame(self, mattes: Any, name: str) -> None:
@@ -860,29 +889,13 @@ class Estimator:
         """:meth:`__call__` on one frame whose mattes the errors call ``name``."""
         self._check_frame(mattes, name)
         q = self._quats(bone_quats, None)
-        with _frames_named("mattes[0]", name):  # passed on below as a batch of one frame
-            c = self.tracker.center(mattes)
-            q = None if q is None else q[None]
-            out = predict_world(self.loaded, self.volumes(self._samples([mattes], q, c[None])), amp=self.amp,
-                                num_threads=self.num_threads)  # fmt: skip
+        c = self.tracker.center(mattes, name=name)
+        q = None if q is None else q[None]
+        samples = self._volumes(self._samples([mattes], q, c[None]), [name])  # a batch of one frame, named as passed
+        out = predict_world(self.loaded, samples, amp=self.amp, num_threads=self.num_threads)
         self.tracker.update(out["stage2"][0, TC_ROOT])
         res = {"stage1": out["stage1"][0], "stage2": out["stage2"][0], "center": out["centers"][0],
                "confidence": out["confidence"][0]}  # fmt: skip
         if "expected_error" in out:
             res["expected_error"] = out["expected_error"][0]
         return res
-
-
-@contextlib.contextmanager
-def _frames_named(old: str, new: str) -> Iterator[None]:
-    """Within the block, a deepfuse error whose message starts with ``old`` starts with ``new``
-    instead (the same exception, re-raised). :class:`Estimator` passes one frame on as a batch
-    of one, whose checks name it ``mattes[0]`` (``mattes[0][c]``: camera c); the caller passed
-    ``mattes`` (``mattes[c]``) or frame t of its own batch, ``mattes[t]`` (``mattes[t][c]``)."""
-    try:
-        yield
-    except DeepfuseError as exc:
-        msg = exc.args[0] if len(exc.args) == 1 else None
-        if old != new and isinstance(msg, str) and msg.startswith(old):
-            exc.args = (new + msg[len(old) :],)
-        raise

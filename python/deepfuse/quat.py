@@ -18,39 +18,20 @@ component holds it.
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from typing import Any, TypeVar
 
 import numpy as np
 
 from . import _ext
 from ._threads import resolve
-from ._validate import as_float_array, check_finite, check_last_dim, norm_rows, stable_norm
-from .errors import AllocationError, ArgumentError, DeepfuseError, NonFiniteError, QuaternionError, ShapeError
+from ._validate import as_float_array, caller_named, check_finite, check_last_dim, norm_rows, stable_norm
+from .errors import AllocationError, ArgumentError, DeepfuseError, QuaternionError, ShapeError
 
 __all__ = ["multiply", "conjugate", "normalize", "rotate", "to_matrix", "from_matrix", "identity", "from_axis_angle"]
 
 
-_T = TypeVar("_T")
 _E = TypeVar("_E", bound=DeepfuseError)
-
-_COMPONENTS = {(4,): "wxyz", (3,): "xyz"}
-
-
-def _caller_index(row: int, lead: tuple[int, ...], own: tuple[int, ...]) -> tuple[int, ...]:
-    """The index, into an argument of leading shape ``own``, of row ``row`` of the flat (n, ...)
-    array the core saw: the argument broadcast to leading shape ``lead`` (``own`` itself where it
-    was not broadcast) and flattened. An axis of size 1 that was broadcast is index 0; leading
-    axes the argument lacks are left out (a (4,) quaternion broadcast to (2, 4, 4) is ``()``)."""
-    idx = np.unravel_index(row, lead) if lead else ()
-    idx = idx[len(lead) - len(own) :]
-    return tuple(0 if d == 1 else int(i) for i, d in zip(idx, own))
-
-
-def _index_text(idx: tuple[int, ...]) -> str:
-    """``"[1, 3]"`` for ``(1, 3)``; ``""`` for ``()`` (a single quaternion, vector or matrix)."""
-    return f"[{', '.join(str(i) for i in idx)}]" if idx else ""
 
 
 def _core_error(cls: type[_E], argument: str, row: int | None, detail: str) -> _E:
@@ -60,49 +41,6 @@ def _core_error(cls: type[_E], argument: str, row: int | None, detail: str) -> _
     for attr, value in (("argument", argument), ("row", row), ("flat_index", None), ("detail", detail)):
         setattr(exc, attr, value)
     return exc
-
-
-def _renamed(exc: DeepfuseError, args: dict[str, tuple[np.ndarray, tuple[int, ...], tuple[int, ...]]]) -> DeepfuseError:
-    """``exc`` (an error of the core, or of this module, naming a row of a flattened argument by
-    its ``argument``, ``row`` and ``flat_index`` attributes) with the element named by its index
-    in the caller's array; ``exc`` itself for an error about anything else.
-
-    args : name -> ``(a, lead, item)``: the argument as the caller gave it (after conversion to
-    float64, before broadcasting), the leading shape it was broadcast to before flattening and
-    the shape of one element (``(4,)`` a quaternion, ``(3,)`` a vector, ``(3, 3)`` a matrix).
-    The new error has the same ``argument``, ``row`` and ``flat_index`` as ``exc`` (positions in
-    the flat array the core saw) and the ``detail`` of its own message."""
-    name = getattr(exc, "argument", None)
-    if name not in args:
-        return exc
-    a, lead, item = args[name]
-    own = a.shape[: a.ndim - len(item)]
-    flat, row, detail = (getattr(exc, attr, None) for attr in ("flat_index", "row", "detail"))
-    if isinstance(exc, NonFiniteError) and flat is not None:
-        flat_row, within = divmod(int(flat), math.prod(item))
-        idx = _caller_index(flat_row, lead, own)
-        comp = tuple(int(i) for i in np.unravel_index(within, item))
-        which = f"component {_COMPONENTS[item][comp[0]]}" if item in _COMPONENTS else f"element {list(comp)}"
-        detail = f"holds a non-finite value ({which} is {float(a[idx + comp])})"
-    elif row is not None and detail is not None:
-        idx = _caller_index(int(row), lead, own)
-    else:
-        return exc
-    new = type(exc)(f"{name}{_index_text(idx)}: {detail}")
-    for attr, value in (("argument", name), ("row", row), ("flat_index", flat), ("detail", detail)):
-        setattr(new, attr, value)
-    return new
-
-
-def _named(call: Callable[[], _T], **args: tuple[np.ndarray, tuple[int, ...], tuple[int, ...]]) -> _T:
-    """``call()``, its errors naming elements by their index in the caller's arrays (:func:`_renamed`)."""
-    try:
-        return call()
-    except DeepfuseError as exc:
-        new = _renamed(exc, args)
-        if new is exc:
-            raise
-        raise new from None
 
 
 def _quat(q: Any, name: str) -> np.ndarray:
@@ -162,7 +100,7 @@ def multiply(a: Any, b: Any, *, num_threads: int | None = None) -> np.ndarray:
     except ValueError as exc:
         raise ShapeError(f"a, b: shapes {a0.shape} and {b0.shape} do not broadcast") from exc
     lead = a.shape[:-1]
-    return _named(lambda: _multiply(a, b, num_threads), a=(a0, lead, (4,)), b=(b0, lead, (4,)))
+    return caller_named(lambda: _multiply(a, b, num_threads), a=(a0, lead, (4,)), b=(b0, lead, (4,)))
 
 
 def _multiply(a: np.ndarray, b: np.ndarray, num_threads: int | None) -> np.ndarray:
@@ -194,7 +132,7 @@ def conjugate(q: Any) -> np.ndarray:
         other than 4; DTypeError for a non-numeric array.
     """
     q = _quat(q, "q")
-    return _named(lambda: _conjugate(q), q=(q, q.shape[:-1], (4,)))
+    return caller_named(lambda: _conjugate(q), q=(q, q.shape[:-1], (4,)))
 
 
 def _conjugate(q: np.ndarray) -> np.ndarray:
@@ -217,7 +155,7 @@ def normalize(q: Any) -> np.ndarray:
     Tiny non-zero quaternions, whose sum of squares underflows, are divided by their largest
     component first, as the core does for any norm outside ``SAFE_NORM_RANGE``."""
     q = _quat(q, "q")
-    return _named(lambda: _normalize(q), q=(q, q.shape[:-1], (4,)))
+    return caller_named(lambda: _normalize(q), q=(q, q.shape[:-1], (4,)))
 
 
 def _normalize(q: np.ndarray) -> np.ndarray:
@@ -286,7 +224,7 @@ def rotate(q: Any, v: Any, *, num_threads: int | None = None) -> np.ndarray:
     def core(f: np.ndarray) -> np.ndarray:
         return _ext.quat_rotate(f, vb, threads)
 
-    out = _named(lambda: _unit_checked(qb, "q", core), q=(q, shape, (4,)), v=(v, shape, (3,)))
+    out = caller_named(lambda: _unit_checked(qb, "q", core), q=(q, shape, (4,)), v=(v, shape, (3,)))
     return out.reshape(shape + (3,))
 
 
@@ -301,7 +239,7 @@ def to_matrix(q: Any) -> np.ndarray:
         ShapeError for a last axis other than 4; DTypeError for a non-numeric array.
     """
     q = _quat(q, "q")
-    out = _named(lambda: _unit_checked(q.reshape(-1, 4), "q", _ext.quat_to_matrix), q=(q, q.shape[:-1], (4,)))
+    out = caller_named(lambda: _unit_checked(q.reshape(-1, 4), "q", _ext.quat_to_matrix), q=(q, q.shape[:-1], (4,)))
     return out.reshape(q.shape[:-1] + (3, 3))
 
 
@@ -320,7 +258,7 @@ def from_matrix(m: Any) -> np.ndarray:
     m = as_float_array(m, "m")
     if m.ndim < 2 or m.shape[-2:] != (3, 3):
         raise ShapeError(f"m: expected shape (..., 3, 3), got {m.shape}")
-    out = _named(lambda: _ext.quat_from_matrix(m.reshape(-1, 3, 3)), m=(m, m.shape[:-2], (3, 3)))
+    out = caller_named(lambda: _ext.quat_from_matrix(m.reshape(-1, 3, 3)), m=(m, m.shape[:-2], (3, 3)))
     return out.reshape(m.shape[:-2] + (4,))
 
 

@@ -42,6 +42,7 @@ import numpy as np
 import torch
 
 from ._validate import check_threshold
+from ._words import count as _count
 from .errors import ArgumentError, DTypeError, NonFiniteError, ShapeError
 from .geometry import Camera, VoxelGrid, camera_list
 from .packed import uint8_threshold
@@ -162,10 +163,11 @@ def _foreground(mattes: torch.Tensor, threshold: float) -> torch.Tensor:
     return mattes >= threshold
 
 
-def _check_unit(mattes: torch.Tensor, single: bool = False) -> None:
+def _check_unit(mattes: torch.Tensor, names: Sequence[str] | None = None) -> None:
     """Refuse (N, K, H, W) floating ``mattes`` that are not all finite and on [0, 1], by the rule of
     :func:`deepfuse.packed.check_unit_matte`: :class:`NonFiniteError` naming ``mattes[f][k]``
-    (``mattes[k]`` for a ``single`` frame's call) for NaN or infinity, else
+    (``names[f][k]`` given the frames' ``names``: ``mattes[k]`` for a single frame's call, whose
+    names are ``["mattes"]``) for NaN or infinity, else
     :class:`ArgumentError` with the range found (a 0-255 matte stored as floats would otherwise be
     thresholded as if on [0, 1]). One reduction on the device (``aminmax``, which propagates NaN:
     no bool copy of the mattes) and one read of its two values, the only host sync here; the
@@ -175,7 +177,7 @@ def _check_unit(mattes: torch.Tensor, single: bool = False) -> None:
     lo, hi = (float(v) for v in torch.stack(torch.aminmax(mattes)).tolist())
     if 0.0 <= lo and hi <= 1.0:
         return
-    name = (lambda f, k: f"mattes[{k}]") if single else (lambda f, k: f"mattes[{f}][{k}]")
+    name = (lambda f, k: f"mattes[{f}][{k}]") if names is None else (lambda f, k: f"{names[f]}[{k}]")
     if not (math.isfinite(lo) and math.isfinite(hi)):
         f, k = (int(i) for i in torch.nonzero(~torch.isfinite(mattes).flatten(2).all(dim=2))[0])
         raise NonFiniteError(f"{name(f, k)}: holds NaN or infinity")
@@ -198,19 +200,44 @@ def multi_channel_volume_batch_torch(
         one resolution R. threshold : foreground iff value >= threshold on the [0, 1] scale.
     Returns (N, K, R, R, R) uint8 in {0, 1} on ``mattes.device``, indexed ``[frame, camera, i, j, k]``.
     """
+    return mcv_batch_torch_named(mattes, cameras, grids, threshold, None)
+
+
+def mcv_batch_torch_named(
+    mattes: torch.Tensor,
+    cameras: Sequence[Camera],
+    grids: VoxelGrid | Sequence[VoxelGrid],
+    threshold: float,
+    names: Sequence[str] | None,
+) -> torch.Tensor:
+    """:func:`multi_channel_volume_batch_torch`, a floating matte's errors calling camera k's
+    matte of frame f ``names[f][k]`` (``names`` None: ``mattes[f][k]``), as
+    :func:`deepfuse.volumes.mcv_batch_named` does for the Rust kernel (for
+    :class:`~deepfuse.Estimator`, which passes one frame on as a batch of one). Not public (not
+    in ``__all__``); ``names`` holds one name per frame."""
     if not isinstance(mattes, torch.Tensor):
         raise DTypeError(f"mattes: expected a torch.Tensor, got {type(mattes).__name__}")
-    return _batch_torch(mattes, camera_list(cameras), grids, threshold, single=False)
+    return _batch_torch(mattes, camera_list(cameras), grids, threshold, single=False, names=names)
 
 
-def _batch_torch(mattes: torch.Tensor, cams: list[Camera], grids: Any, threshold: float, single: bool) -> torch.Tensor:
+def _batch_torch(
+    mattes: torch.Tensor,
+    cams: list[Camera],
+    grids: Any,
+    threshold: float,
+    single: bool,
+    names: Sequence[str] | None = None,
+) -> torch.Tensor:
     """:func:`multi_channel_volume_batch_torch` of (N, K, H, W) ``mattes``; ``single``: the call is
-    :func:`multi_channel_volume_torch`'s (N = 1), whose errors name ``mattes[k]`` and (K, H, W)."""
+    :func:`multi_channel_volume_torch`'s (N = 1), whose errors name ``mattes[k]`` and (K, H, W);
+    ``names``: what a floating matte's errors call each frame (:func:`_check_unit`)."""
     if mattes.ndim != 4 or mattes.shape[1] != len(cams):
         shape = tuple(mattes.shape[1:]) if single else tuple(mattes.shape)
         want = f"({len(cams)}, H, W)" if single else f"(N, {len(cams)}, H, W)"
         raise ShapeError(f"mattes: expected {want}, got shape {shape}")
     n, k, h, w = mattes.shape
+    if names is not None and len(names) != n:
+        raise ArgumentError(f"names: {_count(len(names), 'name')} for {_count(n, 'frame')} of mattes")
     for c in cams:
         if (c.width, c.height) != (w, h):
             raise ShapeError(f"mattes: (H, W) = ({h}, {w}) does not match camera {c.name!r} image_size {c.image_size}")
@@ -225,7 +252,7 @@ def _batch_torch(mattes: torch.Tensor, cams: list[Camera], grids: Any, threshold
     thr = check_threshold(threshold)
     r = gl[0].resolution if gl else 0
     dev = mattes.device
-    _check_unit(mattes, single)
+    _check_unit(mattes, ["mattes"] if single else names)
     fg = _foreground(mattes, thr).reshape(n, k, h * w)
     pnp = _camera_params(cams)
     params = torch.as_tensor(pnp, device=dev)

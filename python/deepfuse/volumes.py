@@ -35,7 +35,7 @@ import numpy as np
 
 from . import _ext
 from ._threads import resolve
-from ._validate import as_float_array, check_last_dim, check_threshold, float_value, is_bool, short_repr
+from ._validate import as_float_array, caller_named, check_last_dim, check_threshold, float_value, is_bool, short_repr
 from ._words import count as _count
 from .errors import ArgumentError, DTypeError, GridError, ShapeError
 from .geometry import Camera, VoxelGrid, camera_list
@@ -48,7 +48,6 @@ from .packed import (
     uint8_threshold,
     unpack_matte,
 )
-from .quat import _named  # errors of the core named by the caller's index
 
 __all__ = [
     "multi_channel_volume",
@@ -201,6 +200,24 @@ def multi_channel_volume_batch(
         AllocationError for an output too large for memory. Errors name the matte
         ``mattes[f][c]`` (frame f, camera c).
     """
+    return mcv_batch_named(mattes, cameras, grids, threshold, None, num_threads=num_threads, method=method)
+
+
+def mcv_batch_named(
+    mattes: Any,
+    cameras: Sequence[Camera],
+    grids: VoxelGrid | Sequence[VoxelGrid],
+    threshold: float,
+    names: Sequence[str] | None,
+    *,
+    num_threads: int | None = None,
+    method: str = "culled",
+) -> np.ndarray:
+    """:func:`multi_channel_volume_batch`, its errors calling frame f ``names[f]`` and its camera
+    c's matte ``names[f][c]`` (``names`` None: ``mattes[f]`` and ``mattes[f][c]``), for a caller
+    that passes on frames its own caller named otherwise: :class:`~deepfuse.Estimator` passes
+    the one frame of a call, ``mattes`` (``mattes[c]``), or frame t of its batch, ``mattes[t]``,
+    on as a batch of one. Not public (not in ``__all__``); ``names`` holds one name per frame."""
     _check_method(method)
     cams = camera_list(cameras)
     packed = pack_cameras(cams)
@@ -213,7 +230,11 @@ def multi_channel_volume_batch(
         frames = list(mattes)
     else:
         raise _not_a_sequence(mattes, "mattes", "an array or a list of frames")
-    return _mcv_frames(frames, cams, packed, thr, grids, num_threads, method, single=False)
+    if names is None:
+        names = [f"mattes[{f}]" for f in range(len(frames))]
+    elif len(names) != len(frames):
+        raise ArgumentError(f"names: {_count(len(names), 'name')} for {_count(len(frames), 'frame')} of mattes")
+    return _mcv_frames(frames, cams, packed, thr, grids, num_threads, method, names)
 
 
 def _mcv_frames(
@@ -224,20 +245,21 @@ def _mcv_frames(
     grids: Any,
     num_threads: int | None,
     method: str,
-    single: bool,
+    names: Sequence[str],
 ) -> np.ndarray:
     """The volumes of :func:`multi_channel_volume_batch` of N ``frames`` (each a (K, H, W) array or
     a list of K mattes), once ``method``, the cameras (``packed``: :func:`pack_cameras`) and the
-    threshold ``thr`` are checked. ``single``: the one frame of :func:`multi_channel_volume`,
-    whose mattes the messages call ``mattes[c]`` (else ``mattes[f][c]``, f the frame)."""
+    threshold ``thr`` are checked. The messages call frame f ``names[f]`` and its camera c's
+    matte ``names[f][c]``: ``mattes[f]``, ``mattes[f][c]`` for a batch, ``mattes``, ``mattes[c]``
+    for the one frame of :func:`multi_channel_volume`."""
     k = len(cams)
     n = len(frames)
     gl = _grid_list(grids, n)
     flat: list[np.ndarray] = []
     thresholds: list[int] = []
     for f, frame in enumerate(frames):
-        for c, m in enumerate(_frame_list(frame, "mattes" if single else f"mattes[{f}]", k)):
-            arr, t = _binary_matte(m, f"mattes[{c}]" if single else f"mattes[{f}][{c}]", cams[c], thr)
+        for c, m in enumerate(_frame_list(frame, names[f], k)):
+            arr, t = _binary_matte(m, f"{names[f]}[{c}]", cams[c], thr)
             flat.append(arr)
             thresholds.append(t)
     if n == 0:
@@ -276,7 +298,7 @@ def multi_channel_volume(
     frame = _frame_list(mattes, "mattes", len(cams))
     _check_method(method)
     thr = _check_threshold(threshold)
-    return _mcv_frames([frame], cams, packed, thr, grid, num_threads, method, single=True)[0]
+    return _mcv_frames([frame], cams, packed, thr, grid, num_threads, method, ["mattes"])[0]
 
 
 def _packed_frames(frames: Any, cams: list[Camera], single: bool = False) -> list[list[PackedMatte]]:
@@ -486,7 +508,7 @@ def bone_cylinders(
     rad = _mm(radius, "radius")
     ml = None if max_length is None else _mm(max_length, "max_length")
     lead = shape[:-1]
-    out = _named(lambda: _ext.bone_cylinders(sb, db, grid.packed(), rad, ml, resolve(num_threads)),
-                 starts=(s, lead, (3,)), directions=(d, lead, (3,)))  # fmt: skip
+    out = caller_named(lambda: _ext.bone_cylinders(sb, db, grid.packed(), rad, ml, resolve(num_threads)),
+                       starts=(s, lead, (3,)), directions=(d, lead, (3,)))  # fmt: skip
     r = grid.resolution
     return out.reshape(shape[:-1] + (r, r, r))
