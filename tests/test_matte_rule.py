@@ -84,7 +84,8 @@ def test_a_list_of_a_uint8_matte_is_refused_not_read_unscaled():
     assert isinstance(e.value, DeepfuseError)
     with pytest.raises(ArgumentError, match=r"matte: an integer matte of dtype int64"):
         pack_matte(soft[0].tolist(), 0.5)
-    with pytest.raises(ArgumentError, match=r"mattes: an integer matte of dtype torch.int64"):
+    with pytest.raises(ArgumentError, match=r"mattes\[0\]: an integer matte of dtype int64 must hold only 0 and 1 "
+                                            r"\(a mask\), got values 0\.\.100"):  # fmt: skip
         multi_channel_volume_torch(torch.tensor(np.stack(soft), dtype=torch.int64), CAMS, GRID, 0.5)
 
 

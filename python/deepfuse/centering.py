@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -55,9 +56,11 @@ from typing import Any
 import numpy as np
 
 from ._validate import as_finite_float, as_float_array, as_int, check_finite, check_threshold, int_value
+from ._words import count as _count
 from .errors import ArgumentError, DTypeError, GridError, ShapeError
 from .geometry import Camera, VoxelGrid
-from .volumes import mcv_batch_named, multi_channel_volume_batch
+from .packed import check_mask_values, check_unit_matte
+from .volumes import _frame_list, _matte_array, mcv_batch_named, multi_channel_volume_batch
 
 __all__ = [
     "CENTER_MODES",
@@ -307,6 +310,51 @@ def _decimated_camera(c: Camera, step: int) -> Camera:
     return Camera(K, c.R, c.t, c.dist, c.dist_model, size, c.name)
 
 
+def _is_tensor(x: Any) -> bool:
+    """Whether ``x`` is a torch tensor, without importing torch: none exists before torch is."""
+    torch = sys.modules.get("torch")
+    return torch is not None and isinstance(x, torch.Tensor)
+
+
+def _tensor_array(t: Any, name: str) -> np.ndarray:
+    """A torch tensor on any device as a numpy array on the host (a view of a CPU tensor, else a
+    copy): the Rust hull reads numpy. bfloat16, which numpy lacks, becomes float32 (every value
+    exactly). A dtype numpy cannot hold at all raises :class:`DTypeError` naming ``name``."""
+    torch = sys.modules["torch"]
+    t = t.detach()
+    if t.dtype == torch.bfloat16:
+        t = t.cpu().float()
+    try:
+        return t.numpy(force=True)
+    except (TypeError, RuntimeError) as exc:
+        raise DTypeError(f"{name}: a tensor of dtype {t.dtype} cannot be read as a matte ({exc})") from exc
+
+
+def _host_frame(frame: Any, name: str) -> Any:
+    """One frame's mattes, torch tensors (the (K, H, W) frame or its K mattes) made numpy arrays;
+    anything else as it is (the voxeliser checks it)."""
+    if _is_tensor(frame):
+        return _tensor_array(frame, name)
+    if isinstance(frame, (list, tuple)) and any(_is_tensor(m) for m in frame):
+        return [_tensor_array(m, f"{name}[{c}]") if _is_tensor(m) else m for c, m in enumerate(frame)]
+    return frame
+
+
+def _checked_matte(m: Any, name: str, cam: Camera) -> np.ndarray:
+    """One matte as an array, refused as the voxeliser refuses it (errors naming ``name``): not
+    2-D or not ``cam``'s image size (:class:`ShapeError`), NaN or infinity (:class:`NonFiniteError`
+    with its row and column) or floats off [0, 1], an integer matte other than a 0/1 mask
+    (:class:`ArgumentError`). uint8 and bool mattes hold no bad value (nothing read); other
+    dtypes keep theirs through decimation, which the voxeliser refuses by name."""
+    a = _matte_array(m, name, cam)
+    if a.dtype != np.uint8 and a.dtype != np.bool_:
+        if np.issubdtype(a.dtype, np.floating):
+            check_unit_matte(a, name)
+        elif np.issubdtype(a.dtype, np.integer):
+            check_mask_values(a, name)
+    return a
+
+
 class HullCenterer:
     """Grid centres from mattes: centroid of a coarse visual hull (see the module docstring).
 
@@ -332,6 +380,14 @@ class HullCenterer:
         step that keeps a voxel about 3 pixels wide; 1 for low-resolution mattes). The coarse
         pass does not need full-resolution images, and small images stay in the CPU cache.
     num_threads : worker threads of the voxeliser (None: the process default).
+
+    A frame's mattes are a (K, H, W) array or torch tensor or a list of K (H_k, W_k) arrays or
+    tensors, each of its camera's image size (uint8 0-255, bool, floats on [0, 1] or a 0/1
+    integer mask, as for :func:`~deepfuse.multi_channel_volume`); a tensor on any device is
+    copied to the host (the hull runs on the CPU; torch is not imported for numpy input).
+    Decimated or not, they are refused as the voxeliser refuses them: any NaN or value off
+    [0, 1] (the error names the matte and the row and column in it as passed), a shape other
+    than the camera's.
 
     The object is reusable and picklable; the coarse grid's "seen" counts are computed once.
     Settings are checked here (ArgumentError / GridError naming the parameter): counts must be
@@ -446,7 +502,30 @@ class HullCenterer:
             self._ones[step] = [np.full((c.height, c.width), 255, dtype=np.uint8) for c in self._cameras_at(step)]
         return self._ones[step]
 
+    def _frames(self, mattes: Sequence[Any], names: Sequence[str], step: int) -> list[Any]:
+        """The N frames ready to carve with the first pass's decimation ``step``: torch tensors
+        made numpy arrays and, for ``step`` > 1, every matte checked at full resolution as the
+        voxeliser checks it (:func:`_checked_matte`), so that errors name ``names[f][c]`` and
+        the place in the matte the caller passed. The decimated mattes hold every step-th
+        pixel only: checked there, a NaN's row and column would be the decimated ones, a NaN or
+        an out-of-range value between the samples would pass (the plain voxeliser refuses it),
+        and the shape compared would be the decimated one (a matte one pixel too wide can
+        decimate to the camera's decimated size). With ``step`` 1 the voxeliser sees the mattes
+        themselves, and a refine pass runs only on frames the first pass has read whole."""
+        k = len(self.cameras)
+        out = []
+        for f, frame in enumerate(mattes):
+            frame = _host_frame(frame, names[f])
+            if step > 1:
+                items = _frame_list(frame, names[f], k)
+                frame = [
+                    _checked_matte(m, f"{names[f]}[{c}]", cam) for c, (m, cam) in enumerate(zip(items, self.cameras))
+                ]
+            out.append(frame)
+        return out
+
     def _decimate(self, frame: Any, step: int) -> Any:
+        """Every ``step``-th pixel from ``step // 2`` of each matte of a frame from :meth:`_frames`."""
         if step == 1:
             return frame
         o = step // 2
@@ -516,20 +595,23 @@ class HullCenterer:
 
     def hull(self, mattes: Any, grid: VoxelGrid | None = None) -> np.ndarray:
         """(R, R, R) bool occupied voxels of one frame's hull on ``grid`` (default the coarse
-        area grid), before the largest-component step. mattes: (K, H, W) or K (H_k, W_k)."""
+        area grid), before the largest-component step. mattes: (K, H, W) or K (H_k, W_k) arrays or
+        tensors (see the class docstring); errors call them ``mattes[0]``, as :meth:`__call__`."""
         if grid is not None and not isinstance(grid, VoxelGrid):
             raise DTypeError(f"grid: expected a deepfuse.VoxelGrid or None, got {type(grid).__name__}")
         g = self.area.grid if grid is None else grid
         step = self.steps[0] if grid is None else 1
+        frame = self._frames([mattes], ["mattes[0]"], step)[0]  # named as the frame of a batch of one
         req = self._required([g], step)
         fg = multi_channel_volume_batch(
-            [self._decimate(mattes, step)], self._cameras_at(step), g, self.threshold, num_threads=self.num_threads
+            [self._decimate(frame, step)], self._cameras_at(step), g, self.threshold, num_threads=self.num_threads
         )
         return fg[0].sum(axis=0, dtype=np.uint8) >= req[0]
 
     # --- public --------------------------------------------------------------------------------
     def __call__(self, mattes: Any, previous: Any = None, *, name: str | None = None) -> CenterResult:
-        """Centre of one frame. mattes : (K, H, W) or a list of K (H_k, W_k); previous : (3,) mm
+        """Centre of one frame. mattes : (K, H, W) or a list of K (H_k, W_k), arrays or torch
+        tensors (see the class docstring); previous : (3,) mm
         fallback for an empty hull; name : what errors call the frame, ``name[c]`` its camera c's
         matte (None, default: ``mattes[0]``, the frame of a batch of one, :meth:`batch`)."""
         return self.batch([mattes], previous=previous, names=None if name is None else [name])[0]
@@ -539,7 +621,8 @@ class HullCenterer:
     ) -> list[CenterResult]:
         """Centres of N frames (one voxeliser call per pass for the whole batch).
 
-        mattes : (N, K, H, W) array or a sequence of N frames. previous : (3,) mm fallback for an
+        mattes : (N, K, H, W) array or tensor, or a sequence of N frames (each as for
+        :meth:`__call__`). previous : (3,) mm fallback for an
         empty hull in the first frame; with ``chain`` each later frame falls back to the centre of
         the frame before it (tracking through dropouts), else every frame to ``previous``.
         A frame whose mattes are foreground everywhere falls back as an empty hull does.
@@ -548,6 +631,8 @@ class HullCenterer:
         """
         if mattes is None or isinstance(mattes, (str, bytes)):
             raise DTypeError(f"mattes: expected (N, K, H, W) mattes or a sequence of N frames, got {mattes!r}")
+        if _is_tensor(mattes):  # (N, K, H, W) on any device: one copy to the host
+            mattes = _tensor_array(mattes, "mattes")
         try:
             frames = list(mattes)
         except TypeError:
@@ -556,8 +641,13 @@ class HullCenterer:
             ) from None
         prev = None if previous is None else _point(previous, "previous")
         n = len(frames)
+        if names is None:  # frame f of the batch, in every pass (a refine pass sees some frames only)
+            names = [f"mattes[{f}]" for f in range(n)]
+        elif len(names) != n:
+            raise ArgumentError(f"names: {_count(len(names), 'name')} for {_count(n, 'frame')} of mattes")
         if n == 0:
             return []
+        frames = self._frames(frames, names, self.steps[0])
         coarse = self.area.grid
         if self._coarse_required is None:
             self._coarse_required = self._required([coarse], self.steps[0])
@@ -575,8 +665,7 @@ class HullCenterer:
                 assert centre is not None  # todo holds the frames with a hull (k > 0), which have a centre
                 grids.append(VoxelGrid(tuple(centre), 0.0, self.refine_resolution, self.refine_voxel_size))
             req = self._required(grids, self.steps[1])
-            fine = self._carve([frames[f] for f in todo], grids, req, self.steps[1],
-                               names=None if names is None else [names[f] for f in todo])  # fmt: skip
+            fine = self._carve([frames[f] for f in todo], grids, req, self.steps[1], names=[names[f] for f in todo])
             for f, (fc, k, _) in zip(todo, fine):
                 if k > 0:
                     centres[f], counts[f], refined[f] = fc, k, True
@@ -765,8 +854,8 @@ class CenterTracker:
     def center(self, mattes: Any, *, name: str | None = None) -> np.ndarray:
         """(3,) float64 world mm: the grid centre for this frame.
 
-        mattes : (K, H, W) or a list of K (H_k, W_k) mattes of the frame, as for
-        :class:`HullCenterer`; only carved when the hull is used (no usable last estimate, a
+        mattes : (K, H, W) or a list of K (H_k, W_k) mattes of the frame, numpy arrays or torch
+        tensors on any device, as for :class:`HullCenterer`; only carved when the hull is used (no usable last estimate, a
         reseed is due, or ``mode="hull"``); the previous centre is the hull's fallback. The
         :class:`CenterResult` is kept in :attr:`last`. name : what the hull's errors call the
         frame (:meth:`HullCenterer.__call__`; None, default: the centerer's own name)."""

@@ -10,8 +10,10 @@ it agrees with the Rust kernel except, possibly, for a voxel whose centre projec
 1e-9 px of a pixel boundary: the per-camera affine coefficients are formed here in numpy,
 whose rounding can differ from the Rust core's in the last bit. tests/test_torch_volumes.py
 checks the agreement. Bad input raises what the Rust path raises: a floating matte holding NaN
-or infinity :class:`~deepfuse.errors.NonFiniteError` naming ``mattes[frame][camera]``. That
-check is one min/max reduction over the mattes on their device per call, for floating mattes
+or infinity :class:`~deepfuse.errors.NonFiniteError` naming ``mattes[frame][camera]``
+(``mattes[camera]`` for one frame), one off [0, 1] or an integer matte that is no 0/1 mask
+:class:`~deepfuse.errors.ArgumentError` naming it so, with its own range. The
+float check is one min/max reduction over the mattes on their device per call, for floating mattes
 only (uint8 and bool mattes, the usual live input, skip it); the one device-to-host read of its
 result replaces a read of the camera models this function used to make (they now come from the
 host copy), so a call waits for the device no more often than before.
@@ -141,10 +143,18 @@ def _float_threshold(threshold: float, dtype: torch.dtype, device: torch.device)
     return t.to(device)
 
 
-def _foreground(mattes: torch.Tensor, threshold: float) -> torch.Tensor:
-    """(..., H, W) bool foreground of mattes on the [0, 1] scale, by the rule of
+def _matte_name(names: Sequence[str] | None, f: int, k: int) -> str:
+    """What errors call camera k's matte of frame f: ``names[f][k]`` (``names`` None:
+    ``mattes[f][k]``; a single frame's call passes ``["mattes"]``: ``mattes[k]``)."""
+    return f"mattes[{f}][{k}]" if names is None else f"{names[f]}[{k}]"
+
+
+def _foreground(mattes: torch.Tensor, threshold: float, names: Sequence[str] | None = None) -> torch.Tensor:
+    """(N, K, H, W) bool foreground of mattes on the [0, 1] scale, by the rule of
     :func:`deepfuse.packed.foreground`: uint8 / 255, bool as it is, floats compared exactly,
-    other integers only as 0/1 masks (one ``aminmax`` and a read of it, for those only)."""
+    other integers only as 0/1 masks (one ``aminmax`` and a read of it, for those only; a matte
+    with other values raises :class:`ArgumentError` naming it as :func:`_matte_name` does, with
+    its own range, as the Rust path does)."""
     if mattes.dtype == torch.bool:
         return mattes if threshold > 0 else torch.ones_like(mattes)
     if mattes.dtype == torch.uint8:
@@ -155,10 +165,13 @@ def _foreground(mattes: torch.Tensor, threshold: float) -> torch.Tensor:
         raise DTypeError(f"mattes: expected a real or bool tensor, got {mattes.dtype}")
     if mattes.numel():
         lo, hi = (int(v) for v in torch.stack(torch.aminmax(mattes)).tolist())
-        if lo < 0 or hi > 1:
+        if lo < 0 or hi > 1:  # the first bad matte, in frame then camera order, and its own range
+            f, k = (int(i) for i in torch.nonzero(((mattes < 0) | (mattes > 1)).flatten(2).any(dim=2))[0])
+            lo, hi = (int(v) for v in torch.stack(torch.aminmax(mattes[f, k])).tolist())
             raise ArgumentError(
-                f"mattes: an integer matte of dtype {mattes.dtype} must hold only 0 and 1 (a mask), got values "
-                f"{lo}..{hi}; pass uint8 for a 0-255 matte or floats on [0, 1]"
+                f"{_matte_name(names, f, k)}: an integer matte of dtype {str(mattes.dtype).removeprefix('torch.')} "
+                f"must hold only 0 and 1 (a mask), got values {lo}..{hi}; pass uint8 for a 0-255 matte or floats "
+                "on [0, 1]"
             )
     return mattes >= threshold
 
@@ -177,14 +190,13 @@ def _check_unit(mattes: torch.Tensor, names: Sequence[str] | None = None) -> Non
     lo, hi = (float(v) for v in torch.stack(torch.aminmax(mattes)).tolist())
     if 0.0 <= lo and hi <= 1.0:
         return
-    name = (lambda f, k: f"mattes[{f}][{k}]") if names is None else (lambda f, k: f"{names[f]}[{k}]")
     if not (math.isfinite(lo) and math.isfinite(hi)):
         f, k = (int(i) for i in torch.nonzero(~torch.isfinite(mattes).flatten(2).all(dim=2))[0])
-        raise NonFiniteError(f"{name(f, k)}: holds NaN or infinity")
+        raise NonFiniteError(f"{_matte_name(names, f, k)}: holds NaN or infinity")
     f, k = (int(i) for i in torch.nonzero(((mattes < 0) | (mattes > 1)).flatten(2).any(dim=2))[0])
     one = mattes[f, k]
     raise ArgumentError(
-        f"{name(f, k)}: a floating-point matte must lie on [0, 1], got values in [{float(one.min()):g}, "
+        f"{_matte_name(names, f, k)}: a floating-point matte must lie on [0, 1], got values in [{float(one.min()):g}, "
         f"{float(one.max()):g}] (dtype {str(mattes.dtype).removeprefix('torch.')}); divide a 0-255 matte by 255, "
         "or pass it as uint8"
     )
@@ -210,7 +222,7 @@ def mcv_batch_torch_named(
     threshold: float,
     names: Sequence[str] | None,
 ) -> torch.Tensor:
-    """:func:`multi_channel_volume_batch_torch`, a floating matte's errors calling camera k's
+    """:func:`multi_channel_volume_batch_torch`, a matte's value errors calling camera k's
     matte of frame f ``names[f][k]`` (``names`` None: ``mattes[f][k]``), as
     :func:`deepfuse.volumes.mcv_batch_named` does for the Rust kernel (for
     :class:`~deepfuse.Estimator`, which passes one frame on as a batch of one). Not public (not
@@ -230,7 +242,7 @@ def _batch_torch(
 ) -> torch.Tensor:
     """:func:`multi_channel_volume_batch_torch` of (N, K, H, W) ``mattes``; ``single``: the call is
     :func:`multi_channel_volume_torch`'s (N = 1), whose errors name ``mattes[k]`` and (K, H, W);
-    ``names``: what a floating matte's errors call each frame (:func:`_check_unit`)."""
+    ``names``: what a matte's value errors call each frame (:func:`_check_unit`, :func:`_foreground`)."""
     if mattes.ndim != 4 or mattes.shape[1] != len(cams):
         shape = tuple(mattes.shape[1:]) if single else tuple(mattes.shape)
         want = f"({len(cams)}, H, W)" if single else f"(N, {len(cams)}, H, W)"
@@ -252,8 +264,9 @@ def _batch_torch(
     thr = check_threshold(threshold)
     r = gl[0].resolution if gl else 0
     dev = mattes.device
-    _check_unit(mattes, ["mattes"] if single else names)
-    fg = _foreground(mattes, thr).reshape(n, k, h * w)
+    named = ["mattes"] if single else names
+    _check_unit(mattes, named)
+    fg = _foreground(mattes, thr, named).reshape(n, k, h * w)
     pnp = _camera_params(cams)
     params = torch.as_tensor(pnp, device=dev)
     out = torch.zeros((n, k, r * r * r), dtype=torch.uint8, device=dev)
