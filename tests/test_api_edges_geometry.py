@@ -65,7 +65,7 @@ def test_bone_directions_local_refuses_a_non_finite_or_zero_table_row():
 
 def test_bone_directions_local_with_a_valid_table_matches_scipy():
     rng = np.random.default_rng(7)
-    q = random_unit(rng, 13) * rng.uniform(0.5, 2.0, (13, 1))  # normalised inside
+    q = random_unit(rng, 13) * rng.uniform(0.9991, 1.0009, (13, 1))  # within 1e-3 of unit: normalised inside
     table = rng.normal(size=(13, 3))
     table /= np.linalg.norm(table, axis=1, keepdims=True)
     got = geometry.bone_directions_local(q, 0.4, table.tolist())  # a list table too
@@ -77,7 +77,7 @@ def test_bone_directions_local_with_a_valid_table_matches_scipy():
 
 def test_bone_directions_local_shape_mismatch_is_a_shape_error():
     with pytest.raises(ShapeError, match=r"^bone_quats, yaw: leading shapes \(4,\) and \(3,\) do not broadcast"):
-        geometry.bone_directions_local(np.ones((4, 13, 4)), np.zeros(3))  # before: numpy's einsum ValueError
+        geometry.bone_directions_local(np.full((4, 13, 4), 0.5), np.zeros(3))  # before: numpy's einsum ValueError
 
 
 def test_bone_directions_local_broadcasting_yaw_still_works():
@@ -226,7 +226,7 @@ def test_bone_orientation_takes_tiny_imu_quaternions():
     got = imu.bone_orientation(tiny, q_ref, q_calib)  # before: "q_imu: is a zero quaternion (or ...)"
     want = to_scipy(np.broadcast_to(q_ref, (13, 4))) * to_scipy(q_imu) * to_scipy(q_calib).inv()
     np.testing.assert_allclose(canon(got / 1e-170), canon(np.roll(want.as_quat(), 1, axis=-1)), atol=1e-12)
-    np.testing.assert_allclose(geometry.bone_directions_local(got, 0.2),
+    np.testing.assert_allclose(geometry.bone_directions_local(quat.normalize(got), 0.2),  # got is no unit quaternion
                                geometry.bone_directions_local(imu.bone_orientation(q_imu, q_ref, q_calib), 0.2),
                                atol=1e-12)  # fmt: skip
     with pytest.raises(QuaternionError, match=r"^q_imu\[3\]: is a zero quaternion, not an orientation"):

@@ -6,6 +6,7 @@ imaginary part or a silently wrong result; valid input keeps its exact result.""
 from __future__ import annotations
 
 import json
+import re
 import warnings
 
 import numpy as np
@@ -199,16 +200,20 @@ def test_pack_matte_refuses_what_the_kernel_refuses(bad, cls):
 
 @pytest.mark.parametrize("scale", [1e155, 1e300, 1e-170, 1e-300, 5e-324 * 1e10])
 def test_bone_directions_local_scales_before_the_norm(scale):
-    q = np.tile([1.0, 1.0, 0, 0], (13, 1))
-    ref = geometry.bone_directions_local(q, 0.3)
-    got = geometry.bone_directions_local(q * scale, 0.3)
-    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(geometry.bone_directions_local(q * scale, 0.0)[0], [0, 1, 0], atol=1e-15)
+    """Huge and tiny quaternions are no unit quaternions (they were normalised until the design's
+    unit-norm rule was applied): refused with their norm, computed scaled first (not inf or 0)."""
+    q = np.tile([1.0, 1.0, 0, 0], (13, 1)) / np.sqrt(2.0)
+    np.testing.assert_allclose(geometry.bone_directions_local(q, 0.0)[0], [0, 1, 0], atol=1e-15)
+    with pytest.raises(QuaternionError, match=r"^bone_quats\[0\]: quaternion .* has norm (\S+), expected a unit") as e:
+        geometry.bone_directions_local(q * scale, 0.3)
+    norm = float(re.search(r"has norm (\S+),", str(e.value)).group(1))
+    assert abs(norm - scale) <= 1e-5 * scale and str(e.value).endswith("; 13 bad in all")
 
 
 def test_bone_directions_local_normal_values_bit_identical():
     rng = np.random.default_rng(3)
-    q = rng.normal(size=(50, 13, 4)) * rng.uniform(0.5, 2.0, size=(50, 13, 1))
+    q = rng.normal(size=(50, 13, 4))
+    q *= rng.uniform(0.9991, 1.0009, size=(50, 13, 1)) / np.linalg.norm(q, axis=-1, keepdims=True)  # unit to 1e-3
     yaw = rng.uniform(-3, 3, 50)
     o = skeleton.IMU_BONE_DIRECTION
     qn = q / np.linalg.norm(q, axis=-1, keepdims=True)  # the computation before the fix
@@ -220,8 +225,11 @@ def test_bone_directions_local_normal_values_bit_identical():
 
 def test_bone_directions_local_messages():
     q = Q_ID.copy()
-    q[4] = [1e-170, 1e-170, 0, 0]  # tiny but finite: fine
-    geometry.bone_directions_local(q, 0.0)
+    q[4] = [1e-170, 1e-170, 0, 0]  # tiny but finite: no unit quaternion
+    with pytest.raises(
+        QuaternionError, match=r"^bone_quats\[4\]: quaternion .* has norm 1.41421e-170, expected a unit"
+    ):
+        geometry.bone_directions_local(q, 0.0)
     q[4] = 0.0
     with pytest.raises(QuaternionError, match=r"^bone_quats\[4\]: zero quaternion"):
         geometry.bone_directions_local(q, 0.0)
@@ -231,11 +239,13 @@ def test_bone_directions_local_messages():
 
 
 def test_estimator_huge_quaternions_are_not_the_identity(net, spec):
+    """Huge quaternions are refused with their norm (not taken for the identity, nor normalised)."""
     est = Estimator(LoadedModel(net, spec), _cams(2), center="hull", device="cpu")
     m = [_matte(), _matte()]
-    q = np.tile([1.0, 1.0, 0, 0], (13, 1))
+    q = np.tile([1.0, 1.0, 0, 0], (13, 1)) / np.sqrt(2.0)
     ref = est(m, q)["stage2"]
-    np.testing.assert_allclose(est(m, q * 1e300)["stage2"], ref, atol=1e-3)
+    with pytest.raises(QuaternionError, match=r"^bone_quats\[0\]: quaternion .* has norm 1e\+300, expected a unit"):
+        est(m, q * 1e300)
     assert not np.allclose(est(m, Q_ID)["stage2"], ref, atol=1e-3)
 
 
@@ -591,14 +601,19 @@ def test_any_junk_raises_a_deepfuse_error(junk):
             _raises_deepfuse(fn)
 
 
-@given(scale=st.floats(1e-300, 1e300), q=st.lists(st.floats(-1, 1), min_size=4, max_size=4))
-def test_bone_directions_are_scale_invariant(scale, q):
+@given(scale=st.floats(1e-300, 1e300), near=st.floats(-0.999e-3, 0.999e-3),
+       q=st.lists(st.floats(-1, 1), min_size=4, max_size=4))  # fmt: skip
+def test_bone_directions_are_scale_invariant(scale, near, q):
+    """Within 1e-3 of unit norm the scale does not matter; further off it is refused."""
     q = np.asarray(q)
     if np.abs(q).max() < 1e-3:
         return
-    qq = np.tile(q, (13, 1))
-    np.testing.assert_allclose(geometry.bone_directions_local(qq * scale, 0.5), geometry.bone_directions_local(qq, 0.5),
-                               atol=1e-12)  # fmt: skip
+    qq = np.tile(q / np.linalg.norm(q), (13, 1))
+    np.testing.assert_allclose(geometry.bone_directions_local(qq * (1 + near), 0.5),
+                               geometry.bone_directions_local(qq, 0.5), atol=1e-12)  # fmt: skip
+    if abs(scale - 1) > 1.001e-3:
+        with pytest.raises(QuaternionError, match="expected a unit quaternion"):
+            geometry.bone_directions_local(qq * scale, 0.5)
 
 
 def test_json_roundtrip_still_works(tmp_path):

@@ -5,7 +5,7 @@
    every path that checks their values: the hull that centres the grid, the Rust voxeliser and
    the torch one. The frame is passed on as a batch of one, whose checks used to say
    ``mattes[0][c]`` until a rewrite of the message afterwards; the name is now passed down.
-2. It names a zero or non-finite IMU quaternion ``bone_quats[b]`` / ``bone_quats[t, b]`` (the
+2. It names a zero, non-finite or non-unit IMU quaternion ``bone_quats[b]`` / ``bone_quats[t, b]`` (the
    message of :func:`deepfuse.geometry.bone_directions_local`, which it used to call only for
    that error), with the number of bad ones.
 3. The helpers that rename an error of the Rust core, which names a row of the flat array it
@@ -144,18 +144,18 @@ def test_a_bad_quaternion_of_a_batch_is_named_by_frame_and_bone(model, cams):
     assert _error(est.predict_batch, [m, m], qs) == (QuaternionError, want)
 
 
-def test_tiny_and_unnormalised_quaternions_are_taken(model, cams):
-    """Only zero and non-finite quaternions are refused: a tiny one (sum of squares underflowing
-    to 0) or one far from unit norm is a rotation, normalised, as :func:`bone_directions_local`
-    takes it."""
+def test_tiny_and_unnormalised_quaternions_are_refused_naming_their_norm(model, cams):
+    """A tiny quaternion (sum of squares underflowing to 0) or one far from unit norm is no unit
+    quaternion: refused with its norm, as :func:`bone_directions_local` refuses it (they were
+    taken, normalised, until the design's unit-norm rule was applied; tests/test_quat_norm_rule.py)."""
     est = df.Estimator(model, cams, center="hull", device="cpu")
     m = _mattes()
     q = Q.copy()
     q[4] = [1e-170, 0.0, 0.0, 0.0]
     q[5] = [0.0, 0.0, 3e5, 0.0]
-    got = est(m, q)["stage2"]
-    want = est(m, np.where(np.arange(13)[:, None] == 5, [0.0, 0.0, 1.0, 0.0], Q))["stage2"]
-    np.testing.assert_array_equal(got, want)
+    want = ("bone_quats[4]: quaternion [1e-170, 0.0, 0.0, 0.0] has norm 1e-170, expected a unit quaternion: norm 1 "
+            "to within 0.001 (IMU bone 4); 2 bad in all")  # fmt: skip
+    assert _error(est, m, q) == (QuaternionError, want)
 
 
 def test_the_hull_and_the_voxelisers_take_the_frames_names():

@@ -48,13 +48,18 @@ def test_import_hygiene():
         df.no_such_name  # noqa: B018
 
 
+def _unit(q: np.ndarray) -> np.ndarray:
+    """``q`` normalised along the last axis: unit quaternions, as the model input requires."""
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
 def _samples(n: int = 5, seed: int = 0) -> list[Sample]:
     rng = np.random.default_rng(seed)
     out = []
     for t in range(n):
         centre = rng.normal(size=3) * 300 + [0, 0, 900]
         out.append(Sample(1 + t % 2, "walking2", t, mcv=(rng.random((8, 32, 32, 32)) > 0.7).astype(np.uint8),
-                          bone_quats=rng.normal(size=(13, 4)), joints=centre + rng.normal(size=(21, 3)) * 300,
+                          bone_quats=_unit(rng.normal(size=(13, 4))), joints=centre + rng.normal(size=(21, 3)) * 300,
                           center=centre, yaw=[0.0, np.pi / 2, np.pi, -np.pi / 2, 0.0][t % 5], partial=t == 3,
                           seen=True))  # fmt: skip
     return out
@@ -211,6 +216,7 @@ def _estimator(path, **kw):
     cams = [random_camera(rng, size=(40, 30), name=f"cam{k}") for k in range(8)]
     frames = [(rng.random((8, 30, 40)) > 0.5).astype(np.uint8) for _ in range(3)]
     q = rng.normal(size=(3, 13, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)  # unit quaternions (the design's rule)
     centers = rng.normal(size=(3, 3)) * 100 + [0, 0, 1000]
     return df.Estimator(path, cams, device="cpu", **kw), frames, q, centers
 
@@ -245,8 +251,10 @@ def test_estimator_quaternions_are_normalised_and_bad_ones_named(weights):
     _, path = weights
     est, frames, q, centers = _estimator(path, center="hull")
     a = est.predict_batch(frames, q, centers)
-    b = est.predict_batch(frames, q * 5.0, centers)  # IMU output off unit norm: normalised
+    b = est.predict_batch(frames, q * 1.0009, centers)  # within 1e-3 of unit norm: normalised
     np.testing.assert_allclose(a["stage2"], b["stage2"], atol=1e-4)
+    with pytest.raises(df.QuaternionError, match=r"^bone_quats\[0, 0\]: quaternion .* has norm 5, expected a unit"):
+        est.predict_batch(frames, q * 5.0, centers)  # further off: refused, not normalised
     bad = q.copy()
     bad[2, 4] = 0.0
     with pytest.raises(df.QuaternionError, match=r"bone_quats\[2, 4\]: zero quaternion .*IMU bone 4, frame 2"):

@@ -35,15 +35,24 @@ INTERNAL = {
 }
 
 
-def _bare_raises() -> set[tuple[str, str, str]]:
-    """(file, builtin, message start) of every ``raise ValueError(...)`` / ``raise TypeError(...)``."""
+#: raises of a bare ``KeyError`` / ``IndexError`` left as they are: not reachable with user input
+#: (file, exception, message start)
+INTERNAL_LOOKUPS = {
+    # a private helper of the generator, called with the event kinds of its own schedule
+    ("synth/motion.py", "KeyError", "kind"),
+}
+
+
+def _bare_raises(builtins: tuple[str, ...] = ("ValueError", "TypeError")) -> set[tuple[str, str, str]]:
+    """(file, builtin, message start) of every ``raise ValueError(...)`` / ``raise TypeError(...)``
+    (or of the ``builtins`` given)."""
     found = set()
     for path in sorted(PACKAGE.rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             if not (isinstance(node, ast.Raise) and isinstance(node.exc, ast.Call)):
                 continue
             func = node.exc.func
-            if isinstance(func, ast.Name) and func.id in ("ValueError", "TypeError"):
+            if isinstance(func, ast.Name) and func.id in builtins:
                 arg = node.exc.args[0] if node.exc.args else None
                 text = ast.unparse(arg) if arg is not None else ""
                 found.add((path.relative_to(PACKAGE).as_posix(), func.id, text.strip("f'\"")))
@@ -60,6 +69,21 @@ def test_no_bare_builtin_errors_reach_the_caller():
     # the allowance names raises that exist: a stale entry would hide nothing and mean nothing
     for f, e, m in INTERNAL:
         assert any(f == a and e == b and c.startswith(m) for a, b, c in _bare_raises()), (f, e, m)
+
+
+def test_no_bare_lookup_errors_reach_the_caller():
+    """A missing sequence, camera or report raises UnknownKeyError (a KeyError), a frame out of
+    range FrameIndexError (an IndexError): library errors that ``except KeyError`` / ``except
+    IndexError`` (and iteration by ``__getitem__``) still catch."""
+    found = _bare_raises(("KeyError", "IndexError"))
+    left = {
+        (f, e, m) for f, e, m in found if not any(f == a and e == b and m.startswith(c) for a, b, c in INTERNAL_LOOKUPS)
+    }
+    assert not left, "raise deepfuse.errors.UnknownKeyError / FrameIndexError instead:\n" + "\n".join(
+        map(str, sorted(left))
+    )
+    for f, e, m in INTERNAL_LOOKUPS:
+        assert any(f == a and e == b and c.startswith(m) for a, b, c in found), (f, e, m)
 
 
 @pytest.mark.parametrize(

@@ -140,9 +140,10 @@ def test_frame_functions_broadcast_over_batches():
 def test_bone_directions_local_matches_scipy():
     rng = np.random.default_rng(1)
     q = rng.normal(size=(4, 13, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
     yaw = rng.uniform(-3, 3, 4)
     table = np.array(skeleton.IMU_BONE_DIRECTION)
-    got = G.bone_directions_local(q * 3.0, yaw, table)  # non-unit quaternions are normalised
+    got = G.bone_directions_local(q * 1.0009, yaw, table)  # within 1e-3 of unit: normalised
     for n in range(4):
         world = Rotation.from_quat(q[n][:, [1, 2, 3, 0]]).apply(table)  # scipy is x, y, z, w
         np.testing.assert_allclose(got[n], Rotation.from_euler("z", yaw[n]).inv().apply(world), atol=1e-9)

@@ -25,17 +25,22 @@ from __future__ import annotations
 from . import errors, imu, quat, skeleton
 from ._threads import get_num_threads, set_num_threads
 from .errors import (
+    AllocationError,
     ArgumentError,
     CameraError,
     DeepfuseError,
     DTypeError,
+    EmptySelectionError,
     FormatError,
+    FrameIndexError,
     GridError,
+    InternalError,
     MissingInputError,
     NonFiniteError,
     OutputPathError,
     QuaternionError,
     ShapeError,
+    UnknownKeyError,
 )
 from .geometry import Camera, VoxelGrid
 from .packed import PackedMatte, pack_matte, unpack_matte
@@ -100,4 +105,9 @@ __all__ = [
     "FormatError",
     "MissingInputError",
     "OutputPathError",
+    "EmptySelectionError",
+    "UnknownKeyError",
+    "FrameIndexError",
+    "AllocationError",
+    "InternalError",
 ]

@@ -13,7 +13,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from .errors import ArgumentError, DeepfuseError, DTypeError, NonFiniteError, ShapeError
+from .errors import ArgumentError, DeepfuseError, DTypeError, NonFiniteError, QuaternionError, ShapeError
 
 _T = TypeVar("_T")
 
@@ -282,6 +282,74 @@ def stable_norm(x: np.ndarray) -> np.ndarray:
             scaled = np.where(m > 0, m * np.linalg.norm(x[odd] / m[:, None], axis=-1), 0.0)
         n[odd] = np.where(np.isfinite(m), scaled, m)  # m is NaN or inf there: the norm itself
     return n
+
+
+#: Largest ``| |q| - 1 |`` of a quaternion taken for a unit one (and used normalised): 1e-3, the
+#: Rust core's ``UNIT_TOLERANCE`` for :func:`deepfuse.quat.rotate` / :func:`~deepfuse.quat.to_matrix`.
+#: Enough for values printed with 4 decimals (a norm off 1 by at most ~1e-4); a quaternion further
+#: off is an error (:class:`~deepfuse.errors.QuaternionError`), never normalised: the dataset
+#: readers, :func:`deepfuse.geometry.bone_directions_local` and :class:`deepfuse.Estimator` use it.
+UNIT_QUAT_TOLERANCE = 1e-3
+
+#: :func:`quat_faults` codes: a usable quaternion, one holding NaN or infinity, an all-zero one,
+#: one whose norm is off 1 by more than :data:`UNIT_QUAT_TOLERANCE`.
+QUAT_OK, QUAT_NON_FINITE, QUAT_ZERO, QUAT_NON_UNIT = 0, 1, 2, 3
+
+
+def quat_faults(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(fault, norm)`` of float (..., 4) quaternions ``q``: int8 fault codes of shape
+    ``q.shape[:-1]`` (:data:`QUAT_OK`, :data:`QUAT_NON_FINITE`, :data:`QUAT_ZERO` for four zero
+    components, -0.0 included, or :data:`QUAT_NON_UNIT` for a norm off 1 by more than
+    :data:`UNIT_QUAT_TOLERANCE`, a tiny or a huge one included) and the norms
+    (:func:`stable_norm`: exactly ``np.linalg.norm(q, axis=-1)`` for the usable ones; 0 where
+    non-finite)."""
+    finite = np.isfinite(q).all(axis=-1)
+    norm = stable_norm(np.where(finite[..., None], q, 0.0))
+    fault = np.full(q.shape[:-1], QUAT_OK, dtype=np.int8)
+    fault[np.abs(norm - 1.0) > UNIT_QUAT_TOLERANCE] = QUAT_NON_UNIT
+    fault[finite & (norm == 0)] = QUAT_ZERO  # only four zero components give a norm of 0
+    fault[~finite] = QUAT_NON_FINITE
+    return fault, norm
+
+
+def quat_fault_text(q: np.ndarray, fault: int, norm: float, zero: str = "zero") -> str:
+    """What is wrong with the one quaternion ``q`` (4,) of :func:`quat_faults` code ``fault`` and
+    norm ``norm``: ``"non-finite quaternion [nan, 0.0, 0.0, 1.0]"``, ``"zero quaternion [0.0,
+    0.0, 0.0, 0.0]"`` (``zero`` names the zero kind: the readers say ``"zero-norm"``) or
+    ``"quaternion [2.0, 0.0, 0.0, 0.0] has norm 2, expected a unit quaternion: norm 1 to within
+    0.001"``."""
+    values = np.asarray(q).tolist()
+    if fault == QUAT_NON_FINITE:
+        return f"non-finite quaternion {values}"
+    if fault == QUAT_ZERO:
+        return f"{zero} quaternion {values}"
+    return (
+        f"quaternion {values} has norm {float(norm):.6g}, expected a unit quaternion: "
+        f"norm 1 to within {UNIT_QUAT_TOLERANCE:g}"
+    )
+
+
+def unit_bone_quats(q: np.ndarray, name: str = "bone_quats") -> np.ndarray:
+    """Float (..., B, 4) IMU bone orientations ``q`` normalised (``q / |q|``), each checked to be a
+    unit quaternion to within :data:`UNIT_QUAT_TOLERANCE`; else :class:`~deepfuse.errors.QuaternionError`
+    naming the first bad one in C order by its index, its IMU bone (the last index) and, for a
+    (N, B, 4) array, its frame, with the number of bad ones::
+
+        bone_quats[2, 4]: zero quaternion [0.0, 0.0, 0.0, 0.0] (IMU bone 4, frame 2); 1 bad in all
+        bone_quats[3]: quaternion [2.0, 0.0, 0.0, 0.0] has norm 2, expected a unit quaternion: norm 1 to
+            within 0.001 (IMU bone 3); 1 bad in all
+
+    The message of :func:`deepfuse.geometry.bone_directions_local` and :class:`deepfuse.Estimator`."""
+    fault, norm = quat_faults(q)
+    bad = fault != QUAT_OK
+    if np.any(bad):
+        at = tuple(int(i) for i in np.argwhere(bad)[0])
+        frame = f", frame {at[0]}" if len(at) == 2 else ""
+        raise QuaternionError(
+            f"{name}{_index_text(at)}: {quat_fault_text(q[at], int(fault[at]), float(norm[at]))} "
+            f"(IMU bone {at[-1]}{frame}); {int(bad.sum())} bad in all"
+        )
+    return q / norm[..., None]
 
 
 def as_index(index: Any, name: str = "index") -> int:

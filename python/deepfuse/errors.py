@@ -2,10 +2,12 @@
 
 Every error the library raises on bad input is a subclass of :class:`DeepfuseError` and also of
 the matching builtin (``ValueError`` or ``TypeError``), so ``except ValueError`` keeps working.
-A lookup by an unknown name (a method, joint set or metric that a result table does not hold)
-raises :class:`UnknownKeyError`, which is also a ``KeyError``. An output path that this file
-system does not take (a folder where a file is wanted, a file where a folder is wanted, a place
-that cannot be written) raises :class:`OutputPathError`, an :class:`ArgumentError` that is also
+A lookup by an unknown name (a method, joint set or metric that a result table does not hold, a
+sequence or camera a dataset does not have) raises :class:`UnknownKeyError`, which is also a
+``KeyError``; a frame number outside a sequence, matte source or dataset raises
+:class:`FrameIndexError`, also an ``IndexError``. An output path that this file system does not
+take (a folder where a file is wanted, a file where a folder is wanted, a place that cannot be
+written) raises :class:`OutputPathError`, an :class:`ArgumentError` that is also
 an ``OSError``: the command line exits 1 for it (the command failed), 2 only for an argument that
 is wrong on any machine (:func:`deepfuse.cli.exit_status`).
 The Rust core raises these same classes (looked up here by name), so a caller never sees a raw
@@ -30,6 +32,7 @@ __all__ = [
     "MissingInputError",
     "OutputPathError",
     "UnknownKeyError",
+    "FrameIndexError",
     "AllocationError",
     "InternalError",
 ]
@@ -127,7 +130,9 @@ class OutputPathError(ArgumentError, OSError):
 
 class UnknownKeyError(DeepfuseError, KeyError):
     """A lookup by a key that does not exist (an unknown method, joint set, metric, breakdown or
-    group of a result table). The message names the level and lists the keys that do exist.
+    group of a result table; a sequence, camera or sequence report a dataset or doctor report
+    does not have). The message names what was looked up and, for a result table, lists the keys
+    that do exist.
 
     Also a ``KeyError``, so ``except KeyError`` keeps working; unlike a plain ``KeyError`` its
     ``str()`` is the message itself, not the message in quotes.
@@ -135,6 +140,15 @@ class UnknownKeyError(DeepfuseError, KeyError):
 
     def __str__(self) -> str:
         return str(self.args[0]) if len(self.args) == 1 else super().__str__()
+
+
+class FrameIndexError(DeepfuseError, IndexError):
+    """A frame number (or start frame) outside the frames a sequence, matte source or dataset
+    holds. The message names the source and the valid range (``frame 12 out of range [0, 10)``).
+
+    Also an ``IndexError``, so ``except IndexError`` and iteration by ``__getitem__`` until an
+    ``IndexError`` keep working.
+    """
 
 
 class AllocationError(DeepfuseError, MemoryError):

@@ -27,10 +27,10 @@ from ._validate import (
     float_value,
     float_vector,
     int_value,
-    norm_rows,
     short_repr,
+    unit_bone_quats,
 )
-from .errors import ArgumentError, CameraError, DTypeError, GridError, NonFiniteError, QuaternionError, ShapeError
+from .errors import ArgumentError, CameraError, DTypeError, GridError, NonFiniteError, ShapeError
 
 __all__ = [
     "Camera",
@@ -429,8 +429,9 @@ def bone_directions_local(bone_quats: Any, yaw: Any, table: Any = None) -> np.nd
     bone_quats : (..., B, 4) w-first global bone orientations (bone frame -> world).
     yaw : (...) radians, the grid's yaw. table : (B, 3) unit ``o_b`` in each bone's own frame
     (default :data:`deepfuse.skeleton.IMU_BONE_DIRECTION`). Returns (..., B, 3) float64.
-    Non-unit quaternions are normalised (IMU output drifts off unit norm); a zero or non-finite
-    one raises :class:`~deepfuse.errors.QuaternionError` (a ``ValueError``) naming its index;
+    Quaternions must be unit to within :data:`~deepfuse._validate.UNIT_QUAT_TOLERANCE` (1e-3:
+    4-decimal file values pass) and are used normalised; a zero, non-finite or non-unit one raises
+    :class:`~deepfuse.errors.QuaternionError` (a ``ValueError``) naming its index (``bone_quats[t, b]``);
     wrong shapes (also leading shapes of ``bone_quats`` and ``yaw`` that do not broadcast)
     :class:`ShapeError`. A ``table`` row that is non-finite raises
     :class:`~deepfuse.errors.NonFiniteError`, a zero row :class:`~deepfuse.errors.ArgumentError`,
@@ -447,15 +448,7 @@ def bone_directions_local(bone_quats: Any, yaw: Any, table: Any = None) -> np.nd
         b = q.shape[-2]
         raise ShapeError(f"table: expected shape ({b}, 3) for {b} bone{'' if b == 1 else 's'}, got {o.shape}")
     _check_table(table, o)
-    qs, n = norm_rows(q)  # scaled first where |q| would overflow or underflow; 0 only for a zero q
-    bad = ~np.all(np.isfinite(q), axis=-1) | (n[..., 0] == 0)
-    if np.any(bad):
-        at = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise QuaternionError(
-            f"bone_quats[{', '.join(map(str, at))}]: {'zero' if np.all(q[at] == 0) else 'non-finite'} quaternion "
-            f"{q[at].tolist()} (IMU bone {at[-1]}{f', frame {at[0]}' if len(at) == 2 else ''}); {int(bad.sum())} bad in all"
-        )
-    q = qs / n
+    q = unit_bone_quats(q)  # refuses zero, non-finite and non-unit ones, naming bone_quats[t, b]
     w, v = q[..., :1], q[..., 1:]
     # rotate o_b by q: o + 2w (v x o) + 2 v x (v x o)
     t = 2.0 * np.cross(v, o)

@@ -32,13 +32,12 @@ import numpy as np
 import torch
 
 from ._argnames import argument_name
-from ._validate import as_float_array, check_finite, is_bool, short_repr
+from ._validate import as_float_array, check_finite, is_bool, short_repr, unit_bone_quats
 from .errors import (
     ArgumentError,
     DTypeError,
     GridError,
     NonFiniteError,
-    QuaternionError,
     ShapeError,
     UnknownKeyError,
 )
@@ -627,8 +626,10 @@ class Estimator:
     arrays, each of its camera's image size (uint8 0-255, bool, or float in [0, 1]; foreground
     at or above the weights' matte threshold, ``spec.threshold``, 0.5 = uint8 128), and
     ``bone_quats``, (B, 4) w-first global IMU bone orientations (bone frame -> world; B = 13 for
-    the TotalCapture table) in the weights' IMU order. Quaternions need not be unit (each is
-    normalised, as IMU output drifts off unit norm). Vision-only models ignore ``bone_quats``
+    the TotalCapture table) in the weights' IMU order. Quaternions must be unit to within 1e-3
+    (values printed with 4 decimals pass; each is used normalised); one further off is a
+    :class:`~deepfuse.errors.QuaternionError`, as a zero or non-finite one is (normalise drifting
+    IMU output first: :func:`deepfuse.quat.normalize`). Vision-only models ignore ``bone_quats``
     (None is accepted). Outputs are float64 numpy arrays in the world frame, millimetres
     (docs/conventions.md: +z up): see :meth:`__call__` and :meth:`predict_batch`.
 
@@ -740,8 +741,9 @@ class Estimator:
     def _quats(self, bone_quats: Any, n: int | None) -> np.ndarray | None:
         """``bone_quats`` as float64 (B, 4) (``n`` None) or (n, B, 4); None for a vision-only
         model. Raises ShapeError naming the expected shape (IMU count B from the bone table) and
-        QuaternionError naming the first zero or non-finite quaternion by its index in
-        ``bone_quats`` as passed (``bone_quats[4]``, ``bone_quats[2, 4]``)."""
+        QuaternionError naming the first zero, non-finite or non-unit quaternion (norm off 1 by
+        more than 1e-3) by its index in ``bone_quats`` as passed (``bone_quats[4]``,
+        ``bone_quats[2, 4]``; :func:`deepfuse._validate.unit_bone_quats`)."""
         if self.loaded.config.vision_only:
             return None
         bones = len(bone_table_or_default(self.spec))
@@ -754,14 +756,7 @@ class Estimator:
         if q.shape != want:
             what = f"{bones} IMU bones" + ("" if n is None else f" for {n} frames")
             raise ShapeError(f"bone_quats: expected shape {want} ({what}), got {q.shape}")
-        bad = ~np.isfinite(q).all(axis=-1) | (q == 0).all(axis=-1)  # (B,) or (n, B): non-finite or zero
-        if bad.any():  # the message of geometry.bone_directions_local, which would refuse them too
-            at = tuple(int(i) for i in np.argwhere(bad)[0])
-            frame = "" if n is None else f", frame {at[0]}"
-            raise QuaternionError(
-                f"bone_quats[{', '.join(map(str, at))}]: {'zero' if np.all(q[at] == 0) else 'non-finite'} quaternion "
-                f"{q[at].tolist()} (IMU bone {at[-1]}{frame}); {int(bad.sum())} bad in all"
-            )
+        unit_bone_quats(q)  # checked before any frame is processed: geometry.bone_directions_local's message
         return q
 
     def _check_frame(self, mattes: Any, name: str) -> None:
@@ -831,7 +826,7 @@ class Estimator:
         :class:`~deepfuse.errors.DTypeError` / :class:`~deepfuse.errors.ShapeError` naming
         ``mattes[t]`` (or ``mattes[t][c]``) for frame t's mattes, ``bone_quats`` or ``centers``
         of the wrong type or shape (N frames each), :class:`~deepfuse.errors.QuaternionError`
-        naming ``bone_quats[t, b]`` for a zero or non-finite quaternion,
+        naming ``bone_quats[t, b]`` for a zero, non-finite or non-unit quaternion,
         :class:`~deepfuse.errors.NonFiniteError` naming ``centers[t]`` or a matte holding NaN;
         all before any frame is processed except the matte values."""
         if mattes is None or isinstance(mattes, (str, bytes)):

@@ -25,7 +25,15 @@ import numpy as np
 
 from . import _ext
 from ._threads import resolve
-from ._validate import as_float_array, caller_named, check_finite, check_last_dim, norm_rows, stable_norm
+from ._validate import (
+    UNIT_QUAT_TOLERANCE,
+    as_float_array,
+    caller_named,
+    check_finite,
+    check_last_dim,
+    norm_rows,
+    stable_norm,
+)
 from .errors import AllocationError, ArgumentError, DeepfuseError, QuaternionError, ShapeError
 
 __all__ = ["multiply", "conjugate", "normalize", "rotate", "to_matrix", "from_matrix", "identity", "from_axis_angle"]
@@ -182,12 +190,13 @@ def _unit_checked(flat: np.ndarray, name: str, call: Any) -> np.ndarray:
         tiny = _underflowing(flat)
         if not tiny.any():
             raise
-        # the core reports the first row that fails its check (zero, or | |q| - 1 | > 1e-3),
-        # summing squares in its order; tiny rows fail it, so it is this row or an earlier one
+        # the core reports the first row that fails its check (zero, or | |q| - 1 | > its
+        # UNIT_TOLERANCE, 1e-3 = UNIT_QUAT_TOLERANCE), summing squares in its order; tiny rows
+        # fail it, so it is this row or an earlier one
         with np.errstate(under="ignore", over="ignore", invalid="ignore"):
             x = flat
             n = np.sqrt(((x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1]) + x[:, 2] * x[:, 2]) + x[:, 3] * x[:, 3])
-            fail = (n == 0) | (np.abs(n - 1.0) > 1e-3)
+            fail = (n == 0) | (np.abs(n - 1.0) > UNIT_QUAT_TOLERANCE)
         i = int(np.argmax(fail))
         if not tiny[i]:
             raise

@@ -67,7 +67,7 @@ import numpy as np
 from .. import quat, skeleton
 from .._atomic import atomic_write_json
 from .._words import count as _count
-from ..errors import ArgumentError, FormatError, MissingInputError, OutputPathError
+from ..errors import ArgumentError, FormatError, MissingInputError, OutputPathError, UnknownKeyError
 from ..geometry import Camera
 from .mattes import VIDEO_EXTENSIONS
 from .totalcapture import (
@@ -257,7 +257,7 @@ class DoctorReport:
         for s in self.sequences:
             if s.subject == int(subject) and s.sequence.lower() == seq.lower():
                 return s
-        raise KeyError((subject, seq))
+        raise UnknownKeyError((subject, seq))
 
     @property
     def global_error(self) -> bool:

@@ -63,7 +63,7 @@ from typing import Any
 import numpy as np
 
 from .._validate import as_path
-from ..errors import ArgumentError, DeepfuseError, FormatError
+from ..errors import ArgumentError, DeepfuseError, FormatError, FrameIndexError, UnknownKeyError
 from ..geometry import Camera
 from ..sample import Sample, partial_flags, subject_id, subject_label
 from ..skeleton import H36M_14, H36M_17, H36M_ACTIONS, H36M_NUM_JOINTS_RAW, action_key, action_of, h36m_action
@@ -782,7 +782,7 @@ class H36M:
                 return cand
         if alias is not None and (s, alias) in self._by_key:
             return self._by_key[(s, alias)]
-        raise KeyError(f"no sequence {subject_label(s)}/{name} under {self.root}")
+        raise UnknownKeyError(f"no sequence {subject_label(s)}/{name} under {self.root}")
 
     def is_excluded(self, seq: H36MSequence, exclude_damaged: bool | None = None) -> bool:
         """True if :meth:`frames` leaves ``seq`` out (damaged, user-excluded, or missing cameras
@@ -850,7 +850,7 @@ class H36M:
         seq = self.sequence(subject, name)
         if camera not in seq.matte_paths:
             why = seq.missing_cameras.get(camera, "unknown camera")
-            raise KeyError(f"{seq.label}: no mattes for camera {camera} ({why})")
+            raise UnknownKeyError(f"{seq.label}: no mattes for camera {camera} ({why})")
         return self._reader(seq, camera)
 
     # --- protocols ---------------------------------------------------------------------------
@@ -915,7 +915,7 @@ class H36M:
         n = self.num_frames(seq.subject, seq.name)
         f = int(frame)
         if not 0 <= f < n:
-            raise IndexError(f"{seq.label}: frame {frame} out of range (0..{n - 1})")
+            raise FrameIndexError(f"{seq.label}: frame {frame} out of range (0..{n - 1})")
         j32 = np.array(self.poses(seq.subject, seq.name)[f]) if seq.pose_path is not None else None
         calib = self.calibration[seq.subject]
         ids = self._channels(seq)

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import DeepfuseError, DTypeError, FormatError
+from ..errors import DeepfuseError, DTypeError, FormatError, FrameIndexError
 from ..skeleton import natural_key
 
 __all__ = [
@@ -240,7 +240,7 @@ class MatteSource:
         n = len(self)
         i = int(index) + n if int(index) < 0 else int(index)
         if not 0 <= i < n:
-            raise IndexError(f"{self.path}: frame {index} out of range [0, {n})")
+            raise FrameIndexError(f"{self.path}: frame {index} out of range [0, {n})")
         return self.read(i)
 
     def __iter__(self) -> Iterator[np.ndarray]:
@@ -273,7 +273,7 @@ def _check_range(src: MatteSource, start: int, stop: int | None) -> tuple[int, i
     n = src.num_frames
     start = int(start)
     if start < 0:
-        raise IndexError(f"{src.path}: start frame must be >= 0, got {start}")
+        raise FrameIndexError(f"{src.path}: start frame must be >= 0, got {start}")
     stop = n if stop is None else min(int(stop), n)
     return start, stop
 
@@ -534,12 +534,12 @@ class VideoMattes(MatteSource):
         """Frame ``index`` (0-based) as an ``(H, W)`` uint8 gray array (the luma, full range).
 
         Continues the open decoder when ``index`` is the next frame or at most
-        :attr:`SEEK_THRESHOLD` ahead, else seeks. IndexError outside ``[0, num_frames)``;
-        FormatError naming the file for a decoding error, a video shorter than its count, or a
-        frame whose shape is not ``expected_shape``."""
+        :attr:`SEEK_THRESHOLD` ahead, else seeks. FrameIndexError (an IndexError) outside
+        ``[0, num_frames)``; FormatError naming the file for a decoding error, a video shorter than
+        its count, or a frame whose shape is not ``expected_shape``."""
         index = int(index)
         if index < 0 or index >= self.num_frames:
-            raise IndexError(f"{self.path}: frame {index} out of range [0, {self.num_frames})")
+            raise FrameIndexError(f"{self.path}: frame {index} out of range [0, {self.num_frames})")
         if self._pid != os.getpid():  # forked without the at-fork hook (defensive)
             self._abandon()
         with self._io_lock():  # not closed under us to keep within MAX_OPEN_SOURCES
@@ -556,8 +556,9 @@ class VideoMattes(MatteSource):
 
     def iter(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
         """Yield frames ``start, start+1, ..., stop-1`` as ``(H, W)`` uint8 arrays; ``stop`` (None:
-        the end) is clipped to :attr:`num_frames`, a negative ``start`` raises IndexError.
-        At most one seek (to ``start``), then sequential decoding; errors as :meth:`read`."""
+        the end) is clipped to :attr:`num_frames`, a negative ``start`` raises FrameIndexError (an
+        IndexError). At most one seek (to ``start``), then sequential decoding; errors as
+        :meth:`read`."""
         start, stop = _check_range(self, start, stop)
         i = start
         while i < stop:
@@ -696,11 +697,11 @@ class ImageFolderMattes(MatteSource):
     def read(self, index: int) -> np.ndarray:
         """Frame ``index`` (0-based, the ``index``-th file of :attr:`files`) as an ``(H, W)``
         uint8 array: 16-bit images scaled to 0..255, 1-bit ones to 0/255, colour converted to
-        luma. IndexError outside ``[0, num_frames)``; FormatError naming the file when it does
-        not decode or its shape is not ``expected_shape``."""
+        luma. FrameIndexError (an IndexError) outside ``[0, num_frames)``; FormatError naming the
+        file when it does not decode or its shape is not ``expected_shape``."""
         index = int(index)
         if index < 0 or index >= self.num_frames:
-            raise IndexError(f"{self.path}: frame {index} out of range [0, {self.num_frames})")
+            raise FrameIndexError(f"{self.path}: frame {index} out of range [0, {self.num_frames})")
         p = self.path / self.files[index]
         return self._checked(self._load(p), index)
 
@@ -725,8 +726,8 @@ class ImageFolderMattes(MatteSource):
 
     def iter(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
         """Yield frames ``start, start+1, ..., stop-1`` as ``(H, W)`` uint8 arrays; ``stop`` (None:
-        the end) is clipped to :attr:`num_frames`, a negative ``start`` raises IndexError. Errors as
-        :meth:`read`."""
+        the end) is clipped to :attr:`num_frames`, a negative ``start`` raises FrameIndexError (an
+        IndexError). Errors as :meth:`read`."""
         start, stop = _check_range(self, start, stop)
         for i in range(start, stop):
             yield self.read(i)
@@ -907,7 +908,7 @@ class MatMattes(MatteSource):
         """Frame ``index`` (0-based) as (H, W) uint8, foreground 255."""
         index = int(index)
         if index < 0 or index >= self._n:
-            raise IndexError(f"{self.path}: frame {index} out of range [0, {self._n})")
+            raise FrameIndexError(f"{self.path}: frame {index} out of range [0, {self._n})")
         with self._io_lock():  # not closed under us to keep within MAX_OPEN_SOURCES
             raw, logical = self._raw(index)
         if raw.ndim != 2:
@@ -924,8 +925,8 @@ class MatMattes(MatteSource):
 
     def iter(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
         """Yield frames ``start, start+1, ..., stop-1`` as ``(H, W)`` uint8 arrays; ``stop`` (None:
-        the end) is clipped to :attr:`num_frames`, a negative ``start`` raises IndexError. Errors as
-        :meth:`read`."""
+        the end) is clipped to :attr:`num_frames`, a negative ``start`` raises FrameIndexError (an
+        IndexError). Errors as :meth:`read`."""
         start, stop = _check_range(self, start, stop)
         for i in range(start, stop):
             yield self.read(i)

@@ -75,7 +75,7 @@ import numpy as np
 
 from .._atomic import atomic_write_json, file_lock, fsync_dir, is_disk_full, temp_name
 from .._validate import as_index as _as_index
-from ..errors import ArgumentError, DeepfuseError, DTypeError, FormatError, ShapeError
+from ..errors import ArgumentError, DeepfuseError, DTypeError, FormatError, FrameIndexError, ShapeError
 from ..geometry import Camera, VoxelGrid
 from ..packed import PackedMatte, unpack_matte
 from ..sample import DATASETS, Sample
@@ -835,7 +835,7 @@ class ShardDataset:
     (:func:`voxelize_packed`). Every method taking a frame index ``i`` (also :meth:`locate`,
     :meth:`cameras_at`) takes an int or numpy integer, negative from the end; a bool, float or
     string raises :class:`~deepfuse.errors.DTypeError` (a ``TypeError``), one out of range
-    ``IndexError``.
+    :class:`~deepfuse.errors.FrameIndexError` (an ``IndexError``).
 
     Files are opened lazily, per process (a forked DataLoader worker reopens its own handles),
     and the object pickles without them. Nothing is read at construction beyond the manifest.
@@ -939,13 +939,13 @@ class ShardDataset:
         """(shard, row) of a dataset index: an int or numpy integer (negative from the end), as
         :meth:`deepfuse.data.totalcapture.TCSequence.frame` takes; a bool, float, string or other
         value is a :class:`~deepfuse.errors.DTypeError` (a ``TypeError``) naming ``index``, one
-        out of range an ``IndexError``."""
+        out of range a :class:`~deepfuse.errors.FrameIndexError` (an ``IndexError``)."""
         n = len(self)
         i = _as_index(index)
         if i < 0:
             i += n
         if not 0 <= i < n:
-            raise IndexError(f"ShardDataset index {index} out of range [0, {n})")
+            raise FrameIndexError(f"ShardDataset index {index} out of range [0, {n})")
         s = int(np.searchsorted(self._offsets, i, side="right") - 1)
         return s, i - int(self._offsets[s])
 

@@ -48,8 +48,8 @@ from typing import Any
 import numpy as np
 
 from .. import quat, skeleton
-from .._validate import as_index, as_path
-from ..errors import ArgumentError, FormatError, QuaternionError
+from .._validate import QUAT_NON_UNIT, QUAT_OK, as_index, as_path, quat_fault_text, quat_faults
+from ..errors import ArgumentError, FormatError, FrameIndexError, QuaternionError
 from ..geometry import Camera
 from ..imu import bone_orientation
 from ..sample import Sample, partial_flags, subject_id
@@ -221,21 +221,27 @@ def _canonical_sign(q: np.ndarray) -> np.ndarray:
 
 
 class QuaternionFormatError(FormatError, QuaternionError):
-    """A quaternion in a dataset file is non-finite or zero (names the file and line)."""
+    """A quaternion in a dataset file is non-finite, zero or not unit norm (its norm off 1 by more
+    than :data:`~deepfuse._validate.UNIT_QUAT_TOLERANCE`, 1e-3); names the file and line."""
 
 
 def _check_quats(q: np.ndarray, path: Path, lines: np.ndarray, what: str) -> np.ndarray:
-    """Reject non-finite / zero quaternions (naming the line) and normalise the rest.
+    """Reject non-finite, zero and non-unit quaternions (naming the line) and normalise the rest.
 
     q : (..., 4); lines : integer array of q.shape[:-1] with the 1-based source line of each.
+    A norm within :data:`~deepfuse._validate.UNIT_QUAT_TOLERANCE` (1e-3) of 1 is unit: files
+    print 4 to 8 decimals (norms within ~1e-4). Further off, the values are not a rotation (a
+    mis-parsed or corrupted line) and :class:`QuaternionFormatError` names the line and the norm:
+    ``calibration quaternion: quaternion [7.5, 0.0, 0.0, 0.0] has norm 7.5, expected a unit
+    quaternion: norm 1 to within 0.001``; zero and non-finite ones are ``zero-norm quaternion
+    [...]`` / ``non-finite quaternion [...]``.
     """
-    finite = np.all(np.isfinite(q), axis=-1)
-    norm = np.linalg.norm(np.where(finite[..., None], q, 0.0), axis=-1)
-    bad = ~finite | (norm < 1e-6)
+    fault, norm = quat_faults(q)
+    bad = fault != QUAT_OK
     if np.any(bad):
         idx = tuple(np.argwhere(bad)[0])
-        kind = "non-finite" if not finite[idx] else "zero-norm"
-        raise QuaternionFormatError(f"{what}: {kind} quaternion {q[idx].tolist()}", path, int(lines[idx]))
+        text = quat_fault_text(q[idx], int(fault[idx]), float(norm[idx]), zero="zero-norm")
+        raise QuaternionFormatError(f"{what}: {text}", path, int(lines[idx]))
     return q / norm[..., None]
 
 
@@ -1085,7 +1091,7 @@ class TCSequence:
         n = self.num_frames
         stop = n if stop is None else min(stop, n)
         if start < 0:
-            raise IndexError(f"{self!r}: start must be >= 0, got {start}")
+            raise FrameIndexError(f"{self!r}: start must be >= 0, got {start}")
         present = self.camera_mask
         iters = [
             self.matte_source(c).iter(start, stop) if on else itertools.repeat(self._blank(c))
@@ -1108,7 +1114,7 @@ class TCSequence:
         if i < 0:
             i += n
         if not 0 <= i < n:
-            raise IndexError(f"{self!r}: frame {index} out of range [0, {n})")
+            raise FrameIndexError(f"{self!r}: frame {index} out of range [0, {n})")
         return i
 
     def frame(self, index: int) -> Sample:
@@ -1163,8 +1169,20 @@ def camera_for_image_size(cam: Camera, size: tuple[int, int]) -> Camera | None:
 
 def bone_orientations_canonical(q_imu: np.ndarray, q_ref: np.ndarray, q_bone_calib: np.ndarray) -> np.ndarray:
     """(N, 13, 4) ``q_M ⊗ q_ref ⊗ q_imu ⊗ conj(q_bone_calib)``: global bone orientations from the
-    IMU files, rotated into the canonical z-up world (w-first, w >= 0)."""
+    IMU files, rotated into the canonical z-up world (w-first, w >= 0), normalised.
+
+    The inputs are unit quaternions (as the readers return them) to within
+    :data:`~deepfuse._validate.UNIT_QUAT_TOLERANCE`; one further off raises
+    :class:`~deepfuse.errors.QuaternionError` naming it (``q_imu[t, b]``), a zero or non-finite
+    one the errors of :func:`deepfuse.imu.bone_orientation`."""
     q = quat.multiply(Q_VICON_TO_CANON, bone_orientation(q_imu, q_ref, q_bone_calib))
+    for name, arg in (("q_imu", q_imu), ("q_ref", q_ref), ("q_bone_calib", q_bone_calib)):
+        a = np.asarray(arg, dtype=np.float64)  # bone_orientation took it: real, finite, (..., 4), no zero
+        fault, norm = quat_faults(a)
+        if np.any(fault == QUAT_NON_UNIT):
+            at = tuple(int(i) for i in np.argwhere(fault == QUAT_NON_UNIT)[0])
+            where = f"[{', '.join(map(str, at))}]" if at else ""
+            raise QuaternionError(f"{name}{where}: {quat_fault_text(a[at], QUAT_NON_UNIT, float(norm[at]))}")
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     return _canonical_sign(q)
 

@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from ..errors import UnknownKeyError
 from ..skeleton import IMU_JOINT, IMU_NAMES, TC_INDEX, TC_JOINTS, TC_PARENTS
 
 __all__ = [
@@ -116,7 +117,7 @@ class Subject:
             return np.array([s * lat, s, s])
         if group in ("thigh", "shin"):
             return np.full(3, s * self.leg_ratio)
-        raise KeyError(group)
+        raise UnknownKeyError(group)
 
 
 def _subject_rng(seed: int, index: int) -> np.random.Generator:
