@@ -23,8 +23,10 @@ PVH = InputSpec(resolution=32, voxel_size=70.0, volume="pvh")
 
 def _sample(seed: int = 0) -> Sample:
     rng = np.random.default_rng(seed)
-    return Sample(1, "walking2", seed, mcv=(rng.random((8, 32, 32, 32)) > 0.7).astype(np.uint8),
-                  bone_quats=rng.normal(size=(13, 4)), center=[10.0, -20.0, 900.0], yaw=0.25)  # fmt: skip
+    mcv = (rng.random((8, 32, 32, 32)) > 0.7).astype(np.uint8)
+    q = rng.normal(size=(13, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)  # unit quaternions, as the model input requires
+    return Sample(1, "walking2", seed, mcv=mcv, bone_quats=q, center=[10.0, -20.0, 900.0], yaw=0.25)
 
 
 def _mean_pool(v: np.ndarray) -> np.ndarray:
