@@ -303,14 +303,15 @@ def test_cuda_tensors_are_taken(ring):
         NonFiniteError, "mattes[0][3]: holds NaN or infinity (nan at row 101, column 203)")  # fmt: skip
 
 
+@pytest.mark.parametrize("voxeliser", ["rust", "torch"])
 @pytest.mark.parametrize("center", ["hull", "previous"])
-def test_the_estimator_takes_a_tensor_of_mattes_end_to_end(model, small, center):
+def test_the_estimator_takes_a_tensor_of_mattes_end_to_end(model, small, center, voxeliser):
     """The Estimator's docstring: a (K, H, W) tensor per frame. The hull refused it (``center``
-    "hull", and the first frame of tracking, whichever the voxeliser); here with the torch
-    voxeliser on the CPU."""
+    "hull", and the first frame of tracking, whichever the voxeliser), and so did the Rust
+    voxeliser; both voxelisers on the CPU."""
     cams, m = small
-    ref = df.Estimator(model, cams, center=center, device="cpu", voxeliser="torch")
-    est = df.Estimator(model, cams, center=center, device="cpu", voxeliser="torch")
+    ref = df.Estimator(model, cams, center=center, device="cpu", voxeliser=voxeliser)
+    est = df.Estimator(model, cams, center=center, device="cpu", voxeliser=voxeliser)
     shifted = np.roll(m, 3, axis=2)
     for frame in (m, shifted):  # tracking: the hull, then the previous root
         want, got = ref(frame, Q), est(torch.from_numpy(frame), Q)

@@ -330,7 +330,7 @@ def _tensor_array(t: Any, name: str) -> np.ndarray:
         raise DTypeError(f"{name}: a tensor of dtype {t.dtype} cannot be read as a matte ({exc})") from exc
 
 
-def _host_frame(frame: Any, name: str) -> Any:
+def host_frame(frame: Any, name: str) -> Any:
     """One frame's mattes, torch tensors (the (K, H, W) frame or its K mattes) made numpy arrays;
     anything else as it is (the voxeliser checks it)."""
     if _is_tensor(frame):
@@ -515,7 +515,7 @@ class HullCenterer:
         k = len(self.cameras)
         out = []
         for f, frame in enumerate(mattes):
-            frame = _host_frame(frame, names[f])
+            frame = host_frame(frame, names[f])
             if step > 1:
                 items = _frame_list(frame, names[f], k)
                 frame = [

@@ -341,10 +341,12 @@ def _voxelise(
         frames = [s.mattes if isinstance(s.mattes, torch.Tensor) else _stack_mattes(s) for s in samples]
         mattes = torch.stack([torch.as_tensor(m).to(dev, non_blocking=True) for m in frames])
         return mcv_batch_torch_named(mattes, list(cams), grids, spec.threshold, names)
+    from .centering import host_frame
     from .volumes import mcv_batch_named
 
-    return mcv_batch_named([s.mattes for s in samples], list(cams), grids, spec.threshold, names,
-                           num_threads=num_threads)  # fmt: skip
+    # torch tensors of mattes (any device) are copied to the host for the Rust kernel
+    frames = [host_frame(s.mattes, f"mattes[{f}]" if names is None else names[f]) for f, s in enumerate(samples)]
+    return mcv_batch_named(frames, list(cams), grids, spec.threshold, names, num_threads=num_threads)
 
 
 def _stack_mattes(s: Sample) -> np.ndarray:
