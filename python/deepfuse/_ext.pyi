@@ -1,7 +1,13 @@
 """Type stubs of the Rust extension (private: use the documented wrappers in deepfuse).
 
-Every exception these functions raise carries the attributes ``argument``, ``row``,
-``flat_index`` and ``detail`` (see :class:`deepfuse.errors.DeepfuseError`)."""
+The exceptions of the checks these functions run themselves, every one a class of
+:mod:`deepfuse.errors` (ShapeError, NonFiniteError, QuaternionError, CameraError, GridError,
+ArgumentError, AllocationError, InternalError), carry the attributes ``argument``, ``row``,
+``flat_index`` and ``detail`` (see :class:`deepfuse.errors.DeepfuseError`). Two kinds raised
+before or around those checks do not: the errors of pyo3's conversion of the arguments
+(``TypeError`` for an argument of the wrong type or dtype, ``OverflowError`` for an integer
+outside its type, such as a threshold of 256 or ``num_threads=-1``) and the
+``KeyboardInterrupt`` of Ctrl-C during a kernel."""
 
 from collections.abc import Sequence
 

@@ -16,12 +16,33 @@ use crate::error::{Error, Result};
 /// Requests at least this large are checked against the available memory first.
 const CHECK_ABOVE: usize = 256 << 20;
 
-/// Element types whose all-zero bit pattern is the value zero.
-pub trait Zeroed: Copy {}
-impl Zeroed for u8 {}
-impl Zeroed for i32 {}
-impl Zeroed for f32 {}
-impl Zeroed for f64 {}
+/// Element types whose all-zero bit pattern is the value zero: [`try_zeroed`] hands out memory
+/// the allocator zeroed as initialised values of the type.
+///
+/// # Safety
+///
+/// An implementation promises that a value of the type whose bytes are all zero is valid (and is
+/// the value zero), so that reading one is defined behaviour. That holds for the integer and
+/// float types; it does not for references, `NonNull`, `NonZero*`, function pointers or any type
+/// with such a field, nor for enums without a variant whose bytes are all zero.
+///
+/// Being `unsafe`, the trait cannot be implemented by safe code (which could otherwise obtain a
+/// null reference from [`try_zeroed`]):
+///
+/// ```compile_fail,E0200
+/// #[derive(Clone, Copy)]
+/// struct Ref(&'static u8);
+/// impl deepfuse_voxelizer::alloc::Zeroed for Ref {}
+/// ```
+pub unsafe trait Zeroed: Copy {}
+// SAFETY: every bit pattern is a valid u8; all zero bits are 0.
+unsafe impl Zeroed for u8 {}
+// SAFETY: every bit pattern is a valid i32; all zero bits are 0.
+unsafe impl Zeroed for i32 {}
+// SAFETY: every bit pattern is a valid f32; all zero bits are +0.0.
+unsafe impl Zeroed for f32 {}
+// SAFETY: every bit pattern is a valid f64; all zero bits are +0.0.
+unsafe impl Zeroed for f64 {}
 
 /// `n` elements of `size` bytes, or an allocation error for `what` if that overflows.
 fn byte_count(what: &str, n: usize, size: usize) -> Result<usize> {
@@ -147,7 +168,8 @@ pub fn try_zeroed<T: Zeroed>(what: &str, n: usize) -> Result<Vec<T>> {
     }
     // SAFETY: `ptr` is non-null and was allocated by the global allocator with the layout of
     // `[T; n]`, which is the layout a `Vec<T>` of capacity `n` uses; its `n` elements are
-    // initialised because every byte is zero and zero bytes are a valid `T` (`Zeroed`).
+    // initialised because every byte is zero and zero bytes are a valid `T` (the contract of
+    // the unsafe trait `Zeroed`).
     Ok(unsafe { Vec::from_raw_parts(ptr, n, n) })
 }
 

@@ -67,6 +67,7 @@ pub fn bone_cylinders_with(
     max_length: Option<f64>,
     exec: &Exec,
 ) -> Result<Vec<u8>> {
+    grid.check("grid")?;
     let m = crate::error::rows_of("starts", starts, 3)?;
     if directions.len() != starts.len() {
         return Err(Error::shape(
@@ -196,5 +197,33 @@ mod tests {
         assert!(bone_cylinders(&[0.0; 3], &[1.0, 0.0], &g, 1.0, None).is_err());
         assert!(bone_cylinders(&[f64::NAN, 0.0, 0.0], &[1.0, 0.0, 0.0], &g, 1.0, None).is_err());
         assert!(bone_cylinders(&[], &[], &g, 1.0, None).unwrap().is_empty());
+    }
+
+    #[test]
+    fn max_length_must_be_finite_and_not_negative() {
+        let g = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 1.0, 4.0]).unwrap();
+        let (s, d) = ([0.0; 3], [1.0, 0.0, 0.0]);
+        for (l, shown) in [
+            (-1.0, "-1"),
+            (-1e-300, "-0.000"),
+            (f64::NAN, "NaN"),
+            (f64::INFINITY, "inf"),
+        ] {
+            let e = bone_cylinders(&s, &d, &g, 1.0, Some(l)).unwrap_err();
+            assert!(matches!(e, Error::Value { .. }), "{e:?}");
+            assert_eq!(e.argument(), Some("max_length"));
+            assert!(
+                e.detail().starts_with(&format!("must be finite and >= 0, got {shown}")),
+                "{e}"
+            );
+        }
+        // 0 is a valid length: a sphere of the radius around the start
+        let v = bone_cylinders(&s, &d, &g, 0.9, Some(0.0)).unwrap();
+        assert_eq!(v, bone_cylinders(&s, &[0.0, 1.0, 0.0], &g, 0.9, Some(0.0)).unwrap());
+        assert_eq!(
+            v.iter().filter(|&&x| x == 1).count(),
+            8,
+            "the 8 voxels 0.5 * sqrt(3) mm from the start"
+        );
     }
 }

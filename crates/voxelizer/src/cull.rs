@@ -43,11 +43,11 @@
 use std::cell::RefCell;
 
 use crate::alloc::{try_filled, try_resize};
-use crate::camera::{distort, Camera, Coeffs, MODEL_H36M, MODEL_NONE, MODEL_OPENCV, MODEL_RADIAL};
+use crate::camera::{Camera, Coeffs, MODEL_H36M, MODEL_NONE, MODEL_OPENCV, MODEL_RADIAL};
 use crate::error::Result;
 use crate::exec::{isa_variants, Cancel, Exec, Isa};
 use crate::grid::{Affine, Grid};
-use crate::volumes::{Matte, PackedMatte, ProbMatte, OUTSIDE};
+use crate::volumes::{ExactPixel, Matte, PackedMatte, ProbMatte, OUTSIDE};
 
 /// Edge of the top-level blocks (voxels).
 const TOP: usize = 16;
@@ -903,31 +903,16 @@ struct McvJob<'a, S> {
 
 /// Pixel indices ([`Source::index`], or [`OUTSIDE`]) of 8 voxels whose camera coordinates are
 /// `row + ey * jf` lane by lane, `row` being `origin + ex * i + ez * k` of the lane's voxel: the
-/// same operations, in the same order, as the plain kernel's row loop in [`crate::volumes`].
+/// plain kernel's projection ([`ExactPixel::pixel`], shared with its row loop in
+/// [`crate::volumes`]).
 #[inline(always)]
 fn project8<const M: u8, S: Source>(p: &Projector, src: &S, rx: &L8, ry: &L8, rz: &L8, jf: &L8) -> [i32; LANES] {
-    let (a, cam, c) = (&p.a, p.cam, &p.c);
-    let (fx, fy, cx, cy, skew) = (cam.fx, cam.fy, cam.cx, cam.cy, cam.skew);
-    let (w, h) = (cam.width as f64, cam.height as f64);
-    let (eyx, eyy, eyz) = (a.ey.x, a.ey.y, a.ey.z);
+    // The plain kernel's projection itself (one function for both, see `ExactPixel`).
+    let px = ExactPixel::new(p.cam, &p.a);
     let mut idx = [OUTSIDE; LANES];
     for n in 0..LANES {
-        let xc = rx[n] + eyx * jf[n];
-        let yc = ry[n] + eyy * jf[n];
-        let zc = rz[n] + eyz * jf[n];
-        let inv = 1.0 / zc;
-        let (xd, yd) = distort::<M>(xc * inv, yc * inv, c);
-        let u = fx * xd + skew * yd + cx + 0.5;
-        let v = fy * yd + cy + 0.5;
-        let ok = zc > 0.0 && u >= 0.0 && u < w && v >= 0.0 && v < h;
-        // SAFETY: when `ok`, 0 <= u < width < 2^31, so the truncating conversion is in range;
-        // otherwise the converted value is 0.0 (as in the plain kernel).
-        let col = unsafe { (if ok { u } else { 0.0 }).to_int_unchecked::<i32>() };
-        // SAFETY: likewise 0 <= v < height < 2^31 when `ok`, else 0.0.
-        let lin = unsafe { (if ok { v } else { 0.0 }).to_int_unchecked::<i32>() };
-        // For a full matte `lin * width + col`, as in the plain kernel.
-        let q = src.index(col, lin);
-        idx[n] = if ok { q } else { OUTSIDE };
+        // For a full matte `row * width + col`, as in the plain kernel.
+        idx[n] = px.pixel::<M>(&p.c, (rx[n], ry[n], rz[n]), jf[n], |col, row| src.index(col, row));
     }
     idx
 }

@@ -8,6 +8,10 @@ use crate::error::{check_finite, Error, Result};
 /// Largest supported resolution (voxels along one axis).
 pub const MAX_RESOLUTION: usize = 1024;
 
+/// A cubic voxel grid. Build it with [`Grid::from_packed`], which validates it; the fields are
+/// public, so a grid can also be written field by field, and every kernel taking a `Grid`
+/// checks it first ([`Grid::check`]) and returns [`Error::Grid`] rather than panicking on, say,
+/// a resolution of 0.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Grid {
     pub center: Vector3<f64>,
@@ -60,6 +64,17 @@ impl Grid {
         })
     }
 
+    /// Fail with the error [`Grid::from_packed`] would give for this grid's values (`arg` names
+    /// it): a non-finite centre, yaw or voxel size, a voxel size that is not positive, or a
+    /// resolution outside `1..=MAX_RESOLUTION`. Every grid `from_packed` returns passes.
+    pub fn check(&self, arg: &str) -> Result<()> {
+        let c = &self.center;
+        // `resolution as f64` is exact up to 2^53 and rounds larger values, all of them out of
+        // range either way.
+        let packed = [c.x, c.y, c.z, self.yaw, self.voxel_size, self.resolution as f64];
+        Grid::from_packed(arg, &packed).map(|_| ())
+    }
+
     /// Grid-to-world rotation about +z.
     pub fn rotation(&self) -> Matrix3<f64> {
         let (s, c) = self.yaw.sin_cos();
@@ -93,9 +108,10 @@ impl Grid {
         }
     }
 
-    /// Number of voxels.
+    /// Number of voxels, `resolution^3`; `usize::MAX` for a resolution whose cube does not fit
+    /// (no grid that passes [`Grid::check`] has one: at most `MAX_RESOLUTION^3 = 2^30`).
     pub fn len(&self) -> usize {
-        self.resolution.pow(3)
+        self.resolution.saturating_pow(3)
     }
 
     pub fn is_empty(&self) -> bool {
@@ -121,6 +137,62 @@ mod tests {
         // +i in grid axes is +y in the world for a yaw of pi/2
         let d = a.at(1.0, 0.0, 0.0) - a.at(0.0, 0.0, 0.0);
         assert!((d - Vector3::new(0.0, 10.0, 0.0)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn grids_written_field_by_field_are_checked_like_packed_ones() {
+        let good = Grid::from_packed("g", &[1.0, 2.0, 3.0, 0.5, 10.0, 8.0]).unwrap();
+        assert_eq!(good.check("g"), Ok(()));
+        assert_eq!(good.len(), 512);
+        let with = |f: &dyn Fn(&mut Grid)| {
+            let mut g = good.clone();
+            f(&mut g);
+            g
+        };
+        let expect = |g: &Grid, arg: &str, detail: &str| {
+            let e = g.check(arg).unwrap_err();
+            assert!(matches!(e, Error::Grid { .. } | Error::NonFinite { .. }), "{e:?}");
+            assert_eq!(e.argument(), Some(arg));
+            assert_eq!(e.detail(), detail);
+        };
+        let res = |r: &str| format!("resolution must be an integer in 1..=1024, got {r}");
+        expect(&with(&|g| g.resolution = 0), "grids[3]", &res("0"));
+        expect(&with(&|g| g.resolution = 1025), "grid", &res("1025"));
+        // a resolution whose cube overflows: the check refuses it, `len` saturates
+        let huge = with(&|g| g.resolution = usize::MAX);
+        expect(&huge, "grid", &res(&(usize::MAX as f64).to_string()));
+        assert_eq!(huge.len(), usize::MAX);
+        // the largest cube that fits in 64 bits, and the next resolution's
+        #[cfg(target_pointer_width = "64")]
+        {
+            assert_eq!(with(&|g| g.resolution = 2_642_245).len(), 18_446_724_184_312_856_125);
+            assert_eq!(with(&|g| g.resolution = 2_642_246).len(), usize::MAX);
+        }
+        expect(
+            &with(&|g| g.voxel_size = 0.0),
+            "grid",
+            "voxel_size must be positive, got 0",
+        );
+        expect(
+            &with(&|g| g.voxel_size = -2.0),
+            "grid",
+            "voxel_size must be positive, got -2",
+        );
+        expect(
+            &with(&|g| g.voxel_size = f64::NAN),
+            "grid",
+            "holds a non-finite value at flat index 4",
+        );
+        expect(
+            &with(&|g| g.center.y = f64::INFINITY),
+            "grid",
+            "holds a non-finite value at flat index 1",
+        );
+        expect(
+            &with(&|g| g.yaw = f64::NAN),
+            "grid",
+            "holds a non-finite value at flat index 3",
+        );
     }
 
     #[test]

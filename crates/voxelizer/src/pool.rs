@@ -149,24 +149,44 @@ fn lock(idle: &'static Idle) -> MutexGuard<'static, IdleLists<Pooled>> {
 /// The number of threads used when the caller passes 0: `DEEPFUSE_NUM_THREADS` if set, else
 /// the number of available cores. An unset or empty variable means "not set"; anything but an
 /// integer in `1..=1024` is an error naming the variable.
+///
+/// Reads the environment. Where other threads change it under a lock of their own (in Python,
+/// `os.environ[...] = ...` calls `setenv` with the GIL held), call this, or [`resolve`], while
+/// holding that lock, and [`lease`] with the result: the Python bindings do.
 pub fn default_num_threads() -> Result<usize> {
-    match std::env::var(NUM_THREADS_ENV) {
-        Ok(v) if !v.trim().is_empty() => match v.trim().parse::<usize>() {
-            Ok(n) if (1..=MAX_THREADS).contains(&n) => Ok(n),
-            _ => Err(Error::value(
-                NUM_THREADS_ENV,
-                format!("expected an integer in 1..={MAX_THREADS}, got {v:?}"),
-            )),
-        },
-        Err(std::env::VarError::NotUnicode(v)) => Err(Error::value(
+    num_threads_from(std::env::var_os(NUM_THREADS_ENV).as_deref())
+}
+
+/// [`default_num_threads`] for the value `value` of `DEEPFUSE_NUM_THREADS` (`None`: unset).
+fn num_threads_from(value: Option<&std::ffi::OsStr>) -> Result<usize> {
+    let invalid = |v: &dyn std::fmt::Debug| {
+        Error::value(
             NUM_THREADS_ENV,
             format!("expected an integer in 1..={MAX_THREADS}, got {v:?}"),
-        )),
-        _ => Ok(std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
+        )
+    };
+    let Some(value) = value else {
+        return Ok(available_cores());
+    };
+    let Some(v) = value.to_str() else {
+        return Err(invalid(&value));
+    };
+    if v.trim().is_empty() {
+        return Ok(available_cores());
+    }
+    match v.trim().parse::<usize>() {
+        Ok(n) if (1..=MAX_THREADS).contains(&n) => Ok(n),
+        _ => Err(invalid(&v)),
     }
 }
 
-/// The worker count for a request of `num_threads` (0 = default).
+/// The number of cores this process may run on (1 where unknown).
+fn available_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// The worker count for a request of `num_threads` (0 = default). Reads the environment only
+/// for 0 (see [`default_num_threads`]); the result is in `1..=MAX_THREADS`.
 pub fn resolve(num_threads: usize) -> Result<usize> {
     if num_threads == 0 {
         return default_num_threads();
@@ -179,6 +199,11 @@ pub fn resolve(num_threads: usize) -> Result<usize> {
     }
     Ok(num_threads)
 }
+
+/// Stack size of every worker thread: the Rust default (2 MiB), given explicitly because a
+/// thread started without one reads `RUST_MIN_STACK` from the environment, and pools are
+/// started with the GIL released (see [`lease`]).
+pub const WORKER_STACK_BYTES: usize = 2 << 20;
 
 /// A pool of workers that belongs to one call until dropped.
 pub struct Lease {
@@ -219,6 +244,11 @@ impl Drop for Lease {
 }
 
 /// Borrow a pool of `num_threads` workers (0 = default) for the current call.
+///
+/// For `num_threads >= 1` this reads nothing from the environment (neither
+/// `DEEPFUSE_NUM_THREADS` nor, starting a pool, `RUST_MIN_STACK` or `RAYON_NUM_THREADS`): the
+/// Python bindings resolve the count with [`resolve`] while they hold the GIL and lease with it
+/// released, so a Python thread that sets `os.environ` meanwhile cannot race a `getenv` here.
 pub fn lease(num_threads: usize) -> Result<Lease> {
     let n = resolve(num_threads)?;
     let pid = std::process::id();
@@ -235,6 +265,7 @@ pub fn lease(num_threads: usize) -> Result<Lease> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(n)
         .thread_name(|i| format!("deepfuse-{i}"))
+        .stack_size(WORKER_STACK_BYTES)
         .build()
         .map_err(|e| Error::Pool(e.to_string()))?;
     Ok(Lease {
@@ -329,6 +360,36 @@ mod tests {
         drop(c);
         assert_eq!(lease(1).unwrap().pool().current_num_threads(), 1);
         assert_eq!(install(3, rayon::current_num_threads).unwrap(), 3);
+    }
+
+    /// `DEEPFUSE_NUM_THREADS` as `default_num_threads` reads it (the parser alone: setting the
+    /// variable would race the other tests' reads).
+    #[test]
+    fn the_thread_count_variable_is_parsed() {
+        use std::ffi::OsStr;
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        for unset in [None, Some(""), Some("  \t")] {
+            assert_eq!(num_threads_from(unset.map(OsStr::new)).unwrap(), cores, "{unset:?}");
+        }
+        for (text, n) in [("3", 3), (" 7\n", 7), ("1", 1), ("1024", MAX_THREADS), ("+4", 4)] {
+            assert_eq!(num_threads_from(Some(OsStr::new(text))).unwrap(), n, "{text:?}");
+        }
+        for bad in ["0", "1025", "-1", "2.5", "four", "1e3", "+", "99999999999999999999999"] {
+            let e = num_threads_from(Some(OsStr::new(bad))).unwrap_err();
+            assert!(matches!(e, Error::Value { .. }), "{bad:?}: {e:?}");
+            assert_eq!(e.argument(), Some(NUM_THREADS_ENV));
+            assert_eq!(
+                e.to_string(),
+                format!("DEEPFUSE_NUM_THREADS: expected an integer in 1..=1024, got {bad:?}")
+            );
+        }
+        #[cfg(unix)]
+        {
+            use std::os::unix::ffi::OsStrExt;
+            let e = num_threads_from(Some(OsStr::from_bytes(b"4\xff"))).unwrap_err();
+            assert_eq!(e.argument(), Some(NUM_THREADS_ENV));
+            assert!(e.to_string().contains(r#""4\xFF""#), "{e}");
+        }
     }
 
     #[test]

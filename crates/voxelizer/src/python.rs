@@ -168,11 +168,19 @@ fn watched<T: Send>(
 
 /// The one path every binding takes into the core: release the GIL, run `f` as `mode` says with
 /// the kernel variant `DEEPFUSE_KERNEL` selects, map errors, turn panics into `InternalError`.
+///
+/// Every environment variable the call depends on (`DEEPFUSE_KERNEL`, `DEEPFUSE_NUM_THREADS`) is
+/// read here, before the GIL is released: `os.environ[...] = ...` in another Python thread calls
+/// `setenv` with the GIL held, which may free the memory a concurrent `getenv` is reading (a
+/// segfault). With the GIL released nothing reads the environment: the pool is leased with a
+/// resolved count (see [`pool::lease`]). The one exception is Rust's default panic hook, which
+/// reads `RUST_BACKTRACE` at the first panic of the process (a bug in the core, see
+/// [`internal_error`]).
 fn run<T: Send>(py: Python<'_>, mode: Mode, f: impl FnOnce(&Exec) -> crate::Result<T> + Send) -> PyResult<T> {
     let isa = Isa::from_env().map_err(|e| to_py(py, e))?;
     let n = match mode {
         Mode::Inline => 0,
-        Mode::Pool(n) | Mode::Watched(n) => threads(py, n)?,
+        Mode::Pool(n) | Mode::Watched(n) => pool::resolve(threads(py, n)?).map_err(|e| to_py(py, e))?,
     };
     let cancel = Cancel::new();
     let exec = Exec::new(isa, &cancel).map_err(|e| to_py(py, e))?;
@@ -266,12 +274,20 @@ fn grid_from(py: Python<'_>, grid: &PyReadonlyArray1<'_, f64>) -> PyResult<Grid>
     Grid::from_packed("grid", contiguous(py, "grid", grid)?).map_err(|e| to_py(py, e))
 }
 
+/// The core's flat output `data` as a numpy array of `shape`; a length that does not match the
+/// shape is a bug of the core, raised as `deepfuse.errors.InternalError`.
 fn into_array<'py, T: numpy::Element>(
     py: Python<'py>,
     shape: Vec<usize>,
     data: Vec<T>,
 ) -> PyResult<Bound<'py, PyArrayDyn<T>>> {
-    let arr = Array::from_shape_vec(IxDyn(&shape), data).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+    let len = data.len();
+    let arr = Array::from_shape_vec(IxDyn(&shape), data).map_err(|e| {
+        internal(
+            py,
+            &format!("returned {len} values for an output of shape {shape:?} ({e})"),
+        )
+    })?;
     Ok(arr.into_pyarray(py))
 }
 

@@ -41,7 +41,9 @@ pub struct PackedMatte<'a> {
 impl PackedMatte<'_> {
     /// Whether pixel `(x, y)` of the full image is foreground.
     pub fn get(&self, x: usize, y: usize) -> bool {
-        if x < self.x0 || y < self.y0 || x >= self.x0 + self.w || y >= self.y0 + self.h {
+        // `x - x0 >= w` rather than `x >= x0 + w`: the sum can overflow for a matte written
+        // field by field (the kernels check theirs first, see `check_packed`).
+        if x < self.x0 || y < self.y0 || x - self.x0 >= self.w || y - self.y0 >= self.h {
             return false;
         }
         let c = x - self.x0;
@@ -50,7 +52,9 @@ impl PackedMatte<'_> {
 }
 
 /// Check one packed matte `arg` against camera `ci`: a crop inside the image, bits of the crop's
-/// shape, the image size of the camera.
+/// shape, the image size of the camera, and `height x (width + 8)` below 2^31 (the exact
+/// kernels' pixel and bit indices are `i32`, see [`ExactPixel`]; `+ 8` for a crop row's padding
+/// to whole bytes).
 fn check_packed(arg: &str, m: &PackedMatte, cam: &Camera, ci: usize) -> Result<()> {
     let (x1, y1) = (m.x0.checked_add(m.w), m.y0.checked_add(m.h));
     if x1.is_none_or(|x| x > m.width) || y1.is_none_or(|y| y > m.height) {
@@ -63,7 +67,9 @@ fn check_packed(arg: &str, m: &PackedMatte, cam: &Camera, ci: usize) -> Result<(
         ));
     }
     let stride = m.w.div_ceil(8);
-    if m.bits.len() != m.h * stride {
+    // Checked: `h * stride` can overflow for a crop that fits an absurd image, and a product
+    // wrapped to 0 would let empty bits pass.
+    if m.h.checked_mul(stride) != Some(m.bits.len()) {
         return Err(Error::shape(
             arg,
             format!(
@@ -84,7 +90,7 @@ fn check_packed(arg: &str, m: &PackedMatte, cam: &Camera, ci: usize) -> Result<(
             ),
         ));
     }
-    if m.height.saturating_mul(m.width + 8) >= i32::MAX as usize {
+    if m.height.saturating_mul(m.width.saturating_add(8)) >= i32::MAX as usize {
         return Err(Error::shape(
             arg,
             format!("{} x {} pixels is more than the supported 2^31", m.width, m.height),
@@ -101,15 +107,18 @@ pub struct ProbMatte<'a> {
     pub width: usize,
 }
 
+/// Check one matte `arg` of `len` values, `h x w` pixels, against camera `ci`: fewer than 2^31
+/// pixels (the exact kernels' pixel indices are `i32`, see [`ExactPixel`]), `len` the pixel
+/// count, the image size of the camera.
 fn check_matte(arg: &str, len: usize, h: usize, w: usize, cam: &Camera, ci: usize) -> Result<()> {
-    if len != h * w {
-        return Err(Error::shape(arg, format!("holds {len} values, expected {h} x {w}")));
-    }
     if h.saturating_mul(w) >= i32::MAX as usize {
         return Err(Error::shape(
             arg,
             format!("{h} x {w} pixels is more than the supported 2^31"),
         ));
+    }
+    if h * w != len {
+        return Err(Error::shape(arg, format!("holds {len} values, expected {h} x {w}")));
     }
     if h != cam.height || w != cam.width {
         return Err(Error::shape(
@@ -136,45 +145,121 @@ struct SliceJob<'a> {
 /// Sentinel pixel index for "this voxel sees nothing".
 pub(crate) const OUTSIDE: i32 = -1;
 
+/// The per-voxel projection of the exact multi-channel kernels, written once: the plain kernel
+/// ([`fill_slice_impl`]) and the exact pass of the culled one (`cull::project8`) both call
+/// [`ExactPixel::pixel`], so their volumes are bit-identical by construction. It holds the
+/// per-camera constants, built once per slice (or vector) of voxels.
+///
+/// The arithmetic is exactly that of [`Camera::cam_to_pixel`] and [`Camera::pixel_index`]:
+/// `floor(u + 0.5)` equals the truncation of `u + 0.5` once that is known to be `>= 0`.
+#[derive(Clone, Copy)]
+pub(crate) struct ExactPixel {
+    /// The camera-coordinate step along j (`Affine::ey`), as three scalars.
+    ey: (f64, f64, f64),
+    fx: f64,
+    fy: f64,
+    cx: f64,
+    cy: f64,
+    skew: f64,
+    /// The image width and height as floats, for the range test.
+    w: f64,
+    h: f64,
+}
+
+impl ExactPixel {
+    /// For camera `cam` and the voxel-to-camera map `a` of the grid (its `ey` is the step along
+    /// j). `cam`'s image must have fewer than 2^31 pixels, as [`check_matte`] and
+    /// [`check_packed`] make sure for the camera of every matte a kernel runs on:
+    /// [`ExactPixel::pixel`]'s conversions rely on it.
+    #[inline(always)]
+    pub(crate) fn new(cam: &Camera, a: &Affine) -> Self {
+        debug_assert!(cam.width.saturating_mul(cam.height) < i32::MAX as usize);
+        ExactPixel {
+            ey: (a.ey.x, a.ey.y, a.ey.z),
+            fx: cam.fx,
+            fy: cam.fy,
+            cx: cam.cx,
+            cy: cam.cy,
+            skew: cam.skew,
+            w: cam.width as f64,
+            h: cam.height as f64,
+        }
+    }
+
+    /// The pixel of the voxel whose camera coordinates are `row + ey * jf` (`row`: `origin +
+    /// ex * i + ez * k` of the voxel's row, `jf`: its `j as f64`), through the distortion model
+    /// `M` with coefficients `c`: `index(column, row)` of that pixel, or [`OUTSIDE`] where the
+    /// voxel is behind the camera or its pixel is outside the image. `index` is evaluated either
+    /// way (with `(0, 0)` for a voxel that sees nothing) and its result then dropped, so the
+    /// computation is branch-free and vectorises.
+    #[inline(always)]
+    pub(crate) fn pixel<const M: u8>(
+        &self,
+        c: &Coeffs,
+        row: (f64, f64, f64),
+        jf: f64,
+        index: impl Fn(i32, i32) -> i32,
+    ) -> i32 {
+        // Copied into locals first: read through `self` in the expressions below, the fields
+        // compiled to different vector code in the culled kernel, ~3 % slower (packed_scene).
+        let ExactPixel {
+            ey: (eyx, eyy, eyz),
+            fx,
+            fy,
+            cx,
+            cy,
+            skew,
+            w,
+            h,
+        } = *self;
+        let (rx, ry, rz) = row;
+        let xc = rx + eyx * jf;
+        let yc = ry + eyy * jf;
+        let zc = rz + eyz * jf;
+        let inv = 1.0 / zc;
+        let (xd, yd) = distort::<M>(xc * inv, yc * inv, c);
+        let u = fx * xd + skew * yd + cx + 0.5;
+        let v = fy * yd + cy + 0.5;
+        let ok = zc > 0.0 && u >= 0.0 && u < w && v >= 0.0 && v < h;
+        // SAFETY: when `ok`, 0 <= u < width, so the truncating conversion is in range: `ok` also
+        // needs 0 <= v < height, so height >= 1 and width <= width x height < 2^31, the bound
+        // `check_matte` / `check_packed` enforce for the camera of every matte a kernel runs on
+        // (see `new`). Otherwise the converted value is 0.0.
+        let col = unsafe { (if ok { u } else { 0.0 }).to_int_unchecked::<i32>() };
+        // SAFETY: likewise 0 <= v < height when `ok` (so width >= 1 and height <= width x height
+        // < 2^31, by the same checks), else 0.0.
+        let lin = unsafe { (if ok { v } else { 0.0 }).to_int_unchecked::<i32>() };
+        let q = index(col, lin);
+        if ok {
+            q
+        } else {
+            OUTSIDE
+        }
+    }
+}
+
 /// Fill one `R x R` slice (fixed `i`) of one camera's channel.
 ///
-/// Two passes per row of voxels: first the pixel index of every voxel (pure arithmetic, which
-/// the compiler vectorises), then the matte lookups. The arithmetic is exactly that of
-/// [`Camera::cam_to_pixel`] and [`Camera::pixel_index`]: `floor(u + 0.5)` equals the truncation
-/// of `u + 0.5` once that is known to be `>= 0`.
+/// Two passes per row of voxels: first the pixel index of every voxel ([`ExactPixel::pixel`],
+/// pure arithmetic, which the compiler vectorises), then the matte lookups.
 #[inline(always)]
 fn fill_slice_impl<const M: u8>(out: &mut [u8], idx: &mut [i32], job: &SliceJob) {
     let SliceJob { matte, cam, grid, i, c } = *job;
     let r = grid.resolution;
     let a = grid.camera_affine(&cam.r, &cam.t);
-    let (fx, fy, cx, cy, skew) = (cam.fx, cam.fy, cam.cx, cam.cy, cam.skew);
-    let (w, h) = (cam.width as f64, cam.height as f64);
+    let px = ExactPixel::new(cam, &a);
     let wi = cam.width as i32;
     // The inner loop runs along j (horizontal in the world), so consecutive lookups fall in
     // nearby pixels of the same image rows; along k (vertical) every step would land in another
     // row, another cache line and often another page.
-    let (eyx, eyy, eyz) = (a.ey.x, a.ey.y, a.ey.z);
     let thr = matte.threshold;
     let data = matte.data;
     let jf_table: Vec<f64> = (0..r).map(|j| j as f64).collect();
     for k in 0..r {
         let row = a.origin + a.ex * i as f64 + a.ez * k as f64;
-        let (rx, ry, rz) = (row.x, row.y, row.z);
         for (slot, &jf) in idx[..r].iter_mut().zip(&jf_table[..r]) {
-            let xc = rx + eyx * jf;
-            let yc = ry + eyy * jf;
-            let zc = rz + eyz * jf;
-            let inv = 1.0 / zc;
-            let (xd, yd) = distort::<M>(xc * inv, yc * inv, c);
-            let u = fx * xd + skew * yd + cx + 0.5;
-            let v = fy * yd + cy + 0.5;
-            let ok = zc > 0.0 && u >= 0.0 && u < w && v >= 0.0 && v < h;
-            // SAFETY: when `ok`, 0 <= u < width < 2^31, so the truncating conversion is in range;
-            // otherwise the converted value is 0.0.
-            let col = unsafe { (if ok { u } else { 0.0 }).to_int_unchecked::<i32>() };
-            // SAFETY: likewise 0 <= v < height < 2^31 when `ok`, else 0.0.
-            let lin = unsafe { (if ok { v } else { 0.0 }).to_int_unchecked::<i32>() };
-            *slot = if ok { lin * wi + col } else { OUTSIDE };
+            // col < width and row < height (or both 0), so this is below width x height < 2^31.
+            *slot = px.pixel::<M>(c, (row.x, row.y, row.z), jf, |col, row| row * wi + col);
         }
         for (j, &p) in idx[..r].iter().enumerate() {
             out[j * r + k] = if p >= 0 {
@@ -266,6 +351,9 @@ fn batch_resolution(arg: &str, what: &str, count: usize, k: usize, grids: &[Grid
     let Some(first) = grids.first() else {
         return Ok(None);
     };
+    for (gi, g) in grids.iter().enumerate() {
+        g.check(&format!("grids[{gi}]"))?;
+    }
     let r = first.resolution;
     if let Some((gi, g)) = grids.iter().enumerate().find(|(_, g)| g.resolution != r) {
         return Err(Error::grid(
@@ -419,6 +507,7 @@ pub fn probabilistic_visual_hull_with(
     if cameras.is_empty() {
         return Err(Error::shape("cameras", "at least one camera is required"));
     }
+    grid.check("grid")?;
     for (ci, (m, c)) in mattes.iter().zip(cameras).enumerate() {
         check_matte(&format!("mattes[{ci}]"), m.data.len(), m.height, m.width, c, ci)?;
     }
@@ -542,6 +631,260 @@ mod tests {
             multi_channel_volume_batch(&[], &[cam], &[g]),
             Err(Error::Shape { .. })
         ));
+    }
+
+    /// `(argument, detail)` of an error, for comparing with a hand-written expectation.
+    fn parts(e: Error) -> (String, String) {
+        (e.argument().unwrap_or("").to_string(), e.detail())
+    }
+
+    fn grid(r: f64) -> Grid {
+        Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 100.0, r]).unwrap()
+    }
+
+    #[test]
+    fn grids_of_a_batch_must_share_their_resolution() {
+        let cam = camera(16, 16);
+        let data = vec![255u8; 256];
+        let m = Matte {
+            data: &data,
+            height: 16,
+            width: 16,
+            threshold: 1,
+        };
+        let p = PackedMatte {
+            bits: &[],
+            x0: 0,
+            y0: 0,
+            w: 0,
+            h: 0,
+            width: 16,
+            height: 16,
+        };
+        let grids = [grid(2.0), grid(2.0), grid(3.0)];
+        let cams = std::slice::from_ref(&cam);
+        let expect = (
+            "grids[2]".to_string(),
+            "resolution 3 differs from grids[0]'s 2".to_string(),
+        );
+        let exec = Exec::from_env().unwrap();
+        for method in [Method::Plain, Method::Culled] {
+            let e = multi_channel_volume_batch_with(&[m; 3], cams, &grids, method, &exec).unwrap_err();
+            assert!(matches!(e, Error::Grid { .. }), "{e:?}");
+            assert_eq!(parts(e), expect);
+        }
+        let e = multi_channel_volume_packed_batch_with(&[p; 3], cams, &grids, &exec).unwrap_err();
+        assert!(matches!(e, Error::Grid { .. }), "{e:?}");
+        assert_eq!(parts(e), expect);
+    }
+
+    /// A `Grid` written field by field with resolution 0 panicked in `par_chunks_mut` ("chunk
+    /// size must not be zero"): every kernel checks its grids first.
+    #[test]
+    fn grids_written_field_by_field_are_checked() {
+        let cam = camera(16, 16);
+        let (data, prob) = (vec![255u8; 256], vec![1.0f32; 256]);
+        let m = Matte {
+            data: &data,
+            height: 16,
+            width: 16,
+            threshold: 1,
+        };
+        let p = PackedMatte {
+            bits: &[],
+            x0: 0,
+            y0: 0,
+            w: 0,
+            h: 0,
+            width: 16,
+            height: 16,
+        };
+        let pm = ProbMatte {
+            data: &prob,
+            height: 16,
+            width: 16,
+        };
+        let exec = Exec::from_env().unwrap();
+        let detail = "resolution must be an integer in 1..=1024, got 0".to_string();
+        let zero = Grid {
+            resolution: 0,
+            ..grid(4.0)
+        };
+        let grids = [grid(4.0), zero.clone()];
+        let cams = std::slice::from_ref(&cam);
+        for method in [Method::Plain, Method::Culled] {
+            let e = multi_channel_volume_batch_with(&[m; 2], cams, &grids, method, &exec).unwrap_err();
+            assert_eq!(parts(e), ("grids[1]".to_string(), detail.clone()));
+            let e = probabilistic_visual_hull_with(&[pm], cams, &zero, method, &exec).unwrap_err();
+            assert_eq!(parts(e), ("grid".to_string(), detail.clone()));
+        }
+        let e = multi_channel_volume_packed_batch_with(&[p; 2], cams, &grids, &exec).unwrap_err();
+        assert_eq!(parts(e), ("grids[1]".to_string(), detail.clone()));
+        let e = crate::bones::bone_cylinders(&[0.0; 3], &[1.0, 0.0, 0.0], &zero, 1.0, None).unwrap_err();
+        assert_eq!(parts(e), ("grid".to_string(), detail));
+        let nan = Grid {
+            voxel_size: f64::NAN,
+            ..grid(4.0)
+        };
+        let e = probabilistic_visual_hull(&[pm], cams, &nan).unwrap_err();
+        assert!(matches!(e, Error::NonFinite { index: 4, .. }), "{e:?}");
+    }
+
+    #[test]
+    fn the_hull_needs_one_matte_per_camera_and_a_camera() {
+        let cam = camera(16, 16);
+        let prob = vec![0.5f32; 256];
+        let pm = ProbMatte {
+            data: &prob,
+            height: 16,
+            width: 16,
+        };
+        let g = grid(4.0);
+        let exec = Exec::from_env().unwrap();
+        for method in [Method::Plain, Method::Culled] {
+            let two = [cam.clone(), cam.clone()];
+            let e = probabilistic_visual_hull_with(&[pm], &two, &g, method, &exec).unwrap_err();
+            assert!(matches!(e, Error::Shape { .. }), "{e:?}");
+            assert_eq!(
+                parts(e),
+                (
+                    "mattes".to_string(),
+                    "expected 2 mattes (one per camera), got 1".to_string()
+                )
+            );
+            let e =
+                probabilistic_visual_hull_with(&[pm, pm], std::slice::from_ref(&cam), &g, method, &exec).unwrap_err();
+            assert_eq!(
+                parts(e),
+                (
+                    "mattes".to_string(),
+                    "expected 1 mattes (one per camera), got 2".to_string()
+                )
+            );
+            let e = probabilistic_visual_hull_with(&[], &[], &g, method, &exec).unwrap_err();
+            assert!(matches!(e, Error::Shape { .. }), "{e:?}");
+            assert_eq!(
+                parts(e),
+                ("cameras".to_string(), "at least one camera is required".to_string())
+            );
+        }
+    }
+
+    #[test]
+    fn projected_points_come_in_rows_of_three() {
+        let cam = camera(16, 16);
+        for n in [1, 2, 4, 7] {
+            let e = project_points(&cam, &vec![0.0; n]).unwrap_err();
+            assert!(matches!(e, Error::Shape { .. }), "{e:?}");
+            assert_eq!(
+                parts(e),
+                (
+                    "points".to_string(),
+                    format!("expected rows of 3 values, got {n} values")
+                )
+            );
+        }
+        assert!(project_points(&cam, &[]).unwrap().is_empty());
+        // a point 3 m in front of the camera, on its axis: the principal point (7.5, 7.5)
+        assert_eq!(project_points(&cam, &[0.0, 0.0, 0.0]).unwrap(), [7.5, 7.5]);
+    }
+
+    #[test]
+    fn mattes_of_2_31_pixels_or_more_are_refused() {
+        let gs = &[grid(1.0)];
+        let exec = Exec::from_env().unwrap();
+        let too_many = |w: usize, h: usize| format!("{w} x {h} pixels is more than the supported 2^31");
+        // full mattes: h x w < 2^31 - 1, checked before the data's length (no buffer needed)
+        let m = |h: usize, w: usize| Matte {
+            data: &[],
+            height: h,
+            width: w,
+            threshold: 1,
+        };
+        let cams = &[camera(1 << 20, 1 << 20)];
+        let limit = i32::MAX as usize;
+        for (h, w) in [
+            (1, limit),
+            (1 << 11, 1 << 20),
+            (1 << 20, 1 << 20),
+            (usize::MAX, usize::MAX),
+        ] {
+            let e = multi_channel_volume_batch_with(&[m(h, w)], cams, gs, Method::Plain, &exec).unwrap_err();
+            assert!(matches!(e, Error::Shape { .. }), "{e:?}");
+            assert_eq!(parts(e), ("mattes[0][0]".to_string(), too_many(h, w)));
+        }
+        // one pixel fewer passes that check and fails on the (empty) data instead
+        let e = multi_channel_volume_batch_with(&[m(1, limit - 1)], cams, gs, Method::Plain, &exec).unwrap_err();
+        let expect = format!("holds 0 values, expected 1 x {}", limit - 1);
+        assert_eq!(parts(e), ("mattes[0][0]".to_string(), expect));
+        let pm = ProbMatte {
+            data: &[],
+            height: 1 << 16,
+            width: 1 << 15,
+        };
+        let e = probabilistic_visual_hull(&[pm], cams, &gs[0]).unwrap_err();
+        assert_eq!(parts(e), ("mattes[0]".to_string(), too_many(1 << 16, 1 << 15)));
+        // packed mattes: height x (width + 8) < 2^31 - 1 (rows padded to whole bytes), with an
+        // empty crop
+        let packed = |width: usize, height: usize| PackedMatte {
+            bits: &[],
+            x0: 0,
+            y0: 0,
+            w: 0,
+            h: 0,
+            width,
+            height,
+        };
+        let (w, h) = (1 << 20, 2048); // 2048 x (2^20 + 8) > 2^31
+        let e = multi_channel_volume_packed_batch_with(&[packed(w, h)], &[camera(w, h)], gs, &exec).unwrap_err();
+        assert!(matches!(e, Error::Shape { .. }), "{e:?}");
+        assert_eq!(parts(e), ("packed[0][0]".to_string(), too_many(w, h)));
+        // 2047 x (2^20 + 8) < 2^31: accepted (an empty crop sees nothing)
+        let v = multi_channel_volume_packed_batch_with(&[packed(w, h - 1)], &[camera(w, h - 1)], gs, &exec).unwrap();
+        assert_eq!(v, [0]);
+    }
+
+    /// `h x ceil(w / 8)` wrapping to 0 (2^32 x 2^32) let empty bits pass the byte count, and
+    /// the crop was then refused for another reason; the checked product names the bits.
+    #[cfg(target_pointer_width = "64")]
+    #[test]
+    fn a_crop_whose_byte_count_overflows_is_refused_for_its_bits() {
+        let (w, h) = (1usize << 35, 1usize << 32);
+        let p = PackedMatte {
+            bits: &[],
+            x0: 0,
+            y0: 0,
+            w,
+            h,
+            width: w,
+            height: h,
+        };
+        let cam = camera(16, 16);
+        let exec = Exec::from_env().unwrap();
+        let e = multi_channel_volume_packed_batch_with(&[p], &[cam], &[grid(2.0)], &exec).unwrap_err();
+        assert!(matches!(e, Error::Shape { .. }), "{e:?}");
+        assert_eq!(
+            parts(e),
+            (
+                "packed[0][0]".to_string(),
+                format!(
+                    "holds 0 bytes of bits, expected {h} x {} for a {w} x {h} crop",
+                    1usize << 32
+                )
+            )
+        );
+        // `get` does not compute `x0 + w` (which overflows here): column 1 of the crop is set
+        let q = PackedMatte {
+            bits: &[0b0100_0000],
+            x0: usize::MAX - 1,
+            w: 4,
+            h: 1,
+            ..p
+        };
+        assert!(q.get(usize::MAX, 0));
+        assert!(!q.get(usize::MAX - 1, 0));
+        assert!(!q.get(0, 0));
+        assert!(!q.get(usize::MAX, 1));
     }
 
     #[test]
