@@ -642,17 +642,19 @@ mod tests {
         Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 100.0, r]).unwrap()
     }
 
-    #[test]
-    fn grids_of_a_batch_must_share_their_resolution() {
-        let cam = camera(16, 16);
-        let data = vec![255u8; 256];
-        let m = Matte {
-            data: &data,
+    /// A 16 x 16 uint8 matte over `data` (256 values), thresholded at 1.
+    fn matte16(data: &[u8]) -> Matte<'_> {
+        Matte {
+            data,
             height: 16,
             width: 16,
             threshold: 1,
-        };
-        let p = PackedMatte {
+        }
+    }
+
+    /// A packed 16 x 16 matte with an empty crop (all background).
+    fn empty_packed16() -> PackedMatte<'static> {
+        PackedMatte {
             bits: &[],
             x0: 0,
             y0: 0,
@@ -660,7 +662,14 @@ mod tests {
             h: 0,
             width: 16,
             height: 16,
-        };
+        }
+    }
+
+    #[test]
+    fn grids_of_a_batch_must_share_their_resolution() {
+        let cam = camera(16, 16);
+        let data = vec![255u8; 256];
+        let (m, p) = (matte16(&data), empty_packed16());
         let grids = [grid(2.0), grid(2.0), grid(3.0)];
         let cams = std::slice::from_ref(&cam);
         let expect = (
@@ -684,21 +693,7 @@ mod tests {
     fn grids_written_field_by_field_are_checked() {
         let cam = camera(16, 16);
         let (data, prob) = (vec![255u8; 256], vec![1.0f32; 256]);
-        let m = Matte {
-            data: &data,
-            height: 16,
-            width: 16,
-            threshold: 1,
-        };
-        let p = PackedMatte {
-            bits: &[],
-            x0: 0,
-            y0: 0,
-            w: 0,
-            h: 0,
-            width: 16,
-            height: 16,
-        };
+        let (m, p) = (matte16(&data), empty_packed16());
         let pm = ProbMatte {
             data: &prob,
             height: 16,
