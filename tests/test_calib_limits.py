@@ -168,6 +168,10 @@ def test_binned_errors_by_hand_and_integral_bins():
     got = cf.binned_errors([0.1, 0.5, 1.0], [1.0, 2.0, 3.0], bins=2)
     assert got == [{"lo": 0.0, "hi": 0.5, "n": 1, "mean_mm": 1.0, "median_mm": 1.0},
                    {"lo": 0.5, "hi": 1.0, "n": 2, "mean_mm": 2.5, "median_mm": 2.5}]  # fmt: skip
+    # a skewed bin: median 2, mean 4 (the two statistics differ)
+    skew = cf.binned_errors([0.6, 0.7, 0.9, 0.2], [1.0, 9.0, 2.0, 5.0], bins=2)
+    assert skew == [{"lo": 0.0, "hi": 0.5, "n": 1, "mean_mm": 5.0, "median_mm": 5.0},
+                    {"lo": 0.5, "hi": 1.0, "n": 3, "mean_mm": 4.0, "median_mm": 2.0}]  # fmt: skip
     assert cf.binned_errors([0.1, 0.5, 1.0], [1.0, 2.0, 3.0], bins=np.int64(2)) == got
     assert cf.binned_errors([0.1, 0.5, 1.0], [1.0, 2.0, 3.0], bins=2.0) == got
     top = cf.binned_errors([0.1, 0.5, 1.0], [1.0, 2.0, 3.0], bins=cf.MAX_BINS)  # fast: only non-empty bins
@@ -185,19 +189,22 @@ def test_confidences_outside_the_bins_are_refused():
 
 
 def test_isotonic_junk_and_overflow():
-    with pytest.raises(ShapeError, match="y"):
+    # anchored: every message names the argument first ("y" alone would match "array" anywhere)
+    with pytest.raises(ShapeError, match=r"^y: expected a \(n,\) sequence, got shape \(2, 2\)$"):
         cf.isotonic_decreasing(np.ones((2, 2)))  # was flattened silently
-    with pytest.raises(ShapeError, match="w"):
+    with pytest.raises(ShapeError, match=r"^w: expected a \(n,\) sequence like y, got shape \(1, 2\)$"):
         cf.isotonic_decreasing([1.0, 2.0], np.ones((1, 2)))
-    with pytest.raises(DTypeError, match="y"):
+    with pytest.raises(ShapeError, match=r"^w: expected shape \(2,\) like y, got \(1,\)$"):
+        cf.isotonic_decreasing([1.0, 2.0], [1.0])
+    with pytest.raises(DTypeError, match=r"^y: "):
         cf.isotonic_decreasing(["a"])
-    with pytest.raises(DTypeError, match="w"):
+    with pytest.raises(DTypeError, match=r"^w: "):
         cf.isotonic_decreasing([1.0, 2.0], ["a", "b"])
-    with pytest.raises(ArgumentError, match=r"y: expected finite values, got inf at index 1"):
+    with pytest.raises(ArgumentError, match=r"^isotonic_decreasing: y: expected finite values, got inf at index 1$"):
         cf.isotonic_decreasing([1.0, np.inf])
-    with pytest.raises(ArgumentError, match=r"w: .*got -1.0 at index 0"):
+    with pytest.raises(ArgumentError, match=r"^isotonic_decreasing: w: .*got -1.0 at index 0$"):
         cf.isotonic_decreasing([1.0, 2.0], [-1.0, 1.0])
-    with pytest.raises(ArgumentError, match="sum"):
+    with pytest.raises(ArgumentError, match=r"^isotonic_decreasing: w: the weights sum to more than float64 holds$"):
         cf.isotonic_decreasing([1.0, 2.0], [1e308, 1.7e308])
     # pooling 1e308 and 1.5e308 overflowed m * w to inf; their mean is 1.25e308
     np.testing.assert_allclose(cf.isotonic_decreasing([1e308, 1.5e308]), [1.25e308, 1.25e308], rtol=1e-15)

@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 
 from deepfuse.cli import main as cli_main
-from deepfuse.errors import ArgumentError, DeepfuseError, FormatError
+from deepfuse.errors import ArgumentError, DeepfuseError, FormatError, MissingInputError
 from deepfuse.synth import generate, motion, resolve_jobs
 from deepfuse.synth import h36m as sh
 from deepfuse.synth.pipeline import MAX_FRAMES
@@ -270,10 +270,12 @@ def test_evaluate_refuses_a_bad_mattes_root_before_evaluating(eval_inputs, tmp_p
     assert cli_main(["evaluate", str(weights), str(root), "--out", str(out), "--mattes-root", str(bad),
                      "--no-progress", "--device", "cpu"]) == 1  # fmt: skip
     _one_error_line(capsys, f"deepfuse evaluate: error: --mattes-root {bad}: {want}")
-    error = FileNotFoundError if kind == "missing" else FormatError
+    # the documented classes (evaluation._check_mattes_root): MissingInputError (a
+    # FileNotFoundError) for a missing root, FormatError for a file or a folder without the layout
+    error = MissingInputError if kind == "missing" else FormatError
     with pytest.raises(error, match=re.escape(f"--mattes-root {bad}: {want}")) as info:
         evaluate_weights(weights, root, out_dir=out, device="cpu", mattes_root=bad)
-    assert kind == "missing" or isinstance(info.value, DeepfuseError)
+    assert type(info.value) is error and isinstance(info.value, DeepfuseError)
     assert not out.exists()  # nothing evaluated, no report written
 
 

@@ -157,6 +157,34 @@ def test_bad_input():
         cf.confidence_error_correlation([0.1, np.nan, 0.3], [1.0, 2.0, np.inf])
 
 
+def test_per_joint_statistics_are_the_median_of_three_different_rhos():
+    """Three joints whose own rank correlations differ and are skewed (median != mean): the
+    ``spearman_per_joint`` of both statistics is scipy's median of the three, exactly; the
+    within-joint coefficient is scipy's on the per-joint ranks (rank / frames)."""
+    from scipy import stats
+
+    rng = np.random.default_rng(5)
+    n = 40
+    conf = rng.uniform(0.0, 1.0, (n, 3))
+    noise = rng.normal(size=(n, 3))
+    err = np.stack([50.0 - 40.0 * conf[:, 0] + 0.5 * noise[:, 0],  # nearly -1
+                    50.0 - 40.0 * conf[:, 1] + 12.0 * noise[:, 1],  # clearly negative, weaker
+                    10.0 + 30.0 * conf[:, 2] + 3.0 * noise[:, 2]], axis=1)  # positive  # fmt: skip
+    rhos = [float(stats.spearmanr(conf[:, j], err[:, j]).statistic) for j in range(3)]
+    assert rhos[0] < -0.95 and -0.9 < rhos[1] < -0.3 and rhos[2] > 0.5, rhos
+    median = float(np.median(rhos))
+    assert median == rhos[1] and abs(median - float(np.mean(rhos))) > 0.2  # the mean is far from it
+    got = cf.confidence_error_correlation(conf, err)
+    assert got["spearman_per_joint"] == median
+    ranks = np.stack([stats.rankdata(conf[:, j]) / n for j in range(3)], axis=1)
+    assert got["spearman_within_joint"] == pytest.approx(
+        stats.spearmanr(ranks.ravel(), err.ravel()).statistic, abs=1e-12
+    )
+    assert got["spearman"] == pytest.approx(stats.spearmanr(conf.ravel(), err.ravel()).statistic, abs=1e-12)
+    # expected_error_stats: the same median, of expected error against error
+    assert cf.expected_error_stats(conf, err)["spearman_per_joint"] == median
+
+
 def test_per_joint_statistics_see_a_score_whose_level_differs_by_joint():
     """Joint 0 scores 0.0-0.1 and joint 1 0.9-1.0, each perfectly anti-ranked with its own error,
     but joint 0's errors are the smaller: pooled, the correlation is positive; per joint it is -1."""

@@ -78,6 +78,14 @@ def test_protocol_frames_and_splits():
     assert split_frame_mask("p1_test", subj, fr, n).tolist() == [0, 0, 0, 0, 0, 1, 0, 1]
     assert split_frame_mask("p2_train", subj, fr, n).tolist() == [1, 0, 0, 0, 0, 0, 0, 0]
     assert split_frame_mask("p2_test", subj, fr, n).tolist() == [0, 0, 1, 0, 0, 1, 0, 1]
+    # the boundaries, for 100 frames: training is [0, 80), validation [90, 100) (holdout_bounds),
+    # both at the training stride of 5 (79 and 89 are off it); the gap [80, 90) is in neither
+    edge = np.array([75, 79, 80, 85, 89, 90, 95])
+    s1 = np.ones(edge.size, dtype=int)
+    for p in (1, 2):
+        assert split_frame_mask(f"p{p}_train", s1, edge, 100).tolist() == [1, 0, 0, 0, 0, 0, 0]
+        assert split_frame_mask(f"p{p}_val", s1, edge, 100).tolist() == [0, 0, 0, 0, 0, 1, 1]
+        assert not split_frame_mask(f"p{p}_test", s1, edge, 100).any()  # S1 is never tested
     with pytest.raises(ArgumentError, match="split"):
         split_frame_mask("p3_test", subj, fr, n)
 

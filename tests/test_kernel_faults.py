@@ -2,7 +2,7 @@
 
 - an output too large for memory raises ``MemoryError`` (``deepfuse.errors.AllocationError``)
   with the requested size, instead of Rust's abort (exit 134);
-- Ctrl-C during a long kernel call raises ``KeyboardInterrupt`` within a fraction of a second;
+- Ctrl-C during a long kernel call raises ``KeyboardInterrupt`` long before the call would end;
 - a panic in the core raises ``deepfuse.errors.InternalError``.
 
 The first two run in a child interpreter, so a regression kills the child, not pytest.
@@ -79,7 +79,7 @@ def test_too_large_outputs_raise_memory_error():
 
 
 LONG_CALL = """
-import signal, sys, time
+import signal, sys, threading
 import numpy as np
 import deepfuse as df
 from reference import random_camera
@@ -102,18 +102,32 @@ def call(resolution, frames):
     return df.multi_channel_volume_batch(masks[:frames], cams, grid, num_threads=1, method=method)
 
 res, frames = (320, 1) if kind == "pvh" else (64, 100)
-shrink = 4 if kind == "pvh" else 2
+# The yardstick: a second thread repeats a call of 1/parts of the long call's work (a 4x coarser
+# grid: 1/64 of the voxels; or 2 of the 100 frames) until the long call has ended. Both run at
+# num_threads=1 side by side, so however loaded the machine, an uninterrupted long call ends
+# about when the yardstick has made `parts` calls.
+part, parts = ((res // 4, 1), 64) if kind == "pvh" else ((res, 2), 50)
 call(8, 1)  # warm up: the pool and the code
-t0 = time.perf_counter()
-call(res // shrink, frames)  # shrink^3 times fewer voxels: the full call takes about that much longer
-print("estimate", shrink**3 * (time.perf_counter() - t0), flush=True)
+call(*part)
+made = [0]
+ended = threading.Event()
+
+def yardstick():
+    while not ended.is_set():
+        call(*part)
+        made[0] += 1
+
+helper = threading.Thread(target=yardstick, daemon=True)
+helper.start()
+print("parts", parts, flush=True)
 print("start", flush=True)
-t0 = time.perf_counter()
 try:
     call(res, frames)
-    print("finished", time.perf_counter() - t0, flush=True)
+    print("finished", made[0], flush=True)
 except KeyboardInterrupt:
-    print("interrupted", time.perf_counter() - t0, flush=True)
+    print("interrupted", made[0], flush=True)
+    ended.set()
+    helper.join()
     # The pools still work after the cancelled call.
     print("after", call(8, 1).shape, flush=True)
     sys.exit(3)
@@ -123,21 +137,27 @@ except KeyboardInterrupt:
 @pytest.mark.parametrize("method", ["culled", "plain"])
 @pytest.mark.parametrize("kind", ["mcv_batch", "pvh"])
 def test_ctrl_c_interrupts_a_long_kernel_call(kind, method):
+    """Ctrl-C 0.3 s into a call of several seconds raises KeyboardInterrupt in the child, the
+    pools work afterwards, and the call stopped long before its end: a yardstick thread doing
+    the same work in 1/parts pieces alongside had made fewer than parts / 2 of them (an
+    uninterruptible call, with KeyboardInterrupt raised only once it returns, lets it make about
+    parts). A count, not a duration; the only time limit is one that catches a hang."""
     child = _child(LONG_CALL.replace("sys.argv[1], sys.argv[2]", f"{kind!r}, {method!r}"))
-    estimate = float(child.stdout.readline().split()[1])
+    parts = int(child.stdout.readline().split()[1])
     assert child.stdout.readline().strip() == "start"
-    time.sleep(0.3)
-    sent = time.perf_counter()
+    time.sleep(0.3)  # into the call (not a measurement: a later start only shortens the count)
     child.send_signal(signal.SIGINT)
-    out, err = child.communicate(timeout=60)
-    reaction = time.perf_counter() - sent
+    try:
+        out, err = child.communicate(timeout=300)
+    except subprocess.TimeoutExpired:
+        child.kill()
+        out, err = child.communicate()
+        pytest.fail(f"the child neither ended nor reacted to Ctrl-C in 300 s: {out} {err[-2000:]}")
     assert child.returncode == 3, f"exit {child.returncode}: {out} {err[-2000:]}"
     lines = dict(line.split(" ", 1) for line in out.strip().splitlines())
-    elapsed = float(lines["interrupted"])
-    assert lines["after"].strip() != ""
-    # The uninterrupted call would take `estimate` seconds; it stopped well before.
-    assert estimate > 3 * elapsed, (estimate, elapsed)
-    assert reaction < 3.0, reaction
+    assert lines["after"].strip() == ("(8, 8, 8)" if kind == "pvh" else "(1, 32, 8, 8, 8)")
+    made = int(lines["interrupted"])
+    assert made < parts / 2, f"the yardstick made {made} of {parts} pieces of the call's work before it stopped"
 
 
 def test_a_panic_in_the_core_is_an_internal_error():

@@ -190,6 +190,19 @@ def test_pa_degenerate_and_leading_dims():
     aligned = M.procrustes_align(collapsed, gt)
     assert np.all(np.isfinite(aligned))
     np.testing.assert_allclose(aligned, np.broadcast_to(gt.mean(axis=1, keepdims=True), gt.shape), atol=1e-9)
+    # collapsed at a point away from the origin (frame 0) next to an ordinary frame (frame 1):
+    # the documented s = 0 for the collapsed frame, so t is the gt centroid and the transform
+    # reproduces the aligned joints; the ordinary frame keeps its own s > 0
+    point = np.array([250.0, -40.0, 1300.0])
+    pred = np.stack([np.broadcast_to(point, gt[0].shape), gt[1] * 0.5 + 7.0])
+    al, s_, rot, t = M.procrustes_align(pred, gt, return_transform=True)
+    assert s_.shape == (2,) and s_[0] == 0.0
+    assert s_[1] == pytest.approx(2.0, rel=1e-12)
+    np.testing.assert_allclose(t[0], gt[0].mean(axis=0), atol=1e-9)
+    np.testing.assert_allclose(al[0], np.broadcast_to(gt[0].mean(axis=0), gt[0].shape), atol=1e-9)
+    np.testing.assert_allclose(al, s_[:, None, None] * pred @ np.swapaxes(rot, -1, -2) + t[:, None], atol=1e-9)
+    np.testing.assert_allclose(al[1], gt[1], atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-12)
     g4 = _poses(rng, n=6, j=5).reshape(2, 3, 5, 3)
     p4 = g4 + rng.normal(size=g4.shape) * 10
     e4 = M.pa_mpjpe(p4, g4)

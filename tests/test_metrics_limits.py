@@ -330,7 +330,8 @@ def test_frame_functions_refuse_non_finite(bad):
                 fn(p, cb, y)
             with pytest.raises(NonFiniteError, match=r"^yaw: .*index \(0,\)$"):
                 fn(p, c, np.array([bad, 0.0]))
-            with pytest.raises(ValueError):  # NonFiniteError is a ValueError
+            # a scalar yaw: its value, as for rz (NonFiniteError is a ValueError too)
+            with pytest.raises(NonFiniteError, match=rf"^yaw: holds a non-finite value \({re.escape(str(bad))}\)$"):
                 fn(p, c, bad)
 
 

@@ -393,6 +393,61 @@ def test_bone_direction_estimates_at_extreme_magnitudes(scale):
         np.testing.assert_allclose(est.residual_mean_deg[b], ang.mean(), atol=1e-6)
 
 
+#: The joint whose orientation each IMU's o_b is taken in (skeleton.IMU_JOINT's documented
+#: meaning, spelled out here by name so a wrong table or index is caught too).
+_IMU_FRAME_JOINT = ("Head", "Spine3", "Hips", "LeftArm", "RightArm", "LeftForeArm", "RightForeArm",
+                    "LeftUpLeg", "RightUpLeg", "LeftLeg", "RightLeg", "LeftFoot", "RightFoot")  # fmt: skip
+
+
+def _scipy_rotations(q_wxyz: np.ndarray):
+    """scipy Rotations of w-first quaternions (scipy wants x, y, z, w)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(np.asarray(q_wxyz)[..., [1, 2, 3, 0]])
+
+
+def _random_unit_quats(rng, shape):
+    q = rng.normal(size=(*shape, 4))
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def test_bone_direction_estimates_with_random_rotations_against_scipy():
+    """Both estimators with a different random orientation per frame and per joint / IMU, against
+    scipy: ``o_b = normalize(mean_t R(q(t))^T (p_end(t) - p_start(t)))`` (the docstrings), with
+    q the IMU's joint (estimate_bone_directions) or the IMU's bone (estimate_imu_bone_directions)."""
+    rng = np.random.default_rng(11)
+    n = 7
+    j = rng.normal(size=(n, 21, 3)) * 300.0
+    jq = _random_unit_quats(rng, (n, 21))
+    bq = _random_unit_quats(rng, (n, 13))
+    old_table = skeleton.estimate_bone_directions(j, jq)
+    est = skeleton.estimate_imu_bone_directions(j, bq)
+    assert sum(e >= 0 for e in skeleton.IMU_BONE_END) == 10  # head and feet have no end joint
+    for b in range(13):
+        s, e = skeleton.IMU_BONE_START[b], skeleton.IMU_BONE_END[b]
+        if e < 0:  # the default entry is kept
+            np.testing.assert_array_equal(old_table[b], skeleton.IMU_BONE_DIRECTION[b])
+            np.testing.assert_array_equal(est.table[b], skeleton.IMU_BONE_DIRECTION[b])
+            assert not est.estimated[b] and np.isnan(est.residual_mean_deg[b]) and np.isnan(est.residual_p95_deg[b])
+            continue
+        d = j[:, e] - j[:, s]
+        jr = _scipy_rotations(jq[:, skeleton.TC_INDEX[_IMU_FRAME_JOINT[b]]])
+        m = jr.inv().apply(d).mean(axis=0)
+        np.testing.assert_allclose(old_table[b], m / np.linalg.norm(m), atol=1e-12, err_msg=f"bone {b}")
+        br = _scipy_rotations(bq[:, b])
+        m = br.inv().apply(d).mean(axis=0)
+        ref = m / np.linalg.norm(m)
+        np.testing.assert_allclose(est.table[b], ref, atol=1e-12, err_msg=f"bone {b}")
+        assert est.estimated[b]
+        ray = br.apply(np.tile(ref, (n, 1)))
+        cos = np.sum(ray * d, axis=1) / np.linalg.norm(d, axis=1)
+        ang = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+        assert ang.std() > 1.0  # random orientations: the residuals differ, so mean != p95 != median
+        np.testing.assert_allclose(est.residual_mean_deg[b], ang.mean(), atol=1e-6)
+        np.testing.assert_allclose(est.residual_p95_deg[b], np.percentile(ang, 95), atol=1e-6)
+    assert est.num_frames == n
+
+
 def test_bone_direction_estimates_name_bad_quaternions_and_frames():
     j = _studio_joints(1.0)
     jq = np.tile(ID, (3, 21, 1))

@@ -151,30 +151,33 @@ def test_a_non_finite_float_is_refused(field, value):
 
 def test_a_huge_depth_is_refused_at_once():
     """``depth=10**18`` computed ``2**depth`` (no end, memory growing without bound). Run in a
-    child process with a time limit and a memory cap so the unfixed code fails rather than hangs."""
+    child process with a memory cap and a deadline so the unfixed code fails rather than hangs:
+    the cap turns the growth into a MemoryError (not the refusal the test wants), and the
+    deadline (minutes, for what takes milliseconds) catches a computation that never ends."""
     code = (
-        "import resource, time\n"
+        "import resource\n"
         "from deepfuse.model import DeepFuseConfig\n"
         "with open('/proc/self/statm') as f: pages = int(f.read().split()[0])\n"
         "cap = pages * resource.getpagesize() + 2**31\n"
         "resource.setrlimit(resource.RLIMIT_AS, (cap, resource.getrlimit(resource.RLIMIT_AS)[1]))\n"
-        "t = time.perf_counter()\n"
         "for depth in (10**18, 2**4000, 10**5000):\n"
         "    try:\n"
         "        DeepFuseConfig(depth=depth)\n"
+        "        print('accepted', depth.bit_length())\n"
         "    except BaseException as exc:\n"
         "        print(type(exc).__name__, exc)\n"
-        "print(time.perf_counter() - t)\n"
+        "print('done')\n"
     )
     if not Path("/proc/self/statm").exists():
         pytest.skip("needs /proc (Linux) to cap the child's memory")
-    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    try:
+        run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    except subprocess.TimeoutExpired as exc:
+        pytest.fail(f"DeepFuseConfig(depth=<huge>) did not return within 300 s: {exc.stdout!r}")
     assert run.returncode == 0, run.stderr
-    lines = run.stdout.splitlines()
     head = "ArgumentError DeepFuseConfig.depth: must be at most 9 (the most the library runs), got "
-    assert lines[:3] == [head + "1000000000000000000", head + "an integer of about 1205 digits",
-                         head + "an integer of about 5001 digits"]  # fmt: skip
-    assert float(lines[3]) < 0.5
+    assert run.stdout.splitlines() == [head + "1000000000000000000", head + "an integer of about 1205 digits",
+                                       head + "an integer of about 5001 digits", "done"]  # fmt: skip
 
 
 def test_huge_integers_are_named_without_printing_them():

@@ -15,7 +15,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from deepfuse.errors import ArgumentError, DeepfuseError, DTypeError, ShapeError
+from deepfuse.errors import ArgumentError, DeepfuseError, DTypeError, FormatError, MissingInputError, ShapeError
 from deepfuse.model import DeepFuse, DeepFuseConfig
 from deepfuse.onnx_export import OnnxDeepFuse, OnnxExportError, export_onnx
 
@@ -181,11 +181,14 @@ def test_bad_arguments_are_clear_errors(tmp_path):
         export_onnx(net, out)
     assert isinstance(exc.value, DeepfuseError) and "soft" in str(exc.value)
     assert not out.exists()
-    with pytest.raises(FileNotFoundError):
+    # the documented classes: MissingInputError (a FileNotFoundError) for no file,
+    # FormatError naming the file for one that is not a model
+    with pytest.raises(MissingInputError, match="missing.onnx"):
         OnnxDeepFuse(tmp_path / "missing.onnx")
     (tmp_path / "junk.onnx").write_bytes(b"not a model")
-    with pytest.raises(DeepfuseError, match="junk.onnx"):
+    with pytest.raises(FormatError, match="junk.onnx") as junk:
         OnnxDeepFuse(tmp_path / "junk.onnx")
+    assert "not a loadable ONNX model" in str(junk.value)
 
 
 def test_exporter_failure_leaves_old_file(tmp_path, monkeypatch):

@@ -16,6 +16,13 @@ from deepfuse.errors import ArgumentError, DeepfuseError, NonFiniteError, ShapeE
 from deepfuse.skeleton import H36M_17_NAMES, TC_JOINTS
 
 
+def _one_entry(fill, value, shape=(6, 21)):
+    """A (6, 21) array of ``fill`` with ``value`` at [2, 3]."""
+    a = np.full(shape, fill)
+    a[2, 3] = value
+    return a
+
+
 def _track(n=6, names=TC_JOINTS, seed=0, first=3, scale=3000.0):
     rng = np.random.default_rng(seed)
     nj = len(names)
@@ -115,9 +122,22 @@ def test_a_failing_write_leaves_no_file(tmp_path, monkeypatch):
         (dict(joints=np.zeros((6, 21, 2))), ShapeError, "joints"),
         (dict(frames=np.arange(5)), ShapeError, "frames"),
         (dict(frames=np.array([0, 1, 1, 2, 3, 4])), ArgumentError, "increasing"),
+        # increasing and in range, but not integers: refused, not truncated to 0, 1, 2, ...
+        (dict(frames=np.array([0, 1.5, 2, 3, 4, 5])), ArgumentError, r"^frames: expected integer frame indices$"),
         (dict(centers=np.zeros((6, 2))), ShapeError, "centers"),
         (dict(confidence=np.zeros((6, 20))), ShapeError, "confidence"),
         (dict(confidence=np.full((6, 21), 1.5)), ArgumentError, r"\[0, 1\]"),
+        # one value below 0, all others in range: the lower bound is checked too
+        (
+            dict(confidence=_one_entry(0.5, -0.25)),
+            ArgumentError,
+            r"^confidence: expected values in \[0, 1\], got \[-0\.25, 0\.5\]$",
+        ),
+        (
+            dict(expected_error=_one_entry(10.0, -1.0)),
+            ArgumentError,
+            r"^expected_error: expected mm >= 0, got a minimum of -1$",
+        ),
         (dict(names=TC_JOINTS[:-1]), ShapeError, "names"),
         (dict(names=("a,b",) + TC_JOINTS[1:]), ArgumentError, "names"),
         (dict(names=("Hips",) + TC_JOINTS[:-1]), ArgumentError, "unique"),
@@ -129,6 +149,24 @@ def test_bad_input_is_a_clear_error(change, err, match):
     kw.update(change)
     with pytest.raises(err, match=match):
         outputs.PoseTrack(**kw)
+
+
+def test_arrays_are_read_only_copies():
+    """The docstring's promise: the arrays are copied and read-only (expected_error included)."""
+    rng = np.random.default_rng(3)
+    src = dict(joints=rng.uniform(-1, 1, (4, 2, 3)), frames=np.array([0, 2, 3, 7]), centers=rng.uniform(-1, 1, (4, 3)),
+               confidence=rng.uniform(0, 1, (4, 2)), expected_error=rng.uniform(0, 50, (4, 2)))  # fmt: skip
+    keep = {k: v.copy() for k, v in src.items()}
+    t = outputs.PoseTrack(names=("a", "b"), **src)
+    for name in src:
+        arr = getattr(t, name)
+        assert not arr.flags.writeable, name
+        with pytest.raises(ValueError, match="read-only"):
+            arr[0] = 0
+        assert not np.shares_memory(arr, src[name]), name
+        src[name][0] = 99  # the caller's array changing later does not change the track
+        np.testing.assert_array_equal(arr, keep[name])
+    assert t.frames.dtype == np.int64 and t.joints.dtype == np.float64
 
 
 @pytest.mark.parametrize("field", ["joints", "centers", "confidence"])

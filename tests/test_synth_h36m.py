@@ -354,6 +354,50 @@ def test_full_default_archive(tmp_path):
     assert len(ds.frames(1, "train", stride=1)) + len(ds.frames(1, "test", stride=1)) == 7 * 30 * 8 - 1
 
 
+ALL_SUBJECTS = (1, 5, 6, 7, 8, 9, 11)
+
+
+def test_whole_default_archive_at_two_frames(tmp_path):
+    """What test_full_default_archive checks, at the smallest size (2 frames a trial): the
+    default arguments write every subject and both sub-actions of all 15 actions, with the
+    known defects, and the reader takes the whole archive (about half a minute on 2 cores)."""
+    frames = 2
+    root = sh.generate_h36m(tmp_path / "all", frames=frames, calibration=SHARED, progress=False)
+    ds = H36M(root, exclude_damaged=False)
+    assert ds.subjects == ALL_SUBJECTS
+    assert len(ds.sequences) == 7 * 30
+    want = {(s, n) for s in ALL_SUBJECTS for pair in sh.SEQUENCE_NAMES[s] for n in pair}
+    assert {(q.subject, q.name) for q in ds.sequences} == want
+    for s in ALL_SUBJECTS:
+        acts = [action_of(q.name, "h36m") for q in ds.sequences if q.subject == s]
+        assert sorted(acts) == sorted(H36M_ACTIONS * 2), s
+        names = {n for t, n in want if t == s}
+        poses = {p.name for p in (root / f"S{s}" / "MyPoseFeatures" / "D3_Positions").iterdir()}
+        assert poses == {f"{n}.cdf" for n in names}, s
+        mats = {p.name for p in (root / f"S{s}" / "MySegmentsMat" / "ground_truth_bs").iterdir()}
+        assert mats == {f"{n}.{c}.mat" for n in names for c in CAMS if (s, n, c) != (11, "Directions", CAMS[0])}, s
+    top = sorted(p.name for p in root.iterdir() if p.is_file())
+    assert top == ["LICENSE-camera-parameters.txt", "LICENSE-cameras-h5.txt", "camera-parameters.json", "cameras.h5"]
+    assert {(q.subject, q.name) for q in ds.sequences if q.damaged} == {(9, "Greeting"), (9, "SittingDown 1"),
+                                                                         (9, "Waiting 1")}  # fmt: skip
+    for q in ds.sequences:  # S9 Greeting: the pose file is one frame short
+        assert ds.num_frames(q.subject, q.name) == (frames - 1 if (q.subject, q.name) == (9, "Greeting") else frames)
+    # the generator wrote the defects the module docstring lists, and nothing else
+    truth = json.loads((root / sh.TRUTH_FILE).read_text())
+    defects = {(r["subject"], r["name"]): tuple(r["defects"]) for r in truth["sequences"] if r["defects"]}
+    assert defects == {(9, "Greeting"): ("shifted_gt", "short_poses"), (9, "SittingDown 1"): ("shifted_gt",),
+                       (9, "Waiting 1"): ("shifted_gt",), (11, "Directions"): ("no_camera:54138969",)}  # fmt: skip
+    for r in truth["sequences"]:
+        shifted = "shifted_gt" in r["defects"]
+        assert r["shift_mm"] == (list(sh.DAMAGE_SHIFT_MM) if shifted else None), (r["subject"], r["name"])
+        assert r["mask_frames"] == frames and r["pose_frames"] == (1 if "short_poses" in r["defects"] else frames)
+    # the splits over the whole archive: protocol 1 trains on S1, S5-S9 and tests on S11,
+    # protocol 2 trains on S1, S5-S8 and tests on S9 and S11 (S9 Greeting short by one)
+    counts = [len(ds.frames(p, part, stride=1)) for p in (1, 2) for part in ("train", "test")]
+    assert counts == [6 * 30 * frames - 1, 30 * frames, 5 * 30 * frames, 2 * 30 * frames - 1]
+    assert counts[0] + counts[1] == 7 * 30 * frames - 1
+
+
 def test_cli_writes_an_archive_the_reader_accepts(tmp_path):
     from deepfuse.cli import main
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import os
 import subprocess
 import sys
@@ -26,62 +25,80 @@ def _workload(seed=0, n=4, res=40):
     return mattes, cams, grid
 
 
-def _wall(fn):
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
+def _mcv_args(n, res, seed=0):
+    """The binding's arguments for ``n`` frames at ``res``^3, one worker (``_ext.mcv_batch``),
+    prepared up front so that a call is the native call and nothing else."""
+    mattes, cams, grid = _workload(seed=seed, n=n, res=res)
+    flat = [np.ascontiguousarray(m) for frame in mattes for m in frame]
+    return (flat, [128] * len(flat), df.volumes.pack_cameras(cams), np.stack([grid.packed()] * n), 1)
 
 
-def _pair_ratio(fn):
-    """Wall time of two threads each calling ``fn`` once, started together behind a barrier,
-    over the wall time of one call alone (measured just before)."""
-    single = min(_wall(fn) for _ in range(2))
-    barrier = threading.Barrier(3)
+def _short_call_returns_inside_long_call(long_call, short_call) -> bool:
+    """Whether ``short_call``, made by a second thread once the first is making ``long_call``
+    (both started together behind a barrier), returns before ``long_call`` does: an ordering of
+    the two threads' records, no durations.
 
-    def work():
+    The switch interval is raised to 100 s meanwhile: a thread holding the GIL then keeps it
+    until it lets go itself (a blocking wait, the end of the thread, or a kernel that releases
+    it), never because another thread asked. So when ``long_call`` holds the GIL the second
+    thread runs no Python before the first has returned and recorded it, on any machine under
+    any load; when it releases the GIL the second thread makes its call meanwhile. The same
+    ordering results if both calls are queued on one worker: the short call waits for the long one.
+    """
+    order: list[str] = []
+    barrier = threading.Barrier(2)
+    calling = threading.Event()
+
+    def first():
         barrier.wait()
-        fn()
+        calling.set()  # from here on this thread keeps the GIL until long_call lets go of it
+        long_call()
+        order.append("long")
 
-    threads = [threading.Thread(target=work) for _ in range(2)]
-    for t in threads:
-        t.start()
-    barrier.wait()
-    t0 = time.perf_counter()
-    for t in threads:
-        t.join()
-    return (time.perf_counter() - t0) / single
+    def second():
+        barrier.wait()
+        calling.wait()
+        short_call()
+        order.append("short")
+
+    before = sys.getswitchinterval()
+    sys.setswitchinterval(100.0)
+    try:
+        threads = [threading.Thread(target=first), threading.Thread(target=second)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        sys.setswitchinterval(before)
+    assert sorted(order) == ["long", "short"]
+    return order == ["short", "long"]
 
 
 def test_gil_is_released_during_voxelisation():
-    """Two Python threads at num_threads=1 take about one call's wall time, not two.
+    """While one thread is inside a num_threads=1 kernel call (a few tenths of a second), a
+    second thread makes its own small call (1/192 of the voxels) and it returns first.
 
-    With the GIL held (or both calls queued on one shared worker) the pair takes twice one call.
-    Whether the machine can run two threads at once right now is measured alongside with a
-    control that certainly releases the GIL (hashlib on a large buffer), right before and right
-    after the kernel's pair: the test fails when, in one try, both controls show two cores but
-    the kernel does not, and is skipped only if no try had two cores on both sides of the
-    kernel's measurement (a shared machine can hand out its second core by the moment).
+    With the GIL held during the call (or both calls queued on one shared worker) the small
+    call can only start once the long one has returned, whatever the machine. Only the correct
+    order needs the second thread to be scheduled at all during the long call, which a loaded
+    machine can delay: so up to three tries, any one showing the order passes.
     """
-    mattes, cams, grid = _workload(n=12, res=64)  # ~0.1 s a call: long against thread start-up
+    long_args = _mcv_args(n=24, res=80)
+    short_args = _mcv_args(n=1, res=40, seed=1)
+    _ext.mcv_batch(*short_args)  # warm up (pools, page faults)
 
-    def kernel():
-        df.multi_channel_volume_batch(mattes, cams, grid, num_threads=1)
+    def long_call():
+        _ext.mcv_batch(*long_args)
 
-    data = bytes(48 << 20)
+    def short_call():
+        _ext.mcv_batch(*short_args)
 
-    def control():
-        hashlib.sha256(data).digest()
-
-    kernel(), control()  # warm up (pools, page faults)
-    tries = []
-    for _ in range(6):
-        tries.append((_pair_ratio(control), _pair_ratio(kernel), _pair_ratio(control)))
-        if tries[-1][1] < 1.6:
+    for _ in range(3):
+        if _short_call_returns_inside_long_call(long_call, short_call):
             return
-    report = ", ".join(f"control {a:.2f} / kernel {k:.2f} / control {b:.2f}" for a, k, b in tries)
-    if any(a < 1.5 and b < 1.5 for a, _, b in tries):
-        pytest.fail(f"two concurrent num_threads=1 calls did not overlap ({report} x one call)")
-    pytest.skip(f"the machine never ran two threads at once around a kernel measurement ({report})")
+    pytest.fail("three times, a small kernel call in a second thread returned only after a long call in the "
+                "first: the long call holds the GIL, or both calls ran on one worker")  # fmt: skip
 
 
 def test_python_threads_run_during_a_kernel_call():
