@@ -195,7 +195,7 @@ def test_torch_voxeliser_refuses_the_same_float_mattes():
         multi_channel_volume_batch_torch(low, CAMS, GRID)
     nan = batch.clone()
     nan[1, 0, 5, 5] = float("nan")
-    with pytest.raises(NonFiniteError, match=r"^mattes\[1\]\[0\]: holds NaN or infinity$"):
+    with pytest.raises(NonFiniteError, match=r"^mattes\[1\]\[0\]: holds NaN or infinity \(nan at row 5, column 5\)$"):
         multi_channel_volume_batch_torch(nan, CAMS, GRID)
     vol = multi_channel_volume_torch(torch.from_numpy(np.stack(good)), CAMS, GRID).numpy()
     assert np.array_equal(vol, df.multi_channel_volume(good, CAMS, GRID))

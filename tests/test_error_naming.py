@@ -88,7 +88,7 @@ def test_one_frame_names_the_camera_s_matte_on_every_path(model, cams, center, v
     est(_mattes(), Q)  # "previous" tracks from here on
     bad = _bad_frames()
     torch_volume = (center, voxeliser) == ("previous", "torch")  # the torch voxeliser's own wording
-    nan = "mattes[2]: holds NaN or infinity" + ("" if torch_volume else " (nan at row 30, column 50)")
+    nan = "mattes[2]: holds NaN or infinity (nan at row 30, column 50)"  # one wording on every path
     for frame in (bad["above"], list(bad["above"])):  # a (K, H, W) array or K (H, W) arrays
         assert _error(est, frame, Q) == (ArgumentError, "mattes[3]: " + RANGE)
     assert _error(lambda: est(bad["nan"], Q)) == (NonFiniteError, nan)
@@ -105,7 +105,7 @@ def test_a_batch_names_frame_t_s_camera_on_every_path(model, cams, center, voxel
     m, bad = _mattes(), _bad_frames()
     qs = np.stack([Q, Q, Q])
     torch_volume = (center, voxeliser) == ("previous", "torch")
-    nan = "mattes[2][2]: holds NaN or infinity" + ("" if torch_volume else " (nan at row 30, column 50)")
+    nan = "mattes[2][2]: holds NaN or infinity (nan at row 30, column 50)"
     assert _error(lambda: est.predict_batch([m, bad["above"], m], qs)) == (ArgumentError, "mattes[1][3]: " + RANGE)
     assert _error(lambda: est.predict_batch([m, list(m), bad["nan"]], qs)) == (NonFiniteError, nan)
     if not torch_volume:
@@ -175,7 +175,7 @@ def test_the_hull_and_the_voxelisers_take_the_frames_names():
     assert _error(lambda: mcv_batch_named([m, nan], cams, grid, 0.5, ["a"])) == (
         ArgumentError, "names: 1 name for 2 frames of mattes")  # fmt: skip
     mt, nant = torch.from_numpy(m), torch.from_numpy(nan)
-    for names, want in ((None, "mattes[1][2]: holds NaN or infinity"), (["a", "b"], "b[2]: holds NaN or infinity")):
+    for names, want in ((None, f"mattes[1][2]: {where}"), (["a", "b"], f"b[2]: {where}")):
         assert _error(mcv_batch_torch_named, torch.stack([mt, nant]), cams, grid, 0.5, names) == (
             NonFiniteError, want)  # fmt: skip
     assert _error(lambda: mcv_batch_torch_named(torch.stack([mt, nant]), cams, grid, 0.5, ["a", "b", "c"])) == (

@@ -180,7 +180,8 @@ def _check_unit(mattes: torch.Tensor, names: Sequence[str] | None = None) -> Non
     """Refuse (N, K, H, W) floating ``mattes`` that are not all finite and on [0, 1], by the rule of
     :func:`deepfuse.packed.check_unit_matte`: :class:`NonFiniteError` naming ``mattes[f][k]``
     (``names[f][k]`` given the frames' ``names``: ``mattes[k]`` for a single frame's call, whose
-    names are ``["mattes"]``) for NaN or infinity, else
+    names are ``["mattes"]``) and the first such pixel (``nan at row r, column c``) for NaN or
+    infinity, else
     :class:`ArgumentError` with the range found (a 0-255 matte stored as floats would otherwise be
     thresholded as if on [0, 1]). One reduction on the device (``aminmax``, which propagates NaN:
     no bool copy of the mattes) and one read of its two values, the only host sync here; the
@@ -192,7 +193,9 @@ def _check_unit(mattes: torch.Tensor, names: Sequence[str] | None = None) -> Non
         return
     if not (math.isfinite(lo) and math.isfinite(hi)):
         f, k = (int(i) for i in torch.nonzero(~torch.isfinite(mattes).flatten(2).all(dim=2))[0])
-        raise NonFiniteError(f"{_matte_name(names, f, k)}: holds NaN or infinity")
+        r, c = (int(i) for i in torch.nonzero(~torch.isfinite(mattes[f, k]))[0])
+        value = float(mattes[f, k, r, c])  # the first such pixel, as the Rust path and numpy name it
+        raise NonFiniteError(f"{_matte_name(names, f, k)}: holds NaN or infinity ({value} at row {r}, column {c})")
     f, k = (int(i) for i in torch.nonzero(((mattes < 0) | (mattes > 1)).flatten(2).any(dim=2))[0])
     one = mattes[f, k]
     raise ArgumentError(
