@@ -105,8 +105,12 @@ def test_python_threads_run_during_a_kernel_call():
     """While one thread is inside a kernel call, another keeps executing Python bytecode.
 
     This holds on any number of cores and under any load (the OS time-slices the kernel's worker
-    and the Python thread), so it fails reliably if the call held the GIL: the counting thread
-    would then advance only in the few switch intervals before the call starts.
+    and the Python thread). No rate or duration is compared: the switch interval is raised far
+    above the call's length, so the interpreter never takes the GIL from the main thread between
+    its two reads of the count (just before and just after the call), and the counting thread
+    hands the GIL back after every increment (``time.sleep(0)``). A call that held the GIL leaves
+    the count exactly where it was (0: measured with a pure-Python stand-in); one that releases it
+    lets the counter run for ~0.4 s (~4,000 turns on an idle core, each a GIL hand-over).
     """
     mattes, cams, grid = _workload(n=24, res=80)  # ~0.4 s: long against a few switch intervals
     # The binding's arguments, prepared outside the measured window (the Python layer's own
@@ -122,26 +126,26 @@ def test_python_threads_run_during_a_kernel_call():
         running.set()
         while not stop.is_set():
             count[0] += 1
+            time.sleep(0)  # releases the GIL: the main thread gets it back at once after the call
 
     spinner = threading.Thread(target=spin)
+    interval = sys.getswitchinterval()
     spinner.start()
     try:
         running.wait()
-        rates = []
+        sys.setswitchinterval(30.0)  # no forced GIL hand-over within a call
+        advances = []
         for _ in range(3):
-            c0, t0 = count[0], time.perf_counter()
-            time.sleep(0.1)  # releases the GIL: the spinner's rate alone, under today's load
-            idle = (count[0] - c0) / (time.perf_counter() - t0)
-            c0, t0 = count[0], time.perf_counter()
+            c0 = count[0]
             _ext.mcv_batch(*args)
-            during = (count[0] - c0) / (time.perf_counter() - t0)
-            rates.append(during / idle)
-            if rates[-1] > 0.25:
+            advances.append(count[0] - c0)
+            if advances[-1] > 10:
                 break
     finally:
+        sys.setswitchinterval(interval)
         stop.set()
         spinner.join()
-    assert max(rates) > 0.25, f"the Python thread ran at {rates} of its own speed during the call: GIL held?"
+    assert max(advances) > 10, f"the Python thread counted only {advances} during the calls: GIL held?"
 
 
 def test_num_threads_does_not_change_results():
