@@ -51,6 +51,18 @@ class Terminal(io.StringIO):
         return True
 
 
+def on_terminal(monkeypatch) -> Terminal:
+    """A :class:`Terminal` that stands in for stdout and stderr, and the one logging handler,
+    writing ``LEVEL name: message`` lines to it, until the test ends."""
+    term = Terminal()
+    for name in ("stdout", "stderr"):
+        monkeypatch.setattr(sys, name, term)
+    handler = logging.StreamHandler(term)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    monkeypatch.setattr(logging.root, "handlers", [handler])
+    return term
+
+
 def assert_whole_lines(console: str, pattern: str) -> list[str]:
     """Every match of ``pattern`` (a message, up to the end of its line) starts a line of the
     console (after ``\\r`` or ``\\n``: not after the bar's text) and ends with a newline (the
@@ -137,12 +149,7 @@ def test_a_workers_records_and_lines_reach_the_parent(tmp_path, monkeypatch):
     assert "".join(text for stream, text in outputs if stream == "stderr") == "one\ntwo\n"
     assert outputs[-1] == ("stdout", "unfinished\n")  # the unfinished line, ended on the way out
 
-    term = Terminal()
-    for name in ("stdout", "stderr"):
-        monkeypatch.setattr(sys, name, term)
-    handler = logging.StreamHandler(term)
-    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
-    monkeypatch.setattr(logging.root, "handlers", [handler])
+    term = on_terminal(monkeypatch)
     rec = cv._Recorder(SimpleNamespace(pairs=[(1, "acting1")], out=tmp_path), lambda m: m, True, False)
     rec.event(None, "planned", 8)
     for kind, payload in events:
@@ -167,12 +174,7 @@ def test_what_a_run_in_this_process_prints_goes_above_the_bar(root, tmp_path, mo
     """One worker (the conversion in this process), stdout and stderr on one terminal: prints
     to either, a line written in two pieces, and log records, made while the bar is drawn, each
     land on a line of their own above it; the streams are restored afterwards."""
-    term = Terminal()
-    for name in ("stdout", "stderr"):
-        monkeypatch.setattr(sys, name, term)
-    handler = logging.StreamHandler(term)
-    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
-    monkeypatch.setattr(logging.root, "handlers", [handler])
+    term = on_terminal(monkeypatch)
 
     def hook(name: str, rows: int) -> None:
         print(f"printed at {name}")

@@ -4,45 +4,21 @@ values reaching the optimiser that training builds (``_setup_model``)."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 
 from deepfuse import train as T
-from deepfuse.model import DeepFuse, DeepFuseConfig
-from deepfuse.sample import InputSpec, Sample
 from deepfuse.train_config import load_config
-
-#: a network of 8^3 voxels of 280 mm, 4^3 heatmaps: milliseconds a step
-MICRO = dict(num_cameras=8, input_resolution=8, voxel_size=280.0, heatmap_resolution=4, stem_channels=4,
-             stem_stride=1, channels=8, channel_increase=4, depth=1, num_blocks=1)  # fmt: skip
-SPEC = InputSpec(resolution=8, voxel_size=280.0)
-CPU = torch.device("cpu")
-
-
-def _net() -> DeepFuse:
-    torch.manual_seed(0)
-    return DeepFuse(DeepFuseConfig(**MICRO))
-
-
-def _batch(n: int = 2) -> list[Sample]:
-    rng = np.random.default_rng(1)
-    q = np.tile([1.0, 0.0, 0.0, 0.0], (13, 1))
-    out = []
-    for t in range(n):
-        c = np.array([100.0 * t, -50.0, 900.0])
-        mcv = (rng.random((8, 8, 8, 8)) > 0.6).astype(np.uint8)
-        out.append(Sample(1, "walking2", t, mcv=mcv, bone_quats=q, joints=c + rng.normal(size=(21, 3)) * 200, center=c))
-    return out
+from micro import CPU, MICRO, SPEC, micro_net, micro_samples
 
 
 def _one_sgd_step(grad_clip: float | None) -> torch.Tensor:
     """The parameter change (flattened) of one plain-SGD step (lr 1, no momentum: the change is
     minus the gradient that reached ``optimizer.step``) from the same seeded network and batch."""
-    net = _net()
+    net = micro_net()
     before = torch.cat([p.detach().reshape(-1).clone() for p in net.parameters()])
     opt = torch.optim.SGD(net.parameters(), lr=1.0)
-    res = T.train_one_epoch(net, [_batch()], opt, device=CPU, spec=SPEC, grad_clip=grad_clip)
+    res = T.train_one_epoch(net, [micro_samples(2)], opt, device=CPU, spec=SPEC, grad_clip=grad_clip)
     assert res["steps"] == 1
     return torch.cat([p.detach().reshape(-1) for p in net.parameters()]) - before
 

@@ -13,33 +13,11 @@ from deepfuse import reproduce as R
 from deepfuse.errors import ArgumentError, DeepfuseError
 from deepfuse.evaluation import Predictions
 from deepfuse.inference import model_input
-from deepfuse.model import DeepFuse, DeepFuseConfig, FCHead
+from deepfuse.model import DeepFuseConfig, FCHead
 from deepfuse.onnx_export import _PooledLinearHead
-from deepfuse.sample import InputSpec, Sample
+from deepfuse.sample import Sample
 from deepfuse.train import train_one_epoch, validate
-
-#: a network of 8^3 voxels of 280 mm (the 2.24 m cube), 4^3 heatmaps: milliseconds a batch
-MICRO = dict(num_cameras=8, input_resolution=8, voxel_size=280.0, heatmap_resolution=4, stem_channels=4,
-             stem_stride=1, channels=8, channel_increase=4, depth=1, num_blocks=1)  # fmt: skip
-SPEC = InputSpec(resolution=8, voxel_size=280.0)
-CPU = torch.device("cpu")
-
-
-def _net() -> DeepFuse:
-    torch.manual_seed(0)
-    return DeepFuse(DeepFuseConfig(**MICRO))
-
-
-def _samples(n: int = 3, joints: bool = True, **kw) -> list[Sample]:
-    rng = np.random.default_rng(1)
-    q = np.tile([1.0, 0.0, 0.0, 0.0], (13, 1))  # identity bone orientations
-    out = []
-    for t in range(n):
-        c = np.array([100.0 * t, -50.0, 900.0])
-        j = c + rng.normal(size=(21, 3)) * 200 if joints else None
-        mcv = (rng.random((8, 8, 8, 8)) > 0.6).astype(np.uint8)
-        out.append(Sample(1, "walking2", t, **{"mcv": mcv, "bone_quats": q, "joints": j, "center": c, **kw}))
-    return out
+from micro import CPU, MICRO, SPEC, micro_net, micro_samples
 
 
 def _params(net: torch.nn.Module) -> list[torch.Tensor]:
@@ -50,31 +28,31 @@ def _params(net: torch.nn.Module) -> list[torch.Tensor]:
 
 
 def test_train_one_epoch_refuses_a_batch_without_ground_truth_before_any_step():
-    net = _net()
+    net = micro_net()
     opt = torch.optim.SGD(net.parameters(), lr=0.1)
     before = _params(net)
     with pytest.raises(ArgumentError, match="train_one_epoch: a batch carries no ground-truth joints") as exc:
-        train_one_epoch(net, [_samples(joints=False)], opt, device=CPU, spec=SPEC)
+        train_one_epoch(net, [micro_samples(joints=False)], opt, device=CPU, spec=SPEC)
     assert isinstance(exc.value, DeepfuseError) and isinstance(exc.value, ValueError)
     assert all(torch.equal(a, b) for a, b in zip(before, net.parameters()))
 
 
 def test_train_one_epoch_with_ground_truth_still_steps():
-    net = _net()
+    net = micro_net()
     opt = torch.optim.SGD(net.parameters(), lr=0.1)
     before = _params(net)
-    res = train_one_epoch(net, [_samples(2)], opt, device=CPU, spec=SPEC)
+    res = train_one_epoch(net, [micro_samples(2)], opt, device=CPU, spec=SPEC)
     assert (res["steps"], res["samples"]) == (1, 2)
     assert any(not torch.equal(a, b) for a, b in zip(before, net.parameters()))
 
 
 def test_validate_refuses_a_batch_without_ground_truth_and_scores_one_with_it():
-    net = _net()
+    net = micro_net()
     net.train()
     with pytest.raises(ArgumentError, match="validate: a batch carries no ground-truth joints"):
-        validate(net, [_samples(joints=False)], device=CPU, spec=SPEC)
+        validate(net, [micro_samples(joints=False)], device=CPU, spec=SPEC)
     assert net.training  # back in training mode after the failed pass
-    s = _samples()
+    s = micro_samples()
     res = validate(net, [s], device=CPU, spec=SPEC)
     # the grid-centre baseline: every joint at the centre, the mean joint distance to it (yaw 0)
     want = np.mean([np.linalg.norm(x.joints - x.center, axis=-1).mean() for x in s])
@@ -86,7 +64,7 @@ def test_validate_refuses_a_batch_without_ground_truth_and_scores_one_with_it():
 
 
 def test_predictions_add_refuses_a_sample_without_ground_truth_and_records_nothing():
-    s = _samples(2)
+    s = micro_samples(2)
     p = Predictions({"m": ("m_s1", "m_s2")})
     preds = {"m_s2": np.zeros((2, 21, 3))}
     p.add(preds, s, np.stack([x.center for x in s]), "hull", "all", "here")
@@ -141,14 +119,14 @@ def test_pooled_linear_head_is_the_fc_head_with_a_fixed_window():
 
 
 def test_model_input_names_a_sample_without_a_centre():
-    s = _samples(2)
+    s = micro_samples(2)
     s[1] = s[1].replace(center=None)
     with pytest.raises(ArgumentError, match=r"model_input: sample S1/walking2#1 has no grid center"):
         model_input(s, SPEC, DeepFuseConfig(**MICRO), CPU)
 
 
 def test_model_input_needs_bone_quats_on_every_sample_of_a_fusion_model_only():
-    s = _samples(2)
+    s = micro_samples(2)
     s[0] = s[0].replace(bone_quats=None)
     with pytest.raises(ArgumentError, match="the fusion model needs bone_quats on every sample"):
         model_input(s, SPEC, DeepFuseConfig(**MICRO), CPU)
@@ -157,7 +135,7 @@ def test_model_input_needs_bone_quats_on_every_sample_of_a_fusion_model_only():
 
 
 def test_model_input_stacks_device_volumes_and_targets_only_with_every_sample_s_joints():
-    s = _samples(3)
+    s = micro_samples(3)
     vols = [torch.from_numpy(x.mcv.copy()) for x in s]
     t = [x.replace(mcv=v) for x, v in zip(s, vols)]
     inp = model_input(t, SPEC, DeepFuseConfig(**MICRO), CPU)
