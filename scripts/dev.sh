@@ -47,7 +47,31 @@ pip_retrying() {
   retrying "${PIP[@]}" "$@"
 }
 
+# check_disk DIR: a first install must fit on the disk that holds DIR (the venv). Measured
+# 2026-12-17: the installed packages take 6.8 GiB (PyTorch 1.2, its CUDA libraries 3.0, triton 1.0) and the
+# optimised Rust build 0.5-1.8 GiB, so below DEEPFUSE_MIN_FREE_GIB (default 8) the install cannot
+# succeed: say so before anything is downloaded or created, rather than fail part-way with pip's
+# "No space left on device". pip's cache of the downloaded wheels (3.4 GB) comes on top where it
+# lives on the same disk.
+check_disk() {
+  local dir=$1 need_kib free_kib
+  need_kib=$(( ${DEEPFUSE_MIN_FREE_GIB:-8} * 1024 * 1024 ))
+  while [ ! -d "$dir" ]; do dir=$(dirname "$dir"); done
+  free_kib=$(df -Pk "$dir" | awk 'NR == 2 {print $4}')
+  if [[ "$free_kib" =~ ^[0-9]+$ ]] && [ "$free_kib" -lt "$need_kib" ]; then
+    echo "error: installing deepfuse[all,dev] into $1 needs about ${DEEPFUSE_MIN_FREE_GIB:-8} GiB free on its disk" \
+      "(6.8 GiB of packages, PyTorch's CUDA libraries most of it, and the Rust build); only" \
+      "$(awk -v k="$free_kib" 'BEGIN {printf "%.1f", k / 1048576}') GiB is free there. Free some space," \
+      "or set DEEPFUSE_VENV to a folder on a larger disk." >&2
+    return 1
+  fi
+}
+
 ensure_env() {
+  # nothing installed yet (no PyTorch in the venv): check the room first
+  if ! compgen -G "$VENV/lib/python3*/site-packages/torch" > /dev/null; then
+    check_disk "$VENV"
+  fi
   if [ ! -x "$VENV/bin/python" ]; then
     echo "==> creating $VENV"
     "$PY" -m venv "$VENV"
