@@ -13,21 +13,37 @@ pub const PACKED_LEN: usize = 25;
 /// Lens distortion applied to normalised image coordinates.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Distortion {
+    /// No distortion: `x' = x`, `y' = y`.
     None,
-    /// OpenCV's model, coefficients `(k1, k2, p1, p2, k3)`.
+    /// OpenCV's model, coefficients `(k1, k2, p1, p2, k3)` (dimensionless, on the normalised
+    /// coordinates): with `r^2 = x^2 + y^2` and `radial = 1 + k1 r^2 + k2 r^4 + k3 r^6`,
+    /// `x' = x radial + 2 p1 x y + p2 (r^2 + 2 x^2)`,
+    /// `y' = y radial + p1 (r^2 + 2 y^2) + 2 p2 x y`.
     OpenCv {
+        /// Radial coefficient of `r^2`.
         k1: f64,
+        /// Radial coefficient of `r^4`.
         k2: f64,
+        /// Tangential coefficient: `2 p1 x y` in `x'`, `p1 (r^2 + 2 y^2)` in `y'`.
         p1: f64,
+        /// Tangential coefficient: `p2 (r^2 + 2 x^2)` in `x'`, `2 p2 x y` in `y'`.
         p2: f64,
+        /// Radial coefficient of `r^6`.
         k3: f64,
     },
-    /// Human3.6M's model, coefficients `(k1, k2, k3, p1, p2)`.
+    /// Human3.6M's model, coefficients `(k1, k2, k3, p1, p2)` (its `k` then `p`; dimensionless):
+    /// with `radial` as for [`Distortion::OpenCv`] and `tan = p1 y + p2 x`,
+    /// `x' = x (radial + tan) + p2 r^2`, `y' = y (radial + tan) + p1 r^2`.
     H36m {
+        /// Radial coefficient of `r^2`.
         k1: f64,
+        /// Radial coefficient of `r^4`.
         k2: f64,
+        /// Radial coefficient of `r^6`.
         k3: f64,
+        /// Tangential coefficient: `p1 y` in `tan`, `p1 r^2` in `y'`.
         p1: f64,
+        /// Tangential coefficient: `p2 x` in `tan`, `p2 r^2` in `x'`.
         p2: f64,
     },
 }
@@ -35,16 +51,25 @@ pub enum Distortion {
 /// Distortion coefficients in one layout for every model: `(k1, k2, k3, p1, p2)`.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Coeffs {
+    /// Radial coefficient of `r^2`.
     pub k1: f64,
+    /// Radial coefficient of `r^4`.
     pub k2: f64,
+    /// Radial coefficient of `r^6`.
     pub k3: f64,
+    /// First tangential coefficient, used as the model's formula uses it (see [`Distortion`]).
     pub p1: f64,
+    /// Second tangential coefficient, used as the model's formula uses it (see [`Distortion`]).
     pub p2: f64,
 }
 
-/// Model codes of [`distort`] (compile-time constants, so a voxel loop has no branch on the model).
+/// Model code of [`distort`] for [`Distortion::None`]: `(x, y)` unchanged. The model codes are
+/// compile-time constants, so a voxel loop has no branch on the model; a code other than the
+/// four `MODEL_*` ones also leaves `(x, y)` unchanged.
 pub const MODEL_NONE: u8 = 0;
+/// Model code of [`distort`] for [`Distortion::OpenCv`].
 pub const MODEL_OPENCV: u8 = 1;
+/// Model code of [`distort`] for [`Distortion::H36m`].
 pub const MODEL_H36M: u8 = 2;
 /// Either model with zero tangential coefficients (TotalCapture's calibration has one radial
 /// coefficient). With `p1 = p2 = 0` both general formulas reduce to `(x radial, y radial)` bit for
@@ -115,17 +140,31 @@ impl Distortion {
 }
 
 /// A calibrated camera (world-to-camera rotation `r`, translation `t` in mm).
+///
+/// [`Camera::from_packed`] validates the values; the fields are public, and a camera written
+/// field by field is used as it is (the kernels check its image size against their mattes').
 #[derive(Debug, Clone, PartialEq)]
 pub struct Camera {
+    /// Focal length along `u`, in pixels (`K[0, 0]`); non-zero.
     pub fx: f64,
+    /// Focal length along `v`, in pixels (`K[1, 1]`); non-zero.
     pub fy: f64,
+    /// Principal point column `u`, in pixels (`K[0, 2]`; pixel centres at integer coordinates).
     pub cx: f64,
+    /// Principal point row `v`, in pixels (`K[1, 2]`).
     pub cy: f64,
+    /// Skew, in pixels (`K[0, 1]`): the coefficient of `y'` in `u`; usually 0.
     pub skew: f64,
+    /// World-to-camera rotation `R` of `x_cam = R X + t`; a proper rotation (to 1e-6, checked by
+    /// [`Camera::from_packed`]).
     pub r: Matrix3<f64>,
+    /// Translation `t` of `x_cam = R X + t`, in mm: the world origin in camera coordinates.
     pub t: Vector3<f64>,
+    /// Lens distortion, applied to the normalised coordinates `(x_cam[0], x_cam[1]) / x_cam[2]`.
     pub dist: Distortion,
+    /// Image width `W` in pixels (columns); a matte for this camera has `W` columns.
     pub width: usize,
+    /// Image height `H` in pixels (rows); a matte for this camera has `H` rows.
     pub height: usize,
 }
 

@@ -7,43 +7,85 @@
 /// fault, that element's position as data (never baked into the name).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum Error {
-    /// Wrong number of elements or dimensions.
+    /// Wrong number of elements or dimensions: a flat array whose length is not a multiple of
+    /// its row width, a packed camera or grid of the wrong length, two arrays (or a batch's
+    /// mattes and its frames x cameras) that do not match in count, a matte whose size is not
+    /// its camera's image size or that has 2^31 pixels or more, a crop outside its image; in the bindings, a wrong shape or an
+    /// array that is not C-contiguous.
     #[error("{arg}: {msg}")]
-    Shape { arg: String, msg: String },
-    /// A NaN or infinity where a finite number is required.
+    Shape {
+        /// Name of the offending argument as the core calls it (`"points"`, `"mattes[0][2]"`).
+        arg: String,
+        /// What is wrong with it ([`Error::detail`]).
+        msg: String,
+    },
+    /// A NaN or infinity where a finite number is required (packed cameras and grids,
+    /// quaternions, vectors, matrices, bone starts and directions; see [`check_finite`]).
     #[error("{arg}: holds a non-finite value at flat index {index}")]
-    NonFinite { arg: String, index: usize },
+    NonFinite {
+        /// Name of the argument (`"q"`, `"cameras[2]"`, `"grids[0]"`).
+        arg: String,
+        /// Row-major flat index of the first non-finite element in `arg`'s data (for a packed
+        /// camera or grid, the position in its record).
+        index: usize,
+    },
     /// A zero or non-unit quaternion: row `row` of the `(n, 4)` array `arg` (`None`: the
     /// argument as a whole). Displays as `q[7]: is a zero quaternion`.
     #[error("{arg}{}: {msg}", describe_row(*.row))]
     Quaternion {
+        /// Name of the quaternion array (`"q"`, `"a"`, `"b"`).
         arg: String,
+        /// Row of the `(n, 4)` array at fault; `None` for the argument as a whole.
         row: Option<usize>,
+        /// What is wrong (`"is a zero quaternion"`, the norm found).
         msg: String,
     },
-    /// An unusable camera.
+    /// An unusable camera (raised by [`crate::camera::Camera::from_packed`]): zero `fx` or
+    /// `fy`, an `R` that is not a proper rotation, an unknown distortion model code, an image
+    /// size that is not a positive integer.
     #[error("{arg}: {msg}")]
-    Camera { arg: String, msg: String },
-    /// An invalid voxel grid.
+    Camera {
+        /// Name of the camera (`"cameras[2]"`).
+        arg: String,
+        /// What is wrong with it.
+        msg: String,
+    },
+    /// An invalid voxel grid (raised by [`crate::grid::Grid::from_packed`] and
+    /// [`crate::grid::Grid::check`]): a voxel size that is not positive, a resolution outside
+    /// `1..=`[`crate::grid::MAX_RESOLUTION`]; or a batch whose grids differ in resolution.
     #[error("{arg}: {msg}")]
-    Grid { arg: String, msg: String },
+    Grid {
+        /// Name of the grid (`"grid"`, `"grids[3]"`).
+        arg: String,
+        /// What is wrong with it.
+        msg: String,
+    },
     /// Any other invalid argument value; `row` is the row of a flat `(n, k)` array at fault
     /// (for example the matrix `m[3]` that is not a rotation), `None` for the argument as a whole.
     #[error("{arg}{}: {msg}", describe_row(*.row))]
     Value {
+        /// Name of the argument, or of the environment variable (`"radius"`, `"m"`,
+        /// `"DEEPFUSE_NUM_THREADS"`, `"DEEPFUSE_KERNEL"`).
         arg: String,
+        /// Row of the flat `(n, k)` array at fault; `None` for the argument as a whole.
         row: Option<usize>,
+        /// What is wrong with it.
         msg: String,
     },
-    /// The worker pool could not be built.
+    /// The worker pool could not be built; holds rayon's message.
     #[error("thread pool: {0}")]
     Pool(String),
     /// An output buffer could not be allocated: `bytes` is the request (`None` if it does not
     /// even fit in an address), `available` what the system reported as free, where known.
     #[error("{what}: cannot allocate {}{}", describe_bytes(*.bytes), describe_available(*.available))]
     Alloc {
+        /// What the buffer was for (`"multi-channel volumes (8 frames x 4 cameras x 64^3
+        /// voxels)"`).
         what: String,
+        /// Size of the request in bytes; `None` where it overflows `usize`.
         bytes: Option<usize>,
+        /// Bytes the system reported as available (see [`crate::alloc::available_bytes`]);
+        /// `None` where unknown or not consulted.
         available: Option<u64>,
     },
     /// The call was cancelled (Ctrl-C in Python) before it finished.
@@ -74,15 +116,18 @@ fn describe_available(available: Option<u64>) -> String {
     }
 }
 
+/// The result of every fallible entry point of the crate.
 pub type Result<T> = std::result::Result<T, Error>;
 
 impl Error {
+    /// [`Error::Shape`] about argument `arg`.
     pub fn shape(arg: impl Into<String>, msg: impl Into<String>) -> Self {
         Error::Shape {
             arg: arg.into(),
             msg: msg.into(),
         }
     }
+    /// [`Error::Value`] about argument `arg` as a whole.
     pub fn value(arg: impl Into<String>, msg: impl Into<String>) -> Self {
         Error::Value {
             arg: arg.into(),
@@ -98,6 +143,7 @@ impl Error {
             msg: msg.into(),
         }
     }
+    /// [`Error::Quaternion`] about the quaternion argument `arg` as a whole.
     pub fn quaternion(arg: impl Into<String>, msg: impl Into<String>) -> Self {
         Error::Quaternion {
             arg: arg.into(),
@@ -113,12 +159,14 @@ impl Error {
             msg: msg.into(),
         }
     }
+    /// [`Error::Camera`] about camera `arg`.
     pub fn camera(arg: impl Into<String>, msg: impl Into<String>) -> Self {
         Error::Camera {
             arg: arg.into(),
             msg: msg.into(),
         }
     }
+    /// [`Error::Grid`] about grid `arg`.
     pub fn grid(arg: impl Into<String>, msg: impl Into<String>) -> Self {
         Error::Grid {
             arg: arg.into(),

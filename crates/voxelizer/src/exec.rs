@@ -117,6 +117,7 @@ impl Isa {
 pub struct Cancel(AtomicBool);
 
 impl Cancel {
+    /// A flag not yet set.
     pub const fn new() -> Self {
         Cancel(AtomicBool::new(false))
     }
@@ -126,6 +127,7 @@ impl Cancel {
         self.0.store(true, Ordering::Relaxed);
     }
 
+    /// Whether [`Cancel::cancel`] has been called.
     pub fn is_cancelled(&self) -> bool {
         self.0.load(Ordering::Relaxed)
     }
@@ -148,6 +150,7 @@ static NEVER: Cancel = Cancel::new();
 pub struct Exec<'a> {
     /// The variant of the inner loops. Must be supported by this CPU ([`Exec::new`] checks).
     isa: Isa,
+    /// The flag that stops the call: kernels poll it and return [`Error::Interrupted`] once set.
     pub cancel: &'a Cancel,
 }
 

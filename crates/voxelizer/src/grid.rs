@@ -14,22 +14,38 @@ pub const MAX_RESOLUTION: usize = 1024;
 /// a resolution of 0.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Grid {
+    /// World position of the grid's centre, in mm: the centre of voxel
+    /// `((R-1)/2, (R-1)/2, (R-1)/2)` (a voxel centre for odd `R`, a shared corner for even).
     pub center: Vector3<f64>,
+    /// Rotation of the grid axes about world +z, in radians: grid-to-world is `Rz(yaw)`
+    /// ([`Grid::rotation`]). Used as given (the Python layer reduces it to `[-pi, pi]`).
     pub yaw: f64,
+    /// Edge length `s` of one voxel, in mm; positive.
     pub voxel_size: f64,
+    /// Voxels `R` along each axis, in `1..=`[`MAX_RESOLUTION`]. A volume over the grid is an
+    /// `(R, R, R)` array indexed `[i, j, k]` (grid x, y, z), row-major: voxel `(i, j, k)` is
+    /// element `(i * R + j) * R + k`.
     pub resolution: usize,
 }
 
-/// The affine map from voxel indices to a 3-vector: `origin + i*ex + j*ey + k*ez`.
+/// The affine map from voxel indices to a 3-vector: `origin + i*ex + j*ey + k*ez`, in mm, in
+/// the frame of whichever map built it (world for [`Grid::world_affine`], camera for
+/// [`Grid::camera_affine`]).
 #[derive(Debug, Clone, Copy)]
 pub struct Affine {
+    /// The centre of voxel `(0, 0, 0)`, in mm.
     pub origin: Vector3<f64>,
+    /// The step per unit of `i`, in mm: the grid's x axis times the voxel size.
     pub ex: Vector3<f64>,
+    /// The step per unit of `j`, in mm: the grid's y axis times the voxel size.
     pub ey: Vector3<f64>,
+    /// The step per unit of `k`, in mm: the grid's z axis (world +z) times the voxel size.
     pub ez: Vector3<f64>,
 }
 
 impl Affine {
+    /// The point (mm) of the continuous voxel indices `(i, j, k)`: `origin + i ex + j ey + k ez`
+    /// (integer indices give voxel centres).
     #[inline(always)]
     pub fn at(&self, i: f64, j: f64, k: f64) -> Vector3<f64> {
         self.origin + self.ex * i + self.ey * j + self.ez * k
@@ -114,6 +130,8 @@ impl Grid {
         self.resolution.saturating_pow(3)
     }
 
+    /// Whether the grid has no voxel: resolution 0, which only a grid written field by field
+    /// can have ([`Grid::check`] refuses it).
     pub fn is_empty(&self) -> bool {
         self.resolution == 0
     }

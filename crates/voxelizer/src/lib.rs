@@ -12,6 +12,8 @@
 //!
 //! The crate has no Python dependency; the bindings live in `python` behind the `python` feature.
 
+#![warn(missing_docs)]
+
 pub mod alloc;
 pub mod bones;
 pub mod camera;

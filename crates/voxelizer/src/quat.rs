@@ -19,6 +19,8 @@ fn q_at(d: &[f64], i: usize) -> Q {
     [d[4 * i], d[4 * i + 1], d[4 * i + 2], d[4 * i + 3]]
 }
 
+/// Hamilton product `a b` of two `(w, x, y, z)` quaternions (rotate by `b`, then by `a`), as
+/// they are: no check or normalisation.
 #[inline(always)]
 pub fn mul(a: Q, b: Q) -> Q {
     let [aw, ax, ay, az] = a;

@@ -17,9 +17,15 @@ use crate::grid::{Affine, Grid};
 /// A row-major `height x width` matte. A pixel is foreground iff its value is `>= threshold`.
 #[derive(Debug, Clone, Copy)]
 pub struct Matte<'a> {
+    /// The pixel values, row-major `(height, width)`: pixel `(col, row)` is
+    /// `data[row * width + col]`; `height * width` of them.
     pub data: &'a [u8],
+    /// Rows `H`, in pixels; the camera's image height.
     pub height: usize,
+    /// Columns `W`, in pixels; the camera's image width.
     pub width: usize,
+    /// Foreground iff a value is `>= threshold`, on the scale of `data` (0 makes every pixel
+    /// foreground); the Python layer turns its `[0, 1]` threshold into this.
     pub threshold: u8,
 }
 
@@ -29,12 +35,20 @@ pub struct Matte<'a> {
 /// with `c = x - x0`. Every pixel outside the crop is background.
 #[derive(Debug, Clone, Copy)]
 pub struct PackedMatte<'a> {
+    /// The crop's bits, row-major: `h` rows of `ceil(w / 8)` bytes, most significant bit first
+    /// (bit 7 of a row's first byte is column `x0`), the last byte of a row padded.
     pub bits: &'a [u8],
+    /// First column of the crop in the full image, in pixels.
     pub x0: usize,
+    /// First row of the crop in the full image, in pixels.
     pub y0: usize,
+    /// Width of the crop, in pixels (0: an empty crop, every pixel background).
     pub w: usize,
+    /// Height of the crop, in pixels (0: an empty crop).
     pub h: usize,
+    /// Width `W` of the full image, in pixels; the camera's image width.
     pub width: usize,
+    /// Height `H` of the full image, in pixels; the camera's image height.
     pub height: usize,
 }
 
@@ -102,8 +116,12 @@ fn check_packed(arg: &str, m: &PackedMatte, cam: &Camera, ci: usize) -> Result<(
 /// A row-major `height x width` matte of foreground probabilities in [0, 1].
 #[derive(Debug, Clone, Copy)]
 pub struct ProbMatte<'a> {
+    /// The probabilities, row-major `(height, width)`: pixel `(col, row)` is
+    /// `data[row * width + col]`; `height * width` of them.
     pub data: &'a [f32],
+    /// Rows `H`, in pixels; the camera's image height.
     pub height: usize,
+    /// Columns `W`, in pixels; the camera's image width.
     pub width: usize,
 }
 
