@@ -1,18 +1,20 @@
-"""The numpy-facing core API after its review: float mattes, empty batches, non-array mattes,
-message wording and the documented errors.
+"""The contract of the numpy-facing core API (volumes, packed mattes, cameras, grids, quaternions):
+what it accepts as a matte, what an empty batch gives, how its messages count, and that the
+errors its docstrings name are the ones it raises.
 
-1. A floating matte must lie on [0, 1] (docs/conventions.md). A 0-255 matte stored as floats was
-   taken as all foreground at 0.5 by ``multi_channel_volume``, ``pack_matte`` and the estimator;
-   every float-matte entry point now refuses it with one :class:`ArgumentError` (the check the
-   probabilistic hull already made), and NaN / infinity with :class:`NonFiniteError`, naming the
-   matte and the pixel. The accepted values are checked against the plain predicate
-   ``0 <= v <= 1`` (hypothesis), the volumes against tests/reference.py.
-2. An empty batch with a sequence of (no) grids has no resolution: ArgumentError, not a
-   ``(0, K, 0, 0, 0)`` array; with one VoxelGrid it is ``(0, K, R, R, R)``.
-3. A path, None or a dict given as a matte says so (and to load the image), not "shape ()".
-4. Counts read "1 camera", "2 cameras"; a scalar has no index.
-5. Every error class a public function's docstring names is raised by a wrong call, and the
-   class a wrong call raises is named in the docstring.
+* A floating matte must lie on [0, 1] (docs/conventions.md): every float-matte entry point
+  (``multi_channel_volume`` and its batch form, ``probabilistic_visual_hull``, ``pack_matte``, the
+  Estimator, the PyTorch voxeliser) refuses a 0-255 matte stored as floats with one
+  :class:`ArgumentError`, and NaN / infinity with :class:`NonFiniteError`, naming the matte and
+  the pixel. The accepted values are checked against the plain predicate ``0 <= v <= 1``
+  (hypothesis), the volumes against tests/reference.py.
+* An empty batch with a sequence of (no) grids has no resolution: ArgumentError; with one
+  VoxelGrid it is ``(0, K, R, R, R)``.
+* A path, None or a dict given as a matte says so (and to load the image), not "shape ()".
+* Counts read "1 camera", "2 cameras"; a scalar has no index.
+* Every error class a public function's docstring names is raised by a wrong call, and the class
+  a wrong call raises is named in the docstring; the defaults are the documented ones, and the
+  modules document parameters in one style.
 """
 
 from __future__ import annotations
@@ -62,7 +64,7 @@ def _blob(value=1.0, dtype=np.float32):
 
 
 # ------------------------------------------------------------------------------------------------
-# 1. float mattes on [0, 1]
+# float mattes on [0, 1]
 # ------------------------------------------------------------------------------------------------
 
 _RANGE = r"a floating-point matte must lie on \[0, 1\], got values in \[0, 100\] \(dtype float32\); divide a 0-255 matte by 255, or pass it as uint8"  # noqa: E501
@@ -203,7 +205,7 @@ def test_torch_voxeliser_refuses_the_same_float_mattes():
 
 
 # ------------------------------------------------------------------------------------------------
-# 2. empty batches
+# empty batches
 # ------------------------------------------------------------------------------------------------
 
 
@@ -226,7 +228,7 @@ def test_empty_batch_without_a_grid_is_refused():
 
 
 # ------------------------------------------------------------------------------------------------
-# 3. objects that are no image
+# objects that are no image
 # ------------------------------------------------------------------------------------------------
 
 _PATH = type(Path("x.png")).__name__  # PosixPath here, WindowsPath there
@@ -271,7 +273,7 @@ def test_a_path_for_all_mattes_says_to_load_them():
 
 
 # ------------------------------------------------------------------------------------------------
-# 4. wording
+# wording
 # ------------------------------------------------------------------------------------------------
 
 
@@ -307,7 +309,7 @@ def test_a_scalar_has_no_index():
 
 
 # ------------------------------------------------------------------------------------------------
-# 5. the documented errors
+# the documented errors
 # ------------------------------------------------------------------------------------------------
 
 _K = [[40.0, 0, 7.5], [0, 40.0, 5.5], [0, 0, 1]]

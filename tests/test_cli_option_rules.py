@@ -1,18 +1,20 @@
-"""Option checks of the command line found by the CLI misuse audit.
+"""Rules the command line applies to option values and combinations, before any work starts.
 
 * every ``--threads`` (convert, predict, live) is range-checked while parsing (exit 2, nothing
-  written, ``torch.set_num_threads`` never called): 65536 threads used to crash the process after
-  the library's own error line; the help text states the range;
-* ``train --fresh --resume CKPT`` is a usage error naming both (``--resume`` was dropped);
+  written, ``torch.set_num_threads`` never called), so that a count such as 65536 never reaches
+  torch; the help text states the range, which is the one deepfuse._threads and the Rust pool
+  accept;
+* ``train --fresh --resume CKPT`` is a usage error naming both;
 * ``train --resume FOLDER`` says that it is a folder and which checkpoint file to give;
-* ``reproduce --rows ,`` (or an empty value) is an empty list, a usage error like ``--subjects ,``
-  (it used to start every row);
+* ``reproduce --rows ,`` (or an empty value) is an empty list, a usage error like ``--subjects ,``,
+  never a run of every row;
 * options that apply only with another one are refused rather than ignored: ``--onnx`` without
   ``--backend onnx`` and ``--render-cameras`` without ``--render`` (predict, live), ``live --fps``
   with ``--no-throttle``, ``predict --calibration`` on a root that is not a Human3.6M one.
 
-No test starts a thread pool above 1024 threads: out-of-range counts are refused by the parser,
-and ``torch.set_num_threads`` is replaced by a recorder wherever a run could reach it.
+Expected messages are written out in full. No test starts a thread pool above 1024 threads:
+out-of-range counts are refused by the parser, and ``torch.set_num_threads`` is replaced by a
+recorder wherever a run could reach it.
 """
 
 from __future__ import annotations

@@ -219,7 +219,7 @@ def test_lower_bound_messages_are_unchanged():
 def test_the_presets_and_the_values_of_other_tests_load():
     for name in list_presets():
         load_config(name)
-    cfg = load_config(BASE, ["optim.lr=1e8", "train.max_steps=6"])  # tests/test_train_review.py's divergence
+    cfg = load_config(BASE, ["optim.lr=1e8", "train.max_steps=6"])  # test_train_resume_and_failures.py's divergence
     assert cfg.optim.lr == 1e8 and cfg.train.max_steps == 6
     micro = {"preset": None, "num_cameras": 8, "input_resolution": 8, "voxel_size": 280.0, "heatmap_resolution": 4,
              "stem_channels": 4, "stem_stride": 1, "channels": 8, "channel_increase": 4, "depth": 1, "num_blocks": 1}  # fmt: skip

@@ -1,9 +1,16 @@
-"""Regressions from a review of the data tools (convert, doctor, the readers and synth).
+"""The data tools (convert, doctor, the readers, synth) on captures that are valid but unusual or
+slightly damaged, each case on a tiny synthetic capture:
 
-Each test reproduces one reported defect on a tiny synthetic capture: mattes stored at another
-resolution than the calibration, a gap in a PNG matte folder, a Human3.6M root in doctor, an
-unreadable manifest, synth into a folder holding another dataset, synth --dataset h36m options,
-an under-counting calibration header, and reruns after the source changed length.
+* mattes stored at another resolution than the calibration: convert, evaluation and training
+  from a root voxelise through the cameras of the stored mattes (references: the MCV of the
+  reader's mattes through those cameras, the predictions and items of the unscaled root);
+* a gap or a duplicate number in a PNG matte folder, an IMU frame missing a sensor line and a
+  calibration header that under-counts its cameras are FormatErrors naming the file and place;
+* doctor on a Human3.6M root, and a selection that matches nothing;
+* an unreadable manifest (how to recover; ``overwrite=True`` starts over);
+* synth into a folder holding another dataset, or one it did not write, and the options that
+  do not apply to ``synth --dataset h36m``;
+* a rerun of convert after the source changed length equals a fresh conversion.
 """
 
 from __future__ import annotations
@@ -38,12 +45,12 @@ def _generate(out: Path, fmt: str = "mp4", frames: int = 12) -> Path:
 
 @pytest.fixture(scope="module")
 def tc_root(tmp_path_factory) -> Path:
-    return _generate(tmp_path_factory.mktemp("review_tc") / "tc")
+    return _generate(tmp_path_factory.mktemp("edges_tc") / "tc")
 
 
 @pytest.fixture(scope="module")
 def png_root(tmp_path_factory) -> Path:
-    return _generate(tmp_path_factory.mktemp("review_png") / "png", fmt="png", frames=10)
+    return _generate(tmp_path_factory.mktemp("edges_png") / "png", fmt="png", frames=10)
 
 
 def _copy(src: Path, tmp_path: Path, name: str = "root") -> Path:
@@ -74,7 +81,7 @@ def _sums(out: Path) -> dict[str, str]:
     return {k: v["sha256"] for k, v in json.loads((out / MANIFEST_NAME).read_text())["shards"].items()}
 
 
-# --- 1: mattes at another resolution than the calibration -------------------------------------
+# --- mattes at another resolution than the calibration ----------------------------------------
 def test_convert_uses_the_scaled_matte_cameras(tc_root, tmp_path):
     root = _copy(tc_root, tmp_path)
     _scale_calibration(root / "calibration.cal", 2)
@@ -128,7 +135,7 @@ def test_convert_names_sequence_and_file_for_a_non_uniform_matte_size(png_root, 
         cv.convert(root, tmp_path / "out", _cfg(), progress=False, sequences=["walking2"])
 
 
-# --- 2: a gap in a numbered PNG folder ---------------------------------------------------------
+# --- a gap in a numbered PNG folder ------------------------------------------------------------
 def test_png_folder_gap_is_an_error_naming_folder_and_frame(png_root, tmp_path):
     root = _copy(png_root, tmp_path)
     folder = root / "mattes" / "S1" / "walking2" / "TC_S1_walking2_cam3"
@@ -151,7 +158,7 @@ def test_png_folder_duplicate_frame_number(tmp_path):
         _ = ImageFolderMattes(tmp_path).num_frames
 
 
-# --- 3: doctor on a Human3.6M root -------------------------------------------------------------
+# --- doctor on a Human3.6M root ----------------------------------------------------------------
 def test_doctor_checks_a_h36m_root(tmp_path):
     calib = h36m_calibration_dir()
     if not (calib / "camera-parameters.json").is_file():
@@ -171,7 +178,7 @@ def test_doctor_checks_a_h36m_root(tmp_path):
     assert walk.status == "error" and any(mat.name in i.message for i in walk.issues)
 
 
-# --- 4: an unreadable manifest -----------------------------------------------------------------
+# --- an unreadable manifest --------------------------------------------------------------------
 def test_corrupt_manifest_says_how_to_recover_and_overwrite_starts_over(tc_root, tmp_path):
     out = tmp_path / "out"
     cv.convert(tc_root, out, _cfg(), progress=False, sequences=["acting1"])
@@ -185,7 +192,7 @@ def test_corrupt_manifest_says_how_to_recover_and_overwrite_starts_over(tc_root,
         assert len(ShardDataset(out)) > 0
 
 
-# --- 5: synth into a folder holding another dataset --------------------------------------------
+# --- synth into a folder holding another dataset -----------------------------------------------
 def test_synth_refuses_a_folder_with_another_dataset(tmp_path):
     out = tmp_path / "s"
     kw = dict(subjects=(1,), frames=4, render_scale=0.1, progress=False, workers=1, frame_mismatch=False)
@@ -223,7 +230,7 @@ def test_matte_reader_warns_about_a_video_and_a_folder(tmp_path, caplog):
     assert "several matte sources" in caplog.text and "TC_S1_walking2_cam1" in caplog.text
 
 
-# --- 6: synth --dataset h36m options -----------------------------------------------------------
+# --- synth --dataset h36m options --------------------------------------------------------------
 def _synth_args(out: Path, **kw) -> argparse.Namespace:
     from deepfuse._cli_args import configure_synth
 
@@ -273,7 +280,7 @@ def test_synth_h36m_passes_sequences_as_actions(monkeypatch, capsys, tmp_path):
         cli.run_cli(_synth_args(tmp_path, **{"--sequences": "train"}))
 
 
-# --- 7: a calibration header that under-counts the cameras -------------------------------------
+# --- a calibration header that under-counts the cameras ----------------------------------------
 def test_calibration_header_undercount_is_an_error(tc_root, tmp_path):
     p = tmp_path / "calibration.cal"
     lines = (tc_root / "calibration.cal").read_text().splitlines()
@@ -285,7 +292,7 @@ def test_calibration_header_undercount_is_an_error(tc_root, tmp_path):
     assert len(read_calibration(p)) == 7  # a trailing line that is no camera block: still a warning
 
 
-# --- 8: reruns after the source changed length -------------------------------------------------
+# --- reruns after the source changed length ----------------------------------------------------
 def _cut_gt(root: Path, frames: int) -> None:
     for name in ("gt_skel_gbl_pos.txt", "gt_skel_gbl_ori.txt"):
         p = root / "vicon" / "S1" / "walking2" / name
@@ -319,7 +326,7 @@ def test_rerun_after_the_source_changed_length_equals_a_fresh_conversion(tc_root
     assert {read_shard_attrs(s.path)["num_parts"] for s in data.shards} == {len(data.shards)}
 
 
-# --- smaller ------------------------------------------------------------------------------------
+# --- other cases --------------------------------------------------------------------------------
 def test_doctor_selection_matching_nothing_lists_what_exists(tc_root):
     rep = doctor.diagnose(tc_root, sequences=[])
     (issue,) = [i for i in rep.issues if i.code == "no_sequences"]
@@ -365,8 +372,7 @@ def test_convert_report_target_is_checked_before_converting(tc_root, tmp_path, c
 def test_evaluation_uses_the_scaled_matte_cameras(tc_root, tmp_path):
     """Evaluating a root calibrated at twice the mattes' resolution, or its shards, gives the
     predictions of the unscaled root: the mattes are voxelised through the cameras they were
-    stored for (the root path used the calibration's and failed on the matte size; the shard
-    path used the subject's and voxelised the wrong pixels)."""
+    stored for, not those of the calibration or of the subject."""
     from deepfuse.evaluation import evaluate_weights
     from test_predict import tiny_weights
 

@@ -1,14 +1,13 @@
-"""Review of ``deepfuse doctor`` and ``deepfuse live`` from a user walk-through on damaged copies
-of a tiny synthetic TotalCapture root:
+"""``deepfuse doctor`` on damaged copies of a tiny synthetic TotalCapture root:
 
-1. every finding about a missing or unreadable file names it, relative to ROOT (a missing IMU
-   file said ``IMU .sensors not found``, an emptied ``mattes/S4`` ``no mattes folder``);
-2. subject folders that give no sequence (``imu/s2`` emptied) and matte videos of cameras the
-   calibration does not hold are reported, no longer silently skipped;
-3. console lines say ``1 sequence``, ``1 warning``, ``1 timed frame``;
-4. ``live --out`` writes the calibrated expected error of every joint, as ``predict`` does, with
-   both backends;
-5. ``live --backend onnx`` without ``--onnx`` says on stderr that it exports first.
+* every issue about a missing or unreadable file names it by its path below ROOT (the path the
+  reader's own error gives, less the root), and a missing mattes folder names the sequence's;
+* subject folders that give no sequence (``imu/s2`` emptied, or holding other files) and matte
+  videos of cameras the calibration does not hold are reported, not skipped as the readers skip
+  them;
+* the summary line counts in the singular for one (``1 sequence``, ``1 warning``).
+
+Expected messages are written out by hand from the damage each test does.
 """
 
 from __future__ import annotations
@@ -16,15 +15,12 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from deepfuse import outputs
 from deepfuse.cli import main as cli_main
 from deepfuse.data import doctor
 from deepfuse.data.totalcapture import TotalCapture
-from deepfuse.errors import ArgumentError, FormatError
-from test_predict import tiny_root, tiny_weights
+from deepfuse.errors import FormatError
 
 SEQS = {1: ["walking2"], 2: ["acting1"], 4: ["walking1"]}
 
@@ -33,7 +29,7 @@ SEQS = {1: ["walking2"], 2: ["acting1"], 4: ["walking1"]}
 def clean(tmp_path_factory) -> Path:
     from deepfuse import synth
 
-    root = tmp_path_factory.mktemp("doctor_review") / "tc"
+    root = tmp_path_factory.mktemp("doctor_roots") / "tc"
     synth.generate(root, subjects=tuple(SEQS), sequences=SEQS, frames=8, seed=1, render_scale=0.125, progress=False)
     return root
 
@@ -54,7 +50,7 @@ def _doctor_cli(root: Path, capsys, *extra: str) -> tuple[int, str]:
     return rc, capsys.readouterr().out
 
 
-# --- 1: findings name the file -------------------------------------------------------------------
+# --- issues name the file -------------------------------------------------------------------------
 @pytest.mark.parametrize(
     ("rel", "severity", "stream", "what"),
     [
@@ -69,7 +65,7 @@ def test_a_missing_file_is_named_by_its_path_below_root(root, capsys, rel, sever
     (root / rel).unlink()
     rep = doctor.diagnose(root, check_mattes=False)
     got = [(i.severity, i.stream, i.message) for i in _issues(rep, "missing_file")]
-    assert got == [(severity, stream, f"{rel} not found ({what})")]  # was: "IMU .sensors not found"
+    assert got == [(severity, stream, f"{rel} not found ({what})")]
     assert (rep.sequence(1, "walking2").status, rep.sequence(2, "acting1").status) == (severity, "ok")
     rc, out = _doctor_cli(root, capsys)
     assert f"S1 walking2: {rel} not found" in out and rc == (1 if severity == "error" else 0)
@@ -85,7 +81,7 @@ def test_a_missing_mattes_folder_names_the_sequence_folder(root, capsys):
     rep = doctor.diagnose(root, check_mattes=False)
     s4 = rep.sequence(4, "walking1")
     assert [(i.severity, i.message) for i in s4.issues if i.code == "missing_file"] == [
-        ("error", "mattes/S4/walking1 not found (the mattes folder)")  # was: "no mattes folder"
+        ("error", "mattes/S4/walking1 not found (the mattes folder)")
     ]
     assert [(i.subject, i.message) for i in _issues(rep, "empty_folder")] == [
         (4, "mattes/S4 is empty: no sequence found")
@@ -135,7 +131,7 @@ def test_relative_messages_leave_other_paths_alone():
     assert rel[0].message == "imu/s1/a.sensors: bad (in etc/tc/x)"
 
 
-# --- 2: data the readers skip ------------------------------------------------------------------
+# --- data the readers skip ------------------------------------------------------------------------
 def test_empty_subject_folders_are_reported(root, capsys):
     for stream in ("mattes/S2", "imu/s2", "vicon/S2"):
         shutil.rmtree(root / stream)
@@ -204,7 +200,7 @@ def test_mattes_of_cameras_the_calibration_lacks_are_named(root, capsys):
     assert "S1 walking2: mattes of camera 8 ignored (mattes/S1/walking2/TC_S1_walking2_cam8.mp4)" in out
 
 
-# --- 3: plurals ---------------------------------------------------------------------------------
+# --- the summary in the singular ------------------------------------------------------------------
 def test_the_doctor_summary_counts_in_the_singular_for_one():
     def report(*issues: tuple[str, str]) -> doctor.DoctorReport:
         s = doctor.SequenceReport(1, "walking2", num_frames=5, usable_ranges=[(0, 5)])
@@ -213,124 +209,9 @@ def test_the_doctor_summary_counts_in_the_singular_for_one():
         return doctor.DoctorReport("r", sequences=[s])
 
     last = doctor.format_report(report(("error", "a"), ("warning", "b"))).splitlines()[-1]
-    assert last == "1 sequence, 0 usable, 1 error, 1 warning"  # was "1 sequences, ..., 1 errors, 1 warnings"
+    assert last == "1 sequence, 0 usable, 1 error, 1 warning"
     last = doctor.format_report(report(("error", "a"), ("error", "b"), ("info", "c"))).splitlines()[-1]
     assert last == "1 sequence, 0 usable, 2 errors, 0 warnings"
     two = report()
     two.sequences.append(doctor.SequenceReport(2, "acting1", num_frames=5, usable_ranges=[(0, 1)]))
     assert doctor.format_report(two).splitlines()[-1] == "2 sequences, 2 usable, 0 errors, 0 warnings"
-
-
-def test_live_lines_count_in_the_singular_for_one():
-    from deepfuse.live import _frames_to_replay, format_replay
-
-    stages = {"total": {"n": 1, "mean_ms": 20.0, "p50_ms": 20.0, "p90_ms": 20.0, "p99_ms": 20.0}}
-    res = {"hz": 50.0, "throttled": False, "fps": 60.0, "timed_frames": 1, "frames": 2, "late_frames": 1,
-           "stages": stages}  # fmt: skip
-    head = format_replay(res).splitlines()[0]
-    assert head == ("achieved 50.0 Hz over 1 timed frame (no throttle; 1 warm-up frame not timed); capacity 50.0 Hz "
-                    "(1 / mean latency); 1 frame finished after the next one arrived")  # fmt: skip
-    res.update(timed_frames=3, frames=3, late_frames=0)
-    assert "over 3 timed frames (no throttle; 0 warm-up frames not timed)" in format_replay(res)
-    assert "0 frames finished" in format_replay(res)
-    with pytest.raises(
-        ArgumentError, match=r"^warmup: 1 must be less than the 1 frame replayed \(the whole sequence\)"
-    ):
-        _frames_to_replay(1, None, 1)
-    with pytest.raises(ArgumentError, match=r"^num_frames: the sequence has 1 frame, nothing to replay$"):
-        _frames_to_replay(1, 0, 0)
-
-
-# --- 4, 5: live --out carries the calibration's expected errors; the ONNX export is announced -----
-@pytest.fixture(scope="module")
-def live_setup(tmp_path_factory):
-    from deepfuse.confidence import ConfidenceCalibration
-    from deepfuse.onnx_export import export_onnx
-    from deepfuse.weights import add_calibration, load_weights
-
-    base = tmp_path_factory.mktemp("live_review")
-    root = tiny_root(base, frames=5)
-    plain = tiny_weights(base / "w.safetensors")
-    rng = np.random.default_rng(1)
-    c = rng.uniform(0, 0.2, size=(40, 21))
-    cal = ConfidenceCalibration.fit(c, 50 + 400 * (0.2 - c) + np.arange(21), source="test")
-    calibrated = add_calibration(plain, cal, out=base / "cal.safetensors")
-    onnx = export_onnx(load_weights(calibrated)[0], base / "cal.onnx", verify=False)  # make_backend checks it
-    return root, plain, calibrated, cal, onnx, base
-
-
-LIVE = ("--max-frames", "3", "--warmup", "1", "--no-throttle", "--log-level", "error")
-
-
-def test_live_out_writes_the_expected_errors_predict_writes(live_setup, tmp_path, capsys):
-    root, plain, calibrated, cal, onnx, _ = live_setup
-    assert cli_main(["predict", str(calibrated), str(root), "--out", str(tmp_path / "p"), "--max-frames", "3",
-                     "--center", "tracked", "--no-progress"]) == 0  # fmt: skip
-    want = outputs.read_npz(tmp_path / "p" / "S4_walking2.npz")
-    assert want.expected_error is not None and want.expected_error.shape == (3, 21)
-    for backend, extra, atol in (("torch", [], 1e-6), ("onnx", ["--onnx", str(onnx)], 0.01)):
-        out = tmp_path / backend
-        assert cli_main(["live", str(root), "--weights", str(calibrated), "--backend", backend, *extra,
-                         "--out", str(out), *LIVE]) == 0  # fmt: skip
-        got = outputs.read_npz(out / "S4_walking2.npz")
-        with np.load(out / "S4_walking2.npz") as z, np.load(tmp_path / "p" / "S4_walking2.npz") as p:
-            assert sorted(z.files) == sorted(p.files)  # expected_error_mm included (was left out)
-        # the calibration's expected error of the written confidence, and what predict writes
-        np.testing.assert_allclose(got.expected_error, cal.expected_error(got.confidence), rtol=1e-12)
-        np.testing.assert_allclose(got.expected_error, want.expected_error, atol=atol * 100)
-        np.testing.assert_allclose(got.joints, want.joints, atol=atol)
-        rows = outputs.read_csv(out / "S4_walking2.csv")
-        np.testing.assert_allclose(rows.expected_error, got.expected_error, atol=1e-6)
-        head = (out / "S4_walking2.csv").read_text().splitlines()[0]
-        assert head == (tmp_path / "p" / "S4_walking2.csv").read_text().splitlines()[0]
-        assert "Hips_err_mm" in head, backend
-    # weights without a calibration: no expected errors, as predict
-    assert cli_main(["live", str(root), "--weights", str(plain), "--out", str(tmp_path / "u"), *LIVE]) == 0
-    assert outputs.read_npz(tmp_path / "u" / "S4_walking2.npz").expected_error is None
-    assert "_err_mm" not in (tmp_path / "u" / "S4_walking2.csv").read_text().splitlines()[0]
-    capsys.readouterr()
-
-
-def test_live_replay_returns_the_expected_errors(live_setup):
-    import deepfuse as df
-    from deepfuse.live import replay
-    from deepfuse.predict import make_backend
-
-    root, plain, calibrated, cal, _, _ = live_setup
-    seq = TotalCapture(root).open(4, "walking2")
-    for weights, calibrated_ in ((calibrated, True), (plain, False)):
-        loaded = df.load_model(weights, "cpu")
-        res = replay(loaded, make_backend(loaded), seq, num_frames=2, throttle=False, warmup=0)
-        assert res["expected_error"].shape == (2, 21)
-        if calibrated_:
-            np.testing.assert_allclose(res["expected_error"], cal.expected_error(res["confidence"]), rtol=1e-12)
-        else:
-            assert np.isnan(res["expected_error"]).all()
-
-
-def test_live_onnx_says_it_exports_first(live_setup, tmp_path, capsys, monkeypatch):
-    from deepfuse import onnx_export
-
-    root, _, calibrated, _, onnx, _ = live_setup
-    seen = []
-
-    def fake_export(model, path, **kw):  # the real one takes ~20 s: copy the one exported already
-        seen.append((Path(path), capsys.readouterr().err))
-        shutil.copyfile(onnx, path)
-        return Path(path)
-
-    monkeypatch.setattr(onnx_export, "export_onnx", fake_export)
-    out = tmp_path / "o"
-    assert cli_main(["live", str(root), "--weights", str(calibrated), "--backend", "onnx", "--out", str(out),
-                     *LIVE]) == 0  # fmt: skip
-    line = f"deepfuse live: exporting the network to ONNX first (about 20 s), into {out / 'model.onnx'} ...\n"
-    assert seen == [(out / "model.onnx", line)]  # said on stderr before the export began
-    assert "exporting" not in capsys.readouterr().err
-    # without --out the graph goes to a temporary folder; with --onnx nothing is exported or said
-    assert cli_main(["live", str(root), "--weights", str(calibrated), "--backend", "onnx", "--json", *LIVE]) == 0
-    assert (
-        seen[1][1] == "deepfuse live: exporting the network to ONNX first (about 20 s), into a temporary folder ...\n"
-    )
-    assert cli_main(["live", str(root), "--weights", str(calibrated), "--backend", "onnx", "--onnx", str(onnx),
-                     *LIVE]) == 0  # fmt: skip
-    assert len(seen) == 2 and "exporting" not in capsys.readouterr().err

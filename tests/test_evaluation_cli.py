@@ -1,9 +1,12 @@
 """Tests of ``deepfuse evaluate`` (python/deepfuse/evaluation.py) and of estimation from mattes
-(python/deepfuse/inference.py) on a tiny synthetic capture and two tiny trained models."""
+(python/deepfuse/inference.py) on a tiny synthetic capture and two tiny trained models; the
+refusals of a data folder given twice and of a bad ``--mattes-root``, before any evaluation, on
+an untrained tiny model."""
 
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -12,6 +15,7 @@ import torch
 import deepfuse as df
 from deepfuse.cli import main as cli_main
 from deepfuse.data.torch_data import ShardTorchDataset
+from deepfuse.errors import ArgumentError, DeepfuseError, FormatError, MissingInputError
 from deepfuse.evaluation import evaluate_weights
 from deepfuse.inference import predict_world
 from deepfuse.metrics import read_csv, read_json
@@ -293,6 +297,78 @@ def test_evaluate_cli_reports_bad_arguments(tiny_run, tmp_path, capsys, monkeypa
     assert not (tmp_path / "api").exists()
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     _fails(capsys, [fusion, shards, "--device", "cuda"], "CUDA is not available")
+
+
+def _one_error_line(capsys, *needles: str) -> str:
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    for n in needles:
+        assert n in err, (n, err)
+    return err
+
+
+@pytest.fixture(scope="module")
+def eval_inputs(tmp_path_factory):
+    """(TotalCapture root: S4 walking2, 4 frames at 1/8 scale; untrained tiny fusion weights)."""
+    from deepfuse.inference import as_loaded
+    from deepfuse.model import DeepFuse, DeepFuseConfig
+    from deepfuse.synth import generate
+    from deepfuse.weights import save_weights
+
+    base = tmp_path_factory.mktemp("eval_inputs")
+    generate(base / "tc", subjects=(4,), sequences=["walking2"], frames=4, render_scale=0.125, progress=False, seed=2)
+    torch.manual_seed(0)
+    model = DeepFuse(DeepFuseConfig(num_cameras=8, input_resolution=16, voxel_size=140.0, heatmap_resolution=8,
+                                    stem_channels=8, channels=16, channel_increase=8, depth=1))  # fmt: skip
+    weights = save_weights(model, base / "w.safetensors", as_loaded(model).spec)
+    return base / "tc", weights
+
+
+def test_evaluate_refuses_the_same_folder_twice(eval_inputs, tmp_path, capsys):
+    root, weights = eval_inputs
+    out = tmp_path / "ev"
+    twice = f"data: '{root}' is given twice; every frame of it would be evaluated and counted twice"
+    with pytest.raises(ArgumentError, match=re.escape(twice)):
+        evaluate_weights(weights, [root, root], out_dir=out, device="cpu", plots=False)
+    # however spelled: another spelling, a link to it
+    (tmp_path / "link").symlink_to(root)
+    for other in (root.parent / ".." / root.parent.name / "tc", tmp_path / "link"):
+        with pytest.raises(ArgumentError, match=re.escape(f"data: '{root}' and '{other}' are the same folder")):
+            evaluate_weights(weights, [str(root), other], out_dir=out, device="cpu", plots=False)
+    assert not out.exists()
+    assert cli_main(["evaluate", str(weights), str(root), str(root), "--out", str(out), "--no-progress"]) == 2
+    _one_error_line(capsys, "deepfuse evaluate: error: data: ", f"'{root}' is given twice")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("kind", ["missing", "file", "empty folder"])
+def test_evaluate_refuses_a_bad_mattes_root_before_evaluating(eval_inputs, tmp_path, capsys, kind):
+    root, weights = eval_inputs
+    bad = tmp_path / "nope"
+    if kind == "file":
+        bad.write_text("x")
+    elif kind == "empty folder":
+        bad.mkdir()
+    want = {"missing": "no such folder", "file": "a file, not a folder",
+            "empty folder": "not a TotalCapture root (no calibration.cal or mattes/)"}[kind]  # fmt: skip
+    out = tmp_path / "ev"
+    assert cli_main(["evaluate", str(weights), str(root), "--out", str(out), "--mattes-root", str(bad),
+                     "--no-progress", "--device", "cpu"]) == 1  # fmt: skip
+    _one_error_line(capsys, f"deepfuse evaluate: error: --mattes-root {bad}: {want}")
+    # the documented classes (evaluation._check_mattes_root): MissingInputError (a
+    # FileNotFoundError) for a missing root, FormatError for a file or a folder without the layout
+    error = MissingInputError if kind == "missing" else FormatError
+    with pytest.raises(error, match=re.escape(f"--mattes-root {bad}: {want}")) as info:
+        evaluate_weights(weights, root, out_dir=out, device="cpu", mattes_root=bad)
+    assert type(info.value) is error and isinstance(info.value, DeepfuseError)
+    assert not out.exists()  # nothing evaluated, no report written
+
+
+def test_evaluate_with_a_good_mattes_root_still_runs(eval_inputs, tmp_path):
+    root, weights = eval_inputs
+    rep = evaluate_weights(weights, root, out_dir=tmp_path / "ok", device="cpu", mattes_root=str(root), plots=False)
+    assert rep.num_frames > 0 and (tmp_path / "ok" / "metrics.json").is_file()
+    assert not any(k.endswith("_error") for k in rep.files), rep.files
 
 
 def test_calibrate_then_evaluate_reports_the_expected_error(tiny_run, tmp_path, capsys):

@@ -11,14 +11,14 @@ from pathlib import Path
 import pytest
 import torch
 
-import test_train_review
+import test_train_resume_and_failures
 from deepfuse import train as T
 from deepfuse.errors import FormatError
 from deepfuse.train import CheckpointNotFoundError, ConfigError, load_weights, train
 from test_train import _cli, micro_config
 
 #: the fixture (train: 16 augmented samples = 4 steps/epoch at batch 4, val: 8 samples)
-data = test_train_review.data
+data = test_train_resume_and_failures.data
 
 
 @pytest.fixture(scope="module")

@@ -1,15 +1,18 @@
-"""Review of the inference API and the weights / export input checks.
+"""Input checks of the inference API, the weights readers and ``deepfuse export``.
 
-1. A missing input file (weights, calibration data, an ONNX graph) is a
-   :class:`~deepfuse.errors.MissingInputError` (still a ``FileNotFoundError``) naming the argument
-   (as the command line maps it) and the path; it was a bare ``FileNotFoundError``.
-2. :class:`~deepfuse.Estimator` names the mattes as the caller passed them (``mattes``,
-   ``mattes[c]``, ``mattes[t][c]``) and the quaternions likewise (``bone_quats[b]``); it said
-   ``Sample: the camera counts disagree: {'cameras': 8, 'mattes': 68}`` for one (H, W) matte and
-   ``mattes[0][2]`` for camera 2 of a one-frame call.
-3. Its constructor refuses an ``amp`` that is none of None / True / False / a 16-bit dtype.
-4. One frame returns its grid centre as ``"center"`` (3,), a batch as ``"centers"`` (N, 3).
-5. ``deepfuse export W --onnx out.txt`` is a usage error (exit 2) before any work.
+* A missing input file (weights, calibration data, an ONNX graph) is a
+  :class:`~deepfuse.errors.MissingInputError` (still a ``FileNotFoundError``) naming the argument
+  (as the command line maps it) and the path.
+* :class:`~deepfuse.Estimator` names the mattes as the caller passed them (``mattes``,
+  ``mattes[c]``, ``mattes[t][c]``) and the quaternions likewise (``bone_quats[b]``), on every
+  centring mode and voxeliser, and a refused frame leaves the tracked centre alone.
+* Its constructor refuses an ``amp`` that is none of None / True / False / a 16-bit dtype, and a
+  ``voxeliser`` that is no name (or ``"torch"`` with cameras of several image sizes).
+* One frame returns its grid centre as ``"center"`` (3,), a batch as ``"centers"`` (N, 3): the
+  hull centres of :class:`~deepfuse.centering.HullCenterer` on the same mattes.
+* ``deepfuse export W --onnx out.txt`` is a usage error (exit 2) before any work.
+
+Expected messages are written out by hand; cameras come from tests/reference.py.
 """
 
 from __future__ import annotations
@@ -56,7 +59,7 @@ def _mattes(seed: int = 0) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------------
-# 1. Missing input files
+# Missing input files
 # ------------------------------------------------------------------------------------------------
 
 
@@ -114,7 +117,7 @@ def test_export_names_a_missing_weights_file_as_typed(tmp_path, capsys):
 
 
 # ------------------------------------------------------------------------------------------------
-# 2. Estimator: the mattes and quaternions named as passed
+# Estimator: the mattes and quaternions named as passed
 # ------------------------------------------------------------------------------------------------
 
 MODES = [("hull", "rust"), ("previous", "rust"), ("hull", "torch"), ("previous", "torch")]
@@ -154,7 +157,7 @@ def test_one_frame_of_the_wrong_structure_names_the_mattes(weights, cams, center
 
 @pytest.mark.parametrize("center, voxeliser", MODES)
 def test_a_batch_names_frame_t_and_camera_c(weights, cams, center, voxeliser):
-    """Tracking runs the frames one by one: its errors said ``mattes[0][2]`` for frame 1."""
+    """Tracking runs the frames one by one: an error names frame t of the batch, not ``mattes[0]``."""
     est = df.Estimator(weights, cams, center=center, device="cpu", voxeliser=voxeliser)
     m = _mattes()
     qs = np.stack([Q, Q, Q])
@@ -201,7 +204,7 @@ def test_sample_refuses_mattes_that_are_not_one_frame():
 
 
 # ------------------------------------------------------------------------------------------------
-# 3. Constructor arguments
+# Constructor arguments
 # ------------------------------------------------------------------------------------------------
 
 
@@ -234,7 +237,7 @@ def test_voxeliser_is_a_name_and_torch_needs_one_image_size(weights, cams):
 
 
 # ------------------------------------------------------------------------------------------------
-# 4. "center" (one frame) and "centers" (a batch)
+# "center" (one frame) and "centers" (a batch)
 # ------------------------------------------------------------------------------------------------
 
 
@@ -260,7 +263,7 @@ def test_one_frame_center_and_batch_centers_are_the_same_grid_centres(weights, c
 
 
 # ------------------------------------------------------------------------------------------------
-# 5. deepfuse export --onnx: the suffix
+# deepfuse export --onnx: the suffix
 # ------------------------------------------------------------------------------------------------
 
 

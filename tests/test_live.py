@@ -1,15 +1,20 @@
-"""``deepfuse live`` and the per-stage timing it shares with benchmarks/inference.py."""
+"""``deepfuse live`` and the per-stage timing it shares with benchmarks/inference.py: the replay
+against the Estimator, its rate checks and messages, and its outputs, which carry a calibrated
+model's expected error per joint exactly as ``deepfuse predict`` writes them (both backends)."""
 
 from __future__ import annotations
 
 import json
 import re
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 import deepfuse as df
+from deepfuse import outputs
 from deepfuse.cli import main as cli_main
 from deepfuse.data import TotalCapture
 from deepfuse.live import replay
@@ -254,3 +259,115 @@ def test_replay_refuses_an_fps_outside_the_range(setup):
             replay(loaded, make_backend(loaded), seq, num_frames=2, fps=fps, throttle=True, warmup=0)
     res = replay(loaded, make_backend(loaded), seq, num_frames=2, fps=1e9, throttle=True, warmup=0)
     assert res["fps"] == 1e9 and res["timed_frames"] == 2
+
+
+def test_live_lines_count_in_the_singular_for_one():
+    from deepfuse.live import _frames_to_replay, format_replay
+
+    stages = {"total": {"n": 1, "mean_ms": 20.0, "p50_ms": 20.0, "p90_ms": 20.0, "p99_ms": 20.0}}
+    res = {"hz": 50.0, "throttled": False, "fps": 60.0, "timed_frames": 1, "frames": 2, "late_frames": 1,
+           "stages": stages}  # fmt: skip
+    head = format_replay(res).splitlines()[0]
+    assert head == ("achieved 50.0 Hz over 1 timed frame (no throttle; 1 warm-up frame not timed); capacity 50.0 Hz "
+                    "(1 / mean latency); 1 frame finished after the next one arrived")  # fmt: skip
+    res.update(timed_frames=3, frames=3, late_frames=0)
+    assert "over 3 timed frames (no throttle; 0 warm-up frames not timed)" in format_replay(res)
+    assert "0 frames finished" in format_replay(res)
+    with pytest.raises(
+        df.errors.ArgumentError, match=r"^warmup: 1 must be less than the 1 frame replayed \(the whole sequence\)"
+    ):
+        _frames_to_replay(1, None, 1)
+    with pytest.raises(df.errors.ArgumentError, match=r"^num_frames: the sequence has 1 frame, nothing to replay$"):
+        _frames_to_replay(1, 0, 0)
+
+
+@pytest.fixture(scope="module")
+def live_setup(tmp_path_factory):
+    """(root: 5 frames, plain weights, the same weights with a confidence calibration, that
+    calibration, their ONNX export, the folder)."""
+    from deepfuse.confidence import ConfidenceCalibration
+    from deepfuse.onnx_export import export_onnx
+    from deepfuse.weights import add_calibration, load_weights
+
+    base = tmp_path_factory.mktemp("live_calibrated")
+    root = tiny_root(base, frames=5)
+    plain = tiny_weights(base / "w.safetensors")
+    rng = np.random.default_rng(1)
+    c = rng.uniform(0, 0.2, size=(40, 21))
+    cal = ConfidenceCalibration.fit(c, 50 + 400 * (0.2 - c) + np.arange(21), source="test")
+    calibrated = add_calibration(plain, cal, out=base / "cal.safetensors")
+    onnx = export_onnx(load_weights(calibrated)[0], base / "cal.onnx", verify=False)  # make_backend checks it
+    return root, plain, calibrated, cal, onnx, base
+
+
+LIVE = ("--max-frames", "3", "--warmup", "1", "--no-throttle", "--log-level", "error")
+
+
+def test_live_out_writes_the_expected_errors_predict_writes(live_setup, tmp_path, capsys):
+    root, plain, calibrated, cal, onnx, _ = live_setup
+    assert cli_main(["predict", str(calibrated), str(root), "--out", str(tmp_path / "p"), "--max-frames", "3",
+                     "--center", "tracked", "--no-progress"]) == 0  # fmt: skip
+    want = outputs.read_npz(tmp_path / "p" / "S4_walking2.npz")
+    assert want.expected_error is not None and want.expected_error.shape == (3, 21)
+    for backend, extra, atol in (("torch", [], 1e-6), ("onnx", ["--onnx", str(onnx)], 0.01)):
+        out = tmp_path / backend
+        assert cli_main(["live", str(root), "--weights", str(calibrated), "--backend", backend, *extra,
+                         "--out", str(out), *LIVE]) == 0  # fmt: skip
+        got = outputs.read_npz(out / "S4_walking2.npz")
+        with np.load(out / "S4_walking2.npz") as z, np.load(tmp_path / "p" / "S4_walking2.npz") as p:
+            assert sorted(z.files) == sorted(p.files)  # expected_error_mm included
+        # the calibration's expected error of the written confidence, and what predict writes
+        np.testing.assert_allclose(got.expected_error, cal.expected_error(got.confidence), rtol=1e-12)
+        np.testing.assert_allclose(got.expected_error, want.expected_error, atol=atol * 100)
+        np.testing.assert_allclose(got.joints, want.joints, atol=atol)
+        rows = outputs.read_csv(out / "S4_walking2.csv")
+        np.testing.assert_allclose(rows.expected_error, got.expected_error, atol=1e-6)
+        head = (out / "S4_walking2.csv").read_text().splitlines()[0]
+        assert head == (tmp_path / "p" / "S4_walking2.csv").read_text().splitlines()[0]
+        assert "Hips_err_mm" in head, backend
+    # weights without a calibration: no expected errors, as predict
+    assert cli_main(["live", str(root), "--weights", str(plain), "--out", str(tmp_path / "u"), *LIVE]) == 0
+    assert outputs.read_npz(tmp_path / "u" / "S4_walking2.npz").expected_error is None
+    assert "_err_mm" not in (tmp_path / "u" / "S4_walking2.csv").read_text().splitlines()[0]
+    capsys.readouterr()
+
+
+def test_live_replay_returns_the_expected_errors(live_setup):
+    root, plain, calibrated, cal, _, _ = live_setup
+    seq = TotalCapture(root).open(4, "walking2")
+    for weights, calibrated_ in ((calibrated, True), (plain, False)):
+        loaded = df.load_model(weights, "cpu")
+        res = replay(loaded, make_backend(loaded), seq, num_frames=2, throttle=False, warmup=0)
+        assert res["expected_error"].shape == (2, 21)
+        if calibrated_:
+            np.testing.assert_allclose(res["expected_error"], cal.expected_error(res["confidence"]), rtol=1e-12)
+        else:
+            assert np.isnan(res["expected_error"]).all()
+
+
+def test_live_onnx_says_it_exports_first(live_setup, tmp_path, capsys, monkeypatch):
+    from deepfuse import onnx_export
+
+    root, _, calibrated, _, onnx, _ = live_setup
+    seen = []
+
+    def fake_export(model, path, **kw):  # the real one takes ~20 s: copy the one exported already
+        seen.append((Path(path), capsys.readouterr().err))
+        shutil.copyfile(onnx, path)
+        return Path(path)
+
+    monkeypatch.setattr(onnx_export, "export_onnx", fake_export)
+    out = tmp_path / "o"
+    assert cli_main(["live", str(root), "--weights", str(calibrated), "--backend", "onnx", "--out", str(out),
+                     *LIVE]) == 0  # fmt: skip
+    line = f"deepfuse live: exporting the network to ONNX first (about 20 s), into {out / 'model.onnx'} ...\n"
+    assert seen == [(out / "model.onnx", line)]  # said on stderr before the export began
+    assert "exporting" not in capsys.readouterr().err
+    # without --out the graph goes to a temporary folder; with --onnx nothing is exported or said
+    assert cli_main(["live", str(root), "--weights", str(calibrated), "--backend", "onnx", "--json", *LIVE]) == 0
+    assert (
+        seen[1][1] == "deepfuse live: exporting the network to ONNX first (about 20 s), into a temporary folder ...\n"
+    )
+    assert cli_main(["live", str(root), "--weights", str(calibrated), "--backend", "onnx", "--onnx", str(onnx),
+                     *LIVE]) == 0  # fmt: skip
+    assert len(seen) == 2 and "exporting" not in capsys.readouterr().err

@@ -1,5 +1,5 @@
-"""Independent numerical audit, part 2: camera projection and pixel rounding, the voxel grid, IMU
-bone orientations, hull centring and bone cylinders.
+"""Camera projection and pixel rounding, the voxel grid, IMU bone orientations, hull centring and
+bone cylinders, against independent references.
 
 Every expected value is written here from the formulas of docs/conventions.md (and the design
 document's conventions), in plain numpy, with scipy's ``Rotation`` for rotations, a hand-written

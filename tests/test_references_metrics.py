@@ -1,7 +1,10 @@
-"""Independent numerical audit: metrics, Human3.6M protocols, soft-argmax, confidence, joint tables.
+"""Metrics, Human3.6M protocol tables, soft-argmax, heatmap confidence and calibration, and the
+joint tables, against independent references.
 
 Every expected value here is written from the definitions (docs/conventions.md, docs/model.md,
 docs/data.md) in plain numpy or scipy, or computed by hand; nothing is taken from the library.
+Procrustes alignment is Umeyama's SVD with the determinant correction, written out here; the
+isotonic fit is scipy's ``isotonic_regression``; rotations are scipy's ``Rotation``.
 """
 
 from __future__ import annotations
@@ -263,8 +266,8 @@ def test_soft_argmax_one_hot_is_the_voxel_centre_and_two_peaks_the_midpoint():
 @pytest.mark.parametrize("d", [3, 5, 7, 9, 11, 15, 17, 31, 33])
 def test_flat_odd_grid_counts_the_centre_and_its_six_neighbours(d, dtype):
     # flat heatmap, odd size: the mean is the centre voxel; its 6 face neighbours lie at exactly
-    # 1 voxel, on the sphere, and count (the sphere is part of the ball). Before the fix the
-    # rounding of the mean decided: 5/27 at D = 3, 4/343 at D = 7 in float32.
+    # 1 voxel, on the sphere, and count (the sphere is part of the ball), however the mean is
+    # rounded (a rounded mean gave 5/27 at D = 3, 4/343 at D = 7 in float32).
     c = cf.heatmap_confidence(torch.zeros(1, 1, d, d, d, dtype=dtype))
     assert c.item() == pytest.approx(7 / d**3, rel=1e-5)
 

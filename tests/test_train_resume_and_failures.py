@@ -1,8 +1,19 @@
-"""Tests of the trainer's fixes after review (python/deepfuse/train.py, train_config.py): resuming
-with a changed config, metrics and history across a resume, validation shards at another
-threshold, diverged runs, config ranges, exit codes, the device and AMP values, checkpoint write
-failures, the progress bar, the grid-mismatch message and the weights' permissions.
-Tiny networks and data (those of tests/test_train.py), CPU."""
+"""How a training run resumes, stops and fails (python/deepfuse/train.py, train_config.py).
+
+* Resuming with a changed config is refused naming each changed key (the keys that extend or
+  observe a run may change), and a stopped and resumed run writes the metrics, history and best
+  weights of the uninterrupted one; ``config_key`` is what a resume compares.
+* Validation shards packed at another threshold are refused; shards whose hull centres are
+  mostly fallbacks are warned about.
+* A diverged run stops naming the step and writes no NaN (strict JSON, finite checkpoints).
+* Config values are range-checked naming the key (the model section, the device, AMP), and the
+  command line exits 2 for a bad value, 1 for bad data or files, in one line without traceback;
+  a checkpoint that cannot be written names the file and leaves no half file.
+* Log lines do not glue to the progress bar, a grid mismatch names the config keys, and weights
+  are written with the permissions of the other outputs.
+
+Tiny networks and data (those of tests/test_train.py), CPU.
+"""
 
 from __future__ import annotations
 
@@ -65,7 +76,7 @@ def _val_config(**train_kw) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------
-# 1. resuming with a changed config
+# resuming with a changed config
 # ------------------------------------------------------------------------------------------------
 
 
@@ -128,7 +139,7 @@ def test_cli_resume_with_a_changed_value_exits_2_in_one_line(shards4, tmp_path, 
 
 
 # ------------------------------------------------------------------------------------------------
-# 2. metrics and history across a resume
+# metrics and history across a resume
 # ------------------------------------------------------------------------------------------------
 
 
@@ -179,7 +190,7 @@ def test_rerunning_a_run_stopped_at_max_steps_writes_its_final_validation_once(d
 
 
 # ------------------------------------------------------------------------------------------------
-# 3. validation shards packed at another threshold
+# validation shards packed at another threshold
 # ------------------------------------------------------------------------------------------------
 
 
@@ -210,7 +221,7 @@ def test_validation_shards_at_another_threshold_are_refused(shards4, tmp_path_fa
 
 
 # ------------------------------------------------------------------------------------------------
-# 4. a diverged run
+# a diverged run
 # ------------------------------------------------------------------------------------------------
 
 
@@ -261,7 +272,7 @@ def test_json_outputs_write_null_for_nan(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------------
-# 5. ranges of the model section; 7. the device; 9. AMP
+# ranges of the model section; the device; AMP
 # ------------------------------------------------------------------------------------------------
 
 
@@ -323,7 +334,7 @@ def test_amp_reads_the_same_on_the_command_line_and_in_files(tmp_path, text, val
 
 
 # ------------------------------------------------------------------------------------------------
-# 6. exit codes; 8. a checkpoint that cannot be written
+# exit codes; a checkpoint that cannot be written
 # ------------------------------------------------------------------------------------------------
 
 
@@ -392,7 +403,7 @@ def test_cli_checkpoint_write_failure_exits_1_in_one_line(shards4, tmp_path, cap
 
 
 # ------------------------------------------------------------------------------------------------
-# 10. the progress bar; 11. grid message, permissions
+# the progress bar; the grid message, permissions
 # ------------------------------------------------------------------------------------------------
 
 

@@ -165,7 +165,7 @@ def _hull_side(text: str) -> float:
 #: ``--threads`` range of every command and the worker counts :func:`deepfuse.set_num_threads` and
 #: every ``num_threads=`` accept (:mod:`deepfuse._threads` checks with it, the training config
 #: bounds its thread counts by it; the Rust pool's ``MAX_THREADS`` is the same 1024, which
-#: tests/test_cli_options_review.py checks). Values are checked by :mod:`deepfuse._threads`
+#: tests/test_cli_option_rules.py checks). Values are checked by :mod:`deepfuse._threads`
 #: itself (:func:`_thread_count`).
 THREADS_RANGE = (1, 1024)
 
