@@ -7,12 +7,30 @@
 
 use rayon::prelude::*;
 
+use crate::alloc::try_zeroed;
 use crate::error::{check_finite, rows_of, Error, Result};
 
 /// Largest accepted `| |q| - 1 |` for a quaternion used as a rotation.
 pub const UNIT_TOLERANCE: f64 = 1e-3;
 
 type Q = [f64; 4];
+
+/// `n` rows of `width` values, each `f` of its row of `input` (`n` rows of `in_width`), in a
+/// buffer allocated fallibly ([`try_zeroed`]): an output the allocator refuses is an
+/// [`Error::Alloc`] naming `what`, not an abort.
+fn map_rows<const O: usize>(
+    what: &str,
+    input: &[f64],
+    in_width: usize,
+    f: impl Fn(&[f64]) -> [f64; O],
+) -> Result<Vec<f64>> {
+    let n = input.len() / in_width;
+    let mut out = try_zeroed::<f64>(&format!("{what} ({n} rows)"), n.saturating_mul(O))?;
+    for (o, row) in out.chunks_exact_mut(O).zip(input.chunks_exact(in_width)) {
+        o.copy_from_slice(&f(row));
+    }
+    Ok(out)
+}
 
 #[inline(always)]
 fn q_at(d: &[f64], i: usize) -> Q {
@@ -82,7 +100,7 @@ pub fn multiply(a: &[f64], b: &[f64]) -> Result<Vec<f64>> {
     if n != m {
         return Err(Error::shape("b", format!("has {m} quaternions, a has {n}")));
     }
-    let mut out = vec![0.0; 4 * n];
+    let mut out = try_zeroed::<f64>(&format!("quaternion products ({n} rows)"), 4 * n)?;
     out.par_chunks_mut(4)
         .enumerate()
         .for_each(|(i, o)| o.copy_from_slice(&mul(q_at(a, i), q_at(b, i))));
@@ -92,13 +110,13 @@ pub fn multiply(a: &[f64], b: &[f64]) -> Result<Vec<f64>> {
 /// Conjugates `(w, -x, -y, -z)`.
 pub fn conjugate(q: &[f64]) -> Result<Vec<f64>> {
     validate("q", q, false)?;
-    Ok(q.chunks(4).flat_map(|c| [c[0], -c[1], -c[2], -c[3]]).collect())
+    map_rows("conjugates", q, 4, |c| [c[0], -c[1], -c[2], -c[3]])
 }
 
 /// Unit-norm copies.
 pub fn normalize(q: &[f64]) -> Result<Vec<f64>> {
     validate("q", q, false)?;
-    Ok(q.chunks(4).flat_map(|c| unit([c[0], c[1], c[2], c[3]])).collect())
+    map_rows("unit quaternions", q, 4, |c| unit([c[0], c[1], c[2], c[3]]))
 }
 
 /// `q / |q|` for a finite, non-zero `q`. Where the sum of squares overflows (`|q|` infinite,
@@ -123,7 +141,7 @@ pub fn rotate(q: &[f64], v: &[f64]) -> Result<Vec<f64>> {
     if n != m {
         return Err(Error::shape("v", format!("has {m} vectors, q has {n} quaternions")));
     }
-    let mut out = vec![0.0; 3 * n];
+    let mut out = try_zeroed::<f64>(&format!("rotated vectors ({n} rows)"), 3 * n)?;
     out.par_chunks_mut(3).enumerate().for_each(|(i, o)| {
         let r = matrix(q_at(q, i));
         let (x, y, z) = (v[3 * i], v[3 * i + 1], v[3 * i + 2]);
@@ -137,7 +155,7 @@ pub fn rotate(q: &[f64], v: &[f64]) -> Result<Vec<f64>> {
 /// `(n, 3, 3)` rotation matrices of `(n, 4)` unit quaternions.
 pub fn to_matrix(q: &[f64]) -> Result<Vec<f64>> {
     validate("q", q, true)?;
-    Ok(q.chunks(4).flat_map(|c| matrix([c[0], c[1], c[2], c[3]])).collect())
+    map_rows("rotation matrices", q, 4, |c| matrix([c[0], c[1], c[2], c[3]]))
 }
 
 /// Unit quaternions (with `w >= 0`) of `(n, 3, 3)` rotation matrices (Shepperd's method).
@@ -145,7 +163,7 @@ pub fn to_matrix(q: &[f64]) -> Result<Vec<f64>> {
 pub fn from_matrix(m: &[f64]) -> Result<Vec<f64>> {
     let n = rows_of("m", m, 9)?;
     check_finite("m", m)?;
-    let mut out = Vec::with_capacity(4 * n);
+    let mut out = try_zeroed::<f64>(&format!("quaternions of rotation matrices ({n} rows)"), 4 * n)?;
     for i in 0..n {
         let r = &m[9 * i..9 * i + 9];
         let mat = nalgebra::Matrix3::from_row_slice(r);
@@ -177,7 +195,9 @@ pub fn from_matrix(m: &[f64]) -> Result<Vec<f64>> {
         };
         let nq = norm(q);
         let sign = if q[0] < 0.0 { -1.0 } else { 1.0 };
-        out.extend(q.iter().map(|c| sign * c / nq));
+        for (o, c) in out[4 * i..4 * i + 4].iter_mut().zip(q) {
+            *o = sign * c / nq;
+        }
     }
     Ok(out)
 }
