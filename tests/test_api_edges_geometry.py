@@ -1,4 +1,19 @@
-"""API edges of the geometry and quaternion helpers (audit findings 3, 6, 7, 14 and 17).
+"""Edges of the geometry, quaternion, VoxelGrid and Camera helpers: each refuses what it cannot
+take with a deepfuse error naming the argument (and the row), and keeps its result for valid input.
+
+* ``bone_directions_local`` refuses a non-finite, zero or boolean table row, and ``bone_quats``
+  and ``yaw`` whose leading shapes do not broadcast (a ShapeError naming both); a valid table (a
+  list too) and a broadcasting yaw give scipy's directions;
+* ``world_to_local`` and ``local_to_world`` take a single (3,) point as the (1, 3) batch, bit for
+  bit, give (N, 1, 3) both ways against N centres, and refuse a scalar alike;
+* ``VoxelGrid`` takes only real numbers as ``yaw`` and ``voxel_size`` (no strings, booleans, None
+  or one-element arrays), stored as floats;
+* a tiny quaternion (1e-170 and below, scaled before its norm) is no zero one: ``quat.normalize``,
+  ``multiply``, ``conjugate`` and ``imu.bone_orientation`` take it, ``rotate`` and ``to_matrix``
+  call it non-unit with its norm; an exact zero is refused, naming its row, and so is a product
+  that underflows to subnormal values;
+* ``Camera.scaled`` takes only a positive finite real factor, named as given, and names the factor
+  that gives an image under one pixel; valid factors scale K about the pixel centres.
 
 References are independent of deepfuse: scipy.spatial.transform.Rotation (x-y-z-w, scalar last)
 and the Hamilton product and pinhole scaling written out in plain numpy.
@@ -44,7 +59,7 @@ def local_reference(q, yaw, table):
     return Rotation.from_euler("z", yaw).inv().apply(world)
 
 
-# --- finding 3: bone_directions_local checks its table ---------------------------------------
+# --- bone_directions_local checks its table --------------------------------------------------
 
 
 def test_bone_directions_local_refuses_a_non_finite_or_zero_table_row():
@@ -53,13 +68,13 @@ def test_bone_directions_local_refuses_a_non_finite_or_zero_table_row():
     for bad in (np.nan, np.inf):
         t = table.copy()
         t[0, 1] = bad
-        with pytest.raises(NonFiniteError, match=r"^table\[0\]: non-finite direction"):  # before: NaN out
+        with pytest.raises(NonFiniteError, match=r"^table\[0\]: non-finite direction"):  # not NaN out
             geometry.bone_directions_local(q, 0.0, t)
     t = table.copy()
     t[5] = 0.0
-    with pytest.raises(ArgumentError, match=r"^table\[5\]: zero direction"):  # before: a (0, 0, 0) direction
+    with pytest.raises(ArgumentError, match=r"^table\[5\]: zero direction"):  # not a (0, 0, 0) direction
         geometry.bone_directions_local(q, 0.0, t)
-    with pytest.raises(DTypeError, match=r"^table: .*booleans"):  # before: read as 0.0 / 1.0
+    with pytest.raises(DTypeError, match=r"^table: .*booleans"):  # not read as 0.0 / 1.0
         geometry.bone_directions_local(q, 0.0, table != 0)
 
 
@@ -72,12 +87,12 @@ def test_bone_directions_local_with_a_valid_table_matches_scipy():
     np.testing.assert_allclose(got, local_reference(q, 0.4, table), atol=1e-12)
 
 
-# --- finding 7: bone_quats and yaw that do not broadcast --------------------------------------
+# --- bone_quats and yaw that do not broadcast -------------------------------------------------
 
 
 def test_bone_directions_local_shape_mismatch_is_a_shape_error():
     with pytest.raises(ShapeError, match=r"^bone_quats, yaw: leading shapes \(4,\) and \(3,\) do not broadcast"):
-        geometry.bone_directions_local(np.full((4, 13, 4), 0.5), np.zeros(3))  # before: numpy's einsum ValueError
+        geometry.bone_directions_local(np.full((4, 13, 4), 0.5), np.zeros(3))  # not numpy's einsum ValueError
 
 
 def test_bone_directions_local_broadcasting_yaw_still_works():
@@ -92,16 +107,16 @@ def test_bone_directions_local_broadcasting_yaw_still_works():
             np.testing.assert_allclose(got[i, n], want, atol=1e-12)
 
 
-# --- finding 14: world_to_local and local_to_world agree on a single point ---------------------
+# --- world_to_local and local_to_world agree on a single point ---------------------------------
 
 
 def test_single_point_works_for_both_frame_functions():
     p, c, yaw = np.array([1.0, 2.0, 3.0]), np.array([10.0, -20.0, 30.0]), 0.8
     rot = Rotation.from_euler("z", yaw)  # grid -> world
     local = geometry.world_to_local(p, c, yaw)
-    assert local.shape == (1, 3)  # as before
+    assert local.shape == (1, 3)  # one point: a batch of one
     np.testing.assert_allclose(local[0], rot.inv().apply(p - c), atol=1e-12)
-    back = geometry.local_to_world(local[0], c, yaw)  # before: ShapeError "do not broadcast"
+    back = geometry.local_to_world(local[0], c, yaw)  # not a ShapeError "do not broadcast"
     assert back.shape == (1, 3)
     np.testing.assert_allclose(back[0], p, atol=1e-12)
     np.testing.assert_allclose(geometry.local_to_world([1.0, 2.0, 3.0], [0, 0, 0], 0.0), [[1.0, 2.0, 3.0]])
@@ -129,13 +144,13 @@ def test_frame_functions_still_refuse_a_scalar_the_same_way():
             fn(1.0, np.zeros(3), 0.0)
 
 
-# --- finding 6 (VoxelGrid): yaw and voxel_size are real numbers ---------------------------------
+# --- VoxelGrid: yaw and voxel_size are real numbers ---------------------------------------------
 
 
 @pytest.mark.parametrize("yaw", ["0.3", b"0.3", True, np.True_, np.array(False), None, [0.3], np.array([0.3])])
 def test_voxel_grid_refuses_a_yaw_that_is_no_real_number(yaw):
     with pytest.raises(GridError, match=r"^VoxelGrid\.yaw: expected a real number \(radians\), got "):
-        df.VoxelGrid(yaw=yaw)  # before: "0.3" and True were taken as 0.3 and 1.0
+        df.VoxelGrid(yaw=yaw)  # "0.3" and True are not read as 0.3 and 1.0
     with pytest.raises(GridError, match=r"^VoxelGrid\.yaw: "):
         df.VoxelGrid().with_yaw(yaw)
 
@@ -143,7 +158,7 @@ def test_voxel_grid_refuses_a_yaw_that_is_no_real_number(yaw):
 @pytest.mark.parametrize("size", [True, np.True_, "70", None, np.array([35.0])])
 def test_voxel_grid_refuses_a_voxel_size_that_is_no_real_number(size):
     with pytest.raises(GridError, match=r"^VoxelGrid\.voxel_size: must be positive and finite"):
-        df.VoxelGrid(voxel_size=size)  # before: True was a 1 mm voxel
+        df.VoxelGrid(voxel_size=size)  # True is no 1 mm voxel
 
 
 def test_voxel_grid_real_numbers_of_any_kind_are_unchanged():
@@ -157,13 +172,13 @@ def test_voxel_grid_real_numbers_of_any_kind_are_unchanged():
         assert type(g.voxel_size) is float and g.voxel_size == want
 
 
-# --- finding 17: tiny quaternions are not zero ones -------------------------------------------
+# --- tiny quaternions are not zero ones -------------------------------------------------------
 
 
 @pytest.mark.parametrize("scale", [1e-200, 1e-300, 5e-324 * 2**20])
 def test_normalize_takes_a_tiny_quaternion(scale):
     q = np.array([[1.0, -2.0, 0.5, 3.0], [0.0, 0.0, 0.0, 1.0]]) * scale
-    got = quat.normalize(q)  # before: "q[0]: is a zero quaternion"
+    got = quat.normalize(q)  # not "q[0]: is a zero quaternion"
     ref = q / np.abs(q).max(axis=-1, keepdims=True)
     ref /= np.linalg.norm(ref, axis=-1, keepdims=True)
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-15)
@@ -190,7 +205,7 @@ def test_multiply_and_conjugate_take_tiny_quaternions():
     a, b = random_unit(rng, 5), random_unit(rng, 5)
     a[1] *= 1e-200
     b[3] *= 1e-170
-    got = quat.multiply(a, b)  # before: "a[1]: is a zero quaternion"
+    got = quat.multiply(a, b)  # not "a[1]: is a zero quaternion"
     want = hamilton(a, b)
     np.testing.assert_array_equal(got, want)
     np.testing.assert_allclose(canon(got[1] / 1e-200), canon(np.roll((to_scipy(a[1] / 1e-200) * to_scipy(b[1])).as_quat(), 1)),
@@ -198,7 +213,7 @@ def test_multiply_and_conjugate_take_tiny_quaternions():
     normal = [0, 2, 4]
     assert got[normal].tobytes() == quat.multiply(a[normal], b[normal]).tobytes()
     np.testing.assert_array_equal(quat.multiply([1e-200, 0, 0, 0], [1.0, 0, 0, 0]), [1e-200, 0, 0, 0])
-    np.testing.assert_array_equal(quat.conjugate(a), a * [1.0, -1, -1, -1])  # before: "q[1]: is a zero quaternion"
+    np.testing.assert_array_equal(quat.conjugate(a), a * [1.0, -1, -1, -1])  # not "q[1]: is a zero quaternion"
     b[0] = 0.0
     with pytest.raises(QuaternionError, match=r"^b\[0\]: is a zero quaternion"):
         quat.multiply(a, b)
@@ -210,9 +225,9 @@ def test_rotate_and_to_matrix_call_a_tiny_quaternion_non_unit_not_zero():
     tiny = [1e-200, 0.0, 0.0, 0.0]
     for call in (lambda q: quat.rotate(q, [1.0, 0, 0]), quat.to_matrix):
         with pytest.raises(QuaternionError, match=r"^q\[1\]: has norm 1e-200, expected a unit quaternion"):
-            call([[1.0, 0, 0, 0], tiny])  # before: "q[1]: is a zero quaternion"
+            call([[1.0, 0, 0, 0], tiny])  # not "q[1]: is a zero quaternion"
         with pytest.raises(QuaternionError, match=r"^q\[0\]: has norm 2\.0+, expected a unit quaternion"):
-            call([[2.0, 0, 0, 0], tiny])  # an earlier bad row is still the one named
+            call([[2.0, 0, 0, 0], tiny])  # the first bad row is the one named
         with pytest.raises(QuaternionError, match=r"^q\[0\]: is a zero quaternion"):
             call([[0.0, 0, 0, 0], tiny])
         with pytest.raises(NonFiniteError):
@@ -223,7 +238,7 @@ def test_bone_orientation_takes_tiny_imu_quaternions():
     rng = np.random.default_rng(12)
     q_imu, q_ref, q_calib = random_unit(rng, 13), random_unit(rng, 1)[0], random_unit(rng, 13)
     tiny = q_imu * 1e-170
-    got = imu.bone_orientation(tiny, q_ref, q_calib)  # before: "q_imu: is a zero quaternion (or ...)"
+    got = imu.bone_orientation(tiny, q_ref, q_calib)  # not "q_imu: is a zero quaternion (or ...)"
     want = to_scipy(np.broadcast_to(q_ref, (13, 4))) * to_scipy(q_imu) * to_scipy(q_calib).inv()
     np.testing.assert_allclose(canon(got / 1e-170), canon(np.roll(want.as_quat(), 1, axis=-1)), atol=1e-12)
     np.testing.assert_allclose(geometry.bone_directions_local(quat.normalize(got), 0.2),  # got is no unit quaternion
@@ -233,10 +248,10 @@ def test_bone_orientation_takes_tiny_imu_quaternions():
         imu.bone_orientation(np.where(np.arange(13)[:, None] == 3, 0.0, q_imu), q_ref, q_calib)
     tiny1 = np.array([1e-160, 0, 0, 0])
     with pytest.raises(QuaternionError, match=r"the product underflows to zero or to subnormal values"):
-        imu.bone_orientation(tiny1, tiny1, [1.0, 0, 0, 0])  # 1e-320: subnormal, refused as before
+        imu.bone_orientation(tiny1, tiny1, [1.0, 0, 0, 0])  # 1e-320: subnormal, refused
 
 
-# --- finding 17: Camera.scaled names its factor ----------------------------------------------
+# --- Camera.scaled names its factor ----------------------------------------------------------
 
 
 def _camera():
@@ -247,7 +262,7 @@ def _camera():
 @pytest.mark.parametrize("factor", ["0.5", b"0.5", True, np.True_, None, [0.5], 0.0, -0.5, np.nan, np.inf])
 def test_scaled_refuses_a_factor_that_is_no_positive_real_number(factor):
     with pytest.raises(CameraError, match=r"^Camera\(c0\)\.scaled: factor must be a positive finite real number, got "):
-        _camera().scaled(factor)  # before: "factor must be positive, got 0.5" for "0.5"; True was 1.0
+        _camera().scaled(factor)  # neither "0.5" read as a number nor True as 1.0
     with pytest.raises(CameraError, match=re.escape(f"got {factor!r}")):
         _camera().scaled(factor)
 
@@ -255,7 +270,7 @@ def test_scaled_refuses_a_factor_that_is_no_positive_real_number(factor):
 @pytest.mark.parametrize("factor", [1e-6, 1e-3, 0.5 / 135 * 0.99])
 def test_scaled_to_under_a_pixel_names_the_factor(factor):
     msg = rf"^Camera\(c0\)\.scaled: factor {re.escape(str(factor))} gives an image of .* pixels \(rounded to \d+ x 0\)"
-    with pytest.raises(CameraError, match=msg):  # before: "Camera(c0).image_size: must be positive"
+    with pytest.raises(CameraError, match=msg):  # not "Camera(c0).image_size: must be positive"
         _camera().scaled(factor)
 
 

@@ -1,7 +1,18 @@
-"""Edge cases of the inference and model entry points (API audit findings 8, 9 and 13):
-model_input on empty batches, bad devices, wrong-length camera masks and mismatched centres;
-DeepFuse.forward, bone_volumes and pvh_from_mcv raising deepfuse's own errors naming the
-argument; Estimator's ``center`` refusing anything but its documented names."""
+"""Edge cases of the inference and model entry points, each refused with deepfuse's own error
+naming the argument:
+
+* ``model_input`` of no sample gives B = 0 arrays; an unknown device is an ArgumentError naming
+  ``device`` (None: CUDA when available); a camera mask that is not one weight per camera, and
+  centres or yaws that are not one per volume, are ShapeErrors naming them, while one centre and
+  yaw for the whole batch are broadcast;
+* ``pvh_from_mcv`` takes numpy volumes as ``model_input`` does, and names ``mcv`` or ``present``;
+* ``DeepFuse.forward`` and ``bone_volumes`` raise DTypeError, ShapeError or ArgumentError naming
+  the argument (a TypeError or ValueError still); array-like bone directions give the tensor's
+  output exactly;
+* ``Estimator(center=...)`` takes only its documented names.
+
+References for valid input: a numpy 2^3 mean pool (camera mask), the numpy minimum over the present
+cameras (visual hull) and a hand-computed bone volume."""
 
 from __future__ import annotations
 
@@ -35,13 +46,13 @@ def _mean_pool(v: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------------
-# Finding 8: model_input
+# model_input
 # ------------------------------------------------------------------------------------------------
 
 
 def test_model_input_of_an_empty_batch_is_a_batch_of_none():
-    """No sample gives B = 0 arrays (it raised numpy's "need at least one array to stack"), as
-    voxelise([]) and Estimator.predict_batch([]) do; a collated batch of 0 volumes too."""
+    """No sample gives B = 0 arrays, as voxelise([]) does, not numpy's "need at least one array to
+    stack"; with and without bone directions, and for a collated batch of 0 volumes too."""
     fusion = DeepFuseConfig(**TINY)
     inp = model_input([], SPEC, fusion, "cpu")
     assert inp.mcv.shape == (0, 8, 16, 16, 16) and inp.mcv.dtype == torch.float32
@@ -58,7 +69,7 @@ def test_model_input_of_an_empty_batch_is_a_batch_of_none():
 
 
 def test_model_input_devices_go_through_resolve_device():
-    """An unknown device string is an ArgumentError naming ``device`` (it was torch's RuntimeError
+    """An unknown device string is an ArgumentError naming ``device`` (not torch's RuntimeError
     listing every device type); None means "CUDA when available", as everywhere else."""
     cfg = DeepFuseConfig(**TINY)
     for bad in ("gpu", "mps", 3.5):
@@ -70,8 +81,10 @@ def test_model_input_devices_go_through_resolve_device():
 
 
 def test_model_input_camera_mask_of_the_wrong_length_is_named():
-    """A (3,) mask for 8 cameras was torch's "size of tensor a (8) must match"; the valid mask
-    still zeroes exactly the channels left out (numpy mean-pool reference)."""
+    """A mask that is not one weight per camera is a ShapeError naming ``camera_mask`` (not torch's
+    "size of tensor a (8) must match"), on the pvh path and in a batch too; a non-numeric or NaN one
+    is refused as well; the valid mask zeroes exactly the channels left out (numpy mean-pool
+    reference)."""
     cfg = DeepFuseConfig(**TINY)
     s = _sample()
     for bad in ([1, 1, 0], np.ones(9), np.ones((1, 8))):
@@ -92,8 +105,9 @@ def test_model_input_camera_mask_of_the_wrong_length_is_named():
 
 
 def test_model_input_centres_and_yaws_must_match_the_volumes():
-    """Two centres for one volume was numpy's broadcast ValueError; one centre (and one yaw) for
-    the whole batch is still broadcast, one per volume taken as it is."""
+    """Centres or yaws that are not one per volume are ShapeErrors naming them (not numpy's
+    broadcast ValueError); one centre (and one yaw) for the whole batch is broadcast, one per
+    volume taken as it is."""
     cfg = DeepFuseConfig(**{**TINY, "vision_only": True})
     mcv = torch.zeros(2, 8, 32, 32, 32, dtype=torch.uint8)
     with pytest.raises(df.ShapeError, match=r"^center: expected \(1, 3\) grid centres \(mm\).*got shape \(2, 3\)"):
@@ -113,13 +127,14 @@ def test_model_input_centres_and_yaws_must_match_the_volumes():
 
 
 # ------------------------------------------------------------------------------------------------
-# Finding 9: pvh_from_mcv, DeepFuse.forward, bone_volumes
+# pvh_from_mcv, DeepFuse.forward, bone_volumes
 # ------------------------------------------------------------------------------------------------
 
 
 def test_pvh_from_mcv_takes_numpy_arrays_as_model_input_does():
-    """A numpy volume was an AttributeError ('dim'); it is now taken as a CPU tensor (model_input
-    takes numpy volumes too): the minimum over the present cameras (numpy reference)."""
+    """A numpy volume is taken as a CPU tensor, as model_input takes it (not an AttributeError
+    'dim'): the minimum over the present cameras (numpy reference); a bad ``mcv`` or ``present`` is
+    refused naming it."""
     rng = np.random.default_rng(1)
     mcv = (rng.random((2, 3, 4, 4, 4)) > 0.3).astype(np.uint8)
     got = pvh_from_mcv(mcv)
@@ -143,8 +158,8 @@ def test_pvh_from_mcv_takes_numpy_arrays_as_model_input_does():
 
 
 def test_forward_raises_deepfuse_errors_naming_the_argument():
-    """Plain TypeError/ValueError (and an AttributeError for a list of bone directions) became
-    DeepfuseError subclasses that are still TypeError/ValueError."""
+    """A bad ``mcv`` or ``bone_dirs`` raises a DeepfuseError subclass naming it that is a TypeError
+    or ValueError too (a short list of bone directions is a ShapeError, not an AttributeError)."""
     torch.manual_seed(0)
     cfg = DeepFuseConfig(**TINY)
     net = DeepFuse(cfg).eval()
@@ -194,7 +209,7 @@ def test_bone_volumes_raises_deepfuse_errors_naming_the_argument():
         args = {"resolution": 8, "voxel_size": 10.0, "radius": 5.0, **kw}
         with pytest.raises(df.ArgumentError, match=rf"^bone_volumes: {name} must be"):
             bone_volumes(a, d, **args)
-    # unchanged for valid input: a bone along +x from the centre of a 3^3 grid of 1 mm, radius 0.5 mm
+    # valid input: a bone along +x from the centre of a 3^3 grid of 1 mm, radius 0.5 mm
     v = bone_volumes(torch.zeros(1, 3), torch.tensor([[2.0, 0, 0]]), np.int64(3), np.float32(1.0), 0.5)[0]
     want = np.zeros((3, 3, 3))
     want[1:, 1, 1] = 1.0  # the voxel centres at x = 0 and 1 mm lie on the half-line
@@ -203,14 +218,14 @@ def test_bone_volumes_raises_deepfuse_errors_naming_the_argument():
 
 
 # ------------------------------------------------------------------------------------------------
-# Finding 13: Estimator(center=...)
+# Estimator(center=...)
 # ------------------------------------------------------------------------------------------------
 
 
 def test_estimator_center_is_one_of_its_names():
-    """A fixed point as ``center`` raised numpy's "truth value of an array is ambiguous"; it is
-    not a documented value (fixed centres go to predict_batch), so it is an ArgumentError naming
-    ``center``, as any other non-name is."""
+    """A fixed point as ``center`` is no documented value (fixed centres go to predict_batch): it is
+    an ArgumentError naming ``center`` and predict_batch, as any other non-name is, not numpy's
+    "truth value of an array is ambiguous"; ``tracked`` is read as ``previous``."""
     from reference import random_camera
 
     rng = np.random.default_rng(0)

@@ -1,7 +1,8 @@
-"""Bad input to the Python-side public API (the fuzz review's A4-A9, C2 and D items): every
-junk value raises a :class:`~deepfuse.errors.DeepfuseError` that names the argument (and the
-frame or IMU where there is one), never a raw Python or numpy exception, a silently dropped
-imaginary part or a silently wrong result; valid input keeps its exact result."""
+"""Bad input to the Python-side public API: every junk value raises a
+:class:`~deepfuse.errors.DeepfuseError` that names the argument (and the frame or IMU where there
+is one), never a raw Python or numpy exception, a silently dropped imaginary part or a silently
+wrong result; valid input keeps its exact result (the torch voxeliser against the Rust kernel,
+quaternions and bone directions against the computation written out in numpy)."""
 
 from __future__ import annotations
 
@@ -69,7 +70,7 @@ def _raises_deepfuse(fn, *args, **kwargs):
     return None
 
 
-# --- A4: the torch voxeliser rejects NaN / inf mattes as the Rust one does --------------------
+# --- the torch voxeliser rejects NaN / inf mattes as the Rust one does ------------------------
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
@@ -84,7 +85,7 @@ def test_torch_voxeliser_rejects_non_finite_mattes(bad):
     batch = torch.from_numpy(np.stack([np.stack([_matte(), _matte()]), m])).float()
     with pytest.raises(NonFiniteError, match=r"^mattes\[1\]\[1\]: holds NaN or infinity"):
         multi_channel_volume_batch_torch(batch, cams, grid)
-    # valid float, uint8 and bool mattes: unchanged, equal to the Rust kernel
+    # valid float, uint8 and bool mattes: equal to the Rust kernel
     ok = np.stack([_matte(), _matte()])
     for t in (torch.from_numpy(ok), torch.from_numpy((ok * 255).astype(np.uint8)), torch.from_numpy(ok > 0)):
         np.testing.assert_array_equal(multi_channel_volume_torch(t, cams, grid).numpy(),
@@ -92,7 +93,7 @@ def test_torch_voxeliser_rejects_non_finite_mattes(bad):
 
 
 def test_torch_voxeliser_single_frame_names_its_own_shape():
-    """A single frame's call named the batch's (N, K, H, W) and shape (1, 3, 8, 8)."""
+    """A single frame's call names its own (K, H, W) shape, not the batch's (N, K, H, W)."""
     cams, grid = _cams(2), df.VoxelGrid(center=(0, 0, 0), resolution=4, voxel_size=50.0)
     with pytest.raises(ShapeError, match=r"^mattes: expected \(2, H, W\), got shape \(3, 8, 8\)$"):
         multi_channel_volume_torch(torch.zeros((3, 8, 8)), cams, grid)
@@ -118,7 +119,7 @@ def test_estimator_torch_voxeliser_rejects_non_finite_mattes(net, spec):
         est([np.full((8, 8), np.nan)] * 2, Q_ID)
 
 
-# --- A5: complex input is refused, not cast to its real part ---------------------------------
+# --- complex input is refused, not cast to its real part -------------------------------------
 
 
 def test_estimator_refuses_complex_bone_quats_and_centers(net, spec):
@@ -195,13 +196,13 @@ def test_pack_matte_refuses_what_the_kernel_refuses(bad, cls):
         df.multi_channel_volume([bad], cam, grid)
 
 
-# --- A6: quaternions with huge or tiny components ---------------------------------------------
+# --- quaternions with huge or tiny components -------------------------------------------------
 
 
 @pytest.mark.parametrize("scale", [1e155, 1e300, 1e-170, 1e-300, 5e-324 * 1e10])
 def test_bone_directions_local_scales_before_the_norm(scale):
-    """Huge and tiny quaternions are no unit quaternions (they were normalised until the design's
-    unit-norm rule was applied): refused with their norm, computed scaled first (not inf or 0)."""
+    """Huge and tiny quaternions are no unit quaternions (the design's unit-norm rule): refused
+    with their norm, computed scaled first (not inf or 0)."""
     q = np.tile([1.0, 1.0, 0, 0], (13, 1)) / np.sqrt(2.0)
     np.testing.assert_allclose(geometry.bone_directions_local(q, 0.0)[0], [0, 1, 0], atol=1e-15)
     with pytest.raises(QuaternionError, match=r"^bone_quats\[0\]: quaternion .* has norm (\S+), expected a unit") as e:
@@ -216,7 +217,7 @@ def test_bone_directions_local_normal_values_bit_identical():
     q *= rng.uniform(0.9991, 1.0009, size=(50, 13, 1)) / np.linalg.norm(q, axis=-1, keepdims=True)  # unit to 1e-3
     yaw = rng.uniform(-3, 3, 50)
     o = skeleton.IMU_BONE_DIRECTION
-    qn = q / np.linalg.norm(q, axis=-1, keepdims=True)  # the computation before the fix
+    qn = q / np.linalg.norm(q, axis=-1, keepdims=True)  # the plain-numpy reference
     w, v = qn[..., :1], qn[..., 1:]
     t = 2.0 * np.cross(v, o)
     want = np.einsum("...bc,...cd->...bd", o + w * t + np.cross(v, t), geometry.rz(yaw))
@@ -259,7 +260,7 @@ def test_unit_rows_and_stable_norm():
     np.testing.assert_allclose(stable_norm(np.array([[3e200, 4e200], [3e-200, 4e-200], [0, 0]])), [5e200, 5e-200, 0])
 
 
-# --- A7: from_axis_angle ------------------------------------------------------------------
+# --- from_axis_angle ----------------------------------------------------------------------
 
 
 def test_from_axis_angle_bad_input():
@@ -312,7 +313,7 @@ def test_identity_takes_shapes_as_numpy_does():
         quat.identity(np.array([1.5]))
 
 
-# --- A8 / D6: metrics ----------------------------------------------------------------------
+# --- metrics -------------------------------------------------------------------------------
 
 
 def _poses(n=4, j=3, seed=0):
@@ -363,7 +364,7 @@ def test_pa_mpjpe_huge_and_tiny_coordinates():
     ref = metrics.pa_mpjpe(p, g)
     for s in (1e200, 1e-200):
         np.testing.assert_allclose(metrics.pa_mpjpe(p * s, g * s), ref * s, rtol=1e-9)
-    np.testing.assert_array_equal(metrics.pa_mpjpe(p, g), ref)  # normal values unchanged
+    np.testing.assert_array_equal(metrics.pa_mpjpe(p, g), ref)  # normal values: the same result
 
 
 def test_metrics_readers_name_the_file(tmp_path):
@@ -387,7 +388,7 @@ def test_format_table_precision():
     assert metrics.format_table(res, precision=2.0) == metrics.format_table(res, precision=2)
 
 
-# --- A9: LoadedModel against model.config; zero bone directions ------------------------------
+# --- LoadedModel against model.config; zero bone directions ----------------------------------
 
 
 def test_loaded_model_checks_spec_against_config(net, spec):
@@ -412,7 +413,7 @@ def test_input_spec_refuses_zero_bone_directions():
         df.InputSpec(bone_directions=table)
 
 
-# --- C2 / D1: Camera and VoxelGrid -------------------------------------------------------------
+# --- Camera and VoxelGrid ----------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("size", [(2_000_000, 68), (68, 1_048_577), (1e300, 1e300)])
@@ -463,7 +464,7 @@ def test_camera_junk():
         df.Camera.from_dict(None)
 
 
-# --- D2: InputSpec -----------------------------------------------------------------------------
+# --- InputSpec ---------------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("kw, cls", [(dict(resolution="a"), ArgumentError), (dict(resolution=None), ArgumentError),
@@ -486,7 +487,7 @@ def test_input_spec_json_junk():
     assert df.InputSpec.from_json(s.to_json()) == s
 
 
-# --- D3: Estimator -------------------------------------------------------------------------------
+# --- Estimator -----------------------------------------------------------------------------------
 
 
 def test_estimator_junk(net, spec):
@@ -514,7 +515,7 @@ def test_estimator_junk(net, spec):
     assert est.predict_batch([], None)["stage2"].shape == (0, 21, 3)
 
 
-# --- D4: volumes and packed -------------------------------------------------------------------
+# --- volumes and packed -----------------------------------------------------------------------
 
 
 def test_volumes_junk_cameras_and_grids():
@@ -553,7 +554,7 @@ def test_pack_matte_junk_arguments():
             packed.unpack_matte(p)
 
 
-# --- D8: skeleton and quat -------------------------------------------------------------------
+# --- skeleton and quat -----------------------------------------------------------------------
 
 
 def test_skeleton_helpers_raise_deepfuse_errors():

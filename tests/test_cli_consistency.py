@@ -1,24 +1,27 @@
 """One grammar across the commands: option names, hidden aliases, help texts and ``--rows``.
 
-Found by the command-line consistency audit:
-
-* ``reproduce --rows cameras_shut,nope`` started the full run: only a list in which *nothing*
-  matched was refused, and the message listed mangled table names (``camerasshut``). Every
-  unknown name is now a usage error (exit 2) naming it and ``--rows`` (``rows`` from Python),
-  listing the tables as the help spells them;
-* ``doctor`` showed a progress bar with no ``--no-progress``; its expected camera *count* was
-  ``--cameras N`` beside ``convert --cameras 1,2,...`` (a list): now ``--expect-cameras N``;
-* tracking was ``tracked`` in predict/live and ``previous`` in evaluate, and ``evaluate --center
-  tracked`` was refused; ``--centre`` worked on predict/live only; ``convert --batch-size`` did
-  not exist beside every other command's ``--batch-size``;
-* ``convert`` ignored ``DEEPFUSE_NUM_THREADS`` (``os.cpu_count() // workers``), and no
-  ``--threads`` help said what the default is; ``--device`` help left out ``auto``;
-* ``convert --threshold 2`` said ``threshold: ...`` instead of the option typed;
-* help texts: synth's usage showed ``--subjects 1,2,... [1,2,... ...]``, ``--frames`` "the
-  preset's", live spoke of "an mp4 per sequence" though it replays one;
-* ``__all__``: skeleton had none, synth.pipeline exported the private argument-name helpers,
-  ``_cli_args`` left out two of its ``configure_*``;
-* doctor and evaluate raised bare ``FileNotFoundError`` for missing inputs.
+* ``reproduce --rows``: every unknown name, even among good ones, is a usage error (exit 2) naming
+  it and ``--rows`` (``rows`` from Python), listing the tables as the help spells them, with a
+  suggestion for a near miss; it is refused before anything runs or is written, and before a
+  missing ``--data`` folder (exit 1); lenient spellings of a table select the same rows;
+* ``doctor`` takes ``--no-progress``, and its expected camera count is ``--expect-cameras N``
+  (``convert --cameras`` is a list), ``--cameras N`` a hidden alias for older command lines;
+* tracking has one name on every command: evaluate reads ``tracked`` as ``previous``, predict and
+  live ``previous`` as ``tracked``, and each help gives the alias once; ``--centre``, ``--grid-centre``
+  and ``--grid-center`` are hidden aliases wherever ``--center`` is, ``convert --batch-size`` one
+  of ``--batch``;
+* ``--threads`` help states the default (``DEEPFUSE_NUM_THREADS``, else all cores) and
+  ``convert`` honours the variable, divided among its workers; ``evaluate`` and ``calibrate`` set
+  the deepfuse and PyTorch thread counts from ``--threads`` as predict and live do; ``--device``
+  help says what ``auto`` does;
+* convert's config errors name the option typed on the command line, the field from Python;
+* help texts: synth's usage shows one list per list option and its ``--frames`` help the presets'
+  numbers; live speaks of its one sequence, predict of each; doctor's ``--sample-frames`` says
+  what 0 does, predict's ``--split`` that Human3.6M roots take none;
+* ``__all__``: skeleton lists exactly its public names, synth.pipeline leaves out the
+  argument-name helpers, ``_cli_args`` lists every ``configure_*``;
+* missing inputs of doctor and evaluate are MissingInputErrors naming the argument (exit 1 from
+  doctor).
 
 No test here runs ``deepfuse reproduce``: :func:`deepfuse.reproduce.reproduce` is replaced by a
 function that fails the test should the checks let a bad ``--rows`` through.
@@ -65,7 +68,7 @@ def _last_line(capsys) -> str:
 
 
 # ------------------------------------------------------------------------------------------------
-# 1. reproduce --rows: every name must select something
+# reproduce --rows: every name must select something
 # ------------------------------------------------------------------------------------------------
 
 
@@ -85,7 +88,7 @@ def test_one_unknown_row_among_good_ones_is_refused_naming_it():
     msg = str(exc.value)
     assert msg.startswith("rows: unknown row key or table 'nope'; tables: "), msg
     assert "'cameras_shut'" not in msg  # the good name is not reported as unknown
-    # the tables as --rows spells them, not the squashed forms of the old message
+    # the tables as --rows spells them, not squashed (camerasshut)
     assert "tables: table2, table3, table4, table5, table6, input, cameras_shut, imu_at_test_time, " in msg, msg
     assert "camerasshut" not in msg and "gridcentre" not in msg and "bf16vsfp32" not in msg, msg
     assert all(r.key in msg for r in R.ROWS)  # and every row key
@@ -108,7 +111,7 @@ def test_the_help_lists_the_tables_select_rows_takes():
     for key in A.REPRODUCE_TABLES:  # each spelling selects exactly its table's rows
         assert R.select_rows([key]) == [r for r in R.ROWS if R.table_key(r.table) == key], key
     assert tables == set(A.REPRODUCE_TABLES)
-    # the old lenient spellings still select the same rows, in report order
+    # lenient spellings (older command lines) select the same rows, in report order
     shut = [r for r in R.ROWS if r.table == "Cameras shut"]
     assert len(shut) == 10
     for spelling in ("cameras_shut", "Cameras shut", "camerasshut", "CAMERAS-SHUT"):
@@ -143,7 +146,7 @@ def test_run_cli_reports_the_bad_row_before_a_missing_data_folder(tmp_path, no_r
 
 
 # ------------------------------------------------------------------------------------------------
-# 2 + 4. doctor: --no-progress and --expect-cameras (--cameras hidden)
+# doctor: --no-progress and --expect-cameras (--cameras hidden)
 # ------------------------------------------------------------------------------------------------
 
 
@@ -175,7 +178,7 @@ def _doctor_kwargs(monkeypatch, tmp_path, *argv: str) -> dict:
 
 
 def test_doctor_no_progress(monkeypatch, tmp_path):
-    assert _doctor_kwargs(monkeypatch, tmp_path)["progress"] is True  # a terminal: a bar, as before
+    assert _doctor_kwargs(monkeypatch, tmp_path)["progress"] is True  # a terminal: a bar by default
     assert _doctor_kwargs(monkeypatch, tmp_path, "--no-progress")["progress"] is False
     assert _action("doctor", "--no-progress").help == _action("convert", "--no-progress").help == "no progress bar"
 
@@ -206,7 +209,7 @@ def test_doctor_missing_root_is_a_missing_input_naming_root(tmp_path, capsys):
 
 
 # ------------------------------------------------------------------------------------------------
-# 3 + 5. One name for tracking, --centre everywhere, convert --batch-size
+# One name for tracking, --centre everywhere, convert --batch-size
 # ------------------------------------------------------------------------------------------------
 
 
@@ -214,7 +217,7 @@ def test_evaluate_takes_tracked_as_previous():
     assert _parse("evaluate", "--center", "tracked").grid_centre == "previous"
     assert _parse("evaluate", "--center", "hull,Tracked").grid_centre == "hull,previous"
     assert _parse("evaluate", "--center", "previous").grid_centre == "previous"
-    assert _parse("predict", "--center", "previous").center == "tracked"  # the reverse, as before
+    assert _parse("predict", "--center", "previous").center == "tracked"  # the reverse
     assert _parse("live", "--center", "previous").center == "tracked"
     from deepfuse.evaluation import parse_center_modes
 
@@ -266,7 +269,7 @@ def test_convert_batch_size_is_a_hidden_alias_of_batch():
 
 
 # ------------------------------------------------------------------------------------------------
-# 6 + 7. --threads defaults (convert honours DEEPFUSE_NUM_THREADS) and --device auto
+# --threads defaults (convert honours DEEPFUSE_NUM_THREADS) and --device auto
 # ------------------------------------------------------------------------------------------------
 
 
@@ -318,7 +321,7 @@ def test_convert_threads_default_is_deepfuse_num_threads_divided_among_workers(s
 
 
 # ------------------------------------------------------------------------------------------------
-# 8. convert's config errors name the option typed
+# convert's config errors name the option typed
 # ------------------------------------------------------------------------------------------------
 
 
@@ -359,7 +362,7 @@ def test_convert_cli_names_map_each_config_field_to_its_option():
 
 
 # ------------------------------------------------------------------------------------------------
-# 9. help texts
+# help texts
 # ------------------------------------------------------------------------------------------------
 
 
@@ -403,7 +406,7 @@ def test_predict_split_help_says_human36m_roots_take_none():
 
 
 # ------------------------------------------------------------------------------------------------
-# 10. __all__ hygiene; MissingInputError
+# __all__ hygiene; MissingInputError
 # ------------------------------------------------------------------------------------------------
 
 

@@ -2,18 +2,19 @@
 line"): 1 when the command fails (a missing input path, bad data, a selection that leaves no
 frame), 2 for a usage error found before anything runs (a bad option value, no command).
 
-Each test reproduces one of the inconsistencies found by the exit-code review:
-
-* ``deepfuse doctor /nope`` and ``deepfuse train nope.json`` exited 2, ``deepfuse convert /nope``
-  and ``deepfuse train bad.json`` 1: a missing input is 1 everywhere;
-* ``deepfuse evaluate`` / ``deepfuse calibrate`` with an empty selection exited 2, ``predict`` /
-  ``convert`` 1: 1 everywhere;
-* ``deepfuse doctor --manifest FOLDER`` printed the whole table, then exited 2: now refused
-  before anything is printed, with 1 as for every unusable output path (tests/test_exit_paths.py);
-  a write that still fails after the table is 1 too;
-* ``deepfuse`` alone printed its help to stdout and exited 2: now argparse's convention for a
-  missing subcommand (usage and one error line on stderr, exit 2);
-* ``deepfuse doctor --cameras 8`` on a Human3.6M root (4 cameras per trial) said nothing.
+* a missing input path is 1 on every command (doctor's ROOT, train's config or its ``extends``,
+  convert's root), one line naming the path, nothing written; a config that does not parse is 1,
+  a bad value in it 2;
+* an empty selection is 1 on evaluate, calibrate, predict and convert, nothing written; from
+  Python it is an EmptySelectionError, a ValueError;
+* a ``doctor --manifest`` that cannot be a file (a folder, a path under a file, the default
+  target a folder) is refused with 1 before anything is printed and before ROOT is looked at, as
+  every unusable output path is (tests/test_exit_paths.py); a write that still fails after the
+  table is 1 too, and so is a report with errors;
+* ``deepfuse`` alone follows argparse's convention for a missing subcommand (usage and one error
+  line on stderr, exit 2); help and version are 0 on stdout, an unknown command or option 2;
+* ``doctor --cameras N`` other than the layout's count (4 per Human3.6M trial) is a warning (1
+  with ``--strict``); ``diagnose(expected_cameras=...)`` checks its argument.
 """
 
 from __future__ import annotations
@@ -92,13 +93,13 @@ def test_exit_status_of_each_error_class():
     assert issubclass(EmptySplitError, ConfigError) and issubclass(MissingInputError, FileNotFoundError)
     for exc, code in cases:
         assert cli.exit_status(exc) == code, exc
-    # an empty selection stays a ValueError (as the ArgumentError it was) and a DeepfuseError
+    # an empty selection is a ValueError (callers catching ValueError keep working) and a DeepfuseError
     assert issubclass(EmptySelectionError, ValueError) and issubclass(EmptySelectionError, DeepfuseError)
     assert not issubclass(EmptySelectionError, ArgumentError)
 
 
 # --------------------------------------------------------------------------------------------------
-# 1: a missing input path is 1, on every command
+# a missing input path is 1, on every command
 # --------------------------------------------------------------------------------------------------
 
 
@@ -107,18 +108,18 @@ def test_missing_input_paths_exit_1_naming_the_path(tmp_path, capsys):
     a_file = tmp_path / "f.txt"
     a_file.write_text("x")
     cases = [
-        (["doctor", missing], f"deepfuse doctor: error: ROOT: {missing}: dataset root folder not found"),  # was 2
-        (["doctor", a_file], f"deepfuse doctor: error: ROOT: {a_file}: a file, not a dataset root folder"),  # was 2
+        (["doctor", missing], f"deepfuse doctor: error: ROOT: {missing}: dataset root folder not found"),
+        (["doctor", a_file], f"deepfuse doctor: error: ROOT: {a_file}: a file, not a dataset root folder"),
         (["train", tmp_path / "nope.json"], f"deepfuse train: error: config '{tmp_path / 'nope.json'}': no such file"),
-        (["train", tmp_path], f"deepfuse train: error: config '{tmp_path}': a folder, not a config file"),  # was 2
-        (["convert", missing, tmp_path / "o", "--no-progress"], f"deepfuse convert: error: {missing}: "),  # as before
+        (["train", tmp_path], f"deepfuse train: error: config '{tmp_path}': a folder, not a config file"),
+        (["convert", missing, tmp_path / "o", "--no-progress"], f"deepfuse convert: error: {missing}: "),
     ]
     for argv, start in cases:
         rc, out, err = _outcome(capsys, argv)
         assert (rc, out, len(err)) == (1, "", 1), (argv, rc, out, err)
         assert err[0].startswith(start), err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f.txt"]  # nothing written anywhere
-    # a config that exists but does not parse was 1 already; a bad value in it stays 2
+    # a config that exists but does not parse is 1; a bad value in it is 2
     bad = tmp_path / "bad.json"
     bad.write_text("{bad")
     assert _outcome(capsys, ["train", bad])[0] == 1
@@ -135,7 +136,7 @@ def test_missing_extends_of_a_config_is_a_missing_file(tmp_path, capsys):
 
 
 # --------------------------------------------------------------------------------------------------
-# 2: an empty selection is 1, on every command
+# an empty selection is 1, on every command
 # --------------------------------------------------------------------------------------------------
 
 
@@ -143,16 +144,16 @@ def test_empty_selection_exits_1_on_every_command(capture, tmp_path, capsys):
     root, weights = capture
     cases = [
         (["evaluate", weights, root, "--subjects", "9", "--out", tmp_path / "e", "--device", "cpu"],
-         "deepfuse evaluate: error: no frames to evaluate"),  # was 2
+         "deepfuse evaluate: error: no frames to evaluate"),
         (["evaluate", weights, root, "--sequences", "acting3", "--out", tmp_path / "e", "--device", "cpu"],
-         "deepfuse evaluate: error: no frames to evaluate"),  # was 2
+         "deepfuse evaluate: error: no frames to evaluate"),
         (["calibrate", weights, root, "--subjects", "9", "--out", tmp_path / "c.safetensors", "--device", "cpu"],
-         "deepfuse calibrate: error: no frames to calibrate on"),  # was 2
+         "deepfuse calibrate: error: no frames to calibrate on"),
         (["calibrate", weights, root, "--split", "all", "--max-frames", "1", "--out", tmp_path / "c.safetensors",
-          "--device", "cpu"], "deepfuse calibrate: error: 1 frame to calibrate on"),  # was 2
+          "--device", "cpu"], "deepfuse calibrate: error: 1 frame to calibrate on"),
         (["predict", weights, root, "--subjects", "9", "--out", tmp_path / "p", "--device", "cpu"],
-         "deepfuse predict: error: "),  # 1 already
-        (["convert", root, tmp_path / "s", "--subjects", "9"], "deepfuse convert: error: no sequence"),  # 1 already
+         "deepfuse predict: error: "),
+        (["convert", root, tmp_path / "s", "--subjects", "9"], "deepfuse convert: error: no sequence"),
     ]  # fmt: skip
     for argv, start in cases:
         rc, out, err = _outcome(capsys, [*argv, "--no-progress"])
@@ -174,7 +175,7 @@ def test_empty_selection_through_the_api_is_a_value_error(capture, tmp_path):
 
 
 # --------------------------------------------------------------------------------------------------
-# 3: doctor --manifest
+# doctor --manifest
 # --------------------------------------------------------------------------------------------------
 
 
@@ -185,12 +186,12 @@ def test_doctor_manifest_that_cannot_be_a_file_is_refused_before_any_output(capt
     a_file = tmp_path / "f.txt"
     a_file.write_text("x")
     cases = [
-        (folder, f"deepfuse doctor: error: --manifest: {folder} is a folder, not a file"),  # was 2 after the table
+        (folder, f"deepfuse doctor: error: --manifest: {folder} is a folder, not a file"),
         (a_file / "m.json", f"deepfuse doctor: error: --manifest: {a_file} is a file, not a folder"),
     ]
     for manifest, line in cases:
         rc, out, err = _outcome(capsys, ["doctor", root, "--no-mattes", "--manifest", manifest])
-        assert (rc, out, err) == (1, "", [line])  # an unusable output path: 1 (was 2)
+        assert (rc, out, err) == (1, "", [line])  # an unusable output path: 1, before any output
     # before the ROOT is looked at
     rc, out, err = _outcome(capsys, ["doctor", tmp_path / "nope", "--manifest", folder])
     assert (rc, out, len(err)) == (1, "", 1) and "--manifest" in err[0]
@@ -208,7 +209,7 @@ def test_doctor_manifest_that_cannot_be_a_file_is_refused_before_any_output(capt
 
 
 def test_doctor_manifest_write_failing_after_the_table_is_1(capture, tmp_path, capsys, monkeypatch):
-    """The target was checked up front; should the write fail anyway (a full disk), the table is
+    """The target is checked up front; should the write fail anyway (a full disk), the table is
     out already: the command failed (1), it is no usage error (2)."""
     from deepfuse.data import doctor
 
@@ -235,13 +236,13 @@ def test_doctor_report_with_errors_is_1(capture, capsys):
 
 
 # --------------------------------------------------------------------------------------------------
-# 4: no command
+# no command
 # --------------------------------------------------------------------------------------------------
 
 
 def test_no_command_is_a_usage_error_on_stderr(capsys):
     rc, out, err = _outcome(capsys, [])
-    assert (rc, out, len(err)) == (2, "", 2), (rc, out, err)  # was: the help on stdout, exit 2
+    assert (rc, out, len(err)) == (2, "", 2), (rc, out, err)  # not the help on stdout
     assert err[0].startswith("usage: deepfuse ")
     assert err[1].startswith("deepfuse: error: a command is required, one of synth, doctor, convert, ")
     # help and version stay on stdout with 0; an unknown command or option is 2 (returned, not raised)
@@ -257,15 +258,15 @@ def test_no_command_is_a_usage_error_on_stderr(capsys):
 
 
 # --------------------------------------------------------------------------------------------------
-# 5: doctor --cameras on a Human3.6M root
+# doctor --cameras on a Human3.6M root
 # --------------------------------------------------------------------------------------------------
 
 
 def test_doctor_cameras_on_a_human36m_root(h36m_root, capsys):
     warning = f"a Human3.6M root has 4 cameras per trial ({', '.join(H36M_CAMERAS)}), expected 8"
     rc, out, _ = _outcome(capsys, ["doctor", h36m_root, "--cameras", "8", "--manifest", "-"])
-    assert rc == 0 and f"[WARNING] camera_count         {warning}" in out, out  # was: nothing said
-    assert "0 errors, 1 warning\n" in out  # was "1 warnings"
+    assert rc == 0 and f"[WARNING] camera_count         {warning}" in out, out
+    assert "0 errors, 1 warning\n" in out  # singular for one
     rc, out, _ = _outcome(capsys, ["doctor", h36m_root, "--cameras", "8", "--manifest", "-", "--strict"])
     assert rc == 1
     for extra in ([], ["--cameras", "4"]):  # the layout's own count: nothing to say
@@ -286,7 +287,7 @@ def test_diagnose_expected_cameras(h36m_root, capture):
     assert counts(doctor.diagnose(h36m_root, check_mattes=False, expected_cameras=2)) == [
         ("warning", f"a Human3.6M root has 4 cameras per trial ({', '.join(H36M_CAMERAS)}), expected 2")
     ]
-    root, _ = capture  # TotalCapture: 8 by default, as before; None: no count check, as before
+    root, _ = capture  # TotalCapture: 8 by default; None: no count check
     assert counts(doctor.diagnose(root, check_mattes=False)) == []
     assert counts(doctor.diagnose(root, check_mattes=False, expected_cameras=None)) == []
     assert counts(doctor.diagnose(root, check_mattes=False, expected_cameras=6)) == [

@@ -1,6 +1,9 @@
-"""Bad input found by the public-API fuzz review: malformed dataset files are FormatErrors that
-name the file (and line), impossible CLI options are usage errors (exit 2) naming the option, and
-non-integer frame indices are refused instead of truncated."""
+"""Limits of the dataset readers and of convert's and synth's options: malformed dataset files
+(calibration.cal image bounds that are non-finite or over 1048576 pixels, a negative IMU sensor
+count, Human3.6M camera JSON of the wrong types) are FormatErrors that name the file (and line),
+one line and exit 1 from the command line; impossible options are usage errors (exit 2) naming the
+option typed, refused before the output folder is written; non-integer frame indices are refused
+instead of truncated. Values at the limits and valid files read as they are."""
 
 from __future__ import annotations
 
@@ -38,7 +41,7 @@ def _one_cam_cal(path: Path, bounds: str) -> Path:
     return path
 
 
-# --- C1: calibration.cal image bounds --------------------------------------------------------
+# --- calibration.cal image bounds ------------------------------------------------------------
 @pytest.mark.parametrize(
     "bounds, match",
     [
@@ -61,7 +64,7 @@ def test_calibration_bounds_non_finite_or_too_large(tmp_path, bounds, match):
 def test_calibration_bounds_at_the_core_limit_still_read(tmp_path):
     cam = tc.read_calibration(_one_cam_cal(tmp_path / "calibration.cal", "0 1048575 0 1048575"))[0]
     assert cam.image_size == (1 << 20, 1 << 20) and all(type(v) is int for v in cam.image_size)
-    cams = tc.read_calibration(TC_FIXTURE / "calibration.cal")  # the fixture: unchanged
+    cams = tc.read_calibration(TC_FIXTURE / "calibration.cal")  # the fixture's own sizes
     assert [c.image_size for c in cams] == [(64, 48), (1920, 1080)]
 
 
@@ -77,7 +80,7 @@ def test_calibration_bounds_error_is_one_cli_line(studio, tmp_path, capsys):
     assert len(err) == 1 and f"{cal}:2: camera 1: non-finite image bounds" in err[0], err
 
 
-# --- C3: IMU calibration sensor count ---------------------------------------------------------
+# --- IMU calibration sensor count -------------------------------------------------------------
 @pytest.mark.parametrize("count", ["-100", "-1"])
 def test_imu_calibration_negative_sensor_count(tmp_path, count):
     p = tmp_path / "s1_acting1_calib_imu_ref.txt"
@@ -87,7 +90,7 @@ def test_imu_calibration_negative_sensor_count(tmp_path, count):
     assert Path(ei.value.path) == p and ei.value.line == 1
 
 
-# --- C4: Human3.6M camera-parameters.json entries of the wrong JSON type ----------------------
+# --- Human3.6M camera-parameters.json entries of the wrong JSON type --------------------------
 def _cid() -> str:
     return next(iter(json.loads(H36M_JSON.read_text())["intrinsics"]))
 
@@ -125,7 +128,7 @@ def test_h36m_bundled_calibration_reads_as_before(tmp_path):
             assert cam.isclose(again[s][cid], rtol=0, atol=0)
 
 
-# --- A8: non-integer TotalCapture frame indices -----------------------------------------------
+# --- non-integer TotalCapture frame indices ---------------------------------------------------
 @pytest.mark.parametrize(
     "call",
     [
@@ -158,7 +161,7 @@ def test_totalcapture_integer_indices_still_work(studio):
         seq.frame(seq.num_frames)
 
 
-# --- E1: impossible convert hull settings ------------------------------------------------------
+# --- impossible convert hull settings ----------------------------------------------------------
 @pytest.mark.parametrize(
     "extra, option",
     [
@@ -220,7 +223,7 @@ def test_convert_config_keeps_valid_hull_settings():
     assert type(c.hull_min_views) is int and ConvertConfig().validate().hull_floor == 0.0
 
 
-# --- E2: synth option messages -----------------------------------------------------------------
+# --- synth option messages ---------------------------------------------------------------------
 @pytest.mark.parametrize(
     "extra, option",
     [
