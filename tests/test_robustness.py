@@ -340,6 +340,8 @@ def packed_camera_check(p):
         return CameraError, "not a rotation"
     if p[17] not in (0, 1, 2):  # a whole number 0, 1 or 2: 1.5 is refused, not truncated
         return CameraError, "model code"
+    if p[17] == 0 and np.any(p[18:23] != 0):  # coefficients under model "none" would be ignored
+        return CameraError, "coefficients"
     if not all(1 <= v <= 2**20 and v == int(v) for v in (p[23], p[24])):
         return CameraError, "image size"
     return None, "valid"
@@ -358,7 +360,8 @@ def packed_grid_check(g):
     return None, "valid"
 
 
-CAMERA_BRANCHES = ("length", "non-finite", "zero focal length", "not a rotation", "model code", "image size", "valid")
+CAMERA_BRANCHES = ("length", "non-finite", "zero focal length", "not a rotation", "model code", "coefficients",
+                   "image size", "valid")  # fmt: skip
 GRID_BRANCHES = ("length", "non-finite", "voxel size", "resolution", "valid")
 NON_FINITE = st.sampled_from([math.nan, math.inf, -math.inf])
 
@@ -447,6 +450,7 @@ CAMERA_CASES = [
     ("model code", _with(_CAM, 17, 3.0), "unknown distortion model code 3"),
     ("model code", _with(_CAM, 17, 1.5), "unknown distortion model code 1.5"),
     ("model code", _with(_CAM, 17, -1.0), "unknown distortion model code -1"),
+    ("coefficients", _with(_with(_CAM, 17, 0.0), 22, 1e-9), "model code 0 (none) with non-zero coefficients"),
     ("image size", _with(_CAM, 23, 0.0), "image size must be positive integers"),
     ("image size", _with(_CAM, 24, 64.5), "image size must be positive integers"),
     ("image size", _with(_CAM, 23, 2.0**20 + 1), "image size must be positive integers"),

@@ -201,6 +201,13 @@ impl Camera {
         if code.fract() != 0.0 {
             return Err(Error::camera(arg, format!("unknown distortion model code {code}")));
         }
+        if code == 0.0 && d.iter().any(|&c| c != 0.0) {
+            // a calibration with distortion labelled "none" would project without it, silently
+            return Err(Error::camera(
+                arg,
+                format!("distortion model code 0 (none) with non-zero coefficients {d:?}"),
+            ));
+        }
         let dist = match code as i64 {
             0 => Distortion::None,
             1 => Distortion::OpenCv {
@@ -295,6 +302,20 @@ mod tests {
         assert!((u - (1000.0 * 0.1 + 960.0)).abs() < 1e-9);
         assert!((v - (1010.0 / 6.0 + 540.0)).abs() < 1e-9);
         assert!(cam.project(&Vector3::new(0.0, 0.0, -3000.0)).is_none());
+    }
+
+    #[test]
+    fn model_none_refuses_coefficients() {
+        let e = Camera::from_packed("cameras[2]", &packed(0.0, [0.0, 0.0, 0.0, 0.0, 1e-9])).unwrap_err();
+        assert!(matches!(e, Error::Camera { .. }), "{e:?}");
+        assert_eq!(e.argument(), Some("cameras[2]"));
+        assert!(
+            e.to_string().contains("model code 0 (none) with non-zero coefficients"),
+            "{e}"
+        );
+        // -0.0 is zero; with a model, the same coefficients are taken
+        assert!(Camera::from_packed("c", &packed(0.0, [-0.0; 5])).is_ok());
+        assert!(Camera::from_packed("c", &packed(1.0, [0.0, 0.0, 0.0, 0.0, 1e-9])).is_ok());
     }
 
     #[test]
