@@ -77,7 +77,8 @@ class QuaternionError(DeepfuseError, ValueError):
 
 
 class CameraError(DeepfuseError, ValueError):
-    """A camera is unusable: singular intrinsics, a non-rotation R, an unknown distortion model."""
+    """A camera is unusable: singular intrinsics, a non-rotation R, an unknown distortion model or
+    coefficients given to the model "none"."""
 
 
 class GridError(DeepfuseError, ValueError):
