@@ -13,6 +13,7 @@ import pytest
 import torch
 
 import deepfuse as df
+from console import one_error_line
 from deepfuse.cli import main as cli_main
 from deepfuse.data.torch_data import ShardTorchDataset
 from deepfuse.errors import ArgumentError, DeepfuseError, FormatError, MissingInputError
@@ -299,14 +300,6 @@ def test_evaluate_cli_reports_bad_arguments(tiny_run, tmp_path, capsys, monkeypa
     _fails(capsys, [fusion, shards, "--device", "cuda"], "CUDA is not available")
 
 
-def _one_error_line(capsys, *needles: str) -> str:
-    err = capsys.readouterr().err
-    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
-    for n in needles:
-        assert n in err, (n, err)
-    return err
-
-
 @pytest.fixture(scope="module")
 def eval_inputs(tmp_path_factory):
     """(TotalCapture root: S4 walking2, 4 frames at 1/8 scale; untrained tiny fusion weights)."""
@@ -337,7 +330,7 @@ def test_evaluate_refuses_the_same_folder_twice(eval_inputs, tmp_path, capsys):
             evaluate_weights(weights, [str(root), other], out_dir=out, device="cpu", plots=False)
     assert not out.exists()
     assert cli_main(["evaluate", str(weights), str(root), str(root), "--out", str(out), "--no-progress"]) == 2
-    _one_error_line(capsys, "deepfuse evaluate: error: data: ", f"'{root}' is given twice")
+    one_error_line(capsys, "deepfuse evaluate: error: data: ", f"'{root}' is given twice")
     assert not out.exists()
 
 
@@ -354,7 +347,7 @@ def test_evaluate_refuses_a_bad_mattes_root_before_evaluating(eval_inputs, tmp_p
     out = tmp_path / "ev"
     assert cli_main(["evaluate", str(weights), str(root), "--out", str(out), "--mattes-root", str(bad),
                      "--no-progress", "--device", "cpu"]) == 1  # fmt: skip
-    _one_error_line(capsys, f"deepfuse evaluate: error: --mattes-root {bad}: {want}")
+    one_error_line(capsys, f"deepfuse evaluate: error: --mattes-root {bad}: {want}")
     # the documented classes (evaluation._check_mattes_root): MissingInputError (a
     # FileNotFoundError) for a missing root, FormatError for a file or a folder without the layout
     error = MissingInputError if kind == "missing" else FormatError

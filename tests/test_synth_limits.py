@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from console import one_error_line
 from deepfuse.cli import main as cli_main
 from deepfuse.errors import ArgumentError, DeepfuseError, DTypeError
 from deepfuse.synth import generate, motion, resolve_jobs
@@ -43,14 +44,6 @@ def jobs(*args, **kw) -> list[tuple[int, str, int]]:
 
 def tree(root: Path) -> list[str]:
     return sorted(str(p.relative_to(root)) for p in root.rglob("*"))
-
-
-def _one_error_line(capsys, *needles: str) -> str:
-    err = capsys.readouterr().err
-    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
-    for n in needles:
-        assert n in err, (n, err)
-    return err
 
 
 class _Reached(Exception):
@@ -409,7 +402,7 @@ def test_cli_huge_frames_is_a_usage_error_and_writes_nothing(tmp_path, capsys, n
     assert (
         cli_main(["synth", str(out), *extra, "--render-scale", "0.125" if low == 1 else "0.05", "--no-progress"]) == 2
     )
-    _one_error_line(capsys, "deepfuse synth: error: --frames: ", f"expected an integer in {low}..1000000")
+    one_error_line(capsys, "deepfuse synth: error: --frames: ", f"expected an integer in {low}..1000000")
     assert not out.exists()
 
 
@@ -497,12 +490,12 @@ def test_cli_misspelt_sequence_is_a_usage_error_and_writes_nothing(tmp_path, cap
     rc = cli_main(["synth", str(out), "--subjects", "1", "--sequences", "wakling2", "--frames", "2",
                    "--render-scale", "0.125", "--no-progress"])  # fmt: skip
     assert rc == 2  # not a freestyle training sequence "wakling2"
-    _one_error_line(capsys, "deepfuse synth: error: --sequences: 'wakling2' is no TotalCapture sequence name",
+    one_error_line(capsys, "deepfuse synth: error: --sequences: 'wakling2' is no TotalCapture sequence name",
                     "rom, walking, freestyle or acting")  # fmt: skip
     assert not out.exists()
     # a preset inside a list is a name too (it made a sequence called "demo")
     assert cli_main(["synth", str(out), "--sequences", "walking2,demo", "--frames", "2", "--no-progress"]) == 2
-    _one_error_line(capsys, "--sequences: 'demo' is no TotalCapture sequence name", "or one preset alone")
+    one_error_line(capsys, "--sequences: 'demo' is no TotalCapture sequence name", "or one preset alone")
     assert not out.exists()
 
 
