@@ -148,6 +148,13 @@ def _children(pid: int) -> list[int]:
     return kids + [g for k in kids for g in _children(k)]
 
 
+def _steps_logged(metrics: Path) -> int:
+    """The training steps in ``metrics.jsonl`` while a run appends to it: complete lines only (a
+    read may catch the last one half-written)."""
+    lines = [x for x in metrics.read_text().splitlines(keepends=True) if x.endswith("\n") and x.strip()]
+    return sum("loss" in json.loads(x) for x in lines)
+
+
 def _rank_of(pid: int) -> int | None:
     try:
         env = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
@@ -175,7 +182,7 @@ def test_ctrl_c_on_one_process_stops_all_at_one_step_and_resumes_exactly(train_s
             metrics = out / "metrics.jsonl"
             if worker is None:
                 worker = next((p for p in _children(proc.pid) if _rank_of(p) == 1), None)
-            if worker is not None and metrics.exists() and len(_losses(out)) >= 3:
+            if worker is not None and metrics.exists() and _steps_logged(metrics) >= 3:
                 os.kill(worker, signal.SIGINT)
                 break
             time.sleep(0.01)
@@ -198,6 +205,58 @@ def test_ctrl_c_on_one_process_stops_all_at_one_step_and_resumes_exactly(train_s
     assert _losses(out) == _losses(tmp_path / "whole")
     assert [s for s, _ in _losses(out)] == list(range(1, steps + 1))
     _same_weights(tmp_path / "whole", out)
+
+
+#: ``train()`` in each process of a torchrun, then the threads of the process group's backend
+#: (gloo's name theirs so: from /proc) while the run logs, and once it returned or raised.
+GLOO_THREADS = """\
+import os, sys
+from pathlib import Path
+from deepfuse import train as T
+
+def gloo_threads():
+    names = []
+    for t in Path("/proc/self/task").iterdir():
+        try:
+            names.append((t / "comm").read_text())
+        except OSError:  # a thread that ended meanwhile
+            pass
+    return sum("gloo" in n for n in names)
+
+cfg, out, how = sys.argv[1:]
+if how == "fails":
+    def failing(*args, **kwargs):
+        raise RuntimeError("a failure inside the epoch")
+    T.train_one_epoch = failing
+seen = []
+try:
+    T.train(cfg, out_dir=out, resume=False, progress=False, log=lambda line: seen.append(gloo_threads()))
+except RuntimeError:
+    assert how == "fails"
+# one write per line: the processes share stdout, which torchrun leaves unbuffered
+sys.stdout.write(f"rank {os.environ['RANK']} during {max(seen)} after {gloo_threads()}\\n")
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="counts the threads of a process through /proc")
+@pytest.mark.parametrize("how", ["finishes", "fails"])
+def test_the_process_group_ends_its_threads_before_train_returns(train_shards, tmp_path, how):
+    # Before, the group outlived train() (the DDP wrapper's import of torch.distributed.nn kept
+    # it; an error did not even destroy it) and each process exited with gloo's threads running:
+    # the setting of the C++ abort at exit "terminate called without an active exception" seen
+    # once at the end of a two-process test. train() ends the group and its threads on every way
+    # out, the caller's handling of an exception included (the wrapper goes with the traceback).
+    script = tmp_path / "threads.py"
+    script.write_text(GLOO_THREADS)
+    cfg = _config(tmp_path, train_shards, max_steps=2)
+    p = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                        str(script), str(cfg), str(tmp_path / "run"), how],
+                       capture_output=True, text=True, timeout=600, env=ENV)  # fmt: skip
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    counts = sorted(re.findall(r"^rank (\d) during (\d+) after (\d+)$", p.stdout, re.M))
+    assert [r for r, _, _ in counts] == ["0", "1"], p.stdout
+    for _, during, after in counts:
+        assert int(during) > 0 and int(after) == 0, p.stdout
 
 
 def test_sync_bn_on_the_cpu_is_one_line_naming_the_key(train_shards, tmp_path):

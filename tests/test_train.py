@@ -703,11 +703,17 @@ def test_ctrl_c_mid_step_then_resume_equals_the_uninterrupted_run(micro_referenc
         return out
 
     monkeypatch.setattr(DeepFuse, "forward", interrupting_forward)
+    # Ctrl-C as in an interactive shell: a suite started as a background job of a shell without
+    # job control (as some CI runners start it) inherits SIGINT ignored, which a run puts back too
+    started_with = signal.signal(signal.SIGINT, signal.default_int_handler)
     lines: list[str] = []
-    with pytest.raises(KeyboardInterrupt):
-        train(cfg, out_dir=tmp_path, datasets=(ds, None), resume=False, log=lines.append)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train(cfg, out_dir=tmp_path, datasets=(ds, None), resume=False, log=lines.append)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    finally:
+        signal.signal(signal.SIGINT, started_with)
     monkeypatch.setattr(DeepFuse, "forward", forward)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
     last = load_checkpoint(find_latest_checkpoint(tmp_path))
     assert last["state"]["global_step"] == (5 if signals == 1 else 4)
     s = train(cfg, out_dir=tmp_path, datasets=(ds, None), resume="auto", log=lines.append)

@@ -1072,6 +1072,11 @@ def _setup_runtime(cfg: TrainConfig) -> tuple[int, int, torch.device]:
         torch.set_num_threads(cfg.train.threads)
     device = _resolve_device(cfg.train.device, local_rank)
     if world > 1 and not torch.distributed.is_initialized():
+        # imported before the group exists: torch.distributed.nn.functional (which the DDP wrapper
+        # imports) takes group.WORLD as a default argument, evaluated on import, and would keep
+        # the group alive to the interpreter's exit (see _leave_process_group)
+        from torch.distributed import nn as _  # noqa: F401
+
         torch.distributed.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
     random.seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
@@ -1991,8 +1996,7 @@ def _finish(run: _Run, outcome: str) -> dict[str, Any]:
         run.log(f"{_DONE}{st.global_step} steps in {summary['seconds']:.0f} s ({summary['samples_per_s'] or 0:.1f} "
                 f"samples/s){val}; {_weights_line(summary)}")  # fmt: skip
     if run.distributed:
-        torch.distributed.barrier()
-        torch.distributed.destroy_process_group()
+        torch.distributed.barrier()  # every process is done with the group: train() leaves it
     return summary
 
 
@@ -2102,10 +2106,19 @@ def _default_log(rank: int) -> Callable[[str], None]:
 
         def emit(line: str) -> None:
             if line.startswith(_EVERY_PROCESS):
-                print(f"[rank {rank}] {line}", file=sys.stderr, flush=True)
+                _write_line(f"[rank {rank}] {line}")
 
         return emit
-    return lambda s: print(s, file=sys.stderr, flush=True)
+    return _write_line
+
+
+def _write_line(line: str) -> None:
+    """``line`` and its newline to stderr in one write. ``print`` writes them apart on an
+    unbuffered stderr, as torchrun's workers have (``python -u``), and the processes of a DDP
+    run share that stream: another process's line could land between the two and glue to this
+    one (``warning: ...[rank 1] warning: ...``)."""
+    sys.stderr.write(line + "\n")
+    sys.stderr.flush()
 
 
 def _stopped_by_ctrl_c(run: _Run, hard: bool) -> KeyboardInterrupt:
@@ -2117,17 +2130,33 @@ def _stopped_by_ctrl_c(run: _Run, hard: bool) -> KeyboardInterrupt:
                 f"{f'; a rerun resumes exactly from {last}' if last else ''}")  # fmt: skip
     else:
         p = _checkpoint(run)
-        if run.distributed:
-            # Every process stopped at this step boundary (agreed): none may exit before the main
-            # one has written the checkpoint, since torchrun SIGTERMs the others as soon as one
-            # exits with an error code (seen in a CI run: rank 1 exited 130 first, rank 0 got -15).
-            torch.distributed.barrier()
         run.log(
             f"interrupted after global step {run.state.global_step}: {p or 'checkpoint'} written; a rerun resumes from it"
         )
-    if run.distributed:
-        torch.distributed.destroy_process_group()
+        if run.distributed:
+            # Every process stopped at this step boundary (agreed): none may exit before the main
+            # one has written the checkpoint and said so, since torchrun SIGTERMs the others as
+            # soon as one exits with an error code (seen in a CI run: rank 1 exited 130 first,
+            # rank 0 got -15). So the main process's line comes before the barrier, not after.
+            torch.distributed.barrier()
     return KeyboardInterrupt()
+
+
+def _leave_process_group(run: _Run | None) -> None:
+    """End the process group of a DDP run (nothing in one process), on every way out of
+    :func:`train`: ``destroy_process_group``, then the DDP wrapper goes, whose reducer holds the
+    group's last reference; the group's backend then ends its communication threads (gloo's:
+    each once it has put its last collective away). Otherwise they outlive the run and the
+    process exits with them running, or with the group torn down amid the interpreter's
+    finalisation: the setting of gloo's C++ abort at exit, "terminate called without an active
+    exception". Each collective is waited for before Python goes on, so every one this process
+    started has completed by then (or, stopped at once by a second Ctrl-C between starting one
+    and waiting for it, is one the other processes are about to join). After an exception the
+    wrapper goes with the frames of its traceback, once the caller has handled it."""
+    if run is not None:
+        run.train_model = None
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        torch.distributed.destroy_process_group()
 
 
 def train(
@@ -2158,6 +2187,9 @@ def train(
     progress : tqdm bar (default ``train.progress``, rank 0 only). log : line printer (default
         stderr: every line on rank 0; under DDP the other ranks print their warnings, as
         ``[rank N] warning: ...``, and nothing else).
+
+    Under torchrun (``WORLD_SIZE`` > 1) the run joins the default process group (unless one
+    exists) and destroys it before it returns or raises, whatever ends it.
 
     Summary: ``out_dir``, ``weights``, ``best_weights``, ``global_step``, ``epochs_done``,
     ``val`` (last validation), ``val_initial`` (before training, if run), ``history`` (one
@@ -2197,24 +2229,30 @@ def train(
                     read_weights_info(cfg.train.init_weights)  # the header only
         except FileNotFoundError as exc:
             raise CheckpointNotFoundError(str(exc)) from exc
-    run = _setup(cfg, datasets, _Log(log or _default_log(_dist_env()[0])))
-    _resume(run, resume)
-    _start(run, progress)
+    rank, _, world = _dist_env()
+    run = None
     try:
-        with run.stop:
-            outcome = _fit(run)
-    except KeyboardInterrupt:
-        raise _stopped_by_ctrl_c(run, hard=True) from None
+        run = _setup(cfg, datasets, _Log(log or _default_log(rank)))
+        _resume(run, resume)
+        _start(run, progress)
+        try:
+            with run.stop:
+                outcome = _fit(run)
+        except KeyboardInterrupt:
+            raise _stopped_by_ctrl_c(run, hard=True) from None
+        finally:
+            if run.bar is not None:
+                run.bar.close()
+            if isinstance(run.log, _Log):
+                run.log.bar = None
+        if outcome == "interrupted":
+            raise _stopped_by_ctrl_c(run, hard=False)
+        if outcome == "max_steps":
+            _checkpoint(run)
+        return _finish(run, outcome)
     finally:
-        if run.bar is not None:
-            run.bar.close()
-        if isinstance(run.log, _Log):
-            run.log.bar = None
-    if outcome == "interrupted":
-        raise _stopped_by_ctrl_c(run, hard=False)
-    if outcome == "max_steps":
-        _checkpoint(run)
-    return _finish(run, outcome)
+        if world > 1:  # the group _setup joined (or found)
+            _leave_process_group(run)
 
 
 # ------------------------------------------------------------------------------------------------
