@@ -62,7 +62,10 @@ fn camera(rng: &mut Rng, model: u8, w: usize, h: usize) -> Camera {
         .map(|s| rng.range(-s, *s))
         .collect();
     let code = match model {
-        0 => 0.0,
+        0 => {
+            coeffs.iter_mut().for_each(|c| *c = 0.0); // "none" takes no coefficients
+            0.0
+        }
         3 => {
             coeffs[2] = 0.0;
             coeffs[3] = 0.0;
