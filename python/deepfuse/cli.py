@@ -156,26 +156,27 @@ def _check_installed(name: str) -> str | None:
 def _run(name: str, args: argparse.Namespace) -> int:
     import importlib
 
+    from ._words import stderr_line
     from .errors import DeepfuseError, one_line
 
     hint = _check_installed(name)
     if hint is not None:
-        print(hint, file=sys.stderr)
+        stderr_line(hint)
         return 1
     try:
         module = importlib.import_module(COMMANDS[name][0])
         return int(module.run_cli(args) or 0)
     except KeyboardInterrupt:
-        print(f"deepfuse {name}: interrupted", file=sys.stderr)
+        stderr_line(f"deepfuse {name}: interrupted")
         return 130
     except ModuleNotFoundError as exc:
         hint = missing_extra_message(name, exc)
         if hint is None:
             raise
-        print(hint, file=sys.stderr)
+        stderr_line(hint)
         return 1
     except (DeepfuseError, OSError) as exc:
-        print(f"deepfuse {name}: error: {one_line(exc)}", file=sys.stderr)
+        stderr_line(f"deepfuse {name}: error: {one_line(exc)}")
         return exit_status(exc)
 
 

@@ -78,6 +78,7 @@ from torch.utils.data import DataLoader
 from . import skeleton
 from ._argnames import argument_names
 from ._atomic import atomic_path, atomic_write_text, check_writable, is_disk_full
+from ._words import stderr_line
 from .data.shards import open_split, sequence_lengths, shard_keys, split_indices
 from .data.torch_data import ResumableSampler, base_dataset, seed_worker
 from .data.torch_data import collate as _collate
@@ -2106,19 +2107,10 @@ def _default_log(rank: int) -> Callable[[str], None]:
 
         def emit(line: str) -> None:
             if line.startswith(_EVERY_PROCESS):
-                _write_line(f"[rank {rank}] {line}")
+                stderr_line(f"[rank {rank}] {line}")
 
         return emit
-    return _write_line
-
-
-def _write_line(line: str) -> None:
-    """``line`` and its newline to stderr in one write. ``print`` writes them apart on an
-    unbuffered stderr, as torchrun's workers have (``python -u``), and the processes of a DDP
-    run share that stream: another process's line could land between the two and glue to this
-    one (``warning: ...[rank 1] warning: ...``)."""
-    sys.stderr.write(line + "\n")
-    sys.stderr.flush()
+    return stderr_line
 
 
 def _stopped_by_ctrl_c(run: _Run, hard: bool) -> KeyboardInterrupt:
