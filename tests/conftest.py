@@ -14,6 +14,8 @@ developer's machine, and they fail under CI (``CI`` set, as CI services do) or w
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, settings
@@ -58,3 +60,52 @@ def figures(monkeypatch):
 
     monkeypatch.setattr(plots, "_save", keep)
     return kept
+
+
+def _snapshot(*paths) -> dict[str, tuple[int, int]]:
+    """``{path: (size, mtime_ns)}`` of every file at or below ``paths``; ``(-1, 0)`` for a folder."""
+    entries = [q for p in map(Path, paths) for q in [p, *sorted(p.rglob("*"))]]
+    return {str(q): (q.stat().st_size, q.stat().st_mtime_ns) if q.is_file() else (-1, 0) for q in entries}
+
+
+@contextmanager
+def _unchanged(*paths):
+    """Fail at teardown when a test changed, added or removed a file of a shared input."""
+    before = _snapshot(*paths)
+    yield
+    after = _snapshot(*paths)
+    changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
+    assert not changed, f"a test changed the shared inputs: {changed[:5]}"
+
+
+@pytest.fixture(scope="session")
+def tiny_weights_file(tmp_path_factory):
+    """Random weights of the tiny 8-camera network (16^3 grid, 140 mm voxels, IMU inputs), saved
+    once per run as a safetensors file. Shared by every module that asks: tests must not change it."""
+    from test_predict import tiny_weights
+
+    path = tiny_weights(tmp_path_factory.mktemp("tiny_weights") / "w.safetensors")
+    with _unchanged(path):
+        yield path
+
+
+@pytest.fixture(scope="session")
+def tiny_capture(tmp_path_factory, tiny_weights_file):
+    """``(root, weights)``: a 4-frame TotalCapture-layout capture of S4 walking2 without ``vicon/``
+    (nothing to score against) and :func:`tiny_weights_file`. Made once per run; tests must write
+    only under their own ``tmp_path``."""
+    from test_predict import tiny_root
+
+    root = tiny_root(tmp_path_factory.mktemp("tiny_capture"), frames=4)
+    with _unchanged(root):
+        yield root, tiny_weights_file
+
+
+@pytest.fixture(scope="session")
+def tiny_capture_gt(tmp_path_factory, tiny_weights_file):
+    """``(root, weights)`` as :func:`tiny_capture`, with the ground truth (``vicon/``) kept."""
+    from test_predict import tiny_root
+
+    root = tiny_root(tmp_path_factory.mktemp("tiny_capture_gt"), frames=4, keep_vicon=True)
+    with _unchanged(root):
+        yield root, tiny_weights_file

@@ -43,16 +43,6 @@ def _outcome(capsys, argv: list[str]) -> tuple[int, str, list[str]]:
 
 
 @pytest.fixture(scope="module")
-def capture(tmp_path_factory):
-    """A 4-frame TotalCapture-layout capture (S4 walking2, with ground truth) and random tiny
-    weights for it."""
-    from test_predict import tiny_root, tiny_weights
-
-    base = tmp_path_factory.mktemp("exit_codes")
-    return tiny_root(base, frames=4, keep_vicon=True), tiny_weights(base / "w.safetensors")
-
-
-@pytest.fixture(scope="module")
 def h36m_root(tmp_path_factory) -> Path:
     """A synthetic Human3.6M root: S1 Walking, 2 frames (the real 4 cameras)."""
     from reference import h36m_calibration_dir
@@ -140,8 +130,8 @@ def test_missing_extends_of_a_config_is_a_missing_file(tmp_path, capsys):
 # --------------------------------------------------------------------------------------------------
 
 
-def test_empty_selection_exits_1_on_every_command(capture, tmp_path, capsys):
-    root, weights = capture
+def test_empty_selection_exits_1_on_every_command(tiny_capture_gt, tmp_path, capsys):
+    root, weights = tiny_capture_gt
     cases = [
         (["evaluate", weights, root, "--subjects", "9", "--out", tmp_path / "e", "--device", "cpu"],
          "deepfuse evaluate: error: no frames to evaluate"),
@@ -162,11 +152,11 @@ def test_empty_selection_exits_1_on_every_command(capture, tmp_path, capsys):
     assert list(tmp_path.iterdir()) == []  # nothing written: no report folder, no weights file
 
 
-def test_empty_selection_through_the_api_is_a_value_error(capture, tmp_path):
+def test_empty_selection_through_the_api_is_a_value_error(tiny_capture_gt, tmp_path):
     from deepfuse.calibrate import calibrate_weights
     from deepfuse.evaluation import EmptySelectionError, evaluate_weights
 
-    root, weights = capture
+    root, weights = tiny_capture_gt
     with pytest.raises(EmptySelectionError, match="no frames to evaluate"):
         evaluate_weights(weights, root, out_dir=tmp_path / "e", device="cpu", subjects=[9])
     with pytest.raises(ValueError, match="no frames to calibrate on"):
@@ -179,8 +169,8 @@ def test_empty_selection_through_the_api_is_a_value_error(capture, tmp_path):
 # --------------------------------------------------------------------------------------------------
 
 
-def test_doctor_manifest_that_cannot_be_a_file_is_refused_before_any_output(capture, tmp_path, capsys):
-    root, _ = capture
+def test_doctor_manifest_that_cannot_be_a_file_is_refused_before_any_output(tiny_capture_gt, tmp_path, capsys):
+    root, _ = tiny_capture_gt
     folder = tmp_path / "m"
     folder.mkdir()
     a_file = tmp_path / "f.txt"
@@ -208,12 +198,12 @@ def test_doctor_manifest_that_cannot_be_a_file_is_refused_before_any_output(capt
     ]
 
 
-def test_doctor_manifest_write_failing_after_the_table_is_1(capture, tmp_path, capsys, monkeypatch):
+def test_doctor_manifest_write_failing_after_the_table_is_1(tiny_capture_gt, tmp_path, capsys, monkeypatch):
     """The target is checked up front; should the write fail anyway (a full disk), the table is
     out already: the command failed (1), it is no usage error (2)."""
     from deepfuse.data import doctor
 
-    root, _ = capture
+    root, _ = tiny_capture_gt
 
     def full(report, path):
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
@@ -229,8 +219,8 @@ def test_doctor_manifest_write_failing_after_the_table_is_1(capture, tmp_path, c
     assert json.loads(target.read_text())["summary"]["errors"] == 0
 
 
-def test_doctor_report_with_errors_is_1(capture, capsys):
-    root, _ = capture
+def test_doctor_report_with_errors_is_1(tiny_capture_gt, capsys):
+    root, _ = tiny_capture_gt
     rc, out, _ = _outcome(capsys, ["doctor", root, "--no-mattes", "--subjects", "9", "--manifest", "-"])
     assert rc == 1 and "matches no sequence" in out
 
@@ -274,7 +264,7 @@ def test_doctor_cameras_on_a_human36m_root(h36m_root, capsys):
         assert rc == 0 and "camera_count" not in out and "0 errors, 0 warnings" in out, out
 
 
-def test_diagnose_expected_cameras(h36m_root, capture):
+def test_diagnose_expected_cameras(h36m_root, tiny_capture_gt):
     from deepfuse.data import doctor
     from deepfuse.errors import DTypeError
 
@@ -287,7 +277,7 @@ def test_diagnose_expected_cameras(h36m_root, capture):
     assert counts(doctor.diagnose(h36m_root, check_mattes=False, expected_cameras=2)) == [
         ("warning", f"a Human3.6M root has 4 cameras per trial ({', '.join(H36M_CAMERAS)}), expected 2")
     ]
-    root, _ = capture  # TotalCapture: 8 by default; None: no count check
+    root, _ = tiny_capture_gt  # TotalCapture: 8 by default; None: no count check
     assert counts(doctor.diagnose(root, check_mattes=False)) == []
     assert counts(doctor.diagnose(root, check_mattes=False, expected_cameras=None)) == []
     assert counts(doctor.diagnose(root, check_mattes=False, expected_cameras=6)) == [

@@ -138,14 +138,6 @@ def test_run_demo_refuses_a_negative_seed_before_deleting_anything(tmp_path, whi
 # --------------------------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def live_setup(tmp_path_factory):
-    from test_predict import tiny_root, tiny_weights
-
-    base = tmp_path_factory.mktemp("live_out")
-    return tiny_root(base, frames=4), tiny_weights(base / "w.safetensors")
-
-
 @pytest.fixture
 def no_replay(monkeypatch):
     """deepfuse.live.replay replaced by a recorder: the checks must fail before it is called."""
@@ -162,9 +154,9 @@ def _live(root, weights, out, *extra):
 
 
 @pytest.mark.parametrize("target", ["S4_walking2.csv", "S4_walking2.npz", "S4_walking2.c3d", "live.json"])
-def test_live_refuses_an_output_file_that_is_a_folder_before_the_replay(live_setup, tmp_path, capsys, no_replay,
+def test_live_refuses_an_output_file_that_is_a_folder_before_the_replay(tiny_capture, tmp_path, capsys, no_replay,
                                                                         target):  # fmt: skip
-    root, weights = live_setup
+    root, weights = tiny_capture
     out = tmp_path / "out"
     (out / target).mkdir(parents=True)
     assert _live(root, weights, out) == 1  # an unusable output path (was 2)
@@ -173,8 +165,8 @@ def test_live_refuses_an_output_file_that_is_a_folder_before_the_replay(live_set
     assert sorted(p.name for p in out.iterdir()) == [target]
 
 
-def test_live_refuses_a_render_target_that_is_a_folder(live_setup, tmp_path, capsys, no_replay):
-    root, weights = live_setup
+def test_live_refuses_a_render_target_that_is_a_folder(tiny_capture, tmp_path, capsys, no_replay):
+    root, weights = tiny_capture
     out = tmp_path / "out"
     (out / "S4_walking2.mp4").mkdir(parents=True)
     assert _live(root, weights, out, "--render") == 1  # an unusable output path (was 2)
@@ -182,10 +174,10 @@ def test_live_refuses_a_render_target_that_is_a_folder(live_setup, tmp_path, cap
     assert no_replay == []
 
 
-def test_live_onnx_backend_checks_its_export_target(live_setup, tmp_path, capsys, no_replay):
+def test_live_onnx_backend_checks_its_export_target(tiny_capture, tmp_path, capsys, no_replay):
     """--backend onnx without --onnx exports model.onnx into --out: a folder of that name is
     refused before the export and the replay (the call site's condition, not only the helper)."""
-    root, weights = live_setup
+    root, weights = tiny_capture
     out = tmp_path / "out"
     (out / "model.onnx").mkdir(parents=True)
     assert _live(root, weights, out, "--backend", "onnx") == 1  # an unusable output path (was 2)
@@ -193,11 +185,11 @@ def test_live_onnx_backend_checks_its_export_target(live_setup, tmp_path, capsys
     assert no_replay == [] and [p.name for p in out.iterdir()] == ["model.onnx"]
 
 
-def test_live_refuses_a_folder_that_takes_no_file(live_setup, tmp_path, capsys, monkeypatch, no_replay):
+def test_live_refuses_a_folder_that_takes_no_file(tiny_capture, tmp_path, capsys, monkeypatch, no_replay):
     """The write probe's failure (permission denied, read-only file system) is one line naming
     --out, before the replay. (As root a chmod cannot make a folder unwritable: the probe fails
     by replacement here; the real probe is tested below where the user is not root.)"""
-    root, weights = live_setup
+    root, weights = tiny_capture
     out = tmp_path / "out"
     out.mkdir()
     probed = []
@@ -217,8 +209,8 @@ def test_live_refuses_a_folder_that_takes_no_file(live_setup, tmp_path, capsys, 
 
 
 @pytest.mark.skipif(ROOT_USER or os.name != "posix", reason="root writes into read-only folders")
-def test_live_refuses_a_read_only_folder(live_setup, tmp_path, capsys, no_replay):
-    root, weights = live_setup
+def test_live_refuses_a_read_only_folder(tiny_capture, tmp_path, capsys, no_replay):
+    root, weights = tiny_capture
     out = tmp_path / "out"
     out.mkdir()
     out.chmod(0o500)
@@ -230,9 +222,9 @@ def test_live_refuses_a_read_only_folder(live_setup, tmp_path, capsys, no_replay
         out.chmod(0o700)
 
 
-def test_live_writes_its_outputs_when_the_checks_pass(live_setup, tmp_path, capsys):
+def test_live_writes_its_outputs_when_the_checks_pass(tiny_capture, tmp_path, capsys):
     """The checks leave no probe file and change nothing about what a run writes."""
-    root, weights = live_setup
+    root, weights = tiny_capture
     out = tmp_path / "new" / "out"
     assert _live(root, weights, out, "--log-level", "error") == 0
     names = sorted(p.name for p in out.iterdir())

@@ -27,15 +27,11 @@ from deepfuse.errors import ArgumentError, MissingInputError, OutputPathError
 
 
 @pytest.fixture(scope="module")
-def inputs(tmp_path_factory):
+def inputs(tmp_path_factory, tiny_capture_gt):
     """(capture root with ground truth, tiny weights, a scratch folder with ``a_file``, a
     non-empty folder ``a_folder`` and a folder named ``d.safetensors``), made once."""
-    from test_predict import tiny_root, tiny_weights
-
-    base = tmp_path_factory.mktemp("option_names")
-    root = tiny_root(base, frames=4, keep_vicon=True)
-    weights = tiny_weights(base / "w.safetensors")
-    scratch = base / "scratch"
+    root, weights = tiny_capture_gt
+    scratch = tmp_path_factory.mktemp("option_names") / "scratch"
     (scratch / "a_folder").mkdir(parents=True)
     (scratch / "a_folder" / "keep.txt").write_text("mine")
     (scratch / "d.safetensors").mkdir()

@@ -35,15 +35,6 @@ def _last_line(capsys) -> str:
     return err.strip().splitlines()[-1]
 
 
-@pytest.fixture(scope="module")
-def capture(tmp_path_factory):
-    """A 4-frame TotalCapture-layout capture (S4 walking2, no vicon/) and random tiny weights."""
-    from test_predict import tiny_root, tiny_weights
-
-    base = tmp_path_factory.mktemp("cli_options")
-    return tiny_root(base, frames=4), tiny_weights(base / "w.safetensors")
-
-
 @pytest.fixture
 def torch_threads(monkeypatch):
     """``torch.set_num_threads`` replaced by a recorder (a count out of range never reaches torch)."""
@@ -87,9 +78,9 @@ def _threads_argv(command: str, root, weights, out) -> list[str]:
 
 @pytest.mark.parametrize("command", ["convert", "predict", "live"])
 @pytest.mark.parametrize("value", ["1025", "65536", "100000"])
-def test_threads_above_the_limit_is_a_usage_error_before_anything(capture, tmp_path, capsys, torch_threads,
+def test_threads_above_the_limit_is_a_usage_error_before_anything(tiny_capture, tmp_path, capsys, torch_threads,
                                                                  command, value):  # fmt: skip
-    root, weights = capture
+    root, weights = tiny_capture
     out = tmp_path / "out"
     assert cli_main([*_threads_argv(command, root, weights, out), "--threads", value]) == 2
     line = _last_line(capsys)
@@ -211,8 +202,8 @@ def test_reproduce_rows_values_are_unchanged():
 # --------------------------------------------------------------------------------------------------
 
 
-def test_predict_onnx_needs_the_onnx_backend(capture, tmp_path, capsys):
-    root, weights = capture
+def test_predict_onnx_needs_the_onnx_backend(tiny_capture, tmp_path, capsys):
+    root, weights = tiny_capture
     graph = tmp_path / "m.onnx"
     graph.write_bytes(b"not read")
     out = tmp_path / "q"
@@ -223,8 +214,8 @@ def test_predict_onnx_needs_the_onnx_backend(capture, tmp_path, capsys):
     assert not out.exists()
 
 
-def test_predict_render_cameras_needs_render(capture, tmp_path, capsys):
-    root, weights = capture
+def test_predict_render_cameras_needs_render(tiny_capture, tmp_path, capsys):
+    root, weights = tiny_capture
     out = tmp_path / "q"
     argv = ["predict", str(weights), str(root), "--out", str(out), "--render-cameras", "1,2", "--no-progress"]
     assert cli_main(argv) == 2
@@ -234,8 +225,8 @@ def test_predict_render_cameras_needs_render(capture, tmp_path, capsys):
     assert not out.exists()
 
 
-def test_predict_calibration_only_on_a_human36m_root(capture, tmp_path, capsys):
-    root, weights = capture
+def test_predict_calibration_only_on_a_human36m_root(tiny_capture, tmp_path, capsys):
+    root, weights = tiny_capture
     out = tmp_path / "q"
     argv = ["predict", str(weights), str(root), "--out", str(out), "--calibration", str(tmp_path / "cameras.h5")]
     assert cli_main([*argv, "--no-progress"]) == 2
@@ -279,8 +270,8 @@ def _live(root, weights, *extra) -> int:
     return cli_main(["live", str(root), "--weights", str(weights), "--warmup", "0", *extra])
 
 
-def test_live_fps_with_no_throttle_is_refused(capture, capsys, replay_args):
-    root, weights = capture
+def test_live_fps_with_no_throttle_is_refused(tiny_capture, capsys, replay_args):
+    root, weights = tiny_capture
     assert _live(root, weights, "--no-throttle", "--fps", "5") == 2
     assert _last_line(capsys) == (
         "deepfuse live: error: --fps sets the replay rate and --no-throttle replays as fast as possible: "
@@ -293,8 +284,8 @@ def test_live_fps_with_no_throttle_is_refused(capture, capsys, replay_args):
     ("extra", "fps", "throttle"),
     [([], None, True), (["--fps", "5"], 5.0, True), (["--no-throttle"], None, False)],
 )
-def test_live_fps_and_throttle_alone_are_passed_on(capture, capsys, replay_args, extra, fps, throttle):
-    root, weights = capture
+def test_live_fps_and_throttle_alone_are_passed_on(tiny_capture, capsys, replay_args, extra, fps, throttle):
+    root, weights = tiny_capture
     assert _live(root, weights, *extra) == 130
     assert [(k["fps"], k["throttle"]) for k in replay_args] == [(fps, throttle)]
 
@@ -309,8 +300,8 @@ def test_live_fps_and_throttle_alone_are_passed_on(capture, capsys, replay_args,
         ),
     ],
 )
-def test_live_options_that_need_another(capture, tmp_path, capsys, replay_args, extra, message):
-    root, weights = capture
+def test_live_options_that_need_another(tiny_capture, tmp_path, capsys, replay_args, extra, message):
+    root, weights = tiny_capture
     graph = tmp_path / "m.onnx"
     graph.write_bytes(b"not read")
     out = tmp_path / "o"

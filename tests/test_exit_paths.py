@@ -36,14 +36,10 @@ ROOT_USER = hasattr(os, "geteuid") and os.geteuid() == 0
 
 
 @pytest.fixture(scope="module")
-def inputs(tmp_path_factory):
+def inputs(tmp_path_factory, tiny_capture_gt):
     """(capture root with ground truth, tiny weights, a train config), made once."""
-    from test_predict import tiny_root, tiny_weights
-
-    base = tmp_path_factory.mktemp("exit_paths")
-    root = tiny_root(base, frames=4, keep_vicon=True)
-    weights = tiny_weights(base / "w.safetensors")
-    config = base / "train.json"
+    root, weights = tiny_capture_gt
+    config = tmp_path_factory.mktemp("exit_paths") / "train.json"
     config.write_text(json.dumps({"name": "exit_paths"}))
     return root, weights, config
 
@@ -84,6 +80,11 @@ def _tree(*folders: Path) -> list[str]:
     return sorted(str(p) for f in folders for p in f.rglob("*"))
 
 
+def _beside_inputs(inputs) -> list[Path]:
+    """The folders that hold the capture root, the weights and the train config."""
+    return sorted({Path(p).parent for p in inputs[:3]})
+
+
 @pytest.fixture
 def work(inputs, tmp_path):
     """The inputs and an empty folder ``tmp_path/elsewhere`` for a command's other outputs."""
@@ -107,8 +108,8 @@ def _target(tmp_path: Path, case) -> Path:
 def _fails_with_one_line(capsys, case, target, inputs, tmp_path, *needles) -> str:
     """Run ``case`` on ``target``: exit 1, one error line naming the option and ``needles``, and
     nothing new on disk (in ``tmp_path``, beside the inputs)."""
-    base = Path(inputs[1]).parent
-    before = _tree(tmp_path, base)
+    beside = _beside_inputs(inputs)
+    before = _tree(tmp_path, *beside)
     rc, lines = _run(capsys, case, target, inputs)
     cmd = case[0].split()[0]
     assert rc == 1 and len(lines) == 1, (case[0], rc, lines)
@@ -117,7 +118,7 @@ def _fails_with_one_line(capsys, case, target, inputs, tmp_path, *needles) -> st
     assert f"{case[3]}:" in line or f"{case[3]} " in line, (case[3], line)  # the option, as the command names it
     for n in needles:
         assert str(n) in line, (n, line)
-    assert _tree(tmp_path, base) == before, "something was written"
+    assert _tree(tmp_path, *beside) == before, "something was written"
     return line
 
 
@@ -133,8 +134,8 @@ def test_an_empty_path_is_a_usage_error(work, tmp_path, capsys, monkeypatch, cas
     cwd = tmp_path / "cwd"
     cwd.mkdir()
     monkeypatch.chdir(cwd)
-    base = Path(work[1]).parent
-    before = _tree(tmp_path, base)
+    beside = _beside_inputs(work)
+    before = _tree(tmp_path, *beside)
     name, argv, kind, option = case
     args = [str(a) for a in argv(work, Path("x"))]
     args[args.index("x")] = ""
@@ -143,7 +144,7 @@ def test_an_empty_path_is_a_usage_error(work, tmp_path, capsys, monkeypatch, cas
     lines = [ln for ln in err.strip().splitlines() if ln.startswith("deepfuse ")]
     assert "Traceback" not in err and rc == 2 and len(lines) == 1, (name, rc, err)
     assert lines[0].endswith(f"{option}: expected a {kind}, got an empty path"), lines[0]
-    assert _tree(tmp_path, base) == before, "something was written"
+    assert _tree(tmp_path, *beside) == before, "something was written"
 
 
 # --------------------------------------------------------------------------------------------------
