@@ -413,7 +413,7 @@ def configure_convert(p: argparse.ArgumentParser) -> None:
         "--calibration",
         default=None,
         metavar="FILE",
-        help="Human3.6M: camera-parameters.json or cameras.h5 (default: the one in ROOT)",
+        help="Human3.6M: camera-parameters.json or cameras.h5 (default: the one in ROOT, else the bundled copy)",
     )
     g.add_argument("--shard", type=_shard_spec, default=(0, 1), metavar="I/N",
                    help="take every N-th selected sequence starting at I (cluster array jobs; default 0/1)")  # fmt: skip
@@ -631,7 +631,7 @@ def configure_predict(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rerun", metavar="OUT.rrd", default=None,
                    help="also record cameras, mattes, MCV, hull, IMU rays and skeletons for the Rerun viewer")  # fmt: skip
     p.add_argument("--calibration", metavar="FILE", default=None,
-                   help="Human3.6M roots: camera-parameters.json or cameras.h5 (default: the one in ROOT)")  # fmt: skip
+                   help="Human3.6M roots: camera-parameters.json or cameras.h5 (default: the one in ROOT, else the bundled copy)")  # fmt: skip
     p.add_argument("--score", action="store_true",
                    help="compare with the ground truth (needs vicon/): confidence-vs-error correlation and plot")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -16,7 +16,8 @@ sequence ``S<n>_<seq>`` (spaces of Human3.6M names as ``_``) it writes, into ``-
 
 ``--score`` also compares with the ground truth where the root has it (it is an error on a
 capture without ``vicon/``): ``confidence_vs_error.json`` (Spearman and Pearson correlation of
-confidence and per-joint error, binned errors) and ``confidence_vs_error.png``.
+confidence and per-joint error, binned errors) and ``confidence_vs_error.png``; with weights that
+carry a confidence calibration also ``expected_vs_error.png`` (expected against actual error).
 
 Centring (``--center``): ``hull`` (each frame's coarse visual hull, frames batched
 ``--batch-size`` at a time) or ``tracked`` (the last frame's stage-2 root, the hull for the first

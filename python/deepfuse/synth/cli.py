@@ -20,8 +20,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 #: options of the TotalCapture generator that --dataset h36m has no use for: (attribute, flag,
-#: default, why)
-#: TotalCapture-only options (attribute, flag, why); their defaults come from the parser itself
+#: why); their defaults come from the parser itself
 _NOT_H36M = (
     ("workers", "--workers", "it writes in one process"),
     ("matte_format", "--format", "Human3.6M masks are MATLAB v7.3 .mat files"),
