@@ -47,7 +47,9 @@ fn bone_slice(chunk: &mut [u8], i: usize, r: usize, aff: &Affine, ray: &Ray) {
 isa_variants!(fn bone_slice_for(chunk: &mut [u8], i: usize, r: usize, aff: &Affine, ray: &Ray) => bone_slice);
 
 /// Volumes for `m` bones: `starts` and `directions` are `(m, 3)` row-major (directions need
-/// not be unit length but must be non-zero). Result `(m, R, R, R)`.
+/// not be unit length but must be non-zero). Result `(m, R, R, R)`. Parallel on the current
+/// rayon pool: rayon's global one unless called inside [`crate::pool::install`] (see
+/// [the crate documentation](crate#threads-and-fork) on `fork()`).
 pub fn bone_cylinders(
     starts: &[f64],
     directions: &[f64],
@@ -58,7 +60,7 @@ pub fn bone_cylinders(
     bone_cylinders_with(starts, directions, grid, radius, max_length, &Exec::from_env()?)
 }
 
-/// [`bone_cylinders`] with an explicit kernel variant and cancel flag.
+/// [`bone_cylinders`] with an explicit kernel variant and cancel flag (the same thread pool).
 pub fn bone_cylinders_with(
     starts: &[f64],
     directions: &[f64],

@@ -139,15 +139,52 @@ impl Distortion {
     }
 }
 
+/// Largest image width or height, in pixels, that a camera may have (`2^20`, the Python layer's
+/// `deepfuse.geometry.MAX_IMAGE_SIDE`).
+pub const MAX_IMAGE_SIDE: usize = 1 << 20;
+
+/// How far from orthonormal a camera's rotation may be: `max |R R^T - I|` (element-wise), the
+/// Python layer's tolerance too (docs/conventions.md).
+pub const ROTATION_TOLERANCE: f64 = 1e-6;
+
+/// Fail with [`Error::Camera`] for a zero focal length (finite values; see [`Camera::check`]).
+fn check_intrinsics(arg: &str, fx: f64, fy: f64) -> Result<()> {
+    if fx == 0.0 || fy == 0.0 {
+        return Err(Error::camera(arg, format!("singular intrinsics (fx={fx}, fy={fy})")));
+    }
+    Ok(())
+}
+
+/// Fail with [`Error::Camera`] unless the finite `r` is a proper rotation to
+/// [`ROTATION_TOLERANCE`].
+fn check_rotation(arg: &str, r: &Matrix3<f64>) -> Result<()> {
+    let ortho = (r * r.transpose() - Matrix3::identity()).abs().max();
+    let det = r.determinant();
+    // Both comparisons are false for a NaN (entries so large that `R R^T` overflows): refused.
+    let rotation = ortho <= ROTATION_TOLERANCE && det > 0.0;
+    if !rotation {
+        return Err(Error::camera(
+            arg,
+            format!("R is not a rotation (|R R^T - I| = {ortho:.2e}, det = {det:.6})"),
+        ));
+    }
+    Ok(())
+}
+
 /// A calibrated camera (world-to-camera rotation `r`, translation `t` in mm).
 ///
-/// [`Camera::from_packed`] validates the values; the fields are public, and a camera written
-/// field by field is used as it is (the kernels check its image size against their mattes').
+/// [`Camera::from_packed`] validates the values. The fields are public, so a camera can also be
+/// written field by field; every kernel taking cameras checks each one first
+/// ([`Camera::check`]) and returns its error rather than computing from, or panicking on, a
+/// NaN, a zero focal length, an empty image or a matrix that is no rotation.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Camera {
-    /// Focal length along `u`, in pixels (`K[0, 0]`); non-zero.
+    /// Focal length along `u`, in pixels (`K[0, 0]`); finite and non-zero. A negative value
+    /// mirrors the `u` axis; it is accepted, as by the Python layer (docs/conventions.md only
+    /// calls a zero focal length singular).
     pub fx: f64,
-    /// Focal length along `v`, in pixels (`K[1, 1]`); non-zero.
+    /// Focal length along `v`, in pixels (`K[1, 1]`); finite and non-zero (negative accepted,
+    /// as for [`Camera::fx`]).
     pub fy: f64,
     /// Principal point column `u`, in pixels (`K[0, 2]`; pixel centres at integer coordinates).
     pub cx: f64,
@@ -155,16 +192,18 @@ pub struct Camera {
     pub cy: f64,
     /// Skew, in pixels (`K[0, 1]`): the coefficient of `y'` in `u`; usually 0.
     pub skew: f64,
-    /// World-to-camera rotation `R` of `x_cam = R X + t`; a proper rotation (to 1e-6, checked by
-    /// [`Camera::from_packed`]).
+    /// World-to-camera rotation `R` of `x_cam = R X + t`; a proper rotation: `max |R R^T - I|
+    /// <=` [`ROTATION_TOLERANCE`] and `det R > 0`.
     pub r: Matrix3<f64>,
     /// Translation `t` of `x_cam = R X + t`, in mm: the world origin in camera coordinates.
     pub t: Vector3<f64>,
     /// Lens distortion, applied to the normalised coordinates `(x_cam[0], x_cam[1]) / x_cam[2]`.
     pub dist: Distortion,
-    /// Image width `W` in pixels (columns); a matte for this camera has `W` columns.
+    /// Image width `W` in pixels (columns), in `1..=`[`MAX_IMAGE_SIDE`]; a matte for this
+    /// camera has `W` columns.
     pub width: usize,
-    /// Image height `H` in pixels (rows); a matte for this camera has `H` rows.
+    /// Image height `H` in pixels (rows), in `1..=`[`MAX_IMAGE_SIDE`]; a matte for this camera
+    /// has `H` rows.
     pub height: usize,
 }
 
@@ -181,20 +220,9 @@ impl Camera {
         }
         check_finite(arg, p)?;
         let (fx, fy, cx, cy, skew) = (p[0], p[1], p[2], p[3], p[4]);
-        if fx == 0.0 || fy == 0.0 {
-            return Err(Error::camera(arg, format!("singular intrinsics (fx={fx}, fy={fy})")));
-        }
+        check_intrinsics(arg, fx, fy)?;
         let r = Matrix3::new(p[5], p[6], p[7], p[8], p[9], p[10], p[11], p[12], p[13]);
-        let ortho = (r * r.transpose() - Matrix3::identity()).abs().max();
-        if ortho > 1e-6 || r.determinant() <= 0.0 {
-            return Err(Error::camera(
-                arg,
-                format!(
-                    "R is not a rotation (|R R^T - I| = {ortho:.2e}, det = {:.6})",
-                    r.determinant()
-                ),
-            ));
-        }
+        check_rotation(arg, &r)?;
         let t = Vector3::new(p[14], p[15], p[16]);
         let d = &p[18..23];
         let code = p[17];
@@ -227,7 +255,7 @@ impl Camera {
             m => return Err(Error::camera(arg, format!("unknown distortion model code {m}"))),
         };
         let (w, h) = (p[23], p[24]);
-        let valid = |v: f64| (1.0..=1_048_576.0).contains(&v) && v.fract() == 0.0;
+        let valid = |v: f64| (1.0..=MAX_IMAGE_SIDE as f64).contains(&v) && v.fract() == 0.0;
         if !valid(w) || !valid(h) {
             return Err(Error::camera(
                 arg,
@@ -246,6 +274,55 @@ impl Camera {
             width: w as usize,
             height: h as usize,
         })
+    }
+
+    /// Fail unless this camera is one [`Camera::from_packed`] could have built; `arg` names it
+    /// (the kernels pass `"cameras[2]"`, or `"camera"`). Every camera `from_packed` returns
+    /// passes. In the order checked:
+    ///
+    /// * a NaN or infinity: [`Error::NonFinite`] naming the field, `"{arg}.fx"`, `.fy`, `.cx`,
+    ///   `.cy`, `.skew`, `.r` (flat index row-major: index 5 is `r[(1, 2)]`), `.t` or `.dist`
+    ///   (the coefficients in the order of the [`Distortion`] variant's fields);
+    /// * a zero `fx` or `fy`: [`Error::Camera`], "singular intrinsics (fx=.., fy=..)";
+    /// * an `r` that is not a proper rotation (`max |R R^T - I| >` [`ROTATION_TOLERANCE`] or
+    ///   `det R <= 0`): [`Error::Camera`], "R is not a rotation (...)";
+    /// * a `width` or `height` outside `1..=`[`MAX_IMAGE_SIDE`]: [`Error::Camera`] naming both.
+    ///
+    /// An unknown distortion model cannot occur here ([`Distortion`] is a closed enum; the model
+    /// code of a packed record is checked by `from_packed`).
+    pub fn check(&self, arg: &str) -> Result<()> {
+        // (the name is formatted only for an error: the kernels check every camera per call)
+        let field = |name: &str, values: &[f64]| match values.iter().position(|v| !v.is_finite()) {
+            Some(index) => Err(Error::NonFinite {
+                arg: format!("{arg}.{name}"),
+                index,
+            }),
+            None => Ok(()),
+        };
+        field("fx", &[self.fx])?;
+        field("fy", &[self.fy])?;
+        field("cx", &[self.cx])?;
+        field("cy", &[self.cy])?;
+        field("skew", &[self.skew])?;
+        // nalgebra stores column-major: the transpose's storage is `r` row-major.
+        field("r", self.r.transpose().as_slice())?;
+        field("t", self.t.as_slice())?;
+        let dist: &[f64] = match self.dist {
+            Distortion::None => &[],
+            Distortion::OpenCv { k1, k2, p1, p2, k3 } => &[k1, k2, p1, p2, k3],
+            Distortion::H36m { k1, k2, k3, p1, p2 } => &[k1, k2, k3, p1, p2],
+        };
+        field("dist", dist)?;
+        check_intrinsics(arg, self.fx, self.fy)?;
+        check_rotation(arg, &self.r)?;
+        let (w, h) = (self.width, self.height);
+        if !(1..=MAX_IMAGE_SIDE).contains(&w) || !(1..=MAX_IMAGE_SIDE).contains(&h) {
+            return Err(Error::camera(
+                arg,
+                format!("image size (width x height) must be 1..={MAX_IMAGE_SIDE} pixels a side, got {w} x {h}"),
+            ));
+        }
+        Ok(())
     }
 
     /// Pixel coordinates `(u, v)` of a point already in camera coordinates, `None` if it is
@@ -426,5 +503,257 @@ mod tests {
         assert_eq!(cam.pixel_index(1919.5, 0.0), None);
         assert_eq!(cam.pixel_index(f64::NAN, 0.0), None);
         assert_eq!(cam.pixel_index(1e300, 0.0), None);
+    }
+
+    /// The camera of the packed record `p` as a Rust user writes it, field by field, without
+    /// any check (the model code and image size must be integers, the coefficients of model 0
+    /// zero: other records have no field-by-field form).
+    fn unchecked(p: &[f64]) -> Camera {
+        let d = &p[18..23];
+        let dist = match p[17] as i64 {
+            0 => Distortion::None,
+            1 => Distortion::OpenCv {
+                k1: d[0],
+                k2: d[1],
+                p1: d[2],
+                p2: d[3],
+                k3: d[4],
+            },
+            _ => Distortion::H36m {
+                k1: d[0],
+                k2: d[1],
+                k3: d[2],
+                p1: d[3],
+                p2: d[4],
+            },
+        };
+        Camera {
+            fx: p[0],
+            fy: p[1],
+            cx: p[2],
+            cy: p[3],
+            skew: p[4],
+            r: Matrix3::new(p[5], p[6], p[7], p[8], p[9], p[10], p[11], p[12], p[13]),
+            t: Vector3::new(p[14], p[15], p[16]),
+            dist,
+            width: p[23] as usize,
+            height: p[24] as usize,
+        }
+    }
+
+    /// `(argument, detail)` of an error, for comparing with a hand-written expectation.
+    fn parts(e: Error) -> (String, String) {
+        (e.argument().unwrap_or("").to_string(), e.detail())
+    }
+
+    #[test]
+    fn check_names_the_non_finite_field() {
+        let good = Camera::from_packed("c", &packed(1.0, [0.1, 0.01, 0.001, 0.002, 0.003])).unwrap();
+        assert_eq!(good.check("c"), Ok(()));
+        type Edit = fn(&mut Camera, f64);
+        // (field, flat index in that field, how to put the value there)
+        let cases: [(&str, usize, Edit); 11] = [
+            ("fx", 0, |c, v| c.fx = v),
+            ("fy", 0, |c, v| c.fy = v),
+            ("cx", 0, |c, v| c.cx = v),
+            ("cy", 0, |c, v| c.cy = v),
+            ("skew", 0, |c, v| c.skew = v),
+            ("r", 0, |c, v| c.r[(0, 0)] = v),
+            // row-major: r[(1, 2)] is flat index 1 * 3 + 2
+            ("r", 5, |c, v| c.r[(1, 2)] = v),
+            ("r", 6, |c, v| c.r[(2, 0)] = v),
+            ("t", 2, |c, v| c.t.z = v),
+            ("dist", 4, |c, v| {
+                if let Distortion::OpenCv { k3, .. } = &mut c.dist {
+                    *k3 = v
+                }
+            }),
+            ("dist", 3, |c, v| {
+                c.dist = Distortion::H36m {
+                    k1: 0.1,
+                    k2: 0.0,
+                    k3: 0.0,
+                    p1: v,
+                    p2: 0.0,
+                }
+            }),
+        ];
+        for (field, index, edit) in cases {
+            for v in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+                let mut c = good.clone();
+                edit(&mut c, v);
+                let e = c.check("cameras[3]").unwrap_err();
+                assert!(matches!(e, Error::NonFinite { .. }), "{field} = {v}: {e:?}");
+                assert_eq!(e.argument(), Some(format!("cameras[3].{field}").as_str()));
+                assert_eq!(e.flat_index(), Some(index), "{field} = {v}");
+                assert_eq!(
+                    e.to_string(),
+                    format!("cameras[3].{field}: holds a non-finite value at flat index {index}")
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn check_refuses_singular_intrinsics_but_not_negative_focal_lengths() {
+        let good = Camera::from_packed("c", &packed(0.0, [0.0; 5])).unwrap();
+        for (fx, fy, text) in [
+            (0.0, 1010.0, "singular intrinsics (fx=0, fy=1010)"),
+            (1000.0, -0.0, "singular intrinsics (fx=1000, fy=-0)"),
+            (0.0, 0.0, "singular intrinsics (fx=0, fy=0)"),
+        ] {
+            let c = Camera { fx, fy, ..good.clone() };
+            let e = c.check("cameras[1]").unwrap_err();
+            assert!(matches!(e, Error::Camera { .. }), "{e:?}");
+            assert_eq!(parts(e), ("cameras[1]".to_string(), text.to_string()));
+            // the packed record of the same values gives the same error
+            let mut p = packed(0.0, [0.0; 5]);
+            (p[0], p[1]) = (fx, fy);
+            assert_eq!(
+                parts(Camera::from_packed("cameras[1]", &p).unwrap_err()),
+                ("cameras[1]".to_string(), text.to_string())
+            );
+        }
+        // a mirrored axis is a valid camera here as in the Python layer (docs/conventions.md)
+        let mirrored = Camera {
+            fx: -1000.0,
+            fy: -1e-3,
+            ..good
+        };
+        assert_eq!(mirrored.check("c"), Ok(()));
+    }
+
+    #[test]
+    fn check_refuses_what_is_not_a_rotation() {
+        let good = Camera::from_packed("c", &packed(0.0, [0.0; 5])).unwrap();
+        let rot = |a: f64| Matrix3::new(a.cos(), -a.sin(), 0.0, a.sin(), a.cos(), 0.0, 0.0, 0.0, 1.0);
+        // |R R^T - I| of (1 + e) R is 2e + e^2: in tolerance for e = 4e-7, out of it for 6e-7
+        let within = Camera {
+            r: rot(0.3) * (1.0 + 4e-7),
+            ..good.clone()
+        };
+        assert_eq!(within.check("c"), Ok(()));
+        let reflection = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0));
+        let huge = Matrix3::new(1e200, 1e200, 0.0, 1e200, -1e200, 0.0, 0.0, 0.0, 1.0);
+        for (r, what) in [
+            (rot(0.3) * (1.0 + 6e-7), "scaled by 1 + 6e-7"),
+            (rot(0.3) * 2.0, "scaled by 2"),
+            (reflection, "a reflection (orthonormal, det -1)"),
+            (Matrix3::zeros(), "zero"),
+            (huge, "entries whose products overflow"),
+        ] {
+            let c = Camera { r, ..good.clone() };
+            let e = c.check("cameras[0]").unwrap_err();
+            assert!(matches!(e, Error::Camera { .. }), "{what}: {e:?}");
+            assert_eq!(e.argument(), Some("cameras[0]"), "{what}");
+            assert!(
+                e.detail().starts_with("R is not a rotation (|R R^T - I| = "),
+                "{what}: {e}"
+            );
+        }
+        let e = Camera { r: reflection, ..good }.check("c").unwrap_err();
+        assert_eq!(
+            e.detail(),
+            "R is not a rotation (|R R^T - I| = 0.00e0, det = -1.000000)"
+        );
+    }
+
+    #[test]
+    fn check_refuses_empty_and_oversized_images() {
+        let good = Camera::from_packed("c", &packed(0.0, [0.0; 5])).unwrap();
+        for (w, h) in [(0, 1080), (1920, 0), (0, 0), (MAX_IMAGE_SIDE + 1, 1), (1, usize::MAX)] {
+            let c = Camera {
+                width: w,
+                height: h,
+                ..good.clone()
+            };
+            let e = c.check("camera").unwrap_err();
+            assert!(matches!(e, Error::Camera { .. }), "{w} x {h}: {e:?}");
+            assert_eq!(
+                parts(e),
+                (
+                    "camera".to_string(),
+                    format!("image size (width x height) must be 1..=1048576 pixels a side, got {w} x {h}")
+                )
+            );
+        }
+        for (w, h) in [(1, 1), (MAX_IMAGE_SIDE, MAX_IMAGE_SIDE)] {
+            let c = Camera {
+                width: w,
+                height: h,
+                ..good.clone()
+            };
+            assert_eq!(c.check("camera"), Ok(()), "{w} x {h}");
+        }
+    }
+
+    /// Property: for records with a field-by-field form, a camera written field by field passes
+    /// [`Camera::check`] exactly when [`Camera::from_packed`] accepts its record, and both refuse
+    /// it for the same kind of reason (a non-finite value, or an unusable camera).
+    #[test]
+    fn check_agrees_with_from_packed() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (mut accepted, mut refused) = (0, 0);
+        for case in 0..4000 {
+            let model = (case % 3) as f64;
+            let d: [f64; 5] = std::array::from_fn(|_| if model == 0.0 { 0.0 } else { next() - 0.5 });
+            let mut p = packed(model, d);
+            // a random proper rotation: about z, then about x
+            let (a, b) = (next() * 6.3, next() * 6.3);
+            let rz = Matrix3::new(a.cos(), -a.sin(), 0.0, a.sin(), a.cos(), 0.0, 0.0, 0.0, 1.0);
+            let rx = Matrix3::new(1.0, 0.0, 0.0, 0.0, b.cos(), -b.sin(), 0.0, b.sin(), b.cos());
+            let r = rx * rz;
+            for row in 0..3 {
+                for col in 0..3 {
+                    p[5 + 3 * row + col] = r[(row, col)];
+                }
+            }
+            // corrupt one entry (model code and coefficients of model 0 excepted) in one of a
+            // few ways, or none
+            let at = [0, 1, 2, 3, 4, 5, 9, 13, 7, 14, 16, 18, 22, 23, 24][(next() * 15.0) as usize];
+            let at = if model == 0.0 && (18..23).contains(&at) { 0 } else { at };
+            let how = (next() * 7.0) as usize;
+            if at >= 23 {
+                p[at] = [0.0, 1.0, 2.0, 1_048_576.0, 1_048_577.0, 5e6, 640.0][how];
+            } else {
+                p[at] = match how {
+                    0 => f64::NAN,
+                    1 => f64::INFINITY,
+                    2 => 0.0,
+                    3 => p[at] * (1.0 + 1e-6 * next()),
+                    4 => p[at] + 1e-3 * (next() - 0.5),
+                    5 => -p[at],
+                    _ => p[at],
+                };
+            }
+            let cam = unchecked(&p);
+            match (Camera::from_packed("c", &p), cam.check("c")) {
+                (Ok(built), Ok(())) => {
+                    assert_eq!(built, cam, "{p:?}");
+                    accepted += 1;
+                }
+                (Err(a), Err(b)) => {
+                    assert_eq!(
+                        matches!(a, Error::NonFinite { .. }),
+                        matches!(b, Error::NonFinite { .. }),
+                        "{p:?}: {a:?} vs {b:?}"
+                    );
+                    assert!(matches!(b, Error::NonFinite { .. } | Error::Camera { .. }), "{b:?}");
+                    refused += 1;
+                }
+                (a, b) => panic!("{p:?}: from_packed {a:?}, check {b:?}"),
+            }
+        }
+        // both outcomes are exercised, often
+        assert!(
+            accepted > 1000 && refused > 1000,
+            "{accepted} accepted, {refused} refused"
+        );
     }
 }

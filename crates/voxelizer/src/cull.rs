@@ -15,7 +15,9 @@
 //!
 //! Both kernels run the instruction-set variant of the call's [`Exec`] (`DEEPFUSE_KERNEL`, see
 //! [`crate::exec`]) and poll its cancel flag between top-level blocks. The scratch
-//! tables (a byte per cropped matte pixel, a flag per 4^3 block) are allocated fallibly.
+//! tables of the multi-channel kernel (a byte per cropped matte pixel, a flag per 4^3 block)
+//! are allocated fallibly, kept per worker thread between calls, and shrunk once a worker's
+//! channels have long needed much less (`Scratch::trim`).
 //!
 //! # Why the rectangle is conservative
 //! A block's voxel centres lie in a box of voxel indices, on which the camera coordinates
@@ -1107,7 +1109,22 @@ fn mcv_exact<const M: u8, S: Source>(job: &McvJob<S>, out: &mut [u8], todo: &[bo
     }
 }
 
-/// Reusable scratch memory of one worker thread.
+/// A scratch table of more than this many bytes is kept only while the channels its worker
+/// computes need at least `1 /` [`SCRATCH_SLACK`] of it (see [`Scratch::trim`]).
+pub(crate) const SCRATCH_KEEP_BYTES: usize = 4 << 20;
+
+/// See [`SCRATCH_KEEP_BYTES`].
+pub(crate) const SCRATCH_SLACK: usize = 4;
+
+/// Channels per window of [`Scratch::trim`]: a table is shrunk only after this many channels of
+/// its worker in a row needed less than `1 /` [`SCRATCH_SLACK`] of it. Shrinking after a single
+/// smaller channel made a worker that alternates between cameras with large and small crops
+/// (4K mattes, one camera near the subject, the next far) allocate, and fault in, the large
+/// table again for every other channel: 3.6 times slower.
+pub(crate) const SCRATCH_WINDOW: usize = 64;
+
+/// Reusable scratch memory of one worker thread: kept between channels and calls, so that
+/// channels of similar sizes reuse it; bounded by [`Scratch::trim`].
 #[derive(Default)]
 struct Scratch {
     table: Vec<u8>,
@@ -1115,6 +1132,10 @@ struct Scratch {
     row: Vec<u8>,
     todo: Vec<bool>,
     jf: Vec<f64>,
+    /// The largest need of `table`, `row` and `todo` (elements) over the current window.
+    peak: [usize; 3],
+    /// Channels counted in the current window.
+    channels: usize,
 }
 
 thread_local! {
@@ -1138,6 +1159,43 @@ impl Scratch {
             self.jf = (0..r + LANES).map(|j| j as f64).collect();
         }
         Ok(())
+    }
+
+    /// After a channel that [`Scratch::prepare`] prepared with the same arguments: count it in
+    /// the window, and at the end of a window of [`SCRATCH_WINDOW`] channels shrink each table
+    /// that holds more than [`SCRATCH_KEEP_BYTES`] and more than [`SCRATCH_SLACK`] times the
+    /// largest need of the window's channels to that need, returning the rest to the
+    /// allocator. A worker thus keeps, per table, at most `max(4 MiB, 4 x` the largest need among
+    /// its last 128 channels`)` rather than the largest call's need for the life of the thread (the `jf` table, `8 (R + 8)` bytes, is not trimmed). The cost on the hot path is a
+    /// few comparisons per channel.
+    fn trim(&mut self, r: usize, crop: Crop, row: usize) {
+        fn shrink<T>(v: &mut Vec<T>, need: usize) {
+            let bytes = v.capacity().saturating_mul(size_of::<T>());
+            if bytes > SCRATCH_KEEP_BYTES && v.capacity() / SCRATCH_SLACK > need {
+                v.truncate(need);
+                v.shrink_to_fit();
+            }
+        }
+        let nb = r.div_ceil(LEAF);
+        let need = [Table::len_for(crop), row, nb.saturating_mul(nb).saturating_mul(nb)];
+        for (p, n) in self.peak.iter_mut().zip(need) {
+            *p = (*p).max(n);
+        }
+        self.channels += 1;
+        if self.channels < SCRATCH_WINDOW {
+            return;
+        }
+        let [table, row, todo] = std::mem::take(&mut self.peak);
+        self.channels = 0;
+        shrink(&mut self.table, table);
+        shrink(&mut self.row, row);
+        shrink(&mut self.todo, todo);
+    }
+
+    /// Bytes held by the trimmed tables (for the tests of [`Scratch::trim`]).
+    #[cfg(test)]
+    fn held_bytes(&self) -> usize {
+        self.table.capacity() + self.row.capacity() + self.todo.capacity()
     }
 }
 
@@ -1257,6 +1315,7 @@ pub(crate) fn mcv_channel<S: Source>(exec: &Exec, out: &mut [u8], src: &S, cam: 
             MODEL_RADIAL => mcv_channel_dispatch::<MODEL_RADIAL, S>(isa, ch),
             _ => mcv_channel_dispatch::<MODEL_NONE, S>(isa, ch),
         }
+        sc.trim(grid.resolution, crop, src.row_scratch());
         Ok(())
     })
 }
@@ -1837,5 +1896,104 @@ mod tests {
                 "pvh trial {trial}"
             );
         }
+    }
+
+    /// Bytes the trimmed tables of a crop `(0, 0, w, h)` and resolution `r` need.
+    fn need(r: usize, w: usize, h: usize) -> usize {
+        let nb = r.div_ceil(LEAF);
+        Table::len_for((0, 0, w, h)) + nb * nb * nb
+    }
+
+    #[test]
+    fn scratch_is_trimmed_after_a_window_of_smaller_channels_only() {
+        let (big, small) = ((0, 0, 3000, 2000), (0, 0, 64, 48));
+        let big_bytes = need(16, 3000, 2000);
+        assert!(
+            big_bytes > 4 * SCRATCH_KEEP_BYTES / 3,
+            "the big table is over the keep size"
+        );
+        let mut sc = Scratch::default();
+        let channel = |sc: &mut Scratch, crop: Crop| {
+            sc.prepare(16, crop, 0).unwrap();
+            sc.trim(16, crop, 0);
+        };
+        // alternating large and small needs (the 4K near / far cameras) never trim
+        for n in 0..4 * SCRATCH_WINDOW {
+            channel(&mut sc, if n % 2 == 0 { big } else { small });
+            assert!(sc.held_bytes() >= big_bytes, "channel {n}");
+        }
+        // nor does a large need once per window
+        for n in 0..4 * SCRATCH_WINDOW {
+            channel(&mut sc, if n % SCRATCH_WINDOW == 5 { big } else { small });
+            assert!(sc.held_bytes() >= big_bytes, "channel {n}");
+        }
+        // a whole window of small needs does: back to what they need
+        for _ in 0..2 * SCRATCH_WINDOW {
+            channel(&mut sc, small);
+        }
+        assert_eq!(sc.held_bytes(), need(16, 64, 48));
+        // below the keep size nothing is trimmed, however little is needed
+        let mid = (0, 0, 1500, 1000);
+        let mid_bytes = need(16, 1500, 1000);
+        assert!(mid_bytes < SCRATCH_KEEP_BYTES && mid_bytes > 64 * need(16, 64, 48));
+        channel(&mut sc, mid);
+        for _ in 0..2 * SCRATCH_WINDOW {
+            channel(&mut sc, small);
+        }
+        assert_eq!(sc.held_bytes(), mid_bytes);
+        // the leaf flags are trimmed like the table: R = 768 needs 192^3 bytes, 7 MiB
+        sc.prepare(768, small, 0).unwrap();
+        sc.trim(768, small, 0);
+        assert!(sc.held_bytes() >= 192 * 192 * 192);
+        for _ in 0..2 * SCRATCH_WINDOW {
+            channel(&mut sc, small);
+        }
+        // (and the 1.5 MB table of `mid`, under the keep size, stays)
+        assert_eq!(sc.held_bytes(), Table::len_for(mid) + 4 * 4 * 4);
+    }
+
+    /// End to end: the kernel's worker keeps the large table of a call with a 3000 x 2000 matte,
+    /// and gives it back after 2 windows of channels with a small one.
+    #[test]
+    fn a_worker_gives_back_a_large_table() {
+        let camera = |w: usize, h: usize, f: f64| {
+            // 3 m above the origin looking down; the grid fills the whole image for large `f`
+            let mut p = vec![f, f, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0, 0.0];
+            p.extend_from_slice(&[1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0]);
+            p.extend_from_slice(&[0.0, 0.0, 3000.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+            p.extend_from_slice(&[w as f64, h as f64]);
+            Camera::from_packed("cam", &p).unwrap()
+        };
+        let grid = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 200.0, 8.0]).unwrap();
+        let (big, small) = (camera(3000, 2000, 20000.0), camera(64, 48, 20.0));
+        let (bd, sd) = (vec![255u8; 3000 * 2000], vec![255u8; 64 * 48]);
+        fn m<'a>(data: &'a [u8], c: &Camera) -> Matte<'a> {
+            Matte {
+                data,
+                height: c.height,
+                width: c.width,
+                threshold: 1,
+            }
+        }
+        let held = || SCRATCH.with_borrow(|sc| sc.held_bytes());
+        // one worker, which also runs the closure: its thread-local scratch is the kernel's
+        let (after_big, after_small) = crate::pool::install(1, || {
+            let exec = Exec::from_env().unwrap();
+            let run = |mat: Matte, cam: &Camera| {
+                let g = std::slice::from_ref(&grid);
+                multi_channel_volume_batch_with(&[mat], std::slice::from_ref(cam), g, Method::Culled, &exec).unwrap()
+            };
+            // the grid's footprint covers the large image (and more: not every voxel is seen)
+            assert!(run(m(&bd, &big), &big).contains(&1));
+            let after_big = held();
+            for _ in 0..2 * SCRATCH_WINDOW {
+                // the 1.6 m grid 2.2 to 3.8 m away, f = 20 px: at most 15 px of the 64 x 48
+                assert!(run(m(&sd, &small), &small).iter().all(|&x| x == 1));
+            }
+            (after_big, held())
+        })
+        .unwrap();
+        assert!(after_big >= 3000 * 2001, "{after_big}");
+        assert!(after_small <= SCRATCH_KEEP_BYTES, "{after_small}");
     }
 }

@@ -19,11 +19,14 @@ pub enum Error {
         /// What is wrong with it ([`Error::detail`]).
         msg: String,
     },
-    /// A NaN or infinity where a finite number is required (packed cameras and grids,
-    /// quaternions, vectors, matrices, bone starts and directions; see [`check_finite`]).
+    /// A NaN or infinity where a finite number is required (packed cameras and grids, the
+    /// fields of a [`crate::camera::Camera`] written by hand (see
+    /// [`crate::camera::Camera::check`]), quaternions, vectors, matrices, bone starts and
+    /// directions; see [`check_finite`]).
     #[error("{arg}: holds a non-finite value at flat index {index}")]
     NonFinite {
-        /// Name of the argument (`"q"`, `"cameras[2]"`, `"grids[0]"`).
+        /// Name of the argument (`"q"`, `"cameras[2]"`, `"grids[0]"`; a camera's field,
+        /// `"cameras[2].fx"`, for a camera written by hand).
         arg: String,
         /// Row-major flat index of the first non-finite element in `arg`'s data (for a packed
         /// camera or grid, the position in its record).
@@ -40,9 +43,11 @@ pub enum Error {
         /// What is wrong (`"is a zero quaternion"`, the norm found).
         msg: String,
     },
-    /// An unusable camera (raised by [`crate::camera::Camera::from_packed`]): zero `fx` or
-    /// `fy`, an `R` that is not a proper rotation, an unknown distortion model code, an image
-    /// size that is not a positive integer.
+    /// An unusable camera (raised by [`crate::camera::Camera::from_packed`], and by
+    /// [`crate::camera::Camera::check`], which every kernel runs on each of its cameras): zero
+    /// `fx` or `fy`, an `R` that is not a proper rotation, an unknown distortion model code
+    /// (packed records), an image size that is not an integer in
+    /// `1..=`[`crate::camera::MAX_IMAGE_SIDE`].
     #[error("{arg}: {msg}")]
     Camera {
         /// Name of the camera (`"cameras[2]"`).

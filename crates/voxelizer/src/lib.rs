@@ -11,6 +11,16 @@
 //! * [`alloc`]: fallible allocation of output buffers (an error, not an abort).
 //!
 //! The crate has no Python dependency; the bindings live in `python` behind the `python` feature.
+//!
+//! # Threads and fork
+//!
+//! The parallel functions (the kernels of [`volumes`] and [`bones`], [`quat::multiply`],
+//! [`quat::rotate`]) run on the rayon pool they are called from: rayon's global pool, unless the
+//! call is made inside [`pool::install`] or [`pool::Lease::install`], as the Python bindings
+//! make every call. The global pool starts once per process and is not fork-safe: in a child
+//! forked after it started its worker threads do not exist, and a parallel call there never
+//! returns. A program that forks and computes in the child should call through
+//! [`pool::install`], whose pools belong to one process id.
 
 #![warn(missing_docs)]
 

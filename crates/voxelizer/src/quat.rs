@@ -93,7 +93,9 @@ pub fn matrix(q: Q) -> [f64; 9] {
     ]
 }
 
-/// Element-wise Hamilton product of two `(n, 4)` arrays.
+/// Element-wise Hamilton product of two `(n, 4)` arrays. Parallel on the current rayon pool:
+/// rayon's global one unless called inside [`crate::pool::install`] (see
+/// [the crate documentation](crate#threads-and-fork) on `fork()`).
 pub fn multiply(a: &[f64], b: &[f64]) -> Result<Vec<f64>> {
     let n = validate("a", a, false)?;
     let m = validate("b", b, false)?;
@@ -133,7 +135,8 @@ fn unit(q: Q) -> [f64; 4] {
     s.map(|c| c / n)
 }
 
-/// Rotate `(n, 3)` vectors by `(n, 4)` unit quaternions.
+/// Rotate `(n, 3)` vectors by `(n, 4)` unit quaternions. Parallel on the current rayon pool,
+/// as [`multiply`].
 pub fn rotate(q: &[f64], v: &[f64]) -> Result<Vec<f64>> {
     let n = validate("q", q, true)?;
     let m = rows_of("v", v, 3)?;

@@ -150,6 +150,14 @@ fn check_matte(arg: &str, len: usize, h: usize, w: usize, cam: &Camera, ci: usiz
     Ok(())
 }
 
+/// Check every camera of a call ([`Camera::check`]), camera `ci` named `cameras[ci]`.
+fn check_cameras(cameras: &[Camera]) -> Result<()> {
+    for (ci, c) in cameras.iter().enumerate() {
+        c.check(&format!("cameras[{ci}]"))?;
+    }
+    Ok(())
+}
+
 /// One slice of work: the `i`-th `R x R` slice of one camera's channel.
 #[derive(Clone, Copy)]
 struct SliceJob<'a> {
@@ -352,6 +360,14 @@ pub enum Method {
 /// the result is `(n, K, R, R, R)` row-major. All grids must share one resolution. Runs the
 /// kernel variant `DEEPFUSE_KERNEL` selects (see [`crate::exec`]) with the default
 /// [`Method`] (culled).
+///
+/// Every camera is checked first ([`Camera::check`]; an invalid one is an error naming
+/// `cameras[c]` or its field), then every grid and matte. Parallel on the current rayon pool:
+/// rayon's global one unless called inside [`crate::pool::install`] (see
+/// [the crate documentation](crate#threads-and-fork) on `fork()`). The culled kernel keeps
+/// scratch tables per worker thread between calls (a byte per pixel of a matte's crop, one per
+/// 4^3 voxels); a table above 4 MiB is shrunk once 64 channels in a row on its worker needed
+/// under a quarter of it.
 pub fn multi_channel_volume_batch(mattes: &[Matte], cameras: &[Camera], grids: &[Grid]) -> Result<Vec<u8>> {
     multi_channel_volume_batch_with(mattes, cameras, grids, Method::default(), &Exec::from_env()?)
 }
@@ -383,7 +399,8 @@ fn batch_resolution(arg: &str, what: &str, count: usize, k: usize, grids: &[Grid
 }
 
 /// [`multi_channel_volume_batch`] with an explicit kernel (`method`), kernel variant and cancel
-/// flag (both methods run `exec`'s variant and stop once its flag is set).
+/// flag (both methods run `exec`'s variant and stop once its flag is set). Checks, thread pool
+/// and scratch memory as for [`multi_channel_volume_batch`].
 pub fn multi_channel_volume_batch_with(
     mattes: &[Matte],
     cameras: &[Camera],
@@ -391,6 +408,7 @@ pub fn multi_channel_volume_batch_with(
     method: Method,
     exec: &Exec,
 ) -> Result<Vec<u8>> {
+    check_cameras(cameras)?;
     let k = cameras.len();
     let n = grids.len();
     let Some(r) = batch_resolution("mattes", "mattes", mattes.len(), k, grids)? else {
@@ -436,13 +454,15 @@ pub fn multi_channel_volume_batch_with(
 /// Multi-channel volumes of `n = grids.len()` frames from bit-packed mattes (`packed` frame-major,
 /// `n * K` of them), with the culled kernel, `exec`'s kernel variant and cancel flag. The result,
 /// `(n, K, R, R, R)` row-major, is bit-identical to [`multi_channel_volume_batch_with`] (either
-/// method) on the unpacked mattes: a voxel whose pixel lies outside a crop is 0.
+/// method) on the unpacked mattes: a voxel whose pixel lies outside a crop is 0. Checks
+/// (cameras first), thread pool and scratch memory as for [`multi_channel_volume_batch`].
 pub fn multi_channel_volume_packed_batch_with(
     packed: &[PackedMatte],
     cameras: &[Camera],
     grids: &[Grid],
     exec: &Exec,
 ) -> Result<Vec<u8>> {
+    check_cameras(cameras)?;
     let k = cameras.len();
     let n = grids.len();
     let Some(r) = batch_resolution("packed", "packed mattes", packed.len(), k, grids)? else {
@@ -498,13 +518,18 @@ isa_variants!(
 /// Probabilistic visual hull: per voxel the product over cameras of the foreground probability
 /// at the voxel's pixel (0 where a camera does not see the voxel). Result `(R, R, R)`.
 /// Runs the kernel variant `DEEPFUSE_KERNEL` selects with the default [`Method`] (culled).
+///
+/// Every camera is checked first ([`Camera::check`]). Parallel on the current rayon pool:
+/// rayon's global one unless called inside [`crate::pool::install`] (see
+/// [the crate documentation](crate#threads-and-fork) on `fork()`).
 pub fn probabilistic_visual_hull(mattes: &[ProbMatte], cameras: &[Camera], grid: &Grid) -> Result<Vec<f32>> {
     probabilistic_visual_hull_with(mattes, cameras, grid, Method::default(), &Exec::from_env()?)
 }
 
 /// [`probabilistic_visual_hull`] with an explicit kernel (`method`), kernel variant and cancel
 /// flag. The culled kernel is exact for values in `[+0.0, 1.0]`; mattes holding anything else
-/// (the Python layer rejects them) take the plain one.
+/// (the Python layer rejects them) take the plain one. Checks and thread pool as for
+/// [`probabilistic_visual_hull`].
 pub fn probabilistic_visual_hull_with(
     mattes: &[ProbMatte],
     cameras: &[Camera],
@@ -512,6 +537,7 @@ pub fn probabilistic_visual_hull_with(
     method: Method,
     exec: &Exec,
 ) -> Result<Vec<f32>> {
+    check_cameras(cameras)?;
     if mattes.len() != cameras.len() {
         return Err(Error::shape(
             "mattes",
@@ -547,8 +573,12 @@ pub fn probabilistic_visual_hull_with(
     Ok(out)
 }
 
-/// Pixel coordinates `(u, v)` of world points `(n, 3)`; NaN for points behind the camera.
+/// Pixel coordinates `(u, v)` of world points `(n, 3)` (mm); NaN for points behind the
+/// camera. The camera is checked first ([`Camera::check`], named `"camera"`). Parallel on the
+/// current rayon pool: rayon's global one unless called inside [`crate::pool::install`] (see
+/// [the crate documentation](crate#threads-and-fork) on `fork()`).
 pub fn project_points(camera: &Camera, points: &[f64]) -> Result<Vec<f64>> {
+    camera.check("camera")?;
     let n = crate::error::rows_of("points", points, 3)?;
     let mut out = try_zeroed(&format!("projections of {n} points"), 2 * n)?;
     out.par_chunks_mut(2).zip(points.par_chunks(3)).for_each(|(o, p)| {
