@@ -10,6 +10,9 @@
   ``voxeliser`` that is no name (or ``"torch"`` with cameras of several image sizes).
 * One frame returns its grid centre as ``"center"`` (3,), a batch as ``"centers"`` (N, 3): the
   hull centres of :class:`~deepfuse.centering.HullCenterer` on the same mattes.
+* Each frame's matte values are checked and thresholded once per call (a spy counts the checks),
+  for the hull and the volume alike, which are those of the public hull and voxeliser on the
+  mattes as passed, bit for bit, with the voxeliser's errors.
 * ``deepfuse export W --onnx out.txt`` is a usage error (exit 2) before any work.
 
 Expected messages are written out by hand; cameras come from tests/reference.py.
@@ -260,6 +263,177 @@ def test_one_frame_center_and_batch_centers_are_the_same_grid_centres(weights, c
     np.testing.assert_array_equal(est.predict_batch(frames, qs, fixed)["centers"], fixed)
     tracked = df.Estimator(weights, cams, center="previous", device="cpu").predict_batch(frames, qs)
     np.testing.assert_array_equal(tracked["centers"][1:], tracked["stage2"][:-1, skeleton.TC_ROOT])
+
+
+# ------------------------------------------------------------------------------------------------
+# Each frame's matte values read once: the hull and the volume share them
+# ------------------------------------------------------------------------------------------------
+
+KINDS = ["float32", "float64", "float16", "int64", "uint8", "bool", "list", "tensor"]
+
+
+def _soft_mattes(kind: str, seed: int = 0):
+    """One frame of (8, H, W) mattes of ``kind`` (a dtype, ``list``: 8 float32 arrays, ``tensor``: a
+    float32 torch tensor) on [0, 1]: a box of values in [0.5, 1] with 0.5 itself, speckles just
+    under 0.5 about it (foreground iff compared with >= 0.5 exactly) and background below."""
+    rng = np.random.default_rng(seed)
+    m = rng.uniform(0.0, 0.4, (8, H, W))
+    m[:, 10 + seed : 58, 40 : 80 + seed] = rng.uniform(0.5, 1.0, (8, 48 - seed, 40 + seed))
+    m[:, 20:50:3, 45:75:3] = 0.5
+    m[:, 5:63:4, 30:90:4] = np.nextafter(np.float16(0.5), np.float16(0))  # just under, in every precision
+    if kind in ("uint8", "int64", "bool"):
+        m = m >= 0.5
+        return (m * (255 if kind == "uint8" else 1)).astype(kind)
+    f = m.astype(np.float32 if kind in ("list", "tensor") else kind)
+    return list(f) if kind == "list" else torch.from_numpy(f) if kind == "tensor" else f
+
+
+def _host(m) -> np.ndarray:
+    return m.numpy() if isinstance(m, torch.Tensor) else np.asarray(m)
+
+
+class _Spy:
+    """Records the matte value checks and thresholdings (name, shape) the Estimator's call makes,
+    wherever they are called from (the hull, the voxeliser or the single read of the frame)."""
+
+    def __init__(self, monkeypatch):
+        import deepfuse.centering
+        import deepfuse.packed
+        import deepfuse.volumes
+
+        self.checks: list[tuple[str, tuple]] = []
+        self.thresholds: list[tuple[str, tuple]] = []
+        for fn, log in (("check_unit_matte", self.checks), ("check_mask_values", self.checks),
+                        ("foreground", self.thresholds)):  # fmt: skip
+            spy = self._spy(getattr(deepfuse.packed, fn), log)
+            for mod in (deepfuse.packed, deepfuse.centering, deepfuse.volumes):
+                if hasattr(mod, fn):
+                    monkeypatch.setattr(mod, fn, spy)
+
+    @staticmethod
+    def _spy(orig, log):
+        def spy(a, *args):
+            log.append((args[-1], a.shape))
+            return orig(a, *args)
+
+        return spy
+
+    def clear(self) -> None:
+        self.checks.clear()
+        self.thresholds.clear()
+
+
+@pytest.mark.parametrize("step", ["auto", 2])  # the hull on the mattes themselves (step 1 here) or decimated
+@pytest.mark.parametrize("kind", KINDS)
+def test_each_frames_matte_values_are_checked_and_thresholded_once(weights, cams, monkeypatch, kind, step):
+    from deepfuse.centering import HullCenterer
+
+    est = df.Estimator(weights, cams, center="hull", device="cpu", voxeliser="rust")
+    est.tracker.centerer = hull = HullCenterer(cams, threshold=SPEC.threshold, matte_step=step)
+    spy = _Spy(monkeypatch)
+    steps = []  # the hull's decimations: once per frame and pass resolution, not once per refine pass
+    decimate = HullCenterer._decimate
+    monkeypatch.setattr(HullCenterer, "_decimate", lambda self, frame, s: steps.append(s) or decimate(self, frame, s))
+    m = _soft_mattes(kind)
+    est(m, Q)
+    once = 0 if kind in ("uint8", "bool") else 1  # uint8 and bool hold no bad value, and the kernel thresholds uint8
+    assert spy.checks == [(f"mattes[{c}]", (H, W)) for c in range(8)] * once
+    assert spy.thresholds == spy.checks
+    assert hull.refine_iterations == 2 and steps == list(hull.steps)
+    spy.clear()
+    steps.clear()
+    est.predict_batch([m, _soft_mattes(kind, 3)], np.stack([Q, Q]))
+    assert spy.checks == [(f"mattes[{t}][{c}]", (H, W)) for t in range(2) for c in range(8)] * once
+    assert spy.thresholds == spy.checks
+    assert steps == [hull.steps[0]] * 2 + [hull.steps[1]] * 2
+    spy.clear()
+    tracked = df.Estimator(weights, cams, center="previous", device="cpu", voxeliser="rust")
+    tracked.predict_batch([m, m], np.stack([Q, Q]))  # the hull for frame 0 only
+    assert spy.checks == [(f"mattes[{t}][{c}]", (H, W)) for t in range(2) for c in range(8)] * once
+
+
+def _fed_samples(monkeypatch) -> list:
+    """The samples (with their volumes) the Estimator hands to the network, call by call."""
+    import deepfuse.inference as inf
+
+    fed: list = []
+    orig = inf.predict_world
+
+    def spy(loaded, samples, **kw):
+        fed.append(list(samples))
+        return orig(loaded, samples, **kw)
+
+    monkeypatch.setattr(inf, "predict_world", spy)
+    return fed
+
+
+@pytest.mark.parametrize("step", ["auto", 2])
+@pytest.mark.parametrize("kind", KINDS)
+def test_the_estimator_gives_the_hull_centre_and_volume_of_the_mattes_passed(weights, cams, monkeypatch, kind, step):
+    """Against the public hull and voxeliser on the mattes as passed (which read them themselves),
+    and the torch voxeliser's Estimator (the mattes as passed, on the device path)."""
+    from deepfuse.centering import HullCenterer
+
+    hull = HullCenterer(cams, threshold=SPEC.threshold, matte_step=step)
+    ests = {v: df.Estimator(weights, cams, center="hull", device="cpu", voxeliser=v) for v in ("rust", "torch")}
+    for e in ests.values():
+        e.tracker.centerer = HullCenterer(cams, threshold=SPEC.threshold, matte_step=step)
+    frames = [_soft_mattes(kind, s) for s in (0, 3)]
+    fed = _fed_samples(monkeypatch)
+    one = ests["rust"](frames[0], Q)
+    batch = ests["rust"].predict_batch(frames, np.stack([Q, Q]))
+    samples = fed[0] + fed[1]
+    for s, m, c in zip(samples, [frames[0], *frames], [one["center"], *batch["centers"]]):
+        ref = hull(_host(m)).center
+        np.testing.assert_array_equal(c, ref)
+        np.testing.assert_array_equal(s.center, ref)
+        want = df.multi_channel_volume(_host(m), cams, SPEC.grid(ref, s.yaw), SPEC.threshold)
+        assert want.any() and not want.all()
+        np.testing.assert_array_equal(s.mcv, want)
+    if kind == "float16":
+        return  # the torch voxeliser takes no float16 on the CPU
+    other = ests["torch"](frames[0], Q)
+    for k in ("center", "stage1", "stage2", "confidence"):
+        np.testing.assert_array_equal(one[k], other[k])
+    np.testing.assert_array_equal(batch["stage2"], ests["torch"].predict_batch(frames, np.stack([Q, Q]))["stage2"])
+
+
+def test_a_hull_of_another_threshold_carves_the_mattes_as_passed(weights, cams, monkeypatch):
+    """A centerer swapped in with its own threshold sees the values, not the spec's foreground."""
+    from deepfuse.centering import HullCenterer
+
+    m = _mattes().astype(np.float32) / 255
+    m[:, 10:30, 5:30] = 0.4  # foreground at 0.3 only: it moves the hull's centre
+    low = HullCenterer(cams, threshold=0.3)
+    assert not np.array_equal(low(m).center, HullCenterer(cams, threshold=SPEC.threshold)(m).center)
+    est = df.Estimator(weights, cams, center="hull", device="cpu", voxeliser="rust")
+    est.tracker.centerer = low
+    fed = _fed_samples(monkeypatch)
+    c = est(m, Q)["center"]
+    np.testing.assert_array_equal(c, low(m).center)
+    np.testing.assert_array_equal(fed[0][0].mcv, df.multi_channel_volume(m, cams, SPEC.grid(c, 0.0), SPEC.threshold))
+
+
+@pytest.mark.parametrize("center", ["hull", "previous"])
+def test_bad_matte_values_are_the_voxelisers_errors_naming_the_matte(weights, cams, center):
+    """The messages of the public voxeliser on the same matte (``mattes[c]``, ``mattes[t][c]``)."""
+    est = df.Estimator(weights, cams, center=center, device="cpu", voxeliser="rust")
+    good = _soft_mattes("float32")
+    est(good, Q)  # "previous" tracks from here: no hull for the frames below
+    grid = SPEC.grid((0.0, 0.0, 900.0), 0.0)
+    nan, big, mask, cplx = good.copy(), good.copy(), _soft_mattes("int64"), good.astype(np.complex64)
+    nan[3, 7, 9], big[5, 1, 2], mask[1, 0, 0] = np.nan, 1.5, 2
+    for bad, error in ((nan, df.NonFiniteError), (big, ArgumentError), (mask, ArgumentError), (cplx, df.DTypeError)):
+        with pytest.raises(error) as want:
+            df.multi_channel_volume(bad, cams, grid)
+        with pytest.raises(error) as got:
+            est(bad, Q)
+        assert str(got.value) == str(want.value) and str(got.value).startswith("mattes[")
+        with pytest.raises(error) as want:
+            df.multi_channel_volume_batch([good, bad], cams, grid)
+        with pytest.raises(error) as got:
+            est.predict_batch([good, bad], np.stack([Q, Q]))
+        assert str(got.value) == str(want.value) and str(got.value).startswith("mattes[1][")
 
 
 # ------------------------------------------------------------------------------------------------

@@ -561,11 +561,13 @@ class HullCenterer:
         *,
         reject_full: bool = False,
         names: Sequence[str] | None = None,
+        decimated: bool = False,
     ) -> list[tuple[np.ndarray, int, bool]]:
         """Hull centroid (3,) world mm, voxel count (0: empty) and whether the hull filled every
         voxel that can be occupied, per frame. ``reject_full``: such a hull counts as empty.
-        ``names``: what errors call each frame (None: ``mattes[f]``)."""
-        frames = [self._decimate(m, step) for m in mattes]
+        ``names``: what errors call each frame (None: ``mattes[f]``). ``decimated``: the frames
+        are already decimated to ``step`` (:meth:`_decimate`; else they are here)."""
+        frames = list(mattes) if decimated else [self._decimate(m, step) for m in mattes]
         fg = mcv_batch_named(
             frames, self._cameras_at(step), list(grids), self.threshold, names, num_threads=self.num_threads
         )
@@ -656,6 +658,7 @@ class HullCenterer:
         counts = [k for _, k, _ in first]
         refined = [False] * n
         todo = [f for f in range(n) if counts[f] > 0] if self.refine else []
+        small = [self._decimate(frames[f], self.steps[1]) for f in todo]  # once for every refine pass
         for _ in range(self.refine_iterations):
             if not todo:
                 break
@@ -665,7 +668,7 @@ class HullCenterer:
                 assert centre is not None  # todo holds the frames with a hull (k > 0), which have a centre
                 grids.append(VoxelGrid(tuple(centre), 0.0, self.refine_resolution, self.refine_voxel_size))
             req = self._required(grids, self.steps[1])
-            fine = self._carve([frames[f] for f in todo], grids, req, self.steps[1], names=[names[f] for f in todo])
+            fine = self._carve(small, grids, req, self.steps[1], names=[names[f] for f in todo], decimated=True)
             for f, (fc, k, _) in zip(todo, fine):
                 if k > 0:
                     centres[f], counts[f], refined[f] = fc, k, True

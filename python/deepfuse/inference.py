@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from ._argnames import argument_name
-from ._validate import as_float_array, check_finite, is_bool, short_repr, unit_bone_quats
+from ._validate import as_float_array, check_finite, check_threshold, is_bool, short_repr, unit_bone_quats
 from .errors import (
     ArgumentError,
     DTypeError,
@@ -766,7 +766,7 @@ class Estimator:
         frame t of a batch) before anything is made of it: :class:`DTypeError` for None, text or
         a value that is no array or sequence; :class:`ShapeError` for an array that is not
         (K, H, W), a count other than the K cameras, or a matte (``name[c]``) that is not 2-D or
-        not its camera's image size. Shapes only: the values are checked where they are used."""
+        not its camera's image size. Shapes only: the values are read once after it (:meth:`_checked_frame`)."""
         k = len(self.cameras)
         want = f"the {k} mattes of one frame (a ({k}, H, W) array or {k} (H, W) arrays)"
         if isinstance(mattes, (list, tuple)):
@@ -799,6 +799,30 @@ class Estimator:
             if s != (cam.height, cam.width):
                 raise ShapeError(f"{name}[{c}]: shape {s} (H, W) does not match camera {cam.name!r} image_size "
                                  f"{cam.image_size} (W, H)")  # fmt: skip
+
+    def _checked_frame(self, mattes: Any, name: str) -> Any:
+        """One frame's mattes, structure already checked (:meth:`_check_frame`), read once for the
+        hull and the volume alike: with the Rust voxeliser, host arrays whose values are checked
+        and thresholded here (:func:`deepfuse.volumes._binary_frame`: uint8 and bool as they
+        are, anything else its bool foreground), so that neither the hull nor the voxeliser reads
+        them again; the same centres and volumes, bit for bit, and the same errors naming
+        ``name[c]``. Else (the torch voxeliser, or ``"auto"`` before its choice) ``mattes`` as
+        passed: the voxeliser on the device reads its own copy."""
+        if self.voxeliser != "rust":
+            return mattes
+        from .centering import host_frame
+        from .volumes import _binary_frame
+
+        return _binary_frame(host_frame(mattes, name), name, self.cameras, check_threshold(self.spec.threshold))
+
+    def _hull_frame(self, mattes: Any, checked: Any) -> Any:
+        """What the tracker's hull carves: the ``checked`` frame when the hull is the one made here
+        (a :class:`~deepfuse.centering.HullCenterer` of the spec's threshold, for which the
+        thresholded frame is the same input), else the ``mattes`` as passed."""
+        from .centering import HullCenterer
+
+        hull = getattr(self.tracker, "centerer", None)
+        return checked if isinstance(hull, HullCenterer) and hull.threshold == self.spec.threshold else mattes
 
     def _samples(self, mattes: Sequence[Any], q: np.ndarray | None, centers: np.ndarray) -> list[Sample]:
         cams = tuple(self.cameras)
@@ -855,7 +879,10 @@ class Estimator:
             outs = [self._frame(m, None if q is None else q[t], f"mattes[{t}]") for t, m in enumerate(frames)]
             return {("centers" if k == "center" else k): np.stack([o[k] for o in outs]) for k in outs[0]}
         if centers is None:  # the errors below name frame t's mattes mattes[t], as the caller passed them
-            c = np.stack([r.center for r in self.tracker.centerer.batch(frames)])
+            checked = [self._checked_frame(m, f"mattes[{t}]") for t, m in enumerate(frames)]
+            hull = [self._hull_frame(m, k) for m, k in zip(frames, checked)]
+            c = np.stack([r.center for r in self.tracker.centerer.batch(hull)])
+            frames = checked
         return predict_world(self.loaded, self.volumes(self._samples(frames, q, c)), amp=self.amp,
                              num_threads=self.num_threads)  # fmt: skip
 
@@ -886,9 +913,10 @@ class Estimator:
         """:meth:`__call__` on one frame whose mattes the errors call ``name``."""
         self._check_frame(mattes, name)
         q = self._quats(bone_quats, None)
-        c = self.tracker.center(mattes, name=name)
+        checked = self._checked_frame(mattes, name)  # the values read once, for the hull and the volume
+        c = self.tracker.center(self._hull_frame(mattes, checked), name=name)
         q = None if q is None else q[None]
-        samples = self._volumes(self._samples([mattes], q, c[None]), [name])  # a batch of one frame, named as passed
+        samples = self._volumes(self._samples([checked], q, c[None]), [name])  # a batch of one frame, named as passed
         out = predict_world(self.loaded, samples, amp=self.amp, num_threads=self.num_threads)
         self.tracker.update(out["stage2"][0, TC_ROOT])
         res = {"stage1": out["stage1"][0], "stage2": out["stage2"][0], "center": out["centers"][0],

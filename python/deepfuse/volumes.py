@@ -97,6 +97,23 @@ def _binary_matte(m: Any, name: str, cam: Camera, threshold: float) -> tuple[np.
     return np.ascontiguousarray(foreground(a, threshold, name)).view(np.uint8), 1
 
 
+def _binary_frame(frame: Any, name: str, cams: Sequence[Camera], threshold: float) -> list[np.ndarray]:
+    """One frame's K mattes checked as the voxeliser checks them and made binary, once: what
+    the hull (:class:`~deepfuse.centering.HullCenterer`, same ``threshold``) and the voxeliser
+    then take without reading the values again. ``frame``: a (K, H, W) array or K mattes (host
+    arrays); ``threshold``: already checked. uint8 and bool mattes are kept as they are (the
+    kernel thresholds uint8; they hold no bad value), any other dtype becomes its (H, W) bool
+    foreground (:func:`~deepfuse.packed.foreground`, in camera order): volumes and hull
+    centres of the result are those of ``frame``, bit for bit. Errors are the voxeliser's,
+    naming ``name[c]`` (ShapeError, DTypeError, NonFiniteError, ArgumentError)."""
+    items = _frame_list(frame, name, len(cams))
+    out = []
+    for c, (m, cam) in enumerate(zip(items, cams)):
+        a = _matte_array(m, f"{name}[{c}]", cam)
+        out.append(a if a.dtype == np.uint8 or a.dtype == np.bool_ else foreground(a, threshold, f"{name}[{c}]"))
+    return out
+
+
 _METHODS = ("culled", "plain")
 
 
