@@ -263,3 +263,12 @@ def test_input_spec_grid_of_a_valid_centre():
     assert g.center == (1.0, 2.0, 3.0) and g.yaw == 0.5 and g.resolution == 32 and g.voxel_size == 70.0
     assert InputSpec().grid((1.5, -2.0, 900.0)).center == (1.5, -2.0, 900.0)
     assert InputSpec().grid([[1.5, -2.0, 900.0]]).center == (1.5, -2.0, 900.0)  # any shape of 3 values
+
+
+# --- InputSpec.grid: the centre as three floats ---------------------------------------------------
+
+
+def test_input_spec_grid_centre_is_three_floats():
+    grid = InputSpec(resolution=16, voxel_size=20.0).grid(np.array([[1], [2], [3]], np.int32), 0.5)
+    assert grid.center == (1.0, 2.0, 3.0) and all(type(v) is float for v in grid.center)
+    assert (grid.resolution, grid.voxel_size) == (16, 20.0)

@@ -25,6 +25,7 @@ import deepfuse.onnx_export as ox
 from deepfuse import calibrate as calib
 from deepfuse import confidence as cf
 from deepfuse.cli import main as cli_main
+from deepfuse.confidence import CALIBRATION_FORMAT, ConfidenceCalibration, collect_confidence
 from deepfuse.errors import (
     AllocationError,
     ArgumentError,
@@ -764,3 +765,24 @@ def _runner(graph):
     if graph[1] not in _RUNNERS:
         _RUNNERS[graph[1]] = ox.OnnxDeepFuse(graph[1], threads=1)
     return _RUNNERS[graph[1]]
+
+
+# --- calibration rows from a dict, collect_confidence's max_batches -------------------------------
+
+
+def test_calibration_rows_are_float_tuples_and_a_bad_row_is_named():
+    fmt = CALIBRATION_FORMAT
+    cal = ConfidenceCalibration.from_dict(
+        {"format": fmt, "knots": [[0.1, np.float32(0.5), 1]], "errors": [(50, 20.0, 5)]}
+    )
+    assert cal.knots == ((0.1, 0.5, 1.0),) and all(type(v) is float for v in cal.knots[0])
+    assert cal.errors == ((50.0, 20.0, 5.0),)
+    for bad in ([[0.1, 0.5], [0.2, None]], [[0.1, 0.5], "ab"], [[0.1, 0.5], 3]):
+        with pytest.raises(ArgumentError, match=r"^calibration: knots: joint 1: expected a sequence of numbers"):
+            ConfidenceCalibration.from_dict({"format": fmt, "knots": bad, "errors": [[1.0, 2.0], [1.0, 2.0]]})
+
+
+@pytest.mark.parametrize("bad", [-1, 2.5, "3", True])
+def test_collect_confidence_max_batches_is_checked_first(bad):
+    with pytest.raises(ArgumentError, match=r"^max_batches: expected None or an integer >= 0"):
+        collect_confidence(None, [], None, "cpu", max_batches=bad)

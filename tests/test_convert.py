@@ -23,9 +23,10 @@ import deepfuse as df
 from deepfuse import synth
 from deepfuse.centering import HullCenterer
 from deepfuse.data import convert as cv
+from deepfuse.data.convert import _parse_list
 from deepfuse.data.shards import MANIFEST_NAME, ShardDataset, shard_checksum
 from deepfuse.data.totalcapture import TotalCapture
-from deepfuse.errors import FormatError
+from deepfuse.errors import ArgumentError, FormatError
 from deepfuse.packed import unpack_matte
 
 REPO = Path(__file__).resolve().parents[1]
@@ -458,3 +459,16 @@ def test_the_cli_says_an_empty_selection_wrote_nothing(root, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "deepfuse convert: error: no sequence of" in err and "nothing was written" in err
     assert not out.exists()
+
+
+# --- the subject and sequence lists of a selection ------------------------------------------------
+
+
+def test_parse_list_subjects_and_names():
+    assert _parse_list(None, int) is None
+    assert _parse_list("S1, s2;3", int) == [1, 2, 3]
+    assert _parse_list(np.int64(4), int) == [4]
+    assert _parse_list(["s5", 6], int) == [5, 6]
+    assert _parse_list("Acting1,WALKING2,", str) == ["acting1", "walking2"]
+    with pytest.raises(ArgumentError, match="expected subject numbers like 1,2 or S1,S2, got 'x'"):
+        _parse_list("1,x", int)

@@ -27,7 +27,7 @@ import pytest
 from deepfuse import VoxelGrid, synth
 from deepfuse.data import convert as cv
 from deepfuse.data import doctor
-from deepfuse.data.mattes import ImageFolderMattes, find_matte_source
+from deepfuse.data.mattes import ImageFolderMattes, _check_numbering, find_matte_source
 from deepfuse.data.shards import MANIFEST_NAME, ShardDataset
 from deepfuse.data.totalcapture import TotalCapture, read_calibration
 from deepfuse.errors import ArgumentError, FormatError
@@ -425,3 +425,17 @@ def test_training_from_a_root_uses_the_scaled_matte_cameras(tc_root, tmp_path, c
         a, b = ref[i], got[i]
         np.testing.assert_allclose(b["center"], a["center"], atol=1e-6)
         assert np.array_equal(np.asarray(b["mcv"]), np.asarray(a["mcv"])) and np.asarray(a["mcv"]).any()
+
+
+# --- frame numbering of a matte image folder ------------------------------------------------------
+
+
+def test_numbering_check_names_the_missing_image(tmp_path: Path):
+    with pytest.raises(FormatError, match=r"lacks 2 numbered frame image\(s\).*frame number\(s\) 2, 4"):
+        _check_numbering(["img_001.png", "img_003.png", "img_005.png"], tmp_path)
+    with pytest.raises(FormatError, match="the same frame number 1"):
+        _check_numbering(["img_1.png", "img_01.png"], tmp_path)
+    # not one numbering pattern (a name without a number, two prefixes): not checked
+    assert _check_numbering(["img_001.png", "cover.png", "img_009.png"], tmp_path) is None
+    assert _check_numbering(["a_001.png", "b_009.png"], tmp_path) is None
+    assert _check_numbering(["img_007.png"], tmp_path) is None

@@ -20,6 +20,7 @@ import pytest
 from deepfuse import skeleton
 from deepfuse.data import doctor
 from deepfuse.data.totalcapture import Q_VICON_TO_CANON, VICON_TO_CANON, TotalCapture
+from deepfuse.geometry import Camera
 from reference import hamilton
 
 # Plain numpy quaternion helpers for building fixtures (w-first, Hamilton), independent of the library.
@@ -745,3 +746,57 @@ def test_h36m_sequence_names_on_the_command_line_match_as_convert_matches(h36m_e
 ])  # fmt: skip
 def test_reader_message_selection(message, pairs, kept):
     assert doctor._is_selected(message, pairs) is kept
+
+
+# --- the reprojection check on mattes of another size than the calibration ------------------------
+
+
+class _ForegroundMattes:
+    """A matte source of ``size`` (W, H) whose frames are all foreground."""
+
+    def __init__(self, size: tuple[int, int]) -> None:
+        self.size = size
+
+    def read(self, index: int) -> np.ndarray:
+        return np.full((self.size[1], self.size[0]), 255, np.uint8)
+
+
+class _Sequence:
+    """The parts of a TCSequence the reprojection check uses: one camera of 64 x 48 px per matte
+    size in ``sizes`` (the mattes of camera c have size ``sizes[c - 1]``)."""
+
+    def __init__(self, sizes: list[tuple[int, int]]) -> None:
+        k = [[50.0, 0.0, 31.5], [0.0, 50.0, 23.5], [0.0, 0.0, 1.0]]
+        self.cameras = [Camera(k, np.eye(3), [0.0, 0.0, 3000.0], image_size=(64, 48)) for _ in sizes]
+        self.root = Path("root")  # the doctor names files relative to it
+        self.paths = {f"cam{c}": self.root / f"cam{c}.mp4" for c in range(1, len(sizes) + 1)}
+        self.sources = {c: _ForegroundMattes(s) for c, s in enumerate(sizes, start=1)}
+        self.closed = False
+
+    def matte_source(self, camera: int) -> _ForegroundMattes:
+        return self.sources[camera]
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_reprojection_check_scales_cameras_to_their_mattes():
+    # cam1 as calibrated, cam2 half size (a uniform scale), cam3 squeezed (none), cam4 skipped
+    seq = _Sequence([(64, 48), (32, 24), (50, 48), (64, 48)])
+    rep = doctor.SequenceReport(1, "acting1")
+    joints = np.zeros((4, 21, 3))  # every joint on the optical axis: pixel (32, 24) of 64 x 48
+    doctor._check_reprojection(rep, seq, joints, 2, skip={4})
+    assert seq.closed
+    assert [(i.severity, i.code, i.stream) for i in rep.issues] == [
+        ("info", "matte_size", "cam2"),
+        ("error", "matte_size", "cam3"),
+    ]
+    assert rep.issues[0].message == "cam2: mattes are 32x24, calibration 64x48: using the scaled camera"
+    assert (
+        rep.issues[1].message == "cam3: mattes are 50x48 but the calibration says 64x48 (not a uniform scale): cam3.mp4"
+    )
+    per_cam = rep.metrics["reprojection"]
+    assert sorted(per_cam) == ["cam1", "cam2"]
+    for v in per_cam.values():
+        assert v == {"on_foreground": 1.0, "joints_in_image": 2 * 21, "frames": 2}
+    assert rep.metrics["reprojection_min"] == 1.0

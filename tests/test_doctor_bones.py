@@ -90,3 +90,30 @@ def test_a_loose_imu_shows_a_larger_residual(root):
     r0, r1 = rep0.metrics["bone_directions"]["bones"], rep1.metrics["bone_directions"]["bones"]
     assert r1["R_LowArm"]["residual_mean_deg"] > r0["R_LowArm"]["residual_mean_deg"] + 5
     assert r1["L_LowArm"]["residual_mean_deg"] == pytest.approx(r0["L_LowArm"]["residual_mean_deg"], abs=1e-9)
+
+
+# --- pooled_bone_directions over a chosen set of sequences ----------------------------------------
+
+
+def _bone_samples(seed: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    joints = rng.normal(scale=300.0, size=(n, 21, 3))
+    q = rng.normal(size=(n, 13, 4))
+    return joints, q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def test_pooled_bone_directions_concatenates_the_chosen_sequences():
+    a, b = doctor.SequenceReport(1, "acting1"), doctor.SequenceReport(2, "walking2")
+    a.bone_samples, b.bone_samples = _bone_samples(0, 5), _bone_samples(1, 3)
+    report = doctor.DoctorReport("root", sequences=[a, doctor.SequenceReport(3, "freestyle1"), b])
+
+    got = doctor.pooled_bone_directions(report)
+    want = skeleton.estimate_imu_bone_directions(
+        np.concatenate([a.bone_samples[0], b.bone_samples[0]]), np.concatenate([a.bone_samples[1], b.bone_samples[1]])
+    ).to_dict()
+    assert got == {**want, "sequences": ["S1 acting1", "S2 walking2"], "frame_step": doctor.BONE_SAMPLE_STEP}
+
+    only_b = doctor.pooled_bone_directions(report, [("2", "WALKING2")])
+    want_b = skeleton.estimate_imu_bone_directions(*b.bone_samples).to_dict()
+    assert only_b == {**want_b, "sequences": ["S2 walking2"], "frame_step": doctor.BONE_SAMPLE_STEP}
+    assert doctor.pooled_bone_directions(report, [(3, "freestyle1")]) is None

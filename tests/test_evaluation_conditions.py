@@ -17,7 +17,9 @@ import numpy as np
 import pytest
 
 from deepfuse.errors import ArgumentError
+from deepfuse.evaluation import Predictions
 from deepfuse.sample import Sample
+from micro import micro_samples
 
 N = 6  # frames: S1 walking2 0-2 and S4 walking2 0-2
 #: stage-2 noise (mm) per camera subset: the 4-camera subset is 10x worse, so a pooled figure
@@ -306,3 +308,18 @@ def test_evaluate_cli_prints_one_block_per_condition(monkeypatch, capsys):
         f"{N} frames x 2 conditions (hull, cameras all; hull, cameras odd) in 1.0 s; files in ev"
     )
     assert rep.conditions == list(conds) and rep.centre_modes == ["hull"] and rep.frames_per_centre == N
+
+
+# --- Predictions.add: a sample without ground truth -----------------------------------------------
+
+
+def test_predictions_add_refuses_a_sample_without_ground_truth_and_records_nothing():
+    s = micro_samples(2)
+    p = Predictions({"m": ("m_s1", "m_s2")})
+    preds = {"m_s2": np.zeros((2, 21, 3))}
+    p.add(preds, s, np.stack([x.center for x in s]), "hull", "all", "here")
+    np.testing.assert_array_equal(p.gt[0], np.stack([s[0].joints, s[1].joints]))
+    bad = [s[0], Sample(1, "walking2", 7, center=np.zeros(3))]
+    with pytest.raises(ArgumentError, match=r"Predictions.add: sample S1/walking2#7 has no ground-truth joints"):
+        p.add(preds, bad, np.zeros((2, 3)), "hull", "all", "here")
+    assert len(p.gt) == len(p.pred["m_s2"]) == 1 and len(p.meta["frame"]) == 2

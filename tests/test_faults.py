@@ -25,6 +25,7 @@ from pathlib import Path
 
 import pytest
 
+from deepfuse._atomic import is_disk_full
 from deepfuse.cli import main
 from deepfuse.data import convert as cv
 from deepfuse.data import shards as sh
@@ -425,3 +426,19 @@ def test_keyed_folder_keeps_a_run_of_the_same_settings_and_clears_another(tmp_pa
     (old / "model.safetensors").write_bytes(b"x")
     keyed_folder(old, "key-a")
     assert sorted(p.name for p in old.iterdir()) == ["settings_key.txt"]
+
+
+# --- a full disk behind a wrapped error: deepfuse._atomic.is_disk_full ----------------------------
+
+
+def test_is_disk_full_follows_the_cause_chain():
+    full = OSError(errno.ENOSPC, "No space left on device")
+    try:
+        try:
+            raise full
+        except OSError as exc:
+            raise RuntimeError("writing shard 3 failed") from exc
+    except RuntimeError as outer:
+        assert is_disk_full(outer)
+    assert not is_disk_full(RuntimeError("something else"))
+    assert is_disk_full(ValueError("File too large"))  # errno-less text match

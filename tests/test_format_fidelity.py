@@ -25,7 +25,7 @@ from deepfuse import skeleton
 from deepfuse.data import h36m
 from deepfuse.data import totalcapture as tc
 from deepfuse.data.mattes import MatMattes, find_matte_source
-from deepfuse.errors import DeepfuseError, FormatError
+from deepfuse.errors import ArgumentError, DeepfuseError, FormatError
 from deepfuse.geometry import Camera
 from reference import h36m_calibration_dir, hamilton, project
 
@@ -546,3 +546,17 @@ def test_errors_are_library_errors(tmp_path):
         tc.read_calibration(bad)
     assert isinstance(err.value, DeepfuseError) and isinstance(err.value, ValueError)
     assert "calibration.cal:2: camera 1 image bounds" in str(err.value)
+
+
+# --- calibration.cal carries no distortion: the writer refuses distorted cameras ------------------
+
+
+def test_write_calibration_refuses_distorted_cameras_with_an_argument_error(tmp_path):
+    from deepfuse.geometry import Camera
+    from deepfuse.synth.writers import write_calibration
+
+    k = np.array([[500.0, 0.0, 32.0], [0.0, 500.0, 24.0], [0.0, 0.0, 1.0]])
+    cam = Camera(k, np.eye(3), [0.0, 0.0, 3000.0], dist=(0.1,), dist_model="opencv", image_size=(64, 48), name="c1")
+    with pytest.raises(ArgumentError, match=r"^write_calibration: camera c1 must be distortion- and skew-free$"):
+        write_calibration(tmp_path / "calibration.cal", [cam])
+    assert not (tmp_path / "calibration.cal").exists()

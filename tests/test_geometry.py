@@ -11,6 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import deepfuse as df
+from deepfuse.geometry import Camera
 from reference import grid_centers, project, random_camera
 
 MODELS = ["none", "opencv", "h36m"]
@@ -160,3 +161,14 @@ def test_scaled_refuses_an_image_beyond_the_side_limit():
     for f in (MAX_IMAGE_SIDE / 1000, 2.2e307, 1e308):
         with pytest.raises(CameraError, match=re.escape(f"Camera(c1).scaled: factor {f} gives an image of ")):
             cam.scaled(f)
+
+
+# --- Camera distortion coefficients: array-like or None -------------------------------------------
+
+
+@pytest.mark.parametrize("dist", [None, np.array([0.1, -0.05]), [0.1, -0.05]])
+def test_camera_takes_array_like_or_none_distortion(dist):
+    cam = Camera(np.diag([500.0, 500.0, 1.0]), np.eye(3), [0.0, 0.0, 1000.0], dist,
+                 "opencv", (64, 48))  # fmt: skip
+    want = [0.0] * 5 if dist is None else [0.1, -0.05, 0.0, 0.0, 0.0]
+    assert cam.dist.tolist() == want

@@ -18,11 +18,13 @@ import torch
 import deepfuse as df
 from deepfuse import skeleton
 from deepfuse.data.torch_data import MemoryShards, ShardTorchDataset, collate
-from deepfuse.errors import FormatError, GridError
+from deepfuse.errors import ArgumentError, FormatError, GridError
 from deepfuse.inference import LoadedModel, autocast, model_input, predict_world
 from deepfuse.model import DeepFuse, DeepFuseConfig
 from deepfuse.sample import InputSpec, Sample
 from deepfuse.weights import load_weights, read_weights_info, save_weights
+from micro import CPU, MICRO, micro_samples
+from micro import SPEC as MICRO_SPEC
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(num_cameras=8, input_resolution=16, voxel_size=140.0, heatmap_resolution=8, stem_channels=8, stem_stride=1,
@@ -321,3 +323,35 @@ def test_estimator_names_a_frame_of_mattes_that_is_none_or_text(weights, bad):
     with pytest.raises(df.DTypeError, match=r"^mattes\[1\]: expected the 8 mattes of one frame"):
         est.predict_batch([frames[0], bad, frames[2]], q, centers)
     assert est(frames[0], q[0])["stage2"].shape == (21, 3)  # the estimator is still usable
+
+
+# --- model_input from micro samples ---------------------------------------------------------------
+
+
+def test_model_input_names_a_sample_without_a_centre():
+    s = micro_samples(2)
+    s[1] = s[1].replace(center=None)
+    with pytest.raises(ArgumentError, match=r"model_input: sample S1/walking2#1 has no grid center"):
+        model_input(s, MICRO_SPEC, DeepFuseConfig(**MICRO), CPU)
+
+
+def test_model_input_needs_bone_quats_on_every_sample_of_a_fusion_model_only():
+    s = micro_samples(2)
+    s[0] = s[0].replace(bone_quats=None)
+    with pytest.raises(ArgumentError, match="the fusion model needs bone_quats on every sample"):
+        model_input(s, MICRO_SPEC, DeepFuseConfig(**MICRO), CPU)
+    inp = model_input(s, MICRO_SPEC, DeepFuseConfig(**MICRO, vision_only=True), CPU)
+    assert inp.bone_dirs is None
+
+
+def test_model_input_stacks_device_volumes_and_targets_only_with_every_sample_s_joints():
+    s = micro_samples(3)
+    vols = [torch.from_numpy(x.mcv.copy()) for x in s]
+    t = [x.replace(mcv=v) for x, v in zip(s, vols)]
+    inp = model_input(t, MICRO_SPEC, DeepFuseConfig(**MICRO), CPU)
+    torch.testing.assert_close(inp.mcv, torch.stack(vols).float(), rtol=0, atol=0)
+    # yaw 0: grid-local = world - centre, in float32
+    want = np.stack([x.joints - x.center for x in s]).astype(np.float32)
+    np.testing.assert_allclose(inp.target.numpy(), want, rtol=0, atol=1e-3)
+    part = [s[0], s[1].replace(joints=None), s[2]]
+    assert model_input(part, MICRO_SPEC, DeepFuseConfig(**MICRO), CPU).target is None

@@ -13,9 +13,10 @@ from scipy.optimize import least_squares
 from scipy.spatial import procrustes as scipy_procrustes
 from scipy.spatial.transform import Rotation
 
+from deepfuse import metrics, skeleton
 from deepfuse import metrics as M
-from deepfuse import skeleton
-from deepfuse.errors import NonFiniteError, ShapeError
+from deepfuse.errors import ArgumentError, NonFiniteError, ShapeError
+from deepfuse.metrics import ResultRow, Results, procrustes_align
 
 
 def _poses(rng, n=5, j=21, spread=400.0):
@@ -540,3 +541,39 @@ def test_camera_subsets_on_the_same_frames():
     assert groups["all8"].value < groups["cams1-4"].value
     assert r.meta["camera_subsets"] == ["all8", "cams1-4"]
     assert list(ev.frame_meta()["frame"]) == [0, 3, 6, 9] * 2
+
+
+# --- procrustes_align's return forms, joint indices, Results lookups ------------------------------
+
+
+def test_procrustes_align_return_forms():
+    pred = np.array([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]])
+    gt = 2.0 * pred + np.array([10.0, 20.0, 30.0])  # scale 2, no rotation, a shift
+    aligned = procrustes_align(pred, gt)
+    assert isinstance(aligned, np.ndarray) and aligned.shape == (1, 3, 3)
+    np.testing.assert_allclose(aligned, gt, atol=1e-12)
+    al, s, rot, t = procrustes_align(pred, gt, return_transform=True)
+    np.testing.assert_allclose(al, gt, atol=1e-12)
+    np.testing.assert_allclose(s, [2.0], atol=1e-12)
+    np.testing.assert_allclose(rot, np.eye(3)[None], atol=1e-12)
+    np.testing.assert_allclose(t, [[10.0, 20.0, 30.0]], atol=1e-12)
+
+
+def test_joint_indices_are_ints_and_the_first_bad_one_is_named():
+    assert metrics._indices([1, 2.0, np.int64(3)], "js") == (1, 2, 3)
+    assert all(type(i) is int for i in metrics._indices([np.int32(4), 5.0], "js"))
+    with pytest.raises(ArgumentError, match=r"^js: indices\[1\]: expected an integer joint index, got 2.5$"):
+        metrics._indices([0, 2.5, "x"], "js")
+
+
+def test_results_lookup_index_is_no_argument_nor_in_repr():
+    rows = (ResultRow("s2", "tc21", "mpjpe", "overall", "all", 12.5, 3),)
+    res = Results(rows, {"a": 1})
+    assert res.get("s2") is rows[0] and res.value("s2") == 12.5
+    assert res.get("s2", "tc16") is None
+    assert Results(()).get("s2") is None  # no rows: no joint set to default to
+    assert "_index" not in repr(res)
+    with pytest.raises(TypeError):
+        Results(rows, {}, {})  # _index is not an argument
+    again = Results.from_dict(res.to_dict())
+    assert again == res and again.get("s2") == rows[0]

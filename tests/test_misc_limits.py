@@ -787,3 +787,19 @@ def test_junk_raises_only_deepfuse_errors(small_cams, data):
         call(x)
     except DeepfuseError:
         pass
+
+
+# --- h36m_protocols: the shards of evaluate_protocols ---------------------------------------------
+
+
+def test_evaluate_protocols_rejects_shards_that_are_no_path_before_the_model_load():
+    from deepfuse.h36m_protocols import evaluate_protocols
+
+    # the weights do not exist: reaching the model load would be a FileNotFoundError
+    with pytest.raises(DTypeError, match=r"^shards: expected a folder path \(str or os.PathLike\), got bytes$") as ei:
+        evaluate_protocols("no-such-weights.safetensors", b"shards")
+    assert isinstance(ei.value, TypeError)
+    with pytest.raises(DTypeError, match=r"^shards\[1\]: expected a folder path \(str or os.PathLike\), got NoneType"):
+        evaluate_protocols("no-such-weights.safetensors", ["a", None])
+    with pytest.raises(FileNotFoundError):  # valid shard paths still get to the model load
+        evaluate_protocols("no-such-weights.safetensors", ["a", "b"])

@@ -16,8 +16,9 @@ import torch
 import torch.nn.functional as F
 
 from deepfuse.errors import ArgumentError, DeepfuseError, DTypeError, FormatError, MissingInputError, ShapeError
-from deepfuse.model import DeepFuse, DeepFuseConfig
-from deepfuse.onnx_export import OnnxDeepFuse, OnnxExportError, export_onnx
+from deepfuse.model import DeepFuse, DeepFuseConfig, FCHead
+from deepfuse.onnx_export import OnnxDeepFuse, OnnxExportError, _PooledLinearHead, export_onnx
+from micro import MICRO
 
 TINY = dict(num_cameras=2, channels=8, stem_channels=4, channel_increase=4, depth=1)
 
@@ -291,3 +292,21 @@ def test_export_to_a_folder_is_refused_before_any_work(tmp_path, capsys, monkeyp
     assert err.strip().splitlines()[-1] == f"deepfuse export: error: --onnx: {folder} is a folder, not a file", err
     assert ".tmp-" not in err and "Traceback" not in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f", "o1"] and list(folder.iterdir()) == []
+
+
+# --- the exportable fc head: a fixed pooling window -----------------------------------------------
+
+
+def test_pooled_linear_head_is_the_fc_head_with_a_fixed_window():
+    cfg = DeepFuseConfig(**{**MICRO, "head": "fc", "fc_pool": 2})
+    torch.manual_seed(0)
+    head = FCHead(cfg).eval()
+    pooled = _PooledLinearHead(head, cfg.heatmap_resolution)
+    assert isinstance(pooled, FCHead) and pooled.linear is head.linear
+    assert [k for k, _ in pooled.named_parameters()] == ["linear.weight", "linear.bias"]
+    h = torch.randn(3, cfg.num_joints, 4, 4, 4)
+    # reference: the mean of each 2^3 block, by hand, through the same linear layer
+    blocks = h.reshape(3, cfg.num_joints, 2, 2, 2, 2, 2, 2).mean(dim=(3, 5, 7)).flatten(1)
+    want = F.linear(blocks, head.linear.weight, head.linear.bias).reshape(-1, cfg.num_joints, 3) * head.scale
+    torch.testing.assert_close(pooled(h), want, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(pooled(h), head(h), rtol=1e-5, atol=1e-4)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import zipfile
 
 import c3d
 import ezc3d
@@ -194,3 +195,24 @@ def test_bad_arguments_of_the_writers(tmp_path):
     (tmp_path / "bad.csv").write_text("time,a\n1,2\n")
     with pytest.raises(DeepfuseError, match="bad.csv"):
         outputs.read_csv(tmp_path / "bad.csv")
+
+
+# --- npz: the optional expected-error entry -------------------------------------------------------
+
+
+def test_write_npz_optional_expected_error_entry(tmp_path):
+    from deepfuse.outputs import PoseTrack, write_npz
+
+    joints = np.arange(2 * 3 * 3, dtype=np.float64).reshape(2, 3, 3)
+    base = dict(names=("a", "b", "c"), frames=np.array([0, 1]), joints=joints,
+                centers=np.zeros((2, 3)), confidence=np.ones((2, 3)))  # fmt: skip
+    plain, with_err = PoseTrack(**base), PoseTrack(**base, expected_error=np.full((2, 3), 7.0))
+    for track, keys in ((plain, []), (with_err, ["expected_error_mm"])):
+        p = write_npz(tmp_path / f"t{len(keys)}.npz", track)
+        with zipfile.ZipFile(p) as z:
+            names = [n.removesuffix(".npy") for n in z.namelist()]
+        assert names == ["names", "frames", "joints", "centers", "confidence", *keys]
+        with np.load(p) as f:
+            np.testing.assert_array_equal(f["joints"], joints)
+            if keys:
+                np.testing.assert_array_equal(f["expected_error_mm"], np.full((2, 3), 7.0))

@@ -298,3 +298,25 @@ def test_h36m_sizes_change_only_known_settings():
     assert base.max_steps == 6 and base.key("synth") != s.key("synth")  # a copy; the sizes enter the key
     with pytest.raises(ArgumentError, match="max_step"):
         base.replace(max_step=3)
+
+
+# --- report rows: a row that reads nothing, the Human3.6M rows without data -----------------------
+
+
+def test_register_row_refuses_a_row_with_neither_an_arm_nor_a_run(monkeypatch):
+    monkeypatch.setattr(R, "ROWS", list(R.ROWS))
+    n = len(R.ROWS)
+    with pytest.raises(ArgumentError, match="register_row: row 'extra' needs an arm"):
+        R.register_row(R.Row("Extra", "extra", "a row that reads nothing"))
+    assert len(R.ROWS) == n
+    R.register_row(R.Row("Extra", "extra", "status row", run=lambda ctx: {"status": "skipped"}))
+    R.register_row(R.Row("Extra", "extra_arm", "arm row", "vision"))
+    assert [r.key for r in R.ROWS[n:]] == ["extra", "extra_arm"]
+    row = R._aggregate(R.ROWS[n], {}, {})
+    assert row["status"] == "skipped" and row["key"] == "extra"
+
+
+def test_h36m_rows_report_not_run_without_their_data():
+    rows = {r.key: r for r in R.ROWS}
+    for p in (1, 2):
+        assert rows[f"h36m_p{p}"].run({}) == {"status": "not run"}

@@ -17,7 +17,7 @@ import pytest
 
 import deepfuse as df
 import deepfuse.data.mattes as dm
-from deepfuse._pool import WorkerDiedError
+from deepfuse._pool import WorkerDiedError, run_tasks
 from deepfuse.data.mattes import MatMattes, VideoMattes
 from test_h36m import write_v73_masks
 from test_totalcapture import bar_frames, bar_index, make_video
@@ -406,3 +406,20 @@ def test_the_dead_worker_message_names_the_task_as_described():
         "exited with status 143 (SIGTERM) between tasks; worker process 13 exited with status 1 while starting (see "
         "the messages above): the run was stopped with 2 task(s) unfinished"
     )
+
+
+# --- the pool's events and results in one process (workers=1) -------------------------------------
+
+
+def test_run_tasks_in_process_emits_per_task():
+    got: list[tuple] = []
+
+    def job(task, emit):  # workers=1 runs in this process, so a local function is fine
+        emit("start", task)
+        emit("end", task * 10)
+        return task + 100
+
+    run_tasks(job, [1, 2], workers=1, on_event=lambda t, k, p: got.append((t, k, p)),
+              on_result=lambda t, r: got.append((t, "result", r)))  # fmt: skip
+    assert got == [(1, "start", 1), (1, "end", 10), (1, "result", 101),
+                   (2, "start", 2), (2, "end", 20), (2, "result", 102)]  # fmt: skip

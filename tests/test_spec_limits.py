@@ -25,7 +25,7 @@ from hypothesis import strategies as st
 import deepfuse as df
 from deepfuse import metrics, reproduce, skeleton
 from deepfuse import plots as P
-from deepfuse.errors import ArgumentError, DeepfuseError
+from deepfuse.errors import ArgumentError, DeepfuseError, DTypeError
 from deepfuse.evaluation import Predictions
 from deepfuse.metrics import joint_distances as _joint_errors
 from deepfuse.sample import CENTER_MODES, JOINT_SETS, POOLINGS, VOLUMES, InputSpec
@@ -308,3 +308,30 @@ def test_joint_set_for_is_the_rule_of_every_spec_writer(num_joints):
     assert name == ("tc21" if num_joints == 21 else "h36m17")
     if num_joints in (21, 17):
         assert default_joint_sets(num_joints)[0].name == name
+
+
+# --- InputSpec.bone_directions: float triples from any table --------------------------------------
+
+
+@pytest.mark.parametrize(
+    "table",
+    [
+        [[1, 0, 0], [0.0, -2.5, 3]],
+        np.array([[1, 0, 0], [0.0, -2.5, 3]]),
+        (row for row in ([1, 0, 0], (0.0, -2.5, 3))),
+    ],
+    ids=["lists", "ndarray", "generator"],
+)
+def test_input_spec_bone_directions_become_float_triples(table):
+    spec = InputSpec(bone_directions=table)
+    assert spec.bone_directions == ((1.0, 0.0, 0.0), (0.0, -2.5, 3.0))
+    assert all(type(x) is float for row in spec.bone_directions for x in row)
+
+
+def test_input_spec_bone_directions_still_reject_bad_tables():
+    with pytest.raises(DTypeError, match=r"InputSpec\.bone_directions: expected an array"):
+        InputSpec(bone_directions="xyz")
+    with pytest.raises(DTypeError, match=r"InputSpec\.bone_directions\[1\]"):
+        InputSpec(bone_directions=[[1, 0, 0], 5])
+    with pytest.raises(DTypeError, match="booleans"):
+        InputSpec(bone_directions=[[True, False, False]])

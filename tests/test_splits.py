@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 
 from deepfuse.centering import grid_centers
 from deepfuse.data import totalcapture as tc
+from deepfuse.data.shards import split_indices
 from deepfuse.data.totalcapture import TotalCapture, holdout_bounds
 from deepfuse.sample import subject_id
 from deepfuse.train import ConfigError, build_run_data, list_presets, load_config, train
@@ -252,3 +253,26 @@ def test_estimated_bone_table_comes_from_the_training_frames_only(capture, shard
         assert d.bones["source"] == "estimate" and d.bones["num_frames"] == want.num_frames
         got = d.bones["bones"]["L_UpArm"]["residual_mean_deg"]
         assert got == pytest.approx(want.residual_mean_deg[skeleton.IMU_NAMES.index("L_UpArm")], abs=1e-3)
+
+
+# --- split_indices: no protocol split, and the frame-level split ----------------------------------
+
+
+def test_split_indices_without_a_protocol_split():
+    subj = np.array([1, 1, 1, 2, 2])
+    seq = np.array(["acting1"] * 3 + ["walking2"] * 2)
+    frame = np.array([0, 1, 2, 0, 1])
+    keys = (subj, seq, frame)
+    lengths = {(1, "acting1"): 3, (2, "walking2"): 2}
+    np.testing.assert_array_equal(split_indices(keys, None, lengths), [0, 1, 2, 3, 4])
+    np.testing.assert_array_equal(split_indices(keys, "all", lengths), [0, 1, 2, 3, 4])
+    np.testing.assert_array_equal(split_indices(keys, "TRAIN_ALL", lengths), [0, 1, 2, 3, 4])
+
+
+def test_split_indices_frame_level_split():
+    # 100 frames: 10 held out (ceil 10 %), a gap of min(60, 10) frames before them -> fit [0, 80)
+    frame = np.arange(100)
+    keys = (np.ones(100, np.int64), np.array(["acting1"] * 100), frame)
+    idx = split_indices(keys, "train", {(1, "acting1"): 100})
+    np.testing.assert_array_equal(idx, np.arange(80))
+    np.testing.assert_array_equal(split_indices(keys, "val", {(1, "acting1"): 100}), np.arange(90, 100))

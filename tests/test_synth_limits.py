@@ -503,3 +503,33 @@ def test_a_misspelt_sequence_is_refused_before_anything_is_generated(tmp_path, n
     with pytest.raises(ArgumentError, match="'wakling2' is no TotalCapture sequence name"):
         generate(tmp_path / "s", **{**TINY, "sequences": ["wakling2"]})
     assert not (tmp_path / "s").exists()
+
+
+# --- the matte video writer's codec (deepfuse.synth.writers.MatteVideoWriter) ---------------------
+
+
+@pytest.mark.parametrize(("codec", "kind"), [("aac", "audio"), ("mov_text", "subtitle")])
+def test_matte_video_writer_rejects_a_codec_that_is_no_video_encoder(tmp_path, codec, kind):
+    av = pytest.importorskip("av")
+    from deepfuse.synth.writers import MatteVideoWriter
+
+    try:
+        av.codec.Codec(codec, "w")
+    except Exception:
+        pytest.skip(f"this PyAV build has no {codec} encoder")
+    out = tmp_path / "m.mp4"
+    with pytest.raises(ArgumentError, match=rf"^codec: '{codec}' is not a video encoder \({kind} codec\)$") as ei:
+        MatteVideoWriter(out, 16, 16, codec=codec, pix_fmt="gray")
+    assert isinstance(ei.value, ValueError)
+    assert list(tmp_path.iterdir()) == []  # nothing written, no temporary left
+
+
+def test_matte_video_writer_names_an_unknown_codec(tmp_path):
+    """An unknown codec (PyAV's UnknownCodecError is a bare ValueError carrying only the name) is
+    an ArgumentError naming the argument; nothing is left on disk."""
+    pytest.importorskip("av")
+    from deepfuse.synth.writers import MatteVideoWriter
+
+    with pytest.raises(ArgumentError, match=r"^codec: 'no_such_codec' is not an encoder this PyAV/FFmpeg build has$"):
+        MatteVideoWriter(tmp_path / "m.mp4", 16, 16, codec="no_such_codec", pix_fmt="gray")
+    assert list(tmp_path.iterdir()) == []

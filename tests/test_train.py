@@ -33,6 +33,8 @@ from deepfuse.data.torch_data import (
     shift_voxels,
     world_to_local,
 )
+from deepfuse.errors import DTypeError
+from deepfuse.sample import Sample
 from deepfuse.train import (
     CheckpointError,
     ConfigError,
@@ -857,3 +859,22 @@ def test_the_demo_presets_point_at_the_shards_the_demo_writes():
     # the synthetic and TotalCapture paper presets name one folder per split as well
     assert load_config("paper_synthetic").data.train.endswith("shards/train")
     assert load_config("paper_totalcapture_shards").data.train == "data/totalcapture_shards/train"
+
+
+# --- MemoryShards.resolution ----------------------------------------------------------------------
+
+
+def test_memory_shards_resolution_without_volumes_is_a_dtype_error():
+    src = MemoryShards([Sample(1, "acting1", 0)])
+    with pytest.raises(DTypeError, match=r"MemoryShards: item 0 has no mcv and meta has no 'resolution'"):
+        _ = src.resolution
+    # the dataset over such shards refuses them with the same error (a TypeError as well)
+    with pytest.raises(DTypeError, match="MemoryShards: item 0 has no mcv"):
+        ShardTorchDataset(src)
+
+
+def test_memory_shards_resolution_from_meta_or_volume():
+    vol = np.zeros((2, 8, 8, 8), np.uint8)
+    assert MemoryShards([Sample(1, "acting1", 0)], {"resolution": 32}).resolution == 32
+    assert MemoryShards([Sample(1, "acting1", 0, mcv=vol)]).resolution == 8
+    assert MemoryShards([Sample(1, "acting1", 0, mcv=vol)], {"resolution": 0}).resolution == 8  # 0: unset

@@ -1,13 +1,18 @@
 """Training-step details the end-to-end runs cannot see: gradient-norm clipping on the plain
-(no GradScaler) path of :func:`deepfuse.train.train_one_epoch`, and the ``optim`` section's
-values reaching the optimiser that training builds (``_setup_model``)."""
+(no GradScaler) path of :func:`deepfuse.train.train_one_epoch`, the ``optim`` section's values
+reaching the optimiser that training builds (``_setup_model``), and a batch without ground-truth
+joints, which ``train_one_epoch`` and ``validate`` refuse before any step (``validate`` scores
+one with them against the grid-centre baseline)."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
 from deepfuse import train as T
+from deepfuse.errors import ArgumentError, DeepfuseError
+from deepfuse.train import train_one_epoch, validate
 from deepfuse.train_config import load_config
 from micro import CPU, MICRO, SPEC, micro_net, micro_samples
 
@@ -58,3 +63,43 @@ def test_rmsprop_gets_weight_decay_alpha_and_momentum_from_the_config():
     # and the defaults: no decay unless asked for
     group = _optimizer({"name": "rmsprop"}).param_groups[0]
     assert (group["weight_decay"], group["alpha"], group["momentum"]) == (0.0, 0.99, 0.0)
+
+
+# --- a batch without ground-truth joints: train_one_epoch and validate ----------------------------
+
+
+def _params(net: torch.nn.Module) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in net.parameters()]
+
+
+def test_train_one_epoch_refuses_a_batch_without_ground_truth_before_any_step():
+    net = micro_net()
+    opt = torch.optim.SGD(net.parameters(), lr=0.1)
+    before = _params(net)
+    with pytest.raises(ArgumentError, match="train_one_epoch: a batch carries no ground-truth joints") as exc:
+        train_one_epoch(net, [micro_samples(joints=False)], opt, device=CPU, spec=SPEC)
+    assert isinstance(exc.value, DeepfuseError) and isinstance(exc.value, ValueError)
+    assert all(torch.equal(a, b) for a, b in zip(before, net.parameters()))
+
+
+def test_train_one_epoch_with_ground_truth_still_steps():
+    net = micro_net()
+    opt = torch.optim.SGD(net.parameters(), lr=0.1)
+    before = _params(net)
+    res = train_one_epoch(net, [micro_samples(2)], opt, device=CPU, spec=SPEC)
+    assert (res["steps"], res["samples"]) == (1, 2)
+    assert any(not torch.equal(a, b) for a, b in zip(before, net.parameters()))
+
+
+def test_validate_refuses_a_batch_without_ground_truth_and_scores_one_with_it():
+    net = micro_net()
+    net.train()
+    with pytest.raises(ArgumentError, match="validate: a batch carries no ground-truth joints"):
+        validate(net, [micro_samples(joints=False)], device=CPU, spec=SPEC)
+    assert net.training  # back in training mode after the failed pass
+    s = micro_samples()
+    res = validate(net, [s], device=CPU, spec=SPEC)
+    # the grid-centre baseline: every joint at the centre, the mean joint distance to it (yaw 0)
+    want = np.mean([np.linalg.norm(x.joints - x.center, axis=-1).mean() for x in s])
+    assert res["num_samples"] == 3
+    assert res["baseline_grid_centre"] == pytest.approx(want, rel=1e-6)
