@@ -23,6 +23,8 @@ from __future__ import annotations
 import errno
 import json
 import os
+import re
+import stat
 from pathlib import Path
 
 import pytest
@@ -224,6 +226,113 @@ def test_a_read_only_folder_exits_1(work, tmp_path, capsys, case):
     assert str(target) in lines[0] and "Permission denied" in lines[0], lines
     assert ".tmp" not in lines[0], lines  # checked before the work, not a temporary file after it
     assert _tree(tmp_path) == before
+
+
+# --------------------------------------------------------------------------------------------------
+# a special file (device, FIFO) where a file is wanted: refused, never replaced
+# --------------------------------------------------------------------------------------------------
+
+#: the rest of the message after "X is <kind>"
+_NOT_REGULAR = (", not a regular file: outputs are written to a temporary file and renamed onto the path, which "
+                "would replace it")  # fmt: skip
+#: (kind of special file, what the message calls it); a character device needs root to be made
+SPECIALS = [("fifo", "a FIFO (named pipe)"), ("char device", "a character device"), ("link to a fifo", "a FIFO (named pipe)")]  # fmt: skip
+
+
+def _make_special(path: Path, kind: str) -> tuple[Path, str]:
+    """Make a special file of ``kind`` at ``path``; (the special file itself, how the message
+    names ``path``: a link is named with the file it resolves to)."""
+    if kind == "char device":
+        if not ROOT_USER:
+            pytest.skip("making a character device needs root")
+        os.mknod(path, 0o600 | stat.S_IFCHR, os.makedev(1, 3))  # what /dev/null is
+        return path, str(path)
+    if kind == "fifo":
+        os.mkfifo(path)
+        return path, str(path)
+    assert kind == "link to a fifo"
+    real = path.with_name("the_fifo")
+    os.mkfifo(real)
+    path.symlink_to(real)
+    return real, f"{path} (a link to {real})"
+
+
+def _still_special(path: Path, kind: str) -> bool:
+    mode = os.lstat(path).st_mode
+    return stat.S_ISCHR(mode) if kind == "char device" else stat.S_ISFIFO(mode)
+
+
+_FILE_CASES = [c for c in CASES if c[2] == "file"]
+
+
+def test_every_file_option_is_a_case():
+    """The file outputs of every command (metavar FILE/PATH/OUT.*: not the inputs --onnx of
+    predict/live and --calibration) are the file cases above, so the next test covers them all."""
+    assert [c[0] for c in _FILE_CASES] == ["doctor --manifest", "convert --report", "calibrate --out",
+                                           "export --onnx", "predict --rerun"]  # fmt: skip
+
+
+@pytest.mark.skipif(os.name != "posix", reason="FIFOs and device files are POSIX")
+@pytest.mark.parametrize("kind", [k for k, _ in SPECIALS])
+@pytest.mark.parametrize("case", _FILE_CASES, ids=[c[0] for c in _FILE_CASES])
+def test_a_special_file_is_refused_and_kept(work, tmp_path, capsys, case, kind):
+    """Before, ``doctor --manifest /dev/null`` (as root) and ``convert --report`` renamed a regular
+    file over the device or FIFO. Now: exit 1 before any work, the line naming the option, the path
+    and what it is, the special file still there as it was, nothing else written."""
+    target = _target(tmp_path, case)
+    special, name = _make_special(target, kind)
+    what = dict(SPECIALS)[kind]
+    _fails_with_one_line(capsys, case, target, work, tmp_path, f"{name} is {what}{_NOT_REGULAR}")
+    assert _still_special(special, kind), os.lstat(special)
+    if kind == "link to a fifo":
+        assert target.is_symlink() and target.resolve() == special
+
+
+@pytest.mark.skipif(os.name != "posix", reason="FIFOs and device files are POSIX")
+@pytest.mark.parametrize("kind", [k for k, _ in SPECIALS])
+def test_check_target_and_the_writers_refuse_a_special_file(tmp_path, kind):
+    target = tmp_path / "out.json"
+    special, name = _make_special(target, kind)
+    what = dict(SPECIALS)[kind]
+    before = _tree(tmp_path)
+    message = f"{name} is {what}{_NOT_REGULAR}"
+    with pytest.raises(OutputPathError) as exc:
+        _atomic.check_target(target, "--manifest", writable=True)
+    assert str(exc.value) == f"--manifest: {message}"
+    with pytest.raises(OutputPathError) as exc:
+        _atomic.atomic_write_json(target, {"a": 1})
+    assert str(exc.value) == message
+    with pytest.raises(OutputPathError) as exc, _atomic.atomic_path(target):
+        pytest.fail("the temporary file was made")
+    assert str(exc.value) == message
+    assert _tree(tmp_path) == before and _still_special(special, kind)  # no temporary file left
+
+
+@pytest.mark.skipif(os.name != "posix", reason="FIFOs are POSIX")
+def test_atomic_path_checks_again_before_the_rename(tmp_path):
+    """A FIFO made at the path while the writer wrote: refused at the rename, the temporary file
+    removed, the FIFO kept."""
+    target = tmp_path / "r.json"
+    with pytest.raises(
+        OutputPathError, match=f"^{re.escape(str(target))} is a FIFO \\(named pipe\\), not a regular file: "
+    ):
+        with _atomic.atomic_path(target) as tmp:
+            tmp.write_text("{}")
+            os.mkfifo(target)
+    assert _tree(tmp_path) == [str(target)] and stat.S_ISFIFO(os.lstat(target).st_mode)
+
+
+def test_a_link_to_a_regular_file_is_replaced_not_followed(tmp_path):
+    """Unchanged behaviour (check_target's docstring): a symbolic link to a regular file is accepted
+    and the rename replaces the link itself; the file it pointed to keeps its content."""
+    real = tmp_path / "real.json"
+    real.write_text("mine")
+    link = tmp_path / "out.json"
+    link.symlink_to(real)
+    assert _atomic.check_target(link, "--manifest", writable=True) == link
+    _atomic.atomic_write_json(link, {"a": 1})
+    assert not link.is_symlink() and json.loads(link.read_text()) == {"a": 1}
+    assert real.read_text() == "mine"
 
 
 # --------------------------------------------------------------------------------------------------

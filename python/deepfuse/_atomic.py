@@ -17,6 +17,7 @@ import errno
 import json
 import os
 import socket
+import stat
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -168,10 +169,48 @@ def check_writable(path: str | os.PathLike, what: str = "path") -> Path:
     return p
 
 
+#: what an existing entry is, by its ``stat.S_IFMT`` bits, for the entries a rename must not replace
+_SPECIAL_KINDS = {
+    stat.S_IFCHR: "a character device",
+    stat.S_IFBLK: "a block device",
+    stat.S_IFIFO: "a FIFO (named pipe)",
+    stat.S_IFSOCK: "a socket",
+}
+
+
+def _special_file_error(path: Path, what: str | None) -> Exception | None:
+    """The :class:`~deepfuse.errors.OutputPathError` for an existing ``path`` that is not a regular
+    file nor a folder (a device, a FIFO, a socket; through symbolic links, which are followed):
+    the atomic writers rename a new file onto the path, which would replace the special file
+    (``--manifest /dev/null`` made /dev/null a regular file). None for a missing path (a dangling
+    link included), a regular file or a folder. ``what`` prefixes the message when given."""
+    from .errors import OutputPathError
+
+    try:
+        mode = os.stat(path).st_mode
+    except (OSError, ValueError):  # missing, a dangling link, a link loop: nothing to replace
+        return None
+    if stat.S_ISREG(mode) or stat.S_ISDIR(mode):
+        return None
+    kind = _SPECIAL_KINDS.get(stat.S_IFMT(mode), "a special file")
+    name = str(path)
+    if path.is_symlink():
+        name += f" (a link to {path.resolve()})"
+    head = f"{what}: " if what else ""
+    return OutputPathError(
+        f"{head}{name} is {kind}, not a regular file: outputs are written to a temporary file and renamed "
+        "onto the path, which would replace it"
+    )
+
+
 def check_target(path: str | os.PathLike, what: str = "path", *, writable: bool = False) -> Path:
     """``Path(path)`` if a file can be written there; else :class:`~deepfuse.errors.OutputPathError`
-    ``"<what>: X is a folder, not a file"`` (or ``"X is a file, not a folder"`` for a parent).
-    For checks before any work, so that the error never names a temporary file.
+    ``"<what>: X is a folder, not a file"`` (or ``"X is a file, not a folder"`` for a parent), or
+    ``"<what>: X is a character device, not a regular file: ..."`` for an existing X that is a
+    device, a FIFO or a socket, or a symbolic link to one (the writers rename a new file onto X,
+    which would replace it). For checks before any work, so that the error never names a
+    temporary file. An X that is a symbolic link to a regular file is accepted: the rename
+    replaces the link with the new file and leaves the file it pointed to as it was.
 
     Missing parent folders are fine (the atomic writers create them). ``writable=True`` also
     makes a probe file in the nearest existing folder at or above the parent
@@ -188,6 +227,9 @@ def check_target(path: str | os.PathLike, what: str = "path", *, writable: bool 
         raise ArgumentError(f"{what}: expected a file, got an empty path")
     if p.is_dir():
         raise OutputPathError(f"{what}: {p} is a folder, not a file")
+    special = _special_file_error(p, what)
+    if special is not None:
+        raise special
     for q in p.parents:
         if q.exists() and not q.is_dir():
             raise OutputPathError(f"{what}: {q} is a file, not a folder")
@@ -223,17 +265,28 @@ def atomic_path(path: str | os.PathLike, *, fsync: bool = True) -> Iterator[Path
 
     For writers that want a file name (``torch.save``, ``safetensors.save_file``, h5py).
     A ``path`` that is a folder raises :class:`IsADirectoryError` naming it before the
-    temporary file is made (the rename would fail, naming the temporary file).
+    temporary file is made (the rename would fail, naming the temporary file). A ``path`` that is
+    a device, a FIFO or a socket (or a symbolic link to one) raises
+    :class:`~deepfuse.errors.OutputPathError` ``"X is a character device, not a regular file:
+    ..."``, before the temporary file is made and again before the rename (the rename would
+    replace it with a regular file); the temporary file is then removed. A symbolic link to a
+    regular file is replaced by the new file (the file it pointed to is left as it was).
     """
     path = Path(path)
     if path.is_dir():
         raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR), str(path))
+    special = _special_file_error(path, None)
+    if special is not None:
+        raise special
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_name(path)
     try:
         yield tmp
         if fsync:
             _fsync_file(tmp)
+        special = _special_file_error(path, None)  # made while the writer wrote
+        if special is not None:
+            raise special
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
