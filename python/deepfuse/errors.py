@@ -119,9 +119,10 @@ class MissingInputError(DeepfuseError, FileNotFoundError):
 class OutputPathError(ArgumentError, OSError):
     """An output file or folder named by an argument cannot be used: a folder where a file is
     wanted, a file where a folder is wanted (the path itself or one of its parents), a place where
-    no file can be made (permission denied, a read-only file system), or a non-empty folder that
-    the command may not write into. Raised before anything is written; the message names the
-    argument and the path.
+    no file can be made (permission denied, a read-only file system), a device, FIFO or socket
+    (a file is written beside the path and renamed onto it, which would replace it), or a
+    non-empty folder that the command may not write into. Raised before anything is written;
+    the message names the argument and the path.
 
     An :class:`ArgumentError` (so ``except ArgumentError`` and ``except ValueError`` keep catching
     it) and an ``OSError``: the value is fine on another machine, this file system does not take
