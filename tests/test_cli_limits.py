@@ -330,3 +330,30 @@ def test_check_target_names_a_value_that_is_no_path(bad, cls, message):
     with pytest.raises(getattr(errors, cls)) as info:
         _atomic.check_target(bad, "out", writable=True)
     assert str(info.value) == message
+
+
+@pytest.mark.parametrize(
+    ("argv", "option", "limit"),
+    [(["evaluate", "W", "D"], "--max-frames", "1..2147483647"), (["evaluate", "W", "D"], "--batch-size", "1..2147483647"),
+     (["convert", "R", "O"], "--frames-per-shard", "1..2147483647"), (["convert", "R", "O"], "--workers", "1..2147483647"),
+     (["predict", "W", "R", "--out", "O"], "--stride", "1..2147483647"), (["demo", "--quick"], "--seed", "0..18446744073709551615")],
+)  # fmt: skip
+def test_integer_options_have_an_upper_bound(tmp_path, capsys, monkeypatch, argv, option, limit):
+    """An integer option without a limit took 99999999999999999999999 into the command (an OverflowError
+    traceback in evaluate's frame arithmetic); every one is now a usage error past its bound."""
+    monkeypatch.chdir(tmp_path)
+    value = "9" * 23
+    assert cli_main([*argv, option, value]) == 2
+    assert _last_line(capsys).endswith(f"error: argument {option}: expected an integer {limit}, got {value}")
+    assert list(tmp_path.iterdir()) == []
+    assert command_parser("demo").parse_args(["--seed", str(2**64 - 1)]).seed == 2**64 - 1
+
+
+def test_subject_camera_and_shard_numbers_have_an_upper_bound(capsys):
+    parser = command_parser("convert")
+    for argv in (["R", "O", "--subjects", "9" * 30], ["R", "O", "--cameras", "1," + "9" * 30],
+                 ["R", "O", "--shard", "0/" + "9" * 30]):  # fmt: skip
+        with pytest.raises(SystemExit) as exc:
+            parser.parse_args(argv)
+        assert exc.value.code == 2
+    assert parser.parse_args(["R", "O", "--subjects", "2147483647"]).subjects == [2147483647]

@@ -323,3 +323,19 @@ def test_predictions_add_refuses_a_sample_without_ground_truth_and_records_nothi
     with pytest.raises(ArgumentError, match=r"Predictions.add: sample S1/walking2#7 has no ground-truth joints"):
         p.add(preds, bad, np.zeros((2, 3)), "hull", "all", "here")
     assert len(p.gt) == len(p.pred["m_s2"]) == 1 and len(p.meta["frame"]) == 2
+
+
+def test_read_conditions_takes_paths_only(tmp_path, capsys):
+    """``read_conditions(True)`` read fd 1 and closed it; a missing file raised the builtin error."""
+    from deepfuse.errors import DTypeError, MissingInputError
+    from deepfuse.evaluation import read_conditions
+
+    for bad in (True, False, 0, None):
+        with pytest.raises(DTypeError, match=r"^path: expected a file path \(str or os.PathLike\), got "):
+            read_conditions(bad)
+    print("stdout alive")
+    assert capsys.readouterr().out == "stdout alive\n"
+    with pytest.raises(MissingInputError, match=r"^path: .*metrics.json: no such results file$"):
+        read_conditions(tmp_path / "metrics.json")
+    with pytest.raises(MissingInputError, match=r"^path: .*: a folder, not a results file$"):
+        read_conditions(tmp_path)

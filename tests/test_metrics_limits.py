@@ -403,3 +403,128 @@ def test_evaluator_default_names_must_be_strings(name):
         M.Evaluator(**{name: 8})
     assert getattr(M.Evaluator(**{name: "all8"}), f"default_{name}") == "all8"
     assert getattr(M.Evaluator(), f"default_{name}") is None
+
+
+# --- fuzz audit: readers, dataset names, joint counts, flags and results arguments ------------
+
+
+def _small_results():
+    gt = np.arange(2 * 21 * 3, dtype=float).reshape(2, 21, 3)
+    return M.evaluate_predictions(
+        {"a": gt + 1.0}, gt, [dict(subject="S1", sequence="walking2", frame=i) for i in (0, 1)]
+    )
+
+
+@pytest.mark.parametrize("reader", [M.read_json, M.read_csv])
+@pytest.mark.parametrize("bad", [True, False, 0, 1, 3.5, None])
+def test_results_readers_take_no_file_descriptor(reader, bad, capsys):
+    """``read_json(True)`` read fd 1 and closed it (stdout dead), ``read_json(False)`` blocked on stdin."""
+    with pytest.raises(
+        errors.DTypeError, match=rf"^path: expected a file path \(str or os.PathLike\), got {type(bad).__name__}$"
+    ):
+        reader(bad)
+    print("stdout alive")
+    assert capsys.readouterr().out == "stdout alive\n"
+
+
+@pytest.mark.parametrize(("reader", "what"), [(M.read_json, "results file"), (M.read_csv, "results CSV")])
+def test_results_readers_missing_file_or_folder(tmp_path, reader, what):
+    """A missing file or a folder raised the builtin FileNotFoundError / IsADirectoryError."""
+    with pytest.raises(errors.MissingInputError) as exc:
+        reader(tmp_path / "nope.json")
+    assert str(exc.value) == f"path: {tmp_path / 'nope.json'}: no such {what}"
+    assert isinstance(exc.value, FileNotFoundError)
+    with pytest.raises(errors.MissingInputError, match=rf"^path: .*: a folder, not a {what}$"):
+        reader(tmp_path)
+    with pytest.raises(ArgumentError, match=rf"^path: expected a {what} path, got an empty string$"):
+        reader("")
+
+
+@pytest.mark.parametrize("dataset", ["totalcaptur", "xyz", "", "h35m"])
+def test_unknown_dataset_names_are_refused(dataset):
+    """``default_joint_sets(21, dataset="totalcaptur")`` returned the set 'all'."""
+    with pytest.raises(ArgumentError, match=r"^dataset: unknown dataset .*; expected totalcapture \(or tc\), h36m"):
+        M.default_joint_sets(21, dataset=dataset)
+    with pytest.raises(ArgumentError, match=r"^dataset: unknown dataset"):
+        M.Evaluator(dataset=dataset)
+
+
+@pytest.mark.parametrize("dataset", [math.nan, 1, True])
+def test_dataset_of_the_wrong_type_is_refused(dataset):
+    with pytest.raises(errors.DTypeError, match=r"^dataset: expected a dataset name, totalcapture"):
+        M.default_joint_sets(21, dataset=dataset)
+
+
+@pytest.mark.parametrize(("dataset", "names"), [("Total Capture", ["tc21", "tc16"]), ("TC", ["tc21", "tc16"]),
+                                                ("Human3.6M", ["h36m17", "h36m14"]), ("h36", ["h36m17", "h36m14"])])  # fmt: skip
+def test_known_dataset_spellings_still_work(dataset, names):
+    nj = 21 if names[0] == "tc21" else 17
+    assert [s.name for s in M.default_joint_sets(nj, dataset=dataset)] == names
+
+
+@pytest.mark.parametrize(
+    ("bad", "cls"),
+    [(None, errors.DTypeError), (True, errors.DTypeError), ("21", errors.DTypeError), (math.nan, ArgumentError),
+     (math.inf, ArgumentError), (21.5, ArgumentError), (0, ArgumentError)],
+)  # fmt: skip
+def test_default_joint_sets_num_joints(bad, cls):
+    """None/nan/inf raised bare TypeError/ValueError/OverflowError, 21.5 was truncated to tc21, True gave 'all'."""
+    with pytest.raises(cls, match=r"^num_joints: expected an integer >= 1, got "):
+        M.default_joint_sets(bad)
+    assert [s.name for s in M.default_joint_sets(21.0)] == ["tc21", "tc16"]
+
+
+def test_evaluator_arguments_of_the_wrong_type():
+    """``joint_sets=object()``, ``seen_subjects=True`` and ``meta=True`` raised a bare TypeError."""
+    with pytest.raises(errors.DTypeError, match=r"^joint_sets: expected None, a JointSet, .* got object$"):
+        M.Evaluator(object())
+    with pytest.raises(
+        errors.DTypeError, match=r"^seen_subjects: expected None or an iterable of subjects .* got True$"
+    ):
+        M.Evaluator(seen_subjects=True)
+    gt = np.zeros((2, 21, 3))
+    with pytest.raises(errors.DTypeError, match=r"^meta: expected a mapping field -> values .* got True$"):
+        M.evaluate_predictions({"a": gt}, gt, meta=True)
+    assert M.Evaluator(seen_subjects=["S4", 5]).seen_subjects == {"S4", "S5"}
+
+
+@pytest.mark.parametrize("func", [M.format_table, M.result_rows, lambda r: M.write_csv(r, "unused.csv")])
+def test_results_functions_refuse_no_results(func, tmp_path, monkeypatch):
+    """``format_table(None)`` / ``result_rows(None)`` / ``write_csv(None, p)`` raised AttributeError."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(
+        errors.DTypeError, match=r"^(format_table|result_rows|write_csv): expected Results, got NoneType$"
+    ):
+        func(None)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_format_table_precision_and_flags():
+    """``precision=2**70`` raised a bare ValueError; ``groups="no"`` meant groups=True."""
+    res = _small_results()
+    with pytest.raises(ArgumentError, match=r"^precision: expected an integer in 0..20, got 1180591620717411303424$"):
+        M.format_table(res, precision=2**70)
+    for name in ("groups", "per_joint"):
+        with pytest.raises(errors.DTypeError, match=rf"^{name}: expected True or False, got 'no'$"):
+            M.format_table(res, **{name: "no"})
+    assert M.format_table(res, groups=np.False_) == M.format_table(res, groups=False)
+    assert "| 1.73205 |" in M.format_table(res, precision=5)  # |(1, 1, 1)| mm
+
+
+@pytest.mark.parametrize("bad", ["False", 0, 1, None, math.nan])
+def test_alignment_flags_must_be_bools(bad):
+    """``procrustes_align(scale="False")`` fitted the scale (a non-empty string is truthy)."""
+    rng = np.random.default_rng(3)
+    gt = rng.normal(0, 100, (2, 5, 3))
+    pred = 2.0 * gt
+    with pytest.raises(errors.DTypeError, match=rf"^scale: expected True or False, got {re.escape(repr(bad))}$"):
+        M.procrustes_align(pred, gt, scale=bad)
+    with pytest.raises(errors.DTypeError, match=r"^return_transform: expected True or False"):
+        M.procrustes_align(pred, gt, return_transform=bad)
+    with pytest.raises(errors.DTypeError, match=r"^scale: expected True or False"):
+        M.pa_mpjpe(pred, gt, scale=bad)
+    with pytest.raises(errors.DTypeError, match=r"^pa_scale: expected True or False"):
+        M.Evaluator(pa_scale=bad)
+    # numpy bools are bools: without scale the doubled pose keeps an error, with it none
+    assert M.pa_mpjpe(pred, gt, scale=np.True_).max() < 1e-9
+    assert M.pa_mpjpe(pred, gt, scale=np.False_).max() > 1.0

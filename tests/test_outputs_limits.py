@@ -272,3 +272,52 @@ def test_read_c3d_on_random_byte_flips_reads_or_is_a_format_error(tmp_path):
                 outputs.read_c3d(path)
         except FormatError as exc:
             assert "flip.c3d" in str(exc)
+
+
+# --- fuzz audit: readers take paths only; PoseTrack refuses junk with the library's errors ------
+
+
+@pytest.mark.parametrize(("reader", "what"), [(outputs.read_npz, ".npz pose file"), (outputs.read_csv, "CSV pose file"),
+                                              (outputs.read_c3d, "C3D file")])  # fmt: skip
+def test_readers_take_no_file_descriptor_and_name_a_missing_file(tmp_path, reader, what, capsys):
+    """An int or bool was taken for a file descriptor (``True``: stdout read, then closed);
+    a missing file or a folder raised the builtin FileNotFoundError / IsADirectoryError."""
+    import os
+
+    from deepfuse.errors import MissingInputError
+
+    fd = os.open(__file__, os.O_RDONLY)
+    try:
+        for bad in (fd, True, False, None):
+            with pytest.raises(DTypeError, match=r"^path: expected a file path \(str or os.PathLike\), got "):
+                reader(bad)
+        os.fstat(fd)  # still open: not read, not closed
+    finally:
+        os.close(fd)
+    print("stdout alive")
+    assert capsys.readouterr().out == "stdout alive\n"
+    with pytest.raises(MissingInputError) as exc:
+        reader(tmp_path / "nope")
+    assert str(exc.value) == f"path: {tmp_path / 'nope'}: no such {what}" and isinstance(exc.value, FileNotFoundError)
+    with pytest.raises(MissingInputError, match=rf"^path: .*: a folder, not a {what}$"):
+        reader(tmp_path)
+
+
+def test_pose_track_refuses_junk_with_library_errors():
+    """A 0-d ``names`` array raised TypeError, ragged ``frames`` ValueError, a tensor that
+    requires grad (as frames) RuntimeError."""
+    torch = pytest.importorskip("torch")
+    j, names = np.zeros((2, 3, 3)), ("a", "b", "c")
+    c, q = np.zeros((2, 3)), np.ones((2, 3))
+    with pytest.raises(DTypeError, match=r"^names: expected a sequence of 3 joint names, got ndarray$"):
+        outputs.PoseTrack(j, np.array("x"), [0, 1], c, q)
+    with pytest.raises(DTypeError, match=r"^frames: cannot be converted to an array of frame indices \("):
+        outputs.PoseTrack(j, names, [[0], [1, 2]], c, q)
+    with pytest.raises(
+        DTypeError, match=r"^frames: cannot be converted to an array of frame indices \(.*requires grad"
+    ):
+        outputs.PoseTrack(j, names, torch.arange(2.0, requires_grad=True), c, q)
+    with pytest.raises(DTypeError, match=r"^joints: cannot be converted to a numeric array \(.*requires grad"):
+        outputs.PoseTrack(torch.zeros((2, 3, 3), requires_grad=True), names, [0, 1], c, q)
+    t = outputs.PoseTrack(j, np.array(names), torch.arange(2), c, q)  # 1-d arrays and plain tensors still work
+    assert t.names == names and t.frames.tolist() == [0, 1]

@@ -151,3 +151,20 @@ def test_nothing_to_draw_is_an_argument_error(tmp_path):
     with pytest.raises(ArgumentError, match="records: no numeric quantities"):
         P.plot_training_curves([{"step": 1, "name": "x"}], tmp_path / "a.png", dpi=20)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_load_jsonl_takes_paths_only(tmp_path, capsys):
+    """``load_jsonl(True)`` read fd 1 and closed it; a missing file or a folder raised the builtin errors."""
+    from deepfuse.errors import MissingInputError
+
+    for bad in (True, False, 0, None):
+        with pytest.raises(DTypeError, match=r"^path: expected a file path \(str or os.PathLike\), got "):
+            P.load_jsonl(bad)
+    print("stdout alive")
+    assert capsys.readouterr().out == "stdout alive\n"
+    with pytest.raises(MissingInputError, match=r"^path: .*nope.jsonl: no such JSON-lines log$"):
+        P.load_jsonl(tmp_path / "nope.jsonl")
+    with pytest.raises(MissingInputError, match=r"^path: .*: a folder, not a JSON-lines log$"):
+        P.load_jsonl(tmp_path)
+    (tmp_path / "log.jsonl").write_text('{"epoch": 1}\n\n[2]\n{"epoch": 2}\n')
+    assert P.load_jsonl(tmp_path / "log.jsonl") == [{"epoch": 1}, {"epoch": 2}]

@@ -227,7 +227,7 @@ def test_convert_config_keeps_valid_hull_settings():
 @pytest.mark.parametrize(
     "extra, option",
     [
-        (["--seed", "-1"], "argument --seed: expected an integer >= 0"),
+        (["--seed", "-1"], "argument --seed: expected an integer 0..18446744073709551615, got -1"),
         (["--seed", "1.5"], "argument --seed: expected an integer"),
         (["--render-scale", "1e-9"], "--render-scale 1e-09 gives 0 x 0 pixel mattes"),
         (["--render-scale", "2"], "--render-scale must be in (0, 1]"),

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -169,3 +170,32 @@ def test_index_to_local_is_one_formula_for_numpy_and_torch():
     torch.testing.assert_close(t.grad, torch.full_like(t, 70.0))
     np.testing.assert_allclose(G.local_to_index(expect, 32, 70.0), idx)
     assert math.isclose(G.index_to_local(0, 32, 70.0), -1085.0)
+
+
+# --- fuzz audit: sequence names and joint counts are not cast ---------------------------------
+
+
+@pytest.mark.parametrize("bad", [None, math.nan, 3, b"walking2"])
+def test_sample_sequence_must_be_a_string(bad):
+    """``Sample(sequence=None)`` became the sequence "None" (the docstring: nothing is silently cast)."""
+    from deepfuse.errors import DTypeError
+
+    with pytest.raises(
+        DTypeError, match=rf"^Sample.sequence: expected a sequence name \(str\), got {re.escape(repr(bad))}$"
+    ):
+        Sample(1, bad, 0)
+    s = Sample(1, np.str_("walking2"), 0)
+    assert s.sequence == "walking2" and type(s.sequence) is str
+
+
+@pytest.mark.parametrize(("bad", "cls"), [(21.7, ArgumentError), (math.nan, ArgumentError), (None, "DTypeError"),
+                                          (True, "DTypeError"), (0, ArgumentError)])  # fmt: skip
+def test_joint_set_for_refuses_what_is_no_joint_count(bad, cls):
+    """``joint_set_for(21.7)`` was 'tc21' (truncated), None / nan raised bare TypeError / ValueError."""
+    from deepfuse import errors
+    from deepfuse.sample import joint_set_for
+
+    cls = getattr(errors, cls) if isinstance(cls, str) else cls
+    with pytest.raises(cls, match=r"^num_joints: expected an integer >= 1, got "):
+        joint_set_for(bad)
+    assert (joint_set_for(21), joint_set_for(21.0), joint_set_for(np.int64(17))) == ("tc21", "tc21", "h36m17")

@@ -309,3 +309,24 @@ def test_a_weights_path_that_is_no_path():
             read("w\x00.safetensors")
     with pytest.raises(DeepfuseError):
         existing_weights_file(3)
+
+
+@pytest.mark.parametrize("name", ["stride", "batch_size", "max_frames"])
+def test_counts_have_an_upper_bound(name):
+    """``stride=10**20`` reached ``frames % stride`` on int64 frame columns: an OverflowError."""
+    from deepfuse._cli_args import INT_OPTION_MAX
+
+    field = name.replace("_", "-")
+    for bad in (10**20, INT_OPTION_MAX + 1, 2.0**70):
+        with pytest.raises(ArgumentError, match=rf"^{field}: must be a positive integer <= 2147483647, got "):
+            Selection(**{name: bad})
+    assert getattr(Selection(**{name: INT_OPTION_MAX}), name) == INT_OPTION_MAX
+
+
+@pytest.mark.parametrize("command", ["evaluate", "calibrate"])
+@pytest.mark.parametrize("value", ["99999999999999999999", "2147483648"])
+def test_stride_beyond_the_limit_is_a_usage_error(tmp_path, capsys, command, value):
+    """``deepfuse evaluate W DATA --stride 99999999999999999999`` died with an OverflowError traceback."""
+    assert cli_main([command, str(tmp_path / "w.safetensors"), str(tmp_path), "--stride", value]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == f"deepfuse {command}: error: argument --stride: expected an integer 1..2147483647, got {value}"

@@ -69,7 +69,7 @@ def option_needs(option: str, needed: str, why: str) -> str:
 def subject_number(text: str) -> int:
     """``"1"`` or ``"S1"`` -> 1 (subjects are numbered from 1)."""
     s = str(text).strip().lower().removeprefix("s")
-    if not s.isdigit() or int(s) < 1:
+    if not s.isdigit() or len(s) > 12 or not 1 <= int(s) <= INT_OPTION_MAX:
         raise argparse.ArgumentTypeError(f"expected subject numbers like 1,2 or S1,S2, got {text!r}")
     return int(s)
 
@@ -84,7 +84,7 @@ def sequence_name(text: str) -> str:
 
 def _camera_number(text: str) -> int:
     s = str(text).strip()
-    if not s.isdigit() or int(s) < 1:
+    if not s.isdigit() or len(s) > 12 or not 1 <= int(s) <= INT_OPTION_MAX:
         raise argparse.ArgumentTypeError(f"expected 1-based camera numbers like 1,3,5, got {text!r}")
     return int(s)
 
@@ -106,15 +106,32 @@ def _center_mode(choices: tuple[str, ...], aliases: dict[str, str] | None = None
     return parse
 
 
-def _int_at_least(low: int, high: int | None = None) -> Callable[[str], int]:
+#: Largest value of an integer option that has no limit of its own (strides, frame counts, batch
+#: sizes, worker counts, subject and camera numbers): int32's, far above any capture's frame count
+#: and below the int64 arithmetic of the frame columns, so ``--stride 99999999999999999999`` is a
+#: usage error (exit 2), not an overflow in the middle of a command.
+INT_OPTION_MAX = 2**31 - 1
+#: Largest ``--seed``: the seed of a training run (:class:`deepfuse.train_config.TrainConfig`) is
+#: a 64-bit unsigned integer.
+SEED_MAX = 2**64 - 1
+
+
+def _short(text: str) -> str:
+    """An option's text for a message, shortened past 40 characters."""
+    text = str(text)
+    return text if len(text) <= 40 else f"{text[:20]}... ({len(text)} characters)"
+
+
+def _int_at_least(low: int, high: int = INT_OPTION_MAX) -> Callable[[str], int]:
+    """An integer option in ``low..high`` (by default at most :data:`INT_OPTION_MAX`)."""
+
     def parse(text: str) -> int:
         try:
             v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if v < low or (high is not None and v > high):
-            want = f"{low}..{high}" if high is not None else f">= {low}"
-            raise argparse.ArgumentTypeError(f"expected an integer {want}, got {v}")
+        except ValueError:  # also past Python's 4300-digit conversion limit
+            raise argparse.ArgumentTypeError(f"expected an integer, got {_short(text)!r}") from None
+        if v < low or v > high:
+            raise argparse.ArgumentTypeError(f"expected an integer {low}..{high}, got {_short(str(v))}")
         return v
 
     parse.__name__ = "integer"
@@ -174,7 +191,7 @@ def _thread_count(text: str) -> int:
     """A ``--threads`` value, refused while parsing (exit 2) unless :mod:`deepfuse._threads`
     accepts it: a larger count would reach ``torch.set_num_threads`` before the library's own
     check, which crashes the process for counts in the tens of thousands."""
-    v = _int_at_least(1)(text)
+    v = _int_at_least(*THREADS_RANGE)(text)
     from ._threads import _check  # the one limit (imported on use: the module imports numpy)
     from .errors import ArgumentError
 
@@ -187,7 +204,8 @@ def _thread_count(text: str) -> int:
 
 def _shard_spec(text: str) -> tuple[int, int]:
     a, sep, b = str(text).partition("/")
-    if not sep or not a.strip().isdigit() or not b.strip().isdigit() or not 0 <= int(a) < int(b):
+    digits = a.strip().isdigit() and b.strip().isdigit() and max(len(a.strip()), len(b.strip())) <= 12
+    if not sep or not digits or not 0 <= int(a) < int(b) <= INT_OPTION_MAX:
         raise argparse.ArgumentTypeError(f"expected I/N with 0 <= I < N (e.g. 0/4), got {text!r}")
     return int(a), int(b)
 
@@ -282,7 +300,10 @@ def configure_synth(p: argparse.ArgumentParser) -> None:
                    "preset, {full} for full, train and test or a list of sequences; --dataset h36m: 2..1000000 "
                    "at 50 Hz, default 8)".format(**SYNTH_DEFAULT_FRAMES))  # fmt: skip
     p.add_argument(
-        "--seed", type=_int_at_least(0), default=0, help="random seed; the same seed gives identical files (default 0)"
+        "--seed",
+        type=_int_at_least(0, SEED_MAX),
+        default=0,
+        help="random seed; the same seed gives identical files (default 0)",
     )
     p.add_argument("--render-scale", type=_positive_float, default=None,
                    help="matte resolution relative to 1920x1080 (default 0.25 -> 480x270); with --dataset h36m "
@@ -566,7 +587,7 @@ def configure_demo(p: argparse.ArgumentParser) -> None:
                    help="synthetic TotalCapture capture with IMUs (default) or the synthetic Human3.6M archive "
                         "(vision-only, protocols 1 and 2)")  # fmt: skip
     p.add_argument("--quick", action="store_true", help="tiny smoke version (about a minute; not a result)")
-    p.add_argument("--seed", type=_int_at_least(0), default=0,
+    p.add_argument("--seed", type=_int_at_least(0, SEED_MAX), default=0,
                    help="seed of the data, training and augmentation, >= 0 (default 0)")  # fmt: skip
     p.add_argument("--fresh", action="store_true",
                    help="delete --out first (only a folder the demo made) instead of resuming finished stages")  # fmt: skip

@@ -52,9 +52,9 @@ from typing import Any
 import numpy as np
 
 from ._argnames import argument_name, argument_names
-from ._cli_args import CENTER_ALIASES, EVAL_SPLITS
+from ._cli_args import CENTER_ALIASES, EVAL_SPLITS, INT_OPTION_MAX
 from ._threads import set_cli_threads
-from ._validate import as_path, check_int
+from ._validate import as_path, check_int, short_repr
 from .errors import ArgumentError, DTypeError, EmptySelectionError, FormatError, MissingInputError
 from .sample import CENTER_MODES, Sample
 
@@ -97,8 +97,8 @@ class Selection:
     (``3``, ``"S3"``), as an iterable or one of them alone; ``sequences`` takes names, as an
     iterable of strings or one string. A string is a comma-separated list, as the command line
     gives it (``"S1,S2"``, ``"walking1,acting3"``; see :func:`parse_csv_list`). ``stride``,
-    ``batch_size`` and ``max_frames`` are stored as Python ints (an integral float such as
-    ``2.0`` is taken as that int).
+    ``batch_size`` and ``max_frames`` are stored as Python ints, at most 2**31 - 1 (an integral
+    float such as ``2.0`` is taken as that int).
 
     A value of the wrong type raises :class:`~deepfuse.errors.DTypeError`, a bad value of the
     right type :class:`~deepfuse.errors.ArgumentError`, both naming the field.
@@ -132,8 +132,14 @@ def _positive_int(v: Any, name: str) -> int:
     """``v`` as a Python int >= 1 (an integral float is taken as its int), by the library's one
     integer check (:func:`deepfuse._validate.check_int`): a non-number or a bool is a
     :class:`~deepfuse.errors.DTypeError`; NaN, an infinity, a fraction or a value below 1 an
-    :class:`~deepfuse.errors.ArgumentError`; both read ``"<name>: must be a positive integer, got <v>"``."""
-    return check_int(v, name, 1, requirement="must be a positive integer")
+    :class:`~deepfuse.errors.ArgumentError`; both read ``"<name>: must be a positive integer, got <v>"``.
+    A value above :data:`deepfuse._cli_args.INT_OPTION_MAX` (2**31 - 1, the command line's limit) is
+    an :class:`~deepfuse.errors.ArgumentError` too (``"<name>: must be a positive integer <=
+    2147483647, got <v>"``): a larger stride overflowed the int64 frame arithmetic."""
+    n = check_int(v, name, 1, requirement="must be a positive integer")
+    if n > INT_OPTION_MAX:
+        raise ArgumentError(f"{name}: must be a positive integer <= {INT_OPTION_MAX}, got {short_repr(v)}")
+    return n
 
 
 def _items(value: Any, name: str, what: str) -> list:

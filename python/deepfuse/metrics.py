@@ -55,8 +55,9 @@ import numpy as np
 
 from . import skeleton
 from ._atomic import atomic_write_bytes
-from ._validate import as_float_array, as_int, check_finite, int_value, stable_norm
+from ._validate import as_float_array, as_int, check_finite, check_int, int_value, is_bool, short_repr, stable_norm
 from .errors import ArgumentError, DTypeError, FormatError, ShapeError, UnknownKeyError
+from .outputs import _input_file
 from .sample import subject_label
 
 __all__ = [
@@ -132,6 +133,20 @@ def _pose_pair(pred: Any, gt: Any) -> tuple[np.ndarray, np.ndarray]:
     return p, g
 
 
+def _flag(x: Any, name: str) -> bool:
+    """``x`` as a bool: a Python or numpy bool (or a 0-d bool array); anything else (``"False"``,
+    which is truthy, 1, None) is a :class:`DTypeError` naming ``name``."""
+    if not is_bool(x):
+        raise DTypeError(f"{name}: expected True or False, got {short_repr(x)}")
+    return bool(x)
+
+
+def _check_results(results: Any, where: str) -> None:
+    """:class:`DTypeError` naming ``where`` unless ``results`` is a :class:`Results`."""
+    if not isinstance(results, Results):
+        raise DTypeError(f"{where}: expected Results, got {type(results).__name__}")
+
+
 def _distance(p: np.ndarray, g: np.ndarray) -> np.ndarray:
     """``|p - g|`` along the last axis of two finite float64 arrays ``(..., 3)`` -> ``(...)``.
 
@@ -200,8 +215,11 @@ def procrustes_align(
     Returns the aligned prediction (N, J, 3) mm; with ``return_transform=True`` returns
     ``(aligned, s (N,), R (N, 3, 3), t (N, 3))`` with ``aligned = s * pred @ R.T + t``.
     A frame whose prediction has all joints at one point gets ``s = 0`` (every joint at the
-    ground-truth centroid).
+    ground-truth centroid). ``scale`` and ``return_transform`` are bools (Python or numpy);
+    anything else (``"False"`` is truthy) is a :class:`~deepfuse.errors.DTypeError`.
     """
+    scale = _flag(scale, "scale")
+    return_transform = _flag(return_transform, "return_transform")
     p, g = _pose_pair(pred, gt)
     lead, nj = p.shape[:-2], p.shape[-2]
     if nj < 1:
@@ -309,15 +327,25 @@ def _indices(idx: Any, where: str) -> tuple[int, ...]:
     return tuple(out)
 
 
+#: Dataset names :func:`default_joint_sets` and :class:`Evaluator` take: canonical name -> other
+#: spellings (compared in lower case without separators: ``"Total Capture"``, ``"Human3.6M"``).
+_DATASET_SPELLINGS = {"totalcapture": ("totalcapture", "tc"), "h36m": ("h36m", "human36m", "h36")}
+_DATASETS_TEXT = "totalcapture (or tc), h36m (or human36m, h36) or None"
+
+
 def _norm_dataset(dataset: str | None) -> str | None:
+    """``"totalcapture"``, ``"h36m"`` or None for a ``dataset`` in one of their spellings (case,
+    spaces, dots, dashes and underscores ignored); else :class:`DTypeError` (no str) or
+    :class:`ArgumentError` (an unknown name) naming ``dataset`` and listing the known names."""
     if dataset is None:
         return None
-    key = re.sub(r"[^a-z0-9]", "", str(dataset).lower())
-    if key in ("totalcapture", "tc"):
-        return "totalcapture"
-    if key in ("h36m", "human36m", "h36"):
-        return "h36m"
-    return str(dataset)
+    if not isinstance(dataset, str):
+        raise DTypeError(f"dataset: expected a dataset name, {_DATASETS_TEXT}; got {short_repr(dataset)}")
+    key = re.sub(r"[^a-z0-9]", "", dataset.lower())
+    for name, spellings in _DATASET_SPELLINGS.items():
+        if key in spellings:
+            return name
+    raise ArgumentError(f"dataset: unknown dataset {short_repr(dataset)}; expected {_DATASETS_TEXT}")
 
 
 def default_joint_sets(num_joints: int, dataset: str | None = None) -> tuple[JointSet, ...]:
@@ -330,9 +358,16 @@ def default_joint_sets(num_joints: int, dataset: str | None = None) -> tuple[Joi
       are mapped to their positions within the 17).
     * 32 joints (raw Human3.6M): ``h36m17`` and ``h36m14`` as indices into the 32.
     * anything else: one set ``all`` with names ``j0, j1, ...``.
+
+    ``num_joints`` is an integer >= 1 (an integral float such as ``21.0`` is taken; a bool, None
+    or a string is a :class:`~deepfuse.errors.DTypeError`, a fraction, NaN or an infinity an
+    :class:`~deepfuse.errors.ArgumentError`). ``dataset``: ``"totalcapture"`` (or ``"tc"``),
+    ``"h36m"`` (or ``"human36m"``, ``"h36"``), in any case, or None; another name is an
+    :class:`~deepfuse.errors.ArgumentError` listing these, a value that is no string a
+    :class:`~deepfuse.errors.DTypeError`.
     """
     dataset = _norm_dataset(dataset)
-    nj = int(num_joints)
+    nj = check_int(num_joints, "num_joints", 1)
     tc = skeleton.TC_JOINTS
     if dataset == "totalcapture" or (dataset is None and nj == len(tc)):
         if nj != len(tc):
@@ -777,6 +812,20 @@ class Evaluator:
     ) -> None:
         self.stride = as_int(stride, "stride", minimum=1)
         self.dataset = _norm_dataset(dataset)
+        if joint_sets is not None and (
+            isinstance(joint_sets, (str, bytes)) or not isinstance(joint_sets, (JointSet, Mapping, Iterable))
+        ):
+            raise DTypeError(
+                f"joint_sets: expected None, a JointSet, a sequence of JointSet or a mapping name -> indices, "
+                f"got {type(joint_sets).__name__}"
+            )
+        if seen_subjects is not None and (
+            isinstance(seen_subjects, (str, bytes)) or not isinstance(seen_subjects, Iterable)
+        ):
+            raise DTypeError(
+                f"seen_subjects: expected None or an iterable of subjects ('S1', 1, ...), "
+                f"got {short_repr(seen_subjects)}"
+            )
         self._joint_sets_spec = joint_sets
         self._joint_names = joint_names
         self.joint_sets: tuple[JointSet, ...] | None = None
@@ -789,7 +838,7 @@ class Evaluator:
                 raise ArgumentError(f"{name}: expected a name (str) or None, got {v!r}")
         self.default_grid_centre = grid_centre
         self.default_camera_subset = camera_subset
-        self.pa_scale = bool(pa_scale)
+        self.pa_scale = _flag(pa_scale, "pa_scale")
         self.methods: tuple[str, ...] | None = None
         self._num_joints: int | None = None
         self._num_input = 0
@@ -824,6 +873,11 @@ class Evaluator:
                         raise ShapeError(f"meta[{key!r}]: expected {n} values (one per frame), got {len(vals)}")
                     cols[key] = vals
             return cols
+        if isinstance(meta, (str, bytes)) or not isinstance(meta, Iterable):
+            raise DTypeError(
+                f"meta: expected a mapping field -> values or a sequence of per-frame records (or None), "
+                f"got {short_repr(meta)}"
+            )
         records = list(meta)
         if len(records) != n:
             raise ShapeError(f"meta: expected {n} per-frame records, got {len(records)}")
@@ -1126,14 +1180,16 @@ def _jsonable(x: Any) -> Any:
 
 def write_json(results: Results, path: str | os.PathLike) -> Path:
     """Write :meth:`Results.to_json` to ``path`` atomically (non-finite numbers become null)."""
-    if not isinstance(results, Results):
-        raise DTypeError(f"write_json: expected Results, got {type(results).__name__}")
+    _check_results(results, "write_json")
     return atomic_write_bytes(path, results.to_json().encode("utf-8"))
 
 
 def read_json(path: str | os.PathLike) -> Results:
     """Read a file written by :func:`write_json`; :class:`~deepfuse.errors.FormatError` naming
-    the file for anything else."""
+    the file for anything else, :class:`~deepfuse.errors.MissingInputError` (a
+    ``FileNotFoundError``) for a missing file or a folder, :class:`~deepfuse.errors.DTypeError`
+    for a ``path`` that is no path (an int is never taken for a file descriptor)."""
+    path = _input_file(path, "results file")
     with open(path, "rb") as fh:
         data = fh.read()
     return _results_from_json(data, path)
@@ -1141,11 +1197,13 @@ def read_json(path: str | os.PathLike) -> Results:
 
 def result_rows(results: Results) -> list[dict[str, Any]]:
     """The rows as dicts with keys :data:`RESULT_COLUMNS` (what :func:`write_csv` writes)."""
+    _check_results(results, "result_rows")
     return [{c: getattr(r, c) for c in RESULT_COLUMNS} for r in results.rows]
 
 
 def write_csv(results: Results, path: str | os.PathLike) -> Path:
     """Write the rows as CSV with header :data:`RESULT_COLUMNS`, atomically."""
+    _check_results(results, "write_csv")
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(RESULT_COLUMNS), lineterminator="\n")
     w.writeheader()
@@ -1157,7 +1215,9 @@ def write_csv(results: Results, path: str | os.PathLike) -> Path:
 
 def read_csv(path: str | os.PathLike) -> list[dict[str, Any]]:
     """Read a CSV written by :func:`write_csv` back into rows (``value`` float, ``count`` int);
-    :class:`~deepfuse.errors.FormatError` naming the file (and line) for anything else."""
+    :class:`~deepfuse.errors.FormatError` naming the file (and line) for anything else; a missing
+    file, a folder or a ``path`` that is no path as for :func:`read_json`."""
+    path = _input_file(path, "results CSV")
     with open(path, "rb") as fh:
         data = fh.read()
     try:
@@ -1228,9 +1288,17 @@ def format_table(
     (rows: joints, columns: method x metric).
 
     joint_sets, metrics : restrict the breakdown and per-joint tables (default: all); the overall
-    table always lists every joint set and metric.
+    table always lists every joint set and metric. groups, per_joint : bools (Python or numpy;
+    anything else is a :class:`~deepfuse.errors.DTypeError`). precision : decimals, an integer
+    in 0..20.
     """
-    precision = as_int(precision, "precision", minimum=0)
+    _check_results(results, "format_table")
+    groups = _flag(groups, "groups")
+    per_joint = _flag(per_joint, "per_joint")
+    try:
+        precision = check_int(precision, "precision", 0, 20)
+    except DTypeError as exc:  # a wrong type too is an ArgumentError here, as it always was
+        raise ArgumentError(str(exc)) from None
     stages = results.stages
     sets = list(joint_sets) if joint_sets is not None else results.joint_sets
     mets = list(metrics) if metrics is not None else list(METRICS)

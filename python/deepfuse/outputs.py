@@ -27,7 +27,9 @@ Errors: a writer given a folder as its file (or a path below a file) or a track 
 :class:`~deepfuse.errors.ArgumentError` before it writes anything, and so does
 :func:`write_outputs` for any file it cannot write (it writes all of its files or none). A
 ``track`` that is not a :class:`PoseTrack` raises :class:`~deepfuse.errors.DTypeError`. A reader
-raises the builtin :class:`FileNotFoundError` (naming the path) for a missing file, and
+raises :class:`~deepfuse.errors.MissingInputError` (a :class:`FileNotFoundError`, naming the
+path) for a missing file or a folder, :class:`~deepfuse.errors.DTypeError` for a ``path`` that
+is no path (an int is never taken for a file descriptor), and
 :class:`~deepfuse.errors.FormatError` naming the file (and the line, where known) for one that
 is malformed or truncated, or whose values a :class:`PoseTrack` does not accept.
 """
@@ -47,8 +49,8 @@ from typing import Any, TypedDict
 import numpy as np
 
 from ._atomic import atomic_path, atomic_write_bytes, atomic_write_text, check_target
-from ._validate import as_float_array, check_finite
-from .errors import ArgumentError, DeepfuseError, DTypeError, FormatError, ShapeError
+from ._validate import as_float_array, as_path, check_finite
+from .errors import ArgumentError, DeepfuseError, DTypeError, FormatError, MissingInputError, ShapeError
 
 __all__ = ["PoseTrack", "write_outputs", "write_npz", "write_csv", "write_c3d", "read_npz", "read_csv", "read_c3d"]
 
@@ -62,8 +64,29 @@ _C3D_MAX_LABEL = 255
 _INT64_LIMIT = 2.0**63
 
 
+def _input_file(path: Any, what: str, name: str = "path") -> Path:
+    """``path`` as a :class:`~pathlib.Path` once it names an existing file (``what`` words it:
+    ``"results file"``): the check of every reader here and of :mod:`deepfuse.metrics` and
+    :mod:`deepfuse.plots` before it opens one. A value that is no path (an int or a bool, which
+    ``open()`` would take for a file descriptor, None, bytes) is a
+    :class:`~deepfuse.errors.DTypeError` and a path with a NUL character or an empty one an
+    :class:`~deepfuse.errors.ArgumentError`, both naming ``name``; nothing there or a folder is a
+    :class:`~deepfuse.errors.MissingInputError` (a ``FileNotFoundError``) naming ``name`` and the
+    path: ``"path: runs/x.json: no such results file"``."""
+    p = as_path(path, name)
+    if not os.fspath(path):
+        raise ArgumentError(f"{name}: expected a {what} path, got an empty string")
+    if p.is_dir():
+        raise MissingInputError(f"{name}: {p}: a folder, not a {what}")
+    if not p.exists():
+        raise MissingInputError(f"{name}: {p}: no such {what}")
+    return p
+
+
 def _check_names(names: Any, num_joints: int) -> tuple[str, ...]:
-    if isinstance(names, (str, bytes)) or not hasattr(names, "__iter__"):
+    if (
+        isinstance(names, (str, bytes)) or not hasattr(names, "__iter__") or getattr(names, "ndim", 1) == 0
+    ):  # 0-d: no items
         raise DTypeError(f"names: expected a sequence of {num_joints} joint names, got {type(names).__name__}")
     out = tuple(str(n) for n in names)
     if len(out) != num_joints:
@@ -79,7 +102,10 @@ def _check_names(names: Any, num_joints: int) -> tuple[str, ...]:
 
 def _frame_indices(frames: Any, n: int) -> np.ndarray:
     """``frames`` as (n,) int64: integer-valued, within int64, non-negative, strictly increasing."""
-    f = np.asarray(frames)
+    try:
+        f = np.asarray(frames)
+    except Exception as exc:  # ragged lists, a tensor that requires grad, ...
+        raise DTypeError(f"frames: cannot be converted to an array of frame indices ({exc})") from exc
     if f.shape != (n,):
         raise ShapeError(f"frames: expected shape ({n},) like joints, got {f.shape}")
     if f.dtype.kind not in "iuf":
@@ -362,11 +388,12 @@ def _track_from_file(path: Any, *args: Any) -> PoseTrack:
 def read_npz(path: str | os.PathLike) -> PoseTrack:
     """Read a file written by :func:`write_npz` back into a :class:`PoseTrack`.
 
-    A missing file raises :class:`FileNotFoundError` (other errors opening it their
-    :class:`OSError`); a file that is not such an ``.npz`` (junk, truncated, an array
+    A missing file or a folder raises :class:`~deepfuse.errors.MissingInputError` (a
+    :class:`FileNotFoundError`; other errors opening it their :class:`OSError`); a file that is not such an ``.npz`` (junk, truncated, an array
     missing, a single ``.npy`` array, values a :class:`PoseTrack` refuses) raises
     :class:`FormatError` naming the file.
     """
+    path = _input_file(path, ".npz pose file")
     with open(path, "rb") as fh:
         try:
             z = np.load(fh, allow_pickle=False)
@@ -411,10 +438,12 @@ def read_csv(path: str | os.PathLike, centers: Any = None) -> PoseTrack:
     """Read a file written by :func:`write_csv`. The CSV holds no grid centres: they are
     ``centers`` if given, else zeros. Values are as written (6 decimals).
 
-    A missing file raises :class:`FileNotFoundError`; a malformed one :class:`FormatError`
+    A missing file or a folder raises :class:`~deepfuse.errors.MissingInputError` (a
+    :class:`FileNotFoundError`); a malformed one :class:`FormatError`
     naming the file (and the line, for a bad header, a bad row or a frame number that is not a
     non-negative integer above the previous one). A ``centers`` of the wrong shape raises
     :class:`~deepfuse.errors.ShapeError`."""
+    path = _input_file(path, "CSV pose file")
     lines = _csv_rows(path)
     rows = [r for _, r in lines]
     if not rows or not rows[0] or rows[0][0] != "frame" or len(rows[0]) < 5:
@@ -466,12 +495,14 @@ def read_c3d(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray, floa
 
     Returns ``(labels, points, rate, first_frame)``: labels (M,) str, points (N, M, 3) float64
     in the file's units (mm for ours), the point rate in Hz and the 1-based first frame number.
-    A missing file raises :class:`FileNotFoundError`; junk, a cut or corrupted header or
+    A missing file or a folder raises :class:`~deepfuse.errors.MissingInputError` (a
+    :class:`FileNotFoundError`); junk, a cut or corrupted header or
     parameter section, or fewer frames than the header declares (a truncated file) raise
     :class:`FormatError` naming the file.
     """
     import c3d
 
+    path = _input_file(path, "C3D file")
     with open(path, "rb") as fh:
         try:
             with warnings.catch_warnings(), np.errstate(all="ignore"):

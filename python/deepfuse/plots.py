@@ -33,6 +33,7 @@ from . import skeleton
 from ._atomic import atomic_write_bytes, check_target
 from .errors import ArgumentError, DTypeError, FormatError, NonFiniteError, ShapeError
 from .metrics import Results, mpjpe
+from .outputs import _input_file
 
 __all__ = [
     "plot_per_joint_errors",
@@ -553,8 +554,13 @@ def plot_mcv_slices(
 
 
 def load_jsonl(path: str | os.PathLike) -> list[dict[str, Any]]:
-    """Read a JSON-lines log (one object per line; blank lines skipped)."""
+    """Read a JSON-lines log (one object per line; blank lines skipped): a line that is no JSON
+    or text that is no UTF-8 is a :class:`~deepfuse.errors.FormatError` naming the file (and the
+    line), a missing file or a folder a :class:`~deepfuse.errors.MissingInputError` (a
+    ``FileNotFoundError``), a ``path`` that is no path (an int is never taken for a file
+    descriptor) a :class:`~deepfuse.errors.DTypeError`."""
     out = []
+    path = _input_file(path, "JSON-lines log")
     with open(path, encoding="utf-8") as fh:
         try:
             for lineno, line in enumerate(fh, start=1):

@@ -28,7 +28,7 @@ from typing import Any, TypeGuard
 
 import numpy as np
 
-from ._validate import as_bool, as_float_array, check_finite, float_value, int_value, short_repr
+from ._validate import as_bool, as_float_array, check_finite, check_int, float_value, int_value, short_repr
 from .errors import ArgumentError, DeepfuseError, DTypeError, GridError, NonFiniteError, ShapeError
 from .geometry import camera_list
 
@@ -67,8 +67,10 @@ POOLINGS: tuple[str, ...] = ("mean", "max")
 def joint_set_for(num_joints: int) -> str:
     """The :data:`JOINT_SETS` name a model of ``num_joints`` joints is written with: ``tc21`` for
     21 (TotalCapture), ``h36m17`` otherwise (the rule of every spec the trainer, inference and
-    old weights files produce)."""
-    return "tc21" if int(num_joints) == 21 else "h36m17"
+    old weights files produce). ``num_joints``: an integer >= 1 (an integral float such as
+    ``21.0`` is taken); a bool, None or a string is a :class:`~deepfuse.errors.DTypeError`, a
+    fraction, NaN or an infinity an :class:`~deepfuse.errors.ArgumentError`."""
+    return "tc21" if check_int(num_joints, "num_joints", 1) == 21 else "h36m17"
 
 
 _SUBJECT_RE = re.compile(r"^\s*[sS]?\s*(\d+)\s*$")
@@ -271,7 +273,8 @@ class Sample:
 
     Every field is checked on construction (also by :meth:`replace`); an invalid one raises an
     error naming it (``Sample.<field>: ...``), nothing is silently cast: ``frame`` must be an
-    integer (``2.0`` is taken, ``1.7`` is an :class:`~deepfuse.errors.ArgumentError`), ``yaw`` a
+    integer (``2.0`` is taken, ``1.7`` is an :class:`~deepfuse.errors.ArgumentError`), ``sequence``
+    a ``str`` (numpy's ``str_`` included; None is no sequence name), ``yaw`` a
     finite real number, ``partial`` / ``seen`` bools or 0/1 (Python, numpy or 0-d arrays),
     ``camera_mask`` bools or 0/1 values, ``cameras`` a :class:`~deepfuse.Camera` or a sequence of
     them (one camera is taken as a tuple of one) and ``mattes`` an array or a sequence (not a
@@ -300,7 +303,9 @@ class Sample:
     def __post_init__(self) -> None:
         put = object.__setattr__
         put(self, "subject", subject_id(self.subject))
-        put(self, "sequence", str(self.sequence))
+        if not isinstance(self.sequence, str):  # str() would make None "None"
+            raise DTypeError(f"Sample.sequence: expected a sequence name (str), got {short_repr(self.sequence)}")
+        put(self, "sequence", str(self.sequence))  # numpy's str_ -> str
         put(self, "frame", _frame_index(self.frame))
         if self.dataset not in DATASETS:
             raise ArgumentError(f"Sample.dataset: expected one of {DATASETS}, got {self.dataset!r}")
