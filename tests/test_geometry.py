@@ -172,3 +172,100 @@ def test_camera_takes_array_like_or_none_distortion(dist):
                  "opencv", (64, 48))  # fmt: skip
     want = [0.0] * 5 if dist is None else [0.1, -0.05, 0.0, 0.0, 0.0]
     assert cam.dist.tolist() == want
+
+
+# --- Camera image_size and isclose tolerances: junk refused by name --------------------------------
+
+_K = [[60.0, 0.0, 47.5], [0.0, 60.0, 26.5], [0.0, 0.0, 1.0]]
+_SIZE_HEAD = "Camera(c).image_size: expected (W, H), a pair of numbers of pixels, got "
+
+
+@pytest.mark.parametrize(
+    "size, cls, tail",
+    [
+        ("96", "ShapeError", "'96'"),  # from_dict made it tuple("96"): a 9 x 6 camera
+        (96, "ShapeError", "96"),  # from_dict raised a bare TypeError
+        ([96], "ShapeError", "1 value [96]"),
+        ((96, 54, 1), "ShapeError", "3 values (96, 54, 1)"),
+        ([96] * 10**6, "ShapeError", "1000000 values"),  # counted, not printed (it took a minute)
+        (np.zeros((10**5, 2)), "ShapeError", "an array of shape (100000, 2)"),
+        (["96", "54"], "DTypeError", "['96', '54'] (an entry '96' is no number)"),
+        ([True, True], "DTypeError", "[True, True] (an entry True is no number)"),  # was a 1 x 1 camera
+        ([96 + 0j, 54], "DTypeError", "[(96+0j), 54] (an entry (96+0j) is no number)"),
+        (np.array([96, 54], complex), "DTypeError", "an array of dtype complex128"),
+        (np.array([96, 54], object), "DTypeError", "an array of dtype object"),
+        (np.array(["96", "54"]), "DTypeError", "an array of dtype <U2"),
+    ],
+)
+def test_camera_image_size_must_be_a_pair_of_numbers(size, cls, tail):
+    for make in (
+        lambda: Camera(_K, np.eye(3), [0, 0, 0], image_size=size, name="c"),
+        lambda: Camera.from_dict({"K": _K, "R": np.eye(3).tolist(), "t": [0, 0, 0], "image_size": size, "name": "c"}),
+    ):
+        with pytest.raises(getattr(df.errors, cls)) as info:
+            make()
+        assert str(info.value) == _SIZE_HEAD + tail
+
+
+def test_camera_image_size_takes_pairs_of_numbers_as_before():
+    for size in ([96, 54], (96.0, 54.0), np.array([96, 54]), np.array([96, 54], np.float32),
+                 (np.int64(96), np.uint16(54)), iter([96, 54]), range(96, 152, 42)):  # fmt: skip
+        assert Camera(_K, np.eye(3), [0, 0, 0], image_size=size).image_size in ((96, 54), (96, 138))
+    d = Camera(_K, np.eye(3), [0, 0, 0], image_size=(96, 54), name="c").to_dict()
+    assert Camera.from_dict(d).image_size == (96, 54) and Camera.from_dict(d).to_dict() == d
+
+
+def test_camera_isclose_refuses_junk_tolerances():
+    cam = Camera(_K, np.eye(3), [0, 0, 0], image_size=(96, 54), name="c")
+    for kw, cls, text in (
+        (dict(rtol=None), "DTypeError", "rtol must be a real number, got None"),  # a numpy TypeError before
+        (dict(atol="1e-3"), "DTypeError", "atol must be a real number, got '1e-3'"),
+        (dict(atol=True), "DTypeError", "atol must be a real number, got True"),
+        (dict(rtol=-1.0), "ArgumentError", "rtol must be >= 0, got -1.0"),
+        (dict(atol=math.nan), "ArgumentError", "atol must be >= 0, got nan"),
+    ):
+        with pytest.raises(getattr(df.errors, cls)) as info:
+            cam.isclose(cam, **kw)
+        assert str(info.value) == f"Camera(c).isclose: {text}"
+    moved = Camera(_K, np.eye(3), [0, 0, 1e-3], image_size=(96, 54))
+    assert cam.isclose(moved, atol=np.float32(1e-2)) and not cam.isclose(moved, atol=0, rtol=0)
+
+
+# --- VoxelGrid.centers: an AllocationError, not a bare MemoryError ---------------------------------
+
+
+def test_voxel_grid_centers_unchanged_for_normal_sizes():
+    g = df.VoxelGrid((10.0, -20.0, 900.0), 0.7, 5, 35.0)
+    np.testing.assert_allclose(g.centers(), grid_centers(g.center, g.yaw, 5, 35.0), rtol=0, atol=1e-9)
+    ax = np.arange(5.0)  # bit for bit what the unwrapped code computed
+    np.testing.assert_array_equal(g.centers(), g.to_world(np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1)))
+
+
+def test_voxel_grid_centers_too_large_raise_allocation_error():
+    """At the documented largest resolution, 1024, the centres take 25.8 GB (about three times
+    that while computed). In a child process whose address space is capped 2 GiB above what it
+    uses, numpy's bare MemoryError must come out as AllocationError giving the bytes."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if not Path("/proc/self/statm").exists():
+        pytest.skip("needs /proc (Linux) to cap the child's memory")
+    code = (
+        "import resource\n"
+        "import deepfuse as df\n"
+        "with open('/proc/self/statm') as f: pages = int(f.read().split()[0])\n"
+        "cap = pages * resource.getpagesize() + 2**31\n"
+        "resource.setrlimit(resource.RLIMIT_AS, (cap, resource.getrlimit(resource.RLIMIT_AS)[1]))\n"
+        "try:\n"
+        "    df.VoxelGrid(resolution=1024).centers()\n"
+        "    print('no error')\n"
+        "except BaseException as exc:\n"
+        "    print(type(exc).__name__, isinstance(exc, MemoryError), exc)\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == (
+        "AllocationError True VoxelGrid.centers: the (1024, 1024, 1024, 3) float64 voxel centres take 25769803776 "
+        "bytes (and about 3 times that while computed), which do not fit in memory"
+    )

@@ -391,3 +391,63 @@ def test_the_estimator_names_the_camera_of_a_bad_integer_matte_with_the_torch_vo
     assert _error(est.predict_batch, [m, m, bad], np.stack([Q, Q, Q])) == (ArgumentError, "mattes[2][1]: " + TORCH_MASK)
     est.reset()  # the hull meets it first: the Rust wording
     assert _error(est, bad, Q) == (ArgumentError, "mattes[1]: " + MASK)
+
+
+# ------------------------------------------------------------------------------------------------
+# Junk the hull refuses by name: a grid side that overflows, a memoryview of a batch, no memory
+# ------------------------------------------------------------------------------------------------
+
+
+def test_a_refine_grid_side_that_overflows_is_refused_at_construction(small):
+    """refine_voxel_size=1e308 raised OverflowError from int(inf) in the automatic matte step."""
+    cams, m = small
+    assert _error(HullCenterer, cams, refine_voxel_size=1e308) == (
+        ArgumentError, "refine_voxel_size: 1e+308 mm x 32 voxels (refine_resolution) is no finite grid side")  # fmt: skip
+    hc = HullCenterer(cams, refine_voxel_size=1e300)  # finite side: a huge voxel caps the step at the image side
+    assert hc.steps == (1, min(SMALL)) and hc(m).ok
+
+
+def test_a_memoryview_of_a_batch_is_refused_as_the_voxeliser_refuses_it(small, model):
+    """list() of a 4-d memoryview raised NotImplementedError; multi_channel_volume_batch refuses a
+    memoryview with DTypeError, and so do the hull and the Estimator now."""
+    cams, m = small
+    batch = memoryview(np.ascontiguousarray(m[None]))
+    grid = df.VoxelGrid(center=(0.0, 0.0, 1000.0), resolution=4, voxel_size=400.0)
+    assert _error(df.multi_channel_volume_batch, batch, cams, grid)[0] is DTypeError
+    want = (DTypeError, "mattes: expected (N, K, H, W) mattes or a sequence of N frames, got memoryview")
+    assert _error(grid_centers, "hull", mattes=batch, cameras=cams) == want
+    assert _error(HullCenterer(cams).batch, batch) == want
+    est = df.Estimator(model, cams, device="cpu")
+    assert _error(est.predict_batch, batch, Q[None]) == (
+        DTypeError, "mattes: expected a sequence of frames of mattes, got memoryview")  # fmt: skip
+    # a list of per-camera memoryviews is taken, as the voxeliser takes it: the same centre as the array
+    views = [memoryview(np.ascontiguousarray(x)) for x in m]
+    np.testing.assert_array_equal(grid_centers("hull", mattes=[views], cameras=cams),
+                                  grid_centers("hull", mattes=[m], cameras=cams))  # fmt: skip
+
+
+def test_hull_counts_that_do_not_fit_raise_allocation_error(small, monkeypatch):
+    """numpy's bare MemoryError summing the visibility and foreground counts (8 GB volumes of a
+    1000^3 capture area under an address-space limit) comes out as AllocationError giving the
+    sizes. The volume is replaced by one whose sum fails, as numpy's does when memory runs out."""
+    cams, m = small
+
+    class _Huge(np.ndarray):
+        def sum(self, *args, **kw):
+            raise MemoryError("Unable to allocate 1.86 GiB")
+
+    real = centering.multi_channel_volume_batch
+    monkeypatch.setattr(centering, "multi_channel_volume_batch", lambda *a, **kw: real(*a, **kw).view(_Huge))
+    area = centering.CaptureArea((0.0, 0.0, 1000.0), 8, 400.0)
+    with pytest.raises(df.errors.AllocationError) as info:
+        HullCenterer(cams, area)(m)
+    assert str(info.value) == (
+        "hull centre: the visibility counts of 1 grid of 8^3 voxels do not fit in memory (4096 bytes of 8-camera "
+        "volumes and about 2048 bytes of counts); use a smaller capture-area resolution"
+    )
+    assert isinstance(info.value, MemoryError)
+    # an AllocationError of the Rust core itself passes through as it is
+    monkeypatch.setattr(centering, "multi_channel_volume_batch",
+                        lambda *a, **kw: (_ for _ in ()).throw(df.errors.AllocationError("core: 9 bytes")))  # fmt: skip
+    with pytest.raises(df.errors.AllocationError, match=r"^core: 9 bytes$"):
+        HullCenterer(cams, area)(m)

@@ -455,3 +455,17 @@ def test_export_refuses_an_output_that_is_no_onnx_file_before_any_work(tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == f"deepfuse export: error: --onnx: expected an ONNX file (.onnx), got {name!r}", err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_device_index_past_int64_is_an_argument_error(weights, cams):
+    """torch.device(2**70) raises a ValueError ("Overflow when unpacking long long"), which came
+    out as it was from load_model and Estimator."""
+    from deepfuse.inference import resolve_device
+
+    for bad, shown in ((2**70, "1180591620717411303424"), (10**5000, "an integer of about 5001 digits")):
+        for call in (lambda b=bad: resolve_device(b), lambda b=bad: df.load_model(weights, device=b),
+                     lambda b=bad: df.Estimator(weights, cams, device=b)):  # fmt: skip
+            with pytest.raises(ArgumentError) as info:
+                call()
+            assert str(info.value) == f"device: expected cpu, cuda or cuda:N, got {shown}"
+    assert resolve_device("cpu") == torch.device("cpu")

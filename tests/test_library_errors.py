@@ -26,7 +26,6 @@ PACKAGE = Path(df.__file__).parent
 #: raises of a bare builtin that never reach a caller: each is caught a few lines below, in the
 #: same function, and turned into a library error or a fallback (file, exception, message start)
 INTERNAL = {
-    ("geometry.py", "TypeError", "a string"),  # caught: the camera's dist must be numbers
     ("onnx_export.py", "TypeError", "expected a JSON object"),  # caught: FormatError naming the file
     ("data/mattes.py", "ValueError", "no frame after seek"),  # caught: decode from the start
     ("data/mattes.py", "ValueError", "seek landed on frame"),  # caught: decode from the start

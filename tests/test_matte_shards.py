@@ -328,3 +328,57 @@ def test_voxelize_packed_checks_its_arguments():
         sh.voxelize_packed([p, np.ones((48, 64))], cams, g)
     with pytest.raises(df.ArgumentError, match="already thresholded"):
         sh.voxelize_packed([p, p], cams, g, threshold=0.0)
+
+
+# --- damaged shards: attributes that are no JSON strings, per-frame arrays of the wrong shape -------
+
+
+def _damaged_copy(capture, tmp_path, mutate) -> tuple[Path, Path]:
+    """(copy of the shard folder, its first shard) after ``mutate(h5py.File)`` of that shard."""
+    import shutil
+
+    import h5py
+
+    out = tmp_path / "shards"
+    shutil.copytree(capture[1], out)
+    first = sorted(out.glob("*.h5"))[0]
+    with h5py.File(first, "r+") as f:
+        mutate(f)
+    return out, first
+
+
+def test_a_numeric_attribute_is_a_format_error_naming_it(capture, tmp_path):
+    """verify() raised TypeError ("Object of type int64 is not JSON serializable") hashing an
+    attribute stored as a number instead of a JSON string."""
+    out, first = _damaged_copy(capture, tmp_path, lambda f: f.attrs.__setitem__("part", 5))
+    with pytest.raises(FormatError) as info:
+        sh.read_shard_attrs(first)
+    assert str(info.value) == f"{first}: attribute 'part': expected a JSON string, got int64 5"
+    with pytest.raises(FormatError, match=r"attribute 'part': expected a JSON string"):
+        sh.shard_checksum(first)
+    ds = sh.ShardDataset(out)
+    assert ds.verify() == [first.name]  # the damaged shard is reported, the others check
+    with pytest.raises(FormatError, match=r"attribute 'part'"):
+        sh.ShardDataset(first)
+
+
+@pytest.mark.parametrize("name, shape", [("center", "(N, 3)"), ("joints", "(N, J, 3)"), ("bone_quats", "(N, B, 4)")])
+def test_a_per_frame_array_of_the_wrong_shape_is_a_format_error(capture, tmp_path, name, shape):
+    """A shard ``center`` of shape (N, 2) raised a numpy broadcast ValueError in the torch dataset
+    (joints (N, J, 2): a ShapeError about ``points``, joint_quats (N, J, 3) passed)."""
+
+    def drop_last(f):
+        a = f[name][()][..., :-1]
+        del f[name]
+        f.create_dataset(name, data=a)
+
+    out, first = _damaged_copy(capture, tmp_path, drop_last)
+    ds = sh.ShardDataset(out)
+    with pytest.raises(FormatError) as info:
+        ds.row(0)
+    got = f"{sh.ShardDataset(capture[1]).shards[0].frames}, " + ", ".join(
+        str(d) for d in np.asarray(sh.ShardDataset(capture[1]).row(0)[name]).shape[:-1] + (
+            np.asarray(sh.ShardDataset(capture[1]).row(0)[name]).shape[-1] - 1,))  # fmt: skip
+    assert str(info.value) == f"{first}: dataset {name!r}: expected shape {shape}, got ({got})"
+    with pytest.raises(FormatError, match=rf"dataset '{name}': expected shape"):
+        MatteShardTorchDataset(ds, resolution=16, voxel_size=140.0, train=False)[0]

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import pickle
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -605,3 +606,49 @@ def test_matte_sources_index_check_shape_and_stride(tmp_path: Path):
     assert open_mattes(d, (48, 64))[2].shape == (48, 64)
     with pytest.raises(FormatError, match=r"2.png|imgs"):
         open_mattes(d, (64, 48))[2]
+
+
+# --- values that overflow in the unit conversion; a file that cannot be looked at -----------------
+
+
+def test_a_position_infinite_in_mm_is_a_format_error(tree: Path):
+    """1e308 inches is finite, but 25.4 x 1e308 mm is not: it came out as inf joints with only a
+    numpy RuntimeWarning (a literal inf was refused)."""
+    p = tree / "vicon/s1/Acting1/gt_skel_gbl_pos.txt"
+    lines = p.read_text().splitlines()
+    fields = lines[2].split("\t")  # frame 2; the file's first column is Hips
+    fields[0] = "1e308 " + " ".join(fields[0].split()[1:])
+    _edit(p, 3, "\t".join(fields))
+    want = r"frame 2, joint Hips: overflowing \(infinite in mm\) joint position \[1e\+308, .*\] \(inches\)$"
+    _expect(lambda: tc.read_gt_positions(p), p, 3, want)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no RuntimeWarning on the way
+        _expect(lambda: tc.TotalCapture(tree).open(1, "acting1").joints, p, 3, want)
+    fields[0] = "7.0e306 " + " ".join(fields[0].split()[1:])  # 1.78e308 mm: still finite, taken
+    _edit(p, 3, "\t".join(fields))
+    assert tc.vicon_to_canonical_points(tc.read_gt_positions(p))[1, 0, 0] == 25.4 * 7.0e306
+    _edit(p, 3, lines[2].replace(lines[2].split("\t")[0], "1 nan 3", 1))
+    _expect(lambda: tc.read_gt_positions(p), p, 3, r"frame 2, joint Hips: non-finite joint position \[1.0, nan, 3.0\]")
+
+
+def test_a_translation_infinite_in_mm_is_a_format_error(tree: Path):
+    p = tree / "calibration.cal"
+    assert p.read_text().splitlines()[7] == "0.0 -1.0 5.0"  # camera 1's t (metres), line 8
+    _edit(p, 8, "0.0 1e306 2.0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _expect(lambda: tc.read_calibration(p), p, 8,
+                r"camera 1: translation \[0.0, 1e\+306, 2.0\] m overflows to infinity in mm$")  # fmt: skip
+    _edit(p, 8, "0.0 1e305 2.0")  # 1e308 mm: finite, taken
+    assert tc.read_calibration(p)[0].t[1] == 1e308
+
+
+def test_a_symlink_loop_is_a_format_error_naming_it(tree: Path):
+    """is_file() of a symlink loop raised a bare OSError (ELOOP) from the folder scan."""
+    p = tree / "vicon/s1/Acting1/gt_skel_gbl_pos.txt"
+    p.unlink()
+    p.symlink_to(p.name)
+    with pytest.raises(FormatError) as info:
+        tc.TotalCapture(tree).open(1, "acting1").joints  # noqa: B018
+    assert Path(info.value.path) == p and str(info.value) == f"{p}: cannot read (Too many levels of symbolic links)"
+    assert tc.find_ci(p.parent, "gt_skel_gbl_ori.txt", kind="file") is not None  # other names: looked up as before

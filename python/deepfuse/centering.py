@@ -46,18 +46,19 @@ All positions are canonical world millimetres (z up).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from ._validate import as_finite_float, as_float_array, as_int, check_finite, check_threshold, int_value
+from ._validate import as_finite_float, as_float_array, as_int, check_finite, check_threshold, int_value, short_repr
 from ._words import count as _count
-from .errors import ArgumentError, DTypeError, GridError, ShapeError
+from .errors import AllocationError, ArgumentError, DTypeError, GridError, ShapeError
 from .geometry import Camera, VoxelGrid
 from .packed import check_mask_values, check_unit_matte
 from .volumes import _frame_list, _matte_array, mcv_batch_named, multi_channel_volume_batch
@@ -289,9 +290,10 @@ def _auto_step(cameras: Sequence[Camera], area: CaptureArea, voxel_size: float |
     px = []
     for c in cameras:
         d = float(np.linalg.norm(c.center - np.asarray(area.center))) + half
-        px.append(min(c.K[0, 0], c.K[1, 1]) * v / max(d, 1.0))
-    # at most the smallest image side, so every decimated image keeps a pixel
-    return max(1, min(int(min(px) / _PIXELS_PER_VOXEL), min(min(c.width, c.height) for c in cameras)))
+        px.append(min(c.K[0, 0], c.K[1, 1]) * (v / max(d, 1.0)))  # inf for a huge voxel: capped below
+    # at most the smallest image side, so every decimated image keeps a pixel (capped before the
+    # int(): the same step as int() then min() for finite values, and no OverflowError for inf)
+    return max(1, int(min(min(px) / _PIXELS_PER_VOXEL, min(min(c.width, c.height) for c in cameras))))
 
 
 def _decimated_camera(c: Camera, step: int) -> Camera:
@@ -353,6 +355,25 @@ def _checked_matte(m: Any, name: str, cam: Camera) -> np.ndarray:
         elif np.issubdtype(a.dtype, np.integer):
             check_mask_values(a, name)
     return a
+
+
+@contextlib.contextmanager
+def _fits(what: str, frames: int, resolution: int, cameras: int) -> Iterator[None]:
+    """Turn numpy's MemoryError in the block into :class:`~deepfuse.errors.AllocationError` giving
+    what did not fit and its size in bytes: ``frames`` x ``cameras`` uint8 volumes of
+    ``resolution``^3 voxels (made by the Rust core, which raises AllocationError itself) and the
+    per-voxel counts summed from them (int16 and uint8 arrays of ``frames`` x ``resolution``^3)."""
+    try:
+        yield
+    except AllocationError:
+        raise
+    except MemoryError:
+        vox = frames * resolution**3
+        raise AllocationError(
+            f"hull centre: the {what} of {_count(frames, 'grid')} of {resolution}^3 voxels do not fit in memory "
+            f"({frames * cameras * resolution**3} bytes of {cameras}-camera volumes and about {4 * vox} bytes of "
+            f"counts); use a smaller capture-area resolution"
+        ) from None
 
 
 class HullCenterer:
@@ -435,6 +456,11 @@ class HullCenterer:
         self.refine = bool(refine)
         self.refine_resolution = as_int(refine_resolution, "refine_resolution", minimum=1)
         self.refine_voxel_size = as_finite_float(refine_voxel_size, "refine_voxel_size", positive=True)
+        if not math.isfinite(self.refine_resolution * self.refine_voxel_size):  # 32 x 1e308 mm: NaN voxel centres
+            raise ArgumentError(
+                f"refine_voxel_size: {self.refine_voxel_size!r} mm x {self.refine_resolution} voxels "
+                f"(refine_resolution) is no finite grid side"
+            )
         try:  # the grid's own limits (resolution <= 1024)
             VoxelGrid(self.area.center, 0.0, self.refine_resolution, self.refine_voxel_size)
         except GridError as exc:
@@ -533,24 +559,25 @@ class HullCenterer:
 
     def _required(self, grids: Sequence[VoxelGrid], step: int = 1) -> np.ndarray:
         """(N, R, R, R) uint8 foreground count a voxel needs (255 = never occupied)."""
-        seen = multi_channel_volume_batch(
-            [self._ones_mattes(step)] * len(grids),
-            self._cameras_at(step),
-            list(grids),
-            0.5,
-            num_threads=self.num_threads,
-        ).sum(axis=1, dtype=np.int16)
-        # seen <= K, so a tolerance above K acts as K and min_views above K as K + 1 (no voxel can
-        # be occupied); clamped, the settings fit the int16 counts (a huge one would overflow).
         k = len(self.cameras)
-        tol, views = min(self.miss_tolerance, k), min(self.min_views, k + 1)
-        req = np.maximum(seen - tol, np.minimum(seen, views))
-        req[seen < views] = 255
-        if self.floor is not None:  # below the floor the feet's cones still intersect: drop it
-            for n, g in enumerate(grids):
-                z = g.center[2] + (np.arange(g.resolution) - (g.resolution - 1) / 2.0) * g.voxel_size
-                req[n, :, :, z < self.floor] = 255
-        return req.astype(np.uint8)
+        with _fits("visibility counts", len(grids), grids[0].resolution if grids else 0, k):
+            seen = multi_channel_volume_batch(
+                [self._ones_mattes(step)] * len(grids),
+                self._cameras_at(step),
+                list(grids),
+                0.5,
+                num_threads=self.num_threads,
+            ).sum(axis=1, dtype=np.int16)
+            # seen <= K, so a tolerance above K acts as K and min_views above K as K + 1 (no voxel can
+            # be occupied); clamped, the settings fit the int16 counts (a huge one would overflow).
+            tol, views = min(self.miss_tolerance, k), min(self.min_views, k + 1)
+            req = np.maximum(seen - tol, np.minimum(seen, views))
+            req[seen < views] = 255
+            if self.floor is not None:  # below the floor the feet's cones still intersect: drop it
+                for n, g in enumerate(grids):
+                    z = g.center[2] + (np.arange(g.resolution) - (g.resolution - 1) / 2.0) * g.voxel_size
+                    req[n, :, :, z < self.floor] = 255
+            return req.astype(np.uint8)
 
     def _carve(
         self,
@@ -568,14 +595,16 @@ class HullCenterer:
         ``names``: what errors call each frame (None: ``mattes[f]``). ``decimated``: the frames
         are already decimated to ``step`` (:meth:`_decimate`; else they are here)."""
         frames = list(mattes) if decimated else [self._decimate(m, step) for m in mattes]
-        fg = mcv_batch_named(
-            frames, self._cameras_at(step), list(grids), self.threshold, names, num_threads=self.num_threads
-        )
-        counts = fg.sum(axis=1, dtype=np.uint8)
-        occ = counts >= required  # required broadcasts over frames when (1, R, R, R)
-        if reject_full:  # all-foreground mattes: every voxel that can be occupied is
-            can = np.broadcast_to((required < 255).reshape(len(required), -1).sum(axis=1), (occ.shape[0],))
-            full = occ.reshape(occ.shape[0], -1).sum(axis=1) == can
+        with _fits("foreground counts", len(frames), required.shape[-1], len(self.cameras)):
+            fg = mcv_batch_named(
+                frames, self._cameras_at(step), list(grids), self.threshold, names, num_threads=self.num_threads
+            )
+            counts = fg.sum(axis=1, dtype=np.uint8)
+            del fg
+            occ = counts >= required  # required broadcasts over frames when (1, R, R, R)
+            if reject_full:  # all-foreground mattes: every voxel that can be occupied is
+                can = np.broadcast_to((required < 255).reshape(len(required), -1).sum(axis=1), (occ.shape[0],))
+                full = occ.reshape(occ.shape[0], -1).sum(axis=1) == can
         out = []
         for f in range(occ.shape[0]):
             ii, jj, kk = (np.flatnonzero(occ[f].any(axis=ax)) for ax in ((1, 2), (0, 2), (0, 1)))
@@ -605,10 +634,11 @@ class HullCenterer:
         step = self.steps[0] if grid is None else 1
         frame = self._frames([mattes], ["mattes[0]"], step)[0]  # named as the frame of a batch of one
         req = self._required([g], step)
-        fg = multi_channel_volume_batch(
-            [self._decimate(frame, step)], self._cameras_at(step), g, self.threshold, num_threads=self.num_threads
-        )
-        return fg[0].sum(axis=0, dtype=np.uint8) >= req[0]
+        with _fits("foreground counts", 1, g.resolution, len(self.cameras)):
+            fg = multi_channel_volume_batch(
+                [self._decimate(frame, step)], self._cameras_at(step), g, self.threshold, num_threads=self.num_threads
+            )
+            return fg[0].sum(axis=0, dtype=np.uint8) >= req[0]
 
     # --- public --------------------------------------------------------------------------------
     def __call__(self, mattes: Any, previous: Any = None, *, name: str | None = None) -> CenterResult:
@@ -633,6 +663,8 @@ class HullCenterer:
         """
         if mattes is None or isinstance(mattes, (str, bytes)):
             raise DTypeError(f"mattes: expected (N, K, H, W) mattes or a sequence of N frames, got {mattes!r}")
+        if isinstance(mattes, memoryview):  # refused as multi_channel_volume_batch refuses it (np.asarray it)
+            raise DTypeError("mattes: expected (N, K, H, W) mattes or a sequence of N frames, got memoryview")
         if _is_tensor(mattes):  # (N, K, H, W) on any device: one copy to the host
             mattes = _tensor_array(mattes, "mattes")
         try:
@@ -793,8 +825,10 @@ def grid_centers(
             if previous is not None:
                 info.append(CenterResult(_point(previous, "previous").copy(), m, "previous"))
             elif mattes is not None:
-                if isinstance(mattes, (str, bytes)):
-                    raise DTypeError(f"mattes: expected (N, K, H, W) mattes or a sequence of N frames, got {mattes!r}")
+                if isinstance(mattes, (str, bytes, memoryview)):
+                    raise DTypeError(
+                        f"mattes: expected (N, K, H, W) mattes or a sequence of N frames, got {short_repr(mattes)}"
+                    )
                 try:
                     first = next(iter(mattes))
                 except TypeError:

@@ -12,8 +12,9 @@ Conventions (see ``docs/conventions.md``):
 
 from __future__ import annotations
 
+import itertools
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sized
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -30,7 +31,8 @@ from ._validate import (
     short_repr,
     unit_bone_quats,
 )
-from .errors import ArgumentError, CameraError, DTypeError, GridError, NonFiniteError, ShapeError
+from ._words import count as _count
+from .errors import AllocationError, ArgumentError, CameraError, DTypeError, GridError, NonFiniteError, ShapeError
 
 __all__ = [
     "Camera",
@@ -70,7 +72,8 @@ class Camera:
     name : str, default ``"cam"``; errors call the camera ``Camera(<name>)``.
     The arrays are stored as read-only float64 (``dist`` padded to its model's length).
     Raises (:mod:`deepfuse.errors`): ShapeError for K, R or t of the wrong shape or an
-        image_size that is no (W, H) pair; DTypeError for a non-numeric array; NonFiniteError
+        image_size that is no (W, H) pair; DTypeError for a non-numeric array or an image_size
+        entry that is no real number (``"96"``, ``True``, a complex number); NonFiniteError
         for NaN or infinity in K, R, t or dist; CameraError for a K whose last row is not
         (0, 0, 1) or with a zero focal length, an R that is no rotation, an unknown dist_model,
         the wrong number of coefficients, or an image_size that is not whole, positive pixels
@@ -125,12 +128,7 @@ class Camera:
             d = np.concatenate([d, np.zeros(n - d.size)])
         elif d.size != n:
             raise CameraError(f"Camera({name}).dist: h36m takes exactly 5 coefficients (k1,k2,k3,p1,p2), got {d.size}")
-        try:
-            if isinstance(image_size, (str, bytes)):
-                raise TypeError("a string")
-            wf, hf = (float(v) for v in image_size)
-        except Exception as exc:
-            raise ShapeError(f"Camera({name}).image_size: expected (W, H), got {image_size!r}") from exc
+        wf, hf = _image_size_pair(image_size, f"Camera({name}).image_size")
         if not (wf.is_integer() and hf.is_integer()):
             raise CameraError(f"Camera({name}).image_size: must be whole pixels, got {(wf, hf)}")
         w, h = int(wf), int(hf)
@@ -248,7 +246,17 @@ class Camera:
         return Camera(K, self.R, self.t, self.dist, self.dist_model, size, self.name)
 
     def isclose(self, other: Camera, *, rtol: float = 1e-9, atol: float = 1e-9) -> bool:
-        """True if both cameras have the same model, size and parameters to the given tolerance."""
+        """True if both cameras have the same model, size and parameters to the given tolerance.
+
+        rtol, atol : non-negative real numbers (as :func:`numpy.allclose` takes them); a value that
+        is no real number (None, a string, a bool) raises :class:`~deepfuse.errors.DTypeError`, a
+        negative or NaN one :class:`~deepfuse.errors.ArgumentError`, naming it."""
+        for tol, tname in ((rtol, "rtol"), (atol, "atol")):
+            v = _real_number(tol)
+            if v is None:
+                raise DTypeError(f"Camera({self.name}).isclose: {tname} must be a real number, got {short_repr(tol)}")
+            if not v >= 0:  # NaN too
+                raise ArgumentError(f"Camera({self.name}).isclose: {tname} must be >= 0, got {short_repr(tol)}")
         return (
             isinstance(other, Camera)
             and self.dist_model == other.dist_model
@@ -293,7 +301,7 @@ class Camera:
             d["t"],
             d.get("dist", ()),
             d.get("dist_model", "none"),
-            tuple(d["image_size"]),
+            d["image_size"],  # as given: the constructor checks it (tuple("96") made a 9 x 6 camera)
             d.get("name", "cam"),
         )
 
@@ -303,6 +311,45 @@ class Camera:
             f"c=({self.K[0, 2]:.1f}, {self.K[1, 2]:.1f}), dist_model={self.dist_model!r}, "
             f"image_size={self.image_size}, center_mm={np.round(self.center, 1).tolist()})"
         )
+
+
+def _image_size_pair(image_size: Any, name: str) -> tuple[float, float]:
+    """``(W, H)`` of an ``image_size`` as two floats, not yet checked to be whole or in range.
+
+    Taken: a pair of real numbers (a tuple, list, other iterable, or a (2,) integer or float
+    array). Refused, naming ``name``: anything that is no pair (a string, a number, None, one or
+    three or a million values: counted before anything is read or printed) with
+    :class:`~deepfuse.errors.ShapeError`; an entry that is no real number (a string such as
+    ``"96"``, a bool, a complex number, an array; a bool, complex, string or object array) with
+    :class:`~deepfuse.errors.DTypeError`."""
+    expected = f"{name}: expected (W, H), a pair of numbers of pixels"
+    if isinstance(image_size, np.ndarray):
+        if image_size.shape != (2,):
+            raise ShapeError(f"{expected}, got an array of shape {image_size.shape}")
+        if image_size.dtype.kind not in "iuf":
+            raise DTypeError(f"{expected}, got an array of dtype {image_size.dtype}")
+        items = image_size.tolist()
+    elif isinstance(image_size, (str, bytes)):
+        raise ShapeError(f"{expected}, got {short_repr(image_size)}")
+    else:
+        try:
+            items = list(itertools.islice(iter(image_size), 3))  # a third value is enough to refuse it
+        except TypeError:
+            raise ShapeError(f"{expected}, got {short_repr(image_size)}") from None
+        if len(items) != 2:
+            size = len(image_size) if isinstance(image_size, Sized) else None
+            if size is None:
+                got = "more than 2 values" if len(items) > 2 else _count(len(items), "value")
+            else:  # a long one is not printed (repr of a million values takes a while)
+                got = _count(size, "value") + (f" {short_repr(image_size)}" if size <= 16 else "")
+            raise ShapeError(f"{expected}, got {got}")
+    out = []
+    for v in items:
+        f = _real_number(v)
+        if f is None:
+            raise DTypeError(f"{expected}, got {short_repr(image_size)} (an entry {short_repr(v)} is no number)")
+        out.append(f)
+    return out[0], out[1]
 
 
 def camera_list(cameras: Any, name: str = "cameras") -> list[Camera]:
@@ -557,11 +604,19 @@ class VoxelGrid:
         return np.array([*self.center, self.yaw, self.voxel_size, float(self.resolution)])
 
     def centers(self) -> np.ndarray:
-        """(R, R, R, 3) float64 world centres of the voxels, indexed ``[i, j, k]``."""
+        """(R, R, R, 3) float64 world centres of the voxels, indexed ``[i, j, k]``: ``24 R^3``
+        bytes (25.8 GB at the largest resolution, 1024), and about three times that while they
+        are computed. :class:`~deepfuse.errors.AllocationError` when that does not fit in memory."""
         r = self.resolution
-        ax = np.arange(r, dtype=np.float64)
-        idx = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1)
-        return self.to_world(idx)
+        try:
+            ax = np.arange(r, dtype=np.float64)
+            idx = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1)
+            return self.to_world(idx)
+        except MemoryError:
+            raise AllocationError(
+                f"VoxelGrid.centers: the ({r}, {r}, {r}, 3) float64 voxel centres take {24 * r**3} bytes "
+                f"(and about 3 times that while computed), which do not fit in memory"
+            ) from None
 
     def to_world(self, indices: Any) -> np.ndarray:
         """(..., 3) continuous voxel indices ``(i, j, k)`` -> (..., 3) world mm."""

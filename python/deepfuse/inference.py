@@ -80,10 +80,10 @@ def resolve_device(device: Any = None) -> torch.device:
     where = argument_name("device", "device")  # "--device" on the command line
     try:
         dev = torch.device(device)
-    except (RuntimeError, TypeError) as exc:
-        raise ArgumentError(f"{where}: expected cpu, cuda or cuda:N, got {device!r}") from exc
+    except (RuntimeError, TypeError, ValueError, OverflowError) as exc:  # ValueError: an index past int64 (2**70)
+        raise ArgumentError(f"{where}: expected cpu, cuda or cuda:N, got {short_repr(device)}") from exc
     if dev.type not in ("cpu", "cuda"):
-        raise ArgumentError(f"{where}: expected cpu, cuda or cuda:N, got {device!r}")
+        raise ArgumentError(f"{where}: expected cpu, cuda or cuda:N, got {short_repr(device)}")
     if dev.type == "cuda":
         if not torch.cuda.is_available():
             raise ArgumentError(f"{where}: {device!r} requested but CUDA is not available")
@@ -855,7 +855,7 @@ class Estimator:
         naming ``bone_quats[t, b]`` for a zero, non-finite or non-unit quaternion,
         :class:`~deepfuse.errors.NonFiniteError` naming ``centers[t]`` or a matte holding NaN;
         all before any frame is processed except the matte values."""
-        if mattes is None or isinstance(mattes, (str, bytes)):
+        if mattes is None or isinstance(mattes, (str, bytes, memoryview)):  # a memoryview as the hull refuses it
             raise DTypeError(f"mattes: expected a sequence of frames of mattes, got {type(mattes).__name__}")
         try:
             frames = list(mattes)

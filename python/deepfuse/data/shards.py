@@ -75,6 +75,7 @@ import numpy as np
 
 from .._atomic import atomic_write_json, file_lock, fsync_dir, is_disk_full, temp_name
 from .._validate import as_index as _as_index
+from .._validate import short_repr
 from ..errors import ArgumentError, DeepfuseError, DTypeError, FormatError, FrameIndexError, ShapeError
 from ..geometry import Camera, VoxelGrid
 from ..packed import PackedMatte, unpack_matte
@@ -591,8 +592,14 @@ def _open_h5(path: Path):
 
 
 def _decode_attrs(f: Any) -> dict:
+    """The attributes of an open shard, each a JSON string as :class:`ShardWriter` stores them
+    (decoded; a string that is no JSON is kept as it is). A number or array where a string
+    belongs (a damaged or foreign file) raises FormatError naming the file and attribute."""
     out = {}
     for k, v in f.attrs.items():
+        if not isinstance(v, (str, bytes)):
+            shown = short_repr(v.tolist() if isinstance(v, (np.ndarray, np.generic)) else v)
+            raise FormatError(f"attribute {k!r}: expected a JSON string, got {type(v).__name__} {shown}", f.filename)
         if isinstance(v, bytes):
             v = v.decode()
         try:
@@ -693,6 +700,15 @@ _SMALL = (
     "center_voxels",
 )
 _FLOATS = ("bone_quats", "joints", "joints_raw", "joint_quats", "center")
+#: (ndim, last dimension, as the message words it) of the stored per-frame points and quaternions,
+#: checked on open
+_ROW_SHAPES = {
+    "center": (2, 3, "(N, 3)"),
+    "joints": (3, 3, "(N, J, 3)"),
+    "joints_raw": (3, 3, "(N, J, 3)"),
+    "bone_quats": (3, 4, "(N, B, 4)"),
+    "joint_quats": (3, 4, "(N, J, 4)"),
+}
 
 
 class ThresholdMismatchError(DeepfuseError, ValueError):
@@ -772,6 +788,10 @@ class _ShardReader:
             self.small[name] = a.view(np.bool_) if dt == np.bool_ else a
         if "matte_bits" not in self.f or "matte_offset" not in self.small:
             raise FormatError("not a matte shard (no matte_bits / matte_offset)", path)
+        for name, (ndim, last, want) in _ROW_SHAPES.items():  # per-frame values read as points and quaternions
+            arr = self.small.get(name)
+            if arr is not None and (arr.ndim != ndim or arr.shape[-1] != last):
+                raise FormatError(f"dataset {name!r}: expected shape {want}, got {arr.shape}", path)
         self.bits = self.f["matte_bits"]
         self.codec = _decode_attrs(self.f).get("matte_codec", "zlib")
         if self.codec not in MATTE_CODECS:

@@ -249,7 +249,9 @@ def _check_quats(q: np.ndarray, path: Path, lines: np.ndarray, what: str) -> np.
 def find_ci(parent: str | os.PathLike | None, *names: str, kind: str = "any") -> Path | None:
     """Child of ``parent`` whose name equals one of ``names`` ignoring case (first name wins).
 
-    kind : ``"file"``, ``"dir"`` or ``"any"``. Returns None if there is none.
+    kind : ``"file"``, ``"dir"`` or ``"any"``. Returns None if there is none. An entry of that
+    name that cannot be looked at (a symlink loop, no permission) raises FormatError naming it
+    (a name that is tried later does not hide it).
     """
     if parent is None:
         return None
@@ -257,16 +259,28 @@ def find_ci(parent: str | os.PathLike | None, *names: str, kind: str = "any") ->
     if not parent.is_dir():
         return None
     entries: dict[str, list[Path]] = {}
-    for e in os.scandir(parent):
-        if kind == "file" and not e.is_file():
-            continue
-        if kind == "dir" and not e.is_dir():
+    unreadable: dict[str, tuple[Path, OSError]] = {}  # a symlink loop, a permission denied, ...
+    try:
+        scan = list(os.scandir(parent))
+    except OSError as exc:
+        raise FormatError(f"cannot list the folder ({exc.strerror or exc})", parent) from exc
+    for e in scan:
+        try:
+            if kind == "file" and not e.is_file():
+                continue
+            if kind == "dir" and not e.is_dir():
+                continue
+        except OSError as exc:  # is_file() / is_dir() follow links: ELOOP for a loop
+            unreadable.setdefault(e.name.lower(), (Path(e.path), exc))
             continue
         entries.setdefault(e.name.lower(), []).append(Path(e.path))
     for n in names:
         hits = entries.get(n.lower())
         if hits:
             return sorted(hits)[0]
+        if n.lower() in unreadable:  # the entry asked for is there, but cannot be read
+            p, err = unreadable[n.lower()]
+            raise FormatError(f"cannot read ({err.strerror or err})", p) from err
     return None
 
 
@@ -418,6 +432,7 @@ def _read_cal_camera(rows: _CalRows, c: int, order: int, distortion: str) -> Cam
             rows.pos += 1
     r_line = rows.next_line
     R = np.array([rows.take(3, f"rotation row {k + 1}", c) for k in range(3)])
+    t_line = rows.next_line
     t = np.array(rows.take(3, "translation (metres)", c))
     min_row, max_row, min_col, max_col = bounds
     wf, hf = max_col - min_col + 1, max_row - min_row + 1
@@ -435,6 +450,8 @@ def _read_cal_camera(rows: _CalRows, c: int, order: int, distortion: str) -> Cam
         )
     if not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
         raise FormatError(f"camera {c}: non-finite R or t", path, r_line)
+    if not np.all(np.abs(t) <= np.finfo(np.float64).max / METRE_MM):  # finite in metres, infinite in mm
+        raise FormatError(f"camera {c}: translation {t.tolist()} m overflows to infinity in mm", path, t_line)
     # re-orthonormalise R to double precision (files carry ~6 digits)
     u, _, vt = np.linalg.svd(R)
     Rn = u @ vt
@@ -731,12 +748,22 @@ def _read_gt(path: Path, width: int, what: str) -> tuple[np.ndarray, np.ndarray]
 
 def read_gt_positions(path: str | os.PathLike) -> np.ndarray:
     """Parse ``gt_skel_gbl_pos.txt``. Returns (N, 21, 3) **Vicon-world inches** in
-    :data:`deepfuse.skeleton.TC_JOINTS` order (convert with :func:`vicon_to_canonical_points`)."""
+    :data:`deepfuse.skeleton.TC_JOINTS` order (convert with :func:`vicon_to_canonical_points`).
+    A position that is not finite, or not finite once converted to mm (``1e308`` inches), raises
+    FormatError naming the line, frame and joint."""
     path = Path(path)
     arr, lines = _read_gt(path, 3, "x y z")
-    if not np.all(np.isfinite(arr)):
-        f = int(np.argwhere(~np.isfinite(arr))[0][0])
-        raise FormatError("non-finite joint position", path, int(lines[f]))
+    # finite in millimetres too (x 25.4, as the readers convert them): 1e308 inches is no place
+    with np.errstate(over="ignore"):
+        bad = ~np.isfinite(arr * INCH_MM)
+    if np.any(bad):
+        f, j = (int(i) for i in np.argwhere(bad)[0][:2])
+        what = "non-finite" if not np.all(np.isfinite(arr[f, j])) else "overflowing (infinite in mm)"
+        raise FormatError(
+            f"frame {f + 1}, joint {skeleton.TC_JOINTS[j]}: {what} joint position {arr[f, j].tolist()} (inches)",
+            path,
+            int(lines[f]),
+        )
     return arr
 
 
