@@ -259,6 +259,23 @@ def test_synth_h36m_refuses_totalcapture_options(flag, tmp_path, monkeypatch):
         cli.run_cli(_synth_args(tmp_path, **flag))
 
 
+def test_synth_totalcapture_refuses_calibration_before_writing(tmp_path, monkeypatch, capsys):
+    # --calibration names the Human3.6M calibration folder; the TotalCapture generator writes its
+    # own calibration.cal, so the option would be ignored: a usage error (exit 2), nothing written
+    from deepfuse.cli import main
+    from deepfuse.synth import pipeline
+
+    monkeypatch.setattr(pipeline, "generate", lambda *a, **k: pytest.fail("generated despite the option"))
+    out = tmp_path / "tc"
+    assert main(["synth", str(out), "--calibration", str(tmp_path), "--frames", "2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "deepfuse synth: error: --calibration needs --dataset h36m "
+        "(the TotalCapture generator writes its own calibration.cal)"
+    ], err
+    assert not out.exists()
+
+
 def test_synth_h36m_passes_sequences_as_actions(monkeypatch, capsys, tmp_path):
     from deepfuse.synth import cli, h36m
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 from .._cli_args import option_needs
 from .._words import count as _count
+from .._words import stderr_line
 from ..errors import ArgumentError, one_line
 
 
@@ -118,6 +118,9 @@ def _run_totalcapture(args: argparse.Namespace) -> int:
     try:
         if args.aux_fields_layout is not None and not args.aux_fields:
             raise ArgumentError(option_needs("--aux-fields-layout", "--aux-fields", "it places the AuxFields files"))
+        if args.calibration is not None:
+            raise ArgumentError(option_needs("--calibration", "--dataset h36m",
+                                             "the TotalCapture generator writes its own calibration.cal"))  # fmt: skip
         if args.render_scale is not None:
             check_render_scale(args.render_scale, "--render-scale")
         if args.frames is not None:
@@ -145,7 +148,7 @@ def _run_totalcapture(args: argparse.Namespace) -> int:
     except ArgumentError as exc:  # exit 2 for a bad option value, 1 for an unusable OUT (deepfuse.cli)
         from ..cli import exit_status
 
-        print(f"deepfuse synth: error: {one_line(exc)}", file=sys.stderr)
+        stderr_line(f"deepfuse synth: error: {one_line(exc)}")
         return exit_status(exc)
     if args.json:
         print(json.dumps(summary, indent=1, default=float))
