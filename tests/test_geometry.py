@@ -142,12 +142,27 @@ def test_downsample_keeps_centre_and_yaw():
         (dict(yaw=float("inf")), df.GridError, r"^VoxelGrid\.yaw: must be finite"),
         (dict(center=(0, 0)), df.ShapeError, r"^VoxelGrid\.center: expected shape \(3,\)"),
         (dict(center=(0, 0, float("nan"))), df.NonFiniteError, r"^VoxelGrid\.center: holds a non-finite value"),
+        (
+            dict(resolution=32, voxel_size=1e308),
+            df.GridError,
+            r"^VoxelGrid: voxel centres overflow float64: center \(0\.0, 0\.0, 0\.0\) mm, side 32 x 1e\+308 mm$",
+        ),
+        (
+            dict(center=(0, -1.7e308, 0), resolution=2, voxel_size=1e307),
+            df.GridError,
+            r"^VoxelGrid: voxel centres overflow float64",
+        ),
     ],
 )
 def test_grid_validation(kwargs, cls, match):
     with pytest.raises(cls, match=match) as info:
         df.VoxelGrid(**kwargs)
     assert type(info.value) is cls  # not a subclass raised for some other reason
+
+
+def test_grid_of_large_but_representable_extent_has_finite_centres():
+    g = df.VoxelGrid((1e300, 0.0, -1e300), 0.3, 8, 1e306)
+    assert np.isfinite(g.centers()).all()
 
 
 def test_scaled_refuses_an_image_beyond_the_side_limit():

@@ -555,7 +555,8 @@ class VoxelGrid:
     ``yaw`` and ``voxel_size`` must be real numbers (Python or numpy scalars, 0-d arrays), not
     strings or bools.
     Raises (:mod:`deepfuse.errors`): GridError naming the field for a yaw, resolution or
-        voxel_size that is none of these; ShapeError for a center that is not 3 numbers,
+        voxel_size that is none of these, and for a grid whose voxel centres overflow float64
+        (``voxel_size=1e308``); ShapeError for a center that is not 3 numbers,
         NonFiniteError for a non-finite one, DTypeError for a non-numeric one (naming
         ``VoxelGrid.center``).
     """
@@ -582,6 +583,12 @@ class VoxelGrid:
         if s is None or not (s > 0 and math.isfinite(s)):
             raise GridError(
                 f"VoxelGrid.voxel_size: must be positive and finite (a real number in mm), got {short_repr(self.voxel_size)}"
+            )
+        side = res * s  # every voxel centre lies within it of the centre on each axis
+        if not math.isfinite(side) or not all(math.isfinite(abs(float(v)) + side) for v in c):
+            raise GridError(
+                f"VoxelGrid: voxel centres overflow float64: center {tuple(float(v) for v in c)} mm, "
+                f"side {res} x {s!r} mm"
             )
         object.__setattr__(self, "center", tuple(float(v) for v in c))
         object.__setattr__(self, "yaw", math.remainder(yaw, 2 * math.pi))

@@ -72,6 +72,19 @@ impl Grid {
                 format!("resolution must be an integer in 1..={MAX_RESOLUTION}, got {r}"),
             ));
         }
+        // Every voxel centre lies within `side` of the centre on each axis (the yaw mixes x and
+        // y, |cos| + |sin| <= sqrt 2 < 2, times half the side): where that overflows, the centres
+        // would be infinite and every projection NaN.
+        let side = s * r;
+        if !side.is_finite() || p[..3].iter().any(|c| !(c.abs() + side).is_finite()) {
+            return Err(Error::grid(
+                arg,
+                format!(
+                    "voxel centres overflow float64: centre ({:?}, {:?}, {:?}) mm, side {r} x {s:?} mm",
+                    p[0], p[1], p[2]
+                ),
+            ));
+        }
         Ok(Grid {
             center: Vector3::new(p[0], p[1], p[2]),
             yaw: p[3],
@@ -155,6 +168,33 @@ mod tests {
         // +i in grid axes is +y in the world for a yaw of pi/2
         let d = a.at(1.0, 0.0, 0.0) - a.at(0.0, 0.0, 0.0);
         assert!((d - Vector3::new(0.0, 10.0, 0.0)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn a_grid_whose_voxel_centres_overflow_is_refused() {
+        let err = |p: &[f64]| Grid::from_packed("grid", p).unwrap_err();
+        let e = err(&[0.0, 0.0, 0.0, 0.0, 1e308, 32.0]);
+        assert!(matches!(e, Error::Grid { .. }), "{e:?}");
+        assert_eq!(
+            e.detail(),
+            "voxel centres overflow float64: centre (0.0, 0.0, 0.0) mm, side 32 x 1e308 mm"
+        );
+        let e = err(&[0.0, -1.7e308, 0.0, 0.0, 1e307, 2.0]);
+        assert!(e.detail().starts_with("voxel centres overflow float64"), "{e:?}");
+        // large but representable: accepted, and every voxel centre is finite
+        let g = Grid::from_packed("grid", &[1e300, 0.0, -1e300, 0.3, 1e306, 64.0]).unwrap();
+        let a = g.world_affine();
+        for (i, j, k) in [(0.0, 0.0, 0.0), (63.0, 63.0, 63.0), (0.0, 63.0, 0.0), (63.0, 0.0, 63.0)] {
+            assert!(a.at(i, j, k).iter().all(|v| v.is_finite()));
+        }
+        // field by field, the same check
+        let mut h = g.clone();
+        h.voxel_size = 1e308;
+        assert!(h
+            .check("grid")
+            .unwrap_err()
+            .detail()
+            .starts_with("voxel centres overflow"));
     }
 
     #[test]
