@@ -528,3 +528,24 @@ def test_alignment_flags_must_be_bools(bad):
     # numpy bools are bools: without scale the doubled pose keeps an error, with it none
     assert M.pa_mpjpe(pred, gt, scale=np.True_).max() < 1e-9
     assert M.pa_mpjpe(pred, gt, scale=np.False_).max() > 1.0
+
+
+@pytest.mark.parametrize("bad", [None, 2, 1.5, b"walking2", ["walking2"]])
+def test_action_of_refuses_what_is_no_sequence_name(bad):
+    """``action_of(None)`` was ``"None"``, an action of its own in the per-action table."""
+    with pytest.raises(errors.ArgumentError, match=r"^sequence: expected a name \(str\), got "):
+        M.action_of(bad)
+
+
+def test_action_of_keeps_the_spelling_and_drops_take_and_spaces():
+    names = ["walking2", "Walking 1", "SittingDown-2", " acting3 ", "Directions", "rom_1", "take.12"]
+    assert [M.action_of(n) for n in names] == [
+        "walking",
+        "Walking",
+        "SittingDown",
+        "acting",
+        "Directions",
+        "rom",
+        "take",
+    ]
+    assert M.action_of(np.str_("freestyle3")) == "freestyle"

@@ -470,10 +470,12 @@ def _order(kind: str, groups: Iterable[str]) -> list[str]:
 def action_of(sequence: str) -> str:
     """Action name of a sequence: trailing take numbers and separators removed.
 
-    ``"walking2" -> "walking"``, ``"Walking 1" -> "Walking"``, ``"SittingDown-2" -> "SittingDown"``.
+    ``"walking2" -> "walking"``, ``"Walking 1" -> "Walking"``, ``"SittingDown-2" -> "SittingDown"``;
+    surrounding spaces dropped, the spelling kept (:func:`deepfuse.skeleton.action_of` with
+    ``dataset="totalcapture"``). A ``sequence`` that is not a string (None, a number) raises
+    :class:`~deepfuse.errors.ArgumentError`.
     """
-    s = re.sub(r"[\s_\-.]*\d+$", "", str(sequence))
-    return s or str(sequence)
+    return skeleton.action_of(sequence, "totalcapture")
 
 
 def _to_bool(x: Any, field: str) -> bool | None:
