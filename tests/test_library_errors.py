@@ -17,7 +17,7 @@ import torch
 
 import deepfuse as df
 from deepfuse.data.torch_data import MemoryShards, pool_mcv, shift_voxels
-from deepfuse.errors import ArgumentError, DeepfuseError, DTypeError
+from deepfuse.errors import ArgumentError, DeepfuseError, DTypeError, ShapeError
 from deepfuse.model import heatmap_mse_loss, pose_loss
 from deepfuse.sample import Sample
 
@@ -92,10 +92,10 @@ def test_no_bare_lookup_errors_reach_the_caller():
         (lambda: shift_voxels(np.zeros((1, 4, 4, 4), np.uint8), [1, 2], 10.0), ArgumentError, r"^shift: expected 3"),
         (
             lambda: heatmap_mse_loss(torch.zeros(1, 2, 4, 4, 4), torch.zeros(1, 3, 4, 4, 4)),
-            ArgumentError,
+            ShapeError,
             "shapes differ",
         ),
-        (lambda: pose_loss(torch.zeros(1, 2, 3), torch.zeros(1, 3, 3)), ArgumentError, "shapes differ"),
+        (lambda: pose_loss(torch.zeros(1, 2, 3), torch.zeros(1, 3, 3)), ShapeError, "shapes differ"),
         (lambda: MemoryShards(["not a sample"]), DTypeError, r"^MemoryShards: item 0 is a str"),
     ],
 )

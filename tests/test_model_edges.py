@@ -11,6 +11,11 @@ sees (helper H4):
   huge integer no longer breaks the message (``repr`` of one past 4300 digits raised ValueError).
 - ``synth.argument_names``: the generators' errors name the option the user typed (``OUT``,
   ``--sequences``, ``--overwrite``, ...) instead of the Python parameter.
+- The public torch helpers of ``deepfuse.model`` check their inputs (fuzz audit): a ``theta`` of
+  None, a complex or huge one, bool / complex / empty heatmaps, ``resolution=2**70`` and numpy
+  arrays given to the losses raised torch's own TypeError / RuntimeError / IndexError (or asked
+  for terabytes); they raise the library's errors naming the argument, and valid input gives
+  the results it gave.
 """
 
 from __future__ import annotations
@@ -25,9 +30,18 @@ import torch
 
 from deepfuse import skeleton
 from deepfuse._validate import as_bool, as_int, check_int
-from deepfuse.errors import ArgumentError, DeepfuseError, DTypeError, FormatError, UnknownKeyError
+from deepfuse.errors import ArgumentError, DeepfuseError, DTypeError, FormatError, ShapeError, UnknownKeyError
 from deepfuse.inference import model_input
-from deepfuse.model import DeepFuse, DeepFuseConfig, hard_argmax_3d, soft_argmax_3d
+from deepfuse.model import (
+    DeepFuse,
+    DeepFuseConfig,
+    bone_volumes,
+    gaussian_heatmaps,
+    hard_argmax_3d,
+    heatmap_mse_loss,
+    pose_loss,
+    soft_argmax_3d,
+)
 from deepfuse.sample import InputSpec
 from deepfuse.synth import h36m as sh
 from deepfuse.synth.cli import CLI_NAMES
@@ -285,3 +299,89 @@ def test_the_cli_with_argument_names_prints_the_option(tmp_path, capsys):
         "deepfuse synth: error: --sequences: sequence 'walking2' is given twice for S1\n"
     )
     assert not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------------------------------------------
+# 5. The public torch helpers check their inputs
+# ------------------------------------------------------------------------------------------------
+
+HM = torch.zeros(1, 2, 3, 4, 5)
+
+
+@pytest.mark.parametrize(
+    "call, cls, message",
+    [
+        (lambda: soft_argmax_3d(HM, None), ArgumentError, "soft_argmax_3d: theta must be a finite number in (0, 1e6], got None"),
+        (lambda: soft_argmax_3d(HM, 1 + 1j), ArgumentError, "soft_argmax_3d: theta must be a finite number in (0, 1e6], got (1+1j)"),
+        (lambda: soft_argmax_3d(HM, 2**70), ArgumentError, f"soft_argmax_3d: theta must be a finite number in (0, 1e6], got {2**70}"),
+        (lambda: soft_argmax_3d(HM, math.nan), ArgumentError, "soft_argmax_3d: theta must be a finite number in (0, 1e6], got nan"),
+        (lambda: soft_argmax_3d(HM, 0.0), ArgumentError, "soft_argmax_3d: theta must be a finite number in (0, 1e6], got 0.0"),
+        (lambda: soft_argmax_3d(HM, True), ArgumentError, "soft_argmax_3d: theta must be a finite number in (0, 1e6], got True"),
+        (lambda: soft_argmax_3d(HM.numpy()), DTypeError, "soft_argmax_3d: heatmaps: expected a torch.Tensor, got ndarray"),
+        (lambda: soft_argmax_3d(HM.to(torch.complex64)), DTypeError, "soft_argmax_3d: heatmaps: expected a real tensor, got torch.complex64"),
+        (lambda: soft_argmax_3d(HM > 0), DTypeError, "soft_argmax_3d: heatmaps: expected a floating-point tensor, got torch.bool"),
+        (lambda: soft_argmax_3d(HM[0]), ShapeError, "soft_argmax_3d: heatmaps: expected shape (B, J, D, D, D), got (2, 3, 4, 5)"),
+        (lambda: soft_argmax_3d(HM[..., :0]), ShapeError, "soft_argmax_3d: heatmaps: expected a non-empty grid (B, J, D, D, D) with every D >= 1, got (1, 2, 3, 4, 0)"),
+        (lambda: hard_argmax_3d(HM > 0), DTypeError, "hard_argmax_3d: heatmaps: expected an integer or floating-point tensor, got torch.bool"),
+        (lambda: hard_argmax_3d(HM.to(torch.complex64)), DTypeError, "hard_argmax_3d: heatmaps: expected a real tensor, got torch.complex64"),
+        (lambda: hard_argmax_3d(HM[:, :, :0]), ShapeError, "hard_argmax_3d: heatmaps: expected a non-empty grid (B, J, D, D, D) with every D >= 1, got (1, 2, 0, 4, 5)"),
+        (lambda: bone_volumes(torch.zeros(1, 3), torch.ones(1, 3), 2**70, 10.0, 5.0), ArgumentError, f"bone_volumes: resolution must be an integer in 1..1024, got {2**70}"),
+        # no starts: without the check this made an empty (0, 1025, 1025, 1025) volume, no memory asked
+        (lambda: bone_volumes(torch.zeros(0, 3), torch.ones(0, 3), 1025, 10.0, 5.0), ArgumentError, "bone_volumes: resolution must be an integer in 1..1024, got 1025"),
+        (lambda: bone_volumes(torch.zeros(1, 3), torch.ones(1, 3), 4, 10.0, math.inf), ArgumentError, "bone_volumes: radius must be a finite number >= 0 mm, got inf"),
+        (lambda: bone_volumes(torch.zeros(1, 3), torch.ones(1, 3), 4, 10.0, 5.0, math.inf), ArgumentError, "bone_volumes: max_length must be None or a finite number >= 0 mm, got inf"),
+        (lambda: bone_volumes(torch.zeros(1, 3), torch.ones(1, 3), 4, 10.0, 5.0, soft=True, temperature=math.inf), ArgumentError, "bone_volumes: temperature must be a finite number > 0 mm, got inf"),
+        (lambda: bone_volumes(torch.zeros(1, 3), torch.ones(1, 3), 4, 10.0, 5.0, soft="yes"), DTypeError, "bone_volumes: soft must be True or False, got 'yes'"),
+        (lambda: gaussian_heatmaps(torch.zeros(1, 2, 3), 2**70, 10.0, 5.0), ArgumentError, f"gaussian_heatmaps: resolution must be an integer in 1..1024, got {2**70}"),
+        (lambda: gaussian_heatmaps(torch.zeros(1, 2, 3), np.uint64(2**64 - 1), 10.0, 5.0), ArgumentError, "gaussian_heatmaps: resolution must be an integer in 1..1024, got np.uint64(18446744073709551615)"),
+        (lambda: gaussian_heatmaps(torch.zeros(2, 3), 4, 10.0, 5.0), ShapeError, "gaussian_heatmaps: targets_local must be (B, J, 3), got (2, 3)"),
+        (lambda: heatmap_mse_loss(HM.numpy(), HM), DTypeError, "heatmap_mse_loss: pred: expected a torch.Tensor, got ndarray"),
+        (lambda: heatmap_mse_loss(HM, HM.tolist()), DTypeError, "heatmap_mse_loss: target: expected a torch.Tensor, got list"),
+        (lambda: heatmap_mse_loss(HM, HM.to(torch.complex64)), DTypeError, "heatmap_mse_loss: target: expected a real tensor, got torch.complex64"),
+        (lambda: heatmap_mse_loss(HM[0], HM[0]), ShapeError, "heatmap_mse_loss: pred, target: expected shape (B, J, D, D, D), got (2, 3, 4, 5)"),
+        (lambda: heatmap_mse_loss(HM[..., :0], HM[..., :0]), ShapeError, "heatmap_mse_loss: pred, target: expected a non-empty grid (B, J, D, D, D) with every D >= 1, got (1, 2, 3, 4, 0)"),
+        (lambda: heatmap_mse_loss(HM, HM[:, :1]), ShapeError, "heatmap_mse_loss: shapes differ: (1, 2, 3, 4, 5) vs (1, 1, 3, 4, 5)"),
+        (lambda: pose_loss(np.zeros((1, 2, 3)), torch.zeros(1, 2, 3)), DTypeError, "pose_loss: pred: expected a torch.Tensor, got ndarray"),
+        (lambda: pose_loss(torch.zeros(1, 2, 3), np.zeros((1, 2, 3))), DTypeError, "pose_loss: target: expected a torch.Tensor, got ndarray"),
+        (lambda: pose_loss(torch.zeros(2, 3), torch.zeros(2, 3)), ShapeError, "pose_loss: pred, target: expected shape (B, J, 3), got (2, 3)"),
+        (lambda: pose_loss(torch.zeros(1, 2, 4), torch.zeros(1, 2, 4)), ShapeError, "pose_loss: pred, target: expected shape (B, J, 3), got (1, 2, 4)"),
+    ],
+)  # fmt: skip
+def test_torch_helpers_refuse_junk_with_library_errors(call, cls, message):
+    with pytest.raises(cls) as info:
+        call()
+    assert str(info.value) == message
+    assert isinstance(info.value, DeepfuseError)
+
+
+def test_torch_helpers_give_the_same_results_on_valid_input():
+    """Hand-computed values and plain references, also for the numbers that used to crash: numpy
+    scalars as sizes, a radius whose square overflows a float."""
+    # soft-argmax: a uniform heatmap decodes to the grid centre, with any real theta type
+    for theta in (3.0, 3, np.float32(3.0), np.int64(3)):
+        torch.testing.assert_close(soft_argmax_3d(HM, theta), torch.tensor([[[1.0, 1.5, 2.0]] * 2]), rtol=0, atol=1e-6)
+    # hard argmax of integer scores: the first maximum
+    scores = torch.zeros(1, 1, 3, 4, 5, dtype=torch.int64)
+    scores[0, 0, 2, 1, 4] = 7
+    assert hard_argmax_3d(scores).tolist() == [[[2.0, 1.0, 4.0]]]
+    # bone volumes: a radius of 1e200 mm (1e400 overflowed in radius ** 2) covers every voxel
+    start, direction = torch.zeros(1, 3), torch.tensor([[1.0, 0.0, 0.0]])
+    assert bone_volumes(start, direction, 3, 1.0, 1e200).sum().item() == 27.0
+    # a numpy voxel size (np.uint64 failed in numpy - tensor) gives the float one's volume
+    want = np.zeros((3, 3, 3))
+    want[1:, 1, 1] = 1.0  # the voxel centres at x = 0 and 10 mm lie on the half-line
+    for vs in (10.0, np.uint64(10), np.float32(10.0)):
+        np.testing.assert_array_equal(bone_volumes(start, direction, np.uint64(3), vs, 5.0)[0].numpy(), want)
+    # Gaussian targets: exp(-d^2 / (2 sigma^2)) at the voxel centres (v - 1.5) * 10 mm of a 4^3 grid
+    g = gaussian_heatmaps(torch.tensor([[[-5.0, 5.0, 15.0]]]), np.uint64(4), np.uint64(10), 10)[0, 0]
+    c = (np.arange(4) - 1.5) * 10.0
+    d2 = (c[:, None, None] + 5.0) ** 2 + (c[None, :, None] - 5.0) ** 2 + (c[None, None, :] - 15.0) ** 2
+    np.testing.assert_allclose(g.numpy(), np.exp(-d2 / 200.0), rtol=1e-6, atol=0)
+    # losses against numpy, also for integer / bool targets (real tensors are taken)
+    rng = np.random.default_rng(7)
+    p, t = rng.normal(size=(2, 3, 2, 2, 2)), rng.integers(0, 3, size=(2, 3, 2, 2, 2))
+    want_mse = ((p - t) ** 2).mean(axis=(2, 3, 4)).sum(axis=1).mean()
+    np.testing.assert_allclose(heatmap_mse_loss(torch.from_numpy(p), torch.from_numpy(t)).item(), want_mse, rtol=1e-12)
+    q, u = rng.normal(size=(2, 3, 3)), rng.normal(size=(2, 3, 3)) > 0
+    want_pose = ((q - u) ** 2).sum(axis=(1, 2)).mean()
+    np.testing.assert_allclose(pose_loss(torch.from_numpy(q), torch.from_numpy(u)).item(), want_pose, rtol=1e-12)

@@ -103,27 +103,80 @@ def _real_at_least(value: Any, low: float, strict: bool = False) -> bool:
     return v > low if strict else v >= low
 
 
-def _check_heatmaps(heatmaps: torch.Tensor, name: str = "heatmaps") -> None:
-    if not isinstance(heatmaps, torch.Tensor):
-        raise DTypeError(f"{name}: expected a torch.Tensor, got {type(heatmaps).__name__}")
+def _limit(name: str) -> Any:
+    """The most :class:`DeepFuseConfig` takes for its field ``name``, the one table
+    :data:`deepfuse.train_config.MODEL_FIELD_LIMITS` (1024 voxels a side, ``theta`` up to 1e6)."""
+    from .train_config import MODEL_FIELD_LIMITS  # on use, as DeepFuseConfig._check_limits
+
+    return MODEL_FIELD_LIMITS[name]
+
+
+def _check_heatmaps(heatmaps: Any, name: str, dtypes: str = "real") -> None:
+    """Type, dtype and shape checks of a (B, J, D1, D2, D3) heatmap tensor (no look at the values,
+    so no device sync): :class:`DTypeError` naming ``name`` for a non-tensor, a complex tensor
+    and, with ``dtypes`` ``"floating"``, a non-floating one (``"numeric"``: a bool one);
+    :class:`ShapeError` for another number of dimensions or an empty grid (a D of 0; an empty
+    batch or joint axis is fine)."""
+    _check_real_tensor(heatmaps, name)
+    if dtypes == "floating" and not heatmaps.is_floating_point():
+        raise DTypeError(f"{name}: expected a floating-point tensor, got {heatmaps.dtype}")
+    if dtypes == "numeric" and heatmaps.dtype == torch.bool:
+        raise DTypeError(f"{name}: expected an integer or floating-point tensor, got {heatmaps.dtype}")
     if heatmaps.dim() != 5:
-        raise ArgumentError(f"{name}: expected shape (B, J, D, D, D), got {tuple(heatmaps.shape)}")
+        raise ShapeError(f"{name}: expected shape (B, J, D, D, D), got {tuple(heatmaps.shape)}")
+    if 0 in heatmaps.shape[2:]:
+        raise ShapeError(
+            f"{name}: expected a non-empty grid (B, J, D, D, D) with every D >= 1, got {tuple(heatmaps.shape)}"
+        )
+
+
+def _grid_resolution(resolution: Any, where: str) -> int:
+    """``resolution`` as an int in 1..1024 (the most a grid has, :func:`_limit`): a Python or
+    NumPy integer, no bool or float; else :class:`ArgumentError` ``"<where>: resolution must be
+    an integer in 1..1024, got <value>"``."""
+    most = _limit("heatmap_resolution")
+    if _is_bool(resolution) or not isinstance(resolution, numbers.Integral) or not 1 <= int(resolution) <= most:
+        raise ArgumentError(f"{where}: resolution must be an integer in 1..{most}, got {_short(resolution)}")
+    return int(resolution)
+
+
+def _finite_mm(value: Any, where: str, name: str, strict: bool = True, what: str = "") -> float:
+    """``value`` as a finite float > 0 (``>= 0`` unless ``strict``): a real number, no bool, string
+    or array of one or more dimensions; else :class:`ArgumentError` ``"<where>: <name> must be
+    <what>a finite number > 0 mm, got <value>"``."""
+    v = None if _is_bool(value) else _float_value(value)
+    if v is None or not math.isfinite(v) or not (v > 0.0 if strict else v >= 0.0):
+        raise ArgumentError(
+            f"{where}: {name} must be {what}a finite number {'>' if strict else '>='} 0 mm, got {_short(value)}"
+        )
+    return v
 
 
 def soft_argmax_3d(heatmaps: torch.Tensor, theta: float = 3.0) -> torch.Tensor:
     """Differentiable 3D soft-argmax: ``sum_v softmax(theta * h)_v * index_v``.
 
     heatmaps : (B, J, D1, D2, D3) float, unnormalised scores.
-    theta : softmax temperature multiplier (paper default 3; larger -> closer to hard argmax).
+    theta : softmax temperature multiplier (paper default 3; larger -> closer to hard argmax),
+        a finite number in (0, 1e6] (the range of ``DeepFuseConfig.theta``).
     Returns (B, J, 3) continuous voxel indices ``(i, j, k)`` in the heatmap's index space, in
     float64 for float64 heatmaps and float32 otherwise (also under autocast: 16-bit heatmaps
     are upcast); (0, J, 3) for an empty batch. Convert to mm with :func:`index_to_local`.
+
+    Only types, dtypes and shapes are checked (no device sync): a ``heatmaps`` that is no
+    floating-point torch tensor raises :class:`~deepfuse.errors.DTypeError`, another number of
+    dimensions or an empty grid (a D of 0) :class:`~deepfuse.errors.ShapeError`, a bad
+    ``theta`` :class:`~deepfuse.errors.ArgumentError`.
     """
-    _check_heatmaps(heatmaps)
+    _check_heatmaps(heatmaps, "soft_argmax_3d: heatmaps", "floating")
+    most = _limit("theta")
+    t = None if _is_bool(theta) or isinstance(theta, torch.Tensor) else _float_value(theta)  # float(): a sync
+    if t is None or not 0.0 < t <= most:  # NaN fails too
+        shown = f"{most:.0e}".replace("e+0", "e")
+        raise ArgumentError(f"soft_argmax_3d: theta must be a finite number in (0, {shown}], got {_short(theta)}")
     b, j, d1, d2, d3 = heatmaps.shape
     h = heatmaps if heatmaps.dtype in (torch.float32, torch.float64) else heatmaps.float()
     # the voxel count is spelled out: reshape(b, j, -1) is ambiguous for an empty batch (b == 0)
-    p = torch.softmax(theta * h.reshape(b, j, d1 * d2 * d3), dim=-1).reshape(b, j, d1, d2, d3)
+    p = torch.softmax(t * h.reshape(b, j, d1 * d2 * d3), dim=-1).reshape(b, j, d1, d2, d3)
     coords = []
     for axis, n in ((2, d1), (3, d2), (4, d3)):
         other = tuple(a for a in (2, 3, 4) if a != axis)
@@ -136,10 +189,12 @@ def soft_argmax_3d(heatmaps: torch.Tensor, theta: float = 3.0) -> torch.Tensor:
 def hard_argmax_3d(heatmaps: torch.Tensor) -> torch.Tensor:
     """Index of each heatmap's maximum (first one on ties), not differentiable.
 
-    heatmaps : (B, J, D1, D2, D3). Returns (B, J, 3) float32 indices ``(i, j, k)`` (whole numbers),
-    (0, J, 3) for an empty batch.
+    heatmaps : (B, J, D1, D2, D3) integer or float. Returns (B, J, 3) float32 indices ``(i, j, k)``
+    (whole numbers), (0, J, 3) for an empty batch. A ``heatmaps`` that is no torch tensor, or a
+    bool or complex one, raises :class:`~deepfuse.errors.DTypeError`; another number of
+    dimensions or an empty grid (a D of 0) :class:`~deepfuse.errors.ShapeError`.
     """
-    _check_heatmaps(heatmaps)
+    _check_heatmaps(heatmaps, "hard_argmax_3d: heatmaps", "numeric")
     b, j, d1, d2, d3 = heatmaps.shape
     flat = heatmaps.detach().reshape(b, j, d1 * d2 * d3).argmax(dim=-1)  # not -1: ambiguous for b == 0
     i = flat // (d2 * d3)
@@ -185,10 +240,10 @@ def bone_volumes(
     in mm), differentiable with respect to ``starts``; thresholding it at 0.5 gives the binary
     volume (up to rounding at the boundary).
 
-    Raises :class:`~deepfuse.errors.DTypeError` for inputs that are not real torch tensors,
-    :class:`~deepfuse.errors.ShapeError` for mismatched shapes and
-    :class:`~deepfuse.errors.ArgumentError` for a bad resolution, voxel size, radius, length or
-    temperature (each naming the argument).
+    Raises :class:`~deepfuse.errors.DTypeError` for inputs that are not real torch tensors and a
+    ``soft`` that is no bool, :class:`~deepfuse.errors.ShapeError` for mismatched shapes and
+    :class:`~deepfuse.errors.ArgumentError` for a bad resolution (an integer in 1..1024), voxel
+    size, radius, length or temperature (finite numbers; each naming the argument).
     """
     for name, t in (("starts", starts), ("directions", directions)):
         _check_real_tensor(t, f"bone_volumes: {name}")
@@ -197,16 +252,15 @@ def bone_volumes(
             f"bone_volumes: starts and directions must both have shape (..., 3), got "
             f"{tuple(starts.shape)} and {tuple(directions.shape)}"
         )
-    if _is_bool(resolution) or not isinstance(resolution, numbers.Integral) or resolution < 1:
-        raise ArgumentError(f"bone_volumes: resolution must be an integer >= 1, got {_short(resolution)}")
-    if not _real_at_least(voxel_size, 0.0, strict=True) or not math.isfinite(voxel_size):
-        raise ArgumentError(f"bone_volumes: voxel_size must be a finite number > 0 mm, got {_short(voxel_size)}")
-    if not _real_at_least(radius, 0.0):
-        raise ArgumentError(f"bone_volumes: radius must be a number >= 0 mm, got {_short(radius)}")
-    if max_length is not None and not _real_at_least(max_length, 0.0):
-        raise ArgumentError(f"bone_volumes: max_length must be None or a number >= 0 mm, got {_short(max_length)}")
-    if soft and not _real_at_least(temperature, 0.0, strict=True):
-        raise ArgumentError(f"bone_volumes: temperature must be a number > 0 mm, got {_short(temperature)}")
+    resolution = _grid_resolution(resolution, "bone_volumes")
+    voxel_size = _finite_mm(voxel_size, "bone_volumes", "voxel_size")
+    radius = _finite_mm(radius, "bone_volumes", "radius", strict=False)
+    if max_length is not None:
+        max_length = _finite_mm(max_length, "bone_volumes", "max_length", strict=False, what="None or ")
+    if not _is_bool(soft):
+        raise DTypeError(f"bone_volumes: soft must be True or False, got {_short(soft)}")
+    if soft:
+        temperature = _finite_mm(temperature, "bone_volumes", "temperature")
     out_dtype = starts.dtype if starts.is_floating_point() else torch.float32
     lead = starts.shape[:-1]
     a = starts.reshape(-1, 3).to(torch.float64)
@@ -230,7 +284,7 @@ def bone_volumes(
         dist = dist2.clamp_min(1e-12).sqrt()
         vol = torch.sigmoid((radius - dist) / temperature)
     else:
-        vol = (dist2 <= float(radius) ** 2).to(torch.float64)
+        vol = (dist2 <= radius * radius).to(torch.float64)  # inf for a radius over 1e154: every voxel
     vol = vol * present[:, None, None, None]
     return vol.to(out_dtype).reshape(*lead, resolution, resolution, resolution)
 
@@ -244,40 +298,56 @@ def gaussian_heatmaps(targets_local: torch.Tensor, resolution: int, voxel_size: 
     :func:`local_to_index`). sigma : mm (the model's default ``heatmap_sigma`` is one heatmap
     voxel). Returns (B, J, D, D, D) in the targets' floating dtype (float32 otherwise).
 
-    Raises :class:`~deepfuse.errors.DTypeError` for targets that are not a real torch tensor and
-    :class:`~deepfuse.errors.ArgumentError` for a bad shape, resolution, voxel size or sigma (a
-    ``sigma`` of 0 divided by zero: NaN at a target on a voxel centre, 0 everywhere else).
+    Raises :class:`~deepfuse.errors.DTypeError` for targets that are not a real torch tensor,
+    :class:`~deepfuse.errors.ShapeError` for a bad shape and
+    :class:`~deepfuse.errors.ArgumentError` for a bad resolution (an integer in 1..1024), voxel
+    size or sigma (finite numbers > 0; a ``sigma`` of 0 divided by zero: NaN at a target on a
+    voxel centre, 0 everywhere else).
     """
     _check_real_tensor(targets_local, "gaussian_heatmaps: targets_local")
     t = targets_local if targets_local.is_floating_point() else targets_local.float()
     if t.dim() != 3 or t.shape[-1] != 3:
-        raise ArgumentError(f"gaussian_heatmaps: targets_local must be (B, J, 3), got {tuple(t.shape)}")
-    if _is_bool(resolution) or not isinstance(resolution, numbers.Integral) or resolution < 1:
-        raise ArgumentError(f"gaussian_heatmaps: resolution must be an integer >= 1, got {_short(resolution)}")
-    for name, value in (("voxel_size", voxel_size), ("sigma", sigma)):
-        if not _real_at_least(value, 0.0, strict=True) or not math.isfinite(value):
-            raise ArgumentError(f"gaussian_heatmaps: {name} must be a finite number > 0 mm, got {_short(value)}")
+        raise ShapeError(f"gaussian_heatmaps: targets_local must be (B, J, 3), got {tuple(t.shape)}")
+    resolution = _grid_resolution(resolution, "gaussian_heatmaps")
+    voxel_size = _finite_mm(voxel_size, "gaussian_heatmaps", "voxel_size")
+    sigma = _finite_mm(sigma, "gaussian_heatmaps", "sigma")
     c = _axis_centres(resolution, voxel_size, t)  # (D,)
     g = torch.exp(-((c - t[..., None]) ** 2) / (2.0 * sigma * sigma))  # (B, J, 3, D)
     return g[:, :, 0, :, None, None] * g[:, :, 1, None, :, None] * g[:, :, 2, None, None, :]
 
 
+def _check_pair(pred: Any, target: Any, where: str) -> None:
+    """Both real torch tensors (:class:`DTypeError` naming ``<where>: pred`` / ``target``) of one
+    shape (:class:`ShapeError` ``"<where>: shapes differ"``); dtypes and devices may differ."""
+    _check_real_tensor(pred, f"{where}: pred")
+    _check_real_tensor(target, f"{where}: target")
+    if pred.shape != target.shape:
+        raise ShapeError(f"{where}: shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
+
+
 def heatmap_mse_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Heatmap MSE: mean over voxels, sum over joints, mean over the batch.
 
-    pred, target : (B, J, D, D, D). Returns a scalar tensor (at least float32).
+    pred, target : (B, J, D, D, D) real tensors. Returns a scalar tensor (at least float32).
+    Raises :class:`~deepfuse.errors.DTypeError` for an argument that is no real torch tensor,
+    :class:`~deepfuse.errors.ShapeError` for shapes that differ, another number of dimensions or
+    an empty grid (a D of 0).
     """
-    if pred.shape != target.shape:
-        raise ArgumentError(f"heatmap_mse_loss: shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
+    _check_pair(pred, target, "heatmap_mse_loss")
+    _check_heatmaps(pred, "heatmap_mse_loss: pred, target")
     dt = torch.promote_types(pred.dtype, torch.float32)  # never accumulate in 16 bits
     return ((pred.to(dt) - target.to(dt)) ** 2).mean(dim=(2, 3, 4)).sum(dim=1).mean()
 
 
 def pose_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """``sum_j |pred_j - target_j|^2`` (mm^2), mean over the batch. pred, target : (B, J, 3).
-    Returns a scalar tensor (at least float32)."""
-    if pred.shape != target.shape:
-        raise ArgumentError(f"pose_loss: shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
+    Returns a scalar tensor (at least float32).
+
+    pred and target are real torch tensors: :class:`~deepfuse.errors.DTypeError` for another
+    argument, :class:`~deepfuse.errors.ShapeError` for shapes that differ or are not (B, J, 3)."""
+    _check_pair(pred, target, "pose_loss")
+    if pred.dim() != 3 or pred.shape[-1] != 3:
+        raise ShapeError(f"pose_loss: pred, target: expected shape (B, J, 3), got {tuple(pred.shape)}")
     dt = torch.promote_types(pred.dtype, torch.float32)
     return ((pred.to(dt) - target.to(dt)) ** 2).sum(dim=(1, 2)).mean()
 
