@@ -207,6 +207,30 @@ pub struct Camera {
     pub height: usize,
 }
 
+/// The distortion of packed model `code` (0 none, 1 OpenCV, 2 Human3.6M) with the five packed
+/// coefficients `d` in the record's order (OpenCV `k1 k2 p1 p2 k3`, Human3.6M `k1 k2 k3 p1 p2`);
+/// None for another code.
+fn distortion_of(code: i64, d: &[f64]) -> Option<Distortion> {
+    Some(match code {
+        0 => Distortion::None,
+        1 => Distortion::OpenCv {
+            k1: d[0],
+            k2: d[1],
+            p1: d[2],
+            p2: d[3],
+            k3: d[4],
+        },
+        2 => Distortion::H36m {
+            k1: d[0],
+            k2: d[1],
+            k3: d[2],
+            p1: d[3],
+            p2: d[4],
+        },
+        _ => return None,
+    })
+}
+
 impl Camera {
     /// Build from the packed record
     /// `[fx, fy, cx, cy, skew, R (9, row-major), t (3), model, d0..d4, width, height]`
@@ -236,24 +260,8 @@ impl Camera {
                 format!("distortion model code 0 (none) with non-zero coefficients {d:?}"),
             ));
         }
-        let dist = match code as i64 {
-            0 => Distortion::None,
-            1 => Distortion::OpenCv {
-                k1: d[0],
-                k2: d[1],
-                p1: d[2],
-                p2: d[3],
-                k3: d[4],
-            },
-            2 => Distortion::H36m {
-                k1: d[0],
-                k2: d[1],
-                k3: d[2],
-                p1: d[3],
-                p2: d[4],
-            },
-            m => return Err(Error::camera(arg, format!("unknown distortion model code {m}"))),
-        };
+        let dist = distortion_of(code as i64, d)
+            .ok_or_else(|| Error::camera(arg, format!("unknown distortion model code {}", code as i64)))?;
         let (w, h) = (p[23], p[24]);
         let valid = |v: f64| (1.0..=MAX_IMAGE_SIDE as f64).contains(&v) && v.fract() == 0.0;
         if !valid(w) || !valid(h) {
@@ -509,24 +517,7 @@ mod tests {
     /// any check (the model code and image size must be integers, the coefficients of model 0
     /// zero: other records have no field-by-field form).
     fn unchecked(p: &[f64]) -> Camera {
-        let d = &p[18..23];
-        let dist = match p[17] as i64 {
-            0 => Distortion::None,
-            1 => Distortion::OpenCv {
-                k1: d[0],
-                k2: d[1],
-                p1: d[2],
-                p2: d[3],
-                k3: d[4],
-            },
-            _ => Distortion::H36m {
-                k1: d[0],
-                k2: d[1],
-                k3: d[2],
-                p1: d[3],
-                p2: d[4],
-            },
-        };
+        let dist = distortion_of(p[17] as i64, &p[18..23]).expect("a model code of 0, 1 or 2");
         Camera {
             fx: p[0],
             fy: p[1],
