@@ -7,8 +7,10 @@ file for the small configuration.
 1. Throughput, frames in memory (decoding video is not part of these rows), in frames/s:
    ``voxelise`` (hull centring + MCV, CPU), ``model`` (network forward only, batch B),
    ``end-to-end, batch B`` (:meth:`deepfuse.Estimator.predict_batch`) and ``end-to-end, frame by
-   frame`` (:class:`deepfuse.Estimator` per frame, tracking centring). ``small`` on the CPU
-   always; ``paper`` and ``small`` on CUDA when available (bfloat16 autocast).
+   frame`` (:class:`deepfuse.Estimator` per frame, tracking centring), and the Estimator per
+   frame with hull centring on the same mattes as uint8 and as float32 on [0, 1] (what float
+   mattes cost). ``small`` on the CPU always; ``paper`` and ``small`` on CUDA when available
+   (bfloat16 autocast).
 2. Per-stage latency, the table ``deepfuse live`` prints (the same code: :func:`deepfuse.live.replay`
    and :mod:`deepfuse.timing`): the capture's sequence replayed frame by frame from its mp4
    files without throttling, tracked centring; percentiles of decode, centre, voxelise, stage 1,
@@ -178,6 +180,18 @@ def bench_config(
         for t in range(n):
             pred(mattes[t], bq[t])
 
+    # one frame with hull centring (every frame's hull, as the first frame of a live run), with
+    # the mattes as uint8 and as float32 on [0, 1] (checked and thresholded once per call)
+    hull_pred = Estimator(loaded, cams, center="hull", device=device)
+    floats = [np.stack(m).astype(np.float32) / np.float32(255.0) for m in mattes[:b]]
+
+    def hull_frames(frames):
+        def run():
+            for t, m in enumerate(frames):
+                hull_pred(m, bq[t])
+
+        return run
+
     out = {
         "config": name,
         "params_M": model.num_parameters() / 1e6,
@@ -195,6 +209,8 @@ def bench_config(
         "model_hz": _rate(model_only, b, repeats, device),
         "e2e_batch_hz": _rate(e2e_batch, b, repeats, device),
         "e2e_frame_hz": _rate(e2e_frames, n, max(1, repeats // 2), device),
+        "hull_uint8_hz": _rate(hull_frames(mattes[:b]), b, repeats, device),
+        "hull_float_hz": _rate(hull_frames(floats), b, repeats, device),
     }
     p = pred.predict_batch(mattes[:b], bq[:b])
     out["estimator_voxeliser"] = pred.voxeliser
@@ -284,6 +300,10 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"  {r['config']:7} {r['device'][:34]:34} rust {r['mcv_rust_hz']:9.1f}  torch {r['mcv_torch_hz']:9.1f}  "
               f"estimator: {r['estimator_voxeliser']}")  # fmt: skip
+    print("Estimator per frame with hull centring, mattes as uint8 vs float32 on [0, 1], frames/s:")
+    for r in rows:
+        print(f"  {r['config']:7} {r['device'][:34]:34} uint8 {r['hull_uint8_hz']:8.1f}  float32 {r['hull_float_hz']:8.1f}  "
+              f"(float32 costs {1e3 / r['hull_float_hz'] - 1e3 / r['hull_uint8_hz']:+.1f} ms per frame)")  # fmt: skip
     target = 250.0
     for r in rows:
         if r["config"] == "paper" and "cuda" in r["device"]:

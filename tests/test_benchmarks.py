@@ -88,7 +88,7 @@ SMOKE = [
     ("shard_loading.py", ["--frames", "2", "--frames-hd", "1", "--seconds", "0.05"],
      ["machine:", "config:", "bytes per frame on disk", "small model on this CPU"]),
     ("inference.py", ["--frames", "2", "--repeats", "1", "--batch", "2", "--paper-frames", "1"],
-     ["machine:", "input:", "MCV alone", "ONNX Runtime"]),
+     ["machine:", "input:", "MCV alone", "uint8 vs float32", "ONNX Runtime"]),
     ("onnx_inference.py", ["--iters", "1"], ["machine:", "both backends:", "speed-up", "onnxruntime"]),
 ]  # fmt: skip
 
