@@ -13,7 +13,15 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from .errors import ArgumentError, DeepfuseError, DTypeError, NonFiniteError, QuaternionError, ShapeError
+from .errors import (
+    ArgumentError,
+    DeepfuseError,
+    DTypeError,
+    MissingInputError,
+    NonFiniteError,
+    QuaternionError,
+    ShapeError,
+)
 
 _T = TypeVar("_T")
 
@@ -195,6 +203,25 @@ def as_path(x: Any, name: str, kind: str = "file") -> Path:
     if "\x00" in os.fspath(x):
         raise ArgumentError(f"{name}: a {kind} path cannot hold a NUL character, got {os.fspath(x)!r}")
     return Path(x)
+
+
+def existing_file(path: Any, what: str, name: str = "path") -> Path:
+    """``path`` as a :class:`~pathlib.Path` once it names an existing file (``what`` words it:
+    ``"results file"``): the check the readers of :mod:`deepfuse.outputs`, :mod:`deepfuse.metrics`
+    and :mod:`deepfuse.plots` run before they open one. A value that is no path (an int or a bool, which
+    ``open()`` would take for a file descriptor, None, bytes) is a
+    :class:`~deepfuse.errors.DTypeError` and a path with a NUL character or an empty one an
+    :class:`~deepfuse.errors.ArgumentError`, both naming ``name``; nothing there or a folder is a
+    :class:`~deepfuse.errors.MissingInputError` (a ``FileNotFoundError``) naming ``name`` and the
+    path: ``"path: runs/x.json: no such results file"``."""
+    p = as_path(path, name)
+    if not os.fspath(path):
+        raise ArgumentError(f"{name}: expected a {what} path, got an empty string")
+    if p.is_dir():
+        raise MissingInputError(f"{name}: {p}: a folder, not a {what}")
+    if not p.exists():
+        raise MissingInputError(f"{name}: {p}: no such {what}")
+    return p
 
 
 def as_name(x: Any, name: str) -> str:

@@ -55,9 +55,18 @@ import numpy as np
 
 from . import skeleton
 from ._atomic import atomic_write_bytes
-from ._validate import as_float_array, as_int, check_finite, check_int, int_value, is_bool, short_repr, stable_norm
+from ._validate import (
+    as_float_array,
+    as_int,
+    check_finite,
+    check_int,
+    existing_file,
+    int_value,
+    is_bool,
+    short_repr,
+    stable_norm,
+)
 from .errors import ArgumentError, DTypeError, FormatError, ShapeError, UnknownKeyError
-from .outputs import _input_file
 from .sample import subject_label
 
 __all__ = [
@@ -1191,7 +1200,7 @@ def read_json(path: str | os.PathLike) -> Results:
     the file for anything else, :class:`~deepfuse.errors.MissingInputError` (a
     ``FileNotFoundError``) for a missing file or a folder, :class:`~deepfuse.errors.DTypeError`
     for a ``path`` that is no path (an int is never taken for a file descriptor)."""
-    path = _input_file(path, "results file")
+    path = existing_file(path, "results file")
     with open(path, "rb") as fh:
         data = fh.read()
     return _results_from_json(data, path)
@@ -1219,7 +1228,7 @@ def read_csv(path: str | os.PathLike) -> list[dict[str, Any]]:
     """Read a CSV written by :func:`write_csv` back into rows (``value`` float, ``count`` int);
     :class:`~deepfuse.errors.FormatError` naming the file (and line) for anything else; a missing
     file, a folder or a ``path`` that is no path as for :func:`read_json`."""
-    path = _input_file(path, "results CSV")
+    path = existing_file(path, "results CSV")
     with open(path, "rb") as fh:
         data = fh.read()
     try:

@@ -49,8 +49,8 @@ from typing import Any, TypedDict
 import numpy as np
 
 from ._atomic import atomic_path, atomic_write_bytes, atomic_write_text, check_target
-from ._validate import as_float_array, as_path, check_finite
-from .errors import ArgumentError, DeepfuseError, DTypeError, FormatError, MissingInputError, ShapeError
+from ._validate import as_float_array, check_finite, existing_file
+from .errors import ArgumentError, DeepfuseError, DTypeError, FormatError, ShapeError
 
 __all__ = ["PoseTrack", "write_outputs", "write_npz", "write_csv", "write_c3d", "read_npz", "read_csv", "read_c3d"]
 
@@ -62,25 +62,6 @@ _C3D_MAX_FIRST_FRAME = 65535
 _C3D_MAX_MARKERS = 255
 _C3D_MAX_LABEL = 255
 _INT64_LIMIT = 2.0**63
-
-
-def _input_file(path: Any, what: str, name: str = "path") -> Path:
-    """``path`` as a :class:`~pathlib.Path` once it names an existing file (``what`` words it:
-    ``"results file"``): the check of every reader here and of :mod:`deepfuse.metrics` and
-    :mod:`deepfuse.plots` before it opens one. A value that is no path (an int or a bool, which
-    ``open()`` would take for a file descriptor, None, bytes) is a
-    :class:`~deepfuse.errors.DTypeError` and a path with a NUL character or an empty one an
-    :class:`~deepfuse.errors.ArgumentError`, both naming ``name``; nothing there or a folder is a
-    :class:`~deepfuse.errors.MissingInputError` (a ``FileNotFoundError``) naming ``name`` and the
-    path: ``"path: runs/x.json: no such results file"``."""
-    p = as_path(path, name)
-    if not os.fspath(path):
-        raise ArgumentError(f"{name}: expected a {what} path, got an empty string")
-    if p.is_dir():
-        raise MissingInputError(f"{name}: {p}: a folder, not a {what}")
-    if not p.exists():
-        raise MissingInputError(f"{name}: {p}: no such {what}")
-    return p
 
 
 def _check_names(names: Any, num_joints: int) -> tuple[str, ...]:
@@ -393,7 +374,7 @@ def read_npz(path: str | os.PathLike) -> PoseTrack:
     missing, a single ``.npy`` array, values a :class:`PoseTrack` refuses) raises
     :class:`FormatError` naming the file.
     """
-    path = _input_file(path, ".npz pose file")
+    path = existing_file(path, ".npz pose file")
     with open(path, "rb") as fh:
         try:
             z = np.load(fh, allow_pickle=False)
@@ -443,7 +424,7 @@ def read_csv(path: str | os.PathLike, centers: Any = None) -> PoseTrack:
     naming the file (and the line, for a bad header, a bad row or a frame number that is not a
     non-negative integer above the previous one). A ``centers`` of the wrong shape raises
     :class:`~deepfuse.errors.ShapeError`."""
-    path = _input_file(path, "CSV pose file")
+    path = existing_file(path, "CSV pose file")
     lines = _csv_rows(path)
     rows = [r for _, r in lines]
     if not rows or not rows[0] or rows[0][0] != "frame" or len(rows[0]) < 5:
@@ -502,7 +483,7 @@ def read_c3d(path: str | os.PathLike) -> tuple[tuple[str, ...], np.ndarray, floa
     """
     import c3d
 
-    path = _input_file(path, "C3D file")
+    path = existing_file(path, "C3D file")
     with open(path, "rb") as fh:
         try:
             with warnings.catch_warnings(), np.errstate(all="ignore"):

@@ -31,9 +31,9 @@ from matplotlib.ticker import MaxNLocator
 
 from . import skeleton
 from ._atomic import atomic_write_bytes, check_target
+from ._validate import existing_file
 from .errors import ArgumentError, DTypeError, FormatError, NonFiniteError, ShapeError
 from .metrics import Results, mpjpe
-from .outputs import _input_file
 
 __all__ = [
     "plot_per_joint_errors",
@@ -560,7 +560,7 @@ def load_jsonl(path: str | os.PathLike) -> list[dict[str, Any]]:
     ``FileNotFoundError``), a ``path`` that is no path (an int is never taken for a file
     descriptor) a :class:`~deepfuse.errors.DTypeError`."""
     out = []
-    path = _input_file(path, "JSON-lines log")
+    path = existing_file(path, "JSON-lines log")
     with open(path, encoding="utf-8") as fh:
         try:
             for lineno, line in enumerate(fh, start=1):
