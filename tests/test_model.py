@@ -10,6 +10,7 @@ import pytest
 import torch
 
 import deepfuse
+from deepfuse.errors import ArgumentError, DTypeError, ShapeError
 from deepfuse.model import (
     DeepFuse,
     DeepFuseConfig,
@@ -381,6 +382,31 @@ def test_input_validation():
         net.loss(out, target[:, :3])
     # float input in [0, 1] is accepted
     assert net(mcv.float() * 0.5, dirs)["j2"].shape == (2, 21, 3)
+
+
+@pytest.mark.parametrize("head", ["soft", "hard"])
+def test_loss_refuses_what_it_cannot_average(head):
+    """Wrong target shape, an empty batch (whose mean is NaN), a non-numeric target and an
+    ``out`` that is not forward()'s dict each raise a named error instead of a NaN or KeyError."""
+    cfg = tiny(head=head)
+    net = DeepFuse(cfg)
+    mcv, dirs, target = inputs(cfg)
+    out = net(mcv, dirs)
+    with pytest.raises(ShapeError, match=r"target_local must be \(2, 21, 3\).*got \(2, 3, 3\)"):
+        net.loss(out, target[:, :3])
+    with pytest.raises(DTypeError, match="target_local"):
+        net.loss(out, "joints")
+    with pytest.raises(DTypeError, match="target_local"):
+        net.loss(out, target.to(torch.complex64))
+    with pytest.raises(DTypeError, match="out must be the dict"):
+        net.loss([out["j1"], out["j2"]], target)
+    with pytest.raises(ArgumentError, match=r"lacks \['j2'\]"):
+        net.loss({k: v for k, v in out.items() if k != "j2"}, target)
+    empty = net(mcv[:0], dirs[:0])
+    with pytest.raises(ShapeError, match="empty batch"):
+        net.loss(empty, target[:0])
+    # a numpy target of the right shape is taken as it is
+    torch.testing.assert_close(net.loss(out, target.numpy()), net.loss(out, target))
 
 
 def test_loss_is_the_papers_form_up_to_a_constant():

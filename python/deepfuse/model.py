@@ -907,11 +907,26 @@ class DeepFuse(nn.Module):
         i.e. squared errors in metres, so the loss is O(1) at initialisation and ~0.04 at 30 mm
         MPJPE for 21 joints). "hard" head: heatmap MSE (:func:`heatmap_mse_loss`) of both stages
         against :func:`gaussian_heatmaps` of ``heatmap_sigma`` mm.
+
+        ``out`` is what :meth:`forward` returned (an :class:`~deepfuse.errors.ArgumentError` names
+        a missing key). ``target_local`` of another shape than ``out["j1"]``, or an empty batch
+        (B = 0, whose mean would be NaN), raises :class:`~deepfuse.errors.ShapeError`; a
+        non-numeric or complex target :class:`~deepfuse.errors.DTypeError`.
         """
         cfg = self.config
-        tgt = torch.as_tensor(target_local, device=out["j1"].device)
+        needed = ("j1", "j2") + (("heatmaps1", "heatmaps2") if cfg.head == "hard" else ())
+        if not isinstance(out, Mapping):
+            raise DTypeError(f"DeepFuse.loss: out must be the dict that forward() returned, got {type(out).__name__}")
+        missing = [k for k in needed if k not in out]
+        if missing:
+            raise ArgumentError(f"DeepFuse.loss: out lacks {missing} (pass what forward() returned; head={cfg.head!r})")
+        tgt = real_tensor(target_local, "DeepFuse.loss: target_local").to(out["j1"].device)
         if tuple(tgt.shape) != tuple(out["j1"].shape):
-            raise ArgumentError(f"DeepFuse.loss: target_local must be {tuple(out['j1'].shape)}, got {tuple(tgt.shape)}")
+            raise ShapeError(
+                f"DeepFuse.loss: target_local must be {tuple(out['j1'].shape)} like out['j1'], got {tuple(tgt.shape)}"
+            )
+        if tgt.shape[0] == 0:
+            raise ShapeError("DeepFuse.loss: empty batch (B = 0): the mean over the batch is undefined")
         if cfg.head == "hard":
             sigma = cfg.heatmap_sigma
             assert sigma is not None  # resolved in DeepFuseConfig.__post_init__
