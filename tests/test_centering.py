@@ -75,6 +75,66 @@ def test_capture_area_center_is_where_the_cameras_look(cams):
     assert CaptureArea.from_cameras(cams, 64, side=5120.0).voxel_size == pytest.approx(80.0)
 
 
+def test_capture_area_side_uses_the_median_distance():
+    """Three cameras 3 m from the target and one 9 m away: the median distance is 3 m (side
+    1.6 x 3 m = 4.8 m), where a mean (4.5 m) would give 7.2 m."""
+    ring = ring_cameras(4, radius=3000.0)
+    far = ring_cameras(4, radius=9000.0)[3]
+    cams4 = ring[:3] + [far]
+    np.testing.assert_allclose(capture_area_center(cams4), [0.0, 0.0, 900.0], atol=1e-6)
+    assert CaptureArea.from_cameras(cams4, 48).voxel_size * 48 == pytest.approx(4800.0)
+    # the 2.5 m floor of the side
+    assert CaptureArea.from_cameras(ring_cameras(4, radius=1000.0), 50).voxel_size == pytest.approx(50.0)
+
+
+def test_capture_area_center_of_one_camera_is_in_front_of_it():
+    """With a single optical axis (no intersection) the centre is 3 m in front of the camera,
+    on its axis: camera coordinates (0, 0, 3000)."""
+    cam = ring_cameras(1)[0]
+    c = capture_area_center([cam])
+    np.testing.assert_allclose(cam.R @ c + cam.t, [0.0, 0.0, 3000.0], atol=1e-6)
+
+
+@pytest.mark.parametrize("step", [2, 3, 4, 7])
+def test_decimated_camera_sees_every_step_th_pixel(step):
+    """Pixel (u', v') of ``matte[o::step, o::step]`` is pixel (o + step u', o + step v') of the full
+    image (o = step // 2): the decimated camera projects every point there (hand formula)."""
+    from deepfuse.centering import _decimated_camera
+
+    cam = ring_cameras(1, size=(241, 137), f=150.0)[0]
+    small = _decimated_camera(cam, step)
+    rng = np.random.default_rng(step)
+    pts = rng.normal(size=(50, 3)) * 400.0 + np.array([0.0, 0.0, 900.0])
+    o = step // 2
+    np.testing.assert_allclose(o + step * small.project(pts), cam.project(pts), atol=1e-9)
+    assert small.image_size == (len(range(o, 241, step)), len(range(o, 137, step)))
+
+
+def test_all_foreground_mattes_are_no_hull():
+    """Mattes that are foreground everywhere (a camera covered, a broken matting model) carve a
+    hull that fills every voxel the cameras see: that is no evidence of a person, so the centre
+    falls back instead of landing in the middle of the capture area's visible part."""
+    cams = ring_cameras()
+    full = np.full((len(cams), cams[0].height, cams[0].width), 255, dtype=np.uint8)
+    hc = HullCenterer(cams)
+    r = hc(full, previous=(10.0, 20.0, 30.0))
+    assert not r.ok and r.source == "fallback_previous"
+    np.testing.assert_allclose(r.center, [10.0, 20.0, 30.0])
+
+
+def test_a_voxel_centred_on_the_floor_is_kept():
+    """``floor``: voxels whose centre lies *below* it are never occupied; a centre exactly at the
+    floor height is not below it. Grid of 4 voxels of 100 mm per side centred at z = 50 mm: its
+    voxel centres are at z = -100, 0, 100, 200 mm."""
+    cams = ring_cameras()
+    full = np.full((len(cams), cams[0].height, cams[0].width), 255, dtype=np.uint8)
+    grid = df.VoxelGrid((0.0, 0.0, 50.0), 0.0, 4, 100.0)
+    occ = HullCenterer(cams, floor=0.0).hull(full, grid)
+    by_z = occ.any(axis=(0, 1))
+    assert by_z.tolist() == [False, True, True, True]
+    assert HullCenterer(cams, floor=None).hull(full, grid).any(axis=(0, 1)).all()
+
+
 @pytest.mark.parametrize("centre", [(0.0, 0.0, 1000.0), (1200.0, -700.0, 800.0), (-1500.0, 900.0, 1300.0)])
 def test_sphere_centroid_recovered(cams, centre):
     mattes = render_spheres(cams, [(centre, 300.0)])

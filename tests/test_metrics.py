@@ -94,6 +94,21 @@ def test_pa_identity_is_zero():
     np.testing.assert_allclose(M.procrustes_align(gt, gt), gt, atol=1e-9)
 
 
+@pytest.mark.parametrize("shrink", [1e-4, 1e-20, 1e-90])
+def test_a_tiny_but_not_degenerate_prediction_is_still_scaled(shrink):
+    """Only a prediction without spread (variance ~0) is treated as degenerate (scale 0): one the
+    size of a grain of sand, ``shrink`` x a real pose, still has its shape, so the similarity fit
+    scales it up exactly (a degeneracy threshold of, say, 1e-3 mm^2 would give the gt mean)."""
+    rng = np.random.default_rng(7)
+    gt = _poses(rng, n=3)
+    rots = Rotation.random(3, random_state=8).as_matrix()
+    pred = _similar(gt, shrink, rots, shrink * np.array([10.0, -5.0, 3.0]))
+    aligned, s_hat, _, _ = M.procrustes_align(pred, gt, return_transform=True)
+    np.testing.assert_allclose(s_hat, 1 / shrink, rtol=1e-6)
+    np.testing.assert_allclose(aligned, gt, atol=1e-6)
+    assert float(M.pa_mpjpe(pred, gt).max()) < 1e-6
+
+
 def test_known_similarity_recovered_exactly():
     rng = np.random.default_rng(1)
     gt = _poses(rng, n=4)

@@ -409,6 +409,21 @@ def test_loss_refuses_what_it_cannot_average(head):
     torch.testing.assert_close(net.loss(out, target.numpy()), net.loss(out, target))
 
 
+def test_integer_volumes_are_occupancy_whatever_their_scale():
+    """An integer volume is read as occupancy (any positive count is 1): a 0/255 uint8 volume, as
+    a matte-style export would give, and a count volume predict exactly what the 0/1 one does."""
+    cfg = tiny()
+    torch.manual_seed(0)
+    net = DeepFuse(cfg).eval()
+    mcv, dirs, _ = inputs(cfg)
+    with torch.no_grad():
+        ref = net(mcv, dirs)
+        for scaled in (mcv * 255, mcv.to(torch.int64) * 7):
+            out = net(scaled, dirs)
+            torch.testing.assert_close(out["j2"], ref["j2"], rtol=0, atol=0)
+            torch.testing.assert_close(out["j1"], ref["j1"], rtol=0, atol=0)
+
+
 def test_loss_is_the_papers_form_up_to_a_constant():
     cfg = tiny()
     net = DeepFuse(cfg)
