@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 import deepfuse as df
 from deepfuse.geometry import Camera
-from reference import grid_centers, project, random_camera
+from reference import grid_centers, look_at, project, random_camera
 
 MODELS = ["none", "opencv", "h36m"]
 
@@ -30,6 +30,21 @@ def test_projection_matches_reference(model):
         ok = np.isfinite(u)
         np.testing.assert_allclose(uv[ok, 0], u[ok], rtol=1e-10, atol=1e-9)
         np.testing.assert_allclose(uv[ok, 1], v[ok], rtol=1e-10, atol=1e-9)
+
+
+def test_camera_center_is_where_it_was_placed():
+    """``Camera.center`` = ``-R^T t``: a camera placed at ``pos`` looking at a target (world to
+    camera ``x_c = R (x - pos)``, so ``t = -R pos``) reports ``pos``, and projects the target onto
+    its principal point; R random, not symmetric, so ``-R t`` would be elsewhere."""
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        pos = rng.normal(0.0, 3000.0, 3)
+        target = rng.normal(0.0, 500.0, 3)
+        R, t = look_at(pos, target)
+        cam = df.Camera([[800.0, 0, 320], [0, 800.0, 240], [0, 0, 1]], R, t, image_size=(640, 480))
+        np.testing.assert_allclose(cam.center, pos, atol=1e-9)
+        np.testing.assert_allclose(cam.project(target[None])[0], [320.0, 240.0], atol=1e-9)
+        assert not np.allclose(-R @ t, pos)
 
 
 def test_projection_by_hand():

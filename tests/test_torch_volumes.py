@@ -77,6 +77,26 @@ def test_against_numpy_reference_with_distortion():
     assert not ((vol != ref) & ~amb).any()
 
 
+@pytest.mark.parametrize(
+    ("cx", "cy", "inside"),
+    [(39.5, 10.0, False), (-0.5, 10.0, True), (20.0, 29.5, False), (20.0, -0.5, True), (38.5, 28.5, True)],
+)
+def test_a_voxel_on_the_image_edge_exactly(cx, cy, inside):
+    """Hand-made boundary cases: the middle voxel of a 3^3 grid is at camera coordinates (0, 0,
+    1000) exactly, so its pixel coordinates are ``(cx + 0.5, cy + 0.5)`` exactly (then floored).
+    Column 40 of a 40-pixel-wide image (cx = 39.5) is outside, column 0 (cx = -0.5) inside; the
+    same for rows. Both kernels on an all-foreground matte."""
+    w, h = 40, 30
+    K = np.array([[50.0, 0.0, cx], [0.0, 50.0, cy], [0.0, 0.0, 1.0]])
+    cam = df.Camera(K, np.eye(3), np.zeros(3), image_size=(w, h))
+    grid = df.VoxelGrid(center=(0.0, 0.0, 1000.0), yaw=0.0, resolution=3, voxel_size=100.0)
+    matte = np.full((1, h, w), 255, dtype=np.uint8)
+    rust = df.multi_channel_volume(matte, [cam], grid)
+    torch_vol = multi_channel_volume_torch(torch.from_numpy(matte), [cam], grid).numpy()
+    assert rust[0, 1, 1, 1] == torch_vol[0, 1, 1, 1] == int(inside)
+    np.testing.assert_array_equal(torch_vol, rust)
+
+
 def test_bad_input_is_rejected():
     cam = make_camera(np.random.default_rng(0), "none", 0.0, size=(8, 6))
     grid = df.VoxelGrid(center=(0.0, 0.0, 1000.0), yaw=0.0, resolution=2, voxel_size=10.0)
