@@ -75,6 +75,16 @@ def test_capture_area_center_is_where_the_cameras_look(cams):
     assert CaptureArea.from_cameras(cams, 64, side=5120.0).voxel_size == pytest.approx(80.0)
 
 
+@pytest.mark.parametrize("root", [-1, 21, 100])
+def test_gt_center_root_must_be_a_joint_index(root):
+    """A root outside 0..J-1 is refused, a negative one included (numpy would take it from the
+    end and centre on the wrong joint)."""
+    joints = np.arange(2 * 21 * 3, dtype=float).reshape(2, 21, 3)
+    with pytest.raises(ArgumentError, match=f"root: joint index {root} out of range for 21 joints"):
+        gt_center(joints, "root", root)
+    np.testing.assert_array_equal(gt_center(joints, "root", 20), joints[:, 20])
+
+
 def test_capture_area_side_uses_the_median_distance():
     """Three cameras 3 m from the target and one 9 m away: the median distance is 3 m (side
     1.6 x 3 m = 4.8 m), where a mean (4.5 m) would give 7.2 m."""

@@ -32,6 +32,18 @@ def test_projection_matches_reference(model):
         np.testing.assert_allclose(uv[ok, 1], v[ok], rtol=1e-10, atol=1e-9)
 
 
+@pytest.mark.parametrize(("i", "j"), [(1, 0), (2, 0), (2, 1)])
+def test_intrinsics_below_the_diagonal_are_refused(i, j):
+    """K is upper triangular with K[2, 2] = 1: a non-zero entry below the diagonal (a transposed K,
+    or a skew written in the wrong place) is a CameraError, not a silently different camera."""
+    K = np.array([[800.0, 0.0, 320.0], [0.0, 800.0, 240.0], [0.0, 0.0, 1.0]])
+    K[i, j] = 0.5
+    with pytest.raises(
+        df.errors.CameraError, match=r"Camera\(cam\)\.K: last row must be \(0, 0, 1\) and K\[1,0\] zero"
+    ):
+        Camera(K, np.eye(3), np.zeros(3), image_size=(640, 480))
+
+
 def test_camera_center_is_where_it_was_placed():
     """``Camera.center`` = ``-R^T t``: a camera placed at ``pos`` looking at a target (world to
     camera ``x_c = R (x - pos)``, so ``t = -R pos``) reports ``pos``, and projects the target onto

@@ -445,6 +445,9 @@ def test_custom_joint_sets():
     assert list(r2.groups("joint", "stage1", "two")) == ["a", "b"]
     with pytest.raises(ShapeError, match="out of range"):
         M.evaluate_predictions(preds, gt, meta, joint_sets={"bad": [0, 21]})
+    # a negative index would silently pick a joint from the end (numpy indexing): refused too
+    with pytest.raises(ShapeError, match="index -1 out of range"):
+        M.evaluate_predictions(preds, gt, meta, joint_sets={"bad": [0, -1]})
 
 
 def test_evaluator_bad_input():
