@@ -747,4 +747,58 @@ mod tests {
             "{accepted} accepted, {refused} refused"
         );
     }
+
+    #[test]
+    fn one_tangential_coefficient_keeps_the_general_model() {
+        for (p1, p2) in [(0.0, 0.01), (0.01, 0.0)] {
+            for d in [
+                Distortion::OpenCv {
+                    k1: 0.1,
+                    k2: 0.0,
+                    p1,
+                    p2,
+                    k3: 0.0,
+                },
+                Distortion::H36m {
+                    k1: 0.1,
+                    k2: 0.0,
+                    k3: 0.0,
+                    p1,
+                    p2,
+                },
+            ] {
+                assert_eq!(d.specialised(), d.coeffs(), "{d:?}");
+            }
+        }
+        // k3 alone is still a radial model
+        let d = Distortion::OpenCv {
+            k1: 0.0,
+            k2: 0.0,
+            p1: 0.0,
+            p2: 0.0,
+            k3: 0.01,
+        };
+        assert_eq!(d.specialised().0, MODEL_RADIAL);
+        // the packed h36m record is (k1, k2, k3, p1, p2)
+        assert_eq!(
+            distortion_of(2, &[1.0, 2.0, 3.0, 4.0, 5.0]),
+            Some(Distortion::H36m {
+                k1: 1.0,
+                k2: 2.0,
+                k3: 3.0,
+                p1: 4.0,
+                p2: 5.0
+            })
+        );
+        assert_eq!(
+            distortion_of(1, &[1.0, 2.0, 3.0, 4.0, 5.0]),
+            Some(Distortion::OpenCv {
+                k1: 1.0,
+                k2: 2.0,
+                p1: 3.0,
+                p2: 4.0,
+                k3: 5.0
+            })
+        );
+    }
 }

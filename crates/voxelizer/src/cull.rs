@@ -1996,4 +1996,164 @@ mod tests {
         assert!(after_big >= 3000 * 2001, "{after_big}");
         assert!(after_small <= SCRATCH_KEEP_BYTES, "{after_small}");
     }
+
+    #[test]
+    fn table_column_of_256_foreground_rows_is_not_background() {
+        let (w, h) = (4usize, 300usize);
+        let data = vec![200u8; w * h];
+        let mut buf = vec![0u8; Table::len_for((0, 0, w, h))];
+        let t = Table::build(&mut buf, (0, 0, w, h), &data, w, |v: u8| v >= 128);
+        let rect = |r1| PixRect {
+            c0: 0,
+            c1: 3,
+            r0: 0,
+            r1,
+            inside: true,
+        };
+        assert_eq!(t.classify(&rect(254)), Class::Fg); // 255 rows
+        assert_ne!(t.classify(&rect(255)), Class::Bg, "256 rows: the mod-256 counts wrap");
+        assert_ne!(t.classify(&rect(256)), Class::Bg);
+    }
+
+    /// Foreground only in the last column / last row of an image the grid covers entirely.
+    #[test]
+    fn culled_equals_plain_with_foreground_on_the_image_edge() {
+        let exec = Exec::from_env().unwrap();
+        let camera = |w: usize, h: usize, f: f64| {
+            let mut p = vec![f, f, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0, 0.0];
+            p.extend_from_slice(&[1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0]);
+            p.extend_from_slice(&[0.0, 0.0, 3000.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+            p.extend_from_slice(&[w as f64, h as f64]);
+            Camera::from_packed("cam", &p).unwrap()
+        };
+        for (f, r) in [(60.0, 16usize), (90.0, 21), (200.0, 32)] {
+            let cam = camera(64, 48, f);
+            let grid = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 3000.0 / r as f64, r as f64]).unwrap();
+            for edge in 0..4 {
+                let data: Vec<u8> = (0..64 * 48)
+                    .map(|n| {
+                        let (x, y) = (n % 64, n / 64);
+                        let on = match edge {
+                            0 => x == 63,
+                            1 => y == 47,
+                            2 => x == 0,
+                            _ => y == 0,
+                        };
+                        on as u8 * 255
+                    })
+                    .collect();
+                let m = Matte {
+                    data: &data,
+                    height: 48,
+                    width: 64,
+                    threshold: 128,
+                };
+                let (cams, grids) = (std::slice::from_ref(&cam), std::slice::from_ref(&grid));
+                let plain = multi_channel_volume_batch_with(&[m], cams, grids, Method::Plain, &exec).unwrap();
+                let m = Matte {
+                    data: &data,
+                    height: 48,
+                    width: 64,
+                    threshold: 128,
+                };
+                let culled = multi_channel_volume_batch_with(&[m], cams, grids, Method::Culled, &exec).unwrap();
+                assert!(plain.contains(&1), "f {f} edge {edge}: the edge is seen");
+                assert_eq!(plain, culled, "f {f}, r {r}, edge {edge}");
+            }
+        }
+    }
+
+    /// An all-foreground matte packed with every crop width: pixels right of (below) the crop are
+    /// background, so a block reaching one pixel past it is not all foreground.
+    #[test]
+    fn packed_crop_edges_are_background() {
+        let mut rng = Rng(31);
+        let exec = Exec::from_env().unwrap();
+        for trial in 0..6u64 {
+            let cam = random_camera(&mut rng, (trial % 4) as u8, false);
+            let (w, h) = (cam.width, cam.height);
+            let grid = random_grid(&mut rng, 16);
+            let fg = vec![1u8; w * h];
+            for (cw, ch) in (1..w).map(|cw| (cw, h)).chain((1..h).map(|ch| (w, ch))) {
+                let crop = (0, 0, cw, ch);
+                let (bits, full) = pack(&fg, w, h, crop);
+                let pm = PackedMatte {
+                    bits: &bits,
+                    x0: 0,
+                    y0: 0,
+                    w: cw,
+                    h: ch,
+                    width: w,
+                    height: h,
+                };
+                let m = Matte {
+                    data: &full,
+                    height: h,
+                    width: w,
+                    threshold: 128,
+                };
+                let (cams, grids) = (std::slice::from_ref(&cam), std::slice::from_ref(&grid));
+                let plain = multi_channel_volume_batch_with(&[m], cams, grids, Method::Plain, &exec).unwrap();
+                let packed = multi_channel_volume_packed_batch_with(&[pm], cams, grids, &exec).unwrap();
+                assert_eq!(plain, packed, "trial {trial}, crop {crop:?}");
+            }
+        }
+    }
+
+    /// Voxels placed (by moving cx, cy) within an ulp of a pixel boundary: the bound must still
+    /// hold the pixel the kernel computes (the margin's job).
+    #[test]
+    fn bound_holds_voxels_on_pixel_boundaries() {
+        let mut rng = Rng(17);
+        let mut checked = 0;
+        for trial in 0..3000 {
+            let cam0 = random_camera(&mut rng, (trial % 4) as u8, false);
+            let r = 8;
+            let g = random_grid(&mut rng, r);
+            let (i, j, k) = (
+                (rng.next() % 8) as usize,
+                (rng.next() % 8) as usize,
+                (rng.next() % 8) as usize,
+            );
+            let a = g.camera_affine(&cam0.r, &cam0.t);
+            let q = a.origin + a.ex * i as f64 + a.ez * k as f64 + a.ey * j as f64;
+            if q.z <= 0.0 {
+                continue;
+            }
+            let (xd, yd) = cam0.dist.apply(q.x / q.z, q.y / q.z);
+            let (su, sv) = (cam0.fx * xd + cam0.skew * yd, cam0.fy * yd);
+            let mut cam = cam0.clone();
+            cam.cx = (cam0.width / 2) as f64 - 0.5 - su;
+            cam.cy = (cam0.height / 2) as f64 - 0.5 - sv;
+            let Some((c, rr)) = kernel_pixel(&cam, &g, i, j, k) else {
+                continue;
+            };
+            let p = Projector::new(&cam, &g);
+            let one = Block {
+                i: (i, i + 1),
+                j: (j, j + 1),
+                k: (k, k + 1),
+            };
+            let big = Block {
+                i: (0, r),
+                j: (0, r),
+                k: (0, r),
+            };
+            for view in [
+                p.bound(&one),
+                p.bound_corners(&one),
+                p.bound(&big),
+                p.bound_corners(&big),
+            ] {
+                if let View::Pixels(pr) = view {
+                    assert!(
+                        pr.c0 <= c && c <= pr.c1 && pr.r0 <= rr && rr <= pr.r1,
+                        "trial {trial}: {pr:?} misses {c}, {rr}"
+                    );
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 5000, "{checked}");
+    }
 }

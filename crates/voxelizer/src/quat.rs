@@ -282,4 +282,27 @@ mod tests {
         ));
         assert!(matches!(conjugate(&[1.0, 0.0, 0.0]), Err(Error::Shape { .. })));
     }
+
+    #[test]
+    fn conjugate_short_norms_and_w_dominant_matrices() {
+        assert_eq!(conjugate(&[1.0, 2.0, 3.0, 4.0]).unwrap(), vec![1.0, -2.0, -3.0, -4.0]);
+        assert!(
+            rotate(&[0.5, 0.0, 0.0, 0.0], &[1.0, 0.0, 0.0]).is_err(),
+            "norm 0.5 is not unit"
+        );
+        // trace > 0 (w dominant) and each of the other three branches
+        for q in [
+            [0.9, 0.3, -0.2, 0.1],
+            [0.1, 0.9, 0.3, -0.2],
+            [0.1, -0.2, 0.9, 0.3],
+            [0.1, 0.3, -0.2, 0.9],
+        ] {
+            let q = normalize(&q).unwrap();
+            let back = from_matrix(&to_matrix(&q).unwrap()).unwrap();
+            let s = if q[0] < 0.0 { -1.0 } else { 1.0 };
+            for c in 0..4 {
+                assert!((back[c] - s * q[c]).abs() < 1e-12, "{q:?} -> {back:?}");
+            }
+        }
+    }
 }
