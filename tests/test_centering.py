@@ -85,6 +85,24 @@ def test_gt_center_root_must_be_a_joint_index(root):
     np.testing.assert_array_equal(gt_center(joints, "root", 20), joints[:, 20])
 
 
+@pytest.mark.parametrize("statistic", ["bbox", "centroid"])
+def test_coarse_centre_statistics_against_numpy(cams, statistic):
+    """Without refinement or the component step, the centre is the statistic of the coarse hull's
+    voxel indices, mapped to the world: "centroid" the mean index, "bbox" the middle of the 2nd
+    and 98th percentiles per axis (a robust bounding box: a small ghost blob far away moves the
+    centre less than the full bounding box would). Checked against numpy on the same hull."""
+    mattes = render_spheres(cams, [((300.0, -200.0, 1000.0), 450.0), ((-1900.0, 1600.0, 400.0), 120.0)])
+    hc = HullCenterer(cams, refine=False, largest_component=False, statistic=statistic, matte_step=1)
+    idx = np.nonzero(hc.hull(mattes))
+    if statistic == "bbox":
+        want = np.array([0.5 * (np.percentile(a, 2.0) + np.percentile(a, 98.0)) for a in idx])
+        full_box = np.array([0.5 * (a.min() + a.max()) for a in idx])
+        assert np.abs(want - full_box).max() > 0.5  # the ghost blob matters for this case
+    else:
+        want = np.array([a.mean() for a in idx])
+    np.testing.assert_allclose(hc(mattes).center, hc.area.grid.to_world(want), atol=1e-9)
+
+
 def test_capture_area_side_uses_the_median_distance():
     """Three cameras 3 m from the target and one 9 m away: the median distance is 3 m (side
     1.6 x 3 m = 4.8 m), where a mean (4.5 m) would give 7.2 m."""

@@ -66,6 +66,18 @@ def test_isotonic_hand_cases_and_bad_input():
         cf.isotonic_decreasing([1.0, 2.0], [1.0])
 
 
+def test_fit_pools_merged_knots_by_their_pair_counts():
+    """Hand case: 6 pairs in 3 groups of 2; the two low groups share one confidence (0.1), so they
+    become one knot of 4 pairs with mean error 10 mm, the high group (0.9) one of 2 pairs at
+    40 mm. Errors must not increase with confidence, so the two knots are pooled with weights
+    4 and 2: (4 x 10 + 2 x 40) / 6 = 20 mm (an unweighted pool would give 25 mm)."""
+    c = np.array([[0.1], [0.1], [0.1], [0.1], [0.9], [0.9]])
+    e = np.array([[5.0], [15.0], [10.0], [10.0], [30.0], [50.0]])
+    cal = cf.ConfidenceCalibration.fit(c, e, bins=3)
+    np.testing.assert_allclose(cal.knots[0], [0.1, 0.9])
+    np.testing.assert_allclose(cal.errors[0], [20.0, 20.0])
+
+
 def _pairs(n=4000, seed=0):
     """(N, 3) confidences and errors: joint j has error level 20 + 40 j mm, and within a joint
     the error falls linearly with the confidence (plus noise); the joints' confidence levels

@@ -726,3 +726,39 @@ def test_video_mattes_decode_like_the_mat_files(tmp_path):
             assert np.abs(mb.astype(int) - reference[cam][f]).max() <= 1, (cam, f)
     assert isinstance(via_mp4.mattes(8, "Eating 1", CAMERA_IDS[0]), VideoMattes)
     assert isinstance(via_mat.mattes(8, "Eating 1", CAMERA_IDS[0]), MatMattes)
+
+
+def test_partial_flag_counts_the_17_joints_not_only_the_14(tmp_path):
+    """``record().partial`` looks at all 17 evaluated joints: a pose whose only joint outside the
+    images is the hip, spine or thorax (among H36M_17, not among the authors' H36M_14) is partial;
+    one whose only such joint is outside the 17 (raw joint 4, a toe) is not, nor is a pose inside."""
+    extra = sorted(set(H36M_17) - set(H36M_14))
+    assert extra == [0, 12, 13]  # Hip, Spine, Thorax
+    outside_17 = 4
+    assert outside_17 not in H36M_17
+    centre = np.array([0.0, 0.0, 1000.0]) + np.linspace(-100, 100, 96).reshape(32, 3)  # seen by every camera
+    far = np.array([1e6, 0.0, 0.0])  # a kilometre away
+    poses = [centre]
+    for j in [*extra, outside_17]:
+        p = centre.copy()
+        p[j] += far
+        poses.append(p)
+    poses = np.stack(poses)
+    pdir = tmp_path / "S5" / "MyPoseFeatures" / "D3_Positions"
+    mdir = tmp_path / "S5" / "MySegmentsMat" / "ground_truth_bs"
+    pdir.mkdir(parents=True)
+    mdir.mkdir(parents=True)
+    write_pose_cdf(pdir / "Walking 1.cdf", poses)
+    for cam in CAMERA_IDS:
+        w, h = h36m.IMAGE_SIZES[cam]
+        write_v73_masks(
+            mdir / f"Walking 1.{cam}.mat", [np.zeros((h, w), bool)], frame_of=[0] * len(poses), compress=True
+        )
+    d = H36M(tmp_path, JSON)
+    records = [d.record("S5", "Walking 1", f) for f in range(len(poses))]
+    for r, p in zip(records, poses):
+        np.testing.assert_array_equal(r.joints_raw, p.astype(np.float32))
+        # the independent check agrees on the 17 and shows the 14 alone would miss the extra joints
+        assert r.partial is _independent_partial(p[list(H36M_17)], r.cameras, r.present)
+    assert _independent_partial(poses[1][list(H36M_14)], records[1].cameras, records[1].present) is False
+    assert [r.partial for r in records] == [False, True, True, True, False]

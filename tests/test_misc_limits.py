@@ -341,6 +341,11 @@ def test_name_helpers_odd_spellings():
     assert skeleton.natural_key("S11_img09x") == ("s", 11, "_img", 9, "x")
     with pytest.raises(ArgumentError, match=r"^dataset: "):
         skeleton.action_of("walking1", "coco")
+    # dataset None: a spaced spelling with the canonical capitalisation is canonical, a lower-case
+    # one keeps its spelling (TotalCapture's style), the take number dropped either way
+    assert skeleton.action_of("Sitting Down 1") == "SittingDown"
+    assert skeleton.action_of("Walking Dog 2") == "WalkingDog"
+    assert skeleton.action_of("sitting down 1") == "sitting down"
 
 
 def test_h36m_joints14_junk_dtypes_and_kept_dtype():

@@ -424,6 +424,22 @@ def test_integer_volumes_are_occupancy_whatever_their_scale():
             torch.testing.assert_close(out["j1"], ref["j1"], rtol=0, atol=0)
 
 
+def test_fc_head_output_of_one_is_half_the_grid_side():
+    """The "fc" head maps an output of 1 to half the heatmap grid's side (its documented scale):
+    zero weights and a bias of 1 give ``heatmap_voxel_size * heatmap_resolution / 2`` mm for every
+    joint and coordinate, whatever the heatmaps."""
+    cfg = tiny(head="fc", fc_pool=2)
+    net = DeepFuse(cfg)
+    head = net.fc1
+    with torch.no_grad():
+        head.linear.weight.zero_()
+        head.linear.bias.fill_(1.0)
+        out = head(torch.rand(2, cfg.num_joints, 8, 8, 8))
+    half = cfg.heatmap_voxel_size * cfg.heatmap_resolution / 2
+    assert half == pytest.approx(140.0 * 16 / 2)  # tiny(): 16^3 input of 140 mm = 8^3 heatmaps of 280 mm
+    torch.testing.assert_close(out, torch.full((2, cfg.num_joints, 3), half))
+
+
 def test_loss_is_the_papers_form_up_to_a_constant():
     cfg = tiny()
     net = DeepFuse(cfg)

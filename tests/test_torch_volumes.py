@@ -97,6 +97,25 @@ def test_a_voxel_on_the_image_edge_exactly(cx, cy, inside):
     np.testing.assert_array_equal(torch_vol, rust)
 
 
+def test_threshold_zero_makes_every_matte_foreground():
+    """Threshold 0: every value is >= 0, so every pixel is foreground whatever the dtype -- an
+    all-False bool matte included (bool is not compared numerically) -- and both kernels give 1
+    wherever a voxel projects into the image."""
+    rng = np.random.default_rng(3)
+    cams = [make_camera(rng, "opencv", 1.0, size=(50, 40)) for _ in range(2)]
+    grid = df.VoxelGrid(center=(0.0, 0.0, 1000.0), yaw=0.4, resolution=8, voxel_size=120.0)
+    ones = np.full((2, 40, 50), 255, dtype=np.uint8)
+    seen = df.multi_channel_volume(ones, cams, grid)
+    assert 0 < seen.mean() < 1  # some voxels project outside an image
+    for m in (
+        np.zeros((2, 40, 50), dtype=bool),
+        np.zeros((2, 40, 50), dtype=np.uint8),
+        np.zeros((2, 40, 50), np.float32),
+    ):
+        np.testing.assert_array_equal(multi_channel_volume_torch(torch.from_numpy(m), cams, grid, 0.0).numpy(), seen)
+        np.testing.assert_array_equal(df.multi_channel_volume(m, cams, grid, 0.0), seen)
+
+
 def test_bad_input_is_rejected():
     cam = make_camera(np.random.default_rng(0), "none", 0.0, size=(8, 6))
     grid = df.VoxelGrid(center=(0.0, 0.0, 1000.0), yaw=0.0, resolution=2, voxel_size=10.0)

@@ -652,3 +652,48 @@ def test_a_symlink_loop_is_a_format_error_naming_it(tree: Path):
         tc.TotalCapture(tree).open(1, "acting1").joints  # noqa: B018
     assert Path(info.value.path) == p and str(info.value) == f"{p}: cannot read (Too many levels of symbolic links)"
     assert tc.find_ci(p.parent, "gt_skel_gbl_ori.txt", kind="file") is not None  # other names: looked up as before
+
+
+@pytest.mark.parametrize(
+    ("coeffs", "expected"),
+    [
+        ((-0.25, 0.125, 0.0625), (-0.25, 0.125, 0.0, 0.0, 0.0625)),  # order 3: k3 goes last, after p1, p2
+        ((-0.25, 0.125), (-0.25, 0.125, 0.0, 0.0, 0.0)),  # order 2: no k3
+    ],
+)
+def test_calibration_higher_distortion_orders_in_opencv_order(tmp_path: Path, coeffs, expected):
+    """A calibration.cal whose header gives distortion order 3 (or 2): the radial coefficients
+    k1, k2 (, k3) land in OpenCV order (k1, k2, p1, p2, k3) with no tangential terms, and the
+    projection is the radial polynomial computed here by hand."""
+    order = len(coeffs)
+    text = "\n".join(
+        [
+            f"1 {order}",
+            "0 999 0 999",  # 1000 x 1000 pixels
+            "800.0 820.0 500.0 480.0",
+            " ".join(repr(k) for k in coeffs),
+            "1.0 0.0 0.0",
+            "0.0 1.0 0.0",
+            "0.0 0.0 1.0",
+            "0.0 0.0 4.0",  # metres
+        ]
+    )
+    path = tmp_path / "calibration.cal"
+    path.write_text(text + "\n")
+    (cam,) = tc.read_calibration(path)
+    assert cam.dist_model == "opencv"
+    assert cam.dist.tolist() == list(expected)
+    # a Vicon point (metres) with file R = I: x_cam = p + t = (0.8, -0.6, 4.0) m
+    p_m = np.array([0.8, -0.6, 0.0])
+    x, y = 0.8 / 4.0, -0.6 / 4.0
+    r2 = x * x + y * y  # 0.0625
+    k = list(coeffs) + [0.0] * (3 - order)
+    s = 1 + k[0] * r2 + k[1] * r2**2 + k[2] * r2**3
+    uv = cam.project(tc.vicon_to_canonical_points(p_m, scale=1000.0))
+    np.testing.assert_allclose(uv, [800.0 * x * s + 500.0, 820.0 * y * s + 480.0], rtol=0, atol=1e-9)
+    # ignoring distortion: the pinhole image of the same point
+    (pin,) = tc.read_calibration(path, distortion="ignore")
+    assert pin.dist_model == "none"
+    np.testing.assert_allclose(
+        pin.project(tc.vicon_to_canonical_points(p_m, scale=1000.0)), [660.0, 357.0], rtol=0, atol=1e-9
+    )
