@@ -697,3 +697,23 @@ def test_calibration_higher_distortion_orders_in_opencv_order(tmp_path: Path, co
     np.testing.assert_allclose(
         pin.project(tc.vicon_to_canonical_points(p_m, scale=1000.0)), [660.0, 357.0], rtol=0, atol=1e-9
     )
+
+
+@pytest.mark.parametrize(("coeffs", "ok"), [((-0.25, 0.125, 0.0625, 0.0), True), ((-0.25, 0.125, 0.0625, 0.01), False)])
+def test_calibration_beyond_three_radial_coefficients(tmp_path: Path, coeffs, ok):
+    """Order 4: a zero 4th coefficient reads as order 3; a non-zero one cannot be represented by
+    the OpenCV model (k1, k2, k3) and is a FormatError naming the camera and the line, instead of
+    being dropped."""
+    lines = ["1 4", "0 999 0 999", "800.0 820.0 500.0 480.0", " ".join(repr(k) for k in coeffs)]
+    lines += ["1.0 0.0 0.0", "0.0 1.0 0.0", "0.0 0.0 1.0", "0.0 0.0 4.0"]
+    path = tmp_path / "calibration.cal"
+    path.write_text("\n".join(lines) + "\n")
+    if ok:
+        (cam,) = tc.read_calibration(path)
+        assert cam.dist.tolist() == [-0.25, 0.125, 0.0, 0.0, 0.0625]
+    else:
+        with pytest.raises(FormatError, match=r"camera 1: 4 radial distortion coefficients .* at most 3") as info:
+            tc.read_calibration(path)
+        assert ":4" in str(info.value) or "line 4" in str(info.value)
+        # ignoring distortion, the file is still a pinhole camera
+        assert tc.read_calibration(path, distortion="ignore")[0].dist_model == "none"

@@ -346,7 +346,8 @@ def read_calibration(path: str | os.PathLike, *, distortion: str = "apply") -> l
     (row-major) and one line of ``t`` in metres, with ``x_cam = R p + t`` (``p`` Vicon world, m).
 
     distortion : ``"apply"`` (radial coefficients become an ``opencv`` model ``k1, k2`` then
-        ``k3``) or ``"ignore"`` (pinhole cameras; TotalCapture's single coefficient is negligible).
+        ``k3``; non-zero coefficients after the third raise :class:`~deepfuse.errors.FormatError`)
+        or ``"ignore"`` (pinhole cameras; TotalCapture's single coefficient is negligible).
     Returns a list of :class:`~deepfuse.Camera` named ``cam1 .. camK`` with ``image_size =
     (max_col - min_col + 1, max_row - min_row + 1)``.
     """
@@ -422,6 +423,7 @@ def _read_cal_camera(rows: _CalRows, c: int, order: int, distortion: str) -> Cam
     b_line = rows.next_line
     bounds = rows.take(4, "image bounds 'min_row max_row min_col max_col'", c)
     fx, fy, cx, cy = rows.take(4, "intrinsics 'fx fy cx cy'", c)
+    d_line = rows.next_line
     if order > 0:
         dist = rows.take(order, f"distortion ({order} coefficients)", c)
     else:
@@ -459,6 +461,13 @@ def _read_cal_camera(rows: _CalRows, c: int, order: int, distortion: str) -> Cam
         raise FormatError(f"camera {c}: R is not a rotation matrix ({R.tolist()})", path, r_line)
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     d = [float(v) for v in dist]
+    if distortion == "apply" and any(v != 0 for v in d[3:]):  # OpenCV has 3 radial terms: a 4th would be lost
+        raise FormatError(
+            f"camera {c}: {len(d)} radial distortion coefficients {d}; at most 3 (k1, k2, k3) are "
+            "supported, the ones after the third must be 0",
+            path,
+            d_line,
+        )
     coeffs: tuple[float, ...]
     if distortion == "apply" and any(v != 0 for v in d):
         # opencv order (k1, k2, p1, p2, k3): radial terms only
