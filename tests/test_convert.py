@@ -180,6 +180,23 @@ def test_dataset_splits_pickle_and_fork(reference):
     assert len(train) + len(test) + len(ShardDataset(reference, "other")) == len(full)
     assert {s.sequence for s in test.shards} == {"walking2"} and {s.subject for s in train.shards} == {1}
     assert {s.subject for s in ShardDataset(reference, "test_unseen").shards} == {4}
+    # every split filter against its definition (split of the shard, subject seen in training)
+    want = {
+        "all": lambda s: True,
+        "train": lambda s: s.split == "train",
+        "test": lambda s: s.split == "test",
+        "other": lambda s: s.split == "other",
+        "test_seen": lambda s: s.split == "test" and s.seen,
+        "test_unseen": lambda s: s.split == "test" and not s.seen,
+        "seen": lambda s: s.seen,
+        "unseen": lambda s: not s.seen,
+    }
+    for name, keep in want.items():
+        got = [(s.subject, s.sequence) for s in ShardDataset(reference, name).shards]
+        assert got == [(s.subject, s.sequence) for s in full.shards if keep(s)], name
+    # the fixture tells the filters apart: seen shards outside the test split, and test shards of both kinds
+    assert ShardDataset(reference, "test_seen").shards and ShardDataset(reference, "test_unseen").shards
+    assert len(ShardDataset(reference, "seen")) > len(ShardDataset(reference, "test_seen"))
     assert full.row(0)["joints"].dtype == np.float32 and full[0].joints.dtype == np.float64  # Samples are float64
     full[0]  # opens a file handle ...
     clone = pickle.loads(pickle.dumps(full))  # ... which does not travel

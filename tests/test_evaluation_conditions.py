@@ -339,3 +339,32 @@ def test_read_conditions_takes_paths_only(tmp_path, capsys):
         read_conditions(tmp_path / "metrics.json")
     with pytest.raises(MissingInputError, match=r"^path: .*: a folder, not a results file$"):
         read_conditions(tmp_path)
+
+
+def test_previous_centring_starts_each_sequence_from_the_hull(tmp_path, tiny_weights_file):
+    """``previous`` centring carries the last stage-2 root from frame to frame *within* a
+    sequence; a new sequence starts from its own hull, never from the last root of the one before
+    (the tracker is reset per sequence). A far-away root fed back after every frame shows which
+    frames used it."""
+    from deepfuse import evaluation as ev
+    from deepfuse.synth import generate
+
+    root = tmp_path / "tc"
+    generate(root, subjects=(4,), sequences={4: ["walking2", "acting3"]}, frames=3, seed=2, render_scale=0.125,
+             progress=False, frame_mismatch=False)  # fmt: skip
+    models = ev.load_models(tiny_weights_file, None, None, "cpu")
+    src = ev.CaptureSource(root, ev.Selection(split=None, batch_size=1), models, ["previous"])
+    assert len(src.pairs) == 2
+    far = np.array([9000.0, -9000.0, 500.0])
+    seen = []
+    for batch, mode in src:
+        assert mode == "previous" and len(batch) == 1
+        seen.append((batch[0].sequence, batch[0].frame, np.asarray(batch[0].center)))
+        src.feedback(mode, far[None])
+    order = [q for _, q in src.pairs]
+    assert [(q, f) for q, f, _ in seen] == [(q, f) for q in order for f in range(3)]
+    for q, f, c in seen:
+        if f == 0:  # the hull: near the subject, far from the fed-back root
+            assert np.linalg.norm(c - far) > 5000.0, (q, f, c)
+        else:
+            np.testing.assert_allclose(c, far)
