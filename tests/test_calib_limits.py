@@ -31,6 +31,7 @@ from deepfuse.errors import (
     ArgumentError,
     DeepfuseError,
     DTypeError,
+    EmptySelectionError,
     FormatError,
     NonFiniteError,
     ShapeError,
@@ -786,3 +787,16 @@ def test_calibration_rows_are_float_tuples_and_a_bad_row_is_named():
 def test_collect_confidence_max_batches_is_checked_first(bad):
     with pytest.raises(ArgumentError, match=r"^max_batches: expected None or an integer >= 0"):
         collect_confidence(None, [], None, "cpu", max_batches=bad)
+
+
+def test_calibration_defaults_to_the_held_out_frames(tmp_path, tiny_capture_gt):
+    """The default split is ``val`` (the held-out ends of the training sequences, which training
+    never fitted): a capture of one test sequence (S4 walking2) has none, so the default refuses
+    instead of fitting on whatever frames there are; ``split="all"`` calibrates on its 4 frames
+    and says so in the calibration's source."""
+    root, weights = tiny_capture_gt
+    with pytest.raises(EmptySelectionError, match=r"no frames to calibrate on \(split 'val'"):
+        calib.calibrate_weights(weights, root, out=tmp_path / "default.safetensors", progress=False)
+    assert not (tmp_path / "default.safetensors").exists()
+    res = calib.calibrate_weights(weights, root, out=tmp_path / "all.safetensors", split="all", progress=False)
+    assert "split 'all'" in res["source"] and res["pairs"] == 4 * 21
