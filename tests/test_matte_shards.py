@@ -382,3 +382,28 @@ def test_a_per_frame_array_of_the_wrong_shape_is_a_format_error(capture, tmp_pat
     assert str(info.value) == f"{first}: dataset {name!r}: expected shape {shape}, got ({got})"
     with pytest.raises(FormatError, match=rf"dataset '{name}': expected shape"):
         MatteShardTorchDataset(ds, resolution=16, voxel_size=140.0, train=False)[0]
+
+
+def test_the_checksum_covers_the_attributes(capture, tmp_path):
+    """A shard whose metadata was edited after writing (here its ``part`` number, still a valid
+    JSON string) no longer matches its stored checksum: verify() reports it, the others check."""
+
+    import h5py
+
+    first = sorted(Path(capture[1]).glob("*.h5"))[0]
+    with h5py.File(first, "r") as f:
+        part = json.loads(f.attrs["part"])
+    out, copy = _damaged_copy(capture, tmp_path, lambda f: f.attrs.__setitem__("part", json.dumps(part + 7)))
+    assert sh.read_shard_attrs(copy)["part"] == part + 7  # still a readable shard
+    assert sh.ShardDataset(out).verify() == [copy.name]
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_float_columns_come_in_the_dataset_float_dtype(capture, dtype):
+    """``column()`` of a float array is in the dataset's ``float_dtype`` like its items; integer
+    and bool columns keep their own type."""
+    ds = sh.ShardDataset(capture[1], float_dtype=dtype)
+    joints = ds.column("joints")
+    assert joints.dtype == dtype and joints.shape == (len(ds), ds.row(0)["joints"].shape[0], 3)
+    np.testing.assert_array_equal(joints[0], ds.row(0)["joints"].astype(dtype))
+    assert ds.column("partial").dtype == bool
