@@ -588,6 +588,10 @@ def test_split_frame_mask_junk():
     # before: a frame past its trial's end landed in the validation split
     with pytest.raises(ArgumentError, match=r"^frames\[0\]: frame 500 is past the end of its trial \(100 frames\)"):
         H.split_frame_mask("p1_val", [1], [500], 100)
+    # frames are 0-based: frame 100 of a 100-frame trial is already past its end, frame 99 is its last
+    with pytest.raises(ArgumentError, match=r"^frames\[1\]: frame 100 is past the end of its trial \(100 frames\)"):
+        H.split_frame_mask("p1_val", [1, 1], [99, 100], 100)
+    assert H.split_frame_mask("p1_val", [1], [99], 100).shape == (1,)  # no error for the last frame
     assert H.split_frame_mask("p1_train", [], [], []).shape == (0,)
 
 

@@ -216,3 +216,25 @@ def test_write_npz_optional_expected_error_entry(tmp_path):
             np.testing.assert_array_equal(f["joints"], joints)
             if keys:
                 np.testing.assert_array_equal(f["expected_error_mm"], np.full((2, 3), 7.0))
+
+
+def test_expected_errors_survive_the_npz_and_csv_round_trips(tmp_path):
+    """A track with calibrated expected errors reads back with them from the .npz and from the
+    .csv (its 5th value per joint; the 4th is the confidence), also when the CSV reader is given
+    the grid centres; a track without them reads back with None."""
+    rng = np.random.default_rng(5)
+    base = _track(n=5)
+    err = rng.uniform(0.0, 80.0, base.confidence.shape)
+    t = outputs.PoseTrack(base.joints, base.names, base.frames, base.centers, base.confidence, err)
+    back_npz = outputs.read_npz(outputs.write_npz(tmp_path / "t.npz", t))
+    np.testing.assert_array_equal(back_npz.expected_error, err)
+    csv_path = outputs.write_csv(tmp_path / "t.csv", t)
+    for back in (outputs.read_csv(csv_path), outputs.read_csv(csv_path, centers=t.centers)):
+        assert back.expected_error is not None
+        # 6 decimals in the file: within half a unit of the 6th
+        np.testing.assert_allclose(back.expected_error, err, rtol=0, atol=5.01e-7)
+        np.testing.assert_allclose(back.confidence, t.confidence, rtol=0, atol=5.01e-7)
+        np.testing.assert_allclose(back.joints, t.joints, rtol=0, atol=5.01e-7)
+    np.testing.assert_array_equal(outputs.read_csv(csv_path, centers=t.centers).centers, t.centers)
+    assert outputs.read_npz(outputs.write_npz(tmp_path / "plain.npz", base)).expected_error is None
+    assert outputs.read_csv(outputs.write_csv(tmp_path / "plain.csv", base)).expected_error is None
