@@ -549,3 +549,16 @@ def test_check_folder_target(tmp_path):
     with pytest.raises(OutputPathError, match=f"^out: {a_file} is a file, not a folder$"):
         _atomic.check_folder_target(a_file / "sub", "out")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]  # the probe left nothing
+
+
+@pytest.mark.parametrize("exc", [KeyboardInterrupt, SystemExit, RuntimeError])
+def test_an_interrupted_atomic_write_leaves_nothing(tmp_path, exc):
+    """Ctrl-C (or a SystemExit) while a writer writes is no ordinary exception, yet it must leave
+    what any failure leaves: the old file untouched and no temporary file beside it."""
+    target = tmp_path / "out.json"
+    target.write_text("old")
+    with pytest.raises(exc), _atomic.atomic_path(target) as tmp:
+        tmp.write_text("half of the new")
+        raise exc
+    assert target.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
