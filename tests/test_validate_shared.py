@@ -225,3 +225,25 @@ def test_tc_sequence_missing_camera_policy_is_an_argument_error(tmp_path):
 
     with pytest.raises(ArgumentError, match=r"^missing_camera: expected one of \('error', 'mask'\), got 'skip'"):
         TCSequence(tmp_path, 1, "walking1", [], missing_camera="skip")
+
+
+def test_shared_checks_at_their_bounds():
+    """The shared argument checks at exactly their bounds (each is inclusive or strict as its
+    message says): integers in low..high, positive floats > 0, thresholds in [0, 1], and a repr
+    of exactly ``limit`` characters kept whole."""
+    from deepfuse import _validate as V
+
+    assert V.check_int(3, "n", 3, 7) == 3 and V.check_int(7, "n", 3, 7) == 7
+    for bad in (2, 8):
+        with pytest.raises(ArgumentError, match=r"^n: expected an integer in 3\.\.7, got " + str(bad)):
+            V.check_int(bad, "n", 3, 7)
+    assert V.as_finite_float(5e-324, "s", positive=True) == 5e-324
+    with pytest.raises(ArgumentError, match=r"^s: expected a positive finite number, got 0\.0"):
+        V.as_finite_float(0.0, "s", positive=True)
+    assert V.as_finite_float(0.0, "s") == 0.0
+    assert V.check_threshold(0.0) == 0.0 and V.check_threshold(1.0) == 1.0
+    for bad in (-5e-324, 1.0000000000000002):
+        with pytest.raises(ArgumentError, match=r"^threshold: expected a float in \[0, 1\]"):
+            V.check_threshold(bad)
+    assert V.short_repr("a" * 8, limit=10) == "'aaaaaaaa'"  # 10 characters: whole
+    assert V.short_repr("a" * 9, limit=10) == "'aaaa[...]"  # 11: cut to 10
