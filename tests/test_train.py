@@ -878,3 +878,24 @@ def test_memory_shards_resolution_from_meta_or_volume():
     assert MemoryShards([Sample(1, "acting1", 0)], {"resolution": 32}).resolution == 32
     assert MemoryShards([Sample(1, "acting1", 0, mcv=vol)]).resolution == 8
     assert MemoryShards([Sample(1, "acting1", 0, mcv=vol)], {"resolution": 0}).resolution == 8  # 0: unset
+
+
+def test_epoch_bookkeeping_lr_schedule_and_last_epoch_validation(capture, tmp_path):
+    """3 whole epochs of 4 steps (no max_steps): 12 steps; the learning rate halves at each epoch
+    (lr_step_epochs 1, lr_decay 0.5: 2e-3, 1e-3, 5e-4 by the step's epoch); validation runs every
+    2nd epoch *and* after the last one (epoch 3); the best weights' epoch is the validated epoch
+    whose MPJPE was lowest (the epoch just finished, not the next one)."""
+    _, tr, va = capture
+    ds = ShardTorchDataset(MemoryShards(tr.items[:16], tr.meta))
+    val = ShardTorchDataset(MemoryShards(va.items[:8], va.meta))
+    cfg = micro_config(epochs=3, max_steps=None, val_every=2, checkpoint_every=100)
+    out = train(cfg, out_dir=tmp_path / "r", datasets=(ds, val), resume=False)
+    recs = [json.loads(x) for x in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    steps = [r for r in recs if "loss" in r]
+    assert [r["step"] for r in steps] == list(range(1, 13)) and out["global_step"] == 12
+    for r in steps:
+        assert r["lr"] == pytest.approx(2e-3 * 0.5 ** ((r["step"] - 1) // 4), rel=1e-12), r["step"]
+    vals = [r for r in recs if "val_mpjpe_stage2" in r]
+    assert [r["epoch"] for r in vals] == [2, 3]
+    best = min(vals, key=lambda r: r["val_mpjpe_stage2"])
+    assert out["best"]["epoch"] == best["epoch"] and out["best"]["global_step"] == best["step"]
