@@ -562,3 +562,31 @@ def test_an_interrupted_atomic_write_leaves_nothing(tmp_path, exc):
         raise exc
     assert target.read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
+
+
+def test_atomic_writes_sync_the_file_before_the_rename_and_the_folder_after(tmp_path, monkeypatch):
+    """Durability order (a power cut leaves the old or the new file, never an empty one): the new
+    file's data is fsynced before it is renamed over the target, and the folder is fsynced after
+    the rename; ``fsync=False`` syncs nothing."""
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        events.append(("fsync", os.path.realpath(f"/proc/self/fd/{fd}")))
+        real_fsync(fd)
+
+    def replace(src, dst):
+        events.append(("rename", str(dst)))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    target = tmp_path / "out.txt"
+    _atomic.atomic_write_text(target, "new")
+    assert [e[0] for e in events] == ["fsync", "rename", "fsync"]
+    assert events[0][1] != str(target) and Path(events[0][1]).parent == tmp_path  # the temporary file
+    assert events[1][1] == str(target) and events[2][1] == str(tmp_path)
+    events.clear()
+    with _atomic.atomic_path(tmp_path / "b.txt", fsync=False) as tmp:
+        tmp.write_text("x")
+    assert events == [("rename", str(tmp_path / "b.txt"))]
