@@ -407,3 +407,23 @@ def test_float_columns_come_in_the_dataset_float_dtype(capture, dtype):
     assert joints.dtype == dtype and joints.shape == (len(ds), ds.row(0)["joints"].shape[0], 3)
     np.testing.assert_array_equal(joints[0], ds.row(0)["joints"].astype(dtype))
     assert ds.column("partial").dtype == bool
+
+
+def test_negative_rows_report_their_dataset_index(capture):
+    """``row(-1)`` is the last frame, as in a list, and says so: its ``index`` is ``len - 1``."""
+    ds = sh.ShardDataset(capture[1])
+    n = len(ds)
+    assert ds.row(-1)["index"] == n - 1 and ds.row(-n)["index"] == 0
+    np.testing.assert_array_equal(ds.row(-1)["joints"], ds.row(n - 1)["joints"])
+
+
+def test_open_shard_files_are_bounded_and_reused(capture):
+    """At most ``max_open_files`` HDF5 handles stay open (least recently used closed first), and
+    up to that many are kept open between reads."""
+    ds = sh.ShardDataset(capture[1], max_open_files=2)
+    assert len(ds.shards) >= 3
+    starts = np.cumsum([0] + [s.frames for s in ds.shards])
+    for s in range(len(ds.shards)):
+        ds.row(int(starts[s]))
+        assert len(ds._files) == min(s + 1, 2)
+    assert list(ds._files) == [len(ds.shards) - 2, len(ds.shards) - 1]
