@@ -238,3 +238,23 @@ def test_expected_errors_survive_the_npz_and_csv_round_trips(tmp_path):
     np.testing.assert_array_equal(outputs.read_csv(csv_path, centers=t.centers).centers, t.centers)
     assert outputs.read_npz(outputs.write_npz(tmp_path / "plain.npz", base)).expected_error is None
     assert outputs.read_csv(outputs.write_csv(tmp_path / "plain.csv", base)).expected_error is None
+
+
+def test_one_joint_tracks_zero_errors_and_the_last_c3d_start_frame(tmp_path):
+    """Edge cases at the writers' limits: a one-joint track with expected errors (its CSV has
+    exactly 5 columns after ``frame``) round-trips with them; an expected error of exactly 0 mm
+    is allowed; a C3D may start at frame number ``_C3D_MAX_FIRST_FRAME`` (frames[0] one less)
+    but not one later."""
+    t = outputs.PoseTrack(np.array([[[1.0, 2.0, 3.0]], [[4.0, 5.0, 6.0]]]), ("root",), np.array([0, 1]),
+                          np.zeros((2, 3)), np.array([[0.5], [1.0]]), np.array([[0.0], [12.5]]))  # fmt: skip
+    back = outputs.read_csv(outputs.write_csv(tmp_path / "one.csv", t))
+    assert back.names == ("root",) and back.expected_error is not None
+    np.testing.assert_array_equal(back.expected_error, [[0.0], [12.5]])
+    np.testing.assert_array_equal(back.joints, t.joints)
+    last = outputs._C3D_MAX_FIRST_FRAME - 1
+    ok = outputs.PoseTrack(t.joints, t.names, np.array([last, last + 1]), t.centers, t.confidence)
+    outputs.write_c3d(tmp_path / "ok.c3d", ok, frame_rate=50.0)
+    late = outputs.PoseTrack(t.joints, t.names, np.array([last + 1, last + 2]), t.centers, t.confidence)
+    with pytest.raises(ArgumentError, match=r"frames: a C3D file's frame numbers start at frames\[0\] \+ 1"):
+        outputs.write_c3d(tmp_path / "late.c3d", late, frame_rate=50.0)
+    assert not (tmp_path / "late.c3d").exists()
