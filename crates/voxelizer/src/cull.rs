@@ -1793,17 +1793,23 @@ mod tests {
                     assert_eq!(pm.get(x, y), full[y * w + x] != 0);
                 }
             }
-            let m = Matte {
-                data: &full,
-                height: h,
-                width: w,
-                threshold: 128,
-            };
-            let (cams, grids) = (std::slice::from_ref(&cam), std::slice::from_ref(&grid));
-            let plain = multi_channel_volume_batch_with(&[m], cams, grids, Method::Plain, &exec).unwrap();
-            let packed = multi_channel_volume_packed_batch_with(&[pm], cams, grids, &exec).unwrap();
-            assert_eq!(plain, packed, "trial {trial}, crop {crop:?}");
+            assert_packed_equals_plain(&full, pm, &cam, &grid, &exec, &format!("trial {trial}, crop {crop:?}"));
         }
+    }
+
+    /// The packed kernel's channel of `pm` equals the plain kernel's of `full`, the same matte as
+    /// one byte per pixel (0 or 255).
+    fn assert_packed_equals_plain(full: &[u8], pm: PackedMatte, cam: &Camera, grid: &Grid, exec: &Exec, what: &str) {
+        let m = Matte {
+            data: full,
+            height: pm.height,
+            width: pm.width,
+            threshold: 128,
+        };
+        let (cams, grids) = (std::slice::from_ref(cam), std::slice::from_ref(grid));
+        let plain = multi_channel_volume_batch_with(&[m], cams, grids, Method::Plain, exec).unwrap();
+        let packed = multi_channel_volume_packed_batch_with(&[pm], cams, grids, exec).unwrap();
+        assert_eq!(plain, packed, "{what}");
     }
 
     #[test]
@@ -2086,16 +2092,7 @@ mod tests {
                     width: w,
                     height: h,
                 };
-                let m = Matte {
-                    data: &full,
-                    height: h,
-                    width: w,
-                    threshold: 128,
-                };
-                let (cams, grids) = (std::slice::from_ref(&cam), std::slice::from_ref(&grid));
-                let plain = multi_channel_volume_batch_with(&[m], cams, grids, Method::Plain, &exec).unwrap();
-                let packed = multi_channel_volume_packed_batch_with(&[pm], cams, grids, &exec).unwrap();
-                assert_eq!(plain, packed, "trial {trial}, crop {crop:?}");
+                assert_packed_equals_plain(&full, pm, &cam, &grid, &exec, &format!("trial {trial}, crop {crop:?}"));
             }
         }
     }
