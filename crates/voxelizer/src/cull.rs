@@ -1958,20 +1958,22 @@ mod tests {
         assert_eq!(sc.held_bytes(), Table::len_for(mid) + 4 * 4 * 4);
     }
 
+    /// A pinhole camera of a `w` x `h` image and focal length `f` px, 3 m above the origin looking
+    /// down; the grid fills the whole image for large `f`.
+    fn overhead_camera(w: usize, h: usize, f: f64) -> Camera {
+        let mut p = vec![f, f, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0, 0.0];
+        p.extend_from_slice(&[1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0]);
+        p.extend_from_slice(&[0.0, 0.0, 3000.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        p.extend_from_slice(&[w as f64, h as f64]);
+        Camera::from_packed("cam", &p).unwrap()
+    }
+
     /// End to end: the kernel's worker keeps the large table of a call with a 3000 x 2000 matte,
     /// and gives it back after 2 windows of channels with a small one.
     #[test]
     fn a_worker_gives_back_a_large_table() {
-        let camera = |w: usize, h: usize, f: f64| {
-            // 3 m above the origin looking down; the grid fills the whole image for large `f`
-            let mut p = vec![f, f, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0, 0.0];
-            p.extend_from_slice(&[1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0]);
-            p.extend_from_slice(&[0.0, 0.0, 3000.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
-            p.extend_from_slice(&[w as f64, h as f64]);
-            Camera::from_packed("cam", &p).unwrap()
-        };
         let grid = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 200.0, 8.0]).unwrap();
-        let (big, small) = (camera(3000, 2000, 20000.0), camera(64, 48, 20.0));
+        let (big, small) = (overhead_camera(3000, 2000, 20000.0), overhead_camera(64, 48, 20.0));
         let (bd, sd) = (vec![255u8; 3000 * 2000], vec![255u8; 64 * 48]);
         fn m<'a>(data: &'a [u8], c: &Camera) -> Matte<'a> {
             Matte {
@@ -2025,15 +2027,8 @@ mod tests {
     #[test]
     fn culled_equals_plain_with_foreground_on_the_image_edge() {
         let exec = Exec::from_env().unwrap();
-        let camera = |w: usize, h: usize, f: f64| {
-            let mut p = vec![f, f, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0, 0.0];
-            p.extend_from_slice(&[1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0]);
-            p.extend_from_slice(&[0.0, 0.0, 3000.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
-            p.extend_from_slice(&[w as f64, h as f64]);
-            Camera::from_packed("cam", &p).unwrap()
-        };
         for (f, r) in [(60.0, 16usize), (90.0, 21), (200.0, 32)] {
-            let cam = camera(64, 48, f);
+            let cam = overhead_camera(64, 48, f);
             let grid = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 3000.0 / r as f64, r as f64]).unwrap();
             for edge in 0..4 {
                 let data: Vec<u8> = (0..64 * 48)
