@@ -456,3 +456,31 @@ def test_numbering_check_names_the_missing_image(tmp_path: Path):
     assert _check_numbering(["img_001.png", "cover.png", "img_009.png"], tmp_path) is None
     assert _check_numbering(["a_001.png", "b_009.png"], tmp_path) is None
     assert _check_numbering(["img_007.png"], tmp_path) is None
+
+
+@pytest.mark.parametrize("fmt", ["rgb24", "bgr24"])
+def test_colour_matte_frames_become_luma_with_the_bt601_weights(fmt):
+    """A colour matte video frame is read as its BT.601 luma, 0.299 R + 0.587 G + 0.114 B
+    (rounded): pure red 76, green 150, blue 29, whatever the channel order of the format."""
+    import av
+
+    from deepfuse.data.mattes import frame_to_gray
+
+    rgb = np.zeros((2, 3, 3), np.uint8)
+    rgb[0, 0] = (255, 0, 0)
+    rgb[0, 1] = (0, 255, 0)
+    rgb[0, 2] = (0, 0, 255)
+    rgb[1] = (255, 255, 255)
+    arr = rgb if fmt == "rgb24" else rgb[..., ::-1].copy()
+    gray = frame_to_gray(av.VideoFrame.from_ndarray(arr, format=fmt))
+    assert gray.tolist() == [[76, 150, 29], [255, 255, 255]]
+
+
+def test_float_masks_in_0_1_scale_to_255():
+    """Float masks up to 1.0 (1.0 included) are on the [0, 1] scale and scaled by 255; a float
+    mask with larger values is taken on the 0..255 scale as it is."""
+    from deepfuse.data.mattes import _to_matte_uint8
+
+    where = Path("m.png")
+    assert _to_matte_uint8(np.array([[0.0, 0.5, 1.0]]), False, where, 0).tolist() == [[0, 128, 255]]
+    assert _to_matte_uint8(np.array([[0.0, 2.0, 255.0]]), False, where, 0).tolist() == [[0, 2, 255]]

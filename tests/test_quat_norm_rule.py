@@ -297,6 +297,8 @@ def test_a_frame_out_of_range_of_a_matte_folder_is_a_frame_index_error(tmp_path:
     _frame_error(lambda: m[-4], rf"{d}: frame -4 out of range \[0, 3\)$")
     _frame_error(lambda: list(m.iter(-1)), rf"{d}: start frame must be >= 0, got -1$")
     assert [int(f.max()) for f in m] == [0, 255, 0]  # iteration still ends at the last frame
+    # a stop past the end is clipped to the frames there are (documented), not an error mid-way
+    assert [int(f.max()) for f in m.iter(1, 10**6)] == [255, 0]
 
 
 def test_a_shard_index_out_of_range_is_a_frame_index_error(tmp_path: Path):

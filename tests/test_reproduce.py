@@ -112,6 +112,25 @@ def test_spread_and_orderings_on_hand_made_numbers():
     assert R._less(agg1, "t3_fusion", "t3_vision")["beyond_spread"] is None
 
 
+def test_a_claim_of_several_orderings_is_beyond_the_spread_only_if_each_is():
+    """ "soft < hard < FC" holds when both orderings hold; it is beyond the seed spread only when
+    *each* gap exceeds its spread (all, not any), and a gap equal to the spread is not beyond it.
+    Hand-made numbers (seed values of the vision_* arms, mm): soft 30/31, hard 40/41 (gap 10 >
+    spread 1), FC 40.5/42.5 (gap 1 mm from hard, spread 2)."""
+    runs = {"vision": {0: _rec(0, 30.0), 1: _rec(1, 31.0)}, "vision_hard": {0: _rec(0, 40.0), 1: _rec(1, 41.0)},
+            "vision_fc": {0: _rec(0, 40.5), 1: _rec(1, 42.5)}}  # fmt: skip
+    rows = [r for r in R.ROWS if r.key in ("t5_soft", "t5_hard", "t5_fc")]
+    agg = {r.key: R._aggregate(r, runs, {}) for r in rows}
+    (t5,) = [o for o in R._orderings(agg) if o["claim"] == "soft < hard < FC (Table 5)"]
+    assert [c["beyond_spread"] for c in t5["checks"]] == [True, False]
+    assert t5["reproduced"] is True and t5["beyond_spread"] is False
+    # a gap of exactly the spread: hard 40/41 against soft 39/40 is 1 mm apart with spread 1 mm
+    runs["vision"] = {0: _rec(0, 39.0), 1: _rec(1, 40.0)}
+    agg = {r.key: R._aggregate(r, runs, {}) for r in rows}
+    check = R._less(agg, "t5_soft", "t5_hard")
+    assert check["diff"] == 1.0 and check["spread"] == 1.0 and check["beyond_spread"] is False
+
+
 def test_rows_cover_the_papers_tables():
     keys = {r.key for r in R.ROWS}
     assert {f"t6_theta{t:g}" for t in R.THETAS} <= keys

@@ -103,6 +103,8 @@ def test_pool_factor_and_grid_checks():
     spec.check_grid(64, 35.0, "shards")
     with pytest.raises(GridError, match=r"shards: volumes of 32\^3 x 35 mm.*64\^3 x 35 mm"):
         spec.check_grid(32, 35.0, "shards")
+    with pytest.raises(GridError, match=r"shards: volumes of 64\^3 x 36 mm.*64\^3 x 35 mm"):
+        spec.check_grid(64, 36.0, "shards")  # the right resolution, another voxel size
     g = spec.grid((1.0, 2.0, 3.0), 0.25)
     assert g == df.VoxelGrid((1.0, 2.0, 3.0), 0.25, 64, 35.0)
 
