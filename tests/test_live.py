@@ -371,3 +371,18 @@ def test_live_onnx_says_it_exports_first(live_setup, tmp_path, capsys, monkeypat
     assert cli_main(["live", str(root), "--weights", str(calibrated), "--backend", "onnx", "--onnx", str(onnx),
                      *LIVE]) == 0  # fmt: skip
     assert len(seen) == 2 and "exporting" not in capsys.readouterr().err
+
+
+def test_stage_summary_statistics_by_hand():
+    """``summary()`` of three samples 1, 2 and 6 ms: mean 3 ms, median 2 ms, and numpy's linear
+    percentiles (p90 = 2 + 0.8 x 4 = 5.2 ms, p99 = 2 + 0.98 x 4 = 5.92 ms); stages in pipeline
+    order with ``total`` last."""
+    t = StageTimer()
+    for s in (0.001, 0.002, 0.006):
+        t.add("total", s)
+        t.add("decode", s / 2)
+    row = t.summary()["total"]
+    assert row["n"] == 3
+    assert row["mean_ms"] == pytest.approx(3.0) and row["p50_ms"] == pytest.approx(2.0)
+    assert row["p90_ms"] == pytest.approx(5.2) and row["p99_ms"] == pytest.approx(5.92)
+    assert list(t.summary()) == ["decode", "total"] and t.summary()["decode"]["mean_ms"] == pytest.approx(1.5)

@@ -330,3 +330,20 @@ def test_stride_beyond_the_limit_is_a_usage_error(tmp_path, capsys, command, val
     assert cli_main([command, str(tmp_path / "w.safetensors"), str(tmp_path), "--stride", value]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == f"deepfuse {command}: error: argument --stride: expected an integer 1..2147483647, got {value}"
+
+
+def test_legacy_spec_defaults():
+    """A weights file from before the input spec: what is missing is completed from the model
+    config. The grid keeps the network's side (16 voxels of 140 mm read at 32^3 are 70 mm voxels),
+    the matte threshold is 0.5, a fusion model gets the IMU bone table and a vision-only one none,
+    and an unknown centre mode falls back to the hull."""
+    from deepfuse.skeleton import IMU_BONE_DIRECTION
+    from deepfuse.weights import spec_from_legacy
+
+    cfg = {"input_resolution": 16, "voxel_size": 140.0, "num_cameras": 8, "num_joints": 21}
+    spec = spec_from_legacy({"mcv_resolution": 32, "train_center_mode": "nonsense"}, cfg)
+    assert (spec.resolution, spec.voxel_size, spec.threshold, spec.center) == (32, 70.0, 0.5, "hull")
+    assert spec.bone_directions == tuple(map(tuple, IMU_BONE_DIRECTION.tolist()))
+    assert spec_from_legacy({}, {**cfg, "vision_only": True}).bone_directions is None
+    kept = spec_from_legacy({"mcv_voxel_size": 35.0, "threshold": 0.25, "train_center_mode": "gt"}, cfg)
+    assert (kept.resolution, kept.voxel_size, kept.threshold, kept.center) == (16, 35.0, 0.25, "gt")
