@@ -590,3 +590,19 @@ def test_atomic_writes_sync_the_file_before_the_rename_and_the_folder_after(tmp_
     with _atomic.atomic_path(tmp_path / "b.txt", fsync=False) as tmp:
         tmp.write_text("x")
     assert events == [("rename", str(tmp_path / "b.txt"))]
+
+
+def test_stale_temporaries_are_only_this_hosts_dead_ones(tmp_path):
+    """A temporary whose process is gone on this host is stale; one of a live process, or of
+    another host (a shared folder: this machine cannot see that process), never is."""
+    host = _atomic._host()
+    dead_pid = 2**22 + 12345  # above Linux's pid_max: no such process
+    assert not _atomic.pid_alive(dead_pid)
+    names = {
+        "dead": f".out.h5{_atomic.TMP_MARK}{host}-{dead_pid}-abcd1234.tmp",
+        "live": f".out.h5{_atomic.TMP_MARK}{host}-{os.getpid()}-abcd1234.tmp",
+        "other_host": f".out.h5{_atomic.TMP_MARK}{host}x-{dead_pid}-abcd1234.tmp",
+    }
+    for n in names.values():
+        (tmp_path / n).write_bytes(b"")
+    assert _atomic.stale_temps(tmp_path) == [tmp_path / names["dead"]]
