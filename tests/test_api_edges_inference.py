@@ -114,6 +114,8 @@ def test_model_input_centres_and_yaws_must_match_the_volumes():
         model_input({"mcv": mcv[:1], "center": np.zeros((2, 3))}, SPEC, cfg, "cpu")
     with pytest.raises(df.ShapeError, match=r"^center: expected \(2, 3\).*got shape \(4,\)"):
         model_input({"mcv": mcv, "center": np.zeros(4)}, SPEC, cfg, "cpu")
+    with pytest.raises(df.ShapeError, match=r"^center: expected \(2, 3\).*got shape \(6, 3\)"):
+        model_input({"mcv": mcv, "center": np.zeros((6, 3))}, SPEC, cfg, "cpu")  # a whole number of rows
     with pytest.raises(df.ShapeError, match=r"^yaw: expected \(2,\) grid yaws \(radians\).*got shape \(3,\)"):
         model_input({"mcv": mcv, "center": np.zeros((2, 3)), "yaw": [0.0, 1.0, 2.0]}, SPEC, cfg, "cpu")
     with pytest.raises(df.DTypeError, match="^center"):
