@@ -446,6 +446,8 @@ def test_h36m_frame_counts_are_checked_as_on_totalcapture(h36m_root: Path):
 @pytest.mark.parametrize(("counts", "want"), [
     ({"imu": 100, "gt_pos": 100, "cam1": 100}, set()),
     ({"imu": 100, "gt_pos": 95, "cam1": 100}, {("info", "frame_count_mismatch", None)}),
+    # exactly 10 frames short (and exactly 90 %, not below it): still information only
+    ({"imu": 100, "gt_pos": 90}, {("info", "frame_count_mismatch", None)}),
     # 11 frames short but 89 % of the longest: a mismatch and a truncated stream
     ({"poses": 89, "cam1": 100}, {("warning", "frame_count_mismatch", None), ("warning", "truncated_stream", "poses")}),
     # 11 frames short, 91 % of the longest: no truncated stream
@@ -800,3 +802,89 @@ def test_reprojection_check_scales_cameras_to_their_mattes():
     for v in per_cam.values():
         assert v == {"on_foreground": 1.0, "joints_in_image": 2 * 21, "frames": 2}
     assert rep.metrics["reprojection_min"] == 1.0
+
+
+# --- severity bounds of the gravity, floor and unit-hint checks (hand-built inputs) --------------
+def _sized_joints(size_mm: float, layout: str = "h36m") -> tuple[np.ndarray, dict[str, int]]:
+    """One frame whose body size (Head-Hips + leg) is ``size_mm``: hips and up-legs at z = 0,
+    head at 7/15 of the size above, knees and feet 4/15 and 8/15 below (7 + 8 = 15 fifteenths)."""
+    nj, index = (32, doctor._H36M_SIZE_INDEX) if layout == "h36m" else (21, doctor._TC_SIZE_INDEX)
+    j = np.zeros((1, nj, 3))
+    u = size_mm / 15.0
+    for n, z in (
+        ("Head", 7 * u),
+        ("RightLeg", -4 * u),
+        ("LeftLeg", -4 * u),
+        ("RightFoot", -8 * u),
+        ("LeftFoot", -8 * u),
+    ):
+        j[0, index[n], 2] = z
+    return j, index
+
+
+@pytest.mark.parametrize(("ratio", "unit", "factor"), [
+    # a file in centimetres read as millimetres is 10x too small, one in inches 25.4x; their
+    # windows (0.6 .. 1.6 of the factor) overlap on 15.24 .. 16, and the hint is the nearer unit
+    # on a log scale: the crossover is sqrt(10 * 25.4) = 15.94
+    (15.3, "centimetres", "10"),
+    (15.99, "inches", "25.4"),
+    (10.0, "centimetres", "10"),
+    (1000.0, "metres", "1000"),
+])  # fmt: skip
+def test_unit_hint_is_the_nearest_unit_where_two_windows_overlap(ratio, unit, factor):
+    size = doctor._NOMINAL_BODY_SIZE_MM / ratio
+    j, index = _sized_joints(size)
+    rep = doctor.SequenceReport(9, "x")
+    assert doctor._check_units(rep, j, index, "millimetres", "poses") is False
+    assert rep.metrics["stature_mm"] == pytest.approx(size)
+    (u,) = rep.issues
+    assert u.message.endswith(f"(positions look like {unit}, not millimetres: x{factor} off)"), u.message
+
+
+def _imu_with_tilted(n_tilted: int):
+    """13 sensors at rest, identity orientation, specific force +9.81 z (gravity along +z), except
+    the first ``n_tilted`` whose force points along +x (90 deg off)."""
+    from deepfuse.data.totalcapture import IMUData
+
+    q = np.zeros((4, 13, 4))
+    q[..., 0] = 1.0
+    acc = np.zeros((4, 13, 3))
+    acc[..., 2] = 9.81
+    acc[:, :n_tilted] = [9.81, 0.0, 0.0]
+    return IMUData(q_imu=q, acc=acc)
+
+
+@pytest.mark.parametrize(
+    ("n_tilted", "severity"), [(0, None), (1, "warning"), (6, "warning"), (7, "error"), (13, "error")]
+)
+def test_gravity_check_is_an_error_only_for_more_than_half_the_sensors(n_tilted, severity):
+    """13 sensors: 6 off is a warning (a few badly mounted sensors), 7 (a majority) an error."""
+    rep = doctor.SequenceReport(1, "x")
+    ok = doctor._check_gravity(rep, _imu_with_tilted(n_tilted))
+    grav = [i for i in rep.issues if i.code == "gravity"]
+    assert ok is (severity is None)
+    assert [i.severity for i in grav] == ([] if severity is None else [severity])
+    if severity:
+        assert ", ".join(skeleton.IMU_NAMES[:n_tilted]) in grav[0].message
+        assert np.allclose(list(rep.metrics["gravity_angle_deg"].values())[:n_tilted], 90.0)
+    assert not rep.codes("error") or severity == "error"  # |acc| = 9.81: no units error
+
+
+@pytest.mark.parametrize("raised_mm", [0.0, 600.0])
+def test_floor_is_the_lower_foot(raised_mm):
+    """The floor estimate takes the lower of the two feet per frame: standing on one foot with the
+    other raised 600 mm is on the floor (the raised foot would read 600 mm > 400 mm tolerance)."""
+    j, _ = _sized_joints(1500.0, layout="tc")
+    J = skeleton.TC_INDEX
+    j = j + [0.0, 0.0, 800.0]  # feet at z = 0 (they were 8/15 * 1500 = 800 mm below the hips)
+    j[0, J["LeftFoot"], 2] += raised_mm
+    j = np.repeat(j, 5, axis=0)
+    rep = doctor.SequenceReport(1, "x")
+    doctor._check_units_axes(rep, j)
+    assert rep.metrics["floor_mm"] == pytest.approx(0.0, abs=1e-9)
+    assert "floor" not in rep.codes("info")
+    # both feet lifted 600 mm (a jump held for every frame): a floor warning naming the height
+    j[:, [J["LeftFoot"], J["RightFoot"]], 2] = 600.0
+    rep = doctor.SequenceReport(1, "x")
+    doctor._check_units_axes(rep, j)
+    assert rep.metrics["floor_mm"] == pytest.approx(600.0) and "floor" in rep.codes("warning")
