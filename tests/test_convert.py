@@ -489,3 +489,28 @@ def test_parse_list_subjects_and_names():
     assert _parse_list("Acting1,WALKING2,", str) == ["acting1", "walking2"]
     with pytest.raises(ArgumentError, match="expected subject numbers like 1,2 or S1,S2, got 'x'"):
         _parse_list("1,x", int)
+
+
+def test_an_empty_frame_at_the_start_of_a_batch_takes_the_last_centre_of_the_batch_before():
+    """convert's centring carries the hull centre from one decoded batch to the next: a frame
+    without a hull that opens a batch falls back to the last frame of the previous batch (the
+    nearest in time), as a dropout inside a batch falls back to the frame before it."""
+    from types import SimpleNamespace
+
+    from test_centering import render_spheres, ring_cameras
+
+    cams = ring_cameras()
+    job = SimpleNamespace(cfg=cv.ConvertConfig().validate(), cams=cams, seq=SimpleNamespace())
+    hc = HullCenterer(cams)
+    state = {"prev": None, "fallbacks": 0, "partial": 0}
+    tm = dict.fromkeys(cv.STAGES, 0.0)
+    walk = [np.array([x, 0.0, 900.0]) for x in (-600.0, 600.0)]
+    first = cv._packed_batch(job, hc, [list(render_spheres(cams, [(c, 300.0)])) for c in walk], state, tm)
+    assert first["center_ok"].tolist() == [True, True]
+    np.testing.assert_allclose(first["center"], np.stack(walk), atol=60.0)  # one 100 mm hull voxel or so
+    empty = [np.zeros((c.height, c.width), np.uint8) for c in cams]
+    second = cv._packed_batch(job, hc, [empty, empty], state, tm)
+    assert second["center_ok"].tolist() == [False, False] and state["fallbacks"] == 2
+    np.testing.assert_array_equal(second["center"], np.stack([first["center"][1]] * 2))
+    assert second["center_voxels"].tolist() == [0, 0]
+    assert all(m is not None for fr in second["mattes"] for m in fr)  # empty mattes are views that see nothing

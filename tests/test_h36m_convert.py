@@ -286,3 +286,17 @@ def test_closing_one_trial_leaves_the_other_trials_files_open(archive):
     assert np.array_equal(a.matte_source(1).read(0), own)  # reopened on demand
     src.ds.close()
     assert not src.ds._readers
+
+
+def test_s9_shard_stride_is_the_smallest_gap_between_its_frames(tmp_path):
+    """S9 is in protocol 1's training set (every 5th frame) and protocol 2's test set (every
+    64th), so a 66-frame trial stores 0, 5, ..., 60, 64, 65: the shard's ``stride`` is the
+    smallest gap (1, from 64 to 65), not the common 5, and the ``frame`` column lists them all."""
+    root = generate_h36m(tmp_path / "a", subjects=(9,), actions=("Greeting",), frames=66, seed=5,
+                         render_scale=0.125, calibration=CALIB, progress=False)  # fmt: skip
+    out = tmp_path / "o"
+    cv.convert(root, out, cv.ConvertConfig(center="gt"), sequences=["greeting-1"], progress=False)
+    want = sorted(set(range(0, 66, 5)) | {0, 64})
+    assert ShardDataset(out).column("frame").tolist() == want
+    (entry,) = json.loads((out / "manifest.json").read_text())["shards"].values()
+    assert (entry["stride"], entry["first_frame"], entry["last_frame"], entry["frames"]) == (1, 0, 65, len(want))
