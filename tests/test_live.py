@@ -386,3 +386,57 @@ def test_stage_summary_statistics_by_hand():
     assert row["mean_ms"] == pytest.approx(3.0) and row["p50_ms"] == pytest.approx(2.0)
     assert row["p90_ms"] == pytest.approx(5.2) and row["p99_ms"] == pytest.approx(5.92)
     assert list(t.summary()) == ["decode", "total"] and t.summary()["decode"]["mean_ms"] == pytest.approx(1.5)
+
+
+def test_replay_asks_for_at_most_the_frames_the_sequence_has():
+    from deepfuse.live import _frames_to_replay
+
+    assert _frames_to_replay(10, 50, 2) == (10, 2)  # 50 asked of 10: all 10 replayed
+    assert _frames_to_replay(10, 4, 0) == (4, 0)
+    assert _frames_to_replay(10, None, 3) == (10, 3)
+
+
+def test_replay_schedule_and_late_frames_on_a_fake_clock(monkeypatch):
+    """replay on a fake clock (every cost a power of two of seconds, so the sums are exact): at
+    8 Hz frame i arrives at i/8 s; a frame is late when it finishes strictly after the next one
+    arrives, and a late frame delays the next one's start (throttle waits only for arrivals)."""
+    from types import SimpleNamespace
+
+    import deepfuse.inference
+    import deepfuse.live
+    import deepfuse.predict
+    from deepfuse.live import replay
+
+    now = [100.0]
+    monkeypatch.setattr(deepfuse.live, "time", SimpleNamespace(perf_counter=lambda: now[0],
+                        sleep=lambda s: now.__setitem__(0, now[0] + s)))  # fmt: skip
+    cost = [0.0625, 0.1875, 0.0625, 0.0625, 0.125]  # frame 1 overruns; frame 2 ends exactly at 3/8 s
+    starts: list[float] = []
+
+    def fake_run(loaded, backend, cams, mattes, bq, centers, tm, **kw):
+        starts.append(now[0] - 100.0)
+        now[0] += cost[(len(starts) - 1) % len(cost)]
+        z = np.zeros((1, 21, 3))
+        return {"stage1": z, "stage2": z, "centers": centers, "confidence": z[..., 0], "expected_error": z[..., 0]}
+
+    class FakeEstimator:
+        voxeliser = "rust"
+
+        def __init__(self, *a, **kw):
+            self.tracker = SimpleNamespace(center=lambda m: np.zeros(3), update=lambda c: None)
+
+    monkeypatch.setattr(deepfuse.predict, "run_frames", fake_run)
+    monkeypatch.setattr(deepfuse.inference, "Estimator", FakeEstimator)
+    seq = SimpleNamespace(frame_rate=8.0, num_frames=5, matte_cameras=[], bone_quats=np.zeros((5, 13, 4)),
+                          iter_mattes=lambda a, b: iter([np.zeros((1, 2, 2), np.uint8)] * (b - a)))  # fmt: skip
+    loaded = SimpleNamespace(device="cpu", config=SimpleNamespace(vision_only=True))
+    res = replay(loaded, None, seq, warmup=0)
+    # arrivals 0, .125, .25, .375, .5; frame 2 starts when frame 1 ends (.3125), frame 3 on arrival
+    assert starts == [0.0, 0.125, 0.3125, 0.375, 0.5]
+    assert res["late_frames"] == 1 and res["frames"] == res["timed_frames"] == 5
+    assert res["hz"] == pytest.approx(5 / 0.625) and res["fps"] == res["capture_fps"] == 8.0
+    # back to back: each frame starts when the one before ends; frame 1 ends at exactly 2/8 s
+    # after the start, when frame 2 would have arrived: not late
+    res = replay(loaded, None, seq, warmup=0, throttle=False)
+    assert starts[5:] == [0.625 + s for s in (0.0, 0.0625, 0.25, 0.3125, 0.375)]
+    assert res["late_frames"] == 0 and res["hz"] == pytest.approx(5 / 0.5) and not res["throttled"]
