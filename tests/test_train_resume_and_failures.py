@@ -522,3 +522,18 @@ def test_config_key_is_what_a_resume_compares(shards4, tmp_path, monkeypatch):
     for ov in same:
         assert T.config_key(cfg, ov) == base, ov
     assert T.config_key(cfg, {"optim.lr": 0.5}) != base
+
+
+def test_keep_best_keeps_the_earlier_epoch_on_a_tie(tmp_path):
+    """best.safetensors is replaced only on a strict improvement: a later epoch that ties keeps the
+    earlier one (fewer steps, the same score); a better one replaces it; test-split runs never pick."""
+    run = SimpleNamespace(state=TrainState(), data=SimpleNamespace(selects_best=True), is_main=False)
+    for epoch, step, mpjpe in ((1, 10, 50.0), (2, 20, 50.0), (3, 30, 49.5), (4, 40, 49.5), (5, 50, 60.0)):
+        run.state.epoch, run.state.global_step = epoch, step
+        T._keep_best(run, {"mpjpe_stage2": mpjpe})
+        if epoch == 2:
+            assert (run.state.best_val, run.state.best_epoch, run.state.best_step) == (50.0, 1, 10)
+    assert (run.state.best_val, run.state.best_epoch, run.state.best_step) == (49.5, 3, 30)
+    test_run = SimpleNamespace(state=TrainState(), data=SimpleNamespace(selects_best=False), is_main=False)
+    T._keep_best(test_run, {"mpjpe_stage2": 10.0})
+    assert test_run.state.best_val is None and test_run.state.best_epoch is None
