@@ -533,7 +533,12 @@ for _name, _cls in _SECTION_CLASSES.items():
 def _configs(draw) -> dict[str, Any]:
     """A partial config: a random subset of the fields, each a random valid value."""
     keys = draw(st.lists(st.sampled_from(sorted(_FIELDS)), min_size=1, max_size=12, unique=True))
-    return {k: draw(_value_strategy(k, _FIELDS[k])) for k in keys}
+    flat = {k: draw(_value_strategy(k, _FIELDS[k])) for k in keys}
+    if flat.get("data.source") == "totalcapture":  # that source refuses the shard-only augmentations
+        for k in ("data.max_shift", "data.center_jitter"):
+            if flat.get(k):
+                flat[k] = 0.0 if isinstance(_FIELDS[k], tc._Float) else 0
+    return flat
 
 
 def _nest(flat: dict[str, Any]) -> dict[str, Any]:
