@@ -488,7 +488,10 @@ def test_aux_fields_gyro(tmp_path):
     )
     w = (r[1].inv() * r[0]).as_rotvec().reshape(29, 13, 3) * 60.0  # between consecutive frames
     mid = 0.5 * (gyro[1:] + gyro[:-1])
-    assert np.median(np.linalg.norm(mid[2:-2] - w[2:-2], axis=-1)) < 0.05 * max(
+    # the clip turns slowly (median |w| ~0.02 rad/s), so the bound must be far below |w| to tell a
+    # gyro in the world frame or of the opposite sign from the right one (measured: ~8e-5 rad/s)
+    assert np.median(np.linalg.norm(w, axis=-1)) > 0.01
+    assert np.median(np.linalg.norm(mid[2:-2] - w[2:-2], axis=-1)) < 1e-3 * max(
         1.0, np.median(np.linalg.norm(w, axis=-1))
     )
     # unit field, 66.5 degrees below the horizontal, towards Xsens +x (north): R(q)^T m_world
