@@ -300,3 +300,19 @@ def test_s9_shard_stride_is_the_smallest_gap_between_its_frames(tmp_path):
     assert ShardDataset(out).column("frame").tolist() == want
     (entry,) = json.loads((out / "manifest.json").read_text())["shards"].values()
     assert (entry["stride"], entry["first_frame"], entry["last_frame"], entry["frames"]) == (1, 0, 65, len(want))
+
+
+def test_a_rerun_on_mat_masks_skips_the_complete_shards(archive, tmp_path, caplog):
+    """A second ``convert`` into the same OUT skips every complete shard on Human3.6M's .mat masks
+    too: they are read by seeking (decoding step 16), while the shard records the frame stride
+    (5), and the rerun compares the recorded one (it compared the step and converted all again)."""
+    out, cfg = tmp_path / "out", cv.ConvertConfig(center="gt")
+    first = cv.convert(archive, out, cfg, subjects=[1], progress=False)
+    assert first["converted_frames"] == 4 * 3  # frames 0, 5, 10 of 2 actions x 2 sub-actions
+    before = {p.name: p.stat().st_mtime_ns for p in out.glob("*.h5")}
+    again = cv.convert(archive, out, cfg, subjects=[1], progress=False)
+    assert sorted(e["status"] for e in again["shards"]) == ["skipped"] * 4
+    assert again["converted_frames"] == 0 and "converting it again" not in caplog.text
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.h5")} == before
+    (entry, *_) = json.loads((out / "manifest.json").read_text())["shards"].values()
+    assert entry["stride"] == 5

@@ -863,9 +863,12 @@ class _NothingListed(Exception):
 
 
 def _planned_part(job: _Job, part: int, pf: np.ndarray) -> dict:
-    """The :data:`_PLAN_ATTRS` of part ``part`` (frames ``pf``) as the sequence is planned now."""
+    """The :data:`_PLAN_ATTRS` of part ``part`` (frames ``pf``) as the sequence is planned now.
+    ``stride`` is the one the shard records: a Human3.6M trial's smallest frame gap (``job.info``),
+    not the decoding step ``job.cfg.stride``, which seeks .mat masks at >= SEEK_STRIDE (comparing
+    the latter made every rerun on .mat masks convert every shard again)."""
     return {"num_parts": job.num_parts, "frames": int(pf.size), "first_frame": int(pf[0]),
-            "last_frame": int(pf[-1]), "stride": job.cfg.stride}  # fmt: skip
+            "last_frame": int(pf[-1]), "stride": job.info.get("stride", job.cfg.stride)}  # fmt: skip
 
 
 def _same_part(entry: dict, planned: dict) -> bool:
