@@ -666,8 +666,9 @@ def _reorder_alternatives(
     seq: TCSequence, joints: np.ndarray, joint_q: np.ndarray | None, n: int
 ) -> list[tuple[str, float]]:
     """Re-read the IMU quaternions in the other component orders; return (description, score)
-    for each variant, lower is better: the median IMU-vs-GT orientation error where GT
-    orientations exist (it sees constant offsets too), else the bone-direction spread."""
+    for each variant, lower is better: the larger of the median IMU-vs-GT orientation error
+    (where GT orientations exist; it sees constant offsets too) and the bone-direction spread
+    (degrees), so a variant must pass both to score well; without GT orientations, the spread."""
     imu = seq._load_imu()
     variants = []
     q_imu, q_ref, q_bone = imu.q_imu[:n], imu.q_ref, imu.q_bone_calib
