@@ -150,3 +150,41 @@ def test_accelerations_in_g_are_logged_and_the_sequence_converted(tc_root, tmp_p
     assert clean["converted_frames"] == 12
     np.testing.assert_array_equal(ShardDataset(tmp_path / "out").column("bone_quats"),
                                   ShardDataset(tmp_path / "clean").column("bone_quats"))  # fmt: skip
+
+
+def test_hull_min_views_may_equal_the_number_of_cameras_converted(tc_root, tmp_path):
+    """Hull centring needs ``hull_min_views`` <= the cameras converted: 3 of cameras (1, 2, 3) is
+    accepted (a voxel seen by all three is in the hull), 4 is refused before anything is written."""
+    from deepfuse.errors import ArgumentError
+
+    cfg = cv.ConvertConfig(cameras=(1, 2, 3), hull_min_views=3, max_frames=2, frames_per_shard=4)
+    rep = cv.convert(tc_root, tmp_path / "ok", cfg, progress=False)
+    assert rep["converted_frames"] == 2 and ShardDataset(tmp_path / "ok").num_cameras == 3
+    bad = cv.ConvertConfig(cameras=(1, 2, 3), hull_min_views=4, max_frames=2)
+    with pytest.raises(ArgumentError, match="hull_min_views: 4 is more than the 3 cameras converted"):
+        cv.convert(tc_root, tmp_path / "bad", bad, progress=False)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_hull_fallbacks_are_the_frames_without_a_hull(tc_root, tmp_path):
+    """``center_fallbacks`` counts the frames whose hull was empty (``center_ok`` False): one of
+    three in a batch where the middle frame's mattes are blank, none in a clean conversion (the
+    report's and each shard entry's count equal the shards' ``center_ok`` column)."""
+    from types import SimpleNamespace
+
+    from deepfuse.centering import HullCenterer
+    from test_centering import render_spheres, ring_cameras
+
+    cams = ring_cameras()
+    job = SimpleNamespace(cfg=cv.ConvertConfig().validate(), cams=cams, seq=SimpleNamespace())
+    state = {"prev": None, "fallbacks": 0, "partial": 0}
+    ball = list(render_spheres(cams, [(np.array([0.0, 0.0, 900.0]), 300.0)]))
+    empty = [np.zeros((c.height, c.width), np.uint8) for c in cams]
+    got = cv._packed_batch(job, HullCenterer(cams), [ball, empty, ball], state, dict.fromkeys(cv.STAGES, 0.0))
+    assert got["center_ok"].tolist() == [True, False, True] and state["fallbacks"] == 1
+
+    out = tmp_path / "out"
+    rep = cv.convert(tc_root, out, _cfg(), progress=False)
+    ok = ShardDataset(out).column("center_ok")
+    assert ok.all() and rep["center_fallbacks"] == 0
+    assert all(e["center_fallbacks"] == 0 for e in rep["shards"])

@@ -25,6 +25,14 @@ def archive(tmp_path_factory):
                          calibration=CALIB, progress=False)  # fmt: skip
 
 
+@pytest.fixture(scope="module")
+def shards(archive, tmp_path_factory):
+    """The "Directions" trials of S1, S9 and S11 converted (gt centring, the protocols' frames)."""
+    out = tmp_path_factory.mktemp("h36m_source_shards")
+    cv.convert(archive, out, cv.ConvertConfig(center="gt"), sequences=["Directions"], progress=False)
+    return out
+
+
 @pytest.mark.parametrize("folder", ["MyPoseFeatures", "MySegmentsMat"])
 def test_a_subject_folder_with_either_poses_or_masks_is_a_h36m_root(tmp_path, folder):
     """``S{n}/MyPoseFeatures`` *or* ``S{n}/MySegmentsMat`` makes a Human3.6M root (a copy with only
@@ -47,11 +55,10 @@ def test_convert_splits_select_the_protocols_subjects(archive):
         assert {s for s, _ in cv.select_sequences(pairs, split, source=src)} == subjects, split
 
 
-def test_shards_of_training_subjects_are_seen_and_test_subjects_unseen(archive, tmp_path):
+def test_shards_of_training_subjects_are_seen_and_test_subjects_unseen(shards):
     """Each Human3.6M shard says ``seen`` for a protocol-2 training subject (S1) and not for a test
     subject (S9, S11): the ``seen`` / ``unseen`` shard splits follow the subjects."""
-    out = tmp_path / "shards"
-    cv.convert(archive, out, cv.ConvertConfig(center="gt"), sequences=["Directions"], progress=False)
+    out = shards
     ds = ShardDataset(out)
     assert {(s.subject, s.seen, s.split) for s in ds.shards} == {(1, True, "train"), (9, False, "test"),
                                                                  (11, False, "test")}  # fmt: skip
@@ -75,3 +82,22 @@ def test_a_camera_without_recordings_reads_as_every_frame_all_zero(archive):
         assert len(list(m.iter(2, 5))) == 3 and m.read(seq.num_frames - 1).shape == (h, w)
     finally:
         seq.close()
+
+
+def test_each_frame_of_a_mixed_subject_dataset_gets_its_own_subjects_cameras(archive, shards):
+    """One ShardDataset over S1, S9 and S11: ``cameras_at(i)`` (what volumes and training items use)
+    is frame i's subject's calibration, whichever subject was asked for first (per-subject cache),
+    checked against the reader's calibration of that subject."""
+    ds = ShardDataset(shards)
+    src = H36MSource(archive, quiet=True)
+    subjects = ds.column("subject").tolist()
+    order = sorted(range(len(ds)), key=lambda i: -subjects[i])  # S11 first, S1 last
+    assert [subjects[i] for i in order][0] == 11 and {1, 9, 11} <= set(subjects)
+    for i in order:
+        want = src.cameras_of(subjects[i])
+        got = ds.cameras_at(i)
+        assert [c.name for c in got] == [c.name for c in want]
+        for a, b in zip(got, want):
+            np.testing.assert_allclose(a.t, b.t, atol=1e-9)
+            np.testing.assert_allclose(a.R, b.R, atol=1e-12)
+    assert not np.allclose(src.cameras_of(1)[0].t, src.cameras_of(11)[0].t)  # the subjects do differ
