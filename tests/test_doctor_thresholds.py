@@ -382,7 +382,7 @@ def test_report_table_values_and_summary_line():
 
 # --- the o_b estimate without a training sequence; the re-read scores ------------------------------------
 @pytest.fixture(scope="module")
-def test_only_root(tmp_path_factory):
+def root_of_test_sequences(tmp_path_factory):
     """A synthetic tree of S1 walking2 only (a test sequence of TotalCapture's split)."""
     from deepfuse.synth import generate
 
@@ -392,10 +392,10 @@ def test_only_root(tmp_path_factory):
     return out
 
 
-def test_bone_directions_pool_every_sequence_when_none_is_for_training(test_only_root):
+def test_bone_directions_pool_every_sequence_when_none_is_for_training(root_of_test_sequences):
     """The o_b estimate pools the training sequences checked; with none among them (a test
     sequence selected), every checked sequence with samples, not nothing."""
-    rep = doctor.diagnose(test_only_root, check_mattes=False)
+    rep = doctor.diagnose(root_of_test_sequences, check_mattes=False)
     assert [(s.subject, s.sequence) for s in rep.sequences] == [(1, "walking2")]
     assert rep.sequences[0].bone_samples is not None
     est = rep.bone_directions
@@ -474,14 +474,14 @@ def test_gt_self_consistency_threshold_is_gt_dir_spread_deg(monkeypatch, spread,
     assert doctor._gt_self_consistency(rep, p, q) is ok
 
 
-def test_an_unreadable_matte_video_is_reported_once(test_only_root, tmp_path):
+def test_an_unreadable_matte_video_is_reported_once(root_of_test_sequences, tmp_path):
     """A matte video that cannot be opened is one ``unreadable`` error of its camera (from reading
     the streams); the reprojection check leaves that camera out instead of failing on it again,
     and still checks the others."""
     import shutil
 
     root = tmp_path / "tc"
-    shutil.copytree(test_only_root, root)
+    shutil.copytree(root_of_test_sequences, root)
     p = root / "mattes/S1/walking2/TC_S1_walking2_cam2.mp4"
     data = p.read_bytes()
     p.write_bytes(data[: len(data) // 3])  # cut mid-file: the mp4 index is lost
