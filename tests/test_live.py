@@ -373,6 +373,49 @@ def test_live_onnx_says_it_exports_first(live_setup, tmp_path, capsys, monkeypat
     assert len(seen) == 2 and "exporting" not in capsys.readouterr().err
 
 
+def test_the_temporary_onnx_folder_is_removed_with_its_backend(live_setup, tmp_path, monkeypatch):
+    """make_backend without ``onnx`` or ``workdir`` exports into a temporary folder of its own;
+    the folder lives as long as the backend and goes when the export or its check fails."""
+    import gc
+    import tempfile
+
+    from deepfuse import onnx_export
+
+    _, _, calibrated, _, onnx, _ = live_setup
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+
+    def copy_export(model, path, **kw):  # the real export takes ~20 s
+        shutil.copyfile(onnx, path)
+        return Path(path)
+
+    monkeypatch.setattr(onnx_export, "export_onnx", copy_export)
+    loaded = df.load_model(calibrated, "cpu")
+    backend = make_backend(loaded, "onnx")
+    folder = backend.path.parent
+    assert folder.parent == scratch and folder.name.startswith("deepfuse-onnx-")
+    assert (folder / "model.onnx").is_file()
+    del backend
+    gc.collect()
+    assert list(scratch.iterdir()) == []
+
+    def failing_export(model, path, **kw):  # half-written, then the export fails
+        Path(path).write_bytes(b"partial")
+        raise RuntimeError("export failed")
+
+    monkeypatch.setattr(onnx_export, "export_onnx", failing_export)
+    with pytest.raises(RuntimeError, match="export failed"):
+        make_backend(loaded, "onnx")
+    assert list(scratch.iterdir()) == []
+    # an export into a workdir the caller chose stays there
+    monkeypatch.setattr(onnx_export, "export_onnx", copy_export)
+    backend = make_backend(loaded, "onnx", workdir=tmp_path / "kept")
+    del backend
+    gc.collect()
+    assert (tmp_path / "kept" / "model.onnx").is_file()
+
+
 def test_stage_summary_statistics_by_hand():
     """``summary()`` of three samples 1, 2 and 6 ms: mean 3 ms, median 2 ms, and numpy's linear
     percentiles (p90 = 2 + 0.8 x 4 = 5.2 ms, p99 = 2 + 0.98 x 4 = 5.92 ms); stages in pipeline

@@ -36,9 +36,11 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import shutil
 import sys
 import tempfile
 import time
+import weakref
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -155,8 +157,9 @@ def make_backend(loaded: Any, backend: str = "torch", *, onnx: Any = None, workd
     """The backend ``"torch"`` or ``"onnx"`` for ``loaded``.
 
     onnx : an ONNX file exported from these weights (checked: same configuration, same joints on
-    a test input within 0.01 mm); None exports one into ``workdir`` (default: a temporary folder
-    kept for the process). threads : onnxruntime intra-op threads (None: its default).
+    a test input within 0.01 mm); None exports one into ``workdir`` (default: a temporary folder,
+    removed when the backend is garbage-collected or the process exits, and at once if the
+    export or its check fails). threads : onnxruntime intra-op threads (None: its default).
     """
     if backend == "torch":
         return TorchBackend(loaded)
@@ -164,18 +167,30 @@ def make_backend(loaded: Any, backend: str = "torch", *, onnx: Any = None, workd
         raise ArgumentError(f"backend: expected one of {BACKENDS}, got {backend!r}")
     from .onnx_export import OnnxDeepFuse, export_onnx
 
+    scratch: Path | None = None
     if onnx is None:
-        folder = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="deepfuse-onnx-"))
-        folder.mkdir(parents=True, exist_ok=True)
+        if workdir is None:
+            folder = scratch = Path(tempfile.mkdtemp(prefix="deepfuse-onnx-"))
+        else:
+            folder = Path(workdir)
+            folder.mkdir(parents=True, exist_ok=True)
         log.info("exporting %s to ONNX in %s", loaded.path, folder)
-        onnx = export_onnx(loaded.model, folder / "model.onnx")
-    path = Path(onnx)
-    if not path.is_file():
-        raise MissingInputError(f"{argument_name('onnx', 'onnx')}: no ONNX file at {path}")
-    runner = OnnxDeepFuse(path, threads=threads)
-    runner.session = _session_without_spinning(path, threads)
-    b = OnnxBackend(runner, loaded, path)
-    _onnx_agrees(b)
+    try:
+        if onnx is None:
+            onnx = export_onnx(loaded.model, folder / "model.onnx")
+        path = Path(onnx)
+        if not path.is_file():
+            raise MissingInputError(f"{argument_name('onnx', 'onnx')}: no ONNX file at {path}")
+        runner = OnnxDeepFuse(path, threads=threads)
+        runner.session = _session_without_spinning(path, threads)
+        b = OnnxBackend(runner, loaded, path)
+        _onnx_agrees(b)
+    except BaseException:
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
+        raise
+    if scratch is not None:  # the session holds the graph in memory; the file is only named in messages
+        weakref.finalize(b, shutil.rmtree, scratch, ignore_errors=True)
     return b
 
 
