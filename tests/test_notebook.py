@@ -26,7 +26,11 @@ def _run(nb, cwd):
 
 def test_quickstart_notebook_runs(tmp_path, monkeypatch):
     monkeypatch.setenv("DEEPFUSE_QUICKSTART_WEIGHTS", str(tiny_weights(tmp_path / "w.safetensors")))
+    scratch = tmp_path / "tmp"  # the notebook's tempfile.mkdtemp work folder, kept out of the system's
+    scratch.mkdir()
+    monkeypatch.setenv("TMPDIR", str(scratch))
     nb = _run(nbformat.read(NOTEBOOK, as_version=4), tmp_path)
+    assert [p.name[:20] for p in scratch.iterdir()] == ["deepfuse-quickstart-"]
     code = [c for c in nb.cells if c.cell_type == "code"]
     assert code and all(c.get("execution_count") for c in code)  # every cell ran
     assert not [o for c in code for o in c.outputs if o.output_type == "error"]
