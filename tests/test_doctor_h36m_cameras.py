@@ -49,3 +49,23 @@ def test_missing_cameras_known_ones_are_information_others_a_warning(s11_root, t
     assert [(i.severity, i.code, i.stream) for i in other.issues] == [("warning", "missing_camera", "cam1")]
     assert not any("missing camera" in i.message for i in rep.issues)
     assert known.usable and other.usable
+
+
+def test_a_trial_with_an_unreadable_stream_stops_before_the_pose_checks(s11_root, tmp_path):
+    """A trial whose camera cannot be read is reported for that, and only that: the units and
+    reprojection checks, which would compare the poses with streams already known to be broken,
+    are not run (here the poses are also in metres, which alone is a ``units`` error)."""
+    from deepfuse.data.h36m import load_poses
+    from deepfuse.synth.h36m import write_pose_cdf
+
+    root = tmp_path / "h36"
+    shutil.copytree(s11_root, root)
+    poses = root / "S11/MyPoseFeatures/D3_Positions/Directions 1.cdf"
+    write_pose_cdf(poses, load_poses(poses) * 0.001)
+    # the same poses alone: a units error
+    alone = doctor.diagnose(root, sequences=[(11, "Directions 1")], check_mattes=False).sequence(11, "Directions 1")
+    assert [(i.severity, i.code) for i in alone.issues] == [("error", "units")], alone.issues
+    (root / "S11/MySegmentsMat/ground_truth_bs/Directions 1.55011271.mat").write_bytes(b"not a MATLAB file")
+    s = doctor.diagnose(root, sequences=[(11, "Directions 1")], check_mattes=True).sequence(11, "Directions 1")
+    assert [(i.severity, i.code, i.stream) for i in s.issues] == [("error", "unreadable", "cam2")], s.issues
+    assert not s.usable and s.usable_ranges == []
