@@ -461,20 +461,20 @@ def _read_cal_camera(rows: _CalRows, c: int, order: int, distortion: str) -> Cam
         raise FormatError(f"camera {c}: R is not a rotation matrix ({R.tolist()})", path, r_line)
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     d = [float(v) for v in dist]
-    if distortion == "apply" and any(v != 0 for v in d[3:]):  # OpenCV has 3 radial terms: a 4th would be lost
-        raise FormatError(
-            f"camera {c}: {len(d)} radial distortion coefficients {d}; at most 3 (k1, k2, k3) are "
-            "supported, the ones after the third must be 0",
-            path,
-            d_line,
-        )
-    coeffs: tuple[float, ...]
-    if distortion == "apply" and any(v != 0 for v in d):
-        # opencv order (k1, k2, p1, p2, k3): radial terms only
-        k = d + [0.0] * (3 - len(d)) if len(d) < 3 else d[:3]
-        coeffs, model = (k[0], k[1], 0.0, 0.0, k[2]), "opencv"
-    else:
-        coeffs, model = (), "none"
+    coeffs: tuple[float, ...] = ()
+    model = "none"
+    if distortion == "apply":
+        if any(v != 0 for v in d[3:]):  # OpenCV has 3 radial terms: a 4th would be lost
+            raise FormatError(
+                f"camera {c}: {len(d)} radial distortion coefficients {d}; at most 3 (k1, k2, k3) are "
+                "supported, the ones after the third must be 0",
+                path,
+                d_line,
+            )
+        if any(v != 0 for v in d):
+            # opencv order (k1, k2, p1, p2, k3): radial terms only
+            k = d + [0.0] * (3 - len(d)) if len(d) < 3 else d[:3]
+            coeffs, model = (k[0], k[1], 0.0, 0.0, k[2]), "opencv"
     try:
         return Camera(K, Rn @ VICON_TO_CANON.T, METRE_MM * t, coeffs, model, (w, h), name=f"cam{c}")
     except ValueError as exc:
