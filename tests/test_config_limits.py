@@ -611,7 +611,7 @@ def test_random_valid_configs_round_trip(flat):
         got, want = _get(cfg, key), _expected(key, _FIELDS[key], value)
         assert got == want and type(got) is type(want), (key, value, got)
     if flat.get("out_dir") is None:
-        assert cfg.out_dir == f"runs/{cfg.name}"
+        assert cfg.out_dir == str(Path("runs") / cfg.name)  # "0/" gives runs/0
     assert load_config(_nest(flat)) == cfg  # a dict: the same
     assert TrainConfig.from_dict(json.loads(str(cfg))) == cfg and _plain_types(cfg.to_dict())
     # the command line: every key as --set KEY=JSON over the defaults gives the same config

@@ -836,7 +836,7 @@ _MODEL_RANGES: dict[str, _Spec] = {
         )
     },
     **{k: _Int(0, limit=int(_L[k])) for k in ("channel_increase", "depth", "num_blocks", "num_imus")},
-    "stem_stride": _Choice(1, 2),
+    "stem_stride": _Int(1, maximum=2),  # 1 or 2, read like every integer field (2.0 is 2)
     "voxel_size": _Float(0.0, above=True, limit=_L["voxel_size"]),
     "theta": _Float(0.0, above=True, limit=_L["theta"]),
     "heatmap_sigma": _Float(0.0, above=True, limit=_L["heatmap_sigma"], optional=True),
