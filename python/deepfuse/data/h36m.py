@@ -62,7 +62,7 @@ from typing import Any
 
 import numpy as np
 
-from .._validate import as_path
+from .._validate import as_index, as_path
 from ..errors import ArgumentError, DeepfuseError, FormatError, FrameIndexError, UnknownKeyError
 from ..geometry import Camera
 from ..sample import Sample, partial_flags, subject_id, subject_label
@@ -913,7 +913,7 @@ class H36M:
         """
         seq = self.sequence(subject, name)
         n = self.num_frames(seq.subject, seq.name)
-        f = int(frame)
+        f = as_index(frame, f"{seq.label}: frame")
         if not 0 <= f < n:
             raise FrameIndexError(f"{seq.label}: frame {frame} out of range (0..{n - 1})")
         j32 = np.array(self.poses(seq.subject, seq.name)[f]) if seq.pose_path is not None else None
