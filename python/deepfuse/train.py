@@ -1462,8 +1462,9 @@ def _agreed_checkpoint(run: _Run, resume: bool | str | os.PathLike) -> tuple[Pat
 
 def _resume(run: _Run, resume: bool | str | os.PathLike | None) -> None:
     """Restore a run from a checkpoint: ``"auto"`` (the newest readable one, if any), True (the
-    same, but there must be one), a path (that one), False/None (start afresh: the metrics log
-    and older checkpoints are removed so that a later auto-resume cannot pick them up). Under
+    same, but there must be one), a path (that one), False/None (start afresh: the metrics log,
+    older checkpoints and an earlier run's ``best.safetensors`` are removed so that a later
+    auto-resume or a reader of the folder cannot pick them up). Under
     DDP the processes must find the same checkpoint (or all none): :func:`_agreed_checkpoint`."""
     found = None
     if resume not in (False, None):
@@ -1477,7 +1478,9 @@ def _resume(run: _Run, resume: bool | str | os.PathLike | None) -> None:
             if run.distributed:
                 torch.distributed.barrier()  # every rank has read the init before rank 0 removes files
             if run.is_main:
-                for old in [*list_checkpoints(run.out), run.out / _BEST_BEFORE_STOP]:
+                # an earlier run's best weights too: a stop of this run would keep them as its own
+                # best_before_stop, and a run that never selects best weights would leave them
+                for old in [*list_checkpoints(run.out), run.out / _BEST_BEFORE_STOP, run.out / "best.safetensors"]:
                     with contextlib.suppress(OSError):
                         old.unlink()
         run.metrics.reset()
