@@ -62,6 +62,16 @@ def figures(monkeypatch):
     return kept
 
 
+@pytest.fixture
+def tc_mini(tmp_path) -> Path:
+    """A writable copy of the miniature TotalCapture tree ``tests/fixtures/tc_mini``."""
+    import shutil
+
+    dst = tmp_path / "tc"
+    shutil.copytree(Path(__file__).parent / "fixtures" / "tc_mini", dst)
+    return dst
+
+
 def _snapshot(*paths) -> dict[str, tuple[int, int]]:
     """``{path: (size, mtime_ns)}`` of every file at or below ``paths``; ``(-1, 0)`` for a folder."""
     entries = [q for p in map(Path, paths) for q in [p, *sorted(p.rglob("*"))]]

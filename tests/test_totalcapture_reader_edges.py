@@ -6,7 +6,6 @@ streams, cameras scaled to the stored mattes."""
 from __future__ import annotations
 
 import logging
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -14,23 +13,15 @@ import pytest
 
 from deepfuse.data import totalcapture as tc
 
-FIXTURE = Path(__file__).parent / "fixtures" / "tc_mini"
 SENSORS = "imu/S1/s1_Acting1_Xsens.sensors"
 GT_POS = "vicon/s1/Acting1/gt_skel_gbl_pos.txt"
 
 
-@pytest.fixture()
-def tree(tmp_path: Path) -> Path:
-    dst = tmp_path / "tc"
-    shutil.copytree(FIXTURE, dst)
-    return dst
-
-
-def test_frames_past_the_header_count_are_ignored_with_a_warning(tree: Path, caplog):
+def test_frames_past_the_header_count_are_ignored_with_a_warning(tc_mini: Path, caplog):
     """A ``.sensors`` file holding more frames than its header declares reads the declared
     frames (the fixture has 3; a header of ``13 2`` keeps the first 2, unchanged) and logs a
     warning naming the line where the extra data start (line 30 = 1 header + 2 x 14 lines + 1)."""
-    p = tree / SENSORS
+    p = tc_mini / SENSORS
     full = tc.read_sensors(p)
     lines = p.read_text().splitlines()
     assert lines[0].split() == ["13", "3"]
@@ -45,10 +36,10 @@ def test_frames_past_the_header_count_are_ignored_with_a_warning(tree: Path, cap
                for r in caplog.records), [r.getMessage() for r in caplog.records]  # fmt: skip
 
 
-def test_a_sensors_file_of_zero_frames_reads_as_empty(tree: Path):
+def test_a_sensors_file_of_zero_frames_reads_as_empty(tc_mini: Path):
     """A header of ``13 0`` (a take with no IMU frames) is a valid, empty stream: (0, 13, 4)
     orientations and (0, 13, 3) accelerations, not a FormatError (only negative counts are)."""
-    p = tree / SENSORS
+    p = tc_mini / SENSORS
     p.write_text("13\t0\n")
     imu = tc.read_sensors(p)
     assert imu.num_frames == 0 and imu.q_imu.shape == (0, 13, 4) and imu.acc.shape == (0, 13, 3)
@@ -57,11 +48,11 @@ def test_a_sensors_file_of_zero_frames_reads_as_empty(tree: Path):
         tc.read_sensors(p)
 
 
-def test_a_space_separated_ground_truth_header_reads_like_a_tab_separated_one(tree: Path):
+def test_a_space_separated_ground_truth_header_reads_like_a_tab_separated_one(tc_mini: Path):
     """The joint-name header of ``gt_skel_gbl_pos.txt`` may be space-separated (the data lines
     keep their tab-separated ``x y z`` fields): the positions read the same as with tabs; the
     fixture's frame 1 Hips is (1, 2, 3) inches and frame 2 LeftFoot (20, 0.5, -4)."""
-    p = tree / GT_POS
+    p = tc_mini / GT_POS
     want = tc.read_gt_positions(p)
     lines = p.read_text().splitlines()
     lines[0] = " ".join(lines[0].split())
@@ -81,26 +72,26 @@ def test_split_sequences_matches_available_pairs_in_any_case():
     assert got == [(1, "walking2"), (2, "acting3")]
 
 
-def _two_camera_sequence(tree: Path):
+def _two_camera_sequence(tc_mini: Path):
     """S1 acting1 with camera 1 mattes of 5 frames and camera 2 of 6 (IMU 3, positions 3):
     the sequence has 3 frames, the videos hold more."""
     from test_totalcapture import bar_frames, make_video
 
-    mdir = tree / "mattes" / "S1" / "acting1"
+    mdir = tc_mini / "mattes" / "S1" / "acting1"
     make_video(mdir / "TC_S1_acting1_cam1.mp4", bar_frames(5))
     make_video(mdir / "TC_S1_acting1_cam2.mp4", bar_frames(6))
-    seq = tc.TotalCapture(tree).open(1, "acting1")
+    seq = tc.TotalCapture(tc_mini).open(1, "acting1")
     assert seq.num_frames == 3
     return seq
 
 
-def test_iter_mattes_stops_at_the_sequence_end_where_the_videos_go_on(tree: Path):
+def test_iter_mattes_stops_at_the_sequence_end_where_the_videos_go_on(tc_mini: Path):
     """``iter_mattes(start, stop)`` clips ``stop`` to :attr:`num_frames` (3, the shortest
     stream), even though the videos hold 5 and 6 frames: ``stop=10`` yields frames 0, 1, 2 (the
     bar of frame i is at column 2i)."""
     from test_totalcapture import bar_index
 
-    seq = _two_camera_sequence(tree)
+    seq = _two_camera_sequence(tc_mini)
     got = list(seq.iter_mattes(0, 10))
     assert [bar_index(m[0]) for m in got] == [0, 1, 2]
     assert [bar_index(m[1]) for m in got] == [0, 1, 2]
@@ -121,16 +112,16 @@ def test_imu_data_truncated_cuts_every_per_frame_stream():
     assert cut.q_ref is ref and cut.q_bone_calib is ref
 
 
-def test_a_longer_imu_stream_is_cut_to_the_sequence_length(tree: Path):
+def test_a_longer_imu_stream_is_cut_to_the_sequence_length(tc_mini: Path):
     """With one ground-truth frame removed (positions 2 frames, IMU 3) the sequence has 2
     frames and its IMU-derived arrays, ``bone_quats`` and ``imu_raw``, have 2 rows: the first 2
     of the 3 the IMU file gives."""
-    p = tree / GT_POS
+    p = tc_mini / GT_POS
     lines = p.read_text().splitlines()
     p.write_text("\n".join(lines[:-1]) + "\n")
-    seq = tc.TotalCapture(tree).open(1, "acting1")
+    seq = tc.TotalCapture(tc_mini).open(1, "acting1")
     assert seq.frame_counts["imu"] == 3 and seq.num_frames == 2
-    full = tc.read_sensors(tree / SENSORS)
+    full = tc.read_sensors(tc_mini / SENSORS)
     assert seq.bone_quats.shape == (2, 13, 4)
     assert seq.imu_raw.num_frames == 2
     np.testing.assert_array_equal(seq.imu_raw.q_imu, full.q_imu[:2])
