@@ -154,3 +154,28 @@ def test_numbers_give_mm_per_stage_and_frame_counts_per_part():
     assert got["stage2_full_tc21"] == 25.0 and got["stage2_partial_tc21"] == 45.0
     assert got["stage1_partial_tc21"] is None and got["grid_centre_tc21"] is None
     assert got["frames_full"] == 7 and got["frames_partial"] == 3
+
+
+def test_prepare_data_counts_the_test_frames_the_evaluation_takes(tmp_path, monkeypatch):
+    """``evaluated_frames`` / ``evaluated_partial`` count the test frames the tables are computed
+    on, every ``eval_stride``-th frame (6 in the tiny settings), not the ``variant_stride``-th
+    (12) of the cheaper variant rows: frames 0..23 with every odd frame partial give frames 0, 6,
+    12, 18 evaluated (4), of which none is partial; frames 0..23 with every third frame partial
+    give 4 evaluated, all partial (0, 6, 12, 18 are multiples of 3)."""
+    import numpy as np
+
+    from deepfuse import synth
+
+    s = R.Settings.tiny()
+    assert (s.eval_stride, s.variant_stride) == (6, 12)
+    frames = np.arange(24)
+    monkeypatch.setattr(synth, "generate", lambda *a, **k: None)  # no data is made or converted here
+    monkeypatch.setattr(R, "_convert_all", lambda root, shards: None)
+    for partial, want_partial in ((frames % 2 == 1, 0), (frames % 3 == 0, 4)):
+        counts = {"train_frames": 10, "test_frames": 24, "test_partial": int(partial.sum()),
+                  "test_partial_share": float(partial.mean()), "frames": frames, "partial": partial}  # fmt: skip
+        monkeypatch.setattr(R, "_data_counts", lambda shards, c=counts: c)
+        out = tmp_path / f"out{want_partial}"
+        rec = R.prepare_data(s, out, 0, lambda msg: None)
+        assert rec["evaluated_frames"] == 4 and rec["evaluated_partial"] == want_partial
+        assert rec["shards"] == str(out / "data" / "seed0" / "shards")
