@@ -17,7 +17,6 @@ Expected messages are written out by hand from the values the tests plant.
 from __future__ import annotations
 
 import math
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -48,11 +47,9 @@ UNIT = "expected a unit quaternion: norm 1 to within 0.001"
 
 
 @pytest.fixture()
-def tree(tmp_path: Path) -> Path:
+def tree(tc_mini: Path) -> Path:
     """A writable copy of the miniature TotalCapture tree."""
-    dst = tmp_path / "tc"
-    shutil.copytree(FIXTURE, dst)
-    return dst
+    return tc_mini  # conftest: a writable copy of tests/fixtures/tc_mini
 
 
 def _edit(path: Path, line: int, new: str) -> None:

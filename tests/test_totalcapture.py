@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 import pickle
-import shutil
 import warnings
 from pathlib import Path
 
@@ -28,11 +27,9 @@ J = tc.skeleton.TC_INDEX
 
 
 @pytest.fixture()
-def tree(tmp_path: Path) -> Path:
+def tree(tc_mini: Path) -> Path:
     """A writable copy of the miniature tree."""
-    dst = tmp_path / "tc"
-    shutil.copytree(FIXTURE, dst)
-    return dst
+    return tc_mini  # conftest: a writable copy of tests/fixtures/tc_mini
 
 
 def make_video(path: Path, frames: list[np.ndarray], rate: int = 60, gop: int = 4) -> None:

@@ -15,9 +15,8 @@ HEAD = tc.skeleton.IMU_NAMES.index("Head")
 
 
 @pytest.fixture()
-def tree(tmp_path: Path) -> Path:
-    dst = tmp_path / "tc"
-    shutil.copytree(FIXTURE, dst)
+def tree(tc_mini: Path) -> Path:
+    dst = tc_mini  # conftest: a writable copy of tests/fixtures/tc_mini
     src = dst / "imu/S1/s1_Acting1_Xsens.sensors"
     lines = []
     for ln in src.read_text().splitlines():  # the AuxFields layout: gyro and magnetometer after acc
