@@ -70,7 +70,7 @@ def test_estimator_refuses_a_camera_count_other_than_the_models_at_construction(
 
 def test_auto_voxeliser_is_the_rust_kernel_on_the_cpu_from_construction():
     """voxeliser="auto" on the CPU is settled as "rust" when the Estimator is built (no trial
-    run, and the mattes of the first frame are thresholded once for hull and volume alike)."""
+    run at the first frame); an explicit "torch" is kept."""
     model, cams = _tiny_estimator_parts(1)
     assert df.Estimator(model, cams, device="cpu").voxeliser == "rust"
     assert df.Estimator(model, cams, device="cpu", voxeliser="torch").voxeliser == "torch"
@@ -90,7 +90,7 @@ def test_predict_batch_names_a_centre_with_one_non_finite_coordinate():
 def test_fixed_centres_are_used_even_by_a_tracking_estimator():
     """predict_batch(..., centers=C) voxelises every frame around its given centre, whatever the
     Estimator's centring mode: with center="previous" the returned centres are C exactly (not
-    tracked ones), and the tracker is left alone."""
+    tracked ones), and the tracker is left alone (it has carved no hull and holds no estimate)."""
     model, cams = _tiny_estimator_parts(1)
     est = df.Estimator(model, cams, device="cpu", center="previous")
     mattes = np.zeros((2, 1, 48, 64), np.uint8)
@@ -98,3 +98,4 @@ def test_fixed_centres_are_used_even_by_a_tracking_estimator():
     out = est.predict_batch(mattes, None, centers=centers)
     np.testing.assert_array_equal(out["centers"], centers)
     assert out["stage2"].shape == (2, 21, 3)
+    assert est.tracker.last is None
