@@ -36,7 +36,7 @@ def test_hull_floor_refuses_non_finite_numbers(text):
 
 def test_hull_floor_values():
     """_float_or_none: 'none' (any case) -> None, numbers as given."""
-    assert ca._float_or_none("None") is None
+    assert ca._float_or_none("None") is None and ca._float_or_none("none") is None and ca._float_or_none("NONE") is None
     assert ca._float_or_none("-12.5") == -12.5
 
 
@@ -74,7 +74,7 @@ def test_synth_crf_takes_x264s_whole_range():
     assert CRF_RANGE == (0, 51)
     assert _synth(["--crf", "0"]).crf == 0
     assert _synth(["--crf", "51"]).crf == 51
-    with pytest.raises((argparse.ArgumentError, SystemExit)):
+    with pytest.raises(argparse.ArgumentError, match=r"--crf: expected an integer 0\.\.51, got 52"):
         _synth(["--crf", "52"])
 
 

@@ -103,6 +103,7 @@ def test_only_demo_and_reproduce_check_every_extra_up_front(monkeypatch):
     monkeypatch.setattr(importlib.util, "find_spec", lambda m, *a: None if m in ("av", "h5py") else real(m, *a))
     assert cli._check_installed("doctor") is None
     assert cli._check_installed("train") is None
-    hint = cli._check_installed("demo")
-    assert hint == ("deepfuse demo needs PyAV (video decoding), h5py (HDF5 shards), which are not installed: "
-                    "pip install 'deepfuse[all]'")  # fmt: skip
+    for command in ("demo", "reproduce"):
+        hint = cli._check_installed(command)
+        assert hint == (f"deepfuse {command} needs PyAV (video decoding), h5py (HDF5 shards), which are not "
+                        "installed: pip install 'deepfuse[all]'")  # fmt: skip

@@ -166,10 +166,12 @@ def test_hull_min_views_may_equal_the_number_of_cameras_converted(tc_root, tmp_p
     assert not (tmp_path / "bad").exists()
 
 
-def test_hull_fallbacks_are_the_frames_without_a_hull(tc_root, tmp_path):
+def test_hull_fallbacks_are_the_frames_without_a_hull(tc_root, tmp_path, monkeypatch):
     """``center_fallbacks`` counts the frames whose hull was empty (``center_ok`` False): one of
-    three in a batch where the middle frame's mattes are blank, none in a clean conversion (the
-    report's and each shard entry's count equal the shards' ``center_ok`` column)."""
+    three in a batch where the middle frame's mattes are blank, none in a clean conversion; with
+    the hull of frame 1 of every 4-frame batch made a fallback, 3 (the report's and each shard
+    entry's count equal the shards' ``center_ok`` column, for converted and adopted shards)."""
+    import dataclasses
     from types import SimpleNamespace
 
     from deepfuse.centering import HullCenterer
@@ -188,3 +190,20 @@ def test_hull_fallbacks_are_the_frames_without_a_hull(tc_root, tmp_path):
     ok = ShardDataset(out).column("center_ok")
     assert ok.all() and rep["center_fallbacks"] == 0
     assert all(e["center_fallbacks"] == 0 for e in rep["shards"])
+
+    real = HullCenterer.batch
+
+    def second_falls_back(self, mattes, previous=None):
+        res = list(real(self, mattes, previous=previous))
+        res[1] = dataclasses.replace(res[1], ok=False)
+        return res
+
+    monkeypatch.setattr(HullCenterer, "batch", second_falls_back)
+    out = tmp_path / "fallbacks"
+    rep = cv.convert(tc_root, out, _cfg(), progress=False)
+    assert ShardDataset(out).column("center_ok").tolist() == [f % 4 != 1 for f in range(12)]
+    assert rep["center_fallbacks"] == 3 and [e["center_fallbacks"] for e in rep["shards"]] == [1, 1, 1]
+    (out / MANIFEST_NAME).unlink()  # the same shards adopted: their counts are read back from the files
+    rep = cv.convert(tc_root, out, _cfg(), progress=False)
+    assert [e["status"] for e in rep["shards"]] == ["adopted"] * 3
+    assert rep["center_fallbacks"] == 3 and [e["center_fallbacks"] for e in rep["shards"]] == [1, 1, 1]

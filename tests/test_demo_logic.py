@@ -14,14 +14,15 @@ from deepfuse import skeleton
 
 def _npz():
     """5 frames: S1, S1 (seen), S4, S4, S5 (unseen); frames 1 and 3 partial. stage2_fusion is off
-    by d = 1..5 mm (along x) on the 16 evaluation joints of each frame and exact on the other 5;
+    by d = 1, 2, 4, 8, 16 mm (along x) on the 16 evaluation joints of each frame and exact on the
+    other 5 (powers of two: every subset below has its own mean, so a wrong mask shows);
     stage1_vision is off by random noise on the seen frames only (no similarity fixes it) and by a
     pure translation on the unseen ones (PA-MPJPE 0 there)."""
     rng = np.random.default_rng(0)
     gt = rng.normal(0, 400, (5, 21, 3))
     fusion = gt.copy()
     ev = list(skeleton.TC_EVAL16)
-    for i, d in enumerate([1.0, 2.0, 3.0, 4.0, 5.0]):
+    for i, d in enumerate([1.0, 2.0, 4.0, 8.0, 16.0]):
         fusion[i, ev, 0] += d
     vision = gt + [30.0, -20.0, 10.0]
     vision[:2] += rng.normal(0, 50, (2, 21, 3))
@@ -36,14 +37,14 @@ def test_tables_split_seen_unseen_full_and_partial_frames():
     assert (t["n"], t["n_unseen"], t["n_seen"], t["n_unseen_partial"], t["n_unseen_full"]) == (5, 3, 2, 1, 2)
     m = t["methods"]["stage2_fusion"]
     f = 16.0 / 21.0
-    assert m["unseen_16"] == pytest.approx(4.0)  # frames 2-4: d = 3, 4, 5
-    assert m["unseen_21"] == pytest.approx(4.0 * f)
-    assert m["seen_21"] == pytest.approx(1.5 * f)
-    assert m["all_21"] == pytest.approx(3.0 * f)
-    assert m["unseen_full_21"] == pytest.approx(4.0 * f)  # frames 2 and 4
-    assert m["unseen_partial_21"] == pytest.approx(4.0 * f)  # frame 3
-    assert m["all_full_21"] == pytest.approx(3.0 * f)  # frames 0, 2, 4
-    assert m["all_partial_21"] == pytest.approx(3.0 * f)  # frames 1, 3
+    assert m["unseen_16"] == pytest.approx(28.0 / 3.0)  # frames 2-4: d = 4, 8, 16
+    assert m["unseen_21"] == pytest.approx(28.0 / 3.0 * f)
+    assert m["seen_21"] == pytest.approx(1.5 * f)  # frames 0, 1
+    assert m["all_21"] == pytest.approx(31.0 / 5.0 * f)
+    assert m["unseen_full_21"] == pytest.approx(10.0 * f)  # frames 2 and 4: (4 + 16) / 2
+    assert m["unseen_partial_21"] == pytest.approx(8.0 * f)  # frame 3
+    assert m["all_full_21"] == pytest.approx(7.0 * f)  # frames 0, 2, 4: (1 + 4 + 16) / 3
+    assert m["all_partial_21"] == pytest.approx(5.0 * f)  # frames 1, 3: (2 + 8) / 2
     assert set(t["methods"]) == {"stage2_fusion", "stage1_vision"}
     # PA-MPJPE over the unseen frames only: a translation is aligned away
     assert t["methods"]["stage1_vision"]["unseen_pa_21"] == pytest.approx(0.0, abs=1e-6)

@@ -295,8 +295,9 @@ def test_usable_ranges_skip_all_zero_and_non_finite_frames():
 
 
 def test_bone_samples_are_every_4th_good_frame_of_both_streams(monkeypatch):
-    """The pooled o_b estimate samples every BONE_SAMPLE_STEP-th frame with ground truth and IMU
-    data, the same frames of joints and bone orientations; dropouts (all-zero joints) are left out."""
+    """The pooled o_b estimate samples every BONE_SAMPLE_STEP-th (4th) frame with ground truth and
+    IMU data, the same frames of joints and bone orientations; dropouts (all-zero joints) are left
+    out before the counting."""
     n = 11
     rng = np.random.default_rng(0)
     joints = rng.normal(0, 500, (n, 21, 3))
@@ -319,7 +320,8 @@ def test_bone_samples_are_every_4th_good_frame_of_both_streams(monkeypatch):
     doctor._bone_direction_estimate(rep, joints, bq)
     good = [i for i in range(n) if i not in (1, 6)]  # 9 frames
     assert seen["n"] == 9
-    want = good[:: doctor.BONE_SAMPLE_STEP]  # frames 0, 5, 9
+    assert good == [0, 2, 3, 4, 5, 7, 8, 9, 10]
+    want = [0, 5, 10]  # good frames no. 0, 4 and 8
     js, qs = rep.bone_samples
     np.testing.assert_array_equal(js, joints[want])
     np.testing.assert_array_equal(qs, bq[want])
@@ -465,7 +467,7 @@ def test_gt_bones_are_checked_in_their_parents_frame():
     assert doctor._gt_self_consistency(rep, p, q2) is False and "quaternion_order" in rep.codes("error")
 
 
-@pytest.mark.parametrize(("spread", "ok"), [(14.0, True), (15.0, True), (20.0, False)])
+@pytest.mark.parametrize(("spread", "ok"), [(14.0, True), (15.0, True), (15.5, False), (20.0, False)])
 def test_gt_self_consistency_threshold_is_gt_dir_spread_deg(monkeypatch, spread, ok):
     """The GT check fails above gt_dir_spread_deg (15 deg), a tighter limit than the IMU one (25)."""
     monkeypatch.setattr(doctor, "_spread_deg", lambda local: spread)

@@ -76,11 +76,16 @@ def test_auto_voxeliser_is_the_rust_kernel_on_the_cpu_from_construction():
     assert df.Estimator(model, cams, device="cpu", voxeliser="torch").voxeliser == "torch"
 
 
-def test_predict_batch_names_a_centre_with_one_non_finite_coordinate():
+def test_predict_batch_names_a_centre_with_one_non_finite_coordinate(monkeypatch):
     """predict_batch refuses a fixed centre holding one NaN coordinate (not only an all-NaN row)
-    before any frame is processed, naming it ``centers[t]`` with the frame index."""
+    before any frame is processed (voxelised), naming it ``centers[t]`` with the frame index."""
     model, cams = _tiny_estimator_parts(1)
     est = df.Estimator(model, cams, device="cpu")
+
+    def voxelised(*a, **k):
+        raise AssertionError("a frame was voxelised before the centres were checked")
+
+    monkeypatch.setattr(est, "volumes", voxelised)
     mattes = np.zeros((2, 1, 48, 64), np.uint8)
     centers = np.array([[0.0, 0.0, 1000.0], [0.0, np.nan, 1000.0]])
     with pytest.raises(df.NonFiniteError, match=r"^centers\[1\]: non-finite grid centre"):
@@ -98,4 +103,5 @@ def test_fixed_centres_are_used_even_by_a_tracking_estimator():
     out = est.predict_batch(mattes, None, centers=centers)
     np.testing.assert_array_equal(out["centers"], centers)
     assert out["stage2"].shape == (2, 21, 3)
-    assert est.tracker.last is None
+    assert est.tracker.last is None  # no hull carved
+    assert est.tracker._estimate is None  # no estimate fed back: the next tracked frame starts afresh

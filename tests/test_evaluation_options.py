@@ -286,7 +286,7 @@ def test_one_condition_writes_the_plain_per_joint_figure_names(tmp_path, monkeyp
 
 def test_expected_error_figures_need_three_frames(tmp_path, monkeypatch):
     """As for the statistics, a condition with fewer than 3 frames draws no expected-vs-error
-    figure (2 frames: none; 4 frames: one, named after the model)."""
+    figure (2 frames: none; 3 frames, the fewest: one, named after the model)."""
     import deepfuse.confidence as cf
 
     drawn = []
@@ -294,7 +294,7 @@ def test_expected_error_figures_need_three_frames(tmp_path, monkeypatch):
     cal = SimpleNamespace(expected_error=lambda c: np.asarray(c) * 10.0)
     model = SimpleNamespace(label="fusion", confidence_calibration=cal)
     full = _two_mode_predictions()
-    for n, want in ((2, []), (4, ["expected_vs_error_fusion.png"])):
+    for n, want in ((2, []), (3, ["expected_vs_error_fusion.png"])):
         drawn.clear()
         cut = E.Predictions(full.methods)
         cut.pred = {k: [v[0][:n]] for k, v in full.pred.items()}

@@ -17,15 +17,21 @@ from test_h36m import write_v73_masks
 
 
 def test_sixteen_bit_images_scale_to_0_255(tmp_path):
-    """A 16-bit PNG frame reads as ``round(v * 255 / 65535)``: 0 -> 0, 32768 -> 128, 65535 -> 255."""
+    """A 16-bit PNG frame reads as ``round(v * 255 / 65535)``, whatever the frame's own maximum:
+    0 -> 0, 129 -> 1 (0.502 rounded, not truncated; ``v >> 8`` would give 0), 32768 -> 128,
+    65280 -> 254 (254.008; ``v >> 8`` or a scale by the frame's maximum would give 255), and in a
+    second frame 65535 -> 255, 257 -> 1."""
     d = tmp_path / "cam1"
     d.mkdir()
-    v = np.array([[0, 32768, 65535, 257]], dtype=np.uint16)
-    Image.fromarray(v).save(d / "000000.png")
+    frames = [[[0, 129, 32768, 65280]], [[65535, 257, 0, 0]]]
+    for i, v in enumerate(frames):
+        Image.fromarray(np.array(v, dtype=np.uint16)).save(d / f"{i:06d}.png")
     with Image.open(d / "000000.png") as im:
-        assert im.mode.startswith("I")  # the 16-bit path is the one under test
-    got = ImageFolderMattes(d).read(0)
-    assert got.dtype == np.uint8 and got.tolist() == [[0, 128, 255, 1]]
+        assert im.mode.startswith("I;16")  # the 16-bit path is the one under test
+    src = ImageFolderMattes(d)
+    got = src.read(0)
+    assert got.dtype == np.uint8 and got.tolist() == [[0, 1, 128, 254]]
+    assert src.read(1).tolist() == [[255, 1, 0, 0]]
 
 
 def test_one_bit_images_read_as_0_and_255(tmp_path):

@@ -26,34 +26,36 @@ def _h36m_rec(p: int, seed: int, actions, mean_of_actions, all_frames) -> dict:
 
 
 def _part():
-    """Protocol 2 run with seeds 1, 0, 2 (recorded out of order). Walking: 13, 10, 16 mm; TakingPhoto
-    (seed 1 only): 7 mm. The rows' value is each seed's mean over actions (20, 10, 30), never its
-    mean over all frames (25, 12, 33)."""
-    runs = {1: _h36m_rec(2, 1, {"Walking": (13.0, 2), "TakingPhoto": (7.0, 1)}, 20.0, 25.0),
+    """Protocol 2 run with seeds 1, 0, 2 (recorded out of order). Walking: 13, 10, 22 mm; TakingPhoto
+    (seed 1 only): 7 mm. The rows' value is each seed's mean over actions (14, 10, 36), never its
+    mean over all frames (25, 12, 33). The values are skewed so that a mean and a median differ."""
+    runs = {1: _h36m_rec(2, 1, {"Walking": (13.0, 2), "TakingPhoto": (7.0, 1)}, 14.0, 25.0),
             0: _h36m_rec(2, 0, {"Walking": (10.0, 3)}, 10.0, 12.0),
-            2: _h36m_rec(2, 2, {"Walking": (16.0, 4)}, 30.0, 33.0)}  # fmt: skip
+            2: _h36m_rec(2, 2, {"Walking": (22.0, 4)}, 36.0, 33.0)}  # fmt: skip
     return {"runs": {1: {}, 2: runs}, "data": {}, "source": "synthetic"}
 
 
 def test_table2_row_is_the_seeds_mean_over_actions_in_seed_order():
     """A Table 2 row aggregates each seed's ``mean_of_actions`` (the paper's "Average"), seeds in
-    order: mean 20, spread 30 - 10 = 20, sample std 10."""
+    order: mean 20 (the median would be 14), spread 36 - 10 = 26, sample std 14 (deviations -10, -6,
+    16: sqrt((100 + 36 + 256) / 2))."""
     row = R._h36m_row({"h36m": _part()}, 2)
     assert row["status"] == "run"
-    assert row["seeds"] == [0, 1, 2] and row["per_seed"] == [10.0, 20.0, 30.0]
-    assert row["mean"] == pytest.approx(20.0) and row["spread"] == pytest.approx(20.0)
-    assert row["std"] == pytest.approx(10.0)
+    assert row["seeds"] == [0, 1, 2] and row["per_seed"] == [10.0, 14.0, 36.0]
+    assert row["mean"] == pytest.approx(20.0) and row["spread"] == pytest.approx(26.0)
+    assert row["std"] == pytest.approx(14.0)
     assert row["seconds"] == pytest.approx(3 * 12.0)
     assert R._h36m_row({"h36m": _part()}, 1) == {"status": "not run"}  # protocol 1 has no run
 
 
 def test_table2_per_action_mean_spread_and_seed_order():
-    """Per action: mean over the seeds that have it, spread = max - min (16 - 10 = 6, not a standard
-    deviation), seeds in order with their values and frame counts; an action of one seed has spread 0."""
+    """Per action: mean over the seeds that have it (15, the median would be 13), spread = max - min
+    (22 - 10 = 12, not a standard deviation), seeds in order with their values and frame counts; an
+    action of one seed has spread 0."""
     acts = R._h36m_actions(_part())["p2"]["actions"]
     w = acts["Walking"]
-    assert w["seeds"] == [0, 1, 2] and w["per_seed"] == [10.0, 13.0, 16.0] and w["frames"] == [3, 2, 4]
-    assert w["mean"] == pytest.approx(13.0) and w["spread"] == pytest.approx(6.0)
+    assert w["seeds"] == [0, 1, 2] and w["per_seed"] == [10.0, 13.0, 22.0] and w["frames"] == [3, 2, 4]
+    assert w["mean"] == pytest.approx(15.0) and w["spread"] == pytest.approx(12.0)
     ph = acts["TakingPhoto"]
     assert ph["seeds"] == [1] and ph["per_seed"] == [7.0] and ph["spread"] == 0.0
     assert list(acts) == ["TakingPhoto", "Walking"]  # H36M_ACTIONS order, not the order first seen
@@ -73,12 +75,13 @@ def _agg(mean, spread, seeds):
 
 def test_seed_stats_leave_out_non_finite_values():
     """A seed whose value is missing or not finite (a diverged run) is listed but left out of the
-    mean, spread and std: values 10, NaN, None, 20 give mean 15, spread 10, std 7.07 (ddof 1)."""
-    recs = [{"seed": k, "weights_kind": "final", "weights": f"w{k}"} for k in range(4)]
-    st = R._seed_stats(recs, [10.0, float("nan"), None, 20.0])
-    assert st["seeds"] == [0, 1, 2, 3] and st["per_seed"][0] == 10.0 and st["per_seed"][2] is None
-    assert st["mean"] == pytest.approx(15.0) and st["spread"] == pytest.approx(10.0)
-    assert st["std"] == pytest.approx(50.0**0.5)
+    mean, spread and std: values 10, NaN, None, 14, 36 give mean 20 (not the median 14), spread 26,
+    std 14 (ddof 1: sqrt((100 + 36 + 256) / 2))."""
+    recs = [{"seed": k, "weights_kind": "final", "weights": f"w{k}"} for k in range(5)]
+    st = R._seed_stats(recs, [10.0, float("nan"), None, 14.0, 36.0])
+    assert st["seeds"] == [0, 1, 2, 3, 4] and st["per_seed"][0] == 10.0 and st["per_seed"][2] is None
+    assert st["mean"] == pytest.approx(20.0) and st["spread"] == pytest.approx(26.0)
+    assert st["std"] == pytest.approx(14.0)
 
 
 def test_an_ordering_needs_a_strict_gap_and_two_seeds_on_both_sides():
@@ -119,6 +122,7 @@ def test_report_compares_each_pair_of_table_rows_once_and_never_a_row_with_itsel
     pairs = [(c["a"], c["b"]) for c in rep["comparisons"]]
     assert pairs == [("t3_vision", "t3_fusion")]
     (c,) = rep["comparisons"]
+    # diff = b's mean - a's; spread = the larger seed spread of the two rows (fusion 32 - 30, vision 41 - 40)
     assert c["diff"] == pytest.approx(31.0 - 40.5) and c["holds"] is False and c["spread"] == pytest.approx(2.0)
 
 

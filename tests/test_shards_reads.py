@@ -86,13 +86,16 @@ def test_frame_splits_hold_out_the_end_of_each_sequence_of_a_subject(tmp_path):
 
 def test_verify_reports_a_listed_shard_without_a_checksum(capture, tmp_path):  # noqa: F811
     """``verify()`` cannot vouch for a shard whose manifest entry has no ``sha256``: it is listed
-    as failing with the ones whose checksum differs; the intact ones are not."""
+    as failing with the ones whose checksum differs (here: another shard's recorded checksum
+    replaced); the intact ones are not."""
     _, out = capture
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
     m = json.loads((copy / sh.MANIFEST_NAME).read_text())
     names = sorted(m["shards"])
+    assert len(names) >= 3  # one without a checksum, one with a wrong one, at least one intact
     del m["shards"][names[0]]["sha256"]
+    m["shards"][names[-1]]["sha256"] = "0" * 64
     (copy / sh.MANIFEST_NAME).write_text(json.dumps(m))
     assert sh.ShardDataset(out).verify() == []
-    assert sh.ShardDataset(copy).verify() == [names[0]]
+    assert sorted(sh.ShardDataset(copy).verify()) == [names[0], names[-1]]

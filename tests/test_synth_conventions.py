@@ -112,7 +112,7 @@ def test_standing_height_is_sole_to_top_of_head():
 
 def test_capsule_radii_scale_with_width_and_size():
     """capsules: radii scale with the subject's size times its width (``Subject`` docstring:
-    width multiplies body radii), the end points not with the width's full factor."""
+    width multiplies body radii), every capsule by the same factor 1.21 * 1.05."""
     pos0, rot0 = rest_pose(nominal())
     _, _, r0 = body.capsules(nominal(), pos0, rot0)
     s = nominal(width=1.21, scale=1.05)

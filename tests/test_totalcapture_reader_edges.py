@@ -151,14 +151,26 @@ def test_a_nearly_uniform_matte_size_scales_the_camera_by_the_width_ratio():
     assert tc.camera_for_image_size(cam, (480, 300)) is None  # 0.25 vs 0.278: not uniform
 
 
-def test_find_ci_picks_the_first_name_in_sorted_order_among_case_variants(tmp_path: Path):
+@pytest.mark.parametrize("listed_first", ["Calib.txt", "calib.txt"])
+def test_find_ci_picks_the_first_name_in_sorted_order_among_case_variants(tmp_path: Path, monkeypatch, listed_first):
     """Where a case-sensitive file system holds both ``Calib.txt`` and ``calib.txt``,
     :func:`find_ci` returns the first in sorted order (``Calib.txt``: upper case sorts first),
-    whichever order the folder lists them in."""
+    whichever order the folder lists them in (both listing orders are made here: a real folder's
+    order depends on the file system)."""
+    import os
+
     (tmp_path / "calib.txt").write_text("a")
     (tmp_path / "Calib.txt").write_text("b")
     if len(list(tmp_path.iterdir())) < 2:  # pragma: no cover - a case-insensitive file system
         pytest.skip("the file system folds case")
+    real = os.scandir
+
+    def listing(path):
+        entries = list(real(path))
+        return sorted(entries, key=lambda e: e.name != listed_first) if Path(path) == tmp_path else entries
+
+    monkeypatch.setattr(tc.os, "scandir", listing)
+    assert [e.name for e in tc.os.scandir(tmp_path)][0] == listed_first
     assert tc.find_ci(tmp_path, "CALIB.TXT", kind="file") == tmp_path / "Calib.txt"
 
 

@@ -180,8 +180,10 @@ def test_apply_overrides_on_a_dict_parses_the_text_as_json_where_it_can():
 @pytest.mark.parametrize(("text", "value"), [("True", True), ("FALSE", False), ("Yes", True), ("nO", False)])
 def test_boolean_words_on_the_command_line_are_read_in_any_case(text, value):
     """``--set train.progress=True`` (Python's spelling) or ``=NO``: the words true/false/yes/no
-    are read in any case."""
-    assert load_config({}, [f"train.progress={text}", f"train.sync_bn={text}"]).train.sync_bn is value
+    are read in any case (train.progress defaults to true, train.sync_bn to false: each word
+    changes one of them)."""
+    cfg = load_config({}, [f"train.progress={text}", f"train.sync_bn={text}"]).train
+    assert cfg.progress is value and cfg.sync_bn is value
 
 
 @pytest.mark.parametrize("rows", [12, 14])
