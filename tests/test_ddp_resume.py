@@ -25,7 +25,7 @@ import torch
 from deepfuse import train as T
 from deepfuse.data.torch_data import MemoryShards, ShardTorchDataset
 from deepfuse.train import RunFolderNotSharedError, find_latest_checkpoint, train
-from test_distributed import ENV, _config, train_shards  # noqa: F401 (train_shards: a fixture)
+from test_distributed import _config, torchrun_env, train_shards  # noqa: F401 (train_shards: a fixture)
 from test_train import micro_config, tiny_capture
 
 gloo = pytest.mark.skipif(
@@ -48,7 +48,7 @@ def _two_nodes(tmp_path: Path, cfg: Path, *extra: str) -> subprocess.CompletedPr
     script.write_text(WORKER)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", str(script),
            str(tmp_path), "train", str(cfg), "--out", "run", "--no-progress", *extra]  # fmt: skip
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=ENV)
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=torchrun_env(tmp_path))
 
 
 @pytest.fixture()

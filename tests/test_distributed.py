@@ -58,13 +58,22 @@ def _config(tmp_path: Path, shards: str, checkpoint_every: int = 0, max_steps: i
 ENV = dict(os.environ, OMP_NUM_THREADS="1", DEEPFUSE_NUM_THREADS="1")
 
 
+def torchrun_env(base: Path) -> dict[str, str]:
+    """:data:`ENV` with ``TMPDIR`` in ``base/tmp``: torchrun leaves its ``torchelastic_*`` folder
+    behind in the temporary directory, which is then inside the test's own folder."""
+    tmp = base / "tmp"
+    tmp.mkdir(parents=True, exist_ok=True)
+    return dict(ENV, TMPDIR=str(tmp))
+
+
 def _command(cfg: Path, out: Path, nproc: int, *extra: str) -> list[str]:
     return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
             "-m", "deepfuse.cli", "train", str(cfg), "--out", str(out), "--no-progress", *extra]  # fmt: skip
 
 
 def _torchrun(cfg: Path, out: Path, nproc: int, *extra: str) -> subprocess.CompletedProcess:
-    return subprocess.run(_command(cfg, out, nproc, *extra), capture_output=True, text=True, timeout=600, env=ENV)
+    env = torchrun_env(out.parent)
+    return subprocess.run(_command(cfg, out, nproc, *extra), capture_output=True, text=True, timeout=600, env=env)
 
 
 @pytest.fixture(scope="module")
@@ -74,6 +83,8 @@ def reference(train_shards, tmp_path_factory) -> Path:
     base = tmp_path_factory.mktemp("ddp_reference")
     p = _torchrun(_config(base, train_shards), base / "run", 2)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    # torchrun's own temporary folder went into the test's folder, not the system's
+    assert list((base / "tmp").glob("torchelastic_*"))
     return base / "run"
 
 
@@ -175,7 +186,7 @@ def test_ctrl_c_on_one_process_stops_all_at_one_step_and_resumes_exactly(train_s
     assert whole.returncode == 0, whole.stderr[-3000:]
     out = tmp_path / "split"
     proc = subprocess.Popen(_command(cfg, out, 2), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=ENV)  # fmt: skip
+                            env=torchrun_env(tmp_path))  # fmt: skip
     try:
         deadline, worker = time.monotonic() + 300, None
         while time.monotonic() < deadline and proc.poll() is None:
@@ -251,7 +262,7 @@ def test_the_process_group_ends_its_threads_before_train_returns(train_shards, t
     cfg = _config(tmp_path, train_shards, max_steps=2)
     p = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
                         str(script), str(cfg), str(tmp_path / "run"), how],
-                       capture_output=True, text=True, timeout=600, env=ENV)  # fmt: skip
+                       capture_output=True, text=True, timeout=600, env=torchrun_env(tmp_path))  # fmt: skip
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     counts = sorted(re.findall(r"^rank (\d) during (\d+) after (\d+)$", p.stdout, re.M))
     assert [r for r, _, _ in counts] == ["0", "1"], p.stdout
