@@ -14,8 +14,10 @@ every doc the README links.
 from __future__ import annotations
 
 import fnmatch
+import gc
 import json
 import re
+import tempfile
 import textwrap
 import tomllib
 from dataclasses import dataclass
@@ -100,6 +102,10 @@ def test_readme_has_runnable_python():
 def test_python_blocks_run(path: Path, tmp_path, monkeypatch):
     blocks = python_blocks(path)
     monkeypatch.chdir(tmp_path)
+    # the blocks' temporary files go here, so what a block leaves behind shows (checked below)
+    scratch = tmp_path / "tempdir"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
     namespace: dict = {"__name__": "__docs__"}
     ran = 0
     for block in blocks:
@@ -111,6 +117,10 @@ def test_python_blocks_run(path: Path, tmp_path, monkeypatch):
         ran += 1
     # a file whose every python block is marked skip would otherwise execute nothing and pass
     assert ran > 0, f"{path.name}: all {len(blocks)} python blocks are skipped, none ran"
+    namespace.clear()  # what the blocks hold is released (an ONNX session's folder goes with it)
+    gc.collect()
+    left = sorted(p.name for p in scratch.iterdir())
+    assert not left, f"{path.name}: its python blocks leave temporary files behind: {left}"
 
 
 # --- what the code cites ----------------------------------------------------------------------------
