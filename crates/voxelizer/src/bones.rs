@@ -191,6 +191,25 @@ mod tests {
         assert_eq!(c[(8 * 9 + 4) * 9 + 4], 0);
     }
 
+    /// A radius of 0 is valid (the voxels whose centres lie on the half-line), and a direction
+    /// with no positive component points where it says: `(-3, 0, 0)` from the centre voxel
+    /// `(4, 4, 4)` of a 9^3 grid of 1 mm voxels covers `(0..=4, 4, 4)`, `(-1, -1, -1)` the
+    /// diagonal `(i, i, i)` for `i <= 4`.
+    #[test]
+    fn zero_radius_and_negative_directions() {
+        let g = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 1.0, 9.0]).unwrap();
+        let on = |v: &[u8]| -> Vec<(usize, usize, usize)> {
+            (0..729)
+                .filter(|&n| v[n] == 1)
+                .map(|n| (n / 81, n / 9 % 9, n % 9))
+                .collect()
+        };
+        let v = bone_cylinders(&[0.0; 3], &[-3.0, 0.0, 0.0], &g, 0.0, None).unwrap();
+        assert_eq!(on(&v), (0..=4).map(|i| (i, 4, 4)).collect::<Vec<_>>());
+        let v = bone_cylinders(&[0.0; 3], &[-1.0, -1.0, -1.0], &g, 0.1, None).unwrap();
+        assert_eq!(on(&v), (0..=4).map(|i| (i, i, i)).collect::<Vec<_>>());
+    }
+
     #[test]
     fn bad_inputs() {
         let g = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 1.0, 4.0]).unwrap();

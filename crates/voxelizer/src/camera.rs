@@ -501,6 +501,19 @@ mod tests {
         }
     }
 
+    /// A packed camera is exactly 25 values: a record with one extra value is refused too.
+    #[test]
+    fn packed_cameras_have_25_values() {
+        let mut long = packed(0.0, [0.0; 5]);
+        long.push(0.0);
+        for p in [&long[..], &long[..24]] {
+            let e = Camera::from_packed("cameras[1]", p).unwrap_err();
+            assert!(matches!(e, Error::Shape { .. }), "{e:?}");
+            let text = format!("packed camera must have 25 values, got {}", p.len());
+            assert_eq!(parts(e), ("cameras[1]".to_string(), text));
+        }
+    }
+
     #[test]
     fn pixel_rounding_convention() {
         let cam = Camera::from_packed("cam", &packed(0.0, [0.0; 5])).unwrap();
@@ -647,6 +660,29 @@ mod tests {
             e.detail(),
             "R is not a rotation (|R R^T - I| = 0.00e0, det = -1.000000)"
         );
+    }
+
+    /// The tolerance bounds the size of `R R^T - I`'s entries, whatever their sign: a rotation
+    /// shrunk by 1 - 6e-7 (diagonal `(1 - 6e-7)^2 - 1 = -1.2e-6`) is refused like one grown by
+    /// 1 + 6e-7, packed or written field by field; shrunk by 1 - 4e-7 (-8e-7) it is accepted.
+    #[test]
+    fn check_refuses_a_rotation_shrunk_past_the_tolerance() {
+        let good = Camera::from_packed("c", &packed(0.0, [0.0; 5])).unwrap();
+        let shrunk = |e: f64| Camera {
+            r: Matrix3::identity() * (1.0 - e),
+            ..good.clone()
+        };
+        assert_eq!(shrunk(4e-7).check("c"), Ok(()));
+        let e = shrunk(6e-7).check("cameras[1]").unwrap_err();
+        assert!(matches!(e, Error::Camera { .. }), "{e:?}");
+        let text = "R is not a rotation (|R R^T - I| = 1.20e-6, det = 0.999998)";
+        assert_eq!(parts(e), ("cameras[1]".to_string(), text.to_string()));
+        let mut p = packed(0.0, [0.0; 5]);
+        for d in [5, 9, 13] {
+            p[d] = 1.0 - 6e-7;
+        }
+        let e = Camera::from_packed("cameras[1]", &p).unwrap_err();
+        assert_eq!(parts(e), ("cameras[1]".to_string(), text.to_string()));
     }
 
     #[test]

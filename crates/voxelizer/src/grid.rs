@@ -253,6 +253,45 @@ mod tests {
         );
     }
 
+    /// Each axis of the centre is checked for overflow: with the centre at 1.79e308 mm on z and
+    /// 4 voxels of 1e307 mm, voxel `(0, 0, 3)` would be at 1.79e308 + 1.5e307 mm, beyond f64::MAX.
+    #[test]
+    fn a_grid_whose_voxel_centres_overflow_on_z_is_refused() {
+        for (axis, c) in [
+            (0, [1.79e308, 0.0, 0.0]),
+            (1, [0.0, -1.79e308, 0.0]),
+            (2, [0.0, 0.0, 1.79e308]),
+        ] {
+            let e = Grid::from_packed("grid", &[c[0], c[1], c[2], 0.0, 1e307, 4.0]).unwrap_err();
+            assert!(matches!(e, Error::Grid { .. }), "axis {axis}: {e:?}");
+            assert!(
+                e.detail().starts_with("voxel centres overflow float64: centre ("),
+                "axis {axis}: {e}"
+            );
+        }
+    }
+
+    /// The resolution range is inclusive: 1 and MAX_RESOLUTION (1024, 2^30 voxels) are grids.
+    #[test]
+    fn the_largest_and_smallest_resolutions_are_accepted() {
+        for (r, voxels) in [(1.0, 1), (1024.0, 1 << 30)] {
+            let g = Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 10.0, r]).unwrap();
+            assert_eq!((g.resolution as f64, g.len()), (r, voxels));
+            assert_eq!(g.check("g"), Ok(()));
+        }
+    }
+
+    /// A packed grid is exactly 6 values: one more or one fewer is a shape error.
+    #[test]
+    fn packed_grids_have_six_values() {
+        for n in [5, 7] {
+            let e = Grid::from_packed("grids[2]", &vec![1.0; n]).unwrap_err();
+            assert!(matches!(e, Error::Shape { .. }), "{e:?}");
+            let text = format!("packed grid must have 6 values, got {n}");
+            assert_eq!((e.argument(), e.detail()), (Some("grids[2]"), text));
+        }
+    }
+
     #[test]
     fn invalid_grids_are_rejected() {
         assert!(Grid::from_packed("g", &[0.0, 0.0, 0.0, 0.0, 0.0, 4.0]).is_err());

@@ -397,6 +397,13 @@ mod tests {
         assert!(matches!(lease(100_000), Err(Error::Value { .. })));
         assert!(matches!(resolve(MAX_THREADS + 1), Err(Error::Value { .. })));
         assert_eq!(resolve(7).unwrap(), 7);
+        // the range is inclusive: 1 and MAX_THREADS are counts (resolved without a pool)
+        assert_eq!((resolve(1).unwrap(), resolve(MAX_THREADS).unwrap()), (1, 1024));
+        let e = resolve(MAX_THREADS + 1).unwrap_err();
+        assert_eq!(
+            (e.argument(), e.detail()),
+            (Some("num_threads"), "1025 is more than the supported 1024".to_string())
+        );
     }
 
     /// A child forked while another thread of the parent holds the idle list's lock must not

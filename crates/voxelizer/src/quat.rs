@@ -283,6 +283,69 @@ mod tests {
         assert!(matches!(conjugate(&[1.0, 0.0, 0.0]), Err(Error::Shape { .. })));
     }
 
+    /// Every term of the Hamilton product, by hand: `(1, 2, 3, 4)(5, 6, 7, 8)` and the reverse
+    /// order (the product does not commute); arrays of different lengths are refused.
+    #[test]
+    fn hamilton_product_by_hand() {
+        let (a, b) = ([1.0, 2.0, 3.0, 4.0], [5.0, 6.0, 7.0, 8.0]);
+        assert_eq!(multiply(&a, &b).unwrap(), [-60.0, 12.0, 30.0, 24.0]);
+        assert_eq!(multiply(&b, &a).unwrap(), [-60.0, 20.0, 14.0, 32.0]);
+        let two = [a, b].concat();
+        for (x, y, text) in [
+            (&two[..], &a[..], "has 1 quaternions, a has 2"),
+            (&a[..], &two[..], "has 2 quaternions, a has 1"),
+        ] {
+            let e = multiply(x, y).unwrap_err();
+            assert!(matches!(e, Error::Shape { .. }), "{e:?}");
+            assert_eq!((e.argument(), e.detail()), (Some("b"), text.to_string()));
+        }
+    }
+
+    /// Half-turns (trace -1, a zero component): each takes the branch of its largest diagonal
+    /// entry, and comes back exactly.
+    #[test]
+    fn half_turn_matrices_give_their_axis() {
+        for (diag, q) in [
+            ([1.0, -1.0, -1.0], [0.0, 1.0, 0.0, 0.0]),
+            ([-1.0, 1.0, -1.0], [0.0, 0.0, 1.0, 0.0]),
+            ([-1.0, -1.0, 1.0], [0.0, 0.0, 0.0, 1.0]),
+        ] {
+            let m = [diag[0], 0.0, 0.0, 0.0, diag[1], 0.0, 0.0, 0.0, diag[2]];
+            assert_eq!(from_matrix(&m).unwrap(), q, "{diag:?}");
+        }
+    }
+
+    /// The tolerances at their edges: `| |q| - 1 | <= 1e-3` for a rotation, `|M M^T - I| <= 1e-5`
+    /// for a rotation matrix.
+    #[test]
+    fn unit_and_rotation_tolerances() {
+        for w in [1.0009, 0.9991] {
+            assert_eq!(rotate(&[w, 0.0, 0.0, 0.0], &[1.0, 2.0, 3.0]).unwrap(), [1.0, 2.0, 3.0]);
+        }
+        for (w, shown) in [(1.0011, "1.001100"), (0.9989, "0.998900")] {
+            let e = to_matrix(&[1.0, 0.0, 0.0, 0.0, w, 0.0, 0.0, 0.0]).unwrap_err();
+            assert!(matches!(e, Error::Quaternion { row: Some(1), .. }), "{e:?}");
+            assert_eq!(
+                e.detail(),
+                format!("has norm {shown}, expected a unit quaternion (normalize it first)")
+            );
+        }
+        // diag(1, 1, 1 + e): |M M^T - I| = 2e + e^2
+        let m = |e: f64| [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0 + e];
+        let q = from_matrix(&m(4e-6)).unwrap();
+        assert!(
+            (q[0] - 1.0).abs() < 1e-12 && q[1..].iter().all(|c| c.abs() < 1e-12),
+            "{q:?}"
+        );
+        let e = from_matrix(&[m(0.0), m(1e-4)].concat()).unwrap_err();
+        assert!(matches!(e, Error::Value { row: Some(1), .. }), "{e:?}");
+        assert!(
+            e.detail()
+                .starts_with("is not a rotation matrix (|M M^T - I| = 2.00e-4"),
+            "{e}"
+        );
+    }
+
     #[test]
     fn conjugate_short_norms_and_w_dominant_matrices() {
         assert_eq!(conjugate(&[1.0, 2.0, 3.0, 4.0]).unwrap(), vec![1.0, -2.0, -3.0, -4.0]);

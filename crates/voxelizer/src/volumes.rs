@@ -832,6 +832,50 @@ mod tests {
         assert_eq!(project_points(&cam, &[0.0, 0.0, 0.0]).unwrap(), [7.5, 7.5]);
     }
 
+    /// A matte must have its camera's width as well as its height (here 16 x 8 pixels, as many
+    /// values, for a 16 x 16 camera), and the error names frame and camera of a batch's matte:
+    /// the second matte of frame 0 is `mattes[0][1]`.
+    #[test]
+    fn a_matte_of_the_wrong_width_is_named_by_frame_and_camera() {
+        let cams = [camera(16, 16), camera(16, 16)];
+        let (full, narrow) = (vec![255u8; 256], vec![255u8; 128]);
+        let m = matte16(&full);
+        let bad = Matte {
+            data: &narrow,
+            height: 16,
+            width: 8,
+            threshold: 1,
+        };
+        let exec = Exec::from_env().unwrap();
+        let text = "is 16 x 8 (H x W) but camera 1 has image size 16 x 16 (W x H)".to_string();
+        for method in [Method::Plain, Method::Culled] {
+            let e = multi_channel_volume_batch_with(&[m, bad, m, m], &cams, &[grid(2.0), grid(2.0)], method, &exec)
+                .unwrap_err();
+            assert!(matches!(e, Error::Shape { .. }), "{e:?}");
+            assert_eq!(parts(e), ("mattes[0][1]".to_string(), text.clone()));
+        }
+        let prob = vec![1.0f32; 128];
+        let pm = ProbMatte {
+            data: &prob,
+            height: 16,
+            width: 8,
+        };
+        let e = probabilistic_visual_hull(&[pm], &cams[..1], &grid(2.0)).unwrap_err();
+        let text = "is 16 x 8 (H x W) but camera 0 has image size 16 x 16 (W x H)".to_string();
+        assert_eq!(parts(e), ("mattes[0]".to_string(), text));
+    }
+
+    /// A point behind the camera (`z_cam = 3000 - 4000 = -1000` mm) or on its plane
+    /// (`z_cam = 0`) projects to NaN; one in front to its pixel.
+    #[test]
+    fn points_behind_the_camera_project_to_nan() {
+        let cam = camera(16, 16);
+        let uv = project_points(&cam, &[0.0, 0.0, 4000.0, 30.0, 60.0, 3000.0, 30.0, -60.0, 0.0]).unwrap();
+        assert!(uv[..4].iter().all(|v| v.is_nan()), "{uv:?}");
+        // x_cam = (30, 60, 3000): u = 500 * 0.01 + 7.5, v = 500 * 0.02 + 7.5
+        assert!((uv[4] - 12.5).abs() < 1e-12 && (uv[5] - 17.5).abs() < 1e-12, "{uv:?}");
+    }
+
     #[test]
     fn mattes_of_2_31_pixels_or_more_are_refused() {
         let gs = &[grid(1.0)];
@@ -884,6 +928,37 @@ mod tests {
         assert_eq!(parts(e), ("packed[0][0]".to_string(), too_many(w, h)));
         // 2047 x (2^20 + 8) < 2^31: accepted (an empty crop sees nothing)
         let v = multi_channel_volume_packed_batch_with(&[packed(w, h - 1)], &[camera(w, h - 1)], gs, &exec).unwrap();
+        assert_eq!(v, [0]);
+    }
+
+    /// A packed matte's bit rows are padded to whole bytes: 2^20 rows of 2047 pixels are
+    /// 2146435072 pixels (< 2^31) but 2^20 x 2048 bits (= 2^31), which the `i32` bit indices
+    /// cannot address. The check bounds a row's padded bits by `width + 8`: 2^20 rows of 2039
+    /// pixels (2^20 x 2047 < 2^31) are accepted.
+    #[test]
+    fn packed_mattes_count_their_padding_against_2_31() {
+        let gs = &[grid(1.0)];
+        let exec = Exec::from_env().unwrap();
+        let packed = |width: usize, height: usize| PackedMatte {
+            bits: &[],
+            x0: 0,
+            y0: 0,
+            w: 0,
+            h: 0,
+            width,
+            height,
+        };
+        let h = 1 << 20;
+        let e = multi_channel_volume_packed_batch_with(&[packed(2047, h)], &[camera(2047, h)], gs, &exec).unwrap_err();
+        assert!(matches!(e, Error::Shape { .. }), "{e:?}");
+        assert_eq!(
+            parts(e),
+            (
+                "packed[0][0]".to_string(),
+                "2047 x 1048576 pixels is more than the supported 2^31".to_string()
+            )
+        );
+        let v = multi_channel_volume_packed_batch_with(&[packed(2039, h)], &[camera(2039, h)], gs, &exec).unwrap();
         assert_eq!(v, [0]);
     }
 
