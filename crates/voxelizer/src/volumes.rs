@@ -913,15 +913,7 @@ mod tests {
         assert_eq!(parts(e), ("mattes[0]".to_string(), too_many(1 << 16, 1 << 15)));
         // packed mattes: height x (width + 8) < 2^31 - 1 (rows padded to whole bytes), with an
         // empty crop
-        let packed = |width: usize, height: usize| PackedMatte {
-            bits: &[],
-            x0: 0,
-            y0: 0,
-            w: 0,
-            h: 0,
-            width,
-            height,
-        };
+        let packed = empty_packed;
         let (w, h) = (1 << 20, 2048); // 2048 x (2^20 + 8) > 2^31
         let e = multi_channel_volume_packed_batch_with(&[packed(w, h)], &[camera(w, h)], gs, &exec).unwrap_err();
         assert!(matches!(e, Error::Shape { .. }), "{e:?}");
@@ -929,6 +921,19 @@ mod tests {
         // 2047 x (2^20 + 8) < 2^31: accepted (an empty crop sees nothing)
         let v = multi_channel_volume_packed_batch_with(&[packed(w, h - 1)], &[camera(w, h - 1)], gs, &exec).unwrap();
         assert_eq!(v, [0]);
+    }
+
+    /// A packed matte of `width x height` pixels with an empty crop (no bits).
+    fn empty_packed(width: usize, height: usize) -> PackedMatte<'static> {
+        PackedMatte {
+            bits: &[],
+            x0: 0,
+            y0: 0,
+            w: 0,
+            h: 0,
+            width,
+            height,
+        }
     }
 
     /// A packed matte's bit rows are padded to whole bytes: 2^20 rows of 2047 pixels are
@@ -939,16 +944,7 @@ mod tests {
     fn packed_mattes_count_their_padding_against_2_31() {
         let gs = &[grid(1.0)];
         let exec = Exec::from_env().unwrap();
-        let packed = |width: usize, height: usize| PackedMatte {
-            bits: &[],
-            x0: 0,
-            y0: 0,
-            w: 0,
-            h: 0,
-            width,
-            height,
-        };
-        let h = 1 << 20;
+        let (packed, h) = (empty_packed, 1 << 20);
         let e = multi_channel_volume_packed_batch_with(&[packed(2047, h)], &[camera(2047, h)], gs, &exec).unwrap_err();
         assert!(matches!(e, Error::Shape { .. }), "{e:?}");
         assert_eq!(
