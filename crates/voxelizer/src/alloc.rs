@@ -63,9 +63,14 @@ pub fn available_bytes() -> Option<u64> {
     let group = std::fs::read_to_string("/proc/self/cgroup")
         .ok()
         .and_then(|t| cgroup_available(Path::new("/sys/fs/cgroup"), &t));
-    match (system, group) {
-        (Some(s), Some(g)) => Some(s.min(g)),
-        (s, g) => s.or(g),
+    least(system, group)
+}
+
+/// The smaller of two amounts where both are known, else the one that is.
+fn least(a: Option<u64>, b: Option<u64>) -> Option<u64> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(a.min(b)),
+        (a, b) => a.or(b),
     }
 }
 
@@ -207,6 +212,17 @@ pub fn try_resize<T: Copy>(what: &str, v: &mut Vec<T>, n: usize, value: T) -> Re
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The system's and the cgroup's figures: the tighter one wins, whichever it is; one alone
+    /// stands; neither is unknown.
+    #[test]
+    fn the_tighter_of_system_and_cgroup_memory_is_available() {
+        assert_eq!(least(Some(5 << 30), Some(3 << 30)), Some(3 << 30));
+        assert_eq!(least(Some(2 << 30), Some(7 << 30)), Some(2 << 30));
+        assert_eq!(least(Some(5), None), Some(5));
+        assert_eq!(least(None, Some(3)), Some(3));
+        assert_eq!(least(None, None), None);
+    }
 
     #[test]
     fn small_requests_succeed() {
