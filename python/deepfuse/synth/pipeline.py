@@ -651,8 +651,8 @@ def generate(
         the TotalCapture form, whose style sets the motion: ``rom<n>``, ``walking<n>``,
         ``freestyle<n>``, ``acting<n>`` (any other name is an ArgumentError).
     frames : frames per sequence at 60 Hz: ``None`` (preset default), an int in
-        1..:data:`MAX_FRAMES`, or ``{sequence: int}``. With ``frame_mismatch`` the streams get 0-3
-        extra frames each.
+        1..:data:`MAX_FRAMES`, or ``{sequence: int}``. With ``frame_mismatch`` the streams get extra
+        frames: 0-2 for the Vicon and matte streams, 0-3 for the IMU stream.
     seed : everything derives from it; same seed -> byte-identical text files.
     render_scale : matte resolution relative to 1920x1080 (0.25 -> 480x270). The written
         ``calibration.cal`` holds the scaled intrinsics and image bounds.
