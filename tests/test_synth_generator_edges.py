@@ -145,28 +145,35 @@ def test_gyro_of_a_two_frame_sequence_is_the_turn_rate():
         np.testing.assert_allclose(d.gyro.reshape(-1, 3), want if n == 2 else 0.0 * want, atol=2e-3)
 
 
+def _still_imus(n: int, seed: int, **noise):
+    """The calibration and the IMU data of subject S2 (make_subjects(0)[1]) standing still in the
+    rest pose for ``n`` frames, the given noise terms the only error (alignment seed 0, noise
+    seed ``seed``)."""
+    import dataclasses
+
+    from deepfuse.synth import body, imus, make_subjects
+
+    s = make_subjects(0)[1]
+    loc = np.broadcast_to(np.eye(3), (n, 21, 3, 3)).copy()
+    pos, rot = body.forward_kinematics(s, np.tile([0.0, 0.0, 1000.0], (n, 1)), np.tile(body.REST_FRAME, (n, 1, 1)), loc)
+    cal = imus.make_calibration(np.random.default_rng(0))
+    nz = dataclasses.replace(imus.ImuNoise.none(), **noise)
+    return cal, imus.simulate_imus(s, pos, rot, cal, np.random.default_rng(seed), nz)
+
+
 def test_orientation_noise_has_the_documented_std_and_is_correlated_over_a_tenth_of_a_second():
     """ImuNoise.orientation_deg is the per-axis std (degrees) of an orientation noise correlated
     over 0.1 s: with it as the only error on a still body, the rotation from the true sensor
     orientation conj(q_ref) ⊗ q_bone_vicon ⊗ q_bone_calib to q_imu has a rotation vector of
     per-axis std 2.0 deg (within 20 %), and consecutive frames (1/60 s apart) are nearly equal
     (lag-1 autocorrelation above 0.9; white noise would give about 0)."""
-    import dataclasses
-
     from scipy.spatial.transform import Rotation
-
-    from deepfuse.synth import body, imus, make_subjects
 
     def sp(q):
         return Rotation.from_quat(np.asarray(q).reshape(-1, 4)[:, [1, 2, 3, 0]])
 
-    s = make_subjects(0)[1]
     n = 600
-    loc = np.broadcast_to(np.eye(3), (n, 21, 3, 3)).copy()
-    pos, rot = body.forward_kinematics(s, np.tile([0.0, 0.0, 1000.0], (n, 1)), np.tile(body.REST_FRAME, (n, 1, 1)), loc)
-    cal = imus.make_calibration(np.random.default_rng(0))
-    nz = dataclasses.replace(imus.ImuNoise.none(), orientation_deg=2.0)
-    d = imus.simulate_imus(s, pos, rot, cal, np.random.default_rng(4), nz)
+    cal, d = _still_imus(n, 4, orientation_deg=2.0)
     ref = sp(np.repeat(cal.q_ref[None], n, 0))
     calib = sp(np.repeat(cal.q_bone_calib[None], n, 0))
     true = ref.inv() * sp(d.q_bone_true_vicon) * calib
@@ -200,19 +207,13 @@ def test_magnetometer_follows_the_reported_orientation_with_its_drift():
     """The magnetometer is the Earth field seen through the sensor's *reported* orientation
     (imus module docstring): with a large heading drift as the only error, R(q_imu) m equals
     EARTH_FIELD_XSENS in every frame, although q_imu has drifted away from the true orientation."""
-    import dataclasses
 
     from scipy.spatial.transform import Rotation
 
-    from deepfuse.synth import body, imus, make_subjects
+    from deepfuse.synth import imus
 
-    s = make_subjects(0)[1]
     n = 120
-    loc = np.broadcast_to(np.eye(3), (n, 21, 3, 3)).copy()
-    pos, rot = body.forward_kinematics(s, np.tile([0.0, 0.0, 1000.0], (n, 1)), np.tile(body.REST_FRAME, (n, 1, 1)), loc)
-    cal = imus.make_calibration(np.random.default_rng(0))
-    nz = dataclasses.replace(imus.ImuNoise.none(), drift_deg=20.0, drift_timescale_s=0.3)
-    d = imus.simulate_imus(s, pos, rot, cal, np.random.default_rng(7), nz)
+    _, d = _still_imus(n, 7, drift_deg=20.0, drift_timescale_s=0.3)
     world = Rotation.from_quat(d.q_imu.reshape(-1, 4)[:, [1, 2, 3, 0]]).apply(d.mag.reshape(-1, 3))
     np.testing.assert_allclose(world, np.tile(imus.EARTH_FIELD_XSENS, (n * 13, 1)), atol=1e-9)
     np.testing.assert_allclose(imus.EARTH_FIELD_XSENS, [0.39875, 0.0, -0.91706], atol=1e-5)  # cos, sin 66.5 deg
@@ -222,17 +223,8 @@ def test_gyro_reads_the_true_rotation_not_the_orientation_noise():
     """The gyro is the angular velocity of the *true* sensor frame (imus module docstring): on a
     still body with a large orientation noise (5 deg) as the only error, the reported orientation
     wobbles but the noise-free gyro reads zero."""
-    import dataclasses
-
-    from deepfuse.synth import body, imus, make_subjects
-
-    s = make_subjects(0)[1]
     n = 60
-    loc = np.broadcast_to(np.eye(3), (n, 21, 3, 3)).copy()
-    pos, rot = body.forward_kinematics(s, np.tile([0.0, 0.0, 1000.0], (n, 1)), np.tile(body.REST_FRAME, (n, 1, 1)), loc)
-    cal = imus.make_calibration(np.random.default_rng(0))
-    nz = dataclasses.replace(imus.ImuNoise.none(), orientation_deg=5.0)
-    d = imus.simulate_imus(s, pos, rot, cal, np.random.default_rng(4), nz)
+    _, d = _still_imus(n, 4, orientation_deg=5.0)
     assert np.abs(np.diff(d.q_imu, axis=0)).max() > 1e-3  # the reported orientation moves
     np.testing.assert_allclose(d.gyro, 0.0, atol=1e-9)
 
