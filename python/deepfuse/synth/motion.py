@@ -5,8 +5,8 @@ smoothed noise, scheduled events (crouch, reach, gestures, range-of-motion exerc
 driven by a steered walking path across the capture area. The channels become local joint
 rotations in the Vicon bone-frame convention (see :mod:`deepfuse.synth.body`); the root height
 comes from keeping the soles on the floor: a soft minimum of the four sole points (12 mm scale)
-is lifted to height 0, which leaves the lowest sole 0-17 mm above the floor (12 ln 4 = 16.6 mm
-with both feet flat).
+is lifted to height 0 (the lift then smoothed over a few frames), which leaves the lowest sole
+up to ~17 mm above the floor (12 ln 4 = 16.6 mm with both feet flat).
 
 The sequence kind is taken from its name (``rom*``, ``walking*``, ``freestyle*``, ``acting*``);
 anything else is treated like ``freestyle``.
@@ -510,7 +510,7 @@ def _squat_and_girdle(ch: _Channels, crouch: np.ndarray) -> None:
 
 def _pose(subject, ch: _Channels, xy: np.ndarray, yaw: np.ndarray):
     """Channels + path -> FK with the soles on the floor (the soft minimum of the sole points at
-    height 0: the lowest sole is 0-17 mm above it, see the module docstring)."""
+    height 0: the lowest sole is up to ~17 mm above it, see the module docstring)."""
     n = xy.shape[0]
     loc = np.broadcast_to(np.eye(3), (n, 21, 3, 3)).copy()
     root_rot = rz(yaw) @ _body.REST_FRAME @ rx(-ch["lean"]) @ ry(ch["proll"]) @ rz(ch["pyaw"])
