@@ -1331,6 +1331,8 @@ def _restore(run: _Run, path: Path, ck: Mapping[str, Any]) -> None:
 #: the summary's ``best_before_stop`` name it, and it goes when a resume puts it back, when the run
 #: finishes all its epochs, or with ``--fresh`` (resume=False).
 _BEST_BEFORE_STOP = Path("checkpoints") / "best_before_stop.safetensors"
+#: The run's best weights so far (lowest stage-2 validation MPJPE, see `_keep_best`), in its folder.
+_BEST = Path("best.safetensors")
 
 
 def _restore_best(run: _Run) -> None:
@@ -1340,7 +1342,7 @@ def _restore_best(run: _Run) -> None:
     file goes), as an uninterrupted run never validated at that step."""
     from .weights import read_weights_info
 
-    best, prev, st = run.out / "best.safetensors", run.out / _BEST_BEFORE_STOP, run.state
+    best, prev, st = run.out / _BEST, run.out / _BEST_BEFORE_STOP, run.state
     if not run.is_main or not best.is_file():
         return
 
@@ -1480,7 +1482,7 @@ def _resume(run: _Run, resume: bool | str | os.PathLike | None) -> None:
             if run.is_main:
                 # an earlier run's best weights too: a stop of this run would keep them as its own
                 # best_before_stop, and a run that never selects best weights would leave them
-                for old in [*list_checkpoints(run.out), run.out / _BEST_BEFORE_STOP, run.out / "best.safetensors"]:
+                for old in [*list_checkpoints(run.out), run.out / _BEST_BEFORE_STOP, run.out / _BEST]:
                     with contextlib.suppress(OSError):
                         old.unlink()
         run.metrics.reset()
@@ -1805,7 +1807,7 @@ def _keep_best(run: _Run, v: Mapping[str, Any], *, before_stop: bool = False) ->
     if st.best_val is None or v["mpjpe_stage2"] < st.best_val:
         st.best_val, st.best_epoch, st.best_step = v["mpjpe_stage2"], _epoch_number(st), st.global_step
         if run.is_main:
-            best, prev = run.out / "best.safetensors", run.out / _BEST_BEFORE_STOP
+            best, prev = run.out / _BEST, run.out / _BEST_BEFORE_STOP
             if before_stop and best.is_file():
                 prev.parent.mkdir(parents=True, exist_ok=True)
                 os.replace(best, prev)
@@ -1920,7 +1922,7 @@ def _loss_label(mc: DeepFuseConfig) -> str:
 
 def _best_record(run: _Run) -> dict[str, Any] | None:
     """``best.safetensors`` and where it was chosen (None when no best weights were selected)."""
-    best, st = run.out / "best.safetensors", run.state
+    best, st = run.out / _BEST, run.state
     if not run.data.selects_best or st.best_val is None or not best.exists():
         return None
     return {"weights": str(best), **_selection(run), "epoch": st.best_epoch, "global_step": st.best_step,
@@ -2009,8 +2011,8 @@ def _best_model(run: _Run) -> DeepFuse | None:
     where the main process finds no such file. The main process reads the file; under DDP it
     sends the tensors to the others, so their run folders need not be on a shared file system."""
     state = None
-    if run.is_main and (run.out / "best.safetensors").is_file():
-        state = load_weights(run.out / "best.safetensors", "cpu")[0].state_dict()
+    if run.is_main and (run.out / _BEST).is_file():
+        state = load_weights(run.out / _BEST, "cpu")[0].state_dict()
     if run.distributed:
         box = [state]
         torch.distributed.broadcast_object_list(box, src=0)
