@@ -663,8 +663,8 @@ mod tests {
     }
 
     /// The tolerance bounds the size of `R R^T - I`'s entries, whatever their sign: a rotation
-    /// shrunk by 1 - 6e-7 (diagonal `(1 - 6e-7)^2 - 1 = -1.2e-6`) is refused like one grown by
-    /// 1 + 6e-7, packed or written field by field; shrunk by 1 - 4e-7 (-8e-7) it is accepted.
+    /// shrunk by 1 - 6e-7 (diagonal `(1 - 6e-7)^2 - 1 = -1.2e-6`) is refused, checked as a
+    /// field or packed; shrunk by 1 - 4e-7 (-8e-7) it is accepted.
     #[test]
     fn check_refuses_a_rotation_shrunk_past_the_tolerance() {
         let good = Camera::from_packed("c", &packed(0.0, [0.0; 5])).unwrap();

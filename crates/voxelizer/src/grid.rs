@@ -253,10 +253,11 @@ mod tests {
         );
     }
 
-    /// Each axis of the centre is checked for overflow: with the centre at 1.79e308 mm on z and
-    /// 4 voxels of 1e307 mm, voxel `(0, 0, 3)` would be at 1.79e308 + 1.5e307 mm, beyond f64::MAX.
+    /// Each axis of the centre is checked for overflow: with the centre at +-1.79e308 mm on one
+    /// axis and 4 voxels of 1e307 mm, the outermost voxel centre on that axis would be
+    /// 1.5e307 mm further out, beyond f64::MAX.
     #[test]
-    fn a_grid_whose_voxel_centres_overflow_on_z_is_refused() {
+    fn a_grid_whose_voxel_centres_overflow_on_any_axis_is_refused() {
         for (axis, c) in [
             (0, [1.79e308, 0.0, 0.0]),
             (1, [0.0, -1.79e308, 0.0]),
