@@ -243,8 +243,9 @@ def _xsens_to_canonical(cal: imus.ImuCalibration) -> Rotation:
 def test_accelerometer_of_a_body_under_constant_acceleration():
     """Noise-free accelerometer of a rigid body translated with a constant acceleration a (no
     rotation): in the Xsens world (through q_imu) every sensor reads a - g, i.e. the canonical
-    (a_x, a_y, a_z + 9.81) m/s^2 rotated by the calibration's heading (frames away from the ends,
-    where the finite differences are exact)."""
+    (a_x, a_y, a_z + 9.81) m/s^2 rotated by the calibration's heading, at every frame: the
+    second-order finite differences are exact for a quadratic path, the first and last frame
+    included (first-order ones there read a / 2)."""
     s = make_subjects(0)[1]
     n = 40
     a = np.array([1.5, -0.8, 0.3])  # m/s^2, canonical
@@ -257,23 +258,27 @@ def test_accelerometer_of_a_body_under_constant_acceleration():
     d = imus.simulate_imus(s, pos, rot, cal, np.random.default_rng(1), imus.ImuNoise.none())
     f_xs = sp(d.q_imu).apply(d.acc.reshape(-1, 3)).reshape(n, 13, 3)
     want = _xsens_to_canonical(cal).inv().apply(a + [0.0, 0.0, imus.GRAVITY])  # (13, 3)
-    np.testing.assert_allclose(f_xs[8:-8], np.broadcast_to(want, (n - 16, 13, 3)), atol=1e-6)
+    np.testing.assert_allclose(f_xs, np.broadcast_to(want, (n, 13, 3)), atol=1e-6)
 
 
 def test_gyro_of_a_body_spinning_about_the_vertical():
-    """Noise-free gyro of a rigid body turning at a constant 1.2 rad/s about the vertical: the
-    angular velocity (0, 0, 1.2) of the Xsens world (its z is up like the canonical one) seen in
-    each sensor's frame, R(q_imu)^T (0, 0, 1.2) rad/s, away from the ends."""
+    """Noise-free gyro of a rigid body turning about the vertical at a rate that grows steadily,
+    w(t) = 1.2 + 3 t rad/s: the angular velocity (0, 0, w(t)) of the Xsens world (its z is up like
+    the canonical one) seen in each sensor's frame, R(q_imu)^T (0, 0, w(t)) rad/s, at every frame.
+    The ends take second-order one-sided differences; first-order ones are off there by about
+    3 rad/s^2 x dt / 4 = 0.0125 rad/s."""
     s = make_subjects(0)[1]
     n = 40
-    w = 1.2
-    yaw = _rot.rz(w * np.arange(n) / motion.FPS)
+    w, alpha = 1.2, 3.0
+    t = np.arange(n) / motion.FPS
+    yaw = _rot.rz(w * t + 0.5 * alpha * t**2)
     loc = np.broadcast_to(np.eye(3), (n, 21, 3, 3)).copy()
     pos, rot = body.forward_kinematics(s, np.tile([0.0, 0.0, 1000.0], (n, 1)), yaw @ body.REST_FRAME, loc)
     cal = imus.make_calibration(np.random.default_rng(2))
     d = imus.simulate_imus(s, pos, rot, cal, np.random.default_rng(1), imus.ImuNoise.none())
-    want = sp(d.q_imu).inv().apply([0.0, 0.0, w]).reshape(n, 13, 3)
-    np.testing.assert_allclose(d.gyro[2:-2], want[2:-2], atol=2e-3)
+    rate = np.repeat(w + alpha * t, 13)
+    want = sp(d.q_imu).inv().apply(np.stack([0 * rate, 0 * rate, rate], axis=1)).reshape(n, 13, 3)
+    np.testing.assert_allclose(d.gyro, want, atol=2e-3)
 
 
 def _static(n: int = 120):

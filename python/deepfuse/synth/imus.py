@@ -157,7 +157,8 @@ def _angular_velocity(q: np.ndarray) -> np.ndarray:
     if n < 2:
         return np.zeros(q.shape[:-1] + (3,))
     qc = make_continuous(q, axis=0)
-    dq = np.gradient(qc, 1.0 / FPS, axis=0)
+    # second-order one-sided differences at the ends where there are enough frames
+    dq = np.gradient(qc, 1.0 / FPS, axis=0, edge_order=2 if n >= 3 else 1)
     # omega_body = 2 * conj(q) ⊗ dq/dt (vector part)
     w = 2.0 * qmul_raw(qconj(qc), dq)
     return w[..., 1:]
@@ -207,7 +208,10 @@ def simulate_imus(
     mounts = _body.sensor_mounts(subject)  # (13, 3) mm in bone frame
     p = (positions[:, joints] + np.einsum("nbij,bj->nbi", R_bone, mounts)) / 1000.0
     if n >= 3:
-        acc_world = np.gradient(np.gradient(p, 1.0 / FPS, axis=0), 1.0 / FPS, axis=0)
+        # second-order one-sided differences at the ends (edge_order=2): with the default first-order
+        # ones the nested derivative reads half the acceleration at the first and last frame
+        dt = 1.0 / FPS
+        acc_world = np.gradient(np.gradient(p, dt, axis=0, edge_order=2), dt, axis=0, edge_order=2)
         acc_world = gaussian_filter1d(acc_world, 1.0, axis=0, mode="nearest")
     else:
         acc_world = np.zeros_like(p)
