@@ -97,6 +97,19 @@ def test_within_joint_ranks_are_fractions_of_each_joints_own_frames():
     assert got["spearman_per_joint"] == pytest.approx(-1.0, abs=1e-12)
 
 
+def test_per_joint_statistics_need_three_frames():
+    """The per-joint keys are only there for (N, J) inputs with N >= 3 frames: two frames of two
+    joints (4 pairs, enough for the pooled statistics) give neither key; three frames give both
+    (each joint's errors are 9, 5, 1 mm at its lowest, middle and highest confidence, so both are
+    -1)."""
+    two = cf.confidence_error_correlation([[0.1, 0.6], [0.9, 0.2]], [[9.0, 2.0], [1.0, 8.0]])
+    assert two["n"] == 4 and two["spearman"] == pytest.approx(-1.0)
+    assert "spearman_per_joint" not in two and "spearman_within_joint" not in two
+    three = cf.confidence_error_correlation([[0.1, 0.6], [0.9, 0.2], [0.5, 0.4]], [[9.0, 1.0], [1.0, 9.0], [5.0, 5.0]])
+    assert three["spearman_per_joint"] == pytest.approx(-1.0)
+    assert three["spearman_within_joint"] == pytest.approx(-1.0)
+
+
 # -- ConfidenceCalibration ------------------------------------------------------------------------
 
 
