@@ -619,6 +619,11 @@ def _prepend(first, rest):
 _NUMBERED = re.compile(r"^(.*?)(\d+)(\D*)$")
 
 
+def _image_error(exc: Exception, p: Path) -> FormatError:
+    """The FormatError for an image file that Pillow cannot open or decode."""
+    return FormatError(f"cannot read matte image ({type(exc).__name__}: {exc})", p)
+
+
 def _check_numbering(names: list[str], folder: Path) -> None:
     """FormatError naming ``folder`` where numbered frame images (``000000.png``, ``img_12.png``:
     one common prefix and extension) skip or repeat a number: the images are taken in order, so a
@@ -690,39 +695,56 @@ class ImageFolderMattes(MatteSource):
                 raise FormatError("matte image folder holds no images", self.path)
             from PIL import Image
 
-            with Image.open(self.path / self.files[0]) as im:
-                self._size = (int(im.width), int(im.height))
+            p = self.path / self.files[0]
+            try:
+                with Image.open(p) as im:
+                    self._size = (int(im.width), int(im.height))
+            except Exception as exc:
+                raise _image_error(exc, p) from exc
         return self._size
 
     def read(self, index: int) -> np.ndarray:
         """Frame ``index`` (0-based, the ``index``-th file of :attr:`files`) as an ``(H, W)``
-        uint8 array: 16-bit images scaled to 0..255, 1-bit ones to 0/255, colour converted to
-        luma. FrameIndexError (an IndexError) outside ``[0, num_frames)``; FormatError naming the
-        file when it does not decode or its shape is not ``expected_shape``."""
+        uint8 array: 16-bit images (and 32-bit integer ones, such as Pillow makes of a 16-bit PGM,
+        whose values must lie in 0..65535) scaled from 0..65535 to 0..255 unless they hold only 0
+        and 1 (a 0/1 mask, foreground 255, as for integer ``.mat`` masks), 1-bit ones to 0/255,
+        floating-point ones as float masks are (values in [0, 1] scaled by 255, others clipped to
+        0..255), colour converted to luma. FrameIndexError (an IndexError) outside
+        ``[0, num_frames)``; FormatError naming the file when it does not decode, its values are
+        out of range or its shape is not ``expected_shape``."""
         index = int(index)
         if index < 0 or index >= self.num_frames:
             raise FrameIndexError(f"{self.path}: frame {index} out of range [0, {self.num_frames})")
         p = self.path / self.files[index]
-        return self._checked(self._load(p), index)
+        return self._checked(self._load(p, index), index)
 
     @staticmethod
-    def _load(p: Path) -> np.ndarray:
-        """One image file -> (H, W) uint8 (16-bit scaled to 0..255, 1-bit to 0/255, colour to luma)."""
+    def _load(p: Path, index: int) -> np.ndarray:
+        """One image file -> (H, W) uint8 (see :meth:`read`)."""
         from PIL import Image
 
         try:
             with Image.open(p) as im:
                 if im.mode in ("I;16", "I;16B", "I;16L", "I"):
                     arr = np.asarray(im, dtype=np.float64)
-                    top = 65535.0 if im.mode.startswith("I;16") else max(float(arr.max()), 1.0)
-                    return np.ascontiguousarray(np.round(arr * (255.0 / top)), dtype=np.uint8)
+                    if arr.size and (arr.min() < 0 or arr.max() > 65535):
+                        raise FormatError(
+                            f"frame {index}: matte values {arr.min():.0f}..{arr.max():.0f} outside 0..65535 "
+                            f"(integer images are read as 16-bit)",
+                            p,
+                        )
+                    if arr.size and arr.max() <= 1:  # a 0/1 mask, as for integer .mat masks
+                        return np.ascontiguousarray(arr, dtype=np.uint8) * np.uint8(255)
+                    return np.ascontiguousarray(np.round(arr * (255.0 / 65535.0)), dtype=np.uint8)
                 if im.mode == "1":
                     return np.ascontiguousarray(np.asarray(im, dtype=np.uint8) * 255)
+                if im.mode == "F":
+                    return _to_matte_uint8(np.asarray(im, dtype=np.float64), False, p, index)
                 return np.ascontiguousarray(np.asarray(im.convert("L"), dtype=np.uint8))
         except FormatError:
             raise
         except Exception as exc:
-            raise FormatError(f"cannot read matte image ({type(exc).__name__}: {exc})", p) from exc
+            raise _image_error(exc, p) from exc
 
     def iter(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
         """Yield frames ``start, start+1, ..., stop-1`` as ``(H, W)`` uint8 arrays; ``stop`` (None:
@@ -751,10 +773,12 @@ def _to_matte_uint8(arr: np.ndarray, logical: bool, path: Path, index: int) -> n
     if np.issubdtype(arr.dtype, np.integer):
         hi = int(arr.max()) if arr.size else 0
         lo = int(arr.min()) if arr.size else 0
-        if logical or hi <= 1:  # MATLAB logical, stored as 0/1
+        if logical:  # MATLAB logical, stored as 0/1
             return (arr != 0).astype(np.uint8) * np.uint8(255)
-        if lo < 0 or hi > 255:
+        if lo < 0 or hi > 255:  # before the 0/1 rule: a -1 is not foreground
             raise FormatError(f"frame {index}: matte values {lo}..{hi} outside 0..255", path)
+        if hi <= 1:  # a 0/1 mask
+            return (arr != 0).astype(np.uint8) * np.uint8(255)
         return arr.astype(np.uint8)
     raise FormatError(f"frame {index}: matte has unsupported dtype {arr.dtype}", path)
 
@@ -874,9 +898,17 @@ class MatMattes(MatteSource):
             if self._n == 0:
                 raise FormatError("'Masks' holds no frames", self.path)
             with self._io_lock():
-                h, w = self._raw(0)[0].T.shape
+                raw = self._raw2d(0)[0]
+            w, h = raw.shape  # stored (W, H): MATLAB is column-major
             self._size = (int(w), int(h))
         return self._size
+
+    def _raw2d(self, index: int) -> tuple[np.ndarray, bool]:
+        """:meth:`_raw`, with FormatError unless the stored array is 2-D."""
+        raw, logical = self._raw(index)
+        if raw.ndim != 2:
+            raise FormatError(f"'Masks'[{index}]: expected a 2-D mask, got shape {raw.shape}", self.path)
+        return raw, logical
 
     def _raw(self, index: int) -> tuple[np.ndarray, bool]:
         """The stored (W, H) array of frame ``index`` and whether it is a MATLAB logical."""
@@ -910,9 +942,7 @@ class MatMattes(MatteSource):
         if index < 0 or index >= self._n:
             raise FrameIndexError(f"{self.path}: frame {index} out of range [0, {self._n})")
         with self._io_lock():  # not closed under us to keep within MAX_OPEN_SOURCES
-            raw, logical = self._raw(index)
-        if raw.ndim != 2:
-            raise FormatError(f"'Masks'[{index}]: expected a 2-D mask, got shape {raw.shape}", self.path)
+            raw, logical = self._raw2d(index)
         mask = np.ascontiguousarray(raw.T)  # MATLAB column-major: HDF5 (W, H) -> (H, W)
         want = self.expected_shape
         if want is not None and mask.shape != want:
