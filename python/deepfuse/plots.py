@@ -100,6 +100,8 @@ def _array(x: Any, name: str, ndim: int | None = None) -> np.ndarray:
         raise ShapeError(f"{name}: expected a numeric array ({exc})") from exc
     if ndim is not None and a.ndim != ndim:
         raise ShapeError(f"{name}: expected {ndim} dimensions, got shape {a.shape}")
+    if a.size == 0:  # nothing to draw: refused before a blank figure is written
+        raise ShapeError(f"{name}: empty (shape {a.shape}); expected at least one value")
     return a
 
 

@@ -28,6 +28,7 @@ from . import skeleton
 from ._atomic import atomic_path
 from .errors import ArgumentError, ShapeError
 from .geometry import Camera
+from .volumes import _prob_matte
 
 __all__ = ["SkeletonRenderer", "render_sequence", "PRED_COLOR", "GT_COLOR"]
 
@@ -305,12 +306,14 @@ class SkeletonRenderer:
         if m.shape != (src.height, src.width):
             raise ShapeError(f"mattes[{self.show[i]}]: expected ({src.height}, {src.width}) for {src.name}, got {m.shape}")  # fmt: skip
         rows, cols = self._index[i]
+        if m.dtype != np.uint8:  # bool, 0/1 integer or [0, 1] float mattes, checked as the hull does
+            m = np.rint(_prob_matte(m, f"mattes[{self.show[i]}]", src) * 255.0).astype(np.uint8)
         grey = (40 + m[rows][:, cols].astype(np.uint16) * 150 // 255).astype(np.uint8)
         return np.repeat(grey[..., None], 3, axis=2)
 
     def frame(self, mattes: Any, pred: Any, gt: Any = None) -> np.ndarray:
         """One (H, W, 3) uint8 RGB frame. mattes : K (H_k, W_k) mattes (a (K, H, W) array or a
-        list) or None for black panels; pred, gt : (J, 3) world mm (gt optional; NaN joints and
+        list; uint8 0..255, bool, 0/1 integer or float on [0, 1]) or None for black panels; pred, gt : (J, 3) world mm (gt optional; NaN joints and
         bones touching them are not drawn)."""
         layers = [(self._check_pose(gt, "joints_gt"), GT_COLOR)] if gt is not None else []
         layers.append((self._check_pose(pred, "joints_pred"), PRED_COLOR))
