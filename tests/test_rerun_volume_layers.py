@@ -60,19 +60,15 @@ def test_with_one_camera_a_seen_voxel_has_the_full_fraction_colour(tmp_path):
     assert [_rgba(c) for c in rec["/world/mcv"]["Points3D:colors"][0]] == [(255, 80, 0, 255)]
 
 
-@pytest.mark.parametrize("shape", [(3, 2, 2, 2), (2, 2, 2, 3), (2, 2, 2)])
-def test_an_mcv_of_the_wrong_shape_is_a_shape_error(tmp_path, shape):
+@pytest.mark.parametrize(
+    ("layer", "shape"),
+    [("mcv", (3, 2, 2, 2)), ("mcv", (2, 2, 2, 3)), ("mcv", (2, 2, 2)), ("hull", (2, 2, 3)), ("hull", (2, 2, 2, 2))],
+)
+def test_a_volume_of_the_wrong_shape_is_a_shape_error(tmp_path, layer, shape):
+    """With 2 cameras and a 2^3 grid the MCV must be (2, 2, 2, 2) and the hull (2, 2, 2): any other
+    shape is a ShapeError naming the layer, and nothing is written."""
     grid = df.VoxelGrid((0.0, 0.0, 1000.0), 0.0, 2, 300.0)
-    with pytest.raises(ShapeError, match="mcv"):
+    with pytest.raises(ShapeError, match=layer):
         with rerun_log.RerunRecorder(tmp_path / "x.rrd", _cams(2)) as rec:
-            rec.log_frame(0, grid=grid, mcv=np.ones(shape, np.float32))
-    assert list(tmp_path.iterdir()) == []
-
-
-@pytest.mark.parametrize("shape", [(2, 2, 3), (2, 2, 2, 2)])
-def test_a_hull_of_the_wrong_shape_is_a_shape_error(tmp_path, shape):
-    grid = df.VoxelGrid((0.0, 0.0, 1000.0), 0.0, 2, 300.0)
-    with pytest.raises(ShapeError, match="hull"):
-        with rerun_log.RerunRecorder(tmp_path / "x.rrd", _cams(2)) as rec:
-            rec.log_frame(0, grid=grid, hull=np.ones(shape, np.float32))
+            rec.log_frame(0, grid=grid, **{layer: np.ones(shape, np.float32)})
     assert list(tmp_path.iterdir()) == []
