@@ -201,10 +201,11 @@ def confidence_error_correlation(confidence: Any, errors: Any) -> dict[str, floa
     "n", "mean_error_top", "mean_error_bottom"}``: rank and linear correlation coefficients
     (negative when confident joints have lower errors), the number of pairs used, and the mean
     error (mm) of the most and the least confident quarter of the pairs. NaN coefficients when
-    either input is constant. For (N, J) inputs with N >= 3 frames also ``"spearman_per_joint"`` (the median over
-    joints of each joint's own rank correlation) and ``"spearman_within_joint"`` (the rank
-    correlation after each joint's scores are replaced by their rank among that joint's frames):
-    a score can rank one joint's frames well while its level differs from joint to joint.
+    either input is constant. For (N, J) inputs with N >= 3 frames also
+    ``"spearman_per_joint"`` (the median over joints of each joint's own rank correlation) and
+    ``"spearman_within_joint"`` (the rank correlation after each joint's scores are replaced by
+    their rank among that joint's frames): a score can rank one joint's frames well while its
+    level differs from joint to joint.
     """
     from scipy import stats
 

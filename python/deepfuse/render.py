@@ -313,8 +313,9 @@ class SkeletonRenderer:
 
     def frame(self, mattes: Any, pred: Any, gt: Any = None) -> np.ndarray:
         """One (H, W, 3) uint8 RGB frame. mattes : K (H_k, W_k) mattes (a (K, H, W) array or a
-        list; uint8 0..255, bool, 0/1 integer or float on [0, 1]) or None for black panels; pred, gt : (J, 3) world mm (gt optional; NaN joints and
-        bones touching them are not drawn)."""
+        list; uint8 0..255, bool, 0/1 integer or float on [0, 1]) or None for black panels;
+        pred, gt : (J, 3) world mm (gt optional; NaN joints and bones touching them are not
+        drawn)."""
         layers = [(self._check_pose(gt, "joints_gt"), GT_COLOR)] if gt is not None else []
         layers.append((self._check_pose(pred, "joints_pred"), PRED_COLOR))
         w, h = self.size
