@@ -95,3 +95,11 @@ def test_size_of_a_folder_whose_first_image_is_corrupt_names_the_file(tmp_path):
         ImageFolderMattes(tmp_path).read(0)
     with pytest.raises(FormatError, match=r"000000\.png"):
         _ = ImageFolderMattes(tmp_path).size
+
+
+def test_a_pgm_of_another_maxval_is_read_on_its_own_scale(tmp_path):
+    """A 16-bit PGM with maxval 1023: Pillow rescales it to 0..65535 (512 -> 32800, 1023 ->
+    65535), so it reads 0, round(32800 * 255 / 65535) = 128, 255: its full scale is foreground."""
+    row = np.array([0, 512, 1023], dtype=">u2")
+    (tmp_path / "000000.pgm").write_bytes(b"P5\n3 1\n1023\n" + row.tobytes())
+    assert ImageFolderMattes(tmp_path).read(0).tolist() == [[0, 128, 255]]
