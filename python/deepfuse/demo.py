@@ -229,8 +229,25 @@ def _frame_errors(pred: np.ndarray, gt: np.ndarray, joints: Any = None) -> np.nd
 
 
 def _ordinal(n: int) -> str:
+    """The evaluation stride in words: "every frame", "every 2nd frame", "every 21st frame"."""
     n = int(n)
-    return "every frame" if n == 1 else "every " + {2: "2nd", 3: "3rd"}.get(n, f"{n}th") + " frame"
+    if n == 1:
+        return "every frame"
+    suffix = "th" if n % 100 in (11, 12, 13) else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
+    return f"every {n}{suffix} frame"
+
+
+def _seen_unseen(s: DemoSettings) -> tuple[list[int], list[int]]:
+    """The demo's subjects split into the training subjects (S1-S3) and the unseen ones."""
+    return [k for k in s.subjects if k <= 3], [k for k in s.subjects if k > 3]
+
+
+def _subject_names(ks: list[int]) -> str:
+    """Subjects for a heading: "S1-S3" for a consecutive run of two or more, else "S1, S4"."""
+    ks = sorted(ks)
+    if len(ks) >= 2 and ks == list(range(ks[0], ks[-1] + 1)):
+        return f"S{ks[0]}-S{ks[-1]}"
+    return ", ".join(f"S{k}" for k in ks)
 
 
 def _cell(v: float | None) -> str:
@@ -290,8 +307,7 @@ def _tables(npz: dict[str, np.ndarray], title_centre: str) -> dict[str, Any]:
 def _report_intro(s: DemoSettings, timings: dict[str, float], info: dict[str, Any]) -> list[str]:
     hull = info["tables"]["hull"]
     d = info["data"]
-    seen = [f"S{k}" for k in s.subjects if k <= 3]
-    unseen = [f"S{k}" for k in s.subjects if k > 3]
+    seen, unseen = ([f"S{k}" for k in ks] for ks in _seen_unseen(s))
     return [
         "# deepfuse demo report" + (" (quick smoke run: tiny data, not a result)" if s.quick else ""),
         "",
@@ -316,9 +332,10 @@ def _method_rows(tables: dict[str, Any], *cells: Callable[[dict], float | None])
     return [[lab] + [_cell(f(tables["methods"][m])) for f in cells] for lab, m in _ROWS if m in tables["methods"]]
 
 
-def _report_results(info: dict[str, Any]) -> list[str]:
+def _report_results(s: DemoSettings, info: dict[str, Any]) -> list[str]:
     hull, gt = info["tables"]["hull"], info["tables"]["gt"]
-    L = ["## MPJPE on unseen subjects (S4, S5), grid centred on the visual hull", "",
+    seen, unseen = (_subject_names(ks) for ks in _seen_unseen(s))
+    L = [f"## MPJPE on unseen subjects ({unseen}), grid centred on the visual hull", "",
          f"Mean per-joint position error in mm, world frame, over {hull['n_unseen']} frames; 21 and 16 joints; PA = after "
          "per-frame similarity alignment (Procrustes) to the ground truth.", "",
          _table(["method", "MPJPE 21", "MPJPE 16", "PA-MPJPE 21"],
@@ -338,7 +355,7 @@ def _report_results(info: dict[str, Any]) -> list[str]:
           "(what the authors' code did; needs ground truth, for reproduction only). MPJPE 21 joints, mm.", "",
           _table(["method", "hull centring", "gt centring"], rows), "",
           "## Seen vs unseen subjects (hull centring)", "",
-          _table(["method", f"seen S1-S3 ({hull['n_seen']} frames)", f"unseen S4-S5 ({hull['n_unseen']} frames)"],
+          _table(["method", f"seen {seen} ({hull['n_seen']} frames)", f"unseen {unseen} ({hull['n_unseen']} frames)"],
                  _method_rows(hull, lambda r: r["seen_21"], lambda r: r["unseen_21"])), ""]  # fmt: skip
     return L
 
@@ -413,7 +430,7 @@ def _report_plots(out: Path, files: dict[str, str]) -> list[str]:
 
 def _write_report(out: Path, s: DemoSettings, timings: dict[str, float], info: dict[str, Any]) -> Path:
     """``report.md``: intro, result tables, training, plots and files."""
-    lines = _report_intro(s, timings, info) + _report_results(info) + _report_training(out, s, info)
+    lines = _report_intro(s, timings, info) + _report_results(s, info) + _report_training(out, s, info)
     lines += _report_confidence(out, info)
     lines += _report_plots(out, info["eval_files"])
     return atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
