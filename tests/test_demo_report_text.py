@@ -13,7 +13,15 @@ from deepfuse import demo as D
 
 @pytest.mark.parametrize(
     ("seconds", "text"),
-    [(0.0, "0 s"), (59.4, "59 s"), (119.4, "119 s"), (120.0, "2.0 min"), (150.0, "2.5 min"), (3600.0, "60.0 min")],
+    [
+        (0.0, "0 s"),
+        (59.4, "59 s"),
+        (119.4, "119 s"),
+        (119.6, "2.0 min"),
+        (120.0, "2.0 min"),
+        (150.0, "2.5 min"),
+        (3600.0, "60.0 min"),
+    ],  # fmt: skip
 )
 def test_durations_are_seconds_below_two_minutes_else_minutes(seconds, text):
     assert D._fmt_s(seconds) == text

@@ -95,7 +95,8 @@ class DemoSettings:
 
 
 def _fmt_s(s: float) -> str:
-    return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min"
+    """A duration: whole seconds below two minutes (as rounded), else minutes to 0.1."""
+    return f"{s:.0f} s" if round(s) < 120 else f"{s / 60:.1f} min"
 
 
 #: the demo's state file in OUT: its presence marks a folder the demo made (:func:`check_out_folder`)
