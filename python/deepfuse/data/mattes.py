@@ -727,13 +727,14 @@ class ImageFolderMattes(MatteSource):
             with Image.open(p) as im:
                 if im.mode in ("I;16", "I;16B", "I;16L", "I"):
                     arr = np.asarray(im, dtype=np.float64)
-                    if arr.size and (arr.min() < 0 or arr.max() > 65535):
+                    lo, hi = (float(arr.min()), float(arr.max())) if arr.size else (0.0, 0.0)
+                    if lo < 0 or hi > 65535:
                         raise FormatError(
-                            f"frame {index}: matte values {arr.min():.0f}..{arr.max():.0f} outside 0..65535 "
+                            f"frame {index}: matte values {lo:.0f}..{hi:.0f} outside 0..65535 "
                             f"(integer images are read as 16-bit)",
                             p,
                         )
-                    if arr.size and arr.max() <= 1:  # a 0/1 mask, as for integer .mat masks
+                    if hi <= 1:  # a 0/1 mask (or all 0), as for integer .mat masks
                         return np.ascontiguousarray(arr, dtype=np.uint8) * np.uint8(255)
                     return np.ascontiguousarray(np.round(arr * (255.0 / 65535.0)), dtype=np.uint8)
                 if im.mode == "1":
